@@ -1,0 +1,59 @@
+"""The umbrella command ``extods`` with one subcommand per job.
+
+Each family of subcommands lives in its own module with a ``register(subparsers)`` function, so a
+new job is added without touching the others.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+from extods import __version__
+
+# Modules that contribute subcommands, in the order they appear in --help.
+COMMAND_MODULES = (
+    "extods.cli.feeder_cmds",
+    "extods.cli.model_cmds",
+    "extods.cli.sim_cmds",
+    "extods.cli.run_cmds",
+    "extods.cli.experiment_cmds",
+)
+
+
+class UsageError(Exception):
+    """A bad command line or configuration: printed as one line, exit status 2."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="extods", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"extods {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for name in COMMAND_MODULES:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as exc:
+            if exc.name == name:  # that family is not part of this build
+                continue
+            raise
+        module.register(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except UsageError as exc:
+        print(f"extods {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"extods {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
