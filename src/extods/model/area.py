@@ -1,0 +1,183 @@
+"""The local ADMM subproblem of one area, built once and re-solved with new tau and lambda.
+
+    min  f_A(x) + lambda @ gamma + (rho / 2) ||gamma - tau||^2     (gamma = x[shared])
+
+The constant lambda @ tau is dropped. Only the linear term q = q_0 + lambda - rho tau changes from
+one iteration to the next, so the problem goes to Clarabel once and every re-solve is a data update
+(``solver.update(q=...)``), which needs presolve and structural-zero dropping off.
+
+This module is on the agent's import path: numpy, scipy, clarabel and pydantic only (no cvxpy).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import clarabel
+import numpy as np
+import scipy.sparse as sp
+
+from extods.feeder.model import Feeder
+from extods.model.lindist import LinDistModel, build_model
+from extods.model.qp import QPData, VoltageLimits, opf_qp, setpoints_of
+
+SharedKeyTuple = tuple[str, str, str, str]  # (quantity "w" | "P" | "Q", branch, bus, phase)
+
+_OK_STATUSES = ("Solved", "AlmostSolved")
+
+
+@dataclass(frozen=True)
+class LocalSolution:
+    """What one local solve gives the coordinator."""
+
+    gamma: np.ndarray
+    objective: float  # f_A alone, without the ADMM terms
+    status: str  # "Solved", "AlmostSolved", or the solver's failure status
+    solve_time_s: float
+
+    @property
+    def ok(self) -> bool:
+        return self.status in _OK_STATUSES
+
+
+def as_key_tuple(key: object) -> SharedKeyTuple:
+    """Accept a partition SharedKey (attributes) or a plain 4-tuple."""
+    if isinstance(key, tuple | list):
+        q, b, bus, ph = key
+        return (str(q), str(b), str(bus), str(ph))
+    return (key.quantity, key.branch, key.bus, key.phase)  # type: ignore[attr-defined]
+
+
+def shared_local_index(model: LinDistModel, keys: Sequence[object]) -> np.ndarray:
+    """Positions in the model's x of the shared entries, in the order of ``keys``."""
+    out = []
+    for key in keys:
+        quantity, branch, bus, phase = as_key_tuple(key)
+        if quantity == "w":
+            out.append(model.w_index((bus, phase)))
+        elif quantity == "P":
+            out.append(model.p_index(branch, phase))
+        elif quantity == "Q":
+            out.append(model.q_index(branch, phase))
+        else:
+            raise ValueError(f"shared key {key!r}: quantity must be w, P or Q")
+    return np.asarray(out, dtype=int)
+
+
+def clarabel_data(qp: QPData) -> tuple[sp.csc_matrix, sp.csc_matrix, np.ndarray, list[object]]:
+    """P, A, b and cones of the QP in Clarabel's form A x + s = b, s in K."""
+    n = qp.n
+    p_mat = sp.diags(qp.p_diag, format="csc")
+    blocks = [sp.csr_matrix(qp.a_eq)]
+    rhs = [qp.b_eq]
+    cones: list[object] = [clarabel.ZeroConeT(qp.a_eq.shape[0])]
+    eye = sp.identity(n, format="csr")
+    has_lb = np.flatnonzero(np.isfinite(qp.lb))
+    has_ub = np.flatnonzero(np.isfinite(qp.ub))
+    blocks += [-eye[has_lb], eye[has_ub]]
+    rhs += [-qp.lb[has_lb], qp.ub[has_ub]]
+    cones.append(clarabel.NonnegativeConeT(len(has_lb) + len(has_ub)))
+    m = len(qp.soc_s)
+    if m:
+        rows = np.concatenate([3 * np.arange(m) + 1, 3 * np.arange(m) + 2])
+        cols = np.concatenate([qp.soc_p, qp.soc_q])
+        blocks.append(sp.csr_matrix((-np.ones(2 * m), (rows, cols)), shape=(3 * m, n)))
+        soc_b = np.zeros(3 * m)
+        soc_b[0::3] = qp.soc_s
+        rhs.append(soc_b)
+        cones += [clarabel.SecondOrderConeT(3) for _ in range(m)]
+    a_mat = sp.vstack(blocks, format="csc")
+    return p_mat, a_mat, np.concatenate(rhs), cones
+
+
+def clarabel_settings() -> clarabel.DefaultSettings:
+    settings = clarabel.DefaultSettings()
+    settings.verbose = False
+    settings.presolve_enable = False  # data updates are refused when presolve changed the problem
+    settings.input_sparse_dropzeros = False  # ... or when structural zeros were dropped
+    return settings
+
+
+class AreaProblem:
+    """One area's prepared QP; ``solve(tau, lam)`` re-solves it with new consensus data."""
+
+    def __init__(
+        self,
+        feeder: Feeder,
+        *,
+        buses: Sequence[str],
+        ghost_ties: Sequence[str],
+        root_tie: str | None,
+        shared_keys: Sequence[object],
+        rho: float,
+        limits: VoltageLimits | None = None,
+    ) -> None:
+        self.rho = float(rho)
+        self.model = build_model(feeder, buses=buses, ghost_ties=ghost_ties, root_tie=root_tie)
+        self.base_qp = opf_qp(self.model, limits or VoltageLimits())
+        self.shared_index = shared_local_index(self.model, shared_keys)
+        self.n_shared = len(self.shared_index)
+        self._q0 = self.base_qp.q.copy()
+        qp = self.admm_qp(np.zeros(self.n_shared), np.zeros(self.n_shared))
+        p_mat, a_mat, b_vec, cones = clarabel_data(qp)
+        self._solver = clarabel.DefaultSolver(p_mat, qp.q, a_mat, b_vec, cones, clarabel_settings())
+        self.last_x: np.ndarray | None = None
+
+    def admm_qp(self, tau: np.ndarray, lam: np.ndarray) -> QPData:
+        """The full local QP for given tau and lambda (constant lambda @ tau dropped)."""
+        qp = self.base_qp
+        p_diag = qp.p_diag.copy()
+        p_diag[self.shared_index] += self.rho
+        return QPData(
+            p_diag=p_diag,
+            q=self._linear_term(tau, lam),
+            const=qp.const + 0.5 * self.rho * float(tau @ tau),
+            a_eq=qp.a_eq,
+            b_eq=qp.b_eq,
+            lb=qp.lb,
+            ub=qp.ub,
+            soc_s=qp.soc_s,
+            soc_p=qp.soc_p,
+            soc_q=qp.soc_q,
+        )
+
+    def _linear_term(self, tau: np.ndarray, lam: np.ndarray) -> np.ndarray:
+        q = self._q0.copy()
+        np.add.at(q, self.shared_index, np.asarray(lam, dtype=float) - self.rho * np.asarray(tau, dtype=float))
+        return q
+
+    def solve(self, tau: np.ndarray, lam: np.ndarray) -> LocalSolution:
+        """Re-solve with new tau and lambda; a failed solve is reported in ``status``, never raised."""
+        tau = np.asarray(tau, dtype=float)
+        lam = np.asarray(lam, dtype=float)
+        if tau.shape != (self.n_shared,) or lam.shape != (self.n_shared,):
+            return LocalSolution(np.full(self.n_shared, np.nan), float("nan"), "BadInput", 0.0)
+        start = time.perf_counter()
+        try:
+            self._solver.update(q=self._linear_term(tau, lam))
+            sol = self._solver.solve()
+            status = str(sol.status)
+            x = np.asarray(sol.x)
+        except Exception as exc:  # the solver's own failure must not escape into the protocol
+            return LocalSolution(
+                np.full(self.n_shared, np.nan), float("nan"), f"SolverError: {exc}", time.perf_counter() - start
+            )
+        elapsed = time.perf_counter() - start
+        if status not in _OK_STATUSES:
+            return LocalSolution(np.full(self.n_shared, np.nan), float("nan"), status, elapsed)
+        self.last_x = x
+        return LocalSolution(x[self.shared_index].copy(), self.base_qp.objective(x), status, elapsed)
+
+    def setpoints(self) -> list[tuple[str, str, str, float, float]]:
+        """PV setpoints (pv, bus, phase, p_kw, q_kvar) of the last successful solve."""
+        if self.last_x is None:
+            return []
+        return setpoints_of(self.model, self.last_x)
+
+    def voltages_pu(self) -> dict[tuple[str, str], float]:
+        if self.last_x is None:
+            return {}
+        v = self.model.voltages_pu(self.last_x)
+        return {n: v[n] for n in self.model.objective_nodes}

@@ -1,0 +1,61 @@
+"""The centralized OPF over the whole feeder with cvxpy + Clarabel: the benchmark DOPF must match."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import cvxpy as cp
+import numpy as np
+
+from extods.feeder.model import Feeder
+from extods.model.lindist import LinDistModel, Node, build_model
+from extods.model.qp import QPData, VoltageLimits, opf_qp, setpoints_of
+
+
+def cvxpy_problem(qp: QPData, x: cp.Variable | None = None) -> tuple[cp.Problem, cp.Variable]:
+    """The QP as a cvxpy problem (constants only: rebuilding it is the slow path the bench compares)."""
+    x = cp.Variable(qp.n) if x is None else x
+    quad = np.flatnonzero(qp.p_diag)
+    objective = 0.5 * cp.sum_squares(cp.multiply(np.sqrt(qp.p_diag[quad]), x[quad])) + qp.q @ x + qp.const
+    constraints = [qp.a_eq @ x == qp.b_eq]
+    has_lb, has_ub = np.isfinite(qp.lb), np.isfinite(qp.ub)
+    if has_lb.any():
+        constraints.append(x[np.flatnonzero(has_lb)] >= qp.lb[has_lb])
+    if has_ub.any():
+        constraints.append(x[np.flatnonzero(has_ub)] <= qp.ub[has_ub])
+    if len(qp.soc_s):
+        constraints.append(cp.SOC(qp.soc_s, cp.vstack([x[qp.soc_p], x[qp.soc_q]]), axis=0))
+    return cp.Problem(cp.Minimize(objective), constraints), x
+
+
+@dataclass
+class CentralizedResult:
+    status: str
+    objective: float | None
+    solve_time_s: float
+    voltages_pu: dict[Node, float]
+    setpoints: list[tuple[str, str, str, float, float]]  # pv, bus, phase, p_kw, q_kvar
+    model: LinDistModel
+
+    @property
+    def ok(self) -> bool:
+        return self.status in ("optimal", "optimal_inaccurate")
+
+
+def solve_centralized(feeder: Feeder, limits: VoltageLimits | None = None) -> CentralizedResult:
+    """The centralized OPF over the whole feeder: the accuracy benchmark of the distributed one."""
+    model = build_model(feeder)
+    qp = opf_qp(model, limits or VoltageLimits())
+    problem, x = cvxpy_problem(qp)
+    start = time.perf_counter()
+    try:
+        problem.solve(solver=cp.CLARABEL)
+        status = str(problem.status)
+    except cp.error.SolverError as exc:
+        status = f"solver_error: {exc}".splitlines()[0]
+    elapsed = time.perf_counter() - start
+    if x.value is None or status not in ("optimal", "optimal_inaccurate"):
+        return CentralizedResult(status, None, elapsed, {}, [], model)
+    xv = np.asarray(x.value)
+    return CentralizedResult(status, qp.objective(xv), elapsed, model.voltages_pu(xv), setpoints_of(model, xv), model)
