@@ -1,0 +1,258 @@
+"""Message types and their msgpack bodies: message <-> plain msgpack array, validated both ways.
+
+Every body is a msgpack array with the message's fields in declaration order; the iteration of
+Broadcast/LocalUpdate travels in the datagram header instead of the body. Float arrays are msgpack
+bin holding little-endian float64 values. Decoding is strict (exact types, ranges, no extra
+elements) so that anything a peer did not mean to send is dropped as malformed, never half-used.
+See docs/protocol.md for the same rules in prose.
+"""
+
+from __future__ import annotations
+
+import operator
+from enum import IntEnum
+from typing import Any
+
+import numpy as np
+
+from extods.wire.messages import (
+    Broadcast,
+    ClockProbe,
+    ClockReply,
+    ConfigAck,
+    ConfigChunk,
+    FinalSetpoints,
+    Hello,
+    LocalUpdate,
+    Message,
+    SetpointsAck,
+    Shutdown,
+)
+
+U16 = 1 << 16
+U32 = 1 << 32
+U64 = 1 << 64
+
+
+class MsgType(IntEnum):
+    """The header's msg_type byte."""
+
+    HELLO = 1
+    CONFIG_CHUNK = 2
+    CONFIG_ACK = 3
+    CLOCK_PROBE = 4
+    CLOCK_REPLY = 5
+    BROADCAST = 6
+    LOCAL_UPDATE = 7
+    FINAL_SETPOINTS = 8
+    SETPOINTS_ACK = 9
+    SHUTDOWN = 10
+
+
+MESSAGE_CLASSES: dict[MsgType, type] = {
+    MsgType.HELLO: Hello,
+    MsgType.CONFIG_CHUNK: ConfigChunk,
+    MsgType.CONFIG_ACK: ConfigAck,
+    MsgType.CLOCK_PROBE: ClockProbe,
+    MsgType.CLOCK_REPLY: ClockReply,
+    MsgType.BROADCAST: Broadcast,
+    MsgType.LOCAL_UPDATE: LocalUpdate,
+    MsgType.FINAL_SETPOINTS: FinalSetpoints,
+    MsgType.SETPOINTS_ACK: SetpointsAck,
+    MsgType.SHUTDOWN: Shutdown,
+}
+MSG_TYPE_OF: dict[type, MsgType] = {cls: t for t, cls in MESSAGE_CLASSES.items()}
+
+# Messages whose iteration lives in the header (and not in the body).
+ITERATION_IN_HEADER: frozenset[type] = frozenset({Broadcast, LocalUpdate})
+
+
+# ---------------------------------------------------------------- encoding (trusted input, loud errors)
+
+
+def _enc_uint(value: Any, limit: int, name: str) -> int:
+    try:
+        number = operator.index(value)
+    except TypeError:
+        raise ValueError(f"{name} must be an integer, got {value!r}") from None
+    if not 0 <= number < limit:
+        raise ValueError(f"{name} = {number} is outside 0..{limit - 1}")
+    return number
+
+
+def _enc_float(value: Any, name: str) -> float:
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number, got {value!r}") from None
+
+
+def _enc_str(value: Any, name: str) -> str:
+    if not isinstance(value, str):
+        raise ValueError(f"{name} must be a str, got {value!r}")
+    return value
+
+
+def _enc_array(value: np.ndarray) -> bytes:
+    return np.ascontiguousarray(value, dtype="<f8").tobytes()
+
+
+def encode_body(msg: Message) -> list[Any]:
+    """The msgpack array for ``msg`` (without the header-borne iteration); ValueError if out of range."""
+    match msg:
+        case Hello():
+            return [
+                _enc_uint(msg.area, U16, "Hello.area"),
+                _enc_uint(msg.nonce, U64, "Hello.nonce"),
+                _enc_str(msg.agent_version, "Hello.agent_version"),
+            ]
+        case ConfigChunk():
+            count = _enc_uint(msg.count, U32, "ConfigChunk.count")
+            index = _enc_uint(msg.index, U32, "ConfigChunk.index")
+            if not index < count:
+                raise ValueError(f"ConfigChunk.index = {index} is not below count = {count}")
+            if not isinstance(msg.data, bytes | bytearray | memoryview):
+                raise ValueError(f"ConfigChunk.data must be bytes, got {type(msg.data).__name__}")
+            return [_enc_uint(msg.config_id, U64, "ConfigChunk.config_id"), index, count, bytes(msg.data)]
+        case ConfigAck():
+            return [
+                _enc_uint(msg.config_id, U64, "ConfigAck.config_id"),
+                [_enc_uint(i, U32, "ConfigAck.received[]") for i in msg.received],
+            ]
+        case ClockProbe():
+            return [_enc_float(msg.t1, "ClockProbe.t1")]
+        case ClockReply():
+            return [
+                _enc_float(msg.t1, "ClockReply.t1"),
+                _enc_float(msg.t2, "ClockReply.t2"),
+                _enc_float(msg.t3, "ClockReply.t3"),
+            ]
+        case Broadcast():
+            return [_enc_array(msg.tau), _enc_array(msg.lam), _enc_float(msg.t1, "Broadcast.t1")]
+        case LocalUpdate():
+            return [
+                _enc_array(msg.gamma),
+                _enc_float(msg.t2, "LocalUpdate.t2"),
+                _enc_float(msg.t3, "LocalUpdate.t3"),
+                _enc_float(msg.t_lo_s, "LocalUpdate.t_lo_s"),
+                _enc_str(msg.status, "LocalUpdate.status"),
+                _enc_float(msg.objective, "LocalUpdate.objective"),
+            ]
+        case FinalSetpoints():
+            if not isinstance(msg.converged, bool | np.bool_):
+                raise ValueError(f"FinalSetpoints.converged must be a bool, got {msg.converged!r}")
+            rows = []
+            for n, row in enumerate(msg.setpoints):
+                if len(row) != 4:
+                    raise ValueError(f"FinalSetpoints.setpoints[{n}] must be (pv, phase, p_kw, q_kvar)")
+                pv, phase, p_kw, q_kvar = row
+                where = f"FinalSetpoints.setpoints[{n}]"
+                rows.append(
+                    [
+                        _enc_str(pv, f"{where}.pv"),
+                        _enc_str(phase, f"{where}.phase"),
+                        _enc_float(p_kw, f"{where}.p_kw"),
+                        _enc_float(q_kvar, f"{where}.q_kvar"),
+                    ]
+                )
+            return [bool(msg.converged), rows]
+        case SetpointsAck():
+            return [_enc_uint(msg.count, U32, "SetpointsAck.count")]
+        case Shutdown():
+            return [_enc_str(msg.reason, "Shutdown.reason")]
+    raise TypeError(f"not a wire message: {type(msg).__name__}")
+
+
+# ---------------------------------------------------------------- decoding (untrusted input, strict)
+
+
+class MalformedBody(ValueError):
+    """The body does not match its message type's schema."""
+
+
+def _fields(obj: Any, n: int) -> list[Any]:
+    if type(obj) is not list or len(obj) != n:
+        raise MalformedBody(f"body must be an array of {n} elements")
+    return obj
+
+
+def _uint(value: Any, limit: int) -> int:
+    if type(value) is not int or not 0 <= value < limit:
+        raise MalformedBody(f"expected an unsigned integer below {limit}, got {value!r}")
+    return value
+
+
+def _float(value: Any) -> float:
+    # Accept msgpack integers too: another implementation may pack 0.0 as the integer 0.
+    if type(value) is float or type(value) is int:
+        return float(value)
+    raise MalformedBody(f"expected a number, got {value!r}")
+
+
+def _str(value: Any) -> str:
+    if type(value) is not str:
+        raise MalformedBody(f"expected a string, got {value!r}")
+    return value
+
+
+def _array(value: Any) -> np.ndarray:
+    if type(value) is not bytes or len(value) % 8:
+        raise MalformedBody("expected bin of little-endian float64 values")
+    return np.frombuffer(value, dtype="<f8").astype(np.float64)
+
+
+def decode_body(msg_type: MsgType, obj: Any, *, iteration: int) -> Message:
+    """The message of type ``msg_type`` from the unpacked body ``obj``; MalformedBody if it does not fit."""
+    match msg_type:
+        case MsgType.HELLO:
+            area, nonce, version = _fields(obj, 3)
+            return Hello(area=_uint(area, U16), nonce=_uint(nonce, U64), agent_version=_str(version))
+        case MsgType.CONFIG_CHUNK:
+            config_id, index, count, data = _fields(obj, 4)
+            index, count = _uint(index, U32), _uint(count, U32)
+            if not index < count:
+                raise MalformedBody(f"chunk index {index} is not below count {count}")
+            if type(data) is not bytes:
+                raise MalformedBody("chunk data must be bin")
+            return ConfigChunk(config_id=_uint(config_id, U64), index=index, count=count, data=data)
+        case MsgType.CONFIG_ACK:
+            config_id, received = _fields(obj, 2)
+            if type(received) is not list:
+                raise MalformedBody("received must be an array")
+            return ConfigAck(config_id=_uint(config_id, U64), received=tuple(_uint(i, U32) for i in received))
+        case MsgType.CLOCK_PROBE:
+            (t1,) = _fields(obj, 1)
+            return ClockProbe(t1=_float(t1))
+        case MsgType.CLOCK_REPLY:
+            t1, t2, t3 = _fields(obj, 3)
+            return ClockReply(t1=_float(t1), t2=_float(t2), t3=_float(t3))
+        case MsgType.BROADCAST:
+            tau, lam, t1 = _fields(obj, 3)
+            return Broadcast(iteration=iteration, tau=_array(tau), lam=_array(lam), t1=_float(t1))
+        case MsgType.LOCAL_UPDATE:
+            gamma, t2, t3, t_lo_s, status, objective = _fields(obj, 6)
+            return LocalUpdate(
+                iteration=iteration,
+                gamma=_array(gamma),
+                t2=_float(t2),
+                t3=_float(t3),
+                t_lo_s=_float(t_lo_s),
+                status=_str(status),
+                objective=_float(objective),
+            )
+        case MsgType.FINAL_SETPOINTS:
+            converged, rows = _fields(obj, 2)
+            if type(converged) is not bool or type(rows) is not list:
+                raise MalformedBody("FinalSetpoints must be [bool, array]")
+            setpoints = []
+            for row in rows:
+                pv, phase, p_kw, q_kvar = _fields(row, 4)
+                setpoints.append((_str(pv), _str(phase), _float(p_kw), _float(q_kvar)))
+            return FinalSetpoints(converged=converged, setpoints=tuple(setpoints))
+        case MsgType.SETPOINTS_ACK:
+            (count,) = _fields(obj, 1)
+            return SetpointsAck(count=_uint(count, U32))
+        case MsgType.SHUTDOWN:
+            (reason,) = _fields(obj, 1)
+            return Shutdown(reason=_str(reason))
+    raise MalformedBody(f"no schema for message type {msg_type!r}")

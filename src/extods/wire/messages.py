@@ -1,0 +1,173 @@
+"""The messages the coordinator (sender id 0) and the agents (sender id = area number) exchange.
+
+Plain frozen dataclasses, one per message type; the codec (``extods.wire.codec``) turns them into
+datagrams and back, and the protocol state machines produce and consume them. Arrays are 1-D
+float64 and read-only, so a message stays what it was when it was built or received. Timestamps are
+wall-clock seconds (``time.time()``) on the clock of the endpoint that took them.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+from typing import Any
+
+import numpy as np
+
+
+def _frozen_array(value: Any, name: str) -> np.ndarray:
+    """A private, read-only, 1-D float64 copy of ``value``."""
+    arr = np.array(value, dtype=np.float64)
+    if arr.ndim != 1:
+        raise ValueError(f"{name} must be a 1-D array, got shape {arr.shape}")
+    arr.setflags(write=False)
+    return arr
+
+
+def _same(a: Any, b: Any) -> bool:
+    """Field equality for messages: arrays element by element, NaN equal to NaN."""
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        return (
+            isinstance(a, np.ndarray)
+            and isinstance(b, np.ndarray)
+            and a.shape == b.shape
+            and bool(np.array_equal(a, b, equal_nan=True))
+        )
+    if isinstance(a, float) and isinstance(b, float):
+        return a == b or (math.isnan(a) and math.isnan(b))
+    return bool(a == b)
+
+
+class _ArrayMessage:
+    """Equality for dataclasses with ndarray fields (the generated ``__eq__`` would fail on arrays)."""
+
+    def __eq__(self, other: object) -> bool:
+        if type(other) is not type(self):
+            return NotImplemented
+        return all(_same(getattr(self, f.name), getattr(other, f.name)) for f in fields(self))  # type: ignore[arg-type]
+
+    __hash__ = None  # type: ignore[assignment]  # arrays are mutable in general: not hashable
+
+
+@dataclass(frozen=True)
+class Hello:
+    """Agent -> coordinator: register (or re-register after a restart). ``area`` equals the sender id."""
+
+    area: int
+    nonce: int
+    agent_version: str
+
+
+@dataclass(frozen=True)
+class ConfigChunk:
+    """Coordinator -> agent: chunk ``index`` of ``count`` of the area configuration ``config_id``."""
+
+    config_id: int
+    index: int
+    count: int
+    data: bytes
+
+
+@dataclass(frozen=True)
+class ConfigAck:
+    """Agent -> coordinator: the chunk indices of ``config_id`` the agent holds so far."""
+
+    config_id: int
+    received: tuple[int, ...]
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "received", tuple(self.received))
+
+
+@dataclass(frozen=True)
+class ClockProbe:
+    """Coordinator -> agent: clock probe sent at coordinator time ``t1``."""
+
+    t1: float
+
+
+@dataclass(frozen=True)
+class ClockReply:
+    """Agent -> coordinator: ``t1`` echoed, ``t2`` agent time at receipt, ``t3`` agent time at reply."""
+
+    t1: float
+    t2: float
+    t3: float
+
+
+@dataclass(frozen=True, eq=False)
+class Broadcast(_ArrayMessage):
+    """Coordinator -> agent: global values ``tau`` and duals ``lam`` of the area's shared entries.
+
+    ``t1`` is the coordinator's wall clock when it sent the broadcast of ``iteration``.
+    """
+
+    iteration: int
+    tau: np.ndarray
+    lam: np.ndarray
+    t1: float
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "tau", _frozen_array(self.tau, "tau"))
+        object.__setattr__(self, "lam", _frozen_array(self.lam, "lam"))
+
+
+@dataclass(frozen=True, eq=False)
+class LocalUpdate(_ArrayMessage):
+    """Agent -> coordinator: the area's local copies ``gamma`` after its solve for ``iteration``.
+
+    ``t2``/``t3`` are agent clock stamps at receipt of the broadcast and at this reply, ``t_lo_s``
+    the local optimisation time the agent measured, ``status`` the solver status, ``objective`` the
+    area's local objective value.
+    """
+
+    iteration: int
+    gamma: np.ndarray
+    t2: float
+    t3: float
+    t_lo_s: float
+    status: str
+    objective: float
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "gamma", _frozen_array(self.gamma, "gamma"))
+
+
+@dataclass(frozen=True)
+class FinalSetpoints:
+    """Coordinator -> agent: the run's result: ``(pv, phase, p_kw, q_kvar)`` per PV phase of the area."""
+
+    converged: bool
+    setpoints: tuple[tuple[str, str, float, float], ...]
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "setpoints", tuple(tuple(s) for s in self.setpoints))
+
+
+@dataclass(frozen=True)
+class SetpointsAck:
+    """Agent -> coordinator: the number of setpoints the agent received and applied."""
+
+    count: int
+
+
+@dataclass(frozen=True)
+class Shutdown:
+    """Either direction: the run is over (or the sender is leaving); ``reason`` is for the logs."""
+
+    reason: str
+
+
+Message = (
+    Hello
+    | ConfigChunk
+    | ConfigAck
+    | ClockProbe
+    | ClockReply
+    | Broadcast
+    | LocalUpdate
+    | FinalSetpoints
+    | SetpointsAck
+    | Shutdown
+)
+"""Any message of the protocol."""
