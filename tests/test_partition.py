@@ -339,8 +339,10 @@ def test_shared_key_order_and_area_indices() -> None:
     assert area_shared_index(p, 3).tolist() == [3, 4, 5, 6, 7, 8]
     assert area_shared_index(p, 2).dtype == np.intp
     assert area_shared_keys(p, 3) == tuple(expected[3:])
-    with pytest.raises(ValueError, match=r"no area 4"):
-        area_shared_index(p, 4)
+    assert area_shared_index(p, np.int64(2)).tolist() == [0, 1, 2]
+    for bad in (4, 0, True):
+        with pytest.raises(ValueError, match=r"no area .*: this partition has areas 1\.\.3"):
+            area_shared_index(p, bad)
     # every key is held by exactly the two end areas of its tie
     counts = np.zeros(len(keys), dtype=int)
     for a in p.areas:

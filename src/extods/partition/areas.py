@@ -103,9 +103,10 @@ class Partition:
 
     def area(self, number: int) -> Area:
         """The area with this number (1-based); ValueError for an unknown number."""
-        if not (isinstance(number, int) and 1 <= number <= len(self.areas)):
+        ok = isinstance(number, int | np.integer) and not isinstance(number, bool)
+        if not (ok and 1 <= number <= len(self.areas)):
             raise ValueError(f"no area {number!r}: this partition has areas 1..{len(self.areas)}")
-        return self.areas[number - 1]
+        return self.areas[int(number) - 1]
 
     def sizes(self) -> tuple[int, ...]:
         """Bus count of each area, area 1 first."""
@@ -145,7 +146,7 @@ def shared_keys(partition: Partition) -> tuple[SharedKey, ...]:
 
 def area_shared_index(partition: Partition, area: int) -> np.ndarray:
     """Ascending indices into ``shared_keys(partition)`` of the entries ``area`` holds."""
-    partition.area(area)  # validates the number
+    area = partition.area(area).area  # validates the number
     out: list[int] = []
     pos = 0
     for t in partition.ties:
