@@ -268,17 +268,20 @@ def build_model(
     )
 
 
-def solve_powerflow(
-    feeder: Feeder, pv_output: Mapping[tuple[str, str], tuple[float, float]] | None = None, *, use_pv: bool = True
-) -> dict[Node, float]:
-    """LinDist3Flow voltages with PV outputs fixed: ``pv_output[(pv, phase)] = (p_kw, q_kvar)``.
+def powerflow_state(
+    feeder: Feeder,
+    pv_output: Mapping[tuple[str, str], tuple[float, float]] | None = None,
+    *,
+    use_pv: bool = True,
+) -> tuple[LinDistModel, np.ndarray]:
+    """The whole-feeder model and its solution vector with PV outputs fixed.
 
-    Without ``pv_output`` every PV runs at its available power, unity power factor (``use_pv=False``:
-    all PV off). The linear system is square once the PV outputs are fixed.
+    ``pv_output[(pv, phase)] = (p_kw, q_kvar)``; without it every PV runs at its available power,
+    unity power factor (``use_pv=False``: all PV off). Fixing the PV outputs makes the system square.
     """
     model = build_model(feeder)
     s_base_kw = feeder.s_base_mva * 1000.0
-    fixed = np.zeros(model.n_vars)
+    x = np.zeros(model.n_vars)
     for i, ph in enumerate(model.pv_phases):
         if not use_pv:
             p, q = 0.0, 0.0
@@ -287,20 +290,29 @@ def solve_powerflow(
         else:
             p_kw, q_kvar = pv_output.get((ph.pv, ph.phase), (0.0, 0.0))
             p, q = p_kw / s_base_kw, q_kvar / s_base_kw
-        fixed[model.pv_p_slice.start + i] = p
-        fixed[model.pv_q_slice.start + i] = q
+        x[model.pv_p_slice.start + i] = p
+        x[model.pv_q_slice.start + i] = q
     n_state = model.n_nodes + 2 * model.n_flows
     a = model.a_eq.tocsc()
     a_state = a[:, :n_state]
-    rhs = model.b_eq - a[:, n_state:] @ fixed[n_state:]
     if a_state.shape[0] != a_state.shape[1]:
         raise ValueError(
             f"feeder {feeder.name!r}: power flow system is {a_state.shape[0]}x{a_state.shape[1]};"
             " is every bus reachable from the source through closed branches?"
         )
-    x_state = spla.spsolve(a_state, rhs)
-    fixed[:n_state] = x_state
-    return model.voltages_pu(fixed)
+    x[:n_state] = spla.spsolve(a_state, model.b_eq - a[:, n_state:] @ x[n_state:])
+    return model, x
+
+
+def solve_powerflow(
+    feeder: Feeder,
+    pv_output: Mapping[tuple[str, str], tuple[float, float]] | None = None,
+    *,
+    use_pv: bool = True,
+) -> dict[Node, float]:
+    """LinDist3Flow node voltage magnitudes in pu with PV outputs fixed (see ``powerflow_state``)."""
+    model, x = powerflow_state(feeder, pv_output, use_pv=use_pv)
+    return model.voltages_pu(x)
 
 
 __all__ = [
@@ -314,5 +326,6 @@ __all__ = [
     "drop_matrices",
     "impedance_pu",
     "nodal_load_pu",
+    "powerflow_state",
     "solve_powerflow",
 ]

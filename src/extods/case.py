@@ -1,0 +1,84 @@
+"""Everything the coordinator side prepares before a run, shared by the simulator and the live runtime.
+
+config -> feeder with the case's PV units -> partition -> per area: the spec, the configuration
+payload, its positions in the global consensus vector and its PV phases -> the starting tau (the
+LinDist3Flow power flow with PV off, so the first local solves start near a physical point).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import cached_property
+
+import numpy as np
+
+from extods.config import CaseConfig, ConfigError
+from extods.feeder.model import Feeder
+from extods.model.lindist import powerflow_state
+from extods.model.qp import VoltageLimits
+from extods.partition import Partition, area_shared_index, area_shared_keys, partition_feeder, shared_keys
+from extods.protocol.area_config import AreaSpec, build_payload
+
+
+@dataclass
+class PreparedCase:
+    config: CaseConfig
+    feeder: Feeder
+    partition: Partition
+    specs: dict[int, AreaSpec]
+    payloads: dict[int, bytes]
+    index: dict[int, np.ndarray]
+    pv_phases: dict[int, tuple[tuple[str, str], ...]]
+    tau0: np.ndarray
+    keys: tuple = field(default_factory=tuple)
+
+    @property
+    def limits(self) -> VoltageLimits:
+        return VoltageLimits(self.config.opf.v_min_pu, self.config.opf.v_max_pu)
+
+    @cached_property
+    def centralized(self):  # -> CentralizedResult; imported lazily (cvxpy is slow to import)
+        from extods.model.centralized import solve_centralized
+
+        return solve_centralized(self.feeder, self.limits)
+
+
+def _pv_phases_of(feeder: Feeder, buses: set[str]) -> tuple[tuple[str, str], ...]:
+    return tuple((pv.name, ph) for pv in feeder.pvs if pv.bus in buses for ph in pv.phases)
+
+
+def prepare_case(cfg: CaseConfig, *, areas: int | None = None) -> PreparedCase:
+    """Partition the case's feeder and build every area's configuration (ConfigError on bad input)."""
+    feeder = cfg.load_case_feeder()
+    n_areas = areas or cfg.partition.areas
+    where = cfg.source_path or cfg.name
+    try:
+        partition = partition_feeder(feeder, n_areas, seed=cfg.partition.seed, assignment=cfg.partition.assignment)
+    except ValueError as exc:
+        raise ConfigError(f"{where}: partition: {exc}") from None
+    keys = shared_keys(partition)
+    limits = VoltageLimits(cfg.opf.v_min_pu, cfg.opf.v_max_pu)
+    specs, payloads, index, pv_phases = {}, {}, {}, {}
+    for area in partition.areas:
+        a = area.area
+        spec = AreaSpec(
+            area=a,
+            buses=tuple(area.buses),
+            ghost_ties=tuple(t.branch for t in area.ties_out),
+            root_tie=area.ties_in[0].branch if area.ties_in else None,
+            shared_keys=tuple((k.quantity, k.branch, k.bus, k.phase) for k in area_shared_keys(partition, a)),
+        )
+        specs[a] = spec
+        payloads[a] = build_payload(feeder, spec, rho=cfg.admm.rho, limits=limits)
+        index[a] = np.asarray(area_shared_index(partition, a), dtype=int)
+        pv_phases[a] = _pv_phases_of(feeder, set(area.buses))
+    model, x = powerflow_state(feeder, use_pv=False)
+    tau0 = np.empty(len(keys))
+    for i, k in enumerate(keys):
+        if k.quantity == "w":
+            tau0[i] = x[model.w_index((k.bus, k.phase))]
+        elif k.quantity == "P":
+            tau0[i] = x[model.p_index(k.branch, k.phase)]
+        else:
+            tau0[i] = x[model.q_index(k.branch, k.phase)]
+    return PreparedCase(cfg, feeder, partition, specs, payloads, index, pv_phases, tau0, keys)

@@ -1,0 +1,84 @@
+"""Pieces several commands share: policy selection, impairment loading, the progress line."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Any
+
+from extods.config import CaseConfig
+
+
+def usage_error(message: str) -> Exception:
+    from extods.cli.main import UsageError
+
+    return UsageError(message)
+
+
+def add_policy_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--policy", help="threshold policy: wait-all, static, dynamic, or a spec like static:0.2 "
+                                    "or dynamic:thr0=0.3,batch=5 (default: the config's [policy])")
+    p.add_argument("--threshold", type=float, help="static threshold in seconds (implies --policy static)")
+
+
+def policy_from_args(cfg: CaseConfig, args: argparse.Namespace):  # -> ThresholdPolicy
+    """--policy/--threshold over the config's [policy]; one-line UsageError on a bad choice."""
+    from extods.policy import make_policy, parse_policy_spec
+
+    try:
+        if args.policy:
+            name, params = parse_policy_spec(args.policy)
+        elif args.threshold is not None:
+            name, params = "static", {}
+        else:
+            name, params = cfg.policy.name, cfg.policy.params()
+        if args.threshold is not None:
+            if name != "static":
+                raise ValueError(f"--threshold goes with the static policy, not {name!r}")
+            params["threshold_s"] = args.threshold
+        if params.get("fit_file"):
+            params["fit_file"] = str(cfg.resolve(str(params["fit_file"])))
+        return make_policy(name, **params)
+    except (ValueError, TypeError) as exc:
+        raise usage_error(f"policy: {exc}") from None
+
+
+def load_impairment_arg(path: str | None, cfg: CaseConfig | None = None):  # -> Impairment
+    from extods.impairment import Impairment, load_impairment
+
+    chosen = path or (str(cfg.resolve(cfg.sim.impairment)) if cfg is not None and cfg.sim.impairment else None)
+    if chosen is None:
+        return Impairment.none()
+    try:
+        return load_impairment(chosen)
+    except (OSError, ValueError) as exc:
+        raise usage_error(str(exc).splitlines()[0]) from None
+
+
+class Progress:
+    """One status line per iteration on a terminal, every 25 iterations otherwise."""
+
+    def __init__(self, label: str, *, quiet: bool = False, stream: Any = None) -> None:
+        self.label = label
+        self.quiet = quiet
+        self.stream = stream or sys.stderr
+        self.tty = hasattr(self.stream, "isatty") and self.stream.isatty()
+
+    def __call__(self, record: Any, machine: Any) -> None:
+        if self.quiet:
+            return
+        k = record.k
+        if not self.tty and k % 25:
+            return
+        lu = " ".join(f"{a}:{s.on_time}" for a, s in sorted(machine.areas.items()))
+        line = (f"{self.label} k={k:4d} thr={record.threshold_s:.3f}s primal={record.primal_residual:.2e} "
+                f"dual={record.dual_residual:.2e} LU[{lu}]")
+        if self.tty:
+            self.stream.write("\r" + line[:150].ljust(150))
+        else:
+            self.stream.write(line + "\n")
+        self.stream.flush()
+
+    def done(self) -> None:
+        if self.tty and not self.quiet:
+            self.stream.write("\n")

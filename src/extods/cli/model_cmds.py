@@ -1,0 +1,188 @@
+"""Subcommands on the model: power flow, centralized OPF, partition, AC check of setpoints."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from extods.config import CaseConfig, ConfigError, default_config_for_feeder, load_config
+from extods.feeder.model import Feeder, FeederFormatError, load_feeder
+from extods.results.writer import write_json, write_setpoints_csv, write_voltages_csv
+
+
+def _usage(exc: Exception):
+    from extods.cli.main import UsageError
+
+    return UsageError(str(exc))
+
+
+def case_config(args: argparse.Namespace) -> CaseConfig:
+    """The config named by --config, or the paper's settings around --feeder."""
+    try:
+        if getattr(args, "config", None):
+            return load_config(args.config)
+        if getattr(args, "feeder", None):
+            return default_config_for_feeder(args.feeder, areas=getattr(args, "areas", None) or 5)
+    except ConfigError as exc:
+        raise _usage(exc) from None
+    raise _usage(ValueError("give --config FILE (or --feeder FILE)"))
+
+
+def case_feeder(cfg: CaseConfig) -> Feeder:
+    try:
+        return cfg.load_case_feeder()
+    except ConfigError as exc:
+        raise _usage(exc) from None
+
+
+# -- powerflow ------------------------------------------------------------------------------------
+def cmd_powerflow(args: argparse.Namespace) -> int:
+    from extods.model.lindist import solve_powerflow
+
+    if args.config:
+        feeder = case_feeder(case_config(args))
+    else:
+        try:
+            feeder = load_feeder(args.feeder)
+        except FeederFormatError as exc:
+            raise _usage(exc) from None
+    voltages = solve_powerflow(feeder, use_pv=not args.no_pv)
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    write_voltages_csv(args.out, voltages)
+    v = list(voltages.values())
+    print(f"{feeder.name}: {len(v)} nodes, |V| {min(v):.4f} .. {max(v):.4f} pu -> {args.out}")
+    return 0
+
+
+# -- centralized ----------------------------------------------------------------------------------
+def cmd_centralized(args: argparse.Namespace) -> int:
+    from extods.model.centralized import solve_centralized
+    from extods.model.qp import VoltageLimits
+
+    cfg = case_config(args)
+    feeder = case_feeder(cfg)
+    result = solve_centralized(feeder, VoltageLimits(cfg.opf.v_min_pu, cfg.opf.v_max_pu))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    volts = list(result.voltages_pu.values())
+    summary: dict[str, Any] = {
+        "case": cfg.name,
+        "status": result.status,
+        "objective": result.objective,
+        "solve_time_s": result.solve_time_s,
+        "v_min_pu": min(volts) if volts else None,
+        "v_max_pu": max(volts) if volts else None,
+        "nodes": len(volts),
+        "pv_units": len(feeder.pvs),
+    }
+    write_json(out / "summary.json", summary)
+    if result.ok:
+        write_setpoints_csv(out / "setpoints.csv", result.setpoints)
+        write_voltages_csv(out / "voltages.csv", result.voltages_pu)
+        print(f"{cfg.name}: {result.status}, objective {result.objective:.6g}, |V| {summary['v_min_pu']:.4f} .. "
+              f"{summary['v_max_pu']:.4f} pu, {result.solve_time_s * 1000:.1f} ms -> {out}")
+        return 0
+    print(f"{cfg.name}: centralized OPF {result.status}; see {out / 'summary.json'}", file=sys.stderr)
+    return 1
+
+
+# -- partition ------------------------------------------------------------------------------------
+def cmd_partition(args: argparse.Namespace) -> int:
+    from extods.partition import partition_feeder
+
+    cfg = case_config(args)
+    feeder = case_feeder(cfg)
+    n = args.areas or cfg.partition.areas
+    try:
+        part = partition_feeder(feeder, n, seed=cfg.partition.seed, assignment=cfg.partition.assignment)
+    except ValueError as exc:
+        raise _usage(ConfigError(f"{cfg.source_path or cfg.name}: partition: {exc}")) from None
+    if args.json:
+        print(json.dumps(part.to_json(), indent=2))
+        return 0
+    print(f"{feeder.name}: {len(part.areas)} areas ({part.method}), {len(part.ties)} tie lines")
+    for area in part.areas:
+        ties = ", ".join(f"{t.branch}({t.from_bus}->{t.to_bus})" for t in area.ties)
+        print(f"  area {area.area}: {len(area.buses):3d} buses, {len(area.pvs):2d} PVs, root {area.root_bus};"
+              f" ties {ties}")
+    for line in part.repairs:
+        print(f"  repair: {line}")
+    return 0
+
+
+# -- validate -------------------------------------------------------------------------------------
+def cmd_validate(args: argparse.Namespace) -> int:
+    from extods.feeder.dss_export import read_setpoints_csv
+    from extods.feeder.dss_solve import dss_solution_of
+    from extods.model.lindist import solve_powerflow
+
+    cfg = case_config(args)
+    feeder = case_feeder(cfg)
+    try:
+        setpoints = read_setpoints_csv(args.setpoints)
+    except (OSError, ValueError) as exc:
+        raise _usage(exc) from None
+    known = {(pv.name, ph) for pv in feeder.pvs for ph in pv.phases}
+    unknown = sorted(set(setpoints) - known)
+    if unknown:
+        raise _usage(ValueError(f"{args.setpoints}: pv {unknown[0][0]!r} phase {unknown[0][1]} is not in the case"))
+    ac = dss_solution_of(feeder, setpoints)
+    lin = solve_powerflow(feeder, setpoints)
+    lo, hi = cfg.opf.v_min_pu, cfg.opf.v_max_pu
+    common = [n for n in lin if n in ac]
+    outside = sorted((f"{b}.{p}", round(v, 5)) for (b, p), v in ac.items() if not lo - 1e-9 <= v <= hi + 1e-9)
+    diffs = {n: abs(lin[n] - ac[n]) for n in common}
+    worst = max(diffs, key=diffs.__getitem__)
+    report = {
+        "case": cfg.name,
+        "setpoints": str(args.setpoints),
+        "ac_v_min_pu": min(ac.values()),
+        "ac_v_max_pu": max(ac.values()),
+        "nodes": len(ac),
+        "nodes_outside_band": [{"node": n, "v_pu": v} for n, v in outside],
+        "max_abs_diff_lindist_ac_pu": diffs[worst],
+        "mean_abs_diff_lindist_ac_pu": sum(diffs.values()) / len(diffs),
+        "worst_node": f"{worst[0]}.{worst[1]}",
+        "band_pu": [lo, hi],
+    }
+    if args.json:
+        print(json.dumps(report, indent=2))
+    else:
+        print(f"{cfg.name}: AC |V| {report['ac_v_min_pu']:.4f} .. {report['ac_v_max_pu']:.4f} pu over {len(ac)} nodes;"
+              f" {len(outside)} outside [{lo}, {hi}]")
+        for n, v in outside[:20]:
+            print(f"  outside: {n} {v:.4f}")
+        print(f"  LinDist3Flow vs AC: max {diffs[worst]:.5f} pu at {report['worst_node']},"
+              f" mean {report['mean_abs_diff_lindist_ac_pu']:.5f} pu")
+    return 0 if not outside else 1
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("powerflow", help="LinDist3Flow power flow of a feeder (PVs at available output, pf 1)")
+    p.add_argument("--feeder", help="feeder JSON file")
+    p.add_argument("--config", help="case config (its PV units) instead of --feeder")
+    p.add_argument("--out", required=True, help="CSV to write: bus,phase,v_pu")
+    p.add_argument("--no-pv", action="store_true", help="all PV units off")
+    p.set_defaults(func=cmd_powerflow)
+
+    p = sub.add_parser("centralized", help="centralized OPF of a case (the accuracy benchmark)")
+    p.add_argument("--config", help="case config (TOML)")
+    p.add_argument("--feeder", help="a feeder file with the paper's settings, instead of --config")
+    p.add_argument("--out", required=True, help="folder for summary.json, setpoints.csv, voltages.csv")
+    p.set_defaults(func=cmd_centralized)
+
+    p = sub.add_parser("partition", help="split the case's feeder into areas")
+    p.add_argument("--config", help="case config (TOML)")
+    p.add_argument("--feeder", help="a feeder file, instead of --config")
+    p.add_argument("--areas", type=int, help="number of areas (default: the config's)")
+    p.add_argument("--json", action="store_true", help="print the partition as JSON")
+    p.set_defaults(func=cmd_partition)
+
+    p = sub.add_parser("validate", help="apply PV setpoints in OpenDSS and check the AC voltages")
+    p.add_argument("--config", required=True, help="case config (TOML)")
+    p.add_argument("--setpoints", required=True, help="setpoints.csv (pv,bus,phase,p_kw,q_kvar)")
+    p.add_argument("--json", action="store_true", help="machine-readable report")
+    p.set_defaults(func=cmd_validate)

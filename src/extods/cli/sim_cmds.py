@@ -1,0 +1,64 @@
+"""``extods sim``: one run of the protocol in virtual time."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from extods.cli.common import Progress, add_policy_args, load_impairment_arg, policy_from_args, usage_error
+from extods.cli.model_cmds import case_config
+from extods.config import ConfigError
+
+
+def print_summary(summary: dict, out: Path) -> None:
+    gap = summary.get("objective_gap_rel")
+    gap_txt = f", gap {100 * gap:.3f} %" if gap is not None else ""
+    central = summary["centralized_objective"]
+    print(f"{summary['status']} after {summary['iterations']} iterations, T = {summary['total_time_s']:.2f} s, "
+          f"objective {summary['objective']:.6g} (centralized {central:.6g}{gap_txt}) -> {out}")
+    for a in summary["areas"]:
+        print(f"  area {a['area']}: {a['buses']:3d} buses {a['pvs']:2d} PVs  LU {a['lu_percent']:6.2f} %  "
+              f"RTT {1000 * (a['rtt_mean_s'] or 0):6.1f} ms  Tlo {1000 * (a['t_lo_mean_s'] or 0):6.1f} ms  "
+              f"late {a['late']} lost {a['lost']}")
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    from extods.case import prepare_case
+    from extods.sim.runner import Simulation
+
+    cfg = case_config(args)
+    if args.feeder and args.config:
+        cfg.feeder = str(Path(args.feeder).resolve())
+    policy = policy_from_args(cfg, args)
+    impairment = load_impairment_arg(args.impairment, cfg)
+    try:
+        case = prepare_case(cfg, areas=args.areas)
+    except ConfigError as exc:
+        raise usage_error(str(exc)) from None
+    out = Path(args.out)
+    progress = Progress("sim", quiet=args.quiet)
+    sim = Simulation(case, policy, impairment, seed=args.seed if args.seed is not None else cfg.seed,
+                     compute=args.compute)
+    summary = sim.run(out, progress=progress)
+    progress.done()
+    print_summary(summary, out)
+    return 0 if summary["converged"] else 1
+
+
+def add_case_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", help="case config (TOML); may be left out when --feeder is given")
+    p.add_argument("--feeder", help="feeder JSON; without --config the paper's settings and the feeder's PVs apply")
+    p.add_argument("--areas", type=int, help="number of areas (default: the config's, or 5)")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("sim", help="run coordinator and agents in virtual time with modelled delays")
+    add_case_args(p)
+    add_policy_args(p)
+    p.add_argument("--impairment", help="impairment TOML (delays, loss, compute, clock offsets, schedules)")
+    p.add_argument("--seed", type=int, help="random seed (default: the config's)")
+    p.add_argument("--compute", choices=("auto", "measured", "modelled"), default="auto",
+                   help="Tlo: measured solve time, or the impairment file's compute model (auto: model if given)")
+    p.add_argument("--out", required=True, help="result folder")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.set_defaults(func=cmd_sim)

@@ -1,0 +1,162 @@
+"""The case configuration: a TOML file a person writes, validated by pydantic.
+
+Paths inside a config are relative to the config file. Every error is one line naming the file,
+the field and the value. ``docs/config.md`` documents every key.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from extods.feeder.model import Feeder, FeederFormatError, Phase, PVUnit, load_feeder
+
+
+class ConfigError(ValueError):
+    """A configuration that cannot be used; the message is one line."""
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class OPFSection(_Section):
+    v_min_pu: float = Field(0.95, gt=0.5, lt=1.5)
+    v_max_pu: float = Field(1.05, gt=0.5, lt=1.5)
+
+
+class PVSection(_Section):
+    """A PV unit added to the feeder by the case (ratings are totals over its phases)."""
+
+    name: str
+    bus: str
+    phases: list[Phase]
+    kva: float = Field(gt=0)
+    kw_available: float = Field(ge=0)
+
+
+class PartitionSection(_Section):
+    areas: int = Field(5, ge=1)
+    seed: int = 0
+    assignment: dict[str, int] | None = Field(None, description="explicit bus -> area map; overrides clustering")
+
+
+class ADMMSection(_Section):
+    rho: float = Field(50.0, gt=0)
+    epsilon: float = Field(1e-4, gt=0)
+    max_iter: int = Field(1000, ge=1)
+
+
+class PolicySection(BaseModel):
+    """``name`` picks a registered threshold policy; every other key is one of its parameters."""
+
+    model_config = ConfigDict(extra="allow")
+    name: str = "wait-all"
+
+    def params(self) -> dict[str, Any]:
+        return dict(self.model_extra or {})
+
+
+class NetworkSection(_Section):
+    host: str = "127.0.0.1"
+    port: int = Field(47800, ge=0, le=65535)
+    register_timeout_s: float = Field(30.0, gt=0)
+    key_dir: str | None = Field(None, description="folder of area-N.key files (extods keys writes them)")
+
+
+class SimSection(_Section):
+    compute: Literal["measured", "modelled"] = "measured"
+    impairment: str | None = None
+
+
+class CaseConfig(_Section):
+    name: str
+    feeder: str
+    seed: int = 1
+    opf: OPFSection = OPFSection()
+    pv: list[PVSection] | None = Field(None, description="PV units of the case; absent: the feeder file's own")
+    partition: PartitionSection = PartitionSection()
+    admm: ADMMSection = ADMMSection()
+    policy: PolicySection = PolicySection()
+    network: NetworkSection = NetworkSection()
+    sim: SimSection = SimSection()
+
+    # set by load_config: the folder relative paths are resolved against
+    base_dir: Path = Field(Path("."), exclude=True)
+    source_path: Path | None = Field(None, exclude=True)
+
+    @field_validator("pv")
+    @classmethod
+    def _unique_pv(cls, value: list[PVSection] | None) -> list[PVSection] | None:
+        if value is not None:
+            names = [p.name for p in value]
+            dup = {n for n in names if names.count(n) > 1}
+            if dup:
+                raise ValueError(f"PV names repeat: {sorted(dup)}")
+        return value
+
+    def resolve(self, path: str) -> Path:
+        p = Path(path)
+        return p if p.is_absolute() else (self.base_dir / p)
+
+    @property
+    def feeder_path(self) -> Path:
+        return self.resolve(self.feeder)
+
+    def load_case_feeder(self) -> Feeder:
+        """The feeder with the case's PV units (one-line ConfigError on any problem)."""
+        where = self.source_path or "config"
+        try:
+            feeder = load_feeder(self.feeder_path)
+        except FeederFormatError as exc:
+            raise ConfigError(f"{where}: feeder: {exc}") from None
+        if self.pv is None:
+            return feeder
+        pvs = [PVUnit(name=p.name, bus=p.bus, phases=p.phases, kva_rating=p.kva, kw_available=p.kw_available)
+               for p in self.pv]
+        for i, pv in enumerate(pvs):
+            try:
+                bus = feeder.bus(pv.bus)
+            except KeyError:
+                raise ConfigError(f"{where}: pv.{i}.bus: no bus {pv.bus!r} in {self.feeder_path.name}") from None
+            if not set(pv.phases) <= set(bus.phases):
+                raise ConfigError(f"{where}: pv.{i}.phases: {pv.phases} not all on bus {pv.bus!r} ({bus.phases})")
+        return feeder.with_pvs(pvs)
+
+
+def _one_line(err: ValidationError) -> str:
+    first = err.errors()[0]
+    loc = ".".join(str(p) for p in first["loc"]) or "<root>"
+    shown = repr(first.get("input"))
+    if len(shown) > 60:
+        shown = shown[:57] + "..."
+    return f"{loc}: {first['msg']} (value {shown})"
+
+
+def load_config(path: str | Path) -> CaseConfig:
+    """Read and validate a case config; raises ConfigError with one line naming file and field."""
+    path = Path(path)
+    try:
+        raw = tomllib.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read ({exc.strerror})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    try:
+        cfg = CaseConfig.model_validate(raw)
+    except ValidationError as exc:
+        raise ConfigError(f"{path}: {_one_line(exc)}") from None
+    cfg.base_dir = path.resolve().parent
+    cfg.source_path = path
+    return cfg
+
+
+def default_config_for_feeder(feeder_path: str | Path, *, areas: int = 5) -> CaseConfig:
+    """The paper's settings around a bare feeder file (its own PV units), for ``--feeder`` runs."""
+    feeder_path = Path(feeder_path).resolve()
+    cfg = CaseConfig(name=feeder_path.stem, feeder=str(feeder_path), partition=PartitionSection(areas=areas))
+    cfg.base_dir = feeder_path.parent
+    return cfg

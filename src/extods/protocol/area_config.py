@@ -1,0 +1,128 @@
+"""The area configuration an agent receives: everything it needs to build its QP, and nothing more.
+
+The payload is a msgpack map (docs/protocol.md lists its keys). It carries the area's own part of
+the feeder (its buses, the ghost buses at the far end of its outgoing ties, the upstream end of its
+incoming tie), the tie names, the ordered shared keys, rho and the voltage limits. The agent needs
+no partitioning code, no OpenDSS and no cvxpy to use it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import msgpack
+
+from extods.feeder.model import Feeder, Source
+from extods.model.qp import VoltageLimits
+
+PAYLOAD_VERSION = 1
+
+
+@dataclass(frozen=True)
+class AreaSpec:
+    """The coordinator-side description of one area, independent of how it was partitioned."""
+
+    area: int
+    buses: tuple[str, ...]
+    ghost_ties: tuple[str, ...]
+    root_tie: str | None
+    shared_keys: tuple[tuple[str, str, str, str], ...]
+
+
+def subfeeder(feeder: Feeder, spec: AreaSpec) -> Feeder:
+    """The part of ``feeder`` the area models (its source: the feeder's, or the upstream tie end)."""
+    owned = set(spec.buses)
+    by_name = {b.name: b for b in feeder.branches}
+    ties = [by_name[t] for t in spec.ghost_ties]
+    extra = {t.to_bus for t in ties}
+    root_tie = by_name[spec.root_tie] if spec.root_tie else None
+    if root_tie is not None:
+        extra.add(root_tie.from_bus)
+    keep = owned | extra
+    branches = [b for b in feeder.branches if b.closed and b.from_bus in owned and b.to_bus in owned]
+    branches += ties + ([root_tie] if root_tie is not None else [])
+    source = feeder.source if feeder.source.bus in owned else Source(bus=root_tie.from_bus)  # type: ignore[union-attr]
+    return Feeder(
+        name=f"{feeder.name}-area{spec.area}",
+        s_base_mva=feeder.s_base_mva,
+        source=source,
+        buses=[b for b in feeder.buses if b.name in keep],
+        branches=branches,
+        loads=[x for x in feeder.loads if x.bus in owned],
+        capacitors=[x for x in feeder.capacitors if x.bus in owned],
+        pvs=[x for x in feeder.pvs if x.bus in owned],
+    )
+
+
+def build_payload(feeder: Feeder, spec: AreaSpec, *, rho: float, limits: VoltageLimits) -> bytes:
+    """The msgpack payload of area ``spec.area``'s configuration message."""
+    body: dict[str, Any] = {
+        "payload_version": PAYLOAD_VERSION,
+        "area": spec.area,
+        "feeder": subfeeder(feeder, spec).model_dump(mode="json"),
+        "buses": list(spec.buses),
+        "ghost_ties": list(spec.ghost_ties),
+        "root_tie": spec.root_tie,
+        "shared_keys": [list(k) for k in spec.shared_keys],
+        "rho": float(rho),
+        "v_min_pu": limits.v_min_pu,
+        "v_max_pu": limits.v_max_pu,
+    }
+    return msgpack.packb(body, use_bin_type=True)
+
+
+@dataclass(frozen=True)
+class AreaConfig:
+    """The agent-side view of a received configuration."""
+
+    area: int
+    feeder: Feeder
+    buses: tuple[str, ...]
+    ghost_ties: tuple[str, ...]
+    root_tie: str | None
+    shared_keys: tuple[tuple[str, str, str, str], ...]
+    rho: float
+    limits: VoltageLimits
+
+
+def parse_payload(payload: bytes) -> AreaConfig:
+    """Decode a configuration payload; raises ValueError with one line on anything unexpected."""
+    try:
+        body = msgpack.unpackb(payload, raw=False)
+    except Exception as exc:
+        raise ValueError(f"area configuration is not msgpack: {exc}") from None
+    if not isinstance(body, dict):
+        raise ValueError("area configuration is not a map")
+    if body.get("payload_version") != PAYLOAD_VERSION:
+        raise ValueError(f"area configuration payload_version {body.get('payload_version')!r} is not {PAYLOAD_VERSION}")
+    try:
+        keys: Sequence[Sequence[str]] = body["shared_keys"]
+        return AreaConfig(
+            area=int(body["area"]),
+            feeder=Feeder.model_validate(body["feeder"]),
+            buses=tuple(body["buses"]),
+            ghost_ties=tuple(body["ghost_ties"]),
+            root_tie=body["root_tie"],
+            shared_keys=tuple((str(a), str(b), str(c), str(d)) for a, b, c, d in keys),
+            rho=float(body["rho"]),
+            limits=VoltageLimits(float(body["v_min_pu"]), float(body["v_max_pu"])),
+        )
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"area configuration field {exc} is missing or malformed") from None
+
+
+def build_problem(config: AreaConfig):  # -> AreaProblem (imported lazily: clarabel loads on demand)
+    """The prepared local QP of a received configuration."""
+    from extods.model.area import AreaProblem
+
+    return AreaProblem(
+        config.feeder,
+        buses=config.buses,
+        ghost_ties=config.ghost_ties,
+        root_tie=config.root_tie,
+        shared_keys=config.shared_keys,
+        rho=config.rho,
+        limits=config.limits,
+    )

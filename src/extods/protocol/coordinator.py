@@ -1,0 +1,441 @@
+"""The coordinator as a sans-IO state machine: registration, configuration, clock probes, ADMM.
+
+Phases: ``registering`` (waiting for every area's Hello, sending each its configuration in acked,
+retransmitted chunks, then a few clock probes) -> ``iterating`` (broadcast tau and lambda, wait
+for the local updates as long as the threshold policy allows, consensus, repeat) -> ``finishing``
+(final setpoints to every agent, acked) -> ``done``.
+
+Timing per area and iteration (DESIGN.md section 3): the coordinator stamps t1 at the broadcast and
+t4 at the update's arrival; the update carries t2, t3 and Tlo. RTT = (t4 - t1) - (t3 - t2) needs no
+clock sync; dD and dU come from the per-agent NTP-style offset estimate. An update counts (is an
+LU) only if it arrives for the open iteration before the window closes; a late one is measured and
+reported but not used, so the area's previous gamma stands in. An iteration that never got an
+update from an area is counted lost once a newer update from it arrives, or at the end.
+
+``now`` is the driver's monotonic clock; wall stamps are ``now + wall_minus_mono_s``.
+"""
+
+from __future__ import annotations
+
+import collections
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from extods.admm.consensus import ConsensusState, Residuals, stop_reason
+from extods.clock.offset import OffsetEstimator, rtt_s
+from extods.policy.base import DelaySample, ThresholdPolicy
+from extods.protocol.events import Action, AreaIterationRecord, IterationRecord, Send, Stop
+from extods.wire.chunks import split_payload
+from extods.wire.messages import (
+    Broadcast,
+    ClockProbe,
+    ClockReply,
+    ConfigAck,
+    FinalSetpoints,
+    Hello,
+    LocalUpdate,
+    Message,
+    SetpointsAck,
+    Shutdown,
+)
+
+NAN = float("nan")
+
+
+@dataclass(frozen=True)
+class CoordinatorSettings:
+    epsilon: float = 1e-4
+    max_iter: int = 1000
+    register_timeout_s: float = 30.0
+    chunk_retransmit_s: float = 0.3
+    chunk_window: int = 32
+    probes: int = 4
+    probe_interval_s: float = 0.01
+    probe_timeout_s: float = 2.0
+    final_retransmit_s: float = 0.3
+    final_timeout_s: float = 3.0
+
+
+@dataclass
+class AreaSession:
+    """The coordinator's view of one agent."""
+
+    area: int
+    payload: bytes
+    pv_phases: tuple[tuple[str, str], ...]  # (pv, phase) in the order the agent reports them
+    config_id: int = 0
+    chunks: list = field(default_factory=list)
+    acked: set[int] = field(default_factory=set)
+    sent: set[int] = field(default_factory=set)
+    registered: bool = False
+    configured: bool = False
+    nonce: int | None = None
+    last_chunk_send: float = -np.inf
+    probes_sent: int = 0
+    probes_answered: int = 0
+    next_probe: float = np.inf
+    offset: OffsetEstimator = field(default_factory=lambda: OffsetEstimator(window=16))
+    # per-iteration bookkeeping
+    t1: dict[int, float] = field(default_factory=dict)
+    answered: set[int] = field(default_factory=set)
+    newest_answered: int = -1
+    objective: float = NAN
+    pv: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    on_time: int = 0
+    late: int = 0
+    lost: int = 0
+    failed: int = 0
+    rtt: list[float] = field(default_factory=list)
+    t_lo: list[float] = field(default_factory=list)
+    d: list[float] = field(default_factory=list)
+    final_acked: bool = False
+
+
+@dataclass(frozen=True)
+class RunOutcome:
+    status: str  # converged | max_iter | registration_timeout
+    iterations: int
+    message: str = ""
+
+
+class CoordinatorMachine:
+    """Drives consensus ADMM over agents it only reaches through returned ``Send`` actions."""
+
+    def __init__(
+        self,
+        *,
+        payloads: Mapping[int, bytes],
+        pv_phases: Mapping[int, tuple[tuple[str, str], ...]],
+        consensus: ConsensusState,
+        policy: ThresholdPolicy,
+        settings: CoordinatorSettings | None = None,
+        wall_minus_mono_s: float = 0.0,
+        perf_counter: Callable[[], float] = time.perf_counter,
+        config_id_base: int = 1,
+    ) -> None:
+        self.settings = settings or CoordinatorSettings()
+        self.consensus = consensus
+        self.policy = policy
+        self.wall_minus_mono_s = wall_minus_mono_s
+        self._perf = perf_counter
+        self.areas: dict[int, AreaSession] = {
+            a: AreaSession(area=a, payload=p, pv_phases=tuple(pv_phases.get(a, ()))) for a, p in payloads.items()
+        }
+        self._config_id_next = config_id_base
+        self.phase = "idle"
+        self.counters: collections.Counter[str] = collections.Counter()
+        self.iteration_records: list[IterationRecord] = []
+        self.area_records: list[AreaIterationRecord] = []
+        self.outcome: RunOutcome | None = None
+        self.k = -1
+        self.residuals = Residuals(np.inf, np.inf)
+        self.max_primal = 0.0
+        self.max_dual = 0.0
+        self._register_deadline = np.inf
+        self._window_start = 0.0
+        self._deadline = np.inf
+        self._threshold = 0.0
+        self._waiting: set[int] = set()
+        self._final_next = np.inf
+        self._final_deadline = np.inf
+        self.started_iterating_at: float | None = None
+
+    # -- helpers ---------------------------------------------------------------------------------
+    def _wall(self, now: float) -> float:
+        return now + self.wall_minus_mono_s
+
+    def drain_records(self) -> tuple[list[IterationRecord], list[AreaIterationRecord]]:
+        """Hand the records appended since the last call to the results writer."""
+        its, self.iteration_records = self.iteration_records, []
+        ars, self.area_records = self.area_records, []
+        return its, ars
+
+    def missing_areas(self) -> list[int]:
+        return sorted(a for a, s in self.areas.items() if not s.configured)
+
+    @property
+    def done(self) -> bool:
+        return self.phase == "done"
+
+    def next_deadline(self) -> float | None:
+        if self.phase == "registering":
+            times = [self._register_deadline]
+            for s in self.areas.values():
+                if s.registered and not s.configured and s.chunks:
+                    times.append(s.last_chunk_send + self.settings.chunk_retransmit_s)
+                if s.configured and s.probes_sent < self.settings.probes:
+                    times.append(s.next_probe)
+            return min(times)
+        if self.phase == "iterating":
+            return self._deadline
+        if self.phase == "finishing":
+            return min(self._final_next, self._final_deadline)
+        return None
+
+    # -- registration and configuration --------------------------------------------------------
+    def start(self, now: float) -> list[Action]:
+        self.phase = "registering"
+        self._register_deadline = now + self.settings.register_timeout_s
+        return []
+
+    def _send_chunks(self, now: float, s: AreaSession, *, fresh_only: bool = False) -> list[Action]:
+        """Unacked chunks, at most ``chunk_window`` in flight (``fresh_only``: none sent before)."""
+        s.last_chunk_send = now
+        unacked = [c for c in s.chunks if c.index not in s.acked]
+        if fresh_only:
+            in_flight = sum(1 for c in unacked if c.index in s.sent)
+            batch = [c for c in unacked if c.index not in s.sent][: max(0, self.settings.chunk_window - in_flight)]
+        else:
+            batch = unacked[: self.settings.chunk_window]
+        s.sent.update(c.index for c in batch)
+        return [Send(s.area, c) for c in batch]
+
+    def _on_hello(self, now: float, area: int, msg: Hello) -> list[Action]:
+        s = self.areas.get(area)
+        if s is None or msg.area != area:
+            self.counters["unknown_area"] += 1
+            return []
+        if s.registered and s.nonce == msg.nonce:
+            if s.configured:  # the agent checks that we are alive; the next broadcast tells it
+                self.counters["keepalive_hello"] += 1
+                return []
+            return self._send_chunks(now, s)  # a repeated Hello while we configure it: nudge
+        if s.registered:
+            self.counters["reregistered"] += 1
+        s.registered, s.configured, s.nonce = True, False, msg.nonce
+        s.config_id = self._config_id_next
+        self._config_id_next += 1
+        s.chunks = split_payload(s.payload, config_id=s.config_id)
+        s.acked = set()
+        s.sent = set()
+        s.probes_sent = s.probes_answered = 0
+        return self._send_chunks(now, s)
+
+    def _on_config_ack(self, now: float, area: int, msg: ConfigAck) -> list[Action]:
+        s = self.areas[area]
+        if msg.config_id != s.config_id or s.configured:
+            return []
+        s.acked.update(i for i in msg.received if 0 <= i < len(s.chunks))
+        if len(s.acked) < len(s.chunks):
+            return self._send_chunks(now, s, fresh_only=True)
+        s.configured = True
+        if self.phase == "registering":
+            s.next_probe = now
+            return self._probe(now)
+        return []  # a re-registered agent during the run: it joins at the next broadcast
+
+    def _probe(self, now: float) -> list[Action]:
+        out: list[Action] = []
+        for s in self.areas.values():
+            if s.configured and s.probes_sent < self.settings.probes and now >= s.next_probe:
+                s.probes_sent += 1
+                s.next_probe = now + self.settings.probe_interval_s
+                out.append(Send(s.area, ClockProbe(t1=self._wall(now))))
+        return out
+
+    def _on_clock_reply(self, now: float, area: int, msg: ClockReply) -> list[Action]:
+        s = self.areas[area]
+        s.offset.add(msg.t1, msg.t2, msg.t3, self._wall(now))
+        s.probes_answered += 1
+        return self._maybe_begin(now)
+
+    def _maybe_begin(self, now: float) -> list[Action]:
+        if self.phase != "registering":
+            return []
+        probes = self.settings.probes
+        ready = all(s.configured and s.probes_sent >= probes and s.probes_answered >= 1 for s in self.areas.values())
+        if not ready:
+            return []
+        self.phase = "iterating"
+        self.started_iterating_at = now
+        return self._begin_iteration(now)
+
+    # -- iterations ----------------------------------------------------------------------------
+    def _begin_iteration(self, now: float) -> list[Action]:
+        self.k += 1
+        k = self.k
+        self._threshold = float(self.policy.threshold_s(k))
+        self._window_start = now
+        self._deadline = now + self._threshold
+        self._waiting = set(self.areas)
+        t1 = self._wall(now)
+        out: list[Action] = []
+        for a, s in self.areas.items():
+            tau, lam = self.consensus.local_view(a)
+            s.t1[k] = t1
+            out.append(Send(a, Broadcast(iteration=k, tau=tau, lam=lam, t1=t1), iteration=k))
+        return out
+
+    def _on_update(self, now: float, area: int, msg: LocalUpdate) -> list[Action]:
+        s = self.areas[area]
+        j = msg.iteration
+        if j > self.k or j not in s.t1:
+            self.counters["unknown_iteration"] += 1
+            return []
+        if j in s.answered:
+            self.counters["duplicate_update"] += 1
+            return []
+        s.answered.add(j)
+        t4 = self._wall(now)
+        t1 = s.t1[j]
+        rtt = rtt_s(t1, msg.t2, msg.t3, t4)
+        s.offset.add(t1, msg.t2, msg.t3, t4)
+        dd, du = s.offset.split(t1, msg.t2, msg.t3, t4)
+        d = rtt + msg.t_lo_s
+        on_time = self.phase == "iterating" and j == self.k and area in self._waiting and now <= self._deadline
+        self._mark_lost_before(area, j)
+        s.newest_answered = max(s.newest_answered, j)
+        s.rtt.append(rtt)
+        s.t_lo.append(msg.t_lo_s)
+        s.d.append(d)
+        self.area_records.append(
+            AreaIterationRecord(
+                k=j, area=area, dd_s=NAN if dd is None else dd, du_s=NAN if du is None else du,
+                rtt_s=rtt, t_lo_s=msg.t_lo_s, d_s=d, outcome="on_time" if on_time else "late",
+            )
+        )
+        try:
+            self.policy.observe(DelaySample(area, j, rtt, msg.t_lo_s, d, dd, du, on_time))
+        except ValueError:
+            self.counters["bad_timing"] += 1
+        if not on_time:
+            s.late += 1
+            return []
+        self._waiting.discard(area)
+        ok = msg.status in ("Solved", "AlmostSolved")
+        if ok:
+            try:
+                self.consensus.accept(area, msg.gamma)
+            except ValueError:
+                ok = False
+        if ok:
+            s.on_time += 1
+            s.objective = msg.objective
+            if len(msg.pv) == 2 * len(s.pv_phases):
+                s.pv = np.array(msg.pv)
+        else:
+            s.failed += 1
+            self.counters["solve_failed"] += 1
+        if not self._waiting:
+            return self._close_iteration(now)
+        return []
+
+    def _mark_lost_before(self, area: int, j: int) -> None:
+        s = self.areas[area]
+        for i in range(s.newest_answered + 1, j):
+            if i not in s.answered and i in s.t1:
+                self._record_lost(s, i)
+
+    def _record_lost(self, s: AreaSession, i: int) -> None:
+        s.lost += 1
+        self.area_records.append(AreaIterationRecord(i, s.area, NAN, NAN, NAN, NAN, NAN, "lost"))
+        self.policy.observe_lost(s.area, i)
+
+    def _close_iteration(self, now: float) -> list[Action]:
+        k = self.k
+        d_k = now - self._window_start
+        t0 = self._perf()
+        res = self.consensus.step()
+        t_cc = self._perf() - t0
+        self.residuals = res
+        self.max_primal, self.max_dual = res.primal, res.dual
+        objective = float(sum(s.objective for s in self.areas.values()))
+        self.iteration_records.append(
+            IterationRecord(k, self._threshold, d_k, t_cc, d_k + t_cc, res.primal, res.dual, objective)
+        )
+        self.policy.iteration_ended(k)
+        reason = stop_reason(res, k + 1, self.settings.epsilon, self.settings.max_iter)
+        if reason is None:
+            return self._begin_iteration(now)
+        return self._finish(now, reason)
+
+    # -- the end -------------------------------------------------------------------------------
+    def setpoints_of(self, area: int) -> tuple[tuple[str, str, float, float], ...]:
+        s = self.areas[area]
+        n = len(s.pv_phases)
+        if len(s.pv) != 2 * n:
+            return ()
+        return tuple((pv, ph, float(s.pv[i]), float(s.pv[n + i])) for i, (pv, ph) in enumerate(s.pv_phases))
+
+    def _finish(self, now: float, reason: str, message: str = "") -> list[Action]:
+        self.outcome = RunOutcome(reason, self.k + 1, message)
+        self.phase = "finishing"
+        self._final_deadline = now + self.settings.final_timeout_s
+        return self._send_finals(now)
+
+    def _send_finals(self, now: float) -> list[Action]:
+        self._final_next = now + self.settings.final_retransmit_s
+        converged = self.outcome is not None and self.outcome.status == "converged"
+        return [
+            Send(a, FinalSetpoints(converged=converged, setpoints=self.setpoints_of(a)))
+            for a, s in self.areas.items()
+            if s.configured and not s.final_acked
+        ]
+
+    def _shutdown(self, reason: str) -> list[Action]:
+        for s in self.areas.values():
+            for i in sorted(set(s.t1) - s.answered):
+                if i > s.newest_answered:
+                    self._record_lost(s, i)
+        self.phase = "done"
+        out: list[Action] = [Send(a, Shutdown(reason=reason)) for a in self.areas]
+        return out + out + [Stop(reason)]  # twice: a lost Shutdown only costs the agent a silence timeout
+
+    # -- inputs ----------------------------------------------------------------------------------
+    def on_message(self, now: float, sender: int, message: Message) -> list[Action]:
+        """A decoded, authenticated datagram from agent ``sender``."""
+        if sender not in self.areas:
+            self.counters["unknown_area"] += 1
+            return []
+        if isinstance(message, Hello):
+            if self.phase == "done":
+                return []
+            return self._on_hello(now, sender, message)
+        if isinstance(message, ConfigAck):
+            return self._on_config_ack(now, sender, message)
+        if isinstance(message, ClockReply):
+            return self._on_clock_reply(now, sender, message)
+        if isinstance(message, LocalUpdate):
+            return self._on_update(now, sender, message)
+        if isinstance(message, SetpointsAck):
+            if self.phase == "finishing":
+                self.areas[sender].final_acked = True
+                if all(s.final_acked or not s.configured for s in self.areas.values()):
+                    return self._shutdown(self.outcome.status if self.outcome else "done")
+            return []
+        self.counters["unexpected"] += 1
+        return []
+
+    def on_timer(self, now: float) -> list[Action]:
+        if self.phase == "registering":
+            if now >= self._register_deadline:
+                missing = self.missing_areas()
+                self.outcome = RunOutcome(
+                    "registration_timeout", 0, f"no configured agent for area(s) {', '.join(map(str, missing))}"
+                )
+                return self._shutdown("registration_timeout")
+            out: list[Action] = []
+            for s in self.areas.values():
+                if s.registered and not s.configured and now >= s.last_chunk_send + self.settings.chunk_retransmit_s:
+                    out += self._send_chunks(now, s)
+            out += self._probe(now)
+            # agents that never answered a probe: give up on probes after the probe timeout
+            if all(s.configured and s.probes_sent >= self.settings.probes for s in self.areas.values()):
+                if all(s.probes_answered >= 1 for s in self.areas.values()):
+                    out += self._maybe_begin(now)
+                elif now >= max(s.next_probe for s in self.areas.values()) + self.settings.probe_timeout_s:
+                    for s in self.areas.values():
+                        if s.probes_answered == 0:
+                            s.probes_sent = 0  # probe it again
+            return out
+        if self.phase == "iterating" and now >= self._deadline:
+            return self._close_iteration(now)
+        if self.phase == "finishing":
+            if now >= self._final_deadline:
+                return self._shutdown(self.outcome.status if self.outcome else "done")
+            if now >= self._final_next:
+                return self._send_finals(now)
+        return []

@@ -1,0 +1,94 @@
+"""What the sans-IO state machines hand back to whoever drives them (asyncio adapter or simulator).
+
+The machines never touch sockets, clocks or solvers. Every call takes ``now`` (seconds on the
+driver's monotonic clock) and returns a list of actions; ``next_deadline()`` says when the machine
+next wants ``on_timer(now)``. Records are appended as the run goes, for the results writer to drain.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from extods.wire.messages import Message
+
+
+@dataclass(frozen=True)
+class Send:
+    """Send ``message`` to peer ``to`` (0 = coordinator, N = agent of area N)."""
+
+    to: int
+    message: Message
+    iteration: int = 0
+
+
+@dataclass(frozen=True, eq=False)
+class StartSolve:
+    """Agent: solve the area problem for ``iteration`` with these values, then call ``solve_finished``."""
+
+    iteration: int
+    tau: np.ndarray
+    lam: np.ndarray
+
+
+@dataclass(frozen=True)
+class BuildArea:
+    """Agent: a complete area configuration arrived; build the problem, then call ``area_built``."""
+
+    payload: bytes
+
+
+@dataclass(frozen=True)
+class ApplySetpoints:
+    """Agent: the run's final PV setpoints (pv, phase, p_kw, q_kvar) for this area."""
+
+    converged: bool
+    setpoints: tuple[tuple[str, str, float, float], ...]
+
+
+@dataclass(frozen=True)
+class Stop:
+    """The machine is finished; the driver may close its endpoint."""
+
+    reason: str
+
+
+Action = Send | StartSolve | BuildArea | ApplySetpoints | Stop
+
+
+@dataclass(frozen=True)
+class IterationRecord:
+    """One row of iterations.csv (DESIGN.md section 3: T(k) = D(k) + Tcc(k))."""
+
+    k: int
+    threshold_s: float
+    d_k_s: float
+    t_cc_s: float
+    t_k_s: float
+    primal_residual: float
+    dual_residual: float
+    objective: float
+
+
+@dataclass(frozen=True)
+class AreaIterationRecord:
+    """One row of area_iterations.csv: how area ``area``'s update for iteration ``k`` fared.
+
+    ``outcome`` is ``on_time``, ``late`` (arrived after the window closed: measured, not used) or
+    ``lost`` (never arrived); the delays are NaN for a lost update and dd/du NaN without an offset
+    estimate.
+    """
+
+    k: int
+    area: int
+    dd_s: float
+    du_s: float
+    rtt_s: float
+    t_lo_s: float
+    d_s: float
+    outcome: str
+
+    @property
+    def on_time(self) -> bool:
+        return self.outcome == "on_time"

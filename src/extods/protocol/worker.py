@@ -1,0 +1,47 @@
+"""The agent's compute side: build the area problem from a configuration payload, run solves.
+
+Kept apart from the state machine (which never computes) and from the drivers (which decide where
+and when the work runs: inline in virtual time, or in a worker thread under asyncio).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from extods.model.area import AreaProblem, LocalSolution
+from extods.protocol.area_config import AreaConfig, build_problem, parse_payload
+
+
+@dataclass(frozen=True)
+class SolveOutput:
+    solution: LocalSolution
+    pv: np.ndarray  # p_kw of every PV phase, then q_kvar, in the area's PV-phase order
+
+
+class AreaWorker:
+    """Holds one area's prepared problem."""
+
+    def __init__(self) -> None:
+        self.config: AreaConfig | None = None
+        self.problem: AreaProblem | None = None
+
+    def build(self, payload: bytes) -> str | None:
+        """Build the problem; returns None on success or a one-line error."""
+        try:
+            config = parse_payload(payload)
+            problem = build_problem(config)
+        except Exception as exc:  # a bad configuration must not kill the agent
+            return f"{type(exc).__name__}: {exc}".splitlines()[0]
+        self.config, self.problem = config, problem
+        return None
+
+    def solve(self, tau: np.ndarray, lam: np.ndarray) -> SolveOutput:
+        if self.problem is None:
+            nan = LocalSolution(np.full(len(tau), np.nan), float("nan"), "NotConfigured", 0.0)
+            return SolveOutput(nan, np.zeros(0))
+        sol = self.problem.solve(tau, lam)
+        rows = self.problem.setpoints() if sol.ok else []
+        pv = np.array([r[3] for r in rows] + [r[4] for r in rows], dtype=float)
+        return SolveOutput(sol, pv)

@@ -1,0 +1,262 @@
+"""Virtual-time simulation: the real coordinator and agent state machines, real solves, modelled network.
+
+A discrete-event loop (a heap of timed events) stands in for the event loop and the network.
+Datagrams are really encoded and decoded (HMAC, replay window: the same codec as live), then
+delayed, lost, duplicated or reordered by the impairment model. A local solve runs for real when
+an agent starts it; its result is delivered after Tlo: the measured solve time, or the area's
+modelled compute time when the impairment file gives one. With modelled compute times the run is
+deterministic for a seed.
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from extods.admm.consensus import ConsensusState
+from extods.case import PreparedCase
+from extods.impairment import Impairment
+from extods.policy.base import ThresholdPolicy
+from extods.protocol.agent import AgentMachine
+from extods.protocol.coordinator import CoordinatorMachine, CoordinatorSettings
+from extods.protocol.events import Action, ApplySetpoints, BuildArea, IterationRecord, Send, StartSolve, Stop
+from extods.protocol.worker import AreaWorker
+from extods.results.summary import build_summary
+from extods.results.writer import TraceWriter, write_json, write_setpoints_csv
+from extods.wire.codec import Codec, Received
+from extods.wire.keys import make_key
+from extods.wire.messages import ConfigChunk, Hello
+
+COORDINATOR = 0
+ProgressFn = Callable[[IterationRecord, CoordinatorMachine], None]
+
+
+@dataclass
+class _Endpoint:
+    ident: int
+    codec: Codec
+    timer_at: float | None = None
+    stopped: bool = False
+    sizes: list[int] = field(default_factory=list)
+
+
+class Simulation:
+    """One simulated run of a prepared case."""
+
+    def __init__(
+        self,
+        case: PreparedCase,
+        policy: ThresholdPolicy,
+        impairment: Impairment | None = None,
+        *,
+        seed: int = 0,
+        compute: str = "auto",
+        settings: CoordinatorSettings | None = None,
+        max_virtual_s: float = 1e6,
+    ) -> None:
+        self.case = case
+        self.policy = policy
+        self.impairment = impairment or Impairment.none()
+        self.rng = np.random.default_rng(seed)
+        self.seed = seed
+        self.compute = compute
+        self.max_virtual_s = max_virtual_s
+        areas = sorted(case.payloads)
+        keys = {a: make_key() for a in areas}
+        session = int(self.rng.integers(1, 2**63))
+        cfg = case.config
+        self.coordinator = CoordinatorMachine(
+            payloads=case.payloads,
+            pv_phases=case.pv_phases,
+            consensus=ConsensusState.start(case.index, cfg.admm.rho, case.tau0),
+            policy=policy,
+            settings=settings or CoordinatorSettings(epsilon=cfg.admm.epsilon, max_iter=cfg.admm.max_iter),
+        )
+        self.endpoints: dict[int, _Endpoint] = {
+            COORDINATOR: _Endpoint(COORDINATOR, Codec(sender_id=0, keys=keys, session_id=session,
+                                                       accept_any_session=frozenset({Hello})))
+        }
+        self.agents: dict[int, AgentMachine] = {}
+        self.workers: dict[int, AreaWorker] = {}
+        for a in areas:
+            self.endpoints[a] = _Endpoint(a, Codec(sender_id=a, keys={a: keys[a]}, session_id=0,
+                                                   accept_any_session=frozenset({ConfigChunk})))
+            self.agents[a] = AgentMachine(a, nonce=int(self.rng.integers(1, 2**62)),
+                                          wall_minus_mono_s=self.impairment.clock_offset_s(a))
+            self.workers[a] = AreaWorker()
+        self.links = {(a, d): self.impairment.link(a, d) for a in areas for d in ("downlink", "uplink")}
+        self.now = 0.0
+        self._queue: list[tuple[float, int, str, Any]] = []
+        self._seq = itertools.count()
+        self.delivered = 0
+        self.dropped_by_network = 0
+        self.applied: dict[int, ApplySetpoints] = {}
+
+    # -- event plumbing --------------------------------------------------------------------------
+    def _push(self, at: float, kind: str, data: Any) -> None:
+        heapq.heappush(self._queue, (at, next(self._seq), kind, data))
+
+    def _arm(self, ident: int) -> None:
+        ep = self.endpoints[ident]
+        machine = self.coordinator if ident == COORDINATOR else self.agents[ident]
+        at = None if ep.stopped else machine.next_deadline()
+        if at is not None and not np.isfinite(at):
+            at = None
+        if at != ep.timer_at:
+            ep.timer_at = at
+            if at is not None:
+                self._push(max(at, self.now), "timer", (ident, at))
+
+    def _run_actions(self, ident: int, actions: list[Action]) -> None:
+        for action in actions:
+            if isinstance(action, Send):
+                self._transmit(ident, action)
+            elif isinstance(action, StartSolve):
+                out = self.workers[ident].solve(action.tau, action.lam)
+                t_lo = self._t_lo(ident, out.solution.solve_time_s)
+                self._push(self.now + t_lo, "solved", (ident, out, t_lo))
+            elif isinstance(action, BuildArea):
+                error = self.workers[ident].build(action.payload)
+                self._run_actions(ident, self.agents[ident].area_built(self.now, ok=error is None, error=error or ""))
+            elif isinstance(action, ApplySetpoints):
+                self.applied[ident] = action
+            elif isinstance(action, Stop):
+                self.endpoints[ident].stopped = True
+        self._arm(ident)
+
+    def _t_lo(self, area: int, measured_s: float) -> float:
+        model = self.impairment.compute_model(area) if self.compute in ("auto", "modelled") else None
+        if model is None:
+            return measured_s
+        return float(model.sample(self.rng))
+
+    def _transmit(self, src: int, send: Send) -> None:
+        ep = self.endpoints[src]
+        data = ep.codec.encode(send.message, to=send.to, iteration=send.iteration)
+        ep.sizes.append(len(data))
+        area = send.to if src == COORDINATOR else src
+        direction = "downlink" if src == COORDINATOR else "uplink"
+        delays = self.links[(area, direction)].transmit(self.now, self.rng)
+        if not delays:
+            self.dropped_by_network += 1
+        for d in delays:
+            self._push(self.now + max(0.0, d), "deliver", (send.to, src, data))
+
+    def _deliver(self, dst: int, data: bytes) -> None:
+        ep = self.endpoints[dst]
+        if ep.stopped:
+            return
+        got: Received | None = ep.codec.decode(data)
+        if got is None:
+            return
+        self.delivered += 1
+        if dst == COORDINATOR:
+            actions = self.coordinator.on_message(self.now, got.sender_id, got.message)
+        else:
+            agent = self.agents[dst]
+            actions = agent.on_message(self.now, got.message, session_id=got.session_id)
+            ep.codec.session_id = agent.session_id
+        self._run_actions(dst, actions)
+
+    # -- the run -------------------------------------------------------------------------------
+    def run(self, out_dir: str | Path | None = None, progress: ProgressFn | None = None) -> dict[str, Any]:
+        """Run to the end; write the result files when ``out_dir`` is given; return the summary."""
+        wall_start = time.perf_counter()
+        writer = TraceWriter(out_dir) if out_dir is not None else None
+        t_cc: list[float] = []
+        total_time = 0.0
+        try:
+            self._run_actions(COORDINATOR, self.coordinator.start(self.now))
+            for a, agent in self.agents.items():
+                self._run_actions(a, agent.start(self.now))
+            while self._queue and not self.endpoints[COORDINATOR].stopped:
+                at, _, kind, data = heapq.heappop(self._queue)
+                if at > self.max_virtual_s:
+                    break
+                self.now = max(self.now, at)
+                if kind == "deliver":
+                    dst, _src, payload = data
+                    self._deliver(dst, payload)
+                elif kind == "timer":
+                    ident, armed_at = data
+                    ep = self.endpoints[ident]
+                    if ep.stopped or ep.timer_at != armed_at:
+                        continue  # superseded
+                    ep.timer_at = None
+                    machine = self.coordinator if ident == COORDINATOR else self.agents[ident]
+                    self._run_actions(ident, machine.on_timer(self.now))
+                elif kind == "solved":
+                    ident, out, t_lo = data
+                    sol = out.solution
+                    self._run_actions(ident, self.agents[ident].solve_finished(
+                        self.now, gamma=sol.gamma, objective=sol.objective, status=sol.status, t_lo_s=t_lo, pv=out.pv))
+                its, ars = self.coordinator.drain_records()
+                for r in its:
+                    t_cc.append(r.t_cc_s)
+                    total_time += r.t_k_s
+                    if progress is not None:
+                        progress(r, self.coordinator)
+                if writer is not None:
+                    writer.write(its, ars)
+            # deliver what the coordinator said last (final records, lost updates at the end)
+            its, ars = self.coordinator.drain_records()
+            if writer is not None:
+                writer.write(its, ars)
+        finally:
+            if writer is not None:
+                writer.close()
+        summary = self._summary(total_time, t_cc, time.perf_counter() - wall_start)
+        if out_dir is not None:
+            write_json(Path(out_dir) / "summary.json", summary)
+            write_setpoints_csv(Path(out_dir) / "setpoints.csv", self.setpoint_rows())
+        return summary
+
+    def setpoint_rows(self) -> list[tuple[str, str, str, float, float]]:
+        bus_of = {pv.name: pv.bus for pv in self.case.feeder.pvs}
+        rows = []
+        for a in sorted(self.agents):
+            for pv, phase, p, q in self.coordinator.setpoints_of(a):
+                rows.append((pv, bus_of.get(pv, ""), phase, p, q))
+        return rows
+
+    def _summary(self, total_time: float, t_cc: list[float], wall_s: float) -> dict[str, Any]:
+        case = self.case
+        sizes = {a.area: (len(a.buses), len(a.pvs)) for a in case.partition.areas}
+        central = case.centralized
+        drops: dict[str, int] = {}
+        for ep in self.endpoints.values():
+            for reason, n in ep.codec.drops.items():
+                drops[reason] = drops.get(reason, 0) + n
+        packet = {
+            str(ident): {"min_bytes": min(ep.sizes), "max_bytes": max(ep.sizes)}
+            for ident, ep in self.endpoints.items()
+            if ep.sizes
+        }
+        return build_summary(
+            mode="sim",
+            machine=self.coordinator,
+            total_time_s=total_time,
+            t_cc_s=t_cc,
+            area_sizes=sizes,
+            centralized_objective=central.objective if central.ok else None,
+            extra={
+                "case": case.config.name,
+                "seed": self.seed,
+                "compute": self.compute,
+                "impairment": self.impairment.describe(),
+                "virtual_time_s": self.now,
+                "wall_time_s": wall_s,
+                "datagrams_lost_in_network": self.dropped_by_network,
+                "drops": drops,
+                "packet_bytes": packet,
+                "agent_counters": {str(a): dict(m.counters) for a, m in self.agents.items()},
+            },
+        )
+
