@@ -1,0 +1,383 @@
+"""Export an extods feeder as a self-contained OpenDSS model, with PV units at given setpoints.
+
+The model is written so that OpenDSS reproduces the feeder file exactly, not the model it was imported
+from: a stiff source at ``source.v_pu``; lines with explicit ``rmatrix``/``xmatrix``/``cmatrix`` in ohm and
+nF (``units=none length=1``); regulators as fixed-tap transformers (no RegControl); transformers from their
+nameplate; loads with their model; capacitors; each PV unit as one single-phase constant-PQ Generator per
+phase. Bus base voltages are set bus by bus (``SetkVBase``) so OpenDSS's per-unit voltages are in the
+feeder's own bases.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import re
+from collections.abc import Mapping
+from pathlib import Path
+
+from extods.feeder.model import PHASE_INDEX, Branch, Feeder, Load
+
+SQRT3 = math.sqrt(3.0)
+#: The frequency the export writes and converts susceptance (b_us) to capacitance (cmatrix) at.
+BASE_FREQUENCY_HZ = 60.0
+#: Series resistance given to a branch phase whose impedance is zero (OpenDSS needs a finite admittance).
+MIN_IMPEDANCE_OHM = 1e-6
+MASTER_NAME = "master.dss"
+SETPOINT_COLUMNS = ("pv", "bus", "phase", "p_kw", "q_kvar")
+
+Setpoints = dict[tuple[str, str], tuple[float, float]]
+
+_NAME_OK = re.compile(r"^[A-Za-z0-9_\-+#@$%:]+$")
+
+
+class DssExportError(ValueError):
+    """A feeder or setpoint that cannot be written as OpenDSS; the message is one line."""
+
+
+def _num(x: float) -> str:
+    return f"{x:.12g}"
+
+
+def _nodes(phases: list[str]) -> str:
+    return ".".join(str(PHASE_INDEX[p] + 1) for p in phases)
+
+
+def _lower_triangle(m: list[list[float]], phases: list[str]) -> str:
+    idx = [PHASE_INDEX[p] for p in phases]
+    rows = [" ".join(_num(m[i][j]) for j in idx[: k + 1]) for k, i in enumerate(idx)]
+    return "[" + " | ".join(rows) + "]"
+
+
+def _check_names(feeder: Feeder) -> None:
+    seen: dict[str, str] = {}
+    groups = {
+        "bus": [b.name for b in feeder.buses],
+        "branch": [b.name for b in feeder.branches],
+        "load": [x.name for x in feeder.loads],
+        "capacitor": [x.name for x in feeder.capacitors],
+        "pv": [x.name for x in feeder.pvs],
+    }
+    for kind, names in groups.items():
+        seen.clear()
+        for name in names:
+            if not _NAME_OK.match(name):
+                raise DssExportError(
+                    f"{kind} {name!r}: OpenDSS names may hold letters, digits and _-+#@$%: only"
+                )
+            if name.lower() in seen:
+                raise DssExportError(f"{kind} {name!r}: same OpenDSS name as {seen[name.lower()]!r} (case-blind)")
+            seen[name.lower()] = name
+
+
+def _check_setpoints(feeder: Feeder, setpoints: Mapping[tuple[str, str], tuple[float, float]]) -> None:
+    pvs = {pv.name: pv for pv in feeder.pvs}
+    for key, value in setpoints.items():
+        pv_name, phase = key
+        if pv_name not in pvs:
+            raise DssExportError(f"setpoints: no PV unit named {pv_name!r} in feeder {feeder.name!r}")
+        if phase not in pvs[pv_name].phases:
+            raise DssExportError(
+                f"setpoints: PV {pv_name!r} has phases {pvs[pv_name].phases}, not phase {phase!r}"
+            )
+        p_kw, q_kvar = value
+        if not (math.isfinite(p_kw) and math.isfinite(q_kvar)):
+            raise DssExportError(f"setpoints: ({pv_name!r}, {phase!r}) is not finite (value {value!r})")
+
+
+def export_dss(
+    feeder: Feeder,
+    out_dir: str | Path,
+    *,
+    setpoints: Mapping[tuple[str, str], tuple[float, float]] | None = None,
+    pv_unity: bool = True,
+) -> Path:
+    """Write ``feeder`` as ``out_dir/master.dss`` and return that path.
+
+    ``setpoints`` maps (pv name, phase) to (p_kw, q_kvar) injected on that phase. A PV phase without a
+    setpoint runs at its share of ``kw_available`` (split evenly over the unit's phases) at unity power
+    factor if ``pv_unity``, and is left out (zero output) otherwise.
+    """
+    _check_names(feeder)
+    setpoints = dict(setpoints or {})
+    _check_setpoints(feeder, setpoints)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    base_kv = {b.name: b.base_kv for b in feeder.buses}
+    circuit = re.sub(r"[^A-Za-z0-9_]", "_", feeder.name) or "feeder"
+
+    out: list[str] = [
+        f"! OpenDSS model of extods feeder {feeder.name!r}, written by extods export-dss.",
+        "! Impedances in ohm (units=none, length=1), capacitance in nF; regulators at fixed taps.",
+        "Clear",
+        f"Set DefaultBaseFrequency={_num(BASE_FREQUENCY_HZ)}",
+        f"New Circuit.{circuit} bus1={feeder.source.bus} basekv={_num(base_kv[feeder.source.bus])} "
+        f"pu={_num(feeder.source.v_pu)} phases=3 angle=0 R1=0 X1=0.0001 R0=0 X0=0.0001",
+        "",
+        "! lines and switches",
+    ]
+    opened: list[str] = []
+    for br in feeder.branches:
+        if br.kind in ("line", "switch"):
+            out += _line(br)
+            if not br.closed:
+                opened.append(br.name)
+    out += ["", "! regulators and transformers"]
+    for br in feeder.branches:
+        if br.kind in ("regulator", "transformer"):
+            out += _transformer(br, base_kv)
+    out += ["", "! loads"]
+    for load in feeder.loads:
+        out += _load(load, base_kv[load.bus])
+    out += ["", "! capacitors"]
+    for cap in feeder.capacitors:
+        kv_ll = base_kv[cap.bus]
+        if len(set(cap.kvar)) == 1:
+            kv = kv_ll if len(cap.phases) > 1 else kv_ll / SQRT3
+            out.append(
+                f"New Capacitor.{cap.name} bus1={cap.bus}.{_nodes(cap.phases)} phases={len(cap.phases)} "
+                f"kvar={_num(sum(cap.kvar))} kV={_num(kv)}"
+            )
+        else:
+            for p, q in zip(cap.phases, cap.kvar, strict=True):
+                out.append(
+                    f"New Capacitor.{cap.name}_{p} bus1={cap.bus}.{_nodes([p])} phases=1 "
+                    f"kvar={_num(q)} kV={_num(kv_ll / SQRT3)}"
+                )
+    out += ["", "! PV units: one single-phase constant-PQ generator per phase"]
+    for pv in feeder.pvs:
+        n = len(pv.phases)
+        for p in pv.phases:
+            if (pv.name, p) in setpoints:
+                p_kw, q_kvar = setpoints[(pv.name, p)]
+            elif pv_unity:
+                p_kw, q_kvar = pv.kw_available / n, 0.0
+            else:
+                continue
+            out.append(
+                f"New Generator.{pv.name}_{p} bus1={pv.bus}.{_nodes([p])} phases=1 "
+                f"kV={_num(base_kv[pv.bus] / SQRT3)} kW={_num(p_kw)} kvar={_num(q_kvar)} "
+                f"kva={_num(pv.kva_rating / n)} model=1 vminpu=0.5 vmaxpu=1.5"
+            )
+    if opened:
+        out += ["", "! open switches"] + [f"Open Line.{name} 1" for name in opened]
+    out += [
+        "",
+        f"Set VoltageBases=[{', '.join(_num(v) for v in sorted(set(base_kv.values()), reverse=True))}]",
+        "CalcVoltageBases",
+    ]
+    out += [f"SetkVBase bus={b.name} kVLL={_num(b.base_kv)}" for b in feeder.buses]
+    out += [
+        f"SetBusXY bus={b.name} x={_num(b.x)} y={_num(b.y)}"
+        for b in feeder.buses
+        if b.x is not None and b.y is not None
+    ]
+    out += ["", "Solve", ""]
+    master = out_dir / MASTER_NAME
+    master.write_text("\n".join(out), encoding="utf-8")
+    return master
+
+
+def _sequence_form(m: list[list[float]], phases: list[str]) -> tuple[float, float] | None:
+    """(self, mutual) if ``m`` on ``phases`` has one diagonal and one off-diagonal value, else None."""
+    idx = [PHASE_INDEX[p] for p in phases]
+    diag = [m[i][i] for i in idx]
+    off = [m[i][j] for i in idx for j in idx if i != j]
+    scale = max(abs(v) for v in diag + off + [1e-30])
+
+    def same(vals: list[float]) -> bool:
+        return max(vals) - min(vals) <= 1e-9 * scale
+
+    if not same(diag) or (off and not same(off)):
+        return None
+    return sum(diag) / len(diag), (sum(off) / len(off) if off else 0.0)
+
+
+def _line(br: Branch) -> list[str]:
+    r = [row[:] for row in br.r_ohm]
+    x = [row[:] for row in br.x_ohm]
+    for p in br.phases:
+        i = PHASE_INDEX[p]
+        if abs(r[i][i]) < 1e-12 and abs(x[i][i]) < 1e-12:
+            r[i][i] = MIN_IMPEDANCE_OHM
+    # total shunt susceptance in uS -> capacitance in nF at the base frequency
+    c_scale = 1e3 / (2 * math.pi * BASE_FREQUENCY_HZ)
+    c = [[v * c_scale for v in row] for row in (br.b_us or [[0.0] * 3 for _ in range(3)])]
+    nodes = _nodes(br.phases)
+    head = f"New Line.{br.name} phases={len(br.phases)} bus1={br.from_bus}.{nodes} bus2={br.to_bus}.{nodes}"
+    if br.kind == "switch":
+        # OpenDSS replaces a switch's impedance matrices by its own; sequence data after switch=yes stick
+        seq = [_sequence_form(m, br.phases) for m in (r, x, c)]
+        if all(s is not None for s in seq):
+            (rs, rm), (xs, xm), (cs, cm) = seq  # type: ignore[misc]
+            return [
+                f"{head} switch=yes r1={_num(rs - rm)} r0={_num(rs + 2 * rm)} x1={_num(xs - xm)} "
+                f"x0={_num(xs + 2 * xm)} c1={_num(cs - cm)} c0={_num(cs + 2 * cm)} units=none length=1"
+            ]
+        note = "! a switch whose impedance matrix is not of sequence form: written as a plain line"
+        return [note, _matrix_line(head, r, x, c, br.phases)]
+    return [_matrix_line(head, r, x, c, br.phases)]
+
+
+def _matrix_line(
+    head: str, r: list[list[float]], x: list[list[float]], c: list[list[float]], phases: list[str]
+) -> str:
+    return (
+        f"{head} rmatrix={_lower_triangle(r, phases)} xmatrix={_lower_triangle(x, phases)} "
+        f"cmatrix={_lower_triangle(c, phases)} units=none length=1"
+    )
+
+
+def _transformer(br: Branch, base_kv: Mapping[str, float]) -> list[str]:
+    """One n-phase transformer if all phases share a tap, else one single-phase unit per phase (wye only)."""
+    n = len(br.phases)
+    taps = {p: (br.taps or {}).get(p, 1.0) for p in br.phases}
+    xf = br.transformer
+    base_ratio = base_kv[br.to_bus] / base_kv[br.from_bus]
+    fixed = "maxtap=1.5 mintap=0.5 %noloadloss=0 %imag=0"
+    if xf is None:
+        # no nameplate: single-phase wye units at the bus base voltages, impedance from r_ohm/x_ohm
+        kva_unit = 1000.0
+        lines = []
+        for p in br.phases:
+            i = PHASE_INDEX[p]
+            kv_from, kv_to = base_kv[br.from_bus] / SQRT3, base_kv[br.to_bus] / SQRT3
+            z_base = kv_to**2 * 1e3 / kva_unit
+            r_pct = max(br.r_ohm[i][i], 0.0) / z_base * 100
+            x_pct = max(br.x_ohm[i][i], 1e-9) / z_base * 100
+            lines.append(
+                f"New Transformer.{br.name}_{p} phases=1 windings=2 "
+                f"buses=[{br.from_bus}.{_nodes([p])} {br.to_bus}.{_nodes([p])}] conns=[wye wye] "
+                f"kvs=[{_num(kv_from)} {_num(kv_to)}] kvas=[{_num(kva_unit)} {_num(kva_unit)}] "
+                f"taps=[1 {_num(taps[p])}] %rs=[{_num(r_pct / 2)} {_num(r_pct / 2)}] xhl={_num(x_pct)} {fixed}"
+            )
+        return lines
+    nominal = xf.kv_to / xf.kv_from
+    winding_tap = {p: t * base_ratio / nominal for p, t in taps.items()}
+    r_half = _num(xf.r_percent / 2)
+    wye_wye = xf.conn_from == "wye" and xf.conn_to == "wye"
+    # OpenDSS's two-phase transformer is avoided: a wye-wye pair is written as two single-phase units
+    if len(set(winding_tap.values())) == 1 and not (n == 2 and wye_wye):
+        tap = next(iter(winding_tap.values()))
+        return [
+            f"New Transformer.{br.name} phases={n} windings=2 "
+            f"buses=[{br.from_bus}.{_nodes(br.phases)} {br.to_bus}.{_nodes(br.phases)}] "
+            f"conns=[{xf.conn_from} {xf.conn_to}] kvs=[{_num(xf.kv_from)} {_num(xf.kv_to)}] "
+            f"kvas=[{_num(xf.kva)} {_num(xf.kva)}] taps=[1 {_num(tap)}] %rs=[{r_half} {r_half}] "
+            f"xhl={_num(xf.x_percent)} {fixed}"
+        ]
+    if not wye_wye:
+        raise DssExportError(
+            f"branch {br.name!r}: taps differ by phase on a {xf.conn_from}-{xf.conn_to} transformer; "
+            "only wye-wye banks can be written as single-phase units"
+        )
+    kv_scale = SQRT3 if n >= 2 else 1.0
+    lines = []
+    for p in br.phases:
+        lines.append(
+            f"New Transformer.{br.name}_{p} phases=1 windings=2 "
+            f"buses=[{br.from_bus}.{_nodes([p])} {br.to_bus}.{_nodes([p])}] conns=[wye wye] "
+            f"kvs=[{_num(xf.kv_from / kv_scale)} {_num(xf.kv_to / kv_scale)}] "
+            f"kvas=[{_num(xf.kva / n)} {_num(xf.kva / n)}] taps=[1 {_num(winding_tap[p])}] "
+            f"%rs=[{r_half} {r_half}] xhl={_num(xf.x_percent)} {fixed}"
+        )
+    return lines
+
+
+_MODEL_CODE = {"constant_power": 1, "constant_impedance": 2, "constant_current": 5}
+_LEG_NODES = {("a", "b"): "1.2", ("b", "c"): "2.3", ("c", "a"): "3.1", ("a", "c"): "1.3"}
+
+
+def _load(load: Load, kv_ll: float) -> list[str]:
+    """One OpenDSS load if every phase (leg) has the same power, else one single-phase load per entry."""
+    model = _MODEL_CODE[load.model]
+    n = len(load.phases)
+    uniform = len(set(zip(load.kw, load.kvar, strict=True))) == 1
+    if load.connection == "wye":
+        if uniform:
+            kv = kv_ll if n > 1 else kv_ll / SQRT3
+            return [
+                f"New Load.{load.name} bus1={load.bus}.{_nodes(load.phases)} phases={n} conn=wye "
+                f"model={model} kV={_num(kv)} kW={_num(sum(load.kw))} kvar={_num(sum(load.kvar))}"
+            ]
+        return [
+            f"New Load.{load.name}_{p} bus1={load.bus}.{_nodes([p])} phases=1 conn=wye model={model} "
+            f"kV={_num(kv_ll / SQRT3)} kW={_num(kw)} kvar={_num(kvar)}"
+            for p, kw, kvar in zip(load.phases, load.kw, load.kvar, strict=True)
+        ]
+    if n == 3 and uniform:
+        return [
+            f"New Load.{load.name} bus1={load.bus}.1.2.3 phases=3 conn=delta model={model} "
+            f"kV={_num(kv_ll)} kW={_num(sum(load.kw))} kvar={_num(sum(load.kvar))}"
+        ]
+    legs = load.legs()
+    lines = []
+    for leg, kw, kvar in zip(legs, load.kw, load.kvar, strict=True):
+        name = load.name if len(legs) == 1 else f"{load.name}_{''.join(leg)}"
+        lines.append(
+            f"New Load.{name} bus1={load.bus}.{_LEG_NODES[tuple(leg)]} phases=1 conn=delta model={model} "
+            f"kV={_num(kv_ll)} kW={_num(kw)} kvar={_num(kvar)}"
+        )
+    return lines
+
+
+# --- setpoint files ------------------------------------------------------------------------------------
+
+
+def read_setpoints_csv(path: str | Path, feeder: Feeder | None = None) -> Setpoints:
+    """Read PV setpoints from CSV with columns ``pv,bus,phase,p_kw,q_kvar`` (header line required).
+
+    Returns {(pv, phase): (p_kw, q_kvar)}. With ``feeder`` given, PV names, buses and phases are checked
+    against it. Any problem raises DssExportError naming the file, line and field.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise DssExportError(f"{path}: cannot read ({exc.strerror})") from None
+    except UnicodeDecodeError:
+        raise DssExportError(f"{path}: not UTF-8 text") from None
+    rows = csv.reader(text.splitlines())
+    header = next(rows, None)
+    if header is None:
+        raise DssExportError(f"{path}: empty; expected a header line {','.join(SETPOINT_COLUMNS)}")
+    header = [h.strip().lower() for h in header]
+    missing = [c for c in SETPOINT_COLUMNS if c not in header]
+    if missing:
+        raise DssExportError(f"{path}: line 1: header lacks column(s) {', '.join(missing)} (value {header!r})")
+    col = {c: header.index(c) for c in SETPOINT_COLUMNS}
+    pvs = {pv.name: pv for pv in feeder.pvs} if feeder is not None else None
+    out: Setpoints = {}
+    for lineno, row in enumerate(rows, start=2):
+        if not row or all(not cell.strip() for cell in row):
+            continue
+        if len(row) != len(header):
+            raise DssExportError(f"{path}: line {lineno}: has {len(row)} fields, the header has {len(header)}")
+        cell = {c: row[i].strip() for c, i in col.items()}
+        where = f"{path}: line {lineno}"
+        if cell["phase"] not in PHASE_INDEX:
+            raise DssExportError(f"{where}: field phase: must be a, b or c (value {cell['phase']!r})")
+        values = []
+        for fld in ("p_kw", "q_kvar"):
+            try:
+                v = float(cell[fld])
+            except ValueError:
+                raise DssExportError(f"{where}: field {fld}: not a number (value {cell[fld]!r})") from None
+            if not math.isfinite(v):
+                raise DssExportError(f"{where}: field {fld}: not finite (value {cell[fld]!r})")
+            values.append(v)
+        if pvs is not None:
+            pv = pvs.get(cell["pv"])
+            if pv is None:
+                raise DssExportError(f"{where}: field pv: no PV unit of that name in the feeder (value {cell['pv']!r})")
+            if cell["bus"] != pv.bus:
+                raise DssExportError(f"{where}: field bus: PV {pv.name!r} is at bus {pv.bus!r} (value {cell['bus']!r})")
+            if cell["phase"] not in pv.phases:
+                raise DssExportError(
+                    f"{where}: field phase: PV {pv.name!r} has phases {pv.phases} (value {cell['phase']!r})"
+                )
+        key = (cell["pv"], cell["phase"])
+        if key in out:
+            raise DssExportError(f"{where}: field phase: a second setpoint for PV {key[0]!r} phase {key[1]!r}")
+        out[key] = (values[0], values[1])
+    return out

@@ -1,0 +1,735 @@
+"""Import an OpenDSS model into the extods feeder format.
+
+OpenDSS itself compiles and solves the model; every element is then read back FROM THE ENGINE (never by
+parsing the DSS text), so line codes, geometries, units, ``like=`` and in-line RPN math are all handled
+the way OpenDSS handles them:
+
+- lines: the series impedance and shunt admittance come from the element's primitive admittance matrix
+  (for a two-terminal line ``Y12 = -Y_series`` and ``Y11 + Y12 = Y_shunt / 2``);
+- transformers: the nameplate; the ones a RegControl drives become regulators with the per-phase ratio the
+  control settled to in the solved base case;
+- loads, capacitors, PV systems and generators: the element's own ratings, rescaled to the bus base voltage.
+
+Branches are then oriented away from the source. Anything the format cannot hold is either a one-line
+DssImportError naming the element, or a documented approximation announced with a DssImportWarning.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import networkx as nx
+import numpy as np
+from pydantic import ValidationError
+
+from extods.feeder.dss_solve import MAX_CONTROL_ITER, dss_call, dss_engine
+from extods.feeder.model import (
+    PHASE_INDEX,
+    PHASES,
+    Branch,
+    Bus,
+    Capacitor,
+    Feeder,
+    Load,
+    PVUnit,
+    Source,
+    TransformerData,
+)
+
+SQRT3 = math.sqrt(3.0)
+
+# Element classes that do not change a snapshot power flow once it is solved (meters, protection, and
+# controls whose effect, like a capacitor's switched state, is read from the solved engine).
+_PASSIVE_CLASSES = {"energymeter", "monitor", "sensor", "fuse", "recloser", "relay", "swtcontrol", "capcontrol"}
+# Controls of PV units and storage: their effect is not carried over (exported PVs run at fixed setpoints).
+_DROPPED_CONTROLS = {"invcontrol", "expcontrol", "storagecontroller", "gendispatcher", "upfccontrol"}
+_LOAD_MODELS = {1: "constant_power", 2: "constant_impedance", 5: "constant_current"}
+_LOAD_EXPONENT = {"constant_power": 0, "constant_current": 1, "constant_impedance": 2}
+
+
+class DssImportError(ValueError):
+    """An OpenDSS model that cannot be imported; the message is one line naming the file and element."""
+
+
+class DssImportWarning(UserWarning):
+    """An approximation the importer made (the message says which element and what was approximated)."""
+
+
+def _sig(x: float) -> float:
+    """Round to 10 significant digits, so regenerated feeder files do not differ in float noise."""
+    return float(f"{x:.10g}")
+
+
+def _matrix(m: np.ndarray) -> list[list[float]]:
+    return [[_sig(float(v)) + 0.0 for v in row] for row in m]
+
+
+@dataclass
+class _Winding:
+    kv: float
+    kva: float
+    r_percent: float
+    delta: bool
+    tap: float
+
+
+@dataclass
+class _RawBranch:
+    """A branch as read from the engine, before merging and orientation (bus1/bus2 in DSS order)."""
+
+    name: str
+    bus1: str
+    bus2: str
+    phases: list[str]
+    kind: str
+    closed: bool = True
+    z_ohm: np.ndarray | None = None  # 3x3 complex (lines)
+    b_s: np.ndarray | None = None  # 3x3 total shunt susceptance, S (lines)
+    w1: _Winding | None = None
+    w2: _Winding | None = None
+    x_percent: float = 0.0
+    unit_phases: int = 0  # phases of the OpenDSS transformer object(s)
+    taps: dict[str, float] = field(default_factory=dict)  # per phase: winding-2 tap / winding-1 tap
+    members: list[str] = field(default_factory=list)
+
+
+@dataclass
+class _Raw:
+    """Everything read from the engine."""
+
+    master: Path
+    circuit: str
+    source_bus: str = ""
+    source_v_pu: float = 1.0
+    bus_kv_ln: dict[str, float] = field(default_factory=dict)
+    bus_phases: dict[str, list[str]] = field(default_factory=dict)
+    bus_xy: dict[str, tuple[float, float]] = field(default_factory=dict)
+    branches: list[_RawBranch] = field(default_factory=list)
+    loads: list[Load] = field(default_factory=list)
+    capacitors: list[Capacitor] = field(default_factory=list)
+    pvs: list[PVUnit] = field(default_factory=list)
+
+
+def _bus_of(spec: str) -> str:
+    return spec.split(".", 1)[0].lower()
+
+
+def _terminals(dss: Any) -> list[list[int]]:
+    """Node numbers of each terminal of the active element, conductor by conductor."""
+    nodes = list(dss.CktElement.NodeOrder())
+    nc = dss.CktElement.NumConductors()
+    return [nodes[i : i + nc] for i in range(0, len(nodes), nc)]
+
+
+def _yprim(dss: Any) -> np.ndarray:
+    flat = np.asarray(dss.CktElement.YPrim(), dtype=float)
+    y = flat[0::2] + 1j * flat[1::2]
+    n = math.isqrt(y.size)
+    return y.reshape(n, n)
+
+
+def import_dss(
+    master: str | Path,
+    *,
+    open_switches: Sequence[str] = (),
+    name: str | None = None,
+    bus_coords: str | Path | None = None,
+) -> Feeder:
+    """Compile and solve ``master`` in OpenDSS and return it as an extods Feeder.
+
+    ``open_switches`` names lines (``"sw7"``, case-insensitive) to open before the solve, as a run script
+    would; open lines become ``kind="switch", closed=False``. ``bus_coords`` is an optional OpenDSS
+    BusCoords file (``bus, x, y``) for models whose coordinates are loaded by a separate run script.
+    ``name`` defaults to the circuit's name. Raises DssImportError; approximations raise DssImportWarning.
+    """
+    master = Path(master)
+    if not master.is_file():
+        raise DssImportError(f"{master}: no such file")
+    with dss_engine() as dss:
+        raw = _read_engine(dss, master, open_switches, bus_coords)
+    return _build(raw, name or raw.circuit)
+
+
+# --- reading the engine --------------------------------------------------------------------------------
+
+
+def _read_engine(dss: Any, master: Path, open_switches: Sequence[str], bus_coords: str | Path | None) -> _Raw:
+    def fail(msg: str) -> DssImportError:
+        return DssImportError(f"{master}: OpenDSS: {msg}")
+
+    def run(cmd: str) -> None:
+        dss_call(fail, lambda: dss.Text.Command(cmd))
+
+    run(f'Compile "{master.resolve()}"')
+    if dss.Circuit.NumBuses() == 0:
+        raise DssImportError(f"{master}: defines no circuit")
+    if bus_coords is not None:
+        if not Path(bus_coords).is_file():
+            raise DssImportError(f"{bus_coords}: no such file (bus coordinates)")
+        run(f'BusCoords "{Path(bus_coords).resolve()}"')
+    run(f"Set MaxControlIter={max(MAX_CONTROL_ITER, dss.Solution.MaxControlIterations())}")
+    lines = {n.lower() for n in dss.Lines.AllNames()}
+    for sw in open_switches:
+        if sw.lower() not in lines:
+            raise DssImportError(f"{master}: open_switches: there is no line named {sw!r}")
+        run(f"Open Line.{sw.lower()} 1")
+    dss_call(fail, dss.Solution.Solve)
+    if not dss.Solution.Converged():
+        raise DssImportError(f"{master}: OpenDSS power flow of the base case did not converge")
+
+    raw = _Raw(master=master, circuit=dss.Circuit.Name())
+    for bus in dss.Circuit.AllBusNames():
+        dss.Circuit.SetActiveBus(bus)
+        bus = bus.lower()
+        raw.bus_kv_ln[bus] = float(dss.Bus.kVBase())
+        raw.bus_phases[bus] = [PHASES[n - 1] for n in sorted(dss.Bus.Nodes()) if 1 <= n <= 3]
+        if dss.Bus.Coorddefined():
+            raw.bus_xy[bus] = (float(dss.Bus.X()), float(dss.Bus.Y()))
+
+    by_class: dict[str, list[str]] = {}
+    for full in dss.Circuit.AllElementNames():
+        cls, _, elem = full.partition(".")
+        by_class.setdefault(cls.lower(), []).append(elem.lower())
+
+    regulated = set()
+    for ctl in by_class.pop("regcontrol", []):
+        dss.RegControls.Name(ctl)
+        regulated.add(dss.RegControls.Transformer().lower())
+
+    reader = _Reader(dss, raw)
+    for cls, elems in by_class.items():
+        for elem in elems:
+            dss.Circuit.SetActiveElement(f"{cls}.{elem}")
+            if not dss.CktElement.Enabled():
+                continue
+            if cls == "vsource":
+                reader.vsource(elem)
+            elif cls == "line":
+                reader.line(elem)
+            elif cls == "transformer":
+                reader.transformer(elem, elem in regulated)
+            elif cls == "load":
+                reader.load(elem)
+            elif cls == "capacitor":
+                reader.capacitor(elem)
+            elif cls in ("pvsystem", "generator"):
+                reader.pv(cls, elem)
+            elif cls in _PASSIVE_CLASSES:
+                continue
+            elif cls in _DROPPED_CONTROLS:
+                warnings.warn(
+                    f"{master}: {cls}.{elem} ignored: exported PV units run at fixed setpoints",
+                    DssImportWarning,
+                    stacklevel=4,
+                )
+            else:
+                raise DssImportError(
+                    f"{master}: element {cls}.{elem}: the extods feeder format has no {cls} elements"
+                )
+    if not raw.source_bus:
+        raise DssImportError(f"{master}: no enabled Vsource")
+    reader.reread_open_lines()
+    return raw
+
+
+class _Reader:
+    """Reads one element at a time (already active in the engine) into ``raw``."""
+
+    def __init__(self, dss: Any, raw: _Raw) -> None:
+        self.dss = dss
+        self.raw = raw
+        self.open_lines: list[_RawBranch] = []
+
+    def error(self, element: str, msg: str) -> DssImportError:
+        return DssImportError(f"{self.raw.master}: {element}: {msg}")
+
+    def warn(self, element: str, msg: str) -> None:
+        warnings.warn(f"{self.raw.master}: {element}: {msg}", DssImportWarning, stacklevel=5)
+
+    def phase_nodes(self, element: str, nodes: Iterable[int]) -> list[str]:
+        nodes = list(nodes)
+        if any(not 1 <= n <= 3 for n in nodes):
+            raise self.error(element, f"connects to nodes {nodes}; only phase nodes 1, 2, 3 are supported")
+        if len(set(nodes)) != len(nodes):
+            raise self.error(element, f"connects a node twice ({nodes})")
+        return [PHASES[n - 1] for n in nodes]
+
+    # -- source --------------------------------------------------------------------------------------
+    def vsource(self, elem: str) -> None:
+        dss = self.dss
+        element = f"vsource.{elem}"
+        if self.raw.source_bus:
+            raise self.error(element, f"a second source (after the one at {self.raw.source_bus!r})")
+        dss.Vsources.Name(elem)
+        if dss.Vsources.Phases() != 3:
+            raise self.error(element, f"has {dss.Vsources.Phases()} phases; the source must be three-phase")
+        terms = _terminals(dss)
+        if len(terms) > 1 and any(terms[1]):
+            raise self.error(element, "its second terminal is not grounded")
+        bus = _bus_of(dss.CktElement.BusNames()[0])
+        kv_ll = self.raw.bus_kv_ln.get(bus, 0.0) * SQRT3
+        if kv_ll <= 0:
+            raise self.error(element, f"bus {bus!r} has no base voltage (Set VoltageBases / CalcVoltageBases)")
+        self.raw.source_bus = bus
+        self.raw.source_v_pu = _sig(dss.Vsources.PU() * dss.Vsources.BasekV() / kv_ll)
+
+    # -- lines ---------------------------------------------------------------------------------------
+    def line(self, elem: str) -> None:
+        dss = self.dss
+        element = f"line.{elem}"
+        dss.Lines.Name(elem)
+        nph = dss.CktElement.NumPhases()
+        t1, t2 = _terminals(dss)
+        if len(t1) != nph:
+            raise self.error(element, f"has {len(t1)} conductors for {nph} phases (Kron-reduce neutrals)")
+        if t1 != t2:
+            raise self.error(element, f"connects nodes {t1} to different nodes {t2}")
+        conductors = self.phase_nodes(element, t1)
+        buses = [_bus_of(b) for b in dss.CktElement.BusNames()]
+        closed = not any(dss.CktElement.IsOpen(t, 0) for t in (1, 2))
+        br = _RawBranch(
+            name=elem,
+            bus1=buses[0],
+            bus2=buses[1],
+            phases=sorted(conductors, key=PHASE_INDEX.__getitem__),
+            kind="switch" if (dss.Lines.IsSwitch() or not closed) else "line",
+            closed=closed,
+            members=conductors,  # conductor order, for the matrices
+        )
+        if buses[0] == buses[1]:
+            raise self.error(element, f"starts and ends at bus {buses[0]!r}")
+        if closed:
+            self.set_line_matrices(br)
+        else:
+            self.open_lines.append(br)
+        self.raw.branches.append(br)
+
+    def set_line_matrices(self, br: _RawBranch) -> None:
+        y = _yprim(self.dss)
+        n = len(br.members)
+        y11, y12 = y[:n, :n], y[:n, n:]
+        try:
+            z = np.linalg.inv(-y12)
+        except np.linalg.LinAlgError:
+            raise self.error(f"line.{br.name}", "has a singular series admittance") from None
+        idx = [PHASE_INDEX[p] for p in br.members]
+        br.z_ohm = np.zeros((3, 3), dtype=complex)
+        br.z_ohm[np.ix_(idx, idx)] = z
+        br.b_s = np.zeros((3, 3))
+        br.b_s[np.ix_(idx, idx)] = 2.0 * (y11 + y12).imag
+
+    def reread_open_lines(self) -> None:
+        """Open conductors distort a line's YPrim: close the open lines, rebuild, read the true YPrim."""
+        if not self.open_lines:
+            return
+        dss = self.dss
+        for br in self.open_lines:
+            dss.Lines.Name(br.name)
+            for t in (1, 2):
+                dss.CktElement.Close(t, 0)
+        dss.Solution.BuildYMatrix(0, 0)
+        for br in self.open_lines:
+            dss.Lines.Name(br.name)
+            self.set_line_matrices(br)
+
+    # -- transformers --------------------------------------------------------------------------------
+    def transformer(self, elem: str, regulated: bool) -> None:
+        dss = self.dss
+        element = f"transformer.{elem}"
+        dss.Transformers.Name(elem)
+        nw = dss.Transformers.NumWindings()
+        if nw != 2:
+            raise self.error(element, f"has {nw} windings; only two-winding transformers are supported")
+        nph = dss.CktElement.NumPhases()
+        terms = _terminals(dss)
+        windings = []
+        for w, nodes in zip((1, 2), terms, strict=True):
+            dss.Transformers.Wdg(w)
+            delta = bool(dss.Transformers.IsDelta())
+            if delta and nph == 1:
+                raise self.error(element, "a single-phase winding connected phase to phase is not supported")
+            if not delta and len(nodes) > nph and nodes[nph] != 0:
+                raise self.error(element, f"winding {w} has its neutral on node {nodes[nph]}, not grounded")
+            windings.append(
+                _Winding(
+                    kv=float(dss.Transformers.kV()),
+                    kva=float(dss.Transformers.kVA()),
+                    r_percent=float(dss.Transformers.R()),
+                    delta=delta,
+                    tap=float(dss.Transformers.Tap()),
+                )
+            )
+        n1, n2 = terms[0][:nph], terms[1][:nph]
+        if n1 != n2:
+            raise self.error(element, f"connects nodes {n1} to different nodes {n2}")
+        if any(dss.CktElement.IsOpen(t, 0) for t in (1, 2)):
+            raise self.error(element, "has an open terminal")
+        conductors = self.phase_nodes(element, n1)
+        w1, w2 = windings
+        ratio = w2.tap / w1.tap
+        buses = [_bus_of(b) for b in dss.CktElement.BusNames()]
+        self.raw.branches.append(
+            _RawBranch(
+                name=elem,
+                bus1=buses[0],
+                bus2=buses[1],
+                phases=sorted(conductors, key=PHASE_INDEX.__getitem__),
+                kind="regulator" if regulated else "transformer",
+                w1=w1,
+                w2=w2,
+                x_percent=float(dss.Transformers.Xhl()),
+                unit_phases=nph,
+                taps={p: ratio for p in conductors},
+                members=[elem],
+            )
+        )
+
+    # -- loads ---------------------------------------------------------------------------------------
+    def load(self, elem: str) -> None:
+        dss = self.dss
+        element = f"load.{elem}"
+        dss.Loads.Name(elem)
+        nph = dss.Loads.Phases()
+        nodes = _terminals(dss)[0]
+        delta = bool(dss.Loads.IsDelta())
+        kv = float(dss.Loads.kV())
+        code = int(dss.Loads.Model())
+        model = _LOAD_MODELS.get(code)
+        if model is None:
+            model = "constant_power"
+            self.warn(element, f"load model {code} is imported as constant_power (nearest supported model)")
+        if not delta and len(nodes) > nph and nodes[nph] != 0:
+            if nph == 1 and 1 <= nodes[1] <= 3:
+                delta = True  # a single-phase load between two phases
+            else:
+                raise self.error(element, f"wye load with its neutral on node {nodes[nph]}, not grounded")
+        if delta:
+            if nph == 2:
+                raise self.error(element, "two-phase delta loads are not supported")
+            legs = 1 if nph == 1 else 3
+            conductors = self.phase_nodes(element, nodes[: 2 if nph == 1 else 3])
+            v_rated_kv = kv
+        else:
+            legs = nph
+            conductors = self.phase_nodes(element, nodes[:nph])
+            v_rated_kv = kv if nph == 1 else kv / SQRT3
+        bus = _bus_of(dss.CktElement.BusNames()[0])
+        v_base_kv = self.raw.bus_kv_ln.get(bus, 0.0) * (SQRT3 if delta else 1.0)
+        if v_base_kv <= 0:
+            raise self.error(element, f"bus {bus!r} has no base voltage")
+        scale = (v_base_kv / v_rated_kv) ** _LOAD_EXPONENT[model] * dss.Solution.LoadMult()
+        kw = _sig(dss.Loads.kW() * scale / legs)
+        kvar = _sig(dss.Loads.kvar() * scale / legs)
+        self.raw.loads.append(
+            Load(
+                name=elem,
+                bus=bus,
+                phases=sorted(conductors, key=PHASE_INDEX.__getitem__),
+                connection="delta" if delta else "wye",
+                kw=[kw] * legs,
+                kvar=[kvar] * legs,
+                model=model,
+            )
+        )
+
+    # -- capacitors ----------------------------------------------------------------------------------
+    def capacitor(self, elem: str) -> None:
+        dss = self.dss
+        element = f"capacitor.{elem}"
+        dss.Capacitors.Name(elem)
+        nph = dss.CktElement.NumPhases()
+        t1, t2 = _terminals(dss)
+        delta = bool(dss.Capacitors.IsDelta())
+        if not delta and any(t2[:nph]):
+            raise self.error(element, f"bus2 is not ground (nodes {t2[:nph]}): series capacitors are not supported")
+        conductors = self.phase_nodes(element, t1[:nph])
+        bus = _bus_of(dss.CktElement.BusNames()[0])
+        v_ln = self.raw.bus_kv_ln.get(bus, 0.0) * 1e3
+        if v_ln <= 0:
+            raise self.error(element, f"bus {bus!r} has no base voltage")
+        if delta:
+            self.warn(element, "delta capacitor imported as the wye bank with the same kvar at balanced voltage")
+        # per-phase reactive power at balanced base voltages; exact for wye banks
+        y11 = _yprim(dss)[:nph, :nph]
+        angle = {"a": 0.0, "b": -2 * math.pi / 3, "c": 2 * math.pi / 3}
+        v = np.array([v_ln * np.exp(1j * angle[p]) for p in conductors])
+        s = v * np.conj(y11 @ v)
+        kvar_by_phase = {p: _sig(-float(s[i].imag) / 1e3) for i, p in enumerate(conductors)}
+        phases = sorted(conductors, key=PHASE_INDEX.__getitem__)
+        self.raw.capacitors.append(
+            Capacitor(name=elem, bus=bus, phases=phases, kvar=[kvar_by_phase[p] for p in phases])
+        )
+
+    # -- PV systems and generators -------------------------------------------------------------------
+    def pv(self, cls: str, elem: str) -> None:
+        dss = self.dss
+        element = f"{cls}.{elem}"
+        if cls == "pvsystem":
+            dss.PVsystems.Name(elem)
+            kva = float(dss.PVsystems.kVARated())
+            kw_avail = float(dss.PVsystems.Pmpp()) * float(dss.PVsystems.Irradiance())
+        else:
+            dss.Generators.Name(elem)
+            kva = float(dss.Generators.kVARated())
+            kw_avail = float(dss.Generators.kW()) * float(dss.Solution.GenMult())
+        nph = dss.CktElement.NumPhases()
+        nodes = _terminals(dss)[0]
+        conductors = nodes[:nph]
+        if len(nodes) > nph and nodes[nph] != 0:
+            if 1 <= nodes[nph] <= 3 and nph == 1:
+                conductors = nodes[:2]
+                self.warn(element, "connected phase to phase; imported as split equally over both phases")
+            else:
+                raise self.error(element, f"neutral on node {nodes[nph]}, not grounded")
+        phases = sorted(self.phase_nodes(element, conductors), key=PHASE_INDEX.__getitem__)
+        if kva <= 0:
+            raise self.error(element, f"kVA rating {kva} must be positive")
+        self.raw.pvs.append(
+            PVUnit(
+                name=elem,
+                bus=_bus_of(dss.CktElement.BusNames()[0]),
+                phases=phases,
+                kva_rating=_sig(kva),
+                kw_available=_sig(max(kw_avail, 0.0)),
+            )
+        )
+
+
+# --- topology and assembly -----------------------------------------------------------------------------
+
+
+def _common_name(names: list[str]) -> str:
+    """The merged name of a bank: the units' common prefix ('reg4a', 'reg4b' -> 'reg4'), else all joined."""
+    prefix = ""
+    for chars in zip(*names, strict=False):
+        if len(set(chars)) > 1:
+            break
+        prefix += chars[0]
+    prefix = prefix.rstrip("_-.")
+    return prefix if prefix else "+".join(names)
+
+
+def _merge_banks(raw: _Raw) -> list[_RawBranch]:
+    """Single-phase transformers on one bus pair with disjoint phases become one multi-phase branch."""
+    groups: dict[tuple[str, str], list[_RawBranch]] = {}
+    out: list[_RawBranch] = []
+    for br in raw.branches:
+        if br.w1 is not None and br.unit_phases == 1:
+            groups.setdefault((br.bus1, br.bus2), []).append(br)
+        else:
+            out.append(br)
+    for (bus1, bus2), units in groups.items():
+        if len(units) == 1:
+            out.append(units[0])
+            continue
+        first = units[0]
+        names = [u.name for u in units]
+        phases = [u.phases[0] for u in units]
+        if len(set(phases)) != len(phases):
+            raise DssImportError(
+                f"{raw.master}: transformers {', '.join(names)} between {bus1!r} and {bus2!r} share a phase"
+            )
+        for u in units[1:]:
+            same = (
+                math.isclose(u.w1.kv, first.w1.kv, rel_tol=1e-6)  # type: ignore[union-attr]
+                and math.isclose(u.w2.kv, first.w2.kv, rel_tol=1e-6)  # type: ignore[union-attr]
+                and math.isclose(u.w1.kva, first.w1.kva, rel_tol=1e-6)  # type: ignore[union-attr]
+                and math.isclose(u.w1.r_percent, first.w1.r_percent, rel_tol=1e-6, abs_tol=1e-12)  # type: ignore[union-attr]
+                and math.isclose(u.w2.r_percent, first.w2.r_percent, rel_tol=1e-6, abs_tol=1e-12)  # type: ignore[union-attr]
+                and math.isclose(u.w2.kva, first.w2.kva, rel_tol=1e-6)  # type: ignore[union-attr]
+                and math.isclose(u.x_percent, first.x_percent, rel_tol=1e-6, abs_tol=1e-12)
+            )
+            if not same:
+                raise DssImportError(
+                    f"{raw.master}: single-phase transformers {first.name} and {u.name} between {bus1!r} and "
+                    f"{bus2!r} have different nameplates and cannot be merged into one branch"
+                )
+        taps: dict[str, float] = {}
+        for u in units:
+            taps.update(u.taps)
+        out.append(
+            _RawBranch(
+                name=_common_name(names),
+                bus1=bus1,
+                bus2=bus2,
+                phases=sorted(phases, key=PHASE_INDEX.__getitem__),
+                kind="regulator" if any(u.kind == "regulator" for u in units) else "transformer",
+                w1=first.w1,
+                w2=first.w2,
+                x_percent=first.x_percent,
+                unit_phases=1,
+                taps=taps,
+                members=names,
+            )
+        )
+    return out
+
+
+def _check_parallel(raw: _Raw, branches: list[_RawBranch]) -> None:
+    seen: dict[frozenset[str], str] = {}
+    for br in branches:
+        if not br.closed:
+            continue
+        key = frozenset((br.bus1, br.bus2))
+        if key in seen:
+            raise DssImportError(
+                f"{raw.master}: the closed branches {seen[key]} and {br.name} both connect buses "
+                f"{br.bus1!r} and {br.bus2!r}, which makes a loop; open one of them (open_switches)"
+            )
+        seen[key] = br.name
+
+
+def _build(raw: _Raw, name: str) -> Feeder:
+    branches = _merge_banks(raw)
+    _check_parallel(raw, branches)
+    graph = nx.Graph()
+    graph.add_nodes_from(raw.bus_phases)
+    for br in branches:
+        if br.closed:
+            graph.add_edge(br.bus1, br.bus2, name=br.name)
+    source = raw.source_bus
+    energized = nx.node_connected_component(graph, source)
+    try:
+        cycle = nx.find_cycle(graph.subgraph(energized), source)
+    except nx.NetworkXNoCycle:
+        cycle = []
+    if cycle:
+        buses = [u for u, _ in cycle] + [cycle[0][0]]
+        names = [graph.edges[u, v]["name"] for u, v in cycle]
+        raise DssImportError(
+            f"{raw.master}: the closed branches form a loop through buses {' - '.join(buses)} "
+            f"(branches {', '.join(names)}); open one of them (open_switches / --open-switch)"
+        )
+
+    islanded = [b for b in raw.bus_phases if b not in energized]
+    if islanded:
+        dropped = [br.name for br in branches if br.bus1 not in energized or br.bus2 not in energized]
+        dropped += [el.name for el in (*raw.loads, *raw.capacitors, *raw.pvs) if el.bus not in energized]
+        warnings.warn(
+            f"{raw.master}: dropped {len(islanded)} islanded bus(es) {', '.join(islanded)} and their elements "
+            f"{', '.join(dropped) or '(none)'}",
+            DssImportWarning,
+            stacklevel=3,
+        )
+
+    order = {b: i for i, b in enumerate(nx.bfs_tree(graph, source, sort_neighbors=sorted))}
+    parent = dict(nx.bfs_predecessors(graph, source, sort_neighbors=sorted))
+    buses: list[Bus] = []
+    for bus in sorted(energized, key=order.__getitem__):
+        kv_ln = raw.bus_kv_ln[bus]
+        if kv_ln <= 0:
+            raise DssImportError(
+                f"{raw.master}: bus {bus!r} has no base voltage (Set VoltageBases and CalcVoltageBases)"
+            )
+        xy = raw.bus_xy.get(bus)
+        buses.append(
+            Bus(
+                name=bus,
+                phases=raw.bus_phases[bus],  # type: ignore[arg-type]
+                base_kv=_sig(kv_ln * SQRT3),
+                x=xy[0] if xy else None,
+                y=xy[1] if xy else None,
+            )
+        )
+
+    kept: list[tuple[int, Branch]] = []
+    for br in branches:
+        if br.bus1 not in energized or br.bus2 not in energized:
+            continue
+        if not br.closed:
+            forward, rank = True, len(order)
+        elif parent.get(br.bus2) == br.bus1:
+            forward, rank = True, order[br.bus2]
+        else:
+            forward, rank = False, order[br.bus1]
+        kept.append((rank, _to_branch(raw, br, forward)))
+    kept.sort(key=lambda item: item[0])
+
+    feeder_data = {
+        "name": name,
+        "source": Source(bus=source, v_pu=raw.source_v_pu),
+        "buses": buses,
+        "branches": [b for _, b in kept],
+        "loads": [el for el in raw.loads if el.bus in energized],
+        "capacitors": [el for el in raw.capacitors if el.bus in energized],
+        "pvs": [el for el in raw.pvs if el.bus in energized],
+    }
+    try:
+        return Feeder(**feeder_data)
+    except ValidationError as exc:  # a bug here rather than bad input; still one line
+        first = exc.errors()[0]
+        raise DssImportError(f"{raw.master}: imported feeder is invalid: {first['msg']}") from None
+
+
+def _to_branch(raw: _Raw, br: _RawBranch, forward: bool) -> Branch:
+    """The format's Branch for ``br``, oriented bus1 -> bus2 if ``forward`` else bus2 -> bus1."""
+    from_bus, to_bus = (br.bus1, br.bus2) if forward else (br.bus2, br.bus1)
+    if br.w1 is None:  # line or switch
+        assert br.z_ohm is not None and br.b_s is not None
+        b_us = br.b_s * 1e6
+        return Branch(
+            name=br.name,
+            from_bus=from_bus,
+            to_bus=to_bus,
+            phases=br.phases,  # type: ignore[arg-type]
+            kind=br.kind,  # type: ignore[arg-type]
+            r_ohm=_matrix(br.z_ohm.real),
+            x_ohm=_matrix(br.z_ohm.imag),
+            b_us=_matrix(b_us) if np.abs(b_us).max() > 1e-9 else None,
+            closed=br.closed,
+        )
+    assert br.w2 is not None
+    w_from, w_to = (br.w1, br.w2) if forward else (br.w2, br.w1)
+    # voltage ratio to/from in pu of the bus bases: turns ratio x tap ratio / base ratio
+    base_ratio = raw.bus_kv_ln[to_bus] / raw.bus_kv_ln[from_bus]
+    nominal = (br.w2.kv / br.w1.kv) if forward else (br.w1.kv / br.w2.kv)
+    taps = {}
+    for p, t21 in br.taps.items():
+        t = t21 if forward else 1.0 / t21
+        taps[p] = _sig(t * nominal / base_ratio)
+    if br.kind == "transformer" and all(abs(t - 1.0) < 1e-9 for t in taps.values()):
+        taps = {}
+    # nameplate as OpenDSS states it for a transformer with this branch's number of phases
+    n = len(br.phases)
+    units = n // br.unit_phases if br.unit_phases == 1 else 1
+    kv_scale = SQRT3 if (br.unit_phases == 1 and n >= 2) else 1.0
+    r_percent = br.w1.r_percent + br.w2.r_percent * br.w1.kva / br.w2.kva
+    xf = TransformerData(
+        kva=_sig(br.w1.kva * units),
+        kv_from=_sig(w_from.kv * kv_scale),
+        kv_to=_sig(w_to.kv * kv_scale),
+        conn_from="delta" if w_from.delta else "wye",
+        conn_to="delta" if w_to.delta else "wye",
+        r_percent=_sig(r_percent),
+        x_percent=_sig(br.x_percent),
+    )
+    if xf.conn_from != xf.conn_to:
+        warnings.warn(
+            f"{raw.master}: transformer {br.name} is {xf.conn_from}-{xf.conn_to}: its 30 degree phase shift is "
+            "not represented; voltage magnitudes in pu are unchanged by it under balanced conditions",
+            DssImportWarning,
+            stacklevel=4,
+        )
+    # series impedance per phase in ohm on the to side (wye equivalent of the OpenDSS object's phases)
+    kv_phase_to = w_to.kv / (SQRT3 if br.unit_phases >= 2 else 1.0)
+    z_base = kv_phase_to**2 * 1e3 / (br.w1.kva / br.unit_phases)
+    z = complex(r_percent, br.x_percent) / 100.0 * z_base
+    idx = [PHASE_INDEX[p] for p in br.phases]
+    zm = np.zeros((3, 3), dtype=complex)
+    zm[idx, idx] = z
+    return Branch(
+        name=br.name,
+        from_bus=from_bus,
+        to_bus=to_bus,
+        phases=br.phases,  # type: ignore[arg-type]
+        kind=br.kind,  # type: ignore[arg-type]
+        r_ohm=_matrix(zm.real),
+        x_ohm=_matrix(zm.imag),
+        taps=taps or None,  # type: ignore[arg-type]
+        transformer=xf,
+    )
