@@ -442,11 +442,27 @@ def test_drop_bad_version(magic: bytes, version: int) -> None:
     ],
 )
 def test_drop_malformed_body_with_valid_tag(msg_type: int, body: bytes) -> None:
-    ag = agent()
-    assert ag.decode(forge(K1, body, msg_type=msg_type, seq=7)) is None
-    _only(ag, "malformed")
+    uplink = msg_type in (MsgType.CONFIG_ACK, MsgType.SETPOINTS_ACK)
+    sender, receiver = (1, coordinator()) if uplink else (0, agent())
+    assert receiver.decode(forge(K1, body, msg_type=msg_type, sender=sender, seq=7)) is None
+    _only(receiver, "malformed")
     # the drop left the replay window alone: a good datagram with the same seq still goes through
-    assert ag.decode(forge(K1, msgpack.packb(["ok"]), seq=7)) is not None
+    assert receiver.decode(forge(K1, msgpack.packb(["ok"]), sender=sender, seq=7)) is not None
+
+
+def test_message_in_the_wrong_direction_is_bad_type() -> None:
+    coord, ag = coordinator(), agent()
+    # a Broadcast signed by agent 1, a LocalUpdate signed by the coordinator
+    bcast = forge(K1, msgpack.packb([b"", b"", 1.0], use_bin_type=True), msg_type=MsgType.BROADCAST, sender=1)
+    assert coord.decode(bcast) is None
+    _only(coord, "bad_type")
+    lu = msgpack.packb([b"", 1.0, 1.0, 1.0, "optimal", 1.0], use_bin_type=True)
+    assert ag.decode(forge(K1, lu, msg_type=MsgType.LOCAL_UPDATE, sender=0)) is None
+    _only(ag, "bad_type")
+    with pytest.raises(ValueError, match="not sent by the coordinator"):
+        coord.encode(SetpointsAck(count=1), to=1)
+    with pytest.raises(ValueError, match="not sent by an agent"):
+        ag.encode(ClockProbe(t1=1.0), to=0)
 
 
 def test_hello_must_name_its_sender() -> None:

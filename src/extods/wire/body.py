@@ -63,6 +63,10 @@ MESSAGE_CLASSES: dict[MsgType, type] = {
 }
 MSG_TYPE_OF: dict[type, MsgType] = {cls: t for t, cls in MESSAGE_CLASSES.items()}
 
+# Who may send what: coordinator -> agent, agent -> coordinator (Shutdown goes both ways).
+DOWNLINK: frozenset[type] = frozenset({ConfigChunk, ClockProbe, Broadcast, FinalSetpoints, Shutdown})
+UPLINK: frozenset[type] = frozenset({Hello, ConfigAck, ClockReply, LocalUpdate, SetpointsAck, Shutdown})
+
 # Messages whose iteration lives in the header (and not in the body).
 ITERATION_IN_HEADER: frozenset[type] = frozenset({Broadcast, LocalUpdate})
 

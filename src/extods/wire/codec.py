@@ -19,12 +19,14 @@ from typing import Any
 import msgpack
 
 from extods.wire.body import (
+    DOWNLINK,
     ITERATION_IN_HEADER,
     MESSAGE_CLASSES,
     MSG_TYPE_OF,
     U16,
     U32,
     U64,
+    UPLINK,
     MsgType,
     decode_body,
     encode_body,
@@ -105,7 +107,9 @@ class ReplayWindow:
         if self.top is None:
             self.top, self._bits = seq, 1
         elif seq > self.top:
-            self._bits = ((self._bits << (seq - self.top)) | 1) & self._mask
+            jump = seq - self.top
+            # a jump past the whole window forgets everything (and must not build a huge shifted int)
+            self._bits = ((self._bits << jump) | 1) & self._mask if jump < self.size else 1
             self.top = seq
         else:
             self._bits |= 1 << (self.top - seq)
@@ -199,6 +203,9 @@ class Codec:
         key = self._link_key(to)
         if key is None:
             raise ValueError(f"endpoint {self.sender_id} has no link (key) to endpoint {to}")
+        if type(msg) not in (DOWNLINK if self.sender_id == COORDINATOR_ID else UPLINK):
+            side = "the coordinator" if self.sender_id == COORDINATOR_ID else "an agent"
+            raise ValueError(f"{type(msg).__name__} is not sent by {side}")
         if type(msg) in ITERATION_IN_HEADER:
             if iteration not in (0, msg.iteration):  # type: ignore[union-attr]
                 raise ValueError(f"iteration={iteration} contradicts {type(msg).__name__}.iteration")
@@ -248,7 +255,10 @@ class Codec:
             msg_type = MsgType(raw_type)
         except ValueError:
             return self._drop("bad_type")
-        if session_id != self._session_id and MESSAGE_CLASSES[msg_type] not in self.accept_any_session:
+        cls = MESSAGE_CLASSES[msg_type]
+        if cls not in (DOWNLINK if sender == COORDINATOR_ID else UPLINK):  # e.g. a Broadcast from an agent
+            return self._drop("bad_type")
+        if session_id != self._session_id and cls not in self.accept_any_session:
             return self._drop("wrong_session")
         window = self._windows.get(sender)
         if window is not None:
