@@ -95,7 +95,9 @@ AGENT_TO_COORD = [
         t_lo_s=0.19,
         status="optimal",
         objective=0.0123,
+        pv=np.array([10.0, 0.0, -2.5, 3.0]),
     ),
+    LocalUpdate(iteration=1, gamma=np.zeros(3), t2=0.0, t3=0.0, t_lo_s=0.0, status="", objective=0.0),
     SetpointsAck(count=2),
     Shutdown(reason="agent leaving"),
 ]
@@ -239,7 +241,7 @@ def test_iteration_message_sizes(n: int) -> None:
     b, u = _sizes(n)
     bin_hdr = 2 if 8 * n < 256 else 3
     assert b == 26 + 16 + 1 + 2 * (bin_hdr + 8 * n) + 9
-    assert u == 26 + 16 + 1 + (bin_hdr + 8 * n) + 3 * 9 + (1 + len("optimal")) + 9
+    assert u == 26 + 16 + 1 + (bin_hdr + 8 * n) + 3 * 9 + (1 + len("optimal")) + 9 + 2  # + empty pv bin
     print(f"\n{n} shared entries: Broadcast {b} B, LocalUpdate {u} B")
 
 
@@ -456,7 +458,7 @@ def test_message_in_the_wrong_direction_is_bad_type() -> None:
     bcast = forge(K1, msgpack.packb([b"", b"", 1.0], use_bin_type=True), msg_type=MsgType.BROADCAST, sender=1)
     assert coord.decode(bcast) is None
     _only(coord, "bad_type")
-    lu = msgpack.packb([b"", 1.0, 1.0, 1.0, "optimal", 1.0], use_bin_type=True)
+    lu = msgpack.packb([b"", 1.0, 1.0, 1.0, "optimal", 1.0, b""], use_bin_type=True)
     assert ag.decode(forge(K1, lu, msg_type=MsgType.LOCAL_UPDATE, sender=0)) is None
     _only(ag, "bad_type")
     with pytest.raises(ValueError, match="not sent by the coordinator"):

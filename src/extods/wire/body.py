@@ -141,6 +141,7 @@ def encode_body(msg: Message) -> list[Any]:
                 _enc_float(msg.t_lo_s, "LocalUpdate.t_lo_s"),
                 _enc_str(msg.status, "LocalUpdate.status"),
                 _enc_float(msg.objective, "LocalUpdate.objective"),
+                _enc_array(msg.pv),
             ]
         case FinalSetpoints():
             if not isinstance(msg.converged, bool | np.bool_):
@@ -234,7 +235,7 @@ def decode_body(msg_type: MsgType, obj: Any, *, iteration: int) -> Message:
             tau, lam, t1 = _fields(obj, 3)
             return Broadcast(iteration=iteration, tau=_array(tau), lam=_array(lam), t1=_float(t1))
         case MsgType.LOCAL_UPDATE:
-            gamma, t2, t3, t_lo_s, status, objective = _fields(obj, 6)
+            gamma, t2, t3, t_lo_s, status, objective, pv = _fields(obj, 7)
             return LocalUpdate(
                 iteration=iteration,
                 gamma=_array(gamma),
@@ -243,6 +244,7 @@ def decode_body(msg_type: MsgType, obj: Any, *, iteration: int) -> Message:
                 t_lo_s=_float(t_lo_s),
                 status=_str(status),
                 objective=_float(objective),
+                pv=_array(pv),
             )
         case MsgType.FINAL_SETPOINTS:
             converged, rows = _fields(obj, 2)

@@ -9,7 +9,7 @@ wall-clock seconds (``time.time()``) on the clock of the endpoint that took them
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
@@ -118,7 +118,8 @@ class LocalUpdate(_ArrayMessage):
 
     ``t2``/``t3`` are agent clock stamps at receipt of the broadcast and at this reply, ``t_lo_s``
     the local optimisation time the agent measured, ``status`` the solver status, ``objective`` the
-    area's local objective value.
+    area's local objective value, ``pv`` the area's PV setpoints of this solve: p_kw of every PV
+    phase, then q_kvar, in the PV-phase order of the area configuration (empty if it has none).
     """
 
     iteration: int
@@ -128,9 +129,11 @@ class LocalUpdate(_ArrayMessage):
     t_lo_s: float
     status: str
     objective: float
+    pv: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "gamma", _frozen_array(self.gamma, "gamma"))
+        object.__setattr__(self, "pv", _frozen_array(self.pv, "pv"))
 
 
 @dataclass(frozen=True)
