@@ -9,7 +9,8 @@ Each function writes a self-contained ``.dss`` file into ``folder`` and returns 
 - a two-phase lateral whose conductors are given out of phase order (``.3.1``) and a single-phase lateral;
 - wye and delta loads of models 1, 2 and 5, a single-phase delta load, a three-phase delta load;
 - a three-phase and a single-phase capacitor;
-- an in-line wye-wye 4.16/0.48 kV transformer with a three-phase load and a Generator behind it;
+- an in-line wye-wye 4.16/0.48 kV transformer, defined from its 0.48 kV side with a fixed tap of 1.025,
+  with a three-phase load and a Generator behind it;
 - a PVSystem on the single-phase lateral;
 - a switch opened by the script, behind which two buses and a load become an island;
 - a tie switch ``tie`` that closes a loop unless it is opened (``open_switches=["tie"]``).
@@ -58,8 +59,9 @@ New Line.l3 phases=2 bus1=b2.3.1 bus2=b4.3.1 linecode=m2 length=1.2 units=kft
 New Line.l4 phases=1 bus1=b4.3 bus2=b5.3 r1=0.3 x1=0.25 r0=0.6 x0=0.9 c1=3 c0=1.5 length=1.5 units=kft
 New Line.l5 phases=3 bus1=b3 bus2=b9 r1=0.12 x1=0.3 r0=0.4 x0=0.9 c1=3.2 c0=1.4 length=1 units=kft
 
-New Transformer.t1 phases=3 windings=2 buses=[b3 b6] conns=[wye wye] kvs=[4.16 0.48] kvas=[300 300]
-~ xhl=3.2 %rs=[0.6 0.6]
+! defined from its low-voltage side, with a fixed off-nominal tap that raises b6 by 2.5 %
+New Transformer.t1 phases=3 windings=2 buses=[b6 b3] conns=[wye wye] kvs=[0.48 4.16] kvas=[300 300]
+~ xhl=3.2 %rs=[0.6 0.6] taps=[1.025 1]
 
 ! a switch the script opens: b7 and b8 lose their supply and are dropped by the importer
 New Line.sw1 phases=3 bus1=b9 bus2=b7 switch=yes r1=0.001 x1=0 r0=0.001 x0=0 c1=0 c0=0 length=1 units=none

@@ -123,9 +123,13 @@ def export_dss(
             if not br.closed:
                 opened.append(br.name)
     out += ["", "! regulators and transformers"]
+    controls: list[str] = []
     for br in feeder.branches:
         if br.kind in ("regulator", "transformer"):
-            out += _transformer(br, base_kv)
+            for unit, line in _transformer(br, base_kv):
+                out.append(line)
+                if br.kind == "regulator":
+                    controls.append(f"New RegControl.{unit} transformer={unit} winding=2 enabled=no")
     out += ["", "! loads"]
     for load in feeder.loads:
         out += _load(load, base_kv[load.bus])
@@ -159,6 +163,9 @@ def export_dss(
                 f"kV={_num(base_kv[pv.bus] / SQRT3)} kW={_num(p_kw)} kvar={_num(q_kvar)} "
                 f"kva={_num(pv.kva_rating / n)} model=1 vminpu=0.5 vmaxpu=1.5"
             )
+    if controls:
+        out += ["", "! disabled controls: they mark those transformers as regulators; the taps stay fixed"]
+        out += controls
     if opened:
         out += ["", "! open switches"] + [f"Open Line.{name} 1" for name in opened]
     out += [
@@ -228,60 +235,60 @@ def _matrix_line(
     )
 
 
-def _transformer(br: Branch, base_kv: Mapping[str, float]) -> list[str]:
-    """One n-phase transformer if all phases share a tap, else one single-phase unit per phase (wye only)."""
+def _transformer(br: Branch, base_kv: Mapping[str, float]) -> list[tuple[str, str]]:
+    """(unit name, DSS line) of each OpenDSS transformer written for ``br``.
+
+    One n-phase transformer if all phases share a tap, else one single-phase unit per phase (wye-wye only;
+    a wye-wye pair of phases is always written as two units, avoiding OpenDSS's two-phase transformer).
+    """
     n = len(br.phases)
     taps = {p: (br.taps or {}).get(p, 1.0) for p in br.phases}
     xf = br.transformer
-    base_ratio = base_kv[br.to_bus] / base_kv[br.from_bus]
     fixed = "maxtap=1.5 mintap=0.5 %noloadloss=0 %imag=0"
+
+    def unit(name: str, phases: list[str], conns: tuple[str, str], kvs: tuple[float, float], kva: float,
+             tap: float, r_percent: float, x_percent: float) -> tuple[str, str]:
+        nodes = _nodes(phases)
+        return name, (
+            f"New Transformer.{name} phases={len(phases)} windings=2 "
+            f"buses=[{br.from_bus}.{nodes} {br.to_bus}.{nodes}] conns=[{conns[0]} {conns[1]}] "
+            f"kvs=[{_num(kvs[0])} {_num(kvs[1])}] kvas=[{_num(kva)} {_num(kva)}] taps=[1 {_num(tap)}] "
+            f"%rs=[{_num(r_percent / 2)} {_num(r_percent / 2)}] xhl={_num(x_percent)} {fixed}"
+        )
+
     if xf is None:
-        # no nameplate: single-phase wye units at the bus base voltages, impedance from r_ohm/x_ohm
+        # no nameplate: single-phase wye units at the bus base voltages, impedance from r_ohm / x_ohm
         kva_unit = 1000.0
-        lines = []
+        kvs = (base_kv[br.from_bus] / SQRT3, base_kv[br.to_bus] / SQRT3)
+        z_base = kvs[1] ** 2 * 1e3 / kva_unit
+        out = []
         for p in br.phases:
             i = PHASE_INDEX[p]
-            kv_from, kv_to = base_kv[br.from_bus] / SQRT3, base_kv[br.to_bus] / SQRT3
-            z_base = kv_to**2 * 1e3 / kva_unit
             r_pct = max(br.r_ohm[i][i], 0.0) / z_base * 100
             x_pct = max(br.x_ohm[i][i], 1e-9) / z_base * 100
-            lines.append(
-                f"New Transformer.{br.name}_{p} phases=1 windings=2 "
-                f"buses=[{br.from_bus}.{_nodes([p])} {br.to_bus}.{_nodes([p])}] conns=[wye wye] "
-                f"kvs=[{_num(kv_from)} {_num(kv_to)}] kvas=[{_num(kva_unit)} {_num(kva_unit)}] "
-                f"taps=[1 {_num(taps[p])}] %rs=[{_num(r_pct / 2)} {_num(r_pct / 2)}] xhl={_num(x_pct)} {fixed}"
-            )
-        return lines
+            out.append(unit(f"{br.name}_{p}", [p], ("wye", "wye"), kvs, kva_unit, taps[p], r_pct, x_pct))
+        return out
+    # winding-2 tap that gives the ratio ``taps`` (in pu of the bus bases) with this nameplate
+    base_ratio = base_kv[br.to_bus] / base_kv[br.from_bus]
     nominal = xf.kv_to / xf.kv_from
     winding_tap = {p: t * base_ratio / nominal for p, t in taps.items()}
-    r_half = _num(xf.r_percent / 2)
-    wye_wye = xf.conn_from == "wye" and xf.conn_to == "wye"
-    # OpenDSS's two-phase transformer is avoided: a wye-wye pair is written as two single-phase units
+    conns = (xf.conn_from, xf.conn_to)
+    wye_wye = conns == ("wye", "wye")
     if len(set(winding_tap.values())) == 1 and not (n == 2 and wye_wye):
         tap = next(iter(winding_tap.values()))
-        return [
-            f"New Transformer.{br.name} phases={n} windings=2 "
-            f"buses=[{br.from_bus}.{_nodes(br.phases)} {br.to_bus}.{_nodes(br.phases)}] "
-            f"conns=[{xf.conn_from} {xf.conn_to}] kvs=[{_num(xf.kv_from)} {_num(xf.kv_to)}] "
-            f"kvas=[{_num(xf.kva)} {_num(xf.kva)}] taps=[1 {_num(tap)}] %rs=[{r_half} {r_half}] "
-            f"xhl={_num(xf.x_percent)} {fixed}"
-        ]
+        kvs = (xf.kv_from, xf.kv_to)
+        return [unit(br.name, br.phases, conns, kvs, xf.kva, tap, xf.r_percent, xf.x_percent)]
     if not wye_wye:
         raise DssExportError(
-            f"branch {br.name!r}: taps differ by phase on a {xf.conn_from}-{xf.conn_to} transformer; "
+            f"branch {br.name!r}: taps differ by phase on a {conns[0]}-{conns[1]} transformer; "
             "only wye-wye banks can be written as single-phase units"
         )
     kv_scale = SQRT3 if n >= 2 else 1.0
-    lines = []
-    for p in br.phases:
-        lines.append(
-            f"New Transformer.{br.name}_{p} phases=1 windings=2 "
-            f"buses=[{br.from_bus}.{_nodes([p])} {br.to_bus}.{_nodes([p])}] conns=[wye wye] "
-            f"kvs=[{_num(xf.kv_from / kv_scale)} {_num(xf.kv_to / kv_scale)}] "
-            f"kvas=[{_num(xf.kva / n)} {_num(xf.kva / n)}] taps=[1 {_num(winding_tap[p])}] "
-            f"%rs=[{r_half} {r_half}] xhl={_num(xf.x_percent)} {fixed}"
-        )
-    return lines
+    kvs = (xf.kv_from / kv_scale, xf.kv_to / kv_scale)
+    return [
+        unit(f"{br.name}_{p}", [p], conns, kvs, xf.kva / n, winding_tap[p], xf.r_percent, xf.x_percent)
+        for p in br.phases
+    ]
 
 
 _MODEL_CODE = {"constant_power": 1, "constant_impedance": 2, "constant_current": 5}

@@ -7,7 +7,8 @@ the way OpenDSS handles them:
 - lines: the series impedance and shunt admittance come from the element's primitive admittance matrix
   (for a two-terminal line ``Y12 = -Y_series`` and ``Y11 + Y12 = Y_shunt / 2``);
 - transformers: the nameplate; the ones a RegControl drives become regulators with the per-phase ratio the
-  control settled to in the solved base case;
+  control settled to in the solved base case (a disabled RegControl also marks a regulator, at its fixed
+  tap: that is how the export writes regulators);
 - loads, capacitors, PV systems and generators: the element's own ratings, rescaled to the bus base voltage.
 
 Branches are then oriented away from the source. Anything the format cannot hold is either a one-line
@@ -196,6 +197,7 @@ def _read_engine(dss: Any, master: Path, open_switches: Sequence[str], bus_coord
         cls, _, elem = full.partition(".")
         by_class.setdefault(cls.lower(), []).append(elem.lower())
 
+    # a transformer with a RegControl is a regulator, even if the control is disabled (as in our exports)
     regulated = set()
     for ctl in by_class.pop("regcontrol", []):
         dss.RegControls.Name(ctl)

@@ -37,8 +37,15 @@ class DssSolveError(RuntimeError):
 
 
 def one_line(exc: BaseException) -> str:
-    """An OpenDSS exception as a single line (the engine's messages carry the file and line on a 2nd line)."""
-    return " ".join(str(exc).split())
+    """An OpenDSS exception as a single line (the engine's messages carry the file and line on a 2nd line).
+
+    The engine repeats some sentences once per failed attempt; repeats are dropped.
+    """
+    sentences: list[str] = []
+    for sentence in " ".join(str(exc).split()).split(". "):
+        if sentence not in sentences:
+            sentences.append(sentence)
+    return ". ".join(sentences)
 
 
 @contextmanager
