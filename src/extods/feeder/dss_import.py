@@ -146,7 +146,8 @@ def import_dss(
     ``open_switches`` names lines (``"sw7"``, case-insensitive) to open before the solve, as a run script
     would; open lines become ``kind="switch", closed=False``. ``bus_coords`` is an optional OpenDSS
     BusCoords file (``bus, x, y``) for models whose coordinates are loaded by a separate run script.
-    ``name`` defaults to the circuit's name. Raises DssImportError; approximations raise DssImportWarning.
+    ``name`` defaults to the circuit's name. Raises DssImportError; approximations are announced with
+    DssImportWarning (see docs/feeder-format.md).
     """
     master = Path(master)
     if not master.is_file():
@@ -209,34 +210,42 @@ def _read_engine(dss: Any, master: Path, open_switches: Sequence[str], bus_coord
             dss.Circuit.SetActiveElement(f"{cls}.{elem}")
             if not dss.CktElement.Enabled():
                 continue
-            if cls == "vsource":
-                reader.vsource(elem)
-            elif cls == "line":
-                reader.line(elem)
-            elif cls == "transformer":
-                reader.transformer(elem, elem in regulated)
-            elif cls == "load":
-                reader.load(elem)
-            elif cls == "capacitor":
-                reader.capacitor(elem)
-            elif cls in ("pvsystem", "generator"):
-                reader.pv(cls, elem)
-            elif cls in _PASSIVE_CLASSES:
-                continue
-            elif cls in _DROPPED_CONTROLS:
-                warnings.warn(
-                    f"{master}: {cls}.{elem} ignored: exported PV units run at fixed setpoints",
-                    DssImportWarning,
-                    stacklevel=4,
-                )
-            else:
-                raise DssImportError(
-                    f"{master}: element {cls}.{elem}: the extods feeder format has no {cls} elements"
-                )
+            try:
+                _read_element(reader, cls, elem, elem in regulated)
+            except ValidationError as exc:
+                first = exc.errors()[0]
+                raise DssImportError(f"{master}: {cls}.{elem}: {first['msg']}") from None
     if not raw.source_bus:
         raise DssImportError(f"{master}: no enabled Vsource")
     reader.reread_open_lines()
     return raw
+
+
+def _read_element(reader: _Reader, cls: str, elem: str, regulated: bool) -> None:
+    """Dispatch one enabled element (already active in the engine) to its reader."""
+    master = reader.raw.master
+    if cls == "vsource":
+        reader.vsource(elem)
+    elif cls == "line":
+        reader.line(elem)
+    elif cls == "transformer":
+        reader.transformer(elem, regulated)
+    elif cls == "load":
+        reader.load(elem)
+    elif cls == "capacitor":
+        reader.capacitor(elem)
+    elif cls in ("pvsystem", "generator"):
+        reader.pv(cls, elem)
+    elif cls in _PASSIVE_CLASSES:
+        return
+    elif cls in _DROPPED_CONTROLS:
+        warnings.warn(
+            f"{master}: {cls}.{elem} ignored: exported PV units run at fixed setpoints",
+            DssImportWarning,
+            stacklevel=5,
+        )
+    else:
+        raise DssImportError(f"{master}: element {cls}.{elem}: the extods feeder format has no {cls} elements")
 
 
 class _Reader:
@@ -628,6 +637,8 @@ def _build(raw: _Raw, name: str) -> Feeder:
             raise DssImportError(
                 f"{raw.master}: bus {bus!r} has no base voltage (Set VoltageBases and CalcVoltageBases)"
             )
+        if not raw.bus_phases[bus]:
+            raise DssImportError(f"{raw.master}: bus {bus!r} has no phase nodes (1, 2, 3)")
         xy = raw.bus_xy.get(bus)
         buses.append(
             Bus(
