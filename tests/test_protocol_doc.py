@@ -1,0 +1,136 @@
+"""docs/protocol.md stays true: its example datagrams, size table and drop reasons match the codec."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+import extods.wire as wire
+from extods.wire import DROP_REASONS, Broadcast, Codec, LocalUpdate, MsgType
+from extods.wire.body import MESSAGE_CLASSES
+
+DOC = Path(__file__).resolve().parents[1] / "docs" / "protocol.md"
+EXAMPLE = re.compile(
+    r"#### `(?P<name>[\w-]+)` \((?P<size>\d+) bytes\)\s*"
+    r"```json wire-example\n(?P<json>.*?)\n```\s*"
+    r"```hex\n(?P<hex>.*?)\n```",
+    re.DOTALL,
+)
+ARRAY_FIELDS = {"tau", "lam", "gamma", "pv"}
+
+
+def _doc() -> str:
+    return DOC.read_text(encoding="utf-8")
+
+
+def _examples() -> list[dict[str, Any]]:
+    out = []
+    for m in EXAMPLE.finditer(_doc()):
+        spec = json.loads(m["json"])
+        spec["name"], spec["size"] = m["name"], int(m["size"])
+        spec["datagram"] = bytes.fromhex("".join(m["hex"].split()))
+        out.append(spec)
+    return out
+
+
+def _message(fields: dict[str, Any]) -> Any:
+    """The message a JSON example describes."""
+    fields = dict(fields)
+    cls = getattr(wire, fields.pop("type"))
+    kwargs: dict[str, Any] = {}
+    for name, value in fields.items():
+        if isinstance(value, dict) and set(value) == {"hex"}:
+            value = bytes.fromhex(value["hex"])
+        elif name in ARRAY_FIELDS:
+            value = np.array(value, dtype=np.float64)
+        elif name == "received":
+            value = tuple(value)
+        elif name == "setpoints":
+            value = tuple(tuple(row) for row in value)
+        kwargs[name] = value
+    return cls(**kwargs)
+
+
+def _int(value: int | str) -> int:
+    return int(value, 0) if isinstance(value, str) else value
+
+
+EXAMPLES = _examples()
+
+
+def test_every_message_type_has_an_example() -> None:
+    assert len(EXAMPLES) == len(MsgType)
+    assert {e["msg_type"] for e in EXAMPLES} == {int(t) for t in MsgType}
+
+
+@pytest.mark.parametrize("ex", EXAMPLES, ids=[e["name"] for e in EXAMPLES])
+def test_example_decodes_to_the_documented_fields(ex: dict[str, Any]) -> None:
+    key, agent, sender = bytes.fromhex(ex["key"]), ex["agent"], ex["sender_id"]
+    session = _int(ex["session_id"])
+    receiver_id = agent if sender == 0 else 0
+    receiver = Codec(sender_id=receiver_id, keys={agent: key}, session_id=session)
+    assert len(ex["datagram"]) == ex["size"]
+    got = receiver.decode(ex["datagram"])
+    assert got is not None, receiver.drops
+    assert got.session_id == session
+    assert got.sender_id == sender
+    assert got.seq == ex["seq"]
+    assert got.iteration == ex["iteration"]
+    assert got.msg_type == ex["msg_type"]
+    assert type(got.message) is MESSAGE_CLASSES[MsgType(ex["msg_type"])]
+    assert got.message == _message(ex["message"])
+
+
+@pytest.mark.parametrize("ex", EXAMPLES, ids=[e["name"] for e in EXAMPLES])
+def test_encoding_the_documented_message_gives_the_documented_bytes(ex: dict[str, Any]) -> None:
+    key, agent, sender = bytes.fromhex(ex["key"]), ex["agent"], ex["sender_id"]
+    codec = Codec(sender_id=sender, keys={agent: key}, session_id=_int(ex["session_id"]), initial_seq=ex["seq"])
+    msg = _message(ex["message"])
+    data = codec.encode(msg, to=agent if sender == 0 else 0, iteration=ex["iteration"])
+    assert data.hex() == ex["datagram"].hex()
+
+
+def test_example_with_a_wrong_key_fails() -> None:
+    ex = EXAMPLES[0]
+    codec = Codec(sender_id=0, keys={ex["agent"]: bytes(32)}, session_id=_int(ex["session_id"]))
+    assert codec.decode(ex["datagram"]) is None
+    assert codec.drops == {"bad_tag": 1}
+
+
+def test_size_table_matches_the_codec() -> None:
+    rows = re.findall(r"^\| (\d+) \| (\d+) \| (\d+) \|$", _doc(), re.MULTILINE)
+    assert [int(r[0]) for r in rows] == [6, 24, 40, 48, 96]
+    key = bytes(32)
+    coord = Codec(sender_id=0, keys={1: key}, session_id=1, initial_seq=1)
+    agent = Codec(sender_id=1, keys={1: key}, session_id=1, initial_seq=1)
+    for n, b_bytes, u_bytes in rows:
+        n = int(n)
+        b = Broadcast(iteration=171, tau=np.ones(n), lam=np.ones(n), t1=1.7e9)
+        u = LocalUpdate(
+            iteration=171, gamma=np.ones(n), t2=1.7e9, t3=1.7e9, t_lo_s=0.1, status="optimal", objective=1.0
+        )
+        assert len(coord.encode(b, to=1)) == int(b_bytes)
+        assert len(agent.encode(u, to=0)) == int(u_bytes)
+
+
+def test_drop_reason_table_lists_exactly_the_codec_reasons() -> None:
+    section = _doc().split("## 10.", 1)[1].split("\n## ", 1)[0]
+    table = [line for line in section.splitlines() if re.match(r"^\| \d \|", line)]
+    named = {name for line in table for name in re.findall(r"`(\w+)`", line.rsplit("|", 2)[1])}
+    assert named == set(DROP_REASONS)
+
+
+def test_header_layout_in_the_doc_matches_the_codec() -> None:
+    from extods.wire.codec import HEADER, HEADER_SIZE, MAGIC, SENDER_OFFSET, TAG_SIZE, VERSION
+
+    doc = _doc()
+    assert f'`"{HEADER.format}"` ({HEADER_SIZE} bytes)' in doc
+    assert f"| {SENDER_OFFSET} | 2 | sender_id |" in doc
+    assert f'`{MAGIC.hex(" ")}` (ASCII "{MAGIC.decode()}")' in doc
+    assert f"| 2 | 1 | version | u8 | `{VERSION}` |" in doc
+    assert f"bytes 0 .. 26+n-1), first {TAG_SIZE} bytes" in doc
