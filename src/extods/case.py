@@ -53,7 +53,8 @@ def prepare_case(cfg: CaseConfig, *, areas: int | None = None) -> PreparedCase:
     n_areas = areas or cfg.partition.areas
     where = cfg.source_path or cfg.name
     try:
-        partition = partition_feeder(feeder, n_areas, seed=cfg.partition.seed, assignment=cfg.partition.assignment)
+        partition = partition_feeder(feeder, n_areas, seed=cfg.partition.seed, assignment=cfg.partition.assignment,
+                                     embedding=cfg.partition.embedding)
     except ValueError as exc:
         raise ConfigError(f"{where}: partition: {exc}") from None
     keys = shared_keys(partition)

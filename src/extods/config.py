@@ -41,6 +41,9 @@ class PVSection(_Section):
 class PartitionSection(_Section):
     areas: int = Field(5, ge=1)
     seed: int = 0
+    embedding: Literal["njw", "sklearn"] = Field(
+        "njw", description="njw: row-normalised eigenvectors as the paper; sklearn: SpectralClustering's own"
+    )
     assignment: dict[str, int] | None = Field(None, description="explicit bus -> area map; overrides clustering")
 
 
@@ -75,6 +78,7 @@ class SimSection(_Section):
 class CaseConfig(_Section):
     name: str
     feeder: str
+    load_scale: float = Field(1.0, gt=0, description="multiplies every load's kW and kvar (e.g. a peak hour)")
     seed: int = 1
     opf: OPFSection = OPFSection()
     pv: list[PVSection] | None = Field(None, description="PV units of the case; absent: the feeder file's own")
@@ -113,6 +117,11 @@ class CaseConfig(_Section):
             feeder = load_feeder(self.feeder_path)
         except FeederFormatError as exc:
             raise ConfigError(f"{where}: feeder: {exc}") from None
+        if self.load_scale != 1.0:
+            feeder = feeder.model_copy(deep=True)
+            for load in feeder.loads:
+                load.kw = [x * self.load_scale for x in load.kw]
+                load.kvar = [x * self.load_scale for x in load.kvar]
         if self.pv is None:
             return feeder
         pvs = [PVUnit(name=p.name, bus=p.bus, phases=p.phases, kva_rating=p.kva, kw_available=p.kw_available)

@@ -97,7 +97,8 @@ def cmd_partition(args: argparse.Namespace) -> int:
     feeder = case_feeder(cfg)
     n = args.areas or cfg.partition.areas
     try:
-        part = partition_feeder(feeder, n, seed=cfg.partition.seed, assignment=cfg.partition.assignment)
+        part = partition_feeder(feeder, n, seed=cfg.partition.seed, assignment=cfg.partition.assignment,
+                                     embedding=cfg.partition.embedding)
     except ValueError as exc:
         raise _usage(ConfigError(f"{cfg.source_path or cfg.name}: partition: {exc}")) from None
     if args.json:

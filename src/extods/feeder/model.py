@@ -9,7 +9,8 @@ Conventions (they are part of the format, see docs/feeder-format.md):
   branch's ``to_bus`` (this matters only for transformers); ``b_us`` is the total shunt susceptance
   of the branch in microsiemens (LinDist3Flow neglects it; the OpenDSS export keeps it).
 - Powers are per phase. A wye load lists one value per phase; a delta load lists one value per leg:
-  phases ``[a, b]`` is the single leg ab, phases ``[a, b, c]`` are the legs ab, bc, ca.
+  phases ``[a, b]`` is the single leg ab (``[b, c]`` bc, ``[a, c]`` ca), phases ``[a, b, c]`` are the
+  legs ab, bc, ca.
 - Load and capacitor powers are the values at 1.0 pu of the bus base voltage.
 - A PV unit's ``kva_rating`` and ``kw_available`` are totals over its phases.
 """
@@ -142,7 +143,8 @@ class Load(_Strict):
         if self.connection == "wye":
             return [(p,) for p in self.phases]
         if len(self.phases) == 2:
-            return [tuple(self.phases)]
+            # legs run in cyclic order ab, bc, ca: the pair {a, c} is the leg c-a
+            return [("c", "a")] if self.phases == ["a", "c"] else [tuple(self.phases)]
         return [("a", "b"), ("b", "c"), ("c", "a")]
 
 

@@ -9,7 +9,8 @@ Timing per area and iteration (DESIGN.md section 3): the coordinator stamps t1 a
 t4 at the update's arrival; the update carries t2, t3 and Tlo. RTT = (t4 - t1) - (t3 - t2) needs no
 clock sync; dD and dU come from the per-agent NTP-style offset estimate. An update counts (is an
 LU) only if it arrives for the open iteration before the window closes; a late one is measured and
-reported but not used, so the area's previous gamma stands in. An iteration that never got an
+reported but not used, so the area's previous gamma stands in. Convergence is declared only in an
+iteration where every area's update was on time and solved. An iteration that never got an
 update from an area is counted lost once a newer update from it arrives, or at the end.
 
 ``now`` is the driver's monotonic clock; wall stamps are ``now + wall_minus_mono_s``.
@@ -139,6 +140,7 @@ class CoordinatorMachine:
         self._deadline = np.inf
         self._threshold = 0.0
         self._waiting: set[int] = set()
+        self._fresh: set[int] = set()  # areas whose on-time, solved update this iteration holds
         self._final_next = np.inf
         self._final_deadline = np.inf
         self.started_iterating_at: float | None = None
@@ -261,6 +263,7 @@ class CoordinatorMachine:
         self._window_start = now
         self._deadline = now + self._threshold
         self._waiting = set(self.areas)
+        self._fresh = set()
         t1 = self._wall(now)
         out: list[Action] = []
         for a, s in self.areas.items():
@@ -312,6 +315,7 @@ class CoordinatorMachine:
             except ValueError:
                 ok = False
         if ok:
+            self._fresh.add(area)
             s.on_time += 1
             s.objective = msg.objective
             if len(msg.pv) == 2 * len(s.pv_phases):
@@ -347,7 +351,8 @@ class CoordinatorMachine:
             IterationRecord(k, self._threshold, d_k, t_cc, d_k + t_cc, res.primal, res.dual, objective)
         )
         self.policy.iteration_ended(k)
-        reason = stop_reason(res, k + 1, self.settings.epsilon, self.settings.max_iter)
+        fresh = self._fresh == set(self.areas)
+        reason = stop_reason(res, k + 1, self.settings.epsilon, self.settings.max_iter, fresh=fresh)
         if reason is None:
             return self._begin_iteration(now)
         return self._finish(now, reason)

@@ -1,0 +1,327 @@
+"""The sans-IO coordinator and agent machines driven by hand with a fake clock."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+from extods.admm.consensus import ConsensusState
+from extods.policy import make_policy
+from extods.protocol.agent import AgentMachine
+from extods.protocol.coordinator import CoordinatorMachine, CoordinatorSettings
+from extods.protocol.events import BuildArea, Send, StartSolve, Stop
+from extods.wire.messages import (
+    Broadcast,
+    ClockProbe,
+    ClockReply,
+    ConfigAck,
+    ConfigChunk,
+    FinalSetpoints,
+    Hello,
+    LocalUpdate,
+    SetpointsAck,
+    Shutdown,
+)
+
+# two areas share two entries; area 1 also holds entry 2 alone... keep it simple: both hold 0 and 1
+INDEX = {1: np.array([0, 1]), 2: np.array([0, 1])}
+TAU0 = np.array([1.0, 0.5])
+
+
+def sends(actions, kind=None):
+    return [a for a in actions if isinstance(a, Send) and (kind is None or isinstance(a.message, kind))]
+
+
+class Driver:
+    """Brings a coordinator through registration with agents whose clocks run ``offsets`` ahead."""
+
+    def __init__(self, policy, *, offsets=None, settings=None, payload_size=3000):
+        self.offsets = offsets or {1: 0.0, 2: 0.0}
+        self.machine = CoordinatorMachine(
+            payloads={a: bytes(range(256)) * (payload_size // 256) for a in INDEX},
+            pv_phases={1: (("pv1", "a"),), 2: ()},
+            consensus=ConsensusState.start(INDEX, 50.0, TAU0),
+            policy=policy,
+            settings=settings or CoordinatorSettings(epsilon=1e-9, max_iter=50),
+            perf_counter=(1e-4 * k for k in itertools.count()).__next__,
+        )
+        self.now = 0.0
+        self.broadcasts: dict[int, Broadcast] = {}
+
+    def register(self, rtt_s: float = 0.01) -> list:
+        m = self.machine
+        m.start(self.now)
+        out = []
+        for a in INDEX:
+            chunks = sends(m.on_message(self.now, a, Hello(area=a, nonce=7, agent_version="t")), ConfigChunk)
+            assert chunks, "the coordinator answers a Hello with configuration chunks"
+            while chunks:
+                received = tuple(range(max(c.message.index for c in chunks) + 1))
+                acts = m.on_message(self.now, a, ConfigAck(chunks[0].message.config_id, received))
+                chunks = sends(acts, ConfigChunk)
+                out += acts
+        # answer probes until iterations begin
+        for _ in range(20):
+            for act in sends(out, ClockProbe):
+                t1 = act.message.t1
+                t2 = t1 + rtt_s / 2 + self.offsets[act.to]
+                out_reply = m.on_message(self.now + rtt_s, act.to, ClockReply(t1, t2, t2))
+                out += out_reply
+            out = [a for a in out if not (isinstance(a, Send) and isinstance(a.message, ClockProbe))]
+            if m.phase == "iterating":
+                break
+            self.now += 0.011
+            out += m.on_timer(self.now)
+        assert m.phase == "iterating"
+        return out
+
+    def collect_broadcasts(self, actions) -> None:
+        for s in sends(actions, Broadcast):
+            self.broadcasts[s.to] = s.message
+
+    def reply(self, area: int, *, at: float, t_lo: float = 0.02, gamma=None, dd: float = 0.005, status="Solved"):
+        """Area's update for its newest broadcast, arriving at coordinator time ``at``."""
+        b = self.broadcasts[area]
+        off = self.offsets[area]
+        t2 = b.t1 + dd + off
+        t3 = t2 + t_lo
+        self.now = at
+        # by default the area moves a little off tau, so the run keeps iterating
+        g = np.asarray(b.tau) + 1e-3 if gamma is None else np.asarray(gamma, dtype=float)
+        msg = LocalUpdate(
+            iteration=b.iteration,
+            gamma=g,
+            t2=t2,
+            t3=t3,
+            t_lo_s=t_lo,
+            status=status,
+            objective=0.1,
+            pv=np.array([1.0, 2.0]) if area == 1 else np.zeros(0),
+        )
+        acts = self.machine.on_message(at, area, msg)
+        self.collect_broadcasts(acts)
+        return acts
+
+    def timer(self, at: float):
+        self.now = at
+        acts = self.machine.on_timer(at)
+        self.collect_broadcasts(acts)
+        return acts
+
+
+def start(policy, **kw) -> Driver:
+    d = Driver(policy, **kw)
+    d.collect_broadcasts(d.register())
+    return d
+
+
+def test_registration_chunks_are_windowed_and_every_area_is_configured():
+    d = Driver(make_policy("static", threshold_s=0.2), payload_size=200_000)
+    d.machine.start(0.0)
+    acts = d.machine.on_message(0.0, 1, Hello(area=1, nonce=1, agent_version="t"))
+    chunks = sends(acts, ConfigChunk)
+    assert len(chunks) == d.machine.settings.chunk_window  # not all ~180 at once
+    assert chunks[0].message.count > d.machine.settings.chunk_window
+    assert d.machine.missing_areas() == [1, 2]
+
+
+def test_registration_timeout_names_missing_areas():
+    d = Driver(make_policy("wait-all"), settings=CoordinatorSettings(register_timeout_s=5.0))
+    d.machine.start(0.0)
+    d.machine.on_message(0.0, 1, Hello(area=1, nonce=1, agent_version="t"))
+    acts = d.machine.on_timer(5.0)
+    assert d.machine.outcome.status == "registration_timeout"
+    assert "area(s) 1, 2" in d.machine.outcome.message
+    assert any(isinstance(a, Stop) for a in acts)
+
+
+@pytest.mark.parametrize(("spec", "window"), [("static", 0.2), ("wait-all", 30.0)])
+def test_deadline_is_broadcast_time_plus_threshold(spec, window):
+    policy = make_policy("static", threshold_s=0.2) if spec == "static" else make_policy("wait-all")
+    d = start(policy)
+    t_send = d.now
+    assert d.machine.next_deadline() == pytest.approx(t_send + window)
+    # nothing arrives: the window closes exactly at the deadline, not before
+    assert d.timer(t_send + window - 1e-6) == []
+    assert d.machine.k == 0
+    acts = d.timer(t_send + window)
+    assert sends(acts, Broadcast), "next iteration broadcast right after the window"
+    rec = d.machine.drain_records()[0][0]
+    assert rec.k == 0 and rec.threshold_s == window and rec.d_k_s == pytest.approx(window)
+
+
+def test_static_window_ends_early_when_everyone_is_in():
+    d = start(make_policy("static", threshold_s=0.5))
+    t0 = d.now
+    d.reply(1, at=t0 + 0.05)
+    assert d.machine.k == 0
+    acts = d.reply(2, at=t0 + 0.08)
+    assert sends(acts, Broadcast) and d.machine.k == 1
+    its, ars = d.machine.drain_records()
+    assert its[0].d_k_s == pytest.approx(0.08)
+    assert [a.outcome for a in ars] == ["on_time", "on_time"]
+
+
+def test_late_update_is_measured_not_used_and_stale_gamma_is_reused():
+    d = start(make_policy("static", threshold_s=0.1))
+    t0 = d.now
+    d.reply(1, at=t0 + 0.03, gamma=[1.01, 0.6])
+    held_2 = d.machine.consensus.gammas[2].copy()
+    d.timer(t0 + 0.1)  # area 2 missed the window
+    assert d.machine.k == 1
+    # area 2's update for iteration 0 arrives during iteration 1, with a gamma that would move tau a lot
+    b0 = Broadcast(iteration=0, tau=TAU0, lam=np.zeros(2), t1=t0)
+    d.broadcasts[2] = b0
+    d.reply(2, at=t0 + 0.15, gamma=[5.0, 5.0], t_lo=0.12)
+    s2 = d.machine.areas[2]
+    assert s2.late == 1 and s2.on_time == 0
+    np.testing.assert_array_equal(d.machine.consensus.gammas[2], held_2)  # not used
+    _, ars = d.machine.drain_records()
+    late = [a for a in ars if a.area == 2]
+    assert (
+        late[0].outcome == "late" and late[0].rtt_s == pytest.approx(0.15 - 0.12) and late[0].d_s == pytest.approx(0.15)
+    )
+
+
+def test_lost_update_is_counted_when_a_newer_one_arrives():
+    d = start(make_policy("static", threshold_s=0.1))
+    t0 = d.now
+    d.reply(1, at=t0 + 0.02)
+    d.timer(t0 + 0.1)  # area 2 silent in iteration 0
+    t1 = d.now
+    d.reply(1, at=t1 + 0.02)
+    d.reply(2, at=t1 + 0.05)  # area 2 answers iteration 1: iteration 0's update is lost
+    assert d.machine.areas[2].lost == 1
+    _, ars = d.machine.drain_records()
+    assert ("lost", 0, 2) in [(a.outcome, a.k, a.area) for a in ars]
+
+
+def test_failed_solve_keeps_previous_gamma():
+    d = start(make_policy("static", threshold_s=0.1))
+    t0 = d.now
+    before = d.machine.consensus.gammas[1].copy()
+    d.reply(1, at=t0 + 0.02, gamma=[np.nan, np.nan], status="PrimalInfeasible")
+    np.testing.assert_array_equal(d.machine.consensus.gammas[1], before)
+    assert d.machine.areas[1].failed == 1
+
+
+def test_clock_offset_recovered_within_a_millisecond_and_delays_split():
+    d = start(make_policy("static", threshold_s=0.5), offsets={1: 2.5, 2: -0.7})
+    for _ in range(10):
+        t0 = d.now
+        d.reply(1, at=t0 + 0.030, dd=0.012, t_lo=0.010)  # uplink 8 ms
+        d.reply(2, at=t0 + 0.040, dd=0.010, t_lo=0.010)  # uplink 20 ms
+    est1 = d.machine.areas[1].offset.offset_s
+    est2 = d.machine.areas[2].offset.offset_s
+    assert abs(est1 - 2.5) < 1e-3 and abs(est2 + 0.7) < 1e-3
+    _, ars = d.machine.drain_records()
+    last1 = [a for a in ars if a.area == 1][-1]
+    assert last1.rtt_s == pytest.approx(0.020)
+    assert last1.dd_s + last1.du_s == pytest.approx(last1.rtt_s)
+    # the probes (symmetric paths) pinned the offset, so the asymmetric split comes out right
+    assert last1.dd_s == pytest.approx(0.012, abs=1e-6) and last1.du_s == pytest.approx(0.008, abs=1e-6)
+
+
+def test_dynamic_threshold_moves_every_batch_from_p90_of_slowest_area():
+    policy = make_policy("dynamic", thr0_s=0.5, batch=5, percentile=90, alpha=1.0, beta=1.0)
+    d = start(policy)
+    rtts, tlos = [], []
+    for k in range(10):
+        assert d.machine.k == k
+        t0 = d.now
+        rtt2, tlo2 = 0.02 + 0.01 * (k % 5), 0.05 + 0.002 * k
+        if k < 5:
+            rtts.append(rtt2)
+            tlos.append(tlo2)
+        d.reply(1, at=t0 + 0.02, dd=0.005, t_lo=0.01)
+        d.reply(2, at=t0 + rtt2 + tlo2, dd=rtt2 / 2, t_lo=tlo2)
+        if d.machine.k == k:  # area 2 was late for the tighter threshold: the window closes on time
+            d.timer(d.machine.next_deadline())
+        its, _ = d.machine.drain_records()
+        if k < 5:
+            assert its[-1].threshold_s == 0.5
+        if k == 5:
+            want = np.percentile(rtts, 90) + np.percentile(tlos, 90)
+            assert its[-1].threshold_s == pytest.approx(want, abs=1e-9)
+
+
+def test_finishing_sends_setpoints_then_shutdown():
+    d = start(make_policy("static", threshold_s=0.2), settings=CoordinatorSettings(epsilon=1.0, max_iter=5))
+    t0 = d.now
+    d.reply(1, at=t0 + 0.01)
+    acts = d.reply(2, at=t0 + 0.02)  # residuals < 1 at once: converged
+    finals = sends(acts, FinalSetpoints)
+    assert d.machine.phase == "finishing" and len(finals) == 2
+    assert finals[0].message.setpoints == (("pv1", "a", 1.0, 2.0),) and finals[0].message.converged
+    d.machine.on_message(d.now, 1, SetpointsAck(count=1))
+    acts = d.machine.on_message(d.now, 2, SetpointsAck(count=0))
+    assert sends(acts, Shutdown) and any(isinstance(a, Stop) for a in acts)
+    assert d.machine.done and d.machine.outcome.status == "converged"
+
+
+# -- agent --------------------------------------------------------------------------------------
+def configured_agent(offset: float = 0.0) -> AgentMachine:
+    agent = AgentMachine(3, nonce=11, wall_minus_mono_s=offset)
+    assert isinstance(agent.start(0.0)[0].message, Hello)
+    acts = agent.on_message(0.0, ConfigChunk(config_id=9, index=0, count=1, data=b"xyz"), session_id=42)
+    assert any(isinstance(a, BuildArea) and a.payload == b"xyz" for a in acts)
+    assert isinstance(acts[0].message, ConfigAck) and acts[0].message.received == (0,)
+    agent.area_built(0.0, ok=True)
+    assert agent.session_id == 42 and agent.state == "ready"
+    return agent
+
+
+def test_agent_answers_only_the_newest_broadcast():
+    agent = configured_agent()
+    bc = [Broadcast(iteration=k, tau=np.full(2, k), lam=np.zeros(2), t1=0.0) for k in range(4)]
+    acts = agent.on_message(1.0, bc[0], session_id=42)
+    assert [a.iteration for a in acts if isinstance(a, StartSolve)] == [0]
+    for k in (1, 2, 3):  # arrive while busy
+        assert agent.on_message(1.0 + 0.01 * k, bc[k], session_id=42) == []
+    acts = agent.solve_finished(1.1, gamma=np.zeros(2), objective=0.0, status="Solved", t_lo_s=0.1)
+    updates = [a.message for a in acts if isinstance(a, Send) and isinstance(a.message, LocalUpdate)]
+    assert [u.iteration for u in updates] == [0]
+    started = [a.iteration for a in acts if isinstance(a, StartSolve)]
+    assert started == [3], "iterations 1 and 2 were overtaken and are never solved"
+    assert agent.counters["overtaken"] == 2
+    # an old broadcast arriving late is dropped
+    assert agent.on_message(1.2, bc[2], session_id=42) == []
+    assert agent.counters["stale_iteration"] == 1
+
+
+def test_agent_stamps_with_its_own_clock_and_reports_t_lo():
+    agent = configured_agent(offset=2.5)
+    agent.on_message(10.0, Broadcast(iteration=0, tau=np.ones(2), lam=np.zeros(2), t1=9.99), session_id=42)
+    acts = agent.solve_finished(10.25, gamma=np.ones(2), objective=0.3, status="Solved", t_lo_s=0.25)
+    u = next(a.message for a in acts if isinstance(a, Send))
+    assert u.t2 == pytest.approx(12.5) and u.t3 == pytest.approx(12.75) and u.t_lo_s == 0.25
+    reply = agent.on_message(11.0, ClockProbe(t1=10.99), session_id=42)[0].message
+    assert reply.t1 == 10.99 and reply.t2 == pytest.approx(13.5)
+
+
+def test_agent_ignores_other_sessions_and_adopts_a_new_configuration():
+    agent = configured_agent()
+    assert agent.on_message(1.0, Broadcast(iteration=0, tau=np.ones(2), lam=np.zeros(2), t1=0.0), session_id=99) == []
+    assert agent.counters["wrong_session"] == 1
+    acts = agent.on_message(2.0, ConfigChunk(config_id=10, index=0, count=1, data=b"new"), session_id=99)
+    assert agent.session_id == 99 and any(isinstance(a, BuildArea) for a in acts)
+
+
+def test_agent_says_hello_again_when_the_coordinator_falls_silent():
+    agent = configured_agent()
+    agent.on_message(1.0, Broadcast(iteration=0, tau=np.ones(2), lam=np.zeros(2), t1=0.0), session_id=42)
+    deadline = agent.next_deadline()
+    assert deadline == pytest.approx(1.0 + agent.silence_s)
+    acts = agent.on_timer(deadline)
+    assert isinstance(acts[0].message, Hello)
+
+
+def test_agent_applies_final_setpoints_and_stops():
+    agent = configured_agent()
+    acts = agent.on_message(1.0, FinalSetpoints(converged=True, setpoints=(("pv", "a", 1.0, -2.0),)), session_id=42)
+    assert agent.last_setpoints.setpoints == (("pv", "a", 1.0, -2.0),)
+    assert any(isinstance(a, Send) and isinstance(a.message, SetpointsAck) for a in acts)
+    acts = agent.on_message(1.1, Shutdown(reason="converged"), session_id=42)
+    assert isinstance(acts[-1], Stop) and agent.state == "done"
