@@ -26,6 +26,9 @@ class _Section(BaseModel):
 class OPFSection(_Section):
     v_min_pu: float = Field(0.95, gt=0.5, lt=1.5)
     v_max_pu: float = Field(1.05, gt=0.5, lt=1.5)
+    s_base_mva: float | None = Field(
+        None, gt=0, description="per-unit power base; it sets how rho weighs flows against voltages (default: the feeder's)"
+    )
 
 
 class PVSection(_Section):
@@ -117,6 +120,8 @@ class CaseConfig(_Section):
             feeder = load_feeder(self.feeder_path)
         except FeederFormatError as exc:
             raise ConfigError(f"{where}: feeder: {exc}") from None
+        if self.opf.s_base_mva is not None:
+            feeder = feeder.model_copy(update={"s_base_mva": self.opf.s_base_mva})
         if self.load_scale != 1.0:
             feeder = feeder.model_copy(deep=True)
             for load in feeder.loads:
