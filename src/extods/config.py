@@ -27,7 +27,7 @@ class OPFSection(_Section):
     v_min_pu: float = Field(0.95, gt=0.5, lt=1.5)
     v_max_pu: float = Field(1.05, gt=0.5, lt=1.5)
     s_base_mva: float | None = Field(
-        None, gt=0, description="per-unit power base; it sets how rho weighs flows against voltages (default: the feeder's)"
+        None, gt=0, description="per-unit power base; sets how rho weighs flows against voltages (default: feeder's)"
     )
 
 

@@ -11,11 +11,14 @@ from extods.config import ConfigError
 
 
 def print_summary(summary: dict, out: Path) -> None:
+    def num(value: float | None) -> str:
+        return "n/a" if value is None or value != value else f"{value:.6g}"
+
     gap = summary.get("objective_gap_rel")
     gap_txt = f", gap {100 * gap:.3f} %" if gap is not None else ""
-    central = summary["centralized_objective"]
     print(f"{summary['status']} after {summary['iterations']} iterations, T = {summary['total_time_s']:.2f} s, "
-          f"objective {summary['objective']:.6g} (centralized {central:.6g}{gap_txt}) -> {out}")
+          f"objective {num(summary['objective'])} (centralized {num(summary['centralized_objective'])}{gap_txt})"
+          f" -> {out}")
     for a in summary["areas"]:
         print(f"  area {a['area']}: {a['buses']:3d} buses {a['pvs']:2d} PVs  LU {a['lu_percent']:6.2f} %  "
               f"RTT {1000 * (a['rtt_mean_s'] or 0):6.1f} ms  Tlo {1000 * (a['t_lo_mean_s'] or 0):6.1f} ms  "
@@ -38,7 +41,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     out = Path(args.out)
     progress = Progress("sim", quiet=args.quiet)
     sim = Simulation(case, policy, impairment, seed=args.seed if args.seed is not None else cfg.seed,
-                     compute=args.compute)
+                     compute=args.compute, tcc_s=args.tcc_s)
     summary = sim.run(out, progress=progress)
     progress.done()
     print_summary(summary, out)
@@ -59,6 +62,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, help="random seed (default: the config's)")
     p.add_argument("--compute", choices=("auto", "measured", "modelled"), default="auto",
                    help="Tlo: measured solve time, or the impairment file's compute model (auto: model if given)")
+    p.add_argument("--tcc-s", type=float, help="model the consensus time Tcc as this constant (default: measured);"
+                                               " with modelled compute the run then repeats exactly for a seed")
     p.add_argument("--out", required=True, help="result folder")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.set_defaults(func=cmd_sim)

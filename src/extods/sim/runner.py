@@ -4,8 +4,9 @@ A discrete-event loop (a heap of timed events) stands in for the event loop and 
 Datagrams are really encoded and decoded (HMAC, replay window: the same codec as live), then
 delayed, lost, duplicated or reordered by the impairment model. A local solve runs for real when
 an agent starts it; its result is delivered after Tlo: the measured solve time, or the area's
-modelled compute time when the impairment file gives one. With modelled compute times the run is
-deterministic for a seed.
+modelled compute time when the impairment file gives one. With modelled compute times the iterates,
+delays and windows are deterministic for a seed; T(k) also holds the consensus time Tcc, measured on
+this machine unless ``tcc_s`` fixes it (then the whole run repeats exactly).
 """
 
 from __future__ import annotations
@@ -60,6 +61,7 @@ class Simulation:
         compute: str = "auto",
         settings: CoordinatorSettings | None = None,
         max_virtual_s: float = 1e6,
+        tcc_s: float | None = None,
     ) -> None:
         self.case = case
         self.policy = policy
@@ -78,6 +80,7 @@ class Simulation:
             consensus=ConsensusState.start(case.index, cfg.admm.rho, case.tau0),
             policy=policy,
             settings=settings or CoordinatorSettings(epsilon=cfg.admm.epsilon, max_iter=cfg.admm.max_iter),
+            perf_counter=time.perf_counter if tcc_s is None else _fixed_step_clock(tcc_s),
         )
         self.endpoints: dict[int, _Endpoint] = {
             COORDINATOR: _Endpoint(COORDINATOR, Codec(sender_id=0, keys=keys, session_id=session,
@@ -260,3 +263,8 @@ class Simulation:
             },
         )
 
+
+def _fixed_step_clock(step_s: float) -> Callable[[], float]:
+    """Readings 0, step, 0, step, ...: the coordinator times each consensus as exactly ``step_s``."""
+    ticks = itertools.count()
+    return lambda: step_s * (next(ticks) % 2)
