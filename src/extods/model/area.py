@@ -97,6 +97,7 @@ def clarabel_settings() -> clarabel.DefaultSettings:
     settings.verbose = False
     settings.presolve_enable = False  # data updates are refused when presolve changed the problem
     settings.input_sparse_dropzeros = False  # ... or when structural zeros were dropped
+    # (the default tolerances stay: at 1e-7 some tie flows, weakly determined, moved by ~1e-4, ADMM's epsilon)
     return settings
 
 

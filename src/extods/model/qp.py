@@ -55,8 +55,7 @@ def opf_qp(model: LinDistModel, limits: VoltageLimits) -> QPData:
     q[own] = -2.0
     lb = np.full(n, -np.inf)
     ub = np.full(n, np.inf)
-    lb[: model.n_nodes] = 0.0  # w is a squared magnitude (ghost and root copies included)
-    lb[own] = limits.v_min_pu**2
+    lb[own] = limits.v_min_pu**2  # ghost and root copies are pinned by their equalities: no rows for them
     ub[own] = limits.v_max_pu**2
     pv_p = np.arange(model.pv_p_slice.start, model.pv_p_slice.stop)
     pv_q = np.arange(model.pv_q_slice.start, model.pv_q_slice.stop)
