@@ -38,7 +38,8 @@ def main() -> None:
         problem.solve(solver=cp.CLARABEL)
         total.append(time.perf_counter() - t)
         solver.append(problem.solver_stats.solve_time)
-    print(f"centralized OPF on {feeder.name} ({len(feeder.buses)} buses, {len(feeder.pvs)} PV units), {args.runs} runs:")
+    print(f"centralized OPF on {feeder.name} ({len(feeder.buses)} buses, {len(feeder.pvs)} PV units),"
+          f" {args.runs} runs:")
     print(f"  build + solve median {1000 * statistics.median(total):.1f} ms (min {1000 * min(total):.1f})")
     print(f"  Clarabel solve median {1000 * statistics.median(solver):.1f} ms")
     print(f"  objective {problem.value:.6g}, status {problem.status}")
