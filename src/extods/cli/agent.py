@@ -1,0 +1,145 @@
+"""``extods-agent``: one area's local controller, as run on a Raspberry Pi next to the feeder area.
+
+It needs nothing but its key file and the coordinator's address: the area's problem arrives over the
+network. It prints a line once registered, logs the final setpoints (and writes them with
+--setpoints-out), and exits after the coordinator's Shutdown unless --stay is given. It finds a
+restarted coordinator by itself (it says Hello again after a silence).
+
+Kept light on purpose: importing this module pulls in numpy, scipy, clarabel and pydantic, but not
+opendssdirect, scikit-learn, matplotlib or cvxpy (tests/test_live.py checks it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import logging
+import signal
+import sys
+from collections.abc import Sequence
+
+PROG = "extods-agent"
+
+
+class AgentUsageError(Exception):
+    """A bad command line, key or impairment file: one line, exit status 2."""
+
+
+def parse_address(text: str) -> tuple[str, int]:
+    """``HOST:PORT`` or ``[IPv6]:PORT`` -> (host, port); ValueError with one line otherwise."""
+    host, sep, port_txt = text.rpartition(":")
+    if not sep or not host:
+        raise ValueError(f"--coordinator {text!r}: expected HOST:PORT")
+    if host.startswith("[") and host.endswith("]"):
+        host = host[1:-1]
+    try:
+        port = int(port_txt)
+    except ValueError:
+        raise ValueError(f"--coordinator {text!r}: port {port_txt!r} is not a number") from None
+    if not 1 <= port <= 65535:
+        raise ValueError(f"--coordinator {text!r}: port {port} is outside 1..65535")
+    return host, port
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
+    p.add_argument("--area", type=int, required=True, help="this agent's area number (1..N)")
+    p.add_argument("--coordinator", required=True, metavar="HOST:PORT", help="the coordinator's UDP address")
+    p.add_argument("--key-file", required=True, help="this area's link key (extods keys writes area-N.key)")
+    p.add_argument("--impairment", help="impairment TOML: this area's uplink, compute time and clock offset apply")
+    p.add_argument("--setpoints-out", metavar="CSV", help="write the final setpoints to this CSV file")
+    p.add_argument("--stay", action="store_true", help="after a run, wait for the next one instead of exiting")
+    p.add_argument("--seed", type=int, help="seed of the impairment's random draws (default: random)")
+    p.add_argument("--hello-interval", type=float, default=1.0, metavar="S",
+                   help="seconds between Hellos while unregistered (default 1)")
+    p.add_argument("--silence", type=float, default=10.0, metavar="S",
+                   help="say Hello again after S seconds without a word from the coordinator (default 10)")
+    p.add_argument("--quiet", action="store_true", help="only errors and the registration line")
+    p.add_argument("--verbose", action="store_true", help="debug logging (with tracebacks of internal errors)")
+    return p
+
+
+def _say(line: str) -> None:
+    print(f"{PROG}: {line}", flush=True)
+
+
+def _agent_from_args(args: argparse.Namespace):  # -> LiveAgent
+    from extods.net.agent import CsvSetpointHook, LiveAgent
+    from extods.wire.keys import KeyFileError, load_key
+
+    if not 1 <= args.area < 65536:
+        raise AgentUsageError(f"--area {args.area}: area numbers are 1..65535")
+    for name in ("hello_interval", "silence"):
+        value = getattr(args, name)
+        if not value > 0:
+            raise AgentUsageError(f"--{name.replace('_', '-')} {value}: must be > 0")
+    try:
+        coordinator = parse_address(args.coordinator)
+    except ValueError as exc:
+        raise AgentUsageError(str(exc)) from None
+    try:
+        key = load_key(args.key_file)
+    except KeyFileError as exc:
+        raise AgentUsageError(str(exc)) from None
+    impairment = None
+    if args.impairment:
+        from extods.impairment import load_impairment
+
+        try:
+            impairment = load_impairment(args.impairment)
+            impairment.settings(args.area)
+        except ValueError as exc:
+            raise AgentUsageError(str(exc).splitlines()[0]) from None
+    log_fn = (lambda line: None) if args.quiet else _say
+
+    def registered_or_log(line: str) -> None:
+        if args.quiet and ": registered with " in line:
+            _say(line)
+        else:
+            log_fn(line)
+
+    hook = CsvSetpointHook(args.setpoints_out, log_fn=registered_or_log)
+    return LiveAgent(args.area, key, coordinator, impairment=impairment, seed=args.seed, hook=hook, stay=args.stay,
+                     hello_interval_s=args.hello_interval, silence_s=args.silence, log_fn=registered_or_log)
+
+
+async def _serve(agent) -> str:  # agent: LiveAgent
+    loop = asyncio.get_running_loop()
+    with contextlib.suppress(NotImplementedError, RuntimeError):  # not on this platform / not the main thread
+        loop.add_signal_handler(signal.SIGTERM, agent.stop, "SIGTERM")
+    return await agent.run()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
+                        format=f"{PROG}: %(levelname)s: %(message)s")
+    try:
+        agent = _agent_from_args(args)
+        from extods.net.agent import peak_rss_kib
+        from extods.net.loop import run
+
+        # hand the GIL to the event loop quickly while the solver thread runs, so receive stamps stay exact
+        sys.setswitchinterval(0.0005)
+        _say(f"area {args.area}: contacting the coordinator at {args.coordinator}")
+        reason = run(_serve(agent))
+    except AgentUsageError as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # cannot resolve the coordinator or open a socket
+        print(f"{PROG}: error: {args.coordinator}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return 130
+    rss = peak_rss_kib()
+    rss_txt = f", peak RSS {rss / 1024:.1f} MiB" if rss else ""
+    drops = ", ".join(f"{k} {v}" for k, v in sorted(agent.codec.drops.items()) if v) or "none"
+    _say(f"area {args.area}: exiting ({reason}); {agent.registrations} registration(s), dropped datagrams: "
+         f"{drops}{rss_txt}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

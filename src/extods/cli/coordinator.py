@@ -1,0 +1,164 @@
+"""``extods-coordinator``: the live coordinator on a UDP port, for agents on other machines.
+
+It partitions the case, waits for one agent per area (the [network] registration timeout; a timeout
+names the missing areas), configures them, runs consensus ADMM, sends the final setpoints and writes
+the same result files as ``extods sim`` (summary mode "live"). Exit status: 0 converged, 1 not
+converged or registration timeout, 2 usage or configuration error.
+
+The pieces shared with ``extods run`` (arguments, case setup, the closing report) live here too.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from extods.cli.common import Progress, add_policy_args, load_impairment_arg, policy_from_args, usage_error
+from extods.cli.model_cmds import case_config
+from extods.cli.sim_cmds import add_case_args, print_summary
+from extods.config import CaseConfig, ConfigError
+
+PROG = "extods-coordinator"
+
+
+@dataclass
+class LiveSetup:
+    """Everything a live run needs that comes from the command line and the case config."""
+
+    cfg: CaseConfig
+    case: Any  # PreparedCase
+    policy: Any  # ThresholdPolicy
+    impairment: Any  # Impairment | None
+    impairment_path: Path | None
+    seed: int
+
+
+def add_live_args(p: argparse.ArgumentParser) -> None:
+    """The arguments ``extods-coordinator`` and ``extods run`` share."""
+    add_case_args(p)
+    add_policy_args(p)
+    p.add_argument("--impairment", help="impairment TOML (delays, loss, compute, clock offsets) applied in user "
+                                        "space; live runs use none unless given")
+    p.add_argument("--seed", type=int, help="seed of the impairment's random draws (default: the config's)")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+
+
+def prepare_live(args: argparse.Namespace) -> LiveSetup:
+    """Config, case, policy and impairment of a live run; UsageError (one line) on bad input."""
+    from extods.case import prepare_case
+
+    cfg = case_config(args)
+    if getattr(args, "feeder", None) and getattr(args, "config", None):
+        cfg.feeder = str(Path(args.feeder).resolve())
+    policy = policy_from_args(cfg, args)
+    impairment = load_impairment_arg(args.impairment) if args.impairment else None
+    try:
+        case = prepare_case(cfg, areas=args.areas)
+    except ConfigError as exc:
+        raise usage_error(str(exc)) from None
+    if impairment is not None:
+        try:
+            for a in case.payloads:
+                impairment.settings(a)
+        except ValueError as exc:
+            raise usage_error(f"{args.impairment}: {exc}") from None
+    path = Path(args.impairment).resolve() if args.impairment else None
+    return LiveSetup(cfg, case, policy, impairment, path, args.seed if args.seed is not None else cfg.seed)
+
+
+def run_live(setup: LiveSetup, keys: dict[int, bytes], *, host: str, port: int, out: Path, quiet: bool,
+             on_listening: Callable[[Any], None] | None = None, label: str = "live") -> dict[str, Any]:
+    """Run the coordinator to the end on the best event loop; returns the summary (files are in ``out``)."""
+    from extods.net.coordinator import run_coordinator
+    from extods.net.loop import run
+
+    progress = Progress(label, quiet=quiet)
+    try:
+        summary = run(run_coordinator(setup.case, setup.policy, keys, host=host, port=port,
+                                      impairment=setup.impairment, seed=setup.seed, out_dir=out, progress=progress,
+                                      on_listening=on_listening))
+    except OSError as exc:
+        raise usage_error(f"cannot listen on udp {host}:{port}: {exc.strerror or exc}") from None
+    finally:
+        progress.done()
+    return summary
+
+
+def report(summary: dict[str, Any], out: Path, prog: str) -> int:
+    """Print the run's result; the exit status (0 converged, 1 otherwise)."""
+    status = summary["status"]
+    if status in ("registration_timeout", "aborted") or summary["iterations"] == 0:
+        print(f"{prog}: {status}: {summary.get('message') or 'no iteration ran'} -> {out}", file=sys.stderr)
+        return 1
+    if summary.get("centralized_objective") is not None:
+        print_summary(summary, out)
+    else:
+        print(f"{status} after {summary['iterations']} iterations, T = {summary['total_time_s']:.2f} s, "
+              f"objective {summary['objective']:.6g} (no centralized optimum) -> {out}")
+    return 0 if summary["converged"] else 1
+
+
+def default_out(cfg: CaseConfig) -> Path:
+    return Path("results") / f"{cfg.name}-live-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+def cmd_coordinator(args: argparse.Namespace) -> int:
+    from extods.net.keys import load_area_keys
+    from extods.wire.keys import KeyFileError
+
+    setup = prepare_live(args)
+    cfg = setup.cfg
+    areas = sorted(setup.case.payloads)
+    key_dir = args.key_dir or (str(cfg.resolve(cfg.network.key_dir)) if cfg.network.key_dir else None)
+    if key_dir is None:
+        raise usage_error("no link keys: give --key-dir DIR (or [network] key_dir); `extods keys` writes them")
+    try:
+        keys = load_area_keys(key_dir, areas)
+    except KeyFileError as exc:
+        raise usage_error(f"{exc} (`extods keys --config ... --out {key_dir}` writes one per area)") from None
+    host = args.host or cfg.network.host
+    port = cfg.network.port if args.port is None else args.port
+    if not 0 <= port <= 65535:
+        raise usage_error(f"--port {port}: outside 0..65535")
+    out = Path(args.out) if args.out else default_out(cfg)
+
+    def on_listening(node: Any) -> None:
+        h, p = node.address
+        print(f"{PROG}: listening on udp {h}:{p}; waiting for area(s) {', '.join(map(str, areas))} "
+              f"(registration timeout {cfg.network.register_timeout_s:g} s)", flush=True)
+
+    summary = run_live(setup, keys, host=host, port=port, out=out, quiet=args.quiet, on_listening=on_listening)
+    return report(summary, out, PROG)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
+    add_live_args(p)
+    p.add_argument("--out", help="result folder (default: results/<case>-live-<date>-<time>)")
+    p.add_argument("--host", help="address to listen on (default: the config's [network] host)")
+    p.add_argument("--port", type=int, help="UDP port (default: the config's [network] port; 0: any free port)")
+    p.add_argument("--key-dir", help="folder of area-N.key files (default: the config's [network] key_dir)")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from extods.cli.main import UsageError
+
+    args = build_parser().parse_args(argv)
+    try:
+        return cmd_coordinator(args)
+    except UsageError as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,112 @@
+"""``extods run`` (a whole live run on this machine) and ``extods keys`` (link keys for a deployment).
+
+``extods run`` is the main job on one machine: it generates the run's keys (DIR/keys), starts the
+coordinator in this process on a free UDP port of 127.0.0.1 and one ``extods-agent`` process per area,
+shows progress, collects the results in DIR and stops every process it started, also on Ctrl-C or an
+error (each agent's process group is killed). Exit status as ``extods-coordinator``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import sys
+from pathlib import Path
+from typing import Any
+
+from extods.cli.common import usage_error
+from extods.cli.coordinator import add_live_args, prepare_live, report, run_live
+from extods.cli.model_cmds import case_config
+
+AGENT_EXIT_GRACE_S = 5.0
+
+
+def _plot(out: Path) -> None:
+    """Figures of the run, if this build has them (extods.plots.plot_run)."""
+    try:
+        from extods.plots import plot_run  # type: ignore[attr-defined]
+    except ImportError:
+        return
+    try:
+        plot_run(out)
+    except Exception as exc:  # figures are a bonus; the run's result stands without them
+        print(f"extods run: warning: plots failed: {type(exc).__name__}: {exc}", file=sys.stderr)
+
+
+async def _watch_agents(node: Any, agents: Any, logs: Path) -> None:
+    """End the run early when an agent process dies with an error (it would never register)."""
+    while not node.done:
+        await asyncio.sleep(0.25)
+        failed = agents.failed()
+        if failed and not node.done:
+            area, rc = failed[0]
+            node.abort(f"the agent of area {area} exited with status {rc} (see {logs / f'agent-{area}.log'})")
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from extods.net.keys import key_path, write_area_keys
+    from extods.net.launch import LocalAgents, agent_command
+
+    setup = prepare_live(args)
+    areas = sorted(setup.case.payloads)
+    out = Path(args.out)
+    key_dir, logs = out / "keys", out / "logs"
+    try:
+        keys = write_area_keys(key_dir, areas, overwrite=True)
+    except OSError as exc:
+        raise usage_error(f"--out {out}: cannot write keys: {exc}") from None
+    agents = LocalAgents()
+    watchers: list[asyncio.Task[None]] = []
+
+    def on_listening(node: Any) -> None:
+        host, port = node.address
+        if not args.quiet:
+            print(f"extods run: coordinator on udp {host}:{port}; starting {len(areas)} agents (logs in {logs})",
+                  flush=True)
+        for a in areas:
+            cmd = agent_command(a, f"{host}:{port}", key_path(key_dir, a), impairment=setup.impairment_path,
+                                setpoints_out=out / "agents" / f"area-{a}-setpoints.csv", seed=setup.seed * 1000 + a)
+            agents.start(a, cmd, log_path=logs / f"agent-{a}.log")
+        watchers.append(asyncio.get_running_loop().create_task(_watch_agents(node, agents, logs)))
+
+    try:
+        summary = run_live(setup, keys, host="127.0.0.1", port=0, out=out, quiet=args.quiet,
+                           on_listening=on_listening, label="run")
+        agents.wait_all(AGENT_EXIT_GRACE_S)  # they leave after the coordinator's Shutdown
+    finally:
+        agents.stop_all()
+    code = report(summary, out, "extods run")
+    _plot(out)
+    return code
+
+
+def cmd_keys(args: argparse.Namespace) -> int:
+    from extods.net.keys import write_area_keys
+
+    cfg = case_config(args)
+    n = args.areas or cfg.partition.areas
+    if cfg.partition.assignment and not args.areas:
+        n = len(set(cfg.partition.assignment.values()))
+    try:
+        write_area_keys(args.out, range(1, n + 1), overwrite=args.force)
+    except FileExistsError as exc:
+        raise usage_error(f"{exc}; give --force to replace them") from None
+    except (OSError, ValueError) as exc:
+        raise usage_error(f"--out {args.out}: {exc}") from None
+    print(f"{n} key files area-1.key .. area-{n}.key -> {args.out} (copy area-N.key to the agent of area N only)")
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("run", help="a live run on this machine: coordinator plus one agent process per area over UDP")
+    add_live_args(p)
+    p.add_argument("--out", required=True, help="result folder (keys, logs and the usual result files)")
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("keys", help="generate one link key file per area for a deployment")
+    p.add_argument("--config", help="case config (TOML): its number of areas")
+    p.add_argument("--feeder", help="a feeder file with the paper's settings, instead of --config")
+    p.add_argument("--areas", type=int, help="number of areas (default: the config's)")
+    p.add_argument("--out", required=True, help="folder for area-N.key files (mode 0600)")
+    p.add_argument("--force", action="store_true", help="replace existing key files")
+    p.set_defaults(func=cmd_keys)

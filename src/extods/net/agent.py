@@ -1,0 +1,392 @@
+"""The agent machine on a real UDP socket, with its solves in a worker thread.
+
+Datagrams and timer expiries go to ``AgentMachine`` with ``now = loop.time()``; wall stamps are
+``now + wall_minus_mono_s`` where ``wall_minus_mono_s = time.time() - loop.time()`` at start (plus the
+impairment's clock offset of this area, to emulate a clock that is off). ``BuildArea`` and
+``StartSolve`` run in one worker thread (``loop.run_in_executor``), so datagrams keep flowing while the
+area problem is solved (the machine keeps only the newest broadcast meanwhile); their results come
+back to the machine on the loop (``area_built`` / ``solve_finished``). When the impairment gives a
+compute model the solve is stretched to the modelled Tlo (the thread sleeps for target - measured,
+and Tlo = max(measured, target) is reported). After every call ``codec.session_id`` follows
+``machine.session_id``, as in the simulator. Final setpoints go to a pluggable hook.
+
+This module is on the agent's light import path: no opendssdirect, scikit-learn, matplotlib or cvxpy.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import concurrent.futures
+import csv
+import logging
+import math
+import os
+import secrets
+import socket
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from extods import __version__
+from extods.impairment import Distribution, Impairment, LinkModel
+from extods.net.shim import Address, ImpairedSender
+from extods.net.timer import DeadlineTimer
+from extods.protocol.agent import COORDINATOR, AgentMachine
+from extods.protocol.events import Action, ApplySetpoints, BuildArea, Send, StartSolve, Stop
+from extods.protocol.worker import AreaWorker, SolveOutput
+from extods.wire.codec import Codec
+from extods.wire.messages import ConfigChunk
+
+log = logging.getLogger("extods.net.agent")
+
+SetpointHook = Callable[[int, ApplySetpoints], None]
+LogFn = Callable[[str], None]
+
+
+def _print(line: str) -> None:
+    print(line, flush=True)
+
+
+class CsvSetpointHook:
+    """The default setpoint hook: log every PV setpoint and (optionally) write them to a CSV file.
+
+    A real installation replaces this with whatever drives its inverters (Modbus, SunSpec, ...): any
+    callable ``hook(area, ApplySetpoints)``.
+    """
+
+    def __init__(self, path: str | os.PathLike[str] | None = None, *, log_fn: LogFn = _print) -> None:
+        self.path = Path(path) if path is not None else None
+        self.log = log_fn
+
+    def __call__(self, area: int, action: ApplySetpoints) -> None:
+        state = "converged" if action.converged else "NOT converged"
+        self.log(f"area {area}: final setpoints ({state}), {len(action.setpoints)} PV phases")
+        for pv, phase, p_kw, q_kvar in action.setpoints:
+            self.log(f"  {pv}.{phase}: p = {p_kw:.3f} kW, q = {q_kvar:.3f} kvar")
+        if self.path is not None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = self.path.with_suffix(self.path.suffix + ".tmp")
+            with open(tmp, "w", newline="", encoding="utf-8") as f:
+                w = csv.writer(f)
+                w.writerow(("pv", "phase", "p_kw", "q_kvar", "converged"))
+                for pv, phase, p_kw, q_kvar in action.setpoints:
+                    w.writerow((pv, phase, f"{p_kw:.6f}", f"{q_kvar:.6f}", int(action.converged)))
+            os.replace(tmp, self.path)
+
+
+@dataclass(frozen=True)
+class SolveResult:
+    """What the worker thread hands back for one ``StartSolve``."""
+
+    output: SolveOutput
+    measured_s: float
+    t_lo_s: float
+
+
+def timed_solve(worker: AreaWorker, tau: np.ndarray, lam: np.ndarray, target_s: float | None) -> SolveResult:
+    """Solve (in the worker thread); with a modelled ``target_s``, sleep the rest of it."""
+    t0 = time.perf_counter()
+    out = worker.solve(tau, lam)
+    measured = time.perf_counter() - t0
+    if target_s is not None and target_s > measured:
+        time.sleep(target_s - measured)
+    return SolveResult(out, measured, measured if target_s is None else max(measured, target_s))
+
+
+def process_age_s() -> float | None:
+    """Seconds since this process started (Linux /proc), None where that is not available."""
+    try:
+        with open("/proc/self/stat", encoding="ascii") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        start_ticks = int(fields[19])  # field 22 (starttime), counted after "pid (comm)"
+        with open("/proc/uptime", encoding="ascii") as f:
+            uptime_s = float(f.read().split()[0])
+        return uptime_s - start_ticks / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def peak_rss_kib() -> int | None:
+    """This process's peak resident set size in KiB (VmHWM), None where unknown."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1])
+    except (OSError, ValueError):
+        pass
+    try:
+        import resource
+
+        return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+    except (ImportError, OSError):
+        return None
+
+
+class _Endpoint(asyncio.DatagramProtocol):
+    def __init__(self, node: LiveAgent) -> None:
+        self._node = node
+
+    def datagram_received(self, data: bytes, addr: Address) -> None:
+        self._node.datagram_received(data, addr)
+
+    def error_received(self, exc: Exception) -> None:  # e.g. "connection refused": no coordinator yet
+        self._node.counters["socket_error"] += 1
+
+
+async def resolve_udp(host: str, port: int) -> Address:
+    """The first UDP address of ``host:port`` (IPv4 or IPv6); OSError if it does not resolve."""
+    loop = asyncio.get_running_loop()
+    infos = await loop.getaddrinfo(host, port, type=socket.SOCK_DGRAM)
+    if not infos:
+        raise OSError(f"cannot resolve {host!r}")
+    return infos[0][4]
+
+
+class LiveAgent:
+    """One area's local controller: ``await LiveAgent(...).run()`` returns when the coordinator says so.
+
+    With ``stay`` the agent does not exit after a Shutdown: it starts over (a fresh machine and
+    nonce) and waits for the next coordinator run.
+    """
+
+    def __init__(
+        self,
+        area: int,
+        key: bytes,
+        coordinator: tuple[str, int],
+        *,
+        impairment: Impairment | None = None,
+        seed: int | None = None,
+        hook: SetpointHook | None = None,
+        stay: bool = False,
+        hello_interval_s: float = 1.0,
+        silence_s: float = 10.0,
+        log_fn: LogFn = _print,
+    ) -> None:
+        self.area = area
+        self.coordinator = coordinator
+        self.impairment = impairment
+        self.rng = np.random.default_rng(seed)
+        self.hook: SetpointHook = hook or CsvSetpointHook(log_fn=log_fn)
+        self.stay = stay
+        self.hello_interval_s = hello_interval_s
+        self.silence_s = silence_s
+        self.log = log_fn
+        self.codec = Codec(sender_id=area, keys={area: key}, session_id=0,
+                           accept_any_session=frozenset({ConfigChunk}))
+        self.uplink: LinkModel | None = impairment.link(area, "uplink") if impairment else None
+        self.compute: Distribution | None = impairment.compute_model(area) if impairment else None
+        self.clock_offset_s = impairment.clock_offset_s(area) if impairment else 0.0
+        self.worker = AreaWorker()
+        self.counters: collections.Counter[str] = collections.Counter()
+        self.machine: AgentMachine | None = None
+        self.registrations = 0
+        self.runs_finished = 0
+        self.exit_reason = ""
+        self._addr: Address | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._pool: concurrent.futures.ThreadPoolExecutor | None = None
+        self._transport: asyncio.DatagramTransport | None = None
+        self._sender: ImpairedSender | None = None
+        self._timer: DeadlineTimer | None = None
+        self._done = asyncio.Event()
+        self._wall_minus_mono_s = 0.0
+        self._build_token = 0
+        self._build_started = 0.0
+        self._solve_token = 0
+        self._applied: tuple[int, ApplySetpoints] | None = None
+
+    # -- lifecycle -------------------------------------------------------------------------------
+    async def run(self) -> str:
+        """Register, serve runs, return the reason the agent stopped ("shutdown: <reason>" or "stopped")."""
+        loop = asyncio.get_running_loop()
+        self._loop = loop
+        self._addr = await resolve_udp(*self.coordinator)
+        family = socket.AF_INET6 if len(self._addr) == 4 else socket.AF_INET
+        self._sender = ImpairedSender(loop, start_s=loop.time(), rng=self.rng)
+        self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"extods-area{self.area}")
+        try:
+            transport, _ = await loop.create_datagram_endpoint(lambda: _Endpoint(self), family=family,
+                                                               local_addr=("::" if family == socket.AF_INET6
+                                                                           else "0.0.0.0", 0))
+            self._transport = transport
+            self._sender.attach(transport)
+            self._timer = DeadlineTimer(loop, self._on_timer)
+            self._wall_minus_mono_s = time.time() - loop.time() + self.clock_offset_s
+            self._new_machine()
+            await self._done.wait()
+            await self._sender.flush(1.0)
+        finally:
+            if self._timer is not None:
+                self._timer.cancel()
+            if self._sender is not None:
+                self._sender.cancel_pending()
+            if self._transport is not None:
+                self._transport.close()
+            self._pool.shutdown(wait=False, cancel_futures=True)
+        return self.exit_reason or "stopped"
+
+    def stop(self, reason: str = "stopped") -> None:
+        """Leave ``run`` (e.g. on SIGTERM)."""
+        if not self.exit_reason:
+            self.exit_reason = reason
+        self._done.set()
+
+    def _new_machine(self) -> None:
+        assert self._loop is not None
+        self.machine = AgentMachine(
+            self.area,
+            nonce=secrets.randbits(62) + 1,
+            agent_version=f"extods {__version__}",
+            wall_minus_mono_s=self._wall_minus_mono_s,
+            hello_interval_s=self.hello_interval_s,
+            silence_s=self.silence_s,
+        )
+        self._applied = None
+        self._build_token += 1  # results of work for an earlier machine are dropped
+        self._solve_token += 1
+        self.codec.session_id = 0
+        self._call(lambda m, now: m.start(now))
+
+    # -- inputs ----------------------------------------------------------------------------------
+    def datagram_received(self, data: bytes, addr: Address) -> None:
+        """One datagram from the socket. Nothing raised here ever leaves (counted instead)."""
+        if self._done.is_set():
+            return
+        try:
+            got = self.codec.decode(data)
+            if got is None:
+                return
+            self._call(lambda m, now: m.on_message(now, got.message, session_id=got.session_id))
+        except Exception as exc:  # a bug must not kill the receive path; it is counted and logged once
+            self.counters["receive_error"] += 1
+            if self.counters["receive_error"] == 1:
+                log.warning("error while handling a datagram from %s (further ones only counted): %s", addr, exc,
+                            exc_info=log.isEnabledFor(logging.DEBUG))
+
+    def _on_timer(self, now: float) -> None:
+        self._call(lambda m, _now: m.on_timer(now))
+
+    def _call(self, fn: Callable[[AgentMachine, float], list[Action]]) -> None:
+        """Call into the machine, run its actions, follow its session, re-arm its timer."""
+        machine = self.machine
+        assert machine is not None and self._loop is not None
+        try:
+            before = machine.session_id
+            actions = fn(machine, self._loop.time())
+            self.codec.session_id = machine.session_id
+            if machine.session_id != before:
+                self.counters["sessions"] += 1
+            self._execute(machine, actions)
+        except Exception as exc:  # never a traceback out of a callback: count, log once, carry on
+            self.counters["internal_error"] += 1
+            if self.counters["internal_error"] == 1:
+                log.warning("area %d: internal error (further ones only counted): %s", self.area, exc,
+                            exc_info=log.isEnabledFor(logging.DEBUG))
+        if self.machine is machine and self._timer is not None and not self._done.is_set():
+            self._timer.arm(machine.next_deadline())
+
+    def _execute(self, machine: AgentMachine, actions: list[Action]) -> None:
+        for action in actions:
+            if isinstance(action, Send):
+                self._send(action)
+            elif isinstance(action, StartSolve):
+                self._start_solve(action)
+            elif isinstance(action, BuildArea):
+                self._start_build(action)
+            elif isinstance(action, ApplySetpoints):
+                self._apply(action)
+            elif isinstance(action, Stop):
+                self._stopped(action.reason)
+                return
+
+    def _send(self, send: Send) -> None:
+        try:
+            data = self.codec.encode(send.message, to=COORDINATOR, iteration=send.iteration)
+        except ValueError:
+            self.counters["encode_error"] += 1
+            log.warning("cannot encode %s", type(send.message).__name__, exc_info=log.isEnabledFor(logging.DEBUG))
+            return
+        assert self._sender is not None and self._addr is not None
+        self._sender.send(data, self._addr, self.uplink)
+
+    # -- work in the thread ----------------------------------------------------------------------
+    def _start_build(self, action: BuildArea) -> None:
+        assert self._loop is not None and self._pool is not None
+        self._build_token += 1
+        token = self._build_token
+        self._build_started = time.perf_counter()
+        fut = self._loop.run_in_executor(self._pool, self.worker.build, action.payload)
+        fut.add_done_callback(lambda f: self._built(token, f))
+
+    def _built(self, token: int, fut: asyncio.Future[str | None]) -> None:
+        if token != self._build_token or self._done.is_set() or fut.cancelled():
+            return
+        try:
+            error = fut.result()
+        except Exception as exc:  # AreaWorker.build catches everything, but be sure
+            error = f"{type(exc).__name__}: {exc}"
+        build_ms = 1000 * (time.perf_counter() - self._build_started)
+        self._call(lambda m, now: m.area_built(now, ok=error is None, error=error or ""))
+        if error is not None:
+            self.log(f"area {self.area}: cannot build the area problem: {error}")
+            return
+        self.registrations += 1
+        config = self.worker.config
+        age = process_age_s()
+        age_txt = f", {age:.3f} s after process start" if age is not None else ""
+        buses = len(config.buses) if config is not None else 0
+        shared = len(config.shared_keys) if config is not None else 0
+        host, port = self.coordinator
+        self.log(f"area {self.area}: registered with {host}:{port} (session {self.codec.session_id:016x}); "
+                 f"area problem: {buses} buses, {shared} shared values, built in {build_ms:.1f} ms{age_txt}")
+
+    def _start_solve(self, action: StartSolve) -> None:
+        assert self._loop is not None and self._pool is not None
+        self._solve_token += 1
+        token = self._solve_token
+        target = float(self.compute.sample(self.rng)) if self.compute is not None else None
+        fut = self._loop.run_in_executor(self._pool, timed_solve, self.worker, action.tau, action.lam, target)
+        fut.add_done_callback(lambda f: self._solved(token, action, f))
+
+    def _solved(self, token: int, action: StartSolve, fut: asyncio.Future[SolveResult]) -> None:
+        if token != self._solve_token or self._done.is_set() or fut.cancelled():
+            return
+        try:
+            res = fut.result()
+            sol = res.output.solution
+            gamma, objective, status, t_lo, pv = sol.gamma, sol.objective, sol.status, res.t_lo_s, res.output.pv
+        except Exception as exc:  # report a failed solve; the coordinator keeps the area's previous gamma
+            self.counters["solve_error"] += 1
+            log.warning("area %d: solve for iteration %d failed: %s", self.area, action.iteration, exc)
+            gamma, objective, status, t_lo, pv = np.array(action.tau), math.nan, "Error", 0.0, None
+        if not np.all(np.isfinite(gamma)):
+            gamma = np.array(action.tau)  # what a failed solve reports; the status says it failed
+        self._call(lambda m, now: m.solve_finished(now, gamma=gamma, objective=objective, status=status,
+                                                  t_lo_s=t_lo, pv=pv))
+
+    # -- the end of a run ------------------------------------------------------------------------
+    def _apply(self, action: ApplySetpoints) -> None:
+        key = (self.codec.session_id, action)
+        if self._applied == key:  # the coordinator resends until it has our ack
+            return
+        self._applied = key
+        try:
+            self.hook(self.area, action)
+        except Exception as exc:  # the run's result is still acknowledged; the operator sees the error
+            self.counters["hook_error"] += 1
+            self.log(f"area {self.area}: setpoint hook failed: {type(exc).__name__}: {exc}")
+
+    def _stopped(self, reason: str) -> None:
+        self.runs_finished += 1
+        if self.stay:
+            self.log(f"area {self.area}: coordinator ended the run ({reason}); waiting for the next one")
+            self._new_machine()
+            return
+        self.exit_reason = f"shutdown: {reason}"
+        self._done.set()

@@ -1,0 +1,382 @@
+"""The coordinator machine on a real UDP socket: the live twin of the simulator's coordinator endpoint.
+
+Every datagram goes through ``Codec.decode`` (a ``None`` is dropped; the codec counts why) and then to
+``CoordinatorMachine.on_message`` with ``now = loop.time()``; the actions it returns are executed at
+once (``Send``: encode, then the area's downlink model in the shim; ``Stop``: the run is over) and the
+one timer is re-armed from ``next_deadline()``. Wall stamps are ``now + wall_minus_mono_s`` with
+``wall_minus_mono_s = time.time() - loop.time()`` taken when the socket is bound. The loop never
+blocks: consensus is the only computation and it takes well under a millisecond. The address of an
+area is the source address of its newest authenticated datagram, so a restarted agent on a new port
+is found again, and junk from anywhere else changes nothing.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import logging
+import secrets
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from extods.admm.consensus import ConsensusState
+from extods.case import PreparedCase
+from extods.impairment import Impairment, LinkModel
+from extods.net.loop import loop_name
+from extods.net.results import SizeRange, area_sizes, centralized_objective, counter_dict, merged_range, setpoint_rows
+from extods.net.shim import Address, ImpairedSender
+from extods.net.timer import DeadlineTimer
+from extods.policy.base import ThresholdPolicy
+from extods.protocol.coordinator import CoordinatorMachine, CoordinatorSettings
+from extods.protocol.events import Action, AreaIterationRecord, IterationRecord, Send, Stop
+from extods.results.summary import build_summary
+from extods.results.writer import TraceWriter, write_json, write_setpoints_csv
+from extods.wire.codec import Codec
+from extods.wire.keys import make_session_id
+from extods.wire.messages import Hello, Shutdown
+
+log = logging.getLogger("extods.net.coordinator")
+
+HEARTBEAT_S = 1.0
+
+RecordsFn = Callable[[list[IterationRecord], list[AreaIterationRecord]], None]
+ProgressFn = Callable[[IterationRecord, CoordinatorMachine], None]
+
+
+@dataclass
+class AreaLink:
+    """What the coordinator knows about reaching one area's agent."""
+
+    area: int
+    model: LinkModel | None
+    addr: Address | None = None
+    downlink: SizeRange = field(default_factory=SizeRange)
+    uplink: SizeRange = field(default_factory=SizeRange)
+
+
+class _Endpoint(asyncio.DatagramProtocol):
+    def __init__(self, node: LiveCoordinator) -> None:
+        self._node = node
+
+    def datagram_received(self, data: bytes, addr: Address) -> None:
+        self._node.datagram_received(data, addr)
+
+    def error_received(self, exc: Exception) -> None:  # ICMP errors of earlier sends: the datagram is lost
+        self._node.counters["socket_error"] += 1
+
+
+def coordinator_settings(case: PreparedCase) -> CoordinatorSettings:
+    """The machine settings a case's config asks for (ADMM stopping rule, registration timeout)."""
+    cfg = case.config
+    return CoordinatorSettings(epsilon=cfg.admm.epsilon, max_iter=cfg.admm.max_iter,
+                               register_timeout_s=cfg.network.register_timeout_s)
+
+
+def make_machine(case: PreparedCase, policy: ThresholdPolicy, settings: CoordinatorSettings | None = None
+                 ) -> CoordinatorMachine:
+    """The coordinator machine of a prepared case, set up as the simulator sets it up.
+
+    The configuration ids start at a random base so that agents still holding a configuration from a
+    previous coordinator process never mistake the new one for it.
+    """
+    return CoordinatorMachine(
+        payloads=case.payloads,
+        pv_phases=case.pv_phases,
+        consensus=ConsensusState.start(case.index, case.config.admm.rho, case.tau0),
+        policy=policy,
+        settings=settings or coordinator_settings(case),
+        config_id_base=secrets.randbits(48) + 1,
+    )
+
+
+class LiveCoordinator:
+    """A ``CoordinatorMachine`` bound to a UDP socket; ``start``, then ``wait`` for the end of the run."""
+
+    def __init__(
+        self,
+        machine: CoordinatorMachine,
+        keys: Mapping[int, bytes],
+        *,
+        impairment: Impairment | None = None,
+        seed: int | None = None,
+        on_records: RecordsFn | None = None,
+    ) -> None:
+        self.machine = machine
+        self.codec = Codec(sender_id=0, keys=dict(keys), session_id=make_session_id(),
+                           accept_any_session=frozenset({Hello}))
+        self.impairment = impairment
+        self.rng = np.random.default_rng(seed)
+        self.links = {a: AreaLink(a, impairment.link(a, "downlink") if impairment else None) for a in machine.areas}
+        self.on_records = on_records
+        self.counters: collections.Counter[str] = collections.Counter()
+        self.abort_reason: str | None = None
+        self.stop_reason: str | None = None
+        self.address: tuple[str, int] | None = None
+        self.started_wall: float | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._transport: asyncio.DatagramTransport | None = None
+        self._timer: DeadlineTimer | None = None
+        self._sender: ImpairedSender | None = None
+        self._done = asyncio.Event()
+
+    # -- lifecycle -------------------------------------------------------------------------------
+    async def start(self, host: str, port: int) -> tuple[str, int]:
+        """Bind ``host:port`` (0: any free port), start the machine; returns the bound address."""
+        loop = asyncio.get_running_loop()
+        self._loop = loop
+        self._sender = ImpairedSender(loop, start_s=loop.time(), rng=self.rng)
+        transport, _ = await loop.create_datagram_endpoint(lambda: _Endpoint(self), local_addr=(host, port))
+        self._transport = transport
+        self._sender.attach(transport)
+        self._timer = DeadlineTimer(loop, self._on_timer)
+        sock = transport.get_extra_info("sockname")
+        self.address = (str(sock[0]), int(sock[1]))
+        now = loop.time()
+        self.machine.wall_minus_mono_s = time.time() - now
+        self.started_wall = time.time()
+        self._execute(self.machine.start(now))
+        return self.address
+
+    @property
+    def done(self) -> bool:
+        return self._done.is_set()
+
+    async def wait(self, timeout_s: float | None = None) -> bool:
+        """Wait for the end of the run (or an abort); False if ``timeout_s`` passed first."""
+        try:
+            await asyncio.wait_for(self._done.wait(), timeout_s)
+        except TimeoutError:
+            return False
+        return True
+
+    def abort(self, reason: str) -> None:
+        """End the run now (e.g. an agent process died): tell every known agent, stop the timer."""
+        if self._done.is_set():
+            return
+        self.abort_reason = reason
+        self._send_shutdown_to_all("aborted")
+        self._finish()
+
+    async def close(self, flush_s: float = 2.0) -> None:
+        """Give delayed datagrams (the last Shutdowns) ``flush_s`` to leave, then close the socket."""
+        if not self._done.is_set():
+            self._send_shutdown_to_all("interrupted")
+            self._finish()
+        if self._sender is not None:
+            await self._sender.flush(flush_s)
+            self._sender.cancel_pending()
+        if self._transport is not None:
+            self._transport.close()
+            self._transport = None
+
+    # -- inputs ----------------------------------------------------------------------------------
+    def datagram_received(self, data: bytes, addr: Address) -> None:
+        """One datagram from the socket. Nothing raised here ever leaves (counted instead)."""
+        if self._done.is_set():
+            return
+        self.counters["datagrams"] += 1
+        try:
+            got = self.codec.decode(data)
+            if got is None:
+                return
+            link = self.links.get(got.sender_id)
+            if link is None:  # the codec holds keys of our areas only, so this cannot happen
+                self.counters["unknown_area"] += 1
+                return
+            if link.addr != addr:
+                if link.addr is not None:
+                    self.counters["agent_moved"] += 1
+                link.addr = addr
+            link.uplink.add(len(data))
+            assert self._loop is not None
+            self._execute(self.machine.on_message(self._loop.time(), got.sender_id, got.message))
+        except Exception as exc:  # a bug must not kill the receive path; it is counted and logged once
+            self.counters["receive_error"] += 1
+            if self.counters["receive_error"] == 1:
+                log.warning("error while handling a datagram from %s (further ones only counted): %s", addr, exc,
+                            exc_info=log.isEnabledFor(logging.DEBUG))
+
+    def _on_timer(self, now: float) -> None:
+        if self._done.is_set():
+            return
+        try:
+            self._execute(self.machine.on_timer(now))
+        except Exception as exc:  # a failing machine cannot continue: end the run with a clear reason
+            log.warning("coordinator machine failed on its timer: %s", exc, exc_info=log.isEnabledFor(logging.DEBUG))
+            self.abort(f"internal error: {type(exc).__name__}: {exc}")
+
+    # -- actions ---------------------------------------------------------------------------------
+    def _execute(self, actions: list[Action]) -> None:
+        for action in actions:
+            if isinstance(action, Send):
+                self._send(action)
+            elif isinstance(action, Stop):
+                self.stop_reason = action.reason
+                self._finish()
+        self._drain()
+        if self._timer is not None and not self._done.is_set():
+            # wake at least once a second: the machine tolerates an early on_timer, and this covers a
+            # deadline it checks in on_timer without reporting it (the probe timeout while registering)
+            self._timer.arm(self.machine.next_deadline(), max_sleep_s=HEARTBEAT_S)
+
+    def _send(self, send: Send) -> None:
+        link = self.links.get(send.to)
+        if link is None or link.addr is None:
+            self.counters["no_address"] += 1
+            return
+        try:
+            data = self.codec.encode(send.message, to=send.to, iteration=send.iteration)
+        except ValueError:
+            self.counters["encode_error"] += 1
+            log.warning("cannot encode %s for area %s", type(send.message).__name__, send.to,
+                        exc_info=log.isEnabledFor(logging.DEBUG))
+            return
+        link.downlink.add(len(data))
+        assert self._sender is not None
+        self._sender.send(data, link.addr, link.model)
+
+    def _send_shutdown_to_all(self, reason: str) -> None:
+        for a in sorted(self.links):
+            for _ in range(2):
+                self._send(Send(a, Shutdown(reason=reason)))
+
+    def _drain(self) -> None:
+        its, ars = self.machine.drain_records()
+        if (its or ars) and self.on_records is not None:
+            self.on_records(its, ars)
+
+    def _finish(self) -> None:
+        if self._timer is not None:
+            self._timer.cancel()
+        self._drain()
+        self._done.set()
+
+    # -- reporting -------------------------------------------------------------------------------
+    def packet_bytes(self) -> dict[str, Any]:
+        """Sizes as the simulator reports them: "0" the coordinator's datagrams, "N" agent N's."""
+        out: dict[str, Any] = {}
+        down = merged_range(link.downlink for link in self.links.values())
+        if down:
+            out["0"] = down
+        for a, link in sorted(self.links.items()):
+            if link.uplink.count:
+                out[str(a)] = link.uplink.as_dict()
+        return out
+
+    def packet_bytes_by_area(self) -> dict[str, dict[str, Any]]:
+        return {str(a): {"downlink": link.downlink.as_dict(), "uplink": link.uplink.as_dict()}
+                for a, link in sorted(self.links.items())}
+
+    def agent_addresses(self) -> dict[str, str | None]:
+        return {str(a): None if link.addr is None else f"{link.addr[0]}:{link.addr[1]}"
+                for a, link in sorted(self.links.items())}
+
+    def timer_spins(self) -> int:
+        return self._timer.spins if self._timer is not None else 0
+
+    def shim_stats(self) -> dict[str, int]:
+        return self._sender.stats.as_dict() if self._sender is not None else {}
+
+
+ListeningFn = Callable[[LiveCoordinator], None]
+
+
+async def run_coordinator(
+    case: PreparedCase,
+    policy: ThresholdPolicy,
+    keys: Mapping[int, bytes],
+    *,
+    host: str = "127.0.0.1",
+    port: int = 0,
+    impairment: Impairment | None = None,
+    seed: int | None = None,
+    out_dir: str | Path | None = None,
+    progress: ProgressFn | None = None,
+    on_listening: ListeningFn | None = None,
+    settings: CoordinatorSettings | None = None,
+    max_wall_s: float | None = None,
+) -> dict[str, Any]:
+    """One live run of a prepared case: bind, wait for the agents, iterate, finish; returns the summary.
+
+    With ``out_dir`` the same files as ``extods sim`` are written there (iterations.csv and
+    area_iterations.csv as the run goes, summary.json and setpoints.csv at the end). ``on_listening``
+    is called with the bound node before any agent can have registered (to start local agents).
+    """
+    wall_start = time.perf_counter()
+    machine = make_machine(case, policy, settings)
+    writer = TraceWriter(out_dir) if out_dir is not None else None
+    t_cc: list[float] = []
+    total = [0.0]
+
+    def on_records(its: list[IterationRecord], ars: list[AreaIterationRecord]) -> None:
+        for r in its:
+            t_cc.append(r.t_cc_s)
+            total[0] += r.t_k_s
+            if progress is not None:
+                progress(r, machine)
+        if writer is not None:
+            writer.write(its, ars)
+
+    node = LiveCoordinator(machine, keys, impairment=impairment, seed=seed, on_records=on_records)
+    try:
+        await node.start(host, port)
+        if on_listening is not None:
+            on_listening(node)
+        if not await node.wait(max_wall_s):
+            node.abort(f"no result within the {max_wall_s:g} s wall-time limit")
+        await node.close()
+    finally:
+        if not node.done:  # cancelled (Ctrl-C): tell the agents, keep what was written
+            await asyncio.shield(node.close(flush_s=0.2))
+        if writer is not None:
+            writer.close()
+    summary = live_summary(case, node, total_time_s=total[0], t_cc_s=t_cc, wall_s=time.perf_counter() - wall_start,
+                           seed=seed)
+    if out_dir is not None:
+        write_json(Path(out_dir) / "summary.json", summary)
+        write_setpoints_csv(Path(out_dir) / "setpoints.csv", setpoint_rows(case, machine))
+    return summary
+
+
+def live_summary(case: PreparedCase, node: LiveCoordinator, *, total_time_s: float, t_cc_s: list[float],
+                 wall_s: float, seed: int | None = None) -> dict[str, Any]:
+    """summary.json of a live run: ``build_summary`` (mode "live") plus what only a live run knows."""
+    machine = node.machine
+    run_s = None
+    if machine.started_iterating_at is not None and node._loop is not None:
+        run_s = node._loop.time() - machine.started_iterating_at
+    extra: dict[str, Any] = {
+        "case": case.config.name,
+        "seed": seed,
+        "impairment": node.impairment.describe() if node.impairment is not None else None,
+        "event_loop": loop_name(),
+        "listen": None if node.address is None else f"{node.address[0]}:{node.address[1]}",
+        "agents": node.agent_addresses(),
+        "wall_time_s": wall_s,
+        "iterating_wall_s": run_s,
+        "datagrams_lost_in_network": node.shim_stats().get("lost", 0),
+        "drops": counter_dict(node.codec.drops),
+        "packet_bytes": node.packet_bytes(),
+        "packet_bytes_by_area": node.packet_bytes_by_area(),
+        "shim": node.shim_stats(),
+        "runtime_counters": counter_dict(node.counters) | ({"timer_spins": node.timer_spins()}
+                                                           if node.timer_spins() else {}),
+    }
+    summary = build_summary(
+        mode="live",
+        machine=machine,
+        total_time_s=total_time_s,
+        t_cc_s=t_cc_s,
+        area_sizes=area_sizes(case),
+        centralized_objective=centralized_objective(case),
+        extra=extra,
+    )
+    if node.abort_reason is not None and machine.outcome is None:
+        summary["status"] = "aborted"
+        summary["message"] = node.abort_reason
+    return summary

@@ -1,0 +1,68 @@
+"""Glue between a finished coordinator machine and the result files, shared by live commands and the bench.
+
+The simulator has the same glue inline (``Simulation.setpoint_rows`` / ``_summary``); these functions
+are written so that it could use them too (they belong next to ``extods.results.summary``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping
+
+from extods.case import PreparedCase
+from extods.protocol.coordinator import CoordinatorMachine
+
+
+def area_sizes(case: PreparedCase) -> dict[int, tuple[int, int]]:
+    """``{area: (buses, pvs)}`` of the case's partition, as ``build_summary`` wants it."""
+    return {a.area: (len(a.buses), len(a.pvs)) for a in case.partition.areas}
+
+
+def setpoint_rows(case: PreparedCase, machine: CoordinatorMachine) -> list[tuple[str, str, str, float, float]]:
+    """The final setpoints of every area as setpoints.csv rows (pv, bus, phase, p_kw, q_kvar)."""
+    bus_of = {pv.name: pv.bus for pv in case.feeder.pvs}
+    rows = []
+    for a in sorted(machine.areas):
+        for pv, phase, p, q in machine.setpoints_of(a):
+            rows.append((pv, bus_of.get(pv, ""), phase, p, q))
+    return rows
+
+
+def centralized_objective(case: PreparedCase) -> float | None:
+    """The centralized optimum (the accuracy benchmark), None when it is not solved to optimality."""
+    central = case.centralized
+    return central.objective if central.ok else None
+
+
+class SizeRange:
+    """Running min/max of datagram sizes (bytes)."""
+
+    __slots__ = ("count", "max_bytes", "min_bytes")
+
+    def __init__(self) -> None:
+        self.count = 0
+        self.min_bytes = 0
+        self.max_bytes = 0
+
+    def add(self, size: int) -> None:
+        if self.count == 0 or size < self.min_bytes:
+            self.min_bytes = size
+        if size > self.max_bytes:
+            self.max_bytes = size
+        self.count += 1
+
+    def as_dict(self) -> dict[str, int]:
+        return {"min_bytes": self.min_bytes, "max_bytes": self.max_bytes, "count": self.count}
+
+
+def merged_range(ranges: Iterable[SizeRange]) -> dict[str, int] | None:
+    """One min/max over several ranges (None when none saw a datagram)."""
+    seen = [r for r in ranges if r.count]
+    if not seen:
+        return None
+    return {"min_bytes": min(r.min_bytes for r in seen), "max_bytes": max(r.max_bytes for r in seen),
+            "count": sum(r.count for r in seen)}
+
+
+def counter_dict(counter: Mapping[str, int]) -> dict[str, int]:
+    """A plain dict of the non-zero counts, sorted by name."""
+    return {k: int(v) for k, v in sorted(counter.items()) if v}

@@ -1,0 +1,99 @@
+"""User-space impairment at the datagram layer (DESIGN.md section 7): the sender holds the link model.
+
+No kernel network emulator is needed: every datagram an endpoint sends goes through the
+``LinkModel`` of its link (coordinator: the downlink of the destination area; agent: its uplink),
+which answers with the delays of the copies that arrive (``[]`` lost, two delays duplicated, a held
+back copy reordered). Each copy is handed to the socket after its delay with ``loop.call_later``;
+zero delay sends at once. ``now_s`` for schedules is seconds since this sender started.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from dataclasses import dataclass
+
+import numpy as np
+
+from extods.impairment import LinkModel
+
+Address = tuple  # (host, port) or (host, port, flowinfo, scope_id)
+
+
+@dataclass
+class SendStats:
+    """What the shim did with the datagrams offered to it."""
+
+    offered: int = 0
+    lost: int = 0
+    copies: int = 0
+    delayed: int = 0
+    send_errors: int = 0
+
+    def as_dict(self) -> dict[str, int]:
+        return {"offered": self.offered, "lost": self.lost, "copies": self.copies, "delayed": self.delayed,
+                "send_errors": self.send_errors}
+
+
+class ImpairedSender:
+    """Sends datagrams on one transport, each through an optional link model."""
+
+    def __init__(self, loop: asyncio.AbstractEventLoop, *, start_s: float, rng: np.random.Generator) -> None:
+        self._loop = loop
+        self._start_s = start_s
+        self._rng = rng
+        self._transport: asyncio.DatagramTransport | None = None
+        self._pending: dict[int, asyncio.TimerHandle] = {}
+        self._next_id = 0
+        self.stats = SendStats()
+
+    def attach(self, transport: asyncio.DatagramTransport) -> None:
+        self._transport = transport
+
+    @property
+    def pending(self) -> int:
+        """Delayed copies not yet handed to the socket."""
+        return len(self._pending)
+
+    def send(self, data: bytes, addr: Address, link: LinkModel | None) -> None:
+        """Send ``data`` to ``addr`` as the link model says (``None``: ideal, at once)."""
+        self.stats.offered += 1
+        if link is None:
+            self._sendto(data, addr)
+            return
+        delays = link.transmit(self._loop.time() - self._start_s, self._rng)
+        if not delays:
+            self.stats.lost += 1
+            return
+        for d in delays:
+            if d <= 0.0:
+                self._sendto(data, addr)
+            else:
+                self.stats.delayed += 1
+                self._next_id += 1
+                self._pending[self._next_id] = self._loop.call_later(d, self._send_later, self._next_id, data, addr)
+
+    def _send_later(self, ident: int, data: bytes, addr: Address) -> None:
+        self._pending.pop(ident, None)
+        self._sendto(data, addr)
+
+    def _sendto(self, data: bytes, addr: Address) -> None:
+        transport = self._transport
+        if transport is None or transport.is_closing():
+            self.stats.send_errors += 1
+            return
+        try:
+            transport.sendto(data, addr)
+            self.stats.copies += 1
+        except OSError:  # e.g. no route: the datagram is lost like any other
+            self.stats.send_errors += 1
+
+    async def flush(self, timeout_s: float) -> None:
+        """Wait (at most ``timeout_s``) until every delayed copy has been handed to the socket."""
+        deadline = self._loop.time() + timeout_s
+        while self._pending and self._loop.time() < deadline:
+            await asyncio.sleep(0.01)
+
+    def cancel_pending(self) -> None:
+        for handle in self._pending.values():
+            handle.cancel()
+        self._pending.clear()

@@ -1,0 +1,203 @@
+"""Staying alive: a killed and restarted agent, junk on the coordinator's port, a restarted coordinator.
+
+Every process is real (``extods-coordinator`` and ``extods-agent``), every datagram goes over UDP on
+127.0.0.1, and every wait has a bound, so a hang fails the test instead of blocking the suite.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import select
+import socket
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from extods.wire.codec import Codec
+from extods.wire.keys import load_key, make_key
+from extods.wire.messages import Hello, LocalUpdate
+from test_live import (
+    AREAS,
+    RUN_TIMEOUT_S,
+    Live,
+    count_rows,
+    live,
+    sim_reference,
+    summary_of,
+    wait_for,
+    write_case,
+    write_impairment,
+)
+
+pytestmark = pytest.mark.slow
+__all__ = ["live"]  # the fixture, shared with test_live.py
+
+# Every area computes for this long, so a run lasts a few seconds and can be disturbed in the middle.
+COMPUTE = """
+[defaults]
+compute = {{ dist = "constant", value_s = {t_lo_s} }}
+"""
+
+
+def _iterations(out: Path) -> int:
+    return count_rows(out / "iterations.csv")
+
+
+def test_killed_agent_restarts_rejoins_and_the_run_converges(tmp_path: Path, live: Live) -> None:
+    config = write_case(tmp_path)
+    imp = write_impairment(tmp_path, COMPUTE.format(t_lo_s=0.03))
+    live.make_keys(config)
+    out = tmp_path / "out"
+    coordinator, port = live.coordinator(config, out, "--threshold", "0.15", "--impairment", str(imp))
+    for a in range(1, AREAS + 1):
+        live.agent(a, port, impairment=imp)
+    wait_for(lambda: _iterations(out) >= 5, 60, "the first iterations", children=live.children)
+    killed = live.agents[3]
+    assert killed.kill() is not None  # SIGKILL: no goodbye
+    k_killed = _iterations(out)
+    wait_for(lambda: _iterations(out) >= k_killed + 3, 30, "iterations without area 3", children=live.children)
+    assert coordinator.poll() is None, "the run must not end while an area is missing"
+    restarted = live.agent(3, port, impairment=imp, tag="-restarted")
+    assert coordinator.wait(RUN_TIMEOUT_S) == 0, coordinator.log_text()
+    summary = summary_of(out)
+    assert summary["converged"]
+    assert summary["coordinator_counters"].get("reregistered", 0) >= 1
+    area3 = next(a for a in summary["areas"] if a["area"] == 3)
+    assert area3["lost"] >= 3 and area3["lu_percent"] > 0
+    assert "registered with" in restarted.log_text()
+    assert restarted.wait(20) == 0 and "exiting (shutdown: converged)" in restarted.log_text()
+    reference = sim_reference(config)
+    assert math.isclose(summary["objective"], reference["objective"], rel_tol=1e-3)
+
+
+class Relay:
+    """A UDP relay between one agent and the coordinator that keeps copies of the agent's datagrams."""
+
+    def __init__(self, coordinator_port: int) -> None:
+        self.target = ("127.0.0.1", coordinator_port)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.port = self.sock.getsockname()[1]
+        self.agent_addr: tuple[str, int] | None = None
+        self.captured: list[bytes] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._pump, daemon=True)
+        self._thread.start()
+
+    def _pump(self) -> None:
+        while not self._stop.is_set():
+            ready, _, _ = select.select([self.sock], [], [], 0.05)
+            if not ready:
+                continue
+            data, addr = self.sock.recvfrom(65535)
+            if addr == self.target:
+                if self.agent_addr is not None:
+                    self.sock.sendto(data, self.agent_addr)
+            else:
+                self.agent_addr = addr
+                self.captured.append(data)
+                self.sock.sendto(data, self.target)
+
+    def replay(self, datagrams: list[bytes]) -> None:
+        for data in datagrams:
+            self.sock.sendto(data, self.target)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(2)
+        self.sock.close()
+
+
+def test_junk_on_the_coordinator_port_is_dropped_counted_and_harmless(tmp_path: Path, live: Live) -> None:
+    config = write_case(tmp_path)
+    imp = write_impairment(tmp_path, COMPUTE.format(t_lo_s=0.04))
+    live.make_keys(config)
+    out = tmp_path / "out"
+    coordinator, port = live.coordinator(config, out, "--policy", "wait-all", "--impairment", str(imp))
+    relay = Relay(port)
+    try:
+        live.agent(1, relay.port, impairment=imp)
+        for a in range(2, AREAS + 1):
+            live.agent(a, port, impairment=imp)
+        wait_for(lambda: _iterations(out) >= 5, 60, "the first iterations", children=live.children)
+
+        key1 = load_key(live.keys / "area-1.key")
+        n = 9
+        update = LocalUpdate(iteration=3, gamma=np.ones(n), t2=1.0, t3=1.0, t_lo_s=0.01, status="Solved",
+                             objective=0.0, pv=np.zeros(0))
+        junk = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        target = ("127.0.0.1", port)
+        sent = {"bad_tag": 0, "truncated": 0, "duplicate": 0, "stale": 0, "wrong_session": 0}
+        # forged: a well-formed datagram tagged with a key the coordinator does not have
+        forger = Codec(sender_id=1, keys={1: make_key()}, session_id=0)
+        for _ in range(5):
+            junk.sendto(forger.encode(update, to=0), target)
+            sent["bad_tag"] += 1
+        # the right key but another session
+        other = Codec(sender_id=1, keys={1: key1}, session_id=12345)
+        for _ in range(5):
+            junk.sendto(other.encode(update, to=0), target)
+            sent["wrong_session"] += 1
+        # the right key and an old sequence number (a replay from long ago)
+        old = Codec(sender_id=1, keys={1: key1}, session_id=0, initial_seq=1)
+        for _ in range(5):
+            junk.sendto(old.encode(Hello(area=1, nonce=1, agent_version="x"), to=0), target)
+            sent["stale"] += 1
+        # real datagrams of agent 1, captured on the way and sent again (replayed), then cut short
+        captured = list(relay.captured[-8:])
+        relay.replay(captured)
+        sent["duplicate"] += len(captured)
+        for data in captured[:4]:
+            junk.sendto(data[:30], target)
+            sent["truncated"] += 1
+            junk.sendto(data[:-1], target)
+            sent["bad_tag"] += 1
+        # random bytes of every length class
+        rng = np.random.default_rng(5)
+        for size in (0, 1, 10, 42, 43, 100, 600, 1400, 9000):
+            junk.sendto(os.urandom(size) if size else b"", target)
+        for _ in range(50):
+            junk.sendto(rng.bytes(int(rng.integers(1, 1500))), target)
+        junk.close()
+        assert coordinator.wait(RUN_TIMEOUT_S) == 0, coordinator.log_text()
+    finally:
+        relay.close()
+    summary = summary_of(out)
+    drops = summary["drops"]
+    for reason, count in sent.items():
+        assert drops.get(reason, 0) >= count, (reason, drops)
+    assert sum(drops.values()) >= sum(sent.values()) + 50
+    assert summary["runtime_counters"].get("receive_error", 0) == 0
+    reference = sim_reference(config)
+    assert summary["converged"] and summary["iterations"] == reference["iterations"]
+    assert math.isclose(summary["objective"], reference["objective"], rel_tol=1e-6)
+    assert "Traceback" not in coordinator.log_text()
+
+
+def test_restarted_coordinator_is_found_by_agents_that_stay(tmp_path: Path, live: Live) -> None:
+    config = write_case(tmp_path)
+    imp = write_impairment(tmp_path, COMPUTE.format(t_lo_s=0.05))
+    live.make_keys(config)
+    first_out = tmp_path / "first"
+    first, port = live.coordinator(config, first_out, "--policy", "wait-all", "--impairment", str(imp),
+                                   name="coordinator-1")
+    agents = [live.agent(a, port, impairment=imp, stay=True, silence_s=1.0) for a in range(1, AREAS + 1)]
+    wait_for(lambda: _iterations(first_out) >= 5, 60, "the first iterations", children=live.children)
+    first.kill()  # the agents hear nothing more, say Hello again after 1 s of silence
+    second_out = tmp_path / "second"
+    second, second_port = live.coordinator(config, second_out, "--policy", "wait-all", "--impairment", str(imp),
+                                           port=port, name="coordinator-2")
+    assert second_port == port
+    assert second.wait(RUN_TIMEOUT_S) == 0, second.log_text()
+    summary = summary_of(second_out)
+    reference = sim_reference(config)
+    assert summary["converged"] and summary["iterations"] == reference["iterations"]
+    assert math.isclose(summary["objective"], reference["objective"], rel_tol=1e-6)
+    for agent in agents:
+        wait_for(lambda agent=agent: "waiting for the next one" in agent.log_text(), 20,
+                 f"{agent.name} to finish its run", children=[agent])
+        assert agent.poll() is None  # --stay: still there for the next run
+        assert agent.log_text().count("registered with") == 2

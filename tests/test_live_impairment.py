@@ -1,0 +1,117 @@
+"""Live runs under user-space impairment: thresholds against slow areas, random loss, clock offsets.
+
+Real processes and UDP on 127.0.0.1 (``extods run``); the impairment is scaled down from the paper's
+regime so that a run takes seconds.
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+from pathlib import Path
+
+import pytest
+
+from test_live import (
+    AREAS,
+    count_rows,
+    extods,
+    read_csv,
+    run_cmd,
+    sim_reference,
+    summary_of,
+    write_case,
+    write_impairment,
+)
+
+pytestmark = pytest.mark.slow
+
+# Area 1 (the largest) computes for 80 ms, the others for 10 ms; a few ms of delay each way.
+SLOW_AREA_1 = """
+[defaults]
+downlink = { dist = "uniform", low_s = 0.002, high_s = 0.006 }
+uplink = { dist = "uniform", low_s = 0.002, high_s = 0.006 }
+compute = { dist = "constant", value_s = 0.010 }
+
+[areas.1]
+compute = { dist = "constant", value_s = 0.080 }
+"""
+
+
+def _run(tmp_path: Path, config: Path, impairment: Path, *policy: str, name: str = "out") -> tuple[int, Path]:
+    out = tmp_path / name
+    res = run_cmd(extods("run", "--config", str(config), *policy, "--impairment", str(impairment), "--out", str(out),
+                         "--quiet"))
+    assert "Traceback" not in res.stderr, res.stderr
+    return res.returncode, out
+
+
+def test_static_threshold_below_the_slowest_area_does_not_converge(tmp_path: Path) -> None:
+    max_iter = 15
+    config = write_case(tmp_path, max_iter=max_iter)
+    imp = write_impairment(tmp_path, SLOW_AREA_1)
+    code, out = _run(tmp_path, config, imp, "--threshold", "0.04")
+    assert code == 1
+    summary = summary_of(out)
+    assert summary["status"] == "max_iter" and summary["iterations"] == max_iter and not summary["converged"]
+    areas = {a["area"]: a for a in summary["areas"]}
+    assert areas[1]["lu_percent"] == 0.0  # its D (> 80 ms) is always above the 40 ms window
+    assert areas[1]["late"] + areas[1]["lost"] == max_iter
+    assert areas[2]["lu_percent"] > 50 and areas[3]["lu_percent"] > 50
+    rows = read_csv(out / "area_iterations.csv")
+    assert {r["outcome"] for r in rows if r["area"] == "1"} <= {"late", "lost"}
+    assert all(float(r["t_lo_s"]) >= 0.080 for r in rows if r["area"] == "1" and r["outcome"] == "late")
+
+
+def test_static_threshold_comfortably_above_the_slowest_area_converges(tmp_path: Path) -> None:
+    config = write_case(tmp_path)
+    imp = write_impairment(tmp_path, SLOW_AREA_1)
+    code, out = _run(tmp_path, config, imp, "--threshold", "0.25")
+    assert code == 0
+    summary = summary_of(out)
+    assert summary["converged"]
+    reference = sim_reference(config)
+    assert math.isclose(summary["objective"], reference["objective"], rel_tol=1e-3)
+    # the modelled compute time is what the agents report
+    rows = [r for r in read_csv(out / "area_iterations.csv") if r["area"] == "1" and r["t_lo_s"]]
+    assert rows and min(float(r["t_lo_s"]) for r in rows) >= 0.080
+
+
+def test_ten_percent_random_loss_on_every_link_converges_with_a_static_threshold(tmp_path: Path) -> None:
+    config = write_case(tmp_path)
+    imp = write_impairment(tmp_path, '[defaults]\nloss = { kind = "random", p = 0.1 }\n')
+    code, out = _run(tmp_path, config, imp, "--threshold", "0.05")
+    assert code == 0
+    summary = summary_of(out)
+    assert summary["converged"]
+    assert summary["datagrams_lost_in_network"] > 0  # the downlinks really lost datagrams
+    assert sum(a["lost"] for a in summary["areas"]) > 0  # and updates went missing
+    reference = sim_reference(config)
+    assert math.isclose(summary["objective"], reference["objective"], rel_tol=1e-3)
+
+
+def test_agent_clock_offset_is_recovered_and_delays_split_right(tmp_path: Path) -> None:
+    offset_s, one_way_s = 2.5, 0.020
+    config = write_case(tmp_path)
+    imp = write_impairment(tmp_path, f"""
+[defaults]
+downlink = {{ dist = "constant", value_s = {one_way_s} }}
+uplink = {{ dist = "constant", value_s = {one_way_s} }}
+
+[areas.2]
+clock_offset_s = {offset_s}
+""")
+    code, out = _run(tmp_path, config, imp, "--policy", "wait-all")
+    assert code == 0
+    summary = summary_of(out)
+    offsets = {a["area"]: a["clock_offset_s"] for a in summary["areas"]}
+    assert abs(offsets[2] - offset_s) < 1e-3
+    assert abs(offsets[1]) < 1e-3 and abs(offsets[3]) < 1e-3
+    rows = read_csv(out / "area_iterations.csv")
+    assert count_rows(out / "area_iterations.csv") == AREAS * summary["iterations"]
+    for area in ("1", "2", "3"):
+        dd = statistics.median(float(r["dd_s"]) for r in rows if r["area"] == area)
+        du = statistics.median(float(r["du_s"]) for r in rows if r["area"] == area)
+        # without the offset correction area 2 would show dd ~ 2.52 s and du ~ -2.48 s
+        assert one_way_s - 0.002 < dd < one_way_s + 0.008, (area, dd)
+        assert one_way_s - 0.002 < du < one_way_s + 0.008, (area, du)
