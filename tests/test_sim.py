@@ -69,7 +69,8 @@ def test_wait_all_iterates_do_not_depend_on_timing(case):
     slow = Simulation(case, make_policy("wait-all"), load_impairment(LTE), seed=4).run()
     assert slow["iterations"] == ideal["iterations"]
     assert slow["objective"] == pytest.approx(ideal["objective"], rel=1e-9)
-    assert slow["total_time_s"] > 50 * ideal["total_time_s"]
+    # in virtual time every iteration waits for area 5's modelled ~0.12 s solve plus its RTT
+    assert slow["total_time_s"] > 0.15 * slow["iterations"]
 
 
 def test_static_threshold_below_the_slowest_area_never_converges(short_case):
