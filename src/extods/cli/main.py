@@ -20,6 +20,7 @@ COMMAND_MODULES = (
     "extods.cli.sim_cmds",
     "extods.cli.run_cmds",
     "extods.cli.experiment_cmds",
+    "extods.cli.plot_cmds",
 )
 
 
