@@ -202,3 +202,18 @@ def test_area_problem_reports_bad_input_instead_of_raising():
     sol = problem.solve(np.ones(3), np.zeros(3))  # wrong length
     assert not sol.ok and sol.status == "BadInput"
     assert model.n_nodes == 274
+
+
+def test_lindist3flow_matches_opendss_on_the_small_test_feeder(tmp_path):
+    """Delta load, regulator, in-line transformer off its nominal tap, open switch, 1- and 2-phase laterals."""
+    import warnings
+
+    from dss_cases import write_small_feeder
+    from extods.feeder.dss_import import import_dss
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        feeder = import_dss(write_small_feeder(tmp_path), open_switches=["tie"])
+    assert any(b.kind == "transformer" and b.taps for b in feeder.branches), "the case exercises a transformer tap"
+    worst, _ = lindist_error(feeder)
+    assert worst <= 0.01

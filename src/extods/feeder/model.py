@@ -90,7 +90,7 @@ class Branch(_Strict):
     b_us: Matrix3 | None = None
     closed: bool = True
     taps: dict[Phase, float] | None = Field(
-        None, description="regulator: fixed voltage ratio to/from per phase, 1.0 = neutral"
+        None, description="fixed to/from voltage ratio per phase (regulators, off-nominal transformers), 1.0 = neutral"
     )
     transformer: TransformerData | None = None
 

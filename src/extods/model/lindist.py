@@ -239,7 +239,7 @@ def build_model(
             z = np.zeros_like(z)
         m_p, m_q = drop_matrices(z, br.phases)
         for a, phase in enumerate(br.phases):
-            ratio_sq = (br.taps or {}).get(phase, 1.0) ** 2 if br.kind == "regulator" else 1.0
+            ratio_sq = (br.taps or {}).get(phase, 1.0) ** 2  # regulators, and transformers off their nominal tap
             entries = [(node_index[(br.to_bus, phase)], 1.0), (node_index[(br.from_bus, phase)], -ratio_sq)]
             for c, other in enumerate(br.phases):
                 entries.append((p_off + flow_index[(br.name, other)], m_p[a, c]))
