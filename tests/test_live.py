@@ -7,6 +7,7 @@ starting the commands as processes with a hard timeout each).
 from __future__ import annotations
 
 import csv
+import functools
 import json
 import math
 import os
@@ -198,12 +199,22 @@ def live(tmp_path: Path):
 
 def sim_reference(config: Path, policy: str = "wait-all") -> dict[str, Any]:
     """The virtual-time run of the same case (``extods sim``'s engine, in this process)."""
+    return _sim_reference(config.read_text(encoding="utf-8"), policy)
+
+
+@functools.lru_cache(maxsize=8)
+def _sim_reference(text: str, policy: str) -> dict[str, Any]:  # keyed by the config's text (paths are absolute)
+    import tempfile
+
     from extods.case import prepare_case
     from extods.config import load_config
     from extods.policy import make_policy, parse_policy_spec
     from extods.sim.runner import Simulation
 
-    case = prepare_case(load_config(config))
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "case.toml"
+        path.write_text(text, encoding="utf-8")
+        case = prepare_case(load_config(path))
     name, params = parse_policy_spec(policy)
     return Simulation(case, make_policy(name, **params)).run()
 

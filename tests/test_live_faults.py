@@ -201,3 +201,42 @@ def test_restarted_coordinator_is_found_by_agents_that_stay(tmp_path: Path, live
                  f"{agent.name} to finish its run", children=[agent])
         assert agent.poll() is None  # --stay: still there for the next run
         assert agent.log_text().count("registered with") == 2
+
+
+def _processes_mentioning(text: str) -> list[int]:
+    """PIDs of live processes whose command line contains ``text`` (Linux /proc)."""
+    pids = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            state = next((ln for ln in (entry / "status").read_text().splitlines() if ln.startswith("State:")), "")
+        except OSError:
+            continue
+        if text in cmdline and "zombie" not in state:
+            pids.append(int(entry.name))
+    return pids
+
+
+def test_interrupted_run_stops_every_agent_it_started(tmp_path: Path) -> None:
+    import signal
+
+    from extods.net.launch import spawn
+    from test_live import extods
+
+    config = write_case(tmp_path)
+    # every area is late for the 10 ms window, so the run would go on for 1000 iterations
+    imp = write_impairment(tmp_path, COMPUTE.format(t_lo_s=0.05))
+    out = tmp_path / "out"
+    run = spawn(extods("run", "--config", str(config), "--threshold", "0.01", "--impairment", str(imp),
+                       "--out", str(out)), name="extods-run", log_path=tmp_path / "run.log")
+    try:
+        wait_for(lambda: _iterations(out) >= 3, 60, "the run to iterate", children=[run])
+        assert len(_processes_mentioning(str(out / "keys"))) == AREAS  # one agent per area
+        os.kill(run.pid, signal.SIGINT)  # Ctrl-C
+        assert run.wait(30) == 130, run.log_text()
+    finally:
+        run.stop()
+    wait_for(lambda: not _processes_mentioning(str(out / "keys")), 10, "the agents to be gone")
+    assert "Traceback" not in run.log_text()

@@ -115,3 +115,21 @@ clock_offset_s = {offset_s}
         # without the offset correction area 2 would show dd ~ 2.52 s and du ~ -2.48 s
         assert one_way_s - 0.002 < dd < one_way_s + 0.008, (area, dd)
         assert one_way_s - 0.002 < du < one_way_s + 0.008, (area, du)
+
+
+def test_duplicated_and_reordered_datagrams_change_nothing_but_the_counters(tmp_path: Path) -> None:
+    config = write_case(tmp_path)
+    imp = write_impairment(tmp_path, """
+[defaults]
+downlink = { dist = "uniform", low_s = 0.001, high_s = 0.004 }
+uplink = { dist = "uniform", low_s = 0.001, high_s = 0.004 }
+duplicate_p = 0.3
+reorder = { p = 0.3, extra_s = 0.01 }
+""")
+    code, out = _run(tmp_path, config, imp, "--policy", "wait-all")
+    assert code == 0
+    summary = summary_of(out)
+    assert summary["drops"].get("duplicate", 0) > 0  # the second copies, refused by the replay window
+    reference = sim_reference(config)
+    assert summary["iterations"] == reference["iterations"]
+    assert math.isclose(summary["objective"], reference["objective"], rel_tol=1e-6)

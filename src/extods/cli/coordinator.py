@@ -36,6 +36,7 @@ class LiveSetup:
     impairment: Any  # Impairment | None
     impairment_path: Path | None
     seed: int
+    max_wall_s: float | None = None
 
 
 def add_live_args(p: argparse.ArgumentParser) -> None:
@@ -45,6 +46,8 @@ def add_live_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--impairment", help="impairment TOML (delays, loss, compute, clock offsets) applied in user "
                                         "space; live runs use none unless given")
     p.add_argument("--seed", type=int, help="seed of the impairment's random draws (default: the config's)")
+    p.add_argument("--max-time", type=float, metavar="S",
+                   help="end the run after S seconds of wall time whatever its state (reported as aborted)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
 
 
@@ -68,7 +71,10 @@ def prepare_live(args: argparse.Namespace) -> LiveSetup:
         except ValueError as exc:
             raise usage_error(f"{args.impairment}: {exc}") from None
     path = Path(args.impairment).resolve() if args.impairment else None
-    return LiveSetup(cfg, case, policy, impairment, path, args.seed if args.seed is not None else cfg.seed)
+    max_wall_s = getattr(args, "max_time", None)
+    if max_wall_s is not None and not max_wall_s > 0:
+        raise usage_error(f"--max-time {max_wall_s}: must be > 0")
+    return LiveSetup(cfg, case, policy, impairment, path, args.seed if args.seed is not None else cfg.seed, max_wall_s)
 
 
 def run_live(setup: LiveSetup, keys: dict[int, bytes], *, host: str, port: int, out: Path, quiet: bool,
@@ -81,7 +87,7 @@ def run_live(setup: LiveSetup, keys: dict[int, bytes], *, host: str, port: int, 
     try:
         summary = run(run_coordinator(setup.case, setup.policy, keys, host=host, port=port,
                                       impairment=setup.impairment, seed=setup.seed, out_dir=out, progress=progress,
-                                      on_listening=on_listening))
+                                      on_listening=on_listening, max_wall_s=setup.max_wall_s))
     except OSError as exc:
         raise usage_error(f"cannot listen on udp {host}:{port}: {exc.strerror or exc}") from None
     finally:

@@ -11,11 +11,12 @@ from __future__ import annotations
 import argparse
 import asyncio
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from extods.cli.common import usage_error
-from extods.cli.coordinator import add_live_args, prepare_live, report, run_live
+from extods.cli.coordinator import LiveSetup, add_live_args, prepare_live, report, run_live
 from extods.cli.model_cmds import case_config
 
 AGENT_EXIT_GRACE_S = 5.0
@@ -43,24 +44,35 @@ async def _watch_agents(node: Any, agents: Any, logs: Path) -> None:
             node.abort(f"the agent of area {area} exited with status {rc} (see {logs / f'agent-{area}.log'})")
 
 
-def cmd_run(args: argparse.Namespace) -> int:
+@dataclass
+class LocalRun:
+    """A finished local run: its summary and the agent processes it started (ended by then)."""
+
+    summary: dict[str, Any]
+    agents: Any  # LocalAgents
+    out: Path
+
+
+def run_local(setup: LiveSetup, out: Path, *, quiet: bool = True, label: str = "run") -> LocalRun:
+    """Keys in out/keys, the coordinator in this process on 127.0.0.1, one agent process per area.
+
+    Every agent started is stopped before this returns, however the run ends (Ctrl-C included).
+    """
     from extods.net.keys import key_path, write_area_keys
     from extods.net.launch import LocalAgents, agent_command
 
-    setup = prepare_live(args)
     areas = sorted(setup.case.payloads)
-    out = Path(args.out)
     key_dir, logs = out / "keys", out / "logs"
     try:
         keys = write_area_keys(key_dir, areas, overwrite=True)
     except OSError as exc:
         raise usage_error(f"--out {out}: cannot write keys: {exc}") from None
     agents = LocalAgents()
-    watchers: list[asyncio.Task[None]] = []
+    watchers: list[asyncio.Task[None]] = []  # a reference keeps the task alive
 
     def on_listening(node: Any) -> None:
         host, port = node.address
-        if not args.quiet:
+        if not quiet:
             print(f"extods run: coordinator on udp {host}:{port}; starting {len(areas)} agents (logs in {logs})",
                   flush=True)
         for a in areas:
@@ -70,12 +82,19 @@ def cmd_run(args: argparse.Namespace) -> int:
         watchers.append(asyncio.get_running_loop().create_task(_watch_agents(node, agents, logs)))
 
     try:
-        summary = run_live(setup, keys, host="127.0.0.1", port=0, out=out, quiet=args.quiet,
-                           on_listening=on_listening, label="run")
+        summary = run_live(setup, keys, host="127.0.0.1", port=0, out=out, quiet=quiet, on_listening=on_listening,
+                           label=label)
         agents.wait_all(AGENT_EXIT_GRACE_S)  # they leave after the coordinator's Shutdown
     finally:
         agents.stop_all()
-    code = report(summary, out, "extods run")
+    return LocalRun(summary, agents, out)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    setup = prepare_live(args)
+    out = Path(args.out)
+    result = run_local(setup, out, quiet=args.quiet)
+    code = report(result.summary, out, "extods run")
     _plot(out)
     return code
 

@@ -118,6 +118,7 @@ class LiveCoordinator:
         self.stop_reason: str | None = None
         self.address: tuple[str, int] | None = None
         self.started_wall: float | None = None
+        self.stopped_at: float | None = None  # loop time of the end of the run
         self._loop: asyncio.AbstractEventLoop | None = None
         self._transport: asyncio.DatagramTransport | None = None
         self._timer: DeadlineTimer | None = None
@@ -251,6 +252,8 @@ class LiveCoordinator:
             self.on_records(its, ars)
 
     def _finish(self) -> None:
+        if self._loop is not None and self.stopped_at is None:
+            self.stopped_at = self._loop.time()
         if self._timer is not None:
             self._timer.cancel()
         self._drain()
@@ -348,8 +351,8 @@ def live_summary(case: PreparedCase, node: LiveCoordinator, *, total_time_s: flo
     """summary.json of a live run: ``build_summary`` (mode "live") plus what only a live run knows."""
     machine = node.machine
     run_s = None
-    if machine.started_iterating_at is not None and node._loop is not None:
-        run_s = node._loop.time() - machine.started_iterating_at
+    if machine.started_iterating_at is not None and node.stopped_at is not None:
+        run_s = node.stopped_at - machine.started_iterating_at
     extra: dict[str, Any] = {
         "case": case.config.name,
         "seed": seed,

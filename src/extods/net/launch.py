@@ -2,7 +2,9 @@
 
 Each agent is an ordinary ``extods-agent`` process (``python -m extods.cli.agent``) in a session and
 process group of its own, with its output in a log file. Stopping sends SIGTERM to the group, waits,
-then SIGKILL; reaping uses ``wait4`` so the peak RSS of the child is known afterwards.
+then SIGKILL. Reaping uses ``wait4``; its ``ru_maxrss`` is kept as ``peak_rss_kib`` but on Linux it
+also counts the parent's pages at fork time, so an agent's own figure (VmHWM, which it prints when it
+exits) is the one to quote.
 """
 
 from __future__ import annotations
