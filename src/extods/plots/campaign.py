@@ -34,7 +34,8 @@ from extods.plots.common import (
 @dataclass
 class CampaignData:
     path: Path
-    rows: list[dict[str, float]]  # rtt_scale, tlo_scale, rtt_max_s, t_lo_max_s, thr_star_s (NaN: none converged)
+    # rtt_scale, tlo_scale, rtt_max_s, t_lo_max_s, thr_star_s (NaN: none converged), edge (1: Thr* at a range end)
+    rows: list[dict[str, float]]
     fit: dict[str, Any] | None
 
     def fit_points(self) -> list[dict[str, Any]]:
@@ -42,11 +43,18 @@ class CampaignData:
         return [p for p in pts if isinstance(p, dict) and finite(p.get("thr_star_s")) and finite(p.get("predicted_s"))]
 
 
+def point_set(point: dict[str, Any]) -> str:
+    """``train`` or ``val``: fit.json's ``split`` (or ``set``, as ``extods fit`` names it)."""
+    value = str(point.get("split") or point.get("set") or "train").strip().lower()
+    return "val" if value in ("val", "validation", "test") else "train"
+
+
 def load_campaign(campaign_dir: str | Path) -> CampaignData:
     path = Path(campaign_dir)
     raw = read_rows(path / "campaign.csv")
     keys = ("rtt_scale", "tlo_scale", "rtt_max_s", "t_lo_max_s", "thr_star_s")
-    rows = [{k: num(r.get(k)) for k in keys} for r in raw]
+    rows = [{**{k: num(r.get(k)) for k in keys}, "edge": 1.0 if (r.get("thr_star_edge") or "").strip() else 0.0}
+            for r in raw]
     fit_path = path / "fit.json"
     fit = load_json(fit_path) if fit_path.is_file() else None
     if fit is not None and not isinstance(fit.get("points", []), list):
@@ -65,7 +73,7 @@ def fig_fit(camp: CampaignData, out_dir: Path, *, pdf: bool) -> Written | None:
         fig, ax = new_figure(6.2, 5.8)
         actual = np.array([float(p["thr_star_s"]) for p in pts])
         pred = np.array([float(p["predicted_s"]) for p in pts])
-        split = np.array([str(p.get("split", "train")) for p in pts])
+        split = np.array([point_set(p) for p in pts])
         lo = float(min(actual.min(), pred.min()))
         hi = float(max(actual.max(), pred.max()))
         pad = 0.08 * (hi - lo or hi or 1.0)
@@ -77,7 +85,7 @@ def fig_fit(camp: CampaignData, out_dir: Path, *, pdf: bool) -> Written | None:
                 n = int(m.sum())
                 ax.plot(actual[m], pred[m], linestyle="none", marker=marker, markersize=8, color=series(idx)["color"],
                         markerfacecolor=face if name == "train" else "white", markeredgewidth=1.4,
-                        label=f"{'training' if name == 'train' else 'validation'} ({n} points)")
+                        label=f"{'training' if name == 'train' else 'validation'} ({n} point{'' if n == 1 else 's'})")
         ax.set_xlim(*lims)
         ax.set_ylim(*lims)
         ax.set_aspect("equal")
@@ -116,7 +124,12 @@ def _grouped(ax: Any, rows: list[dict[str, float]], x_key: str, group_key: str, 
         x = np.array([r[x_key] for r in rs])
         y = np.array([r["thr_star_s"] for r in rs])
         label = f"{group_name} × {level:g}" if math.isfinite(level) else "all points"
-        ax.plot(x, y, markersize=7, label=label, **series(i))
+        st = series(i)
+        ax.plot(x, y, markersize=7, label=label, **st)
+        edge = np.array([r.get("edge", 0.0) > 0 for r in rs])
+        if edge.any():  # Thr* at the end of the swept range: the true optimum may lie beyond it
+            ax.plot(x[edge], y[edge], linestyle="none", marker=st["marker"], markersize=11, color=st["color"],
+                    markerfacecolor="white", markeredgewidth=1.5, zorder=3)
 
 
 def fig_thr_star(camp: CampaignData, out_dir: Path, *, pdf: bool) -> Written | None:
@@ -135,8 +148,13 @@ def fig_thr_star(camp: CampaignData, out_dir: Path, *, pdf: bool) -> Written | N
         ax_t.set_xlabel("Tlo_max, mean local solve time of the slowest area (s)")
         ax_t.set_title("Thr* against Tlo_max")
         ax_t.legend(loc="upper left")
+        remarks = []
         if missing:
-            note(ax_t, f"{missing} level(s) without a converging threshold not shown", loc="lower right")
+            remarks.append(f"{missing} level(s) without a converging threshold not shown")
+        if any(r.get("edge", 0.0) > 0 for r in rows):
+            remarks.append("large hollow marker: Thr* at the edge of the swept thresholds")
+        if remarks:
+            note(ax_t, "\n".join(remarks), loc="lower right")
         fig.suptitle("Optimal static threshold across impairment levels")
         return save(fig, out_dir, "campaign_thr_star", "Optimal threshold Thr* against RTT_max and Tlo_max", pdf=pdf)
 

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from matplotlib.lines import Line2D
 
 from extods.plots.common import (
     PlotError,
@@ -102,11 +103,11 @@ def load_comparison(compare_dir: str | Path) -> ComparisonData:
         if not isinstance(e, dict):
             raise PlotError(f"{path / 'compare_summary.json'}: policies[{i}] must be an object (value {e!r})")
         label = str(e.get("policy") or f"policy {i + 1}")
-        dirs = _rep_dirs(path, label)
+        dirs = _rep_dirs(path, str(e.get("slug") or label))
         reps = _rep_summaries(dirs)
         lu = [num(v) for v in e.get("lu_percent_mean") or []]
         lu_std = [math.nan] * len(lu)
-        res = (num(e.get("max_residual_mean")), math.nan)
+        res = (num(e.get("max_residual_mean")), num(e.get("max_residual_std")))
         if reps:
             per_area = [[num(a.get("lu_percent")) for a in r.get("areas") or []] for r in reps]
             n = max(len(x) for x in per_area)
@@ -114,7 +115,7 @@ def load_comparison(compare_dir: str | Path) -> ComparisonData:
             lu = lu or [m for m, _, _ in stats]
             lu_std = [s for _, s, _ in stats][: len(lu)]
             m, s, _ = mean_std(max(num(r.get("max_primal_residual")), num(r.get("max_dual_residual"))) for r in reps)
-            res = (res[0] if finite(res[0]) else m, s)
+            res = (res[0] if finite(res[0]) else m, res[1] if finite(res[1]) else s)
         policies.append(PolicyResult(
             label=label, converged_all=truthy(e.get("converged_all")),
             iterations=(num(e.get("iterations_mean")), num(e.get("iterations_std"))),
@@ -145,7 +146,7 @@ def _bars(ax: Any, comp: ComparisonData, pick: str, ylabel: str, fmt: str, *, lo
         ax.set_yscale("log")
         vals = [getattr(p, pick)[0] for p in comp.policies if finite(getattr(p, pick)[0]) and getattr(p, pick)[0] > 0]
         if vals:
-            ax.set_ylim(min(vals) / 5, max(vals) * 8)
+            ax.set_ylim(min(vals) / 4, max(vals) * 4)
     else:
         ax.set_ylim(0, ax.get_ylim()[1] * 1.12)
 
@@ -159,8 +160,7 @@ def fig_iterations_time(comp: ComparisonData, out_dir: Path, *, pdf: bool) -> Wr
         ax_i.set_title("Iterations")
         _bars(ax_t, comp, "total_time_s", "total time T = Σ T(k) (s)", "{:.2f} s")
         ax_t.set_title("Total time")
-        red = comp.summary.get("reduction_percent")
-        fig.suptitle("Policies compared" + (f": total time reduction {red:.2f} %" if finite(red) else ""))
+        fig.suptitle("Iterations and total time per policy")
         note(ax_t, "error bars: ±1 std over repetitions", loc="upper right")
         return save(fig, out_dir, "compare_iterations_time", "Iterations and total time per policy", pdf=pdf)
 
@@ -201,14 +201,18 @@ def fig_residual(comp: ComparisonData, out_dir: Path, *, pdf: bool) -> Written |
 
 def fig_threshold_time(comp: ComparisonData, out_dir: Path, *, pdf: bool) -> Written | None:
     runs: list[tuple[str, RunData]] = []
+    skipped: list[str] = []
     for p in comp.policies:
         for d in p.rep_dirs:
             try:
                 run = load_run(d)
             except PlotError:
                 continue
-            if run.n:
+            if run.n and run.real_threshold():
                 runs.append((f"{p.label} ({d.name})", run))
+                break
+            if run.n:  # wait-all: its safety ceiling is no threshold, and its lost-packet waits dwarf the rest
+                skipped.append(p.label)
                 break
     if not runs:
         return None
@@ -221,11 +225,9 @@ def fig_threshold_time(comp: ComparisonData, out_dir: Path, *, pdf: bool) -> Wri
             end = float(t[-1] + np.nan_to_num(run.t_k_s[-1], nan=0.0))
             t_end = max(t_end, end)
             st = series(i)
-            if run.real_threshold():
-                (line,) = ax.step(np.append(t, end), np.append(run.threshold_s, run.threshold_s[-1]), where="post",
-                                  color=st["color"], linestyle=st["linestyle"], linewidth=1.8,
-                                  label=f"{label}: threshold")
-                handles.append(line)
+            (line,) = ax.step(np.append(t, end), np.append(run.threshold_s, run.threshold_s[-1]), where="post",
+                              color=st["color"], linestyle=st["linestyle"], linewidth=1.8, label=f"{label}: threshold")
+            handles.append(line)
             (line,) = ax.plot(t, run.d_k_s, linestyle="none", marker=st["marker"], color=st["color"], markersize=3.5,
                               alpha=0.7, label=f"{label}: wait D(k)")
             handles.append(line)
@@ -235,6 +237,8 @@ def fig_threshold_time(comp: ComparisonData, out_dir: Path, *, pdf: bool) -> Wri
                                    offset_s=num(summary.get("iterations_start_s")) if finite(
                                        summary.get("iterations_start_s")) else 0.0)
         handles = shade_windows(ax, windows) + handles
+        if skipped:
+            handles.append(Line2D([], [], linestyle="none", label="not drawn (no threshold): " + ", ".join(skipped)))
         ax.set_xlim(0, t_end)
         ax.set_ylim(bottom=0)
         ax.set_xlabel("time since the first iteration, Σ T(k) (s)")
@@ -270,7 +274,8 @@ def comparison_tables(comp: ComparisonData) -> str:
         res = f"{p.max_residual[0]:.3g}" if finite(p.max_residual[0]) else "-"
         lines.append(f"| {p.label} | {'yes' if p.converged_all else 'no'} | {pm(p.iterations, '{:.1f}')} | "
                      f"{pm(p.total_time_s, '{:.2f}')} | {res} | {lu} |")
-    red = comp.summary.get("reduction_percent")
+    red, of = comp.summary.get("reduction_percent"), comp.summary.get("reduction_of")
     if finite(red):
-        lines += ["", f"- total time reduction: {red:.2f} %"]
+        what = f"{of[0]} against {of[1]}" if isinstance(of, list) and len(of) == 2 else "last against first policy"
+        lines += ["", f"- total time reduction, {what}: {red:.2f} %"]
     return "\n".join(lines)

@@ -148,15 +148,16 @@ def fig_convergence(run: RunData, out_dir: Path, *, pdf: bool) -> Written | None
         floor = _residual_floor(run)
         if floor is not None:
             ax_r.set_ylim(bottom=floor)
-            note(ax_r, "dual residual ≈ 0 (no fresh update) falls below the axis", loc="lower left")
+            ax_r.plot([], [], linestyle="none", label="(dual ≈ 0 without a fresh update: below the axis)")
         eps = (run.summary or {}).get("epsilon")
         if finite(eps):
             ax_r.axhline(eps, color="0.3", linestyle=(0, (2, 2)), linewidth=1.0, label=f"tolerance ε = {eps:g}")
         ax_r.set_ylabel("residual (pu)")
         fig.suptitle(f"Convergence: {run.label}")
-        _legend_above(ax_r)
+        _legend_above(ax_r, ncol=2)
         summary = run.summary or {}
-        ax_o.plot(run.k, run.objective, label="DOPF objective Σ(w − 1)²", markevery=every, **series(2))
+        if np.isfinite(run.objective).any():
+            ax_o.plot(run.k, run.objective, label="DOPF objective Σ(w − 1)²", markevery=every, **series(2))
         central = summary.get("centralized_objective")
         if finite(central):
             ax_o.axhline(central, color="black", linestyle="--", linewidth=1.1,
@@ -164,6 +165,8 @@ def fig_convergence(run: RunData, out_dir: Path, *, pdf: bool) -> Written | None
         final, gap = summary.get("objective"), summary.get("objective_gap_rel")
         if not np.isfinite(run.objective).any():
             note(ax_o, "no objective recorded: some area never delivered a solution", loc="upper left")
+            if finite(central) and central > 0:
+                ax_o.set_ylim(0.9 * central, 1.15 * central)
         elif finite(final) and finite(gap):
             note(ax_o, f"final {final:.4g}, gap {100 * gap:+.3f} %", loc="lower right")
         _zoom_objective(ax_o, run.objective, central)
@@ -177,8 +180,8 @@ def _legend_above(ax: Any, ncol: int = 3) -> None:
     """The legend in a row just above the axes, where it hides no data."""
     handles, labels = ax.get_legend_handles_labels()
     if handles:
-        ax.legend(handles, labels, loc="lower left", bbox_to_anchor=(0.0, 1.0, 1.0, 0.1), ncol=ncol,
-                  mode="expand", borderaxespad=0.2, frameon=False)
+        ax.legend(handles, labels, loc="lower left", bbox_to_anchor=(0.0, 1.0), ncol=ncol, borderaxespad=0.2,
+                  frameon=False)
 
 
 def _residual_floor(run: RunData) -> float | None:
@@ -316,13 +319,18 @@ def lu_by_area(run: RunData) -> dict[int, float]:
     """LU percent per area: from summary.json, else counted from area_iterations.csv."""
     if run.summary and run.summary.get("areas"):
         return {int(a["area"]): num(a.get("lu_percent")) for a in run.summary["areas"] if finite(a.get("area"))}
-    n = run.n
-    if n == 0:
+    if run.n == 0 or not run.area_rows:
+        return {}
+    # the two CSVs may be cut at different iterations: count over the iterations both cover
+    last_k = max(int(num(r["k"])) for r in run.area_rows)
+    covered = {int(k) for k in run.k if k <= last_k}
+    if not covered:
         return {}
     out: dict[int, float] = {}
     for area in run.areas():
-        on_time = sum(1 for r in run.area_rows if int(num(r["area"])) == area and r.get("outcome") == "on_time")
-        out[area] = 100.0 * on_time / n
+        on_time = sum(1 for r in run.area_rows if int(num(r["area"])) == area and r.get("outcome") == "on_time"
+                      and int(num(r["k"])) in covered)
+        out[area] = 100.0 * on_time / len(covered)
     return out
 
 

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from matplotlib.lines import Line2D
 
 from extods.plots.common import (
     PlotError,
@@ -113,6 +114,8 @@ def _overlay_summary(g: Group, entry: dict[str, Any]) -> None:
         g.lu_percent = [num(v) for v in entry["lu_percent_mean"]]
         if len(g.lu_std) != len(g.lu_percent):
             g.lu_std = [math.nan] * len(g.lu_percent)
+    if finite(entry.get("mean_t_k_s_mean")) and not finite(g.mean_t_k_s[0]):
+        g.mean_t_k_s = (float(entry["mean_t_k_s_mean"]), math.nan)
     if "converged_all" in entry:
         g.converged_all = truthy(entry["converged_all"])
     if finite(entry.get("reps")):
@@ -183,10 +186,9 @@ def _vs_threshold(sweep: SweepData, out_dir: Path, *, pdf: bool, stem: str, pick
         base = sweep.baseline
         if base is not None and finite(getattr(base, pick)[0]):
             bm, bs = getattr(base, pick)
+            spread = f" ± {fmt.format(bs)}" if finite(bs) and bs > 0 else ""
             ax.axhline(bm, color=series(1)["color"], linestyle="--", linewidth=1.5,
-                       label=f"{base.policy} baseline ({fmt.format(bm)})")
-            if finite(bs) and bs > 0:
-                ax.axhspan(bm - bs, bm + bs, color=series(1)["color"], alpha=0.12, hatch="..", linewidth=0)
+                       label=f"{base.policy} baseline: {fmt.format(bm)}{spread}")
         star = sweep.thr_star_s
         if star is not None:
             ax.axvline(star, color="0.35", linestyle=":", linewidth=1.5, label=f"Thr* = {star:g} s")
@@ -195,10 +197,12 @@ def _vs_threshold(sweep: SweepData, out_dir: Path, *, pdf: bool, stem: str, pick
         ax.set_title(title)
         ax.set_xticks(x)
         ax.tick_params(axis="x", labelrotation=45 if len(x) > 10 else 0)
+        handles, labels = ax.get_legend_handles_labels()
         reps = sorted({g.reps for g in groups if g.reps})
         if reps:
-            note(ax, "error bars: ±1 std over " + "/".join(str(r) for r in reps) + " repetitions", loc="lower right")
-        ax.legend(loc="upper right")
+            handles.append(Line2D([], [], linestyle="none"))
+            labels.append("error bars: ±1 std over " + "/".join(str(r) for r in reps) + " repetitions")
+        ax.legend(handles, labels, loc="best")
         return save(fig, out_dir, stem, caption, pdf=pdf)
 
 
@@ -292,9 +296,10 @@ def fig_convergence(sweep: SweepData, out_dir: Path, *, pdf: bool) -> Written | 
     with styled():
         fig, (ax_r, ax_o) = new_figure(7.5, 6.4, 2, 1, sharex=True)
         central = None
+        step = markevery(max(run.n for _, run in choices))
         for i, (label, run) in enumerate(choices):
             st = series(i)
-            every = markevery(run.n)
+            every = ((i * step) // len(choices), step)  # staggered so overlapping curves keep their markers
             res = run.max_residual()
             res = np.where(res > 0, res, np.nan)
             status = "converged" if (run.summary or {}).get("converged") else "stopped"
