@@ -230,7 +230,7 @@ def test_interrupted_run_stops_every_agent_it_started(tmp_path: Path) -> None:
     imp = write_impairment(tmp_path, COMPUTE.format(t_lo_s=0.05))
     out = tmp_path / "out"
     run = spawn(extods("run", "--config", str(config), "--threshold", "0.01", "--impairment", str(imp),
-                       "--out", str(out)), name="extods-run", log_path=tmp_path / "run.log")
+                       "--out", str(out), "--no-plots"), name="extods-run", log_path=tmp_path / "run.log")
     try:
         wait_for(lambda: _iterations(out) >= 3, 60, "the run to iterate", children=[run])
         assert len(_processes_mentioning(str(out / "keys"))) == AREAS  # one agent per area

@@ -41,7 +41,7 @@ compute = { dist = "constant", value_s = 0.080 }
 def _run(tmp_path: Path, config: Path, impairment: Path, *policy: str, name: str = "out") -> tuple[int, Path]:
     out = tmp_path / name
     res = run_cmd(extods("run", "--config", str(config), *policy, "--impairment", str(impairment), "--out", str(out),
-                         "--quiet"))
+                         "--quiet", "--no-plots"))
     assert "Traceback" not in res.stderr, res.stderr
     return res.returncode, out
 

@@ -29,9 +29,12 @@ def _plot(out: Path) -> None:
     except ImportError:
         return
     try:
-        plot_run(out)
+        written = plot_run(out)
     except Exception as exc:  # figures are a bonus; the run's result stands without them
-        print(f"extods run: warning: plots failed: {type(exc).__name__}: {exc}", file=sys.stderr)
+        print(f"extods run: warning: no figures: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return
+    if written:
+        print(f"{len(written)} figures -> {Path(written[0]).parent}")
 
 
 async def _watch_agents(node: Any, agents: Any, logs: Path) -> None:
@@ -95,7 +98,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     result = run_local(setup, out, quiet=args.quiet)
     code = report(result.summary, out, "extods run")
-    _plot(out)
+    if not args.no_plots:
+        _plot(out)
     return code
 
 
@@ -120,6 +124,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("run", help="a live run on this machine: coordinator plus one agent process per area over UDP")
     add_live_args(p)
     p.add_argument("--out", required=True, help="result folder (keys, logs and the usual result files)")
+    p.add_argument("--no-plots", action="store_true", help="skip the figures at the end")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("keys", help="generate one link key file per area for a deployment")

@@ -39,9 +39,12 @@ from extods.protocol.agent import COORDINATOR, AgentMachine
 from extods.protocol.events import Action, ApplySetpoints, BuildArea, Send, StartSolve, Stop
 from extods.protocol.worker import AreaWorker, SolveOutput
 from extods.wire.codec import Codec
-from extods.wire.messages import ConfigChunk
+from extods.wire.messages import ConfigChunk, Hello
 
 log = logging.getLogger("extods.net.agent")
+
+HOOK_TIMEOUT_S = 60.0  # how long an exiting agent waits for the setpoint hook to finish
+RESOLVE_EVERY_S = 30.0  # while saying Hello, look the coordinator's name up again at most this often
 
 SetpointHook = Callable[[int, ApplySetpoints], None]
 LogFn = Callable[[str], None]
@@ -200,6 +203,9 @@ class LiveAgent:
         self._build_started = 0.0
         self._solve_token = 0
         self._applied: tuple[int, ApplySetpoints] | None = None
+        self._hooks: set[asyncio.Future[None]] = set()
+        self._resolved_at = 0.0
+        self._resolving: asyncio.Task[None] | None = None
 
     # -- lifecycle -------------------------------------------------------------------------------
     async def run(self) -> str:
@@ -207,6 +213,7 @@ class LiveAgent:
         loop = asyncio.get_running_loop()
         self._loop = loop
         self._addr = await resolve_udp(*self.coordinator)
+        self._resolved_at = loop.time()
         family = socket.AF_INET6 if len(self._addr) == 4 else socket.AF_INET
         self._sender = ImpairedSender(loop, start_s=loop.time(), rng=self.rng)
         self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"extods-area{self.area}")
@@ -221,6 +228,8 @@ class LiveAgent:
             self._new_machine()
             await self._done.wait()
             await self._sender.flush(1.0)
+            if self._hooks:  # let the last setpoints reach the inverters before leaving
+                await asyncio.wait(set(self._hooks), timeout=HOOK_TIMEOUT_S)
         finally:
             if self._timer is not None:
                 self._timer.cancel()
@@ -230,6 +239,11 @@ class LiveAgent:
                 self._transport.close()
             self._pool.shutdown(wait=False, cancel_futures=True)
         return self.exit_reason or "stopped"
+
+    @property
+    def local_address(self) -> tuple | None:
+        """The agent's own (host, port), once its socket is open."""
+        return None if self._transport is None else self._transport.get_extra_info("sockname")
 
     def stop(self, reason: str = "stopped") -> None:
         """Leave ``run`` (e.g. on SIGTERM)."""
@@ -312,8 +326,26 @@ class LiveAgent:
             self.counters["encode_error"] += 1
             log.warning("cannot encode %s", type(send.message).__name__, exc_info=log.isEnabledFor(logging.DEBUG))
             return
-        assert self._sender is not None and self._addr is not None
+        assert self._sender is not None and self._addr is not None and self._loop is not None
         self._sender.send(data, self._addr, self.uplink)
+        if isinstance(send.message, Hello) and self._resolving is None and (
+                self._loop.time() - self._resolved_at > RESOLVE_EVERY_S):
+            # looking for a coordinator: its name may point elsewhere by now (a moved server, new DHCP lease)
+            self._resolving = self._loop.create_task(self._refresh_address())
+
+    async def _refresh_address(self) -> None:
+        assert self._loop is not None
+        try:
+            addr = await resolve_udp(*self.coordinator)
+            if len(addr) == len(self._addr or ()):  # same address family as the socket
+                if addr != self._addr:
+                    self.counters["coordinator_moved"] += 1
+                self._addr = addr
+        except OSError:
+            self.counters["resolve_error"] += 1
+        finally:
+            self._resolved_at = self._loop.time()
+            self._resolving = None
 
     # -- work in the thread ----------------------------------------------------------------------
     def _start_build(self, action: BuildArea) -> None:
@@ -372,13 +404,22 @@ class LiveAgent:
 
     # -- the end of a run ------------------------------------------------------------------------
     def _apply(self, action: ApplySetpoints) -> None:
+        """Hand the setpoints to the hook in the worker thread (writing to inverters may take a while)."""
         key = (self.codec.session_id, action)
         if self._applied == key:  # the coordinator resends until it has our ack
             return
         self._applied = key
-        try:
-            self.hook(self.area, action)
-        except Exception as exc:  # the run's result is still acknowledged; the operator sees the error
+        assert self._loop is not None and self._pool is not None
+        fut = self._loop.run_in_executor(self._pool, self.hook, self.area, action)
+        self._hooks.add(fut)
+        fut.add_done_callback(self._hook_done)
+
+    def _hook_done(self, fut: asyncio.Future[None]) -> None:
+        self._hooks.discard(fut)
+        if fut.cancelled():
+            return
+        exc = fut.exception()
+        if exc is not None:  # the run's result is acknowledged all the same; the operator sees the error
             self.counters["hook_error"] += 1
             self.log(f"area {self.area}: setpoint hook failed: {type(exc).__name__}: {exc}")
 
