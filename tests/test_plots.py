@@ -375,3 +375,19 @@ def test_an_experiment_report_keeps_everything_but_its_figures_section(sweep_dir
     plot_sweep(sweep_dir)  # idempotent
     assert report.read_text() == text
     assert replace_section("# A\n\ntext\n", "## Figures\n\nx\n") == "# A\n\ntext\n\n## Figures\n\nx\n"
+
+
+def test_fit_points_may_name_their_split_set(campaign_dir, tmp_path):
+    from extods.plots.campaign import load_campaign, point_set
+
+    d = tmp_path / "fit-set"
+    d.mkdir()
+    fit = json.loads((campaign_dir / "fit.json").read_text())
+    for p in fit["points"]:
+        p["set"] = p.pop("split")  # as `extods fit` writes it
+    (d / "fit.json").write_text(json.dumps(fit))
+    camp = load_campaign(d)
+    assert [point_set(p) for p in camp.fit_points()] == ["train"] * (len(fit["points"]) - 1) + ["val"]
+    figs = pngs(plot_any(d))
+    assert set(figs) == {"campaign_fit"}
+    assert_real_png(figs["campaign_fit"])
