@@ -179,3 +179,31 @@ def test_agent_stays_quiet_on_junk_and_keeps_saying_hello() -> None:
     decoded = [peer.decode(d) for d in datagrams]
     assert len(decoded) >= 4 and all(d is not None and isinstance(d.message, Hello) for d in decoded)
     assert sum(agent.codec.drops.values()) == 4 and agent.counters["internal_error"] == 0
+
+
+@pytest.mark.slow
+def test_local_run_ends_early_when_an_agent_process_dies(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import argparse
+    import sys
+
+    import extods.net.launch
+    from extods.cli.coordinator import prepare_live
+    from extods.cli.run_cmds import run_local
+    from test_live import write_case
+
+    real = extods.net.launch.agent_command
+
+    def broken_area_2(area: int, *args, **kwargs) -> list[str]:
+        if area == 2:
+            return [sys.executable, "-c", "import sys; print('cannot start'); sys.exit(3)"]
+        return real(area, *args, **kwargs)
+
+    monkeypatch.setattr(extods.net.launch, "agent_command", broken_area_2)
+    ns = argparse.Namespace(config=str(write_case(tmp_path, register_timeout_s=60.0)), feeder=None, areas=None,
+                            policy="wait-all", threshold=None, impairment=None, seed=None, max_time=None)
+    result = run_local(prepare_live(ns), tmp_path / "out")
+    summary = result.summary
+    assert summary["status"] == "aborted" and not summary["converged"]
+    assert "area 2 exited with status 3" in summary["message"] and "agent-2.log" in summary["message"]
+    assert summary["wall_time_s"] < 60  # it did not sit out the registration timeout
+    assert all(child.poll() is not None for child in result.agents.children.values())
