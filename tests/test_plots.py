@@ -391,3 +391,12 @@ def test_fit_points_may_name_their_split_set(campaign_dir, tmp_path):
     figs = pngs(plot_any(d))
     assert set(figs) == {"campaign_fit"}
     assert_real_png(figs["campaign_fit"])
+
+
+def test_the_figures_section_stops_at_another_tools_marked_block():
+    text = ("# Campaign\n\n## Figures\n\nold\n\n<!-- extods-fit -->\n## Thr* regression\n\nfit\n"
+            "<!-- /extods-fit -->\n")
+    out = replace_section(text, "## Figures\n\nnew\n")
+    assert out == ("# Campaign\n\n## Figures\n\nnew\n\n<!-- extods-fit -->\n## Thr* regression\n\nfit\n"
+                   "<!-- /extods-fit -->\n")
+    assert replace_section(out, "## Figures\n\nnew\n") == out

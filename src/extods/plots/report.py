@@ -2,7 +2,7 @@
 
 A report.md that ``extods plot`` wrote itself (it starts with the marker line) is rewritten whole.
 Any other report.md (an experiment command's) keeps everything but its ``## Figures`` section,
-which is replaced in place, or appended when there is none.
+which is replaced in place (up to the next ``## `` heading or ``<!--`` line), or appended.
 """
 
 from __future__ import annotations
@@ -16,7 +16,9 @@ from extods.plots.common import Written, relpath
 
 MARKER = "<!-- written by `extods plot`; rerunning it rewrites this file -->"
 _FIGURES = re.compile(r"^## Figures[ \t]*$", re.MULTILINE)
-_NEXT_H2 = re.compile(r"^## ", re.MULTILINE)
+# the section ends at the next level-2 heading or at an HTML comment line (another tool's marked block,
+# such as `extods fit`'s <!-- extods-fit --> ... <!-- /extods-fit -->)
+_SECTION_END = re.compile(r"^(## |<!--)", re.MULTILINE)
 
 
 def figures_section(report_dir: Path, written: Sequence[Written]) -> str:
@@ -53,11 +55,14 @@ def write_report(report_dir: Path, title: str, tables_md: str, written: Sequence
 
 
 def replace_section(text: str, section: str) -> str:
-    """``text`` with its ``## Figures`` section (up to the next ``## `` heading) replaced by ``section``."""
+    """``text`` with its ``## Figures`` section replaced by ``section``.
+
+    The section runs to the next ``## `` heading or the next line that opens an HTML comment.
+    """
     m = _FIGURES.search(text)
     if m is None:
         return text.rstrip() + "\n\n" + section
-    nxt = _NEXT_H2.search(text, m.end())
+    nxt = _SECTION_END.search(text, m.end())
     tail = text[nxt.start():] if nxt else ""
     head = text[: m.start()]
     return head + section + ("\n" + tail if tail else "")

@@ -227,19 +227,29 @@ def fig_iteration_time(run: RunData, out_dir: Path, *, pdf: bool) -> Written | N
         else:
             ceiling = run.threshold_s[np.isfinite(run.threshold_s)]
             if ceiling.size:
-                note(ax, f"no threshold ({run.policy_name}; safety ceiling {float(ceiling.max()):g} s)",
-                     loc="upper left")
+                ax.plot([], [], linestyle="none",
+                        label=f"no threshold ({run.policy_name}; safety ceiling {float(ceiling.max()):g} s)")
+        t_k = run.t_k_s[np.isfinite(run.t_k_s) & (run.t_k_s > 0)]
+        if t_k.size > 2 and float(t_k.max()) > 10 * float(np.median(t_k)):
+            # a few very long iterations (a lost update waited out to the ceiling) would flatten the rest
+            ax.set_yscale("log")
+            ax.plot([], [], linestyle="none", label="log scale: a few iterations were far longer")
+            where = "best"
+        else:
+            top = float(np.nanmax(run.t_k_s))
+            if run.real_threshold():
+                top = max(top, float(np.nanmax(run.threshold_s)))
+            ax.set_ylim(0, 1.12 * top if top > 0 else None)
+            where = "lower right"  # the data sit well above zero
         t_cc = run.t_cc_s[np.isfinite(run.t_cc_s)]
-        ax.set_title(f"Time per iteration\n{run.label}")
-        ax.set_xlabel("iteration k")
-        ax.set_ylabel("time (s)")
-        ax.set_ylim(bottom=0)
         total = np.nansum(run.t_k_s)
         text = f"total T = {total:.2f} s"
         if t_cc.size:
             text += f", mean Tcc = {1000 * float(np.mean(t_cc)):.2f} ms"
-        note(ax, text, loc="lower right")
-        ax.legend(loc="lower left")
+        ax.set_title(f"Time per iteration ({text})\n{run.label}")
+        ax.set_xlabel("iteration k")
+        ax.set_ylabel("time (s)")
+        ax.legend(loc=where)
         return save(fig, out_dir, "run_iteration_time", "Per-iteration time T(k) and the threshold", pdf=pdf)
 
 

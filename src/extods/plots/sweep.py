@@ -314,8 +314,8 @@ def fig_convergence(sweep: SweepData, out_dir: Path, *, pdf: bool) -> Written | 
         ax_o.set_ylabel("objective (pu²)")
         ax_o.set_xlabel("iteration k")
         fig.suptitle("Convergence at a converging and a non-converging threshold")
-        ax_r.legend(loc="upper right")
-        ax_o.legend(loc="upper right")
+        ax_r.legend(loc="best")
+        ax_o.legend(loc="best")
         vals = np.concatenate([r.objective[np.isfinite(r.objective)] for _, r in choices])
         if vals.size > 10:  # the first iterations' objective can dwarf the rest
             lo, hi = np.percentile(vals, [2, 95])
