@@ -6,13 +6,13 @@ the field and the value. ``docs/config.md`` documents every key.
 
 from __future__ import annotations
 
-import tomllib
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from extods.feeder.model import Feeder, FeederFormatError, Phase, PVUnit, load_feeder
+from extods.validation import load_toml_model
 
 
 class ConfigError(ValueError):
@@ -141,30 +141,11 @@ class CaseConfig(_Section):
         return feeder.with_pvs(pvs)
 
 
-def _one_line(err: ValidationError) -> str:
-    first = err.errors()[0]
-    loc = ".".join(str(p) for p in first["loc"]) or "<root>"
-    shown = repr(first.get("input"))
-    if len(shown) > 60:
-        shown = shown[:57] + "..."
-    return f"{loc}: {first['msg']} (value {shown})"
-
-
 def load_config(path: str | Path) -> CaseConfig:
     """Read and validate a case config; raises ConfigError with one line naming file and field."""
-    path = Path(path)
-    try:
-        raw = tomllib.loads(path.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read ({exc.strerror})") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
-    try:
-        cfg = CaseConfig.model_validate(raw)
-    except ValidationError as exc:
-        raise ConfigError(f"{path}: {_one_line(exc)}") from None
-    cfg.base_dir = path.resolve().parent
-    cfg.source_path = path
+    cfg = load_toml_model(path, CaseConfig, ConfigError)
+    cfg.base_dir = Path(path).resolve().parent
+    cfg.source_path = Path(path)
     return cfg
 
 

@@ -23,6 +23,8 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from extods.validation import describe_validation_error
+
 Phase = Literal["a", "b", "c"]
 PHASES: tuple[Phase, Phase, Phase] = ("a", "b", "c")
 PHASE_INDEX: dict[str, int] = {"a": 0, "b": 1, "c": 2}
@@ -226,16 +228,6 @@ class Feeder(_Strict):
         return Feeder.model_validate({**self.model_dump(), "pvs": [p.model_dump() for p in pvs]})
 
 
-def _describe(err: ValidationError) -> str:
-    first = err.errors()[0]
-    loc = ".".join(str(p) for p in first["loc"])
-    value = first.get("input")
-    shown = repr(value)
-    if len(shown) > 60:
-        shown = shown[:57] + "..."
-    return f"{loc or '<root>'}: {first['msg']} (value {shown})"
-
-
 def load_feeder(path: str | Path) -> Feeder:
     """Read a feeder JSON file; any problem raises FeederFormatError with one line naming file and field."""
     path = Path(path)
@@ -254,7 +246,7 @@ def load_feeder(path: str | Path) -> Feeder:
     try:
         return Feeder.model_validate(data)
     except ValidationError as exc:
-        raise FeederFormatError(f"{path}: {_describe(exc)}") from None
+        raise FeederFormatError(f"{path}: {describe_validation_error(exc)}") from None
 
 
 def save_feeder(feeder: Feeder, path: str | Path) -> None:
