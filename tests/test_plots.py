@@ -152,16 +152,21 @@ def make_campaign(root: Path, case, scales=((0.6, 1.0), (1.0, 1.0), (1.5, 1.2)),
     pts = [r for r in rows if r["thr_star_s"] != ""]
     x = np.array([[r["rtt_max_s"], r["t_lo_max_s"]] for r in pts])
     y = np.array([r["thr_star_s"] for r in pts], dtype=float)
-    coef, *_ = np.linalg.lstsq(x, y, rcond=None)
+    train = slice(0, len(pts) - 1)  # the last point is held out
+    coef, *_ = np.linalg.lstsq(x[train], y[train], rcond=None)
     pred = x @ coef
     points = [{"rtt_max_s": r["rtt_max_s"], "t_lo_max_s": r["t_lo_max_s"], "thr_star_s": r["thr_star_s"],
                "predicted_s": float(p), "split": "val" if i == len(pts) - 1 else "train"}
               for i, (r, p) in enumerate(zip(pts, pred, strict=True))]
-    rmse = float(np.sqrt(np.mean((pred - y) ** 2)))
+    err = pred - y
+    sst = float(np.sum((y[train] - y[train].mean()) ** 2))
     (root / "fit.json").write_text(json.dumps({
-        "alpha": float(coef[0]), "beta": float(coef[1]), "alpha_ci95": [float(coef[0]) * 0.9, float(coef[0]) * 1.1],
-        "beta_ci95": [float(coef[1]) * 0.9, float(coef[1]) * 1.1], "r2_train": 0.9, "r2_val": 0.8,
-        "rmse_train_s": rmse, "rmse_val_s": rmse, "n_train": len(pts) - 1, "n_val": 1, "points": points}, indent=2))
+        "alpha": float(coef[0]), "beta": float(coef[1]),
+        "alpha_ci95": [float(coef[0]) * 0.9, float(coef[0]) * 1.1],  # the plot only shows them: not computed here
+        "beta_ci95": [float(coef[1]) * 0.9, float(coef[1]) * 1.1],
+        "r2_train": 1 - float(np.sum(err[train] ** 2)) / sst if sst > 0 else None, "r2_val": None,
+        "rmse_train_s": float(np.sqrt(np.mean(err[train] ** 2))), "rmse_val_s": float(abs(err[-1])),
+        "n_train": len(pts) - 1, "n_val": 1, "points": points}, indent=2))
     return root
 
 

@@ -126,6 +126,7 @@ def _grouped(ax: Any, rows: list[dict[str, float]], x_key: str, group_key: str, 
         label = f"{group_name} × {level:g}" if math.isfinite(level) else "all points"
         st = series(i)
         ax.plot(x, y, markersize=7, label=label, **st)
+        ax.margins(x=0.06, y=0.08)
         edge = np.array([r.get("edge", 0.0) > 0 for r in rs])
         if edge.any():  # Thr* at the end of the swept range: the true optimum may lie beyond it
             ax.plot(x[edge], y[edge], linestyle="none", marker=st["marker"], markersize=11, color=st["color"],
