@@ -325,3 +325,28 @@ def test_agent_applies_final_setpoints_and_stops():
     assert any(isinstance(a, Send) and isinstance(a.message, SetpointsAck) for a in acts)
     acts = agent.on_message(1.1, Shutdown(reason="converged"), session_id=42)
     assert isinstance(acts[-1], Stop) and agent.state == "done"
+
+
+def test_lost_probe_replies_are_retried_by_the_timer_not_stalled():
+    d = Driver(make_policy("static", threshold_s=0.2))
+    m = d.machine
+    m.start(0.0)
+    for a in INDEX:  # configure both areas, ignore (lose) every probe
+        chunks = sends(m.on_message(0.0, a, Hello(area=a, nonce=7, agent_version="t")), ConfigChunk)
+        received = tuple(range(chunks[0].message.count))
+        m.on_message(0.0, a, ConfigAck(chunks[0].message.config_id, received))
+    now = 0.0
+    probes = []
+    for _ in range(500):
+        now = m.next_deadline()
+        assert now is not None and now < m.settings.register_timeout_s, "the machine must not wait for the timeout"
+        probes += sends(m.on_timer(now), ClockProbe)
+        if len(probes) > 2 * m.settings.probes * len(INDEX):
+            break
+    assert len(probes) > 2 * m.settings.probes * len(INDEX), "probes were sent again after the probe timeout"
+
+
+def test_agent_takes_a_repeated_config_id_from_a_new_session_as_new():
+    agent = configured_agent()
+    acts = agent.on_message(5.0, ConfigChunk(config_id=9, index=0, count=1, data=b"xyz"), session_id=77)
+    assert agent.session_id == 77 and any(isinstance(a, BuildArea) for a in acts)

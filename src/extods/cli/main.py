@@ -57,4 +57,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # run as ``python -m extods.cli.main``: call the imported module's main, so that UsageError is the one
+    # the subcommand modules raise (this file would otherwise exist twice, as __main__ and extods.cli.main)
+    from extods.cli.main import main as _main
+
+    sys.exit(_main())

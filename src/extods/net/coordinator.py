@@ -28,12 +28,19 @@ from extods.admm.consensus import ConsensusState
 from extods.case import PreparedCase
 from extods.impairment import Impairment, LinkModel
 from extods.net.loop import loop_name
-from extods.net.results import SizeRange, area_sizes, centralized_objective, counter_dict, merged_range, setpoint_rows
 from extods.net.shim import Address, ImpairedSender
 from extods.net.timer import DeadlineTimer
 from extods.policy.base import ThresholdPolicy
 from extods.protocol.coordinator import CoordinatorMachine, CoordinatorSettings
 from extods.protocol.events import Action, AreaIterationRecord, IterationRecord, Send, Stop
+from extods.results.outputs import (
+    SizeRange,
+    area_sizes,
+    centralized_objective,
+    counter_dict,
+    merged_range,
+    setpoint_rows,
+)
 from extods.results.summary import build_summary
 from extods.results.writer import TraceWriter, write_json, write_setpoints_csv
 from extods.wire.codec import Codec

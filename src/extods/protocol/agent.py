@@ -136,8 +136,8 @@ class AgentMachine:
         return []
 
     def _on_chunk(self, now: float, chunk: ConfigChunk, session_id: int) -> list[Action]:
-        if chunk.config_id != self._config_id:
-            # a new configuration (possibly from a restarted coordinator): start over with it
+        if chunk.config_id != self._config_id or session_id != self.session_id:
+            # a new configuration, or one from a restarted coordinator (a new session): start over with it
             self._config_id = chunk.config_id
             self._assembler = ChunkAssembler(chunk.config_id)
             self.session_id = session_id

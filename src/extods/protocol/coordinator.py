@@ -170,6 +170,8 @@ class CoordinatorMachine:
                     times.append(s.last_chunk_send + self.settings.chunk_retransmit_s)
                 if s.configured and s.probes_sent < self.settings.probes:
                     times.append(s.next_probe)
+            if self._probes_all_sent() and not all(s.probes_answered for s in self.areas.values()):
+                times.append(self._probe_retry_at())  # every probe of some area was lost: probe it again then
             return min(times)
         if self.phase == "iterating":
             return self._deadline
@@ -237,6 +239,12 @@ class CoordinatorMachine:
                 s.next_probe = now + self.settings.probe_interval_s
                 out.append(Send(s.area, ClockProbe(t1=self._wall(now))))
         return out
+
+    def _probes_all_sent(self) -> bool:
+        return all(s.configured and s.probes_sent >= self.settings.probes for s in self.areas.values())
+
+    def _probe_retry_at(self) -> float:
+        return max(s.next_probe for s in self.areas.values()) + self.settings.probe_timeout_s
 
     def _on_clock_reply(self, now: float, area: int, msg: ClockReply) -> list[Action]:
         s = self.areas[area]
@@ -427,14 +435,14 @@ class CoordinatorMachine:
                 if s.registered and not s.configured and now >= s.last_chunk_send + self.settings.chunk_retransmit_s:
                     out += self._send_chunks(now, s)
             out += self._probe(now)
-            # agents that never answered a probe: give up on probes after the probe timeout
-            if all(s.configured and s.probes_sent >= self.settings.probes for s in self.areas.values()):
+            if self._probes_all_sent():
                 if all(s.probes_answered >= 1 for s in self.areas.values()):
                     out += self._maybe_begin(now)
-                elif now >= max(s.next_probe for s in self.areas.values()) + self.settings.probe_timeout_s:
+                elif now >= self._probe_retry_at():
                     for s in self.areas.values():
                         if s.probes_answered == 0:
-                            s.probes_sent = 0  # probe it again
+                            s.probes_sent = 0  # every probe of it was lost: probe it again
+                    out += self._probe(now)
             return out
         if self.phase == "iterating" and now >= self._deadline:
             return self._close_iteration(now)

@@ -29,6 +29,7 @@ from extods.protocol.agent import AgentMachine
 from extods.protocol.coordinator import CoordinatorMachine, CoordinatorSettings
 from extods.protocol.events import Action, ApplySetpoints, BuildArea, IterationRecord, Send, StartSolve, Stop
 from extods.protocol.worker import AreaWorker
+from extods.results.outputs import area_sizes, centralized_objective, setpoint_rows
 from extods.results.summary import build_summary
 from extods.results.writer import TraceWriter, write_json, write_setpoints_csv
 from extods.wire.codec import Codec, Received
@@ -222,17 +223,10 @@ class Simulation:
         return summary
 
     def setpoint_rows(self) -> list[tuple[str, str, str, float, float]]:
-        bus_of = {pv.name: pv.bus for pv in self.case.feeder.pvs}
-        rows = []
-        for a in sorted(self.agents):
-            for pv, phase, p, q in self.coordinator.setpoints_of(a):
-                rows.append((pv, bus_of.get(pv, ""), phase, p, q))
-        return rows
+        return setpoint_rows(self.case, self.coordinator)
 
     def _summary(self, total_time: float, t_cc: list[float], wall_s: float) -> dict[str, Any]:
         case = self.case
-        sizes = {a.area: (len(a.buses), len(a.pvs)) for a in case.partition.areas}
-        central = case.centralized
         drops: dict[str, int] = {}
         for ep in self.endpoints.values():
             for reason, n in ep.codec.drops.items():
@@ -247,8 +241,8 @@ class Simulation:
             machine=self.coordinator,
             total_time_s=total_time,
             t_cc_s=t_cc,
-            area_sizes=sizes,
-            centralized_objective=central.objective if central.ok else None,
+            area_sizes=area_sizes(case),
+            centralized_objective=centralized_objective(case),
             extra={
                 "case": case.config.name,
                 "seed": self.seed,

@@ -1,8 +1,5 @@
-"""Glue between a finished coordinator machine and the result files, shared by live commands and the bench.
-
-The simulator has the same glue inline (``Simulation.setpoint_rows`` / ``_summary``); these functions
-are written so that it could use them too (they belong next to ``extods.results.summary``).
-"""
+"""Glue between a finished coordinator machine and the result files, shared by the simulator, the live
+commands and the bench."""
 
 from __future__ import annotations
 
