@@ -302,7 +302,7 @@ def test_shipped_campaign_grid_has_at_least_40_sweeps():
 def test_campaign_grid_errors_name_file_and_field(tmp_path):
     bad = tmp_path / "grid.toml"
     bad.write_text(f'impairment = "{LTE}"\nrtt_scales = [1.0]\ntlo_scales = [1.0, -2]\nthresholds = [0.2]\n')
-    with pytest.raises(ExperimentError, match=r"grid.toml: tlo_scales: every scale must be a finite number > 0"):
+    with pytest.raises(ExperimentError, match=r"grid\.toml: tlo_scales: .*every scale must be a finite number > 0"):
         load_grid(bad)
     bad.write_text(f'impairment = "{LTE}"\nrtt_scales = [1.0]\ntlo_scales = [1.0]\nthresholds = [0.2]\n'
                    "relative = true\noffsets_s = [0.0]\n")

@@ -19,13 +19,12 @@ All runs of all sweeps go to one pool, so ``--jobs`` keeps every worker busy to 
 from __future__ import annotations
 
 import math
-import tomllib
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from extods.experiments.common import write_csv
 from extods.experiments.report import figures_section, fmt, md_table, write_text
@@ -91,21 +90,10 @@ class CampaignGrid(BaseModel):
 
 def load_grid(path: str | Path) -> CampaignGrid:
     """Read and check a grid file; ExperimentError with one line naming the file and field otherwise."""
+    from extods.validation import load_toml_model
+
     path = Path(path)
-    try:
-        raw = tomllib.loads(path.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise ExperimentError(f"{path}: cannot read ({exc.strerror})") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ExperimentError(f"{path}: not valid TOML: {exc}") from None
-    try:
-        grid = CampaignGrid.model_validate(raw)
-    except ValidationError as exc:
-        err = exc.errors()[0]
-        loc = ".".join(str(p) for p in err["loc"])
-        msg = err["msg"].removeprefix("Value error, ")
-        shown = "" if err["type"] == "missing" or not loc else f" (value {err.get('input')!r})"
-        raise ExperimentError(f"{path}: {loc + ': ' if loc else ''}{msg}{shown}") from None
+    grid = load_toml_model(path, CampaignGrid, ExperimentError)
     grid.source_path = path
     if not grid.impairment_path().is_file():
         raise ExperimentError(f"{path}: impairment: no file {grid.impairment_path()}")
