@@ -137,19 +137,47 @@ def test_registration_timeout_names_missing_areas():
     assert any(isinstance(a, Stop) for a in acts)
 
 
-@pytest.mark.parametrize(("spec", "window"), [("static", 0.2), ("wait-all", 30.0)])
-def test_deadline_is_broadcast_time_plus_threshold(spec, window):
-    policy = make_policy("static", threshold_s=0.2) if spec == "static" else make_policy("wait-all")
-    d = start(policy)
+def test_static_deadline_is_broadcast_time_plus_threshold():
+    d = start(make_policy("static", threshold_s=0.2))
     t_send = d.now
-    assert d.machine.next_deadline() == pytest.approx(t_send + window)
-    # nothing arrives: the window closes exactly at the deadline, not before
-    assert d.timer(t_send + window - 1e-6) == []
+    assert d.machine.next_deadline() == pytest.approx(t_send + 0.2)  # shorter than any re-broadcast timeout
+    assert d.timer(t_send + 0.2 - 1e-6) == []
     assert d.machine.k == 0
-    acts = d.timer(t_send + window)
+    acts = d.timer(t_send + 0.2)
     assert sends(acts, Broadcast), "next iteration broadcast right after the window"
     rec = d.machine.drain_records()[0][0]
-    assert rec.k == 0 and rec.threshold_s == window and rec.d_k_s == pytest.approx(window)
+    assert rec.k == 0 and rec.threshold_s == 0.2 and rec.d_k_s == pytest.approx(0.2)
+
+
+def test_wait_all_re_broadcasts_with_back_off_then_closes_at_its_ceiling():
+    d = start(make_policy("wait-all"))
+    t_send = d.now
+    times, resent = [], []
+    while d.machine.k == 0:
+        at = d.machine.next_deadline()
+        times.append(round(at - t_send, 6))
+        acts = d.timer(at)
+        resent.append(sorted(s.to for s in sends(acts, Broadcast) if s.message.iteration == 0))
+    # nothing measured yet: first retry after 1 s, then the gap doubles; the window ends at the 30 s ceiling
+    assert times == [1.0, 3.0, 7.0, 15.0, 30.0]
+    assert resent[:4] == [[1, 2]] * 4
+    assert d.machine.areas[1].rebroadcasts == 4
+    rec = d.machine.drain_records()[0][0]
+    assert rec.threshold_s == 30.0 and rec.d_k_s == pytest.approx(30.0)
+
+
+def test_a_lost_update_costs_one_retransmission_not_the_whole_wait_all_window():
+    d = start(make_policy("wait-all"))
+    t0 = d.now
+    d.reply(1, at=t0 + 0.05)
+    # area 2's update is lost; the coordinator asks again after 1 s and the repeated answer arrives
+    acts = d.timer(t0 + 1.0)
+    assert [s.to for s in sends(acts, Broadcast)] == [2]
+    d.reply(2, at=t0 + 1.02)
+    assert d.machine.k == 1
+    its, ars = d.machine.drain_records()
+    assert its[0].d_k_s == pytest.approx(1.02)
+    assert [a.outcome for a in ars if a.area == 2] == ["on_time"]
 
 
 def test_static_window_ends_early_when_everyone_is_in():
@@ -350,3 +378,14 @@ def test_agent_takes_a_repeated_config_id_from_a_new_session_as_new():
     agent = configured_agent()
     acts = agent.on_message(5.0, ConfigChunk(config_id=9, index=0, count=1, data=b"xyz"), session_id=77)
     assert agent.session_id == 77 and any(isinstance(a, BuildArea) for a in acts)
+
+
+def test_agent_answers_a_repeated_broadcast_from_its_last_update():
+    agent = configured_agent()
+    b = Broadcast(iteration=0, tau=np.ones(2), lam=np.zeros(2), t1=0.0)
+    agent.on_message(1.0, b, session_id=42)
+    assert agent.on_message(1.05, b, session_id=42) == []  # still solving: the answer will come
+    first = agent.solve_finished(1.1, gamma=np.ones(2), objective=0.0, status="Solved", t_lo_s=0.1)[0].message
+    again = agent.on_message(2.0, b, session_id=42)
+    assert len(again) == 1 and again[0].message == first, "the same update, no new solve"
+    assert agent.counters["repeat_answered"] == 1 and agent.counters["repeat_busy"] == 1

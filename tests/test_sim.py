@@ -64,9 +64,11 @@ def test_wait_all_ideal_converges_to_the_centralized_optimum(case, tmp_path):
     assert rows[0] == "pv,bus,phase,p_kw,q_kvar" and len(rows) == 1 + sum(len(p.phases) for p in case.feeder.pvs)
 
 
-def test_wait_all_iterates_do_not_depend_on_timing(case):
+def test_wait_all_iterates_do_not_depend_on_timing(case, tmp_path):
     ideal = Simulation(case, make_policy("wait-all")).run()
-    slow = Simulation(case, make_policy("wait-all"), load_impairment(LTE), seed=4).run()
+    slow = Simulation(case, make_policy("wait-all"), load_impairment(LTE), seed=1).run(tmp_path)
+    # the LTE model loses a few datagrams; a re-broadcast recovers each, so no window runs to the 30 s ceiling
+    assert max(float(r["d_k_s"]) for r in read_csv(tmp_path / "iterations.csv")) < 5.0
     assert slow["iterations"] == ideal["iterations"]
     assert slow["objective"] == pytest.approx(ideal["objective"], rel=1e-9)
     # in virtual time every iteration waits for area 5's modelled ~0.12 s solve plus its RTT

@@ -4,7 +4,8 @@ It registers (Hello, repeated until a configuration arrives), collects the confi
 acknowledges them, answers clock probes, and turns broadcasts into ``StartSolve`` actions. The
 driver runs the solve (in a thread, or in virtual time) and reports back with ``solve_finished``.
 While a solve runs, only the newest broadcast is kept: a broadcast overtaken by a newer one is never
-solved. The agent keeps no ADMM memory (the coordinator sends tau and lambda every time), so a
+solved. A repeated broadcast (the coordinator's retransmission) is answered from the last update.
+The agent keeps no ADMM memory (the coordinator sends tau and lambda every time), so a
 restarted agent rejoins at the next broadcast. If the coordinator falls silent for ``silence_s`` the
 agent says Hello again, which is how it finds a restarted coordinator.
 
@@ -74,6 +75,7 @@ class AgentMachine:
         self._solving: _Pending | None = None
         self._pending: _Pending | None = None
         self._newest_seen = -1  # newest broadcast iteration received
+        self._last_update: LocalUpdate | None = None  # kept to answer a repeated broadcast
         self.last_setpoints: ApplySetpoints | None = None
 
     # -- helpers ---------------------------------------------------------------------------------
@@ -142,7 +144,7 @@ class AgentMachine:
             self._assembler = ChunkAssembler(chunk.config_id)
             self.session_id = session_id
             self.state = "configuring"
-            self._solving = self._pending = None
+            self._solving = self._pending = self._last_update = None
             self._newest_seen = -1
         self._last_heard = now
         assert self._assembler is not None
@@ -173,7 +175,13 @@ class AgentMachine:
         return []
 
     def _on_broadcast(self, now: float, msg: Broadcast) -> list[Action]:
-        if msg.iteration <= self._newest_seen:
+        if msg.iteration == self._newest_seen:  # the coordinator asks again: our answer may have been lost
+            if self._last_update is not None and self._last_update.iteration == msg.iteration:
+                self.counters["repeat_answered"] += 1
+                return [Send(COORDINATOR, self._last_update, iteration=msg.iteration)]
+            self.counters["repeat_busy"] += 1  # still solving it (or it was overtaken): the answer will come
+            return []
+        if msg.iteration < self._newest_seen:
             self.counters["stale_iteration"] += 1
             return []
         self._newest_seen = msg.iteration
@@ -220,6 +228,7 @@ class AgentMachine:
             objective=float(objective),
             pv=np.zeros(0) if pv is None else pv,
         )
+        self._last_update = update
         actions: list[Action] = [Send(COORDINATOR, update, iteration=job.iteration)]
         if self._pending is not None:
             actions += self._start(self._take_pending())

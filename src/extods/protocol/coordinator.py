@@ -58,6 +58,11 @@ class CoordinatorSettings:
     probe_timeout_s: float = 2.0
     final_retransmit_s: float = 0.3
     final_timeout_s: float = 3.0
+    # while a window is open, an overdue area gets the broadcast again (ARQ; a lost datagram then costs
+    # about one retransmission timeout instead of the rest of a long window such as wait-all's ceiling)
+    rebroadcast_factor: float = 3.0  # timeout = factor x the area's recent median D ...
+    rebroadcast_min_s: float = 0.25  # ... but at least this
+    rebroadcast_initial_s: float = 1.0  # before any D was measured
 
 
 @dataclass
@@ -93,6 +98,7 @@ class AreaSession:
     t_lo: list[float] = field(default_factory=list)
     d: list[float] = field(default_factory=list)
     final_acked: bool = False
+    rebroadcasts: int = 0
 
 
 @dataclass(frozen=True)
@@ -141,6 +147,9 @@ class CoordinatorMachine:
         self._threshold = 0.0
         self._waiting: set[int] = set()
         self._fresh: set[int] = set()  # areas whose on-time, solved update this iteration holds
+        self._broadcasts: dict[int, Broadcast] = {}
+        self._rebroadcast_at: dict[int, float] = {}
+        self._rebroadcast_gap: dict[int, float] = {}
         self._final_next = np.inf
         self._final_deadline = np.inf
         self.started_iterating_at: float | None = None
@@ -174,7 +183,8 @@ class CoordinatorMachine:
                 times.append(self._probe_retry_at())  # every probe of some area was lost: probe it again then
             return min(times)
         if self.phase == "iterating":
-            return self._deadline
+            pending = [self._rebroadcast_at[a] for a in self._waiting if a in self._rebroadcast_at]
+            return min([self._deadline, *pending])
         if self.phase == "finishing":
             return min(self._final_next, self._final_deadline)
         return None
@@ -274,10 +284,35 @@ class CoordinatorMachine:
         self._fresh = set()
         t1 = self._wall(now)
         out: list[Action] = []
+        self._rebroadcast_at, self._rebroadcast_gap = {}, {}
         for a, s in self.areas.items():
             tau, lam = self.consensus.local_view(a)
             s.t1[k] = t1
-            out.append(Send(a, Broadcast(iteration=k, tau=tau, lam=lam, t1=t1), iteration=k))
+            self._broadcasts[a] = Broadcast(iteration=k, tau=tau, lam=lam, t1=t1)
+            out.append(Send(a, self._broadcasts[a], iteration=k))
+            timeout = self._rebroadcast_timeout(s)
+            if timeout < self._threshold:
+                self._rebroadcast_at[a] = now + timeout
+                self._rebroadcast_gap[a] = timeout
+        return out
+
+    def _rebroadcast_timeout(self, s: AreaSession) -> float:
+        cfg = self.settings
+        if not s.d:
+            return cfg.rebroadcast_initial_s
+        return max(cfg.rebroadcast_min_s, cfg.rebroadcast_factor * float(np.median(s.d[-10:])))
+
+    def _rebroadcast(self, now: float) -> list[Action]:
+        """Send the open iteration's broadcast again to every area whose update is overdue (doubling back-off)."""
+        out: list[Action] = []
+        for a in sorted(self._waiting):
+            at = self._rebroadcast_at.get(a)
+            if at is None or now < at:
+                continue
+            self.areas[a].rebroadcasts += 1
+            self._rebroadcast_gap[a] *= 2.0
+            self._rebroadcast_at[a] = now + self._rebroadcast_gap[a]
+            out.append(Send(a, self._broadcasts[a], iteration=self.k))
         return out
 
     def _on_update(self, now: float, area: int, msg: LocalUpdate) -> list[Action]:
@@ -444,8 +479,10 @@ class CoordinatorMachine:
                             s.probes_sent = 0  # every probe of it was lost: probe it again
                     out += self._probe(now)
             return out
-        if self.phase == "iterating" and now >= self._deadline:
-            return self._close_iteration(now)
+        if self.phase == "iterating":
+            if now >= self._deadline:
+                return self._close_iteration(now)
+            return self._rebroadcast(now)
         if self.phase == "finishing":
             if now >= self._final_deadline:
                 return self._shutdown(self.outcome.status if self.outcome else "done")
