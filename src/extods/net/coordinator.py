@@ -125,6 +125,7 @@ class LiveCoordinator:
         self.stop_reason: str | None = None
         self.address: tuple[str, int] | None = None
         self.started_wall: float | None = None
+        self.started_loop_s = 0.0
         self.stopped_at: float | None = None  # loop time of the end of the run
         self._loop: asyncio.AbstractEventLoop | None = None
         self._transport: asyncio.DatagramTransport | None = None
@@ -137,7 +138,8 @@ class LiveCoordinator:
         """Bind ``host:port`` (0: any free port), start the machine; returns the bound address."""
         loop = asyncio.get_running_loop()
         self._loop = loop
-        self._sender = ImpairedSender(loop, start_s=loop.time(), rng=self.rng)
+        self.started_loop_s = loop.time()  # zero of the impairment schedules' clock
+        self._sender = ImpairedSender(loop, start_s=self.started_loop_s, rng=self.rng)
         transport, _ = await loop.create_datagram_endpoint(lambda: _Endpoint(self), local_addr=(host, port))
         self._transport = transport
         self._sender.attach(transport)
@@ -384,6 +386,8 @@ def live_summary(case: PreparedCase, node: LiveCoordinator, *, total_time_s: flo
         t_cc_s=t_cc_s,
         area_sizes=area_sizes(case),
         centralized_objective=centralized_objective(case),
+        iterations_start_s=None if machine.started_iterating_at is None
+        else machine.started_iterating_at - node.started_loop_s,
         extra=extra,
     )
     if node.abort_reason is not None and machine.outcome is None:

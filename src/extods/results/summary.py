@@ -23,9 +23,14 @@ def build_summary(
     t_cc_s: list[float],
     area_sizes: Mapping[int, tuple[int, int]],
     centralized_objective: float | None,
+    iterations_start_s: float | None = None,
     extra: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """The run's summary; ``area_sizes[a] = (buses, pvs)``."""
+    """The run's summary; ``area_sizes[a] = (buses, pvs)``.
+
+    ``iterations_start_s``: when the first broadcast went out, on the clock the impairment schedules run
+    on (seconds since the run started), so that figures can line degraded intervals up with iterations.
+    """
     outcome = machine.outcome
     iterations = outcome.iterations if outcome else machine.k + 1
     objective = float(sum(s.objective for s in machine.areas.values())) if iterations else float("nan")
@@ -66,6 +71,8 @@ def build_summary(
         "objective_gap_rel": gap,
         "max_primal_residual": machine.residuals.primal,
         "max_dual_residual": machine.residuals.dual,
+        "epsilon": machine.settings.epsilon,
+        "iterations_start_s": iterations_start_s,
         "t_cc_mean_s": _mean(t_cc_s),
         "slowest_area": slowest["area"] if slowest else None,
         "rtt_max_s": slowest["rtt_mean_s"] if slowest else None,

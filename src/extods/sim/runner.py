@@ -243,6 +243,7 @@ class Simulation:
             t_cc_s=t_cc,
             area_sizes=area_sizes(case),
             centralized_objective=centralized_objective(case),
+            iterations_start_s=self.coordinator.started_iterating_at,  # virtual time starts at 0
             extra={
                 "case": case.config.name,
                 "seed": self.seed,
