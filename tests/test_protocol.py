@@ -178,6 +178,9 @@ def test_a_lost_update_costs_one_retransmission_not_the_whole_wait_all_window():
     its, ars = d.machine.drain_records()
     assert its[0].d_k_s == pytest.approx(1.02)
     assert [a.outcome for a in ars if a.area == 2] == ["on_time"]
+    # Karn's rule: the exchange is no delay sample (its RTT would hold the retransmission timeout)
+    s2 = d.machine.areas[2]
+    assert s2.ambiguous == 1 and s2.rtt == [] and len(d.machine.areas[1].rtt) == 1
 
 
 def test_static_window_ends_early_when_everyone_is_in():

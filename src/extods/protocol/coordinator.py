@@ -99,6 +99,8 @@ class AreaSession:
     d: list[float] = field(default_factory=list)
     final_acked: bool = False
     rebroadcasts: int = 0
+    rebroadcast_iterations: set[int] = field(default_factory=set)
+    ambiguous: int = 0  # updates of re-broadcast iterations: not used as delay samples (Karn's rule)
 
 
 @dataclass(frozen=True)
@@ -310,6 +312,7 @@ class CoordinatorMachine:
             if at is None or now < at:
                 continue
             self.areas[a].rebroadcasts += 1
+            self.areas[a].rebroadcast_iterations.add(self.k)
             self._rebroadcast_gap[a] *= 2.0
             self._rebroadcast_at[a] = now + self._rebroadcast_gap[a]
             out.append(Send(a, self._broadcasts[a], iteration=self.k))
@@ -328,15 +331,22 @@ class CoordinatorMachine:
         t4 = self._wall(now)
         t1 = s.t1[j]
         rtt = rtt_s(t1, msg.t2, msg.t3, t4)
-        s.offset.add(t1, msg.t2, msg.t3, t4)
+        # Karn's rule (as TCP's RTT estimator): after a re-broadcast the answer may belong to either copy,
+        # so the exchange is no delay sample: not for the statistics, the clock filter or the policy
+        ambiguous = j in s.rebroadcast_iterations
+        if not ambiguous:
+            s.offset.add(t1, msg.t2, msg.t3, t4)
         dd, du = s.offset.split(t1, msg.t2, msg.t3, t4)
         d = rtt + msg.t_lo_s
         on_time = self.phase == "iterating" and j == self.k and area in self._waiting and now <= self._deadline
         self._mark_lost_before(area, j)
         s.newest_answered = max(s.newest_answered, j)
-        s.rtt.append(rtt)
-        s.t_lo.append(msg.t_lo_s)
-        s.d.append(d)
+        if ambiguous:
+            s.ambiguous += 1
+        else:
+            s.rtt.append(rtt)
+            s.t_lo.append(msg.t_lo_s)
+            s.d.append(d)
         self.area_records.append(
             AreaIterationRecord(
                 k=j, area=area, dd_s=NAN if dd is None else dd, du_s=NAN if du is None else du,
@@ -344,7 +354,8 @@ class CoordinatorMachine:
             )
         )
         try:
-            self.policy.observe(DelaySample(area, j, rtt, msg.t_lo_s, d, dd, du, on_time))
+            if not ambiguous:
+                self.policy.observe(DelaySample(area, j, rtt, msg.t_lo_s, d, dd, du, on_time))
         except ValueError:
             self.counters["bad_timing"] += 1
         if not on_time:

@@ -52,6 +52,8 @@ def build_summary(
                 "late": s.late,
                 "lost": s.lost,
                 "solve_failed": s.failed,
+                "rebroadcasts": s.rebroadcasts,
+                "delay_samples_skipped": s.ambiguous,
                 "clock_offset_s": s.offset.offset_s,
             }
         )
