@@ -153,17 +153,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from extods.cli.main import UsageError
+    from extods.cli.main import run_guarded
 
     args = build_parser().parse_args(argv)
-    try:
-        return cmd_coordinator(args)
-    except UsageError as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"{PROG}: interrupted", file=sys.stderr)
-        return 130
+    return run_guarded(PROG, lambda: cmd_coordinator(args))
 
 
 if __name__ == "__main__":

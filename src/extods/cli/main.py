@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 from extods import __version__
 
@@ -43,17 +43,21 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+def run_guarded(prog: str, body: Callable[[], int | None]) -> int:
+    """Run a command's body: a UsageError becomes one line and exit status 2, Ctrl-C exit status 130."""
     try:
-        return int(args.func(args) or 0)
+        return int(body() or 0)
     except UsageError as exc:
-        print(f"extods {args.command}: error: {exc}", file=sys.stderr)
+        print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"extods {args.command}: interrupted", file=sys.stderr)
+        print(f"{prog}: interrupted", file=sys.stderr)
         return 130
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return run_guarded(f"extods {args.command}", lambda: args.func(args))
 
 
 if __name__ == "__main__":

@@ -9,10 +9,22 @@ from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
-from extods.experiments.runs import RunResult
+from extods.experiments.runs import ExperimentError, RunResult
 from extods.experiments.stats import mean_std
 
-__all__ = ["areas_of", "group_stats", "num", "run_columns", "run_row", "write_csv"]
+__all__ = ["areas_of", "base_seed", "group_stats", "num", "run_columns", "run_row", "write_csv"]
+
+
+def base_seed(config_path: str | Path, given: int | None) -> int:
+    """The seed of repetition 1: ``given``, or the case config's ``seed``."""
+    if given is not None:
+        return given
+    from extods.config import ConfigError, load_config
+
+    try:
+        return load_config(config_path).seed
+    except ConfigError as exc:
+        raise ExperimentError(str(exc)) from None
 
 
 def num(value: Any) -> float | None:

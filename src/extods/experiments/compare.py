@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from extods.experiments.common import areas_of, group_stats, run_columns, run_row, write_csv
+from extods.experiments.common import areas_of, base_seed, group_stats, run_columns, run_row, write_csv
 from extods.experiments.report import figures_section, fmt, md_table, pm, write_text
 from extods.experiments.runs import ExperimentError, PolicyChoice, RunResult, RunTask, execute_tasks, file_digest
 from extods.experiments.stats import reduction_percent
@@ -37,17 +37,6 @@ class CompareSpec:
     max_iter: int | None = None
     tcc_s: float | None = None
     compute: str = "auto"
-
-
-def _seed0(spec: CompareSpec) -> int:
-    if spec.base_seed is not None:
-        return spec.base_seed
-    from extods.config import ConfigError, load_config
-
-    try:
-        return load_config(spec.config_path).seed
-    except ConfigError as exc:
-        raise ExperimentError(str(exc)) from None
 
 
 def plan_compare(spec: CompareSpec, out_dir: Path, *, base_seed: int) -> list[RunTask]:
@@ -131,7 +120,7 @@ def run_compare(spec: CompareSpec, out_dir: str | Path, *, jobs: int = 1, quiet:
     from extods.results.writer import write_json
 
     out = Path(out_dir)
-    seed0 = _seed0(spec)
+    seed0 = base_seed(spec.config_path, spec.base_seed)
     tasks = plan_compare(spec, out, base_seed=seed0)
     results = execute_tasks(tasks, root=out.resolve(), jobs=jobs, label="compare", quiet=quiet)
     summary = aggregate_compare(spec, results, base_seed=seed0)

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from extods.experiments.common import areas_of, group_stats, num, run_columns, run_row, write_csv
+from extods.experiments.common import areas_of, base_seed, group_stats, num, run_columns, run_row, write_csv
 from extods.experiments.report import figures_section, fmt, md_table, pm, write_text
 from extods.experiments.runs import (
     ExperimentError,
@@ -84,17 +84,6 @@ class SweepSpec:
     extra: dict[str, Any] = field(default_factory=dict)  # copied into sweep_summary.json (campaign info)
 
 
-def _base_seed(spec: SweepSpec) -> int:
-    if spec.base_seed is not None:
-        return spec.base_seed
-    from extods.config import ConfigError, load_config
-
-    try:
-        return load_config(spec.config_path).seed
-    except ConfigError as exc:
-        raise ExperimentError(str(exc)) from None
-
-
 def plan_sweep(spec: SweepSpec, out_dir: Path, *, base_seed: int | None = None) -> list[RunTask]:
     """The sweep's runs: thresholds in ascending order (the slow, non-converging ones first), then the baseline."""
     if spec.reps < 1:
@@ -109,7 +98,7 @@ def plan_sweep(spec: SweepSpec, out_dir: Path, *, base_seed: int | None = None) 
     config = Path(spec.config_path).resolve()
     imp = Path(spec.impairment_path).resolve() if spec.impairment_path is not None else None
     digests = (file_digest(config), file_digest(imp))
-    seed0 = _base_seed(spec) if base_seed is None else base_seed
+    seed0 = base_seed(spec.config_path, spec.base_seed) if base_seed is None else base_seed
     groups: list[tuple[str, PolicyChoice, float | None]] = [
         (threshold_folder(t), PolicyChoice(f"static:{t:.3f}", "static", (("threshold_s", t),)), t)
         for t in spec.thresholds_s
@@ -230,7 +219,7 @@ def run_sweep(spec: SweepSpec, out_dir: str | Path, *, jobs: int = 1, quiet: boo
               label: str = "sweep") -> dict[str, Any]:
     """Plan, run (resuming), aggregate and write a sweep; returns sweep_summary.json's content."""
     out = Path(out_dir)
-    seed0 = _base_seed(spec)
+    seed0 = base_seed(spec.config_path, spec.base_seed)
     tasks = plan_sweep(spec, out, base_seed=seed0)
     results = execute_tasks(tasks, root=out.resolve(), jobs=jobs, label=label, quiet=quiet)
     summary = aggregate_sweep(spec, results, base_seed=seed0)
