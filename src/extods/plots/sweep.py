@@ -193,6 +193,12 @@ def _vs_threshold(sweep: SweepData, out_dir: Path, *, pdf: bool, stem: str, pick
         if star is not None:
             ax.axvline(star, color="0.35", linestyle=":", linewidth=1.5, label=f"Thr* = {star:g} s")
         ax.set_xlabel("threshold Thr (s)")
+        values = np.concatenate([m, [getattr(base, pick)[0]] if base is not None else []]).astype(float)
+        values = values[np.isfinite(values)]
+        if len(values) and values.min() > 0 and values.max() > 10 * values.min():
+            # runs that never converge dwarf the converging ones: a log axis keeps Thr* and the baseline apart
+            ax.set_yscale("log")
+            ylabel += ", log scale"
         ax.set_ylabel(ylabel)
         ax.set_title(title)
         ax.set_xticks(x)
