@@ -217,3 +217,26 @@ def test_lindist3flow_matches_opendss_on_the_small_test_feeder(tmp_path):
     assert any(b.kind == "transformer" and b.taps for b in feeder.branches), "the case exercises a transformer tap"
     worst, _ = lindist_error(feeder)
     assert worst <= 0.01
+
+
+def test_a_failed_fast_solve_is_retried_with_iterative_refinement():
+    from extods.case import prepare_case
+
+    case = prepare_case(load_config(DEFAULT))
+    spec = case.specs[5]
+    problem = AreaProblem(case.feeder, buses=spec.buses, ghost_ties=spec.ghost_ties, root_tie=spec.root_tie,
+                          shared_keys=spec.shared_keys, rho=50.0)
+    tau, lam = case.tau0[case.index[5]], np.zeros(len(spec.shared_keys))
+    reference = problem.solve(tau, lam)
+
+    class Failing:  # stands in for the fast solver hitting a numerical failure
+        def update(self, **_: object) -> None:
+            pass
+
+        def solve(self) -> object:
+            return type("Sol", (), {"status": "InsufficientProgress", "x": []})()
+
+    problem._solver = Failing()
+    again = problem.solve(tau, lam)
+    assert again.ok and problem.fallbacks == 1
+    np.testing.assert_allclose(again.gamma, reference.gamma, atol=1e-6)

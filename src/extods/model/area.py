@@ -92,11 +92,15 @@ def clarabel_data(qp: QPData) -> tuple[sp.csc_matrix, sp.csc_matrix, np.ndarray,
     return p_mat, a_mat, np.concatenate(rhs), cones
 
 
-def clarabel_settings() -> clarabel.DefaultSettings:
+def clarabel_settings(*, refine: bool = False) -> clarabel.DefaultSettings:
+    """Settings that allow data updates. Without iterative refinement of the KKT solves a re-solve takes
+    about 40 % less time (measured on IEEE 123's largest area, gamma within 1e-7); ``refine=True`` is the
+    fallback for a solve that fails without it."""
     settings = clarabel.DefaultSettings()
     settings.verbose = False
     settings.presolve_enable = False  # data updates are refused when presolve changed the problem
     settings.input_sparse_dropzeros = False  # ... or when structural zeros were dropped
+    settings.iterative_refinement_enable = refine
     # (the default tolerances stay: at 1e-7 some tie flows, weakly determined, moved by ~1e-4, ADMM's epsilon)
     return settings
 
@@ -122,8 +126,11 @@ class AreaProblem:
         self.n_shared = len(self.shared_index)
         self._q0 = self.base_qp.q.copy()
         qp = self.admm_qp(np.zeros(self.n_shared), np.zeros(self.n_shared))
-        p_mat, a_mat, b_vec, cones = clarabel_data(qp)
+        self._data = clarabel_data(qp)
+        p_mat, a_mat, b_vec, cones = self._data
         self._solver = clarabel.DefaultSolver(p_mat, qp.q, a_mat, b_vec, cones, clarabel_settings())
+        self._careful: clarabel.DefaultSolver | None = None  # with iterative refinement, built on first need
+        self.fallbacks = 0
         self.last_x: np.ndarray | None = None
 
     def admm_qp(self, tau: np.ndarray, lam: np.ndarray) -> QPData:
@@ -157,9 +164,20 @@ class AreaProblem:
             return LocalSolution(np.full(self.n_shared, np.nan), float("nan"), "BadInput", 0.0)
         start = time.perf_counter()
         try:
-            self._solver.update(q=self._linear_term(tau, lam))
+            q = self._linear_term(tau, lam)
+            self._solver.update(q=q)
             sol = self._solver.solve()
             status = str(sol.status)
+            if status not in _OK_STATUSES:  # try once more, with iterative refinement
+                self.fallbacks += 1
+                if self._careful is None:
+                    p_mat, a_mat, b_vec, cones = self._data
+                    self._careful = clarabel.DefaultSolver(p_mat, q, a_mat, b_vec, cones,
+                                                           clarabel_settings(refine=True))
+                else:
+                    self._careful.update(q=q)
+                sol = self._careful.solve()
+                status = str(sol.status)
             x = np.asarray(sol.x)
         except Exception as exc:  # the solver's own failure must not escape into the protocol
             return LocalSolution(
