@@ -97,6 +97,7 @@ class AreaSession:
     rtt: list[float] = field(default_factory=list)
     t_lo: list[float] = field(default_factory=list)
     d: list[float] = field(default_factory=list)
+    hold: list[float] = field(default_factory=list)  # (t3 - t2) - Tlo: the agent's time beyond its solve
     final_acked: bool = False
     rebroadcasts: int = 0
     rebroadcast_iterations: set[int] = field(default_factory=set)
@@ -347,6 +348,7 @@ class CoordinatorMachine:
             s.rtt.append(rtt)
             s.t_lo.append(msg.t_lo_s)
             s.d.append(d)
+            s.hold.append((msg.t3 - msg.t2) - msg.t_lo_s)
         self.area_records.append(
             AreaIterationRecord(
                 k=j, area=area, dd_s=NAN if dd is None else dd, du_s=NAN if du is None else du,

@@ -49,6 +49,7 @@ def build_summary(
                 "rtt_mean_s": _mean(s.rtt),
                 "t_lo_mean_s": _mean(s.t_lo),
                 "d_mean_s": _mean(s.d),
+                "agent_hold_mean_s": _mean(s.hold),
                 "late": s.late,
                 "lost": s.lost,
                 "solve_failed": s.failed,
