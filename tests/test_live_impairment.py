@@ -133,3 +133,23 @@ reorder = { p = 0.3, extra_s = 0.01 }
     reference = sim_reference(config)
     assert summary["iterations"] == reference["iterations"]
     assert math.isclose(summary["objective"], reference["objective"], rel_tol=1e-6)
+
+
+PAPER_LTE = Path(__file__).resolve().parents[1] / "configs" / "impairments" / "paper-lte.toml"
+
+
+def test_paper_lte_live_behaves_as_the_simulator(tmp_path: Path) -> None:
+    """The shipped paper-lte.toml on the default 5-area case: 0.10 s never converges, 0.30 s does."""
+    low = write_case(tmp_path, areas=5, max_iter=20, name="low.toml")
+    code, out = _run(tmp_path, low, PAPER_LTE, "--threshold", "0.10", name="thr-0.10")
+    summary = summary_of(out)
+    assert code == 1 and not summary["converged"] and summary["iterations"] == 20
+    slowest = max(summary["areas"], key=lambda a: a["t_lo_mean_s"] or 0.0)
+    assert slowest["lu_percent"] == 0.0 and slowest["t_lo_mean_s"] > 0.10  # modelled Pi-like solve time
+
+    high = write_case(tmp_path, areas=5, name="high.toml")
+    code, out = _run(tmp_path, high, PAPER_LTE, "--threshold", "0.30", name="thr-0.30")
+    summary = summary_of(out)
+    assert code == 0 and summary["converged"]
+    assert summary["iterations"] <= 60  # about the ideal 43
+    assert abs(summary["objective_gap_rel"]) < 2e-3
