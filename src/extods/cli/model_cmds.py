@@ -8,15 +8,10 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from extods.cli.common import usage_error
 from extods.config import CaseConfig, ConfigError, default_config_for_feeder, load_config
 from extods.feeder.model import Feeder, FeederFormatError, load_feeder
 from extods.results.writer import write_json, write_setpoints_csv, write_voltages_csv
-
-
-def _usage(exc: Exception):
-    from extods.cli.main import UsageError
-
-    return UsageError(str(exc))
 
 
 def case_config(args: argparse.Namespace) -> CaseConfig:
@@ -27,15 +22,15 @@ def case_config(args: argparse.Namespace) -> CaseConfig:
         if getattr(args, "feeder", None):
             return default_config_for_feeder(args.feeder, areas=getattr(args, "areas", None) or 5)
     except ConfigError as exc:
-        raise _usage(exc) from None
-    raise _usage(ValueError("give --config FILE (or --feeder FILE)"))
+        raise usage_error(str(exc)) from None
+    raise usage_error("give --config FILE (or --feeder FILE)")
 
 
 def case_feeder(cfg: CaseConfig) -> Feeder:
     try:
         return cfg.load_case_feeder()
     except ConfigError as exc:
-        raise _usage(exc) from None
+        raise usage_error(str(exc)) from None
 
 
 # -- powerflow ------------------------------------------------------------------------------------
@@ -48,7 +43,7 @@ def cmd_powerflow(args: argparse.Namespace) -> int:
         try:
             feeder = load_feeder(args.feeder)
         except FeederFormatError as exc:
-            raise _usage(exc) from None
+            raise usage_error(str(exc)) from None
     voltages = solve_powerflow(feeder, use_pv=not args.no_pv)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     write_voltages_csv(args.out, voltages)
@@ -100,7 +95,7 @@ def cmd_partition(args: argparse.Namespace) -> int:
         part = partition_feeder(feeder, n, seed=cfg.partition.seed, assignment=cfg.partition.assignment,
                                      embedding=cfg.partition.embedding)
     except ValueError as exc:
-        raise _usage(ConfigError(f"{cfg.source_path or cfg.name}: partition: {exc}")) from None
+        raise usage_error(f"{cfg.source_path or cfg.name}: partition: {exc}") from None
     if args.json:
         print(json.dumps(part.to_json(), indent=2))
         return 0
@@ -125,11 +120,11 @@ def cmd_validate(args: argparse.Namespace) -> int:
     try:
         setpoints = read_setpoints_csv(args.setpoints)
     except (OSError, ValueError) as exc:
-        raise _usage(exc) from None
+        raise usage_error(str(exc)) from None
     known = {(pv.name, ph) for pv in feeder.pvs for ph in pv.phases}
     unknown = sorted(set(setpoints) - known)
     if unknown:
-        raise _usage(ValueError(f"{args.setpoints}: pv {unknown[0][0]!r} phase {unknown[0][1]} is not in the case"))
+        raise usage_error(f"{args.setpoints}: pv {unknown[0][0]!r} phase {unknown[0][1]} is not in the case")
     ac = dss_solution_of(feeder, setpoints)
     lin = solve_powerflow(feeder, setpoints)
     lo, hi = cfg.opf.v_min_pu, cfg.opf.v_max_pu
