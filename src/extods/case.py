@@ -7,7 +7,7 @@ LinDist3Flow power flow with PV off, so the first local solves start near a phys
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
@@ -16,7 +16,14 @@ from extods.config import CaseConfig, ConfigError
 from extods.feeder.model import Feeder
 from extods.model.lindist import powerflow_state
 from extods.model.qp import VoltageLimits
-from extods.partition import Partition, area_shared_index, area_shared_keys, partition_feeder, shared_keys
+from extods.partition import (
+    Partition,
+    SharedKey,
+    area_shared_index,
+    area_shared_keys,
+    partition_feeder,
+    shared_keys,
+)
 from extods.protocol.area_config import AreaSpec, build_payload
 
 
@@ -30,7 +37,7 @@ class PreparedCase:
     index: dict[int, np.ndarray]
     pv_phases: dict[int, tuple[tuple[str, str], ...]]
     tau0: np.ndarray
-    keys: tuple = field(default_factory=tuple)
+    keys: tuple[SharedKey, ...] = ()  # the global consensus entries: what each position of tau0 is
 
     @property
     def limits(self) -> VoltageLimits:

@@ -33,6 +33,7 @@ import numpy as np
 
 from extods import __version__
 from extods.impairment import Distribution, Impairment, LinkModel
+from extods.net.loop import note_receive_error
 from extods.net.shim import Address, ImpairedSender
 from extods.net.timer import DeadlineTimer
 from extods.protocol.agent import COORDINATOR, AgentMachine
@@ -277,11 +278,8 @@ class LiveAgent:
             if got is None:
                 return
             self._call(lambda m, now: m.on_message(now, got.message, session_id=got.session_id))
-        except Exception as exc:  # a bug must not kill the receive path; it is counted and logged once
-            self.counters["receive_error"] += 1
-            if self.counters["receive_error"] == 1:
-                log.warning("error while handling a datagram from %s (further ones only counted): %s", addr, exc,
-                            exc_info=log.isEnabledFor(logging.DEBUG))
+        except Exception as exc:  # a bug must not kill the receive path
+            note_receive_error(self.counters, log, addr, exc)
 
     def _on_timer(self, now: float) -> None:
         self._call(lambda m, _now: m.on_timer(now))

@@ -27,7 +27,7 @@ import numpy as np
 from extods.admm.consensus import ConsensusState
 from extods.case import PreparedCase
 from extods.impairment import Impairment, LinkModel
-from extods.net.loop import loop_name
+from extods.net.loop import loop_name, note_receive_error
 from extods.net.shim import Address, ImpairedSender
 from extods.net.timer import DeadlineTimer
 from extods.policy.base import ThresholdPolicy
@@ -124,7 +124,6 @@ class LiveCoordinator:
         self.abort_reason: str | None = None
         self.stop_reason: str | None = None
         self.address: tuple[str, int] | None = None
-        self.started_wall: float | None = None
         self.started_loop_s = 0.0
         self.stopped_at: float | None = None  # loop time of the end of the run
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -148,7 +147,6 @@ class LiveCoordinator:
         self.address = (str(sock[0]), int(sock[1]))
         now = loop.time()
         self.machine.wall_minus_mono_s = time.time() - now
-        self.started_wall = time.time()
         self._execute(self.machine.start(now))
         return self.address
 
@@ -205,11 +203,8 @@ class LiveCoordinator:
             link.uplink.add(len(data))
             assert self._loop is not None
             self._execute(self.machine.on_message(self._loop.time(), got.sender_id, got.message))
-        except Exception as exc:  # a bug must not kill the receive path; it is counted and logged once
-            self.counters["receive_error"] += 1
-            if self.counters["receive_error"] == 1:
-                log.warning("error while handling a datagram from %s (further ones only counted): %s", addr, exc,
-                            exc_info=log.isEnabledFor(logging.DEBUG))
+        except Exception as exc:  # a bug must not kill the receive path
+            note_receive_error(self.counters, log, addr, exc)
 
     def _on_timer(self, now: float) -> None:
         if self._done.is_set():

@@ -1,8 +1,11 @@
-"""Running a coroutine on the best available event loop (uvloop when importable, else asyncio's)."""
+"""Running a coroutine on the best available event loop (uvloop when importable, else asyncio's), and
+what both adapters do with an error on their receive path."""
 
 from __future__ import annotations
 
 import asyncio
+import collections
+import logging
 import os
 from collections.abc import Callable, Coroutine
 from typing import Any, TypeVar
@@ -30,3 +33,11 @@ def run(main: Coroutine[Any, Any, T]) -> T:
     """``asyncio.run(main)`` on uvloop when available."""
     with asyncio.Runner(loop_factory=loop_factory()) as runner:
         return runner.run(main)
+
+
+def note_receive_error(counters: collections.Counter[str], log: logging.Logger, addr: object, exc: Exception) -> None:
+    """A bug met while handling a datagram must not kill the receive path: count it, log only the first."""
+    counters["receive_error"] += 1
+    if counters["receive_error"] == 1:
+        log.warning("error while handling a datagram from %s (further ones only counted): %s", addr, exc,
+                    exc_info=log.isEnabledFor(logging.DEBUG))

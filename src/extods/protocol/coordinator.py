@@ -142,8 +142,6 @@ class CoordinatorMachine:
         self.outcome: RunOutcome | None = None
         self.k = -1
         self.residuals = Residuals(np.inf, np.inf)
-        self.max_primal = 0.0
-        self.max_dual = 0.0
         self._register_deadline = np.inf
         self._window_start = 0.0
         self._deadline = np.inf
@@ -401,7 +399,6 @@ class CoordinatorMachine:
         res = self.consensus.step()
         t_cc = self._perf() - t0
         self.residuals = res
-        self.max_primal, self.max_dual = res.primal, res.dual
         objective = float(sum(s.objective for s in self.areas.values()))
         self.iteration_records.append(
             IterationRecord(k, self._threshold, d_k, t_cc, d_k + t_cc, res.primal, res.dual, objective)

@@ -99,7 +99,6 @@ class Simulation:
         self.now = 0.0
         self._queue: list[tuple[float, int, str, Any]] = []
         self._seq = itertools.count()
-        self.delivered = 0
         self.dropped_by_network = 0
         self.applied: dict[int, ApplySetpoints] = {}
 
@@ -160,7 +159,6 @@ class Simulation:
         got: Received | None = ep.codec.decode(data)
         if got is None:
             return
-        self.delivered += 1
         if dst == COORDINATOR:
             actions = self.coordinator.on_message(self.now, got.sender_id, got.message)
         else:
