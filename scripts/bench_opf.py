@@ -16,7 +16,7 @@ import cvxpy as cp
 from extods.config import load_config
 from extods.model.centralized import cvxpy_problem, solve_centralized
 from extods.model.lindist import build_model
-from extods.model.qp import VoltageLimits, opf_qp
+from extods.model.qp import opf_qp
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -28,7 +28,7 @@ def main() -> None:
     args = parser.parse_args()
     cfg = load_config(args.config)
     feeder = cfg.load_case_feeder()
-    limits = VoltageLimits(cfg.opf.v_min_pu, cfg.opf.v_max_pu)
+    limits = cfg.opf.limits
     solve_centralized(feeder, limits)  # warm-up: imports, first canonicalisation
     total, solver = [], []
     for _ in range(args.runs):

@@ -41,7 +41,7 @@ class PreparedCase:
 
     @property
     def limits(self) -> VoltageLimits:
-        return VoltageLimits(self.config.opf.v_min_pu, self.config.opf.v_max_pu)
+        return self.config.opf.limits
 
     @cached_property
     def centralized(self):  # -> CentralizedResult; imported lazily (cvxpy is slow to import)
@@ -65,7 +65,7 @@ def prepare_case(cfg: CaseConfig, *, areas: int | None = None) -> PreparedCase:
     except ValueError as exc:
         raise ConfigError(f"{where}: partition: {exc}") from None
     keys = shared_keys(partition)
-    limits = VoltageLimits(cfg.opf.v_min_pu, cfg.opf.v_max_pu)
+    limits = cfg.opf.limits
     specs, payloads, index, pv_phases = {}, {}, {}, {}
     for area in partition.areas:
         a = area.area

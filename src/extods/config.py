@@ -30,6 +30,12 @@ class OPFSection(_Section):
         None, gt=0, description="per-unit power base; sets how rho weighs flows against voltages (default: feeder's)"
     )
 
+    @property
+    def limits(self):  # -> VoltageLimits (imported here: the model package need not load with the config)
+        from extods.model.qp import VoltageLimits
+
+        return VoltageLimits(self.v_min_pu, self.v_max_pu)
+
 
 class PVSection(_Section):
     """A PV unit added to the feeder by the case (ratings are totals over its phases)."""

@@ -55,11 +55,10 @@ def cmd_powerflow(args: argparse.Namespace) -> int:
 # -- centralized ----------------------------------------------------------------------------------
 def cmd_centralized(args: argparse.Namespace) -> int:
     from extods.model.centralized import solve_centralized
-    from extods.model.qp import VoltageLimits
 
     cfg = case_config(args)
     feeder = case_feeder(cfg)
-    result = solve_centralized(feeder, VoltageLimits(cfg.opf.v_min_pu, cfg.opf.v_max_pu))
+    result = solve_centralized(feeder, cfg.opf.limits)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     volts = list(result.voltages_pu.values())
