@@ -29,7 +29,7 @@ from extods.protocol.agent import AgentMachine
 from extods.protocol.coordinator import CoordinatorMachine, CoordinatorSettings
 from extods.protocol.events import Action, ApplySetpoints, BuildArea, IterationRecord, Send, StartSolve, Stop
 from extods.protocol.worker import AreaWorker
-from extods.results.outputs import area_sizes, centralized_objective, setpoint_rows
+from extods.results.outputs import SizeRange, area_sizes, centralized_objective, setpoint_rows
 from extods.results.summary import build_summary
 from extods.results.writer import TraceWriter, write_json, write_setpoints_csv
 from extods.wire.codec import Codec, Received
@@ -46,7 +46,7 @@ class _Endpoint:
     codec: Codec
     timer_at: float | None = None
     stopped: bool = False
-    sizes: list[int] = field(default_factory=list)
+    sizes: SizeRange = field(default_factory=SizeRange)
 
 
 class Simulation:
@@ -143,7 +143,7 @@ class Simulation:
     def _transmit(self, src: int, send: Send) -> None:
         ep = self.endpoints[src]
         data = ep.codec.encode(send.message, to=send.to, iteration=send.iteration)
-        ep.sizes.append(len(data))
+        ep.sizes.add(len(data))
         area = send.to if src == COORDINATOR else src
         direction = "downlink" if src == COORDINATOR else "uplink"
         delays = self.links[(area, direction)].transmit(self.now, self.rng)
@@ -230,9 +230,9 @@ class Simulation:
             for reason, n in ep.codec.drops.items():
                 drops[reason] = drops.get(reason, 0) + n
         packet = {
-            str(ident): {"min_bytes": min(ep.sizes), "max_bytes": max(ep.sizes)}
+            str(ident): ep.sizes.as_dict()
             for ident, ep in self.endpoints.items()
-            if ep.sizes
+            if ep.sizes.count
         }
         return build_summary(
             mode="sim",
