@@ -57,7 +57,9 @@ def _pv_phases_of(feeder: Feeder, buses: set[str]) -> tuple[tuple[str, str], ...
 def prepare_case(cfg: CaseConfig, *, areas: int | None = None) -> PreparedCase:
     """Partition the case's feeder and build every area's configuration (ConfigError on bad input)."""
     feeder = cfg.load_case_feeder()
-    n_areas = areas or cfg.partition.areas
+    n_areas = cfg.partition.areas if areas is None else areas
+    if n_areas < 1:
+        raise ConfigError(f"{cfg.source_path or cfg.name}: the number of areas must be >= 1, got {n_areas}")
     where = cfg.source_path or cfg.name
     try:
         partition = partition_feeder(feeder, n_areas, seed=cfg.partition.seed, assignment=cfg.partition.assignment,

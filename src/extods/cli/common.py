@@ -15,6 +15,36 @@ def usage_error(message: str) -> Exception:
     return UsageError(message)
 
 
+# The server side's libraries (``pip install "extods[server]"``): an agent never needs them.
+SERVER_MODULES = {
+    "cvxpy": "cvxpy",
+    "sklearn": "scikit-learn",
+    "networkx": "networkx",
+    "opendssdirect": "OpenDSSDirect.py",
+    "matplotlib": "matplotlib",
+}
+
+
+def server_module_missing(exc: ModuleNotFoundError) -> str | None:
+    """The one-line message for a missing server-side library, None if ``exc`` is about another module."""
+    top = (exc.name or "").split(".")[0]
+    if top not in SERVER_MODULES:
+        return None
+    return (f"this command needs {SERVER_MODULES[top]}, which is part of the server side: "
+            f'install extods[server] (pip install "extods[server]")')
+
+
+def areas_arg(text: str) -> int:
+    """``--areas N``: an integer >= 1 (0 is an error, not "the config's count")."""
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"{n}: must be >= 1")
+    return n
+
+
 def add_policy_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--policy", help="threshold policy: wait-all, static, dynamic, or a spec like static:0.2 "
                                     "or dynamic:thr0=0.3,batch=5 (default: the config's [policy])")

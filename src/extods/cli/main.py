@@ -44,20 +44,48 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def run_guarded(prog: str, body: Callable[[], int | None]) -> int:
-    """Run a command's body: a UsageError becomes one line and exit status 2, Ctrl-C exit status 130."""
+    """Run a command's body: a UsageError becomes one line and exit status 2, a missing server-side library
+    one line naming ``extods[server]`` (exit status 2), SIGINT/SIGTERM/SIGHUP exit status 128 + n (130, 143,
+    129) with one line and no traceback."""
+    from extods.cli import signals
+    from extods.cli.common import server_module_missing
+
     try:
-        return int(body() or 0)
+        code = int(body() or 0)
+        return signals.exit_code() or code  # a signal the run handled in order (summary.json "interrupted")
     except UsageError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
+    except ModuleNotFoundError as exc:
+        message = server_module_missing(exc)
+        if message is None:
+            raise
+        print(f"{prog}: error: {message}", file=sys.stderr)
+        return 2
+    except signals.Interrupted as exc:
+        print(f"{prog}: interrupted ({exc})", file=sys.stderr)
+        return exc.exit_code
     except KeyboardInterrupt:
         print(f"{prog}: interrupted", file=sys.stderr)
         return 130
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    return run_guarded(f"extods {args.command}", lambda: args.func(args))
+    """The ``extods`` command. Called with ``argv`` (in-process, as tests do) the caller's signal handlers
+    are restored at the end; as a program (``argv`` None) the process keeps ours until it exits."""
+    from extods.cli import signals
+
+    previous = signals.install()  # first: from here on SIGINT/SIGTERM/SIGHUP never print a traceback
+    try:
+        try:
+            args = build_parser().parse_args(argv)
+        except signals.Interrupted as exc:
+            print(f"extods: interrupted ({exc})", file=sys.stderr)
+            return exc.exit_code
+        return run_guarded(f"extods {args.command}", lambda: args.func(args))
+    finally:
+        if argv is not None:
+            signals.restore(previous)
 
 
 if __name__ == "__main__":

@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from extods.cli.common import usage_error
+from extods.cli.common import areas_arg, usage_error
 from extods.config import CaseConfig, ConfigError, default_config_for_feeder, load_config
 from extods.feeder.model import Feeder, FeederFormatError, load_feeder
 from extods.results.writer import write_json, write_setpoints_csv, write_voltages_csv
@@ -20,7 +20,8 @@ def case_config(args: argparse.Namespace) -> CaseConfig:
         if getattr(args, "config", None):
             return load_config(args.config)
         if getattr(args, "feeder", None):
-            return default_config_for_feeder(args.feeder, areas=getattr(args, "areas", None) or 5)
+            areas = getattr(args, "areas", None)
+            return default_config_for_feeder(args.feeder, areas=5 if areas is None else areas)
     except ConfigError as exc:
         raise usage_error(str(exc)) from None
     raise usage_error("give --config FILE (or --feeder FILE)")
@@ -89,7 +90,7 @@ def cmd_partition(args: argparse.Namespace) -> int:
 
     cfg = case_config(args)
     feeder = case_feeder(cfg)
-    n = args.areas or cfg.partition.areas
+    n = cfg.partition.areas if args.areas is None else args.areas
     try:
         part = partition_feeder(feeder, n, seed=cfg.partition.seed, assignment=cfg.partition.assignment,
                                      embedding=cfg.partition.embedding)
@@ -172,7 +173,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("partition", help="split the case's feeder into areas")
     p.add_argument("--config", help="case config (TOML)")
     p.add_argument("--feeder", help="a feeder file, instead of --config")
-    p.add_argument("--areas", type=int, help="number of areas (default: the config's)")
+    p.add_argument("--areas", type=areas_arg, help="number of areas (default: the config's)")
     p.add_argument("--json", action="store_true", help="print the partition as JSON")
     p.set_defaults(func=cmd_partition)
 

@@ -15,9 +15,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from extods.cli.common import usage_error
+from extods.cli.common import areas_arg, usage_error
 from extods.cli.coordinator import LiveSetup, add_live_args, prepare_live, report, run_live
-from extods.cli.model_cmds import case_config
+from extods.cli.model_cmds import case_config, case_feeder
 
 AGENT_EXIT_GRACE_S = 5.0
 
@@ -105,11 +105,20 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_keys(args: argparse.Namespace) -> int:
     from extods.net.keys import write_area_keys
+    from extods.wire.body import U16
+
+    max_areas = U16 - 1  # an agent's id is a uint16 of the datagram header; 0 is the coordinator
 
     cfg = case_config(args)
-    n = args.areas or cfg.partition.areas
-    if cfg.partition.assignment and not args.areas:
+    n = cfg.partition.areas if args.areas is None else args.areas
+    if cfg.partition.assignment and args.areas is None:
         n = len(set(cfg.partition.assignment.values()))
+    if n > max_areas:
+        raise usage_error(f"--areas {n}: the protocol allows at most {max_areas} areas (agent ids 1..{max_areas})")
+    feeder = case_feeder(cfg)
+    if n > len(feeder.buses):
+        raise usage_error(f"--areas {n}: the case's feeder {feeder.name} has {len(feeder.buses)} buses, "
+                          f"so at most {len(feeder.buses)} areas")
     try:
         write_area_keys(args.out, range(1, n + 1), overwrite=args.force)
     except FileExistsError as exc:
@@ -130,7 +139,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("keys", help="generate one link key file per area for a deployment")
     p.add_argument("--config", help="case config (TOML): its number of areas")
     p.add_argument("--feeder", help="a feeder file with the paper's settings, instead of --config")
-    p.add_argument("--areas", type=int, help="number of areas (default: the config's)")
+    p.add_argument("--areas", type=areas_arg, help="number of areas (default: the config's)")
     p.add_argument("--out", required=True, help="folder for area-N.key files (mode 0600)")
     p.add_argument("--force", action="store_true", help="replace existing key files")
     p.set_defaults(func=cmd_keys)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from extods.cli.common import Progress, add_policy_args, load_impairment_arg, policy_from_args, usage_error
+from extods.cli.common import Progress, add_policy_args, areas_arg, load_impairment_arg, policy_from_args, usage_error
 from extods.cli.model_cmds import case_config
 from extods.config import ConfigError
 
@@ -51,7 +51,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
 def add_case_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", help="case config (TOML); may be left out when --feeder is given")
     p.add_argument("--feeder", help="feeder JSON; without --config the paper's settings and the feeder's PVs apply")
-    p.add_argument("--areas", type=int, help="number of areas (default: the config's, or 5)")
+    p.add_argument("--areas", type=areas_arg, help="number of areas (default: the config's, or 5)")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
