@@ -55,7 +55,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="seconds between Hellos while unregistered (default 1)")
     p.add_argument("--silence", type=float, default=10.0, metavar="S",
                    help="say Hello again after S seconds without a word from the coordinator (default 10)")
-    p.add_argument("--quiet", action="store_true", help="only errors and the registration line")
+    p.add_argument("--no-answer-log", type=float, default=60.0, metavar="S",
+                   help="after S seconds of Hellos without an answer log 'no answer from HOST:PORT', then every "
+                        "S seconds (default 60)")
+    p.add_argument("--exit-with-parent", type=int, metavar="PID",
+                   help="exit when process PID (the launcher that started this agent) ends, even by SIGKILL")
+    p.add_argument("--quiet", action="store_true", help="only errors, the registration line and 'no answer' lines")
     p.add_argument("--verbose", action="store_true", help="debug logging (with tracebacks of internal errors)")
     return p
 
@@ -70,7 +75,7 @@ def _agent_from_args(args: argparse.Namespace):  # -> LiveAgent
 
     if not 1 <= args.area < 65536:
         raise AgentUsageError(f"--area {args.area}: area numbers are 1..65535")
-    for name in ("hello_interval", "silence"):
+    for name in ("hello_interval", "silence", "no_answer_log"):
         value = getattr(args, name)
         if not value > 0:
             raise AgentUsageError(f"--{name.replace('_', '-')} {value}: must be > 0")
@@ -94,27 +99,55 @@ def _agent_from_args(args: argparse.Namespace):  # -> LiveAgent
     log_fn = (lambda line: None) if args.quiet else _say
 
     def registered_or_log(line: str) -> None:
-        if args.quiet and ": registered with " in line:
+        if args.quiet and (": registered with " in line or ": no answer from " in line):
             _say(line)
         else:
             log_fn(line)
 
     hook = CsvSetpointHook(args.setpoints_out, log_fn=registered_or_log)
     return LiveAgent(args.area, key, coordinator, impairment=impairment, seed=args.seed, hook=hook, stay=args.stay,
-                     hello_interval_s=args.hello_interval, silence_s=args.silence, log_fn=registered_or_log)
+                     hello_interval_s=args.hello_interval, silence_s=args.silence,
+                     no_answer_log_s=args.no_answer_log, log_fn=registered_or_log)
 
 
-async def _serve(agent) -> str:  # agent: LiveAgent
+# exit status after a signal: SIGTERM is the service manager's normal stop (0); Ctrl-C and SIGHUP as a shell's
+SIGNAL_EXIT = {"SIGTERM": 0, "SIGINT": 130, "SIGHUP": 129}
+PARENT_CHECK_S = 1.0
+
+
+async def _watch_parent(agent, parent_pid: int) -> None:  # agent: LiveAgent
+    """The fallback of the parent-death signal: look once a second whether the launcher is still there."""
+    from extods.net.launch import parent_alive
+
+    while parent_alive(parent_pid):
+        await asyncio.sleep(PARENT_CHECK_S)
+    agent.stop("launcher gone")
+
+
+async def _serve(agent, parent_pid: int | None) -> str:  # agent: LiveAgent
     loop = asyncio.get_running_loop()
-    with contextlib.suppress(NotImplementedError, RuntimeError):  # not on this platform / not the main thread
-        loop.add_signal_handler(signal.SIGTERM, agent.stop, "SIGTERM")
-    return await agent.run()
+    for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):  # whatever the process inherited (SIG_IGN too)
+        with contextlib.suppress(NotImplementedError, RuntimeError):  # not on this platform / not the main thread
+            loop.add_signal_handler(sig, agent.stop, sig.name)
+    watcher = loop.create_task(_watch_parent(agent, parent_pid)) if parent_pid is not None else None
+    try:
+        return await agent.run()
+    finally:
+        if watcher is not None:
+            watcher.cancel()
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
                         format=f"{PROG}: %(levelname)s: %(message)s")
+    if args.exit_with_parent is not None:
+        from extods.net.launch import parent_alive, set_parent_death_signal
+
+        set_parent_death_signal(signal.SIGTERM)  # Linux: SIGTERM when the launcher ends, even by SIGKILL
+        if not parent_alive(args.exit_with_parent):  # it ended before the line above
+            print(f"{PROG}: error: the launcher (pid {args.exit_with_parent}) is gone", file=sys.stderr)
+            return 1
     try:
         agent = _agent_from_args(args)
         from extods.net.agent import peak_rss_kib
@@ -123,22 +156,31 @@ def main(argv: Sequence[str] | None = None) -> int:
         # hand the GIL to the event loop quickly while the solver thread runs, so receive stamps stay exact
         sys.setswitchinterval(0.0005)
         _say(f"area {args.area}: contacting the coordinator at {args.coordinator}")
-        reason = run(_serve(agent))
+        reason = run(_serve(agent, args.exit_with_parent))
     except AgentUsageError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
+    except ModuleNotFoundError as exc:
+        from extods.cli.common import server_module_missing
+
+        message = server_module_missing(exc)
+        if message is None:
+            raise
+        print(f"{PROG}: error: {message}", file=sys.stderr)
         return 2
     except OSError as exc:  # cannot resolve the coordinator or open a socket
         print(f"{PROG}: error: {args.coordinator}: {exc.strerror or exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print(f"{PROG}: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:  # a signal before the event loop took them over
+        name = str(exc) or "SIGINT"
+        print(f"{PROG}: interrupted ({name})", file=sys.stderr)
+        return SIGNAL_EXIT.get(name, 130)
     rss = peak_rss_kib()
     rss_txt = f", peak RSS {rss / 1024:.1f} MiB" if rss else ""
     drops = ", ".join(f"{k} {v}" for k, v in sorted(agent.codec.drops.items()) if v) or "none"
     _say(f"area {args.area}: exiting ({reason}); {agent.registrations} registration(s), dropped datagrams: "
          f"{drops}{rss_txt}")
-    return 0
+    return 1 if reason == "launcher gone" else SIGNAL_EXIT.get(reason, 0)
 
 
 if __name__ == "__main__":

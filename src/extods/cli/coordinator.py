@@ -11,6 +11,8 @@ The pieces shared with ``extods run`` (arguments, case setup, the closing report
 from __future__ import annotations
 
 import argparse
+import asyncio
+import contextlib
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -79,17 +81,32 @@ def prepare_live(args: argparse.Namespace) -> LiveSetup:
 
 def run_live(setup: LiveSetup, keys: dict[int, bytes], *, host: str, port: int, out: Path, quiet: bool,
              on_listening: Callable[[Any], None] | None = None, label: str = "live") -> dict[str, Any]:
-    """Run the coordinator to the end on the best event loop; returns the summary (files are in ``out``)."""
-    from extods.net.coordinator import run_coordinator
+    """Run the coordinator to the end on the best event loop; returns the summary (files are in ``out``).
+
+    SIGINT, SIGTERM and SIGHUP (once ``signals.install`` ran) end the run in order: the agents are told,
+    summary.json says "interrupted". An OSError names what failed (one-line UsageError).
+    """
+    from extods.cli import signals
+    from extods.net.coordinator import LiveRunError, run_coordinator
     from extods.net.loop import run
 
     progress = Progress(label, quiet=quiet)
+
+    async def coordinate() -> dict[str, Any]:
+        loop = asyncio.get_running_loop()
+        with contextlib.ExitStack() as stack:
+            def on_node(node: Any) -> None:
+                stack.enter_context(signals.forward_to(loop, node.interrupt))
+
+            return await run_coordinator(setup.case, setup.policy, keys, host=host, port=port,
+                                         impairment=setup.impairment, seed=setup.seed, out_dir=out,
+                                         progress=progress, on_listening=on_listening, on_node=on_node,
+                                         max_wall_s=setup.max_wall_s)
+
     try:
-        summary = run(run_coordinator(setup.case, setup.policy, keys, host=host, port=port,
-                                      impairment=setup.impairment, seed=setup.seed, out_dir=out, progress=progress,
-                                      on_listening=on_listening, max_wall_s=setup.max_wall_s))
-    except OSError as exc:
-        raise usage_error(f"cannot listen on udp {host}:{port}: {exc.strerror or exc}") from None
+        summary = run(coordinate())
+    except LiveRunError as exc:
+        raise usage_error(str(exc)) from None
     finally:
         progress.done()
     return summary
@@ -98,7 +115,7 @@ def run_live(setup: LiveSetup, keys: dict[int, bytes], *, host: str, port: int, 
 def report(summary: dict[str, Any], out: Path, prog: str) -> int:
     """Print the run's result; the exit status (0 converged, 1 otherwise)."""
     status = summary["status"]
-    if status in ("registration_timeout", "aborted") or summary["iterations"] == 0:
+    if status in ("registration_timeout", "aborted", "interrupted") or summary["iterations"] == 0:
         print(f"{prog}: {status}: {summary.get('message') or 'no iteration ran'} -> {out}", file=sys.stderr)
         return 1
     if summary.get("centralized_objective") is not None:
@@ -153,10 +170,20 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from extods.cli import signals
     from extods.cli.main import run_guarded
 
-    args = build_parser().parse_args(argv)
-    return run_guarded(PROG, lambda: cmd_coordinator(args))
+    previous = signals.install()  # first: SIGINT/SIGTERM/SIGHUP end the run in order, never with a traceback
+    try:
+        try:
+            args = build_parser().parse_args(argv)
+        except signals.Interrupted as exc:
+            print(f"{PROG}: interrupted ({exc})", file=sys.stderr)
+            return exc.exit_code
+        return run_guarded(PROG, lambda: cmd_coordinator(args))
+    finally:
+        if argv is not None:
+            signals.restore(previous)
 
 
 if __name__ == "__main__":

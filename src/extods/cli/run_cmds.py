@@ -10,16 +10,21 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from extods.cli import signals
 from extods.cli.common import areas_arg, usage_error
 from extods.cli.coordinator import LiveSetup, add_live_args, prepare_live, report, run_live
 from extods.cli.model_cmds import case_config, case_feeder
+from extods.cli.signals import signal_name
+from extods.net.loop import os_reason
 
 AGENT_EXIT_GRACE_S = 5.0
+INTERRUPT_GRACE_S = 1.0  # an interrupted run SIGTERMs its agents and SIGKILLs those still there after this
 
 
 def _plot(out: Path) -> None:
@@ -59,37 +64,66 @@ class LocalRun:
 def run_local(setup: LiveSetup, out: Path, *, quiet: bool = True, label: str = "run") -> LocalRun:
     """Keys in out/keys, the coordinator in this process on 127.0.0.1, one agent process per area.
 
-    Every agent started is stopped before this returns, however the run ends (Ctrl-C included).
+    Every agent started is stopped before this returns, however the run ends: a signal (once
+    ``signals.install`` ran) ends the run in order and summary.json says "interrupted"; the agents are
+    then stopped at once (SIGTERM, SIGKILL after ``INTERRUPT_GRACE_S``). Each agent also exits by itself
+    if this process dies (``--exit-with-parent``).
     """
+    from extods.cli import signals
+    from extods.net.coordinator import interrupted_summary
     from extods.net.keys import key_path, write_area_keys
     from extods.net.launch import LocalAgents, agent_command
+    from extods.results.writer import write_json
 
     areas = sorted(setup.case.payloads)
     key_dir, logs = out / "keys", out / "logs"
-    try:
-        keys = write_area_keys(key_dir, areas, overwrite=True)
-    except OSError as exc:
-        raise usage_error(f"--out {out}: cannot write keys: {exc}") from None
     agents = LocalAgents()
     watchers: list[asyncio.Task[None]] = []  # a reference keeps the task alive
+    touched = False  # this run has started to write into out (a stale summary.json is gone)
 
     def on_listening(node: Any) -> None:
         host, port = node.address
         if not quiet:
             print(f"extods run: coordinator on udp {host}:{port}; starting {len(areas)} agents (logs in {logs})",
                   flush=True)
-        for a in areas:
-            cmd = agent_command(a, f"{host}:{port}", key_path(key_dir, a), impairment=setup.impairment_path,
-                                setpoints_out=out / "agents" / f"area-{a}-setpoints.csv", seed=setup.seed * 1000 + a)
-            agents.start(a, cmd, log_path=logs / f"agent-{a}.log")
+        try:
+            for a in areas:
+                cmd = agent_command(a, f"{host}:{port}", key_path(key_dir, a), impairment=setup.impairment_path,
+                                    setpoints_out=out / "agents" / f"area-{a}-setpoints.csv",
+                                    seed=setup.seed * 1000 + a)
+                try:
+                    agents.start(a, cmd, log_path=logs / f"agent-{a}.log")
+                except OSError as exc:
+                    node.abort(f"cannot start the agent of area {a}: {os_reason(exc)}")
+                    return
+        finally:
+            if not quiet and agents.children:
+                print("extods run: agent pids: " + ", ".join(f"area {a} pid {c.pid}"
+                                                             for a, c in sorted(agents.children.items())), flush=True)
         watchers.append(asyncio.get_running_loop().create_task(_watch_agents(node, agents, logs)))
 
     try:
+        touched = True
+        try:
+            keys = write_area_keys(key_dir, areas, overwrite=True)
+        except OSError as exc:
+            raise usage_error(f"--out {out}: cannot write keys: {os_reason(exc)}") from None
+        try:
+            (out / "summary.json").unlink(missing_ok=True)  # from an earlier run in this folder
+        except OSError as exc:
+            raise usage_error(f"cannot remove the earlier {out / 'summary.json'}: {os_reason(exc)}") from None
         summary = run_live(setup, keys, host="127.0.0.1", port=0, out=out, quiet=quiet, on_listening=on_listening,
                            label=label)
-        agents.wait_all(AGENT_EXIT_GRACE_S)  # they leave after the coordinator's Shutdown
+        if signals.received() is None:
+            agents.wait_all(AGENT_EXIT_GRACE_S)  # they leave after the coordinator's Shutdown
+    except signals.Interrupted as exc:
+        if touched and out.is_dir() and not (out / "summary.json").exists():
+            with contextlib.suppress(OSError):  # the interruption is what gets reported
+                write_json(out / "summary.json", interrupted_summary(setup.case, setup.policy,
+                                                                     signal_name(exc.signum), seed=setup.seed))
+        raise
     finally:
-        agents.stop_all()
+        agents.stop_all(grace_s=INTERRUPT_GRACE_S if signals.received() is not None else 3.0)
     return LocalRun(summary, agents, out)
 
 
@@ -98,7 +132,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     result = run_local(setup, out, quiet=args.quiet)
     code = report(result.summary, out, "extods run")
-    if not args.no_plots:
+    if not args.no_plots and not signals.received():
         _plot(out)
     return code
 

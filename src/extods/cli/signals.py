@@ -45,6 +45,7 @@ def signal_name(signum: int) -> str:
 
 class _State:
     signum: int | None = None
+    leaving = False
     target: tuple[asyncio.AbstractEventLoop, Callable[[str], None]] | None = None
     installed = False
 
@@ -56,6 +57,8 @@ def _handler(signum: int, frame: FrameType | None) -> None:
     if _state.signum is not None:
         return  # already stopping: never interrupt the clean-up
     _state.signum = signum
+    if _state.leaving:
+        return  # the command is done: only the exit status changes
     target = _state.target
     if target is not None:
         loop, fn = target
@@ -67,9 +70,12 @@ def _handler(signum: int, frame: FrameType | None) -> None:
 
 def install() -> dict[int, Any]:
     """Handle SIGINT, SIGTERM and SIGHUP here, whatever the process inherited (SIG_IGN included); returns the
-    previous handlers (for ``restore``). Forgets a signal an earlier command of this process got."""
-    _state.signum = None
-    _state.target = None
+    previous handlers (for ``restore``). A first call forgets a signal an earlier command of this process
+    got (in-process callers restore in between); a second one keeps a signal the first has seen."""
+    if not _state.installed:
+        _state.signum = None
+        _state.target = None
+        _state.leaving = False
     previous = {sig: signal.signal(sig, _handler) for sig in HANDLED}
     _state.installed = True
     return previous
@@ -80,6 +86,11 @@ def restore(previous: dict[int, Any]) -> None:
     for sig, handler in previous.items():
         signal.signal(sig, handler if handler is not None else signal.SIG_DFL)
     _state.installed = False
+
+
+def leaving() -> None:
+    """The command has finished: from now on a signal is only recorded (``exit_code``), never raised."""
+    _state.leaving = True
 
 
 def installed() -> bool:

@@ -26,7 +26,7 @@ import secrets
 import socket
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -39,12 +39,14 @@ from extods.net.timer import DeadlineTimer
 from extods.protocol.agent import COORDINATOR, AgentMachine
 from extods.protocol.events import Action, ApplySetpoints, BuildArea, Send, StartSolve, Stop
 from extods.protocol.worker import AreaWorker, SolveOutput
+from extods.wire.body import MAX_DROP_REASONS
 from extods.wire.codec import Codec
-from extods.wire.messages import ConfigChunk, Hello
+from extods.wire.messages import ConfigChunk, Hello, SetpointsAck
 
 log = logging.getLogger("extods.net.agent")
 
 HOOK_TIMEOUT_S = 60.0  # how long an exiting agent waits for the setpoint hook to finish
+NO_ANSWER_LOG_S = 60.0  # an agent that hears nothing says so after this long, then as often again
 RESOLVE_EVERY_S = 30.0  # while saying Hello, look the coordinator's name up again at most this often
 
 SetpointHook = Callable[[int, ApplySetpoints], None]
@@ -170,6 +172,7 @@ class LiveAgent:
         stay: bool = False,
         hello_interval_s: float = 1.0,
         silence_s: float = 10.0,
+        no_answer_log_s: float = NO_ANSWER_LOG_S,
         log_fn: LogFn = _print,
     ) -> None:
         self.area = area
@@ -180,6 +183,7 @@ class LiveAgent:
         self.stay = stay
         self.hello_interval_s = hello_interval_s
         self.silence_s = silence_s
+        self.no_answer_log_s = no_answer_log_s
         self.log = log_fn
         self.codec = Codec(sender_id=area, keys={area: key}, session_id=0,
                            accept_any_session=frozenset({ConfigChunk}))
@@ -207,6 +211,9 @@ class LiveAgent:
         self._hooks: set[asyncio.Future[None]] = set()
         self._resolved_at = 0.0
         self._resolving: asyncio.Task[None] | None = None
+        self._unanswered_since: float | None = None  # loop time of the first Hello since the last answer
+        self._unanswered_hellos = 0
+        self._no_answer_logged_at: float | None = None
 
     # -- lifecycle -------------------------------------------------------------------------------
     async def run(self) -> str:
@@ -277,6 +284,8 @@ class LiveAgent:
             got = self.codec.decode(data)
             if got is None:
                 return
+            self._unanswered_since = None  # an authenticated answer: key and address are right
+            self._no_answer_logged_at = None
             self._call(lambda m, now: m.on_message(now, got.message, session_id=got.session_id))
         except Exception as exc:  # a bug must not kill the receive path
             note_receive_error(self.counters, log, addr, exc)
@@ -317,19 +326,47 @@ class LiveAgent:
                 self._stopped(action.reason)
                 return
 
+    def drop_counts(self) -> tuple[tuple[str, int], ...]:
+        """This agent's codec drop counters, non-zero ones, at most MAX_DROP_REASONS (the largest)."""
+        counts = sorted(((str(r), int(n)) for r, n in self.codec.drops.items() if n), key=lambda rn: (-rn[1], rn[0]))
+        return tuple(sorted(counts[:MAX_DROP_REASONS]))
+
     def _send(self, send: Send) -> None:
+        message = send.message
+        if isinstance(message, SetpointsAck):  # the coordinator reports the agents' drops in summary.json
+            message = replace(message, drops=self.drop_counts())
         try:
-            data = self.codec.encode(send.message, to=COORDINATOR, iteration=send.iteration)
+            data = self.codec.encode(message, to=COORDINATOR, iteration=send.iteration)
         except ValueError:
             self.counters["encode_error"] += 1
             log.warning("cannot encode %s", type(send.message).__name__, exc_info=log.isEnabledFor(logging.DEBUG))
             return
         assert self._sender is not None and self._addr is not None and self._loop is not None
         self._sender.send(data, self._addr, self.uplink)
+        if isinstance(message, Hello):
+            self._note_hello(self._loop.time())
         if isinstance(send.message, Hello) and self._resolving is None and (
                 self._loop.time() - self._resolved_at > RESOLVE_EVERY_S):
             # looking for a coordinator: its name may point elsewhere by now (a moved server, new DHCP lease)
             self._resolving = self._loop.create_task(self._refresh_address())
+
+    def _note_hello(self, now: float) -> None:
+        """Count Hellos without an answer; after ``no_answer_log_s`` of them say so, then as often again."""
+        if self._unanswered_since is None:
+            self._unanswered_since = now
+            self._unanswered_hellos = 0
+        self._unanswered_hellos += 1
+        waited = now - self._unanswered_since
+        if waited < self.no_answer_log_s:
+            return
+        if self._no_answer_logged_at is not None and now - self._no_answer_logged_at < self.no_answer_log_s:
+            return
+        self._no_answer_logged_at = now
+        self.counters["no_answer_logged"] += 1
+        host, port = self.coordinator
+        where = f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
+        self.log(f"area {self.area}: no answer from {where} after {waited:.0f} s (wrong key or address?); "
+                 f"{self._unanswered_hellos} Hellos sent")
 
     async def _refresh_address(self) -> None:
         assert self._loop is not None

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import contextlib
 import logging
 import secrets
 import time
@@ -27,7 +28,7 @@ import numpy as np
 from extods.admm.consensus import ConsensusState
 from extods.case import PreparedCase
 from extods.impairment import Impairment, LinkModel
-from extods.net.loop import loop_name, note_receive_error
+from extods.net.loop import loop_name, note_receive_error, os_reason
 from extods.net.shim import Address, ImpairedSender
 from extods.net.timer import DeadlineTimer
 from extods.policy.base import ThresholdPolicy
@@ -45,11 +46,16 @@ from extods.results.summary import build_summary
 from extods.results.writer import TraceWriter, write_json, write_setpoints_csv
 from extods.wire.codec import Codec
 from extods.wire.keys import make_session_id
-from extods.wire.messages import Hello, Shutdown
+from extods.wire.messages import Hello, SetpointsAck, Shutdown
 
 log = logging.getLogger("extods.net.coordinator")
 
 HEARTBEAT_S = 1.0
+INTERRUPT_FLUSH_S = 0.2  # an interrupted run gives its last Shutdowns this long to leave
+
+class LiveRunError(Exception):
+    """An operating-system error that ends a live run, with what failed (binding, writing a result file)."""
+
 
 RecordsFn = Callable[[list[IterationRecord], list[AreaIterationRecord]], None]
 ProgressFn = Callable[[IterationRecord, CoordinatorMachine], None]
@@ -122,6 +128,8 @@ class LiveCoordinator:
         self.on_records = on_records
         self.counters: collections.Counter[str] = collections.Counter()
         self.abort_reason: str | None = None
+        self.interrupted_by: str | None = None  # the signal that ended the run ("SIGINT", ...)
+        self.agent_drops: dict[int, dict[str, int]] = {}  # each agent's own drop counters (its SetpointsAck)
         self.stop_reason: str | None = None
         self.address: tuple[str, int] | None = None
         self.started_loop_s = 0.0
@@ -170,6 +178,14 @@ class LiveCoordinator:
         self._send_shutdown_to_all("aborted")
         self._finish()
 
+    def interrupt(self, signame: str) -> None:
+        """End the run now because the process got ``signame``: tell every known agent, stop the timer."""
+        if self._done.is_set():
+            return
+        self.interrupted_by = signame
+        self._send_shutdown_to_all("interrupted")
+        self._finish()
+
     async def close(self, flush_s: float = 2.0) -> None:
         """Give delayed datagrams (the last Shutdowns) ``flush_s`` to leave, then close the socket."""
         if not self._done.is_set():
@@ -201,6 +217,8 @@ class LiveCoordinator:
                     self.counters["agent_moved"] += 1
                 link.addr = addr
             link.uplink.add(len(data))
+            if isinstance(got.message, SetpointsAck) and got.message.drops:
+                self.agent_drops[got.sender_id] = dict(got.message.drops)
             assert self._loop is not None
             self._execute(self.machine.on_message(self._loop.time(), got.sender_id, got.message))
         except Exception as exc:  # a bug must not kill the receive path
@@ -305,20 +323,28 @@ async def run_coordinator(
     out_dir: str | Path | None = None,
     progress: ProgressFn | None = None,
     on_listening: ListeningFn | None = None,
+    on_node: ListeningFn | None = None,
     settings: CoordinatorSettings | None = None,
     max_wall_s: float | None = None,
 ) -> dict[str, Any]:
     """One live run of a prepared case: bind, wait for the agents, iterate, finish; returns the summary.
 
     With ``out_dir`` the same files as ``extods sim`` are written there (iterations.csv and
-    area_iterations.csv as the run goes, summary.json and setpoints.csv at the end). ``on_listening``
-    is called with the bound node before any agent can have registered (to start local agents).
+    area_iterations.csv as the run goes, summary.json and setpoints.csv at the end). ``on_node`` is
+    called with the node before it binds (to route signals to ``node.interrupt``), ``on_listening``
+    with the bound node before any agent can have registered (to start local agents). An OSError
+    (binding, writing a result file) becomes a ``LiveRunError`` naming what failed; a result file that
+    cannot be written during the run aborts it with that message.
     """
     wall_start = time.perf_counter()
     machine = make_machine(case, policy, settings)
-    writer = TraceWriter(out_dir) if out_dir is not None else None
+    try:
+        writer = TraceWriter(out_dir) if out_dir is not None else None
+    except OSError as exc:
+        raise LiveRunError(f"cannot write the result files in {out_dir}: {os_reason(exc)}") from None
     t_cc: list[float] = []
     total = [0.0]
+    write_failed: list[str] = []
 
     def on_records(its: list[IterationRecord], ars: list[AreaIterationRecord]) -> None:
         for r in its:
@@ -326,28 +352,53 @@ async def run_coordinator(
             total[0] += r.t_k_s
             if progress is not None:
                 progress(r, machine)
-        if writer is not None:
-            writer.write(its, ars)
+        if writer is not None and not write_failed:
+            try:
+                writer.write(its, ars)
+            except OSError as exc:
+                write_failed.append(f"cannot write iterations.csv / area_iterations.csv in {out_dir}: "
+                                    f"{os_reason(exc)}")
+                asyncio.get_running_loop().call_soon(node.abort, write_failed[0])
 
     node = LiveCoordinator(machine, keys, impairment=impairment, seed=seed, on_records=on_records)
+    if on_node is not None:
+        on_node(node)
     try:
-        await node.start(host, port)
-        if on_listening is not None:
+        if not node.done:
+            try:
+                await node.start(host, port)
+            except OSError as exc:
+                raise LiveRunError(f"cannot listen on udp {host}:{port}: {exc.strerror or exc}") from None
+        if on_listening is not None and not node.done:
             on_listening(node)
         if not await node.wait(max_wall_s):
             node.abort(f"no result within the {max_wall_s:g} s wall-time limit")
-        await node.close()
+        await node.close(flush_s=INTERRUPT_FLUSH_S if node.interrupted_by else 2.0)
     finally:
-        if not node.done:  # cancelled (Ctrl-C): tell the agents, keep what was written
-            await asyncio.shield(node.close(flush_s=0.2))
+        if not node.done:  # cancelled, or an error: tell the agents, keep what was written
+            await asyncio.shield(node.close(flush_s=INTERRUPT_FLUSH_S))
         if writer is not None:
-            writer.close()
+            with contextlib.suppress(OSError):  # reported above when a write failed
+                writer.close()
     summary = live_summary(case, node, total_time_s=total[0], t_cc_s=t_cc, wall_s=time.perf_counter() - wall_start,
                            seed=seed)
     if out_dir is not None:
-        write_json(Path(out_dir) / "summary.json", summary)
-        write_setpoints_csv(Path(out_dir) / "setpoints.csv", setpoint_rows(case, machine))
+        for name, write in (("summary.json", lambda p: write_json(p, summary)),
+                            ("setpoints.csv", lambda p: write_setpoints_csv(p, setpoint_rows(case, machine)))):
+            path = Path(out_dir) / name
+            try:
+                write(path)
+            except OSError as exc:
+                raise LiveRunError(f"cannot write {path}: {exc.strerror or exc}") from None
     return summary
+
+
+def interrupted_summary(case: PreparedCase, policy: ThresholdPolicy, signame: str, *, seed: int | None = None
+                        ) -> dict[str, Any]:
+    """The summary.json of a run interrupted before its coordinator existed (nothing ran yet)."""
+    return {"mode": "live", "case": case.config.name, "seed": seed, "policy": policy.describe(),
+            "status": "interrupted", "message": f"interrupted by {signame} during start-up", "converged": False,
+            "iterations": 0}
 
 
 def live_summary(case: PreparedCase, node: LiveCoordinator, *, total_time_s: float, t_cc_s: list[float],
@@ -368,24 +419,33 @@ def live_summary(case: PreparedCase, node: LiveCoordinator, *, total_time_s: flo
         "iterating_wall_s": run_s,
         "datagrams_lost_in_network": node.shim_stats().get("lost", 0),
         "drops": counter_dict(node.codec.drops),
+        "agent_drops": {str(a): counter_dict(d) for a, d in sorted(node.agent_drops.items())},
         "packet_bytes": node.packet_bytes(),
         "packet_bytes_by_area": node.packet_bytes_by_area(),
         "shim": node.shim_stats(),
         "runtime_counters": counter_dict(node.counters) | ({"timer_spins": node.timer_spins()}
                                                            if node.timer_spins() else {}),
     }
+    # interrupted: no time for the centralized benchmark unless it is at hand (its solve takes seconds)
+    central = (centralized_objective(case) if node.interrupted_by is None or "centralized" in vars(case)
+               else None)
     summary = build_summary(
         mode="live",
         machine=machine,
         total_time_s=total_time_s,
         t_cc_s=t_cc_s,
         area_sizes=area_sizes(case),
-        centralized_objective=centralized_objective(case),
+        centralized_objective=central,
         iterations_start_s=None if machine.started_iterating_at is None
         else machine.started_iterating_at - node.started_loop_s,
         extra=extra,
     )
-    if node.abort_reason is not None and machine.outcome is None:
+    if node.interrupted_by is not None and machine.outcome is None:
+        done = len(t_cc_s)  # iterations completed (the one in progress is not counted)
+        summary["status"] = "interrupted"
+        summary["message"] = f"interrupted by {node.interrupted_by} after {done} iteration(s)"
+        summary["iterations"] = done
+    elif node.abort_reason is not None and machine.outcome is None:
         summary["status"] = "aborted"
         summary["message"] = node.abort_reason
     return summary

@@ -32,9 +32,15 @@ def agent_command(
     seed: int | None = None,
     hello_interval_s: float | None = None,
     silence_s: float | None = None,
+    no_answer_log_s: float | None = None,
+    exit_with_parent: bool = True,
     python: str = sys.executable,
 ) -> list[str]:
-    """The command line of one local ``extods-agent`` (``coordinator`` is ``HOST:PORT``)."""
+    """The command line of one local ``extods-agent`` (``coordinator`` is ``HOST:PORT``).
+
+    With ``exit_with_parent`` (the default) the agent exits when this process ends, however it ends
+    (``--exit-with-parent PID``: Linux's parent-death signal, and a check of its parent once a second).
+    """
     cmd = [python, "-m", "extods.cli.agent", "--area", str(area), "--coordinator", coordinator,
            "--key-file", str(key_file)]
     if impairment is not None:
@@ -49,7 +55,37 @@ def agent_command(
         cmd += ["--hello-interval", f"{hello_interval_s:g}"]
     if silence_s is not None:
         cmd += ["--silence", f"{silence_s:g}"]
+    if no_answer_log_s is not None:
+        cmd += ["--no-answer-log", f"{no_answer_log_s:g}"]
+    if exit_with_parent:
+        cmd += ["--exit-with-parent", str(os.getpid())]
     return cmd
+
+
+PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+def set_parent_death_signal(sig: int = signal.SIGTERM) -> bool:
+    """Ask the kernel to send ``sig`` to this process when its parent dies (Linux ``prctl``); False elsewhere.
+
+    The signal comes when the thread that started this process ends (for ``extods run``: its main
+    thread, i.e. the process), also on SIGKILL. Check ``os.getppid()`` after calling this: a parent that
+    died just before is not signalled.
+    """
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        return libc.prctl(PR_SET_PDEATHSIG, int(sig), 0, 0, 0) == 0
+    except (OSError, AttributeError):
+        return False
+
+
+def parent_alive(parent_pid: int) -> bool:
+    """True while ``parent_pid`` is still this process's parent (an orphan is adopted by another process)."""
+    return os.getppid() == parent_pid
 
 
 @dataclass

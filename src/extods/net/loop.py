@@ -41,3 +41,9 @@ def note_receive_error(counters: collections.Counter[str], log: logging.Logger, 
     if counters["receive_error"] == 1:
         log.warning("error while handling a datagram from %s (further ones only counted): %s", addr, exc,
                     exc_info=log.isEnabledFor(logging.DEBUG))
+
+
+def os_reason(exc: OSError) -> str:
+    """``strerror`` (and the file, when the error names one) of an OSError, for one-line messages."""
+    why = exc.strerror or str(exc)
+    return f"{exc.filename}: {why}" if exc.filename else why

@@ -6,6 +6,7 @@ summary.json is written atomically (temporary file, then rename) so a reader nev
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import math
@@ -77,12 +78,18 @@ def _json_safe(obj: Any) -> Any:
 
 
 def write_json(path: str | Path, data: Mapping[str, Any]) -> None:
-    """Write JSON atomically (NaN and infinities become null)."""
+    """Write JSON atomically (NaN and infinities become null); on any failure no ``.tmp`` is left behind."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(_json_safe(data), indent=2) + "\n", encoding="utf-8")
-    os.replace(tmp, path)
+    text = json.dumps(_json_safe(data), indent=2) + "\n"
+    try:
+        tmp.write_text(text, encoding="utf-8")
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
 
 
 def write_setpoints_csv(path: str | Path, rows: Iterable[tuple[str, str, str, float, float]]) -> None:

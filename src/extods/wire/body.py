@@ -32,6 +32,7 @@ from extods.wire.messages import (
 U16 = 1 << 16
 U32 = 1 << 32
 U64 = 1 << 64
+MAX_DROP_REASONS = 32  # drop counters an agent may report in its SetpointsAck
 
 
 class MsgType(IntEnum):
@@ -162,7 +163,13 @@ def encode_body(msg: Message) -> list[Any]:
                 )
             return [bool(msg.converged), rows]
         case SetpointsAck():
-            return [_enc_uint(msg.count, U32, "SetpointsAck.count")]
+            count = _enc_uint(msg.count, U32, "SetpointsAck.count")
+            if not msg.drops:
+                return [count]
+            if len(msg.drops) > MAX_DROP_REASONS:
+                raise ValueError(f"SetpointsAck.drops: {len(msg.drops)} reasons, at most {MAX_DROP_REASONS}")
+            return [count, [[_enc_str(r, "SetpointsAck.drops[].reason"), _enc_uint(n, U32, "SetpointsAck.drops[]")]
+                            for r, n in msg.drops]]
         case Shutdown():
             return [_enc_str(msg.reason, "Shutdown.reason")]
     raise TypeError(f"not a wire message: {type(msg).__name__}")
@@ -256,8 +263,16 @@ def decode_body(msg_type: MsgType, obj: Any, *, iteration: int) -> Message:
                 setpoints.append((_str(pv), _str(phase), _float(p_kw), _float(q_kvar)))
             return FinalSetpoints(converged=converged, setpoints=tuple(setpoints))
         case MsgType.SETPOINTS_ACK:
-            (count,) = _fields(obj, 1)
-            return SetpointsAck(count=_uint(count, U32))
+            if type(obj) is list and len(obj) == 1:  # no drop counters
+                return SetpointsAck(count=_uint(obj[0], U32))
+            count, pairs = _fields(obj, 2)
+            if type(pairs) is not list or not 0 < len(pairs) <= MAX_DROP_REASONS:
+                raise MalformedBody(f"SetpointsAck.drops must be an array of 1..{MAX_DROP_REASONS} pairs")
+            drops = []
+            for pair in pairs:
+                reason, n = _fields(pair, 2)
+                drops.append((_str(reason), _uint(n, U32)))
+            return SetpointsAck(count=_uint(count, U32), drops=tuple(drops))
         case MsgType.SHUTDOWN:
             (reason,) = _fields(obj, 1)
             return Shutdown(reason=_str(reason))

@@ -149,9 +149,14 @@ class FinalSetpoints:
 
 @dataclass(frozen=True)
 class SetpointsAck:
-    """Agent -> coordinator: the number of setpoints the agent received and applied."""
+    """Agent -> coordinator: the number of setpoints the agent received and applied, and the agent's own
+    drop counters of the run, ``(reason, count)`` pairs (datagrams its codec refused; may be empty)."""
 
     count: int
+    drops: tuple[tuple[str, int], ...] = ()
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "drops", tuple((str(r), int(n)) for r, n in self.drops))
 
 
 @dataclass(frozen=True)
