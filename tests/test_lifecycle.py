@@ -1,0 +1,323 @@
+"""Process lifecycle of a live run: signals at any moment, agents that leave with their launcher.
+
+Every process is real (``extods run`` through its console-script entry, ``extods-agent``), every
+datagram goes over UDP on 127.0.0.1. Times are measured and printed (run with ``-s`` to see them), but
+the assertions only use generous bounds, so a loaded machine cannot make these tests fail.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import json
+import os
+import random
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pytest
+
+from extods.net.launch import ChildProcess, agent_command, spawn
+from test_live import AREAS, count_rows, wait_for, write_case, write_impairment
+
+pytestmark = pytest.mark.slow
+
+SEED = 20261215
+TRIALS = 20  # SIGINT / SIGTERM alternately, every other pair with SIGINT inherited as ignored
+EXIT_BOUND_S = 10.0  # the target is 2 s; the assertion leaves room for a loaded machine
+# every solve takes 25 ms, so the iterations take a noticeable share of a run
+COMPUTE = '[defaults]\ncompute = { dist = "constant", value_s = 0.025 }\n'
+
+
+def entry_cmd(*args: str) -> list[str]:
+    """``extods ARGS`` as the console script runs it (signal handlers first, os._exit at the end)."""
+    return [sys.executable, "-c", "import sys; from extods.cli.entry import extods; sys.exit(extods())", *args]
+
+
+IGNORE_SIGINT = ("import os, signal, sys; signal.signal(signal.SIGINT, signal.SIG_IGN); "
+                 "os.execv(sys.argv[1], sys.argv[1:])")
+
+
+def with_sigint_ignored(cmd: list[str]) -> list[str]:
+    """``cmd`` started with SIGINT ignored, as a non-interactive shell starts ``extods run ... &``."""
+    return [sys.executable, "-c", IGNORE_SIGINT, *cmd]
+
+
+def signal_mask(pid: int, field_name: str) -> int:
+    """SigCgt / SigIgn of a process (Linux /proc), 0 if it is gone."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith(field_name + ":"):
+                return int(line.split()[1], 16)
+    except OSError:
+        pass
+    return 0
+
+
+def catches(pid: int, sig: int) -> bool:
+    return bool(signal_mask(pid, "SigCgt") >> (sig - 1) & 1)
+
+
+def processes_mentioning(text: str) -> set[int]:
+    """PIDs of live (not zombie) processes whose command line contains ``text``."""
+    pids = set()
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            if text not in cmdline:
+                continue
+            state = next((ln for ln in (entry / "status").read_text().splitlines() if ln.startswith("State:")), "")
+        except OSError:
+            continue
+        if "zombie" not in state:
+            pids.add(int(entry.name))
+    return pids
+
+
+def alive(pid: int, text: str) -> bool:
+    """True if ``pid`` still runs a command line containing ``text`` (a reused pid does not count)."""
+    return pid in processes_mentioning(text) if Path(f"/proc/{pid}").exists() else False
+
+
+def agent_pids_in_log(log: Path) -> set[int]:
+    pids: set[int] = set()
+    for line in log.read_text(errors="replace").splitlines():
+        if "agent pids:" in line:
+            pids |= {int(part.split(" pid ")[1]) for part in line.split("agent pids:")[1].split(",")}
+    return pids
+
+
+@dataclass
+class Trial:
+    index: int
+    sig: int
+    sigint_ignored: bool
+    delay_s: float
+    rc: int | None = None
+    exit_s: float | None = None  # from the signal to the end of the process
+    phase: str = ""
+    agents_seen: set[int] = field(default_factory=set)
+    agents_left: set[int] = field(default_factory=set)
+    summary: dict | None = None
+    log: str = ""
+    marks: dict[str, float] = field(default_factory=dict)  # seconds after the handlers: when each phase began
+
+
+def phase_of(out: Path, log: str, summary: dict | None) -> str:
+    if summary is None:
+        return "start-up (before the out dir)" if not out.exists() else "start-up (keys written)"
+    status = summary.get("status")
+    if status == "interrupted":
+        if summary.get("iterations", 0) > 0:
+            return f"iterating (k={summary['iterations']})"
+        return "registration" if "agent pids:" in log else "start-up (binding)"
+    return f"finishing ({status})"
+
+
+def run_trial(trial: Trial, config: Path, imp: Path, root: Path) -> Trial:
+    out = root / f"trial-{trial.index:02d}"
+    cmd = entry_cmd("run", "--config", str(config), "--impairment", str(imp), "--policy", "wait-all",
+                    "--out", str(out), "--no-plots")
+    if trial.sigint_ignored:
+        cmd = with_sigint_ignored(cmd)
+    log_path = root / f"trial-{trial.index:02d}.log"
+    child = spawn(cmd, name=f"trial-{trial.index}", log_path=log_path)
+    try:
+        # the clock starts once the handlers are in (SIGHUP is the last of the three): a signal before that
+        # meets the interpreter's own start-up, where an ignored SIGINT is simply lost
+        wait_for(lambda: catches(child.pid, signal.SIGHUP) or child.poll() is not None, 30, "the handlers",
+                 children=[child])
+        if trial.sigint_ignored:
+            assert signal_mask(child.pid, "SigCgt") >> (signal.SIGINT - 1) & 1  # replaced, not left ignored
+        start = time.monotonic()
+        deadline = start + trial.delay_s
+        rows = 0
+        while time.monotonic() < deadline and child.poll() is None:
+            trial.agents_seen |= processes_mentioning(str(out / "keys"))
+            now = time.monotonic() - start
+            if "registration" not in trial.marks and "agent pids:" in child.log_text():
+                trial.marks["registration"] = now
+            if count_rows(out / "iterations.csv") > rows:  # the end begins after the last iteration
+                rows = count_rows(out / "iterations.csv")
+                trial.marks.setdefault("iterating", now)
+                trial.marks["finishing"] = now
+            time.sleep(0.01)
+        trial.marks.setdefault("end", time.monotonic() - start)
+        if child.poll() is None:
+            sent = time.monotonic()
+            os.kill(child.pid, trial.sig)
+            rc = child.wait(60)
+            trial.exit_s = time.monotonic() - sent
+            trial.rc = rc
+        else:
+            trial.rc = child.returncode
+    finally:
+        child.stop(grace_s=1.0)
+    trial.log = log_path.read_text(errors="replace")
+    trial.agents_seen |= agent_pids_in_log(log_path)
+    trial.agents_left = {pid for pid in trial.agents_seen if alive(pid, str(out))}
+    trial.agents_left |= processes_mentioning(str(out / "keys"))
+    if (out / "summary.json").exists():
+        trial.summary = json.loads((out / "summary.json").read_text(encoding="utf-8"))
+    trial.phase = phase_of(out, trial.log, trial.summary)
+    assert not list(out.glob("*.tmp")) if out.exists() else True
+    return trial
+
+
+def test_signals_at_random_moments_end_the_run_in_order(tmp_path: Path) -> None:
+    config = write_case(tmp_path)
+    imp = write_impairment(tmp_path, COMPUTE)
+    # two undisturbed runs side by side (the trials run two at a time) give the phases' times: the moments
+    # are drawn evenly from start-up, registration, iterations and the end
+    with concurrent.futures.ThreadPoolExecutor(max_workers=2) as pool:
+        refs = list(pool.map(lambda i: run_trial(Trial(-1 - i, signal.SIGINT, False, 1e9), config, imp, tmp_path),
+                             range(2)))
+    for ref in refs:
+        assert ref.rc == 0 and ref.summary is not None and ref.summary["converged"], ref.log
+        assert set(ref.marks) == {"registration", "iterating", "finishing", "end"}, ref.marks
+    names = ("registration", "iterating", "finishing", "end")
+    slower = 1.15  # the trials share the machine with the poller and each other a little more than the references
+    bounds = [0.0] + [slower * sum(r.marks[n] for r in refs) / len(refs) for n in names]
+    rng = random.Random(SEED)
+    n = TRIALS + 2
+    moments = [rng.uniform(bounds[i % 4], bounds[i % 4 + 1]) for i in range(n)]
+    rng.shuffle(moments)
+    trials = [Trial(i, (signal.SIGINT, signal.SIGTERM)[i % 2], (i // 2) % 2 == 1, moments[i]) for i in range(TRIALS)]
+    trials += [Trial(TRIALS, signal.SIGHUP, False, moments[TRIALS]),
+               Trial(TRIALS + 1, signal.SIGHUP, True, moments[TRIALS + 1])]
+    with concurrent.futures.ThreadPoolExecutor(max_workers=2) as pool:
+        done = list(pool.map(lambda t: run_trial(t, config, imp, tmp_path), trials))
+
+    print(f"\nsignal trials (seed {SEED}; phases of an undisturbed run, s after the handlers are in: "
+          + ", ".join(f"{n} {b:.2f}" for n, b in zip(names, bounds[1:], strict=True)) + ")")
+    for t in done:
+        ign = " (SIGINT inherited ignored)" if t.sigint_ignored else ""
+        exit_txt = f"{t.exit_s:.3f} s" if t.exit_s is not None else "ended before the signal"
+        print(f"  #{t.index:2d} {signal.Signals(t.sig).name:7s}{ign:28s} at {t.delay_s:5.2f} s: exit {t.rc}, "
+              f"{exit_txt}, {t.phase}, agents {len(t.agents_seen)}")
+    measured = [t.exit_s for t in done if t.exit_s is not None]
+    print(f"  max time to exit {max(measured):.3f} s over {len(measured)} signalled runs")
+
+    for t in done:
+        what = f"trial {t.index} ({signal.Signals(t.sig).name} at {t.delay_s:.2f} s, {t.phase}):\n{t.log[-2000:]}"
+        if t.exit_s is None:  # the run ended before the moment came: then it must have ended well
+            assert t.rc == 0, what
+            continue
+        assert t.rc == 128 + t.sig, what
+        assert t.exit_s <= EXIT_BOUND_S, what
+        assert not t.agents_left, what
+        assert "Traceback" not in t.log, what
+        if t.summary is not None:  # the run got far enough to own its out dir
+            assert t.summary["status"] in ("interrupted", "converged"), what
+            if t.summary["status"] == "interrupted":
+                assert not t.summary["converged"] and t.summary["iterations"] >= 0
+                assert signal.Signals(t.sig).name in t.summary["message"]
+                out = tmp_path / f"trial-{t.index:02d}"
+                if t.summary["iterations"]:
+                    assert count_rows(out / "iterations.csv") >= t.summary["iterations"]
+    assert len(measured) >= TRIALS // 2  # most moments fell inside a run
+
+
+def test_agents_leave_when_their_launcher_is_killed(tmp_path: Path) -> None:
+    """SIGKILL to ``extods run``: nothing can clean up, yet every agent exits (parent-death signal)."""
+    config = write_case(tmp_path)
+    imp = write_impairment(tmp_path, '[defaults]\ncompute = { dist = "constant", value_s = 0.05 }\n')
+    out = tmp_path / "out"
+    run = spawn(entry_cmd("run", "--config", str(config), "--threshold", "0.01", "--impairment", str(imp),
+                          "--out", str(out), "--no-plots"), name="extods-run", log_path=tmp_path / "run.log")
+    try:
+        wait_for(lambda: count_rows(out / "iterations.csv") >= 3, 60, "the run to iterate", children=[run])
+        pids = agent_pids_in_log(tmp_path / "run.log")
+        assert len(pids) == AREAS
+        os.kill(run.pid, signal.SIGKILL)
+        assert run.wait(10) == -signal.SIGKILL
+    finally:
+        run.stop()
+    killed_at = time.monotonic()
+    wait_for(lambda: not any(alive(pid, str(out)) for pid in pids), 20, "the agents to leave")
+    print(f"\nagents gone {time.monotonic() - killed_at:.3f} s after SIGKILL to their launcher")
+    for a in range(1, AREAS + 1):
+        text = (out / "logs" / f"agent-{a}.log").read_text()
+        assert "exiting (SIGTERM)" in text or "exiting (launcher gone)" in text, text
+
+
+def test_agent_whose_launcher_is_already_gone_exits(tmp_path: Path) -> None:
+    from extods.wire.keys import make_key, save_key
+
+    save_key(tmp_path / "k.key", make_key())
+    gone = subprocess.Popen([sys.executable, "-c", "pass"])
+    gone.wait()
+    cmd = agent_command(1, "127.0.0.1:9", tmp_path / "k.key", exit_with_parent=False)
+    res = subprocess.run([*cmd, "--exit-with-parent", str(gone.pid)], capture_output=True, text=True, timeout=60,
+                         check=False)
+    assert res.returncode == 1 and f"launcher (pid {gone.pid}) is gone" in res.stderr
+
+
+def test_agent_with_no_answer_says_so(tmp_path: Path) -> None:
+    """A silent address, then a coordinator with another key: the agent logs 'no answer', once per interval."""
+    from extods.wire.keys import make_key, save_key
+
+    save_key(tmp_path / "k.key", make_key())
+    silent = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    silent.bind(("127.0.0.1", 0))
+    port = silent.getsockname()[1]
+    children: list[ChildProcess] = []
+    try:
+        cmd = agent_command(1, f"127.0.0.1:{port}", tmp_path / "k.key", hello_interval_s=0.1, no_answer_log_s=1.0)
+        agent = spawn([*cmd, "--quiet"], name="agent", log_path=tmp_path / "agent.log")
+        children.append(agent)
+        needle = f"no answer from 127.0.0.1:{port} after "
+        wait_for(lambda: agent.log_text().count(needle) >= 2, 60, "two 'no answer' lines", children=children)
+        silent.settimeout(5)
+        assert silent.recv(2048)  # it does say Hello
+        lines = [ln for ln in agent.log_text().splitlines() if needle in ln]
+        assert all(ln.endswith("Hellos sent") and "(wrong key or address?)" in ln for ln in lines)
+        waited = [float(ln.split(" after ")[1].split(" s ")[0]) for ln in lines]
+        assert waited[0] >= 1 and waited[1] >= waited[0] + 1  # once per interval, not once per Hello
+        assert agent.stop(2.0) == 0
+    finally:
+        silent.close()
+        for c in children:
+            c.stop(1.0)
+
+    # a real coordinator that holds another key for area 1: it drops every Hello, the agent hears nothing
+    from test_live import Live
+
+    config = write_case(tmp_path, register_timeout_s=30.0)
+    live = Live(tmp_path)
+    try:
+        live.make_keys(config)
+        coordinator, cport = live.coordinator(config, tmp_path / "out")
+        cmd = agent_command(1, f"127.0.0.1:{cport}", tmp_path / "k.key", hello_interval_s=0.1, no_answer_log_s=1.0)
+        agent = spawn(cmd, name="agent-wrong-key", log_path=tmp_path / "agent-wrong-key.log")
+        live.children.append(agent)
+        wait_for(lambda: f"no answer from 127.0.0.1:{cport} after" in agent.log_text(), 60, "'no answer'",
+                 children=[agent, coordinator])
+        assert "registered with" not in agent.log_text()
+    finally:
+        live.close()
+
+
+def test_areas_must_be_at_least_one_and_keys_has_limits(tmp_path: Path) -> None:
+    config = write_case(tmp_path)
+
+    def run(*args: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run(entry_cmd(*args), capture_output=True, text=True, timeout=120, check=False)
+
+    for cmd in (["sim", "--config", str(config), "--out", str(tmp_path / "s")],
+                ["run", "--config", str(config), "--out", str(tmp_path / "r")],
+                ["partition", "--config", str(config)],
+                ["keys", "--config", str(config), "--out", str(tmp_path / "k")]):
+        res = run(*cmd, "--areas", "0")
+        assert res.returncode == 2 and "--areas" in res.stderr and "must be >= 1" in res.stderr, res.stderr
+    res = run("keys", "--config", str(config), "--areas", "100000", "--out", str(tmp_path / "k"))
+    assert res.returncode == 2 and "at most 65535 areas" in res.stderr and len(res.stderr.strip().splitlines()) == 1
+    res = run("keys", "--config", str(config), "--areas", "1000", "--out", str(tmp_path / "k"))
+    assert res.returncode == 2 and "buses, so at most" in res.stderr and len(res.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "k").exists()  # nothing written
