@@ -321,3 +321,81 @@ def test_areas_must_be_at_least_one_and_keys_has_limits(tmp_path: Path) -> None:
     res = run("keys", "--config", str(config), "--areas", "1000", "--out", str(tmp_path / "k"))
     assert res.returncode == 2 and "buses, so at most" in res.stderr and len(res.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "k").exists()  # nothing written
+
+
+def _one_loop_run(tmp_path: Path, out: Path, impairment_text: str | None = None) -> dict:
+    """Coordinator and agents on one event loop in this process (a quick, complete live run)."""
+    import asyncio
+
+    from extods.case import prepare_case
+    from extods.config import load_config
+    from extods.impairment import load_impairment
+    from extods.net.agent import LiveAgent
+    from extods.net.coordinator import run_coordinator
+    from extods.policy import make_policy
+    from extods.wire.keys import make_key
+
+    case = prepare_case(load_config(write_case(tmp_path)))
+    keys = {a: make_key() for a in case.payloads}
+    imp = load_impairment(write_impairment(tmp_path, impairment_text)) if impairment_text else None
+
+    async def main() -> dict:
+        tasks: list[asyncio.Task[str]] = []
+
+        def start_agents(node) -> None:
+            for a in sorted(keys):
+                agent = LiveAgent(a, keys[a], node.address, log_fn=lambda line: None, seed=a)
+                tasks.append(asyncio.get_running_loop().create_task(agent.run()))
+
+        try:
+            return await asyncio.wait_for(run_coordinator(case, make_policy("wait-all"), keys, out_dir=out,
+                                                          impairment=imp, seed=1, on_listening=start_agents), 120)
+        finally:
+            for t in tasks:
+                t.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+
+    return asyncio.run(main())
+
+
+def test_agents_drop_counters_reach_the_summary(tmp_path: Path) -> None:
+    # every datagram to the agents arrives twice: each agent's replay window drops the second copies
+    summary = _one_loop_run(tmp_path, tmp_path / "out", "[defaults]\nduplicate_p = 0.5\n")
+    assert summary["converged"]
+    written = json.loads((tmp_path / "out" / "summary.json").read_text(encoding="utf-8"))
+    assert set(written["agent_drops"]) == {str(a) for a in range(1, AREAS + 1)}
+    for drops in written["agent_drops"].values():
+        assert drops.get("duplicate", 0) > 0, written["agent_drops"]
+
+
+def test_a_summary_that_cannot_be_written_is_named_and_leaves_no_tmp(tmp_path: Path) -> None:
+    from extods.net.coordinator import LiveRunError
+
+    out = tmp_path / "out"
+    (out / "summary.json").mkdir(parents=True)  # a directory where the file should go
+    with pytest.raises(LiveRunError, match=r"cannot write .*summary\.json: Is a directory"):
+        _one_loop_run(tmp_path, out)
+    assert not list(out.glob("*.tmp"))
+    assert count_rows(out / "iterations.csv") > 0  # what was written during the run stays
+
+
+def test_os_errors_name_what_failed(tmp_path: Path) -> None:
+    from test_live import coordinator_cmd
+
+    config = write_case(tmp_path)
+    keys = tmp_path / "keys"
+    res = subprocess.run(entry_cmd("keys", "--config", str(config), "--out", str(keys)), capture_output=True,
+                         text=True, timeout=120, check=False)
+    assert res.returncode == 0, res.stderr
+    # an address of no interface here (TEST-NET-1)
+    res = subprocess.run(coordinator_cmd("--config", str(config), "--key-dir", str(keys), "--host", "192.0.2.1",
+                                         "--port", "0", "--out", str(tmp_path / "c")),
+                         capture_output=True, text=True, timeout=120, check=False)
+    assert res.returncode == 2 and "cannot listen on udp 192.0.2.1:0" in res.stderr, res.stderr
+    assert "Traceback" not in res.stderr
+    # --out is a file: the keys cannot be written
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    res = subprocess.run(entry_cmd("run", "--config", str(config), "--out", str(blocker), "--no-plots"),
+                         capture_output=True, text=True, timeout=120, check=False)
+    assert res.returncode == 2 and "cannot write keys" in res.stderr and "listen" not in res.stderr, res.stderr

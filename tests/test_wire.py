@@ -99,6 +99,7 @@ AGENT_TO_COORD = [
     ),
     LocalUpdate(iteration=1, gamma=np.zeros(3), t2=0.0, t3=0.0, t_lo_s=0.0, status="", objective=0.0),
     SetpointsAck(count=2),
+    SetpointsAck(count=2, drops=(("bad_tag", 3), ("duplicate", 1))),
     Shutdown(reason="agent leaving"),
 ]
 
