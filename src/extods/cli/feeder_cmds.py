@@ -9,10 +9,9 @@ from pathlib import Path
 from typing import Any
 
 from extods.cli.main import UsageError
-from extods.feeder.dss_export import DssExportError, export_dss, read_setpoints_csv
-from extods.feeder.dss_import import DssImportError, import_dss
-from extods.feeder.dss_solve import DssSolveError, solve_dss
 from extods.feeder.model import Feeder, FeederFormatError, load_feeder, save_feeder
+
+# the OpenDSS modules are imported where they are used: they need the server side (extods[server])
 
 
 def summary(feeder: Feeder) -> str:
@@ -34,6 +33,9 @@ def _print_warnings(command: str, caught: list[warnings.WarningMessage]) -> None
 
 
 def _import_dss(args: argparse.Namespace) -> int:
+    from extods.feeder.dss_import import DssImportError, import_dss
+    from extods.feeder.dss_solve import DssSolveError
+
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
@@ -52,6 +54,9 @@ def _import_dss(args: argparse.Namespace) -> int:
 
 
 def _export_dss(args: argparse.Namespace) -> int:
+    from extods.feeder.dss_export import DssExportError, export_dss, read_setpoints_csv
+    from extods.feeder.dss_solve import DssSolveError, solve_dss
+
     try:
         feeder = load_feeder(args.feeder)
         setpoints = read_setpoints_csv(args.setpoints, feeder) if args.setpoints else None
