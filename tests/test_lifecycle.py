@@ -399,3 +399,38 @@ def test_os_errors_name_what_failed(tmp_path: Path) -> None:
     res = subprocess.run(entry_cmd("run", "--config", str(config), "--out", str(blocker), "--no-plots"),
                          capture_output=True, text=True, timeout=120, check=False)
     assert res.returncode == 2 and "cannot write keys" in res.stderr and "listen" not in res.stderr, res.stderr
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_coordinator_ends_in_order_on_a_signal(tmp_path: Path, sig: int) -> None:
+    """``extods-coordinator`` (SIGINT inherited as ignored): the agents are told and leave, summary says why."""
+    from test_live import Live, listening_port
+
+    config = write_case(tmp_path)
+    imp = write_impairment(tmp_path, '[defaults]\ncompute = { dist = "constant", value_s = 0.05 }\n')
+    live = Live(tmp_path)
+    try:
+        live.make_keys(config)
+        out = tmp_path / "out"
+        cmd = [sys.executable, "-c", "import sys; from extods.cli.entry import coordinator; sys.exit(coordinator())",
+               "--config", str(config), "--key-dir", str(live.keys), "--out", str(out), "--port", "0",
+               "--threshold", "0.01", "--impairment", str(imp)]
+        coordinator = spawn(with_sigint_ignored(cmd), name="coordinator", log_path=tmp_path / "coordinator.log")
+        live.children.append(coordinator)
+        port = listening_port(coordinator)
+        agents = [live.agent(a, port, impairment=imp) for a in range(1, AREAS + 1)]
+        wait_for(lambda: count_rows(out / "iterations.csv") >= 3, 60, "the run to iterate", children=live.children)
+        sent = time.monotonic()
+        os.kill(coordinator.pid, sig)
+        assert coordinator.wait(60) == 128 + sig, coordinator.log_text()
+        print(f"\nextods-coordinator exited {time.monotonic() - sent:.3f} s after {signal.Signals(sig).name}")
+        summary = json.loads((out / "summary.json").read_text(encoding="utf-8"))
+        assert summary["status"] == "interrupted" and not summary["converged"]
+        assert summary["iterations"] >= 3 and signal.Signals(sig).name in summary["message"]
+        assert count_rows(out / "iterations.csv") >= summary["iterations"]
+        for agent in agents:  # told by the coordinator: they leave by themselves
+            assert agent.wait(30) == 0, agent.log_text()
+            assert "exiting (shutdown: interrupted)" in agent.log_text()
+        assert "Traceback" not in coordinator.log_text()
+    finally:
+        live.close()
