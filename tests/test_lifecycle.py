@@ -27,7 +27,7 @@ from test_live import AREAS, count_rows, wait_for, write_case, write_impairment
 pytestmark = pytest.mark.slow
 
 SEED = 20261215
-TRIALS = 20  # SIGINT / SIGTERM alternately, every other pair with SIGINT inherited as ignored
+TRIALS = 20  # SIGINT / SIGTERM alternately, every other pair with SIGINT inherited as ignored (+ one SIGHUP)
 EXIT_BOUND_S = 10.0  # the target is 2 s; the assertion leaves room for a loaded machine
 # every solve takes 25 ms, so the iterations take a noticeable share of a run
 COMPUTE = '[defaults]\ncompute = { dist = "constant", value_s = 0.025 }\n'
@@ -93,20 +93,38 @@ def agent_pids_in_log(log: Path) -> set[int]:
     return pids
 
 
+# The phases of a run and the event that starts each, seen from outside; a moment is a phase plus a random offset
+# after its start event (at most the phase's typical length here, so that most moments fall inside the phase).
+PHASES = ("start-up", "registration", "iterating", "finishing")
+PHASE_SPAN_S = {"start-up": 2.5, "registration": 1.5, "iterating": 1.0, "finishing": 0.8}
+
+
+def phase_started(phase: str, out: Path, log: str) -> bool:
+    if phase == "start-up":
+        return True  # the handlers are in
+    if phase == "registration":
+        return "agent pids:" in log  # the coordinator is bound and the agents are starting
+    if phase == "iterating":
+        return count_rows(out / "iterations.csv") > 0
+    return any((out / "agents").glob("area-*-setpoints.csv"))  # the agents have their final setpoints
+
+
 @dataclass
 class Trial:
     index: int
     sig: int
     sigint_ignored: bool
-    delay_s: float
+    target: str  # the phase the moment is drawn in
+    offset_s: float  # after the phase's start event
+    attempt: int = 1
     rc: int | None = None
     exit_s: float | None = None  # from the signal to the end of the process
-    phase: str = ""
+    at_s: float | None = None  # when the signal went, seconds after the handlers were in
+    phase: str = ""  # where the signal landed, from the results
     agents_seen: set[int] = field(default_factory=set)
     agents_left: set[int] = field(default_factory=set)
     summary: dict | None = None
     log: str = ""
-    marks: dict[str, float] = field(default_factory=dict)  # seconds after the handlers: when each phase began
 
 
 def phase_of(out: Path, log: str, summary: dict | None) -> str:
@@ -121,40 +139,39 @@ def phase_of(out: Path, log: str, summary: dict | None) -> str:
 
 
 def run_trial(trial: Trial, config: Path, imp: Path, root: Path) -> Trial:
-    out = root / f"trial-{trial.index:02d}"
+    name = f"trial-{trial.index:02d}-{trial.attempt}"
+    out = root / name
     cmd = entry_cmd("run", "--config", str(config), "--impairment", str(imp), "--policy", "wait-all",
                     "--out", str(out), "--no-plots")
     if trial.sigint_ignored:
         cmd = with_sigint_ignored(cmd)
-    log_path = root / f"trial-{trial.index:02d}.log"
-    child = spawn(cmd, name=f"trial-{trial.index}", log_path=log_path)
+    log_path = root / f"{name}.log"
+    child = spawn(cmd, name=name, log_path=log_path)
     try:
         # the clock starts once the handlers are in (SIGHUP is the last of the three): a signal before that
         # meets the interpreter's own start-up, where an ignored SIGINT is simply lost
         wait_for(lambda: catches(child.pid, signal.SIGHUP) or child.poll() is not None, 30, "the handlers",
                  children=[child])
-        if trial.sigint_ignored:
-            assert signal_mask(child.pid, "SigCgt") >> (signal.SIGINT - 1) & 1  # replaced, not left ignored
         start = time.monotonic()
-        deadline = start + trial.delay_s
-        rows = 0
-        while time.monotonic() < deadline and child.poll() is None:
-            trial.agents_seen |= processes_mentioning(str(out / "keys"))
-            now = time.monotonic() - start
-            if "registration" not in trial.marks and "agent pids:" in child.log_text():
-                trial.marks["registration"] = now
-            if count_rows(out / "iterations.csv") > rows:  # the end begins after the last iteration
-                rows = count_rows(out / "iterations.csv")
-                trial.marks.setdefault("iterating", now)
-                trial.marks["finishing"] = now
+        if trial.sigint_ignored and child.poll() is None:
+            assert catches(child.pid, signal.SIGINT)  # replaced, not left ignored
+        fire_at: float | None = None
+        scanned = 0.0
+        while child.poll() is None:
+            if time.monotonic() - scanned > 0.2:  # a second record of the agents, besides the run's log
+                trial.agents_seen |= processes_mentioning(str(out / "keys"))
+                scanned = time.monotonic()
+            if fire_at is None and phase_started(trial.target, out, child.log_text()):
+                fire_at = time.monotonic() + trial.offset_s
+            if fire_at is not None and time.monotonic() >= fire_at:
+                break
             time.sleep(0.01)
-        trial.marks.setdefault("end", time.monotonic() - start)
         if child.poll() is None:
             sent = time.monotonic()
             os.kill(child.pid, trial.sig)
-            rc = child.wait(60)
+            trial.at_s = sent - start
+            trial.rc = child.wait(60)
             trial.exit_s = time.monotonic() - sent
-            trial.rc = rc
         else:
             trial.rc = child.returncode
     finally:
@@ -166,6 +183,8 @@ def run_trial(trial: Trial, config: Path, imp: Path, root: Path) -> Trial:
     if (out / "summary.json").exists():
         trial.summary = json.loads((out / "summary.json").read_text(encoding="utf-8"))
     trial.phase = phase_of(out, trial.log, trial.summary)
+    if (out / "keys").exists():  # the run got far enough to write into its out dir: its summary is there
+        assert trial.summary is not None, trial.log
     assert not list(out.glob("*.tmp")) if out.exists() else True
     return trial
 
@@ -173,55 +192,57 @@ def run_trial(trial: Trial, config: Path, imp: Path, root: Path) -> Trial:
 def test_signals_at_random_moments_end_the_run_in_order(tmp_path: Path) -> None:
     config = write_case(tmp_path)
     imp = write_impairment(tmp_path, COMPUTE)
-    # two undisturbed runs side by side (the trials run two at a time) give the phases' times: the moments
-    # are drawn evenly from start-up, registration, iterations and the end
-    with concurrent.futures.ThreadPoolExecutor(max_workers=2) as pool:
-        refs = list(pool.map(lambda i: run_trial(Trial(-1 - i, signal.SIGINT, False, 1e9), config, imp, tmp_path),
-                             range(2)))
-    for ref in refs:
-        assert ref.rc == 0 and ref.summary is not None and ref.summary["converged"], ref.log
-        assert set(ref.marks) == {"registration", "iterating", "finishing", "end"}, ref.marks
-    names = ("registration", "iterating", "finishing", "end")
-    slower = 1.15  # the trials share the machine with the poller and each other a little more than the references
-    bounds = [0.0] + [slower * sum(r.marks[n] for r in refs) / len(refs) for n in names]
     rng = random.Random(SEED)
-    n = TRIALS + 2
-    moments = [rng.uniform(bounds[i % 4], bounds[i % 4 + 1]) for i in range(n)]
-    rng.shuffle(moments)
-    trials = [Trial(i, (signal.SIGINT, signal.SIGTERM)[i % 2], (i // 2) % 2 == 1, moments[i]) for i in range(TRIALS)]
-    trials += [Trial(TRIALS, signal.SIGHUP, False, moments[TRIALS]),
-               Trial(TRIALS + 1, signal.SIGHUP, True, moments[TRIALS + 1])]
-    with concurrent.futures.ThreadPoolExecutor(max_workers=2) as pool:
-        done = list(pool.map(lambda t: run_trial(t, config, imp, tmp_path), trials))
+    # (signal, SIGINT ignored) cycles through its four combinations and the phase shifts by one every four trials,
+    # so that each combination meets each phase; one SIGHUP trial on top
+    specs = [((signal.SIGINT, signal.SIGTERM)[i % 2], (i // 2) % 2 == 1, PHASES[(i + i // 4) % 4])
+             for i in range(TRIALS)]
+    specs.append((signal.SIGHUP, True, PHASES[rng.randrange(4)]))
+    trials = [Trial(i, sig, ignored, phase, rng.uniform(0.0, PHASE_SPAN_S[phase]))
+              for i, (sig, ignored, phase) in enumerate(specs)]
 
-    print(f"\nsignal trials (seed {SEED}; phases of an undisturbed run, s after the handlers are in: "
-          + ", ".join(f"{n} {b:.2f}" for n, b in zip(names, bounds[1:], strict=True)) + ")")
+    def attempt(trial: Trial) -> Trial:
+        # a run can be over before its moment comes (a quick finish): then it must have ended well, and the same
+        # phase is tried again with half the offset, so that every trial does meet a running process
+        while True:
+            run_trial(trial, config, imp, tmp_path)
+            if trial.exit_s is not None or trial.attempt == 4:
+                return trial
+            assert trial.rc == 0, trial.log
+            trial = Trial(trial.index, trial.sig, trial.sigint_ignored, trial.target, trial.offset_s / 2,
+                          trial.attempt + 1)
+
+    with concurrent.futures.ThreadPoolExecutor(max_workers=2) as pool:
+        done = list(pool.map(attempt, trials))
+
+    print(f"\nsignal trials (seed {SEED}; moment = phase start + offset; exit time = signal to process end):")
     for t in done:
         ign = " (SIGINT inherited ignored)" if t.sigint_ignored else ""
-        exit_txt = f"{t.exit_s:.3f} s" if t.exit_s is not None else "ended before the signal"
-        print(f"  #{t.index:2d} {signal.Signals(t.sig).name:7s}{ign:28s} at {t.delay_s:5.2f} s: exit {t.rc}, "
-              f"{exit_txt}, {t.phase}, agents {len(t.agents_seen)}")
+        at = f"{t.at_s:5.2f} s" if t.at_s is not None else "  -   "
+        exit_txt = f"exit after {t.exit_s:.3f} s" if t.exit_s is not None else "ended before the signal"
+        print(f"  #{t.index:2d} {signal.Signals(t.sig).name:7s}{ign:28s} {t.target:12s} +{t.offset_s:.2f} s "
+              f"(attempt {t.attempt}) at {at}: rc {t.rc}, {exit_txt}, landed in {t.phase}, "
+              f"{len(t.agents_seen)} agent pids")
     measured = [t.exit_s for t in done if t.exit_s is not None]
-    print(f"  max time to exit {max(measured):.3f} s over {len(measured)} signalled runs")
+    print(f"  max time to exit {max(measured):.3f} s, median {sorted(measured)[len(measured) // 2]:.3f} s, "
+          f"over {len(measured)} signalled runs; exit codes {sorted({t.rc for t in done})}")
 
     for t in done:
-        what = f"trial {t.index} ({signal.Signals(t.sig).name} at {t.delay_s:.2f} s, {t.phase}):\n{t.log[-2000:]}"
-        if t.exit_s is None:  # the run ended before the moment came: then it must have ended well
-            assert t.rc == 0, what
-            continue
+        what = f"trial {t.index} ({signal.Signals(t.sig).name}, {t.target} + {t.offset_s:.2f} s, {t.phase}):\n" \
+               f"{t.log[-2000:]}"
+        assert t.exit_s is not None, what  # four attempts, each with a shorter offset: the signal met the run
         assert t.rc == 128 + t.sig, what
         assert t.exit_s <= EXIT_BOUND_S, what
         assert not t.agents_left, what
         assert "Traceback" not in t.log, what
-        if t.summary is not None:  # the run got far enough to own its out dir
+        if t.summary is not None:
             assert t.summary["status"] in ("interrupted", "converged"), what
             if t.summary["status"] == "interrupted":
                 assert not t.summary["converged"] and t.summary["iterations"] >= 0
                 assert signal.Signals(t.sig).name in t.summary["message"]
-                out = tmp_path / f"trial-{t.index:02d}"
                 if t.summary["iterations"]:
+                    out = tmp_path / f"trial-{t.index:02d}-{t.attempt}"
                     assert count_rows(out / "iterations.csv") >= t.summary["iterations"]
-    assert len(measured) >= TRIALS // 2  # most moments fell inside a run
 
 
 def test_agents_leave_when_their_launcher_is_killed(tmp_path: Path) -> None:

@@ -73,6 +73,8 @@ def test_server_commands_in_a_base_install_say_what_to_install(light_venv: Path,
     for cmd in ([extods, "sim", "--config", str(config), "--out", str(tmp_path / "s")],
                 [extods, "centralized", "--config", str(config), "--out", str(tmp_path / "c")],
                 [extods, "import-dss", str(tmp_path / "missing.dss"), "-o", str(tmp_path / "f.json")],
+                [extods, "sweep", "--config", str(config), "--thresholds", "0.1", "--reps", "1", "--out",
+                 str(tmp_path / "w")],
                 [str(light_venv / "bin" / "extods-coordinator"), "--config", str(config), "--key-dir", str(tmp_path)]):
         res = _run(cmd)
         lines = res.stderr.strip().splitlines()

@@ -240,3 +240,5 @@ def test_interrupted_run_stops_every_agent_it_started(tmp_path: Path) -> None:
         run.stop()
     wait_for(lambda: not _processes_mentioning(str(out / "keys")), 10, "the agents to be gone")
     assert "Traceback" not in run.log_text()
+    summary = summary_of(out)  # what was done so far, and why it ended
+    assert summary["status"] == "interrupted" and summary["iterations"] >= 3 and "SIGINT" in summary["message"]

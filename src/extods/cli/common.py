@@ -34,6 +34,15 @@ def server_module_missing(exc: ModuleNotFoundError) -> str | None:
             f'install extods[server] (pip install "extods[server]")')
 
 
+def require_server() -> None:
+    """Fail now, with the one-line message of ``server_module_missing``, if a server-side library is missing."""
+    import importlib.util
+
+    for module in SERVER_MODULES:
+        if importlib.util.find_spec(module) is None:
+            raise ModuleNotFoundError(f"No module named {module!r}", name=module)
+
+
 def areas_arg(text: str) -> int:
     """``--areas N``: an integer >= 1 (0 is an error, not "the config's count")."""
     try:

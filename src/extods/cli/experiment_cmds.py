@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from extods.cli.common import usage_error
+from extods.cli.common import require_server, usage_error
 
 PAPER_THRESHOLDS = "0.10,0.15,0.20,0.25,0.30,0.35,0.40,0.50"
 
@@ -23,6 +23,7 @@ def _fail(exc: Exception) -> Exception:
 def _config(args: argparse.Namespace):  # -> CaseConfig
     from extods.config import ConfigError, load_config
 
+    require_server()  # every run of an experiment would fail on its own otherwise
     try:
         return load_config(args.config)
     except ConfigError as exc:
