@@ -17,6 +17,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import signal
+import threading
 from collections.abc import Callable, Iterator
 from types import FrameType
 from typing import Any
@@ -72,6 +73,8 @@ def install() -> dict[int, Any]:
     """Handle SIGINT, SIGTERM and SIGHUP here, whatever the process inherited (SIG_IGN included); returns the
     previous handlers (for ``restore``). A first call forgets a signal an earlier command of this process
     got (in-process callers restore in between); a second one keeps a signal the first has seen."""
+    if threading.current_thread() is not threading.main_thread():
+        return {}  # only the main thread may set handlers (a command called from a thread keeps the process's)
     if not _state.installed:
         _state.signum = None
         _state.target = None
