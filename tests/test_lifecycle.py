@@ -455,3 +455,25 @@ def test_coordinator_ends_in_order_on_a_signal(tmp_path: Path, sig: int) -> None
         assert "Traceback" not in coordinator.log_text()
     finally:
         live.close()
+
+
+def test_agent_os_errors_name_what_failed(tmp_path: Path) -> None:
+    from extods.net.agent import CsvSetpointHook
+    from extods.protocol.events import ApplySetpoints
+    from extods.wire.keys import make_key, save_key
+
+    save_key(tmp_path / "k.key", make_key())
+    cmd = agent_command(1, "no-such-host.invalid:47800", tmp_path / "k.key", exit_with_parent=False)
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=60, check=False)
+    assert res.returncode == 2 and "Traceback" not in res.stderr
+    assert "cannot resolve the coordinator's address no-such-host.invalid:47800" in res.stderr, res.stderr
+    # the setpoints file cannot be written (its folder is a file): the error names it, no .tmp stays
+    (tmp_path / "blocker").write_text("x")
+    hook = CsvSetpointHook(tmp_path / "blocker" / "setpoints.csv", log_fn=lambda line: None)
+    with pytest.raises(OSError, match=r"cannot write .*blocker/setpoints\.csv"):
+        hook(1, ApplySetpoints(converged=True, setpoints=(("pv1", "a", 1.0, 0.0),)))
+    hook = CsvSetpointHook(tmp_path / "setpoints.csv", log_fn=lambda line: None)
+    (tmp_path / "setpoints.csv").mkdir()  # a folder where the file should go: os.replace fails
+    with pytest.raises(OSError, match=r"cannot write .*setpoints\.csv"):
+        hook(1, ApplySetpoints(converged=True, setpoints=(("pv1", "a", 1.0, 0.0),)))
+    assert not list(tmp_path.glob("*.tmp"))

@@ -168,8 +168,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise
         print(f"{PROG}: error: {message}", file=sys.stderr)
         return 2
-    except OSError as exc:  # cannot resolve the coordinator or open a socket
-        print(f"{PROG}: error: {args.coordinator}: {exc.strerror or exc}", file=sys.stderr)
+    except OSError as exc:  # cannot resolve the coordinator or open a socket (the message says which)
+        print(f"{PROG}: error: {exc.strerror or exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as exc:  # a signal before the event loop took them over
         name = str(exc) or "SIGINT"

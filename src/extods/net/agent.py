@@ -18,6 +18,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import concurrent.futures
+import contextlib
 import csv
 import logging
 import math
@@ -74,14 +75,19 @@ class CsvSetpointHook:
         for pv, phase, p_kw, q_kvar in action.setpoints:
             self.log(f"  {pv}.{phase}: p = {p_kw:.3f} kW, q = {q_kvar:.3f} kvar")
         if self.path is not None:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
             tmp = self.path.with_suffix(self.path.suffix + ".tmp")
-            with open(tmp, "w", newline="", encoding="utf-8") as f:
-                w = csv.writer(f)
-                w.writerow(("pv", "phase", "p_kw", "q_kvar", "converged"))
-                for pv, phase, p_kw, q_kvar in action.setpoints:
-                    w.writerow((pv, phase, f"{p_kw:.6f}", f"{q_kvar:.6f}", int(action.converged)))
-            os.replace(tmp, self.path)
+            try:
+                self.path.parent.mkdir(parents=True, exist_ok=True)
+                with open(tmp, "w", newline="", encoding="utf-8") as f:
+                    w = csv.writer(f)
+                    w.writerow(("pv", "phase", "p_kw", "q_kvar", "converged"))
+                    for pv, phase, p_kw, q_kvar in action.setpoints:
+                        w.writerow((pv, phase, f"{p_kw:.6f}", f"{q_kvar:.6f}", int(action.converged)))
+                os.replace(tmp, self.path)
+            except OSError as exc:  # no .tmp left behind; the message names the file
+                with contextlib.suppress(OSError):
+                    tmp.unlink()
+                raise OSError(exc.errno, f"cannot write {self.path}: {exc.strerror or exc}") from None
 
 
 @dataclass(frozen=True)
@@ -220,15 +226,23 @@ class LiveAgent:
         """Register, serve runs, return the reason the agent stopped ("shutdown: <reason>" or "stopped")."""
         loop = asyncio.get_running_loop()
         self._loop = loop
-        self._addr = await resolve_udp(*self.coordinator)
+        host, port = self.coordinator
+        try:
+            self._addr = await resolve_udp(host, port)
+        except OSError as exc:
+            raise OSError(exc.errno, f"cannot resolve the coordinator's address {host}:{port}: "
+                                     f"{exc.strerror or exc}") from None
         self._resolved_at = loop.time()
         family = socket.AF_INET6 if len(self._addr) == 4 else socket.AF_INET
         self._sender = ImpairedSender(loop, start_s=loop.time(), rng=self.rng)
         self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"extods-area{self.area}")
         try:
-            transport, _ = await loop.create_datagram_endpoint(lambda: _Endpoint(self), family=family,
-                                                               local_addr=("::" if family == socket.AF_INET6
-                                                                           else "0.0.0.0", 0))
+            try:
+                transport, _ = await loop.create_datagram_endpoint(lambda: _Endpoint(self), family=family,
+                                                                   local_addr=("::" if family == socket.AF_INET6
+                                                                               else "0.0.0.0", 0))
+            except OSError as exc:
+                raise OSError(exc.errno, f"cannot open a UDP socket: {exc.strerror or exc}") from None
             self._transport = transport
             self._sender.attach(transport)
             self._timer = DeadlineTimer(loop, self._on_timer)
