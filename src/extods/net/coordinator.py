@@ -17,6 +17,7 @@ import collections
 import contextlib
 import logging
 import secrets
+import threading
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -129,6 +130,7 @@ class LiveCoordinator:
         self.counters: collections.Counter[str] = collections.Counter()
         self.abort_reason: str | None = None
         self.interrupted_by: str | None = None  # the signal that ended the run ("SIGINT", ...)
+        self.signalled = asyncio.Event()  # a signal came (also after the run had ended)
         self.agent_drops: dict[int, dict[str, int]] = {}  # each agent's own drop counters (its SetpointsAck)
         self.stop_reason: str | None = None
         self.address: tuple[str, int] | None = None
@@ -180,6 +182,7 @@ class LiveCoordinator:
 
     def interrupt(self, signame: str) -> None:
         """End the run now because the process got ``signame``: tell every known agent, stop the timer."""
+        self.signalled.set()
         if self._done.is_set():
             return
         self.interrupted_by = signame
@@ -380,8 +383,9 @@ async def run_coordinator(
         if writer is not None:
             with contextlib.suppress(OSError):  # reported above when a write failed
                 writer.close()
+    central = await centralized_unless_signalled(case, node)
     summary = live_summary(case, node, total_time_s=total[0], t_cc_s=t_cc, wall_s=time.perf_counter() - wall_start,
-                           seed=seed)
+                           seed=seed, centralized=central)
     if out_dir is not None:
         for name, write in (("summary.json", lambda p: write_json(p, summary)),
                             ("setpoints.csv", lambda p: write_setpoints_csv(p, setpoint_rows(case, machine)))):
@@ -401,9 +405,49 @@ def interrupted_summary(case: PreparedCase, policy: ThresholdPolicy, signame: st
             "iterations": 0}
 
 
+async def centralized_unless_signalled(case: PreparedCase, node: LiveCoordinator) -> float | None:
+    """The centralized benchmark's objective, solved in a daemon thread while the loop stays responsive.
+
+    Its solve takes seconds; a signal meanwhile (or before) gives None at once, so that an interrupted
+    process is not held up by it (the thread is abandoned; it never blocks the exit).
+    """
+    if "centralized" in vars(case):  # solved already
+        return centralized_objective(case)
+    if node.signalled.is_set():
+        return None
+    loop = asyncio.get_running_loop()
+    result: asyncio.Future[float | None] = loop.create_future()
+
+    def settle(value: float | None, exc: BaseException | None) -> None:
+        if not result.done():
+            if exc is not None:
+                result.set_exception(exc)
+            else:
+                result.set_result(value)
+
+    def solve() -> None:
+        try:
+            value, exc = centralized_objective(case), None
+        except Exception as error:  # handed to the loop, raised there
+            value, exc = None, error
+        with contextlib.suppress(RuntimeError):  # the loop is gone: nobody waits any more
+            loop.call_soon_threadsafe(settle, value, exc)
+
+    threading.Thread(target=solve, name="extods-centralized", daemon=True).start()
+    signalled = asyncio.ensure_future(node.signalled.wait())
+    try:
+        await asyncio.wait({result, signalled}, return_when=asyncio.FIRST_COMPLETED)
+    finally:
+        signalled.cancel()
+    return result.result() if result.done() else None
+
+
 def live_summary(case: PreparedCase, node: LiveCoordinator, *, total_time_s: float, t_cc_s: list[float],
-                 wall_s: float, seed: int | None = None) -> dict[str, Any]:
-    """summary.json of a live run: ``build_summary`` (mode "live") plus what only a live run knows."""
+                 wall_s: float, centralized: float | None, seed: int | None = None) -> dict[str, Any]:
+    """summary.json of a live run: ``build_summary`` (mode "live") plus what only a live run knows.
+
+    ``centralized``: the benchmark's objective (None: not at hand, e.g. an interrupted run).
+    """
     machine = node.machine
     run_s = None
     if machine.started_iterating_at is not None and node.stopped_at is not None:
@@ -426,16 +470,13 @@ def live_summary(case: PreparedCase, node: LiveCoordinator, *, total_time_s: flo
         "runtime_counters": counter_dict(node.counters) | ({"timer_spins": node.timer_spins()}
                                                            if node.timer_spins() else {}),
     }
-    # interrupted: no time for the centralized benchmark unless it is at hand (its solve takes seconds)
-    central = (centralized_objective(case) if node.interrupted_by is None or "centralized" in vars(case)
-               else None)
     summary = build_summary(
         mode="live",
         machine=machine,
         total_time_s=total_time_s,
         t_cc_s=t_cc_s,
         area_sizes=area_sizes(case),
-        centralized_objective=central,
+        centralized_objective=centralized,
         iterations_start_s=None if machine.started_iterating_at is None
         else machine.started_iterating_at - node.started_loop_s,
         extra=extra,
