@@ -14,13 +14,15 @@ one started. ``Interrupted`` is a ``KeyboardInterrupt``: code that already handl
 
 from __future__ import annotations
 
-import asyncio
 import contextlib
 import signal
 import threading
 from collections.abc import Callable, Iterator
 from types import FrameType
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:  # not imported at run time: this module is loaded before anything else (cli/entry.py)
+    import asyncio
 
 HANDLED = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
