@@ -422,9 +422,10 @@ def test_os_errors_name_what_failed(tmp_path: Path) -> None:
     assert res.returncode == 2 and "cannot write keys" in res.stderr and "listen" not in res.stderr, res.stderr
 
 
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
-def test_coordinator_ends_in_order_on_a_signal(tmp_path: Path, sig: int) -> None:
-    """``extods-coordinator`` (SIGINT inherited as ignored): the agents are told and leave, summary says why."""
+def test_coordinator_ends_in_order_on_a_signal(tmp_path: Path) -> None:
+    """``extods-coordinator`` with SIGINT inherited as ignored, then Ctrl-C: the agents are told and leave, the
+    summary says why (SIGTERM and SIGHUP take the same path: the trials of ``extods run`` above cover them)."""
+    sig = signal.SIGINT
     from test_live import Live, listening_port
 
     config = write_case(tmp_path)

@@ -126,9 +126,11 @@ async def _watch_parent(agent, parent_pid: int) -> None:  # agent: LiveAgent
 
 async def _serve(agent, parent_pid: int | None) -> str:  # agent: LiveAgent
     loop = asyncio.get_running_loop()
-    for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):  # whatever the process inherited (SIG_IGN too)
+    from extods.cli.signals import HANDLED, signal_name
+
+    for sig in HANDLED:  # SIGINT, SIGTERM, SIGHUP, whatever the process inherited (SIG_IGN too)
         with contextlib.suppress(NotImplementedError, RuntimeError):  # not on this platform / not the main thread
-            loop.add_signal_handler(sig, agent.stop, sig.name)
+            loop.add_signal_handler(sig, agent.stop, signal_name(sig))
     watcher = loop.create_task(_watch_parent(agent, parent_pid)) if parent_pid is not None else None
     try:
         return await agent.run()

@@ -34,7 +34,8 @@ def _run(prog: str, load: Callable[[], Callable[[], int]]) -> int:
     for stream in (sys.stdout, sys.stderr):
         with contextlib.suppress(Exception):
             stream.flush()
-    signal.pthread_sigmask(signal.SIG_BLOCK, signals.HANDLED)
+    if hasattr(signal, "pthread_sigmask"):
+        signal.pthread_sigmask(signal.SIG_BLOCK, signals.HANDLED)
     os._exit(signals.exit_code() or code)  # a signal after the command finished: 128 + n all the same
 
 
