@@ -478,3 +478,43 @@ def test_agent_os_errors_name_what_failed(tmp_path: Path) -> None:
     with pytest.raises(OSError, match=r"cannot write .*setpoints\.csv"):
         hook(1, ApplySetpoints(converged=True, setpoints=(("pv1", "a", 1.0, 0.0),)))
     assert not list(tmp_path.glob("*.tmp"))
+
+
+SIGNALS_UNIT = r"""
+import asyncio, os, signal, sys
+from extods.cli import signals
+
+signal.signal(signal.SIGINT, signal.SIG_IGN)  # as inherited by `extods run ... &`
+signals.install()
+assert signal.getsignal(signal.SIGINT) is not signal.SIG_IGN
+try:  # outside a run: raised where the main thread is
+    os.kill(os.getpid(), signal.SIGINT)
+    for _ in range(1000):
+        pass
+    raise SystemExit("not interrupted")
+except signals.Interrupted as exc:
+    assert exc.exit_code == 130 and str(exc) == "SIGINT"
+os.kill(os.getpid(), signal.SIGTERM)  # a second signal during the clean-up: recorded, never raised
+assert signals.received() == signal.SIGINT and signals.exit_code() == 130
+
+signals.restore({s: signal.SIG_DFL for s in signals.HANDLED})
+signals.install()  # a new command: forgets the old signal
+assert signals.received() is None
+calls = []
+
+async def main():
+    loop = asyncio.get_running_loop()
+    with signals.forward_to(loop, calls.append):
+        os.kill(os.getpid(), signal.SIGHUP)  # during a run: handed to the loop
+        await asyncio.sleep(0.05)
+
+asyncio.run(main())
+assert calls == ["SIGHUP"] and signals.exit_code() == 129, calls
+print("OK")
+"""
+
+
+def test_signal_handling_outside_and_inside_a_run() -> None:
+    res = subprocess.run([sys.executable, "-c", SIGNALS_UNIT], capture_output=True, text=True, timeout=60,
+                         check=False)
+    assert res.returncode == 0 and res.stdout.strip() == "OK", res.stdout + res.stderr
