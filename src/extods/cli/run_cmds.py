@@ -79,7 +79,6 @@ def run_local(setup: LiveSetup, out: Path, *, quiet: bool = True, label: str = "
     key_dir, logs = out / "keys", out / "logs"
     agents = LocalAgents()
     watchers: list[asyncio.Task[None]] = []  # a reference keeps the task alive
-    touched = False  # this run has started to write into out (a stale summary.json is gone)
 
     def on_listening(node: Any) -> None:
         host, port = node.address
@@ -103,21 +102,22 @@ def run_local(setup: LiveSetup, out: Path, *, quiet: bool = True, label: str = "
         watchers.append(asyncio.get_running_loop().create_task(_watch_agents(node, agents, logs)))
 
     try:
-        touched = True
+        try:
+            (out / "summary.json").unlink()  # from an earlier run in this folder
+        except (FileNotFoundError, NotADirectoryError):
+            pass  # none there (or --out is no folder: said below)
+        except OSError as exc:
+            raise usage_error(f"cannot remove the earlier {out / 'summary.json'}: {os_reason(exc)}") from None
         try:
             keys = write_area_keys(key_dir, areas, overwrite=True)
         except OSError as exc:
             raise usage_error(f"--out {out}: cannot write keys: {os_reason(exc)}") from None
-        try:
-            (out / "summary.json").unlink(missing_ok=True)  # from an earlier run in this folder
-        except OSError as exc:
-            raise usage_error(f"cannot remove the earlier {out / 'summary.json'}: {os_reason(exc)}") from None
         summary = run_live(setup, keys, host="127.0.0.1", port=0, out=out, quiet=quiet, on_listening=on_listening,
                            label=label)
         if signals.received() is None:
             agents.wait_all(AGENT_EXIT_GRACE_S)  # they leave after the coordinator's Shutdown
     except signals.Interrupted as exc:
-        if touched and out.is_dir() and not (out / "summary.json").exists():
+        if out.is_dir() and not (out / "summary.json").exists():  # none of an earlier run: removed above
             with contextlib.suppress(OSError):  # the interruption is what gets reported
                 write_json(out / "summary.json", interrupted_summary(setup.case, setup.policy,
                                                                      signal_name(exc.signum), seed=setup.seed))
