@@ -291,16 +291,20 @@ def test_agent_with_no_answer_says_so(tmp_path: Path) -> None:
     children: list[ChildProcess] = []
     try:
         cmd = agent_command(1, f"127.0.0.1:{port}", tmp_path / "k.key", hello_interval_s=0.1, no_answer_log_s=1.0)
+        started = time.monotonic()
         agent = spawn([*cmd, "--quiet"], name="agent", log_path=tmp_path / "agent.log")
         children.append(agent)
         needle = f"no answer from 127.0.0.1:{port} after "
         wait_for(lambda: agent.log_text().count(needle) >= 2, 60, "two 'no answer' lines", children=children)
+        elapsed_s = time.monotonic() - started
         silent.settimeout(5)
         assert silent.recv(2048)  # it does say Hello
         lines = [ln for ln in agent.log_text().splitlines() if needle in ln]
         assert all(ln.endswith("Hellos sent") and "(wrong key or address?)" in ln for ln in lines)
-        waited = [float(ln.split(" after ")[1].split(" s ")[0]) for ln in lines]
-        assert waited[0] >= 1 and waited[1] >= waited[0] + 1  # once per interval, not once per Hello
+        waited = [int(ln.split(" after ")[1].split(" s ")[0]) for ln in lines]
+        hellos = [int(ln.rsplit("; ", 1)[1].split()[0]) for ln in lines]
+        assert waited[0] >= 1 and waited[1] >= 2 and hellos[1] > hellos[0]
+        assert len(lines) <= elapsed_s / 1.0 + 1  # once per interval, not once per Hello (ten a second here)
         assert agent.stop(2.0) == 0
     finally:
         silent.close()
