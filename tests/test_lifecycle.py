@@ -522,3 +522,28 @@ def test_signal_handling_outside_and_inside_a_run() -> None:
     res = subprocess.run([sys.executable, "-c", SIGNALS_UNIT], capture_output=True, text=True, timeout=60,
                          check=False)
     assert res.returncode == 0 and res.stdout.strip() == "OK", res.stdout + res.stderr
+
+
+def test_parent_check_is_the_fallback_when_no_death_signal_comes() -> None:
+    """The once-a-second check (for a platform without PR_SET_PDEATHSIG): it stops the agent when its launcher
+    is not its parent any more, and never while it is."""
+    import asyncio
+
+    from extods.cli.agent import _watch_parent
+    from extods.net.launch import set_parent_death_signal
+
+    class Agent:
+        reason: str | None = None
+
+        def stop(self, reason: str) -> None:
+            self.reason = reason
+
+    gone = Agent()
+    asyncio.run(asyncio.wait_for(_watch_parent(gone, os.getpid()), 30))  # this process is not its own parent
+    assert gone.reason == "launcher gone"
+    there = Agent()
+    with pytest.raises(TimeoutError):
+        asyncio.run(asyncio.wait_for(_watch_parent(there, os.getppid()), 1.5))
+    assert there.reason is None
+    if sys.platform.startswith("linux"):
+        assert set_parent_death_signal(0)  # prctl is there (0 clears the setting of this test process again)
