@@ -54,6 +54,7 @@ log = logging.getLogger("extods.net.coordinator")
 HEARTBEAT_S = 1.0
 INTERRUPT_FLUSH_S = 0.2  # an interrupted run gives its last Shutdowns this long to leave
 
+
 class LiveRunError(Exception):
     """An operating-system error that ends a live run, with what failed (binding, writing a result file)."""
 
