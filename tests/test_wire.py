@@ -441,6 +441,10 @@ def test_drop_bad_version(magic: bytes, version: int) -> None:
         (MsgType.FINAL_SETPOINTS, msgpack.packb([1, []])),  # int, not bool
         (MsgType.FINAL_SETPOINTS, msgpack.packb([True, [["pv", "a", 1.0]]])),
         (MsgType.SETPOINTS_ACK, msgpack.packb([msgpack.ExtType(5, b"x")])),
+        (MsgType.SETPOINTS_ACK, msgpack.packb([2, []])),  # drop counters: an empty list is left out instead
+        (MsgType.SETPOINTS_ACK, msgpack.packb([2, [["bad_tag", -1]]])),
+        (MsgType.SETPOINTS_ACK, msgpack.packb([2, [["x" * 33, 1]]])),  # a reason longer than 32 characters
+        (MsgType.SETPOINTS_ACK, msgpack.packb([2, [["bad_tag", 1]] * 33])),  # more than 32 reasons
         (MsgType.SHUTDOWN, b"\x91" * 2000 + b"\xc0"),  # deeply nested arrays
     ],
 )

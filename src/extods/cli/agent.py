@@ -6,7 +6,8 @@ network. It prints a line once registered, logs the final setpoints (and writes 
 restarted coordinator by itself (it says Hello again after a silence).
 
 Kept light on purpose: importing this module pulls in numpy, scipy, clarabel and pydantic, but not
-opendssdirect, scikit-learn, matplotlib or cvxpy (tests/test_live.py checks it).
+opendssdirect, scikit-learn, matplotlib or cvxpy (tests/test_live.py checks it, and
+tests/test_light_install.py runs it from the base package, installed without extods[server]).
 """
 
 from __future__ import annotations

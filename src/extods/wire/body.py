@@ -33,6 +33,7 @@ U16 = 1 << 16
 U32 = 1 << 32
 U64 = 1 << 64
 MAX_DROP_REASONS = 32  # drop counters an agent may report in its SetpointsAck
+MAX_DROP_REASON_CHARS = 32  # and the length of each reason's name
 
 
 class MsgType(IntEnum):
@@ -168,6 +169,8 @@ def encode_body(msg: Message) -> list[Any]:
                 return [count]
             if len(msg.drops) > MAX_DROP_REASONS:
                 raise ValueError(f"SetpointsAck.drops: {len(msg.drops)} reasons, at most {MAX_DROP_REASONS}")
+            if any(not 0 < len(r) <= MAX_DROP_REASON_CHARS for r, _ in msg.drops):
+                raise ValueError(f"SetpointsAck.drops: a reason must have 1..{MAX_DROP_REASON_CHARS} characters")
             return [count, [[_enc_str(r, "SetpointsAck.drops[].reason"), _enc_uint(n, U32, "SetpointsAck.drops[]")]
                             for r, n in msg.drops]]
         case Shutdown():
@@ -271,7 +274,9 @@ def decode_body(msg_type: MsgType, obj: Any, *, iteration: int) -> Message:
             drops = []
             for pair in pairs:
                 reason, n = _fields(pair, 2)
-                drops.append((_str(reason), _uint(n, U32)))
+                if not 0 < len(_str(reason)) <= MAX_DROP_REASON_CHARS:
+                    raise MalformedBody(f"SetpointsAck.drops: a reason must have 1..{MAX_DROP_REASON_CHARS} characters")
+                drops.append((reason, _uint(n, U32)))
             return SetpointsAck(count=_uint(count, U32), drops=tuple(drops))
         case MsgType.SHUTDOWN:
             (reason,) = _fields(obj, 1)
