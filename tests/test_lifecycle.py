@@ -547,3 +547,35 @@ def test_parent_check_is_the_fallback_when_no_death_signal_comes() -> None:
     assert there.reason is None
     if sys.platform.startswith("linux"):
         assert set_parent_death_signal(0)  # prctl is there (0 clears the setting of this test process again)
+
+
+LAUNCHER = r"""
+import os, subprocess, sys, time
+log = open(sys.argv[1], "wb")
+run = subprocess.Popen([sys.executable, "-c", "import sys; from extods.cli.entry import extods; sys.exit(extods())",
+                        *sys.argv[2:], "--exit-with-parent", str(os.getpid())], stdout=log, stderr=subprocess.STDOUT)
+print(run.pid, flush=True)
+time.sleep(600)
+"""
+
+
+def test_a_run_started_with_exit_with_parent_ends_in_order_when_its_launcher_is_killed(tmp_path: Path) -> None:
+    """What a sweep does for each live run: SIGKILL to the sweep, and the run still ends in order."""
+    config = write_case(tmp_path)
+    imp = write_impairment(tmp_path, '[defaults]\ncompute = { dist = "constant", value_s = 0.05 }\n')
+    out = tmp_path / "out"
+    launcher = spawn([sys.executable, "-c", LAUNCHER, str(tmp_path / "run.log"), "run", "--config", str(config),
+                      "--threshold", "0.01", "--impairment", str(imp), "--out", str(out), "--no-plots"],
+                     name="launcher", log_path=tmp_path / "launcher.log")
+    try:
+        wait_for(lambda: count_rows(out / "iterations.csv") >= 3, 60, "the run to iterate", children=[launcher])
+        run_pid = int(launcher.log_text().split()[0])
+        assert alive(run_pid, str(out))
+        os.kill(launcher.pid, signal.SIGKILL)  # the launcher alone (not its group): the run gets SIGTERM from the
+        assert launcher.wait(10) == -signal.SIGKILL  # kernel, its parent-death signal
+    finally:
+        launcher.stop(1.0)
+    wait_for(lambda: not processes_mentioning(str(out)), 30, "the run and its agents to end")
+    summary = json.loads((out / "summary.json").read_text(encoding="utf-8"))
+    assert summary["status"] == "interrupted" and "SIGTERM" in summary["message"], summary["message"]
+    assert "Traceback" not in (tmp_path / "run.log").read_text()

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import signal
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -42,10 +43,16 @@ def _plot(out: Path) -> None:
         print(f"{len(written)} figures -> {Path(written[0]).parent}")
 
 
-async def _watch_agents(node: Any, agents: Any, logs: Path) -> None:
-    """End the run early when an agent process dies with an error (it would never register)."""
+async def _watch_agents(node: Any, agents: Any, logs: Path, parent_pid: int | None = None) -> None:
+    """End the run early when an agent process dies with an error (it would never register), or when the
+    launcher of this run (``--exit-with-parent``) is gone and no parent-death signal came."""
+    from extods.net.launch import parent_alive
+
     while not node.done:
         await asyncio.sleep(0.25)
+        if parent_pid is not None and not parent_alive(parent_pid):
+            node.interrupt("the end of its launcher")
+            return
         failed = agents.failed()
         if failed and not node.done:
             area, rc = failed[0]
@@ -61,7 +68,8 @@ class LocalRun:
     out: Path
 
 
-def run_local(setup: LiveSetup, out: Path, *, quiet: bool = True, label: str = "run") -> LocalRun:
+def run_local(setup: LiveSetup, out: Path, *, quiet: bool = True, label: str = "run",
+              parent_pid: int | None = None) -> LocalRun:
     """Keys in out/keys, the coordinator in this process on 127.0.0.1, one agent process per area.
 
     Every agent started is stopped before this returns, however the run ends: a signal (once
@@ -99,7 +107,7 @@ def run_local(setup: LiveSetup, out: Path, *, quiet: bool = True, label: str = "
             if not quiet and agents.children:
                 print("extods run: agent pids: " + ", ".join(f"area {a} pid {c.pid}"
                                                              for a, c in sorted(agents.children.items())), flush=True)
-        watchers.append(asyncio.get_running_loop().create_task(_watch_agents(node, agents, logs)))
+        watchers.append(asyncio.get_running_loop().create_task(_watch_agents(node, agents, logs, parent_pid)))
 
     try:
         try:
@@ -128,9 +136,15 @@ def run_local(setup: LiveSetup, out: Path, *, quiet: bool = True, label: str = "
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    if args.exit_with_parent is not None:  # started by a sweep: leave with it, however it ends
+        from extods.net.launch import parent_alive, set_parent_death_signal
+
+        set_parent_death_signal(signal.SIGTERM)  # Linux: SIGTERM when the launcher ends, even by SIGKILL
+        if not parent_alive(args.exit_with_parent):
+            raise usage_error(f"--exit-with-parent {args.exit_with_parent}: that process is gone")
     setup = prepare_live(args)
     out = Path(args.out)
-    result = run_local(setup, out, quiet=args.quiet)
+    result = run_local(setup, out, quiet=args.quiet, parent_pid=args.exit_with_parent)
     code = report(result.summary, out, "extods run")
     if not args.no_plots and not signals.received():
         _plot(out)
@@ -168,6 +182,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_live_args(p)
     p.add_argument("--out", required=True, help="result folder (keys, logs and the usual result files)")
     p.add_argument("--no-plots", action="store_true", help="skip the figures at the end")
+    p.add_argument("--exit-with-parent", type=int, metavar="PID",
+                   help="end the run in order (as on SIGTERM) when process PID, its launcher, ends")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("keys", help="generate one link key file per area for a deployment")

@@ -19,6 +19,7 @@ import hashlib
 import json
 import math
 import multiprocessing
+import os
 import shutil
 import subprocess
 import sys
@@ -304,7 +305,8 @@ def _run_sim(task: RunTask, run_dir: Path) -> None:
 
 def _run_live(task: RunTask, run_dir: Path) -> None:
     cmd = [sys.executable, "-m", "extods.cli.main", "run", "--config", task.config_path,
-           "--policy", task.policy.cli_spec(), "--seed", str(task.seed), "--out", str(run_dir), "--quiet"]
+           "--policy", task.policy.cli_spec(), "--seed", str(task.seed), "--out", str(run_dir), "--quiet",
+           "--exit-with-parent", str(os.getpid())]  # a killed experiment leaves no run (and no agent) behind
     if task.impairment_path is not None:
         cmd += ["--impairment", task.impairment_path]
     with open(run_dir / "extods-run.log", "w", encoding="utf-8") as log:
