@@ -84,6 +84,25 @@ class SimSection(_Section):
     impairment: str | None = None
 
 
+class ProtocolSection(_Section):
+    rebroadcast: Literal["wait-all", "always", "never"] = Field(
+        "wait-all", description="re-send an overdue area's broadcast: only under wait-all, always, or never"
+    )
+
+
+class VerifySection(_Section):
+    """How the coordinator checks the agents' updates and the final result (docs/config.md)."""
+
+    v_margin_pu: float = Field(0.1, ge=0, description="shared voltages may leave the band by this much")
+    flow_margin: float = Field(0.5, ge=0, description="tie flows within (1 + this) x the rating downstream")
+    flow_floor_kw: float = Field(10.0, ge=0, description="... plus this")
+    pv_tol_kw: float = Field(1e-3, ge=0, description="PV capability slack for solver tolerance")
+    implausible_limit: int = Field(5, ge=1, description="implausible updates in a row that end the run")
+    audit_gamma_tol: float = Field(1e-5, gt=0, description="final audit: reported gamma vs the coordinator's solve")
+    audit_objective_tol: float = Field(1e-6, gt=0, description="... objective, relative to 1 + |objective|")
+    audit_pv_tol_kw: float = Field(1e-2, gt=0, description="... PV setpoints, kW and kvar")
+
+
 class CaseConfig(_Section):
     name: str
     feeder: str
@@ -96,6 +115,8 @@ class CaseConfig(_Section):
     policy: PolicySection = PolicySection()
     network: NetworkSection = NetworkSection()
     sim: SimSection = SimSection()
+    protocol: ProtocolSection = ProtocolSection()
+    verify: VerifySection = VerifySection()
 
     # set by load_config: the folder relative paths are resolved against
     base_dir: Path = Field(Path("."), exclude=True)

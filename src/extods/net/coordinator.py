@@ -26,6 +26,7 @@ import numpy as np
 
 from extods.admm.consensus import ConsensusState
 from extods.case import PreparedCase
+from extods.checks import build_verifier
 from extods.impairment import Impairment, LinkModel
 from extods.net.loop import loop_name, note_receive_error
 from extods.net.shim import Address, ImpairedSender
@@ -81,7 +82,8 @@ def coordinator_settings(case: PreparedCase) -> CoordinatorSettings:
     """The machine settings a case's config asks for (ADMM stopping rule, registration timeout)."""
     cfg = case.config
     return CoordinatorSettings(epsilon=cfg.admm.epsilon, max_iter=cfg.admm.max_iter,
-                               register_timeout_s=cfg.network.register_timeout_s)
+                               register_timeout_s=cfg.network.register_timeout_s,
+                               rebroadcast=cfg.protocol.rebroadcast)
 
 
 def make_machine(case: PreparedCase, policy: ThresholdPolicy, settings: CoordinatorSettings | None = None
@@ -98,6 +100,7 @@ def make_machine(case: PreparedCase, policy: ThresholdPolicy, settings: Coordina
         policy=policy,
         settings=settings or coordinator_settings(case),
         config_id_base=secrets.randbits(48) + 1,
+        verifier=build_verifier(case),
     )
 
 

@@ -19,6 +19,7 @@ __all__ = [
     "DelaySample",
     "ThresholdPolicy",
     "available_policies",
+    "check_threshold",
     "get_policy_class",
     "make_policy",
     "parse_policy_spec",
@@ -92,6 +93,22 @@ class ThresholdPolicy(abc.ABC):
             if hasattr(self, param.name):
                 out[param.name] = getattr(self, param.name)
         return out
+
+
+def check_threshold(policy: ThresholdPolicy, k: int, value: object) -> float:
+    """A window a policy returned, as a float; a one-line ValueError unless it is finite and > 0.
+
+    (NaN would never close the window, inf neither, and <= 0 closes it before anyone can answer.)
+    """
+    try:
+        out = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        out = math.nan
+    if isinstance(value, bool) or not (math.isfinite(out) and out > 0.0):
+        name = getattr(policy, "name", type(policy).__name__)
+        raise ValueError(f"policy {name!r} returned threshold {value!r} s for iteration {k}: "
+                         "a threshold must be a finite number of seconds > 0")
+    return out
 
 
 _REGISTRY: dict[str, type[ThresholdPolicy]] = {}

@@ -27,8 +27,9 @@ import numpy as np
 
 from extods.admm.consensus import ConsensusState, Residuals, stop_reason
 from extods.clock.offset import OffsetEstimator, rtt_s
-from extods.policy.base import DelaySample, ThresholdPolicy
+from extods.policy.base import DelaySample, ThresholdPolicy, check_threshold
 from extods.protocol.events import Action, AreaIterationRecord, IterationRecord, Send, Stop
+from extods.protocol.verify import FinalReport, Verifier, check_update, final_check, timing_ok
 from extods.wire.chunks import split_payload
 from extods.wire.messages import (
     Broadcast,
@@ -63,6 +64,7 @@ class CoordinatorSettings:
     rebroadcast_factor: float = 3.0  # timeout = factor x the area's recent median D ...
     rebroadcast_min_s: float = 0.25  # ... but at least this
     rebroadcast_initial_s: float = 1.0  # before any D was measured
+    rebroadcast: str = "wait-all"  # re-broadcast under: "wait-all" (that policy only), "always", "never"
 
 
 @dataclass
@@ -102,6 +104,10 @@ class AreaSession:
     rebroadcasts: int = 0
     rebroadcast_iterations: set[int] = field(default_factory=set)
     ambiguous: int = 0  # updates of re-broadcast iterations: not used as delay samples (Karn's rule)
+    lost_iterations: set[int] = field(default_factory=set)  # recorded lost: a straggler gets no second row
+    implausible: int = 0  # updates dropped by the verifier
+    implausible_run: int = 0  # ... in a row (a plausible update resets it)
+    used_input: tuple[np.ndarray, np.ndarray] | None = None  # (tau, lambda) the last used update answered
 
 
 @dataclass(frozen=True)
@@ -125,10 +131,17 @@ class CoordinatorMachine:
         wall_minus_mono_s: float = 0.0,
         perf_counter: Callable[[], float] = time.perf_counter,
         config_id_base: int = 1,
+        verifier: Verifier | None = None,
     ) -> None:
         self.settings = settings or CoordinatorSettings()
         self.consensus = consensus
         self.policy = policy
+        self.verifier = verifier or Verifier()  # default: only finiteness and lengths are checked
+        self.final_report: FinalReport | None = None
+        mode = self.settings.rebroadcast
+        if mode not in ("wait-all", "always", "never"):
+            raise ValueError(f"rebroadcast {mode!r}: expected wait-all, always or never")
+        self.rebroadcasting = mode == "always" or (mode == "wait-all" and getattr(policy, "name", "") == "wait-all")
         self.wall_minus_mono_s = wall_minus_mono_s
         self._perf = perf_counter
         self.areas: dict[int, AreaSession] = {
@@ -278,7 +291,11 @@ class CoordinatorMachine:
     def _begin_iteration(self, now: float) -> list[Action]:
         self.k += 1
         k = self.k
-        self._threshold = float(self.policy.threshold_s(k))
+        try:
+            self._threshold = check_threshold(self.policy, k, self.policy.threshold_s(k))
+        except ValueError as exc:
+            self.k -= 1  # iteration k never started
+            return self._finish(now, "policy_error", str(exc))
         self._window_start = now
         self._deadline = now + self._threshold
         self._waiting = set(self.areas)
@@ -292,7 +309,7 @@ class CoordinatorMachine:
             self._broadcasts[a] = Broadcast(iteration=k, tau=tau, lam=lam, t1=t1)
             out.append(Send(a, self._broadcasts[a], iteration=k))
             timeout = self._rebroadcast_timeout(s)
-            if timeout < self._threshold:
+            if self.rebroadcasting and timeout < self._threshold:
                 self._rebroadcast_at[a] = now + timeout
                 self._rebroadcast_gap[a] = timeout
         return out
@@ -327,42 +344,65 @@ class CoordinatorMachine:
             self.counters["duplicate_update"] += 1
             return []
         s.answered.add(j)
+        if j in s.lost_iterations:  # overtaken by a newer update and recorded lost: one outcome per (area, k)
+            self.counters["arrived_after_lost"] += 1
+            return []
+        solved = msg.status in ("Solved", "AlmostSolved")
+        n_shared = len(self.consensus.index[area])
+        problem = check_update(msg, n_shared=n_shared, n_pv=len(s.pv_phases),
+                               limits=self.verifier.limits.get(area)) if solved else None
         t4 = self._wall(now)
         t1 = s.t1[j]
-        rtt = rtt_s(t1, msg.t2, msg.t3, t4)
+        timed = timing_ok(msg)  # an implausible update's stamps may be garbage too
+        rtt = rtt_s(t1, msg.t2, msg.t3, t4) if timed else NAN
         # Karn's rule (as TCP's RTT estimator): after a re-broadcast the answer may belong to either copy,
         # so the exchange is no delay sample: not for the statistics, the clock filter or the policy
-        ambiguous = j in s.rebroadcast_iterations
-        if not ambiguous:
+        retransmitted = j in s.rebroadcast_iterations
+        sample = timed and not retransmitted
+        if sample:
             s.offset.add(t1, msg.t2, msg.t3, t4)
-        dd, du = s.offset.split(t1, msg.t2, msg.t3, t4)
-        d = rtt + msg.t_lo_s
+        dd, du = s.offset.split(t1, msg.t2, msg.t3, t4) if timed else (None, None)
+        d = rtt + msg.t_lo_s if timed else NAN
         on_time = self.phase == "iterating" and j == self.k and area in self._waiting and now <= self._deadline
         self._mark_lost_before(area, j)
         s.newest_answered = max(s.newest_answered, j)
-        if ambiguous:
+        if retransmitted:
             s.ambiguous += 1
-        else:
+        elif sample:
             s.rtt.append(rtt)
             s.t_lo.append(msg.t_lo_s)
             s.d.append(d)
             s.hold.append((msg.t3 - msg.t2) - msg.t_lo_s)
+        outcome = "implausible" if problem is not None else "on_time" if on_time else "late"
         self.area_records.append(
             AreaIterationRecord(
                 k=j, area=area, dd_s=NAN if dd is None else dd, du_s=NAN if du is None else du,
-                rtt_s=rtt, t_lo_s=msg.t_lo_s, d_s=d, outcome="on_time" if on_time else "late",
+                rtt_s=rtt if timed else NAN, t_lo_s=msg.t_lo_s if timed else NAN, d_s=d, outcome=outcome,
+                retransmitted=retransmitted,
             )
         )
         try:
-            if not ambiguous:
-                self.policy.observe(DelaySample(area, j, rtt, msg.t_lo_s, d, dd, du, on_time))
+            if sample:
+                self.policy.observe(DelaySample(area, j, rtt, msg.t_lo_s, d, dd, du, on_time and problem is None))
         except ValueError:
             self.counters["bad_timing"] += 1
+        if problem is not None:  # dropped, and treated as late: the area's previous gamma stands in
+            s.implausible += 1
+            s.implausible_run += 1
+            self.counters["implausible_update"] += 1
+            limit = self.verifier.settings.implausible_limit
+            if s.implausible_run >= limit and self.phase == "iterating":
+                return self._finish(now, "implausible",
+                                    f"area {area} sent {s.implausible_run} implausible updates in a row "
+                                    f"(iteration {j}: {problem})")
+        elif solved:
+            s.implausible_run = 0
         if not on_time:
-            s.late += 1
+            if problem is None:
+                s.late += 1
             return []
         self._waiting.discard(area)
-        ok = msg.status in ("Solved", "AlmostSolved")
+        ok = solved and problem is None
         if ok:
             try:
                 self.consensus.accept(area, msg.gamma)
@@ -372,9 +412,9 @@ class CoordinatorMachine:
             self._fresh.add(area)
             s.on_time += 1
             s.objective = msg.objective
-            if len(msg.pv) == 2 * len(s.pv_phases):
-                s.pv = np.array(msg.pv)
-        else:
+            s.pv = np.array(msg.pv)
+            s.used_input = (self._broadcasts[area].tau, self._broadcasts[area].lam)
+        elif problem is None:
             s.failed += 1
             self.counters["solve_failed"] += 1
         if not self._waiting:
@@ -389,7 +429,9 @@ class CoordinatorMachine:
 
     def _record_lost(self, s: AreaSession, i: int) -> None:
         s.lost += 1
-        self.area_records.append(AreaIterationRecord(i, s.area, NAN, NAN, NAN, NAN, NAN, "lost"))
+        s.lost_iterations.add(i)
+        self.area_records.append(AreaIterationRecord(i, s.area, NAN, NAN, NAN, NAN, NAN, "lost",
+                                                     retransmitted=i in s.rebroadcast_iterations))
         self.policy.observe_lost(s.area, i)
 
     def _close_iteration(self, now: float) -> list[Action]:
@@ -419,10 +461,30 @@ class CoordinatorMachine:
         return tuple((pv, ph, float(s.pv[i]), float(s.pv[n + i])) for i, (pv, ph) in enumerate(s.pv_phases))
 
     def _finish(self, now: float, reason: str, message: str = "") -> list[Action]:
+        self.final_report = self._final_check()
+        if reason == "converged" and self.verifier.recompute is not None:
+            if self.final_report is None:
+                reason, message = "inconsistent", "the power flow at the final setpoints could not be recomputed"
+            elif not self.final_report.agrees:
+                reason, message = "inconsistent", self.final_report.message
         self.outcome = RunOutcome(reason, self.k + 1, message)
         self.phase = "finishing"
         self._final_deadline = now + self.settings.final_timeout_s
         return self._send_finals(now)
+
+    def _final_check(self) -> FinalReport | None:
+        """The power flow at the final setpoints against the agents' reports (None: not possible)."""
+        recompute = self.verifier.recompute
+        if recompute is None or any(s.used_input is None for s in self.areas.values()):
+            return None
+        try:
+            return final_check(recompute, {a: s.pv for a, s in self.areas.items()},
+                               {a: s.used_input for a, s in self.areas.items() if s.used_input is not None},
+                               {a: s.objective for a, s in self.areas.items()}, self.consensus.gammas,
+                               self.consensus.index, self.verifier.settings)
+        except Exception:  # the coordinator's own model failed: no check, and no "converged" either
+            self.counters["final_check_failed"] += 1
+            return None
 
     def _send_finals(self, now: float) -> list[Action]:
         self._final_next = now + self.settings.final_retransmit_s
@@ -435,7 +497,7 @@ class CoordinatorMachine:
 
     def _shutdown(self, reason: str) -> list[Action]:
         for s in self.areas.values():
-            for i in sorted(set(s.t1) - s.answered):
+            for i in sorted(set(s.t1) - s.answered - s.lost_iterations):
                 if i > s.newest_answered:
                     self._record_lost(s, i)
         self.phase = "done"

@@ -75,9 +75,12 @@ class IterationRecord:
 class AreaIterationRecord:
     """One row of area_iterations.csv: how area ``area``'s update for iteration ``k`` fared.
 
-    ``outcome`` is ``on_time``, ``late`` (arrived after the window closed: measured, not used) or
-    ``lost`` (never arrived); the delays are NaN for a lost update and dd/du NaN without an offset
-    estimate.
+    ``outcome`` is ``on_time``, ``late`` (arrived after the window closed: measured, not used),
+    ``implausible`` (failed the coordinator's checks: dropped, treated as late) or ``lost`` (never
+    arrived, or overtaken by a newer update); exactly one record per (area, k). The delays are NaN for
+    a lost update (and for an implausible one whose stamps are not finite), dd/du NaN without an offset
+    estimate. ``retransmitted``: the broadcast of ``k`` was sent to the area more than once, so the
+    delays of this row include the wait before the re-broadcast.
     """
 
     k: int
@@ -88,6 +91,7 @@ class AreaIterationRecord:
     t_lo_s: float
     d_s: float
     outcome: str
+    retransmitted: bool = False
 
     @property
     def on_time(self) -> bool:

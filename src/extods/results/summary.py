@@ -33,7 +33,9 @@ def build_summary(
     """
     outcome = machine.outcome
     iterations = outcome.iterations if outcome else machine.k + 1
-    objective = float(sum(s.objective for s in machine.areas.values())) if iterations else float("nan")
+    agents_objective = float(sum(s.objective for s in machine.areas.values())) if iterations else float("nan")
+    report = machine.final_report  # the coordinator's own power flow at the final setpoints
+    objective = report.objective if report is not None else agents_objective
     gap = None
     if centralized_objective is not None and np.isfinite(objective) and centralized_objective != 0:
         gap = (objective - centralized_objective) / abs(centralized_objective)
@@ -52,6 +54,7 @@ def build_summary(
                 "agent_hold_mean_s": _mean(s.hold),
                 "late": s.late,
                 "lost": s.lost,
+                "implausible": s.implausible,
                 "solve_failed": s.failed,
                 "rebroadcasts": s.rebroadcasts,
                 "delay_samples_skipped": s.ambiguous,
@@ -70,11 +73,18 @@ def build_summary(
         "iterations": iterations,
         "total_time_s": total_time_s,
         "objective": objective,
+        "objective_source": "recomputed" if report is not None else "agents",
+        "agents_objective": agents_objective,
+        "v_min_pu": report.v_min_pu if report is not None else None,
+        "v_max_pu": report.v_max_pu if report is not None else None,
+        "final_check": report.as_dict() if report is not None else None,
         "centralized_objective": centralized_objective,
         "objective_gap_rel": gap,
         "max_primal_residual": machine.residuals.primal,
         "max_dual_residual": machine.residuals.dual,
         "epsilon": machine.settings.epsilon,
+        "rebroadcast": machine.settings.rebroadcast,
+        "rebroadcasting": machine.rebroadcasting,
         "iterations_start_s": iterations_start_s,
         "t_cc_mean_s": _mean(t_cc_s),
         "slowest_area": slowest["area"] if slowest else None,

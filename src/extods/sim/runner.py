@@ -23,6 +23,7 @@ import numpy as np
 
 from extods.admm.consensus import ConsensusState
 from extods.case import PreparedCase
+from extods.checks import build_verifier
 from extods.impairment import Impairment
 from extods.policy.base import ThresholdPolicy
 from extods.protocol.agent import AgentMachine
@@ -80,8 +81,10 @@ class Simulation:
             pv_phases=case.pv_phases,
             consensus=ConsensusState.start(case.index, cfg.admm.rho, case.tau0),
             policy=policy,
-            settings=settings or CoordinatorSettings(epsilon=cfg.admm.epsilon, max_iter=cfg.admm.max_iter),
+            settings=settings or CoordinatorSettings(epsilon=cfg.admm.epsilon, max_iter=cfg.admm.max_iter,
+                                                     rebroadcast=cfg.protocol.rebroadcast),
             perf_counter=time.perf_counter if tcc_s is None else _fixed_step_clock(tcc_s),
+            verifier=build_verifier(case),
         )
         self.endpoints: dict[int, _Endpoint] = {
             COORDINATOR: _Endpoint(COORDINATOR, Codec(sender_id=0, keys=keys, session_id=session,

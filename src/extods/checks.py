@@ -1,0 +1,155 @@
+"""What the coordinator checks the agents against, built from its own copy of the case.
+
+``protocol/`` holds no power-system code, so the bounds of every area's updates and the power flow
+at the final setpoints are built here, from the feeder and the partition, and handed to the machine
+as plain arrays and a callable (``extods.protocol.verify.Verifier``). The simulator and the live
+runtime both call ``build_verifier``.
+
+Bounds (docs/protocol.md, "What the coordinator verifies"):
+
+- voltages (w = |V|^2 of a shared bus): inside the band widened by ``v_margin_pu`` on each side;
+- tie flows (P and Q of a tie, per phase): within ``(1 + flow_margin)`` times everything downstream of
+  the tie could draw or inject (the sum of |S| of the loads, the PV ratings and the capacitor ratings
+  of the buses below it), plus ``flow_floor_kw``;
+- objective: 0 .. (the area's own nodes) x max((v_min^2 - 1)^2, (v_max^2 - 1)^2), the most the QP
+  can reach inside the band;
+- PV setpoints: 0 <= p <= p_avail and p^2 + q^2 <= s^2 per PV phase, up to ``pv_tol_kw``.
+
+At the end, ``FinalRecompute`` gives the power flow at the final setpoints and every area's problem
+solved again by the coordinator (the audit that decides "converged").
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from extods.partition.graph import FeederTree
+from extods.protocol.verify import AreaAudit, AreaLimits, Recomputation, Verifier, VerifySettings
+
+if TYPE_CHECKING:
+    from extods.case import PreparedCase
+    from extods.config import VerifySection
+
+
+def _downstream_rating_kva(case: PreparedCase) -> dict[str, float]:
+    """Per bus: what the subtree below and including it can draw or inject at most (kVA, all phases)."""
+    feeder = case.feeder
+    own: dict[str, float] = {b.name: 0.0 for b in feeder.buses}
+    for load in feeder.loads:
+        own[load.bus] += float(sum(abs(complex(p, q)) for p, q in zip(load.kw, load.kvar, strict=True)))
+    for pv in feeder.pvs:
+        own[pv.bus] += pv.kva_rating
+    for cap in feeder.capacitors:
+        own[cap.bus] += float(sum(abs(k) for k in cap.kvar))
+    tree = FeederTree.from_feeder(feeder)
+    below = dict(own)
+    for bus in reversed(tree.order):
+        parent = tree.parent.get(bus)
+        if parent is not None:
+            below[parent] += below[bus]
+    return below
+
+
+def area_limits(case: PreparedCase, section: VerifySection) -> dict[int, AreaLimits]:
+    """The physical bounds of every area's updates."""
+    feeder = case.feeder
+    lim = case.limits
+    s_base_kw = feeder.s_base_mva * 1000.0
+    w_lo = max(0.0, lim.v_min_pu - section.v_margin_pu) ** 2
+    w_hi = (lim.v_max_pu + section.v_margin_pu) ** 2
+    below = _downstream_rating_kva(case)
+    per_node = max((lim.v_min_pu**2 - 1.0) ** 2, (lim.v_max_pu**2 - 1.0) ** 2)
+    pv_by_name = {pv.name: pv for pv in feeder.pvs}
+    out: dict[int, AreaLimits] = {}
+    for a, idx in case.index.items():
+        lo = np.empty(len(idx))
+        hi = np.empty(len(idx))
+        for i, j in enumerate(idx):
+            key = case.keys[j]
+            if key.quantity == "w":
+                lo[i], hi[i] = w_lo, w_hi
+            else:
+                bound = ((1.0 + section.flow_margin) * below[key.bus] + section.flow_floor_kw) / s_base_kw
+                lo[i], hi[i] = -bound, bound
+        nodes = sum(len(feeder.bus(b).phases) for b in case.specs[a].buses)
+        p_max, s_max = [], []
+        for name, _phase in case.pv_phases[a]:
+            pv = pv_by_name[name]
+            n = len(pv.phases)
+            p_max.append(pv.kw_available / n)
+            s_max.append(pv.kva_rating / n)
+        out[a] = AreaLimits(
+            shared_lo=lo,
+            shared_hi=hi,
+            objective_max=nodes * per_node,
+            pv_p_max_kw=np.asarray(p_max, dtype=float),
+            pv_s_max_kva=np.asarray(s_max, dtype=float),
+            pv_tol_kw=section.pv_tol_kw,
+        )
+    return out
+
+
+class FinalRecompute:
+    """The coordinator's own computation at the end of a run (``extods.protocol.verify.Recompute``).
+
+    The whole feeder's LinDist3Flow power flow at the final setpoints, and every area's problem built
+    from the very configuration payload its agent received, with the agent's own code
+    (``AreaWorker``), solved at the (tau, lambda) of the update the coordinator used last.
+    """
+
+    def __init__(self, case: PreparedCase) -> None:
+        self.case = case
+
+    def __call__(self, setpoints: Mapping[int, np.ndarray],
+                 inputs: Mapping[int, tuple[np.ndarray, np.ndarray]]) -> Recomputation:
+        from extods.model.lindist import powerflow_state
+        from extods.protocol.worker import AreaWorker
+
+        case = self.case
+        pv_output: dict[tuple[str, str], tuple[float, float]] = {}
+        for a, values in setpoints.items():
+            phases = case.pv_phases[a]
+            n = len(phases)
+            if len(values) == 2 * n:
+                for i, key in enumerate(phases):
+                    pv_output[key] = (float(values[i]), float(values[n + i]))
+        model, x = powerflow_state(case.feeder, pv_output)
+        w = x[: model.n_nodes]
+        area_of = case.partition.bus_area
+        objective = {a: 0.0 for a in case.index}
+        for i, (bus, _phase) in enumerate(model.nodes):
+            objective[area_of[bus]] += float((w[i] - 1.0) ** 2)
+        shared = np.empty(len(case.keys))
+        for i, k in enumerate(case.keys):
+            if k.quantity == "w":
+                shared[i] = x[model.w_index((k.bus, k.phase))]
+            elif k.quantity == "P":
+                shared[i] = x[model.p_index(k.branch, k.phase)]
+            else:
+                shared[i] = x[model.q_index(k.branch, k.phase)]
+        v = np.sqrt(np.maximum(w, 0.0))
+        audit: dict[int, AreaAudit] = {}
+        for a, (tau, lam) in inputs.items():
+            worker = AreaWorker()
+            error = worker.build(case.payloads[a])
+            if error is not None:
+                audit[a] = AreaAudit(np.zeros(0), float("nan"), np.zeros(0), f"BuildFailed: {error}")
+                continue
+            out = worker.solve(np.asarray(tau, dtype=float), np.asarray(lam, dtype=float))
+            audit[a] = AreaAudit(out.solution.gamma, out.solution.objective, out.pv, out.solution.status)
+        return Recomputation(objective, shared, float(v.min()), float(v.max()), audit)
+
+
+def build_verifier(case: PreparedCase) -> Verifier:
+    """The checks of a prepared case, with the tolerances of its config's ``[verify]``."""
+    section = case.config.verify
+    settings = VerifySettings(
+        implausible_limit=section.implausible_limit,
+        audit_gamma_tol=section.audit_gamma_tol,
+        audit_objective_tol=section.audit_objective_tol,
+        audit_pv_tol_kw=section.audit_pv_tol_kw,
+    )
+    return Verifier(limits=area_limits(case, section), recompute=FinalRecompute(case), settings=settings)

@@ -1,0 +1,226 @@
+"""The coordinator verifies, not trusts: plausibility of every LocalUpdate and a check of the final result.
+
+An agent holds a valid key, so the codec cannot tell a faulty or hostile one from an honest one. Two
+defences, both driven by plain numbers built outside ``protocol/`` from the coordinator's own copy of
+the case (``extods.checks``), so that this module needs no power-system code:
+
+- ``check_update``: before an update is used it must be finite, of the right length, its shared
+  values inside physical bounds of the area (``AreaLimits``), its objective inside [0, a bound] and
+  its PV setpoints inside every unit's capability (0 <= p <= p_avail, p^2 + q^2 <= s^2, up to a
+  tolerance). A failing update is dropped and counted ``implausible``.
+- ``final_check``: at the end the coordinator computes, with its own copy of the model
+  (``Recompute``, injected), the whole feeder's power flow at the final setpoints (the objective and
+  voltage band it reports) and every area's problem solved again at the (tau, lambda) that area's last
+  used update answered. "converged" needs every area's reported gamma, objective and setpoints to
+  agree with that solve within ``VerifySettings``: an area that biases its gamma or lies about its
+  objective and still reaches consensus is named instead.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from extods.wire.messages import LocalUpdate
+
+
+@dataclass(frozen=True)
+class VerifySettings:
+    """Tolerances of the checks (docs/config.md, ``[verify]``)."""
+
+    implausible_limit: int = 5  # this many implausible updates in a row from one area end the run
+    audit_gamma_tol: float = 1e-5  # final audit: max |reported gamma - the coordinator's own solve|
+    audit_objective_tol: float = 1e-6  # ... |reported objective - own| <= this x (1 + |own|)
+    audit_pv_tol_kw: float = 1e-2  # ... max |reported setpoint - own| in kW / kvar
+
+
+@dataclass(frozen=True)
+class AreaLimits:
+    """Physical bounds of one area's updates, as plain arrays in the area's own orders.
+
+    ``shared_lo``/``shared_hi``: per shared entry (gamma order); ``objective_max``: the largest
+    objective the area's QP can have; ``pv_p_max_kw`` and ``pv_s_max_kva``: per PV phase (pinned order),
+    available power and rating; ``pv_tol_kw``: slack for solver tolerance.
+    """
+
+    shared_lo: np.ndarray
+    shared_hi: np.ndarray
+    objective_max: float
+    pv_p_max_kw: np.ndarray
+    pv_s_max_kva: np.ndarray
+    pv_tol_kw: float = 1e-3
+    objective_tol: float = 1e-6
+
+
+@dataclass(frozen=True)
+class AreaAudit:
+    """The coordinator's own solve of one area's problem at the broadcast its last used update answered."""
+
+    gamma: np.ndarray
+    objective: float
+    pv: np.ndarray
+    status: str
+
+
+@dataclass(frozen=True)
+class Recomputation:
+    """The coordinator's own computation at the end, with its own copy of the model.
+
+    ``objective_by_area``, ``shared``, ``v_min_pu``, ``v_max_pu``: the whole feeder's power flow at the
+    final setpoints (``shared`` in the global consensus order); ``audit``: every area's problem solved
+    again at the (tau, lambda) its last used update answered.
+    """
+
+    objective_by_area: Mapping[int, float]
+    shared: np.ndarray
+    v_min_pu: float
+    v_max_pu: float
+    audit: Mapping[int, AreaAudit] = field(default_factory=dict)
+
+
+#: (final setpoints per area: p_kw of every PV phase, then q_kvar, pinned order;
+#:  per area the (tau, lambda) its last used update answered) -> recomputation
+Recompute = Callable[[Mapping[int, np.ndarray], Mapping[int, tuple[np.ndarray, np.ndarray]]], Recomputation]
+
+
+@dataclass(frozen=True)
+class Verifier:
+    """What the coordinator machine checks against (``limits`` per area; ``recompute`` for the end)."""
+
+    limits: Mapping[int, AreaLimits] = field(default_factory=dict)
+    recompute: Recompute | None = None
+    settings: VerifySettings = VerifySettings()
+
+
+def _fmt(x: float) -> str:
+    return f"{x:.6g}"
+
+
+def timing_ok(msg: LocalUpdate) -> bool:
+    """Whether the agent's stamps can serve as a delay sample (finite, Tlo >= 0)."""
+    return all(isinstance(v, float | int) and math.isfinite(v) for v in (msg.t2, msg.t3, msg.t_lo_s)) \
+        and msg.t_lo_s >= 0.0
+
+
+def check_update(msg: LocalUpdate, *, n_shared: int, n_pv: int, limits: AreaLimits | None) -> str | None:
+    """None when the update is plausible, else one line saying what is wrong with it."""
+    gamma = np.asarray(msg.gamma, dtype=float)
+    if gamma.shape != (n_shared,):
+        return f"gamma has shape {gamma.shape}, expected ({n_shared},)"
+    bad = np.flatnonzero(~np.isfinite(gamma))
+    if len(bad):
+        return f"gamma[{bad[0]}] = {gamma[bad[0]]} is not finite"
+    if not timing_ok(msg):
+        return f"timing stamps t2={msg.t2!r} t3={msg.t3!r} t_lo_s={msg.t_lo_s!r} are not finite (Tlo >= 0)"
+    if not math.isfinite(msg.objective):
+        return f"objective {msg.objective!r} is not finite"
+    pv = np.asarray(msg.pv, dtype=float)
+    if pv.shape != (2 * n_pv,):
+        return f"pv has {pv.size} values, expected {2 * n_pv} (p then q of {n_pv} PV phases)"
+    bad = np.flatnonzero(~np.isfinite(pv))
+    if len(bad):
+        return f"pv[{bad[0]}] = {pv[bad[0]]} is not finite"
+    if limits is None:
+        return None
+    out = np.flatnonzero((gamma < limits.shared_lo) | (gamma > limits.shared_hi))
+    if len(out):
+        i = out[0]
+        return (f"gamma[{i}] = {_fmt(gamma[i])} outside its physical bounds "
+                f"[{_fmt(limits.shared_lo[i])}, {_fmt(limits.shared_hi[i])}]")
+    if not -limits.objective_tol <= msg.objective <= limits.objective_max + limits.objective_tol:
+        return f"objective {_fmt(msg.objective)} outside [0, {_fmt(limits.objective_max)}]"
+    p, q = pv[:n_pv], pv[n_pv:]
+    tol = limits.pv_tol_kw
+    over = np.flatnonzero((p < -tol) | (p > limits.pv_p_max_kw + tol))
+    if len(over):
+        i = over[0]
+        return f"PV phase {i}: p = {_fmt(p[i])} kW outside [0, {_fmt(limits.pv_p_max_kw[i])}] kW"
+    over = np.flatnonzero(np.hypot(p, q) > limits.pv_s_max_kva + tol)
+    if len(over):
+        i = over[0]
+        return (f"PV phase {i}: |p + jq| = {_fmt(float(np.hypot(p[i], q[i])))} kVA above its rating "
+                f"{_fmt(limits.pv_s_max_kva[i])} kVA")
+    return None
+
+
+@dataclass(frozen=True)
+class FinalReport:
+    """The final check: the recomputed result and whether every agent's last used update agrees with it."""
+
+    agrees: bool
+    objective: float  # the power flow's total at the final setpoints
+    v_min_pu: float
+    v_max_pu: float
+    objective_by_area: Mapping[int, float]
+    audit_diff_by_area: Mapping[int, Mapping[str, float]]  # gamma, objective, pv: reported - own solve
+    flow_objective_diff: float  # agents' total objective - the power flow's (ADMM accuracy, not gated)
+    flow_shared_diff: float  # max |gamma - the power flow's shared values| (the same)
+    disagreeing: tuple[int, ...]
+    message: str = ""
+
+    def as_dict(self) -> dict[str, object]:
+        return {
+            "agrees": self.agrees,
+            "objective": self.objective,
+            "v_min_pu": self.v_min_pu,
+            "v_max_pu": self.v_max_pu,
+            "disagreeing_areas": list(self.disagreeing),
+            "audit": {str(a): dict(d) for a, d in sorted(self.audit_diff_by_area.items())},
+            "flow_objective_diff": self.flow_objective_diff,
+            "flow_shared_diff": self.flow_shared_diff,
+            "message": self.message,
+        }
+
+
+def _max_abs(x: np.ndarray, y: np.ndarray) -> float:
+    x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
+    if x.shape != y.shape:
+        return math.inf
+    return float(np.max(np.abs(x - y))) if x.size else 0.0
+
+
+def final_check(
+    recompute: Recompute,
+    setpoints: Mapping[int, np.ndarray],
+    inputs: Mapping[int, tuple[np.ndarray, np.ndarray]],
+    reported_objective: Mapping[int, float],
+    gammas: Mapping[int, np.ndarray],
+    index: Mapping[int, np.ndarray],
+    settings: VerifySettings,
+) -> FinalReport:
+    """Recompute at the end and compare with every area's last used update (objective, gamma, setpoints)."""
+    r = recompute(setpoints, inputs)
+    total = float(sum(r.objective_by_area.values()))
+    diffs: dict[int, dict[str, float]] = {}
+    bad: list[int] = []
+    parts: list[str] = []
+    for a in sorted(index):
+        own = r.audit.get(a)
+        if own is None or own.status not in ("Solved", "AlmostSolved"):
+            bad.append(a)
+            parts.append(f"area {a}: the coordinator's own solve gave {own.status if own else 'nothing'}")
+            continue
+        d = {"gamma": _max_abs(gammas[a], own.gamma), "objective": float(reported_objective[a] - own.objective),
+             "pv": _max_abs(setpoints[a], own.pv)}
+        diffs[a] = d
+        why = []
+        if not d["gamma"] <= settings.audit_gamma_tol:
+            why.append(f"gamma off by {_fmt(d['gamma'])} (tolerance {_fmt(settings.audit_gamma_tol)})")
+        if not abs(d["objective"]) <= settings.audit_objective_tol * (1.0 + abs(own.objective)):
+            why.append(f"objective {_fmt(reported_objective[a])}, own solve {_fmt(own.objective)}")
+        if not d["pv"] <= settings.audit_pv_tol_kw:
+            why.append(f"PV setpoints off by {_fmt(d['pv'])} kW (tolerance {_fmt(settings.audit_pv_tol_kw)})")
+        if why:
+            bad.append(a)
+            parts.append(f"area {a}: " + ", ".join(why))
+    message = ""
+    if bad:
+        message = ("the agents' last updates disagree with the coordinator's own solves of the same problems: "
+                   + "; ".join(parts))
+    flow_obj = float(sum(reported_objective[a] for a in index)) - total
+    flow_shared = max((_max_abs(gammas[a], r.shared[idx]) for a, idx in index.items() if len(idx)), default=0.0)
+    return FinalReport(not bad, total, r.v_min_pu, r.v_max_pu, dict(r.objective_by_area), diffs, flow_obj,
+                       flow_shared, tuple(bad), message)
