@@ -50,10 +50,6 @@ class PreparedCase:
         return solve_centralized(self.feeder, self.limits)
 
 
-def _pv_phases_of(feeder: Feeder, buses: set[str]) -> tuple[tuple[str, str], ...]:
-    return tuple((pv.name, ph) for pv in feeder.pvs if pv.bus in buses for ph in pv.phases)
-
-
 def prepare_case(cfg: CaseConfig, *, areas: int | None = None) -> PreparedCase:
     """Partition the case's feeder and build every area's configuration (ConfigError on bad input)."""
     feeder = cfg.load_case_feeder()
@@ -77,9 +73,9 @@ def prepare_case(cfg: CaseConfig, *, areas: int | None = None) -> PreparedCase:
             shared_keys=tuple((k.quantity, k.branch, k.bus, k.phase) for k in area_shared_keys(partition, a)),
         )
         specs[a] = spec
-        payloads[a] = build_payload(feeder, spec, rho=cfg.admm.rho, limits=limits)
+        pv_phases[a] = feeder.pv_phase_order(area.buses)  # pinned in the payload; the agent's model must match
+        payloads[a] = build_payload(feeder, spec, rho=cfg.admm.rho, limits=limits, pv_phases=pv_phases[a])
         index[a] = np.asarray(area_shared_index(partition, a), dtype=int)
-        pv_phases[a] = _pv_phases_of(feeder, set(area.buses))
     model, x = powerflow_state(feeder, use_pv=False)
     tau0 = np.empty(len(keys))
     for i, k in enumerate(keys):

@@ -15,6 +15,7 @@ import argparse
 import asyncio
 import contextlib
 import logging
+import math
 import signal
 import sys
 from collections.abc import Sequence
@@ -55,6 +56,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="seconds between Hellos while unregistered (default 1)")
     p.add_argument("--silence", type=float, default=10.0, metavar="S",
                    help="say Hello again after S seconds without a word from the coordinator (default 10)")
+    p.add_argument("--impairment-origin", type=float, metavar="UNIX_S",
+                   help="wall time (seconds since the epoch) the impairment's schedules count from, e.g. the "
+                        "coordinator's start (extods run passes it; default: this agent's start)")
     p.add_argument("--quiet", action="store_true", help="only errors and the registration line")
     p.add_argument("--verbose", action="store_true", help="debug logging (with tracebacks of internal errors)")
     return p
@@ -74,6 +78,9 @@ def _agent_from_args(args: argparse.Namespace):  # -> LiveAgent
         value = getattr(args, name)
         if not value > 0:
             raise AgentUsageError(f"--{name.replace('_', '-')} {value}: must be > 0")
+    origin = args.impairment_origin
+    if origin is not None and not (math.isfinite(origin) and origin >= 0):
+        raise AgentUsageError(f"--impairment-origin {origin}: must be a finite wall time in seconds >= 0")
     try:
         coordinator = parse_address(args.coordinator)
     except ValueError as exc:
@@ -101,7 +108,8 @@ def _agent_from_args(args: argparse.Namespace):  # -> LiveAgent
 
     hook = CsvSetpointHook(args.setpoints_out, log_fn=registered_or_log)
     return LiveAgent(args.area, key, coordinator, impairment=impairment, seed=args.seed, hook=hook, stay=args.stay,
-                     hello_interval_s=args.hello_interval, silence_s=args.silence, log_fn=registered_or_log)
+                     hello_interval_s=args.hello_interval, silence_s=args.silence, log_fn=registered_or_log,
+                     schedule_origin_wall_s=origin)
 
 
 async def _serve(agent) -> str:  # agent: LiveAgent

@@ -80,7 +80,8 @@ def run_local(setup: LiveSetup, out: Path, *, quiet: bool = True, label: str = "
                   flush=True)
         for a in areas:
             cmd = agent_command(a, f"{host}:{port}", key_path(key_dir, a), impairment=setup.impairment_path,
-                                setpoints_out=out / "agents" / f"area-{a}-setpoints.csv", seed=setup.seed * 1000 + a)
+                                setpoints_out=out / "agents" / f"area-{a}-setpoints.csv", seed=setup.seed * 1000 + a,
+                                impairment_origin_wall_s=node.schedule_origin_wall_s if setup.impairment_path else None)
             agents.start(a, cmd, log_path=logs / f"agent-{a}.log")
         watchers.append(asyncio.get_running_loop().create_task(_watch_agents(node, agents, logs)))
 

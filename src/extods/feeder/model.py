@@ -18,6 +18,7 @@ Conventions (they are part of the format, see docs/feeder-format.md):
 from __future__ import annotations
 
 import json
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -222,6 +223,16 @@ class Feeder(_Strict):
             if b.name == name:
                 return b
         raise KeyError(name)
+
+    def pv_phase_order(self, buses: Iterable[str] | None = None) -> tuple[tuple[str, str], ...]:
+        """``(pv, phase)`` of every PV phase on ``buses`` (default: all): units in file order, phases as listed.
+
+        The one definition of the PV-phase order: the coordinator pins it in an area's configuration,
+        the agent's model must give exactly this order (checked by name), and LocalUpdate.pv and
+        FinalSetpoints follow it.
+        """
+        keep = None if buses is None else set(buses)
+        return tuple((pv.name, ph) for pv in self.pvs if keep is None or pv.bus in keep for ph in pv.phases)
 
     def with_pvs(self, pvs: list[PVUnit]) -> Feeder:
         """A copy of this feeder whose PV units are ``pvs`` (validated against the buses)."""

@@ -118,9 +118,14 @@ class AreaProblem:
         shared_keys: Sequence[object],
         rho: float,
         limits: VoltageLimits | None = None,
+        pv_order: Sequence[tuple[str, str]] | None = None,
     ) -> None:
         self.rho = float(rho)
         self.model = build_model(feeder, buses=buses, ghost_ties=ghost_ties, root_tie=root_tie)
+        own = [(ph.pv, ph.phase) for ph in self.model.pv_phases]
+        if pv_order is not None and own != [tuple(x) for x in pv_order]:  # by name, not by count
+            raise ValueError(f"the configuration pins the PV phases {list(map(list, pv_order))} but the area model "
+                             f"has {list(map(list, own))}")
         self.base_qp = opf_qp(self.model, limits or VoltageLimits())
         self.shared_index = shared_local_index(self.model, shared_keys)
         self.n_shared = len(self.shared_index)

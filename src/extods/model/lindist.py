@@ -143,14 +143,14 @@ class LinDistModel:
 
 
 def _pv_phases(feeder: Feeder, buses: set[str]) -> list[PVPhase]:
+    """The model's PV phases, in ``Feeder.pv_phase_order`` (the order a configuration pins)."""
     s_base_kw = feeder.s_base_mva * 1000.0
+    by_name = {pv.name: pv for pv in feeder.pvs}
     out = []
-    for pv in feeder.pvs:
-        if pv.bus not in buses:
-            continue
+    for name, phase in feeder.pv_phase_order(buses):
+        pv = by_name[name]
         n = len(pv.phases)
-        for phase in pv.phases:
-            out.append(PVPhase(pv.name, pv.bus, phase, pv.kva_rating / n / s_base_kw, pv.kw_available / n / s_base_kw))
+        out.append(PVPhase(pv.name, pv.bus, phase, pv.kva_rating / n / s_base_kw, pv.kw_available / n / s_base_kw))
     return out
 
 

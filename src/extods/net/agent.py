@@ -171,8 +171,12 @@ class LiveAgent:
         hello_interval_s: float = 1.0,
         silence_s: float = 10.0,
         log_fn: LogFn = _print,
+        schedule_origin_wall_s: float | None = None,
     ) -> None:
         self.area = area
+        # the wall time (this host's real clock) the impairment schedules count from: the coordinator's
+        # start, so that uplink and downlink schedules share one origin (None: this agent's own start)
+        self.schedule_origin_wall_s = schedule_origin_wall_s
         self.coordinator = coordinator
         self.impairment = impairment
         self.rng = np.random.default_rng(seed)
@@ -216,7 +220,10 @@ class LiveAgent:
         self._addr = await resolve_udp(*self.coordinator)
         self._resolved_at = loop.time()
         family = socket.AF_INET6 if len(self._addr) == 4 else socket.AF_INET
-        self._sender = ImpairedSender(loop, start_s=loop.time(), rng=self.rng)
+        start_s = loop.time()
+        if self.schedule_origin_wall_s is not None:
+            start_s -= time.time() - self.schedule_origin_wall_s
+        self._sender = ImpairedSender(loop, start_s=start_s, rng=self.rng)
         self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"extods-area{self.area}")
         try:
             transport, _ = await loop.create_datagram_endpoint(lambda: _Endpoint(self), family=family,

@@ -157,6 +157,11 @@ class LiveCoordinator:
     def done(self) -> bool:
         return self._done.is_set()
 
+    @property
+    def schedule_origin_wall_s(self) -> float:
+        """The wall time the impairment schedules count from (agents started for this run get it too)."""
+        return self.started_loop_s + self.machine.wall_minus_mono_s
+
     async def wait(self, timeout_s: float | None = None) -> bool:
         """Wait for the end of the run (or an abort); False if ``timeout_s`` passed first."""
         try:

@@ -32,6 +32,7 @@ def agent_command(
     seed: int | None = None,
     hello_interval_s: float | None = None,
     silence_s: float | None = None,
+    impairment_origin_wall_s: float | None = None,
     python: str = sys.executable,
 ) -> list[str]:
     """The command line of one local ``extods-agent`` (``coordinator`` is ``HOST:PORT``)."""
@@ -49,6 +50,8 @@ def agent_command(
         cmd += ["--hello-interval", f"{hello_interval_s:g}"]
     if silence_s is not None:
         cmd += ["--silence", f"{silence_s:g}"]
+    if impairment_origin_wall_s is not None:
+        cmd += ["--impairment-origin", f"{impairment_origin_wall_s:.6f}"]
     return cmd
 
 

@@ -56,8 +56,14 @@ def subfeeder(feeder: Feeder, spec: AreaSpec) -> Feeder:
     )
 
 
-def build_payload(feeder: Feeder, spec: AreaSpec, *, rho: float, limits: VoltageLimits) -> bytes:
-    """The msgpack payload of area ``spec.area``'s configuration message."""
+def build_payload(feeder: Feeder, spec: AreaSpec, *, rho: float, limits: VoltageLimits,
+                  pv_phases: Sequence[tuple[str, str]] | None = None) -> bytes:
+    """The msgpack payload of area ``spec.area``'s configuration message.
+
+    ``pv_phases`` pins the PV-phase order of LocalUpdate.pv and FinalSetpoints (default: the feeder's
+    ``pv_phase_order`` of the area's buses); the agent refuses a configuration its model disagrees with.
+    """
+    pinned = feeder.pv_phase_order(spec.buses) if pv_phases is None else tuple(pv_phases)
     body: dict[str, Any] = {
         "payload_version": PAYLOAD_VERSION,
         "area": spec.area,
@@ -69,6 +75,7 @@ def build_payload(feeder: Feeder, spec: AreaSpec, *, rho: float, limits: Voltage
         "rho": float(rho),
         "v_min_pu": limits.v_min_pu,
         "v_max_pu": limits.v_max_pu,
+        "pv_phases": [[pv, ph] for pv, ph in pinned],
     }
     return msgpack.packb(body, use_bin_type=True)
 
@@ -85,6 +92,7 @@ class AreaConfig:
     shared_keys: tuple[tuple[str, str, str, str], ...]
     rho: float
     limits: VoltageLimits
+    pv_phases: tuple[tuple[str, str], ...] = ()
 
 
 def parse_payload(payload: bytes) -> AreaConfig:
@@ -108,6 +116,7 @@ def parse_payload(payload: bytes) -> AreaConfig:
             shared_keys=tuple((str(a), str(b), str(c), str(d)) for a, b, c, d in keys),
             rho=float(body["rho"]),
             limits=VoltageLimits(float(body["v_min_pu"]), float(body["v_max_pu"])),
+            pv_phases=tuple((str(pv), str(ph)) for pv, ph in body["pv_phases"]),
         )
     except (KeyError, TypeError, ValueError) as exc:
         raise ValueError(f"area configuration field {exc} is missing or malformed") from None
@@ -125,4 +134,5 @@ def build_problem(config: AreaConfig):  # -> AreaProblem (imported lazily: clara
         shared_keys=config.shared_keys,
         rho=config.rho,
         limits=config.limits,
+        pv_order=config.pv_phases,
     )
