@@ -10,6 +10,7 @@ from __future__ import annotations
 import abc
 import inspect
 import math
+import numbers
 import types
 import typing
 from dataclasses import dataclass
@@ -100,11 +101,9 @@ def check_threshold(policy: ThresholdPolicy, k: int, value: object) -> float:
 
     (NaN would never close the window, inf neither, and <= 0 closes it before anyone can answer.)
     """
-    try:
-        out = float(value)  # type: ignore[arg-type]
-    except (TypeError, ValueError):
-        out = math.nan
-    if isinstance(value, bool) or not (math.isfinite(out) and out > 0.0):
+    number = isinstance(value, numbers.Real) and not isinstance(value, bool)
+    out = float(value) if number else math.nan  # type: ignore[arg-type]
+    if not (math.isfinite(out) and out > 0.0):
         name = getattr(policy, "name", type(policy).__name__)
         raise ValueError(f"policy {name!r} returned threshold {value!r} s for iteration {k}: "
                          "a threshold must be a finite number of seconds > 0")

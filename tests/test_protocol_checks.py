@@ -1,0 +1,422 @@
+"""The coordinator verifies, not trusts; and the protocol details of one outcome per (area, k), validated
+thresholds, the re-broadcast setting and the retransmitted flag. Sans-IO, driven by hand with a fake clock.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import msgpack
+import numpy as np
+import pytest
+
+from extods.admm.consensus import ConsensusState
+from extods.policy import StaticThreshold, ThresholdPolicy, make_policy
+from extods.protocol.coordinator import CoordinatorMachine, CoordinatorSettings
+from extods.protocol.verify import (
+    AreaAudit,
+    AreaLimits,
+    Recomputation,
+    Verifier,
+    VerifySettings,
+    check_update,
+)
+from extods.wire.messages import Broadcast, FinalSetpoints, LocalUpdate
+from test_protocol import INDEX, TAU0, Driver, sends
+
+# area 1: two shared entries and one PV phase (p = 1 kW, q = 2 kvar in Driver.reply); area 2: no PV
+LIMITS = {
+    1: AreaLimits(shared_lo=np.array([0.8, -1.0]), shared_hi=np.array([1.2, 1.0]), objective_max=1.0,
+                  pv_p_max_kw=np.array([5.0]), pv_s_max_kva=np.array([5.0])),
+    2: AreaLimits(shared_lo=np.array([0.8, -1.0]), shared_hi=np.array([1.2, 1.0]), objective_max=1.0,
+                  pv_p_max_kw=np.zeros(0), pv_s_max_kva=np.zeros(0)),
+}
+
+
+def start(policy, *, verifier=None, settings=None) -> Driver:
+    d = Driver(policy, settings=settings)
+    d.machine.verifier = verifier if verifier is not None else Verifier(limits=LIMITS)
+    d.collect_broadcasts(d.register())
+    return d
+
+
+def update(d: Driver, area: int, *, at: float, **change):
+    """Area's update for its newest broadcast (as Driver.reply) with fields changed, arriving at ``at``."""
+    b = d.broadcasts[area]
+    t2 = b.t1 + 0.005
+    msg = LocalUpdate(iteration=b.iteration, gamma=np.asarray(b.tau) + 1e-3, t2=t2, t3=t2 + 0.02, t_lo_s=0.02,
+                      status="Solved", objective=0.1, pv=np.array([1.0, 2.0]) if area == 1 else np.zeros(0))
+    msg = dataclasses.replace(msg, **change)
+    d.now = at
+    acts = d.machine.on_message(at, area, msg)
+    d.collect_broadcasts(acts)
+    return acts
+
+
+GOOD = LocalUpdate(iteration=0, gamma=np.array([1.0, 0.5]), t2=1.0, t3=1.02, t_lo_s=0.02, status="Solved",
+                   objective=0.1, pv=np.array([3.0, 4.0]))
+
+
+@pytest.mark.parametrize(
+    ("change", "says"),
+    [
+        ({"gamma": np.array([1.0, 0.5, 0.0])}, "shape"),
+        ({"gamma": np.array([np.nan, 0.5])}, "not finite"),
+        ({"gamma": np.array([1e300, 0.5])}, "outside its physical bounds"),
+        ({"gamma": np.array([1.0, -1.5])}, "gamma[1]"),
+        ({"objective": -0.5}, "objective"),
+        ({"objective": 1.5}, "outside [0, 1]"),
+        ({"objective": float("inf")}, "not finite"),
+        ({"pv": np.array([1e9, 0.0])}, "p = 1e+09 kW outside [0, 5]"),
+        ({"pv": np.array([-1.0, 0.0])}, "outside [0, 5]"),
+        ({"pv": np.array([4.0, 4.0])}, "above its rating 5 kVA"),
+        ({"pv": np.array([1.0])}, "pv has 1 values, expected 2"),
+        ({"t_lo_s": float("nan")}, "timing"),
+        ({"t3": float("inf")}, "timing"),
+    ],
+)
+def test_check_update_names_what_is_implausible(change, says):
+    assert check_update(GOOD, n_shared=2, n_pv=1, limits=LIMITS[1]) is None
+    why = check_update(dataclasses.replace(GOOD, **change), n_shared=2, n_pv=1, limits=LIMITS[1])
+    assert why is not None and says in why
+
+
+def test_pv_within_solver_tolerance_of_its_capability_is_plausible():
+    p_edge = dataclasses.replace(GOOD, pv=np.array([5.0 + 5e-4, 0.0]))  # 0.5 W over: solver tolerance
+    assert check_update(p_edge, n_shared=2, n_pv=1, limits=LIMITS[1]) is None
+    s_edge = dataclasses.replace(GOOD, pv=np.array([3.0, 4.0 + 5e-4]))
+    assert check_update(s_edge, n_shared=2, n_pv=1, limits=LIMITS[1]) is None
+
+
+def test_implausible_update_is_dropped_counted_and_treated_as_late():
+    # epsilon 1.0: any iteration where every area's update is used would converge at once
+    d = start(make_policy("static", threshold_s=0.5), settings=CoordinatorSettings(epsilon=1.0, max_iter=50))
+    t0 = d.now
+    held = d.machine.consensus.gammas[1].copy()
+    update(d, 1, at=t0 + 0.02, gamma=np.array([1e300, 0.5]))
+    assert d.machine.k == 0, "area 2 is still to come"
+    update(d, 2, at=t0 + 0.03)
+    m = d.machine
+    assert m.k == 1, "the window closed once both had answered: no wait for a dropped update"
+    assert m.phase == "iterating", "no convergence in an iteration without area 1's update"
+    np.testing.assert_array_equal(m.consensus.gammas[1], held)  # its previous gamma stood in
+    s1 = m.areas[1]
+    assert (s1.implausible, s1.on_time, s1.late) == (1, 0, 0)
+    assert m.counters["implausible_update"] == 1
+    _, ars = m.drain_records()
+    assert [(a.area, a.k, a.outcome) for a in ars] == [(1, 0, "implausible"), (2, 0, "on_time")]
+    # its timing was plausible, so it is still measured
+    assert ars[0].rtt_s == pytest.approx(0.0)
+
+
+def test_an_area_that_stays_implausible_ends_the_run_naming_it():
+    verifier = Verifier(limits=LIMITS, settings=VerifySettings(implausible_limit=3))
+    d = start(make_policy("static", threshold_s=0.5), verifier=verifier)
+    for k in range(3):
+        assert d.machine.k == k and d.machine.phase == "iterating"
+        t0 = d.now
+        update(d, 2, at=t0 + 0.01)
+        pv = np.array([1.0, 2.0]) if k == 1 else np.array([1e9, 0.0])  # k = 1 plausible: the count starts again
+        acts = update(d, 1, at=t0 + 0.02, pv=pv)
+    assert d.machine.phase == "iterating" and d.machine.areas[1].implausible_run == 1
+    for _ in range(2):
+        t0 = d.now
+        update(d, 2, at=t0 + 0.01)
+        acts = update(d, 1, at=t0 + 0.02, pv=np.array([1e9, 0.0]))
+    m = d.machine
+    assert m.outcome.status == "implausible"
+    assert "area 1 sent 3 implausible updates in a row" in m.outcome.message and "1e+09 kW" in m.outcome.message
+    finals = sends(acts, FinalSetpoints)
+    assert finals and not any(f.message.converged for f in finals)
+    # setpoints come only from used updates: area 1's only used one had p = 1 kW
+    assert m.setpoints_of(1) == (("pv1", "a", 1.0, 2.0),)
+
+
+class _Audit:
+    """A stand-in for the coordinator's own model: the areas' problems give ``own_gamma`` (default: reported)."""
+
+    def __init__(self, machine: CoordinatorMachine, own_gamma=None, own_objective=None) -> None:
+        self.machine = machine
+        self.own_gamma = own_gamma or {}
+        self.own_objective = own_objective or {}
+        self.calls: list[tuple[dict, dict]] = []
+
+    def __call__(self, setpoints, inputs) -> Recomputation:
+        self.calls.append((dict(setpoints), dict(inputs)))
+        m = self.machine
+        audit = {a: AreaAudit(self.own_gamma.get(a, m.consensus.gammas[a]), self.own_objective.get(a, 0.1),
+                              np.asarray(setpoints[a]), "Solved") for a in m.areas}
+        return Recomputation({1: 0.06, 2: 0.05}, np.array([1.0, 0.5]), 0.97, 1.02, audit)
+
+
+def _converge(d: Driver):
+    t0 = d.now
+    update(d, 1, at=t0 + 0.01)
+    return update(d, 2, at=t0 + 0.02)  # epsilon 1.0: converged at once
+
+
+def test_final_audit_agreeing_gives_converged_and_the_recomputed_objective():
+    d = start(make_policy("static", threshold_s=0.2), settings=CoordinatorSettings(epsilon=1.0, max_iter=5))
+    audit = _Audit(d.machine)
+    d.machine.verifier = Verifier(limits=LIMITS, recompute=audit)
+    b1 = d.broadcasts[1]
+    acts = _converge(d)
+    m = d.machine
+    assert m.outcome.status == "converged" and all(f.message.converged for f in sends(acts, FinalSetpoints))
+    (setpoints, inputs), = audit.calls
+    np.testing.assert_array_equal(setpoints[1], [1.0, 2.0])
+    np.testing.assert_array_equal(inputs[1][0], b1.tau)  # the broadcast the used update answered
+    r = m.final_report
+    assert r.agrees and r.objective == pytest.approx(0.11) and (r.v_min_pu, r.v_max_pu) == (0.97, 1.02)
+    from extods.results.summary import build_summary
+
+    summary = build_summary(mode="sim", machine=m, total_time_s=0.0, t_cc_s=[], area_sizes={},
+                            centralized_objective=None)
+    assert summary["objective"] == pytest.approx(0.11) and summary["objective_source"] == "recomputed"
+    assert summary["agents_objective"] == pytest.approx(0.2)
+    assert summary["v_min_pu"] == 0.97 and summary["final_check"]["agrees"]
+    assert [a["implausible"] for a in summary["areas"]] == [0, 0]
+
+
+@pytest.mark.parametrize("lie", ["gamma", "objective"])
+def test_final_audit_disagreeing_names_the_area_and_is_not_converged(lie):
+    d = start(make_policy("static", threshold_s=0.2), settings=CoordinatorSettings(epsilon=1.0, max_iter=5))
+    m = d.machine
+    if lie == "gamma":  # area 2's own solve differs from what it reported by 0.01 (a biased gamma)
+        audit = _Audit(m, own_gamma={2: np.asarray(d.broadcasts[2].tau) + 1e-3 - 0.01})
+    else:  # area 2 reported 0.1, its problem gives 0.1 - 1 (an objective lie of +1)
+        audit = _Audit(m, own_objective={2: 0.1 - 1.0})
+    m.verifier = Verifier(limits=LIMITS, recompute=audit)
+    acts = _converge(d)
+    assert m.outcome.status == "inconsistent"
+    assert "area 2:" in m.outcome.message and "area 1:" not in m.outcome.message
+    assert m.final_report.disagreeing == (2,)
+    assert not any(f.message.converged for f in sends(acts, FinalSetpoints))
+
+
+class _Recording(StaticThreshold):
+    """A static policy that remembers what it was told."""
+
+    def __init__(self, threshold_s: float) -> None:
+        super().__init__(threshold_s)
+        self.observed: list[tuple[int, int, bool]] = []
+        self.lost: list[tuple[int, int]] = []
+
+    def observe(self, sample) -> None:
+        self.observed.append((sample.area, sample.iteration, sample.on_time))
+
+    def observe_lost(self, area: int, k: int) -> None:
+        self.lost.append((area, k))
+
+
+def test_an_update_overtaken_and_counted_lost_gets_no_second_outcome():
+    policy = _Recording(0.1)
+    d = start(policy)
+    t0 = d.now
+    b0 = d.broadcasts[2]
+    update(d, 1, at=t0 + 0.02)
+    d.timer(t0 + 0.1)  # area 2 silent in iteration 0
+    t1 = d.now
+    update(d, 1, at=t1 + 0.02)
+    update(d, 2, at=t1 + 0.05)  # area 2 answers iteration 1: iteration 0 is counted lost
+    # ... and then iteration 0's update, held up in the network, arrives after all
+    d.broadcasts[2] = b0
+    assert update(d, 2, at=t1 + 0.06) == []
+    m = d.machine
+    _, ars = m.drain_records()
+    rows = [(a.k, a.outcome) for a in ars if a.area == 2]
+    assert rows == [(0, "lost"), (1, "on_time")]  # exactly one row per (area, k)
+    s2 = m.areas[2]
+    assert (s2.lost, s2.late, s2.on_time) == (1, 0, 1)
+    assert m.counters["arrived_after_lost"] == 1
+    assert policy.lost == [(2, 0)] and (2, 0, False) not in policy.observed  # the policy is told once
+
+
+class _Returns(ThresholdPolicy):
+    name = "returns"
+
+    def __init__(self, values) -> None:
+        self.values = list(values)
+
+    def threshold_s(self, k: int) -> float:
+        return self.values[min(k, len(self.values) - 1)]
+
+
+@pytest.mark.parametrize("bad", [float("nan"), 0.0, -0.1, float("inf"), "0.2", None])
+def test_a_policy_returning_a_bad_threshold_ends_the_run_with_a_clear_message(bad):
+    d = start(_Returns([0.2, bad]))
+    t0 = d.now
+    update(d, 1, at=t0 + 0.01)
+    acts = update(d, 2, at=t0 + 0.02)  # iteration 0 done: iteration 1 asks for its threshold
+    m = d.machine
+    assert m.outcome.status == "policy_error" and m.outcome.iterations == 1
+    assert f"returned threshold {bad!r} s for iteration 1" in m.outcome.message
+    assert "finite" in m.outcome.message and "> 0" in m.outcome.message
+    assert not sends(acts, Broadcast) and sends(acts, FinalSetpoints)
+
+
+def test_a_bad_threshold_before_the_first_iteration_is_caught_as_well():
+    d = Driver(_Returns([float("nan")]))
+    with pytest.raises(AssertionError):  # the Driver expects iterations to begin
+        d.register()
+    assert d.machine.outcome.status == "policy_error" and d.machine.outcome.iterations == 0
+
+
+@pytest.mark.parametrize("threshold", ["nan", "0", "-1", "inf"])
+def test_bad_thresholds_on_the_command_line_are_usage_errors(threshold, capsys, tmp_path):
+    from extods.cli.main import main
+    from test_sim import DEFAULT
+
+    assert main(["sim", "--config", str(DEFAULT), "--threshold", threshold, "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "threshold_s must be" in err and len(err.strip().splitlines()) == 1
+
+
+def _rebroadcast_times(policy, mode: str) -> list[float]:
+    d = start(policy, settings=CoordinatorSettings(epsilon=1e-9, max_iter=50, rebroadcast=mode))
+    t0 = d.now
+    update(d, 1, at=t0 + 0.01)
+    times = []
+    while d.machine.k == 0:
+        at = d.machine.next_deadline()
+        acts = d.timer(at)
+        if any(s.to == 2 and s.message.iteration == 0 for s in sends(acts, Broadcast)):
+            times.append(round(at - t0, 6))
+    return times
+
+
+def test_rebroadcast_setting_decides_who_resends_an_overdue_broadcast():
+    static = lambda: make_policy("static", threshold_s=5.0)  # noqa: E731 - longer than the 1 s first timeout
+    assert _rebroadcast_times(static(), "wait-all") == []  # the default: the paper's static experiment as is
+    assert _rebroadcast_times(static(), "always") == [1.0, 3.0]
+    assert _rebroadcast_times(make_policy("wait-all"), "wait-all") == [1.0, 3.0, 7.0, 15.0]
+    assert _rebroadcast_times(make_policy("wait-all"), "never") == []
+
+
+def test_unknown_rebroadcast_mode_is_refused():
+    with pytest.raises(ValueError, match="rebroadcast 'sometimes'"):
+        CoordinatorMachine(payloads={}, pv_phases={}, consensus=ConsensusState.start(INDEX, 50.0, TAU0),
+                           policy=make_policy("wait-all"), settings=CoordinatorSettings(rebroadcast="sometimes"))
+
+
+def test_rows_of_retransmitted_iterations_are_flagged(tmp_path):
+    from extods.results.writer import TraceWriter
+    from test_sim import read_csv
+
+    d = start(make_policy("wait-all"))
+    t0 = d.now
+    update(d, 1, at=t0 + 0.05)
+    d.timer(t0 + 1.0)  # area 2's update is overdue: the broadcast goes again
+    update(d, 2, at=t0 + 1.02)
+    its, ars = d.machine.drain_records()
+    assert [(a.area, a.retransmitted) for a in ars] == [(1, False), (2, True)]
+    with TraceWriter(tmp_path) as w:
+        w.write(its, ars)
+    rows = read_csv(tmp_path / "area_iterations.csv")
+    assert [(r["area"], r["retransmitted"]) for r in rows] == [("1", "0"), ("2", "1")]
+    assert list(rows[0])[-2:] == ["outcome", "retransmitted"]
+
+
+# -- the PV order, pinned in the configuration ---------------------------------------------------
+@pytest.fixture(scope="module")
+def case():
+    from extods.case import prepare_case
+    from extods.config import load_config
+    from test_sim import DEFAULT
+
+    return prepare_case(load_config(DEFAULT))
+
+
+def test_pv_order_is_pinned_in_the_payload_and_checked_by_name(case):
+    from extods.protocol.area_config import parse_payload
+    from extods.protocol.worker import AreaWorker
+
+    area = max(case.pv_phases, key=lambda a: len(case.pv_phases[a]))
+    config = parse_payload(case.payloads[area])
+    assert config.pv_phases == case.pv_phases[area] and len(config.pv_phases) > 1
+    worker = AreaWorker()
+    assert worker.build(case.payloads[area]) is None
+    assert [(ph.pv, ph.phase) for ph in worker.problem.model.pv_phases] == list(case.pv_phases[area])
+    # the same count in another order (what a length comparison would let through) is refused
+    body = msgpack.unpackb(case.payloads[area], raw=False)
+    body["pv_phases"] = body["pv_phases"][::-1]
+    error = AreaWorker().build(msgpack.packb(body, use_bin_type=True))
+    assert error is not None and "pins the PV phases" in error and len(error.splitlines()) == 1
+
+
+def test_case_bounds_hold_a_clean_run_and_not_the_insider_values(case):
+    from extods.checks import build_verifier
+    from extods.sim.runner import Simulation
+
+    verifier = build_verifier(case)
+    sim = Simulation(case, make_policy("wait-all"))
+    seen: dict[int, list[LocalUpdate]] = {a: [] for a in case.index}
+    on_message = sim.coordinator.on_message
+
+    def spy(now, sender, message):
+        if isinstance(message, LocalUpdate):
+            seen[sender].append(message)
+        return on_message(now, sender, message)
+
+    sim.coordinator.on_message = spy  # type: ignore[method-assign]
+    summary = sim.run()
+    assert summary["converged"] and all(a["implausible"] == 0 for a in summary["areas"])
+    assert summary["final_check"]["agrees"] and summary["objective_source"] == "recomputed"
+    assert summary["v_min_pu"] >= 0.95 - 1e-6 and summary["v_max_pu"] <= 1.05 + 1e-6
+    # the recomputed power flow and the agents' sum differ only by ADMM's accuracy
+    assert summary["objective"] == pytest.approx(summary["agents_objective"], rel=2e-3)
+    for a, updates in seen.items():
+        lim = verifier.limits[a]
+        n_pv = len(case.pv_phases[a])
+        assert all(check_update(u, n_shared=len(case.index[a]), n_pv=n_pv, limits=lim) is None for u in updates)
+        last = updates[-1]
+        assert check_update(dataclasses.replace(last, gamma=last.gamma + 1.0), n_shared=len(case.index[a]),
+                            n_pv=n_pv, limits=lim) is not None  # 1 pu^2 / 10 MVA off: physically absurd
+        assert check_update(dataclasses.replace(last, objective=last.objective + 1.0), n_shared=len(case.index[a]),
+                            n_pv=n_pv, limits=lim) is not None
+        if n_pv:
+            assert check_update(dataclasses.replace(last, pv=np.full(2 * n_pv, 1e9)), n_shared=len(case.index[a]),
+                                n_pv=n_pv, limits=lim) is not None
+
+
+@pytest.mark.parametrize("lie", ["bias", "objective", "setpoints", "huge"])
+def test_an_insider_in_the_simulator_never_yields_converged_with_a_wrong_result(case, lie):
+    """The four insiders of the issue, in virtual time (tests/test_adversary.py runs them as processes)."""
+    from extods.protocol.worker import SolveOutput
+    from extods.sim.runner import Simulation
+
+    sim = Simulation(case, make_policy("wait-all"))
+    area = 2  # 7 PV units, between area 1 and area 3: a biased gamma there still reaches consensus
+    worker = sim.workers[area]
+    honest = worker.solve
+
+    def insider(tau, lam):
+        out = honest(tau, lam)
+        sol = out.solution
+        if lie == "bias":
+            return SolveOutput(dataclasses.replace(sol, gamma=sol.gamma + 0.01), out.pv)
+        if lie == "objective":
+            return SolveOutput(dataclasses.replace(sol, objective=sol.objective + 1.0), out.pv)
+        if lie == "setpoints":
+            return SolveOutput(sol, np.full_like(out.pv, 1e9))
+        return SolveOutput(dataclasses.replace(sol, gamma=np.full_like(sol.gamma, 1e300)), out.pv)
+
+    worker.solve = insider  # type: ignore[method-assign]
+    summary = sim.run()
+    assert not summary["converged"]
+    assert f"area {area}" in summary["message"]
+    rows = sim.setpoint_rows()
+    assert all(abs(p) < 1e3 for _, _, _, p, _ in rows)  # never a 1e9 kW setpoint
+    for other in (a for a in summary["areas"] if a["area"] != area):
+        assert other["implausible"] == 0
+
+
+def test_the_final_audit_costs_little_and_needs_no_iteration(case):
+    from extods.checks import FinalRecompute
+
+    # the coordinator's own model at the starting point: every area's problem solves
+    r = FinalRecompute(case)({a: np.zeros(2 * len(p)) for a, p in case.pv_phases.items()},
+                             {a: (case.tau0[i], np.zeros(len(i))) for a, i in case.index.items()})
+    assert set(r.audit) == set(case.index) and all(x.status == "Solved" for x in r.audit.values())
+    assert r.v_min_pu < 0.95  # PV at zero: the base case's dip below the band
+    assert sum(r.objective_by_area.values()) > 0
