@@ -62,7 +62,7 @@ GOOD = LocalUpdate(iteration=0, gamma=np.array([1.0, 0.5]), t2=1.0, t3=1.02, t_l
     [
         ({"gamma": np.array([1.0, 0.5, 0.0])}, "shape"),
         ({"gamma": np.array([np.nan, 0.5])}, "not finite"),
-        ({"gamma": np.array([1e300, 0.5])}, "outside its physical bounds"),
+        ({"gamma": np.array([1e300, 0.5])}, "outside its bounds"),
         ({"gamma": np.array([1.0, -1.5])}, "gamma[1]"),
         ({"objective": -0.5}, "objective"),
         ({"objective": 1.5}, "outside [0, 1]"),
@@ -370,8 +370,11 @@ def test_case_bounds_hold_a_clean_run_and_not_the_insider_values(case):
         n_pv = len(case.pv_phases[a])
         assert all(check_update(u, n_shared=len(case.index[a]), n_pv=n_pv, limits=lim) is None for u in updates)
         last = updates[-1]
-        assert check_update(dataclasses.replace(last, gamma=last.gamma + 1.0), n_shared=len(case.index[a]),
-                            n_pv=n_pv, limits=lim) is not None  # 1 pu^2 / 10 MVA off: physically absurd
+        if a != 1:  # downstream areas own their root voltage: 1 pu^2 off it is physically absurd
+            assert check_update(dataclasses.replace(last, gamma=last.gamma + 1.0), n_shared=len(case.index[a]),
+                                n_pv=n_pv, limits=lim) is not None
+        assert check_update(dataclasses.replace(last, gamma=last.gamma + 1e300), n_shared=len(case.index[a]),
+                            n_pv=n_pv, limits=lim) is not None  # every entry has the overflow guard
         assert check_update(dataclasses.replace(last, objective=last.objective + 1.0), n_shared=len(case.index[a]),
                             n_pv=n_pv, limits=lim) is not None
         if n_pv:

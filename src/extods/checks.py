@@ -5,15 +5,25 @@ at the final setpoints are built here, from the feeder and the partition, and ha
 as plain arrays and a callable (``extods.protocol.verify.Verifier``). The simulator and the live
 runtime both call ``build_verifier``.
 
-Bounds (docs/protocol.md, "What the coordinator verifies"):
+Bounds (docs/protocol.md, "What the coordinator verifies"): only what an honest agent's QP
+guarantees at every iteration, so that no honest update is ever dropped (a run that does not converge,
+e.g. a static threshold below the slowest area's delay, keeps its iterates as before):
 
-- voltages (w = |V|^2 of a shared bus): inside the band widened by ``v_margin_pu`` on each side;
-- tie flows (P and Q of a tie, per phase): within ``(1 + flow_margin)`` times everything downstream of
-  the tie could draw or inject (the sum of |S| of the loads, the PV ratings and the capacitor ratings
-  of the buses below it), plus ``flow_floor_kw``;
+- shared voltages the area owns (w = |V|^2 at the root of a downstream area: the QP keeps them in the
+  band): inside the band widened by ``v_margin_pu`` on each side;
+- tie flows at the root of a leaf area (its whole consumption: loads less PV, the QP bounds the PV):
+  within ``(1 + flow_margin)`` times what the area can draw or inject (the sum of |S| of its loads, its
+  PV ratings and its capacitor ratings), plus ``flow_floor_kw``;
+- every other shared entry (ghost voltages, flows the area's QP leaves free): within +-``free_limit``
+  (pu, pu^2), an overflow guard only. While ADMM diverges an honest agent's free copies leave every
+  physical bound (measured: 6.5e3 pu at a static threshold of 0.1 s under the cover cycle), so a
+  physical bound there would drop honest updates; a plausible lie in them that still reaches
+  consensus is caught by the final audit;
 - objective: 0 .. (the area's own nodes) x max((v_min^2 - 1)^2, (v_max^2 - 1)^2), the most the QP
   can reach inside the band;
-- PV setpoints: 0 <= p <= p_avail and p^2 + q^2 <= s^2 per PV phase, up to ``pv_tol_kw``.
+- PV setpoints: 0 <= p <= p_avail and p^2 + q^2 <= s^2 per PV phase, up to ``pv_tol_kw`` plus
+  ``pv_tol_rel`` of the phase's rating (the solver's error grows with the size of the data: 0.56 % of
+  a rating measured in a diverging run).
 
 At the end, ``FinalRecompute`` gives the power flow at the final setpoints and every area's problem
 solved again by the coordinator (the audit that decides "converged").
@@ -26,7 +36,6 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from extods.partition.graph import FeederTree
 from extods.protocol.verify import AreaAudit, AreaLimits, Recomputation, Verifier, VerifySettings
 
 if TYPE_CHECKING:
@@ -34,23 +43,14 @@ if TYPE_CHECKING:
     from extods.config import VerifySection
 
 
-def _downstream_rating_kva(case: PreparedCase) -> dict[str, float]:
-    """Per bus: what the subtree below and including it can draw or inject at most (kVA, all phases)."""
+def _rating_kva(case: PreparedCase, buses: set[str]) -> float:
+    """What these buses can draw or inject at most (kVA, all phases): loads, PV ratings, capacitors."""
     feeder = case.feeder
-    own: dict[str, float] = {b.name: 0.0 for b in feeder.buses}
-    for load in feeder.loads:
-        own[load.bus] += float(sum(abs(complex(p, q)) for p, q in zip(load.kw, load.kvar, strict=True)))
-    for pv in feeder.pvs:
-        own[pv.bus] += pv.kva_rating
-    for cap in feeder.capacitors:
-        own[cap.bus] += float(sum(abs(k) for k in cap.kvar))
-    tree = FeederTree.from_feeder(feeder)
-    below = dict(own)
-    for bus in reversed(tree.order):
-        parent = tree.parent.get(bus)
-        if parent is not None:
-            below[parent] += below[bus]
-    return below
+    total = sum(float(sum(abs(complex(p, q)) for p, q in zip(x.kw, x.kvar, strict=True)))
+                for x in feeder.loads if x.bus in buses)
+    total += sum(pv.kva_rating for pv in feeder.pvs if pv.bus in buses)
+    total += sum(float(sum(abs(k) for k in c.kvar)) for c in feeder.capacitors if c.bus in buses)
+    return total
 
 
 def area_limits(case: PreparedCase, section: VerifySection) -> dict[int, AreaLimits]:
@@ -60,20 +60,24 @@ def area_limits(case: PreparedCase, section: VerifySection) -> dict[int, AreaLim
     s_base_kw = feeder.s_base_mva * 1000.0
     w_lo = max(0.0, lim.v_min_pu - section.v_margin_pu) ** 2
     w_hi = (lim.v_max_pu + section.v_margin_pu) ** 2
-    below = _downstream_rating_kva(case)
     per_node = max((lim.v_min_pu**2 - 1.0) ** 2, (lim.v_max_pu**2 - 1.0) ** 2)
     pv_by_name = {pv.name: pv for pv in feeder.pvs}
     out: dict[int, AreaLimits] = {}
     for a, idx in case.index.items():
-        lo = np.empty(len(idx))
-        hi = np.empty(len(idx))
+        spec = case.specs[a]
+        owned = set(spec.buses)
+        leaf = not spec.ghost_ties
+        flow_bound = ((1.0 + section.flow_margin) * _rating_kva(case, owned) + section.flow_floor_kw) / s_base_kw
+        lo = np.full(len(idx), -section.free_limit)
+        hi = np.full(len(idx), section.free_limit)
         for i, j in enumerate(idx):
             key = case.keys[j]
+            if key.bus not in owned:
+                continue  # a ghost copy: free in this area's QP
             if key.quantity == "w":
                 lo[i], hi[i] = w_lo, w_hi
-            else:
-                bound = ((1.0 + section.flow_margin) * below[key.bus] + section.flow_floor_kw) / s_base_kw
-                lo[i], hi[i] = -bound, bound
+            elif leaf:  # the root tie's flow is the leaf area's own balance
+                lo[i], hi[i] = -flow_bound, flow_bound
         nodes = sum(len(feeder.bus(b).phases) for b in case.specs[a].buses)
         p_max, s_max = [], []
         for name, _phase in case.pv_phases[a]:
@@ -88,6 +92,7 @@ def area_limits(case: PreparedCase, section: VerifySection) -> dict[int, AreaLim
             pv_p_max_kw=np.asarray(p_max, dtype=float),
             pv_s_max_kva=np.asarray(s_max, dtype=float),
             pv_tol_kw=section.pv_tol_kw,
+            pv_tol_rel=section.pv_tol_rel,
         )
     return out
 

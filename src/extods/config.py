@@ -94,9 +94,11 @@ class VerifySection(_Section):
     """How the coordinator checks the agents' updates and the final result (docs/config.md)."""
 
     v_margin_pu: float = Field(0.1, ge=0, description="shared voltages may leave the band by this much")
-    flow_margin: float = Field(0.5, ge=0, description="tie flows within (1 + this) x the rating downstream")
+    flow_margin: float = Field(0.5, ge=0, description="a leaf area's root flow within (1 + this) x its rating")
     flow_floor_kw: float = Field(10.0, ge=0, description="... plus this")
-    pv_tol_kw: float = Field(1e-3, ge=0, description="PV capability slack for solver tolerance")
+    free_limit: float = Field(1e6, gt=0, description="overflow guard of shared entries the area's QP leaves free")
+    pv_tol_kw: float = Field(1e-3, ge=0, description="PV capability slack for solver tolerance, kW ...")
+    pv_tol_rel: float = Field(0.05, ge=0, description="... plus this fraction of the phase's rating")
     implausible_limit: int = Field(5, ge=1, description="implausible updates in a row that end the run")
     audit_gamma_tol: float = Field(1e-5, gt=0, description="final audit: reported gamma vs the coordinator's solve")
     audit_objective_tol: float = Field(1e-6, gt=0, description="... objective, relative to 1 + |objective|")

@@ -43,7 +43,7 @@ class AreaLimits:
 
     ``shared_lo``/``shared_hi``: per shared entry (gamma order); ``objective_max``: the largest
     objective the area's QP can have; ``pv_p_max_kw`` and ``pv_s_max_kva``: per PV phase (pinned order),
-    available power and rating; ``pv_tol_kw``: slack for solver tolerance.
+    available power and rating; ``pv_tol_kw + pv_tol_rel x rating``: slack for solver tolerance.
     """
 
     shared_lo: np.ndarray
@@ -52,6 +52,7 @@ class AreaLimits:
     pv_p_max_kw: np.ndarray
     pv_s_max_kva: np.ndarray
     pv_tol_kw: float = 1e-3
+    pv_tol_rel: float = 0.05  # of the phase's rating: the solver's error grows with the data (diverging runs)
     objective_tol: float = 1e-6
 
 
@@ -128,12 +129,12 @@ def check_update(msg: LocalUpdate, *, n_shared: int, n_pv: int, limits: AreaLimi
     out = np.flatnonzero((gamma < limits.shared_lo) | (gamma > limits.shared_hi))
     if len(out):
         i = out[0]
-        return (f"gamma[{i}] = {_fmt(gamma[i])} outside its physical bounds "
+        return (f"gamma[{i}] = {_fmt(gamma[i])} outside its bounds "
                 f"[{_fmt(limits.shared_lo[i])}, {_fmt(limits.shared_hi[i])}]")
     if not -limits.objective_tol <= msg.objective <= limits.objective_max + limits.objective_tol:
         return f"objective {_fmt(msg.objective)} outside [0, {_fmt(limits.objective_max)}]"
     p, q = pv[:n_pv], pv[n_pv:]
-    tol = limits.pv_tol_kw
+    tol = limits.pv_tol_kw + limits.pv_tol_rel * limits.pv_s_max_kva
     over = np.flatnonzero((p < -tol) | (p > limits.pv_p_max_kw + tol))
     if len(over):
         i = over[0]
