@@ -423,3 +423,73 @@ def test_the_final_audit_costs_little_and_needs_no_iteration(case):
     assert set(r.audit) == set(case.index) and all(x.status == "Solved" for x in r.audit.values())
     assert r.v_min_pu < 0.95  # PV at zero: the base case's dip below the band
     assert sum(r.objective_by_area.values()) > 0
+
+
+# -- live impairment schedules: one origin for uplink and downlink -----------------------------------
+def test_an_agent_counts_its_schedules_from_the_origin_it_is_given(tmp_path):
+    import asyncio
+    import time
+
+    from extods.net.agent import LiveAgent
+    from extods.wire.keys import make_key
+
+    async def main() -> tuple[float, list[str]]:
+        loop = asyncio.get_running_loop()
+        silent, _ = await loop.create_datagram_endpoint(asyncio.DatagramProtocol, local_addr=("127.0.0.1", 0))
+        lines: list[str] = []
+        origin = time.time() - 5.0  # the coordinator started 5 s before this agent
+        agent = LiveAgent(1, make_key(), silent.get_extra_info("sockname"), schedule_origin_wall_s=origin,
+                          log_fn=lines.append)
+        task = asyncio.create_task(agent.run())
+        while agent._sender is None:
+            await asyncio.sleep(0.01)
+        schedule_now_s = loop.time() - agent._sender._start_s  # what its link models see as "now"
+        agent.stop()
+        await asyncio.wait_for(task, 10)
+        silent.close()
+        return schedule_now_s, lines
+
+    schedule_now_s, lines = asyncio.run(main())
+    assert 5.0 <= schedule_now_s < 5.0 + 5.0, "the schedules run from the coordinator's start, not the agent's"
+    assert any("impairment schedules count from wall time" in line for line in lines)
+
+
+def test_the_schedule_origin_goes_on_the_agent_command_line_and_is_checked(tmp_path):
+    from extods.cli.agent import main as agent_main
+    from extods.net.launch import agent_command
+    from extods.wire.keys import make_key, save_key
+
+    cmd = agent_command(2, "127.0.0.1:9", tmp_path / "k", impairment_origin_wall_s=1765650001.25)
+    assert cmd[cmd.index("--impairment-origin") + 1] == "1765650001.250000"
+    assert "--impairment-origin" not in agent_command(2, "127.0.0.1:9", tmp_path / "k")
+    key = tmp_path / "area-2.key"
+    save_key(key, make_key())
+    for bad in ("nan", "inf", "-1"):
+        assert agent_main(["--area", "2", "--coordinator", "127.0.0.1:9", "--key-file", str(key),
+                           "--impairment-origin", bad]) == 2
+
+
+@pytest.mark.slow
+def test_extods_run_gives_its_agents_the_coordinators_schedule_origin(tmp_path):
+    import re
+
+    from test_live import extods, run_cmd, summary_of, write_case, write_impairment
+
+    config = write_case(tmp_path)
+    imp = write_impairment(tmp_path, """
+[defaults]
+downlink = { dist = "constant", value_s = 0.002 }
+uplink = { dist = "constant", value_s = 0.002 }
+
+[[schedule]]
+start_s = 1000.0
+duration_s = 1.0
+extra_delay_s = 0.1
+""")
+    out = tmp_path / "run"
+    res = run_cmd(extods("run", "--config", str(config), "--impairment", str(imp), "--out", str(out), "--quiet"))
+    assert res.returncode == 0, res.stdout + res.stderr
+    origin = summary_of(out)["schedule_origin_wall_s"]
+    for log in sorted((out / "logs").glob("agent-*.log")):
+        found = re.findall(r"impairment schedules count from wall time ([0-9.]+)", log.read_text())
+        assert found and float(found[0]) == pytest.approx(origin, abs=1e-6), log.name

@@ -222,7 +222,10 @@ class LiveAgent:
         family = socket.AF_INET6 if len(self._addr) == 4 else socket.AF_INET
         start_s = loop.time()
         if self.schedule_origin_wall_s is not None:
-            start_s -= time.time() - self.schedule_origin_wall_s
+            ago_s = time.time() - self.schedule_origin_wall_s
+            start_s -= ago_s
+            self.log(f"area {self.area}: impairment schedules count from wall time {self.schedule_origin_wall_s:.6f} "
+                     f"({ago_s:.3f} s ago)")
         self._sender = ImpairedSender(loop, start_s=start_s, rng=self.rng)
         self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"extods-area{self.area}")
         try:

@@ -371,6 +371,7 @@ def live_summary(case: PreparedCase, node: LiveCoordinator, *, total_time_s: flo
         "impairment": node.impairment.describe() if node.impairment is not None else None,
         "event_loop": loop_name(),
         "listen": None if node.address is None else f"{node.address[0]}:{node.address[1]}",
+        "schedule_origin_wall_s": node.schedule_origin_wall_s if node.address is not None else None,
         "agents": node.agent_addresses(),
         "wall_time_s": wall_s,
         "iterating_wall_s": run_s,
