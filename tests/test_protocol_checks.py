@@ -135,17 +135,18 @@ def test_an_area_that_stays_implausible_ends_the_run_naming_it():
 class _Audit:
     """A stand-in for the coordinator's own model: the areas' problems give ``own_gamma`` (default: reported)."""
 
-    def __init__(self, machine: CoordinatorMachine, own_gamma=None, own_objective=None) -> None:
+    def __init__(self, machine: CoordinatorMachine, own_gamma=None, own_objective=None, own_pv=None) -> None:
         self.machine = machine
         self.own_gamma = own_gamma or {}
         self.own_objective = own_objective or {}
+        self.own_pv = own_pv or {}
         self.calls: list[tuple[dict, dict]] = []
 
     def __call__(self, setpoints, inputs) -> Recomputation:
         self.calls.append((dict(setpoints), dict(inputs)))
         m = self.machine
         audit = {a: AreaAudit(self.own_gamma.get(a, m.consensus.gammas[a]), self.own_objective.get(a, 0.1),
-                              np.asarray(setpoints[a]), "Solved") for a in m.areas}
+                              self.own_pv.get(a, np.asarray(setpoints[a])), "Solved") for a in m.areas}
         return Recomputation({1: 0.06, 2: 0.05}, np.array([1.0, 0.5]), 0.97, 1.02, audit)
 
 
@@ -157,7 +158,8 @@ def _converge(d: Driver):
 
 def test_final_audit_agreeing_gives_converged_and_the_recomputed_objective():
     d = start(make_policy("static", threshold_s=0.2), settings=CoordinatorSettings(epsilon=1.0, max_iter=5))
-    audit = _Audit(d.machine)
+    # within the slack another solver needs: setpoints 0.1 kW off (tolerance 0.01 + 2 % of 5 kVA)
+    audit = _Audit(d.machine, own_pv={1: np.array([1.1, 2.0])})
     d.machine.verifier = Verifier(limits=LIMITS, recompute=audit)
     b1 = d.broadcasts[1]
     acts = _converge(d)
@@ -178,19 +180,22 @@ def test_final_audit_agreeing_gives_converged_and_the_recomputed_objective():
     assert [a["implausible"] for a in summary["areas"]] == [0, 0]
 
 
-@pytest.mark.parametrize("lie", ["gamma", "objective"])
+@pytest.mark.parametrize("lie", ["gamma", "objective", "setpoints"])
 def test_final_audit_disagreeing_names_the_area_and_is_not_converged(lie):
     d = start(make_policy("static", threshold_s=0.2), settings=CoordinatorSettings(epsilon=1.0, max_iter=5))
     m = d.machine
+    liar = 1 if lie == "setpoints" else 2
     if lie == "gamma":  # area 2's own solve differs from what it reported by 0.01 (a biased gamma)
         audit = _Audit(m, own_gamma={2: np.asarray(d.broadcasts[2].tau) + 1e-3 - 0.01})
-    else:  # area 2 reported 0.1, its problem gives 0.1 - 1 (an objective lie of +1)
+    elif lie == "objective":  # area 2 reported 0.1, its problem gives 0.1 - 1 (an objective lie of +1)
         audit = _Audit(m, own_objective={2: 0.1 - 1.0})
+    else:  # area 1 reported p = 1 kW of its 5 kVA unit, its problem gives 2 kW (tolerance 0.01 + 2 % of 5)
+        audit = _Audit(m, own_pv={1: np.array([2.0, 2.0])})
     m.verifier = Verifier(limits=LIMITS, recompute=audit)
     acts = _converge(d)
     assert m.outcome.status == "inconsistent"
-    assert "area 2:" in m.outcome.message and "area 1:" not in m.outcome.message
-    assert m.final_report.disagreeing == (2,)
+    assert f"area {liar}:" in m.outcome.message and f"area {3 - liar}:" not in m.outcome.message
+    assert m.final_report.disagreeing == (liar,)
     assert not any(f.message.converged for f in sends(acts, FinalSetpoints))
 
 

@@ -156,5 +156,6 @@ def build_verifier(case: PreparedCase) -> Verifier:
         audit_gamma_tol=section.audit_gamma_tol,
         audit_objective_tol=section.audit_objective_tol,
         audit_pv_tol_kw=section.audit_pv_tol_kw,
+        audit_pv_tol_rel=section.audit_pv_tol_rel,
     )
     return Verifier(limits=area_limits(case, section), recompute=FinalRecompute(case), settings=settings)

@@ -481,7 +481,7 @@ class CoordinatorMachine:
             return final_check(recompute, {a: s.pv for a, s in self.areas.items()},
                                {a: s.used_input for a, s in self.areas.items() if s.used_input is not None},
                                {a: s.objective for a, s in self.areas.items()}, self.consensus.gammas,
-                               self.consensus.index, self.verifier.settings)
+                               self.consensus.index, self.verifier.settings, self.verifier.limits)
         except Exception:  # the coordinator's own model failed: no check, and no "converged" either
             self.counters["final_check_failed"] += 1
             return None

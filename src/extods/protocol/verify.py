@@ -32,9 +32,13 @@ class VerifySettings:
     """Tolerances of the checks (docs/config.md, ``[verify]``)."""
 
     implausible_limit: int = 5  # this many implausible updates in a row from one area end the run
-    audit_gamma_tol: float = 1e-5  # final audit: max |reported gamma - the coordinator's own solve|
-    audit_objective_tol: float = 1e-6  # ... |reported objective - own| <= this x (1 + |own|)
-    audit_pv_tol_kw: float = 1e-2  # ... max |reported setpoint - own| in kW / kvar
+    # the final audit against the coordinator's own solve; the slack covers another solver or other solver
+    # settings (measured, Clarabel with presolve and refinement against ours: gamma 2.3e-6, objective 2.5e-7,
+    # setpoints 0.21 kW = 0.4 % of a rating: the split between PV units is weakly determined)
+    audit_gamma_tol: float = 1e-4  # max |reported gamma - own|
+    audit_objective_tol: float = 1e-5  # |reported objective - own| <= this x (1 + |own|)
+    audit_pv_tol_kw: float = 1e-2  # |reported setpoint - own| <= this + audit_pv_tol_rel x the phase's rating
+    audit_pv_tol_rel: float = 0.02
 
 
 @dataclass(frozen=True)
@@ -191,6 +195,7 @@ def final_check(
     gammas: Mapping[int, np.ndarray],
     index: Mapping[int, np.ndarray],
     settings: VerifySettings,
+    limits: Mapping[int, AreaLimits] | None = None,
 ) -> FinalReport:
     """Recompute at the end and compare with every area's last used update (objective, gamma, setpoints)."""
     r = recompute(setpoints, inputs)
@@ -207,13 +212,18 @@ def final_check(
         d = {"gamma": _max_abs(gammas[a], own.gamma), "objective": float(reported_objective[a] - own.objective),
              "pv": _max_abs(setpoints[a], own.pv)}
         diffs[a] = d
+        rating = limits[a].pv_s_max_kva if limits is not None and a in limits else np.zeros(0)
+        pv_tol = settings.audit_pv_tol_kw + settings.audit_pv_tol_rel * (np.concatenate([rating, rating])
+                                                                         if len(rating) else 0.0)
+        pv_off = np.abs(np.asarray(setpoints[a], dtype=float) - np.asarray(own.pv, dtype=float)) \
+            if np.shape(setpoints[a]) == np.shape(own.pv) else np.array([np.inf])
         why = []
         if not d["gamma"] <= settings.audit_gamma_tol:
             why.append(f"gamma off by {_fmt(d['gamma'])} (tolerance {_fmt(settings.audit_gamma_tol)})")
         if not abs(d["objective"]) <= settings.audit_objective_tol * (1.0 + abs(own.objective)):
             why.append(f"objective {_fmt(reported_objective[a])}, own solve {_fmt(own.objective)}")
-        if not d["pv"] <= settings.audit_pv_tol_kw:
-            why.append(f"PV setpoints off by {_fmt(d['pv'])} kW (tolerance {_fmt(settings.audit_pv_tol_kw)})")
+        if not np.all(pv_off <= pv_tol):
+            why.append(f"PV setpoints off by up to {_fmt(d['pv'])} kW")
         if why:
             bad.append(a)
             parts.append(f"area {a}: " + ", ".join(why))
