@@ -104,8 +104,11 @@ def report(summary: dict[str, Any], out: Path, prog: str) -> int:
     if summary.get("centralized_objective") is not None:
         print_summary(summary, out)
     else:
+        objective = summary["objective"]
         print(f"{status} after {summary['iterations']} iterations, T = {summary['total_time_s']:.2f} s, "
-              f"objective {summary['objective']:.6g} (no centralized optimum) -> {out}")
+              f"objective {'n/a' if objective is None else format(objective, '.6g')} (no centralized optimum) -> {out}")
+        if summary.get("message"):
+            print(f"  {summary['message']}")
     return 0 if summary["converged"] else 1
 
 

@@ -19,10 +19,13 @@ def print_summary(summary: dict, out: Path) -> None:
     print(f"{summary['status']} after {summary['iterations']} iterations, T = {summary['total_time_s']:.2f} s, "
           f"objective {num(summary['objective'])} (centralized {num(summary['centralized_objective'])}{gap_txt})"
           f" -> {out}")
+    if summary.get("message"):
+        print(f"  {summary['message']}")
     for a in summary["areas"]:
+        implausible = f" implausible {a['implausible']}" if a.get("implausible") else ""
         print(f"  area {a['area']}: {a['buses']:3d} buses {a['pvs']:2d} PVs  LU {a['lu_percent']:6.2f} %  "
               f"RTT {1000 * (a['rtt_mean_s'] or 0):6.1f} ms  Tlo {1000 * (a['t_lo_mean_s'] or 0):6.1f} ms  "
-              f"late {a['late']} lost {a['lost']}")
+              f"late {a['late']} lost {a['lost']}{implausible}")
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
