@@ -167,7 +167,7 @@ def test_final_audit_agreeing_gives_converged_and_the_recomputed_objective():
     assert m.outcome.status == "converged" and all(f.message.converged for f in sends(acts, FinalSetpoints))
     (setpoints, inputs), = audit.calls
     np.testing.assert_array_equal(setpoints[1], [1.0, 2.0])
-    np.testing.assert_array_equal(inputs[1][0], b1.tau)  # the broadcast the used update answered
+    assert inputs[1] is b1  # the broadcast the used update answered
     r = m.final_report
     assert r.agrees and r.objective == pytest.approx(0.11) and (r.v_min_pu, r.v_max_pu) == (0.97, 1.02)
     from extods.results.summary import build_summary
@@ -424,7 +424,8 @@ def test_the_final_audit_costs_little_and_needs_no_iteration(case):
 
     # the coordinator's own model at the starting point: every area's problem solves
     r = FinalRecompute(case)({a: np.zeros(2 * len(p)) for a, p in case.pv_phases.items()},
-                             {a: (case.tau0[i], np.zeros(len(i))) for a, i in case.index.items()})
+                             {a: Broadcast(iteration=0, tau=case.tau0[i], lam=np.zeros(len(i)), t1=0.0)
+                              for a, i in case.index.items()})
     assert set(r.audit) == set(case.index) and all(x.status == "Solved" for x in r.audit.values())
     assert r.v_min_pu < 0.95  # PV at zero: the base case's dip below the band
     assert sum(r.objective_by_area.values()) > 0

@@ -37,6 +37,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from extods.protocol.verify import AreaAudit, AreaLimits, Recomputation, Verifier, VerifySettings
+from extods.wire.messages import Broadcast
 
 if TYPE_CHECKING:
     from extods.case import PreparedCase
@@ -108,8 +109,7 @@ class FinalRecompute:
     def __init__(self, case: PreparedCase) -> None:
         self.case = case
 
-    def __call__(self, setpoints: Mapping[int, np.ndarray],
-                 inputs: Mapping[int, tuple[np.ndarray, np.ndarray]]) -> Recomputation:
+    def __call__(self, setpoints: Mapping[int, np.ndarray], inputs: Mapping[int, Broadcast]) -> Recomputation:
         from extods.model.lindist import powerflow_state
         from extods.protocol.worker import AreaWorker
 
@@ -137,13 +137,14 @@ class FinalRecompute:
                 shared[i] = x[model.q_index(k.branch, k.phase)]
         v = np.sqrt(np.maximum(w, 0.0))
         audit: dict[int, AreaAudit] = {}
-        for a, (tau, lam) in inputs.items():
+        for a, broadcast in inputs.items():
             worker = AreaWorker()
             error = worker.build(case.payloads[a])
             if error is not None:
                 audit[a] = AreaAudit(np.zeros(0), float("nan"), np.zeros(0), f"BuildFailed: {error}")
                 continue
-            out = worker.solve(np.asarray(tau, dtype=float), np.asarray(lam, dtype=float))
+            # the same data the agent got (a broadcast that carries more, e.g. a new rho, must be passed on here)
+            out = worker.solve(np.asarray(broadcast.tau, dtype=float), np.asarray(broadcast.lam, dtype=float))
             audit[a] = AreaAudit(out.solution.gamma, out.solution.objective, out.pv, out.solution.status)
         return Recomputation(objective, shared, float(v.min()), float(v.max()), audit)
 

@@ -107,7 +107,7 @@ class AreaSession:
     lost_iterations: set[int] = field(default_factory=set)  # recorded lost: a straggler gets no second row
     implausible: int = 0  # updates dropped by the verifier
     implausible_run: int = 0  # ... in a row (a plausible update resets it)
-    used_input: tuple[np.ndarray, np.ndarray] | None = None  # (tau, lambda) the last used update answered
+    used_input: Broadcast | None = None  # the broadcast the last used update answered (for the final audit)
 
 
 @dataclass(frozen=True)
@@ -413,7 +413,7 @@ class CoordinatorMachine:
             s.on_time += 1
             s.objective = msg.objective
             s.pv = np.array(msg.pv)
-            s.used_input = (self._broadcasts[area].tau, self._broadcasts[area].lam)
+            s.used_input = self._broadcasts[area]
         elif problem is None:
             s.failed += 1
             self.counters["solve_failed"] += 1

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from extods.wire.messages import LocalUpdate
+from extods.wire.messages import Broadcast, LocalUpdate
 
 
 @dataclass(frozen=True)
@@ -76,7 +76,7 @@ class Recomputation:
 
     ``objective_by_area``, ``shared``, ``v_min_pu``, ``v_max_pu``: the whole feeder's power flow at the
     final setpoints (``shared`` in the global consensus order); ``audit``: every area's problem solved
-    again at the (tau, lambda) its last used update answered.
+    again at the broadcast (tau, lambda) its last used update answered.
     """
 
     objective_by_area: Mapping[int, float]
@@ -87,8 +87,8 @@ class Recomputation:
 
 
 #: (final setpoints per area: p_kw of every PV phase, then q_kvar, pinned order;
-#:  per area the (tau, lambda) its last used update answered) -> recomputation
-Recompute = Callable[[Mapping[int, np.ndarray], Mapping[int, tuple[np.ndarray, np.ndarray]]], Recomputation]
+#:  per area the broadcast its last used update answered) -> recomputation
+Recompute = Callable[[Mapping[int, np.ndarray], Mapping[int, Broadcast]], Recomputation]
 
 
 @dataclass(frozen=True)
@@ -190,7 +190,7 @@ def _max_abs(x: np.ndarray, y: np.ndarray) -> float:
 def final_check(
     recompute: Recompute,
     setpoints: Mapping[int, np.ndarray],
-    inputs: Mapping[int, tuple[np.ndarray, np.ndarray]],
+    inputs: Mapping[int, Broadcast],
     reported_objective: Mapping[int, float],
     gammas: Mapping[int, np.ndarray],
     index: Mapping[int, np.ndarray],
