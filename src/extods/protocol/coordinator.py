@@ -11,7 +11,11 @@ clock sync; dD and dU come from the per-agent NTP-style offset estimate. An upda
 LU) only if it arrives for the open iteration before the window closes; a late one is measured and
 reported but not used, so the area's previous gamma stands in. Convergence is declared only in an
 iteration where every area's update was on time and solved. An iteration that never got an
-update from an area is counted lost once a newer update from it arrives, or at the end.
+update from an area is counted lost once a newer update from it arrives, or at the end; every
+(area, k) gets exactly one outcome. Every update is checked first (``protocol/verify.py``, with
+bounds built outside this package): an implausible one is dropped and treated as late, and an area
+that keeps sending them ends the run. At the end the coordinator's own solves audit the result
+before it may be called converged.
 
 ``now`` is the driver's monotonic clock; wall stamps are ``now + wall_minus_mono_s``.
 """
