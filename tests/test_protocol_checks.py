@@ -274,7 +274,16 @@ def test_bad_thresholds_on_the_command_line_are_usage_errors(threshold, capsys, 
 
     assert main(["sim", "--config", str(DEFAULT), "--threshold", threshold, "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err
-    assert "threshold_s must be" in err and len(err.strip().splitlines()) == 1
+    assert "--threshold: " in err and "threshold_s must be" in err and len(err.strip().splitlines()) == 1
+    # the same value in a config file's [policy] (TOML has nan and inf) names the file
+    text = DEFAULT.read_text(encoding="utf-8")
+    text = text.replace('name = "wait-all"', f'name = "static"\nthreshold_s = {threshold}')
+    text = text.replace('"../feeders/', f'"{DEFAULT.parent.parent / "feeders"}/')
+    config = tmp_path / "case.toml"
+    config.write_text(text, encoding="utf-8")
+    assert main(["sim", "--config", str(config), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert f"{config}: [policy]: " in err and "threshold_s must be" in err and len(err.strip().splitlines()) == 1
 
 
 def _rebroadcast_times(policy, mode: str) -> list[float]:

@@ -40,7 +40,9 @@ def policy_from_args(cfg: CaseConfig, args: argparse.Namespace):  # -> Threshold
             params["fit_file"] = str(cfg.resolve(str(params["fit_file"])))
         return make_policy(name, **params)
     except (ValueError, TypeError) as exc:
-        raise usage_error(f"policy: {exc}") from None
+        where = "--policy" if args.policy else "--threshold" if args.threshold is not None else \
+            f"{cfg.source_path or 'config'}: [policy]"
+        raise usage_error(f"{where}: {exc}") from None
 
 
 def load_impairment_arg(path: str | None, cfg: CaseConfig | None = None):  # -> Impairment
