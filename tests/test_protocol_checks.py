@@ -307,6 +307,18 @@ def test_rebroadcast_setting_decides_who_resends_an_overdue_broadcast():
     assert _rebroadcast_times(make_policy("wait-all"), "never") == []
 
 
+def test_summary_reports_the_rebroadcast_setting_and_whether_it_applied():
+    from extods.results.summary import build_summary
+
+    for policy, mode, applied in ((make_policy("static", threshold_s=0.2), "wait-all", False),
+                                  (make_policy("static", threshold_s=0.2), "always", True),
+                                  (make_policy("wait-all"), "never", False)):
+        d = start(policy, settings=CoordinatorSettings(rebroadcast=mode))
+        summary = build_summary(mode="sim", machine=d.machine, total_time_s=0.0, t_cc_s=[], area_sizes={},
+                                centralized_objective=None)
+        assert (summary["rebroadcast"], summary["rebroadcasting"]) == (mode, applied)
+
+
 def test_unknown_rebroadcast_mode_is_refused():
     with pytest.raises(ValueError, match="rebroadcast 'sometimes'"):
         CoordinatorMachine(payloads={}, pv_phases={}, consensus=ConsensusState.start(INDEX, 50.0, TAU0),
@@ -375,6 +387,7 @@ def test_case_bounds_hold_a_clean_run_and_not_the_insider_values(case):
     sim.coordinator.on_message = spy  # type: ignore[method-assign]
     summary = sim.run()
     assert summary["converged"] and all(a["implausible"] == 0 for a in summary["areas"])
+    assert summary["rebroadcast"] == "wait-all" and summary["rebroadcasting"] is True
     assert summary["final_check"]["agrees"] and summary["objective_source"] == "recomputed"
     assert summary["v_min_pu"] >= 0.95 - 1e-6 and summary["v_max_pu"] <= 1.05 + 1e-6
     # the recomputed power flow and the agents' sum differ only by ADMM's accuracy
