@@ -521,3 +521,23 @@ extra_delay_s = 0.1
     for log in sorted((out / "logs").glob("agent-*.log")):
         found = re.findall(r"impairment schedules count from wall time ([0-9.]+)", log.read_text())
         assert found and float(found[0]) == pytest.approx(origin, abs=1e-6), log.name
+
+
+def test_the_rebroadcast_setting_comes_from_the_config_for_sim_and_live(tmp_path):
+    from extods.case import prepare_case
+    from extods.config import ConfigError, load_config
+    from extods.net.coordinator import make_machine
+    from extods.sim.runner import Simulation
+    from test_sim import DEFAULT
+
+    text = DEFAULT.read_text(encoding="utf-8").replace('"../feeders/', f'"{DEFAULT.parent.parent / "feeders"}/')
+    config = tmp_path / "case.toml"
+    config.write_text(text + '\n[protocol]\nrebroadcast = "always"\n', encoding="utf-8")
+    case = prepare_case(load_config(config))
+    policy = make_policy("static", threshold_s=0.2)
+    assert Simulation(case, policy).coordinator.rebroadcasting
+    assert make_machine(case, make_policy("static", threshold_s=0.2)).rebroadcasting
+    config.write_text(text + '\n[protocol]\nrebroadcast = "sometimes"\n', encoding="utf-8")
+    with pytest.raises(ConfigError, match=r"protocol\.rebroadcast") as err:
+        load_config(config)
+    assert len(str(err.value).splitlines()) == 1 and str(config) in str(err.value)
