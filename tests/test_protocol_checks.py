@@ -541,3 +541,18 @@ def test_the_rebroadcast_setting_comes_from_the_config_for_sim_and_live(tmp_path
     with pytest.raises(ConfigError, match=r"protocol\.rebroadcast") as err:
         load_config(config)
     assert len(str(err.value).splitlines()) == 1 and str(config) in str(err.value)
+
+
+def test_verify_settings_come_from_the_config(case):
+    from extods.checks import build_verifier
+
+    cfg = case.config.model_copy(deep=True)
+    cfg.verify.implausible_limit = 2
+    cfg.verify.v_margin_pu = 0.0
+    cfg.verify.audit_gamma_tol = 3e-4
+    changed = dataclasses.replace(case, config=cfg)
+    v = build_verifier(changed)
+    assert v.settings.implausible_limit == 2 and v.settings.audit_gamma_tol == 3e-4
+    owned_w = [v.limits[a].shared_hi[i] for a in v.limits for i in range(len(v.limits[a].shared_hi))
+               if v.limits[a].shared_hi[i] < 10]
+    assert owned_w and max(owned_w) == pytest.approx(1.05**2)  # the band itself, no margin
