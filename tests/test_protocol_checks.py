@@ -556,3 +556,23 @@ def test_verify_settings_come_from_the_config(case):
     owned_w = [v.limits[a].shared_hi[i] for a in v.limits for i in range(len(v.limits[a].shared_hi))
                if v.limits[a].shared_hi[i] < 10]
     assert owned_w and max(owned_w) == pytest.approx(1.05**2)  # the band itself, no margin
+
+
+@pytest.mark.slow
+def test_extods_coordinator_prints_the_origin_its_agents_need(tmp_path):
+    import re
+
+    from test_live import Live, summary_of, wait_for, write_case, write_impairment
+
+    config = write_case(tmp_path, register_timeout_s=1.0)
+    imp = write_impairment(tmp_path, "[[schedule]]\nstart_s = 10.0\nduration_s = 1.0\nextra_delay_s = 0.1\n")
+    live = Live(tmp_path)
+    try:
+        live.make_keys(config)
+        coordinator, _port = live.coordinator(config, tmp_path / "out", "--impairment", str(imp))
+        wait_for(lambda: coordinator.poll() is not None, 60, "the registration timeout", children=[coordinator])
+        printed = re.findall(r"start agents with --impairment-origin ([0-9.]+)", coordinator.log_text())
+        assert printed and float(printed[0]) == pytest.approx(summary_of(tmp_path / "out")["schedule_origin_wall_s"],
+                                                              abs=1e-6)
+    finally:
+        live.close()

@@ -140,6 +140,9 @@ def cmd_coordinator(args: argparse.Namespace) -> int:
         h, p = node.address
         print(f"{PROG}: listening on udp {h}:{p}; waiting for area(s) {', '.join(map(str, areas))} "
               f"(registration timeout {cfg.network.register_timeout_s:g} s)", flush=True)
+        if setup.impairment is not None and setup.impairment.schedules:
+            print(f"{PROG}: impairment schedules count from wall time {node.schedule_origin_wall_s:.6f}; "
+                  f"start agents with --impairment-origin {node.schedule_origin_wall_s:.6f}", flush=True)
 
     summary = run_live(setup, keys, host=host, port=port, out=out, quiet=args.quiet, on_listening=on_listening)
     return report(summary, out, PROG)
