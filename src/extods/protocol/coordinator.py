@@ -112,6 +112,7 @@ class AreaSession:
     implausible: int = 0  # updates dropped by the verifier
     implausible_run: int = 0  # ... in a row (a plausible update resets it)
     used_input: Broadcast | None = None  # the broadcast the last used update answered (for the final audit)
+    used_gamma: np.ndarray = field(default_factory=lambda: np.zeros(0))  # ... and the gamma it reported
 
 
 @dataclass(frozen=True)
@@ -418,6 +419,7 @@ class CoordinatorMachine:
             s.objective = msg.objective
             s.pv = np.array(msg.pv)
             s.used_input = self._broadcasts[area]
+            s.used_gamma = np.array(msg.gamma, dtype=float)
         elif problem is None:
             s.failed += 1
             self.counters["solve_failed"] += 1
@@ -484,7 +486,8 @@ class CoordinatorMachine:
         try:
             return final_check(recompute, {a: s.pv for a, s in self.areas.items()},
                                {a: s.used_input for a, s in self.areas.items() if s.used_input is not None},
-                               {a: s.objective for a, s in self.areas.items()}, self.consensus.gammas,
+                               {a: s.objective for a, s in self.areas.items()},
+                               {a: s.used_gamma for a, s in self.areas.items()},
                                self.consensus.index, self.verifier.settings, self.verifier.limits)
         except Exception:  # the coordinator's own model failed: no check, and no "converged" either
             self.counters["final_check_failed"] += 1

@@ -197,7 +197,10 @@ def final_check(
     settings: VerifySettings,
     limits: Mapping[int, AreaLimits] | None = None,
 ) -> FinalReport:
-    """Recompute at the end and compare with every area's last used update (objective, gamma, setpoints)."""
+    """Recompute at the end and compare with every area's last used update (objective, gamma, setpoints).
+
+    ``gammas``, ``reported_objective`` and ``setpoints``: what each area's last used update reported.
+    """
     r = recompute(setpoints, inputs)
     total = float(sum(r.objective_by_area.values()))
     diffs: dict[int, dict[str, float]] = {}
