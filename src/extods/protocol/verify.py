@@ -5,9 +5,10 @@ defences, both driven by plain numbers built outside ``protocol/`` from the coor
 the case (``extods.checks``), so that this module needs no power-system code:
 
 - ``check_update``: before an update is used it must be finite, of the right length, its shared
-  values inside physical bounds of the area (``AreaLimits``), its objective inside [0, a bound] and
-  its PV setpoints inside every unit's capability (0 <= p <= p_avail, p^2 + q^2 <= s^2, up to a
-  tolerance). A failing update is dropped and counted ``implausible``.
+  values inside the area's bounds (``AreaLimits``: physical where the area's QP bounds them, an
+  overflow guard where it leaves them free), its objective inside [0, a bound] and its PV setpoints
+  inside every unit's capability (0 <= p <= p_avail, p^2 + q^2 <= s^2, up to a tolerance). A failing
+  update is dropped and counted ``implausible``.
 - ``final_check``: at the end the coordinator computes, with its own copy of the model
   (``Recompute``, injected), the whole feeder's power flow at the final setpoints (the objective and
   voltage band it reports) and every area's problem solved again at the (tau, lambda) that area's last
