@@ -16,6 +16,7 @@ import argparse
 import asyncio
 import contextlib
 import logging
+import math
 import signal
 import sys
 from collections.abc import Sequence
@@ -56,6 +57,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="seconds between Hellos while unregistered (default 1)")
     p.add_argument("--silence", type=float, default=10.0, metavar="S",
                    help="say Hello again after S seconds without a word from the coordinator (default 10)")
+    p.add_argument("--impairment-origin", type=float, metavar="UNIX_S",
+                   help="wall time (seconds since the epoch) the impairment's schedules count from, e.g. the "
+                        "coordinator's start (extods run passes it; default: this agent's start)")
     p.add_argument("--no-answer-log", type=float, default=60.0, metavar="S",
                    help="after S seconds of Hellos without an answer log 'no answer from HOST:PORT', then every "
                         "S seconds (default 60)")
@@ -80,6 +84,9 @@ def _agent_from_args(args: argparse.Namespace):  # -> LiveAgent
         value = getattr(args, name)
         if not value > 0:
             raise AgentUsageError(f"--{name.replace('_', '-')} {value}: must be > 0")
+    origin = args.impairment_origin
+    if origin is not None and not (math.isfinite(origin) and origin >= 0):
+        raise AgentUsageError(f"--impairment-origin {origin}: must be a finite wall time in seconds >= 0")
     try:
         coordinator = parse_address(args.coordinator)
     except ValueError as exc:
@@ -108,7 +115,7 @@ def _agent_from_args(args: argparse.Namespace):  # -> LiveAgent
     hook = CsvSetpointHook(args.setpoints_out, log_fn=registered_or_log)
     return LiveAgent(args.area, key, coordinator, impairment=impairment, seed=args.seed, hook=hook, stay=args.stay,
                      hello_interval_s=args.hello_interval, silence_s=args.silence,
-                     no_answer_log_s=args.no_answer_log, log_fn=registered_or_log)
+                     no_answer_log_s=args.no_answer_log, log_fn=registered_or_log, schedule_origin_wall_s=origin)
 
 
 # exit status after a signal: SIGTERM is the service manager's normal stop (0); Ctrl-C and SIGHUP as a shell's

@@ -33,6 +33,7 @@ def agent_command(
     hello_interval_s: float | None = None,
     silence_s: float | None = None,
     no_answer_log_s: float | None = None,
+    impairment_origin_wall_s: float | None = None,
     exit_with_parent: bool = True,
     python: str = sys.executable,
 ) -> list[str]:
@@ -57,6 +58,8 @@ def agent_command(
         cmd += ["--silence", f"{silence_s:g}"]
     if no_answer_log_s is not None:
         cmd += ["--no-answer-log", f"{no_answer_log_s:g}"]
+    if impairment_origin_wall_s is not None:
+        cmd += ["--impairment-origin", f"{impairment_origin_wall_s:.6f}"]
     if exit_with_parent:
         cmd += ["--exit-with-parent", str(os.getpid())]
     return cmd
