@@ -133,9 +133,26 @@ def test_transformers_keep_nameplate_and_impedance_on_the_to_side(small: Feeder)
     assert (sub.transformer.conn_from, sub.transformer.conn_to) == ("delta", "wye")
 
 
-def test_delta_wye_is_announced(small_master: Path) -> None:
-    _, messages = _import_warnings(small_master, open_switches=["tie"])
-    assert any(re.search(r"sub is delta-wye.*30 degree", m) for m in messages)
+def test_delta_wye_shift_is_in_the_coupling(small: Feeder, small_master: Path) -> None:
+    """The substation's 30 degree shift is held by its coupling matrix and matches OpenDSS's solved angles."""
+    from opendssdirect import dss
+
+    from extods.feeder.phasing import nominal_angles
+
+    sub = next(b for b in small.branches if b.name == "sub")
+    assert sub.coupling is not None and not sub.taps
+    angles = nominal_angles(small)
+    ctx = dss.NewContext()
+    ctx.Basic.AllowChangeDir(False)
+    ctx.Text.Command(f'Compile "{small_master}"')
+    ctx.Text.Command("Open Line.tie 1")
+    ctx.Solution.Solve()
+    ctx.Circuit.SetActiveBus("b1")
+    engine_deg = ctx.Bus.puVmagAngle()[1::2]
+    for phase, deg in zip("abc", engine_deg, strict=True):
+        ours = math.degrees(angles[("b1", phase)])
+        assert abs((ours - deg + 180) % 360 - 180) < 2.0, (phase, ours, deg)
+    assert abs(math.degrees(angles[("b1", "a")])) == pytest.approx(30, abs=1e-6)
 
 
 def test_open_switches_and_the_island_behind_one(small: Feeder, small_master: Path) -> None:
@@ -191,7 +208,7 @@ def test_meshed_ring_names_its_buses(tmp_path: Path) -> None:
         ("New Storage.bat bus1=b3 phases=3 kV=4.16 kWrated=100 kWhrated=400", r"storage\.bat: .*no storage"),
         (
             "New Transformer.t3 phases=3 windings=3 buses=[b9 x1 x2] kvs=[4.16 0.48 0.48] kvas=[100 100 100]",
-            r"transformer\.t3: has 3 windings",
+            r"transformer\.t3: its windings reach 3 buses",
         ),
         ("New Reactor.r1 bus1=b9 bus2=x9 phases=3 R=0.1 X=1", r"reactor\.r1"),
         ("New Load.odd bus1=b9.1.4 phases=1 kV=2.4 kW=10", r"load\.odd: .*neutral on node 4"),

@@ -16,7 +16,8 @@ import re
 from collections.abc import Mapping
 from pathlib import Path
 
-from extods.feeder.model import PHASE_INDEX, Branch, Feeder, Load
+from extods.feeder.model import PHASE_INDEX, Branch, Feeder, Load, TransformerUnit
+from extods.feeder.phasing import leg_voltage_pu, nominal_angles
 
 SQRT3 = math.sqrt(3.0)
 #: The frequency the export writes and converts susceptance (b_us) to capacitance (cmatrix) at.
@@ -131,8 +132,9 @@ def export_dss(
                 if br.kind == "regulator":
                     controls.append(f"New RegControl.{unit} transformer={unit} winding=2 enabled=no")
     out += ["", "! loads"]
+    angles = nominal_angles(feeder)
     for load in feeder.loads:
-        out += _load(load, base_kv[load.bus])
+        out += _load(load, base_kv[load.bus], angles)
     out += ["", "! capacitors"]
     for cap in feeder.capacitors:
         kv_ll = base_kv[cap.bus]
@@ -256,6 +258,8 @@ def _transformer(br: Branch, base_kv: Mapping[str, float]) -> list[tuple[str, st
             f"%rs=[{_num(r_percent / 2)} {_num(r_percent / 2)}] xhl={_num(x_percent)} {fixed}"
         )
 
+    if xf is not None and xf.units:
+        return [_unit(br, u) for u in xf.units]
     if xf is None:
         # no nameplate: single-phase wye units at the bus base voltages, impedance from r_ohm / x_ohm
         kva_unit = 1000.0
@@ -291,11 +295,31 @@ def _transformer(br: Branch, base_kv: Mapping[str, float]) -> list[tuple[str, st
     ]
 
 
+def _unit(br: Branch, unit: TransformerUnit) -> tuple[str, str]:
+    """An OpenDSS transformer unit exactly as the importer read it (nodes, connections, windings, taps)."""
+    buses = " ".join(
+        f"{br.from_bus if w.end == 'from' else br.to_bus}.{'.'.join(str(n) for n in w.nodes)}" for w in unit.windings
+    )
+    x_names = ("xhl",) if len(unit.windings) == 2 else ("xhl", "xht", "xlt")
+    reactances = " ".join(f"{k}={_num(v)}" for k, v in zip(x_names, unit.x_percent, strict=True))
+
+    def listed(values: list[float]) -> str:
+        return "[" + " ".join(_num(v) for v in values) + "]"
+
+    return unit.name, (
+        f"New Transformer.{unit.name} phases={unit.phases} windings={len(unit.windings)} buses=[{buses}] "
+        f"conns=[{' '.join(w.conn for w in unit.windings)}] kvs={listed([w.kv for w in unit.windings])} "
+        f"kvas={listed([w.kva for w in unit.windings])} %rs={listed([w.r_percent for w in unit.windings])} "
+        f"taps={listed([w.tap for w in unit.windings])} {reactances} maxtap=1.5 mintap=0.5 %noloadloss=0 %imag=0 "
+        f"ppm_antifloat={_num(unit.ppm_antifloat)}"
+    )
+
+
 _MODEL_CODE = {"constant_power": 1, "constant_impedance": 2, "constant_current": 5}
 _LEG_NODES = {("a", "b"): "1.2", ("b", "c"): "2.3", ("c", "a"): "3.1", ("a", "c"): "1.3"}
 
 
-def _load(load: Load, kv_ll: float) -> list[str]:
+def _load(load: Load, kv_ll: float, angles: Mapping[tuple[str, str], float] | None = None) -> list[str]:
     """One OpenDSS load if every phase (leg) has the same power, else one single-phase load per entry."""
     model = _MODEL_CODE[load.model]
     n = len(load.phases)
@@ -321,9 +345,13 @@ def _load(load: Load, kv_ll: float) -> list[str]:
     lines = []
     for leg, kw, kvar in zip(legs, load.kw, load.kvar, strict=True):
         name = load.name if len(legs) == 1 else f"{load.name}_{''.join(leg)}"
+        # the leg's voltage at 1 pu: kv_ll on a three-phase bus, twice the phase voltage on a split-phase one
+        kv = kv_ll
+        if angles is not None:
+            kv = leg_voltage_pu(angles[(load.bus, leg[0])], angles[(load.bus, leg[1])]) * kv_ll / SQRT3
         lines.append(
             f"New Load.{name} bus1={load.bus}.{_LEG_NODES[tuple(leg)]} phases=1 conn=delta model={model} "
-            f"kV={_num(kv_ll)} kW={_num(kw)} kvar={_num(kvar)}"
+            f"kV={_num(kv)} kW={_num(kw)} kvar={_num(kvar)}"
         )
     return lines
 

@@ -29,6 +29,7 @@ import numpy as np
 from pydantic import ValidationError
 
 from extods.feeder.dss_solve import MAX_CONTROL_ITER, dss_call, dss_engine
+from extods.feeder.dss_transformers import CoupledBank, bank_name, coupled_branch, is_plain, merge_banks, read_unit
 from extods.feeder.model import (
     PHASE_INDEX,
     PHASES,
@@ -97,6 +98,7 @@ class _RawBranch:
     unit_phases: int = 0  # phases of the OpenDSS transformer object(s)
     taps: dict[str, float] = field(default_factory=dict)  # per phase: winding-2 tap / winding-1 tap
     members: list[str] = field(default_factory=list)
+    coupled: CoupledBank | None = None  # a transformer held as an admittance (dss_transformers)
 
 
 @dataclass
@@ -114,6 +116,7 @@ class _Raw:
     loads: list[Load] = field(default_factory=list)
     capacitors: list[Capacitor] = field(default_factory=list)
     pvs: list[PVUnit] = field(default_factory=list)
+    coupled: list[CoupledBank] = field(default_factory=list)
 
 
 def _bus_of(spec: str) -> str:
@@ -353,6 +356,11 @@ class _Reader:
         dss = self.dss
         element = f"transformer.{elem}"
         dss.Transformers.Name(elem)
+        if not is_plain(dss, _terminals(dss)):
+            if regulated:
+                raise self.error(element, "a RegControl on a transformer other than wye-wye is not supported")
+            self.raw.coupled.append(read_unit(dss, elem, lambda msg: self.error(element, msg)))
+            return
         nw = dss.Transformers.NumWindings()
         if nw != 2:
             raise self.error(element, f"has {nw} windings; only two-winding transformers are supported")
@@ -597,6 +605,11 @@ def _check_parallel(raw: _Raw, branches: list[_RawBranch]) -> None:
 
 def _build(raw: _Raw, name: str) -> Feeder:
     branches = _merge_banks(raw)
+    for bank in merge_banks(raw.coupled, _common_name):
+        branches.append(
+            _RawBranch(name=bank_name(bank), bus1=bank.buses[0], bus2=bank.buses[1], phases=[], kind="transformer",
+                       coupled=bank, members=bank.names)
+        )
     _check_parallel(raw, branches)
     graph = nx.Graph()
     graph.add_nodes_from(raw.bus_phases)
@@ -682,6 +695,10 @@ def _build(raw: _Raw, name: str) -> Feeder:
 def _to_branch(raw: _Raw, br: _RawBranch, forward: bool) -> Branch:
     """The format's Branch for ``br``, oriented bus1 -> bus2 if ``forward`` else bus2 -> bus1."""
     from_bus, to_bus = (br.bus1, br.bus2) if forward else (br.bus2, br.bus1)
+    if br.coupled is not None:
+        names = ", ".join(f"transformer.{n}" for n in br.coupled.names[-len(br.coupled.units):])
+        return coupled_branch(br.coupled, from_bus, to_bus, raw.bus_kv_ln,
+                              lambda msg: DssImportError(f"{raw.master}: {names}: {msg}"))
     if br.w1 is None:  # line or switch
         assert br.z_ohm is not None and br.b_s is not None
         b_us = br.b_s * 1e6

@@ -28,7 +28,9 @@ from extods.validation import describe_validation_error
 Phase = Literal["a", "b", "c"]
 PHASES: tuple[Phase, Phase, Phase] = ("a", "b", "c")
 PHASE_INDEX: dict[str, int] = {"a": 0, "b": 1, "c": 2}
-FORMAT_VERSION = 1
+#: the version save_feeder writes when a feeder needs version-2 fields (``FORMAT_VERSIONS`` all load)
+FORMAT_VERSION = 2
+FORMAT_VERSIONS = (1, 2)
 
 Matrix3 = Annotated[list[Annotated[list[float], Field(min_length=3, max_length=3)]], Field(min_length=3, max_length=3)]
 
@@ -76,6 +78,44 @@ class TransformerData(_Strict):
     conn_to: Literal["wye", "delta"] = "wye"
     r_percent: float = Field(ge=0, description="total series resistance, % on the transformer's own base")
     x_percent: float = Field(ge=0, description="leakage reactance from-to, % on the transformer's own base")
+    units: list[TransformerUnit] | None = Field(
+        None, description="the OpenDSS units as the engine has them (version 2; export writes these when present)"
+    )
+
+
+class TransformerWinding(_Strict):
+    """One winding of an OpenDSS transformer unit, as the engine states it (format version 2)."""
+
+    end: Literal["from", "to"] = Field(description="the branch end whose bus this winding connects")
+    nodes: list[int] = Field(min_length=1, description="OpenDSS node per conductor (0 = ground), e.g. [1, 0]")
+    conn: Literal["wye", "delta"] = "wye"
+    kv: float = Field(gt=0, description="rated winding voltage, kV as OpenDSS states it")
+    kva: float = Field(gt=0)
+    r_percent: float = Field(ge=0)
+    tap: float = Field(1.0, gt=0)
+
+
+class TransformerUnit(_Strict):
+    """One OpenDSS transformer of a branch: kept so the export rebuilds the exact connection (version 2).
+
+    ``x_percent`` is ``[xhl]`` for two windings and ``[xhl, xht, xlt]`` for three.
+    """
+
+    name: str
+    phases: int = Field(ge=1, le=3)
+    windings: list[TransformerWinding] = Field(min_length=2, max_length=3)
+    x_percent: list[float] = Field(min_length=1, max_length=3)
+    ppm_antifloat: float = Field(1.0, ge=0)
+
+    @model_validator(mode="after")
+    def _sizes(self) -> TransformerUnit:
+        want = 1 if len(self.windings) == 2 else 3
+        if len(self.x_percent) != want:
+            raise ValueError(f"x_percent has {len(self.x_percent)} values, {len(self.windings)} windings need {want}")
+        for w in self.windings:
+            if len(w.nodes) != self.phases + 1 and not (w.conn == "delta" and len(w.nodes) == self.phases):
+                raise ValueError(f"a winding on {self.phases} phase(s) lists {len(w.nodes)} nodes ({w.nodes})")
+        return self
 
 
 BranchKind = Literal["line", "switch", "regulator", "transformer"]
@@ -95,11 +135,37 @@ class Branch(_Strict):
         None, description="fixed to/from voltage ratio per phase (regulators, off-nominal transformers), 1.0 = neutral"
     )
     transformer: TransformerData | None = None
+    from_phases: list[Phase] | None = Field(
+        None, description="phases at from_bus when they differ from ``phases`` (those at to_bus); version 2"
+    )
+    coupling: list[list[float]] | None = Field(
+        None,
+        description="ideal voltage relation V_to = N V_from in pu, rows ``phases``, columns ``from_phases``; version 2",
+    )
 
     _phases = field_validator("phases")(_check_phases)
 
+    @field_validator("from_phases")
+    @classmethod
+    def _from_phases(cls, v: list[str] | None) -> list[str] | None:
+        return None if v is None else _check_phases(v)
+
+    def phases_from(self) -> list[str]:
+        """The phases at the from bus (``from_phases``, else ``phases``)."""
+        return list(self.from_phases) if self.from_phases is not None else list(self.phases)
+
     @model_validator(mode="after")
     def _kind_fields(self) -> Branch:
+        if self.coupling is not None:
+            if self.kind != "transformer":
+                raise ValueError("only a transformer has a coupling matrix")
+            cols = len(self.phases_from())
+            if len(self.coupling) != len(self.phases) or any(len(r) != cols for r in self.coupling):
+                raise ValueError(f"coupling must be {len(self.phases)}x{cols} (phases x from_phases)")
+            if self.taps:
+                raise ValueError("a transformer with a coupling holds its ratio there, not in taps")
+        elif self.from_phases is not None and self.from_phases != self.phases:
+            raise ValueError("from_phases differ from phases: a coupling matrix must say how they connect")
         if self.kind == "regulator":
             if not self.taps:
                 raise ValueError("a regulator needs taps")
@@ -178,7 +244,7 @@ class PVUnit(_Strict):
 class Feeder(_Strict):
     """A whole radial feeder. Element names are unique within their kind."""
 
-    format_version: Literal[1] = FORMAT_VERSION
+    format_version: Literal[1, 2] = FORMAT_VERSION
     name: str
     s_base_mva: float = Field(1.0, gt=0)
     source: Source
@@ -202,12 +268,14 @@ class Feeder(_Strict):
                 dup = next(n for n in names if names.count(n) > 1)
                 raise ValueError(f"{kind}: name {dup!r} repeats")
         for i, br in enumerate(self.branches):
-            for end in ("from_bus", "to_bus"):
+            for end, field, phases in (("from_bus", "from_phases", br.phases_from()), ("to_bus", "phases", br.phases)):
                 bus = getattr(br, end)
                 if bus not in bus_phases:
                     raise ValueError(f"branches.{i}.{end}: unknown bus {bus!r}")
-                if not set(br.phases) <= bus_phases[bus]:
-                    raise ValueError(f"branches.{i}.phases: {br.phases} not all on bus {bus!r}")
+                if not set(phases) <= bus_phases[bus]:
+                    raise ValueError(f"branches.{i}.{field}: {phases} not all on bus {bus!r}")
+            if self.format_version < 2 and _uses_version_2(br):
+                raise ValueError(f"branches.{i}: from_phases, coupling and transformer units need format_version 2")
         for kind, items in (("loads", self.loads), ("capacitors", self.capacitors), ("pvs", self.pvs)):
             for i, el in enumerate(items):
                 if el.bus not in bus_phases:
@@ -228,6 +296,15 @@ class Feeder(_Strict):
         return Feeder.model_validate({**self.model_dump(), "pvs": [p.model_dump() for p in pvs]})
 
 
+def _uses_version_2(br: Branch) -> bool:
+    return br.from_phases is not None or br.coupling is not None or bool(br.transformer and br.transformer.units)
+
+
+def required_version(feeder: Feeder) -> int:
+    """The oldest format version that holds ``feeder`` (1 unless a branch uses a version-2 field)."""
+    return 2 if any(_uses_version_2(br) for br in feeder.branches) else 1
+
+
 def load_feeder(path: str | Path) -> Feeder:
     """Read a feeder JSON file; any problem raises FeederFormatError with one line naming file and field."""
     path = Path(path)
@@ -239,9 +316,10 @@ def load_feeder(path: str | Path) -> Feeder:
         data = json.loads(text)
     except json.JSONDecodeError as exc:
         raise FeederFormatError(f"{path}: not JSON: {exc.msg} at line {exc.lineno} column {exc.colno}") from None
-    if isinstance(data, dict) and data.get("format_version", FORMAT_VERSION) != FORMAT_VERSION:
+    if isinstance(data, dict) and data.get("format_version", FORMAT_VERSION) not in FORMAT_VERSIONS:
         raise FeederFormatError(
-            f"{path}: format_version: this extods reads version {FORMAT_VERSION} (value {data.get('format_version')!r})"
+            f"{path}: format_version: this extods reads versions {', '.join(map(str, FORMAT_VERSIONS))} "
+            f"(value {data.get('format_version')!r})"
         )
     try:
         return Feeder.model_validate(data)
@@ -250,7 +328,19 @@ def load_feeder(path: str | Path) -> Feeder:
 
 
 def save_feeder(feeder: Feeder, path: str | Path) -> None:
-    """Write a feeder as indented JSON (stable key order, so diffs of regenerated files stay small)."""
+    """Write a feeder as indented JSON (stable key order, so diffs of regenerated files stay small).
+
+    The file states the oldest format version that holds it, and leaves out version-2 fields that are
+    unset, so a feeder without them is a version-1 file older readers still load.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(feeder.model_dump(mode="json"), indent=1) + "\n", encoding="utf-8")
+    data = feeder.model_dump(mode="json")
+    data["format_version"] = required_version(feeder)
+    for br in data["branches"]:
+        for key in ("from_phases", "coupling"):
+            if br.get(key) is None:
+                br.pop(key, None)
+        if br.get("transformer") and br["transformer"].get("units") is None:
+            br["transformer"].pop("units", None)
+    path.write_text(json.dumps(data, indent=1) + "\n", encoding="utf-8")

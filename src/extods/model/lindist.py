@@ -26,14 +26,12 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from extods.feeder.model import PHASE_INDEX, PHASES, Branch, Feeder
+from extods.feeder.phasing import coupled_phasors, leg_shares, nominal_angles
 
 SQRT3 = float(np.sqrt(3.0))
 _A = np.exp(2j * np.pi / 3)
 #: phase-shift operator of DESIGN.md section 2, rows and columns in phase order a, b, c
 GAMMA = np.array([[1, _A, _A**2], [_A**2, 1, _A], [_A, _A**2, 1]])
-#: a delta leg x-y draws S/sqrt3 at -30 degrees on x and at +30 degrees on y (balanced voltages)
-_DELTA_FROM = np.exp(-1j * np.pi / 6) / SQRT3
-_DELTA_TO = np.exp(1j * np.pi / 6) / SQRT3
 
 Node = tuple[str, str]  # (bus, phase)
 
@@ -45,21 +43,57 @@ def impedance_pu(feeder: Feeder, branch: Branch) -> np.ndarray:
     return (np.asarray(branch.r_ohm) + 1j * np.asarray(branch.x_ohm)) / z_base_ohm
 
 
-def drop_matrices(z_pu: np.ndarray, phases: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
-    """M_P, M_Q of w_j = w_i - M_P P - M_Q Q restricted to ``phases``."""
+def drop_matrices(
+    z_pu: np.ndarray, phases: Sequence[str], angles_rad: Sequence[float] | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """M_P, M_Q of w_j = w_i - M_P P - M_Q Q restricted to ``phases``.
+
+    ``angles_rad`` are the nominal angles of those phases at the to bus (default 0, -120, +120 degrees):
+    Gamma[s, t] = exp(j (theta_s - theta_t)), so a split-phase secondary (legs 180 degrees apart) gets its
+    own operator.
+    """
     idx = [PHASE_INDEX[p] for p in phases]
-    prod = (GAMMA * np.conj(z_pu))[np.ix_(idx, idx)]
+    if angles_rad is None:
+        gamma = GAMMA[np.ix_(idx, idx)]
+    else:
+        e = np.exp(1j * np.asarray(angles_rad, dtype=float))
+        gamma = np.outer(e, np.conj(e))
+    prod = gamma * np.conj(z_pu[np.ix_(idx, idx)])
     return 2.0 * prod.real, -2.0 * prod.imag
 
 
-def nodal_load_pu(feeder: Feeder) -> dict[Node, complex]:
+def coupling_terms(br: Branch, angles: Mapping[Node, float]) -> tuple[np.ndarray, np.ndarray]:
+    """(alpha, share) of a coupled transformer, rows its to-phases s, columns its from-phases k.
+
+    ``w_s = sum_k alpha[s, k] w_k - drop`` linearises |sum_k N[s, k] V_k|^2 around the nominal angles, and
+    the to-side power S_s is drawn from the from-side phase k as ``share[s, k] S_s`` (the shares add to 1:
+    the ideal transformer is lossless). See docs/model.md.
+    """
+    from_phases = br.phases_from()
+    theta = np.array([angles[(br.from_bus, k)] for k in from_phases])
+    n = np.asarray(br.coupling, dtype=float)
+    u = np.array(list(coupled_phasors(br, dict(zip(from_phases, theta, strict=True))).values()))
+    e = n * np.exp(1j * theta)[None, :]
+    alpha = (e * np.conj(u)[:, None]).real
+    safe_u = np.where(np.abs(u) > 1e-12, u, 1.0)
+    share = e / safe_u[:, None]
+    return alpha, share
+
+
+def nodal_load_pu(feeder: Feeder, angles: Mapping[Node, float] | None = None) -> dict[Node, complex]:
     """Net constant load per node in pu (delta legs allocated to their two phases, see docs/model.md)."""
     s_base_kw = feeder.s_base_mva * 1000.0
+    if angles is None:
+        angles = nominal_angles(feeder)
     out: dict[Node, complex] = {}
     for load in feeder.loads:
         for leg, kw, kvar in zip(load.legs(), load.kw, load.kvar, strict=True):
             s = complex(kw, kvar) / s_base_kw
-            shares = [(leg[0], s)] if len(leg) == 1 else [(leg[0], s * _DELTA_FROM), (leg[1], s * _DELTA_TO)]
+            if len(leg) == 1:
+                shares = [(leg[0], s)]
+            else:
+                sx, sy = leg_shares(angles[(load.bus, leg[0])], angles[(load.bus, leg[1])])
+                shares = [(leg[0], s * sx), (leg[1], s * sy)]
             for phase, part in shares:
                 key = (load.bus, phase)
                 out[key] = out.get(key, 0j) + part
@@ -207,10 +241,21 @@ def build_model(
         rhs.append(b)
 
     # power balance at the to-bus of every flow branch whose to-bus is owned (ghost buses have none)
-    children: dict[str, list[Branch]] = {}
+    angles = nominal_angles(feeder)
+    coupled = {b.name: coupling_terms(b, angles) for b in flow_branches if b.coupling is not None}
+    # what each child branch draws from its from-bus phase k: (flow phase s, complex share of S_s)
+    draws: dict[Node, list[tuple[str, str, complex]]] = {}
     for b in drop_branches:
-        children.setdefault(b.from_bus, []).append(b)
-    load = nodal_load_pu(feeder)
+        if b.coupling is None:
+            for p in b.phases:
+                draws.setdefault((b.from_bus, p), []).append((b.name, p, 1.0 + 0j))
+        else:
+            share = coupled[b.name][1]
+            for c, k in enumerate(b.phases_from()):
+                for r, s_ph in enumerate(b.phases):
+                    if abs(share[r, c]) > 1e-12:
+                        draws.setdefault((b.from_bus, k), []).append((b.name, s_ph, complex(share[r, c])))
+    load = nodal_load_pu(feeder, angles)
     cap = capacitor_pu(feeder)
     pv_at: dict[Node, list[int]] = {}
     for i, ph in enumerate(pv_phases):
@@ -222,25 +267,40 @@ def build_model(
         for phase in br.phases:
             node = (br.to_bus, phase)
             s = load.get(node, 0j)
-            for part, off, pv_off, s_load in ((0, p_off, pvp_off, s.real), (1, q_off, pvq_off, s.imag)):
-                entries = [(off + flow_index[(br.name, phase)], 1.0)]
-                for child in children.get(br.to_bus, []):
-                    if phase in child.phases:
-                        entries.append((off + flow_index[(child.name, phase)], -1.0))
-                entries += [(pv_off + i, 1.0) for i in pv_at.get(node, [])]
-                if part == 1 and node in cap:
-                    entries.append((node_index[node], cap[node]))
-                add_row(entries, s_load)
+            own = flow_index[(br.name, phase)]
+            kids = draws.get(node, [])
+            # P_in = p_load + sum Re(share S_child) - p_pv; Q_in = q_load - q_cap w + sum Im(share S_child) - q_pv
+            entries = [(p_off + own, 1.0)]
+            for name, s_ph, sh in kids:
+                f = flow_index[(name, s_ph)]
+                entries += [(p_off + f, -sh.real), (q_off + f, sh.imag)]
+            entries += [(pvp_off + i, 1.0) for i in pv_at.get(node, [])]
+            add_row(entries, s.real)
+            entries = [(q_off + own, 1.0)]
+            for name, s_ph, sh in kids:
+                f = flow_index[(name, s_ph)]
+                entries += [(p_off + f, -sh.imag), (q_off + f, -sh.real)]
+            entries += [(pvq_off + i, 1.0) for i in pv_at.get(node, [])]
+            if node in cap:
+                entries.append((node_index[node], cap[node]))
+            add_row(entries, s.imag)
 
     # voltage drop over every branch with both ends modelled
     for br in drop_branches:
         z = impedance_pu(feeder, br)
         if br.kind == "switch":
             z = np.zeros_like(z)
-        m_p, m_q = drop_matrices(z, br.phases)
+        to_angles = [angles[(br.to_bus, p)] for p in br.phases]
+        m_p, m_q = drop_matrices(z, br.phases, to_angles)
         for a, phase in enumerate(br.phases):
-            ratio_sq = (br.taps or {}).get(phase, 1.0) ** 2  # regulators, and transformers off their nominal tap
-            entries = [(node_index[(br.to_bus, phase)], 1.0), (node_index[(br.from_bus, phase)], -ratio_sq)]
+            entries = [(node_index[(br.to_bus, phase)], 1.0)]
+            if br.coupling is not None:
+                alpha = coupled[br.name][0]
+                for c, k in enumerate(br.phases_from()):
+                    entries.append((node_index[(br.from_bus, k)], -float(alpha[a, c])))
+            else:
+                ratio_sq = (br.taps or {}).get(phase, 1.0) ** 2  # regulators, and transformers off their nominal tap
+                entries.append((node_index[(br.from_bus, phase)], -ratio_sq))
             for c, other in enumerate(br.phases):
                 entries.append((p_off + flow_index[(br.name, other)], m_p[a, c]))
                 entries.append((q_off + flow_index[(br.name, other)], m_q[a, c]))
