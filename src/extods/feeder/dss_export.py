@@ -29,7 +29,7 @@ SETPOINT_COLUMNS = ("pv", "bus", "phase", "p_kw", "q_kvar")
 
 Setpoints = dict[tuple[str, str], tuple[float, float]]
 
-_NAME_OK = re.compile(r"^[A-Za-z0-9_\-+#@$%:]+$")
+_NAME_OK = re.compile(r"^[A-Za-z0-9_\-+#@$%:()]+$")
 
 
 class DssExportError(ValueError):
@@ -64,7 +64,7 @@ def _check_names(feeder: Feeder) -> None:
         for name in names:
             if not _NAME_OK.match(name):
                 raise DssExportError(
-                    f"{kind} {name!r}: OpenDSS names may hold letters, digits and _-+#@$%: only"
+                    f"{kind} {name!r}: OpenDSS names may hold letters, digits and _-+#@$%:() only"
                 )
             if name.lower() in seen:
                 raise DssExportError(f"{kind} {name!r}: same OpenDSS name as {seen[name.lower()]!r} (case-blind)")

@@ -1,0 +1,164 @@
+"""Coupled transformers: centre-tapped split-phase units, delta-wye, floating wye, open-wye/open-delta banks.
+
+Each case (tests/xfmr_cases.py) is imported from OpenDSS, solved by LinDist3Flow and compared with
+OpenDSS's AC solution of the exported feeder; the export itself is compared with the original model.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from extods.feeder.dss_export import export_dss
+from extods.feeder.dss_import import DssImportError, DssImportWarning, import_dss
+from extods.feeder.dss_solve import dss_solution_of, solve_dss
+from extods.feeder.model import Feeder, FeederFormatError, load_feeder, save_feeder
+from extods.feeder.phasing import nominal_angles
+from extods.model.lindist import solve_powerflow
+from xfmr_cases import CASES, write_case
+
+REPO = Path(__file__).resolve().parents[1]
+#: LinDist3Flow against OpenDSS on these moderately loaded cases (measured: 1.5e-4 to 2.7e-3 pu)
+LINDIST_TOL_PU = 0.005
+ROUND_TRIP_TOL_PU = 1e-3
+
+
+def _import(master: Path) -> Feeder:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DssImportWarning)
+        return import_dss(master)
+
+
+@pytest.fixture(scope="module")
+def imported(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[Path, Feeder]]:
+    folder = tmp_path_factory.mktemp("xfmr")
+    out = {}
+    for name in CASES:
+        master = write_case(folder, name)
+        out[name] = (master, _import(master))
+    return out
+
+
+@pytest.mark.parametrize("name", sorted(CASES))
+def test_lindist3flow_matches_opendss(imported: dict[str, tuple[Path, Feeder]], name: str) -> None:
+    _, feeder = imported[name]
+    lin = solve_powerflow(feeder)
+    ac = dss_solution_of(feeder)
+    assert set(lin) == set(ac)
+    worst = max(abs(lin[k] - ac[k]) for k in lin)
+    print(f"{name}: LinDist3Flow vs OpenDSS max {worst:.5f} pu")
+    assert worst <= LINDIST_TOL_PU
+
+
+@pytest.mark.parametrize("name", sorted(CASES))
+def test_export_round_trip_matches_the_original(
+    imported: dict[str, tuple[Path, Feeder]], name: str, tmp_path: Path
+) -> None:
+    master, feeder = imported[name]
+    original = solve_dss(master)
+    exported = solve_dss(export_dss(feeder, tmp_path / "gen1"))
+    assert set(exported) == set(original)
+    assert max(abs(exported[k] - original[k]) for k in exported) <= ROUND_TRIP_TOL_PU
+    # the file survives save/load and a second import of the export gives the same branch couplings
+    save_feeder(feeder, tmp_path / "f.json")
+    assert json.loads((tmp_path / "f.json").read_text())["format_version"] == 2
+    again = _import(tmp_path / "gen1" / "master.dss")
+    by_name = {b.name: b for b in again.branches}
+    for br in feeder.branches:
+        if br.coupling is not None:
+            assert np.allclose(by_name[br.name].coupling, br.coupling, atol=1e-6)
+
+
+def test_centre_tapped_secondary_maps_legs_to_nodes_a_and_b(imported: dict[str, tuple[Path, Feeder]]) -> None:
+    master, feeder = imported["centre_tapped"]
+    br = {b.name: b for b in feeder.branches}
+    ct1 = br["ct1"]
+    # primary phase c; node 1 (phase a) in phase with it, node 2 (phase b) reversed
+    assert ct1.from_phases == ["c"] and ct1.phases == ["a", "b"]
+    assert np.allclose(ct1.coupling, [[1.0], [-1.0]], atol=2e-3)
+    assert {b.name: b.phases for b in feeder.buses}["h1"] == ["a", "b"]
+    assert feeder.bus("s1").base_kv == pytest.approx(0.12 * math.sqrt(3), rel=1e-3)
+    angles = nominal_angles(feeder)
+    assert math.degrees(angles[("s1", "a")]) == pytest.approx(120, abs=1e-6)
+    assert abs(math.degrees(angles[("s1", "b")])) == pytest.approx(60, abs=1e-6)
+    # the 240 V load is the leg a-b; the PV across both legs is split over them
+    ld = next(ld for ld in feeder.loads if ld.name == "h2ab")
+    assert ld.connection == "delta" and ld.phases == ["a", "b"]
+    pv = next(p for p in feeder.pvs if p.name == "pv3")
+    assert pv.phases == ["a", "b"]
+    # OpenDSS's solved angles agree with the nominal ones to within the drop
+    from opendssdirect import dss
+
+    ctx = dss.NewContext()
+    ctx.Basic.AllowChangeDir(False)
+    ctx.Text.Command(f'Compile "{master}"')
+    ctx.Solution.Solve()
+    ctx.Circuit.SetActiveBus("h3")
+    engine = ctx.Bus.puVmagAngle()[1::2]
+    for phase, deg in zip("ab", engine, strict=True):
+        assert abs((math.degrees(angles[("h3", phase)]) - deg + 180) % 360 - 180) < 2.0
+
+
+def test_open_wye_open_delta_is_one_branch_from_two_phases(imported: dict[str, tuple[Path, Feeder]]) -> None:
+    _, feeder = imported["open_wye_open_delta"]
+    xf = [b for b in feeder.branches if b.kind == "transformer"]
+    assert len(xf) == 1
+    bank = xf[0]
+    assert bank.from_phases == ["a", "b"] and bank.phases == ["a", "b", "c"]
+    assert bank.transformer is not None and [u.name for u in bank.transformer.units or []] == ["oa", "ob"]
+    n = np.asarray(bank.coupling)
+    # zero-sequence free: the three secondary phase voltages add up to zero for any primary voltages
+    assert np.allclose(n.sum(axis=0), 0.0, atol=1e-6)
+
+
+def test_floating_neutral_is_eliminated(imported: dict[str, tuple[Path, Feeder]]) -> None:
+    _, floating = imported["floating_wye_delta"]
+    _, grounded = imported["grounded_wye_delta"]
+    f = next(b for b in floating.branches if b.name == "yd")
+    g = next(b for b in grounded.branches if b.name == "gyd")
+    # a wye-delta unit passes no zero sequence either way: floating or grounded, the same relation
+    assert np.allclose(f.coupling, g.coupling, atol=1e-6)
+    assert f.transformer is not None and f.transformer.units is not None
+    assert f.transformer.units[0].windings[0].nodes == [1, 2, 3, 4]
+
+
+def test_a_version_1_file_still_loads_and_version_2_fields_need_version_2(
+    imported: dict[str, tuple[Path, Feeder]], tmp_path: Path
+) -> None:
+    v1 = json.loads((REPO / "feeders" / "ieee13.json").read_text())
+    v1["format_version"] = 1
+    for br in v1["branches"]:
+        for key in ("from_phases", "coupling"):
+            br.pop(key, None)
+        if br.get("transformer"):
+            br["transformer"].pop("units", None)
+    (tmp_path / "v1.json").write_text(json.dumps(v1))
+    old = load_feeder(tmp_path / "v1.json")
+    assert old.format_version == 1 and all(b.coupling is None for b in old.branches)
+    save_feeder(old, tmp_path / "again.json")
+    assert json.loads((tmp_path / "again.json").read_text())["format_version"] == 1
+
+    _, feeder = imported["delta_wye"]
+    save_feeder(feeder, tmp_path / "v2.json")
+    data = json.loads((tmp_path / "v2.json").read_text())
+    data["format_version"] = 1
+    (tmp_path / "bad.json").write_text(json.dumps(data))
+    with pytest.raises(FeederFormatError, match=r"bad\.json: .*need format_version 2"):
+        load_feeder(tmp_path / "bad.json")
+    data["format_version"] = 3
+    (tmp_path / "bad.json").write_text(json.dumps(data))
+    with pytest.raises(FeederFormatError, match=r"format_version: .*versions 1, 2 \(value 3\)"):
+        load_feeder(tmp_path / "bad.json")
+
+
+def test_a_regulated_delta_transformer_is_refused_in_one_line(tmp_path: Path) -> None:
+    master = write_case(tmp_path, "delta_wye")
+    control = "New RegControl.c transformer=dy winding=2 vreg=120\nSet VoltageBases"
+    master.write_text(master.read_text().replace("Set VoltageBases", control))
+    with pytest.raises(DssImportError, match=r"transformer\.dy: a RegControl on a transformer other than wye-wye"):
+        import_dss(master)
