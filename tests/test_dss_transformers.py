@@ -116,6 +116,19 @@ def test_open_wye_open_delta_is_one_branch_from_two_phases(imported: dict[str, t
     assert np.allclose(n.sum(axis=0), 0.0, atol=1e-6)
 
 
+def test_three_winding_tertiary_is_a_twin_branch(imported: dict[str, tuple[Path, Feeder]]) -> None:
+    _, feeder = imported["three_winding_tertiary"]
+    br = {b.name: b for b in feeder.branches}
+    main, tertiary = br["t"], br["t_tertiary"]
+    assert (main.from_bus, main.to_bus, tertiary.from_bus, tertiary.to_bus) == ("p", "s", "p", "t")
+    assert main.mutual is not None and main.mutual.branch == "t_tertiary"
+    assert tertiary.mutual is not None and tertiary.mutual.branch == "t"
+    assert main.transformer is not None and tertiary.transformer is None  # the units are written once
+    assert [w.end for w in (main.transformer.units or [])[0].windings] == ["from", "to", "tertiary"]
+    # the shared (primary) impedance: the tertiary's load drops the secondary's voltage
+    assert np.abs(np.asarray(main.mutual.x_ohm)).max() > 0
+
+
 def test_floating_neutral_is_eliminated(imported: dict[str, tuple[Path, Feeder]]) -> None:
     _, floating = imported["floating_wye_delta"]
     _, grounded = imported["grounded_wye_delta"]

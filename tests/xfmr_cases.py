@@ -87,12 +87,30 @@ New Load.ab bus1=s2.1.2 phases=1 conn=delta kV=4.16 kW=120 kvar=40
 New Capacitor.ref bus1=s2 phases=3 kvar=30 kV=4.16
 """
 
+# a bank of three single-phase three-winding units, wye - wye - delta, the tertiary serving its own bus
+# (two branches from the primary bus that share the primary winding's impedance)
+THREE_WINDING_TERTIARY = """
+New XfmrCode.u3 phases=1 windings=3 conns=[wye wye delta] kvs=[7.2 2.4 4.16] kvas=[500 500 200]
+~ xhl=6 xht=12 xlt=8 %rs=[0.3 0.3 0.6]
+New Transformer.ta xfmrcode=u3 buses=[p.1.0 s.1.0 t.1.2]
+New Transformer.tb xfmrcode=u3 buses=[p.2.0 s.2.0 t.2.3]
+New Transformer.tc xfmrcode=u3 buses=[p.3.0 s.3.0 t.3.1]
+New Line.sl phases=3 bus1=s bus2=s2 linecode=sec length=1.5 units=kft
+New Line.tl phases=3 bus1=t bus2=t2 linecode=sec length=0.5 units=kft
+New Load.sa bus1=s2.1 phases=1 kV=2.4 kW=250 kvar=90
+New Load.sb bus1=s2.2 phases=1 kV=2.4 kW=300 kvar=120
+New Load.sc bus1=s2.3 phases=1 kV=2.4 kW=200 kvar=60
+New Load.t3 bus1=t2 phases=3 conn=delta kV=4.16 kW=240 kvar=90
+New Capacitor.ref bus1=t2 phases=3 kvar=20 kV=4.16
+"""
+
 CASES = {
     "centre_tapped": CENTRE_TAPPED,
     "delta_wye": DELTA_WYE,
     "floating_wye_delta": FLOATING_WYE_DELTA,
     "grounded_wye_delta": GROUNDED_WYE_DELTA,
     "open_wye_open_delta": OPEN_WYE_OPEN_DELTA,
+    "three_winding_tertiary": THREE_WINDING_TERTIARY,
 }
 
 

@@ -125,9 +125,13 @@ def export_dss(
                 opened.append(br.name)
     out += ["", "! regulators and transformers"]
     controls: list[str] = []
+    to_bus_of = {br.name: br.to_bus for br in feeder.branches}
     for br in feeder.branches:
         if br.kind in ("regulator", "transformer"):
-            for unit, line in _transformer(br, base_kv):
+            if br.mutual is not None and br.transformer is None:
+                continue  # the tertiary's branch: its units are written with their twin
+            tertiary = to_bus_of[br.mutual.branch] if br.mutual is not None else None
+            for unit, line in _transformer(br, base_kv, tertiary):
                 out.append(line)
                 if br.kind == "regulator":
                     controls.append(f"New RegControl.{unit} transformer={unit} winding=2 enabled=no")
@@ -237,7 +241,7 @@ def _matrix_line(
     )
 
 
-def _transformer(br: Branch, base_kv: Mapping[str, float]) -> list[tuple[str, str]]:
+def _transformer(br: Branch, base_kv: Mapping[str, float], tertiary: str | None = None) -> list[tuple[str, str]]:
     """(unit name, DSS line) of each OpenDSS transformer written for ``br``.
 
     One n-phase transformer if all phases share a tap, else one single-phase unit per phase (wye-wye only;
@@ -259,7 +263,7 @@ def _transformer(br: Branch, base_kv: Mapping[str, float]) -> list[tuple[str, st
         )
 
     if xf is not None and xf.units:
-        return [_unit(br, u) for u in xf.units]
+        return [_unit(br, u, tertiary) for u in xf.units]
     if xf is None:
         # no nameplate: single-phase wye units at the bus base voltages, impedance from r_ohm / x_ohm
         kva_unit = 1000.0
@@ -295,11 +299,12 @@ def _transformer(br: Branch, base_kv: Mapping[str, float]) -> list[tuple[str, st
     ]
 
 
-def _unit(br: Branch, unit: TransformerUnit) -> tuple[str, str]:
+def _unit(br: Branch, unit: TransformerUnit, tertiary: str | None) -> tuple[str, str]:
     """An OpenDSS transformer unit exactly as the importer read it (nodes, connections, windings, taps)."""
-    buses = " ".join(
-        f"{br.from_bus if w.end == 'from' else br.to_bus}.{'.'.join(str(n) for n in w.nodes)}" for w in unit.windings
-    )
+    bus = {"from": br.from_bus, "to": br.to_bus, "tertiary": tertiary}
+    if tertiary is None and any(w.end == "tertiary" for w in unit.windings):
+        raise DssExportError(f"branch {br.name!r}: unit {unit.name!r} has a tertiary winding but no mutual branch")
+    buses = " ".join(f"{bus[w.end]}.{'.'.join(str(n) for n in w.nodes)}" for w in unit.windings)
     x_names = ("xhl",) if len(unit.windings) == 2 else ("xhl", "xht", "xlt")
     reactances = " ".join(f"{k}={_num(v)}" for k, v in zip(x_names, unit.x_percent, strict=True))
 

@@ -29,7 +29,15 @@ import numpy as np
 from pydantic import ValidationError
 
 from extods.feeder.dss_solve import MAX_CONTROL_ITER, dss_call, dss_engine
-from extods.feeder.dss_transformers import CoupledBank, bank_name, coupled_branch, is_plain, merge_banks, read_unit
+from extods.feeder.dss_transformers import (
+    CoupledBank,
+    bank_name,
+    coupled_branch,
+    is_plain,
+    merge_banks,
+    read_unit,
+    tertiary_name,
+)
 from extods.feeder.model import (
     PHASE_INDEX,
     PHASES,
@@ -606,10 +614,11 @@ def _check_parallel(raw: _Raw, branches: list[_RawBranch]) -> None:
 def _build(raw: _Raw, name: str) -> Feeder:
     branches = _merge_banks(raw)
     for bank in merge_banks(raw.coupled, _common_name):
-        branches.append(
-            _RawBranch(name=bank_name(bank), bus1=bank.buses[0], bus2=bank.buses[1], phases=[], kind="transformer",
-                       coupled=bank, members=bank.names)
-        )
+        for bus2, name in zip(bank.buses[1:], (bank_name(bank), tertiary_name(bank)), strict=False):
+            branches.append(
+                _RawBranch(name=name, bus1=bank.buses[0], bus2=bus2, phases=[], kind="transformer",
+                           coupled=bank, members=bank.names)
+            )
     _check_parallel(raw, branches)
     graph = nx.Graph()
     graph.add_nodes_from(raw.bus_phases)

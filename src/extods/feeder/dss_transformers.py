@@ -33,8 +33,10 @@ from extods.feeder.model import PHASE_INDEX, PHASES, Branch, TransformerData, Tr
 SQRT3 = math.sqrt(3.0)
 #: singular values of Y_tt below this fraction of the largest are the (absent) zero-sequence path
 _PINV_RCOND = 1e-5
-#: largest |imaginary part| of a coupling entry (pu) that is taken for rounding noise; more is an error
-_MAX_IMAG = 1e-3
+#: largest |imaginary part| of a coupling entry (pu) that is dropped; more is an error. Small imaginary
+#: parts are real physics, not noise: a loaded delta tertiary divides the zero sequence through the
+#: windings' complex impedances (2e-3 pu in the tests' three-winding bank); the linear model keeps the real part
+_MAX_IMAG = 0.05
 
 Key = tuple[str, int]  # (bus, node)
 
@@ -44,7 +46,7 @@ class CoupledBank:
     """One transformer unit, or a bank of them on the same buses, as an admittance over (bus, node) pairs."""
 
     names: list[str]
-    buses: list[str]  # the two buses, in the first unit's winding order
+    buses: list[str]  # the two (or, with a tertiary on its own bus, three) buses, in the first unit's winding order
     keys: list[Key]
     y_s: np.ndarray  # nodal admittance over keys, siemens
     units: list[dict[str, Any]] = field(default_factory=list)  # nameplates; windings carry "bus" until oriented
@@ -77,11 +79,6 @@ def read_unit(dss: Any, elem: str, fail: Callable[[str], Exception]) -> CoupledB
     distinct = list(dict.fromkeys(buses))
     if len(distinct) == 1:
         raise fail(f"all windings are on bus {distinct[0]!r}")
-    if len(distinct) > 2:
-        raise fail(
-            f"its windings reach {len(distinct)} buses ({', '.join(distinct)}); a tertiary on its own bus "
-            "is not supported (the windings of a centre-tapped unit share one secondary bus)"
-        )
     if any(dss.CktElement.IsOpen(t, 0) for t in range(1, len(terms) + 1)):
         raise fail("has an open terminal")
     yprim = _yprim(dss)
@@ -156,20 +153,46 @@ def bank_name(bank: CoupledBank) -> str:
     return bank.names[0]
 
 
+def tertiary_name(bank: CoupledBank) -> str:
+    """The name of the branch to the tertiary's bus of a transformer whose windings reach three buses."""
+    return f"{bank.names[0]}_tertiary"
+
+
+def _embed(m: np.ndarray, rows: list[str], cols: list[str]) -> np.ndarray:
+    out = np.zeros((3, 3), dtype=complex)
+    out[np.ix_([PHASE_INDEX[p] for p in rows], [PHASE_INDEX[p] for p in cols])] = m
+    return out
+
+
+def _rounded(m: np.ndarray) -> list[list[float]]:
+    return [[_sig(float(v)) + 0.0 for v in row] for row in m]
+
+
 def coupled_branch(
     bank: CoupledBank, from_bus: str, to_bus: str, bus_kv_ln: dict[str, float], fail: Callable[[str], Exception]
 ) -> Branch:
-    """The feeder Branch of ``bank`` oriented from_bus -> to_bus (see the module docstring for N and Z)."""
-    phase_keys = {
-        end: sorted((k for k in bank.keys if k[0] == end and 1 <= k[1] <= 3), key=lambda k: k[1])
-        for end in (from_bus, to_bus)
-    }
-    f_keys, t_keys = phase_keys[from_bus], phase_keys[to_bus]
-    if not f_keys or not t_keys:
-        raise fail(f"connects no phase node at bus {from_bus if not f_keys else to_bus!r}")
-    inner = [k for k in bank.keys if k not in f_keys and k not in t_keys]
+    """The feeder Branch of ``bank`` oriented from_bus -> to_bus (see the module docstring for N and Z).
+
+    A bank whose windings reach three buses gives two branches from its first winding's bus, one to each
+    other bus, each with the impedance it shares with the other (``mutual``); the first of them (to the
+    second winding's bus) keeps the units.
+    """
+    others = [b for b in bank.buses if b != from_bus]
+    if len(bank.buses) == 3 and from_bus != bank.buses[0]:
+        raise fail(f"a three-bus transformer must be fed from its first winding's bus {bank.buses[0]!r}")
+
+    def phase_keys(bus: str) -> list[Key]:
+        return sorted((k for k in bank.keys if k[0] == bus and 1 <= k[1] <= 3), key=lambda k: k[1])
+
+    f_keys = phase_keys(from_bus)
+    to_keys = {b: phase_keys(b) for b in others}
+    for bus, keys in ((from_bus, f_keys), *to_keys.items()):
+        if not keys:
+            raise fail(f"connects no phase node at bus {bus!r}")
+    t_all = [k for b in others for k in to_keys[b]]
+    inner = [k for k in bank.keys if k not in f_keys and k not in t_all]
     index = {k: i for i, k in enumerate(bank.keys)}
-    outer = [index[k] for k in (*f_keys, *t_keys)]
+    outer = [index[k] for k in (*f_keys, *t_all)]
     y = bank.y_s[np.ix_(outer, outer)]
     if inner:  # floating neutrals: no outside current, eliminate them
         ii = [index[k] for k in inner]
@@ -178,27 +201,52 @@ def coupled_branch(
         y = y - y_oi @ np.linalg.pinv(bank.y_s[np.ix_(ii, ii)], rcond=_PINV_RCOND) @ y_io
     nf = len(f_keys)
     y_tf, y_tt = y[nf:, :nf], y[nf:, nf:]
-    z_ohm = np.linalg.pinv(y_tt, rcond=_PINV_RCOND)
-    n_volt = -z_ohm @ y_tf
-    v_from = bus_kv_ln[from_bus]
-    v_to = bus_kv_ln[to_bus]
-    n_pu = n_volt * v_from / v_to
+    z_all = np.linalg.pinv(y_tt, rcond=_PINV_RCOND)
+    n_all = -z_all @ y_tf
+    # rows of this branch's to bus, and of the twin's (three buses)
+    start = 0 if to_bus == others[0] else len(to_keys[others[0]])
+    rows = slice(start, start + len(to_keys[to_bus]))
+    z_ohm = z_all[rows, rows]
+    n_pu = n_all[rows] * bus_kv_ln[from_bus] / bus_kv_ln[to_bus]
     if np.abs(n_pu.imag).max() > _MAX_IMAG * max(1.0, np.abs(n_pu).max()):
         raise fail("its voltage ratio is not real (a phase-shifting transformer?), which the model cannot hold")
     if np.abs(n_pu.real).max() < 1e-6:
         raise fail(f"passes no voltage from bus {from_bus!r} to bus {to_bus!r}")
-    to_phases = [PHASES[k[1] - 1] for k in t_keys]
+    to_phases = [PHASES[k[1] - 1] for k in to_keys[to_bus]]
     from_phases = [PHASES[k[1] - 1] for k in f_keys]
-    zm = np.zeros((3, 3), dtype=complex)
-    idx = [PHASE_INDEX[p] for p in to_phases]
-    zm[np.ix_(idx, idx)] = z_ohm
+    zm = _embed(z_ohm, to_phases, to_phases)
+    mutual = None
+    if len(others) == 2:
+        twin = others[1] if to_bus == others[0] else others[0]
+        t_start = 0 if twin == others[0] else len(to_keys[others[0]])
+        t_rows = slice(t_start, t_start + len(to_keys[twin]))
+        zt = _embed(z_all[rows, t_rows], to_phases, [PHASES[k[1] - 1] for k in to_keys[twin]])
+        mutual = {
+            "branch": tertiary_name(bank) if to_bus == others[0] else bank_name(bank),
+            "r_ohm": _rounded(zt.real),
+            "x_ohm": _rounded(zt.imag),
+        }
+    common = {
+        "from_bus": from_bus,
+        "to_bus": to_bus,
+        "phases": to_phases,
+        "from_phases": None if from_phases == to_phases else from_phases,
+        "kind": "transformer",
+        "r_ohm": _rounded(zm.real),
+        "x_ohm": _rounded(zm.imag),
+        "coupling": _rounded(n_pu.real),
+        "mutual": mutual,
+    }
+    if len(others) == 2 and to_bus == others[1]:
+        return Branch(name=tertiary_name(bank), **common)  # the units are written with the twin
+
+    def end_of(bus: str) -> str:
+        return "from" if bus == from_bus else "to" if bus == to_bus else "tertiary"
 
     units = []
     for u in bank.units:
         windings = [
-            TransformerWinding(
-                end="from" if w["bus"] == from_bus else "to", **{k: v for k, v in w.items() if k != "bus"}
-            )
+            TransformerWinding(end=end_of(w["bus"]), **{k: v for k, v in w.items() if k != "bus"})
             for w in u["windings"]
         ]
         units.append(TransformerUnit(**{**u, "windings": windings}))
@@ -215,15 +263,4 @@ def coupled_branch(
         x_percent=first.x_percent[0],
         units=units,
     )
-    return Branch(
-        name=bank_name(bank),
-        from_bus=from_bus,
-        to_bus=to_bus,
-        phases=to_phases,  # type: ignore[arg-type]
-        from_phases=None if from_phases == to_phases else from_phases,  # type: ignore[arg-type]
-        kind="transformer",
-        r_ohm=[[_sig(float(v)) + 0.0 for v in row] for row in zm.real],
-        x_ohm=[[_sig(float(v)) + 0.0 for v in row] for row in zm.imag],
-        coupling=[[_sig(float(v)) + 0.0 for v in row] for row in n_pu.real],
-        transformer=nameplate,
-    )
+    return Branch(name=bank_name(bank), transformer=nameplate, **common)

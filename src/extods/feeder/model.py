@@ -86,7 +86,9 @@ class TransformerData(_Strict):
 class TransformerWinding(_Strict):
     """One winding of an OpenDSS transformer unit, as the engine states it (format version 2)."""
 
-    end: Literal["from", "to"] = Field(description="the branch end whose bus this winding connects")
+    end: Literal["from", "to", "tertiary"] = Field(
+        description="the bus this winding connects: the branch's from or to bus, or the to bus of its mutual branch"
+    )
     nodes: list[int] = Field(min_length=1, description="OpenDSS node per conductor (0 = ground), e.g. [1, 0]")
     conn: Literal["wye", "delta"] = "wye"
     kv: float = Field(gt=0, description="rated winding voltage, kV as OpenDSS states it")
@@ -118,6 +120,18 @@ class TransformerUnit(_Strict):
         return self
 
 
+class MutualImpedance(_Strict):
+    """The impedance a three-winding transformer's branch shares with its twin to the tertiary's bus (v2).
+
+    ``r_ohm``/``x_ohm``: volts on this branch's to-phases per ampere of ``branch``'s phases (3x3, rows this
+    branch's phases, columns the other's).
+    """
+
+    branch: str
+    r_ohm: Matrix3
+    x_ohm: Matrix3
+
+
 BranchKind = Literal["line", "switch", "regulator", "transformer"]
 
 
@@ -143,6 +157,10 @@ class Branch(_Strict):
         description="ideal voltage relation V_to = N V_from in pu, rows ``phases``, columns ``from_phases``; version 2",
     )
 
+    mutual: MutualImpedance | None = Field(
+        None, description="three-winding transformers with windings on three buses: the shared impedance; v2"
+    )
+
     _phases = field_validator("phases")(_check_phases)
 
     @field_validator("from_phases")
@@ -164,7 +182,9 @@ class Branch(_Strict):
                 raise ValueError(f"coupling must be {len(self.phases)}x{cols} (phases x from_phases)")
             if self.taps:
                 raise ValueError("a transformer with a coupling holds its ratio there, not in taps")
-        elif self.from_phases is not None and self.from_phases != self.phases:
+        if self.mutual is not None and self.coupling is None:
+            raise ValueError("only a coupled transformer has a mutual impedance")
+        if self.coupling is None and self.from_phases is not None and self.from_phases != self.phases:
             raise ValueError("from_phases differ from phases: a coupling matrix must say how they connect")
         if self.kind == "regulator":
             if not self.taps:
@@ -275,7 +295,18 @@ class Feeder(_Strict):
                 if not set(phases) <= bus_phases[bus]:
                     raise ValueError(f"branches.{i}.{field}: {phases} not all on bus {bus!r}")
             if self.format_version < 2 and _uses_version_2(br):
-                raise ValueError(f"branches.{i}: from_phases, coupling and transformer units need format_version 2")
+                raise ValueError(
+                    f"branches.{i}: from_phases, coupling, mutual and transformer units need format_version 2"
+                )
+        by_name = {br.name: br for br in self.branches}
+        for i, br in enumerate(self.branches):
+            if br.mutual is not None:
+                other = by_name.get(br.mutual.branch)
+                if other is None or other.from_bus != br.from_bus or other.mutual is None:
+                    raise ValueError(
+                        f"branches.{i}.mutual.branch: {br.mutual.branch!r} must be a coupled branch from the same "
+                        "bus that names this one back"
+                    )
         for kind, items in (("loads", self.loads), ("capacitors", self.capacitors), ("pvs", self.pvs)):
             for i, el in enumerate(items):
                 if el.bus not in bus_phases:
@@ -297,7 +328,12 @@ class Feeder(_Strict):
 
 
 def _uses_version_2(br: Branch) -> bool:
-    return br.from_phases is not None or br.coupling is not None or bool(br.transformer and br.transformer.units)
+    return (
+        br.from_phases is not None
+        or br.coupling is not None
+        or br.mutual is not None
+        or bool(br.transformer and br.transformer.units)
+    )
 
 
 def required_version(feeder: Feeder) -> int:
@@ -338,7 +374,7 @@ def save_feeder(feeder: Feeder, path: str | Path) -> None:
     data = feeder.model_dump(mode="json")
     data["format_version"] = required_version(feeder)
     for br in data["branches"]:
-        for key in ("from_phases", "coupling"):
+        for key in ("from_phases", "coupling", "mutual"):
             if br.get(key) is None:
                 br.pop(key, None)
         if br.get("transformer") and br["transformer"].get("units") is None:

@@ -62,6 +62,26 @@ def drop_matrices(
     return 2.0 * prod.real, -2.0 * prod.imag
 
 
+def mutual_matrices(
+    feeder: Feeder, br: Branch, twin: Branch, angles: Mapping[Node, float]
+) -> tuple[np.ndarray, np.ndarray]:
+    """M_P, M_Q of the drop that ``twin``'s flow causes on ``br`` (a three-winding transformer's shared impedance).
+
+    In pu: volts of br's to bus per ampere of twin's, ``Z_ohm S_base / (V_base,br V_base,twin)``, and
+    Gamma[s, t] = exp(j (theta_s - theta_t)) across the two buses.
+    """
+    assert br.mutual is not None
+    v_br = feeder.bus(br.to_bus).base_kv / SQRT3
+    v_tw = feeder.bus(twin.to_bus).base_kv / SQRT3
+    z = (np.asarray(br.mutual.r_ohm) + 1j * np.asarray(br.mutual.x_ohm)) * feeder.s_base_mva / (v_br * v_tw)
+    rows = [PHASE_INDEX[p] for p in br.phases]
+    cols = [PHASE_INDEX[p] for p in twin.phases]
+    e_s = np.exp(1j * np.array([angles[(br.to_bus, p)] for p in br.phases]))
+    e_t = np.exp(1j * np.array([angles[(twin.to_bus, p)] for p in twin.phases]))
+    prod = np.outer(e_s, np.conj(e_t)) * np.conj(z[np.ix_(rows, cols)])
+    return 2.0 * prod.real, -2.0 * prod.imag
+
+
 def coupling_terms(br: Branch, angles: Mapping[Node, float]) -> tuple[np.ndarray, np.ndarray]:
     """(alpha, share) of a coupled transformer, rows its to-phases s, columns its from-phases k.
 
@@ -286,6 +306,8 @@ def build_model(
             add_row(entries, s.imag)
 
     # voltage drop over every branch with both ends modelled
+    mut = {b.name: mutual_matrices(feeder, b, by_name[b.mutual.branch], angles)
+           for b in drop_branches if b.mutual is not None}
     for br in drop_branches:
         z = impedance_pu(feeder, br)
         if br.kind == "switch":
@@ -304,6 +326,11 @@ def build_model(
             for c, other in enumerate(br.phases):
                 entries.append((p_off + flow_index[(br.name, other)], m_p[a, c]))
                 entries.append((q_off + flow_index[(br.name, other)], m_q[a, c]))
+            if br.mutual is not None:  # three-winding: the twin branch's flow drops this voltage too
+                twin = by_name[br.mutual.branch]
+                for c, other in enumerate(twin.phases):
+                    entries.append((p_off + flow_index[(twin.name, other)], mut[br.name][0][a, c]))
+                    entries.append((q_off + flow_index[(twin.name, other)], mut[br.name][1][a, c]))
             add_row(entries, 0.0)
 
     # the source fixes its voltage when this model holds it
