@@ -614,9 +614,9 @@ def _check_parallel(raw: _Raw, branches: list[_RawBranch]) -> None:
 def _build(raw: _Raw, name: str) -> Feeder:
     branches = _merge_banks(raw)
     for bank in merge_banks(raw.coupled, _common_name):
-        for bus2, name in zip(bank.buses[1:], (bank_name(bank), tertiary_name(bank)), strict=False):
+        for bus2, branch_name in zip(bank.buses[1:], (bank_name(bank), tertiary_name(bank)), strict=False):
             branches.append(
-                _RawBranch(name=name, bus1=bank.buses[0], bus2=bus2, phases=[], kind="transformer",
+                _RawBranch(name=branch_name, bus1=bank.buses[0], bus2=bus2, phases=[], kind="transformer",
                            coupled=bank, members=bank.names)
             )
     _check_parallel(raw, branches)
