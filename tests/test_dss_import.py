@@ -207,8 +207,8 @@ def test_meshed_ring_names_its_buses(tmp_path: Path) -> None:
     [
         ("New Storage.bat bus1=b3 phases=3 kV=4.16 kWrated=100 kWhrated=400", r"storage\.bat: .*no storage"),
         (
-            "New Transformer.t3 phases=3 windings=3 buses=[b9 x1 x2] kvs=[4.16 0.48 0.48] kvas=[100 100 100]",
-            r"transformer\.t3: its windings reach 3 buses",
+            "New Transformer.t3 phases=1 windings=2 buses=[b9.1.0 b9.2.0] kvs=[2.4 2.4] kvas=[100 100]",
+            r"transformer\.t3: all windings are on bus 'b9'",
         ),
         ("New Reactor.r1 bus1=b9 bus2=x9 phases=3 R=0.1 X=1", r"reactor\.r1"),
         ("New Load.odd bus1=b9.1.4 phases=1 kV=2.4 kW=10", r"load\.odd: .*neutral on node 4"),
