@@ -1,4 +1,4 @@
-"""Regenerate the committed feeder files feeders/ieee13.json and feeders/ieee123.json from OpenDSS.
+"""Regenerate the committed feeder files feeders/ieee13.json, ieee123.json and smartds.json from OpenDSS.
 
 Usage: python scripts/import_feeders.py [--src DIR]
 
@@ -36,6 +36,8 @@ FEEDERS = (
     FeederSource("ieee13", "ieee13/IEEE13Nodeckt.dss"),
     # Run_IEEE123Bus.DSS opens the two normally-open tie switches before solving
     FeederSource("ieee123", "ieee123/IEEE123Master.dss", ("sw7", "sw8"), "ieee123/BusCoords.dat"),
+    # a SMART-DS feeder: 13 split-phase service transformers with 120/240 V secondaries, 6 PVSystems
+    FeederSource("smartds", "smartds-small/opendss/Master.dss"),
 )
 
 

@@ -175,3 +175,26 @@ def test_a_regulated_delta_transformer_is_refused_in_one_line(tmp_path: Path) ->
     master.write_text(master.read_text().replace("Set VoltageBases", control))
     with pytest.raises(DssImportError, match=r"transformer\.dy: a RegControl on a transformer other than wye-wye"):
         import_dss(master)
+
+
+def test_committed_smartds_feeder_and_its_case(tmp_path: Path) -> None:
+    """feeders/smartds.json (split-phase secondaries, the model's PVSystems): OPF, partition, export."""
+    from extods.case import prepare_case
+    from extods.config import load_config
+    from extods.model.centralized import solve_centralized
+
+    cfg = load_config(REPO / "configs" / "smartds_4area.toml")
+    feeder = cfg.load_case_feeder()
+    assert feeder.format_version == 2 and len(feeder.pvs) == 6
+    secondaries = [b for b in feeder.branches if b.from_phases is not None and len(b.from_phases) == 1]
+    assert len(secondaries) == 13 and all(b.phases == ["a", "b"] for b in secondaries)
+    # the export and a re-import reproduce the same AC solution
+    first = solve_dss(export_dss(feeder, tmp_path / "gen1"))
+    again = _import(tmp_path / "gen1" / "master.dss")
+    assert max(abs(dss_solution_of(again)[k] - first[k]) for k in first) < 1e-6
+    # at full PV output the secondaries rise above 1.05 pu: the OPF has work, and its result holds the band
+    assert max(solve_powerflow(feeder).values()) > 1.05
+    result = solve_centralized(feeder, cfg.opf.limits)
+    assert result.status == "optimal"
+    assert max(result.voltages_pu.values()) <= 1.05 + 1e-6
+    assert len(prepare_case(cfg).partition.areas) == 4
