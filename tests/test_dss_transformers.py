@@ -23,8 +23,10 @@ from extods.model.lindist import solve_powerflow
 from xfmr_cases import CASES, write_case
 
 REPO = Path(__file__).resolve().parents[1]
-#: LinDist3Flow against OpenDSS on these moderately loaded cases (measured: 1.5e-4 to 2.7e-3 pu)
-LINDIST_TOL_PU = 0.005
+#: LinDist3Flow against OpenDSS on these moderately loaded cases (measured: 1.5e-4 to 2.7e-3 pu); the
+#: floating neutral's shift (22 % in that case) is linearised around nominal voltage (measured 0.011 pu)
+LINDIST_TOL_PU = {"floating_neutral_shift": 0.02}
+LINDIST_DEFAULT_TOL_PU = 0.005
 ROUND_TRIP_TOL_PU = 1e-3
 
 
@@ -52,7 +54,7 @@ def test_lindist3flow_matches_opendss(imported: dict[str, tuple[Path, Feeder]], 
     assert set(lin) == set(ac)
     worst = max(abs(lin[k] - ac[k]) for k in lin)
     print(f"{name}: LinDist3Flow vs OpenDSS max {worst:.5f} pu")
-    assert worst <= LINDIST_TOL_PU
+    assert worst <= LINDIST_TOL_PU.get(name, LINDIST_DEFAULT_TOL_PU)
 
 
 @pytest.mark.parametrize("name", sorted(CASES))
@@ -127,6 +129,22 @@ def test_three_winding_tertiary_is_a_twin_branch(imported: dict[str, tuple[Path,
     assert [w.end for w in (main.transformer.units or [])[0].windings] == ["from", "to", "tertiary"]
     # the shared (primary) impedance: the tertiary's load drops the secondary's voltage
     assert np.abs(np.asarray(main.mutual.x_ohm)).max() > 0
+
+
+def test_floating_delta_system_gets_the_neutral_shift_its_capacitances_set(
+    imported: dict[str, tuple[Path, Feeder]],
+) -> None:
+    from extods.model.lindist import nominal_phasors
+
+    master, feeder = imported["floating_neutral_shift"]
+    ac = solve_dss(master)
+    spread = max(ac[("s2", p)] for p in "abc") - min(ac[("s2", p)] for p in "abc")
+    assert spread > 0.3  # the cable's unequal capacitances shift the neutral; a balanced model cannot follow
+    _, shifts = nominal_phasors(feeder)
+    assert abs(shifts["gyd"]) > 0.1
+    lin = solve_powerflow(feeder)
+    lin_spread = max(lin[("s2", p)] for p in "abc") - min(lin[("s2", p)] for p in "abc")
+    assert lin_spread == pytest.approx(spread, abs=0.03)
 
 
 def test_floating_neutral_is_eliminated(imported: dict[str, tuple[Path, Feeder]]) -> None:

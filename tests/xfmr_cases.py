@@ -104,6 +104,18 @@ New Load.t3 bus1=t2 phases=3 conn=delta kV=4.16 kW=240 kvar=90
 New Capacitor.ref bus1=t2 phases=3 kvar=20 kV=4.16
 """
 
+# a delta secondary whose only ground reference is a cable with unequal capacitances to ground:
+# OpenDSS's phase-to-ground voltages there carry a neutral shift of several percent
+FLOATING_NEUTRAL_SHIFT = """
+New LineCode.cab nphases=3 units=kft rmatrix=[0.15 | 0.05 0.15 | 0.05 0.05 0.15]
+~ xmatrix=[0.12 | 0.04 0.12 | 0.04 0.04 0.12] cmatrix=[60 | -5 40 | -2 -5 75]
+New Transformer.gyd phases=3 windings=2 buses=[p.1.2.3.0 s] conns=[wye delta] kvs=[12.47 4.16] kvas=[1500 1500]
+~ xhl=5.5 %rs=[0.6 0.6] ppm_antifloat=0
+New Line.cable phases=3 bus1=s bus2=s2 linecode=cab length=3 units=kft
+New Load.abc bus1=s2 phases=3 conn=delta kV=4.16 kW=600 kvar=200
+New Load.ab bus1=s2.1.2 phases=1 conn=delta kV=4.16 kW=150 kvar=50
+"""
+
 CASES = {
     "centre_tapped": CENTRE_TAPPED,
     "delta_wye": DELTA_WYE,
@@ -111,6 +123,7 @@ CASES = {
     "grounded_wye_delta": GROUNDED_WYE_DELTA,
     "open_wye_open_delta": OPEN_WYE_OPEN_DELTA,
     "three_winding_tertiary": THREE_WINDING_TERTIARY,
+    "floating_neutral_shift": FLOATING_NEUTRAL_SHIFT,
 }
 
 

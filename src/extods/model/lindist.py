@@ -26,7 +26,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from extods.feeder.model import PHASE_INDEX, PHASES, Branch, Feeder
-from extods.feeder.phasing import coupled_phasors, leg_shares, nominal_angles
+from extods.feeder.phasing import nominal_angles
 
 SQRT3 = float(np.sqrt(3.0))
 _A = np.exp(2j * np.pi / 3)
@@ -62,6 +62,89 @@ def drop_matrices(
     return 2.0 * prod.real, -2.0 * prod.imag
 
 
+def is_floating(br: Branch) -> bool:
+    """A coupled transformer whose to side has no zero-sequence path (delta or ungrounded wye secondary).
+
+    The importer's pseudo-inverse leaves such a branch's coupling and impedance blind to a common voltage
+    on all its to-phases: its columns of N and rows of Z sum to zero.
+    """
+    if br.coupling is None or len(br.phases) < 2:
+        return False
+    n = np.asarray(br.coupling, dtype=float)
+    idx = [PHASE_INDEX[p] for p in br.phases]
+    z = (np.asarray(br.r_ohm) + 1j * np.asarray(br.x_ohm))[np.ix_(idx, idx)]
+    n_ok = np.abs(n.sum(axis=0)).max() <= 1e-6 * max(np.abs(n).max(), 1e-12)
+    z_ok = np.abs(z.sum(axis=1)).max() <= 1e-6 * max(np.abs(z).max(), 1e-12)
+    return bool(n_ok and z_ok)
+
+
+def nominal_phasors(feeder: Feeder) -> tuple[dict[Node, complex], dict[str, complex]]:
+    """Nominal phasor of every node, and the neutral shift V0 (pu) of each floating transformer's island.
+
+    Without a zero-sequence path, the phase-to-ground voltages of the system behind a delta or ungrounded
+    secondary (its *island*: the buses reached over lines and switches) are set by its shunts to ground:
+    no net current flows to ground, ``1' Y_g (e + V0 1) = 0``, so ``V0 = -1' Y_g e / 1' Y_g 1`` with ``e``
+    the zero-sequence-free phasors and ``Y_g`` the island's line charging (half at each end), wye
+    capacitors and wye loads (as their impedance at nominal voltage). Unequal line capacitances shift the
+    neutral by several percent (docs/model.md). An island without shunts keeps V0 = 0.
+    """
+    angles = nominal_angles(feeder)
+    phasor = {node: complex(np.exp(1j * a)) for node, a in angles.items()}
+    shifts: dict[str, complex] = {}
+    floating = [b for b in feeder.branches if b.closed and is_floating(b)]
+    if not floating:
+        return phasor, shifts
+    links: dict[str, list[Branch]] = {}
+    for b in feeder.branches:
+        if b.closed and b.kind in ("line", "switch"):
+            links.setdefault(b.from_bus, []).append(b)
+            links.setdefault(b.to_bus, []).append(b)
+    s_base_kw = feeder.s_base_mva * 1000.0
+    for br in floating:
+        island = {br.to_bus}
+        stack = [br.to_bus]
+        lines: list[Branch] = []
+        while stack:
+            bus = stack.pop()
+            for ln in links.get(bus, []):
+                other = ln.to_bus if ln.from_bus == bus else ln.from_bus
+                if other not in island:
+                    island.add(other)
+                    stack.append(other)
+                    lines.append(ln)
+        num, den = 0j, 0j  # 1' Y_g e and 1' Y_g 1 over the island, pu
+        for ln in lines:
+            if ln.b_us is None:
+                continue
+            idx = [PHASE_INDEX[p] for p in ln.phases]
+            for bus in (ln.from_bus, ln.to_bus):
+                z_base = (feeder.bus(bus).base_kv / SQRT3) ** 2 / feeder.s_base_mva
+                y = 0.5j * np.asarray(ln.b_us)[np.ix_(idx, idx)] * 1e-6 * z_base
+                e = np.array([phasor[(bus, p)] for p in ln.phases])
+                num += complex(y.sum(axis=0) @ e)
+                den += complex(y.sum())
+        for cap in feeder.capacitors:
+            if cap.bus in island:
+                for p, q in zip(cap.phases, cap.kvar, strict=True):
+                    num += 1j * q / s_base_kw * phasor[(cap.bus, p)]
+                    den += 1j * q / s_base_kw
+        for load in feeder.loads:
+            if load.bus in island and load.connection == "wye":
+                for p, kw, kvar in zip(load.phases, load.kw, load.kvar, strict=True):
+                    y = complex(kw, -kvar) / s_base_kw
+                    num += y * phasor[(load.bus, p)]
+                    den += y
+        if abs(den) < 1e-15:
+            continue
+        v0 = -num / den
+        shifts[br.name] = v0
+        for b in feeder.buses:
+            if b.name in island:
+                for p in b.phases:
+                    phasor[(b.name, p)] += v0
+    return phasor, shifts
+
+
 def mutual_matrices(
     feeder: Feeder, br: Branch, twin: Branch, angles: Mapping[Node, float]
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -82,29 +165,40 @@ def mutual_matrices(
     return 2.0 * prod.real, -2.0 * prod.imag
 
 
-def coupling_terms(br: Branch, angles: Mapping[Node, float]) -> tuple[np.ndarray, np.ndarray]:
+def coupling_terms(
+    br: Branch, phasors: Mapping[Node, complex], v0: complex = 0j
+) -> tuple[np.ndarray, np.ndarray]:
     """(alpha, share) of a coupled transformer, rows its to-phases s, columns its from-phases k.
 
-    ``w_s = sum_k alpha[s, k] w_k - drop`` linearises |sum_k N[s, k] V_k|^2 around the nominal angles, and
-    the to-side power S_s is drawn from the from-side phase k as ``share[s, k] S_s`` (the shares add to 1:
-    the ideal transformer is lossless). See docs/model.md.
+    ``w_s = sum_k alpha[s, k] w_k - drop`` linearises ``|sum_k N'[s, k] V_k|^2`` around the nominal phasors,
+    and the to-side power S_s is drawn from the from-side phase k as ``share[s, k] S_s``. ``v0`` is the
+    neutral shift of a floating secondary: ``N' = N + 1 g' N`` adds it to every to-phase at nominal voltage
+    (``g' U = v0``); the currents, which sum to zero there, still obey ``I_from = N' I_to``. See docs/model.md.
     """
     from_phases = br.phases_from()
-    theta = np.array([angles[(br.from_bus, k)] for k in from_phases])
+    v_from = np.array([phasors[(br.from_bus, k)] for k in from_phases])
     n = np.asarray(br.coupling, dtype=float)
-    u = np.array(list(coupled_phasors(br, dict(zip(from_phases, theta, strict=True))).values()))
-    e = n * np.exp(1j * theta)[None, :]
-    alpha = (e * np.conj(u)[:, None]).real
-    safe_u = np.where(np.abs(u) > 1e-12, u, 1.0)
-    share = e / safe_u[:, None]
+    u = n @ v_from
+    n_shifted = n.astype(complex)
+    if v0:
+        g = v0 * np.conj(u) / float(np.sum(np.abs(u) ** 2))
+        n_shifted = n + np.outer(np.ones(len(u)), g @ n)
+    u_shifted = n_shifted @ v_from
+    alpha = (n_shifted * v_from[None, :] * np.conj(u_shifted)[:, None]).real
+    safe_u = np.where(np.abs(u_shifted) > 1e-12, u_shifted, 1.0)
+    share = n * v_from[None, :] / safe_u[:, None]
     return alpha, share
 
 
-def nodal_load_pu(feeder: Feeder, angles: Mapping[Node, float] | None = None) -> dict[Node, complex]:
-    """Net constant load per node in pu (delta legs allocated to their two phases, see docs/model.md)."""
+def nodal_load_pu(feeder: Feeder, phasors: Mapping[Node, complex] | None = None) -> dict[Node, complex]:
+    """Net constant load per node in pu (delta legs allocated to their two phases, see docs/model.md).
+
+    A leg x-y with power S puts ``S V_x / (V_x - V_y)`` on x and ``-S V_y / (V_x - V_y)`` on y at the nominal
+    phasors (default: ``nominal_phasors``).
+    """
     s_base_kw = feeder.s_base_mva * 1000.0
-    if angles is None:
-        angles = nominal_angles(feeder)
+    if phasors is None:
+        phasors = nominal_phasors(feeder)[0]
     out: dict[Node, complex] = {}
     for load in feeder.loads:
         for leg, kw, kvar in zip(load.legs(), load.kw, load.kvar, strict=True):
@@ -112,7 +206,8 @@ def nodal_load_pu(feeder: Feeder, angles: Mapping[Node, float] | None = None) ->
             if len(leg) == 1:
                 shares = [(leg[0], s)]
             else:
-                sx, sy = leg_shares(angles[(load.bus, leg[0])], angles[(load.bus, leg[1])])
+                vx, vy = phasors[(load.bus, leg[0])], phasors[(load.bus, leg[1])]
+                sx, sy = vx / (vx - vy), -vy / (vx - vy)
                 shares = [(leg[0], s * sx), (leg[1], s * sy)]
             for phase, part in shares:
                 key = (load.bus, phase)
@@ -261,8 +356,10 @@ def build_model(
         rhs.append(b)
 
     # power balance at the to-bus of every flow branch whose to-bus is owned (ghost buses have none)
-    angles = nominal_angles(feeder)
-    coupled = {b.name: coupling_terms(b, angles) for b in flow_branches if b.coupling is not None}
+    phasors, shifts = nominal_phasors(feeder)
+    angles = {node: float(np.angle(v)) for node, v in phasors.items()}
+    coupled = {b.name: coupling_terms(b, phasors, shifts.get(b.name, 0j))
+               for b in flow_branches if b.coupling is not None}
     # what each child branch draws from its from-bus phase k: (flow phase s, complex share of S_s)
     draws: dict[Node, list[tuple[str, str, complex]]] = {}
     for b in drop_branches:
@@ -275,7 +372,7 @@ def build_model(
                 for r, s_ph in enumerate(b.phases):
                     if abs(share[r, c]) > 1e-12:
                         draws.setdefault((b.from_bus, k), []).append((b.name, s_ph, complex(share[r, c])))
-    load = nodal_load_pu(feeder, angles)
+    load = nodal_load_pu(feeder, phasors)
     cap = capacitor_pu(feeder)
     pv_at: dict[Node, list[int]] = {}
     for i, ph in enumerate(pv_phases):
