@@ -28,6 +28,7 @@ import networkx as nx
 import numpy as np
 from pydantic import ValidationError
 
+from extods.feeder.dss_script import run_snapshot
 from extods.feeder.dss_solve import MAX_CONTROL_ITER, dss_call, dss_engine
 from extods.feeder.model import (
     PHASE_INDEX,
@@ -167,7 +168,14 @@ def _read_engine(dss: Any, master: Path, open_switches: Sequence[str], bus_coord
     def run(cmd: str) -> None:
         dss_call(fail, lambda: dss.Text.Command(cmd))
 
-    run(f'Compile "{master.resolve()}"')
+    script = run_snapshot(dss, master, run)
+    if script.study is not None:
+        warnings.warn(
+            f"{master}: the snapshot is the state before {script.study!r}; that study and the "
+            f"{len(script.skipped)} command(s) from there on are not run",
+            DssImportWarning,
+            stacklevel=3,
+        )
     if dss.Circuit.NumBuses() == 0:
         raise DssImportError(f"{master}: defines no circuit")
     if bus_coords is not None:

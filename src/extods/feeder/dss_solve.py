@@ -83,7 +83,7 @@ def node_voltages_pu(dss: Any) -> NodeVoltages:
 
 
 def solve_dss(master: str | Path, *, commands: Sequence[str] = ()) -> NodeVoltages:
-    """Compile ``master``, run ``commands`` (e.g. ``"Open Line.sw7 1"``), solve; node voltages in pu.
+    """Run ``master`` headless to its snapshot (see dss_script), run ``commands`` (e.g. ``"Open Line.sw7 1"``), solve; node voltages in pu.
 
     Controls (regulators, capacitor controls) get up to MAX_CONTROL_ITER control iterations. Raises
     DssSolveError (one line) if the file does not compile or the power flow does not converge.
@@ -96,7 +96,9 @@ def solve_dss(master: str | Path, *, commands: Sequence[str] = ()) -> NodeVoltag
         def fail(msg: str) -> DssSolveError:
             return DssSolveError(f"{master}: OpenDSS: {msg}")
 
-        dss_call(fail, lambda: dss.Text.Command(f'Compile "{master.resolve()}"'))
+        from extods.feeder.dss_script import run_snapshot
+
+        run_snapshot(dss, master, lambda cmd: dss_call(fail, lambda: dss.Text.Command(cmd)))
         if dss.Circuit.NumBuses() == 0:
             raise DssSolveError(f"{master}: defines no circuit")
         dss_call(fail, lambda: dss.Text.Command(f"Set MaxControlIter={MAX_CONTROL_ITER}"))
