@@ -298,6 +298,9 @@ _LEG_NODES = {("a", "b"): "1.2", ("b", "c"): "2.3", ("c", "a"): "3.1", ("a", "c"
 def _load(load: Load, kv_ll: float) -> list[str]:
     """One OpenDSS load if every phase (leg) has the same power, else one single-phase load per entry."""
     model = _MODEL_CODE[load.model]
+    limits = "".join(
+        f" {key}={_num(v)}" for key, v in (("vminpu", load.vmin_pu), ("vmaxpu", load.vmax_pu)) if v is not None
+    )
     n = len(load.phases)
     uniform = len(set(zip(load.kw, load.kvar, strict=True))) == 1
     if load.connection == "wye":
@@ -305,17 +308,17 @@ def _load(load: Load, kv_ll: float) -> list[str]:
             kv = kv_ll if n > 1 else kv_ll / SQRT3
             return [
                 f"New Load.{load.name} bus1={load.bus}.{_nodes(load.phases)} phases={n} conn=wye "
-                f"model={model} kV={_num(kv)} kW={_num(sum(load.kw))} kvar={_num(sum(load.kvar))}"
+                f"model={model} kV={_num(kv)} kW={_num(sum(load.kw))} kvar={_num(sum(load.kvar))}{limits}"
             ]
         return [
             f"New Load.{load.name}_{p} bus1={load.bus}.{_nodes([p])} phases=1 conn=wye model={model} "
-            f"kV={_num(kv_ll / SQRT3)} kW={_num(kw)} kvar={_num(kvar)}"
+            f"kV={_num(kv_ll / SQRT3)} kW={_num(kw)} kvar={_num(kvar)}{limits}"
             for p, kw, kvar in zip(load.phases, load.kw, load.kvar, strict=True)
         ]
     if n == 3 and uniform:
         return [
             f"New Load.{load.name} bus1={load.bus}.1.2.3 phases=3 conn=delta model={model} "
-            f"kV={_num(kv_ll)} kW={_num(sum(load.kw))} kvar={_num(sum(load.kvar))}"
+            f"kV={_num(kv_ll)} kW={_num(sum(load.kw))} kvar={_num(sum(load.kvar))}{limits}"
         ]
     legs = load.legs()
     lines = []
@@ -323,7 +326,7 @@ def _load(load: Load, kv_ll: float) -> list[str]:
         name = load.name if len(legs) == 1 else f"{load.name}_{''.join(leg)}"
         lines.append(
             f"New Load.{name} bus1={load.bus}.{_LEG_NODES[tuple(leg)]} phases=1 conn=delta model={model} "
-            f"kV={_num(kv_ll)} kW={_num(kw)} kvar={_num(kvar)}"
+            f"kV={_num(kv_ll)} kW={_num(kw)} kvar={_num(kvar)}{limits}"
         )
     return lines
 

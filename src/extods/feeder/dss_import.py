@@ -410,6 +410,14 @@ class _Reader:
 
     # -- loads ---------------------------------------------------------------------------------------
     def load(self, elem: str) -> None:
+        """A load as the engine connects it: each leg between two nodes; a leg to node 0 is phase to ground.
+
+        OpenDSS puts kW / phases on each leg (phase to neutral for wye, phase to next phase for delta,
+        leg voltage rated at kV for one-phase and delta loads, kV / sqrt3 for multi-phase wye). A leg whose
+        other end is node 0 (a one-phase delta load given one node, a wye on bus.1.0) is a wye leg; a leg
+        between two phases is a delta leg; wye legs form one Load, delta legs a delta Load each (all three
+        legs of a bus together: one three-leg delta Load).
+        """
         dss = self.dss
         element = f"load.{elem}"
         dss.Loads.Name(elem)
@@ -422,39 +430,67 @@ class _Reader:
         if model is None:
             model = "constant_power"
             self.warn(element, f"load model {code} is imported as constant_power (nearest supported model)")
-        if not delta and len(nodes) > nph and nodes[nph] != 0:
-            if nph == 1 and 1 <= nodes[1] <= 3:
-                delta = True  # a single-phase load between two phases
-            else:
-                raise self.error(element, f"wye load with its neutral on node {nodes[nph]}, not grounded")
         if delta:
             if nph == 2:
                 raise self.error(element, "two-phase delta loads are not supported")
-            legs = 1 if nph == 1 else 3
-            conductors = self.phase_nodes(element, nodes[: 2 if nph == 1 else 3])
+            pairs = [(nodes[0], nodes[1])] if nph == 1 else [(nodes[i], nodes[(i + 1) % 3]) for i in range(3)]
             v_rated_kv = kv
         else:
-            legs = nph
-            conductors = self.phase_nodes(element, nodes[:nph])
+            neutral = nodes[nph] if len(nodes) > nph else 0
+            pairs = [(nodes[i], neutral) for i in range(nph)]
             v_rated_kv = kv if nph == 1 else kv / SQRT3
         bus = _bus_of(dss.CktElement.BusNames()[0])
-        v_base_kv = self.raw.bus_kv_ln.get(bus, 0.0) * (SQRT3 if delta else 1.0)
-        if v_base_kv <= 0:
+        kv_ln = self.raw.bus_kv_ln.get(bus, 0.0)
+        if kv_ln <= 0:
             raise self.error(element, f"bus {bus!r} has no base voltage")
-        scale = (v_base_kv / v_rated_kv) ** _LOAD_EXPONENT[model] * dss.Solution.LoadMult()
-        kw = _sig(dss.Loads.kW() * scale / legs)
-        kvar = _sig(dss.Loads.kvar() * scale / legs)
-        self.raw.loads.append(
-            Load(
-                name=elem,
-                bus=bus,
-                phases=sorted(conductors, key=PHASE_INDEX.__getitem__),
-                connection="delta" if delta else "wye",
-                kw=[kw] * legs,
-                kvar=[kvar] * legs,
-                model=model,
+        kw_leg = dss.Loads.kW() * dss.Solution.LoadMult() / nph
+        kvar_leg = dss.Loads.kvar() * dss.Solution.LoadMult() / nph
+        wye: dict[str, tuple[float, float]] = {}
+        legs: list[tuple[str, str, float, float]] = []
+        for x, y in pairs:
+            if x == y:
+                self.warn(element, f"a leg connects node {x} to itself and draws nothing")
+                continue
+            if x != 0 and y != 0:
+                a, b = self.phase_nodes(element, [x, y])
+                scale = (kv_ln * SQRT3 / v_rated_kv) ** _LOAD_EXPONENT[model]
+                legs.append((a, b, _sig(kw_leg * scale), _sig(kvar_leg * scale)))
+            else:
+                (p,) = self.phase_nodes(element, [x or y])
+                if p in wye:
+                    raise self.error(element, f"connects phase node {x or y} to ground twice")
+                scale = (kv_ln / v_rated_kv) ** _LOAD_EXPONENT[model]
+                wye[p] = (_sig(kw_leg * scale), _sig(kvar_leg * scale))
+        groups: list[tuple[str, list[str], list[float], list[float]]] = []
+        if wye:
+            phases = sorted(wye, key=PHASE_INDEX.__getitem__)
+            groups.append(("wye", phases, [wye[p][0] for p in phases], [wye[p][1] for p in phases]))
+        canonical = {frozenset(pair): pair for pair in (("a", "b"), ("b", "c"), ("c", "a"))}
+        by_leg = {canonical[frozenset((a, b))]: (kw, kvar) for a, b, kw, kvar in legs}
+        if len(by_leg) != len(legs):
+            raise self.error(element, "connects the same pair of phases twice")
+        if len(by_leg) == 3:
+            order = [("a", "b"), ("b", "c"), ("c", "a")]
+            groups.append(("delta", ["a", "b", "c"], [by_leg[g][0] for g in order], [by_leg[g][1] for g in order]))
+        else:
+            for (a, b), (kw, kvar) in by_leg.items():
+                groups.append(("delta", sorted((a, b), key=PHASE_INDEX.__getitem__), [kw], [kvar]))
+        vmin, vmax = float(dss.Loads.Vminpu()), float(dss.Loads.Vmaxpu())
+        for conn, phases, kw, kvar in groups:
+            suffix = "" if len(groups) == 1 else ("_" + ("y" if conn == "wye" else "".join(phases)))
+            self.raw.loads.append(
+                Load(
+                    name=elem + suffix,
+                    bus=bus,
+                    phases=phases,  # type: ignore[arg-type]
+                    connection=conn,  # type: ignore[arg-type]
+                    kw=kw,
+                    kvar=kvar,
+                    model=model,
+                    vmin_pu=None if math.isclose(vmin, 0.95) else _sig(vmin),
+                    vmax_pu=None if math.isclose(vmax, 1.05) else _sig(vmax),
+                )
             )
-        )
 
     # -- capacitors ----------------------------------------------------------------------------------
     def capacitor(self, elem: str) -> None:

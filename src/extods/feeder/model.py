@@ -122,6 +122,12 @@ class Load(_Strict):
     kw: list[float]
     kvar: list[float]
     model: Literal["constant_power", "constant_impedance", "constant_current"] = "constant_power"
+    vmin_pu: float | None = Field(
+        None, gt=0, description="below this |V| OpenDSS runs the load as constant impedance (its default 0.95)"
+    )
+    vmax_pu: float | None = Field(
+        None, gt=0, description="above this |V| OpenDSS runs the load as constant impedance (its default 1.05)"
+    )
 
     _phases = field_validator("phases")(_check_phases)
 
@@ -253,4 +259,24 @@ def save_feeder(feeder: Feeder, path: str | Path) -> None:
     """Write a feeder as indented JSON (stable key order, so diffs of regenerated files stay small)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(feeder.model_dump(mode="json"), indent=1) + "\n", encoding="utf-8")
+    data = _prune(feeder.model_dump(mode="json"))
+    path.write_text(json.dumps(data, indent=1) + "\n", encoding="utf-8")
+
+
+#: optional fields added after version 1: left out of a file while unset, so files without them stay as they were
+_OPTIONAL_FIELDS = {"vmin_pu", "vmax_pu"}
+_OPTIONAL_LISTS = {"reactors"}
+
+
+def _prune(data: dict) -> dict:
+    for key in _OPTIONAL_LISTS:
+        if data.get(key) == []:
+            del data[key]
+    for value in data.values():
+        if isinstance(value, list):
+            for item in value:
+                if isinstance(item, dict):
+                    for key in _OPTIONAL_FIELDS & item.keys():
+                        if item[key] is None:
+                            del item[key]
+    return data

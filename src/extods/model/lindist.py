@@ -52,17 +52,44 @@ def drop_matrices(z_pu: np.ndarray, phases: Sequence[str]) -> tuple[np.ndarray, 
     return 2.0 * prod.real, -2.0 * prod.imag
 
 
-def nodal_load_pu(feeder: Feeder) -> dict[Node, complex]:
-    """Net constant load per node in pu (delta legs allocated to their two phases, see docs/model.md)."""
+#: a load's power at |V|^2 = w as alpha + beta w (pu of its power at nominal voltage): constant power,
+#: constant current linearised at w = 1 (sqrt(w) ~ (1 + w) / 2), constant impedance exactly
+LOAD_W_SPLIT = {"constant_power": (1.0, 0.0), "constant_current": (0.5, 0.5), "constant_impedance": (0.0, 1.0)}
+
+
+def nodal_load_terms(feeder: Feeder) -> tuple[dict[Node, complex], dict[Node, dict[Node, complex]]]:
+    """Loads per node as ``const + sum coef * w_col`` in pu (see docs/model.md).
+
+    Returns (constant part per node, {node: {column node: coefficient of its w}}). A delta leg x-y puts
+    ``S e^{-j30}/sqrt3`` on x and ``S e^{+j30}/sqrt3`` on y; its leg voltage in pu is taken as the mean
+    of ``w_x`` and ``w_y``.
+    """
     s_base_kw = feeder.s_base_mva * 1000.0
-    out: dict[Node, complex] = {}
+    const: dict[Node, complex] = {}
+    lin: dict[Node, dict[Node, complex]] = {}
     for load in feeder.loads:
+        alpha, beta = LOAD_W_SPLIT[load.model]
         for leg, kw, kvar in zip(load.legs(), load.kw, load.kvar, strict=True):
             s = complex(kw, kvar) / s_base_kw
             shares = [(leg[0], s)] if len(leg) == 1 else [(leg[0], s * _DELTA_FROM), (leg[1], s * _DELTA_TO)]
+            cols = [(load.bus, p) for p in leg]
             for phase, part in shares:
                 key = (load.bus, phase)
-                out[key] = out.get(key, 0j) + part
+                if alpha:
+                    const[key] = const.get(key, 0j) + alpha * part
+                if beta:
+                    row = lin.setdefault(key, {})
+                    for col in cols:
+                        row[col] = row.get(col, 0j) + beta * part / len(cols)
+    return const, lin
+
+
+def nodal_load_pu(feeder: Feeder) -> dict[Node, complex]:
+    """Net load per node in pu at nominal voltage (delta legs allocated to their two phases)."""
+    const, lin = nodal_load_terms(feeder)
+    out = dict(const)
+    for node, row in lin.items():
+        out[node] = out.get(node, 0j) + sum(row.values())
     return out
 
 
@@ -73,6 +100,27 @@ def capacitor_pu(feeder: Feeder) -> dict[Node, float]:
         for phase, kvar in zip(cap.phases, cap.kvar, strict=True):
             key = (cap.bus, phase)
             out[key] = out.get(key, 0.0) + kvar / (feeder.s_base_mva * 1000.0)
+    return out
+
+
+def line_charging_pu(feeder: Feeder) -> dict[Node, complex]:
+    """Power drawn per unit of w by the shunt susceptance of closed branches, half at each end.
+
+    ``S_p = -j w_p sum_k (B_pk / 2) G_pk`` with G the phase-shift operator (balanced voltages): the
+    self term is reactive power injected, mutual terms also move a little active power between phases.
+    """
+    out: dict[Node, complex] = {}
+    for br in feeder.branches:
+        if not br.closed or br.b_us is None:
+            continue
+        idx = [PHASE_INDEX[p] for p in br.phases]
+        b_s = np.asarray(br.b_us)[np.ix_(idx, idx)] * 1e-6
+        g = GAMMA[np.ix_(idx, idx)]
+        for bus in (br.from_bus, br.to_bus):
+            z_base_ohm = (feeder.bus(bus).base_kv / SQRT3) ** 2 / feeder.s_base_mva
+            draw = -1j * ((b_s * z_base_ohm / 2.0) * g).sum(axis=1)
+            for p, d in zip(br.phases, draw, strict=True):
+                out[(bus, p)] = out.get((bus, p), 0j) + complex(d)
     return out
 
 
@@ -160,6 +208,7 @@ def build_model(
     buses: Iterable[str] | None = None,
     ghost_ties: Sequence[str] = (),
     root_tie: str | None = None,
+    losses: Mapping[tuple[str, str], tuple[complex, float]] | None | str = "auto",
 ) -> LinDistModel:
     """LinDist3Flow over ``buses`` (default: the whole feeder, rooted at the source with w fixed).
 
@@ -167,6 +216,9 @@ def build_model(
     ``root_tie`` the branch arriving at the set's root from outside (its flow is kept as the root's
     balance and the root voltage is left free). A set that holds the source fixes w at the source.
     """
+    if losses == "auto":
+        losses = loss_terms(feeder)
+    losses = losses or {}
     active = [b for b in feeder.branches if b.closed]
     by_name = {b.name: b for b in active}
     owned = set(buses) if buses is not None else {b.name for b in feeder.buses}
@@ -210,8 +262,15 @@ def build_model(
     children: dict[str, list[Branch]] = {}
     for b in drop_branches:
         children.setdefault(b.from_bus, []).append(b)
-    load = nodal_load_pu(feeder)
-    cap = capacitor_pu(feeder)
+    load, load_w = nodal_load_terms(feeder)
+    # power drawn per unit of w: voltage-dependent loads, capacitors (negative), line charging
+    draw_w: dict[Node, dict[Node, complex]] = {node: dict(row) for node, row in load_w.items()}
+    for node, q in capacitor_pu(feeder).items():
+        row = draw_w.setdefault(node, {})
+        row[node] = row.get(node, 0j) - 1j * q
+    for node, d in line_charging_pu(feeder).items():
+        row = draw_w.setdefault(node, {})
+        row[node] = row.get(node, 0j) + d
     pv_at: dict[Node, list[int]] = {}
     for i, ph in enumerate(pv_phases):
         pv_at.setdefault((ph.bus, ph.phase), []).append(i)
@@ -228,9 +287,10 @@ def build_model(
                     if phase in child.phases:
                         entries.append((off + flow_index[(child.name, phase)], -1.0))
                 entries += [(pv_off + i, 1.0) for i in pv_at.get(node, [])]
-                if part == 1 and node in cap:
-                    entries.append((node_index[node], cap[node]))
-                add_row(entries, s_load)
+                for col, d in draw_w.get(node, {}).items():
+                    entries.append((node_index[col], -(d.imag if part else d.real)))
+                loss = losses.get((br.name, phase))
+                add_row(entries, s_load + ((loss[0].imag if part else loss[0].real) if loss else 0.0))
 
     # voltage drop over every branch with both ends modelled
     for br in drop_branches:
@@ -244,7 +304,8 @@ def build_model(
             for c, other in enumerate(br.phases):
                 entries.append((p_off + flow_index[(br.name, other)], m_p[a, c]))
                 entries.append((q_off + flow_index[(br.name, other)], m_q[a, c]))
-            add_row(entries, 0.0)
+            loss = losses.get((br.name, phase))
+            add_row(entries, loss[1] if loss else 0.0)
 
     # the source fixes its voltage when this model holds it
     src = feeder.source.bus
@@ -268,18 +329,66 @@ def build_model(
     )
 
 
+def branch_losses(
+    model: LinDistModel, x: np.ndarray
+) -> dict[tuple[str, str], tuple[complex, float]]:
+    """Per branch phase: the series loss ``dV conj(I)`` and ``|dV|^2`` at the flows and voltages of ``x``.
+
+    ``I_p = conj(S_p / V_p)`` with the sending-end flow S and ``V_p = sqrt(w_p)`` at the nominal phase angle
+    (balanced angles), ``dV = Z I`` with Z in pu of the to-bus base.
+    """
+    feeder = model.feeder
+    angle = {"a": 1.0 + 0j, "b": _A**2, "c": _A}
+    out: dict[tuple[str, str], tuple[complex, float]] = {}
+    by_name = {b.name: b for b in feeder.branches}
+    seen: set[str] = set()
+    for name, _ in model.flows:
+        if name in seen:
+            continue
+        seen.add(name)
+        br = by_name[name]
+        if br.kind == "switch":
+            continue
+        idx = [PHASE_INDEX[p] for p in br.phases]
+        z = impedance_pu(feeder, br)[np.ix_(idx, idx)]
+        s = np.array([x[model.p_index(name, p)] + 1j * x[model.q_index(name, p)] for p in br.phases])
+        v = np.array(
+            [np.sqrt(max(x[model.w_index((br.from_bus, p))], 1e-6)) * angle[p] for p in br.phases]
+        )
+        i = np.conj(s / v)
+        dv = z @ i
+        loss = dv * np.conj(i)
+        for k, p in enumerate(br.phases):
+            out[(name, p)] = (complex(loss[k]), float(abs(dv[k]) ** 2))
+    return out
+
+
+def loss_terms(feeder: Feeder, *, iterations: int = 20, tol: float = 1e-9) -> dict[tuple[str, str], tuple[complex, float]]:
+    """Series losses of the base case (PV units at their available power), by fixed-point iteration."""
+    losses: dict[tuple[str, str], tuple[complex, float]] = {}
+    for _ in range(iterations):
+        model, x = powerflow_state(feeder, losses=losses)
+        new = branch_losses(model, x)
+        delta = max((abs(new[k][0] - losses.get(k, (0j, 0.0))[0]) for k in new), default=0.0)
+        losses = new
+        if delta < tol:
+            break
+    return losses
+
+
 def powerflow_state(
     feeder: Feeder,
     pv_output: Mapping[tuple[str, str], tuple[float, float]] | None = None,
     *,
     use_pv: bool = True,
+    losses: Mapping[tuple[str, str], tuple[complex, float]] | None | str = "auto",
 ) -> tuple[LinDistModel, np.ndarray]:
     """The whole-feeder model and its solution vector with PV outputs fixed.
 
     ``pv_output[(pv, phase)] = (p_kw, q_kvar)``; without it every PV runs at its available power,
     unity power factor (``use_pv=False``: all PV off). Fixing the PV outputs makes the system square.
     """
-    model = build_model(feeder)
+    model = build_model(feeder, losses=losses)
     s_base_kw = feeder.s_base_mva * 1000.0
     x = np.zeros(model.n_vars)
     for i, ph in enumerate(model.pv_phases):
@@ -325,7 +434,9 @@ __all__ = [
     "capacitor_pu",
     "drop_matrices",
     "impedance_pu",
+    "line_charging_pu",
     "nodal_load_pu",
+    "nodal_load_terms",
     "powerflow_state",
     "solve_powerflow",
 ]
