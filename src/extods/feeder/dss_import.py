@@ -451,6 +451,8 @@ class _Reader:
             if x == y:
                 self.warn(element, f"a leg connects node {x} to itself and draws nothing")
                 continue
+            if max(x, y) > 3:
+                raise self.error(element, f"has its neutral on node {max(x, y)}, not grounded (a floating neutral)")
             if x != 0 and y != 0:
                 a, b = self.phase_nodes(element, [x, y])
                 scale = (kv_ln * SQRT3 / v_rated_kv) ** _LOAD_EXPONENT[model]

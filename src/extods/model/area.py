@@ -20,7 +20,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from extods.feeder.model import Feeder
-from extods.model.lindist import LinDistModel, build_model
+from extods.model.lindist import LinDistModel, LossTerms, build_model
 from extods.model.qp import QPData, VoltageLimits, opf_qp, setpoints_of
 
 SharedKeyTuple = tuple[str, str, str, str]  # (quantity "w" | "P" | "Q", branch, bus, phase)
@@ -118,9 +118,10 @@ class AreaProblem:
         shared_keys: Sequence[object],
         rho: float,
         limits: VoltageLimits | None = None,
+        losses: LossTerms | None | str = "auto",
     ) -> None:
         self.rho = float(rho)
-        self.model = build_model(feeder, buses=buses, ghost_ties=ghost_ties, root_tie=root_tie)
+        self.model = build_model(feeder, buses=buses, ghost_ties=ghost_ties, root_tie=root_tie, losses=losses)
         self.base_qp = opf_qp(self.model, limits or VoltageLimits())
         self.shared_index = shared_local_index(self.model, shared_keys)
         self.n_shared = len(self.shared_index)

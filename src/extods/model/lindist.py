@@ -19,6 +19,7 @@ and Q_ij: the consensus variables.
 from __future__ import annotations
 
 from collections.abc import Iterable, Mapping, Sequence
+import hashlib
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -36,6 +37,8 @@ _DELTA_FROM = np.exp(-1j * np.pi / 6) / SQRT3
 _DELTA_TO = np.exp(1j * np.pi / 6) / SQRT3
 
 Node = tuple[str, str]  # (bus, phase)
+#: per (branch, phase): the series loss (pu, complex) and |dV|^2 of the base case (see loss_terms)
+LossTerms = dict[tuple[str, str], tuple[complex, float]]
 
 
 def impedance_pu(feeder: Feeder, branch: Branch) -> np.ndarray:
@@ -148,6 +151,9 @@ class LinDistModel:
     b_eq: np.ndarray
     node_index: dict[Node, int] = field(default_factory=dict)
     flow_index: dict[tuple[str, str], int] = field(default_factory=dict)
+    #: rows of the P and Q balance at the to-end of each (branch, phase), and of its voltage drop
+    balance_rows: dict[tuple[str, str], tuple[int, int]] = field(default_factory=dict)
+    drop_rows: dict[tuple[str, str], int] = field(default_factory=dict)
 
     @property
     def n_nodes(self) -> int:
@@ -208,13 +214,15 @@ def build_model(
     buses: Iterable[str] | None = None,
     ghost_ties: Sequence[str] = (),
     root_tie: str | None = None,
-    losses: Mapping[tuple[str, str], tuple[complex, float]] | None | str = "auto",
+    losses: LossTerms | None | str = "auto",
 ) -> LinDistModel:
     """LinDist3Flow over ``buses`` (default: the whole feeder, rooted at the source with w fixed).
 
     ``ghost_ties`` names the branches leaving the set towards buses modelled as ghosts;
     ``root_tie`` the branch arriving at the set's root from outside (its flow is kept as the root's
     balance and the root voltage is left free). A set that holds the source fixes w at the source.
+    ``losses``: the base-case loss terms to add (``"auto"``: ``loss_terms(feeder)``, which needs the
+    whole feeder; None: lossless LinDist3Flow).
     """
     if losses == "auto":
         losses = loss_terms(feeder)
@@ -275,12 +283,15 @@ def build_model(
     for i, ph in enumerate(pv_phases):
         pv_at.setdefault((ph.bus, ph.phase), []).append(i)
 
+    balance_rows: dict[tuple[str, str], tuple[int, int]] = {}
+    drop_rows: dict[tuple[str, str], int] = {}
     for br in flow_branches:
         if br.to_bus not in owned:
             continue
         for phase in br.phases:
             node = (br.to_bus, phase)
             s = load.get(node, 0j)
+            balance_rows[(br.name, phase)] = (len(rhs), len(rhs) + 1)
             for part, off, pv_off, s_load in ((0, p_off, pvp_off, s.real), (1, q_off, pvq_off, s.imag)):
                 entries = [(off + flow_index[(br.name, phase)], 1.0)]
                 for child in children.get(br.to_bus, []):
@@ -305,6 +316,7 @@ def build_model(
                 entries.append((p_off + flow_index[(br.name, other)], m_p[a, c]))
                 entries.append((q_off + flow_index[(br.name, other)], m_q[a, c]))
             loss = losses.get((br.name, phase))
+            drop_rows[(br.name, phase)] = len(rhs)
             add_row(entries, loss[1] if loss else 0.0)
 
     # the source fixes its voltage when this model holds it
@@ -326,70 +338,114 @@ def build_model(
         b_eq=np.asarray(rhs, dtype=float),
         node_index=node_index,
         flow_index=flow_index,
+        balance_rows=balance_rows,
+        drop_rows=drop_rows,
     )
 
 
-def branch_losses(
-    model: LinDistModel, x: np.ndarray
-) -> dict[tuple[str, str], tuple[complex, float]]:
-    """Per branch phase: the series loss ``dV conj(I)`` and ``|dV|^2`` at the flows and voltages of ``x``.
+class _LossEvaluator:
+    """Series losses ``dV conj(I)`` and ``|dV|^2`` of every (branch, phase) of a whole-feeder model, vectorised.
 
-    ``I_p = conj(S_p / V_p)`` with the sending-end flow S and ``V_p = sqrt(w_p)`` at the nominal phase angle
-    (balanced angles), ``dV = Z I`` with Z in pu of the to-bus base.
+    ``I_p = conj(S_p / V_p)`` with the sending-end flow S and ``V_p = sqrt(w_p)`` at the nominal phase
+    angle of p (balanced angles), ``dV = Z I`` with Z in pu of the to-bus base (switches: zero).
     """
-    feeder = model.feeder
-    angle = {"a": 1.0 + 0j, "b": _A**2, "c": _A}
-    out: dict[tuple[str, str], tuple[complex, float]] = {}
-    by_name = {b.name: b for b in feeder.branches}
-    seen: set[str] = set()
-    for name, _ in model.flows:
-        if name in seen:
-            continue
-        seen.add(name)
-        br = by_name[name]
-        if br.kind == "switch":
-            continue
-        idx = [PHASE_INDEX[p] for p in br.phases]
-        z = impedance_pu(feeder, br)[np.ix_(idx, idx)]
-        s = np.array([x[model.p_index(name, p)] + 1j * x[model.q_index(name, p)] for p in br.phases])
-        v = np.array(
-            [np.sqrt(max(x[model.w_index((br.from_bus, p))], 1e-6)) * angle[p] for p in br.phases]
-        )
+
+    def __init__(self, model: LinDistModel) -> None:
+        feeder = model.feeder
+        by_name = {b.name: b for b in feeder.branches}
+        angle = {"a": 1.0 + 0j, "b": _A**2, "c": _A}
+        n = model.n_flows
+        self.from_node = np.empty(n, dtype=int)
+        self.angle = np.empty(n, dtype=complex)
+        rows: list[int] = []
+        cols: list[int] = []
+        vals: list[complex] = []
+        first: dict[str, int] = {}
+        for f, (name, phase) in enumerate(model.flows):
+            br = by_name[name]
+            self.from_node[f] = model.node_index[(br.from_bus, phase)]
+            self.angle[f] = angle[phase]
+            first.setdefault(name, f)
+        for name, f0 in first.items():
+            br = by_name[name]
+            if br.kind == "switch":
+                continue
+            idx = [PHASE_INDEX[p] for p in br.phases]
+            z = impedance_pu(feeder, br)[np.ix_(idx, idx)]
+            k = len(br.phases)
+            for i in range(k):
+                for j in range(k):
+                    if z[i, j] != 0:
+                        rows.append(f0 + i)
+                        cols.append(f0 + j)
+                        vals.append(z[i, j])
+        self.z = sp.csr_matrix((vals, (rows, cols)), shape=(n, n), dtype=complex)
+        self.n_nodes = model.n_nodes
+        self.n_flows = n
+
+    def __call__(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        n0, n = self.n_nodes, self.n_flows
+        s = x[n0 : n0 + n] + 1j * x[n0 + n : n0 + 2 * n]
+        v = np.sqrt(np.maximum(x[self.from_node], 1e-6)) * self.angle
         i = np.conj(s / v)
-        dv = z @ i
-        loss = dv * np.conj(i)
-        for k, p in enumerate(br.phases):
-            out[(name, p)] = (complex(loss[k]), float(abs(dv[k]) ** 2))
+        dv = self.z @ i
+        return dv * np.conj(i), np.abs(dv) ** 2
+
+
+_LOSS_CACHE: dict[str, LossTerms] = {}
+
+
+def loss_terms(feeder: Feeder, *, iterations: int = 30, tol: float = 1e-10) -> LossTerms:
+    """Series losses of the feeder's base case (PV units at available power, unity pf), by fixed point.
+
+    LinDist3Flow without losses puts every voltage too high on long or heavily loaded feeders. The losses
+    of the base case are added as constants (docs/model.md): a loss on the sending-end flow of each branch
+    phase, and ``|dV|^2`` in its voltage drop. The matrix is factorised once; each iteration only
+    changes the right-hand side. Results are cached per feeder content.
+    """
+    key = hashlib.sha1(feeder.model_dump_json().encode()).hexdigest()
+    if key in _LOSS_CACHE:
+        return _LOSS_CACHE[key]
+    model = build_model(feeder, losses=None)
+    x0 = _fixed_pv_vector(model, None, use_pv=True)
+    n_state = model.n_nodes + 2 * model.n_flows
+    a = model.a_eq.tocsc()
+    a_state = a[:, :n_state]
+    if a_state.shape[0] != a_state.shape[1]:
+        raise ValueError(f"feeder {feeder.name!r}: loss terms need the whole feeder (a square power flow)")
+    lu = spla.splu(a_state.tocsc())
+    b0 = model.b_eq - a[:, n_state:] @ x0[n_state:]
+    flows = model.flows
+    p_rows = np.array([model.balance_rows.get(f, (-1, -1))[0] for f in flows])
+    q_rows = np.array([model.balance_rows.get(f, (-1, -1))[1] for f in flows])
+    d_rows = np.array([model.drop_rows.get(f, -1) for f in flows])
+    has_bal, has_drop = p_rows >= 0, d_rows >= 0
+    evaluate = _LossEvaluator(model)
+    loss = np.zeros(len(flows), dtype=complex)
+    drop = np.zeros(len(flows))
+    x = x0.copy()
+    for _ in range(iterations):
+        b = b0.copy()
+        b[p_rows[has_bal]] += loss.real[has_bal]
+        b[q_rows[has_bal]] += loss.imag[has_bal]
+        b[d_rows[has_drop]] += drop[has_drop]
+        x[:n_state] = lu.solve(b)
+        new_loss, drop = evaluate(x)
+        change = float(np.max(np.abs(new_loss - loss), initial=0.0))
+        loss = new_loss
+        if change < tol:
+            break
+    out = {f: (complex(loss[i]), float(drop[i])) for i, f in enumerate(flows)}
+    if len(_LOSS_CACHE) > 8:
+        _LOSS_CACHE.clear()
+    _LOSS_CACHE[key] = out
     return out
 
 
-def loss_terms(feeder: Feeder, *, iterations: int = 20, tol: float = 1e-9) -> dict[tuple[str, str], tuple[complex, float]]:
-    """Series losses of the base case (PV units at their available power), by fixed-point iteration."""
-    losses: dict[tuple[str, str], tuple[complex, float]] = {}
-    for _ in range(iterations):
-        model, x = powerflow_state(feeder, losses=losses)
-        new = branch_losses(model, x)
-        delta = max((abs(new[k][0] - losses.get(k, (0j, 0.0))[0]) for k in new), default=0.0)
-        losses = new
-        if delta < tol:
-            break
-    return losses
-
-
-def powerflow_state(
-    feeder: Feeder,
-    pv_output: Mapping[tuple[str, str], tuple[float, float]] | None = None,
-    *,
-    use_pv: bool = True,
-    losses: Mapping[tuple[str, str], tuple[complex, float]] | None | str = "auto",
-) -> tuple[LinDistModel, np.ndarray]:
-    """The whole-feeder model and its solution vector with PV outputs fixed.
-
-    ``pv_output[(pv, phase)] = (p_kw, q_kvar)``; without it every PV runs at its available power,
-    unity power factor (``use_pv=False``: all PV off). Fixing the PV outputs makes the system square.
-    """
-    model = build_model(feeder, losses=losses)
-    s_base_kw = feeder.s_base_mva * 1000.0
+def _fixed_pv_vector(
+    model: LinDistModel, pv_output: Mapping[tuple[str, str], tuple[float, float]] | None, *, use_pv: bool
+) -> np.ndarray:
+    s_base_kw = model.feeder.s_base_mva * 1000.0
     x = np.zeros(model.n_vars)
     for i, ph in enumerate(model.pv_phases):
         if not use_pv:
@@ -401,6 +457,23 @@ def powerflow_state(
             p, q = p_kw / s_base_kw, q_kvar / s_base_kw
         x[model.pv_p_slice.start + i] = p
         x[model.pv_q_slice.start + i] = q
+    return x
+
+
+def powerflow_state(
+    feeder: Feeder,
+    pv_output: Mapping[tuple[str, str], tuple[float, float]] | None = None,
+    *,
+    use_pv: bool = True,
+    losses: LossTerms | None | str = "auto",
+) -> tuple[LinDistModel, np.ndarray]:
+    """The whole-feeder model and its solution vector with PV outputs fixed.
+
+    ``pv_output[(pv, phase)] = (p_kw, q_kvar)``; without it every PV runs at its available power,
+    unity power factor (``use_pv=False``: all PV off). Fixing the PV outputs makes the system square.
+    """
+    model = build_model(feeder, losses=losses)
+    x = _fixed_pv_vector(model, pv_output, use_pv=use_pv)
     n_state = model.n_nodes + 2 * model.n_flows
     a = model.a_eq.tocsc()
     a_state = a[:, :n_state]
@@ -435,6 +508,7 @@ __all__ = [
     "drop_matrices",
     "impedance_pu",
     "line_charging_pu",
+    "loss_terms",
     "nodal_load_pu",
     "nodal_load_terms",
     "powerflow_state",

@@ -57,11 +57,21 @@ def subfeeder(feeder: Feeder, spec: AreaSpec) -> Feeder:
 
 
 def build_payload(feeder: Feeder, spec: AreaSpec, *, rho: float, limits: VoltageLimits) -> bytes:
-    """The msgpack payload of area ``spec.area``'s configuration message."""
+    """The msgpack payload of area ``spec.area``'s configuration message.
+
+    ``losses`` carries the whole feeder's base-case loss terms of the area's branches (the agent holds
+    only its part of the feeder and could not compute them): ``[branch, phase, p, q, dv2]`` rows in pu.
+    """
+    from extods.model.lindist import loss_terms
+
+    sub = subfeeder(feeder, spec)
+    names = {b.name for b in sub.branches}
+    losses = [[br, ph, v[0].real, v[0].imag, v[1]] for (br, ph), v in loss_terms(feeder).items() if br in names]
     body: dict[str, Any] = {
         "payload_version": PAYLOAD_VERSION,
         "area": spec.area,
-        "feeder": subfeeder(feeder, spec).model_dump(mode="json"),
+        "feeder": sub.model_dump(mode="json"),
+        "losses": losses,
         "buses": list(spec.buses),
         "ghost_ties": list(spec.ghost_ties),
         "root_tie": spec.root_tie,
@@ -85,6 +95,7 @@ class AreaConfig:
     shared_keys: tuple[tuple[str, str, str, str], ...]
     rho: float
     limits: VoltageLimits
+    losses: dict[tuple[str, str], tuple[complex, float]] | None = None
 
 
 def parse_payload(payload: bytes) -> AreaConfig:
@@ -108,6 +119,10 @@ def parse_payload(payload: bytes) -> AreaConfig:
             shared_keys=tuple((str(a), str(b), str(c), str(d)) for a, b, c, d in keys),
             rho=float(body["rho"]),
             limits=VoltageLimits(float(body["v_min_pu"]), float(body["v_max_pu"])),
+            losses={
+                (str(br), str(ph)): (complex(float(p), float(q)), float(d))
+                for br, ph, p, q, d in body.get("losses", [])
+            },
         )
     except (KeyError, TypeError, ValueError) as exc:
         raise ValueError(f"area configuration field {exc} is missing or malformed") from None
@@ -125,4 +140,5 @@ def build_problem(config: AreaConfig):  # -> AreaProblem (imported lazily: clara
         shared_keys=config.shared_keys,
         rho=config.rho,
         limits=config.limits,
+        losses=config.losses,
     )
