@@ -188,12 +188,13 @@ def test_meshed_ring_names_its_buses(tmp_path: Path) -> None:
 @pytest.mark.parametrize(
     ("extra", "match"),
     [
-        ("New Storage.bat bus1=b3 phases=3 kV=4.16 kWrated=100 kWhrated=400", r"storage\.bat: .*no storage"),
+        ("New Isource.inj bus1=b3 phases=3 amps=5", r"isource\.inj: .*no isource"),
+        ("New Generator.udm bus1=b3 phases=3 kV=4.16 kW=50 model=6", r"(?i)generator\.udm.*user-written model"),
         (
             "New Transformer.t3 phases=3 windings=3 buses=[b9 x1 x2] kvs=[4.16 0.48 0.48] kvas=[100 100 100]",
             r"transformer\.t3: has 3 windings",
         ),
-        ("New Reactor.r1 bus1=b9 bus2=x9 phases=3 R=0.1 X=1", r"reactor\.r1"),
+        ("New Reactor.r1 bus1=b9 phases=3 conn=delta kvar=100 kV=4.16", r"reactor\.r1: .*delta"),
         ("New Load.odd bus1=b9.1.4 phases=1 kV=2.4 kW=10", r"load\.odd: .*neutral on node 4"),
     ],
 )

@@ -57,6 +57,7 @@ def _check_names(feeder: Feeder) -> None:
         "load": [x.name for x in feeder.loads],
         "capacitor": [x.name for x in feeder.capacitors],
         "pv": [x.name for x in feeder.pvs],
+        "reactor": [x.name for x in feeder.reactors] + [b.name for b in feeder.branches if b.kind == "reactor"],
     }
     for kind, names in groups.items():
         seen.clear()
@@ -122,6 +123,9 @@ def export_dss(
             out += _line(br)
             if not br.closed:
                 opened.append(br.name)
+    series = [br for br in feeder.branches if br.kind == "reactor"]
+    if series:
+        out += ["", "! series reactors"] + [_series_reactor(br) for br in series]
     out += ["", "! regulators and transformers"]
     controls: list[str] = []
     for br in feeder.branches:
@@ -147,6 +151,19 @@ def export_dss(
                 out.append(
                     f"New Capacitor.{cap.name}_{p} bus1={cap.bus}.{_nodes([p])} phases=1 "
                     f"kvar={_num(q)} kV={_num(kv_ll / SQRT3)}"
+                )
+    if feeder.reactors:
+        out += ["", "! shunt reactors (wye, grounded): R + jX per phase to ground"]
+        for rx in feeder.reactors:
+            kv_ln = base_kv[rx.bus] / SQRT3
+            for p, kw, kvar in zip(rx.phases, rx.kw, rx.kvar, strict=True):
+                s_va = complex(kw, kvar) * 1e3
+                if s_va == 0:
+                    continue
+                z = (kv_ln * 1e3) ** 2 / s_va.conjugate()
+                name = rx.name if len(rx.phases) == 1 else f"{rx.name}_{p}"
+                out.append(
+                    f"New Reactor.{name} phases=1 bus1={rx.bus}.{_nodes([p])} R={_num(z.real)} X={_num(z.imag)}"
                 )
     out += ["", "! PV units: one single-phase constant-PQ generator per phase"]
     for pv in feeder.pvs:
@@ -183,6 +200,19 @@ def export_dss(
     master = out_dir / MASTER_NAME
     master.write_text("\n".join(out), encoding="utf-8")
     return master
+
+
+def _series_reactor(br: Branch) -> str:
+    nodes = _nodes(br.phases)
+    r = [row[:] for row in br.r_ohm]
+    for p in br.phases:
+        i = PHASE_INDEX[p]
+        if abs(r[i][i]) < 1e-12 and abs(br.x_ohm[i][i]) < 1e-12:
+            r[i][i] = MIN_IMPEDANCE_OHM
+    return (
+        f"New Reactor.{br.name} phases={len(br.phases)} bus1={br.from_bus}.{nodes} bus2={br.to_bus}.{nodes} "
+        f"rmatrix={_lower_triangle(r, br.phases)} xmatrix={_lower_triangle(br.x_ohm, br.phases)}"
+    )
 
 
 def _sequence_form(m: list[list[float]], phases: list[str]) -> tuple[float, float] | None:

@@ -39,6 +39,7 @@ from extods.feeder.model import (
     Feeder,
     Load,
     PVUnit,
+    Reactor,
     Source,
     TransformerData,
 )
@@ -50,6 +51,8 @@ SQRT3 = math.sqrt(3.0)
 _PASSIVE_CLASSES = {"energymeter", "monitor", "sensor", "fuse", "recloser", "relay", "swtcontrol", "capcontrol"}
 # Controls of PV units and storage: their effect is not carried over (exported PVs run at fixed setpoints).
 _DROPPED_CONTROLS = {"invcontrol", "expcontrol", "storagecontroller", "gendispatcher", "upfccontrol"}
+#: OpenDSS Generator models dispatched like PV units: constant kW/kvar (1), current-limited inverter (7)
+DISPATCHABLE_GENERATOR_MODELS = {1, 7}
 _LOAD_MODELS = {1: "constant_power", 2: "constant_impedance", 5: "constant_current"}
 _LOAD_EXPONENT = {"constant_power": 0, "constant_current": 1, "constant_impedance": 2}
 
@@ -115,6 +118,7 @@ class _Raw:
     loads: list[Load] = field(default_factory=list)
     capacitors: list[Capacitor] = field(default_factory=list)
     pvs: list[PVUnit] = field(default_factory=list)
+    reactors: list[Reactor] = field(default_factory=list)
 
 
 def _bus_of(spec: str) -> str:
@@ -242,8 +246,14 @@ def _read_element(reader: _Reader, cls: str, elem: str, regulated: bool) -> None
         reader.load(elem)
     elif cls == "capacitor":
         reader.capacitor(elem)
-    elif cls in ("pvsystem", "generator"):
+    elif cls == "reactor":
+        reader.reactor(elem)
+    elif cls == "pvsystem":
         reader.pv(cls, elem)
+    elif cls == "generator":
+        reader.generator(elem)
+    elif cls == "storage":
+        reader.fixed_injection(cls, elem, "storage is not dispatched by the OPF")
     elif cls in _PASSIVE_CLASSES:
         return
     elif cls in _DROPPED_CONTROLS:
@@ -285,17 +295,24 @@ class _Reader:
         if self.raw.source_bus:
             raise self.error(element, f"a second source (after the one at {self.raw.source_bus!r})")
         dss.Vsources.Name(elem)
-        if dss.Vsources.Phases() != 3:
-            raise self.error(element, f"has {dss.Vsources.Phases()} phases; the source must be three-phase")
+        nph = dss.Vsources.Phases()
         terms = _terminals(dss)
         if len(terms) > 1 and any(terms[1]):
             raise self.error(element, "its second terminal is not grounded")
         bus = _bus_of(dss.CktElement.BusNames()[0])
-        kv_ll = self.raw.bus_kv_ln.get(bus, 0.0) * SQRT3
-        if kv_ll <= 0:
+        kv_ln = self.raw.bus_kv_ln.get(bus, 0.0)
+        if kv_ln <= 0:
             raise self.error(element, f"bus {bus!r} has no base voltage (Set VoltageBases / CalcVoltageBases)")
         self.raw.source_bus = bus
-        self.raw.source_v_pu = _sig(dss.Vsources.PU() * dss.Vsources.BasekV() / kv_ll)
+        if nph == 3:
+            self.raw.source_v_pu = _sig(dss.Vsources.PU() * dss.Vsources.BasekV() / (kv_ln * SQRT3))
+            return
+        # a one- or two-phase source: BasekV is the voltage across one phase (OpenDSS); only its phases live
+        conductors = self.phase_nodes(element, terms[0][:nph])
+        self.raw.bus_phases[bus] = sorted(conductors, key=PHASE_INDEX.__getitem__)
+        kv_phase = dss.Vsources.BasekV() if nph == 1 else dss.Vsources.BasekV() / SQRT3
+        self.raw.source_v_pu = _sig(dss.Vsources.PU() * kv_phase / kv_ln)
+        self.warn(element, f"a {nph}-phase source: bus {bus!r} has phases {self.raw.bus_phases[bus]} only")
 
     # -- lines ---------------------------------------------------------------------------------------
     def line(self, elem: str) -> None:
@@ -335,7 +352,8 @@ class _Reader:
         try:
             z = np.linalg.inv(-y12)
         except np.linalg.LinAlgError:
-            raise self.error(f"line.{br.name}", "has a singular series admittance") from None
+            cls = "reactor" if br.kind == "reactor" else "line"
+            raise self.error(f"{cls}.{br.name}", "has a singular series admittance") from None
         idx = [PHASE_INDEX[p] for p in br.members]
         br.z_ohm = np.zeros((3, 3), dtype=complex)
         br.z_ohm[np.ix_(idx, idx)] = z
@@ -522,6 +540,61 @@ class _Reader:
             Capacitor(name=elem, bus=bus, phases=phases, kvar=[kvar_by_phase[p] for p in phases])
         )
 
+    # -- reactors -------------------------------------------------------------------------------------
+    def reactor(self, elem: str) -> None:
+        """A series reactor (two buses) is a branch of kind reactor; a shunt one (bus2 ground) a Reactor."""
+        dss = self.dss
+        element = f"reactor.{elem}"
+        nph = dss.CktElement.NumPhases()
+        terms = _terminals(dss)
+        t1 = terms[0]
+        t2 = terms[1] if len(terms) > 1 else [0] * len(t1)
+        buses = [_bus_of(b) for b in dss.CktElement.BusNames()]
+        dss.Reactors.Name(elem)
+        if dss.Reactors.IsDelta():
+            raise self.error(element, "a shunt reactor connected phase to phase (delta) is not supported")
+        if not any(t2[:nph]):
+            bus = buses[0]
+            v_ln = self.raw.bus_kv_ln.get(bus, 0.0) * 1e3
+            if v_ln <= 0:
+                raise self.error(element, f"bus {bus!r} has no base voltage")
+            if any(t1[nph:]) or len(set(t1[:nph])) != nph:
+                raise self.error(element, "a shunt reactor connected phase to phase (delta) is not supported")
+            conductors = self.phase_nodes(element, t1[:nph])
+            y11 = _yprim(dss)[:nph, :nph]
+            angle = {"a": 0.0, "b": -2 * math.pi / 3, "c": 2 * math.pi / 3}
+            v = np.array([v_ln * np.exp(1j * angle[p]) for p in conductors])
+            s = v * np.conj(y11 @ v) / 1e3  # kVA drawn per phase at balanced base voltage
+            by_phase = {p: s[i] for i, p in enumerate(conductors)}
+            phases = sorted(conductors, key=PHASE_INDEX.__getitem__)
+            self.raw.reactors.append(
+                Reactor(
+                    name=elem,
+                    bus=bus,
+                    phases=phases,
+                    kw=[_sig(float(by_phase[p].real)) + 0.0 for p in phases],
+                    kvar=[_sig(float(by_phase[p].imag)) + 0.0 for p in phases],
+                )
+            )
+            return
+        if len(t1) != nph or t1 != t2:
+            raise self.error(element, f"a series reactor from nodes {t1} to nodes {t2} is not supported")
+        if buses[0] == buses[1]:
+            raise self.error(element, f"starts and ends at bus {buses[0]!r}")
+        conductors = self.phase_nodes(element, t1)
+        br = _RawBranch(
+            name=elem,
+            bus1=buses[0],
+            bus2=buses[1],
+            phases=sorted(conductors, key=PHASE_INDEX.__getitem__),
+            kind="reactor",
+            members=conductors,
+        )
+        if any(dss.CktElement.IsOpen(t, 0) for t in (1, 2)):
+            raise self.error(element, "has an open terminal")
+        self.set_line_matrices(br)
+        self.raw.branches.append(br)
+
     # -- PV systems and generators -------------------------------------------------------------------
     def pv(self, cls: str, elem: str) -> None:
         dss = self.dss
@@ -553,6 +626,61 @@ class _Reader:
                 phases=phases,
                 kva_rating=_sig(kva),
                 kw_available=_sig(max(kw_avail, 0.0)),
+            )
+        )
+
+
+    def generator(self, elem: str) -> None:
+        """Constant-PQ (model 1) and current-limited inverter (model 7) units are dispatchable PV-like units;
+        other models (voltage-regulating, constant impedance, ...) keep their solved output as a fixed injection.
+        """
+        dss = self.dss
+        dss.Generators.Name(elem)
+        model = int(dss.Generators.Model())
+        kw = float(dss.Generators.kW()) * float(dss.Solution.GenMult())
+        element = f"generator.{elem}"
+        if model == 6:
+            raise self.error(element, "model 6 is a user-written model (DLL): its behaviour cannot be represented")
+        if kw <= 0:
+            self.warn(element, "produces 0 kW in the snapshot: left out (no PV unit, no injection)")
+            return
+        if model in DISPATCHABLE_GENERATOR_MODELS:
+            self.pv("generator", elem)
+            self.warn(element, f"generator model {model} imported as a dispatchable PV-like unit ({kw:g} kW available)")
+            return
+        self.fixed_injection("generator", elem, f"generator model {model} cannot be dispatched like a PV unit")
+
+    def fixed_injection(self, cls: str, elem: str, why: str) -> None:
+        """The element's solved output per phase as a constant-power (negative) load named ``<cls>_<elem>``."""
+        dss = self.dss
+        element = f"{cls}.{elem}"
+        dss.Circuit.SetActiveElement(element)
+        nc = dss.CktElement.NumConductors()
+        nodes = _terminals(dss)[0]
+        powers = np.asarray(dss.CktElement.Powers(), dtype=float)[: 2 * nc]
+        by_phase: dict[str, complex] = {}
+        for k, node in enumerate(nodes):
+            if 1 <= node <= 3:
+                p = PHASES[node - 1]
+                by_phase[p] = by_phase.get(p, 0j) + complex(powers[2 * k], powers[2 * k + 1])
+        phases = sorted(by_phase, key=PHASE_INDEX.__getitem__)
+        if not phases:
+            raise self.error(element, f"connects to nodes {nodes}: no phase node")
+        total = sum(by_phase.values())
+        self.warn(element, f"{why}: imported as a fixed injection of {-total.real:.6g} kW, {-total.imag:.6g} kvar")
+        if abs(total) == 0:
+            return
+        self.raw.loads.append(
+            Load(
+                name=f"{cls}_{elem}",
+                bus=_bus_of(dss.CktElement.BusNames()[0]),
+                phases=phases,  # type: ignore[arg-type]
+                connection="wye",
+                kw=[_sig(by_phase[p].real) + 0.0 for p in phases],
+                kvar=[_sig(by_phase[p].imag) + 0.0 for p in phases],
+                model="constant_power",
+                vmin_pu=0.5,
+                vmax_pu=1.5,
             )
         )
 
@@ -666,7 +794,9 @@ def _build(raw: _Raw, name: str) -> Feeder:
     islanded = [b for b in raw.bus_phases if b not in energized]
     if islanded:
         dropped = [br.name for br in branches if br.bus1 not in energized or br.bus2 not in energized]
-        dropped += [el.name for el in (*raw.loads, *raw.capacitors, *raw.pvs) if el.bus not in energized]
+        dropped += [
+            el.name for el in (*raw.loads, *raw.capacitors, *raw.pvs, *raw.reactors) if el.bus not in energized
+        ]
         warnings.warn(
             f"{raw.master}: dropped {len(islanded)} islanded bus(es) {', '.join(islanded)} and their elements "
             f"{', '.join(dropped) or '(none)'}",
@@ -717,6 +847,7 @@ def _build(raw: _Raw, name: str) -> Feeder:
         "loads": [el for el in raw.loads if el.bus in energized],
         "capacitors": [el for el in raw.capacitors if el.bus in energized],
         "pvs": [el for el in raw.pvs if el.bus in energized],
+        "reactors": [el for el in raw.reactors if el.bus in energized],
     }
     try:
         return Feeder(**feeder_data)

@@ -83,7 +83,9 @@ def node_voltages_pu(dss: Any) -> NodeVoltages:
 
 
 def solve_dss(master: str | Path, *, commands: Sequence[str] = ()) -> NodeVoltages:
-    """Run ``master`` headless to its snapshot (see dss_script), run ``commands`` (e.g. ``"Open Line.sw7 1"``), solve; node voltages in pu.
+    """Run ``master`` headless to its snapshot (dss_script), then ``commands`` (``"Open Line.sw7 1"``), solve.
+
+    Returns node voltages in pu.
 
     Controls (regulators, capacitor controls) get up to MAX_CONTROL_ITER control iterations. Raises
     DssSolveError (one line) if the file does not compile or the power flow does not converge.

@@ -21,7 +21,7 @@ import json
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, field_validator, model_validator
 
 from extods.validation import describe_validation_error
 
@@ -78,7 +78,7 @@ class TransformerData(_Strict):
     x_percent: float = Field(ge=0, description="leakage reactance from-to, % on the transformer's own base")
 
 
-BranchKind = Literal["line", "switch", "regulator", "transformer"]
+BranchKind = Literal["line", "switch", "regulator", "transformer", "reactor"]
 
 
 class Branch(_Strict):
@@ -181,6 +181,25 @@ class PVUnit(_Strict):
     _phases = field_validator("phases")(_check_phases)
 
 
+class Reactor(_Strict):
+    """A shunt reactor (wye, grounded): a constant impedance drawing ``kw``/``kvar`` per phase at 1.0 pu."""
+
+    name: str
+    bus: str
+    phases: list[Phase]
+    kw: list[float] = Field(description="per phase, drawn at 1.0 pu of the bus base voltage")
+    kvar: list[float] = Field(description="per phase, drawn at 1.0 pu of the bus base voltage (positive)")
+
+    _phases = field_validator("phases")(_check_phases)
+
+    @model_validator(mode="after")
+    def _sizes(self) -> Reactor:
+        for fld in ("kw", "kvar"):
+            if len(getattr(self, fld)) != len(self.phases):
+                raise ValueError(f"{fld} has {len(getattr(self, fld))} values for phases {self.phases}")
+        return self
+
+
 class Feeder(_Strict):
     """A whole radial feeder. Element names are unique within their kind."""
 
@@ -193,6 +212,8 @@ class Feeder(_Strict):
     loads: list[Load] = []
     capacitors: list[Capacitor] = []
     pvs: list[PVUnit] = []
+    reactors: list[Reactor] = []
+    _bus_index: dict[str, Bus] | None = PrivateAttr(None)
 
     @model_validator(mode="after")
     def _references(self) -> Feeder:
@@ -202,7 +223,7 @@ class Feeder(_Strict):
         if self.source.bus not in bus_phases:
             raise ValueError(f"source bus {self.source.bus!r} is not among the buses")
         for kind, items in (("branches", self.branches), ("loads", self.loads),
-                            ("capacitors", self.capacitors), ("pvs", self.pvs)):
+                            ("capacitors", self.capacitors), ("pvs", self.pvs), ("reactors", self.reactors)):
             names = [i.name for i in items]
             if len(set(names)) != len(names):
                 dup = next(n for n in names if names.count(n) > 1)
@@ -214,7 +235,8 @@ class Feeder(_Strict):
                     raise ValueError(f"branches.{i}.{end}: unknown bus {bus!r}")
                 if not set(br.phases) <= bus_phases[bus]:
                     raise ValueError(f"branches.{i}.phases: {br.phases} not all on bus {bus!r}")
-        for kind, items in (("loads", self.loads), ("capacitors", self.capacitors), ("pvs", self.pvs)):
+        for kind, items in (("loads", self.loads), ("capacitors", self.capacitors), ("pvs", self.pvs),
+                            ("reactors", self.reactors)):
             for i, el in enumerate(items):
                 if el.bus not in bus_phases:
                     raise ValueError(f"{kind}.{i}.bus: unknown bus {el.bus!r}")
@@ -224,10 +246,12 @@ class Feeder(_Strict):
 
     # convenience lookups -------------------------------------------------------------------
     def bus(self, name: str) -> Bus:
-        for b in self.buses:
-            if b.name == name:
-                return b
-        raise KeyError(name)
+        index = self._bus_index
+        if index is None or len(index) != len(self.buses) or index.get(name, self.buses[0]).name != name:
+            index = self._bus_index = {b.name: b for b in self.buses}
+        if name not in index:
+            raise KeyError(name)
+        return index[name]
 
     def with_pvs(self, pvs: list[PVUnit]) -> Feeder:
         """A copy of this feeder whose PV units are ``pvs`` (validated against the buses)."""

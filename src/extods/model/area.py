@@ -118,7 +118,7 @@ class AreaProblem:
         shared_keys: Sequence[object],
         rho: float,
         limits: VoltageLimits | None = None,
-        losses: LossTerms | None | str = "auto",
+        losses: LossTerms | str | None = "auto",
     ) -> None:
         self.rho = float(rho)
         self.model = build_model(feeder, buses=buses, ghost_ties=ghost_ties, root_tie=root_tie, losses=losses)

@@ -18,8 +18,8 @@ and Q_ij: the consensus variables.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping, Sequence
 import hashlib
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -214,7 +214,7 @@ def build_model(
     buses: Iterable[str] | None = None,
     ghost_ties: Sequence[str] = (),
     root_tie: str | None = None,
-    losses: LossTerms | None | str = "auto",
+    losses: LossTerms | str | None = "auto",
 ) -> LinDistModel:
     """LinDist3Flow over ``buses`` (default: the whole feeder, rooted at the source with w fixed).
 
@@ -279,6 +279,11 @@ def build_model(
     for node, d in line_charging_pu(feeder).items():
         row = draw_w.setdefault(node, {})
         row[node] = row.get(node, 0j) + d
+    for reactor in feeder.reactors:
+        for phase, kw, kvar in zip(reactor.phases, reactor.kw, reactor.kvar, strict=True):
+            node = (reactor.bus, phase)
+            row = draw_w.setdefault(node, {})
+            row[node] = row.get(node, 0j) + complex(kw, kvar) / (feeder.s_base_mva * 1000.0)
     pv_at: dict[Node, list[int]] = {}
     for i, ph in enumerate(pv_phases):
         pv_at.setdefault((ph.bus, ph.phase), []).append(i)
@@ -465,7 +470,7 @@ def powerflow_state(
     pv_output: Mapping[tuple[str, str], tuple[float, float]] | None = None,
     *,
     use_pv: bool = True,
-    losses: LossTerms | None | str = "auto",
+    losses: LossTerms | str | None = "auto",
 ) -> tuple[LinDistModel, np.ndarray]:
     """The whole-feeder model and its solution vector with PV outputs fixed.
 

@@ -53,6 +53,7 @@ def subfeeder(feeder: Feeder, spec: AreaSpec) -> Feeder:
         loads=[x for x in feeder.loads if x.bus in owned],
         capacitors=[x for x in feeder.capacitors if x.bus in owned],
         pvs=[x for x in feeder.pvs if x.bus in owned],
+        reactors=[x for x in feeder.reactors if x.bus in owned],
     )
 
 
