@@ -463,6 +463,21 @@ class _Reader:
             raise self.error(element, f"bus {bus!r} has no base voltage")
         kw_leg = dss.Loads.kW() * dss.Solution.LoadMult() / nph
         kvar_leg = dss.Loads.kvar() * dss.Solution.LoadMult() / nph
+        vmin, vmax = float(dss.Loads.Vminpu()), float(dss.Loads.Vmaxpu())
+        leg_model: dict[str, str] = {}
+
+        def at_base(conn: str, v_base_kv: float) -> tuple[float, float]:
+            """Leg power at the bus base voltage; a leg whose base is outside [vmin, vmax] of its rating is
+            run by OpenDSS as the constant impedance it has at that limit."""
+            ratio = v_base_kv / v_rated_kv
+            leg_model[conn] = model
+            scale = ratio ** _LOAD_EXPONENT[model]
+            if model != "constant_impedance" and not vmin <= ratio <= vmax:
+                limit = vmin if ratio < vmin else vmax
+                leg_model[conn] = "constant_impedance"
+                scale = (ratio / limit) ** 2 * limit ** _LOAD_EXPONENT[model]
+            return _sig(kw_leg * scale), _sig(kvar_leg * scale)
+
         wye: dict[str, tuple[float, float]] = {}
         legs: list[tuple[str, str, float, float]] = []
         for x, y in pairs:
@@ -473,14 +488,15 @@ class _Reader:
                 raise self.error(element, f"has its neutral on node {max(x, y)}, not grounded (a floating neutral)")
             if x != 0 and y != 0:
                 a, b = self.phase_nodes(element, [x, y])
-                scale = (kv_ln * SQRT3 / v_rated_kv) ** _LOAD_EXPONENT[model]
-                legs.append((a, b, _sig(kw_leg * scale), _sig(kvar_leg * scale)))
+                legs.append((a, b, *at_base("delta", kv_ln * SQRT3)))
             else:
                 (p,) = self.phase_nodes(element, [x or y])
                 if p in wye:
                     raise self.error(element, f"connects phase node {x or y} to ground twice")
-                scale = (kv_ln / v_rated_kv) ** _LOAD_EXPONENT[model]
-                wye[p] = (_sig(kw_leg * scale), _sig(kvar_leg * scale))
+                wye[p] = at_base("wye", kv_ln)
+        if any(m != model for m in leg_model.values()):
+            self.warn(element, f"legs rated {v_rated_kv:g} kV sit outside vminpu/vmaxpu at the bus base voltage: "
+                      "imported as the constant impedance OpenDSS runs them as")
         groups: list[tuple[str, list[str], list[float], list[float]]] = []
         if wye:
             phases = sorted(wye, key=PHASE_INDEX.__getitem__)
@@ -495,7 +511,6 @@ class _Reader:
         else:
             for (a, b), (kw, kvar) in by_leg.items():
                 groups.append(("delta", sorted((a, b), key=PHASE_INDEX.__getitem__), [kw], [kvar]))
-        vmin, vmax = float(dss.Loads.Vminpu()), float(dss.Loads.Vmaxpu())
         for conn, phases, kw, kvar in groups:
             suffix = "" if len(groups) == 1 else ("_" + ("y" if conn == "wye" else "".join(phases)))
             self.raw.loads.append(
@@ -506,7 +521,7 @@ class _Reader:
                     connection=conn,  # type: ignore[arg-type]
                     kw=kw,
                     kvar=kvar,
-                    model=model,
+                    model=leg_model[conn],  # type: ignore[arg-type]
                     vmin_pu=None if math.isclose(vmin, 0.95) else _sig(vmin),
                     vmax_pu=None if math.isclose(vmax, 1.05) else _sig(vmax),
                 )
