@@ -256,7 +256,7 @@ Load.base.vminpu=0.8
     feeder, _ = _import(master)
     save_feeder(feeder, tmp_path / "f.json")
     again = load_feeder(tmp_path / "f.json")
-    assert again == feeder
+    assert again.model_dump(exclude={"format_version"}) == feeder.model_dump(exclude={"format_version"})
     assert again.loads[0].vmin_pu == pytest.approx(0.8) and again.reactors[0].name == "shunt3"
     # unset optional fields stay out of the file
     assert '"vmax_pu"' not in (tmp_path / "f.json").read_text()

@@ -27,14 +27,12 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from extods.feeder.model import PHASE_INDEX, PHASES, Branch, Feeder
+from extods.feeder.phasing import coupled_phasors, leg_shares, nominal_angles
 
 SQRT3 = float(np.sqrt(3.0))
 _A = np.exp(2j * np.pi / 3)
 #: phase-shift operator of DESIGN.md section 2, rows and columns in phase order a, b, c
 GAMMA = np.array([[1, _A, _A**2], [_A**2, 1, _A], [_A, _A**2, 1]])
-#: a delta leg x-y draws S/sqrt3 at -30 degrees on x and at +30 degrees on y (balanced voltages)
-_DELTA_FROM = np.exp(-1j * np.pi / 6) / SQRT3
-_DELTA_TO = np.exp(1j * np.pi / 6) / SQRT3
 
 Node = tuple[str, str]  # (bus, phase)
 #: per (branch, phase): the series loss (pu, complex) and |dV|^2 of the base case (see loss_terms)
@@ -48,11 +46,41 @@ def impedance_pu(feeder: Feeder, branch: Branch) -> np.ndarray:
     return (np.asarray(branch.r_ohm) + 1j * np.asarray(branch.x_ohm)) / z_base_ohm
 
 
-def drop_matrices(z_pu: np.ndarray, phases: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
-    """M_P, M_Q of w_j = w_i - M_P P - M_Q Q restricted to ``phases``."""
+def drop_matrices(
+    z_pu: np.ndarray, phases: Sequence[str], angles_rad: Sequence[float] | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """M_P, M_Q of w_j = w_i - M_P P - M_Q Q restricted to ``phases``.
+
+    ``angles_rad`` are the nominal angles of those phases at the to bus (default 0, -120, +120 degrees):
+    Gamma[s, t] = exp(j (theta_s - theta_t)), so a split-phase secondary (legs 180 degrees apart) gets its
+    own operator.
+    """
     idx = [PHASE_INDEX[p] for p in phases]
-    prod = (GAMMA * np.conj(z_pu))[np.ix_(idx, idx)]
+    if angles_rad is None:
+        gamma = GAMMA[np.ix_(idx, idx)]
+    else:
+        e = np.exp(1j * np.asarray(angles_rad, dtype=float))
+        gamma = np.outer(e, np.conj(e))
+    prod = gamma * np.conj(z_pu[np.ix_(idx, idx)])
     return 2.0 * prod.real, -2.0 * prod.imag
+
+
+def coupling_terms(br: Branch, angles: Mapping[Node, float]) -> tuple[np.ndarray, np.ndarray]:
+    """(alpha, share) of a coupled transformer, rows its to-phases s, columns its from-phases k.
+
+    ``w_s = sum_k alpha[s, k] w_k - drop`` linearises |sum_k N[s, k] V_k|^2 around the nominal angles, and
+    the to-side power S_s is drawn from the from-side phase k as ``share[s, k] S_s`` (the shares add to 1:
+    the ideal transformer is lossless). See docs/model.md.
+    """
+    from_phases = br.phases_from()
+    theta = np.array([angles[(br.from_bus, k)] for k in from_phases])
+    n = np.asarray(br.coupling, dtype=float)
+    u = np.array(list(coupled_phasors(br, dict(zip(from_phases, theta, strict=True))).values()))
+    e = n * np.exp(1j * theta)[None, :]
+    alpha = (e * np.conj(u)[:, None]).real
+    safe_u = np.where(np.abs(u) > 1e-12, u, 1.0)
+    share = e / safe_u[:, None]
+    return alpha, share
 
 
 #: a load's power at |V|^2 = w as alpha + beta w (pu of its power at nominal voltage): constant power,
@@ -60,21 +88,29 @@ def drop_matrices(z_pu: np.ndarray, phases: Sequence[str]) -> tuple[np.ndarray, 
 LOAD_W_SPLIT = {"constant_power": (1.0, 0.0), "constant_current": (0.5, 0.5), "constant_impedance": (0.0, 1.0)}
 
 
-def nodal_load_terms(feeder: Feeder) -> tuple[dict[Node, complex], dict[Node, dict[Node, complex]]]:
+def nodal_load_terms(
+    feeder: Feeder, angles: Mapping[Node, float] | None = None
+) -> tuple[dict[Node, complex], dict[Node, dict[Node, complex]]]:
     """Loads per node as ``const + sum coef * w_col`` in pu (see docs/model.md).
 
-    Returns (constant part per node, {node: {column node: coefficient of its w}}). A delta leg x-y puts
-    ``S e^{-j30}/sqrt3`` on x and ``S e^{+j30}/sqrt3`` on y; its leg voltage in pu is taken as the mean
-    of ``w_x`` and ``w_y``.
+    Returns (constant part per node, {node: {column node: coefficient of its w}}). A delta leg x-y is
+    shared between x and y by ``leg_shares`` of their nominal angles; its leg voltage in pu is taken as
+    the mean of ``w_x`` and ``w_y``.
     """
     s_base_kw = feeder.s_base_mva * 1000.0
+    if angles is None:
+        angles = nominal_angles(feeder)
     const: dict[Node, complex] = {}
     lin: dict[Node, dict[Node, complex]] = {}
     for load in feeder.loads:
         alpha, beta = LOAD_W_SPLIT[load.model]
         for leg, kw, kvar in zip(load.legs(), load.kw, load.kvar, strict=True):
             s = complex(kw, kvar) / s_base_kw
-            shares = [(leg[0], s)] if len(leg) == 1 else [(leg[0], s * _DELTA_FROM), (leg[1], s * _DELTA_TO)]
+            if len(leg) == 1:
+                shares = [(leg[0], s)]
+            else:
+                sx, sy = leg_shares(angles[(load.bus, leg[0])], angles[(load.bus, leg[1])])
+                shares = [(leg[0], s * sx), (leg[1], s * sy)]
             cols = [(load.bus, p) for p in leg]
             for phase, part in shares:
                 key = (load.bus, phase)
@@ -87,9 +123,9 @@ def nodal_load_terms(feeder: Feeder) -> tuple[dict[Node, complex], dict[Node, di
     return const, lin
 
 
-def nodal_load_pu(feeder: Feeder) -> dict[Node, complex]:
+def nodal_load_pu(feeder: Feeder, angles: Mapping[Node, float] | None = None) -> dict[Node, complex]:
     """Net load per node in pu at nominal voltage (delta legs allocated to their two phases)."""
-    const, lin = nodal_load_terms(feeder)
+    const, lin = nodal_load_terms(feeder, angles)
     out = dict(const)
     for node, row in lin.items():
         out[node] = out.get(node, 0j) + sum(row.values())
@@ -106,20 +142,23 @@ def capacitor_pu(feeder: Feeder) -> dict[Node, float]:
     return out
 
 
-def line_charging_pu(feeder: Feeder) -> dict[Node, complex]:
+def line_charging_pu(feeder: Feeder, angles: Mapping[Node, float] | None = None) -> dict[Node, complex]:
     """Power drawn per unit of w by the shunt susceptance of closed branches, half at each end.
 
-    ``S_p = -j w_p sum_k (B_pk / 2) G_pk`` with G the phase-shift operator (balanced voltages): the
-    self term is reactive power injected, mutual terms also move a little active power between phases.
+    ``S_p = -j w_p sum_k (B_pk / 2) G_pk`` with ``G_pk = exp(j (theta_p - theta_k))`` at the nominal angles:
+    the self term is reactive power injected, mutual terms also move a little active power between phases.
     """
+    if angles is None:
+        angles = nominal_angles(feeder)
     out: dict[Node, complex] = {}
     for br in feeder.branches:
         if not br.closed or br.b_us is None:
             continue
         idx = [PHASE_INDEX[p] for p in br.phases]
         b_s = np.asarray(br.b_us)[np.ix_(idx, idx)] * 1e-6
-        g = GAMMA[np.ix_(idx, idx)]
         for bus in (br.from_bus, br.to_bus):
+            e = np.exp(1j * np.array([angles[(bus, p)] for p in br.phases]))
+            g = np.outer(e, np.conj(e))
             z_base_ohm = (feeder.bus(bus).base_kv / SQRT3) ** 2 / feeder.s_base_mva
             draw = -1j * ((b_s * z_base_ohm / 2.0) * g).sum(axis=1)
             for p, d in zip(br.phases, draw, strict=True):
@@ -267,16 +306,27 @@ def build_model(
         rhs.append(b)
 
     # power balance at the to-bus of every flow branch whose to-bus is owned (ghost buses have none)
-    children: dict[str, list[Branch]] = {}
+    angles = nominal_angles(feeder)
+    coupled = {b.name: coupling_terms(b, angles) for b in flow_branches if b.coupling is not None}
+    # what each child branch draws from its from-bus phase k: (flow phase s, complex share of S_s)
+    draws: dict[Node, list[tuple[str, str, complex]]] = {}
     for b in drop_branches:
-        children.setdefault(b.from_bus, []).append(b)
-    load, load_w = nodal_load_terms(feeder)
-    # power drawn per unit of w: voltage-dependent loads, capacitors (negative), line charging
+        if b.coupling is None:
+            for p in b.phases:
+                draws.setdefault((b.from_bus, p), []).append((b.name, p, 1.0 + 0j))
+        else:
+            share = coupled[b.name][1]
+            for c, k in enumerate(b.phases_from()):
+                for r, s_ph in enumerate(b.phases):
+                    if abs(share[r, c]) > 1e-12:
+                        draws.setdefault((b.from_bus, k), []).append((b.name, s_ph, complex(share[r, c])))
+    load, load_w = nodal_load_terms(feeder, angles)
+    # power drawn per unit of w: voltage-dependent loads, capacitors (negative), line charging, shunt reactors
     draw_w: dict[Node, dict[Node, complex]] = {node: dict(row) for node, row in load_w.items()}
     for node, q in capacitor_pu(feeder).items():
         row = draw_w.setdefault(node, {})
         row[node] = row.get(node, 0j) - 1j * q
-    for node, d in line_charging_pu(feeder).items():
+    for node, d in line_charging_pu(feeder, angles).items():
         row = draw_w.setdefault(node, {})
         row[node] = row.get(node, 0j) + d
     for reactor in feeder.reactors:
@@ -284,45 +334,60 @@ def build_model(
             node = (reactor.bus, phase)
             row = draw_w.setdefault(node, {})
             row[node] = row.get(node, 0j) + complex(kw, kvar) / (feeder.s_base_mva * 1000.0)
+    balance_rows: dict[tuple[str, str], tuple[int, int]] = {}
+    drop_rows: dict[tuple[str, str], int] = {}
     pv_at: dict[Node, list[int]] = {}
     for i, ph in enumerate(pv_phases):
         pv_at.setdefault((ph.bus, ph.phase), []).append(i)
 
-    balance_rows: dict[tuple[str, str], tuple[int, int]] = {}
-    drop_rows: dict[tuple[str, str], int] = {}
     for br in flow_branches:
         if br.to_bus not in owned:
             continue
         for phase in br.phases:
             node = (br.to_bus, phase)
             s = load.get(node, 0j)
+            own = flow_index[(br.name, phase)]
+            kids = draws.get(node, [])
             balance_rows[(br.name, phase)] = (len(rhs), len(rhs) + 1)
-            for part, off, pv_off, s_load in ((0, p_off, pvp_off, s.real), (1, q_off, pvq_off, s.imag)):
-                entries = [(off + flow_index[(br.name, phase)], 1.0)]
-                for child in children.get(br.to_bus, []):
-                    if phase in child.phases:
-                        entries.append((off + flow_index[(child.name, phase)], -1.0))
-                entries += [(pv_off + i, 1.0) for i in pv_at.get(node, [])]
-                for col, d in draw_w.get(node, {}).items():
-                    entries.append((node_index[col], -(d.imag if part else d.real)))
-                loss = losses.get((br.name, phase))
-                add_row(entries, s_load + ((loss[0].imag if part else loss[0].real) if loss else 0.0))
+            loss = losses.get((br.name, phase), (0j, 0.0))[0]
+            drawn = draw_w.get(node, {})
+            # P_in = p_load + sum Re(share S_child) - p_pv; Q_in = q_load - q_cap w + sum Im(share S_child) - q_pv
+            entries = [(p_off + own, 1.0)]
+            for name, s_ph, sh in kids:
+                f = flow_index[(name, s_ph)]
+                entries += [(p_off + f, -sh.real), (q_off + f, sh.imag)]
+            entries += [(pvp_off + i, 1.0) for i in pv_at.get(node, [])]
+            entries += [(node_index[col], -d.real) for col, d in drawn.items()]
+            add_row(entries, s.real + loss.real)
+            entries = [(q_off + own, 1.0)]
+            for name, s_ph, sh in kids:
+                f = flow_index[(name, s_ph)]
+                entries += [(p_off + f, -sh.imag), (q_off + f, -sh.real)]
+            entries += [(pvq_off + i, 1.0) for i in pv_at.get(node, [])]
+            entries += [(node_index[col], -d.imag) for col, d in drawn.items()]
+            add_row(entries, s.imag + loss.imag)
 
     # voltage drop over every branch with both ends modelled
     for br in drop_branches:
         z = impedance_pu(feeder, br)
         if br.kind == "switch":
             z = np.zeros_like(z)
-        m_p, m_q = drop_matrices(z, br.phases)
+        to_angles = [angles[(br.to_bus, p)] for p in br.phases]
+        m_p, m_q = drop_matrices(z, br.phases, to_angles)
         for a, phase in enumerate(br.phases):
-            ratio_sq = (br.taps or {}).get(phase, 1.0) ** 2  # regulators, and transformers off their nominal tap
-            entries = [(node_index[(br.to_bus, phase)], 1.0), (node_index[(br.from_bus, phase)], -ratio_sq)]
+            entries = [(node_index[(br.to_bus, phase)], 1.0)]
+            if br.coupling is not None:
+                alpha = coupled[br.name][0]
+                for c, k in enumerate(br.phases_from()):
+                    entries.append((node_index[(br.from_bus, k)], -float(alpha[a, c])))
+            else:
+                ratio_sq = (br.taps or {}).get(phase, 1.0) ** 2  # regulators, and transformers off their nominal tap
+                entries.append((node_index[(br.from_bus, phase)], -ratio_sq))
             for c, other in enumerate(br.phases):
                 entries.append((p_off + flow_index[(br.name, other)], m_p[a, c]))
                 entries.append((q_off + flow_index[(br.name, other)], m_q[a, c]))
-            loss = losses.get((br.name, phase))
             drop_rows[(br.name, phase)] = len(rhs)
-            add_row(entries, loss[1] if loss else 0.0)
+            add_row(entries, losses.get((br.name, phase), (0j, 0.0))[1])
 
     # the source fixes its voltage when this model holds it
     src = feeder.source.bus
@@ -351,16 +416,17 @@ def build_model(
 class _LossEvaluator:
     """Series losses ``dV conj(I)`` and ``|dV|^2`` of every (branch, phase) of a whole-feeder model, vectorised.
 
-    ``I_p = conj(S_p / V_p)`` with the sending-end flow S and ``V_p = sqrt(w_p)`` at the nominal phase
-    angle of p (balanced angles), ``dV = Z I`` with Z in pu of the to-bus base (switches: zero).
+    ``I_s = conj(S_s / V_s)`` with the flow S_s of the branch phase (for a coupled transformer: on its to
+    side) and ``V_s = sqrt(w_s) exp(j theta_s)`` at the to-end node and its nominal angle; ``dV = Z I`` with
+    Z in pu of the to-bus base (switches: zero).
     """
 
     def __init__(self, model: LinDistModel) -> None:
         feeder = model.feeder
         by_name = {b.name: b for b in feeder.branches}
-        angle = {"a": 1.0 + 0j, "b": _A**2, "c": _A}
+        angles = nominal_angles(feeder)
         n = model.n_flows
-        self.from_node = np.empty(n, dtype=int)
+        self.to_node = np.empty(n, dtype=int)
         self.angle = np.empty(n, dtype=complex)
         rows: list[int] = []
         cols: list[int] = []
@@ -368,8 +434,8 @@ class _LossEvaluator:
         first: dict[str, int] = {}
         for f, (name, phase) in enumerate(model.flows):
             br = by_name[name]
-            self.from_node[f] = model.node_index[(br.from_bus, phase)]
-            self.angle[f] = angle[phase]
+            self.to_node[f] = model.node_index[(br.to_bus, phase)]
+            self.angle[f] = np.exp(1j * angles[(br.to_bus, phase)])
             first.setdefault(name, f)
         for name, f0 in first.items():
             br = by_name[name]
@@ -391,7 +457,7 @@ class _LossEvaluator:
     def __call__(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         n0, n = self.n_nodes, self.n_flows
         s = x[n0 : n0 + n] + 1j * x[n0 + n : n0 + 2 * n]
-        v = np.sqrt(np.maximum(x[self.from_node], 1e-6)) * self.angle
+        v = np.sqrt(np.maximum(x[self.to_node], 1e-6)) * self.angle
         i = np.conj(s / v)
         dv = self.z @ i
         return dv * np.conj(i), np.abs(dv) ** 2
