@@ -132,7 +132,7 @@ class MutualImpedance(_Strict):
     x_ohm: Matrix3
 
 
-BranchKind = Literal["line", "switch", "regulator", "transformer"]
+BranchKind = Literal["line", "switch", "regulator", "transformer", "reactor"]
 
 
 class Branch(_Strict):
@@ -208,6 +208,12 @@ class Load(_Strict):
     kw: list[float]
     kvar: list[float]
     model: Literal["constant_power", "constant_impedance", "constant_current"] = "constant_power"
+    vmin_pu: float | None = Field(
+        None, gt=0, description="below this |V| OpenDSS runs the load as constant impedance (its default 0.95)"
+    )
+    vmax_pu: float | None = Field(
+        None, gt=0, description="above this |V| OpenDSS runs the load as constant impedance (its default 1.05)"
+    )
 
     _phases = field_validator("phases")(_check_phases)
 
@@ -261,6 +267,29 @@ class PVUnit(_Strict):
     _phases = field_validator("phases")(_check_phases)
 
 
+class Reactor(_Strict):
+    """A shunt reactor (wye, grounded): a constant impedance drawing ``kw``/``kvar`` per phase at 1.0 pu."""
+
+    name: str
+    bus: str
+    phases: list[Phase]
+    kw: list[float] = Field(description="per phase, drawn at 1.0 pu of the bus base voltage")
+    kvar: list[float] = Field(description="per phase, drawn at 1.0 pu of the bus base voltage (positive)")
+
+    _phases = field_validator("phases")(_check_phases)
+
+    @model_validator(mode="after")
+    def _sizes(self) -> Reactor:
+        for fld in ("kw", "kvar"):
+            if len(getattr(self, fld)) != len(self.phases):
+                raise ValueError(f"{fld} has {len(getattr(self, fld))} values for phases {self.phases}")
+        return self
+
+
+#: per feeder object (by id, checked against its bus list): name -> Bus, for Feeder.bus
+_BUS_INDEX: dict[int, tuple[list[Bus], dict[str, Bus]]] = {}
+
+
 class Feeder(_Strict):
     """A whole radial feeder. Element names are unique within their kind."""
 
@@ -273,6 +302,7 @@ class Feeder(_Strict):
     loads: list[Load] = []
     capacitors: list[Capacitor] = []
     pvs: list[PVUnit] = []
+    reactors: list[Reactor] = []
 
     @model_validator(mode="after")
     def _references(self) -> Feeder:
@@ -282,7 +312,7 @@ class Feeder(_Strict):
         if self.source.bus not in bus_phases:
             raise ValueError(f"source bus {self.source.bus!r} is not among the buses")
         for kind, items in (("branches", self.branches), ("loads", self.loads),
-                            ("capacitors", self.capacitors), ("pvs", self.pvs)):
+                            ("capacitors", self.capacitors), ("pvs", self.pvs), ("reactors", self.reactors)):
             names = [i.name for i in items]
             if len(set(names)) != len(names):
                 dup = next(n for n in names if names.count(n) > 1)
@@ -307,7 +337,8 @@ class Feeder(_Strict):
                         f"branches.{i}.mutual.branch: {br.mutual.branch!r} must be a coupled branch from the same "
                         "bus that names this one back"
                     )
-        for kind, items in (("loads", self.loads), ("capacitors", self.capacitors), ("pvs", self.pvs)):
+        for kind, items in (("loads", self.loads), ("capacitors", self.capacitors), ("pvs", self.pvs),
+                            ("reactors", self.reactors)):
             for i, el in enumerate(items):
                 if el.bus not in bus_phases:
                     raise ValueError(f"{kind}.{i}.bus: unknown bus {el.bus!r}")
@@ -317,10 +348,19 @@ class Feeder(_Strict):
 
     # convenience lookups -------------------------------------------------------------------
     def bus(self, name: str) -> Bus:
-        for b in self.buses:
-            if b.name == name:
-                return b
-        raise KeyError(name)
+        """The bus named ``name`` (a dict lookup: feeders of thousands of buses call this per branch)."""
+        entry = _BUS_INDEX.get(id(self))
+        if entry is None or entry[0] is not self.buses or len(entry[1]) != len(self.buses):
+            if len(_BUS_INDEX) > 64:
+                _BUS_INDEX.clear()
+            entry = _BUS_INDEX[id(self)] = (self.buses, {b.name: b for b in self.buses})
+        bus = entry[1].get(name)
+        if bus is None or bus.name != name:
+            bus = next((b for b in self.buses if b.name == name), None)
+            if bus is None:
+                raise KeyError(name)
+            _BUS_INDEX.pop(id(self), None)
+        return bus
 
     def with_pvs(self, pvs: list[PVUnit]) -> Feeder:
         """A copy of this feeder whose PV units are ``pvs`` (validated against the buses)."""
@@ -379,4 +419,25 @@ def save_feeder(feeder: Feeder, path: str | Path) -> None:
                 br.pop(key, None)
         if br.get("transformer") and br["transformer"].get("units") is None:
             br["transformer"].pop("units", None)
+    data = _prune(data)
     path.write_text(json.dumps(data, indent=1) + "\n", encoding="utf-8")
+
+
+#: optional fields of loads and the reactor list, added after version 1 and read by version 1 too: left out
+#: of a file while unset, so the files of feeders without them stay as they were
+_OPTIONAL_FIELDS = {"vmin_pu", "vmax_pu"}
+_OPTIONAL_LISTS = {"reactors"}
+
+
+def _prune(data: dict) -> dict:
+    for key in _OPTIONAL_LISTS:
+        if data.get(key) == []:
+            del data[key]
+    for value in data.values():
+        if isinstance(value, list):
+            for item in value:
+                if isinstance(item, dict):
+                    for key in _OPTIONAL_FIELDS & item.keys():
+                        if item[key] is None:
+                            del item[key]
+    return data

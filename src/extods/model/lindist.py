@@ -18,6 +18,7 @@ and Q_ij: the consensus variables.
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 
@@ -34,6 +35,8 @@ _A = np.exp(2j * np.pi / 3)
 GAMMA = np.array([[1, _A, _A**2], [_A**2, 1, _A], [_A, _A**2, 1]])
 
 Node = tuple[str, str]  # (bus, phase)
+#: per (branch, phase): the series loss (pu, complex) and |dV|^2 of the base case (see loss_terms)
+LossTerms = dict[tuple[str, str], tuple[complex, float]]
 
 
 def impedance_pu(feeder: Feeder, branch: Branch) -> np.ndarray:
@@ -153,16 +156,20 @@ def mutual_matrices(
     In pu: volts of br's to bus per ampere of twin's, ``Z_ohm S_base / (V_base,br V_base,twin)``, and
     Gamma[s, t] = exp(j (theta_s - theta_t)) across the two buses.
     """
+    z = mutual_pu(feeder, br, twin)
+    e_s = np.exp(1j * np.array([angles[(br.to_bus, p)] for p in br.phases]))
+    e_t = np.exp(1j * np.array([angles[(twin.to_bus, p)] for p in twin.phases]))
+    prod = np.outer(e_s, np.conj(e_t)) * np.conj(z)
+    return 2.0 * prod.real, -2.0 * prod.imag
+
+
+def mutual_pu(feeder: Feeder, br: Branch, twin: Branch) -> np.ndarray:
+    """br's mutual impedance with its twin in pu, rows br's phases, columns twin's."""
     assert br.mutual is not None
     v_br = feeder.bus(br.to_bus).base_kv / SQRT3
     v_tw = feeder.bus(twin.to_bus).base_kv / SQRT3
     z = (np.asarray(br.mutual.r_ohm) + 1j * np.asarray(br.mutual.x_ohm)) * feeder.s_base_mva / (v_br * v_tw)
-    rows = [PHASE_INDEX[p] for p in br.phases]
-    cols = [PHASE_INDEX[p] for p in twin.phases]
-    e_s = np.exp(1j * np.array([angles[(br.to_bus, p)] for p in br.phases]))
-    e_t = np.exp(1j * np.array([angles[(twin.to_bus, p)] for p in twin.phases]))
-    prod = np.outer(e_s, np.conj(e_t)) * np.conj(z[np.ix_(rows, cols)])
-    return 2.0 * prod.real, -2.0 * prod.imag
+    return z[np.ix_([PHASE_INDEX[p] for p in br.phases], [PHASE_INDEX[p] for p in twin.phases])]
 
 
 def coupling_terms(
@@ -190,17 +197,27 @@ def coupling_terms(
     return alpha, share
 
 
-def nodal_load_pu(feeder: Feeder, phasors: Mapping[Node, complex] | None = None) -> dict[Node, complex]:
-    """Net constant load per node in pu (delta legs allocated to their two phases, see docs/model.md).
+#: a load's power at |V|^2 = w as alpha + beta w (pu of its power at nominal voltage): constant power,
+#: constant current linearised at w = 1 (sqrt(w) ~ (1 + w) / 2), constant impedance exactly
+LOAD_W_SPLIT = {"constant_power": (1.0, 0.0), "constant_current": (0.5, 0.5), "constant_impedance": (0.0, 1.0)}
 
-    A leg x-y with power S puts ``S V_x / (V_x - V_y)`` on x and ``-S V_y / (V_x - V_y)`` on y at the nominal
-    phasors (default: ``nominal_phasors``).
+
+def nodal_load_terms(
+    feeder: Feeder, phasors: Mapping[Node, complex] | None = None
+) -> tuple[dict[Node, complex], dict[Node, dict[Node, complex]]]:
+    """Loads per node as ``const + sum coef * w_col`` in pu (see docs/model.md).
+
+    Returns (constant part per node, {node: {column node: coefficient of its w}}). A delta leg x-y with
+    power S puts ``S V_x / (V_x - V_y)`` on x and ``-S V_y / (V_x - V_y)`` on y at the nominal phasors
+    (default: ``nominal_phasors``); its leg voltage in pu is taken as the mean of ``w_x`` and ``w_y``.
     """
     s_base_kw = feeder.s_base_mva * 1000.0
     if phasors is None:
         phasors = nominal_phasors(feeder)[0]
-    out: dict[Node, complex] = {}
+    const: dict[Node, complex] = {}
+    lin: dict[Node, dict[Node, complex]] = {}
     for load in feeder.loads:
+        alpha, beta = LOAD_W_SPLIT[load.model]
         for leg, kw, kvar in zip(load.legs(), load.kw, load.kvar, strict=True):
             s = complex(kw, kvar) / s_base_kw
             if len(leg) == 1:
@@ -209,9 +226,24 @@ def nodal_load_pu(feeder: Feeder, phasors: Mapping[Node, complex] | None = None)
                 vx, vy = phasors[(load.bus, leg[0])], phasors[(load.bus, leg[1])]
                 sx, sy = vx / (vx - vy), -vy / (vx - vy)
                 shares = [(leg[0], s * sx), (leg[1], s * sy)]
+            cols = [(load.bus, p) for p in leg]
             for phase, part in shares:
                 key = (load.bus, phase)
-                out[key] = out.get(key, 0j) + part
+                if alpha:
+                    const[key] = const.get(key, 0j) + alpha * part
+                if beta:
+                    row = lin.setdefault(key, {})
+                    for col in cols:
+                        row[col] = row.get(col, 0j) + beta * part / len(cols)
+    return const, lin
+
+
+def nodal_load_pu(feeder: Feeder, phasors: Mapping[Node, complex] | None = None) -> dict[Node, complex]:
+    """Net load per node in pu at nominal voltage (delta legs allocated to their two phases)."""
+    const, lin = nodal_load_terms(feeder, phasors)
+    out = dict(const)
+    for node, row in lin.items():
+        out[node] = out.get(node, 0j) + sum(row.values())
     return out
 
 
@@ -222,6 +254,30 @@ def capacitor_pu(feeder: Feeder) -> dict[Node, float]:
         for phase, kvar in zip(cap.phases, cap.kvar, strict=True):
             key = (cap.bus, phase)
             out[key] = out.get(key, 0.0) + kvar / (feeder.s_base_mva * 1000.0)
+    return out
+
+
+def line_charging_pu(feeder: Feeder, angles: Mapping[Node, float] | None = None) -> dict[Node, complex]:
+    """Power drawn per unit of w by the shunt susceptance of closed branches, half at each end.
+
+    ``S_p = -j w_p sum_k (B_pk / 2) G_pk`` with ``G_pk = exp(j (theta_p - theta_k))`` at the nominal angles:
+    the self term is reactive power injected, mutual terms also move a little active power between phases.
+    """
+    if angles is None:
+        angles = nominal_angles(feeder)
+    out: dict[Node, complex] = {}
+    for br in feeder.branches:
+        if not br.closed or br.b_us is None:
+            continue
+        idx = [PHASE_INDEX[p] for p in br.phases]
+        b_s = np.asarray(br.b_us)[np.ix_(idx, idx)] * 1e-6
+        for bus in (br.from_bus, br.to_bus):
+            e = np.exp(1j * np.array([angles[(bus, p)] for p in br.phases]))
+            g = np.outer(e, np.conj(e))
+            z_base_ohm = (feeder.bus(bus).base_kv / SQRT3) ** 2 / feeder.s_base_mva
+            draw = -1j * ((b_s * z_base_ohm / 2.0) * g).sum(axis=1)
+            for p, d in zip(br.phases, draw, strict=True):
+                out[(bus, p)] = out.get((bus, p), 0j) + complex(d)
     return out
 
 
@@ -249,6 +305,9 @@ class LinDistModel:
     b_eq: np.ndarray
     node_index: dict[Node, int] = field(default_factory=dict)
     flow_index: dict[tuple[str, str], int] = field(default_factory=dict)
+    #: rows of the P and Q balance at the to-end of each (branch, phase), and of its voltage drop
+    balance_rows: dict[tuple[str, str], tuple[int, int]] = field(default_factory=dict)
+    drop_rows: dict[tuple[str, str], int] = field(default_factory=dict)
 
     @property
     def n_nodes(self) -> int:
@@ -309,13 +368,19 @@ def build_model(
     buses: Iterable[str] | None = None,
     ghost_ties: Sequence[str] = (),
     root_tie: str | None = None,
+    losses: LossTerms | str | None = "auto",
 ) -> LinDistModel:
     """LinDist3Flow over ``buses`` (default: the whole feeder, rooted at the source with w fixed).
 
     ``ghost_ties`` names the branches leaving the set towards buses modelled as ghosts;
     ``root_tie`` the branch arriving at the set's root from outside (its flow is kept as the root's
     balance and the root voltage is left free). A set that holds the source fixes w at the source.
+    ``losses``: the base-case loss terms to add (``"auto"``: ``loss_terms(feeder)``, which needs the
+    whole feeder; None: lossless LinDist3Flow).
     """
+    if losses == "auto":
+        losses = loss_terms(feeder)
+    losses = losses or {}
     active = [b for b in feeder.branches if b.closed]
     by_name = {b.name: b for b in active}
     owned = set(buses) if buses is not None else {b.name for b in feeder.buses}
@@ -372,8 +437,22 @@ def build_model(
                 for r, s_ph in enumerate(b.phases):
                     if abs(share[r, c]) > 1e-12:
                         draws.setdefault((b.from_bus, k), []).append((b.name, s_ph, complex(share[r, c])))
-    load = nodal_load_pu(feeder, phasors)
-    cap = capacitor_pu(feeder)
+    load, load_w = nodal_load_terms(feeder, phasors)
+    # power drawn per unit of w: voltage-dependent loads, capacitors (negative), line charging, shunt reactors
+    draw_w: dict[Node, dict[Node, complex]] = {node: dict(row) for node, row in load_w.items()}
+    for node, q in capacitor_pu(feeder).items():
+        row = draw_w.setdefault(node, {})
+        row[node] = row.get(node, 0j) - 1j * q
+    for node, d in line_charging_pu(feeder, angles).items():
+        row = draw_w.setdefault(node, {})
+        row[node] = row.get(node, 0j) + d
+    for reactor in feeder.reactors:
+        for phase, kw, kvar in zip(reactor.phases, reactor.kw, reactor.kvar, strict=True):
+            node = (reactor.bus, phase)
+            row = draw_w.setdefault(node, {})
+            row[node] = row.get(node, 0j) + complex(kw, kvar) / (feeder.s_base_mva * 1000.0)
+    balance_rows: dict[tuple[str, str], tuple[int, int]] = {}
+    drop_rows: dict[tuple[str, str], int] = {}
     pv_at: dict[Node, list[int]] = {}
     for i, ph in enumerate(pv_phases):
         pv_at.setdefault((ph.bus, ph.phase), []).append(i)
@@ -386,21 +465,24 @@ def build_model(
             s = load.get(node, 0j)
             own = flow_index[(br.name, phase)]
             kids = draws.get(node, [])
+            balance_rows[(br.name, phase)] = (len(rhs), len(rhs) + 1)
+            loss = losses.get((br.name, phase), (0j, 0.0))[0]
+            drawn = draw_w.get(node, {})
             # P_in = p_load + sum Re(share S_child) - p_pv; Q_in = q_load - q_cap w + sum Im(share S_child) - q_pv
             entries = [(p_off + own, 1.0)]
             for name, s_ph, sh in kids:
                 f = flow_index[(name, s_ph)]
                 entries += [(p_off + f, -sh.real), (q_off + f, sh.imag)]
             entries += [(pvp_off + i, 1.0) for i in pv_at.get(node, [])]
-            add_row(entries, s.real)
+            entries += [(node_index[col], -d.real) for col, d in drawn.items()]
+            add_row(entries, s.real + loss.real)
             entries = [(q_off + own, 1.0)]
             for name, s_ph, sh in kids:
                 f = flow_index[(name, s_ph)]
                 entries += [(p_off + f, -sh.imag), (q_off + f, -sh.real)]
             entries += [(pvq_off + i, 1.0) for i in pv_at.get(node, [])]
-            if node in cap:
-                entries.append((node_index[node], cap[node]))
-            add_row(entries, s.imag)
+            entries += [(node_index[col], -d.imag) for col, d in drawn.items()]
+            add_row(entries, s.imag + loss.imag)
 
     # voltage drop over every branch with both ends modelled
     mut = {b.name: mutual_matrices(feeder, b, by_name[b.mutual.branch], angles)
@@ -428,7 +510,8 @@ def build_model(
                 for c, other in enumerate(twin.phases):
                     entries.append((p_off + flow_index[(twin.name, other)], mut[br.name][0][a, c]))
                     entries.append((q_off + flow_index[(twin.name, other)], mut[br.name][1][a, c]))
-            add_row(entries, 0.0)
+            drop_rows[(br.name, phase)] = len(rhs)
+            add_row(entries, losses.get((br.name, phase), (0j, 0.0))[1])
 
     # the source fixes its voltage when this model holds it
     src = feeder.source.bus
@@ -449,22 +532,124 @@ def build_model(
         b_eq=np.asarray(rhs, dtype=float),
         node_index=node_index,
         flow_index=flow_index,
+        balance_rows=balance_rows,
+        drop_rows=drop_rows,
     )
 
 
-def powerflow_state(
-    feeder: Feeder,
-    pv_output: Mapping[tuple[str, str], tuple[float, float]] | None = None,
-    *,
-    use_pv: bool = True,
-) -> tuple[LinDistModel, np.ndarray]:
-    """The whole-feeder model and its solution vector with PV outputs fixed.
+class _LossEvaluator:
+    """Series losses ``dV conj(I)`` and ``|dV|^2`` of every (branch, phase) of a whole-feeder model, vectorised.
 
-    ``pv_output[(pv, phase)] = (p_kw, q_kvar)``; without it every PV runs at its available power,
-    unity power factor (``use_pv=False``: all PV off). Fixing the PV outputs makes the system square.
+    ``I_s = conj(S_s / V_s)`` with the flow S_s of the branch phase (for a coupled transformer: on its to
+    side) and ``V_s = sqrt(w_s) exp(j theta_s)`` at the to-end node and its nominal angle; ``dV = Z I`` with
+    Z in pu of the to-bus base (switches: zero).
     """
-    model = build_model(feeder)
-    s_base_kw = feeder.s_base_mva * 1000.0
+
+    def __init__(self, model: LinDistModel) -> None:
+        feeder = model.feeder
+        by_name = {b.name: b for b in feeder.branches}
+        angles = {node: float(np.angle(v)) for node, v in nominal_phasors(feeder)[0].items()}
+        n = model.n_flows
+        self.to_node = np.empty(n, dtype=int)
+        self.angle = np.empty(n, dtype=complex)
+        rows: list[int] = []
+        cols: list[int] = []
+        vals: list[complex] = []
+        first: dict[str, int] = {}
+        for f, (name, phase) in enumerate(model.flows):
+            br = by_name[name]
+            self.to_node[f] = model.node_index[(br.to_bus, phase)]
+            self.angle[f] = np.exp(1j * angles[(br.to_bus, phase)])
+            first.setdefault(name, f)
+        for name, f0 in first.items():
+            br = by_name[name]
+            if br.kind == "switch":
+                continue
+            idx = [PHASE_INDEX[p] for p in br.phases]
+            z = impedance_pu(feeder, br)[np.ix_(idx, idx)]
+            k = len(br.phases)
+            for i in range(k):
+                for j in range(k):
+                    if z[i, j] != 0:
+                        rows.append(f0 + i)
+                        cols.append(f0 + j)
+                        vals.append(z[i, j])
+            if br.mutual is not None and br.mutual.branch in first:  # a three-winding twin's current too
+                zm = mutual_pu(feeder, br, by_name[br.mutual.branch])
+                t0 = first[br.mutual.branch]
+                for i in range(zm.shape[0]):
+                    for j in range(zm.shape[1]):
+                        if zm[i, j] != 0:
+                            rows.append(f0 + i)
+                            cols.append(t0 + j)
+                            vals.append(zm[i, j])
+        self.z = sp.csr_matrix((vals, (rows, cols)), shape=(n, n), dtype=complex)
+        self.n_nodes = model.n_nodes
+        self.n_flows = n
+
+    def __call__(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        n0, n = self.n_nodes, self.n_flows
+        s = x[n0 : n0 + n] + 1j * x[n0 + n : n0 + 2 * n]
+        v = np.sqrt(np.maximum(x[self.to_node], 1e-6)) * self.angle
+        i = np.conj(s / v)
+        dv = self.z @ i
+        return dv * np.conj(i), np.abs(dv) ** 2
+
+
+_LOSS_CACHE: dict[str, LossTerms] = {}
+
+
+def loss_terms(feeder: Feeder, *, iterations: int = 30, tol: float = 1e-10) -> LossTerms:
+    """Series losses of the feeder's base case (PV units at available power, unity pf), by fixed point.
+
+    LinDist3Flow without losses puts every voltage too high on long or heavily loaded feeders. The losses
+    of the base case are added as constants (docs/model.md): a loss on the sending-end flow of each branch
+    phase, and ``|dV|^2`` in its voltage drop. The matrix is factorised once; each iteration only
+    changes the right-hand side. Results are cached per feeder content.
+    """
+    key = hashlib.sha1(feeder.model_dump_json().encode()).hexdigest()
+    if key in _LOSS_CACHE:
+        return _LOSS_CACHE[key]
+    model = build_model(feeder, losses=None)
+    x0 = _fixed_pv_vector(model, None, use_pv=True)
+    n_state = model.n_nodes + 2 * model.n_flows
+    a = model.a_eq.tocsc()
+    a_state = a[:, :n_state]
+    if a_state.shape[0] != a_state.shape[1]:
+        raise ValueError(f"feeder {feeder.name!r}: loss terms need the whole feeder (a square power flow)")
+    lu = spla.splu(a_state.tocsc())
+    b0 = model.b_eq - a[:, n_state:] @ x0[n_state:]
+    flows = model.flows
+    p_rows = np.array([model.balance_rows.get(f, (-1, -1))[0] for f in flows])
+    q_rows = np.array([model.balance_rows.get(f, (-1, -1))[1] for f in flows])
+    d_rows = np.array([model.drop_rows.get(f, -1) for f in flows])
+    has_bal, has_drop = p_rows >= 0, d_rows >= 0
+    evaluate = _LossEvaluator(model)
+    loss = np.zeros(len(flows), dtype=complex)
+    drop = np.zeros(len(flows))
+    x = x0.copy()
+    for _ in range(iterations):
+        b = b0.copy()
+        b[p_rows[has_bal]] += loss.real[has_bal]
+        b[q_rows[has_bal]] += loss.imag[has_bal]
+        b[d_rows[has_drop]] += drop[has_drop]
+        x[:n_state] = lu.solve(b)
+        new_loss, drop = evaluate(x)
+        change = float(np.max(np.abs(new_loss - loss), initial=0.0))
+        loss = new_loss
+        if change < tol:
+            break
+    out = {f: (complex(loss[i]), float(drop[i])) for i, f in enumerate(flows)}
+    if len(_LOSS_CACHE) > 8:
+        _LOSS_CACHE.clear()
+    _LOSS_CACHE[key] = out
+    return out
+
+
+def _fixed_pv_vector(
+    model: LinDistModel, pv_output: Mapping[tuple[str, str], tuple[float, float]] | None, *, use_pv: bool
+) -> np.ndarray:
+    s_base_kw = model.feeder.s_base_mva * 1000.0
     x = np.zeros(model.n_vars)
     for i, ph in enumerate(model.pv_phases):
         if not use_pv:
@@ -476,6 +661,23 @@ def powerflow_state(
             p, q = p_kw / s_base_kw, q_kvar / s_base_kw
         x[model.pv_p_slice.start + i] = p
         x[model.pv_q_slice.start + i] = q
+    return x
+
+
+def powerflow_state(
+    feeder: Feeder,
+    pv_output: Mapping[tuple[str, str], tuple[float, float]] | None = None,
+    *,
+    use_pv: bool = True,
+    losses: LossTerms | str | None = "auto",
+) -> tuple[LinDistModel, np.ndarray]:
+    """The whole-feeder model and its solution vector with PV outputs fixed.
+
+    ``pv_output[(pv, phase)] = (p_kw, q_kvar)``; without it every PV runs at its available power,
+    unity power factor (``use_pv=False``: all PV off). Fixing the PV outputs makes the system square.
+    """
+    model = build_model(feeder, losses=losses)
+    x = _fixed_pv_vector(model, pv_output, use_pv=use_pv)
     n_state = model.n_nodes + 2 * model.n_flows
     a = model.a_eq.tocsc()
     a_state = a[:, :n_state]
@@ -509,7 +711,10 @@ __all__ = [
     "capacitor_pu",
     "drop_matrices",
     "impedance_pu",
+    "line_charging_pu",
+    "loss_terms",
     "nodal_load_pu",
+    "nodal_load_terms",
     "powerflow_state",
     "solve_powerflow",
 ]
