@@ -25,7 +25,7 @@ from xfmr_cases import CASES, write_case
 REPO = Path(__file__).resolve().parents[1]
 #: LinDist3Flow against OpenDSS on these moderately loaded cases (measured: 1.5e-4 to 2.7e-3 pu); the
 #: floating neutral's shift (22 % in that case) is linearised around nominal voltage (measured 0.011 pu)
-LINDIST_TOL_PU = {"floating_neutral_shift": 0.02}
+LINDIST_TOL_PU = {"floating_neutral_shift": 0.02, "heavy_delta_wye": 0.01}
 LINDIST_DEFAULT_TOL_PU = 0.005
 ROUND_TRIP_TOL_PU = 1e-3
 
@@ -74,6 +74,22 @@ def test_export_round_trip_matches_the_original(
     for br in feeder.branches:
         if br.coupling is not None:
             assert np.allclose(by_name[br.name].coupling, br.coupling, atol=1e-6)
+
+
+def test_heavy_load_keeps_first_order_loss_terms(imported: dict[str, tuple[Path, Feeder]]) -> None:
+    """At 0.82 pu the loss terms' fixed point diverges; the first-order terms still beat the lossless model."""
+    from extods.model.lindist import powerflow_state
+
+    _, feeder = imported["heavy_delta_wye"]
+    ac = dss_solution_of(feeder)
+    with_losses = solve_powerflow(feeder)
+    model, x = powerflow_state(feeder, losses=None)
+    lossless = model.voltages_pu(x)
+    assert all(math.isfinite(v) for v in with_losses.values())
+    assert min(ac.values()) < 0.85
+    err = max(abs(with_losses[k] - ac[k]) for k in ac)
+    err_lossless = max(abs(lossless[k] - ac[k]) for k in ac)
+    assert err < 0.01 < 0.03 < err_lossless
 
 
 def test_centre_tapped_secondary_maps_legs_to_nodes_a_and_b(imported: dict[str, tuple[Path, Feeder]]) -> None:

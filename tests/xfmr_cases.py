@@ -116,6 +116,15 @@ New Load.abc bus1=s2 phases=3 conn=delta kV=4.16 kW=600 kvar=200
 New Load.ab bus1=s2.1.2 phases=1 conn=delta kV=4.16 kW=150 kvar=50
 """
 
+# the same delta-wye unit loaded until its far bus sags to about 0.8 pu: the loss terms' fixed point has
+# no stable solution there and the model keeps their first-order estimate
+HEAVY_DELTA_WYE = """
+New Transformer.dy phases=3 windings=2 buses=[p s] conns=[delta wye] kvs=[12.47 4.16] kvas=[6000 6000]
+~ xhl=6 %rs=[0.5 0.5]
+New Line.sl phases=3 bus1=s bus2=s2 linecode=sec length=2.5 units=kft
+New Load.big bus1=s2 phases=3 conn=wye kV=4.16 kW=4200 kvar=2000 vminpu=0.7
+"""
+
 CASES = {
     "centre_tapped": CENTRE_TAPPED,
     "delta_wye": DELTA_WYE,
@@ -124,6 +133,7 @@ CASES = {
     "open_wye_open_delta": OPEN_WYE_OPEN_DELTA,
     "three_winding_tertiary": THREE_WINDING_TERTIARY,
     "floating_neutral_shift": FLOATING_NEUTRAL_SHIFT,
+    "heavy_delta_wye": HEAVY_DELTA_WYE,
 }
 
 

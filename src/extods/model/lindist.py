@@ -628,17 +628,29 @@ def loss_terms(feeder: Feeder, *, iterations: int = 30, tol: float = 1e-10) -> L
     loss = np.zeros(len(flows), dtype=complex)
     drop = np.zeros(len(flows))
     x = x0.copy()
-    for _ in range(iterations):
-        b = b0.copy()
-        b[p_rows[has_bal]] += loss.real[has_bal]
-        b[q_rows[has_bal]] += loss.imag[has_bal]
-        b[d_rows[has_drop]] += drop[has_drop]
-        x[:n_state] = lu.solve(b)
-        new_loss, drop = evaluate(x)
-        change = float(np.max(np.abs(new_loss - loss), initial=0.0))
-        loss = new_loss
-        if change < tol:
-            break
+    first: tuple[np.ndarray, np.ndarray] | None = None
+    converged = False
+    with np.errstate(all="ignore"):
+        for _ in range(iterations):
+            b = b0.copy()
+            b[p_rows[has_bal]] += loss.real[has_bal]
+            b[q_rows[has_bal]] += loss.imag[has_bal]
+            b[d_rows[has_drop]] += drop[has_drop]
+            x[:n_state] = lu.solve(b)
+            new_loss, drop = evaluate(x)
+            if first is None:
+                first = (new_loss, drop)
+            change = float(np.max(np.abs(new_loss - loss), initial=0.0))
+            loss = new_loss
+            if not np.isfinite(change):
+                break
+            if change < tol:
+                converged = True
+                break
+    if not converged and first is not None:
+        # heavily loaded feeders (the IEEE 4-bus cases at 0.75-0.8 pu) have no stable fixed point in this
+        # loss model: keep the first-order terms, the losses of the lossless solution (docs/model.md)
+        loss, drop = first
     out = {f: (complex(loss[i]), float(drop[i])) for i, f in enumerate(flows)}
     if len(_LOSS_CACHE) > 8:
         _LOSS_CACHE.clear()
