@@ -177,6 +177,9 @@ def test_floating_neutral_is_eliminated(imported: dict[str, tuple[Path, Feeder]]
 def test_a_version_1_file_still_loads_and_version_2_fields_need_version_2(
     imported: dict[str, tuple[Path, Feeder]], tmp_path: Path
 ) -> None:
+    # the committed IEEE 123 file has no coupled transformer: it is (and stays) a version-1 file
+    assert json.loads((REPO / "feeders" / "ieee123.json").read_text())["format_version"] == 1
+    assert load_feeder(REPO / "feeders" / "ieee123.json").format_version == 1
     v1 = json.loads((REPO / "feeders" / "ieee13.json").read_text())
     v1["format_version"] = 1
     for br in v1["branches"]:
