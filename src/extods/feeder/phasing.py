@@ -60,16 +60,6 @@ def nominal_angles(feeder: Feeder) -> dict[Node, float]:
     return angles
 
 
-def leg_shares(theta_x: float, theta_y: float) -> tuple[complex, complex]:
-    """How a load S between nodes x and y splits into the two nodes' phase powers at nominal voltage.
-
-    ``S_x = S V_x / (V_x - V_y)``, ``S_y = -S V_y / (V_x - V_y)``: exp(-j30)/sqrt3 and exp(+j30)/sqrt3 for
-    a delta leg of a three-phase bus, 1/2 and 1/2 for the 240 V leg of a split-phase bus.
-    """
-    vx, vy = cmath.exp(1j * theta_x), cmath.exp(1j * theta_y)
-    return vx / (vx - vy), -vy / (vx - vy)
-
-
 def leg_voltage_pu(theta_x: float, theta_y: float) -> float:
     """|V_x - V_y| at 1 pu on both nodes: sqrt3 for a delta leg, 2 for the 240 V leg of a split-phase bus."""
     return abs(cmath.exp(1j * theta_x) - cmath.exp(1j * theta_y))
