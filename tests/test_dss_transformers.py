@@ -235,3 +235,44 @@ def test_committed_smartds_feeder_and_its_case(tmp_path: Path) -> None:
     assert result.status == "optimal"
     assert max(result.voltages_pu.values()) <= 1.05 + 1e-6
     assert len(prepare_case(cfg).partition.areas) == 4
+
+
+@pytest.mark.parametrize(
+    ("name", "areas"),
+    [
+        # the tertiary's two branches leave the primary bus p: both are ties of the area holding p
+        ("three_winding_tertiary", [["src", "p"], ["s", "s2"], ["t", "t2"]]),
+        # a split-phase unit (phase c to legs a, b) and a delta-wye unit as ties
+        ("centre_tapped", [["src", "p"], ["s1", "h1", "h2"], ["s2", "h3"]]),
+        ("delta_wye", [["src", "p"], ["s", "s2"]]),
+        ("floating_neutral_shift", [["src", "p"], ["s", "s2"]]),
+    ],
+)
+def test_area_models_agree_with_the_whole_feeder_across_coupled_ties(
+    imported: dict[str, tuple[Path, Feeder]], name: str, areas: list[list[str]]
+) -> None:
+    """Each area's equations (ghost ties, root tie) hold at the whole-feeder solution: coupled ties decompose."""
+    from extods.model.lindist import build_model, powerflow_state
+
+    _, feeder = imported[name]
+    whole, x = powerflow_state(feeder, losses=None)
+    area_of = {bus: i for i, buses in enumerate(areas) for bus in buses}
+    assert set(area_of) == {b.name for b in feeder.buses}
+    ties = [b for b in feeder.branches if b.closed and area_of[b.from_bus] != area_of[b.to_bus]]
+    assert any(b.coupling is not None for b in ties)
+    for i, buses in enumerate(areas):
+        ghost = [b.name for b in ties if area_of[b.from_bus] == i]
+        root = [b.name for b in ties if area_of[b.to_bus] == i]
+        model = build_model(feeder, buses=buses, ghost_ties=ghost, root_tie=root[0] if root else None, losses=None)
+        xa = np.zeros(model.n_vars)
+        for node, j in model.node_index.items():
+            xa[j] = x[whole.w_index(node)]
+        for (br, ph), _ in model.flow_index.items():
+            xa[model.p_index(br, ph)] = x[whole.p_index(br, ph)]
+            xa[model.q_index(br, ph)] = x[whole.q_index(br, ph)]
+        pv_whole = {(p.pv, p.phase): k for k, p in enumerate(whole.pv_phases)}
+        for k, p in enumerate(model.pv_phases):
+            xa[model.pv_p_slice.start + k] = x[whole.pv_p_slice.start + pv_whole[(p.pv, p.phase)]]
+            xa[model.pv_q_slice.start + k] = x[whole.pv_q_slice.start + pv_whole[(p.pv, p.phase)]]
+        residual = model.a_eq @ xa - model.b_eq
+        assert np.abs(residual).max() < 1e-9, (name, i)
