@@ -234,6 +234,18 @@ def test_committed_smartds_feeder_and_its_case(tmp_path: Path) -> None:
     result = solve_centralized(feeder, cfg.opf.limits)
     assert result.status == "optimal"
     assert max(result.voltages_pu.values()) <= 1.05 + 1e-6
+    # a PV unit across both legs of a secondary is one 240 V inverter: the OPF dispatches its legs equally
+    legs: dict[str, list[tuple[float, float]]] = {}
+    for pv, _, _, p_kw, q_kvar in result.setpoints:
+        legs.setdefault(pv, []).append((p_kw, q_kvar))
+    split = [pv for pv in feeder.pvs if pv.phases == ["a", "b"]]
+    assert len(split) == 5
+    for pv in split:
+        (pa, qa), (pb, qb) = legs[pv.name]
+        assert pa == pytest.approx(pb, abs=1e-6) and qa == pytest.approx(qb, abs=1e-6)
+    # and at those setpoints the AC solution stays close to the model's (0.033 pu with free legs)
+    ac = dss_solution_of(feeder, {(pv, ph): (p, q) for pv, _, ph, p, q in result.setpoints})
+    assert max(abs(result.voltages_pu[k] - ac[k]) for k in ac) < 0.015
     assert len(prepare_case(cfg).partition.areas) == 4
 
 

@@ -308,6 +308,14 @@ class LinDistModel:
     #: rows of the P and Q balance at the to-end of each (branch, phase), and of its voltage drop
     balance_rows: dict[tuple[str, str], tuple[int, int]] = field(default_factory=dict)
     drop_rows: dict[tuple[str, str], int] = field(default_factory=dict)
+    #: the last rows of a_eq: the two legs of a PV unit across a split-phase secondary carry equal power
+    #: (one 240 V inverter); a power flow with the PV outputs given leaves them out
+    n_pv_link_rows: int = 0
+
+    @property
+    def n_flow_rows(self) -> int:
+        """The rows of the power flow proper (a_eq without the PV link rows)."""
+        return self.a_eq.shape[0] - self.n_pv_link_rows
 
     @property
     def n_nodes(self) -> int:
@@ -519,6 +527,20 @@ def build_model(
         for phase in feeder.bus(src).phases:
             add_row([(node_index[(src, phase)], 1.0)], feeder.source.v_pu**2)
 
+    # a PV unit across both legs of a split-phase bus is one 240 V inverter: equal power on the two legs
+    n_link = 0
+    legs: dict[str, list[int]] = {}
+    for i, ph in enumerate(pv_phases):
+        legs.setdefault(ph.pv, []).append(i)
+    for members in legs.values():
+        if len(members) == 2:
+            x, y = (pv_phases[i] for i in members)
+            vx, vy = phasors[(x.bus, x.phase)], phasors[(y.bus, y.phase)]
+            if abs(vx + vy) < 1e-6 * abs(vx):
+                for off in (pvp_off, pvq_off):
+                    add_row([(off + members[0], 1.0), (off + members[1], -1.0)], 0.0)
+                    n_link += 1
+
     n_vars = n_nodes + 2 * n_flows + 2 * n_pv
     a_eq = sp.csr_matrix((vals, (rows, cols)), shape=(len(rhs), n_vars))
     objective_nodes = [n for n in nodes if n[0] in owned]
@@ -534,6 +556,7 @@ def build_model(
         flow_index=flow_index,
         balance_rows=balance_rows,
         drop_rows=drop_rows,
+        n_pv_link_rows=n_link,
     )
 
 
@@ -613,12 +636,12 @@ def loss_terms(feeder: Feeder, *, iterations: int = 30, tol: float = 1e-10) -> L
     model = build_model(feeder, losses=None)
     x0 = _fixed_pv_vector(model, None, use_pv=True)
     n_state = model.n_nodes + 2 * model.n_flows
-    a = model.a_eq.tocsc()
+    a = model.a_eq.tocsr()[: model.n_flow_rows].tocsc()
     a_state = a[:, :n_state]
     if a_state.shape[0] != a_state.shape[1]:
         raise ValueError(f"feeder {feeder.name!r}: loss terms need the whole feeder (a square power flow)")
     lu = spla.splu(a_state.tocsc())
-    b0 = model.b_eq - a[:, n_state:] @ x0[n_state:]
+    b0 = model.b_eq[: model.n_flow_rows] - a[:, n_state:] @ x0[n_state:]
     flows = model.flows
     p_rows = np.array([model.balance_rows.get(f, (-1, -1))[0] for f in flows])
     q_rows = np.array([model.balance_rows.get(f, (-1, -1))[1] for f in flows])
@@ -691,14 +714,14 @@ def powerflow_state(
     model = build_model(feeder, losses=losses)
     x = _fixed_pv_vector(model, pv_output, use_pv=use_pv)
     n_state = model.n_nodes + 2 * model.n_flows
-    a = model.a_eq.tocsc()
+    a = model.a_eq.tocsr()[: model.n_flow_rows].tocsc()
     a_state = a[:, :n_state]
     if a_state.shape[0] != a_state.shape[1]:
         raise ValueError(
             f"feeder {feeder.name!r}: power flow system is {a_state.shape[0]}x{a_state.shape[1]};"
             " is every bus reachable from the source through closed branches?"
         )
-    x[:n_state] = spla.spsolve(a_state, model.b_eq - a[:, n_state:] @ x[n_state:])
+    x[:n_state] = spla.spsolve(a_state, model.b_eq[: model.n_flow_rows] - a[:, n_state:] @ x[n_state:])
     return model, x
 
 
