@@ -260,3 +260,27 @@ Load.base.vminpu=0.8
     assert again.loads[0].vmin_pu == pytest.approx(0.8) and again.reactors[0].name == "shunt3"
     # unset optional fields stay out of the file
     assert '"vmax_pu"' not in (tmp_path / "f.json").read_text()
+
+
+def test_transformer_magnetizing_branch_is_a_shunt_at_winding_2(tmp_path: Path) -> None:
+    master = _write(
+        tmp_path,
+        """
+New Transformer.t3 phases=3 windings=2 buses=[b2 lv3] conns=[wye wye] kvs=[12.47 0.48] kvas=[500 500]
+~ xhl=4 %rs=[0.5 0.5] %imag=2 %noloadloss=0.8
+New Transformer.t1 phases=1 windings=2 buses=[b1.2 lv1.1] conns=[wye wye] kvs=[7.2 0.24] kvas=[50 50]
+~ xhl=2 %rs=[0.6 0.6] %imag=3 %noloadloss=1
+New Load.lv3 bus1=lv3 phases=3 kV=0.48 kW=300 kvar=100
+New Load.lv1 bus1=lv1.1 phases=1 kV=0.24 kW=30 kvar=10
+""",
+        tail="\nSet VoltageBases=[12.47, 0.48, 0.416]\nCalcVoltageBases\n",
+    )
+    feeder, _ = _import(master)
+    mag = {r.name: r for r in feeder.reactors}
+    assert mag["t3_mag"].bus == "lv3" and mag["t3_mag"].kw == pytest.approx([0.008 * 500 / 3] * 3, rel=1e-6)
+    assert mag["t1_mag"].phases == ["a"] and mag["t1_mag"].kvar[0] == pytest.approx(
+        0.03 * 50 * (0.416 / math.sqrt(3) / 0.24) ** 2, rel=1e-6
+    )
+    lin, trip = _errors(feeder, master)
+    assert trip <= 1e-4
+    assert lin <= 0.005

@@ -198,7 +198,7 @@ def export_dss(
         for b in feeder.buses
         if b.x is not None and b.y is not None
     ]
-    out += ["", "Solve", ""]
+    out += ["", "Set MaxIterations=100", "Solve", ""]
     master = out_dir / MASTER_NAME
     master.write_text("\n".join(out), encoding="utf-8")
     return master
@@ -357,6 +357,14 @@ def _load(load: Load, kv_ll: float, angles: Mapping[tuple[str, str], float] | No
     )
     n = len(load.phases)
     uniform = len(set(zip(load.kw, load.kvar, strict=True))) == 1
+    if load.connection == "wye" and load.model == "constant_power" and all(kw < 0 for kw in load.kw):
+        # a fixed injection (an imported generator or storage unit): written as the constant-PQ generators it
+        # is; OpenDSS converges badly with negative-power loads, whose admittance goes into the Y matrix
+        return [
+            f"New Generator.{load.name}_{p} bus1={load.bus}.{_nodes([p])} phases=1 kV={_num(kv_ll / SQRT3)} "
+            f"kW={_num(-kw)} kvar={_num(-kvar)} model=1{limits}"
+            for p, kw, kvar in zip(load.phases, load.kw, load.kvar, strict=True)
+        ]
     if load.connection == "wye":
         if uniform:
             kv = kv_ll if n > 1 else kv_ll / SQRT3

@@ -245,6 +245,7 @@ def _read_element(reader: _Reader, cls: str, elem: str, regulated: bool) -> None
         reader.line(elem)
     elif cls == "transformer":
         reader.transformer(elem, regulated)
+        reader.magnetizing(elem)
     elif cls == "load":
         reader.load(elem)
     elif cls == "capacitor":
@@ -580,6 +581,58 @@ class _Reader:
             Capacitor(name=elem, bus=bus, phases=phases, kvar=[kvar_by_phase[p] for p in phases])
         )
 
+    def query(self, prop: str) -> str:
+        self.dss.Text.Command(f"? {prop}")
+        return str(self.dss.Text.Result())
+
+    def magnetizing(self, elem: str) -> None:
+        """A transformer's no-load loss and magnetizing current: a shunt Reactor ``<name>_mag`` at winding 2.
+
+        OpenDSS connects this shunt at the second winding's terminals (the tests pin that down against the
+        engine); the transformer itself is then written with ``%noloadloss=0 %imag=0``. A phase-to-phase
+        (delta) winding's shunt is taken as its wye equivalent at balanced voltages.
+        """
+        dss = self.dss
+        element = f"transformer.{elem}"
+        try:
+            imag = float(self.query(f"{element}.%imag"))
+            nll = float(self.query(f"{element}.%noloadloss"))
+        except ValueError:
+            return
+        if imag <= 0 and nll <= 0:
+            return
+        dss.Circuit.SetActiveElement(element)
+        dss.Transformers.Name(elem)
+        dss.Transformers.Wdg(1)
+        kva = float(dss.Transformers.kVA())
+        dss.Transformers.Wdg(2)
+        kv = float(dss.Transformers.kV())
+        delta = bool(dss.Transformers.IsDelta())
+        nph = dss.CktElement.NumPhases()
+        nodes = _terminals(dss)[1]
+        between_phases = delta or (nph == 1 and len(nodes) > 1 and 1 <= nodes[1] <= 3)
+        phase_nodes = nodes[:2] if (nph == 1 and between_phases) else nodes[:nph]
+        if any(not 1 <= n <= 3 for n in phase_nodes):
+            self.warn(element, f"its magnetizing branch on nodes {phase_nodes} is left out")
+            return
+        bus = _bus_of(dss.CktElement.BusNames()[1])
+        kv_ln = self.raw.bus_kv_ln.get(bus, 0.0)
+        if kv_ln <= 0:
+            return
+        v_rated = kv if (nph == 1 or between_phases) else kv / SQRT3
+        v_base = kv_ln * (SQRT3 if between_phases else 1.0)
+        s_phase = complex(nll, imag) / 100.0 * kva / len(phase_nodes) * (v_base / v_rated) ** 2
+        phases = sorted(self.phase_nodes(element, phase_nodes), key=PHASE_INDEX.__getitem__)
+        self.raw.reactors.append(
+            Reactor(
+                name=f"{elem}_mag",
+                bus=bus,
+                phases=phases,
+                kw=[_sig(s_phase.real)] * len(phases),
+                kvar=[_sig(s_phase.imag)] * len(phases),
+            )
+        )
+
     # -- reactors -------------------------------------------------------------------------------------
     def reactor(self, elem: str) -> None:
         """A series reactor (two buses) is a branch of kind reactor; a shunt one (bus2 ground) a Reactor."""
@@ -795,6 +848,51 @@ def _merge_banks(raw: _Raw) -> list[_RawBranch]:
     return out
 
 
+def _merge_phase_lines(branches: list[_RawBranch]) -> list[_RawBranch]:
+    """Closed lines (or switches) of disjoint phases between one bus pair become one multi-phase line.
+
+    Models often run a capacitor's or a switch's phases as one single-phase line each (``cap_1a``,
+    ``cap_1b``, ``cap_1c``); electrically that is one branch with a block-diagonal impedance.
+    """
+    groups: dict[tuple[str, str, str], list[_RawBranch]] = {}
+    out: list[_RawBranch] = []
+    for br in branches:
+        if br.w1 is None and br.closed and br.kind in ("line", "switch") and br.z_ohm is not None:
+            a, b = sorted((br.bus1, br.bus2))
+            groups.setdefault((a, b, br.kind), []).append(br)
+        else:
+            out.append(br)
+    taken = {br.name for br in branches}
+    for units in groups.values():
+        phases = [p for u in units for p in u.phases]
+        if len(units) == 1 or len(set(phases)) != len(phases):
+            out.extend(units)  # one line, or overlapping phases (a true loop, named by _check_parallel)
+            continue
+        first = units[0]
+        z = np.zeros((3, 3), dtype=complex)
+        b_s = np.zeros((3, 3))
+        for u in units:
+            z += u.z_ohm  # type: ignore[operator]
+            b_s += u.b_s  # type: ignore[operator]
+        name = _common_name([u.name for u in units])
+        if name in taken:
+            name = "+".join(u.name for u in units)
+        taken.add(name)
+        out.append(
+            _RawBranch(
+                name=name,
+                bus1=first.bus1,
+                bus2=first.bus2,
+                phases=sorted(phases, key=PHASE_INDEX.__getitem__),
+                kind=first.kind,
+                z_ohm=z,
+                b_s=b_s,
+                members=[u.name for u in units],
+            )
+        )
+    return out
+
+
 def _check_parallel(raw: _Raw, branches: list[_RawBranch]) -> None:
     seen: dict[frozenset[str], str] = {}
     for br in branches:
@@ -810,7 +908,7 @@ def _check_parallel(raw: _Raw, branches: list[_RawBranch]) -> None:
 
 
 def _build(raw: _Raw, name: str) -> Feeder:
-    branches = _merge_banks(raw)
+    branches = _merge_phase_lines(_merge_banks(raw))
     for bank in merge_banks(raw.coupled, _common_name):
         branches.append(
             _RawBranch(name=bank_name(bank), bus1=bank.buses[0], bus2=bank.buses[1], phases=[], kind="transformer",

@@ -275,7 +275,10 @@ def build_model(
     ghosts = {by_name[t].to_bus for t in ghost_ties}
 
     bus_order = [b for b in feeder.buses if b.name in owned or b.name in ghosts]
-    nodes: list[Node] = [(b.name, p) for b in bus_order for p in b.phases]
+    # a phase that no closed branch brings to its bus (only an open switch ends there) is dead: no node
+    fed = {(b.to_bus, p) for b in active for p in b.phases}
+    fed |= {(feeder.source.bus, p) for p in feeder.bus(feeder.source.bus).phases}
+    nodes: list[Node] = [(b.name, p) for b in bus_order for p in b.phases if (b.name, p) in fed]
     node_index = {n: i for i, n in enumerate(nodes)}
 
     # branches with a voltage drop: both ends modelled, from-end owned; plus the root tie's balance
@@ -357,14 +360,14 @@ def build_model(
                 f = flow_index[(name, s_ph)]
                 entries += [(p_off + f, -sh.real), (q_off + f, sh.imag)]
             entries += [(pvp_off + i, 1.0) for i in pv_at.get(node, [])]
-            entries += [(node_index[col], -d.real) for col, d in drawn.items()]
+            entries += [(node_index[col], -d.real) for col, d in drawn.items() if col in node_index]
             add_row(entries, s.real + loss.real)
             entries = [(q_off + own, 1.0)]
             for name, s_ph, sh in kids:
                 f = flow_index[(name, s_ph)]
                 entries += [(p_off + f, -sh.imag), (q_off + f, -sh.real)]
             entries += [(pvq_off + i, 1.0) for i in pv_at.get(node, [])]
-            entries += [(node_index[col], -d.imag) for col, d in drawn.items()]
+            entries += [(node_index[col], -d.imag) for col, d in drawn.items() if col in node_index]
             add_row(entries, s.imag + loss.imag)
 
     # voltage drop over every branch with both ends modelled
@@ -416,9 +419,10 @@ def build_model(
 class _LossEvaluator:
     """Series losses ``dV conj(I)`` and ``|dV|^2`` of every (branch, phase) of a whole-feeder model, vectorised.
 
-    ``I_s = conj(S_s / V_s)`` with the flow S_s of the branch phase (for a coupled transformer: on its to
-    side) and ``V_s = sqrt(w_s) exp(j theta_s)`` at the to-end node and its nominal angle; ``dV = Z I`` with
-    Z in pu of the to-bus base (switches: zero).
+    ``I_s = conj(S_s / V_s)`` with the sending-end flow S_s of the branch phase (for a coupled transformer:
+    on its to side, behind the ideal coupling) and ``V_s`` the sending voltage ahead of the impedance:
+    ``|V_s|^2 = t^2 w_from`` (``sum_k alpha[s, k] w_k`` for a coupled transformer) at the nominal angle of
+    the to-end node; ``dV = Z I`` with Z in pu of the to-bus base (switches: zero).
     """
 
     def __init__(self, model: LinDistModel) -> None:
@@ -426,16 +430,32 @@ class _LossEvaluator:
         by_name = {b.name: b for b in feeder.branches}
         angles = nominal_angles(feeder)
         n = model.n_flows
-        self.to_node = np.empty(n, dtype=int)
         self.angle = np.empty(n, dtype=complex)
+        s_rows: list[int] = []
+        s_cols: list[int] = []
+        s_vals: list[float] = []
+        coupled: dict[str, np.ndarray] = {}
+        for f, (name, phase) in enumerate(model.flows):
+            br = by_name[name]
+            self.angle[f] = np.exp(1j * angles[(br.to_bus, phase)])
+            if br.coupling is None:
+                s_rows.append(f)
+                s_cols.append(model.node_index[(br.from_bus, phase)])
+                s_vals.append((br.taps or {}).get(phase, 1.0) ** 2)
+            else:
+                if name not in coupled:
+                    coupled[name] = coupling_terms(br, angles)[0]
+                row = br.phases.index(phase)
+                for c, k in enumerate(br.phases_from()):
+                    s_rows.append(f)
+                    s_cols.append(model.node_index[(br.from_bus, k)])
+                    s_vals.append(float(coupled[name][row, c]))
+        self.send = sp.csr_matrix((s_vals, (s_rows, s_cols)), shape=(n, model.n_nodes))
         rows: list[int] = []
         cols: list[int] = []
         vals: list[complex] = []
         first: dict[str, int] = {}
-        for f, (name, phase) in enumerate(model.flows):
-            br = by_name[name]
-            self.to_node[f] = model.node_index[(br.to_bus, phase)]
-            self.angle[f] = np.exp(1j * angles[(br.to_bus, phase)])
+        for f, (name, _) in enumerate(model.flows):
             first.setdefault(name, f)
         for name, f0 in first.items():
             br = by_name[name]
@@ -457,7 +477,7 @@ class _LossEvaluator:
     def __call__(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         n0, n = self.n_nodes, self.n_flows
         s = x[n0 : n0 + n] + 1j * x[n0 + n : n0 + 2 * n]
-        v = np.sqrt(np.maximum(x[self.to_node], 1e-6)) * self.angle
+        v = np.sqrt(np.maximum(self.send @ x[: self.n_nodes], 1e-6)) * self.angle
         i = np.conj(s / v)
         dv = self.z @ i
         return dv * np.conj(i), np.abs(dv) ** 2
