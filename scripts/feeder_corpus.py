@@ -8,11 +8,11 @@ compiles a master gives its usual solve settings: the lines it opens (``Open Lin
 coordinates file (``Buscoords F``). For each master the script
 
 1. imports it with ``import_dss`` (timed);
-2. solves LinDist3Flow (PV units at their available power, unity power factor: as OpenDSS runs them) and
-   compares |V| node by node with OpenDSS's AC solution of the original model, taps as its controls
-   settled (the importer fixes them there);
-3. exports the feeder (``export-dss``), solves the export in OpenDSS and compares it with the original:
-   the round-trip error;
+2. solves LinDist3Flow with every PV unit at the output OpenDSS gives it in the original model (per phase,
+   P and Q as solved) and compares |V| node by node with OpenDSS's AC solution of the original model,
+   taps as its controls settled (the importer fixes them there);
+3. exports the feeder (``export-dss``) with the same PV outputs, solves the export in OpenDSS and compares
+   it with the original: the round-trip error;
 
 and prints one Markdown table row per master, or the importer's one-line refusal.
 """
@@ -29,7 +29,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from extods.feeder.dss_import import DssImportError, import_dss
-from extods.feeder.dss_solve import DssSolveError, dss_solution_of, solve_dss
+from extods.feeder.dss_script import run_snapshot
+from extods.feeder.dss_solve import MAX_CONTROL_ITER, DssSolveError, dss_engine, dss_solution_of, node_voltages_pu
+from extods.feeder.model import Feeder
 from extods.model.lindist import solve_powerflow
 
 REPO = Path(__file__).resolve().parents[1]
@@ -93,6 +95,40 @@ class Row:
     refusal: str = ""
 
 
+def original_solution(
+    master: Master, feeder: Feeder
+) -> tuple[dict[tuple[str, str], float], dict[tuple[str, str], tuple[float, float]]]:
+    """OpenDSS's node voltages of the original model and the per-phase output (kW, kvar) of each PV unit."""
+    with dss_engine() as dss:
+        def run(cmd: str) -> None:
+            dss.Text.Command(cmd)
+
+        run_snapshot(dss, master.path, run)
+        run(f"Set MaxControlIter={MAX_CONTROL_ITER}")
+        for sw in master.open_switches:
+            run(f"Open Line.{sw} 1")
+        dss.Solution.Solve()
+        if not dss.Solution.Converged():
+            raise DssSolveError(f"{master.path}: OpenDSS power flow did not converge")
+        voltages = node_voltages_pu(dss)
+        names = {n.lower() for n in dss.Circuit.AllElementNames()}
+        outputs: dict[tuple[str, str], tuple[float, float]] = {}
+        for pv in feeder.pvs:
+            element = next((f"{c}.{pv.name}" for c in ("pvsystem", "generator") if f"{c}.{pv.name}" in names), None)
+            if element is None:
+                continue
+            dss.Circuit.SetActiveElement(element)
+            nc = dss.CktElement.NumConductors()
+            nodes = list(dss.CktElement.NodeOrder())[:nc]
+            powers = dss.CktElement.Powers()
+            phase_nodes = [n for n in nodes if 1 <= n <= 3]
+            total = sum(complex(powers[2 * k], powers[2 * k + 1]) for k, n in enumerate(nodes) if 1 <= n <= 3)
+            for p in pv.phases:  # an even split over the unit's phases, as the PV model has it
+                outputs[(pv.name, p)] = (-total.real / len(pv.phases), -total.imag / len(pv.phases))
+            assert phase_nodes or not pv.phases
+        return voltages, outputs
+
+
 def check(master: Master, src: Path) -> Row:
     row = Row(str(master.path.relative_to(src)))
     t = time.perf_counter()
@@ -107,13 +143,12 @@ def check(master: Master, src: Path) -> Row:
     row.warnings = len(caught)
     row.buses = len(feeder.buses)
     row.nodes = sum(len(b.phases) for b in feeder.buses)
-    commands = [f"Open Line.{sw} 1" for sw in master.open_switches]
     try:
-        original = solve_dss(master.path, commands=commands)
-        lin = solve_powerflow(feeder)
+        original, outputs = original_solution(master, feeder)
+        lin = solve_powerflow(feeder, outputs)
         errs = [abs(lin[k] - original[k]) for k in lin if k in original]
         row.max_err, row.mean_err = max(errs), statistics.fmean(errs)
-        exported = dss_solution_of(feeder)
+        exported = dss_solution_of(feeder, outputs)
         row.roundtrip = max(abs(exported[k] - original[k]) for k in exported if k in original)
     except (DssSolveError, ValueError) as exc:
         row.refusal = f"imported, but: {exc}".splitlines()[0]

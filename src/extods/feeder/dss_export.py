@@ -167,16 +167,27 @@ def export_dss(
                 out.append(
                     f"New Reactor.{name} phases=1 bus1={rx.bus}.{_nodes([p])} R={_num(z.real)} X={_num(z.imag)}"
                 )
-    out += ["", "! PV units: one single-phase constant-PQ generator per phase"]
+    out += ["", "! PV units: one single-phase constant-PQ generator per phase (three-phase delta on delta systems)"]
+    delta_buses = _ungrounded_delta_buses(feeder)
     for pv in feeder.pvs:
         n = len(pv.phases)
+        values: dict[str, tuple[float, float]] = {}
         for p in pv.phases:
             if (pv.name, p) in setpoints:
-                p_kw, q_kvar = setpoints[(pv.name, p)]
+                values[p] = setpoints[(pv.name, p)]
             elif pv_unity:
-                p_kw, q_kvar = pv.kw_available / n, 0.0
-            else:
-                continue
+                values[p] = (pv.kw_available / n, 0.0)
+        if not values:
+            continue
+        if pv.bus in delta_buses and n == 3 and len(values) == 3:
+            # a delta winding has no ground: a wye generator would inject into the floating neutral
+            out.append(
+                f"New Generator.{pv.name} bus1={pv.bus}.1.2.3 phases=3 conn=delta kV={_num(base_kv[pv.bus])} "
+                f"kW={_num(sum(v[0] for v in values.values()))} kvar={_num(sum(v[1] for v in values.values()))} "
+                f"kva={_num(pv.kva_rating)} model=1 vminpu=0.5 vmaxpu=1.5"
+            )
+            continue
+        for p, (p_kw, q_kvar) in values.items():
             out.append(
                 f"New Generator.{pv.name}_{p} bus1={pv.bus}.{_nodes([p])} phases=1 "
                 f"kV={_num(base_kv[pv.bus] / SQRT3)} kW={_num(p_kw)} kvar={_num(q_kvar)} "
@@ -198,22 +209,47 @@ def export_dss(
         for b in feeder.buses
         if b.x is not None and b.y is not None
     ]
-    out += ["", "Set MaxIterations=100", "Solve", ""]
+    out += ["", "Set MaxIterations=1000", "Solve", ""]
     master = out_dir / MASTER_NAME
     master.write_text("\n".join(out), encoding="utf-8")
     return master
 
 
+def _ungrounded_delta_buses(feeder: Feeder) -> set[str]:
+    """Buses behind a transformer whose to-side winding is delta, through lines and switches (no ground)."""
+    children: dict[str, list[Branch]] = {}
+    for br in feeder.branches:
+        if br.closed:
+            children.setdefault(br.from_bus, []).append(br)
+    stack = [br.to_bus for br in feeder.branches if br.closed and br.transformer and br.transformer.conn_to == "delta"]
+    out = set(stack)
+    while stack:
+        for br in children.get(stack.pop(), []):
+            if br.transformer is None and br.to_bus not in out:
+                out.add(br.to_bus)
+                stack.append(br.to_bus)
+    return out
+
+
 def _series_reactor(br: Branch) -> str:
+    """A series reactor: ``R``/``X`` per phase when its matrices are diagonal and equal, else a Line.
+
+    (An OpenDSS Reactor given by Rmatrix/Xmatrix does not behave as the series impedance it states.)
+    """
     nodes = _nodes(br.phases)
-    r = [row[:] for row in br.r_ohm]
-    for p in br.phases:
-        i = PHASE_INDEX[p]
-        if abs(r[i][i]) < 1e-12 and abs(br.x_ohm[i][i]) < 1e-12:
-            r[i][i] = MIN_IMPEDANCE_OHM
-    return (
-        f"New Reactor.{br.name} phases={len(br.phases)} bus1={br.from_bus}.{nodes} bus2={br.to_bus}.{nodes} "
-        f"rmatrix={_lower_triangle(r, br.phases)} xmatrix={_lower_triangle(br.x_ohm, br.phases)}"
+    idx = [PHASE_INDEX[p] for p in br.phases]
+    diag_r = {br.r_ohm[i][i] for i in idx}
+    diag_x = {br.x_ohm[i][i] for i in idx}
+    off = [v for m in (br.r_ohm, br.x_ohm) for i in idx for j in idx if i != j for v in (m[i][j],)]
+    if len(diag_r) == 1 and len(diag_x) == 1 and not any(off):
+        return (
+            f"New Reactor.{br.name} phases={len(br.phases)} bus1={br.from_bus}.{nodes} bus2={br.to_bus}.{nodes} "
+            f"R={_num(diag_r.pop())} X={_num(diag_x.pop())}"
+        )
+    head = f"New Line.{br.name} phases={len(br.phases)} bus1={br.from_bus}.{nodes} bus2={br.to_bus}.{nodes}"
+    zero = [[0.0] * 3 for _ in range(3)]
+    return "! a series reactor with coupled phases: written as a line\n" + _matrix_line(
+        head, br.r_ohm, br.x_ohm, zero, br.phases
     )
 
 
