@@ -137,9 +137,8 @@ def export_dss(
                     controls.append(f"New RegControl.{unit} transformer={unit} winding=2 enabled=no")
     out += ["", "! loads"]
     angles = nominal_angles(feeder)
-    delta_buses = _ungrounded_delta_buses(feeder)
     for load in feeder.loads:
-        out += _load(load, base_kv[load.bus], angles, delta_bus=load.bus in delta_buses)
+        out += _load(load, base_kv[load.bus], angles)
     out += ["", "! capacitors"]
     for cap in feeder.capacitors:
         kv_ll = base_kv[cap.bus]
@@ -169,6 +168,7 @@ def export_dss(
                     f"New Reactor.{name} phases=1 bus1={rx.bus}.{_nodes([p])} R={_num(z.real)} X={_num(z.imag)}"
                 )
     out += ["", "! PV units: one single-phase constant-PQ generator per phase (three-phase delta on delta systems)"]
+    delta_buses = _ungrounded_delta_buses(feeder)
     for pv in feeder.pvs:
         n = len(pv.phases)
         values: dict[str, tuple[float, float]] = {}
@@ -385,9 +385,7 @@ _MODEL_CODE = {"constant_power": 1, "constant_impedance": 2, "constant_current":
 _LEG_NODES = {("a", "b"): "1.2", ("b", "c"): "2.3", ("c", "a"): "3.1", ("a", "c"): "1.3"}
 
 
-def _load(
-    load: Load, kv_ll: float, angles: Mapping[tuple[str, str], float] | None = None, *, delta_bus: bool = False
-) -> list[str]:
+def _load(load: Load, kv_ll: float, angles: Mapping[tuple[str, str], float] | None = None) -> list[str]:
     """One OpenDSS load if every phase (leg) has the same power, else one single-phase load per entry."""
     model = _MODEL_CODE[load.model]
     limits = "".join(
@@ -398,8 +396,7 @@ def _load(
     if load.connection == "wye" and load.model == "constant_power" and all(kw < 0 for kw in load.kw):
         # a fixed injection (an imported generator or storage unit): written as the constant-PQ generators it
         # is; OpenDSS converges badly with negative-power loads, whose admittance goes into the Y matrix
-        if delta_bus and n == 3:  # no ground on a delta system: one three-phase delta unit
-            return [
+        return [
                 f"New Generator.{load.name} bus1={load.bus}.1.2.3 phases=3 conn=delta kV={_num(kv_ll)} "
                 f"kW={_num(-sum(load.kw))} kvar={_num(-sum(load.kvar))} model=1{limits}"
             ]
