@@ -12,7 +12,8 @@ coordinates file (``Buscoords F``). For each master the script
    P and Q as solved) and compares |V| node by node with OpenDSS's AC solution of the original model,
    taps as its controls settled (the importer fixes them there);
 3. exports the feeder (``export-dss``) with the same PV outputs, solves the export in OpenDSS and compares
-   it with the original: the round-trip error;
+   it with the original: the round-trip error (nodes of ungrounded delta systems, whose phase-to-ground
+   voltage only stray capacitance and standby currents define, are reported in their own column);
 
 and prints one Markdown table row per master, or the importer's one-line refusal.
 """
@@ -28,6 +29,7 @@ import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
+from extods.feeder.dss_export import ungrounded_delta_buses
 from extods.feeder.dss_import import DssImportError, import_dss
 from extods.feeder.dss_script import run_snapshot
 from extods.feeder.dss_solve import MAX_CONTROL_ITER, DssSolveError, dss_engine, dss_solution_of, node_voltages_pu
@@ -91,6 +93,7 @@ class Row:
     max_err: float = float("nan")
     mean_err: float = float("nan")
     roundtrip: float = float("nan")
+    floating: str = "-"
     warnings: int = 0
     refusal: str = ""
 
@@ -149,7 +152,12 @@ def check(master: Master, src: Path) -> Row:
         errs = [abs(lin[k] - original[k]) for k in lin if k in original]
         row.max_err, row.mean_err = max(errs), statistics.fmean(errs)
         exported = dss_solution_of(feeder, outputs)
-        row.roundtrip = max(abs(exported[k] - original[k]) for k in exported if k in original)
+        floating = ungrounded_delta_buses(feeder)
+        trips = {k: abs(exported[k] - original[k]) for k in exported if k in original}
+        row.roundtrip = max(v for k, v in trips.items() if k[0] not in floating)
+        loose = [v for k, v in trips.items() if k[0] in floating]
+        if loose:
+            row.floating = f"{len(loose)} nodes, {max(loose):.1e}"
     except (DssSolveError, ValueError) as exc:
         row.refusal = f"imported, but: {exc}".splitlines()[0]
     return row
@@ -168,17 +176,18 @@ def main(argv: list[str] | None = None) -> int:
     if not masters:
         print(f"feeder_corpus: {args.src}: no OpenDSS master (a file with 'New Circuit')", file=sys.stderr)
         return 2
-    print("| model | buses | nodes | import s | max abs dV pu | mean abs dV pu | round trip pu | warnings |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| model | buses | nodes | import s | max abs dV pu | mean abs dV pu | round trip pu | "
+          "ungrounded delta: round trip | warnings |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for master in masters:
         r = check(master, args.src)
         if r.refusal and not r.buses:
-            print(f"| {r.model} | refused: {r.refusal} |||||||", flush=True)
+            print(f"| {r.model} | refused: {r.refusal} ||||||||", flush=True)
             continue
         tail = f" ({r.refusal})" if r.refusal else ""
         print(
             f"| {r.model}{tail} | {r.buses} | {r.nodes} | {r.import_s:.2f} | {r.max_err:.4f} | {r.mean_err:.4f} "
-            f"| {r.roundtrip:.1e} | {r.warnings} |",
+            f"| {r.roundtrip:.1e} | {r.floating} | {r.warnings} |",
             flush=True,
         )
     return 0

@@ -168,7 +168,7 @@ def export_dss(
                     f"New Reactor.{name} phases=1 bus1={rx.bus}.{_nodes([p])} R={_num(z.real)} X={_num(z.imag)}"
                 )
     out += ["", "! PV units: one single-phase constant-PQ generator per phase (three-phase delta on delta systems)"]
-    delta_buses = _ungrounded_delta_buses(feeder)
+    delta_buses = ungrounded_delta_buses(feeder)
     for pv in feeder.pvs:
         n = len(pv.phases)
         values: dict[str, tuple[float, float]] = {}
@@ -215,7 +215,7 @@ def export_dss(
     return master
 
 
-def _ungrounded_delta_buses(feeder: Feeder) -> set[str]:
+def ungrounded_delta_buses(feeder: Feeder) -> set[str]:
     """Buses behind a transformer whose to-side winding is delta, through lines and switches (no ground)."""
     children: dict[str, list[Branch]] = {}
     for br in feeder.branches:
