@@ -1,6 +1,9 @@
-"""Regenerate the committed feeder files feeders/ieee13.json and feeders/ieee123.json from OpenDSS.
+"""Regenerate the feeder files under feeders/ from the reference OpenDSS models.
 
-Usage: python scripts/import_feeders.py [--src DIR]
+Usage: python scripts/import_feeders.py [--src DIR] [--only NAME]
+
+Writes feeders/ieee13.json, feeders/ieee123.json and feeders/ieee34.json (committed) and
+feeders/ieee9500.json (about 6 MB: not committed, .gitignore'd; configs/ieee9500_20area.toml reads it).
 
 DIR holds the reference OpenDSS models (default: ../shared/feeders-src beside the repository). Each
 feeder is imported with the project's importer, written, exported again, and the export's AC solution
@@ -36,6 +39,9 @@ FEEDERS = (
     FeederSource("ieee13", "ieee13/IEEE13Nodeckt.dss"),
     # Run_IEEE123Bus.DSS opens the two normally-open tie switches before solving
     FeederSource("ieee123", "ieee123/IEEE123Master.dss", ("sw7", "sw8"), "ieee123/BusCoords.dat"),
+    FeederSource("ieee34", "ieee34/ieee34Mod1.dss", (), "ieee34/IEEE34_BusXY.csv"),
+    # its master opens the normally-open switches itself and loads its own coordinates
+    FeederSource("ieee9500", "ieee9500/Master-unbal-initial-config.dss"),
 )
 
 
@@ -44,11 +50,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--src", type=Path, default=REPO.parent / "shared" / "feeders-src",
                         help="folder with the reference OpenDSS models (default: %(default)s)")
     parser.add_argument("--out", type=Path, default=REPO / "feeders", help="output folder (default: %(default)s)")
+    parser.add_argument("--only", default="", help="write only the feeder of this name (ieee13, ieee123, ieee34, ...)")
     args = parser.parse_args(argv)
     if not args.src.is_dir():
         print(f"import_feeders: {args.src}: no such folder (give --src)", file=sys.stderr)
         return 2
     for fs in FEEDERS:
+        if args.only and fs.out_name != args.only:
+            continue
         master = args.src / fs.master
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")

@@ -87,6 +87,9 @@ class SimSection(_Section):
 class CaseConfig(_Section):
     name: str
     feeder: str
+    feeder_made_by: str | None = Field(
+        None, description="the command that writes the feeder file, named in the error when the file is missing"
+    )
     load_scale: float = Field(1.0, gt=0, description="multiplies every load's kW and kvar (e.g. a peak hour)")
     seed: int = 1
     opf: OPFSection = OPFSection()
@@ -122,6 +125,11 @@ class CaseConfig(_Section):
     def load_case_feeder(self) -> Feeder:
         """The feeder with the case's PV units (one-line ConfigError on any problem)."""
         where = self.source_path or "config"
+        if self.feeder_made_by and not self.feeder_path.is_file():
+            raise ConfigError(
+                f"{where}: feeder: {self.feeder_path}: no such file; it is not committed, "
+                f"`{self.feeder_made_by}` writes it"
+            )
         try:
             feeder = load_feeder(self.feeder_path)
         except FeederFormatError as exc:
