@@ -288,3 +288,16 @@ def test_area_models_agree_with_the_whole_feeder_across_coupled_ties(
             xa[model.pv_q_slice.start + k] = x[whole.pv_q_slice.start + pv_whole[(p.pv, p.phase)]]
         residual = model.a_eq @ xa - model.b_eq
         assert np.abs(residual).max() < 1e-9, (name, i)
+
+
+def test_a_unit_defined_from_its_secondary_is_oriented_from_the_source(
+    imported: dict[str, tuple[Path, Feeder]],
+) -> None:
+    _, forward = imported["delta_wye"]
+    _, reversed_ = imported["delta_wye_reversed"]
+    f = next(b for b in forward.branches if b.name == "dy")
+    r = next(b for b in reversed_.branches if b.name == "dy")
+    assert (r.from_bus, r.to_bus) == ("p", "s")
+    assert r.transformer is not None and [w.end for w in r.transformer.units[0].windings] == ["to", "from"]
+    assert np.allclose(r.coupling, f.coupling, atol=1e-6)
+    assert np.allclose(r.x_ohm, f.x_ohm, rtol=1e-3, atol=1e-6)

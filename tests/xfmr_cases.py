@@ -59,6 +59,11 @@ New Load.s2b bus1=s2.2 phases=1 kV=2.4 kW=180 kvar=60
 New Load.s2c bus1=s2.3 phases=1 kV=2.4 kW=240 kvar=90
 """
 
+# the same unit defined from its secondary (bus1 downstream): the importer orients it away from the source
+DELTA_WYE_REVERSED = DELTA_WYE.replace(
+    "buses=[p s] conns=[delta wye] kvs=[12.47 4.16]", "buses=[s p] conns=[wye delta] kvs=[4.16 12.47]"
+)
+
 # wye primary with its neutral floating on node 4, delta secondary; the delta system's ground reference
 # is a balanced grounded capacitor bank
 FLOATING_WYE_DELTA = """
@@ -128,6 +133,7 @@ New Load.big bus1=s2 phases=3 conn=wye kV=4.16 kW=4200 kvar=2000 vminpu=0.7
 CASES = {
     "centre_tapped": CENTRE_TAPPED,
     "delta_wye": DELTA_WYE,
+    "delta_wye_reversed": DELTA_WYE_REVERSED,
     "floating_wye_delta": FLOATING_WYE_DELTA,
     "grounded_wye_delta": GROUNDED_WYE_DELTA,
     "open_wye_open_delta": OPEN_WYE_OPEN_DELTA,
