@@ -121,8 +121,7 @@ New Load.abc bus1=s2 phases=3 conn=delta kV=4.16 kW=600 kvar=200
 New Load.ab bus1=s2.1.2 phases=1 conn=delta kV=4.16 kW=150 kvar=50
 """
 
-# the same delta-wye unit loaded until its far bus sags to about 0.8 pu: the loss terms' fixed point has
-# no stable solution there and the model keeps their first-order estimate
+# the same delta-wye unit loaded until its far bus sags to about 0.82 pu: the lossless model is 0.04 pu off
 HEAVY_DELTA_WYE = """
 New Transformer.dy phases=3 windings=2 buses=[p s] conns=[delta wye] kvs=[12.47 4.16] kvas=[6000 6000]
 ~ xhl=6 %rs=[0.5 0.5]

@@ -19,6 +19,7 @@ and Q_ij: the consensus variables.
 from __future__ import annotations
 
 import hashlib
+import itertools
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 
@@ -673,7 +674,7 @@ def loss_terms(feeder: Feeder, *, iterations: int = 30, tol: float = 1e-10) -> L
     drop = np.zeros(len(flows))
     x = x0.copy()
     first: tuple[np.ndarray, np.ndarray] | None = None
-    converged = False
+    changes: list[float] = []
     with np.errstate(all="ignore"):
         for _ in range(iterations):
             b = b0.copy()
@@ -684,16 +685,16 @@ def loss_terms(feeder: Feeder, *, iterations: int = 30, tol: float = 1e-10) -> L
             new_loss, drop = evaluate(x)
             if first is None:
                 first = (new_loss, drop)
-            change = float(np.max(np.abs(new_loss - loss), initial=0.0))
+            changes.append(float(np.max(np.abs(new_loss - loss), initial=0.0)))
             loss = new_loss
-            if not np.isfinite(change):
+            if not np.isfinite(changes[-1]) or changes[-1] < tol:
                 break
-            if change < tol:
-                converged = True
-                break
-    if not converged and first is not None:
-        # heavily loaded feeders (the IEEE 4-bus cases at 0.75-0.8 pu) have no stable fixed point in this
-        # loss model: keep the first-order terms, the losses of the lossless solution (docs/model.md)
+    # converged, or still contracting when the iterations ran out (slow on heavily loaded open-delta banks):
+    # keep the last iterate. A fixed point that diverges keeps the first-order terms, the losses of the
+    # lossless solution (docs/model.md).
+    tail = changes[-4:]
+    contracting = all(np.isfinite(tail)) and all(b <= a for a, b in itertools.pairwise(tail))
+    if first is not None and not (changes[-1] < tol or contracting):
         loss, drop = first
     out = {f: (complex(loss[i]), float(drop[i])) for i, f in enumerate(flows)}
     if len(_LOSS_CACHE) > 8:
