@@ -109,6 +109,9 @@ def test_centre_tapped_secondary_maps_legs_to_nodes_a_and_b(imported: dict[str, 
     assert ld.connection == "delta" and ld.phases == ["a", "b"]
     pv = next(p for p in feeder.pvs if p.name == "pv3")
     assert pv.phases == ["a", "b"]
+    # the export writes it back as one 240 V generator across the legs, as the model had it
+    text = export_dss(feeder, master.parent / "ct_export").read_text()
+    assert "New Generator.pv3 bus1=h3.1.2 phases=1 kV=0.240177" in text
     # OpenDSS's solved angles agree with the nominal ones to within the drop
     from opendssdirect import dss
 

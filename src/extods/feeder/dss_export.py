@@ -173,6 +173,7 @@ def export_dss(
                 )
     out += ["", "! PV units: one single-phase constant-PQ generator per phase (three-phase delta on delta systems)"]
     delta_buses = ungrounded_delta_buses(feeder)
+    split_angles = nominal_angles(feeder)
     for pv in feeder.pvs:
         n = len(pv.phases)
         values: dict[str, tuple[float, float]] = {}
@@ -191,6 +192,17 @@ def export_dss(
                 f"kva={_num(pv.kva_rating)} model=1 vminpu=0.5 vmaxpu=1.5"
             )
             continue
+        if n == 2 and len(values) == 2 and len(set(values.values())) == 1:
+            x, y = pv.phases
+            leg = leg_voltage_pu(split_angles[(pv.bus, x)], split_angles[(pv.bus, y)])
+            if abs(leg - 2.0) < 1e-6:
+                # one 240 V inverter across the two legs of a split-phase secondary (its legs carry equal power)
+                out.append(
+                    f"New Generator.{pv.name} bus1={pv.bus}.{_nodes(pv.phases)} phases=1 "
+                    f"kV={_num(leg * base_kv[pv.bus] / SQRT3)} kW={_num(2 * values[x][0])} "
+                    f"kvar={_num(2 * values[x][1])} kva={_num(pv.kva_rating)} model=1 vminpu=0.5 vmaxpu=1.5"
+                )
+                continue
         for p, (p_kw, q_kvar) in values.items():
             out.append(
                 f"New Generator.{pv.name}_{p} bus1={pv.bus}.{_nodes([p])} phases=1 "
