@@ -304,3 +304,16 @@ def test_a_unit_defined_from_its_secondary_is_oriented_from_the_source(
     assert r.transformer is not None and [w.end for w in r.transformer.units[0].windings] == ["to", "from"]
     assert np.allclose(r.coupling, f.coupling, atol=1e-6)
     assert np.allclose(r.x_ohm, f.x_ohm, rtol=1e-3, atol=1e-6)
+
+
+def test_impedance_grounded_neutral_is_kept(imported: dict[str, tuple[Path, Feeder]], tmp_path: Path) -> None:
+    _, feeder = imported["impedance_grounded_wye"]
+    br = next(b for b in feeder.branches if b.name == "zg")
+    assert br.transformer is not None and br.transformer.units is not None
+    secondary = br.transformer.units[0].windings[1]
+    assert (secondary.nodes, secondary.rneut_ohm, secondary.xneut_ohm) == ([1, 2, 3, 4], 0.5, 1.0)
+    # the neutral impedance couples the phases: every off-diagonal of the secondary's Z holds it
+    assert br.r_ohm[0][1] == pytest.approx(0.5, rel=1e-3) and br.x_ohm[1][2] == pytest.approx(1.0, rel=1e-3)
+    save_feeder(feeder, tmp_path / "zg.json")
+    assert '"rneut_ohm": 0.5' in (tmp_path / "zg.json").read_text()
+    assert load_feeder(tmp_path / "zg.json") == feeder

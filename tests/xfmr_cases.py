@@ -129,6 +129,18 @@ New Line.sl phases=3 bus1=s bus2=s2 linecode=sec length=2.5 units=kft
 New Load.big bus1=s2 phases=3 conn=wye kV=4.16 kW=4200 kvar=2000 vminpu=0.7
 """
 
+# grounded wye - wye whose secondary neutral (node 4) is grounded through 0.5 + j1 ohm (Rneut, Xneut):
+# unbalanced loads drive a neutral current that shifts all three phases
+IMPEDANCE_GROUNDED_WYE = """
+New Transformer.zg phases=3 windings=2 buses=[p.1.2.3.0 s.1.2.3.4] conns=[wye wye] kvs=[12.47 4.16]
+~ kvas=[1500 1500] xhl=5 %rs=[0.5 0.5]
+~ wdg=2 rneut=0.5 xneut=1
+New Line.sl phases=3 bus1=s bus2=s2 linecode=sec length=1 units=kft
+New Load.s2a bus1=s2.1 phases=1 kV=2.4 kW=400 kvar=150
+New Load.s2b bus1=s2.2 phases=1 kV=2.4 kW=100 kvar=30
+New Load.s2c bus1=s2.3 phases=1 kV=2.4 kW=250 kvar=80
+"""
+
 CASES = {
     "centre_tapped": CENTRE_TAPPED,
     "delta_wye": DELTA_WYE,
@@ -139,6 +151,7 @@ CASES = {
     "three_winding_tertiary": THREE_WINDING_TERTIARY,
     "floating_neutral_shift": FLOATING_NEUTRAL_SHIFT,
     "heavy_delta_wye": HEAVY_DELTA_WYE,
+    "impedance_grounded_wye": IMPEDANCE_GROUNDED_WYE,
 }
 
 

@@ -383,6 +383,11 @@ def _unit(br: Branch, unit: TransformerUnit, tertiary: str | None) -> tuple[str,
     if tertiary is None and any(w.end == "tertiary" for w in unit.windings):
         raise DssExportError(f"branch {br.name!r}: unit {unit.name!r} has a tertiary winding but no mutual branch")
     buses = " ".join(f"{bus[w.end]}.{'.'.join(str(n) for n in w.nodes)}" for w in unit.windings)
+    neutrals = "".join(
+        f" wdg={i} rneut={_num(w.rneut_ohm)} xneut={_num(w.xneut_ohm or 0.0)}"
+        for i, w in enumerate(unit.windings, start=1)
+        if w.rneut_ohm is not None
+    )
     x_names = ("xhl",) if len(unit.windings) == 2 else ("xhl", "xht", "xlt")
     reactances = " ".join(f"{k}={_num(v)}" for k, v in zip(x_names, unit.x_percent, strict=True))
 
@@ -394,7 +399,7 @@ def _unit(br: Branch, unit: TransformerUnit, tertiary: str | None) -> tuple[str,
         f"conns=[{' '.join(w.conn for w in unit.windings)}] kvs={listed([w.kv for w in unit.windings])} "
         f"kvas={listed([w.kva for w in unit.windings])} %rs={listed([w.r_percent for w in unit.windings])} "
         f"taps={listed([w.tap for w in unit.windings])} {reactances} maxtap=1.5 mintap=0.5 %noloadloss=0 %imag=0 "
-        f"ppm_antifloat={_num(unit.ppm_antifloat)}"
+        f"ppm_antifloat={_num(unit.ppm_antifloat)}{neutrals}"
     )
 
 

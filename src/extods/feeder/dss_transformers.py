@@ -106,6 +106,9 @@ def read_unit(dss: Any, elem: str, fail: Callable[[str], Exception]) -> CoupledB
                 "tap": _sig(dss.Transformers.Tap()),
             }
         )
+        rneut, xneut = float(dss.Transformers.Rneut()), float(dss.Transformers.Xneut())
+        if not dss.Transformers.IsDelta() and rneut >= 0:  # a neutral grounded through an impedance
+            windings[-1].update(rneut_ohm=_sig(rneut), xneut_ohm=_sig(xneut))
     if len(windings) == 2:
         x = [dss.Transformers.Xhl()]
     else:

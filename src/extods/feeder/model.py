@@ -95,6 +95,8 @@ class TransformerWinding(_Strict):
     kva: float = Field(gt=0)
     r_percent: float = Field(ge=0)
     tap: float = Field(1.0, gt=0)
+    rneut_ohm: float | None = Field(None, description="wye neutral to ground through this resistance (OpenDSS Rneut)")
+    xneut_ohm: float | None = Field(None, description="and this reactance (OpenDSS Xneut); None: as OpenDSS's default")
 
 
 class TransformerUnit(_Strict):
@@ -419,6 +421,11 @@ def save_feeder(feeder: Feeder, path: str | Path) -> None:
                 br.pop(key, None)
         if br.get("transformer") and br["transformer"].get("units") is None:
             br["transformer"].pop("units", None)
+        for unit in (br.get("transformer") or {}).get("units") or []:
+            for w in unit["windings"]:
+                for key in ("rneut_ohm", "xneut_ohm"):
+                    if w.get(key) is None:
+                        w.pop(key, None)
     data = _prune(data)
     path.write_text(json.dumps(data, indent=1) + "\n", encoding="utf-8")
 
