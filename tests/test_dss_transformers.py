@@ -317,3 +317,15 @@ def test_impedance_grounded_neutral_is_kept(imported: dict[str, tuple[Path, Feed
     save_feeder(feeder, tmp_path / "zg.json")
     assert '"rneut_ohm": 0.5' in (tmp_path / "zg.json").read_text()
     assert load_feeder(tmp_path / "zg.json") == feeder
+
+
+def test_a_three_bus_unit_fed_from_its_secondary_is_refused_in_one_line(tmp_path: Path) -> None:
+    master = write_case(tmp_path, "three_winding_tertiary")
+    text = master.read_text()
+    nodes = {"ta": ("1.0", "1.0", "1.2"), "tb": ("2.0", "2.0", "2.3"), "tc": ("3.0", "3.0", "3.1")}
+    for unit, (a, b, c) in nodes.items():
+        text = text.replace(f"buses=[p.{a} s.{b} t.{c}]", f"buses=[s.{b} p.{a} t.{c}]")
+        assert f"Transformer.{unit} xfmrcode=u3 buses=[s." in text
+    master.write_text(text)
+    with pytest.raises(DssImportError, match=r"transformer\.ta, .*: a three-bus transformer must be fed from"):
+        _import(master)
