@@ -64,6 +64,16 @@ DELTA_WYE_REVERSED = DELTA_WYE.replace(
     "buses=[p s] conns=[delta wye] kvs=[12.47 4.16]", "buses=[s p] conns=[wye delta] kvs=[4.16 12.47]"
 )
 
+# delta - delta with delta legs (no ground on the secondary but the lines' capacitance)
+DELTA_DELTA = """
+New Transformer.dd phases=3 windings=2 buses=[p s] conns=[delta delta] kvs=[12.47 4.16] kvas=[1500 1500]
+~ xhl=5.5 %rs=[0.6 0.6]
+New Line.sl phases=3 bus1=s bus2=s2 linecode=sec length=2 units=kft
+New Load.ab bus1=s2.1.2 phases=1 conn=delta kV=4.16 kW=300 kvar=120
+New Load.bc bus1=s2.2.3 phases=1 conn=delta kV=4.16 kW=180 kvar=60
+New Load.ca bus1=s2.3.1 phases=1 conn=delta kV=4.16 kW=240 kvar=90
+"""
+
 # wye primary with its neutral floating on node 4, delta secondary; the delta system's ground reference
 # is a balanced grounded capacitor bank
 FLOATING_WYE_DELTA = """
@@ -145,6 +155,7 @@ CASES = {
     "centre_tapped": CENTRE_TAPPED,
     "delta_wye": DELTA_WYE,
     "delta_wye_reversed": DELTA_WYE_REVERSED,
+    "delta_delta": DELTA_DELTA,
     "floating_wye_delta": FLOATING_WYE_DELTA,
     "grounded_wye_delta": GROUNDED_WYE_DELTA,
     "open_wye_open_delta": OPEN_WYE_OPEN_DELTA,
