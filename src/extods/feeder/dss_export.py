@@ -17,7 +17,7 @@ from collections.abc import Mapping
 from pathlib import Path
 
 from extods.feeder.model import PHASE_INDEX, Branch, Feeder, Load, TransformerUnit
-from extods.feeder.phasing import leg_voltage_pu, nominal_angles
+from extods.feeder.phasing import is_floating, leg_voltage_pu, nominal_angles
 
 SQRT3 = math.sqrt(3.0)
 #: The frequency the export writes and converts susceptance (b_us) to capacitance (cmatrix) at.
@@ -237,11 +237,15 @@ def ungrounded_delta_buses(feeder: Feeder) -> set[str]:
     for br in feeder.branches:
         if br.closed:
             children.setdefault(br.from_bus, []).append(br)
-    stack = [br.to_bus for br in feeder.branches if br.closed and br.transformer and br.transformer.conn_to == "delta"]
+    stack = [
+        br.to_bus
+        for br in feeder.branches
+        if br.closed and ((br.transformer and br.transformer.conn_to == "delta") or is_floating(br))
+    ]
     out = set(stack)
     while stack:
         for br in children.get(stack.pop(), []):
-            if br.transformer is None and br.to_bus not in out:
+            if br.transformer is None and br.coupling is None and br.to_bus not in out:
                 out.add(br.to_bus)
                 stack.append(br.to_bus)
     return out

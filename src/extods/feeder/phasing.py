@@ -13,7 +13,9 @@ from __future__ import annotations
 import cmath
 import math
 
-from extods.feeder.model import Branch, Feeder
+import numpy as np
+
+from extods.feeder.model import PHASE_INDEX, Branch, Feeder
 
 Node = tuple[str, str]
 STANDARD_ANGLES_RAD: dict[str, float] = {"a": 0.0, "b": -2.0 * math.pi / 3.0, "c": 2.0 * math.pi / 3.0}
@@ -63,3 +65,19 @@ def nominal_angles(feeder: Feeder) -> dict[Node, float]:
 def leg_voltage_pu(theta_x: float, theta_y: float) -> float:
     """|V_x - V_y| at 1 pu on both nodes: sqrt3 for a delta leg, 2 for the 240 V leg of a split-phase bus."""
     return abs(cmath.exp(1j * theta_x) - cmath.exp(1j * theta_y))
+
+
+def is_floating(br: Branch) -> bool:
+    """A coupled transformer whose to side has no zero-sequence path (delta or ungrounded wye secondary).
+
+    The importer's pseudo-inverse leaves such a branch's coupling and impedance blind to a common voltage
+    on all its to-phases: its columns of N and rows of Z sum to zero.
+    """
+    if br.coupling is None or len(br.phases) < 2:
+        return False
+    n = np.asarray(br.coupling, dtype=float)
+    idx = [PHASE_INDEX[p] for p in br.phases]
+    z = (np.asarray(br.r_ohm) + 1j * np.asarray(br.x_ohm))[np.ix_(idx, idx)]
+    n_ok = np.abs(n.sum(axis=0)).max() <= 1e-6 * max(np.abs(n).max(), 1e-12)
+    z_ok = np.abs(z.sum(axis=1)).max() <= 1e-6 * max(np.abs(z).max(), 1e-12)
+    return bool(n_ok and z_ok)

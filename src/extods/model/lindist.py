@@ -28,7 +28,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from extods.feeder.model import PHASE_INDEX, PHASES, Branch, Feeder
-from extods.feeder.phasing import nominal_angles
+from extods.feeder.phasing import is_floating, nominal_angles
 
 SQRT3 = float(np.sqrt(3.0))
 _A = np.exp(2j * np.pi / 3)
@@ -64,22 +64,6 @@ def drop_matrices(
         gamma = np.outer(e, np.conj(e))
     prod = gamma * np.conj(z_pu[np.ix_(idx, idx)])
     return 2.0 * prod.real, -2.0 * prod.imag
-
-
-def is_floating(br: Branch) -> bool:
-    """A coupled transformer whose to side has no zero-sequence path (delta or ungrounded wye secondary).
-
-    The importer's pseudo-inverse leaves such a branch's coupling and impedance blind to a common voltage
-    on all its to-phases: its columns of N and rows of Z sum to zero.
-    """
-    if br.coupling is None or len(br.phases) < 2:
-        return False
-    n = np.asarray(br.coupling, dtype=float)
-    idx = [PHASE_INDEX[p] for p in br.phases]
-    z = (np.asarray(br.r_ohm) + 1j * np.asarray(br.x_ohm))[np.ix_(idx, idx)]
-    n_ok = np.abs(n.sum(axis=0)).max() <= 1e-6 * max(np.abs(n).max(), 1e-12)
-    z_ok = np.abs(z.sum(axis=1)).max() <= 1e-6 * max(np.abs(z).max(), 1e-12)
-    return bool(n_ok and z_ok)
 
 
 def nominal_phasors(feeder: Feeder) -> tuple[dict[Node, complex], dict[str, complex]]:
