@@ -20,6 +20,7 @@ from extods.feeder.dss_solve import dss_solution_of, solve_dss
 from extods.feeder.model import Feeder, FeederFormatError, load_feeder, save_feeder
 from extods.feeder.phasing import nominal_angles
 from extods.model.lindist import solve_powerflow
+from extods.model.qp import VoltageLimits
 from xfmr_cases import CASES, write_case
 
 REPO = Path(__file__).resolve().parents[1]
@@ -329,3 +330,38 @@ def test_a_three_bus_unit_fed_from_its_secondary_is_refused_in_one_line(tmp_path
     master.write_text(text)
     with pytest.raises(DssImportError, match=r"transformer\.ta, .*: a three-bus transformer must be fed from"):
         _import(master)
+
+
+def test_agent_payload_carries_the_whole_feeders_phasors(imported: dict[str, tuple[Path, Feeder]]) -> None:
+    """Areas cut inside a 120/240 V secondary: an agent's own part of the feeder would start its angles at
+    0/-120 on the split-phase root bus; the payload's phasors keep the legs 180 degrees apart."""
+    from extods.model.lindist import powerflow_state
+    from extods.protocol.area_config import AreaSpec, build_payload, build_problem, parse_payload
+
+    _, feeder = imported["centre_tapped"]
+    whole, x = powerflow_state(feeder)
+    areas = [["src", "p", "s1", "s2", "h3"], ["h1"], ["h2"]]
+    area_of = {bus: i for i, buses in enumerate(areas) for bus in buses}
+    ties = [b for b in feeder.branches if b.closed and area_of[b.from_bus] != area_of[b.to_bus]]
+    assert {b.name for b in ties} == {"tx1", "tx2"}  # triplex lines
+    for i, buses in enumerate(areas):
+        ghost = tuple(b.name for b in ties if area_of[b.from_bus] == i)
+        root = next((b.name for b in ties if area_of[b.to_bus] == i), None)
+        mine = [b for b in ties if b.name in (*ghost, root)]
+        keys = tuple((q, b.name, b.to_bus, ph) for b in mine for q in ("w", "P", "Q") for ph in b.phases)
+        spec = AreaSpec(area=i + 1, buses=tuple(buses), ghost_ties=ghost, root_tie=root, shared_keys=keys)
+        config = parse_payload(build_payload(feeder, spec, rho=1.0, limits=VoltageLimits()))
+        assert config.nominal is not None
+        model = build_problem(config).model
+        xa = np.zeros(model.n_vars)
+        for node, j in model.node_index.items():
+            xa[j] = x[whole.w_index(node)]
+        for br, ph in model.flow_index:
+            xa[model.p_index(br, ph)] = x[whole.p_index(br, ph)]
+            xa[model.q_index(br, ph)] = x[whole.q_index(br, ph)]
+        pv_whole = {(p.pv, p.phase): k for k, p in enumerate(whole.pv_phases)}
+        for k, p in enumerate(model.pv_phases):
+            xa[model.pv_p_slice.start + k] = x[whole.pv_p_slice.start + pv_whole[(p.pv, p.phase)]]
+            xa[model.pv_q_slice.start + k] = x[whole.pv_q_slice.start + pv_whole[(p.pv, p.phase)]]
+        residual = (model.a_eq @ xa - model.b_eq)[: model.n_flow_rows]
+        assert np.abs(residual).max() < 1e-9, i

@@ -12,7 +12,7 @@ This module is on the agent's import path: numpy, scipy, clarabel and pydantic o
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import clarabel
@@ -20,7 +20,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from extods.feeder.model import Feeder
-from extods.model.lindist import LinDistModel, LossTerms, build_model
+from extods.model.lindist import LinDistModel, LossTerms, Node, build_model
 from extods.model.qp import QPData, VoltageLimits, opf_qp, setpoints_of
 
 SharedKeyTuple = tuple[str, str, str, str]  # (quantity "w" | "P" | "Q", branch, bus, phase)
@@ -119,9 +119,12 @@ class AreaProblem:
         rho: float,
         limits: VoltageLimits | None = None,
         losses: LossTerms | str | None = "auto",
+        nominal: tuple[Mapping[Node, complex], Mapping[str, complex]] | None = None,
     ) -> None:
         self.rho = float(rho)
-        self.model = build_model(feeder, buses=buses, ghost_ties=ghost_ties, root_tie=root_tie, losses=losses)
+        self.model = build_model(
+            feeder, buses=buses, ghost_ties=ghost_ties, root_tie=root_tie, losses=losses, nominal=nominal
+        )
         self.base_qp = opf_qp(self.model, limits or VoltageLimits())
         self.shared_index = shared_local_index(self.model, shared_keys)
         self.n_shared = len(self.shared_index)

@@ -362,12 +362,14 @@ def build_model(
     ghost_ties: Sequence[str] = (),
     root_tie: str | None = None,
     losses: LossTerms | str | None = "auto",
+    nominal: tuple[Mapping[Node, complex], Mapping[str, complex]] | None = None,
 ) -> LinDistModel:
     """LinDist3Flow over ``buses`` (default: the whole feeder, rooted at the source with w fixed).
 
     ``ghost_ties`` names the branches leaving the set towards buses modelled as ghosts;
     ``root_tie`` the branch arriving at the set's root from outside (its flow is kept as the root's
     balance and the root voltage is left free). A set that holds the source fixes w at the source.
+    ``nominal``: (phasors, neutral shifts) as ``nominal_phasors`` of the whole feeder gives them.
     ``losses``: the base-case loss terms to add (``"auto"``: ``loss_terms(feeder)``, which needs the
     whole feeder; None: lossless LinDist3Flow).
     """
@@ -417,7 +419,9 @@ def build_model(
         rhs.append(b)
 
     # power balance at the to-bus of every flow branch whose to-bus is owned (ghost buses have none)
-    phasors, shifts = nominal_phasors(feeder)
+    # nominal phasors and neutral shifts: the whole feeder's when given (an area's part of the feeder cannot
+    # know the angles and floating islands upstream of it), else from this feeder
+    phasors, shifts = nominal_phasors(feeder) if nominal is None else nominal
     angles = {node: float(np.angle(v)) for node, v in phasors.items()}
     coupled = {b.name: coupling_terms(b, phasors, shifts.get(b.name, 0j))
                for b in flow_branches if b.coupling is not None}

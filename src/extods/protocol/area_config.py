@@ -63,16 +63,20 @@ def build_payload(feeder: Feeder, spec: AreaSpec, *, rho: float, limits: Voltage
     ``losses`` carries the whole feeder's base-case loss terms of the area's branches (the agent holds
     only its part of the feeder and could not compute them): ``[branch, phase, p, q, dv2]`` rows in pu.
     """
-    from extods.model.lindist import loss_terms
+    from extods.model.lindist import loss_terms, nominal_phasors
 
     sub = subfeeder(feeder, spec)
     names = {b.name for b in sub.branches}
     losses = [[br, ph, v[0].real, v[0].imag, v[1]] for (br, ph), v in loss_terms(feeder).items() if br in names]
+    phasors, shifts = nominal_phasors(feeder)
+    sub_nodes = {(b.name, p) for b in sub.buses for p in b.phases}
     body: dict[str, Any] = {
         "payload_version": PAYLOAD_VERSION,
         "area": spec.area,
         "feeder": sub.model_dump(mode="json"),
         "losses": losses,
+        "phasors": [[bus, ph, v.real, v.imag] for (bus, ph), v in phasors.items() if (bus, ph) in sub_nodes],
+        "neutral_shifts": [[br, v.real, v.imag] for br, v in shifts.items() if br in names],
         "buses": list(spec.buses),
         "ghost_ties": list(spec.ghost_ties),
         "root_tie": spec.root_tie,
@@ -97,6 +101,8 @@ class AreaConfig:
     rho: float
     limits: VoltageLimits
     losses: dict[tuple[str, str], tuple[complex, float]] | None = None
+    #: the whole feeder's nominal phasors of the area's nodes and the neutral shifts of its floating branches
+    nominal: tuple[dict[tuple[str, str], complex], dict[str, complex]] | None = None
 
 
 def parse_payload(payload: bytes) -> AreaConfig:
@@ -124,6 +130,12 @@ def parse_payload(payload: bytes) -> AreaConfig:
                 (str(br), str(ph)): (complex(float(p), float(q)), float(d))
                 for br, ph, p, q, d in body.get("losses", [])
             },
+            nominal=None
+            if "phasors" not in body
+            else (
+                {(str(bus), str(ph)): complex(float(re), float(im)) for bus, ph, re, im in body["phasors"]},
+                {str(br): complex(float(re), float(im)) for br, re, im in body.get("neutral_shifts", [])},
+            ),
         )
     except (KeyError, TypeError, ValueError) as exc:
         raise ValueError(f"area configuration field {exc} is missing or malformed") from None
@@ -142,4 +154,5 @@ def build_problem(config: AreaConfig):  # -> AreaProblem (imported lazily: clara
         rho=config.rho,
         limits=config.limits,
         losses=config.losses,
+        nominal=config.nominal,
     )
