@@ -128,14 +128,15 @@ def cmd_validate(args: argparse.Namespace) -> int:
     lin = solve_powerflow(feeder, setpoints)
     lo, hi = cfg.opf.v_min_pu, cfg.opf.v_max_pu
     common = [n for n in lin if n in ac]
-    outside = sorted((f"{b}.{p}", round(v, 5)) for (b, p), v in ac.items() if not lo - 1e-9 <= v <= hi + 1e-9)
+    # nodes the model has (a phase only an open switch reaches is dead: 0 V in OpenDSS, no node in the model)
+    outside = sorted((f"{b}.{p}", round(ac[(b, p)], 5)) for b, p in common if not lo - 1e-9 <= ac[(b, p)] <= hi + 1e-9)
     diffs = {n: abs(lin[n] - ac[n]) for n in common}
     worst = max(diffs, key=diffs.__getitem__)
     report = {
         "case": cfg.name,
         "setpoints": str(args.setpoints),
-        "ac_v_min_pu": min(ac.values()),
-        "ac_v_max_pu": max(ac.values()),
+        "ac_v_min_pu": min(ac[n] for n in common),
+        "ac_v_max_pu": max(ac[n] for n in common),
         "nodes": len(ac),
         "nodes_outside_band": [{"node": n, "v_pu": v} for n, v in outside],
         "max_abs_diff_lindist_ac_pu": diffs[worst],

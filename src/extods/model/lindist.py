@@ -264,6 +264,17 @@ def build_model(
     whole feeder; None: lossless LinDist3Flow).
     """
     if losses == "auto":
+        if buses is None and not ghost_ties and root_tie is None:
+            # the whole feeder: its lossless model is the one the loss terms are computed on, so build it once
+            key = _feeder_key(feeder)
+            cached = _LOSS_CACHE.get(key)
+            if cached is not None:
+                return build_model(feeder, losses=cached)
+            model = build_model(feeder, losses=None)
+            terms = _loss_fixed_point(model)
+            _store_losses(key, terms)
+            _apply_losses(model, terms)
+            return model
         losses = loss_terms(feeder)
     losses = losses or {}
     active = [b for b in feeder.branches if b.closed]
@@ -494,10 +505,45 @@ def loss_terms(feeder: Feeder, *, iterations: int = 30, tol: float = 1e-10) -> L
     phase, and ``|dV|^2`` in its voltage drop. The matrix is factorised once; each iteration only
     changes the right-hand side. Results are cached per feeder content.
     """
-    key = hashlib.sha1(feeder.model_dump_json().encode()).hexdigest()
-    if key in _LOSS_CACHE:
-        return _LOSS_CACHE[key]
-    model = build_model(feeder, losses=None)
+    key = _feeder_key(feeder)
+    if key not in _LOSS_CACHE:
+        _store_losses(key, _loss_fixed_point(build_model(feeder, losses=None), iterations=iterations, tol=tol))
+    return _LOSS_CACHE[key]
+
+
+def _feeder_key(feeder: Feeder) -> str:
+    return hashlib.sha1(feeder.model_dump_json().encode()).hexdigest()
+
+
+def _store_losses(key: str, terms: LossTerms) -> None:
+    if len(_LOSS_CACHE) > 8:
+        _LOSS_CACHE.clear()
+    _LOSS_CACHE[key] = terms
+
+
+def _loss_rows(model: LinDistModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    flows = model.flows
+    p_rows = np.array([model.balance_rows.get(f, (-1, -1))[0] for f in flows], dtype=int)
+    q_rows = np.array([model.balance_rows.get(f, (-1, -1))[1] for f in flows], dtype=int)
+    d_rows = np.array([model.drop_rows.get(f, -1) for f in flows], dtype=int)
+    return p_rows, q_rows, d_rows
+
+
+def _apply_losses(model: LinDistModel, terms: LossTerms) -> None:
+    """Add loss terms to the right-hand side of a model built without them."""
+    p_rows, q_rows, d_rows = _loss_rows(model)
+    for i, f in enumerate(model.flows):
+        loss, drop = terms.get(f, (0j, 0.0))
+        if p_rows[i] >= 0:
+            model.b_eq[p_rows[i]] += loss.real
+            model.b_eq[q_rows[i]] += loss.imag
+        if d_rows[i] >= 0:
+            model.b_eq[d_rows[i]] += drop
+
+
+def _loss_fixed_point(model: LinDistModel, *, iterations: int = 30, tol: float = 1e-10) -> LossTerms:
+    """The loss terms of a whole-feeder model built without losses (PV units at available power)."""
+    feeder = model.feeder
     x0 = _fixed_pv_vector(model, None, use_pv=True)
     n_state = model.n_nodes + 2 * model.n_flows
     a = model.a_eq.tocsc()
@@ -507,9 +553,7 @@ def loss_terms(feeder: Feeder, *, iterations: int = 30, tol: float = 1e-10) -> L
     lu = spla.splu(a_state.tocsc())
     b0 = model.b_eq - a[:, n_state:] @ x0[n_state:]
     flows = model.flows
-    p_rows = np.array([model.balance_rows.get(f, (-1, -1))[0] for f in flows])
-    q_rows = np.array([model.balance_rows.get(f, (-1, -1))[1] for f in flows])
-    d_rows = np.array([model.drop_rows.get(f, -1) for f in flows])
+    p_rows, q_rows, d_rows = _loss_rows(model)
     has_bal, has_drop = p_rows >= 0, d_rows >= 0
     evaluate = _LossEvaluator(model)
     loss = np.zeros(len(flows), dtype=complex)
@@ -526,11 +570,7 @@ def loss_terms(feeder: Feeder, *, iterations: int = 30, tol: float = 1e-10) -> L
         loss = new_loss
         if change < tol:
             break
-    out = {f: (complex(loss[i]), float(drop[i])) for i, f in enumerate(flows)}
-    if len(_LOSS_CACHE) > 8:
-        _LOSS_CACHE.clear()
-    _LOSS_CACHE[key] = out
-    return out
+    return {f: (complex(loss[i]), float(drop[i])) for i, f in enumerate(flows)}
 
 
 def _fixed_pv_vector(
