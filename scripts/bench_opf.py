@@ -16,6 +16,7 @@ a note when either is missing.
 from __future__ import annotations
 
 import argparse
+import resource
 import statistics
 import subprocess
 import sys
@@ -80,12 +81,14 @@ def bench(config: Path, src: Path, runs: int) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         cmd = [sys.executable, "-m", "extods.cli.main", "powerflow", "--config", str(config),
                "--out", str(Path(tmp) / "v.csv")]
-        walls = []
+        walls, cpus = [], []
         for _ in range(runs):
-            t = time.perf_counter()
+            t, c = time.perf_counter(), resource.getrusage(resource.RUSAGE_CHILDREN)
             subprocess.run(cmd, check=True, capture_output=True)
             walls.append(time.perf_counter() - t)
-        rows.append(("`extods powerflow` command (subprocess, wall)", statistics.median(walls), float("nan")))
+            after = resource.getrusage(resource.RUSAGE_CHILDREN)
+            cpus.append(after.ru_utime + after.ru_stime - c.ru_utime - c.ru_stime)
+        rows.append(("`extods powerflow` command (subprocess)", statistics.median(walls), statistics.median(cpus)))
     limits = cfg.opf.limits
     solve_centralized(feeder, limits)  # warm-up: imports, first canonicalisation
     solver: list[float] = []
