@@ -23,8 +23,10 @@ from extods.model.lindist import solve_powerflow
 from xfmr_cases import CASES, write_case
 
 REPO = Path(__file__).resolve().parents[1]
-#: LinDist3Flow against OpenDSS on these moderately loaded cases (measured: 1.5e-4 to 2.7e-3 pu)
-LINDIST_TOL_PU = 0.005
+#: LinDist3Flow against OpenDSS on these moderately loaded cases (measured: 1.5e-4 to 2.7e-3 pu); the
+#: floating neutral's shift (22 % in that case) is linearised around nominal voltage (measured 0.011 pu)
+LINDIST_TOL_PU = {"floating_neutral_shift": 0.02, "heavy_delta_wye": 0.01}
+LINDIST_DEFAULT_TOL_PU = 0.005
 ROUND_TRIP_TOL_PU = 1e-3
 
 
@@ -52,7 +54,7 @@ def test_lindist3flow_matches_opendss(imported: dict[str, tuple[Path, Feeder]], 
     assert set(lin) == set(ac)
     worst = max(abs(lin[k] - ac[k]) for k in lin)
     print(f"{name}: LinDist3Flow vs OpenDSS max {worst:.5f} pu")
-    assert worst <= LINDIST_TOL_PU
+    assert worst <= LINDIST_TOL_PU.get(name, LINDIST_DEFAULT_TOL_PU)
 
 
 @pytest.mark.parametrize("name", sorted(CASES))
@@ -72,6 +74,22 @@ def test_export_round_trip_matches_the_original(
     for br in feeder.branches:
         if br.coupling is not None:
             assert np.allclose(by_name[br.name].coupling, br.coupling, atol=1e-6)
+
+
+def test_heavy_load_keeps_first_order_loss_terms(imported: dict[str, tuple[Path, Feeder]]) -> None:
+    """At 0.82 pu the loss terms' fixed point diverges; the first-order terms still beat the lossless model."""
+    from extods.model.lindist import powerflow_state
+
+    _, feeder = imported["heavy_delta_wye"]
+    ac = dss_solution_of(feeder)
+    with_losses = solve_powerflow(feeder)
+    model, x = powerflow_state(feeder, losses=None)
+    lossless = model.voltages_pu(x)
+    assert all(math.isfinite(v) for v in with_losses.values())
+    assert min(ac.values()) < 0.85
+    err = max(abs(with_losses[k] - ac[k]) for k in ac)
+    err_lossless = max(abs(lossless[k] - ac[k]) for k in ac)
+    assert err < 0.01 < 0.03 < err_lossless
 
 
 def test_centre_tapped_secondary_maps_legs_to_nodes_a_and_b(imported: dict[str, tuple[Path, Feeder]]) -> None:
@@ -116,6 +134,35 @@ def test_open_wye_open_delta_is_one_branch_from_two_phases(imported: dict[str, t
     assert np.allclose(n.sum(axis=0), 0.0, atol=1e-6)
 
 
+def test_three_winding_tertiary_is_a_twin_branch(imported: dict[str, tuple[Path, Feeder]]) -> None:
+    _, feeder = imported["three_winding_tertiary"]
+    br = {b.name: b for b in feeder.branches}
+    main, tertiary = br["t"], br["t_tertiary"]
+    assert (main.from_bus, main.to_bus, tertiary.from_bus, tertiary.to_bus) == ("p", "s", "p", "t")
+    assert main.mutual is not None and main.mutual.branch == "t_tertiary"
+    assert tertiary.mutual is not None and tertiary.mutual.branch == "t"
+    assert main.transformer is not None and tertiary.transformer is None  # the units are written once
+    assert [w.end for w in (main.transformer.units or [])[0].windings] == ["from", "to", "tertiary"]
+    # the shared (primary) impedance: the tertiary's load drops the secondary's voltage
+    assert np.abs(np.asarray(main.mutual.x_ohm)).max() > 0
+
+
+def test_floating_delta_system_gets_the_neutral_shift_its_capacitances_set(
+    imported: dict[str, tuple[Path, Feeder]],
+) -> None:
+    from extods.model.lindist import nominal_phasors
+
+    master, feeder = imported["floating_neutral_shift"]
+    ac = solve_dss(master)
+    spread = max(ac[("s2", p)] for p in "abc") - min(ac[("s2", p)] for p in "abc")
+    assert spread > 0.3  # the cable's unequal capacitances shift the neutral; a balanced model cannot follow
+    _, shifts = nominal_phasors(feeder)
+    assert abs(shifts["gyd"]) > 0.1
+    lin = solve_powerflow(feeder)
+    lin_spread = max(lin[("s2", p)] for p in "abc") - min(lin[("s2", p)] for p in "abc")
+    assert lin_spread == pytest.approx(spread, abs=0.03)
+
+
 def test_floating_neutral_is_eliminated(imported: dict[str, tuple[Path, Feeder]]) -> None:
     _, floating = imported["floating_wye_delta"]
     _, grounded = imported["grounded_wye_delta"]
@@ -130,6 +177,9 @@ def test_floating_neutral_is_eliminated(imported: dict[str, tuple[Path, Feeder]]
 def test_a_version_1_file_still_loads_and_version_2_fields_need_version_2(
     imported: dict[str, tuple[Path, Feeder]], tmp_path: Path
 ) -> None:
+    # the committed IEEE 123 file has no coupled transformer: it is (and stays) a version-1 file
+    assert json.loads((REPO / "feeders" / "ieee123.json").read_text())["format_version"] == 1
+    assert load_feeder(REPO / "feeders" / "ieee123.json").format_version == 1
     v1 = json.loads((REPO / "feeders" / "ieee13.json").read_text())
     v1["format_version"] = 1
     for br in v1["branches"]:
@@ -162,3 +212,79 @@ def test_a_regulated_delta_transformer_is_refused_in_one_line(tmp_path: Path) ->
     master.write_text(master.read_text().replace("Set VoltageBases", control))
     with pytest.raises(DssImportError, match=r"transformer\.dy: a RegControl on a transformer other than wye-wye"):
         import_dss(master)
+
+
+def test_committed_smartds_feeder_and_its_case(tmp_path: Path) -> None:
+    """feeders/smartds.json (split-phase secondaries, the model's PVSystems): OPF, partition, export."""
+    from extods.case import prepare_case
+    from extods.config import load_config
+    from extods.model.centralized import solve_centralized
+
+    cfg = load_config(REPO / "configs" / "smartds_4area.toml")
+    feeder = cfg.load_case_feeder()
+    assert feeder.format_version == 2 and len(feeder.pvs) == 6
+    secondaries = [b for b in feeder.branches if b.from_phases is not None and len(b.from_phases) == 1]
+    assert len(secondaries) == 13 and all(b.phases == ["a", "b"] for b in secondaries)
+    # the export and a re-import reproduce the same AC solution
+    first = solve_dss(export_dss(feeder, tmp_path / "gen1"))
+    again = _import(tmp_path / "gen1" / "master.dss")
+    assert max(abs(dss_solution_of(again)[k] - first[k]) for k in first) < 1e-6
+    # at full PV output the secondaries rise above 1.05 pu: the OPF has work, and its result holds the band
+    assert max(solve_powerflow(feeder).values()) > 1.05
+    result = solve_centralized(feeder, cfg.opf.limits)
+    assert result.status == "optimal"
+    assert max(result.voltages_pu.values()) <= 1.05 + 1e-6
+    # a PV unit across both legs of a secondary is one 240 V inverter: the OPF dispatches its legs equally
+    legs: dict[str, list[tuple[float, float]]] = {}
+    for pv, _, _, p_kw, q_kvar in result.setpoints:
+        legs.setdefault(pv, []).append((p_kw, q_kvar))
+    split = [pv for pv in feeder.pvs if pv.phases == ["a", "b"]]
+    assert len(split) == 5
+    for pv in split:
+        (pa, qa), (pb, qb) = legs[pv.name]
+        assert pa == pytest.approx(pb, abs=1e-6) and qa == pytest.approx(qb, abs=1e-6)
+    # and at those setpoints the AC solution stays close to the model's (0.033 pu with free legs)
+    ac = dss_solution_of(feeder, {(pv, ph): (p, q) for pv, _, ph, p, q in result.setpoints})
+    assert max(abs(result.voltages_pu[k] - ac[k]) for k in ac) < 0.015
+    assert len(prepare_case(cfg).partition.areas) == 4
+
+
+@pytest.mark.parametrize(
+    ("name", "areas"),
+    [
+        # the tertiary's two branches leave the primary bus p: both are ties of the area holding p
+        ("three_winding_tertiary", [["src", "p"], ["s", "s2"], ["t", "t2"]]),
+        # a split-phase unit (phase c to legs a, b) and a delta-wye unit as ties
+        ("centre_tapped", [["src", "p"], ["s1", "h1", "h2"], ["s2", "h3"]]),
+        ("delta_wye", [["src", "p"], ["s", "s2"]]),
+        ("floating_neutral_shift", [["src", "p"], ["s", "s2"]]),
+    ],
+)
+def test_area_models_agree_with_the_whole_feeder_across_coupled_ties(
+    imported: dict[str, tuple[Path, Feeder]], name: str, areas: list[list[str]]
+) -> None:
+    """Each area's equations (ghost ties, root tie) hold at the whole-feeder solution: coupled ties decompose."""
+    from extods.model.lindist import build_model, powerflow_state
+
+    _, feeder = imported[name]
+    whole, x = powerflow_state(feeder, losses=None)
+    area_of = {bus: i for i, buses in enumerate(areas) for bus in buses}
+    assert set(area_of) == {b.name for b in feeder.buses}
+    ties = [b for b in feeder.branches if b.closed and area_of[b.from_bus] != area_of[b.to_bus]]
+    assert any(b.coupling is not None for b in ties)
+    for i, buses in enumerate(areas):
+        ghost = [b.name for b in ties if area_of[b.from_bus] == i]
+        root = [b.name for b in ties if area_of[b.to_bus] == i]
+        model = build_model(feeder, buses=buses, ghost_ties=ghost, root_tie=root[0] if root else None, losses=None)
+        xa = np.zeros(model.n_vars)
+        for node, j in model.node_index.items():
+            xa[j] = x[whole.w_index(node)]
+        for (br, ph), _ in model.flow_index.items():
+            xa[model.p_index(br, ph)] = x[whole.p_index(br, ph)]
+            xa[model.q_index(br, ph)] = x[whole.q_index(br, ph)]
+        pv_whole = {(p.pv, p.phase): k for k, p in enumerate(whole.pv_phases)}
+        for k, p in enumerate(model.pv_phases):
+            xa[model.pv_p_slice.start + k] = x[whole.pv_p_slice.start + pv_whole[(p.pv, p.phase)]]
+            xa[model.pv_q_slice.start + k] = x[whole.pv_q_slice.start + pv_whole[(p.pv, p.phase)]]
+        residual = model.a_eq @ xa - model.b_eq
+        assert np.abs(residual).max() < 1e-9, (name, i)

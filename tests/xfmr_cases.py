@@ -87,12 +87,53 @@ New Load.ab bus1=s2.1.2 phases=1 conn=delta kV=4.16 kW=120 kvar=40
 New Capacitor.ref bus1=s2 phases=3 kvar=30 kV=4.16
 """
 
+# a bank of three single-phase three-winding units, wye - wye - delta, the tertiary serving its own bus
+# (two branches from the primary bus that share the primary winding's impedance)
+THREE_WINDING_TERTIARY = """
+New XfmrCode.u3 phases=1 windings=3 conns=[wye wye delta] kvs=[7.2 2.4 4.16] kvas=[500 500 200]
+~ xhl=6 xht=12 xlt=8 %rs=[0.3 0.3 0.6]
+New Transformer.ta xfmrcode=u3 buses=[p.1.0 s.1.0 t.1.2]
+New Transformer.tb xfmrcode=u3 buses=[p.2.0 s.2.0 t.2.3]
+New Transformer.tc xfmrcode=u3 buses=[p.3.0 s.3.0 t.3.1]
+New Line.sl phases=3 bus1=s bus2=s2 linecode=sec length=1.5 units=kft
+New Line.tl phases=3 bus1=t bus2=t2 linecode=sec length=0.5 units=kft
+New Load.sa bus1=s2.1 phases=1 kV=2.4 kW=250 kvar=90
+New Load.sb bus1=s2.2 phases=1 kV=2.4 kW=300 kvar=120
+New Load.sc bus1=s2.3 phases=1 kV=2.4 kW=200 kvar=60
+New Load.t3 bus1=t2 phases=3 conn=delta kV=4.16 kW=240 kvar=90
+New Capacitor.ref bus1=t2 phases=3 kvar=20 kV=4.16
+"""
+
+# a delta secondary whose only ground reference is a cable with unequal capacitances to ground:
+# OpenDSS's phase-to-ground voltages there carry a neutral shift of several percent
+FLOATING_NEUTRAL_SHIFT = """
+New LineCode.cab nphases=3 units=kft rmatrix=[0.15 | 0.05 0.15 | 0.05 0.05 0.15]
+~ xmatrix=[0.12 | 0.04 0.12 | 0.04 0.04 0.12] cmatrix=[60 | -5 40 | -2 -5 75]
+New Transformer.gyd phases=3 windings=2 buses=[p.1.2.3.0 s] conns=[wye delta] kvs=[12.47 4.16] kvas=[1500 1500]
+~ xhl=5.5 %rs=[0.6 0.6] ppm_antifloat=0
+New Line.cable phases=3 bus1=s bus2=s2 linecode=cab length=3 units=kft
+New Load.abc bus1=s2 phases=3 conn=delta kV=4.16 kW=600 kvar=200
+New Load.ab bus1=s2.1.2 phases=1 conn=delta kV=4.16 kW=150 kvar=50
+"""
+
+# the same delta-wye unit loaded until its far bus sags to about 0.8 pu: the loss terms' fixed point has
+# no stable solution there and the model keeps their first-order estimate
+HEAVY_DELTA_WYE = """
+New Transformer.dy phases=3 windings=2 buses=[p s] conns=[delta wye] kvs=[12.47 4.16] kvas=[6000 6000]
+~ xhl=6 %rs=[0.5 0.5]
+New Line.sl phases=3 bus1=s bus2=s2 linecode=sec length=2.5 units=kft
+New Load.big bus1=s2 phases=3 conn=wye kV=4.16 kW=4200 kvar=2000 vminpu=0.7
+"""
+
 CASES = {
     "centre_tapped": CENTRE_TAPPED,
     "delta_wye": DELTA_WYE,
     "floating_wye_delta": FLOATING_WYE_DELTA,
     "grounded_wye_delta": GROUNDED_WYE_DELTA,
     "open_wye_open_delta": OPEN_WYE_OPEN_DELTA,
+    "three_winding_tertiary": THREE_WINDING_TERTIARY,
+    "floating_neutral_shift": FLOATING_NEUTRAL_SHIFT,
+    "heavy_delta_wye": HEAVY_DELTA_WYE,
 }
 
 

@@ -30,7 +30,15 @@ from pydantic import ValidationError
 
 from extods.feeder.dss_script import run_snapshot
 from extods.feeder.dss_solve import MAX_CONTROL_ITER, dss_call, dss_engine
-from extods.feeder.dss_transformers import CoupledBank, bank_name, coupled_branch, is_plain, merge_banks, read_unit
+from extods.feeder.dss_transformers import (
+    CoupledBank,
+    bank_name,
+    coupled_branch,
+    is_plain,
+    merge_banks,
+    read_unit,
+    tertiary_name,
+)
 from extods.feeder.model import (
     PHASE_INDEX,
     PHASES,
@@ -545,13 +553,10 @@ class _Reader:
         mag_ang = dss.Bus.puVmagAngle()
         angle = {n: math.radians(mag_ang[2 * i + 1]) for i, n in enumerate(dss.Bus.Nodes())}
         dss.Circuit.SetActiveElement(active)
-        if x not in angle or y not in angle:
-            return SQRT3
+        if x not in angle or y not in angle or all(n in angle for n in (1, 2, 3)):
+            return SQRT3  # a leg of a three-phase bus (its solved angles may be bent by a floating neutral)
         factor = abs(complex(math.cos(angle[x]), math.sin(angle[x])) - complex(math.cos(angle[y]), math.sin(angle[y])))
-        for nominal in (SQRT3, 2.0):
-            if abs(factor - nominal) < 0.1:
-                return nominal
-        return factor
+        return SQRT3 if abs(factor - SQRT3) <= abs(factor - 2.0) else 2.0
 
     # -- capacitors ----------------------------------------------------------------------------------
     def capacitor(self, elem: str) -> None:
@@ -910,10 +915,11 @@ def _check_parallel(raw: _Raw, branches: list[_RawBranch]) -> None:
 def _build(raw: _Raw, name: str) -> Feeder:
     branches = _merge_phase_lines(_merge_banks(raw))
     for bank in merge_banks(raw.coupled, _common_name):
-        branches.append(
-            _RawBranch(name=bank_name(bank), bus1=bank.buses[0], bus2=bank.buses[1], phases=[], kind="transformer",
-                       coupled=bank, members=bank.names)
-        )
+        for bus2, branch_name in zip(bank.buses[1:], (bank_name(bank), tertiary_name(bank)), strict=False):
+            branches.append(
+                _RawBranch(name=branch_name, bus1=bank.buses[0], bus2=bus2, phases=[], kind="transformer",
+                           coupled=bank, members=bank.names)
+            )
     _check_parallel(raw, branches)
     graph = nx.Graph()
     graph.add_nodes_from(raw.bus_phases)

@@ -27,7 +27,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from extods.feeder.model import PHASE_INDEX, PHASES, Branch, Feeder
-from extods.feeder.phasing import coupled_phasors, leg_shares, nominal_angles
+from extods.feeder.phasing import nominal_angles
 
 SQRT3 = float(np.sqrt(3.0))
 _A = np.exp(2j * np.pi / 3)
@@ -65,21 +65,135 @@ def drop_matrices(
     return 2.0 * prod.real, -2.0 * prod.imag
 
 
-def coupling_terms(br: Branch, angles: Mapping[Node, float]) -> tuple[np.ndarray, np.ndarray]:
+def is_floating(br: Branch) -> bool:
+    """A coupled transformer whose to side has no zero-sequence path (delta or ungrounded wye secondary).
+
+    The importer's pseudo-inverse leaves such a branch's coupling and impedance blind to a common voltage
+    on all its to-phases: its columns of N and rows of Z sum to zero.
+    """
+    if br.coupling is None or len(br.phases) < 2:
+        return False
+    n = np.asarray(br.coupling, dtype=float)
+    idx = [PHASE_INDEX[p] for p in br.phases]
+    z = (np.asarray(br.r_ohm) + 1j * np.asarray(br.x_ohm))[np.ix_(idx, idx)]
+    n_ok = np.abs(n.sum(axis=0)).max() <= 1e-6 * max(np.abs(n).max(), 1e-12)
+    z_ok = np.abs(z.sum(axis=1)).max() <= 1e-6 * max(np.abs(z).max(), 1e-12)
+    return bool(n_ok and z_ok)
+
+
+def nominal_phasors(feeder: Feeder) -> tuple[dict[Node, complex], dict[str, complex]]:
+    """Nominal phasor of every node, and the neutral shift V0 (pu) of each floating transformer's island.
+
+    Without a zero-sequence path, the phase-to-ground voltages of the system behind a delta or ungrounded
+    secondary (its *island*: the buses reached over lines and switches) are set by its shunts to ground:
+    no net current flows to ground, ``1' Y_g (e + V0 1) = 0``, so ``V0 = -1' Y_g e / 1' Y_g 1`` with ``e``
+    the zero-sequence-free phasors and ``Y_g`` the island's line charging (half at each end), wye
+    capacitors and wye loads (as their impedance at nominal voltage). Unequal line capacitances shift the
+    neutral by several percent (docs/model.md). An island without shunts keeps V0 = 0.
+    """
+    angles = nominal_angles(feeder)
+    phasor = {node: complex(np.exp(1j * a)) for node, a in angles.items()}
+    shifts: dict[str, complex] = {}
+    floating = [b for b in feeder.branches if b.closed and is_floating(b)]
+    if not floating:
+        return phasor, shifts
+    links: dict[str, list[Branch]] = {}
+    for b in feeder.branches:
+        if b.closed and b.kind in ("line", "switch"):
+            links.setdefault(b.from_bus, []).append(b)
+            links.setdefault(b.to_bus, []).append(b)
+    s_base_kw = feeder.s_base_mva * 1000.0
+    for br in floating:
+        island = {br.to_bus}
+        stack = [br.to_bus]
+        lines: list[Branch] = []
+        while stack:
+            bus = stack.pop()
+            for ln in links.get(bus, []):
+                other = ln.to_bus if ln.from_bus == bus else ln.from_bus
+                if other not in island:
+                    island.add(other)
+                    stack.append(other)
+                    lines.append(ln)
+        num, den = 0j, 0j  # 1' Y_g e and 1' Y_g 1 over the island, pu
+        for ln in lines:
+            if ln.b_us is None:
+                continue
+            idx = [PHASE_INDEX[p] for p in ln.phases]
+            for bus in (ln.from_bus, ln.to_bus):
+                z_base = (feeder.bus(bus).base_kv / SQRT3) ** 2 / feeder.s_base_mva
+                y = 0.5j * np.asarray(ln.b_us)[np.ix_(idx, idx)] * 1e-6 * z_base
+                e = np.array([phasor[(bus, p)] for p in ln.phases])
+                num += complex(y.sum(axis=0) @ e)
+                den += complex(y.sum())
+        for cap in feeder.capacitors:
+            if cap.bus in island:
+                for p, q in zip(cap.phases, cap.kvar, strict=True):
+                    num += 1j * q / s_base_kw * phasor[(cap.bus, p)]
+                    den += 1j * q / s_base_kw
+        for load in feeder.loads:
+            if load.bus in island and load.connection == "wye":
+                for p, kw, kvar in zip(load.phases, load.kw, load.kvar, strict=True):
+                    y = complex(kw, -kvar) / s_base_kw
+                    num += y * phasor[(load.bus, p)]
+                    den += y
+        if abs(den) < 1e-15:
+            continue
+        v0 = -num / den
+        shifts[br.name] = v0
+        for b in feeder.buses:
+            if b.name in island:
+                for p in b.phases:
+                    phasor[(b.name, p)] += v0
+    return phasor, shifts
+
+
+def mutual_matrices(
+    feeder: Feeder, br: Branch, twin: Branch, angles: Mapping[Node, float]
+) -> tuple[np.ndarray, np.ndarray]:
+    """M_P, M_Q of the drop that ``twin``'s flow causes on ``br`` (a three-winding transformer's shared impedance).
+
+    In pu: volts of br's to bus per ampere of twin's, ``Z_ohm S_base / (V_base,br V_base,twin)``, and
+    Gamma[s, t] = exp(j (theta_s - theta_t)) across the two buses.
+    """
+    z = mutual_pu(feeder, br, twin)
+    e_s = np.exp(1j * np.array([angles[(br.to_bus, p)] for p in br.phases]))
+    e_t = np.exp(1j * np.array([angles[(twin.to_bus, p)] for p in twin.phases]))
+    prod = np.outer(e_s, np.conj(e_t)) * np.conj(z)
+    return 2.0 * prod.real, -2.0 * prod.imag
+
+
+def mutual_pu(feeder: Feeder, br: Branch, twin: Branch) -> np.ndarray:
+    """br's mutual impedance with its twin in pu, rows br's phases, columns twin's."""
+    assert br.mutual is not None
+    v_br = feeder.bus(br.to_bus).base_kv / SQRT3
+    v_tw = feeder.bus(twin.to_bus).base_kv / SQRT3
+    z = (np.asarray(br.mutual.r_ohm) + 1j * np.asarray(br.mutual.x_ohm)) * feeder.s_base_mva / (v_br * v_tw)
+    return z[np.ix_([PHASE_INDEX[p] for p in br.phases], [PHASE_INDEX[p] for p in twin.phases])]
+
+
+def coupling_terms(
+    br: Branch, phasors: Mapping[Node, complex], v0: complex = 0j
+) -> tuple[np.ndarray, np.ndarray]:
     """(alpha, share) of a coupled transformer, rows its to-phases s, columns its from-phases k.
 
-    ``w_s = sum_k alpha[s, k] w_k - drop`` linearises |sum_k N[s, k] V_k|^2 around the nominal angles, and
-    the to-side power S_s is drawn from the from-side phase k as ``share[s, k] S_s`` (the shares add to 1:
-    the ideal transformer is lossless). See docs/model.md.
+    ``w_s = sum_k alpha[s, k] w_k - drop`` linearises ``|sum_k N'[s, k] V_k|^2`` around the nominal phasors,
+    and the to-side power S_s is drawn from the from-side phase k as ``share[s, k] S_s``. ``v0`` is the
+    neutral shift of a floating secondary: ``N' = N + 1 g' N`` adds it to every to-phase at nominal voltage
+    (``g' U = v0``); the currents, which sum to zero there, still obey ``I_from = N' I_to``. See docs/model.md.
     """
     from_phases = br.phases_from()
-    theta = np.array([angles[(br.from_bus, k)] for k in from_phases])
+    v_from = np.array([phasors[(br.from_bus, k)] for k in from_phases])
     n = np.asarray(br.coupling, dtype=float)
-    u = np.array(list(coupled_phasors(br, dict(zip(from_phases, theta, strict=True))).values()))
-    e = n * np.exp(1j * theta)[None, :]
-    alpha = (e * np.conj(u)[:, None]).real
-    safe_u = np.where(np.abs(u) > 1e-12, u, 1.0)
-    share = e / safe_u[:, None]
+    u = n @ v_from
+    n_shifted = n.astype(complex)
+    if v0:
+        g = v0 * np.conj(u) / float(np.sum(np.abs(u) ** 2))
+        n_shifted = n + np.outer(np.ones(len(u)), g @ n)
+    u_shifted = n_shifted @ v_from
+    alpha = (n_shifted * v_from[None, :] * np.conj(u_shifted)[:, None]).real
+    safe_u = np.where(np.abs(u_shifted) > 1e-12, u_shifted, 1.0)
+    share = n * v_from[None, :] / safe_u[:, None]
     return alpha, share
 
 
@@ -89,17 +203,17 @@ LOAD_W_SPLIT = {"constant_power": (1.0, 0.0), "constant_current": (0.5, 0.5), "c
 
 
 def nodal_load_terms(
-    feeder: Feeder, angles: Mapping[Node, float] | None = None
+    feeder: Feeder, phasors: Mapping[Node, complex] | None = None
 ) -> tuple[dict[Node, complex], dict[Node, dict[Node, complex]]]:
     """Loads per node as ``const + sum coef * w_col`` in pu (see docs/model.md).
 
-    Returns (constant part per node, {node: {column node: coefficient of its w}}). A delta leg x-y is
-    shared between x and y by ``leg_shares`` of their nominal angles; its leg voltage in pu is taken as
-    the mean of ``w_x`` and ``w_y``.
+    Returns (constant part per node, {node: {column node: coefficient of its w}}). A delta leg x-y with
+    power S puts ``S V_x / (V_x - V_y)`` on x and ``-S V_y / (V_x - V_y)`` on y at the nominal phasors
+    (default: ``nominal_phasors``); its leg voltage in pu is taken as the mean of ``w_x`` and ``w_y``.
     """
     s_base_kw = feeder.s_base_mva * 1000.0
-    if angles is None:
-        angles = nominal_angles(feeder)
+    if phasors is None:
+        phasors = nominal_phasors(feeder)[0]
     const: dict[Node, complex] = {}
     lin: dict[Node, dict[Node, complex]] = {}
     for load in feeder.loads:
@@ -109,7 +223,8 @@ def nodal_load_terms(
             if len(leg) == 1:
                 shares = [(leg[0], s)]
             else:
-                sx, sy = leg_shares(angles[(load.bus, leg[0])], angles[(load.bus, leg[1])])
+                vx, vy = phasors[(load.bus, leg[0])], phasors[(load.bus, leg[1])]
+                sx, sy = vx / (vx - vy), -vy / (vx - vy)
                 shares = [(leg[0], s * sx), (leg[1], s * sy)]
             cols = [(load.bus, p) for p in leg]
             for phase, part in shares:
@@ -123,9 +238,9 @@ def nodal_load_terms(
     return const, lin
 
 
-def nodal_load_pu(feeder: Feeder, angles: Mapping[Node, float] | None = None) -> dict[Node, complex]:
+def nodal_load_pu(feeder: Feeder, phasors: Mapping[Node, complex] | None = None) -> dict[Node, complex]:
     """Net load per node in pu at nominal voltage (delta legs allocated to their two phases)."""
-    const, lin = nodal_load_terms(feeder, angles)
+    const, lin = nodal_load_terms(feeder, phasors)
     out = dict(const)
     for node, row in lin.items():
         out[node] = out.get(node, 0j) + sum(row.values())
@@ -193,6 +308,14 @@ class LinDistModel:
     #: rows of the P and Q balance at the to-end of each (branch, phase), and of its voltage drop
     balance_rows: dict[tuple[str, str], tuple[int, int]] = field(default_factory=dict)
     drop_rows: dict[tuple[str, str], int] = field(default_factory=dict)
+    #: the last rows of a_eq: the two legs of a PV unit across a split-phase secondary carry equal power
+    #: (one 240 V inverter); a power flow with the PV outputs given leaves them out
+    n_pv_link_rows: int = 0
+
+    @property
+    def n_flow_rows(self) -> int:
+        """The rows of the power flow proper (a_eq without the PV link rows)."""
+        return self.a_eq.shape[0] - self.n_pv_link_rows
 
     @property
     def n_nodes(self) -> int:
@@ -320,8 +443,10 @@ def build_model(
         rhs.append(b)
 
     # power balance at the to-bus of every flow branch whose to-bus is owned (ghost buses have none)
-    angles = nominal_angles(feeder)
-    coupled = {b.name: coupling_terms(b, angles) for b in flow_branches if b.coupling is not None}
+    phasors, shifts = nominal_phasors(feeder)
+    angles = {node: float(np.angle(v)) for node, v in phasors.items()}
+    coupled = {b.name: coupling_terms(b, phasors, shifts.get(b.name, 0j))
+               for b in flow_branches if b.coupling is not None}
     # what each child branch draws from its from-bus phase k: (flow phase s, complex share of S_s)
     draws: dict[Node, list[tuple[str, str, complex]]] = {}
     for b in drop_branches:
@@ -334,7 +459,7 @@ def build_model(
                 for r, s_ph in enumerate(b.phases):
                     if abs(share[r, c]) > 1e-12:
                         draws.setdefault((b.from_bus, k), []).append((b.name, s_ph, complex(share[r, c])))
-    load, load_w = nodal_load_terms(feeder, angles)
+    load, load_w = nodal_load_terms(feeder, phasors)
     # power drawn per unit of w: voltage-dependent loads, capacitors (negative), line charging, shunt reactors
     draw_w: dict[Node, dict[Node, complex]] = {node: dict(row) for node, row in load_w.items()}
     for node, q in capacitor_pu(feeder).items():
@@ -382,6 +507,8 @@ def build_model(
             add_row(entries, s.imag + loss.imag)
 
     # voltage drop over every branch with both ends modelled
+    mut = {b.name: mutual_matrices(feeder, b, by_name[b.mutual.branch], angles)
+           for b in drop_branches if b.mutual is not None}
     for br in drop_branches:
         z = impedance_pu(feeder, br)
         if br.kind == "switch":
@@ -400,6 +527,11 @@ def build_model(
             for c, other in enumerate(br.phases):
                 entries.append((p_off + flow_index[(br.name, other)], m_p[a, c]))
                 entries.append((q_off + flow_index[(br.name, other)], m_q[a, c]))
+            if br.mutual is not None:  # three-winding: the twin branch's flow drops this voltage too
+                twin = by_name[br.mutual.branch]
+                for c, other in enumerate(twin.phases):
+                    entries.append((p_off + flow_index[(twin.name, other)], mut[br.name][0][a, c]))
+                    entries.append((q_off + flow_index[(twin.name, other)], mut[br.name][1][a, c]))
             drop_rows[(br.name, phase)] = len(rhs)
             add_row(entries, losses.get((br.name, phase), (0j, 0.0))[1])
 
@@ -408,6 +540,20 @@ def build_model(
     if src in owned:
         for phase in feeder.bus(src).phases:
             add_row([(node_index[(src, phase)], 1.0)], feeder.source.v_pu**2)
+
+    # a PV unit across both legs of a split-phase bus is one 240 V inverter: equal power on the two legs
+    n_link = 0
+    legs: dict[str, list[int]] = {}
+    for i, ph in enumerate(pv_phases):
+        legs.setdefault(ph.pv, []).append(i)
+    for members in legs.values():
+        if len(members) == 2:
+            x, y = (pv_phases[i] for i in members)
+            vx, vy = phasors[(x.bus, x.phase)], phasors[(y.bus, y.phase)]
+            if abs(vx + vy) < 1e-6 * abs(vx):
+                for off in (pvp_off, pvq_off):
+                    add_row([(off + members[0], 1.0), (off + members[1], -1.0)], 0.0)
+                    n_link += 1
 
     n_vars = n_nodes + 2 * n_flows + 2 * n_pv
     a_eq = sp.csr_matrix((vals, (rows, cols)), shape=(len(rhs), n_vars))
@@ -424,6 +570,7 @@ def build_model(
         flow_index=flow_index,
         balance_rows=balance_rows,
         drop_rows=drop_rows,
+        n_pv_link_rows=n_link,
     )
 
 
@@ -439,7 +586,8 @@ class _LossEvaluator:
     def __init__(self, model: LinDistModel) -> None:
         feeder = model.feeder
         by_name = {b.name: b for b in feeder.branches}
-        angles = nominal_angles(feeder)
+        phasors, shifts = nominal_phasors(feeder)
+        angles = {node: float(np.angle(v)) for node, v in phasors.items()}
         n = model.n_flows
         self.angle = np.empty(n, dtype=complex)
         s_rows: list[int] = []
@@ -455,7 +603,7 @@ class _LossEvaluator:
                 s_vals.append((br.taps or {}).get(phase, 1.0) ** 2)
             else:
                 if name not in coupled:
-                    coupled[name] = coupling_terms(br, angles)[0]
+                    coupled[name] = coupling_terms(br, phasors, shifts.get(name, 0j))[0]
                 row = br.phases.index(phase)
                 for c, k in enumerate(br.phases_from()):
                     s_rows.append(f)
@@ -481,6 +629,15 @@ class _LossEvaluator:
                         rows.append(f0 + i)
                         cols.append(f0 + j)
                         vals.append(z[i, j])
+            if br.mutual is not None and br.mutual.branch in first:  # a three-winding twin's current too
+                zm = mutual_pu(feeder, br, by_name[br.mutual.branch])
+                t0 = first[br.mutual.branch]
+                for i in range(zm.shape[0]):
+                    for j in range(zm.shape[1]):
+                        if zm[i, j] != 0:
+                            rows.append(f0 + i)
+                            cols.append(t0 + j)
+                            vals.append(zm[i, j])
         self.z = sp.csr_matrix((vals, (rows, cols)), shape=(n, n), dtype=complex)
         self.n_nodes = model.n_nodes
         self.n_flows = n
@@ -546,12 +703,12 @@ def _loss_fixed_point(model: LinDistModel, *, iterations: int = 30, tol: float =
     feeder = model.feeder
     x0 = _fixed_pv_vector(model, None, use_pv=True)
     n_state = model.n_nodes + 2 * model.n_flows
-    a = model.a_eq.tocsc()
+    a = model.a_eq.tocsr()[: model.n_flow_rows].tocsc()
     a_state = a[:, :n_state]
     if a_state.shape[0] != a_state.shape[1]:
         raise ValueError(f"feeder {feeder.name!r}: loss terms need the whole feeder (a square power flow)")
     lu = spla.splu(a_state.tocsc())
-    b0 = model.b_eq - a[:, n_state:] @ x0[n_state:]
+    b0 = model.b_eq[: model.n_flow_rows] - a[:, n_state:] @ x0[n_state:]
     flows = model.flows
     p_rows, q_rows, d_rows = _loss_rows(model)
     has_bal, has_drop = p_rows >= 0, d_rows >= 0
@@ -559,17 +716,29 @@ def _loss_fixed_point(model: LinDistModel, *, iterations: int = 30, tol: float =
     loss = np.zeros(len(flows), dtype=complex)
     drop = np.zeros(len(flows))
     x = x0.copy()
-    for _ in range(iterations):
-        b = b0.copy()
-        b[p_rows[has_bal]] += loss.real[has_bal]
-        b[q_rows[has_bal]] += loss.imag[has_bal]
-        b[d_rows[has_drop]] += drop[has_drop]
-        x[:n_state] = lu.solve(b)
-        new_loss, drop = evaluate(x)
-        change = float(np.max(np.abs(new_loss - loss), initial=0.0))
-        loss = new_loss
-        if change < tol:
-            break
+    first: tuple[np.ndarray, np.ndarray] | None = None
+    converged = False
+    with np.errstate(all="ignore"):
+        for _ in range(iterations):
+            b = b0.copy()
+            b[p_rows[has_bal]] += loss.real[has_bal]
+            b[q_rows[has_bal]] += loss.imag[has_bal]
+            b[d_rows[has_drop]] += drop[has_drop]
+            x[:n_state] = lu.solve(b)
+            new_loss, drop = evaluate(x)
+            if first is None:
+                first = (new_loss, drop)
+            change = float(np.max(np.abs(new_loss - loss), initial=0.0))
+            loss = new_loss
+            if not np.isfinite(change):
+                break
+            if change < tol:
+                converged = True
+                break
+    if not converged and first is not None:
+        # heavily loaded feeders (the IEEE 4-bus cases at 0.75-0.8 pu) have no stable fixed point in this
+        # loss model: keep the first-order terms, the losses of the lossless solution (docs/model.md)
+        loss, drop = first
     return {f: (complex(loss[i]), float(drop[i])) for i, f in enumerate(flows)}
 
 
@@ -606,14 +775,14 @@ def powerflow_state(
     model = build_model(feeder, losses=losses)
     x = _fixed_pv_vector(model, pv_output, use_pv=use_pv)
     n_state = model.n_nodes + 2 * model.n_flows
-    a = model.a_eq.tocsc()
+    a = model.a_eq.tocsr()[: model.n_flow_rows].tocsc()
     a_state = a[:, :n_state]
     if a_state.shape[0] != a_state.shape[1]:
         raise ValueError(
             f"feeder {feeder.name!r}: power flow system is {a_state.shape[0]}x{a_state.shape[1]};"
             " is every bus reachable from the source through closed branches?"
         )
-    x[:n_state] = spla.spsolve(a_state, model.b_eq - a[:, n_state:] @ x[n_state:])
+    x[:n_state] = spla.spsolve(a_state, model.b_eq[: model.n_flow_rows] - a[:, n_state:] @ x[n_state:])
     return model, x
 
 
