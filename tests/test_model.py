@@ -241,3 +241,26 @@ def test_a_failed_fast_solve_is_retried_with_iterative_refinement():
     assert again.ok and problem.fallbacks == 1
     # same problem, refined vs unrefined solve: equal to Clarabel's default tolerances (weak tie flows ~1e-6)
     np.testing.assert_allclose(again.gamma, reference.gamma, atol=5e-6)
+
+
+def test_area_payload_carries_the_whole_feeders_loss_terms():
+    """An agent holds only its part of the feeder: the loss terms it needs come in the payload, and its
+    model then equals the one built from the whole feeder."""
+    from extods.case import prepare_case
+    from extods.model.lindist import loss_terms
+    from extods.protocol.area_config import build_problem, parse_payload
+
+    case = prepare_case(load_config(DEFAULT))
+    terms = loss_terms(case.feeder)
+    assert max(abs(v[0]) for v in terms.values()) > 0  # the case has losses to carry
+    for a, spec in case.specs.items():
+        config = parse_payload(case.payloads[a])
+        assert config.losses and all(config.losses[k] == pytest.approx(terms[k]) for k in config.losses)
+        remote = build_problem(config)
+        local = AreaProblem(case.feeder, buses=spec.buses, ghost_ties=spec.ghost_ties, root_tie=spec.root_tie,
+                            shared_keys=spec.shared_keys, rho=config.rho, limits=config.limits)
+        assert sorted(remote.model.flows) == sorted(local.model.flows)
+        tau, lam = case.tau0[case.index[a]], np.zeros(len(spec.shared_keys))
+        got, want = remote.solve(tau, lam), local.solve(tau, lam)
+        assert got.ok and want.ok
+        np.testing.assert_allclose(got.gamma, want.gamma, atol=1e-6)
