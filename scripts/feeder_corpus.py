@@ -12,8 +12,11 @@ coordinates file (``Buscoords F``). For each master the script
    P and Q as solved) and compares |V| node by node with OpenDSS's AC solution of the original model,
    taps as its controls settled (the importer fixes them there);
 3. exports the feeder (``export-dss``) with the same PV outputs, solves the export in OpenDSS and compares
-   it with the original: the round-trip error (nodes of ungrounded delta systems, whose phase-to-ground
-   voltage only stray capacitance and standby currents define, are reported in their own column);
+   it with the original: the round-trip error.
+
+Nodes of ungrounded delta systems (behind a transformer whose to-side winding is delta), whose
+phase-to-ground voltage only stray capacitance and standby currents define, are left out of the |V| and
+round-trip columns and reported in their own column (their count, then both errors).
 
 and prints one Markdown table row per master, or the importer's one-line refusal.
 """
@@ -148,16 +151,18 @@ def check(master: Master, src: Path) -> Row:
     row.nodes = sum(len(b.phases) for b in feeder.buses)
     try:
         original, outputs = original_solution(master, feeder)
-        lin = solve_powerflow(feeder, outputs)
-        errs = [abs(lin[k] - original[k]) for k in lin if k in original]
-        row.max_err, row.mean_err = max(errs), statistics.fmean(errs)
-        exported = dss_solution_of(feeder, outputs)
         floating = ungrounded_delta_buses(feeder)
-        trips = {k: abs(exported[k] - original[k]) for k in exported if k in original}
+        lin = solve_powerflow(feeder, outputs)
+        errs = {k: abs(lin[k] - original[k]) for k in lin if k in original}
+        grounded = [v for k, v in errs.items() if k[0] not in floating]
+        row.max_err, row.mean_err = max(grounded), statistics.fmean(grounded)
+        exported = dss_solution_of(feeder, outputs)
+        trips = {k: abs(exported[k] - original[k]) for k in lin if k in original and k in exported}
         row.roundtrip = max(v for k, v in trips.items() if k[0] not in floating)
-        loose = [v for k, v in trips.items() if k[0] in floating]
+        loose = [k for k in errs if k[0] in floating]
         if loose:
-            row.floating = f"{len(loose)} nodes, {max(loose):.1e}"
+            row.floating = (f"{len(loose)} nodes: {max(errs[k] for k in loose):.4f} / "
+                            f"{max(trips[k] for k in loose):.1e}")
     except (DssSolveError, ValueError) as exc:
         row.refusal = f"imported, but: {exc}".splitlines()[0]
     return row
@@ -177,7 +182,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"feeder_corpus: {args.src}: no OpenDSS master (a file with 'New Circuit')", file=sys.stderr)
         return 2
     print("| model | buses | nodes | import s | max abs dV pu | mean abs dV pu | round trip pu | "
-          "ungrounded delta: round trip | warnings |")
+          "ungrounded delta: max abs dV / round trip | warnings |")
     print("|---|---|---|---|---|---|---|---|---|")
     for master in masters:
         r = check(master, args.src)
