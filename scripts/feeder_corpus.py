@@ -192,7 +192,7 @@ def main(argv: list[str] | None = None) -> int:
         tail = f" ({r.refusal})" if r.refusal else ""
         print(
             f"| {r.model}{tail} | {r.buses} | {r.nodes} | {r.import_s:.2f} | {r.max_err:.4f} | {r.mean_err:.4f} "
-            f"| {r.roundtrip:.1e} | {r.floating} | {r.warnings} |",
+            f"| {r.roundtrip:.2e} | {r.floating} | {r.warnings} |",
             flush=True,
         )
     return 0
