@@ -2,7 +2,7 @@
 
 Usage: python scripts/import_feeders.py [--src DIR] [--only NAME]
 
-Writes feeders/ieee13.json, feeders/ieee123.json, feeders/smartds.json and feeders/ieee34.json (committed) and
+Writes feeders/ieee13.json, feeders/ieee123.json, feeders/ieee34.json and feeders/smartds.json (committed) and
 feeders/ieee9500.json (about 6 MB: not committed, .gitignore'd; configs/ieee9500_20area.toml reads it).
 
 DIR holds the reference OpenDSS models (default: ../shared/feeders-src beside the repository). Each
@@ -39,9 +39,9 @@ FEEDERS = (
     FeederSource("ieee13", "ieee13/IEEE13Nodeckt.dss"),
     # Run_IEEE123Bus.DSS opens the two normally-open tie switches before solving
     FeederSource("ieee123", "ieee123/IEEE123Master.dss", ("sw7", "sw8"), "ieee123/BusCoords.dat"),
+    FeederSource("ieee34", "ieee34/ieee34Mod1.dss", (), "ieee34/IEEE34_BusXY.csv"),
     # a SMART-DS feeder: 13 split-phase service transformers with 120/240 V secondaries, 6 PVSystems
     FeederSource("smartds", "smartds-small/opendss/Master.dss"),
-    FeederSource("ieee34", "ieee34/ieee34Mod1.dss", (), "ieee34/IEEE34_BusXY.csv"),
     # its master opens the normally-open switches itself and loads its own coordinates
     FeederSource("ieee9500", "ieee9500/Master-unbal-initial-config.dss"),
 )

@@ -76,8 +76,8 @@ def test_export_round_trip_matches_the_original(
             assert np.allclose(by_name[br.name].coupling, br.coupling, atol=1e-6)
 
 
-def test_heavy_load_keeps_first_order_loss_terms(imported: dict[str, tuple[Path, Feeder]]) -> None:
-    """At 0.82 pu the loss terms' fixed point diverges; the first-order terms still beat the lossless model."""
+def test_heavy_load_loss_terms_beat_the_lossless_model(imported: dict[str, tuple[Path, Feeder]]) -> None:
+    """At 0.82 pu behind a delta-wye unit the loss terms take the error from 0.04 to 0.001 pu."""
     from extods.model.lindist import powerflow_state
 
     _, feeder = imported["heavy_delta_wye"]
@@ -109,6 +109,9 @@ def test_centre_tapped_secondary_maps_legs_to_nodes_a_and_b(imported: dict[str, 
     assert ld.connection == "delta" and ld.phases == ["a", "b"]
     pv = next(p for p in feeder.pvs if p.name == "pv3")
     assert pv.phases == ["a", "b"]
+    # the export writes it back as one 240 V generator across the legs, as the model had it
+    text = export_dss(feeder, master.parent / "ct_export").read_text()
+    assert "New Generator.pv3 bus1=h3.1.2 phases=1 kV=0.240177" in text
     # OpenDSS's solved angles agree with the nominal ones to within the drop
     from opendssdirect import dss
 
@@ -288,3 +291,41 @@ def test_area_models_agree_with_the_whole_feeder_across_coupled_ties(
             xa[model.pv_q_slice.start + k] = x[whole.pv_q_slice.start + pv_whole[(p.pv, p.phase)]]
         residual = model.a_eq @ xa - model.b_eq
         assert np.abs(residual).max() < 1e-9, (name, i)
+
+
+def test_a_unit_defined_from_its_secondary_is_oriented_from_the_source(
+    imported: dict[str, tuple[Path, Feeder]],
+) -> None:
+    _, forward = imported["delta_wye"]
+    _, reversed_ = imported["delta_wye_reversed"]
+    f = next(b for b in forward.branches if b.name == "dy")
+    r = next(b for b in reversed_.branches if b.name == "dy")
+    assert (r.from_bus, r.to_bus) == ("p", "s")
+    assert r.transformer is not None and [w.end for w in r.transformer.units[0].windings] == ["to", "from"]
+    assert np.allclose(r.coupling, f.coupling, atol=1e-6)
+    assert np.allclose(r.x_ohm, f.x_ohm, rtol=1e-3, atol=1e-6)
+
+
+def test_impedance_grounded_neutral_is_kept(imported: dict[str, tuple[Path, Feeder]], tmp_path: Path) -> None:
+    _, feeder = imported["impedance_grounded_wye"]
+    br = next(b for b in feeder.branches if b.name == "zg")
+    assert br.transformer is not None and br.transformer.units is not None
+    secondary = br.transformer.units[0].windings[1]
+    assert (secondary.nodes, secondary.rneut_ohm, secondary.xneut_ohm) == ([1, 2, 3, 4], 0.5, 1.0)
+    # the neutral impedance couples the phases: every off-diagonal of the secondary's Z holds it
+    assert br.r_ohm[0][1] == pytest.approx(0.5, rel=1e-3) and br.x_ohm[1][2] == pytest.approx(1.0, rel=1e-3)
+    save_feeder(feeder, tmp_path / "zg.json")
+    assert '"rneut_ohm": 0.5' in (tmp_path / "zg.json").read_text()
+    assert load_feeder(tmp_path / "zg.json") == feeder
+
+
+def test_a_three_bus_unit_fed_from_its_secondary_is_refused_in_one_line(tmp_path: Path) -> None:
+    master = write_case(tmp_path, "three_winding_tertiary")
+    text = master.read_text()
+    nodes = {"ta": ("1.0", "1.0", "1.2"), "tb": ("2.0", "2.0", "2.3"), "tc": ("3.0", "3.0", "3.1")}
+    for unit, (a, b, c) in nodes.items():
+        text = text.replace(f"buses=[p.{a} s.{b} t.{c}]", f"buses=[s.{b} p.{a} t.{c}]")
+        assert f"Transformer.{unit} xfmrcode=u3 buses=[s." in text
+    master.write_text(text)
+    with pytest.raises(DssImportError, match=r"transformer\.ta, .*: a three-bus transformer must be fed from"):
+        _import(master)

@@ -59,6 +59,21 @@ New Load.s2b bus1=s2.2 phases=1 kV=2.4 kW=180 kvar=60
 New Load.s2c bus1=s2.3 phases=1 kV=2.4 kW=240 kvar=90
 """
 
+# the same unit defined from its secondary (bus1 downstream): the importer orients it away from the source
+DELTA_WYE_REVERSED = DELTA_WYE.replace(
+    "buses=[p s] conns=[delta wye] kvs=[12.47 4.16]", "buses=[s p] conns=[wye delta] kvs=[4.16 12.47]"
+)
+
+# delta - delta with delta legs (no ground on the secondary but the lines' capacitance)
+DELTA_DELTA = """
+New Transformer.dd phases=3 windings=2 buses=[p s] conns=[delta delta] kvs=[12.47 4.16] kvas=[1500 1500]
+~ xhl=5.5 %rs=[0.6 0.6]
+New Line.sl phases=3 bus1=s bus2=s2 linecode=sec length=2 units=kft
+New Load.ab bus1=s2.1.2 phases=1 conn=delta kV=4.16 kW=300 kvar=120
+New Load.bc bus1=s2.2.3 phases=1 conn=delta kV=4.16 kW=180 kvar=60
+New Load.ca bus1=s2.3.1 phases=1 conn=delta kV=4.16 kW=240 kvar=90
+"""
+
 # wye primary with its neutral floating on node 4, delta secondary; the delta system's ground reference
 # is a balanced grounded capacitor bank
 FLOATING_WYE_DELTA = """
@@ -116,8 +131,7 @@ New Load.abc bus1=s2 phases=3 conn=delta kV=4.16 kW=600 kvar=200
 New Load.ab bus1=s2.1.2 phases=1 conn=delta kV=4.16 kW=150 kvar=50
 """
 
-# the same delta-wye unit loaded until its far bus sags to about 0.8 pu: the loss terms' fixed point has
-# no stable solution there and the model keeps their first-order estimate
+# the same delta-wye unit loaded until its far bus sags to about 0.82 pu: the lossless model is 0.04 pu off
 HEAVY_DELTA_WYE = """
 New Transformer.dy phases=3 windings=2 buses=[p s] conns=[delta wye] kvs=[12.47 4.16] kvas=[6000 6000]
 ~ xhl=6 %rs=[0.5 0.5]
@@ -125,15 +139,30 @@ New Line.sl phases=3 bus1=s bus2=s2 linecode=sec length=2.5 units=kft
 New Load.big bus1=s2 phases=3 conn=wye kV=4.16 kW=4200 kvar=2000 vminpu=0.7
 """
 
+# grounded wye - wye whose secondary neutral (node 4) is grounded through 0.5 + j1 ohm (Rneut, Xneut):
+# unbalanced loads drive a neutral current that shifts all three phases
+IMPEDANCE_GROUNDED_WYE = """
+New Transformer.zg phases=3 windings=2 buses=[p.1.2.3.0 s.1.2.3.4] conns=[wye wye] kvs=[12.47 4.16]
+~ kvas=[1500 1500] xhl=5 %rs=[0.5 0.5]
+~ wdg=2 rneut=0.5 xneut=1
+New Line.sl phases=3 bus1=s bus2=s2 linecode=sec length=1 units=kft
+New Load.s2a bus1=s2.1 phases=1 kV=2.4 kW=400 kvar=150
+New Load.s2b bus1=s2.2 phases=1 kV=2.4 kW=100 kvar=30
+New Load.s2c bus1=s2.3 phases=1 kV=2.4 kW=250 kvar=80
+"""
+
 CASES = {
     "centre_tapped": CENTRE_TAPPED,
     "delta_wye": DELTA_WYE,
+    "delta_wye_reversed": DELTA_WYE_REVERSED,
+    "delta_delta": DELTA_DELTA,
     "floating_wye_delta": FLOATING_WYE_DELTA,
     "grounded_wye_delta": GROUNDED_WYE_DELTA,
     "open_wye_open_delta": OPEN_WYE_OPEN_DELTA,
     "three_winding_tertiary": THREE_WINDING_TERTIARY,
     "floating_neutral_shift": FLOATING_NEUTRAL_SHIFT,
     "heavy_delta_wye": HEAVY_DELTA_WYE,
+    "impedance_grounded_wye": IMPEDANCE_GROUNDED_WYE,
 }
 
 
