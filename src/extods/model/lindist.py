@@ -73,7 +73,8 @@ def nominal_phasors(feeder: Feeder) -> tuple[dict[Node, complex], dict[str, comp
     secondary (its *island*: the buses reached over lines and switches) are set by its shunts to ground:
     no net current flows to ground, ``1' Y_g (e + V0 1) = 0``, so ``V0 = -1' Y_g e / 1' Y_g 1`` with ``e``
     the zero-sequence-free phasors and ``Y_g`` the island's line charging (half at each end), wye
-    capacitors and wye loads (as their impedance at nominal voltage). Unequal line capacitances shift the
+    capacitors, wye loads and shunt reactors (as their impedance at nominal voltage), and the
+    transformer's anti-float shunt (``ppm_antifloat``). Unequal line capacitances shift the
     neutral by several percent (docs/model.md). An island without shunts keeps V0 = 0.
     """
     angles = nominal_angles(feeder)
@@ -122,6 +123,19 @@ def nominal_phasors(feeder: Feeder) -> tuple[dict[Node, complex], dict[str, comp
                     y = complex(kw, -kvar) / s_base_kw
                     num += y * phasor[(load.bus, p)]
                     den += y
+        for reactor in feeder.reactors:  # wye, grounded (a transformer's magnetising branch among them)
+            if reactor.bus in island:
+                for p, kw, kvar in zip(reactor.phases, reactor.kw, reactor.kvar, strict=True):
+                    y = complex(kw, -kvar) / s_base_kw
+                    num += y * phasor[(reactor.bus, p)]
+                    den += y
+        # the transformer's own anti-float shunt: -j ppm 1e-6 kVA / kV^2 siemens over its to-side terminals,
+        # equal on each (it adds to the denominator only); on a short island it is the main ground reference
+        z_base = (feeder.bus(br.to_bus).base_kv / SQRT3) ** 2 / feeder.s_base_mva
+        for unit in (br.transformer.units or []) if br.transformer else []:
+            for w in unit.windings:
+                if w.end == "to":
+                    den += -1j * unit.ppm_antifloat * 1e-9 * w.kva / w.kv**2 * z_base  # kVA / kV^2 is mS
         if abs(den) < 1e-15:
             continue
         v0 = -num / den
