@@ -241,7 +241,7 @@ New PVSystem.sun bus1=b2.2 phases=1 kV=7.2 kVA=60 Pmpp=50 irradiance=0.9 pf=1
     assert sum(loads["generator_pvbus"].kw) == pytest.approx(-150, rel=1e-3)
     assert sum(loads["storage_bat"].kw) < 0  # discharging: an injection
     lin, trip = _errors(feeder, master)
-    assert trip <= 2e-3  # the voltage-regulating unit's reactive output is frozen at its solved value
+    assert trip <= 1e-4
     assert lin <= 0.005
 
 

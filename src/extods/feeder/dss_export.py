@@ -419,10 +419,6 @@ def _load(load: Load, kv_ll: float, angles: Mapping[tuple[str, str], float] | No
         # a fixed injection (an imported generator or storage unit): written as the constant-PQ generators it
         # is; OpenDSS converges badly with negative-power loads, whose admittance goes into the Y matrix
         return [
-                f"New Generator.{load.name} bus1={load.bus}.1.2.3 phases=3 conn=delta kV={_num(kv_ll)} "
-                f"kW={_num(-sum(load.kw))} kvar={_num(-sum(load.kvar))} model=1{limits}"
-            ]
-        return [
             f"New Generator.{load.name}_{p} bus1={load.bus}.{_nodes([p])} phases=1 kV={_num(kv_ll / SQRT3)} "
             f"kW={_num(-kw)} kvar={_num(-kvar)} model=1{limits}"
             for p, kw, kvar in zip(load.phases, load.kw, load.kvar, strict=True)

@@ -107,6 +107,7 @@ def snapshot_script(master: Path) -> SnapshotScript:
 def run_snapshot(dss: Any, master: Path, run: Callable[[str], None]) -> SnapshotScript:
     """Run ``master``'s snapshot commands in ``dss`` through ``run(cmd)``; leaves the mode at snapshot."""
     script = snapshot_script(master)
+    dss.Basic.AllowChangeDir(False)  # `cd` then moves only OpenDSS's own folder, not the process's
     dss.Basic.AllowEditor(False)
     dss.Basic.AllowForms(False)
     run(f'cd "{script.folder}"')
