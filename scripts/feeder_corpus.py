@@ -8,9 +8,10 @@ compiles a master gives its usual solve settings: the lines it opens (``Open Lin
 coordinates file (``Buscoords F``). For each master the script
 
 1. imports it with ``import_dss`` (timed);
-2. solves LinDist3Flow with every PV unit at the output OpenDSS gives it in the original model (per phase,
-   P and Q as solved) and compares |V| node by node with OpenDSS's AC solution of the original model,
-   taps as its controls settled (the importer fixes them there);
+2. solves LinDist3Flow with every PV unit at the output OpenDSS gives it in the original model (P and Q as
+   solved, per phase for a wye unit, split evenly over the phases otherwise) and compares |V| node by
+   node with OpenDSS's AC solution of the original model, taps as its controls settled (the importer
+   fixes them there);
 3. exports the feeder (``export-dss``) with the same PV outputs, solves the export in OpenDSS and compares
    it with the original: the round-trip error.
 
@@ -127,11 +128,15 @@ def original_solution(
             nc = dss.CktElement.NumConductors()
             nodes = list(dss.CktElement.NodeOrder())[:nc]
             powers = dss.CktElement.Powers()
-            phase_nodes = [n for n in nodes if 1 <= n <= 3]
-            total = sum(complex(powers[2 * k], powers[2 * k + 1]) for k, n in enumerate(nodes) if 1 <= n <= 3)
-            for p in pv.phases:  # an even split over the unit's phases, as the PV model has it
+            by_node = {n: complex(powers[2 * k], powers[2 * k + 1]) for k, n in enumerate(nodes) if 1 <= n <= 3}
+            phases = ["abc"[n - 1] for n in by_node]
+            if dss.CktElement.NumPhases() == len(pv.phases) and sorted(phases) == sorted(pv.phases):
+                for n, s_kva in by_node.items():  # one phase per conductor (wye): its own output
+                    outputs[(pv.name, "abc"[n - 1])] = (-s_kva.real, -s_kva.imag)
+                continue
+            total = sum(by_node.values())
+            for p in pv.phases:  # phase to phase, or delta: an even split, as the PV model has it
                 outputs[(pv.name, p)] = (-total.real / len(pv.phases), -total.imag / len(pv.phases))
-            assert phase_nodes or not pv.phases
         return voltages, outputs
 
 
