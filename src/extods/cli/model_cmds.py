@@ -110,7 +110,7 @@ def cmd_partition(args: argparse.Namespace) -> int:
 
 # -- validate -------------------------------------------------------------------------------------
 def cmd_validate(args: argparse.Namespace) -> int:
-    from extods.feeder.dss_export import read_setpoints_csv
+    from extods.feeder.dss_export import read_setpoints_csv, ungrounded_delta_buses
     from extods.feeder.dss_solve import dss_solution_of
     from extods.model.lindist import solve_powerflow
 
@@ -127,7 +127,11 @@ def cmd_validate(args: argparse.Namespace) -> int:
     ac = dss_solution_of(feeder, setpoints)
     lin = solve_powerflow(feeder, setpoints)
     lo, hi = cfg.opf.v_min_pu, cfg.opf.v_max_pu
-    common = [n for n in lin if n in ac]
+    # nodes of ungrounded delta systems: their phase-to-ground voltage is set by stray shunts only, so they
+    # are reported apart (docs/feeders.md)
+    floating = ungrounded_delta_buses(feeder)
+    loose = [n for n in lin if n in ac and n[0] in floating]
+    common = [n for n in lin if n in ac and n[0] not in floating]
     # nodes the model has (a phase only an open switch reaches is dead: 0 V in OpenDSS, no node in the model)
     outside = sorted((f"{b}.{p}", round(ac[(b, p)], 5)) for b, p in common if not lo - 1e-9 <= ac[(b, p)] <= hi + 1e-9)
     diffs = {n: abs(lin[n] - ac[n]) for n in common}
@@ -143,6 +147,8 @@ def cmd_validate(args: argparse.Namespace) -> int:
         "mean_abs_diff_lindist_ac_pu": sum(diffs.values()) / len(diffs),
         "worst_node": f"{worst[0]}.{worst[1]}",
         "band_pu": [lo, hi],
+        "ungrounded_delta_nodes": len(loose),
+        "max_abs_diff_ungrounded_delta_pu": max((abs(lin[n] - ac[n]) for n in loose), default=0.0),
     }
     if args.json:
         print(json.dumps(report, indent=2))
@@ -153,6 +159,9 @@ def cmd_validate(args: argparse.Namespace) -> int:
             print(f"  outside: {n} {v:.4f}")
         print(f"  LinDist3Flow vs AC: max {diffs[worst]:.5f} pu at {report['worst_node']},"
               f" mean {report['mean_abs_diff_lindist_ac_pu']:.5f} pu")
+        if loose:
+            print(f"  {len(loose)} nodes on ungrounded delta systems left out (phase to ground undefined):"
+                  f" max difference {report['max_abs_diff_ungrounded_delta_pu']:.5f} pu")
     return 0 if not outside else 1
 
 

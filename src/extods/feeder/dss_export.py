@@ -141,8 +141,9 @@ def export_dss(
                     controls.append(f"New RegControl.{unit} transformer={unit} winding=2 enabled=no")
     out += ["", "! loads"]
     angles = nominal_angles(feeder)
+    delta_buses = ungrounded_delta_buses(feeder)
     for load in feeder.loads:
-        out += _load(load, base_kv[load.bus], angles)
+        out += _load(load, base_kv[load.bus], angles, delta_bus=load.bus in delta_buses)
     out += ["", "! capacitors"]
     for cap in feeder.capacitors:
         kv_ll = base_kv[cap.bus]
@@ -172,7 +173,6 @@ def export_dss(
                     f"New Reactor.{name} phases=1 bus1={rx.bus}.{_nodes([p])} R={_num(z.real)} X={_num(z.imag)}"
                 )
     out += ["", "! PV units: one single-phase constant-PQ generator per phase (three-phase delta on delta systems)"]
-    delta_buses = ungrounded_delta_buses(feeder)
     split_angles = nominal_angles(feeder)
     for pv in feeder.pvs:
         n = len(pv.phases)
@@ -407,7 +407,9 @@ _MODEL_CODE = {"constant_power": 1, "constant_impedance": 2, "constant_current":
 _LEG_NODES = {("a", "b"): "1.2", ("b", "c"): "2.3", ("c", "a"): "3.1", ("a", "c"): "1.3"}
 
 
-def _load(load: Load, kv_ll: float, angles: Mapping[tuple[str, str], float] | None = None) -> list[str]:
+def _load(
+    load: Load, kv_ll: float, angles: Mapping[tuple[str, str], float] | None = None, *, delta_bus: bool = False
+) -> list[str]:
     """One OpenDSS load if every phase (leg) has the same power, else one single-phase load per entry."""
     model = _MODEL_CODE[load.model]
     limits = "".join(
@@ -418,6 +420,12 @@ def _load(load: Load, kv_ll: float, angles: Mapping[tuple[str, str], float] | No
     if load.connection == "wye" and load.model == "constant_power" and all(kw < 0 for kw in load.kw):
         # a fixed injection (an imported generator or storage unit): written as the constant-PQ generators it
         # is; OpenDSS converges badly with negative-power loads, whose admittance goes into the Y matrix
+        if delta_bus and n == 3:
+            # an ungrounded delta system has no ground to inject into: one balanced three-phase delta unit
+            return [
+                f"New Generator.{load.name} bus1={load.bus}.1.2.3 phases=3 conn=delta kV={_num(kv_ll)} "
+                f"kW={_num(-sum(load.kw))} kvar={_num(-sum(load.kvar))} model=1{limits}"
+            ]
         return [
             f"New Generator.{load.name}_{p} bus1={load.bus}.{_nodes([p])} phases=1 kV={_num(kv_ll / SQRT3)} "
             f"kW={_num(-kw)} kvar={_num(-kvar)} model=1{limits}"
