@@ -284,3 +284,29 @@ New Load.lv1 bus1=lv1.1 phases=1 kV=0.24 kW=30 kvar=10
     lin, trip = _errors(feeder, master)
     assert trip <= 1e-4
     assert lin <= 0.005
+
+
+def test_single_phase_lines_of_one_bus_pair_merge_and_dead_phases_get_no_node(tmp_path: Path) -> None:
+    master = _write(
+        tmp_path,
+        """
+New Line.capa phases=1 bus1=b2.1 bus2=b2cap.1 r1=0.01 x1=0.01 length=1 units=none
+New Line.capb phases=1 bus1=b2.2 bus2=b2cap.2 r1=0.01 x1=0.01 length=1 units=none
+New Line.capc phases=1 bus1=b2.3 bus2=b2cap.3 r1=0.01 x1=0.01 length=1 units=none
+New Capacitor.cb bus1=b2cap phases=3 kvar=450 kV=12.47
+New Line.lat phases=1 bus1=b3.1 bus2=lat.1 r1=0.4 x1=0.8 length=0.5 units=mi
+New Load.lat bus1=lat.1 phases=1 kV=7.2 kW=40 kvar=10
+New Line.tie phases=1 bus1=b1.3 bus2=lat.3 switch=yes r1=0.001 x1=0 r0=0.001 x0=0 length=1 units=none
+Open Line.tie 1
+""",
+    )
+    feeder, _ = _import(master)
+    merged = next(b for b in feeder.branches if b.name == "cap")
+    assert merged.phases == ["a", "b", "c"] and (merged.from_bus, merged.to_bus) == ("b2", "b2cap")
+    assert merged.r_ohm[1][1] == pytest.approx(0.01) and merged.r_ohm[0][1] == 0
+    # phase c of 'lat' is reached by the open tie only: on the bus, not a node of the model
+    assert feeder.bus("lat").phases == ["a", "c"]
+    lin = solve_powerflow(feeder)
+    assert ("lat", "a") in lin and ("lat", "c") not in lin
+    lin_err, trip = _errors(feeder, master)
+    assert trip <= 1e-4 and lin_err <= 0.005
