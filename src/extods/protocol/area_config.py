@@ -70,13 +70,16 @@ def build_payload(feeder: Feeder, spec: AreaSpec, *, rho: float, limits: Voltage
     losses = [[br, ph, v[0].real, v[0].imag, v[1]] for (br, ph), v in loss_terms(feeder).items() if br in names]
     phasors, shifts = nominal_phasors(feeder)
     sub_nodes = {(b.name, p) for b in sub.buses for p in b.phases}
+    extra: dict[str, Any] = {}
+    if any(b.coupling is not None for b in feeder.branches):
+        # only a feeder with coupled transformers has angles an area's part cannot work out on its own
+        extra["phasors"] = [[bus, ph, v.real, v.imag] for (bus, ph), v in phasors.items() if (bus, ph) in sub_nodes]
+        extra["neutral_shifts"] = [[br, v.real, v.imag] for br, v in shifts.items() if br in names]
     body: dict[str, Any] = {
         "payload_version": PAYLOAD_VERSION,
         "area": spec.area,
         "feeder": sub.model_dump(mode="json"),
         "losses": losses,
-        "phasors": [[bus, ph, v.real, v.imag] for (bus, ph), v in phasors.items() if (bus, ph) in sub_nodes],
-        "neutral_shifts": [[br, v.real, v.imag] for br, v in shifts.items() if br in names],
         "buses": list(spec.buses),
         "ghost_ties": list(spec.ghost_ties),
         "root_tie": spec.root_tie,
@@ -84,6 +87,7 @@ def build_payload(feeder: Feeder, spec: AreaSpec, *, rho: float, limits: Voltage
         "rho": float(rho),
         "v_min_pu": limits.v_min_pu,
         "v_max_pu": limits.v_max_pu,
+        **extra,
     }
     return msgpack.packb(body, use_bin_type=True)
 
