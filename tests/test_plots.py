@@ -272,7 +272,8 @@ def test_crashed_run_with_a_truncated_csv_still_plots(sweep_dir, tmp_path):
     # no summary.json: the run died before writing it
     assert detect_kind(run) == "run"
     rows = read_rows(run / "iterations.csv")
-    assert 0 < len(rows) < 40 and all(len(r) == 8 and r["objective"] for r in rows)
+    # complete rows only (the objective may be empty at k = 0 when an area's first update came late)
+    assert 0 < len(rows) < 40 and all(len(r) == 8 and r["primal_residual"] and r["dual_residual"] for r in rows)
     figs = pngs(plot_run(run))
     assert {"run_convergence", "run_iteration_time", "run_delays", "run_lu"} == set(figs)
     for p in figs.values():
