@@ -104,8 +104,11 @@ def report(summary: dict[str, Any], out: Path, prog: str) -> int:
     if summary.get("centralized_objective") is not None:
         print_summary(summary, out)
     else:
+        objective = summary["objective"]
         print(f"{status} after {summary['iterations']} iterations, T = {summary['total_time_s']:.2f} s, "
-              f"objective {summary['objective']:.6g} (no centralized optimum) -> {out}")
+              f"objective {'n/a' if objective is None else format(objective, '.6g')} (no centralized optimum) -> {out}")
+        if summary.get("message"):
+            print(f"  {summary['message']}")
     return 0 if summary["converged"] else 1
 
 
@@ -137,6 +140,9 @@ def cmd_coordinator(args: argparse.Namespace) -> int:
         h, p = node.address
         print(f"{PROG}: listening on udp {h}:{p}; waiting for area(s) {', '.join(map(str, areas))} "
               f"(registration timeout {cfg.network.register_timeout_s:g} s)", flush=True)
+        if setup.impairment is not None and setup.impairment.schedules:
+            print(f"{PROG}: impairment schedules count from wall time {node.schedule_origin_wall_s:.6f}; "
+                  f"start agents with --impairment-origin {node.schedule_origin_wall_s:.6f}", flush=True)
 
     summary = run_live(setup, keys, host=host, port=port, out=out, quiet=args.quiet, on_listening=on_listening)
     return report(summary, out, PROG)

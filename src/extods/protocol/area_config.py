@@ -57,14 +57,18 @@ def subfeeder(feeder: Feeder, spec: AreaSpec) -> Feeder:
     )
 
 
-def build_payload(feeder: Feeder, spec: AreaSpec, *, rho: float, limits: VoltageLimits) -> bytes:
+def build_payload(feeder: Feeder, spec: AreaSpec, *, rho: float, limits: VoltageLimits,
+                  pv_phases: Sequence[tuple[str, str]] | None = None) -> bytes:
     """The msgpack payload of area ``spec.area``'s configuration message.
 
     ``losses`` carries the whole feeder's base-case loss terms of the area's branches (the agent holds
     only its part of the feeder and could not compute them): ``[branch, phase, p, q, dv2]`` rows in pu.
+    ``pv_phases`` pins the PV-phase order of LocalUpdate.pv and FinalSetpoints (default: the feeder's
+    ``pv_phase_order`` of the area's buses); the agent refuses a configuration its model disagrees with.
     """
     from extods.model.lindist import loss_terms, nominal_phasors
 
+    pinned = feeder.pv_phase_order(spec.buses) if pv_phases is None else tuple(pv_phases)
     sub = subfeeder(feeder, spec)
     names = {b.name for b in sub.branches}
     losses = [[br, ph, v[0].real, v[0].imag, v[1]] for (br, ph), v in loss_terms(feeder).items() if br in names]
@@ -87,6 +91,7 @@ def build_payload(feeder: Feeder, spec: AreaSpec, *, rho: float, limits: Voltage
         "rho": float(rho),
         "v_min_pu": limits.v_min_pu,
         "v_max_pu": limits.v_max_pu,
+        "pv_phases": [[pv, ph] for pv, ph in pinned],
         **extra,
     }
     return msgpack.packb(body, use_bin_type=True)
@@ -107,6 +112,7 @@ class AreaConfig:
     losses: dict[tuple[str, str], tuple[complex, float]] | None = None
     #: the whole feeder's nominal phasors of the area's nodes and the neutral shifts of its floating branches
     nominal: tuple[dict[tuple[str, str], complex], dict[str, complex]] | None = None
+    pv_phases: tuple[tuple[str, str], ...] = ()
 
 
 def parse_payload(payload: bytes) -> AreaConfig:
@@ -140,6 +146,7 @@ def parse_payload(payload: bytes) -> AreaConfig:
                 {(str(bus), str(ph)): complex(float(re), float(im)) for bus, ph, re, im in body["phasors"]},
                 {str(br): complex(float(re), float(im)) for br, re, im in body.get("neutral_shifts", [])},
             ),
+            pv_phases=tuple((str(pv), str(ph)) for pv, ph in body["pv_phases"]),
         )
     except (KeyError, TypeError, ValueError) as exc:
         raise ValueError(f"area configuration field {exc} is missing or malformed") from None
@@ -159,4 +166,5 @@ def build_problem(config: AreaConfig):  # -> AreaProblem (imported lazily: clara
         limits=config.limits,
         losses=config.losses,
         nominal=config.nominal,
+        pv_order=config.pv_phases,
     )
