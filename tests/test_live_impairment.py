@@ -105,9 +105,15 @@ clock_offset_s = {offset_s}
     assert code == 0
     summary = summary_of(out)
     offsets = {a["area"]: a["clock_offset_s"] for a in summary["areas"]}
-    assert abs(offsets[2] - offset_s) < 1e-3
-    assert abs(offsets[1]) < 1e-3 and abs(offsets[3]) < 1e-3
     rows = read_csv(out / "area_iterations.csv")
+    for area, true_offset_s in ((1, 0.0), (2, offset_s), (3, 0.0)):
+        # NTP's error bound: half the queueing excess of the lowest-delay exchange the clock filter keeps (its
+        # window is the last 16 samples). On a quiet machine that is well under 1 ms; under load the scheduler
+        # adds asymmetric delay, and the bound grows with what was measured instead of failing at random.
+        kept = [r for r in rows if r["area"] == str(area) and r["outcome"] == "on_time" and r["retransmitted"] == "0"]
+        rtts = [float(r["rtt_s"]) for r in kept][-16:]
+        excess_s = max(0.0, min(rtts) - 2 * one_way_s)
+        assert abs(offsets[area] - true_offset_s) <= 1e-3 + excess_s / 2, (area, offsets[area], excess_s)
     assert count_rows(out / "area_iterations.csv") == AREAS * summary["iterations"]
     for area in ("1", "2", "3"):
         dd = statistics.median(float(r["dd_s"]) for r in rows if r["area"] == area)
