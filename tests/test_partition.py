@@ -359,7 +359,8 @@ def test_to_json_contract() -> None:
     feeder = make_feeder(PATH6 + chain("l", "n2", 2), pvs=[("pv1", "l2")])
     p = partition_feeder(feeder, 3, assignment={"s": 1, "n1": 1, "n2": 1, "n3": 3, "n4": 3, "n5": 3, "l1": 2, "l2": 2})
     data = json.loads(json.dumps(p.to_json()))
-    assert set(data) == {"areas", "ties", "method", "repairs"}
+    assert set(data) == {"areas", "ties", "sizes", "method", "repairs"}
+    assert data["sizes"] == [3, 2, 3]
     assert data["method"] == "explicit"
     a2 = data["areas"][1]
     assert {"area", "buses", "pvs", "ties", "root_bus", "shared"} <= set(a2)

@@ -61,7 +61,7 @@ def prepare_case(cfg: CaseConfig, *, areas: int | None = None) -> PreparedCase:
     where = cfg.source_path or cfg.name
     try:
         partition = partition_feeder(feeder, n_areas, seed=cfg.partition.seed, assignment=cfg.partition.assignment,
-                                     embedding=cfg.partition.embedding)
+                                     embedding=cfg.partition.embedding, balance=cfg.partition.balance)
     except ValueError as exc:
         raise ConfigError(f"{where}: partition: {exc}") from None
     keys = shared_keys(partition)

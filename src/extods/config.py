@@ -54,6 +54,9 @@ class PartitionSection(_Section):
         "njw", description="njw: row-normalised eigenvectors as the paper; sklearn: SpectralClustering's own"
     )
     assignment: dict[str, int] | None = Field(None, description="explicit bus -> area map; overrides clustering")
+    balance: float | None = Field(
+        None, ge=1.0, description="max/min area size target; moves boundary subtrees between neighbouring areas"
+    )
 
 
 class ADMMSection(_Section):

@@ -84,15 +84,21 @@ def cmd_centralized(args: argparse.Namespace) -> int:
 
 
 # -- partition ------------------------------------------------------------------------------------
+DEFAULT_BALANCE = 2.0  # max/min area size target of --balanced when the config sets none
+
+
 def cmd_partition(args: argparse.Namespace) -> int:
     from extods.partition import partition_feeder
 
     cfg = case_config(args)
     feeder = case_feeder(cfg)
     n = args.areas or cfg.partition.areas
+    balance = args.balance if args.balance is not None else cfg.partition.balance
+    if args.balanced and balance is None:
+        balance = DEFAULT_BALANCE
     try:
         part = partition_feeder(feeder, n, seed=cfg.partition.seed, assignment=cfg.partition.assignment,
-                                     embedding=cfg.partition.embedding)
+                                     embedding=cfg.partition.embedding, balance=balance)
     except ValueError as exc:
         raise usage_error(f"{cfg.source_path or cfg.name}: partition: {exc}") from None
     if args.json:
@@ -105,6 +111,9 @@ def cmd_partition(args: argparse.Namespace) -> int:
               f" ties {ties}")
     for line in part.repairs:
         print(f"  repair: {line}")
+    sizes = sorted(part.sizes())
+    print(f"  sizes: min {sizes[0]}, median {sizes[len(sizes) // 2]}, max {sizes[-1]} buses"
+          f" (max/min {sizes[-1] / sizes[0]:.2f})")
     return 0
 
 
@@ -174,6 +183,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--feeder", help="a feeder file, instead of --config")
     p.add_argument("--areas", type=int, help="number of areas (default: the config's)")
     p.add_argument("--json", action="store_true", help="print the partition as JSON")
+    p.add_argument("--balanced", action="store_true",
+                   help=f"balance area sizes ([partition] balance, or max/min {DEFAULT_BALANCE:g} if unset)")
+    p.add_argument("--balance", type=float, metavar="RATIO", help="balance area sizes to this max/min target")
     p.set_defaults(func=cmd_partition)
 
     p = sub.add_parser("validate", help="apply PV setpoints in OpenDSS and check the AC voltages")

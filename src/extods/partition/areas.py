@@ -87,8 +87,8 @@ class SharedKey:
 class Partition:
     """A feeder split into connected areas joined by tie lines into a tree.
 
-    ``method`` is ``"spectral"`` or ``"explicit"``; ``repairs`` says, one line per step, what the
-    repair of the clustering moved (empty when nothing needed fixing).
+    ``method`` is ``"spectral"``, ``"spectral+balance"`` or ``"explicit"``; ``repairs`` says, one
+    line per step, what the repair of the clustering moved (empty when nothing needed fixing).
     """
 
     areas: tuple[Area, ...]
@@ -131,6 +131,7 @@ class Partition:
         return {
             "areas": areas,
             "ties": [t.to_json() for t in self.ties],
+            "sizes": list(self.sizes()),
             "method": self.method,
             "repairs": list(self.repairs),
         }

@@ -27,6 +27,12 @@ areas; on a radial feeder they and their tie lines form a tree (checked when the
 
 Numbering: area 1 holds the source bus; the others are numbered by ascending size (largest = area
 n), equal sizes by the BFS order of their root buses.
+
+Large feeders (more than DENSE_EIGEN_LIMIT buses) take the sparse path: ARPACK (``eigsh``,
+shift-invert just below 0) on the sparse L_sym, and both it and k-means run with BLAS limited to
+one thread (on a loaded machine BLAS threads fighting over cores made k-means 3-10x slower).
+``balance`` (a max/min size ratio) then evens the area sizes out by moving boundary subtrees
+between neighbouring areas (rule: ``extods.partition.balance``), and the areas are renumbered.
 """
 
 from __future__ import annotations
@@ -41,6 +47,7 @@ from sklearn.cluster import KMeans, SpectralClustering
 
 from extods.feeder.model import Feeder
 from extods.partition.areas import Partition, build_partition, check_assignment
+from extods.partition.balance import balance_areas
 from extods.partition.graph import FeederTree
 
 AFFINITY_WEIGHT = 100.0
@@ -78,6 +85,15 @@ def spectral_labels(tree: FeederTree, n_areas: int, *, seed: int = 0, embedding:
         raise ValueError(f"embedding must be 'njw' or 'sklearn' (value {embedding!r})")
     if n_areas >= len(tree.buses):  # one bus per area: the only answer (and ARPACK needs k < n)
         return np.arange(len(tree.buses))
+    if len(tree.buses) > DENSE_EIGEN_LIMIT:
+        from threadpoolctl import threadpool_limits
+
+        with threadpool_limits(limits=1):
+            return _cluster(tree, n_areas, seed, embedding)
+    return _cluster(tree, n_areas, seed, embedding)
+
+
+def _cluster(tree: FeederTree, n_areas: int, seed: int, embedding: Embedding) -> np.ndarray:
     affinity = affinity_matrix(tree)
     if embedding == "sklearn":
         model = SpectralClustering(
@@ -160,12 +176,15 @@ def partition_feeder(
     seed: int = 0,
     assignment: Mapping[str, int] | None = None,
     embedding: Embedding = "njw",
+    balance: float | None = None,
 ) -> Partition:
     """Split ``feeder`` into ``n_areas`` connected areas.
 
     With ``assignment`` (bus -> area number, e.g. from a config) that split is validated and used as
     given (method ``"explicit"``); otherwise spectral clustering with ``seed`` plus the repair
-    step (method ``"spectral"``). Bad input raises ValueError with one line naming bus or area.
+    step (method ``"spectral"``). ``balance`` (max/min size ratio >= 1) adds the size balancing
+    step to a spectral partition (method ``"spectral+balance"``, one summary line in ``repairs``).
+    Bad input raises ValueError with one line naming bus or area.
     """
     tree = FeederTree.from_feeder(feeder)
     n_bus = len(tree.buses)
@@ -179,4 +198,9 @@ def partition_feeder(
         return build_partition(feeder, tree, dict.fromkeys(tree.buses, 1), method="spectral")
     labels = spectral_labels(tree, n_areas, seed=seed, embedding=embedding)
     bus_area, repairs = repair_labels(tree, dict(zip(tree.buses, labels.tolist(), strict=True)), n_areas)
-    return build_partition(feeder, tree, bus_area, method="spectral", repairs=tuple(repairs))
+    if balance is None:
+        return build_partition(feeder, tree, bus_area, method="spectral", repairs=tuple(repairs))
+    result = balance_areas(tree, bus_area, float(balance))
+    bus_area, _ = repair_labels(tree, result.bus_area, n_areas)  # connected already: only renumbers
+    repairs.append(result.describe(float(balance)))
+    return build_partition(feeder, tree, bus_area, method="spectral+balance", repairs=tuple(repairs))
