@@ -61,6 +61,18 @@ def _plot(folder: Path, args: argparse.Namespace, prog: str) -> None:
               file=sys.stderr)
 
 
+def _executor(args: argparse.Namespace):  # -> ExecutorSpec (ExperimentError on a bad --executor)
+    from extods.experiments.executor import parse_executor
+
+    return parse_executor(args.executor)
+
+
+def _add_executor_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--executor", default="local", metavar="local|dask://HOST:PORT[?return=files]",
+                   help="where runs execute: local (the --jobs pool, default) or a Dask scheduler "
+                        "(extods[cluster]); docs/scale.md")
+
+
 def _num(x: Any, digits: int = 2, scale: float = 1.0) -> str:
     return "-" if x is None else f"{scale * x:.{digits}f}"
 
@@ -102,7 +114,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             mode=args.mode, max_iter=args.max_iter, tcc_s=args.tcc_s, compute=args.compute,
             baseline_policy=PolicyChoice.parse(args.baseline_policy, base_dirs=[cfg.base_dir]),
         )
-        summary = run_sweep(spec, args.out, jobs=args.jobs, quiet=args.quiet)
+        summary = run_sweep(spec, args.out, jobs=args.jobs, quiet=args.quiet, executor=_executor(args))
     except ExperimentError as exc:
         raise _fail(exc) from None
     out = Path(args.out)
@@ -125,7 +137,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
             reps=args.reps, impairment_path=_impairment_path(args, cfg), base_seed=args.seed, mode=args.mode,
             max_iter=args.max_iter, tcc_s=args.tcc_s, compute=args.compute,
         )
-        s = run_compare(spec, args.out, jobs=args.jobs, quiet=args.quiet)
+        s = run_compare(spec, args.out, jobs=args.jobs, quiet=args.quiet, executor=_executor(args))
     except ExperimentError as exc:
         raise _fail(exc) from None
     out = Path(args.out)
@@ -161,7 +173,7 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     _config(args)
     try:
         grid = load_grid(args.grid)
-        rows = run_campaign(args.config, grid, args.out, jobs=args.jobs, quiet=args.quiet)
+        rows = run_campaign(args.config, grid, args.out, jobs=args.jobs, quiet=args.quiet, executor=_executor(args))
     except ExperimentError as exc:
         raise _fail(exc) from None
     out = Path(args.out)
@@ -243,6 +255,7 @@ def _add_runs_args(p: argparse.ArgumentParser, *, reps_default: int = 5) -> None
     p.add_argument("--out", required=True, help="result folder (an existing one is resumed)")
     p.add_argument("--quiet", action="store_true", help="no progress line")
     p.add_argument("--no-plots", action="store_true", help="do not draw figures at the end")
+    _add_executor_arg(p)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -266,6 +279,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="result folder (an existing one is resumed)")
     p.add_argument("--quiet", action="store_true", help="no progress line")
     p.add_argument("--no-plots", action="store_true", help="do not draw figures at the end")
+    _add_executor_arg(p)
     p.set_defaults(func=cmd_campaign)
 
     p = sub.add_parser("fit", help="fit Thr* = alpha RTT_max + beta Tlo_max to campaign or sweep results",

@@ -228,7 +228,7 @@ def _report(out_dir: Path, grid: CampaignGrid, config_path: Path, rows: list[dic
 
 
 def run_campaign(config_path: str | Path, grid: CampaignGrid, out_dir: str | Path, *, jobs: int = 1,
-                 quiet: bool = False) -> list[dict[str, Any]]:
+                 quiet: bool = False, executor: Any = None) -> list[dict[str, Any]]:
     """Run (resuming) every sweep of the grid; write each sweep's files and the campaign's; the rows."""
     from extods.results.writer import write_json
 
@@ -240,7 +240,7 @@ def run_campaign(config_path: str | Path, grid: CampaignGrid, out_dir: str | Pat
     # one pool for every run of every sweep; labels relative to the campaign folder
     by_dir: dict[str, RunResult] = {}
     flat = [replace(t, label=f"sweeps/{sw.folder}/{t.label}") for sw, ts in plans for t in ts]
-    for r in execute_tasks(flat, root=out.resolve(), jobs=jobs, label="campaign", quiet=quiet):
+    for r in execute_tasks(flat, root=out.resolve(), jobs=jobs, label="campaign", quiet=quiet, executor=executor):
         by_dir[r.task.run_dir] = r
     rows = []
     for sw, tasks in plans:

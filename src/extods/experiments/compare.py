@@ -115,14 +115,15 @@ def _report(out_dir: Path, s: dict[str, Any]) -> str:
     return "\n".join(lines).rstrip() + "\n"
 
 
-def run_compare(spec: CompareSpec, out_dir: str | Path, *, jobs: int = 1, quiet: bool = False) -> dict[str, Any]:
+def run_compare(spec: CompareSpec, out_dir: str | Path, *, jobs: int = 1, quiet: bool = False,
+                executor: Any = None) -> dict[str, Any]:
     """Plan, run (resuming), aggregate and write a comparison; returns compare_summary.json's content."""
     from extods.results.writer import write_json
 
     out = Path(out_dir)
     seed0 = base_seed(spec.config_path, spec.base_seed)
     tasks = plan_compare(spec, out, base_seed=seed0)
-    results = execute_tasks(tasks, root=out.resolve(), jobs=jobs, label="compare", quiet=quiet)
+    results = execute_tasks(tasks, root=out.resolve(), jobs=jobs, label="compare", quiet=quiet, executor=executor)
     summary = aggregate_compare(spec, results, base_seed=seed0)
     out.mkdir(parents=True, exist_ok=True)
     areas = summary["areas"]

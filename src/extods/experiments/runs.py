@@ -422,11 +422,14 @@ class RunProgress:
 
 def execute_tasks(tasks: Sequence[RunTask], *, root: Path, jobs: int = 1, label: str = "runs",
                   quiet: bool = False, stream: TextIO | None = None,
-                  on_result: Callable[[RunResult], None] | None = None) -> list[RunResult]:
+                  on_result: Callable[[RunResult], None] | None = None,
+                  executor: Any = None) -> list[RunResult]:
     """Run every task not finished yet; the results in the order of ``tasks``.
 
     ``jobs`` > 1 runs sim tasks in that many worker processes (spawned: nothing of this process's
     state is inherited) and live tasks in that many threads (each waits on its own ``extods run``).
+    ``executor`` (an ``extods.experiments.executor.ExecutorSpec``, None = local) can send the runs
+    to a Dask cluster instead; ``jobs`` then does not apply (the cluster's workers decide).
     """
     if jobs < 1:
         raise ExperimentError(f"--jobs must be >= 1, got {jobs}")
@@ -451,7 +454,11 @@ def execute_tasks(tasks: Sequence[RunTask], *, root: Path, jobs: int = 1, label:
             on_result(result)
 
     try:
-        if jobs == 1 or len(pending) <= 1:
+        if executor is not None and executor.kind == "dask":
+            from extods.experiments.executor import run_on_dask
+
+            run_on_dask(executor, [(i, tasks[i]) for i in pending], finish)
+        elif jobs == 1 or len(pending) <= 1:
             for i in pending:
                 finish(i, run_task(tasks[i]))
         else:

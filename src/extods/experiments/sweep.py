@@ -216,12 +216,12 @@ def write_sweep(out_dir: Path, results: Sequence[RunResult], summary: dict[str, 
 
 
 def run_sweep(spec: SweepSpec, out_dir: str | Path, *, jobs: int = 1, quiet: bool = False,
-              label: str = "sweep") -> dict[str, Any]:
+              label: str = "sweep", executor: Any = None) -> dict[str, Any]:
     """Plan, run (resuming), aggregate and write a sweep; returns sweep_summary.json's content."""
     out = Path(out_dir)
     seed0 = base_seed(spec.config_path, spec.base_seed)
     tasks = plan_sweep(spec, out, base_seed=seed0)
-    results = execute_tasks(tasks, root=out.resolve(), jobs=jobs, label=label, quiet=quiet)
+    results = execute_tasks(tasks, root=out.resolve(), jobs=jobs, label=label, quiet=quiet, executor=executor)
     summary = aggregate_sweep(spec, results, base_seed=seed0)
     write_sweep(out, results, summary)
     return summary
