@@ -44,9 +44,13 @@ def parse_address(text: str) -> tuple[str, int]:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
-    p.add_argument("--area", type=int, required=True, help="this agent's area number (1..N)")
+    which = p.add_mutually_exclusive_group(required=True)
+    which.add_argument("--area", type=int, help="this agent's area number (1..N)")
+    which.add_argument("--areas", metavar="LIST",
+                       help="several areas in one process, e.g. 1-20 or 1-3,7,9-10 (keys from --key-dir)")
     p.add_argument("--coordinator", required=True, metavar="HOST:PORT", help="the coordinator's UDP address")
-    p.add_argument("--key-file", required=True, help="this area's link key (extods keys writes area-N.key)")
+    p.add_argument("--key-file", help="this area's link key (extods keys writes area-N.key)")
+    p.add_argument("--key-dir", help="folder of area-N.key files (instead of --key-file; needed for --areas)")
     p.add_argument("--impairment", help="impairment TOML: this area's uplink, compute time and clock offset apply")
     p.add_argument("--setpoints-out", metavar="CSV", help="write the final setpoints to this CSV file")
     p.add_argument("--stay", action="store_true", help="after a run, wait for the next one instead of exiting")
@@ -70,6 +74,12 @@ def _agent_from_args(args: argparse.Namespace):  # -> LiveAgent
 
     if not 1 <= args.area < 65536:
         raise AgentUsageError(f"--area {args.area}: area numbers are 1..65535")
+    if args.key_file is None:
+        if args.key_dir is None:
+            raise AgentUsageError("no link key: give --key-file FILE or --key-dir DIR (with area-N.key)")
+        from extods.net.keys import key_path
+
+        args.key_file = str(key_path(args.key_dir, args.area))
     for name in ("hello_interval", "silence"):
         value = getattr(args, name)
         if not value > 0:
@@ -115,6 +125,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
                         format=f"{PROG}: %(levelname)s: %(message)s")
+    if args.areas is not None:  # several agents in one process (extods.cli.multi_agent)
+        from extods.cli.multi_agent import main_multi
+
+        return main_multi(args)
     try:
         agent = _agent_from_args(args)
         from extods.net.agent import peak_rss_kib
