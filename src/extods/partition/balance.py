@@ -6,11 +6,13 @@ iteration's bottleneck. ``balance_areas`` evens the sizes out with one kind of s
 every area connected and the areas with their ties a tree:
 
 A step moves buses between two areas X (larger) and Y (smaller) joined by a tie, cutting X at one
-bus v (not X's root) into the piece of X below v ("subtree") and the rest (holding X's root):
+bus v (not X's root) into the part of X below v and the rest (which holds X's root):
 
-- Y is a child of X (its tie leaves X at bus u): v lies on the path from u up to X's root, and
-  X's subtree below v joins Y (Y's root becomes v);
-- Y is X's parent: the rest of X joins Y, X keeps its subtree below v (X's root becomes v).
+- Y is a child of X (its tie leaves X at bus u):
+  - v on the path from u up to X's root: the part below v joins Y (Y's root becomes v), or
+  - v off that path: the rest of X joins Y (Y now holds X's old root and becomes the parent of X,
+    whose root becomes v);
+- Y is X's parent: the rest of X joins Y, X keeps the part below v (X's root becomes v).
 
 Among the possible cuts the step takes the one whose moved size s is nearest (|X| - |Y|) / 2,
 smaller s first on equal distance, then the earlier v in BFS order; it is allowed only when
@@ -97,34 +99,42 @@ class _State:
             stack.extend(c for c in self.children[b] if self.area_of[c] == area)
         return out
 
-    def best_cut(self, big: int, small: int, small_is_child: bool, u: str) -> tuple[str, int] | None:
-        """The cut bus v and moved size s of the allowed step from ``big`` to ``small``, if any."""
+    def best_cut(self, big: int, small: int, small_is_child: bool, u: str) -> tuple[str, str, int] | None:
+        """(cut bus v, "below" or "rest", moved size s) of the allowed step from ``big`` to ``small``, if any."""
         limit = self.size(big) - self.size(small)
         ideal = limit / 2.0
         sub = self.subtree_sizes(big)
         rank = self.tree.rank
+        root = self.root[big]
+        candidates: list[tuple[str, str, int]] = []
         if small_is_child:
-            candidates, v = [], u
-            while v != self.root[big]:
-                candidates.append((v, sub[v]))
+            path, v = set(), u
+            while True:
+                path.add(v)
+                if v == root:
+                    break
+                candidates.append((v, "below", sub[v]))
                 v = self.tree.parent[v]
+            candidates += [(v, "rest", self.size(big) - s) for v, s in sub.items() if v not in path]
         else:
-            candidates = [(v, self.size(big) - s) for v, s in sub.items() if v != self.root[big]]
-        allowed = [(abs(s - ideal), s, rank[v], v) for v, s in candidates if 0 < s < limit]
+            candidates = [(v, "rest", self.size(big) - s) for v, s in sub.items() if v != root]
+        allowed = [(abs(s - ideal), s, rank[v], kind, v) for v, kind, s in candidates if 0 < s < limit]
         if not allowed:
             return None
-        _, s, _, v = min(allowed)
-        return v, s
+        _, s, _, kind, v = min(allowed)
+        return v, kind, s
 
-    def move(self, big: int, small: int, small_is_child: bool, v: str) -> int:
+    def move(self, big: int, small: int, v: str, kind: str) -> int:
         """Make the step; returns the number of buses moved."""
         below = self.piece(big, v)
-        if small_is_child:
+        if kind == "below":  # the part of big below v joins its child area small
             moved = below
             self.root[small] = v
-        else:
+        else:  # the rest of big (its root included) joins small; big keeps the part below v
             keep = set(below)
             moved = [b for b in self.members[big] if b not in keep]
+            if self.root[small] != self.root[big] and self.tree.parent.get(self.root[small]) in moved:
+                self.root[small] = self.root[big]  # small was a child of big: it now holds big's old root
             self.root[big] = v
         for b in moved:
             self.area_of[b] = small
@@ -159,14 +169,10 @@ def balance_areas(
                 pairs.append((-diff, child, parent, u))
         step = None
         for _, child, parent, u in sorted(pairs):
-            if sizes[parent] > sizes[child]:
-                cut = state.best_cut(parent, child, True, u)
-                big, small, small_is_child = parent, child, True
-            else:
-                cut = state.best_cut(child, parent, False, u)
-                big, small, small_is_child = child, parent, False
+            big, small = (parent, child) if sizes[parent] > sizes[child] else (child, parent)
+            cut = state.best_cut(big, small, small == child, u)
             if cut is not None:
-                step = (big, small, small_is_child, cut[0])
+                step = (big, small, cut[0], cut[1])
                 break
         if step is None:
             break
