@@ -87,6 +87,8 @@ def test_balance_on_a_path_follows_the_rule() -> None:
     assert [result.bus_area[f"n{i}"] for i in (4, 5, 8, 9)] == [1, 2, 2, 3]
     with pytest.raises(ValueError, match="balance must be a max/min size ratio >= 1"):
         balance_areas(tree, skewed, 0.9)
+    with pytest.raises(ValueError, match="balance applies to the spectral partition"):
+        partition_feeder(feeder, 3, assignment=skewed, balance=2.0)
 
 
 def test_cli_reports_sizes(tmp_path) -> None:

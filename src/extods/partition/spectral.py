@@ -192,6 +192,8 @@ def partition_feeder(
         raise ValueError(f"n_areas must be an integer from 1 to {n_bus} (the feeder's bus count), got {n_areas!r}")
     n_areas = int(n_areas)
     if assignment is not None:
+        if balance is not None:
+            raise ValueError("balance applies to the spectral partition; an explicit assignment is used as given")
         bus_area = check_assignment(tree, assignment, n_areas)
         return build_partition(feeder, tree, bus_area, method="explicit")
     if n_areas == 1:
