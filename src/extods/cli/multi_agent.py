@@ -11,11 +11,15 @@ from __future__ import annotations
 
 import argparse
 import sys
+from typing import TYPE_CHECKING
 
 from extods.cli.agent import PROG, AgentUsageError, _agent_from_args, _say
 
+if TYPE_CHECKING:
+    from extods.net.agent import LiveAgent
 
-def agents_from_args(args: argparse.Namespace) -> list:  # -> list[LiveAgent]
+
+def agents_from_args(args: argparse.Namespace) -> list[LiveAgent]:
     from extods.net.keys import key_path
     from extods.net.multi_agent import parse_area_list
 

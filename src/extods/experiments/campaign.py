@@ -22,7 +22,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
@@ -30,6 +30,9 @@ from extods.experiments.common import write_csv
 from extods.experiments.report import figures_section, fmt, md_table, write_text
 from extods.experiments.runs import ExperimentError, RunResult, RunTask, execute_tasks
 from extods.experiments.sweep import SweepSpec, aggregate_sweep, parse_thresholds, plan_sweep, write_sweep
+
+if TYPE_CHECKING:
+    from extods.experiments.executor import ExecutorSpec
 
 __all__ = ["CAMPAIGN_COLUMNS", "CampaignGrid", "expected_d_max_s", "load_grid", "run_campaign", "sweep_folder"]
 
@@ -228,7 +231,7 @@ def _report(out_dir: Path, grid: CampaignGrid, config_path: Path, rows: list[dic
 
 
 def run_campaign(config_path: str | Path, grid: CampaignGrid, out_dir: str | Path, *, jobs: int = 1,
-                 quiet: bool = False, executor: Any = None) -> list[dict[str, Any]]:
+                 quiet: bool = False, executor: ExecutorSpec | None = None) -> list[dict[str, Any]]:
     """Run (resuming) every sweep of the grid; write each sweep's files and the campaign's; the rows."""
     from extods.results.writer import write_json
 

@@ -16,12 +16,15 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from extods.experiments.common import areas_of, base_seed, group_stats, run_columns, run_row, write_csv
 from extods.experiments.report import figures_section, fmt, md_table, pm, write_text
 from extods.experiments.runs import ExperimentError, PolicyChoice, RunResult, RunTask, execute_tasks, file_digest
 from extods.experiments.stats import reduction_percent
+
+if TYPE_CHECKING:
+    from extods.experiments.executor import ExecutorSpec
 
 __all__ = ["CompareSpec", "aggregate_compare", "plan_compare", "run_compare"]
 
@@ -116,7 +119,7 @@ def _report(out_dir: Path, s: dict[str, Any]) -> str:
 
 
 def run_compare(spec: CompareSpec, out_dir: str | Path, *, jobs: int = 1, quiet: bool = False,
-                executor: Any = None) -> dict[str, Any]:
+                executor: ExecutorSpec | None = None) -> dict[str, Any]:
     """Plan, run (resuming), aggregate and write a comparison; returns compare_summary.json's content."""
     from extods.results.writer import write_json
 

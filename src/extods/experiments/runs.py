@@ -26,7 +26,10 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TextIO
+from typing import TYPE_CHECKING, Any, TextIO
+
+if TYPE_CHECKING:
+    from extods.experiments.executor import ExecutorSpec
 
 __all__ = [
     "SUMMARY_KEYS",
@@ -423,7 +426,7 @@ class RunProgress:
 def execute_tasks(tasks: Sequence[RunTask], *, root: Path, jobs: int = 1, label: str = "runs",
                   quiet: bool = False, stream: TextIO | None = None,
                   on_result: Callable[[RunResult], None] | None = None,
-                  executor: Any = None) -> list[RunResult]:
+                  executor: ExecutorSpec | None = None) -> list[RunResult]:
     """Run every task not finished yet; the results in the order of ``tasks``.
 
     ``jobs`` > 1 runs sim tasks in that many worker processes (spawned: nothing of this process's

@@ -18,7 +18,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from extods.experiments.common import areas_of, base_seed, group_stats, num, run_columns, run_row, write_csv
 from extods.experiments.report import figures_section, fmt, md_table, pm, write_text
@@ -31,6 +31,9 @@ from extods.experiments.runs import (
     file_digest,
 )
 from extods.experiments.stats import ThresholdOutcome, mean_std, reduction_percent, select_thr_star
+
+if TYPE_CHECKING:
+    from extods.experiments.executor import ExecutorSpec
 
 __all__ = ["SWEEP_COLUMNS_FIRST", "SweepSpec", "aggregate_sweep", "parse_thresholds", "plan_sweep",
            "run_sweep", "threshold_folder", "write_sweep"]
@@ -216,7 +219,7 @@ def write_sweep(out_dir: Path, results: Sequence[RunResult], summary: dict[str, 
 
 
 def run_sweep(spec: SweepSpec, out_dir: str | Path, *, jobs: int = 1, quiet: bool = False,
-              label: str = "sweep", executor: Any = None) -> dict[str, Any]:
+              label: str = "sweep", executor: ExecutorSpec | None = None) -> dict[str, Any]:
     """Plan, run (resuming), aggregate and write a sweep; returns sweep_summary.json's content."""
     out = Path(out_dir)
     seed0 = base_seed(spec.config_path, spec.base_seed)
