@@ -3,6 +3,7 @@ without size balancing, on a synthetic 5000-bus radial feeder (and IEEE 9500 if 
 exists), with the area sizes (min / median / max) of each result.
 
 Usage: python scripts/bench_partition.py [--buses 5000] [--runs 5] [--areas 10,20,50] [--balance 2.0]
+                                        [--feeder FILE ...]
 """
 
 from __future__ import annotations
@@ -35,10 +36,11 @@ def main() -> None:
     parser.add_argument("--runs", type=int, default=5)
     parser.add_argument("--areas", default="10,20,50")
     parser.add_argument("--balance", type=float, default=2.0)
+    parser.add_argument("--feeder", action="append", default=[], help="also this feeder file (repeatable)")
     args = parser.parse_args()
     feeders = [random_radial_feeder(args.buses, seed=1)]
-    if IEEE9500.exists():
-        feeders.append(load_feeder(IEEE9500))
+    for path in [*([IEEE9500] if IEEE9500.exists() else []), *map(Path, args.feeder)]:
+        feeders.append(load_feeder(path))
     print(f"{'feeder':>14} {'buses':>6} {'areas':>5} {'balance':>7} {'median s':>9} {'max s':>7}"
           f" {'min':>5} {'median':>6} {'max':>5} {'max/min':>7}")
     for feeder in feeders:
