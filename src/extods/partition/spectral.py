@@ -29,8 +29,9 @@ Numbering: area 1 holds the source bus; the others are numbered by ascending siz
 n), equal sizes by the BFS order of their root buses.
 
 Large feeders (more than DENSE_EIGEN_LIMIT buses) take the sparse path: ARPACK (``eigsh``,
-shift-invert just below 0) on the sparse L_sym, and both it and k-means run with BLAS limited to
-one thread (on a loaded machine BLAS threads fighting over cores made k-means 3-10x slower).
+shift-invert just below 0) on the sparse L_sym. The eigensolver and k-means run with BLAS limited to
+one thread (on a loaded machine BLAS threads fighting over the cores made IEEE 123 in 5 areas take
+0.4-1.6 s instead of 0.04 s, and k-means at 5000 buses 3-10x slower; the result is the same).
 ``balance`` (a max/min size ratio) then evens the area sizes out by moving boundary subtrees
 between neighbouring areas (rule: ``extods.partition.balance``), and the areas are renumbered.
 """
@@ -85,12 +86,10 @@ def spectral_labels(tree: FeederTree, n_areas: int, *, seed: int = 0, embedding:
         raise ValueError(f"embedding must be 'njw' or 'sklearn' (value {embedding!r})")
     if n_areas >= len(tree.buses):  # one bus per area: the only answer (and ARPACK needs k < n)
         return np.arange(len(tree.buses))
-    if len(tree.buses) > DENSE_EIGEN_LIMIT:
-        from threadpoolctl import threadpool_limits
+    from threadpoolctl import threadpool_limits
 
-        with threadpool_limits(limits=1):
-            return _cluster(tree, n_areas, seed, embedding)
-    return _cluster(tree, n_areas, seed, embedding)
+    with threadpool_limits(limits=1):  # BLAS threads fighting over busy cores made this 10-40x slower
+        return _cluster(tree, n_areas, seed, embedding)
 
 
 def _cluster(tree: FeederTree, n_areas: int, seed: int, embedding: Embedding) -> np.ndarray:
