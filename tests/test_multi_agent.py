@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import math
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -106,3 +108,25 @@ def test_multi_area_process_interoperates_with_single_agents(tmp_path: Path, pro
         assert [(r["pv"], r["phase"]) for r in got] == [(r["pv"], r["phase"]) for r in want]
         for g, w in zip(got, want, strict=True):
             assert math.isclose(float(g["p_kw"]), float(w["p_kw"]), rel_tol=1e-5, abs_tol=1e-5)
+
+
+def test_sigterm_stops_every_agent_of_the_process(tmp_path: Path) -> None:
+    from extods.net.keys import write_area_keys
+
+    write_area_keys(tmp_path / "keys", [1, 2, 3])
+    cmd = [sys.executable, "-m", "extods.cli.agent", "--areas", "1-3", "--coordinator", "127.0.0.1:9",
+           "--key-dir", str(tmp_path / "keys"), "--hello-interval", "0.2"]
+    child = spawn(cmd, name="agents", log_path=tmp_path / "agents.log")
+    try:
+        deadline = time.monotonic() + 60
+        while "contacting the coordinator" not in child.log_text() and time.monotonic() < deadline:
+            assert child.poll() is None, child.log_text()
+            time.sleep(0.05)
+        time.sleep(0.3)  # saying Hello to nobody (the line comes once the SIGTERM handler is in place)
+        child.signal_group(signal.SIGTERM)
+        assert child.wait(30) == 0, child.log_text()
+    finally:
+        child.stop(grace_s=1.0)
+    text = child.log_text()
+    for a in (1, 2, 3):
+        assert f"area {a}: exiting (SIGTERM); 0 registration(s)" in text

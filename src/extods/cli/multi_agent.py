@@ -57,9 +57,12 @@ def main_multi(args: argparse.Namespace) -> int:
 
         sys.setswitchinterval(0.0005)  # as the single agent: the loop gets the GIL back quickly
         areas_txt = ",".join(str(a.area) for a in agents)
-        _say(f"areas {areas_txt} ({len(agents)} agents in one process): contacting the coordinator at "
-             f"{args.coordinator}")
-        reasons = run(serve_agents(agents))
+
+        def started() -> None:
+            _say(f"areas {areas_txt} ({len(agents)} agents in one process): contacting the coordinator at "
+                 f"{args.coordinator}")
+
+        reasons = run(serve_agents(agents, on_started=started))
     except AgentUsageError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2

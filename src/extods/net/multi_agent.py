@@ -14,7 +14,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import signal
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 from extods.net.agent import LiveAgent
 
@@ -44,8 +44,11 @@ def parse_area_list(text: str, *, option: str = "--areas") -> list[int]:
     return sorted(out)
 
 
-async def serve_agents(agents: Sequence[LiveAgent]) -> dict[int, str]:
+async def serve_agents(agents: Sequence[LiveAgent], *, on_started: Callable[[], None] | None = None
+                       ) -> dict[int, str]:
     """Run every agent on this loop until all have ended; area -> the reason it stopped.
+
+    ``on_started`` is called once the SIGTERM handler is in place and the agents are starting.
 
     If one agent fails to start (e.g. the coordinator's name does not resolve), the others are
     stopped and the error is raised.
@@ -59,6 +62,8 @@ async def serve_agents(agents: Sequence[LiveAgent]) -> dict[int, str]:
     with contextlib.suppress(NotImplementedError, RuntimeError):  # not on this platform / not the main thread
         loop.add_signal_handler(signal.SIGTERM, stop_all, "SIGTERM")
     tasks = {asyncio.ensure_future(agent.run()): agent.area for agent in agents}
+    if on_started is not None:
+        on_started()
     try:
         done, _ = await asyncio.wait(tasks, return_when=asyncio.FIRST_EXCEPTION)
         if any(t.exception() is not None for t in done if not t.cancelled()):
