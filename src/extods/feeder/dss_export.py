@@ -16,7 +16,8 @@ import re
 from collections.abc import Mapping
 from pathlib import Path
 
-from extods.feeder.model import PHASE_INDEX, Branch, Feeder, Load
+from extods.feeder.model import PHASE_INDEX, Branch, Feeder, Load, TransformerUnit
+from extods.feeder.phasing import is_floating, leg_voltage_pu, nominal_angles
 
 SQRT3 = math.sqrt(3.0)
 #: The frequency the export writes and converts susceptance (b_us) to capacitance (cmatrix) at.
@@ -28,7 +29,7 @@ SETPOINT_COLUMNS = ("pv", "bus", "phase", "p_kw", "q_kvar")
 
 Setpoints = dict[tuple[str, str], tuple[float, float]]
 
-_NAME_OK = re.compile(r"^[A-Za-z0-9_\-+#@$%:]+$")
+_NAME_OK = re.compile(r"^[A-Za-z0-9_\-+#@$%:()]+$")
 
 
 class DssExportError(ValueError):
@@ -57,13 +58,14 @@ def _check_names(feeder: Feeder) -> None:
         "load": [x.name for x in feeder.loads],
         "capacitor": [x.name for x in feeder.capacitors],
         "pv": [x.name for x in feeder.pvs],
+        "reactor": [x.name for x in feeder.reactors] + [b.name for b in feeder.branches if b.kind == "reactor"],
     }
     for kind, names in groups.items():
         seen.clear()
         for name in names:
             if not _NAME_OK.match(name):
                 raise DssExportError(
-                    f"{kind} {name!r}: OpenDSS names may hold letters, digits and _-+#@$%: only"
+                    f"{kind} {name!r}: OpenDSS names may hold letters, digits and _-+#@$%:() only"
                 )
             if name.lower() in seen:
                 raise DssExportError(f"{kind} {name!r}: same OpenDSS name as {seen[name.lower()]!r} (case-blind)")
@@ -122,17 +124,26 @@ def export_dss(
             out += _line(br)
             if not br.closed:
                 opened.append(br.name)
+    series = [br for br in feeder.branches if br.kind == "reactor"]
+    if series:
+        out += ["", "! series reactors"] + [_series_reactor(br) for br in series]
     out += ["", "! regulators and transformers"]
     controls: list[str] = []
+    to_bus_of = {br.name: br.to_bus for br in feeder.branches}
     for br in feeder.branches:
         if br.kind in ("regulator", "transformer"):
-            for unit, line in _transformer(br, base_kv):
+            if br.mutual is not None and br.transformer is None:
+                continue  # the tertiary's branch: its units are written with their twin
+            tertiary = to_bus_of[br.mutual.branch] if br.mutual is not None else None
+            for unit, line in _transformer(br, base_kv, tertiary):
                 out.append(line)
                 if br.kind == "regulator":
                     controls.append(f"New RegControl.{unit} transformer={unit} winding=2 enabled=no")
     out += ["", "! loads"]
+    angles = nominal_angles(feeder)
+    delta_buses = ungrounded_delta_buses(feeder)
     for load in feeder.loads:
-        out += _load(load, base_kv[load.bus])
+        out += _load(load, base_kv[load.bus], angles, delta_bus=load.bus in delta_buses)
     out += ["", "! capacitors"]
     for cap in feeder.capacitors:
         kv_ll = base_kv[cap.bus]
@@ -148,16 +159,51 @@ def export_dss(
                     f"New Capacitor.{cap.name}_{p} bus1={cap.bus}.{_nodes([p])} phases=1 "
                     f"kvar={_num(q)} kV={_num(kv_ll / SQRT3)}"
                 )
-    out += ["", "! PV units: one single-phase constant-PQ generator per phase"]
+    if feeder.reactors:
+        out += ["", "! shunt reactors (wye, grounded): R + jX per phase to ground"]
+        for rx in feeder.reactors:
+            kv_ln = base_kv[rx.bus] / SQRT3
+            for p, kw, kvar in zip(rx.phases, rx.kw, rx.kvar, strict=True):
+                s_va = complex(kw, kvar) * 1e3
+                if s_va == 0:
+                    continue
+                z = (kv_ln * 1e3) ** 2 / s_va.conjugate()
+                name = rx.name if len(rx.phases) == 1 else f"{rx.name}_{p}"
+                out.append(
+                    f"New Reactor.{name} phases=1 bus1={rx.bus}.{_nodes([p])} R={_num(z.real)} X={_num(z.imag)}"
+                )
+    out += ["", "! PV units: one single-phase constant-PQ generator per phase (three-phase delta on delta systems)"]
+    split_angles = nominal_angles(feeder)
     for pv in feeder.pvs:
         n = len(pv.phases)
+        values: dict[str, tuple[float, float]] = {}
         for p in pv.phases:
             if (pv.name, p) in setpoints:
-                p_kw, q_kvar = setpoints[(pv.name, p)]
+                values[p] = setpoints[(pv.name, p)]
             elif pv_unity:
-                p_kw, q_kvar = pv.kw_available / n, 0.0
-            else:
+                values[p] = (pv.kw_available / n, 0.0)
+        if not values:
+            continue
+        if pv.bus in delta_buses and n == 3 and len(values) == 3:
+            # a delta winding has no ground: a wye generator would inject into the floating neutral
+            out.append(
+                f"New Generator.{pv.name} bus1={pv.bus}.1.2.3 phases=3 conn=delta kV={_num(base_kv[pv.bus])} "
+                f"kW={_num(sum(v[0] for v in values.values()))} kvar={_num(sum(v[1] for v in values.values()))} "
+                f"kva={_num(pv.kva_rating)} model=1 vminpu=0.5 vmaxpu=1.5"
+            )
+            continue
+        if n == 2 and len(values) == 2 and len(set(values.values())) == 1:
+            x, y = pv.phases
+            leg = leg_voltage_pu(split_angles[(pv.bus, x)], split_angles[(pv.bus, y)])
+            if abs(leg - 2.0) < 1e-6:
+                # one 240 V inverter across the two legs of a split-phase secondary (its legs carry equal power)
+                out.append(
+                    f"New Generator.{pv.name} bus1={pv.bus}.{_nodes(pv.phases)} phases=1 "
+                    f"kV={_num(leg * base_kv[pv.bus] / SQRT3)} kW={_num(2 * values[x][0])} "
+                    f"kvar={_num(2 * values[x][1])} kva={_num(pv.kva_rating)} model=1 vminpu=0.5 vmaxpu=1.5"
+                )
                 continue
+        for p, (p_kw, q_kvar) in values.items():
             out.append(
                 f"New Generator.{pv.name}_{p} bus1={pv.bus}.{_nodes([p])} phases=1 "
                 f"kV={_num(base_kv[pv.bus] / SQRT3)} kW={_num(p_kw)} kvar={_num(q_kvar)} "
@@ -179,10 +225,52 @@ def export_dss(
         for b in feeder.buses
         if b.x is not None and b.y is not None
     ]
-    out += ["", "Solve", ""]
+    out += ["", "Set MaxIterations=1000", "Solve", ""]
     master = out_dir / MASTER_NAME
     master.write_text("\n".join(out), encoding="utf-8")
     return master
+
+
+def ungrounded_delta_buses(feeder: Feeder) -> set[str]:
+    """Buses behind a transformer whose to-side winding is delta, through lines and switches (no ground)."""
+    children: dict[str, list[Branch]] = {}
+    for br in feeder.branches:
+        if br.closed:
+            children.setdefault(br.from_bus, []).append(br)
+    stack = [
+        br.to_bus
+        for br in feeder.branches
+        if br.closed and ((br.transformer and br.transformer.conn_to == "delta") or is_floating(br))
+    ]
+    out = set(stack)
+    while stack:
+        for br in children.get(stack.pop(), []):
+            if br.transformer is None and br.coupling is None and br.to_bus not in out:
+                out.add(br.to_bus)
+                stack.append(br.to_bus)
+    return out
+
+
+def _series_reactor(br: Branch) -> str:
+    """A series reactor: ``R``/``X`` per phase when its matrices are diagonal and equal, else a Line.
+
+    (An OpenDSS Reactor given by Rmatrix/Xmatrix does not behave as the series impedance it states.)
+    """
+    nodes = _nodes(br.phases)
+    idx = [PHASE_INDEX[p] for p in br.phases]
+    diag_r = {br.r_ohm[i][i] for i in idx}
+    diag_x = {br.x_ohm[i][i] for i in idx}
+    off = [v for m in (br.r_ohm, br.x_ohm) for i in idx for j in idx if i != j for v in (m[i][j],)]
+    if len(diag_r) == 1 and len(diag_x) == 1 and not any(off):
+        return (
+            f"New Reactor.{br.name} phases={len(br.phases)} bus1={br.from_bus}.{nodes} bus2={br.to_bus}.{nodes} "
+            f"R={_num(diag_r.pop())} X={_num(diag_x.pop())}"
+        )
+    head = f"New Line.{br.name} phases={len(br.phases)} bus1={br.from_bus}.{nodes} bus2={br.to_bus}.{nodes}"
+    zero = [[0.0] * 3 for _ in range(3)]
+    return "! a series reactor with coupled phases: written as a line\n" + _matrix_line(
+        head, br.r_ohm, br.x_ohm, zero, br.phases
+    )
 
 
 def _sequence_form(m: list[list[float]], phases: list[str]) -> tuple[float, float] | None:
@@ -235,7 +323,7 @@ def _matrix_line(
     )
 
 
-def _transformer(br: Branch, base_kv: Mapping[str, float]) -> list[tuple[str, str]]:
+def _transformer(br: Branch, base_kv: Mapping[str, float], tertiary: str | None = None) -> list[tuple[str, str]]:
     """(unit name, DSS line) of each OpenDSS transformer written for ``br``.
 
     One n-phase transformer if all phases share a tap, else one single-phase unit per phase (wye-wye only;
@@ -256,6 +344,8 @@ def _transformer(br: Branch, base_kv: Mapping[str, float]) -> list[tuple[str, st
             f"%rs=[{_num(r_percent / 2)} {_num(r_percent / 2)}] xhl={_num(x_percent)} {fixed}"
         )
 
+    if xf is not None and xf.units:
+        return [_unit(br, u, tertiary) for u in xf.units]
     if xf is None:
         # no nameplate: single-phase wye units at the bus base voltages, impedance from r_ohm / x_ohm
         kva_unit = 1000.0
@@ -291,39 +381,88 @@ def _transformer(br: Branch, base_kv: Mapping[str, float]) -> list[tuple[str, st
     ]
 
 
+def _unit(br: Branch, unit: TransformerUnit, tertiary: str | None) -> tuple[str, str]:
+    """An OpenDSS transformer unit exactly as the importer read it (nodes, connections, windings, taps)."""
+    bus = {"from": br.from_bus, "to": br.to_bus, "tertiary": tertiary}
+    if tertiary is None and any(w.end == "tertiary" for w in unit.windings):
+        raise DssExportError(f"branch {br.name!r}: unit {unit.name!r} has a tertiary winding but no mutual branch")
+    buses = " ".join(f"{bus[w.end]}.{'.'.join(str(n) for n in w.nodes)}" for w in unit.windings)
+    neutrals = "".join(
+        f" wdg={i} rneut={_num(w.rneut_ohm)} xneut={_num(w.xneut_ohm or 0.0)}"
+        for i, w in enumerate(unit.windings, start=1)
+        if w.rneut_ohm is not None
+    )
+    x_names = ("xhl",) if len(unit.windings) == 2 else ("xhl", "xht", "xlt")
+    reactances = " ".join(f"{k}={_num(v)}" for k, v in zip(x_names, unit.x_percent, strict=True))
+
+    def listed(values: list[float]) -> str:
+        return "[" + " ".join(_num(v) for v in values) + "]"
+
+    return unit.name, (
+        f"New Transformer.{unit.name} phases={unit.phases} windings={len(unit.windings)} buses=[{buses}] "
+        f"conns=[{' '.join(w.conn for w in unit.windings)}] kvs={listed([w.kv for w in unit.windings])} "
+        f"kvas={listed([w.kva for w in unit.windings])} %rs={listed([w.r_percent for w in unit.windings])} "
+        f"taps={listed([w.tap for w in unit.windings])} {reactances} maxtap=1.5 mintap=0.5 %noloadloss=0 %imag=0 "
+        f"ppm_antifloat={_num(unit.ppm_antifloat)}{neutrals}"
+    )
+
+
 _MODEL_CODE = {"constant_power": 1, "constant_impedance": 2, "constant_current": 5}
 _LEG_NODES = {("a", "b"): "1.2", ("b", "c"): "2.3", ("c", "a"): "3.1", ("a", "c"): "1.3"}
 
 
-def _load(load: Load, kv_ll: float) -> list[str]:
+def _load(
+    load: Load, kv_ll: float, angles: Mapping[tuple[str, str], float] | None = None, *, delta_bus: bool = False
+) -> list[str]:
     """One OpenDSS load if every phase (leg) has the same power, else one single-phase load per entry."""
     model = _MODEL_CODE[load.model]
+    limits = "".join(
+        f" {key}={_num(v)}" for key, v in (("vminpu", load.vmin_pu), ("vmaxpu", load.vmax_pu)) if v is not None
+    )
     n = len(load.phases)
     uniform = len(set(zip(load.kw, load.kvar, strict=True))) == 1
+    if load.connection == "wye" and load.model == "constant_power" and all(kw < 0 for kw in load.kw):
+        # a fixed injection (an imported generator or storage unit): written as the constant-PQ generators it
+        # is; OpenDSS converges badly with negative-power loads, whose admittance goes into the Y matrix
+        if delta_bus and n == 3:
+            # an ungrounded delta system has no ground to inject into: one balanced three-phase delta unit
+            return [
+                f"New Generator.{load.name} bus1={load.bus}.1.2.3 phases=3 conn=delta kV={_num(kv_ll)} "
+                f"kW={_num(-sum(load.kw))} kvar={_num(-sum(load.kvar))} model=1{limits}"
+            ]
+        return [
+            f"New Generator.{load.name}_{p} bus1={load.bus}.{_nodes([p])} phases=1 kV={_num(kv_ll / SQRT3)} "
+            f"kW={_num(-kw)} kvar={_num(-kvar)} model=1{limits}"
+            for p, kw, kvar in zip(load.phases, load.kw, load.kvar, strict=True)
+        ]
     if load.connection == "wye":
         if uniform:
             kv = kv_ll if n > 1 else kv_ll / SQRT3
             return [
                 f"New Load.{load.name} bus1={load.bus}.{_nodes(load.phases)} phases={n} conn=wye "
-                f"model={model} kV={_num(kv)} kW={_num(sum(load.kw))} kvar={_num(sum(load.kvar))}"
+                f"model={model} kV={_num(kv)} kW={_num(sum(load.kw))} kvar={_num(sum(load.kvar))}{limits}"
             ]
         return [
             f"New Load.{load.name}_{p} bus1={load.bus}.{_nodes([p])} phases=1 conn=wye model={model} "
-            f"kV={_num(kv_ll / SQRT3)} kW={_num(kw)} kvar={_num(kvar)}"
+            f"kV={_num(kv_ll / SQRT3)} kW={_num(kw)} kvar={_num(kvar)}{limits}"
             for p, kw, kvar in zip(load.phases, load.kw, load.kvar, strict=True)
         ]
     if n == 3 and uniform:
         return [
             f"New Load.{load.name} bus1={load.bus}.1.2.3 phases=3 conn=delta model={model} "
-            f"kV={_num(kv_ll)} kW={_num(sum(load.kw))} kvar={_num(sum(load.kvar))}"
+            f"kV={_num(kv_ll)} kW={_num(sum(load.kw))} kvar={_num(sum(load.kvar))}{limits}"
         ]
     legs = load.legs()
     lines = []
     for leg, kw, kvar in zip(legs, load.kw, load.kvar, strict=True):
         name = load.name if len(legs) == 1 else f"{load.name}_{''.join(leg)}"
+        # the leg's voltage at 1 pu: kv_ll on a three-phase bus, twice the phase voltage on a split-phase one
+        kv = kv_ll
+        if angles is not None:
+            kv = leg_voltage_pu(angles[(load.bus, leg[0])], angles[(load.bus, leg[1])]) * kv_ll / SQRT3
         lines.append(
             f"New Load.{name} bus1={load.bus}.{_LEG_NODES[tuple(leg)]} phases=1 conn=delta model={model} "
-            f"kV={_num(kv_ll)} kW={_num(kw)} kvar={_num(kvar)}"
+            f"kV={_num(kv)} kW={_num(kw)} kvar={_num(kvar)}{limits}"
         )
     return lines
 

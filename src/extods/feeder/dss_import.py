@@ -28,7 +28,17 @@ import networkx as nx
 import numpy as np
 from pydantic import ValidationError
 
+from extods.feeder.dss_script import run_snapshot
 from extods.feeder.dss_solve import MAX_CONTROL_ITER, dss_call, dss_engine
+from extods.feeder.dss_transformers import (
+    CoupledBank,
+    bank_name,
+    coupled_branch,
+    is_plain,
+    merge_banks,
+    read_unit,
+    tertiary_name,
+)
 from extods.feeder.model import (
     PHASE_INDEX,
     PHASES,
@@ -38,6 +48,7 @@ from extods.feeder.model import (
     Feeder,
     Load,
     PVUnit,
+    Reactor,
     Source,
     TransformerData,
 )
@@ -49,6 +60,8 @@ SQRT3 = math.sqrt(3.0)
 _PASSIVE_CLASSES = {"energymeter", "monitor", "sensor", "fuse", "recloser", "relay", "swtcontrol", "capcontrol"}
 # Controls of PV units and storage: their effect is not carried over (exported PVs run at fixed setpoints).
 _DROPPED_CONTROLS = {"invcontrol", "expcontrol", "storagecontroller", "gendispatcher", "upfccontrol"}
+#: OpenDSS Generator models dispatched like PV units: constant kW/kvar (1), current-limited inverter (7)
+DISPATCHABLE_GENERATOR_MODELS = {1, 7}
 _LOAD_MODELS = {1: "constant_power", 2: "constant_impedance", 5: "constant_current"}
 _LOAD_EXPONENT = {"constant_power": 0, "constant_current": 1, "constant_impedance": 2}
 
@@ -97,6 +110,7 @@ class _RawBranch:
     unit_phases: int = 0  # phases of the OpenDSS transformer object(s)
     taps: dict[str, float] = field(default_factory=dict)  # per phase: winding-2 tap / winding-1 tap
     members: list[str] = field(default_factory=list)
+    coupled: CoupledBank | None = None  # a transformer held as an admittance (dss_transformers)
 
 
 @dataclass
@@ -114,6 +128,8 @@ class _Raw:
     loads: list[Load] = field(default_factory=list)
     capacitors: list[Capacitor] = field(default_factory=list)
     pvs: list[PVUnit] = field(default_factory=list)
+    reactors: list[Reactor] = field(default_factory=list)
+    coupled: list[CoupledBank] = field(default_factory=list)
 
 
 def _bus_of(spec: str) -> str:
@@ -167,7 +183,14 @@ def _read_engine(dss: Any, master: Path, open_switches: Sequence[str], bus_coord
     def run(cmd: str) -> None:
         dss_call(fail, lambda: dss.Text.Command(cmd))
 
-    run(f'Compile "{master.resolve()}"')
+    script = run_snapshot(dss, master, run)
+    if script.study is not None:
+        warnings.warn(
+            f"{master}: the snapshot is the state before {script.study!r}; that study and the "
+            f"{len(script.skipped)} command(s) from there on are not run",
+            DssImportWarning,
+            stacklevel=3,
+        )
     if dss.Circuit.NumBuses() == 0:
         raise DssImportError(f"{master}: defines no circuit")
     if bus_coords is not None:
@@ -230,12 +253,19 @@ def _read_element(reader: _Reader, cls: str, elem: str, regulated: bool) -> None
         reader.line(elem)
     elif cls == "transformer":
         reader.transformer(elem, regulated)
+        reader.magnetizing(elem)
     elif cls == "load":
         reader.load(elem)
     elif cls == "capacitor":
         reader.capacitor(elem)
-    elif cls in ("pvsystem", "generator"):
+    elif cls == "reactor":
+        reader.reactor(elem)
+    elif cls == "pvsystem":
         reader.pv(cls, elem)
+    elif cls == "generator":
+        reader.generator(elem)
+    elif cls == "storage":
+        reader.fixed_injection(cls, elem, "storage is not dispatched by the OPF")
     elif cls in _PASSIVE_CLASSES:
         return
     elif cls in _DROPPED_CONTROLS:
@@ -277,17 +307,24 @@ class _Reader:
         if self.raw.source_bus:
             raise self.error(element, f"a second source (after the one at {self.raw.source_bus!r})")
         dss.Vsources.Name(elem)
-        if dss.Vsources.Phases() != 3:
-            raise self.error(element, f"has {dss.Vsources.Phases()} phases; the source must be three-phase")
+        nph = dss.Vsources.Phases()
         terms = _terminals(dss)
         if len(terms) > 1 and any(terms[1]):
             raise self.error(element, "its second terminal is not grounded")
         bus = _bus_of(dss.CktElement.BusNames()[0])
-        kv_ll = self.raw.bus_kv_ln.get(bus, 0.0) * SQRT3
-        if kv_ll <= 0:
+        kv_ln = self.raw.bus_kv_ln.get(bus, 0.0)
+        if kv_ln <= 0:
             raise self.error(element, f"bus {bus!r} has no base voltage (Set VoltageBases / CalcVoltageBases)")
         self.raw.source_bus = bus
-        self.raw.source_v_pu = _sig(dss.Vsources.PU() * dss.Vsources.BasekV() / kv_ll)
+        if nph == 3:
+            self.raw.source_v_pu = _sig(dss.Vsources.PU() * dss.Vsources.BasekV() / (kv_ln * SQRT3))
+            return
+        # a one- or two-phase source: BasekV is the voltage across one phase (OpenDSS); only its phases live
+        conductors = self.phase_nodes(element, terms[0][:nph])
+        self.raw.bus_phases[bus] = sorted(conductors, key=PHASE_INDEX.__getitem__)
+        kv_phase = dss.Vsources.BasekV() if nph == 1 else dss.Vsources.BasekV() / SQRT3
+        self.raw.source_v_pu = _sig(dss.Vsources.PU() * kv_phase / kv_ln)
+        self.warn(element, f"a {nph}-phase source: bus {bus!r} has phases {self.raw.bus_phases[bus]} only")
 
     # -- lines ---------------------------------------------------------------------------------------
     def line(self, elem: str) -> None:
@@ -327,7 +364,8 @@ class _Reader:
         try:
             z = np.linalg.inv(-y12)
         except np.linalg.LinAlgError:
-            raise self.error(f"line.{br.name}", "has a singular series admittance") from None
+            cls = "reactor" if br.kind == "reactor" else "line"
+            raise self.error(f"{cls}.{br.name}", "has a singular series admittance") from None
         idx = [PHASE_INDEX[p] for p in br.members]
         br.z_ohm = np.zeros((3, 3), dtype=complex)
         br.z_ohm[np.ix_(idx, idx)] = z
@@ -353,6 +391,11 @@ class _Reader:
         dss = self.dss
         element = f"transformer.{elem}"
         dss.Transformers.Name(elem)
+        if not is_plain(dss, _terminals(dss)):
+            if regulated:
+                raise self.error(element, "a RegControl on a transformer other than wye-wye is not supported")
+            self.raw.coupled.append(read_unit(dss, elem, lambda msg: self.error(element, msg)))
+            return
         nw = dss.Transformers.NumWindings()
         if nw != 2:
             raise self.error(element, f"has {nw} windings; only two-winding transformers are supported")
@@ -402,6 +445,14 @@ class _Reader:
 
     # -- loads ---------------------------------------------------------------------------------------
     def load(self, elem: str) -> None:
+        """A load as the engine connects it: each leg between two nodes; a leg to node 0 is phase to ground.
+
+        OpenDSS puts kW / phases on each leg (phase to neutral for wye, phase to next phase for delta,
+        leg voltage rated at kV for one-phase and delta loads, kV / sqrt3 for multi-phase wye). A leg whose
+        other end is node 0 (a one-phase delta load given one node, a wye on bus.1.0) is a wye leg; a leg
+        between two phases is a delta leg; wye legs form one Load, delta legs a delta Load each (all three
+        legs of a bus together: one three-leg delta Load).
+        """
         dss = self.dss
         element = f"load.{elem}"
         dss.Loads.Name(elem)
@@ -414,39 +465,98 @@ class _Reader:
         if model is None:
             model = "constant_power"
             self.warn(element, f"load model {code} is imported as constant_power (nearest supported model)")
-        if not delta and len(nodes) > nph and nodes[nph] != 0:
-            if nph == 1 and 1 <= nodes[1] <= 3:
-                delta = True  # a single-phase load between two phases
-            else:
-                raise self.error(element, f"wye load with its neutral on node {nodes[nph]}, not grounded")
         if delta:
             if nph == 2:
                 raise self.error(element, "two-phase delta loads are not supported")
-            legs = 1 if nph == 1 else 3
-            conductors = self.phase_nodes(element, nodes[: 2 if nph == 1 else 3])
+            pairs = [(nodes[0], nodes[1])] if nph == 1 else [(nodes[i], nodes[(i + 1) % 3]) for i in range(3)]
             v_rated_kv = kv
         else:
-            legs = nph
-            conductors = self.phase_nodes(element, nodes[:nph])
+            neutral = nodes[nph] if len(nodes) > nph else 0
+            pairs = [(nodes[i], neutral) for i in range(nph)]
             v_rated_kv = kv if nph == 1 else kv / SQRT3
         bus = _bus_of(dss.CktElement.BusNames()[0])
-        v_base_kv = self.raw.bus_kv_ln.get(bus, 0.0) * (SQRT3 if delta else 1.0)
-        if v_base_kv <= 0:
+        kv_ln = self.raw.bus_kv_ln.get(bus, 0.0)
+        if kv_ln <= 0:
             raise self.error(element, f"bus {bus!r} has no base voltage")
-        scale = (v_base_kv / v_rated_kv) ** _LOAD_EXPONENT[model] * dss.Solution.LoadMult()
-        kw = _sig(dss.Loads.kW() * scale / legs)
-        kvar = _sig(dss.Loads.kvar() * scale / legs)
-        self.raw.loads.append(
-            Load(
-                name=elem,
-                bus=bus,
-                phases=sorted(conductors, key=PHASE_INDEX.__getitem__),
-                connection="delta" if delta else "wye",
-                kw=[kw] * legs,
-                kvar=[kvar] * legs,
-                model=model,
+        kw_leg = dss.Loads.kW() * dss.Solution.LoadMult() / nph
+        kvar_leg = dss.Loads.kvar() * dss.Solution.LoadMult() / nph
+        vmin, vmax = float(dss.Loads.Vminpu()), float(dss.Loads.Vmaxpu())
+        leg_model: dict[str, str] = {}
+
+        def at_base(conn: str, v_base_kv: float) -> tuple[float, float]:
+            """Leg power at the bus base voltage; a leg whose base is outside [vmin, vmax] of its rating is
+            run by OpenDSS as the constant impedance it has at that limit."""
+            ratio = v_base_kv / v_rated_kv
+            leg_model[conn] = model
+            scale = ratio ** _LOAD_EXPONENT[model]
+            if model != "constant_impedance" and not vmin <= ratio <= vmax:
+                limit = vmin if ratio < vmin else vmax
+                leg_model[conn] = "constant_impedance"
+                scale = (ratio / limit) ** 2 * limit ** _LOAD_EXPONENT[model]
+            return _sig(kw_leg * scale), _sig(kvar_leg * scale)
+
+        wye: dict[str, tuple[float, float]] = {}
+        legs: list[tuple[str, str, float, float]] = []
+        for x, y in pairs:
+            if x == y:
+                self.warn(element, f"a leg connects node {x} to itself and draws nothing")
+                continue
+            if max(x, y) > 3:
+                raise self.error(element, f"has its neutral on node {max(x, y)}, not grounded (a floating neutral)")
+            if x != 0 and y != 0:
+                a, b = self.phase_nodes(element, [x, y])
+                legs.append((a, b, *at_base("delta", kv_ln * self.leg_factor(bus, x, y))))
+            else:
+                (p,) = self.phase_nodes(element, [x or y])
+                if p in wye:
+                    raise self.error(element, f"connects phase node {x or y} to ground twice")
+                wye[p] = at_base("wye", kv_ln)
+        if any(m != model for m in leg_model.values()):
+            self.warn(element, f"legs rated {v_rated_kv:g} kV sit outside vminpu/vmaxpu at the bus base voltage: "
+                      "imported as the constant impedance OpenDSS runs them as")
+        groups: list[tuple[str, list[str], list[float], list[float]]] = []
+        if wye:
+            phases = sorted(wye, key=PHASE_INDEX.__getitem__)
+            groups.append(("wye", phases, [wye[p][0] for p in phases], [wye[p][1] for p in phases]))
+        canonical = {frozenset(pair): pair for pair in (("a", "b"), ("b", "c"), ("c", "a"))}
+        by_leg = {canonical[frozenset((a, b))]: (kw, kvar) for a, b, kw, kvar in legs}
+        if len(by_leg) != len(legs):
+            raise self.error(element, "connects the same pair of phases twice")
+        if len(by_leg) == 3:
+            order = [("a", "b"), ("b", "c"), ("c", "a")]
+            groups.append(("delta", ["a", "b", "c"], [by_leg[g][0] for g in order], [by_leg[g][1] for g in order]))
+        else:
+            for (a, b), (kw, kvar) in by_leg.items():
+                groups.append(("delta", sorted((a, b), key=PHASE_INDEX.__getitem__), [kw], [kvar]))
+        for conn, phases, kw, kvar in groups:
+            suffix = "" if len(groups) == 1 else ("_" + ("y" if conn == "wye" else "".join(phases)))
+            self.raw.loads.append(
+                Load(
+                    name=elem + suffix,
+                    bus=bus,
+                    phases=phases,  # type: ignore[arg-type]
+                    connection=conn,  # type: ignore[arg-type]
+                    kw=kw,
+                    kvar=kvar,
+                    model=leg_model[conn],  # type: ignore[arg-type]
+                    vmin_pu=None if math.isclose(vmin, 0.95) else _sig(vmin),
+                    vmax_pu=None if math.isclose(vmax, 1.05) else _sig(vmax),
+                )
             )
-        )
+
+    def leg_factor(self, bus: str, x: int, y: int) -> float:
+        """|V_x - V_y| / |V| of two phase nodes at the angles OpenDSS solved: sqrt3 on a three-phase bus, 2 on
+        the two legs of a split-phase (centre-tapped) secondary."""
+        dss = self.dss
+        active = dss.CktElement.Name()
+        dss.Circuit.SetActiveBus(bus)
+        mag_ang = dss.Bus.puVmagAngle()
+        angle = {n: math.radians(mag_ang[2 * i + 1]) for i, n in enumerate(dss.Bus.Nodes())}
+        dss.Circuit.SetActiveElement(active)
+        if x not in angle or y not in angle or all(n in angle for n in (1, 2, 3)):
+            return SQRT3  # a leg of a three-phase bus (its solved angles may be bent by a floating neutral)
+        factor = abs(complex(math.cos(angle[x]), math.sin(angle[x])) - complex(math.cos(angle[y]), math.sin(angle[y])))
+        return SQRT3 if abs(factor - SQRT3) <= abs(factor - 2.0) else 2.0
 
     # -- capacitors ----------------------------------------------------------------------------------
     def capacitor(self, elem: str) -> None:
@@ -475,6 +585,113 @@ class _Reader:
         self.raw.capacitors.append(
             Capacitor(name=elem, bus=bus, phases=phases, kvar=[kvar_by_phase[p] for p in phases])
         )
+
+    def query(self, prop: str) -> str:
+        self.dss.Text.Command(f"? {prop}")
+        return str(self.dss.Text.Result())
+
+    def magnetizing(self, elem: str) -> None:
+        """A transformer's no-load loss and magnetizing current: a shunt Reactor ``<name>_mag`` at winding 2.
+
+        OpenDSS connects this shunt at the second winding's terminals (the tests pin that down against the
+        engine); the transformer itself is then written with ``%noloadloss=0 %imag=0``. A phase-to-phase
+        (delta) winding's shunt is taken as its wye equivalent at balanced voltages.
+        """
+        dss = self.dss
+        element = f"transformer.{elem}"
+        try:
+            imag = float(self.query(f"{element}.%imag"))
+            nll = float(self.query(f"{element}.%noloadloss"))
+        except ValueError:
+            return
+        if imag <= 0 and nll <= 0:
+            return
+        dss.Circuit.SetActiveElement(element)
+        dss.Transformers.Name(elem)
+        dss.Transformers.Wdg(1)
+        kva = float(dss.Transformers.kVA())
+        dss.Transformers.Wdg(2)
+        kv = float(dss.Transformers.kV())
+        delta = bool(dss.Transformers.IsDelta())
+        nph = dss.CktElement.NumPhases()
+        nodes = _terminals(dss)[1]
+        between_phases = delta or (nph == 1 and len(nodes) > 1 and 1 <= nodes[1] <= 3)
+        phase_nodes = nodes[:2] if (nph == 1 and between_phases) else nodes[:nph]
+        if any(not 1 <= n <= 3 for n in phase_nodes):
+            self.warn(element, f"its magnetizing branch on nodes {phase_nodes} is left out")
+            return
+        bus = _bus_of(dss.CktElement.BusNames()[1])
+        kv_ln = self.raw.bus_kv_ln.get(bus, 0.0)
+        if kv_ln <= 0:
+            return
+        v_rated = kv if (nph == 1 or between_phases) else kv / SQRT3
+        v_base = kv_ln * (SQRT3 if between_phases else 1.0)
+        s_phase = complex(nll, imag) / 100.0 * kva / len(phase_nodes) * (v_base / v_rated) ** 2
+        phases = sorted(self.phase_nodes(element, phase_nodes), key=PHASE_INDEX.__getitem__)
+        self.raw.reactors.append(
+            Reactor(
+                name=f"{elem}_mag",
+                bus=bus,
+                phases=phases,
+                kw=[_sig(s_phase.real)] * len(phases),
+                kvar=[_sig(s_phase.imag)] * len(phases),
+            )
+        )
+
+    # -- reactors -------------------------------------------------------------------------------------
+    def reactor(self, elem: str) -> None:
+        """A series reactor (two buses) is a branch of kind reactor; a shunt one (bus2 ground) a Reactor."""
+        dss = self.dss
+        element = f"reactor.{elem}"
+        nph = dss.CktElement.NumPhases()
+        terms = _terminals(dss)
+        t1 = terms[0]
+        t2 = terms[1] if len(terms) > 1 else [0] * len(t1)
+        buses = [_bus_of(b) for b in dss.CktElement.BusNames()]
+        dss.Reactors.Name(elem)
+        if dss.Reactors.IsDelta():
+            raise self.error(element, "a shunt reactor connected phase to phase (delta) is not supported")
+        if not any(t2[:nph]):
+            bus = buses[0]
+            v_ln = self.raw.bus_kv_ln.get(bus, 0.0) * 1e3
+            if v_ln <= 0:
+                raise self.error(element, f"bus {bus!r} has no base voltage")
+            if any(t1[nph:]) or len(set(t1[:nph])) != nph:
+                raise self.error(element, "a shunt reactor connected phase to phase (delta) is not supported")
+            conductors = self.phase_nodes(element, t1[:nph])
+            y11 = _yprim(dss)[:nph, :nph]
+            angle = {"a": 0.0, "b": -2 * math.pi / 3, "c": 2 * math.pi / 3}
+            v = np.array([v_ln * np.exp(1j * angle[p]) for p in conductors])
+            s = v * np.conj(y11 @ v) / 1e3  # kVA drawn per phase at balanced base voltage
+            by_phase = {p: s[i] for i, p in enumerate(conductors)}
+            phases = sorted(conductors, key=PHASE_INDEX.__getitem__)
+            self.raw.reactors.append(
+                Reactor(
+                    name=elem,
+                    bus=bus,
+                    phases=phases,
+                    kw=[_sig(float(by_phase[p].real)) + 0.0 for p in phases],
+                    kvar=[_sig(float(by_phase[p].imag)) + 0.0 for p in phases],
+                )
+            )
+            return
+        if len(t1) != nph or t1 != t2:
+            raise self.error(element, f"a series reactor from nodes {t1} to nodes {t2} is not supported")
+        if buses[0] == buses[1]:
+            raise self.error(element, f"starts and ends at bus {buses[0]!r}")
+        conductors = self.phase_nodes(element, t1)
+        br = _RawBranch(
+            name=elem,
+            bus1=buses[0],
+            bus2=buses[1],
+            phases=sorted(conductors, key=PHASE_INDEX.__getitem__),
+            kind="reactor",
+            members=conductors,
+        )
+        if any(dss.CktElement.IsOpen(t, 0) for t in (1, 2)):
+            raise self.error(element, "has an open terminal")
+        self.set_line_matrices(br)
+        self.raw.branches.append(br)
 
     # -- PV systems and generators -------------------------------------------------------------------
     def pv(self, cls: str, elem: str) -> None:
@@ -507,6 +724,61 @@ class _Reader:
                 phases=phases,
                 kva_rating=_sig(kva),
                 kw_available=_sig(max(kw_avail, 0.0)),
+            )
+        )
+
+
+    def generator(self, elem: str) -> None:
+        """Constant-PQ (model 1) and current-limited inverter (model 7) units are dispatchable PV-like units;
+        other models (voltage-regulating, constant impedance, ...) keep their solved output as a fixed injection.
+        """
+        dss = self.dss
+        dss.Generators.Name(elem)
+        model = int(dss.Generators.Model())
+        kw = float(dss.Generators.kW()) * float(dss.Solution.GenMult())
+        element = f"generator.{elem}"
+        if model == 6:
+            raise self.error(element, "model 6 is a user-written model (DLL): its behaviour cannot be represented")
+        if kw <= 0:
+            self.warn(element, "produces 0 kW in the snapshot: left out (no PV unit, no injection)")
+            return
+        if model in DISPATCHABLE_GENERATOR_MODELS:
+            self.pv("generator", elem)
+            self.warn(element, f"generator model {model} imported as a dispatchable PV-like unit ({kw:g} kW available)")
+            return
+        self.fixed_injection("generator", elem, f"generator model {model} cannot be dispatched like a PV unit")
+
+    def fixed_injection(self, cls: str, elem: str, why: str) -> None:
+        """The element's solved output per phase as a constant-power (negative) load named ``<cls>_<elem>``."""
+        dss = self.dss
+        element = f"{cls}.{elem}"
+        dss.Circuit.SetActiveElement(element)
+        nc = dss.CktElement.NumConductors()
+        nodes = _terminals(dss)[0]
+        powers = np.asarray(dss.CktElement.Powers(), dtype=float)[: 2 * nc]
+        by_phase: dict[str, complex] = {}
+        for k, node in enumerate(nodes):
+            if 1 <= node <= 3:
+                p = PHASES[node - 1]
+                by_phase[p] = by_phase.get(p, 0j) + complex(powers[2 * k], powers[2 * k + 1])
+        phases = sorted(by_phase, key=PHASE_INDEX.__getitem__)
+        if not phases:
+            raise self.error(element, f"connects to nodes {nodes}: no phase node")
+        total = sum(by_phase.values())
+        self.warn(element, f"{why}: imported as a fixed injection of {-total.real:.6g} kW, {-total.imag:.6g} kvar")
+        if abs(total) == 0:
+            return
+        self.raw.loads.append(
+            Load(
+                name=f"{cls}_{elem}",
+                bus=_bus_of(dss.CktElement.BusNames()[0]),
+                phases=phases,  # type: ignore[arg-type]
+                connection="wye",
+                kw=[_sig(by_phase[p].real) + 0.0 for p in phases],
+                kvar=[_sig(by_phase[p].imag) + 0.0 for p in phases],
+                model="constant_power",
+                vmin_pu=0.5,
+                vmax_pu=1.5,
             )
         )
 
@@ -581,6 +853,51 @@ def _merge_banks(raw: _Raw) -> list[_RawBranch]:
     return out
 
 
+def _merge_phase_lines(branches: list[_RawBranch]) -> list[_RawBranch]:
+    """Closed lines (or switches) of disjoint phases between one bus pair become one multi-phase line.
+
+    Models often run a capacitor's or a switch's phases as one single-phase line each (``cap_1a``,
+    ``cap_1b``, ``cap_1c``); electrically that is one branch with a block-diagonal impedance.
+    """
+    groups: dict[tuple[str, str, str], list[_RawBranch]] = {}
+    out: list[_RawBranch] = []
+    for br in branches:
+        if br.w1 is None and br.closed and br.kind in ("line", "switch") and br.z_ohm is not None:
+            a, b = sorted((br.bus1, br.bus2))
+            groups.setdefault((a, b, br.kind), []).append(br)
+        else:
+            out.append(br)
+    taken = {br.name for br in branches}
+    for units in groups.values():
+        phases = [p for u in units for p in u.phases]
+        if len(units) == 1 or len(set(phases)) != len(phases):
+            out.extend(units)  # one line, or overlapping phases (a true loop, named by _check_parallel)
+            continue
+        first = units[0]
+        z = np.zeros((3, 3), dtype=complex)
+        b_s = np.zeros((3, 3))
+        for u in units:
+            z += u.z_ohm  # type: ignore[operator]
+            b_s += u.b_s  # type: ignore[operator]
+        name = _common_name([u.name for u in units])
+        if name in taken:
+            name = "+".join(u.name for u in units)
+        taken.add(name)
+        out.append(
+            _RawBranch(
+                name=name,
+                bus1=first.bus1,
+                bus2=first.bus2,
+                phases=sorted(phases, key=PHASE_INDEX.__getitem__),
+                kind=first.kind,
+                z_ohm=z,
+                b_s=b_s,
+                members=[u.name for u in units],
+            )
+        )
+    return out
+
+
 def _check_parallel(raw: _Raw, branches: list[_RawBranch]) -> None:
     seen: dict[frozenset[str], str] = {}
     for br in branches:
@@ -596,7 +913,13 @@ def _check_parallel(raw: _Raw, branches: list[_RawBranch]) -> None:
 
 
 def _build(raw: _Raw, name: str) -> Feeder:
-    branches = _merge_banks(raw)
+    branches = _merge_phase_lines(_merge_banks(raw))
+    for bank in merge_banks(raw.coupled, _common_name):
+        for bus2, branch_name in zip(bank.buses[1:], (bank_name(bank), tertiary_name(bank)), strict=False):
+            branches.append(
+                _RawBranch(name=branch_name, bus1=bank.buses[0], bus2=bus2, phases=[], kind="transformer",
+                           coupled=bank, members=bank.names)
+            )
     _check_parallel(raw, branches)
     graph = nx.Graph()
     graph.add_nodes_from(raw.bus_phases)
@@ -620,7 +943,9 @@ def _build(raw: _Raw, name: str) -> Feeder:
     islanded = [b for b in raw.bus_phases if b not in energized]
     if islanded:
         dropped = [br.name for br in branches if br.bus1 not in energized or br.bus2 not in energized]
-        dropped += [el.name for el in (*raw.loads, *raw.capacitors, *raw.pvs) if el.bus not in energized]
+        dropped += [
+            el.name for el in (*raw.loads, *raw.capacitors, *raw.pvs, *raw.reactors) if el.bus not in energized
+        ]
         warnings.warn(
             f"{raw.master}: dropped {len(islanded)} islanded bus(es) {', '.join(islanded)} and their elements "
             f"{', '.join(dropped) or '(none)'}",
@@ -671,6 +996,7 @@ def _build(raw: _Raw, name: str) -> Feeder:
         "loads": [el for el in raw.loads if el.bus in energized],
         "capacitors": [el for el in raw.capacitors if el.bus in energized],
         "pvs": [el for el in raw.pvs if el.bus in energized],
+        "reactors": [el for el in raw.reactors if el.bus in energized],
     }
     try:
         return Feeder(**feeder_data)
@@ -682,6 +1008,10 @@ def _build(raw: _Raw, name: str) -> Feeder:
 def _to_branch(raw: _Raw, br: _RawBranch, forward: bool) -> Branch:
     """The format's Branch for ``br``, oriented bus1 -> bus2 if ``forward`` else bus2 -> bus1."""
     from_bus, to_bus = (br.bus1, br.bus2) if forward else (br.bus2, br.bus1)
+    if br.coupled is not None:
+        names = ", ".join(f"transformer.{n}" for n in br.coupled.names[-len(br.coupled.units):])
+        return coupled_branch(br.coupled, from_bus, to_bus, raw.bus_kv_ln,
+                              lambda msg: DssImportError(f"{raw.master}: {names}: {msg}"))
     if br.w1 is None:  # line or switch
         assert br.z_ohm is not None and br.b_s is not None
         b_us = br.b_s * 1e6

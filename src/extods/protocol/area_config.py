@@ -53,6 +53,7 @@ def subfeeder(feeder: Feeder, spec: AreaSpec) -> Feeder:
         loads=[x for x in feeder.loads if x.bus in owned],
         capacitors=[x for x in feeder.capacitors if x.bus in owned],
         pvs=[x for x in feeder.pvs if x.bus in owned],
+        reactors=[x for x in feeder.reactors if x.bus in owned],
     )
 
 
@@ -60,14 +61,29 @@ def build_payload(feeder: Feeder, spec: AreaSpec, *, rho: float, limits: Voltage
                   pv_phases: Sequence[tuple[str, str]] | None = None) -> bytes:
     """The msgpack payload of area ``spec.area``'s configuration message.
 
+    ``losses`` carries the whole feeder's base-case loss terms of the area's branches (the agent holds
+    only its part of the feeder and could not compute them): ``[branch, phase, p, q, dv2]`` rows in pu.
     ``pv_phases`` pins the PV-phase order of LocalUpdate.pv and FinalSetpoints (default: the feeder's
     ``pv_phase_order`` of the area's buses); the agent refuses a configuration its model disagrees with.
     """
+    from extods.model.lindist import loss_terms, nominal_phasors
+
     pinned = feeder.pv_phase_order(spec.buses) if pv_phases is None else tuple(pv_phases)
+    sub = subfeeder(feeder, spec)
+    names = {b.name for b in sub.branches}
+    losses = [[br, ph, v[0].real, v[0].imag, v[1]] for (br, ph), v in loss_terms(feeder).items() if br in names]
+    phasors, shifts = nominal_phasors(feeder)
+    sub_nodes = {(b.name, p) for b in sub.buses for p in b.phases}
+    extra: dict[str, Any] = {}
+    if any(b.coupling is not None for b in feeder.branches):
+        # only a feeder with coupled transformers has angles an area's part cannot work out on its own
+        extra["phasors"] = [[bus, ph, v.real, v.imag] for (bus, ph), v in phasors.items() if (bus, ph) in sub_nodes]
+        extra["neutral_shifts"] = [[br, v.real, v.imag] for br, v in shifts.items() if br in names]
     body: dict[str, Any] = {
         "payload_version": PAYLOAD_VERSION,
         "area": spec.area,
-        "feeder": subfeeder(feeder, spec).model_dump(mode="json"),
+        "feeder": sub.model_dump(mode="json"),
+        "losses": losses,
         "buses": list(spec.buses),
         "ghost_ties": list(spec.ghost_ties),
         "root_tie": spec.root_tie,
@@ -76,6 +92,7 @@ def build_payload(feeder: Feeder, spec: AreaSpec, *, rho: float, limits: Voltage
         "v_min_pu": limits.v_min_pu,
         "v_max_pu": limits.v_max_pu,
         "pv_phases": [[pv, ph] for pv, ph in pinned],
+        **extra,
     }
     return msgpack.packb(body, use_bin_type=True)
 
@@ -92,6 +109,9 @@ class AreaConfig:
     shared_keys: tuple[tuple[str, str, str, str], ...]
     rho: float
     limits: VoltageLimits
+    losses: dict[tuple[str, str], tuple[complex, float]] | None = None
+    #: the whole feeder's nominal phasors of the area's nodes and the neutral shifts of its floating branches
+    nominal: tuple[dict[tuple[str, str], complex], dict[str, complex]] | None = None
     pv_phases: tuple[tuple[str, str], ...] = ()
 
 
@@ -116,6 +136,16 @@ def parse_payload(payload: bytes) -> AreaConfig:
             shared_keys=tuple((str(a), str(b), str(c), str(d)) for a, b, c, d in keys),
             rho=float(body["rho"]),
             limits=VoltageLimits(float(body["v_min_pu"]), float(body["v_max_pu"])),
+            losses={
+                (str(br), str(ph)): (complex(float(p), float(q)), float(d))
+                for br, ph, p, q, d in body.get("losses", [])
+            },
+            nominal=None
+            if "phasors" not in body
+            else (
+                {(str(bus), str(ph)): complex(float(re), float(im)) for bus, ph, re, im in body["phasors"]},
+                {str(br): complex(float(re), float(im)) for br, re, im in body.get("neutral_shifts", [])},
+            ),
             pv_phases=tuple((str(pv), str(ph)) for pv, ph in body["pv_phases"]),
         )
     except (KeyError, TypeError, ValueError) as exc:
@@ -134,5 +164,7 @@ def build_problem(config: AreaConfig):  # -> AreaProblem (imported lazily: clara
         shared_keys=config.shared_keys,
         rho=config.rho,
         limits=config.limits,
+        losses=config.losses,
+        nominal=config.nominal,
         pv_order=config.pv_phases,
     )
