@@ -27,6 +27,13 @@ areas; on a radial feeder they and their tie lines form a tree (checked when the
 
 Numbering: area 1 holds the source bus; the others are numbered by ascending size (largest = area
 n), equal sizes by the BFS order of their root buses.
+
+Large feeders (more than DENSE_EIGEN_LIMIT buses) take the sparse path: ARPACK (``eigsh``,
+shift-invert just below 0) on the sparse L_sym. The eigensolver and k-means run with BLAS limited to
+one thread (on a loaded machine BLAS threads fighting over the cores made IEEE 123 in 5 areas take
+0.4-1.6 s instead of 0.04 s, and k-means at 5000 buses 3-10x slower; the result is the same).
+``balance`` (a max/min size ratio) then evens the area sizes out by moving boundary subtrees
+between neighbouring areas (rule: ``extods.partition.balance``), and the areas are renumbered.
 """
 
 from __future__ import annotations
@@ -41,6 +48,7 @@ from sklearn.cluster import KMeans, SpectralClustering
 
 from extods.feeder.model import Feeder
 from extods.partition.areas import Partition, build_partition, check_assignment
+from extods.partition.balance import balance_areas
 from extods.partition.graph import FeederTree
 
 AFFINITY_WEIGHT = 100.0
@@ -78,6 +86,13 @@ def spectral_labels(tree: FeederTree, n_areas: int, *, seed: int = 0, embedding:
         raise ValueError(f"embedding must be 'njw' or 'sklearn' (value {embedding!r})")
     if n_areas >= len(tree.buses):  # one bus per area: the only answer (and ARPACK needs k < n)
         return np.arange(len(tree.buses))
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1):  # BLAS threads fighting over busy cores made this 10-40x slower
+        return _cluster(tree, n_areas, seed, embedding)
+
+
+def _cluster(tree: FeederTree, n_areas: int, seed: int, embedding: Embedding) -> np.ndarray:
     affinity = affinity_matrix(tree)
     if embedding == "sklearn":
         model = SpectralClustering(
@@ -160,12 +175,15 @@ def partition_feeder(
     seed: int = 0,
     assignment: Mapping[str, int] | None = None,
     embedding: Embedding = "njw",
+    balance: float | None = None,
 ) -> Partition:
     """Split ``feeder`` into ``n_areas`` connected areas.
 
     With ``assignment`` (bus -> area number, e.g. from a config) that split is validated and used as
     given (method ``"explicit"``); otherwise spectral clustering with ``seed`` plus the repair
-    step (method ``"spectral"``). Bad input raises ValueError with one line naming bus or area.
+    step (method ``"spectral"``). ``balance`` (max/min size ratio >= 1) adds the size balancing
+    step to a spectral partition (method ``"spectral+balance"``, one summary line in ``repairs``).
+    Bad input raises ValueError with one line naming bus or area.
     """
     tree = FeederTree.from_feeder(feeder)
     n_bus = len(tree.buses)
@@ -173,10 +191,17 @@ def partition_feeder(
         raise ValueError(f"n_areas must be an integer from 1 to {n_bus} (the feeder's bus count), got {n_areas!r}")
     n_areas = int(n_areas)
     if assignment is not None:
+        if balance is not None:
+            raise ValueError("balance applies to the spectral partition; an explicit assignment is used as given")
         bus_area = check_assignment(tree, assignment, n_areas)
         return build_partition(feeder, tree, bus_area, method="explicit")
     if n_areas == 1:
         return build_partition(feeder, tree, dict.fromkeys(tree.buses, 1), method="spectral")
     labels = spectral_labels(tree, n_areas, seed=seed, embedding=embedding)
     bus_area, repairs = repair_labels(tree, dict(zip(tree.buses, labels.tolist(), strict=True)), n_areas)
-    return build_partition(feeder, tree, bus_area, method="spectral", repairs=tuple(repairs))
+    if balance is None:
+        return build_partition(feeder, tree, bus_area, method="spectral", repairs=tuple(repairs))
+    result = balance_areas(tree, bus_area, float(balance))
+    bus_area, _ = repair_labels(tree, result.bus_area, n_areas)  # connected already: only renumbers
+    repairs.append(result.describe(float(balance)))
+    return build_partition(feeder, tree, bus_area, method="spectral+balance", repairs=tuple(repairs))
