@@ -579,3 +579,30 @@ def test_a_run_started_with_exit_with_parent_ends_in_order_when_its_launcher_is_
     summary = json.loads((out / "summary.json").read_text(encoding="utf-8"))
     assert summary["status"] == "interrupted" and "SIGTERM" in summary["message"], summary["message"]
     assert "Traceback" not in (tmp_path / "run.log").read_text()
+
+
+_SIGNAL_IN_AN_IMPORT = """
+import os, signal
+from extods.cli import entry, signals
+
+def load():
+    def main():
+        try:  # what a compiled module does with an exception raised in its initialisation
+            os.kill(os.getpid(), signal.SIGTERM)
+        except signals.Interrupted as exc:
+            raise ImportError("initialization failed") from exc
+        return 0
+    return main
+
+entry._run("probe", load)
+"""
+
+
+def test_a_signal_turned_into_an_import_error_still_exits_as_the_signal() -> None:
+    """A SIGTERM that lands while a C extension initialises surfaces as its ImportError: still 143, no traceback."""
+    proc = subprocess.run(
+        [sys.executable, "-c", _SIGNAL_IN_AN_IMPORT], capture_output=True, text=True, timeout=60, check=False
+    )
+    assert proc.returncode == 128 + signal.SIGTERM, proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert "interrupted (SIGTERM)" in proc.stderr

@@ -29,6 +29,16 @@ def _run(prog: str, load: Callable[[], Callable[[], int]]) -> int:
         with contextlib.suppress(OSError, ValueError):
             print(f"{prog}: interrupted ({exc})", file=sys.stderr)
         code = exc.exit_code
+    except BaseException:
+        # an Interrupted raised inside a compiled module's initialisation reaches us as that module's
+        # ImportError (or another error): it is still the signal's doing, so it leaves as the signal does
+        signum = signals.received()
+        if signum is None:
+            raise
+        signals.leaving()
+        with contextlib.suppress(OSError, ValueError):
+            print(f"{prog}: interrupted ({signals.signal_name(signum)})", file=sys.stderr)
+        code = 128 + signum
     with contextlib.suppress(Exception):
         logging.shutdown()
     for stream in (sys.stdout, sys.stderr):
