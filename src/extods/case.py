@@ -12,7 +12,11 @@ from functools import cached_property
 
 import numpy as np
 
-from extods.config import CaseConfig, ConfigError
+from extods.admm.acceleration import AndersonSettings
+from extods.admm.consensus import ADMMMethod, ConsensusState
+from extods.admm.penalty import BalancingSettings, entry_rho
+from extods.admm.stopping import Quantities, Tolerances
+from extods.config import ADMMSection, CaseConfig, ConfigError
 from extods.feeder.model import Feeder
 from extods.model.lindist import powerflow_state
 from extods.model.qp import VoltageLimits
@@ -42,6 +46,18 @@ class PreparedCase:
     @property
     def limits(self) -> VoltageLimits:
         return self.config.opf.limits
+
+    @property
+    def quantities(self) -> Quantities:
+        """Which consensus entry is w, P or Q, and the power base: what the coordinator's ADMM needs."""
+        return Quantities.from_names([k.quantity for k in self.keys], self.feeder.s_base_mva * 1000.0)
+
+    def admm_method(self) -> ADMMMethod:
+        return admm_method(self.config.admm, self.quantities)
+
+    def start_consensus(self) -> ConsensusState:
+        """The coordinator's ADMM state at the start, with the case's method."""
+        return ConsensusState.start(self.index, self.config.admm.paper_rho, self.tau0, self.admm_method())
 
     @cached_property
     def centralized(self):  # -> CentralizedResult; imported lazily (cvxpy is slow to import)
@@ -77,7 +93,7 @@ def prepare_case(cfg: CaseConfig, *, areas: int | None = None) -> PreparedCase:
             shared_keys=tuple((k.quantity, k.branch, k.bus, k.phase) for k in area_shared_keys(partition, a)),
         )
         specs[a] = spec
-        payloads[a] = build_payload(feeder, spec, rho=cfg.admm.rho, limits=limits)
+        payloads[a] = build_payload(feeder, spec, rho=cfg.admm.paper_rho, limits=limits)
         index[a] = np.asarray(area_shared_index(partition, a), dtype=int)
         pv_phases[a] = _pv_phases_of(feeder, set(area.buses))
     model, x = powerflow_state(feeder, use_pv=False)
@@ -90,3 +106,21 @@ def prepare_case(cfg: CaseConfig, *, areas: int | None = None) -> PreparedCase:
         else:
             tau0[i] = x[model.q_index(k.branch, k.phase)]
     return PreparedCase(cfg, feeder, partition, specs, payloads, index, pv_phases, tau0, keys)
+
+
+def admm_method(admm: ADMMSection, quantities: Quantities) -> ADMMMethod:
+    """The coordinator's ADMM method from the config's [admm] section (docs/admm.md)."""
+    rho = None if admm.rho is not None else entry_rho(quantities, rho_w=admm.rho_w, rho_pq_mw=admm.rho_pq_mw)
+    adaptive = admm.method in ("adaptive", "adaptive-accelerated")
+    accelerated = admm.method in ("accelerated", "adaptive-accelerated")
+    return ADMMMethod(
+        stopping=admm.stopping,
+        tolerances=Tolerances(admm.eps_abs_w, admm.eps_abs_kw, admm.eps_rel),
+        quantities=quantities,
+        rho=rho,
+        balancing=BalancingSettings(mu=admm.rho_mu, t=admm.rho_t, interval=admm.rho_interval) if adaptive else None,
+        alpha=admm.alpha if accelerated else 1.0,
+        anderson=(AndersonSettings(memory=admm.anderson_memory, stale=admm.anderson_stale)
+                  if accelerated and admm.anderson_memory > 0 else None),
+        name=admm.method,
+    )

@@ -56,10 +56,39 @@ class PartitionSection(_Section):
     assignment: dict[str, int] | None = Field(None, description="explicit bus -> area map; overrides clustering")
 
 
+ADMM_METHODS = ("plain", "adaptive", "accelerated", "adaptive-accelerated")
+
+
 class ADMMSection(_Section):
-    rho: float = Field(50.0, gt=0)
-    epsilon: float = Field(1e-4, gt=0)
+    """ADMM settings (docs/admm.md). The defaults are the robust ones; the paper's are ``method = "plain"``,
+    ``stopping = "paper"``, ``rho = 50``, ``epsilon = 1e-4`` (configs/ieee123_5area.toml states them)."""
+
+    method: Literal["plain", "adaptive", "accelerated", "adaptive-accelerated"] = Field(
+        "adaptive-accelerated",
+        description="plain consensus ADMM, residual balancing, over-relaxation + Anderson, or both")
+    stopping: Literal["paper", "physical"] = Field(
+        "physical", description="paper: max residual < epsilon (pu); physical: per quantity, Boyd s. 3.3.1")
+    rho: float | None = Field(None, gt=0, description="one penalty for every entry, in pu (the paper's); "
+                                                      "absent: rho_w and rho_pq_mw")
+    rho_w: float = Field(50.0, gt=0, description="penalty of the voltage entries w (per pu^2)")
+    rho_pq_mw: float = Field(0.5, gt=0, description="penalty of the P and Q entries per MW^2 (any power base)")
+    epsilon: float = Field(1e-4, gt=0, description="the paper rule's tolerance")
+    eps_abs_w: float = Field(1e-5, gt=0, description="physical rule: absolute tolerance of w (pu^2)")
+    eps_abs_kw: float = Field(0.1, gt=0, description="physical rule: absolute tolerance of P and Q (kW, kvar)")
+    eps_rel: float = Field(1e-4, ge=0, description="physical rule: relative tolerance")
+    alpha: float = Field(1.6, gt=0, lt=2, description="over-relaxation of the accelerated methods")
+    anderson_memory: int = Field(5, ge=0, description="Anderson memory of the accelerated methods (0: none)")
+    anderson_stale: Literal["clear", "keep"] = Field(
+        "clear", description="clear: forget Anderson's memory when an area's gamma was reused")
+    rho_interval: int = Field(5, ge=1, description="adaptive: iterations between rho changes at least")
+    rho_mu: float = Field(10.0, gt=1, description="adaptive: residual ratio that triggers a change")
+    rho_t: float = Field(2.0, gt=1, description="adaptive: factor of one change")
     max_iter: int = Field(1000, ge=1)
+
+    @property
+    def paper_rho(self) -> float:
+        """The scalar rho of the configuration payload (the agent's QP until a broadcast sets rho)."""
+        return self.rho if self.rho is not None else self.rho_w
 
 
 class PolicySection(BaseModel):

@@ -13,17 +13,29 @@ An area whose update missed the deadline contributes the newest gamma the coordi
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
+
+from extods.admm.acceleration import Anderson, AndersonSettings
+from extods.admm.penalty import BalancingSettings, ResidualBalancing
+from extods.admm.stopping import Quantities, QuantityResidual, Tolerances, all_ok, quantity_residuals
 
 
 @dataclass(frozen=True)
 class Residuals:
+    """Max-norm residuals in pu (the paper's, written to iterations.csv) and the stopping verdict.
+
+    ``ok`` is the verdict of the run's stopping rule when the step computed one (None: the paper rule).
+    """
+
     primal: float
     dual: float
+    ok: bool | None = None
 
     def converged(self, epsilon: float) -> bool:
+        if self.ok is not None:
+            return self.ok
         return self.primal < epsilon and self.dual < epsilon
 
 
@@ -63,32 +75,90 @@ def residuals(
     return Residuals(primal, dual)
 
 
+@dataclass(frozen=True)
+class ADMMMethod:
+    """How the coordinator runs ADMM: the paper's plain method, or the methods of DESIGN section 9.
+
+    ``quantities`` (which entry is w, P or Q; the power base) is needed by the physical stopping rule
+    and by residual balancing; ``alpha`` is the over-relaxation factor (1 = none).
+    """
+
+    stopping: str = "paper"  # paper (the coordinator's epsilon, max norm) | physical
+    tolerances: Tolerances = field(default_factory=Tolerances)
+    quantities: Quantities | None = None
+    rho: np.ndarray | None = None  # per global entry, pu; None: the scalar of ConsensusState.start
+    balancing: BalancingSettings | None = None
+    alpha: float = 1.0
+    anderson: AndersonSettings | None = None
+    name: str = "plain"
+
+    def __post_init__(self) -> None:
+        if self.stopping not in ("paper", "physical"):
+            raise ValueError(f"stopping = {self.stopping!r}: must be paper or physical")
+        if (self.stopping == "physical" or self.balancing is not None) and self.quantities is None:
+            raise ValueError("the physical stopping rule and residual balancing need the entries' quantities")
+        if not 0.0 < self.alpha < 2.0:
+            raise ValueError(f"over-relaxation alpha = {self.alpha!r}: must be in (0, 2)")
+
+
 @dataclass
 class ConsensusState:
-    """The coordinator's ADMM memory: tau, every area's dual and newest gamma."""
+    """The coordinator's ADMM memory: tau, every area's dual, newest gamma and penalty (per entry)."""
 
     index: dict[int, np.ndarray]
     rho: float
     tau: np.ndarray
     lams: dict[int, np.ndarray]
     gammas: dict[int, np.ndarray]
+    method: ADMMMethod = field(default_factory=ADMMMethod)
+    rho_entry: np.ndarray | None = None  # per global entry (None: the scalar ``rho`` everywhere)
+    by_quantity: dict[str, QuantityResidual] = field(default_factory=dict)
+    rho_changes: int = 0
+    k: int = -1
+    _balancer: ResidualBalancing | None = None
+    _anderson: Anderson | None = None
 
     @classmethod
-    def start(cls, index: Mapping[int, np.ndarray], rho: float, tau0: np.ndarray) -> ConsensusState:
+    def start(cls, index: Mapping[int, np.ndarray], rho: float, tau0: np.ndarray,
+              method: ADMMMethod | None = None) -> ConsensusState:
         """Duals at zero and every area's gamma at the starting tau (what a silent area contributes)."""
         index = {a: np.asarray(i, dtype=int) for a, i in index.items()}
         tau0 = np.asarray(tau0, dtype=float).copy()
-        return cls(
+        method = method or ADMMMethod()
+        rho_entry = None if method.rho is None else np.asarray(method.rho, dtype=float).copy()
+        if rho_entry is not None and (rho_entry.shape != tau0.shape or not np.all(rho_entry > 0)):
+            raise ValueError(f"per-entry rho must be {len(tau0)} positive numbers")
+        if method.balancing is not None and rho_entry is None:
+            rho_entry = np.full(len(tau0), float(rho))
+        state = cls(
             index=dict(index),
             rho=float(rho),
             tau=tau0,
             lams={a: np.zeros(len(i)) for a, i in index.items()},
             gammas={a: tau0[i].copy() for a, i in index.items()},
+            method=method,
+            rho_entry=rho_entry,
         )
+        if method.balancing is not None:
+            assert method.quantities is not None and rho_entry is not None
+            state._balancer = ResidualBalancing(method.quantities, rho_entry, method.balancing)
+        if method.anderson is not None:
+            state._anderson = Anderson(method.anderson)
+        return state
+
+    def area_rho(self, area: int) -> np.ndarray:
+        """The penalty of each of the area's entries (pu)."""
+        if self.rho_entry is None:
+            return np.full(len(self.index[area]), self.rho)
+        return self.rho_entry[self.index[area]].copy()
 
     def local_view(self, area: int) -> tuple[np.ndarray, np.ndarray]:
         """(tau, lambda) restricted to the area's entries: what its broadcast carries."""
         return self.tau[self.index[area]].copy(), self.lams[area].copy()
+
+    def broadcast_rho(self, area: int) -> np.ndarray | None:
+        """The per-entry rho the area's broadcast must carry, or None when the configured scalar applies."""
+        return None if self.rho_entry is None else self.area_rho(area)
 
     def accept(self, area: int, gamma: np.ndarray) -> None:
         """Keep an area's newest gamma (a late area keeps its previous one)."""
@@ -98,13 +168,95 @@ class ConsensusState:
             raise ValueError(f"area {area}: gamma of shape {gamma.shape} is not {n} finite entries")
         self.gammas[area] = gamma.copy()
 
-    def step(self) -> Residuals:
-        """Global then dual update with the gammas held now; returns the residuals of this step."""
+    # -- one step ----------------------------------------------------------------------------------
+    def _pack(self, tau: np.ndarray, lams: Mapping[int, np.ndarray]) -> np.ndarray:
+        """(tau, lambda) as one vector in the ADMM norm: tau x sqrt(sum of rho), lambda / sqrt(rho)."""
+        weight = np.zeros(len(tau))
+        for a in self.index:
+            np.add.at(weight, self.index[a], self.area_rho(a))
+        parts = [tau * np.sqrt(weight)] + [lams[a] / np.sqrt(self.area_rho(a)) for a in sorted(self.index)]
+        return np.concatenate(parts)
+
+    def _unpack(self, y: np.ndarray) -> tuple[np.ndarray, dict[int, np.ndarray]]:
+        n = len(self.tau)
+        weight = np.zeros(n)
+        for a in self.index:
+            np.add.at(weight, self.index[a], self.area_rho(a))
+        tau = y[:n] / np.sqrt(weight)
+        lams, pos = {}, n
+        for a in sorted(self.index):
+            m = len(self.index[a])
+            lams[a] = y[pos:pos + m] * np.sqrt(self.area_rho(a))
+            pos += m
+        return tau, lams
+
+    def step(self, fresh: bool = True) -> Residuals:
+        """Global then dual update with the gammas held now; returns the residuals of this step.
+
+        ``fresh``: every area answered this iteration's broadcast (no reused gamma). It gates rho changes
+        and Anderson's memory (see extods.admm.penalty and extods.admm.acceleration).
+        """
+        self.k += 1
+        m = self.method
         tau_prev = self.tau
-        self.tau = global_update(self.gammas, self.lams, self.index, len(tau_prev), self.rho)
-        for area, idx in self.index.items():
-            self.lams[area] = dual_update(self.lams[area], self.gammas[area], self.tau[idx], self.rho)
-        return residuals(self.gammas, self.index, self.tau, tau_prev)
+        rhos = {a: self.area_rho(a) for a in self.index}
+        if m.alpha != 1.0:
+            hats = {a: m.alpha * self.gammas[a] + (1.0 - m.alpha) * tau_prev[idx] for a, idx in self.index.items()}
+        else:
+            hats = self.gammas
+        if self.rho_entry is None:  # one rho: the paper's arithmetic, bit for bit
+            tau_new = global_update(hats, self.lams, self.index, len(tau_prev), self.rho)
+        else:
+            tau_new = weighted_global_update(hats, self.lams, self.index, len(tau_prev), rhos)
+        lams_new = {a: dual_update(self.lams[a], hats[a], tau_new[idx], self.rho if self.rho_entry is None else rhos[a])
+                    for a, idx in self.index.items()}
+        res = residuals(self.gammas, self.index, tau_new, tau_prev)
+        ok = None
+        if m.quantities is not None:
+            self.by_quantity = quantity_residuals(gammas=self.gammas, lams=lams_new, rhos=rhos, index=self.index,
+                                                  tau=tau_new, tau_prev=tau_prev, quantities=m.quantities,
+                                                  tol=m.tolerances)
+            if m.stopping == "physical":
+                ok = all_ok(self.by_quantity)
+        if self._anderson is not None:
+            y = self._anderson.step(self._pack(tau_prev, self.lams), self._pack(tau_new, lams_new), fresh=fresh)
+            tau_new, lams_new = self._unpack(y)
+        self.tau, self.lams = tau_new, lams_new
+        if self._balancer is not None and self.rho_entry is not None:
+            mult = self._balancer.factors(self.k, self.by_quantity, self.rho_entry, fresh=fresh)
+            if mult is not None:
+                # the dual lambda is unscaled: it stays; only the penalty of the next local solves changes
+                self.rho_entry = self.rho_entry * mult
+                self.rho_changes += 1
+                if self._anderson is not None:
+                    self._anderson.reset()  # the map changed
+        return Residuals(res.primal, res.dual, ok)
+
+    def acceleration_counters(self) -> dict[str, int]:
+        if self._anderson is None:
+            return {}
+        a = self._anderson
+        return {"anderson_accepted": a.accepted, "anderson_rejected": a.rejected, "anderson_cleared": a.cleared}
+
+
+def weighted_global_update(
+    gammas: Mapping[int, np.ndarray],
+    lams: Mapping[int, np.ndarray],
+    index: Mapping[int, np.ndarray],
+    n_global: int,
+    rhos: Mapping[int, np.ndarray],
+) -> np.ndarray:
+    """tau_i = sum_A (rho_A,i gamma_A,i + lambda_A,i) / sum_A rho_A,i: the global update with per-entry rho
+    (with one rho everywhere it is the mean of gamma + lambda / rho, ``global_update``)."""
+    total = np.zeros(n_global)
+    weight = np.zeros(n_global)
+    for area, idx in index.items():
+        np.add.at(total, idx, rhos[area] * gammas[area] + lams[area])
+        np.add.at(weight, idx, rhos[area])
+    if np.any(weight == 0):
+        missing = np.flatnonzero(weight == 0)[:5].tolist()
+        raise ValueError(f"global entries {missing} are held by no area")
+    return total / weight
 
 
 def stop_reason(res: Residuals, iteration: int, epsilon: float, max_iter: int, *, fresh: bool = True) -> str | None:

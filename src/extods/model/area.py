@@ -4,7 +4,10 @@
 
 The constant lambda @ tau is dropped. Only the linear term q = q_0 + lambda - rho tau changes from
 one iteration to the next, so the problem goes to Clarabel once and every re-solve is a data update
-(``solver.update(q=...)``), which needs presolve and structural-zero dropping off.
+(``solver.update(q=...)``), which needs presolve and structural-zero dropping off. When the
+coordinator sends a per-entry rho that differs from the current one, the diagonal of P changes too
+(``solver.update(P=...)`` with the same sparsity: Clarabel refactors its KKT matrix at every interior
+point iteration anyway, so this costs no extra factorisation and keeps the symbolic one).
 
 This module is on the agent's import path: numpy, scipy, clarabel and pydantic only (no cvxpy).
 """
@@ -124,6 +127,7 @@ class AreaProblem:
         self.base_qp = opf_qp(self.model, limits or VoltageLimits())
         self.shared_index = shared_local_index(self.model, shared_keys)
         self.n_shared = len(self.shared_index)
+        self.rho_entry = np.full(self.n_shared, self.rho)  # the penalty of each shared entry now
         self._q0 = self.base_qp.q.copy()
         qp = self.admm_qp(np.zeros(self.n_shared), np.zeros(self.n_shared))
         self._data = clarabel_data(qp)
@@ -131,17 +135,18 @@ class AreaProblem:
         self._solver = clarabel.DefaultSolver(p_mat, qp.q, a_mat, b_vec, cones, clarabel_settings())
         self._careful: clarabel.DefaultSolver | None = None  # with iterative refinement, built on first need
         self.fallbacks = 0
+        self.rho_updates = 0
         self.last_x: np.ndarray | None = None
 
     def admm_qp(self, tau: np.ndarray, lam: np.ndarray) -> QPData:
         """The full local QP for given tau and lambda (constant lambda @ tau dropped)."""
         qp = self.base_qp
         p_diag = qp.p_diag.copy()
-        p_diag[self.shared_index] += self.rho
+        np.add.at(p_diag, self.shared_index, self.rho_entry)
         return QPData(
             p_diag=p_diag,
             q=self._linear_term(tau, lam),
-            const=qp.const + 0.5 * self.rho * float(tau @ tau),
+            const=qp.const + 0.5 * float(self.rho_entry @ (tau * tau)),
             a_eq=qp.a_eq,
             b_eq=qp.b_eq,
             lb=qp.lb,
@@ -153,17 +158,34 @@ class AreaProblem:
 
     def _linear_term(self, tau: np.ndarray, lam: np.ndarray) -> np.ndarray:
         q = self._q0.copy()
-        np.add.at(q, self.shared_index, np.asarray(lam, dtype=float) - self.rho * np.asarray(tau, dtype=float))
+        np.add.at(q, self.shared_index, np.asarray(lam, dtype=float) - self.rho_entry * np.asarray(tau, dtype=float))
         return q
 
-    def solve(self, tau: np.ndarray, lam: np.ndarray) -> LocalSolution:
-        """Re-solve with new tau and lambda; a failed solve is reported in ``status``, never raised."""
+    def _set_rho(self, rho: np.ndarray) -> None:
+        """New per-entry penalties: P's diagonal changes in place (same sparsity), no rebuild."""
+        self.rho_entry = rho.copy()
+        p_new = sp.diags(self.admm_qp(np.zeros(self.n_shared), np.zeros(self.n_shared)).p_diag, format="csc")
+        p_old = self._data[0]
+        if p_new.nnz != p_old.nnz or not np.array_equal(p_new.indices, p_old.indices):
+            raise ValueError("rho change altered the sparsity of P")
+        self._data = (p_new, *self._data[1:])
+        self._solver.update(P=p_new.data)
+        if self._careful is not None:
+            self._careful.update(P=p_new.data)
+        self.rho_updates += 1
+
+    def solve(self, tau: np.ndarray, lam: np.ndarray, rho: np.ndarray | None = None) -> LocalSolution:
+        """Re-solve with new tau and lambda (and per-entry rho, if given); a failed solve is reported in
+        ``status``, never raised."""
         tau = np.asarray(tau, dtype=float)
         lam = np.asarray(lam, dtype=float)
-        if tau.shape != (self.n_shared,) or lam.shape != (self.n_shared,):
+        bad_rho = rho is not None and (np.shape(rho) != (self.n_shared,) or not np.all(np.asarray(rho) > 0))
+        if tau.shape != (self.n_shared,) or lam.shape != (self.n_shared,) or bad_rho:
             return LocalSolution(np.full(self.n_shared, np.nan), float("nan"), "BadInput", 0.0)
         start = time.perf_counter()
         try:
+            if rho is not None and not np.array_equal(np.asarray(rho, dtype=float), self.rho_entry):
+                self._set_rho(np.asarray(rho, dtype=float))
             q = self._linear_term(tau, lam)
             self._solver.update(q=q)
             sol = self._solver.solve()

@@ -91,10 +91,11 @@ class SolveResult:
     t_lo_s: float
 
 
-def timed_solve(worker: AreaWorker, tau: np.ndarray, lam: np.ndarray, target_s: float | None) -> SolveResult:
+def timed_solve(worker: AreaWorker, tau: np.ndarray, lam: np.ndarray, target_s: float | None,
+                rho: np.ndarray | None = None) -> SolveResult:
     """Solve (in the worker thread); with a modelled ``target_s``, sleep the rest of it."""
     t0 = time.perf_counter()
-    out = worker.solve(tau, lam)
+    out = worker.solve(tau, lam, rho)
     measured = time.perf_counter() - t0
     if target_s is not None and target_s > measured:
         time.sleep(target_s - measured)
@@ -381,7 +382,8 @@ class LiveAgent:
         self._solve_token += 1
         token = self._solve_token
         target = float(self.compute.sample(self.rng)) if self.compute is not None else None
-        fut = self._loop.run_in_executor(self._pool, timed_solve, self.worker, action.tau, action.lam, target)
+        fut = self._loop.run_in_executor(self._pool, timed_solve, self.worker, action.tau, action.lam, target,
+                                         action.rho)
         fut.add_done_callback(lambda f: self._solved(token, action, f))
 
     def _solved(self, token: int, action: StartSolve, fut: asyncio.Future[SolveResult]) -> None:

@@ -24,7 +24,6 @@ from typing import Any
 
 import numpy as np
 
-from extods.admm.consensus import ConsensusState
 from extods.case import PreparedCase
 from extods.impairment import Impairment, LinkModel
 from extods.net.loop import loop_name, note_receive_error
@@ -94,7 +93,7 @@ def make_machine(case: PreparedCase, policy: ThresholdPolicy, settings: Coordina
     return CoordinatorMachine(
         payloads=case.payloads,
         pv_phases=case.pv_phases,
-        consensus=ConsensusState.start(case.index, case.config.admm.rho, case.tau0),
+        consensus=case.start_consensus(),
         policy=policy,
         settings=settings or coordinator_settings(case),
         config_id_base=secrets.randbits(48) + 1,

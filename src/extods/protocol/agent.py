@@ -44,6 +44,7 @@ class _Pending:
     tau: np.ndarray
     lam: np.ndarray
     t2: float
+    rho: np.ndarray | None = None
 
 
 class AgentMachine:
@@ -185,7 +186,8 @@ class AgentMachine:
             self.counters["stale_iteration"] += 1
             return []
         self._newest_seen = msg.iteration
-        pending = _Pending(msg.iteration, np.array(msg.tau), np.array(msg.lam), self._wall(now))
+        rho = np.array(msg.rho) if len(msg.rho) else None
+        pending = _Pending(msg.iteration, np.array(msg.tau), np.array(msg.lam), self._wall(now), rho)
         if self.state != "ready":  # busy or still building: keep only the newest
             if self._pending is not None:
                 self.counters["overtaken"] += 1
@@ -201,7 +203,7 @@ class AgentMachine:
     def _start(self, job: _Pending) -> list[Action]:
         self.state = "busy"
         self._solving = job
-        return [StartSolve(job.iteration, job.tau, job.lam)]
+        return [StartSolve(job.iteration, job.tau, job.lam, job.rho)]
 
     def solve_finished(
         self,

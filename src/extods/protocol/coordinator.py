@@ -288,8 +288,10 @@ class CoordinatorMachine:
         self._rebroadcast_at, self._rebroadcast_gap = {}, {}
         for a, s in self.areas.items():
             tau, lam = self.consensus.local_view(a)
+            rho = self.consensus.broadcast_rho(a)  # per-entry rho when the method sets it, else not sent
             s.t1[k] = t1
-            self._broadcasts[a] = Broadcast(iteration=k, tau=tau, lam=lam, t1=t1)
+            self._broadcasts[a] = Broadcast(iteration=k, tau=tau, lam=lam, t1=t1,
+                                            rho=np.zeros(0) if rho is None else rho)
             out.append(Send(a, self._broadcasts[a], iteration=k))
             timeout = self._rebroadcast_timeout(s)
             if timeout < self._threshold:
@@ -395,8 +397,9 @@ class CoordinatorMachine:
     def _close_iteration(self, now: float) -> list[Action]:
         k = self.k
         d_k = now - self._window_start
+        fresh = self._fresh == set(self.areas)
         t0 = self._perf()
-        res = self.consensus.step()
+        res = self.consensus.step(fresh=fresh)
         t_cc = self._perf() - t0
         self.residuals = res
         objective = float(sum(s.objective for s in self.areas.values()))
@@ -404,7 +407,6 @@ class CoordinatorMachine:
             IterationRecord(k, self._threshold, d_k, t_cc, d_k + t_cc, res.primal, res.dual, objective)
         )
         self.policy.iteration_ended(k)
-        fresh = self._fresh == set(self.areas)
         reason = stop_reason(res, k + 1, self.settings.epsilon, self.settings.max_iter, fresh=fresh)
         if reason is None:
             return self._begin_iteration(now)

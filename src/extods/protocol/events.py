@@ -30,6 +30,7 @@ class StartSolve:
     iteration: int
     tau: np.ndarray
     lam: np.ndarray
+    rho: np.ndarray | None = None  # per-entry penalty of the broadcast; None: the configured rho
 
 
 @dataclass(frozen=True)

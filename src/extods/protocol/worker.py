@@ -37,11 +37,11 @@ class AreaWorker:
         self.config, self.problem = config, problem
         return None
 
-    def solve(self, tau: np.ndarray, lam: np.ndarray) -> SolveOutput:
+    def solve(self, tau: np.ndarray, lam: np.ndarray, rho: np.ndarray | None = None) -> SolveOutput:
         if self.problem is None:
             nan = LocalSolution(np.full(len(tau), np.nan), float("nan"), "NotConfigured", 0.0)
             return SolveOutput(nan, np.zeros(0))
-        sol = self.problem.solve(tau, lam)
+        sol = self.problem.solve(tau, lam, rho)
         rows = self.problem.setpoints() if sol.ok else []
         pv = np.array([r[3] for r in rows] + [r[4] for r in rows], dtype=float)
         return SolveOutput(sol, pv)

@@ -21,7 +21,6 @@ from typing import Any
 
 import numpy as np
 
-from extods.admm.consensus import ConsensusState
 from extods.case import PreparedCase
 from extods.impairment import Impairment
 from extods.policy.base import ThresholdPolicy
@@ -78,7 +77,7 @@ class Simulation:
         self.coordinator = CoordinatorMachine(
             payloads=case.payloads,
             pv_phases=case.pv_phases,
-            consensus=ConsensusState.start(case.index, cfg.admm.rho, case.tau0),
+            consensus=case.start_consensus(),
             policy=policy,
             settings=settings or CoordinatorSettings(epsilon=cfg.admm.epsilon, max_iter=cfg.admm.max_iter),
             perf_counter=time.perf_counter if tcc_s is None else _fixed_step_clock(tcc_s),
@@ -122,7 +121,7 @@ class Simulation:
             if isinstance(action, Send):
                 self._transmit(ident, action)
             elif isinstance(action, StartSolve):
-                out = self.workers[ident].solve(action.tau, action.lam)
+                out = self.workers[ident].solve(action.tau, action.lam, action.rho)
                 t_lo = self._t_lo(ident, out.solution.solve_time_s)
                 self._push(self.now + t_lo, "solved", (ident, out, t_lo))
             elif isinstance(action, BuildArea):

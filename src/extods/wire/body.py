@@ -132,7 +132,10 @@ def encode_body(msg: Message) -> list[Any]:
                 _enc_float(msg.t3, "ClockReply.t3"),
             ]
         case Broadcast():
-            return [_enc_array(msg.tau), _enc_array(msg.lam), _enc_float(msg.t1, "Broadcast.t1")]
+            body = [_enc_array(msg.tau), _enc_array(msg.lam), _enc_float(msg.t1, "Broadcast.t1")]
+            if len(msg.rho):  # optional 4th element: per-entry rho set by the coordinator
+                body.append(_enc_array(msg.rho))
+            return body
         case LocalUpdate():
             return [
                 _enc_array(msg.gamma),
@@ -232,8 +235,18 @@ def decode_body(msg_type: MsgType, obj: Any, *, iteration: int) -> Message:
             t1, t2, t3 = _fields(obj, 3)
             return ClockReply(t1=_float(t1), t2=_float(t2), t3=_float(t3))
         case MsgType.BROADCAST:
-            tau, lam, t1 = _fields(obj, 3)
-            return Broadcast(iteration=iteration, tau=_array(tau), lam=_array(lam), t1=_float(t1))
+            if type(obj) is list and len(obj) == 4:
+                tau, lam, t1, rho = obj
+                rho_arr = _array(rho)
+                if not len(rho_arr) or not np.all(np.isfinite(rho_arr) & (rho_arr > 0)):
+                    raise MalformedBody("Broadcast rho must be positive finite values")
+            else:
+                tau, lam, t1 = _fields(obj, 3)
+                rho_arr = np.zeros(0)
+            tau_arr, lam_arr = _array(tau), _array(lam)
+            if len(rho_arr) and len(rho_arr) != len(tau_arr):
+                raise MalformedBody("Broadcast rho and tau differ in length")
+            return Broadcast(iteration=iteration, tau=tau_arr, lam=lam_arr, t1=_float(t1), rho=rho_arr)
         case MsgType.LOCAL_UPDATE:
             gamma, t2, t3, t_lo_s, status, objective, pv = _fields(obj, 7)
             return LocalUpdate(

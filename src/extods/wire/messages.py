@@ -99,17 +99,23 @@ class ClockReply:
 class Broadcast(_ArrayMessage):
     """Coordinator -> agent: global values ``tau`` and duals ``lam`` of the area's shared entries.
 
-    ``t1`` is the coordinator's wall clock when it sent the broadcast of ``iteration``.
+    ``t1`` is the coordinator's wall clock when it sent the broadcast of ``iteration``. ``rho`` is the
+    penalty of each entry for this solve when the coordinator sets it (adaptive or per-quantity rho);
+    empty: the configuration's rho applies (and the field is not sent).
     """
 
     iteration: int
     tau: np.ndarray
     lam: np.ndarray
     t1: float
+    rho: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "tau", _frozen_array(self.tau, "tau"))
         object.__setattr__(self, "lam", _frozen_array(self.lam, "lam"))
+        object.__setattr__(self, "rho", _frozen_array(self.rho, "rho"))
+        if len(self.rho) and len(self.rho) != len(self.tau):
+            raise ValueError(f"Broadcast.rho has {len(self.rho)} entries, tau {len(self.tau)}")
 
 
 @dataclass(frozen=True, eq=False)
