@@ -73,9 +73,9 @@ class ADMMSection(_Section):
     rho_w: float = Field(50.0, gt=0, description="penalty of the voltage entries w (per pu^2)")
     rho_pq_mw: float = Field(0.5, gt=0, description="penalty of the P and Q entries per MW^2 (any power base)")
     epsilon: float = Field(1e-4, gt=0, description="the paper rule's tolerance")
-    eps_abs_w: float = Field(1e-5, gt=0, description="physical rule: absolute tolerance of w (pu^2)")
-    eps_abs_kw: float = Field(0.1, gt=0, description="physical rule: absolute tolerance of P and Q (kW, kvar)")
-    eps_rel: float = Field(1e-4, ge=0, description="physical rule: relative tolerance")
+    eps_abs_w: float = Field(1e-6, gt=0, description="physical rule: absolute tolerance of w (pu^2)")
+    eps_abs_kw: float = Field(0.01, gt=0, description="physical rule: absolute tolerance of P and Q (kW, kvar)")
+    eps_rel: float = Field(1e-5, ge=0, description="physical rule: relative tolerance")
     alpha: float = Field(1.6, gt=0, lt=2, description="over-relaxation of the accelerated methods")
     anderson_memory: int = Field(5, ge=0, description="Anderson memory of the accelerated methods (0: none)")
     anderson_stale: Literal["clear", "keep"] = Field(

@@ -232,6 +232,28 @@ class ConsensusState:
                     self._anderson.reset()  # the map changed
         return Residuals(res.primal, res.dual, ok)
 
+    def describe(self) -> dict[str, object]:
+        """The method and what it did, for summary.json's ``admm``."""
+        m = self.method
+        out: dict[str, object] = {"method": m.name, "stopping": m.stopping, "alpha": m.alpha}
+        if self.rho_entry is None:
+            out["rho"] = self.rho
+        else:
+            out["rho_changes"] = self.rho_changes
+            if m.quantities is not None:
+                for code, name in enumerate(("w", "P", "Q")):
+                    sel = m.quantities.kind == code
+                    if np.any(sel):
+                        out[f"rho_{name}_final"] = float(np.median(self.rho_entry[sel]))
+        if m.stopping == "physical":
+            out["tolerances"] = {"eps_abs_w": m.tolerances.eps_abs_w, "eps_abs_kw": m.tolerances.eps_abs_kw,
+                                 "eps_rel": m.tolerances.eps_rel}
+        if self.by_quantity:
+            out["residuals"] = {k: {"primal": q.primal, "dual": q.dual, "eps_primal": q.eps_primal,
+                                    "eps_dual": q.eps_dual} for k, q in self.by_quantity.items()}
+        out.update(self.acceleration_counters())
+        return out
+
     def acceleration_counters(self) -> dict[str, int]:
         if self._anderson is None:
             return {}

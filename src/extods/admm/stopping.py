@@ -54,9 +54,9 @@ class Quantities:
 class Tolerances:
     """Absolute tolerances per quantity (w in pu^2, P and Q in kW / kvar) and one relative tolerance."""
 
-    eps_abs_w: float = 1e-5
-    eps_abs_kw: float = 0.1
-    eps_rel: float = 1e-4
+    eps_abs_w: float = 1e-6
+    eps_abs_kw: float = 0.01
+    eps_rel: float = 1e-5
 
     def eps_abs(self, kind: int) -> float:
         return self.eps_abs_w if kind == 0 else self.eps_abs_kw

@@ -38,6 +38,7 @@ from extods.results.outputs import (
     centralized_objective,
     counter_dict,
     merged_range,
+    setpoint_gaps,
     setpoint_rows,
 )
 from extods.results.summary import build_summary
@@ -380,6 +381,7 @@ def live_summary(case: PreparedCase, node: LiveCoordinator, *, total_time_s: flo
         t_cc_s=t_cc_s,
         area_sizes=area_sizes(case),
         centralized_objective=centralized_objective(case),
+        setpoint_gaps=setpoint_gaps(case, machine),
         iterations_start_s=None if machine.started_iterating_at is None
         else machine.started_iterating_at - node.started_loop_s,
         extra=extra,

@@ -30,6 +30,28 @@ def centralized_objective(case: PreparedCase) -> float | None:
     return central.objective if central.ok else None
 
 
+def setpoint_gaps(case: PreparedCase, machine: CoordinatorMachine) -> dict[str, float | None]:
+    """The distributed setpoints against the centralized OPF's: ``setpoint_gap_kw``, the largest |p - p*| or
+    |q - q*| over PV phases (kW / kvar), and ``setpoint_gap_rating_rel``, the largest such gap divided by the
+    phase's rating (a unit's kVA / its phases). None when the centralized OPF did not solve."""
+    central = case.centralized
+    if not central.ok:
+        return {"setpoint_gap_kw": None, "setpoint_gap_rating_rel": None}
+    ref = {(pv, ph): (p, q) for pv, _bus, ph, p, q in central.setpoints}
+    rating = {pv.name: pv.kva_rating / len(pv.phases) for pv in case.feeder.pvs}
+    gap_kw = gap_rel = 0.0
+    for a in machine.areas:
+        got = machine.setpoints_of(a)
+        if len(got) != len(machine.areas[a].pv_phases):
+            return {"setpoint_gap_kw": float("inf"), "setpoint_gap_rating_rel": float("inf")}
+        for pv, ph, p, q in got:
+            p0, q0 = ref[(pv, ph)]
+            g = max(abs(p - p0), abs(q - q0))
+            gap_kw = max(gap_kw, g)
+            gap_rel = max(gap_rel, g / rating[pv])
+    return {"setpoint_gap_kw": gap_kw, "setpoint_gap_rating_rel": gap_rel}
+
+
 class SizeRange:
     """Running min/max of datagram sizes (bytes)."""
 

@@ -24,6 +24,7 @@ def build_summary(
     area_sizes: Mapping[int, tuple[int, int]],
     centralized_objective: float | None,
     iterations_start_s: float | None = None,
+    setpoint_gaps: Mapping[str, float | None] | None = None,
     extra: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """The run's summary; ``area_sizes[a] = (buses, pvs)``.
@@ -72,6 +73,8 @@ def build_summary(
         "objective": objective,
         "centralized_objective": centralized_objective,
         "objective_gap_rel": gap,
+        **dict(setpoint_gaps or {"setpoint_gap_kw": None}),
+        "admm": machine.consensus.describe(),
         "max_primal_residual": machine.residuals.primal,
         "max_dual_residual": machine.residuals.dual,
         "epsilon": machine.settings.epsilon,

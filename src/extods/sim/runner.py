@@ -28,7 +28,7 @@ from extods.protocol.agent import AgentMachine
 from extods.protocol.coordinator import CoordinatorMachine, CoordinatorSettings
 from extods.protocol.events import Action, ApplySetpoints, BuildArea, IterationRecord, Send, StartSolve, Stop
 from extods.protocol.worker import AreaWorker
-from extods.results.outputs import SizeRange, area_sizes, centralized_objective, setpoint_rows
+from extods.results.outputs import SizeRange, area_sizes, centralized_objective, setpoint_gaps, setpoint_rows
 from extods.results.summary import build_summary
 from extods.results.writer import TraceWriter, write_json, write_setpoints_csv
 from extods.wire.codec import Codec, Received
@@ -240,6 +240,7 @@ class Simulation:
             t_cc_s=t_cc,
             area_sizes=area_sizes(case),
             centralized_objective=centralized_objective(case),
+            setpoint_gaps=setpoint_gaps(case, self.coordinator),
             iterations_start_s=self.coordinator.started_iterating_at,  # virtual time starts at 0
             extra={
                 "case": case.config.name,
