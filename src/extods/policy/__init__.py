@@ -47,11 +47,13 @@ from extods.policy.base import (
     register_policy,
 )
 from extods.policy.builtin import BatchUpdate, DynamicThreshold, StaticThreshold, WaitAll, load_fit_file
+from extods.policy.guarded import GuardedDynamicThreshold
 
 __all__ = [
     "BatchUpdate",
     "DelaySample",
     "DynamicThreshold",
+    "GuardedDynamicThreshold",
     "StaticThreshold",
     "ThresholdPolicy",
     "WaitAll",
