@@ -1,0 +1,243 @@
+"""The ADMM methods: physical stopping rule, residual balancing, over-relaxation, Anderson; the guarded policy."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from extods.admm.acceleration import Anderson, AndersonSettings
+from extods.admm.consensus import ADMMMethod, ConsensusState
+from extods.admm.penalty import BalancingSettings, ResidualBalancing, entry_rho
+from extods.admm.stopping import Quantities, QuantityResidual, Tolerances, quantity_residuals
+from extods.case import prepare_case
+from extods.config import load_config
+from extods.policy import DelaySample, make_policy
+from extods.sim.runner import Simulation
+from extods.wire.body import MsgType, decode_body, encode_body
+from extods.wire.messages import Broadcast
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT = ROOT / "configs" / "ieee123_5area.toml"
+
+# two areas sharing one w entry (0) and one P entry (1)
+INDEX = {1: np.array([0, 1]), 2: np.array([0, 1])}
+
+
+def test_physical_residuals_do_not_depend_on_the_power_base():
+    """The same physical state written in two power bases gives the same norms, tolerances and verdict."""
+    tol = Tolerances(eps_abs_w=1e-4, eps_abs_kw=0.5, eps_rel=1e-3)
+    out = {}
+    for s_base_kw in (1000.0, 10000.0):
+        q = Quantities.from_names(["w", "P"], s_base_kw)
+        pu = np.array([1.0, 1.0 / s_base_kw])  # P entries: kW -> pu of this base
+        lam_pu = np.array([1.0, s_base_kw])  # a dual per pu scales the other way
+        rho = np.array([50.0, 50.0 * (s_base_kw / 1000.0) ** 2])  # entry_rho's scaling
+        gammas = {1: np.array([1.01, 300.0]) * pu, 2: np.array([1.0102, 300.4]) * pu}
+        lams = {1: np.array([0.01, 1e-4]) * lam_pu, 2: np.array([-0.01, -1e-4]) * lam_pu}
+        tau = np.array([1.0101, 300.2]) * pu
+        tau_prev = np.array([1.0100, 300.1]) * pu
+        out[s_base_kw] = quantity_residuals(gammas=gammas, lams=lams, rhos={1: rho, 2: rho}, index=INDEX,
+                                            tau=tau, tau_prev=tau_prev, quantities=q, tol=tol)
+    a, b = out[1000.0], out[10000.0]
+    for name in ("w", "P"):
+        for field in ("primal", "dual", "eps_primal", "eps_dual", "rel_primal", "rel_dual"):
+            assert getattr(a[name], field) == pytest.approx(getattr(b[name], field), rel=1e-9), (name, field)
+    # P is off by 0.2 kW per area against tau: primal sqrt(2) * 0.2; eps = sqrt(2) * 0.5 + 1e-3 * ||300.x||
+    assert a["P"].primal == pytest.approx(np.hypot(0.2, 0.2))
+    assert a["P"].ok and a["w"].primal == pytest.approx(np.hypot(1e-4, 1e-4))
+
+
+def test_entry_rho_is_the_same_penalty_in_every_base():
+    for s_base_mva in (1.0, 5.0, 10.0, 20.0):
+        q = Quantities.from_names(["w", "P", "Q"], 1000.0 * s_base_mva)
+        rho = entry_rho(q, rho_w=50.0, rho_pq_mw=0.5)
+        assert rho[0] == 50.0 and rho[1] == rho[2] == pytest.approx(0.5 * s_base_mva**2)
+
+
+def test_physical_stopping_iterations_do_not_depend_on_the_power_base():
+    """The default case at 1, 5 and 20 MVA with the robust method: the same iteration count within 1.5x."""
+    counts = []
+    for s_base in (1.0, 5.0, 20.0):
+        cfg = load_config(DEFAULT)
+        cfg.opf.s_base_mva = s_base
+        cfg.admm = cfg.admm.model_copy(update={"method": "adaptive-accelerated", "stopping": "physical", "rho": None})
+        summary = Simulation(prepare_case(cfg), make_policy("wait-all"), seed=1, tcc_s=0.001).run(None)
+        assert summary["converged"] and abs(summary["objective_gap_rel"]) < 1e-3
+        counts.append(summary["iterations"])
+    assert max(counts) <= 1.5 * min(counts), counts
+
+
+def _two_area(method: ADMMMethod, rho: float = 2.0) -> ConsensusState:
+    return ConsensusState.start({1: np.array([0]), 2: np.array([0])}, rho, np.array([0.0]), method)
+
+
+def test_over_relaxed_step_against_hand_computation():
+    """alpha = 1.5, rho = 2, tau = 0, gammas 1 and 3: gamma_hat = 1.5 and 4.5, tau = 3, lambda = -3, +3."""
+    state = _two_area(ADMMMethod(alpha=1.5))
+    state.accept(1, np.array([1.0]))
+    state.accept(2, np.array([3.0]))
+    res = state.step()
+    assert state.tau[0] == pytest.approx(3.0)
+    assert state.lams[1][0] == pytest.approx(2.0 * (1.5 - 3.0))
+    assert state.lams[2][0] == pytest.approx(2.0 * (4.5 - 3.0))
+    assert res.primal == pytest.approx(2.0)  # |gamma - tau| with the unrelaxed gamma: |1 - 3|
+    assert res.dual == pytest.approx(3.0)
+
+
+def test_weighted_global_update_with_per_entry_rho():
+    q = Quantities.from_names(["w"], 1000.0)
+    state = ConsensusState.start({1: np.array([0]), 2: np.array([0])}, 1.0, np.array([0.0]),
+                                 ADMMMethod(quantities=q, rho=np.array([4.0])))
+    state.rho_entry = np.array([4.0])
+    state.accept(1, np.array([1.0]))
+    state.accept(2, np.array([2.0]))
+    state.step()
+    assert state.tau[0] == pytest.approx(1.5)  # (4*1 + 0 + 4*2 + 0) / 8
+    assert state.broadcast_rho(1).tolist() == [4.0]
+
+
+def _qres(rel_primal: float, rel_dual: float) -> QuantityResidual:
+    return QuantityResidual(primal=1.0, dual=1.0, eps_primal=1e-6, eps_dual=1e-6, rel_primal=rel_primal,
+                            rel_dual=rel_dual)
+
+
+def test_residual_balancing_against_hand_computed_steps():
+    q = Quantities.from_names(["w", "P"], 1000.0)
+    rb = ResidualBalancing(q, np.array([2.0, 2.0]), BalancingSettings(mu=10, t=2, interval=3, after_iteration=0))
+    rho = np.array([2.0, 2.0])
+    # primal 20x the dual on w: w's rho doubles; P balanced: unchanged
+    mult = rb.factors(0, {"w": _qres(1.0, 0.05), "P": _qres(1.0, 1.0)}, rho, fresh=True)
+    assert mult.tolist() == [2.0, 1.0]
+    rho = rho * mult
+    # within the interval: no change even though the residuals ask for one
+    assert rb.factors(2, {"w": _qres(1.0, 0.05)}, rho, fresh=True) is None
+    # an iteration with a reused gamma: no verdict
+    assert rb.factors(3, {"w": _qres(0.05, 1.0)}, rho, fresh=False) is None
+    # dual 20x the primal on P: P's rho halves
+    mult = rb.factors(3, {"w": _qres(1.0, 1.0), "P": _qres(0.05, 1.0)}, rho, fresh=True)
+    assert mult.tolist() == [1.0, 0.5]
+
+
+def test_adaptive_step_keeps_the_unscaled_dual_and_broadcasts_the_new_rho():
+    q = Quantities.from_names(["w"], 1000.0)
+    method = ADMMMethod(quantities=q, rho=np.array([2.0]), stopping="physical",
+                        balancing=BalancingSettings(mu=10, t=2, interval=1, after_iteration=0, near_tolerance=0))
+    state = _two_area(method)
+    state.accept(1, np.array([1.0]))
+    state.accept(2, np.array([3.0]))
+    state.step()  # tau = 2, lambdas -2 and +2; primal ||(-1, 1)|| / ||(1, 3)||, dual ||2*(2, 2)|| / ||(-2, 2)||
+    assert state.tau[0] == pytest.approx(2.0)
+    assert [state.lams[1][0], state.lams[2][0]] == pytest.approx([-2.0, 2.0])
+    # rel primal = sqrt(2)/sqrt(10) = 0.447, rel dual = sqrt(32)/sqrt(8) = 2: no 10x imbalance, rho stays
+    assert state.rho_entry.tolist() == [2.0]
+    state.accept(1, np.array([2.0]))
+    state.accept(2, np.array([2.0]))
+    state.step()  # primal 0, dual 0 (tau stays 2): both zero, no ratio above mu: unchanged
+    assert state.rho_entry.tolist() == [2.0]
+    state.accept(1, np.array([10.0]))
+    state.accept(2, np.array([-6.0]))
+    lam_before = {a: state.lams[a].copy() for a in (1, 2)}
+    state.step()  # tau = (2*10 - 2 + 2*(-6) + 2) / 4 = 2; primal ||(8, -8)|| / 10 = 1.13, dual 0: rho doubles
+    assert state.tau[0] == pytest.approx(2.0)
+    assert state.lams[1][0] == pytest.approx(lam_before[1][0] + 2.0 * 8.0)  # the old rho made this dual step
+    assert state.rho_entry.tolist() == [4.0]
+    assert state.broadcast_rho(2).tolist() == [4.0]
+
+
+def test_anderson_against_a_hand_computed_step():
+    """On the affine map g(x) = 0.5 x + 1 (fixed point 2) type-II Anderson with memory 1 is the secant step:
+    from x0 = 0, x1 = g(x0) = 1, it lands on 2 exactly."""
+    aa = Anderson(AndersonSettings(memory=1, regularization=0.0))
+    g = lambda x: 0.5 * x + 1.0  # noqa: E731
+    x0 = np.array([0.0])
+    x1 = aa.step(x0, g(x0))
+    assert x1.tolist() == [1.0]  # one sample: the plain step
+    x2 = aa.step(x1, g(x1))
+    assert x2[0] == pytest.approx(2.0)
+    x3 = aa.step(x2, g(x2))  # residual 0 < residual at x1: accepted
+    assert aa.accepted == 1 and x3[0] == pytest.approx(2.0)
+
+
+def test_anderson_rejects_a_step_whose_residual_grew_and_clears_on_stale():
+    aa = Anderson(AndersonSettings(memory=2, regularization=0.0))
+    x0, g0 = np.array([0.0]), np.array([1.0])
+    aa.step(x0, g0)
+    cand = aa.step(np.array([1.0]), np.array([1.5]))  # secant on f: -> 2
+    assert cand[0] == pytest.approx(2.0)
+    # the areas answer the candidate with a larger residual (the map is not what the memory said): rejected,
+    # the plain step from the previous point (1.5) is broadcast instead and the memory is gone
+    back = aa.step(cand, np.array([5.0]))
+    assert aa.rejected == 1 and back[0] == pytest.approx(1.5)
+    aa.step(back, np.array([1.7]))
+    nxt = aa.step(np.array([1.7]), np.array([1.8]), fresh=False)  # a reused gamma: plain step, memory cleared
+    assert nxt[0] == pytest.approx(1.8) and aa.cleared == 1
+
+
+def test_broadcast_rho_round_trip_and_absent_rho_keeps_the_old_body():
+    b = Broadcast(iteration=3, tau=[1.0, 2.0], lam=[0.0, 0.5], t1=1.0, rho=[50.0, 2.0])
+    body = encode_body(b)
+    assert len(body) == 4
+    assert decode_body(MsgType.BROADCAST, body, iteration=3) == b
+    plain = Broadcast(iteration=3, tau=[1.0, 2.0], lam=[0.0, 0.5], t1=1.0)
+    assert len(encode_body(plain)) == 3
+    bad = encode_body(plain) + [np.array([1.0]).tobytes()]
+    with pytest.raises(ValueError):
+        decode_body(MsgType.BROADCAST, bad, iteration=3)
+
+
+# -- the guarded dynamic policy in the lock-out regime, on a fake clock ------------------------------------
+def _drive(policy, iterations: int = 60) -> dict[int, float]:
+    """A fake coordinator: 1 ms links, area 3's Tlo 0.12 s (others less); an update is on time iff D <= Thr."""
+    rng = np.random.default_rng(0)
+    t_lo_mean = {1: 0.06, 2: 0.09, 3: 0.12}
+    on_time = dict.fromkeys(t_lo_mean, 0)
+    for k in range(iterations):
+        thr = policy.threshold_s(k)
+        for area, mean in t_lo_mean.items():
+            rtt = 0.001
+            t_lo = mean + 0.002 * rng.standard_normal()
+            d = rtt + t_lo
+            ok = d <= thr
+            on_time[area] += ok
+            policy.observe(DelaySample(area, k, rtt, t_lo, d, 0.0005, 0.0005, ok))
+        policy.iteration_ended(k)
+    return {a: 100.0 * n / iterations for a, n in on_time.items()}
+
+
+def test_paper_dynamic_locks_the_slowest_area_out_and_the_guarded_one_does_not():
+    lu_paper = _drive(make_policy("dynamic"))
+    lu_guarded = _drive(make_policy("dynamic-guarded"))
+    assert lu_paper[3] < 30.0  # Thr = 1.27 * 1 ms + 0.92 * ~0.123 s sits below area 3's own D
+    assert lu_guarded[3] > 85.0 and min(lu_guarded.values()) > 85.0
+
+
+def test_guarded_policy_recovers_an_area_whose_updates_are_all_lost():
+    policy = make_policy("dynamic-guarded", thr0_s=0.1, batch=5)
+    for k in range(5):
+        policy.threshold_s(k)
+        policy.observe(DelaySample(1, k, 0.001, 0.05, 0.051, None, None, True))
+        policy.observe_lost(2, k)
+        policy.iteration_ended(k)
+    # the paper's value from area 1 would be ~0.048 s, its floor ~0.058 s; area 2 sent nothing: back off
+    assert policy.threshold_s(5) > 0.058
+
+
+def test_guarded_policy_converges_in_the_lockout_regime_in_simulation(tmp_path):
+    imp = tmp_path / "lockout.toml"
+    imp.write_text(
+        'description = "1 ms links, Tlo about 0.12 s on the largest area"\n'
+        "[defaults]\n"
+        'downlink = { dist = "constant", value_s = 0.0005 }\n'
+        'uplink = { dist = "constant", value_s = 0.0005 }\n'
+        'compute = { dist = "normal", mean_s = 0.060, std_s = 0.003 }\n'
+        "[areas.5]\n"
+        'compute = { dist = "normal", mean_s = 0.120, std_s = 0.005 }\n'
+    )
+    from extods.impairment import load_impairment
+
+    case = prepare_case(load_config(DEFAULT))
+    summary = Simulation(case, make_policy("dynamic-guarded"), load_impairment(imp), seed=3, tcc_s=0.001).run(None)
+    assert summary["converged"]
+    assert min(a["lu_percent"] for a in summary["areas"]) > 80.0
