@@ -182,7 +182,7 @@ def test_broadcast_rho_round_trip_and_absent_rho_keeps_the_old_body():
     assert decode_body(MsgType.BROADCAST, body, iteration=3) == b
     plain = Broadcast(iteration=3, tau=[1.0, 2.0], lam=[0.0, 0.5], t1=1.0)
     assert len(encode_body(plain)) == 3
-    bad = encode_body(plain) + [np.array([1.0]).tobytes()]
+    bad = [*encode_body(plain), np.array([1.0]).tobytes()]
     with pytest.raises(ValueError):
         decode_body(MsgType.BROADCAST, bad, iteration=3)
 

@@ -176,6 +176,20 @@ class CaseConfig(_Section):
         return feeder.with_pvs(pvs)
 
 
+def with_admm_method(cfg: CaseConfig, method: str) -> CaseConfig:
+    """The config with ``[admm] method`` replaced (``--admm``); ``paper`` is plain ADMM with the paper's
+    stopping rule and one rho (the config's, or 50)."""
+    if method == "paper":
+        update = {"method": "plain", "stopping": "paper", "rho": cfg.admm.rho or 50.0}
+    elif method in ADMM_METHODS:
+        update = {"method": method}
+    else:
+        raise ValueError(f"--admm {method!r}: must be one of {', '.join((*ADMM_METHODS, 'paper'))}")
+    cfg = cfg.model_copy()
+    cfg.admm = cfg.admm.model_copy(update=update)
+    return cfg
+
+
 def load_config(path: str | Path) -> CaseConfig:
     """Read and validate a case config; raises ConfigError with one line naming file and field."""
     cfg = load_toml_model(path, CaseConfig, ConfigError)

@@ -124,6 +124,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
             config_path=Path(args.config), policies=tuple(parse_policies(args.policies, base_dirs=[cfg.base_dir])),
             reps=args.reps, impairment_path=_impairment_path(args, cfg), base_seed=args.seed, mode=args.mode,
             max_iter=args.max_iter, tcc_s=args.tcc_s, compute=args.compute,
+            admm=tuple(m.strip() for m in args.admm.split(",") if m.strip()) if args.admm else (),
         )
         s = run_compare(spec, args.out, jobs=args.jobs, quiet=args.quiet)
     except ExperimentError as exc:
@@ -283,4 +284,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     _add_runs_args(p)
     p.add_argument("--policies", required=True,
                    help="comma separated policy specs, e.g. wait-all,static:0.20,dynamic:thr0=0.2,batch=5")
+    p.add_argument("--admm", help="comma separated ADMM methods to run every policy with, e.g. "
+                                  "plain,adaptive,accelerated (entries of compare_summary.json gain admm)")
     p.set_defaults(func=cmd_compare)

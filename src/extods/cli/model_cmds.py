@@ -14,22 +14,6 @@ from extods.feeder.model import Feeder, FeederFormatError, load_feeder
 from extods.results.writer import write_json, write_setpoints_csv, write_voltages_csv
 
 
-def with_admm_method(cfg: CaseConfig, method: str) -> CaseConfig:
-    """The config with ``[admm] method`` replaced (``--admm``); ``paper`` is plain ADMM with the paper's
-    stopping rule and one rho (the config's, or 50)."""
-    from extods.config import ADMM_METHODS
-
-    if method == "paper":
-        update = {"method": "plain", "stopping": "paper", "rho": cfg.admm.rho or 50.0}
-    elif method in ADMM_METHODS:
-        update = {"method": method}
-    else:
-        raise ValueError(f"--admm {method!r}: must be one of {', '.join((*ADMM_METHODS, 'paper'))}")
-    cfg = cfg.model_copy()
-    cfg.admm = cfg.admm.model_copy(update=update)
-    return cfg
-
-
 def case_config(args: argparse.Namespace) -> CaseConfig:
     """The config named by --config, or the paper's settings around --feeder."""
     try:
@@ -40,6 +24,8 @@ def case_config(args: argparse.Namespace) -> CaseConfig:
         else:
             raise usage_error("give --config FILE (or --feeder FILE)")
         if getattr(args, "admm", None):
+            from extods.config import with_admm_method
+
             cfg = with_admm_method(cfg, args.admm)
     except (ConfigError, ValueError) as exc:
         raise usage_error(str(exc)) from None

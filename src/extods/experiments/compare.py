@@ -37,6 +37,7 @@ class CompareSpec:
     max_iter: int | None = None
     tcc_s: float | None = None
     compute: str = "auto"
+    admm: tuple[str, ...] = ()  # ADMM methods to cross with the policies (empty: the config's)
 
 
 def plan_compare(spec: CompareSpec, out_dir: Path, *, base_seed: int) -> list[RunTask]:
@@ -54,15 +55,15 @@ def plan_compare(spec: CompareSpec, out_dir: Path, *, base_seed: int) -> list[Ru
     imp = Path(spec.impairment_path).resolve() if spec.impairment_path is not None else None
     digests = (file_digest(config), file_digest(imp))
     tasks = []
-    for policy in spec.policies:
+    for admm, policy in [(m, p) for m in (spec.admm or (None,)) for p in spec.policies]:
         for r in range(spec.reps):
-            label = f"runs/{policy.slug}/rep-{r + 1}"
+            label = f"runs/{policy.slug}/rep-{r + 1}" if admm is None else f"runs/{policy.slug}/{admm}/rep-{r + 1}"
             thr = dict(policy.params).get("threshold_s") if policy.name == "static" else None
             tasks.append(RunTask(
                 run_dir=str(out_dir / label), label=label, policy=policy, seed=base_seed + r, rep=r + 1,
                 config_path=str(config), impairment_path=None if imp is None else str(imp),
                 max_iter=spec.max_iter, tcc_s=spec.tcc_s, compute=spec.compute, mode=spec.mode,
-                threshold_s=None if thr is None else float(thr), digests=digests,
+                threshold_s=None if thr is None else float(thr), digests=digests, admm=admm,
             ))
     return tasks
 
@@ -71,10 +72,11 @@ def aggregate_compare(spec: CompareSpec, results: Sequence[RunResult], *, base_s
     """compare_summary.json from the runs' results."""
     areas = areas_of(results)
     policies = []
-    for p in spec.policies:
-        group = [r for r in results if r.task.policy.slug == p.slug]
-        policies.append({"policy": p.spec, "slug": p.slug, "name": p.name,
-                         "params": {k: v for k, v in p.params}, **group_stats(group, spec.reps, areas)})
+    for admm in spec.admm or (None,):
+        for p in spec.policies:
+            group = [r for r in results if r.task.policy.slug == p.slug and r.task.admm == admm]
+            policies.append({"policy": p.spec, "slug": p.slug, "name": p.name, "admm": admm,
+                             "params": {k: v for k, v in p.params}, **group_stats(group, spec.reps, areas)})
     first, last = policies[0], policies[-1]
     return {
         "kind": "comparison",

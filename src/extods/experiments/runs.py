@@ -162,6 +162,7 @@ class RunTask:
     compute: str = "auto"  # sim: Tlo measured, modelled, or modelled when the impairment gives a model
     mode: str = "sim"
     threshold_s: float | None = None  # for a static threshold of a sweep
+    admm: str | None = None  # --admm METHOD over the config's [admm] method (None: the config's)
     digests: tuple[str | None, str | None] = field(default=(None, None), compare=False)
 
     def identity(self) -> dict[str, Any]:
@@ -179,6 +180,7 @@ class RunTask:
             "max_iter": self.max_iter,
             "tcc_s": self.tcc_s,
             "compute": self.compute,
+            **({"admm": self.admm} if self.admm is not None else {}),
         }
 
 
@@ -247,18 +249,20 @@ def check_existing(task: RunTask, root: Path) -> dict[str, Any] | None:
 
 # -- running one task -----------------------------------------------------------------------------
 
-_CASES: dict[tuple[str, int | None], Any] = {}
+_CASES: dict[tuple[str, int | None, str | None], Any] = {}
 _IMPAIRMENTS: dict[tuple[str, float, float], Any] = {}
 
 
 def _case_for(task: RunTask):  # -> PreparedCase
-    key = (task.config_path, task.max_iter)
+    key = (task.config_path, task.max_iter, task.admm)
     case = _CASES.get(key)
     if case is None:
         from extods.case import prepare_case
-        from extods.config import load_config
+        from extods.config import load_config, with_admm_method
 
         cfg = load_config(task.config_path)
+        if task.admm is not None:
+            cfg = with_admm_method(cfg, task.admm)
         if task.max_iter is not None:
             cfg.admm.max_iter = task.max_iter
         case = prepare_case(cfg)
@@ -305,6 +309,8 @@ def _run_sim(task: RunTask, run_dir: Path) -> None:
 def _run_live(task: RunTask, run_dir: Path) -> None:
     cmd = [sys.executable, "-m", "extods.cli.main", "run", "--config", task.config_path,
            "--policy", task.policy.cli_spec(), "--seed", str(task.seed), "--out", str(run_dir), "--quiet"]
+    if task.admm is not None:
+        cmd += ["--admm", task.admm]
     if task.impairment_path is not None:
         cmd += ["--impairment", task.impairment_path]
     with open(run_dir / "extods-run.log", "w", encoding="utf-8") as log:
