@@ -8,8 +8,10 @@ from feeders/ieee34*.json if there, else imported from --ieee34-dss into the out
 
 Methods: paper (plain, one rho = 50 pu, the paper's stopping rule at the case's power base), plain-tuned
 (plain with the physical stopping rule, the best of rho in {5, 50, 500} pu x base in {1, 10} MVA under
-wait-all), plain (physical rule and per-quantity rho), adaptive, accelerated, adaptive-accelerated (the
-robust default) and adaptive-accelerated with Anderson's memory kept on stale rounds.
+wait-all), plain (physical rule and per-quantity rho), relaxed (plain with over-relaxation alpha = 1.6),
+adaptive, accelerated (Anderson), robust (adaptive-accelerated: the default), robust-relaxed (with
+alpha = 1.6), and under staleness robust-clear / robust-keep (Anderson's memory cleared / kept on stale
+rounds instead of skipping them).
 Scenarios: wait-all; paper-lte.toml at static --thr (Thr*); the largest area late 30 % of the time
 (its compute time 0.05 s or 0.5 s, 7:3, against a static 0.2 s window). The robust default also runs
 at 1, 5, 10 and 20 MVA under wait-all. Simulated (virtual time, modelled compute, Tcc fixed at 1 ms).
@@ -37,8 +39,12 @@ METHODS: dict[str, dict[str, Any]] = {
     "paper": {"method": "plain", "stopping": "paper", "rho": 50.0},
     "plain": {"method": "plain", "stopping": "physical", "rho": None},
     "adaptive": {"method": "adaptive", "stopping": "physical", "rho": None},
+    "relaxed": {"method": "plain", "stopping": "physical", "rho": None, "alpha": 1.6},
     "accelerated": {"method": "accelerated", "stopping": "physical", "rho": None},
     "robust": {"method": "adaptive-accelerated", "stopping": "physical", "rho": None},
+    "robust-relaxed": {"method": "adaptive-accelerated", "stopping": "physical", "rho": None, "alpha": 1.6},
+    "robust-clear": {"method": "adaptive-accelerated", "stopping": "physical", "rho": None,
+                     "anderson_stale": "clear"},
     "robust-keep": {"method": "adaptive-accelerated", "stopping": "physical", "rho": None,
                     "anderson_stale": "keep"},
 }
@@ -205,7 +211,7 @@ def main(argv: list[str] | None = None) -> int:
                   args, tmp, s_base=base, rho_pu=rho)
             for s in specs for rho in TUNE_RHO for base in TUNE_BASE]
         tasks = [_task(s["id"], s, m, admm, sc, args, tmp) for s in specs for m, admm in METHODS.items()
-                 for sc in scenarios if not (m == "robust-keep" and sc == "wait-all")]
+                 for sc in scenarios if not (m in ("robust-keep", "robust-clear") and sc == "wait-all")]
         if not args.quick:
             tasks += [_task(s["id"], s, "robust", METHODS["robust"], "wait-all", args, tmp, s_base=b)
                       for s in specs for b in BASES]
@@ -229,8 +235,8 @@ def main(argv: list[str] | None = None) -> int:
     wall = time.perf_counter() - start
     (out / "bench_admm.json").write_text(json.dumps({"rows": rows, "tuning": tuned, "wall_s": wall}, indent=1,
                                                     default=str))
-    order = {m: i for i, m in enumerate(["paper", "plain-tuned", "plain", "adaptive", "accelerated", "robust",
-                                         "robust-keep"])}
+    order = {m: i for i, m in enumerate(["paper", "plain-tuned", "plain", "relaxed", "adaptive", "accelerated",
+                                         "robust", "robust-relaxed", "robust-clear", "robust-keep"])}
     sc_order = {"wait-all": 0, "lte": 1, "late30": 2}
     rows.sort(key=lambda r: (r["case"], sc_order[r["scenario"]], r.get("s_base") is not None and
                              r["method"] == "robust", order[r["method"]], r.get("s_base") or 0))

@@ -149,7 +149,7 @@ def test_adaptive_step_keeps_the_unscaled_dual_and_broadcasts_the_new_rho():
 def test_anderson_against_a_hand_computed_step():
     """On the affine map g(x) = 0.5 x + 1 (fixed point 2) type-II Anderson with memory 1 is the secant step:
     from x0 = 0, x1 = g(x0) = 1, it lands on 2 exactly."""
-    aa = Anderson(AndersonSettings(memory=1, regularization=0.0))
+    aa = Anderson(AndersonSettings(memory=1, regularization=0.0, stale="clear"))
     g = lambda x: 0.5 * x + 1.0  # noqa: E731
     x0 = np.array([0.0])
     x1 = aa.step(x0, g(x0))
@@ -161,7 +161,7 @@ def test_anderson_against_a_hand_computed_step():
 
 
 def test_anderson_rejects_a_step_whose_residual_grew_and_clears_on_stale():
-    aa = Anderson(AndersonSettings(memory=2, regularization=0.0))
+    aa = Anderson(AndersonSettings(memory=2, regularization=0.0, stale="clear"))
     x0, g0 = np.array([0.0]), np.array([1.0])
     aa.step(x0, g0)
     cand = aa.step(np.array([1.0]), np.array([1.5]))  # secant on f: -> 2
@@ -241,3 +241,13 @@ def test_guarded_policy_converges_in_the_lockout_regime_in_simulation(tmp_path):
     summary = Simulation(case, make_policy("dynamic-guarded"), load_impairment(imp), seed=3, tcc_s=0.001).run(None)
     assert summary["converged"]
     assert min(a["lu_percent"] for a in summary["areas"]) > 80.0
+
+
+def test_anderson_skip_leaves_a_stale_sample_out_and_keeps_the_memory():
+    aa = Anderson(AndersonSettings(memory=1, regularization=0.0, stale="skip"))
+    g = lambda x: 0.5 * x + 1.0  # noqa: E731
+    x1 = aa.step(np.array([0.0]), g(np.array([0.0])))
+    stale = aa.step(x1, np.array([7.0]), fresh=False)  # a reused gamma: the plain step, the sample is left out
+    assert stale[0] == 7.0 and aa.skipped == 1
+    x2 = aa.step(np.array([1.0]), g(np.array([1.0])))  # memory still holds x0: the secant step lands on 2
+    assert x2[0] == pytest.approx(2.0)

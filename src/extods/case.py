@@ -119,7 +119,7 @@ def admm_method(admm: ADMMSection, quantities: Quantities) -> ADMMMethod:
         quantities=quantities,
         rho=rho,
         balancing=BalancingSettings(mu=admm.rho_mu, t=admm.rho_t, interval=admm.rho_interval) if adaptive else None,
-        alpha=admm.alpha if accelerated else 1.0,
+        alpha=admm.alpha,
         anderson=(AndersonSettings(memory=admm.anderson_memory, stale=admm.anderson_stale)
                   if accelerated and admm.anderson_memory > 0 else None),
         name=admm.method,

@@ -76,10 +76,10 @@ class ADMMSection(_Section):
     eps_abs_w: float = Field(1e-6, gt=0, description="physical rule: absolute tolerance of w (pu^2)")
     eps_abs_kw: float = Field(0.01, gt=0, description="physical rule: absolute tolerance of P and Q (kW, kvar)")
     eps_rel: float = Field(1e-5, ge=0, description="physical rule: relative tolerance")
-    alpha: float = Field(1.6, gt=0, lt=2, description="over-relaxation of the accelerated methods")
-    anderson_memory: int = Field(5, ge=0, description="Anderson memory of the accelerated methods (0: none)")
-    anderson_stale: Literal["clear", "keep"] = Field(
-        "clear", description="clear: forget Anderson's memory when an area's gamma was reused")
+    alpha: float = Field(1.0, gt=0, lt=2, description="over-relaxation factor, any method (1: none; Boyd: 1.5..1.8)")
+    anderson_memory: int = Field(10, ge=0, description="Anderson memory of the accelerated methods (0: none)")
+    anderson_stale: Literal["clear", "skip", "keep"] = Field(
+        "skip", description="an iteration with a reused gamma: clear Anderson's memory, skip the sample, or keep it")
     rho_interval: int = Field(5, ge=1, description="adaptive: iterations between rho changes at least")
     rho_mu: float = Field(10.0, gt=1, description="adaptive: residual ratio that triggers a change")
     rho_t: float = Field(2.0, gt=1, description="adaptive: factor of one change")

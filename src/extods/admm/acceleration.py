@@ -14,7 +14,9 @@ the same QP for whatever (tau, lambda) they receive.
   Vectors are measured in the ADMM norm (tau weighted by sqrt(rho), lambda by 1/sqrt(rho)), so the
   combined residual is Goldstein et al.'s rho ||d tau||^2 + ||d lambda||^2 / rho.
 - Staleness: with a reused gamma the map was not evaluated at x. ``stale = "clear"`` drops the memory
-  and takes the plain step in such an iteration; ``stale = "keep"`` uses the sample anyway.
+  and takes the plain step in such an iteration; ``stale = "skip"`` takes the plain step but keeps the
+  memory (the stale sample is left out, a pending candidate is neither accepted nor rejected);
+  ``stale = "keep"`` uses the sample anyway.
 """
 
 from __future__ import annotations
@@ -27,9 +29,9 @@ import numpy as np
 
 @dataclass(frozen=True)
 class AndersonSettings:
-    memory: int = 5
+    memory: int = 10
     regularization: float = 1e-8  # relative Tikhonov term of the least-squares problem
-    stale: str = "clear"  # clear | keep
+    stale: str = "skip"  # clear | skip | keep
     max_step_ratio: float = 10.0  # reject an extrapolation farther than this x the plain step
 
 
@@ -38,8 +40,8 @@ class Anderson:
 
     def __init__(self, settings: AndersonSettings | None = None) -> None:
         self.settings = settings or AndersonSettings()
-        if self.settings.stale not in ("clear", "keep"):
-            raise ValueError(f"Anderson stale = {self.settings.stale!r}: must be clear or keep")
+        if self.settings.stale not in ("clear", "skip", "keep"):
+            raise ValueError(f"Anderson stale = {self.settings.stale!r}: must be clear, skip or keep")
         self._x: collections.deque[np.ndarray] = collections.deque(maxlen=self.settings.memory + 1)
         self._g: collections.deque[np.ndarray] = collections.deque(maxlen=self.settings.memory + 1)
         self._candidate = False  # is the point just evaluated an extrapolation?
@@ -48,6 +50,7 @@ class Anderson:
         self.accepted = 0
         self.rejected = 0
         self.cleared = 0
+        self.skipped = 0
 
     def reset(self) -> None:
         """Forget the memory (the map changed, e.g. rho)."""
@@ -61,6 +64,10 @@ class Anderson:
         """The next point to broadcast, given the point evaluated (``x``) and the ADMM step from it (``g``)."""
         f = g - x
         nf = float(np.linalg.norm(f))
+        if not fresh and self.settings.stale == "skip":
+            self.skipped += 1
+            self._candidate = False
+            return g
         if self._candidate:
             self._candidate = False
             if not fresh and self.settings.stale == "clear":

@@ -258,7 +258,8 @@ class ConsensusState:
         if self._anderson is None:
             return {}
         a = self._anderson
-        return {"anderson_accepted": a.accepted, "anderson_rejected": a.rejected, "anderson_cleared": a.cleared}
+        return {"anderson_accepted": a.accepted, "anderson_rejected": a.rejected, "anderson_cleared": a.cleared,
+                "anderson_skipped": a.skipped}
 
 
 def weighted_global_update(
