@@ -251,3 +251,17 @@ def test_anderson_skip_leaves_a_stale_sample_out_and_keeps_the_memory():
     assert stale[0] == 7.0 and aa.skipped == 1
     x2 = aa.step(np.array([1.0]), g(np.array([1.0])))  # memory still holds x0: the secant step lands on 2
     assert x2[0] == pytest.approx(2.0)
+
+
+def test_compare_plans_every_policy_with_every_admm_method(tmp_path):
+    from extods.experiments.compare import CompareSpec, plan_compare
+    from extods.experiments.runs import _case_for, parse_policies
+
+    spec = CompareSpec(DEFAULT, tuple(parse_policies("wait-all,static:0.2")), reps=2, admm=("paper", "adaptive"))
+    tasks = plan_compare(spec, tmp_path, base_seed=1)
+    assert len(tasks) == 8
+    assert {(t.policy.name, t.admm) for t in tasks} == {(p, m) for p in ("wait-all", "static")
+                                                         for m in ("paper", "adaptive")}
+    assert tasks[0].label == "runs/wait-all/paper/rep-1" and tasks[0].identity()["admm"] == "paper"
+    adaptive = next(t for t in tasks if t.admm == "adaptive")
+    assert _case_for(adaptive).config.admm.method == "adaptive"
