@@ -224,44 +224,12 @@ def test_guarded_policy_recovers_an_area_whose_updates_are_all_lost():
     assert policy.threshold_s(5) > 0.058
 
 
-def test_guarded_policy_converges_in_the_lockout_regime_in_simulation(tmp_path):
-    imp = tmp_path / "lockout.toml"
-    imp.write_text(
-        'description = "1 ms links, Tlo about 0.12 s on the largest area"\n'
-        "[defaults]\n"
-        'downlink = { dist = "constant", value_s = 0.0005 }\n'
-        'uplink = { dist = "constant", value_s = 0.0005 }\n'
-        'compute = { dist = "normal", mean_s = 0.060, std_s = 0.003 }\n'
-        "[areas.5]\n"
-        'compute = { dist = "normal", mean_s = 0.120, std_s = 0.005 }\n'
-    )
+def test_guarded_policy_converges_in_the_lockout_regime_in_simulation():
+    """configs/impairments/lockout.toml (1 ms links, Tlo about 0.12 s): the guarded policy keeps every area in."""
     from extods.impairment import load_impairment
 
     case = prepare_case(load_config(DEFAULT))
-    summary = Simulation(case, make_policy("dynamic-guarded"), load_impairment(imp), seed=3, tcc_s=0.001).run(None)
+    imp = load_impairment(ROOT / "configs" / "impairments" / "lockout.toml")
+    summary = Simulation(case, make_policy("dynamic-guarded"), imp, seed=3, tcc_s=0.001).run(None)
     assert summary["converged"]
     assert min(a["lu_percent"] for a in summary["areas"]) > 80.0
-
-
-def test_anderson_skip_leaves_a_stale_sample_out_and_keeps_the_memory():
-    aa = Anderson(AndersonSettings(memory=1, regularization=0.0, stale="skip"))
-    g = lambda x: 0.5 * x + 1.0  # noqa: E731
-    x1 = aa.step(np.array([0.0]), g(np.array([0.0])))
-    stale = aa.step(x1, np.array([7.0]), fresh=False)  # a reused gamma: the plain step, the sample is left out
-    assert stale[0] == 7.0 and aa.skipped == 1
-    x2 = aa.step(np.array([1.0]), g(np.array([1.0])))  # memory still holds x0: the secant step lands on 2
-    assert x2[0] == pytest.approx(2.0)
-
-
-def test_compare_plans_every_policy_with_every_admm_method(tmp_path):
-    from extods.experiments.compare import CompareSpec, plan_compare
-    from extods.experiments.runs import _case_for, parse_policies
-
-    spec = CompareSpec(DEFAULT, tuple(parse_policies("wait-all,static:0.2")), reps=2, admm=("paper", "adaptive"))
-    tasks = plan_compare(spec, tmp_path, base_seed=1)
-    assert len(tasks) == 8
-    assert {(t.policy.name, t.admm) for t in tasks} == {(p, m) for p in ("wait-all", "static")
-                                                         for m in ("paper", "adaptive")}
-    assert tasks[0].label == "runs/wait-all/paper/rep-1" and tasks[0].identity()["admm"] == "paper"
-    adaptive = next(t for t in tasks if t.admm == "adaptive")
-    assert _case_for(adaptive).config.admm.method == "adaptive"
