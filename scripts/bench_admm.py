@@ -94,8 +94,8 @@ def case_specs(out: Path, ieee34_dss: Path) -> list[dict[str, Any]]:
         for n in (3, 5):
             specs.append({"id": f"ieee34mod2-{n}", "feeder": str(feeder34), "areas": n, "pvs": 6})
     for path in sorted((ROOT / "configs").glob("*.toml")):
-        if path.name in ("ieee123_5area.toml", "campaign-grid.toml"):
-            continue
+        if path.name in ("ieee123_5area.toml", "campaign-grid.toml", "ieee123_5area_robust.toml"):
+            continue  # the default case (the robust config is the same case: the methods set its [admm])
         specs.append({"id": path.stem, "config": str(path)})
     return specs
 
@@ -216,12 +216,14 @@ def main(argv: list[str] | None = None) -> int:
             tasks += [_task(s["id"], s, "robust", METHODS["robust"], "wait-all", args, tmp, s_base=b)
                       for s in specs for b in BASES]
         tuned = list(pool.map(run_one, tune))
+        # best plain: the fewest iterations among the grid's runs that meet both accuracy targets (objective
+        # gap <= 0.1 %, setpoint gap <= 1 % of the rating), or only the objective target where none meets both
         best: dict[str, dict[str, Any]] = {}
-        for r in tuned:
-            if "skip" in r or not r["converged"] or abs(r["objective_gap_rel"]) > 1e-3:
-                continue
-            if r["case"] not in best or r["iterations"] < best[r["case"]]["iterations"]:
-                best[r["case"]] = r
+        ok = [r for r in tuned if "skip" not in r and r["converged"] and abs(r["objective_gap_rel"]) <= 1e-3]
+        for case_id in dict.fromkeys(r["case"] for r in ok):
+            mine = [r for r in ok if r["case"] == case_id]
+            both = [r for r in mine if r["setpoint_gap_rating_rel"] <= 0.01]
+            best[case_id] = min(both or mine, key=lambda r: r["iterations"])
         for s in specs:
             b = best.get(s["id"])
             if b is None:

@@ -199,7 +199,8 @@ def load_config(path: str | Path) -> CaseConfig:
 
 
 def default_config_for_feeder(feeder_path: str | Path, *, areas: int = 5) -> CaseConfig:
-    """The paper's settings around a bare feeder file (its own PV units), for ``--feeder`` runs."""
+    """The default settings (the robust ADMM defaults, wait-all) around a bare feeder file (its own PV units), for
+    ``--feeder`` runs."""
     feeder_path = Path(feeder_path).resolve()
     cfg = CaseConfig(name=feeder_path.stem, feeder=str(feeder_path), partition=PartitionSection(areas=areas))
     cfg.base_dir = feeder_path.parent

@@ -50,7 +50,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
 def add_case_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", help="case config (TOML); may be left out when --feeder is given")
-    p.add_argument("--feeder", help="feeder JSON; without --config the paper's settings and the feeder's PVs apply")
+    p.add_argument("--feeder", help="feeder JSON; without --config the defaults and the feeder's PVs apply")
     p.add_argument("--areas", type=int, help="number of areas (default: the config's, or 5)")
     p.add_argument("--admm", metavar="METHOD",
                    help="ADMM method over the config's [admm] method: plain, adaptive, accelerated, "
