@@ -233,3 +233,29 @@ def test_guarded_policy_converges_in_the_lockout_regime_in_simulation():
     summary = Simulation(case, make_policy("dynamic-guarded"), imp, seed=3, tcc_s=0.001).run(None)
     assert summary["converged"]
     assert min(a["lu_percent"] for a in summary["areas"]) > 80.0
+
+
+def test_live_run_with_the_robust_defaults_matches_the_simulator(tmp_path):
+    """Real agent processes over UDP take the per-entry rho from the broadcasts: same iterates as in simulation."""
+    import json
+    import subprocess
+    import sys
+
+    text = (ROOT / "configs" / "ieee123_5area_robust.toml").read_text(encoding="utf-8")
+    feeder = (ROOT / "feeders" / "ieee123.json").as_posix()
+    text = text.replace('feeder = "../feeders/ieee123.json"', f'feeder = "{feeder}"')
+    text = text.replace("port = 47800", "port = 0")
+    config = tmp_path / "robust.toml"
+    config.write_text(text, encoding="utf-8")
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "extods.cli.main", "run", "--config", str(config), "--policy", "wait-all",
+           "--out", str(out), "--quiet", "--no-plots"]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stdout + res.stderr
+    live = json.loads((out / "summary.json").read_text(encoding="utf-8"))
+    sim = Simulation(prepare_case(load_config(config)), make_policy("wait-all")).run(None)
+    assert live["converged"] and sim["converged"]
+    assert live["admm"]["method"] == "adaptive-accelerated" and live["admm"]["rho_changes"] >= 1
+    assert live["iterations"] == sim["iterations"]
+    assert live["objective"] == pytest.approx(sim["objective"], rel=1e-6)
+    assert live["setpoint_gap_rating_rel"] < 0.01
