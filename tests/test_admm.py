@@ -259,3 +259,32 @@ def test_live_run_with_the_robust_defaults_matches_the_simulator(tmp_path):
     assert live["iterations"] == sim["iterations"]
     assert live["objective"] == pytest.approx(sim["objective"], rel=1e-6)
     assert live["setpoint_gap_rating_rel"] < 0.01
+
+
+def test_per_area_balancing_against_hand_computed_steps():
+    """Three areas share one w entry, rho 2, mu 2, t 2, tau0 = 0.
+
+    Step 1, gammas 1, 1, 10: tau = 4, lambda = 2 (gamma - tau) = -6, -6, 12; areas 1 and 2: r_rel 3 / 4 = 0.75,
+    s_rel 8 / 6 = 1.33; area 3: r_rel 6 / 10 = 0.6, s_rel 8 / 12 = 0.67: within 2x, no change.
+    Step 2, gammas 4, 4.1, 4.5: tau = mean(gamma + lambda / 2) = (1 + 1.1 + 10.5) / 3 = 4.2, s = 2 x 0.2 = 0.4;
+    area 1: r_rel 0.2 / 4.2 = 0.048, lambda -6.4, s_rel 0.0625: balanced;
+    area 2: r_rel 0.1 / 4.2 = 0.024, lambda -6.2, s_rel 0.065 > 2 r_rel: rho halves;
+    area 3: r_rel 0.3 / 4.5 = 0.067, lambda 12.6, s_rel 0.032 < r_rel / 2: rho doubles."""
+    q = Quantities.from_names(["w"], 1000.0)
+    method = ADMMMethod(quantities=q, rho=np.array([2.0]), stopping="physical",
+                        balancing=BalancingSettings(mu=2, t=2, interval=1, after_iteration=0, near_tolerance=0,
+                                                    scope="area"))
+    index = {1: np.array([0]), 2: np.array([0]), 3: np.array([0])}
+    state = ConsensusState.start(index, 2.0, np.array([0.0]), method)
+    for a, g in zip((1, 2, 3), (1.0, 1.0, 10.0), strict=True):
+        state.accept(a, np.array([g]))
+    state.step()
+    assert state.tau[0] == pytest.approx(4.0)
+    assert [state.area_rho(a)[0] for a in (1, 2, 3)] == [2.0, 2.0, 2.0]
+    for a, g in zip((1, 2, 3), (4.0, 4.1, 4.5), strict=True):
+        state.accept(a, np.array([g]))
+    state.step()
+    assert state.tau[0] == pytest.approx(4.2)
+    assert [state.lams[a][0] for a in (1, 2, 3)] == pytest.approx([-6.4, -6.2, 12.6])
+    assert [state.area_rho(a)[0] for a in (1, 2, 3)] == [2.0, 1.0, 4.0]
+    assert state.broadcast_rho(3).tolist() == [4.0] and state.rho_changes == 1

@@ -112,10 +112,12 @@ class ConsensusState:
     gammas: dict[int, np.ndarray]
     method: ADMMMethod = field(default_factory=ADMMMethod)
     rho_entry: np.ndarray | None = None  # per global entry (None: the scalar ``rho`` everywhere)
+    rho_by_area: dict[int, np.ndarray] | None = None  # per area and entry (residual balancing per area)
     by_quantity: dict[str, QuantityResidual] = field(default_factory=dict)
     rho_changes: int = 0
     k: int = -1
     _balancer: ResidualBalancing | None = None
+    _area_balancers: dict[int, ResidualBalancing] = field(default_factory=dict)
     _anderson: Anderson | None = None
 
     @classmethod
@@ -141,13 +143,22 @@ class ConsensusState:
         )
         if method.balancing is not None:
             assert method.quantities is not None and rho_entry is not None
-            state._balancer = ResidualBalancing(method.quantities, rho_entry, method.balancing)
+            if method.balancing.scope == "area":
+                q = method.quantities
+                state.rho_by_area = {a: rho_entry[i].copy() for a, i in index.items()}
+                state._area_balancers = {
+                    a: ResidualBalancing(Quantities(q.kind[i], q.s_base_kw), rho_entry[i], method.balancing)
+                    for a, i in index.items()}
+            else:
+                state._balancer = ResidualBalancing(method.quantities, rho_entry, method.balancing)
         if method.anderson is not None:
             state._anderson = Anderson(method.anderson)
         return state
 
     def area_rho(self, area: int) -> np.ndarray:
         """The penalty of each of the area's entries (pu)."""
+        if self.rho_by_area is not None:
+            return self.rho_by_area[area].copy()
         if self.rho_entry is None:
             return np.full(len(self.index[area]), self.rho)
         return self.rho_entry[self.index[area]].copy()
@@ -218,6 +229,12 @@ class ConsensusState:
                                                   tol=m.tolerances)
             if m.stopping == "physical":
                 ok = all_ok(self.by_quantity)
+        by_area = {}
+        if self._area_balancers:  # the residuals of each area's own entries, for its own rho
+            assert m.quantities is not None
+            by_area = {a: quantity_residuals(gammas=self.gammas, lams=lams_new, rhos=rhos, index={a: idx},
+                                             tau=tau_new, tau_prev=tau_prev, quantities=m.quantities,
+                                             tol=m.tolerances) for a, idx in self.index.items()}
         if self._anderson is not None:
             y = self._anderson.step(self._pack(tau_prev, self.lams), self._pack(tau_new, lams_new), fresh=fresh)
             tau_new, lams_new = self._unpack(y)
@@ -230,6 +247,17 @@ class ConsensusState:
                 self.rho_changes += 1
                 if self._anderson is not None:
                     self._anderson.reset()  # the map changed
+        if self._area_balancers and self.rho_by_area is not None:
+            changed = False
+            for a in self.index:
+                mult = self._area_balancers[a].factors(self.k, by_area[a], self.rho_by_area[a], fresh=fresh)
+                if mult is not None:
+                    self.rho_by_area[a] = self.rho_by_area[a] * mult
+                    changed = True
+            if changed:
+                self.rho_changes += 1
+                if self._anderson is not None:
+                    self._anderson.reset()
         return Residuals(res.primal, res.dual, ok)
 
     def describe(self) -> dict[str, object]:
@@ -241,10 +269,12 @@ class ConsensusState:
         else:
             out["rho_changes"] = self.rho_changes
             if m.quantities is not None:
+                kinds = np.concatenate([m.quantities.kind[i] for i in self.index.values()])
+                values = np.concatenate([self.area_rho(a) for a in self.index])
                 for code, name in enumerate(("w", "P", "Q")):
-                    sel = m.quantities.kind == code
+                    sel = kinds == code
                     if np.any(sel):
-                        out[f"rho_{name}_final"] = float(np.median(self.rho_entry[sel]))
+                        out[f"rho_{name}_final"] = float(np.median(values[sel]))
         if m.stopping == "physical":
             out["tolerances"] = {"eps_abs_w": m.tolerances.eps_abs_w, "eps_abs_kw": m.tolerances.eps_abs_kw,
                                  "eps_rel": m.tolerances.eps_rel}

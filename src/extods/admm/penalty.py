@@ -40,6 +40,11 @@ class BalancingSettings:
     near_tolerance: float = 3.0  # no change once both residuals are within this factor of their tolerance
     rho_min_ratio: float = 1e-4  # rho stays within [ratio, 1/ratio] x its starting value
     after_iteration: int = 2  # the first iterations move from the starting point: no verdict yet
+    scope: str = "quantity"  # quantity: one rho per quantity; area: one per area and quantity
+
+    def __post_init__(self) -> None:
+        if self.scope not in ("quantity", "area"):
+            raise ValueError(f"residual balancing scope {self.scope!r}: must be quantity or area")
 
 
 class ResidualBalancing:
