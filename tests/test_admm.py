@@ -288,3 +288,20 @@ def test_per_area_balancing_against_hand_computed_steps():
     assert [state.lams[a][0] for a in (1, 2, 3)] == pytest.approx([-6.4, -6.2, 12.6])
     assert [state.area_rho(a)[0] for a in (1, 2, 3)] == [2.0, 1.0, 4.0]
     assert state.broadcast_rho(3).tolist() == [4.0] and state.rho_changes == 1
+
+
+def test_nesterov_against_hand_computed_steps():
+    """g(x) = 0.5 x + 1: x0 = 0 -> y0 = 1 (no momentum yet, a1 = 1.618); x1 = 1 -> y1 = 1.5, a2 = 2.1935,
+    x2 = 1.5 + (1.618 - 1) / 2.1935 (1.5 - 1) = 1.6409; a residual that does not drop restarts."""
+    from extods.admm.acceleration import Nesterov
+
+    nv = Nesterov()
+    g = lambda x: 0.5 * x + 1.0  # noqa: E731
+    x1 = nv.step(np.array([0.0]), g(np.array([0.0])))
+    assert x1[0] == pytest.approx(1.0)
+    x2 = nv.step(x1, g(x1))
+    a1 = (1 + np.sqrt(5)) / 2
+    a2 = (1 + np.sqrt(1 + 4 * a1 * a1)) / 2
+    assert x2[0] == pytest.approx(1.5 + (a1 - 1) / a2 * 0.5)
+    back = nv.step(x2, np.array([9.0]))  # residual 7.4 > 0.5: restart, the plain step
+    assert back[0] == 9.0 and nv.restarts == 1

@@ -12,7 +12,7 @@ from functools import cached_property
 
 import numpy as np
 
-from extods.admm.acceleration import AndersonSettings
+from extods.admm.acceleration import AndersonSettings, NesterovSettings
 from extods.admm.consensus import ADMMMethod, ConsensusState
 from extods.admm.penalty import BalancingSettings, entry_rho
 from extods.admm.stopping import Quantities, Tolerances
@@ -122,6 +122,7 @@ def admm_method(admm: ADMMSection, quantities: Quantities) -> ADMMMethod:
         if adaptive else None,
         alpha=admm.alpha,
         anderson=(AndersonSettings(memory=admm.anderson_memory, stale=admm.anderson_stale)
-                  if accelerated and admm.anderson_memory > 0 else None),
+                  if accelerated and admm.acceleration == "anderson" and admm.anderson_memory > 0 else None),
+        nesterov=NesterovSettings() if accelerated and admm.acceleration == "nesterov" else None,
         name=admm.method,
     )

@@ -77,6 +77,8 @@ class ADMMSection(_Section):
     eps_abs_kw: float = Field(0.01, gt=0, description="physical rule: absolute tolerance of P and Q (kW, kvar)")
     eps_rel: float = Field(1e-5, ge=0, description="physical rule: relative tolerance")
     alpha: float = Field(1.0, gt=0, lt=2, description="over-relaxation factor, any method (1: none; Boyd: 1.5..1.8)")
+    acceleration: Literal["anderson", "nesterov"] = Field(
+        "anderson", description="accelerated methods: Anderson type II, or Nesterov momentum with restart")
     anderson_memory: int = Field(10, ge=0, description="Anderson memory of the accelerated methods (0: none)")
     anderson_stale: Literal["clear", "skip", "keep"] = Field(
         "skip", description="an iteration with a reused gamma: clear Anderson's memory, skip the sample, or keep it")

@@ -108,3 +108,48 @@ def _regularised_lstsq(a: np.ndarray, b: np.ndarray, reg: float) -> np.ndarray:
     ata = a.T @ a
     lam = reg * max(float(np.trace(ata)), 1e-300)
     return np.linalg.solve(ata + lam * np.eye(ata.shape[0]), a.T @ b)
+
+
+@dataclass(frozen=True)
+class NesterovSettings:
+    eta: float = 0.999  # restart when the combined residual does not drop below eta x the previous one
+    stale: str = "restart"  # an iteration with a reused gamma: restart the momentum (restart) or ignore it (keep)
+
+
+class Nesterov:
+    """Fast ADMM with restart (Goldstein, O'Donoghue, Setzer and Baraniuk 2014) on the same map x -> g(x).
+
+    y_k = g(x_k) is the plain step; the next point is y_k + (a_k - 1) / a_{k+1} (y_k - y_{k-1}) with
+    a_{k+1} = (1 + sqrt(1 + 4 a_k^2)) / 2, as long as the combined residual ||g(x_k) - x_k|| (ADMM norm) drops
+    below ``eta`` times the previous one; otherwise the momentum restarts (a = 1, the next point is y_k).
+    """
+
+    def __init__(self, settings: NesterovSettings | None = None) -> None:
+        self.settings = settings or NesterovSettings()
+        if self.settings.stale not in ("restart", "keep"):
+            raise ValueError(f"Nesterov stale = {self.settings.stale!r}: must be restart or keep")
+        self._a = 1.0
+        self._y_prev: np.ndarray | None = None
+        self._c_prev = np.inf
+        self.restarts = 0
+
+    def reset(self) -> None:
+        self._a = 1.0
+        self._y_prev = None
+        self._c_prev = np.inf
+
+    def step(self, x: np.ndarray, g: np.ndarray, *, fresh: bool = True) -> np.ndarray:
+        c = float(np.linalg.norm(g - x))
+        if (not fresh and self.settings.stale == "restart") or not c < self.settings.eta * self._c_prev:
+            self.restarts += 1
+            self._a = 1.0
+            self._y_prev = g.copy()
+            self._c_prev = c
+            return g
+        a_next = (1.0 + np.sqrt(1.0 + 4.0 * self._a * self._a)) / 2.0
+        y_prev = g if self._y_prev is None else self._y_prev
+        out = g + (self._a - 1.0) / a_next * (g - y_prev)
+        self._a = a_next
+        self._y_prev = g.copy()
+        self._c_prev = c
+        return out

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from extods.admm.acceleration import Anderson, AndersonSettings
+from extods.admm.acceleration import Anderson, AndersonSettings, Nesterov, NesterovSettings
 from extods.admm.penalty import BalancingSettings, ResidualBalancing
 from extods.admm.stopping import Quantities, QuantityResidual, Tolerances, all_ok, quantity_residuals
 
@@ -90,6 +90,7 @@ class ADMMMethod:
     balancing: BalancingSettings | None = None
     alpha: float = 1.0
     anderson: AndersonSettings | None = None
+    nesterov: NesterovSettings | None = None  # instead of Anderson
     name: str = "plain"
 
     def __post_init__(self) -> None:
@@ -118,7 +119,7 @@ class ConsensusState:
     k: int = -1
     _balancer: ResidualBalancing | None = None
     _area_balancers: dict[int, ResidualBalancing] = field(default_factory=dict)
-    _anderson: Anderson | None = None
+    _anderson: Anderson | Nesterov | None = None
 
     @classmethod
     def start(cls, index: Mapping[int, np.ndarray], rho: float, tau0: np.ndarray,
@@ -153,6 +154,8 @@ class ConsensusState:
                 state._balancer = ResidualBalancing(method.quantities, rho_entry, method.balancing)
         if method.anderson is not None:
             state._anderson = Anderson(method.anderson)
+        elif method.nesterov is not None:
+            state._anderson = Nesterov(method.nesterov)
         return state
 
     def area_rho(self, area: int) -> np.ndarray:
@@ -288,6 +291,8 @@ class ConsensusState:
         if self._anderson is None:
             return {}
         a = self._anderson
+        if isinstance(a, Nesterov):
+            return {"nesterov_restarts": a.restarts}
         return {"anderson_accepted": a.accepted, "anderson_rejected": a.rejected, "anderson_cleared": a.cleared,
                 "anderson_skipped": a.skipped}
 
