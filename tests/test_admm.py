@@ -305,3 +305,34 @@ def test_nesterov_against_hand_computed_steps():
     assert x2[0] == pytest.approx(1.5 + (a1 - 1) / a2 * 0.5)
     back = nv.step(x2, np.array([9.0]))  # residual 7.4 > 0.5: restart, the plain step
     assert back[0] == 9.0 and nv.restarts == 1
+
+
+def test_area_rho_change_is_a_data_update_equal_to_a_rebuilt_problem():
+    from extods.protocol.area_config import build_problem, parse_payload
+
+    case = prepare_case(load_config(ROOT / "configs" / "ieee123_5area_robust.toml"))
+    cfg = parse_payload(case.payloads[1])
+    problem = build_problem(cfg)
+    tau = case.tau0[case.index[1]]
+    lam = np.linspace(-0.01, 0.01, len(tau))
+    rho = np.where(np.arange(len(tau)) % 2 == 0, 5.0, 80.0)
+    assert problem.solve(tau, lam, np.full(len(tau), cfg.rho)).ok and problem.rho_updates == 0
+    updated = problem.solve(tau, lam, rho)
+    assert updated.ok and problem.rho_updates == 1
+    fresh = _area_with_rho(cfg, rho)  # built and factorised with this penalty from the start
+    assert np.max(np.abs(updated.gamma - fresh.solve(tau, lam).gamma)) < 1e-7
+    negative = np.where(np.arange(len(tau)) % 2 == 0, 1.0, -1.0)
+    assert problem.solve(tau, lam, negative).status == "BadInput"  # a non-positive rho is refused
+
+
+def _area_with_rho(cfg, rho: np.ndarray):
+    """An area problem whose per-entry rho is ``rho`` from its first factorisation (the reference)."""
+    from extods.model.area import AreaProblem
+
+    class _Fixed(AreaProblem):
+        def admm_qp(self, tau, lam):
+            self.rho_entry = rho.copy()
+            return super().admm_qp(tau, lam)
+
+    return _Fixed(cfg.feeder, buses=cfg.buses, ghost_ties=cfg.ghost_ties, root_tie=cfg.root_tie,
+                  shared_keys=cfg.shared_keys, rho=1.0, limits=cfg.limits)
