@@ -33,7 +33,8 @@ def centralized_objective(case: PreparedCase) -> float | None:
 def setpoint_gaps(case: PreparedCase, machine: CoordinatorMachine) -> dict[str, float | None]:
     """The distributed setpoints against the centralized OPF's: ``setpoint_gap_kw``, the largest |p - p*| or
     |q - q*| over PV phases (kW / kvar), and ``setpoint_gap_rating_rel``, the largest such gap divided by the
-    phase's rating (a unit's kVA / its phases). None when the centralized OPF did not solve."""
+    phase's rating (a unit's kVA / its phases). None when the centralized OPF did not solve or an area's
+    setpoints are missing."""
     central = case.centralized
     if not central.ok:
         return {"setpoint_gap_kw": None, "setpoint_gap_rating_rel": None}
@@ -43,7 +44,7 @@ def setpoint_gaps(case: PreparedCase, machine: CoordinatorMachine) -> dict[str, 
     for a in machine.areas:
         got = machine.setpoints_of(a)
         if len(got) != len(machine.areas[a].pv_phases):
-            return {"setpoint_gap_kw": float("inf"), "setpoint_gap_rating_rel": float("inf")}
+            return {"setpoint_gap_kw": None, "setpoint_gap_rating_rel": None}  # an area never reported its PV
         for pv, ph, p, q in got:
             p0, q0 = ref[(pv, ph)]
             g = max(abs(p - p0), abs(q - q0))
