@@ -171,8 +171,9 @@ def _fmt(r: dict[str, Any]) -> str:
     if "skip" in r:
         return f"| {r['case']} | {r['method']} | {r['scenario']} | skipped: {r['skip']} | | | |"
     conv = "" if r["converged"] else " (not converged)"
-    gap = r["objective_gap_rel"]
-    sp = r["setpoint_gap_rating_rel"]
+    gap = r["objective_gap_rel"] if r["objective_gap_rel"] is not None else float("nan")
+    sp = r["setpoint_gap_rating_rel"] if r["setpoint_gap_rating_rel"] is not None else float("nan")
+    sp_kw = r["setpoint_gap_kw"] if r["setpoint_gap_kw"] is not None else float("nan")
     extra = []
     if r.get("s_base") is not None:
         extra.append(f"{r['s_base']:g} MVA")
@@ -180,7 +181,7 @@ def _fmt(r: dict[str, Any]) -> str:
         extra.append(f"rho {r['rho_pu']:g}")
     label = r["method"] + (f" ({', '.join(extra)})" if extra else "")
     return (f"| {r['case']} | {label} | {r['scenario']} | {r['iterations']}{conv} | "
-            f"{100 * gap:.4f} % | {r['setpoint_gap_kw']:.2f} kW ({100 * sp:.2f} %) | {r['min_lu_percent']:.0f} % |")
+            f"{100 * gap:.4f} % | {sp_kw:.2f} kW ({100 * sp:.2f} %) | {r['min_lu_percent']:.0f} % |")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -219,7 +220,8 @@ def main(argv: list[str] | None = None) -> int:
         # best plain: the fewest iterations among the grid's runs that meet both accuracy targets (objective
         # gap <= 0.1 %, setpoint gap <= 1 % of the rating), or only the objective target where none meets both
         best: dict[str, dict[str, Any]] = {}
-        ok = [r for r in tuned if "skip" not in r and r["converged"] and abs(r["objective_gap_rel"]) <= 1e-3]
+        ok = [r for r in tuned if "skip" not in r and r["converged"] and r["setpoint_gap_rating_rel"] is not None
+              and abs(r["objective_gap_rel"]) <= 1e-3]
         for case_id in dict.fromkeys(r["case"] for r in ok):
             mine = [r for r in ok if r["case"] == case_id]
             both = [r for r in mine if r["setpoint_gap_rating_rel"] <= 0.01]
