@@ -175,8 +175,8 @@ class AreaProblem:
         self.rho_updates += 1
 
     def solve(self, tau: np.ndarray, lam: np.ndarray, rho: np.ndarray | None = None) -> LocalSolution:
-        """Re-solve with new tau and lambda (and per-entry rho, if given); a failed solve is reported in
-        ``status``, never raised."""
+        """Re-solve with new tau and lambda, and per-entry rho (None: the configuration's scalar rho); a failed
+        solve is reported in ``status``, never raised."""
         tau = np.asarray(tau, dtype=float)
         lam = np.asarray(lam, dtype=float)
         bad_rho = rho is not None and (np.shape(rho) != (self.n_shared,) or not np.all(np.asarray(rho) > 0))
@@ -184,8 +184,9 @@ class AreaProblem:
             return LocalSolution(np.full(self.n_shared, np.nan), float("nan"), "BadInput", 0.0)
         start = time.perf_counter()
         try:
-            if rho is not None and not np.array_equal(np.asarray(rho, dtype=float), self.rho_entry):
-                self._set_rho(np.asarray(rho, dtype=float))
+            target = np.full(self.n_shared, self.rho) if rho is None else np.asarray(rho, dtype=float)
+            if not np.array_equal(target, self.rho_entry):  # no rho given: the configuration's
+                self._set_rho(target)
             q = self._linear_term(tau, lam)
             self._solver.update(q=q)
             sol = self._solver.solve()
