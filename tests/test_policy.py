@@ -245,8 +245,8 @@ def test_parse_policy_spec(spec: str, expected: tuple[str, dict[str, object]]) -
 @pytest.mark.parametrize(
     ("spec", "pattern"),
     [
-        ("", r"available: dynamic, static, wait-all"),
-        ("nope", r"unknown threshold policy 'nope'; available: .*dynamic, static, wait-all"),
+        ("", r"available: dynamic, dynamic-guarded, static, wait-all"),
+        ("nope", r"unknown threshold policy 'nope'; available: .*dynamic, dynamic-guarded, static, wait-all"),
         ("static", r"needs threshold_s; accepted: threshold_s \(required\)"),
         ("static:", r"nothing after ':'"),
         ("static:abc", r"threshold_s='abc' is not a number; accepted: threshold_s"),
