@@ -131,7 +131,10 @@ def cmd_compare(args: argparse.Namespace) -> int:
         raise _fail(exc) from None
     out = Path(args.out)
     areas = s["areas"]
-    width = max(8, *(len(p["policy"]) for p in s["policies"]))
+    def label(p: dict) -> str:
+        return p["policy"] if p.get("admm") is None else f"{p['policy']} [{p['admm']}]"
+
+    width = max(8, *(len(label(p)) for p in s["policies"]))
     print(f"{'policy':<{width}s} {'conv':>5s} {'iterations':>14s} {'T s':>16s} "
           + " ".join(f"LU{a:<4d}" for a in areas) + "  max residual")
     for p in s["policies"]:
@@ -139,7 +142,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
         t = f"{_num(p['total_time_s_mean'])} ± {_num(p['total_time_s_std'])}"
         lu = " ".join(f"{_num(v, 1):>6s}" for v in p["lu_percent_mean"])
         res = "-" if p["max_residual_mean"] is None else f"{p['max_residual_mean']:.1e}"
-        print(f"{p['policy']:<{width}s} {p['converged_reps']:>2d}/{s['reps']:<2d} {its:>14s} {t:>16s} {lu}  {res}")
+        print(f"{label(p):<{width}s} {p['converged_reps']:>2d}/{s['reps']:<2d} {its:>14s} {t:>16s} {lu}  {res}")
     if s["reduction_percent"] is not None:
         last, first = s["reduction_of"]
         print(f"{last} vs {first}: total time {s['reduction_percent']:.2f} % lower -> {out}")

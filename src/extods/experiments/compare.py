@@ -109,7 +109,8 @@ def _report(out_dir: Path, s: dict[str, Any]) -> str:
     lines += ["", "## Per policy (mean ± sample std over repetitions)", ""]
     headers = ["policy", "converged", "iterations", "T (s)", "mean T(k) (s)",
                *[f"LU{a} (%)" for a in s["areas"]], "max residual"]
-    rows = [[f"`{p['policy']}`", f"{p['converged_reps']}/{s['reps']}", pm(p["iterations_mean"], p["iterations_std"], 1),
+    rows = [[f"`{p['policy']}`" + (f" [{p['admm']}]" if p.get("admm") else ""), f"{p['converged_reps']}/{s['reps']}",
+             pm(p["iterations_mean"], p["iterations_std"], 1),
              pm(p["total_time_s_mean"], p["total_time_s_std"], 2), fmt(p["mean_t_k_s_mean"], 3),
              *[fmt(v, 1) for v in p["lu_percent_mean"]], fmt(p["max_residual_mean"], 6)] for p in s["policies"]]
     lines.append(md_table(headers, rows))
