@@ -13,6 +13,9 @@ reported but not used, so the area's previous gamma stands in. Convergence is de
 iteration where every area's update was on time and solved. An iteration that never got an
 update from an area is counted lost once a newer update from it arrives, or at the end.
 
+The ADMM arithmetic (method, stopping rule, per-entry rho carried by the broadcast when the method sets
+it) is ``extods.admm``'s; the machine tells it whether every update of the iteration was fresh.
+
 ``now`` is the driver's monotonic clock; wall stamps are ``now + wall_minus_mono_s``.
 """
 
