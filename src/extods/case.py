@@ -118,7 +118,8 @@ def admm_method(admm: ADMMSection, quantities: Quantities) -> ADMMMethod:
         tolerances=Tolerances(admm.eps_abs_w, admm.eps_abs_kw, admm.eps_rel),
         quantities=quantities,
         rho=rho,
-        balancing=BalancingSettings(mu=admm.rho_mu, t=admm.rho_t, interval=admm.rho_interval, scope=admm.rho_scope)
+        balancing=BalancingSettings(mu=admm.rho_mu, t=admm.rho_t, interval=admm.rho_interval, scope=admm.rho_scope,
+                                    rho_min_ratio=1.0 / admm.rho_range)
         if adaptive else None,
         alpha=admm.alpha,
         anderson=(AndersonSettings(memory=admm.anderson_memory, stale=admm.anderson_stale)

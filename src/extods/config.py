@@ -85,6 +85,7 @@ class ADMMSection(_Section):
     rho_interval: int = Field(5, ge=1, description="adaptive: iterations between rho changes at least")
     rho_mu: float = Field(10.0, gt=1, description="adaptive: residual ratio that triggers a change")
     rho_t: float = Field(2.0, gt=1, description="adaptive: factor of one change")
+    rho_range: float = Field(30.0, ge=1, description="adaptive: rho stays within [1/range, range] x its start")
     rho_scope: Literal["quantity", "area"] = Field(
         "quantity", description="adaptive: one rho per quantity (w, P, Q), or one per area and quantity")
     max_iter: int = Field(1000, ge=1)
