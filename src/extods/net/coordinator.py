@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from extods.case import PreparedCase
+from extods.checks import build_verifier
 from extods.impairment import Impairment, LinkModel
 from extods.net.loop import loop_name, note_receive_error
 from extods.net.shim import Address, ImpairedSender
@@ -81,7 +82,8 @@ def coordinator_settings(case: PreparedCase) -> CoordinatorSettings:
     """The machine settings a case's config asks for (ADMM stopping rule, registration timeout)."""
     cfg = case.config
     return CoordinatorSettings(epsilon=cfg.admm.epsilon, max_iter=cfg.admm.max_iter,
-                               register_timeout_s=cfg.network.register_timeout_s)
+                               register_timeout_s=cfg.network.register_timeout_s,
+                               rebroadcast=cfg.protocol.rebroadcast)
 
 
 def make_machine(case: PreparedCase, policy: ThresholdPolicy, settings: CoordinatorSettings | None = None
@@ -98,6 +100,7 @@ def make_machine(case: PreparedCase, policy: ThresholdPolicy, settings: Coordina
         policy=policy,
         settings=settings or coordinator_settings(case),
         config_id_base=secrets.randbits(48) + 1,
+        verifier=build_verifier(case),
     )
 
 
@@ -153,6 +156,11 @@ class LiveCoordinator:
     @property
     def done(self) -> bool:
         return self._done.is_set()
+
+    @property
+    def schedule_origin_wall_s(self) -> float:
+        """The wall time the impairment schedules count from (agents started for this run get it too)."""
+        return self.started_loop_s + self.machine.wall_minus_mono_s
 
     async def wait(self, timeout_s: float | None = None) -> bool:
         """Wait for the end of the run (or an abort); False if ``timeout_s`` passed first."""
@@ -363,6 +371,7 @@ def live_summary(case: PreparedCase, node: LiveCoordinator, *, total_time_s: flo
         "impairment": node.impairment.describe() if node.impairment is not None else None,
         "event_loop": loop_name(),
         "listen": None if node.address is None else f"{node.address[0]}:{node.address[1]}",
+        "schedule_origin_wall_s": node.schedule_origin_wall_s if node.address is not None else None,
         "agents": node.agent_addresses(),
         "wall_time_s": wall_s,
         "iterating_wall_s": run_s,

@@ -1,0 +1,163 @@
+"""What the coordinator checks the agents against, built from its own copy of the case.
+
+``protocol/`` holds no power-system code, so the bounds of every area's updates and the power flow
+at the final setpoints are built here, from the feeder and the partition, and handed to the machine
+as plain arrays and a callable (``extods.protocol.verify.Verifier``). The simulator and the live
+runtime both call ``build_verifier``.
+
+Bounds (docs/protocol.md, "What the coordinator verifies"): only what an honest agent's QP
+guarantees at every iteration, so that no honest update is ever dropped (a run that does not converge,
+e.g. a static threshold below the slowest area's delay, keeps its iterates as before):
+
+- shared voltages the area owns (w = |V|^2 at the root of a downstream area: the QP keeps them in the
+  band): inside the band widened by ``v_margin_pu`` on each side;
+- tie flows at the root of a leaf area (its whole consumption: loads less PV, the QP bounds the PV):
+  within ``(1 + flow_margin)`` times what the area can draw or inject (the sum of |S| of its loads, its
+  PV ratings and its capacitor ratings), plus ``flow_floor_kw``;
+- every other shared entry (ghost voltages, flows the area's QP leaves free): within +-``free_limit``
+  (pu, pu^2), an overflow guard only. While ADMM diverges an honest agent's free copies leave every
+  physical bound (measured: 6.5e3 pu at a static threshold of 0.1 s under the cover cycle), so a
+  physical bound there would drop honest updates; a plausible lie in them that still reaches
+  consensus is caught by the final audit;
+- objective: 0 .. (the area's own nodes) x max((v_min^2 - 1)^2, (v_max^2 - 1)^2), the most the QP
+  can reach inside the band;
+- PV setpoints: 0 <= p <= p_avail and p^2 + q^2 <= s^2 per PV phase, up to ``pv_tol_kw`` plus
+  ``pv_tol_rel`` of the phase's rating (the solver's error grows with the size of the data: 0.56 % of
+  a rating measured in a diverging run).
+
+At the end, ``FinalRecompute`` gives the power flow at the final setpoints and every area's problem
+solved again by the coordinator (the audit that decides "converged").
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from extods.protocol.verify import AreaAudit, AreaLimits, Recomputation, Verifier, VerifySettings
+from extods.wire.messages import Broadcast
+
+if TYPE_CHECKING:
+    from extods.case import PreparedCase
+    from extods.config import VerifySection
+
+
+def _rating_kva(case: PreparedCase, buses: set[str]) -> float:
+    """What these buses can draw or inject at most (kVA, all phases): loads, PV ratings, capacitors."""
+    feeder = case.feeder
+    total = sum(float(sum(abs(complex(p, q)) for p, q in zip(x.kw, x.kvar, strict=True)))
+                for x in feeder.loads if x.bus in buses)
+    total += sum(pv.kva_rating for pv in feeder.pvs if pv.bus in buses)
+    total += sum(float(sum(abs(k) for k in c.kvar)) for c in feeder.capacitors if c.bus in buses)
+    return total
+
+
+def area_limits(case: PreparedCase, section: VerifySection) -> dict[int, AreaLimits]:
+    """The physical bounds of every area's updates."""
+    feeder = case.feeder
+    lim = case.limits
+    s_base_kw = feeder.s_base_mva * 1000.0
+    w_lo = max(0.0, lim.v_min_pu - section.v_margin_pu) ** 2
+    w_hi = (lim.v_max_pu + section.v_margin_pu) ** 2
+    per_node = max((lim.v_min_pu**2 - 1.0) ** 2, (lim.v_max_pu**2 - 1.0) ** 2)
+    pv_by_name = {pv.name: pv for pv in feeder.pvs}
+    out: dict[int, AreaLimits] = {}
+    for a, idx in case.index.items():
+        spec = case.specs[a]
+        owned = set(spec.buses)
+        leaf = not spec.ghost_ties
+        flow_bound = ((1.0 + section.flow_margin) * _rating_kva(case, owned) + section.flow_floor_kw) / s_base_kw
+        lo = np.full(len(idx), -section.free_limit)
+        hi = np.full(len(idx), section.free_limit)
+        for i, j in enumerate(idx):
+            key = case.keys[j]
+            if key.bus not in owned:
+                continue  # a ghost copy: free in this area's QP
+            if key.quantity == "w":
+                lo[i], hi[i] = w_lo, w_hi
+            elif leaf:  # the root tie's flow is the leaf area's own balance
+                lo[i], hi[i] = -flow_bound, flow_bound
+        nodes = sum(len(feeder.bus(b).phases) for b in case.specs[a].buses)
+        p_max, s_max = [], []
+        for name, _phase in case.pv_phases[a]:
+            pv = pv_by_name[name]
+            n = len(pv.phases)
+            p_max.append(pv.kw_available / n)
+            s_max.append(pv.kva_rating / n)
+        out[a] = AreaLimits(
+            shared_lo=lo,
+            shared_hi=hi,
+            objective_max=nodes * per_node,
+            pv_p_max_kw=np.asarray(p_max, dtype=float),
+            pv_s_max_kva=np.asarray(s_max, dtype=float),
+            pv_tol_kw=section.pv_tol_kw,
+            pv_tol_rel=section.pv_tol_rel,
+        )
+    return out
+
+
+class FinalRecompute:
+    """The coordinator's own computation at the end of a run (``extods.protocol.verify.Recompute``).
+
+    The whole feeder's LinDist3Flow power flow at the final setpoints, and every area's problem built
+    from the very configuration payload its agent received, with the agent's own code
+    (``AreaWorker``), solved at the (tau, lambda) of the update the coordinator used last.
+    """
+
+    def __init__(self, case: PreparedCase) -> None:
+        self.case = case
+
+    def __call__(self, setpoints: Mapping[int, np.ndarray], inputs: Mapping[int, Broadcast]) -> Recomputation:
+        from extods.model.lindist import powerflow_state
+        from extods.protocol.worker import AreaWorker
+
+        case = self.case
+        pv_output: dict[tuple[str, str], tuple[float, float]] = {}
+        for a, values in setpoints.items():
+            phases = case.pv_phases[a]
+            n = len(phases)
+            if len(values) == 2 * n:
+                for i, key in enumerate(phases):
+                    pv_output[key] = (float(values[i]), float(values[n + i]))
+        model, x = powerflow_state(case.feeder, pv_output)
+        w = x[: model.n_nodes]
+        area_of = case.partition.bus_area
+        objective = {a: 0.0 for a in case.index}
+        for i, (bus, _phase) in enumerate(model.nodes):
+            objective[area_of[bus]] += float((w[i] - 1.0) ** 2)
+        shared = np.empty(len(case.keys))
+        for i, k in enumerate(case.keys):
+            if k.quantity == "w":
+                shared[i] = x[model.w_index((k.bus, k.phase))]
+            elif k.quantity == "P":
+                shared[i] = x[model.p_index(k.branch, k.phase)]
+            else:
+                shared[i] = x[model.q_index(k.branch, k.phase)]
+        v = np.sqrt(np.maximum(w, 0.0))
+        audit: dict[int, AreaAudit] = {}
+        for a, broadcast in inputs.items():
+            worker = AreaWorker()
+            error = worker.build(case.payloads[a])
+            if error is not None:
+                audit[a] = AreaAudit(np.zeros(0), float("nan"), np.zeros(0), f"BuildFailed: {error}")
+                continue
+            # the same data the agent got, the broadcast's per-entry rho included
+            rho = np.asarray(broadcast.rho, dtype=float) if len(broadcast.rho) else None
+            out = worker.solve(np.asarray(broadcast.tau, dtype=float), np.asarray(broadcast.lam, dtype=float), rho)
+            audit[a] = AreaAudit(out.solution.gamma, out.solution.objective, out.pv, out.solution.status)
+        return Recomputation(objective, shared, float(v.min()), float(v.max()), audit)
+
+
+def build_verifier(case: PreparedCase) -> Verifier:
+    """The checks of a prepared case, with the tolerances of its config's ``[verify]``."""
+    section = case.config.verify
+    settings = VerifySettings(
+        implausible_limit=section.implausible_limit,
+        audit_gamma_tol=section.audit_gamma_tol,
+        audit_objective_tol=section.audit_objective_tol,
+        audit_pv_tol_kw=section.audit_pv_tol_kw,
+        audit_pv_tol_rel=section.audit_pv_tol_rel,
+    )
+    return Verifier(limits=area_limits(case, section), recompute=FinalRecompute(case), settings=settings)
