@@ -95,7 +95,7 @@ def timed_solve(worker: AreaWorker, tau: np.ndarray, lam: np.ndarray, target_s: 
                 rho: np.ndarray | None = None) -> SolveResult:
     """Solve (in the worker thread); with a modelled ``target_s``, sleep the rest of it."""
     t0 = time.perf_counter()
-    out = worker.solve(tau, lam, rho)
+    out = worker.solve(tau, lam) if rho is None else worker.solve(tau, lam, rho)
     measured = time.perf_counter() - t0
     if target_s is not None and target_s > measured:
         time.sleep(target_s - measured)

@@ -124,7 +124,10 @@ class Simulation:
             if isinstance(action, Send):
                 self._transmit(ident, action)
             elif isinstance(action, StartSolve):
-                out = self.workers[ident].solve(action.tau, action.lam, action.rho)
+                worker = self.workers[ident]
+                # (rho only when the broadcast set one: a solve hook written for (tau, lam) keeps working)
+                out = (worker.solve(action.tau, action.lam) if action.rho is None
+                       else worker.solve(action.tau, action.lam, action.rho))
                 t_lo = self._t_lo(ident, out.solution.solve_time_s)
                 self._push(self.now + t_lo, "solved", (ident, out, t_lo))
             elif isinstance(action, BuildArea):
