@@ -29,7 +29,9 @@ from extods.validation import describe_validation_error
 Phase = Literal["a", "b", "c"]
 PHASES: tuple[Phase, Phase, Phase] = ("a", "b", "c")
 PHASE_INDEX: dict[str, int] = {"a": 0, "b": 1, "c": 2}
-FORMAT_VERSION = 1
+#: the version save_feeder writes when a feeder needs version-2 fields (``FORMAT_VERSIONS`` all load)
+FORMAT_VERSION = 2
+FORMAT_VERSIONS = (1, 2)
 
 Matrix3 = Annotated[list[Annotated[list[float], Field(min_length=3, max_length=3)]], Field(min_length=3, max_length=3)]
 
@@ -77,9 +79,63 @@ class TransformerData(_Strict):
     conn_to: Literal["wye", "delta"] = "wye"
     r_percent: float = Field(ge=0, description="total series resistance, % on the transformer's own base")
     x_percent: float = Field(ge=0, description="leakage reactance from-to, % on the transformer's own base")
+    units: list[TransformerUnit] | None = Field(
+        None, description="the OpenDSS units as the engine has them (version 2; export writes these when present)"
+    )
 
 
-BranchKind = Literal["line", "switch", "regulator", "transformer"]
+class TransformerWinding(_Strict):
+    """One winding of an OpenDSS transformer unit, as the engine states it (format version 2)."""
+
+    end: Literal["from", "to", "tertiary"] = Field(
+        description="the bus this winding connects: the branch's from or to bus, or the to bus of its mutual branch"
+    )
+    nodes: list[int] = Field(min_length=1, description="OpenDSS node per conductor (0 = ground), e.g. [1, 0]")
+    conn: Literal["wye", "delta"] = "wye"
+    kv: float = Field(gt=0, description="rated winding voltage, kV as OpenDSS states it")
+    kva: float = Field(gt=0)
+    r_percent: float = Field(ge=0)
+    tap: float = Field(1.0, gt=0)
+    rneut_ohm: float | None = Field(None, description="wye neutral to ground through this resistance (OpenDSS Rneut)")
+    xneut_ohm: float | None = Field(None, description="and this reactance (OpenDSS Xneut); None: as OpenDSS's default")
+
+
+class TransformerUnit(_Strict):
+    """One OpenDSS transformer of a branch: kept so the export rebuilds the exact connection (version 2).
+
+    ``x_percent`` is ``[xhl]`` for two windings and ``[xhl, xht, xlt]`` for three.
+    """
+
+    name: str
+    phases: int = Field(ge=1, le=3)
+    windings: list[TransformerWinding] = Field(min_length=2, max_length=3)
+    x_percent: list[float] = Field(min_length=1, max_length=3)
+    ppm_antifloat: float = Field(1.0, ge=0)
+
+    @model_validator(mode="after")
+    def _sizes(self) -> TransformerUnit:
+        want = 1 if len(self.windings) == 2 else 3
+        if len(self.x_percent) != want:
+            raise ValueError(f"x_percent has {len(self.x_percent)} values, {len(self.windings)} windings need {want}")
+        for w in self.windings:
+            if len(w.nodes) != self.phases + 1 and not (w.conn == "delta" and len(w.nodes) == self.phases):
+                raise ValueError(f"a winding on {self.phases} phase(s) lists {len(w.nodes)} nodes ({w.nodes})")
+        return self
+
+
+class MutualImpedance(_Strict):
+    """The impedance a three-winding transformer's branch shares with its twin to the tertiary's bus (v2).
+
+    ``r_ohm``/``x_ohm``: volts on this branch's to-phases per ampere of ``branch``'s phases (3x3, rows this
+    branch's phases, columns the other's).
+    """
+
+    branch: str
+    r_ohm: Matrix3
+    x_ohm: Matrix3
+
+
+BranchKind = Literal["line", "switch", "regulator", "transformer", "reactor"]
 
 
 class Branch(_Strict):
@@ -96,11 +152,43 @@ class Branch(_Strict):
         None, description="fixed to/from voltage ratio per phase (regulators, off-nominal transformers), 1.0 = neutral"
     )
     transformer: TransformerData | None = None
+    from_phases: list[Phase] | None = Field(
+        None, description="phases at from_bus when they differ from ``phases`` (those at to_bus); version 2"
+    )
+    coupling: list[list[float]] | None = Field(
+        None,
+        description="ideal voltage relation V_to = N V_from in pu, rows ``phases``, columns ``from_phases``; version 2",
+    )
+
+    mutual: MutualImpedance | None = Field(
+        None, description="three-winding transformers with windings on three buses: the shared impedance; v2"
+    )
 
     _phases = field_validator("phases")(_check_phases)
 
+    @field_validator("from_phases")
+    @classmethod
+    def _from_phases(cls, v: list[str] | None) -> list[str] | None:
+        return None if v is None else _check_phases(v)
+
+    def phases_from(self) -> list[str]:
+        """The phases at the from bus (``from_phases``, else ``phases``)."""
+        return list(self.from_phases) if self.from_phases is not None else list(self.phases)
+
     @model_validator(mode="after")
     def _kind_fields(self) -> Branch:
+        if self.coupling is not None:
+            if self.kind != "transformer":
+                raise ValueError("only a transformer has a coupling matrix")
+            cols = len(self.phases_from())
+            if len(self.coupling) != len(self.phases) or any(len(r) != cols for r in self.coupling):
+                raise ValueError(f"coupling must be {len(self.phases)}x{cols} (phases x from_phases)")
+            if self.taps:
+                raise ValueError("a transformer with a coupling holds its ratio there, not in taps")
+        if self.mutual is not None and self.coupling is None:
+            raise ValueError("only a coupled transformer has a mutual impedance")
+        if self.coupling is None and self.from_phases is not None and self.from_phases != self.phases:
+            raise ValueError("from_phases differ from phases: a coupling matrix must say how they connect")
         if self.kind == "regulator":
             if not self.taps:
                 raise ValueError("a regulator needs taps")
@@ -123,6 +211,12 @@ class Load(_Strict):
     kw: list[float]
     kvar: list[float]
     model: Literal["constant_power", "constant_impedance", "constant_current"] = "constant_power"
+    vmin_pu: float | None = Field(
+        None, gt=0, description="below this |V| OpenDSS runs the load as constant impedance (its default 0.95)"
+    )
+    vmax_pu: float | None = Field(
+        None, gt=0, description="above this |V| OpenDSS runs the load as constant impedance (its default 1.05)"
+    )
 
     _phases = field_validator("phases")(_check_phases)
 
@@ -176,10 +270,33 @@ class PVUnit(_Strict):
     _phases = field_validator("phases")(_check_phases)
 
 
+class Reactor(_Strict):
+    """A shunt reactor (wye, grounded): a constant impedance drawing ``kw``/``kvar`` per phase at 1.0 pu."""
+
+    name: str
+    bus: str
+    phases: list[Phase]
+    kw: list[float] = Field(description="per phase, drawn at 1.0 pu of the bus base voltage")
+    kvar: list[float] = Field(description="per phase, drawn at 1.0 pu of the bus base voltage (positive)")
+
+    _phases = field_validator("phases")(_check_phases)
+
+    @model_validator(mode="after")
+    def _sizes(self) -> Reactor:
+        for fld in ("kw", "kvar"):
+            if len(getattr(self, fld)) != len(self.phases):
+                raise ValueError(f"{fld} has {len(getattr(self, fld))} values for phases {self.phases}")
+        return self
+
+
+#: per feeder object (by id, checked against its bus list): name -> Bus, for Feeder.bus
+_BUS_INDEX: dict[int, tuple[list[Bus], dict[str, Bus]]] = {}
+
+
 class Feeder(_Strict):
     """A whole radial feeder. Element names are unique within their kind."""
 
-    format_version: Literal[1] = FORMAT_VERSION
+    format_version: Literal[1, 2] = FORMAT_VERSION
     name: str
     s_base_mva: float = Field(1.0, gt=0)
     source: Source
@@ -188,6 +305,7 @@ class Feeder(_Strict):
     loads: list[Load] = []
     capacitors: list[Capacitor] = []
     pvs: list[PVUnit] = []
+    reactors: list[Reactor] = []
 
     @model_validator(mode="after")
     def _references(self) -> Feeder:
@@ -197,19 +315,33 @@ class Feeder(_Strict):
         if self.source.bus not in bus_phases:
             raise ValueError(f"source bus {self.source.bus!r} is not among the buses")
         for kind, items in (("branches", self.branches), ("loads", self.loads),
-                            ("capacitors", self.capacitors), ("pvs", self.pvs)):
+                            ("capacitors", self.capacitors), ("pvs", self.pvs), ("reactors", self.reactors)):
             names = [i.name for i in items]
             if len(set(names)) != len(names):
                 dup = next(n for n in names if names.count(n) > 1)
                 raise ValueError(f"{kind}: name {dup!r} repeats")
         for i, br in enumerate(self.branches):
-            for end in ("from_bus", "to_bus"):
+            for end, field, phases in (("from_bus", "from_phases", br.phases_from()), ("to_bus", "phases", br.phases)):
                 bus = getattr(br, end)
                 if bus not in bus_phases:
                     raise ValueError(f"branches.{i}.{end}: unknown bus {bus!r}")
-                if not set(br.phases) <= bus_phases[bus]:
-                    raise ValueError(f"branches.{i}.phases: {br.phases} not all on bus {bus!r}")
-        for kind, items in (("loads", self.loads), ("capacitors", self.capacitors), ("pvs", self.pvs)):
+                if not set(phases) <= bus_phases[bus]:
+                    raise ValueError(f"branches.{i}.{field}: {phases} not all on bus {bus!r}")
+            if self.format_version < 2 and _uses_version_2(br):
+                raise ValueError(
+                    f"branches.{i}: from_phases, coupling, mutual and transformer units need format_version 2"
+                )
+        by_name = {br.name: br for br in self.branches}
+        for i, br in enumerate(self.branches):
+            if br.mutual is not None:
+                other = by_name.get(br.mutual.branch)
+                if other is None or other.from_bus != br.from_bus or other.mutual is None:
+                    raise ValueError(
+                        f"branches.{i}.mutual.branch: {br.mutual.branch!r} must be a coupled branch from the same "
+                        "bus that names this one back"
+                    )
+        for kind, items in (("loads", self.loads), ("capacitors", self.capacitors), ("pvs", self.pvs),
+                            ("reactors", self.reactors)):
             for i, el in enumerate(items):
                 if el.bus not in bus_phases:
                     raise ValueError(f"{kind}.{i}.bus: unknown bus {el.bus!r}")
@@ -219,10 +351,19 @@ class Feeder(_Strict):
 
     # convenience lookups -------------------------------------------------------------------
     def bus(self, name: str) -> Bus:
-        for b in self.buses:
-            if b.name == name:
-                return b
-        raise KeyError(name)
+        """The bus named ``name`` (a dict lookup: feeders of thousands of buses call this per branch)."""
+        entry = _BUS_INDEX.get(id(self))
+        if entry is None or entry[0] is not self.buses or len(entry[1]) != len(self.buses):
+            if len(_BUS_INDEX) > 64:
+                _BUS_INDEX.clear()
+            entry = _BUS_INDEX[id(self)] = (self.buses, {b.name: b for b in self.buses})
+        bus = entry[1].get(name)
+        if bus is None or bus.name != name:
+            bus = next((b for b in self.buses if b.name == name), None)
+            if bus is None:
+                raise KeyError(name)
+            _BUS_INDEX.pop(id(self), None)
+        return bus
 
     def pv_phase_order(self, buses: Iterable[str] | None = None) -> tuple[tuple[str, str], ...]:
         """``(pv, phase)`` of every PV phase on ``buses`` (default: all): units in file order, phases as listed.
@@ -239,6 +380,20 @@ class Feeder(_Strict):
         return Feeder.model_validate({**self.model_dump(), "pvs": [p.model_dump() for p in pvs]})
 
 
+def _uses_version_2(br: Branch) -> bool:
+    return (
+        br.from_phases is not None
+        or br.coupling is not None
+        or br.mutual is not None
+        or bool(br.transformer and br.transformer.units)
+    )
+
+
+def required_version(feeder: Feeder) -> int:
+    """The oldest format version that holds ``feeder`` (1 unless a branch uses a version-2 field)."""
+    return 2 if any(_uses_version_2(br) for br in feeder.branches) else 1
+
+
 def load_feeder(path: str | Path) -> Feeder:
     """Read a feeder JSON file; any problem raises FeederFormatError with one line naming file and field."""
     path = Path(path)
@@ -250,9 +405,10 @@ def load_feeder(path: str | Path) -> Feeder:
         data = json.loads(text)
     except json.JSONDecodeError as exc:
         raise FeederFormatError(f"{path}: not JSON: {exc.msg} at line {exc.lineno} column {exc.colno}") from None
-    if isinstance(data, dict) and data.get("format_version", FORMAT_VERSION) != FORMAT_VERSION:
+    if isinstance(data, dict) and data.get("format_version", FORMAT_VERSION) not in FORMAT_VERSIONS:
         raise FeederFormatError(
-            f"{path}: format_version: this extods reads version {FORMAT_VERSION} (value {data.get('format_version')!r})"
+            f"{path}: format_version: this extods reads versions {', '.join(map(str, FORMAT_VERSIONS))} "
+            f"(value {data.get('format_version')!r})"
         )
     try:
         return Feeder.model_validate(data)
@@ -261,7 +417,45 @@ def load_feeder(path: str | Path) -> Feeder:
 
 
 def save_feeder(feeder: Feeder, path: str | Path) -> None:
-    """Write a feeder as indented JSON (stable key order, so diffs of regenerated files stay small)."""
+    """Write a feeder as indented JSON (stable key order, so diffs of regenerated files stay small).
+
+    The file states the oldest format version that holds it, and leaves out version-2 fields that are
+    unset, so a feeder without them is a version-1 file older readers still load.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(feeder.model_dump(mode="json"), indent=1) + "\n", encoding="utf-8")
+    data = feeder.model_dump(mode="json")
+    data["format_version"] = required_version(feeder)
+    for br in data["branches"]:
+        for key in ("from_phases", "coupling", "mutual"):
+            if br.get(key) is None:
+                br.pop(key, None)
+        if br.get("transformer") and br["transformer"].get("units") is None:
+            br["transformer"].pop("units", None)
+        for unit in (br.get("transformer") or {}).get("units") or []:
+            for w in unit["windings"]:
+                for key in ("rneut_ohm", "xneut_ohm"):
+                    if w.get(key) is None:
+                        w.pop(key, None)
+    data = _prune(data)
+    path.write_text(json.dumps(data, indent=1) + "\n", encoding="utf-8")
+
+
+#: optional fields of loads and the reactor list, added after version 1 and read by version 1 too: left out
+#: of a file while unset, so the files of feeders without them stay as they were
+_OPTIONAL_FIELDS = {"vmin_pu", "vmax_pu"}
+_OPTIONAL_LISTS = {"reactors"}
+
+
+def _prune(data: dict) -> dict:
+    for key in _OPTIONAL_LISTS:
+        if data.get(key) == []:
+            del data[key]
+    for value in data.values():
+        if isinstance(value, list):
+            for item in value:
+                if isinstance(item, dict):
+                    for key in _OPTIONAL_FIELDS & item.keys():
+                        if item[key] is None:
+                            del item[key]
+    return data
