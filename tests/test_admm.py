@@ -319,20 +319,17 @@ def test_area_rho_change_is_a_data_update_equal_to_a_rebuilt_problem():
     assert problem.solve(tau, lam, np.full(len(tau), cfg.rho)).ok and problem.rho_updates == 0
     updated = problem.solve(tau, lam, rho)
     assert updated.ok and problem.rho_updates == 1
-    fresh = _area_with_rho(cfg, rho)  # built and factorised with this penalty from the start
-    assert np.max(np.abs(updated.gamma - fresh.solve(tau, lam).gamma)) < 1e-7
+    # the reference: the same QP (now with this rho) handed to a new Clarabel solver, factorised from scratch
+    import clarabel
+
+    from extods.model.area import clarabel_data, clarabel_settings
+
+    qp = problem.admm_qp(tau, lam)
+    p_mat, a_mat, b_vec, cones = clarabel_data(qp)
+    x = np.asarray(clarabel.DefaultSolver(p_mat, qp.q, a_mat, b_vec, cones, clarabel_settings()).solve().x)
+    # (within the solver's accuracy: weakly determined tie flows move by up to ~1e-4 between solves)
+    assert np.max(np.abs(updated.gamma - x[problem.shared_index])) < 1e-4
+    assert updated.objective == pytest.approx(problem.base_qp.objective(x), rel=1e-5)
     negative = np.where(np.arange(len(tau)) % 2 == 0, 1.0, -1.0)
     assert problem.solve(tau, lam, negative).status == "BadInput"  # a non-positive rho is refused
 
-
-def _area_with_rho(cfg, rho: np.ndarray):
-    """An area problem whose per-entry rho is ``rho`` from its first factorisation (the reference)."""
-    from extods.model.area import AreaProblem
-
-    class _Fixed(AreaProblem):
-        def admm_qp(self, tau, lam):
-            self.rho_entry = rho.copy()
-            return super().admm_qp(tau, lam)
-
-    return _Fixed(cfg.feeder, buses=cfg.buses, ghost_ties=cfg.ghost_ties, root_tie=cfg.root_tie,
-                  shared_keys=cfg.shared_keys, rho=1.0, limits=cfg.limits)
