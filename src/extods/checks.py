@@ -143,8 +143,9 @@ class FinalRecompute:
             if error is not None:
                 audit[a] = AreaAudit(np.zeros(0), float("nan"), np.zeros(0), f"BuildFailed: {error}")
                 continue
-            # the same data the agent got (a broadcast that carries more, e.g. a new rho, must be passed on here)
-            out = worker.solve(np.asarray(broadcast.tau, dtype=float), np.asarray(broadcast.lam, dtype=float))
+            # the same data the agent got, the broadcast's per-entry rho included
+            rho = np.asarray(broadcast.rho, dtype=float) if len(broadcast.rho) else None
+            out = worker.solve(np.asarray(broadcast.tau, dtype=float), np.asarray(broadcast.lam, dtype=float), rho)
             audit[a] = AreaAudit(out.solution.gamma, out.solution.objective, out.pv, out.solution.status)
         return Recomputation(objective, shared, float(v.min()), float(v.max()), audit)
 

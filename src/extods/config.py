@@ -59,10 +59,44 @@ class PartitionSection(_Section):
     )
 
 
+ADMM_METHODS = ("plain", "adaptive", "accelerated", "adaptive-accelerated")
+
+
 class ADMMSection(_Section):
-    rho: float = Field(50.0, gt=0)
-    epsilon: float = Field(1e-4, gt=0)
+    """ADMM settings (docs/admm.md). The defaults are the robust ones; the paper's are ``method = "plain"``,
+    ``stopping = "paper"``, ``rho = 50``, ``epsilon = 1e-4`` (configs/ieee123_5area.toml states them)."""
+
+    method: Literal["plain", "adaptive", "accelerated", "adaptive-accelerated"] = Field(
+        "adaptive-accelerated",
+        description="plain consensus ADMM, residual balancing, over-relaxation + Anderson, or both")
+    stopping: Literal["paper", "physical"] = Field(
+        "physical", description="paper: max residual < epsilon (pu); physical: per quantity, Boyd s. 3.3.1")
+    rho: float | None = Field(None, gt=0, description="one penalty for every entry, in pu (the paper's); "
+                                                      "absent: rho_w and rho_pq_mw")
+    rho_w: float = Field(50.0, gt=0, description="penalty of the voltage entries w (per pu^2)")
+    rho_pq_mw: float = Field(0.5, gt=0, description="penalty of the P and Q entries per MW^2 (any power base)")
+    epsilon: float = Field(1e-4, gt=0, description="the paper rule's tolerance")
+    eps_abs_w: float = Field(1e-6, gt=0, description="physical rule: absolute tolerance of w (pu^2)")
+    eps_abs_kw: float = Field(0.01, gt=0, description="physical rule: absolute tolerance of P and Q (kW, kvar)")
+    eps_rel: float = Field(1e-5, ge=0, description="physical rule: relative tolerance")
+    alpha: float = Field(1.0, gt=0, lt=2, description="over-relaxation factor, any method (1: none; Boyd: 1.5..1.8)")
+    acceleration: Literal["anderson", "nesterov"] = Field(
+        "anderson", description="accelerated methods: Anderson type II, or Nesterov momentum with restart")
+    anderson_memory: int = Field(10, ge=0, description="Anderson memory of the accelerated methods (0: none)")
+    anderson_stale: Literal["clear", "skip", "keep"] = Field(
+        "skip", description="an iteration with a reused gamma: clear Anderson's memory, skip the sample, or keep it")
+    rho_interval: int = Field(5, ge=1, description="adaptive: iterations between rho changes at least")
+    rho_mu: float = Field(10.0, gt=1, description="adaptive: residual ratio that triggers a change")
+    rho_t: float = Field(2.0, gt=1, description="adaptive: factor of one change")
+    rho_range: float = Field(30.0, ge=1, description="adaptive: rho stays within [1/range, range] x its start")
+    rho_scope: Literal["quantity", "area"] = Field(
+        "quantity", description="adaptive: one rho per quantity (w, P, Q), or one per area and quantity")
     max_iter: int = Field(1000, ge=1)
+
+    @property
+    def paper_rho(self) -> float:
+        """The scalar rho of the configuration payload (the agent's QP until a broadcast sets rho)."""
+        return self.rho if self.rho is not None else self.rho_w
 
 
 class PolicySection(BaseModel):
@@ -182,6 +216,20 @@ class CaseConfig(_Section):
         return feeder.with_pvs(pvs)
 
 
+def with_admm_method(cfg: CaseConfig, method: str) -> CaseConfig:
+    """The config with ``[admm] method`` replaced (``--admm``); ``paper`` is plain ADMM with the paper's
+    stopping rule and one rho (the config's, or 50)."""
+    if method == "paper":
+        update = {"method": "plain", "stopping": "paper", "rho": cfg.admm.rho or 50.0}
+    elif method in ADMM_METHODS:
+        update = {"method": method}
+    else:
+        raise ValueError(f"--admm {method!r}: must be one of {', '.join((*ADMM_METHODS, 'paper'))}")
+    cfg = cfg.model_copy()
+    cfg.admm = cfg.admm.model_copy(update=update)
+    return cfg
+
+
 def load_config(path: str | Path) -> CaseConfig:
     """Read and validate a case config; raises ConfigError with one line naming file and field."""
     cfg = load_toml_model(path, CaseConfig, ConfigError)
@@ -191,7 +239,8 @@ def load_config(path: str | Path) -> CaseConfig:
 
 
 def default_config_for_feeder(feeder_path: str | Path, *, areas: int = 5) -> CaseConfig:
-    """The paper's settings around a bare feeder file (its own PV units), for ``--feeder`` runs."""
+    """The default settings (the robust ADMM defaults, wait-all) around a bare feeder file (its own PV units), for
+    ``--feeder`` runs."""
     feeder_path = Path(feeder_path).resolve()
     cfg = CaseConfig(name=feeder_path.stem, feeder=str(feeder_path), partition=PartitionSection(areas=areas))
     cfg.base_dir = feeder_path.parent

@@ -26,7 +26,6 @@ from typing import Any
 
 import numpy as np
 
-from extods.admm.consensus import ConsensusState
 from extods.case import PreparedCase
 from extods.checks import build_verifier
 from extods.impairment import Impairment, LinkModel
@@ -42,6 +41,7 @@ from extods.results.outputs import (
     centralized_objective,
     counter_dict,
     merged_range,
+    setpoint_gaps,
     setpoint_rows,
 )
 from extods.results.summary import build_summary
@@ -104,7 +104,7 @@ def make_machine(case: PreparedCase, policy: ThresholdPolicy, settings: Coordina
     return CoordinatorMachine(
         payloads=case.payloads,
         pv_phases=case.pv_phases,
-        consensus=ConsensusState.start(case.index, case.config.admm.rho, case.tau0),
+        consensus=case.start_consensus(),
         policy=policy,
         settings=settings or coordinator_settings(case),
         config_id_base=secrets.randbits(48) + 1,
@@ -487,6 +487,7 @@ def live_summary(case: PreparedCase, node: LiveCoordinator, *, total_time_s: flo
         t_cc_s=t_cc_s,
         area_sizes=area_sizes(case),
         centralized_objective=centralized,
+        setpoint_gaps=setpoint_gaps(case, machine),
         iterations_start_s=None if machine.started_iterating_at is None
         else machine.started_iterating_at - node.started_loop_s,
         extra=extra,

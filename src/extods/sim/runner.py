@@ -21,7 +21,6 @@ from typing import Any
 
 import numpy as np
 
-from extods.admm.consensus import ConsensusState
 from extods.case import PreparedCase
 from extods.checks import build_verifier
 from extods.impairment import Impairment
@@ -30,7 +29,7 @@ from extods.protocol.agent import AgentMachine
 from extods.protocol.coordinator import CoordinatorMachine, CoordinatorSettings
 from extods.protocol.events import Action, ApplySetpoints, BuildArea, IterationRecord, Send, StartSolve, Stop
 from extods.protocol.worker import AreaWorker
-from extods.results.outputs import SizeRange, area_sizes, centralized_objective, setpoint_rows
+from extods.results.outputs import SizeRange, area_sizes, centralized_objective, setpoint_gaps, setpoint_rows
 from extods.results.summary import build_summary
 from extods.results.writer import TraceWriter, write_json, write_setpoints_csv
 from extods.wire.codec import Codec, Received
@@ -79,7 +78,7 @@ class Simulation:
         self.coordinator = CoordinatorMachine(
             payloads=case.payloads,
             pv_phases=case.pv_phases,
-            consensus=ConsensusState.start(case.index, cfg.admm.rho, case.tau0),
+            consensus=case.start_consensus(),
             policy=policy,
             settings=settings or CoordinatorSettings(epsilon=cfg.admm.epsilon, max_iter=cfg.admm.max_iter,
                                                      rebroadcast=cfg.protocol.rebroadcast),
@@ -125,7 +124,10 @@ class Simulation:
             if isinstance(action, Send):
                 self._transmit(ident, action)
             elif isinstance(action, StartSolve):
-                out = self.workers[ident].solve(action.tau, action.lam)
+                worker = self.workers[ident]
+                # (rho only when the broadcast set one: a solve hook written for (tau, lam) keeps working)
+                out = (worker.solve(action.tau, action.lam) if action.rho is None
+                       else worker.solve(action.tau, action.lam, action.rho))
                 t_lo = self._t_lo(ident, out.solution.solve_time_s)
                 self._push(self.now + t_lo, "solved", (ident, out, t_lo))
             elif isinstance(action, BuildArea):
@@ -244,6 +246,7 @@ class Simulation:
             t_cc_s=t_cc,
             area_sizes=area_sizes(case),
             centralized_objective=centralized_objective(case),
+            setpoint_gaps=setpoint_gaps(case, self.coordinator),
             iterations_start_s=self.coordinator.started_iterating_at,  # virtual time starts at 0
             extra={
                 "case": case.config.name,
