@@ -16,9 +16,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from extods.wire.codec import Codec
+from extods.wire.codec import Codec, padded_hello
 from extods.wire.keys import load_key, make_key
-from extods.wire.messages import Hello, LocalUpdate
+from extods.wire.messages import LocalUpdate
 from test_live import (
     AREAS,
     RUN_TIMEOUT_S,
@@ -130,22 +130,24 @@ def test_junk_on_the_coordinator_port_is_dropped_counted_and_harmless(tmp_path: 
                              objective=0.0, pv=np.zeros(0))
         junk = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         target = ("127.0.0.1", port)
-        sent = {"bad_tag": 0, "truncated": 0, "duplicate": 0, "stale": 0, "wrong_session": 0}
-        # forged: a well-formed datagram tagged with a key the coordinator does not have
-        forger = Codec(sender_id=1, keys={1: make_key()}, session_id=0)
+        sent = {"bad_tag": 0, "truncated": 0, "duplicate": 0, "old_version": 0, "wrong_session": 0}
+        # forged: a well-formed Hello tagged with a key the coordinator does not have
+        forger = Codec(sender_id=1, keys={1: make_key()})
         for _ in range(5):
-            junk.sendto(forger.encode(update, to=0), target)
+            junk.sendto(forger.encode(padded_hello(1, bytes(16), "x"), to=0), target)
             sent["bad_tag"] += 1
-        # the right key but another session
-        other = Codec(sender_id=1, keys={1: key1}, session_id=12345)
+        # the right key but a session nobody opened
+        other = Codec(sender_id=1, keys={1: key1})
+        other.open_session(0, b"x" * 16, b"y" * 16)
         for _ in range(5):
             junk.sendto(other.encode(update, to=0), target)
             sent["wrong_session"] += 1
-        # the right key and an old sequence number (a replay from long ago)
-        old = Codec(sender_id=1, keys={1: key1}, session_id=0, initial_seq=1)
+        # a protocol version 1 datagram (its header is all that is read)
+        v1 = bytearray(forger.encode(padded_hello(1, bytes(16), "x"), to=0))
+        v1[2] = 1
         for _ in range(5):
-            junk.sendto(old.encode(Hello(area=1, nonce=1, agent_version="x"), to=0), target)
-            sent["stale"] += 1
+            junk.sendto(bytes(v1), target)
+            sent["old_version"] += 1
         # real datagrams of agent 1, captured on the way and sent again (replayed), then cut short
         captured = list(relay.captured[-8:])
         relay.replay(captured)

@@ -175,7 +175,7 @@ def test_agent_stays_quiet_on_junk_and_keeps_saying_hello() -> None:
         return [d for _, d in sink.got], agent
 
     datagrams, agent = asyncio.run(main())
-    peer = Codec(sender_id=0, keys={4: key}, session_id=1, accept_any_session=frozenset({Hello}))
+    peer = Codec(sender_id=0, keys={4: key})
     decoded = [peer.decode(d) for d in datagrams]
     assert len(decoded) >= 4 and all(d is not None and isinstance(d.message, Hello) for d in decoded)
     assert sum(agent.codec.drops.values()) == 4 and agent.counters["internal_error"] == 0

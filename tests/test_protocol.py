@@ -11,15 +11,18 @@ from extods.admm.consensus import ConsensusState
 from extods.policy import make_policy
 from extods.protocol.agent import AgentMachine
 from extods.protocol.coordinator import CoordinatorMachine, CoordinatorSettings
-from extods.protocol.events import BuildArea, Send, StartSolve, Stop
+from extods.protocol.events import BuildArea, OpenSession, Reply, Send, StartSolve, Stop
+from extods.wire.codec import padded_hello
 from extods.wire.messages import (
     Broadcast,
+    Challenge,
     ClockProbe,
     ClockReply,
     ConfigAck,
     ConfigChunk,
     FinalSetpoints,
     Hello,
+    Hello2,
     LocalUpdate,
     SetpointsAck,
     Shutdown,
@@ -32,6 +35,15 @@ TAU0 = np.array([1.0, 0.5])
 
 def sends(actions, kind=None):
     return [a for a in actions if isinstance(a, Send) and (kind is None or isinstance(a.message, kind))]
+
+
+def join(m, now, area, nonce=bytes(16), addr=("agent", 1)):
+    """The version 2 handshake of ``area`` with machine ``m``: the actions answering its Hello2."""
+    hello = padded_hello(area, nonce, "t")
+    replies = [a for a in m.on_handshake(now, area, hello, addr=addr, size=128) if isinstance(a, Reply)]
+    assert len(replies) == 1 and isinstance(replies[0].message, Challenge) and replies[0].addr == addr
+    c = replies[0].message
+    return m.on_handshake(now, area, Hello2(c.nonce_a, c.nonce_c, c.cookie), addr=addr, size=97)
 
 
 class Driver:
@@ -55,11 +67,12 @@ class Driver:
         m.start(self.now)
         out = []
         for a in INDEX:
-            chunks = sends(m.on_message(self.now, a, Hello(area=a, nonce=7, agent_version="t")), ConfigChunk)
-            assert chunks, "the coordinator answers a Hello with configuration chunks"
+            chunks = sends(join(m, self.now, a), ConfigChunk)
+            assert chunks, "the coordinator answers a Hello2 with configuration chunks"
             while chunks:
                 received = tuple(range(max(c.message.index for c in chunks) + 1))
-                acts = m.on_message(self.now, a, ConfigAck(chunks[0].message.config_id, received))
+                done = len(received) == chunks[0].message.count
+                acts = m.on_message(self.now, a, ConfigAck(chunks[0].message.config_id, received, ready=done))
                 chunks = sends(acts, ConfigChunk)
                 out += acts
         # answer probes until iterations begin
@@ -120,7 +133,8 @@ def start(policy, **kw) -> Driver:
 def test_registration_chunks_are_windowed_and_every_area_is_configured():
     d = Driver(make_policy("static", threshold_s=0.2), payload_size=200_000)
     d.machine.start(0.0)
-    acts = d.machine.on_message(0.0, 1, Hello(area=1, nonce=1, agent_version="t"))
+    acts = join(d.machine, 0.0, 1)
+    assert isinstance(acts[0], OpenSession) and acts[0].addr == ("agent", 1)
     chunks = sends(acts, ConfigChunk)
     assert len(chunks) == d.machine.settings.chunk_window  # not all ~180 at once
     assert chunks[0].message.count > d.machine.settings.chunk_window
@@ -130,7 +144,7 @@ def test_registration_chunks_are_windowed_and_every_area_is_configured():
 def test_registration_timeout_names_missing_areas():
     d = Driver(make_policy("wait-all"), settings=CoordinatorSettings(register_timeout_s=5.0))
     d.machine.start(0.0)
-    d.machine.on_message(0.0, 1, Hello(area=1, nonce=1, agent_version="t"))
+    join(d.machine, 0.0, 1)
     acts = d.machine.on_timer(5.0)
     assert d.machine.outcome.status == "registration_timeout"
     assert "area(s) 1, 2" in d.machine.outcome.message
@@ -293,24 +307,38 @@ def test_finishing_sends_setpoints_then_shutdown():
 
 
 # -- agent --------------------------------------------------------------------------------------
+NONCE_A = bytes(range(16))
+
+
+def joined_agent(offset: float = 0.0) -> AgentMachine:
+    agent = AgentMachine(3, nonce=NONCE_A, wall_minus_mono_s=offset)
+    hello = agent.start(0.0)[0].message
+    assert isinstance(hello, Hello) and hello.nonce == NONCE_A
+    acts = agent.on_message(0.0, Challenge(NONCE_A, b"c" * 16, b"k" * 16))
+    assert acts[0] == OpenSession(0, NONCE_A, b"c" * 16)
+    assert acts[1].message == Hello2(NONCE_A, b"c" * 16, b"k" * 16) and agent.state == "joining"
+    return agent
+
+
 def configured_agent(offset: float = 0.0) -> AgentMachine:
-    agent = AgentMachine(3, nonce=11, wall_minus_mono_s=offset)
-    assert isinstance(agent.start(0.0)[0].message, Hello)
-    acts = agent.on_message(0.0, ConfigChunk(config_id=9, index=0, count=1, data=b"xyz"), session_id=42)
+    agent = joined_agent(offset)
+    acts = agent.on_message(0.0, ConfigChunk(config_id=9, index=0, count=1, data=b"xyz"))
     assert any(isinstance(a, BuildArea) and a.payload == b"xyz" for a in acts)
-    assert isinstance(acts[0].message, ConfigAck) and acts[0].message.received == (0,)
-    agent.area_built(0.0, ok=True)
-    assert agent.session_id == 42 and agent.state == "ready"
+    ack = acts[0].message
+    assert isinstance(ack, ConfigAck) and ack.received == (0,) and not ack.ready
+    acts = agent.area_built(0.0, ok=True)
+    assert agent.state == "ready"
+    assert acts[0].message == ConfigAck(9, (0,), ready=True), "ready only once built and solved once"
     return agent
 
 
 def test_agent_answers_only_the_newest_broadcast():
     agent = configured_agent()
     bc = [Broadcast(iteration=k, tau=np.full(2, k), lam=np.zeros(2), t1=0.0) for k in range(4)]
-    acts = agent.on_message(1.0, bc[0], session_id=42)
+    acts = agent.on_message(1.0, bc[0])
     assert [a.iteration for a in acts if isinstance(a, StartSolve)] == [0]
     for k in (1, 2, 3):  # arrive while busy
-        assert agent.on_message(1.0 + 0.01 * k, bc[k], session_id=42) == []
+        assert agent.on_message(1.0 + 0.01 * k, bc[k]) == []
     acts = agent.solve_finished(1.1, gamma=np.zeros(2), objective=0.0, status="Solved", t_lo_s=0.1)
     updates = [a.message for a in acts if isinstance(a, Send) and isinstance(a.message, LocalUpdate)]
     assert [u.iteration for u in updates] == [0]
@@ -318,31 +346,51 @@ def test_agent_answers_only_the_newest_broadcast():
     assert started == [3], "iterations 1 and 2 were overtaken and are never solved"
     assert agent.counters["overtaken"] == 2
     # an old broadcast arriving late is dropped
-    assert agent.on_message(1.2, bc[2], session_id=42) == []
+    assert agent.on_message(1.2, bc[2]) == []
     assert agent.counters["stale_iteration"] == 1
 
 
 def test_agent_stamps_with_its_own_clock_and_reports_t_lo():
     agent = configured_agent(offset=2.5)
-    agent.on_message(10.0, Broadcast(iteration=0, tau=np.ones(2), lam=np.zeros(2), t1=9.99), session_id=42)
+    agent.on_message(10.0, Broadcast(iteration=0, tau=np.ones(2), lam=np.zeros(2), t1=9.99))
     acts = agent.solve_finished(10.25, gamma=np.ones(2), objective=0.3, status="Solved", t_lo_s=0.25)
     u = next(a.message for a in acts if isinstance(a, Send))
     assert u.t2 == pytest.approx(12.5) and u.t3 == pytest.approx(12.75) and u.t_lo_s == 0.25
-    reply = agent.on_message(11.0, ClockProbe(t1=10.99), session_id=42)[0].message
+    reply = agent.on_message(11.0, ClockProbe(t1=10.99))[0].message
     assert reply.t1 == 10.99 and reply.t2 == pytest.approx(13.5)
 
 
-def test_agent_ignores_other_sessions_and_adopts_a_new_configuration():
+def test_agent_takes_only_challenges_of_its_own_nonce_and_only_when_it_asked():
+    agent = AgentMachine(3, nonce=NONCE_A)
+    agent.start(0.0)
+    assert agent.on_message(0.1, Challenge(bytes(16), b"c" * 16, b"k" * 16)) == []  # an old attempt's
+    assert agent.counters["unexpected_challenge"] == 1 and agent.state == "unregistered"
     agent = configured_agent()
-    assert agent.on_message(1.0, Broadcast(iteration=0, tau=np.ones(2), lam=np.zeros(2), t1=0.0), session_id=99) == []
-    assert agent.counters["wrong_session"] == 1
-    acts = agent.on_message(2.0, ConfigChunk(config_id=10, index=0, count=1, data=b"new"), session_id=99)
-    assert agent.session_id == 99 and any(isinstance(a, BuildArea) for a in acts)
+    agent.on_message(1.0, Broadcast(iteration=0, tau=np.ones(2), lam=np.zeros(2), t1=0.0))
+    assert agent.on_message(1.1, Challenge(NONCE_A, b"d" * 16, b"k" * 16)) == []  # in a session: not asked
+    assert agent.state == "busy"
+
+
+def test_agent_gives_up_a_silent_join_and_says_hello_again():
+    agent = joined_agent()
+    sent = []
+    now = 0.0
+    for _ in range(agent.hello2_tries + 1):
+        now = agent.next_deadline()
+        sent += [a.message for a in agent.on_timer(now) if isinstance(a, Send)]
+    assert [type(m) for m in sent] == [Hello2] * (agent.hello2_tries - 1) + [Hello, Hello][: 2]
+    assert agent.state == "unregistered" and agent.counters["join_timeout"] == 1
+
+
+def test_agent_adopts_a_new_configuration_of_its_session():
+    agent = configured_agent()
+    acts = agent.on_message(2.0, ConfigChunk(config_id=10, index=0, count=1, data=b"new"))
+    assert agent.state == "building" and any(isinstance(a, BuildArea) for a in acts)
 
 
 def test_agent_says_hello_again_when_the_coordinator_falls_silent():
     agent = configured_agent()
-    agent.on_message(1.0, Broadcast(iteration=0, tau=np.ones(2), lam=np.zeros(2), t1=0.0), session_id=42)
+    agent.on_message(1.0, Broadcast(iteration=0, tau=np.ones(2), lam=np.zeros(2), t1=0.0))
     deadline = agent.next_deadline()
     assert deadline == pytest.approx(1.0 + agent.silence_s)
     acts = agent.on_timer(deadline)
@@ -351,10 +399,10 @@ def test_agent_says_hello_again_when_the_coordinator_falls_silent():
 
 def test_agent_applies_final_setpoints_and_stops():
     agent = configured_agent()
-    acts = agent.on_message(1.0, FinalSetpoints(converged=True, setpoints=(("pv", "a", 1.0, -2.0),)), session_id=42)
+    acts = agent.on_message(1.0, FinalSetpoints(converged=True, setpoints=(("pv", "a", 1.0, -2.0),)))
     assert agent.last_setpoints.setpoints == (("pv", "a", 1.0, -2.0),)
     assert any(isinstance(a, Send) and isinstance(a.message, SetpointsAck) for a in acts)
-    acts = agent.on_message(1.1, Shutdown(reason="converged"), session_id=42)
+    acts = agent.on_message(1.1, Shutdown(reason="converged"))
     assert isinstance(acts[-1], Stop) and agent.state == "done"
 
 
@@ -363,9 +411,9 @@ def test_lost_probe_replies_are_retried_by_the_timer_not_stalled():
     m = d.machine
     m.start(0.0)
     for a in INDEX:  # configure both areas, ignore (lose) every probe
-        chunks = sends(m.on_message(0.0, a, Hello(area=a, nonce=7, agent_version="t")), ConfigChunk)
+        chunks = sends(join(m, 0.0, a), ConfigChunk)
         received = tuple(range(chunks[0].message.count))
-        m.on_message(0.0, a, ConfigAck(chunks[0].message.config_id, received))
+        m.on_message(0.0, a, ConfigAck(chunks[0].message.config_id, received, ready=True))
     now = 0.0
     probes = []
     for _ in range(500):
@@ -379,16 +427,19 @@ def test_lost_probe_replies_are_retried_by_the_timer_not_stalled():
 
 def test_agent_takes_a_repeated_config_id_from_a_new_session_as_new():
     agent = configured_agent()
-    acts = agent.on_message(5.0, ConfigChunk(config_id=9, index=0, count=1, data=b"xyz"), session_id=77)
-    assert agent.session_id == 77 and any(isinstance(a, BuildArea) for a in acts)
+    agent.on_timer(agent.next_deadline())  # silent: Hello again, so a Challenge is welcome
+    acts = agent.on_message(5.0, Challenge(NONCE_A, b"n" * 16, b"k" * 16))
+    assert isinstance(acts[0], OpenSession) and agent.state == "joining" and agent.sessions == 2
+    acts = agent.on_message(5.1, ConfigChunk(config_id=9, index=0, count=1, data=b"xyz"))
+    assert any(isinstance(a, BuildArea) for a in acts)
 
 
 def test_agent_answers_a_repeated_broadcast_from_its_last_update():
     agent = configured_agent()
     b = Broadcast(iteration=0, tau=np.ones(2), lam=np.zeros(2), t1=0.0)
-    agent.on_message(1.0, b, session_id=42)
-    assert agent.on_message(1.05, b, session_id=42) == []  # still solving: the answer will come
+    agent.on_message(1.0, b)
+    assert agent.on_message(1.05, b) == []  # still solving: the answer will come
     first = agent.solve_finished(1.1, gamma=np.ones(2), objective=0.0, status="Solved", t_lo_s=0.1)[0].message
-    again = agent.on_message(2.0, b, session_id=42)
+    again = agent.on_message(2.0, b)
     assert len(again) == 1 and again[0].message == first, "the same update, no new solve"
     assert agent.counters["repeat_answered"] == 1 and agent.counters["repeat_busy"] == 1

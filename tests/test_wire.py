@@ -1,4 +1,4 @@
-"""Wire format: round trips, sizes, every drop reason, replay window, sessions, chunking, keys."""
+"""Wire format (version 2): round trips, sizes, every drop reason, replay window, sessions, HKDF, chunking, keys."""
 
 from __future__ import annotations
 
@@ -16,6 +16,7 @@ import pytest
 from extods.wire import (
     DROP_REASONS,
     Broadcast,
+    Challenge,
     ChunkAssembler,
     ClockProbe,
     ClockReply,
@@ -24,6 +25,7 @@ from extods.wire import (
     ConfigChunk,
     FinalSetpoints,
     Hello,
+    Hello2,
     KeyFileError,
     LocalUpdate,
     MsgType,
@@ -39,21 +41,29 @@ from extods.wire import (
     split_payload,
     unpack_payload,
 )
-from extods.wire.codec import HEADER, HEADER_SIZE, MAGIC, TAG_SIZE, VERSION, compute_tag
+from extods.wire.codec import HEADER, HEADER_SIZE, HELLO_MIN_BYTES, MAGIC, TAG_SIZE, VERSION, compute_tag, padded_hello
+from extods.wire.session import CookieJar, derive_session, hkdf_sha256
 
 K1 = bytes(range(32))
 K2 = bytes(range(100, 132))
-SESSION = 0x1234_5678_9ABC_DEF0
+NA = {1: b"a" * 16, 2: b"A" * 16}  # the agents' handshake nonces
+NC = b"c" * 16  # the coordinator's
+S1 = derive_session(K1, 1, NA[1], NC)
+SESSION = S1.session_id
 T0 = 1_700_000_000.0
 
 
 def coordinator(**kw: object) -> Codec:
-    return Codec(sender_id=0, keys={1: K1, 2: K2}, session_id=SESSION, initial_seq=1000, **kw)  # type: ignore[arg-type]
+    codec = Codec(sender_id=0, keys={1: K1, 2: K2}, **kw)  # type: ignore[arg-type]
+    for area in (1, 2):
+        codec.open_session(area, NA[area], NC, initial_seq=1000)
+    return codec
 
 
-def agent(area: int = 1, key: bytes = K1, **kw: object) -> Codec:
-    kw.setdefault("initial_seq", 5000)
-    return Codec(sender_id=area, keys={area: key}, session_id=SESSION, **kw)  # type: ignore[arg-type]
+def agent(area: int = 1, key: bytes = K1, initial_seq: int = 5000, **kw: object) -> Codec:
+    codec = Codec(sender_id=area, keys={area: key}, **kw)  # type: ignore[arg-type]
+    codec.open_session(0, NA[area], NC, initial_seq=initial_seq)
+    return codec
 
 
 def forge(
@@ -68,12 +78,16 @@ def forge(
     magic: bytes = MAGIC,
     version: int = VERSION,
 ) -> bytes:
-    """A datagram with a valid tag around arbitrary header fields and body bytes."""
+    """A datagram with a valid tag around arbitrary header fields and body bytes. ``K1`` stands for the
+    key datagrams of link 1 use: in session 0 the link key, else the session key of the sender's direction."""
+    if key == K1 and session != 0:
+        key = S1.downlink_key if sender == 0 else S1.uplink_key
     signed = HEADER.pack(magic, version, msg_type, session, sender, seq, iteration) + body
     return signed + compute_tag(key, signed)
 
 
 COORD_TO_AGENT = [
+    Challenge(nonce_a=NA[1], nonce_c=NC, cookie=b"k" * 16),
     ConfigChunk(config_id=77, index=2, count=5, data=b"\x00\x01chunk bytes\xff"),
     ClockProbe(t1=T0 + 0.125),
     Broadcast(iteration=12, tau=np.linspace(0.9, 1.1, 9), lam=-np.arange(9) / 7.0, t1=T0 + 1.5),
@@ -83,8 +97,10 @@ COORD_TO_AGENT = [
     Shutdown(reason="converged"),
 ]
 AGENT_TO_COORD = [
-    Hello(area=1, nonce=2**64 - 1, agent_version="extods 0.1.0 ünïcode"),
+    Hello(area=1, nonce=NA[1], agent_version="extods 0.1.0 ünïcode", padding=bytes(40)),
+    Hello2(nonce_a=NA[1], nonce_c=NC, cookie=b"k" * 16),
     ConfigAck(config_id=77, received=(0, 1, 4)),
+    ConfigAck(config_id=77, received=(0, 1, 2, 3, 4), ready=True),
     ConfigAck(config_id=0, received=()),
     ClockReply(t1=T0, t2=T0 + 3.000_01, t3=T0 + 3.000_02),
     LocalUpdate(
@@ -113,7 +129,8 @@ def test_round_trip_coordinator_to_agent(msg: object) -> None:
     assert isinstance(got, Received)
     assert got.message == msg
     assert type(got.message) is type(msg)
-    assert (got.session_id, got.sender_id, got.seq) == (SESSION, 0, 1000)
+    handshake = isinstance(msg, Challenge)
+    assert (got.session_id, got.sender_id, got.seq) == ((0, 0, 0) if handshake else (SESSION, 0, 1000))
     assert got.iteration == getattr(msg, "iteration", 0)
     assert not ag.drops
 
@@ -124,7 +141,8 @@ def test_round_trip_agent_to_coordinator(msg: object) -> None:
     got = coord.decode(ag.encode(msg, to=0))  # type: ignore[arg-type]
     assert got is not None
     assert got.message == msg
-    assert (got.sender_id, got.seq, got.msg_type) == (1, 5000, got.msg_type)
+    handshake = isinstance(msg, Hello | Hello2)
+    assert (got.sender_id, got.seq, got.session_id) == ((1, 0, 0) if handshake else (1, 5000, SESSION))
     assert not coord.drops
 
 
@@ -139,14 +157,14 @@ def test_msg_type_codes_are_distinct_and_reported() -> None:
         got = coord.decode(ag.encode(msg, to=0))
         assert got is not None
         seen[type(msg)] = got.msg_type
-    assert len(seen) == 10
-    assert len(set(seen.values())) == 10
+    assert len(seen) == 12
+    assert len(set(seen.values())) == 12
     assert seen[Broadcast] == MsgType.BROADCAST
 
 
 def test_decoded_arrays_are_float64_and_read_only() -> None:
     coord, ag = coordinator(), agent()
-    got = ag.decode(coord.encode(COORD_TO_AGENT[2], to=1))
+    got = ag.decode(coord.encode(COORD_TO_AGENT[3], to=1))
     assert got is not None
     tau = got.message.tau  # type: ignore[union-attr]
     assert tau.dtype == np.float64 and tau.ndim == 1
@@ -173,45 +191,108 @@ def test_array_message_equality() -> None:
     assert a != "not a message"
 
 
-def test_sequence_numbers_count_up_across_links() -> None:
+def test_sequence_numbers_count_up_per_session() -> None:
     coord, a1, a2 = coordinator(), agent(), agent(2, K2)
     seqs = []
     for to, ag in [(1, a1), (2, a2), (1, a1), (2, a2)]:
         got = ag.decode(coord.encode(ClockProbe(t1=1.0), to=to))
         assert got is not None
         seqs.append(got.seq)
-    assert seqs == [1000, 1001, 1002, 1003]
-    assert coord.next_seq == 1004
+    assert seqs == [1000, 1000, 1001, 1001]
+    assert coord.next_seq(1) == 1002 and coord.next_seq(2) == 1002
+    assert Codec(sender_id=0, keys={1: K1}).next_seq(1) == 0  # no session: no numbers
 
 
-def test_default_initial_seq_is_wall_clock_microseconds() -> None:
-    before = time.time_ns() // 1000
-    codec = Codec(sender_id=1, keys={1: K1}, session_id=1)
-    after = time.time_ns() // 1000
-    assert before <= codec.next_seq <= after
-
-
-def test_restarted_sender_is_not_taken_for_a_replay() -> None:
-    ag = agent()
-    first = Codec(sender_id=0, keys={1: K1}, session_id=SESSION)
+def test_sessions_start_at_seq_1_and_a_new_session_is_never_taken_for_a_replay() -> None:
+    """The clock-behind restart: a new coordinator process's session starts at seq 1, far below what a
+    long-running agent accepted before, and it is accepted (its window is the new session's)."""
+    old = Codec(sender_id=0, keys={1: K1})
+    old.open_session(1, NA[1], NC, initial_seq=10**15)  # e.g. a wall-clock counter of a version 1 process
+    ag = Codec(sender_id=1, keys={1: K1})
+    ag.open_session(0, NA[1], NC)
     for _ in range(50):
-        assert ag.decode(first.encode(ClockProbe(t1=1.0), to=1)) is not None
-    restarted = Codec(sender_id=0, keys={1: K1}, session_id=SESSION)  # new process, clock-based seq
-    assert restarted.next_seq > first.next_seq - 1
-    assert ag.decode(restarted.encode(ClockProbe(t1=2.0), to=1)) is not None
+        assert ag.decode(old.encode(ClockProbe(t1=1.0), to=1)) is not None
+    restarted = Codec(sender_id=0, keys={1: K1})
+    restarted.open_session(1, NA[1], b"n" * 16)  # a new handshake: a new nonce_c
+    assert restarted.next_seq(1) == 1
+    ag.open_session(0, NA[1], b"n" * 16)
+    got = ag.decode(restarted.encode(ClockProbe(t1=2.0), to=1))
+    assert got is not None and got.seq == 1
     assert not ag.drops
+
+
+def test_a_recorded_session_is_useless_in_any_later_session() -> None:
+    coord, ag = coordinator(), agent()
+    recorded = [coord.encode(ClockProbe(t1=float(i)), to=1) for i in range(5)]
+    recorded_up = [ag.encode(ClockReply(t1=1.0, t2=2.0, t3=3.0), to=0) for _ in range(5)]
+    fresh_agent = Codec(sender_id=1, keys={1: K1})
+    fresh_agent.open_session(0, b"f" * 16, NC)  # same coordinator nonce even: the agent's nonce is new
+    fresh_coord = Codec(sender_id=0, keys={1: K1})
+    fresh_coord.open_session(1, NA[1], b"g" * 16)
+    assert all(fresh_agent.decode(d) is None for d in recorded)
+    assert all(fresh_coord.decode(d) is None for d in recorded_up)
+    assert fresh_agent.drops == Counter({"wrong_session": 5}) and fresh_coord.drops == Counter({"wrong_session": 5})
+
+
+def test_session_keys_differ_by_direction_area_and_nonces() -> None:
+    s = derive_session(K1, 1, NA[1], NC)
+    assert len(s.uplink_key) == len(s.downlink_key) == 32 and s.uplink_key != s.downlink_key
+    assert derive_session(K1, 2, NA[1], NC).uplink_key != s.uplink_key
+    assert derive_session(K1, 1, NA[2], NC).session_id != s.session_id
+    assert derive_session(K1, 1, NA[1], b"d" * 16).downlink_key != s.downlink_key
+    assert derive_session(K1, 1, NA[1], NC) == s
+    with pytest.raises(ValueError, match="16 bytes"):
+        derive_session(K1, 1, b"short", NC)
+
+
+@pytest.mark.parametrize(
+    ("ikm", "salt", "info", "length", "okm"),
+    [  # RFC 5869 appendix A, test cases 1 and 3
+        ("0b" * 22, "000102030405060708090a0b0c", "f0f1f2f3f4f5f6f7f8f9", 42,
+         "3cb25f25faacd57a90434f64d0362f2a2d2d0a90cf1a5a4c5db02d56ecc4c5bf34007208d5b887185865"),
+        ("0b" * 22, "", "", 42,
+         "8da4e775a563c18f715f802a063c5a31b8a11f5c5ee1879ec3454e5f3c738d2d9d201395faa4b61a96c8"),
+    ],
+)
+def test_hkdf_matches_rfc_5869(ikm: str, salt: str, info: str, length: int, okm: str) -> None:
+    got = hkdf_sha256(bytes.fromhex(ikm), salt=bytes.fromhex(salt), info=bytes.fromhex(info), length=length)
+    assert got.hex() == okm
+
+
+def test_cookie_binds_address_area_and_nonces_and_expires() -> None:
+    jar = CookieJar(epoch_s=60.0)
+    cookie = jar.issue(10.0, ("127.0.0.1", 5000), 1, NA[1], NC)
+    assert jar.check(70.0, ("127.0.0.1", 5000), 1, NA[1], NC, cookie)  # the next epoch still takes it
+    assert not jar.check(10.0, ("127.0.0.1", 5001), 1, NA[1], NC, cookie)
+    assert not jar.check(10.0, ("127.0.0.1", 5000), 2, NA[1], NC, cookie)
+    assert not jar.check(10.0, ("127.0.0.1", 5000), 1, NA[2], NC, cookie)
+    assert not jar.check(10.0, ("127.0.0.1", 5000), 1, NA[1], b"x" * 16, cookie)
+    jar.issue(130.0, "x", 1, NA[1], NC)
+    assert not jar.check(130.0, ("127.0.0.1", 5000), 1, NA[1], NC, cookie)  # two epochs later: dead
+    assert not CookieJar().check(10.0, ("127.0.0.1", 5000), 1, NA[1], NC, cookie)  # another process
+
+
+def test_hello_is_padded_and_a_challenge_is_never_larger() -> None:
+    ag = Codec(sender_id=1, keys={1: K1})
+    hello = ag.encode(padded_hello(1, NA[1], "extods 0.1.0"), to=0)
+    assert len(hello) == HELLO_MIN_BYTES
+    assert len(ag.encode(padded_hello(1, NA[1], "v" * 300), to=0)) > HELLO_MIN_BYTES  # long enough already
+    coord = Codec(sender_id=0, keys={1: K1})
+    challenge = coord.encode(Challenge(nonce_a=NA[1], nonce_c=NC, cookie=b"k" * 16), to=1)
+    assert len(challenge) <= HELLO_MIN_BYTES
+    assert coord.decode(hello) is not None
 
 
 def test_header_iteration() -> None:
     coord, ag = coordinator(), agent()
     got = ag.decode(coord.encode(Shutdown(reason="x"), to=1, iteration=41))
     assert got is not None and got.iteration == 41
-    got = ag.decode(coord.encode(COORD_TO_AGENT[2], to=1, iteration=12))
+    got = ag.decode(coord.encode(COORD_TO_AGENT[3], to=1, iteration=12))
     assert got is not None and got.iteration == 12
     with pytest.raises(ValueError, match="contradicts"):
-        coord.encode(COORD_TO_AGENT[2], to=1, iteration=13)
+        coord.encode(COORD_TO_AGENT[3], to=1, iteration=13)
     # the iteration is carried once, in the header: the body does not repeat it
-    datagram = coord.encode(COORD_TO_AGENT[2], to=1)
+    datagram = coord.encode(COORD_TO_AGENT[3], to=1)
     body = msgpack.unpackb(datagram[HEADER_SIZE:-TAG_SIZE])
     assert len(body) == 3 and 12 not in body
 
@@ -250,7 +331,7 @@ def test_encode_refuses_a_datagram_over_the_limit() -> None:
     big = Broadcast(iteration=1, tau=np.zeros(96), lam=np.zeros(96), t1=0.0)
     with pytest.raises(ValueError, match="over the 1200-byte limit"):
         coord.encode(big, to=1)
-    assert coord.next_seq == 1000  # nothing was sent
+    assert coord.next_seq(1) == 1000  # nothing was sent
 
 
 # ---------------------------------------------------------------- drop reasons
@@ -278,18 +359,23 @@ def test_drop_tampered_body() -> None:
 
 
 def test_drop_wrong_key() -> None:
-    impostor = Codec(sender_id=0, keys={1: make_key()}, session_id=SESSION, initial_seq=1)
+    impostor = Codec(sender_id=0, keys={1: make_key()})
     ag = agent()
-    assert ag.decode(impostor.encode(ClockProbe(t1=1.0), to=1)) is None
+    assert ag.decode(impostor.encode(Challenge(nonce_a=NA[1], nonce_c=NC, cookie=bytes(16)), to=1)) is None
     _only(ag, "bad_tag")
+    # the same nonces under another link key make another session: dropped before any tag is computed
+    impostor.open_session(1, NA[1], NC)
+    assert ag.decode(impostor.encode(ClockProbe(t1=1.0), to=1)) is None
+    assert ag.drops["wrong_session"] == 1
 
 
 def test_datagram_for_one_agent_fails_at_another() -> None:
     coord = coordinator()
     a2 = agent(2, K2)
-    datagram = coord.encode(ClockProbe(t1=1.0), to=1)  # tagged with K1
-    assert a2.decode(datagram) is None
-    _only(a2, "bad_tag")
+    assert a2.decode(coord.encode(Challenge(nonce_a=NA[1], nonce_c=NC, cookie=bytes(16)), to=1)) is None
+    _only(a2, "bad_tag")  # tagged with K1
+    assert a2.decode(coord.encode(ClockProbe(t1=1.0), to=1)) is None
+    assert a2.drops["wrong_session"] == 1
 
 
 def test_drop_replayed_datagram() -> None:
@@ -327,10 +413,10 @@ def test_drop_random_bytes() -> None:
         junk = rng.randbytes(rng.randrange(0, 300))
         assert coord.decode(junk) is None
     assert sum(coord.drops.values()) == 200
-    assert set(coord.drops) <= {"truncated", "unknown_sender", "bad_tag"}
-    # random bytes that happen to name a known sender still fail at the tag
+    assert set(coord.drops) <= {"truncated", "bad_version"}
+    # random bytes behind a valid Hello header of a known sender still fail at the tag
     junk = bytearray(rng.randbytes(100))
-    junk[12:14] = (1).to_bytes(2, "big")
+    junk[0:26] = HEADER.pack(MAGIC, VERSION, MsgType.HELLO, 0, 1, 0, 0)
     fresh = coordinator()
     assert fresh.decode(bytes(junk)) is None
     _only(fresh, "bad_tag")
@@ -338,8 +424,8 @@ def test_drop_random_bytes() -> None:
 
 def test_drop_unknown_sender() -> None:
     coord = coordinator()
-    a3 = Codec(sender_id=3, keys={3: make_key()}, session_id=SESSION)
-    assert coord.decode(a3.encode(Hello(area=3, nonce=1, agent_version="x"), to=0)) is None
+    a3 = Codec(sender_id=3, keys={3: make_key()})
+    assert coord.decode(a3.encode(Hello(area=3, nonce=NA[1], agent_version="x"), to=0)) is None
     _only(coord, "unknown_sender")
     # an agent only hears the coordinator
     a1, a2 = agent(), agent(2, K2)
@@ -360,37 +446,44 @@ def test_reflected_datagram_is_dropped() -> None:
 
 def test_drop_wrong_session() -> None:
     coord, ag = coordinator(), agent()
-    ag.session_id = SESSION + 1
+    ag.open_session(0, NA[1], b"z" * 16)  # the agent has moved on to another session
     assert ag.decode(coord.encode(ClockProbe(t1=1.0), to=1)) is None
     _only(ag, "wrong_session")
+    ag.close_session(0)
+    assert ag.decode(coord.encode(ClockProbe(t1=1.0), to=1)) is None
+    assert ag.drops["wrong_session"] == 2
 
 
-def test_accept_any_session_lets_chosen_types_through() -> None:
-    coord = Codec(sender_id=0, keys={1: K1}, session_id=SESSION, accept_any_session=frozenset({Hello}))
-    fresh_agent = Codec(sender_id=1, keys={1: K1}, session_id=0)  # knows no session yet
-    got = coord.decode(fresh_agent.encode(Hello(area=1, nonce=9, agent_version="v"), to=0))
-    assert got is not None and got.session_id == 0
-    assert coord.decode(fresh_agent.encode(ClockReply(t1=0, t2=0, t3=0), to=0)) is None
-    _only(coord, "wrong_session")
+def test_handshake_passes_without_a_session_and_nothing_else_does() -> None:
+    coord = Codec(sender_id=0, keys={1: K1})
+    fresh_agent = Codec(sender_id=1, keys={1: K1})  # knows no session yet
+    got = coord.decode(fresh_agent.encode(padded_hello(1, NA[1], "v"), to=0))
+    assert got is not None and (got.session_id, got.seq) == (0, 0)
+    with pytest.raises(ValueError, match="no session"):
+        fresh_agent.encode(ClockReply(t1=0, t2=0, t3=0), to=0)
+    assert coord.decode(forge(K1, msgpack.packb([1, [], True]), msg_type=MsgType.CONFIG_ACK, sender=1,
+                              session=0)) is None
+    _only(coord, "wrong_session")  # a session message in session 0
+    hello_in_session = forge(K1, msgpack.packb([1, NA[1], "v", b""], use_bin_type=True), msg_type=MsgType.HELLO,
+                             sender=1, session=SESSION)
+    assert coord.decode(hello_in_session) is None
+    assert coord.drops["wrong_session"] == 2  # a handshake message outside session 0
 
 
-def test_agent_adopts_the_session_of_a_new_config() -> None:
-    coord = coordinator()
-    ag = Codec(sender_id=1, keys={1: K1}, session_id=0, accept_any_session=frozenset({ConfigChunk}))
-    assert ag.decode(coord.encode(ClockProbe(t1=1.0), to=1)) is None  # not before the config
-    got = ag.decode(coord.encode(ConfigChunk(config_id=1, index=0, count=1, data=b"cfg"), to=1))
-    assert got is not None
-    ag.session_id = got.session_id
+def test_both_ends_of_a_handshake_open_the_same_session() -> None:
+    coord, ag = Codec(sender_id=0, keys={1: K1}), Codec(sender_id=1, keys={1: K1})
+    assert ag.decode(coord.encode(ClockProbe(t1=1.0), to=1) if coord.open_session(1, NA[1], NC) else b"") is None
+    assert ag.open_session(0, NA[1], NC) == coord.session_id(1) == SESSION
     assert ag.decode(coord.encode(ClockProbe(t1=1.0), to=1)) is not None
-    reply = ag.encode(ClockReply(t1=1.0, t2=2.0, t3=3.0), to=0)
-    assert coord.decode(reply) is not None
+    assert coord.decode(ag.encode(ClockReply(t1=1.0, t2=2.0, t3=3.0), to=0)) is not None
     assert ag.drops == Counter({"wrong_session": 1})
 
 
 def test_drop_old_seq_beyond_window() -> None:
     ag = agent()
-    late = Codec(sender_id=0, keys={1: K1}, session_id=SESSION, initial_seq=10_000)
-    now = Codec(sender_id=0, keys={1: K1}, session_id=SESSION, initial_seq=10_000 + 1024)
+    late, now = Codec(sender_id=0, keys={1: K1}), Codec(sender_id=0, keys={1: K1})
+    late.open_session(1, NA[1], NC, initial_seq=10_000)
+    now.open_session(1, NA[1], NC, initial_seq=10_000 + 1024)
     old = late.encode(ClockProbe(t1=1.0), to=1)
     assert ag.decode(now.encode(ClockProbe(t1=2.0), to=1)) is not None
     assert ag.decode(old) is None
@@ -420,6 +513,17 @@ def test_drop_bad_version(magic: bytes, version: int) -> None:
     ag = agent()
     assert ag.decode(forge(K1, msgpack.packb(["x"]), magic=magic, version=version)) is None
     _only(ag, "bad_version")
+
+
+def test_version_1_datagrams_get_their_own_drop_reason() -> None:
+    ag, coord = agent(), coordinator()
+    v1_hello = bytes.fromhex(
+        "584401010000000000000000000200064" "5d96c739d8000000000930" "2cf1122334455667788ac657874"
+        "6f647320302e312e30cdbf981d4fd805d42d819819dae235cd")  # docs of version 1, example "hello"
+    assert coord.decode(v1_hello) is None
+    _only(coord, "old_version")
+    assert ag.decode(forge(K1, msgpack.packb(["x"]), version=1)) is None
+    _only(ag, "old_version")
 
 
 @pytest.mark.parametrize(
@@ -469,11 +573,11 @@ def test_message_in_the_wrong_direction_is_bad_type() -> None:
 
 def test_hello_must_name_its_sender() -> None:
     coord = coordinator()
-    body = msgpack.packb([2, 1, "v"])  # claims area 2, signed with agent 1's key
-    assert coord.decode(forge(K1, body, msg_type=MsgType.HELLO, sender=1)) is None
+    body = msgpack.packb([2, NA[1], "v", b""], use_bin_type=True)  # claims area 2, signed with agent 1's key
+    assert coord.decode(forge(K1, body, msg_type=MsgType.HELLO, sender=1, session=0)) is None
     _only(coord, "malformed")
     with pytest.raises(ValueError, match="differs from sender_id"):
-        agent().encode(Hello(area=2, nonce=1, agent_version="v"), to=0)
+        agent().encode(Hello(area=2, nonce=NA[1], agent_version="v"), to=0)
 
 
 def test_peer_may_send_integers_for_floats() -> None:
@@ -496,7 +600,7 @@ def test_drops_leave_state_alone() -> None:
     ]:
         assert ag.decode(bad) is None
     assert sum(ag.drops.values()) == 4
-    assert ag.session_id == SESSION
+    assert ag.session_id() == SESSION
     assert ag.decode(good) is not None
 
 
@@ -545,14 +649,16 @@ def test_encode_errors() -> None:
     with pytest.raises(ValueError, match="index"):
         coord.encode(ConfigChunk(config_id=1, index=3, count=3, data=b""), to=1)
     with pytest.raises(ValueError, match="nonce"):
-        ag.encode(Hello(area=1, nonce=2**64, agent_version=""), to=0)
+        ag.encode(Hello(area=1, nonce=b"short", agent_version=""), to=0)
+    with pytest.raises(ValueError, match="cookie"):
+        coord.encode(Challenge(nonce_a=NA[1], nonce_c=NC, cookie=b""), to=1)
     with pytest.raises(ValueError, match="iteration"):
         coord.encode(Broadcast(iteration=2**32, tau=[], lam=[], t1=0.0), to=1)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="number"):
         coord.encode(ClockProbe(t1="soon"), to=1)  # type: ignore[arg-type]
     with pytest.raises(TypeError):
         coord.encode("hello", to=1)  # type: ignore[arg-type]
-    assert coord.next_seq == 1000 and ag.next_seq == 5000
+    assert coord.next_seq(1) == 1000 and ag.next_seq() == 5000
 
 
 def test_numpy_scalars_encode() -> None:
@@ -567,16 +673,14 @@ def test_numpy_scalars_encode() -> None:
 
 def test_codec_constructor_validation() -> None:
     with pytest.raises(ValueError, match="own key"):
-        Codec(sender_id=1, keys={1: K1, 2: K2}, session_id=1)
+        Codec(sender_id=1, keys={1: K1, 2: K2})
     with pytest.raises(ValueError, match="at least 16 bytes"):
-        Codec(sender_id=0, keys={1: b"short"}, session_id=1)
-    with pytest.raises(ValueError, match="session_id"):
-        Codec(sender_id=0, keys={1: K1}, session_id=-1)
-    with pytest.raises(ValueError, match="non-message"):
-        Codec(sender_id=0, keys={1: K1}, session_id=1, accept_any_session=frozenset({int}))
+        Codec(sender_id=0, keys={1: b"short"})
     codec = coordinator()
-    with pytest.raises(ValueError):
-        codec.session_id = 2**64
+    with pytest.raises(ValueError, match="no link"):
+        codec.open_session(3, NA[1], NC)
+    with pytest.raises(ValueError, match="u64"):
+        codec.open_session(1, NA[1], NC, initial_seq=2**64)
 
 
 # ---------------------------------------------------------------- real socket
@@ -749,7 +853,7 @@ def test_200kB_config_through_a_20_percent_loss_link() -> None:
     assert len(payload) > 200_000
     chunks = split_payload(payload, config_id=9, chunk_size=1100)
     coord = coordinator()
-    ag = Codec(sender_id=1, keys={1: K1}, session_id=0, accept_any_session=frozenset({ConfigChunk}))
+    ag = agent()
     loss = random.Random(5)
 
     def link(datagram: bytes) -> bytes | None:
@@ -773,7 +877,6 @@ def test_200kB_config_through_a_20_percent_loss_link() -> None:
                 continue
             rec = ag.decode(datagram)
             assert rec is not None
-            ag.session_id = rec.session_id
             done = asm.add(rec.message)  # type: ignore[arg-type]
             got = done if done is not None else got
         # one ack per round, listing everything held so far (itself subject to loss)

@@ -19,6 +19,7 @@ from hypothesis import strategies as st
 from extods.wire import (
     DROP_REASONS,
     Broadcast,
+    Challenge,
     ChunkAssembler,
     ClockProbe,
     ClockReply,
@@ -27,6 +28,7 @@ from extods.wire import (
     ConfigChunk,
     FinalSetpoints,
     Hello,
+    Hello2,
     LocalUpdate,
     PayloadError,
     Received,
@@ -35,11 +37,15 @@ from extods.wire import (
     split_payload,
     unpack_payload,
 )
-from extods.wire.body import DOWNLINK, MESSAGE_CLASSES, UPLINK, MsgType
+from extods.wire.body import DOWNLINK, HANDSHAKE, MESSAGE_CLASSES, UPLINK, MsgType
 from extods.wire.codec import HEADER, MAGIC, VERSION, compute_tag
+from extods.wire.session import derive_session
 
 K1 = bytes(range(32))
-SESSION = 0xFEED_F00D
+NA, NC = b"a" * 16, b"c" * 16
+S1 = derive_session(K1, 1, NA, NC)
+SESSION = S1.session_id
+HANDSHAKE_TYPES = {t for t in MsgType if MESSAGE_CLASSES[t] in HANDSHAKE}
 MANY = settings(max_examples=3000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 SOME = settings(max_examples=500, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
@@ -51,13 +57,30 @@ u32 = st.integers(0, 2**32 - 1)
 u64 = st.integers(0, U64 - 1)
 
 
-def coordinator() -> Codec:
-    return Codec(sender_id=0, keys={1: K1}, session_id=SESSION, initial_seq=10)
+def coordinator(seq: int = 10) -> Codec:
+    codec = Codec(sender_id=0, keys={1: K1})
+    codec.open_session(1, NA, NC, initial_seq=seq)
+    return codec
 
 
-def agent() -> Codec:
-    return Codec(sender_id=1, keys={1: K1}, session_id=SESSION, initial_seq=10)
+def agent(seq: int = 10) -> Codec:
+    codec = Codec(sender_id=1, keys={1: K1})
+    codec.open_session(0, NA, NC, initial_seq=seq)
+    return codec
 
+
+def key_for(msg_type: int, sender: int) -> bytes:
+    """The key a datagram of this type and sender is tagged with on link 1 (session SESSION)."""
+    if msg_type in HANDSHAKE_TYPES:
+        return K1
+    return S1.downlink_key if sender == 0 else S1.uplink_key
+
+
+def session_for(msg_type: int) -> int:
+    return 0 if msg_type in HANDSHAKE_TYPES else SESSION
+
+
+ANY_DROP = {"truncated", "bad_version", "old_version", "bad_type", "unknown_sender", "wrong_session", "bad_tag"}
 
 def assert_one_drop(codec: Codec, allowed: set[str] | None = None) -> str:
     assert sum(codec.drops.values()) == 1, codec.drops
@@ -79,9 +102,9 @@ def assert_valid(got: Received) -> None:
             assert type(value) is float, name
         elif name in ("status", "reason", "agent_version"):
             assert type(value) is str, name
-        elif name == "data":
+        elif name in ("data", "nonce", "padding", "nonce_a", "nonce_c", "cookie"):
             assert type(value) is bytes
-        elif name == "converged":
+        elif name in ("converged", "ready"):
             assert type(value) is bool
         elif name == "received":
             assert all(type(i) is int and 0 <= i < 2**32 for i in value)
@@ -106,14 +129,14 @@ def assert_valid(got: Received) -> None:
 def test_random_bytes_are_dropped(data: bytes) -> None:
     for codec in (coordinator(), agent()):
         assert codec.decode(data) is None
-        assert_one_drop(codec, {"truncated", "unknown_sender", "bad_tag"})
+        assert_one_drop(codec, ANY_DROP)
 
 
 @MANY
 @given(st.binary(min_size=43, max_size=300))
 def test_random_bytes_from_a_known_sender_fail_the_tag(data: bytes) -> None:
     codec = coordinator()
-    forged = data[:12] + (1).to_bytes(2, "big") + data[14:]
+    forged = HEADER.pack(MAGIC, VERSION, MsgType.HELLO, 0, 1, 0, 0) + data[26:]
     assert codec.decode(forged) is None
     assert_one_drop(codec, {"bad_tag"})
 
@@ -140,7 +163,7 @@ def test_bit_flips_of_valid_datagrams_are_dropped(datagram: bytes, data: st.Data
         damaged[bit // 8] ^= 1 << (bit % 8)
     codec = agent()
     assert codec.decode(bytes(damaged)) is None
-    assert_one_drop(codec, {"unknown_sender", "bad_tag"})
+    assert_one_drop(codec, ANY_DROP - {"truncated"})
     assert codec.decode(datagram) is not None  # the drop left no trace
 
 
@@ -154,7 +177,7 @@ def test_cut_or_extended_datagrams_are_dropped(datagram: bytes, keep: int, extra
         assert got is not None
     else:
         assert got is None
-        assert_one_drop(codec, {"truncated", "unknown_sender", "bad_tag"})
+        assert_one_drop(codec, ANY_DROP)
 
 
 # ---------------------------------------------------------------- valid tag, garbage inside
@@ -190,9 +213,11 @@ f8_bin = st.lists(finite_or_not, max_size=6).map(lambda xs: np.array(xs, dtype="
 any_int = st.integers(-(2**63), U64 - 1)
 setpoint_rows = st.lists(st.tuples(text, text, finite_or_not, finite_or_not).map(list), max_size=3)
 FIELDS = {
-    MsgType.HELLO: [st.just(1), u64, text],
+    MsgType.HELLO: [st.just(1), st.binary(min_size=15, max_size=17), text, st.binary(max_size=12)],
+    MsgType.CHALLENGE: [st.binary(min_size=16, max_size=16)] * 2 + [st.binary(min_size=15, max_size=17)],
+    MsgType.HELLO2: [st.binary(min_size=15, max_size=17)] + [st.binary(min_size=16, max_size=16)] * 2,
     MsgType.CONFIG_CHUNK: [u64, st.integers(0, 5), st.integers(0, 5), st.binary(max_size=12)],
-    MsgType.CONFIG_ACK: [u64, st.lists(st.integers(0, 2**32), max_size=5)],
+    MsgType.CONFIG_ACK: [u64, st.lists(st.integers(0, 2**32), max_size=5), st.booleans()],
     MsgType.CLOCK_PROBE: [finite_or_not],
     MsgType.CLOCK_REPLY: [finite_or_not, finite_or_not, finite_or_not],
     MsgType.BROADCAST: [f8_bin, f8_bin, finite_or_not],
@@ -224,13 +249,14 @@ def _check_decoded(
         return
     assert not codec.drops
     event(f"valid {got.msg_type.name}")
-    assert (got.session_id, got.sender_id, got.seq, got.iteration) == (SESSION, sender, seq, iteration)
+    assert (got.session_id, got.sender_id, got.seq, got.iteration) == (session_for(got.msg_type), sender, seq,
+                                                                        iteration)
     assert_valid(got)
     # a decoded message re-encodes, decodes again, and is then stable byte for byte
     to = 1 if sender == 0 else 0
 
     def reencode(msg: Any) -> bytes:
-        codec = Codec(sender_id=sender, keys={1: K1}, session_id=SESSION, initial_seq=seq)
+        codec = coordinator(seq) if sender == 0 else agent(seq)
         return codec.encode(msg, to=to, iteration=iteration)
 
     first = reencode(got.message)
@@ -242,9 +268,9 @@ def _check_decoded(
 @MANY
 @given(
     magic=st.sampled_from([MAGIC] * 6 + [b"\x00\x00", MAGIC[::-1]]),
-    version=st.sampled_from([VERSION] * 6 + [0, 2, 255]),
+    version=st.sampled_from([VERSION] * 6 + [0, 1, 3, 255]),
     msg_type=st.one_of(st.sampled_from(DOWN_TYPES), st.integers(0, 255)),
-    session=st.one_of(st.just(SESSION), u64),
+    session=st.one_of(st.just(SESSION), st.just(0), u64),
     seq=u64,
     iteration=u32,
     body=st.one_of(bodies, st.data()),
@@ -256,13 +282,13 @@ def test_valid_tag_over_garbage_header(
         body = body.draw(shaped_bodies(MsgType(msg_type)) if msg_type in DOWN_TYPES else bodies)
     signed = HEADER.pack(magic, version, int(msg_type), session, 0, seq, iteration) + body
     codec = agent()
-    got = codec.decode(signed + compute_tag(K1, signed))
-    allowed = {"bad_version", "bad_type", "wrong_session", "malformed"}
+    got = codec.decode(signed + compute_tag(key_for(msg_type, 0), signed))
+    allowed = {"malformed"}
     if (magic, version) != (MAGIC, VERSION):
-        allowed = {"bad_version"}
+        allowed = {"old_version" if magic == MAGIC and version == 1 else "bad_version"}
     elif msg_type not in DOWN_TYPES:
         allowed = {"bad_type"}
-    elif session != SESSION:
+    elif session != session_for(msg_type):
         allowed = {"wrong_session"}
     _check_decoded(codec, got, allowed, seq, iteration)
 
@@ -279,14 +305,16 @@ def test_valid_tag_over_garbage_body(downlink: bool, data: st.DataObject, seq: i
     msg_type = data.draw(st.sampled_from(DOWN_TYPES if downlink else UP_TYPES))
     body = data.draw(shaped_bodies(msg_type)) + raw
     sender, codec = (0, agent()) if downlink else (1, coordinator())
-    signed = HEADER.pack(MAGIC, VERSION, msg_type, SESSION, sender, seq, iteration) + body
-    got = codec.decode(signed + compute_tag(K1, signed))
+    signed = HEADER.pack(MAGIC, VERSION, msg_type, session_for(msg_type), sender, seq, iteration) + body
+    got = codec.decode(signed + compute_tag(key_for(msg_type, sender), signed))
     _check_decoded(codec, got, {"malformed"}, seq, iteration, sender)
 
 
 # ---------------------------------------------------------------- round trip of valid messages
 
+bin16 = st.binary(min_size=16, max_size=16)
 coord_messages = st.one_of(
+    st.builds(Challenge, nonce_a=bin16, nonce_c=bin16, cookie=bin16),
     st.builds(ConfigChunk, config_id=u64, index=st.just(0), count=st.integers(1, 2**32 - 1), data=st.binary()),
     st.builds(ClockProbe, t1=finite_or_not),
     st.builds(Broadcast, iteration=u32, tau=arrays, lam=arrays, t1=finite_or_not),
@@ -298,8 +326,9 @@ coord_messages = st.one_of(
     st.builds(Shutdown, reason=text),
 )
 agent_messages = st.one_of(
-    st.builds(Hello, area=st.just(1), nonce=u64, agent_version=text),
-    st.builds(ConfigAck, config_id=u64, received=st.lists(u32, max_size=200).map(tuple)),
+    st.builds(Hello, area=st.just(1), nonce=bin16, agent_version=text, padding=st.binary(max_size=100)),
+    st.builds(Hello2, nonce_a=bin16, nonce_c=bin16, cookie=bin16),
+    st.builds(ConfigAck, config_id=u64, received=st.lists(u32, max_size=200).map(tuple), ready=st.booleans()),
     st.builds(ClockReply, t1=finite_or_not, t2=finite_or_not, t3=finite_or_not),
     st.builds(
         LocalUpdate,
@@ -352,7 +381,7 @@ def test_replay_window_matches_a_reference_model(seqs: list[int]) -> None:
     top = -1
     expected: Counter[str] = Counter()
     for seq in seqs:
-        sender = Codec(sender_id=0, keys={1: K1}, session_id=SESSION, initial_seq=seq)
+        sender = coordinator(seq)
         got = codec.decode(sender.encode(Shutdown(reason=""), to=1))
         if seq > top:
             want = None

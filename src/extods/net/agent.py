@@ -7,8 +7,9 @@ impairment's clock offset of this area, to emulate a clock that is off). ``Build
 area problem is solved (the machine keeps only the newest broadcast meanwhile); their results come
 back to the machine on the loop (``area_built`` / ``solve_finished``). When the impairment gives a
 compute model the solve is stretched to the modelled Tlo (the thread sleeps for target - measured,
-and Tlo = max(measured, target) is reported). After every call ``codec.session_id`` follows
-``machine.session_id``, as in the simulator. Final setpoints go to a pluggable hook.
+and Tlo = max(measured, target) is reported). ``OpenSession`` installs the handshake's session in the
+codec (then every other session's datagram is dropped), as in the simulator. Final setpoints go to
+a pluggable hook.
 
 This module is on the agent's light import path: no opendssdirect, scikit-learn, matplotlib or cvxpy.
 """
@@ -22,7 +23,6 @@ import csv
 import logging
 import math
 import os
-import secrets
 import socket
 import time
 from collections.abc import Callable
@@ -37,10 +37,11 @@ from extods.net.loop import note_receive_error
 from extods.net.shim import Address, ImpairedSender
 from extods.net.timer import DeadlineTimer
 from extods.protocol.agent import COORDINATOR, AgentMachine
-from extods.protocol.events import Action, ApplySetpoints, BuildArea, Send, StartSolve, Stop
+from extods.protocol.events import Action, ApplySetpoints, BuildArea, OpenSession, Send, StartSolve, Stop
 from extods.protocol.worker import AreaWorker, SolveOutput
 from extods.wire.codec import Codec
-from extods.wire.messages import ConfigChunk, Hello
+from extods.wire.messages import Hello
+from extods.wire.session import make_nonce
 
 log = logging.getLogger("extods.net.agent")
 
@@ -181,8 +182,7 @@ class LiveAgent:
         self.hello_interval_s = hello_interval_s
         self.silence_s = silence_s
         self.log = log_fn
-        self.codec = Codec(sender_id=area, keys={area: key}, session_id=0,
-                           accept_any_session=frozenset({ConfigChunk}))
+        self.codec = Codec(sender_id=area, keys={area: key})
         self.uplink: LinkModel | None = impairment.link(area, "uplink") if impairment else None
         self.compute: Distribution | None = impairment.compute_model(area) if impairment else None
         self.clock_offset_s = impairment.clock_offset_s(area) if impairment else 0.0
@@ -256,7 +256,7 @@ class LiveAgent:
         assert self._loop is not None
         self.machine = AgentMachine(
             self.area,
-            nonce=secrets.randbits(62) + 1,
+            nonce=make_nonce(),
             agent_version=f"extods {__version__}",
             wall_minus_mono_s=self._wall_minus_mono_s,
             hello_interval_s=self.hello_interval_s,
@@ -265,7 +265,7 @@ class LiveAgent:
         self._applied = None
         self._build_token += 1  # results of work for an earlier machine are dropped
         self._solve_token += 1
-        self.codec.session_id = 0
+        self.codec.close_session(COORDINATOR)
         self._call(lambda m, now: m.start(now))
 
     # -- inputs ----------------------------------------------------------------------------------
@@ -276,8 +276,13 @@ class LiveAgent:
         try:
             got = self.codec.decode(data)
             if got is None:
+                if self.codec.drops["old_version"] == 1 and not self.counters["old_version_logged"]:
+                    self.counters["old_version_logged"] = 1
+                    log.warning("area %d: dropped a protocol version 1 datagram from %s:%s: this agent speaks "
+                                "version 2 (update the coordinator); further ones are only counted", self.area,
+                                *addr[:2])
                 return
-            self._call(lambda m, now: m.on_message(now, got.message, session_id=got.session_id))
+            self._call(lambda m, now: m.on_message(now, got.message))
         except Exception as exc:  # a bug must not kill the receive path
             note_receive_error(self.counters, log, addr, exc)
 
@@ -289,11 +294,7 @@ class LiveAgent:
         machine = self.machine
         assert machine is not None and self._loop is not None
         try:
-            before = machine.session_id
             actions = fn(machine, self._loop.time())
-            self.codec.session_id = machine.session_id
-            if machine.session_id != before:
-                self.counters["sessions"] += 1
             self._execute(machine, actions)
         except Exception as exc:  # never a traceback out of a callback: count, log once, carry on
             self.counters["internal_error"] += 1
@@ -307,6 +308,9 @@ class LiveAgent:
         for action in actions:
             if isinstance(action, Send):
                 self._send(action)
+            elif isinstance(action, OpenSession):
+                self.codec.open_session(COORDINATOR, action.nonce_a, action.nonce_c)
+                self.counters["sessions"] += 1
             elif isinstance(action, StartSolve):
                 self._start_solve(action)
             elif isinstance(action, BuildArea):
@@ -373,7 +377,7 @@ class LiveAgent:
         buses = len(config.buses) if config is not None else 0
         shared = len(config.shared_keys) if config is not None else 0
         host, port = self.coordinator
-        self.log(f"area {self.area}: registered with {host}:{port} (session {self.codec.session_id:016x}); "
+        self.log(f"area {self.area}: registered with {host}:{port} (session {self.codec.session_id():016x}); "
                  f"area problem: {buses} buses, {shared} shared values, built in {build_ms:.1f} ms{age_txt}")
 
     def _start_solve(self, action: StartSolve) -> None:
@@ -403,7 +407,7 @@ class LiveAgent:
     # -- the end of a run ------------------------------------------------------------------------
     def _apply(self, action: ApplySetpoints) -> None:
         """Hand the setpoints to the hook in the worker thread (writing to inverters may take a while)."""
-        key = (self.codec.session_id, action)
+        key = (self.codec.session_id(), action)
         if self._applied == key:  # the coordinator resends until it has our ack
             return
         self._applied = key

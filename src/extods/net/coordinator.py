@@ -5,9 +5,11 @@ Every datagram goes through ``Codec.decode`` (a ``None`` is dropped; the codec c
 once (``Send``: encode, then the area's downlink model in the shim; ``Stop``: the run is over) and the
 one timer is re-armed from ``next_deadline()``. Wall stamps are ``now + wall_minus_mono_s`` with
 ``wall_minus_mono_s = time.time() - loop.time()`` taken when the socket is bound. The loop never
-blocks: consensus is the only computation and it takes well under a millisecond. The address of an
-area is the source address of its newest authenticated datagram, so a restarted agent on a new port
-is found again, and junk from anywhere else changes nothing.
+blocks: consensus is the only computation and it takes well under a millisecond. Hello and Hello2 go
+to ``CoordinatorMachine.on_handshake`` with their source address; a Challenge (``Reply``) goes back to
+that address and nowhere else. The address of an area is set when a Hello2 opens its session
+(``OpenSession``, the address proven by the cookie) and moves only with a datagram of that session,
+so a restarted agent on a new port is found again, and junk or replays from anywhere change nothing.
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ from extods.net.shim import Address, ImpairedSender
 from extods.net.timer import DeadlineTimer
 from extods.policy.base import ThresholdPolicy
 from extods.protocol.coordinator import CoordinatorMachine, CoordinatorSettings
-from extods.protocol.events import Action, AreaIterationRecord, IterationRecord, Send, Stop
+from extods.protocol.events import Action, AreaIterationRecord, IterationRecord, OpenSession, Reply, Send, Stop
 from extods.results.outputs import (
     SizeRange,
     area_sizes,
@@ -44,8 +46,7 @@ from extods.results.outputs import (
 from extods.results.summary import build_summary
 from extods.results.writer import TraceWriter, write_json, write_setpoints_csv
 from extods.wire.codec import Codec
-from extods.wire.keys import make_session_id
-from extods.wire.messages import Hello, Shutdown
+from extods.wire.messages import Hello, Hello2, Shutdown
 
 log = logging.getLogger("extods.net.coordinator")
 
@@ -114,8 +115,7 @@ class LiveCoordinator:
         on_records: RecordsFn | None = None,
     ) -> None:
         self.machine = machine
-        self.codec = Codec(sender_id=0, keys=dict(keys), session_id=make_session_id(),
-                           accept_any_session=frozenset({Hello}))
+        self.codec = Codec(sender_id=0, keys=dict(keys))
         self.impairment = impairment
         self.rng = np.random.default_rng(seed)
         self.links = {a: AreaLink(a, impairment.link(a, "downlink") if impairment else None) for a in machine.areas}
@@ -191,18 +191,23 @@ class LiveCoordinator:
         try:
             got = self.codec.decode(data)
             if got is None:
+                if self.codec.drops["old_version"] == 1 and not self.counters["old_version_logged"]:
+                    self.counters["old_version_logged"] = 1
+                    log.warning("dropped a protocol version 1 datagram from %s:%s: this coordinator speaks version 2 "
+                                "(update the agent); further ones are only counted (drops.old_version)", *addr[:2])
                 return
             link = self.links.get(got.sender_id)
             if link is None:  # the codec holds keys of our areas only, so this cannot happen
                 self.counters["unknown_area"] += 1
                 return
-            if link.addr != addr:
-                if link.addr is not None:
-                    self.counters["agent_moved"] += 1
-                link.addr = addr
             link.uplink.add(len(data))
             assert self._loop is not None
-            self._execute(self.machine.on_message(self._loop.time(), got.sender_id, got.message))
+            now = self._loop.time()
+            if isinstance(got.message, Hello | Hello2):  # link-key tagged: proves nothing about the address
+                self._execute(self.machine.on_handshake(now, got.sender_id, got.message, addr=addr, size=len(data)))
+                return
+            self._move(link, addr)  # a datagram of the area's current session (the codec checked)
+            self._execute(self.machine.on_message(now, got.sender_id, got.message))
         except Exception as exc:  # a bug must not kill the receive path
             note_receive_error(self.counters, log, addr, exc)
 
@@ -216,10 +221,21 @@ class LiveCoordinator:
             self.abort(f"internal error: {type(exc).__name__}: {exc}")
 
     # -- actions ---------------------------------------------------------------------------------
+    def _move(self, link: AreaLink, addr: Address) -> None:
+        if link.addr != addr:
+            if link.addr is not None:
+                self.counters["agent_moved"] += 1
+            link.addr = addr
+
     def _execute(self, actions: list[Action]) -> None:
         for action in actions:
             if isinstance(action, Send):
                 self._send(action)
+            elif isinstance(action, Reply):
+                self._send(Send(action.to, action.message), addr=action.addr)  # type: ignore[arg-type]
+            elif isinstance(action, OpenSession):
+                self.codec.open_session(action.peer, action.nonce_a, action.nonce_c)
+                self._move(self.links[action.peer], action.addr)  # type: ignore[arg-type]
             elif isinstance(action, Stop):
                 self.stop_reason = action.reason
                 self._finish()
@@ -229,9 +245,10 @@ class LiveCoordinator:
             # deadline it checks in on_timer without reporting it (the probe timeout while registering)
             self._timer.arm(self.machine.next_deadline(), max_sleep_s=HEARTBEAT_S)
 
-    def _send(self, send: Send) -> None:
+    def _send(self, send: Send, addr: Address | None = None) -> None:
         link = self.links.get(send.to)
-        if link is None or link.addr is None:
+        target = addr if addr is not None else (link.addr if link is not None else None)
+        if link is None or target is None:
             self.counters["no_address"] += 1
             return
         try:
@@ -243,12 +260,13 @@ class LiveCoordinator:
             return
         link.downlink.add(len(data))
         assert self._sender is not None
-        self._sender.send(data, link.addr, link.model)
+        self._sender.send(data, target, link.model)
 
     def _send_shutdown_to_all(self, reason: str) -> None:
         for a in sorted(self.links):
-            for _ in range(2):
-                self._send(Send(a, Shutdown(reason=reason)))
+            if self.codec.session_id(a):  # only areas with a session can read it
+                for _ in range(2):
+                    self._send(Send(a, Shutdown(reason=reason)))
 
     def _drain(self) -> None:
         its, ars = self.machine.drain_records()

@@ -1,13 +1,17 @@
 """The agent (local controller) as a sans-IO state machine.
 
-It registers (Hello, repeated until a configuration arrives), collects the configuration chunks and
-acknowledges them, answers clock probes, and turns broadcasts into ``StartSolve`` actions. The
+It registers with the version 2 handshake (Hello with a fresh nonce, repeated until a Challenge
+echoing that nonce arrives; then Hello2, repeated until the first datagram of the new session
+arrives; the driver's codec holds the session keys, ``OpenSession``), collects the configuration
+chunks and acknowledges them, builds its problem and solves it once before it reports ready,
+answers clock probes, and turns broadcasts into ``StartSolve`` actions. The
 driver runs the solve (in a thread, or in virtual time) and reports back with ``solve_finished``.
 While a solve runs, only the newest broadcast is kept: a broadcast overtaken by a newer one is never
 solved. A repeated broadcast (the coordinator's retransmission) is answered from the last update.
 The agent keeps no ADMM memory (the coordinator sends tau and lambda every time), so a
 restarted agent rejoins at the next broadcast. If the coordinator falls silent for ``silence_s`` the
-agent says Hello again, which is how it finds a restarted coordinator.
+agent says Hello again (same nonce): the coordinator of the open session ignores it, a restarted
+coordinator answers with a Challenge, and the agent then joins the new session.
 
 Stamps t2/t3 are the agent's wall clock, taken as ``now + wall_minus_mono_s``.
 """
@@ -19,16 +23,18 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from extods.protocol.events import Action, ApplySetpoints, BuildArea, Send, StartSolve, Stop
+from extods.protocol.events import Action, ApplySetpoints, BuildArea, OpenSession, Send, StartSolve, Stop
 from extods.wire.chunks import ChunkAssembler
+from extods.wire.codec import padded_hello
 from extods.wire.messages import (
     Broadcast,
+    Challenge,
     ClockProbe,
     ClockReply,
     ConfigAck,
     ConfigChunk,
     FinalSetpoints,
-    Hello,
+    Hello2,
     LocalUpdate,
     Message,
     SetpointsAck,
@@ -47,26 +53,32 @@ class _Pending:
 
 
 class AgentMachine:
-    """State: ``unregistered`` -> ``configuring`` -> ``building`` -> ``ready`` <-> ``busy`` -> ``done``."""
+    """State: ``unregistered`` -> ``joining`` -> ``configuring`` -> ``building`` -> ``ready`` <-> ``busy``
+    -> ``done``. ``nonce`` (16 random bytes) is this registration attempt's handshake nonce."""
 
     def __init__(
         self,
         area: int,
         *,
-        nonce: int,
+        nonce: bytes,
         agent_version: str = "extods",
         wall_minus_mono_s: float = 0.0,
         hello_interval_s: float = 1.0,
         silence_s: float = 10.0,
+        hello2_tries: int = 3,
     ) -> None:
         self.area = area
-        self.nonce = nonce
+        self.nonce = bytes(nonce)
+        self.hello2_tries = hello2_tries
+        self._challenge: Challenge | None = None
+        self._hello2_sent = 0
+        self._awaiting_challenge = True
         self.agent_version = agent_version
         self.wall_minus_mono_s = wall_minus_mono_s
         self.hello_interval_s = hello_interval_s
         self.silence_s = silence_s
         self.state = "unregistered"
-        self.session_id = 0  # adopted from the coordinator's configuration
+        self.sessions = 0  # sessions opened (Challenges accepted)
         self.counters: collections.Counter[str] = collections.Counter()
         self._assembler: ChunkAssembler | None = None
         self._config_id: int | None = None
@@ -84,13 +96,21 @@ class AgentMachine:
 
     def _hello(self, now: float) -> list[Action]:
         self._next_hello = now + self.hello_interval_s
-        return [Send(COORDINATOR, Hello(area=self.area, nonce=self.nonce, agent_version=self.agent_version))]
+        self._awaiting_challenge = True
+        return [Send(COORDINATOR, padded_hello(self.area, self.nonce, self.agent_version))]
+
+    def _hello2(self, now: float) -> list[Action]:
+        assert self._challenge is not None
+        self._next_hello = now + self.hello_interval_s
+        self._hello2_sent += 1
+        c = self._challenge
+        return [Send(COORDINATOR, Hello2(nonce_a=c.nonce_a, nonce_c=c.nonce_c, cookie=c.cookie))]
 
     def next_deadline(self) -> float | None:
         """When the driver must call ``on_timer``."""
         if self.state == "done":
             return None
-        if self.state in ("unregistered", "configuring"):
+        if self.state in ("unregistered", "joining", "configuring"):
             return self._next_hello
         if self._last_heard is not None:
             return max(self._last_heard + self.silence_s, self._next_hello or 0.0)
@@ -103,26 +123,35 @@ class AgentMachine:
     def on_timer(self, now: float) -> list[Action]:
         if self.state == "done":
             return []
-        if self.state in ("unregistered", "configuring"):
-            if self._next_hello is not None and now >= self._next_hello:
+        if self.state in ("unregistered", "joining", "configuring"):
+            if self._next_hello is None or now < self._next_hello:
+                return []
+            if self.state == "unregistered":
                 return self._hello(now)
-            return []
+            if self.state == "joining" and self._hello2_sent >= self.hello2_tries:
+                self.counters["join_timeout"] += 1  # the coordinator may have restarted: start over
+                self.state = "unregistered"
+                return self._hello(now)
+            return self._hello2(now)  # joining, or configuring: the coordinator resends what is missing
         silent = self._last_heard is not None and now >= self._last_heard + self.silence_s
         if silent and (self._next_hello is None or now >= self._next_hello):
             self.counters["silence_hello"] += 1
             return self._hello(now)
         return []
 
-    def on_message(self, now: float, message: Message, *, session_id: int) -> list[Action]:
-        """A decoded, authenticated datagram from the coordinator."""
+    def on_message(self, now: float, message: Message) -> list[Action]:
+        """A decoded, authenticated datagram from the coordinator: a Challenge (link key) or a datagram
+        of the open session (the codec drops every other session's)."""
         if self.state == "done":
             return []
-        if isinstance(message, ConfigChunk):
-            return self._on_chunk(now, message, session_id)
-        if session_id != self.session_id:
-            self.counters["wrong_session"] += 1
-            return []
+        if isinstance(message, Challenge):
+            return self._on_challenge(now, message)
         self._last_heard = now
+        self._awaiting_challenge = False
+        if self.state == "joining":
+            self.state = "configuring"  # the coordinator took our Hello2: the session stands
+        if isinstance(message, ConfigChunk):
+            return self._on_chunk(now, message)
         if isinstance(message, ClockProbe):
             t = self._wall(now)
             return [Send(COORDINATOR, ClockReply(t1=message.t1, t2=t, t3=t))]
@@ -137,30 +166,50 @@ class AgentMachine:
         self.counters["unexpected"] += 1
         return []
 
-    def _on_chunk(self, now: float, chunk: ConfigChunk, session_id: int) -> list[Action]:
-        if chunk.config_id != self._config_id or session_id != self.session_id:
-            # a new configuration, or one from a restarted coordinator (a new session): start over with it
+    def _on_challenge(self, now: float, challenge: Challenge) -> list[Action]:
+        """Join the session a Challenge offers, if it answers our Hello (our nonce) and we asked."""
+        if not self._awaiting_challenge or challenge.nonce_a != self.nonce:
+            self.counters["unexpected_challenge"] += 1
+            return []
+        self._awaiting_challenge = False
+        self._challenge = challenge
+        self._hello2_sent = 0
+        self.sessions += 1
+        self.state = "joining"  # a new session: whatever the old one configured is gone
+        self._config_id = None
+        self._assembler = None
+        self._solving = self._pending = self._last_update = None
+        self._newest_seen = -1
+        return [OpenSession(COORDINATOR, challenge.nonce_a, challenge.nonce_c), *self._hello2(now)]
+
+    def _ack(self, config_id: int) -> Send:
+        assert self._assembler is not None
+        ready = self.state in ("ready", "busy")
+        return Send(COORDINATOR, ConfigAck(config_id, self._assembler.received(), ready=ready))
+
+    def _on_chunk(self, now: float, chunk: ConfigChunk) -> list[Action]:
+        if chunk.config_id != self._config_id:
+            # a new configuration of this session: start over with it
             self._config_id = chunk.config_id
             self._assembler = ChunkAssembler(chunk.config_id)
-            self.session_id = session_id
             self.state = "configuring"
             self._solving = self._pending = self._last_update = None
             self._newest_seen = -1
-        self._last_heard = now
         assert self._assembler is not None
         try:
             payload = self._assembler.add(chunk)
         except ValueError:
             self.counters["bad_chunk"] += 1
             return []
-        actions: list[Action] = [Send(COORDINATOR, ConfigAck(chunk.config_id, self._assembler.received()))]
+        actions: list[Action] = [self._ack(chunk.config_id)]
         if payload is not None and self.state == "configuring":
             self.state = "building"
             actions.append(BuildArea(payload))
         return actions
 
     def area_built(self, now: float, *, ok: bool, error: str = "") -> list[Action]:
-        """The driver built (or failed to build) the problem of the configuration it was handed."""
+        """The driver built (or failed to build) the problem of the configuration it was handed, and
+        solved it once: only now does the agent report ready (a ConfigAck with ``ready``)."""
         if self.state != "building":
             return []
         if not ok:
@@ -170,9 +219,12 @@ class AgentMachine:
             return self._hello(now)
         self.state = "ready"
         self._last_heard = now
+        actions: list[Action] = []
+        if self._config_id is not None:
+            actions.append(self._ack(self._config_id))
         if self._pending is not None:
-            return self._start(self._take_pending())
-        return []
+            actions += self._start(self._take_pending())
+        return actions
 
     def _on_broadcast(self, now: float, msg: Broadcast) -> list[Action]:
         if msg.iteration == self._newest_seen:  # the coordinator asks again: our answer may have been lost

@@ -1,8 +1,10 @@
 """The coordinator as a sans-IO state machine: registration, configuration, clock probes, ADMM.
 
-Phases: ``registering`` (waiting for every area's Hello, sending each its configuration in acked,
-retransmitted chunks, then a few clock probes) -> ``iterating`` (broadcast tau and lambda, wait
-for the local updates as long as the threshold policy allows, consensus, repeat) -> ``finishing``
+Phases: ``registering`` (a version 2 handshake per area, Hello -> Challenge -> Hello2, see
+``extods.protocol.handshake``; then each area's configuration in acked, retransmitted chunks; an area
+is ready once its agent reports its problem built and solved once; then a few clock probes; iteration
+0 begins when every area is ready and probed) -> ``iterating`` (broadcast tau and lambda, wait for
+the local updates as long as the threshold policy allows, consensus, repeat) -> ``finishing``
 (final setpoints to every agent, acked) -> ``done``.
 
 Timing per area and iteration (DESIGN.md section 3): the coordinator stamps t1 at the broadcast and
@@ -28,7 +30,8 @@ import numpy as np
 from extods.admm.consensus import ConsensusState, Residuals, stop_reason
 from extods.clock.offset import OffsetEstimator, rtt_s
 from extods.policy.base import DelaySample, ThresholdPolicy
-from extods.protocol.events import Action, AreaIterationRecord, IterationRecord, Send, Stop
+from extods.protocol.events import Action, AreaIterationRecord, IterationRecord, OpenSession, Send, Stop
+from extods.protocol.handshake import CoordinatorHandshake, HandshakeSettings
 from extods.wire.chunks import split_payload
 from extods.wire.messages import (
     Broadcast,
@@ -37,6 +40,7 @@ from extods.wire.messages import (
     ConfigAck,
     FinalSetpoints,
     Hello,
+    Hello2,
     LocalUpdate,
     Message,
     SetpointsAck,
@@ -53,6 +57,8 @@ class CoordinatorSettings:
     register_timeout_s: float = 30.0
     chunk_retransmit_s: float = 0.3
     chunk_window: int = 32
+    ready_prompt_s: float = 1.0  # every chunk acked, agent not ready yet: resend one chunk this often
+    handshake: HandshakeSettings = field(default_factory=HandshakeSettings)
     probes: int = 4
     probe_interval_s: float = 0.01
     probe_timeout_s: float = 2.0
@@ -77,8 +83,9 @@ class AreaSession:
     acked: set[int] = field(default_factory=set)
     sent: set[int] = field(default_factory=set)
     registered: bool = False
-    configured: bool = False
-    nonce: int | None = None
+    configured: bool = False  # every chunk acked and the agent ready (built and solved once)
+    nonce: bytes | None = None  # the open session's handshake nonces
+    nonce_c: bytes | None = None
     last_chunk_send: float = -np.inf
     probes_sent: int = 0
     probes_answered: int = 0
@@ -134,9 +141,10 @@ class CoordinatorMachine:
         self.areas: dict[int, AreaSession] = {
             a: AreaSession(area=a, payload=p, pv_phases=tuple(pv_phases.get(a, ()))) for a, p in payloads.items()
         }
+        self.counters: collections.Counter[str] = collections.Counter()
+        self.handshake = CoordinatorHandshake(self.areas, self.settings.handshake, counters=self.counters)
         self._config_id_next = config_id_base
         self.phase = "idle"
-        self.counters: collections.Counter[str] = collections.Counter()
         self.iteration_records: list[IterationRecord] = []
         self.area_records: list[AreaIterationRecord] = []
         self.outcome: RunOutcome | None = None
@@ -177,7 +185,7 @@ class CoordinatorMachine:
             times = [self._register_deadline]
             for s in self.areas.values():
                 if s.registered and not s.configured and s.chunks:
-                    times.append(s.last_chunk_send + self.settings.chunk_retransmit_s)
+                    times.append(s.last_chunk_send + self._chunk_gap_s(s))
                 if s.configured and s.probes_sent < self.settings.probes:
                     times.append(s.next_probe)
             if self._probes_all_sent() and not all(s.probes_answered for s in self.areas.values()):
@@ -208,19 +216,56 @@ class CoordinatorMachine:
         s.sent.update(c.index for c in batch)
         return [Send(s.area, c) for c in batch]
 
-    def _on_hello(self, now: float, area: int, msg: Hello) -> list[Action]:
-        s = self.areas.get(area)
-        if s is None or msg.area != area:
-            self.counters["unknown_area"] += 1
+    def _chunk_gap_s(self, s: AreaSession) -> float:
+        """How long after the last chunk send the next one is due (unacked chunks, or a ready prompt)."""
+        if len(s.acked) < len(s.chunks):
+            return self.settings.chunk_retransmit_s
+        return self.settings.ready_prompt_s
+
+    def _resend_chunks(self, now: float, s: AreaSession) -> list[Action]:
+        """Unacked chunks again, or (all acked, agent not ready) the last one as a prompt for its ready ack."""
+        if len(s.acked) < len(s.chunks):
+            return self._send_chunks(now, s)
+        s.last_chunk_send = now
+        return [Send(s.area, s.chunks[-1])]
+
+    def _nudge(self, now: float, s: AreaSession) -> list[Action]:
+        """A repeated Hello/Hello2 of the open session while configuring: resend, at most once per gap."""
+        if s.configured or not s.chunks or now < s.last_chunk_send + self._chunk_gap_s(s):
+            self.counters["keepalive_hello" if s.configured else "nudge_rate_limited"] += 1
             return []
-        if s.registered and s.nonce == msg.nonce:
-            if s.configured:  # the agent checks that we are alive; the next broadcast tells it
-                self.counters["keepalive_hello"] += 1
+        return self._resend_chunks(now, s)
+
+    def on_handshake(self, now: float, area: int, msg: Hello | Hello2, *, addr: object, size: int) -> list[Action]:
+        """A Hello or Hello2 (link-key tagged) of ``size`` bytes from source address ``addr``.
+
+        A Hello gets at most a Challenge back (``CoordinatorHandshake``); a Hello of the open session's
+        nonce is a keepalive (or, while configuring, a nudge). A valid new Hello2 opens a session:
+        ``OpenSession`` (the driver installs its keys and takes ``addr`` as the area's address), then
+        the configuration of the (re-)registered area.
+        """
+        s = self.areas.get(area)
+        if s is None or self.phase == "done":
+            self.counters["unknown_area" if s is None else "late_handshake"] += 1
+            return []
+        if isinstance(msg, Hello):
+            if msg.area != area:
+                self.counters["unknown_area"] += 1
                 return []
-            return self._send_chunks(now, s)  # a repeated Hello while we configure it: nudge
+            if s.registered and s.nonce == msg.nonce:
+                return self._nudge(now, s)
+            return self.handshake.challenge(now, area, msg, addr=addr, size=size)
+        verdict = self.handshake.accept(now, area, msg, addr=addr, current_nonce_c=s.nonce_c if s.registered else None)
+        if verdict == "current":
+            return self._nudge(now, s)
+        if verdict != "new":
+            return []
+        return [OpenSession(area, msg.nonce_a, msg.nonce_c, addr), *self._on_session_open(now, s, msg)]
+
+    def _on_session_open(self, now: float, s: AreaSession, msg: Hello2) -> list[Action]:
         if s.registered:
             self.counters["reregistered"] += 1
-        s.registered, s.configured, s.nonce = True, False, msg.nonce
+        s.registered, s.configured, s.nonce, s.nonce_c = True, False, msg.nonce_a, msg.nonce_c
         s.config_id = self._config_id_next
         self._config_id_next += 1
         s.chunks = split_payload(s.payload, config_id=s.config_id)
@@ -236,6 +281,8 @@ class CoordinatorMachine:
         s.acked.update(i for i in msg.received if 0 <= i < len(s.chunks))
         if len(s.acked) < len(s.chunks):
             return self._send_chunks(now, s, fresh_only=True)
+        if not msg.ready:  # transferred; the agent confirms once its problem is built and solved once
+            return []
         s.configured = True
         if self.phase == "registering":
             s.next_probe = now
@@ -448,10 +495,9 @@ class CoordinatorMachine:
         if sender not in self.areas:
             self.counters["unknown_area"] += 1
             return []
-        if isinstance(message, Hello):
-            if self.phase == "done":
-                return []
-            return self._on_hello(now, sender, message)
+        if isinstance(message, Hello | Hello2):  # a driver should have called on_handshake (no address here)
+            self.counters["unexpected"] += 1
+            return []
         if isinstance(message, ConfigAck):
             return self._on_config_ack(now, sender, message)
         if isinstance(message, ClockReply):
@@ -471,14 +517,13 @@ class CoordinatorMachine:
         if self.phase == "registering":
             if now >= self._register_deadline:
                 missing = self.missing_areas()
-                self.outcome = RunOutcome(
-                    "registration_timeout", 0, f"no configured agent for area(s) {', '.join(map(str, missing))}"
-                )
+                areas = ", ".join(map(str, missing))
+                self.outcome = RunOutcome("registration_timeout", 0, f"no ready agent for area(s) {areas}")
                 return self._shutdown("registration_timeout")
             out: list[Action] = []
             for s in self.areas.values():
-                if s.registered and not s.configured and now >= s.last_chunk_send + self.settings.chunk_retransmit_s:
-                    out += self._send_chunks(now, s)
+                if s.registered and not s.configured and s.chunks and now >= s.last_chunk_send + self._chunk_gap_s(s):
+                    out += self._resend_chunks(now, s)
             out += self._probe(now)
             if self._probes_all_sent():
                 if all(s.probes_answered >= 1 for s in self.areas.values()):

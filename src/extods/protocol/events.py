@@ -23,6 +23,29 @@ class Send:
     iteration: int = 0
 
 
+@dataclass(frozen=True)
+class Reply:
+    """Coordinator: send ``message`` (a handshake answer) to the source address ``addr`` of a datagram
+    from area ``to``, not to the area's session address (a Challenge goes where the Hello came from)."""
+
+    to: int
+    addr: object
+    message: Message
+
+
+@dataclass(frozen=True)
+class OpenSession:
+    """Install the session of these handshake nonces with ``peer`` in the codec, before the next sends.
+
+    On the coordinator ``addr`` (the Hello2's proven source address) becomes the area's address.
+    """
+
+    peer: int
+    nonce_a: bytes
+    nonce_c: bytes
+    addr: object = None
+
+
 @dataclass(frozen=True, eq=False)
 class StartSolve:
     """Agent: solve the area problem for ``iteration`` with these values, then call ``solve_finished``."""
@@ -54,7 +77,7 @@ class Stop:
     reason: str
 
 
-Action = Send | StartSolve | BuildArea | ApplySetpoints | Stop
+Action = Send | Reply | OpenSession | StartSolve | BuildArea | ApplySetpoints | Stop
 
 
 @dataclass(frozen=True)

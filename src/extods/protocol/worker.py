@@ -28,12 +28,16 @@ class AreaWorker:
         self.problem: AreaProblem | None = None
 
     def build(self, payload: bytes) -> str | None:
-        """Build the problem; returns None on success or a one-line error."""
+        """Build the problem and solve it once (zero tau and lambda: the solver is set up and the
+        problem known to solve before the agent reports ready); None on success or a one-line error."""
         try:
             config = parse_payload(payload)
             problem = build_problem(config)
+            first = problem.solve(np.zeros(problem.n_shared), np.zeros(problem.n_shared))
         except Exception as exc:  # a bad configuration must not kill the agent
             return f"{type(exc).__name__}: {exc}".splitlines()[0]
+        if not first.ok:
+            return f"the area problem does not solve (solver status {first.status})"
         self.config, self.problem = config, problem
         return None
 

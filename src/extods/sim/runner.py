@@ -27,14 +27,24 @@ from extods.impairment import Impairment
 from extods.policy.base import ThresholdPolicy
 from extods.protocol.agent import AgentMachine
 from extods.protocol.coordinator import CoordinatorMachine, CoordinatorSettings
-from extods.protocol.events import Action, ApplySetpoints, BuildArea, IterationRecord, Send, StartSolve, Stop
+from extods.protocol.events import (
+    Action,
+    ApplySetpoints,
+    BuildArea,
+    IterationRecord,
+    OpenSession,
+    Reply,
+    Send,
+    StartSolve,
+    Stop,
+)
 from extods.protocol.worker import AreaWorker
 from extods.results.outputs import SizeRange, area_sizes, centralized_objective, setpoint_rows
 from extods.results.summary import build_summary
 from extods.results.writer import TraceWriter, write_json, write_setpoints_csv
 from extods.wire.codec import Codec, Received
 from extods.wire.keys import make_key
-from extods.wire.messages import ConfigChunk, Hello
+from extods.wire.messages import Hello, Hello2
 
 COORDINATOR = 0
 ProgressFn = Callable[[IterationRecord, CoordinatorMachine], None]
@@ -73,7 +83,6 @@ class Simulation:
         self.max_virtual_s = max_virtual_s
         areas = sorted(case.payloads)
         keys = {a: make_key() for a in areas}
-        session = int(self.rng.integers(1, 2**63))
         cfg = case.config
         self.coordinator = CoordinatorMachine(
             payloads=case.payloads,
@@ -84,15 +93,13 @@ class Simulation:
             perf_counter=time.perf_counter if tcc_s is None else _fixed_step_clock(tcc_s),
         )
         self.endpoints: dict[int, _Endpoint] = {
-            COORDINATOR: _Endpoint(COORDINATOR, Codec(sender_id=0, keys=keys, session_id=session,
-                                                       accept_any_session=frozenset({Hello})))
+            COORDINATOR: _Endpoint(COORDINATOR, Codec(sender_id=0, keys=keys))
         }
         self.agents: dict[int, AgentMachine] = {}
         self.workers: dict[int, AreaWorker] = {}
         for a in areas:
-            self.endpoints[a] = _Endpoint(a, Codec(sender_id=a, keys={a: keys[a]}, session_id=0,
-                                                   accept_any_session=frozenset({ConfigChunk})))
-            self.agents[a] = AgentMachine(a, nonce=int(self.rng.integers(1, 2**62)),
+            self.endpoints[a] = _Endpoint(a, Codec(sender_id=a, keys={a: keys[a]}))
+            self.agents[a] = AgentMachine(a, nonce=self.rng.bytes(16),
                                           wall_minus_mono_s=self.impairment.clock_offset_s(a))
             self.workers[a] = AreaWorker()
         self.links = {(a, d): self.impairment.link(a, d) for a in areas for d in ("downlink", "uplink")}
@@ -121,6 +128,10 @@ class Simulation:
         for action in actions:
             if isinstance(action, Send):
                 self._transmit(ident, action)
+            elif isinstance(action, Reply):  # in virtual time an area's address is its endpoint
+                self._transmit(ident, Send(action.to, action.message))
+            elif isinstance(action, OpenSession):
+                self.endpoints[ident].codec.open_session(action.peer, action.nonce_a, action.nonce_c)
             elif isinstance(action, StartSolve):
                 out = self.workers[ident].solve(action.tau, action.lam)
                 t_lo = self._t_lo(ident, out.solution.solve_time_s)
@@ -160,11 +171,13 @@ class Simulation:
         if got is None:
             return
         if dst == COORDINATOR:
-            actions = self.coordinator.on_message(self.now, got.sender_id, got.message)
+            if isinstance(got.message, Hello | Hello2):
+                actions = self.coordinator.on_handshake(self.now, got.sender_id, got.message,
+                                                        addr=("sim", got.sender_id), size=len(data))
+            else:
+                actions = self.coordinator.on_message(self.now, got.sender_id, got.message)
         else:
-            agent = self.agents[dst]
-            actions = agent.on_message(self.now, got.message, session_id=got.session_id)
-            ep.codec.session_id = agent.session_id
+            actions = self.agents[dst].on_message(self.now, got.message)
         self._run_actions(dst, actions)
 
     # -- the run -------------------------------------------------------------------------------

@@ -1,5 +1,5 @@
 """The wire format: message types, datagram codec (header, msgpack body, HMAC tag, replay window),
-config chunking and link keys. The format itself is specified in docs/protocol.md."""
+session handshake keys, config chunking and link keys. The format itself is specified in docs/protocol.md."""
 
 from extods.wire.body import MsgType
 from extods.wire.chunks import (
@@ -9,34 +9,41 @@ from extods.wire.chunks import (
     split_payload,
     unpack_payload,
 )
-from extods.wire.codec import COORDINATOR_ID, DROP_REASONS, Codec, Received, ReplayWindow
+from extods.wire.codec import COORDINATOR_ID, DROP_REASONS, HELLO_MIN_BYTES, Codec, Received, ReplayWindow, padded_hello
 from extods.wire.keys import KeyFileError, load_key, make_key, make_session_id, save_key
 from extods.wire.messages import (
     Broadcast,
+    Challenge,
     ClockProbe,
     ClockReply,
     ConfigAck,
     ConfigChunk,
     FinalSetpoints,
     Hello,
+    Hello2,
     LocalUpdate,
     Message,
     SetpointsAck,
     Shutdown,
 )
+from extods.wire.session import CookieJar, SessionKeys, derive_session, hkdf_sha256, make_nonce
 
 __all__ = [
     "COORDINATOR_ID",
     "DROP_REASONS",
+    "HELLO_MIN_BYTES",
     "Broadcast",
+    "Challenge",
     "ChunkAssembler",
     "ClockProbe",
     "ClockReply",
     "Codec",
     "ConfigAck",
     "ConfigChunk",
+    "CookieJar",
     "FinalSetpoints",
     "Hello",
+    "Hello2",
     "KeyFileError",
     "LocalUpdate",
     "Message",
@@ -44,12 +51,17 @@ __all__ = [
     "PayloadError",
     "Received",
     "ReplayWindow",
+    "SessionKeys",
     "SetpointsAck",
     "Shutdown",
+    "derive_session",
+    "hkdf_sha256",
     "load_key",
     "make_key",
+    "make_nonce",
     "make_session_id",
     "pack_payload",
+    "padded_hello",
     "save_key",
     "split_payload",
     "unpack_payload",

@@ -17,12 +17,14 @@ import numpy as np
 
 from extods.wire.messages import (
     Broadcast,
+    Challenge,
     ClockProbe,
     ClockReply,
     ConfigAck,
     ConfigChunk,
     FinalSetpoints,
     Hello,
+    Hello2,
     LocalUpdate,
     Message,
     SetpointsAck,
@@ -47,6 +49,8 @@ class MsgType(IntEnum):
     FINAL_SETPOINTS = 8
     SETPOINTS_ACK = 9
     SHUTDOWN = 10
+    CHALLENGE = 11
+    HELLO2 = 12
 
 
 MESSAGE_CLASSES: dict[MsgType, type] = {
@@ -60,12 +64,19 @@ MESSAGE_CLASSES: dict[MsgType, type] = {
     MsgType.FINAL_SETPOINTS: FinalSetpoints,
     MsgType.SETPOINTS_ACK: SetpointsAck,
     MsgType.SHUTDOWN: Shutdown,
+    MsgType.CHALLENGE: Challenge,
+    MsgType.HELLO2: Hello2,
 }
 MSG_TYPE_OF: dict[type, MsgType] = {cls: t for t, cls in MESSAGE_CLASSES.items()}
 
 # Who may send what: coordinator -> agent, agent -> coordinator (Shutdown goes both ways).
-DOWNLINK: frozenset[type] = frozenset({ConfigChunk, ClockProbe, Broadcast, FinalSetpoints, Shutdown})
-UPLINK: frozenset[type] = frozenset({Hello, ConfigAck, ClockReply, LocalUpdate, SetpointsAck, Shutdown})
+DOWNLINK: frozenset[type] = frozenset({Challenge, ConfigChunk, ClockProbe, Broadcast, FinalSetpoints, Shutdown})
+UPLINK: frozenset[type] = frozenset({Hello, Hello2, ConfigAck, ClockReply, LocalUpdate, SetpointsAck, Shutdown})
+
+# The handshake: session_id 0, tagged with the link key, no replay window (docs/protocol.md section 7).
+HANDSHAKE: frozenset[type] = frozenset({Hello, Challenge, Hello2})
+NONCE_BYTES = 16
+COOKIE_BYTES = 16
 
 # Messages whose iteration lives in the header (and not in the body).
 ITERATION_IN_HEADER: frozenset[type] = frozenset({Broadcast, LocalUpdate})
@@ -97,6 +108,15 @@ def _enc_str(value: Any, name: str) -> str:
     return value
 
 
+def _enc_bytes(value: Any, name: str, size: int | None = None) -> bytes:
+    if not isinstance(value, bytes | bytearray | memoryview):
+        raise ValueError(f"{name} must be bytes, got {type(value).__name__}")
+    value = bytes(value)
+    if size is not None and len(value) != size:
+        raise ValueError(f"{name} must be {size} bytes, got {len(value)}")
+    return value
+
+
 def _enc_array(value: np.ndarray) -> bytes:
     return np.ascontiguousarray(value, dtype="<f8").tobytes()
 
@@ -107,8 +127,16 @@ def encode_body(msg: Message) -> list[Any]:
         case Hello():
             return [
                 _enc_uint(msg.area, U16, "Hello.area"),
-                _enc_uint(msg.nonce, U64, "Hello.nonce"),
+                _enc_bytes(msg.nonce, "Hello.nonce", NONCE_BYTES),
                 _enc_str(msg.agent_version, "Hello.agent_version"),
+                _enc_bytes(msg.padding, "Hello.padding"),
+            ]
+        case Challenge() | Hello2():
+            name = type(msg).__name__
+            return [
+                _enc_bytes(msg.nonce_a, f"{name}.nonce_a", NONCE_BYTES),
+                _enc_bytes(msg.nonce_c, f"{name}.nonce_c", NONCE_BYTES),
+                _enc_bytes(msg.cookie, f"{name}.cookie", COOKIE_BYTES),
             ]
         case ConfigChunk():
             count = _enc_uint(msg.count, U32, "ConfigChunk.count")
@@ -119,9 +147,12 @@ def encode_body(msg: Message) -> list[Any]:
                 raise ValueError(f"ConfigChunk.data must be bytes, got {type(msg.data).__name__}")
             return [_enc_uint(msg.config_id, U64, "ConfigChunk.config_id"), index, count, bytes(msg.data)]
         case ConfigAck():
+            if not isinstance(msg.ready, bool | np.bool_):
+                raise ValueError(f"ConfigAck.ready must be a bool, got {msg.ready!r}")
             return [
                 _enc_uint(msg.config_id, U64, "ConfigAck.config_id"),
                 [_enc_uint(i, U32, "ConfigAck.received[]") for i in msg.received],
+                bool(msg.ready),
             ]
         case ClockProbe():
             return [_enc_float(msg.t1, "ClockProbe.t1")]
@@ -200,6 +231,12 @@ def _str(value: Any) -> str:
     return value
 
 
+def _bin(value: Any, size: int | None = None) -> bytes:
+    if type(value) is not bytes or (size is not None and len(value) != size):
+        raise MalformedBody(f"expected bin{'' if size is None else f' of {size} bytes'}")
+    return value
+
+
 def _array(value: Any) -> np.ndarray:
     if type(value) is not bytes or len(value) % 8:
         raise MalformedBody("expected bin of little-endian float64 values")
@@ -210,8 +247,14 @@ def decode_body(msg_type: MsgType, obj: Any, *, iteration: int) -> Message:
     """The message of type ``msg_type`` from the unpacked body ``obj``; MalformedBody if it does not fit."""
     match msg_type:
         case MsgType.HELLO:
-            area, nonce, version = _fields(obj, 3)
-            return Hello(area=_uint(area, U16), nonce=_uint(nonce, U64), agent_version=_str(version))
+            area, nonce, version, padding = _fields(obj, 4)
+            return Hello(area=_uint(area, U16), nonce=_bin(nonce, NONCE_BYTES), agent_version=_str(version),
+                         padding=_bin(padding))
+        case MsgType.CHALLENGE | MsgType.HELLO2:
+            nonce_a, nonce_c, cookie = _fields(obj, 3)
+            cls = Challenge if msg_type == MsgType.CHALLENGE else Hello2
+            return cls(nonce_a=_bin(nonce_a, NONCE_BYTES), nonce_c=_bin(nonce_c, NONCE_BYTES),
+                       cookie=_bin(cookie, COOKIE_BYTES))
         case MsgType.CONFIG_CHUNK:
             config_id, index, count, data = _fields(obj, 4)
             index, count = _uint(index, U32), _uint(count, U32)
@@ -221,10 +264,11 @@ def decode_body(msg_type: MsgType, obj: Any, *, iteration: int) -> Message:
                 raise MalformedBody("chunk data must be bin")
             return ConfigChunk(config_id=_uint(config_id, U64), index=index, count=count, data=data)
         case MsgType.CONFIG_ACK:
-            config_id, received = _fields(obj, 2)
-            if type(received) is not list:
-                raise MalformedBody("received must be an array")
-            return ConfigAck(config_id=_uint(config_id, U64), received=tuple(_uint(i, U32) for i in received))
+            config_id, received, ready = _fields(obj, 3)
+            if type(received) is not list or type(ready) is not bool:
+                raise MalformedBody("ConfigAck must be [uint, array, bool]")
+            return ConfigAck(config_id=_uint(config_id, U64), received=tuple(_uint(i, U32) for i in received),
+                             ready=ready)
         case MsgType.CLOCK_PROBE:
             (t1,) = _fields(obj, 1)
             return ClockProbe(t1=_float(t1))

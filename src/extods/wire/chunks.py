@@ -18,6 +18,8 @@ from extods.wire.body import U32, U64
 from extods.wire.messages import ConfigChunk
 
 DEFAULT_CHUNK_SIZE = 1100  # bytes of payload per chunk: a chunk datagram stays near 1.2 kB
+MAX_CONFIG_CHUNKS = 4096  # an agent refuses a configuration announced with more chunks ...
+MAX_CONFIG_BYTES = 4 * 1024 * 1024  # ... or holding more bytes (the default case's largest is ~25 kB)
 NDARRAY_EXT = 1  # msgpack extension type code of a numpy array in a config payload
 _ARRAY_KINDS = frozenset("biufc")  # bool, signed, unsigned, float, complex
 
@@ -116,8 +118,12 @@ class ChunkAssembler:
     already held raise ValueError: the caller decides whether that means a new configuration.
     """
 
-    def __init__(self, config_id: int | None = None) -> None:
+    def __init__(self, config_id: int | None = None, *, max_chunks: int = MAX_CONFIG_CHUNKS,
+                 max_bytes: int = MAX_CONFIG_BYTES) -> None:
         self.config_id = config_id
+        self.max_chunks = max_chunks
+        self.max_bytes = max_bytes
+        self._bytes = 0
         self.count: int | None = None
         self._chunks: dict[int, bytes] = {}
         self.payload: bytes | None = None  # set once complete
@@ -140,6 +146,9 @@ class ChunkAssembler:
         if self.count is None:
             if chunk.count < 1:
                 raise ValueError(f"config {self.config_id}: chunk count {chunk.count} must be positive")
+            if chunk.count > self.max_chunks:
+                raise ValueError(f"config {self.config_id}: chunk count {chunk.count} is over the limit "
+                                 f"{self.max_chunks}")
             self.count = chunk.count
         elif chunk.count != self.count:
             raise ValueError(f"config {self.config_id}: chunk says count {chunk.count}, earlier chunks {self.count}")
@@ -150,7 +159,10 @@ class ChunkAssembler:
             if held != chunk.data:
                 raise ValueError(f"config {self.config_id}: chunk {chunk.index} arrived with different data")
             return None
+        if self._bytes + len(chunk.data) > self.max_bytes:
+            raise ValueError(f"config {self.config_id}: more than {self.max_bytes} bytes of configuration")
         self._chunks[chunk.index] = bytes(chunk.data)
+        self._bytes += len(chunk.data)
         if len(self._chunks) == self.count:
             self.payload = b"".join(self._chunks[i] for i in range(self.count))
             return self.payload

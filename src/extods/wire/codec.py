@@ -1,16 +1,19 @@
-"""Datagram codec: fixed header + msgpack body + truncated HMAC-SHA256 tag, with replay protection.
+"""Datagram codec, protocol version 2: fixed header + msgpack body + truncated HMAC-SHA256 tag.
 
-One ``Codec`` per endpoint. ``encode`` builds a datagram for one link; ``decode`` checks an incoming
-datagram cheapest-first (size, sender, tag, header, replay window, body) and returns ``None`` for
-anything it drops, counting the reason in ``drops``. A dropped datagram changes nothing else, so junk
-cannot disturb the replay windows or the session. The layout is specified in docs/protocol.md.
+One ``Codec`` per endpoint. Handshake datagrams (Hello, Challenge, Hello2) travel in session 0,
+tagged with the link key, and have no replay window: the protocol handles them statelessly and
+idempotently. Every other datagram belongs to a session opened with ``open_session`` (keys derived
+from the link key and both handshake nonces, ``extods.wire.session``), is tagged with that
+session's key of its direction and passes that session's replay window; sequence numbers start at 1
+in every session. ``decode`` checks cheapest-first (size, version, type, sender, session, tag,
+replay window, body) and returns ``None`` for anything it drops, counting the reason in ``drops``.
+A dropped datagram changes nothing else. The layout is specified in docs/protocol.md.
 """
 
 from __future__ import annotations
 
 import hmac
 import struct
-import time
 from collections import Counter
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -20,6 +23,7 @@ import msgpack
 
 from extods.wire.body import (
     DOWNLINK,
+    HANDSHAKE,
     ITERATION_IN_HEADER,
     MESSAGE_CLASSES,
     MSG_TYPE_OF,
@@ -32,16 +36,18 @@ from extods.wire.body import (
     encode_body,
 )
 from extods.wire.keys import MIN_KEY_BYTES
-from extods.wire.messages import Message
+from extods.wire.messages import Hello, Message
+from extods.wire.session import SessionKeys, derive_session
 
 MAGIC = b"XD"
-VERSION = 1
+VERSION = 2
+OLD_VERSIONS = frozenset({1})  # versions this codec recognises, drops and reports (one log line)
 HEADER = struct.Struct("!2sBBQHQI")  # magic, version, msg_type, session_id, sender_id, seq, iteration
 HEADER_SIZE = HEADER.size  # 26
 SENDER_OFFSET = 12  # magic(2) + version(1) + msg_type(1) + session_id(8)
-SENDER = struct.Struct("!H")
 TAG_SIZE = 16
 MIN_DATAGRAM = HEADER_SIZE + 1 + TAG_SIZE  # a body is at least one msgpack byte
+HELLO_MIN_BYTES = 128  # a Hello is padded to this; a coordinator answers nothing to a shorter one
 COORDINATOR_ID = 0
 DEFAULT_MAX_DATAGRAM = 65507  # largest UDP payload over IPv4
 DEFAULT_REPLAY_WINDOW = 1024
@@ -49,11 +55,12 @@ DEFAULT_REPLAY_WINDOW = 1024
 DROP_REASONS: tuple[str, ...] = (
     "oversize",
     "truncated",
-    "unknown_sender",
-    "bad_tag",
+    "old_version",
     "bad_version",
     "bad_type",
+    "unknown_sender",
     "wrong_session",
+    "bad_tag",
     "duplicate",
     "stale",
     "malformed",
@@ -63,6 +70,13 @@ DROP_REASONS: tuple[str, ...] = (
 def compute_tag(key: bytes, signed: bytes) -> bytes:
     """The datagram tag: HMAC-SHA256(key, everything before the tag), first 16 bytes."""
     return hmac.digest(key, signed, "sha256")[:TAG_SIZE]
+
+
+def padded_hello(area: int, nonce: bytes, agent_version: str) -> Hello:
+    """A Hello whose datagram is at least ``HELLO_MIN_BYTES`` long (zero padding)."""
+    bare = Hello(area=area, nonce=nonce, agent_version=agent_version)
+    size = HEADER_SIZE + len(msgpack.packb(encode_body(bare), use_bin_type=True)) + TAG_SIZE
+    return Hello(area=area, nonce=nonce, agent_version=agent_version, padding=bytes(max(0, HELLO_MIN_BYTES - size)))
 
 
 @dataclass(frozen=True)
@@ -115,11 +129,23 @@ class ReplayWindow:
             self._bits |= 1 << (self.top - seq)
 
 
+class _Session:
+    """One open session with one peer: its keys, the next sequence number, its replay window."""
+
+    def __init__(self, keys: SessionKeys, *, send_key: bytes, recv_key: bytes, initial_seq: int, window: int) -> None:
+        self.keys = keys
+        self.send_key = send_key
+        self.recv_key = recv_key
+        self.next_seq = initial_seq
+        self.window = ReplayWindow(window)
+
+
 class Codec:
     """Encoder/decoder for one endpoint (the coordinator, id 0, or the agent of one area).
 
     ``keys`` maps agent ids to link keys: the coordinator holds every agent's key, an agent only its
-    own. A datagram between the coordinator and agent N is tagged with key N in both directions.
+    own. The coordinator holds at most one session per agent, an agent one with the coordinator;
+    opening a session replaces the peer's previous one (whose datagrams are then ``wrong_session``).
     """
 
     def __init__(
@@ -127,10 +153,7 @@ class Codec:
         *,
         sender_id: int,
         keys: Mapping[int, bytes],
-        session_id: int,
         max_datagram: int = DEFAULT_MAX_DATAGRAM,
-        accept_any_session: frozenset[type] = frozenset(),
-        initial_seq: int | None = None,
         replay_window: int = DEFAULT_REPLAY_WINDOW,
     ) -> None:
         if not 0 <= sender_id < U16:
@@ -144,67 +167,74 @@ class Codec:
             raise ValueError(f"agent {sender_id} must hold exactly its own key, got keys for {sorted(keys)}")
         if not MIN_DATAGRAM <= max_datagram <= DEFAULT_MAX_DATAGRAM:
             raise ValueError(f"max_datagram = {max_datagram} is outside {MIN_DATAGRAM}..{DEFAULT_MAX_DATAGRAM}")
-        unknown = set(accept_any_session) - set(MSG_TYPE_OF)
-        if unknown:
-            raise ValueError(f"accept_any_session holds non-message types: {sorted(t.__name__ for t in unknown)}")
+        ReplayWindow(replay_window)  # validate the size now rather than at the first session
         self.sender_id = sender_id
         self._keys = dict(keys)
-        self.session_id = session_id
         self.max_datagram = max_datagram
-        self.accept_any_session = frozenset(accept_any_session)
-        # The default first sequence number is the wall clock in microseconds. A sender sends far
-        # fewer than one datagram per microsecond, so its counter always stays below the current
-        # clock reading; after a restart it therefore starts above every number it used before, and
-        # peers (whose replay windows survive the restart) do not drop its new datagrams as stale or
-        # duplicate. No state on disk is needed for that.
-        self._next_seq = time.time_ns() // 1000 if initial_seq is None else initial_seq
-        if not 0 <= self._next_seq < U64:
-            raise ValueError(f"initial_seq = {self._next_seq} is outside the u64 range")
         self._replay_size = replay_window
-        ReplayWindow(replay_window)  # validate the size now rather than at the first datagram
-        self._windows: dict[int, ReplayWindow] = {}
+        self._sessions: dict[int, _Session] = {}
         self.drops: Counter[str] = Counter()
 
-    # -------------------------------------------------------------------------------- state
+    # -------------------------------------------------------------------------------- sessions
 
     @property
-    def session_id(self) -> int:
-        """The session this endpoint sends in and expects (an agent adopts a new one with a new config)."""
-        return self._session_id
-
-    @session_id.setter
-    def session_id(self, value: int) -> None:
-        if not 0 <= value < U64:
-            raise ValueError(f"session_id = {value} is outside the u64 range")
-        self._session_id = value
-
-    @property
-    def next_seq(self) -> int:
-        """The sequence number the next encoded datagram will carry."""
-        return self._next_seq
+    def is_coordinator(self) -> bool:
+        return self.sender_id == COORDINATOR_ID
 
     def _link_key(self, peer: int) -> bytes | None:
         """The key of the link to ``peer``, or None if this endpoint has no link to it."""
-        if self.sender_id == COORDINATOR_ID:
+        if self.is_coordinator:
             return self._keys.get(peer) if peer != COORDINATOR_ID else None
         return self._keys.get(self.sender_id) if peer == COORDINATOR_ID else None
+
+    def open_session(self, peer: int, nonce_a: bytes, nonce_c: bytes, *, initial_seq: int = 1) -> int:
+        """Derive and install the session with ``peer`` of these handshake nonces; returns its id."""
+        key = self._link_key(peer)
+        if key is None:
+            raise ValueError(f"endpoint {self.sender_id} has no link (key) to endpoint {peer}")
+        area = peer if self.is_coordinator else self.sender_id
+        keys = derive_session(key, area, nonce_a, nonce_c)
+        if not 0 <= initial_seq < U64:
+            raise ValueError(f"initial_seq = {initial_seq} is outside the u64 range")
+        send, recv = (keys.downlink_key, keys.uplink_key)
+        if not self.is_coordinator:
+            send, recv = recv, send
+        self._sessions[peer] = _Session(keys, send_key=send, recv_key=recv, initial_seq=initial_seq,
+                                        window=self._replay_size)
+        return keys.session_id
+
+    def close_session(self, peer: int) -> None:
+        """Forget the session with ``peer`` (its datagrams are dropped from now on)."""
+        self._sessions.pop(peer, None)
+
+    def session_id(self, peer: int = COORDINATOR_ID) -> int:
+        """The id of the open session with ``peer``, 0 if none (an agent's peer is the coordinator, 0)."""
+        session = self._sessions.get(peer)
+        return 0 if session is None else session.keys.session_id
+
+    def next_seq(self, peer: int = COORDINATOR_ID) -> int:
+        """The sequence number the next session datagram to ``peer`` will carry (0 without a session)."""
+        session = self._sessions.get(peer)
+        return 0 if session is None else session.next_seq
 
     # -------------------------------------------------------------------------------- encode
 
     def encode(self, msg: Message, *, to: int, iteration: int = 0) -> bytes:
-        """The datagram carrying ``msg`` to endpoint ``to``; uses the next sequence number.
+        """The datagram carrying ``msg`` to endpoint ``to``.
 
-        The header's iteration is ``msg.iteration`` for Broadcast/LocalUpdate, else ``iteration``.
-        Raises ValueError for a message out of range, no link to ``to``, or a datagram over the limit.
+        Handshake messages go in session 0 with seq 0 under the link key; every other message needs
+        an open session with ``to`` and takes its next sequence number. The header's iteration is
+        ``msg.iteration`` for Broadcast/LocalUpdate, else ``iteration``. Raises ValueError for a
+        message out of range, no link or no session to ``to``, or a datagram over the limit.
         """
         msg_type = MSG_TYPE_OF.get(type(msg))
         if msg_type is None:
             raise TypeError(f"not a wire message: {type(msg).__name__}")
-        key = self._link_key(to)
-        if key is None:
+        link_key = self._link_key(to)
+        if link_key is None:
             raise ValueError(f"endpoint {self.sender_id} has no link (key) to endpoint {to}")
-        if type(msg) not in (DOWNLINK if self.sender_id == COORDINATOR_ID else UPLINK):
-            side = "the coordinator" if self.sender_id == COORDINATOR_ID else "an agent"
+        if type(msg) not in (DOWNLINK if self.is_coordinator else UPLINK):
+            side = "the coordinator" if self.is_coordinator else "an agent"
             raise ValueError(f"{type(msg).__name__} is not sent by {side}")
         if type(msg) in ITERATION_IN_HEADER:
             if iteration not in (0, msg.iteration):  # type: ignore[union-attr]
@@ -214,17 +244,26 @@ class Codec:
             raise ValueError(f"iteration = {iteration} is outside 0..{U32 - 1}")
         if getattr(msg, "area", self.sender_id) != self.sender_id:
             raise ValueError(f"Hello.area = {msg.area} differs from sender_id = {self.sender_id}")  # type: ignore[union-attr]
-        if self._next_seq >= U64:
-            raise ValueError("sequence numbers exhausted")
+        session: _Session | None = None
+        if type(msg) in HANDSHAKE:
+            key, session_id, seq = link_key, 0, 0
+        else:
+            session = self._sessions.get(to)
+            if session is None:
+                raise ValueError(f"no session with endpoint {to} for {type(msg).__name__}")
+            if session.next_seq >= U64:
+                raise ValueError("sequence numbers exhausted")
+            key, session_id, seq = session.send_key, session.keys.session_id, session.next_seq
         body = msgpack.packb(encode_body(msg), use_bin_type=True)
-        header = HEADER.pack(MAGIC, VERSION, msg_type, self._session_id, self.sender_id, self._next_seq, iteration)
+        header = HEADER.pack(MAGIC, VERSION, msg_type, session_id, self.sender_id, seq, iteration)
         signed = header + body
         datagram = signed + compute_tag(key, signed)
         if len(datagram) > self.max_datagram:
             raise ValueError(
                 f"{type(msg).__name__} needs {len(datagram)} bytes, over the {self.max_datagram}-byte limit"
             )
-        self._next_seq += 1
+        if session is not None:
+            session.next_seq += 1
         return datagram
 
     # -------------------------------------------------------------------------------- decode
@@ -241,16 +280,11 @@ class Codec:
         if size < MIN_DATAGRAM:
             return self._drop("truncated")
         data = bytes(data)
-        (sender,) = SENDER.unpack_from(data, SENDER_OFFSET)
-        key = self._link_key(sender)
-        if key is None:
-            return self._drop("unknown_sender")
-        signed, tag = data[:-TAG_SIZE], data[-TAG_SIZE:]
-        if not hmac.compare_digest(compute_tag(key, signed), tag):
-            return self._drop("bad_tag")
-        magic, version, raw_type, session_id, _, seq, iteration = HEADER.unpack_from(data)
-        if magic != MAGIC or version != VERSION:
+        magic, version, raw_type, session_id, sender, seq, iteration = HEADER.unpack_from(data)
+        if magic != MAGIC:
             return self._drop("bad_version")
+        if version != VERSION:
+            return self._drop("old_version" if version in OLD_VERSIONS else "bad_version")
         try:
             msg_type = MsgType(raw_type)
         except ValueError:
@@ -258,19 +292,31 @@ class Codec:
         cls = MESSAGE_CLASSES[msg_type]
         if cls not in (DOWNLINK if sender == COORDINATOR_ID else UPLINK):  # e.g. a Broadcast from an agent
             return self._drop("bad_type")
-        if session_id != self._session_id and cls not in self.accept_any_session:
-            return self._drop("wrong_session")
-        window = self._windows.get(sender)
-        if window is not None:
-            verdict = window.check(seq)
+        link_key = self._link_key(sender)
+        if link_key is None:
+            return self._drop("unknown_sender")
+        session: _Session | None = None
+        if cls in HANDSHAKE:
+            if session_id != 0:
+                return self._drop("wrong_session")
+            key = link_key
+        else:
+            session = self._sessions.get(sender)
+            if session is None or session_id != session.keys.session_id:
+                return self._drop("wrong_session")
+            key = session.recv_key
+        signed, tag = data[:-TAG_SIZE], data[-TAG_SIZE:]
+        if not hmac.compare_digest(compute_tag(key, signed), tag):
+            return self._drop("bad_tag")
+        if session is not None:
+            verdict = session.window.check(seq)
             if verdict is not None:
                 return self._drop(verdict)
         message = self._decode_body(msg_type, signed[HEADER_SIZE:], iteration, sender)
         if message is None:
             return self._drop("malformed")
-        if window is None:
-            window = self._windows[sender] = ReplayWindow(self._replay_size)
-        window.accept(seq)
+        if session is not None:
+            session.window.accept(seq)
         return Received(
             session_id=session_id, sender_id=sender, seq=seq, iteration=iteration, msg_type=msg_type, message=message
         )

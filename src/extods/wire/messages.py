@@ -51,11 +51,32 @@ class _ArrayMessage:
 
 @dataclass(frozen=True)
 class Hello:
-    """Agent -> coordinator: register (or re-register after a restart). ``area`` equals the sender id."""
+    """Agent -> coordinator: start a session. ``area`` equals the sender id; ``nonce`` (16 random
+    bytes) is fresh for every registration attempt; ``padding`` makes the datagram at least
+    ``HELLO_MIN_BYTES`` long, so the Challenge it earns is never larger than the Hello."""
 
     area: int
-    nonce: int
+    nonce: bytes
     agent_version: str
+    padding: bytes = b""
+
+
+@dataclass(frozen=True)
+class Challenge:
+    """Coordinator -> agent: the answer to a Hello (``nonce_a`` echoed), kept no larger than it."""
+
+    nonce_a: bytes
+    nonce_c: bytes
+    cookie: bytes
+
+
+@dataclass(frozen=True)
+class Hello2:
+    """Agent -> coordinator: the Challenge echoed; proves the agent holds the key and saw the Challenge."""
+
+    nonce_a: bytes
+    nonce_c: bytes
+    cookie: bytes
 
 
 @dataclass(frozen=True)
@@ -70,10 +91,12 @@ class ConfigChunk:
 
 @dataclass(frozen=True)
 class ConfigAck:
-    """Agent -> coordinator: the chunk indices of ``config_id`` the agent holds so far."""
+    """Agent -> coordinator: the chunk indices of ``config_id`` the agent holds so far; ``ready`` once
+    the agent has built its problem from the complete configuration and solved it once."""
 
     config_id: int
     received: tuple[int, ...]
+    ready: bool = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "received", tuple(self.received))
@@ -163,6 +186,8 @@ class Shutdown:
 
 Message = (
     Hello
+    | Challenge
+    | Hello2
     | ConfigChunk
     | ConfigAck
     | ClockProbe
