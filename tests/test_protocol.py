@@ -443,3 +443,122 @@ def test_agent_answers_a_repeated_broadcast_from_its_last_update():
     again = agent.on_message(2.0, b)
     assert len(again) == 1 and again[0].message == first, "the same update, no new solve"
     assert agent.counters["repeat_answered"] == 1 and agent.counters["repeat_busy"] == 1
+
+
+# -- version 2 handshake and readiness ----------------------------------------------------------
+def _challenge(m, now, area=1, nonce=bytes(16), addr=("agent", 1), size=128):
+    acts = m.on_handshake(now, area, padded_hello(area, nonce, "t"), addr=addr, size=size)
+    return [a for a in acts if isinstance(a, Reply)]
+
+
+def test_a_hello_earns_one_small_challenge_and_no_state():
+    d = Driver(make_policy("wait-all"))
+    d.machine.start(0.0)
+    assert _challenge(d.machine, 0.0, size=127) == []  # unpadded: no answer at all
+    assert d.machine.counters["short_hello"] == 1
+    replies = _challenge(d.machine, 0.0)
+    assert len(replies) == 1 and replies[0].addr == ("agent", 1)
+    assert d.machine.missing_areas() == [1, 2] and not d.machine.areas[1].registered  # nothing kept
+
+
+def test_challenges_are_rate_limited_per_area():
+    d = Driver(make_policy("wait-all"))
+    d.machine.start(0.0)
+    burst = d.machine.settings.handshake.challenge_burst
+    answered = sum(len(_challenge(d.machine, 0.0, nonce=bytes([i]) * 16)) for i in range(50))
+    assert answered == burst and d.machine.counters["challenge_rate_limited"] == 50 - burst
+    assert len(_challenge(d.machine, 0.0, area=2)) == 1  # another area has its own budget
+    assert len(_challenge(d.machine, 1.0)) == 1  # tokens come back with time
+
+
+def test_hello2_opens_a_session_only_with_a_fresh_cookie_for_its_own_address():
+    d = Driver(make_policy("wait-all"))
+    m = d.machine
+    m.start(0.0)
+    c = _challenge(m, 0.0)[0].message
+    hello2 = Hello2(c.nonce_a, c.nonce_c, c.cookie)
+    assert m.on_handshake(0.1, 1, hello2, addr=("elsewhere", 9), size=97) == []  # cookie bound to the address
+    assert m.on_handshake(0.1, 1, Hello2(c.nonce_a, c.nonce_c, bytes(16)), addr=("agent", 1), size=97) == []
+    assert m.counters["bad_cookie"] == 2 and not m.areas[1].registered
+    acts = m.on_handshake(0.2, 1, hello2, addr=("agent", 1), size=97)
+    assert isinstance(acts[0], OpenSession) and sends(acts, ConfigChunk)
+    # the agent repeats its Hello2: the same session, no second configuration (resends are rate-limited)
+    config_id = m.areas[1].config_id
+    assert m.on_handshake(0.25, 1, hello2, addr=("agent", 1), size=97) == []
+    assert m.areas[1].config_id == config_id
+    # a new session of the same area, then the old Hello2 again (a replay): refused
+    c2 = _challenge(m, 1.0, nonce=b"n" * 16)[0].message
+    assert isinstance(m.on_handshake(1.0, 1, Hello2(c2.nonce_a, c2.nonce_c, c2.cookie), addr=("agent", 1),
+                                     size=97)[0], OpenSession)
+    assert m.on_handshake(1.1, 1, hello2, addr=("agent", 1), size=97) == []
+    assert m.counters["replayed_hello2"] == 1 and m.counters["reregistered"] == 1
+    # a cookie two epochs old is dead even if its nonce was never used
+    c3 = _challenge(m, 2.0, nonce=b"o" * 16)[0].message
+    late = 2.0 + 2 * m.settings.handshake.cookie_epoch_s
+    assert m.on_handshake(late, 1, Hello2(c3.nonce_a, c3.nonce_c, c3.cookie), addr=("agent", 1), size=97) == []
+
+
+def test_a_hello2_from_another_coordinator_process_is_refused():
+    first, second = Driver(make_policy("wait-all")).machine, Driver(make_policy("wait-all")).machine
+    first.start(0.0)
+    second.start(0.0)
+    c = _challenge(first, 0.0)[0].message
+    assert second.on_handshake(0.1, 1, Hello2(c.nonce_a, c.nonce_c, c.cookie), addr=("agent", 1), size=97) == []
+    assert second.counters["bad_cookie"] == 1
+
+
+def test_iterations_wait_for_every_area_to_be_ready():
+    d = Driver(make_policy("wait-all"))
+    m = d.machine
+    m.start(0.0)
+    for a in INDEX:
+        chunks = sends(join(m, 0.0, a), ConfigChunk)
+        count = chunks[0].message.count
+        m.on_message(0.0, a, ConfigAck(chunks[0].message.config_id, tuple(range(count)), ready=False))
+    assert m.missing_areas() == [1, 2] and m.phase == "registering"
+    prompt = sends(m.on_timer(m.next_deadline()), ConfigChunk)  # all acked, not ready: one chunk as a prompt
+    assert len(prompt) == len(INDEX)
+    acts = m.on_message(1.5, 1, ConfigAck(m.areas[1].config_id, tuple(range(count)), ready=True))
+    assert sends(acts, ClockProbe) and m.missing_areas() == [2]
+    acts = m.on_timer(m.settings.register_timeout_s)
+    assert m.outcome.status == "registration_timeout" and "area(s) 2" in m.outcome.message
+
+
+def test_qp_in_the_payload_matches_the_agent_model_and_a_different_one_is_refused():
+    from extods.case import prepare_case
+    from extods.config import load_config
+    from extods.protocol.area_config import QPMismatch, build_problem, parse_payload
+    from extods.protocol.area_qp import qp_section
+    from extods.protocol.worker import AreaWorker
+    from test_sim import DEFAULT
+
+    case = prepare_case(load_config(DEFAULT))
+    payload = case.payloads[2]
+    config = parse_payload(payload)
+    problem = build_problem(config)
+    assert config.qp.n == problem.model.n_vars and np.array_equal(config.qp.shared, problem.shared_index)
+    assert [p[0] for p in config.qp.pv_phases] == [pv for pv, _ in case.pv_phases[2]]
+    import dataclasses
+
+    import msgpack
+
+    body = msgpack.unpackb(payload, raw=False)
+    bad_qp = dataclasses.replace(config.qp, q0=config.qp.q0 + 1e-3)
+    body["qp"] = qp_section(bad_qp)
+    with pytest.raises(QPMismatch, match="field q0"):
+        build_problem(parse_payload(msgpack.packb(body, use_bin_type=True)))
+    error = AreaWorker().build(msgpack.packb(body, use_bin_type=True))
+    assert error is not None and "differs from this agent's own model (field q0)" in error
+    body["qp"]["a_eq"]["row"] = b"\xff\xff\xff\xff" * 3
+    with pytest.raises(ValueError, match="qp"):
+        parse_payload(msgpack.packb(body, use_bin_type=True))
+
+
+def test_agent_refuses_a_configuration_announced_too_large():
+    agent = joined_agent()
+    acts = agent.on_message(0.0, ConfigChunk(config_id=9, index=0, count=10**6, data=b"x"))
+    assert acts == [] and agent.counters["bad_chunk"] == 1
+    big = ConfigChunk(config_id=10, index=0, count=4000, data=bytes(2000))
+    for i in range(2100):
+        agent.on_message(0.0, ConfigChunk(config_id=10, index=i, count=4000, data=big.data))
+    assert agent.counters["bad_chunk"] > 1  # over 4 MiB: the rest is refused, nothing is kept

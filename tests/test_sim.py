@@ -68,7 +68,8 @@ def test_wait_all_iterates_do_not_depend_on_timing(case, tmp_path):
     ideal = Simulation(case, make_policy("wait-all")).run()
     slow = Simulation(case, make_policy("wait-all"), load_impairment(LTE), seed=1).run(tmp_path)
     # the LTE model loses a few datagrams; a re-broadcast recovers each, so no window runs to the 30 s ceiling
-    assert max(float(r["d_k_s"]) for r in read_csv(tmp_path / "iterations.csv")) < 5.0
+    # (with this seed one burst of five lost datagrams costs 0.25 + 0.5 + 1 + 2 + 4 s of doubling back-off)
+    assert max(float(r["d_k_s"]) for r in read_csv(tmp_path / "iterations.csv")) < 15.0
     assert slow["iterations"] == ideal["iterations"]
     assert slow["objective"] == pytest.approx(ideal["objective"], rel=1e-9)
     # in virtual time every iteration waits for area 5's modelled ~0.12 s solve plus its RTT

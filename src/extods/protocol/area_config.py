@@ -2,8 +2,10 @@
 
 The payload is a msgpack map (docs/protocol.md lists its keys). It carries the area's own part of
 the feeder (its buses, the ghost buses at the far end of its outgoing ties, the upstream end of its
-incoming tie), the tie names, the ordered shared keys, rho and the voltage limits. The agent needs
-no partitioning code, no OpenDSS and no cvxpy to use it.
+incoming tie), the tie names, the ordered shared keys, rho and the voltage limits, and the area's QP
+in a standard form (``extods.protocol.area_qp``): an agent in another language needs only that and
+a QP solver. The project's agent rebuilds the QP from the feeder data and refuses a configuration
+whose QP differs from its own. It needs no partitioning code, no OpenDSS and no cvxpy.
 """
 
 from __future__ import annotations
@@ -15,9 +17,11 @@ from typing import Any
 import msgpack
 
 from extods.feeder.model import Feeder, Source
-from extods.model.qp import VoltageLimits
+from extods.model.lindist import build_model
+from extods.model.qp import VoltageLimits, opf_qp
+from extods.protocol.area_qp import StandardQP, compare_qp, qp_section, read_qp_section, standard_qp
 
-PAYLOAD_VERSION = 1
+PAYLOAD_VERSION = 2
 
 
 @dataclass(frozen=True)
@@ -58,10 +62,15 @@ def subfeeder(feeder: Feeder, spec: AreaSpec) -> Feeder:
 
 def build_payload(feeder: Feeder, spec: AreaSpec, *, rho: float, limits: VoltageLimits) -> bytes:
     """The msgpack payload of area ``spec.area``'s configuration message."""
+    from extods.model.area import shared_local_index  # imports clarabel: only when a payload is built
+
+    sub = subfeeder(feeder, spec)
+    model = build_model(sub, buses=spec.buses, ghost_ties=spec.ghost_ties, root_tie=spec.root_tie)
+    qp = standard_qp(model, opf_qp(model, limits), shared_local_index(model, spec.shared_keys))
     body: dict[str, Any] = {
         "payload_version": PAYLOAD_VERSION,
         "area": spec.area,
-        "feeder": subfeeder(feeder, spec).model_dump(mode="json"),
+        "feeder": sub.model_dump(mode="json"),
         "buses": list(spec.buses),
         "ghost_ties": list(spec.ghost_ties),
         "root_tie": spec.root_tie,
@@ -69,6 +78,7 @@ def build_payload(feeder: Feeder, spec: AreaSpec, *, rho: float, limits: Voltage
         "rho": float(rho),
         "v_min_pu": limits.v_min_pu,
         "v_max_pu": limits.v_max_pu,
+        "qp": qp_section(qp),
     }
     return msgpack.packb(body, use_bin_type=True)
 
@@ -85,6 +95,7 @@ class AreaConfig:
     shared_keys: tuple[tuple[str, str, str, str], ...]
     rho: float
     limits: VoltageLimits
+    qp: StandardQP
 
 
 def parse_payload(payload: bytes) -> AreaConfig:
@@ -108,16 +119,21 @@ def parse_payload(payload: bytes) -> AreaConfig:
             shared_keys=tuple((str(a), str(b), str(c), str(d)) for a, b, c, d in keys),
             rho=float(body["rho"]),
             limits=VoltageLimits(float(body["v_min_pu"]), float(body["v_max_pu"])),
+            qp=read_qp_section(body["qp"]),
         )
     except (KeyError, TypeError, ValueError) as exc:
         raise ValueError(f"area configuration field {exc} is missing or malformed") from None
 
 
+class QPMismatch(ValueError):
+    """The configuration's standard-form QP is not the one this agent's model builds from its data."""
+
+
 def build_problem(config: AreaConfig):  # -> AreaProblem (imported lazily: clarabel loads on demand)
-    """The prepared local QP of a received configuration."""
+    """The prepared local QP of a received configuration; QPMismatch if it is not the payload's QP."""
     from extods.model.area import AreaProblem
 
-    return AreaProblem(
+    problem = AreaProblem(
         config.feeder,
         buses=config.buses,
         ghost_ties=config.ghost_ties,
@@ -126,3 +142,8 @@ def build_problem(config: AreaConfig):  # -> AreaProblem (imported lazily: clara
         rho=config.rho,
         limits=config.limits,
     )
+    field = compare_qp(standard_qp(problem.model, problem.base_qp, problem.shared_index), config.qp)
+    if field is not None:
+        raise QPMismatch(f"area {config.area}: the QP in the configuration differs from this agent's own model "
+                         f"(field {field}); refusing it (do the coordinator and agent versions differ?)")
+    return problem
