@@ -1,4 +1,5 @@
-"""docs/protocol.md stays true: its example datagrams, size table and drop reasons match the codec."""
+"""docs/protocol.md stays true: its example datagrams, session-key example, size table and drop reasons
+match the codec."""
 
 from __future__ import annotations
 
@@ -60,6 +61,16 @@ def _int(value: int | str) -> int:
     return int(value, 0) if isinstance(value, str) else value
 
 
+def _codec(ex: dict[str, Any], sender_id: int, *, key: bytes | None = None, seq: int = 1) -> Codec:
+    """An endpoint of the example's link, with the example's session open when it names one."""
+    agent = ex["agent"]
+    codec = Codec(sender_id=sender_id, keys={agent: key or bytes.fromhex(ex["key"])})
+    if "nonce_a" in ex:
+        codec.open_session(agent if sender_id == 0 else 0, bytes.fromhex(ex["nonce_a"]),
+                           bytes.fromhex(ex["nonce_c"]), initial_seq=seq)
+    return codec
+
+
 EXAMPLES = _examples()
 
 
@@ -70,10 +81,9 @@ def test_every_message_type_has_an_example() -> None:
 
 @pytest.mark.parametrize("ex", EXAMPLES, ids=[e["name"] for e in EXAMPLES])
 def test_example_decodes_to_the_documented_fields(ex: dict[str, Any]) -> None:
-    key, agent, sender = bytes.fromhex(ex["key"]), ex["agent"], ex["sender_id"]
+    agent, sender = ex["agent"], ex["sender_id"]
     session = _int(ex["session_id"])
-    receiver_id = agent if sender == 0 else 0
-    receiver = Codec(sender_id=receiver_id, keys={agent: key}, session_id=session)
+    receiver = _codec(ex, agent if sender == 0 else 0)
     assert len(ex["datagram"]) == ex["size"]
     got = receiver.decode(ex["datagram"])
     assert got is not None, receiver.drops
@@ -88,26 +98,46 @@ def test_example_decodes_to_the_documented_fields(ex: dict[str, Any]) -> None:
 
 @pytest.mark.parametrize("ex", EXAMPLES, ids=[e["name"] for e in EXAMPLES])
 def test_encoding_the_documented_message_gives_the_documented_bytes(ex: dict[str, Any]) -> None:
-    key, agent, sender = bytes.fromhex(ex["key"]), ex["agent"], ex["sender_id"]
-    codec = Codec(sender_id=sender, keys={agent: key}, session_id=_int(ex["session_id"]), initial_seq=ex["seq"])
+    agent, sender = ex["agent"], ex["sender_id"]
+    codec = _codec(ex, sender, seq=ex["seq"])
     msg = _message(ex["message"])
     data = codec.encode(msg, to=agent if sender == 0 else 0, iteration=ex["iteration"])
     assert data.hex() == ex["datagram"].hex()
 
 
 def test_example_with_a_wrong_key_fails() -> None:
-    ex = EXAMPLES[0]
-    codec = Codec(sender_id=0, keys={ex["agent"]: bytes(32)}, session_id=_int(ex["session_id"]))
+    ex = EXAMPLES[0]  # a Hello: tagged with the link key
+    codec = _codec(ex, 0, key=bytes(32))
     assert codec.decode(ex["datagram"]) is None
     assert codec.drops == {"bad_tag": 1}
+    session_example = next(e for e in EXAMPLES if "nonce_a" in e and e["sender_id"] == 0)
+    codec = _codec(session_example, session_example["agent"], key=bytes(32))  # another key: another session
+    assert codec.decode(session_example["datagram"]) is None
+    assert codec.drops == {"wrong_session": 1}
+
+
+def test_session_key_example_matches_the_codec() -> None:
+    from extods.wire.session import derive_session
+
+    section = _doc().split("## 13.", 1)[1].split("\n## ", 1)[0]
+    found = dict(re.findall(r"^(uplink key|downlink key|session_id)\s+= (\S+)$", section, re.MULTILINE))
+    okm = "".join(re.search(r"okm  = ((?:[0-9a-f]+\s+)+)", section)[1].split())  # type: ignore[index]
+    s = derive_session(bytes(range(32)), 2, bytes(range(0xA0, 0xB0)), bytes(range(0xC0, 0xD0)))
+    assert found == {"uplink key": s.uplink_key.hex(), "downlink key": s.downlink_key.hex(),
+                     "session_id": f"0x{s.session_id:016x}"}
+    assert okm == s.uplink_key.hex() + s.downlink_key.hex() + f"{s.session_id:016x}"
+    info = re.search(r"^info = ([0-9a-f]+)", section, re.MULTILINE)[1]  # type: ignore[index]
+    assert bytes.fromhex(info) == b"extods v2\x00\x02"
+    assert all(e["session_id"] == f"0x{s.session_id:016x}" for e in EXAMPLES if "nonce_a" in e)
 
 
 def test_size_table_matches_the_codec() -> None:
     rows = re.findall(r"^\| (\d+) \| (\d+) \| (\d+) \|$", _doc(), re.MULTILINE)
     assert [int(r[0]) for r in rows] == [6, 24, 40, 48, 96]
     key = bytes(32)
-    coord = Codec(sender_id=0, keys={1: key}, session_id=1, initial_seq=1)
-    agent = Codec(sender_id=1, keys={1: key}, session_id=1, initial_seq=1)
+    coord, agent = Codec(sender_id=0, keys={1: key}), Codec(sender_id=1, keys={1: key})
+    coord.open_session(1, bytes(16), bytes(16))
+    agent.open_session(0, bytes(16), bytes(16))
     for n, b_bytes, u_bytes in rows:
         n = int(n)
         b = Broadcast(iteration=171, tau=np.ones(n), lam=np.ones(n), t1=1.7e9)
@@ -119,7 +149,7 @@ def test_size_table_matches_the_codec() -> None:
 
 
 def test_drop_reason_table_lists_exactly_the_codec_reasons() -> None:
-    section = _doc().split("## 10.", 1)[1].split("\n## ", 1)[0]
+    section = _doc().split("## 11.", 1)[1].split("\n## ", 1)[0]
     table = [line for line in section.splitlines() if re.match(r"^\| \d \|", line)]
     named = {name for line in table for name in re.findall(r"`(\w+)`", line.rsplit("|", 2)[1])}
     assert named == set(DROP_REASONS)

@@ -1,0 +1,106 @@
+"""Print the example datagrams of docs/protocol.md section 14 (one per message type) as Markdown.
+
+    python scripts/protocol_examples.py > /tmp/examples.md
+
+The examples use fixed keys, nonces and sequence numbers, so the output is the same every time;
+tests/test_protocol_doc.py decodes the blocks in the document and re-encodes them byte for byte.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import numpy as np
+
+from extods.wire import (
+    Broadcast,
+    Challenge,
+    ClockProbe,
+    ClockReply,
+    Codec,
+    ConfigAck,
+    ConfigChunk,
+    FinalSetpoints,
+    Hello2,
+    LocalUpdate,
+    SetpointsAck,
+    Shutdown,
+    padded_hello,
+)
+from extods.wire.body import HANDSHAKE, MSG_TYPE_OF
+
+KEY = bytes(range(32))
+AGENT = 2
+NONCE_A = bytes(range(0xA0, 0xB0))
+NONCE_C = bytes(range(0xC0, 0xD0))
+COOKIE = bytes(range(0x10, 0x20))
+
+EXAMPLES: list[tuple[str, int, Any, int]] = [  # name, sender, message, seq (session messages)
+    ("hello", AGENT, padded_hello(AGENT, NONCE_A, "extods 0.1.0"), 0),
+    ("challenge", 0, Challenge(nonce_a=NONCE_A, nonce_c=NONCE_C, cookie=COOKIE), 0),
+    ("hello2", AGENT, Hello2(nonce_a=NONCE_A, nonce_c=NONCE_C, cookie=COOKIE), 0),
+    ("config-chunk", 0, ConfigChunk(config_id=1, index=0, count=2, data=bytes.fromhex("82a46172656102")), 1),
+    ("config-ack", AGENT, ConfigAck(config_id=1, received=(0, 1), ready=True), 1),
+    ("clock-probe", 0, ClockProbe(t1=1765650000.5), 3),
+    ("clock-reply", AGENT, ClockReply(t1=1765650000.5, t2=1765650000.53125, t3=1765650000.5322266), 2),
+    ("broadcast", 0, Broadcast(iteration=7, tau=np.array([1.0, 0.25, -0.125]), lam=np.array([0.5, 0.0, -2.0]),
+                               t1=1765650001.25), 10),
+    ("local-update", AGENT, LocalUpdate(iteration=7, gamma=np.array([0.998046875, 0.25, -0.0625]),
+                                        t2=1765650001.28125, t3=1765650001.40625, t_lo_s=0.125, status="Solved",
+                                        objective=0.015625, pv=np.array([25.5, 25.5, -4.25, 0.0])), 10),
+    ("final-setpoints", 0, FinalSetpoints(converged=True, setpoints=(("pv3", "a", 25.5, -4.25),
+                                                                       ("pv3", "b", 25.5, 0.0))), 20),
+    ("setpoints-ack", AGENT, SetpointsAck(count=2), 20),
+    ("shutdown", 0, Shutdown(reason="done"), 21),
+]
+
+
+def _json_value(value: Any) -> Any:
+    if isinstance(value, bytes):
+        return {"hex": value.hex()}
+    if isinstance(value, np.ndarray):
+        return [float(v) for v in value]
+    if isinstance(value, tuple):
+        return [_json_value(v) for v in value]
+    return value
+
+
+def block(name: str, sender: int, msg: Any, seq: int) -> str:
+    codec = Codec(sender_id=sender, keys={AGENT: KEY})
+    peer = AGENT if sender == 0 else 0
+    handshake = type(msg) in HANDSHAKE
+    if not handshake:
+        codec.open_session(peer, NONCE_A, NONCE_C, initial_seq=seq)
+    iteration = 171 if name == "final-setpoints" else 0
+    data = codec.encode(msg, to=peer, iteration=iteration)
+    spec: dict[str, Any] = {"key": KEY.hex(), "agent": AGENT}
+    if not handshake:
+        spec |= {"nonce_a": NONCE_A.hex(), "nonce_c": NONCE_C.hex()}
+    spec |= {
+        "session_id": f"0x{int.from_bytes(data[4:12], 'big'):016x}",
+        "sender_id": sender,
+        "seq": 0 if handshake else seq,
+        "iteration": int.from_bytes(data[22:26], "big"),
+        "msg_type": int(MSG_TYPE_OF[type(msg)]),
+    }
+    fields = {"type": type(msg).__name__} | {k: _json_value(v) for k, v in vars(msg).items()}
+    lines = [f"#### `{name}` ({len(data)} bytes)", "", "```json wire-example", "{"]
+    items = [*spec.items(), ("message", fields)]
+    for i, (k, v) in enumerate(items):
+        comma = "," if i < len(items) - 1 else ""
+        lines.append(f'  "{k}": {json.dumps(v, ensure_ascii=False)}{comma}')
+    lines += ["}", "```", "", "```hex"]
+    hexed = data.hex(" ")
+    width = 16 * 3
+    lines += [hexed[i:i + width].strip() for i in range(0, len(hexed), width)]
+    lines += ["```", ""]
+    return "\n".join(lines)
+
+
+def main() -> None:
+    print("\n".join(block(*ex) for ex in EXAMPLES))
+
+
+if __name__ == "__main__":
+    main()
