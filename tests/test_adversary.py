@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import contextlib
 import math
+import re
 import select
 import socket
+import sys
 import threading
 import time
 from pathlib import Path
@@ -18,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from extods.net.launch import spawn
 from extods.wire.body import MsgType
 from extods.wire.codec import HEADER, MAGIC, VERSION, Codec
 from extods.wire.keys import load_key
@@ -211,6 +214,238 @@ def test_a_keyless_flood_slows_a_run_but_it_converges_to_the_same_result(tmp_pat
     assert math.isclose(summary["objective"], reference["objective"], rel_tol=1e-6)
     assert sent and sent[0] > 0 and summary["drops"].get("bad_tag", 0) > 0
     assert "Traceback" not in coordinator.log_text()
+
+
+# -- an agent written from docs/protocol.md alone ------------------------------------------------
+# msgpack, numpy, clarabel (whose Python API takes scipy sparse matrices), hashlib/hmac and the standard
+# library; no extods import (it checks that before it exits). It solves the QP of the payload's qp map.
+MINIMAL_AGENT = r'''"""A minimal extods agent written from docs/protocol.md alone: msgpack, numpy, clarabel
+(with the scipy sparse matrices its Python API takes), hashlib/hmac and the standard library.
+Usage: AREA KEYFILE HOST:PORT"""
+
+import hashlib
+import hmac
+import secrets
+import select
+import socket
+import struct
+import sys
+import time
+
+import clarabel
+import msgpack
+import numpy as np
+import scipy.sparse as sp
+
+HEADER = struct.Struct("!2sBBQHQI")
+HELLO, CHUNK, ACK, PROBE, REPLY, BCAST, UPDATE, FINAL, FACK, SHUTDOWN, CHALLENGE, HELLO2 = (
+    1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12)
+
+
+def mac(key, data):
+    return hmac.new(key, data, hashlib.sha256).digest()[:16]
+
+
+def hkdf(ikm, salt, info, length):
+    prk = hmac.new(salt, ikm, hashlib.sha256).digest()
+    okm, block, i = b"", b"", 1
+    while len(okm) < length:
+        block = hmac.new(prk, block + info + bytes([i]), hashlib.sha256).digest()
+        okm += block
+        i += 1
+    return okm[:length]
+
+
+def f8(values):
+    return np.asarray(values, dtype="<f8").tobytes()
+
+
+def arr(data, dtype):
+    return np.frombuffer(data, dtype=dtype).astype(np.float64 if dtype == "<f8" else np.int64)
+
+
+class QP:
+    """The payload's qp map with the ADMM terms of docs/protocol.md section 9.3."""
+
+    def __init__(self, qp, rho):
+        n = qp["n"]
+        self.rho = rho
+        self.p_diag, self.q0, self.const = arr(qp["p_diag"], "<f8"), arr(qp["q0"], "<f8"), qp["const"]
+        a = qp["a_eq"]
+        a_eq = sp.csr_matrix((arr(a["val"], "<f8"), (arr(a["row"], "<u4"), arr(a["col"], "<u4"))), shape=(a["m"], n))
+        lb, ub = arr(qp["lb"], "<f8"), arr(qp["ub"], "<f8")
+        s, cp, cq = arr(qp["soc"]["s"], "<f8"), arr(qp["soc"]["p"], "<u4"), arr(qp["soc"]["q"], "<u4")
+        self.shared = arr(qp["shared"], "<u4")
+        self.cp, self.cq, self.s_base_kw = cp, cq, qp["s_base_kw"]
+        eye = sp.identity(n, format="csr")
+        fl, fu = np.flatnonzero(np.isfinite(lb)), np.flatnonzero(np.isfinite(ub))
+        rows = [a_eq, -eye[fl], eye[fu]]
+        b = [arr(qp["b_eq"], "<f8"), -lb[fl], ub[fu]]
+        cones = [clarabel.ZeroConeT(a_eq.shape[0]), clarabel.NonnegativeConeT(len(fl) + len(fu))]
+        for j in range(len(s)):
+            rows.append(sp.csr_matrix(([-1.0, -1.0], ([1, 2], [cp[j], cq[j]])), shape=(3, n)))
+            b.append(np.array([s[j], 0.0, 0.0]))
+            cones.append(clarabel.SecondOrderConeT(3))
+        self.a, self.b, self.cones = sp.vstack(rows, format="csc"), np.concatenate(b), cones
+        p = self.p_diag.copy()
+        p[self.shared] += rho
+        self.p = sp.diags(p, format="csc")
+
+    def solve(self, tau, lam):
+        q = self.q0.copy()
+        q[self.shared] += lam - self.rho * tau
+        settings = clarabel.DefaultSettings()
+        settings.verbose = False
+        start = time.perf_counter()
+        sol = clarabel.DefaultSolver(self.p, q, self.a, self.b, self.cones, settings).solve()
+        t_lo = time.perf_counter() - start
+        status = str(sol.status)
+        x = np.asarray(sol.x)
+        if status not in ("Solved", "AlmostSolved"):
+            return tau, float("nan"), status, t_lo, np.zeros(0)
+        objective = float(0.5 * np.sum(self.p_diag * x * x) + self.q0 @ x + self.const)
+        pv = np.concatenate([x[self.cp], x[self.cq]]) * self.s_base_kw
+        return x[self.shared], objective, status, t_lo, pv
+
+
+class Agent:
+    def __init__(self, area, key, coordinator):
+        self.area, self.key, self.coordinator = area, key, coordinator
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.nonce_a = secrets.token_bytes(16)
+        self.challenge = None
+        self.session = None  # (session_id, up key, down key)
+        self.seq = 0
+        self.seen, self.top = set(), 0
+        self.heard = False
+        self.chunks, self.config_id, self.count, self.qp = {}, None, None, None
+        self.newest, self.last_update = -1, None
+
+    def handshake(self, msg_type, body):
+        data = HEADER.pack(b"XD", 2, msg_type, 0, self.area, 0, 0) + msgpack.packb(body, use_bin_type=True)
+        self.sock.sendto(data + mac(self.key, data), self.coordinator)
+
+    def hello(self):
+        body = [self.area, self.nonce_a, "minimal-agent 1", b""]
+        size = 26 + len(msgpack.packb(body, use_bin_type=True)) + 16
+        body[3] = bytes(max(0, 128 - size))
+        self.handshake(HELLO, body)
+
+    def send(self, msg_type, body, iteration=0):
+        self.seq += 1
+        sid, up, _ = self.session
+        data = HEADER.pack(b"XD", 2, msg_type, sid, self.area, self.seq, iteration)
+        data += msgpack.packb(body, use_bin_type=True)
+        self.sock.sendto(data + mac(up, data), self.coordinator)
+
+    def on_datagram(self, data):
+        if len(data) < 43:
+            return
+        magic, version, msg_type, sid, sender, seq, iteration = HEADER.unpack_from(data)
+        if magic != b"XD" or version != 2 or sender != 0:
+            return
+        signed, tag = data[:-16], data[-16:]
+        if msg_type == CHALLENGE:
+            if sid != 0 or not hmac.compare_digest(mac(self.key, signed), tag) or self.heard:
+                return
+            nonce_a, nonce_c, cookie = msgpack.unpackb(signed[26:], raw=False)
+            if nonce_a != self.nonce_a:
+                return
+            info = b"extods v2" + struct.pack("!H", self.area)
+            okm = hkdf(self.key, nonce_a + nonce_c, info, 72)
+            self.session = (struct.unpack("!Q", okm[64:72])[0] or 1, okm[0:32], okm[32:64])
+            self.seq, self.seen, self.top = 0, set(), 0
+            self.challenge = [nonce_a, nonce_c, cookie]
+            self.handshake(HELLO2, self.challenge)
+            return
+        if self.session is None or sid != self.session[0] or not hmac.compare_digest(mac(self.session[2], signed), tag):
+            return
+        if seq in self.seen or (self.top - seq) >= 1024:
+            return
+        self.seen.add(seq)
+        self.top = max(self.top, seq)
+        self.heard = True
+        body = msgpack.unpackb(signed[26:], raw=False)
+        if msg_type == CHUNK:
+            config_id, index, count, chunk = body
+            if config_id != self.config_id:
+                self.config_id, self.count, self.chunks, self.qp = config_id, count, {}, None
+            self.chunks[index] = chunk
+            if len(self.chunks) == self.count and self.qp is None:
+                payload = msgpack.unpackb(b"".join(self.chunks[i] for i in range(self.count)), raw=False)
+                self.qp = QP(payload["qp"], payload["rho"])
+                k = len(self.qp.shared)
+                assert self.qp.solve(np.zeros(k), np.zeros(k))[2] == "Solved"
+            self.send(ACK, [config_id, sorted(self.chunks), self.qp is not None])
+        elif msg_type == PROBE:
+            now = time.time()
+            self.send(REPLY, [body[0], now, now])
+        elif msg_type == BCAST:
+            t2 = time.time()
+            if iteration == self.newest and self.last_update is not None:
+                self.send(UPDATE, self.last_update, iteration)  # the same body, a new seq
+                return
+            if iteration <= self.newest:
+                return
+            self.newest = iteration
+            tau, lam = arr(body[0], "<f8"), arr(body[1], "<f8")
+            gamma, objective, status, t_lo, pv = self.qp.solve(tau, lam)
+            self.last_update = [f8(gamma), t2, time.time(), t_lo, status, objective, f8(pv)]
+            self.send(UPDATE, self.last_update, iteration)
+        elif msg_type == FINAL:
+            self.send(FACK, [len(body[1])])
+        elif msg_type == SHUTDOWN:
+            assert not [m for m in sys.modules if m.split(".")[0] == "extods"], "no extods import"
+            print(f"minimal agent {self.area}: shutdown ({body[0]}), last iteration {self.newest}", flush=True)
+            sys.exit(0)
+
+    def run(self):
+        next_hello = 0.0
+        while True:
+            now = time.monotonic()
+            if now >= next_hello and not self.heard:
+                self.handshake(HELLO2, self.challenge) if self.challenge else self.hello()
+                next_hello = now + 0.3
+            ready, _, _ = select.select([self.sock], [], [], 0.05)
+            if ready:
+                self.on_datagram(self.sock.recvfrom(65535)[0])
+
+
+if __name__ == "__main__":
+    area, key_file, where = int(sys.argv[1]), sys.argv[2], sys.argv[3]
+    host, port = where.rsplit(":", 1)
+    key = bytes.fromhex(open(key_file).read().strip())
+    Agent(area, key, (host, int(port))).run()
+'''
+
+
+def test_an_agent_written_from_the_protocol_doc_converges_with_the_project_agents(
+        tmp_path: Path, live: Live) -> None:
+    config = write_case(tmp_path)
+    live.make_keys(config)
+    script = tmp_path / "minimal_agent.py"
+    script.write_text(MINIMAL_AGENT, encoding="utf-8")
+    assert not re.search(r"^\s*(import|from)\s+extods", MINIMAL_AGENT, re.MULTILINE)
+    out = tmp_path / "mixed"
+    coordinator, port = live.coordinator(config, out, "--policy", "wait-all")
+    live.agent(1, port)
+    live.agent(2, port)
+    minimal = spawn([sys.executable, str(script), "3", str(live.keys / "area-3.key"), f"127.0.0.1:{port}"],
+                    name="minimal-agent-3", log_path=tmp_path / "minimal-agent-3.log")
+    live.children.append(minimal)
+    assert coordinator.wait(RUN_TIMEOUT_S) == 0, coordinator.log_text() + minimal.log_text()
+    assert minimal.wait(30.0) == 0, minimal.log_text()
+    assert "minimal agent 3: shutdown (converged)" in minimal.log_text()
+    summary = summary_of(out)
+    reference = sim_reference(config)  # every area a project agent, wait-all
+    assert summary["converged"] and reference["converged"]
+    # the same QP solved by another code path (a new Clarabel solver per iteration, default settings):
+    # single solves agree to about 1e-5 in the weakly determined tie flows, so the objectives agree to
+    # ADMM's tolerance, not to the last digit (measured: 1.1e-6 relative, the same iteration count)
+    assert abs(summary["iterations"] - reference["iterations"]) <= 2
+    assert math.isclose(summary["objective"], reference["objective"], rel_tol=1e-5)
+    area3 = next(a for a in summary["areas"] if a["area"] == 3)
+    assert area3["pvs"] > 0 and area3["lu_percent"] == 100.0
 
 
 # =================================================================================================
