@@ -1,0 +1,284 @@
+"""Replay, amplification and flood measurements against real processes on 127.0.0.1.
+
+    python scripts/bench_adversary.py --out /tmp/adv                       # this checkout
+    git archive c347a6f src | tar -x -C /tmp/v1                            # an older version, e.g. protocol 1
+    python scripts/bench_adversary.py --src /tmp/v1/src --out /tmp/adv-v1  # ... measured the same way
+
+1. A wait-all run of the default case is recorded by a UDP relay in front of agent 1 (both directions).
+2. Replay into a fresh agent: a new agent process for area 1 (same key) talks to a socket of this
+   script, which sends it the recorded coordinator datagrams. Accepted = the agent exits 0 on the old
+   Shutdown (and writes setpoints); refused = it keeps saying Hello.
+3. Replay into a new coordinator: the recorded agent datagrams are sent to a new coordinator (same
+   keys); then one recorded Hello alone to another new one. Amplification = bytes the coordinator sent
+   back to the replaying address / bytes replayed, over the coordinator's registration timeout.
+4. Flood: the convergence wall time (summary.json ``iterating_wall_s``) of wait-all runs, clean and
+   with a keyless flood at ``--flood-rate`` datagrams/s into the coordinator port from the first
+   iteration on (datagrams shaped as area 1's Hello, so each costs an HMAC), ``--reps`` of each,
+   interleaved; the ratio of the medians is the slowdown.
+
+The script imports nothing from extods (``--src`` puts another checkout's code first on the path of
+every process it starts), so the same measurement runs against any version. Writes ``adversary.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import re
+import select
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+class Procs:
+    """Processes started by this script, each in its own session, logs to files; ``close`` stops them."""
+
+    def __init__(self, out: Path, env: dict[str, str]) -> None:
+        self.out, self.env, self.procs = out, env, []
+
+    def start(self, name: str, *args: str) -> subprocess.Popen[str]:
+        log = open(self.out / f"{name}.log", "w")  # noqa: SIM115  (closed with the process)
+        proc = subprocess.Popen([sys.executable, *args], stdout=log, stderr=subprocess.STDOUT, text=True,
+                                env=self.env, start_new_session=True)
+        self.procs.append(proc)
+        return proc
+
+    def close(self) -> None:
+        for proc in self.procs:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGTERM)
+        for proc in self.procs:
+            try:
+                proc.wait(5)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+
+
+def port_of(log: Path, timeout_s: float = 60.0) -> int:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        m = re.search(r"(?:listening on|coordinator on) udp [^\s;]+:(\d+)", log.read_text() if log.exists() else "")
+        if m:
+            return int(m.group(1))
+        time.sleep(0.05)
+    raise SystemExit(f"no listening port in {log}")
+
+
+def coordinator(procs: Procs, config: Path, keys: Path, out: Path, name: str) -> tuple[subprocess.Popen[str], int]:
+    proc = procs.start(name, "-m", "extods.cli.coordinator", "--config", str(config), "--key-dir", str(keys),
+                       "--out", str(out), "--port", "0", "--policy", "wait-all", "--quiet")
+    return proc, port_of(procs.out / f"{name}.log")
+
+
+def agent(procs: Procs, area: int, port: int, keys: Path, name: str, *extra: str) -> subprocess.Popen[str]:
+    return procs.start(name, "-m", "extods.cli.agent", "--area", str(area), "--coordinator", f"127.0.0.1:{port}",
+                       "--key-file", str(keys / f"area-{area}.key"), "--hello-interval", "0.3", *extra)
+
+
+class Relay(threading.Thread):
+    def __init__(self, port: int) -> None:
+        super().__init__(daemon=True)
+        self.target = ("127.0.0.1", port)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.port = self.sock.getsockname()[1]
+        self.agent: tuple[str, int] | None = None
+        self.up: list[bytes] = []
+        self.down: list[bytes] = []
+        self.stop = threading.Event()
+        self.start()
+
+    def run(self) -> None:
+        while not self.stop.is_set():
+            if select.select([self.sock], [], [], 0.05)[0]:
+                data, addr = self.sock.recvfrom(65535)
+                if addr == self.target:
+                    self.down.append(data)
+                    if self.agent:
+                        self.sock.sendto(data, self.agent)
+                else:
+                    self.agent = addr
+                    self.up.append(data)
+                    self.sock.sendto(data, self.target)
+
+
+def drain(sock: socket.socket, seconds: float) -> list[bytes]:
+    got, deadline = [], time.monotonic() + seconds
+    while (left := deadline - time.monotonic()) > 0:
+        if select.select([sock], [], [], left)[0]:
+            got.append(sock.recvfrom(65535)[0])
+    return got
+
+
+def write_config(base: Path, out: Path, areas: int, register_timeout_s: float) -> Path:
+    text = base.read_text()
+    text = re.sub(r'^feeder = "([^"]+)"', lambda m: f'feeder = "{(base.parent / m.group(1)).resolve()}"', text,
+                  flags=re.MULTILINE)
+    text = re.sub(r"^register_timeout_s = .*$", f"register_timeout_s = {register_timeout_s}", text, flags=re.MULTILINE)
+    text = re.sub(r"^areas = \d+", f"areas = {areas}", text, flags=re.MULTILINE)
+    path = out / f"case-{register_timeout_s:g}.toml"
+    path.write_text(text)
+    return path
+
+
+def iterations_done(out: Path) -> int:
+    try:
+        return max(0, len((out / "iterations.csv").read_text().splitlines()) - 1)
+    except FileNotFoundError:
+        return 0
+
+
+def flood(port: int, stop: threading.Event, rate: float, header: bytes, sent: list[int]) -> None:
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    junk = [header + os.urandom(102) for _ in range(256)]
+    start, n = time.monotonic(), 0
+    while not stop.is_set():
+        due = int((time.monotonic() - start) * rate)
+        while n < due:
+            with contextlib.suppress(OSError):
+                sock.sendto(junk[n % 256], ("127.0.0.1", port))
+            n += 1
+        time.sleep(0.0005)
+    sent.append(n)
+    sock.close()
+
+
+def one_run(procs: Procs, config: Path, keys: Path, out: Path, areas: int, rate: float, header: bytes,
+            name: str) -> dict[str, Any]:
+    coord, port = coordinator(procs, config, keys, out, f"{name}-coordinator")
+    agents = [agent(procs, a, port, keys, f"{name}-agent-{a}") for a in range(1, areas + 1)]
+    stop, sent = threading.Event(), []
+    thread = threading.Thread(target=flood, args=(port, stop, rate, header, sent), daemon=True)
+    if rate > 0:
+        while iterations_done(out) < 1 and coord.poll() is None:
+            time.sleep(0.01)
+        thread.start()
+    coord.wait(600)
+    stop.set()
+    if rate > 0:
+        thread.join(5)
+    for proc in agents:
+        proc.wait(30)
+    summary = json.loads((out / "summary.json").read_text())
+    return {"converged": summary["converged"], "iterations": summary["iterations"],
+            "objective": summary["objective"], "iterating_wall_s": summary.get("iterating_wall_s"),
+            "flood_sent": sent[0] if sent else 0, "drops": summary.get("drops", {})}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--config", default=str(REPO / "configs" / "ieee123_5area.toml"))
+    ap.add_argument("--areas", type=int, default=5)
+    ap.add_argument("--src", help="run this checkout's src/ instead of the installed extods")
+    ap.add_argument("--reps", type=int, default=3, help="flood: runs of each kind (default 3)")
+    ap.add_argument("--flood-rate", type=float, default=20_000.0)
+    ap.add_argument("--out", required=True)
+    args = ap.parse_args()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    env = dict(os.environ)
+    if args.src:
+        env["PYTHONPATH"] = str(Path(args.src).resolve()) + os.pathsep + env.get("PYTHONPATH", "")
+    procs = Procs(out, env)
+    result: dict[str, Any] = {"src": args.src or "installed", "areas": args.areas}
+    try:
+        config = write_config(Path(args.config), out, args.areas, 60.0)
+        short = write_config(Path(args.config), out, args.areas, 10.0)
+        keys = out / "keys"
+        if not keys.exists():
+            subprocess.run([sys.executable, "-c", "import sys; from extods.cli.main import main; sys.exit(main())",
+                            "keys", "--config", str(config), "--out", str(keys)], env=env, check=True)
+
+        # 1. the recording
+        coord, port = coordinator(procs, config, keys, out / "recorded", "recorded-coordinator")
+        relay = Relay(port)
+        agent(procs, 1, relay.port, keys, "recorded-agent-1", "--setpoints-out", str(out / "recorded-agent-1.csv"))
+        for a in range(2, args.areas + 1):
+            agent(procs, a, port, keys, f"recorded-agent-{a}")
+        coord.wait(300)
+        relay.stop.set()
+        relay.join(2)
+        up, down = relay.up, relay.down
+        hello = next(d for d in up if d[3] == 1)
+        result["recorded"] = {"uplink_datagrams": len(up), "downlink_datagrams": len(down), "hello_bytes": len(hello),
+                              "version": hello[2]}
+
+        # 2. replay into a fresh agent
+        fake = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        fake.bind(("127.0.0.1", 0))
+        fake.settimeout(60)
+        csv = out / "replayed-agent-1.csv"
+        proc = agent(procs, 1, fake.getsockname()[1], keys, "replayed-agent-1", "--setpoints-out", str(csv))
+        _, agent_addr = fake.recvfrom(65535)
+        for data in down:
+            fake.sendto(data, agent_addr)
+            time.sleep(0.002)
+        heard = drain(fake, 5.0)
+        exited = proc.poll()
+        if exited is None:
+            proc.terminate()
+            proc.wait(10)
+        fake.close()
+        recorded_csv = (out / "recorded-agent-1.csv").read_text() if (out / "recorded-agent-1.csv").exists() else None
+        result["replay_into_agent"] = {
+            "replayed_datagrams": len(down), "agent_exited_on_replayed_shutdown": exited == 0,
+            "setpoints_written": csv.exists(),
+            "setpoints_identical_to_recorded": csv.exists() and csv.read_text() == recorded_csv,
+            "agent_reply_types": sorted({d[3] for d in heard})}
+
+        # 3. replay into a new coordinator: the whole uplink, then one Hello alone
+        for label, datagrams in (("all_uplink", up), ("one_hello", [hello])):
+            coord, port2 = coordinator(procs, short, keys, out / f"replayed-{label}", f"replayed-{label}-coordinator")
+            attacker = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            attacker.bind(("127.0.0.1", 0))
+            back: list[bytes] = []
+            for data in datagrams:
+                attacker.sendto(data, ("127.0.0.1", port2))
+                back += drain(attacker, 0.002)
+            while coord.poll() is None:
+                back += drain(attacker, 0.2)
+            back += drain(attacker, 0.5)
+            attacker.close()
+            bytes_in, bytes_out = sum(map(len, datagrams)), sum(map(len, back))
+            result[f"replay_into_coordinator_{label}"] = {
+                "datagrams_in": len(datagrams), "bytes_in": bytes_in, "datagrams_out": len(back),
+                "bytes_out": bytes_out, "amplification": bytes_out / bytes_in,
+                "types_out": sorted({d[3] for d in back}),
+                "status": json.loads((out / f"replayed-{label}" / "summary.json").read_text())["status"]}
+
+        # 4. flood
+        header = hello[:4] + bytes(8) + hello[12:14] + bytes(12)  # area 1's Hello header, seq/iteration 0
+        runs: dict[str, list[dict[str, Any]]] = {"clean": [], "flood": []}
+        for rep in range(args.reps):
+            for kind, rate in (("clean", 0.0), ("flood", args.flood_rate)):
+                runs[kind].append(one_run(procs, config, keys, out / f"{kind}-{rep}", args.areas, rate, header,
+                                          f"{kind}-{rep}"))
+        med = {k: statistics.median(r["iterating_wall_s"] for r in v) for k, v in runs.items()}
+        result["flood"] = {"rate_per_s": args.flood_rate, "reps": args.reps, "runs": runs,
+                           "median_iterating_wall_s": med, "slowdown_ratio": med["flood"] / med["clean"],
+                           "all_converged": all(r["converged"] for v in runs.values() for r in v)}
+    finally:
+        procs.close()
+    (out / "adversary.json").write_text(json.dumps(result, indent=2))
+    short_view = {k: v for k, v in result.items() if k != "flood"}
+    print(json.dumps(short_view, indent=2))
+    if "flood" in result:
+        f = result["flood"]
+        print(f"flood {f['rate_per_s']:g}/s: median iterating wall {f['median_iterating_wall_s']}, "
+              f"slowdown x{f['slowdown_ratio']:.2f}, all converged: {f['all_converged']}, "
+              f"sent {[r['flood_sent'] for r in f['runs']['flood']]}")
+
+
+if __name__ == "__main__":
+    main()
