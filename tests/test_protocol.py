@@ -369,6 +369,9 @@ def test_agent_takes_only_challenges_of_its_own_nonce_and_only_when_it_asked():
     agent.on_message(1.0, Broadcast(iteration=0, tau=np.ones(2), lam=np.zeros(2), t1=0.0))
     assert agent.on_message(1.1, Challenge(NONCE_A, b"d" * 16, b"k" * 16)) == []  # in a session: not asked
     assert agent.state == "busy"
+    agent.on_timer(agent.next_deadline())  # silent: says Hello, a Challenge is welcome now ...
+    assert agent.on_message(20.0, Challenge(NONCE_A, b"c" * 16, b"k" * 16)) == []  # ... but not the open one's
+    assert agent.counters["repeated_challenge"] == 1 and agent.sessions == 1
 
 
 def test_agent_gives_up_a_silent_join_and_says_hello_again():

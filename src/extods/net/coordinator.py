@@ -45,6 +45,7 @@ from extods.results.outputs import (
 )
 from extods.results.summary import build_summary
 from extods.results.writer import TraceWriter, write_json, write_setpoints_csv
+from extods.wire.body import HANDSHAKE
 from extods.wire.codec import Codec
 from extods.wire.messages import Hello, Hello2, Shutdown
 
@@ -250,6 +251,9 @@ class LiveCoordinator:
         target = addr if addr is not None else (link.addr if link is not None else None)
         if link is None or target is None:
             self.counters["no_address"] += 1
+            return
+        if type(send.message) not in HANDSHAKE and not self.codec.session_id(send.to):
+            self.counters["no_session"] += 1  # e.g. the final Shutdown to an area that never registered
             return
         try:
             data = self.codec.encode(send.message, to=send.to, iteration=send.iteration)

@@ -171,6 +171,10 @@ class AgentMachine:
         if not self._awaiting_challenge or challenge.nonce_a != self.nonce:
             self.counters["unexpected_challenge"] += 1
             return []
+        if self._challenge is not None and challenge.nonce_c == self._challenge.nonce_c:
+            self.counters["repeated_challenge"] += 1  # the open session's own (a late copy or a replay):
+            return []  # re-opening it would restart our sequence numbers inside the peer's window
+
         self._awaiting_challenge = False
         self._challenge = challenge
         self._hello2_sent = 0

@@ -42,6 +42,7 @@ from extods.protocol.worker import AreaWorker
 from extods.results.outputs import SizeRange, area_sizes, centralized_objective, setpoint_rows
 from extods.results.summary import build_summary
 from extods.results.writer import TraceWriter, write_json, write_setpoints_csv
+from extods.wire.body import HANDSHAKE
 from extods.wire.codec import Codec, Received
 from extods.wire.keys import make_key
 from extods.wire.messages import Hello, Hello2
@@ -153,6 +154,8 @@ class Simulation:
 
     def _transmit(self, src: int, send: Send) -> None:
         ep = self.endpoints[src]
+        if type(send.message) not in HANDSHAKE and not ep.codec.session_id(send.to):
+            return  # no session with that endpoint (an area that never registered): nothing to send in
         data = ep.codec.encode(send.message, to=send.to, iteration=send.iteration)
         ep.sizes.add(len(data))
         area = send.to if src == COORDINATOR else src
