@@ -470,6 +470,22 @@ def test_handshake_passes_without_a_session_and_nothing_else_does() -> None:
     assert coord.drops["wrong_session"] == 2  # a handshake message outside session 0
 
 
+def test_handshake_tag_checks_are_rate_limited_per_sender_when_asked() -> None:
+    coord = Codec(sender_id=0, keys={1: K1, 2: K2}, handshake_rate_per_s=5.0)
+    hello1 = Codec(sender_id=1, keys={1: K1}).encode(padded_hello(1, NA[1], "v"), to=0)
+    hello2 = Codec(sender_id=2, keys={2: K2}).encode(padded_hello(2, NA[2], "v"), to=0)
+    got = [coord.decode(hello1, now=10.0) for _ in range(8)]
+    assert sum(g is not None for g in got) == 5 and coord.drops == Counter({"handshake_rate": 3})
+    assert coord.decode(hello2, now=10.0) is not None  # another sender has its own budget
+    assert coord.decode(hello1, now=10.25) is not None  # a token back after 0.2 s
+    assert coord.decode(hello1) is not None  # without a clock: no limit
+    session = coordinator(handshake_rate_per_s=5.0)  # session datagrams are never limited
+    ag = agent()
+    assert all(session.decode(ag.encode(ClockReply(t1=1.0, t2=2.0, t3=3.0), to=0), now=1.0) for _ in range(20))
+    with pytest.raises(ValueError, match="positive"):
+        Codec(sender_id=0, keys={1: K1}, handshake_rate_per_s=0.0)
+
+
 def test_both_ends_of_a_handshake_open_the_same_session() -> None:
     coord, ag = Codec(sender_id=0, keys={1: K1}), Codec(sender_id=1, keys={1: K1})
     assert ag.decode(coord.encode(ClockProbe(t1=1.0), to=1) if coord.open_session(1, NA[1], NC) else b"") is None

@@ -52,6 +52,7 @@ from extods.wire.messages import Hello, Hello2, Shutdown
 log = logging.getLogger("extods.net.coordinator")
 
 HEARTBEAT_S = 1.0
+HANDSHAKE_RATE_PER_S = 50.0  # Hello/Hello2 tag checks per area and second (an agent sends about 1-3)
 
 RecordsFn = Callable[[list[IterationRecord], list[AreaIterationRecord]], None]
 ProgressFn = Callable[[IterationRecord, CoordinatorMachine], None]
@@ -116,7 +117,7 @@ class LiveCoordinator:
         on_records: RecordsFn | None = None,
     ) -> None:
         self.machine = machine
-        self.codec = Codec(sender_id=0, keys=dict(keys))
+        self.codec = Codec(sender_id=0, keys=dict(keys), handshake_rate_per_s=HANDSHAKE_RATE_PER_S)
         self.impairment = impairment
         self.rng = np.random.default_rng(seed)
         self.links = {a: AreaLink(a, impairment.link(a, "downlink") if impairment else None) for a in machine.areas}
@@ -190,7 +191,8 @@ class LiveCoordinator:
             return
         self.counters["datagrams"] += 1
         try:
-            got = self.codec.decode(data)
+            assert self._loop is not None
+            got = self.codec.decode(data, now=self._loop.time())
             if got is None:
                 if self.codec.drops["old_version"] == 1 and not self.counters["old_version_logged"]:
                     self.counters["old_version_logged"] = 1
@@ -202,7 +204,6 @@ class LiveCoordinator:
                 self.counters["unknown_area"] += 1
                 return
             link.uplink.add(len(data))
-            assert self._loop is not None
             now = self._loop.time()
             if isinstance(got.message, Hello | Hello2):  # link-key tagged: proves nothing about the address
                 self._execute(self.machine.on_handshake(now, got.sender_id, got.message, addr=addr, size=len(data)))

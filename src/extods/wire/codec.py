@@ -60,6 +60,7 @@ DROP_REASONS: tuple[str, ...] = (
     "bad_type",
     "unknown_sender",
     "wrong_session",
+    "handshake_rate",
     "bad_tag",
     "duplicate",
     "stale",
@@ -155,6 +156,7 @@ class Codec:
         keys: Mapping[int, bytes],
         max_datagram: int = DEFAULT_MAX_DATAGRAM,
         replay_window: int = DEFAULT_REPLAY_WINDOW,
+        handshake_rate_per_s: float | None = None,
     ) -> None:
         if not 0 <= sender_id < U16:
             raise ValueError(f"sender_id = {sender_id} is outside 0..{U16 - 1}")
@@ -174,6 +176,13 @@ class Codec:
         self._replay_size = replay_window
         self._sessions: dict[int, _Session] = {}
         self.drops: Counter[str] = Counter()
+        # Handshake datagrams are tagged with the long-lived link key and have no window, so anyone can
+        # send them; with a rate, at most that many per sender and second (burst: one second's worth)
+        # get their tag computed, and a keyless flood of them costs a header parse, not an HMAC.
+        if handshake_rate_per_s is not None and not handshake_rate_per_s > 0:
+            raise ValueError(f"handshake_rate_per_s must be positive, got {handshake_rate_per_s}")
+        self.handshake_rate_per_s = handshake_rate_per_s
+        self._handshake_tokens: dict[int, tuple[float, float]] = {}
 
     # -------------------------------------------------------------------------------- sessions
 
@@ -272,8 +281,21 @@ class Codec:
         self.drops[reason] += 1
         return None
 
-    def decode(self, data: bytes) -> Received | None:
-        """The checked message in ``data``, or None (reason counted in ``drops``). Never raises on input."""
+    def _handshake_allowed(self, sender: int, now: float | None) -> bool:
+        rate = self.handshake_rate_per_s
+        if rate is None or now is None:
+            return True
+        tokens, last = self._handshake_tokens.get(sender, (rate, now))
+        tokens = min(rate, tokens + (now - last) * rate)
+        allowed = tokens >= 1.0
+        self._handshake_tokens[sender] = (tokens - 1.0 if allowed else tokens, now)
+        return allowed
+
+    def decode(self, data: bytes, now: float | None = None) -> Received | None:
+        """The checked message in ``data``, or None (reason counted in ``drops``). Never raises on input.
+
+        ``now`` (the driver's clock) enables the handshake rate limit, if the codec has one.
+        """
         size = len(data)
         if size > self.max_datagram:
             return self._drop("oversize")
@@ -299,6 +321,8 @@ class Codec:
         if cls in HANDSHAKE:
             if session_id != 0:
                 return self._drop("wrong_session")
+            if not self._handshake_allowed(sender, now):
+                return self._drop("handshake_rate")
             key = link_key
         else:
             session = self._sessions.get(sender)
