@@ -164,3 +164,26 @@ def test_header_layout_in_the_doc_matches_the_codec() -> None:
     assert f'`{MAGIC.hex(" ")}` (ASCII "{MAGIC.decode()}")' in doc
     assert f"| 2 | 1 | version | u8 | `{VERSION}` |" in doc
     assert f"bytes 0 .. 26+n-1), first {TAG_SIZE} bytes" in doc
+
+
+def test_payload_tables_list_exactly_the_keys_of_a_real_payload() -> None:
+    import msgpack
+
+    from extods.case import prepare_case
+    from extods.config import load_config
+
+    doc = _doc().split("## 9.", 1)[1].split("\n## ", 1)[0]
+    top, qp_part = doc.split("### 9.2", 1)
+
+    def keys(text: str) -> set[str]:
+        return {k for row in re.findall(r"^\| (`[^|]+`) \|", text, re.MULTILINE) for k in re.findall(r"`(\w+)`", row)}
+
+    case = prepare_case(load_config(Path(__file__).resolve().parents[1] / "configs" / "ieee123_5area.toml"))
+    body = msgpack.unpackb(case.payloads[2], raw=False)
+    assert keys(top.split("### 9.2")[0]) == set(body)
+    assert keys(qp_part.split("### 9.3")[0]) == set(body["qp"])
+    assert body["payload_version"] == 2 and body["qp"]["format"] == 1
+    a = body["qp"]["a_eq"]
+    assert set(a) == {"m", "row", "col", "val"} and set(body["qp"]["soc"]) == {"s", "p", "q"}
+    n = body["qp"]["n"]
+    assert len(body["qp"]["p_diag"]) == 8 * n and len(a["row"]) == len(a["col"]) == len(a["val"]) // 2
