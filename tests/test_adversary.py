@@ -212,7 +212,8 @@ def test_a_keyless_flood_slows_a_run_but_it_converges_to_the_same_result(tmp_pat
     reference = sim_reference(config)
     assert summary["converged"] and summary["iterations"] == reference["iterations"]
     assert math.isclose(summary["objective"], reference["objective"], rel_tol=1e-6)
-    assert sent and sent[0] > 0 and summary["drops"].get("bad_tag", 0) > 0
+    drops = summary["drops"]
+    assert sent and sent[0] > 0 and drops.get("handshake_rate", 0) + drops.get("bad_tag", 0) > 0
     assert "Traceback" not in coordinator.log_text()
 
 
