@@ -10,7 +10,7 @@ from extods.wire.chunks import (
     unpack_payload,
 )
 from extods.wire.codec import COORDINATOR_ID, DROP_REASONS, HELLO_MIN_BYTES, Codec, Received, ReplayWindow, padded_hello
-from extods.wire.keys import KeyFileError, load_key, make_key, make_session_id, save_key
+from extods.wire.keys import KeyFileError, load_key, make_key, save_key
 from extods.wire.messages import (
     Broadcast,
     Challenge,
@@ -59,7 +59,6 @@ __all__ = [
     "load_key",
     "make_key",
     "make_nonce",
-    "make_session_id",
     "pack_payload",
     "padded_hello",
     "save_key",

@@ -19,11 +19,6 @@ def make_key() -> bytes:
     return secrets.token_bytes(KEY_BYTES)
 
 
-def make_session_id() -> int:
-    """A fresh random, non-zero 64-bit session id for one coordinator run."""
-    return secrets.randbits(64) or 1
-
-
 def save_key(path: str | os.PathLike[str], key: bytes) -> None:
     """Write ``key`` to ``path`` as one line of hex, readable by the owner only (mode 0600)."""
     if not isinstance(key, bytes) or len(key) < MIN_KEY_BYTES:
