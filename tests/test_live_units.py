@@ -147,7 +147,7 @@ def test_coordinator_and_agents_on_one_loop_converge_and_apply_setpoints(tmp_pat
         len(v) for v in case.pv_phases.values())
 
 
-def test_agent_stays_quiet_on_junk_and_keeps_saying_hello() -> None:
+def test_agent_stays_quiet_on_junk_and_keeps_saying_hello(caplog: pytest.LogCaptureFixture) -> None:
     from extods.net.agent import LiveAgent
     from extods.wire.codec import Codec
     from extods.wire.keys import make_key
@@ -167,6 +167,9 @@ def test_agent_stays_quiet_on_junk_and_keeps_saying_hello() -> None:
         junk = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         for size in (0, 5, 60, 700):
             junk.sendto(bytes(size), ("127.0.0.1", agent_port))
+        v1 = bytes.fromhex("5844010a") + bytes(40)  # a version 1 header: dropped, counted, logged once
+        for _ in range(3):
+            junk.sendto(v1, ("127.0.0.1", agent_port))
         junk.close()
         await asyncio.sleep(0.2)
         agent.stop()
@@ -178,7 +181,9 @@ def test_agent_stays_quiet_on_junk_and_keeps_saying_hello() -> None:
     peer = Codec(sender_id=0, keys={4: key})
     decoded = [peer.decode(d) for d in datagrams]
     assert len(decoded) >= 4 and all(d is not None and isinstance(d.message, Hello) for d in decoded)
-    assert sum(agent.codec.drops.values()) == 4 and agent.counters["internal_error"] == 0
+    assert sum(agent.codec.drops.values()) == 7 and agent.counters["internal_error"] == 0
+    assert agent.codec.drops["old_version"] == 3
+    assert sum("protocol version 1" in r.getMessage() for r in caplog.records) == 1
 
 
 @pytest.mark.slow
