@@ -221,6 +221,23 @@ def test_sessions_start_at_seq_1_and_a_new_session_is_never_taken_for_a_replay()
     assert not ag.drops
 
 
+def test_sessions_never_read_the_clock(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Nothing in sequence numbering or replay protection depends on a clock, so a coordinator restarted
+    on a host whose clock is behind (or an agent booted without a real-time clock) is never refused."""
+
+    def no_clock() -> float:
+        raise AssertionError("the codec read the clock")
+
+    for name in ("time", "time_ns", "monotonic", "monotonic_ns"):
+        monkeypatch.setattr(time, name, no_clock)
+    coord, ag = Codec(sender_id=0, keys={1: K1}), Codec(sender_id=1, keys={1: K1})
+    assert coord.decode(ag.encode(padded_hello(1, NA[1], "v"), to=0)) is not None
+    coord.open_session(1, NA[1], NC)
+    ag.open_session(0, NA[1], NC)
+    assert ag.decode(coord.encode(ClockProbe(t1=1.0), to=1)) is not None
+    assert coord.decode(ag.encode(ClockReply(t1=1.0, t2=2.0, t3=3.0), to=0)) is not None
+
+
 def test_a_recorded_session_is_useless_in_any_later_session() -> None:
     coord, ag = coordinator(), agent()
     recorded = [coord.encode(ClockProbe(t1=float(i)), to=1) for i in range(5)]
