@@ -60,10 +60,16 @@ def subfeeder(feeder: Feeder, spec: AreaSpec) -> Feeder:
     )
 
 
-def build_payload(feeder: Feeder, spec: AreaSpec, *, rho: float, limits: VoltageLimits) -> bytes:
-    """The msgpack payload of area ``spec.area``'s configuration message."""
+def build_payload(feeder: Feeder, spec: AreaSpec, *, rho: float, limits: VoltageLimits,
+                  pv_phases: Sequence[tuple[str, str]] | None = None) -> bytes:
+    """The msgpack payload of area ``spec.area``'s configuration message.
+
+    ``pv_phases`` pins the PV-phase order of LocalUpdate.pv and FinalSetpoints (default: the feeder's
+    ``pv_phase_order`` of the area's buses); the agent refuses a configuration its model disagrees with.
+    """
     from extods.model.area import shared_local_index  # imports clarabel: only when a payload is built
 
+    pinned = feeder.pv_phase_order(spec.buses) if pv_phases is None else tuple(pv_phases)
     sub = subfeeder(feeder, spec)
     model = build_model(sub, buses=spec.buses, ghost_ties=spec.ghost_ties, root_tie=spec.root_tie)
     qp = standard_qp(model, opf_qp(model, limits), shared_local_index(model, spec.shared_keys))
@@ -78,6 +84,7 @@ def build_payload(feeder: Feeder, spec: AreaSpec, *, rho: float, limits: Voltage
         "rho": float(rho),
         "v_min_pu": limits.v_min_pu,
         "v_max_pu": limits.v_max_pu,
+        "pv_phases": [[pv, ph] for pv, ph in pinned],
         "qp": qp_section(qp),
     }
     return msgpack.packb(body, use_bin_type=True)
@@ -96,6 +103,7 @@ class AreaConfig:
     rho: float
     limits: VoltageLimits
     qp: StandardQP
+    pv_phases: tuple[tuple[str, str], ...] = ()
 
 
 def parse_payload(payload: bytes) -> AreaConfig:
@@ -120,6 +128,7 @@ def parse_payload(payload: bytes) -> AreaConfig:
             rho=float(body["rho"]),
             limits=VoltageLimits(float(body["v_min_pu"]), float(body["v_max_pu"])),
             qp=read_qp_section(body["qp"]),
+            pv_phases=tuple((str(pv), str(ph)) for pv, ph in body["pv_phases"]),
         )
     except (KeyError, TypeError, ValueError) as exc:
         raise ValueError(f"area configuration field {exc} is missing or malformed") from None
@@ -141,6 +150,7 @@ def build_problem(config: AreaConfig):  # -> AreaProblem (imported lazily: clara
         shared_keys=config.shared_keys,
         rho=config.rho,
         limits=config.limits,
+        pv_order=config.pv_phases,
     )
     field = compare_qp(standard_qp(problem.model, problem.base_qp, problem.shared_index), config.qp)
     if field is not None:
