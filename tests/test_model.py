@@ -239,4 +239,45 @@ def test_a_failed_fast_solve_is_retried_with_iterative_refinement():
     problem._solver = Failing()
     again = problem.solve(tau, lam)
     assert again.ok and problem.fallbacks == 1
-    np.testing.assert_allclose(again.gamma, reference.gamma, atol=1e-6)
+    # same problem, refined vs unrefined solve: equal to Clarabel's default tolerances (weak tie flows ~1e-6)
+    np.testing.assert_allclose(again.gamma, reference.gamma, atol=5e-6)
+
+
+def test_area_payload_carries_the_whole_feeders_loss_terms():
+    """An agent holds only its part of the feeder: the loss terms it needs come in the payload, and its
+    model then equals the one built from the whole feeder."""
+    from extods.case import prepare_case
+    from extods.model.lindist import loss_terms
+    from extods.protocol.area_config import build_problem, parse_payload
+
+    case = prepare_case(load_config(DEFAULT))
+    terms = loss_terms(case.feeder)
+    assert max(abs(v[0]) for v in terms.values()) > 0  # the case has losses to carry
+    for a, spec in case.specs.items():
+        config = parse_payload(case.payloads[a])
+        assert config.losses and all(config.losses[k] == pytest.approx(terms[k]) for k in config.losses)
+        remote = build_problem(config)
+        local = AreaProblem(case.feeder, buses=spec.buses, ghost_ties=spec.ghost_ties, root_tie=spec.root_tie,
+                            shared_keys=spec.shared_keys, rho=config.rho, limits=config.limits)
+        assert sorted(remote.model.flows) == sorted(local.model.flows)
+        tau, lam = case.tau0[case.index[a]], np.zeros(len(spec.shared_keys))
+        got, want = remote.solve(tau, lam), local.solve(tau, lam)
+        assert got.ok and want.ok
+        np.testing.assert_allclose(got.gamma, want.gamma, atol=1e-6)
+
+
+def test_ieee34_case_has_work_for_the_opf_and_solves():
+    cfg = load_config(ROOT / "configs" / "ieee34_3area.toml")
+    feeder = cfg.load_case_feeder()
+    assert min(solve_powerflow(feeder, use_pv=False).values()) < cfg.opf.v_min_pu  # the sag at 890
+    result = solve_centralized(feeder, cfg.opf.limits)
+    assert result.ok
+    assert min(result.voltages_pu.values()) >= cfg.opf.v_min_pu - 1e-6
+
+
+def test_a_missing_uncommitted_feeder_names_the_command_that_writes_it(tmp_path):
+    text = (ROOT / "configs" / "ieee9500_20area.toml").read_text(encoding="utf-8")
+    cfg_path = tmp_path / "big.toml"
+    cfg_path.write_text(text.replace('"../feeders/ieee9500.json"', '"nowhere/ieee9500.json"'), encoding="utf-8")
+    with pytest.raises(ConfigError, match=r"no such file; .*`python scripts/import_feeders.py --only ieee9500`"):
+        load_config(cfg_path).load_case_feeder()

@@ -115,6 +115,7 @@ AGENT_TO_COORD = [
     ),
     LocalUpdate(iteration=1, gamma=np.zeros(3), t2=0.0, t3=0.0, t_lo_s=0.0, status="", objective=0.0),
     SetpointsAck(count=2),
+    SetpointsAck(count=2, drops=(("bad_tag", 3), ("duplicate", 1))),
     Shutdown(reason="agent leaving"),
 ]
 
@@ -577,6 +578,10 @@ def test_version_1_datagrams_get_their_own_drop_reason() -> None:
         (MsgType.FINAL_SETPOINTS, msgpack.packb([1, []])),  # int, not bool
         (MsgType.FINAL_SETPOINTS, msgpack.packb([True, [["pv", "a", 1.0]]])),
         (MsgType.SETPOINTS_ACK, msgpack.packb([msgpack.ExtType(5, b"x")])),
+        (MsgType.SETPOINTS_ACK, msgpack.packb([2, []])),  # drop counters: an empty list is left out instead
+        (MsgType.SETPOINTS_ACK, msgpack.packb([2, [["bad_tag", -1]]])),
+        (MsgType.SETPOINTS_ACK, msgpack.packb([2, [["x" * 33, 1]]])),  # a reason longer than 32 characters
+        (MsgType.SETPOINTS_ACK, msgpack.packb([2, [["bad_tag", 1]] * 33])),  # more than 32 reasons
         (MsgType.SHUTDOWN, b"\x91" * 2000 + b"\xc0"),  # deeply nested arrays
     ],
 )

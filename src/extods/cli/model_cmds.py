@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from extods.cli.common import usage_error
+from extods.cli.common import areas_arg, usage_error
 from extods.config import CaseConfig, ConfigError, default_config_for_feeder, load_config
 from extods.feeder.model import Feeder, FeederFormatError, load_feeder
 from extods.results.writer import write_json, write_setpoints_csv, write_voltages_csv
@@ -20,7 +20,8 @@ def case_config(args: argparse.Namespace) -> CaseConfig:
         if getattr(args, "config", None):
             return load_config(args.config)
         if getattr(args, "feeder", None):
-            return default_config_for_feeder(args.feeder, areas=getattr(args, "areas", None) or 5)
+            areas = getattr(args, "areas", None)
+            return default_config_for_feeder(args.feeder, areas=5 if areas is None else areas)
     except ConfigError as exc:
         raise usage_error(str(exc)) from None
     raise usage_error("give --config FILE (or --feeder FILE)")
@@ -89,7 +90,7 @@ def cmd_partition(args: argparse.Namespace) -> int:
 
     cfg = case_config(args)
     feeder = case_feeder(cfg)
-    n = args.areas or cfg.partition.areas
+    n = cfg.partition.areas if args.areas is None else args.areas
     try:
         part = partition_feeder(feeder, n, seed=cfg.partition.seed, assignment=cfg.partition.assignment,
                                      embedding=cfg.partition.embedding)
@@ -110,7 +111,7 @@ def cmd_partition(args: argparse.Namespace) -> int:
 
 # -- validate -------------------------------------------------------------------------------------
 def cmd_validate(args: argparse.Namespace) -> int:
-    from extods.feeder.dss_export import read_setpoints_csv
+    from extods.feeder.dss_export import read_setpoints_csv, ungrounded_delta_buses
     from extods.feeder.dss_solve import dss_solution_of
     from extods.model.lindist import solve_powerflow
 
@@ -127,21 +128,28 @@ def cmd_validate(args: argparse.Namespace) -> int:
     ac = dss_solution_of(feeder, setpoints)
     lin = solve_powerflow(feeder, setpoints)
     lo, hi = cfg.opf.v_min_pu, cfg.opf.v_max_pu
-    common = [n for n in lin if n in ac]
-    outside = sorted((f"{b}.{p}", round(v, 5)) for (b, p), v in ac.items() if not lo - 1e-9 <= v <= hi + 1e-9)
+    # nodes of ungrounded delta systems: their phase-to-ground voltage is set by stray shunts only, so they
+    # are reported apart (docs/feeders.md)
+    floating = ungrounded_delta_buses(feeder)
+    loose = [n for n in lin if n in ac and n[0] in floating]
+    common = [n for n in lin if n in ac and n[0] not in floating]
+    # nodes the model has (a phase only an open switch reaches is dead: 0 V in OpenDSS, no node in the model)
+    outside = sorted((f"{b}.{p}", round(ac[(b, p)], 5)) for b, p in common if not lo - 1e-9 <= ac[(b, p)] <= hi + 1e-9)
     diffs = {n: abs(lin[n] - ac[n]) for n in common}
     worst = max(diffs, key=diffs.__getitem__)
     report = {
         "case": cfg.name,
         "setpoints": str(args.setpoints),
-        "ac_v_min_pu": min(ac.values()),
-        "ac_v_max_pu": max(ac.values()),
+        "ac_v_min_pu": min(ac[n] for n in common),
+        "ac_v_max_pu": max(ac[n] for n in common),
         "nodes": len(ac),
         "nodes_outside_band": [{"node": n, "v_pu": v} for n, v in outside],
         "max_abs_diff_lindist_ac_pu": diffs[worst],
         "mean_abs_diff_lindist_ac_pu": sum(diffs.values()) / len(diffs),
         "worst_node": f"{worst[0]}.{worst[1]}",
         "band_pu": [lo, hi],
+        "ungrounded_delta_nodes": len(loose),
+        "max_abs_diff_ungrounded_delta_pu": max((abs(lin[n] - ac[n]) for n in loose), default=0.0),
     }
     if args.json:
         print(json.dumps(report, indent=2))
@@ -152,6 +160,9 @@ def cmd_validate(args: argparse.Namespace) -> int:
             print(f"  outside: {n} {v:.4f}")
         print(f"  LinDist3Flow vs AC: max {diffs[worst]:.5f} pu at {report['worst_node']},"
               f" mean {report['mean_abs_diff_lindist_ac_pu']:.5f} pu")
+        if loose:
+            print(f"  {len(loose)} nodes on ungrounded delta systems left out (phase to ground undefined):"
+                  f" max difference {report['max_abs_diff_ungrounded_delta_pu']:.5f} pu")
     return 0 if not outside else 1
 
 
@@ -172,7 +183,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("partition", help="split the case's feeder into areas")
     p.add_argument("--config", help="case config (TOML)")
     p.add_argument("--feeder", help="a feeder file, instead of --config")
-    p.add_argument("--areas", type=int, help="number of areas (default: the config's)")
+    p.add_argument("--areas", type=areas_arg, help="number of areas (default: the config's)")
     p.add_argument("--json", action="store_true", help="print the partition as JSON")
     p.set_defaults(func=cmd_partition)
 

@@ -10,16 +10,22 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
+import signal
 import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from extods.cli.common import usage_error
+from extods.cli import signals
+from extods.cli.common import areas_arg, usage_error
 from extods.cli.coordinator import LiveSetup, add_live_args, prepare_live, report, run_live
-from extods.cli.model_cmds import case_config
+from extods.cli.model_cmds import case_config, case_feeder
+from extods.cli.signals import signal_name
+from extods.net.loop import os_reason
 
 AGENT_EXIT_GRACE_S = 5.0
+INTERRUPT_GRACE_S = 1.0  # an interrupted run SIGTERMs its agents and SIGKILLs those still there after this
 
 
 def _plot(out: Path) -> None:
@@ -37,10 +43,16 @@ def _plot(out: Path) -> None:
         print(f"{len(written)} figures -> {Path(written[0]).parent}")
 
 
-async def _watch_agents(node: Any, agents: Any, logs: Path) -> None:
-    """End the run early when an agent process dies with an error (it would never register)."""
+async def _watch_agents(node: Any, agents: Any, logs: Path, parent_pid: int | None = None) -> None:
+    """End the run early when an agent process dies with an error (it would never register), or when the
+    launcher of this run (``--exit-with-parent``) is gone and no parent-death signal came."""
+    from extods.net.launch import parent_alive
+
     while not node.done:
         await asyncio.sleep(0.25)
+        if parent_pid is not None and not parent_alive(parent_pid):
+            node.interrupt("the end of its launcher")
+            return
         failed = agents.failed()
         if failed and not node.done:
             area, rc = failed[0]
@@ -56,20 +68,23 @@ class LocalRun:
     out: Path
 
 
-def run_local(setup: LiveSetup, out: Path, *, quiet: bool = True, label: str = "run") -> LocalRun:
+def run_local(setup: LiveSetup, out: Path, *, quiet: bool = True, label: str = "run",
+              parent_pid: int | None = None) -> LocalRun:
     """Keys in out/keys, the coordinator in this process on 127.0.0.1, one agent process per area.
 
-    Every agent started is stopped before this returns, however the run ends (Ctrl-C included).
+    Every agent started is stopped before this returns, however the run ends: a signal (once
+    ``signals.install`` ran) ends the run in order and summary.json says "interrupted"; the agents are
+    then stopped at once (SIGTERM, SIGKILL after ``INTERRUPT_GRACE_S``). Each agent also exits by itself
+    if this process dies (``--exit-with-parent``).
     """
+    from extods.cli import signals
+    from extods.net.coordinator import interrupted_summary
     from extods.net.keys import key_path, write_area_keys
     from extods.net.launch import LocalAgents, agent_command
+    from extods.results.writer import write_json
 
     areas = sorted(setup.case.payloads)
     key_dir, logs = out / "keys", out / "logs"
-    try:
-        keys = write_area_keys(key_dir, areas, overwrite=True)
-    except OSError as exc:
-        raise usage_error(f"--out {out}: cannot write keys: {exc}") from None
     agents = LocalAgents()
     watchers: list[asyncio.Task[None]] = []  # a reference keeps the task alive
 
@@ -78,39 +93,82 @@ def run_local(setup: LiveSetup, out: Path, *, quiet: bool = True, label: str = "
         if not quiet:
             print(f"extods run: coordinator on udp {host}:{port}; starting {len(areas)} agents (logs in {logs})",
                   flush=True)
-        for a in areas:
-            cmd = agent_command(a, f"{host}:{port}", key_path(key_dir, a), impairment=setup.impairment_path,
-                                setpoints_out=out / "agents" / f"area-{a}-setpoints.csv", seed=setup.seed * 1000 + a,
-                                impairment_origin_wall_s=node.schedule_origin_wall_s if setup.impairment_path else None)
-            agents.start(a, cmd, log_path=logs / f"agent-{a}.log")
-        watchers.append(asyncio.get_running_loop().create_task(_watch_agents(node, agents, logs)))
+        try:
+            for a in areas:
+                cmd = agent_command(a, f"{host}:{port}", key_path(key_dir, a), impairment=setup.impairment_path,
+                                    setpoints_out=out / "agents" / f"area-{a}-setpoints.csv",
+                                    seed=setup.seed * 1000 + a,
+                                    impairment_origin_wall_s=node.schedule_origin_wall_s if setup.impairment_path
+                                    else None)
+                try:
+                    agents.start(a, cmd, log_path=logs / f"agent-{a}.log")
+                except OSError as exc:
+                    node.abort(f"cannot start the agent of area {a}: {os_reason(exc)}")
+                    return
+        finally:
+            if not quiet and agents.children:
+                print("extods run: agent pids: " + ", ".join(f"area {a} pid {c.pid}"
+                                                             for a, c in sorted(agents.children.items())), flush=True)
+        watchers.append(asyncio.get_running_loop().create_task(_watch_agents(node, agents, logs, parent_pid)))
 
     try:
+        try:
+            (out / "summary.json").unlink()  # from an earlier run in this folder
+        except (FileNotFoundError, NotADirectoryError):
+            pass  # none there (or --out is no folder: said below)
+        except OSError as exc:
+            raise usage_error(f"cannot remove the earlier {out / 'summary.json'}: {os_reason(exc)}") from None
+        try:
+            keys = write_area_keys(key_dir, areas, overwrite=True)
+        except OSError as exc:
+            raise usage_error(f"--out {out}: cannot write keys: {os_reason(exc)}") from None
         summary = run_live(setup, keys, host="127.0.0.1", port=0, out=out, quiet=quiet, on_listening=on_listening,
                            label=label)
-        agents.wait_all(AGENT_EXIT_GRACE_S)  # they leave after the coordinator's Shutdown
+        if signals.received() is None:
+            agents.wait_all(AGENT_EXIT_GRACE_S)  # they leave after the coordinator's Shutdown
+    except signals.Interrupted as exc:
+        if out.is_dir() and not (out / "summary.json").exists():  # none of an earlier run: removed above
+            with contextlib.suppress(OSError):  # the interruption is what gets reported
+                write_json(out / "summary.json", interrupted_summary(setup.case, setup.policy,
+                                                                     signal_name(exc.signum), seed=setup.seed))
+        raise
     finally:
-        agents.stop_all()
+        agents.stop_all(grace_s=INTERRUPT_GRACE_S if signals.received() is not None else 3.0)
     return LocalRun(summary, agents, out)
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    if args.exit_with_parent is not None:  # started by a sweep: leave with it, however it ends
+        from extods.net.launch import parent_alive, set_parent_death_signal
+
+        set_parent_death_signal(signal.SIGTERM)  # Linux: SIGTERM when the launcher ends, even by SIGKILL
+        if not parent_alive(args.exit_with_parent):
+            raise usage_error(f"--exit-with-parent {args.exit_with_parent}: that process is gone")
     setup = prepare_live(args)
     out = Path(args.out)
-    result = run_local(setup, out, quiet=args.quiet)
+    result = run_local(setup, out, quiet=args.quiet, parent_pid=args.exit_with_parent)
     code = report(result.summary, out, "extods run")
-    if not args.no_plots:
+    if not args.no_plots and not signals.received():
         _plot(out)
     return code
 
 
 def cmd_keys(args: argparse.Namespace) -> int:
     from extods.net.keys import write_area_keys
+    from extods.wire.body import U16
+
+    max_areas = U16 - 1  # an agent's id is a uint16 of the datagram header; 0 is the coordinator
 
     cfg = case_config(args)
-    n = args.areas or cfg.partition.areas
-    if cfg.partition.assignment and not args.areas:
+    n = cfg.partition.areas if args.areas is None else args.areas
+    if cfg.partition.assignment and args.areas is None:
         n = len(set(cfg.partition.assignment.values()))
+    if n > max_areas:
+        raise usage_error(f"--areas {n}: the protocol allows at most {max_areas} areas (agent ids 1..{max_areas})")
+    feeder = case_feeder(cfg)
+    if n > len(feeder.buses):
+        raise usage_error(f"--areas {n}: the case's feeder {feeder.name} has {len(feeder.buses)} buses, "
+                          f"so at most {len(feeder.buses)} areas")
     try:
         write_area_keys(args.out, range(1, n + 1), overwrite=args.force)
     except FileExistsError as exc:
@@ -126,12 +184,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_live_args(p)
     p.add_argument("--out", required=True, help="result folder (keys, logs and the usual result files)")
     p.add_argument("--no-plots", action="store_true", help="skip the figures at the end")
+    p.add_argument("--exit-with-parent", type=int, metavar="PID",
+                   help="end the run in order (as on SIGTERM) when process PID, its launcher, ends")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("keys", help="generate one link key file per area for a deployment")
     p.add_argument("--config", help="case config (TOML): its number of areas")
     p.add_argument("--feeder", help="a feeder file with the paper's settings, instead of --config")
-    p.add_argument("--areas", type=int, help="number of areas (default: the config's)")
+    p.add_argument("--areas", type=areas_arg, help="number of areas (default: the config's)")
     p.add_argument("--out", required=True, help="folder for area-N.key files (mode 0600)")
     p.add_argument("--force", action="store_true", help="replace existing key files")
     p.set_defaults(func=cmd_keys)

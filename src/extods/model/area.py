@@ -12,7 +12,7 @@ This module is on the agent's import path: numpy, scipy, clarabel and pydantic o
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import clarabel
@@ -20,7 +20,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from extods.feeder.model import Feeder
-from extods.model.lindist import LinDistModel, build_model
+from extods.model.lindist import LinDistModel, LossTerms, Node, build_model
 from extods.model.qp import QPData, VoltageLimits, opf_qp, setpoints_of
 
 SharedKeyTuple = tuple[str, str, str, str]  # (quantity "w" | "P" | "Q", branch, bus, phase)
@@ -118,10 +118,14 @@ class AreaProblem:
         shared_keys: Sequence[object],
         rho: float,
         limits: VoltageLimits | None = None,
+        losses: LossTerms | str | None = "auto",
+        nominal: tuple[Mapping[Node, complex], Mapping[str, complex]] | None = None,
         pv_order: Sequence[tuple[str, str]] | None = None,
     ) -> None:
         self.rho = float(rho)
-        self.model = build_model(feeder, buses=buses, ghost_ties=ghost_ties, root_tie=root_tie)
+        self.model = build_model(
+            feeder, buses=buses, ghost_ties=ghost_ties, root_tie=root_tie, losses=losses, nominal=nominal
+        )
         own = [(ph.pv, ph.phase) for ph in self.model.pv_phases]
         if pv_order is not None and own != [tuple(x) for x in pv_order]:  # by name, not by count
             raise ValueError(f"the configuration pins the PV phases {list(map(list, pv_order))} but the area model "

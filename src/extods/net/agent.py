@@ -19,6 +19,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import concurrent.futures
+import contextlib
 import csv
 import logging
 import math
@@ -26,7 +27,7 @@ import os
 import socket
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -39,13 +40,15 @@ from extods.net.timer import DeadlineTimer
 from extods.protocol.agent import COORDINATOR, AgentMachine
 from extods.protocol.events import Action, ApplySetpoints, BuildArea, OpenSession, Send, StartSolve, Stop
 from extods.protocol.worker import AreaWorker, SolveOutput
+from extods.wire.body import MAX_DROP_REASONS
 from extods.wire.codec import Codec
-from extods.wire.messages import Hello
+from extods.wire.messages import Hello, SetpointsAck
 from extods.wire.session import make_nonce
 
 log = logging.getLogger("extods.net.agent")
 
 HOOK_TIMEOUT_S = 60.0  # how long an exiting agent waits for the setpoint hook to finish
+NO_ANSWER_LOG_S = 60.0  # an agent that hears nothing says so after this long, then as often again
 RESOLVE_EVERY_S = 30.0  # while saying Hello, look the coordinator's name up again at most this often
 
 SetpointHook = Callable[[int, ApplySetpoints], None]
@@ -73,14 +76,19 @@ class CsvSetpointHook:
         for pv, phase, p_kw, q_kvar in action.setpoints:
             self.log(f"  {pv}.{phase}: p = {p_kw:.3f} kW, q = {q_kvar:.3f} kvar")
         if self.path is not None:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
             tmp = self.path.with_suffix(self.path.suffix + ".tmp")
-            with open(tmp, "w", newline="", encoding="utf-8") as f:
-                w = csv.writer(f)
-                w.writerow(("pv", "phase", "p_kw", "q_kvar", "converged"))
-                for pv, phase, p_kw, q_kvar in action.setpoints:
-                    w.writerow((pv, phase, f"{p_kw:.6f}", f"{q_kvar:.6f}", int(action.converged)))
-            os.replace(tmp, self.path)
+            try:
+                self.path.parent.mkdir(parents=True, exist_ok=True)
+                with open(tmp, "w", newline="", encoding="utf-8") as f:
+                    w = csv.writer(f)
+                    w.writerow(("pv", "phase", "p_kw", "q_kvar", "converged"))
+                    for pv, phase, p_kw, q_kvar in action.setpoints:
+                        w.writerow((pv, phase, f"{p_kw:.6f}", f"{q_kvar:.6f}", int(action.converged)))
+                os.replace(tmp, self.path)
+            except OSError as exc:  # no .tmp left behind; the message names the file
+                with contextlib.suppress(OSError):
+                    tmp.unlink()
+                raise OSError(exc.errno, f"cannot write {self.path}: {exc.strerror or exc}") from None
 
 
 @dataclass(frozen=True)
@@ -171,6 +179,7 @@ class LiveAgent:
         stay: bool = False,
         hello_interval_s: float = 1.0,
         silence_s: float = 10.0,
+        no_answer_log_s: float = NO_ANSWER_LOG_S,
         log_fn: LogFn = _print,
         schedule_origin_wall_s: float | None = None,
     ) -> None:
@@ -185,6 +194,7 @@ class LiveAgent:
         self.stay = stay
         self.hello_interval_s = hello_interval_s
         self.silence_s = silence_s
+        self.no_answer_log_s = no_answer_log_s
         self.log = log_fn
         self.codec = Codec(sender_id=area, keys={area: key})
         self.uplink: LinkModel | None = impairment.link(area, "uplink") if impairment else None
@@ -211,13 +221,21 @@ class LiveAgent:
         self._hooks: set[asyncio.Future[None]] = set()
         self._resolved_at = 0.0
         self._resolving: asyncio.Task[None] | None = None
+        self._unanswered_since: float | None = None  # loop time of the first Hello since the last answer
+        self._unanswered_hellos = 0
+        self._no_answer_logged_at: float | None = None
 
     # -- lifecycle -------------------------------------------------------------------------------
     async def run(self) -> str:
         """Register, serve runs, return the reason the agent stopped ("shutdown: <reason>" or "stopped")."""
         loop = asyncio.get_running_loop()
         self._loop = loop
-        self._addr = await resolve_udp(*self.coordinator)
+        host, port = self.coordinator
+        try:
+            self._addr = await resolve_udp(host, port)
+        except OSError as exc:
+            raise OSError(exc.errno, f"cannot resolve the coordinator's address {host}:{port}: "
+                                     f"{exc.strerror or exc}") from None
         self._resolved_at = loop.time()
         family = socket.AF_INET6 if len(self._addr) == 4 else socket.AF_INET
         start_s = loop.time()
@@ -229,9 +247,12 @@ class LiveAgent:
         self._sender = ImpairedSender(loop, start_s=start_s, rng=self.rng)
         self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"extods-area{self.area}")
         try:
-            transport, _ = await loop.create_datagram_endpoint(lambda: _Endpoint(self), family=family,
-                                                               local_addr=("::" if family == socket.AF_INET6
-                                                                           else "0.0.0.0", 0))
+            try:
+                transport, _ = await loop.create_datagram_endpoint(lambda: _Endpoint(self), family=family,
+                                                                   local_addr=("::" if family == socket.AF_INET6
+                                                                               else "0.0.0.0", 0))
+            except OSError as exc:
+                raise OSError(exc.errno, f"cannot open a UDP socket: {exc.strerror or exc}") from None
             self._transport = transport
             self._sender.attach(transport)
             self._timer = DeadlineTimer(loop, self._on_timer)
@@ -292,6 +313,8 @@ class LiveAgent:
                                 "version 2 (update the coordinator); further ones are only counted", self.area,
                                 *addr[:2])
                 return
+            self._unanswered_since = None  # an authenticated answer: key and address are right
+            self._no_answer_logged_at = None
             self._call(lambda m, now: m.on_message(now, got.message))
         except Exception as exc:  # a bug must not kill the receive path
             note_receive_error(self.counters, log, addr, exc)
@@ -331,19 +354,47 @@ class LiveAgent:
                 self._stopped(action.reason)
                 return
 
+    def drop_counts(self) -> tuple[tuple[str, int], ...]:
+        """This agent's codec drop counters, non-zero ones, at most MAX_DROP_REASONS (the largest)."""
+        counts = sorted(((str(r), int(n)) for r, n in self.codec.drops.items() if n), key=lambda rn: (-rn[1], rn[0]))
+        return tuple(sorted(counts[:MAX_DROP_REASONS]))
+
     def _send(self, send: Send) -> None:
+        message = send.message
+        if isinstance(message, SetpointsAck):  # the coordinator reports the agents' drops in summary.json
+            message = replace(message, drops=self.drop_counts())
         try:
-            data = self.codec.encode(send.message, to=COORDINATOR, iteration=send.iteration)
+            data = self.codec.encode(message, to=COORDINATOR, iteration=send.iteration)
         except ValueError:
             self.counters["encode_error"] += 1
             log.warning("cannot encode %s", type(send.message).__name__, exc_info=log.isEnabledFor(logging.DEBUG))
             return
         assert self._sender is not None and self._addr is not None and self._loop is not None
         self._sender.send(data, self._addr, self.uplink)
+        if isinstance(message, Hello):
+            self._note_hello(self._loop.time())
         if isinstance(send.message, Hello) and self._resolving is None and (
                 self._loop.time() - self._resolved_at > RESOLVE_EVERY_S):
             # looking for a coordinator: its name may point elsewhere by now (a moved server, new DHCP lease)
             self._resolving = self._loop.create_task(self._refresh_address())
+
+    def _note_hello(self, now: float) -> None:
+        """Count Hellos without an answer; after ``no_answer_log_s`` of them say so, then as often again."""
+        if self._unanswered_since is None:
+            self._unanswered_since = now
+            self._unanswered_hellos = 0
+        self._unanswered_hellos += 1
+        waited = now - self._unanswered_since
+        if waited < self.no_answer_log_s:
+            return
+        if self._no_answer_logged_at is not None and now - self._no_answer_logged_at < self.no_answer_log_s:
+            return
+        self._no_answer_logged_at = now
+        self.counters["no_answer_logged"] += 1
+        host, port = self.coordinator
+        where = f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
+        self.log(f"area {self.area}: no answer from {where} after {waited:.0f} s (wrong key or address?); "
+                 f"{self._unanswered_hellos} Hellos sent")
 
     async def _refresh_address(self) -> None:
         assert self._loop is not None

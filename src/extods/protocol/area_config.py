@@ -57,6 +57,7 @@ def subfeeder(feeder: Feeder, spec: AreaSpec) -> Feeder:
         loads=[x for x in feeder.loads if x.bus in owned],
         capacitors=[x for x in feeder.capacitors if x.bus in owned],
         pvs=[x for x in feeder.pvs if x.bus in owned],
+        reactors=[x for x in feeder.reactors if x.bus in owned],
     )
 
 
@@ -64,19 +65,30 @@ def build_payload(feeder: Feeder, spec: AreaSpec, *, rho: float, limits: Voltage
                   pv_phases: Sequence[tuple[str, str]] | None = None) -> bytes:
     """The msgpack payload of area ``spec.area``'s configuration message.
 
+    ``losses`` carries the whole feeder's base-case loss terms of the area's branches (the agent holds
+    only its part of the feeder and could not compute them): ``[branch, phase, p, q, dv2]`` rows in pu.
     ``pv_phases`` pins the PV-phase order of LocalUpdate.pv and FinalSetpoints (default: the feeder's
     ``pv_phase_order`` of the area's buses); the agent refuses a configuration its model disagrees with.
     """
     from extods.model.area import shared_local_index  # imports clarabel: only when a payload is built
+    from extods.model.lindist import loss_terms, nominal_phasors
 
     pinned = feeder.pv_phase_order(spec.buses) if pv_phases is None else tuple(pv_phases)
     sub = subfeeder(feeder, spec)
-    model = build_model(sub, buses=spec.buses, ghost_ties=spec.ghost_ties, root_tie=spec.root_tie)
-    qp = standard_qp(model, opf_qp(model, limits), shared_local_index(model, spec.shared_keys))
+    names = {b.name for b in sub.branches}
+    losses = [[br, ph, v[0].real, v[0].imag, v[1]] for (br, ph), v in loss_terms(feeder).items() if br in names]
+    phasors, shifts = nominal_phasors(feeder)
+    sub_nodes = {(b.name, p) for b in sub.buses for p in b.phases}
+    extra: dict[str, Any] = {}
+    if any(b.coupling is not None for b in feeder.branches):
+        # only a feeder with coupled transformers has angles an area's part cannot work out on its own
+        extra["phasors"] = [[bus, ph, v.real, v.imag] for (bus, ph), v in phasors.items() if (bus, ph) in sub_nodes]
+        extra["neutral_shifts"] = [[br, v.real, v.imag] for br, v in shifts.items() if br in names]
     body: dict[str, Any] = {
         "payload_version": PAYLOAD_VERSION,
         "area": spec.area,
         "feeder": sub.model_dump(mode="json"),
+        "losses": losses,
         "buses": list(spec.buses),
         "ghost_ties": list(spec.ghost_ties),
         "root_tie": spec.root_tie,
@@ -85,9 +97,26 @@ def build_payload(feeder: Feeder, spec: AreaSpec, *, rho: float, limits: Voltage
         "v_min_pu": limits.v_min_pu,
         "v_max_pu": limits.v_max_pu,
         "pv_phases": [[pv, ph] for pv, ph in pinned],
-        "qp": qp_section(qp),
+        **extra,
     }
+    # the QP exactly as the agent will build it: from the same fields, read back the way it reads them
+    losses_in, nominal_in = _losses_and_nominal(body)
+    model = build_model(sub, buses=spec.buses, ghost_ties=spec.ghost_ties, root_tie=spec.root_tie,
+                        losses=losses_in, nominal=nominal_in)
+    body["qp"] = qp_section(standard_qp(model, opf_qp(model, limits), shared_local_index(model, spec.shared_keys)))
     return msgpack.packb(body, use_bin_type=True)
+
+
+def _losses_and_nominal(body: dict[str, Any]) -> tuple[dict, tuple[dict, dict] | None]:
+    """The ``losses`` and ``nominal`` model inputs of a payload body (the agent's reading of them)."""
+    losses = {
+        (str(br), str(ph)): (complex(float(p), float(q)), float(d)) for br, ph, p, q, d in body.get("losses", [])
+    }
+    nominal = None if "phasors" not in body else (
+        {(str(bus), str(ph)): complex(float(re), float(im)) for bus, ph, re, im in body["phasors"]},
+        {str(br): complex(float(re), float(im)) for br, re, im in body.get("neutral_shifts", [])},
+    )
+    return losses, nominal
 
 
 @dataclass(frozen=True)
@@ -103,6 +132,9 @@ class AreaConfig:
     rho: float
     limits: VoltageLimits
     qp: StandardQP
+    losses: dict[tuple[str, str], tuple[complex, float]] | None = None
+    #: the whole feeder's nominal phasors of the area's nodes and the neutral shifts of its floating branches
+    nominal: tuple[dict[tuple[str, str], complex], dict[str, complex]] | None = None
     pv_phases: tuple[tuple[str, str], ...] = ()
 
 
@@ -118,6 +150,7 @@ def parse_payload(payload: bytes) -> AreaConfig:
         raise ValueError(f"area configuration payload_version {body.get('payload_version')!r} is not {PAYLOAD_VERSION}")
     try:
         keys: Sequence[Sequence[str]] = body["shared_keys"]
+        losses, nominal = _losses_and_nominal(body)
         return AreaConfig(
             area=int(body["area"]),
             feeder=Feeder.model_validate(body["feeder"]),
@@ -128,6 +161,8 @@ def parse_payload(payload: bytes) -> AreaConfig:
             rho=float(body["rho"]),
             limits=VoltageLimits(float(body["v_min_pu"]), float(body["v_max_pu"])),
             qp=read_qp_section(body["qp"]),
+            losses=losses,
+            nominal=nominal,
             pv_phases=tuple((str(pv), str(ph)) for pv, ph in body["pv_phases"]),
         )
     except (KeyError, TypeError, ValueError) as exc:
@@ -150,6 +185,8 @@ def build_problem(config: AreaConfig):  # -> AreaProblem (imported lazily: clara
         shared_keys=config.shared_keys,
         rho=config.rho,
         limits=config.limits,
+        losses=config.losses,
+        nominal=config.nominal,
         pv_order=config.pv_phases,
     )
     field = compare_qp(standard_qp(problem.model, problem.base_qp, problem.shared_index), config.qp)
