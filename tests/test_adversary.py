@@ -1,34 +1,457 @@
-"""Attackers with real processes on loopback.
+"""Attackers with real processes on loopback: every process is real (``extods-coordinator`` and
+``extods-agent``), every datagram goes over UDP on 127.0.0.1, and every wait has a bound.
 
-Every process is real (``extods-coordinator`` and ``extods-agent``), every datagram goes over UDP on
-127.0.0.1, and every wait has a bound.
+First part: protocol version 2 (session-bound handshake): datagrams recorded by a small UDP relay
+inside the test and replayed, Hellos replayed for amplification, a keyless flood, an agent written
+from docs/protocol.md alone. Then the insider tests (a valid key, lying values).
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import math
+import re
+import select
+import socket
 import sys
+import threading
+import time
 import tomllib
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 from extods.net.launch import ChildProcess, agent_command, spawn
+from extods.wire.body import MsgType
+from extods.wire.codec import HEADER, MAGIC, VERSION, Codec
+from extods.wire.keys import load_key
+from extods.wire.messages import Challenge, Hello
 from test_live import (
     AREAS,
     RUN_TIMEOUT_S,
     Live,
+    count_rows,
     dump_toml,
     live,
     sim_reference,
     summary_of,
+    wait_for,
     write_case,
 )
 
 pytestmark = pytest.mark.slow
 __all__ = ["live"]  # the fixture, shared with test_live.py
+
+
+class RecordingRelay:
+    """A loopback UDP relay between one agent and the coordinator that records both directions."""
+
+    def __init__(self, coordinator_port: int) -> None:
+        self.target = ("127.0.0.1", coordinator_port)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.port = self.sock.getsockname()[1]
+        self.agent_addr: tuple[str, int] | None = None
+        self.uplink: list[bytes] = []  # agent -> coordinator, in arrival order
+        self.downlink: list[bytes] = []  # coordinator -> agent
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._pump, daemon=True)
+        self._thread.start()
+
+    def _pump(self) -> None:
+        while not self._stop.is_set():
+            ready, _, _ = select.select([self.sock], [], [], 0.05)
+            if not ready:
+                continue
+            data, addr = self.sock.recvfrom(65535)
+            if addr == self.target:
+                self.downlink.append(data)
+                if self.agent_addr is not None:
+                    self.sock.sendto(data, self.agent_addr)
+            else:
+                self.agent_addr = addr
+                self.uplink.append(data)
+                self.sock.sendto(data, self.target)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(2)
+        self.sock.close()
+
+
+def _drain(sock: socket.socket, seconds: float) -> list[bytes]:
+    """Everything that arrives on ``sock`` within ``seconds``."""
+    got: list[bytes] = []
+    deadline = time.monotonic() + seconds
+    while (left := deadline - time.monotonic()) > 0:
+        ready, _, _ = select.select([sock], [], [], left)
+        if ready:
+            got.append(sock.recvfrom(65535)[0])
+    return got
+
+
+def _msg_type(datagram: bytes) -> int:
+    return datagram[3]
+
+
+def _record_a_run(tmp_path: Path, live: Live, config: Path) -> tuple[RecordingRelay, Path]:
+    """A complete wait-all run with agent 1 behind a recording relay; returns the relay and the agent's CSV."""
+    out = tmp_path / "recorded"
+    coordinator, port = live.coordinator(config, out, "--policy", "wait-all", name="coordinator-recorded")
+    relay = RecordingRelay(port)
+    csv = tmp_path / "agent1-recorded.csv"
+    live.agent(1, relay.port, "--setpoints-out", str(csv), tag="-recorded")
+    for a in range(2, AREAS + 1):
+        live.agent(a, port, tag="-recorded")
+    assert coordinator.wait(RUN_TIMEOUT_S) == 0, coordinator.log_text()
+    relay.close()
+    assert summary_of(out)["converged"] and csv.exists()
+    return relay, csv
+
+
+def test_a_recorded_run_replayed_into_a_new_coordinator_and_a_fresh_agent_is_refused(
+        tmp_path: Path, live: Live) -> None:
+    config = write_case(tmp_path)
+    live.make_keys(config)
+    key1 = load_key(live.keys / "area-1.key")
+    relay, _ = _record_a_run(tmp_path, live, config)
+    up, down = relay.uplink, relay.downlink
+    hellos = [d for d in up if _msg_type(d) == MsgType.HELLO]
+    assert hellos and any(_msg_type(d) == MsgType.LOCAL_UPDATE for d in up)
+    assert any(_msg_type(d) == MsgType.SHUTDOWN for d in down)
+
+    # -- into a new coordinator (same keys): only Challenges come back, none larger than its Hello
+    config2 = write_case(tmp_path, register_timeout_s=4.0, name="replay.toml")
+    out2 = tmp_path / "replayed-coordinator"
+    coordinator2, port2 = live.coordinator(config2, out2, "--policy", "wait-all", name="coordinator-replayed")
+    attacker = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    attacker.bind(("127.0.0.1", 0))
+    replies: list[bytes] = []
+    for data in up:
+        attacker.sendto(data, ("127.0.0.1", port2))
+        replies += _drain(attacker, 0.002)
+    for _ in range(100):  # one Hello many times: the amplifier test
+        attacker.sendto(hellos[0], ("127.0.0.1", port2))
+    replies += _drain(attacker, 1.0)
+    assert coordinator2.wait(RUN_TIMEOUT_S) == 1, coordinator2.log_text()
+    attacker.close()
+    decoder = Codec(sender_id=1, keys={1: key1})
+    decoded = [decoder.decode(r) for r in replies]
+    assert all(d is not None and isinstance(d.message, Challenge) for d in decoded), [type(d) for d in decoded]
+    assert all(len(r) <= min(len(h) for h in hellos) for r in replies)
+    hello_count = len(hellos) + 100
+    assert len(replies) <= hello_count
+    assert sum(map(len, replies)) <= len(hellos[0]) * hello_count  # bytes out <= bytes of the Hellos in
+    summary2 = summary_of(out2)
+    assert summary2["status"] == "registration_timeout" and summary2["iterations"] == 0
+    assert summary2["agents"]["1"] is None  # no session, so no address for area 1
+    counters = summary2["coordinator_counters"]
+    assert counters.get("bad_cookie", 0) >= 1 and counters.get("challenge_rate_limited", 0) > 0
+    session_datagrams = sum(1 for d in up if _msg_type(d) not in (MsgType.HELLO, MsgType.HELLO2))
+    assert summary2["drops"].get("wrong_session", 0) == session_datagrams
+
+    # -- into a freshly started agent (same key): it takes nothing and keeps saying Hello
+    fake = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    fake.bind(("127.0.0.1", 0))
+    fake.settimeout(30.0)
+    csv = tmp_path / "agent1-replayed.csv"
+    agent = live.agent(1, fake.getsockname()[1], "--setpoints-out", str(csv), tag="-replayed")
+    first, agent_addr = fake.recvfrom(65535)
+    for data in down:
+        fake.sendto(data, agent_addr)
+        time.sleep(0.001)
+    heard = [first, *_drain(fake, 2.0)]
+    fake.close()
+    assert agent.poll() is None, "the agent must not take the recorded Shutdown: " + agent.log_text()
+    peer = Codec(sender_id=0, keys={1: key1})
+    sent = [peer.decode(d) for d in heard]
+    assert sent and all(s is not None and isinstance(s.message, Hello) for s in sent)  # no Hello2, ack, update
+    assert len({s.message.nonce for s in sent}) == 1  # one registration attempt, a fresh nonce
+    assert not any(s.message.nonce == peer.decode(hellos[0]).message.nonce for s in sent)  # type: ignore[union-attr]
+    agent.stop(grace_s=2.0)
+    log = agent.log_text()
+    assert not csv.exists() and "registered with" not in log and "final setpoints" not in log
+    assert "Traceback" not in log
+
+
+def _flood(port: int, stop: threading.Event, rate_per_s: float, max_datagrams: int, max_s: float,
+           sent: list[int]) -> None:
+    """Keyless datagrams shaped as area 1's Hello (each costs the coordinator an HMAC) at ``rate_per_s``."""
+    rng = np.random.default_rng(1)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    header = HEADER.pack(MAGIC, VERSION, MsgType.HELLO, 0, 1, 0, 0)
+    junk = [header + rng.bytes(102) for _ in range(256)]
+    start = time.monotonic()
+    n = 0
+    while not stop.is_set() and n < max_datagrams and (now := time.monotonic()) - start < max_s:
+        due = int((now - start) * rate_per_s)
+        while n < min(due, max_datagrams):
+            with contextlib.suppress(OSError):
+                sock.sendto(junk[n % 256], ("127.0.0.1", port))
+            n += 1
+        time.sleep(0.001)
+    sent.append(n)
+    sock.close()
+
+
+def test_a_keyless_flood_slows_a_run_but_it_converges_to_the_same_result(tmp_path: Path, live: Live) -> None:
+    config = write_case(tmp_path)
+    live.make_keys(config)
+    out = tmp_path / "flooded"
+    coordinator, port = live.coordinator(config, out, "--policy", "wait-all")
+    stop, sent = threading.Event(), []
+    flood = threading.Thread(target=_flood, args=(port, stop, 20_000.0, 200_000, 20.0, sent), daemon=True)
+    for a in range(1, AREAS + 1):
+        live.agent(a, port)
+    wait_for(lambda: count_rows(out / "iterations.csv") >= 1, 90, "the first iteration", children=live.children)
+    flood.start()
+    try:
+        assert coordinator.wait(RUN_TIMEOUT_S) == 0, coordinator.log_text()
+    finally:
+        stop.set()
+        flood.join(5)
+    summary = summary_of(out)
+    reference = sim_reference(config)
+    assert summary["converged"] and summary["iterations"] == reference["iterations"]
+    assert math.isclose(summary["objective"], reference["objective"], rel_tol=1e-6)
+    drops = summary["drops"]
+    assert sent and sent[0] > 0 and drops.get("handshake_rate", 0) + drops.get("bad_tag", 0) > 0
+    assert "Traceback" not in coordinator.log_text()
+
+
+# -- an agent written from docs/protocol.md alone ------------------------------------------------
+# msgpack, numpy, clarabel (whose Python API takes scipy sparse matrices), hashlib/hmac and the standard
+# library; no extods import (it checks that before it exits). It solves the QP of the payload's qp map.
+MINIMAL_AGENT = r'''"""A minimal extods agent written from docs/protocol.md alone: msgpack, numpy, clarabel
+(with the scipy sparse matrices its Python API takes), hashlib/hmac and the standard library.
+Usage: AREA KEYFILE HOST:PORT"""
+
+import hashlib
+import hmac
+import secrets
+import select
+import socket
+import struct
+import sys
+import time
+
+import clarabel
+import msgpack
+import numpy as np
+import scipy.sparse as sp
+
+HEADER = struct.Struct("!2sBBQHQI")
+HELLO, CHUNK, ACK, PROBE, REPLY, BCAST, UPDATE, FINAL, FACK, SHUTDOWN, CHALLENGE, HELLO2 = (
+    1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12)
+
+
+def mac(key, data):
+    return hmac.new(key, data, hashlib.sha256).digest()[:16]
+
+
+def hkdf(ikm, salt, info, length):
+    prk = hmac.new(salt, ikm, hashlib.sha256).digest()
+    okm, block, i = b"", b"", 1
+    while len(okm) < length:
+        block = hmac.new(prk, block + info + bytes([i]), hashlib.sha256).digest()
+        okm += block
+        i += 1
+    return okm[:length]
+
+
+def f8(values):
+    return np.asarray(values, dtype="<f8").tobytes()
+
+
+def arr(data, dtype):
+    return np.frombuffer(data, dtype=dtype).astype(np.float64 if dtype == "<f8" else np.int64)
+
+
+class QP:
+    """The payload's qp map with the ADMM terms of docs/protocol.md section 9.3."""
+
+    def __init__(self, qp, rho):
+        n = qp["n"]
+        self.rho = rho
+        self.p_diag, self.q0, self.const = arr(qp["p_diag"], "<f8"), arr(qp["q0"], "<f8"), qp["const"]
+        a = qp["a_eq"]
+        a_eq = sp.csr_matrix((arr(a["val"], "<f8"), (arr(a["row"], "<u4"), arr(a["col"], "<u4"))), shape=(a["m"], n))
+        lb, ub = arr(qp["lb"], "<f8"), arr(qp["ub"], "<f8")
+        s, cp, cq = arr(qp["soc"]["s"], "<f8"), arr(qp["soc"]["p"], "<u4"), arr(qp["soc"]["q"], "<u4")
+        self.shared = arr(qp["shared"], "<u4")
+        self.cp, self.cq, self.s_base_kw = cp, cq, qp["s_base_kw"]
+        eye = sp.identity(n, format="csr")
+        fl, fu = np.flatnonzero(np.isfinite(lb)), np.flatnonzero(np.isfinite(ub))
+        rows = [a_eq, -eye[fl], eye[fu]]
+        b = [arr(qp["b_eq"], "<f8"), -lb[fl], ub[fu]]
+        cones = [clarabel.ZeroConeT(a_eq.shape[0]), clarabel.NonnegativeConeT(len(fl) + len(fu))]
+        for j in range(len(s)):
+            rows.append(sp.csr_matrix(([-1.0, -1.0], ([1, 2], [cp[j], cq[j]])), shape=(3, n)))
+            b.append(np.array([s[j], 0.0, 0.0]))
+            cones.append(clarabel.SecondOrderConeT(3))
+        self.a, self.b, self.cones = sp.vstack(rows, format="csc"), np.concatenate(b), cones
+        p = self.p_diag.copy()
+        p[self.shared] += rho
+        self.p = sp.diags(p, format="csc")
+
+    def solve(self, tau, lam):
+        q = self.q0.copy()
+        q[self.shared] += lam - self.rho * tau
+        settings = clarabel.DefaultSettings()
+        settings.verbose = False
+        start = time.perf_counter()
+        sol = clarabel.DefaultSolver(self.p, q, self.a, self.b, self.cones, settings).solve()
+        t_lo = time.perf_counter() - start
+        status = str(sol.status)
+        x = np.asarray(sol.x)
+        if status not in ("Solved", "AlmostSolved"):
+            return tau, float("nan"), status, t_lo, np.zeros(0)
+        objective = float(0.5 * np.sum(self.p_diag * x * x) + self.q0 @ x + self.const)
+        pv = np.concatenate([x[self.cp], x[self.cq]]) * self.s_base_kw
+        return x[self.shared], objective, status, t_lo, pv
+
+
+class Agent:
+    def __init__(self, area, key, coordinator):
+        self.area, self.key, self.coordinator = area, key, coordinator
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.nonce_a = secrets.token_bytes(16)
+        self.challenge = None
+        self.session = None  # (session_id, up key, down key)
+        self.seq = 0
+        self.seen, self.top = set(), 0
+        self.heard = False
+        self.chunks, self.config_id, self.count, self.qp = {}, None, None, None
+        self.newest, self.last_update = -1, None
+
+    def handshake(self, msg_type, body):
+        data = HEADER.pack(b"XD", 2, msg_type, 0, self.area, 0, 0) + msgpack.packb(body, use_bin_type=True)
+        self.sock.sendto(data + mac(self.key, data), self.coordinator)
+
+    def hello(self):
+        body = [self.area, self.nonce_a, "minimal-agent 1", b""]
+        size = 26 + len(msgpack.packb(body, use_bin_type=True)) + 16
+        body[3] = bytes(max(0, 128 - size))
+        self.handshake(HELLO, body)
+
+    def send(self, msg_type, body, iteration=0):
+        self.seq += 1
+        sid, up, _ = self.session
+        data = HEADER.pack(b"XD", 2, msg_type, sid, self.area, self.seq, iteration)
+        data += msgpack.packb(body, use_bin_type=True)
+        self.sock.sendto(data + mac(up, data), self.coordinator)
+
+    def on_datagram(self, data):
+        if len(data) < 43:
+            return
+        magic, version, msg_type, sid, sender, seq, iteration = HEADER.unpack_from(data)
+        if magic != b"XD" or version != 2 or sender != 0:
+            return
+        signed, tag = data[:-16], data[-16:]
+        if msg_type == CHALLENGE:
+            if sid != 0 or not hmac.compare_digest(mac(self.key, signed), tag) or self.heard:
+                return
+            nonce_a, nonce_c, cookie = msgpack.unpackb(signed[26:], raw=False)
+            if nonce_a != self.nonce_a:
+                return
+            info = b"extods v2" + struct.pack("!H", self.area)
+            okm = hkdf(self.key, nonce_a + nonce_c, info, 72)
+            self.session = (struct.unpack("!Q", okm[64:72])[0] or 1, okm[0:32], okm[32:64])
+            self.seq, self.seen, self.top = 0, set(), 0
+            self.challenge = [nonce_a, nonce_c, cookie]
+            self.handshake(HELLO2, self.challenge)
+            return
+        if self.session is None or sid != self.session[0] or not hmac.compare_digest(mac(self.session[2], signed), tag):
+            return
+        if seq in self.seen or (self.top - seq) >= 1024:
+            return
+        self.seen.add(seq)
+        self.top = max(self.top, seq)
+        self.heard = True
+        body = msgpack.unpackb(signed[26:], raw=False)
+        if msg_type == CHUNK:
+            config_id, index, count, chunk = body
+            if config_id != self.config_id:
+                self.config_id, self.count, self.chunks, self.qp = config_id, count, {}, None
+            self.chunks[index] = chunk
+            if len(self.chunks) == self.count and self.qp is None:
+                payload = msgpack.unpackb(b"".join(self.chunks[i] for i in range(self.count)), raw=False)
+                self.qp = QP(payload["qp"], payload["rho"])
+                k = len(self.qp.shared)
+                assert self.qp.solve(np.zeros(k), np.zeros(k))[2] == "Solved"
+            self.send(ACK, [config_id, sorted(self.chunks), self.qp is not None])
+        elif msg_type == PROBE:
+            now = time.time()
+            self.send(REPLY, [body[0], now, now])
+        elif msg_type == BCAST:
+            t2 = time.time()
+            if iteration == self.newest and self.last_update is not None:
+                self.send(UPDATE, self.last_update, iteration)  # the same body, a new seq
+                return
+            if iteration <= self.newest:
+                return
+            self.newest = iteration
+            tau, lam = arr(body[0], "<f8"), arr(body[1], "<f8")
+            gamma, objective, status, t_lo, pv = self.qp.solve(tau, lam)
+            self.last_update = [f8(gamma), t2, time.time(), t_lo, status, objective, f8(pv)]
+            self.send(UPDATE, self.last_update, iteration)
+        elif msg_type == FINAL:
+            self.send(FACK, [len(body[1])])
+        elif msg_type == SHUTDOWN:
+            assert not [m for m in sys.modules if m.split(".")[0] == "extods"], "no extods import"
+            print(f"minimal agent {self.area}: shutdown ({body[0]}), last iteration {self.newest}", flush=True)
+            sys.exit(0)
+
+    def run(self):
+        next_hello = 0.0
+        while True:
+            now = time.monotonic()
+            if now >= next_hello and not self.heard:
+                self.handshake(HELLO2, self.challenge) if self.challenge else self.hello()
+                next_hello = now + 0.3
+            ready, _, _ = select.select([self.sock], [], [], 0.05)
+            if ready:
+                self.on_datagram(self.sock.recvfrom(65535)[0])
+
+
+if __name__ == "__main__":
+    area, key_file, where = int(sys.argv[1]), sys.argv[2], sys.argv[3]
+    host, port = where.rsplit(":", 1)
+    key = bytes.fromhex(open(key_file).read().strip())
+    Agent(area, key, (host, int(port))).run()
+'''
+
+
+def test_an_agent_written_from_the_protocol_doc_converges_with_the_project_agents(
+        tmp_path: Path, live: Live) -> None:
+    config = write_case(tmp_path)
+    live.make_keys(config)
+    script = tmp_path / "minimal_agent.py"
+    script.write_text(MINIMAL_AGENT, encoding="utf-8")
+    assert not re.search(r"^\s*(import|from)\s+extods", MINIMAL_AGENT, re.MULTILINE)
+    out = tmp_path / "mixed"
+    coordinator, port = live.coordinator(config, out, "--policy", "wait-all")
+    live.agent(1, port)
+    live.agent(2, port)
+    minimal = spawn([sys.executable, str(script), "3", str(live.keys / "area-3.key"), f"127.0.0.1:{port}"],
+                    name="minimal-agent-3", log_path=tmp_path / "minimal-agent-3.log")
+    live.children.append(minimal)
+    assert coordinator.wait(RUN_TIMEOUT_S) == 0, coordinator.log_text() + minimal.log_text()
+    assert minimal.wait(30.0) == 0, minimal.log_text()
+    assert "minimal agent 3: shutdown (converged)" in minimal.log_text()
+    summary = summary_of(out)
+    reference = sim_reference(config)  # every area a project agent, wait-all
+    assert summary["converged"] and reference["converged"]
+    # the same QP solved by another code path (a new Clarabel solver per iteration, default settings):
+    # single solves agree to about 1e-5 in the weakly determined tie flows, so the objectives agree to
+    # ADMM's tolerance, not to the last digit (measured: 1.1e-6 relative, the same iteration count)
+    assert abs(summary["iterations"] - reference["iterations"]) <= 2
+    assert math.isclose(summary["objective"], reference["objective"], rel_tol=1e-5)
+    area3 = next(a for a in summary["areas"] if a["area"] == 3)
+    assert area3["pvs"] > 0 and area3["lu_percent"] == 100.0
 
 
 # ==================================================================================================
