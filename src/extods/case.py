@@ -95,14 +95,7 @@ def prepare_case(cfg: CaseConfig, *, areas: int | None = None) -> PreparedCase:
         payloads[a] = build_payload(feeder, spec, rho=cfg.admm.paper_rho, limits=limits, pv_phases=pv_phases[a])
         index[a] = np.asarray(area_shared_index(partition, a), dtype=int)
     model, x = powerflow_state(feeder, use_pv=False)
-    tau0 = np.empty(len(keys))
-    for i, k in enumerate(keys):
-        if k.quantity == "w":
-            tau0[i] = x[model.w_index((k.bus, k.phase))]
-        elif k.quantity == "P":
-            tau0[i] = x[model.p_index(k.branch, k.phase)]
-        else:
-            tau0[i] = x[model.q_index(k.branch, k.phase)]
+    tau0 = x[[model.quantity_index(k.quantity, k.branch, k.bus, k.phase) for k in keys]]
     return PreparedCase(cfg, feeder, partition, specs, payloads, index, pv_phases, tau0, keys)
 
 

@@ -127,14 +127,7 @@ class FinalRecompute:
         objective = {a: 0.0 for a in case.index}
         for i, (bus, _phase) in enumerate(model.nodes):
             objective[area_of[bus]] += float((w[i] - 1.0) ** 2)
-        shared = np.empty(len(case.keys))
-        for i, k in enumerate(case.keys):
-            if k.quantity == "w":
-                shared[i] = x[model.w_index((k.bus, k.phase))]
-            elif k.quantity == "P":
-                shared[i] = x[model.p_index(k.branch, k.phase)]
-            else:
-                shared[i] = x[model.q_index(k.branch, k.phase)]
+        shared = x[[model.quantity_index(k.quantity, k.branch, k.bus, k.phase) for k in case.keys]]
         v = np.sqrt(np.maximum(w, 0.0))
         audit: dict[int, AreaAudit] = {}
         for a, broadcast in inputs.items():

@@ -341,6 +341,14 @@ class LinDistModel:
     def q_index(self, branch: str, phase: str) -> int:
         return self.n_nodes + self.n_flows + self.flow_index[(branch, phase)]
 
+    def quantity_index(self, quantity: str, branch: str, bus: str, phase: str) -> int:
+        """Position of a consensus quantity (``w`` at the bus, ``P`` or ``Q`` on the branch) in ``x``."""
+        if quantity == "w":
+            return self.w_index((bus, phase))
+        if quantity == "P":
+            return self.p_index(branch, phase)
+        return self.q_index(branch, phase)
+
     @property
     def pv_p_slice(self) -> slice:
         start = self.n_nodes + 2 * self.n_flows
