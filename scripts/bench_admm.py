@@ -80,7 +80,7 @@ def case_specs(out: Path, ieee34_dss: Path) -> list[dict[str, Any]]:
         {"id": "ieee123-5", "config": str(ROOT / "configs" / "ieee123_5area.toml")},
         {"id": "ieee13-3", "feeder": str(ROOT / "feeders" / "ieee13.json"), "areas": 3, "pvs": 3, "v_max": 1.06},
     ]
-    f34 = sorted(ROOT.glob("feeders/ieee34*.json"))
+    f34 = sorted(ROOT.glob("feeders/ieee34mod2*.json"))  # feeders/ieee34.json is Mod 1 (configs/ieee34_3area.toml)
     if f34:
         feeder34 = f34[0]
     else:
