@@ -308,7 +308,7 @@ def test_nesterov_against_hand_computed_steps():
 
 
 def test_area_rho_change_is_a_data_update_equal_to_a_rebuilt_problem():
-    from extods.protocol.area_config import build_problem, parse_payload
+    from extods.area_payload import build_problem, parse_payload
 
     case = prepare_case(load_config(ROOT / "configs" / "ieee123_5area_robust.toml"))
     cfg = parse_payload(case.payloads[1])

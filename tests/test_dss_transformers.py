@@ -335,8 +335,8 @@ def test_a_three_bus_unit_fed_from_its_secondary_is_refused_in_one_line(tmp_path
 def test_agent_payload_carries_the_whole_feeders_phasors(imported: dict[str, tuple[Path, Feeder]]) -> None:
     """Areas cut inside a 120/240 V secondary: an agent's own part of the feeder would start its angles at
     0/-120 on the split-phase root bus; the payload's phasors keep the legs 180 degrees apart."""
+    from extods.area_payload import AreaSpec, build_payload, build_problem, parse_payload
     from extods.model.lindist import powerflow_state
-    from extods.protocol.area_config import AreaSpec, build_payload, build_problem, parse_payload
 
     _, feeder = imported["centre_tapped"]
     whole, x = powerflow_state(feeder)

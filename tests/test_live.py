@@ -306,7 +306,7 @@ import numpy as np
 import extods.cli.agent
 from extods.cli.agent import build_parser, _agent_from_args
 from extods.net.loop import run
-from extods.protocol.worker import AreaWorker
+from extods.area_worker import AreaWorker
 args = build_parser().parse_args(["--area", "1", "--coordinator", "127.0.0.1:9", "--key-file", sys.argv[1],
                                   "--impairment", sys.argv[3]])
 agent = _agent_from_args(args)

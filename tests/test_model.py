@@ -246,9 +246,9 @@ def test_a_failed_fast_solve_is_retried_with_iterative_refinement():
 def test_area_payload_carries_the_whole_feeders_loss_terms():
     """An agent holds only its part of the feeder: the loss terms it needs come in the payload, and its
     model then equals the one built from the whole feeder."""
+    from extods.area_payload import build_problem, parse_payload
     from extods.case import prepare_case
     from extods.model.lindist import loss_terms
-    from extods.protocol.area_config import build_problem, parse_payload
 
     case = prepare_case(load_config(DEFAULT))
     terms = loss_terms(case.feeder)

@@ -354,8 +354,8 @@ def case():
 
 
 def test_pv_order_is_pinned_in_the_payload_and_checked_by_name(case):
-    from extods.protocol.area_config import parse_payload
-    from extods.protocol.worker import AreaWorker
+    from extods.area_payload import parse_payload
+    from extods.area_worker import AreaWorker
 
     area = max(case.pv_phases, key=lambda a: len(case.pv_phases[a]))
     config = parse_payload(case.payloads[area])
@@ -412,7 +412,7 @@ def test_case_bounds_hold_a_clean_run_and_not_the_insider_values(case):
 @pytest.mark.parametrize("lie", ["bias", "objective", "setpoints", "huge"])
 def test_an_insider_in_the_simulator_never_yields_converged_with_a_wrong_result(case, lie):
     """The four insiders of the issue, in virtual time (tests/test_adversary.py runs them as processes)."""
-    from extods.protocol.worker import SolveOutput
+    from extods.area_worker import SolveOutput
     from extods.sim.runner import Simulation
 
     sim = Simulation(case, make_policy("wait-all"))

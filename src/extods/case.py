@@ -16,6 +16,7 @@ from extods.admm.acceleration import AndersonSettings, NesterovSettings
 from extods.admm.consensus import ADMMMethod, ConsensusState
 from extods.admm.penalty import BalancingSettings, entry_rho
 from extods.admm.stopping import Quantities, Tolerances
+from extods.area_payload import AreaSpec, build_payload
 from extods.config import ADMMSection, CaseConfig, ConfigError
 from extods.feeder.model import Feeder
 from extods.model.lindist import powerflow_state
@@ -28,7 +29,6 @@ from extods.partition import (
     partition_feeder,
     shared_keys,
 )
-from extods.protocol.area_config import AreaSpec, build_payload
 
 
 @dataclass

@@ -110,8 +110,8 @@ class FinalRecompute:
         self.case = case
 
     def __call__(self, setpoints: Mapping[int, np.ndarray], inputs: Mapping[int, Broadcast]) -> Recomputation:
+        from extods.area_worker import AreaWorker
         from extods.model.lindist import powerflow_state
-        from extods.protocol.worker import AreaWorker
 
         case = self.case
         pv_output: dict[tuple[str, str], tuple[float, float]] = {}

@@ -33,13 +33,13 @@ from pathlib import Path
 import numpy as np
 
 from extods import __version__
+from extods.area_worker import AreaWorker, SolveOutput
 from extods.impairment import Distribution, Impairment, LinkModel
 from extods.net.loop import note_receive_error
 from extods.net.shim import Address, ImpairedSender
 from extods.net.timer import DeadlineTimer
 from extods.protocol.agent import COORDINATOR, AgentMachine
 from extods.protocol.events import Action, ApplySetpoints, BuildArea, OpenSession, Send, StartSolve, Stop
-from extods.protocol.worker import AreaWorker, SolveOutput
 from extods.wire.body import MAX_DROP_REASONS
 from extods.wire.codec import Codec
 from extods.wire.messages import Hello, SetpointsAck

@@ -1,11 +1,12 @@
-"""The area configuration an agent receives: everything it needs to build its QP, and nothing more.
+"""The area configuration payload's wire form: its keys, version and decoding, with no power-system code.
 
 The payload is a msgpack map (docs/protocol.md lists its keys). It carries the area's own part of
 the feeder (its buses, the ghost buses at the far end of its outgoing ties, the upstream end of its
 incoming tie), the tie names, the ordered shared keys, rho and the voltage limits, and the area's QP
 in a standard form (``extods.protocol.area_qp``): an agent in another language needs only that and
-a QP solver. The project's agent rebuilds the QP from the feeder data and refuses a configuration
-whose QP differs from its own. It needs no partitioning code, no OpenDSS and no cvxpy.
+a QP solver. Building a payload from a feeder and building the area's QP from a decoded one are the
+model's business (``extods.area_payload``); this module only reads and checks the map, so that the
+protocol package imports nothing of ``extods.model`` or ``extods.feeder``.
 """
 
 from __future__ import annotations
@@ -16,10 +17,7 @@ from typing import Any
 
 import msgpack
 
-from extods.feeder.model import Feeder, Source
-from extods.model.lindist import build_model
-from extods.model.qp import VoltageLimits, opf_qp
-from extods.protocol.area_qp import StandardQP, compare_qp, qp_section, read_qp_section, standard_qp
+from extods.protocol.area_qp import StandardQP, read_qp_section
 
 PAYLOAD_VERSION = 2
 
@@ -35,79 +33,7 @@ class AreaSpec:
     shared_keys: tuple[tuple[str, str, str, str], ...]
 
 
-def subfeeder(feeder: Feeder, spec: AreaSpec) -> Feeder:
-    """The part of ``feeder`` the area models (its source: the feeder's, or the upstream tie end)."""
-    owned = set(spec.buses)
-    by_name = {b.name: b for b in feeder.branches}
-    ties = [by_name[t] for t in spec.ghost_ties]
-    extra = {t.to_bus for t in ties}
-    root_tie = by_name[spec.root_tie] if spec.root_tie else None
-    if root_tie is not None:
-        extra.add(root_tie.from_bus)
-    keep = owned | extra
-    branches = [b for b in feeder.branches if b.closed and b.from_bus in owned and b.to_bus in owned]
-    branches += ties + ([root_tie] if root_tie is not None else [])
-    source = feeder.source if feeder.source.bus in owned else Source(bus=root_tie.from_bus)  # type: ignore[union-attr]
-    return Feeder(
-        name=f"{feeder.name}-area{spec.area}",
-        s_base_mva=feeder.s_base_mva,
-        source=source,
-        buses=[b for b in feeder.buses if b.name in keep],
-        branches=branches,
-        loads=[x for x in feeder.loads if x.bus in owned],
-        capacitors=[x for x in feeder.capacitors if x.bus in owned],
-        pvs=[x for x in feeder.pvs if x.bus in owned],
-        reactors=[x for x in feeder.reactors if x.bus in owned],
-    )
-
-
-def build_payload(feeder: Feeder, spec: AreaSpec, *, rho: float, limits: VoltageLimits,
-                  pv_phases: Sequence[tuple[str, str]] | None = None) -> bytes:
-    """The msgpack payload of area ``spec.area``'s configuration message.
-
-    ``losses`` carries the whole feeder's base-case loss terms of the area's branches (the agent holds
-    only its part of the feeder and could not compute them): ``[branch, phase, p, q, dv2]`` rows in pu.
-    ``pv_phases`` pins the PV-phase order of LocalUpdate.pv and FinalSetpoints (default: the feeder's
-    ``pv_phase_order`` of the area's buses); the agent refuses a configuration its model disagrees with.
-    """
-    from extods.model.area import shared_local_index  # imports clarabel: only when a payload is built
-    from extods.model.lindist import loss_terms, nominal_phasors
-
-    pinned = feeder.pv_phase_order(spec.buses) if pv_phases is None else tuple(pv_phases)
-    sub = subfeeder(feeder, spec)
-    names = {b.name for b in sub.branches}
-    losses = [[br, ph, v[0].real, v[0].imag, v[1]] for (br, ph), v in loss_terms(feeder).items() if br in names]
-    phasors, shifts = nominal_phasors(feeder)
-    sub_nodes = {(b.name, p) for b in sub.buses for p in b.phases}
-    extra: dict[str, Any] = {}
-    if any(b.coupling is not None for b in feeder.branches):
-        # only a feeder with coupled transformers has angles an area's part cannot work out on its own
-        extra["phasors"] = [[bus, ph, v.real, v.imag] for (bus, ph), v in phasors.items() if (bus, ph) in sub_nodes]
-        extra["neutral_shifts"] = [[br, v.real, v.imag] for br, v in shifts.items() if br in names]
-    body: dict[str, Any] = {
-        "payload_version": PAYLOAD_VERSION,
-        "area": spec.area,
-        "feeder": sub.model_dump(mode="json"),
-        "losses": losses,
-        "buses": list(spec.buses),
-        "ghost_ties": list(spec.ghost_ties),
-        "root_tie": spec.root_tie,
-        "shared_keys": [list(k) for k in spec.shared_keys],
-        "rho": float(rho),
-        "v_min_pu": limits.v_min_pu,
-        "v_max_pu": limits.v_max_pu,
-        "pv_phases": [[pv, ph] for pv, ph in pinned],
-        **extra,
-    }
-    # the QP exactly as the agent will build it: from the same fields, read back the way it reads them
-    losses_in, nominal_in = _losses_and_nominal(body)
-    model = build_model(sub, buses=spec.buses, ghost_ties=spec.ghost_ties, root_tie=spec.root_tie,
-                        losses=losses_in, nominal=nominal_in)
-    body["qp"] = qp_section(standard_qp(model, opf_qp(model, limits), shared_local_index(model, spec.shared_keys)))
-    return msgpack.packb(body, use_bin_type=True)
-
-
-def _losses_and_nominal(body: dict[str, Any]) -> tuple[dict, tuple[dict, dict] | None]:
+def losses_and_nominal(body: dict[str, Any]) -> tuple[dict, tuple[dict, dict] | None]:
     """The ``losses`` and ``nominal`` model inputs of a payload body (the agent's reading of them)."""
     losses = {
         (str(br), str(ph)): (complex(float(p), float(q)), float(d)) for br, ph, p, q, d in body.get("losses", [])
@@ -120,17 +46,18 @@ def _losses_and_nominal(body: dict[str, Any]) -> tuple[dict, tuple[dict, dict] |
 
 
 @dataclass(frozen=True)
-class AreaConfig:
-    """The agent-side view of a received configuration."""
+class AreaPayload:
+    """A decoded configuration payload; ``feeder`` is still the JSON map (validated by the model side)."""
 
     area: int
-    feeder: Feeder
+    feeder: Any
     buses: tuple[str, ...]
     ghost_ties: tuple[str, ...]
     root_tie: str | None
     shared_keys: tuple[tuple[str, str, str, str], ...]
     rho: float
-    limits: VoltageLimits
+    v_min_pu: float
+    v_max_pu: float
     qp: StandardQP
     losses: dict[tuple[str, str], tuple[complex, float]] | None = None
     #: the whole feeder's nominal phasors of the area's nodes and the neutral shifts of its floating branches
@@ -138,7 +65,12 @@ class AreaConfig:
     pv_phases: tuple[tuple[str, str], ...] = ()
 
 
-def parse_payload(payload: bytes) -> AreaConfig:
+def payload_error(exc: BaseException) -> ValueError:
+    """The one-line error of a missing or malformed payload field."""
+    return ValueError(f"area configuration field {exc} is missing or malformed")
+
+
+def decode_payload(payload: bytes) -> AreaPayload:
     """Decode a configuration payload; raises ValueError with one line on anything unexpected."""
     try:
         body = msgpack.unpackb(payload, raw=False)
@@ -150,47 +82,21 @@ def parse_payload(payload: bytes) -> AreaConfig:
         raise ValueError(f"area configuration payload_version {body.get('payload_version')!r} is not {PAYLOAD_VERSION}")
     try:
         keys: Sequence[Sequence[str]] = body["shared_keys"]
-        losses, nominal = _losses_and_nominal(body)
-        return AreaConfig(
+        losses, nominal = losses_and_nominal(body)
+        return AreaPayload(
             area=int(body["area"]),
-            feeder=Feeder.model_validate(body["feeder"]),
+            feeder=body["feeder"],
             buses=tuple(body["buses"]),
             ghost_ties=tuple(body["ghost_ties"]),
             root_tie=body["root_tie"],
             shared_keys=tuple((str(a), str(b), str(c), str(d)) for a, b, c, d in keys),
             rho=float(body["rho"]),
-            limits=VoltageLimits(float(body["v_min_pu"]), float(body["v_max_pu"])),
+            v_min_pu=float(body["v_min_pu"]),
+            v_max_pu=float(body["v_max_pu"]),
             qp=read_qp_section(body["qp"]),
             losses=losses,
             nominal=nominal,
             pv_phases=tuple((str(pv), str(ph)) for pv, ph in body["pv_phases"]),
         )
     except (KeyError, TypeError, ValueError) as exc:
-        raise ValueError(f"area configuration field {exc} is missing or malformed") from None
-
-
-class QPMismatch(ValueError):
-    """The configuration's standard-form QP is not the one this agent's model builds from its data."""
-
-
-def build_problem(config: AreaConfig):  # -> AreaProblem (imported lazily: clarabel loads on demand)
-    """The prepared local QP of a received configuration; QPMismatch if it is not the payload's QP."""
-    from extods.model.area import AreaProblem
-
-    problem = AreaProblem(
-        config.feeder,
-        buses=config.buses,
-        ghost_ties=config.ghost_ties,
-        root_tie=config.root_tie,
-        shared_keys=config.shared_keys,
-        rho=config.rho,
-        limits=config.limits,
-        losses=config.losses,
-        nominal=config.nominal,
-        pv_order=config.pv_phases,
-    )
-    field = compare_qp(standard_qp(problem.model, problem.base_qp, problem.shared_index), config.qp)
-    if field is not None:
-        raise QPMismatch(f"area {config.area}: the QP in the configuration differs from this agent's own model "
-                         f"(field {field}); refusing it (do the coordinator and agent versions differ?)")
-    return problem
+        raise payload_error(exc) from None

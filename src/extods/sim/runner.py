@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from extods.area_worker import AreaWorker
 from extods.case import PreparedCase
 from extods.checks import build_verifier
 from extods.impairment import Impairment
@@ -38,7 +39,6 @@ from extods.protocol.events import (
     StartSolve,
     Stop,
 )
-from extods.protocol.worker import AreaWorker
 from extods.results.outputs import SizeRange, area_sizes, centralized_objective, setpoint_gaps, setpoint_rows
 from extods.results.summary import build_summary
 from extods.results.writer import TraceWriter, write_json, write_setpoints_csv

@@ -10,8 +10,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from extods.area_payload import AreaConfig, build_problem, parse_payload
 from extods.model.area import AreaProblem, LocalSolution
-from extods.protocol.area_config import AreaConfig, build_problem, parse_payload
 
 
 @dataclass(frozen=True)
