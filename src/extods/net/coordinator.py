@@ -29,14 +29,15 @@ from typing import Any
 import numpy as np
 
 from extods.case import PreparedCase
-from extods.checks import build_verifier
 from extods.impairment import Impairment, LinkModel
+from extods.machines import build_coordinator
+from extods.machines import coordinator_settings as machine_settings
 from extods.net.loop import loop_name, note_receive_error, os_reason
 from extods.net.shim import Address, ImpairedSender
 from extods.net.timer import DeadlineTimer
 from extods.policy.base import ThresholdPolicy
 from extods.protocol.coordinator import CoordinatorMachine, CoordinatorSettings
-from extods.protocol.events import Action, AreaIterationRecord, IterationRecord, OpenSession, Reply, Send, Stop
+from extods.protocol.events import Action, OpenSession, Reply, Send, Stop
 from extods.results.outputs import (
     SizeRange,
     area_sizes,
@@ -46,6 +47,7 @@ from extods.results.outputs import (
     setpoint_gaps,
     setpoint_rows,
 )
+from extods.results.records import ProgressFn, RecordSink
 from extods.results.summary import build_summary
 from extods.results.writer import TraceWriter, write_json, write_setpoints_csv
 from extods.wire.body import HANDSHAKE
@@ -63,8 +65,6 @@ class LiveRunError(Exception):
     """An operating-system error that ends a live run, with what failed (binding, writing a result file)."""
 
 
-RecordsFn = Callable[[list[IterationRecord], list[AreaIterationRecord]], None]
-ProgressFn = Callable[[IterationRecord, CoordinatorMachine], None]
 
 
 @dataclass
@@ -91,28 +91,20 @@ class _Endpoint(asyncio.DatagramProtocol):
 
 def coordinator_settings(case: PreparedCase) -> CoordinatorSettings:
     """The machine settings a case's config asks for (ADMM stopping rule, registration timeout)."""
-    cfg = case.config
-    return CoordinatorSettings(epsilon=cfg.admm.epsilon, max_iter=cfg.admm.max_iter,
-                               register_timeout_s=cfg.network.register_timeout_s,
-                               rebroadcast=cfg.protocol.rebroadcast)
+    return machine_settings(case, register_timeout_s=case.config.network.register_timeout_s)
 
 
 def make_machine(case: PreparedCase, policy: ThresholdPolicy, settings: CoordinatorSettings | None = None
                  ) -> CoordinatorMachine:
-    """The coordinator machine of a prepared case, set up as the simulator sets it up.
+    """The coordinator machine of a prepared case for a live run (``extods.machines.build_coordinator``).
 
     The configuration ids start at a random base so that agents still holding a configuration from a
-    previous coordinator process never mistake the new one for it.
+    previous coordinator process never mistake the new one for it; registration waits as long as the
+    case's ``network.register_timeout_s``.
     """
-    return CoordinatorMachine(
-        payloads=case.payloads,
-        pv_phases=case.pv_phases,
-        consensus=case.start_consensus(),
-        policy=policy,
-        settings=settings or coordinator_settings(case),
-        config_id_base=secrets.randbits(48) + 1,
-        verifier=build_verifier(case),
-    )
+    return build_coordinator(case, policy, settings=settings, config_id_base=secrets.randbits(48) + 1,
+                             register_timeout_s=case.config.network.register_timeout_s,
+                             perf_counter=time.perf_counter)
 
 
 class LiveCoordinator:
@@ -125,14 +117,14 @@ class LiveCoordinator:
         *,
         impairment: Impairment | None = None,
         seed: int | None = None,
-        on_records: RecordsFn | None = None,
+        records: RecordSink | None = None,
     ) -> None:
         self.machine = machine
         self.codec = Codec(sender_id=0, keys=dict(keys), handshake_rate_per_s=HANDSHAKE_RATE_PER_S)
         self.impairment = impairment
         self.rng = np.random.default_rng(seed)
         self.links = {a: AreaLink(a, impairment.link(a, "downlink") if impairment else None) for a in machine.areas}
-        self.on_records = on_records
+        self.records = records or RecordSink(machine)  # drained after every batch of actions
         self.counters: collections.Counter[str] = collections.Counter()
         self.abort_reason: str | None = None
         self.interrupted_by: str | None = None  # the signal that ended the run ("SIGINT", ...)
@@ -304,9 +296,7 @@ class LiveCoordinator:
                     self._send(Send(a, Shutdown(reason=reason)))
 
     def _drain(self) -> None:
-        its, ars = self.machine.drain_records()
-        if (its or ars) and self.on_records is not None:
-            self.on_records(its, ars)
+        self.records.drain()
 
     def _finish(self) -> None:
         if self._loop is not None and self.stopped_at is None:
@@ -377,25 +367,13 @@ async def run_coordinator(
         writer = TraceWriter(out_dir) if out_dir is not None else None
     except OSError as exc:
         raise LiveRunError(f"cannot write the result files in {out_dir}: {os_reason(exc)}") from None
-    t_cc: list[float] = []
-    total = [0.0]
-    write_failed: list[str] = []
 
-    def on_records(its: list[IterationRecord], ars: list[AreaIterationRecord]) -> None:
-        for r in its:
-            t_cc.append(r.t_cc_s)
-            total[0] += r.t_k_s
-            if progress is not None:
-                progress(r, machine)
-        if writer is not None and not write_failed:
-            try:
-                writer.write(its, ars)
-            except OSError as exc:
-                write_failed.append(f"cannot write iterations.csv / area_iterations.csv in {out_dir}: "
-                                    f"{os_reason(exc)}")
-                asyncio.get_running_loop().call_soon(node.abort, write_failed[0])
+    def write_error(exc: OSError) -> None:
+        reason = f"cannot write iterations.csv / area_iterations.csv in {out_dir}: {os_reason(exc)}"
+        asyncio.get_running_loop().call_soon(node.abort, reason)
 
-    node = LiveCoordinator(machine, keys, impairment=impairment, seed=seed, on_records=on_records)
+    sink = RecordSink(machine, writer=writer, progress=progress, on_write_error=write_error)
+    node = LiveCoordinator(machine, keys, impairment=impairment, seed=seed, records=sink)
     if on_node is not None:
         on_node(node)
     try:
@@ -416,8 +394,8 @@ async def run_coordinator(
             with contextlib.suppress(OSError):  # reported above when a write failed
                 writer.close()
     central = await centralized_unless_signalled(case, node)
-    summary = live_summary(case, node, total_time_s=total[0], t_cc_s=t_cc, wall_s=time.perf_counter() - wall_start,
-                           seed=seed, centralized=central)
+    summary = live_summary(case, node, total_time_s=sink.total_time_s, t_cc_s=sink.t_cc_s,
+                           wall_s=time.perf_counter() - wall_start, seed=seed, centralized=central)
     if out_dir is not None:
         for name, write in (("summary.json", lambda p: write_json(p, summary)),
                             ("setpoints.csv", lambda p: write_setpoints_csv(p, setpoint_rows(case, machine)))):

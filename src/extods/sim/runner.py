@@ -23,16 +23,15 @@ import numpy as np
 
 from extods.area_worker import AreaWorker
 from extods.case import PreparedCase
-from extods.checks import build_verifier
 from extods.impairment import Impairment
+from extods.machines import build_coordinator
 from extods.policy.base import ThresholdPolicy
 from extods.protocol.agent import AgentMachine
-from extods.protocol.coordinator import CoordinatorMachine, CoordinatorSettings
+from extods.protocol.coordinator import CoordinatorSettings
 from extods.protocol.events import (
     Action,
     ApplySetpoints,
     BuildArea,
-    IterationRecord,
     OpenSession,
     Reply,
     Send,
@@ -40,6 +39,7 @@ from extods.protocol.events import (
     Stop,
 )
 from extods.results.outputs import SizeRange, area_sizes, centralized_objective, setpoint_gaps, setpoint_rows
+from extods.results.records import ProgressFn, RecordSink
 from extods.results.summary import build_summary
 from extods.results.writer import TraceWriter, write_json, write_setpoints_csv
 from extods.wire.body import HANDSHAKE
@@ -48,7 +48,6 @@ from extods.wire.keys import make_key
 from extods.wire.messages import Hello, Hello2
 
 COORDINATOR = 0
-ProgressFn = Callable[[IterationRecord, CoordinatorMachine], None]
 
 
 @dataclass
@@ -84,16 +83,10 @@ class Simulation:
         self.max_virtual_s = max_virtual_s
         areas = sorted(case.payloads)
         keys = {a: make_key() for a in areas}
-        cfg = case.config
-        self.coordinator = CoordinatorMachine(
-            payloads=case.payloads,
-            pv_phases=case.pv_phases,
-            consensus=case.start_consensus(),
-            policy=policy,
-            settings=settings or CoordinatorSettings(epsilon=cfg.admm.epsilon, max_iter=cfg.admm.max_iter,
-                                                     rebroadcast=cfg.protocol.rebroadcast),
+        # configuration ids from 1 (one coordinator per simulated run), the machine's registration timeout
+        self.coordinator = build_coordinator(
+            case, policy, settings=settings, config_id_base=1, register_timeout_s=None,
             perf_counter=time.perf_counter if tcc_s is None else _fixed_step_clock(tcc_s),
-            verifier=build_verifier(case),
         )
         self.endpoints: dict[int, _Endpoint] = {
             COORDINATOR: _Endpoint(COORDINATOR, Codec(sender_id=0, keys=keys))
@@ -193,8 +186,7 @@ class Simulation:
         """Run to the end; write the result files when ``out_dir`` is given; return the summary."""
         wall_start = time.perf_counter()
         writer = TraceWriter(out_dir) if out_dir is not None else None
-        t_cc: list[float] = []
-        total_time = 0.0
+        sink = RecordSink(self.coordinator, writer=writer, progress=progress)
         try:
             self._run_actions(COORDINATOR, self.coordinator.start(self.now))
             for a, agent in self.agents.items():
@@ -220,22 +212,13 @@ class Simulation:
                     sol = out.solution
                     self._run_actions(ident, self.agents[ident].solve_finished(
                         self.now, gamma=sol.gamma, objective=sol.objective, status=sol.status, t_lo_s=t_lo, pv=out.pv))
-                its, ars = self.coordinator.drain_records()
-                for r in its:
-                    t_cc.append(r.t_cc_s)
-                    total_time += r.t_k_s
-                    if progress is not None:
-                        progress(r, self.coordinator)
-                if writer is not None:
-                    writer.write(its, ars)
+                sink.drain()
             # deliver what the coordinator said last (final records, lost updates at the end)
-            its, ars = self.coordinator.drain_records()
-            if writer is not None:
-                writer.write(its, ars)
+            sink.drain()
         finally:
             if writer is not None:
                 writer.close()
-        summary = self._summary(total_time, t_cc, time.perf_counter() - wall_start)
+        summary = self._summary(sink.total_time_s, sink.t_cc_s, time.perf_counter() - wall_start)
         if out_dir is not None:
             write_json(Path(out_dir) / "summary.json", summary)
             write_setpoints_csv(Path(out_dir) / "setpoints.csv", self.setpoint_rows())

@@ -1,0 +1,57 @@
+"""What a driver does with the records its coordinator machine emits, written once for both drivers.
+
+The simulator drains after every event, the live runtime after every batch of actions; both hand
+each iteration's record to the progress callback, add up Tcc and T(k) for the summary, and append
+the rows to the trace files.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from extods.protocol.coordinator import CoordinatorMachine
+from extods.protocol.events import AreaIterationRecord, IterationRecord
+from extods.results.writer import TraceWriter
+
+ProgressFn = Callable[[IterationRecord, CoordinatorMachine], None]
+
+
+class RecordSink:
+    """Drains a coordinator machine's records and dispatches them (progress, totals, trace files).
+
+    A trace write that fails with OSError is re-raised, unless ``on_write_error`` takes it (then the
+    sink stops writing and keeps counting).
+    """
+
+    def __init__(self, machine: CoordinatorMachine, *, writer: TraceWriter | None = None,
+                 progress: ProgressFn | None = None,
+                 on_write_error: Callable[[OSError], None] | None = None) -> None:
+        self.machine = machine
+        self.writer = writer
+        self.progress = progress
+        self.on_write_error = on_write_error
+        self.t_cc_s: list[float] = []  # Tcc of every iteration, in order
+        self.total_time_s = 0.0  # the sum of T(k)
+        self.write_failed = False
+
+    def drain(self) -> None:
+        """Take what the machine recorded since the last drain."""
+        its, ars = self.machine.drain_records()
+        if its or ars:
+            self.take(its, ars)
+
+    def take(self, its: list[IterationRecord], ars: list[AreaIterationRecord]) -> None:
+        for r in its:
+            self.t_cc_s.append(r.t_cc_s)
+            self.total_time_s += r.t_k_s
+            if self.progress is not None:
+                self.progress(r, self.machine)
+        if self.writer is None or self.write_failed:
+            return
+        try:
+            self.writer.write(its, ars)
+        except OSError as exc:
+            if self.on_write_error is None:
+                raise
+            self.write_failed = True
+            self.on_write_error(exc)
