@@ -24,3 +24,15 @@ def test_protocol_modules_import_nothing_of_model_or_feeder():
     assert set(names) <= set(loaded)
     bad = [m for m in loaded if m.split(".")[:2] in (["extods", "model"], ["extods", "feeder"])]
     assert bad == []
+
+
+def test_protocol_modules_read_no_clock_of_their_own():
+    """Time comes from the drivers (``now``, the Tcc ``perf_counter``): no protocol module holds the
+    ``time`` module or one of its clocks, so a simulated run and a live one time the core the same way."""
+    import importlib
+    import time
+
+    for info in pkgutil.iter_modules(extods.protocol.__path__, "extods.protocol."):
+        module = importlib.import_module(info.name)
+        held = [k for k, v in vars(module).items() if v is time or getattr(v, "__module__", None) == "time"]
+        assert held == [], f"{info.name} holds {held}"

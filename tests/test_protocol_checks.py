@@ -322,7 +322,8 @@ def test_summary_reports_the_rebroadcast_setting_and_whether_it_applied():
 def test_unknown_rebroadcast_mode_is_refused():
     with pytest.raises(ValueError, match="rebroadcast 'sometimes'"):
         CoordinatorMachine(payloads={}, pv_phases={}, consensus=ConsensusState.start(INDEX, 50.0, TAU0),
-                           policy=make_policy("wait-all"), settings=CoordinatorSettings(rebroadcast="sometimes"))
+                           policy=make_policy("wait-all"), settings=CoordinatorSettings(rebroadcast="sometimes"),
+                           perf_counter=lambda: 0.0)
 
 
 def test_rows_of_retransmitted_iterations_are_flagged(tmp_path):

@@ -22,13 +22,15 @@ before it may be called converged.
 The ADMM arithmetic (method, stopping rule, per-entry rho carried by the broadcast when the method sets
 it) is ``extods.admm``'s; the machine tells it whether every update of the iteration was fresh.
 
-``now`` is the driver's monotonic clock; wall stamps are ``now + wall_minus_mono_s``.
+``now`` is the driver's monotonic clock; wall stamps are ``now + wall_minus_mono_s``. The consensus
+step Tcc is timed with the driver's ``perf_counter`` (``extods.machines.build_coordinator`` passes the
+live clock or the simulator's); datagram sequence numbers are the codec's (``extods.wire``). The
+machine reads no clock of its own.
 """
 
 from __future__ import annotations
 
 import collections
-import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
@@ -142,9 +144,9 @@ class CoordinatorMachine:
         pv_phases: Mapping[int, tuple[tuple[str, str], ...]],
         consensus: ConsensusState,
         policy: ThresholdPolicy,
+        perf_counter: Callable[[], float],
         settings: CoordinatorSettings | None = None,
         wall_minus_mono_s: float = 0.0,
-        perf_counter: Callable[[], float] = time.perf_counter,
         config_id_base: int = 1,
         verifier: Verifier | None = None,
     ) -> None:
@@ -158,7 +160,7 @@ class CoordinatorMachine:
             raise ValueError(f"rebroadcast {mode!r}: expected wait-all, always or never")
         self.rebroadcasting = mode == "always" or (mode == "wait-all" and getattr(policy, "name", "") == "wait-all")
         self.wall_minus_mono_s = wall_minus_mono_s
-        self._perf = perf_counter
+        self._perf = perf_counter  # times the consensus step Tcc; the driver's clock (the core reads none)
         self.areas: dict[int, AreaSession] = {
             a: AreaSession(area=a, payload=p, pv_phases=tuple(pv_phases.get(a, ()))) for a, p in payloads.items()
         }
