@@ -310,3 +310,38 @@ Open Line.tie 1
     assert ("lat", "a") in lin and ("lat", "c") not in lin
     lin_err, trip = _errors(feeder, master)
     assert trip <= 1e-4 and lin_err <= 0.005
+
+
+def test_load_rated_off_its_bus_base_runs_as_its_solved_voltage_says(tmp_path: Path) -> None:
+    """Loads rated 4.16 kV on a bus OpenDSS gives a 12.47 kV base (the only base listed): a third of the base is
+    far outside vminpu/vmaxpu, but the solved voltage is near the rating, so OpenDSS runs them by their own
+    model; the importer decides from the solved voltage and rescales vminpu, vmaxpu and vlowpu to the base."""
+    master = _write(
+        tmp_path,
+        """
+New Transformer.lv phases=3 windings=2 buses=[b3 lv] conns=[wye wye] kvs=[12.47 4.16] kvas=[2000 2000] xhl=4
+New Load.lvp bus1=lv phases=3 kV=4.16 kW=300 kvar=100 model=1 vminpu=0.75
+New Load.lvi bus1=lv.3 phases=1 kV=2.4 kW=60 kvar=20 model=5 vminpu=0.8
+New Load.lvz bus1=lv.1.2 phases=1 conn=delta kV=4.16 kW=80 kvar=30 model=1 vminpu=1.1 vmaxpu=1.2
+""",
+    )
+    feeder, msgs = _import(master)
+    loads = {ld.name: ld for ld in feeder.loads}
+    ratio = 12.47 / 4.16
+    lvp = loads["lvp"]
+    assert feeder.bus("lv").base_kv == pytest.approx(12.47)
+    assert (lvp.model, lvp.kw) == ("constant_power", [pytest.approx(100)] * 3)
+    assert (lvp.vmin_pu, lvp.vmax_pu, lvp.vlow_pu) == pytest.approx((0.75 / ratio, 1.05 / ratio, 0.5 / ratio))
+    lvi = loads["lvi"]
+    assert (lvi.model, lvi.kw) == ("constant_current", [pytest.approx(60 * 12.47 / math.sqrt(3) / 2.4)])
+    # solved below its vminpu 1.1: the constant impedance it has at 1.1 of its rating
+    lvz = loads["lvz"]
+    assert (lvz.model, lvz.kw) == ("constant_impedance", [pytest.approx(80 * (ratio / 1.1) ** 2, rel=1e-6)])
+    assert any("load.lvz" in m and "constant impedance" in m for m in msgs)
+    lin, trip = _errors(feeder, master)
+    assert trip <= 1e-4
+    assert lin <= 0.01
+    # the limits survive the feeder file
+    save_feeder(feeder, tmp_path / "f.json")
+    again = load_feeder(tmp_path / "f.json")
+    assert again.model_dump(exclude={"format_version"}) == feeder.model_dump(exclude={"format_version"})

@@ -417,7 +417,8 @@ def _load(
     """One OpenDSS load if every phase (leg) has the same power, else one single-phase load per entry."""
     model = _MODEL_CODE[load.model]
     limits = "".join(
-        f" {key}={_num(v)}" for key, v in (("vminpu", load.vmin_pu), ("vmaxpu", load.vmax_pu)) if v is not None
+        f" {key}={_num(v)}" for key, v in (("vminpu", load.vmin_pu), ("vmaxpu", load.vmax_pu), ("vlowpu", load.vlow_pu))
+        if v is not None
     )
     n = len(load.phases)
     uniform = len(set(zip(load.kw, load.kvar, strict=True))) == 1

@@ -481,17 +481,34 @@ class _Reader:
         kw_leg = dss.Loads.kW() * dss.Solution.LoadMult() / nph
         kvar_leg = dss.Loads.kvar() * dss.Solution.LoadMult() / nph
         vmin, vmax = float(dss.Loads.Vminpu()), float(dss.Loads.Vmaxpu())
+        dss.Text.Command(f"? load.{elem}.vlowpu")
+        vlow = float(dss.Text.Result())
+        raw_v = dss.CktElement.Voltages()
+        solved_v = {n: complex(raw_v[2 * k], raw_v[2 * k + 1]) for k, n in enumerate(nodes) if n != 0}
+        solved_v[0] = 0j
         leg_model: dict[str, str] = {}
+        leg_limits: dict[str, tuple[float, float, float]] = {}
 
-        def at_base(conn: str, v_base_kv: float) -> tuple[float, float]:
-            """Leg power at the bus base voltage; a leg whose base is outside [vmin, vmax] of its rating is
-            run by OpenDSS as the constant impedance it has at that limit."""
+        def at_base(conn: str, v_base_kv: float, x: int, y: int) -> tuple[float, float]:
+            """Leg power at the bus base voltage, as OpenDSS ran the leg in the solved base case.
+
+            OpenDSS runs a constant-power or constant-current leg as the constant impedance it has at vminpu
+            (vmaxpu) while the leg's solved voltage is below (above) that share of its rating; inside the
+            limits the leg keeps its model and its limits are rescaled from the rating to the bus base, so the
+            leg switches at the same voltage in an exported model (whose loads are rated at the bus base).
+            """
             ratio = v_base_kv / v_rated_kv
+            solved = abs(solved_v.get(x, 0j) - solved_v.get(y, 0j)) / (1000.0 * v_rated_kv)
             leg_model[conn] = model
+            # a rating within 1 % of the base (0.277 kV on a 0.2771 kV bus) keeps its limits as written
+            rescale = 1.0 if abs(ratio - 1.0) <= 0.01 or model == "constant_impedance" else ratio
+            leg_limits[conn] = (vmin / rescale, vmax / rescale, vlow / rescale)
             scale = ratio ** _LOAD_EXPONENT[model]
-            if model != "constant_impedance" and not vmin <= ratio <= vmax:
-                limit = vmin if ratio < vmin else vmax
+            if model != "constant_impedance" and not vmin <= solved <= vmax:
+                # below vlowpu OpenDSS uses the rated impedance, else the one the leg has at the limit
+                limit = 1.0 if solved <= vlow else vmin if solved < vmin else vmax
                 leg_model[conn] = "constant_impedance"
+                leg_limits[conn] = (vmin, vmax, vlow)  # an impedance has no limits: kept as written
                 scale = (ratio / limit) ** 2 * limit ** _LOAD_EXPONENT[model]
             return _sig(kw_leg * scale), _sig(kvar_leg * scale)
 
@@ -505,15 +522,19 @@ class _Reader:
                 raise self.error(element, f"has its neutral on node {max(x, y)}, not grounded (a floating neutral)")
             if x != 0 and y != 0:
                 a, b = self.phase_nodes(element, [x, y])
-                legs.append((a, b, *at_base("delta", kv_ln * self.leg_factor(bus, x, y))))
+                legs.append((a, b, *at_base("delta", kv_ln * self.leg_factor(bus, x, y), x, y)))
             else:
                 (p,) = self.phase_nodes(element, [x or y])
                 if p in wye:
                     raise self.error(element, f"connects phase node {x or y} to ground twice")
-                wye[p] = at_base("wye", kv_ln)
+                wye[p] = at_base("wye", kv_ln, x, y)
         if any(m != model for m in leg_model.values()):
-            self.warn(element, f"legs rated {v_rated_kv:g} kV sit outside vminpu/vmaxpu at the bus base voltage: "
+            self.warn(element, f"legs rated {v_rated_kv:g} kV ran outside vminpu/vmaxpu in the solved base case: "
                       "imported as the constant impedance OpenDSS runs them as")
+
+        def limit_or_none(v: float, default: float) -> float | None:
+            return None if math.isclose(v, default, rel_tol=1e-9) else _sig(v)
+
         groups: list[tuple[str, list[str], list[float], list[float]]] = []
         if wye:
             phases = sorted(wye, key=PHASE_INDEX.__getitem__)
@@ -539,8 +560,9 @@ class _Reader:
                     kw=kw,
                     kvar=kvar,
                     model=leg_model[conn],  # type: ignore[arg-type]
-                    vmin_pu=None if math.isclose(vmin, 0.95) else _sig(vmin),
-                    vmax_pu=None if math.isclose(vmax, 1.05) else _sig(vmax),
+                    vmin_pu=limit_or_none(leg_limits[conn][0], 0.95),
+                    vmax_pu=limit_or_none(leg_limits[conn][1], 1.05),
+                    vlow_pu=limit_or_none(leg_limits[conn][2], 0.5),
                 )
             )
 

@@ -217,6 +217,11 @@ class Load(_Strict):
     vmax_pu: float | None = Field(
         None, gt=0, description="above this |V| OpenDSS runs the load as constant impedance (its default 1.05)"
     )
+    vlow_pu: float | None = Field(
+        None,
+        gt=0,
+        description="below this |V| OpenDSS runs the load as its rated constant impedance (its default 0.5)",
+    )
 
     _phases = field_validator("phases")(_check_phases)
 
@@ -443,7 +448,7 @@ def save_feeder(feeder: Feeder, path: str | Path) -> None:
 
 #: optional fields of loads and the reactor list, added after version 1 and read by version 1 too: left out
 #: of a file while unset, so the files of feeders without them stay as they were
-_OPTIONAL_FIELDS = {"vmin_pu", "vmax_pu"}
+_OPTIONAL_FIELDS = {"vmin_pu", "vmax_pu", "vlow_pu"}
 _OPTIONAL_LISTS = {"reactors"}
 
 
