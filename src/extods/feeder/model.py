@@ -43,6 +43,8 @@ class FeederFormatError(ValueError):
 def _check_phases(phases: list[str]) -> list[str]:
     if not phases:
         raise ValueError("must name at least one phase")
+    if len(phases) == 1:  # most entries of a large feeder (one-phase laterals, secondaries): nothing to sort
+        return phases
     if len(set(phases)) != len(phases):
         raise ValueError(f"repeats a phase: {phases}")
     return sorted(phases, key=PHASE_INDEX.__getitem__)

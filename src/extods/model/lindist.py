@@ -18,6 +18,7 @@ and Q_ij: the consensus variables.
 
 from __future__ import annotations
 
+import cmath
 import hashlib
 import itertools
 from collections.abc import Iterable, Mapping, Sequence
@@ -44,7 +45,7 @@ def impedance_pu(feeder: Feeder, branch: Branch) -> np.ndarray:
     """The branch's 3x3 complex series impedance in pu of the to-bus base (per-phase power base S)."""
     base_kv_ln = feeder.bus(branch.to_bus).base_kv / SQRT3
     z_base_ohm = base_kv_ln**2 / feeder.s_base_mva
-    return (np.asarray(branch.r_ohm) + 1j * np.asarray(branch.x_ohm)) / z_base_ohm
+    return (np.array(branch.r_ohm, dtype=float) + 1j * np.array(branch.x_ohm, dtype=float)) / z_base_ohm
 
 
 def drop_matrices(
@@ -57,12 +58,13 @@ def drop_matrices(
     own operator.
     """
     idx = [PHASE_INDEX[p] for p in phases]
+    # plain fancy indexing rather than np.ix_: this runs once per branch (5000 times on IEEE 9500)
     if angles_rad is None:
-        gamma = GAMMA[np.ix_(idx, idx)]
+        gamma = GAMMA[idx][:, idx]
     else:
         e = np.exp(1j * np.asarray(angles_rad, dtype=float))
         gamma = np.outer(e, np.conj(e))
-    prod = gamma * np.conj(z_pu[np.ix_(idx, idx)])
+    prod = gamma * np.conj(z_pu[idx][:, idx])
     return 2.0 * prod.real, -2.0 * prod.imag
 
 
@@ -78,7 +80,7 @@ def nominal_phasors(feeder: Feeder) -> tuple[dict[Node, complex], dict[str, comp
     neutral by several percent (docs/model.md). An island without shunts keeps V0 = 0.
     """
     angles = nominal_angles(feeder)
-    phasor = {node: complex(np.exp(1j * a)) for node, a in angles.items()}
+    phasor = {node: cmath.exp(1j * a) for node, a in angles.items()}
     shifts: dict[str, complex] = {}
     floating = [b for b in feeder.branches if b.closed and is_floating(b)]
     if not floating:
@@ -265,18 +267,19 @@ def line_charging_pu(feeder: Feeder, angles: Mapping[Node, float] | None = None)
     if angles is None:
         angles = nominal_angles(feeder)
     out: dict[Node, complex] = {}
+    # plain complex arithmetic: at most 3x3 per branch, where numpy's per-call overhead would dominate
+    # (IEEE 9500: 0.4 s with numpy, a tenth of that without)
     for br in feeder.branches:
         if not br.closed or br.b_us is None:
             continue
         idx = [PHASE_INDEX[p] for p in br.phases]
-        b_s = np.asarray(br.b_us)[np.ix_(idx, idx)] * 1e-6
+        b_s = [[br.b_us[i][k] * 1e-6 for k in idx] for i in idx]
         for bus in (br.from_bus, br.to_bus):
-            e = np.exp(1j * np.array([angles[(bus, p)] for p in br.phases]))
-            g = np.outer(e, np.conj(e))
-            z_base_ohm = (feeder.bus(bus).base_kv / SQRT3) ** 2 / feeder.s_base_mva
-            draw = -1j * ((b_s * z_base_ohm / 2.0) * g).sum(axis=1)
-            for p, d in zip(br.phases, draw, strict=True):
-                out[(bus, p)] = out.get((bus, p), 0j) + complex(d)
+            e = [cmath.exp(1j * angles[(bus, p)]) for p in br.phases]
+            half_z_base_ohm = (feeder.bus(bus).base_kv / SQRT3) ** 2 / feeder.s_base_mva / 2.0
+            for i, p in enumerate(br.phases):
+                d = sum(b_s[i][k] * half_z_base_ohm * (e[i] * e[k].conjugate()) for k in range(len(idx)))
+                out[(bus, p)] = out.get((bus, p), 0j) + -1j * d
     return out
 
 
@@ -393,9 +396,11 @@ def build_model(
             key = _feeder_key(feeder)
             cached = _LOSS_CACHE.get(key)
             if cached is not None:
-                return build_model(feeder, losses=cached)
-            model = build_model(feeder, losses=None)
-            terms = _loss_fixed_point(model)
+                return build_model(feeder, losses=cached, nominal=nominal)
+            if nominal is None:
+                nominal = nominal_phasors(feeder)  # once, for the model and the loss evaluator
+            model = build_model(feeder, losses=None, nominal=nominal)
+            terms = _loss_fixed_point(model, nominal=nominal)
             _store_losses(key, terms)
             _apply_losses(model, terms)
             return model
@@ -447,7 +452,7 @@ def build_model(
     # nominal phasors and neutral shifts: the whole feeder's when given (an area's part of the feeder cannot
     # know the angles and floating islands upstream of it), else from this feeder
     phasors, shifts = nominal_phasors(feeder) if nominal is None else nominal
-    angles = {node: float(np.angle(v)) for node, v in phasors.items()}
+    angles = {node: cmath.phase(v) for node, v in phasors.items()}
     coupled = {b.name: coupling_terms(b, phasors, shifts.get(b.name, 0j))
                for b in flow_branches if b.coupling is not None}
     # what each child branch draws from its from-bus phase k: (flow phase s, complex share of S_s)
@@ -586,11 +591,13 @@ class _LossEvaluator:
     the to-end node; ``dV = Z I`` with Z in pu of the to-bus base (switches: zero).
     """
 
-    def __init__(self, model: LinDistModel) -> None:
+    def __init__(
+        self, model: LinDistModel, nominal: tuple[Mapping[Node, complex], Mapping[str, complex]] | None = None
+    ) -> None:
         feeder = model.feeder
         by_name = {b.name: b for b in feeder.branches}
-        phasors, shifts = nominal_phasors(feeder)
-        angles = {node: float(np.angle(v)) for node, v in phasors.items()}
+        phasors, shifts = nominal_phasors(feeder) if nominal is None else nominal
+        angles = {node: cmath.phase(v) for node, v in phasors.items()}
         n = model.n_flows
         self.angle = np.empty(n, dtype=complex)
         s_rows: list[int] = []
@@ -701,8 +708,15 @@ def _apply_losses(model: LinDistModel, terms: LossTerms) -> None:
             model.b_eq[d_rows[i]] += drop
 
 
-def _loss_fixed_point(model: LinDistModel, *, iterations: int = 30, tol: float = 1e-10) -> LossTerms:
-    """The loss terms of a whole-feeder model built without losses (PV units at available power)."""
+def _loss_fixed_point(
+    model: LinDistModel,
+    *,
+    iterations: int = 30,
+    tol: float = 1e-10,
+    nominal: tuple[Mapping[Node, complex], Mapping[str, complex]] | None = None,
+) -> LossTerms:
+    """The loss terms of a whole-feeder model built without losses (PV units at available power);
+    ``nominal``: the feeder's ``nominal_phasors`` when the caller has them already."""
     feeder = model.feeder
     x0 = _fixed_pv_vector(model, None, use_pv=True)
     n_state = model.n_nodes + 2 * model.n_flows
@@ -715,7 +729,7 @@ def _loss_fixed_point(model: LinDistModel, *, iterations: int = 30, tol: float =
     flows = model.flows
     p_rows, q_rows, d_rows = _loss_rows(model)
     has_bal, has_drop = p_rows >= 0, d_rows >= 0
-    evaluate = _LossEvaluator(model)
+    evaluate = _LossEvaluator(model, nominal)
     loss = np.zeros(len(flows), dtype=complex)
     drop = np.zeros(len(flows))
     x = x0.copy()
