@@ -11,15 +11,18 @@ from extods.admm.consensus import ConsensusState
 from extods.policy import make_policy
 from extods.protocol.agent import AgentMachine
 from extods.protocol.coordinator import CoordinatorMachine, CoordinatorSettings
-from extods.protocol.events import BuildArea, Send, StartSolve, Stop
+from extods.protocol.events import BuildArea, OpenSession, Reply, Send, StartSolve, Stop
+from extods.wire.codec import padded_hello
 from extods.wire.messages import (
     Broadcast,
+    Challenge,
     ClockProbe,
     ClockReply,
     ConfigAck,
     ConfigChunk,
     FinalSetpoints,
     Hello,
+    Hello2,
     LocalUpdate,
     SetpointsAck,
     Shutdown,
@@ -32,6 +35,15 @@ TAU0 = np.array([1.0, 0.5])
 
 def sends(actions, kind=None):
     return [a for a in actions if isinstance(a, Send) and (kind is None or isinstance(a.message, kind))]
+
+
+def join(m, now, area, nonce=bytes(16), addr=("agent", 1)):
+    """The version 2 handshake of ``area`` with machine ``m``: the actions answering its Hello2."""
+    hello = padded_hello(area, nonce, "t")
+    replies = [a for a in m.on_handshake(now, area, hello, addr=addr, size=128) if isinstance(a, Reply)]
+    assert len(replies) == 1 and isinstance(replies[0].message, Challenge) and replies[0].addr == addr
+    c = replies[0].message
+    return m.on_handshake(now, area, Hello2(c.nonce_a, c.nonce_c, c.cookie), addr=addr, size=97)
 
 
 class Driver:
@@ -55,11 +67,12 @@ class Driver:
         m.start(self.now)
         out = []
         for a in INDEX:
-            chunks = sends(m.on_message(self.now, a, Hello(area=a, nonce=7, agent_version="t")), ConfigChunk)
-            assert chunks, "the coordinator answers a Hello with configuration chunks"
+            chunks = sends(join(m, self.now, a), ConfigChunk)
+            assert chunks, "the coordinator answers a Hello2 with configuration chunks"
             while chunks:
                 received = tuple(range(max(c.message.index for c in chunks) + 1))
-                acts = m.on_message(self.now, a, ConfigAck(chunks[0].message.config_id, received))
+                done = len(received) == chunks[0].message.count
+                acts = m.on_message(self.now, a, ConfigAck(chunks[0].message.config_id, received, ready=done))
                 chunks = sends(acts, ConfigChunk)
                 out += acts
         # answer probes until iterations begin
@@ -120,7 +133,8 @@ def start(policy, **kw) -> Driver:
 def test_registration_chunks_are_windowed_and_every_area_is_configured():
     d = Driver(make_policy("static", threshold_s=0.2), payload_size=200_000)
     d.machine.start(0.0)
-    acts = d.machine.on_message(0.0, 1, Hello(area=1, nonce=1, agent_version="t"))
+    acts = join(d.machine, 0.0, 1)
+    assert isinstance(acts[0], OpenSession) and acts[0].addr == ("agent", 1)
     chunks = sends(acts, ConfigChunk)
     assert len(chunks) == d.machine.settings.chunk_window  # not all ~180 at once
     assert chunks[0].message.count > d.machine.settings.chunk_window
@@ -130,7 +144,7 @@ def test_registration_chunks_are_windowed_and_every_area_is_configured():
 def test_registration_timeout_names_missing_areas():
     d = Driver(make_policy("wait-all"), settings=CoordinatorSettings(register_timeout_s=5.0))
     d.machine.start(0.0)
-    d.machine.on_message(0.0, 1, Hello(area=1, nonce=1, agent_version="t"))
+    join(d.machine, 0.0, 1)
     acts = d.machine.on_timer(5.0)
     assert d.machine.outcome.status == "registration_timeout"
     assert "area(s) 1, 2" in d.machine.outcome.message
@@ -293,24 +307,38 @@ def test_finishing_sends_setpoints_then_shutdown():
 
 
 # -- agent --------------------------------------------------------------------------------------
+NONCE_A = bytes(range(16))
+
+
+def joined_agent(offset: float = 0.0) -> AgentMachine:
+    agent = AgentMachine(3, nonce=NONCE_A, wall_minus_mono_s=offset)
+    hello = agent.start(0.0)[0].message
+    assert isinstance(hello, Hello) and hello.nonce == NONCE_A
+    acts = agent.on_message(0.0, Challenge(NONCE_A, b"c" * 16, b"k" * 16))
+    assert acts[0] == OpenSession(0, NONCE_A, b"c" * 16)
+    assert acts[1].message == Hello2(NONCE_A, b"c" * 16, b"k" * 16) and agent.state == "joining"
+    return agent
+
+
 def configured_agent(offset: float = 0.0) -> AgentMachine:
-    agent = AgentMachine(3, nonce=11, wall_minus_mono_s=offset)
-    assert isinstance(agent.start(0.0)[0].message, Hello)
-    acts = agent.on_message(0.0, ConfigChunk(config_id=9, index=0, count=1, data=b"xyz"), session_id=42)
+    agent = joined_agent(offset)
+    acts = agent.on_message(0.0, ConfigChunk(config_id=9, index=0, count=1, data=b"xyz"))
     assert any(isinstance(a, BuildArea) and a.payload == b"xyz" for a in acts)
-    assert isinstance(acts[0].message, ConfigAck) and acts[0].message.received == (0,)
-    agent.area_built(0.0, ok=True)
-    assert agent.session_id == 42 and agent.state == "ready"
+    ack = acts[0].message
+    assert isinstance(ack, ConfigAck) and ack.received == (0,) and not ack.ready
+    acts = agent.area_built(0.0, ok=True)
+    assert agent.state == "ready"
+    assert acts[0].message == ConfigAck(9, (0,), ready=True), "ready only once built and solved once"
     return agent
 
 
 def test_agent_answers_only_the_newest_broadcast():
     agent = configured_agent()
     bc = [Broadcast(iteration=k, tau=np.full(2, k), lam=np.zeros(2), t1=0.0) for k in range(4)]
-    acts = agent.on_message(1.0, bc[0], session_id=42)
+    acts = agent.on_message(1.0, bc[0])
     assert [a.iteration for a in acts if isinstance(a, StartSolve)] == [0]
     for k in (1, 2, 3):  # arrive while busy
-        assert agent.on_message(1.0 + 0.01 * k, bc[k], session_id=42) == []
+        assert agent.on_message(1.0 + 0.01 * k, bc[k]) == []
     acts = agent.solve_finished(1.1, gamma=np.zeros(2), objective=0.0, status="Solved", t_lo_s=0.1)
     updates = [a.message for a in acts if isinstance(a, Send) and isinstance(a.message, LocalUpdate)]
     assert [u.iteration for u in updates] == [0]
@@ -318,31 +346,54 @@ def test_agent_answers_only_the_newest_broadcast():
     assert started == [3], "iterations 1 and 2 were overtaken and are never solved"
     assert agent.counters["overtaken"] == 2
     # an old broadcast arriving late is dropped
-    assert agent.on_message(1.2, bc[2], session_id=42) == []
+    assert agent.on_message(1.2, bc[2]) == []
     assert agent.counters["stale_iteration"] == 1
 
 
 def test_agent_stamps_with_its_own_clock_and_reports_t_lo():
     agent = configured_agent(offset=2.5)
-    agent.on_message(10.0, Broadcast(iteration=0, tau=np.ones(2), lam=np.zeros(2), t1=9.99), session_id=42)
+    agent.on_message(10.0, Broadcast(iteration=0, tau=np.ones(2), lam=np.zeros(2), t1=9.99))
     acts = agent.solve_finished(10.25, gamma=np.ones(2), objective=0.3, status="Solved", t_lo_s=0.25)
     u = next(a.message for a in acts if isinstance(a, Send))
     assert u.t2 == pytest.approx(12.5) and u.t3 == pytest.approx(12.75) and u.t_lo_s == 0.25
-    reply = agent.on_message(11.0, ClockProbe(t1=10.99), session_id=42)[0].message
+    reply = agent.on_message(11.0, ClockProbe(t1=10.99))[0].message
     assert reply.t1 == 10.99 and reply.t2 == pytest.approx(13.5)
 
 
-def test_agent_ignores_other_sessions_and_adopts_a_new_configuration():
+def test_agent_takes_only_challenges_of_its_own_nonce_and_only_when_it_asked():
+    agent = AgentMachine(3, nonce=NONCE_A)
+    agent.start(0.0)
+    assert agent.on_message(0.1, Challenge(bytes(16), b"c" * 16, b"k" * 16)) == []  # an old attempt's
+    assert agent.counters["unexpected_challenge"] == 1 and agent.state == "unregistered"
     agent = configured_agent()
-    assert agent.on_message(1.0, Broadcast(iteration=0, tau=np.ones(2), lam=np.zeros(2), t1=0.0), session_id=99) == []
-    assert agent.counters["wrong_session"] == 1
-    acts = agent.on_message(2.0, ConfigChunk(config_id=10, index=0, count=1, data=b"new"), session_id=99)
-    assert agent.session_id == 99 and any(isinstance(a, BuildArea) for a in acts)
+    agent.on_message(1.0, Broadcast(iteration=0, tau=np.ones(2), lam=np.zeros(2), t1=0.0))
+    assert agent.on_message(1.1, Challenge(NONCE_A, b"d" * 16, b"k" * 16)) == []  # in a session: not asked
+    assert agent.state == "busy"
+    agent.on_timer(agent.next_deadline())  # silent: says Hello, a Challenge is welcome now ...
+    assert agent.on_message(20.0, Challenge(NONCE_A, b"c" * 16, b"k" * 16)) == []  # ... but not the open one's
+    assert agent.counters["repeated_challenge"] == 1 and agent.sessions == 1
+
+
+def test_agent_gives_up_a_silent_join_and_says_hello_again():
+    agent = joined_agent()
+    sent = []
+    now = 0.0
+    for _ in range(agent.hello2_tries + 1):
+        now = agent.next_deadline()
+        sent += [a.message for a in agent.on_timer(now) if isinstance(a, Send)]
+    assert [type(m) for m in sent] == [Hello2] * (agent.hello2_tries - 1) + [Hello, Hello][: 2]
+    assert agent.state == "unregistered" and agent.counters["join_timeout"] == 1
+
+
+def test_agent_adopts_a_new_configuration_of_its_session():
+    agent = configured_agent()
+    acts = agent.on_message(2.0, ConfigChunk(config_id=10, index=0, count=1, data=b"new"))
+    assert agent.state == "building" and any(isinstance(a, BuildArea) for a in acts)
 
 
 def test_agent_says_hello_again_when_the_coordinator_falls_silent():
     agent = configured_agent()
-    agent.on_message(1.0, Broadcast(iteration=0, tau=np.ones(2), lam=np.zeros(2), t1=0.0), session_id=42)
+    agent.on_message(1.0, Broadcast(iteration=0, tau=np.ones(2), lam=np.zeros(2), t1=0.0))
     deadline = agent.next_deadline()
     assert deadline == pytest.approx(1.0 + agent.silence_s)
     acts = agent.on_timer(deadline)
@@ -351,10 +402,10 @@ def test_agent_says_hello_again_when_the_coordinator_falls_silent():
 
 def test_agent_applies_final_setpoints_and_stops():
     agent = configured_agent()
-    acts = agent.on_message(1.0, FinalSetpoints(converged=True, setpoints=(("pv", "a", 1.0, -2.0),)), session_id=42)
+    acts = agent.on_message(1.0, FinalSetpoints(converged=True, setpoints=(("pv", "a", 1.0, -2.0),)))
     assert agent.last_setpoints.setpoints == (("pv", "a", 1.0, -2.0),)
     assert any(isinstance(a, Send) and isinstance(a.message, SetpointsAck) for a in acts)
-    acts = agent.on_message(1.1, Shutdown(reason="converged"), session_id=42)
+    acts = agent.on_message(1.1, Shutdown(reason="converged"))
     assert isinstance(acts[-1], Stop) and agent.state == "done"
 
 
@@ -363,9 +414,9 @@ def test_lost_probe_replies_are_retried_by_the_timer_not_stalled():
     m = d.machine
     m.start(0.0)
     for a in INDEX:  # configure both areas, ignore (lose) every probe
-        chunks = sends(m.on_message(0.0, a, Hello(area=a, nonce=7, agent_version="t")), ConfigChunk)
+        chunks = sends(join(m, 0.0, a), ConfigChunk)
         received = tuple(range(chunks[0].message.count))
-        m.on_message(0.0, a, ConfigAck(chunks[0].message.config_id, received))
+        m.on_message(0.0, a, ConfigAck(chunks[0].message.config_id, received, ready=True))
     now = 0.0
     probes = []
     for _ in range(500):
@@ -379,16 +430,138 @@ def test_lost_probe_replies_are_retried_by_the_timer_not_stalled():
 
 def test_agent_takes_a_repeated_config_id_from_a_new_session_as_new():
     agent = configured_agent()
-    acts = agent.on_message(5.0, ConfigChunk(config_id=9, index=0, count=1, data=b"xyz"), session_id=77)
-    assert agent.session_id == 77 and any(isinstance(a, BuildArea) for a in acts)
+    agent.on_timer(agent.next_deadline())  # silent: Hello again, so a Challenge is welcome
+    acts = agent.on_message(5.0, Challenge(NONCE_A, b"n" * 16, b"k" * 16))
+    assert isinstance(acts[0], OpenSession) and agent.state == "joining" and agent.sessions == 2
+    acts = agent.on_message(5.1, ConfigChunk(config_id=9, index=0, count=1, data=b"xyz"))
+    assert any(isinstance(a, BuildArea) for a in acts)
 
 
 def test_agent_answers_a_repeated_broadcast_from_its_last_update():
     agent = configured_agent()
     b = Broadcast(iteration=0, tau=np.ones(2), lam=np.zeros(2), t1=0.0)
-    agent.on_message(1.0, b, session_id=42)
-    assert agent.on_message(1.05, b, session_id=42) == []  # still solving: the answer will come
+    agent.on_message(1.0, b)
+    assert agent.on_message(1.05, b) == []  # still solving: the answer will come
     first = agent.solve_finished(1.1, gamma=np.ones(2), objective=0.0, status="Solved", t_lo_s=0.1)[0].message
-    again = agent.on_message(2.0, b, session_id=42)
+    again = agent.on_message(2.0, b)
     assert len(again) == 1 and again[0].message == first, "the same update, no new solve"
     assert agent.counters["repeat_answered"] == 1 and agent.counters["repeat_busy"] == 1
+
+
+# -- version 2 handshake and readiness ----------------------------------------------------------
+def _challenge(m, now, area=1, nonce=bytes(16), addr=("agent", 1), size=128):
+    acts = m.on_handshake(now, area, padded_hello(area, nonce, "t"), addr=addr, size=size)
+    return [a for a in acts if isinstance(a, Reply)]
+
+
+def test_a_hello_earns_one_small_challenge_and_no_state():
+    d = Driver(make_policy("wait-all"))
+    d.machine.start(0.0)
+    assert _challenge(d.machine, 0.0, size=127) == []  # unpadded: no answer at all
+    assert d.machine.counters["short_hello"] == 1
+    replies = _challenge(d.machine, 0.0)
+    assert len(replies) == 1 and replies[0].addr == ("agent", 1)
+    assert d.machine.missing_areas() == [1, 2] and not d.machine.areas[1].registered  # nothing kept
+
+
+def test_challenges_are_rate_limited_per_area():
+    d = Driver(make_policy("wait-all"))
+    d.machine.start(0.0)
+    burst = d.machine.settings.handshake.challenge_burst
+    answered = sum(len(_challenge(d.machine, 0.0, nonce=bytes([i]) * 16)) for i in range(50))
+    assert answered == burst and d.machine.counters["challenge_rate_limited"] == 50 - burst
+    assert len(_challenge(d.machine, 0.0, area=2)) == 1  # another area has its own budget
+    assert len(_challenge(d.machine, 1.0)) == 1  # tokens come back with time
+
+
+def test_hello2_opens_a_session_only_with_a_fresh_cookie_for_its_own_address():
+    d = Driver(make_policy("wait-all"))
+    m = d.machine
+    m.start(0.0)
+    c = _challenge(m, 0.0)[0].message
+    hello2 = Hello2(c.nonce_a, c.nonce_c, c.cookie)
+    assert m.on_handshake(0.1, 1, hello2, addr=("elsewhere", 9), size=97) == []  # cookie bound to the address
+    assert m.on_handshake(0.1, 1, Hello2(c.nonce_a, c.nonce_c, bytes(16)), addr=("agent", 1), size=97) == []
+    assert m.counters["bad_cookie"] == 2 and not m.areas[1].registered
+    acts = m.on_handshake(0.2, 1, hello2, addr=("agent", 1), size=97)
+    assert isinstance(acts[0], OpenSession) and sends(acts, ConfigChunk)
+    # the agent repeats its Hello2: the same session, no second configuration (resends are rate-limited)
+    config_id = m.areas[1].config_id
+    assert m.on_handshake(0.25, 1, hello2, addr=("agent", 1), size=97) == []
+    assert m.areas[1].config_id == config_id
+    # a new session of the same area, then the old Hello2 again (a replay): refused
+    c2 = _challenge(m, 1.0, nonce=b"n" * 16)[0].message
+    assert isinstance(m.on_handshake(1.0, 1, Hello2(c2.nonce_a, c2.nonce_c, c2.cookie), addr=("agent", 1),
+                                     size=97)[0], OpenSession)
+    assert m.on_handshake(1.1, 1, hello2, addr=("agent", 1), size=97) == []
+    assert m.counters["replayed_hello2"] == 1 and m.counters["reregistered"] == 1
+    # a cookie two epochs old is dead even if its nonce was never used
+    c3 = _challenge(m, 2.0, nonce=b"o" * 16)[0].message
+    late = 2.0 + 2 * m.settings.handshake.cookie_epoch_s
+    assert m.on_handshake(late, 1, Hello2(c3.nonce_a, c3.nonce_c, c3.cookie), addr=("agent", 1), size=97) == []
+
+
+def test_a_hello2_from_another_coordinator_process_is_refused():
+    first, second = Driver(make_policy("wait-all")).machine, Driver(make_policy("wait-all")).machine
+    first.start(0.0)
+    second.start(0.0)
+    c = _challenge(first, 0.0)[0].message
+    assert second.on_handshake(0.1, 1, Hello2(c.nonce_a, c.nonce_c, c.cookie), addr=("agent", 1), size=97) == []
+    assert second.counters["bad_cookie"] == 1
+
+
+def test_iterations_wait_for_every_area_to_be_ready():
+    d = Driver(make_policy("wait-all"))
+    m = d.machine
+    m.start(0.0)
+    for a in INDEX:
+        chunks = sends(join(m, 0.0, a), ConfigChunk)
+        count = chunks[0].message.count
+        m.on_message(0.0, a, ConfigAck(chunks[0].message.config_id, tuple(range(count)), ready=False))
+    assert m.missing_areas() == [1, 2] and m.phase == "registering"
+    prompt = sends(m.on_timer(m.next_deadline()), ConfigChunk)  # all acked, not ready: one chunk as a prompt
+    assert len(prompt) == len(INDEX)
+    acts = m.on_message(1.5, 1, ConfigAck(m.areas[1].config_id, tuple(range(count)), ready=True))
+    assert sends(acts, ClockProbe) and m.missing_areas() == [2]
+    acts = m.on_timer(m.settings.register_timeout_s)
+    assert m.outcome.status == "registration_timeout" and "area(s) 2" in m.outcome.message
+
+
+def test_qp_in_the_payload_matches_the_agent_model_and_a_different_one_is_refused():
+    from extods.case import prepare_case
+    from extods.config import load_config
+    from extods.protocol.area_config import QPMismatch, build_problem, parse_payload
+    from extods.protocol.area_qp import qp_section
+    from extods.protocol.worker import AreaWorker
+    from test_sim import DEFAULT
+
+    case = prepare_case(load_config(DEFAULT))
+    payload = case.payloads[2]
+    config = parse_payload(payload)
+    problem = build_problem(config)
+    assert config.qp.n == problem.model.n_vars and np.array_equal(config.qp.shared, problem.shared_index)
+    assert [p[0] for p in config.qp.pv_phases] == [pv for pv, _ in case.pv_phases[2]]
+    import dataclasses
+
+    import msgpack
+
+    body = msgpack.unpackb(payload, raw=False)
+    bad_qp = dataclasses.replace(config.qp, q0=config.qp.q0 + 1e-3)
+    body["qp"] = qp_section(bad_qp)
+    with pytest.raises(QPMismatch, match="field q0"):
+        build_problem(parse_payload(msgpack.packb(body, use_bin_type=True)))
+    error = AreaWorker().build(msgpack.packb(body, use_bin_type=True))
+    assert error is not None and "differs from this agent's own model (field q0)" in error
+    body["qp"]["a_eq"]["row"] = b"\xff\xff\xff\xff" * 3
+    with pytest.raises(ValueError, match="qp"):
+        parse_payload(msgpack.packb(body, use_bin_type=True))
+
+
+def test_agent_refuses_a_configuration_announced_too_large():
+    agent = joined_agent()
+    acts = agent.on_message(0.0, ConfigChunk(config_id=9, index=0, count=10**6, data=b"x"))
+    assert acts == [] and agent.counters["bad_chunk"] == 1
+    big = ConfigChunk(config_id=10, index=0, count=4000, data=bytes(2000))
+    for i in range(2100):
+        agent.on_message(0.0, ConfigChunk(config_id=10, index=i, count=4000, data=big.data))
+    assert agent.counters["bad_chunk"] > 1  # over 4 MiB: the rest is refused, nothing is kept

@@ -137,13 +137,17 @@ def cmd_compare(args: argparse.Namespace) -> int:
             config_path=Path(args.config), policies=tuple(parse_policies(args.policies, base_dirs=[cfg.base_dir])),
             reps=args.reps, impairment_path=_impairment_path(args, cfg), base_seed=args.seed, mode=args.mode,
             max_iter=args.max_iter, tcc_s=args.tcc_s, compute=args.compute,
+            admm=tuple(m.strip() for m in args.admm.split(",") if m.strip()) if args.admm else (),
         )
         s = run_compare(spec, args.out, jobs=args.jobs, quiet=args.quiet, executor=_executor(args))
     except ExperimentError as exc:
         raise _fail(exc) from None
     out = Path(args.out)
     areas = s["areas"]
-    width = max(8, *(len(p["policy"]) for p in s["policies"]))
+    def label(p: dict) -> str:
+        return p["policy"] if p.get("admm") is None else f"{p['policy']} [{p['admm']}]"
+
+    width = max(8, *(len(label(p)) for p in s["policies"]))
     print(f"{'policy':<{width}s} {'conv':>5s} {'iterations':>14s} {'T s':>16s} "
           + " ".join(f"LU{a:<4d}" for a in areas) + "  max residual")
     for p in s["policies"]:
@@ -151,7 +155,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
         t = f"{_num(p['total_time_s_mean'])} ± {_num(p['total_time_s_std'])}"
         lu = " ".join(f"{_num(v, 1):>6s}" for v in p["lu_percent_mean"])
         res = "-" if p["max_residual_mean"] is None else f"{p['max_residual_mean']:.1e}"
-        print(f"{p['policy']:<{width}s} {p['converged_reps']:>2d}/{s['reps']:<2d} {its:>14s} {t:>16s} {lu}  {res}")
+        print(f"{label(p):<{width}s} {p['converged_reps']:>2d}/{s['reps']:<2d} {its:>14s} {t:>16s} {lu}  {res}")
     if s["reduction_percent"] is not None:
         last, first = s["reduction_of"]
         print(f"{last} vs {first}: total time {s['reduction_percent']:.2f} % lower -> {out}")
@@ -298,4 +302,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     _add_runs_args(p)
     p.add_argument("--policies", required=True,
                    help="comma separated policy specs, e.g. wait-all,static:0.20,dynamic:thr0=0.2,batch=5")
+    p.add_argument("--admm", help="comma separated ADMM methods to run every policy with, e.g. "
+                                  "plain,adaptive,accelerated (entries of compare_summary.json gain admm)")
     p.set_defaults(func=cmd_compare)

@@ -18,13 +18,19 @@ def case_config(args: argparse.Namespace) -> CaseConfig:
     """The config named by --config, or the paper's settings around --feeder."""
     try:
         if getattr(args, "config", None):
-            return load_config(args.config)
-        if getattr(args, "feeder", None):
+            cfg = load_config(args.config)
+        elif getattr(args, "feeder", None):
             areas = getattr(args, "areas", None)
-            return default_config_for_feeder(args.feeder, areas=5 if areas is None else areas)
-    except ConfigError as exc:
+            cfg = default_config_for_feeder(args.feeder, areas=5 if areas is None else areas)
+        else:
+            raise usage_error("give --config FILE (or --feeder FILE)")
+        if getattr(args, "admm", None):
+            from extods.config import with_admm_method
+
+            cfg = with_admm_method(cfg, args.admm)
+    except (ConfigError, ValueError) as exc:
         raise usage_error(str(exc)) from None
-    raise usage_error("give --config FILE (or --feeder FILE)")
+    return cfg
 
 
 def case_feeder(cfg: CaseConfig) -> Feeder:

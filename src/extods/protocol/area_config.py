@@ -2,8 +2,10 @@
 
 The payload is a msgpack map (docs/protocol.md lists its keys). It carries the area's own part of
 the feeder (its buses, the ghost buses at the far end of its outgoing ties, the upstream end of its
-incoming tie), the tie names, the ordered shared keys, rho and the voltage limits. The agent needs
-no partitioning code, no OpenDSS and no cvxpy to use it.
+incoming tie), the tie names, the ordered shared keys, rho and the voltage limits, and the area's QP
+in a standard form (``extods.protocol.area_qp``): an agent in another language needs only that and
+a QP solver. The project's agent rebuilds the QP from the feeder data and refuses a configuration
+whose QP differs from its own. It needs no partitioning code, no OpenDSS and no cvxpy.
 """
 
 from __future__ import annotations
@@ -15,9 +17,11 @@ from typing import Any
 import msgpack
 
 from extods.feeder.model import Feeder, Source
-from extods.model.qp import VoltageLimits
+from extods.model.lindist import build_model
+from extods.model.qp import VoltageLimits, opf_qp
+from extods.protocol.area_qp import StandardQP, compare_qp, qp_section, read_qp_section, standard_qp
 
-PAYLOAD_VERSION = 1
+PAYLOAD_VERSION = 2
 
 
 @dataclass(frozen=True)
@@ -66,6 +70,7 @@ def build_payload(feeder: Feeder, spec: AreaSpec, *, rho: float, limits: Voltage
     ``pv_phases`` pins the PV-phase order of LocalUpdate.pv and FinalSetpoints (default: the feeder's
     ``pv_phase_order`` of the area's buses); the agent refuses a configuration its model disagrees with.
     """
+    from extods.model.area import shared_local_index  # imports clarabel: only when a payload is built
     from extods.model.lindist import loss_terms, nominal_phasors
 
     pinned = feeder.pv_phase_order(spec.buses) if pv_phases is None else tuple(pv_phases)
@@ -94,7 +99,24 @@ def build_payload(feeder: Feeder, spec: AreaSpec, *, rho: float, limits: Voltage
         "pv_phases": [[pv, ph] for pv, ph in pinned],
         **extra,
     }
+    # the QP exactly as the agent will build it: from the same fields, read back the way it reads them
+    losses_in, nominal_in = _losses_and_nominal(body)
+    model = build_model(sub, buses=spec.buses, ghost_ties=spec.ghost_ties, root_tie=spec.root_tie,
+                        losses=losses_in, nominal=nominal_in)
+    body["qp"] = qp_section(standard_qp(model, opf_qp(model, limits), shared_local_index(model, spec.shared_keys)))
     return msgpack.packb(body, use_bin_type=True)
+
+
+def _losses_and_nominal(body: dict[str, Any]) -> tuple[dict, tuple[dict, dict] | None]:
+    """The ``losses`` and ``nominal`` model inputs of a payload body (the agent's reading of them)."""
+    losses = {
+        (str(br), str(ph)): (complex(float(p), float(q)), float(d)) for br, ph, p, q, d in body.get("losses", [])
+    }
+    nominal = None if "phasors" not in body else (
+        {(str(bus), str(ph)): complex(float(re), float(im)) for bus, ph, re, im in body["phasors"]},
+        {str(br): complex(float(re), float(im)) for br, re, im in body.get("neutral_shifts", [])},
+    )
+    return losses, nominal
 
 
 @dataclass(frozen=True)
@@ -109,6 +131,7 @@ class AreaConfig:
     shared_keys: tuple[tuple[str, str, str, str], ...]
     rho: float
     limits: VoltageLimits
+    qp: StandardQP
     losses: dict[tuple[str, str], tuple[complex, float]] | None = None
     #: the whole feeder's nominal phasors of the area's nodes and the neutral shifts of its floating branches
     nominal: tuple[dict[tuple[str, str], complex], dict[str, complex]] | None = None
@@ -127,6 +150,7 @@ def parse_payload(payload: bytes) -> AreaConfig:
         raise ValueError(f"area configuration payload_version {body.get('payload_version')!r} is not {PAYLOAD_VERSION}")
     try:
         keys: Sequence[Sequence[str]] = body["shared_keys"]
+        losses, nominal = _losses_and_nominal(body)
         return AreaConfig(
             area=int(body["area"]),
             feeder=Feeder.model_validate(body["feeder"]),
@@ -136,27 +160,24 @@ def parse_payload(payload: bytes) -> AreaConfig:
             shared_keys=tuple((str(a), str(b), str(c), str(d)) for a, b, c, d in keys),
             rho=float(body["rho"]),
             limits=VoltageLimits(float(body["v_min_pu"]), float(body["v_max_pu"])),
-            losses={
-                (str(br), str(ph)): (complex(float(p), float(q)), float(d))
-                for br, ph, p, q, d in body.get("losses", [])
-            },
-            nominal=None
-            if "phasors" not in body
-            else (
-                {(str(bus), str(ph)): complex(float(re), float(im)) for bus, ph, re, im in body["phasors"]},
-                {str(br): complex(float(re), float(im)) for br, re, im in body.get("neutral_shifts", [])},
-            ),
+            qp=read_qp_section(body["qp"]),
+            losses=losses,
+            nominal=nominal,
             pv_phases=tuple((str(pv), str(ph)) for pv, ph in body["pv_phases"]),
         )
     except (KeyError, TypeError, ValueError) as exc:
         raise ValueError(f"area configuration field {exc} is missing or malformed") from None
 
 
+class QPMismatch(ValueError):
+    """The configuration's standard-form QP is not the one this agent's model builds from its data."""
+
+
 def build_problem(config: AreaConfig):  # -> AreaProblem (imported lazily: clarabel loads on demand)
-    """The prepared local QP of a received configuration."""
+    """The prepared local QP of a received configuration; QPMismatch if it is not the payload's QP."""
     from extods.model.area import AreaProblem
 
-    return AreaProblem(
+    problem = AreaProblem(
         config.feeder,
         buses=config.buses,
         ghost_ties=config.ghost_ties,
@@ -168,3 +189,8 @@ def build_problem(config: AreaConfig):  # -> AreaProblem (imported lazily: clara
         nominal=config.nominal,
         pv_order=config.pv_phases,
     )
+    field = compare_qp(standard_qp(problem.model, problem.base_qp, problem.shared_index), config.qp)
+    if field is not None:
+        raise QPMismatch(f"area {config.area}: the QP in the configuration differs from this agent's own model "
+                         f"(field {field}); refusing it (do the coordinator and agent versions differ?)")
+    return problem

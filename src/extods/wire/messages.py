@@ -51,11 +51,32 @@ class _ArrayMessage:
 
 @dataclass(frozen=True)
 class Hello:
-    """Agent -> coordinator: register (or re-register after a restart). ``area`` equals the sender id."""
+    """Agent -> coordinator: start a session. ``area`` equals the sender id; ``nonce`` (16 random
+    bytes) is fresh for every registration attempt; ``padding`` makes the datagram at least
+    ``HELLO_MIN_BYTES`` long, so the Challenge it earns is never larger than the Hello."""
 
     area: int
-    nonce: int
+    nonce: bytes
     agent_version: str
+    padding: bytes = b""
+
+
+@dataclass(frozen=True)
+class Challenge:
+    """Coordinator -> agent: the answer to a Hello (``nonce_a`` echoed), kept no larger than it."""
+
+    nonce_a: bytes
+    nonce_c: bytes
+    cookie: bytes
+
+
+@dataclass(frozen=True)
+class Hello2:
+    """Agent -> coordinator: the Challenge echoed; proves the agent holds the key and saw the Challenge."""
+
+    nonce_a: bytes
+    nonce_c: bytes
+    cookie: bytes
 
 
 @dataclass(frozen=True)
@@ -70,10 +91,12 @@ class ConfigChunk:
 
 @dataclass(frozen=True)
 class ConfigAck:
-    """Agent -> coordinator: the chunk indices of ``config_id`` the agent holds so far."""
+    """Agent -> coordinator: the chunk indices of ``config_id`` the agent holds so far; ``ready`` once
+    the agent has built its problem from the complete configuration and solved it once."""
 
     config_id: int
     received: tuple[int, ...]
+    ready: bool = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "received", tuple(self.received))
@@ -99,17 +122,23 @@ class ClockReply:
 class Broadcast(_ArrayMessage):
     """Coordinator -> agent: global values ``tau`` and duals ``lam`` of the area's shared entries.
 
-    ``t1`` is the coordinator's wall clock when it sent the broadcast of ``iteration``.
+    ``t1`` is the coordinator's wall clock when it sent the broadcast of ``iteration``. ``rho`` is the
+    penalty of each entry for this solve when the coordinator sets it (adaptive or per-quantity rho);
+    empty: the configuration's rho applies (and the field is not sent).
     """
 
     iteration: int
     tau: np.ndarray
     lam: np.ndarray
     t1: float
+    rho: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "tau", _frozen_array(self.tau, "tau"))
         object.__setattr__(self, "lam", _frozen_array(self.lam, "lam"))
+        object.__setattr__(self, "rho", _frozen_array(self.rho, "rho"))
+        if len(self.rho) and len(self.rho) != len(self.tau):
+            raise ValueError(f"Broadcast.rho has {len(self.rho)} entries, tau {len(self.tau)}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -168,6 +197,8 @@ class Shutdown:
 
 Message = (
     Hello
+    | Challenge
+    | Hello2
     | ConfigChunk
     | ConfigAck
     | ClockProbe
