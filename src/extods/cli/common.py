@@ -43,15 +43,15 @@ def require_server() -> None:
             raise ModuleNotFoundError(f"No module named {module!r}", name=module)
 
 
-def areas_arg(text: str) -> int:
-    """``--areas N``: an integer >= 1 (0 is an error, not "the config's count")."""
+def positive_int(text: str) -> int:
+    """An integer >= 1 for counts (``--areas``: 0 is an error, not "the config's count"; ``--reps``, ``--jobs``)."""
     try:
-        n = int(text)
+        value = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"{n}: must be >= 1")
-    return n
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text!r} must be >= 1")
+    return value
 
 
 def add_policy_args(p: argparse.ArgumentParser) -> None:

@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from extods.cli.common import require_server, usage_error
+from extods.cli.common import positive_int, require_server, usage_error
 
 PAPER_THRESHOLDS = "0.10,0.15,0.20,0.25,0.30,0.35,0.40,0.50"
 
@@ -216,15 +216,6 @@ def cmd_fit(args: argparse.Namespace) -> int:
 # -- registration -----------------------------------------------------------------------------------
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"{text!r} must be >= 1")
-    return value
-
 
 def _positive_float(text: str) -> float:
     try:
@@ -246,14 +237,14 @@ def _fraction(text: str) -> float:
 def _add_runs_args(p: argparse.ArgumentParser, *, reps_default: int = 5) -> None:
     p.add_argument("--config", required=True, help="case config (TOML)")
     p.add_argument("--impairment", help="impairment TOML (default: the config's [sim] impairment, else none)")
-    p.add_argument("--reps", type=_positive_int, default=reps_default,
+    p.add_argument("--reps", type=positive_int, default=reps_default,
                    help=f"repetitions; repetition r = 0..N-1 uses seed SEED + r (default {reps_default})")
     p.add_argument("--seed", type=int, help="base seed SEED (default: the config's seed)")
     p.add_argument("--mode", choices=("sim", "live"), default="sim",
                    help="sim: virtual time (default); live: one `extods run` (real processes, UDP) per run")
-    p.add_argument("--jobs", type=_positive_int, default=1,
+    p.add_argument("--jobs", type=positive_int, default=1,
                    help="runs at the same time (sim: worker processes; default 1)")
-    p.add_argument("--max-iter", type=_positive_int, help="iteration cap of every run (default: the config's)")
+    p.add_argument("--max-iter", type=positive_int, help="iteration cap of every run (default: the config's)")
     p.add_argument("--tcc-s", type=_positive_float, help="sim: model Tcc as this constant (default: measured)")
     p.add_argument("--compute", choices=("auto", "measured", "modelled"), default="auto",
                    help="sim: Tlo measured or from the impairment's compute model (auto: model if given)")
@@ -280,7 +271,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "DIR/sweeps/rtt-X_tlo-Y/ and write DIR/campaign.csv and DIR/report.md.")
     p.add_argument("--config", required=True, help="case config (TOML)")
     p.add_argument("--grid", required=True, help="campaign grid (TOML): impairment, scales, thresholds, reps")
-    p.add_argument("--jobs", type=_positive_int, default=1, help="worker processes (default 1)")
+    p.add_argument("--jobs", type=positive_int, default=1, help="worker processes (default 1)")
     p.add_argument("--out", required=True, help="result folder (an existing one is resumed)")
     p.add_argument("--quiet", action="store_true", help="no progress line")
     p.add_argument("--no-plots", action="store_true", help="do not draw figures at the end")

@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from extods.cli.common import areas_arg, usage_error
+from extods.cli.common import positive_int, usage_error
 from extods.config import CaseConfig, ConfigError, default_config_for_feeder, load_config
 from extods.feeder.model import Feeder, FeederFormatError, load_feeder
 from extods.results.writer import write_json, write_setpoints_csv, write_voltages_csv
@@ -198,7 +198,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("partition", help="split the case's feeder into areas")
     p.add_argument("--config", help="case config (TOML)")
     p.add_argument("--feeder", help="a feeder file, instead of --config")
-    p.add_argument("--areas", type=areas_arg, help="number of areas (default: the config's)")
+    p.add_argument("--areas", type=positive_int, help="number of areas (default: the config's)")
     p.add_argument("--json", action="store_true", help="print the partition as JSON")
     p.add_argument("--balanced", action="store_true",
                    help=f"balance area sizes ([partition] balance, or max/min {DEFAULT_BALANCE:g} if unset)")

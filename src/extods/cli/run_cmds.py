@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from extods.cli import signals
-from extods.cli.common import areas_arg, usage_error
+from extods.cli.common import positive_int, usage_error
 from extods.cli.coordinator import LiveSetup, add_live_args, prepare_live, report, run_live
 from extods.cli.model_cmds import case_config, case_feeder
 from extods.cli.signals import signal_name
@@ -191,7 +191,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("keys", help="generate one link key file per area for a deployment")
     p.add_argument("--config", help="case config (TOML): its number of areas")
     p.add_argument("--feeder", help="a feeder file with the paper's settings, instead of --config")
-    p.add_argument("--areas", type=areas_arg, help="number of areas (default: the config's)")
+    p.add_argument("--areas", type=positive_int, help="number of areas (default: the config's)")
     p.add_argument("--out", required=True, help="folder for area-N.key files (mode 0600)")
     p.add_argument("--force", action="store_true", help="replace existing key files")
     p.set_defaults(func=cmd_keys)

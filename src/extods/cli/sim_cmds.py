@@ -5,7 +5,14 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from extods.cli.common import Progress, add_policy_args, areas_arg, load_impairment_arg, policy_from_args, usage_error
+from extods.cli.common import (
+    Progress,
+    add_policy_args,
+    load_impairment_arg,
+    policy_from_args,
+    positive_int,
+    usage_error,
+)
 from extods.cli.model_cmds import case_config
 from extods.config import ConfigError
 
@@ -54,7 +61,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
 def add_case_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", help="case config (TOML); may be left out when --feeder is given")
     p.add_argument("--feeder", help="feeder JSON; without --config the defaults and the feeder's PVs apply")
-    p.add_argument("--areas", type=areas_arg, help="number of areas (default: the config's, or 5)")
+    p.add_argument("--areas", type=positive_int, help="number of areas (default: the config's, or 5)")
     p.add_argument("--admm", metavar="METHOD",
                    help="ADMM method over the config's [admm] method: plain, adaptive, accelerated, "
                         "adaptive-accelerated, or paper (plain with the paper's stopping rule and one rho)")
