@@ -204,9 +204,9 @@ def test_a_version_1_file_still_loads_and_version_2_fields_need_version_2(
     (tmp_path / "bad.json").write_text(json.dumps(data))
     with pytest.raises(FeederFormatError, match=r"bad\.json: .*need format_version 2"):
         load_feeder(tmp_path / "bad.json")
-    data["format_version"] = 3
+    data["format_version"] = 4
     (tmp_path / "bad.json").write_text(json.dumps(data))
-    with pytest.raises(FeederFormatError, match=r"format_version: .*versions 1, 2 \(value 3\)"):
+    with pytest.raises(FeederFormatError, match=r"format_version: .*versions 1, 2, 3 \(value 4\)"):
         load_feeder(tmp_path / "bad.json")
 
 

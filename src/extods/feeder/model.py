@@ -29,9 +29,9 @@ from extods.validation import describe_validation_error
 Phase = Literal["a", "b", "c"]
 PHASES: tuple[Phase, Phase, Phase] = ("a", "b", "c")
 PHASE_INDEX: dict[str, int] = {"a": 0, "b": 1, "c": 2}
-#: the version save_feeder writes when a feeder needs version-2 fields (``FORMAT_VERSIONS`` all load)
-FORMAT_VERSION = 2
-FORMAT_VERSIONS = (1, 2)
+#: the newest version (``FORMAT_VERSIONS`` all load); save_feeder writes the oldest one that holds the feeder
+FORMAT_VERSION = 3
+FORMAT_VERSIONS = (1, 2, 3)
 
 Matrix3 = Annotated[list[Annotated[list[float], Field(min_length=3, max_length=3)]], Field(min_length=3, max_length=3)]
 
@@ -224,6 +224,9 @@ class Load(_Strict):
         gt=0,
         description="below this |V| OpenDSS runs the load as its rated constant impedance (its default 0.5)",
     )
+    daily: str | None = Field(None, description="name of the feeder's load shape for daily studies (version 3)")
+    yearly: str | None = Field(None, description="load shape for yearly studies (version 3)")
+    duty: str | None = Field(None, description="load shape for duty-cycle studies (version 3)")
 
     _phases = field_validator("phases")(_check_phases)
 
@@ -273,6 +276,9 @@ class PVUnit(_Strict):
     phases: list[Phase]
     kva_rating: float = Field(gt=0)
     kw_available: float = Field(ge=0)
+    daily: str | None = Field(None, description="load shape multiplying kw_available, daily studies (version 3)")
+    yearly: str | None = Field(None, description="load shape multiplying kw_available, yearly studies (version 3)")
+    duty: str | None = Field(None, description="load shape multiplying kw_available, duty studies (version 3)")
 
     _phases = field_validator("phases")(_check_phases)
 
@@ -296,6 +302,45 @@ class Reactor(_Strict):
         return self
 
 
+class LoadShape(_Strict):
+    """An OpenDSS Loadshape: multipliers over time (format version 3).
+
+    Points are either at a fixed interval (``interval_s``; OpenDSS's point ``i`` applies at time
+    ``(i + 1) * interval``) or at the hours in ``hour`` (linear interpolation between them). ``qmult``
+    multiplies reactive power (absent: ``mult`` does). With ``use_actual`` the values are kW (kvar) of the
+    element, not multipliers. The shape repeats after its last point.
+    """
+
+    name: str
+    interval_s: float | None = Field(None, gt=0, description="fixed interval between points, seconds")
+    hour: list[float] | None = Field(None, description="the hour of each point (variable interval)")
+    mult: list[float] = Field(min_length=1)
+    qmult: list[float] | None = None
+    use_actual: bool = False
+
+    @model_validator(mode="after")
+    def _sizes(self) -> LoadShape:
+        if (self.interval_s is None) == (self.hour is None):
+            raise ValueError("a load shape needs exactly one of interval_s and hour")
+        n = len(self.mult)
+        if self.qmult is not None and len(self.qmult) != n:
+            raise ValueError(f"qmult has {len(self.qmult)} points, mult {n}")
+        if self.hour is not None:
+            if len(self.hour) != n:
+                raise ValueError(f"hour has {len(self.hour)} points, mult {n}")
+            if any(b <= a for a, b in zip(self.hour, self.hour[1:], strict=False)):
+                raise ValueError("hour must increase")
+        return self
+
+    @property
+    def duration_h(self) -> float:
+        """The time after which the shape repeats, hours."""
+        if self.interval_s is not None:
+            return len(self.mult) * self.interval_s / 3600.0
+        assert self.hour is not None
+        return self.hour[-1]
+
+
 #: per feeder object (by id, checked against its bus list): name -> Bus, for Feeder.bus
 _BUS_INDEX: dict[int, tuple[list[Bus], dict[str, Bus]]] = {}
 
@@ -303,7 +348,7 @@ _BUS_INDEX: dict[int, tuple[list[Bus], dict[str, Bus]]] = {}
 class Feeder(_Strict):
     """A whole radial feeder. Element names are unique within their kind."""
 
-    format_version: Literal[1, 2] = FORMAT_VERSION
+    format_version: Literal[1, 2, 3] = FORMAT_VERSION
     name: str
     s_base_mva: float = Field(1.0, gt=0)
     source: Source
@@ -313,6 +358,7 @@ class Feeder(_Strict):
     capacitors: list[Capacitor] = []
     pvs: list[PVUnit] = []
     reactors: list[Reactor] = []
+    loadshapes: list[LoadShape] = []
 
     @model_validator(mode="after")
     def _references(self) -> Feeder:
@@ -354,6 +400,17 @@ class Feeder(_Strict):
                     raise ValueError(f"{kind}.{i}.bus: unknown bus {el.bus!r}")
                 if not set(el.phases) <= bus_phases[el.bus]:
                     raise ValueError(f"{kind}.{i}.phases: {el.phases} not all on bus {el.bus!r}")
+        shapes = {s.name for s in self.loadshapes}
+        if len(shapes) != len(self.loadshapes):
+            raise ValueError("loadshapes: a name repeats")
+        for kind, items in (("loads", self.loads), ("pvs", self.pvs)):
+            for i, el in enumerate(items):
+                for key in SHAPE_KEYS:
+                    ref = getattr(el, key)
+                    if ref is not None and ref not in shapes:
+                        raise ValueError(f"{kind}.{i}.{key}: unknown load shape {ref!r}")
+        if self.format_version < 3 and _uses_version_3(self):
+            raise ValueError("loadshapes and daily/yearly/duty need format_version 3")
         return self
 
     # convenience lookups -------------------------------------------------------------------
@@ -396,8 +453,20 @@ def _uses_version_2(br: Branch) -> bool:
     )
 
 
+#: the load-shape references of a load or PV unit (version 3)
+SHAPE_KEYS = ("daily", "yearly", "duty")
+
+
+def _uses_version_3(feeder: Feeder) -> bool:
+    return bool(feeder.loadshapes) or any(
+        getattr(el, key) is not None for el in (*feeder.loads, *feeder.pvs) for key in SHAPE_KEYS
+    )
+
+
 def required_version(feeder: Feeder) -> int:
-    """The oldest format version that holds ``feeder`` (1 unless a branch uses a version-2 field)."""
+    """The oldest format version that holds ``feeder``: 3 with load shapes, 2 with a version-2 branch, else 1."""
+    if _uses_version_3(feeder):
+        return 3
     return 2 if any(_uses_version_2(br) for br in feeder.branches) else 1
 
 
@@ -450,8 +519,8 @@ def save_feeder(feeder: Feeder, path: str | Path) -> None:
 
 #: optional fields of loads and the reactor list, added after version 1 and read by version 1 too: left out
 #: of a file while unset, so the files of feeders without them stay as they were
-_OPTIONAL_FIELDS = {"vmin_pu", "vmax_pu", "vlow_pu"}
-_OPTIONAL_LISTS = {"reactors"}
+_OPTIONAL_FIELDS = {"vmin_pu", "vmax_pu", "vlow_pu", "daily", "yearly", "duty", "interval_s", "hour", "qmult"}
+_OPTIONAL_LISTS = {"reactors", "loadshapes"}
 
 
 def _prune(data: dict) -> dict:
