@@ -226,7 +226,7 @@ def test_committed_smartds_feeder_and_its_case(tmp_path: Path) -> None:
 
     cfg = load_config(REPO / "configs" / "smartds_4area.toml")
     feeder = cfg.load_case_feeder()
-    assert feeder.format_version == 2 and len(feeder.pvs) == 6
+    assert feeder.format_version == 3 and len(feeder.pvs) == 6 and len(feeder.loadshapes) == 32
     secondaries = [b for b in feeder.branches if b.from_phases is not None and len(b.from_phases) == 1]
     assert len(secondaries) == 13 and all(b.phases == ["a", "b"] for b in secondaries)
     # the export and a re-import reproduce the same AC solution

@@ -11,11 +11,11 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar
 
 import msgpack
 
-from extods.feeder.model import Feeder, Source
+from extods.feeder.model import Feeder, Load, PVUnit, Source
 from extods.model.lindist import build_model
 from extods.model.qp import VoltageLimits, opf_qp
 from extods.protocol.area_config import (
@@ -26,6 +26,16 @@ from extods.protocol.area_config import (
     payload_error,
 )
 from extods.protocol.area_qp import StandardQP, compare_qp, qp_section, standard_qp
+
+T = TypeVar("T", Load, PVUnit)
+#: left out of the payload's feeder: the version-3 fields (never set in an area's part) and format_version
+#: (the reader's default holds every other field), so an agent that predates load shapes reads it too
+_V3_FIELDS: Any = {
+    "format_version": True,
+    "loadshapes": True,
+    "loads": {"__all__": {"daily", "yearly", "duty"}},
+    "pvs": {"__all__": {"daily", "yearly", "duty"}},
+}
 
 
 def subfeeder(feeder: Feeder, spec: AreaSpec) -> Feeder:
@@ -47,11 +57,19 @@ def subfeeder(feeder: Feeder, spec: AreaSpec) -> Feeder:
         source=source,
         buses=[b for b in feeder.buses if b.name in keep],
         branches=branches,
-        loads=[x for x in feeder.loads if x.bus in owned],
+        loads=[_unshaped(x) for x in feeder.loads if x.bus in owned],
         capacitors=[x for x in feeder.capacitors if x.bus in owned],
-        pvs=[x for x in feeder.pvs if x.bus in owned],
+        pvs=[_unshaped(x) for x in feeder.pvs if x.bus in owned],
         reactors=[x for x in feeder.reactors if x.bus in owned],
     )
+
+
+def _unshaped(el: T) -> T:
+    """The element without its load-shape references: an area models one snapshot (a period's values come
+    in the period data), so the payload carries no load shapes."""
+    if el.daily is None and el.yearly is None and el.duty is None:
+        return el
+    return el.model_copy(update={"daily": None, "yearly": None, "duty": None})
 
 
 def build_payload(feeder: Feeder, spec: AreaSpec, *, rho: float, limits: VoltageLimits,
@@ -80,7 +98,7 @@ def build_payload(feeder: Feeder, spec: AreaSpec, *, rho: float, limits: Voltage
     body: dict[str, Any] = {
         "payload_version": PAYLOAD_VERSION,
         "area": spec.area,
-        "feeder": sub.model_dump(mode="json"),
+        "feeder": sub.model_dump(mode="json", exclude=_V3_FIELDS),
         "losses": losses,
         "buses": list(spec.buses),
         "ghost_ties": list(spec.ghost_ties),

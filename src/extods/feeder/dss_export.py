@@ -16,7 +16,7 @@ import re
 from collections.abc import Mapping
 from pathlib import Path
 
-from extods.feeder.model import PHASE_INDEX, Branch, Feeder, Load, TransformerUnit
+from extods.feeder.model import PHASE_INDEX, SHAPE_KEYS, Branch, Feeder, Load, LoadShape, PVUnit, TransformerUnit
 from extods.feeder.phasing import is_floating, leg_voltage_pu, nominal_angles
 
 SQRT3 = math.sqrt(3.0)
@@ -139,11 +139,15 @@ def export_dss(
                 out.append(line)
                 if br.kind == "regulator":
                     controls.append(f"New RegControl.{unit} transformer={unit} winding=2 enabled=no")
+    if feeder.loadshapes:
+        out += ["", "! load shapes (daily/yearly/duty on loads and PV units; a snapshot solve ignores them)"]
+        out += [_loadshape(shape) for shape in feeder.loadshapes]
     out += ["", "! loads"]
     angles = nominal_angles(feeder)
     delta_buses = ungrounded_delta_buses(feeder)
     for load in feeder.loads:
-        out += _load(load, base_kv[load.bus], angles, delta_bus=load.bus in delta_buses)
+        refs = _shape_refs(load)
+        out += [line + refs for line in _load(load, base_kv[load.bus], angles, delta_bus=load.bus in delta_buses)]
     out += ["", "! capacitors"]
     for cap in feeder.capacitors:
         kv_ll = base_kv[cap.bus]
@@ -174,6 +178,7 @@ def export_dss(
                 )
     out += ["", "! PV units: one single-phase constant-PQ generator per phase (three-phase delta on delta systems)"]
     split_angles = nominal_angles(feeder)
+    first_pv = len(out)
     for pv in feeder.pvs:
         n = len(pv.phases)
         values: dict[str, tuple[float, float]] = {}
@@ -209,6 +214,11 @@ def export_dss(
                 f"kV={_num(base_kv[pv.bus] / SQRT3)} kW={_num(p_kw)} kvar={_num(q_kvar)} "
                 f"kva={_num(pv.kva_rating / n)} model=1 vminpu=0.5 vmaxpu=1.5"
             )
+    pv_refs = {pv.name: _shape_refs(pv) for pv in feeder.pvs}
+    for i in range(first_pv, len(out)):
+        name = out[i].split()[1].partition(".")[2]
+        pv_name = name if name in pv_refs else name.rpartition("_")[0]
+        out[i] += pv_refs.get(pv_name, "")
     if controls:
         out += ["", "! disabled controls: they mark those transformers as regulators; the taps stay fixed"]
         out += controls
@@ -405,6 +415,24 @@ def _unit(br: Branch, unit: TransformerUnit, tertiary: str | None) -> tuple[str,
         f"taps={listed([w.tap for w in unit.windings])} {reactances} maxtap=1.5 mintap=0.5 %noloadloss=0 %imag=0 "
         f"ppm_antifloat={_num(unit.ppm_antifloat)}{neutrals}"
     )
+
+
+def _loadshape(shape: LoadShape) -> str:
+    """One OpenDSS Loadshape (fixed interval in seconds, or an hour per point)."""
+    pts = f"npts={len(shape.mult)} "
+    if shape.interval_s is not None:
+        pts += f"sinterval={_num(shape.interval_s)}"
+    else:
+        assert shape.hour is not None
+        pts += f"hour=[{' '.join(_num(h) for h in shape.hour)}]"
+    line = f"New Loadshape.{shape.name} {pts} mult=[{' '.join(_num(v) for v in shape.mult)}]"
+    if shape.qmult is not None:
+        line += f" qmult=[{' '.join(_num(v) for v in shape.qmult)}]"
+    return line + (" useactual=yes" if shape.use_actual else "")
+
+
+def _shape_refs(el: Load | PVUnit) -> str:
+    return "".join(f" {key}={getattr(el, key)}" for key in SHAPE_KEYS if getattr(el, key) is not None)
 
 
 _MODEL_CODE = {"constant_power": 1, "constant_impedance": 2, "constant_current": 5}

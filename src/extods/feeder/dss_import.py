@@ -42,15 +42,18 @@ from extods.feeder.dss_transformers import (
 from extods.feeder.model import (
     PHASE_INDEX,
     PHASES,
+    SHAPE_KEYS,
     Branch,
     Bus,
     Capacitor,
     Feeder,
     Load,
+    LoadShape,
     PVUnit,
     Reactor,
     Source,
     TransformerData,
+    required_version,
 )
 
 SQRT3 = math.sqrt(3.0)
@@ -77,6 +80,11 @@ class DssImportWarning(UserWarning):
 def _sig(x: float) -> float:
     """Round to 10 significant digits, so regenerated feeder files do not differ in float noise."""
     return float(f"{x:.10g}")
+
+
+def _sig6(x: float) -> float:
+    """Round to 6 significant digits (load-shape points: the committed files stay small)."""
+    return float(f"{x:.6g}") + 0.0
 
 
 def _matrix(m: np.ndarray) -> list[list[float]]:
@@ -130,6 +138,7 @@ class _Raw:
     pvs: list[PVUnit] = field(default_factory=list)
     reactors: list[Reactor] = field(default_factory=list)
     coupled: list[CoupledBank] = field(default_factory=list)
+    loadshapes: dict[str, LoadShape] = field(default_factory=dict)  # the ones loads and PV units reference
 
 
 def _bus_of(spec: str) -> str:
@@ -549,6 +558,7 @@ class _Reader:
         else:
             for (a, b), (kw, kvar) in by_leg.items():
                 groups.append(("delta", sorted((a, b), key=PHASE_INDEX.__getitem__), [kw], [kvar]))
+        shapes = self.shapes(element, dss.Loads.Daily(), dss.Loads.Yearly(), dss.Loads.Duty())
         for conn, phases, kw, kvar in groups:
             suffix = "" if len(groups) == 1 else ("_" + ("y" if conn == "wye" else "".join(phases)))
             self.raw.loads.append(
@@ -563,8 +573,46 @@ class _Reader:
                     vmin_pu=limit_or_none(leg_limits[conn][0], 0.95),
                     vmax_pu=limit_or_none(leg_limits[conn][1], 1.05),
                     vlow_pu=limit_or_none(leg_limits[conn][2], 0.5),
+                    **shapes,
                 )
             )
+
+    def shapes(self, element: str, daily: str, yearly: str, duty: str) -> dict[str, str | None]:
+        """The element's daily/yearly/duty load shapes (read into ``raw.loadshapes`` once each)."""
+        out: dict[str, str | None] = {}
+        for key, name in (("daily", daily), ("yearly", yearly), ("duty", duty)):
+            name = (name or "").strip().lower()
+            out[key] = self.loadshape(element, name) if name else None
+        return out
+
+    def loadshape(self, element: str, name: str) -> str:
+        """Read Loadshape ``name`` from the engine (points rounded to 6 significant digits)."""
+        if name in self.raw.loadshapes:
+            return name
+        dss = self.dss
+        dss.LoadShape.Name(name)
+        if dss.LoadShape.Name().lower() != name:
+            raise self.error(element, f"refers to load shape {name!r}, which the engine does not have")
+        npts = int(dss.LoadShape.Npts())
+        mult = [_sig6(v) for v in dss.LoadShape.PMult()]
+        if npts <= 0 or len(mult) != npts:
+            raise self.error(element, f"load shape {name!r} has {len(mult)} multipliers for npts={npts}")
+        qmult = [_sig6(v) for v in dss.LoadShape.QMult()]
+        interval_s = float(dss.LoadShape.SInterval())
+        hour = None
+        if interval_s <= 0:
+            hour = [float(v) for v in dss.LoadShape.TimeArray()]
+            if len(hour) != npts:
+                raise self.error(element, f"load shape {name!r} has {len(hour)} hours for npts={npts}")
+        self.raw.loadshapes[name] = LoadShape(
+            name=name,
+            interval_s=interval_s if interval_s > 0 else None,
+            hour=hour,
+            mult=mult,
+            qmult=qmult if len(qmult) == npts else None,
+            use_actual=bool(dss.LoadShape.UseActual()),
+        )
+        return name
 
     def leg_factor(self, bus: str, x: int, y: int) -> float:
         """|V_x - V_y| / |V| of two phase nodes at the angles OpenDSS solved: sqrt3 on a three-phase bus, 2 on
@@ -723,10 +771,12 @@ class _Reader:
             dss.PVsystems.Name(elem)
             kva = float(dss.PVsystems.kVARated())
             kw_avail = float(dss.PVsystems.Pmpp()) * float(dss.PVsystems.Irradiance())
+            shapes = self.shapes(element, dss.PVsystems.daily(), dss.PVsystems.yearly(), dss.PVsystems.duty())
         else:
             dss.Generators.Name(elem)
             kva = float(dss.Generators.kVARated())
             kw_avail = float(dss.Generators.kW()) * float(dss.Solution.GenMult())
+            shapes = self.shapes(element, dss.Generators.daily(), dss.Generators.Yearly(), dss.Generators.duty())
         nph = dss.CktElement.NumPhases()
         nodes = _terminals(dss)[0]
         conductors = nodes[:nph]
@@ -746,6 +796,7 @@ class _Reader:
                 phases=phases,
                 kva_rating=_sig(kva),
                 kw_available=_sig(max(kw_avail, 0.0)),
+                **shapes,
             )
         )
 
@@ -1020,11 +1071,16 @@ def _build(raw: _Raw, name: str) -> Feeder:
         "pvs": [el for el in raw.pvs if el.bus in energized],
         "reactors": [el for el in raw.reactors if el.bus in energized],
     }
+    used = {getattr(el, key) for el in (*feeder_data["loads"], *feeder_data["pvs"]) for key in SHAPE_KEYS}
+    feeder_data["loadshapes"] = [shape for name, shape in raw.loadshapes.items() if name in used]
     try:
-        return Feeder(**feeder_data)
+        feeder = Feeder(**feeder_data)
     except ValidationError as exc:  # a bug here rather than bad input; still one line
         first = exc.errors()[0]
         raise DssImportError(f"{raw.master}: imported feeder is invalid: {first['msg']}") from None
+    # the version save_feeder writes and load_feeder gives back (a load round trip compares equal)
+    feeder.format_version = required_version(feeder)  # type: ignore[assignment]
+    return feeder
 
 
 def _to_branch(raw: _Raw, br: _RawBranch, forward: bool) -> Branch:
