@@ -93,12 +93,15 @@ def export_dss(
     *,
     setpoints: Mapping[tuple[str, str], tuple[float, float]] | None = None,
     pv_unity: bool = True,
+    split_loads: bool = False,
 ) -> Path:
     """Write ``feeder`` as ``out_dir/master.dss`` and return that path.
 
     ``setpoints`` maps (pv name, phase) to (p_kw, q_kvar) injected on that phase. A PV phase without a
     setpoint runs at its share of ``kw_available`` (split evenly over the unit's phases) at unity power
-    factor if ``pv_unity``, and is left out (zero output) otherwise.
+    factor if ``pv_unity``, and is left out (zero output) otherwise. ``split_loads`` writes every load as one
+    single-phase element per phase or leg (``NAME_a``, ``NAME_ab``, ...), also where all are equal, so each
+    can be set on its own later (the AC checker's per-period loads).
     """
     _check_names(feeder)
     setpoints = dict(setpoints or {})
@@ -147,7 +150,8 @@ def export_dss(
     delta_buses = ungrounded_delta_buses(feeder)
     for load in feeder.loads:
         refs = _shape_refs(load)
-        out += [line + refs for line in _load(load, base_kv[load.bus], angles, delta_bus=load.bus in delta_buses)]
+        lines = _load(load, base_kv[load.bus], angles, delta_bus=load.bus in delta_buses, split=split_loads)
+        out += [line + refs for line in lines]
     out += ["", "! capacitors"]
     for cap in feeder.capacitors:
         kv_ll = base_kv[cap.bus]
@@ -440,7 +444,12 @@ _LEG_NODES = {("a", "b"): "1.2", ("b", "c"): "2.3", ("c", "a"): "3.1", ("a", "c"
 
 
 def _load(
-    load: Load, kv_ll: float, angles: Mapping[tuple[str, str], float] | None = None, *, delta_bus: bool = False
+    load: Load,
+    kv_ll: float,
+    angles: Mapping[tuple[str, str], float] | None = None,
+    *,
+    delta_bus: bool = False,
+    split: bool = False,
 ) -> list[str]:
     """One OpenDSS load if every phase (leg) has the same power, else one single-phase load per entry."""
     model = _MODEL_CODE[load.model]
@@ -449,7 +458,7 @@ def _load(
         if v is not None
     )
     n = len(load.phases)
-    uniform = len(set(zip(load.kw, load.kvar, strict=True))) == 1
+    uniform = len(set(zip(load.kw, load.kvar, strict=True))) == 1 and not split
     if load.connection == "wye" and load.model == "constant_power" and all(kw < 0 for kw in load.kw):
         # a fixed injection (an imported generator or storage unit): written as the constant-PQ generators it
         # is; OpenDSS converges badly with negative-power loads, whose admittance goes into the Y matrix

@@ -1,0 +1,391 @@
+"""The AC check of a period: the feeder in OpenDSS at that period's loads, PV availability and PV control.
+
+:class:`ACChecker` exports the feeder (``feeder/dss_export.py``) and compiles it in its own OpenDSS engine
+once; every :meth:`ACChecker.solve` then only sets the period's loads and PV outputs and re-solves. Three
+ways to run the PV units:
+
+- ``"setpoints"``: each PV phase injects the given (p_kw, q_kvar), exactly: the export's constant-PQ
+  Generators (``model=1``, constant between 0.5 and 1.5 pu) carry the values;
+- ``"no-control"``: every unit at unity power factor and its full available output (capped at its kVA
+  rating, as an inverter is), on the same Generators;
+- ``"volt-var"``: IEEE 1547-2018 Volt-VAR, category B default curve, on every unit: each Generator is
+  replaced for the solve by a PVSystem on the same terminals (``Pmpp`` the available power, irradiance 1,
+  ``kvarMax`` its kVA) under one OpenDSS InvControl in VOLTVAR mode on an XYcurve of the category B points,
+  reactive power in per unit of the rated kVA (``RefReactivePower=VARMAX``) and reactive-power priority
+  (``WattPriority=no``: where P and Q together exceed the rating, P is curtailed; 1547 allows either).
+  The control settles in OpenDSS's static control loop (snapshot): the steady state of the curve, not its
+  5 s open-loop response.
+
+Regulators and capacitors are held per period as the feeder file states them: the export writes regulators
+at their fixed taps (their RegControls disabled) and capacitors without CapControl, which is what the
+LinDist3Flow model assumes. docs/operation.md ("AC check") documents all of it.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import tempfile
+import time as _time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from extods.feeder.dss_export import export_dss
+from extods.feeder.dss_script import run_snapshot
+from extods.feeder.dss_solve import DssSolveError, dss_call
+from extods.feeder.model import PHASES, Feeder
+from extods.operation.profiles import PeriodInputs
+
+Node = tuple[str, str]
+Setpoint = tuple[str, str, str, float, float]  # pv, bus, phase, p_kw, q_kvar
+Strategy = Literal["setpoints", "no-control", "volt-var"]
+STRATEGIES: tuple[str, ...] = ("setpoints", "no-control", "volt-var")
+
+#: IEEE 1547-2018 Volt-VAR, category B default: (V pu, Q in pu of rated kVA; + injects)
+VOLT_VAR_B: tuple[tuple[float, float], ...] = ((0.92, 0.44), (0.98, 0.0), (1.02, 0.0), (1.08, -0.44))
+#: control iterations OpenDSS may take for the Volt-VAR loop to settle
+MAX_CONTROL_ITER = 500
+#: OpenDSS's power flow tolerance (pu voltage change between iterations; its default is 1e-4)
+TOLERANCE_PU = 1e-8
+
+
+def volt_var_q_pu(v_pu: float, curve: Sequence[tuple[float, float]] = VOLT_VAR_B) -> float:
+    """Q in pu of rated kVA the curve asks at ``v_pu`` (linear between the points, flat outside)."""
+    if v_pu <= curve[0][0]:
+        return curve[0][1]
+    for (v0, q0), (v1, q1) in itertools.pairwise(curve):
+        if v_pu <= v1:
+            return q0 + (v_pu - v0) / (v1 - v0) * (q1 - q0)
+    return curve[-1][1]
+
+
+@dataclass(frozen=True)
+class ACResult:
+    """One AC solve (the shared interface of issue 12, plus the solve's own facts at the end)."""
+
+    v_pu: dict[Node, float]  # |V| per (bus, phase) node of the feeder model
+    v_min_pu: float
+    v_max_pu: float
+    nodes_outside: int  # nodes outside [v_lo, v_hi] (default 0.95, 1.05)
+    pv_kw: dict[str, float]  # what each PV unit actually produced (total over its phases)
+    pv_kvar: dict[str, float]
+    curtailed_kw: float  # available (capped at the rating) minus produced, summed over the units
+    strategy: str = "setpoints"
+    converged: bool = True
+    solve_time_s: float = 0.0
+    control_iterations: int = 0
+    pv_v_pu: dict[str, float] | None = None  # volt-var: the voltage each unit's control saw (its own base)
+
+
+@dataclass
+class _PVElements:
+    """How one PV unit sits in the compiled model."""
+
+    name: str
+    phases: list[str]
+    kva: float
+    generators: list[tuple[str, list[str]]]  # (generator name, the unit's phases it carries)
+    pvsystems: list[str]  # volt-var twins, in the order of the generators (two for a split-phase one)
+    twin_base: list[tuple[float, float]] = field(default_factory=list)  # per twin: its kV, share of the unit
+
+
+class ACChecker:
+    """The feeder compiled once in its own OpenDSS engine; :meth:`solve` re-solves per period."""
+
+    def __init__(self, feeder: Feeder, *, v_band_pu: tuple[float, float] = (0.95, 1.05)) -> None:
+        from opendssdirect import dss as global_dss
+
+        self.feeder = feeder
+        self.v_band_pu = (float(v_band_pu[0]), float(v_band_pu[1]))
+        self._dss: Any = global_dss.NewContext()
+        self._dss.Basic.AllowChangeDir(False)
+        dss = self._dss
+        with tempfile.TemporaryDirectory(prefix="extods-ac-") as tmp:
+            master = export_dss(feeder, Path(tmp), split_loads=True)
+
+            def fail(msg: str) -> DssSolveError:
+                return DssSolveError(f"feeder {feeder.name}: OpenDSS: {msg}")
+
+            self._fail = fail
+            run_snapshot(dss, master, lambda cmd: dss_call(fail, lambda: dss.Text.Command(cmd)))
+        self._cmd(f"Set MaxControlIter={MAX_CONTROL_ITER}")
+        # tight enough that the constant-PQ generators give their setpoints to 1e-6 of their size
+        self._cmd(f"Set Tolerance={TOLERANCE_PU:g}")
+        self._load_elems = self._map_loads()
+        self._pvs = self._map_pvs()
+        self._vv_ready = False
+        self._mode: str | None = None
+        self.nodes: list[Node] = [(b.name, p) for b in feeder.buses for p in b.phases]
+        self._node_set = set(self.nodes)
+
+    # -- set up ------------------------------------------------------------------------------------------
+    def _cmd(self, text: str) -> None:
+        dss_call(self._fail, lambda: self._dss.Text.Command(text))
+
+    def _map_loads(self) -> dict[str, list[tuple[str, str, int]]]:
+        """feeder load -> [(class, element, entry index)] as the split export wrote it."""
+        dss = self._dss
+        loads = {n.lower() for n in dss.Loads.AllNames()}
+        gens = {n.lower() for n in dss.Generators.AllNames()}
+        out: dict[str, list[tuple[str, str, int]]] = {}
+        for ld in self.feeder.loads:
+            name = ld.name.lower()
+            fixed = ld.connection == "wye" and ld.model == "constant_power" and all(k < 0 for k in ld.kw)
+            elems: list[tuple[str, str, int]] = []
+            if fixed:
+                if name in gens:  # one three-phase delta unit with the total
+                    elems = [("generator", name, -1)]
+                else:
+                    elems = [("generator", f"{name}_{p}", i) for i, p in enumerate(ld.phases)]
+            elif ld.connection == "wye":
+                elems = [("load", f"{name}_{p}", i) for i, p in enumerate(ld.phases)]
+            else:
+                legs = ld.legs()
+                if len(legs) == 1:
+                    elems = [("load", name, 0)]
+                else:
+                    elems = [("load", f"{name}_{''.join(leg)}", i) for i, leg in enumerate(legs)]
+            for cls, el, _ in elems:
+                if el not in (gens if cls == "generator" else loads):
+                    raise DssSolveError(f"feeder {self.feeder.name}: load {ld.name}: the export has no {cls} {el}")
+            out[ld.name] = elems
+        return out
+
+    def _map_pvs(self) -> dict[str, _PVElements]:
+        gens = {n.lower() for n in self._dss.Generators.AllNames()}
+        out: dict[str, _PVElements] = {}
+        for pv in self.feeder.pvs:
+            name = pv.name.lower()
+            if name in gens:  # one inverter across a split-phase secondary's legs, or a delta unit
+                elems = [(name, list(pv.phases))]
+            else:
+                elems = [(f"{name}_{p}", [p]) for p in pv.phases]
+                missing = [g for g, _ in elems if g not in gens]
+                if missing:
+                    raise DssSolveError(f"feeder {self.feeder.name}: PV {pv.name}: the export has no generator "
+                                        f"{missing[0]}")
+            out[pv.name] = _PVElements(pv.name, list(pv.phases), pv.kva_rating, elems, [])
+        return out
+
+    def _setup_volt_var(self) -> None:
+        """A PVSystem twin of every PV generator (same terminals, kV, kVA) and one InvControl on all.
+
+        They are created enabled (OpenDSS 0.9.4 crashes on an InvControl whose DERList names a disabled
+        PVSystem); _set_mode switches them on and off afterwards."""
+        dss = self._dss
+        pts = [(0.5, VOLT_VAR_B[0][1]), *VOLT_VAR_B, (1.5, VOLT_VAR_B[-1][1])]
+        self._cmd(f"New XYcurve.vv1547b npts={len(pts)} xarray=[{' '.join(f'{v:g}' for v, _ in pts)}] "
+                  f"yarray=[{' '.join(f'{q:g}' for _, q in pts)}]")
+        names = []
+        for unit in self._pvs.values():
+            for gen, unit_phases in unit.generators:
+                dss.Generators.Name(gen)
+                bus = dss.CktElement.BusNames()[0]
+                conn = "delta" if dss.Generators.IsDelta() else "wye"
+                kva = float(dss.Generators.kva())
+                kv = float(dss.Generators.kV())
+                nph = int(dss.Generators.Phases())
+                bus_name, *node_text = bus.split(".")
+                nodes = [int(n) for n in node_text]
+                twins: list[tuple[str, str, int, float, float]] = []  # name, bus spec, phases, kV, kVA
+                if nph == 1 and len(nodes) == 2 and all(1 <= n <= 3 for n in nodes):
+                    # one inverter across two phases (a 240 V split-phase unit): OpenDSS's InvControl reads a
+                    # single-phase unit's first conductor to ground against its kV, so the volt-var twin is
+                    # one unit per leg, leg to ground, each with half the rating
+                    kv_leg = self.feeder.bus(bus_name).base_kv / math.sqrt(3.0)
+                    twins = [(f"vv_{gen}_{k}", f"{bus_name}.{n}", 1, kv_leg, kva / 2) for k, n in enumerate(nodes)]
+                else:
+                    twins = [(f"vv_{gen}", bus, nph, kv, kva)]
+                for twin, spec, phases, kv_t, kva_t in twins:
+                    self._cmd(
+                        f"New PVSystem.{twin} bus1={spec} phases={phases} conn={conn} kV={kv_t:.10g} "
+                        f"kVA={kva_t:.10g} kvarMax={kva_t:.10g} kvarMaxAbs={kva_t:.10g} Pmpp={kva_t:.10g} "
+                        "irradiance=1 pf=1 %cutin=0 %cutout=0 vminpu=0.5 vmaxpu=1.5 WattPriority=no"
+                    )
+                    unit.pvsystems.append(twin)
+                    unit.twin_base.append((kv_t, len(unit_phases) / len(unit.phases) / len(twins)))
+                    names.append(f"PVSystem.{twin}")
+        if names:
+            self._cmd(
+                f"New InvControl.vv1547 DERList=[{' '.join(names)}] mode=VOLTVAR vvc_curve1=vv1547b "
+                "voltage_curvex_ref=rated RefReactivePower=VARMAX"
+            )
+        self._vv_ready = True
+
+    def _set_mode(self, mode: str) -> None:
+        """Generators on (setpoints, no-control) or PVSystems + InvControl on (volt-var)."""
+        if mode == self._mode:
+            return
+        vv = mode == "volt-var"
+        if vv and not self._vv_ready:
+            self._setup_volt_var()
+        for unit in self._pvs.values():
+            for gen in (g for g, _ in unit.generators):
+                self._cmd(f"{'Disable' if vv else 'Enable'} Generator.{gen}")
+            for twin in unit.pvsystems:
+                self._cmd(f"{'Enable' if vv else 'Disable'} PVSystem.{twin}")
+        if self._vv_ready and self._pvs:
+            self._cmd(f"{'Enable' if vv else 'Disable'} InvControl.vv1547")
+        self._mode = mode
+
+    # -- per period --------------------------------------------------------------------------------------
+    def _set_loads(self, inputs: PeriodInputs) -> None:
+        dss = self._dss
+        for ld in self.feeder.loads:
+            kw = inputs.load_kw.get(ld.name, ld.kw)
+            kvar = inputs.load_kvar.get(ld.name, ld.kvar)
+            for cls, el, i in self._load_elems[ld.name]:
+                p, q = (sum(kw), sum(kvar)) if i < 0 else (kw[i], kvar[i])
+                if cls == "load":
+                    dss.Loads.Name(el)
+                    dss.Loads.kW(float(p))
+                    dss.Loads.kvar(float(q))
+                else:  # a fixed injection: a generator of minus the load's power
+                    dss.Generators.Name(el)
+                    dss.Generators.kW(float(-p))
+                    dss.Generators.kvar(float(-q))
+
+    def available_kw(self, inputs: PeriodInputs) -> dict[str, float]:
+        """Each unit's available power this period, capped at its kVA rating (what an inverter can give)."""
+        out = {}
+        for pv in self.feeder.pvs:
+            avail = float(inputs.pv_kw_available.get(pv.name, pv.kw_available))
+            out[pv.name] = min(max(avail, 0.0), pv.kva_rating)
+        return out
+
+    def solve(
+        self,
+        inputs: PeriodInputs,
+        *,
+        setpoints: Sequence[Setpoint] | Mapping[tuple[str, str], tuple[float, float]] | None = None,
+        strategy: Strategy = "setpoints",
+    ) -> ACResult:
+        """Solve the period in OpenDSS with the PV units run by ``strategy`` (module docstring).
+
+        ``setpoints`` (strategy ``"setpoints"``): ``(pv, bus, phase, p_kw, q_kvar)`` rows as the OPF gives them
+        (or a ``{(pv, phase): (p_kw, q_kvar)}`` map); a PV phase without one runs at its share of the
+        available power at unity power factor. Raises DssSolveError (one line) if OpenDSS does not converge.
+        """
+        if strategy not in STRATEGIES:
+            raise ValueError(f"strategy must be one of {', '.join(STRATEGIES)} (value {strategy!r})")
+        if strategy == "setpoints" and setpoints is None:
+            raise ValueError("strategy 'setpoints' needs setpoints")
+        dss = self._dss
+        start = _time.perf_counter()
+        self._set_loads(inputs)
+        self._set_mode(strategy)
+        avail = self.available_kw(inputs)
+        if strategy == "setpoints":
+            assert setpoints is not None
+            given = self._setpoint_map(setpoints)
+        else:
+            given = {}
+        for pv in self.feeder.pvs:
+            unit = self._pvs[pv.name]
+            n = len(pv.phases)
+            if strategy == "volt-var":
+                for twin, (_, share) in zip(unit.pvsystems, unit.twin_base, strict=True):
+                    dss.PVsystems.Name(twin)
+                    dss.PVsystems.Pmpp(max(avail[pv.name] * share, 0.0))
+                    dss.PVsystems.Irradiance(1.0)
+                continue
+            for gen, phases in unit.generators:
+                p_kw = q_kvar = 0.0
+                for ph in phases:
+                    p, q = given.get((pv.name, ph), (avail[pv.name] / n, 0.0))
+                    p_kw += p
+                    q_kvar += q
+                dss.Generators.Name(gen)
+                dss.Generators.kW(float(p_kw))
+                dss.Generators.kvar(float(q_kvar))
+        dss_call(self._fail, dss.Solution.Solve)
+        converged = bool(dss.Solution.Converged())
+        if not converged:
+            raise DssSolveError(
+                f"feeder {self.feeder.name}: period {inputs.period}, strategy {strategy}: OpenDSS did not converge "
+                f"({dss.Solution.Iterations()} iterations, {dss.Solution.ControlIterations()} control iterations)"
+            )
+        result = self._read(strategy, avail)
+        elapsed = _time.perf_counter() - start
+        return ACResult(**{**result, "solve_time_s": elapsed, "control_iterations":
+                           int(dss.Solution.ControlIterations())})
+
+    def _setpoint_map(self, setpoints: Sequence[Setpoint] | Mapping[tuple[str, str], tuple[float, float]]
+                      ) -> dict[tuple[str, str], tuple[float, float]]:
+        if isinstance(setpoints, Mapping):
+            return {(str(k[0]), str(k[1])): (float(v[0]), float(v[1])) for k, v in setpoints.items()}
+        return {(str(pv), str(ph)): (float(p), float(q)) for pv, _bus, ph, p, q in setpoints}
+
+    def _read(self, strategy: str, avail: Mapping[str, float]) -> dict[str, Any]:
+        dss = self._dss
+        v_pu: dict[Node, float] = {}
+        for node, mag in zip(dss.Circuit.AllNodeNames(), dss.Circuit.AllBusMagPu(), strict=True):
+            bus, _, num = node.rpartition(".")
+            if num in ("1", "2", "3"):
+                key = (bus, PHASES[int(num) - 1])
+                if key in self._node_set and mag > 0.0:
+                    v_pu[key] = float(mag)
+        lo, hi = self.v_band_pu
+        values = list(v_pu.values())
+        pv_kw: dict[str, float] = {}
+        pv_kvar: dict[str, float] = {}
+        pv_v: dict[str, float] = {}
+        for name, unit in self._pvs.items():
+            cls, elems = (("pvsystem", unit.pvsystems) if strategy == "volt-var"
+                          else ("generator", [g for g, _ in unit.generators]))
+            p = q = 0.0
+            vs = []
+            for el in elems:
+                dss.Circuit.SetActiveElement(f"{cls}.{el}")
+                pw = dss.CktElement.Powers()
+                nc = dss.CktElement.NumConductors()
+                p -= sum(pw[0: 2 * nc: 2])
+                q -= sum(pw[1: 2 * nc: 2])
+                if strategy == "volt-var":
+                    assert unit.twin_base is not None
+                    vs.append(self._pv_voltage_pu(unit.twin_base[len(vs)][0]))
+            pv_kw[name], pv_kvar[name] = p, q
+            if vs:
+                pv_v[name] = sum(vs) / len(vs)
+        curtailed = sum(max(avail[n] - pv_kw[n], 0.0) for n in pv_kw)
+        return {
+            "v_pu": v_pu,
+            "v_min_pu": min(values) if values else math.nan,
+            "v_max_pu": max(values) if values else math.nan,
+            "nodes_outside": sum(1 for v in values if v < lo - 1e-9 or v > hi + 1e-9),
+            "pv_kw": pv_kw,
+            "pv_kvar": pv_kvar,
+            "curtailed_kw": curtailed,
+            "strategy": strategy,
+            "converged": True,
+            "pv_v_pu": pv_v or None,
+        }
+
+    def _pv_voltage_pu(self, kv: float) -> float:
+        """The voltage the active PVSystem's InvControl reads, as OpenDSS computes it: the mean of the
+        conductor-to-ground |V| of its phase conductors, in pu of ``kV`` (one phase) or ``kV / sqrt3``."""
+        dss = self._dss
+        nph = dss.CktElement.NumPhases()
+        raw = dss.CktElement.Voltages()
+        mags = [abs(complex(raw[2 * k], raw[2 * k + 1])) for k in range(nph)]
+        base = kv * 1000.0 if nph == 1 else kv * 1000.0 / math.sqrt(3.0)
+        return sum(mags) / nph / base
+
+
+def ac_correction(
+    model_w: Mapping[Node, float], ac: ACResult, *, previous: Mapping[Node, float] | None = None
+) -> dict[Node, float]:
+    """The AC offset of DESIGN's "keeping the linear model honest": per node, ``V_ac^2 - w_lin`` (pu^2).
+
+    ``model_w``: the linear model's w at the operating point whose AC solve is ``ac``. If that model was
+    itself corrected by ``previous``, its w is ``w_lin + previous``, and the result is ``previous`` plus the
+    remaining difference (the offset of the uncorrected model again). Nodes missing on either side get none.
+    """
+    prev = previous or {}
+    return {
+        node: ac.v_pu[node] ** 2 - w + prev.get(node, 0.0)
+        for node, w in model_w.items()
+        if node in ac.v_pu
+    }
