@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import cvxpy as cp
@@ -43,9 +44,12 @@ class CentralizedResult:
         return self.status in ("optimal", "optimal_inaccurate")
 
 
-def solve_centralized(feeder: Feeder, limits: VoltageLimits | None = None) -> CentralizedResult:
-    """The centralized OPF over the whole feeder: the accuracy benchmark of the distributed one."""
-    model = build_model(feeder)
+def solve_centralized(feeder: Feeder, limits: VoltageLimits | None = None, *,
+                      w_offset: Mapping[Node, float] | None = None) -> CentralizedResult:
+    """The centralized OPF over the whole feeder: the accuracy benchmark of the distributed one.
+
+    ``w_offset``: the AC offset correction of the model (build_model)."""
+    model = build_model(feeder, w_offset=w_offset)
     qp = opf_qp(model, limits or VoltageLimits())
     problem, x = cvxpy_problem(qp)
     start = time.perf_counter()

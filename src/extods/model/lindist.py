@@ -313,6 +313,11 @@ class LinDistModel:
     #: the last rows of a_eq: the two legs of a PV unit across a split-phase secondary carry equal power
     #: (one 240 V inverter); a power flow with the PV outputs given leaves them out
     n_pv_link_rows: int = 0
+    #: rows that relate voltages only to voltages and flows (the drops and the source's fixed voltage): the
+    #: rows an AC offset of w shifts (see w_offset_rhs)
+    offset_rows: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
+    #: the AC offset (pu^2 per node) b_eq already holds, if the model was built with one
+    w_offset: dict[Node, float] | None = None
 
     @property
     def n_flow_rows(self) -> int:
@@ -388,6 +393,7 @@ def build_model(
     root_tie: str | None = None,
     losses: LossTerms | str | None = "auto",
     nominal: tuple[Mapping[Node, complex], Mapping[str, complex]] | None = None,
+    w_offset: Mapping[Node, float] | None = None,
 ) -> LinDistModel:
     """LinDist3Flow over ``buses`` (default: the whole feeder, rooted at the source with w fixed).
 
@@ -397,7 +403,16 @@ def build_model(
     ``nominal``: (phasors, neutral shifts) as ``nominal_phasors`` of the whole feeder gives them.
     ``losses``: the base-case loss terms to add (``"auto"``: ``loss_terms(feeder)``, which needs the
     whole feeder; None: lossless LinDist3Flow).
+    ``w_offset``: the AC offset correction (pu^2 per node, DESIGN "keeping the linear model honest"): the
+    model's w at node n becomes ``w_lin(x) + w_offset[n]``. It enters ``b_eq`` only (``w_offset_rhs``), so a
+    new period's offset is a data update of the same ``a_eq``; nodes the model lacks are ignored.
     """
+    if w_offset:
+        model = build_model(feeder, buses=buses, ghost_ties=ghost_ties, root_tie=root_tie, losses=losses,
+                            nominal=nominal)
+        model.b_eq = model.b_eq + w_offset_rhs(model, w_offset)
+        model.w_offset = dict(w_offset)
+        return model
     if losses == "auto":
         if buses is None and not ghost_ties and root_tie is None:
             # the whole feeder: its lossless model is the one the loss terms are computed on, so build it once
@@ -553,8 +568,10 @@ def build_model(
 
     # the source fixes its voltage when this model holds it
     src = feeder.source.bus
+    source_rows = []
     if src in owned:
         for phase in feeder.bus(src).phases:
+            source_rows.append(len(rhs))
             add_row([(node_index[(src, phase)], 1.0)], feeder.source.v_pu**2)
 
     # a PV unit across both legs of a split-phase bus is one 240 V inverter: equal power on the two legs
@@ -587,7 +604,29 @@ def build_model(
         balance_rows=balance_rows,
         drop_rows=drop_rows,
         n_pv_link_rows=n_link,
+        offset_rows=np.array(sorted([*drop_rows.values(), *source_rows]), dtype=int),
     )
+
+
+def w_offset_rhs(model: LinDistModel, w_offset: Mapping[Node, float]) -> np.ndarray:
+    """The change of ``b_eq`` that shifts the model's w by ``w_offset`` (pu^2 per node; others 0).
+
+    Substituting ``w_lin = w - delta`` in a voltage-drop row ``w_j - t^2 w_i + M s = b`` (a coupled
+    transformer: ``w_j - sum_k alpha_k w_k``) gives ``b + delta_j - t^2 delta_i``; the source row
+    ``w_src = v^2`` gives ``v^2 + delta_src``. The balance rows keep their w terms (voltage-dependent loads
+    and capacitors then see the corrected w). So the change is ``A_w delta`` on those rows only.
+    """
+    delta = np.zeros(model.n_nodes)
+    for node, value in w_offset.items():
+        i = model.node_index.get(node)
+        if i is not None:
+            delta[i] = float(value)
+    out = np.zeros(len(model.b_eq))
+    rows = model.offset_rows
+    if len(rows) and delta.any():
+        a_w = model.a_eq.tocsr()[rows][:, : model.n_nodes]
+        out[rows] = a_w @ delta
+    return out
 
 
 class _LossEvaluator:
@@ -791,13 +830,15 @@ def powerflow_state(
     *,
     use_pv: bool = True,
     losses: LossTerms | str | None = "auto",
+    w_offset: Mapping[Node, float] | None = None,
 ) -> tuple[LinDistModel, np.ndarray]:
     """The whole-feeder model and its solution vector with PV outputs fixed.
 
     ``pv_output[(pv, phase)] = (p_kw, q_kvar)``; without it every PV runs at its available power,
     unity power factor (``use_pv=False``: all PV off). Fixing the PV outputs makes the system square.
+    ``w_offset``: an AC offset correction (see build_model).
     """
-    model = build_model(feeder, losses=losses)
+    model = build_model(feeder, losses=losses, w_offset=w_offset)
     x = _fixed_pv_vector(model, pv_output, use_pv=use_pv)
     n_state = model.n_nodes + 2 * model.n_flows
     a = model.a_eq.tocsr()[: model.n_flow_rows].tocsc()
@@ -838,4 +879,5 @@ __all__ = [
     "nodal_load_terms",
     "powerflow_state",
     "solve_powerflow",
+    "w_offset_rhs",
 ]
