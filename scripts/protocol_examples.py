@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from extods.protocol.period_data import PeriodData, encode_period
 from extods.wire import (
     Broadcast,
     Challenge,
@@ -24,6 +25,8 @@ from extods.wire import (
     FinalSetpoints,
     Hello2,
     LocalUpdate,
+    PeriodAck,
+    PeriodChunk,
     SetpointsAck,
     Shutdown,
     padded_hello,
@@ -53,6 +56,10 @@ EXAMPLES: list[tuple[str, int, Any, int]] = [  # name, sender, message, seq (ses
                                                                        ("pv3", "b", 25.5, 0.0))), 20),
     ("setpoints-ack", AGENT, SetpointsAck(count=2), 20),
     ("shutdown", 0, Shutdown(reason="done"), 21),
+    ("period-chunk", 0, PeriodChunk(period=5, index=0, count=1, data=encode_period(PeriodData(
+        5, 1765650000.0, 900.0, b_index=[3, 4], b_value=[0.0125, -0.5], ub_index=[40], ub_value=[0.0031],
+        lb_index=[], lb_value=[]))), 30),
+    ("period-ack", AGENT, PeriodAck(period=5, received=(0,), ready=True), 30),
 ]
 
 

@@ -12,6 +12,7 @@ import numpy as np
 
 from extods.area_payload import AreaConfig, build_problem, parse_payload
 from extods.model.area import AreaProblem, LocalSolution
+from extods.protocol.period_data import PeriodData, decode_period
 
 
 @dataclass(frozen=True)
@@ -26,6 +27,7 @@ class AreaWorker:
     def __init__(self) -> None:
         self.config: AreaConfig | None = None
         self.problem: AreaProblem | None = None
+        self.period: int | None = None  # the operating period whose data the problem holds
 
     def build(self, payload: bytes) -> str | None:
         """Build the problem and solve it once (zero tau and lambda: the solver is set up and the
@@ -40,6 +42,23 @@ class AreaWorker:
             return f"the area problem does not solve (solver status {first.status})"
         self.config, self.problem = config, problem
         return None
+
+    def update(self, payload: bytes) -> str | None:
+        """Apply an operating period's data (a PeriodData payload) to the prepared problem, in place (no
+        rebuild); None on success or a one-line error (the problem then keeps its previous data)."""
+        try:
+            self.apply(decode_period(payload))
+        except Exception as exc:  # bad period data must not kill the agent
+            return f"{type(exc).__name__}: {exc}".splitlines()[0]
+        return None
+
+    def apply(self, data: PeriodData) -> None:
+        """Apply decoded period data (ValueError if it does not fit the configuration)."""
+        if self.problem is None or self.config is None:
+            raise ValueError("no area configuration to apply period data to")
+        b_eq, lb, ub = data.apply(self.config.qp)
+        self.problem.update_data(b_eq=b_eq, lb=lb, ub=ub)
+        self.period = data.period
 
     def solve(self, tau: np.ndarray, lam: np.ndarray, rho: np.ndarray | None = None) -> SolveOutput:
         if self.problem is None:

@@ -9,6 +9,10 @@ coordinator sends a per-entry rho that differs from the current one, the diagona
 (``solver.update(P=...)`` with the same sparsity: Clarabel refactors its KKT matrix at every interior
 point iteration anyway, so this costs no extra factorisation and keeps the symbolic one).
 
+A new operating period (``extods operate``) changes only the data of the constraints: the loads (and
+the loss and AC-correction constants) in b_eq, the PV availability in the upper bounds of p. That is
+``update_data``: the same solver object gets the new right-hand side (``solver.update(b=...)``).
+
 This module is on the agent's import path: numpy, scipy, clarabel and pydantic only (no cvxpy).
 """
 
@@ -95,6 +99,14 @@ def clarabel_data(qp: QPData) -> tuple[sp.csc_matrix, sp.csc_matrix, np.ndarray,
     return p_mat, a_mat, np.concatenate(rhs), cones
 
 
+def clarabel_rhs(qp: QPData, has_lb: np.ndarray, has_ub: np.ndarray) -> np.ndarray:
+    """The b of ``clarabel_data`` for new b_eq, lb and ub with the same finite bounds (``has_lb``, ``has_ub``)."""
+    m = len(qp.soc_s)
+    soc_b = np.zeros(3 * m)
+    soc_b[0::3] = qp.soc_s
+    return np.concatenate([qp.b_eq, -qp.lb[has_lb], qp.ub[has_ub], soc_b])
+
+
 def clarabel_settings(*, refine: bool = False) -> clarabel.DefaultSettings:
     """Settings that allow data updates. Without iterative refinement of the KKT solves a re-solve takes
     about 40 % less time (measured on IEEE 123's largest area, gamma within 1e-7); ``refine=True`` is the
@@ -145,6 +157,9 @@ class AreaProblem:
         self._careful: clarabel.DefaultSolver | None = None  # with iterative refinement, built on first need
         self.fallbacks = 0
         self.rho_updates = 0
+        self.data_updates = 0
+        self._has_lb = np.flatnonzero(np.isfinite(self.base_qp.lb))
+        self._has_ub = np.flatnonzero(np.isfinite(self.base_qp.ub))
         self.last_x: np.ndarray | None = None
 
     def admm_qp(self, tau: np.ndarray, lam: np.ndarray) -> QPData:
@@ -182,6 +197,41 @@ class AreaProblem:
         if self._careful is not None:
             self._careful.update(P=p_new.data)
         self.rho_updates += 1
+
+    def update_data(self, *, b_eq: np.ndarray | None = None, lb: np.ndarray | None = None,
+                    ub: np.ndarray | None = None) -> None:
+        """New constraint data of the same problem (a new period's loads in ``b_eq``, PV availability in
+        ``ub``): the prepared solver is updated in place (``solver.update(b=...)``), never rebuilt.
+
+        Every array has the full length (b_eq: rows of A_eq; lb, ub: variables); a bound may change its
+        value but not whether it is finite (that would change the constraint rows). ValueError, and no
+        change at all, on a wrong shape, a NaN, a finite bound turning infinite or the reverse, or lb > ub.
+        """
+        qp = self.base_qp
+        new_b = qp.b_eq if b_eq is None else np.array(b_eq, dtype=float)
+        new_lb = qp.lb if lb is None else np.array(lb, dtype=float)
+        new_ub = qp.ub if ub is None else np.array(ub, dtype=float)
+        if new_b.shape != qp.b_eq.shape or new_lb.shape != qp.lb.shape or new_ub.shape != qp.ub.shape:
+            raise ValueError(f"data update of the wrong size: b_eq {new_b.shape} (expected {qp.b_eq.shape}), "
+                             f"lb {new_lb.shape}, ub {new_ub.shape} (expected {qp.lb.shape})")
+        if not np.all(np.isfinite(new_b)) or np.isnan(new_lb).any() or np.isnan(new_ub).any():
+            raise ValueError("data update with NaN or infinite b_eq values")
+        if not (np.array_equal(np.flatnonzero(np.isfinite(new_lb)), self._has_lb)
+                and np.array_equal(np.flatnonzero(np.isfinite(new_ub)), self._has_ub)):
+            raise ValueError("data update turns a finite bound infinite or the reverse (the constraints would change)")
+        if np.any(new_lb > new_ub):
+            first = int(np.flatnonzero(new_lb > new_ub)[0])
+            raise ValueError(f"data update: lb > ub at variable {first}")
+        self.base_qp = QPData(p_diag=qp.p_diag, q=qp.q, const=qp.const, a_eq=qp.a_eq, b_eq=new_b, lb=new_lb,
+                              ub=new_ub, soc_s=qp.soc_s, soc_p=qp.soc_p, soc_q=qp.soc_q)
+        b_vec = clarabel_rhs(self.base_qp, self._has_lb, self._has_ub)
+        p_mat, a_mat, _old, cones = self._data
+        self._data = (p_mat, a_mat, b_vec, cones)
+        self._solver.update(b=b_vec)
+        if self._careful is not None:
+            self._careful.update(b=b_vec)
+        self.data_updates += 1
+        self.last_x = None  # the last solution belongs to the old data
 
     def solve(self, tau: np.ndarray, lam: np.ndarray, rho: np.ndarray | None = None) -> LocalSolution:
         """Re-solve with new tau and lambda, and per-entry rho (None: the configuration's scalar rho); a failed

@@ -39,7 +39,7 @@ from extods.net.loop import note_receive_error
 from extods.net.shim import Address, ImpairedSender
 from extods.net.timer import DeadlineTimer
 from extods.protocol.agent import COORDINATOR, AgentMachine
-from extods.protocol.events import Action, ApplySetpoints, BuildArea, OpenSession, Send, StartSolve, Stop
+from extods.protocol.events import Action, ApplySetpoints, BuildArea, OpenSession, Send, StartSolve, Stop, UpdateArea
 from extods.wire.body import MAX_DROP_REASONS
 from extods.wire.codec import Codec
 from extods.wire.messages import Hello, SetpointsAck
@@ -349,6 +349,8 @@ class LiveAgent:
                 self._start_solve(action)
             elif isinstance(action, BuildArea):
                 self._start_build(action)
+            elif isinstance(action, UpdateArea):
+                self._start_update(action)
             elif isinstance(action, ApplySetpoints):
                 self._apply(action)
             elif isinstance(action, Stop):
@@ -441,6 +443,24 @@ class LiveAgent:
         host, port = self.coordinator
         self.log(f"area {self.area}: registered with {host}:{port} (session {self.codec.session_id():016x}); "
                  f"area problem: {buses} buses, {shared} shared values, built in {build_ms:.1f} ms{age_txt}")
+
+    def _start_update(self, action: UpdateArea) -> None:
+        """A period's data, applied in the worker thread (after any solve queued there: one thread)."""
+        assert self._loop is not None and self._pool is not None
+        token = self._build_token
+        fut = self._loop.run_in_executor(self._pool, self.worker.update, action.payload)
+        fut.add_done_callback(lambda f: self._updated(token, action, f))
+
+    def _updated(self, token: int, action: UpdateArea, fut: asyncio.Future[str | None]) -> None:
+        if token != self._build_token or self._done.is_set() or fut.cancelled():
+            return
+        try:
+            error = fut.result()
+        except Exception as exc:  # AreaWorker.update catches everything, but be sure
+            error = f"{type(exc).__name__}: {exc}"
+        if error is not None:
+            self.log(f"area {self.area}: cannot apply the data of period {action.period}: {error}")
+        self._call(lambda m, now: m.area_updated(now, action.period, ok=error is None, error=error or ""))
 
     def _start_solve(self, action: StartSolve) -> None:
         assert self._loop is not None and self._pool is not None

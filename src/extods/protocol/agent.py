@@ -4,7 +4,11 @@ It registers with the version 2 handshake (Hello with a fresh nonce, repeated un
 echoing that nonce arrives; then Hello2, repeated until the first datagram of the new session
 arrives; the driver's codec holds the session keys, ``OpenSession``), collects the configuration
 chunks and acknowledges them, builds its problem and solves it once before it reports ready,
-answers clock probes, and turns broadcasts into ``StartSolve`` actions. The
+answers clock probes, and turns broadcasts into ``StartSolve`` actions. In continuous operation
+(``extods operate``) the session stays open from period to period: the chunks of each period's data
+(PeriodChunk) are collected and acknowledged like the configuration's, and once complete (and no solve
+is running) handed to the driver as ``UpdateArea``; the agent acks ``ready`` when the driver has
+applied them (``area_updated``). The
 driver runs the solve (in a thread, or in virtual time) and reports back with ``solve_finished``.
 While a solve runs, only the newest broadcast is kept: a broadcast overtaken by a newer one is never
 solved. A repeated broadcast (the coordinator's retransmission) is answered from the last update.
@@ -23,7 +27,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from extods.protocol.events import Action, ApplySetpoints, BuildArea, OpenSession, Send, StartSolve, Stop
+from extods.protocol.events import (
+    Action,
+    ApplySetpoints,
+    BuildArea,
+    OpenSession,
+    Send,
+    StartSolve,
+    Stop,
+    UpdateArea,
+)
 from extods.wire.chunks import ChunkAssembler
 from extods.wire.codec import padded_hello
 from extods.wire.messages import (
@@ -37,6 +50,8 @@ from extods.wire.messages import (
     Hello2,
     LocalUpdate,
     Message,
+    PeriodAck,
+    PeriodChunk,
     SetpointsAck,
     Shutdown,
 )
@@ -55,7 +70,8 @@ class _Pending:
 
 class AgentMachine:
     """State: ``unregistered`` -> ``joining`` -> ``configuring`` -> ``building`` -> ``ready`` <-> ``busy``
-    -> ``done``. ``nonce`` (16 random bytes) is this registration attempt's handshake nonce."""
+    (and ``ready`` <-> ``updating`` for a period's data) -> ``done``. ``nonce`` (16 random bytes) is this
+    registration attempt's handshake nonce."""
 
     def __init__(
         self,
@@ -90,6 +106,10 @@ class AgentMachine:
         self._newest_seen = -1  # newest broadcast iteration received
         self._last_update: LocalUpdate | None = None  # kept to answer a repeated broadcast
         self.last_setpoints: ApplySetpoints | None = None
+        self._period_assembler: ChunkAssembler | None = None
+        self._period_waiting: bytes | None = None  # a complete period's data, waiting for the running solve
+        self.period: int | None = None  # the operating period whose data is applied
+        self.last_period_error = ""
 
     # -- helpers ---------------------------------------------------------------------------------
     def _wall(self, now: float) -> float:
@@ -153,6 +173,8 @@ class AgentMachine:
             self.state = "configuring"  # the coordinator took our Hello2: the session stands
         if isinstance(message, ConfigChunk):
             return self._on_chunk(now, message)
+        if isinstance(message, PeriodChunk):
+            return self._on_period_chunk(now, message)
         if isinstance(message, ClockProbe):
             t = self._wall(now)
             return [Send(COORDINATOR, ClockReply(t1=message.t1, t2=t, t3=t))]
@@ -185,6 +207,7 @@ class AgentMachine:
         self._assembler = None
         self._solving = self._pending = self._last_update = None
         self._newest_seen = -1
+        self._reset_period()
         return [OpenSession(COORDINATOR, challenge.nonce_a, challenge.nonce_c), *self._hello2(now)]
 
     def _ack(self, config_id: int) -> Send:
@@ -200,6 +223,7 @@ class AgentMachine:
             self.state = "configuring"
             self._solving = self._pending = self._last_update = None
             self._newest_seen = -1
+            self._reset_period()
         assert self._assembler is not None
         try:
             payload = self._assembler.add(chunk)
@@ -227,6 +251,66 @@ class AgentMachine:
         actions: list[Action] = []
         if self._config_id is not None:
             actions.append(self._ack(self._config_id))
+        if self._pending is not None:
+            actions += self._start(self._take_pending())
+        return actions
+
+    # -- operating periods -------------------------------------------------------------------------
+    def _reset_period(self) -> None:
+        self._period_assembler = None
+        self._period_waiting = None
+        self.period = None
+
+    def _period_ack(self) -> Send:
+        assert self._period_assembler is not None
+        period = int(self._period_assembler.config_id or 0)
+        ready = self.period == period and self.state in ("ready", "busy")
+        return Send(COORDINATOR, PeriodAck(period, self._period_assembler.received(), ready=ready))
+
+    def _on_period_chunk(self, now: float, chunk: PeriodChunk) -> list[Action]:
+        if self.state not in ("ready", "busy", "updating"):
+            self.counters["period_before_ready"] += 1  # the coordinator sends it again once we are ready
+            return []
+        current = self._period_assembler
+        if current is None or chunk.period != current.config_id:
+            if current is not None and chunk.period < int(current.config_id or 0):
+                self.counters["stale_period"] += 1
+                return []
+            self._period_assembler = ChunkAssembler(chunk.period)
+            self._period_waiting = None
+        assert self._period_assembler is not None
+        try:
+            payload = self._period_assembler.add(ConfigChunk(chunk.period, chunk.index, chunk.count, chunk.data))
+        except ValueError:
+            self.counters["bad_period_chunk"] += 1
+            return []
+        actions: list[Action] = [self._period_ack()]
+        if payload is not None:
+            if self.state == "ready":
+                actions += self._update(payload)
+            else:  # a solve (of the previous period) is still running: apply once it is done
+                self._period_waiting = payload
+        return actions
+
+    def _update(self, payload: bytes) -> list[Action]:
+        assert self._period_assembler is not None
+        self.state = "updating"
+        self._pending = None  # broadcasts of the previous period are not worth solving now
+        return [UpdateArea(int(self._period_assembler.config_id or 0), payload)]
+
+    def area_updated(self, now: float, period: int, *, ok: bool, error: str = "") -> list[Action]:
+        """The driver applied (or failed to apply) the data of ``period``; ready again."""
+        if self.state != "updating":
+            return []
+        self.state = "ready"
+        if not ok:
+            self.counters["period_failed"] += 1
+            self.last_period_error = error
+        else:
+            self.period = period
+        actions: list[Action] = []
+        if self._period_assembler is not None:
+            actions.append(self._period_ack())
         if self._pending is not None:
             actions += self._start(self._take_pending())
         return actions
@@ -288,6 +372,9 @@ class AgentMachine:
         )
         self._last_update = update
         actions: list[Action] = [Send(COORDINATOR, update, iteration=job.iteration)]
+        if self._period_waiting is not None:
+            payload, self._period_waiting = self._period_waiting, None
+            return actions + self._update(payload)
         if self._pending is not None:
             actions += self._start(self._take_pending())
         return actions

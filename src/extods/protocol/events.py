@@ -64,8 +64,19 @@ class BuildArea:
 
 
 @dataclass(frozen=True)
+class UpdateArea:
+    """Agent: the complete data of operating period ``period`` arrived (a PeriodData payload); apply it to the
+    prepared problem (no rebuild), then call ``area_updated``."""
+
+    period: int
+    payload: bytes
+
+
+@dataclass(frozen=True)
 class ApplySetpoints:
-    """Agent: the run's final PV setpoints (pv, phase, p_kw, q_kvar) for this area."""
+    """Agent: the run's (or the period's) PV setpoints (pv, phase, p_kw, q_kvar) for this area. In operation, not
+    ``converged`` with rows: the fallback "hold" (the last converged setpoints); not converged and no rows: the
+    fallback "volt-var" (the inverters follow their own local Volt-VAR curve)."""
 
     converged: bool
     setpoints: tuple[tuple[str, str, float, float], ...]
@@ -78,7 +89,7 @@ class Stop:
     reason: str
 
 
-Action = Send | Reply | OpenSession | StartSolve | BuildArea | ApplySetpoints | Stop
+Action = Send | Reply | OpenSession | StartSolve | BuildArea | UpdateArea | ApplySetpoints | Stop
 
 
 @dataclass(frozen=True)

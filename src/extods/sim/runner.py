@@ -37,6 +37,7 @@ from extods.protocol.events import (
     Send,
     StartSolve,
     Stop,
+    UpdateArea,
 )
 from extods.results.outputs import SizeRange, area_sizes, centralized_objective, setpoint_gaps, setpoint_rows
 from extods.results.records import ProgressFn, RecordSink
@@ -138,6 +139,10 @@ class Simulation:
             elif isinstance(action, BuildArea):
                 error = self.workers[ident].build(action.payload)
                 self._run_actions(ident, self.agents[ident].area_built(self.now, ok=error is None, error=error or ""))
+            elif isinstance(action, UpdateArea):
+                error = self.workers[ident].update(action.payload)
+                self._run_actions(ident, self.agents[ident].area_updated(self.now, action.period, ok=error is None,
+                                                                         error=error or ""))
             elif isinstance(action, ApplySetpoints):
                 self.applied[ident] = action
             elif isinstance(action, Stop):

@@ -23,6 +23,8 @@ from extods.wire.messages import (
     Hello2,
     LocalUpdate,
     Message,
+    PeriodAck,
+    PeriodChunk,
     SetpointsAck,
     Shutdown,
 )
@@ -49,6 +51,8 @@ __all__ = [
     "Message",
     "MsgType",
     "PayloadError",
+    "PeriodAck",
+    "PeriodChunk",
     "Received",
     "ReplayWindow",
     "SessionKeys",

@@ -27,6 +27,8 @@ from extods.wire.messages import (
     Hello2,
     LocalUpdate,
     Message,
+    PeriodAck,
+    PeriodChunk,
     SetpointsAck,
     Shutdown,
 )
@@ -53,6 +55,8 @@ class MsgType(IntEnum):
     SHUTDOWN = 10
     CHALLENGE = 11
     HELLO2 = 12
+    PERIOD_CHUNK = 13
+    PERIOD_ACK = 14
 
 
 MESSAGE_CLASSES: dict[MsgType, type] = {
@@ -68,12 +72,16 @@ MESSAGE_CLASSES: dict[MsgType, type] = {
     MsgType.SHUTDOWN: Shutdown,
     MsgType.CHALLENGE: Challenge,
     MsgType.HELLO2: Hello2,
+    MsgType.PERIOD_CHUNK: PeriodChunk,
+    MsgType.PERIOD_ACK: PeriodAck,
 }
 MSG_TYPE_OF: dict[type, MsgType] = {cls: t for t, cls in MESSAGE_CLASSES.items()}
 
 # Who may send what: coordinator -> agent, agent -> coordinator (Shutdown goes both ways).
-DOWNLINK: frozenset[type] = frozenset({Challenge, ConfigChunk, ClockProbe, Broadcast, FinalSetpoints, Shutdown})
-UPLINK: frozenset[type] = frozenset({Hello, Hello2, ConfigAck, ClockReply, LocalUpdate, SetpointsAck, Shutdown})
+DOWNLINK: frozenset[type] = frozenset({Challenge, ConfigChunk, ClockProbe, Broadcast, FinalSetpoints, Shutdown,
+                                      PeriodChunk})
+UPLINK: frozenset[type] = frozenset({Hello, Hello2, ConfigAck, ClockReply, LocalUpdate, SetpointsAck, Shutdown,
+                                    PeriodAck})
 
 # The handshake: session_id 0, tagged with the link key, no replay window (docs/protocol.md section 7).
 HANDSHAKE: frozenset[type] = frozenset({Hello, Challenge, Hello2})
@@ -154,6 +162,22 @@ def encode_body(msg: Message) -> list[Any]:
             return [
                 _enc_uint(msg.config_id, U64, "ConfigAck.config_id"),
                 [_enc_uint(i, U32, "ConfigAck.received[]") for i in msg.received],
+                bool(msg.ready),
+            ]
+        case PeriodChunk():
+            count = _enc_uint(msg.count, U32, "PeriodChunk.count")
+            index = _enc_uint(msg.index, U32, "PeriodChunk.index")
+            if not index < count:
+                raise ValueError(f"PeriodChunk.index = {index} is not below count = {count}")
+            if not isinstance(msg.data, bytes | bytearray | memoryview):
+                raise ValueError(f"PeriodChunk.data must be bytes, got {type(msg.data).__name__}")
+            return [_enc_uint(msg.period, U32, "PeriodChunk.period"), index, count, bytes(msg.data)]
+        case PeriodAck():
+            if not isinstance(msg.ready, bool | np.bool_):
+                raise ValueError(f"PeriodAck.ready must be a bool, got {msg.ready!r}")
+            return [
+                _enc_uint(msg.period, U32, "PeriodAck.period"),
+                [_enc_uint(i, U32, "PeriodAck.received[]") for i in msg.received],
                 bool(msg.ready),
             ]
         case ClockProbe():
@@ -282,6 +306,19 @@ def decode_body(msg_type: MsgType, obj: Any, *, iteration: int) -> Message:
                 raise MalformedBody("ConfigAck must be [uint, array, bool]")
             return ConfigAck(config_id=_uint(config_id, U64), received=tuple(_uint(i, U32) for i in received),
                              ready=ready)
+        case MsgType.PERIOD_CHUNK:
+            period, index, count, data = _fields(obj, 4)
+            index, count = _uint(index, U32), _uint(count, U32)
+            if not index < count:
+                raise MalformedBody(f"chunk index {index} is not below count {count}")
+            if type(data) is not bytes:
+                raise MalformedBody("chunk data must be bin")
+            return PeriodChunk(period=_uint(period, U32), index=index, count=count, data=data)
+        case MsgType.PERIOD_ACK:
+            period, received, ready = _fields(obj, 3)
+            if type(received) is not list or type(ready) is not bool:
+                raise MalformedBody("PeriodAck must be [uint, array, bool]")
+            return PeriodAck(period=_uint(period, U32), received=tuple(_uint(i, U32) for i in received), ready=ready)
         case MsgType.CLOCK_PROBE:
             (t1,) = _fields(obj, 1)
             return ClockProbe(t1=_float(t1))

@@ -103,6 +103,30 @@ class ConfigAck:
 
 
 @dataclass(frozen=True)
+class PeriodChunk:
+    """Coordinator -> agent: chunk ``index`` of ``count`` of the data of operating period ``period``
+    (``extods operate``: the area's new loads and PV availability, docs/protocol.md section 9.4)."""
+
+    period: int
+    index: int
+    count: int
+    data: bytes
+
+
+@dataclass(frozen=True)
+class PeriodAck:
+    """Agent -> coordinator: the chunk indices of period ``period`` the agent holds; ``ready`` once it has
+    applied the period's data to its prepared problem."""
+
+    period: int
+    received: tuple[int, ...]
+    ready: bool = False
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "received", tuple(self.received))
+
+
+@dataclass(frozen=True)
 class ClockProbe:
     """Coordinator -> agent: clock probe sent at coordinator time ``t1``."""
 
@@ -208,5 +232,7 @@ Message = (
     | FinalSetpoints
     | SetpointsAck
     | Shutdown
+    | PeriodChunk
+    | PeriodAck
 )
 """Any message of the protocol."""
