@@ -12,6 +12,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from extods.feeder.model import Feeder, FeederFormatError, Phase, PVUnit, load_feeder
+from extods.operation.config import OperationSection
 from extods.validation import load_toml_model
 
 
@@ -160,6 +161,7 @@ class CaseConfig(_Section):
     sim: SimSection = SimSection()
     protocol: ProtocolSection = ProtocolSection()
     verify: VerifySection = VerifySection()
+    operation: OperationSection = Field(default_factory=OperationSection)
 
     # set by load_config: the folder relative paths are resolved against
     base_dir: Path = Field(Path("."), exclude=True)

@@ -301,7 +301,7 @@ class OperationCoordinator(CoordinatorMachine):
 
     def next_deadline(self) -> float | None:
         if self.phase == "between":
-            return min(self._next_keepalive, *self._reconfigure_times())
+            return min([self._next_keepalive, *self._reconfigure_times()])
         base = super().next_deadline()
         if self.phase == "period_data":
             times = [self._ready_deadline, self._period_deadline]
@@ -312,7 +312,7 @@ class OperationCoordinator(CoordinatorMachine):
                       if s.registered and not s.configured and s.chunks]
             return min(times)
         if self.phase == "iterating":
-            return min(base if base is not None else np.inf, self._period_deadline, *self._reconfigure_times())
+            return min([base if base is not None else np.inf, self._period_deadline, *self._reconfigure_times()])
         return base
 
     def _reconfigure_times(self) -> list[float]:

@@ -193,31 +193,8 @@ class Simulation:
         writer = TraceWriter(out_dir) if out_dir is not None else None
         sink = RecordSink(self.coordinator, writer=writer, progress=progress)
         try:
-            self._run_actions(COORDINATOR, self.coordinator.start(self.now))
-            for a, agent in self.agents.items():
-                self._run_actions(a, agent.start(self.now))
-            while self._queue and not self.endpoints[COORDINATOR].stopped:
-                at, _, kind, data = heapq.heappop(self._queue)
-                if at > self.max_virtual_s:
-                    break
-                self.now = max(self.now, at)
-                if kind == "deliver":
-                    dst, _src, payload = data
-                    self._deliver(dst, payload)
-                elif kind == "timer":
-                    ident, armed_at = data
-                    ep = self.endpoints[ident]
-                    if ep.stopped or ep.timer_at != armed_at:
-                        continue  # superseded
-                    ep.timer_at = None
-                    machine = self.coordinator if ident == COORDINATOR else self.agents[ident]
-                    self._run_actions(ident, machine.on_timer(self.now))
-                elif kind == "solved":
-                    ident, out, t_lo = data
-                    sol = out.solution
-                    self._run_actions(ident, self.agents[ident].solve_finished(
-                        self.now, gamma=sol.gamma, objective=sol.objective, status=sol.status, t_lo_s=t_lo, pv=out.pv))
-                sink.drain()
+            self.start_machines()
+            self.run_until(lambda: False, sink)
             # deliver what the coordinator said last (final records, lost updates at the end)
             sink.drain()
         finally:
@@ -228,6 +205,46 @@ class Simulation:
             write_json(Path(out_dir) / "summary.json", summary)
             write_setpoints_csv(Path(out_dir) / "setpoints.csv", self.setpoint_rows())
         return summary
+
+    def start_machines(self) -> None:
+        """The coordinator's and every agent's ``start`` (the run's first events)."""
+        self._run_actions(COORDINATOR, self.coordinator.start(self.now))
+        for a, agent in self.agents.items():
+            self._run_actions(a, agent.start(self.now))
+
+    def run_until(self, done: Callable[[], bool], sink: RecordSink | None = None) -> bool:
+        """Process events in time order until ``done()`` holds after one (True), the coordinator stopped, the
+        queue ran dry or the virtual time limit passed (False). ``sink`` drains the records after each event."""
+        while self._queue and not self.endpoints[COORDINATOR].stopped:
+            at, _, kind, data = heapq.heappop(self._queue)
+            if at > self.max_virtual_s:
+                return False
+            self.now = max(self.now, at)
+            if kind == "deliver":
+                dst, _src, payload = data
+                self._deliver(dst, payload)
+            elif kind == "timer":
+                ident, armed_at = data
+                ep = self.endpoints[ident]
+                if ep.stopped or ep.timer_at != armed_at:
+                    continue  # superseded
+                ep.timer_at = None
+                machine = self.coordinator if ident == COORDINATOR else self.agents[ident]
+                self._run_actions(ident, machine.on_timer(self.now))
+            elif kind == "solved":
+                ident, out, t_lo = data
+                sol = out.solution
+                self._run_actions(ident, self.agents[ident].solve_finished(
+                    self.now, gamma=sol.gamma, objective=sol.objective, status=sol.status, t_lo_s=t_lo, pv=out.pv))
+            if sink is not None:
+                sink.drain()
+            if done():
+                return True
+        return False
+
+    def act(self, ident: int, actions: list[Action]) -> None:
+        """Run actions a driver got from a machine outside an event (e.g. ``begin_period``)."""
+        self._run_actions(ident, actions)
 
     def setpoint_rows(self) -> list[tuple[str, str, str, float, float]]:
         return setpoint_rows(self.case, self.coordinator)

@@ -1,0 +1,65 @@
+"""The ``[operation]`` table of a case config: how ``extods operate`` runs a day (docs/config.md)."""
+
+from __future__ import annotations
+
+import re
+from datetime import datetime
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from extods.operation.profiles import ProfileConfig
+
+_UNITS_S = {"s": 1.0, "sec": 1.0, "min": 60.0, "m": 60.0, "h": 3600.0}
+_DURATION = re.compile(r"^\s*([0-9]*\.?[0-9]+)\s*([a-z]*)\s*$")
+
+
+def parse_period_s(value: object) -> float:
+    """Seconds of a period given as a number of seconds or a string ``15min``, ``900s``, ``1h``; ValueError else."""
+    if isinstance(value, bool):
+        raise ValueError(f"period {value!r}: expected seconds or a duration such as 15min")
+    if isinstance(value, int | float):
+        seconds = float(value)
+    else:
+        m = _DURATION.match(str(value).lower())
+        if m is None or m.group(2) not in ("", *_UNITS_S):
+            raise ValueError(f"period {value!r}: expected seconds or a duration such as 15min, 900s, 1h")
+        seconds = float(m.group(1)) * _UNITS_S.get(m.group(2) or "s", 1.0)
+    if not seconds > 0:
+        raise ValueError(f"period {value!r}: must be positive")
+    return seconds
+
+
+class OperationSection(BaseModel):
+    """``[operation]``: continuous operation, one DOPF per period (``extods operate``, ``--serve``)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    period: str | float = Field("15min", description="period length: seconds, or 15min / 900s / 1h")
+    start: datetime = Field(datetime(2024, 6, 21), description="the first period's start (profile time)")
+    periods: int = Field(96, ge=1, description="periods of `extods operate` when --periods is not given")
+    deadline_s: float | None = Field(
+        None, gt=0, description="a period not converged this long after it began falls back (default 0.8 x period)")
+    fallback: Literal["hold", "volt-var"] = Field(
+        "hold", description="setpoints of a late period: the last converged ones, or the inverters' own Volt-VAR")
+    warm_start: bool = Field(True, description="start each period's ADMM at the previous period's tau and lambda")
+    ac_correction: bool = Field(
+        False, description="re-anchor the next period's linear model at the OpenDSS voltages of this one")
+    ready_timeout_s: float = Field(10.0, gt=0, description="how long a period waits for areas to apply its data")
+    realtime: bool = Field(
+        False, description="live: start each period at its wall-clock slot (default: back to back, a replay)")
+    profiles: ProfileConfig = Field(default_factory=ProfileConfig)
+
+    @field_validator("period")
+    @classmethod
+    def _period(cls, value: str | float) -> str | float:
+        parse_period_s(value)
+        return value
+
+    @property
+    def period_s(self) -> float:
+        return parse_period_s(self.period)
+
+    def deadline_for(self, period_s: float) -> float:
+        """The deadline of a period of ``period_s`` seconds: ``deadline_s``, or 0.8 x the period."""
+        return float(self.deadline_s) if self.deadline_s is not None else 0.8 * period_s

@@ -1,0 +1,380 @@
+"""The period loop of continuous operation, the same in the simulator and live (docs/operation.md).
+
+``OperationDay`` is the coordinator's side around the protocol machine, shared by both drivers: per
+period it turns the profile's inputs into the period's feeder (``apply_inputs``), every area's
+``PeriodData`` (``PeriodDataBuilder``, plus the AC correction when it is on), the verifier's new PV
+bounds and the audit's period; after the period it checks the applied setpoints in OpenDSS (the
+fallback's too: "volt-var" is the inverters' own curve, solved by OpenDSS's InvControl), solves the
+centralized OPF of the period, the two baselines (no control, Volt-VAR) and writes one periods.csv row.
+``run_sim_day`` drives an ``OperationCoordinator`` and the agents in virtual time (``Simulation``).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field, replace
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from extods.area_worker import AreaWorker
+from extods.case import PreparedCase
+from extods.checks import build_verifier
+from extods.feeder.model import Feeder
+from extods.model.lindist import Node
+from extods.operation.area_data import PeriodDataBuilder
+from extods.operation.config import OperationSection
+from extods.operation.day_model import DayModel, LinearState
+from extods.operation.profiles import PeriodInputs, ProfileSource, apply_inputs
+from extods.protocol.operation import OperationCoordinator, PeriodOutcome
+from extods.protocol.period_data import PeriodData, encode_period
+from extods.protocol.verify import AreaAudit, Recomputation, Verifier
+from extods.wire.messages import Broadcast
+
+NAN = float("nan")
+
+
+@dataclass(frozen=True)
+class DaySettings:
+    """How one day runs (the ``[operation]`` table with the command line's overrides)."""
+
+    periods: int
+    period_s: float
+    start: datetime
+    deadline_s: float
+    fallback: str = "hold"
+    warm_start: bool = True
+    ac_correction: bool = False
+    ready_timeout_s: float = 10.0
+    baselines: bool = True  # also solve no control and Volt-VAR in OpenDSS for every period
+
+    @classmethod
+    def from_section(cls, section: OperationSection, *, periods: int | None = None, period_s: float | None = None,
+                     start: datetime | None = None, cold: bool = False, baselines: bool = True) -> DaySettings:
+        p_s = section.period_s if period_s is None else float(period_s)
+        return cls(periods=section.periods if periods is None else int(periods), period_s=p_s,
+                   start=section.start if start is None else start, deadline_s=section.deadline_for(p_s),
+                   fallback=section.fallback, warm_start=section.warm_start and not cold,
+                   ac_correction=section.ac_correction, ready_timeout_s=section.ready_timeout_s, baselines=baselines)
+
+
+def unix_s(t: datetime) -> float:
+    return (t if t.tzinfo is not None else t.replace(tzinfo=UTC)).timestamp()
+
+
+class PeriodRecompute:
+    """The coordinator's own computation at the end of a period (``protocol.verify.Recompute``): the
+    period's whole-feeder linear power flow at the setpoints and every area's problem, built once from its
+    configuration and given each period's data like the agent's, solved at the broadcast its last used
+    update answered."""
+
+    def __init__(self, case: PreparedCase, day: DayModel) -> None:
+        self.case = case
+        self.day = day
+        self.workers: dict[int, AreaWorker] = {}
+        for a, payload in case.payloads.items():
+            worker = AreaWorker()
+            error = worker.build(payload)
+            if error is not None:
+                raise ValueError(f"area {a}: the coordinator cannot build its own copy of the area problem: {error}")
+            self.workers[a] = worker
+
+    def set_period(self, data: Mapping[int, PeriodData]) -> None:
+        for a, d in data.items():
+            self.workers[a].apply(d)
+
+    def __call__(self, setpoints: Mapping[int, np.ndarray], inputs: Mapping[int, Broadcast]) -> Recomputation:
+        case = self.case
+        pv_output: dict[tuple[str, str], tuple[float, float]] = {}
+        for a, values in setpoints.items():
+            phases = case.pv_phases[a]
+            n = len(phases)
+            if len(values) == 2 * n:
+                for i, key in enumerate(phases):
+                    pv_output[key] = (float(values[i]), float(values[n + i]))
+        state = self.day.powerflow(pv_output)
+        model = self.day.model
+        area_of = case.partition.bus_area
+        objective = {a: 0.0 for a in case.index}
+        for (bus, _phase), w in state.w.items():
+            objective[area_of[bus]] += (w - 1.0) ** 2
+        shared = state.x[[model.quantity_index(k.quantity, k.branch, k.bus, k.phase) for k in case.keys]]
+        audit: dict[int, AreaAudit] = {}
+        for a, broadcast in inputs.items():
+            rho = np.asarray(broadcast.rho, dtype=float) if len(broadcast.rho) else None
+            out = self.workers[a].solve(np.asarray(broadcast.tau, dtype=float), np.asarray(broadcast.lam, dtype=float),
+                                        rho)
+            audit[a] = AreaAudit(out.solution.gamma, out.solution.objective, out.pv, out.solution.status)
+        return Recomputation(objective, shared, state.v_min_pu, state.v_max_pu, audit)
+
+
+@dataclass
+class StrategyResult:
+    """One strategy's AC outcome in one period (from ``ACChecker.solve``)."""
+
+    v_min_pu: float = NAN
+    v_max_pu: float = NAN
+    nodes_outside: int = 0
+    objective: float = NAN  # sum over the nodes of (|V| - 1)^2, AC
+    curtailed_kwh: float = NAN
+    reactive_kvarh: float = NAN
+    ok: bool = False
+
+
+@dataclass
+class PeriodRow:
+    """One row of periods.csv (the contract's columns first, then more)."""
+
+    period: int
+    t_start: str
+    converged: bool
+    iterations: int
+    total_time_s: float
+    objective: float
+    centralized_objective: float
+    ac_v_min_pu: float
+    ac_v_max_pu: float
+    ac_nodes_outside: int
+    curtailed_kwh: float
+    fallback_used: str
+    status: str = ""
+    k_first: int = -1
+    ready_s: float = NAN
+    missing_areas: str = ""
+    ac_objective: float = NAN
+    reactive_kvarh: float = NAN
+    linear_v_min_pu: float = NAN
+    linear_v_max_pu: float = NAN
+    data_changes: int = 0
+    strategies: dict[str, StrategyResult] = field(default_factory=dict)  # baselines: no-control, volt-var
+
+
+def _ac_module():
+    """dssops' OpenDSS check (``extods.operation.ac_check``), None in a build without it."""
+    try:
+        from extods.operation import ac_check
+    except ImportError:
+        return None
+    return ac_check
+
+
+class OperationDay:
+    """The coordinator's work around each period (see the module docstring); sim and live share it."""
+
+    def __init__(self, case: PreparedCase, settings: DaySettings, *, profiles: ProfileSource | None = None,
+                 ac: bool = True) -> None:
+        self.case = case
+        self.settings = settings
+        cfg = case.config
+        self.source = profiles or ProfileSource(case.feeder, cfg.operation.profiles, base_dir=cfg.base_dir,
+                                                start=settings.start, period_s=settings.period_s)
+        self.builder = PeriodDataBuilder(case.feeder, case.specs, case.payloads, case.limits)
+        self.day = DayModel(case.feeder, case.limits)
+        self.recompute = PeriodRecompute(case, self.day)
+        base = build_verifier(case)
+        self.base_limits = dict(base.limits)
+        self.verifier = Verifier(limits=dict(base.limits), recompute=self.recompute, settings=base.settings)
+        self.bus_of = {pv.name: pv.bus for pv in case.feeder.pvs}
+        module = _ac_module() if ac else None
+        self.ac_module = module
+        band = (case.limits.v_min_pu, case.limits.v_max_pu)
+        self.checker = module.ACChecker(case.feeder, v_band_pu=band) if module is not None else None
+        self.w_offset: dict[Node, float] | None = None
+        self.inputs: PeriodInputs | None = None
+        self.feeder_p: Feeder | None = None
+        self.data: dict[int, PeriodData] = {}
+        self.rows: list[PeriodRow] = []
+        self.corrections: list[float] = []  # max |w_offset| per period (AC correction)
+
+    # -- before a period ---------------------------------------------------------------------------
+    def prepare(self, period: int, *, measured: Mapping[str, Any] | None = None) -> dict[int, bytes]:
+        """The period's inputs, feeder and every area's PeriodData payload; the verifier's and audit's period."""
+        inputs = self.source.inputs(period)
+        if measured:
+            from extods.operation.profiles import merge_agent_values
+
+            inputs = merge_agent_values(inputs, self.case.config.operation.profiles, **measured)
+        feeder_p = apply_inputs(self.case.feeder, inputs)
+        t0 = unix_s(inputs.t_start)
+        data = self.builder.period_data(period, t0, inputs.period_s, feeder_p, w_offset=self.w_offset)
+        self.day.set_period(feeder_p, w_offset=self.w_offset)
+        self.recompute.set_period(data)
+        self._set_limits(feeder_p)
+        self.inputs, self.feeder_p, self.data = inputs, feeder_p, data
+        return {a: encode_period(d) for a, d in data.items()}
+
+    def _set_limits(self, feeder_p: Feeder) -> None:
+        pv_by_name = {pv.name: pv for pv in feeder_p.pvs}
+        for a, lim in self.base_limits.items():
+            p_max = [pv_by_name[name].kw_available / len(pv_by_name[name].phases) for name, _ in self.case.pv_phases[a]]
+            self.verifier.limits[a] = replace(lim, pv_p_max_kw=np.asarray(p_max, dtype=float))  # type: ignore[index]
+
+    # -- after a period ----------------------------------------------------------------------------
+    def setpoint_rows(self, outcome: PeriodOutcome) -> list[tuple[str, str, str, float, float]]:
+        return [(pv, self.bus_of.get(pv, ""), ph, p, q) for a in sorted(outcome.setpoints)
+                for pv, ph, p, q in outcome.setpoints[a]]
+
+    def _strategy(self, rows, strategy: str) -> tuple[StrategyResult, Any]:
+        if self.checker is None or self.inputs is None:
+            return StrategyResult(), None
+        hours = self.settings.period_s / 3600.0
+        try:
+            ac = self.checker.solve(self.inputs, setpoints=rows, strategy=strategy)
+        except Exception:  # an AC solve that fails is reported as such, the day goes on
+            return StrategyResult(), None
+        v = np.array(list(ac.v_pu.values()), dtype=float)
+        reactive = float(sum(abs(q) for q in ac.pv_kvar.values())) * hours
+        return StrategyResult(ac.v_min_pu, ac.v_max_pu, int(ac.nodes_outside), float(np.sum((v - 1.0) ** 2)),
+                              float(ac.curtailed_kw) * hours, reactive, True), ac
+
+    def finish(self, outcome: PeriodOutcome, *, total_time_s: float, t_cc_s: float = 0.0) -> PeriodRow:
+        """Check the applied setpoints in OpenDSS, solve the period's centralized OPF and baselines; one row."""
+        assert self.inputs is not None
+        rows = self.setpoint_rows(outcome)
+        volt_var = outcome.fallback_used == "volt-var"
+        pv_output = {(pv, ph): (p, q) for pv, _bus, ph, p, q in rows}
+        linear: LinearState | None = None if volt_var else self.day.powerflow(pv_output)
+        applied, ac = self._strategy(None if volt_var else rows, "volt-var" if volt_var else "setpoints")
+        central = self.day.centralized()
+        strategies: dict[str, StrategyResult] = {}
+        if self.settings.baselines:
+            strategies["no-control"] = self._strategy(None, "no-control")[0]
+            strategies["volt-var"] = applied if volt_var else self._strategy(None, "volt-var")[0]
+        strategies["dopf"] = applied
+        if self.settings.ac_correction and ac is not None and self.ac_module is not None:
+            base = linear if linear is not None else self.day.powerflow(None)
+            self.w_offset = dict(self.ac_module.ac_correction(base.w, ac))
+            self.corrections.append(max((abs(v) for v in self.w_offset.values()), default=0.0))
+        objective = NAN
+        if outcome.converged and linear is not None:
+            objective = linear.objective
+        row = PeriodRow(
+            period=outcome.period, t_start=self.inputs.t_start.isoformat(), converged=outcome.converged,
+            iterations=outcome.iterations, total_time_s=total_time_s, objective=objective,
+            centralized_objective=NAN if central.objective is None else float(central.objective),
+            ac_v_min_pu=applied.v_min_pu, ac_v_max_pu=applied.v_max_pu, ac_nodes_outside=applied.nodes_outside,
+            curtailed_kwh=applied.curtailed_kwh, fallback_used=outcome.fallback_used, status=outcome.status,
+            k_first=outcome.k_first,
+            ready_s=NAN if outcome.ready_at is None else outcome.ready_at - outcome.started_at,
+            missing_areas=" ".join(map(str, outcome.missing)), ac_objective=applied.objective,
+            reactive_kvarh=applied.reactive_kvarh,
+            linear_v_min_pu=NAN if linear is None else linear.v_min_pu,
+            linear_v_max_pu=NAN if linear is None else linear.v_max_pu,
+            data_changes=sum(d.changes for d in self.data.values()), strategies=strategies,
+        )
+        del t_cc_s
+        self.rows.append(row)
+        return row
+
+
+def make_operation_machine(case: PreparedCase, policy: Any, day: OperationDay, *, perf_counter: Callable[[], float],
+                           config_id_base: int = 1, register_timeout_s: float | None = None,
+                           settings: Any = None) -> OperationCoordinator:
+    """The coordinator machine of a day (``extods.machines.coordinator_settings`` of the case)."""
+    from extods.machines import coordinator_settings
+
+    return OperationCoordinator(
+        payloads=case.payloads, pv_phases=case.pv_phases, consensus=case.start_consensus(), policy=policy,
+        settings=settings or coordinator_settings(case, register_timeout_s=register_timeout_s),
+        perf_counter=perf_counter, config_id_base=config_id_base, verifier=day.verifier,
+        cold_start=case.start_consensus, fallback=day.settings.fallback, ready_timeout_s=day.settings.ready_timeout_s,
+    )
+
+
+PeriodFn = Callable[[PeriodRow], None]
+
+
+def run_sim_day(case: PreparedCase, policy: Any, day: OperationDay, *, impairment: Any = None, seed: int = 0,
+                out_dir: str | Path | None = None, on_period: PeriodFn | None = None,
+                tcc_s: float | None = None, plots: bool = True) -> dict[str, Any]:
+    """One day in virtual time: the same machines as live, real solves, modelled network; returns the summary."""
+    from extods.results.operation import PeriodsWriter
+    from extods.results.records import RecordSink
+    from extods.results.writer import TraceWriter
+    from extods.sim.runner import COORDINATOR, Simulation, _fixed_step_clock
+
+    wall_start = time.perf_counter()
+    sim = Simulation(case, policy, impairment, seed=seed, tcc_s=tcc_s)
+    clock = time.perf_counter if tcc_s is None else _fixed_step_clock(tcc_s)
+    machine = make_operation_machine(case, policy, day, perf_counter=clock)
+    sim.coordinator = machine
+    traces = TraceWriter(out_dir) if out_dir is not None else None
+    periods = PeriodsWriter(Path(out_dir) / "periods.csv") if out_dir is not None else None
+    sink = RecordSink(machine, writer=traces)
+    status = "done"
+    try:
+        sim.start_machines()
+        if not sim.run_until(lambda: machine.waiting_for_period or machine.done, sink) or machine.done:
+            status = machine.outcome.status if machine.outcome else "registration_failed"
+        else:
+            for p in range(day.settings.periods):
+                payloads = day.prepare(p)
+                before = sink.total_time_s
+                sim.act(COORDINATOR, machine.begin_period(sim.now, p, payloads, deadline_s=day.settings.deadline_s,
+                                                          warm=day.settings.warm_start))
+                if not sim.run_until(lambda: machine.waiting_for_period, sink):
+                    status = "stalled"
+                    break
+                row = day.finish(machine.outcomes[-1], total_time_s=sink.total_time_s - before)
+                if periods is not None:
+                    periods.write(row)
+                if on_period is not None:
+                    on_period(row)
+            sim.act(COORDINATOR, machine.close(sim.now, "done"))
+            sim.run_until(lambda: False, sink)
+        sink.drain()
+    finally:
+        if traces is not None:
+            traces.close()
+        if periods is not None:
+            periods.close()
+    summary = operation_summary(day, machine, mode="sim", status=status, wall_time_s=time.perf_counter() - wall_start,
+                                extra={"seed": seed, "virtual_time_s": sim.now,
+                                       "impairment": sim.impairment.describe()})
+    if out_dir is not None:
+        write_operation_files(Path(out_dir), summary, plots=plots)
+    return summary
+
+
+def operation_summary(day: OperationDay, machine: OperationCoordinator, *, mode: str, status: str,
+                      wall_time_s: float, extra: Mapping[str, Any] | None = None,
+                      cold_iterations: list[int] | None = None) -> dict[str, Any]:
+    """operation_summary.json: the day's settings, per-strategy metrics, warm-start statistics, the run."""
+    from extods.results.operation import day_summary
+
+    case, st = day.case, day.settings
+    settings = {
+        "mode": mode, "case": case.config.name, "status": status, "periods": st.periods, "period_s": st.period_s,
+        "start": st.start.isoformat(), "deadline_s": st.deadline_s, "fallback": st.fallback,
+        "warm_start": st.warm_start, "ac_correction": st.ac_correction, "policy": machine.policy.describe(),
+        "admm": machine.consensus.describe(), "areas": len(case.specs),
+        "ac_check": day.checker is not None,
+    }
+    out = day_summary(day.rows, settings=settings, cold_iterations=cold_iterations, corrections=day.corrections)
+    out["wall_time_s"] = wall_time_s
+    out["coordinator_counters"] = {k: int(v) for k, v in sorted(machine.counters.items())}
+    out.update(extra or {})
+    return out
+
+
+def write_operation_files(out_dir: Path, summary: Mapping[str, Any], *, plots: bool = True) -> list[Path]:
+    """operation_summary.json (atomically), report.md and the figures of a day's folder."""
+    from extods.results.writer import write_json
+
+    write_json(out_dir / "operation_summary.json", dict(summary))
+    if not plots:
+        return []
+    try:
+        from extods.plots.operation import plot_operation
+    except ImportError:  # a build without the figures
+        return []
+    return plot_operation(out_dir)
+
+
+def median_after_first(values: list[float]) -> float:
+    rest = [v for v in values[1:] if math.isfinite(v)]
+    return float(np.median(rest)) if rest else NAN
