@@ -19,6 +19,7 @@ COMMAND_MODULES = (
     "extods.cli.model_cmds",
     "extods.cli.sim_cmds",
     "extods.cli.run_cmds",
+    "extods.cli.operate_cmds",
     "extods.cli.experiment_cmds",
     "extods.cli.plot_cmds",
 )

@@ -51,6 +51,7 @@ class DaySettings:
     ac_correction: bool = False
     ready_timeout_s: float = 10.0
     baselines: bool = True  # also solve no control and Volt-VAR in OpenDSS for every period
+    reference: bool = True  # solve each period's centralized OPF (the benchmark of periods.csv)
 
     @classmethod
     def from_section(cls, section: OperationSection, *, periods: int | None = None, period_s: float | None = None,
@@ -239,7 +240,7 @@ class OperationDay:
         pv_output = {(pv, ph): (p, q) for pv, _bus, ph, p, q in rows}
         linear: LinearState | None = None if volt_var else self.day.powerflow(pv_output)
         applied, ac = self._strategy(None if volt_var else rows, "volt-var" if volt_var else "setpoints")
-        central = self.day.centralized()
+        central = self.day.centralized() if self.settings.reference else None
         strategies: dict[str, StrategyResult] = {}
         if self.settings.baselines:
             strategies["no-control"] = self._strategy(None, "no-control")[0]
@@ -255,7 +256,7 @@ class OperationDay:
         row = PeriodRow(
             period=outcome.period, t_start=self.inputs.t_start.isoformat(), converged=outcome.converged,
             iterations=outcome.iterations, total_time_s=total_time_s, objective=objective,
-            centralized_objective=NAN if central.objective is None else float(central.objective),
+            centralized_objective=NAN if central is None or central.objective is None else float(central.objective),
             ac_v_min_pu=applied.v_min_pu, ac_v_max_pu=applied.v_max_pu, ac_nodes_outside=applied.nodes_outside,
             curtailed_kwh=applied.curtailed_kwh, fallback_used=outcome.fallback_used, status=outcome.status,
             k_first=outcome.k_first,
@@ -290,7 +291,8 @@ PeriodFn = Callable[[PeriodRow], None]
 
 def run_sim_day(case: PreparedCase, policy: Any, day: OperationDay, *, impairment: Any = None, seed: int = 0,
                 out_dir: str | Path | None = None, on_period: PeriodFn | None = None,
-                tcc_s: float | None = None, plots: bool = True) -> dict[str, Any]:
+                tcc_s: float | None = None, plots: bool = True,
+                cold_iterations: list[int] | None = None) -> dict[str, Any]:
     """One day in virtual time: the same machines as live, real solves, modelled network; returns the summary."""
     from extods.results.operation import PeriodsWriter
     from extods.results.records import RecordSink
@@ -334,7 +336,7 @@ def run_sim_day(case: PreparedCase, policy: Any, day: OperationDay, *, impairmen
             periods.close()
     summary = operation_summary(day, machine, mode="sim", status=status, wall_time_s=time.perf_counter() - wall_start,
                                 extra={"seed": seed, "virtual_time_s": sim.now,
-                                       "impairment": sim.impairment.describe()})
+                                       "impairment": sim.impairment.describe()}, cold_iterations=cold_iterations)
     if out_dir is not None:
         write_operation_files(Path(out_dir), summary, plots=plots)
     return summary

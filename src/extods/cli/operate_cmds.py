@@ -1,0 +1,156 @@
+"""``extods operate``: continuous operation, one DOPF per period over a day (docs/operation.md).
+
+``--mode sim`` (the default) runs the day in virtual time with the same machines as live; ``--mode
+live`` starts the coordinator in this process and one ``extods-agent`` per area on 127.0.0.1, as
+``extods run`` does, and keeps them connected for the whole day. Result files in ``--out``:
+periods.csv, operation_summary.json, iterations.csv, area_iterations.csv, report.md and figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+from extods.cli.common import add_policy_args, load_impairment_arg, policy_from_args, positive_int, usage_error
+from extods.cli.model_cmds import case_config
+from extods.config import ConfigError
+
+
+def _start(text: str) -> datetime:
+    try:
+        return datetime.fromisoformat(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an ISO timestamp such as 2024-06-21T00:00") from None
+
+
+def _period(text: str) -> float:
+    from extods.operation.config import parse_period_s
+
+    try:
+        return parse_period_s(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def day_settings(cfg: Any, args: argparse.Namespace, *, cold: bool | None = None, reference: bool = True):
+    """The day's settings: the config's [operation] with the command line's overrides."""
+    from extods.operation.loop import DaySettings
+
+    section = cfg.operation
+    updates: dict[str, Any] = {}
+    if getattr(args, "fallback", None):
+        updates["fallback"] = args.fallback
+    if getattr(args, "deadline_s", None) is not None:
+        updates["deadline_s"] = args.deadline_s
+    if getattr(args, "ac_correction", None) is not None:
+        updates["ac_correction"] = args.ac_correction
+    if updates:
+        section = section.model_copy(update=updates)
+    settings = DaySettings.from_section(section, periods=getattr(args, "periods", None),
+                                        period_s=getattr(args, "period", None), start=getattr(args, "start", None),
+                                        cold=bool(getattr(args, "cold", False) if cold is None else cold))
+    return dataclasses.replace(settings, reference=reference, baselines=reference)
+
+
+def print_row(row: Any) -> None:
+    def num(x: float) -> str:
+        return "n/a" if x != x else f"{x:.6g}"
+
+    fb = f" fallback {row.fallback_used}" if row.fallback_used else ""
+    print(f"period {row.period:3d} {row.t_start}: {'converged' if row.converged else row.status} in "
+          f"{row.iterations} iterations, objective {num(row.objective)} (centralized "
+          f"{num(row.centralized_objective)}), AC {num(row.ac_v_min_pu)}..{num(row.ac_v_max_pu)} pu, "
+          f"{row.ac_nodes_outside} nodes outside{fb}", flush=True)
+
+
+def print_day(summary: dict[str, Any], out: Path) -> None:
+    ws = summary.get("warm_start", {})
+    line = (f"{summary['status']}: {summary['periods_run']} periods, {summary['converged_periods']} converged, "
+            f"median iterations {ws.get('iterations_median')} after the first")
+    if ws.get("cold_iterations_median") is not None:
+        line += f" (cold {ws['cold_iterations_median']})"
+    print(f"{line} -> {out}")
+    for name, m in summary.get("strategies", {}).items():
+        if m.get("objective") is not None:
+            print(f"  {name:10s} node-periods outside {m['node_periods_outside']:5d}  objective {m['objective']:.6g}  "
+                  f"curtailed {m['curtailed_kwh']:.1f} kWh  reactive {m['reactive_kvarh']:.1f} kvarh")
+
+
+def cmd_operate(args: argparse.Namespace) -> int:
+    from extods.case import prepare_case
+
+    cfg = case_config(args)
+    policy = policy_from_args(cfg, args)
+    impairment = load_impairment_arg(args.impairment, cfg)
+    try:
+        case = prepare_case(cfg, areas=args.areas)
+    except ConfigError as exc:
+        raise usage_error(str(exc)) from None
+    out = Path(args.out)
+    if args.mode == "live":
+        from extods.operation.live import operate_local
+
+        summary = operate_local(case, policy, day_settings(cfg, args), out=out, impairment_path=args.impairment,
+                                seed=args.seed if args.seed is not None else cfg.seed,
+                                on_period=None if args.quiet else print_row, plots=not args.no_plots)
+    else:
+        summary = _operate_sim(case, cfg, policy, impairment, args, out)
+    print_day(summary, out)
+    return 0 if summary["status"] == "done" else 1
+
+
+def _operate_sim(case: Any, cfg: Any, policy: Any, impairment: Any, args: argparse.Namespace, out: Path) -> dict:
+    from extods.operation.loop import OperationDay, run_sim_day
+
+    seed = args.seed if args.seed is not None else cfg.seed
+    cold_iterations = None
+    if args.compare_cold and not args.cold:
+        cold_day = OperationDay(case, day_settings(cfg, args, cold=True, reference=False), ac=False)
+        cold = run_sim_day(case, policy_from_args(cfg, args), cold_day, impairment=impairment, seed=seed,
+                           out_dir=out / "cold", plots=False, tcc_s=args.tcc_s)
+        cold_iterations = [r.iterations for r in cold_day.rows]
+        if not args.quiet:
+            print(f"cold start: median iterations {cold['warm_start']['iterations_median']} after the first "
+                  f"-> {out / 'cold'}", flush=True)
+    day = OperationDay(case, day_settings(cfg, args))
+    return run_sim_day(case, policy, day, impairment=impairment, seed=seed, out_dir=out,
+                       on_period=None if args.quiet else print_row, tcc_s=args.tcc_s, plots=not args.no_plots,
+                       cold_iterations=cold_iterations)
+
+
+def add_operate_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--periods", type=positive_int, help="periods to run (default: [operation] periods)")
+    p.add_argument("--period", type=_period, help="period length: 15min, 900s, 1h (default: [operation] period)")
+    p.add_argument("--start", type=_start, help="the first period's start, ISO time (default: [operation] start)")
+    p.add_argument("--fallback", choices=("hold", "volt-var"), help="a late period's setpoints (default: config)")
+    p.add_argument("--deadline-s", type=float, help="a period's deadline (default: [operation], or 0.8 x period)")
+    p.add_argument("--ac-correction", action=argparse.BooleanOptionalAction, default=None,
+                   help="re-anchor each period's linear model at the last AC solve (default: config)")
+    p.add_argument("--cold", action="store_true", help="start every period's ADMM from scratch (no warm start)")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    from extods.cli.sim_cmds import add_case_args
+
+    p = sub.add_parser("operate", help="continuous operation: one DOPF per period over a day (sim or live)")
+    add_case_args(p)
+    add_policy_args(p)
+    add_operate_args(p)
+    p.add_argument("--mode", choices=("sim", "live"), default="sim", help="virtual time (default) or live on loopback")
+    p.add_argument("--impairment", help="impairment TOML, as for extods sim / run")
+    p.add_argument("--compare-cold", action="store_true",
+                   help="sim: also run the day cold (out/cold) for the warm-start statistics and figure")
+    p.add_argument("--seed", type=int, help="random seed (default: the config's)")
+    p.add_argument("--tcc-s", type=float, help="sim: model the consensus time Tcc as this constant")
+    p.add_argument("--out", required=True, help="result folder")
+    p.add_argument("--quiet", action="store_true", help="no line per period")
+    p.add_argument("--no-plots", action="store_true", help="skip report.md and the figures")
+    p.set_defaults(func=cmd_operate)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit("use: extods operate ...")
