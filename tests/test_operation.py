@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import json
 from pathlib import Path
 
 import numpy as np
@@ -89,3 +91,110 @@ def test_period_data_and_its_messages_round_trip():
     assert agent.decode(coord.encode(chunk, to=2)).message == chunk
     ack = PeriodAck(period=7, received=(0,), ready=True)
     assert coord.decode(agent.encode(ack, to=0)).message == ack
+
+
+# ---------------------------------------------------------------------------------- the period loop
+
+
+def _day(case, **kw):
+    from extods.operation.loop import DaySettings, OperationDay
+
+    settings = DaySettings.from_section(case.config.operation, periods=kw.pop("periods", 3))
+    settings = dataclasses.replace(settings, baselines=False, **kw)
+    return OperationDay(case, settings, ac=False)
+
+
+def _sim_with(case, day, impairment=None):
+    from extods.operation.loop import make_operation_machine
+    from extods.policy import make_policy
+    from extods.sim.runner import Simulation
+
+    policy = make_policy("wait-all")
+    sim = Simulation(case, policy, impairment, seed=1)
+    machine = make_operation_machine(case, policy, day, perf_counter=lambda: 0.0)
+    sim.coordinator = machine
+    sim.start_machines()
+    assert sim.run_until(lambda: machine.waiting_for_period)
+    return sim, machine
+
+
+def _period(sim, machine, day, p, deadline_s):
+    from extods.sim.runner import COORDINATOR
+
+    sim.act(COORDINATOR, machine.begin_period(sim.now, p, day.prepare(p), deadline_s=deadline_s,
+                                              warm=day.settings.warm_start))
+    assert sim.run_until(lambda: machine.waiting_for_period)
+    return machine.outcomes[-1]
+
+
+def test_a_missed_deadline_applies_the_fallback_never_unconverged_values(smartds_case):
+    """Virtual time is the fake clock: every datagram takes 0.2 s, so an iteration takes 0.4 s of it."""
+    from extods.impairment import Impairment
+    from extods.protocol.coordinator import CoordinatorMachine
+
+    slow = Impairment.from_dict({"defaults": {"downlink": {"dist": "constant", "value_s": 0.2},
+                                              "uplink": {"dist": "constant", "value_s": 0.2}}})
+    day = _day(smartds_case)
+    sim, machine = _sim_with(smartds_case, day, slow)
+    first = _period(sim, machine, day, 0, deadline_s=1e5)
+    assert first.converged and first.fallback_used == "" and first.iterations > 5
+    converged_rows = first.setpoints
+    second = _period(sim, machine, day, 1, deadline_s=2.0)  # about 5 iterations fit: not enough
+    assert not second.converged and second.status == "deadline" and second.fallback_used == "hold"
+    assert 1 <= second.iterations <= 6
+    assert second.setpoints == converged_rows  # the last converged setpoints ...
+    unconverged = {a: CoordinatorMachine.setpoints_of(machine, a) for a in machine.areas}
+    assert any(unconverged[a] != converged_rows[a] for a in machine.areas)  # ... not the iterate of the period
+    for a in machine.areas:
+        assert sim.applied[a].converged is False and sim.applied[a].setpoints == converged_rows[a]
+    machine.fallback = "volt-var"
+    third = _period(sim, machine, day, 2, deadline_s=2.0)
+    assert third.fallback_used == "volt-var" and all(rows == () for rows in third.setpoints.values())
+    assert all(sim.applied[a].setpoints == () and not sim.applied[a].converged for a in machine.areas)
+    assert machine.counters["period_deadline"] == 2
+
+
+def test_the_first_period_falls_back_to_volt_var_when_nothing_converged_yet(smartds_case):
+    from extods.impairment import Impairment
+
+    slow = Impairment.from_dict({"defaults": {"downlink": {"dist": "constant", "value_s": 0.2},
+                                              "uplink": {"dist": "constant", "value_s": 0.2}}})
+    day = _day(smartds_case)
+    sim, machine = _sim_with(smartds_case, day, slow)
+    first = _period(sim, machine, day, 0, deadline_s=1.0)
+    assert not first.converged and first.fallback_used == "volt-var"
+    assert all(rows == () for rows in first.setpoints.values())
+
+
+def test_warm_start_carries_tau_lambda_and_needs_fewer_iterations(smartds_case):
+    day = _day(smartds_case)
+    sim, machine = _sim_with(smartds_case, day)
+    its = [_period(sim, machine, day, p, deadline_s=1e5).iterations for p in range(3)]
+    cold_day = _day(smartds_case, warm_start=False)
+    sim2, cold_machine = _sim_with(smartds_case, cold_day)
+    cold = [_period(sim2, cold_machine, cold_day, p, deadline_s=1e5).iterations for p in range(3)]
+    assert its[0] == cold[0]  # the same first period
+    assert max(its[1:]) < min(cold[1:])
+    assert all(o.converged for o in machine.outcomes + cold_machine.outcomes)
+
+
+def test_extods_operate_sim_writes_the_contract_files(tmp_path):
+    from extods.cli.main import main
+    from extods.results.operation import PERIOD_COLUMNS, read_periods_csv
+
+    out = tmp_path / "day"
+    assert main(["operate", "--config", str(SMARTDS), "--periods", "3", "--out", str(out), "--quiet",
+                 "--compare-cold"]) == 0
+    header = (out / "periods.csv").read_text().splitlines()[0].split(",")
+    assert tuple(header[: len(PERIOD_COLUMNS)]) == PERIOD_COLUMNS
+    rows = read_periods_csv(out / "periods.csv")
+    assert [int(r["period"]) for r in rows] == [0, 1, 2] and all(r["converged"] == "1" for r in rows)
+    for r in rows:
+        assert float(r["objective"]) == pytest.approx(float(r["centralized_objective"]), rel=1e-3)
+        assert r["fallback_used"] == ""
+    summary = json.loads((out / "operation_summary.json").read_text())
+    ws = summary["warm_start"]
+    assert ws["iterations_first"] == int(rows[0]["iterations"]) and ws["cold_iterations_median"] is not None
+    assert ws["iterations_median"] < ws["cold_iterations_median"]
+    assert summary["periods_run"] == 3 and summary["converged_periods"] == 3
+    assert (out / "iterations.csv").is_file() and (out / "cold" / "periods.csv").is_file()
