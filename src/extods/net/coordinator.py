@@ -245,6 +245,11 @@ class LiveCoordinator:
             self.abort(f"internal error: {type(exc).__name__}: {exc}")
 
     # -- actions ---------------------------------------------------------------------------------
+    def act(self, actions: list[Action]) -> None:
+        """Run actions a driver got from the machine outside a datagram or timer (e.g. a new period)."""
+        if not self._done.is_set():
+            self._execute(actions)
+
     def _move(self, link: AreaLink, addr: Address) -> None:
         if link.addr != addr:
             if link.addr is not None:
