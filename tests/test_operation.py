@@ -198,3 +198,26 @@ def test_extods_operate_sim_writes_the_contract_files(tmp_path):
     assert ws["iterations_median"] < ws["cold_iterations_median"]
     assert summary["periods_run"] == 3 and summary["converged_periods"] == 3
     assert (out / "iterations.csv").is_file() and (out / "cold" / "periods.csv").is_file()
+
+
+def test_live_operate_with_agent_processes_matches_the_simulator(tmp_path):
+    """Real agent processes on loopback, one session for three periods: per-period iterations and objectives as
+    in virtual time (wait-all: the iterates do not depend on the timing)."""
+    from extods.cli.main import main
+    from extods.results.operation import read_periods_csv
+
+    live, sim = tmp_path / "live", tmp_path / "sim"
+    common = ["--config", str(SMARTDS), "--periods", "3", "--policy", "wait-all", "--quiet", "--no-plots"]
+    assert main(["operate", *common, "--mode", "live", "--out", str(live)]) == 0
+    assert main(["operate", *common, "--out", str(sim)]) == 0
+    got, want = read_periods_csv(live / "periods.csv"), read_periods_csv(sim / "periods.csv")
+    assert len(got) == len(want) == 3
+    for g, w in zip(got, want, strict=True):
+        assert g["converged"] == w["converged"] == "1"
+        assert g["iterations"] == w["iterations"]
+        assert float(g["objective"]) == pytest.approx(float(w["objective"]), rel=1e-9)
+    summary = json.loads((live / "operation_summary.json").read_text())
+    assert summary["mode"] == "live" and summary["status"] == "done" and summary["periods_run"] == 3
+    sessions = [line for a in (1, 2, 3, 4) for line in (live / "logs" / f"agent-{a}.log").read_text().splitlines()
+                if "registered with" in line]
+    assert len(sessions) == 4  # one session per agent for the whole day
