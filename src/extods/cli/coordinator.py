@@ -133,6 +133,40 @@ def default_out(cfg: CaseConfig) -> Path:
     return Path("results") / f"{cfg.name}-live-{time.strftime('%Y%m%d-%H%M%S')}"
 
 
+def serve(setup: LiveSetup, args: argparse.Namespace, keys: dict[int, bytes], *, host: str, port: int, out: Path,
+          on_listening: Callable[[Any], None]) -> int:
+    """``--serve``: continuous operation with these (externally started) agents, one DOPF per period, until
+    ``--periods`` are done or a signal; every finished period is in out/periods.csv (docs/operation.md)."""
+    from extods.cli import signals
+    from extods.cli.operate_cmds import day_settings, print_day, print_row
+    from extods.net.coordinator import LiveRunError
+    from extods.net.loop import run
+    from extods.operation.live import operate_coordinator
+    from extods.operation.loop import OperationDay
+
+    settings = day_settings(setup.cfg, args)
+    day = OperationDay(setup.case, settings)
+    realtime = not args.replay
+
+    async def coordinate() -> dict[str, Any]:
+        loop = asyncio.get_running_loop()
+        with contextlib.ExitStack() as stack:
+            def on_node(node: Any) -> None:
+                stack.enter_context(signals.forward_to(loop, node.interrupt))
+
+            return await operate_coordinator(setup.case, setup.policy, day, keys, host=host, port=port,
+                                             impairment=setup.impairment, seed=setup.seed, out_dir=out,
+                                             periods=args.periods, realtime=realtime, on_listening=on_listening,
+                                             on_node=on_node, on_period=None if args.quiet else print_row)
+
+    try:
+        summary = run(coordinate())
+    except LiveRunError as exc:
+        raise usage_error(str(exc)) from None
+    print_day(summary, out)
+    return 0 if summary["status"] in ("done", "interrupted") else 1
+
+
 def cmd_coordinator(args: argparse.Namespace) -> int:
     from extods.net.keys import load_area_keys
     from extods.wire.keys import KeyFileError
@@ -161,6 +195,8 @@ def cmd_coordinator(args: argparse.Namespace) -> int:
             print(f"{PROG}: impairment schedules count from wall time {node.schedule_origin_wall_s:.6f}; "
                   f"start agents with --impairment-origin {node.schedule_origin_wall_s:.6f}", flush=True)
 
+    if args.serve:
+        return serve(setup, args, keys, host=host, port=port, out=out, on_listening=on_listening)
     summary = run_live(setup, keys, host=host, port=port, out=out, quiet=args.quiet, on_listening=on_listening)
     return report(summary, out, PROG)
 
@@ -172,6 +208,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--host", help="address to listen on (default: the config's [network] host)")
     p.add_argument("--port", type=int, help="UDP port (default: the config's [network] port; 0: any free port)")
     p.add_argument("--key-dir", help="folder of area-N.key files (default: the config's [network] key_dir)")
+    from extods.cli.operate_cmds import add_operate_args
+
+    g = p.add_argument_group("continuous operation (--serve, docs/operation.md)")
+    g.add_argument("--serve", action="store_true",
+                   help="run one DOPF per period with agents that stay connected, until --periods or a signal")
+    g.add_argument("--replay", action="store_true",
+                   help="with --serve: periods back to back (default: each at its wall-clock slot)")
+    add_operate_args(g)  # --periods (default: indefinitely), --period, --start, --fallback, ...
     return p
 
 

@@ -123,7 +123,8 @@ def _operate_sim(case: Any, cfg: Any, policy: Any, impairment: Any, args: argpar
 
 
 def add_operate_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--periods", type=positive_int, help="periods to run (default: [operation] periods)")
+    p.add_argument("--periods", type=positive_int, help="periods to run (extods operate: default [operation] periods; "
+                                                          "--serve: indefinitely)")
     p.add_argument("--period", type=_period, help="period length: 15min, 900s, 1h (default: [operation] period)")
     p.add_argument("--start", type=_start, help="the first period's start, ISO time (default: [operation] start)")
     p.add_argument("--fallback", choices=("hold", "volt-var"), help="a late period's setpoints (default: config)")
