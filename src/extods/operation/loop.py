@@ -248,7 +248,7 @@ class OperationDay:
         strategies["dopf"] = applied
         if self.settings.ac_correction and ac is not None and self.ac_module is not None:
             base = linear if linear is not None else self.day.powerflow(None)
-            self.w_offset = dict(self.ac_module.ac_correction(base.w, ac))
+            self.w_offset = dict(self.ac_module.ac_correction(base.w, ac, previous=self.w_offset))
             self.corrections.append(max((abs(v) for v in self.w_offset.values()), default=0.0))
         objective = NAN
         if outcome.converged and linear is not None:
