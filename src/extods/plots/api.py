@@ -9,6 +9,7 @@ from extods.plots.report import write_report
 
 # kind -> the files that identify it (any one of the alternatives; checked in this order)
 FOLDER_KINDS: dict[str, tuple[str, ...]] = {
+    "operation": ("operation_summary.json", "periods.csv"),
     "comparison": ("compare_summary.json",),
     "sweep": ("sweep_summary.json", "sweep.csv"),
     "campaign": ("campaign.csv", "fit.json"),
@@ -17,7 +18,7 @@ FOLDER_KINDS: dict[str, tuple[str, ...]] = {
 
 
 def detect_kind(folder: str | Path) -> str | None:
-    """``run``, ``sweep``, ``campaign`` or ``comparison`` by the files present; None when none fits.
+    """``operation``, ``run``, ``sweep``, ``campaign`` or ``comparison`` by the files present; None when none fits.
 
     The files each kind is made of: a comparison has compare_summary.json; a sweep sweep.csv and
     sweep_summary.json (either is enough: a sweep cut short may lack its summary); a campaign
@@ -98,7 +99,16 @@ def plot_campaign(campaign_dir: str | Path, *, pdf: bool = False, out_dir: str |
     return _finish(folder, out_dir, "campaign", campaign_tables(camp), written, report)
 
 
-PLOTTERS = {"run": plot_run, "sweep": plot_sweep, "comparison": plot_comparison, "campaign": plot_campaign}
+def plot_operation(folder: str | Path, *, pdf: bool = False, out_dir: str | Path | None = None,
+                   report: bool = True) -> list[Path]:
+    """Figures and report.md of a day of continuous operation (periods.csv, operation_summary.json)."""
+    from extods.plots.operation import plot_operation as draw
+
+    return draw(folder, pdf=pdf, out_dir=out_dir, report=report)
+
+
+PLOTTERS = {"operation": plot_operation, "run": plot_run, "sweep": plot_sweep, "comparison": plot_comparison,
+            "campaign": plot_campaign}
 
 
 def plot_any(folder: str | Path, pdf: bool = False, *, out_dir: str | Path | None = None,
