@@ -1,0 +1,223 @@
+"""Continuous operation (issue 12): period data without rebuild, the period message, warm start, fallback."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from extods.area_payload import build_payload
+from extods.area_worker import AreaWorker
+from extods.case import prepare_case
+from extods.config import load_config
+from extods.operation.area_data import PeriodDataBuilder
+from extods.protocol.period_data import PeriodData, decode_period, encode_period
+from extods.wire.codec import Codec
+from extods.wire.keys import make_key
+from extods.wire.messages import PeriodAck, PeriodChunk
+
+ROOT = Path(__file__).resolve().parents[1]
+SMARTDS = ROOT / "configs" / "smartds_4area.toml"
+
+
+def _scaled(feeder, load: float, kvar: float, pv: float):
+    out = feeder.model_copy(deep=True)
+    for x in out.loads:
+        x.kw = [v * load for v in x.kw]
+        x.kvar = [v * kvar for v in x.kvar]
+    for unit in out.pvs:
+        unit.kw_available *= pv
+    return out
+
+
+@pytest.fixture(scope="module")
+def smartds_case():
+    return prepare_case(load_config(SMARTDS))
+
+
+def test_period_data_updates_the_same_solver_and_equals_a_fresh_build(smartds_case):
+    case = smartds_case
+    period_feeder = _scaled(case.feeder, 0.6, 0.5, 0.4)
+    builder = PeriodDataBuilder(case.feeder, case.specs, case.payloads, case.limits)
+    data = builder.period_data(3, 1.7e9, 900.0, period_feeder)
+    assert all(d.changes > 0 for d in data.values())
+    for a, spec in case.specs.items():
+        worker = AreaWorker()
+        assert worker.build(case.payloads[a]) is None
+        solver = worker.problem._solver
+        before = worker.solve(case.tau0[case.index[a]], np.zeros(worker.problem.n_shared))
+        assert worker.update(encode_period(data[a])) is None  # through the wire form
+        assert worker.problem._solver is solver and worker.problem.data_updates == 1 and worker.period == 3
+        fresh = AreaWorker()
+        payload = build_payload(period_feeder, spec, rho=case.config.admm.paper_rho, limits=case.limits,
+                                pv_phases=case.pv_phases[a])
+        assert fresh.build(payload) is None
+        tau = case.tau0[case.index[a]]
+        lam = np.random.default_rng(a).normal(size=len(tau)) * 1e-3
+        got, want = worker.solve(tau, lam), fresh.solve(tau, lam)
+        assert got.solution.ok and want.solution.ok
+        np.testing.assert_allclose(got.solution.gamma, want.solution.gamma, atol=1e-8)
+        assert got.solution.objective == pytest.approx(want.solution.objective, rel=1e-7, abs=1e-10)
+        np.testing.assert_allclose(got.pv, want.pv, atol=1e-4)
+        if len(got.pv):  # less PV available: the new bounds bind
+            assert not np.allclose(got.pv, before.pv)
+
+
+def test_bad_period_data_is_refused_and_the_problem_keeps_its_data(smartds_case):
+    case = smartds_case
+    worker = AreaWorker()
+    assert worker.build(case.payloads[1]) is None
+    m = len(worker.config.qp.b_eq)
+    bad = PeriodData(1, 0.0, 900.0, [m], [1.0], [], [], [], [])
+    assert "outside" in worker.update(encode_period(bad))
+    assert worker.update(b"\x91\x01").startswith("ValueError")
+    n = worker.config.qp.n
+    inf_to_finite = int(np.flatnonzero(~np.isfinite(worker.config.qp.ub))[0])
+    assert "finite" in worker.update(encode_period(PeriodData(1, 0.0, 900.0, [], [], [inf_to_finite], [2.0], [], [])))
+    assert worker.problem.data_updates == 0 and worker.period is None and n > 0
+
+
+def test_period_data_and_its_messages_round_trip():
+    data = PeriodData(7, 1765650000.0, 900.0, [0, 5], [0.25, -1.5], [9], [0.125], [], [])
+    assert decode_period(encode_period(data)) == data
+    key = make_key()
+    coord, agent = Codec(sender_id=0, keys={2: key}), Codec(sender_id=2, keys={2: key})
+    coord.open_session(2, b"a" * 16, b"c" * 16)
+    agent.open_session(0, b"a" * 16, b"c" * 16)
+    chunk = PeriodChunk(period=7, index=0, count=1, data=encode_period(data))
+    assert agent.decode(coord.encode(chunk, to=2)).message == chunk
+    ack = PeriodAck(period=7, received=(0,), ready=True)
+    assert coord.decode(agent.encode(ack, to=0)).message == ack
+
+
+# ---------------------------------------------------------------------------------- the period loop
+
+
+def _day(case, **kw):
+    from extods.operation.loop import DaySettings, OperationDay
+
+    settings = DaySettings.from_section(case.config.operation, periods=kw.pop("periods", 3))
+    settings = dataclasses.replace(settings, baselines=False, **kw)
+    return OperationDay(case, settings, ac=False)
+
+
+def _sim_with(case, day, impairment=None):
+    from extods.operation.loop import make_operation_machine
+    from extods.policy import make_policy
+    from extods.sim.runner import Simulation
+
+    policy = make_policy("wait-all")
+    sim = Simulation(case, policy, impairment, seed=1)
+    machine = make_operation_machine(case, policy, day, perf_counter=lambda: 0.0)
+    sim.coordinator = machine
+    sim.start_machines()
+    assert sim.run_until(lambda: machine.waiting_for_period)
+    return sim, machine
+
+
+def _period(sim, machine, day, p, deadline_s):
+    from extods.sim.runner import COORDINATOR
+
+    sim.act(COORDINATOR, machine.begin_period(sim.now, p, day.prepare(p), deadline_s=deadline_s,
+                                              warm=day.settings.warm_start))
+    assert sim.run_until(lambda: machine.waiting_for_period)
+    return machine.outcomes[-1]
+
+
+def test_a_missed_deadline_applies_the_fallback_never_unconverged_values(smartds_case):
+    """Virtual time is the fake clock: every datagram takes 0.2 s, so an iteration takes 0.4 s of it."""
+    from extods.impairment import Impairment
+    from extods.protocol.coordinator import CoordinatorMachine
+
+    slow = Impairment.from_dict({"defaults": {"downlink": {"dist": "constant", "value_s": 0.2},
+                                              "uplink": {"dist": "constant", "value_s": 0.2}}})
+    day = _day(smartds_case)
+    sim, machine = _sim_with(smartds_case, day, slow)
+    first = _period(sim, machine, day, 0, deadline_s=1e5)
+    assert first.converged and first.fallback_used == "" and first.iterations > 5
+    converged_rows = first.setpoints
+    second = _period(sim, machine, day, 1, deadline_s=2.0)  # about 5 iterations fit: not enough
+    assert not second.converged and second.status == "deadline" and second.fallback_used == "hold"
+    assert 1 <= second.iterations <= 6
+    assert second.setpoints == converged_rows  # the last converged setpoints ...
+    unconverged = {a: CoordinatorMachine.setpoints_of(machine, a) for a in machine.areas}
+    assert any(unconverged[a] != converged_rows[a] for a in machine.areas)  # ... not the iterate of the period
+    for a in machine.areas:
+        assert sim.applied[a].converged is False and sim.applied[a].setpoints == converged_rows[a]
+    machine.fallback = "volt-var"
+    third = _period(sim, machine, day, 2, deadline_s=2.0)
+    assert third.fallback_used == "volt-var" and all(rows == () for rows in third.setpoints.values())
+    assert all(sim.applied[a].setpoints == () and not sim.applied[a].converged for a in machine.areas)
+    assert machine.counters["period_deadline"] == 2
+
+
+def test_the_first_period_falls_back_to_volt_var_when_nothing_converged_yet(smartds_case):
+    from extods.impairment import Impairment
+
+    slow = Impairment.from_dict({"defaults": {"downlink": {"dist": "constant", "value_s": 0.2},
+                                              "uplink": {"dist": "constant", "value_s": 0.2}}})
+    day = _day(smartds_case)
+    sim, machine = _sim_with(smartds_case, day, slow)
+    first = _period(sim, machine, day, 0, deadline_s=1.0)
+    assert not first.converged and first.fallback_used == "volt-var"
+    assert all(rows == () for rows in first.setpoints.values())
+
+
+def test_warm_start_carries_tau_lambda_and_needs_fewer_iterations(smartds_case):
+    day = _day(smartds_case)
+    sim, machine = _sim_with(smartds_case, day)
+    its = [_period(sim, machine, day, p, deadline_s=1e5).iterations for p in range(3)]
+    cold_day = _day(smartds_case, warm_start=False)
+    sim2, cold_machine = _sim_with(smartds_case, cold_day)
+    cold = [_period(sim2, cold_machine, cold_day, p, deadline_s=1e5).iterations for p in range(3)]
+    assert its[0] == cold[0]  # the same first period
+    assert max(its[1:]) < min(cold[1:])
+    assert all(o.converged for o in machine.outcomes + cold_machine.outcomes)
+
+
+def test_extods_operate_sim_writes_the_contract_files(tmp_path):
+    from extods.cli.main import main
+    from extods.results.operation import PERIOD_COLUMNS, read_periods_csv
+
+    out = tmp_path / "day"
+    assert main(["operate", "--config", str(SMARTDS), "--periods", "3", "--out", str(out), "--quiet",
+                 "--compare-cold"]) == 0
+    header = (out / "periods.csv").read_text().splitlines()[0].split(",")
+    assert tuple(header[: len(PERIOD_COLUMNS)]) == PERIOD_COLUMNS
+    rows = read_periods_csv(out / "periods.csv")
+    assert [int(r["period"]) for r in rows] == [0, 1, 2] and all(r["converged"] == "1" for r in rows)
+    for r in rows:
+        assert float(r["objective"]) == pytest.approx(float(r["centralized_objective"]), rel=1e-3)
+        assert r["fallback_used"] == ""
+    summary = json.loads((out / "operation_summary.json").read_text())
+    ws = summary["warm_start"]
+    assert ws["iterations_first"] == int(rows[0]["iterations"]) and ws["cold_iterations_median"] is not None
+    assert ws["iterations_median"] < ws["cold_iterations_median"]
+    assert summary["periods_run"] == 3 and summary["converged_periods"] == 3
+    assert (out / "iterations.csv").is_file() and (out / "cold" / "periods.csv").is_file()
+
+
+def test_live_operate_with_agent_processes_matches_the_simulator(tmp_path):
+    """Real agent processes on loopback, one session for three periods: per-period iterations and objectives as
+    in virtual time (wait-all: the iterates do not depend on the timing)."""
+    from extods.cli.main import main
+    from extods.results.operation import read_periods_csv
+
+    live, sim = tmp_path / "live", tmp_path / "sim"
+    common = ["--config", str(SMARTDS), "--periods", "3", "--policy", "wait-all", "--quiet", "--no-plots"]
+    assert main(["operate", *common, "--mode", "live", "--out", str(live)]) == 0
+    assert main(["operate", *common, "--out", str(sim)]) == 0
+    got, want = read_periods_csv(live / "periods.csv"), read_periods_csv(sim / "periods.csv")
+    assert len(got) == len(want) == 3
+    for g, w in zip(got, want, strict=True):
+        assert g["converged"] == w["converged"] == "1"
+        assert g["iterations"] == w["iterations"]
+        assert float(g["objective"]) == pytest.approx(float(w["objective"]), rel=1e-9)
+    summary = json.loads((live / "operation_summary.json").read_text())
+    assert summary["mode"] == "live" and summary["status"] == "done" and summary["periods_run"] == 3
+    sessions = [line for a in (1, 2, 3, 4) for line in (live / "logs" / f"agent-{a}.log").read_text().splitlines()
+                if "registered with" in line]
+    assert len(sessions) == 4  # one session per agent for the whole day
