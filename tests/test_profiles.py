@@ -188,3 +188,29 @@ def test_agent_values_where_agent_ranks_first(ieee13: Feeder, tmp_path: Path) ->
     name = feeder.loads[1].name
     merged = merge_agent_values(inputs, cfg, load_kw={name: [2 * x for x in feeder.loads[1].kw]})
     assert merged.load_kvar[name] == pytest.approx([2 * x for x in feeder.loads[1].kvar])
+
+
+def test_committed_ieee123_day_profile_and_case(tmp_path: Path) -> None:
+    """configs/profiles/ieee123_day.csv is what scripts/make_daily_profile.py writes, and the day case reads it."""
+    import subprocess
+    import sys
+
+    from extods.config import load_config
+
+    out = tmp_path / "day.csv"
+    subprocess.run([sys.executable, str(REPO / "scripts" / "make_daily_profile.py"), "--out", str(out)],
+                   check=True, capture_output=True)
+    committed = REPO / "configs" / "profiles" / "ieee123_day.csv"
+    assert out.read_text() == committed.read_text()
+    table = read_profile_csv(committed)
+    assert table.kind == "time_of_day" and len(table.keys) == 96
+    cfg = load_config(REPO / "configs" / "ieee123_5area_day.toml")
+    feeder = cfg.load_case_feeder()
+    op = cfg.operation
+    src = ProfileSource(feeder, op.profiles, base_dir=cfg.base_dir, start=op.start, period_s=op.period_s)
+    noon, evening, night = src.inputs(52), src.inputs(78), src.inputs(12)
+    assert all(pv.kw_available == pv.kva_rating for pv in feeder.pvs)
+    assert sum(noon.pv_kw_available.values()) > 0.9 * sum(pv.kva_rating for pv in feeder.pvs)
+    assert sum(evening.pv_kw_available.values()) < sum(noon.pv_kw_available.values()) / 10
+    assert sum(map(sum, evening.load_kw.values())) > 1.3 * sum(map(sum, night.load_kw.values()))
+    assert set(noon.sources.values()) == {"csv"}
