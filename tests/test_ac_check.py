@@ -134,3 +134,28 @@ def test_volt_var_follows_the_1547_category_b_curve(long_feeder: Feeder) -> None
     # back to setpoints on the same engine: the Volt-VAR elements are out again
     again = checker.solve(noon, setpoints=[("big", "far", p, 1000.0, 0.0) for p in "abc"])
     assert again.pv_kw["big"] == pytest.approx(3000.0, abs=1e-3) and abs(again.pv_kvar["big"]) < 1e-3
+
+
+def test_split_phase_inverter_setpoints_and_volt_var(tmp_path: Path) -> None:
+    """A 240 V inverter across the two legs of a centre-tapped secondary: one generator for setpoints, one
+    Volt-VAR twin per leg (each reads its leg's voltage, as OpenDSS's InvControl reads a single-phase unit)."""
+    from xfmr_cases import write_case
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DssImportWarning)
+        feeder = import_dss(write_case(tmp_path, "centre_tapped"))
+    (pv,) = feeder.pvs
+    assert pv.phases == ["a", "b"]
+    feeder = feeder.with_pvs([pv.model_copy(update={"kva_rating": 30.0, "kw_available": 30.0})])
+    checker = ACChecker(feeder)
+    inputs = feeder_inputs(feeder)
+    res = checker.solve(inputs, setpoints=[(pv.name, pv.bus, "a", 5.0, -1.0), (pv.name, pv.bus, "b", 5.0, -1.0)])
+    assert res.pv_kw[pv.name] == pytest.approx(10.0, abs=1e-5) and res.pv_kvar[pv.name] == pytest.approx(-2.0, abs=1e-5)
+    plain = checker.solve(inputs, setpoints=None, strategy="no-control")
+    legs = [plain.v_pu[(pv.bus, p)] for p in pv.phases]
+    assert min(legs) > 1.03  # both legs on the absorbing slope of the curve
+    vv = checker.solve(inputs, setpoints=None, strategy="volt-var")
+    assert vv.pv_v_pu is not None and 1.02 < vv.pv_v_pu[pv.name] < 1.08
+    # on the linear part of the curve the two half-rated legs together give the curve at their mean voltage
+    assert vv.pv_kvar[pv.name] == pytest.approx(volt_var_q_pu(vv.pv_v_pu[pv.name]) * 30.0, abs=0.03 * 30.0)
+    assert vv.pv_kvar[pv.name] < -3.0 and vv.v_max_pu < plain.v_max_pu
