@@ -35,7 +35,7 @@ New Loadshape.unused npts=2 interval=1 mult=[1 2]
 New Load.house bus1=b1.1 phases=1 kV=7.2 kW=40 kvar=12 model=1 vminpu=0.5 vmaxpu=1.5 daily=res
 New Load.shop bus1=b1 phases=3 kV=12.47 kW=300 kvar=90 model=1 vminpu=0.5 vmaxpu=1.5 daily=com
 New Load.flat bus1=b2.2 phases=1 kV=7.2 kW=25 kvar=5 model=1 vminpu=0.5 vmaxpu=1.5
-New Load.yr bus1=b2.2 phases=1 kV=7.2 kW=10 kvar=2 model=1 vminpu=0.5 vmaxpu=1.5 yearly=step
+New Load.yr bus1=b2.2 phases=1 kV=7.2 kW=10 kvar=2 model=1 vminpu=0.5 vmaxpu=1.5 yearly=step duty=com
 New PVSystem.pv1 bus1=b1 phases=3 kV=12.47 kVA=500 Pmpp=400 irradiance=0.8 %cutin=0 %cutout=0 daily=sun
 Set VoltageBases=[12.47]
 CalcVoltageBases
@@ -76,7 +76,7 @@ def test_import_reads_every_referenced_shape(case: tuple[Path, Feeder]) -> None:
     assert shapes["step"].hour == [0.0, 6.0, 12.0, 18.0] and shapes["step"].interval_s is None
     loads = {ld.name: ld for ld in feeder.loads}
     assert loads["house"].daily == "res" and loads["shop"].daily == "com" and loads["flat"].daily is None
-    assert loads["yr"].yearly == "step" and loads["yr"].daily is None
+    assert loads["yr"].yearly == "step" and loads["yr"].daily is None and loads["yr"].duty == "com"
     (pv,) = feeder.pvs
     assert pv.daily == "sun" and pv.kw_available == pytest.approx(320.0)  # Pmpp x irradiance
 
@@ -155,6 +155,13 @@ def test_yearly_mode_uses_the_hour_of_the_year(case: tuple[Path, Feeder]) -> Non
     assert inputs.load_kw["yr"][0] == pytest.approx(yr.kw[0] * (1.0 + (15 - 12) / 6 * (0.4 - 1.0)))
     # yearly falls back to a load's daily shape (house), as OpenDSS does
     assert inputs.sources["house"] == "loadshapes"
+    # duty: hours from the run's start (period 6 starts 1.5 h in: the hourly shape's point 2, 0-based 1)
+    duty = ProfileSource(feeder, ProfileConfig(loadshape_mode="duty"), base_dir=master.parent,
+                         start=datetime(2026, 1, 2, 9), period_s=900.0).inputs(6)
+    com = next(s for s in feeder.loadshapes if s.name == "com")
+    assert com.qmult is not None
+    assert duty.load_kw["yr"][0] == pytest.approx(yr.kw[0] * com.mult[1])
+    assert duty.load_kvar["yr"][0] == pytest.approx(yr.kvar[0] * com.qmult[1])
 
 
 def test_committed_smartds_feeder_has_its_week_of_profiles() -> None:
