@@ -47,8 +47,9 @@ STRATEGIES: tuple[str, ...] = ("setpoints", "no-control", "volt-var")
 VOLT_VAR_B: tuple[tuple[float, float], ...] = ((0.92, 0.44), (0.98, 0.0), (1.02, 0.0), (1.08, -0.44))
 #: control iterations OpenDSS may take for the Volt-VAR loop to settle
 MAX_CONTROL_ITER = 500
-#: OpenDSS's power flow tolerance (pu voltage change between iterations; its default is 1e-4)
-TOLERANCE_PU = 1e-8
+#: OpenDSS's power flow tolerance (pu voltage change between iterations; its default is 1e-4), tightest first:
+#: a feeder that does not converge at one (IEEE 9500 stalls below 1e-5) is solved at the next from then on
+TOLERANCES_PU = (1e-8, 1e-6, 1e-5, 1e-4)
 
 
 def volt_var_q_pu(v_pu: float, curve: Sequence[tuple[float, float]] = VOLT_VAR_B) -> float:
@@ -77,6 +78,7 @@ class ACResult:
     solve_time_s: float = 0.0
     control_iterations: int = 0
     pv_v_pu: dict[str, float] | None = None  # volt-var: the voltage each unit's control saw (its own base)
+    tolerance_pu: float = 1e-8  # the OpenDSS tolerance it was solved to
 
 
 @dataclass
@@ -112,7 +114,8 @@ class ACChecker:
             run_snapshot(dss, master, lambda cmd: dss_call(fail, lambda: dss.Text.Command(cmd)))
         self._cmd(f"Set MaxControlIter={MAX_CONTROL_ITER}")
         # tight enough that the constant-PQ generators give their setpoints to 1e-6 of their size
-        self._cmd(f"Set Tolerance={TOLERANCE_PU:g}")
+        self.tolerance_pu = TOLERANCES_PU[0]
+        self._cmd(f"Set Tolerance={self.tolerance_pu:g}")
         self._load_elems = self._map_loads()
         self._pvs = self._map_pvs()
         self._vv_ready = False
@@ -302,6 +305,11 @@ class ACChecker:
                 dss.Generators.kvar(float(q_kvar))
         dss_call(self._fail, dss.Solution.Solve)
         converged = bool(dss.Solution.Converged())
+        while not converged and self.tolerance_pu < TOLERANCES_PU[-1]:
+            self.tolerance_pu = next(t for t in TOLERANCES_PU if t > self.tolerance_pu)
+            self._cmd(f"Set Tolerance={self.tolerance_pu:g}")
+            dss_call(self._fail, dss.Solution.Solve)
+            converged = bool(dss.Solution.Converged())
         if not converged:
             raise DssSolveError(
                 f"feeder {self.feeder.name}: period {inputs.period}, strategy {strategy}: OpenDSS did not converge "
@@ -310,7 +318,7 @@ class ACChecker:
         result = self._read(strategy, avail)
         elapsed = _time.perf_counter() - start
         return ACResult(**{**result, "solve_time_s": elapsed, "control_iterations":
-                           int(dss.Solution.ControlIterations())})
+                           int(dss.Solution.ControlIterations()), "tolerance_pu": self.tolerance_pu})
 
     def _setpoint_map(self, setpoints: Sequence[Setpoint] | Mapping[tuple[str, str], tuple[float, float]]
                       ) -> dict[tuple[str, str], tuple[float, float]]:
