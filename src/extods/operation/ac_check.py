@@ -93,16 +93,38 @@ class _PVElements:
     twin_base: list[tuple[float, float]] = field(default_factory=list)  # per twin: its kV, share of the unit
 
 
-class ACChecker:
-    """The feeder compiled once in its own OpenDSS engine; :meth:`solve` re-solves per period."""
+#: OpenDSS engines of checkers that are gone, for the next checker. An engine is never disposed: the garbage
+#: collector would dispose it in whatever thread it runs in, while another thread solves in its own engine
+#: (a crash of OpenDSSDirect.py 0.9.4 seen with a live day's AC check in a worker thread).
+#: (list.append and list.pop are atomic: no lock, which a collection inside it could deadlock on)
+_IDLE_ENGINES: list[Any] = []
 
-    def __init__(self, feeder: Feeder, *, v_band_pu: tuple[float, float] = (0.95, 1.05)) -> None:
+
+def _take_engine() -> Any:
+    try:
+        engine = _IDLE_ENGINES.pop()
+    except IndexError:
+        engine = None
+    if engine is None:
         from opendssdirect import dss as global_dss
 
+        engine = global_dss.NewContext()
+        engine.Basic.AllowChangeDir(False)
+    engine.Text.Command("Clear")
+    return engine
+
+
+class ACChecker:
+    """The feeder compiled once in its own OpenDSS engine; :meth:`solve` re-solves per period.
+
+    One checker is used by one thread at a time. Its engine goes back to a pool when the checker is
+    garbage-collected (never disposed), and the next checker clears and reuses it.
+    """
+
+    def __init__(self, feeder: Feeder, *, v_band_pu: tuple[float, float] = (0.95, 1.05)) -> None:
         self.feeder = feeder
         self.v_band_pu = (float(v_band_pu[0]), float(v_band_pu[1]))
-        self._dss: Any = global_dss.NewContext()
-        self._dss.Basic.AllowChangeDir(False)
+        self._dss: Any = _take_engine()
         dss = self._dss
         with tempfile.TemporaryDirectory(prefix="extods-ac-") as tmp:
             master = export_dss(feeder, Path(tmp), split_loads=True)
@@ -122,6 +144,11 @@ class ACChecker:
         self._mode: str | None = None
         self.nodes: list[Node] = [(b.name, p) for b in feeder.buses for p in b.phases]
         self._node_set = set(self.nodes)
+
+    def __del__(self) -> None:
+        engine = self.__dict__.get("_dss")
+        if engine is not None:
+            _IDLE_ENGINES.append(engine)
 
     # -- set up ------------------------------------------------------------------------------------------
     def _cmd(self, text: str) -> None:
