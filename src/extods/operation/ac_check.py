@@ -8,9 +8,10 @@ ways to run the PV units:
   Generators (``model=1``, constant between 0.5 and 1.5 pu) carry the values;
 - ``"no-control"``: every unit at unity power factor and its full available output (capped at its kVA
   rating, as an inverter is), on the same Generators;
-- ``"volt-var"``: IEEE 1547-2018 Volt-VAR, category B default curve, on every unit: each Generator is
-  replaced for the solve by a PVSystem on the same terminals (``Pmpp`` the available power, irradiance 1,
-  ``kvarMax`` its kVA) under one OpenDSS InvControl in VOLTVAR mode on an XYcurve of the category B points,
+- ``"volt-var"``: IEEE 1547-2018 Volt-VAR, category B default curve, on every unit: a second engine (compiled
+  at the first volt-var solve) holds the feeder with, in place of each PV Generator, a PVSystem on the same
+  terminals (``Pmpp`` the available power, irradiance 1, ``kvarMax`` its kVA) under one OpenDSS InvControl
+  in VOLTVAR mode on an XYcurve of the category B points,
   reactive power in per unit of the rated kVA (``RefReactivePower=VARMAX``) and reactive-power priority
   (``WattPriority=no``: where P and Q together exceed the rating, P is curtailed; 1547 allows either).
   The control settles in OpenDSS's static control loop (snapshot): the steady state of the curve, not its
@@ -124,39 +125,47 @@ class ACChecker:
     def __init__(self, feeder: Feeder, *, v_band_pu: tuple[float, float] = (0.95, 1.05)) -> None:
         self.feeder = feeder
         self.v_band_pu = (float(v_band_pu[0]), float(v_band_pu[1]))
-        self._dss: Any = _take_engine()
-        dss = self._dss
-        with tempfile.TemporaryDirectory(prefix="extods-ac-") as tmp:
-            master = export_dss(feeder, Path(tmp), split_loads=True)
-
-            def fail(msg: str) -> DssSolveError:
-                return DssSolveError(f"feeder {feeder.name}: OpenDSS: {msg}")
-
-            self._fail = fail
-            run_snapshot(dss, master, lambda cmd: dss_call(fail, lambda: dss.Text.Command(cmd)))
-        self._cmd(f"Set MaxControlIter={MAX_CONTROL_ITER}")
+        self._vv: Any = None  # the Volt-VAR engine, compiled at the first volt-var solve
+        self._vv_loads: dict[str, list[tuple[str, str, int]]] = {}
         # tight enough that the constant-PQ generators give their setpoints to 1e-6 of their size
         self.tolerance_pu = TOLERANCES_PU[0]
-        self._cmd(f"Set Tolerance={self.tolerance_pu:g}")
+        self._dss: Any = self._compile(feeder)
         self._load_elems = self._map_loads()
         self._pvs = self._map_pvs()
-        self._vv_ready = False
-        self._mode: str | None = None
         self.nodes: list[Node] = [(b.name, p) for b in feeder.buses for p in b.phases]
         self._node_set = set(self.nodes)
 
     def __del__(self) -> None:
-        engine = self.__dict__.get("_dss")
-        if engine is not None:
-            _IDLE_ENGINES.append(engine)
+        for key in ("_dss", "_vv"):
+            engine = self.__dict__.get(key)
+            if engine is not None:
+                _IDLE_ENGINES.append(engine)
 
     # -- set up ------------------------------------------------------------------------------------------
-    def _cmd(self, text: str) -> None:
-        dss_call(self._fail, lambda: self._dss.Text.Command(text))
+    def _fail(self, msg: str) -> DssSolveError:
+        return DssSolveError(f"feeder {self.feeder.name}: OpenDSS: {msg}")
 
-    def _map_loads(self) -> dict[str, list[tuple[str, str, int]]]:
+    def _compile(self, feeder: Feeder) -> Any:
+        """An engine holding ``feeder``'s export (every load phase or leg its own element)."""
+        dss = _take_engine()
+        try:
+            with tempfile.TemporaryDirectory(prefix="extods-ac-") as tmp:
+                master = export_dss(feeder, Path(tmp), split_loads=True)
+                run_snapshot(dss, master, lambda cmd: dss_call(self._fail, lambda: dss.Text.Command(cmd)))
+            for cmd in (f"Set MaxControlIter={MAX_CONTROL_ITER}", f"Set Tolerance={self.tolerance_pu:g}"):
+                dss_call(self._fail, lambda cmd=cmd: dss.Text.Command(cmd))
+        except BaseException:
+            _IDLE_ENGINES.append(dss)
+            raise
+        return dss
+
+    def _cmd(self, text: str, dss: Any = None) -> None:
+        engine = self._dss if dss is None else dss
+        dss_call(self._fail, lambda: engine.Text.Command(text))
+
+    def _map_loads(self, engine: Any = None) -> dict[str, list[tuple[str, str, int]]]:
         """feeder load -> [(class, element, entry index)] as the split export wrote it."""
-        dss = self._dss
+        dss = self._dss if engine is None else engine
         loads = {n.lower() for n in dss.Loads.AllNames()}
         gens = {n.lower() for n in dss.Generators.AllNames()}
         out: dict[str, list[tuple[str, str, int]]] = {}
@@ -200,73 +209,65 @@ class ACChecker:
         return out
 
     def _setup_volt_var(self) -> None:
-        """A PVSystem twin of every PV generator (same terminals, kV, kVA) and one InvControl on all.
+        """The Volt-VAR engine: the feeder without its PV generators, and a PVSystem twin of every PV
+        generator of the main engine (same terminals, kV, kVA) under one InvControl.
 
-        They are created enabled (OpenDSS 0.9.4 crashes on an InvControl whose DERList names a disabled
-        PVSystem); _set_mode switches them on and off afterwards."""
-        dss = self._dss
-        pts = [(0.5, VOLT_VAR_B[0][1]), *VOLT_VAR_B, (1.5, VOLT_VAR_B[-1][1])]
-        self._cmd(f"New XYcurve.vv1547b npts={len(pts)} xarray=[{' '.join(f'{v:g}' for v, _ in pts)}] "
-                  f"yarray=[{' '.join(f'{q:g}' for _, q in pts)}]")
-        names = []
-        for unit in self._pvs.values():
-            for gen, unit_phases in unit.generators:
-                dss.Generators.Name(gen)
-                bus = dss.CktElement.BusNames()[0]
-                conn = "delta" if dss.Generators.IsDelta() else "wye"
-                kva = float(dss.Generators.kva())
-                kv = float(dss.Generators.kV())
-                nph = int(dss.Generators.Phases())
-                bus_name, *node_text = bus.split(".")
-                nodes = [int(n) for n in node_text]
-                twins: list[tuple[str, str, int, float, float]] = []  # name, bus spec, phases, kV, kVA
-                if nph == 1 and len(nodes) == 2 and all(1 <= n <= 3 for n in nodes):
-                    # one inverter across two phases (a 240 V split-phase unit): OpenDSS's InvControl reads a
-                    # single-phase unit's first conductor to ground against its kV, so the volt-var twin is
-                    # one unit per leg, leg to ground, each with half the rating
-                    kv_leg = self.feeder.bus(bus_name).base_kv / math.sqrt(3.0)
-                    twins = [(f"vv_{gen}_{k}", f"{bus_name}.{n}", 1, kv_leg, kva / 2) for k, n in enumerate(nodes)]
-                else:
-                    twins = [(f"vv_{gen}", bus, nph, kv, kva)]
-                for twin, spec, phases, kv_t, kva_t in twins:
-                    self._cmd(
-                        f"New PVSystem.{twin} bus1={spec} phases={phases} conn={conn} kV={kv_t:.10g} "
-                        f"kVA={kva_t:.10g} kvarMax={kva_t:.10g} kvarMaxAbs={kva_t:.10g} Pmpp={kva_t:.10g} "
-                        "irradiance=1 pf=1 %cutin=0 %cutout=0 vminpu=0.5 vmaxpu=1.5 WattPriority=no"
-                    )
-                    unit.pvsystems.append(twin)
-                    unit.twin_base.append((kv_t, len(unit_phases) / len(unit.phases) / len(twins)))
-                    names.append(f"PVSystem.{twin}")
-        if names:
-            self._cmd(
-                f"New InvControl.vv1547 DERList=[{' '.join(names)}] mode=VOLTVAR vvc_curve1=vv1547b "
-                "voltage_curvex_ref=rated RefReactivePower=VARMAX"
-            )
-        self._vv_ready = True
-
-    def _set_mode(self, mode: str) -> None:
-        """Generators on (setpoints, no-control) or PVSystems + InvControl on (volt-var)."""
-        if mode == self._mode:
-            return
-        vv = mode == "volt-var"
-        if vv and not self._vv_ready:
-            self._setup_volt_var()
-        for unit in self._pvs.values():
-            for gen in (g for g, _ in unit.generators):
-                self._cmd(f"{'Disable' if vv else 'Enable'} Generator.{gen}")
-            for twin in unit.pvsystems:
-                self._cmd(f"{'Enable' if vv else 'Disable'} PVSystem.{twin}")
-        if self._vv_ready and self._pvs:
-            self._cmd(f"{'Enable' if vv else 'Disable'} InvControl.vv1547")
-        self._mode = mode
+        A separate engine, so that nothing is ever disabled or enabled (OpenDSS 0.9.4 crashes on an
+        InvControl whose DERList names a disabled PVSystem)."""
+        main = self._dss
+        vv = self._compile(self.feeder.with_pvs([]))
+        try:
+            pts = [(0.5, VOLT_VAR_B[0][1]), *VOLT_VAR_B, (1.5, VOLT_VAR_B[-1][1])]
+            self._cmd(f"New XYcurve.vv1547b npts={len(pts)} xarray=[{' '.join(f'{v:g}' for v, _ in pts)}] "
+                      f"yarray=[{' '.join(f'{q:g}' for _, q in pts)}]", vv)
+            names = []
+            for unit in self._pvs.values():
+                for gen, unit_phases in unit.generators:
+                    main.Generators.Name(gen)
+                    bus = main.CktElement.BusNames()[0]
+                    conn = "delta" if main.Generators.IsDelta() else "wye"
+                    kva = float(main.Generators.kva())
+                    kv = float(main.Generators.kV())
+                    nph = int(main.Generators.Phases())
+                    bus_name, *node_text = bus.split(".")
+                    nodes = [int(n) for n in node_text]
+                    twins: list[tuple[str, str, int, float, float]] = []  # name, bus spec, phases, kV, kVA
+                    if nph == 1 and len(nodes) == 2 and all(1 <= n <= 3 for n in nodes):
+                        # one inverter across two phases (a 240 V split-phase unit): OpenDSS's InvControl reads a
+                        # single-phase unit's first conductor to ground against its kV, so the volt-var twin is
+                        # one unit per leg, leg to ground, each with half the rating
+                        kv_leg = self.feeder.bus(bus_name).base_kv / math.sqrt(3.0)
+                        twins = [(f"vv_{gen}_{k}", f"{bus_name}.{n}", 1, kv_leg, kva / 2)
+                                 for k, n in enumerate(nodes)]
+                    else:
+                        twins = [(f"vv_{gen}", bus, nph, kv, kva)]
+                    for twin, spec, phases, kv_t, kva_t in twins:
+                        self._cmd(
+                            f"New PVSystem.{twin} bus1={spec} phases={phases} conn={conn} kV={kv_t:.10g} "
+                            f"kVA={kva_t:.10g} kvarMax={kva_t:.10g} kvarMaxAbs={kva_t:.10g} Pmpp={kva_t:.10g} "
+                            "irradiance=1 pf=1 %cutin=0 %cutout=0 vminpu=0.5 vmaxpu=1.5 WattPriority=no", vv)
+                        unit.pvsystems.append(twin)
+                        unit.twin_base.append((kv_t, len(unit_phases) / len(unit.phases) / len(twins)))
+                        names.append(f"PVSystem.{twin}")
+            if names:
+                self._cmd(
+                    f"New InvControl.vv1547 DERList=[{' '.join(names)}] mode=VOLTVAR vvc_curve1=vv1547b "
+                    "voltage_curvex_ref=rated RefReactivePower=VARMAX", vv)
+            self._vv_loads = self._map_loads(vv)
+        except BaseException:
+            for unit in self._pvs.values():
+                unit.pvsystems.clear()
+                unit.twin_base.clear()
+            _IDLE_ENGINES.append(vv)
+            raise
+        self._vv = vv
 
     # -- per period --------------------------------------------------------------------------------------
-    def _set_loads(self, inputs: PeriodInputs) -> None:
-        dss = self._dss
+    def _set_loads(self, dss: Any, elems: Mapping[str, list[tuple[str, str, int]]], inputs: PeriodInputs) -> None:
         for ld in self.feeder.loads:
             kw = inputs.load_kw.get(ld.name, ld.kw)
             kvar = inputs.load_kvar.get(ld.name, ld.kvar)
-            for cls, el, i in self._load_elems[ld.name]:
+            for cls, el, i in elems[ld.name]:
                 p, q = (sum(kw), sum(kvar)) if i < 0 else (kw[i], kvar[i])
                 if cls == "load":
                     dss.Loads.Name(el)
@@ -302,10 +303,11 @@ class ACChecker:
             raise ValueError(f"strategy must be one of {', '.join(STRATEGIES)} (value {strategy!r})")
         if strategy == "setpoints" and setpoints is None:
             raise ValueError("strategy 'setpoints' needs setpoints")
-        dss = self._dss
         start = _time.perf_counter()
-        self._set_loads(inputs)
-        self._set_mode(strategy)
+        if strategy == "volt-var" and self._vv is None:
+            self._setup_volt_var()
+        dss = self._vv if strategy == "volt-var" else self._dss
+        self._set_loads(dss, self._vv_loads if strategy == "volt-var" else self._load_elems, inputs)
         avail = self.available_kw(inputs)
         if strategy == "setpoints":
             assert setpoints is not None
@@ -334,7 +336,9 @@ class ACChecker:
         converged = bool(dss.Solution.Converged())
         while not converged and self.tolerance_pu < TOLERANCES_PU[-1]:
             self.tolerance_pu = next(t for t in TOLERANCES_PU if t > self.tolerance_pu)
-            self._cmd(f"Set Tolerance={self.tolerance_pu:g}")
+            for engine in (self._dss, self._vv):
+                if engine is not None:
+                    self._cmd(f"Set Tolerance={self.tolerance_pu:g}", engine)
             dss_call(self._fail, dss.Solution.Solve)
             converged = bool(dss.Solution.Converged())
         if not converged:
@@ -342,7 +346,7 @@ class ACChecker:
                 f"feeder {self.feeder.name}: period {inputs.period}, strategy {strategy}: OpenDSS did not converge "
                 f"({dss.Solution.Iterations()} iterations, {dss.Solution.ControlIterations()} control iterations)"
             )
-        result = self._read(strategy, avail)
+        result = self._read(dss, strategy, avail)
         elapsed = _time.perf_counter() - start
         return ACResult(**{**result, "solve_time_s": elapsed, "control_iterations":
                            int(dss.Solution.ControlIterations()), "tolerance_pu": self.tolerance_pu})
@@ -353,8 +357,7 @@ class ACChecker:
             return {(str(k[0]), str(k[1])): (float(v[0]), float(v[1])) for k, v in setpoints.items()}
         return {(str(pv), str(ph)): (float(p), float(q)) for pv, _bus, ph, p, q in setpoints}
 
-    def _read(self, strategy: str, avail: Mapping[str, float]) -> dict[str, Any]:
-        dss = self._dss
+    def _read(self, dss: Any, strategy: str, avail: Mapping[str, float]) -> dict[str, Any]:
         v_pu: dict[Node, float] = {}
         for node, mag in zip(dss.Circuit.AllNodeNames(), dss.Circuit.AllBusMagPu(), strict=True):
             bus, _, num = node.rpartition(".")
@@ -379,8 +382,7 @@ class ACChecker:
                 p -= sum(pw[0: 2 * nc: 2])
                 q -= sum(pw[1: 2 * nc: 2])
                 if strategy == "volt-var":
-                    assert unit.twin_base is not None
-                    vs.append(self._pv_voltage_pu(unit.twin_base[len(vs)][0]))
+                    vs.append(self._pv_voltage_pu(dss, unit.twin_base[len(vs)][0]))
             pv_kw[name], pv_kvar[name] = p, q
             if vs:
                 pv_v[name] = sum(vs) / len(vs)
@@ -398,10 +400,10 @@ class ACChecker:
             "pv_v_pu": pv_v or None,
         }
 
-    def _pv_voltage_pu(self, kv: float) -> float:
+    @staticmethod
+    def _pv_voltage_pu(dss: Any, kv: float) -> float:
         """The voltage the active PVSystem's InvControl reads, as OpenDSS computes it: the mean of the
         conductor-to-ground |V| of its phase conductors, in pu of ``kV`` (one phase) or ``kV / sqrt3``."""
-        dss = self._dss
         nph = dss.CktElement.NumPhases()
         raw = dss.CktElement.Voltages()
         mags = [abs(complex(raw[2 * k], raw[2 * k + 1])) for k in range(nph)]
@@ -412,7 +414,7 @@ class ACChecker:
 def ac_correction(
     model_w: Mapping[Node, float], ac: ACResult, *, previous: Mapping[Node, float] | None = None
 ) -> dict[Node, float]:
-    """The AC offset of DESIGN's "keeping the linear model honest": per node, ``V_ac^2 - w_lin`` (pu^2).
+    """The AC offset correction (docs/operation.md, "AC correction"): per node ``V_ac^2 - w_lin`` (pu^2).
 
     ``model_w``: the linear model's w at the operating point whose AC solve is ``ac``. If that model was
     itself corrected by ``previous``, its w is ``w_lin + previous``, and the result is ``previous`` plus the
