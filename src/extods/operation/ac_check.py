@@ -24,14 +24,16 @@ LinDist3Flow model assumes. docs/operation.md ("AC check") documents all of it.
 
 from __future__ import annotations
 
+import concurrent.futures
 import itertools
 import math
 import tempfile
+import threading
 import time as _time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, TypeVar
 
 from extods.feeder.dss_export import export_dss
 from extods.feeder.dss_script import run_snapshot
@@ -101,6 +103,30 @@ class _PVElements:
 _IDLE_ENGINES: list[Any] = []
 
 
+#: every OpenDSS call of the checkers runs on this one thread, whichever thread calls them: OpenDSSDirect.py
+#: 0.9.4 crashed (in Loads.Name) when a live day's worker thread solved late in the full test suite, while the
+#: same calls from one thread never did
+_DSS_THREAD = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="extods-opendss")
+_DSS_THREAD_IDENT: list[int] = []
+
+T = TypeVar("T")
+
+
+def _on_dss_thread(fn: Callable[..., T], *args: Any, **kwargs: Any) -> T:
+    """``fn(*args, **kwargs)`` on the OpenDSS thread (directly when already there)."""
+    if _DSS_THREAD_IDENT and threading.get_ident() == _DSS_THREAD_IDENT[0]:
+        return fn(*args, **kwargs)
+    return _DSS_THREAD.submit(fn, *args, **kwargs).result()
+
+
+def _mark_dss_thread() -> None:
+    if not _DSS_THREAD_IDENT:
+        _DSS_THREAD_IDENT.append(threading.get_ident())
+
+
+_DSS_THREAD.submit(_mark_dss_thread).result()
+
+
 def _take_engine() -> Any:
     try:
         engine = _IDLE_ENGINES.pop()
@@ -123,6 +149,9 @@ class ACChecker:
     """
 
     def __init__(self, feeder: Feeder, *, v_band_pu: tuple[float, float] = (0.95, 1.05)) -> None:
+        _on_dss_thread(self._init, feeder, v_band_pu)
+
+    def _init(self, feeder: Feeder, v_band_pu: tuple[float, float]) -> None:
         self.feeder = feeder
         self.v_band_pu = (float(v_band_pu[0]), float(v_band_pu[1]))
         self._vv: Any = None  # the Volt-VAR engine, compiled at the first volt-var solve
@@ -287,6 +316,21 @@ class ACChecker:
         return out
 
     def solve(
+        self,
+        inputs: PeriodInputs,
+        *,
+        setpoints: Sequence[Setpoint] | Mapping[tuple[str, str], tuple[float, float]] | None = None,
+        strategy: Strategy = "setpoints",
+    ) -> ACResult:
+        """Solve the period in OpenDSS with the PV units run by ``strategy`` (module docstring).
+
+        ``setpoints`` (strategy ``"setpoints"``): ``(pv, bus, phase, p_kw, q_kvar)`` rows as the OPF gives them
+        (or a ``{(pv, phase): (p_kw, q_kvar)}`` map); a PV phase without one runs at its share of the
+        available power at unity power factor. Raises DssSolveError (one line) if OpenDSS does not converge.
+        """
+        return _on_dss_thread(self._solve, inputs, setpoints=setpoints, strategy=strategy)
+
+    def _solve(
         self,
         inputs: PeriodInputs,
         *,
