@@ -333,3 +333,114 @@ def test_area_rho_change_is_a_data_update_equal_to_a_rebuilt_problem():
     negative = np.where(np.arange(len(tau)) % 2 == 0, 1.0, -1.0)
     assert problem.solve(tau, lam, negative).status == "BadInput"  # a non-positive rho is refused
 
+
+
+def _random_consensus(n_areas: int, method_kw: dict, seed: int = 0) -> ConsensusState:
+    """A consensus problem of ``n_areas`` areas in a chain: neighbours share 3 to 8 entries of mixed kinds."""
+    rng = np.random.default_rng(seed)
+    index: dict[int, list[int]] = {a: [] for a in range(1, n_areas + 1)}
+    n = 0
+    for a in range(1, n_areas):
+        m = int(rng.integers(3, 9))
+        index[a] += range(n, n + m)
+        index[a + 1] += range(n, n + m)
+        n += m
+    kinds = rng.integers(0, 3, n)
+    q = Quantities(kinds, 10_000.0)
+    tau0 = np.where(kinds == 0, 1.0, 0.1) + 0.01 * rng.standard_normal(n)
+    method = ADMMMethod(quantities=q, **method_kw)
+    return ConsensusState.start({a: np.array(i) for a, i in index.items()}, 50.0, tau0, method)
+
+
+def _reference_step(state: ConsensusState) -> tuple[np.ndarray, dict[int, np.ndarray], float, float, dict]:
+    """One step of the per-area arithmetic (the module's reference functions), without acceleration."""
+    from extods.admm.consensus import dual_update, global_update, residuals, weighted_global_update
+
+    m, idx, prev = state.method, state.index, state.tau
+    rhos = {a: state.area_rho(a) for a in idx}
+    hats = {a: m.alpha * state.gammas[a] + (1.0 - m.alpha) * prev[i] for a, i in idx.items()} \
+        if m.alpha != 1.0 else state.gammas
+    if state.rho_entry is None:
+        tau = global_update(hats, state.lams, idx, len(prev), state.rho)
+        lams = {a: dual_update(state.lams[a], hats[a], tau[i], state.rho) for a, i in idx.items()}
+    else:
+        tau = weighted_global_update(hats, state.lams, idx, len(prev), rhos)
+        lams = {a: dual_update(state.lams[a], hats[a], tau[i], rhos[a]) for a, i in idx.items()}
+    res = residuals(state.gammas, idx, tau, prev)
+    byq = quantity_residuals(gammas=state.gammas, lams=lams, rhos=rhos, index=idx, tau=tau, tau_prev=prev,
+                             quantities=m.quantities, tol=m.tolerances)
+    return tau, lams, res.primal, res.dual, byq
+
+
+@pytest.mark.parametrize("method_kw", [
+    {},  # one rho: the paper's arithmetic, bit for bit
+    {"rho": None, "alpha": 1.6, "stopping": "physical"},
+    {"balancing": BalancingSettings(scope="area", interval=1, after_iteration=0, near_tolerance=0)},
+])
+def test_stacked_consensus_step_equals_the_per_area_arithmetic(method_kw):
+    """The vectorised step gives what the per-area reference functions give, at 40 areas and for 6 steps."""
+    kw = dict(method_kw)
+    if "rho" in kw:
+        kw["rho"] = None
+    state = _random_consensus(40, kw)
+    if method_kw.get("rho", 0) is None:
+        state.rho_entry = 20.0 + 60.0 * np.random.default_rng(1).random(len(state.tau))
+    rng = np.random.default_rng(2)
+    for _ in range(6):
+        for a, i in state.index.items():
+            state.accept(a, state.tau[i] + 1e-3 * rng.standard_normal(len(i)))
+        tau, lams, primal, dual, byq = _reference_step(state)
+        res = state.step()
+        if not method_kw:
+            np.testing.assert_array_equal(state.tau, tau)
+            for a in state.index:
+                np.testing.assert_array_equal(state.lams[a], lams[a])
+        else:
+            np.testing.assert_allclose(state.tau, tau, rtol=1e-13, atol=1e-15)
+            for a in state.index:
+                np.testing.assert_allclose(state.lams[a], lams[a], rtol=1e-12, atol=1e-12)
+        assert (res.primal, res.dual) == pytest.approx((primal, dual), rel=1e-12)
+        assert state.by_quantity.keys() == byq.keys()
+        for name, q in byq.items():
+            assert state.by_quantity[name].primal == pytest.approx(q.primal, rel=1e-12)
+            assert state.by_quantity[name].eps_dual == pytest.approx(q.eps_dual, rel=1e-12)
+        state.lams = lams  # the same starting point for the next comparison
+        state.tau = tau
+
+
+def _lines_per_step(n_areas: int) -> float:
+    """Python lines executed in extods.admm per consensus step (robust method), over 5 steps."""
+    import sys
+
+    state = _random_consensus(n_areas, {"rho": None, "stopping": "physical", "balancing": BalancingSettings(),
+                                        "anderson": AndersonSettings()})
+    state.rho_entry = np.full(len(state.tau), 50.0)
+    count = 0
+
+    def tracer(frame, event, arg):
+        nonlocal count
+        if "extods/admm" not in frame.f_code.co_filename.replace("\\", "/"):
+            return None
+        if event == "line":
+            count += 1
+        return tracer
+
+    rng = np.random.default_rng(0)
+    state.step()  # the stacking layout is built once, on the first step
+    for _ in range(5):
+        for a, i in state.index.items():
+            state.accept(a, state.tau[i] + 1e-3 * rng.standard_normal(len(i)))
+        sys.settrace(tracer)
+        try:
+            state.step()
+        finally:
+            sys.settrace(None)
+    return count / 5
+
+
+def test_consensus_step_work_per_area_is_a_few_lines():
+    """Work count, not time: the coordinator's consensus step is a fixed set of vector operations; each area
+    adds only the gathering of its arrays (a handful of interpreted lines), not per-area arithmetic."""
+    small, large = _lines_per_step(5), _lines_per_step(50)
+    per_area = (large - small) / 45
+    assert per_area <= 6, (small, large, per_area)

@@ -19,7 +19,14 @@ import numpy as np
 
 from extods.admm.acceleration import Anderson, AndersonSettings, Nesterov, NesterovSettings
 from extods.admm.penalty import BalancingSettings, ResidualBalancing
-from extods.admm.stopping import Quantities, QuantityResidual, Tolerances, all_ok, quantity_residuals
+from extods.admm.stopping import (
+    Quantities,
+    QuantityResidual,
+    Tolerances,
+    all_ok,
+    quantity_residuals,
+    stacked_quantity_residuals,
+)
 
 
 @dataclass(frozen=True)
@@ -120,6 +127,7 @@ class ConsensusState:
     _balancer: ResidualBalancing | None = None
     _area_balancers: dict[int, ResidualBalancing] = field(default_factory=dict)
     _anderson: Anderson | Nesterov | None = None
+    _stack: tuple[list[int], np.ndarray, list[int]] | None = field(default=None, repr=False)
 
     @classmethod
     def start(cls, index: Mapping[int, np.ndarray], rho: float, tau0: np.ndarray,
@@ -183,26 +191,38 @@ class ConsensusState:
         self.gammas[area] = gamma.copy()
 
     # -- one step ----------------------------------------------------------------------------------
-    def _pack(self, tau: np.ndarray, lams: Mapping[int, np.ndarray]) -> np.ndarray:
-        """(tau, lambda) as one vector in the ADMM norm: tau x sqrt(sum of rho), lambda / sqrt(rho)."""
-        weight = np.zeros(len(tau))
-        for a in self.index:
-            np.add.at(weight, self.index[a], self.area_rho(a))
-        parts = [tau * np.sqrt(weight)] + [lams[a] / np.sqrt(self.area_rho(a)) for a in sorted(self.index)]
-        return np.concatenate(parts)
+    # The step works on every area's entries stacked into one vector (areas in ascending order), so that
+    # it costs a fixed number of vector operations plus one concatenation per array, whatever the number
+    # of areas: the per-area loops it replaced cost about 40 numpy calls per area and iteration, which at
+    # 50 areas made Tcc a few ms for a few hundred shared entries.
+    def _layout(self) -> tuple[list[int], np.ndarray, list[int]]:
+        """(areas in stacking order, stacked global positions, split points between the areas)."""
+        if self._stack is None:
+            areas = sorted(self.index)
+            cat = (np.concatenate([self.index[a] for a in areas]) if areas else np.zeros(0, dtype=int)).astype(int)
+            splits = np.cumsum([len(self.index[a]) for a in areas])[:-1].tolist() if areas else []
+            self._stack = (areas, cat, splits)
+        return self._stack
 
-    def _unpack(self, y: np.ndarray) -> tuple[np.ndarray, dict[int, np.ndarray]]:
+    def _stacked_rho(self, areas: list[int], cat: np.ndarray) -> np.ndarray:
+        """The penalty of every stacked entry (pu), as ``area_rho`` gives it per area."""
+        if self.rho_by_area is not None:
+            return np.concatenate([self.rho_by_area[a] for a in areas]) if areas else np.zeros(0)
+        if self.rho_entry is None:
+            return np.full(len(cat), self.rho)
+        return self.rho_entry[cat]
+
+    def _pack(self, tau: np.ndarray, lam: np.ndarray, rho_s: np.ndarray) -> np.ndarray:
+        """(tau, stacked lambda) as one vector in the ADMM norm: tau x sqrt(sum of rho), lambda / sqrt(rho)."""
+        _, cat, _ = self._layout()
+        weight = np.bincount(cat, weights=rho_s, minlength=len(tau))
+        return np.concatenate([tau * np.sqrt(weight), lam / np.sqrt(rho_s)])
+
+    def _unpack(self, y: np.ndarray, rho_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        _, cat, _ = self._layout()
         n = len(self.tau)
-        weight = np.zeros(n)
-        for a in self.index:
-            np.add.at(weight, self.index[a], self.area_rho(a))
-        tau = y[:n] / np.sqrt(weight)
-        lams, pos = {}, n
-        for a in sorted(self.index):
-            m = len(self.index[a])
-            lams[a] = y[pos:pos + m] * np.sqrt(self.area_rho(a))
-            pos += m
-        return tau, lams
+        weight = np.bincount(cat, weights=rho_s, minlength=n)
+        return y[:n] / np.sqrt(weight), y[n:] * np.sqrt(rho_s)
 
     def step(self, fresh: bool = True) -> Residuals:
         """Global then dual update with the gammas held now; returns the residuals of this step.
@@ -212,36 +232,46 @@ class ConsensusState:
         """
         self.k += 1
         m = self.method
+        areas, cat, splits = self._layout()
         tau_prev = self.tau
-        rhos = {a: self.area_rho(a) for a in self.index}
-        if m.alpha != 1.0:
-            hats = {a: m.alpha * self.gammas[a] + (1.0 - m.alpha) * tau_prev[idx] for a, idx in self.index.items()}
-        else:
-            hats = self.gammas
-        if self.rho_entry is None:  # one rho: the paper's arithmetic, bit for bit
-            tau_new = global_update(hats, self.lams, self.index, len(tau_prev), self.rho)
-        else:
-            tau_new = weighted_global_update(hats, self.lams, self.index, len(tau_prev), rhos)
-        lams_new = {a: dual_update(self.lams[a], hats[a], tau_new[idx], self.rho if self.rho_entry is None else rhos[a])
-                    for a, idx in self.index.items()}
-        res = residuals(self.gammas, self.index, tau_new, tau_prev)
+        n = len(tau_prev)
+        gam = np.concatenate([self.gammas[a] for a in areas]) if areas else np.zeros(0)
+        lam = np.concatenate([self.lams[a] for a in areas]) if areas else np.zeros(0)
+        rho_s = self._stacked_rho(areas, cat)
+        hat = gam if m.alpha == 1.0 else m.alpha * gam + (1.0 - m.alpha) * tau_prev[cat]
+        if self.rho_entry is None:  # one rho: the paper's arithmetic, bit for bit (global_update)
+            total = np.bincount(cat, weights=hat + lam / self.rho, minlength=n)
+            weight = np.bincount(cat, minlength=n).astype(float)
+        else:  # weighted_global_update
+            total = np.bincount(cat, weights=rho_s * hat + lam, minlength=n)
+            weight = np.bincount(cat, weights=rho_s, minlength=n)
+        if np.any(weight == 0):
+            missing = np.flatnonzero(weight == 0)[:5].tolist()
+            raise ValueError(f"global entries {missing} are held by no area")
+        tau_new = total / weight
+        lam_new = lam + (self.rho if self.rho_entry is None else rho_s) * (hat - tau_new[cat])
+        primal = float(np.max(np.abs(gam - tau_new[cat]))) if len(cat) else 0.0
+        dual = float(np.max(np.abs(tau_new - tau_prev))) if n else 0.0
         ok = None
         if m.quantities is not None:
-            self.by_quantity = quantity_residuals(gammas=self.gammas, lams=lams_new, rhos=rhos, index=self.index,
-                                                  tau=tau_new, tau_prev=tau_prev, quantities=m.quantities,
-                                                  tol=m.tolerances)
+            self.by_quantity = stacked_quantity_residuals(cat=cat, gamma=gam, lam=lam_new, rho=rho_s, tau=tau_new,
+                                                          tau_prev=tau_prev, quantities=m.quantities,
+                                                          tol=m.tolerances)
             if m.stopping == "physical":
                 ok = all_ok(self.by_quantity)
         by_area = {}
         if self._area_balancers:  # the residuals of each area's own entries, for its own rho
             assert m.quantities is not None
-            by_area = {a: quantity_residuals(gammas=self.gammas, lams=lams_new, rhos=rhos, index={a: idx},
+            lams_split = dict(zip(areas, np.split(lam_new, splits), strict=True))
+            rhos = dict(zip(areas, np.split(rho_s, splits), strict=True))
+            by_area = {a: quantity_residuals(gammas=self.gammas, lams=lams_split, rhos=rhos, index={a: idx},
                                              tau=tau_new, tau_prev=tau_prev, quantities=m.quantities,
                                              tol=m.tolerances) for a, idx in self.index.items()}
         if self._anderson is not None:
-            y = self._anderson.step(self._pack(tau_prev, self.lams), self._pack(tau_new, lams_new), fresh=fresh)
-            tau_new, lams_new = self._unpack(y)
-        self.tau, self.lams = tau_new, lams_new
+            y = self._anderson.step(self._pack(tau_prev, lam, rho_s), self._pack(tau_new, lam_new, rho_s), fresh=fresh)
+            tau_new, lam_new = self._unpack(y, rho_s)
+        self.tau = tau_new
+        self.lams = dict(zip(areas, (x.copy() for x in np.split(lam_new, splits)), strict=True)) if areas else {}
         if self._balancer is not None and self.rho_entry is not None:
             mult = self._balancer.factors(self.k, self.by_quantity, self.rho_entry, fresh=fresh)
             if mult is not None:
@@ -261,7 +291,7 @@ class ConsensusState:
                 self.rho_changes += 1
                 if self._anderson is not None:
                     self._anderson.reset()
-        return Residuals(res.primal, res.dual, ok)
+        return Residuals(primal, dual, ok)
 
     def describe(self) -> dict[str, object]:
         """The method and what it did, for summary.json's ``admm``."""

@@ -90,39 +90,54 @@ def quantity_residuals(
     tol: Tolerances,
 ) -> dict[str, QuantityResidual]:
     """Per-quantity residuals of one step in physical units (see the module docstring)."""
-    f = quantities.to_physical
-    parts: dict[str, list[list[np.ndarray]]] = {}
-    for area, idx in index.items():
-        if not len(idx):
-            continue
-        kinds = quantities.kind[idx]
-        fa = f[idx]
-        r = (gammas[area] - tau[idx]) * fa
-        d = (tau[idx] - tau_prev[idx]) * fa
-        g = gammas[area] * fa
-        t = tau[idx] * fa
-        lam_over_rho = lams[area] / rhos[area] * fa  # lambda / rho in the primal's unit
-        s = rhos[area] * (tau[idx] - tau_prev[idx])  # Boyd's s in pu dual units (for the unit-free ratio)
-        lam = lams[area]
-        for g_code in np.unique(kinds):
-            m = kinds == g_code
-            bucket = parts.setdefault(KINDS[g_code], [[], [], [], [], [], [], []])
-            for slot, arr in enumerate((r, d, g, t, lam_over_rho, s, lam)):
-                bucket[slot].append(arr[m])
+    areas = [a for a, idx in index.items() if len(idx)]
+    if not areas:
+        return {}
+    cat = np.concatenate([np.asarray(index[a], dtype=int) for a in areas])
+    return stacked_quantity_residuals(
+        cat=cat, gamma=np.concatenate([gammas[a] for a in areas]), lam=np.concatenate([lams[a] for a in areas]),
+        rho=np.concatenate([rhos[a] for a in areas]), tau=tau, tau_prev=tau_prev, quantities=quantities, tol=tol)
+
+
+def stacked_quantity_residuals(
+    *,
+    cat: np.ndarray,
+    gamma: np.ndarray,
+    lam: np.ndarray,
+    rho: np.ndarray,
+    tau: np.ndarray,
+    tau_prev: np.ndarray,
+    quantities: Quantities,
+    tol: Tolerances,
+) -> dict[str, QuantityResidual]:
+    """``quantity_residuals`` on the areas' entries stacked into one vector: ``cat[j]`` is the global
+    position of stacked entry j, ``gamma``, ``lam`` and ``rho`` its values. A fixed number of vector
+    operations whatever the number of areas (the coordinator runs this every iteration)."""
+    if not len(cat):
+        return {}
+    kinds = quantities.kind[cat]
+    f = quantities.to_physical[cat]
+    tau_s, dtau = tau[cat], tau[cat] - tau_prev[cat]
+    r = (gamma - tau_s) * f
+    d = dtau * f
+    g = gamma * f
+    t = tau_s * f
+    lam_over_rho = lam / rho * f  # lambda / rho in the primal's unit
+    s = rho * dtau  # Boyd's s in pu dual units (for the unit-free ratio)
     out: dict[str, QuantityResidual] = {}
-    for name, bucket in parts.items():
-        r, d, g, t, lor, s, lam = (np.concatenate(b) for b in bucket)
-        n = len(r)
-        eps_abs = tol.eps_abs(KIND_CODE[name]) * np.sqrt(n)
-        nr, nd = float(np.linalg.norm(r)), float(np.linalg.norm(d))
-        scale_p = max(float(np.linalg.norm(g)), float(np.linalg.norm(t)))
-        out[name] = QuantityResidual(
+    for g_code in np.unique(kinds):
+        m = kinds == g_code
+        n = int(np.count_nonzero(m))
+        eps_abs = tol.eps_abs(int(g_code)) * np.sqrt(n)
+        nr, nd = float(np.linalg.norm(r[m])), float(np.linalg.norm(d[m]))
+        scale_p = max(float(np.linalg.norm(g[m])), float(np.linalg.norm(t[m])))
+        out[KINDS[g_code]] = QuantityResidual(
             primal=nr,
             dual=nd,
             eps_primal=eps_abs + tol.eps_rel * scale_p,
-            eps_dual=eps_abs + tol.eps_rel * float(np.linalg.norm(lor)),
+            eps_dual=eps_abs + tol.eps_rel * float(np.linalg.norm(lam_over_rho[m])),
             rel_primal=nr / max(scale_p, 1e-12),
-            rel_dual=float(np.linalg.norm(s)) / max(float(np.linalg.norm(lam)), 1e-12),
+            rel_dual=float(np.linalg.norm(s[m])) / max(float(np.linalg.norm(lam[m])), 1e-12),
         )
     return out
 
