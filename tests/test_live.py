@@ -246,6 +246,12 @@ def test_run_wait_all_matches_the_simulator(tmp_path: Path) -> None:
     assert live_summary["drops"] == {}
     assert {str(a) for a in range(AREAS + 1)} <= set(live_summary["packet_bytes"])
     assert (out / "keys" / "area-1.key").exists()
+    # every agent's peak RSS and start-up time, and the coordinator's peak RSS, from the agents' own reports
+    assert set(live_summary["agent_peak_rss_mib"]) == {str(a) for a in range(1, AREAS + 1)}
+    assert all(10 < v < 4096 for v in live_summary["agent_peak_rss_mib"].values())
+    assert set(live_summary["agent_startup_s"]) == {str(a) for a in range(1, AREAS + 1)}
+    assert all(v > 0 for v in live_summary["agent_startup_s"].values())
+    assert live_summary["coordinator_peak_rss_mib"] > 10
 
 
 def test_registration_timeout_names_the_missing_area(tmp_path: Path, live: Live) -> None:

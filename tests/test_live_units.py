@@ -212,3 +212,16 @@ def test_local_run_ends_early_when_an_agent_process_dies(tmp_path: Path, monkeyp
     assert "area 2 exited with status 3" in summary["message"] and "agent-2.log" in summary["message"]
     assert summary["wall_time_s"] < 60  # it did not sit out the registration timeout
     assert all(child.poll() is not None for child in result.agents.children.values())
+
+
+def test_agent_resources_read_from_agent_logs() -> None:
+    from extods.cli.run_cmds import agent_resources
+
+    logs = {
+        1: "extods-agent: area 1: registered with 127.0.0.1:4000 (session ab); area problem: 41 buses, "
+           "6 shared values, built in 12.0 ms, 1.250 s after process start\n"
+           "extods-agent: area 1: exiting (shutdown: converged); 1 registration(s), dropped datagrams: none, "
+           "peak RSS 83.9 MiB\n",
+        2: "extods-agent: area 2: starting\n",  # killed before it registered: absent
+    }
+    assert agent_resources(logs) == {"agent_peak_rss_mib": {"1": 83.9}, "agent_startup_s": {"1": 1.25}}

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import re
 import signal
 import sys
 from dataclasses import dataclass
@@ -57,6 +58,39 @@ async def _watch_agents(node: Any, agents: Any, logs: Path, parent_pid: int | No
         if failed and not node.done:
             area, rc = failed[0]
             node.abort(f"the agent of area {area} exited with status {rc} (see {logs / f'agent-{area}.log'})")
+
+
+_PEAK_RSS = re.compile(r"area (\d+): exiting .*peak RSS ([0-9.]+) MiB")
+_REGISTERED = re.compile(r"area (\d+): registered with .*?, ([0-9.]+) s after process start")
+
+
+def agent_resources(logs: dict[int, str]) -> dict[str, dict[str, float]]:
+    """Per area, from the agents' logs: ``agent_peak_rss_mib`` (the agent process's VmHWM, which it logs
+    when it exits) and ``agent_startup_s`` (its first registration, seconds after its process started).
+    An area whose agent logged neither is left out (e.g. an agent that was killed)."""
+    rss: dict[str, float] = {}
+    startup: dict[str, float] = {}
+    for area, text in logs.items():
+        for m in _PEAK_RSS.finditer(text):
+            if int(m.group(1)) == area:
+                rss[str(area)] = float(m.group(2))
+        for m in _REGISTERED.finditer(text):
+            if int(m.group(1)) == area and str(area) not in startup:
+                startup[str(area)] = float(m.group(2))
+    return {"agent_peak_rss_mib": rss, "agent_startup_s": startup}
+
+
+def _add_resources(out: Path, summary: dict[str, Any], agents: Any) -> None:
+    """summary.json gains the agents' peak RSS and start-up times and this process's (the coordinator's)
+    peak RSS, once the agents have exited and logged them."""
+    from extods.net.agent import peak_rss_kib
+    from extods.results.writer import write_json
+
+    summary.update(agent_resources({a: c.log_text() for a, c in agents.children.items()}))
+    rss = peak_rss_kib()
+    summary["coordinator_peak_rss_mib"] = None if rss is None else rss / 1024
+    if (out / "summary.json").exists():
+        write_json(out / "summary.json", summary)
 
 
 @dataclass
@@ -126,6 +160,7 @@ def run_local(setup: LiveSetup, out: Path, *, quiet: bool = True, label: str = "
                            label=label)
         if signals.received() is None:
             agents.wait_all(AGENT_EXIT_GRACE_S)  # they leave after the coordinator's Shutdown
+            _add_resources(out, summary, agents)
     except signals.Interrupted as exc:
         if out.is_dir() and not (out / "summary.json").exists():  # none of an earlier run: removed above
             with contextlib.suppress(OSError):  # the interruption is what gets reported
