@@ -16,9 +16,11 @@ Columns (medians over iterations unless said):
   Tlo big = the re-solve time of the largest area (median / max over its iterations);
   Tlo all = median and max over every area and iteration;
   Tcc = the coordinator's consensus step (its own timer, iterations.csv);
-  coord CPU/it = the coordinator's CPU time per iteration (time.process_time around every call into the
+  coord CPU/it = the coordinator's CPU time per iteration (time.thread_time around every call into the
       coordinator machine while it iterates, plus its codec's encode/decode of those datagrams; the final
       audit excluded);
+  coord setup s = the coordinator's CPU time (same measure) from the start to iteration 0: handshakes,
+      the areas' configurations in chunks, clock probes;
   coord MiB = the coordinator machine's memory when the iterations end (a deep size of everything it
       reaches: the prepared case it audits with (feeder, partition, the areas' configurations), per-area
       bookkeeping, ADMM state, policy); the centralized benchmark solved afterwards is not counted;
@@ -113,22 +115,22 @@ def run_sim_case(feeder: str, areas: int, out: Path) -> dict[str, Any]:
     case = prepare_case(cfg, areas=areas)
     sim = Simulation(case, make_policy("wait-all"), seed=cfg.seed)
     machine = sim.coordinator
-    cpu = {"machine_s": 0.0, "codec_s": 0.0, "audit_s": 0.0}
+    cpu = {"machine_s": 0.0, "codec_s": 0.0, "audit_s": 0.0, "setup_s": 0.0}
 
     def timed(fn: Any, key: str) -> Any:
         def wrapper(*a: Any, **kw: Any) -> Any:
-            if machine.phase != "iterating":
+            phase = machine.phase
+            if phase not in ("iterating", "registering"):
                 return fn(*a, **kw)
-            t0 = time.process_time()
+            t0 = time.thread_time()
             try:
                 return fn(*a, **kw)
             finally:
-                cpu[key] += time.process_time() - t0
+                cpu[key if phase == "iterating" else "setup_s"] += time.thread_time() - t0
         return wrapper
 
     for name in ("on_message", "on_timer", "on_handshake"):
         setattr(machine, name, timed(getattr(machine, name), "machine_s"))
-    machine._finish = timed(machine._finish, "audit_s")  # the final audit is no per-iteration work
     memory: dict[str, float] = {"start_mib": deep_size_bytes(machine) / 2**20}
     finish = machine._finish
 
@@ -136,7 +138,8 @@ def run_sim_case(feeder: str, areas: int, out: Path) -> dict[str, Any]:
         memory.setdefault("end_mib", deep_size_bytes(machine) / 2**20)
         return finish(*a, **kw)
 
-    machine._finish = finish_and_measure
+    # the final audit (and the size measurement) is no per-iteration work: timed apart and subtracted
+    machine._finish = timed(finish_and_measure, "audit_s")
     codec = sim.endpoints[COORDINATOR].codec
     codec.encode = timed(codec.encode, "codec_s")
     codec.decode = timed(codec.decode, "codec_s")
@@ -170,6 +173,8 @@ def run_sim_case(feeder: str, areas: int, out: Path) -> dict[str, Any]:
         "coordinator_cpu_per_iteration_s": coord_cpu_s,
         "coordinator_machine_cpu_per_iteration_s": (cpu["machine_s"] - cpu["audit_s"]) / n_it,
         "coordinator_codec_cpu_per_iteration_s": cpu["codec_s"] / n_it,
+        "coordinator_setup_cpu_s": cpu["setup_s"],
+        "largest_config_bytes": len(case.payloads[largest]),
         "coordinator_mib": memory.get("end_mib", float("nan")),
         "coordinator_start_mib": memory["start_mib"],
         "t_k_median_s": statistics.median(float(r["t_k_s"]) for r in its),
@@ -211,7 +216,7 @@ def run_live_case(feeder: str, areas: int, out: Path, impairment: str | None = N
         "live_t_cc_mean_s": summary.get("t_cc_mean_s"),
         "live_coordinator_peak_rss_mib": summary.get("coordinator_peak_rss_mib"),
         "live_agent_peak_rss_mib": rss, "live_agent_startup_s": startup,
-        "live_datagrams": summary.get("datagrams"), "live_drops": summary.get("drops"),
+        "live_runtime_counters": summary.get("runtime_counters"), "live_drops": summary.get("drops"),
     }
 
 
@@ -229,13 +234,14 @@ def _fmt_row(r: dict[str, Any]) -> str:
             f"| {1000 * r['t_lo_largest_median_s']:.1f}/{1000 * r['t_lo_largest_max_s']:.1f} "
             f"| {1000 * r['t_lo_median_s']:.1f}/{1000 * r['t_lo_max_s']:.1f} "
             f"| {1000 * r['t_cc_median_s']:.3f} | {1000 * r['coordinator_cpu_per_iteration_s']:.2f} "
-            f"| {r['coordinator_mib']:.1f} | {1000 * r['t_k_median_s']:.1f} | {r['sim_wall_s']:.1f} | {live} |")
+            f"| {r['coordinator_setup_cpu_s']:.2f} | {r['coordinator_mib']:.1f} | {1000 * r['t_k_median_s']:.1f} "
+            f"| {r['sim_wall_s']:.1f} | {live} |")
 
 
 HEADER = ("| feeder | areas | buses/area min/med/max | shared global/stacked | iterations | gap % "
-          "| Tlo big ms med/max | Tlo all ms med/max | Tcc ms | coord CPU/it ms | coord MiB | T(k) ms "
+          "| Tlo big ms med/max | Tlo all ms med/max | Tcc ms | coord CPU/it ms | coord setup s | coord MiB | T(k) ms "
           "| sim wall s | live wall s |\n"
-          "|---|---:|---|---|---:|---:|---|---|---:|---:|---:|---:|---:|---|")
+          "|---|---:|---|---|---:|---:|---|---|---:|---:|---:|---:|---:|---:|---|")
 
 
 def main(argv: list[str] | None = None) -> int:
