@@ -175,7 +175,7 @@ def test_wait_all_re_broadcasts_with_back_off_then_closes_at_its_ceiling():
     # nothing measured yet: first retry after 1 s, then the gap doubles; the window ends at the 30 s ceiling
     assert times == [1.0, 3.0, 7.0, 15.0, 30.0]
     assert resent[:4] == [[1, 2]] * 4
-    assert d.machine.areas[1].rebroadcasts == 4
+    assert d.machine.statistics().area(1).rebroadcasts == 4
     rec = d.machine.drain_records()[0][0]
     assert rec.threshold_s == 30.0 and rec.d_k_s == pytest.approx(30.0)
 
@@ -193,8 +193,9 @@ def test_a_lost_update_costs_one_retransmission_not_the_whole_wait_all_window():
     assert its[0].d_k_s == pytest.approx(1.02)
     assert [a.outcome for a in ars if a.area == 2] == ["on_time"]
     # Karn's rule: the exchange is no delay sample (its RTT would hold the retransmission timeout)
-    s2 = d.machine.areas[2]
-    assert s2.ambiguous == 1 and s2.rtt == [] and len(d.machine.areas[1].rtt) == 1
+    s2 = d.machine.recorder.tallies[2]
+    assert s2.ambiguous == 1 and s2.rtt == [] and len(d.machine.recorder.tallies[1].rtt) == 1
+    assert d.machine.statistics().area(2).delay_samples_skipped == 1
 
 
 def test_static_window_ends_early_when_everyone_is_in():
@@ -220,7 +221,7 @@ def test_late_update_is_measured_not_used_and_stale_gamma_is_reused():
     b0 = Broadcast(iteration=0, tau=TAU0, lam=np.zeros(2), t1=t0)
     d.broadcasts[2] = b0
     d.reply(2, at=t0 + 0.15, gamma=[5.0, 5.0], t_lo=0.12)
-    s2 = d.machine.areas[2]
+    s2 = d.machine.statistics().area(2)
     assert s2.late == 1 and s2.on_time == 0
     np.testing.assert_array_equal(d.machine.consensus.gammas[2], held_2)  # not used
     _, ars = d.machine.drain_records()
@@ -238,7 +239,7 @@ def test_lost_update_is_counted_when_a_newer_one_arrives():
     t1 = d.now
     d.reply(1, at=t1 + 0.02)
     d.reply(2, at=t1 + 0.05)  # area 2 answers iteration 1: iteration 0's update is lost
-    assert d.machine.areas[2].lost == 1
+    assert d.machine.statistics().area(2).lost == 1
     _, ars = d.machine.drain_records()
     assert ("lost", 0, 2) in [(a.outcome, a.k, a.area) for a in ars]
 
@@ -249,7 +250,7 @@ def test_failed_solve_keeps_previous_gamma():
     before = d.machine.consensus.gammas[1].copy()
     d.reply(1, at=t0 + 0.02, gamma=[np.nan, np.nan], status="PrimalInfeasible")
     np.testing.assert_array_equal(d.machine.consensus.gammas[1], before)
-    assert d.machine.areas[1].failed == 1
+    assert d.machine.statistics().area(1).solve_failed == 1
 
 
 def test_clock_offset_recovered_within_a_millisecond_and_delays_split():
@@ -258,8 +259,8 @@ def test_clock_offset_recovered_within_a_millisecond_and_delays_split():
         t0 = d.now
         d.reply(1, at=t0 + 0.030, dd=0.012, t_lo=0.010)  # uplink 8 ms
         d.reply(2, at=t0 + 0.040, dd=0.010, t_lo=0.010)  # uplink 20 ms
-    est1 = d.machine.areas[1].offset.offset_s
-    est2 = d.machine.areas[2].offset.offset_s
+    est1 = d.machine.clock.offset(1).offset_s
+    est2 = d.machine.statistics().area(2).clock_offset_s
     assert abs(est1 - 2.5) < 1e-3 and abs(est2 + 0.7) < 1e-3
     _, ars = d.machine.drain_records()
     last1 = [a for a in ars if a.area == 1][-1]
@@ -461,7 +462,7 @@ def test_a_hello_earns_one_small_challenge_and_no_state():
     assert d.machine.counters["short_hello"] == 1
     replies = _challenge(d.machine, 0.0)
     assert len(replies) == 1 and replies[0].addr == ("agent", 1)
-    assert d.machine.missing_areas() == [1, 2] and not d.machine.areas[1].registered  # nothing kept
+    assert d.machine.missing_areas() == [1, 2] and not d.machine.config.areas[1].registered  # nothing kept
 
 
 def test_challenges_are_rate_limited_per_area():
@@ -482,13 +483,13 @@ def test_hello2_opens_a_session_only_with_a_fresh_cookie_for_its_own_address():
     hello2 = Hello2(c.nonce_a, c.nonce_c, c.cookie)
     assert m.on_handshake(0.1, 1, hello2, addr=("elsewhere", 9), size=97) == []  # cookie bound to the address
     assert m.on_handshake(0.1, 1, Hello2(c.nonce_a, c.nonce_c, bytes(16)), addr=("agent", 1), size=97) == []
-    assert m.counters["bad_cookie"] == 2 and not m.areas[1].registered
+    assert m.counters["bad_cookie"] == 2 and not m.config.areas[1].registered
     acts = m.on_handshake(0.2, 1, hello2, addr=("agent", 1), size=97)
     assert isinstance(acts[0], OpenSession) and sends(acts, ConfigChunk)
     # the agent repeats its Hello2: the same session, no second configuration (resends are rate-limited)
-    config_id = m.areas[1].config_id
+    config_id = m.config.areas[1].config_id
     assert m.on_handshake(0.25, 1, hello2, addr=("agent", 1), size=97) == []
-    assert m.areas[1].config_id == config_id
+    assert m.config.areas[1].config_id == config_id
     # a new session of the same area, then the old Hello2 again (a replay): refused
     c2 = _challenge(m, 1.0, nonce=b"n" * 16)[0].message
     assert isinstance(m.on_handshake(1.0, 1, Hello2(c2.nonce_a, c2.nonce_c, c2.cookie), addr=("agent", 1),
@@ -521,7 +522,7 @@ def test_iterations_wait_for_every_area_to_be_ready():
     assert m.missing_areas() == [1, 2] and m.phase == "registering"
     prompt = sends(m.on_timer(m.next_deadline()), ConfigChunk)  # all acked, not ready: one chunk as a prompt
     assert len(prompt) == len(INDEX)
-    acts = m.on_message(1.5, 1, ConfigAck(m.areas[1].config_id, tuple(range(count)), ready=True))
+    acts = m.on_message(1.5, 1, ConfigAck(m.config.areas[1].config_id, tuple(range(count)), ready=True))
     assert sends(acts, ClockProbe) and m.missing_areas() == [2]
     acts = m.on_timer(m.settings.register_timeout_s)
     assert m.outcome.status == "registration_timeout" and "area(s) 2" in m.outcome.message

@@ -100,7 +100,7 @@ def test_implausible_update_is_dropped_counted_and_treated_as_late():
     assert m.k == 1, "the window closed once both had answered: no wait for a dropped update"
     assert m.phase == "iterating", "no convergence in an iteration without area 1's update"
     np.testing.assert_array_equal(m.consensus.gammas[1], held)  # its previous gamma stood in
-    s1 = m.areas[1]
+    s1 = m.statistics().area(1)
     assert (s1.implausible, s1.on_time, s1.late) == (1, 0, 0)
     assert m.counters["implausible_update"] == 1
     _, ars = m.drain_records()
@@ -118,7 +118,7 @@ def test_an_area_that_stays_implausible_ends_the_run_naming_it():
         update(d, 2, at=t0 + 0.01)
         pv = np.array([1.0, 2.0]) if k == 1 else np.array([1e9, 0.0])  # k = 1 plausible: the count starts again
         acts = update(d, 1, at=t0 + 0.02, pv=pv)
-    assert d.machine.phase == "iterating" and d.machine.areas[1].implausible_run == 1
+    assert d.machine.phase == "iterating" and d.machine.window.areas[1].implausible_run == 1
     for _ in range(2):
         t0 = d.now
         update(d, 2, at=t0 + 0.01)
@@ -146,7 +146,7 @@ class _Audit:
         self.calls.append((dict(setpoints), dict(inputs)))
         m = self.machine
         audit = {a: AreaAudit(self.own_gamma.get(a, m.consensus.gammas[a]), self.own_objective.get(a, 0.1),
-                              self.own_pv.get(a, np.asarray(setpoints[a])), "Solved") for a in m.areas}
+                              self.own_pv.get(a, np.asarray(setpoints[a])), "Solved") for a in m.area_ids}
         return Recomputation({1: 0.06, 2: 0.05}, np.array([1.0, 0.5]), 0.97, 1.02, audit)
 
 
@@ -172,7 +172,7 @@ def test_final_audit_agreeing_gives_converged_and_the_recomputed_objective():
     assert r.agrees and r.objective == pytest.approx(0.11) and (r.v_min_pu, r.v_max_pu) == (0.97, 1.02)
     from extods.results.summary import build_summary
 
-    summary = build_summary(mode="sim", machine=m, total_time_s=0.0, t_cc_s=[], area_sizes={},
+    summary = build_summary(mode="sim", stats=m.statistics(), total_time_s=0.0, t_cc_s=[], area_sizes={},
                             centralized_objective=None)
     assert summary["objective"] == pytest.approx(0.11) and summary["objective_source"] == "recomputed"
     assert summary["agents_objective"] == pytest.approx(0.2)
@@ -231,7 +231,7 @@ def test_an_update_overtaken_and_counted_lost_gets_no_second_outcome():
     _, ars = m.drain_records()
     rows = [(a.k, a.outcome) for a in ars if a.area == 2]
     assert rows == [(0, "lost"), (1, "on_time")]  # exactly one row per (area, k)
-    s2 = m.areas[2]
+    s2 = m.statistics().area(2)
     assert (s2.lost, s2.late, s2.on_time) == (1, 0, 1)
     assert m.counters["arrived_after_lost"] == 1
     assert policy.lost == [(2, 0)] and (2, 0, False) not in policy.observed  # the policy is told once
@@ -314,7 +314,7 @@ def test_summary_reports_the_rebroadcast_setting_and_whether_it_applied():
                                   (make_policy("static", threshold_s=0.2), "always", True),
                                   (make_policy("wait-all"), "never", False)):
         d = start(policy, settings=CoordinatorSettings(rebroadcast=mode))
-        summary = build_summary(mode="sim", machine=d.machine, total_time_s=0.0, t_cc_s=[], area_sizes={},
+        summary = build_summary(mode="sim", stats=d.machine.statistics(), total_time_s=0.0, t_cc_s=[], area_sizes={},
                                 centralized_objective=None)
         assert (summary["rebroadcast"], summary["rebroadcasting"]) == (mode, applied)
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Mapping
 from typing import Any
 
 from extods.config import CaseConfig
@@ -105,13 +106,13 @@ class Progress:
         self.stream = stream or sys.stderr
         self.tty = hasattr(self.stream, "isatty") and self.stream.isatty()
 
-    def __call__(self, record: Any, machine: Any) -> None:
+    def __call__(self, record: Any, on_time: Mapping[int, int]) -> None:
         if self.quiet:
             return
         k = record.k
         if not self.tty and k % 25:
             return
-        lu = " ".join(f"{a}:{s.on_time}" for a, s in sorted(machine.areas.items()))
+        lu = " ".join(f"{a}:{n}" for a, n in sorted(on_time.items()))
         line = (f"{self.label} k={k:4d} thr={record.threshold_s:.3f}s primal={record.primal_residual:.2e} "
                 f"dual={record.dual_residual:.2e} LU[{lu}]")
         if self.tty:

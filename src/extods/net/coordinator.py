@@ -123,8 +123,8 @@ class LiveCoordinator:
         self.codec = Codec(sender_id=0, keys=dict(keys), handshake_rate_per_s=HANDSHAKE_RATE_PER_S)
         self.impairment = impairment
         self.rng = np.random.default_rng(seed)
-        self.links = {a: AreaLink(a, impairment.link(a, "downlink") if impairment else None) for a in machine.areas}
-        self.records = records or RecordSink(machine)  # drained after every batch of actions
+        self.links = {a: AreaLink(a, impairment.link(a, "downlink") if impairment else None) for a in machine.area_ids}
+        self.records = records or RecordSink(machine.recorder)  # drained after every batch of actions
         self.counters: collections.Counter[str] = collections.Counter()
         self.abort_reason: str | None = None
         self.interrupted_by: str | None = None  # the signal that ended the run ("SIGINT", ...)
@@ -372,7 +372,7 @@ async def run_coordinator(
         reason = f"cannot write iterations.csv / area_iterations.csv in {out_dir}: {os_reason(exc)}"
         asyncio.get_running_loop().call_soon(node.abort, reason)
 
-    sink = RecordSink(machine, writer=writer, progress=progress, on_write_error=write_error)
+    sink = RecordSink(machine.recorder, writer=writer, progress=progress, on_write_error=write_error)
     node = LiveCoordinator(machine, keys, impairment=impairment, seed=seed, records=sink)
     if on_node is not None:
         on_node(node)
@@ -397,8 +397,9 @@ async def run_coordinator(
     summary = live_summary(case, node, total_time_s=sink.total_time_s, t_cc_s=sink.t_cc_s,
                            wall_s=time.perf_counter() - wall_start, seed=seed, centralized=central)
     if out_dir is not None:
+        rows = setpoint_rows(case, machine.statistics())
         for name, write in (("summary.json", lambda p: write_json(p, summary)),
-                            ("setpoints.csv", lambda p: write_setpoints_csv(p, setpoint_rows(case, machine)))):
+                            ("setpoints.csv", lambda p: write_setpoints_csv(p, rows))):
             path = Path(out_dir) / name
             try:
                 write(path)
@@ -458,10 +459,10 @@ def live_summary(case: PreparedCase, node: LiveCoordinator, *, total_time_s: flo
 
     ``centralized``: the benchmark's objective (None: not at hand, e.g. an interrupted run).
     """
-    machine = node.machine
+    stats = node.machine.statistics()
     run_s = None
-    if machine.started_iterating_at is not None and node.stopped_at is not None:
-        run_s = node.stopped_at - machine.started_iterating_at
+    if stats.started_iterating_at is not None and node.stopped_at is not None:
+        run_s = node.stopped_at - stats.started_iterating_at
     extra: dict[str, Any] = {
         "case": case.config.name,
         "seed": seed,
@@ -483,22 +484,22 @@ def live_summary(case: PreparedCase, node: LiveCoordinator, *, total_time_s: flo
     }
     summary = build_summary(
         mode="live",
-        machine=machine,
+        stats=stats,
         total_time_s=total_time_s,
         t_cc_s=t_cc_s,
         area_sizes=area_sizes(case),
         centralized_objective=centralized,
-        setpoint_gaps=setpoint_gaps(case, machine),
-        iterations_start_s=None if machine.started_iterating_at is None
-        else machine.started_iterating_at - node.started_loop_s,
+        setpoint_gaps=setpoint_gaps(case, stats),
+        iterations_start_s=None if stats.started_iterating_at is None
+        else stats.started_iterating_at - node.started_loop_s,
         extra=extra,
     )
-    if node.interrupted_by is not None and machine.outcome is None:
+    if node.interrupted_by is not None and stats.outcome is None:
         done = len(t_cc_s)  # iterations completed (the one in progress is not counted)
         summary["status"] = "interrupted"
         summary["message"] = f"interrupted by {node.interrupted_by} after {done} iteration(s)"
         summary["iterations"] = done
-    elif node.abort_reason is not None and machine.outcome is None:
+    elif node.abort_reason is not None and stats.outcome is None:
         summary["status"] = "aborted"
         summary["message"] = node.abort_reason
     return summary

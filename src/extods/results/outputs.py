@@ -1,12 +1,12 @@
-"""Glue between a finished coordinator machine and the result files, shared by the simulator, the live
-commands and the bench."""
+"""Glue between a finished run's ``RunStatistics`` (``CoordinatorMachine.statistics()``) and the result
+files, shared by the simulator, the live commands and the bench."""
 
 from __future__ import annotations
 
 from collections.abc import Iterable, Mapping
 
 from extods.case import PreparedCase
-from extods.protocol.coordinator import CoordinatorMachine
+from extods.protocol.recorder import RunStatistics
 
 
 def area_sizes(case: PreparedCase) -> dict[int, tuple[int, int]]:
@@ -14,12 +14,12 @@ def area_sizes(case: PreparedCase) -> dict[int, tuple[int, int]]:
     return {a.area: (len(a.buses), len(a.pvs)) for a in case.partition.areas}
 
 
-def setpoint_rows(case: PreparedCase, machine: CoordinatorMachine) -> list[tuple[str, str, str, float, float]]:
+def setpoint_rows(case: PreparedCase, stats: RunStatistics) -> list[tuple[str, str, str, float, float]]:
     """The final setpoints of every area as setpoints.csv rows (pv, bus, phase, p_kw, q_kvar)."""
     bus_of = {pv.name: pv.bus for pv in case.feeder.pvs}
     rows = []
-    for a in sorted(machine.areas):
-        for pv, phase, p, q in machine.setpoints_of(a):
+    for s in sorted(stats.areas, key=lambda x: x.area):
+        for pv, phase, p, q in s.setpoints:
             rows.append((pv, bus_of.get(pv, ""), phase, p, q))
     return rows
 
@@ -30,7 +30,7 @@ def centralized_objective(case: PreparedCase) -> float | None:
     return central.objective if central.ok else None
 
 
-def setpoint_gaps(case: PreparedCase, machine: CoordinatorMachine) -> dict[str, float | None]:
+def setpoint_gaps(case: PreparedCase, stats: RunStatistics) -> dict[str, float | None]:
     """The distributed setpoints against the centralized OPF's: ``setpoint_gap_kw``, the largest |p - p*| or
     |q - q*| over PV phases (kW / kvar), and ``setpoint_gap_rating_rel``, the largest such gap divided by the
     phase's rating (a unit's kVA / its phases). None when the centralized OPF did not solve or an area's
@@ -41,9 +41,9 @@ def setpoint_gaps(case: PreparedCase, machine: CoordinatorMachine) -> dict[str, 
     ref = {(pv, ph): (p, q) for pv, _bus, ph, p, q in central.setpoints}
     rating = {pv.name: pv.kva_rating / len(pv.phases) for pv in case.feeder.pvs}
     gap_kw = gap_rel = 0.0
-    for a in machine.areas:
-        got = machine.setpoints_of(a)
-        if len(got) != len(machine.areas[a].pv_phases):
+    for s in stats.areas:
+        got = s.setpoints
+        if len(got) != s.pv_count:
             return {"setpoint_gap_kw": None, "setpoint_gap_rating_rel": None}  # an area never reported its PV
         for pv, ph, p, q in got:
             p0, q0 = ref[(pv, ph)]

@@ -1,4 +1,4 @@
-"""What a driver does with the records its coordinator machine emits, written once for both drivers.
+"""What a driver does with the records its coordinator's ``RunRecorder`` emits, written once for both drivers.
 
 The simulator drains after every event, the live runtime after every batch of actions; both hand
 each iteration's record to the progress callback, add up Tcc and T(k) for the summary, and append
@@ -7,26 +7,27 @@ the rows to the trace files.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 
-from extods.protocol.coordinator import CoordinatorMachine
 from extods.protocol.events import AreaIterationRecord, IterationRecord
+from extods.protocol.recorder import RunRecorder
 from extods.results.writer import TraceWriter
 
-ProgressFn = Callable[[IterationRecord, CoordinatorMachine], None]
+ProgressFn = Callable[[IterationRecord, Mapping[int, int]], None]  # the record, on-time updates per area so far
 
 
 class RecordSink:
-    """Drains a coordinator machine's records and dispatches them (progress, totals, trace files).
+    """Drains a coordinator's records (``CoordinatorMachine.recorder``) and dispatches them (progress,
+    totals, trace files).
 
     A trace write that fails with OSError is re-raised, unless ``on_write_error`` takes it (then the
     sink stops writing and keeps counting).
     """
 
-    def __init__(self, machine: CoordinatorMachine, *, writer: TraceWriter | None = None,
+    def __init__(self, recorder: RunRecorder, *, writer: TraceWriter | None = None,
                  progress: ProgressFn | None = None,
                  on_write_error: Callable[[OSError], None] | None = None) -> None:
-        self.machine = machine
+        self.recorder = recorder
         self.writer = writer
         self.progress = progress
         self.on_write_error = on_write_error
@@ -35,8 +36,8 @@ class RecordSink:
         self.write_failed = False
 
     def drain(self) -> None:
-        """Take what the machine recorded since the last drain."""
-        its, ars = self.machine.drain_records()
+        """Take what the recorder holds since the last drain."""
+        its, ars = self.recorder.drain()
         if its or ars:
             self.take(its, ars)
 
@@ -45,7 +46,7 @@ class RecordSink:
             self.t_cc_s.append(r.t_cc_s)
             self.total_time_s += r.t_k_s
             if self.progress is not None:
-                self.progress(r, self.machine)
+                self.progress(r, self.recorder.on_time_counts())
         if self.writer is None or self.write_failed:
             return
         try:

@@ -186,7 +186,7 @@ class Simulation:
         """Run to the end; write the result files when ``out_dir`` is given; return the summary."""
         wall_start = time.perf_counter()
         writer = TraceWriter(out_dir) if out_dir is not None else None
-        sink = RecordSink(self.coordinator, writer=writer, progress=progress)
+        sink = RecordSink(self.coordinator.recorder, writer=writer, progress=progress)
         try:
             self._run_actions(COORDINATOR, self.coordinator.start(self.now))
             for a, agent in self.agents.items():
@@ -225,7 +225,7 @@ class Simulation:
         return summary
 
     def setpoint_rows(self) -> list[tuple[str, str, str, float, float]]:
-        return setpoint_rows(self.case, self.coordinator)
+        return setpoint_rows(self.case, self.coordinator.statistics())
 
     def _summary(self, total_time: float, t_cc: list[float], wall_s: float) -> dict[str, Any]:
         case = self.case
@@ -238,15 +238,16 @@ class Simulation:
             for ident, ep in self.endpoints.items()
             if ep.sizes.count
         }
+        stats = self.coordinator.statistics()
         return build_summary(
             mode="sim",
-            machine=self.coordinator,
+            stats=stats,
             total_time_s=total_time,
             t_cc_s=t_cc,
             area_sizes=area_sizes(case),
             centralized_objective=centralized_objective(case),
-            setpoint_gaps=setpoint_gaps(case, self.coordinator),
-            iterations_start_s=self.coordinator.started_iterating_at,  # virtual time starts at 0
+            setpoint_gaps=setpoint_gaps(case, stats),
+            iterations_start_s=stats.started_iterating_at,  # virtual time starts at 0
             extra={
                 "case": case.config.name,
                 "seed": self.seed,
