@@ -114,7 +114,13 @@ class IterationWindow:
 
     # -- the solve ---------------------------------------------------------------------------------
     def start(self, now: float, *, k0: int = 0) -> list[Action]:
-        """Begin a solve with iteration ``k0`` from the consensus state as it stands (its tau, lambda)."""
+        """Begin a solve with iteration ``k0`` from the consensus state as it stands (its tau, lambda).
+
+        A later solve of the same session should pass ``k0 = self.k + 1``, so that iteration numbers
+        (and with them the (area, k) records and the policy's view) stay unique within the session.
+        """
+        if self.open:
+            raise RuntimeError(f"solve {self.solve} is still running")
         if self.solve >= 0:
             self.flush_lost()  # the previous solve's unanswered iterations get their outcome first
         self.solve += 1
