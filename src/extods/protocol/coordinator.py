@@ -109,7 +109,7 @@ class CoordinatorMachine:
             {a: tuple(pv_phases.get(a, ())) for a in self.area_ids},
             consensus=consensus, policy=policy, verifier=verifier, settings=self.settings,
             rebroadcasting=self.rebroadcasting, clock=self.clock, recorder=self.recorder, counters=self.counters,
-            wall=self._wall, perf_counter=perf_counter, on_end=self._finish,
+            wall=self._wall, perf_counter=perf_counter, on_end=self._solve_ended,
         )
         self.phase = "idle"
         self.outcome: RunOutcome | None = None
@@ -244,6 +244,14 @@ class CoordinatorMachine:
     # -- the end -------------------------------------------------------------------------------
     def setpoints_of(self, area: int) -> tuple[tuple[str, str, float, float], ...]:
         return self.window.areas[area].setpoints()
+
+    def _solve_ended(self, now: float, reason: str, message: str) -> list[Action]:
+        """The iteration window's solve ended (converged, max_iter, implausible, policy_error): finish the run.
+
+        The one place that decides what follows a solve (a session running one solve per period would
+        start the window again here instead).
+        """
+        return self._finish(now, reason, message)
 
     def _finish(self, now: float, reason: str, message: str = "") -> list[Action]:
         self.final_report = self._final_check()
