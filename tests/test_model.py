@@ -281,3 +281,38 @@ def test_a_missing_uncommitted_feeder_names_the_command_that_writes_it(tmp_path)
     cfg_path.write_text(text.replace('"../feeders/ieee9500.json"', '"nowhere/ieee9500.json"'), encoding="utf-8")
     with pytest.raises(ConfigError, match=r"no such file; .*`python scripts/import_feeders.py --only ieee9500`"):
         load_config(cfg_path).load_case_feeder()
+
+
+def test_a_solved_point_outside_the_pv_capability_is_not_sent_as_solved():
+    """A solver's "Solved" that leaves the PV capability (a diverging run's huge data) is re-solved carefully,
+    and reported as a failed solve when that too is off, so an honest agent is never flagged implausible."""
+    from extods.case import prepare_case
+    from extods.model.area import CAPABILITY_SLACK_REL
+
+    case = prepare_case(load_config(DEFAULT))
+    spec = case.specs[5]
+    problem = AreaProblem(case.feeder, buses=spec.buses, ghost_ties=spec.ghost_ties, root_tie=spec.root_tie,
+                          shared_keys=spec.shared_keys, rho=50.0)
+    assert problem.model.n_pv > 0, "the case's area 5 has PV units"
+    tau, lam = case.tau0[case.index[5]], np.zeros(len(spec.shared_keys))
+    reference = problem.solve(tau, lam)
+    assert reference.ok and problem.capability_excess(problem.last_x) <= CAPABILITY_SLACK_REL
+    bad_x = problem.last_x.copy()
+    qp = problem.base_qp
+    bad_x[qp.soc_q[0]] = 1.06 * qp.soc_s[0]  # 6 % over the first phase's rating
+    assert problem.capability_excess(bad_x) > 0.05
+
+    class OffCapability:  # stands in for a solver that says "Solved" at a point outside the capability
+        def update(self, **_: object) -> None:
+            pass
+
+        def solve(self) -> object:
+            return type("Sol", (), {"status": "Solved", "x": bad_x})()
+
+    problem._solver = OffCapability()
+    again = problem.solve(tau, lam)  # the careful solver (real Clarabel) gives the sound point
+    assert again.ok and problem.fallbacks == 1
+    np.testing.assert_allclose(again.gamma, reference.gamma, atol=5e-6)
+    problem._careful = OffCapability()
+    failed = problem.solve(tau, lam)
+    assert not failed.ok and failed.status == "Inaccurate"

@@ -29,6 +29,10 @@ from extods.model.qp import QPData, VoltageLimits, opf_qp, setpoints_of
 SharedKeyTuple = tuple[str, str, str, str]  # (quantity "w" | "P" | "Q", branch, bus, phase)
 
 _OK_STATUSES = ("Solved", "AlmostSolved")
+#: a "solved" point whose PV phases leave their capability by more than this fraction of the rating is not
+#: trusted: far above Clarabel's own error on a sound problem (about 1e-8), reached when a diverging run's
+#: tau and lambda grow huge (measured: 6 % over the rating at lambda ~1e3 on IEEE 123's locked-out area)
+CAPABILITY_SLACK_REL = 1e-3
 
 
 @dataclass(frozen=True)
@@ -200,6 +204,8 @@ class AreaProblem:
             self._solver.update(q=q)
             sol = self._solver.solve()
             status = str(sol.status)
+            if status in _OK_STATUSES and self.capability_excess(np.asarray(sol.x)) > CAPABILITY_SLACK_REL:
+                status = "Inaccurate"  # reported as solved, but outside the PV capability: not sent as is
             if status not in _OK_STATUSES:  # try once more, with iterative refinement
                 self.fallbacks += 1
                 if self._careful is None:
@@ -210,6 +216,8 @@ class AreaProblem:
                     self._careful.update(q=q)
                 sol = self._careful.solve()
                 status = str(sol.status)
+                if status in _OK_STATUSES and self.capability_excess(np.asarray(sol.x)) > CAPABILITY_SLACK_REL:
+                    status = "Inaccurate"
             x = np.asarray(sol.x)
         except Exception as exc:  # the solver's own failure must not escape into the protocol
             return LocalSolution(
@@ -220,6 +228,17 @@ class AreaProblem:
             return LocalSolution(np.full(self.n_shared, np.nan), float("nan"), status, elapsed)
         self.last_x = x
         return LocalSolution(x[self.shared_index].copy(), self.base_qp.objective(x), status, elapsed)
+
+    def capability_excess(self, x: np.ndarray) -> float:
+        """How far a point's PV phases leave their capability (0 <= p <= p_avail, |p + jq| <= s), as the
+        largest excess over a phase's rating; 0 inside (an agent checks its own answer before sending it,
+        so that a solver's inaccuracy is reported as a failed solve, not as an implausible update)."""
+        qp = self.base_qp
+        if not len(qp.soc_s):
+            return 0.0
+        p, q, s = x[qp.soc_p], x[qp.soc_q], qp.soc_s
+        excess = np.maximum.reduce([np.hypot(p, q) - s, -p, p - qp.ub[qp.soc_p]])
+        return float(np.max(np.maximum(excess, 0.0) / np.maximum(s, 1e-12)))
 
     def setpoints(self) -> list[tuple[str, str, str, float, float]]:
         """PV setpoints (pv, bus, phase, p_kw, q_kvar) of the last successful solve."""
