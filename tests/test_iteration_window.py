@@ -79,3 +79,72 @@ def test_a_solve_cannot_start_while_one_runs():
     w.start(0.0)
     with pytest.raises(RuntimeError, match="solve 0 is still running"):
         w.start(0.1)
+
+
+def _wait_all_window(n_areas: int) -> IterationWindow:
+    """A wait-all window with re-broadcasts over ``n_areas`` areas in a chain (neighbours share one entry)."""
+    index = {a: np.array([i for i in (a - 2, a - 1) if 0 <= i < n_areas - 1]) for a in range(1, n_areas + 1)}
+    areas = tuple(index)
+    settings = CoordinatorSettings(epsilon=1e-6, max_iter=100)
+    clock = ClockProbes(areas, settings, configured=lambda a: True, wall=lambda now: now)
+    return IterationWindow(
+        {a: () for a in areas}, consensus=ConsensusState.start(index, 50.0, np.ones(n_areas - 1)),
+        policy=make_policy("wait-all"), verifier=Verifier(), settings=settings, rebroadcasting=True,
+        clock=clock, recorder=RunRecorder(areas), counters=collections.Counter(), wall=lambda now: now,
+        perf_counter=(1e-4 * k for k in itertools.count()).__next__, on_end=lambda now, reason, message: [],
+    )
+
+
+def _deadline_work(n_areas: int, iterations: int = 3) -> int:
+    """Lines executed in next_deadline while every area answers, one after the other, with the driver asking
+    for the next deadline after each answer; every answer is checked against the brute-force minimum."""
+    import sys
+
+    w = _wait_all_window(n_areas)
+    lines = 0
+
+    def local(frame, event, arg):
+        nonlocal lines
+        if event == "line":
+            lines += 1
+        return local
+
+    def tracer(frame, event, arg):
+        code = frame.f_code
+        if code.co_name == "next_deadline" or (frame.f_back is not None
+                                               and frame.f_back.f_code.co_name == "next_deadline"):
+            return local
+        return None
+
+    b = broadcasts(w.start(0.0))
+    now = 0.0
+    for _ in range(iterations):
+        order = sorted(b)
+        for i, a in enumerate(order):
+            now += 1e-3
+            if i == 1:  # the waiting areas are overdue: their re-broadcasts fire, their times move on
+                first = min(w._rebroadcast_at[x] for x in w._waiting)
+                assert w.next_deadline() == first
+                due = sorted(x for x in w._waiting if w._rebroadcast_at[x] <= first)
+                assert [s.to for s in w.on_timer(first)] == due
+                assert w.next_deadline() > first
+                now = first
+            actions = answer(w, b[a], a, now)
+            if i < len(order) - 1:
+                expected = min([w._deadline, *(w._rebroadcast_at[x] for x in w._waiting if x in w._rebroadcast_at)])
+                sys.settrace(tracer)
+                try:
+                    got = w.next_deadline()
+                finally:
+                    sys.settrace(None)
+                assert got == expected
+        b = broadcasts(actions)
+    return lines
+
+
+def test_next_deadline_work_grows_linearly_with_the_areas():
+    """Work count, not time: over an iteration the driver asks for the next deadline after every update, so
+    a pass over the waiting areas per call made the iteration O(areas^2); the lazy heap keeps it O(areas)
+    (amortised, up to a log factor)."""
+    small, large = _deadline_work(10), _deadline_work(80)
+    assert large <= 1.5 * 8 * small, (small, large)

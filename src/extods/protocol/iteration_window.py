@@ -18,6 +18,7 @@ closed window one ``IterationRecord``; both go to the ``RunRecorder`` with the p
 from __future__ import annotations
 
 import collections
+import heapq
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
@@ -111,6 +112,10 @@ class IterationWindow:
         self._broadcasts: dict[int, Broadcast] = {}
         self._rebroadcast_at: dict[int, float] = {}
         self._rebroadcast_gap: dict[int, float] = {}
+        # (time, area) of every re-broadcast time set in the open iteration; entries of areas that have
+        # answered or whose time moved on are dropped lazily, so next_deadline costs O(log areas) amortised
+        # per call instead of a pass over the waiting areas after every update (O(areas^2) per iteration)
+        self._rebroadcast_heap: list[tuple[float, int]] = []
 
     # -- the solve ---------------------------------------------------------------------------------
     def start(self, now: float, *, k0: int = 0) -> list[Action]:
@@ -137,8 +142,11 @@ class IterationWindow:
         return self.k - self.k0 + 1
 
     def next_deadline(self) -> float:
-        pending = [self._rebroadcast_at[a] for a in self._waiting if a in self._rebroadcast_at]
-        return min([self._deadline, *pending])
+        """The window's end or the earliest re-broadcast time of an area still waited for."""
+        heap = self._rebroadcast_heap
+        while heap and (heap[0][1] not in self._waiting or self._rebroadcast_at.get(heap[0][1]) != heap[0][0]):
+            heapq.heappop(heap)
+        return min(self._deadline, heap[0][0]) if heap else self._deadline
 
     def on_timer(self, now: float) -> list[Action]:
         if now >= self._deadline:
@@ -163,7 +171,7 @@ class IterationWindow:
         self._fresh = set()
         t1 = self._wall(now)
         out: list[Action] = []
-        self._rebroadcast_at, self._rebroadcast_gap = {}, {}
+        self._rebroadcast_at, self._rebroadcast_gap, self._rebroadcast_heap = {}, {}, []
         for a, w in self.areas.items():
             tau, lam = self.consensus.local_view(a)
             rho = self.consensus.broadcast_rho(a)  # per-entry rho when the method sets it, else not sent
@@ -175,6 +183,7 @@ class IterationWindow:
             if self.rebroadcasting and timeout < self._threshold:
                 self._rebroadcast_at[a] = now + timeout
                 self._rebroadcast_gap[a] = timeout
+                heapq.heappush(self._rebroadcast_heap, (now + timeout, a))
         return out
 
     def _rebroadcast_timeout(self, area: int) -> float:
@@ -195,6 +204,7 @@ class IterationWindow:
             self.areas[a].rebroadcast_iterations.add(self.k)
             self._rebroadcast_gap[a] *= 2.0
             self._rebroadcast_at[a] = now + self._rebroadcast_gap[a]
+            heapq.heappush(self._rebroadcast_heap, (self._rebroadcast_at[a], a))
             out.append(Send(a, self._broadcasts[a], iteration=self.k))
         return out
 
