@@ -2,6 +2,7 @@
 
 Usage: python scripts/bench_scale.py [--cases ieee123-5,smartds-4,ieee9500-10,...] [--live] [--live-cases ...]
                                      [--json FILE] [--out DIR]
+       python scripts/bench_scale.py --consensus-steps ieee9500-50   (the consensus step alone)
 
 Cases are FEEDER-AREAS with FEEDER one of ieee123 (configs/ieee123_5area.toml), smartds
 (configs/smartds_4area.toml) or ieee9500 (configs/ieee9500_20area.toml; feeders/ieee9500.json from
@@ -220,6 +221,26 @@ def run_live_case(feeder: str, areas: int, out: Path, impairment: str | None = N
     }
 
 
+def consensus_steps(feeder: str, areas: int, steps: int = 200) -> dict[str, float]:
+    """The consensus step alone: median and mean of ``steps`` calls of ``ConsensusState.step`` on the case's
+    consensus problem (the config's ADMM method), every area's gamma its tau share plus noise of 1e-4."""
+    import numpy as np
+
+    from extods.case import prepare_case
+    from extods.config import load_config
+
+    state = prepare_case(load_config(CONFIGS[feeder]), areas=areas).start_consensus()
+    rng = np.random.default_rng(0)
+    times = []
+    for _ in range(steps):
+        for a, idx in state.index.items():
+            state.accept(a, state.tau[idx] + 1e-4 * rng.standard_normal(len(idx)))
+        t0 = time.perf_counter()
+        state.step(fresh=True)
+        times.append(time.perf_counter() - t0)
+    return {"median_s": statistics.median(times), "mean_s": statistics.fmean(times), "steps": steps}
+
+
 def _fmt_row(r: dict[str, Any]) -> str:
     it = f"{r['iterations']}{'' if r['converged'] else '*'}"
     gap = 100 * r["objective_gap_rel"] if r["objective_gap_rel"] is not None else float("nan")
@@ -251,9 +272,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--live-cases", help="cases to run live with --live (default: every case)")
     p.add_argument("--json", default="bench_scale.json", help="JSON output file (default: %(default)s)")
     p.add_argument("--out", help="folder for the runs' result folders (default: a temporary folder)")
+    p.add_argument("--consensus-steps", metavar="FEEDER-AREAS",
+                   help="only time the consensus step (200 steps of ConsensusState.step) of one case and exit")
     p.add_argument("--one", nargs=3, metavar=("FEEDER", "AREAS", "OUT"), help=argparse.SUPPRESS)
     args = p.parse_args(argv)
 
+    if args.consensus_steps:
+        feeder, areas = parse_case(args.consensus_steps)
+        res = consensus_steps(feeder, areas)
+        print(f"{feeder} in {areas} areas: consensus step median {1000 * res['median_s']:.3f} ms, "
+              f"mean {1000 * res['mean_s']:.3f} ms over {res['steps']} steps; load average {os.getloadavg()}")
+        return 0
     if args.one:  # the child process of one simulated case
         feeder, areas, out = args.one
         row = run_sim_case(feeder, int(areas), Path(out))
