@@ -270,7 +270,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--cases", default=DEFAULT_CASES, help="FEEDER-AREAS,... (default: %(default)s)")
     p.add_argument("--live", action="store_true", help="also run each of --live-cases live (extods run on loopback)")
     p.add_argument("--live-cases", help="cases to run live with --live (default: every case)")
-    p.add_argument("--json", default="bench_scale.json", help="JSON output file (default: %(default)s)")
+    p.add_argument("--json", help="JSON output file (default: bench_scale.json in the results folder)")
     p.add_argument("--out", help="folder for the runs' result folders (default: a temporary folder)")
     p.add_argument("--consensus-steps", metavar="FEEDER-AREAS",
                    help="only time the consensus step (200 steps of ConsensusState.step) of one case and exit")
@@ -292,6 +292,7 @@ def main(argv: list[str] | None = None) -> int:
     cases = [parse_case(c) for c in args.cases.split(",") if c]
     live_cases = {parse_case(c) for c in args.live_cases.split(",")} if args.live_cases else set(cases)
     base = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="extods-scale-"))
+    base.mkdir(parents=True, exist_ok=True)
     rows: list[dict[str, Any]] = []
     load = {"start": os.getloadavg()}
     for feeder, areas in cases:
@@ -314,9 +315,11 @@ def main(argv: list[str] | None = None) -> int:
         print(_fmt_row(r))
     print(f"\nload average (1, 5, 15 min) at the start {load['start']}, at the end {load['end']}; "
           f"{os.cpu_count()} CPUs; results in {base}")
-    Path(args.json).write_text(json.dumps({"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+    json_path = Path(args.json) if args.json else base / "bench_scale.json"
+    json_path.write_text(json.dumps({"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
                                            "cpus": os.cpu_count(), "load": load, "rows": rows}, indent=1) + "\n",
                                encoding="utf-8")
+    print(f"JSON -> {json_path}")
     return 0
 
 
