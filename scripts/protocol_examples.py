@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from extods.operation.measure import encode_measurement
 from extods.protocol.period_data import PeriodData, encode_period
 from extods.wire import (
     Broadcast,
@@ -25,6 +26,8 @@ from extods.wire import (
     FinalSetpoints,
     Hello2,
     LocalUpdate,
+    Measurement,
+    MeasureRequest,
     PeriodAck,
     PeriodChunk,
     SetpointsAck,
@@ -60,6 +63,9 @@ EXAMPLES: list[tuple[str, int, Any, int]] = [  # name, sender, message, seq (ses
         5, 1765650000.0, 900.0, b_index=[3, 4], b_value=[0.0125, -0.5], ub_index=[40], ub_value=[0.0031],
         lb_index=[], lb_value=[]))), 30),
     ("period-ack", AGENT, PeriodAck(period=5, received=(0,), ready=True), 30),
+    ("measure-request", 0, MeasureRequest(period=6, t_start=1765650900.0, period_s=900.0), 31),
+    ("measurement", AGENT, Measurement(period=6, data=encode_measurement(load_kw={"l7": [12.5, 12.5]},
+                                                                         pv_kw_available={"pv3": 40.25})), 31),
 ]
 
 

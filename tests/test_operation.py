@@ -221,3 +221,33 @@ def test_live_operate_with_agent_processes_matches_the_simulator(tmp_path):
     sessions = [line for a in (1, 2, 3, 4) for line in (live / "logs" / f"agent-{a}.log").read_text().splitlines()
                 if "registered with" in line]
     assert len(sessions) == 4  # one session per agent for the whole day
+
+
+def test_the_agents_measurement_hook_replaces_the_profile_where_agent_ranks_first(tmp_path):
+    """Every simulated agent's default hook reads a local CSV (class columns: all its loads, all its PV units);
+    with "agent" first in the precedence those values are the period's inputs."""
+    from extods.operation.loop import run_sim_day
+    from extods.policy import make_policy
+    from extods.results.operation import read_periods_csv
+
+    (tmp_path / "meters.csv").write_text("period,loads,pvs\n0,0.5,0.25\n1,0.6,0.5\n", encoding="utf-8")
+    text = SMARTDS.read_text(encoding="utf-8").replace('feeder = "../feeders/smartds.json"',
+                                                       f'feeder = "{ROOT / "feeders" / "smartds.json"}"')
+    text += '\n[operation]\nagent_profile = "meters.csv"\n[operation.profiles]\nprecedence = ["agent", "loadshapes"]\n'
+    (tmp_path / "case.toml").write_text(text, encoding="utf-8")
+    cfg = load_config(tmp_path / "case.toml")
+    case = prepare_case(cfg)
+    day = _day(case, periods=2)
+    assert day.settings.measure and day.settings.agent_profile is not None
+    seen = []
+    summary = run_sim_day(case, make_policy("wait-all"), day, out_dir=tmp_path / "out", plots=False,
+                          on_period=lambda row: seen.append(dict(day.inputs.sources)))
+    assert summary["converged_periods"] == 2
+    assert all(set(s.values()) == {"agent"} for s in seen)  # every load and PV unit measured
+    base = {x.name: x for x in case.feeder.loads}
+    name = next(iter(base))
+    assert day.inputs.load_kw[name] == pytest.approx([v * 0.6 for v in base[name].kw])
+    pv = case.feeder.pvs[0]
+    assert day.inputs.pv_kw_available[pv.name] == pytest.approx(0.5 * pv.kw_available)
+    rows = read_periods_csv(tmp_path / "out" / "periods.csv")
+    assert [r["measured_areas"] for r in rows] == ["4", "4"]

@@ -17,6 +17,7 @@ import asyncio
 import contextlib
 import logging
 import math
+import os
 import signal
 import sys
 from collections.abc import Sequence
@@ -55,6 +56,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--key-dir", help="folder of area-N.key files (instead of --key-file; needed for --areas)")
     p.add_argument("--impairment", help="impairment TOML: this area's uplink, compute time and clock offset apply")
     p.add_argument("--setpoints-out", metavar="CSV", help="write the final setpoints to this CSV file")
+    p.add_argument("--profile", metavar="CSV",
+                   help="continuous operation: the local profile file the measurement hook reads (docs/operation.md)")
     p.add_argument("--stay", action="store_true", help="after a run, wait for the next one instead of exiting")
     p.add_argument("--seed", type=int, help="seed of the impairment's random draws (default: random)")
     p.add_argument("--hello-interval", type=float, default=1.0, metavar="S",
@@ -123,9 +126,17 @@ def _agent_from_args(args: argparse.Namespace):  # -> LiveAgent
             log_fn(line)
 
     hook = CsvSetpointHook(args.setpoints_out, log_fn=registered_or_log)
+    measure = None
+    if args.profile:
+        from extods.operation.measure import CsvMeasurement
+
+        if not os.path.isfile(args.profile):
+            raise AgentUsageError(f"--profile {args.profile}: no such file")
+        measure = CsvMeasurement(args.profile)
     return LiveAgent(args.area, key, coordinator, impairment=impairment, seed=args.seed, hook=hook, stay=args.stay,
                      hello_interval_s=args.hello_interval, silence_s=args.silence,
-                     no_answer_log_s=args.no_answer_log, log_fn=registered_or_log, schedule_origin_wall_s=origin)
+                     no_answer_log_s=args.no_answer_log, log_fn=registered_or_log, schedule_origin_wall_s=origin,
+                     measure=measure)
 
 
 # exit status after a signal: SIGTERM is the service manager's normal stop (0); Ctrl-C and SIGHUP as a shell's

@@ -29,6 +29,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -39,7 +40,17 @@ from extods.net.loop import note_receive_error
 from extods.net.shim import Address, ImpairedSender
 from extods.net.timer import DeadlineTimer
 from extods.protocol.agent import COORDINATOR, AgentMachine
-from extods.protocol.events import Action, ApplySetpoints, BuildArea, OpenSession, Send, StartSolve, Stop, UpdateArea
+from extods.protocol.events import (
+    Action,
+    ApplySetpoints,
+    BuildArea,
+    Measure,
+    OpenSession,
+    Send,
+    StartSolve,
+    Stop,
+    UpdateArea,
+)
 from extods.wire.body import MAX_DROP_REASONS
 from extods.wire.codec import Codec
 from extods.wire.messages import Hello, SetpointsAck
@@ -183,8 +194,10 @@ class LiveAgent:
         no_answer_log_s: float = NO_ANSWER_LOG_S,
         log_fn: LogFn = _print,
         schedule_origin_wall_s: float | None = None,
+        measure: Callable[[Any, int, float, float], bytes] | None = None,
     ) -> None:
         self.area = area
+        self.measure = measure  # the measurement hook of continuous operation (None: nothing measured)
         # the wall time (this host's real clock) the impairment schedules count from: the coordinator's
         # start, so that uplink and downlink schedules share one origin (None: this agent's own start)
         self.schedule_origin_wall_s = schedule_origin_wall_s
@@ -351,6 +364,8 @@ class LiveAgent:
                 self._start_build(action)
             elif isinstance(action, UpdateArea):
                 self._start_update(action)
+            elif isinstance(action, Measure):
+                self._start_measure(action)
             elif isinstance(action, ApplySetpoints):
                 self._apply(action)
             elif isinstance(action, Stop):
@@ -461,6 +476,34 @@ class LiveAgent:
         if error is not None:
             self.log(f"area {self.area}: cannot apply the data of period {action.period}: {error}")
         self._call(lambda m, now: m.area_updated(now, action.period, ok=error is None, error=error or ""))
+
+    def _start_measure(self, action: Measure) -> None:
+        """The measurement hook in the worker thread (reading a meter may take a while); no hook: nothing."""
+        assert self._loop is not None and self._pool is not None
+        token = self._build_token
+        config = self.worker.config
+        if self.measure is None or config is None:
+            self._call(lambda m, now: m.measured(now, action.period, b""))
+            return
+
+        def work() -> bytes:
+            assert self.measure is not None
+            return self.measure(config.feeder, action.period, action.t_start, action.period_s)
+
+        fut = self._loop.run_in_executor(self._pool, work)
+        fut.add_done_callback(lambda f: self._measured(token, action, f))
+
+    def _measured(self, token: int, action: Measure, fut: asyncio.Future[bytes]) -> None:
+        if token != self._build_token or self._done.is_set() or fut.cancelled():
+            return
+        try:
+            data = fut.result()
+        except Exception as exc:  # a failing meter: nothing measured, the coordinator's profile stands
+            self.counters["measure_error"] += 1
+            self.log(f"area {self.area}: measurement hook failed for period {action.period}: "
+                     f"{type(exc).__name__}: {exc}")
+            data = b""
+        self._call(lambda m, now: m.measured(now, action.period, data))
 
     def _start_solve(self, action: StartSolve) -> None:
         assert self._loop is not None and self._pool is not None

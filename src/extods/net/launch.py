@@ -35,6 +35,7 @@ def agent_command(
     no_answer_log_s: float | None = None,
     impairment_origin_wall_s: float | None = None,
     exit_with_parent: bool = True,
+    profile: str | os.PathLike[str] | None = None,
     python: str = sys.executable,
 ) -> list[str]:
     """The command line of one local ``extods-agent`` (``coordinator`` is ``HOST:PORT``).
@@ -48,6 +49,8 @@ def agent_command(
         cmd += ["--impairment", str(impairment)]
     if setpoints_out is not None:
         cmd += ["--setpoints-out", str(setpoints_out)]
+    if profile is not None:
+        cmd += ["--profile", str(profile)]
     if stay:
         cmd.append("--stay")
     if seed is not None:

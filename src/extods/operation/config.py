@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import re
 from datetime import datetime
+from pathlib import Path
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
@@ -48,6 +49,10 @@ class OperationSection(BaseModel):
     ready_timeout_s: float = Field(10.0, gt=0, description="how long a period waits for areas to apply its data")
     realtime: bool = Field(
         False, description="live: start each period at its wall-clock slot (default: back to back, a replay)")
+    measure_timeout_s: float = Field(
+        2.0, gt=0, description="how long a period waits for the agents' measurements ('agent' in precedence)")
+    agent_profile: Path | None = Field(
+        None, description="sim: the local profile file every simulated agent's measurement hook reads")
     profiles: ProfileConfig = Field(default_factory=ProfileConfig)
 
     @field_validator("period")

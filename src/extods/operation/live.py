@@ -80,7 +80,14 @@ async def operate_coordinator(case: Any, policy: Any, day: OperationDay, keys: M
         slot0 = time.time()
         p = 0
         while not node.done and (periods is None or p < periods):
-            payloads = await loop.run_in_executor(pool, day.prepare, p)
+            measured = None
+            if day.settings.measure:
+                t0, length = day.period_start(p)
+                node.act(machine.request_measurements(loop.time(), p, t0, length,
+                                                      timeout_s=day.settings.measure_timeout_s))
+                await _until(lambda: machine.waiting_for_period or node.done)
+                measured = machine.measurements.get(p)
+            payloads = await loop.run_in_executor(pool, functools.partial(day.prepare, p, measured=measured))
             if realtime:
                 wait = slot0 + p * day.settings.period_s - time.time()
                 if wait > 0:
@@ -162,7 +169,10 @@ def operate_local(case: Any, policy: Any, settings: Any, *, out: Path, impairmen
     def on_listening(node: Any) -> None:
         host, port = node.address
         for a in areas:
-            cmd = agent_command(a, f"{host}:{port}", key_path(key_dir, a), impairment=impairment_path,
+            profile = settings.agent_profile
+            if profile is not None and not profile.is_absolute():
+                profile = case.config.base_dir / profile
+            cmd = agent_command(a, f"{host}:{port}", key_path(key_dir, a), impairment=impairment_path, profile=profile,
                                 setpoints_out=out / "agents" / f"area-{a}-setpoints.csv", seed=seed * 1000 + a,
                                 impairment_origin_wall_s=node.schedule_origin_wall_s if impairment_path else None)
             try:

@@ -52,6 +52,9 @@ class DaySettings:
     ready_timeout_s: float = 10.0
     baselines: bool = True  # also solve no control and Volt-VAR in OpenDSS for every period
     reference: bool = True  # solve each period's centralized OPF (the benchmark of periods.csv)
+    measure: bool = False  # ask the agents' measurement hooks every period ("agent" in the precedence)
+    measure_timeout_s: float = 2.0
+    agent_profile: Path | None = None  # sim: the file every simulated agent's default hook reads
 
     @classmethod
     def from_section(cls, section: OperationSection, *, periods: int | None = None, period_s: float | None = None,
@@ -60,7 +63,9 @@ class DaySettings:
         return cls(periods=section.periods if periods is None else int(periods), period_s=p_s,
                    start=section.start if start is None else start, deadline_s=section.deadline_for(p_s),
                    fallback=section.fallback, warm_start=section.warm_start and not cold,
-                   ac_correction=section.ac_correction, ready_timeout_s=section.ready_timeout_s, baselines=baselines)
+                   ac_correction=section.ac_correction, ready_timeout_s=section.ready_timeout_s, baselines=baselines,
+                   measure="agent" in section.profiles.precedence, measure_timeout_s=section.measure_timeout_s,
+                   agent_profile=section.agent_profile)
 
 
 def unix_s(t: datetime) -> float:
@@ -151,6 +156,7 @@ class PeriodRow:
     linear_v_min_pu: float = NAN
     linear_v_max_pu: float = NAN
     data_changes: int = 0
+    measured_areas: int = 0
     strategies: dict[str, StrategyResult] = field(default_factory=dict)  # baselines: no-control, volt-var
 
 
@@ -190,15 +196,26 @@ class OperationDay:
         self.data: dict[int, PeriodData] = {}
         self.rows: list[PeriodRow] = []
         self.corrections: list[float] = []  # max |w_offset| per period (AC correction)
+        self.measured_areas = 0  # areas whose measurements the current period used
+        self.bad_measurements = 0  # measurements that did not decode, over the day
 
+    def period_start(self, period: int) -> tuple[float, float]:
+        """(Unix start, length) of ``period`` (what a MeasureRequest carries)."""
+        return unix_s(self.source.t_start(period)), self.settings.period_s
     # -- before a period ---------------------------------------------------------------------------
-    def prepare(self, period: int, *, measured: Mapping[str, Any] | None = None) -> dict[int, bytes]:
-        """The period's inputs, feeder and every area's PeriodData payload; the verifier's and audit's period."""
+    def prepare(self, period: int, *, measured: Mapping[int, bytes] | None = None) -> dict[int, bytes]:
+        """The period's inputs (with the agents' measurements, ``measured``: each area's encoded answer), feeder
+        and every area's PeriodData payload; the verifier's and audit's period."""
         inputs = self.source.inputs(period)
+        self.measured_areas = 0
         if measured:
+            from extods.operation.measure import merged_measurements
             from extods.operation.profiles import merge_agent_values
 
-            inputs = merge_agent_values(inputs, self.case.config.operation.profiles, **measured)
+            values, bad = merged_measurements(measured)
+            self.bad_measurements += len(bad)
+            self.measured_areas = sum(1 for a, d in measured.items() if d and a not in bad)
+            inputs = merge_agent_values(inputs, self.case.config.operation.profiles, **values)
         feeder_p = apply_inputs(self.case.feeder, inputs)
         t0 = unix_s(inputs.t_start)
         data = self.builder.period_data(period, t0, inputs.period_s, feeder_p, w_offset=self.w_offset)
@@ -265,7 +282,8 @@ class OperationDay:
             reactive_kvarh=applied.reactive_kvarh,
             linear_v_min_pu=NAN if linear is None else linear.v_min_pu,
             linear_v_max_pu=NAN if linear is None else linear.v_max_pu,
-            data_changes=sum(d.changes for d in self.data.values()), strategies=strategies,
+            data_changes=sum(d.changes for d in self.data.values()), measured_areas=self.measured_areas,
+            strategies=strategies,
         )
         del t_cc_s
         self.rows.append(row)
@@ -304,6 +322,12 @@ def run_sim_day(case: PreparedCase, policy: Any, day: OperationDay, *, impairmen
     clock = time.perf_counter if tcc_s is None else _fixed_step_clock(tcc_s)
     machine = make_operation_machine(case, policy, day, perf_counter=clock)
     sim.coordinator = machine
+    if day.settings.agent_profile is not None:
+        from extods.operation.measure import CsvMeasurement
+
+        profile = day.settings.agent_profile
+        path = profile if profile.is_absolute() else case.config.base_dir / profile
+        sim.measure_hooks = {a: CsvMeasurement(path) for a in case.payloads}
     traces = TraceWriter(out_dir) if out_dir is not None else None
     periods = PeriodsWriter(Path(out_dir) / "periods.csv") if out_dir is not None else None
     sink = RecordSink(machine, writer=traces)
@@ -314,7 +338,14 @@ def run_sim_day(case: PreparedCase, policy: Any, day: OperationDay, *, impairmen
             status = machine.outcome.status if machine.outcome else "registration_failed"
         else:
             for p in range(day.settings.periods):
-                payloads = day.prepare(p)
+                measured = None
+                if day.settings.measure:
+                    t0, length = day.period_start(p)
+                    sim.act(COORDINATOR, machine.request_measurements(sim.now, p, t0, length,
+                                                                      timeout_s=day.settings.measure_timeout_s))
+                    sim.run_until(lambda: machine.waiting_for_period, sink)
+                    measured = machine.measurements.get(p)
+                payloads = day.prepare(p, measured=measured)
                 before = sink.total_time_s
                 sim.act(COORDINATOR, machine.begin_period(sim.now, p, payloads, deadline_s=day.settings.deadline_s,
                                                           warm=day.settings.warm_start))

@@ -31,6 +31,7 @@ from extods.protocol.events import (
     Action,
     ApplySetpoints,
     BuildArea,
+    Measure,
     OpenSession,
     Send,
     StartSolve,
@@ -49,6 +50,8 @@ from extods.wire.messages import (
     FinalSetpoints,
     Hello2,
     LocalUpdate,
+    Measurement,
+    MeasureRequest,
     Message,
     PeriodAck,
     PeriodChunk,
@@ -110,6 +113,8 @@ class AgentMachine:
         self._period_waiting: bytes | None = None  # a complete period's data, waiting for the running solve
         self.period: int | None = None  # the operating period whose data is applied
         self.last_period_error = ""
+        self._measuring: int | None = None  # the period the measurement hook is working on
+        self._measurement: Measurement | None = None  # the last answer (a repeated request gets it again)
 
     # -- helpers ---------------------------------------------------------------------------------
     def _wall(self, now: float) -> float:
@@ -175,6 +180,8 @@ class AgentMachine:
             return self._on_chunk(now, message)
         if isinstance(message, PeriodChunk):
             return self._on_period_chunk(now, message)
+        if isinstance(message, MeasureRequest):
+            return self._on_measure_request(message)
         if isinstance(message, ClockProbe):
             t = self._wall(now)
             return [Send(COORDINATOR, ClockReply(t1=message.t1, t2=t, t3=t))]
@@ -297,6 +304,25 @@ class AgentMachine:
         self.state = "updating"
         self._pending = None  # broadcasts of the previous period are not worth solving now
         return [UpdateArea(int(self._period_assembler.config_id or 0), payload)]
+
+    def _on_measure_request(self, msg: MeasureRequest) -> list[Action]:
+        if self.state not in ("ready", "busy", "updating"):
+            self.counters["measure_before_ready"] += 1
+            return []
+        if self._measurement is not None and self._measurement.period == msg.period:
+            return [Send(COORDINATOR, self._measurement)]  # our answer was lost: the same again
+        if self._measuring == msg.period:
+            return []  # the hook is still at work
+        self._measuring = msg.period
+        return [Measure(msg.period, msg.t_start, msg.period_s)]
+
+    def measured(self, now: float, period: int, data: bytes) -> list[Action]:
+        """The measurement hook's answer for ``period`` (encoded; empty: nothing measured)."""
+        if self._measuring != period or self.state == "done":
+            return []
+        self._measuring = None
+        self._measurement = Measurement(period, bytes(data))
+        return [Send(COORDINATOR, self._measurement)]
 
     def area_updated(self, now: float, period: int, *, ok: bool, error: str = "") -> list[Action]:
         """The driver applied (or failed to apply) the data of ``period``; ready again."""

@@ -73,6 +73,16 @@ class UpdateArea:
 
 
 @dataclass(frozen=True)
+class Measure:
+    """Agent: the coordinator asks for the area's measurements of ``period`` (the agent-side measurement hook);
+    call ``measured`` with the hook's encoded answer (empty bytes: nothing measured)."""
+
+    period: int
+    t_start: float
+    period_s: float
+
+
+@dataclass(frozen=True)
 class ApplySetpoints:
     """Agent: the run's (or the period's) PV setpoints (pv, phase, p_kw, q_kvar) for this area. In operation, not
     ``converged`` with rows: the fallback "hold" (the last converged setpoints); not converged and no rows: the
@@ -89,7 +99,7 @@ class Stop:
     reason: str
 
 
-Action = Send | Reply | OpenSession | StartSolve | BuildArea | UpdateArea | ApplySetpoints | Stop
+Action = Send | Reply | OpenSession | StartSolve | BuildArea | UpdateArea | Measure | ApplySetpoints | Stop
 
 
 @dataclass(frozen=True)

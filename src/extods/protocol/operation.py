@@ -37,7 +37,17 @@ from extods.admm.consensus import ConsensusState
 from extods.protocol.coordinator import AreaSession, CoordinatorMachine, RunOutcome
 from extods.protocol.events import Action, Send
 from extods.wire.chunks import split_payload
-from extods.wire.messages import ClockProbe, ConfigAck, LocalUpdate, Message, PeriodAck, PeriodChunk, SetpointsAck
+from extods.wire.messages import (
+    ClockProbe,
+    ConfigAck,
+    LocalUpdate,
+    Measurement,
+    MeasureRequest,
+    Message,
+    PeriodAck,
+    PeriodChunk,
+    SetpointsAck,
+)
 
 FALLBACKS = ("hold", "volt-var")
 
@@ -98,6 +108,10 @@ class OperationCoordinator(CoordinatorMachine):
         self._closing = False
         self._next_keepalive = np.inf
         self.ready_for_periods_at: float | None = None
+        self.measurements: dict[int, dict[int, bytes]] = {}  # period -> area -> the hook's encoded answer
+        self._measure: MeasureRequest | None = None
+        self._measure_deadline = np.inf
+        self._measure_next = np.inf
 
     # -- the driver's side ---------------------------------------------------------------------
     @property
@@ -143,6 +157,39 @@ class OperationCoordinator(CoordinatorMachine):
             if s.configured:
                 out += self._send_period_chunks(now, a)
         return out + self._maybe_iterate(now)
+
+    def request_measurements(self, now: float, period: int, t_start: float, period_s: float, *,
+                             timeout_s: float) -> list[Action]:
+        """Ask every configured agent for its measurements of ``period`` (the agent-side measurement hook);
+        the machine is back ``between`` once all answered or after ``timeout_s``: ``measurements[period]``."""
+        if self.phase != "between":
+            raise RuntimeError(f"request_measurements in phase {self.phase!r}")
+        self.phase = "measuring"
+        self._measure = MeasureRequest(period=period, t_start=float(t_start), period_s=float(period_s))
+        self._measure_deadline = now + float(timeout_s)
+        self.measurements[period] = {}
+        return self._ask_measurements(now)
+
+    def _ask_measurements(self, now: float) -> list[Action]:
+        assert self._measure is not None
+        self._measure_next = now + self.settings.chunk_retransmit_s
+        got = self.measurements[self._measure.period]
+        return [Send(a, self._measure) for a, s in self.areas.items() if s.configured and a not in got]
+
+    def _on_measurement(self, now: float, area: int, msg: Measurement) -> list[Action]:
+        if self.phase != "measuring" or self._measure is None or msg.period != self._measure.period:
+            self.counters["stale_measurement"] += 1
+            return []
+        got = self.measurements[msg.period]
+        got[area] = msg.data
+        if all(a in got for a, s in self.areas.items() if s.configured):
+            self._end_measuring(now)
+        return []
+
+    def _end_measuring(self, now: float) -> None:
+        self.phase = "between"
+        self._measure = None
+        self._next_keepalive = now + self.keepalive_s
 
     def close(self, now: float, reason: str = "done") -> list[Action]:
         """End the session: Shutdown to every agent (between periods, or cutting the current one short)."""
@@ -291,6 +338,8 @@ class OperationCoordinator(CoordinatorMachine):
     def on_message(self, now: float, sender: int, message: Message) -> list[Action]:
         if isinstance(message, PeriodAck) and sender in self.areas:
             return self._on_period_ack(now, sender, message)
+        if isinstance(message, Measurement) and sender in self.areas:
+            return self._on_measurement(now, sender, message)
         if isinstance(message, SetpointsAck) and sender in self.areas and self.phase == "finishing" \
                 and not self._closing:
             self.areas[sender].final_acked = True
@@ -302,6 +351,8 @@ class OperationCoordinator(CoordinatorMachine):
     def next_deadline(self) -> float | None:
         if self.phase == "between":
             return min([self._next_keepalive, *self._reconfigure_times()])
+        if self.phase == "measuring":
+            return min(self._measure_deadline, self._measure_next)
         base = super().next_deadline()
         if self.phase == "period_data":
             times = [self._ready_deadline, self._period_deadline]
@@ -337,6 +388,13 @@ class OperationCoordinator(CoordinatorMachine):
         return out
 
     def on_timer(self, now: float) -> list[Action]:
+        if self.phase == "measuring":
+            if now >= self._measure_deadline:
+                self.counters["measurements_missing"] += sum(
+                    1 for a in self.areas if a not in self.measurements.get(self._measure.period, {}))  # type: ignore[union-attr]
+                self._end_measuring(now)
+                return []
+            return self._ask_measurements(now) if now >= self._measure_next else []
         if self.phase == "between":
             out = self._retransmit(now)
             if now < self._next_keepalive:

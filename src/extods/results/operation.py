@@ -19,7 +19,7 @@ PERIOD_COLUMNS = ("period", "t_start", "converged", "iterations", "total_time_s"
                   "centralized_objective", "ac_v_min_pu", "ac_v_max_pu", "ac_nodes_outside", "curtailed_kwh",
                   "fallback_used")
 EXTRA_COLUMNS = ("status", "k_first", "ready_s", "missing_areas", "ac_objective", "reactive_kvarh",
-                 "linear_v_min_pu", "linear_v_max_pu", "data_changes",
+                 "linear_v_min_pu", "linear_v_max_pu", "data_changes", "measured_areas",
                  "nocontrol_v_min_pu", "nocontrol_v_max_pu", "nocontrol_nodes_outside", "nocontrol_objective",
                  "voltvar_v_min_pu", "voltvar_v_max_pu", "voltvar_nodes_outside", "voltvar_objective")
 STRATEGIES = ("no-control", "volt-var", "dopf")
@@ -35,7 +35,7 @@ def _fmt(value: Any) -> str:
 
 def row_values(row: Any) -> list[str]:
     """A PeriodRow as the cells of periods.csv."""
-    values = [getattr(row, c) for c in PERIOD_COLUMNS] + [getattr(row, c) for c in EXTRA_COLUMNS[:9]]
+    values = [getattr(row, c) for c in PERIOD_COLUMNS] + [getattr(row, c) for c in EXTRA_COLUMNS[:10]]
     for name in ("no-control", "volt-var"):
         s = row.strategies.get(name)
         values += [math.nan] * 4 if s is None or not s.ok else [s.v_min_pu, s.v_max_pu, s.nodes_outside, s.objective]

@@ -32,6 +32,7 @@ from extods.protocol.events import (
     Action,
     ApplySetpoints,
     BuildArea,
+    Measure,
     OpenSession,
     Reply,
     Send,
@@ -105,6 +106,8 @@ class Simulation:
         self._seq = itertools.count()
         self.dropped_by_network = 0
         self.applied: dict[int, ApplySetpoints] = {}
+        # the agents' measurement hooks (continuous operation): (area feeder, period, t_start, period_s) -> bytes
+        self.measure_hooks: dict[int, Callable[[Any, int, float, float], bytes]] = {}
 
     # -- event plumbing --------------------------------------------------------------------------
     def _push(self, at: float, kind: str, data: Any) -> None:
@@ -143,6 +146,10 @@ class Simulation:
                 error = self.workers[ident].update(action.payload)
                 self._run_actions(ident, self.agents[ident].area_updated(self.now, action.period, ok=error is None,
                                                                          error=error or ""))
+            elif isinstance(action, Measure):
+                hook, config = self.measure_hooks.get(ident), self.workers[ident].config
+                data = hook(config.feeder, action.period, action.t_start, action.period_s) if hook and config else b""
+                self._run_actions(ident, self.agents[ident].measured(self.now, action.period, data))
             elif isinstance(action, ApplySetpoints):
                 self.applied[ident] = action
             elif isinstance(action, Stop):

@@ -26,6 +26,8 @@ from extods.wire.messages import (
     Hello,
     Hello2,
     LocalUpdate,
+    Measurement,
+    MeasureRequest,
     Message,
     PeriodAck,
     PeriodChunk,
@@ -57,6 +59,8 @@ class MsgType(IntEnum):
     HELLO2 = 12
     PERIOD_CHUNK = 13
     PERIOD_ACK = 14
+    MEASURE_REQUEST = 15
+    MEASUREMENT = 16
 
 
 MESSAGE_CLASSES: dict[MsgType, type] = {
@@ -74,14 +78,16 @@ MESSAGE_CLASSES: dict[MsgType, type] = {
     MsgType.HELLO2: Hello2,
     MsgType.PERIOD_CHUNK: PeriodChunk,
     MsgType.PERIOD_ACK: PeriodAck,
+    MsgType.MEASURE_REQUEST: MeasureRequest,
+    MsgType.MEASUREMENT: Measurement,
 }
 MSG_TYPE_OF: dict[type, MsgType] = {cls: t for t, cls in MESSAGE_CLASSES.items()}
 
 # Who may send what: coordinator -> agent, agent -> coordinator (Shutdown goes both ways).
 DOWNLINK: frozenset[type] = frozenset({Challenge, ConfigChunk, ClockProbe, Broadcast, FinalSetpoints, Shutdown,
-                                      PeriodChunk})
+                                      PeriodChunk, MeasureRequest})
 UPLINK: frozenset[type] = frozenset({Hello, Hello2, ConfigAck, ClockReply, LocalUpdate, SetpointsAck, Shutdown,
-                                    PeriodAck})
+                                    PeriodAck, Measurement})
 
 # The handshake: session_id 0, tagged with the link key, no replay window (docs/protocol.md section 7).
 HANDSHAKE: frozenset[type] = frozenset({Hello, Challenge, Hello2})
@@ -180,6 +186,12 @@ def encode_body(msg: Message) -> list[Any]:
                 [_enc_uint(i, U32, "PeriodAck.received[]") for i in msg.received],
                 bool(msg.ready),
             ]
+        case MeasureRequest():
+            return [_enc_uint(msg.period, U32, "MeasureRequest.period"),
+                    _enc_float(msg.t_start, "MeasureRequest.t_start"),
+                    _enc_float(msg.period_s, "MeasureRequest.period_s")]
+        case Measurement():
+            return [_enc_uint(msg.period, U32, "Measurement.period"), _enc_bytes(msg.data, "Measurement.data")]
         case ClockProbe():
             return [_enc_float(msg.t1, "ClockProbe.t1")]
         case ClockReply():
@@ -319,6 +331,12 @@ def decode_body(msg_type: MsgType, obj: Any, *, iteration: int) -> Message:
             if type(received) is not list or type(ready) is not bool:
                 raise MalformedBody("PeriodAck must be [uint, array, bool]")
             return PeriodAck(period=_uint(period, U32), received=tuple(_uint(i, U32) for i in received), ready=ready)
+        case MsgType.MEASURE_REQUEST:
+            period, t_start, period_s = _fields(obj, 3)
+            return MeasureRequest(period=_uint(period, U32), t_start=_float(t_start), period_s=_float(period_s))
+        case MsgType.MEASUREMENT:
+            period, data = _fields(obj, 2)
+            return Measurement(period=_uint(period, U32), data=_bin(data))
         case MsgType.CLOCK_PROBE:
             (t1,) = _fields(obj, 1)
             return ClockProbe(t1=_float(t1))

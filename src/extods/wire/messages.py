@@ -127,6 +127,25 @@ class PeriodAck:
 
 
 @dataclass(frozen=True)
+class MeasureRequest:
+    """Coordinator -> agent: measure the area's loads and PV availability for operating period ``period``
+    (starting ``t_start`` Unix seconds, ``period_s`` long): the agent-side measurement hook."""
+
+    period: int
+    t_start: float
+    period_s: float
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """Agent -> coordinator: what the measurement hook gave for ``period``: a msgpack map ``data`` with
+    ``load_kw`` / ``load_kvar`` (per load name, per leg) and ``pv_kw_available`` (per PV unit); empty: none."""
+
+    period: int
+    data: bytes
+
+
+@dataclass(frozen=True)
 class ClockProbe:
     """Coordinator -> agent: clock probe sent at coordinator time ``t1``."""
 
@@ -234,5 +253,7 @@ Message = (
     | Shutdown
     | PeriodChunk
     | PeriodAck
+    | MeasureRequest
+    | Measurement
 )
 """Any message of the protocol."""
