@@ -143,14 +143,14 @@ def test_a_missed_deadline_applies_the_fallback_never_unconverged_values(smartds
     assert not second.converged and second.status == "deadline" and second.fallback_used == "hold"
     assert 1 <= second.iterations <= 6
     assert second.setpoints == converged_rows  # the last converged setpoints ...
-    unconverged = {a: CoordinatorMachine.setpoints_of(machine, a) for a in machine.areas}
-    assert any(unconverged[a] != converged_rows[a] for a in machine.areas)  # ... not the iterate of the period
-    for a in machine.areas:
+    unconverged = {a: CoordinatorMachine.setpoints_of(machine, a) for a in machine.area_ids}
+    assert any(unconverged[a] != converged_rows[a] for a in machine.area_ids)  # ... not the iterate of the period
+    for a in machine.area_ids:
         assert sim.applied[a].converged is False and sim.applied[a].setpoints == converged_rows[a]
     machine.fallback = "volt-var"
     third = _period(sim, machine, day, 2, deadline_s=2.0)
     assert third.fallback_used == "volt-var" and all(rows == () for rows in third.setpoints.values())
-    assert all(sim.applied[a].setpoints == () and not sim.applied[a].converged for a in machine.areas)
+    assert all(sim.applied[a].setpoints == () and not sim.applied[a].converged for a in machine.area_ids)
     assert machine.counters["period_deadline"] == 2
 
 

@@ -62,7 +62,7 @@ async def operate_coordinator(case: Any, policy: Any, day: OperationDay, keys: M
         rows = PeriodsWriter(out / "periods.csv")
     except OSError as exc:
         raise LiveRunError(f"cannot write the result files in {out}: {os_reason(exc)}") from None
-    sink = RecordSink(machine, writer=traces)
+    sink = RecordSink(machine.recorder, writer=traces)
     node = LiveCoordinator(machine, keys, impairment=impairment, seed=seed, records=sink)
     if on_node is not None:
         on_node(node)
