@@ -251,3 +251,23 @@ def test_the_agents_measurement_hook_replaces_the_profile_where_agent_ranks_firs
     assert day.inputs.pv_kw_available[pv.name] == pytest.approx(0.5 * pv.kw_available)
     rows = read_periods_csv(tmp_path / "out" / "periods.csv")
     assert [r["measured_areas"] for r in rows] == ["4", "4"]
+
+
+def test_a_late_period_hands_the_inverters_back_to_volt_var_and_the_ac_check_solves_that(tmp_path):
+    from extods.cli.main import main
+    from extods.results.operation import read_periods_csv
+
+    slow = tmp_path / "slow.toml"
+    slow.write_text('[defaults]\ndownlink = { dist = "constant", value_s = 0.2 }\n'
+                    'uplink = { dist = "constant", value_s = 0.2 }\n', encoding="utf-8")
+    out = tmp_path / "day"
+    assert main(["operate", "--config", str(SMARTDS), "--periods", "2", "--impairment", str(slow), "--deadline-s",
+                 "1.0", "--fallback", "volt-var", "--out", str(out), "--quiet", "--no-plots"]) == 0
+    rows = read_periods_csv(out / "periods.csv")
+    assert [r["fallback_used"] for r in rows] == ["volt-var", "volt-var"]
+    for r in rows:
+        assert r["converged"] == "0" and r["status"] == "deadline" and r["objective"] == ""
+        assert float(r["ac_v_max_pu"]) == pytest.approx(float(r["voltvar_v_max_pu"]))  # the curve, in OpenDSS
+        assert int(r["ac_nodes_outside"]) == int(r["voltvar_nodes_outside"])
+    summary = json.loads((out / "operation_summary.json").read_text())
+    assert summary["fallback_periods"] == {"hold": 0, "volt-var": 2} and summary["converged_periods"] == 0
