@@ -18,7 +18,7 @@ from pathlib import Path
 from extods.case import prepare_case
 from extods.config import load_config
 from extods.operation.loop import DaySettings, OperationDay, run_sim_day
-from extods.policy import make_policy, parse_policy_spec
+from extods.policy import make_policy
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -30,7 +30,7 @@ def day(cfg_path: Path, periods: int, out: Path, *, cold: bool) -> tuple[float, 
     if cold:
         settings = DaySettings(**{**settings.__dict__, "baselines": False, "reference": False})
     d = OperationDay(case, settings, ac=not cold)
-    policy = make_policy(*parse_policy_spec(cfg.policy.name))
+    policy = make_policy(cfg.policy.name, **cfg.policy.params())
     start = time.perf_counter()
     summary = run_sim_day(case, policy, d, out_dir=out, plots=False, seed=cfg.seed)
     return time.perf_counter() - start, summary, d

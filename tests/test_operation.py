@@ -271,3 +271,29 @@ def test_a_late_period_hands_the_inverters_back_to_volt_var_and_the_ac_check_sol
         assert int(r["ac_nodes_outside"]) == int(r["voltvar_nodes_outside"])
     summary = json.loads((out / "operation_summary.json").read_text())
     assert summary["fallback_periods"] == {"hold": 0, "volt-var": 2} and summary["converged_periods"] == 0
+
+
+def test_ac_correction_in_the_loop_pulls_the_dispatch_back_into_the_band_on_ieee34(tmp_path):
+    """IEEE 34's LinDist3Flow error is large (its lowest voltage 0.95 in the model is 0.933 in OpenDSS): with
+    the correction the next periods' linear model is re-anchored at the AC voltages and the dispatch moves up."""
+    from extods.cli.main import main
+    from extods.results.operation import read_periods_csv
+
+    cfg = ROOT / "configs" / "ieee34_3area.toml"
+    runs = {}
+    for flag in ("--ac-correction", "--no-ac-correction"):
+        out = tmp_path / flag
+        assert main(["operate", "--config", str(cfg), "--periods", "3", flag, "--out", str(out), "--quiet",
+                     "--no-plots"]) == 0
+        runs[flag] = read_periods_csv(out / "periods.csv")
+    plain, corrected = runs["--no-ac-correction"], runs["--ac-correction"]
+
+    def gap(r):  # the linear model's error at its own lowest voltage
+        return abs(float(r["linear_v_min_pu"]) - float(r["ac_v_min_pu"]))
+
+    assert gap(plain[0]) > 0.01 and gap(plain[2]) > 0.01  # uncorrected, it stays off
+    assert gap(corrected[2]) < 0.2 * gap(corrected[0])
+    assert float(corrected[2]["ac_v_min_pu"]) > float(plain[2]["ac_v_min_pu"]) + 0.01
+    assert int(corrected[2]["ac_nodes_outside"]) < int(plain[2]["ac_nodes_outside"])
+    summary = json.loads((tmp_path / "--ac-correction" / "operation_summary.json").read_text())
+    assert summary["ac_correction"] is True and summary["ac_correction_max_offset"]["first"] > 0.01
