@@ -237,17 +237,19 @@ class OperationDay:
                 for pv, ph, p, q in outcome.setpoints[a]]
 
     def _strategy(self, rows, strategy: str) -> tuple[StrategyResult, Any]:
+        """One OpenDSS solve of the period with the PV units run by ``strategy``, and its metrics
+        (``extods.operation.metrics.period_metrics``: the same definitions for the DOPF and the baselines)."""
         if self.checker is None or self.inputs is None:
             return StrategyResult(), None
-        hours = self.settings.period_s / 3600.0
+        from extods.operation.metrics import period_metrics
+
         try:
             ac = self.checker.solve(self.inputs, setpoints=rows, strategy=strategy)
         except Exception:  # an AC solve that fails is reported as such, the day goes on
             return StrategyResult(), None
-        v = np.array(list(ac.v_pu.values()), dtype=float)
-        reactive = float(sum(abs(q) for q in ac.pv_kvar.values())) * hours
-        return StrategyResult(ac.v_min_pu, ac.v_max_pu, int(ac.nodes_outside), float(np.sum((v - 1.0) ** 2)),
-                              float(ac.curtailed_kw) * hours, reactive, True), ac
+        m = period_metrics(ac, period=self.inputs.period, period_s=self.settings.period_s)
+        return StrategyResult(m.v_min_pu, m.v_max_pu, m.nodes_outside, m.objective, m.curtailed_kwh,
+                              m.reactive_kvarh, True), ac
 
     def finish(self, outcome: PeriodOutcome, *, total_time_s: float, t_cc_s: float = 0.0) -> PeriodRow:
         """Check the applied setpoints in OpenDSS, solve the period's centralized OPF and baselines; one row."""

@@ -71,19 +71,19 @@ def _finite(values: Iterable[float]) -> list[float]:
 
 
 def strategy_metrics(rows: Sequence[Any], name: str) -> dict[str, Any]:
-    """The day's metrics of one strategy (issue item 5): node-periods outside the band, the AC objective
-    sum (|V| - 1)^2 over the day, curtailed PV energy, reactive energy; the extreme voltages."""
-    results = [r.strategies.get(name) for r in rows]
-    ok = [s for s in results if s is not None and s.ok]
-    return {
-        "periods": len(ok),
-        "node_periods_outside": int(sum(s.nodes_outside for s in ok)),
-        "objective": float(sum(s.objective for s in ok)) if ok else None,
-        "curtailed_kwh": float(sum(s.curtailed_kwh for s in ok)) if ok else None,
-        "reactive_kvarh": float(sum(s.reactive_kvarh for s in ok)) if ok else None,
-        "v_min_pu": min((s.v_min_pu for s in ok), default=None),
-        "v_max_pu": max((s.v_max_pu for s in ok), default=None),
-    }
+    """The day's metrics of one strategy (issue item 5, ``extods.operation.metrics.day_metrics``): node-periods
+    outside the band, the AC objective sum (|V| - 1)^2 over the day, curtailed PV energy, reactive energy; the
+    extreme voltages. Periods whose AC solve failed are not counted."""
+    from extods.operation.metrics import PeriodMetrics, day_metrics
+
+    periods = [PeriodMetrics(period=int(r.period), v_min_pu=s.v_min_pu, v_max_pu=s.v_max_pu,
+                             nodes_outside=s.nodes_outside, objective=s.objective, curtailed_kwh=s.curtailed_kwh,
+                             reactive_kvarh=s.reactive_kvarh)
+               for r in rows if (s := r.strategies.get(name)) is not None and s.ok]
+    out = day_metrics(name, periods).as_dict()
+    if not periods:
+        out.update({k: None for k in ("objective", "curtailed_kwh", "reactive_kvarh", "v_min_pu", "v_max_pu")})
+    return out
 
 
 def warm_start_stats(iterations: Sequence[int], cold: Sequence[int] | None = None) -> dict[str, Any]:
