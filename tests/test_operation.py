@@ -297,3 +297,53 @@ def test_ac_correction_in_the_loop_pulls_the_dispatch_back_into_the_band_on_ieee
     assert int(corrected[2]["ac_nodes_outside"]) < int(plain[2]["ac_nodes_outside"])
     summary = json.loads((tmp_path / "--ac-correction" / "operation_summary.json").read_text())
     assert summary["ac_correction"] is True and summary["ac_correction_max_offset"]["first"] > 0.01
+
+
+def test_serve_runs_periods_with_external_agents_until_sigterm(tmp_path):
+    """``extods-coordinator --serve --replay`` with agent processes started apart; SIGTERM ends the day in order:
+    the agents are told, periods.csv holds every finished period, operation_summary.json says interrupted."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from extods.net.launch import agent_command, spawn
+    from extods.results.operation import read_periods_csv
+
+    keys, out = tmp_path / "keys", tmp_path / "out"
+    res = subprocess.run([sys.executable, "-c", "import sys; from extods.cli.main import main; sys.exit(main())",
+                          "keys", "--config", str(SMARTDS), "--out", str(keys)], capture_output=True, text=True,
+                         timeout=120, check=False)
+    assert res.returncode == 0, res.stderr
+    coord = spawn([sys.executable, "-m", "extods.cli.coordinator", "--config", str(SMARTDS), "--serve", "--replay",
+                   "--key-dir", str(keys), "--out", str(out), "--port", "0", "--host", "127.0.0.1", "--quiet"],
+                  name="coordinator", log_path=tmp_path / "coordinator.log")
+    children = [coord]
+    try:
+        deadline = time.monotonic() + 120
+        port = None
+        while port is None and time.monotonic() < deadline:
+            for line in coord.log_text().splitlines():
+                if "listening on udp " in line:
+                    port = int(line.split("listening on udp ", 1)[1].split(";")[0].rsplit(":", 1)[1])
+            assert coord.poll() is None, coord.log_text()
+            time.sleep(0.05)
+        assert port is not None
+        for a in (1, 2, 3, 4):
+            cmd = agent_command(a, f"127.0.0.1:{port}", keys / f"area-{a}.key", seed=a, hello_interval_s=0.3)
+            children.append(spawn(cmd, name=f"agent-{a}", log_path=tmp_path / f"agent-{a}.log"))
+        while time.monotonic() < deadline and len(read_periods_csv(out / "periods.csv")
+                                                   if (out / "periods.csv").is_file() else []) < 3:
+            assert coord.poll() is None, coord.log_text()
+            time.sleep(0.1)
+        coord.signal_group(signal.SIGTERM)
+        assert coord.wait(60) == 143, coord.log_text()
+        for agent in children[1:]:  # told by the coordinator: they leave by themselves
+            assert agent.wait(30) == 0, agent.log_text()
+    finally:
+        for child in children:
+            child.stop(grace_s=2.0)
+    rows = read_periods_csv(out / "periods.csv")
+    summary = json.loads((out / "operation_summary.json").read_text())
+    assert len(rows) >= 3 and summary["status"] == "interrupted" and summary["periods_run"] == len(rows)
+    assert all(r["converged"] == "1" for r in rows) and "SIGTERM" in summary["message"]
