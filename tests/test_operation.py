@@ -347,3 +347,39 @@ def test_serve_runs_periods_with_external_agents_until_sigterm(tmp_path):
     summary = json.loads((out / "operation_summary.json").read_text())
     assert len(rows) >= 3 and summary["status"] == "interrupted" and summary["periods_run"] == len(rows)
     assert all(r["converged"] == "1" for r in rows) and "SIGTERM" in summary["message"]
+
+
+def test_a_missing_agent_is_reported_the_period_falls_back_and_it_rejoins_the_next(smartds_case):
+    """Area 2's agent is silent during period 1 (its datagrams are dropped): the period waits for it as the policy
+    says (wait-all: until the deadline), holds the last setpoints and names it; in period 2 it is back."""
+    day = _day(smartds_case, ready_timeout_s=0.5)
+    sim, machine = _sim_with(smartds_case, day)
+    assert _period(sim, machine, day, 0, deadline_s=60.0).converged
+    sim.endpoints[2].stopped = True  # the agent hears nothing and says nothing
+    missed = _period(sim, machine, day, 1, deadline_s=5.0)
+    assert not missed.converged and missed.status == "deadline" and missed.missing == (2,)
+    assert missed.fallback_used == "hold" and missed.setpoints == machine.outcomes[0].setpoints
+    assert machine.counters["period_missing_areas"] == 1
+    sim.endpoints[2].stopped = False
+    back = _period(sim, machine, day, 2, deadline_s=60.0)
+    assert back.converged and back.missing == () and back.fallback_used == ""
+    assert sim.agents[2].period == 2 and sim.agents[2].sessions == 1  # the same session, the new period's data
+
+
+def test_a_restarted_agent_registers_again_mid_day_and_gets_the_current_periods_data(smartds_case):
+    from extods.area_worker import AreaWorker
+    from extods.protocol.agent import AgentMachine
+
+    day = _day(smartds_case)
+    sim, machine = _sim_with(smartds_case, day)
+    first = _period(sim, machine, day, 0, deadline_s=60.0)
+    assert first.converged
+    # area 3's agent process restarts: a fresh machine (new nonce), no problem built, no session
+    sim.endpoints[3].codec.close_session(0)
+    sim.agents[3] = AgentMachine(3, nonce=bytes(range(16)))
+    sim.workers[3] = AreaWorker()
+    sim.act(3, sim.agents[3].start(sim.now))
+    second = _period(sim, machine, day, 1, deadline_s=60.0)
+    assert second.converged and machine.counters["reregistered"] == 1
+    assert sim.agents[3].period == 1 and sim.workers[3].problem.data_updates == 1
+    assert second.missing == ()  # configured again and given period 1's data before the period iterated
