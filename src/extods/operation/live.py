@@ -102,8 +102,9 @@ async def operate_coordinator(case: Any, policy: Any, day: OperationDay, keys: M
             await _until(lambda: machine.waiting_for_period or node.done)
             if node.done:
                 break
-            finish = functools.partial(day.finish, machine.outcomes[-1], total_time_s=sink.total_time_s - before)
-            row = await loop.run_in_executor(pool, finish)
+            # on the loop's own thread: OpenDSS (the AC check) is used only from the thread that made its engine
+            # (in a worker thread a full test run crashed it); the agents are idle between periods meanwhile
+            row = day.finish(machine.outcomes[-1], total_time_s=sink.total_time_s - before)
             rows.write(row)
             if on_period is not None:
                 on_period(row)

@@ -11,7 +11,6 @@ centralized OPF of the period, the two baselines (no control, Volt-VAR) and writ
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
@@ -251,7 +250,7 @@ class OperationDay:
         return StrategyResult(m.v_min_pu, m.v_max_pu, m.nodes_outside, m.objective, m.curtailed_kwh,
                               m.reactive_kvarh, True), ac
 
-    def finish(self, outcome: PeriodOutcome, *, total_time_s: float, t_cc_s: float = 0.0) -> PeriodRow:
+    def finish(self, outcome: PeriodOutcome, *, total_time_s: float) -> PeriodRow:
         """Check the applied setpoints in OpenDSS, solve the period's centralized OPF and baselines; one row."""
         assert self.inputs is not None
         rows = self.setpoint_rows(outcome)
@@ -287,7 +286,6 @@ class OperationDay:
             data_changes=sum(d.changes for d in self.data.values()), measured_areas=self.measured_areas,
             strategies=strategies,
         )
-        del t_cc_s
         self.rows.append(row)
         return row
 
@@ -408,8 +406,3 @@ def write_operation_files(out_dir: Path, summary: Mapping[str, Any], *, plots: b
     except ImportError:  # a build without the figures
         return []
     return plot_operation(out_dir)
-
-
-def median_after_first(values: list[float]) -> float:
-    rest = [v for v in values[1:] if math.isfinite(v)]
-    return float(np.median(rest)) if rest else NAN
