@@ -30,7 +30,9 @@ from extods.wire import (
     Hello,
     Hello2,
     LocalUpdate,
+    MeasureRequest,
     PayloadError,
+    PeriodChunk,
     Received,
     SetpointsAck,
     Shutdown,
@@ -98,7 +100,7 @@ def assert_valid(got: Received) -> None:
     for name, value in vars(msg).items():
         if isinstance(value, np.ndarray):
             assert value.dtype == np.float64 and value.ndim == 1, name
-        elif name in ("t1", "t2", "t3", "t_lo_s", "objective"):
+        elif name in ("t1", "t2", "t3", "t_lo_s", "objective", "t_start", "period_s"):
             assert type(value) is float, name
         elif name in ("status", "reason", "agent_version"):
             assert type(value) is str, name
@@ -117,7 +119,7 @@ def assert_valid(got: Received) -> None:
             assert type(value) is int and 0 <= value < U64, name
     if isinstance(msg, Broadcast | LocalUpdate):
         assert msg.iteration == got.iteration
-    if isinstance(msg, ConfigChunk):
+    if isinstance(msg, ConfigChunk | PeriodChunk):
         assert msg.index < msg.count
     if isinstance(msg, Hello):
         assert msg.area == got.sender_id
@@ -151,6 +153,8 @@ VALID = [
     ConfigChunk(config_id=5, index=1, count=3, data=bytes(range(200))),
     FinalSetpoints(converged=True, setpoints=(("pv1", "a", 1.0, 2.0),)),
     Shutdown(reason="done"),
+    PeriodChunk(period=4, index=0, count=2, data=bytes(range(120))),
+    MeasureRequest(period=4, t_start=1.7e9, period_s=900.0),
 ]
 VALID_DATAGRAMS = [coordinator().encode(m, to=1) for m in VALID]
 
@@ -227,6 +231,10 @@ FIELDS = {
     MsgType.FINAL_SETPOINTS: [st.booleans(), setpoint_rows],
     MsgType.SETPOINTS_ACK: [u32],
     MsgType.SHUTDOWN: [text],
+    MsgType.PERIOD_CHUNK: [u32, st.integers(0, 5), st.integers(0, 5), st.binary(max_size=12)],
+    MsgType.PERIOD_ACK: [u32, st.lists(st.integers(0, 2**32), max_size=5), st.booleans()],
+    MsgType.MEASURE_REQUEST: [u32, finite_or_not, finite_or_not],
+    MsgType.MEASUREMENT: [u32, st.binary(max_size=12)],
 }
 field_values = st.one_of(
     any_int, finite_or_not, st.booleans(), text, f8_bin, st.binary(max_size=12), setpoint_rows, objects
