@@ -383,3 +383,69 @@ def test_a_restarted_agent_registers_again_mid_day_and_gets_the_current_periods_
     assert second.converged and machine.counters["reregistered"] == 1
     assert sim.agents[3].period == 1 and sim.workers[3].problem.data_updates == 1
     assert second.missing == ()  # configured again and given period 1's data before the period iterated
+
+
+# ---------------------------------------------------------------------------------- the agent machine
+
+
+def test_agent_machine_collects_period_chunks_defers_them_past_a_running_solve_and_acks_ready():
+    from extods.protocol.events import Measure, Send, StartSolve, UpdateArea
+    from extods.wire.messages import Broadcast, LocalUpdate, Measurement, MeasureRequest
+    from test_protocol import configured_agent
+
+    agent = configured_agent()
+    acts = agent.on_message(1.0, Broadcast(iteration=0, tau=np.zeros(2), lam=np.zeros(2), t1=0.0))
+    assert any(isinstance(a, StartSolve) for a in acts)  # busy with iteration 0
+    first = agent.on_message(1.1, PeriodChunk(period=1, index=1, count=2, data=b"bb"))
+    assert [a.message for a in first] == [PeriodAck(1, (1,), ready=False)]
+    done = agent.on_message(1.2, PeriodChunk(period=1, index=0, count=2, data=b"aa"))
+    assert [a.message for a in done if isinstance(a, Send)] == [PeriodAck(1, (0, 1), ready=False)]
+    assert not any(isinstance(a, UpdateArea) for a in done)  # a solve runs: the data waits for it
+    acts = agent.solve_finished(1.3, gamma=np.zeros(2), objective=0.0, status="Solved", t_lo_s=0.1)
+    assert isinstance(acts[0].message, LocalUpdate)
+    update = [a for a in acts if isinstance(a, UpdateArea)]
+    assert update == [UpdateArea(1, b"aabb")] and agent.state == "updating"
+    # a broadcast of the new period while the data is applied waits for it
+    assert agent.on_message(1.35, Broadcast(iteration=1, tau=np.ones(2), lam=np.zeros(2), t1=0.0)) == []
+    acts = agent.area_updated(1.4, 1, ok=True)
+    assert acts[0].message == PeriodAck(1, (0, 1), ready=True) and agent.period == 1
+    assert [a.iteration for a in acts if isinstance(a, StartSolve)] == [1]
+    # a repeated chunk (a lost ack) is answered ready; an older period's chunk is dropped
+    agent.solve_finished(1.5, gamma=np.ones(2), objective=0.0, status="Solved", t_lo_s=0.1)
+    assert agent.on_message(1.6, PeriodChunk(period=1, index=0, count=2, data=b"aa"))[0].message.ready
+    assert agent.on_message(1.7, PeriodChunk(period=0, index=0, count=1, data=b"zz")) == []
+    assert agent.counters["stale_period"] == 1
+    # bad data: the agent stays ready with its old data and acks without ready
+    agent.on_message(1.8, PeriodChunk(period=2, index=0, count=1, data=b"??"))
+    acts = agent.area_updated(1.9, 2, ok=False, error="ValueError: bad")
+    assert acts[0].message == PeriodAck(2, (0,), ready=False) and agent.period == 1
+    assert agent.counters["period_failed"] == 1
+    # measurements: the hook once per period, a repeated request answered from the first answer
+    acts = agent.on_message(2.0, MeasureRequest(period=3, t_start=1.7e9, period_s=900.0))
+    assert acts == [Measure(3, 1.7e9, 900.0)]
+    assert agent.on_message(2.1, MeasureRequest(period=3, t_start=1.7e9, period_s=900.0)) == []  # still measuring
+    assert agent.measured(2.2, 3, b"\x80")[0].message == Measurement(3, b"\x80")
+    assert agent.on_message(2.3, MeasureRequest(period=3, t_start=1.7e9, period_s=900.0))[0].message == \
+        Measurement(3, b"\x80")
+
+
+def test_measurements_decode_strictly_and_the_csv_hook_reports_only_what_its_file_names(smartds_case, tmp_path):
+    from extods.area_payload import subfeeder
+    from extods.operation.measure import CsvMeasurement, decode_measurement, encode_measurement
+
+    data = encode_measurement(load_kw={"l1": [1.0, 2.0]}, pv_kw_available={"pv": 3.5})
+    assert decode_measurement(data) == {"load_kw": {"l1": [1.0, 2.0]}, "load_kvar": {}, "pv_kw_available": {"pv": 3.5}}
+    assert decode_measurement(b"") == {"load_kw": {}, "load_kvar": {}, "pv_kw_available": {}}
+    for bad in (b"\xc1", encode_measurement(load_kw={"l1": [1.0]})[:-1]):
+        with pytest.raises(ValueError):
+            decode_measurement(bad)
+    import msgpack
+
+    with pytest.raises(ValueError, match="finite"):
+        decode_measurement(msgpack.packb({"load_kw": {"l1": [float("nan")]}}))
+    area = subfeeder(smartds_case.feeder, smartds_case.specs[1])
+    own = area.loads[0].name
+    (tmp_path / "meter.csv").write_text(f"period,{own}\n0,0.5\n", encoding="utf-8")
+    got = decode_measurement(CsvMeasurement(tmp_path / "meter.csv")(area, 0, 1.7e9, 900.0))
+    assert got["load_kw"] == {own: pytest.approx([0.5 * v for v in area.loads[0].kw])}
+    assert got["pv_kw_available"] == {}  # the file names no PV unit: the coordinator's sources stand
