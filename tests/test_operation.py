@@ -449,3 +449,16 @@ def test_measurements_decode_strictly_and_the_csv_hook_reports_only_what_its_fil
     got = decode_measurement(CsvMeasurement(tmp_path / "meter.csv")(area, 0, 1.7e9, 900.0))
     assert got["load_kw"] == {own: pytest.approx([0.5 * v for v in area.loads[0].kw])}
     assert got["pv_kw_available"] == {}  # the file names no PV unit: the coordinator's sources stand
+
+
+def test_a_profile_that_cannot_be_read_is_one_line_and_exit_2(tmp_path, capsys):
+    from extods.cli.main import main
+
+    text = (ROOT / "configs" / "ieee123_5area_day.toml").read_text(encoding="utf-8")
+    text = text.replace('feeder = "../feeders/ieee123.json"', f'feeder = "{ROOT / "feeders" / "ieee123.json"}"')
+    text = text.replace('csv = "profiles/ieee123_day.csv"', 'csv = "missing.csv"')
+    (tmp_path / "day.toml").write_text(text, encoding="utf-8")
+    assert main(["operate", "--config", str(tmp_path / "day.toml"), "--periods", "1", "--out",
+                 str(tmp_path / "out"), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "missing.csv" in err and "Traceback" not in err and len(err.splitlines()) == 1

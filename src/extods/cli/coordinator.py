@@ -143,9 +143,13 @@ def serve(setup: LiveSetup, args: argparse.Namespace, keys: dict[int, bytes], *,
     from extods.net.loop import run
     from extods.operation.live import operate_coordinator
     from extods.operation.loop import OperationDay
+    from extods.operation.profiles import ProfileError
 
     settings = day_settings(setup.cfg, args)
-    day = OperationDay(setup.case, settings)
+    try:
+        day = OperationDay(setup.case, settings)
+    except ProfileError as exc:
+        raise usage_error(str(exc)) from None
     realtime = not args.replay
 
     async def coordinate() -> dict[str, Any]:

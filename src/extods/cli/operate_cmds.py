@@ -81,6 +81,15 @@ def print_day(summary: dict[str, Any], out: Path) -> None:
 
 
 def cmd_operate(args: argparse.Namespace) -> int:
+    from extods.operation.profiles import ProfileError
+
+    try:
+        return _cmd_operate(args)
+    except ProfileError as exc:  # a profile named in the config that cannot be used: one line
+        raise usage_error(str(exc)) from None
+
+
+def _cmd_operate(args: argparse.Namespace) -> int:
     from extods.case import prepare_case
 
     cfg = case_config(args)
