@@ -77,38 +77,43 @@ async def operate_coordinator(case: Any, policy: Any, day: OperationDay, keys: M
         if on_listening is not None:
             on_listening(node)
         await _until(lambda: machine.waiting_for_period or node.done)
-        slot0 = time.time()
-        p = 0
-        while not node.done and (periods is None or p < periods):
-            measured = None
-            if day.settings.measure:
-                t0, length = day.period_start(p)
-                node.act(machine.request_measurements(loop.time(), p, t0, length,
-                                                      timeout_s=day.settings.measure_timeout_s))
+        try:
+            slot0 = time.time()
+            p = 0
+            while not node.done and (periods is None or p < periods):
+                measured = None
+                if day.settings.measure:
+                    t0, length = day.period_start(p)
+                    node.act(machine.request_measurements(loop.time(), p, t0, length,
+                                                          timeout_s=day.settings.measure_timeout_s))
+                    await _until(lambda: machine.waiting_for_period or node.done)
+                    measured = machine.measurements.get(p)
+                payloads = await loop.run_in_executor(pool, functools.partial(day.prepare, p, measured=measured))
+                if realtime:
+                    wait = slot0 + p * day.settings.period_s - time.time()
+                    if wait > 0:
+                        done = asyncio.ensure_future(_until(lambda: node.done))
+                        with contextlib.suppress(TimeoutError):
+                            await asyncio.wait_for(done, wait)
+                        if node.done:
+                            break
+                before = sink.total_time_s
+                node.act(machine.begin_period(loop.time(), p, payloads, deadline_s=day.settings.deadline_s,
+                                              warm=day.settings.warm_start))
                 await _until(lambda: machine.waiting_for_period or node.done)
-                measured = machine.measurements.get(p)
-            payloads = await loop.run_in_executor(pool, functools.partial(day.prepare, p, measured=measured))
-            if realtime:
-                wait = slot0 + p * day.settings.period_s - time.time()
-                if wait > 0:
-                    done = asyncio.ensure_future(_until(lambda: node.done))
-                    with contextlib.suppress(TimeoutError):
-                        await asyncio.wait_for(done, wait)
-                    if node.done:
-                        break
-            before = sink.total_time_s
-            node.act(machine.begin_period(loop.time(), p, payloads, deadline_s=day.settings.deadline_s,
-                                          warm=day.settings.warm_start))
-            await _until(lambda: machine.waiting_for_period or node.done)
-            if node.done:
-                break
-            # on the loop's own thread: OpenDSS (the AC check) is used only from the thread that made its engine
-            # (in a worker thread a full test run crashed it); the agents are idle between periods meanwhile
-            row = day.finish(machine.outcomes[-1], total_time_s=sink.total_time_s - before)
-            rows.write(row)
-            if on_period is not None:
-                on_period(row)
-            p += 1
+                if node.done:
+                    break
+                # on the loop's own thread: OpenDSS (the AC check) is used only from the thread that made its engine
+                # (in a worker thread a full test run crashed it); the agents are idle between periods meanwhile
+                row = day.finish(machine.outcomes[-1], total_time_s=sink.total_time_s - before)
+                rows.write(row)
+                if on_period is not None:
+                    on_period(row)
+                p += 1
+        except Exception as exc:  # the day's own work failed (a result file, a model): end it in order, say why
+            what = f"cannot write {out / 'periods.csv'}: {os_reason(exc)}" if isinstance(exc, OSError) else \
+                f"{type(exc).__name__}: {exc}".splitlines()[0]
+            node.abort(f"period {p}: {what}")
         if not node.done:
             node.act(machine.close(loop.time(), "done"))
         await node.close(flush_s=0.2 if node.interrupted_by else 1.0)
