@@ -462,3 +462,24 @@ def test_a_profile_that_cannot_be_read_is_one_line_and_exit_2(tmp_path, capsys):
                  str(tmp_path / "out"), "--quiet"]) == 2
     err = capsys.readouterr().err.strip()
     assert "missing.csv" in err and "Traceback" not in err and len(err.splitlines()) == 1
+
+
+def test_live_agents_measure_with_their_local_profile_as_the_simulated_ones_do(tmp_path):
+    """``"agent"`` first: every agent process reads meters.csv (extods-agent --profile) when asked; the live day
+    uses those values and matches the simulator's day with the same hook."""
+    from extods.cli.main import main
+    from extods.results.operation import read_periods_csv
+
+    (tmp_path / "meters.csv").write_text("period,loads,pvs\n0,0.7,0.3\n1,0.8,0.6\n", encoding="utf-8")
+    text = SMARTDS.read_text(encoding="utf-8").replace('feeder = "../feeders/smartds.json"',
+                                                       f'feeder = "{ROOT / "feeders" / "smartds.json"}"')
+    text += '\n[operation]\nagent_profile = "meters.csv"\n[operation.profiles]\nprecedence = ["agent", "loadshapes"]\n'
+    (tmp_path / "case.toml").write_text(text, encoding="utf-8")
+    common = ["--config", str(tmp_path / "case.toml"), "--periods", "2", "--quiet", "--no-plots"]
+    assert main(["operate", *common, "--mode", "live", "--out", str(tmp_path / "live")]) == 0
+    assert main(["operate", *common, "--out", str(tmp_path / "sim")]) == 0
+    got, want = read_periods_csv(tmp_path / "live" / "periods.csv"), read_periods_csv(tmp_path / "sim" / "periods.csv")
+    assert [r["measured_areas"] for r in got] == ["4", "4"] == [r["measured_areas"] for r in want]
+    for g, w in zip(got, want, strict=True):
+        assert g["iterations"] == w["iterations"] and g["converged"] == "1"
+        assert float(g["objective"]) == pytest.approx(float(w["objective"]), rel=1e-9)
