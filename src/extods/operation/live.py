@@ -62,7 +62,7 @@ async def operate_coordinator(case: Any, policy: Any, day: OperationDay, keys: M
         rows = PeriodsWriter(out / "periods.csv")
     except OSError as exc:
         raise LiveRunError(f"cannot write the result files in {out}: {os_reason(exc)}") from None
-    sink = RecordSink(machine, writer=traces)
+    sink = RecordSink(machine.recorder, writer=traces)
     node = LiveCoordinator(machine, keys, impairment=impairment, seed=seed, records=sink)
     if on_node is not None:
         on_node(node)
@@ -77,30 +77,43 @@ async def operate_coordinator(case: Any, policy: Any, day: OperationDay, keys: M
         if on_listening is not None:
             on_listening(node)
         await _until(lambda: machine.waiting_for_period or node.done)
-        slot0 = time.time()
-        p = 0
-        while not node.done and (periods is None or p < periods):
-            payloads = await loop.run_in_executor(pool, day.prepare, p)
-            if realtime:
-                wait = slot0 + p * day.settings.period_s - time.time()
-                if wait > 0:
-                    done = asyncio.ensure_future(_until(lambda: node.done))
-                    with contextlib.suppress(TimeoutError):
-                        await asyncio.wait_for(done, wait)
-                    if node.done:
-                        break
-            before = sink.total_time_s
-            node.act(machine.begin_period(loop.time(), p, payloads, deadline_s=day.settings.deadline_s,
-                                          warm=day.settings.warm_start))
-            await _until(lambda: machine.waiting_for_period or node.done)
-            if node.done:
-                break
-            finish = functools.partial(day.finish, machine.outcomes[-1], total_time_s=sink.total_time_s - before)
-            row = await loop.run_in_executor(pool, finish)
-            rows.write(row)
-            if on_period is not None:
-                on_period(row)
-            p += 1
+        try:
+            slot0 = time.time()
+            p = 0
+            while not node.done and (periods is None or p < periods):
+                measured = None
+                if day.settings.measure:
+                    t0, length = day.period_start(p)
+                    node.act(machine.request_measurements(loop.time(), p, t0, length,
+                                                          timeout_s=day.settings.measure_timeout_s))
+                    await _until(lambda: machine.waiting_for_period or node.done)
+                    measured = machine.measurements.get(p)
+                payloads = await loop.run_in_executor(pool, functools.partial(day.prepare, p, measured=measured))
+                if realtime:
+                    wait = slot0 + p * day.settings.period_s - time.time()
+                    if wait > 0:
+                        done = asyncio.ensure_future(_until(lambda: node.done))
+                        with contextlib.suppress(TimeoutError):
+                            await asyncio.wait_for(done, wait)
+                        if node.done:
+                            break
+                before = sink.total_time_s
+                node.act(machine.begin_period(loop.time(), p, payloads, deadline_s=day.settings.deadline_s,
+                                              warm=day.settings.warm_start))
+                await _until(lambda: machine.waiting_for_period or node.done)
+                if node.done:
+                    break
+                # on the loop's own thread: OpenDSS (the AC check) is used only from the thread that made its engine
+                # (in a worker thread a full test run crashed it); the agents are idle between periods meanwhile
+                row = day.finish(machine.outcomes[-1], total_time_s=sink.total_time_s - before)
+                rows.write(row)
+                if on_period is not None:
+                    on_period(row)
+                p += 1
+        except Exception as exc:  # the day's own work failed (a result file, a model): end it in order, say why
+            what = f"cannot write {out / 'periods.csv'}: {os_reason(exc)}" if isinstance(exc, OSError) else \
+                f"{type(exc).__name__}: {exc}".splitlines()[0]
+            node.abort(f"period {p}: {what}")
         if not node.done:
             node.act(machine.close(loop.time(), "done"))
         await node.close(flush_s=0.2 if node.interrupted_by else 1.0)
@@ -162,7 +175,10 @@ def operate_local(case: Any, policy: Any, settings: Any, *, out: Path, impairmen
     def on_listening(node: Any) -> None:
         host, port = node.address
         for a in areas:
-            cmd = agent_command(a, f"{host}:{port}", key_path(key_dir, a), impairment=impairment_path,
+            profile = settings.agent_profile
+            if profile is not None and not profile.is_absolute():
+                profile = case.config.base_dir / profile
+            cmd = agent_command(a, f"{host}:{port}", key_path(key_dir, a), impairment=impairment_path, profile=profile,
                                 setpoints_out=out / "agents" / f"area-{a}-setpoints.csv", seed=seed * 1000 + a,
                                 impairment_origin_wall_s=node.schedule_origin_wall_s if impairment_path else None)
             try:

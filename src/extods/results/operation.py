@@ -19,7 +19,7 @@ PERIOD_COLUMNS = ("period", "t_start", "converged", "iterations", "total_time_s"
                   "centralized_objective", "ac_v_min_pu", "ac_v_max_pu", "ac_nodes_outside", "curtailed_kwh",
                   "fallback_used")
 EXTRA_COLUMNS = ("status", "k_first", "ready_s", "missing_areas", "ac_objective", "reactive_kvarh",
-                 "linear_v_min_pu", "linear_v_max_pu", "data_changes",
+                 "linear_v_min_pu", "linear_v_max_pu", "data_changes", "measured_areas",
                  "nocontrol_v_min_pu", "nocontrol_v_max_pu", "nocontrol_nodes_outside", "nocontrol_objective",
                  "voltvar_v_min_pu", "voltvar_v_max_pu", "voltvar_nodes_outside", "voltvar_objective")
 STRATEGIES = ("no-control", "volt-var", "dopf")
@@ -35,7 +35,7 @@ def _fmt(value: Any) -> str:
 
 def row_values(row: Any) -> list[str]:
     """A PeriodRow as the cells of periods.csv."""
-    values = [getattr(row, c) for c in PERIOD_COLUMNS] + [getattr(row, c) for c in EXTRA_COLUMNS[:9]]
+    values = [getattr(row, c) for c in PERIOD_COLUMNS] + [getattr(row, c) for c in EXTRA_COLUMNS[:10]]
     for name in ("no-control", "volt-var"):
         s = row.strategies.get(name)
         values += [math.nan] * 4 if s is None or not s.ok else [s.v_min_pu, s.v_max_pu, s.nodes_outside, s.objective]
@@ -71,19 +71,19 @@ def _finite(values: Iterable[float]) -> list[float]:
 
 
 def strategy_metrics(rows: Sequence[Any], name: str) -> dict[str, Any]:
-    """The day's metrics of one strategy (issue item 5): node-periods outside the band, the AC objective
-    sum (|V| - 1)^2 over the day, curtailed PV energy, reactive energy; the extreme voltages."""
-    results = [r.strategies.get(name) for r in rows]
-    ok = [s for s in results if s is not None and s.ok]
-    return {
-        "periods": len(ok),
-        "node_periods_outside": int(sum(s.nodes_outside for s in ok)),
-        "objective": float(sum(s.objective for s in ok)) if ok else None,
-        "curtailed_kwh": float(sum(s.curtailed_kwh for s in ok)) if ok else None,
-        "reactive_kvarh": float(sum(s.reactive_kvarh for s in ok)) if ok else None,
-        "v_min_pu": min((s.v_min_pu for s in ok), default=None),
-        "v_max_pu": max((s.v_max_pu for s in ok), default=None),
-    }
+    """The day's metrics of one strategy (issue item 5, ``extods.operation.metrics.day_metrics``): node-periods
+    outside the band, the AC objective sum (|V| - 1)^2 over the day, curtailed PV energy, reactive energy; the
+    extreme voltages. Periods whose AC solve failed are not counted."""
+    from extods.operation.metrics import PeriodMetrics, day_metrics
+
+    periods = [PeriodMetrics(period=int(r.period), v_min_pu=s.v_min_pu, v_max_pu=s.v_max_pu,
+                             nodes_outside=s.nodes_outside, objective=s.objective, curtailed_kwh=s.curtailed_kwh,
+                             reactive_kvarh=s.reactive_kvarh)
+               for r in rows if (s := r.strategies.get(name)) is not None and s.ok]
+    out = day_metrics(name, periods).as_dict()
+    if not periods:
+        out.update({k: None for k in ("objective", "curtailed_kwh", "reactive_kvarh", "v_min_pu", "v_max_pu")})
+    return out
 
 
 def warm_start_stats(iterations: Sequence[int], cold: Sequence[int] | None = None) -> dict[str, Any]:
