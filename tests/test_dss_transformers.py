@@ -204,9 +204,9 @@ def test_a_version_1_file_still_loads_and_version_2_fields_need_version_2(
     (tmp_path / "bad.json").write_text(json.dumps(data))
     with pytest.raises(FeederFormatError, match=r"bad\.json: .*need format_version 2"):
         load_feeder(tmp_path / "bad.json")
-    data["format_version"] = 3
+    data["format_version"] = 4
     (tmp_path / "bad.json").write_text(json.dumps(data))
-    with pytest.raises(FeederFormatError, match=r"format_version: .*versions 1, 2 \(value 3\)"):
+    with pytest.raises(FeederFormatError, match=r"format_version: .*versions 1, 2, 3 \(value 4\)"):
         load_feeder(tmp_path / "bad.json")
 
 
@@ -226,7 +226,7 @@ def test_committed_smartds_feeder_and_its_case(tmp_path: Path) -> None:
 
     cfg = load_config(REPO / "configs" / "smartds_4area.toml")
     feeder = cfg.load_case_feeder()
-    assert feeder.format_version == 2 and len(feeder.pvs) == 6
+    assert feeder.format_version == 3 and len(feeder.pvs) == 6 and len(feeder.loadshapes) == 32
     secondaries = [b for b in feeder.branches if b.from_phases is not None and len(b.from_phases) == 1]
     assert len(secondaries) == 13 and all(b.phases == ["a", "b"] for b in secondaries)
     # the export and a re-import reproduce the same AC solution

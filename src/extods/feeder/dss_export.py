@@ -16,7 +16,7 @@ import re
 from collections.abc import Mapping
 from pathlib import Path
 
-from extods.feeder.model import PHASE_INDEX, Branch, Feeder, Load, TransformerUnit
+from extods.feeder.model import PHASE_INDEX, SHAPE_KEYS, Branch, Feeder, Load, LoadShape, PVUnit, TransformerUnit
 from extods.feeder.phasing import is_floating, leg_voltage_pu, nominal_angles
 
 SQRT3 = math.sqrt(3.0)
@@ -93,12 +93,15 @@ def export_dss(
     *,
     setpoints: Mapping[tuple[str, str], tuple[float, float]] | None = None,
     pv_unity: bool = True,
+    split_loads: bool = False,
 ) -> Path:
     """Write ``feeder`` as ``out_dir/master.dss`` and return that path.
 
     ``setpoints`` maps (pv name, phase) to (p_kw, q_kvar) injected on that phase. A PV phase without a
     setpoint runs at its share of ``kw_available`` (split evenly over the unit's phases) at unity power
-    factor if ``pv_unity``, and is left out (zero output) otherwise.
+    factor if ``pv_unity``, and is left out (zero output) otherwise. ``split_loads`` writes every load as one
+    single-phase element per phase or leg (``NAME_a``, ``NAME_ab``, ...), also where all are equal, so each
+    can be set on its own later (the AC checker's per-period loads).
     """
     _check_names(feeder)
     setpoints = dict(setpoints or {})
@@ -139,11 +142,16 @@ def export_dss(
                 out.append(line)
                 if br.kind == "regulator":
                     controls.append(f"New RegControl.{unit} transformer={unit} winding=2 enabled=no")
+    if feeder.loadshapes:
+        out += ["", "! load shapes (daily/yearly/duty on loads and PV units; a snapshot solve ignores them)"]
+        out += [_loadshape(shape) for shape in feeder.loadshapes]
     out += ["", "! loads"]
     angles = nominal_angles(feeder)
     delta_buses = ungrounded_delta_buses(feeder)
     for load in feeder.loads:
-        out += _load(load, base_kv[load.bus], angles, delta_bus=load.bus in delta_buses)
+        refs = _shape_refs(load)
+        lines = _load(load, base_kv[load.bus], angles, delta_bus=load.bus in delta_buses, split=split_loads)
+        out += [line + refs for line in lines]
     out += ["", "! capacitors"]
     for cap in feeder.capacitors:
         kv_ll = base_kv[cap.bus]
@@ -174,6 +182,7 @@ def export_dss(
                 )
     out += ["", "! PV units: one single-phase constant-PQ generator per phase (three-phase delta on delta systems)"]
     split_angles = nominal_angles(feeder)
+    first_pv = len(out)
     for pv in feeder.pvs:
         n = len(pv.phases)
         values: dict[str, tuple[float, float]] = {}
@@ -209,6 +218,11 @@ def export_dss(
                 f"kV={_num(base_kv[pv.bus] / SQRT3)} kW={_num(p_kw)} kvar={_num(q_kvar)} "
                 f"kva={_num(pv.kva_rating / n)} model=1 vminpu=0.5 vmaxpu=1.5"
             )
+    pv_refs = {pv.name: _shape_refs(pv) for pv in feeder.pvs}
+    for i in range(first_pv, len(out)):
+        name = out[i].split()[1].partition(".")[2]
+        pv_name = name if name in pv_refs else name.rpartition("_")[0]
+        out[i] += pv_refs.get(pv_name, "")
     if controls:
         out += ["", "! disabled controls: they mark those transformers as regulators; the taps stay fixed"]
         out += controls
@@ -407,12 +421,35 @@ def _unit(br: Branch, unit: TransformerUnit, tertiary: str | None) -> tuple[str,
     )
 
 
+def _loadshape(shape: LoadShape) -> str:
+    """One OpenDSS Loadshape (fixed interval in seconds, or an hour per point)."""
+    pts = f"npts={len(shape.mult)} "
+    if shape.interval_s is not None:
+        pts += f"sinterval={_num(shape.interval_s)}"
+    else:
+        assert shape.hour is not None
+        pts += f"hour=[{' '.join(_num(h) for h in shape.hour)}]"
+    line = f"New Loadshape.{shape.name} {pts} mult=[{' '.join(_num(v) for v in shape.mult)}]"
+    if shape.qmult is not None:
+        line += f" qmult=[{' '.join(_num(v) for v in shape.qmult)}]"
+    return line + (" useactual=yes" if shape.use_actual else "")
+
+
+def _shape_refs(el: Load | PVUnit) -> str:
+    return "".join(f" {key}={getattr(el, key)}" for key in SHAPE_KEYS if getattr(el, key) is not None)
+
+
 _MODEL_CODE = {"constant_power": 1, "constant_impedance": 2, "constant_current": 5}
 _LEG_NODES = {("a", "b"): "1.2", ("b", "c"): "2.3", ("c", "a"): "3.1", ("a", "c"): "1.3"}
 
 
 def _load(
-    load: Load, kv_ll: float, angles: Mapping[tuple[str, str], float] | None = None, *, delta_bus: bool = False
+    load: Load,
+    kv_ll: float,
+    angles: Mapping[tuple[str, str], float] | None = None,
+    *,
+    delta_bus: bool = False,
+    split: bool = False,
 ) -> list[str]:
     """One OpenDSS load if every phase (leg) has the same power, else one single-phase load per entry."""
     model = _MODEL_CODE[load.model]
@@ -421,7 +458,7 @@ def _load(
         if v is not None
     )
     n = len(load.phases)
-    uniform = len(set(zip(load.kw, load.kvar, strict=True))) == 1
+    uniform = len(set(zip(load.kw, load.kvar, strict=True))) == 1 and not split
     if load.connection == "wye" and load.model == "constant_power" and all(kw < 0 for kw in load.kw):
         # a fixed injection (an imported generator or storage unit): written as the constant-PQ generators it
         # is; OpenDSS converges badly with negative-power loads, whose admittance goes into the Y matrix

@@ -103,6 +103,49 @@ class ConfigAck:
 
 
 @dataclass(frozen=True)
+class PeriodChunk:
+    """Coordinator -> agent: chunk ``index`` of ``count`` of the data of operating period ``period``
+    (``extods operate``: the area's new loads and PV availability, docs/protocol.md section 9.4)."""
+
+    period: int
+    index: int
+    count: int
+    data: bytes
+
+
+@dataclass(frozen=True)
+class PeriodAck:
+    """Agent -> coordinator: the chunk indices of period ``period`` the agent holds; ``ready`` once it has
+    applied the period's data to its prepared problem."""
+
+    period: int
+    received: tuple[int, ...]
+    ready: bool = False
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "received", tuple(self.received))
+
+
+@dataclass(frozen=True)
+class MeasureRequest:
+    """Coordinator -> agent: measure the area's loads and PV availability for operating period ``period``
+    (starting ``t_start`` Unix seconds, ``period_s`` long): the agent-side measurement hook."""
+
+    period: int
+    t_start: float
+    period_s: float
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """Agent -> coordinator: what the measurement hook gave for ``period``: a msgpack map ``data`` with
+    ``load_kw`` / ``load_kvar`` (per load name, per leg) and ``pv_kw_available`` (per PV unit); empty: none."""
+
+    period: int
+    data: bytes
+
+
+@dataclass(frozen=True)
 class ClockProbe:
     """Coordinator -> agent: clock probe sent at coordinator time ``t1``."""
 
@@ -208,5 +251,9 @@ Message = (
     | FinalSetpoints
     | SetpointsAck
     | Shutdown
+    | PeriodChunk
+    | PeriodAck
+    | MeasureRequest
+    | Measurement
 )
 """Any message of the protocol."""
