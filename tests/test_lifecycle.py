@@ -167,11 +167,15 @@ def run_trial(trial: Trial, config: Path, imp: Path, root: Path) -> Trial:
                 break
             time.sleep(0.01)
         if child.poll() is None:
-            sent = time.monotonic()
+            sent, sent_wall = time.monotonic(), time.time()
             os.kill(child.pid, trial.sig)
             trial.at_s = sent - start
             trial.rc = child.wait(60)
             trial.exit_s = time.monotonic() - sent
+            # on a loaded machine this thread can be preempted between poll() and kill(): a process that ended
+            # well in between (its last output written before the signal went) ended before the signal
+            if trial.rc == 0 and log_path.stat().st_mtime < sent_wall:
+                trial.exit_s = None
         else:
             trial.rc = child.returncode
     finally:

@@ -44,9 +44,13 @@ def _run(prog: str, load: Callable[[], Callable[[], int]]) -> int:
     for stream in (sys.stdout, sys.stderr):
         with contextlib.suppress(Exception):
             stream.flush()
+    pending: set[int] = set()
     if hasattr(signal, "pthread_sigmask"):
         signal.pthread_sigmask(signal.SIG_BLOCK, signals.HANDLED)
-    os._exit(signals.exit_code() or code)  # a signal after the command finished: 128 + n all the same
+        # a signal that came after the block is held, not handled: it counts too (a run signalled as it ends)
+        pending = {int(s) for s in signal.sigpending()} & {int(s) for s in signals.HANDLED}
+    late = 128 + min(pending) if pending else None
+    os._exit(signals.exit_code() or late or code)  # a signal after the command finished: 128 + n all the same
 
 
 def extods() -> int:
