@@ -40,6 +40,7 @@ from extods.protocol.verify import AreaAudit, AreaLimits, Recomputation, Verifie
 from extods.wire.messages import Broadcast
 
 if TYPE_CHECKING:
+    from extods.area_worker import AreaWorker
     from extods.case import PreparedCase
     from extods.config import VerifySection
 
@@ -98,6 +99,27 @@ def area_limits(case: PreparedCase, section: VerifySection) -> dict[int, AreaLim
     return out
 
 
+def pv_output_of(case: PreparedCase, setpoints: Mapping[int, np.ndarray]) -> dict[tuple[str, str], tuple[float, float]]:
+    """The PV (p, q) per (PV name, phase) from every area's setpoints (its p's, then its q's, in the order
+    of ``case.pv_phases``); an area whose setpoints do not have that length gives none."""
+    pv_output: dict[tuple[str, str], tuple[float, float]] = {}
+    for a, values in setpoints.items():
+        phases = case.pv_phases[a]
+        n = len(phases)
+        if len(values) == 2 * n:
+            for i, key in enumerate(phases):
+                pv_output[key] = (float(values[i]), float(values[n + i]))
+    return pv_output
+
+
+def audit_area(worker: AreaWorker, broadcast: Broadcast) -> AreaAudit:
+    """The coordinator's own solve of an area's problem at a broadcast: the same data the agent got,
+    the broadcast's per-entry rho included."""
+    rho = np.asarray(broadcast.rho, dtype=float) if len(broadcast.rho) else None
+    out = worker.solve(np.asarray(broadcast.tau, dtype=float), np.asarray(broadcast.lam, dtype=float), rho)
+    return AreaAudit(out.solution.gamma, out.solution.objective, out.pv, out.solution.status)
+
+
 class FinalRecompute:
     """The coordinator's own computation at the end of a run (``extods.protocol.verify.Recompute``).
 
@@ -114,14 +136,7 @@ class FinalRecompute:
         from extods.model.lindist import powerflow_state
 
         case = self.case
-        pv_output: dict[tuple[str, str], tuple[float, float]] = {}
-        for a, values in setpoints.items():
-            phases = case.pv_phases[a]
-            n = len(phases)
-            if len(values) == 2 * n:
-                for i, key in enumerate(phases):
-                    pv_output[key] = (float(values[i]), float(values[n + i]))
-        model, x = powerflow_state(case.feeder, pv_output)
+        model, x = powerflow_state(case.feeder, pv_output_of(case, setpoints))
         w = x[: model.n_nodes]
         area_of = case.partition.bus_area
         objective = {a: 0.0 for a in case.index}
@@ -136,10 +151,7 @@ class FinalRecompute:
             if error is not None:
                 audit[a] = AreaAudit(np.zeros(0), float("nan"), np.zeros(0), f"BuildFailed: {error}")
                 continue
-            # the same data the agent got, the broadcast's per-entry rho included
-            rho = np.asarray(broadcast.rho, dtype=float) if len(broadcast.rho) else None
-            out = worker.solve(np.asarray(broadcast.tau, dtype=float), np.asarray(broadcast.lam, dtype=float), rho)
-            audit[a] = AreaAudit(out.solution.gamma, out.solution.objective, out.pv, out.solution.status)
+            audit[a] = audit_area(worker, broadcast)
         return Recomputation(objective, shared, float(v.min()), float(v.max()), audit)
 
 

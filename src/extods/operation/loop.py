@@ -22,7 +22,7 @@ import numpy as np
 
 from extods.area_worker import AreaWorker
 from extods.case import PreparedCase
-from extods.checks import build_verifier
+from extods.checks import audit_area, build_verifier, pv_output_of
 from extods.feeder.model import Feeder
 from extods.model.lindist import Node
 from extods.operation.area_data import PeriodDataBuilder
@@ -94,14 +94,7 @@ class PeriodRecompute:
 
     def __call__(self, setpoints: Mapping[int, np.ndarray], inputs: Mapping[int, Broadcast]) -> Recomputation:
         case = self.case
-        pv_output: dict[tuple[str, str], tuple[float, float]] = {}
-        for a, values in setpoints.items():
-            phases = case.pv_phases[a]
-            n = len(phases)
-            if len(values) == 2 * n:
-                for i, key in enumerate(phases):
-                    pv_output[key] = (float(values[i]), float(values[n + i]))
-        state = self.day.powerflow(pv_output)
+        state = self.day.powerflow(pv_output_of(case, setpoints))
         model = self.day.model
         area_of = case.partition.bus_area
         objective = {a: 0.0 for a in case.index}
@@ -110,10 +103,7 @@ class PeriodRecompute:
         shared = state.x[[model.quantity_index(k.quantity, k.branch, k.bus, k.phase) for k in case.keys]]
         audit: dict[int, AreaAudit] = {}
         for a, broadcast in inputs.items():
-            rho = np.asarray(broadcast.rho, dtype=float) if len(broadcast.rho) else None
-            out = self.workers[a].solve(np.asarray(broadcast.tau, dtype=float), np.asarray(broadcast.lam, dtype=float),
-                                        rho)
-            audit[a] = AreaAudit(out.solution.gamma, out.solution.objective, out.pv, out.solution.status)
+            audit[a] = audit_area(self.workers[a], broadcast)
         return Recomputation(objective, shared, state.v_min_pu, state.v_max_pu, audit)
 
 
