@@ -30,6 +30,22 @@ def cvxpy_problem(qp: QPData, x: cp.Variable | None = None) -> tuple[cp.Problem,
     return cp.Problem(cp.Minimize(objective), constraints), x
 
 
+def solve_clarabel(problem: cp.Problem, x: cp.Variable) -> tuple[str, np.ndarray | None, float]:
+    """Solve with Clarabel: (status, the solution or None unless optimal or optimal_inaccurate, time in s).
+
+    A solver error gives the status ``solver_error: <first line of the message>``."""
+    start = time.perf_counter()
+    try:
+        problem.solve(solver=cp.CLARABEL)
+        status = str(problem.status)
+    except cp.error.SolverError as exc:
+        status = f"solver_error: {exc}".splitlines()[0]
+    elapsed = time.perf_counter() - start
+    if x.value is None or status not in ("optimal", "optimal_inaccurate"):
+        return status, None, elapsed
+    return status, np.asarray(x.value), elapsed
+
+
 @dataclass
 class CentralizedResult:
     status: str
@@ -52,14 +68,7 @@ def solve_centralized(feeder: Feeder, limits: VoltageLimits | None = None, *,
     model = build_model(feeder, w_offset=w_offset)
     qp = opf_qp(model, limits or VoltageLimits())
     problem, x = cvxpy_problem(qp)
-    start = time.perf_counter()
-    try:
-        problem.solve(solver=cp.CLARABEL)
-        status = str(problem.status)
-    except cp.error.SolverError as exc:
-        status = f"solver_error: {exc}".splitlines()[0]
-    elapsed = time.perf_counter() - start
-    if x.value is None or status not in ("optimal", "optimal_inaccurate"):
+    status, xv, elapsed = solve_clarabel(problem, x)
+    if xv is None:
         return CentralizedResult(status, None, elapsed, {}, [], model)
-    xv = np.asarray(x.value)
     return CentralizedResult(status, qp.objective(xv), elapsed, model.voltages_pu(xv), setpoints_of(model, xv), model)

@@ -9,7 +9,6 @@ values, no recompilation).
 
 from __future__ import annotations
 
-import time
 from collections.abc import Mapping
 from dataclasses import dataclass
 
@@ -109,23 +108,16 @@ class DayModel:
 
     def centralized(self) -> CentralResult:
         """The centralized OPF of the current period (status, objective, setpoints)."""
-        import cvxpy as cp
+        from extods.model.centralized import solve_clarabel  # cvxpy: server side only
 
         if self._central is None:
             self._build_central()
         problem, x, b, pv_ub = self._central
         b.value = self.b
         pv_ub.value = np.maximum(self.pv_avail_pu, 0.0)
-        start = time.perf_counter()
-        try:
-            problem.solve(solver=cp.CLARABEL)
-            status = str(problem.status)
-        except cp.error.SolverError as exc:
-            status = f"solver_error: {exc}".splitlines()[0]
-        elapsed = time.perf_counter() - start
-        if x.value is None or status not in ("optimal", "optimal_inaccurate"):
+        status, xv, elapsed = solve_clarabel(problem, x)
+        if xv is None:
             return CentralResult(status, None, elapsed, [])
-        xv = np.asarray(x.value)
         s_base_kw = self.feeder.s_base_mva * 1000.0
         m = self.model
         rows = [(ph.pv, ph.bus, ph.phase, float(xv[m.pv_p_slice][i] * s_base_kw),
