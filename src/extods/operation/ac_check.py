@@ -43,6 +43,7 @@ from extods.operation.profiles import PeriodInputs
 
 Node = tuple[str, str]
 Setpoint = tuple[str, str, str, float, float]  # pv, bus, phase, p_kw, q_kvar
+Setpoints = Sequence[Setpoint] | Mapping[tuple[str, str], tuple[float, float]]  # rows, or {(pv, phase): (p, q)}
 Strategy = Literal["setpoints", "no-control", "volt-var"]
 STRATEGIES: tuple[str, ...] = ("setpoints", "no-control", "volt-var")
 
@@ -319,7 +320,7 @@ class ACChecker:
         self,
         inputs: PeriodInputs,
         *,
-        setpoints: Sequence[Setpoint] | Mapping[tuple[str, str], tuple[float, float]] | None = None,
+        setpoints: Setpoints | None = None,
         strategy: Strategy = "setpoints",
     ) -> ACResult:
         """Solve the period in OpenDSS with the PV units run by ``strategy`` (module docstring).
@@ -334,15 +335,10 @@ class ACChecker:
         self,
         inputs: PeriodInputs,
         *,
-        setpoints: Sequence[Setpoint] | Mapping[tuple[str, str], tuple[float, float]] | None = None,
+        setpoints: Setpoints | None = None,
         strategy: Strategy = "setpoints",
     ) -> ACResult:
-        """Solve the period in OpenDSS with the PV units run by ``strategy`` (module docstring).
-
-        ``setpoints`` (strategy ``"setpoints"``): ``(pv, bus, phase, p_kw, q_kvar)`` rows as the OPF gives them
-        (or a ``{(pv, phase): (p_kw, q_kvar)}`` map); a PV phase without one runs at its share of the
-        available power at unity power factor. Raises DssSolveError (one line) if OpenDSS does not converge.
-        """
+        """``solve``, on the thread that owns the OpenDSS engines."""
         if strategy not in STRATEGIES:
             raise ValueError(f"strategy must be one of {', '.join(STRATEGIES)} (value {strategy!r})")
         if strategy == "setpoints" and setpoints is None:
@@ -395,8 +391,7 @@ class ACChecker:
         return ACResult(**{**result, "solve_time_s": elapsed, "control_iterations":
                            int(dss.Solution.ControlIterations()), "tolerance_pu": self.tolerance_pu})
 
-    def _setpoint_map(self, setpoints: Sequence[Setpoint] | Mapping[tuple[str, str], tuple[float, float]]
-                      ) -> dict[tuple[str, str], tuple[float, float]]:
+    def _setpoint_map(self, setpoints: Setpoints) -> dict[tuple[str, str], tuple[float, float]]:
         if isinstance(setpoints, Mapping):
             return {(str(k[0]), str(k[1])): (float(v[0]), float(v[1])) for k, v in setpoints.items()}
         return {(str(pv), str(ph)): (float(p), float(q)) for pv, _bus, ph, p, q in setpoints}
