@@ -21,9 +21,9 @@ from pathlib import Path
 from typing import Any
 
 from extods.cli.common import Progress, add_policy_args, load_impairment_arg, policy_from_args, usage_error
-from extods.cli.model_cmds import case_config
+from extods.cli.model_cmds import case_config, prepared_case
 from extods.cli.sim_cmds import add_case_args, print_summary
-from extods.config import CaseConfig, ConfigError
+from extods.config import CaseConfig
 
 PROG = "extods-coordinator"
 
@@ -55,17 +55,12 @@ def add_live_args(p: argparse.ArgumentParser) -> None:
 
 def prepare_live(args: argparse.Namespace) -> LiveSetup:
     """Config, case, policy and impairment of a live run; UsageError (one line) on bad input."""
-    from extods.case import prepare_case
-
     cfg = case_config(args)
     if getattr(args, "feeder", None) and getattr(args, "config", None):
         cfg.feeder = str(Path(args.feeder).resolve())
     policy = policy_from_args(cfg, args)
     impairment = load_impairment_arg(args.impairment) if args.impairment else None
-    try:
-        case = prepare_case(cfg, areas=args.areas)
-    except ConfigError as exc:
-        raise usage_error(str(exc)) from None
+    case = prepared_case(cfg, args.areas)
     if impairment is not None:
         try:
             for a in case.payloads:

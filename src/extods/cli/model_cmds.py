@@ -6,12 +6,15 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from extods.cli.common import positive_int, usage_error
 from extods.config import CaseConfig, ConfigError, default_config_for_feeder, load_config
 from extods.feeder.model import Feeder, FeederFormatError, load_feeder
 from extods.results.writer import write_json, write_setpoints_csv, write_voltages_csv
+
+if TYPE_CHECKING:
+    from extods.case import PreparedCase
 
 
 def case_config(args: argparse.Namespace) -> CaseConfig:
@@ -31,6 +34,16 @@ def case_config(args: argparse.Namespace) -> CaseConfig:
     except (ConfigError, ValueError) as exc:
         raise usage_error(str(exc)) from None
     return cfg
+
+
+def prepared_case(cfg: CaseConfig, areas: int | None) -> PreparedCase:
+    """``prepare_case`` with a bad config as a one-line usage error."""
+    from extods.case import prepare_case
+
+    try:
+        return prepare_case(cfg, areas=areas)
+    except ConfigError as exc:
+        raise usage_error(str(exc)) from None
 
 
 def case_feeder(cfg: CaseConfig) -> Feeder:

@@ -16,8 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from extods.cli.common import add_policy_args, load_impairment_arg, policy_from_args, positive_int, usage_error
-from extods.cli.model_cmds import case_config
-from extods.config import ConfigError
+from extods.cli.model_cmds import case_config, prepared_case
 
 
 def _start(text: str) -> datetime:
@@ -90,15 +89,10 @@ def cmd_operate(args: argparse.Namespace) -> int:
 
 
 def _cmd_operate(args: argparse.Namespace) -> int:
-    from extods.case import prepare_case
-
     cfg = case_config(args)
     policy = policy_from_args(cfg, args)
     impairment = load_impairment_arg(args.impairment, cfg)
-    try:
-        case = prepare_case(cfg, areas=args.areas)
-    except ConfigError as exc:
-        raise usage_error(str(exc)) from None
+    case = prepared_case(cfg, args.areas)
     out = Path(args.out)
     if args.mode == "live":
         from extods.operation.live import operate_local

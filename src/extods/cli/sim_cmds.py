@@ -11,10 +11,8 @@ from extods.cli.common import (
     load_impairment_arg,
     policy_from_args,
     positive_int,
-    usage_error,
 )
-from extods.cli.model_cmds import case_config
-from extods.config import ConfigError
+from extods.cli.model_cmds import case_config, prepared_case
 
 
 def print_summary(summary: dict, out: Path) -> None:
@@ -36,7 +34,6 @@ def print_summary(summary: dict, out: Path) -> None:
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
-    from extods.case import prepare_case
     from extods.sim.runner import Simulation
 
     cfg = case_config(args)
@@ -44,10 +41,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
         cfg.feeder = str(Path(args.feeder).resolve())
     policy = policy_from_args(cfg, args)
     impairment = load_impairment_arg(args.impairment, cfg)
-    try:
-        case = prepare_case(cfg, areas=args.areas)
-    except ConfigError as exc:
-        raise usage_error(str(exc)) from None
+    case = prepared_case(cfg, args.areas)
     out = Path(args.out)
     progress = Progress("sim", quiet=args.quiet)
     sim = Simulation(case, policy, impairment, seed=args.seed if args.seed is not None else cfg.seed,
