@@ -15,9 +15,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-import msgpack
-
-from extods.protocol.area_qp import StandardQP, read_qp_section
+from extods.protocol.area_qp import StandardQP, read_qp_section, unpack_versioned_map
 
 PAYLOAD_VERSION = 2
 
@@ -72,14 +70,7 @@ def payload_error(exc: BaseException) -> ValueError:
 
 def decode_payload(payload: bytes) -> AreaPayload:
     """Decode a configuration payload; raises ValueError with one line on anything unexpected."""
-    try:
-        body = msgpack.unpackb(payload, raw=False)
-    except Exception as exc:
-        raise ValueError(f"area configuration is not msgpack: {exc}") from None
-    if not isinstance(body, dict):
-        raise ValueError("area configuration is not a map")
-    if body.get("payload_version") != PAYLOAD_VERSION:
-        raise ValueError(f"area configuration payload_version {body.get('payload_version')!r} is not {PAYLOAD_VERSION}")
+    body = unpack_versioned_map(payload, "area configuration", "payload_version", PAYLOAD_VERSION)
     try:
         keys: Sequence[Sequence[str]] = body["shared_keys"]
         losses, nominal = losses_and_nominal(body)

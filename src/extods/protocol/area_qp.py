@@ -15,12 +15,27 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
+import msgpack
 import numpy as np
 import scipy.sparse as sp
 
 QP_FORMAT = 1
 F8 = np.dtype("<f8")
 U4 = np.dtype("<u4")
+
+
+def unpack_versioned_map(payload: bytes, what: str, version_key: str, version: int) -> dict[Any, Any]:
+    """The msgpack map of a payload whose ``version_key`` is ``version``; ValueError (one line naming ``what``)
+    if it is not msgpack, not a map, or of another version."""
+    try:
+        body = msgpack.unpackb(payload, raw=False)
+    except Exception as exc:
+        raise ValueError(f"{what} is not msgpack: {exc}") from None
+    if not isinstance(body, dict):
+        raise ValueError(f"{what} is not a map")
+    if body.get(version_key) != version:
+        raise ValueError(f"{what} {version_key} {body.get(version_key)!r} is not {version}")
+    return body
 
 
 @dataclass(frozen=True)

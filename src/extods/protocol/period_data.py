@@ -18,7 +18,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from extods.protocol.area_qp import F8, U4, StandardQP
+from extods.protocol.area_qp import F8, U4, StandardQP, unpack_versioned_map
 
 PERIOD_VERSION = 1
 
@@ -133,14 +133,7 @@ def _arr(value: Any, dtype: np.dtype, name: str) -> np.ndarray:
 
 def decode_period(payload: bytes) -> PeriodData:
     """The PeriodData of a payload; ValueError with one line naming the field on anything unexpected."""
-    try:
-        body = msgpack.unpackb(payload, raw=False)
-    except Exception as exc:
-        raise ValueError(f"period data is not msgpack: {exc}") from None
-    if not isinstance(body, dict):
-        raise ValueError("period data is not a map")
-    if body.get("period_version") != PERIOD_VERSION:
-        raise ValueError(f"period data period_version {body.get('period_version')!r} is not {PERIOD_VERSION}")
+    body = unpack_versioned_map(payload, "period data", "period_version", PERIOD_VERSION)
     try:
         period = body["period"]
         if type(period) is not int or period < 0:
