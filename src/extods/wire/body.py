@@ -137,6 +137,29 @@ def _enc_array(value: np.ndarray) -> bytes:
     return np.ascontiguousarray(value, dtype="<f8").tobytes()
 
 
+def _enc_chunk(name: str, id_name: str, id_value: Any, id_limit: int, index: Any, count: Any,
+               data: Any) -> list[Any]:
+    """A ConfigChunk or PeriodChunk: [id, index, count, data]."""
+    count = _enc_uint(count, U32, f"{name}.count")
+    index = _enc_uint(index, U32, f"{name}.index")
+    if not index < count:
+        raise ValueError(f"{name}.index = {index} is not below count = {count}")
+    if not isinstance(data, bytes | bytearray | memoryview):
+        raise ValueError(f"{name}.data must be bytes, got {type(data).__name__}")
+    return [_enc_uint(id_value, id_limit, f"{name}.{id_name}"), index, count, bytes(data)]
+
+
+def _enc_ack(name: str, id_name: str, id_value: Any, id_limit: int, received: Any, ready: Any) -> list[Any]:
+    """A ConfigAck or PeriodAck: [id, received, ready]."""
+    if not isinstance(ready, bool | np.bool_):
+        raise ValueError(f"{name}.ready must be a bool, got {ready!r}")
+    return [
+        _enc_uint(id_value, id_limit, f"{name}.{id_name}"),
+        [_enc_uint(i, U32, f"{name}.received[]") for i in received],
+        bool(ready),
+    ]
+
+
 def encode_body(msg: Message) -> list[Any]:
     """The msgpack array for ``msg`` (without the header-borne iteration); ValueError if out of range."""
     match msg:
@@ -155,37 +178,13 @@ def encode_body(msg: Message) -> list[Any]:
                 _enc_bytes(msg.cookie, f"{name}.cookie", COOKIE_BYTES),
             ]
         case ConfigChunk():
-            count = _enc_uint(msg.count, U32, "ConfigChunk.count")
-            index = _enc_uint(msg.index, U32, "ConfigChunk.index")
-            if not index < count:
-                raise ValueError(f"ConfigChunk.index = {index} is not below count = {count}")
-            if not isinstance(msg.data, bytes | bytearray | memoryview):
-                raise ValueError(f"ConfigChunk.data must be bytes, got {type(msg.data).__name__}")
-            return [_enc_uint(msg.config_id, U64, "ConfigChunk.config_id"), index, count, bytes(msg.data)]
+            return _enc_chunk("ConfigChunk", "config_id", msg.config_id, U64, msg.index, msg.count, msg.data)
         case ConfigAck():
-            if not isinstance(msg.ready, bool | np.bool_):
-                raise ValueError(f"ConfigAck.ready must be a bool, got {msg.ready!r}")
-            return [
-                _enc_uint(msg.config_id, U64, "ConfigAck.config_id"),
-                [_enc_uint(i, U32, "ConfigAck.received[]") for i in msg.received],
-                bool(msg.ready),
-            ]
+            return _enc_ack("ConfigAck", "config_id", msg.config_id, U64, msg.received, msg.ready)
         case PeriodChunk():
-            count = _enc_uint(msg.count, U32, "PeriodChunk.count")
-            index = _enc_uint(msg.index, U32, "PeriodChunk.index")
-            if not index < count:
-                raise ValueError(f"PeriodChunk.index = {index} is not below count = {count}")
-            if not isinstance(msg.data, bytes | bytearray | memoryview):
-                raise ValueError(f"PeriodChunk.data must be bytes, got {type(msg.data).__name__}")
-            return [_enc_uint(msg.period, U32, "PeriodChunk.period"), index, count, bytes(msg.data)]
+            return _enc_chunk("PeriodChunk", "period", msg.period, U32, msg.index, msg.count, msg.data)
         case PeriodAck():
-            if not isinstance(msg.ready, bool | np.bool_):
-                raise ValueError(f"PeriodAck.ready must be a bool, got {msg.ready!r}")
-            return [
-                _enc_uint(msg.period, U32, "PeriodAck.period"),
-                [_enc_uint(i, U32, "PeriodAck.received[]") for i in msg.received],
-                bool(msg.ready),
-            ]
+            return _enc_ack("PeriodAck", "period", msg.period, U32, msg.received, msg.ready)
         case MeasureRequest():
             return [_enc_uint(msg.period, U32, "MeasureRequest.period"),
                     _enc_float(msg.t_start, "MeasureRequest.t_start"),
@@ -292,6 +291,25 @@ def _array(value: Any) -> np.ndarray:
     return np.frombuffer(value, dtype="<f8").astype(np.float64)
 
 
+def _chunk(obj: Any, id_limit: int) -> tuple[int, int, int, bytes]:
+    """(id, index, count, data) of a ConfigChunk or PeriodChunk body."""
+    id_value, index, count, data = _fields(obj, 4)
+    index, count = _uint(index, U32), _uint(count, U32)
+    if not index < count:
+        raise MalformedBody(f"chunk index {index} is not below count {count}")
+    if type(data) is not bytes:
+        raise MalformedBody("chunk data must be bin")
+    return _uint(id_value, id_limit), index, count, data
+
+
+def _ack(obj: Any, id_limit: int, name: str) -> tuple[int, tuple[int, ...], bool]:
+    """(id, received, ready) of a ConfigAck or PeriodAck body."""
+    id_value, received, ready = _fields(obj, 3)
+    if type(received) is not list or type(ready) is not bool:
+        raise MalformedBody(f"{name} must be [uint, array, bool]")
+    return _uint(id_value, id_limit), tuple(_uint(i, U32) for i in received), ready
+
+
 def decode_body(msg_type: MsgType, obj: Any, *, iteration: int) -> Message:
     """The message of type ``msg_type`` from the unpacked body ``obj``; MalformedBody if it does not fit."""
     match msg_type:
@@ -305,32 +323,17 @@ def decode_body(msg_type: MsgType, obj: Any, *, iteration: int) -> Message:
             return cls(nonce_a=_bin(nonce_a, NONCE_BYTES), nonce_c=_bin(nonce_c, NONCE_BYTES),
                        cookie=_bin(cookie, COOKIE_BYTES))
         case MsgType.CONFIG_CHUNK:
-            config_id, index, count, data = _fields(obj, 4)
-            index, count = _uint(index, U32), _uint(count, U32)
-            if not index < count:
-                raise MalformedBody(f"chunk index {index} is not below count {count}")
-            if type(data) is not bytes:
-                raise MalformedBody("chunk data must be bin")
-            return ConfigChunk(config_id=_uint(config_id, U64), index=index, count=count, data=data)
+            config_id, index, count, data = _chunk(obj, U64)
+            return ConfigChunk(config_id=config_id, index=index, count=count, data=data)
         case MsgType.CONFIG_ACK:
-            config_id, received, ready = _fields(obj, 3)
-            if type(received) is not list or type(ready) is not bool:
-                raise MalformedBody("ConfigAck must be [uint, array, bool]")
-            return ConfigAck(config_id=_uint(config_id, U64), received=tuple(_uint(i, U32) for i in received),
-                             ready=ready)
+            config_id, received, ready = _ack(obj, U64, "ConfigAck")
+            return ConfigAck(config_id=config_id, received=received, ready=ready)
         case MsgType.PERIOD_CHUNK:
-            period, index, count, data = _fields(obj, 4)
-            index, count = _uint(index, U32), _uint(count, U32)
-            if not index < count:
-                raise MalformedBody(f"chunk index {index} is not below count {count}")
-            if type(data) is not bytes:
-                raise MalformedBody("chunk data must be bin")
-            return PeriodChunk(period=_uint(period, U32), index=index, count=count, data=data)
+            period, index, count, data = _chunk(obj, U32)
+            return PeriodChunk(period=period, index=index, count=count, data=data)
         case MsgType.PERIOD_ACK:
-            period, received, ready = _fields(obj, 3)
-            if type(received) is not list or type(ready) is not bool:
-                raise MalformedBody("PeriodAck must be [uint, array, bool]")
-            return PeriodAck(period=_uint(period, U32), received=tuple(_uint(i, U32) for i in received), ready=ready)
+            period, received, ready = _ack(obj, U32, "PeriodAck")
+            return PeriodAck(period=period, received=received, ready=ready)
         case MsgType.MEASURE_REQUEST:
             period, t_start, period_s = _fields(obj, 3)
             return MeasureRequest(period=_uint(period, U32), t_start=_float(t_start), period_s=_float(period_s))
