@@ -127,13 +127,19 @@ def _period(sim, machine, day, p, deadline_s):
     return machine.outcomes[-1]
 
 
+def _constant_delay(value_s: float):
+    """An impairment under which every datagram, either way, takes ``value_s`` of virtual time."""
+    from extods.impairment import Impairment
+
+    return Impairment.from_dict({"defaults": {"downlink": {"dist": "constant", "value_s": value_s},
+                                              "uplink": {"dist": "constant", "value_s": value_s}}})
+
+
 def test_a_missed_deadline_applies_the_fallback_never_unconverged_values(smartds_case):
     """Virtual time is the fake clock: every datagram takes 0.2 s, so an iteration takes 0.4 s of it."""
-    from extods.impairment import Impairment
     from extods.protocol.coordinator import CoordinatorMachine
 
-    slow = Impairment.from_dict({"defaults": {"downlink": {"dist": "constant", "value_s": 0.2},
-                                              "uplink": {"dist": "constant", "value_s": 0.2}}})
+    slow = _constant_delay(0.2)
     day = _day(smartds_case)
     sim, machine = _sim_with(smartds_case, day, slow)
     first = _period(sim, machine, day, 0, deadline_s=1e5)
@@ -155,10 +161,7 @@ def test_a_missed_deadline_applies_the_fallback_never_unconverged_values(smartds
 
 
 def test_the_first_period_falls_back_to_volt_var_when_nothing_converged_yet(smartds_case):
-    from extods.impairment import Impairment
-
-    slow = Impairment.from_dict({"defaults": {"downlink": {"dist": "constant", "value_s": 0.2},
-                                              "uplink": {"dist": "constant", "value_s": 0.2}}})
+    slow = _constant_delay(0.2)
     day = _day(smartds_case)
     sim, machine = _sim_with(smartds_case, day, slow)
     first = _period(sim, machine, day, 0, deadline_s=1.0)
