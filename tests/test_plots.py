@@ -406,3 +406,14 @@ def test_the_figures_section_stops_at_another_tools_marked_block():
     assert out == ("# Campaign\n\n## Figures\n\nnew\n\n<!-- extods-fit -->\n## Thr* regression\n\nfit\n"
                    "<!-- /extods-fit -->\n")
     assert replace_section(out, "## Figures\n\nnew\n") == out
+
+
+def test_the_day_figures_put_periods_at_their_hour_of_the_day():
+    """A day started at 10:00 is drawn from hour 10 (not from 0), and one running past midnight goes on above 24."""
+    from extods.plots.operation import _hours
+
+    rows = [{"period": str(p), "t_start": t} for p, t in
+            enumerate(["2024-06-21T10:00:00", "2024-06-21T10:15:00", "2024-06-22T00:30:00"])]
+    np.testing.assert_allclose(_hours(rows, 900.0), [10.0, 10.25, 24.5])
+    no_times = [{"period": "0"}, {"period": "4"}]  # an older or hand-made periods.csv: hours after the first period
+    np.testing.assert_allclose(_hours(no_times, 900.0), [0.0, 1.0])

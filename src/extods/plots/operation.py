@@ -13,6 +13,7 @@ area_iterations.csv, and cold/periods.csv when ``--compare-cold`` wrote it:
 from __future__ import annotations
 
 import math
+from datetime import datetime, time
 from pathlib import Path
 from typing import Any
 
@@ -36,7 +37,16 @@ CEILING_FACTOR = 5.0  # a threshold this far above every D is wait-all's safety 
 
 
 def _hours(rows: list[dict[str, str]], period_s: float) -> np.ndarray:
-    return np.array([num(r.get("period")) * period_s / 3600.0 for r in rows])
+    """Each period's start as hours after midnight of the first period's day (from ``t_start``; a day that
+    runs past midnight goes on above 24), or after the first period where ``t_start`` does not parse."""
+    try:
+        starts = [datetime.fromisoformat(r["t_start"]) for r in rows]
+    except (KeyError, TypeError, ValueError):
+        return np.array([num(r.get("period")) * period_s / 3600.0 for r in rows])
+    if not starts:
+        return np.zeros(0)
+    midnight = datetime.combine(starts[0].date(), time(0), tzinfo=starts[0].tzinfo)
+    return np.array([(t - midnight).total_seconds() / 3600.0 for t in starts])
 
 
 def _col(rows: list[dict[str, str]], key: str) -> np.ndarray:
