@@ -175,3 +175,26 @@ def test_committed_smartds_feeder_has_its_week_of_profiles() -> None:
     noon, night = src.inputs(48), src.inputs(8)
     assert sum(noon.pv_kw_available.values()) > 0.5 * sum(pv.kw_available for pv in feeder.pvs)
     assert sum(night.pv_kw_available.values()) == 0.0
+
+
+def test_one_point_shape_without_qmult_keeps_q_following_p(tmp_path: Path) -> None:
+    """OpenDSS reports a one-point shape's missing qmult as [0.0]: imported as such, it zeroed the kvar."""
+    master = tmp_path / "one.dss"
+    master.write_text(
+        "Clear\n"
+        "New Circuit.one basekv=12.47 pu=1.0 phases=3 bus1=src R1=0 X1=0.0001 R0=0 X0=0.0001\n"
+        "New Line.l1 phases=3 bus1=src bus2=b1 r1=0.2 x1=0.4 r0=0.6 x0=1.2 c1=0 c0=0 length=1 units=km\n"
+        "New Loadshape.flat npts=1 interval=1 mult=[0.5]\n"
+        "New Loadshape.flatq npts=1 interval=1 mult=[0.5] qmult=[0]\n"
+        "New Load.a bus1=b1.1 phases=1 kV=7.2 kW=40 kvar=12 model=1 vminpu=0.5 vmaxpu=1.5 daily=flat\n"
+        "New Load.b bus1=b1.2 phases=1 kV=7.2 kW=40 kvar=12 model=1 vminpu=0.5 vmaxpu=1.5 daily=flatq\n"
+        "Set VoltageBases=[12.47]\nCalcVoltageBases\nSolve\n"
+    )
+    feeder = _import(master)
+    shapes = {s.name: s for s in feeder.loadshapes}
+    assert shapes["flat"].qmult is None
+    assert shapes["flatq"].qmult == [0.0]
+    source = ProfileSource(feeder, ProfileConfig(loadshape_mode="daily"), base_dir=tmp_path,
+                           start=datetime(2024, 1, 1), period_s=900.0)
+    inputs = source.inputs(0)
+    assert inputs.load_kvar["a"] == pytest.approx([6.0]) and inputs.load_kvar["b"] == pytest.approx([0.0])

@@ -598,6 +598,10 @@ class _Reader:
         if npts <= 0 or len(mult) != npts:
             raise self.error(element, f"load shape {name!r} has {len(mult)} multipliers for npts={npts}")
         qmult = [_sig6(v) for v in dss.LoadShape.QMult()]
+        if npts == 1:  # a shape without qmult reads back as [0.0] too: ask the engine whether it has one
+            dss.Text.Command(f"? loadshape.{name}.qmult")
+            if not dss.Text.Result().strip():
+                qmult = []
         interval_s = float(dss.LoadShape.SInterval())
         hour = None
         if interval_s <= 0:
