@@ -108,6 +108,9 @@ def test_csv_datetimes(ieee13: Feeder, tmp_path: Path) -> None:
         ("period,pv:671\n0,1\n", r"column 'pv:671': feeder .* has no PV unit '671'"),
         ("period,pvs\n0,-1\n", r"row 2, column 'pvs': a PV multiplier must be >= 0 \(value -1.0\)"),
         ("period,loads\n0,nan\n", r"row 2, column 'loads': not finite"),
+        # rows are the file's line numbers: comment and blank lines count
+        ("# a comment\n\nperiod,loads\n0,1\n# another\n1,abc\n", r"row 6, column 'loads': not a number"),
+        ("# a comment\nperiod,pvs\n\n0,-1\n", r"row 4, column 'pvs': a PV multiplier must be >= 0"),
     ],
 )
 def test_bad_csv_files_give_one_line(ieee13: Feeder, tmp_path: Path, text: str, message: str) -> None:

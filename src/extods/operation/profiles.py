@@ -142,6 +142,11 @@ class ProfileTable:
     kind: Literal["period", "datetime", "time_of_day"]
     keys: tuple[float, ...]
     columns: dict[str, tuple[float, ...]]
+    lines: tuple[int, ...] = ()  # the file's line number of each row (for messages)
+
+    def line(self, index: int) -> int:
+        """The file's line number of row ``index`` (0-based data row)."""
+        return self.lines[index] if index < len(self.lines) else index + 2
 
     def row_index(self, period: int, t: datetime) -> int:
         """The row that holds ``period`` (starting at ``t``): the row of that number, or the last row whose
@@ -197,26 +202,31 @@ def read_profile_csv(path: str | Path) -> ProfileTable:
         text = path.read_text(encoding="utf-8-sig")
     except OSError as exc:
         raise ProfileError(f"{path}: cannot read ({exc.strerror})") from None
-    rows = [r for r in csv.reader(line for line in text.splitlines() if not line.lstrip().startswith("#"))]
-    rows = [r for r in rows if any(c.strip() for c in r)]
+    # (line number in the file, cells): the messages name the file's own line numbers as rows
+    numbered = [(n, next(csv.reader([line]), [])) for n, line in enumerate(text.splitlines(), start=1)
+                if not line.lstrip().startswith("#")]
+    numbered = [(n, r) for n, r in numbered if any(c.strip() for c in r)]
+    rows = [r for _, r in numbered]
     if not rows:
         raise ProfileError(f"{path}: empty (needs a header row: period or time, then columns)")
     header = [h.strip() for h in rows[0]]
+    head = numbered[0][0]
     first = header[0].lower() if header else ""
     if first not in ("period", "time"):
-        raise ProfileError(f"{path}: row 1, column 1: must be 'period' or 'time' (value {header[0]!r})")
+        raise ProfileError(f"{path}: row {head}, column 1: must be 'period' or 'time' (value {header[0]!r})")
     if len(header) < 2:
-        raise ProfileError(f"{path}: row 1: no profile columns after {header[0]!r}")
+        raise ProfileError(f"{path}: row {head}: no profile columns after {header[0]!r}")
     for j, h in enumerate(header[1:], start=2):
         if not h:
-            raise ProfileError(f"{path}: row 1, column {j}: empty column name")
+            raise ProfileError(f"{path}: row {head}, column {j}: empty column name")
     dup = next((h for h in header if header.count(h) > 1), None)
     if dup is not None:
-        raise ProfileError(f"{path}: row 1: column {dup!r} repeats")
+        raise ProfileError(f"{path}: row {head}: column {dup!r} repeats")
     kind: str | None = "period" if first == "period" else None
     keys: list[float] = []
+    lines: list[int] = []
     cols: list[list[float]] = [[] for _ in header[1:]]
-    for r, row in enumerate(rows[1:], start=2):
+    for r, row in numbered[1:]:
         if len(row) != len(header):
             raise ProfileError(f"{path}: row {r}: {len(row)} fields, the header has {len(header)}")
         cell = row[0].strip()
@@ -240,6 +250,7 @@ def read_profile_csv(path: str | Path) -> ProfileTable:
         if keys and key <= keys[-1]:
             raise ProfileError(f"{path}: row {r}, column {header[0]}: not after the previous row (value {cell!r})")
         keys.append(key)
+        lines.append(r)
         for j, (name, raw) in enumerate(zip(header[1:], row[1:], strict=True)):
             raw = raw.strip()
             if not raw:
@@ -256,7 +267,8 @@ def read_profile_csv(path: str | Path) -> ProfileTable:
         raise ProfileError(f"{path}: no data rows")
     assert kind is not None
     return ProfileTable(path=path, kind=kind,  # type: ignore[arg-type]
-                        keys=tuple(keys), columns={h: tuple(c) for h, c in zip(header[1:], cols, strict=True)})
+                        keys=tuple(keys), columns={h: tuple(c) for h, c in zip(header[1:], cols, strict=True)},
+                        lines=tuple(lines))
 
 
 #: class columns of a CSV profile: every load's P (and Q) multiplier, every PV unit's availability multiplier
@@ -401,7 +413,8 @@ class ProfileSource:
                     value = row[col]
                     if value < 0:
                         assert self.table is not None
-                        raise ProfileError(f"{self.table.path}: row {self.table.row_index(period, t) + 2}, "
+                        line = self.table.line(self.table.row_index(period, t))
+                        raise ProfileError(f"{self.table.path}: row {line}, "
                                            f"column {col!r}: a PV multiplier must be >= 0 (value {value!r})")
                     avail = pv.kw_available * value
                 else:
