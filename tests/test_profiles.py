@@ -217,3 +217,14 @@ def test_committed_ieee123_day_profile_and_case(tmp_path: Path) -> None:
     assert sum(evening.pv_kw_available.values()) < sum(noon.pv_kw_available.values()) / 10
     assert sum(map(sum, evening.load_kw.values())) > 1.3 * sum(map(sum, night.load_kw.values()))
     assert set(noon.sources.values()) == {"csv"}
+
+
+@pytest.mark.parametrize("value", [float("inf"), float("nan"), 0, -900, "0min"])
+def test_period_must_be_positive_and_finite(value: object) -> None:
+    """An infinite period passed the check and then overflowed the period's start time (a traceback)."""
+    from extods.operation.config import OperationSection, parse_period_s
+
+    with pytest.raises(ValueError, match="must be positive"):
+        parse_period_s(value)
+    with pytest.raises(ValueError, match="must be positive"):
+        OperationSection(period=value)  # type: ignore[arg-type]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import re
 from datetime import datetime
 from pathlib import Path
@@ -26,8 +27,8 @@ def parse_period_s(value: object) -> float:
         if m is None or m.group(2) not in ("", *_UNITS_S):
             raise ValueError(f"period {value!r}: expected seconds or a duration such as 15min, 900s, 1h")
         seconds = float(m.group(1)) * _UNITS_S.get(m.group(2) or "s", 1.0)
-    if not seconds > 0:
-        raise ValueError(f"period {value!r}: must be positive")
+    if not (seconds > 0 and math.isfinite(seconds)):
+        raise ValueError(f"period {value!r}: must be positive and finite")
     return seconds
 
 
