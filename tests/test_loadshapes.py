@@ -198,3 +198,32 @@ def test_one_point_shape_without_qmult_keeps_q_following_p(tmp_path: Path) -> No
                            start=datetime(2024, 1, 1), period_s=900.0)
     inputs = source.inputs(0)
     assert inputs.load_kvar["a"] == pytest.approx([6.0]) and inputs.load_kvar["b"] == pytest.approx([0.0])
+
+
+def test_use_actual_shape_without_qmult_keeps_the_power_factor(tmp_path: Path) -> None:
+    """A use_actual shape without qmult gave the load as many kvar as kW; OpenDSS keeps the load's power factor
+    (for a load with pf= given) and so does the profile source now."""
+    from opendssdirect import dss
+
+    text = (
+        "Clear\n"
+        "New Circuit.ua basekv=12.47 pu=1.0 phases=3 bus1=src R1=0 X1=0.0001 R0=0 X0=0.0001\n"
+        "New Line.l1 phases=3 bus1=src bus2=b1 r1=0.2 x1=0.4 r0=0.6 x0=1.2 c1=0 c0=0 length=1 units=km\n"
+        "New Loadshape.act npts=2 interval=1 mult=[30 40] useactual=yes\n"
+        "New Load.a bus1=b1.1 phases=1 kV=7.2 kW=10 pf=0.9 model=1 vminpu=0.5 vmaxpu=1.5 daily=act\n"
+        "Set VoltageBases=[12.47]\nCalcVoltageBases\nSolve\n"
+    )
+    master = tmp_path / "ua.dss"
+    master.write_text(text)
+    feeder = _import(master)
+    source = ProfileSource(feeder, ProfileConfig(loadshape_mode="daily"), base_dir=tmp_path,
+                           start=datetime(2024, 1, 1, 1, 0), period_s=3600.0)
+    got = source.inputs(0)  # 01:00: the shape's first point
+    engine = dss.NewContext()
+    engine.Text.Command(f"Redirect [{master}]")
+    engine.Text.Command("Set mode=daily stepsize=1h number=1")
+    engine.Text.Command("Solve")
+    engine.Circuit.SetActiveElement("load.a")
+    p_kw, q_kvar = engine.CktElement.Powers()[:2]
+    assert got.load_kw["a"] == pytest.approx([p_kw], rel=1e-6) and p_kw == pytest.approx(30.0, rel=1e-6)
+    assert got.load_kvar["a"] == pytest.approx([q_kvar], rel=1e-5)

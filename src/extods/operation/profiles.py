@@ -384,7 +384,11 @@ class ProfileSource:
                     p, q = shape_multiplier(shape, hour)
                     if shape.use_actual:  # the shape holds the load's total kW / kvar: shared as the legs are
                         kw = _share(ld.kw, p)
-                        kvar = _share(ld.kvar, q)
+                        if shape.qmult is not None:
+                            kvar = _share(ld.kvar, q)
+                        else:  # no kvar values: the load keeps its power factor (OpenDSS with pf= given)
+                            total_kw = sum(ld.kw)
+                            kvar = [x * p / total_kw if total_kw else 0.0 for x in ld.kvar]
                     else:
                         kw, kvar = [x * p for x in ld.kw], [x * q for x in ld.kvar]
                 elif name == "csv" and self._csv is not None:
