@@ -1,7 +1,8 @@
 """Result files of continuous operation (``extods operate``; docs/results.md, "Operation").
 
 periods.csv is written and flushed row by row (an interrupted day keeps every finished period);
-operation_summary.json is written atomically at the end, also when the day is cut short.
+operation_summary.json is written atomically at the end, also when a live day is cut short (an interrupted
+simulated day writes none: docs/results.md).
 """
 
 from __future__ import annotations
