@@ -122,6 +122,10 @@ def test_bad_csv_files_give_one_line(ieee13: Feeder, tmp_path: Path, text: str, 
 def test_missing_file_and_repeated_precedence(tmp_path: Path) -> None:
     with pytest.raises(ProfileError, match=r"nope\.csv: cannot read"):
         read_profile_csv(tmp_path / "nope.csv")
+    latin = tmp_path / "latin.csv"
+    latin.write_bytes("period,loads\n0,1 \xb0\n".encode("latin-1"))  # not UTF-8: a one-line error, no traceback
+    with pytest.raises(ProfileError, match=r"latin\.csv: not UTF-8 text \(byte 17"):
+        read_profile_csv(latin)
     with pytest.raises(ValueError, match="names a source twice"):
         ProfileConfig(precedence=["csv", "csv"])
 

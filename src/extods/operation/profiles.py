@@ -202,6 +202,9 @@ def read_profile_csv(path: str | Path) -> ProfileTable:
         text = path.read_text(encoding="utf-8-sig")
     except OSError as exc:
         raise ProfileError(f"{path}: cannot read ({exc.strerror})") from None
+    except UnicodeDecodeError as exc:
+        raise ProfileError(f"{path}: not UTF-8 text (byte {exc.start}: {exc.object[exc.start:exc.start + 1]!r})"
+                           ) from None
     # (line number in the file, cells): the messages name the file's own line numbers as rows
     numbered = [(n, next(csv.reader([line]), [])) for n, line in enumerate(text.splitlines(), start=1)
                 if not line.lstrip().startswith("#")]
