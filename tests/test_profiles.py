@@ -108,6 +108,9 @@ def test_csv_datetimes(ieee13: Feeder, tmp_path: Path) -> None:
         ("period,pv:671\n0,1\n", r"column 'pv:671': feeder .* has no PV unit '671'"),
         ("period,pvs\n0,-1\n", r"row 2, column 'pvs': a PV multiplier must be >= 0 \(value -1.0\)"),
         ("period,loads\n0,nan\n", r"row 2, column 'loads': not finite"),
+        # rows are the file's line numbers: comment and blank lines count
+        ("# a comment\n\nperiod,loads\n0,1\n# another\n1,abc\n", r"row 6, column 'loads': not a number"),
+        ("# a comment\nperiod,pvs\n\n0,-1\n", r"row 4, column 'pvs': a PV multiplier must be >= 0"),
     ],
 )
 def test_bad_csv_files_give_one_line(ieee13: Feeder, tmp_path: Path, text: str, message: str) -> None:
@@ -119,6 +122,10 @@ def test_bad_csv_files_give_one_line(ieee13: Feeder, tmp_path: Path, text: str, 
 def test_missing_file_and_repeated_precedence(tmp_path: Path) -> None:
     with pytest.raises(ProfileError, match=r"nope\.csv: cannot read"):
         read_profile_csv(tmp_path / "nope.csv")
+    latin = tmp_path / "latin.csv"
+    latin.write_bytes("period,loads\n0,1 \xb0\n".encode("latin-1"))  # not UTF-8: a one-line error, no traceback
+    with pytest.raises(ProfileError, match=r"latin\.csv: not UTF-8 text \(byte 17"):
+        read_profile_csv(latin)
     with pytest.raises(ValueError, match="names a source twice"):
         ProfileConfig(precedence=["csv", "csv"])
 
@@ -214,3 +221,14 @@ def test_committed_ieee123_day_profile_and_case(tmp_path: Path) -> None:
     assert sum(evening.pv_kw_available.values()) < sum(noon.pv_kw_available.values()) / 10
     assert sum(map(sum, evening.load_kw.values())) > 1.3 * sum(map(sum, night.load_kw.values()))
     assert set(noon.sources.values()) == {"csv"}
+
+
+@pytest.mark.parametrize("value", [float("inf"), float("nan"), 0, -900, "0min"])
+def test_period_must_be_positive_and_finite(value: object) -> None:
+    """An infinite period passed the check and then overflowed the period's start time (a traceback)."""
+    from extods.operation.config import OperationSection, parse_period_s
+
+    with pytest.raises(ValueError, match="must be positive"):
+        parse_period_s(value)
+    with pytest.raises(ValueError, match="must be positive"):
+        OperationSection(period=value)  # type: ignore[arg-type]
