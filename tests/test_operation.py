@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import signal
 from pathlib import Path
 
 import numpy as np
@@ -486,3 +487,29 @@ def test_live_agents_measure_with_their_local_profile_as_the_simulated_ones_do(t
     for g, w in zip(got, want, strict=True):
         assert g["iterations"] == w["iterations"] and g["converged"] == "1"
         assert float(g["objective"]) == pytest.approx(float(w["objective"]), rel=1e-9)
+
+
+def test_a_simulated_day_cut_short_by_a_signal_still_writes_its_summary(tmp_path):
+    """SIGINT/SIGTERM (cli.signals.Interrupted, a KeyboardInterrupt) after two periods: periods.csv keeps both,
+    operation_summary.json says interrupted, and the interruption goes on to the command (exit 130/143)."""
+    from extods.cli.signals import Interrupted
+    from extods.operation.loop import run_sim_day
+    from extods.policy import make_policy
+    from extods.results.operation import read_periods_csv
+
+    case = prepare_case(load_config(SMARTDS))
+    day = _day(case, periods=5)
+    done = []
+
+    def interrupt_after_two(row: object) -> None:
+        done.append(row)
+        if len(done) == 2:
+            raise Interrupted(signal.SIGTERM)
+
+    with pytest.raises(Interrupted):
+        run_sim_day(case, make_policy("wait-all"), day, out_dir=tmp_path / "out", plots=False,
+                    on_period=interrupt_after_two)
+    summary = json.loads((tmp_path / "out" / "operation_summary.json").read_text(encoding="utf-8"))
+    assert summary["status"] == "interrupted" and "SIGTERM" in summary["message"]
+    assert summary["periods_run"] == 2
+    assert len(read_periods_csv(tmp_path / "out" / "periods.csv")) == 2

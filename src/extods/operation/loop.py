@@ -350,16 +350,25 @@ def run_sim_day(case: PreparedCase, policy: Any, day: OperationDay, *, impairmen
             sim.act(COORDINATOR, machine.close(sim.now, "done"))
             sim.run_until(lambda: False, sink)
         sink.drain()
+    except KeyboardInterrupt as exc:  # SIGINT/SIGTERM/SIGHUP (cli.signals.Interrupted): the summary of the periods done
+        interrupted: KeyboardInterrupt | None = exc
+        status = "interrupted"
+    else:
+        interrupted = None
     finally:
         if traces is not None:
             traces.close()
         if periods is not None:
             periods.close()
+    extra: dict[str, Any] = {"seed": seed, "virtual_time_s": sim.now, "impairment": sim.impairment.describe()}
+    if interrupted is not None:
+        extra["message"] = f"interrupted by {interrupted} after {len(day.rows)} period(s)"
     summary = operation_summary(day, machine, mode="sim", status=status, wall_time_s=time.perf_counter() - wall_start,
-                                extra={"seed": seed, "virtual_time_s": sim.now,
-                                       "impairment": sim.impairment.describe()}, cold_iterations=cold_iterations)
+                                extra=extra, cold_iterations=cold_iterations)
     if out_dir is not None:
-        write_operation_files(Path(out_dir), summary, plots=plots)
+        write_operation_files(Path(out_dir), summary, plots=plots and interrupted is None)
+    if interrupted is not None:
+        raise interrupted
     return summary
 
 

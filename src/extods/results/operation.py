@@ -1,8 +1,8 @@
 """Result files of continuous operation (``extods operate``; docs/results.md, "Operation").
 
 periods.csv is written and flushed row by row (an interrupted day keeps every finished period);
-operation_summary.json is written atomically at the end, also when a live day is cut short (an interrupted
-simulated day writes none: docs/results.md).
+operation_summary.json is written atomically at the end, also when a day is cut short by a signal (status
+``interrupted``; docs/results.md).
 """
 
 from __future__ import annotations
