@@ -194,7 +194,7 @@ def test_a_lost_update_costs_one_retransmission_not_the_whole_wait_all_window():
     assert [a.outcome for a in ars if a.area == 2] == ["on_time"]
     # Karn's rule: the exchange is no delay sample (its RTT would hold the retransmission timeout)
     s2 = d.machine.recorder.tallies[2]
-    assert s2.ambiguous == 1 and s2.rtt == [] and len(d.machine.recorder.tallies[1].rtt) == 1
+    assert s2.ambiguous == 1 and s2.rtt.n == 0 and d.machine.recorder.tallies[1].rtt.n == 1
     assert d.machine.statistics().area(2).delay_samples_skipped == 1
 
 

@@ -11,6 +11,8 @@ one ``AreaIterationRecord`` per (area, k), the per-area tallies and delay sample
 
 from __future__ import annotations
 
+import collections
+import math
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -36,6 +38,26 @@ def mean_finite(values: Iterable[float]) -> float:
     return float(np.mean(finite)) if finite else NAN
 
 
+RECENT_D = 64  # delay samples D kept per area for ``recent_d`` (the re-broadcast timeout reads the last 10)
+
+
+@dataclass
+class RunningMean:
+    """The mean of the finite values added so far, in constant memory (a long ``--serve`` adds forever)."""
+
+    n: int = 0
+    total: float = 0.0
+
+    def add(self, value: float) -> None:
+        if math.isfinite(value):
+            self.n += 1
+            self.total += value
+
+    def mean(self) -> float:
+        """NaN when no finite value was added."""
+        return self.total / self.n if self.n else NAN
+
+
 @dataclass
 class AreaTally:
     """What the recorder counts for one area (mutable, owned by the recorder)."""
@@ -47,10 +69,11 @@ class AreaTally:
     implausible: int = 0  # updates dropped by the verifier
     rebroadcasts: int = 0
     ambiguous: int = 0  # updates of re-broadcast iterations: no delay sample (Karn's rule)
-    rtt: list[float] = field(default_factory=list)
-    t_lo: list[float] = field(default_factory=list)
-    d: list[float] = field(default_factory=list)
-    hold: list[float] = field(default_factory=list)  # (t3 - t2) - Tlo: the agent's time beyond its solve
+    rtt: RunningMean = field(default_factory=RunningMean)
+    t_lo: RunningMean = field(default_factory=RunningMean)
+    d: RunningMean = field(default_factory=RunningMean)
+    hold: RunningMean = field(default_factory=RunningMean)  # (t3 - t2) - Tlo: the agent's time beyond its solve
+    recent_d: collections.deque[float] = field(default_factory=lambda: collections.deque(maxlen=RECENT_D))
 
 
 @dataclass(frozen=True)
@@ -118,10 +141,11 @@ class RunRecorder:
 
     def delay_sample(self, area: int, *, rtt_s: float, t_lo_s: float, d_s: float, hold_s: float) -> None:
         t = self.tallies[area]
-        t.rtt.append(rtt_s)
-        t.t_lo.append(t_lo_s)
-        t.d.append(d_s)
-        t.hold.append(hold_s)
+        t.rtt.add(rtt_s)
+        t.t_lo.add(t_lo_s)
+        t.d.add(d_s)
+        t.hold.add(hold_s)
+        t.recent_d.append(d_s)
 
     def count(self, area: int, what: str) -> None:
         """Add one to ``what`` (an ``AreaTally`` counter) of ``area``."""
@@ -136,8 +160,9 @@ class RunRecorder:
         return its, ars
 
     def recent_d(self, area: int, n: int) -> list[float]:
-        """The area's last ``n`` delay samples D (seconds)."""
-        return self.tallies[area].d[-n:]
+        """The area's last ``n`` (at most ``RECENT_D``) delay samples D (seconds)."""
+        recent = self.tallies[area].recent_d
+        return list(recent)[-n:] if n > 0 else []
 
     def on_time_counts(self) -> dict[int, int]:
         """On-time updates per area so far (the progress line's LU counts)."""
@@ -149,7 +174,7 @@ class RunRecorder:
         return AreaStatistics(
             area=area, on_time=t.on_time, late=t.late, lost=t.lost, implausible=t.implausible,
             solve_failed=t.failed, rebroadcasts=t.rebroadcasts, delay_samples_skipped=t.ambiguous,
-            rtt_mean_s=mean_finite(t.rtt), t_lo_mean_s=mean_finite(t.t_lo), d_mean_s=mean_finite(t.d),
-            agent_hold_mean_s=mean_finite(t.hold), clock_offset_s=clock_offset_s, objective=objective,
+            rtt_mean_s=t.rtt.mean(), t_lo_mean_s=t.t_lo.mean(), d_mean_s=t.d.mean(),
+            agent_hold_mean_s=t.hold.mean(), clock_offset_s=clock_offset_s, objective=objective,
             pv_count=pv_count, setpoints=setpoints,
         )
