@@ -577,3 +577,36 @@ def test_extods_coordinator_prints_the_origin_its_agents_need(tmp_path):
                                                               abs=1e-6)
     finally:
         live.close()
+
+
+def test_recorder_memory_stays_bounded_over_many_delay_samples_with_the_same_means():
+    """A long ``--serve`` adds delay samples forever: the tallies keep running means, not every sample."""
+    from extods.protocol.recorder import RECENT_D, RunRecorder
+
+    rec = RunRecorder([1])
+    n = 5 * RECENT_D
+    for i in range(n):
+        rec.delay_sample(1, rtt_s=0.01 * i, t_lo_s=0.5, d_s=0.01 * i + 0.5, hold_s=float("nan"))
+    t = rec.tallies[1]
+    assert len(t.recent_d) == RECENT_D and len(vars(t.rtt)) == 2  # a count and a sum, whatever n
+    assert rec.recent_d(1, 10) == pytest.approx([0.01 * i + 0.5 for i in range(n - 10, n)])
+    stats = rec.area_statistics(1, clock_offset_s=0.0, objective=0.0, pv_count=0, setpoints=())
+    assert stats.rtt_mean_s == pytest.approx(0.01 * (n - 1) / 2)
+    assert stats.d_mean_s == pytest.approx(0.01 * (n - 1) / 2 + 0.5) and stats.t_lo_mean_s == pytest.approx(0.5)
+    assert np.isnan(stats.agent_hold_mean_s)  # only NaN added: no finite value, NaN as before
+
+
+def test_measurement_answers_keep_only_the_latest_period():
+    """One MeasureRequest per period over a long ``--serve``: the answers of earlier periods are not kept."""
+    import collections
+
+    from extods.protocol.period_transfer import MeasurementRequests
+    from extods.wire.messages import Measurement
+
+    m = MeasurementRequests(CoordinatorSettings(), counters=collections.Counter(), configured=lambda a: True,
+                            areas=(1, 2))
+    for p in range(50):
+        m.begin(float(p), p, 1.7e9 + 900.0 * p, 900.0, 2.0)
+        m.on_measurement(1, Measurement(p, b"x"))
+        m.end()
+    assert m.answers == {49: {1: b"x"}}

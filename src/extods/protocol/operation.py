@@ -104,7 +104,7 @@ class OperationCoordinator(CoordinatorMachine):
 
     @property
     def measurements(self) -> dict[int, dict[int, bytes]]:
-        """period -> area -> the measurement hook's encoded answer (``request_measurements``)."""
+        """period -> area -> the measurement hook's encoded answer, of the latest ``request_measurements`` only."""
         return self.measuring.answers
 
     # -- the driver's side ---------------------------------------------------------------------

@@ -136,12 +136,12 @@ class MeasurementRequests:
         self.request: MeasureRequest | None = None
         self.deadline = np.inf
         self.next_send = np.inf
-        self.answers: dict[int, dict[int, bytes]] = {}  # period -> area -> data
+        self.answers: dict[int, dict[int, bytes]] = {}  # the latest request's period -> area -> data
 
     def begin(self, now: float, period: int, t_start: float, period_s: float, timeout_s: float) -> list[Action]:
         self.request = MeasureRequest(period=period, t_start=float(t_start), period_s=float(period_s))
         self.deadline = now + float(timeout_s)
-        self.answers[period] = {}
+        self.answers = {period: {}}  # only the latest period's: a long --serve must not keep every day's answers
         return self.send(now)
 
     def send(self, now: float) -> list[Action]:
