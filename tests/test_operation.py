@@ -486,3 +486,22 @@ def test_live_agents_measure_with_their_local_profile_as_the_simulated_ones_do(t
     for g, w in zip(got, want, strict=True):
         assert g["iterations"] == w["iterations"] and g["converged"] == "1"
         assert float(g["objective"]) == pytest.approx(float(w["objective"]), rel=1e-9)
+
+
+def test_agent_machine_forgets_its_measurements_with_a_new_configuration():
+    """A restarted coordinator numbers its periods from 0 again: the old answer must not be sent for its
+    period 0, and a hook still running for the old one must not block the same period number forever."""
+    from extods.protocol.events import BuildArea, Measure
+    from extods.wire.messages import ConfigChunk, Measurement, MeasureRequest
+    from test_protocol import configured_agent
+
+    agent = configured_agent()
+    assert agent.on_message(1.0, MeasureRequest(period=0, t_start=1.7e9, period_s=900.0)) == [Measure(0, 1.7e9, 900.0)]
+    assert agent.measured(1.1, 0, b"\x80")[0].message == Measurement(0, b"\x80")
+    assert agent.on_message(1.2, MeasureRequest(period=5, t_start=1.7e9, period_s=900.0)) == [Measure(5, 1.7e9, 900.0)]
+    acts = agent.on_message(2.0, ConfigChunk(config_id=10, index=0, count=1, data=b"new"))  # before the hook answers
+    assert any(isinstance(a, BuildArea) for a in acts)
+    agent.area_built(2.1, ok=True)
+    assert agent.measured(2.2, 5, b"\x81") == []  # the old configuration's hook result is dropped
+    assert agent.on_message(3.0, MeasureRequest(period=0, t_start=1.8e9, period_s=900.0)) == [Measure(0, 1.8e9, 900.0)]
+    assert agent.on_message(3.1, MeasureRequest(period=5, t_start=1.8e9, period_s=900.0)) == [Measure(5, 1.8e9, 900.0)]

@@ -264,9 +264,13 @@ class AgentMachine:
 
     # -- operating periods -------------------------------------------------------------------------
     def _reset_period(self) -> None:
+        """A new session or configuration: the old one's period data and measurements are gone (a restarted
+        coordinator counts its periods from 0 again; a hook result of the old one is dropped, see ``measured``)."""
         self._period_assembler = None
         self._period_waiting = None
         self.period = None
+        self._measuring = None
+        self._measurement = None
 
     def _period_ack(self) -> Send:
         assert self._period_assembler is not None
