@@ -505,3 +505,18 @@ def test_agent_machine_forgets_its_measurements_with_a_new_configuration():
     assert agent.measured(2.2, 5, b"\x81") == []  # the old configuration's hook result is dropped
     assert agent.on_message(3.0, MeasureRequest(period=0, t_start=1.8e9, period_s=900.0)) == [Measure(0, 1.8e9, 900.0)]
     assert agent.on_message(3.1, MeasureRequest(period=5, t_start=1.8e9, period_s=900.0)) == [Measure(5, 1.8e9, 900.0)]
+
+
+@pytest.mark.parametrize("value", ["0", "-5", "nan", "inf", "soon"])
+def test_operate_deadline_flag_is_checked_like_the_config_field(value, tmp_path, capsys):
+    """``--deadline-s`` overrides [operation] deadline_s (gt=0) through model_copy, which validates nothing:
+    the flag itself must refuse a deadline that is not a positive number of seconds, in one line."""
+    from extods.cli.main import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["operate", "--config", str(SMARTDS), "--periods", "1", "--deadline-s", value,
+              "--out", str(tmp_path / "day"), "--quiet", "--no-plots"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "--deadline-s" in err and repr(value) in err
+    assert not (tmp_path / "day").exists()

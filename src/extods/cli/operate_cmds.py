@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import sys
 from datetime import datetime
 from pathlib import Path
@@ -33,6 +34,17 @@ def _period(text: str) -> float:
         return parse_period_s(text)
     except ValueError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _positive_s(text: str) -> float:
+    """Seconds > 0 (``--deadline-s``: the config's ``deadline_s`` check, which a model_copy override skips)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"{text!r} must be a finite number of seconds > 0")
+    return value
 
 
 def day_settings(cfg: Any, args: argparse.Namespace, *, cold: bool | None = None, reference: bool = True):
@@ -131,7 +143,7 @@ def add_operate_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--period", type=_period, help="period length: 15min, 900s, 1h (default: [operation] period)")
     p.add_argument("--start", type=_start, help="the first period's start, ISO time (default: [operation] start)")
     p.add_argument("--fallback", choices=("hold", "volt-var"), help="a late period's setpoints (default: config)")
-    p.add_argument("--deadline-s", type=float, help="a period's deadline (default: [operation], or 0.8 x period)")
+    p.add_argument("--deadline-s", type=_positive_s, help="a period's deadline (default: [operation], or 0.8 x period)")
     p.add_argument("--ac-correction", action=argparse.BooleanOptionalAction, default=None,
                    help="re-anchor each period's linear model at the last AC solve (default: config)")
     p.add_argument("--cold", action="store_true", help="start every period's ADMM from scratch (no warm start)")
