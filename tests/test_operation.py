@@ -520,3 +520,27 @@ def test_operate_deadline_flag_is_checked_like_the_config_field(value, tmp_path,
     err = capsys.readouterr().err.strip().splitlines()[-1]
     assert "--deadline-s" in err and repr(value) in err
     assert not (tmp_path / "day").exists()
+
+
+def test_a_measurement_with_the_wrong_number_of_legs_is_dropped_and_counted_not_fatal(smartds_case):
+    """An agent's Measurement naming a known load with another leg count than the feeder's used to raise
+    in ``prepare`` (zip strict), which ends the whole day; it is an unusable answer: counted, the profile stands."""
+    from extods.operation.measure import encode_measurement
+
+    cfg = smartds_case.config
+    profiles = cfg.operation.profiles
+    agent_first = profiles.model_copy(update={"precedence": ["agent", *[s for s in profiles.precedence
+                                                                        if s != "agent"]]})
+    config = cfg.model_copy(update={"operation": cfg.operation.model_copy(update={"profiles": agent_first})})
+    case = dataclasses.replace(smartds_case, config=config)
+    load = case.feeder.loads[0]
+    legs = len(load.kw)
+    plain = _day(case, periods=1).prepare(0)
+    for bad in (encode_measurement(load_kw={load.name: [1.0] * (legs + 1)}),
+                encode_measurement(load_kw={load.name: [1.0] * legs}, load_kvar={load.name: [0.5] * (legs + 1)})):
+        day = _day(case, periods=1)
+        assert day.prepare(0, measured={1: bad}) == plain
+        assert day.bad_measurements == 1 and day.measured_areas == 0
+    day = _day(case, periods=1)  # the same load with the right legs is used
+    assert day.prepare(0, measured={1: encode_measurement(load_kw={load.name: [2.0] * legs})}) != plain
+    assert day.bad_measurements == 0 and day.measured_areas == 1

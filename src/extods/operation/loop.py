@@ -201,7 +201,7 @@ class OperationDay:
             from extods.operation.measure import merged_measurements
             from extods.operation.profiles import merge_agent_values
 
-            values, bad = merged_measurements(measured)
+            values, bad = merged_measurements(measured, legs={n: len(v) for n, v in inputs.load_kw.items()})
             self.bad_measurements += len(bad)
             self.measured_areas = sum(1 for a, d in measured.items() if d and a not in bad)
             inputs = merge_agent_values(inputs, self.case.config.operation.profiles, **values)
