@@ -544,3 +544,16 @@ def test_a_measurement_with_the_wrong_number_of_legs_is_dropped_and_counted_not_
     day = _day(case, periods=1)  # the same load with the right legs is used
     assert day.prepare(0, measured={1: encode_measurement(load_kw={load.name: [2.0] * legs})}) != plain
     assert day.bad_measurements == 0 and day.measured_areas == 1
+
+
+@pytest.mark.parametrize("field,value", [("t_start", "soon"), ("t_start", True), ("period_s", b"900"),
+                                          ("period_s", "900")])
+def test_decode_period_names_a_non_numeric_time_field(field, value):
+    """t_start and period_s must be msgpack numbers: float() took "900", b"900" and True, and its own error
+    ("could not convert string to float") named no field."""
+    import msgpack
+
+    body = msgpack.unpackb(encode_period(PeriodData(7, 1765650000.0, 900.0, [], [], [], [], [], [])))
+    body[field] = value
+    with pytest.raises(ValueError, match=f"period data {field} .* is not a number"):
+        decode_period(msgpack.packb(body, use_bin_type=True))

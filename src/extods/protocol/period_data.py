@@ -138,6 +138,9 @@ def decode_period(payload: bytes) -> PeriodData:
         period = body["period"]
         if type(period) is not int or period < 0:
             raise ValueError(f"period {period!r} is not a non-negative integer")
+        for name in ("t_start", "period_s"):
+            if type(body[name]) not in (int, float):  # float() would take a str, bytes or bool
+                raise ValueError(f"period data {name} {body[name]!r} is not a number")
         t_start, period_s = float(body["t_start"]), float(body["period_s"])
         if not (math.isfinite(t_start) and math.isfinite(period_s) and period_s > 0):
             raise ValueError(f"t_start {t_start!r} / period_s {period_s!r} not finite and positive")
