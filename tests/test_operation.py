@@ -557,3 +557,20 @@ def test_decode_period_names_a_non_numeric_time_field(field, value):
     body[field] = value
     with pytest.raises(ValueError, match=f"period data {field} .* is not a number"):
         decode_period(msgpack.packb(body, use_bin_type=True))
+
+
+def test_agent_machine_applies_a_period_that_arrived_while_the_previous_one_was_applied():
+    """Period 2's data complete while period 1's is still being applied (state updating): it waited for
+    the next finished solve, so the area stayed unready for period 2 until the coordinator's ready timeout."""
+    from extods.protocol.events import UpdateArea
+    from test_protocol import configured_agent
+
+    agent = configured_agent()
+    acts = agent.on_message(1.0, PeriodChunk(period=1, index=0, count=1, data=b"p1"))
+    assert UpdateArea(1, b"p1") in acts and agent.state == "updating"
+    acts = agent.on_message(1.1, PeriodChunk(period=2, index=0, count=1, data=b"p2"))
+    assert [a.message for a in acts] == [PeriodAck(2, (0,), ready=False)]
+    acts = agent.area_updated(1.2, 1, ok=True)
+    assert agent.period == 1 and UpdateArea(2, b"p2") in acts and agent.state == "updating"
+    acts = agent.area_updated(1.3, 2, ok=True)
+    assert acts[0].message == PeriodAck(2, (0,), ready=True) and agent.period == 2

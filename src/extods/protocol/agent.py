@@ -341,6 +341,9 @@ class AgentMachine:
         actions: list[Action] = []
         if self._period_assembler is not None:
             actions.append(self._period_ack())
+        if self._period_waiting is not None:  # a newer period's data came in while this one was applied
+            payload, self._period_waiting = self._period_waiting, None
+            return actions + self._update(payload)
         if self._pending is not None:
             actions += self._start(self._take_pending())
         return actions
