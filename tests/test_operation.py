@@ -574,3 +574,21 @@ def test_agent_machine_applies_a_period_that_arrived_while_the_previous_one_was_
     assert agent.period == 1 and UpdateArea(2, b"p2") in acts and agent.state == "updating"
     acts = agent.area_updated(1.3, 2, ok=True)
     assert acts[0].message == PeriodAck(2, (0,), ready=True) and agent.period == 2
+
+
+def test_the_csv_measurement_hook_follows_a_new_day_start(smartds_case, tmp_path):
+    """The hook cached its profile source by feeder and period length only: asked for another day (a
+    restarted coordinator with another --start), it kept reading the first day's rows of a dated CSV."""
+    from extods.area_payload import subfeeder
+    from extods.operation.measure import CsvMeasurement, decode_measurement
+
+    area = subfeeder(smartds_case.feeder, smartds_case.specs[1])
+    own = area.loads[0].name
+    (tmp_path / "meter.csv").write_text(f"time,{own}\n2024-06-21T00:00,0.5\n2024-06-22T00:00,0.25\n",
+                                        encoding="utf-8")
+    hook = CsvMeasurement(tmp_path / "meter.csv")
+    day1, day2 = 1718928000.0, 1718928000.0 + 86400.0  # 2024-06-21 and 2024-06-22, 00:00 UTC
+    first = decode_measurement(hook(area, 0, day1, 900.0))["load_kw"][own]
+    second = decode_measurement(hook(area, 0, day2, 900.0))["load_kw"][own]
+    assert first == pytest.approx([0.5 * v for v in area.loads[0].kw])
+    assert second == pytest.approx([0.25 * v for v in area.loads[0].kw])

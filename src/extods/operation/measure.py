@@ -77,14 +77,14 @@ class CsvMeasurement:
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         self._source: Any = None
-        self._key: tuple[str, float] | None = None
+        self._key: tuple[str, float, datetime] | None = None
 
     def __call__(self, feeder: Feeder, period: int, t_start_unix: float, period_s: float) -> bytes:
         from extods.operation.profiles import ProfileConfig, ProfileSource
 
-        key = (feeder.name, float(period_s))
+        start = datetime.fromtimestamp(t_start_unix - period * period_s, UTC).replace(tzinfo=None)
+        key = (feeder.name, float(period_s), start)  # another day (a restarted coordinator's --start): rebuild
         if self._source is None or self._key != key:
-            start = datetime.fromtimestamp(t_start_unix - period * period_s, UTC).replace(tzinfo=None)
             self._source = ProfileSource(feeder, ProfileConfig(precedence=["csv"], csv=self.path),
                                          base_dir=self.path.parent, start=start, period_s=period_s)
             self._key = key
