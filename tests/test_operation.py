@@ -592,3 +592,16 @@ def test_the_csv_measurement_hook_follows_a_new_day_start(smartds_case, tmp_path
     second = decode_measurement(hook(area, 0, day2, 900.0))["load_kw"][own]
     assert first == pytest.approx([0.5 * v for v in area.loads[0].kw])
     assert second == pytest.approx([0.25 * v for v in area.loads[0].kw])
+
+
+@pytest.mark.parametrize("result", [None, 5, "load_kw"])
+def test_agent_machine_answers_empty_when_the_measurement_hook_returns_no_bytes(result):
+    """A hook returning something other than bytes: bytes(None) raised inside the agent (no answer, the
+    coordinator waited its measure timeout every period), bytes(5) sent five zero bytes. Now: nothing measured."""
+    from extods.wire.messages import Measurement, MeasureRequest
+    from test_protocol import configured_agent
+
+    agent = configured_agent()
+    agent.on_message(1.0, MeasureRequest(period=0, t_start=1.7e9, period_s=900.0))
+    acts = agent.measured(1.1, 0, result)
+    assert [a.message for a in acts] == [Measurement(0, b"")] and agent.counters["measure_bad_result"] == 1

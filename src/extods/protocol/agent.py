@@ -325,6 +325,9 @@ class AgentMachine:
         if self._measuring != period or self.state == "done":
             return []
         self._measuring = None
+        if not isinstance(data, bytes | bytearray | memoryview):  # a hook that broke its contract: nothing measured
+            self.counters["measure_bad_result"] += 1  # (bytes(None) raised, bytes(5) made 5 zero bytes)
+            data = b""
         self._measurement = Measurement(period, bytes(data))
         return [Send(COORDINATOR, self._measurement)]
 
