@@ -513,3 +513,122 @@ def test_a_simulated_day_cut_short_by_a_signal_still_writes_its_summary(tmp_path
     assert summary["status"] == "interrupted" and "SIGTERM" in summary["message"]
     assert summary["periods_run"] == 2
     assert len(read_periods_csv(tmp_path / "out" / "periods.csv")) == 2
+
+
+def test_agent_machine_forgets_its_measurements_with_a_new_configuration():
+    """A restarted coordinator numbers its periods from 0 again: the old answer must not be sent for its
+    period 0, and a hook still running for the old one must not block the same period number forever."""
+    from extods.protocol.events import BuildArea, Measure
+    from extods.wire.messages import ConfigChunk, Measurement, MeasureRequest
+    from test_protocol import configured_agent
+
+    agent = configured_agent()
+    assert agent.on_message(1.0, MeasureRequest(period=0, t_start=1.7e9, period_s=900.0)) == [Measure(0, 1.7e9, 900.0)]
+    assert agent.measured(1.1, 0, b"\x80")[0].message == Measurement(0, b"\x80")
+    assert agent.on_message(1.2, MeasureRequest(period=5, t_start=1.7e9, period_s=900.0)) == [Measure(5, 1.7e9, 900.0)]
+    acts = agent.on_message(2.0, ConfigChunk(config_id=10, index=0, count=1, data=b"new"))  # before the hook answers
+    assert any(isinstance(a, BuildArea) for a in acts)
+    agent.area_built(2.1, ok=True)
+    assert agent.measured(2.2, 5, b"\x81") == []  # the old configuration's hook result is dropped
+    assert agent.on_message(3.0, MeasureRequest(period=0, t_start=1.8e9, period_s=900.0)) == [Measure(0, 1.8e9, 900.0)]
+    assert agent.on_message(3.1, MeasureRequest(period=5, t_start=1.8e9, period_s=900.0)) == [Measure(5, 1.8e9, 900.0)]
+
+
+@pytest.mark.parametrize("value", ["0", "-5", "nan", "inf", "soon"])
+def test_operate_deadline_flag_is_checked_like_the_config_field(value, tmp_path, capsys):
+    """``--deadline-s`` overrides [operation] deadline_s (gt=0) through model_copy, which validates nothing:
+    the flag itself must refuse a deadline that is not a positive number of seconds, in one line."""
+    from extods.cli.main import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["operate", "--config", str(SMARTDS), "--periods", "1", "--deadline-s", value,
+              "--out", str(tmp_path / "day"), "--quiet", "--no-plots"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "--deadline-s" in err and repr(value) in err
+    assert not (tmp_path / "day").exists()
+
+
+def test_a_measurement_with_the_wrong_number_of_legs_is_dropped_and_counted_not_fatal(smartds_case):
+    """An agent's Measurement naming a known load with another leg count than the feeder's used to raise
+    in ``prepare`` (zip strict), which ends the whole day; it is an unusable answer: counted, the profile stands."""
+    from extods.operation.measure import encode_measurement
+
+    cfg = smartds_case.config
+    profiles = cfg.operation.profiles
+    agent_first = profiles.model_copy(update={"precedence": ["agent", *[s for s in profiles.precedence
+                                                                        if s != "agent"]]})
+    config = cfg.model_copy(update={"operation": cfg.operation.model_copy(update={"profiles": agent_first})})
+    case = dataclasses.replace(smartds_case, config=config)
+    load = case.feeder.loads[0]
+    legs = len(load.kw)
+    plain = _day(case, periods=1).prepare(0)
+    for bad in (encode_measurement(load_kw={load.name: [1.0] * (legs + 1)}),
+                encode_measurement(load_kw={load.name: [1.0] * legs}, load_kvar={load.name: [0.5] * (legs + 1)})):
+        day = _day(case, periods=1)
+        assert day.prepare(0, measured={1: bad}) == plain
+        assert day.bad_measurements == 1 and day.measured_areas == 0
+    day = _day(case, periods=1)  # the same load with the right legs is used
+    assert day.prepare(0, measured={1: encode_measurement(load_kw={load.name: [2.0] * legs})}) != plain
+    assert day.bad_measurements == 0 and day.measured_areas == 1
+
+
+@pytest.mark.parametrize("field,value", [("t_start", "soon"), ("t_start", True), ("period_s", b"900"),
+                                          ("period_s", "900")])
+def test_decode_period_names_a_non_numeric_time_field(field, value):
+    """t_start and period_s must be msgpack numbers: float() took "900", b"900" and True, and its own error
+    ("could not convert string to float") named no field."""
+    import msgpack
+
+    body = msgpack.unpackb(encode_period(PeriodData(7, 1765650000.0, 900.0, [], [], [], [], [], [])))
+    body[field] = value
+    with pytest.raises(ValueError, match=f"period data {field} .* is not a number"):
+        decode_period(msgpack.packb(body, use_bin_type=True))
+
+
+def test_agent_machine_applies_a_period_that_arrived_while_the_previous_one_was_applied():
+    """Period 2's data complete while period 1's is still being applied (state updating): it waited for
+    the next finished solve, so the area stayed unready for period 2 until the coordinator's ready timeout."""
+    from extods.protocol.events import UpdateArea
+    from test_protocol import configured_agent
+
+    agent = configured_agent()
+    acts = agent.on_message(1.0, PeriodChunk(period=1, index=0, count=1, data=b"p1"))
+    assert UpdateArea(1, b"p1") in acts and agent.state == "updating"
+    acts = agent.on_message(1.1, PeriodChunk(period=2, index=0, count=1, data=b"p2"))
+    assert [a.message for a in acts] == [PeriodAck(2, (0,), ready=False)]
+    acts = agent.area_updated(1.2, 1, ok=True)
+    assert agent.period == 1 and UpdateArea(2, b"p2") in acts and agent.state == "updating"
+    acts = agent.area_updated(1.3, 2, ok=True)
+    assert acts[0].message == PeriodAck(2, (0,), ready=True) and agent.period == 2
+
+
+def test_the_csv_measurement_hook_follows_a_new_day_start(smartds_case, tmp_path):
+    """The hook cached its profile source by feeder and period length only: asked for another day (a
+    restarted coordinator with another --start), it kept reading the first day's rows of a dated CSV."""
+    from extods.area_payload import subfeeder
+    from extods.operation.measure import CsvMeasurement, decode_measurement
+
+    area = subfeeder(smartds_case.feeder, smartds_case.specs[1])
+    own = area.loads[0].name
+    (tmp_path / "meter.csv").write_text(f"time,{own}\n2024-06-21T00:00,0.5\n2024-06-22T00:00,0.25\n",
+                                        encoding="utf-8")
+    hook = CsvMeasurement(tmp_path / "meter.csv")
+    day1, day2 = 1718928000.0, 1718928000.0 + 86400.0  # 2024-06-21 and 2024-06-22, 00:00 UTC
+    first = decode_measurement(hook(area, 0, day1, 900.0))["load_kw"][own]
+    second = decode_measurement(hook(area, 0, day2, 900.0))["load_kw"][own]
+    assert first == pytest.approx([0.5 * v for v in area.loads[0].kw])
+    assert second == pytest.approx([0.25 * v for v in area.loads[0].kw])
+
+
+@pytest.mark.parametrize("result", [None, 5, "load_kw"])
+def test_agent_machine_answers_empty_when_the_measurement_hook_returns_no_bytes(result):
+    """A hook returning something other than bytes: bytes(None) raised inside the agent (no answer, the
+    coordinator waited its measure timeout every period), bytes(5) sent five zero bytes. Now: nothing measured."""
+    from extods.wire.messages import Measurement, MeasureRequest
+    from test_protocol import configured_agent
+
+    agent = configured_agent()
+    agent.on_message(1.0, MeasureRequest(period=0, t_start=1.7e9, period_s=900.0))
+    acts = agent.measured(1.1, 0, result)
+    assert [a.message for a in acts] == [Measurement(0, b"")] and agent.counters["measure_bad_result"] == 1

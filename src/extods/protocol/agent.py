@@ -264,9 +264,13 @@ class AgentMachine:
 
     # -- operating periods -------------------------------------------------------------------------
     def _reset_period(self) -> None:
+        """A new session or configuration: the old one's period data and measurements are gone (a restarted
+        coordinator counts its periods from 0 again; a hook result of the old one is dropped, see ``measured``)."""
         self._period_assembler = None
         self._period_waiting = None
         self.period = None
+        self._measuring = None
+        self._measurement = None
 
     def _period_ack(self) -> Send:
         assert self._period_assembler is not None
@@ -321,6 +325,9 @@ class AgentMachine:
         if self._measuring != period or self.state == "done":
             return []
         self._measuring = None
+        if not isinstance(data, bytes | bytearray | memoryview):  # a hook that broke its contract: nothing measured
+            self.counters["measure_bad_result"] += 1  # (bytes(None) raised, bytes(5) made 5 zero bytes)
+            data = b""
         self._measurement = Measurement(period, bytes(data))
         return [Send(COORDINATOR, self._measurement)]
 
@@ -337,6 +344,9 @@ class AgentMachine:
         actions: list[Action] = []
         if self._period_assembler is not None:
             actions.append(self._period_ack())
+        if self._period_waiting is not None:  # a newer period's data came in while this one was applied
+            payload, self._period_waiting = self._period_waiting, None
+            return actions + self._update(payload)
         if self._pending is not None:
             actions += self._start(self._take_pending())
         return actions
