@@ -59,12 +59,12 @@ def main() -> None:
         wall, warm, _ = day(path, args.periods, out / path.stem / "warm", cold=False)
         _, cold, _ = day(path, args.periods, out / path.stem / "cold", cold=True)
         ws, cs = warm["warm_start"], cold["warm_start"]
-        ratio = ws["iterations_median"] / cs["iterations_median"] if cs["iterations_median"] else float("nan")
+        # with one period there is no "after the first": the medians are None
+        wm, cm = (float("nan") if v is None else float(v) for v in (ws["iterations_median"], cs["iterations_median"]))
+        ratio = wm / cm if cm else float("nan")
         st = warm["strategies"]
-
-
         print(f"| {path.stem} | {warm['periods_run']} | {wall:.1f} | {warm['converged_periods']} | "
-              f"{ws['iterations_first']} / {ws['iterations_median']:g} / {cs['iterations_median']:g} | {ratio:.3f} | "
+              f"{ws['iterations_first']} / {wm:g} / {cm:g} | {ratio:.3f} | "
               f"{_three(st, 'node_periods_outside')} | {_three(st, 'objective')} |", flush=True)
     print(f"folders: {out}")
 

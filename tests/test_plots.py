@@ -417,3 +417,14 @@ def test_the_day_figures_put_periods_at_their_hour_of_the_day():
     np.testing.assert_allclose(_hours(rows, 900.0), [10.0, 10.25, 24.5])
     no_times = [{"period": "0"}, {"period": "4"}]  # an older or hand-made periods.csv: hours after the first period
     np.testing.assert_allclose(_hours(no_times, 900.0), [0.0, 1.0])
+
+
+def test_the_day_report_and_figure_use_the_cases_voltage_band():
+    """IEEE 9500's case checks against 0.917-1.05 pu: the report says so, not the default band."""
+    from extods.plots.operation import _band, operation_tables
+
+    summary = {"case": "ieee9500", "v_band_pu": [0.917, 1.05],
+               "strategies": {"dopf": {"node_periods_outside": 0, "objective": 1.0}}}
+    assert _band(summary) == (0.917, 1.05)
+    assert "outside [0.917, 1.05]" in operation_tables(summary, [])
+    assert _band({}) == (0.95, 1.05)  # a summary written before the key existed

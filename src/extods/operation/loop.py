@@ -385,6 +385,7 @@ def operation_summary(day: OperationDay, machine: OperationCoordinator, *, mode:
         "warm_start": st.warm_start, "ac_correction": st.ac_correction, "policy": machine.policy.describe(),
         "admm": machine.consensus.describe(), "areas": len(case.specs),
         "ac_check": day.checker is not None,
+        "v_band_pu": [case.limits.v_min_pu, case.limits.v_max_pu],  # the band the AC check counts nodes outside
     }
     out = day_summary(day.rows, settings=settings, cold_iterations=cold_iterations, corrections=day.corrections)
     out["wall_time_s"] = wall_time_s

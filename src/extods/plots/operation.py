@@ -49,6 +49,16 @@ def _hours(rows: list[dict[str, str]], period_s: float) -> np.ndarray:
     return np.array([(t - midnight).total_seconds() / 3600.0 for t in starts])
 
 
+def _band(summary: dict[str, Any] | None) -> tuple[float, float]:
+    """The voltage band the day was checked against (operation_summary.json ``v_band_pu``; 0.95-1.05 if absent)."""
+    band = (summary or {}).get("v_band_pu")
+    try:
+        lo, hi = (float(v) for v in band)  # type: ignore[union-attr]
+    except (TypeError, ValueError):
+        return 0.95, 1.05
+    return lo, hi
+
+
 def _col(rows: list[dict[str, str]], key: str) -> np.ndarray:
     return np.array([num(r.get(key)) for r in rows], dtype=float)
 
@@ -72,7 +82,7 @@ def draw_voltages(rows: list[dict[str, str]], summary: dict[str, Any], out: Path
         drawn += 1
     if not drawn:
         return None
-    for v in (0.95, 1.05):
+    for v in _band(summary):
         ax.axhline(v, color="0.3", linewidth=0.8, linestyle=":")
     ax.set_xlabel("hour of the day (period start)")
     ax.set_ylabel("AC voltage, pu (min and max over nodes)")
@@ -163,7 +173,8 @@ def operation_tables(summary: dict[str, Any], rows: list[dict[str, str]]) -> str
                   ""]
         strategies = summary.get("strategies") or {}
         if strategies:
-            lines += ["| strategy | node-periods outside [0.95, 1.05] | objective sum (V-1)^2 | curtailed kWh | "
+            lo, hi = _band(summary)
+            lines += [f"| strategy | node-periods outside [{lo:g}, {hi:g}] | objective sum (V-1)^2 | curtailed kWh | "
                       "reactive kvarh | V min | V max |", "| --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
             for name, m in strategies.items():
                 lines.append(f"| {name} | {m.get('node_periods_outside')} | {_fmt(m.get('objective'), 6)} | "
