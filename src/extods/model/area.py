@@ -253,9 +253,7 @@ class AreaProblem:
             q = self._linear_term(tau, lam)
             self._solver.update(q=q)
             sol = self._solver.solve()
-            status = str(sol.status)
-            if status in _OK_STATUSES and self.capability_excess(np.asarray(sol.x)) > CAPABILITY_SLACK_REL:
-                status = "Inaccurate"  # reported as solved, but outside the PV capability: not sent as is
+            status = self._trusted_status(sol)
             if status not in _OK_STATUSES:  # try once more, with iterative refinement
                 self.fallbacks += 1
                 if self._careful is None:
@@ -265,9 +263,7 @@ class AreaProblem:
                 else:
                     self._careful.update(q=q)
                 sol = self._careful.solve()
-                status = str(sol.status)
-                if status in _OK_STATUSES and self.capability_excess(np.asarray(sol.x)) > CAPABILITY_SLACK_REL:
-                    status = "Inaccurate"
+                status = self._trusted_status(sol)
             x = np.asarray(sol.x)
         except Exception as exc:  # the solver's own failure must not escape into the protocol
             return LocalSolution(
@@ -278,6 +274,13 @@ class AreaProblem:
             return LocalSolution(np.full(self.n_shared, np.nan), float("nan"), status, elapsed)
         self.last_x = x
         return LocalSolution(x[self.shared_index].copy(), self.base_qp.objective(x), status, elapsed)
+
+    def _trusted_status(self, sol: object) -> str:
+        """The solver's status, or "Inaccurate" for a point it calls solved that leaves the PV capability."""
+        status = str(sol.status)  # type: ignore[attr-defined]
+        if status in _OK_STATUSES and self.capability_excess(np.asarray(sol.x)) > CAPABILITY_SLACK_REL:  # type: ignore[attr-defined]
+            return "Inaccurate"  # not sent as solved
+        return status
 
     def capability_excess(self, x: np.ndarray) -> float:
         """How far a point's PV phases leave their capability (0 <= p <= p_avail, |p + jq| <= s), as the
