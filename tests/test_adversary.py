@@ -41,45 +41,10 @@ from test_live import (
     wait_for,
     write_case,
 )
+from test_live_faults import Relay
 
 pytestmark = pytest.mark.slow
 __all__ = ["live"]  # the fixture, shared with test_live.py
-
-
-class RecordingRelay:
-    """A loopback UDP relay between one agent and the coordinator that records both directions."""
-
-    def __init__(self, coordinator_port: int) -> None:
-        self.target = ("127.0.0.1", coordinator_port)
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(("127.0.0.1", 0))
-        self.port = self.sock.getsockname()[1]
-        self.agent_addr: tuple[str, int] | None = None
-        self.uplink: list[bytes] = []  # agent -> coordinator, in arrival order
-        self.downlink: list[bytes] = []  # coordinator -> agent
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._pump, daemon=True)
-        self._thread.start()
-
-    def _pump(self) -> None:
-        while not self._stop.is_set():
-            ready, _, _ = select.select([self.sock], [], [], 0.05)
-            if not ready:
-                continue
-            data, addr = self.sock.recvfrom(65535)
-            if addr == self.target:
-                self.downlink.append(data)
-                if self.agent_addr is not None:
-                    self.sock.sendto(data, self.agent_addr)
-            else:
-                self.agent_addr = addr
-                self.uplink.append(data)
-                self.sock.sendto(data, self.target)
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(2)
-        self.sock.close()
 
 
 def _drain(sock: socket.socket, seconds: float) -> list[bytes]:
@@ -97,11 +62,11 @@ def _msg_type(datagram: bytes) -> int:
     return datagram[3]
 
 
-def _record_a_run(tmp_path: Path, live: Live, config: Path) -> tuple[RecordingRelay, Path]:
+def _record_a_run(tmp_path: Path, live: Live, config: Path) -> tuple[Relay, Path]:
     """A complete wait-all run with agent 1 behind a recording relay; returns the relay and the agent's CSV."""
     out = tmp_path / "recorded"
     coordinator, port = live.coordinator(config, out, "--policy", "wait-all", name="coordinator-recorded")
-    relay = RecordingRelay(port)
+    relay = Relay(port)
     csv = tmp_path / "agent1-recorded.csv"
     live.agent(1, relay.port, "--setpoints-out", str(csv), tag="-recorded")
     for a in range(2, AREAS + 1):

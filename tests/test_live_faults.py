@@ -74,7 +74,7 @@ def test_killed_agent_restarts_rejoins_and_the_run_converges(tmp_path: Path, liv
 
 
 class Relay:
-    """A UDP relay between one agent and the coordinator that keeps copies of the agent's datagrams."""
+    """A loopback UDP relay between one agent and the coordinator that records both directions."""
 
     def __init__(self, coordinator_port: int) -> None:
         self.target = ("127.0.0.1", coordinator_port)
@@ -82,7 +82,8 @@ class Relay:
         self.sock.bind(("127.0.0.1", 0))
         self.port = self.sock.getsockname()[1]
         self.agent_addr: tuple[str, int] | None = None
-        self.captured: list[bytes] = []
+        self.uplink: list[bytes] = []  # agent -> coordinator, in arrival order
+        self.downlink: list[bytes] = []  # coordinator -> agent
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._pump, daemon=True)
         self._thread.start()
@@ -94,11 +95,12 @@ class Relay:
                 continue
             data, addr = self.sock.recvfrom(65535)
             if addr == self.target:
+                self.downlink.append(data)
                 if self.agent_addr is not None:
                     self.sock.sendto(data, self.agent_addr)
             else:
                 self.agent_addr = addr
-                self.captured.append(data)
+                self.uplink.append(data)
                 self.sock.sendto(data, self.target)
 
     def replay(self, datagrams: list[bytes]) -> None:
@@ -149,7 +151,7 @@ def test_junk_on_the_coordinator_port_is_dropped_counted_and_harmless(tmp_path: 
             junk.sendto(bytes(v1), target)
             sent["old_version"] += 1
         # real datagrams of agent 1, captured on the way and sent again (replayed), then cut short
-        captured = list(relay.captured[-8:])
+        captured = list(relay.uplink[-8:])
         relay.replay(captured)
         sent["duplicate"] += len(captured)
         for data in captured[:4]:
