@@ -54,7 +54,7 @@ BASES = (1.0, 5.0, 10.0, 20.0)
 
 
 def _add_pvs(cfg, n: int):
-    from extods.config import PVSection
+    from extods.case.config import PVSection
     from extods.model.lindist import powerflow_state
 
     feeder = cfg.load_case_feeder()
@@ -101,7 +101,7 @@ def case_specs(out: Path, ieee34_dss: Path) -> list[dict[str, Any]]:
 
 
 def load_spec(spec: dict[str, Any]):
-    from extods.config import default_config_for_feeder, load_config
+    from extods.case.config import default_config_for_feeder, load_config
 
     if "config" in spec:
         cfg = load_config(spec["config"])
@@ -136,7 +136,7 @@ def _scenario_impairment(scenario: str, case, tmp: Path):
 
 def run_one(task: dict[str, Any]) -> dict[str, Any]:
     """One simulated run; returns the row of the table."""
-    from extods.case import prepare_case
+    from extods.case.prepared import prepare_case
     from extods.policy import make_policy
     from extods.sim.runner import Simulation
 

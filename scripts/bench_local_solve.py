@@ -14,8 +14,8 @@ from pathlib import Path
 import cvxpy as cp
 import numpy as np
 
-from extods.case import prepare_case
-from extods.config import load_config
+from extods.case.config import load_config
+from extods.case.prepared import prepare_case
 from extods.model.area import AreaProblem
 from extods.model.centralized import cvxpy_problem
 

@@ -15,8 +15,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from extods.case import prepare_case
-from extods.config import load_config
+from extods.case.config import load_config
+from extods.case.prepared import prepare_case
 from extods.operation.loop import DaySettings, OperationDay, run_sim_day
 from extods.policy import make_policy
 

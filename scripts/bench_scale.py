@@ -107,8 +107,8 @@ def deep_size_bytes(obj: Any) -> int:
 
 def run_sim_case(feeder: str, areas: int, out: Path) -> dict[str, Any]:
     """One simulated case in this process: the summary, per-area Tlo, Tcc and the coordinator's CPU."""
-    from extods.case import prepare_case
-    from extods.config import load_config
+    from extods.case.config import load_config
+    from extods.case.prepared import prepare_case
     from extods.policy import make_policy
     from extods.sim.runner import COORDINATOR, Simulation
 
@@ -226,8 +226,8 @@ def consensus_steps(feeder: str, areas: int, steps: int = 200) -> dict[str, floa
     consensus problem (the config's ADMM method), every area's gamma its tau share plus noise of 1e-4."""
     import numpy as np
 
-    from extods.case import prepare_case
-    from extods.config import load_config
+    from extods.case.config import load_config
+    from extods.case.prepared import prepare_case
 
     state = prepare_case(load_config(CONFIGS[feeder]), areas=areas).start_consensus()
     rng = np.random.default_rng(0)

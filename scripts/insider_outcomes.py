@@ -16,8 +16,8 @@ import sys
 
 import numpy as np
 
-from extods.case import prepare_case
-from extods.config import load_config
+from extods.case.config import load_config
+from extods.case.prepared import prepare_case
 from extods.policy import policy_from_spec
 from extods.protocol.agent import AgentMachine
 from extods.sim.runner import Simulation

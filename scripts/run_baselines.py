@@ -17,7 +17,7 @@ import statistics
 import time
 from pathlib import Path
 
-from extods.config import load_config
+from extods.case.config import load_config
 from extods.operation.ac_check import ACChecker
 from extods.operation.metrics import day_metrics, period_metrics
 from extods.operation.profiles import ProfileSource

@@ -11,8 +11,8 @@ from extods.admm.acceleration import Anderson, AndersonSettings
 from extods.admm.consensus import ADMMMethod, ConsensusState
 from extods.admm.penalty import BalancingSettings, ResidualBalancing, entry_rho
 from extods.admm.stopping import Quantities, QuantityResidual, Tolerances, quantity_residuals
-from extods.case import prepare_case
-from extods.config import load_config
+from extods.case.config import load_config
+from extods.case.prepared import prepare_case
 from extods.policy import DelaySample, make_policy
 from extods.sim.runner import Simulation
 from extods.wire.body import MsgType, decode_body, encode_body
@@ -308,7 +308,7 @@ def test_nesterov_against_hand_computed_steps():
 
 
 def test_area_rho_change_is_a_data_update_equal_to_a_rebuilt_problem():
-    from extods.area_payload import build_problem, parse_payload
+    from extods.area.payload import build_problem, parse_payload
 
     case = prepare_case(load_config(ROOT / "configs" / "ieee123_5area_robust.toml"))
     cfg = parse_payload(case.payloads[1])

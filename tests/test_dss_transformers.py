@@ -220,8 +220,8 @@ def test_a_regulated_delta_transformer_is_refused_in_one_line(tmp_path: Path) ->
 
 def test_committed_smartds_feeder_and_its_case(tmp_path: Path) -> None:
     """feeders/smartds.json (split-phase secondaries, the model's PVSystems): OPF, partition, export."""
-    from extods.case import prepare_case
-    from extods.config import load_config
+    from extods.case.config import load_config
+    from extods.case.prepared import prepare_case
     from extods.model.centralized import solve_centralized
 
     cfg = load_config(REPO / "configs" / "smartds_4area.toml")
@@ -335,7 +335,7 @@ def test_a_three_bus_unit_fed_from_its_secondary_is_refused_in_one_line(tmp_path
 def test_agent_payload_carries_the_whole_feeders_phasors(imported: dict[str, tuple[Path, Feeder]]) -> None:
     """Areas cut inside a 120/240 V secondary: an agent's own part of the feeder would start its angles at
     0/-120 on the split-phase root bus; the payload's phasors keep the legs 180 degrees apart."""
-    from extods.area_payload import AreaSpec, build_payload, build_problem, parse_payload
+    from extods.area.payload import AreaSpec, build_payload, build_problem, parse_payload
     from extods.model.lindist import powerflow_state
 
     _, feeder = imported["centre_tapped"]

@@ -356,8 +356,8 @@ def _one_loop_run(tmp_path: Path, out: Path, impairment_text: str | None = None)
     """Coordinator and agents on one event loop in this process (a quick, complete live run)."""
     import asyncio
 
-    from extods.case import prepare_case
-    from extods.config import load_config
+    from extods.case.config import load_config
+    from extods.case.prepared import prepare_case
     from extods.impairment import load_impairment
     from extods.net.agent import LiveAgent
     from extods.net.coordinator import run_coordinator

@@ -206,8 +206,8 @@ def sim_reference(config: Path, policy: str = "wait-all") -> dict[str, Any]:
 def _sim_reference(text: str, policy: str) -> dict[str, Any]:  # keyed by the config's text (paths are absolute)
     import tempfile
 
-    from extods.case import prepare_case
-    from extods.config import load_config
+    from extods.case.config import load_config
+    from extods.case.prepared import prepare_case
     from extods.policy import make_policy, parse_policy_spec
     from extods.sim.runner import Simulation
 
@@ -312,7 +312,7 @@ import numpy as np
 import extods.cli.agent
 from extods.cli.agent import build_parser, _agent_from_args
 from extods.net.loop import run
-from extods.area_worker import AreaWorker
+from extods.area.worker import AreaWorker
 args = build_parser().parse_args(["--area", "1", "--coordinator", "127.0.0.1:9", "--key-file", sys.argv[1],
                                   "--impairment", sys.argv[3]])
 agent = _agent_from_args(args)
@@ -327,8 +327,8 @@ print("HEAVY", heavy)
 
 
 def test_agent_import_path_is_light(tmp_path: Path) -> None:
-    from extods.case import prepare_case
-    from extods.config import load_config
+    from extods.case.config import load_config
+    from extods.case.prepared import prepare_case
     from extods.wire.keys import make_key, save_key
 
     case = prepare_case(load_config(write_case(tmp_path)))

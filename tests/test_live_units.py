@@ -101,8 +101,8 @@ def test_timer_heartbeat_fires_before_a_far_deadline() -> None:
 
 @pytest.mark.slow
 def test_coordinator_and_agents_on_one_loop_converge_and_apply_setpoints(tmp_path: Path) -> None:
-    from extods.case import prepare_case
-    from extods.config import load_config
+    from extods.case.config import load_config
+    from extods.case.prepared import prepare_case
     from extods.net.agent import LiveAgent
     from extods.net.coordinator import run_coordinator
     from extods.policy import make_policy

@@ -1,10 +1,10 @@
-"""One builder of the coordinator machine for the simulator and the live runtime (extods.machines)."""
+"""One builder of the coordinator machine for the simulator and the live runtime (extods.case.builder)."""
 
 import dataclasses
 
-from extods.case import prepare_case
-from extods.config import load_config
-from extods.machines import build_coordinator
+from extods.case.builder import build_coordinator
+from extods.case.config import load_config
+from extods.case.prepared import prepare_case
 from extods.net.coordinator import make_machine
 from extods.policy import make_policy
 from extods.protocol.coordinator import CoordinatorSettings

@@ -10,8 +10,8 @@ import cvxpy as cp
 import numpy as np
 import pytest
 
+from extods.case.config import ConfigError, load_config
 from extods.cli.main import main
-from extods.config import ConfigError, load_config
 from extods.feeder.dss_solve import dss_solution_of
 from extods.feeder.model import load_feeder
 from extods.model.area import AreaProblem
@@ -175,7 +175,7 @@ def test_cli_config_error_exits_2(tmp_path, capsys):
 
 # -- the area subproblem ---------------------------------------------------------------------------
 def test_area_resolve_by_data_update_equals_cvxpy_from_scratch():
-    from extods.case import prepare_case
+    from extods.case.prepared import prepare_case
 
     case = prepare_case(load_config(DEFAULT))
     rng = np.random.default_rng(3)
@@ -220,7 +220,7 @@ def test_lindist3flow_matches_opendss_on_the_small_test_feeder(tmp_path):
 
 
 def test_a_failed_fast_solve_is_retried_with_iterative_refinement():
-    from extods.case import prepare_case
+    from extods.case.prepared import prepare_case
 
     case = prepare_case(load_config(DEFAULT))
     spec = case.specs[5]
@@ -246,8 +246,8 @@ def test_a_failed_fast_solve_is_retried_with_iterative_refinement():
 def test_area_payload_carries_the_whole_feeders_loss_terms():
     """An agent holds only its part of the feeder: the loss terms it needs come in the payload, and its
     model then equals the one built from the whole feeder."""
-    from extods.area_payload import build_problem, parse_payload
-    from extods.case import prepare_case
+    from extods.area.payload import build_problem, parse_payload
+    from extods.case.prepared import prepare_case
     from extods.model.lindist import loss_terms
 
     case = prepare_case(load_config(DEFAULT))
@@ -286,7 +286,7 @@ def test_a_missing_uncommitted_feeder_names_the_command_that_writes_it(tmp_path)
 def test_a_solved_point_outside_the_pv_capability_is_not_sent_as_solved():
     """A solver's "Solved" that leaves the PV capability (a diverging run's huge data) is re-solved carefully,
     and reported as a failed solve when that too is off, so an honest agent is never flagged implausible."""
-    from extods.case import prepare_case
+    from extods.case.prepared import prepare_case
     from extods.model.area import CAPABILITY_SLACK_REL
 
     case = prepare_case(load_config(DEFAULT))

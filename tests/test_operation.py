@@ -10,10 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from extods.area_payload import build_payload
-from extods.area_worker import AreaWorker
-from extods.case import prepare_case
-from extods.config import load_config
+from extods.area.payload import build_payload
+from extods.area.worker import AreaWorker
+from extods.case.config import load_config
+from extods.case.prepared import prepare_case
 from extods.operation.area_data import PeriodDataBuilder
 from extods.protocol.period_data import PeriodData, decode_period, encode_period
 from extods.wire.codec import Codec
@@ -371,7 +371,7 @@ def test_a_missing_agent_is_reported_the_period_falls_back_and_it_rejoins_the_ne
 
 
 def test_a_restarted_agent_registers_again_mid_day_and_gets_the_current_periods_data(smartds_case):
-    from extods.area_worker import AreaWorker
+    from extods.area.worker import AreaWorker
     from extods.protocol.agent import AgentMachine
 
     day = _day(smartds_case)
@@ -434,7 +434,7 @@ def test_agent_machine_collects_period_chunks_defers_them_past_a_running_solve_a
 
 
 def test_measurements_decode_strictly_and_the_csv_hook_reports_only_what_its_file_names(smartds_case, tmp_path):
-    from extods.area_payload import subfeeder
+    from extods.area.payload import subfeeder
     from extods.operation.measure import CsvMeasurement, decode_measurement, encode_measurement
 
     data = encode_measurement(load_kw={"l1": [1.0, 2.0]}, pv_kw_available={"pv": 3.5})
@@ -606,7 +606,7 @@ def test_agent_machine_applies_a_period_that_arrived_while_the_previous_one_was_
 def test_the_csv_measurement_hook_follows_a_new_day_start(smartds_case, tmp_path):
     """The hook cached its profile source by feeder and period length only: asked for another day (a
     restarted coordinator with another --start), it kept reading the first day's rows of a dated CSV."""
-    from extods.area_payload import subfeeder
+    from extods.area.payload import subfeeder
     from extods.operation.measure import CsvMeasurement, decode_measurement
 
     area = subfeeder(smartds_case.feeder, smartds_case.specs[1])

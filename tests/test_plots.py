@@ -18,9 +18,9 @@ import matplotlib.image as mpimg
 import numpy as np
 import pytest
 
-from extods.case import prepare_case
+from extods.case.config import load_config
+from extods.case.prepared import prepare_case
 from extods.cli.main import main
-from extods.config import load_config
 from extods.impairment import load_impairment
 from extods.plots import PlotError, detect_kind, plot_any, plot_campaign, plot_comparison, plot_run, plot_sweep
 from extods.plots.common import read_rows, schedule_windows

@@ -202,7 +202,7 @@ def test_committed_ieee123_day_profile_and_case(tmp_path: Path) -> None:
     import subprocess
     import sys
 
-    from extods.config import load_config
+    from extods.case.config import load_config
 
     out = tmp_path / "day.csv"
     subprocess.run([sys.executable, str(REPO / "scripts" / "make_daily_profile.py"), "--out", str(out)],

@@ -529,10 +529,10 @@ def test_iterations_wait_for_every_area_to_be_ready():
 
 
 def test_qp_in_the_payload_matches_the_agent_model_and_a_different_one_is_refused():
-    from extods.area_payload import QPMismatch, build_problem, parse_payload
-    from extods.area_worker import AreaWorker
-    from extods.case import prepare_case
-    from extods.config import load_config
+    from extods.area.payload import QPMismatch, build_problem, parse_payload
+    from extods.area.worker import AreaWorker
+    from extods.case.config import load_config
+    from extods.case.prepared import prepare_case
     from extods.protocol.area_qp import qp_section
     from test_sim import DEFAULT
 

@@ -347,16 +347,16 @@ def test_rows_of_retransmitted_iterations_are_flagged(tmp_path):
 # -- the PV order, pinned in the configuration ---------------------------------------------------
 @pytest.fixture(scope="module")
 def case():
-    from extods.case import prepare_case
-    from extods.config import load_config
+    from extods.case.config import load_config
+    from extods.case.prepared import prepare_case
     from test_sim import DEFAULT
 
     return prepare_case(load_config(DEFAULT))
 
 
 def test_pv_order_is_pinned_in_the_payload_and_checked_by_name(case):
-    from extods.area_payload import parse_payload
-    from extods.area_worker import AreaWorker
+    from extods.area.payload import parse_payload
+    from extods.area.worker import AreaWorker
 
     area = max(case.pv_phases, key=lambda a: len(case.pv_phases[a]))
     config = parse_payload(case.payloads[area])
@@ -372,7 +372,7 @@ def test_pv_order_is_pinned_in_the_payload_and_checked_by_name(case):
 
 
 def test_case_bounds_hold_a_clean_run_and_not_the_insider_values(case):
-    from extods.checks import build_verifier
+    from extods.case.bounds import build_verifier
     from extods.sim.runner import Simulation
 
     verifier = build_verifier(case)
@@ -413,7 +413,7 @@ def test_case_bounds_hold_a_clean_run_and_not_the_insider_values(case):
 @pytest.mark.parametrize("lie", ["bias", "objective", "setpoints", "huge"])
 def test_an_insider_in_the_simulator_never_yields_converged_with_a_wrong_result(case, lie):
     """The four insiders of the issue, in virtual time (tests/test_adversary.py runs them as processes)."""
-    from extods.area_worker import SolveOutput
+    from extods.area.worker import SolveOutput
     from extods.sim.runner import Simulation
 
     sim = Simulation(case, make_policy("wait-all"))
@@ -443,7 +443,7 @@ def test_an_insider_in_the_simulator_never_yields_converged_with_a_wrong_result(
 
 
 def test_the_final_audit_costs_little_and_needs_no_iteration(case):
-    from extods.checks import FinalRecompute
+    from extods.case.bounds import FinalRecompute
 
     # the coordinator's own model at the starting point: every area's problem solves
     r = FinalRecompute(case)({a: np.zeros(2 * len(p)) for a, p in case.pv_phases.items()},
@@ -525,8 +525,8 @@ extra_delay_s = 0.1
 
 
 def test_the_rebroadcast_setting_comes_from_the_config_for_sim_and_live(tmp_path):
-    from extods.case import prepare_case
-    from extods.config import ConfigError, load_config
+    from extods.case.config import ConfigError, load_config
+    from extods.case.prepared import prepare_case
     from extods.net.coordinator import make_machine
     from extods.sim.runner import Simulation
     from test_sim import DEFAULT
@@ -545,7 +545,7 @@ def test_the_rebroadcast_setting_comes_from_the_config_for_sim_and_live(tmp_path
 
 
 def test_verify_settings_come_from_the_config(case):
-    from extods.checks import build_verifier
+    from extods.case.bounds import build_verifier
 
     cfg = case.config.model_copy(deep=True)
     cfg.verify.implausible_limit = 2

@@ -169,8 +169,8 @@ def test_header_layout_in_the_doc_matches_the_codec() -> None:
 def test_payload_tables_list_exactly_the_keys_of_a_real_payload() -> None:
     import msgpack
 
-    from extods.case import prepare_case
-    from extods.config import load_config
+    from extods.case.config import load_config
+    from extods.case.prepared import prepare_case
 
     doc = _doc().split("## 9.", 1)[1].split("\n## ", 1)[0]
     top, qp_part = doc.split("### 9.2", 1)

@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from extods.case import prepare_case
+from extods.case.config import load_config
+from extods.case.prepared import prepare_case
 from extods.cli.main import main
-from extods.config import load_config
 from extods.feeder.model import save_feeder
 from extods.impairment import Impairment, load_impairment
 from extods.policy import make_policy

@@ -7,7 +7,7 @@ import sys
 from collections.abc import Mapping
 from typing import Any
 
-from extods.config import CaseConfig
+from extods.case.config import CaseConfig
 
 
 def usage_error(message: str) -> Exception:

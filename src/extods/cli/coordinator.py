@@ -20,10 +20,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from extods.case.config import CaseConfig
 from extods.cli.common import Progress, add_policy_args, load_impairment_arg, policy_from_args, usage_error
 from extods.cli.model_cmds import case_config, prepared_case
 from extods.cli.sim_cmds import add_case_args, print_summary
-from extods.config import CaseConfig
 
 PROG = "extods-coordinator"
 

@@ -21,7 +21,7 @@ def _fail(exc: Exception) -> Exception:
 
 
 def _config(args: argparse.Namespace):  # -> CaseConfig
-    from extods.config import ConfigError, load_config
+    from extods.case.config import ConfigError, load_config
 
     require_server()  # every run of an experiment would fail on its own otherwise
     try:

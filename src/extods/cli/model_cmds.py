@@ -8,13 +8,13 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from extods.case.config import CaseConfig, ConfigError, default_config_for_feeder, load_config
 from extods.cli.common import positive_int, usage_error
-from extods.config import CaseConfig, ConfigError, default_config_for_feeder, load_config
 from extods.feeder.model import Feeder, FeederFormatError, load_feeder
 from extods.results.writer import write_json, write_setpoints_csv, write_voltages_csv
 
 if TYPE_CHECKING:
-    from extods.case import PreparedCase
+    from extods.case.prepared import PreparedCase
 
 
 def case_config(args: argparse.Namespace) -> CaseConfig:
@@ -28,7 +28,7 @@ def case_config(args: argparse.Namespace) -> CaseConfig:
         else:
             raise usage_error("give --config FILE (or --feeder FILE)")
         if getattr(args, "admm", None):
-            from extods.config import with_admm_method
+            from extods.case.config import with_admm_method
 
             cfg = with_admm_method(cfg, args.admm)
     except (ConfigError, ValueError) as exc:
@@ -38,7 +38,7 @@ def case_config(args: argparse.Namespace) -> CaseConfig:
 
 def prepared_case(cfg: CaseConfig, areas: int | None) -> PreparedCase:
     """``prepare_case`` with a bad config as a one-line usage error."""
-    from extods.case import prepare_case
+    from extods.case.prepared import prepare_case
 
     try:
         return prepare_case(cfg, areas=areas)

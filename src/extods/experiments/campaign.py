@@ -93,7 +93,7 @@ class CampaignGrid(BaseModel):
 
 def load_grid(path: str | Path) -> CampaignGrid:
     """Read and check a grid file; ExperimentError with one line naming the file and field otherwise."""
-    from extods.validation import load_toml_model
+    from extods.errors.validation import load_toml_model
 
     path = Path(path)
     grid = load_toml_model(path, CampaignGrid, ExperimentError)
@@ -121,7 +121,7 @@ def expected_d_max_s(impairment: Any, areas: Sequence[int]) -> float:
 
 
 def _areas(config_path: Path) -> list[int]:
-    from extods.config import ConfigError, load_config
+    from extods.case.config import ConfigError, load_config
 
     try:
         cfg = load_config(config_path)
@@ -271,7 +271,7 @@ def _relabel(result: RunResult, task: RunTask) -> RunResult:
 
 
 def _config_seed(config: Path) -> int:
-    from extods.config import ConfigError, load_config
+    from extods.case.config import ConfigError, load_config
 
     try:
         return load_config(config).seed

@@ -19,7 +19,7 @@ def base_seed(config_path: str | Path, given: int | None) -> int:
     """The seed of repetition 1: ``given``, or the case config's ``seed``."""
     if given is not None:
         return given
-    from extods.config import ConfigError, load_config
+    from extods.case.config import ConfigError, load_config
 
     try:
         return load_config(config_path).seed

@@ -261,8 +261,8 @@ def _case_for(task: RunTask):  # -> PreparedCase
     key = (task.config_path, task.max_iter, task.admm)
     case = _CASES.get(key)
     if case is None:
-        from extods.case import prepare_case
-        from extods.config import load_config, with_admm_method
+        from extods.case.config import load_config, with_admm_method
+        from extods.case.prepared import prepare_case
 
         cfg = load_config(task.config_path)
         if task.admm is not None:

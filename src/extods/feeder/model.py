@@ -24,7 +24,7 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from extods.validation import describe_validation_error
+from extods.errors.validation import describe_validation_error
 
 Phase = Literal["a", "b", "c"]
 PHASES: tuple[Phase, Phase, Phase] = ("a", "b", "c")

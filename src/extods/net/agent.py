@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from extods import __version__
-from extods.area_worker import AreaWorker, SolveOutput
+from extods.area.worker import AreaWorker, SolveOutput
 from extods.impairment import Distribution, Impairment, LinkModel
 from extods.net.loop import note_receive_error
 from extods.net.shim import Address, ImpairedSender

@@ -28,10 +28,10 @@ from typing import Any
 
 import numpy as np
 
-from extods.case import PreparedCase
+from extods.case.builder import build_coordinator
+from extods.case.builder import coordinator_settings as machine_settings
+from extods.case.prepared import PreparedCase
 from extods.impairment import Impairment, LinkModel
-from extods.machines import build_coordinator
-from extods.machines import coordinator_settings as machine_settings
 from extods.net.loop import loop_name, note_receive_error, os_reason
 from extods.net.shim import Address, ImpairedSender
 from extods.net.timer import DeadlineTimer
@@ -96,7 +96,7 @@ def coordinator_settings(case: PreparedCase) -> CoordinatorSettings:
 
 def make_machine(case: PreparedCase, policy: ThresholdPolicy, settings: CoordinatorSettings | None = None
                  ) -> CoordinatorMachine:
-    """The coordinator machine of a prepared case for a live run (``extods.machines.build_coordinator``).
+    """The coordinator machine of a prepared case for a live run (``extods.case.builder.build_coordinator``).
 
     The configuration ids start at a random base so that agents still holding a configuration from a
     previous coordinator process never mistake the new one for it; registration waits as long as the

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from extods.area_payload import subfeeder
+from extods.area.payload import subfeeder
 from extods.feeder.model import Feeder
 from extods.model.area import shared_local_index
 from extods.model.lindist import LinDistModel, Node, build_model, loss_terms, nominal_phasors

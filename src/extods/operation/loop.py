@@ -20,9 +20,9 @@ from typing import Any
 
 import numpy as np
 
-from extods.area_worker import AreaWorker
-from extods.case import PreparedCase
-from extods.checks import audit_area, build_verifier, pv_output_of
+from extods.area.worker import AreaWorker
+from extods.case.bounds import audit_area, build_verifier, pv_output_of
+from extods.case.prepared import PreparedCase
 from extods.feeder.model import Feeder
 from extods.model.lindist import Node
 from extods.operation.area_data import PeriodDataBuilder
@@ -283,8 +283,8 @@ class OperationDay:
 def make_operation_machine(case: PreparedCase, policy: Any, day: OperationDay, *, perf_counter: Callable[[], float],
                            config_id_base: int = 1, register_timeout_s: float | None = None,
                            settings: Any = None) -> OperationCoordinator:
-    """The coordinator machine of a day (``extods.machines.coordinator_settings`` of the case)."""
-    from extods.machines import coordinator_settings
+    """The coordinator machine of a day (``extods.case.builder.coordinator_settings`` of the case)."""
+    from extods.case.builder import coordinator_settings
 
     return OperationCoordinator(
         payloads=case.payloads, pv_phases=case.pv_phases, consensus=case.start_consensus(), policy=policy,

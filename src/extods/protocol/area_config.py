@@ -5,7 +5,7 @@ the feeder (its buses, the ghost buses at the far end of its outgoing ties, the 
 incoming tie), the tie names, the ordered shared keys, rho and the voltage limits, and the area's QP
 in a standard form (``extods.protocol.area_qp``): an agent in another language needs only that and
 a QP solver. Building a payload from a feeder and building the area's QP from a decoded one are the
-model's business (``extods.area_payload``); this module only reads and checks the map, so that the
+model's business (``extods.area.payload``); this module only reads and checks the map, so that the
 protocol package imports nothing of ``extods.model`` or ``extods.feeder``.
 """
 

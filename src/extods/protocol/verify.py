@@ -2,7 +2,7 @@
 
 An agent holds a valid key, so the codec cannot tell a faulty or hostile one from an honest one. Two
 defences, both driven by plain numbers built outside ``protocol/`` from the coordinator's own copy of
-the case (``extods.checks``), so that this module needs no power-system code:
+the case (``extods.case.bounds``), so that this module needs no power-system code:
 
 - ``check_update``: before an update is used it must be finite, of the right length, its shared
   values inside the area's bounds (``AreaLimits``: physical where the area's QP bounds them, an

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Mapping
 
-from extods.case import PreparedCase
+from extods.case.prepared import PreparedCase
 from extods.protocol.recorder import RunStatistics
 
 

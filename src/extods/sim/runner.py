@@ -21,10 +21,10 @@ from typing import Any
 
 import numpy as np
 
-from extods.area_worker import AreaWorker
-from extods.case import PreparedCase
+from extods.area.worker import AreaWorker
+from extods.case.builder import build_coordinator
+from extods.case.prepared import PreparedCase
 from extods.impairment import Impairment
-from extods.machines import build_coordinator
 from extods.policy.base import ThresholdPolicy
 from extods.protocol.agent import AgentMachine
 from extods.protocol.coordinator import CoordinatorSettings

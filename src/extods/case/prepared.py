@@ -16,8 +16,8 @@ from extods.admm.acceleration import AndersonSettings, NesterovSettings
 from extods.admm.consensus import ADMMMethod, ConsensusState
 from extods.admm.penalty import BalancingSettings, entry_rho
 from extods.admm.stopping import Quantities, Tolerances
-from extods.area_payload import AreaSpec, build_payload
-from extods.config import ADMMSection, CaseConfig, ConfigError
+from extods.area.payload import AreaSpec, build_payload
+from extods.case.config import ADMMSection, CaseConfig, ConfigError
 from extods.feeder.model import Feeder
 from extods.model.lindist import powerflow_state
 from extods.model.qp import VoltageLimits

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from extods.area_payload import AreaConfig, build_problem, parse_payload
+from extods.area.payload import AreaConfig, build_problem, parse_payload
 from extods.model.area import AreaProblem, LocalSolution
 from extods.protocol.period_data import PeriodData, decode_period
 

@@ -11,9 +11,9 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from extods.errors.validation import load_toml_model
 from extods.feeder.model import Feeder, FeederFormatError, Phase, PVUnit, load_feeder
 from extods.operation.config import OperationSection
-from extods.validation import load_toml_model
 
 
 class ConfigError(ValueError):

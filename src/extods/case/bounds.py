@@ -40,9 +40,9 @@ from extods.protocol.verify import AreaAudit, AreaLimits, Recomputation, Verifie
 from extods.wire.messages import Broadcast
 
 if TYPE_CHECKING:
-    from extods.area_worker import AreaWorker
-    from extods.case import PreparedCase
-    from extods.config import VerifySection
+    from extods.area.worker import AreaWorker
+    from extods.case.config import VerifySection
+    from extods.case.prepared import PreparedCase
 
 
 def _rating_kva(case: PreparedCase, buses: set[str]) -> float:
@@ -132,7 +132,7 @@ class FinalRecompute:
         self.case = case
 
     def __call__(self, setpoints: Mapping[int, np.ndarray], inputs: Mapping[int, Broadcast]) -> Recomputation:
-        from extods.area_worker import AreaWorker
+        from extods.area.worker import AreaWorker
         from extods.model.lindist import powerflow_state
 
         case = self.case

@@ -10,8 +10,8 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from extods.case import PreparedCase
-from extods.checks import build_verifier
+from extods.case.bounds import build_verifier
+from extods.case.prepared import PreparedCase
 from extods.policy.base import ThresholdPolicy
 from extods.protocol.coordinator import CoordinatorMachine, CoordinatorSettings
 
