@@ -41,13 +41,16 @@ AGENT = 2
 NONCE_A = bytes(range(0xA0, 0xB0))
 NONCE_C = bytes(range(0xC0, 0xD0))
 COOKIE = bytes(range(0x10, 0x20))
+FRESH = bytes(range(0xF0, 0x100))
 
 EXAMPLES: list[tuple[str, int, Any, int]] = [  # name, sender, message, seq (session messages)
     ("hello", AGENT, padded_hello(AGENT, NONCE_A, "extods 0.1.0"), 0),
-    ("challenge", 0, Challenge(nonce_a=NONCE_A, nonce_c=NONCE_C, cookie=COOKIE), 0),
+    ("hello-fresh", AGENT, padded_hello(AGENT, NONCE_A, "extods 0.1.0", FRESH), 0),
+    ("challenge", 0, Challenge(nonce_a=NONCE_A, nonce_c=NONCE_C, cookie=COOKIE, fresh=FRESH), 0),
     ("hello2", AGENT, Hello2(nonce_a=NONCE_A, nonce_c=NONCE_C, cookie=COOKIE), 0),
     ("config-chunk", 0, ConfigChunk(config_id=1, index=0, count=2, data=bytes.fromhex("82a46172656102")), 1),
-    ("config-ack", AGENT, ConfigAck(config_id=1, received=(0, 1), ready=True), 1),
+    ("config-ack", AGENT, ConfigAck(config_id=1, below=2, ready=True), 1),
+    ("config-ack-selective", AGENT, ConfigAck(config_id=1, below=3, selective=(5, 6, 9)), 2),
     ("clock-probe", 0, ClockProbe(t1=1765650000.5), 3),
     ("clock-reply", AGENT, ClockReply(t1=1765650000.5, t2=1765650000.53125, t3=1765650000.5322266), 2),
     ("broadcast", 0, Broadcast(iteration=7, tau=np.array([1.0, 0.25, -0.125]), lam=np.array([0.5, 0.0, -2.0]),
@@ -56,13 +59,13 @@ EXAMPLES: list[tuple[str, int, Any, int]] = [  # name, sender, message, seq (ses
                                         t2=1765650001.28125, t3=1765650001.40625, t_lo_s=0.125, status="Solved",
                                         objective=0.015625, pv=np.array([25.5, 25.5, -4.25, 0.0])), 10),
     ("final-setpoints", 0, FinalSetpoints(converged=True, setpoints=(("pv3", "a", 25.5, -4.25),
-                                                                       ("pv3", "b", 25.5, 0.0))), 20),
+                                                                       ("pv3", "b", 25.5, 0.0)), period=5), 20),
     ("setpoints-ack", AGENT, SetpointsAck(count=2), 20),
     ("shutdown", 0, Shutdown(reason="done"), 21),
     ("period-chunk", 0, PeriodChunk(period=5, index=0, count=1, data=encode_period(PeriodData(
         5, 1765650000.0, 900.0, b_index=[3, 4], b_value=[0.0125, -0.5], ub_index=[40], ub_value=[0.0031],
         lb_index=[], lb_value=[]))), 30),
-    ("period-ack", AGENT, PeriodAck(period=5, received=(0,), ready=True), 30),
+    ("period-ack", AGENT, PeriodAck(period=5, below=1, ready=True), 30),
     ("measure-request", 0, MeasureRequest(period=6, t_start=1765650900.0, period_s=900.0), 31),
     ("measurement", AGENT, Measurement(period=6, data=encode_measurement(load_kw={"l7": [12.5, 12.5]},
                                                                          pv_kw_available={"pv3": 40.25})), 31),

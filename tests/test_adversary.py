@@ -290,22 +290,24 @@ class Agent:
         self.seen, self.top = set(), 0
         self.heard = False
         self.chunks, self.config_id, self.count, self.qp = {}, None, None, None
-        self.newest, self.last_update = -1, None
+        self.below = 0  # every chunk index below this is held
+        self.fresh = b""  # the freshness token of the Challenge taken, echoed in Hellos
+        self.newest, self.last_update, self.applied = -1, None, None
 
     def handshake(self, msg_type, body):
-        data = HEADER.pack(b"XD", 2, msg_type, 0, self.area, 0, 0) + msgpack.packb(body, use_bin_type=True)
+        data = HEADER.pack(b"XD", 3, msg_type, 0, self.area, 0, 0) + msgpack.packb(body, use_bin_type=True)
         self.sock.sendto(data + mac(self.key, data), self.coordinator)
 
     def hello(self):
-        body = [self.area, self.nonce_a, "minimal-agent 1", b""]
+        body = [self.area, self.nonce_a, "minimal-agent 1", self.fresh, b""]
         size = 26 + len(msgpack.packb(body, use_bin_type=True)) + 16
-        body[3] = bytes(max(0, 128 - size))
+        body[4] = bytes(max(0, 128 - size))
         self.handshake(HELLO, body)
 
     def send(self, msg_type, body, iteration=0):
         self.seq += 1
         sid, up, _ = self.session
-        data = HEADER.pack(b"XD", 2, msg_type, sid, self.area, self.seq, iteration)
+        data = HEADER.pack(b"XD", 3, msg_type, sid, self.area, self.seq, iteration)
         data += msgpack.packb(body, use_bin_type=True)
         self.sock.sendto(data + mac(up, data), self.coordinator)
 
@@ -313,15 +315,16 @@ class Agent:
         if len(data) < 43:
             return
         magic, version, msg_type, sid, sender, seq, iteration = HEADER.unpack_from(data)
-        if magic != b"XD" or version != 2 or sender != 0:
+        if magic != b"XD" or version != 3 or sender != 0:
             return
         signed, tag = data[:-16], data[-16:]
         if msg_type == CHALLENGE:
             if sid != 0 or not hmac.compare_digest(mac(self.key, signed), tag) or self.heard:
                 return
-            nonce_a, nonce_c, cookie = msgpack.unpackb(signed[26:], raw=False)
+            nonce_a, nonce_c, cookie, fresh = msgpack.unpackb(signed[26:], raw=False)
             if nonce_a != self.nonce_a:
                 return
+            self.fresh = fresh
             info = b"extods v2" + struct.pack("!H", self.area)
             okm = hkdf(self.key, nonce_a + nonce_c, info, 72)
             self.session = (struct.unpack("!Q", okm[64:72])[0] or 1, okm[0:32], okm[32:64])
@@ -340,14 +343,17 @@ class Agent:
         if msg_type == CHUNK:
             config_id, index, count, chunk = body
             if config_id != self.config_id:
-                self.config_id, self.count, self.chunks, self.qp = config_id, count, {}, None
+                self.config_id, self.count, self.chunks, self.qp, self.below = config_id, count, {}, None, 0
             self.chunks[index] = chunk
+            while self.below in self.chunks:
+                self.below += 1
             if len(self.chunks) == self.count and self.qp is None:
                 payload = msgpack.unpackb(b"".join(self.chunks[i] for i in range(self.count)), raw=False)
                 self.qp = QP(payload["qp"], payload["rho"])
                 k = len(self.qp.shared)
                 assert self.qp.solve(np.zeros(k), np.zeros(k))[2] == "Solved"
-            self.send(ACK, [config_id, sorted(self.chunks), self.qp is not None])
+            above = sorted(i for i in self.chunks if i > self.below)[:64]
+            self.send(ACK, [config_id, self.below, above, self.qp is not None])
         elif msg_type == PROBE:
             now = time.time()
             self.send(REPLY, [body[0], now, now])
@@ -364,7 +370,9 @@ class Agent:
             self.last_update = [f8(gamma), t2, time.time(), t_lo, status, objective, f8(pv)]
             self.send(UPDATE, self.last_update, iteration)
         elif msg_type == FINAL:
-            self.send(FACK, [len(body[1])])
+            converged, rows, period = body
+            self.applied = period  # a resend carries the same period: applied once, acked every time
+            self.send(FACK, [len(rows)])
         elif msg_type == SHUTDOWN:
             assert not [m for m in sys.modules if m.split(".")[0] == "extods"], "no extods import"
             print(f"minimal agent {self.area}: shutdown ({body[0]}), last iteration {self.newest}", flush=True)

@@ -90,7 +90,7 @@ def test_period_data_and_its_messages_round_trip():
     agent.open_session(0, b"a" * 16, b"c" * 16)
     chunk = PeriodChunk(period=7, index=0, count=1, data=encode_period(data))
     assert agent.decode(coord.encode(chunk, to=2)).message == chunk
-    ack = PeriodAck(period=7, received=(0,), ready=True)
+    ack = PeriodAck(period=7, below=1, ready=True)
     assert coord.decode(agent.encode(ack, to=0)).message == ack
 
 
@@ -401,9 +401,9 @@ def test_agent_machine_collects_period_chunks_defers_them_past_a_running_solve_a
     acts = agent.on_message(1.0, Broadcast(iteration=0, tau=np.zeros(2), lam=np.zeros(2), t1=0.0))
     assert any(isinstance(a, StartSolve) for a in acts)  # busy with iteration 0
     first = agent.on_message(1.1, PeriodChunk(period=1, index=1, count=2, data=b"bb"))
-    assert [a.message for a in first] == [PeriodAck(1, (1,), ready=False)]
+    assert [a.message for a in first] == [PeriodAck(1, 0, (1,), ready=False)]
     done = agent.on_message(1.2, PeriodChunk(period=1, index=0, count=2, data=b"aa"))
-    assert [a.message for a in done if isinstance(a, Send)] == [PeriodAck(1, (0, 1), ready=False)]
+    assert [a.message for a in done if isinstance(a, Send)] == [PeriodAck(1, 2, ready=False)]
     assert not any(isinstance(a, UpdateArea) for a in done)  # a solve runs: the data waits for it
     acts = agent.solve_finished(1.3, gamma=np.zeros(2), objective=0.0, status="Solved", t_lo_s=0.1)
     assert isinstance(acts[0].message, LocalUpdate)
@@ -412,7 +412,7 @@ def test_agent_machine_collects_period_chunks_defers_them_past_a_running_solve_a
     # a broadcast of the new period while the data is applied waits for it
     assert agent.on_message(1.35, Broadcast(iteration=1, tau=np.ones(2), lam=np.zeros(2), t1=0.0)) == []
     acts = agent.area_updated(1.4, 1, ok=True)
-    assert acts[0].message == PeriodAck(1, (0, 1), ready=True) and agent.period == 1
+    assert acts[0].message == PeriodAck(1, 2, ready=True) and agent.period == 1
     assert [a.iteration for a in acts if isinstance(a, StartSolve)] == [1]
     # a repeated chunk (a lost ack) is answered ready; an older period's chunk is dropped
     agent.solve_finished(1.5, gamma=np.ones(2), objective=0.0, status="Solved", t_lo_s=0.1)
@@ -422,7 +422,7 @@ def test_agent_machine_collects_period_chunks_defers_them_past_a_running_solve_a
     # bad data: the agent stays ready with its old data and acks without ready
     agent.on_message(1.8, PeriodChunk(period=2, index=0, count=1, data=b"??"))
     acts = agent.area_updated(1.9, 2, ok=False, error="ValueError: bad")
-    assert acts[0].message == PeriodAck(2, (0,), ready=False) and agent.period == 1
+    assert acts[0].message == PeriodAck(2, 1, ready=False) and agent.period == 1
     assert agent.counters["period_failed"] == 1
     # measurements: the hook once per period, a repeated request answered from the first answer
     acts = agent.on_message(2.0, MeasureRequest(period=3, t_start=1.7e9, period_s=900.0))
@@ -596,11 +596,11 @@ def test_agent_machine_applies_a_period_that_arrived_while_the_previous_one_was_
     acts = agent.on_message(1.0, PeriodChunk(period=1, index=0, count=1, data=b"p1"))
     assert UpdateArea(1, b"p1") in acts and agent.state == "updating"
     acts = agent.on_message(1.1, PeriodChunk(period=2, index=0, count=1, data=b"p2"))
-    assert [a.message for a in acts] == [PeriodAck(2, (0,), ready=False)]
+    assert [a.message for a in acts] == [PeriodAck(2, 1, ready=False)]
     acts = agent.area_updated(1.2, 1, ok=True)
     assert agent.period == 1 and UpdateArea(2, b"p2") in acts and agent.state == "updating"
     acts = agent.area_updated(1.3, 2, ok=True)
-    assert acts[0].message == PeriodAck(2, (0,), ready=True) and agent.period == 2
+    assert acts[0].message == PeriodAck(2, 1, ready=True) and agent.period == 2
 
 
 def test_the_csv_measurement_hook_follows_a_new_day_start(smartds_case, tmp_path):

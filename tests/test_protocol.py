@@ -11,7 +11,7 @@ from extods.admm.consensus import ConsensusState
 from extods.policy import make_policy
 from extods.protocol.agent import AgentMachine
 from extods.protocol.coordinator import CoordinatorMachine, CoordinatorSettings
-from extods.protocol.events import BuildArea, OpenSession, Reply, Send, StartSolve, Stop
+from extods.protocol.events import ApplySetpoints, BuildArea, CancelPending, OpenSession, Reply, Send, StartSolve, Stop
 from extods.wire.codec import padded_hello
 from extods.wire.messages import (
     Broadcast,
@@ -70,9 +70,9 @@ class Driver:
             chunks = sends(join(m, self.now, a), ConfigChunk)
             assert chunks, "the coordinator answers a Hello2 with configuration chunks"
             while chunks:
-                received = tuple(range(max(c.message.index for c in chunks) + 1))
-                done = len(received) == chunks[0].message.count
-                acts = m.on_message(self.now, a, ConfigAck(chunks[0].message.config_id, received, ready=done))
+                below = max(c.message.index for c in chunks) + 1
+                done = below == chunks[0].message.count
+                acts = m.on_message(self.now, a, ConfigAck(chunks[0].message.config_id, below, ready=done))
                 chunks = sends(acts, ConfigChunk)
                 out += acts
         # answer probes until iterations begin
@@ -316,7 +316,7 @@ def joined_agent(offset: float = 0.0) -> AgentMachine:
     hello = agent.start(0.0)[0].message
     assert isinstance(hello, Hello) and hello.nonce == NONCE_A
     acts = agent.on_message(0.0, Challenge(NONCE_A, b"c" * 16, b"k" * 16))
-    assert acts[0] == OpenSession(0, NONCE_A, b"c" * 16)
+    assert acts[0] == OpenSession(0, NONCE_A, b"c" * 16, pending=True)
     assert acts[1].message == Hello2(NONCE_A, b"c" * 16, b"k" * 16) and agent.state == "joining"
     return agent
 
@@ -326,10 +326,10 @@ def configured_agent(offset: float = 0.0) -> AgentMachine:
     acts = agent.on_message(0.0, ConfigChunk(config_id=9, index=0, count=1, data=b"xyz"))
     assert any(isinstance(a, BuildArea) and a.payload == b"xyz" for a in acts)
     ack = acts[0].message
-    assert isinstance(ack, ConfigAck) and ack.received == (0,) and not ack.ready
+    assert isinstance(ack, ConfigAck) and ack.below == 1 and ack.selective == () and not ack.ready
     acts = agent.area_built(0.0, ok=True)
     assert agent.state == "ready"
-    assert acts[0].message == ConfigAck(9, (0,), ready=True), "ready only once built and solved once"
+    assert acts[0].message == ConfigAck(9, 1, ready=True), "ready only once built and solved once"
     return agent
 
 
@@ -384,6 +384,41 @@ def test_agent_gives_up_a_silent_join_and_says_hello_again():
         sent += [a.message for a in agent.on_timer(now) if isinstance(a, Send)]
     assert [type(m) for m in sent] == [Hello2] * (agent.hello2_tries - 1) + [Hello, Hello][: 2]
     assert agent.state == "unregistered" and agent.counters["join_timeout"] == 1
+    assert sent[-1].nonce == sent[-2].nonce != NONCE_A  # a new attempt: a new nonce
+
+
+def test_a_challenge_answering_a_stale_hello_cannot_make_the_agent_forget_a_working_session():
+    """The hold-and-inject relay: a Challenge of the agent's first attempt, held back and injected into a
+    quiet session later (its cookie expired): the agent keeps serving the open session, and when the new
+    one's Hello2 goes unanswered it cancels it and starts over with a new nonce."""
+    agent = configured_agent()
+    agent.on_timer(agent.next_deadline())  # silent for a while: says Hello, a Challenge is welcome
+    held = Challenge(NONCE_A, b"h" * 16, b"k" * 16, fresh=b"f" * 16)
+    acts = agent.on_message(11.0, held)
+    assert acts[0] == OpenSession(0, NONCE_A, b"h" * 16, pending=True) and isinstance(acts[1].message, Hello2)
+    assert agent.state == "ready"
+    acts = agent.on_message(11.5, Broadcast(iteration=0, tau=np.ones(2), lam=np.zeros(2), t1=0.0))  # old session
+    assert any(isinstance(a, StartSolve) for a in acts), "the open session still works"
+    agent.solve_finished(11.6, gamma=np.ones(2), objective=0.0, status="Solved", t_lo_s=0.1)
+    sent = []
+    for _ in range(agent.hello2_tries):
+        sent += agent.on_timer(agent.next_deadline())
+    assert any(isinstance(a, CancelPending) for a in sent) and agent.counters["join_timeout"] == 1
+    assert agent.nonce != NONCE_A and agent.state == "ready" and agent.sessions == 1
+    # a later Hello has the new nonce (the coordinator answers it though it holds the old session)
+    hello = next(a.message for a in agent.on_timer(agent.next_deadline() + 20.0) if isinstance(a, Send))
+    assert isinstance(hello, Hello) and hello.nonce == agent.nonce and hello.fresh == b"f" * 16
+
+
+def test_agent_applies_each_periods_setpoints_once_and_acks_every_resend():
+    agent = configured_agent()
+    rows = (("pv", "a", 1.0, -2.0),)
+    first = agent.on_message(1.0, FinalSetpoints(converged=True, setpoints=rows, period=4))
+    again = agent.on_message(1.3, FinalSetpoints(converged=True, setpoints=rows, period=4))
+    later = agent.on_message(9.0, FinalSetpoints(converged=True, setpoints=rows, period=5))
+    assert [type(a) for a in first] == [ApplySetpoints, Send] and first[0].period == 4
+    assert [type(a) for a in again] == [Send] and agent.counters["repeated_setpoints"] == 1
+    assert [type(a) for a in later] == [ApplySetpoints, Send] and later[0].period == 5  # equal rows, next period
 
 
 def test_agent_adopts_a_new_configuration_of_its_session():
@@ -416,8 +451,7 @@ def test_lost_probe_replies_are_retried_by_the_timer_not_stalled():
     m.start(0.0)
     for a in INDEX:  # configure both areas, ignore (lose) every probe
         chunks = sends(join(m, 0.0, a), ConfigChunk)
-        received = tuple(range(chunks[0].message.count))
-        m.on_message(0.0, a, ConfigAck(chunks[0].message.config_id, received, ready=True))
+        m.on_message(0.0, a, ConfigAck(chunks[0].message.config_id, chunks[0].message.count, ready=True))
     now = 0.0
     probes = []
     for _ in range(500):
@@ -433,9 +467,10 @@ def test_agent_takes_a_repeated_config_id_from_a_new_session_as_new():
     agent = configured_agent()
     agent.on_timer(agent.next_deadline())  # silent: Hello again, so a Challenge is welcome
     acts = agent.on_message(5.0, Challenge(NONCE_A, b"n" * 16, b"k" * 16))
-    assert isinstance(acts[0], OpenSession) and agent.state == "joining" and agent.sessions == 2
-    acts = agent.on_message(5.1, ConfigChunk(config_id=9, index=0, count=1, data=b"xyz"))
-    assert any(isinstance(a, BuildArea) for a in acts)
+    assert isinstance(acts[0], OpenSession) and acts[0].pending
+    assert agent.state == "ready" and agent.sessions == 1  # the open session works until the new one is proven
+    acts = agent.on_message(5.1, ConfigChunk(config_id=9, index=0, count=1, data=b"xyz"), new_session=True)
+    assert any(isinstance(a, BuildArea) for a in acts) and agent.sessions == 2
 
 
 def test_agent_answers_a_repeated_broadcast_from_its_last_update():
@@ -465,14 +500,50 @@ def test_a_hello_earns_one_small_challenge_and_no_state():
     assert d.machine.missing_areas() == [1, 2] and not d.machine.config.areas[1].registered  # nothing kept
 
 
-def test_challenges_are_rate_limited_per_area():
-    d = Driver(make_policy("wait-all"))
-    d.machine.start(0.0)
-    burst = d.machine.settings.handshake.challenge_burst
-    answered = sum(len(_challenge(d.machine, 0.0, nonce=bytes([i]) * 16)) for i in range(50))
-    assert answered == burst and d.machine.counters["challenge_rate_limited"] == 50 - burst
-    assert len(_challenge(d.machine, 0.0, area=2)) == 1  # another area has its own budget
-    assert len(_challenge(d.machine, 1.0)) == 1  # tokens come back with time
+def test_challenges_are_charged_per_source_host_first_and_replays_spend_nobody_elses():
+    from extods.protocol.handshake import HandshakeSettings
+    from extods.protocol.settings import CoordinatorSettings
+
+    tight = HandshakeSettings(per_source_burst=3.0, per_source_rate_per_s=1.0, unproven_rate_per_s=1.0,
+                              unproven_burst=10.0)
+    d = Driver(make_policy("wait-all"), settings=CoordinatorSettings(handshake=tight))
+    m = d.machine
+    m.start(0.0)
+    # one host replays a recorded Hello of area 1: it gets its own 3, nothing more
+    assert sum(len(_challenge(m, 0.0, addr=("10.0.0.9", p))) for p in range(20)) == 3
+    assert m.counters["challenge_rate_limited"] == 17
+    # area 1's agent on its own host is answered all the same, and so is area 2 from the attacker's host
+    assert len(_challenge(m, 0.0, addr=("10.0.0.1", 5))) == 1
+    assert len(_challenge(m, 0.0, area=2, addr=("10.0.0.9", 1))) == 1
+    # many hosts at once spend the shared budget of unproven Hellos (10 here, 5 of them spent above) ...
+    assert sum(len(_challenge(m, 0.0, addr=(f"10.1.0.{i}", 1))) for i in range(10)) == 5
+    assert m.counters["unproven_rate_limited"] == 5
+    # ... but not the reserve: a host that opened a session of the area before, or a Hello echoing this
+    # process's freshness token, is answered without it
+    c = _challenge(m, 1.0, addr=("10.0.0.1", 5))  # the shared budget has 1 token back after 1 s ...
+    assert len(c) == 1 and len(_challenge(m, 1.0, addr=("10.1.0.77", 1))) == 0  # ... and it is spent now
+    ch = c[0].message
+    assert isinstance(m.on_handshake(1.0, 1, Hello2(ch.nonce_a, ch.nonce_c, ch.cookie), addr=("10.0.0.1", 5),
+                                     size=97)[0], OpenSession)
+    assert len(_challenge(m, 2.0, nonce=b"z" * 16, addr=("10.0.0.1", 6))) == 1  # known host: the reserve
+    hello = padded_hello(2, b"y" * 16, "t", ch.fresh)
+    assert len(m.on_handshake(2.0, 2, hello, addr=("10.2.0.1", 1), size=128)) == 1  # a fresh echo: the reserve
+    assert m.counters["challenges_proven"] == 2
+
+
+def test_a_hello_echoing_another_process_or_an_expired_token_is_dropped_unanswered():
+    first, second = Driver(make_policy("wait-all")).machine, Driver(make_policy("wait-all")).machine
+    first.start(0.0)
+    second.start(0.0)
+    token = _challenge(first, 0.0)[0].message.fresh
+    assert len(token) == 16
+    echo = padded_hello(1, bytes(16), "t", token)
+    assert second.on_handshake(1.0, 1, echo, addr=("agent", 1), size=128) == []  # a later coordinator process
+    assert second.counters["stale_hello"] == 1
+    epoch = first.settings.handshake.fresh_epoch_s
+    assert len(first.on_handshake(epoch * 1.5, 1, echo, addr=("agent", 1), size=128)) == 1  # the next epoch: fine
+    assert first.on_handshake(epoch * 2.5, 1, echo, addr=("agent", 1), size=128) == []  # two epochs on: stale
+    assert first.counters["stale_hello"] == 1
 
 
 def test_hello2_opens_a_session_only_with_a_fresh_cookie_for_its_own_address():
@@ -518,11 +589,11 @@ def test_iterations_wait_for_every_area_to_be_ready():
     for a in INDEX:
         chunks = sends(join(m, 0.0, a), ConfigChunk)
         count = chunks[0].message.count
-        m.on_message(0.0, a, ConfigAck(chunks[0].message.config_id, tuple(range(count)), ready=False))
+        m.on_message(0.0, a, ConfigAck(chunks[0].message.config_id, count, ready=False))
     assert m.missing_areas() == [1, 2] and m.phase == "registering"
     prompt = sends(m.on_timer(m.next_deadline()), ConfigChunk)  # all acked, not ready: one chunk as a prompt
     assert len(prompt) == len(INDEX)
-    acts = m.on_message(1.5, 1, ConfigAck(m.config.areas[1].config_id, tuple(range(count)), ready=True))
+    acts = m.on_message(1.5, 1, ConfigAck(m.config.areas[1].config_id, count, ready=True))
     assert sends(acts, ClockProbe) and m.missing_areas() == [2]
     acts = m.on_timer(m.settings.register_timeout_s)
     assert m.outcome.status == "registration_timeout" and "area(s) 2" in m.outcome.message

@@ -49,7 +49,7 @@ def _message(fields: dict[str, Any]) -> Any:
             value = bytes.fromhex(value["hex"])
         elif name in ARRAY_FIELDS:
             value = np.array(value, dtype=np.float64)
-        elif name == "received":
+        elif name == "selective":
             value = tuple(value)
         elif name == "setpoints":
             value = tuple(tuple(row) for row in value)
@@ -75,7 +75,7 @@ EXAMPLES = _examples()
 
 
 def test_every_message_type_has_an_example() -> None:
-    assert len(EXAMPLES) == len(MsgType)
+    assert len(EXAMPLES) >= len(MsgType)
     assert {e["msg_type"] for e in EXAMPLES} == {int(t) for t in MsgType}
 
 

@@ -30,6 +30,7 @@ from extods.wire import (
     LocalUpdate,
     MsgType,
     PayloadError,
+    PeriodAck,
     Received,
     ReplayWindow,
     SetpointsAck,
@@ -87,21 +88,23 @@ def forge(
 
 
 COORD_TO_AGENT = [
-    Challenge(nonce_a=NA[1], nonce_c=NC, cookie=b"k" * 16),
+    Challenge(nonce_a=NA[1], nonce_c=NC, cookie=b"k" * 16, fresh=b"f" * 16),
     ConfigChunk(config_id=77, index=2, count=5, data=b"\x00\x01chunk bytes\xff"),
     ClockProbe(t1=T0 + 0.125),
     Broadcast(iteration=12, tau=np.linspace(0.9, 1.1, 9), lam=-np.arange(9) / 7.0, t1=T0 + 1.5),
     Broadcast(iteration=0, tau=np.array([]), lam=np.array([]), t1=0.0),
     FinalSetpoints(converged=True, setpoints=(("pv1", "a", 12.5, -3.25), ("pv7", "abc", 0.0, 1e-3))),
-    FinalSetpoints(converged=False, setpoints=()),
+    FinalSetpoints(converged=False, setpoints=(), period=4_000_000_000),
     Shutdown(reason="converged"),
 ]
 AGENT_TO_COORD = [
     Hello(area=1, nonce=NA[1], agent_version="extods 0.1.0 ünïcode", padding=bytes(40)),
+    Hello(area=1, nonce=NA[1], agent_version="", fresh=b"f" * 16),
     Hello2(nonce_a=NA[1], nonce_c=NC, cookie=b"k" * 16),
-    ConfigAck(config_id=77, received=(0, 1, 4)),
-    ConfigAck(config_id=77, received=(0, 1, 2, 3, 4), ready=True),
-    ConfigAck(config_id=0, received=()),
+    ConfigAck(config_id=77, below=2, selective=(4,)),
+    ConfigAck(config_id=77, below=5, ready=True),
+    ConfigAck(config_id=0, below=0),
+    PeriodAck(period=3, below=1, selective=tuple(range(2, 66)), ready=False),
     ClockReply(t1=T0, t2=T0 + 3.000_01, t3=T0 + 3.000_02),
     LocalUpdate(
         iteration=12,
@@ -158,8 +161,8 @@ def test_msg_type_codes_are_distinct_and_reported() -> None:
         got = coord.decode(ag.encode(msg, to=0))
         assert got is not None
         seen[type(msg)] = got.msg_type
-    assert len(seen) == 12
-    assert len(set(seen.values())) == 12
+    assert len(seen) == 13
+    assert len(set(seen.values())) == 13
     assert seen[Broadcast] == MsgType.BROADCAST
 
 
@@ -482,26 +485,71 @@ def test_handshake_passes_without_a_session_and_nothing_else_does() -> None:
     assert coord.decode(forge(K1, msgpack.packb([1, [], True]), msg_type=MsgType.CONFIG_ACK, sender=1,
                               session=0)) is None
     _only(coord, "wrong_session")  # a session message in session 0
-    hello_in_session = forge(K1, msgpack.packb([1, NA[1], "v", b""], use_bin_type=True), msg_type=MsgType.HELLO,
+    hello_in_session = forge(K1, msgpack.packb([1, NA[1], "v", b"", b""], use_bin_type=True), msg_type=MsgType.HELLO,
                              sender=1, session=SESSION)
     assert coord.decode(hello_in_session) is None
     assert coord.drops["wrong_session"] == 2  # a handshake message outside session 0
 
 
-def test_handshake_tag_checks_are_rate_limited_per_sender_when_asked() -> None:
+def test_handshake_tag_checks_are_rate_limited_per_source_host_when_asked() -> None:
     coord = Codec(sender_id=0, keys={1: K1, 2: K2}, handshake_rate_per_s=5.0)
     hello1 = Codec(sender_id=1, keys={1: K1}).encode(padded_hello(1, NA[1], "v"), to=0)
     hello2 = Codec(sender_id=2, keys={2: K2}).encode(padded_hello(2, NA[2], "v"), to=0)
-    got = [coord.decode(hello1, now=10.0) for _ in range(8)]
+    attacker, other = ("127.0.0.9", 4000), ("127.0.0.1", 5000)
+    got = [coord.decode(hello1, now=10.0, addr=attacker) for _ in range(8)]
     assert sum(g is not None for g in got) == 5 and coord.drops == Counter({"handshake_rate": 3})
-    assert coord.decode(hello2, now=10.0) is not None  # another sender has its own budget
-    assert coord.decode(hello1, now=10.25) is not None  # a token back after 0.2 s
-    assert coord.decode(hello1) is not None  # without a clock: no limit
-    session = coordinator(handshake_rate_per_s=5.0)  # session datagrams are never limited
-    ag = agent()
-    assert all(session.decode(ag.encode(ClockReply(t1=1.0, t2=2.0, t3=3.0), to=0), now=1.0) for _ in range(20))
+    assert coord.decode(hello1, now=10.0, addr=("127.0.0.9", 4001)) is None  # another port: the same host's budget
+    assert coord.decode(hello1, now=10.0, addr=other) is not None  # another host has its own, whatever the area
+    assert coord.decode(hello2, now=10.0, addr=other) is not None
+    assert coord.decode(hello1, now=10.25, addr=attacker) is not None  # a token back after 0.2 s
+    assert coord.decode(hello1, addr=attacker) is not None  # without a clock: no limit
     with pytest.raises(ValueError, match="positive"):
         Codec(sender_id=0, keys={1: K1}, handshake_rate_per_s=0.0)
+
+
+def test_session_datagrams_from_their_address_cost_no_budget_and_others_are_checked_at_its_rate() -> None:
+    home, elsewhere = ("127.0.0.1", 4000), ("127.0.0.2", 4000)
+    coord = Codec(sender_id=0, keys={1: K1}, handshake_rate_per_s=3.0)
+    coord.open_session(1, NA[1], NC, addr=home)
+    ag = agent()
+    datagrams = [ag.encode(ClockReply(t1=1.0, t2=2.0, t3=3.0), to=0) for _ in range(12)]
+    assert all(coord.decode(d, now=1.0, addr=home) for d in datagrams[:8])  # never limited from its address
+    # a keyless flood that copies the session id from another host: dropped before any HMAC beyond 3/s
+    forged = [forge(b"x" * 32, b"\x91\xa0", sender=1, session=SESSION, seq=9000 + i) for i in range(10)]
+    assert all(coord.decode(d, now=1.0, addr=elsewhere) is None for d in forged)
+    assert coord.drops == Counter({"bad_tag": 3, "address_rate": 7})
+    # a valid datagram of the session from a new address moves the session there (within that budget)
+    assert coord.decode(datagrams[8], now=2.0, addr=elsewhere) is not None
+    assert coord.decode(datagrams[9], now=2.0, addr=elsewhere) is not None
+    assert coord.decode(datagrams[10], now=2.0, addr=home) is not None  # home is now a foreign address ...
+    assert coord.drops["address_rate"] == 7  # ... with a budget of its own
+
+
+def test_an_ack_larger_than_any_version_3_ack_is_dropped_unread() -> None:
+    coord, ag = coordinator(), agent()
+    biggest = ag.encode(ConfigAck(config_id=2**64 - 1, below=2**32 - 100, selective=tuple(range(2**32 - 64, 2**32)),
+                                  ready=True), to=0)
+    assert len(biggest) <= 512 and coord.decode(biggest) is not None
+    body = msgpack.packb([1, 0, list(range(10_000)), False], use_bin_type=True)
+    assert coord.decode(forge(K1, body, msg_type=MsgType.PERIOD_ACK, sender=1, session=SESSION)) is None
+    assert coord.drops == Counter({"oversize_ack": 1})
+
+
+def test_an_agent_keeps_its_session_until_the_pending_one_proves_itself() -> None:
+    coord, ag = coordinator(), agent()
+    nc2 = b"d" * 16
+    ag.open_session(0, NA[1], nc2, pending=True)
+    assert ag.session_id() == SESSION  # sends still go in the open session ...
+    old = ag.decode(coord.encode(ClockProbe(t1=1.0), to=1))
+    assert old is not None and not old.new_session  # ... and its datagrams are still taken
+    new_coord = Codec(sender_id=0, keys={1: K1})
+    new_id = new_coord.open_session(1, NA[1], nc2)
+    first = ag.decode(new_coord.encode(ClockProbe(t1=2.0), to=1))
+    assert first is not None and first.new_session and ag.session_id() == new_id
+    assert ag.decode(coord.encode(ClockProbe(t1=3.0), to=1)) is None and ag.drops["wrong_session"] == 1
+    ag.open_session(0, NA[1], b"e" * 16, pending=True)
+    ag.cancel_pending()  # its Hello2 went unanswered: the open session stays, the pending one is gone
+    assert ag.session_id() == new_id
 
 
 def test_both_ends_of_a_handshake_open_the_same_session() -> None:
@@ -918,11 +966,12 @@ def test_200kB_config_through_a_20_percent_loss_link() -> None:
             done = asm.add(rec.message)  # type: ignore[arg-type]
             got = done if done is not None else got
         # one ack per round, listing everything held so far (itself subject to loss)
-        ack = link(ag.encode(ConfigAck(config_id=9, received=asm.received()), to=0))
+        below, selective = asm.ack_state()
+        ack = link(ag.encode(ConfigAck(config_id=9, below=below, selective=selective), to=0))
         if ack is not None:
             rec = coord.decode(ack)
             assert rec is not None
-            acked.update(rec.message.received)  # type: ignore[union-attr]
+            acked.update(range(rec.message.below), rec.message.selective)  # type: ignore[union-attr]
     assert got == payload
     back = unpack_payload(got)
     assert np.array_equal(back["matrix"], config["matrix"])  # type: ignore[index]

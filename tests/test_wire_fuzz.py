@@ -104,11 +104,11 @@ def assert_valid(got: Received) -> None:
             assert type(value) is float, name
         elif name in ("status", "reason", "agent_version"):
             assert type(value) is str, name
-        elif name in ("data", "nonce", "padding", "nonce_a", "nonce_c", "cookie"):
+        elif name in ("data", "nonce", "padding", "nonce_a", "nonce_c", "cookie", "fresh"):
             assert type(value) is bytes
         elif name in ("converged", "ready"):
             assert type(value) is bool
-        elif name == "received":
+        elif name == "selective":
             assert all(type(i) is int and 0 <= i < 2**32 for i in value)
         elif name == "drops":
             assert all(type(r) is str and type(n) is int and 0 <= n < 2**32 for r, n in value)
@@ -336,9 +336,12 @@ coord_messages = st.one_of(
     st.builds(Shutdown, reason=text),
 )
 agent_messages = st.one_of(
-    st.builds(Hello, area=st.just(1), nonce=bin16, agent_version=text, padding=st.binary(max_size=100)),
+    st.builds(Hello, area=st.just(1), nonce=bin16, agent_version=text, fresh=st.sampled_from([b"", bytes(16)]),
+              padding=st.binary(max_size=100)),
     st.builds(Hello2, nonce_a=bin16, nonce_c=bin16, cookie=bin16),
-    st.builds(ConfigAck, config_id=u64, received=st.lists(u32, max_size=200).map(tuple), ready=st.booleans()),
+    st.builds(lambda cid, below, above, ready: ConfigAck(cid, below, tuple(sorted({below + d for d in above})),
+                                                        ready=ready),
+              u64, st.integers(0, 2**31), st.lists(st.integers(0, 1000), max_size=64), st.booleans()),
     st.builds(ClockReply, t1=finite_or_not, t2=finite_or_not, t3=finite_or_not),
     st.builds(
         LocalUpdate,

@@ -44,6 +44,7 @@ from extods.protocol.events import (
     Action,
     ApplySetpoints,
     BuildArea,
+    CancelPending,
     Measure,
     OpenSession,
     Send,
@@ -52,7 +53,7 @@ from extods.protocol.events import (
     UpdateArea,
 )
 from extods.wire.body import MAX_DROP_REASONS
-from extods.wire.codec import Codec
+from extods.wire.codec import VERSION, Codec
 from extods.wire.messages import Hello, SetpointsAck
 from extods.wire.session import make_nonce
 
@@ -61,6 +62,7 @@ log = logging.getLogger("extods.net.agent")
 HOOK_TIMEOUT_S = 60.0  # how long an exiting agent waits for the setpoint hook to finish
 NO_ANSWER_LOG_S = 60.0  # an agent that hears nothing says so after this long, then as often again
 RESOLVE_EVERY_S = 30.0  # while saying Hello, look the coordinator's name up again at most this often
+FOREIGN_RATE_PER_S = 20.0  # tag checks per second and source host other than the coordinator's address
 
 SetpointHook = Callable[[int, ApplySetpoints], None]
 LogFn = Callable[[str], None]
@@ -210,7 +212,8 @@ class LiveAgent:
         self.silence_s = silence_s
         self.no_answer_log_s = no_answer_log_s
         self.log = log_fn
-        self.codec = Codec(sender_id=area, keys={area: key})
+        # datagrams from any other address than the coordinator's get their tag computed at a bounded rate
+        self.codec = Codec(sender_id=area, keys={area: key}, handshake_rate_per_s=FOREIGN_RATE_PER_S)
         self.uplink: LinkModel | None = impairment.link(area, "uplink") if impairment else None
         self.compute: Distribution | None = impairment.compute_model(area) if impairment else None
         self.clock_offset_s = impairment.clock_offset_s(area) if impairment else 0.0
@@ -251,6 +254,7 @@ class LiveAgent:
             raise OSError(exc.errno, f"cannot resolve the coordinator's address {host}:{port}: "
                                      f"{exc.strerror or exc}") from None
         self._resolved_at = loop.time()
+        self.codec.set_peer_address(COORDINATOR, self._addr)
         family = socket.AF_INET6 if len(self._addr) == 4 else socket.AF_INET
         start_s = loop.time()
         if self.schedule_origin_wall_s is not None:
@@ -319,17 +323,18 @@ class LiveAgent:
         if self._done.is_set():
             return
         try:
-            got = self.codec.decode(data)
+            assert self._loop is not None
+            got = self.codec.decode(data, now=self._loop.time(), addr=addr)
             if got is None:
                 if self.codec.drops["old_version"] == 1 and not self.counters["old_version_logged"]:
                     self.counters["old_version_logged"] = 1
-                    log.warning("area %d: dropped a protocol version 1 datagram from %s:%s: this agent speaks "
-                                "version 2 (update the coordinator); further ones are only counted", self.area,
-                                *addr[:2])
+                    log.warning("area %d: dropped a datagram of an older protocol version (%d) from %s:%s: this "
+                                "agent speaks version %d: upgrade the coordinator; further ones are only counted",
+                                self.area, data[2], *addr[:2], VERSION)
                 return
             self._unanswered_since = None  # an authenticated answer: key and address are right
             self._no_answer_logged_at = None
-            self._call(lambda m, now: m.on_message(now, got.message))
+            self._call(lambda m, now: m.on_message(now, got.message, new_session=got.new_session))
         except Exception as exc:  # a bug must not kill the receive path
             note_receive_error(self.counters, log, addr, exc)
 
@@ -356,8 +361,10 @@ class LiveAgent:
             if isinstance(action, Send):
                 self._send(action)
             elif isinstance(action, OpenSession):
-                self.codec.open_session(COORDINATOR, action.nonce_a, action.nonce_c)
+                self.codec.open_session(COORDINATOR, action.nonce_a, action.nonce_c, pending=action.pending)
                 self.counters["sessions"] += 1
+            elif isinstance(action, CancelPending):
+                self.codec.cancel_pending(COORDINATOR)
             elif isinstance(action, StartSolve):
                 self._start_solve(action)
             elif isinstance(action, BuildArea):
@@ -422,6 +429,7 @@ class LiveAgent:
                 if addr != self._addr:
                     self.counters["coordinator_moved"] += 1
                 self._addr = addr
+                self.codec.set_peer_address(COORDINATOR, addr)
         except OSError:
             self.counters["resolve_error"] += 1
         finally:

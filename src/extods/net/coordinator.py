@@ -51,13 +51,13 @@ from extods.results.records import ProgressFn, RecordSink
 from extods.results.summary import build_summary
 from extods.results.writer import TraceWriter, write_json, write_setpoints_csv
 from extods.wire.body import HANDSHAKE
-from extods.wire.codec import Codec
+from extods.wire.codec import VERSION, Codec
 from extods.wire.messages import Hello, Hello2, SetpointsAck, Shutdown
 
 log = logging.getLogger("extods.net.coordinator")
 
 HEARTBEAT_S = 1.0
-HANDSHAKE_RATE_PER_S = 50.0  # Hello/Hello2 tag checks per area and second (an agent sends about 1-3)
+HANDSHAKE_RATE_PER_S = 50.0  # tag checks per source host and second of datagrams not from their session's address
 INTERRUPT_FLUSH_S = 0.2  # an interrupted run gives its last Shutdowns this long to leave
 
 
@@ -212,12 +212,13 @@ class LiveCoordinator:
         self.counters["datagrams"] += 1
         try:
             assert self._loop is not None
-            got = self.codec.decode(data, now=self._loop.time())
+            got = self.codec.decode(data, now=self._loop.time(), addr=addr)
             if got is None:
                 if self.codec.drops["old_version"] == 1 and not self.counters["old_version_logged"]:
                     self.counters["old_version_logged"] = 1
-                    log.warning("dropped a protocol version 1 datagram from %s:%s: this coordinator speaks version 2 "
-                                "(update the agent); further ones are only counted (drops.old_version)", *addr[:2])
+                    log.warning("dropped a datagram of an older protocol version (%d) from %s:%s: this coordinator "
+                                "speaks version %d: upgrade the agent; further ones are only counted "
+                                "(drops.old_version)", data[2], *addr[:2], VERSION)
                 return
             link = self.links.get(got.sender_id)
             if link is None:  # the codec holds keys of our areas only, so this cannot happen
@@ -263,7 +264,7 @@ class LiveCoordinator:
             elif isinstance(action, Reply):
                 self._send(Send(action.to, action.message), addr=action.addr)  # type: ignore[arg-type]
             elif isinstance(action, OpenSession):
-                self.codec.open_session(action.peer, action.nonce_a, action.nonce_c)
+                self.codec.open_session(action.peer, action.nonce_a, action.nonce_c, addr=action.addr)
                 self._move(self.links[action.peer], action.addr)  # type: ignore[arg-type]
             elif isinstance(action, Stop):
                 self.stop_reason = action.reason

@@ -1,8 +1,10 @@
 """The agent (local controller) as a sans-IO state machine.
 
-It registers with the version 2 handshake (Hello with a fresh nonce, repeated until a Challenge
+It registers with the version 3 handshake (Hello with a fresh nonce, repeated until a Challenge
 echoing that nonce arrives; then Hello2, repeated until the first datagram of the new session
-arrives; the driver's codec holds the session keys, ``OpenSession``), collects the configuration
+arrives; the driver's codec holds the session keys, ``OpenSession``; a session that already works is
+kept until the new one has proven itself, and a Hello2 left unanswered starts over with a new nonce),
+collects the configuration
 chunks and acknowledges them, builds its problem and solves it once before it reports ready,
 answers clock probes, and turns broadcasts into ``StartSolve`` actions. In continuous operation
 (``extods operate``) the session stays open from period to period: the chunks of each period's data
@@ -15,7 +17,7 @@ solved. A repeated broadcast (the coordinator's retransmission) is answered from
 The agent keeps no ADMM memory (the coordinator sends tau and lambda every time), so a
 restarted agent rejoins at the next broadcast. If the coordinator falls silent for ``silence_s`` the
 agent says Hello again (same nonce): the coordinator of the open session ignores it, a restarted
-coordinator answers with a Challenge, and the agent then joins the new session.
+coordinator answers with a Challenge, and the agent then joins the new session once it is proven.
 
 Stamps t2/t3 are the agent's wall clock, taken as ``now + wall_minus_mono_s``.
 """
@@ -23,6 +25,7 @@ Stamps t2/t3 are the agent's wall clock, taken as ``now + wall_minus_mono_s``.
 from __future__ import annotations
 
 import collections
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,6 +34,7 @@ from extods.protocol.events import (
     Action,
     ApplySetpoints,
     BuildArea,
+    CancelPending,
     Measure,
     OpenSession,
     Send,
@@ -58,8 +62,10 @@ from extods.wire.messages import (
     SetpointsAck,
     Shutdown,
 )
+from extods.wire.session import make_nonce
 
 COORDINATOR = 0
+FRESH_TRIES = 2  # Hellos echoing a freshness token without an answer before the agent sends an empty echo
 
 
 @dataclass
@@ -86,11 +92,16 @@ class AgentMachine:
         hello_interval_s: float = 1.0,
         silence_s: float = 10.0,
         hello2_tries: int = 3,
+        nonce_fn: Callable[[], bytes] = make_nonce,
     ) -> None:
         self.area = area
         self.nonce = bytes(nonce)
+        self._nonce_fn = nonce_fn  # a new nonce after a failed Hello2 (docs/protocol.md section 7)
         self.hello2_tries = hello2_tries
-        self._challenge: Challenge | None = None
+        self._challenge: Challenge | None = None  # the open session's Challenge
+        self._candidate: Challenge | None = None  # a Challenge answered, its session not proven yet
+        self.fresh = b""  # the freshness token of the last Challenge taken, echoed in Hellos
+        self._fresh_unanswered = 0
         self._hello2_sent = 0
         self._awaiting_challenge = True
         self.agent_version = agent_version
@@ -109,6 +120,7 @@ class AgentMachine:
         self._newest_seen = -1  # newest broadcast iteration received
         self._last_update: LocalUpdate | None = None  # kept to answer a repeated broadcast
         self.last_setpoints: ApplySetpoints | None = None
+        self._final_period: int | None = None  # the period of the FinalSetpoints applied in this session
         self._period_assembler: ChunkAssembler | None = None
         self._period_waiting: bytes | None = None  # a complete period's data, waiting for the running solve
         self.period: int | None = None  # the operating period whose data is applied
@@ -123,20 +135,37 @@ class AgentMachine:
     def _hello(self, now: float) -> list[Action]:
         self._next_hello = now + self.hello_interval_s
         self._awaiting_challenge = True
-        return [Send(COORDINATOR, padded_hello(self.area, self.nonce, self.agent_version))]
+        if self.fresh:  # a coordinator that restarted drops an echo of its predecessor's token: stop echoing it
+            self._fresh_unanswered += 1
+            if self._fresh_unanswered > FRESH_TRIES:
+                self.fresh = b""
+        return [Send(COORDINATOR, padded_hello(self.area, self.nonce, self.agent_version, self.fresh))]
 
     def _hello2(self, now: float) -> list[Action]:
-        assert self._challenge is not None
+        c = self._candidate if self._candidate is not None else self._challenge
+        assert c is not None
         self._next_hello = now + self.hello_interval_s
         self._hello2_sent += 1
-        c = self._challenge
         return [Send(COORDINATOR, Hello2(nonce_a=c.nonce_a, nonce_c=c.nonce_c, cookie=c.cookie))]
+
+    def _give_up_candidate(self, now: float) -> list[Action]:
+        """The new session's Hello2 went unanswered ``hello2_tries`` times (an expired cookie, a restarted
+        coordinator, a lost path): forget it, keep the open session if any, and start over with a new nonce."""
+        self.counters["join_timeout"] += 1
+        self._candidate = None
+        self.nonce = bytes(self._nonce_fn())
+        out: list[Action] = [CancelPending(COORDINATOR)]
+        if self.state == "joining":
+            self.state = "unregistered"
+            return out + self._hello(now)
+        silent = self._last_heard is None or now >= self._last_heard + self.silence_s
+        return out + (self._hello(now) if silent else [])
 
     def next_deadline(self) -> float | None:
         """When the driver must call ``on_timer``."""
         if self.state == "done":
             return None
-        if self.state in ("unregistered", "joining", "configuring"):
+        if self.state in ("unregistered", "joining", "configuring") or self._candidate is not None:
             return self._next_hello
         if self._last_heard is not None:
             return max(self._last_heard + self.silence_s, self._next_hello or 0.0)
@@ -149,15 +178,17 @@ class AgentMachine:
     def on_timer(self, now: float) -> list[Action]:
         if self.state == "done":
             return []
+        if self._candidate is not None and self.state != "joining":  # proving a new session beside the open one
+            if self._next_hello is None or now < self._next_hello:
+                return []
+            return self._give_up_candidate(now) if self._hello2_sent >= self.hello2_tries else self._hello2(now)
         if self.state in ("unregistered", "joining", "configuring"):
             if self._next_hello is None or now < self._next_hello:
                 return []
             if self.state == "unregistered":
                 return self._hello(now)
             if self.state == "joining" and self._hello2_sent >= self.hello2_tries:
-                self.counters["join_timeout"] += 1  # the coordinator may have restarted: start over
-                self.state = "unregistered"
-                return self._hello(now)
+                return self._give_up_candidate(now)  # the coordinator may have restarted: start over
             return self._hello2(now)  # joining, or configuring: the coordinator resends what is missing
         silent = self._last_heard is not None and now >= self._last_heard + self.silence_s
         if silent and (self._next_hello is None or now >= self._next_hello):
@@ -165,17 +196,18 @@ class AgentMachine:
             return self._hello(now)
         return []
 
-    def on_message(self, now: float, message: Message) -> list[Action]:
-        """A decoded, authenticated datagram from the coordinator: a Challenge (link key) or a datagram
-        of the open session (the codec drops every other session's)."""
+    def on_message(self, now: float, message: Message, *, new_session: bool = False) -> list[Action]:
+        """A decoded, authenticated datagram from the coordinator: a Challenge (link key) or a datagram of
+        the open session or of the one being proven (``new_session``: its first, the codec switched to it;
+        while joining the first session, every session datagram is the new session's)."""
         if self.state == "done":
             return []
         if isinstance(message, Challenge):
             return self._on_challenge(now, message)
+        if self._candidate is not None and (new_session or (self.state == "joining" and self._challenge is None)):
+            self._promote()  # the coordinator took our Hello2: the new session stands
         self._last_heard = now
         self._awaiting_challenge = False
-        if self.state == "joining":
-            self.state = "configuring"  # the coordinator took our Hello2: the session stands
         if isinstance(message, ConfigChunk):
             return self._on_chunk(now, message)
         if isinstance(message, PeriodChunk):
@@ -188,39 +220,59 @@ class AgentMachine:
         if isinstance(message, Broadcast):
             return self._on_broadcast(now, message)
         if isinstance(message, FinalSetpoints):
-            self.last_setpoints = ApplySetpoints(message.converged, message.setpoints)
-            return [self.last_setpoints, Send(COORDINATOR, SetpointsAck(count=len(message.setpoints)))]
+            return self._on_final(message)
         if isinstance(message, Shutdown):
             self.state = "done"
             return [Stop(message.reason)]
         self.counters["unexpected"] += 1
         return []
 
+    def _on_final(self, message: FinalSetpoints) -> list[Action]:
+        """Apply a period's setpoints once; a resend (same period, same session) is only acked again."""
+        ack = Send(COORDINATOR, SetpointsAck(count=len(message.setpoints)))
+        if self._final_period == message.period:
+            self.counters["repeated_setpoints"] += 1
+            return [ack]
+        self._final_period = message.period
+        self.last_setpoints = ApplySetpoints(message.converged, message.setpoints, period=message.period)
+        return [self.last_setpoints, ack]
+
     def _on_challenge(self, now: float, challenge: Challenge) -> list[Action]:
         """Join the session a Challenge offers, if it answers our Hello (our nonce) and we asked."""
         if not self._awaiting_challenge or challenge.nonce_a != self.nonce:
             self.counters["unexpected_challenge"] += 1
             return []
-        if self._challenge is not None and challenge.nonce_c == self._challenge.nonce_c:
+        if any(c is not None and challenge.nonce_c == c.nonce_c for c in (self._challenge, self._candidate)):
             self.counters["repeated_challenge"] += 1  # the open session's own (a late copy or a replay):
             return []  # re-opening it would restart our sequence numbers inside the peer's window
-
+        # The new session is only a candidate until its first datagram arrives: the open session (if any)
+        # keeps working meanwhile, so a Challenge that answers a stale Hello (held back and injected by a
+        # relay, its cookie expired) costs at most a few Hello2s, never the session.
         self._awaiting_challenge = False
-        self._challenge = challenge
+        self._candidate = challenge
+        self.fresh, self._fresh_unanswered = challenge.fresh, 0
         self._hello2_sent = 0
+        if self.state == "unregistered":
+            self.state = "joining"
+        return [OpenSession(COORDINATOR, challenge.nonce_a, challenge.nonce_c, pending=True), *self._hello2(now)]
+
+    def _promote(self) -> None:
+        """The candidate session proved itself: it is the open session; whatever the old one configured is gone."""
+        assert self._candidate is not None
+        self._challenge, self._candidate = self._candidate, None
         self.sessions += 1
-        self.state = "joining"  # a new session: whatever the old one configured is gone
+        self.state = "configuring"
         self._config_id = None
         self._assembler = None
         self._solving = self._pending = self._last_update = None
         self._newest_seen = -1
         self._reset_period()
-        return [OpenSession(COORDINATOR, challenge.nonce_a, challenge.nonce_c), *self._hello2(now)]
 
     def _ack(self, config_id: int) -> Send:
         assert self._assembler is not None
         ready = self.state in ("ready", "busy")
-        return Send(COORDINATOR, ConfigAck(config_id, self._assembler.received(), ready=ready))
+        below, selective = self._assembler.ack_state()
+        return Send(COORDINATOR, ConfigAck(config_id, below, selective, ready=ready))
 
     def _on_chunk(self, now: float, chunk: ConfigChunk) -> list[Action]:
         if chunk.config_id != self._config_id:
@@ -252,6 +304,7 @@ class AgentMachine:
             self.counters["build_failed"] += 1
             self.state = "unregistered"
             self._config_id = None
+            self._assembler = None  # the chunks of a configuration that cannot be built are dropped
             return self._hello(now)
         self.state = "ready"
         self._last_heard = now
@@ -271,12 +324,14 @@ class AgentMachine:
         self.period = None
         self._measuring = None
         self._measurement = None
+        self._final_period = None
 
     def _period_ack(self) -> Send:
         assert self._period_assembler is not None
         period = int(self._period_assembler.config_id or 0)
         ready = self.period == period and self.state in ("ready", "busy")
-        return Send(COORDINATOR, PeriodAck(period, self._period_assembler.received(), ready=ready))
+        below, selective = self._period_assembler.ack_state()
+        return Send(COORDINATOR, PeriodAck(period, below, selective, ready=ready))
 
     def _on_period_chunk(self, now: float, chunk: PeriodChunk) -> list[Action]:
         if self.state not in ("ready", "busy", "updating"):

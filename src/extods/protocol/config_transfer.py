@@ -6,7 +6,7 @@ payload then goes out in acked chunks (at most ``chunk_window`` in flight, unack
 ``ConfigAck`` with ``ready`` makes the area configured. While all chunks are acked and the agent is not
 ready, the last chunk is resent every ``ready_prompt_s`` as a prompt (its ready ack may have been lost).
 A repeated Hello/Hello2 of the open session is a nudge (resend now, at most once per gap) while
-configuring and a keepalive after.
+configuring and a keepalive after. Acks are cumulative (``ChunkSender``): a transfer costs O(chunks).
 """
 
 from __future__ import annotations
@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from extods.protocol.chunk_sender import ChunkSender
 from extods.protocol.events import Action, Send
 from extods.protocol.settings import CoordinatorSettings
 from extods.wire.chunks import split_payload
@@ -30,9 +31,7 @@ class AreaTransfer:
     area: int
     payload: bytes
     config_id: int = 0
-    chunks: list[ConfigChunk] = field(default_factory=list)
-    acked: set[int] = field(default_factory=set)
-    sent: set[int] = field(default_factory=set)
+    sender: ChunkSender[ConfigChunk] = field(default_factory=lambda: ChunkSender([]))
     registered: bool = False  # a session is open
     configured: bool = False  # every chunk acked and the agent ready (built and solved once)
     nonce: bytes | None = None  # the open session's handshake nonces
@@ -74,9 +73,7 @@ class ConfigTransfer:
         s.registered, s.configured, s.nonce, s.nonce_c = True, False, msg.nonce_a, msg.nonce_c
         s.config_id = self._config_id_next
         self._config_id_next += 1
-        s.chunks = split_payload(s.payload, config_id=s.config_id)
-        s.acked = set()
-        s.sent = set()
+        s.sender = ChunkSender(split_payload(s.payload, config_id=s.config_id))
         return self._send_chunks(now, s)
 
     def on_ack(self, now: float, area: int, msg: ConfigAck) -> tuple[list[Action], bool]:
@@ -84,8 +81,8 @@ class ConfigTransfer:
         s = self.areas[area]
         if msg.config_id != s.config_id or s.configured:
             return [], False
-        s.acked.update(i for i in msg.received if 0 <= i < len(s.chunks))
-        if len(s.acked) < len(s.chunks):
+        s.sender.on_ack(msg.below, msg.selective)
+        if not s.sender.complete:
             return self._send_chunks(now, s, fresh_only=True), False
         if not msg.ready:  # transferred; the agent confirms once its problem is built and solved once
             return [], False
@@ -95,7 +92,7 @@ class ConfigTransfer:
     def nudge(self, now: float, area: int) -> list[Action]:
         """A repeated Hello/Hello2 of the open session while configuring: resend, at most once per gap."""
         s = self.areas[area]
-        if s.configured or not s.chunks or now < s.last_chunk_send + self._chunk_gap_s(s):
+        if s.configured or not s.sender.count or now < s.last_chunk_send + self._chunk_gap_s(s):
             self.counters["keepalive_hello" if s.configured else "nudge_rate_limited"] += 1
             return []
         return self._resend_chunks(now, s)
@@ -104,37 +101,32 @@ class ConfigTransfer:
         """Every area's chunks (or ready prompt) whose gap has passed."""
         out: list[Action] = []
         for s in self.areas.values():
-            if s.registered and not s.configured and s.chunks and now >= s.last_chunk_send + self._chunk_gap_s(s):
+            if s.registered and not s.configured and s.sender.count and now >= s.last_chunk_send + self._chunk_gap_s(s):
                 out += self._resend_chunks(now, s)
         return out
 
     def due_times(self) -> list[float]:
         """When each configuring area's next resend is due."""
         return [s.last_chunk_send + self._chunk_gap_s(s) for s in self.areas.values()
-                if s.registered and not s.configured and s.chunks]
+                if s.registered and not s.configured and s.sender.count]
 
     # -- internals ---------------------------------------------------------------------------------
     def _send_chunks(self, now: float, s: AreaTransfer, *, fresh_only: bool = False) -> list[Action]:
         """Unacked chunks, at most ``chunk_window`` in flight (``fresh_only``: none sent before)."""
         s.last_chunk_send = now
-        unacked = [c for c in s.chunks if c.index not in s.acked]
-        if fresh_only:
-            in_flight = sum(1 for c in unacked if c.index in s.sent)
-            batch = [c for c in unacked if c.index not in s.sent][: max(0, self.settings.chunk_window - in_flight)]
-        else:
-            batch = unacked[: self.settings.chunk_window]
-        s.sent.update(c.index for c in batch)
+        window = self.settings.chunk_window
+        batch = s.sender.fresh(window) if fresh_only else s.sender.unacked(window)
         return [Send(s.area, c) for c in batch]
 
     def _chunk_gap_s(self, s: AreaTransfer) -> float:
         """How long after the last chunk send the next one is due (unacked chunks, or a ready prompt)."""
-        if len(s.acked) < len(s.chunks):
+        if not s.sender.complete:
             return self.settings.chunk_retransmit_s
         return self.settings.ready_prompt_s
 
     def _resend_chunks(self, now: float, s: AreaTransfer) -> list[Action]:
         """Unacked chunks again, or (all acked, agent not ready) the last one as a prompt for its ready ack."""
-        if len(s.acked) < len(s.chunks):
+        if not s.sender.complete:
             return self._send_chunks(now, s)
         s.last_chunk_send = now
-        return [Send(s.area, s.chunks[-1])]
+        return [Send(s.area, s.sender.chunks[-1])]

@@ -245,6 +245,11 @@ class CoordinatorMachine:
     def setpoints_of(self, area: int) -> tuple[tuple[str, str, float, float], ...]:
         return self.window.areas[area].setpoints()
 
+    @property
+    def result_period(self) -> int:
+        """The period the FinalSetpoints name: 0 for a single run."""
+        return 0
+
     def _solve_ended(self, now: float, reason: str, message: str) -> list[Action]:
         """The iteration window's solve ended (converged, max_iter, implausible, policy_error): finish the run.
 
@@ -284,8 +289,10 @@ class CoordinatorMachine:
     def _send_finals(self, now: float) -> list[Action]:
         self._final_next = now + self.settings.final_retransmit_s
         converged = self.outcome is not None and self.outcome.status == "converged"
+        last_k = max(self.window.k, 0)  # the header's iteration: the solve's last iteration
         return [
-            Send(a, FinalSetpoints(converged=converged, setpoints=self.setpoints_of(a)))
+            Send(a, FinalSetpoints(period=self.result_period, converged=converged, setpoints=self.setpoints_of(a)),
+                 iteration=last_k)
             for a in self.area_ids
             if self.config.configured(a) and a not in self._final_acked
         ]

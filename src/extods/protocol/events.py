@@ -44,6 +44,14 @@ class OpenSession:
     nonce_a: bytes
     nonce_c: bytes
     addr: object = None
+    pending: bool = False  # an agent's new session: it replaces the open one with its first datagram
+
+
+@dataclass(frozen=True)
+class CancelPending:
+    """Agent: forget the session being proven (its Hello2 went unanswered); the open session stays."""
+
+    peer: int
 
 
 @dataclass(frozen=True, eq=False)
@@ -86,10 +94,12 @@ class Measure:
 class ApplySetpoints:
     """Agent: the run's (or the period's) PV setpoints (pv, phase, p_kw, q_kvar) for this area. In operation, not
     ``converged`` with rows: the fallback "hold" (the last converged setpoints); not converged and no rows: the
-    fallback "volt-var" (the inverters follow their own local Volt-VAR curve)."""
+    fallback "volt-var" (the inverters follow their own local Volt-VAR curve). ``period``: the FinalSetpoints'
+    period (0 in a single run)."""
 
     converged: bool
     setpoints: tuple[tuple[str, str, float, float], ...]
+    period: int = 0
 
 
 @dataclass(frozen=True)

@@ -203,6 +203,11 @@ class OperationCoordinator(CoordinatorMachine):
             return self.held.get(area, ())
         return ()
 
+    @property
+    def result_period(self) -> int:
+        """The FinalSetpoints name the operating period (an agent tells a resend from the next period's)."""
+        return max(self.period, 0)
+
     def _end_period(self, now: float) -> list[Action]:
         self.window.flush_lost()  # every (area, k) of the period gets its one outcome now
         outcome = self.outcome or RunOutcome("deadline", 0)

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from extods.protocol.chunk_sender import ChunkSender
 from extods.protocol.events import Action, Send
 from extods.protocol.settings import CoordinatorSettings
 from extods.wire.chunks import split_payload
@@ -28,9 +29,7 @@ class AreaPeriod:
     """One area's chunks of the current period."""
 
     area: int
-    chunks: list[PeriodChunk] = field(default_factory=list)
-    acked: set[int] = field(default_factory=set)
-    sent: set[int] = field(default_factory=set)
+    sender: ChunkSender[PeriodChunk] = field(default_factory=lambda: ChunkSender([]))
     last_send: float = -np.inf
     ready: bool = False
 
@@ -61,7 +60,7 @@ class PeriodTransfer:
     def _fresh(self, area: int) -> AreaPeriod:
         chunks = [PeriodChunk(period=self.period, index=c.index, count=c.count, data=c.data)
                   for c in split_payload(self.payloads[area], config_id=self.period)]
-        return AreaPeriod(area, chunks=chunks)
+        return AreaPeriod(area, sender=ChunkSender(chunks))
 
     def restart(self, now: float, area: int) -> list[Action]:
         """The area (re-)configured in a new session: the current period's data from the start."""
@@ -73,7 +72,8 @@ class PeriodTransfer:
     def forget(self, area: int) -> None:
         """A new session of the area: whatever the old one applied is gone."""
         p = self.areas[area]
-        p.ready, p.acked, p.sent = False, set(), set()
+        p.ready = False
+        p.sender = ChunkSender(p.sender.chunks)
 
     def ready(self, area: int) -> bool:
         return self.areas[area].ready
@@ -84,11 +84,11 @@ class PeriodTransfer:
     def on_ack(self, now: float, area: int, msg: PeriodAck) -> tuple[list[Action], bool]:
         """The actions, and whether the area became ready for the period with this ack."""
         p = self.areas[area]
-        if msg.period != self.period or not p.chunks:
+        if msg.period != self.period or not p.sender.count:
             self.counters["stale_period_ack"] += 1
             return [], False
-        p.acked.update(i for i in msg.received if 0 <= i < len(p.chunks))
-        if len(p.acked) < len(p.chunks):
+        p.sender.on_ack(msg.below, msg.selective)
+        if not p.sender.complete:
             return self._send(now, p, fresh_only=True), False
         if msg.ready and not p.ready:
             p.ready = True
@@ -98,29 +98,23 @@ class PeriodTransfer:
     def resend_due(self, now: float) -> list[Action]:
         out: list[Action] = []
         for p in self.areas.values():
-            if p.chunks and not p.ready and self._configured(p.area) and now >= p.last_send + self._gap(p):
+            if p.sender.count and not p.ready and self._configured(p.area) and now >= p.last_send + self._gap(p):
                 out += self._send(now, p)
         return out
 
     def due_times(self) -> list[float]:
         return [p.last_send + self._gap(p) for p in self.areas.values()
-                if p.chunks and not p.ready and self._configured(p.area)]
+                if p.sender.count and not p.ready and self._configured(p.area)]
 
     def _gap(self, p: AreaPeriod) -> float:
-        return self.settings.chunk_retransmit_s if len(p.acked) < len(p.chunks) else self.settings.ready_prompt_s
+        return self.settings.chunk_retransmit_s if not p.sender.complete else self.settings.ready_prompt_s
 
     def _send(self, now: float, p: AreaPeriod, *, fresh_only: bool = False) -> list[Action]:
         p.last_send = now
-        unacked = [c for c in p.chunks if c.index not in p.acked]
-        if not unacked:  # all acked, not applied yet: the last chunk as a prompt
-            return [Send(p.area, p.chunks[-1])]
+        if p.sender.complete:  # all acked, not applied yet: the last chunk as a prompt
+            return [Send(p.area, p.sender.chunks[-1])]
         window = self.settings.chunk_window
-        if fresh_only:
-            in_flight = sum(1 for c in unacked if c.index in p.sent)
-            batch = [c for c in unacked if c.index not in p.sent][: max(0, window - in_flight)]
-        else:
-            batch = unacked[:window]
-        p.sent.update(c.index for c in batch)
+        batch = p.sender.fresh(window) if fresh_only else p.sender.unacked(window)
         return [Send(p.area, c) for c in batch]
 
 

@@ -32,6 +32,7 @@ from extods.protocol.events import (
     Action,
     ApplySetpoints,
     BuildArea,
+    CancelPending,
     Measure,
     OpenSession,
     Reply,
@@ -97,7 +98,7 @@ class Simulation:
         self.workers: dict[int, AreaWorker] = {}
         for a in areas:
             self.endpoints[a] = _Endpoint(a, Codec(sender_id=a, keys={a: keys[a]}))
-            self.agents[a] = AgentMachine(a, nonce=self.rng.bytes(16),
+            self.agents[a] = AgentMachine(a, nonce=self.rng.bytes(16), nonce_fn=lambda: self.rng.bytes(16),
                                           wall_minus_mono_s=self.impairment.clock_offset_s(a))
             self.workers[a] = AreaWorker()
         self.links = {(a, d): self.impairment.link(a, d) for a in areas for d in ("downlink", "uplink")}
@@ -131,7 +132,10 @@ class Simulation:
             elif isinstance(action, Reply):  # in virtual time an area's address is its endpoint
                 self._transmit(ident, Send(action.to, action.message))
             elif isinstance(action, OpenSession):
-                self.endpoints[ident].codec.open_session(action.peer, action.nonce_a, action.nonce_c)
+                self.endpoints[ident].codec.open_session(action.peer, action.nonce_a, action.nonce_c,
+                                                         pending=action.pending)
+            elif isinstance(action, CancelPending):
+                self.endpoints[ident].codec.cancel_pending(action.peer)
             elif isinstance(action, StartSolve):
                 worker = self.workers[ident]
                 # (rho only when the broadcast set one: a solve hook written for (tau, lam) keeps working)
@@ -190,7 +194,7 @@ class Simulation:
             else:
                 actions = self.coordinator.on_message(self.now, got.sender_id, got.message)
         else:
-            actions = self.agents[dst].on_message(self.now, got.message)
+            actions = self.agents[dst].on_message(self.now, got.message, new_session=got.new_session)
         self._run_actions(dst, actions)
 
     # -- the run -------------------------------------------------------------------------------

@@ -9,6 +9,7 @@ See docs/protocol.md for the same rules in prose.
 
 from __future__ import annotations
 
+import itertools
 import operator
 from enum import IntEnum
 from typing import Any
@@ -40,6 +41,8 @@ U32 = 1 << 32
 U64 = 1 << 64
 MAX_DROP_REASONS = 32  # drop counters an agent may report in its SetpointsAck
 MAX_DROP_REASON_CHARS = 32  # and the length of each reason's name
+MAX_SELECTIVE_ACKS = 64  # indices above the cumulative point a ConfigAck / PeriodAck may list
+FRESH_BYTES = 16  # the coordinator's freshness token (Challenge; echoed in Hello)
 
 
 class MsgType(IntEnum):
@@ -149,42 +152,52 @@ def _enc_chunk(name: str, id_name: str, id_value: Any, id_limit: int, index: Any
     return [_enc_uint(id_value, id_limit, f"{name}.{id_name}"), index, count, bytes(data)]
 
 
-def _enc_ack(name: str, id_name: str, id_value: Any, id_limit: int, received: Any, ready: Any) -> list[Any]:
-    """A ConfigAck or PeriodAck: [id, received, ready]."""
+def _enc_ack(name: str, id_name: str, id_value: Any, id_limit: int, below: Any, selective: Any,
+             ready: Any) -> list[Any]:
+    """A ConfigAck or PeriodAck: [id, below, selective, ready]."""
     if not isinstance(ready, bool | np.bool_):
         raise ValueError(f"{name}.ready must be a bool, got {ready!r}")
-    return [
-        _enc_uint(id_value, id_limit, f"{name}.{id_name}"),
-        [_enc_uint(i, U32, f"{name}.received[]") for i in received],
-        bool(ready),
-    ]
+    below = _enc_uint(below, U32, f"{name}.below")
+    listed = [_enc_uint(i, U32, f"{name}.selective[]") for i in selective]
+    if len(listed) > MAX_SELECTIVE_ACKS:
+        raise ValueError(f"{name}.selective: {len(listed)} indices, at most {MAX_SELECTIVE_ACKS}")
+    if any(i < below for i in listed) or any(b <= a for a, b in itertools.pairwise(listed)):
+        raise ValueError(f"{name}.selective must be ascending indices at or above below = {below}")
+    return [_enc_uint(id_value, id_limit, f"{name}.{id_name}"), below, listed, bool(ready)]
 
 
 def encode_body(msg: Message) -> list[Any]:
     """The msgpack array for ``msg`` (without the header-borne iteration); ValueError if out of range."""
     match msg:
         case Hello():
+            fresh = _enc_bytes(msg.fresh, "Hello.fresh")
+            if len(fresh) not in (0, FRESH_BYTES):
+                raise ValueError(f"Hello.fresh must be empty or {FRESH_BYTES} bytes, got {len(fresh)}")
             return [
                 _enc_uint(msg.area, U16, "Hello.area"),
                 _enc_bytes(msg.nonce, "Hello.nonce", NONCE_BYTES),
                 _enc_str(msg.agent_version, "Hello.agent_version"),
+                fresh,
                 _enc_bytes(msg.padding, "Hello.padding"),
             ]
         case Challenge() | Hello2():
             name = type(msg).__name__
-            return [
+            body = [
                 _enc_bytes(msg.nonce_a, f"{name}.nonce_a", NONCE_BYTES),
                 _enc_bytes(msg.nonce_c, f"{name}.nonce_c", NONCE_BYTES),
                 _enc_bytes(msg.cookie, f"{name}.cookie", COOKIE_BYTES),
             ]
+            if isinstance(msg, Challenge):
+                body.append(_enc_bytes(msg.fresh, "Challenge.fresh", FRESH_BYTES))
+            return body
         case ConfigChunk():
             return _enc_chunk("ConfigChunk", "config_id", msg.config_id, U64, msg.index, msg.count, msg.data)
         case ConfigAck():
-            return _enc_ack("ConfigAck", "config_id", msg.config_id, U64, msg.received, msg.ready)
+            return _enc_ack("ConfigAck", "config_id", msg.config_id, U64, msg.below, msg.selective, msg.ready)
         case PeriodChunk():
             return _enc_chunk("PeriodChunk", "period", msg.period, U32, msg.index, msg.count, msg.data)
         case PeriodAck():
-            return _enc_ack("PeriodAck", "period", msg.period, U32, msg.received, msg.ready)
+            return _enc_ack("PeriodAck", "period", msg.period, U32, msg.below, msg.selective, msg.ready)
         case MeasureRequest():
             return [_enc_uint(msg.period, U32, "MeasureRequest.period"),
                     _enc_float(msg.t_start, "MeasureRequest.t_start"),
@@ -231,7 +244,7 @@ def encode_body(msg: Message) -> list[Any]:
                         _enc_float(q_kvar, f"{where}.q_kvar"),
                     ]
                 )
-            return [bool(msg.converged), rows]
+            return [bool(msg.converged), rows, _enc_uint(msg.period, U32, "FinalSetpoints.period")]
         case SetpointsAck():
             count = _enc_uint(msg.count, U32, "SetpointsAck.count")
             if not msg.drops:
@@ -302,38 +315,50 @@ def _chunk(obj: Any, id_limit: int) -> tuple[int, int, int, bytes]:
     return _uint(id_value, id_limit), index, count, data
 
 
-def _ack(obj: Any, id_limit: int, name: str) -> tuple[int, tuple[int, ...], bool]:
-    """(id, received, ready) of a ConfigAck or PeriodAck body."""
-    id_value, received, ready = _fields(obj, 3)
-    if type(received) is not list or type(ready) is not bool:
-        raise MalformedBody(f"{name} must be [uint, array, bool]")
-    return _uint(id_value, id_limit), tuple(_uint(i, U32) for i in received), ready
+def _ack(obj: Any, id_limit: int, name: str) -> tuple[int, int, tuple[int, ...], bool]:
+    """(id, below, selective, ready) of a ConfigAck or PeriodAck body."""
+    id_value, below, selective, ready = _fields(obj, 4)
+    if type(selective) is not list or type(ready) is not bool:
+        raise MalformedBody(f"{name} must be [uint, uint, array, bool]")
+    if len(selective) > MAX_SELECTIVE_ACKS:
+        raise MalformedBody(f"{name}.selective lists more than {MAX_SELECTIVE_ACKS} indices")
+    below = _uint(below, U32)
+    listed = tuple(_uint(i, U32) for i in selective)
+    if any(i < below for i in listed) or any(b <= a for a, b in itertools.pairwise(listed)):
+        raise MalformedBody(f"{name}.selective must be ascending indices at or above below")
+    return _uint(id_value, id_limit), below, listed, ready
 
 
 def decode_body(msg_type: MsgType, obj: Any, *, iteration: int) -> Message:
     """The message of type ``msg_type`` from the unpacked body ``obj``; MalformedBody if it does not fit."""
     match msg_type:
         case MsgType.HELLO:
-            area, nonce, version, padding = _fields(obj, 4)
+            area, nonce, version, fresh, padding = _fields(obj, 5)
+            fresh = _bin(fresh)
+            if len(fresh) not in (0, FRESH_BYTES):
+                raise MalformedBody(f"Hello.fresh must be empty or {FRESH_BYTES} bytes")
             return Hello(area=_uint(area, U16), nonce=_bin(nonce, NONCE_BYTES), agent_version=_str(version),
-                         padding=_bin(padding))
-        case MsgType.CHALLENGE | MsgType.HELLO2:
+                         fresh=fresh, padding=_bin(padding))
+        case MsgType.CHALLENGE:
+            nonce_a, nonce_c, cookie, fresh = _fields(obj, 4)
+            return Challenge(nonce_a=_bin(nonce_a, NONCE_BYTES), nonce_c=_bin(nonce_c, NONCE_BYTES),
+                             cookie=_bin(cookie, COOKIE_BYTES), fresh=_bin(fresh, FRESH_BYTES))
+        case MsgType.HELLO2:
             nonce_a, nonce_c, cookie = _fields(obj, 3)
-            cls = Challenge if msg_type == MsgType.CHALLENGE else Hello2
-            return cls(nonce_a=_bin(nonce_a, NONCE_BYTES), nonce_c=_bin(nonce_c, NONCE_BYTES),
-                       cookie=_bin(cookie, COOKIE_BYTES))
+            return Hello2(nonce_a=_bin(nonce_a, NONCE_BYTES), nonce_c=_bin(nonce_c, NONCE_BYTES),
+                          cookie=_bin(cookie, COOKIE_BYTES))
         case MsgType.CONFIG_CHUNK:
             config_id, index, count, data = _chunk(obj, U64)
             return ConfigChunk(config_id=config_id, index=index, count=count, data=data)
         case MsgType.CONFIG_ACK:
-            config_id, received, ready = _ack(obj, U64, "ConfigAck")
-            return ConfigAck(config_id=config_id, received=received, ready=ready)
+            config_id, below, selective, ready = _ack(obj, U64, "ConfigAck")
+            return ConfigAck(config_id=config_id, below=below, selective=selective, ready=ready)
         case MsgType.PERIOD_CHUNK:
             period, index, count, data = _chunk(obj, U32)
             return PeriodChunk(period=period, index=index, count=count, data=data)
         case MsgType.PERIOD_ACK:
-            period, received, ready = _ack(obj, U32, "PeriodAck")
-            return PeriodAck(period=period, received=received, ready=ready)
+            period, below, selective, ready = _ack(obj, U32, "PeriodAck")
+            return PeriodAck(period=period, below=below, selective=selective, ready=ready)
         case MsgType.MEASURE_REQUEST:
             period, t_start, period_s = _fields(obj, 3)
             return MeasureRequest(period=_uint(period, U32), t_start=_float(t_start), period_s=_float(period_s))
@@ -372,14 +397,14 @@ def decode_body(msg_type: MsgType, obj: Any, *, iteration: int) -> Message:
                 pv=_array(pv),
             )
         case MsgType.FINAL_SETPOINTS:
-            converged, rows = _fields(obj, 2)
+            converged, rows, period = _fields(obj, 3)
             if type(converged) is not bool or type(rows) is not list:
-                raise MalformedBody("FinalSetpoints must be [bool, array]")
+                raise MalformedBody("FinalSetpoints must be [bool, array, uint]")
             setpoints = []
             for row in rows:
                 pv, phase, p_kw, q_kvar = _fields(row, 4)
                 setpoints.append((_str(pv), _str(phase), _float(p_kw), _float(q_kvar)))
-            return FinalSetpoints(converged=converged, setpoints=tuple(setpoints))
+            return FinalSetpoints(period=_uint(period, U32), converged=converged, setpoints=tuple(setpoints))
         case MsgType.SETPOINTS_ACK:
             if type(obj) is list and len(obj) == 1:  # no drop counters
                 return SetpointsAck(count=_uint(obj[0], U32))

@@ -8,13 +8,14 @@ acks ``received()`` and gets the payload back when the last missing chunk arrive
 
 from __future__ import annotations
 
+import heapq
 import math
 from typing import Any
 
 import msgpack
 import numpy as np
 
-from extods.wire.body import U32, U64
+from extods.wire.body import MAX_SELECTIVE_ACKS, U32, U64
 from extods.wire.messages import ConfigChunk
 
 DEFAULT_CHUNK_SIZE = 1100  # bytes of payload per chunk: a chunk datagram stays near 1.2 kB
@@ -126,6 +127,8 @@ class ChunkAssembler:
         self._bytes = 0
         self.count: int | None = None
         self._chunks: dict[int, bytes] = {}
+        self._below = 0  # every index below this is held
+        self._above: set[int] = set()  # held indices above _below
         self.payload: bytes | None = None  # set once complete
 
     @property
@@ -134,8 +137,15 @@ class ChunkAssembler:
         return self.payload is not None
 
     def received(self) -> tuple[int, ...]:
-        """The indices held so far, ascending (what a ConfigAck reports)."""
+        """The indices held so far, ascending."""
         return tuple(sorted(self._chunks))
+
+    def ack_state(self, limit: int = MAX_SELECTIVE_ACKS) -> tuple[int, tuple[int, ...]]:
+        """What a version 3 ack reports: ``below`` (every index under it is held) and at most ``limit`` of
+        the held indices above it, lowest first (the ones the sender would otherwise resend first)."""
+        if len(self._above) <= limit:
+            return self._below, tuple(sorted(self._above))
+        return self._below, tuple(heapq.nsmallest(limit, self._above))
 
     def add(self, chunk: ConfigChunk) -> bytes | None:
         """Store ``chunk``; the whole payload on the chunk that completes it, else None."""
@@ -163,6 +173,13 @@ class ChunkAssembler:
             raise ValueError(f"config {self.config_id}: more than {self.max_bytes} bytes of configuration")
         self._chunks[chunk.index] = bytes(chunk.data)
         self._bytes += len(chunk.data)
+        if chunk.index == self._below:
+            self._below += 1
+            while self._below in self._above:
+                self._above.discard(self._below)
+                self._below += 1
+        else:
+            self._above.add(chunk.index)
         if len(self._chunks) == self.count:
             self.payload = b"".join(self._chunks[i] for i in range(self.count))
             return self.payload

@@ -1,13 +1,19 @@
-"""Datagram codec, protocol version 2: fixed header + msgpack body + truncated HMAC-SHA256 tag.
+"""Datagram codec, protocol version 3: fixed header + msgpack body + truncated HMAC-SHA256 tag.
 
 One ``Codec`` per endpoint. Handshake datagrams (Hello, Challenge, Hello2) travel in session 0,
 tagged with the link key, and have no replay window: the protocol handles them statelessly and
 idempotently. Every other datagram belongs to a session opened with ``open_session`` (keys derived
 from the link key and both handshake nonces, ``extods.wire.session``), is tagged with that
 session's key of its direction and passes that session's replay window; sequence numbers start at 1
-in every session. ``decode`` checks cheapest-first (size, version, type, sender, session, tag,
-replay window, body) and returns ``None`` for anything it drops, counting the reason in ``drops``.
-A dropped datagram changes nothing else. The layout is specified in docs/protocol.md.
+in every session. ``decode`` checks cheapest-first (size, version, type, sender, session, source
+address, tag, replay window, body) and returns ``None`` for anything it drops, counting the reason in
+``drops``. A dropped datagram changes nothing else. The layout is specified in docs/protocol.md.
+
+Source addresses (when the driver passes them): a session datagram from its session's address, or a
+handshake datagram from the address of the sender's session (or, at an agent, from the coordinator's
+address), costs no budget; anything else gets its tag computed only within a per-source-host budget
+(``handshake_rate_per_s``; ``SourceBudget``), so that a keyless flood from other hosts costs a header
+parse each and spends nothing of anyone else's.
 """
 
 from __future__ import annotations
@@ -23,6 +29,7 @@ import msgpack
 
 from extods.wire.body import (
     DOWNLINK,
+    FRESH_BYTES,
     HANDSHAKE,
     ITERATION_IN_HEADER,
     MESSAGE_CLASSES,
@@ -36,12 +43,12 @@ from extods.wire.body import (
     encode_body,
 )
 from extods.wire.keys import MIN_KEY_BYTES
-from extods.wire.messages import Hello, Message
+from extods.wire.messages import ConfigAck, Hello, Message, PeriodAck
 from extods.wire.session import SessionKeys, derive_session
 
 MAGIC = b"XD"
-VERSION = 2
-OLD_VERSIONS = frozenset({1})  # versions this codec recognises, drops and reports (one log line)
+VERSION = 3
+OLD_VERSIONS = frozenset({1, 2})  # versions this codec recognises, drops and reports (one log line)
 HEADER = struct.Struct("!2sBBQHQI")  # magic, version, msg_type, session_id, sender_id, seq, iteration
 HEADER_SIZE = HEADER.size  # 26
 SENDER_OFFSET = 12  # magic(2) + version(1) + msg_type(1) + session_id(8)
@@ -51,9 +58,13 @@ HELLO_MIN_BYTES = 128  # a Hello is padded to this; a coordinator answers nothin
 COORDINATOR_ID = 0
 DEFAULT_MAX_DATAGRAM = 65507  # largest UDP payload over IPv4
 DEFAULT_REPLAY_WINDOW = 1024
+MAX_ACK_DATAGRAM = 512  # a version 3 ConfigAck / PeriodAck is at most 381 bytes; a larger one is not read
+MAX_DATAGRAM_OF: dict[type, int] = {ConfigAck: MAX_ACK_DATAGRAM, PeriodAck: MAX_ACK_DATAGRAM}
+MAX_TRACKED_SOURCES = 4096  # source hosts whose budget is remembered (the least recently seen are forgotten)
 
 DROP_REASONS: tuple[str, ...] = (
     "oversize",
+    "oversize_ack",
     "truncated",
     "old_version",
     "bad_version",
@@ -61,6 +72,7 @@ DROP_REASONS: tuple[str, ...] = (
     "unknown_sender",
     "wrong_session",
     "handshake_rate",
+    "address_rate",
     "bad_tag",
     "duplicate",
     "stale",
@@ -73,11 +85,45 @@ def compute_tag(key: bytes, signed: bytes) -> bytes:
     return hmac.digest(key, signed, "sha256")[:TAG_SIZE]
 
 
-def padded_hello(area: int, nonce: bytes, agent_version: str) -> Hello:
-    """A Hello whose datagram is at least ``HELLO_MIN_BYTES`` long (zero padding)."""
-    bare = Hello(area=area, nonce=nonce, agent_version=agent_version)
+def padded_hello(area: int, nonce: bytes, agent_version: str, fresh: bytes = b"") -> Hello:
+    """A Hello whose datagram is at least ``HELLO_MIN_BYTES`` long (zero padding); ``fresh`` the echoed token."""
+    if len(fresh) not in (0, FRESH_BYTES):
+        raise ValueError(f"Hello.fresh must be empty or {FRESH_BYTES} bytes")
+    bare = Hello(area=area, nonce=nonce, agent_version=agent_version, fresh=fresh)
     size = HEADER_SIZE + len(msgpack.packb(encode_body(bare), use_bin_type=True)) + TAG_SIZE
-    return Hello(area=area, nonce=nonce, agent_version=agent_version, padding=bytes(max(0, HELLO_MIN_BYTES - size)))
+    return Hello(area=area, nonce=nonce, agent_version=agent_version, fresh=fresh,
+                 padding=bytes(max(0, HELLO_MIN_BYTES - size)))
+
+
+def source_host(addr: object) -> object:
+    """The host part of a source address (its budget is shared by every port of that host)."""
+    return addr[0] if isinstance(addr, tuple) and addr else addr
+
+
+class SourceBudget:
+    """Token buckets per source host: ``rate_per_s`` sustained, a burst of one second's worth.
+
+    At most ``MAX_TRACKED_SOURCES`` hosts are remembered; the least recently charged is forgotten first
+    (it comes back with a full bucket: a bound on memory, not on any one host's rate of tag checks).
+    """
+
+    def __init__(self, rate_per_s: float, *, max_sources: int = MAX_TRACKED_SOURCES) -> None:
+        if not rate_per_s > 0:
+            raise ValueError(f"handshake_rate_per_s must be positive, got {rate_per_s}")
+        self.rate_per_s = rate_per_s
+        self.max_sources = max_sources
+        self._tokens: dict[object, tuple[float, float]] = {}
+
+    def take(self, key: object, now: float) -> bool:
+        """Charge one token to ``key``; False if its bucket is empty."""
+        rate = self.rate_per_s
+        tokens, last = self._tokens.pop(key, (rate, now))
+        tokens = min(rate, tokens + max(0.0, now - last) * rate)
+        allowed = tokens >= 1.0
+        self._tokens[key] = (tokens - 1.0 if allowed else tokens, now)  # re-inserted: most recent last
+        if len(self._tokens) > self.max_sources:
+            del self._tokens[next(iter(self._tokens))]
+        return allowed
 
 
 @dataclass(frozen=True)
@@ -90,6 +136,7 @@ class Received:
     iteration: int
     msg_type: MsgType
     message: Message
+    new_session: bool = False  # the first datagram of a pending session, which now replaced the open one
 
 
 class ReplayWindow:
@@ -133,12 +180,14 @@ class ReplayWindow:
 class _Session:
     """One open session with one peer: its keys, the next sequence number, its replay window."""
 
-    def __init__(self, keys: SessionKeys, *, send_key: bytes, recv_key: bytes, initial_seq: int, window: int) -> None:
+    def __init__(self, keys: SessionKeys, *, send_key: bytes, recv_key: bytes, initial_seq: int, window: int,
+                 addr: object = None) -> None:
         self.keys = keys
         self.send_key = send_key
         self.recv_key = recv_key
         self.next_seq = initial_seq
         self.window = ReplayWindow(window)
+        self.addr = addr  # the peer's address (None: not known, no address check)
 
 
 class Codec:
@@ -177,12 +226,15 @@ class Codec:
         self._sessions: dict[int, _Session] = {}
         self.drops: Counter[str] = Counter()
         # Handshake datagrams are tagged with the long-lived link key and have no window, so anyone can
-        # send them; with a rate, at most that many per sender and second (burst: one second's worth)
-        # get their tag computed, and a keyless flood of them costs a header parse, not an HMAC.
-        if handshake_rate_per_s is not None and not handshake_rate_per_s > 0:
-            raise ValueError(f"handshake_rate_per_s must be positive, got {handshake_rate_per_s}")
+        # send them; with a rate, at most that many per source host and second (burst: one second's worth)
+        # get their tag computed unless they come from the sender's session address, and a keyless flood
+        # costs a header parse, not an HMAC. Session datagrams from another address than their session's
+        # are charged to the same budget (a moved agent is still followed, at that rate).
         self.handshake_rate_per_s = handshake_rate_per_s
-        self._handshake_tokens: dict[int, tuple[float, float]] = {}
+        self._budget = SourceBudget(handshake_rate_per_s) if handshake_rate_per_s is not None else None
+        self._peer_addr: dict[int, object] = {}  # an agent: the coordinator's address
+        # an agent's session being proven (Challenge answered, no datagram of it yet): peer -> session
+        self._pending: dict[int, _Session] = {}
 
     # -------------------------------------------------------------------------------- sessions
 
@@ -196,8 +248,22 @@ class Codec:
             return self._keys.get(peer) if peer != COORDINATOR_ID else None
         return self._keys.get(self.sender_id) if peer == COORDINATOR_ID else None
 
-    def open_session(self, peer: int, nonce_a: bytes, nonce_c: bytes, *, initial_seq: int = 1) -> int:
-        """Derive and install the session with ``peer`` of these handshake nonces; returns its id."""
+    def set_peer_address(self, peer: int, addr: object) -> None:
+        """The address ``peer`` sends from (an agent: the coordinator's); the open session's address too."""
+        self._peer_addr[peer] = addr
+        session = self._sessions.get(peer)
+        if session is not None:
+            session.addr = addr
+
+    def open_session(self, peer: int, nonce_a: bytes, nonce_c: bytes, *, initial_seq: int = 1,
+                     addr: object = None, pending: bool = False) -> int:
+        """Derive and install the session with ``peer`` of these handshake nonces; returns its id.
+
+        ``addr``: the peer's address in it (datagrams from elsewhere are charged to the source budget).
+        ``pending`` (an agent that answered a Challenge): the session is installed beside the open one and
+        replaces it with its first valid datagram (``Received.new_session``); until then the open session
+        keeps working, and sends still go in it.
+        """
         key = self._link_key(peer)
         if key is None:
             raise ValueError(f"endpoint {self.sender_id} has no link (key) to endpoint {peer}")
@@ -208,13 +274,23 @@ class Codec:
         send, recv = (keys.downlink_key, keys.uplink_key)
         if not self.is_coordinator:
             send, recv = recv, send
-        self._sessions[peer] = _Session(keys, send_key=send, recv_key=recv, initial_seq=initial_seq,
-                                        window=self._replay_size)
+        session = _Session(keys, send_key=send, recv_key=recv, initial_seq=initial_seq, window=self._replay_size,
+                           addr=addr if addr is not None else self._peer_addr.get(peer))
+        if pending:
+            self._pending[peer] = session
+        else:
+            self._pending.pop(peer, None)
+            self._sessions[peer] = session
         return keys.session_id
 
+    def cancel_pending(self, peer: int = COORDINATOR_ID) -> None:
+        """Forget the session being proven with ``peer`` (its Hello2 went unanswered); the open one stays."""
+        self._pending.pop(peer, None)
+
     def close_session(self, peer: int) -> None:
-        """Forget the session with ``peer`` (its datagrams are dropped from now on)."""
+        """Forget the session with ``peer`` (its datagrams are dropped from now on), and any pending one."""
         self._sessions.pop(peer, None)
+        self._pending.pop(peer, None)
 
     def session_id(self, peer: int = COORDINATOR_ID) -> int:
         """The id of the open session with ``peer``, 0 if none (an agent's peer is the coordinator, 0)."""
@@ -281,20 +357,28 @@ class Codec:
         self.drops[reason] += 1
         return None
 
-    def _handshake_allowed(self, sender: int, now: float | None) -> bool:
-        rate = self.handshake_rate_per_s
-        if rate is None or now is None:
+    def _within_budget(self, expected: object, addr: object, now: float | None) -> bool:
+        """A datagram from ``addr`` where ``expected`` was the sender's address: free if they match, else
+        charged to the source host's budget (no budget, no address or no clock: always allowed)."""
+        if self._budget is None or now is None or addr is None or (expected is not None and addr == expected):
             return True
-        tokens, last = self._handshake_tokens.get(sender, (rate, now))
-        tokens = min(rate, tokens + (now - last) * rate)
-        allowed = tokens >= 1.0
-        self._handshake_tokens[sender] = (tokens - 1.0 if allowed else tokens, now)
-        return allowed
+        return self._budget.take(source_host(addr), now)
 
-    def decode(self, data: bytes, now: float | None = None) -> Received | None:
+    def _session_of(self, sender: int, session_id: int) -> tuple[_Session | None, bool]:
+        """The open (or, at an agent, pending) session with ``sender`` whose id this is; whether pending."""
+        session = self._sessions.get(sender)
+        if session is not None and session.keys.session_id == session_id:
+            return session, False
+        pending = self._pending.get(sender)
+        if pending is not None and pending.keys.session_id == session_id:
+            return pending, True
+        return None, False
+
+    def decode(self, data: bytes, now: float | None = None, addr: object = None) -> Received | None:
         """The checked message in ``data``, or None (reason counted in ``drops``). Never raises on input.
 
-        ``now`` (the driver's clock) enables the handshake rate limit, if the codec has one.
+        ``now`` (the driver's clock) and ``addr`` (the datagram's source address) enable the per-source
+        budget, if the codec has one (module docstring).
         """
         size = len(data)
         if size > self.max_datagram:
@@ -314,20 +398,27 @@ class Codec:
         cls = MESSAGE_CLASSES[msg_type]
         if cls not in (DOWNLINK if sender == COORDINATOR_ID else UPLINK):  # e.g. a Broadcast from an agent
             return self._drop("bad_type")
+        if size > MAX_DATAGRAM_OF.get(cls, size):  # e.g. a 65 kB ConfigAck: dropped unread
+            return self._drop("oversize_ack")
         link_key = self._link_key(sender)
         if link_key is None:
             return self._drop("unknown_sender")
         session: _Session | None = None
+        pending = False
+        current = self._sessions.get(sender)
         if cls in HANDSHAKE:
             if session_id != 0:
                 return self._drop("wrong_session")
-            if not self._handshake_allowed(sender, now):
+            expected = current.addr if current is not None else self._peer_addr.get(sender)
+            if not self._within_budget(expected, addr, now):
                 return self._drop("handshake_rate")
             key = link_key
         else:
-            session = self._sessions.get(sender)
-            if session is None or session_id != session.keys.session_id:
+            session, pending = self._session_of(sender, session_id)
+            if session is None:
                 return self._drop("wrong_session")
+            if not self._within_budget(session.addr, addr, now):
+                return self._drop("address_rate")
             key = session.recv_key
         signed, tag = data[:-TAG_SIZE], data[-TAG_SIZE:]
         if not hmac.compare_digest(compute_tag(key, signed), tag):
@@ -341,8 +432,13 @@ class Codec:
             return self._drop("malformed")
         if session is not None:
             session.window.accept(seq)
+            if addr is not None and session.addr is not None and addr != session.addr:
+                session.addr = addr  # a valid datagram of the session: its peer moved
+            if pending:  # the first datagram of the session being proven: it replaces the open one
+                self._sessions[sender] = self._pending.pop(sender)
         return Received(
-            session_id=session_id, sender_id=sender, seq=seq, iteration=iteration, msg_type=msg_type, message=message
+            session_id=session_id, sender_id=sender, seq=seq, iteration=iteration, msg_type=msg_type, message=message,
+            new_session=pending,
         )
 
     @staticmethod

@@ -52,22 +52,26 @@ class _ArrayMessage:
 @dataclass(frozen=True)
 class Hello:
     """Agent -> coordinator: start a session. ``area`` equals the sender id; ``nonce`` (16 random
-    bytes) is fresh for every registration attempt; ``padding`` makes the datagram at least
-    ``HELLO_MIN_BYTES`` long, so the Challenge it earns is never larger than the Hello."""
+    bytes) is fresh for every registration attempt; ``fresh`` echoes the coordinator's freshness token of
+    the last Challenge the agent heard (empty before any: docs/protocol.md section 7); ``padding`` makes the
+    datagram at least ``HELLO_MIN_BYTES`` long, so the Challenge it earns is never larger than the Hello."""
 
     area: int
     nonce: bytes
     agent_version: str
+    fresh: bytes = b""
     padding: bytes = b""
 
 
 @dataclass(frozen=True)
 class Challenge:
-    """Coordinator -> agent: the answer to a Hello (``nonce_a`` echoed), kept no larger than it."""
+    """Coordinator -> agent: the answer to a Hello (``nonce_a`` echoed), kept no larger than it; ``fresh`` is
+    the coordinator's current freshness token (16 bytes), which the agent's later Hellos echo."""
 
     nonce_a: bytes
     nonce_c: bytes
     cookie: bytes
+    fresh: bytes = bytes(16)
 
 
 @dataclass(frozen=True)
@@ -91,15 +95,18 @@ class ConfigChunk:
 
 @dataclass(frozen=True)
 class ConfigAck:
-    """Agent -> coordinator: the chunk indices of ``config_id`` the agent holds so far; ``ready`` once
-    the agent has built its problem from the complete configuration and solved it once."""
+    """Agent -> coordinator: the chunks of ``config_id`` the agent holds so far, cumulatively: every index
+    below ``below``, and the indices in ``selective`` (ascending, above ``below``, at most
+    ``MAX_SELECTIVE_ACKS``); ``ready`` once the agent has built its problem from the complete configuration
+    and solved it once."""
 
     config_id: int
-    received: tuple[int, ...]
+    below: int
+    selective: tuple[int, ...] = ()
     ready: bool = False
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "received", tuple(self.received))
+        object.__setattr__(self, "selective", tuple(self.selective))
 
 
 @dataclass(frozen=True)
@@ -115,15 +122,16 @@ class PeriodChunk:
 
 @dataclass(frozen=True)
 class PeriodAck:
-    """Agent -> coordinator: the chunk indices of period ``period`` the agent holds; ``ready`` once it has
-    applied the period's data to its prepared problem."""
+    """Agent -> coordinator: the chunks of period ``period`` the agent holds, as ``ConfigAck`` counts them
+    (``below``, ``selective``); ``ready`` once it has applied the period's data to its prepared problem."""
 
     period: int
-    received: tuple[int, ...]
+    below: int
+    selective: tuple[int, ...] = ()
     ready: bool = False
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "received", tuple(self.received))
+        object.__setattr__(self, "selective", tuple(self.selective))
 
 
 @dataclass(frozen=True)
@@ -210,10 +218,13 @@ class LocalUpdate(_ArrayMessage):
 
 @dataclass(frozen=True)
 class FinalSetpoints:
-    """Coordinator -> agent: the run's result: ``(pv, phase, p_kw, q_kvar)`` per PV phase of the area."""
+    """Coordinator -> agent: the result of ``period`` (0 for a single run; the operating period in
+    ``extods operate``): ``(pv, phase, p_kw, q_kvar)`` per PV phase of the area. A resend of the same
+    period in the same session carries the same ``period``; the next period's has another."""
 
     converged: bool
     setpoints: tuple[tuple[str, str, float, float], ...]
+    period: int = 0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "setpoints", tuple(tuple(s) for s in self.setpoints))
