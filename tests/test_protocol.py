@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import collections
 import itertools
 
 import numpy as np
@@ -637,3 +638,43 @@ def test_agent_refuses_a_configuration_announced_too_large():
     for i in range(2100):
         agent.on_message(0.0, ConfigChunk(config_id=10, index=i, count=4000, data=big.data))
     assert agent.counters["bad_chunk"] > 1  # over 4 MiB: the rest is refused, nothing is kept
+
+
+def test_a_large_configuration_goes_through_loss_with_small_cumulative_acks():
+    """600 chunks, a fifth of the chunks and of the acks lost: every ack is one small datagram, the
+    transfer completes, and resends stay near the losses (version 2 acks of 600 chunks were ~2.4 kB)."""
+    from extods.protocol.config_transfer import ConfigTransfer
+    from extods.wire.chunks import ChunkAssembler
+    from extods.wire.codec import Codec
+
+    rng = np.random.default_rng(7)
+    payload = rng.bytes(600 * 1100)
+    counters = collections.Counter()
+    transfer = ConfigTransfer({1: payload}, CoordinatorSettings(), counters=counters)
+    key = bytes(range(32))
+    agent_codec = Codec(sender_id=1, keys={1: key})
+    agent_codec.open_session(0, b"a" * 16, b"c" * 16)
+    queue = [a.message for a in transfer.open_session(0.0, 1, Hello2(b"a" * 16, b"c" * 16, b"k" * 16))]
+    assembler = ChunkAssembler()
+    now, sent, ack_sizes, got = 0.0, len(queue), [], None
+    while got is None:
+        if not queue:
+            now += CoordinatorSettings().chunk_retransmit_s
+            queue = [a.message for a in transfer.resend_due(now)]
+            sent += len(queue)
+        chunk = queue.pop(0)
+        if rng.random() < 0.2:
+            continue  # the chunk is lost
+        done = assembler.add(chunk)
+        got = done if done is not None else got
+        below, selective = assembler.ack_state()
+        ack = ConfigAck(chunk.config_id, below, selective)
+        ack_sizes.append(len(agent_codec.encode(ack, to=0)))
+        if rng.random() < 0.2:
+            continue  # the ack is lost
+        more, _ = transfer.on_ack(now, 1, ack)
+        queue += [a.message for a in more]
+        sent += len(more)
+    assert got == payload
+    assert max(ack_sizes) <= 381
+    assert sent < 1.45 * 600, sent  # 600 / 0.8 = 750 needed at least

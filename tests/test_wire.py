@@ -859,6 +859,20 @@ def test_received_reports_progress() -> None:
     asm.add(chunks[1])
     assert asm.received() == (1, 3)
     assert not asm.complete
+    assert asm.ack_state() == (0, (1, 3))
+    asm.add(chunks[0])
+    assert asm.ack_state() == (2, (3,))  # cumulative: 0 and 1 are "below 2"
+
+
+def test_ack_state_is_bounded_and_lists_the_latest_arrivals() -> None:
+    chunks = split_payload(bytes(300), config_id=1, chunk_size=1)
+    asm = ChunkAssembler(config_id=1)
+    for c in chunks[1:]:  # chunk 0 lost: nothing is below it
+        asm.add(c)
+    below, selective = asm.ack_state()
+    assert below == 0 and len(selective) == 64 and selective == tuple(range(236, 300))
+    asm.add(chunks[0])
+    assert asm.ack_state() == (300, ())
 
 
 def test_empty_payload_is_one_chunk() -> None:

@@ -1,6 +1,6 @@
 """The coordinator as a sans-IO state machine: registration, configuration, clock probes, ADMM.
 
-Phases: ``registering`` (a version 2 handshake per area, Hello -> Challenge -> Hello2, see
+Phases: ``registering`` (a version 3 handshake per area, Hello -> Challenge -> Hello2, see
 ``extods.protocol.handshake``; then each area's configuration in acked, retransmitted chunks; an area
 is ready once its agent reports its problem built and solved once; then a few clock probes; iteration
 0 begins when every area is ready and probed) -> ``iterating`` (broadcast tau and lambda, wait for

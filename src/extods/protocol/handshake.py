@@ -1,9 +1,9 @@
-"""The coordinator's side of the version 2 handshake, sans-IO: Challenges and Hello2 checks.
+"""The coordinator's side of the version 3 handshake, sans-IO: Challenges and Hello2 checks.
 
 A Hello earns a Challenge and nothing else: the coordinator keeps no state for it (the cookie binds
 the source address, the area and both nonces under a secret that only this process knows and that
 changes every epoch), answers only Hellos at least ``HELLO_MIN_BYTES`` long with a Challenge that is
-shorter, and answers at most ``challenge_rate_per_s`` Hellos per area and second. A replayed or
+shorter, and answers only within the budgets below. A replayed or
 spoofed Hello therefore gets at most its own size back, once per token. A Hello2 opens a session if
 its cookie was issued by this process for this source address within the last one or two epochs,
 and if no session was opened with its nonce_c before (a replayed Hello2 cannot bring back an old

@@ -8,7 +8,7 @@ acks ``received()`` and gets the payload back when the last missing chunk arrive
 
 from __future__ import annotations
 
-import heapq
+import collections
 import math
 from typing import Any
 
@@ -129,6 +129,7 @@ class ChunkAssembler:
         self._chunks: dict[int, bytes] = {}
         self._below = 0  # every index below this is held
         self._above: set[int] = set()  # held indices above _below
+        self._recent: collections.deque[int] = collections.deque(maxlen=MAX_SELECTIVE_ACKS)  # last arrivals
         self.payload: bytes | None = None  # set once complete
 
     @property
@@ -141,11 +142,13 @@ class ChunkAssembler:
         return tuple(sorted(self._chunks))
 
     def ack_state(self, limit: int = MAX_SELECTIVE_ACKS) -> tuple[int, tuple[int, ...]]:
-        """What a version 3 ack reports: ``below`` (every index under it is held) and at most ``limit`` of
-        the held indices above it, lowest first (the ones the sender would otherwise resend first)."""
+        """What a version 3 ack reports: ``below`` (every index under it is held) and, ascending, at most
+        ``limit`` of the held indices above it: all of them when they fit, else the most recent arrivals
+        (so that every chunk is listed by the acks of the next ``limit`` arrivals: one lost ack costs no
+        resend)."""
         if len(self._above) <= limit:
             return self._below, tuple(sorted(self._above))
-        return self._below, tuple(heapq.nsmallest(limit, self._above))
+        return self._below, tuple(sorted({i for i in self._recent if i > self._below})[:limit])
 
     def add(self, chunk: ConfigChunk) -> bytes | None:
         """Store ``chunk``; the whole payload on the chunk that completes it, else None."""
@@ -180,6 +183,7 @@ class ChunkAssembler:
                 self._below += 1
         else:
             self._above.add(chunk.index)
+        self._recent.append(chunk.index)
         if len(self._chunks) == self.count:
             self.payload = b"".join(self._chunks[i] for i in range(self.count))
             return self.payload
