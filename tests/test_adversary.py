@@ -14,6 +14,7 @@ import math
 import re
 import select
 import socket
+import subprocess
 import sys
 import threading
 import time
@@ -198,6 +199,7 @@ import hashlib
 import hmac
 import secrets
 import select
+import subprocess
 import socket
 import struct
 import sys
@@ -531,3 +533,108 @@ def test_a_rejected_lie_costs_nothing_once_the_insider_recovers(tmp_path: Path, 
     clean = sim_reference(config)
     assert clean["converged"]
     assert math.isclose(summary["objective"], clean["objective"], rel_tol=1e-6)
+
+
+# ==================================================================================================
+# A relay on one agent's path, without a key (issue 18 item 4): it holds back the first Challenge of
+# the agent's registration and injects it into the quiet session later, dropping the Hello2 that
+# answers it (as an expired cookie would). Version 2 agents forgot their working session for it and
+# were locked out (their Hellos kept the old nonce, which the coordinator takes as keepalives).
+# ==================================================================================================
+SMARTDS = Path(__file__).resolve().parents[1] / "configs" / "smartds_4area.toml"
+NONCE_C = slice(47, 63)  # nonce_c in a Challenge or Hello2 datagram: header 26, array 1, bin16 of nonce_a 18, c4 10
+
+
+class HoldAndInjectRelay:
+    """Agent <-> relay <-> coordinator on loopback. Holds the first Challenge; once ``armed``, sends it to the
+    agent right after each Hello the agent says (when the agent waits for a Challenge), and drops every Hello2
+    that answers it."""
+
+    def __init__(self, coordinator_port: int) -> None:
+        self.target = ("127.0.0.1", coordinator_port)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.port = self.sock.getsockname()[1]
+        self.agent_addr: tuple[str, int] | None = None
+        self.held: bytes | None = None
+        self.armed = threading.Event()
+        self.injected = self.dropped_hello2 = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._pump, daemon=True)
+        self._thread.start()
+
+    def _pump(self) -> None:
+        while not self._stop.is_set():
+            if not select.select([self.sock], [], [], 0.05)[0]:
+                continue
+            data, addr = self.sock.recvfrom(65535)
+            if addr == self.target:
+                if _msg_type(data) == MsgType.CHALLENGE and self.held is None:
+                    self.held = data  # never delivered now
+                elif self.agent_addr is not None:
+                    self.sock.sendto(data, self.agent_addr)
+                continue
+            self.agent_addr = addr
+            if (_msg_type(data) == MsgType.HELLO2 and self.held is not None
+                    and data[NONCE_C] == self.held[NONCE_C]):
+                self.dropped_hello2 += 1
+                continue
+            self.sock.sendto(data, self.target)
+            if _msg_type(data) == MsgType.HELLO and self.armed.is_set() and self.held is not None:
+                self.sock.sendto(self.held, addr)
+                self.injected += 1
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(2)
+        self.sock.close()
+
+
+def test_a_relay_injecting_a_held_challenge_cannot_cut_an_area_off_in_serve(tmp_path: Path) -> None:
+    from extods.results.operation import read_periods_csv
+
+    keys, out = tmp_path / "keys", tmp_path / "out"
+    res = subprocess.run([sys.executable, "-c", "import sys; from extods.cli.main import main; sys.exit(main())",
+                          "keys", "--config", str(SMARTDS), "--out", str(keys)], capture_output=True, text=True,
+                         timeout=120, check=False)
+    assert res.returncode == 0, res.stderr
+    periods = 5
+    coord = spawn([sys.executable, "-m", "extods.cli.coordinator", "--config", str(SMARTDS), "--serve",
+                   "--periods", str(periods), "--period", "12s", "--key-dir", str(keys), "--out", str(out),
+                   "--port", "0", "--host", "127.0.0.1", "--quiet"],
+                  name="coordinator", log_path=tmp_path / "coordinator.log")
+    children, relay = [coord], None
+    try:
+        port = _port_of(coord)
+        relay = HoldAndInjectRelay(port)
+        for a in (1, 2, 3, 4):  # area 1 says keepalive Hellos in every quiet gap between periods (silence 1 s)
+            extra = ["--silence", "1.0"] if a == 1 else []
+            cmd = agent_command(a, f"127.0.0.1:{relay.port if a == 1 else port}", keys / f"area-{a}.key", seed=a,
+                                hello_interval_s=0.3) + extra
+            children.append(spawn(cmd, name=f"agent-{a}", log_path=tmp_path / f"agent-{a}.log"))
+        wait_for(lambda: (out / "periods.csv").is_file() and len(read_periods_csv(out / "periods.csv")) >= 1,
+                 RUN_TIMEOUT_S, "the first period", children=children)
+        assert relay.held is not None, "the relay held the first Challenge"
+        relay.armed.set()
+        assert coord.wait(RUN_TIMEOUT_S) == 0, coord.log_text()
+    finally:
+        for child in children:
+            child.stop(grace_s=2.0)
+        if relay is not None:
+            relay.close()
+    rows = read_periods_csv(out / "periods.csv")
+    assert relay.injected > 0 and relay.dropped_hello2 > 0, (relay.injected, relay.dropped_hello2)
+    assert len(rows) == periods
+    assert all(r["converged"] == "1" and r["missing_areas"] == "" for r in rows), rows
+    assert "Traceback" not in children[1].log_text()
+
+
+def _port_of(coord: ChildProcess, timeout_s: float = 120.0) -> int:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        for line in coord.log_text().splitlines():
+            if "listening on udp " in line:
+                return int(line.split("listening on udp ", 1)[1].split(";")[0].rsplit(":", 1)[1])
+        assert coord.poll() is None, coord.log_text()
+        time.sleep(0.05)
+    raise AssertionError("the coordinator did not listen: " + coord.log_text())
