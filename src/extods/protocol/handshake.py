@@ -41,8 +41,8 @@ from extods.wire.session import COOKIE_EPOCH_S, CookieJar, make_nonce
 class HandshakeSettings:
     per_source_rate_per_s: float = 2.0  # Challenges per (source host, area) and second, sustained ...
     per_source_burst: float = 5.0  # ... and in a burst
-    unproven_rate_per_s: float = 200.0  # Challenges for unproven Hellos, all areas and hosts together ...
-    unproven_burst: float = 200.0  # ... and in a burst
+    unproven_rate_per_s: float = 1000.0  # Challenges for unproven Hellos, all areas and hosts together ...
+    unproven_burst: float = 1000.0  # ... and in a burst (a bound on CPU: about 50 us each)
     cookie_epoch_s: float = COOKIE_EPOCH_S
     fresh_epoch_s: float = 30.0  # a freshness token serves one epoch and is accepted in the next one too
 
