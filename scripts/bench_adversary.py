@@ -16,8 +16,25 @@
    iteration on (datagrams shaped as area 1's Hello, so each costs an HMAC), ``--reps`` of each,
    interleaved; the ratio of the medians is the slowdown.
 
-The script imports nothing from extods (``--src`` puts another checkout's code first on the path of
-every process it starts), so the same measurement runs against any version. Writes ``adversary.json``.
+5. Registration under floods from other loopback hosts (``registration``): the time from the coordinator's
+   bind to its first broadcast (summary.json ``iterations_start_s``) of wait-all runs, clean, with each
+   area's recorded first Hello replayed at ``--replay-rate`` per area (default 100/s) from 50 addresses
+   127.0.2.x, and with keyless Hello-shaped datagrams at ``--keyless-rate`` per area (default 1000/s)
+   from 100 addresses 127.0.3.x, both running from the coordinator's bind on.
+6. Session-shaped keyless flood (``session-flood``): like 4, but the datagrams copy a live session
+   datagram's header (area 1's session id, behind a relay) and come from 127.0.4.1, at ``--flood-rate``.
+7. Oversized acks (``big-acks``): 65 000-byte ConfigAck-shaped datagrams in area 1's live session at
+   ``--big-ack-rate`` (150/s) from the first iteration on. Keyless: protocol version 3 drops them by size
+   before the tag, so an insider's (valid tag) would cost the same; a version 2 coordinator computes their
+   tag over 65 kB and then drops them, which is cheaper than an insider's (whose body it decoded).
+8. Configuration transfer (``transfer``): a 3800-chunk configuration (1100 bytes a chunk) through the
+   coordinator's ConfigTransfer and an agent's ChunkAssembler in one process, every ack answered:
+   coordinator CPU seconds (``time.process_time`` around its calls only) and ack bytes / configuration
+   bytes (acks encoded as datagrams).
+
+``--scenarios`` picks some (comma-separated; default all). The script imports nothing from extods (``--src``
+puts another checkout's code first on the path of every process it starts; the transfer runs in such a
+process), so the same measurement runs against any version. Writes ``adversary.json``.
 """
 
 from __future__ import annotations
@@ -154,26 +171,226 @@ def flood(port: int, stop: threading.Event, rate: float, header: bytes, sent: li
     sock.close()
 
 
+def multi_flood(port: int, stop: threading.Event, rate: float, datagrams: list[bytes], hosts: list[str],
+                sent: list[int]) -> None:
+    """``datagrams`` round robin at ``rate`` per second in all, each from the next of ``hosts`` (loopback)."""
+    socks = []
+    for host in hosts:
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.bind((host, 0))
+        socks.append(sock)
+    start, n = time.monotonic(), 0
+    while not stop.is_set():
+        due = int((time.monotonic() - start) * rate)
+        while n < due:
+            with contextlib.suppress(OSError):
+                socks[n % len(socks)].sendto(datagrams[n % len(datagrams)], ("127.0.0.1", port))
+            n += 1
+        time.sleep(0.0005)
+    sent.append(n)
+    for sock in socks:
+        sock.close()
+
+
 def one_run(procs: Procs, config: Path, keys: Path, out: Path, areas: int, rate: float, header: bytes,
-            name: str) -> dict[str, Any]:
+            name: str, *, junk_bytes: int = 102, from_start: bool = False, relay: bool = False,
+            datagrams: list[bytes] | None = None, hosts: list[str] | None = None) -> dict[str, Any]:
+    """One wait-all run; a flood of ``rate``/s from the first iteration on (``from_start``: from the bind on).
+
+    The flood is ``header`` + random bytes (``junk_bytes``), or ``datagrams`` as given; ``header`` may be a
+    function of the relay (area 1 behind it, ``relay``) returning the header once a session datagram passed.
+    """
     coord, port = coordinator(procs, config, keys, out, f"{name}-coordinator")
-    agents = [agent(procs, a, port, keys, f"{name}-agent-{a}") for a in range(1, areas + 1)]
+    rel = Relay(port) if relay else None
     stop, sent = threading.Event(), []
-    thread = threading.Thread(target=flood, args=(port, stop, rate, header, sent), daemon=True)
-    if rate > 0:
+
+    def flood_now() -> threading.Thread:
+        head = header(rel) if callable(header) else header
+        data = datagrams or [head + os.urandom(junk_bytes) for _ in range(256)]
+        thread = threading.Thread(target=multi_flood, args=(port, stop, rate, data, hosts or ["127.0.0.1"], sent),
+                                  daemon=True)
+        thread.start()
+        return thread
+
+    thread = flood_now() if rate > 0 and from_start else None
+    agents = [agent(procs, a, rel.port if (rel and a == 1) else port, keys, f"{name}-agent-{a}")
+              for a in range(1, areas + 1)]
+    if rate > 0 and thread is None:
         while iterations_done(out) < 1 and coord.poll() is None:
             time.sleep(0.01)
-        thread.start()
+        thread = flood_now()
     coord.wait(600)
     stop.set()
-    if rate > 0:
+    if thread is not None:
         thread.join(5)
     for proc in agents:
         proc.wait(30)
+    if rel is not None:
+        rel.stop.set()
+        rel.join(2)
     summary = json.loads((out / "summary.json").read_text())
     return {"converged": summary["converged"], "iterations": summary["iterations"],
             "objective": summary["objective"], "iterating_wall_s": summary.get("iterating_wall_s"),
-            "flood_sent": sent[0] if sent else 0, "drops": summary.get("drops", {})}
+            "registered_s": summary.get("iterations_start_s"), "status": summary.get("status"),
+            "flood_sent": sent[0] if sent else 0, "drops": summary.get("drops", {}),
+            "coordinator_counters": summary.get("coordinator_counters", {})}
+
+
+def medians(runs: dict[str, list[dict[str, Any]]], key: str) -> dict[str, float | None]:
+    out: dict[str, float | None] = {}
+    for kind, rows in runs.items():
+        values = [r[key] for r in rows if r[key] is not None]
+        out[kind] = statistics.median(values) if values else None
+    return out
+
+
+def interleaved(reps: int, kinds: dict[str, Any]) -> dict[str, list[dict[str, Any]]]:
+    """``kinds``: name -> a function of (rep) running one run; run them interleaved, ``reps`` of each."""
+    runs: dict[str, list[dict[str, Any]]] = {k: [] for k in kinds}
+    for rep in range(reps):
+        for kind, run in kinds.items():
+            runs[kind].append(run(rep))
+    return runs
+
+
+def capture_hellos(procs: Procs, keys: Path, areas: int) -> dict[int, bytes]:
+    """Each area's first Hello, from an agent process pointed at a socket of this script."""
+    socks, procs_started, hellos = {}, [], {}
+    for a in range(1, areas + 1):
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.bind(("127.0.0.1", 0))
+        sock.settimeout(60)
+        socks[a] = sock
+        procs_started.append(agent(procs, a, sock.getsockname()[1], keys, f"hello-capture-{a}"))
+    for a, sock in socks.items():
+        hellos[a] = sock.recvfrom(65535)[0]
+        sock.close()
+    for proc in procs_started:
+        proc.terminate()
+        proc.wait(10)
+    return hellos
+
+
+def session_header(msg_type: int) -> Any:
+    """A function of the relay: a header copying area 1's live session (id, sender), of ``msg_type``."""
+    def make(rel: Relay | None) -> bytes:
+        assert rel is not None
+        while True:
+            live = [d for d in rel.up if d[3] not in (1, 12) and d[4:12] != bytes(8)]
+            if live:
+                d = live[-1]
+                return d[:3] + bytes([msg_type]) + d[4:14] + (2**40).to_bytes(8, "big") + bytes(4)
+            time.sleep(0.01)
+    return make
+
+
+TRANSFER_SNIPPET = r"""
+import json, sys, time, collections
+import numpy as np
+from extods.protocol.config_transfer import ConfigTransfer
+from extods.protocol.settings import CoordinatorSettings
+from extods.wire.chunks import ChunkAssembler
+from extods.wire.codec import Codec
+from extods.wire.messages import ConfigAck, Hello2
+chunks = int(sys.argv[1])
+payload = np.random.default_rng(1).bytes(chunks * 1100)
+v3 = "below" in ConfigAck.__dataclass_fields__
+transfer = ConfigTransfer({1: payload}, CoordinatorSettings(), counters=collections.Counter())
+asm = ChunkAssembler(max_chunks=1 << 20, max_bytes=1 << 30)
+codec = Codec(sender_id=1, keys={1: bytes(32)})
+codec.open_session(0, b"a" * 16, b"c" * 16)
+cpu = 0.0
+t = time.process_time()
+queue = [a.message for a in transfer.open_session(0.0, 1, Hello2(b"a" * 16, b"c" * 16, b"k" * 16))]
+cpu += time.process_time() - t
+ack_bytes, acks, got = 0, 0, None
+while got is None:
+    chunk = queue.pop(0)
+    done = asm.add(chunk)
+    got = done if done is not None else got
+    if v3:
+        below, selective = asm.ack_state()
+        ack = ConfigAck(chunk.config_id, below, selective)
+    else:
+        ack = ConfigAck(chunk.config_id, asm.received())
+    ack_bytes += len(codec.encode(ack, to=0))
+    acks += 1
+    t = time.process_time()
+    more, _ = transfer.on_ack(0.0, 1, ack)
+    cpu += time.process_time() - t
+    queue += [a.message for a in more]
+assert got == payload
+print(json.dumps({"chunks": chunks, "config_bytes": len(payload), "acks": acks, "ack_bytes": ack_bytes,
+                  "ack_bytes_ratio": ack_bytes / len(payload), "coordinator_cpu_s": cpu,
+                  "largest_ack_bytes_possible": "v3: 381" if v3 else "v2: grows with the chunks"}))
+"""
+
+
+SCENARIOS = ("replay", "flood", "registration", "session-flood", "big-acks", "transfer")
+
+
+def replay_scenarios(procs: Procs, config: Path, short: Path, keys: Path, out: Path, areas: int) -> dict[str, Any]:
+    """1-3: the recording, replayed into a fresh agent and into new coordinators."""
+    result: dict[str, Any] = {}
+    coord, port = coordinator(procs, config, keys, out / "recorded", "recorded-coordinator")
+    relay = Relay(port)
+    agent(procs, 1, relay.port, keys, "recorded-agent-1", "--setpoints-out", str(out / "recorded-agent-1.csv"))
+    for a in range(2, areas + 1):
+        agent(procs, a, port, keys, f"recorded-agent-{a}")
+    coord.wait(300)
+    relay.stop.set()
+    relay.join(2)
+    up, down = relay.up, relay.down
+    hello = next(d for d in up if d[3] == 1)
+    result["recorded"] = {"uplink_datagrams": len(up), "downlink_datagrams": len(down), "hello_bytes": len(hello),
+                          "version": hello[2]}
+    fake = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    fake.bind(("127.0.0.1", 0))
+    fake.settimeout(60)
+    csv = out / "replayed-agent-1.csv"
+    proc = agent(procs, 1, fake.getsockname()[1], keys, "replayed-agent-1", "--setpoints-out", str(csv))
+    _, agent_addr = fake.recvfrom(65535)
+    for data in down:
+        fake.sendto(data, agent_addr)
+        time.sleep(0.002)
+    heard = drain(fake, 5.0)
+    exited = proc.poll()
+    if exited is None:
+        proc.terminate()
+        proc.wait(10)
+    fake.close()
+    recorded_csv = (out / "recorded-agent-1.csv").read_text() if (out / "recorded-agent-1.csv").exists() else None
+    result["replay_into_agent"] = {
+        "replayed_datagrams": len(down), "agent_exited_on_replayed_shutdown": exited == 0,
+        "setpoints_written": csv.exists(),
+        "setpoints_identical_to_recorded": csv.exists() and csv.read_text() == recorded_csv,
+        "agent_reply_types": sorted({d[3] for d in heard})}
+    for label, datagrams in (("all_uplink", up), ("one_hello", [hello])):
+        coord, port2 = coordinator(procs, short, keys, out / f"replayed-{label}", f"replayed-{label}-coordinator")
+        attacker = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        attacker.bind(("127.0.0.1", 0))
+        back: list[bytes] = []
+        for data in datagrams:
+            attacker.sendto(data, ("127.0.0.1", port2))
+            back += drain(attacker, 0.002)
+        while coord.poll() is None:
+            back += drain(attacker, 0.2)
+        back += drain(attacker, 0.5)
+        attacker.close()
+        bytes_in, bytes_out = sum(map(len, datagrams)), sum(map(len, back))
+        result[f"replay_into_coordinator_{label}"] = {
+            "datagrams_in": len(datagrams), "bytes_in": bytes_in, "datagrams_out": len(back),
+            "bytes_out": bytes_out, "amplification": bytes_out / bytes_in,
+            "types_out": sorted({d[3] for d in back}),
+            "status": json.loads((out / f"replayed-{label}" / "summary.json").read_text())["status"]}
+    return result
+
+
+def summarize(runs: dict[str, list[dict[str, Any]]], key: str, base: str = "clean") -> dict[str, Any]:
+    med = medians(runs, key)
+    ratio = {k: (v / med[base] if v is not None and med[base] else None) for k, v in med.items() if k != base}
+    return {"runs": runs, f"median_{key}": med, "ratio_to_clean": ratio,
+            "all_converged": all(r["converged"] for v in runs.values() for r in v)}
 
 
 def main() -> None:
@@ -183,15 +400,23 @@ def main() -> None:
     ap.add_argument("--src", help="run this checkout's src/ instead of the installed extods")
     ap.add_argument("--reps", type=int, default=3, help="flood: runs of each kind (default 3)")
     ap.add_argument("--flood-rate", type=float, default=20_000.0)
+    ap.add_argument("--replay-rate", type=float, default=100.0, help="replayed Hellos per area and second")
+    ap.add_argument("--keyless-rate", type=float, default=1000.0, help="keyless Hellos per area and second")
+    ap.add_argument("--big-ack-rate", type=float, default=150.0, help="65 kB ConfigAcks per second")
+    ap.add_argument("--transfer-chunks", type=int, default=3800)
+    ap.add_argument("--scenarios", default=",".join(SCENARIOS), help=f"comma-separated: {', '.join(SCENARIOS)}")
     ap.add_argument("--out", required=True)
     args = ap.parse_args()
+    chosen = [x.strip() for x in args.scenarios.split(",") if x.strip()]
+    if bad := [x for x in chosen if x not in SCENARIOS]:
+        ap.error(f"--scenarios: unknown {', '.join(bad)} (known: {', '.join(SCENARIOS)})")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     env = dict(os.environ)
     if args.src:
         env["PYTHONPATH"] = str(Path(args.src).resolve()) + os.pathsep + env.get("PYTHONPATH", "")
     procs = Procs(out, env)
-    result: dict[str, Any] = {"src": args.src or "installed", "areas": args.areas}
+    result: dict[str, Any] = {"src": args.src or "installed", "areas": args.areas, "scenarios": chosen}
     try:
         config = write_config(Path(args.config), out, args.areas, 60.0)
         short = write_config(Path(args.config), out, args.areas, 10.0)
@@ -199,85 +424,58 @@ def main() -> None:
         if not keys.exists():
             subprocess.run([sys.executable, "-c", "import sys; from extods.cli.main import main; sys.exit(main())",
                             "keys", "--config", str(config), "--out", str(keys)], env=env, check=True)
+        if "replay" in chosen:
+            result |= replay_scenarios(procs, config, short, keys, out, args.areas)
+        hellos = capture_hellos(procs, keys, args.areas) if {"flood", "registration"} & set(chosen) else {}
+        reps = args.reps
 
-        # 1. the recording
-        coord, port = coordinator(procs, config, keys, out / "recorded", "recorded-coordinator")
-        relay = Relay(port)
-        agent(procs, 1, relay.port, keys, "recorded-agent-1", "--setpoints-out", str(out / "recorded-agent-1.csv"))
-        for a in range(2, args.areas + 1):
-            agent(procs, a, port, keys, f"recorded-agent-{a}")
-        coord.wait(300)
-        relay.stop.set()
-        relay.join(2)
-        up, down = relay.up, relay.down
-        hello = next(d for d in up if d[3] == 1)
-        result["recorded"] = {"uplink_datagrams": len(up), "downlink_datagrams": len(down), "hello_bytes": len(hello),
-                              "version": hello[2]}
+        def run(kind: str, rate: float, header: Any = b"", **kw: Any) -> Any:
+            return lambda rep: one_run(procs, config, keys, out / f"{kind}-{rep}", args.areas, rate, header,
+                                       f"{kind}-{rep}", **kw)
 
-        # 2. replay into a fresh agent
-        fake = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        fake.bind(("127.0.0.1", 0))
-        fake.settimeout(60)
-        csv = out / "replayed-agent-1.csv"
-        proc = agent(procs, 1, fake.getsockname()[1], keys, "replayed-agent-1", "--setpoints-out", str(csv))
-        _, agent_addr = fake.recvfrom(65535)
-        for data in down:
-            fake.sendto(data, agent_addr)
-            time.sleep(0.002)
-        heard = drain(fake, 5.0)
-        exited = proc.poll()
-        if exited is None:
-            proc.terminate()
-            proc.wait(10)
-        fake.close()
-        recorded_csv = (out / "recorded-agent-1.csv").read_text() if (out / "recorded-agent-1.csv").exists() else None
-        result["replay_into_agent"] = {
-            "replayed_datagrams": len(down), "agent_exited_on_replayed_shutdown": exited == 0,
-            "setpoints_written": csv.exists(),
-            "setpoints_identical_to_recorded": csv.exists() and csv.read_text() == recorded_csv,
-            "agent_reply_types": sorted({d[3] for d in heard})}
-
-        # 3. replay into a new coordinator: the whole uplink, then one Hello alone
-        for label, datagrams in (("all_uplink", up), ("one_hello", [hello])):
-            coord, port2 = coordinator(procs, short, keys, out / f"replayed-{label}", f"replayed-{label}-coordinator")
-            attacker = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            attacker.bind(("127.0.0.1", 0))
-            back: list[bytes] = []
-            for data in datagrams:
-                attacker.sendto(data, ("127.0.0.1", port2))
-                back += drain(attacker, 0.002)
-            while coord.poll() is None:
-                back += drain(attacker, 0.2)
-            back += drain(attacker, 0.5)
-            attacker.close()
-            bytes_in, bytes_out = sum(map(len, datagrams)), sum(map(len, back))
-            result[f"replay_into_coordinator_{label}"] = {
-                "datagrams_in": len(datagrams), "bytes_in": bytes_in, "datagrams_out": len(back),
-                "bytes_out": bytes_out, "amplification": bytes_out / bytes_in,
-                "types_out": sorted({d[3] for d in back}),
-                "status": json.loads((out / f"replayed-{label}" / "summary.json").read_text())["status"]}
-
-        # 4. flood
-        header = hello[:4] + bytes(8) + hello[12:14] + bytes(12)  # area 1's Hello header, seq/iteration 0
-        runs: dict[str, list[dict[str, Any]]] = {"clean": [], "flood": []}
-        for rep in range(args.reps):
-            for kind, rate in (("clean", 0.0), ("flood", args.flood_rate)):
-                runs[kind].append(one_run(procs, config, keys, out / f"{kind}-{rep}", args.areas, rate, header,
-                                          f"{kind}-{rep}"))
-        med = {k: statistics.median(r["iterating_wall_s"] for r in v) for k, v in runs.items()}
-        result["flood"] = {"rate_per_s": args.flood_rate, "reps": args.reps, "runs": runs,
-                           "median_iterating_wall_s": med, "slowdown_ratio": med["flood"] / med["clean"],
-                           "all_converged": all(r["converged"] for v in runs.values() for r in v)}
+        if "flood" in chosen:
+            h = hellos[1]
+            header = h[:4] + bytes(8) + h[12:14] + bytes(12)  # area 1's Hello header, seq/iteration 0
+            runs = interleaved(reps, {"clean": run("clean", 0.0), "flood": run("flood", args.flood_rate, header)})
+            result["flood"] = {"rate_per_s": args.flood_rate} | summarize(runs, "iterating_wall_s")
+        if "registration" in chosen:
+            replayed = list(hellos.values())
+            keyless = [h[:26] + os.urandom(len(h) - 26) for h in replayed for _ in range(50)]
+            replay_hosts = [f"127.0.2.{i}" for i in range(1, 51)]
+            keyless_hosts = [f"127.0.3.{i}" for i in range(1, 101)]
+            runs = interleaved(reps, {
+                "clean": run("reg-clean", 0.0),
+                "replayed": run("reg-replayed", args.replay_rate * args.areas, from_start=True, datagrams=replayed,
+                                hosts=replay_hosts),
+                "keyless": run("reg-keyless", args.keyless_rate * args.areas, from_start=True, datagrams=keyless,
+                               hosts=keyless_hosts)})
+            result["registration"] = {"replay_rate_per_area_s": args.replay_rate,
+                                      "keyless_rate_per_area_s": args.keyless_rate} | summarize(runs, "registered_s")
+        if "session-flood" in chosen:
+            runs = interleaved(reps, {
+                "clean": run("sess-clean", 0.0, relay=True),
+                "flood": run("sess-flood", args.flood_rate, session_header(7), relay=True, hosts=["127.0.4.1"])})
+            result["session_flood"] = {"rate_per_s": args.flood_rate} | summarize(runs, "iterating_wall_s")
+        if "big-acks" in chosen:
+            runs = interleaved(reps, {
+                "clean": run("acks-clean", 0.0, relay=True),
+                "big_acks": run("acks-big", args.big_ack_rate, session_header(3), relay=True,
+                                junk_bytes=65_000 - 26)})
+            result["big_acks"] = ({"rate_per_s": args.big_ack_rate, "bytes": 65_000}
+                                  | summarize(runs, "iterating_wall_s"))
+        if "transfer" in chosen:
+            res = subprocess.run([sys.executable, "-c", TRANSFER_SNIPPET, str(args.transfer_chunks)], env=env,
+                                 capture_output=True, text=True, check=True, timeout=1200)
+            result["transfer"] = json.loads(res.stdout.strip().splitlines()[-1])
     finally:
         procs.close()
     (out / "adversary.json").write_text(json.dumps(result, indent=2))
-    short_view = {k: v for k, v in result.items() if k != "flood"}
-    print(json.dumps(short_view, indent=2))
-    if "flood" in result:
-        f = result["flood"]
-        print(f"flood {f['rate_per_s']:g}/s: median iterating wall {f['median_iterating_wall_s']}, "
-              f"slowdown x{f['slowdown_ratio']:.2f}, all converged: {f['all_converged']}, "
-              f"sent {[r['flood_sent'] for r in f['runs']['flood']]}")
+    for key, value in result.items():
+        if isinstance(value, dict) and "runs" in value:
+            view = {k: v for k, v in value.items() if k != "runs"}
+            print(f"{key}: {json.dumps(view)}")
+        else:
+            print(f"{key}: {json.dumps(value)}")
 
 
 if __name__ == "__main__":
