@@ -179,7 +179,7 @@ def test_junk_on_the_coordinator_port_is_dropped_counted_and_harmless(tmp_path: 
     assert summary["converged"] and summary["iterations"] == reference["iterations"]
     assert math.isclose(summary["objective"], reference["objective"], rel_tol=1e-6)
     assert "Traceback" not in coordinator.log_text()
-    assert coordinator.log_text().count("dropped a protocol version 1 datagram") == 1  # one clear line
+    assert coordinator.log_text().count("older protocol version (1)") == 1  # one clear line
 
 
 def test_restarted_coordinator_is_found_by_agents_that_stay(tmp_path: Path, live: Live) -> None:

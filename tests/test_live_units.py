@@ -183,7 +183,7 @@ def test_agent_stays_quiet_on_junk_and_keeps_saying_hello(caplog: pytest.LogCapt
     assert len(decoded) >= 4 and all(d is not None and isinstance(d.message, Hello) for d in decoded)
     assert sum(agent.codec.drops.values()) == 7 and agent.counters["internal_error"] == 0
     assert agent.codec.drops["old_version"] == 3
-    assert sum("protocol version 1" in r.getMessage() for r in caplog.records) == 1
+    assert sum("older protocol version (1)" in r.getMessage() for r in caplog.records) == 1
 
 
 @pytest.mark.slow

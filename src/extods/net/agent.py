@@ -36,7 +36,7 @@ import numpy as np
 from extods import __version__
 from extods.area.worker import AreaWorker, SolveOutput
 from extods.impairment import Distribution, Impairment, LinkModel
-from extods.net.loop import note_receive_error
+from extods.net.loop import enlarge_receive_buffer, note_receive_error
 from extods.net.shim import Address, ImpairedSender
 from extods.net.timer import DeadlineTimer
 from extods.protocol.agent import COORDINATOR, AgentMachine
@@ -272,6 +272,7 @@ class LiveAgent:
             except OSError as exc:
                 raise OSError(exc.errno, f"cannot open a UDP socket: {exc.strerror or exc}") from None
             self._transport = transport
+            enlarge_receive_buffer(transport)
             self._sender.attach(transport)
             self._timer = DeadlineTimer(loop, self._on_timer)
             self._wall_minus_mono_s = time.time() - loop.time() + self.clock_offset_s

@@ -32,7 +32,7 @@ from extods.case.builder import build_coordinator
 from extods.case.builder import coordinator_settings as machine_settings
 from extods.case.prepared import PreparedCase
 from extods.impairment import Impairment, LinkModel
-from extods.net.loop import loop_name, note_receive_error, os_reason
+from extods.net.loop import enlarge_receive_buffer, loop_name, note_receive_error, os_reason
 from extods.net.shim import Address, ImpairedSender
 from extods.net.timer import DeadlineTimer
 from extods.policy.base import ThresholdPolicy
@@ -149,6 +149,7 @@ class LiveCoordinator:
         self._sender = ImpairedSender(loop, start_s=self.started_loop_s, rng=self.rng)
         transport, _ = await loop.create_datagram_endpoint(lambda: _Endpoint(self), local_addr=(host, port))
         self._transport = transport
+        enlarge_receive_buffer(transport)
         self._sender.attach(transport)
         self._timer = DeadlineTimer(loop, self._on_timer)
         sock = transport.get_extra_info("sockname")

@@ -7,6 +7,7 @@ import asyncio
 import collections
 import logging
 import os
+import socket
 from collections.abc import Callable, Coroutine
 from typing import Any, TypeVar
 
@@ -47,3 +48,19 @@ def os_reason(exc: OSError) -> str:
     """``strerror`` (and the file, when the error names one) of an OSError, for one-line messages."""
     why = exc.strerror or str(exc)
     return f"{exc.filename}: {why}" if exc.filename else why
+
+
+RECEIVE_BUFFER_BYTES = 4 * 1024 * 1024  # asked for; the kernel caps it (Linux: net.core.rmem_max)
+
+
+def enlarge_receive_buffer(transport: asyncio.BaseTransport, size: int = RECEIVE_BUFFER_BYTES) -> int | None:
+    """Ask for a ``size``-byte socket receive buffer, so that a burst of junk (a flood) queues instead of
+    pushing the session's own datagrams out of a full buffer; returns the size granted (None: unknown)."""
+    sock = transport.get_extra_info("socket")
+    if sock is None:
+        return None
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, size)
+        return int(sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
+    except OSError:
+        return None

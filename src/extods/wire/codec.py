@@ -60,6 +60,7 @@ DEFAULT_MAX_DATAGRAM = 65507  # largest UDP payload over IPv4
 DEFAULT_REPLAY_WINDOW = 1024
 MAX_ACK_DATAGRAM = 512  # a version 3 ConfigAck / PeriodAck is at most 381 bytes; a larger one is not read
 MAX_DATAGRAM_OF: dict[type, int] = {ConfigAck: MAX_ACK_DATAGRAM, PeriodAck: MAX_ACK_DATAGRAM}
+_MSG_TYPES: dict[int, MsgType] = {int(t): t for t in MsgType}
 MAX_TRACKED_SOURCES = 4096  # source hosts whose budget is remembered (the least recently seen are forgotten)
 
 DROP_REASONS: tuple[str, ...] = (
@@ -385,15 +386,15 @@ class Codec:
             return self._drop("oversize")
         if size < MIN_DATAGRAM:
             return self._drop("truncated")
-        data = bytes(data)
+        if type(data) is not bytes:
+            data = bytes(data)
         magic, version, raw_type, session_id, sender, seq, iteration = HEADER.unpack_from(data)
         if magic != MAGIC:
             return self._drop("bad_version")
         if version != VERSION:
             return self._drop("old_version" if version in OLD_VERSIONS else "bad_version")
-        try:
-            msg_type = MsgType(raw_type)
-        except ValueError:
+        msg_type = _MSG_TYPES.get(raw_type)  # (a dict, not the enum's constructor: a flood's cost is per datagram)
+        if msg_type is None:
             return self._drop("bad_type")
         cls = MESSAGE_CLASSES[msg_type]
         if cls not in (DOWNLINK if sender == COORDINATOR_ID else UPLINK):  # e.g. a Broadcast from an agent
