@@ -32,6 +32,11 @@
    coordinator CPU seconds (``time.process_time`` around its calls only) and ack bytes / configuration
    bytes (acks encoded as datagrams).
 
+9. A restarted agent in ``--serve`` (``serve-rejoin``): ``configs/ieee123_5area_day.toml`` served with 10 s
+   periods; after period 1 agent 3 is stopped and started again, clean or with the floods of 5 running
+   from then on: its time from process start to registered (its log line), and the periods after the
+   restart that fell back or did not converge.
+
 ``--scenarios`` picks some (comma-separated; default all). The script imports nothing from extods (``--src``
 puts another checkout's code first on the path of every process it starts; the transfer runs in such a
 process), so the same measurement runs against any version. Writes ``adversary.json``.
@@ -284,6 +289,46 @@ def session_header(msg_type: int) -> Any:
     return make
 
 
+def serve_rejoin(procs: Procs, keys: Path, out: Path, name: str, flood: tuple[float, list[bytes], list[str]] | None,
+                 periods: int = 6) -> dict[str, Any]:
+    """One ``--serve`` day with agent 3 restarted after period 1 (under ``flood``: rate, datagrams, hosts)."""
+    day = REPO / "configs" / "ieee123_5area_day.toml"
+    run_out = out / name
+    proc = procs.start(f"{name}-coordinator", "-m", "extods.cli.coordinator", "--config", str(day), "--serve",
+                       "--periods", str(periods), "--period", "10s", "--key-dir", str(keys), "--out", str(run_out),
+                       "--port", "0", "--host", "127.0.0.1", "--quiet")
+    port = port_of(procs.out / f"{name}-coordinator.log")
+    agents = {a: agent(procs, a, port, keys, f"{name}-agent-{a}") for a in range(1, 6)}
+    rows_file = run_out / "periods.csv"
+
+    def rows() -> list[str]:
+        return rows_file.read_text().splitlines()[1:] if rows_file.exists() else []
+
+    while len(rows()) < 2 and proc.poll() is None:
+        time.sleep(0.1)
+    agents[3].terminate()
+    agents[3].wait(10)
+    stop, sent = threading.Event(), []
+    thread = None
+    if flood is not None:
+        thread = threading.Thread(target=multi_flood, args=(port, stop, flood[0], flood[1], flood[2], sent),
+                                  daemon=True)
+        thread.start()
+    restarted_after = len(rows())
+    agent(procs, 3, port, keys, f"{name}-agent-3-again")
+    proc.wait(600)
+    stop.set()
+    if thread is not None:
+        thread.join(5)
+    log = (procs.out / f"{name}-agent-3-again.log").read_text()
+    m = re.search(r"registered with .*?, ([0-9.]+) s after process start", log)
+    header = rows_file.read_text().splitlines()[0].split(",")
+    later = [dict(zip(header, r.split(","), strict=False)) for r in rows()[restarted_after:]]
+    return {"rejoin_s": float(m.group(1)) if m else None, "periods_after_restart": len(later),
+            "fell_back_or_not_converged": sum(1 for r in later if r.get("converged") != "1" or r.get("fallback_used")),
+            "flood_sent": sent[0] if sent else 0}
+
+
 TRANSFER_SNIPPET = r"""
 import json, sys, time, collections
 import numpy as np
@@ -326,7 +371,7 @@ print(json.dumps({"chunks": chunks, "config_bytes": len(payload), "acks": acks, 
 """
 
 
-SCENARIOS = ("replay", "flood", "registration", "session-flood", "big-acks", "transfer")
+SCENARIOS = ("replay", "flood", "registration", "session-flood", "big-acks", "transfer", "serve-rejoin")
 
 
 def replay_scenarios(procs: Procs, config: Path, short: Path, keys: Path, out: Path, areas: int) -> dict[str, Any]:
@@ -426,7 +471,8 @@ def main() -> None:
                             "keys", "--config", str(config), "--out", str(keys)], env=env, check=True)
         if "replay" in chosen:
             result |= replay_scenarios(procs, config, short, keys, out, args.areas)
-        hellos = capture_hellos(procs, keys, args.areas) if {"flood", "registration"} & set(chosen) else {}
+        hellos = (capture_hellos(procs, keys, args.areas) if {"flood", "registration", "serve-rejoin"} & set(chosen)
+                  else {})
         reps = args.reps
 
         def run(kind: str, rate: float, header: Any = b"", **kw: Any) -> Any:
@@ -463,6 +509,15 @@ def main() -> None:
                                 junk_bytes=65_000 - 26)})
             result["big_acks"] = ({"rate_per_s": args.big_ack_rate, "bytes": 65_000}
                                   | summarize(runs, "iterating_wall_s"))
+        if "serve-rejoin" in chosen:
+            replayed = list(hellos.values())
+            keyless = [h[:26] + os.urandom(len(h) - 26) for h in replayed for _ in range(50)]
+            floods: dict[str, Any] = {
+                "clean": None,
+                "replayed": (args.replay_rate * args.areas, replayed, [f"127.0.2.{i}" for i in range(1, 51)]),
+                "keyless": (args.keyless_rate * args.areas, keyless, [f"127.0.3.{i}" for i in range(1, 101)])}
+            result["serve_rejoin"] = {kind: [serve_rejoin(procs, keys, out, f"serve-{kind}-{rep}", fl)
+                                             for rep in range(reps)] for kind, fl in floods.items()}
         if "transfer" in chosen:
             res = subprocess.run([sys.executable, "-c", TRANSFER_SNIPPET, str(args.transfer_chunks)], env=env,
                                  capture_output=True, text=True, check=True, timeout=1200)
