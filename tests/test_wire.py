@@ -499,8 +499,8 @@ def test_handshake_tag_checks_are_rate_limited_per_source_host_when_asked() -> N
     got = [coord.decode(hello1, now=10.0, addr=attacker) for _ in range(8)]
     assert sum(g is not None for g in got) == 5 and coord.drops == Counter({"handshake_rate": 3})
     assert coord.decode(hello1, now=10.0, addr=("127.0.0.9", 4001)) is None  # another port: the same host's budget
-    assert coord.decode(hello1, now=10.0, addr=other) is not None  # another host has its own, whatever the area
-    assert coord.decode(hello2, now=10.0, addr=other) is not None
+    assert coord.decode(hello1, now=10.0, addr=other) is not None  # another host has its own
+    assert coord.decode(hello2, now=10.0, addr=attacker) is not None  # and so has another area of the same host
     assert coord.decode(hello1, now=10.25, addr=attacker) is not None  # a token back after 0.2 s
     assert coord.decode(hello1, addr=attacker) is not None  # without a clock: no limit
     with pytest.raises(ValueError, match="positive"):

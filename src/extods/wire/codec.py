@@ -11,9 +11,9 @@ address, tag, replay window, body) and returns ``None`` for anything it drops, c
 
 Source addresses (when the driver passes them): a session datagram from its session's address, or a
 handshake datagram from the address of the sender's session (or, at an agent, from the coordinator's
-address), costs no budget; anything else gets its tag computed only within a per-source-host budget
-(``handshake_rate_per_s``; ``SourceBudget``), so that a keyless flood from other hosts costs a header
-parse each and spends nothing of anyone else's.
+address), costs no budget; anything else gets its tag computed only within a budget per source host
+and area (``handshake_rate_per_s``; ``SourceBudget``), so that a keyless flood from other hosts costs a
+header parse each and spends nothing of anyone else's.
 """
 
 from __future__ import annotations
@@ -102,7 +102,7 @@ def source_host(addr: object) -> object:
 
 
 class SourceBudget:
-    """Token buckets per source host: ``rate_per_s`` sustained, a burst of one second's worth.
+    """Token buckets per key (a source host and a sender): ``rate_per_s`` sustained, a burst of one second's worth.
 
     At most ``MAX_TRACKED_SOURCES`` hosts are remembered; the least recently charged is forgotten first
     (it comes back with a full bucket: a bound on memory, not on any one host's rate of tag checks).
@@ -227,7 +227,7 @@ class Codec:
         self._sessions: dict[int, _Session] = {}
         self.drops: Counter[str] = Counter()
         # Handshake datagrams are tagged with the long-lived link key and have no window, so anyone can
-        # send them; with a rate, at most that many per source host and second (burst: one second's worth)
+        # send them; with a rate, at most that many per source host, sender and second (burst: one second's worth)
         # get their tag computed unless they come from the sender's session address, and a keyless flood
         # costs a header parse, not an HMAC. Session datagrams from another address than their session's
         # are charged to the same budget (a moved agent is still followed, at that rate).
@@ -358,12 +358,13 @@ class Codec:
         self.drops[reason] += 1
         return None
 
-    def _within_budget(self, expected: object, addr: object, now: float | None) -> bool:
-        """A datagram from ``addr`` where ``expected`` was the sender's address: free if they match, else
-        charged to the source host's budget (no budget, no address or no clock: always allowed)."""
+    def _within_budget(self, sender: int, expected: object, addr: object, now: float | None) -> bool:
+        """A datagram of ``sender`` from ``addr`` where ``expected`` was its address: free if they match, else
+        charged to the budget of (source host, sender) (no budget, no address or no clock: always allowed).
+        Only senders with a key get here, so one host holds at most one bucket per area."""
         if self._budget is None or now is None or addr is None or (expected is not None and addr == expected):
             return True
-        return self._budget.take(source_host(addr), now)
+        return self._budget.take((source_host(addr), sender), now)
 
     def _session_of(self, sender: int, session_id: int) -> tuple[_Session | None, bool]:
         """The open (or, at an agent, pending) session with ``sender`` whose id this is; whether pending."""
@@ -411,14 +412,14 @@ class Codec:
             if session_id != 0:
                 return self._drop("wrong_session")
             expected = current.addr if current is not None else self._peer_addr.get(sender)
-            if not self._within_budget(expected, addr, now):
+            if not self._within_budget(sender, expected, addr, now):
                 return self._drop("handshake_rate")
             key = link_key
         else:
             session, pending = self._session_of(sender, session_id)
             if session is None:
                 return self._drop("wrong_session")
-            if not self._within_budget(session.addr, addr, now):
+            if not self._within_budget(sender, session.addr, addr, now):
                 return self._drop("address_rate")
             key = session.recv_key
         signed, tag = data[:-TAG_SIZE], data[-TAG_SIZE:]
