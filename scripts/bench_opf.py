@@ -8,7 +8,7 @@ Wall-clock medians are printed with the process CPU time beside them (the machin
 
 Usage: python scripts/bench_opf.py [--config FILE] [--large-config FILE] [--src DIR] [--runs N] [--large-runs N]
 
-The IEEE 9500 part needs feeders/ieee9500.json (``python scripts/import_feeders.py --only ieee9500``) and
+The IEEE 9500 part needs feeders/ieee9500.json.gz (committed; ``python scripts/import_feeders.py --only ieee9500``) and
 the reference models under --src (default ../shared/feeders-src beside the repository); it is skipped with
 a note when either is missing.
 """
@@ -53,7 +53,7 @@ def timed(fn: Callable[[], object], runs: int) -> tuple[float, float, object]:
 def bench(config: Path, src: Path, runs: int) -> None:
     cfg = load_config(config)
     feeder = cfg.load_case_feeder()
-    key = Path(cfg.feeder).stem
+    key = Path(cfg.feeder).name.split(".")[0]  # ieee9500.json.gz -> ieee9500
     n_nodes = sum(len(b.phases) for b in feeder.buses)
     print(f"{cfg.name}: {len(feeder.buses)} buses, {n_nodes} nodes, {len(feeder.pvs)} PV units, {runs} runs")
     rows: list[tuple[str, float, float]] = []

@@ -18,7 +18,7 @@ from extods.feeder.synthetic import random_radial_feeder
 from extods.partition import partition_feeder
 
 ROOT = Path(__file__).resolve().parents[1]
-IEEE9500 = ROOT / "feeders" / "ieee9500.json"
+IEEE9500 = ROOT / "feeders" / "ieee9500.json.gz"
 
 
 def bench(feeder: Feeder, n_areas: int, balance: float | None, runs: int) -> tuple[float, float, tuple[int, ...]]:

@@ -5,7 +5,7 @@ Usage: python scripts/bench_scale.py [--cases ieee123-5,smartds-4,ieee9500-10,..
        python scripts/bench_scale.py --consensus-steps ieee9500-50   (the consensus step alone)
 
 Cases are FEEDER-AREAS with FEEDER one of ieee123 (configs/ieee123_5area.toml), smartds
-(configs/smartds_4area.toml) or ieee9500 (configs/ieee9500_20area.toml; feeders/ieee9500.json from
+(configs/smartds_4area.toml) or ieee9500 (configs/ieee9500_20area.toml; feeders/ieee9500.json.gz, committed, from
 ``python scripts/import_feeders.py --only ieee9500``); the number of areas replaces the config's
 (``extods sim --areas N``). Every run is wait-all, the config's ADMM settings, measured compute (the real
 solve time is each area's Tlo) and measured Tcc, seed = the config's. Each simulated case runs in its own

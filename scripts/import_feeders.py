@@ -2,8 +2,9 @@
 
 Usage: python scripts/import_feeders.py [--src DIR] [--only NAME]
 
-Writes feeders/ieee13.json, feeders/ieee123.json, feeders/ieee34.json and feeders/smartds.json (committed) and
-feeders/ieee9500.json (about 6 MB: not committed, .gitignore'd; configs/ieee9500_20area.toml reads it).
+Writes feeders/ieee13.json, feeders/ieee123.json, feeders/ieee34.json, feeders/smartds.json and
+feeders/ieee9500.json.gz (6.6 MB of JSON, gzip-compressed to 0.44 MB; configs/ieee9500_20area.toml reads it).
+All of them are committed: a fresh clone runs every config without this script.
 
 DIR holds the reference OpenDSS models (default: ../shared/feeders-src beside the repository). Each
 feeder is imported with the project's importer, written, exported again, and the export's AC solution
@@ -33,6 +34,11 @@ class FeederSource:
     master: str
     open_switches: tuple[str, ...] = ()
     bus_coords: str | None = None
+    compressed: bool = False  # written as OUT_NAME.json.gz (the feeder loader reads it as it is)
+
+    @property
+    def file_name(self) -> str:
+        return f"{self.out_name}.json.gz" if self.compressed else f"{self.out_name}.json"
 
 
 FEEDERS = (
@@ -43,7 +49,7 @@ FEEDERS = (
     # a SMART-DS feeder: 13 split-phase service transformers with 120/240 V secondaries, 6 PVSystems
     FeederSource("smartds", "smartds-small/opendss/Master.dss"),
     # its master opens the normally-open switches itself and loads its own coordinates
-    FeederSource("ieee9500", "ieee9500/Master-unbal-initial-config.dss"),
+    FeederSource("ieee9500", "ieee9500/Master-unbal-initial-config.dss", compressed=True),
 )
 
 
@@ -71,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
             )
         for w in caught:
             print(f"  warning: {w.message}")
-        out = args.out / f"{fs.out_name}.json"
+        out = args.out / fs.file_name
         save_feeder(feeder, out)
         original = solve_dss(master, commands=[f"Open Line.{sw} 1" for sw in fs.open_switches])
         exported = dss_solution_of(feeder)

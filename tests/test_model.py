@@ -275,10 +275,10 @@ def test_ieee34_case_has_work_for_the_opf_and_solves():
     assert min(result.voltages_pu.values()) >= cfg.opf.v_min_pu - 1e-6
 
 
-def test_a_missing_uncommitted_feeder_names_the_command_that_writes_it(tmp_path):
+def test_a_missing_feeder_names_the_command_that_writes_it(tmp_path):
     text = (ROOT / "configs" / "ieee9500_20area.toml").read_text(encoding="utf-8")
     cfg_path = tmp_path / "big.toml"
-    cfg_path.write_text(text.replace('"../feeders/ieee9500.json"', '"nowhere/ieee9500.json"'), encoding="utf-8")
+    cfg_path.write_text(text.replace('"../feeders/ieee9500.json.gz"', '"nowhere/ieee9500.json.gz"'), encoding="utf-8")
     with pytest.raises(ConfigError, match=r"no such file; .*`python scripts/import_feeders.py --only ieee9500`"):
         load_config(cfg_path).load_case_feeder()
 

@@ -190,8 +190,7 @@ class CaseConfig(_Section):
         where = self.source_path or "config"
         if self.feeder_made_by and not self.feeder_path.is_file():
             raise ConfigError(
-                f"{where}: feeder: {self.feeder_path}: no such file; it is not committed, "
-                f"`{self.feeder_made_by}` writes it"
+                f"{where}: feeder: {self.feeder_path}: no such file; `{self.feeder_made_by}` writes it"
             )
         try:
             feeder = load_feeder(self.feeder_path)
@@ -244,6 +243,7 @@ def default_config_for_feeder(feeder_path: str | Path, *, areas: int = 5) -> Cas
     """The default settings (the robust ADMM defaults, wait-all) around a bare feeder file (its own PV units), for
     ``--feeder`` runs."""
     feeder_path = Path(feeder_path).resolve()
-    cfg = CaseConfig(name=feeder_path.stem, feeder=str(feeder_path), partition=PartitionSection(areas=areas))
+    name = Path(feeder_path.name.removesuffix(".gz")).stem  # ieee9500.json.gz -> ieee9500
+    cfg = CaseConfig(name=name, feeder=str(feeder_path), partition=PartitionSection(areas=areas))
     cfg.base_dir = feeder_path.parent
     return cfg

@@ -17,7 +17,9 @@ Conventions (they are part of the format, see docs/feeder-format.md):
 
 from __future__ import annotations
 
+import gzip
 import json
+import zlib
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Annotated, Literal
@@ -470,13 +472,34 @@ def required_version(feeder: Feeder) -> int:
     return 2 if any(_uses_version_2(br) for br in feeder.branches) else 1
 
 
-def load_feeder(path: str | Path) -> Feeder:
-    """Read a feeder JSON file; any problem raises FeederFormatError with one line naming file and field."""
-    path = Path(path)
+def is_gzip_path(path: str | Path) -> bool:
+    """True for a feeder file written gzip-compressed (its name ends in ``.gz``, as ``ieee9500.json.gz``)."""
+    return Path(path).name.lower().endswith(".gz")
+
+
+def _read_feeder_text(path: Path) -> str:
+    """The file's JSON text; a ``.gz`` file is decompressed first (one-line FeederFormatError on failure)."""
     try:
-        text = path.read_text(encoding="utf-8")
+        data = path.read_bytes()
+        if is_gzip_path(path):
+            data = gzip.decompress(data)
     except OSError as exc:
+        if exc.strerror is None:  # gzip's own errors carry no strerror: "Not a gzipped file (b'{\n')"
+            raise FeederFormatError(f"{path}: not gzip data ({exc})") from None
         raise FeederFormatError(f"{path}: cannot read ({exc.strerror})") from None
+    except (EOFError, zlib.error) as exc:
+        raise FeederFormatError(f"{path}: damaged gzip data ({exc})") from None
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError:
+        raise FeederFormatError(f"{path}: not UTF-8 text") from None
+
+
+def load_feeder(path: str | Path) -> Feeder:
+    """Read a feeder JSON file (``.json``, or gzip-compressed ``.json.gz``); any problem raises
+    FeederFormatError with one line naming file and field."""
+    path = Path(path)
+    text = _read_feeder_text(path)
     try:
         data = json.loads(text)
     except json.JSONDecodeError as exc:
@@ -493,7 +516,8 @@ def load_feeder(path: str | Path) -> Feeder:
 
 
 def save_feeder(feeder: Feeder, path: str | Path) -> None:
-    """Write a feeder as indented JSON (stable key order, so diffs of regenerated files stay small).
+    """Write a feeder as indented JSON (stable key order, so diffs of regenerated files stay small); a
+    ``path`` ending in ``.gz`` is written gzip-compressed, byte for byte the same on every run.
 
     The file states the oldest format version that holds it, and leaves out version-2 fields that are
     unset, so a feeder without them is a version-1 file older readers still load.
@@ -514,7 +538,12 @@ def save_feeder(feeder: Feeder, path: str | Path) -> None:
                     if w.get(key) is None:
                         w.pop(key, None)
     data = _prune(data)
-    path.write_text(json.dumps(data, indent=1) + "\n", encoding="utf-8")
+    text = json.dumps(data, indent=1) + "\n"
+    if is_gzip_path(path):
+        # mtime=0 and no file name in the header: regenerating the file gives the same bytes
+        path.write_bytes(gzip.compress(text.encode("utf-8"), compresslevel=9, mtime=0))
+    else:
+        path.write_text(text, encoding="utf-8")
 
 
 #: optional fields of loads and the reactor list, added after version 1 and read by version 1 too: left out
