@@ -86,7 +86,7 @@ def case_specs(out: Path, ieee34_dss: Path) -> list[dict[str, Any]]:
     else:
         feeder34 = out / "feeders" / "ieee34mod2.json"
         if not feeder34.exists() and ieee34_dss.exists():
-            from extods.feeder.dss_import import import_dss
+            from extods.feeder.dss import import_dss
 
             feeder34.parent.mkdir(parents=True, exist_ok=True)
             feeder34.write_text(import_dss(ieee34_dss).model_dump_json(indent=1))

@@ -29,7 +29,7 @@ from pathlib import Path
 import cvxpy as cp
 
 from extods.case.config import load_config
-from extods.feeder.dss_import import import_dss
+from extods.feeder.dss import import_dss
 from extods.model import lindist
 from extods.model.centralized import cvxpy_problem, solve_centralized
 from extods.model.qp import opf_qp

@@ -33,10 +33,9 @@ import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
-from extods.feeder.dss_export import ungrounded_delta_buses
-from extods.feeder.dss_import import DssImportError, import_dss
-from extods.feeder.dss_script import run_snapshot
-from extods.feeder.dss_solve import MAX_CONTROL_ITER, DssSolveError, dss_engine, dss_solution_of, node_voltages_pu
+from extods.feeder.dss import DssImportError, DssSolveError, dss_solution_of, import_dss, ungrounded_delta_buses
+from extods.feeder.dss.engine import MAX_CONTROL_ITER, dss_engine, node_voltages_pu
+from extods.feeder.dss.script import run_snapshot
 from extods.feeder.model import Feeder
 from extods.model.lindist import solve_powerflow
 

@@ -19,8 +19,7 @@ import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
-from extods.feeder.dss_import import import_dss
-from extods.feeder.dss_solve import dss_solution_of, solve_dss
+from extods.feeder.dss import dss_solution_of, import_dss, solve_dss
 from extods.feeder.model import save_feeder
 
 REPO = Path(__file__).resolve().parents[1]

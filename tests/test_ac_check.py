@@ -7,8 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from extods.feeder.dss_import import DssImportWarning, import_dss
-from extods.feeder.dss_solve import dss_solution_of
+from extods.feeder.dss import DssImportWarning, dss_solution_of, import_dss
 from extods.feeder.model import Feeder, PVUnit, load_feeder
 from extods.operation.ac_check import VOLT_VAR_B, ACChecker, volt_var_q_pu
 from extods.operation.profiles import PeriodInputs, apply_inputs, feeder_inputs

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from extods.feeder.dss_import import DssImportWarning, import_dss
+from extods.feeder.dss import DssImportWarning, import_dss
 from extods.feeder.model import Feeder
 from extods.model.centralized import solve_centralized
 from extods.model.lindist import build_model, powerflow_state, w_offset_rhs

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from extods.feeder.dss_import import DssImportWarning, import_dss
+from extods.feeder.dss import DssImportWarning, import_dss
 from extods.feeder.model import Feeder
 from extods.operation.ac_check import ACChecker
 from extods.operation.baselines import run_baselines

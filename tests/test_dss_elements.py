@@ -12,9 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from extods.feeder.dss_import import DssImportWarning, import_dss
-from extods.feeder.dss_script import snapshot_script
-from extods.feeder.dss_solve import dss_solution_of, solve_dss
+from extods.feeder.dss import DssImportWarning, dss_solution_of, import_dss, solve_dss
+from extods.feeder.dss.script import snapshot_script
 from extods.feeder.model import Feeder, load_feeder, save_feeder
 from extods.model.lindist import solve_powerflow
 

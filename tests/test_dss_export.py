@@ -9,9 +9,16 @@ import pytest
 
 from dss_cases import write_small_feeder
 from extods.cli.main import main
-from extods.feeder.dss_export import DssExportError, export_dss, read_setpoints_csv
-from extods.feeder.dss_import import DssImportWarning, import_dss
-from extods.feeder.dss_solve import DssSolveError, dss_solution_of, solve_dss
+from extods.feeder.dss import (
+    DssExportError,
+    DssImportWarning,
+    DssSolveError,
+    dss_solution_of,
+    export_dss,
+    import_dss,
+    read_setpoints_csv,
+    solve_dss,
+)
 from extods.feeder.model import Feeder, load_feeder
 
 REPO = Path(__file__).resolve().parents[1]

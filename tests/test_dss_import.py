@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from dss_cases import write_meshed_feeder, write_small_feeder, write_with_extra
-from extods.feeder.dss_import import DssImportError, DssImportWarning, import_dss
+from extods.feeder.dss import DssImportError, DssImportWarning, import_dss
 from extods.feeder.model import Feeder, FeederFormatError, load_feeder
 
 V_LN = 4.16 / math.sqrt(3)  # 2.4018 kV: the bus base the 2.4 kV ratings are rescaled to

@@ -14,9 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from extods.feeder.dss_export import export_dss
-from extods.feeder.dss_import import DssImportError, DssImportWarning, import_dss
-from extods.feeder.dss_solve import dss_solution_of, solve_dss
+from extods.feeder.dss import DssImportError, DssImportWarning, dss_solution_of, export_dss, import_dss, solve_dss
 from extods.feeder.model import Feeder, FeederFormatError, load_feeder, save_feeder
 from extods.feeder.phasing import nominal_angles
 from extods.model.lindist import solve_powerflow

@@ -11,8 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from extods.feeder.dss_export import export_dss
-from extods.feeder.dss_import import DssImportWarning, import_dss
+from extods.feeder.dss import DssImportWarning, export_dss, import_dss
 from extods.feeder.model import Feeder, FeederFormatError, load_feeder, save_feeder
 from extods.operation.profiles import ProfileConfig, ProfileSource
 

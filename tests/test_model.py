@@ -12,7 +12,7 @@ import pytest
 
 from extods.case.config import ConfigError, load_config
 from extods.cli.main import main
-from extods.feeder.dss_solve import dss_solution_of
+from extods.feeder.dss import dss_solution_of
 from extods.feeder.model import load_feeder
 from extods.model.area import AreaProblem
 from extods.model.centralized import cvxpy_problem, solve_centralized
@@ -209,7 +209,7 @@ def test_lindist3flow_matches_opendss_on_the_small_test_feeder(tmp_path):
     import warnings
 
     from dss_cases import write_small_feeder
-    from extods.feeder.dss_import import import_dss
+    from extods.feeder.dss import import_dss
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

@@ -33,8 +33,7 @@ def _print_warnings(command: str, caught: list[warnings.WarningMessage]) -> None
 
 
 def _import_dss(args: argparse.Namespace) -> int:
-    from extods.feeder.dss_import import DssImportError, import_dss
-    from extods.feeder.dss_solve import DssSolveError
+    from extods.feeder.dss import DssImportError, DssSolveError, import_dss
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -54,8 +53,7 @@ def _import_dss(args: argparse.Namespace) -> int:
 
 
 def _export_dss(args: argparse.Namespace) -> int:
-    from extods.feeder.dss_export import DssExportError, export_dss, read_setpoints_csv
-    from extods.feeder.dss_solve import DssSolveError, solve_dss
+    from extods.feeder.dss import DssExportError, DssSolveError, export_dss, read_setpoints_csv, solve_dss
 
     try:
         feeder = load_feeder(args.feeder)

@@ -139,8 +139,7 @@ def cmd_partition(args: argparse.Namespace) -> int:
 
 # -- validate -------------------------------------------------------------------------------------
 def cmd_validate(args: argparse.Namespace) -> int:
-    from extods.feeder.dss_export import read_setpoints_csv, ungrounded_delta_buses
-    from extods.feeder.dss_solve import dss_solution_of
+    from extods.feeder.dss import dss_solution_of, read_setpoints_csv, ungrounded_delta_buses
     from extods.model.lindist import solve_powerflow
 
     cfg = case_config(args)

@@ -16,7 +16,7 @@ all become one *coupled* branch per bus pair:
 
 N in pu of the two buses' bases is the branch's ``coupling`` (it holds the ratio, the taps and the
 30 degree shift of a delta-wye unit), Z in ohm its ``r_ohm``/``x_ohm``. The units' nameplates are kept
-(``transformer.units``) so the OpenDSS export rebuilds exactly the connection the model came from.
+(``transformer.units``) so the OpenDSS export (export.py) rebuilds exactly the connection the model came from.
 """
 
 from __future__ import annotations
@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from extods.feeder.dss.engine import any_terminal_open, element_buses, rounded_matrix, sig, terminals, yprim
 from extods.feeder.model import PHASE_INDEX, PHASES, Branch, TransformerData, TransformerUnit, TransformerWinding
 
 SQRT3 = math.sqrt(3.0)
@@ -52,10 +53,6 @@ class CoupledBank:
     units: list[dict[str, Any]] = field(default_factory=list)  # nameplates; windings carry "bus" until oriented
 
 
-def _sig(x: float) -> float:
-    return float(f"{x:.10g}")
-
-
 def is_plain(dss: Any, terms: list[list[int]]) -> bool:
     """True for what the two-winding reader handles: wye-wye, neutrals grounded, the same phase nodes."""
     if dss.Transformers.NumWindings() != 2:
@@ -72,16 +69,14 @@ def is_plain(dss: Any, terms: list[list[int]]) -> bool:
 
 def read_unit(dss: Any, elem: str, fail: Callable[[str], Exception]) -> CoupledBank:
     """The active transformer ``elem`` as a CoupledBank (its YPrim from the solved engine, its nameplate)."""
-    from extods.feeder.dss_import import _bus_of, _terminals, _yprim
-
-    terms = _terminals(dss)
-    buses = [_bus_of(b) for b in dss.CktElement.BusNames()]
+    terms = terminals(dss)
+    buses = element_buses(dss)
     distinct = list(dict.fromkeys(buses))
     if len(distinct) == 1:
         raise fail(f"all windings are on bus {distinct[0]!r}")
-    if any(dss.CktElement.IsOpen(t, 0) for t in range(1, len(terms) + 1)):
+    if any_terminal_open(dss, len(terms)):
         raise fail("has an open terminal")
-    yprim = _yprim(dss)
+    y_prim = yprim(dss)
     conductor_keys = [(bus, node) for bus, nodes in zip(buses, terms, strict=True) for node in nodes]
     keys = list(dict.fromkeys(k for k in conductor_keys if k[1] != 0))
     index = {k: i for i, k in enumerate(keys)}
@@ -89,7 +84,7 @@ def read_unit(dss: Any, elem: str, fail: Callable[[str], Exception]) -> CoupledB
     for c, k in enumerate(conductor_keys):
         if k[1] != 0:
             inc[c, index[k]] = 1.0
-    y_s = inc.T @ yprim @ inc
+    y_s = inc.T @ y_prim @ inc
 
     nph = dss.CktElement.NumPhases()
     windings = []
@@ -100,15 +95,15 @@ def read_unit(dss: Any, elem: str, fail: Callable[[str], Exception]) -> CoupledB
                 "bus": bus,
                 "nodes": list(nodes),
                 "conn": "delta" if dss.Transformers.IsDelta() else "wye",
-                "kv": _sig(dss.Transformers.kV()),
-                "kva": _sig(dss.Transformers.kVA()),
-                "r_percent": _sig(dss.Transformers.R()),
-                "tap": _sig(dss.Transformers.Tap()),
+                "kv": sig(dss.Transformers.kV()),
+                "kva": sig(dss.Transformers.kVA()),
+                "r_percent": sig(dss.Transformers.R()),
+                "tap": sig(dss.Transformers.Tap()),
             }
         )
         rneut, xneut = float(dss.Transformers.Rneut()), float(dss.Transformers.Xneut())
         if not dss.Transformers.IsDelta() and rneut >= 0:  # a neutral grounded through an impedance
-            windings[-1].update(rneut_ohm=_sig(rneut), xneut_ohm=_sig(xneut))
+            windings[-1].update(rneut_ohm=sig(rneut), xneut_ohm=sig(xneut))
     if len(windings) == 2:
         x = [dss.Transformers.Xhl()]
     else:
@@ -118,7 +113,7 @@ def read_unit(dss: Any, elem: str, fail: Callable[[str], Exception]) -> CoupledB
         ppm = float(dss.Text.Result())
     except ValueError:
         ppm = 1.0
-    unit = {"name": elem, "phases": nph, "windings": windings, "x_percent": [_sig(v) for v in x], "ppm_antifloat": ppm}
+    unit = {"name": elem, "phases": nph, "windings": windings, "x_percent": [sig(v) for v in x], "ppm_antifloat": ppm}
     return CoupledBank(names=[elem], buses=distinct, keys=keys, y_s=y_s, units=[unit])
 
 
@@ -165,10 +160,6 @@ def _embed(m: np.ndarray, rows: list[str], cols: list[str]) -> np.ndarray:
     out = np.zeros((3, 3), dtype=complex)
     out[np.ix_([PHASE_INDEX[p] for p in rows], [PHASE_INDEX[p] for p in cols])] = m
     return out
-
-
-def _rounded(m: np.ndarray) -> list[list[float]]:
-    return [[_sig(float(v)) + 0.0 for v in row] for row in m]
 
 
 def coupled_branch(
@@ -226,8 +217,8 @@ def coupled_branch(
         zt = _embed(z_all[rows, t_rows], to_phases, [PHASES[k[1] - 1] for k in to_keys[twin]])
         mutual = {
             "branch": tertiary_name(bank) if to_bus == others[0] else bank_name(bank),
-            "r_ohm": _rounded(zt.real),
-            "x_ohm": _rounded(zt.imag),
+            "r_ohm": rounded_matrix(zt.real),
+            "x_ohm": rounded_matrix(zt.imag),
         }
     common = {
         "from_bus": from_bus,
@@ -235,9 +226,9 @@ def coupled_branch(
         "phases": to_phases,
         "from_phases": None if from_phases == to_phases else from_phases,
         "kind": "transformer",
-        "r_ohm": _rounded(zm.real),
-        "x_ohm": _rounded(zm.imag),
-        "coupling": _rounded(n_pu.real),
+        "r_ohm": rounded_matrix(zm.real),
+        "x_ohm": rounded_matrix(zm.imag),
+        "coupling": rounded_matrix(n_pu.real),
         "mutual": mutual,
     }
     if len(others) == 2 and to_bus == others[1]:
@@ -257,12 +248,12 @@ def coupled_branch(
     w_from = next(w for w in first.windings if w.end == "from")
     w_to = next(w for w in first.windings if w.end == "to")
     nameplate = TransformerData(
-        kva=_sig(sum(u.windings[0].kva for u in units)),
+        kva=sig(sum(u.windings[0].kva for u in units)),
         kv_from=w_from.kv,
         kv_to=w_to.kv,
         conn_from=w_from.conn,
         conn_to=w_to.conn,
-        r_percent=_sig(sum(w.r_percent for w in first.windings[:2])),
+        r_percent=sig(sum(w.r_percent for w in first.windings[:2])),
         x_percent=first.x_percent[0],
         units=units,
     )

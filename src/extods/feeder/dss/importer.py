@@ -1,0 +1,133 @@
+"""Import an OpenDSS model into the extods feeder format.
+
+OpenDSS itself compiles and solves the model; every element is then read back FROM THE ENGINE (never by
+parsing the DSS text), so line codes, geometries, units, ``like=`` and in-line RPN math are all handled
+the way OpenDSS handles them. ``import_dss`` is a short pipeline:
+
+1. ``solve_master``: run the master to its snapshot (``script.py``), open the named switches, solve;
+2. ``read_buses``: every bus's base voltage, phases and coordinates;
+3. ``read_elements``: every enabled element through its reader (the table in ``readers.py``);
+4. ``assemble_feeder`` (``assemble.py``): merge banks, orient away from the source, validate.
+
+Anything the format cannot hold is either a one-line DssImportError naming the element, or a documented
+approximation announced with a DssImportWarning.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from pydantic import ValidationError
+
+from extods.feeder.dss.assemble import assemble_feeder
+from extods.feeder.dss.engine import MAX_CONTROL_ITER, dss_call, dss_engine
+from extods.feeder.dss.raw import DssImportError, DssImportWarning, RawModel, ReadContext
+from extods.feeder.dss.read_branches import reread_open_lines
+from extods.feeder.dss.readers import READERS
+from extods.feeder.dss.script import run_snapshot
+from extods.feeder.model import PHASES, Feeder
+
+
+def import_dss(
+    master: str | Path,
+    *,
+    open_switches: Sequence[str] = (),
+    name: str | None = None,
+    bus_coords: str | Path | None = None,
+) -> Feeder:
+    """Compile and solve ``master`` in OpenDSS and return it as an extods Feeder.
+
+    ``open_switches`` names lines (``"sw7"``, case-insensitive) to open before the solve, as a run script
+    would; open lines become ``kind="switch", closed=False``. ``bus_coords`` is an optional OpenDSS
+    BusCoords file (``bus, x, y``) for models whose coordinates are loaded by a separate run script.
+    ``name`` defaults to the circuit's name. Raises DssImportError; approximations are announced with
+    DssImportWarning (see docs/feeder-format.md).
+    """
+    master = Path(master)
+    if not master.is_file():
+        raise DssImportError(f"{master}: no such file")
+    with dss_engine() as dss:
+        solve_master(dss, master, open_switches, bus_coords)
+        raw = RawModel(master=master, circuit=dss.Circuit.Name())
+        read_buses(dss, raw)
+        read_elements(dss, raw)
+    return assemble_feeder(raw, name or raw.circuit)
+
+
+def solve_master(dss: Any, master: Path, open_switches: Sequence[str], bus_coords: str | Path | None) -> None:
+    """Run ``master`` to its snapshot in ``dss``, load ``bus_coords``, open ``open_switches`` and solve."""
+
+    def fail(msg: str) -> DssImportError:
+        return DssImportError(f"{master}: OpenDSS: {msg}")
+
+    def run(cmd: str) -> None:
+        dss_call(fail, lambda: dss.Text.Command(cmd))
+
+    script = run_snapshot(dss, master, run)
+    if script.study is not None:
+        warnings.warn(
+            f"{master}: the snapshot is the state before {script.study!r}; that study and the "
+            f"{len(script.skipped)} command(s) from there on are not run",
+            DssImportWarning,
+            stacklevel=3,
+        )
+    if dss.Circuit.NumBuses() == 0:
+        raise DssImportError(f"{master}: defines no circuit")
+    if bus_coords is not None:
+        if not Path(bus_coords).is_file():
+            raise DssImportError(f"{bus_coords}: no such file (bus coordinates)")
+        run(f'BusCoords "{Path(bus_coords).resolve()}"')
+    run(f"Set MaxControlIter={max(MAX_CONTROL_ITER, dss.Solution.MaxControlIterations())}")
+    lines = {n.lower() for n in dss.Lines.AllNames()}
+    for sw in open_switches:
+        if sw.lower() not in lines:
+            raise DssImportError(f"{master}: open_switches: there is no line named {sw!r}")
+        run(f"Open Line.{sw.lower()} 1")
+    dss_call(fail, dss.Solution.Solve)
+    if not dss.Solution.Converged():
+        raise DssImportError(f"{master}: OpenDSS power flow of the base case did not converge")
+
+
+def read_buses(dss: Any, raw: RawModel) -> None:
+    """Every bus's line-to-neutral base voltage (kV), phase nodes and coordinates, into ``raw``."""
+    for bus in dss.Circuit.AllBusNames():
+        dss.Circuit.SetActiveBus(bus)
+        bus = bus.lower()
+        raw.bus_kv_ln[bus] = float(dss.Bus.kVBase())
+        raw.bus_phases[bus] = [PHASES[n - 1] for n in sorted(dss.Bus.Nodes()) if 1 <= n <= 3]
+        if dss.Bus.Coorddefined():
+            raw.bus_xy[bus] = (float(dss.Bus.X()), float(dss.Bus.Y()))
+
+
+def read_elements(dss: Any, raw: RawModel) -> None:
+    """Every enabled element through its reader (``readers.READERS``), then the open lines' impedances."""
+    by_class: dict[str, list[str]] = {}
+    for full in dss.Circuit.AllElementNames():
+        cls, _, elem = full.partition(".")
+        by_class.setdefault(cls.lower(), []).append(elem.lower())
+    ctx = ReadContext(dss, raw)
+    # a transformer with a RegControl is a regulator, even if the control is disabled (as in our exports)
+    for ctl in by_class.pop("regcontrol", []):
+        dss.RegControls.Name(ctl)
+        ctx.regulated.add(dss.RegControls.Transformer().lower())
+    for cls, elems in by_class.items():
+        reader = READERS.get(cls)
+        for elem in elems:
+            dss.Circuit.SetActiveElement(f"{cls}.{elem}")
+            if not dss.CktElement.Enabled():
+                continue
+            if reader is None:
+                raise DssImportError(
+                    f"{raw.master}: element {cls}.{elem}: the extods feeder format has no {cls} elements"
+                )
+            try:
+                reader(ctx, elem)
+            except ValidationError as exc:
+                first = exc.errors()[0]
+                raise DssImportError(f"{raw.master}: {cls}.{elem}: {first['msg']}") from None
+    if not raw.source_bus:
+        raise DssImportError(f"{raw.master}: no enabled Vsource")
+    reread_open_lines(ctx)
