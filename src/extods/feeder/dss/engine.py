@@ -64,6 +64,13 @@ def dss_call(fail: Callable[[str], Exception], action: Callable[[], T]) -> T:
         raise fail(one_line(exc)) from None
 
 
+def is_engine_error(exc: BaseException) -> bool:
+    """True for an error the OpenDSS engine raised (``opendssdirect``'s DSSException)."""
+    from opendssdirect import dss as global_dss
+
+    return isinstance(exc, global_dss.DSSException)
+
+
 def node_voltages_pu(dss: Any) -> NodeVoltages:
     """Voltage magnitude of every phase node (1, 2, 3 -> a, b, c) in pu of its bus's base voltage."""
     out: NodeVoltages = {}

@@ -16,14 +16,16 @@ approximation announced with a DssImportWarning.
 from __future__ import annotations
 
 import warnings
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from pydantic import ValidationError
 
 from extods.feeder.dss.assemble import assemble_feeder
-from extods.feeder.dss.engine import MAX_CONTROL_ITER, dss_call, dss_engine
+from extods.feeder.dss.engine import MAX_CONTROL_ITER, dss_call, dss_engine, is_engine_error, one_line
 from extods.feeder.dss.raw import DssImportError, DssImportWarning, RawModel, ReadContext
 from extods.feeder.dss.read_branches import reread_open_lines
 from extods.feeder.dss.readers import READERS
@@ -54,7 +56,28 @@ def import_dss(
         raw = RawModel(master=master, circuit=dss.Circuit.Name())
         read_buses(dss, raw)
         read_elements(dss, raw)
-    return assemble_feeder(raw, name or raw.circuit)
+    with one_line_errors(f"{master}: assembling the feeder"):
+        return assemble_feeder(raw, name or raw.circuit)
+
+
+@contextmanager
+def one_line_errors(where: str) -> Iterator[None]:
+    """Any failure inside becomes a one-line DssImportError starting with ``where`` (no traceback reaches a
+    user): a DssImportError passes as it is, a pydantic error gives its first message, an engine error or
+    an unforeseen one (a reader's bug on a model nobody tried) its type and text."""
+    try:
+        yield
+    except DssImportError:
+        raise
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        raise DssImportError(f"{where}: {first['msg']}") from None
+    except (ArithmeticError, LookupError, ValueError, TypeError, AssertionError, np.linalg.LinAlgError) as exc:
+        raise DssImportError(f"{where}: cannot be imported ({type(exc).__name__}: {one_line(exc)})") from None
+    except Exception as exc:
+        if not is_engine_error(exc):
+            raise
+        raise DssImportError(f"{where}: OpenDSS: {one_line(exc)}") from None
 
 
 def solve_master(dss: Any, master: Path, open_switches: Sequence[str], bus_coords: str | Path | None) -> None:
@@ -113,9 +136,10 @@ def read_elements(dss: Any, raw: RawModel) -> None:
     for ctl in by_class.pop("regcontrol", []):
         dss.RegControls.Name(ctl)
         ctx.regulated.add(dss.RegControls.Transformer().lower())
-    for cls, elems in by_class.items():
+    # the source first: a source whose base is off rebases its zone before loads are read at their buses
+    for cls in sorted(by_class, key=lambda c: c != "vsource"):
         reader = READERS.get(cls)
-        for elem in elems:
+        for elem in by_class[cls]:
             dss.Circuit.SetActiveElement(f"{cls}.{elem}")
             if not dss.CktElement.Enabled():
                 continue
@@ -123,11 +147,8 @@ def read_elements(dss: Any, raw: RawModel) -> None:
                 raise DssImportError(
                     f"{raw.master}: element {cls}.{elem}: the extods feeder format has no {cls} elements"
                 )
-            try:
+            with one_line_errors(f"{raw.master}: {cls}.{elem}"):
                 reader(ctx, elem)
-            except ValidationError as exc:
-                first = exc.errors()[0]
-                raise DssImportError(f"{raw.master}: {cls}.{elem}: {first['msg']}") from None
     if not raw.source_bus:
         raise DssImportError(f"{raw.master}: no enabled Vsource")
     reread_open_lines(ctx)

@@ -4,7 +4,9 @@ A leg runs between two nodes; a leg to node 0 is phase to ground. OpenDSS puts k
 (phase to neutral for wye, phase to next phase for delta, leg voltage rated at kV for one-phase and delta
 loads, kV / sqrt3 for multi-phase wye). A leg whose other end is node 0 (a one-phase delta load given one
 node, a wye on bus.1.0) is a wye leg; a leg between two phases is a delta leg; wye legs form one Load,
-delta legs a delta Load each (all three legs of a bus together: one three-leg delta Load).
+delta legs a delta Load each (all three legs of a bus together: one three-leg delta Load). Legs that ran
+as different models in the solved base case (a heavily loaded phase below vminpu runs as an impedance)
+are split into one Load per model.
 """
 
 from __future__ import annotations
@@ -106,17 +108,29 @@ def _rating(ctx: ReadContext, elem: str, nodes: list[int], nph: int, v_rated_kv:
     return LegRating(model, v_rated_kv, kw_leg, kvar_leg, limits, solved_v)
 
 
-@dataclass
-class _Legs:
-    wye: dict[str, tuple[float, float]]  # phase -> (kW, kvar)
-    delta: list[tuple[str, str, float, float]]  # (phase, phase, kW, kvar)
-    model: dict[str, str]  # "wye" / "delta" -> the model the legs ran as
-    limits: dict[str, Limits]
+@dataclass(frozen=True)
+class _Leg:
+    """One leg at the bus base: its phase (wye) or phase pair (delta), power, and the model it ran as."""
+
+    phases: tuple[str, ...]
+    kw: float
+    kvar: float
+    model: str
+    limits: Limits
 
 
-def _legs(ctx: ReadContext, element: str, bus: str, pairs: list[Pair], rating: LegRating) -> _Legs:
+@dataclass(frozen=True)
+class _Group:
+    """One Load the legs make: legs of one connection that ran as one model."""
+
+    connection: str
+    phases: list[str]
+    legs: list[_Leg]
+
+
+def _legs(ctx: ReadContext, element: str, bus: str, pairs: list[Pair], rating: LegRating) -> list[_Leg]:
     kv_ln = ctx.raw.bus_kv_ln[bus]
-    out = _Legs({}, [], {}, {})
+    out: list[_Leg] = []
     for x, y in pairs:
         if x == y:
             ctx.warn(element, f"a leg connects node {x} to itself and draws nothing")
@@ -126,35 +140,43 @@ def _legs(ctx: ReadContext, element: str, bus: str, pairs: list[Pair], rating: L
         if x != 0 and y != 0:
             a, b = ctx.phase_nodes(element, [x, y])
             model, limits, kw, kvar = rating.at_base(kv_ln * leg_factor(ctx, bus, x, y), x, y)
-            out.model["delta"], out.limits["delta"] = model, limits
-            out.delta.append((a, b, kw, kvar))
+            out.append(_Leg((a, b), kw, kvar, model, limits))
         else:
             (p,) = ctx.phase_nodes(element, [x or y])
-            if p in out.wye:
+            if any(leg.phases == (p,) for leg in out):
                 raise ctx.error(element, f"connects phase node {x or y} to ground twice")
             model, limits, kw, kvar = rating.at_base(kv_ln, x, y)
-            out.model["wye"], out.limits["wye"] = model, limits
-            out.wye[p] = (kw, kvar)
+            out.append(_Leg((p,), kw, kvar, model, limits))
     return out
 
 
-def _groups(ctx: ReadContext, element: str, legs: _Legs) -> list[tuple[str, list[str], list[float], list[float]]]:
-    """(connection, phases, kW, kvar) of each Load the legs make."""
-    groups: list[tuple[str, list[str], list[float], list[float]]] = []
-    if legs.wye:
-        phases = sorted(legs.wye, key=PHASE_INDEX.__getitem__)
-        groups.append(("wye", phases, [legs.wye[p][0] for p in phases], [legs.wye[p][1] for p in phases]))
+def _groups(ctx: ReadContext, element: str, legs: list[_Leg]) -> list[_Group]:
+    """The Loads the legs make: the wye legs one Load, the delta legs one Load per leg or one three-leg Load;
+    legs that ran as different models (some below vminpu) make one Load per model."""
+    groups: list[_Group] = []
+    wye = sorted((leg for leg in legs if len(leg.phases) == 1), key=lambda leg: PHASE_INDEX[leg.phases[0]])
+    for kind in dict.fromkeys((leg.model, leg.limits) for leg in wye):
+        same = [leg for leg in wye if (leg.model, leg.limits) == kind]
+        groups.append(_Group("wye", [leg.phases[0] for leg in same], same))
     canonical = {frozenset(pair): pair for pair in _DELTA_ORDER}
-    by_leg = {canonical[frozenset((a, b))]: (kw, kvar) for a, b, kw, kvar in legs.delta}
-    if len(by_leg) != len(legs.delta):
+    by_leg = {canonical[frozenset(leg.phases)]: leg for leg in legs if len(leg.phases) == 2}
+    if len(by_leg) != sum(1 for leg in legs if len(leg.phases) == 2):
         raise ctx.error(element, "connects the same pair of phases twice")
-    if len(by_leg) == 3:
-        kw = [by_leg[g][0] for g in _DELTA_ORDER]
-        groups.append(("delta", ["a", "b", "c"], kw, [by_leg[g][1] for g in _DELTA_ORDER]))
+    if len(by_leg) == 3 and len({(leg.model, leg.limits) for leg in by_leg.values()}) == 1:
+        groups.append(_Group("delta", ["a", "b", "c"], [by_leg[g] for g in _DELTA_ORDER]))
     else:
-        for (a, b), (kw_ab, kvar_ab) in by_leg.items():
-            groups.append(("delta", sorted((a, b), key=PHASE_INDEX.__getitem__), [kw_ab], [kvar_ab]))
+        for (a, b), leg in by_leg.items():
+            groups.append(_Group("delta", sorted((a, b), key=PHASE_INDEX.__getitem__), [leg]))
     return groups
+
+
+def _suffix(group: _Group, groups: list[_Group]) -> str:
+    """The Load's name suffix: none for a load's only group, ``_y`` for its wye legs, else the phases."""
+    if len(groups) == 1:
+        return ""
+    if group.connection == "wye" and sum(1 for g in groups if g.connection == "wye") == 1:
+        return "_y"
+    return "_" + "".join(group.phases)
 
 
 def _limit_or_none(v: float, default: float) -> float | None:
@@ -175,25 +197,25 @@ def read_load(ctx: ReadContext, elem: str) -> None:
     ctx.base_kv_ln(element, bus)
     rating = _rating(ctx, elem, nodes, nph, v_rated_kv)
     legs = _legs(ctx, element, bus, pairs, rating)
-    if any(m != rating.model for m in legs.model.values()):
+    if any(leg.model != rating.model for leg in legs):
         ctx.warn(element, f"legs rated {v_rated_kv:g} kV ran outside vminpu/vmaxpu in the solved base case: "
                  "imported as the constant impedance OpenDSS runs them as")
     groups = _groups(ctx, element, legs)
     shapes = read_shapes(ctx, element, dss.Loads.Daily(), dss.Loads.Yearly(), dss.Loads.Duty())
-    for conn, phases, kw, kvar in groups:
-        suffix = "" if len(groups) == 1 else ("_" + ("y" if conn == "wye" else "".join(phases)))
+    for group in groups:
+        model, limits = group.legs[-1].model, group.legs[-1].limits
         ctx.raw.loads.append(
             Load(
-                name=elem + suffix,
+                name=elem + _suffix(group, groups),
                 bus=bus,
-                phases=phases,  # type: ignore[arg-type]
-                connection=conn,  # type: ignore[arg-type]
-                kw=kw,
-                kvar=kvar,
-                model=legs.model[conn],  # type: ignore[arg-type]
-                vmin_pu=_limit_or_none(legs.limits[conn][0], 0.95),
-                vmax_pu=_limit_or_none(legs.limits[conn][1], 1.05),
-                vlow_pu=_limit_or_none(legs.limits[conn][2], 0.5),
+                phases=group.phases,  # type: ignore[arg-type]
+                connection=group.connection,  # type: ignore[arg-type]
+                kw=[leg.kw for leg in group.legs],
+                kvar=[leg.kvar for leg in group.legs],
+                model=model,  # type: ignore[arg-type]
+                vmin_pu=_limit_or_none(limits[0], 0.95),
+                vmax_pu=_limit_or_none(limits[1], 1.05),
+                vlow_pu=_limit_or_none(limits[2], 0.5),
                 **shapes,
             )
         )

@@ -32,7 +32,9 @@ def read_capacitor(ctx: ReadContext, elem: str) -> None:
     element = f"capacitor.{elem}"
     dss.Capacitors.Name(elem)
     nph = dss.CktElement.NumPhases()
-    t1, t2 = terminals(dss)
+    terms = terminals(dss)
+    t1 = terms[0]
+    t2 = terms[1] if len(terms) > 1 else [0] * len(t1)  # a delta bank has one terminal
     delta = bool(dss.Capacitors.IsDelta())
     if not delta and any(t2[:nph]):
         raise ctx.error(element, f"bus2 is not ground (nodes {t2[:nph]}): series capacitors are not supported")
