@@ -34,6 +34,8 @@ PHASE_INDEX: dict[str, int] = {"a": 0, "b": 1, "c": 2}
 #: the newest version (``FORMAT_VERSIONS`` all load); save_feeder writes the oldest one that holds the feeder
 FORMAT_VERSION = 3
 FORMAT_VERSIONS = (1, 2, 3)
+#: the source voltages (pu, exclusive) a feeder file holds
+SOURCE_V_PU_RANGE = (0.5, 1.5)
 
 Matrix3 = Annotated[list[Annotated[list[float], Field(min_length=3, max_length=3)]], Field(min_length=3, max_length=3)]
 
@@ -60,7 +62,7 @@ class Source(_Strict):
     """The substation: the slack bus and its voltage magnitude (same on every phase)."""
 
     bus: str
-    v_pu: float = Field(1.0, gt=0.5, lt=1.5)
+    v_pu: float = Field(1.0, gt=SOURCE_V_PU_RANGE[0], lt=SOURCE_V_PU_RANGE[1])
 
 
 class Bus(_Strict):

@@ -6,6 +6,9 @@ nF (``units=none length=1``); regulators as fixed-tap transformers (no RegContro
 nameplate; loads with their model; capacitors; each PV unit as one single-phase constant-PQ Generator per
 phase. Bus base voltages are set bus by bus (``SetkVBase``) so OpenDSS's per-unit voltages are in the
 feeder's own bases.
+
+``WRITERS`` lists one writer per element kind, in the order the file needs them; each mirrors the reader
+of that kind (``readers.READERS``) and returns its lines.
 """
 
 from __future__ import annotations

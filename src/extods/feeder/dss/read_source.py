@@ -15,10 +15,9 @@ from typing import Any
 
 from extods.feeder.dss.engine import element_buses, sig, terminals
 from extods.feeder.dss.raw import ReadContext
-from extods.feeder.model import PHASE_INDEX, Source
+from extods.feeder.model import PHASE_INDEX, SOURCE_V_PU_RANGE
 
 SQRT3 = math.sqrt(3.0)
-_V_PU_RANGE = (Source.model_fields["v_pu"].metadata[0].gt, Source.model_fields["v_pu"].metadata[1].lt)
 
 
 def read_vsource(ctx: ReadContext, elem: str) -> None:
@@ -50,7 +49,7 @@ def read_vsource(ctx: ReadContext, elem: str) -> None:
         kv_own_ln = dss.Vsources.BasekV() if nph == 1 else dss.Vsources.BasekV() / SQRT3
         raw.source_v_pu = sig(dss.Vsources.PU() * kv_own_ln / kv_ln)
         ctx.warn(element, f"a {nph}-phase source: bus {bus!r} has phases {raw.bus_phases[bus]} only")
-    if not _V_PU_RANGE[0] < raw.source_v_pu < _V_PU_RANGE[1]:
+    if not SOURCE_V_PU_RANGE[0] < raw.source_v_pu < SOURCE_V_PU_RANGE[1]:
         _rebase_source_zone(ctx, element, nph, kv_ln, kv_own_ln)
 
 
@@ -61,9 +60,9 @@ def _rebase_source_zone(ctx: ReadContext, element: str, nph: int, kv_ln: float, 
     basekv = float(dss.Vsources.BasekV())
     where = f"its basekv={basekv:g} kV ({'across its phase' if nph == 1 else 'line to line'}) at pu={pu:g}"
     base = f"bus {raw.source_bus!r} has the base {kv_ln:.4g} kV line to neutral ({kv_ln * SQRT3:.4g} kV line to line)"
-    if not _V_PU_RANGE[0] < pu < _V_PU_RANGE[1]:
+    if not SOURCE_V_PU_RANGE[0] < pu < SOURCE_V_PU_RANGE[1]:
         raise ctx.error(element, f"{where} is {v_pu:.4g} pu: {base}; the feeder format holds a source between "
-                        f"{_V_PU_RANGE[0]:g} and {_V_PU_RANGE[1]:g} pu")
+                        f"{SOURCE_V_PU_RANGE[0]:g} and {SOURCE_V_PU_RANGE[1]:g} pu")
     zone = _voltage_zone(dss, raw.source_bus, raw.bus_kv_ln)
     for b in zone:
         raw.bus_kv_ln[b] = kv_own_ln
