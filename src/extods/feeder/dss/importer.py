@@ -51,7 +51,7 @@ def import_dss(
     master = Path(master)
     if not master.is_file():
         raise DssImportError(f"{master}: no such file")
-    with dss_engine() as dss:
+    with dss_engine() as dss, one_line_errors(str(master)):
         solve_master(dss, master, open_switches, bus_coords)
         raw = RawModel(master=master, circuit=dss.Circuit.Name())
         read_buses(dss, raw)
@@ -72,6 +72,8 @@ def one_line_errors(where: str) -> Iterator[None]:
     except ValidationError as exc:
         first = exc.errors()[0]
         raise DssImportError(f"{where}: {first['msg']}") from None
+    except OSError as exc:  # a file the master reads, or the master itself
+        raise DssImportError(f"{where}: cannot read {exc.filename or 'a file'} ({exc.strerror or exc})") from None
     except (ArithmeticError, LookupError, ValueError, TypeError, AssertionError, np.linalg.LinAlgError) as exc:
         raise DssImportError(f"{where}: cannot be imported ({type(exc).__name__}: {one_line(exc)})") from None
     except Exception as exc:
