@@ -162,6 +162,45 @@ def _embed(m: np.ndarray, rows: list[str], cols: list[str]) -> np.ndarray:
     return out
 
 
+def _reduced_admittance(bank: CoupledBank, outer_keys: list[Key]) -> np.ndarray:
+    """The bank's admittance over ``outer_keys``, with every other node (a floating neutral: no outside
+    current) eliminated by Kron reduction."""
+    index = {k: i for i, k in enumerate(bank.keys)}
+    inner = [k for k in bank.keys if k not in outer_keys]
+    outer = [index[k] for k in outer_keys]
+    y = bank.y_s[np.ix_(outer, outer)]
+    if inner:
+        ii = [index[k] for k in inner]
+        y_oi = bank.y_s[np.ix_(outer, ii)]
+        y_io = bank.y_s[np.ix_(ii, outer)]
+        y = y - y_oi @ np.linalg.pinv(bank.y_s[np.ix_(ii, ii)], rcond=_PINV_RCOND) @ y_io
+    return y
+
+
+def _nameplate(bank: CoupledBank, end_of_bus: dict[str, str]) -> TransformerData:
+    """The bank's units, their windings named by end (from, to; any other bus: tertiary), and its summary."""
+    units = []
+    for u in bank.units:
+        windings = [
+            TransformerWinding(end=end_of_bus.get(w["bus"], "tertiary"), **{k: v for k, v in w.items() if k != "bus"})
+            for w in u["windings"]
+        ]
+        units.append(TransformerUnit(**{**u, "windings": windings}))
+    first = units[0]
+    w_from = next(w for w in first.windings if w.end == "from")
+    w_to = next(w for w in first.windings if w.end == "to")
+    return TransformerData(
+        kva=sig(sum(u.windings[0].kva for u in units)),
+        kv_from=w_from.kv,
+        kv_to=w_to.kv,
+        conn_from=w_from.conn,
+        conn_to=w_to.conn,
+        r_percent=sig(sum(w.r_percent for w in first.windings[:2])),
+        x_percent=first.x_percent[0],
+        units=units,
+    )
+
+
 def coupled_branch(
     bank: CoupledBank, from_bus: str, to_bus: str, bus_kv_ln: dict[str, float], fail: Callable[[str], Exception]
 ) -> Branch:
@@ -184,15 +223,7 @@ def coupled_branch(
         if not keys:
             raise fail(f"connects no phase node at bus {bus!r}")
     t_all = [k for b in others for k in to_keys[b]]
-    inner = [k for k in bank.keys if k not in f_keys and k not in t_all]
-    index = {k: i for i, k in enumerate(bank.keys)}
-    outer = [index[k] for k in (*f_keys, *t_all)]
-    y = bank.y_s[np.ix_(outer, outer)]
-    if inner:  # floating neutrals: no outside current, eliminate them
-        ii = [index[k] for k in inner]
-        y_oi = bank.y_s[np.ix_(outer, ii)]
-        y_io = bank.y_s[np.ix_(ii, outer)]
-        y = y - y_oi @ np.linalg.pinv(bank.y_s[np.ix_(ii, ii)], rcond=_PINV_RCOND) @ y_io
+    y = _reduced_admittance(bank, [*f_keys, *t_all])
     nf = len(f_keys)
     y_tf, y_tt = y[nf:, :nf], y[nf:, nf:]
     z_all = np.linalg.pinv(y_tt, rcond=_PINV_RCOND)
@@ -234,27 +265,5 @@ def coupled_branch(
     if len(others) == 2 and to_bus == others[1]:
         return Branch(name=tertiary_name(bank), **common)  # the units are written with the twin
 
-    def end_of(bus: str) -> str:
-        return "from" if bus == from_bus else "to" if bus == to_bus else "tertiary"
-
-    units = []
-    for u in bank.units:
-        windings = [
-            TransformerWinding(end=end_of(w["bus"]), **{k: v for k, v in w.items() if k != "bus"})
-            for w in u["windings"]
-        ]
-        units.append(TransformerUnit(**{**u, "windings": windings}))
-    first = units[0]
-    w_from = next(w for w in first.windings if w.end == "from")
-    w_to = next(w for w in first.windings if w.end == "to")
-    nameplate = TransformerData(
-        kva=sig(sum(u.windings[0].kva for u in units)),
-        kv_from=w_from.kv,
-        kv_to=w_to.kv,
-        conn_from=w_from.conn,
-        conn_to=w_to.conn,
-        r_percent=sig(sum(w.r_percent for w in first.windings[:2])),
-        x_percent=first.x_percent[0],
-        units=units,
-    )
+    nameplate = _nameplate(bank, {from_bus: "from", to_bus: "to"})
     return Branch(name=bank_name(bank), transformer=nameplate, **common)
