@@ -17,14 +17,14 @@ from extods.protocol.coordinator import CoordinatorMachine, CoordinatorSettings
 
 
 def coordinator_settings(case: PreparedCase, *, register_timeout_s: float | None = None) -> CoordinatorSettings:
-    """The machine settings a case's config asks for (ADMM stopping rule, re-broadcast mode).
+    """The machine settings a case's config asks for (ADMM stopping rule, re-broadcast mode, clock source).
 
     ``register_timeout_s`` None keeps the machine's default registration timeout.
     """
     cfg = case.config
     extra = {} if register_timeout_s is None else {"register_timeout_s": register_timeout_s}
     return CoordinatorSettings(epsilon=cfg.admm.epsilon, max_iter=cfg.admm.max_iter,
-                               rebroadcast=cfg.protocol.rebroadcast, **extra)
+                               rebroadcast=cfg.protocol.rebroadcast, clock_source=cfg.clock.source, **extra)
 
 
 def build_coordinator(

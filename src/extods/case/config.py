@@ -128,6 +128,15 @@ class ProtocolSection(_Section):
     )
 
 
+class ClockSection(_Section):
+    """How the coordinator splits each RTT into downlink and uplink (docs/results.md, "What the clocks can tell")."""
+
+    source: Literal["estimated", "system"] = Field(
+        "estimated", description="estimated: NTP-style offset filter (dD, dU only up to the path asymmetry); "
+                                 "system: the agents' clocks are disciplined (GPS/PPS, PTP, chrony), dD and dU one way"
+    )
+
+
 class VerifySection(_Section):
     """How the coordinator checks the agents' updates and the final result (docs/config.md)."""
 
@@ -160,6 +169,7 @@ class CaseConfig(_Section):
     network: NetworkSection = NetworkSection()
     sim: SimSection = SimSection()
     protocol: ProtocolSection = ProtocolSection()
+    clock: ClockSection = ClockSection()
     verify: VerifySection = VerifySection()
     operation: OperationSection = Field(default_factory=OperationSection)
 

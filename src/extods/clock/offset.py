@@ -19,6 +19,15 @@ With ``theta`` the agent clock minus the coordinator clock:
 with the smallest delay (the core of NTP's clock filter, without its dispersion and jitter terms).
 Since every iteration yields a sample, the estimate follows a drifting or stepped agent clock: a
 change is fully visible once ``window`` samples have been taken after it.
+
+What two-way stamps can tell: the RTT exactly, the offset only up to the path asymmetry. A path of
+``dD`` down and ``dU`` up and a clock offset ``theta`` give the same four stamps as a symmetric path
+and the offset ``theta + (dD - dU) / 2``: no estimator can tell the two apart (NTP's own limit). The
+true offset lies within :attr:`OffsetEstimator.bound_s` (half the chosen sample's delay) of the
+estimate, and so does the error of each of ``dD`` and ``dU`` split with it (in opposite directions:
+their sum is the exact RTT). Where the clocks are disciplined by an outside reference (GPS/PPS, PTP,
+a cellular network's time), ``CLOCK_SOURCES``' ``"system"`` trusts them instead: the offset is taken
+as 0 and ``dD``, ``dU`` are read one way (:func:`one_way_split`), as exact as the clocks agree.
 """
 
 from __future__ import annotations
@@ -27,7 +36,14 @@ import math
 from collections import deque
 from dataclasses import dataclass
 
-__all__ = ["ClockSample", "OffsetEstimator", "rtt_s"]
+__all__ = ["CLOCK_SOURCES", "ClockSample", "OffsetEstimator", "one_way_split", "rtt_s"]
+
+CLOCK_SOURCES = ("estimated", "system")  # the ``[clock] source`` values: the NTP-style filter, or trusted clocks
+
+
+def one_way_split(t1: float, t2: float, t3: float, t4: float) -> tuple[float, float]:
+    """(dD, dU) = (t2 - t1, t4 - t3) seconds: the one-way delays read off two clocks trusted to agree."""
+    return t2 - t1, t4 - t3
 
 
 def rtt_s(t1: float, t2: float, t3: float, t4: float) -> float:
@@ -91,6 +107,14 @@ class OffsetEstimator:
     def delay_s(self) -> float | None:
         """Round-trip delay of the sample the estimate comes from, seconds; ``None`` before any sample."""
         return None if self._best is None else self._best.delay_s
+
+    @property
+    def bound_s(self) -> float | None:
+        """How far the true offset may be from :attr:`offset_s`: half the chosen sample's delay, seconds.
+
+        Whatever the path asymmetry (as long as no one-way delay is negative); ``None`` before any sample.
+        """
+        return None if self._best is None else self._best.delay_s / 2.0
 
     @property
     def samples(self) -> tuple[ClockSample, ...]:

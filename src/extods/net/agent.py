@@ -50,6 +50,7 @@ from extods.protocol.events import (
     StartSolve,
     Stop,
     UpdateArea,
+    outgoing,
 )
 from extods.wire.body import MAX_DROP_REASONS
 from extods.wire.codec import Codec
@@ -319,6 +320,8 @@ class LiveAgent:
         if self._done.is_set():
             return
         try:
+            assert self._loop is not None
+            received = self._loop.time()  # the receipt (t2 of a broadcast), before the tag check
             got = self.codec.decode(data)
             if got is None:
                 if self.codec.drops["old_version"] == 1 and not self.counters["old_version_logged"]:
@@ -329,19 +332,19 @@ class LiveAgent:
                 return
             self._unanswered_since = None  # an authenticated answer: key and address are right
             self._no_answer_logged_at = None
-            self._call(lambda m, now: m.on_message(now, got.message))
+            self._call(lambda m, now: m.on_message(now, got.message), now=received)
         except Exception as exc:  # a bug must not kill the receive path
             note_receive_error(self.counters, log, addr, exc)
 
     def _on_timer(self, now: float) -> None:
         self._call(lambda m, _now: m.on_timer(now))
 
-    def _call(self, fn: Callable[[AgentMachine, float], list[Action]]) -> None:
-        """Call into the machine, run its actions, follow its session, re-arm its timer."""
+    def _call(self, fn: Callable[[AgentMachine, float], list[Action]], now: float | None = None) -> None:
+        """Call into the machine (at ``now``, default the loop's time), run its actions, re-arm its timer."""
         machine = self.machine
         assert machine is not None and self._loop is not None
         try:
-            actions = fn(machine, self._loop.time())
+            actions = fn(machine, self._loop.time() if now is None else now)
             self._execute(machine, actions)
         except Exception as exc:  # never a traceback out of a callback: count, log once, carry on
             self.counters["internal_error"] += 1
@@ -378,7 +381,8 @@ class LiveAgent:
         return tuple(sorted(counts[:MAX_DROP_REASONS]))
 
     def _send(self, send: Send) -> None:
-        message = send.message
+        assert self._sender is not None and self._addr is not None and self._loop is not None
+        message = outgoing(send, self._loop.time())  # a stamped message (t3) takes its stamp now, right before the send
         if isinstance(message, SetpointsAck):  # the coordinator reports the agents' drops in summary.json
             message = replace(message, drops=self.drop_counts())
         try:
@@ -387,7 +391,6 @@ class LiveAgent:
             self.counters["encode_error"] += 1
             log.warning("cannot encode %s", type(send.message).__name__, exc_info=log.isEnabledFor(logging.DEBUG))
             return
-        assert self._sender is not None and self._addr is not None and self._loop is not None
         self._sender.send(data, self._addr, self.uplink)
         if isinstance(message, Hello):
             self._note_hello(self._loop.time())

@@ -37,7 +37,7 @@ from extods.net.shim import Address, ImpairedSender
 from extods.net.timer import DeadlineTimer
 from extods.policy.base import ThresholdPolicy
 from extods.protocol.coordinator import CoordinatorMachine, CoordinatorSettings
-from extods.protocol.events import Action, OpenSession, Reply, Send, Stop
+from extods.protocol.events import Action, OpenSession, Reply, Send, Stop, outgoing
 from extods.results.outputs import (
     SizeRange,
     area_sizes,
@@ -212,7 +212,8 @@ class LiveCoordinator:
         self.counters["datagrams"] += 1
         try:
             assert self._loop is not None
-            got = self.codec.decode(data, now=self._loop.time())
+            now = self._loop.time()  # the receipt (t4), before the tag check
+            got = self.codec.decode(data, now=now)
             if got is None:
                 if self.codec.drops["old_version"] == 1 and not self.counters["old_version_logged"]:
                     self.counters["old_version_logged"] = 1
@@ -224,7 +225,6 @@ class LiveCoordinator:
                 self.counters["unknown_area"] += 1
                 return
             link.uplink.add(len(data))
-            now = self._loop.time()
             if isinstance(got.message, Hello | Hello2):  # link-key tagged: proves nothing about the address
                 self._execute(self.machine.on_handshake(now, got.sender_id, got.message, addr=addr, size=len(data)))
                 return
@@ -283,15 +283,15 @@ class LiveCoordinator:
         if type(send.message) not in HANDSHAKE and not self.codec.session_id(send.to):
             self.counters["no_session"] += 1  # e.g. the final Shutdown to an area that never registered
             return
-        try:
-            data = self.codec.encode(send.message, to=send.to, iteration=send.iteration)
+        assert self._sender is not None and self._loop is not None
+        try:  # a stamped message (t1) takes its stamp now, right before it is encoded and sent
+            data = self.codec.encode(outgoing(send, self._loop.time()), to=send.to, iteration=send.iteration)
         except ValueError:
             self.counters["encode_error"] += 1
             log.warning("cannot encode %s for area %s", type(send.message).__name__, send.to,
                         exc_info=log.isEnabledFor(logging.DEBUG))
             return
         link.downlink.add(len(data))
-        assert self._sender is not None
         self._sender.send(data, target, link.model)
 
     def _send_shutdown_to_all(self, reason: str) -> None:

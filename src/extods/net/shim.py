@@ -3,13 +3,20 @@
 No kernel network emulator is needed: every datagram an endpoint sends goes through the
 ``LinkModel`` of its link (coordinator: the downlink of the destination area; agent: its uplink),
 which answers with the delays of the copies that arrive (``[]`` lost, two delays duplicated, a held
-back copy reordered). Each copy is handed to the socket after its delay with ``loop.call_later``;
-zero delay sends at once. ``now_s`` for schedules is seconds since this sender started.
+back copy reordered). Each copy is handed to the socket after its delay; zero delay sends at once.
+``now_s`` for schedules is seconds since this sender started.
+
+The event loop's timers wake in whole milliseconds (epoll's timeout is rounded up), so a copy handed
+over by ``loop.call_later(delay)`` would leave about 0.5 ms late on average, and every emulated round
+trip would come out about 1 ms longer than its two delays. The sender therefore wakes up to one
+timer grain (``TIMER_GRAIN_S``) early and sleeps the rest of the delay on the loop (under 1 ms, a
+precise sleep): a copy leaves at its delay, never before it, late only by the host's wake-up latency.
 """
 
 from __future__ import annotations
 
 import asyncio
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -17,6 +24,7 @@ import numpy as np
 from extods.impairment import LinkModel
 
 Address = tuple  # (host, port) or (host, port, flowinfo, scope_id)
+TIMER_GRAIN_S = 0.001  # how late the event loop's timers may wake (epoll waits in whole milliseconds)
 
 
 @dataclass
@@ -64,16 +72,22 @@ class ImpairedSender:
         if not delays:
             self.stats.lost += 1
             return
+        now = self._loop.time()
         for d in delays:
             if d <= 0.0:
                 self._sendto(data, addr)
             else:
                 self.stats.delayed += 1
                 self._next_id += 1
-                self._pending[self._next_id] = self._loop.call_later(d, self._send_later, self._next_id, data, addr)
+                due = now + d
+                self._pending[self._next_id] = self._loop.call_at(due - TIMER_GRAIN_S, self._send_later,
+                                                                  self._next_id, due, data, addr)
 
-    def _send_later(self, ident: int, data: bytes, addr: Address) -> None:
+    def _send_later(self, ident: int, due: float, data: bytes, addr: Address) -> None:
         self._pending.pop(ident, None)
+        early_s = due - self._loop.time()
+        if early_s > 0.0:  # the timer woke within one grain before the copy is due: sleep the rest
+            time.sleep(min(early_s, TIMER_GRAIN_S))
         self._sendto(data, addr)
 
     def _sendto(self, data: bytes, addr: Address) -> None:

@@ -17,12 +17,15 @@ restarted agent rejoins at the next broadcast. If the coordinator falls silent f
 agent says Hello again (same nonce): the coordinator of the open session ignores it, a restarted
 coordinator answers with a Challenge, and the agent then joins the new session.
 
-Stamps t2/t3 are the agent's wall clock, taken as ``now + wall_minus_mono_s``.
+Stamps t2/t3 are the agent's wall clock, taken as ``now + wall_minus_mono_s``: t2 when the broadcast (or probe)
+is handed in, t3 when the driver sends the reply (``Send.stamp``: the driver's clock right before the send).
 """
 
 from __future__ import annotations
 
 import collections
+import dataclasses
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -183,8 +186,9 @@ class AgentMachine:
         if isinstance(message, MeasureRequest):
             return self._on_measure_request(message)
         if isinstance(message, ClockProbe):
-            t = self._wall(now)
-            return [Send(COORDINATOR, ClockReply(t1=message.t1, t2=t, t3=t))]
+            t2 = self._wall(now)
+            reply = ClockReply(t1=message.t1, t2=t2, t3=t2)
+            return [Send(COORDINATOR, reply, stamp=lambda at: dataclasses.replace(reply, t3=self._wall(at)))]
         if isinstance(message, Broadcast):
             return self._on_broadcast(now, message)
         if isinstance(message, FinalSetpoints):
@@ -381,6 +385,13 @@ class AgentMachine:
         self._solving = job
         return [StartSolve(job.iteration, job.tau, job.lam, job.rho)]
 
+    def _stamp_update(self, update: LocalUpdate, now: float) -> LocalUpdate:
+        """The driver sends ``update`` at ``now``: that is its t3. A repeated broadcast gets this copy again."""
+        stamped = dataclasses.replace(update, t3=self._wall(now))
+        if self._last_update is update:
+            self._last_update = stamped
+        return stamped
+
     def solve_finished(
         self,
         now: float,
@@ -407,7 +418,8 @@ class AgentMachine:
             pv=np.zeros(0) if pv is None else pv,
         )
         self._last_update = update
-        actions: list[Action] = [Send(COORDINATOR, update, iteration=job.iteration)]
+        stamp = functools.partial(self._stamp_update, update)
+        actions: list[Action] = [Send(COORDINATOR, update, iteration=job.iteration, stamp=stamp)]
         if self._period_waiting is not None:
             payload, self._period_waiting = self._period_waiting, None
             return actions + self._update(payload)

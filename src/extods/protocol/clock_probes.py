@@ -5,6 +5,10 @@ feeds the area's NTP-style ``OffsetEstimator`` (the iteration window keeps feedi
 updates' stamps and splits each RTT into dD and dU with it). Iterations may begin once every area is
 configured, has had all its probes and answered at least one; an area none of whose probes was
 answered within ``probe_timeout_s`` of the last one sent is probed again.
+
+``split`` turns one exchange's stamps into (dD, dU) as the settings' ``clock_source`` says: with the
+area's offset estimate (``"estimated"``: right only up to the path asymmetry, see ``extods.clock``), or
+one way (``"system"``: the clocks are trusted). The estimate is kept either way: its bound is reported.
 """
 
 from __future__ import annotations
@@ -14,7 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from extods.clock.offset import OffsetEstimator
+from extods.clock.offset import CLOCK_SOURCES, OffsetEstimator, one_way_split
 from extods.protocol.events import Action, Send
 from extods.protocol.settings import CoordinatorSettings
 from extods.wire.messages import ClockProbe, ClockReply
@@ -36,6 +40,8 @@ class ClockProbes:
 
     def __init__(self, areas: Iterable[int], settings: CoordinatorSettings, *,
                  configured: Callable[[int], bool], wall: Callable[[float], float]) -> None:
+        if settings.clock_source not in CLOCK_SOURCES:
+            raise ValueError(f"clock source {settings.clock_source!r}: expected one of {', '.join(CLOCK_SOURCES)}")
         self.settings = settings
         self._configured = configured
         self._wall = wall  # the driver's monotonic now -> wall stamp
@@ -43,6 +49,16 @@ class ClockProbes:
 
     def offset(self, area: int) -> OffsetEstimator:
         return self.areas[area].offset
+
+    def offset_bound_s(self, area: int) -> float | None:
+        """How far the area's true clock offset may be from its estimate (and dD, dU split with it), seconds."""
+        return self.areas[area].offset.bound_s
+
+    def split(self, area: int, t1: float, t2: float, t3: float, t4: float) -> tuple[float | None, float | None]:
+        """(dD, dU) of one exchange of ``area`` by the clock source; (None, None) while nothing can split it."""
+        if self.settings.clock_source == "system":
+            return one_way_split(t1, t2, t3, t4)
+        return self.areas[area].offset.split(t1, t2, t3, t4)
 
     def reset(self, area: int) -> None:
         """A new session of the area: its probes start over (the estimate is kept)."""
@@ -60,8 +76,12 @@ class ClockProbes:
             if self._configured(p.area) and p.sent < self.settings.probes and now >= p.next_probe:
                 p.sent += 1
                 p.next_probe = now + self.settings.probe_interval_s
-                out.append(Send(p.area, ClockProbe(t1=self._wall(now))))
+                out.append(Send(p.area, ClockProbe(t1=self._wall(now)), stamp=self._stamp_probe))
         return out
+
+    def _stamp_probe(self, now: float) -> ClockProbe:
+        """A probe's t1 is its send (the reply echoes it, so nothing is kept here)."""
+        return ClockProbe(t1=self._wall(now))
 
     def on_reply(self, now: float, area: int, msg: ClockReply) -> None:
         p = self.areas[area]

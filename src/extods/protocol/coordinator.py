@@ -153,7 +153,8 @@ class CoordinatorMachine:
         areas = tuple(
             self.recorder.area_statistics(
                 a, clock_offset_s=self.clock.offset(a).offset_s, objective=win.areas[a].objective,
-                pv_count=len(win.areas[a].pv_phases), setpoints=win.areas[a].setpoints())
+                pv_count=len(win.areas[a].pv_phases), setpoints=win.areas[a].setpoints(),
+                clock_offset_bound_s=self.clock.offset_bound_s(a))
             for a in self.area_ids
         )
         return RunStatistics(
@@ -171,6 +172,7 @@ class CoordinatorMachine:
             counters=dict(self.counters),
             started_iterating_at=self.started_iterating_at,
             areas=areas,
+            clock_source=self.settings.clock_source,
         )
 
     def missing_areas(self) -> list[int]:

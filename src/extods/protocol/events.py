@@ -7,6 +7,7 @@ next wants ``on_timer(now)``. Records are appended as the run goes, for the resu
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -16,11 +17,24 @@ from extods.wire.messages import Message
 
 @dataclass(frozen=True)
 class Send:
-    """Send ``message`` to peer ``to`` (0 = coordinator, N = agent of area N)."""
+    """Send ``message`` to peer ``to`` (0 = coordinator, N = agent of area N).
+
+    ``stamp``: the message carries its own send time (a Broadcast's or ClockProbe's t1, a LocalUpdate's or
+    ClockReply's t3). The driver calls ``stamp(now)`` with its clock right before it encodes the datagram and
+    hands it to the socket (or to the delay line standing in for the network) and sends what it returns; the
+    machine keeps that stamp for its delay measurements (``outgoing``). ``message`` is the same message
+    stamped with the machine's ``now``: what was sent if the driver never got to the send.
+    """
 
     to: int
     message: Message
     iteration: int = 0
+    stamp: Callable[[float], Message] | None = None
+
+
+def outgoing(send: Send, now: float) -> Message:
+    """What a driver sends for ``send`` at ``now`` (its monotonic clock): the message stamped now if it asks."""
+    return send.message if send.stamp is None else send.stamp(now)
 
 
 @dataclass(frozen=True)

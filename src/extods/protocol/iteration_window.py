@@ -18,6 +18,8 @@ closed window one ``IterationRecord``; both go to the ``RunRecorder`` with the p
 from __future__ import annotations
 
 import collections
+import dataclasses
+import functools
 import heapq
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -169,7 +171,7 @@ class IterationWindow:
         self._deadline = now + self._threshold
         self._waiting = set(self.areas)
         self._fresh = set()
-        t1 = self._wall(now)
+        t1 = self._wall(now)  # each area's own send replaces it (``_stamp_broadcast``)
         out: list[Action] = []
         self._rebroadcast_at, self._rebroadcast_gap, self._rebroadcast_heap = {}, {}, []
         for a, w in self.areas.items():
@@ -178,13 +180,28 @@ class IterationWindow:
             w.t1[k] = t1
             self._broadcasts[a] = Broadcast(iteration=k, tau=tau, lam=lam, t1=t1,
                                             rho=np.zeros(0) if rho is None else rho)
-            out.append(Send(a, self._broadcasts[a], iteration=k))
+            out.append(Send(a, self._broadcasts[a], iteration=k, stamp=functools.partial(self._stamp_broadcast, a, k)))
             timeout = self._rebroadcast_timeout(a)
             if self.rebroadcasting and timeout < self._threshold:
                 self._rebroadcast_at[a] = now + timeout
                 self._rebroadcast_gap[a] = timeout
                 heapq.heappush(self._rebroadcast_heap, (now + timeout, a))
         return out
+
+    def _stamp_broadcast(self, area: int, k: int, now: float) -> Broadcast:
+        """The driver sends ``area``'s broadcast of iteration ``k`` at ``now``: that is its t1 (DESIGN.md section 3).
+
+        The areas' broadcasts leave one after another (each is encoded and tagged in turn), so each area's RTT
+        and dD start at its own send, not at the iteration's start. A re-broadcast sends the stamped copy again
+        (its exchange is no delay sample: Karn's rule).
+        """
+        bc = self._broadcasts[area]
+        if bc.iteration != k:  # a stamp called after the next iteration began (drivers stamp as they send): stale
+            return bc
+        stamped = dataclasses.replace(bc, t1=self._wall(now))
+        self._broadcasts[area] = stamped
+        self.areas[area].t1[k] = stamped.t1
+        return stamped
 
     def _rebroadcast_timeout(self, area: int) -> float:
         cfg = self.settings
@@ -238,7 +255,7 @@ class IterationWindow:
         offset = self.clock.offset(area)
         if sample:
             offset.add(t1, msg.t2, msg.t3, t4)
-        dd, du = offset.split(t1, msg.t2, msg.t3, t4) if timed else (None, None)
+        dd, du = self.clock.split(area, t1, msg.t2, msg.t3, t4) if timed else (None, None)
         d = rtt + msg.t_lo_s if timed else NAN
         on_time = self.open and j == self.k and area in self._waiting and now <= self._deadline
         self._mark_lost_before(w, j)
@@ -246,7 +263,8 @@ class IterationWindow:
         if retransmitted:
             rec.count(area, "ambiguous")
         elif sample:
-            rec.delay_sample(area, rtt_s=rtt, t_lo_s=msg.t_lo_s, d_s=d, hold_s=(msg.t3 - msg.t2) - msg.t_lo_s)
+            rec.delay_sample(area, rtt_s=rtt, t_lo_s=msg.t_lo_s, d_s=d, hold_s=(msg.t3 - msg.t2) - msg.t_lo_s,
+                             dd_s=dd, du_s=du)
         outcome = "implausible" if problem is not None else "on_time" if on_time else "late"
         rec.area_record(
             AreaIterationRecord(

@@ -73,6 +73,8 @@ class AreaTally:
     t_lo: RunningMean = field(default_factory=RunningMean)
     d: RunningMean = field(default_factory=RunningMean)
     hold: RunningMean = field(default_factory=RunningMean)  # (t3 - t2) - Tlo: the agent's time beyond its solve
+    dd: RunningMean = field(default_factory=RunningMean)  # the split by the clock source (estimated or one way)
+    du: RunningMean = field(default_factory=RunningMean)
     recent_d: collections.deque[float] = field(default_factory=lambda: collections.deque(maxlen=RECENT_D))
 
 
@@ -96,6 +98,9 @@ class AreaStatistics:
     objective: float  # of the area's last used update (NaN: none yet)
     pv_count: int  # PVs the area's agent reports (its setpoints once it has reported)
     setpoints: tuple[tuple[str, str, float, float], ...]  # (pv, phase, p_kw, q_kvar); () before any update
+    clock_offset_bound_s: float | None = None  # the true offset is within clock_offset_s +- this (None: no sample)
+    dd_mean_s: float = NAN  # means of the split of the delay samples (as the clock source splits them)
+    du_mean_s: float = NAN
 
 
 @dataclass(frozen=True)
@@ -116,6 +121,7 @@ class RunStatistics:
     counters: Mapping[str, int]
     started_iterating_at: float | None  # the driver's clock at the first broadcast
     areas: tuple[AreaStatistics, ...]  # in the machine's area order
+    clock_source: str = "estimated"  # how dD and dU were split (CoordinatorSettings.clock_source)
 
     def area(self, area: int) -> AreaStatistics:
         for a in self.areas:
@@ -139,8 +145,12 @@ class RunRecorder:
     def area_record(self, record: AreaIterationRecord) -> None:
         self._areas.append(record)
 
-    def delay_sample(self, area: int, *, rtt_s: float, t_lo_s: float, d_s: float, hold_s: float) -> None:
+    def delay_sample(self, area: int, *, rtt_s: float, t_lo_s: float, d_s: float, hold_s: float,
+                     dd_s: float | None = None, du_s: float | None = None) -> None:
         t = self.tallies[area]
+        if dd_s is not None and du_s is not None:
+            t.dd.add(dd_s)
+            t.du.add(du_s)
         t.rtt.add(rtt_s)
         t.t_lo.add(t_lo_s)
         t.d.add(d_s)
@@ -169,12 +179,14 @@ class RunRecorder:
         return {a: t.on_time for a, t in self.tallies.items()}
 
     def area_statistics(self, area: int, *, clock_offset_s: float, objective: float, pv_count: int,
-                        setpoints: tuple[tuple[str, str, float, float], ...]) -> AreaStatistics:
+                        setpoints: tuple[tuple[str, str, float, float], ...],
+                        clock_offset_bound_s: float | None = None) -> AreaStatistics:
         t = self.tallies[area]
         return AreaStatistics(
             area=area, on_time=t.on_time, late=t.late, lost=t.lost, implausible=t.implausible,
             solve_failed=t.failed, rebroadcasts=t.rebroadcasts, delay_samples_skipped=t.ambiguous,
             rtt_mean_s=t.rtt.mean(), t_lo_mean_s=t.t_lo.mean(), d_mean_s=t.d.mean(),
             agent_hold_mean_s=t.hold.mean(), clock_offset_s=clock_offset_s, objective=objective,
-            pv_count=pv_count, setpoints=setpoints,
+            pv_count=pv_count, setpoints=setpoints, clock_offset_bound_s=clock_offset_bound_s,
+            dd_mean_s=t.dd.mean(), du_mean_s=t.du.mean(),
         )

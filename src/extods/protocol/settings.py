@@ -27,3 +27,6 @@ class CoordinatorSettings:
     rebroadcast_min_s: float = 0.25  # ... but at least this
     rebroadcast_initial_s: float = 1.0  # before any D was measured
     rebroadcast: str = "wait-all"  # re-broadcast under: "wait-all" (that policy only), "always", "never"
+    # how dD and dU are split: "estimated" (the NTP-style offset filter: only up to the path asymmetry) or
+    # "system" (the agents' clocks are trusted to agree with the coordinator's: one way, offset 0)
+    clock_source: str = "estimated"

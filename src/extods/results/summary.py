@@ -7,7 +7,34 @@ from typing import Any
 
 import numpy as np
 
-from extods.protocol.recorder import RunStatistics, mean_finite
+from extods.protocol.recorder import AreaStatistics, RunStatistics, mean_finite
+
+# summary.json's ``clock_note``: what the run's clock source can tell about the split of RTT into dD and dU
+CLOCK_NOTES = {
+    "estimated": "dD and dU are not measured: they are split with an NTP-style clock offset estimate, which "
+                 "two-way stamps give only up to the path asymmetry; per area each may be off by up to "
+                 "dd_du_error_bound_s (in opposite directions). rtt, t_lo and d need no clock and are exact.",
+    "system": "dD and dU are measured one way (t2 - t1, t4 - t3) on the agents' and the coordinator's own clocks, "
+              "trusted to agree (GPS/PPS, PTP or the network's time): as exact as those clocks are; a per-area "
+              "clock_offset_at_least_s above 0 shows clocks that do not. rtt, t_lo and d need no clock and are exact.",
+}
+
+
+def clock_keys(source: str, area: AreaStatistics) -> dict[str, Any]:
+    """One area's clock entries of summary.json: the offset estimate's bound and what the split is worth."""
+    offset, bound = area.clock_offset_s, area.clock_offset_bound_s
+    at_least = None  # how far the agent's clock is off at least: |estimate| - bound, when that is above 0
+    if offset is not None and bound is not None and np.isfinite(offset) and np.isfinite(bound):
+        at_least = max(0.0, abs(offset) - bound)
+    measured = source == "system"
+    return {
+        "clock_offset_bound_s": bound,
+        "clock_offset_at_least_s": at_least,
+        "dd_du_measured": measured,
+        "dd_du_error_bound_s": None if measured else bound,
+        "dd_mean_s": area.dd_mean_s if measured else None,
+        "du_mean_s": area.du_mean_s if measured else None,
+    }
 
 
 def build_summary(
@@ -55,6 +82,7 @@ def build_summary(
                 "rebroadcasts": s.rebroadcasts,
                 "delay_samples_skipped": s.delay_samples_skipped,
                 "clock_offset_s": s.clock_offset_s,
+                **clock_keys(stats.clock_source, s),
             }
         )
     # the paper's RTT_max and Tlo_max: the averages of the area with the largest mean D
@@ -88,6 +116,8 @@ def build_summary(
         "slowest_area": slowest["area"] if slowest else None,
         "rtt_max_s": slowest["rtt_mean_s"] if slowest else None,
         "t_lo_max_s": slowest["t_lo_mean_s"] if slowest else None,
+        "clock_source": stats.clock_source,
+        "clock_note": CLOCK_NOTES.get(stats.clock_source, ""),
         "areas": areas,
         "coordinator_counters": dict(stats.counters),
     }

@@ -39,6 +39,7 @@ from extods.protocol.events import (
     StartSolve,
     Stop,
     UpdateArea,
+    outgoing,
 )
 from extods.results.outputs import SizeRange, area_sizes, centralized_objective, setpoint_gaps, setpoint_rows
 from extods.results.records import ProgressFn, RecordSink
@@ -166,7 +167,7 @@ class Simulation:
         ep = self.endpoints[src]
         if type(send.message) not in HANDSHAKE and not ep.codec.session_id(send.to):
             return  # no session with that endpoint (an area that never registered): nothing to send in
-        data = ep.codec.encode(send.message, to=send.to, iteration=send.iteration)
+        data = ep.codec.encode(outgoing(send, self.now), to=send.to, iteration=send.iteration)  # stamped at its send
         ep.sizes.add(len(data))
         area = send.to if src == COORDINATOR else src
         direction = "downlink" if src == COORDINATOR else "uplink"
