@@ -334,7 +334,7 @@ class LiveCoordinator:
     def timer_spins(self) -> int:
         return self._timer.spins if self._timer is not None else 0
 
-    def shim_stats(self) -> dict[str, int]:
+    def shim_stats(self) -> dict[str, float]:
         return self._sender.stats.as_dict() if self._sender is not None else {}
 
 

@@ -36,10 +36,15 @@ class SendStats:
     copies: int = 0
     delayed: int = 0
     send_errors: int = 0
+    late_total_s: float = 0.0  # how much later than their delays the delayed copies left, summed
+    late_max_s: float = 0.0
 
-    def as_dict(self) -> dict[str, int]:
+    def as_dict(self) -> dict[str, float]:
+        """The counts, and the delayed copies' lateness (mean and largest, s: what the host added to the delays)."""
         return {"offered": self.offered, "lost": self.lost, "copies": self.copies, "delayed": self.delayed,
-                "send_errors": self.send_errors}
+                "send_errors": self.send_errors,
+                "late_mean_s": self.late_total_s / self.delayed if self.delayed else 0.0,
+                "late_max_s": self.late_max_s}
 
 
 class ImpairedSender:
@@ -89,6 +94,9 @@ class ImpairedSender:
         if early_s > 0.0:  # the timer woke within one grain before the copy is due: sleep the rest
             time.sleep(min(early_s, TIMER_GRAIN_S))
         self._sendto(data, addr)
+        late_s = max(0.0, self._loop.time() - due)
+        self.stats.late_total_s += late_s
+        self.stats.late_max_s = max(self.stats.late_max_s, late_s)
 
     def _sendto(self, data: bytes, addr: Address) -> None:
         transport = self._transport

@@ -36,6 +36,11 @@ class DelaySample:
     ``rtt_s`` = dD + dU (no clock sync needed), ``t_lo_s`` the local optimisation time the agent
     reported, ``d_s`` = RTT + Tlo, ``dd_s``/``du_s`` the downlink/uplink split when a clock offset
     estimate exists, ``on_time`` whether the update arrived inside the iteration's window.
+
+    ``rtt_s``, ``t_lo_s`` and ``d_s`` are exact on any clocks. ``dd_s``/``du_s`` are as good as the case's
+    ``[clock] source``: one way on trusted clocks (``system``), or split with the offset estimate
+    (``estimated``), which two-way stamps give only up to the path asymmetry; the built-in policies use
+    only the exact three.
     """
 
     area: int
