@@ -36,7 +36,7 @@ class _Sink(asyncio.DatagramProtocol):
 
 
 def test_shim_drops_duplicates_and_delays_as_the_link_says() -> None:
-    async def main() -> tuple[list[bytes], list[float], dict[str, int]]:
+    async def main() -> tuple[list[bytes], list[float], dict[str, float]]:
         loop = asyncio.get_running_loop()
         sink_t, sink = await loop.create_datagram_endpoint(_Sink, local_addr=("127.0.0.1", 0))
         addr = sink_t.get_extra_info("sockname")
@@ -58,7 +58,10 @@ def test_shim_drops_duplicates_and_delays_as_the_link_says() -> None:
     order, times, stats = asyncio.run(main())
     assert order == [b"twice", b"ideal", b"twice", b"late"]
     assert times[2] >= 0.05 and times[3] >= 0.1  # never early
+    late = {k: stats.pop(k) for k in ("late_mean_s", "late_max_s")}
     assert stats == {"offered": 4, "lost": 1, "copies": 4, "delayed": 2, "send_errors": 0}
+    # what the host added to the delays, as the shim saw it (the sink read each copy after the shim sent it)
+    assert 0.0 <= late["late_mean_s"] <= late["late_max_s"] <= max(times[2] - 0.05, times[3] - 0.1) + 1e-6, late
 
 
 def test_timer_keeps_one_handle_and_does_not_spin_on_a_stuck_deadline() -> None:
