@@ -9,8 +9,9 @@ back copy reordered). Each copy is handed to the socket after its delay; zero de
 The event loop's timers wake in whole milliseconds (epoll's timeout is rounded up), so a copy handed
 over by ``loop.call_later(delay)`` would leave about 0.5 ms late on average, and every emulated round
 trip would come out about 1 ms longer than its two delays. The sender therefore wakes up to one
-timer grain (``TIMER_GRAIN_S``) early and sleeps the rest of the delay on the loop (under 1 ms, a
-precise sleep): a copy leaves at its delay, never before it, late only by the host's wake-up latency.
+timer grain (``TIMER_GRAIN_S``) early and waits the rest of the delay out on the CPU (under 1 ms; a
+sleep would need a second wake-up): a copy leaves at its delay, never before it, late only by the
+host's wake-up latency.
 """
 
 from __future__ import annotations
@@ -90,9 +91,9 @@ class ImpairedSender:
 
     def _send_later(self, ident: int, due: float, data: bytes, addr: Address) -> None:
         self._pending.pop(ident, None)
-        early_s = due - self._loop.time()
-        if early_s > 0.0:  # the timer woke within one grain before the copy is due: sleep the rest
-            time.sleep(min(early_s, TIMER_GRAIN_S))
+        stop_at = min(due, time.monotonic() + TIMER_GRAIN_S)
+        while time.monotonic() < stop_at:  # the timer woke within one grain before the copy is due: wait it out
+            pass  # on the CPU: a sleep would need a second wake-up, which a loaded host makes late
         self._sendto(data, addr)
         late_s = max(0.0, self._loop.time() - due)
         self.stats.late_total_s += late_s
