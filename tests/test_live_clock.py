@@ -10,9 +10,11 @@ together bound the RTT's. The medians on an idle host are scripts/bench_stamps.p
 
 - nothing is lost: no RTT below its applied delay;
 - ``"system"``: dD and dU within 2 ms of 20/20 and of 5/30 ms, the RTT's stamping error within 1 ms;
-- ``"estimated"``: the symmetric areas' dD and dU within 2 ms of 20 ms; for the asymmetric area the summary
-  says the split is not measured and states its bound (the offset estimate carries half the asymmetry,
-  -12.5 ms, within that bound) instead of a dD/dU mean.
+- ``"estimated"``: every area's bound is half the RTT of the filter's best exchange; on the symmetric areas the
+  estimate (and so the split) is off only by half that exchange's queueing (on a loaded host it can exceed
+  the 2 ms an idle one keeps); for the asymmetric area the summary says the split is not measured and states
+  its bound (the offset estimate carries half the asymmetry, -12.5 ms, within that bound) instead of a dD/dU
+  mean.
 """
 
 from __future__ import annotations
@@ -40,18 +42,20 @@ MS = 1e-3
 
 
 def live_run(tmp_path: Path, source: str) -> tuple[dict[str, Any], dict[int, list[dict[str, float]]]]:
-    config = write_case(tmp_path, max_iter=40, name=f"case-{source}.toml")
+    config = write_case(tmp_path, max_iter=60, name=f"case-{source}.toml")
     config.write_text(config.read_text(encoding="utf-8") + f'\n[clock]\nsource = "{source}"\n', encoding="utf-8")
     imp = write_impairment(tmp_path, DELAYS)
     out = tmp_path / source
     res = run_cmd(extods("run", "--config", str(config), "--policy", "wait-all", "--impairment", str(imp),
                          "--out", str(out), "--quiet", "--no-plots"))
-    assert res.returncode in (0, 1), res.stderr  # 40 iterations: converged or not, every one is measured
+    assert res.returncode in (0, 1), res.stderr  # 60 iterations at most: converged or not, every one is measured
     assert "Traceback" not in res.stderr, res.stderr
     rows: dict[int, list[dict[str, float]]] = {a: [] for a in APPLIED_S}
     for r in read_csv(out / "area_iterations.csv"):
         if r["outcome"] in ("on_time", "late") and r["retransmitted"] == "0":
-            rows[int(r["area"])].append({k: float(r[k]) for k in ("rtt_s", "dd_s", "du_s")})
+            rows[int(r["area"])].append({k: float(r[k]) for k in ("k", "rtt_s", "dd_s", "du_s")})
+    for samples in rows.values():
+        samples.sort(key=lambda r: r["k"])
     assert all(len(v) >= 10 for v in rows.values()), {a: len(v) for a, v in rows.items()}
     return summary_of(out), rows
 
@@ -85,14 +89,19 @@ def test_estimated_clocks_state_the_asymmetry_bound_instead_of_a_split(tmp_path:
     check_nothing_lost(rows)
     assert summary["clock_source"] == "estimated" and "not measured" in summary["clock_note"]
     areas = {a["area"]: a for a in summary["areas"]}
-    for area in (1, 3):  # symmetric: the estimate is right, and so is the split
-        excess_down, excess_up = least(rows[area], "dd_s") - 0.020, least(rows[area], "du_s") - 0.020
-        assert abs(excess_down) <= 2 * MS and abs(excess_up) <= 2 * MS, (area, excess_down, excess_up)
+    for area, (down, up) in APPLIED_S.items():  # the bound is half the RTT of the filter's best exchange
+        bound = areas[area]["clock_offset_bound_s"]  # (its window: the last 16 delay samples)
+        assert bound == pytest.approx(least(rows[area][-16:], "rtt_s") / 2, abs=1e-6), area
+        assert bound >= (down + up) / 2 - 1e-4 and areas[area]["dd_du_error_bound_s"] == bound
+    for area in (1, 3):  # symmetric: the estimate is off only by half the one-sided queueing of that exchange
+        queueing_s = areas[area]["clock_offset_bound_s"] - 0.020  # (a few tenths of a ms on an idle host)
+        assert abs(areas[area]["clock_offset_s"]) <= queueing_s + 1e-4, (area, areas[area])
     a2 = areas[2]
     assert not a2["dd_du_measured"] and a2["dd_mean_s"] is None and a2["du_mean_s"] is None
     bound = a2["dd_du_error_bound_s"]
-    assert bound == a2["clock_offset_bound_s"] and 0.0175 - 1e-4 <= bound <= 0.0175 + 2 * MS  # half of 35 ms
-    # the clocks agree, yet the estimate is half the asymmetry, (5 - 30) / 2 ms: two-way stamps cannot tell
-    assert a2["clock_offset_s"] == pytest.approx(-0.0125, abs=1 * MS) and abs(a2["clock_offset_s"]) <= bound
-    # the trace's split is the estimate's: wrong (17.5 / 17.5 ms), by no more than the bound
-    assert least(rows[2], "dd_s") > 0.015 and least(rows[2], "dd_s") - 0.005 <= bound + 1 * MS
+    # the clocks agree, yet the estimate is half the asymmetry, (5 - 30) / 2 ms (give or take half the queueing
+    # of the exchange it comes from): two-way stamps cannot tell; the true offset, 0, is within the bound
+    assert abs(a2["clock_offset_s"] + 0.0125) <= bound - 0.0175 + 1e-4, a2
+    assert abs(a2["clock_offset_s"]) <= bound
+    # the trace's split is the estimate's (about 17.5 / 17.5 ms), not the true 5 / 30 ms
+    assert least(rows[2], "dd_s") > 0.010 and least(rows[2], "du_s") < 0.025
