@@ -11,7 +11,8 @@ over by ``loop.call_later(delay)`` would leave about 0.5 ms late on average, and
 trip would come out about 1 ms longer than its two delays. The sender therefore wakes up to one
 timer grain (``TIMER_GRAIN_S``) early and waits the rest of the delay out on the CPU (under 1 ms; a
 sleep would need a second wake-up): a copy leaves at its delay, never before it, late only by the
-host's wake-up latency.
+host's wake-up latency. Due times are kept on ``time.monotonic()``, not on the loop's clock, which
+under uvloop counts whole milliseconds.
 """
 
 from __future__ import annotations
@@ -78,24 +79,24 @@ class ImpairedSender:
         if not delays:
             self.stats.lost += 1
             return
-        now = self._loop.time()
+        loop_now, now = self._loop.time(), time.monotonic()  # the loop's clock may be coarser (uvloop: 1 ms)
         for d in delays:
             if d <= 0.0:
                 self._sendto(data, addr)
             else:
                 self.stats.delayed += 1
                 self._next_id += 1
-                due = now + d
-                self._pending[self._next_id] = self._loop.call_at(due - TIMER_GRAIN_S, self._send_later,
+                due = now + d  # time.monotonic(): the copy leaves then; the loop's timer wakes a grain before
+                self._pending[self._next_id] = self._loop.call_at(loop_now + d - TIMER_GRAIN_S, self._send_later,
                                                                   self._next_id, due, data, addr)
 
     def _send_later(self, ident: int, due: float, data: bytes, addr: Address) -> None:
         self._pending.pop(ident, None)
-        stop_at = min(due, time.monotonic() + TIMER_GRAIN_S)
-        while time.monotonic() < stop_at:  # the timer woke within one grain before the copy is due: wait it out
+        stop_at = min(due, time.monotonic() + 2 * TIMER_GRAIN_S)  # (a coarse loop clock: up to 2 grains early)
+        while time.monotonic() < stop_at:  # the timer woke a little before the copy is due: wait it out
             pass  # on the CPU: a sleep would need a second wake-up, which a loaded host makes late
         self._sendto(data, addr)
-        late_s = max(0.0, self._loop.time() - due)
+        late_s = max(0.0, time.monotonic() - due)
         self.stats.late_total_s += late_s
         self.stats.late_max_s = max(self.stats.late_max_s, late_s)
 
