@@ -106,26 +106,27 @@ def _day(case, **kw):
 
 
 def _sim_with(case, day, impairment=None):
-    from extods.operation.loop import make_operation_machine
+    """The simulator driving a day's machine (with its period session); returns both."""
+    from extods.case.builder import build_coordinator, sim_preset
     from extods.policy import make_policy
     from extods.sim.runner import Simulation
 
     policy = make_policy("wait-all")
-    sim = Simulation(case, policy, impairment, seed=1)
-    machine = make_operation_machine(case, policy, day, perf_counter=lambda: 0.0)
-    sim.coordinator = machine
+    machine = build_coordinator(case, policy, sim_preset(0.0), session=day.new_session(), verifier=day.verifier)
+    sim = Simulation(case, policy, impairment, machine=machine, seed=1)
     sim.start_machines()
-    assert sim.run_until(lambda: machine.waiting_for_period)
+    assert sim.run_until(lambda: machine.session.waiting_for_period)
     return sim, machine
 
 
 def _period(sim, machine, day, p, deadline_s):
     from extods.sim.runner import COORDINATOR
 
-    sim.act(COORDINATOR, machine.begin_period(sim.now, p, day.prepare(p), deadline_s=deadline_s,
+    session = machine.session
+    sim.act(COORDINATOR, session.begin_period(sim.now, p, day.prepare(p), deadline_s=deadline_s,
                                               warm=day.settings.warm_start))
-    assert sim.run_until(lambda: machine.waiting_for_period)
-    return machine.outcomes[-1]
+    assert sim.run_until(lambda: session.waiting_for_period)
+    return session.outcomes[-1]
 
 
 def _constant_delay(value_s: float):
@@ -138,8 +139,6 @@ def _constant_delay(value_s: float):
 
 def test_a_missed_deadline_applies_the_fallback_never_unconverged_values(smartds_case):
     """Virtual time is the fake clock: every datagram takes 0.2 s, so an iteration takes 0.4 s of it."""
-    from extods.protocol.coordinator import CoordinatorMachine
-
     slow = _constant_delay(0.2)
     day = _day(smartds_case)
     sim, machine = _sim_with(smartds_case, day, slow)
@@ -150,11 +149,11 @@ def test_a_missed_deadline_applies_the_fallback_never_unconverged_values(smartds
     assert not second.converged and second.status == "deadline" and second.fallback_used == "hold"
     assert 1 <= second.iterations <= 6
     assert second.setpoints == converged_rows  # the last converged setpoints ...
-    unconverged = {a: CoordinatorMachine.setpoints_of(machine, a) for a in machine.area_ids}
+    unconverged = {a: machine.solved_setpoints(a) for a in machine.area_ids}
     assert any(unconverged[a] != converged_rows[a] for a in machine.area_ids)  # ... not the iterate of the period
     for a in machine.area_ids:
         assert sim.applied[a].converged is False and sim.applied[a].setpoints == converged_rows[a]
-    machine.fallback = "volt-var"
+    machine.session.fallback = "volt-var"
     third = _period(sim, machine, day, 2, deadline_s=2.0)
     assert third.fallback_used == "volt-var" and all(rows == () for rows in third.setpoints.values())
     assert all(sim.applied[a].setpoints == () and not sim.applied[a].converged for a in machine.area_ids)
@@ -179,7 +178,7 @@ def test_warm_start_carries_tau_lambda_and_needs_fewer_iterations(smartds_case):
     cold = [_period(sim2, cold_machine, cold_day, p, deadline_s=1e5).iterations for p in range(3)]
     assert its[0] == cold[0]  # the same first period
     assert max(its[1:]) < min(cold[1:])
-    assert all(o.converged for o in machine.outcomes + cold_machine.outcomes)
+    assert all(o.converged for o in machine.session.outcomes + cold_machine.session.outcomes)
 
 
 def test_extods_operate_sim_writes_the_contract_files(tmp_path):
@@ -362,7 +361,7 @@ def test_a_missing_agent_is_reported_the_period_falls_back_and_it_rejoins_the_ne
     sim.endpoints[2].stopped = True  # the agent hears nothing and says nothing
     missed = _period(sim, machine, day, 1, deadline_s=5.0)
     assert not missed.converged and missed.status == "deadline" and missed.missing == (2,)
-    assert missed.fallback_used == "hold" and missed.setpoints == machine.outcomes[0].setpoints
+    assert missed.fallback_used == "hold" and missed.setpoints == machine.session.outcomes[0].setpoints
     assert machine.counters["period_missing_areas"] == 1
     sim.endpoints[2].stopped = False
     back = _period(sim, machine, day, 2, deadline_s=60.0)

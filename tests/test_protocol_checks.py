@@ -525,9 +525,9 @@ extra_delay_s = 0.1
 
 
 def test_the_rebroadcast_setting_comes_from_the_config_for_sim_and_live(tmp_path):
+    from extods.case.builder import build_coordinator, live_preset
     from extods.case.config import ConfigError, load_config
     from extods.case.prepared import prepare_case
-    from extods.net.coordinator import make_machine
     from extods.sim.runner import Simulation
     from test_sim import DEFAULT
 
@@ -537,7 +537,7 @@ def test_the_rebroadcast_setting_comes_from_the_config_for_sim_and_live(tmp_path
     case = prepare_case(load_config(config))
     policy = make_policy("static", threshold_s=0.2)
     assert Simulation(case, policy).coordinator.rebroadcasting
-    assert make_machine(case, make_policy("static", threshold_s=0.2)).rebroadcasting
+    assert build_coordinator(case, make_policy("static", threshold_s=0.2), live_preset(case)).rebroadcasting
     config.write_text(text + '\n[protocol]\nrebroadcast = "sometimes"\n', encoding="utf-8")
     with pytest.raises(ConfigError, match=r"protocol\.rebroadcast") as err:
         load_config(config)

@@ -13,7 +13,7 @@ An area whose update missed the deadline contributes the newest gamma the coordi
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
@@ -128,6 +128,7 @@ class ConsensusState:
     _area_balancers: dict[int, ResidualBalancing] = field(default_factory=dict)
     _anderson: Anderson | Nesterov | None = None
     _stack: tuple[list[int], np.ndarray, list[int]] | None = field(default=None, repr=False)
+    _start: tuple[dict[int, np.ndarray], float, np.ndarray, ADMMMethod] | None = field(default=None, repr=False)
 
     @classmethod
     def start(cls, index: Mapping[int, np.ndarray], rho: float, tau0: np.ndarray,
@@ -164,7 +165,21 @@ class ConsensusState:
             state._anderson = Anderson(method.anderson)
         elif method.nesterov is not None:
             state._anderson = Nesterov(method.nesterov)
+        state._start = (state.index, state.rho, tau0.copy(), method)
         return state
+
+    def new_period(self, *, cold: bool = False) -> None:
+        """Before the solve of a new operating period. Warm (the default): tau, the duals and the per-entry
+        penalties stay; the acceleration's memory is cleared (the fixed-point map of a new period is another
+        one). Cold: everything back to where ``start`` left it."""
+        if cold:
+            if self._start is None:
+                raise ValueError("a cold start needs a state made by ConsensusState.start")
+            fresh = ConsensusState.start(*self._start)
+            for f in fields(self):
+                setattr(self, f.name, getattr(fresh, f.name))
+        elif self._anderson is not None:
+            self._anderson.reset()
 
     def area_rho(self, area: int) -> np.ndarray:
         """The penalty of each of the area's entries (pu)."""

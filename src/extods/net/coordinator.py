@@ -18,7 +18,6 @@ import asyncio
 import collections
 import contextlib
 import logging
-import secrets
 import threading
 import time
 from collections.abc import Callable, Mapping
@@ -28,8 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from extods.case.builder import build_coordinator
-from extods.case.builder import coordinator_settings as machine_settings
+from extods.case.builder import build_coordinator, live_preset
 from extods.case.prepared import PreparedCase
 from extods.impairment import Impairment, LinkModel
 from extods.net.loop import loop_name, note_receive_error, os_reason
@@ -87,24 +85,6 @@ class _Endpoint(asyncio.DatagramProtocol):
 
     def error_received(self, exc: Exception) -> None:  # ICMP errors of earlier sends: the datagram is lost
         self._node.counters["socket_error"] += 1
-
-
-def coordinator_settings(case: PreparedCase) -> CoordinatorSettings:
-    """The machine settings a case's config asks for (ADMM stopping rule, registration timeout)."""
-    return machine_settings(case, register_timeout_s=case.config.network.register_timeout_s)
-
-
-def make_machine(case: PreparedCase, policy: ThresholdPolicy, settings: CoordinatorSettings | None = None
-                 ) -> CoordinatorMachine:
-    """The coordinator machine of a prepared case for a live run (``extods.case.builder.build_coordinator``).
-
-    The configuration ids start at a random base so that agents still holding a configuration from a
-    previous coordinator process never mistake the new one for it; registration waits as long as the
-    case's ``network.register_timeout_s``.
-    """
-    return build_coordinator(case, policy, settings=settings, config_id_base=secrets.randbits(48) + 1,
-                             register_timeout_s=case.config.network.register_timeout_s,
-                             perf_counter=time.perf_counter)
 
 
 class LiveCoordinator:
@@ -367,7 +347,7 @@ async def run_coordinator(
     cannot be written during the run aborts it with that message.
     """
     wall_start = time.perf_counter()
-    machine = make_machine(case, policy, settings)
+    machine = build_coordinator(case, policy, live_preset(case), settings=settings)
     try:
         writer = TraceWriter(out_dir) if out_dir is not None else None
     except OSError as exc:

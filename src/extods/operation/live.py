@@ -1,7 +1,7 @@
 """Continuous operation live: the period loop on a real UDP socket (``extods operate --mode live``,
 ``extods-coordinator --serve``).
 
-The coordinator machine (``OperationCoordinator``) runs in ``LiveCoordinator`` as in a single run; a
+The coordinator machine (with a ``PeriodSession``) runs in ``LiveCoordinator`` as in a single run; a
 driver task on the same event loop waits until the machine is between periods, prepares the next
 period's data and, after the period, its AC check, centralized OPF and baselines (``OperationDay``, in
 a worker thread so that the loop keeps answering datagrams meanwhile; the machine is idle then), and
@@ -17,7 +17,6 @@ import asyncio
 import concurrent.futures
 import contextlib
 import functools
-import secrets
 import time
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -26,7 +25,6 @@ from typing import Any
 from extods.operation.loop import (
     OperationDay,
     PeriodFn,
-    make_operation_machine,
     operation_summary,
     write_operation_files,
 )
@@ -46,6 +44,7 @@ async def operate_coordinator(case: Any, policy: Any, day: OperationDay, keys: M
                               on_node: Callable[[Any], None] | None = None, on_period: PeriodFn | None = None,
                               plots: bool = True) -> dict[str, Any]:
     """Bind, wait for the agents, run ``periods`` periods (None: until a signal), Shutdown; the summary."""
+    from extods.case.builder import build_coordinator, live_preset
     from extods.net.coordinator import LiveCoordinator, LiveRunError
     from extods.net.loop import os_reason
     from extods.results.operation import PeriodsWriter
@@ -54,9 +53,8 @@ async def operate_coordinator(case: Any, policy: Any, day: OperationDay, keys: M
 
     wall_start = time.perf_counter()
     out = Path(out_dir)
-    machine = make_operation_machine(case, policy, day, perf_counter=time.perf_counter,
-                                     config_id_base=secrets.randbits(48) + 1,
-                                     register_timeout_s=case.config.network.register_timeout_s)
+    session = day.new_session()
+    machine = build_coordinator(case, policy, live_preset(case), session=session, verifier=day.verifier)
     try:
         traces = TraceWriter(out)
         rows = PeriodsWriter(out / "periods.csv")
@@ -76,7 +74,7 @@ async def operate_coordinator(case: Any, policy: Any, day: OperationDay, keys: M
             raise LiveRunError(f"cannot listen on udp {host}:{port}: {exc.strerror or exc}") from None
         if on_listening is not None:
             on_listening(node)
-        await _until(lambda: machine.waiting_for_period or node.done)
+        await _until(lambda: session.waiting_for_period or node.done)
         try:
             slot0 = time.time()
             p = 0
@@ -84,10 +82,10 @@ async def operate_coordinator(case: Any, policy: Any, day: OperationDay, keys: M
                 measured = None
                 if day.settings.measure:
                     t0, length = day.period_start(p)
-                    node.act(machine.request_measurements(loop.time(), p, t0, length,
+                    node.act(session.request_measurements(loop.time(), p, t0, length,
                                                           timeout_s=day.settings.measure_timeout_s))
-                    await _until(lambda: machine.waiting_for_period or node.done)
-                    measured = machine.measurements.get(p)
+                    await _until(lambda: session.waiting_for_period or node.done)
+                    measured = session.measurements.get(p)
                 payloads = await loop.run_in_executor(pool, functools.partial(day.prepare, p, measured=measured))
                 if realtime:
                     wait = slot0 + p * day.settings.period_s - time.time()
@@ -98,14 +96,14 @@ async def operate_coordinator(case: Any, policy: Any, day: OperationDay, keys: M
                         if node.done:
                             break
                 before = sink.total_time_s
-                node.act(machine.begin_period(loop.time(), p, payloads, deadline_s=day.settings.deadline_s,
+                node.act(session.begin_period(loop.time(), p, payloads, deadline_s=day.settings.deadline_s,
                                               warm=day.settings.warm_start))
-                await _until(lambda: machine.waiting_for_period or node.done)
+                await _until(lambda: session.waiting_for_period or node.done)
                 if node.done:
                     break
                 # on the loop's own thread: OpenDSS (the AC check) is used only from the thread that made its engine
                 # (in a worker thread a full test run crashed it); the agents are idle between periods meanwhile
-                row = day.finish(machine.outcomes[-1], total_time_s=sink.total_time_s - before)
+                row = day.finish(session.outcomes[-1], total_time_s=sink.total_time_s - before)
                 rows.write(row)
                 if on_period is not None:
                     on_period(row)

@@ -6,7 +6,8 @@ period it turns the profile's inputs into the period's feeder (``apply_inputs``)
 bounds and the audit's period; after the period it checks the applied setpoints in OpenDSS (the
 fallback's too: "volt-var" is the inverters' own curve, solved by OpenDSS's InvControl), solves the
 centralized OPF of the period, the two baselines (no control, Volt-VAR) and writes one periods.csv row.
-``run_sim_day`` drives an ``OperationCoordinator`` and the agents in virtual time (``Simulation``).
+``run_sim_day`` drives a ``CoordinatorMachine`` with a ``PeriodSession`` and the agents in virtual time
+(``Simulation``).
 """
 
 from __future__ import annotations
@@ -29,7 +30,8 @@ from extods.operation.area_data import PeriodDataBuilder
 from extods.operation.config import OperationSection
 from extods.operation.day_model import DayModel, LinearState
 from extods.operation.profiles import PeriodInputs, ProfileSource, apply_inputs
-from extods.protocol.operation import OperationCoordinator, PeriodOutcome
+from extods.protocol.coordinator import CoordinatorMachine
+from extods.protocol.operation import PeriodOutcome, PeriodSession
 from extods.protocol.period_data import PeriodData, encode_period
 from extods.protocol.verify import AreaAudit, Recomputation, Verifier
 from extods.wire.messages import Broadcast
@@ -188,6 +190,10 @@ class OperationDay:
         self.measured_areas = 0  # areas whose measurements the current period used
         self.bad_measurements = 0  # measurements that did not decode, over the day
 
+    def new_session(self) -> PeriodSession:
+        """The coordinator machine's session for this day (``build_coordinator(..., session=...)``)."""
+        return PeriodSession(fallback=self.settings.fallback, ready_timeout_s=self.settings.ready_timeout_s)
+
     def period_start(self, period: int) -> tuple[float, float]:
         """(Unix start, length) of ``period`` (what a MeasureRequest carries)."""
         return unix_s(self.source.t_start(period)), self.settings.period_s
@@ -280,20 +286,6 @@ class OperationDay:
         return row
 
 
-def make_operation_machine(case: PreparedCase, policy: Any, day: OperationDay, *, perf_counter: Callable[[], float],
-                           config_id_base: int = 1, register_timeout_s: float | None = None,
-                           settings: Any = None) -> OperationCoordinator:
-    """The coordinator machine of a day (``extods.case.builder.coordinator_settings`` of the case)."""
-    from extods.case.builder import coordinator_settings
-
-    return OperationCoordinator(
-        payloads=case.payloads, pv_phases=case.pv_phases, consensus=case.start_consensus(), policy=policy,
-        settings=settings or coordinator_settings(case, register_timeout_s=register_timeout_s),
-        perf_counter=perf_counter, config_id_base=config_id_base, verifier=day.verifier,
-        cold_start=case.start_consensus, fallback=day.settings.fallback, ready_timeout_s=day.settings.ready_timeout_s,
-    )
-
-
 PeriodFn = Callable[[PeriodRow], None]
 
 
@@ -302,16 +294,16 @@ def run_sim_day(case: PreparedCase, policy: Any, day: OperationDay, *, impairmen
                 tcc_s: float | None = None, plots: bool = True,
                 cold_iterations: list[int] | None = None) -> dict[str, Any]:
     """One day in virtual time: the same machines as live, real solves, modelled network; returns the summary."""
+    from extods.case.builder import build_coordinator, sim_preset
     from extods.results.operation import PeriodsWriter
     from extods.results.records import RecordSink
     from extods.results.writer import TraceWriter
-    from extods.sim.runner import COORDINATOR, Simulation, _fixed_step_clock
+    from extods.sim.runner import COORDINATOR, Simulation
 
     wall_start = time.perf_counter()
-    sim = Simulation(case, policy, impairment, seed=seed, tcc_s=tcc_s)
-    clock = time.perf_counter if tcc_s is None else _fixed_step_clock(tcc_s)
-    machine = make_operation_machine(case, policy, day, perf_counter=clock)
-    sim.coordinator = machine
+    session = day.new_session()
+    machine = build_coordinator(case, policy, sim_preset(tcc_s), session=session, verifier=day.verifier)
+    sim = Simulation(case, policy, impairment, machine=machine, seed=seed)
     if day.settings.agent_profile is not None:
         from extods.operation.measure import CsvMeasurement
 
@@ -324,25 +316,25 @@ def run_sim_day(case: PreparedCase, policy: Any, day: OperationDay, *, impairmen
     status = "done"
     try:
         sim.start_machines()
-        if not sim.run_until(lambda: machine.waiting_for_period or machine.done, sink) or machine.done:
+        if not sim.run_until(lambda: session.waiting_for_period or machine.done, sink) or machine.done:
             status = machine.outcome.status if machine.outcome else "registration_failed"
         else:
             for p in range(day.settings.periods):
                 measured = None
                 if day.settings.measure:
                     t0, length = day.period_start(p)
-                    sim.act(COORDINATOR, machine.request_measurements(sim.now, p, t0, length,
+                    sim.act(COORDINATOR, session.request_measurements(sim.now, p, t0, length,
                                                                       timeout_s=day.settings.measure_timeout_s))
-                    sim.run_until(lambda: machine.waiting_for_period, sink)
-                    measured = machine.measurements.get(p)
+                    sim.run_until(lambda: session.waiting_for_period, sink)
+                    measured = session.measurements.get(p)
                 payloads = day.prepare(p, measured=measured)
                 before = sink.total_time_s
-                sim.act(COORDINATOR, machine.begin_period(sim.now, p, payloads, deadline_s=day.settings.deadline_s,
+                sim.act(COORDINATOR, session.begin_period(sim.now, p, payloads, deadline_s=day.settings.deadline_s,
                                                           warm=day.settings.warm_start))
-                if not sim.run_until(lambda: machine.waiting_for_period, sink):
+                if not sim.run_until(lambda: session.waiting_for_period, sink):
                     status = "stalled"
                     break
-                row = day.finish(machine.outcomes[-1], total_time_s=sink.total_time_s - before)
+                row = day.finish(session.outcomes[-1], total_time_s=sink.total_time_s - before)
                 if periods is not None:
                     periods.write(row)
                 if on_period is not None:
@@ -372,7 +364,7 @@ def run_sim_day(case: PreparedCase, policy: Any, day: OperationDay, *, impairmen
     return summary
 
 
-def operation_summary(day: OperationDay, machine: OperationCoordinator, *, mode: str, status: str,
+def operation_summary(day: OperationDay, machine: CoordinatorMachine, *, mode: str, status: str,
                       wall_time_s: float, extra: Mapping[str, Any] | None = None,
                       cold_iterations: list[int] | None = None) -> dict[str, Any]:
     """operation_summary.json: the day's settings, per-strategy metrics, warm-start statistics, the run."""

@@ -1,11 +1,20 @@
 """The coordinator as a sans-IO state machine: registration, configuration, clock probes, ADMM.
 
-Phases: ``registering`` (a version 2 handshake per area, Hello -> Challenge -> Hello2, see
+Phases (``extods.protocol.phases``: the ``Phase`` enum, who enters each, the checked transitions):
+``registering`` (a version 2 handshake per area, Hello -> Challenge -> Hello2, see
 ``extods.protocol.handshake``; then each area's configuration in acked, retransmitted chunks; an area
-is ready once its agent reports its problem built and solved once; then a few clock probes; iteration
-0 begins when every area is ready and probed) -> ``iterating`` (broadcast tau and lambda, wait for
-the local updates as long as the threshold policy allows, consensus, repeat) -> ``finishing``
-(final setpoints to every agent, acked) -> ``done``.
+is ready once its agent reports its problem built and solved once; then a few clock probes) -> what
+the *session* says (``SnapshotSession``: iteration 0 at once; ``PeriodSession``, continuous operation
+in ``protocol/operation.py``: ``between``, waiting for the driver's first period) -> ``iterating``
+(broadcast tau and lambda, wait for the local updates as long as the threshold policy allows,
+consensus, repeat) -> ``finishing`` (the setpoints the session chooses to every agent, acked) -> what
+the session says (snapshot: ``done``; period: ``between`` again).
+
+The machine asks its session (``CoordinatorSession``) what to do after registration, after a solve and
+after the setpoints were delivered, and which setpoints to send; a session with phases of its own
+(``between``, ``measuring``, ``period_data``) also gets their timers and its own messages. The machine
+queues driver events (``Registered``, ``SolveEnded``, and the period session's ``PeriodEnded`` and
+``MeasurementsDone``) that its driver takes with ``next_event`` instead of polling the phase.
 
 Timing per area and iteration (DESIGN.md section 3): the coordinator stamps t1 at the broadcast and
 t4 at the update's arrival; the update carries t2, t3 and Tlo. RTT = (t4 - t1) - (t3 - t2) needs no
@@ -29,6 +38,8 @@ API the drivers use):
 - ``IterationWindow`` (``protocol/iteration_window.py``): one solve's iterations (broadcast, updates,
   lost/late, re-broadcast, thresholds from the policy, consensus step, stopping rule); ``start`` can
   begin another solve in the same session;
+- a ``CoordinatorSession`` (``SnapshotSession`` here, ``PeriodSession`` in ``protocol/operation.py``):
+  what follows registration and each solve, and which setpoints go out;
 - ``RunRecorder`` (``protocol/recorder.py``): the records and per-area tallies; ``results/`` reads a
   run only through ``drain_records()`` and the frozen ``statistics()`` snapshot.
 
@@ -52,9 +63,20 @@ from extods.admm.consensus import ConsensusState, Residuals
 from extods.policy.base import ThresholdPolicy
 from extods.protocol.clock_probes import ClockProbes
 from extods.protocol.config_transfer import ConfigTransfer
-from extods.protocol.events import Action, AreaIterationRecord, IterationRecord, OpenSession, Send, Stop
+from extods.protocol.events import (
+    Action,
+    AreaIterationRecord,
+    DriverEvent,
+    IterationRecord,
+    OpenSession,
+    Registered,
+    Send,
+    SolveEnded,
+    Stop,
+)
 from extods.protocol.handshake import CoordinatorHandshake
 from extods.protocol.iteration_window import IterationWindow
+from extods.protocol.phases import Phase, check_transition
 from extods.protocol.recorder import RunOutcome, RunRecorder, RunStatistics
 from extods.protocol.settings import CoordinatorSettings
 from extods.protocol.verify import FinalReport, Verifier, final_check
@@ -70,7 +92,85 @@ from extods.wire.messages import (
     Shutdown,
 )
 
-__all__ = ["CoordinatorMachine", "CoordinatorSettings", "RunOutcome", "RunStatistics"]
+__all__ = ["CoordinatorMachine", "CoordinatorSession", "CoordinatorSettings", "Phase", "RunOutcome",
+           "RunStatistics", "SnapshotSession"]
+
+Setpoints = tuple[tuple[str, str, float, float], ...]
+
+SESSION_PHASES = (Phase.BETWEEN, Phase.MEASURING, Phase.PERIOD_DATA)  # phases a session runs itself
+
+
+class CoordinatorSession:
+    """What a coordinator machine asks its session; this base is the single-solve answer of every hook.
+
+    ``CoordinatorMachine`` calls ``bind`` once, then: ``registered`` when every area is configured and
+    probed; ``solve_ended`` when a solve ended (before the setpoints go out); ``setpoints_of`` for each
+    area's setpoints; ``setpoints_delivered`` once every configured area acknowledged them (or the final
+    timeout passed). A session with phases of its own (``SESSION_PHASES``) answers their timers
+    (``next_deadline``, ``on_timer``) and its own messages (``on_message``); ``deadline`` and
+    ``deadline_passed`` bound a solve in time; ``iterating_due_times`` and ``resend_due`` are what it
+    still transfers while a solve runs. Sessions change the machine only through its public methods.
+    """
+
+    deadline: float = np.inf  # when the running solve must end, on the driver's clock (inf: never)
+
+    def bind(self, machine: CoordinatorMachine) -> None:
+        self.machine = machine
+
+    def registered(self, now: float) -> list[Action]:
+        """Every area is configured and probed: what now (the base: the first solve begins)."""
+        return self.machine.begin_solve(now)
+
+    def solve_ended(self, now: float, outcome: RunOutcome) -> None:
+        """A solve ended with ``outcome`` (checked by the final audit); its setpoints go out next."""
+
+    def setpoints_of(self, area: int) -> Setpoints:
+        """The setpoints ``area`` is told to apply: the solve's (its last used update's)."""
+        return self.machine.solved_setpoints(area)
+
+    def setpoints_delivered(self, now: float) -> list[Action]:
+        """Every configured area acknowledged its setpoints (or the final timeout passed): what now."""
+        outcome = self.machine.outcome
+        return self.machine.shutdown(outcome.status if outcome else "done")
+
+    def on_message(self, now: float, sender: int, message: Message) -> list[Action] | None:
+        """A message the machine itself does not handle (None: not the session's either: unexpected)."""
+        return None
+
+    def accepts_update(self, area: int) -> bool:
+        """Whether ``area``'s local updates may count now (the period session: only with the period's data)."""
+        return True
+
+    def area_reopened(self, area: int) -> None:
+        """``area`` opened a new session (a restarted agent)."""
+
+    def area_configured(self, now: float, area: int) -> list[Action]:
+        """``area`` became configured after registration (a re-registered agent during the run)."""
+        return []  # it joins at the next broadcast
+
+    def deadline_passed(self, now: float) -> list[Action]:
+        """``deadline`` passed while a solve ran."""
+        return []
+
+    def iterating_due_times(self) -> list[float]:
+        """What the session still wants a timer for while a solve runs (besides the window's own)."""
+        return []
+
+    def resend_due(self, now: float) -> list[Action]:
+        """The session's transfers due while a solve runs."""
+        return []
+
+    def next_deadline(self) -> float | None:
+        """The next timer in one of the session's own phases."""
+        return None
+
+    def on_timer(self, now: float) -> list[Action]:
+        """A timer in one of the session's own phases."""
+        return []
+
+
+class SnapshotSession(CoordinatorSession):
+    """One solve per session (``extods run`` / ``extods sim``): iterate once registered, final setpoints, done."""
 
 
 class CoordinatorMachine:
@@ -88,6 +188,7 @@ class CoordinatorMachine:
         wall_minus_mono_s: float = 0.0,
         config_id_base: int = 1,
         verifier: Verifier | None = None,
+        session: CoordinatorSession | None = None,
     ) -> None:
         self.settings = settings or CoordinatorSettings()
         self.consensus = consensus
@@ -103,25 +204,45 @@ class CoordinatorMachine:
         self.counters: collections.Counter[str] = collections.Counter()
         self.handshake = CoordinatorHandshake(self.area_ids, self.settings.handshake, counters=self.counters)
         self.config = ConfigTransfer(payloads, self.settings, counters=self.counters, config_id_base=config_id_base)
-        self.clock = ClockProbes(self.area_ids, self.settings, configured=self.config.configured, wall=self._wall)
+        self.clock = ClockProbes(self.area_ids, self.settings, configured=self.config.configured, wall=self.wall)
         self.recorder = RunRecorder(self.area_ids)
         self.window = IterationWindow(
             {a: tuple(pv_phases.get(a, ())) for a in self.area_ids},
             consensus=consensus, policy=policy, verifier=verifier, settings=self.settings,
             rebroadcasting=self.rebroadcasting, clock=self.clock, recorder=self.recorder, counters=self.counters,
-            wall=self._wall, perf_counter=perf_counter, on_end=self._solve_ended,
+            wall=self.wall, perf_counter=perf_counter, on_end=self._solve_ended,
         )
-        self.phase = "idle"
+        self.phase = Phase.IDLE
         self.outcome: RunOutcome | None = None
         self._register_deadline = np.inf
         self._final_acked: set[int] = set()
         self._final_next = np.inf
         self._final_deadline = np.inf
         self.started_iterating_at: float | None = None
+        self._events: collections.deque[DriverEvent] = collections.deque()
+        self.session = session or SnapshotSession()
+        self.session.bind(self)
 
     # -- helpers ---------------------------------------------------------------------------------
-    def _wall(self, now: float) -> float:
+    def wall(self, now: float) -> float:
+        """The wall time of the driver's monotonic ``now``."""
         return now + self.wall_minus_mono_s
+
+    def enter(self, phase: Phase) -> None:
+        """Change the phase (``extods.protocol.phases.TRANSITIONS`` says which changes are allowed)."""
+        self.phase = check_transition(self.phase, phase)
+
+    def configured(self, area: int) -> bool:
+        """``area``'s agent holds its configuration in the current session."""
+        return self.config.configured(area)
+
+    def emit(self, event: DriverEvent) -> None:
+        """Queue an event for the driver (``next_event``)."""
+        self._events.append(event)
+
+    def next_event(self) -> DriverEvent | None:
+        """The oldest driver event not taken yet (None: none queued)."""
+        return self._events.popleft() if self._events else None
 
     @property
     def verifier(self) -> Verifier:
@@ -178,20 +299,23 @@ class CoordinatorMachine:
 
     @property
     def done(self) -> bool:
-        return self.phase == "done"
+        return self.phase == Phase.DONE
 
     def next_deadline(self) -> float | None:
-        if self.phase == "registering":
+        phase = self.phase
+        if phase == Phase.REGISTERING:
             return min([self._register_deadline, *self.config.due_times(), *self.clock.due_times()])
-        if self.phase == "iterating":
-            return self.window.next_deadline()
-        if self.phase == "finishing":
+        if phase == Phase.ITERATING:
+            return min([self.window.next_deadline(), *self.session.iterating_due_times()])
+        if phase == Phase.FINISHING:
             return min(self._final_next, self._final_deadline)
+        if phase in SESSION_PHASES:
+            return self.session.next_deadline()
         return None
 
     # -- registration and configuration --------------------------------------------------------
     def start(self, now: float) -> list[Action]:
-        self.phase = "registering"
+        self.enter(Phase.REGISTERING)
         self._register_deadline = now + self.settings.register_timeout_s
         return []
 
@@ -203,7 +327,7 @@ class CoordinatorMachine:
         ``OpenSession`` (the driver installs its keys and takes ``addr`` as the area's address), then
         the configuration of the (re-)registered area.
         """
-        if area not in self.config.areas or self.phase == "done":
+        if area not in self.config.areas or self.phase == Phase.DONE:
             self.counters["unknown_area" if area not in self.config.areas else "late_handshake"] += 1
             return []
         if isinstance(msg, Hello):
@@ -219,41 +343,57 @@ class CoordinatorMachine:
         if verdict != "new":
             return []
         self.clock.reset(area)
-        return [OpenSession(area, msg.nonce_a, msg.nonce_c, addr), *self.config.open_session(now, area, msg)]
+        out: list[Action] = [OpenSession(area, msg.nonce_a, msg.nonce_c, addr),
+                             *self.config.open_session(now, area, msg)]
+        self.session.area_reopened(area)
+        return out
 
     def _on_config_ack(self, now: float, area: int, msg: ConfigAck) -> list[Action]:
         out, ready = self.config.on_ack(now, area, msg)
         if not ready:
             return out
-        if self.phase == "registering":
+        if self.phase == Phase.REGISTERING:
             self.clock.arm(now, area)
             return self.clock.probe(now)
-        return []  # a re-registered agent during the run: it joins at the next broadcast
+        return self.session.area_configured(now, area)
 
     def _on_clock_reply(self, now: float, area: int, msg: ClockReply) -> list[Action]:
         self.clock.on_reply(now, area, msg)
-        return self._maybe_begin(now)
+        return self._maybe_registered(now)
 
-    def _maybe_begin(self, now: float) -> list[Action]:
-        if self.phase != "registering" or not self.clock.complete():
+    def _maybe_registered(self, now: float) -> list[Action]:
+        if self.phase != Phase.REGISTERING or not self.clock.complete():
             return []
-        self.phase = "iterating"
         self.started_iterating_at = now
-        return self.window.start(now)
+        self.emit(Registered(now))
+        return self.session.registered(now)
 
-    # -- the end -------------------------------------------------------------------------------
-    def setpoints_of(self, area: int) -> tuple[tuple[str, str, float, float], ...]:
+    # -- solves (called by sessions) ------------------------------------------------------------
+    def begin_solve(self, now: float, *, k0: int = 0) -> list[Action]:
+        """Begin a solve from the consensus state as it stands, iteration numbers from ``k0``."""
+        self.enter(Phase.ITERATING)
+        return self.window.start(now, k0=k0)
+
+    def forget_solve(self) -> None:
+        """Before another solve of the session: the previous solve's outcome, audit and acks are history."""
+        self.outcome = None
+        self.final_report = None
+        self._final_acked = set()
+
+    def solved_setpoints(self, area: int) -> Setpoints:
+        """(pv, phase, p_kw, q_kvar) of ``area``'s last used update (whatever the solve's outcome)."""
         return self.window.areas[area].setpoints()
 
+    def setpoints_of(self, area: int) -> Setpoints:
+        """What ``area`` is (or was) told to apply: the session's choice."""
+        return self.session.setpoints_of(area)
+
     def _solve_ended(self, now: float, reason: str, message: str) -> list[Action]:
-        """The iteration window's solve ended (converged, max_iter, implausible, policy_error): finish the run.
+        """The iteration window's solve ended (converged, max_iter, implausible, policy_error)."""
+        return self.finish(now, reason, message)
 
-        The one place that decides what follows a solve (a session running one solve per period would
-        start the window again here instead).
-        """
-        return self._finish(now, reason, message)
-
-    def _finish(self, now: float, reason: str, message: str = "") -> list[Action]:
+    def finish(self, now: float, reason: str, message: str = "") -> list[Action]:
+        """End the solve with ``reason`` (after the final audit), tell the session, send the setpoints."""
         self.final_report = self._final_check()
         if reason == "converged" and self.verifier.recompute is not None:
             if self.final_report is None:
@@ -261,8 +401,10 @@ class CoordinatorMachine:
             elif not self.final_report.agrees:
                 reason, message = "inconsistent", self.final_report.message
         self.outcome = RunOutcome(reason, self.window.iterations, message)
-        self.phase = "finishing"
+        self.enter(Phase.FINISHING)
         self._final_deadline = now + self.settings.final_timeout_s
+        self.session.solve_ended(now, self.outcome)
+        self.emit(SolveEnded(now, self.outcome))
         return self._send_finals(now)
 
     def _final_check(self) -> FinalReport | None:
@@ -290,11 +432,20 @@ class CoordinatorMachine:
             if self.config.configured(a) and a not in self._final_acked
         ]
 
-    def _shutdown(self, reason: str) -> list[Action]:
+    # -- the end -------------------------------------------------------------------------------
+    def shutdown(self, reason: str) -> list[Action]:
+        """End the session: every iteration gets its outcome, Shutdown to every agent, ``Stop``."""
         self.window.flush_lost()
-        self.phase = "done"
+        self.enter(Phase.DONE)
         out: list[Action] = [Send(a, Shutdown(reason=reason)) for a in self.area_ids]
         return out + out + [Stop(reason)]  # twice: a lost Shutdown only costs the agent a silence timeout
+
+    def close(self, now: float, reason: str = "done") -> list[Action]:
+        """End the session at the driver's request (between periods, or cutting a solve short)."""
+        if self.phase == Phase.DONE:
+            return []
+        self.window.stop()
+        return self.shutdown(reason)
 
     # -- inputs ----------------------------------------------------------------------------------
     def on_message(self, now: float, sender: int, message: Message) -> list[Action]:
@@ -310,36 +461,50 @@ class CoordinatorMachine:
         if isinstance(message, ClockReply):
             return self._on_clock_reply(now, sender, message)
         if isinstance(message, LocalUpdate):
+            if not self.session.accepts_update(sender):
+                return []
             return self.window.on_update(now, sender, message)
         if isinstance(message, SetpointsAck):
-            if self.phase == "finishing":
+            if self.phase == Phase.FINISHING:
                 self._final_acked.add(sender)
                 if all(a in self._final_acked or not self.config.configured(a) for a in self.area_ids):
-                    return self._shutdown(self.outcome.status if self.outcome else "done")
+                    return self.session.setpoints_delivered(now)
             return []
-        self.counters["unexpected"] += 1
-        return []
+        out = self.session.on_message(now, sender, message)
+        if out is None:
+            self.counters["unexpected"] += 1
+            return []
+        return out
 
     def on_timer(self, now: float) -> list[Action]:
-        if self.phase == "registering":
-            if now >= self._register_deadline:
-                missing = self.missing_areas()
-                areas = ", ".join(map(str, missing))
-                self.outcome = RunOutcome("registration_timeout", 0, f"no ready agent for area(s) {areas}")
-                return self._shutdown("registration_timeout")
-            out = self.config.resend_due(now)
-            out += self.clock.probe(now)
-            if self.clock.all_sent():
-                if self.clock.all_answered():
-                    out += self._maybe_begin(now)
-                elif now >= self.clock.retry_at():
-                    out += self.clock.retry_unanswered(now)
-            return out
-        if self.phase == "iterating":
-            return self.window.on_timer(now)
-        if self.phase == "finishing":
+        phase = self.phase
+        if phase == Phase.REGISTERING:
+            return self._registering_timer(now)
+        if phase == Phase.ITERATING:
+            if now >= self.session.deadline:
+                return self.session.deadline_passed(now)
+            return self.session.resend_due(now) + self.window.on_timer(now)
+        if phase == Phase.FINISHING:
             if now >= self._final_deadline:
-                return self._shutdown(self.outcome.status if self.outcome else "done")
+                return self.session.setpoints_delivered(now)
             if now >= self._final_next:
                 return self._send_finals(now)
+            return []
+        if phase in SESSION_PHASES:
+            return self.session.on_timer(now)
         return []
+
+    def _registering_timer(self, now: float) -> list[Action]:
+        if now >= self._register_deadline:
+            missing = self.missing_areas()
+            areas = ", ".join(map(str, missing))
+            self.outcome = RunOutcome("registration_timeout", 0, f"no ready agent for area(s) {areas}")
+            return self.shutdown("registration_timeout")
+        out = self.config.resend_due(now)
+        out += self.clock.probe(now)
+        if self.clock.all_sent():
+            if self.clock.all_answered():
+                out += self._maybe_registered(now)
+            elif now >= self.clock.retry_at():
+                out += self.clock.retry_unanswered(now)
+        return out

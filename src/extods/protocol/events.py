@@ -7,11 +7,17 @@ next wants ``on_timer(now)``. Records are appended as the run goes, for the resu
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from extods.wire.messages import Message
+
+if TYPE_CHECKING:
+    from extods.protocol.operation import PeriodOutcome
+    from extods.protocol.recorder import RunOutcome
 
 
 @dataclass(frozen=True)
@@ -100,6 +106,49 @@ class Stop:
 
 
 Action = Send | Reply | OpenSession | StartSolve | BuildArea | UpdateArea | Measure | ApplySetpoints | Stop
+
+
+# -- driver events: what the coordinator machine queues for whoever drives it (``next_event``) ------------
+# A driver that waits for something (the end of registration, of a period, of the measurements) takes
+# these instead of polling the machine's phase: the live driver resolves an awaited future with each (as
+# aioquic's asyncio adapter does with its connection's events), the simulator stops its event loop at one.
+
+
+@dataclass(frozen=True)
+class Registered:
+    """Every area is configured and probed: the snapshot session iterates, the period session waits for
+    ``begin_period``."""
+
+    at: float
+
+
+@dataclass(frozen=True)
+class SolveEnded:
+    """A solve ended (converged, max_iter, deadline, ...): its setpoints (or the fallback) go out now."""
+
+    at: float
+    outcome: RunOutcome
+
+
+@dataclass(frozen=True)
+class PeriodEnded:
+    """Operation: the period's setpoints were acknowledged (or the final timeout passed); back between periods."""
+
+    at: float
+    outcome: PeriodOutcome
+
+
+@dataclass(frozen=True)
+class MeasurementsDone:
+    """Operation: every configured agent answered the measurement request of ``period`` (or it timed out);
+    ``answers``: area -> the measurement hook's encoded answer."""
+
+    at: float
+    period: int
+    answers: Mapping[int, bytes]
+
+
+DriverEvent = Registered | SolveEnded | PeriodEnded | MeasurementsDone
 
 
 @dataclass(frozen=True)

@@ -136,6 +136,11 @@ class IterationWindow:
         self.open = True
         return self._begin_iteration(now)
 
+    def stop(self) -> None:
+        """Stop the running solve without a consensus step (a period's deadline, the end of the session): the
+        open iteration's late answers are still measured, never used."""
+        self.open = False
+
     @property
     def iterations(self) -> int:
         """Iterations begun in the current solve."""

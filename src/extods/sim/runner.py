@@ -22,12 +22,12 @@ from typing import Any
 import numpy as np
 
 from extods.area.worker import AreaWorker
-from extods.case.builder import build_coordinator
+from extods.case.builder import build_coordinator, sim_preset
 from extods.case.prepared import PreparedCase
 from extods.impairment import Impairment
 from extods.policy.base import ThresholdPolicy
 from extods.protocol.agent import AgentMachine
-from extods.protocol.coordinator import CoordinatorSettings
+from extods.protocol.coordinator import CoordinatorMachine, CoordinatorSettings
 from extods.protocol.events import (
     Action,
     ApplySetpoints,
@@ -62,22 +62,30 @@ class _Endpoint:
 
 
 class Simulation:
-    """One simulated run of a prepared case."""
+    """One simulated run of a prepared case, driving ``machine`` (or, without one, the machine
+    ``build_coordinator`` makes of ``policy`` with the simulator's preset, ``settings`` and ``tcc_s``)."""
 
     def __init__(
         self,
         case: PreparedCase,
-        policy: ThresholdPolicy,
+        policy: ThresholdPolicy | None = None,
         impairment: Impairment | None = None,
         *,
+        machine: CoordinatorMachine | None = None,
         seed: int = 0,
         compute: str = "auto",
         settings: CoordinatorSettings | None = None,
         max_virtual_s: float = 1e6,
         tcc_s: float | None = None,
     ) -> None:
+        if machine is None:
+            if policy is None:
+                raise ValueError("Simulation needs a machine or a policy to build one")
+            machine = build_coordinator(case, policy, sim_preset(tcc_s), settings=settings)
+        elif settings is not None or tcc_s is not None:
+            raise ValueError("settings and tcc_s are the machine's: pass them to build_coordinator")
         self.case = case
-        self.policy = policy
+        self.policy = machine.policy
         self.impairment = impairment or Impairment.none()
         self.rng = np.random.default_rng(seed)
         self.seed = seed
@@ -85,11 +93,7 @@ class Simulation:
         self.max_virtual_s = max_virtual_s
         areas = sorted(case.payloads)
         keys = {a: make_key() for a in areas}
-        # configuration ids from 1 (one coordinator per simulated run), the machine's registration timeout
-        self.coordinator = build_coordinator(
-            case, policy, settings=settings, config_id_base=1, register_timeout_s=None,
-            perf_counter=time.perf_counter if tcc_s is None else _fixed_step_clock(tcc_s),
-        )
+        self.coordinator = machine
         self.endpoints: dict[int, _Endpoint] = {
             COORDINATOR: _Endpoint(COORDINATOR, Codec(sender_id=0, keys=keys))
         }
@@ -290,9 +294,3 @@ class Simulation:
                 "agent_counters": {str(a): dict(m.counters) for a, m in self.agents.items()},
             },
         )
-
-
-def _fixed_step_clock(step_s: float) -> Callable[[], float]:
-    """Readings 0, step, 0, step, ...: the coordinator times each consensus as exactly ``step_s``."""
-    ticks = itertools.count()
-    return lambda: step_s * (next(ticks) % 2)
