@@ -17,8 +17,9 @@ from pathlib import Path
 
 from extods.case.config import load_config
 from extods.case.prepared import prepare_case
-from extods.operation.loop import DaySettings, OperationDay, run_sim_day
+from extods.operation.loop import DaySettings, OperationDay
 from extods.policy import make_policy
+from extods.runtime.sim_day import run_sim_day
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -360,8 +360,8 @@ def _one_loop_run(tmp_path: Path, out: Path, impairment_text: str | None = None)
     from extods.case.prepared import prepare_case
     from extods.impairment import load_impairment
     from extods.net.agent import LiveAgent
-    from extods.net.coordinator import run_coordinator
     from extods.policy import make_policy
+    from extods.runtime.live_run import run_coordinator
     from extods.wire.keys import make_key
 
     case = prepare_case(load_config(write_case(tmp_path)))
@@ -398,7 +398,7 @@ def test_agents_drop_counters_reach_the_summary(tmp_path: Path) -> None:
 
 
 def test_a_summary_that_cannot_be_written_is_named_and_leaves_no_tmp(tmp_path: Path) -> None:
-    from extods.net.coordinator import LiveRunError
+    from extods.runtime.live_run import LiveRunError
 
     out = tmp_path / "out"
     (out / "summary.json").mkdir(parents=True)  # a directory where the file should go

@@ -104,8 +104,8 @@ def test_coordinator_and_agents_on_one_loop_converge_and_apply_setpoints(tmp_pat
     from extods.case.config import load_config
     from extods.case.prepared import prepare_case
     from extods.net.agent import LiveAgent
-    from extods.net.coordinator import run_coordinator
     from extods.policy import make_policy
+    from extods.runtime.live_run import run_coordinator
     from extods.wire.keys import make_key
     from test_live import sim_reference, write_case
 

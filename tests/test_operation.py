@@ -229,9 +229,9 @@ def test_live_operate_with_agent_processes_matches_the_simulator(tmp_path):
 def test_the_agents_measurement_hook_replaces_the_profile_where_agent_ranks_first(tmp_path):
     """Every simulated agent's default hook reads a local CSV (class columns: all its loads, all its PV units);
     with "agent" first in the precedence those values are the period's inputs."""
-    from extods.operation.loop import run_sim_day
     from extods.policy import make_policy
     from extods.results.operation import read_periods_csv
+    from extods.runtime.sim_day import run_sim_day
 
     (tmp_path / "meters.csv").write_text("period,loads,pvs\n0,0.5,0.25\n1,0.6,0.5\n", encoding="utf-8")
     text = SMARTDS.read_text(encoding="utf-8").replace('feeder = "../feeders/smartds.json"',
@@ -492,9 +492,9 @@ def test_a_simulated_day_cut_short_by_a_signal_still_writes_its_summary(tmp_path
     """SIGINT/SIGTERM (cli.signals.Interrupted, a KeyboardInterrupt) after two periods: periods.csv keeps both,
     operation_summary.json says interrupted, and the interruption goes on to the command (exit 130/143)."""
     from extods.cli.signals import Interrupted
-    from extods.operation.loop import run_sim_day
     from extods.policy import make_policy
     from extods.results.operation import read_periods_csv
+    from extods.runtime.sim_day import run_sim_day
 
     case = prepare_case(load_config(SMARTDS))
     day = _day(case, periods=5)

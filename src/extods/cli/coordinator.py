@@ -82,8 +82,8 @@ def run_live(setup: LiveSetup, keys: dict[int, bytes], *, host: str, port: int, 
     summary.json says "interrupted". An OSError names what failed (one-line UsageError).
     """
     from extods.cli import signals
-    from extods.net.coordinator import LiveRunError, run_coordinator
     from extods.net.loop import run
+    from extods.runtime.live_run import LiveRunError, run_coordinator
 
     progress = Progress(label, quiet=quiet)
 
@@ -134,11 +134,11 @@ def serve(setup: LiveSetup, args: argparse.Namespace, keys: dict[int, bytes], *,
     ``--periods`` are done or a signal; every finished period is in out/periods.csv (docs/operation.md)."""
     from extods.cli import signals
     from extods.cli.operate_cmds import day_settings, print_day, print_row
-    from extods.net.coordinator import LiveRunError
     from extods.net.loop import run
-    from extods.operation.live import operate_coordinator
     from extods.operation.loop import OperationDay
     from extods.operation.profiles import ProfileError
+    from extods.runtime.live_day import operate_coordinator
+    from extods.runtime.live_run import LiveRunError
 
     settings = day_settings(setup.cfg, args)
     try:

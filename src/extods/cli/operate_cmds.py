@@ -12,6 +12,7 @@ import argparse
 import dataclasses
 import math
 import sys
+from collections.abc import Callable
 from datetime import datetime
 from pathlib import Path
 from typing import Any
@@ -107,8 +108,6 @@ def _cmd_operate(args: argparse.Namespace) -> int:
     case = prepared_case(cfg, args.areas)
     out = Path(args.out)
     if args.mode == "live":
-        from extods.operation.live import operate_local
-
         summary = operate_local(case, policy, day_settings(cfg, args), out=out, impairment_path=args.impairment,
                                 seed=args.seed if args.seed is not None else cfg.seed,
                                 on_period=None if args.quiet else print_row, plots=not args.no_plots)
@@ -119,7 +118,8 @@ def _cmd_operate(args: argparse.Namespace) -> int:
 
 
 def _operate_sim(case: Any, cfg: Any, policy: Any, impairment: Any, args: argparse.Namespace, out: Path) -> dict:
-    from extods.operation.loop import OperationDay, run_sim_day
+    from extods.operation.loop import OperationDay
+    from extods.runtime.sim_day import run_sim_day
 
     seed = args.seed if args.seed is not None else cfg.seed
     cold_iterations = None
@@ -135,6 +135,74 @@ def _operate_sim(case: Any, cfg: Any, policy: Any, impairment: Any, args: argpar
     return run_sim_day(case, policy, day, impairment=impairment, seed=seed, out_dir=out,
                        on_period=None if args.quiet else print_row, tcc_s=args.tcc_s, plots=not args.no_plots,
                        cold_iterations=cold_iterations)
+
+
+def operate_local(case: Any, policy: Any, settings: Any, *, out: Path, impairment_path: str | None = None,
+                  seed: int = 0, on_period: Callable[[Any], None] | None = None, plots: bool = True,
+                  quiet: bool = True) -> dict[str, Any]:
+    """``extods operate --mode live``: keys in out/keys, the coordinator here on 127.0.0.1, one ``extods-agent``
+    process per area (as ``extods run``); every agent started is stopped before this returns."""
+    import asyncio
+    import contextlib
+
+    from extods.cli import signals
+    from extods.impairment import load_impairment
+    from extods.net.keys import key_path, write_area_keys
+    from extods.net.launch import LocalAgents, agent_command
+    from extods.net.loop import os_reason, run
+    from extods.operation.loop import OperationDay
+    from extods.runtime.live_day import operate_coordinator
+    from extods.runtime.live_run import LiveRunError
+
+    areas = sorted(case.payloads)
+    key_dir, logs = out / "keys", out / "logs"
+    agents = LocalAgents()
+    impairment = load_impairment(impairment_path) if impairment_path else None
+    day = OperationDay(case, settings)
+
+    def on_listening(node: Any) -> None:
+        host, port = node.address
+        for a in areas:
+            profile = settings.agent_profile
+            if profile is not None and not profile.is_absolute():
+                profile = case.config.base_dir / profile
+            cmd = agent_command(a, f"{host}:{port}", key_path(key_dir, a), impairment=impairment_path, profile=profile,
+                                setpoints_out=out / "agents" / f"area-{a}-setpoints.csv", seed=seed * 1000 + a,
+                                impairment_origin_wall_s=node.schedule_origin_wall_s if impairment_path else None)
+            try:
+                agents.start(a, cmd, log_path=logs / f"agent-{a}.log")
+            except OSError as exc:
+                node.abort(f"cannot start the agent of area {a}: {os_reason(exc)}")
+                return
+        if not quiet:
+            print(f"extods operate: coordinator on udp {host}:{port}; {len(areas)} agents (logs in {logs})",
+                  flush=True)
+
+    async def coordinate() -> dict[str, Any]:
+        loop = asyncio.get_running_loop()
+        with contextlib.ExitStack() as stack:
+            def on_node(node: Any) -> None:
+                stack.enter_context(signals.forward_to(loop, node.interrupt))
+
+            return await operate_coordinator(case, policy, day, keys, impairment=impairment, seed=seed, out_dir=out,
+                                             periods=settings.periods, realtime=case.config.operation.realtime,
+                                             on_listening=on_listening, on_node=on_node, on_period=on_period,
+                                             plots=plots)
+
+    try:
+        try:
+            keys = write_area_keys(key_dir, areas, overwrite=True)
+        except OSError as exc:
+            raise usage_error(f"--out {out}: cannot write keys: {os_reason(exc)}") from None
+        try:
+            summary = run(coordinate())
+        except LiveRunError as exc:
+            raise usage_error(str(exc)) from None
+        if signals.received() is None:
+            agents.wait_all(5.0)
+    finally:
+        agents.stop_all(grace_s=1.0 if signals.received() is not None else 3.0)
+    return summary
 
 
 def add_operate_args(p: argparse.ArgumentParser) -> None:

@@ -112,10 +112,10 @@ def run_local(setup: LiveSetup, out: Path, *, quiet: bool = True, label: str = "
     if this process dies (``--exit-with-parent``).
     """
     from extods.cli import signals
-    from extods.net.coordinator import interrupted_summary
     from extods.net.keys import key_path, write_area_keys
     from extods.net.launch import LocalAgents, agent_command
     from extods.results.writer import write_json
+    from extods.runtime.live_run import interrupted_summary
 
     areas = sorted(setup.case.payloads)
     key_dir, logs = out / "keys", out / "logs"

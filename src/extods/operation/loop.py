@@ -6,13 +6,12 @@ period it turns the profile's inputs into the period's feeder (``apply_inputs``)
 bounds and the audit's period; after the period it checks the applied setpoints in OpenDSS (the
 fallback's too: "volt-var" is the inverters' own curve, solved by OpenDSS's InvControl), solves the
 centralized OPF of the period, the two baselines (no control, Volt-VAR) and writes one periods.csv row.
-``run_sim_day`` drives a ``CoordinatorMachine`` with a ``PeriodSession`` and the agents in virtual time
-(``Simulation``).
+The period loop itself is ``extods.runtime.day.run_periods``, over a simulated and a live driver
+(``extods.runtime.sim_day``, ``extods.runtime.live_day``).
 """
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
@@ -287,81 +286,6 @@ class OperationDay:
 
 
 PeriodFn = Callable[[PeriodRow], None]
-
-
-def run_sim_day(case: PreparedCase, policy: Any, day: OperationDay, *, impairment: Any = None, seed: int = 0,
-                out_dir: str | Path | None = None, on_period: PeriodFn | None = None,
-                tcc_s: float | None = None, plots: bool = True,
-                cold_iterations: list[int] | None = None) -> dict[str, Any]:
-    """One day in virtual time: the same machines as live, real solves, modelled network; returns the summary."""
-    from extods.case.builder import build_coordinator, sim_preset
-    from extods.results.operation import PeriodsWriter
-    from extods.results.records import RecordSink
-    from extods.results.writer import TraceWriter
-    from extods.sim.runner import COORDINATOR, Simulation
-
-    wall_start = time.perf_counter()
-    session = day.new_session()
-    machine = build_coordinator(case, policy, sim_preset(tcc_s), session=session, verifier=day.verifier)
-    sim = Simulation(case, policy, impairment, machine=machine, seed=seed)
-    if day.settings.agent_profile is not None:
-        from extods.operation.measure import CsvMeasurement
-
-        profile = day.settings.agent_profile
-        path = profile if profile.is_absolute() else case.config.base_dir / profile
-        sim.measure_hooks = {a: CsvMeasurement(path) for a in case.payloads}
-    traces = TraceWriter(out_dir) if out_dir is not None else None
-    periods = PeriodsWriter(Path(out_dir) / "periods.csv") if out_dir is not None else None
-    sink = RecordSink(machine.recorder, writer=traces)
-    status = "done"
-    try:
-        sim.start_machines()
-        if not sim.run_until(lambda: session.waiting_for_period or machine.done, sink) or machine.done:
-            status = machine.outcome.status if machine.outcome else "registration_failed"
-        else:
-            for p in range(day.settings.periods):
-                measured = None
-                if day.settings.measure:
-                    t0, length = day.period_start(p)
-                    sim.act(COORDINATOR, session.request_measurements(sim.now, p, t0, length,
-                                                                      timeout_s=day.settings.measure_timeout_s))
-                    sim.run_until(lambda: session.waiting_for_period, sink)
-                    measured = session.measurements.get(p)
-                payloads = day.prepare(p, measured=measured)
-                before = sink.total_time_s
-                sim.act(COORDINATOR, session.begin_period(sim.now, p, payloads, deadline_s=day.settings.deadline_s,
-                                                          warm=day.settings.warm_start))
-                if not sim.run_until(lambda: session.waiting_for_period, sink):
-                    status = "stalled"
-                    break
-                row = day.finish(session.outcomes[-1], total_time_s=sink.total_time_s - before)
-                if periods is not None:
-                    periods.write(row)
-                if on_period is not None:
-                    on_period(row)
-            sim.act(COORDINATOR, machine.close(sim.now, "done"))
-            sim.run_until(lambda: False, sink)
-        sink.drain()
-    except KeyboardInterrupt as exc:  # SIGINT/SIGTERM/SIGHUP (cli.signals.Interrupted): the summary of the periods done
-        interrupted: KeyboardInterrupt | None = exc
-        status = "interrupted"
-    else:
-        interrupted = None
-    finally:
-        if traces is not None:
-            traces.close()
-        if periods is not None:
-            periods.close()
-    extra: dict[str, Any] = {"seed": seed, "virtual_time_s": sim.now, "impairment": sim.impairment.describe()}
-    if interrupted is not None:
-        extra["message"] = f"interrupted by {interrupted} after {len(day.rows)} period(s)"
-    summary = operation_summary(day, machine, mode="sim", status=status, wall_time_s=time.perf_counter() - wall_start,
-                                extra=extra, cold_iterations=cold_iterations)
-    if out_dir is not None:
-        write_operation_files(Path(out_dir), summary, plots=plots and interrupted is None)
-    if interrupted is not None:
-        raise interrupted
-    return summary
 
 
 def operation_summary(day: OperationDay, machine: CoordinatorMachine, *, mode: str, status: str,
