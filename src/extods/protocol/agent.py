@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import collections
 from dataclasses import dataclass
+from enum import StrEnum
 
 import numpy as np
 
@@ -62,6 +63,19 @@ from extods.wire.messages import (
 COORDINATOR = 0
 
 
+class AgentState(StrEnum):
+    """Where the agent machine is (``AgentMachine.state``; the strings are the ones logs and tests see)."""
+
+    UNREGISTERED = "unregistered"  # saying Hello, waiting for a Challenge
+    JOINING = "joining"  # Hello2 sent, waiting for the session's first datagram
+    CONFIGURING = "configuring"  # collecting the configuration chunks
+    BUILDING = "building"  # the driver builds the area problem (BuildArea)
+    READY = "ready"  # waiting for a broadcast
+    BUSY = "busy"  # the driver runs a solve (StartSolve)
+    UPDATING = "updating"  # the driver applies a period's data (UpdateArea)
+    DONE = "done"  # Shutdown received
+
+
 @dataclass
 class _Pending:
     iteration: int
@@ -97,7 +111,7 @@ class AgentMachine:
         self.wall_minus_mono_s = wall_minus_mono_s
         self.hello_interval_s = hello_interval_s
         self.silence_s = silence_s
-        self.state = "unregistered"
+        self.state: AgentState = AgentState.UNREGISTERED
         self.sessions = 0  # sessions opened (Challenges accepted)
         self.counters: collections.Counter[str] = collections.Counter()
         self._assembler: ChunkAssembler | None = None
@@ -134,9 +148,9 @@ class AgentMachine:
 
     def next_deadline(self) -> float | None:
         """When the driver must call ``on_timer``."""
-        if self.state == "done":
+        if self.state == AgentState.DONE:
             return None
-        if self.state in ("unregistered", "joining", "configuring"):
+        if self.state in (AgentState.UNREGISTERED, AgentState.JOINING, AgentState.CONFIGURING):
             return self._next_hello
         if self._last_heard is not None:
             return max(self._last_heard + self.silence_s, self._next_hello or 0.0)
@@ -147,16 +161,16 @@ class AgentMachine:
         return self._hello(now)
 
     def on_timer(self, now: float) -> list[Action]:
-        if self.state == "done":
+        if self.state == AgentState.DONE:
             return []
-        if self.state in ("unregistered", "joining", "configuring"):
+        if self.state in (AgentState.UNREGISTERED, AgentState.JOINING, AgentState.CONFIGURING):
             if self._next_hello is None or now < self._next_hello:
                 return []
-            if self.state == "unregistered":
+            if self.state == AgentState.UNREGISTERED:
                 return self._hello(now)
-            if self.state == "joining" and self._hello2_sent >= self.hello2_tries:
+            if self.state == AgentState.JOINING and self._hello2_sent >= self.hello2_tries:
                 self.counters["join_timeout"] += 1  # the coordinator may have restarted: start over
-                self.state = "unregistered"
+                self.state = AgentState.UNREGISTERED
                 return self._hello(now)
             return self._hello2(now)  # joining, or configuring: the coordinator resends what is missing
         silent = self._last_heard is not None and now >= self._last_heard + self.silence_s
@@ -168,14 +182,14 @@ class AgentMachine:
     def on_message(self, now: float, message: Message) -> list[Action]:
         """A decoded, authenticated datagram from the coordinator: a Challenge (link key) or a datagram
         of the open session (the codec drops every other session's)."""
-        if self.state == "done":
+        if self.state == AgentState.DONE:
             return []
         if isinstance(message, Challenge):
             return self._on_challenge(now, message)
         self._last_heard = now
         self._awaiting_challenge = False
-        if self.state == "joining":
-            self.state = "configuring"  # the coordinator took our Hello2: the session stands
+        if self.state == AgentState.JOINING:
+            self.state = AgentState.CONFIGURING  # the coordinator took our Hello2: the session stands
         if isinstance(message, ConfigChunk):
             return self._on_chunk(now, message)
         if isinstance(message, PeriodChunk):
@@ -191,7 +205,7 @@ class AgentMachine:
             self.last_setpoints = ApplySetpoints(message.converged, message.setpoints)
             return [self.last_setpoints, Send(COORDINATOR, SetpointsAck(count=len(message.setpoints)))]
         if isinstance(message, Shutdown):
-            self.state = "done"
+            self.state = AgentState.DONE
             return [Stop(message.reason)]
         self.counters["unexpected"] += 1
         return []
@@ -209,7 +223,7 @@ class AgentMachine:
         self._challenge = challenge
         self._hello2_sent = 0
         self.sessions += 1
-        self.state = "joining"  # a new session: whatever the old one configured is gone
+        self.state = AgentState.JOINING  # a new session: whatever the old one configured is gone
         self._config_id = None
         self._assembler = None
         self._solving = self._pending = self._last_update = None
@@ -219,7 +233,7 @@ class AgentMachine:
 
     def _ack(self, config_id: int) -> Send:
         assert self._assembler is not None
-        ready = self.state in ("ready", "busy")
+        ready = self.state in (AgentState.READY, AgentState.BUSY)
         return Send(COORDINATOR, ConfigAck(config_id, self._assembler.received(), ready=ready))
 
     def _on_chunk(self, now: float, chunk: ConfigChunk) -> list[Action]:
@@ -227,7 +241,7 @@ class AgentMachine:
             # a new configuration of this session: start over with it
             self._config_id = chunk.config_id
             self._assembler = ChunkAssembler(chunk.config_id)
-            self.state = "configuring"
+            self.state = AgentState.CONFIGURING
             self._solving = self._pending = self._last_update = None
             self._newest_seen = -1
             self._reset_period()
@@ -238,22 +252,22 @@ class AgentMachine:
             self.counters["bad_chunk"] += 1
             return []
         actions: list[Action] = [self._ack(chunk.config_id)]
-        if payload is not None and self.state == "configuring":
-            self.state = "building"
+        if payload is not None and self.state == AgentState.CONFIGURING:
+            self.state = AgentState.BUILDING
             actions.append(BuildArea(payload))
         return actions
 
     def area_built(self, now: float, *, ok: bool, error: str = "") -> list[Action]:
         """The driver built (or failed to build) the problem of the configuration it was handed, and
         solved it once: only now does the agent report ready (a ConfigAck with ``ready``)."""
-        if self.state != "building":
+        if self.state != AgentState.BUILDING:
             return []
         if not ok:
             self.counters["build_failed"] += 1
-            self.state = "unregistered"
+            self.state = AgentState.UNREGISTERED
             self._config_id = None
             return self._hello(now)
-        self.state = "ready"
+        self.state = AgentState.READY
         self._last_heard = now
         actions: list[Action] = []
         if self._config_id is not None:
@@ -275,11 +289,11 @@ class AgentMachine:
     def _period_ack(self) -> Send:
         assert self._period_assembler is not None
         period = int(self._period_assembler.config_id or 0)
-        ready = self.period == period and self.state in ("ready", "busy")
+        ready = self.period == period and self.state in (AgentState.READY, AgentState.BUSY)
         return Send(COORDINATOR, PeriodAck(period, self._period_assembler.received(), ready=ready))
 
     def _on_period_chunk(self, now: float, chunk: PeriodChunk) -> list[Action]:
-        if self.state not in ("ready", "busy", "updating"):
+        if self.state not in (AgentState.READY, AgentState.BUSY, AgentState.UPDATING):
             self.counters["period_before_ready"] += 1  # the coordinator sends it again once we are ready
             return []
         current = self._period_assembler
@@ -297,7 +311,7 @@ class AgentMachine:
             return []
         actions: list[Action] = [self._period_ack()]
         if payload is not None:
-            if self.state == "ready":
+            if self.state == AgentState.READY:
                 actions += self._update(payload)
             else:  # a solve (of the previous period) is still running: apply once it is done
                 self._period_waiting = payload
@@ -305,12 +319,12 @@ class AgentMachine:
 
     def _update(self, payload: bytes) -> list[Action]:
         assert self._period_assembler is not None
-        self.state = "updating"
+        self.state = AgentState.UPDATING
         self._pending = None  # broadcasts of the previous period are not worth solving now
         return [UpdateArea(int(self._period_assembler.config_id or 0), payload)]
 
     def _on_measure_request(self, msg: MeasureRequest) -> list[Action]:
-        if self.state not in ("ready", "busy", "updating"):
+        if self.state not in (AgentState.READY, AgentState.BUSY, AgentState.UPDATING):
             self.counters["measure_before_ready"] += 1
             return []
         if self._measurement is not None and self._measurement.period == msg.period:
@@ -322,7 +336,7 @@ class AgentMachine:
 
     def measured(self, now: float, period: int, data: bytes) -> list[Action]:
         """The measurement hook's answer for ``period`` (encoded; empty: nothing measured)."""
-        if self._measuring != period or self.state == "done":
+        if self._measuring != period or self.state == AgentState.DONE:
             return []
         self._measuring = None
         if not isinstance(data, bytes | bytearray | memoryview):  # a hook that broke its contract: nothing measured
@@ -333,9 +347,9 @@ class AgentMachine:
 
     def area_updated(self, now: float, period: int, *, ok: bool, error: str = "") -> list[Action]:
         """The driver applied (or failed to apply) the data of ``period``; ready again."""
-        if self.state != "updating":
+        if self.state != AgentState.UPDATING:
             return []
-        self.state = "ready"
+        self.state = AgentState.READY
         if not ok:
             self.counters["period_failed"] += 1
             self.last_period_error = error
@@ -364,7 +378,7 @@ class AgentMachine:
         self._newest_seen = msg.iteration
         rho = np.array(msg.rho) if len(msg.rho) else None
         pending = _Pending(msg.iteration, np.array(msg.tau), np.array(msg.lam), self._wall(now), rho)
-        if self.state != "ready":  # busy or still building: keep only the newest
+        if self.state != AgentState.READY:  # busy or still building: keep only the newest
             if self._pending is not None:
                 self.counters["overtaken"] += 1
             self._pending = pending
@@ -377,7 +391,7 @@ class AgentMachine:
         return pending
 
     def _start(self, job: _Pending) -> list[Action]:
-        self.state = "busy"
+        self.state = AgentState.BUSY
         self._solving = job
         return [StartSolve(job.iteration, job.tau, job.lam, job.rho)]
 
@@ -392,10 +406,10 @@ class AgentMachine:
         pv: np.ndarray | None = None,
     ) -> list[Action]:
         """The solve started by the last ``StartSolve`` is done; reply, then start the newest pending one."""
-        if self.state != "busy" or self._solving is None:
+        if self.state != AgentState.BUSY or self._solving is None:
             return []
         job, self._solving = self._solving, None
-        self.state = "ready"
+        self.state = AgentState.READY
         update = LocalUpdate(
             iteration=job.iteration,
             gamma=gamma,

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
+from enum import StrEnum
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -165,6 +166,15 @@ class IterationRecord:
     objective: float
 
 
+class UpdateOutcome(StrEnum):
+    """How an area's update for one iteration fared (area_iterations.csv ``outcome``: these strings)."""
+
+    ON_TIME = "on_time"  # arrived for the open iteration before its window closed: used
+    LATE = "late"  # arrived after the window closed: measured, not used
+    IMPLAUSIBLE = "implausible"  # failed the coordinator's checks: dropped, treated as late
+    LOST = "lost"  # never arrived, or overtaken by a newer update
+
+
 @dataclass(frozen=True)
 class AreaIterationRecord:
     """One row of area_iterations.csv: how area ``area``'s update for iteration ``k`` fared.
@@ -184,9 +194,9 @@ class AreaIterationRecord:
     rtt_s: float
     t_lo_s: float
     d_s: float
-    outcome: str
+    outcome: UpdateOutcome
     retransmitted: bool = False
 
     @property
     def on_time(self) -> bool:
-        return self.outcome == "on_time"
+        return self.outcome == UpdateOutcome.ON_TIME

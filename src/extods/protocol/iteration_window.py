@@ -28,7 +28,7 @@ from extods.admm.consensus import ConsensusState, Residuals, stop_reason
 from extods.clock.offset import rtt_s
 from extods.policy.base import DelaySample, ThresholdPolicy, check_threshold
 from extods.protocol.clock_probes import ClockProbes
-from extods.protocol.events import Action, AreaIterationRecord, IterationRecord, Send
+from extods.protocol.events import Action, AreaIterationRecord, IterationRecord, Send, UpdateOutcome
 from extods.protocol.recorder import RunRecorder
 from extods.protocol.settings import CoordinatorSettings
 from extods.protocol.verify import Verifier, check_update, timing_ok
@@ -252,7 +252,8 @@ class IterationWindow:
             rec.count(area, "ambiguous")
         elif sample:
             rec.delay_sample(area, rtt_s=rtt, t_lo_s=msg.t_lo_s, d_s=d, hold_s=(msg.t3 - msg.t2) - msg.t_lo_s)
-        outcome = "implausible" if problem is not None else "on_time" if on_time else "late"
+        outcome = UpdateOutcome.IMPLAUSIBLE if problem is not None else UpdateOutcome.ON_TIME if on_time \
+            else UpdateOutcome.LATE
         rec.area_record(
             AreaIterationRecord(
                 k=j, area=area, dd_s=NAN if dd is None else dd, du_s=NAN if du is None else du,
@@ -309,7 +310,7 @@ class IterationWindow:
     def _record_lost(self, w: AreaWindow, i: int) -> None:
         self.recorder.count(w.area, "lost")
         w.lost_iterations.add(i)
-        self.recorder.area_record(AreaIterationRecord(i, w.area, NAN, NAN, NAN, NAN, NAN, "lost",
+        self.recorder.area_record(AreaIterationRecord(i, w.area, NAN, NAN, NAN, NAN, NAN, UpdateOutcome.LOST,
                                                       retransmitted=i in w.rebroadcast_iterations))
         self.policy.observe_lost(w.area, i)
 
