@@ -46,10 +46,10 @@ def test_a_snapshot_run_queues_registered_then_solve_ended_and_ends_done():
 
 
 def test_a_period_session_waits_between_and_refuses_a_period_while_one_runs():
-    d = Driver(make_policy("wait-all"))
-    d.machine.session = session = PeriodSession(fallback="hold")
-    session.bind(d.machine)
+    session = PeriodSession(fallback="hold")
+    d = Driver(make_policy("wait-all"), session=session)
     m = d.machine
+    assert m.session is session and session.machine is m
     m.start(0.0)
     with pytest.raises(RuntimeError, match="registering"):
         session.begin_period(0.0, 0, {a: b"" for a in INDEX}, deadline_s=10.0)

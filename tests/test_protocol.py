@@ -49,7 +49,7 @@ def join(m, now, area, nonce=bytes(16), addr=("agent", 1)):
 class Driver:
     """Brings a coordinator through registration with agents whose clocks run ``offsets`` ahead."""
 
-    def __init__(self, policy, *, offsets=None, settings=None, payload_size=3000):
+    def __init__(self, policy, *, offsets=None, settings=None, payload_size=3000, session=None):
         self.offsets = offsets or {1: 0.0, 2: 0.0}
         self.machine = CoordinatorMachine(
             payloads={a: bytes(range(256)) * (payload_size // 256) for a in INDEX},
@@ -58,6 +58,7 @@ class Driver:
             policy=policy,
             settings=settings or CoordinatorSettings(epsilon=1e-9, max_iter=50),
             perf_counter=(1e-4 * k for k in itertools.count()).__next__,
+            session=session,
         )
         self.now = 0.0
         self.broadcasts: dict[int, Broadcast] = {}

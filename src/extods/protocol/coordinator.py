@@ -113,6 +113,7 @@ class CoordinatorSession:
     """
 
     deadline: float = np.inf  # when the running solve must end, on the driver's clock (inf: never)
+    machine: CoordinatorMachine  # set by ``bind``
 
     def bind(self, machine: CoordinatorMachine) -> None:
         self.machine = machine
