@@ -51,3 +51,32 @@ def test_simulation_drives_the_machine_it_is_given(tmp_path):
     assert machine.phase == "between" and machine.k == -1  # registered; no solve until the driver begins a period
     with pytest.raises(ValueError):
         Simulation(case, machine=machine, tcc_s=0.001)
+
+
+def test_the_asyncio_adapter_loads_no_whole_run_code():
+    """``extods.net.coordinator`` is only the adapter: importing it in a fresh interpreter loads nothing of the
+    whole runs (runtime/), the summaries or the command line."""
+    import json
+    import subprocess
+    import sys
+
+    code = ("import json, sys\nimport extods.net.coordinator\n"
+            "print(json.dumps(sorted(m for m in sys.modules if m.startswith('extods.'))))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    loaded = json.loads(out.stdout.strip().splitlines()[-1])
+    assert "extods.net.coordinator" in loaded
+    assert [m for m in loaded if m.startswith(("extods.runtime", "extods.cli", "extods.results.summary"))] == []
+
+
+def test_architecture_md_names_every_package_and_only_files_that_exist():
+    import re
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    text = (root / "docs" / "architecture.md").read_text(encoding="utf-8")
+    packages = sorted(p.name for p in (root / "src" / "extods").iterdir() if (p / "__init__.py").is_file())
+    assert packages and [p for p in packages if f"`{p}/`" not in text] == []
+    files = set(re.findall(r"`((?:[a-z_]+/)+[a-z_]+\.(?:py|md))`", text))
+    assert "protocol/phases.py" in files and "runtime/day.py" in files
+    missing = [f for f in files if not any((base / f).is_file() for base in (root / "src" / "extods", root))]
+    assert missing == []
