@@ -47,8 +47,8 @@ The ADMM arithmetic (method, stopping rule, per-entry rho carried by the broadca
 it) is ``extods.admm``'s; the machine tells it whether every update of the iteration was fresh.
 
 ``now`` is the driver's monotonic clock; wall stamps are ``now + wall_minus_mono_s``. The consensus
-step Tcc is timed with the driver's ``perf_counter`` (``extods.case.builder.build_coordinator`` passes the
-live clock or the simulator's); datagram sequence numbers are the codec's (``extods.wire``). The
+step Tcc is timed with the driver's ``perf_counter`` (``extods.case.builder``'s ``sim_preset`` or
+``live_preset`` names it); datagram sequence numbers are the codec's (``extods.wire``). The
 machine reads no clock of its own.
 """
 
