@@ -7,12 +7,18 @@ next wants ``on_timer(now)``. Records are appended as the run goes, for the resu
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from enum import StrEnum
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from extods.wire.messages import Message
+
+if TYPE_CHECKING:
+    from extods.protocol.operation import PeriodOutcome
+    from extods.protocol.recorder import RunOutcome
 
 
 @dataclass(frozen=True)
@@ -116,6 +122,49 @@ class Stop:
 Action = Send | Reply | OpenSession | StartSolve | BuildArea | UpdateArea | Measure | ApplySetpoints | Stop
 
 
+# -- driver events: what the coordinator machine queues for whoever drives it (``next_event``) ------------
+# A driver that waits for something (the end of registration, of a period, of the measurements) takes
+# these instead of polling the machine's phase: the live driver resolves an awaited future with each (as
+# aioquic's asyncio adapter does with its connection's events), the simulator stops its event loop at one.
+
+
+@dataclass(frozen=True)
+class Registered:
+    """Every area is configured and probed: the snapshot session iterates, the period session waits for
+    ``begin_period``."""
+
+    at: float
+
+
+@dataclass(frozen=True)
+class SolveEnded:
+    """A solve ended (converged, max_iter, deadline, ...): its setpoints (or the fallback) go out now."""
+
+    at: float
+    outcome: RunOutcome
+
+
+@dataclass(frozen=True)
+class PeriodEnded:
+    """Operation: the period's setpoints were acknowledged (or the final timeout passed); back between periods."""
+
+    at: float
+    outcome: PeriodOutcome
+
+
+@dataclass(frozen=True)
+class MeasurementsDone:
+    """Operation: every configured agent answered the measurement request of ``period`` (or it timed out);
+    ``answers``: area -> the measurement hook's encoded answer."""
+
+    at: float
+    period: int
+    answers: Mapping[int, bytes]
+
+
+DriverEvent = Registered | SolveEnded | PeriodEnded | MeasurementsDone
+
+
 @dataclass(frozen=True)
 class IterationRecord:
     """One row of iterations.csv (DESIGN.md section 3: T(k) = D(k) + Tcc(k))."""
@@ -128,6 +177,15 @@ class IterationRecord:
     primal_residual: float
     dual_residual: float
     objective: float
+
+
+class UpdateOutcome(StrEnum):
+    """How an area's update for one iteration fared (area_iterations.csv ``outcome``: these strings)."""
+
+    ON_TIME = "on_time"  # arrived for the open iteration before its window closed: used
+    LATE = "late"  # arrived after the window closed: measured, not used
+    IMPLAUSIBLE = "implausible"  # failed the coordinator's checks: dropped, treated as late
+    LOST = "lost"  # never arrived, or overtaken by a newer update
 
 
 @dataclass(frozen=True)
@@ -149,9 +207,9 @@ class AreaIterationRecord:
     rtt_s: float
     t_lo_s: float
     d_s: float
-    outcome: str
+    outcome: UpdateOutcome
     retransmitted: bool = False
 
     @property
     def on_time(self) -> bool:
-        return self.outcome == "on_time"
+        return self.outcome == UpdateOutcome.ON_TIME
