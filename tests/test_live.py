@@ -255,7 +255,9 @@ def test_run_wait_all_matches_the_simulator(tmp_path: Path) -> None:
 
 
 def test_registration_timeout_names_the_missing_area(tmp_path: Path, live: Live) -> None:
-    config = write_case(tmp_path, register_timeout_s=3.0)
+    # long enough for two agent processes to start and register on a loaded machine (at 3 s, area 1 once
+    # missed it at load 14 and the message named areas 1 and 3); area 3 never comes either way
+    config = write_case(tmp_path, register_timeout_s=12.0)
     live.make_keys(config)
     coordinator, port = live.coordinator(config, tmp_path / "out")
     agents = [live.agent(a, port) for a in (1, 2)]
