@@ -136,7 +136,9 @@ def draw_delays(folder: Path, rows: list[dict[str, str]], out: Path, *, pdf: boo
             ys.append(d)
             d_all.append(d)
     for i, (area, (xs, ys)) in enumerate(sorted(by_area.items(), key=lambda kv: num(kv[0]))):
-        ax.scatter(xs, ys, s=4, label=f"D(A,k), area {area}", color=series(i + 1).get("color"), alpha=0.7)
+        st = series(i + 1)  # a marker per area as well as a colour: readable in greyscale
+        ax.scatter(xs, ys, s=9, label=f"D(A,k), area {area}", color=st["color"], marker=st["marker"], alpha=0.7,
+                   linewidths=0.6)
     thr_x, thr_y = [], []
     for r in its:
         k, thr = num(r.get("k")), num(r.get("threshold_s"))
