@@ -351,6 +351,9 @@ def test_serve_runs_periods_with_external_agents_until_sigterm(tmp_path):
     summary = json.loads((out / "operation_summary.json").read_text())
     assert len(rows) >= 3 and summary["status"] == "interrupted" and summary["periods_run"] == len(rows)
     assert all(r["converged"] == "1" for r in rows) and "SIGTERM" in summary["message"]
+    for agent in children[1:]:  # every agent's hook ran for every finished period, changed setpoints or not
+        logged = agent.log_text()
+        assert all(f"final setpoints of period {r['period']} (" in logged for r in rows), logged
 
 
 def test_a_missing_agent_is_reported_the_period_falls_back_and_it_rejoins_the_next(smartds_case):
@@ -632,3 +635,31 @@ def test_agent_machine_answers_empty_when_the_measurement_hook_returns_no_bytes(
     agent.on_message(1.0, MeasureRequest(period=0, t_start=1.7e9, period_s=900.0))
     acts = agent.measured(1.1, 0, result)
     assert [a.message for a in acts] == [Measurement(0, b"")] and agent.counters["measure_bad_result"] == 1
+
+
+def test_agent_machine_hands_on_every_periods_setpoints_even_when_they_repeat():
+    """In operation the setpoint hook is a field controller's refresh: once per period with the period's number,
+    also when the setpoints (none, for an area without PV) are the previous period's; a FinalSetpoints the
+    coordinator resends for a lost ack is only acknowledged."""
+    from extods.protocol.events import ApplySetpoints, Send, UpdateArea
+    from extods.wire.messages import Broadcast, FinalSetpoints, SetpointsAck
+    from test_protocol import configured_agent
+
+    agent = configured_agent()
+    applied: list[ApplySetpoints] = []
+    for period in range(3):
+        acts = agent.on_message(1.0 + period, PeriodChunk(period=period, index=0, count=1, data=b"d"))
+        assert any(isinstance(a, UpdateArea) for a in acts)
+        agent.area_updated(1.1 + period, period, ok=True)
+        agent.on_message(1.2 + period, Broadcast(iteration=period, tau=np.zeros(2), lam=np.zeros(2), t1=0.0))
+        agent.solve_finished(1.3 + period, gamma=np.zeros(2), objective=0.0, status="Solved", t_lo_s=0.1)
+        for copy in range(2):  # the second copy: the coordinator did not get our ack
+            acts = agent.on_message(1.4 + period + 0.01 * copy, FinalSetpoints(converged=True, setpoints=()))
+            assert [a.message for a in acts if isinstance(a, Send)] == [SetpointsAck(count=0)]
+            applied += [a for a in acts if isinstance(a, ApplySetpoints)]
+    assert applied == [ApplySetpoints(True, (), period=p) for p in range(3)]
+    assert agent.counters["repeated_final"] == 3
+    # a period that falls back before any iteration (hold: the same rows again) is still handed on
+    agent.on_message(5.0, PeriodChunk(period=3, index=0, count=1, data=b"d"))
+    acts = agent.on_message(5.1, FinalSetpoints(converged=False, setpoints=()))
+    assert [a for a in acts if isinstance(a, ApplySetpoints)] == [ApplySetpoints(False, (), period=3)]

@@ -83,7 +83,8 @@ class CsvSetpointHook:
 
     def __call__(self, area: int, action: ApplySetpoints) -> None:
         state = "converged" if action.converged else "NOT converged"
-        self.log(f"area {area}: final setpoints ({state}), {len(action.setpoints)} PV phases")
+        of = "" if action.period is None else f" of period {action.period}"
+        self.log(f"area {area}: final setpoints{of} ({state}), {len(action.setpoints)} PV phases")
         for pv, phase, p_kw, q_kvar in action.setpoints:
             self.log(f"  {pv}.{phase}: p = {p_kw:.3f} kW, q = {q_kvar:.3f} kvar")
         if self.path is not None:
@@ -532,9 +533,10 @@ class LiveAgent:
 
     # -- the end of a run ------------------------------------------------------------------------
     def _apply(self, action: ApplySetpoints) -> None:
-        """Hand the setpoints to the hook in the worker thread (writing to inverters may take a while)."""
+        """Hand the setpoints to the hook in the worker thread (writing to inverters may take a while): once per
+        run, and in operation once per period (``action.period``), whether or not they changed."""
         key = (self.codec.session_id(), action)
-        if self._applied == key:  # the coordinator resends until it has our ack
+        if self._applied == key:  # the coordinator resends until it has our ack (the machine drops those too)
             return
         self._applied = key
         assert self._loop is not None and self._pool is not None

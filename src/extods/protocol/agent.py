@@ -109,6 +109,8 @@ class AgentMachine:
         self._newest_seen = -1  # newest broadcast iteration received
         self._last_update: LocalUpdate | None = None  # kept to answer a repeated broadcast
         self.last_setpoints: ApplySetpoints | None = None
+        self._final_round: tuple[int | None, int] | None = None  # (heard period, newest iteration) of last_setpoints
+        self._heard_period: int | None = None  # the newest operating period this session has named to us
         self._period_assembler: ChunkAssembler | None = None
         self._period_waiting: bytes | None = None  # a complete period's data, waiting for the running solve
         self.period: int | None = None  # the operating period whose data is applied
@@ -179,8 +181,10 @@ class AgentMachine:
         if isinstance(message, ConfigChunk):
             return self._on_chunk(now, message)
         if isinstance(message, PeriodChunk):
+            self._hear_period(message.period)
             return self._on_period_chunk(now, message)
         if isinstance(message, MeasureRequest):
+            self._hear_period(message.period)
             return self._on_measure_request(message)
         if isinstance(message, ClockProbe):
             t = self._wall(now)
@@ -188,8 +192,7 @@ class AgentMachine:
         if isinstance(message, Broadcast):
             return self._on_broadcast(now, message)
         if isinstance(message, FinalSetpoints):
-            self.last_setpoints = ApplySetpoints(message.converged, message.setpoints)
-            return [self.last_setpoints, Send(COORDINATOR, SetpointsAck(count=len(message.setpoints)))]
+            return self._on_final(message)
         if isinstance(message, Shutdown):
             self.state = "done"
             return [Stop(message.reason)]
@@ -262,6 +265,26 @@ class AgentMachine:
             actions += self._start(self._take_pending())
         return actions
 
+    def _on_final(self, message: FinalSetpoints) -> list[Action]:
+        """The run's or the period's setpoints: handed on once per round (a period, or a run), acknowledged every
+        time. A copy the coordinator resends until it has our ack comes before anything of the next round (no
+        new period named, no new iteration), so it is only acknowledged; a new period always hands them on,
+        also when they repeat the previous period's."""
+        ack = Send(COORDINATOR, SetpointsAck(count=len(message.setpoints)))
+        round_ = (self._heard_period, self._newest_seen)
+        last = self.last_setpoints
+        if (last is not None and self._final_round == round_ and last.converged == message.converged
+                and last.setpoints == message.setpoints):
+            self.counters["repeated_final"] += 1
+            return [ack]
+        self._final_round = round_
+        self.last_setpoints = ApplySetpoints(message.converged, message.setpoints, period=self._heard_period)
+        return [self.last_setpoints, ack]
+
+    def _hear_period(self, period: int) -> None:
+        if self._heard_period is None or period > self._heard_period:
+            self._heard_period = period
+
     # -- operating periods -------------------------------------------------------------------------
     def _reset_period(self) -> None:
         """A new session or configuration: the old one's period data and measurements are gone (a restarted
@@ -269,6 +292,8 @@ class AgentMachine:
         self._period_assembler = None
         self._period_waiting = None
         self.period = None
+        self._heard_period = None
+        self._final_round = None
         self._measuring = None
         self._measurement = None
 

@@ -86,10 +86,14 @@ class Measure:
 class ApplySetpoints:
     """Agent: the run's (or the period's) PV setpoints (pv, phase, p_kw, q_kvar) for this area. In operation, not
     ``converged`` with rows: the fallback "hold" (the last converged setpoints); not converged and no rows: the
-    fallback "volt-var" (the inverters follow their own local Volt-VAR curve)."""
+    fallback "volt-var" (the inverters follow their own local Volt-VAR curve). ``period``: the operating period
+    they are for (the newest the agent has heard of), None in a single run. In operation it comes once per
+    period, also when the setpoints repeat the previous period's (or there are none): a field controller's
+    refresh; a retransmitted FinalSetpoints of the same period does not give another."""
 
     converged: bool
     setpoints: tuple[tuple[str, str, float, float], ...]
+    period: int | None = None
 
 
 @dataclass(frozen=True)
