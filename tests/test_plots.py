@@ -428,3 +428,21 @@ def test_the_day_report_and_figure_use_the_cases_voltage_band():
     assert _band(summary) == (0.917, 1.05)
     assert "outside [0.917, 1.05]" in operation_tables(summary, [])
     assert _band({}) == (0.95, 1.05)  # a summary written before the key existed
+
+
+def test_the_day_delay_figure_tells_areas_apart_by_marker(tmp_path, monkeypatch):
+    """Greyscale: every area's D(A,k) gets its own marker shape in operation_delays, not only its own colour."""
+    import extods.plots.operation as op
+
+    (tmp_path / "iterations.csv").write_text("k,threshold_s\n0,0.2\n1,0.2\n2,0.2\n3,0.2\n")
+    (tmp_path / "area_iterations.csv").write_text(
+        "k,area,d_s\n" + "".join(f"{k},{a},{0.01 * a + 0.001 * k}\n" for k in range(4) for a in (1, 2, 3)))
+    rows = [{"period": "0", "k_first": "0", "iterations": "2"}, {"period": "1", "k_first": "2", "iterations": "2"}]
+    drawn: list[Any] = []
+    monkeypatch.setattr(op, "save", lambda fig, *args, **kwargs: drawn.append(fig))
+    op.draw_delays(tmp_path, rows, tmp_path, pdf=False)
+    (fig,) = drawn
+    scatters = [c for c in fig.axes[0].collections if str(c.get_label()).startswith("D(A,k), area")]
+    assert len(scatters) == 3
+    shapes = {tuple(map(tuple, np.round(c.get_paths()[0].vertices, 3))) for c in scatters}
+    assert len(shapes) == 3, "two areas share a marker: they differ by colour alone"

@@ -39,3 +39,33 @@ def test_readme_names_every_console_script_and_subcommand():
     sub = next(a for a in build_parser()._actions if a.dest == "command")
     for name in sub.choices:
         assert f"`extods {name}" in readme, name
+
+
+def _flags(text: str) -> set[str]:
+    import re
+
+    return set(re.findall(r"--[a-z][a-z-]*", text))
+
+
+def test_extods_plot_has_one_set_of_flags():
+    """README, docs/figures.md and the parser name the same `extods plot` flags."""
+    from extods.cli.main import build_parser
+
+    sub = next(a for a in build_parser()._actions if a.dest == "command")
+    parsed = {s for a in sub.choices["plot"]._actions for s in a.option_strings if s.startswith("--")} - {"--help"}
+    readme_row = next(line for line in (ROOT / "README.md").read_text().splitlines()
+                      if line.startswith("| `extods plot DIR"))
+    synopsis = next(line for line in (ROOT / "docs" / "figures.md").read_text().splitlines()
+                    if line.startswith("`extods plot DIR"))
+    assert _flags(readme_row.split("|")[1]) == parsed
+    assert _flags(synopsis.split("`")[1]) == parsed
+
+
+def test_the_systemd_unit_starts_the_agent_with_flags_it_has():
+    from extods.cli.agent import build_parser
+
+    unit = (ROOT / "scripts" / "extods-agent.service").read_text()
+    exec_start = unit.split("ExecStart=", 1)[1].split("\n# ", 1)[0].replace("\\\n", " ")
+    known = {s for a in build_parser()._actions for s in a.option_strings}
+    assert _flags(exec_start) and _flags(exec_start) <= known
+    assert "sequence numbers come from" not in unit  # protocol v2 numbers datagrams per session, not by clock
