@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+import tempfile
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
 
 from extods.case.config import CaseConfig
@@ -32,7 +35,8 @@ def server_module_missing(exc: ModuleNotFoundError) -> str | None:
     if top not in SERVER_MODULES:
         return None
     return (f"this command needs {SERVER_MODULES[top]}, which is part of the server side: "
-            f'install extods[server] (pip install "extods[server]")')
+            f'install extods[server] (pip install ".[server]" in a checkout, or the wheel with [server]: '
+            f"docs/deploy.md)")
 
 
 def require_server() -> None:
@@ -42,6 +46,32 @@ def require_server() -> None:
     for module in SERVER_MODULES:
         if importlib.util.find_spec(module) is None:
             raise ModuleNotFoundError(f"No module named {module!r}", name=module)
+
+
+def result_dir(path: str | os.PathLike[str], flag: str = "--out") -> Path:
+    """The result folder of a command, made (with its parents) and proven writable before any work: a file
+    in its place, a folder under /proc or /sys, no permission give one line (UsageError: exit status 2)
+    naming the flag, the path and the reason, instead of a traceback when the first result is written."""
+    folder = Path(path)
+    if folder.exists() and not folder.is_dir():
+        raise usage_error(f"{flag} {folder}: not a folder (a file of that name is there)")
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=".extods-probe-", dir=folder)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise usage_error(f"{flag} {folder}: cannot write result files there ({exc.strerror or exc})") from None
+    return folder
+
+
+def result_file(path: str | os.PathLike[str], flag: str = "--out") -> Path:
+    """A result file of a command: not a folder, and its folder made and writable (``result_dir``)."""
+    file = Path(path)
+    if file.is_dir():
+        raise usage_error(f"{flag} {file}: is a folder (a file name is wanted)")
+    result_dir(file.parent, flag=f"{flag} {file}: folder")
+    return file
 
 
 def positive_int(text: str) -> int:

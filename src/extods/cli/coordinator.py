@@ -21,7 +21,14 @@ from pathlib import Path
 from typing import Any
 
 from extods.case.config import CaseConfig
-from extods.cli.common import Progress, add_policy_args, load_impairment_arg, policy_from_args, usage_error
+from extods.cli.common import (
+    Progress,
+    add_policy_args,
+    load_impairment_arg,
+    policy_from_args,
+    result_dir,
+    usage_error,
+)
 from extods.cli.model_cmds import case_config, prepared_case
 from extods.cli.sim_cmds import add_case_args, print_summary
 
@@ -133,7 +140,7 @@ def serve(setup: LiveSetup, args: argparse.Namespace, keys: dict[int, bytes], *,
     """``--serve``: continuous operation with these (externally started) agents, one DOPF per period, until
     ``--periods`` are done or a signal; every finished period is in out/periods.csv (docs/operation.md)."""
     from extods.cli import signals
-    from extods.cli.operate_cmds import day_settings, print_day, print_row
+    from extods.cli.operate_cmds import day_settings, end_of_day, print_row
     from extods.net.coordinator import LiveRunError
     from extods.net.loop import run
     from extods.operation.live import operate_coordinator
@@ -162,8 +169,7 @@ def serve(setup: LiveSetup, args: argparse.Namespace, keys: dict[int, bytes], *,
         summary = run(coordinate())
     except LiveRunError as exc:
         raise usage_error(str(exc)) from None
-    print_day(summary, out)
-    return 0 if summary["status"] in ("done", "interrupted") else 1
+    return end_of_day(summary, out, PROG)
 
 
 def cmd_coordinator(args: argparse.Namespace) -> int:
@@ -184,7 +190,7 @@ def cmd_coordinator(args: argparse.Namespace) -> int:
     port = cfg.network.port if args.port is None else args.port
     if not 0 <= port <= 65535:
         raise usage_error(f"--port {port}: outside 0..65535")
-    out = Path(args.out) if args.out else default_out(cfg)
+    out = result_dir(args.out if args.out else default_out(cfg))
 
     def on_listening(node: Any) -> None:
         h, p = node.address

@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from extods.cli.common import positive_int, require_server, usage_error
+from extods.cli.common import positive_int, require_server, result_dir, result_file, usage_error
 
 PAPER_THRESHOLDS = "0.10,0.15,0.20,0.25,0.30,0.35,0.40,0.50"
 
@@ -115,6 +115,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             mode=args.mode, max_iter=args.max_iter, tcc_s=args.tcc_s, compute=args.compute,
             baseline_policy=PolicyChoice.parse(args.baseline_policy, base_dirs=[cfg.base_dir]),
         )
+        result_dir(args.out)
         summary = run_sweep(spec, args.out, jobs=args.jobs, quiet=args.quiet, executor=_executor(args))
     except ExperimentError as exc:
         raise _fail(exc) from None
@@ -139,6 +140,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
             max_iter=args.max_iter, tcc_s=args.tcc_s, compute=args.compute,
             admm=tuple(m.strip() for m in args.admm.split(",") if m.strip()) if args.admm else (),
         )
+        result_dir(args.out)
         s = run_compare(spec, args.out, jobs=args.jobs, quiet=args.quiet, executor=_executor(args))
     except ExperimentError as exc:
         raise _fail(exc) from None
@@ -178,6 +180,7 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     _config(args)
     try:
         grid = load_grid(args.grid)
+        result_dir(args.out)
         rows = run_campaign(args.config, grid, args.out, jobs=args.jobs, quiet=args.quiet, executor=_executor(args))
     except ExperimentError as exc:
         raise _fail(exc) from None
@@ -200,6 +203,8 @@ def cmd_fit(args: argparse.Namespace) -> int:
     from extods.experiments.fit import points_table, run_fit, summary_lines
     from extods.experiments.runs import ExperimentError
 
+    if args.out:
+        result_file(args.out)
     try:
         result, out, skipped = run_fit(args.dirs, train=args.train, seed=args.seed, out=args.out)
     except ExperimentError as exc:

@@ -5,11 +5,10 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from extods.case.config import CaseConfig, ConfigError, default_config_for_feeder, load_config
-from extods.cli.common import positive_int, usage_error
+from extods.cli.common import positive_int, result_dir, result_file, usage_error
 from extods.feeder.model import Feeder, FeederFormatError, load_feeder
 from extods.results.writer import write_json, write_setpoints_csv, write_voltages_csv
 
@@ -64,9 +63,9 @@ def cmd_powerflow(args: argparse.Namespace) -> int:
             feeder = load_feeder(args.feeder)
         except FeederFormatError as exc:
             raise usage_error(str(exc)) from None
+    out = result_file(args.out)
     voltages = solve_powerflow(feeder, use_pv=not args.no_pv)
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    write_voltages_csv(args.out, voltages)
+    write_voltages_csv(out, voltages)
     v = list(voltages.values())
     print(f"{feeder.name}: {len(v)} nodes, |V| {min(v):.4f} .. {max(v):.4f} pu -> {args.out}")
     return 0
@@ -78,9 +77,8 @@ def cmd_centralized(args: argparse.Namespace) -> int:
 
     cfg = case_config(args)
     feeder = case_feeder(cfg)
+    out = result_dir(args.out)
     result = solve_centralized(feeder, cfg.opf.limits)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     volts = list(result.voltages_pu.values())
     summary: dict[str, Any] = {
         "case": cfg.name,

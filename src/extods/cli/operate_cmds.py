@@ -16,7 +16,14 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
-from extods.cli.common import add_policy_args, load_impairment_arg, policy_from_args, positive_int, usage_error
+from extods.cli.common import (
+    add_policy_args,
+    load_impairment_arg,
+    policy_from_args,
+    positive_int,
+    result_dir,
+    usage_error,
+)
 from extods.cli.model_cmds import case_config, prepared_case
 
 
@@ -78,6 +85,19 @@ def print_row(row: Any) -> None:
           f"{row.ac_nodes_outside} nodes outside{fb}", flush=True)
 
 
+def end_of_day(summary: dict[str, Any], out: Path, prog: str) -> int:
+    """The day's closing lines and exit status: 0 done (or interrupted: the signal's status comes on top), 1
+    otherwise; a day that ended before its first period finished says why in one line on stderr."""
+    status = summary["status"]
+    if not summary.get("periods_run") and status not in ("done", "interrupted"):
+        why = str(summary.get("message") or "").splitlines()[0:1]
+        print(f"{prog}: error: the day ended before its first period finished ({status}"
+              f"{': ' + why[0] if why else ''}); {out / 'operation_summary.json'} says so", file=sys.stderr)
+        return 1
+    print_day(summary, out)
+    return 0 if status in ("done", "interrupted") else 1
+
+
 def print_day(summary: dict[str, Any], out: Path) -> None:
     ws = summary.get("warm_start", {})
     line = (f"{summary['status']}: {summary['periods_run']} periods, {summary['converged_periods']} converged, "
@@ -105,7 +125,7 @@ def _cmd_operate(args: argparse.Namespace) -> int:
     policy = policy_from_args(cfg, args)
     impairment = load_impairment_arg(args.impairment, cfg)
     case = prepared_case(cfg, args.areas)
-    out = Path(args.out)
+    out = result_dir(args.out)
     if args.mode == "live":
         from extods.operation.live import operate_local
 
@@ -114,8 +134,7 @@ def _cmd_operate(args: argparse.Namespace) -> int:
                                 on_period=None if args.quiet else print_row, plots=not args.no_plots)
     else:
         summary = _operate_sim(case, cfg, policy, impairment, args, out)
-    print_day(summary, out)
-    return 0 if summary["status"] == "done" else 1
+    return end_of_day(summary, out, "extods operate")
 
 
 def _operate_sim(case: Any, cfg: Any, policy: Any, impairment: Any, args: argparse.Namespace, out: Path) -> dict:

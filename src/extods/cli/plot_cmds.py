@@ -5,12 +5,14 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from extods.cli.common import usage_error
+from extods.cli.common import result_dir, usage_error
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
     from extods.plots import PlotError, plot_any
 
+    if args.out is not None and Path(args.dir).is_dir():
+        result_dir(args.out)
     try:
         written = plot_any(args.dir, pdf=args.pdf, out_dir=args.out, report=not args.no_report)
     except PlotError as exc:

@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from extods.cli import signals
-from extods.cli.common import positive_int, usage_error
+from extods.cli.common import positive_int, result_dir, usage_error
 from extods.cli.coordinator import LiveSetup, add_live_args, prepare_live, report, run_live
 from extods.cli.model_cmds import case_config, case_feeder
 from extods.cli.signals import signal_name
@@ -180,7 +180,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         if not parent_alive(args.exit_with_parent):
             raise usage_error(f"--exit-with-parent {args.exit_with_parent}: that process is gone")
     setup = prepare_live(args)
-    out = Path(args.out)
+    out = result_dir(args.out)
     result = run_local(setup, out, quiet=args.quiet, parent_pid=args.exit_with_parent)
     code = report(result.summary, out, "extods run")
     if not args.no_plots and not signals.received():

@@ -11,6 +11,7 @@ from extods.cli.common import (
     load_impairment_arg,
     policy_from_args,
     positive_int,
+    result_dir,
 )
 from extods.cli.model_cmds import case_config, prepared_case
 
@@ -42,7 +43,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     policy = policy_from_args(cfg, args)
     impairment = load_impairment_arg(args.impairment, cfg)
     case = prepared_case(cfg, args.areas)
-    out = Path(args.out)
+    out = result_dir(args.out)
     progress = Progress("sim", quiet=args.quiet)
     sim = Simulation(case, policy, impairment, seed=args.seed if args.seed is not None else cfg.seed,
                      compute=args.compute, tcc_s=args.tcc_s)

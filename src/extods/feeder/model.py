@@ -51,7 +51,9 @@ def _check_phases(phases: list[str]) -> list[str]:
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=False)
+    # NaN and infinities are refused in every number (Python's json reads NaN, Infinity): a NaN load would
+    # otherwise reach the power flow (all voltages NaN) or the solver (a traceback) instead of one line here
+    model_config = ConfigDict(extra="forbid", frozen=False, allow_inf_nan=False)
 
 
 class Source(_Strict):
@@ -477,6 +479,8 @@ def load_feeder(path: str | Path) -> Feeder:
         text = path.read_text(encoding="utf-8")
     except OSError as exc:
         raise FeederFormatError(f"{path}: cannot read ({exc.strerror})") from None
+    except UnicodeDecodeError:
+        raise FeederFormatError(f"{path}: not UTF-8 text") from None
     try:
         data = json.loads(text)
     except json.JSONDecodeError as exc:

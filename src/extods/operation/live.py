@@ -57,10 +57,13 @@ async def operate_coordinator(case: Any, policy: Any, day: OperationDay, keys: M
     machine = make_operation_machine(case, policy, day, perf_counter=time.perf_counter,
                                      config_id_base=secrets.randbits(48) + 1,
                                      register_timeout_s=case.config.network.register_timeout_s)
+    traces = None
     try:
         traces = TraceWriter(out)
         rows = PeriodsWriter(out / "periods.csv")
     except OSError as exc:
+        if traces is not None:
+            traces.close()  # no header-only CSV left behind
         raise LiveRunError(f"cannot write the result files in {out}: {os_reason(exc)}") from None
     sink = RecordSink(machine.recorder, writer=traces)
     node = LiveCoordinator(machine, keys, impairment=impairment, seed=seed, records=sink)
@@ -123,6 +126,7 @@ async def operate_coordinator(case: Any, policy: Any, day: OperationDay, keys: M
         pool.shutdown(wait=False, cancel_futures=True)
         with contextlib.suppress(OSError):
             traces.close()
+        with contextlib.suppress(OSError):
             rows.close()
     if node.interrupted_by is not None:
         status = "interrupted"

@@ -395,11 +395,12 @@ def operation_summary(day: OperationDay, machine: OperationCoordinator, *, mode:
 
 
 def write_operation_files(out_dir: Path, summary: Mapping[str, Any], *, plots: bool = True) -> list[Path]:
-    """operation_summary.json (atomically), report.md and the figures of a day's folder."""
+    """operation_summary.json (atomically), report.md and the figures of a day's folder (none for a day that
+    ended before its first period finished: there is nothing to draw)."""
     from extods.results.writer import write_json
 
     write_json(out_dir / "operation_summary.json", dict(summary))
-    if not plots:
+    if not plots or not summary.get("periods_run"):
         return []
     try:
         from extods.plots.operation import plot_operation

@@ -7,6 +7,7 @@ operation_summary.json is written atomically at the end, also when a day is cut 
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import math
 from collections.abc import Iterable, Mapping, Sequence
@@ -44,7 +45,8 @@ def row_values(row: Any) -> list[str]:
 
 
 class PeriodsWriter:
-    """periods.csv, one flushed row per finished period."""
+    """periods.csv, one flushed row per finished period. Opened at once (an unwritable folder is found before
+    the day starts); a day that ends before its first period finished leaves no periods.csv (``close``)."""
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
@@ -53,13 +55,21 @@ class PeriodsWriter:
         self._csv = csv.writer(self._file)
         self._csv.writerow((*PERIOD_COLUMNS, *EXTRA_COLUMNS))
         self._file.flush()
+        self.rows = 0
 
     def write(self, row: Any) -> None:
         self._csv.writerow(row_values(row))
         self._file.flush()
+        self.rows += 1
 
     def close(self) -> None:
+        """Close the file; remove it when no period was written (a header-only CSV is no result)."""
+        if self._file.closed:
+            return
         self._file.close()
+        if not self.rows:
+            with contextlib.suppress(OSError):
+                self.path.unlink()
 
 
 def read_periods_csv(path: str | Path) -> list[dict[str, str]]:

@@ -1,7 +1,8 @@
 """Result files of a run, the same for simulated and live runs (docs/results.md lists every column).
 
-The CSVs are appended and flushed row by row, so a crash loses at most the iteration in progress;
-summary.json is written atomically (temporary file, then rename) so a reader never sees half of it.
+The CSVs are appended and flushed row by row, so a crash loses at most the iteration in progress; a
+run that ends without a single row leaves no header-only CSV; summary.json is written atomically
+(temporary file, then rename) so a reader never sees half of it.
 """
 
 from __future__ import annotations
@@ -11,7 +12,7 @@ import csv
 import json
 import math
 import os
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -28,17 +29,26 @@ def _fmt(value: float) -> str:
 
 
 class TraceWriter:
-    """iterations.csv and area_iterations.csv, written as the records come."""
+    """iterations.csv and area_iterations.csv, written as the records come. Opened at once (a folder that
+    cannot be written is found before the run starts); a run that ends without one row leaves neither file
+    (``close``): a header-only CSV would pose as the result of a run that produced none."""
 
     def __init__(self, out_dir: str | Path) -> None:
         self.out_dir = Path(out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
-        self._it_file = open(self.out_dir / "iterations.csv", "w", newline="", encoding="utf-8")  # noqa: SIM115
-        self._ar_file = open(self.out_dir / "area_iterations.csv", "w", newline="", encoding="utf-8")  # noqa: SIM115
+        self._paths = (self.out_dir / "iterations.csv", self.out_dir / "area_iterations.csv")
+        self._it_file = open(self._paths[0], "w", newline="", encoding="utf-8")  # noqa: SIM115
+        try:
+            self._ar_file = open(self._paths[1], "w", newline="", encoding="utf-8")  # noqa: SIM115
+        except OSError:
+            self._it_file.close()
+            remove_quietly(self._paths[0])
+            raise
         self._it = csv.writer(self._it_file)
         self._ar = csv.writer(self._ar_file)
         self._it.writerow(ITERATION_COLUMNS)
         self._ar.writerow(AREA_COLUMNS)
+        self.wrote = False  # any row at all
 
     def write(self, iterations: Iterable[IterationRecord], areas: Iterable[AreaIterationRecord]) -> None:
         wrote = False
@@ -51,12 +61,19 @@ class TraceWriter:
                                int(a.on_time), a.outcome, int(a.retransmitted)])
             wrote = True
         if wrote:
+            self.wrote = True
             self._it_file.flush()
             self._ar_file.flush()
 
     def close(self) -> None:
+        """Close both files; remove them when no row was ever written."""
+        if self._it_file.closed:
+            return
         self._it_file.close()
         self._ar_file.close()
+        if not self.wrote:
+            for path in self._paths:
+                remove_quietly(path)
 
     def __enter__(self) -> TraceWriter:
         return self
@@ -77,6 +94,12 @@ def _json_safe(obj: Any) -> Any:
     return obj
 
 
+def remove_quietly(path: Path) -> None:
+    """Remove a file this process made, if it is still there (a failure to do so changes nothing)."""
+    with contextlib.suppress(OSError):
+        path.unlink()
+
+
 def write_json(path: str | Path, data: Mapping[str, Any]) -> None:
     """Write JSON atomically (NaN and infinities become null); on any failure no ``.tmp`` is left behind."""
     path = Path(path)
@@ -92,19 +115,28 @@ def write_json(path: str | Path, data: Mapping[str, Any]) -> None:
         raise
 
 
+def write_csv_atomically(path: str | Path, header: Sequence[str], rows: Iterable[Sequence[Any]]) -> None:
+    """A whole CSV through a ``.tmp`` beside it: a failure part-way (the disk, an error in ``rows``) leaves
+    neither half a file nor the ``.tmp``."""
+    path = Path(path)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    try:
+        with open(tmp, "w", newline="", encoding="utf-8") as f:
+            w = csv.writer(f)
+            w.writerow(header)
+            w.writerows(rows)
+        os.replace(tmp, path)
+    except BaseException:
+        remove_quietly(tmp)
+        raise
+
+
 def write_setpoints_csv(path: str | Path, rows: Iterable[tuple[str, str, str, float, float]]) -> None:
     """setpoints.csv: one row per PV phase (pv, bus, phase, p_kw, q_kvar)."""
-    with open(path, "w", newline="", encoding="utf-8") as f:
-        w = csv.writer(f)
-        w.writerow(SETPOINT_COLUMNS)
-        for pv, bus, phase, p, q in rows:
-            w.writerow([pv, bus, phase, f"{p:.6f}", f"{q:.6f}"])
+    write_csv_atomically(path, SETPOINT_COLUMNS,
+                         ([pv, bus, phase, f"{p:.6f}", f"{q:.6f}"] for pv, bus, phase, p, q in rows))
 
 
 def write_voltages_csv(path: str | Path, voltages: Mapping[tuple[str, str], float]) -> None:
     """voltages.csv / pf.csv: bus, phase, v_pu."""
-    with open(path, "w", newline="", encoding="utf-8") as f:
-        w = csv.writer(f)
-        w.writerow(VOLTAGE_COLUMNS)
-        for (bus, phase), v in voltages.items():
-            w.writerow([bus, phase, f"{v:.6f}"])
+    write_csv_atomically(path, VOLTAGE_COLUMNS, ([bus, phase, f"{v:.6f}"] for (bus, phase), v in voltages.items()))
