@@ -152,6 +152,7 @@ def serve(setup: LiveSetup, args: argparse.Namespace, keys: dict[int, bytes], *,
         day = OperationDay(setup.case, settings)
     except ProfileError as exc:
         raise usage_error(str(exc)) from None
+    result_dir(out)
     realtime = not args.replay
 
     async def coordinate() -> dict[str, Any]:
@@ -173,10 +174,14 @@ def serve(setup: LiveSetup, args: argparse.Namespace, keys: dict[int, bytes], *,
 
 
 def cmd_coordinator(args: argparse.Namespace) -> int:
+    from extods.cli.operate_cmds import check_serve_only, day_settings
     from extods.net.keys import load_area_keys
     from extods.wire.keys import KeyFileError
 
+    check_serve_only(args)
     setup = prepare_live(args)
+    if args.serve:
+        day_settings(setup.cfg, args)  # the day's flags are checked before keys, sockets or files
     cfg = setup.cfg
     areas = sorted(setup.case.payloads)
     key_dir = args.key_dir or (str(cfg.resolve(cfg.network.key_dir)) if cfg.network.key_dir else None)
@@ -190,7 +195,7 @@ def cmd_coordinator(args: argparse.Namespace) -> int:
     port = cfg.network.port if args.port is None else args.port
     if not 0 <= port <= 65535:
         raise usage_error(f"--port {port}: outside 0..65535")
-    out = result_dir(args.out if args.out else default_out(cfg))
+    out = Path(args.out) if args.out else default_out(cfg)
 
     def on_listening(node: Any) -> None:
         h, p = node.address
@@ -202,7 +207,8 @@ def cmd_coordinator(args: argparse.Namespace) -> int:
 
     if args.serve:
         return serve(setup, args, keys, host=host, port=port, out=out, on_listening=on_listening)
-    summary = run_live(setup, keys, host=host, port=port, out=out, quiet=args.quiet, on_listening=on_listening)
+    summary = run_live(setup, keys, host=host, port=port, out=result_dir(out), quiet=args.quiet,
+                       on_listening=on_listening)
     return report(summary, out, PROG)
 
 

@@ -71,7 +71,24 @@ def day_settings(cfg: Any, args: argparse.Namespace, *, cold: bool | None = None
     settings = DaySettings.from_section(section, periods=getattr(args, "periods", None),
                                         period_s=getattr(args, "period", None), start=getattr(args, "start", None),
                                         cold=bool(getattr(args, "cold", False) if cold is None else cold))
+    if settings.deadline_s > settings.period_s:  # the next period would begin before this one may end
+        given = "--deadline-s" if getattr(args, "deadline_s", None) is not None else "[operation] deadline_s"
+        raise usage_error(f"{given} {settings.deadline_s:g}: above the period ({settings.period_s:g} s); a period "
+                          "must be over before the next one starts")
     return dataclasses.replace(settings, reference=reference, baselines=reference)
+
+
+#: the continuous-operation flags of extods-coordinator, which only --serve uses (dest, flag, default)
+SERVE_ONLY = (("periods", "--periods", None), ("period", "--period", None), ("start", "--start", None),
+              ("fallback", "--fallback", None), ("deadline_s", "--deadline-s", None),
+              ("ac_correction", "--ac-correction", None), ("cold", "--cold", False), ("replay", "--replay", False))
+
+
+def check_serve_only(args: argparse.Namespace) -> None:
+    """extods-coordinator without --serve runs one DOPF: a flag of continuous operation cannot apply (one line)."""
+    given = [flag for dest, flag, default in SERVE_ONLY if getattr(args, dest, default) != default]
+    if given and not getattr(args, "serve", False):
+        raise usage_error(f"{', '.join(given)}: continuous operation only (add --serve), a single run has no periods")
 
 
 def print_row(row: Any) -> None:
@@ -125,6 +142,7 @@ def _cmd_operate(args: argparse.Namespace) -> int:
     policy = policy_from_args(cfg, args)
     impairment = load_impairment_arg(args.impairment, cfg)
     case = prepared_case(cfg, args.areas)
+    day_settings(cfg, args)  # the flags' and [operation]'s own checks, before anything is written
     out = result_dir(args.out)
     if args.mode == "live":
         from extods.operation.live import operate_local

@@ -168,6 +168,7 @@ class OperationDay:
         cfg = case.config
         self.source = profiles or ProfileSource(case.feeder, cfg.operation.profiles, base_dir=cfg.base_dir,
                                                 start=settings.start, period_s=settings.period_s)
+        self.source.check(settings.periods)  # bad profile rows are refused now, not at their period
         self.builder = PeriodDataBuilder(case.feeder, case.specs, case.payloads, case.limits)
         self.day = DayModel(case.feeder, case.limits)
         self.recompute = PeriodRecompute(case, self.day)

@@ -365,6 +365,13 @@ class ProfileSource:
     def t_start(self, period: int) -> datetime:
         return self.start + timedelta(seconds=period * self.period_s)
 
+    def check(self, periods: int) -> None:
+        """Every period a day of ``periods`` will ask for, computed once at start-up: a missing row, a period
+        before the first row, a negative PV multiplier raise ProfileError (file, row, column and value) before
+        period 0, instead of ending the day at the period that meets them."""
+        for period in range(periods):
+            self.inputs(period)
+
     def inputs(self, period: int) -> PeriodInputs:
         """The loads and PV availability of ``period`` (0-based)."""
         if period < 0:
