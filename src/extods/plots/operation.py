@@ -149,13 +149,13 @@ def draw_delays(folder: Path, rows: list[dict[str, str]], out: Path, *, pdf: boo
     if thr_y and not ceiling:
         ax.plot(thr_x, thr_y, color="k", linewidth=1.0, label="threshold")
     elif ceiling:
-        note(ax, "threshold: wait-all's safety ceiling (not drawn)")
+        note(ax, "threshold: wait-all's safety ceiling (not drawn)", loc="upper left")  # the legend is upper right
     if not d_all and not thr_y:
         return None
     ax.set_xlabel("period")
     ax.set_ylabel("seconds")
     ax.set_title("Threshold and D(A,k) over the day")
-    ax.legend(fontsize=7, markerscale=3, ncol=2)
+    ax.legend(fontsize=7, markerscale=2, ncol=2, loc="upper right")
     return save(fig, out, "operation_delays", "The threshold and each area's D(A,k) over the day", pdf=pdf)
 
 
