@@ -176,3 +176,15 @@ def test_a_run_nobody_joined_leaves_no_header_only_csv(lonely_case, tmp_path):
     assert res.returncode == 1, res.stderr
     assert json.loads((out / "summary.json").read_text())["status"] == "registration_timeout"
     assert not (out / "iterations.csv").exists() and not (out / "area_iterations.csv").exists()
+
+
+def test_an_operate_day_with_no_finished_period_ends_with_one_line(tmp_path, capsys):
+    """``extods operate`` closes its day with the same function as --serve: no period, one line, exit 1."""
+    from extods.cli.operate_cmds import end_of_day
+
+    summary = {"status": "aborted", "periods_run": 0, "message": "period 0: OSError: disk full\nmore"}
+    assert end_of_day(summary, tmp_path, "extods operate") == 1
+    captured = capsys.readouterr()
+    line = one_line(captured.err)
+    assert line.startswith("extods operate: error: the day ended before its first period finished (aborted: "
+                           "period 0: OSError: disk full)") and captured.out == ""
