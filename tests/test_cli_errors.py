@@ -188,3 +188,16 @@ def test_an_operate_day_with_no_finished_period_ends_with_one_line(tmp_path, cap
     line = one_line(captured.err)
     assert line.startswith("extods operate: error: the day ended before its first period finished (aborted: "
                            "period 0: OSError: disk full)") and captured.out == ""
+
+
+def test_an_os_error_met_late_is_one_line_and_exit_2(tmp_path, capsys):
+    """What only the operating system can tell late (here: a file where extods plot puts its figures folder) is
+    one line naming the path, exit status 2, not a traceback."""
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "iterations.csv").write_text("k,threshold_s,d_k_s,t_cc_s,t_k_s,primal_residual,dual_residual,objective\n"
+                                        "0,0.2,0.01,0.001,0.011,1e-2,1e-2,0.5\n1,0.2,0.01,0.001,0.011,1e-3,1e-3,0.5\n")
+    (run / "figures").write_text("")
+    assert main(["plot", str(run)]) == 2
+    assert str(run / "figures") in one_line(capsys.readouterr().err)
+    assert not (run / "report.md").exists()

@@ -45,8 +45,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def run_guarded(prog: str, body: Callable[[], int | None]) -> int:
-    """Run a command's body: a UsageError becomes one line and exit status 2, a missing server-side library
-    one line naming ``extods[server]`` (exit status 2), SIGINT/SIGTERM/SIGHUP exit status 128 + n (130, 143,
+    """Run a command's body: a UsageError or an OSError becomes one line and exit status 2, a missing server-side
+    library one line naming ``extods[server]`` (exit status 2), SIGINT/SIGTERM/SIGHUP exit status 128 + n (130, 143,
     129) with one line and no traceback."""
     from extods.cli import signals
     from extods.cli.common import server_module_missing
@@ -66,6 +66,10 @@ def run_guarded(prog: str, body: Callable[[], int | None]) -> int:
     except signals.Interrupted as exc:
         print(f"{prog}: interrupted ({exc})", file=sys.stderr)
         return exc.exit_code
+    except OSError as exc:  # the operating system refused something late (a full disk, a folder gone): one line
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"{prog}: error: {where}{exc.strerror or exc}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print(f"{prog}: interrupted", file=sys.stderr)
         return 130
