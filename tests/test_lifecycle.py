@@ -422,12 +422,13 @@ def test_os_errors_name_what_failed(tmp_path: Path) -> None:
                          capture_output=True, text=True, timeout=120, check=False)
     assert res.returncode == 2 and "cannot listen on udp 192.0.2.1:0" in res.stderr, res.stderr
     assert "Traceback" not in res.stderr
-    # --out is a file: the keys cannot be written
+    # --out is a file: refused before anything is started (keys, sockets, agents)
     blocker = tmp_path / "file"
     blocker.write_text("x")
     res = subprocess.run(entry_cmd("run", "--config", str(config), "--out", str(blocker), "--no-plots"),
                          capture_output=True, text=True, timeout=120, check=False)
-    assert res.returncode == 2 and "cannot write keys" in res.stderr and "listen" not in res.stderr, res.stderr
+    assert res.returncode == 2 and f"--out {blocker}: not a folder" in res.stderr, res.stderr
+    assert "listen" not in res.stderr and len(res.stderr.strip().splitlines()) == 1, res.stderr
 
 
 def test_coordinator_ends_in_order_on_a_signal(tmp_path: Path) -> None:
