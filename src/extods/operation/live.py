@@ -39,6 +39,24 @@ async def _until(cond: Callable[[], bool]) -> None:
         await asyncio.sleep(POLL_S)
 
 
+def _open_day_writers(out: Path) -> tuple[Any, Any]:
+    """The day's TraceWriter and PeriodsWriter; LiveRunError (one line) when the folder cannot take them, with
+    no header-only file left behind."""
+    from extods.net.coordinator import LiveRunError
+    from extods.net.loop import os_reason
+    from extods.results.operation import PeriodsWriter
+    from extods.results.writer import TraceWriter
+
+    traces = None
+    try:
+        traces = TraceWriter(out)
+        return traces, PeriodsWriter(out / "periods.csv")
+    except OSError as exc:
+        if traces is not None:
+            traces.close()
+        raise LiveRunError(f"cannot write the result files in {out}: {os_reason(exc)}") from None
+
+
 async def operate_coordinator(case: Any, policy: Any, day: OperationDay, keys: Mapping[int, bytes], *,
                               host: str = "127.0.0.1", port: int = 0, impairment: Any = None, seed: int | None = None,
                               out_dir: str | Path, periods: int | None = None, realtime: bool = False,
@@ -48,23 +66,14 @@ async def operate_coordinator(case: Any, policy: Any, day: OperationDay, keys: M
     """Bind, wait for the agents, run ``periods`` periods (None: until a signal), Shutdown; the summary."""
     from extods.net.coordinator import LiveCoordinator, LiveRunError
     from extods.net.loop import os_reason
-    from extods.results.operation import PeriodsWriter
     from extods.results.records import RecordSink
-    from extods.results.writer import TraceWriter
 
     wall_start = time.perf_counter()
     out = Path(out_dir)
     machine = make_operation_machine(case, policy, day, perf_counter=time.perf_counter,
                                      config_id_base=secrets.randbits(48) + 1,
                                      register_timeout_s=case.config.network.register_timeout_s)
-    traces = None
-    try:
-        traces = TraceWriter(out)
-        rows = PeriodsWriter(out / "periods.csv")
-    except OSError as exc:
-        if traces is not None:
-            traces.close()  # no header-only CSV left behind
-        raise LiveRunError(f"cannot write the result files in {out}: {os_reason(exc)}") from None
+    traces, rows = _open_day_writers(out)
     sink = RecordSink(machine.recorder, writer=traces)
     node = LiveCoordinator(machine, keys, impairment=impairment, seed=seed, records=sink)
     if on_node is not None:
