@@ -201,3 +201,15 @@ def test_an_os_error_met_late_is_one_line_and_exit_2(tmp_path, capsys):
     assert main(["plot", str(run)]) == 2
     assert str(run / "figures") in one_line(capsys.readouterr().err)
     assert not (run / "report.md").exists()
+
+
+@pytest.mark.parametrize(("flags", "message"), [
+    (["--mode", "live", "--compare-cold"], "--compare-cold: --mode sim only"),
+    (["--mode", "live", "--tcc-s", "0.01"], "--tcc-s: --mode sim only"),
+    (["--cold", "--compare-cold"], "--compare-cold with --cold"),
+])
+def test_operate_flags_that_cannot_apply_together_are_refused(flags, message, tmp_path, capsys):
+    out = tmp_path / "day"
+    assert main(["operate", "--config", str(SMARTDS), "--periods", "1", *flags, "--out", str(out)]) == 2
+    assert message in one_line(capsys.readouterr().err)
+    assert not out.exists()

@@ -137,7 +137,19 @@ def cmd_operate(args: argparse.Namespace) -> int:
         raise usage_error(str(exc)) from None
 
 
+def check_operate_flags(args: argparse.Namespace) -> None:
+    """Flags of ``extods operate`` that cannot apply together are refused in one line, not silently ignored."""
+    if args.mode == "live":
+        sim_only = [flag for flag, given in (("--compare-cold", args.compare_cold), ("--tcc-s", args.tcc_s is not None))
+                    if given]
+        if sim_only:
+            raise usage_error(f"{', '.join(sim_only)}: --mode sim only (a live day runs once, on real time)")
+    if args.compare_cold and args.cold:
+        raise usage_error("--compare-cold with --cold: the day is already started cold; give one of them")
+
+
 def _cmd_operate(args: argparse.Namespace) -> int:
+    check_operate_flags(args)
     cfg = case_config(args)
     policy = policy_from_args(cfg, args)
     impairment = load_impairment_arg(args.impairment, cfg)
