@@ -169,6 +169,7 @@ class OperationDay:
         cfg = case.config
         self.source = profiles or ProfileSource(case.feeder, cfg.operation.profiles, base_dir=cfg.base_dir,
                                                 start=settings.start, period_s=settings.period_s)
+        self.source.check(settings.periods)  # bad profile rows are refused now, not at their period
         self.builder = PeriodDataBuilder(case.feeder, case.specs, case.payloads, case.limits)
         self.day = DayModel(case.feeder, case.limits)
         self.recompute = PeriodRecompute(case, self.day)
@@ -311,11 +312,12 @@ def operation_summary(day: OperationDay, machine: CoordinatorMachine, *, mode: s
 
 
 def write_operation_files(out_dir: Path, summary: Mapping[str, Any], *, plots: bool = True) -> list[Path]:
-    """operation_summary.json (atomically), report.md and the figures of a day's folder."""
+    """operation_summary.json (atomically), report.md and the figures of a day's folder (none for a day that
+    ended before its first period finished: there is nothing to draw)."""
     from extods.results.writer import write_json
 
     write_json(out_dir / "operation_summary.json", dict(summary))
-    if not plots:
+    if not plots or not summary.get("periods_run"):
         return []
     try:
         from extods.plots.operation import plot_operation
