@@ -106,26 +106,27 @@ def _day(case, **kw):
 
 
 def _sim_with(case, day, impairment=None):
-    from extods.operation.loop import make_operation_machine
+    """The simulator driving a day's machine (with its period session); returns both."""
+    from extods.case.builder import build_coordinator, sim_preset
     from extods.policy import make_policy
     from extods.sim.runner import Simulation
 
     policy = make_policy("wait-all")
-    sim = Simulation(case, policy, impairment, seed=1)
-    machine = make_operation_machine(case, policy, day, perf_counter=lambda: 0.0)
-    sim.coordinator = machine
+    machine = build_coordinator(case, policy, sim_preset(0.0), session=day.new_session(), verifier=day.verifier)
+    sim = Simulation(case, policy, impairment, machine=machine, seed=1)
     sim.start_machines()
-    assert sim.run_until(lambda: machine.waiting_for_period)
+    assert sim.run_until(lambda: machine.session.waiting_for_period)
     return sim, machine
 
 
 def _period(sim, machine, day, p, deadline_s):
     from extods.sim.runner import COORDINATOR
 
-    sim.act(COORDINATOR, machine.begin_period(sim.now, p, day.prepare(p), deadline_s=deadline_s,
+    session = machine.session
+    sim.act(COORDINATOR, session.begin_period(sim.now, p, day.prepare(p), deadline_s=deadline_s,
                                               warm=day.settings.warm_start))
-    assert sim.run_until(lambda: machine.waiting_for_period)
-    return machine.outcomes[-1]
+    assert sim.run_until(lambda: session.waiting_for_period)
+    return session.outcomes[-1]
 
 
 def _constant_delay(value_s: float):
@@ -138,8 +139,6 @@ def _constant_delay(value_s: float):
 
 def test_a_missed_deadline_applies_the_fallback_never_unconverged_values(smartds_case):
     """Virtual time is the fake clock: every datagram takes 0.2 s, so an iteration takes 0.4 s of it."""
-    from extods.protocol.coordinator import CoordinatorMachine
-
     slow = _constant_delay(0.2)
     day = _day(smartds_case)
     sim, machine = _sim_with(smartds_case, day, slow)
@@ -150,11 +149,11 @@ def test_a_missed_deadline_applies_the_fallback_never_unconverged_values(smartds
     assert not second.converged and second.status == "deadline" and second.fallback_used == "hold"
     assert 1 <= second.iterations <= 6
     assert second.setpoints == converged_rows  # the last converged setpoints ...
-    unconverged = {a: CoordinatorMachine.setpoints_of(machine, a) for a in machine.area_ids}
+    unconverged = {a: machine.solved_setpoints(a) for a in machine.area_ids}
     assert any(unconverged[a] != converged_rows[a] for a in machine.area_ids)  # ... not the iterate of the period
     for a in machine.area_ids:
         assert sim.applied[a].converged is False and sim.applied[a].setpoints == converged_rows[a]
-    machine.fallback = "volt-var"
+    machine.session.fallback = "volt-var"
     third = _period(sim, machine, day, 2, deadline_s=2.0)
     assert third.fallback_used == "volt-var" and all(rows == () for rows in third.setpoints.values())
     assert all(sim.applied[a].setpoints == () and not sim.applied[a].converged for a in machine.area_ids)
@@ -179,7 +178,7 @@ def test_warm_start_carries_tau_lambda_and_needs_fewer_iterations(smartds_case):
     cold = [_period(sim2, cold_machine, cold_day, p, deadline_s=1e5).iterations for p in range(3)]
     assert its[0] == cold[0]  # the same first period
     assert max(its[1:]) < min(cold[1:])
-    assert all(o.converged for o in machine.outcomes + cold_machine.outcomes)
+    assert all(o.converged for o in machine.session.outcomes + cold_machine.session.outcomes)
 
 
 def test_extods_operate_sim_writes_the_contract_files(tmp_path):
@@ -230,9 +229,9 @@ def test_live_operate_with_agent_processes_matches_the_simulator(tmp_path):
 def test_the_agents_measurement_hook_replaces_the_profile_where_agent_ranks_first(tmp_path):
     """Every simulated agent's default hook reads a local CSV (class columns: all its loads, all its PV units);
     with "agent" first in the precedence those values are the period's inputs."""
-    from extods.operation.loop import run_sim_day
     from extods.policy import make_policy
     from extods.results.operation import read_periods_csv
+    from extods.runtime.sim_day import run_sim_day
 
     (tmp_path / "meters.csv").write_text("period,loads,pvs\n0,0.5,0.25\n1,0.6,0.5\n", encoding="utf-8")
     text = SMARTDS.read_text(encoding="utf-8").replace('feeder = "../feeders/smartds.json"',
@@ -351,6 +350,9 @@ def test_serve_runs_periods_with_external_agents_until_sigterm(tmp_path):
     summary = json.loads((out / "operation_summary.json").read_text())
     assert len(rows) >= 3 and summary["status"] == "interrupted" and summary["periods_run"] == len(rows)
     assert all(r["converged"] == "1" for r in rows) and "SIGTERM" in summary["message"]
+    for agent in children[1:]:  # every agent's hook ran for every finished period, changed setpoints or not
+        logged = agent.log_text()
+        assert all(f"final setpoints of period {r['period']} (" in logged for r in rows), logged
 
 
 def test_a_missing_agent_is_reported_the_period_falls_back_and_it_rejoins_the_next(smartds_case):
@@ -362,7 +364,7 @@ def test_a_missing_agent_is_reported_the_period_falls_back_and_it_rejoins_the_ne
     sim.endpoints[2].stopped = True  # the agent hears nothing and says nothing
     missed = _period(sim, machine, day, 1, deadline_s=5.0)
     assert not missed.converged and missed.status == "deadline" and missed.missing == (2,)
-    assert missed.fallback_used == "hold" and missed.setpoints == machine.outcomes[0].setpoints
+    assert missed.fallback_used == "hold" and missed.setpoints == machine.session.outcomes[0].setpoints
     assert machine.counters["period_missing_areas"] == 1
     sim.endpoints[2].stopped = False
     back = _period(sim, machine, day, 2, deadline_s=60.0)
@@ -493,9 +495,9 @@ def test_a_simulated_day_cut_short_by_a_signal_still_writes_its_summary(tmp_path
     """SIGINT/SIGTERM (cli.signals.Interrupted, a KeyboardInterrupt) after two periods: periods.csv keeps both,
     operation_summary.json says interrupted, and the interruption goes on to the command (exit 130/143)."""
     from extods.cli.signals import Interrupted
-    from extods.operation.loop import run_sim_day
     from extods.policy import make_policy
     from extods.results.operation import read_periods_csv
+    from extods.runtime.sim_day import run_sim_day
 
     case = prepare_case(load_config(SMARTDS))
     day = _day(case, periods=5)
@@ -632,3 +634,31 @@ def test_agent_machine_answers_empty_when_the_measurement_hook_returns_no_bytes(
     agent.on_message(1.0, MeasureRequest(period=0, t_start=1.7e9, period_s=900.0))
     acts = agent.measured(1.1, 0, result)
     assert [a.message for a in acts] == [Measurement(0, b"")] and agent.counters["measure_bad_result"] == 1
+
+
+def test_agent_machine_hands_on_every_periods_setpoints_even_when_they_repeat():
+    """In operation the setpoint hook is a field controller's refresh: once per period with the period's number,
+    also when the setpoints (none, for an area without PV) are the previous period's; a FinalSetpoints the
+    coordinator resends for a lost ack is only acknowledged."""
+    from extods.protocol.events import ApplySetpoints, Send, UpdateArea
+    from extods.wire.messages import Broadcast, FinalSetpoints, SetpointsAck
+    from test_protocol import configured_agent
+
+    agent = configured_agent()
+    applied: list[ApplySetpoints] = []
+    for period in range(3):
+        acts = agent.on_message(1.0 + period, PeriodChunk(period=period, index=0, count=1, data=b"d"))
+        assert any(isinstance(a, UpdateArea) for a in acts)
+        agent.area_updated(1.1 + period, period, ok=True)
+        agent.on_message(1.2 + period, Broadcast(iteration=period, tau=np.zeros(2), lam=np.zeros(2), t1=0.0))
+        agent.solve_finished(1.3 + period, gamma=np.zeros(2), objective=0.0, status="Solved", t_lo_s=0.1)
+        for copy in range(2):  # the second copy: the coordinator did not get our ack
+            acts = agent.on_message(1.4 + period + 0.01 * copy, FinalSetpoints(converged=True, setpoints=()))
+            assert [a.message for a in acts if isinstance(a, Send)] == [SetpointsAck(count=0)]
+            applied += [a for a in acts if isinstance(a, ApplySetpoints)]
+    assert applied == [ApplySetpoints(True, (), period=p) for p in range(3)]
+    assert agent.counters["repeated_final"] == 3
+    # a period that falls back before any iteration (hold: the same rows again) is still handed on
+    agent.on_message(5.0, PeriodChunk(period=3, index=0, count=1, data=b"d"))
+    acts = agent.on_message(5.1, FinalSetpoints(converged=False, setpoints=()))
+    assert [a for a in acts if isinstance(a, ApplySetpoints)] == [ApplySetpoints(False, (), period=3)]

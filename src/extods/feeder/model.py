@@ -55,7 +55,9 @@ def _check_phases(phases: list[str]) -> list[str]:
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=False)
+    # NaN and infinities are refused in every number (Python's json reads NaN, Infinity): a NaN load would
+    # otherwise reach the power flow (all voltages NaN) or the solver (a traceback) instead of one line here
+    model_config = ConfigDict(extra="forbid", frozen=False, allow_inf_nan=False)
 
 
 class Source(_Strict):
