@@ -360,8 +360,8 @@ def _one_loop_run(tmp_path: Path, out: Path, impairment_text: str | None = None)
     from extods.case.prepared import prepare_case
     from extods.impairment import load_impairment
     from extods.net.agent import LiveAgent
-    from extods.net.coordinator import run_coordinator
     from extods.policy import make_policy
+    from extods.runtime.live_run import run_coordinator
     from extods.wire.keys import make_key
 
     case = prepare_case(load_config(write_case(tmp_path)))
@@ -398,7 +398,7 @@ def test_agents_drop_counters_reach_the_summary(tmp_path: Path) -> None:
 
 
 def test_a_summary_that_cannot_be_written_is_named_and_leaves_no_tmp(tmp_path: Path) -> None:
-    from extods.net.coordinator import LiveRunError
+    from extods.runtime.live_run import LiveRunError
 
     out = tmp_path / "out"
     (out / "summary.json").mkdir(parents=True)  # a directory where the file should go
@@ -422,12 +422,13 @@ def test_os_errors_name_what_failed(tmp_path: Path) -> None:
                          capture_output=True, text=True, timeout=120, check=False)
     assert res.returncode == 2 and "cannot listen on udp 192.0.2.1:0" in res.stderr, res.stderr
     assert "Traceback" not in res.stderr
-    # --out is a file: the keys cannot be written
+    # --out is a file: refused before anything is started (keys, sockets, agents)
     blocker = tmp_path / "file"
     blocker.write_text("x")
     res = subprocess.run(entry_cmd("run", "--config", str(config), "--out", str(blocker), "--no-plots"),
                          capture_output=True, text=True, timeout=120, check=False)
-    assert res.returncode == 2 and "cannot write keys" in res.stderr and "listen" not in res.stderr, res.stderr
+    assert res.returncode == 2 and f"--out {blocker}: not a folder" in res.stderr, res.stderr
+    assert "listen" not in res.stderr and len(res.stderr.strip().splitlines()) == 1, res.stderr
 
 
 def test_coordinator_ends_in_order_on_a_signal(tmp_path: Path) -> None:

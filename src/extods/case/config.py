@@ -128,6 +128,15 @@ class ProtocolSection(_Section):
     )
 
 
+class ClockSection(_Section):
+    """How the coordinator splits each RTT into downlink and uplink (docs/results.md, "What the clocks can tell")."""
+
+    source: Literal["estimated", "system"] = Field(
+        "estimated", description="estimated: NTP-style offset filter (dD, dU only up to the path asymmetry); "
+                                 "system: the agents' clocks are disciplined (GPS/PPS, PTP, chrony), dD and dU one way"
+    )
+
+
 class VerifySection(_Section):
     """How the coordinator checks the agents' updates and the final result (docs/config.md)."""
 
@@ -160,6 +169,7 @@ class CaseConfig(_Section):
     network: NetworkSection = NetworkSection()
     sim: SimSection = SimSection()
     protocol: ProtocolSection = ProtocolSection()
+    clock: ClockSection = ClockSection()
     verify: VerifySection = VerifySection()
     operation: OperationSection = Field(default_factory=OperationSection)
 
@@ -190,8 +200,7 @@ class CaseConfig(_Section):
         where = self.source_path or "config"
         if self.feeder_made_by and not self.feeder_path.is_file():
             raise ConfigError(
-                f"{where}: feeder: {self.feeder_path}: no such file; it is not committed, "
-                f"`{self.feeder_made_by}` writes it"
+                f"{where}: feeder: {self.feeder_path}: no such file; `{self.feeder_made_by}` writes it"
             )
         try:
             feeder = load_feeder(self.feeder_path)
@@ -244,6 +253,7 @@ def default_config_for_feeder(feeder_path: str | Path, *, areas: int = 5) -> Cas
     """The default settings (the robust ADMM defaults, wait-all) around a bare feeder file (its own PV units), for
     ``--feeder`` runs."""
     feeder_path = Path(feeder_path).resolve()
-    cfg = CaseConfig(name=feeder_path.stem, feeder=str(feeder_path), partition=PartitionSection(areas=areas))
+    name = Path(feeder_path.name.removesuffix(".gz")).stem  # ieee9500.json.gz -> ieee9500
+    cfg = CaseConfig(name=name, feeder=str(feeder_path), partition=PartitionSection(areas=areas))
     cfg.base_dir = feeder_path.parent
     return cfg

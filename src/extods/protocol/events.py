@@ -7,20 +7,40 @@ next wants ``on_timer(now)``. Records are appended as the run goes, for the resu
 
 from __future__ import annotations
 
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from enum import StrEnum
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from extods.wire.messages import Message
 
+if TYPE_CHECKING:
+    from extods.protocol.operation import PeriodOutcome
+    from extods.protocol.recorder import RunOutcome
+
 
 @dataclass(frozen=True)
 class Send:
-    """Send ``message`` to peer ``to`` (0 = coordinator, N = agent of area N)."""
+    """Send ``message`` to peer ``to`` (0 = coordinator, N = agent of area N).
+
+    ``stamp``: the message carries its own send time (a Broadcast's or ClockProbe's t1, a LocalUpdate's or
+    ClockReply's t3). The driver calls ``stamp(now)`` with its clock right before it encodes the datagram and
+    hands it to the socket (or to the delay line standing in for the network) and sends what it returns; the
+    machine keeps that stamp for its delay measurements (``outgoing``). ``message`` is the same message
+    stamped with the machine's ``now``: what was sent if the driver never got to the send.
+    """
 
     to: int
     message: Message
     iteration: int = 0
+    stamp: Callable[[float], Message] | None = None
+
+
+def outgoing(send: Send, now: float) -> Message:
+    """What a driver sends for ``send`` at ``now`` (its monotonic clock): the message stamped now if it asks."""
+    return send.message if send.stamp is None else send.stamp(now)
 
 
 @dataclass(frozen=True)
@@ -94,12 +114,14 @@ class Measure:
 class ApplySetpoints:
     """Agent: the run's (or the period's) PV setpoints (pv, phase, p_kw, q_kvar) for this area. In operation, not
     ``converged`` with rows: the fallback "hold" (the last converged setpoints); not converged and no rows: the
-    fallback "volt-var" (the inverters follow their own local Volt-VAR curve). ``period``: the FinalSetpoints'
-    period (0 in a single run)."""
+    fallback "volt-var" (the inverters follow their own local Volt-VAR curve). ``period``: the operating period
+    they are for (the newest the agent has heard of), None in a single run. In operation it comes once per
+    period, also when the setpoints repeat the previous period's (or there are none): a field controller's
+    refresh; a retransmitted FinalSetpoints of the same period does not give another."""
 
     converged: bool
     setpoints: tuple[tuple[str, str, float, float], ...]
-    period: int = 0
+    period: int | None = None
 
 
 @dataclass(frozen=True)
@@ -110,6 +132,49 @@ class Stop:
 
 
 Action = Send | Reply | OpenSession | StartSolve | BuildArea | UpdateArea | Measure | ApplySetpoints | Stop
+
+
+# -- driver events: what the coordinator machine queues for whoever drives it (``next_event``) ------------
+# A driver that waits for something (the end of registration, of a period, of the measurements) takes
+# these instead of polling the machine's phase: the live driver resolves an awaited future with each (as
+# aioquic's asyncio adapter does with its connection's events), the simulator stops its event loop at one.
+
+
+@dataclass(frozen=True)
+class Registered:
+    """Every area is configured and probed: the snapshot session iterates, the period session waits for
+    ``begin_period``."""
+
+    at: float
+
+
+@dataclass(frozen=True)
+class SolveEnded:
+    """A solve ended (converged, max_iter, deadline, ...): its setpoints (or the fallback) go out now."""
+
+    at: float
+    outcome: RunOutcome
+
+
+@dataclass(frozen=True)
+class PeriodEnded:
+    """Operation: the period's setpoints were acknowledged (or the final timeout passed); back between periods."""
+
+    at: float
+    outcome: PeriodOutcome
+
+
+@dataclass(frozen=True)
+class MeasurementsDone:
+    """Operation: every configured agent answered the measurement request of ``period`` (or it timed out);
+    ``answers``: area -> the measurement hook's encoded answer."""
+
+    at: float
+    period: int
+    answers: Mapping[int, bytes]
+
+
+DriverEvent = Registered | SolveEnded | PeriodEnded | MeasurementsDone
 
 
 @dataclass(frozen=True)
@@ -124,6 +189,15 @@ class IterationRecord:
     primal_residual: float
     dual_residual: float
     objective: float
+
+
+class UpdateOutcome(StrEnum):
+    """How an area's update for one iteration fared (area_iterations.csv ``outcome``: these strings)."""
+
+    ON_TIME = "on_time"  # arrived for the open iteration before its window closed: used
+    LATE = "late"  # arrived after the window closed: measured, not used
+    IMPLAUSIBLE = "implausible"  # failed the coordinator's checks: dropped, treated as late
+    LOST = "lost"  # never arrived, or overtaken by a newer update
 
 
 @dataclass(frozen=True)
@@ -145,9 +219,9 @@ class AreaIterationRecord:
     rtt_s: float
     t_lo_s: float
     d_s: float
-    outcome: str
+    outcome: UpdateOutcome
     retransmitted: bool = False
 
     @property
     def on_time(self) -> bool:
-        return self.outcome == "on_time"
+        return self.outcome == UpdateOutcome.ON_TIME
