@@ -13,12 +13,16 @@ from extods.cli.common import (
     positive_int,
 )
 from extods.cli.model_cmds import case_config, prepared_case
+from extods.protocol.recorder import INFEASIBLE
 
 
 def print_summary(summary: dict, out: Path) -> None:
     def num(value: float | None) -> str:
         return "n/a" if value is None or value != value else f"{value:.6g}"
 
+    if summary["status"] == INFEASIBLE:  # ended before iterating: nothing else to show
+        print(f"{INFEASIBLE}: {summary['message']} -> {out}")
+        return
     gap = summary.get("objective_gap_rel")
     gap_txt = f", gap {100 * gap:.3f} %" if gap is not None else ""
     print(f"{summary['status']} after {summary['iterations']} iterations, T = {summary['total_time_s']:.2f} s, "

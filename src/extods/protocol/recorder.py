@@ -25,9 +25,12 @@ from extods.protocol.verify import FinalReport
 NAN = float("nan")
 
 
+INFEASIBLE = "infeasible"  # run status: the case (or an area's problem) has no feasible point; ended before iterating
+
+
 @dataclass(frozen=True)
 class RunOutcome:
-    status: str  # converged | max_iter | registration_timeout | implausible | inconsistent | policy_error
+    status: str  # converged | max_iter | registration_timeout | implausible | inconsistent | policy_error | infeasible
     iterations: int
     message: str = ""
 

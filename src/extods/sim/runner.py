@@ -23,6 +23,7 @@ import numpy as np
 
 from extods.area.worker import AreaWorker
 from extods.case.builder import build_coordinator, sim_preset
+from extods.case.feasibility import case_infeasibility, infeasible_summary
 from extods.case.prepared import PreparedCase
 from extods.impairment import Impairment
 from extods.policy.base import ThresholdPolicy
@@ -200,8 +201,18 @@ class Simulation:
 
     # -- the run -------------------------------------------------------------------------------
     def run(self, out_dir: str | Path | None = None, progress: ProgressFn | None = None) -> dict[str, Any]:
-        """Run to the end; write the result files when ``out_dir`` is given; return the summary."""
+        """Run to the end; write the result files when ``out_dir`` is given; return the summary.
+
+        A case without a feasible point (``case_infeasibility``) ends before the first event: status
+        ``infeasible``, summary.json only."""
         wall_start = time.perf_counter()
+        why = case_infeasibility(self.case)
+        if why is not None:
+            summary = infeasible_summary("sim", self.case, self.policy.describe(), why, seed=self.seed,
+                                         extra={"wall_time_s": time.perf_counter() - wall_start})
+            if out_dir is not None:
+                write_json(Path(out_dir) / "summary.json", summary)
+            return summary
         writer = TraceWriter(out_dir) if out_dir is not None else None
         sink = RecordSink(self.coordinator.recorder, writer=writer, progress=progress)
         try:
