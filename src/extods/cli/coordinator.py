@@ -85,6 +85,9 @@ def run_live(setup: LiveSetup, keys: dict[int, bytes], *, host: str, port: int, 
     from extods.net.loop import run
     from extods.runtime.live_run import LiveRunError, run_coordinator
 
+    infeasible = infeasible_before_binding(setup, out)
+    if infeasible is not None:
+        return infeasible
     progress = Progress(label, quiet=quiet)
 
     async def coordinate() -> dict[str, Any]:
@@ -107,10 +110,27 @@ def run_live(setup: LiveSetup, keys: dict[int, bytes], *, host: str, port: int, 
     return summary
 
 
+def infeasible_before_binding(setup: LiveSetup, out: Path) -> dict[str, Any] | None:
+    """The summary of a case without a feasible point (written to out/summary.json), or None: checked
+    before the coordinator binds, so no agent is started or waited for (``case_infeasibility``)."""
+    from extods.case.feasibility import case_infeasibility, infeasible_summary
+    from extods.results.writer import write_json
+
+    why = case_infeasibility(setup.case)
+    if why is None:
+        return None
+    summary = infeasible_summary("live", setup.case, setup.policy.describe(), why, seed=setup.seed)
+    try:
+        write_json(out / "summary.json", summary)
+    except OSError as exc:
+        raise usage_error(f"cannot write {out / 'summary.json'}: {exc.strerror or exc}") from None
+    return summary
+
+
 def report(summary: dict[str, Any], out: Path, prog: str) -> int:
     """Print the run's result; the exit status (0 converged, 1 otherwise)."""
     status = summary["status"]
-    if status in ("registration_timeout", "aborted", "interrupted") or summary["iterations"] == 0:
+    if status in ("registration_timeout", "aborted", "interrupted", "infeasible") or summary["iterations"] == 0:
         print(f"{prog}: {status}: {summary.get('message') or 'no iteration ran'} -> {out}", file=sys.stderr)
         return 1
     if summary.get("centralized_objective") is not None:
