@@ -14,6 +14,9 @@ from extods.area.payload import AreaConfig, build_problem, parse_payload
 from extods.model.area import AreaProblem, LocalSolution
 from extods.protocol.period_data import PeriodData, decode_period
 
+# Clarabel's statuses for a problem without a feasible point (a certificate, not a numerical failure)
+INFEASIBLE_STATUSES = frozenset({"PrimalInfeasible", "AlmostPrimalInfeasible"})
+
 
 @dataclass(frozen=True)
 class SolveOutput:
@@ -28,16 +31,22 @@ class AreaWorker:
         self.config: AreaConfig | None = None
         self.problem: AreaProblem | None = None
         self.period: int | None = None  # the operating period whose data the problem holds
+        self.build_infeasible = False  # the last build failed because the area problem has no feasible point
 
     def build(self, payload: bytes) -> str | None:
         """Build the problem and solve it once (zero tau and lambda: the solver is set up and the
-        problem known to solve before the agent reports ready); None on success or a one-line error."""
+        problem known to solve before the agent reports ready); None on success or a one-line error
+        (``build_infeasible`` then says whether the solver proved that the problem has no feasible point)."""
+        self.build_infeasible = False
         try:
             config = parse_payload(payload)
             problem = build_problem(config)
             first = problem.solve(np.zeros(problem.n_shared), np.zeros(problem.n_shared))
         except Exception as exc:  # a bad configuration must not kill the agent
             return f"{type(exc).__name__}: {exc}".splitlines()[0]
+        if first.status in INFEASIBLE_STATUSES:
+            self.build_infeasible = True
+            return f"the area problem has no feasible point (solver status {first.status})"
         if not first.ok:
             return f"the area problem does not solve (solver status {first.status})"
         self.config, self.problem = config, problem

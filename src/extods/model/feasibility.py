@@ -51,8 +51,8 @@ class Infeasibility:
                 f"{self.limit_pu:g}, {reach}")
 
     def as_dict(self) -> dict[str, object]:
-        return {"bus": self.bus, "bus_kind": self.bus_kind, "phase": self.phase, "v_pu": self.v_pu, "limit_pu": self.limit_pu,
-                "side": self.side, "units_in_reach": list(self.units_in_reach)}
+        return {"bus": self.bus, "bus_kind": self.bus_kind, "phase": self.phase, "v_pu": self.v_pu,
+                "limit_pu": self.limit_pu, "side": self.side, "units_in_reach": list(self.units_in_reach)}
 
 
 def _elastic_slacks(qp: QPData, own: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:

@@ -448,7 +448,8 @@ class LiveAgent:
         except Exception as exc:  # AreaWorker.build catches everything, but be sure
             error = f"{type(exc).__name__}: {exc}"
         build_ms = 1000 * (time.perf_counter() - self._build_started)
-        self._call(lambda m, now: m.area_built(now, ok=error is None, error=error or ""))
+        infeasible = self.worker.build_infeasible
+        self._call(lambda m, now: m.area_built(now, ok=error is None, error=error or "", infeasible=infeasible))
         if error is not None:
             self.log(f"area {self.area}: cannot build the area problem: {error}")
             return

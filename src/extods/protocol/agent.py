@@ -45,6 +45,7 @@ from extods.protocol.events import (
 from extods.wire.chunks import ChunkAssembler
 from extods.wire.codec import padded_hello
 from extods.wire.messages import (
+    SHUTDOWN_INFEASIBLE,
     Broadcast,
     Challenge,
     ClockProbe,
@@ -261,15 +262,22 @@ class AgentMachine:
             actions.append(BuildArea(payload))
         return actions
 
-    def area_built(self, now: float, *, ok: bool, error: str = "") -> list[Action]:
+    def area_built(self, now: float, *, ok: bool, error: str = "", infeasible: bool = False) -> list[Action]:
         """The driver built (or failed to build) the problem of the configuration it was handed, and
-        solved it once: only now does the agent report ready (a ConfigAck with ``ready``)."""
+        solved it once: only now does the agent report ready (a ConfigAck with ``ready``).
+
+        ``infeasible``: the build failed because the solver proved the area problem has no feasible point.
+        No retry can change that, so the agent tells the coordinator (``Shutdown`` with a reason starting
+        ``infeasible:``, over the open session) and registers again only after the Hello interval."""
         if self.state != AgentState.BUILDING:
             return []
         if not ok:
-            self.counters["build_failed"] += 1
+            self.counters["build_infeasible" if infeasible else "build_failed"] += 1
             self.state = AgentState.UNREGISTERED
             self._config_id = None
+            if infeasible:
+                self._next_hello = now + self.hello_interval_s
+                return [Send(COORDINATOR, Shutdown(reason=f"{SHUTDOWN_INFEASIBLE} {error}"))]
             return self._hello(now)
         self.state = AgentState.READY
         self._last_heard = now

@@ -77,10 +77,11 @@ from extods.protocol.events import (
 from extods.protocol.handshake import CoordinatorHandshake
 from extods.protocol.iteration_window import IterationWindow
 from extods.protocol.phases import Phase, check_transition
-from extods.protocol.recorder import RunOutcome, RunRecorder, RunStatistics
+from extods.protocol.recorder import INFEASIBLE, RunOutcome, RunRecorder, RunStatistics
 from extods.protocol.settings import CoordinatorSettings
 from extods.protocol.verify import FinalReport, Verifier, final_check
 from extods.wire.messages import (
+    SHUTDOWN_INFEASIBLE,
     ClockReply,
     ConfigAck,
     FinalSetpoints,
@@ -473,6 +474,8 @@ class CoordinatorMachine:
                 if all(a in self._final_acked or not self.config.configured(a) for a in self.area_ids):
                     return self.session.setpoints_delivered(now)
             return []
+        if isinstance(message, Shutdown):
+            return self._on_agent_shutdown(sender, message)
         out = self.session.on_message(now, sender, message)
         if out is None:
             self.counters["unexpected"] += 1
@@ -496,6 +499,17 @@ class CoordinatorMachine:
         if phase in SESSION_PHASES:
             return self.session.on_timer(now)
         return []
+
+    def _on_agent_shutdown(self, area: int, msg: Shutdown) -> list[Action]:
+        """An agent says its area problem has no feasible point (its first solve, before it reports ready):
+        no retry can help, so the run ends with status ``infeasible`` naming the area. Any other Shutdown
+        from an agent is counted and ignored."""
+        if self.phase != Phase.REGISTERING or not msg.reason.startswith(SHUTDOWN_INFEASIBLE):
+            self.counters["agent_shutdown"] += 1
+            return []
+        why = msg.reason[len(SHUTDOWN_INFEASIBLE):].strip() or "its area problem has no feasible point"
+        self.outcome = RunOutcome(INFEASIBLE, 0, f"area {area}: {why}")
+        return self.shutdown(INFEASIBLE)
 
     def _registering_timer(self, now: float) -> list[Action]:
         if now >= self._register_deadline:

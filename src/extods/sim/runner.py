@@ -147,7 +147,8 @@ class Simulation:
                 self._push(self.now + t_lo, "solved", (ident, out, t_lo))
             elif isinstance(action, BuildArea):
                 error = self.workers[ident].build(action.payload)
-                self._run_actions(ident, self.agents[ident].area_built(self.now, ok=error is None, error=error or ""))
+                self._run_actions(ident, self.agents[ident].area_built(
+                    self.now, ok=error is None, error=error or "", infeasible=self.workers[ident].build_infeasible))
             elif isinstance(action, UpdateArea):
                 error = self.workers[ident].update(action.payload)
                 self._run_actions(ident, self.agents[ident].area_updated(self.now, action.period, ok=error is None,

@@ -233,9 +233,14 @@ class SetpointsAck:
 
 @dataclass(frozen=True)
 class Shutdown:
-    """Either direction: the run is over (or the sender is leaving); ``reason`` is for the logs."""
+    """Either direction: the run is over (or the sender is leaving); ``reason`` is for the logs, except
+    that an agent's reason starting ``SHUTDOWN_INFEASIBLE`` says its area problem has no feasible point."""
 
     reason: str
+
+
+# the start of an agent's Shutdown reason when its area problem has no feasible point (the rest: why)
+SHUTDOWN_INFEASIBLE = "infeasible:"
 
 
 Message = (
