@@ -86,6 +86,9 @@ def print_day(summary: dict[str, Any], out: Path) -> None:
     if ws.get("cold_iterations_median") is not None:
         line += f" (cold {ws['cold_iterations_median']})"
     print(f"{line} -> {out}")
+    infeasible = summary.get("infeasible_periods") or []
+    if infeasible:
+        print(f"  {len(infeasible)} period(s) infeasible (fallback applied), the first: {infeasible[0]['message']}")
     for name, m in summary.get("strategies", {}).items():
         if m.get("objective") is not None:
             print(f"  {name:10s} node-periods outside {m['node_periods_outside']:5d}  objective {m['objective']:.6g}  "

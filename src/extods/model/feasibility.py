@@ -12,6 +12,7 @@ voltage the regulator's fixed tap sets from the source).
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -108,10 +109,12 @@ def bus_kind(feeder: Feeder, bus: str) -> str:
     return "regulator bus" if "regulator" in kinds else "transformer bus" if "transformer" in kinds else "bus"
 
 
-def diagnose(feeder: Feeder, limits: VoltageLimits) -> Infeasibility | None:
+def diagnose(feeder: Feeder, limits: VoltageLimits, *,
+             w_offset: Mapping[Node, float] | None = None) -> Infeasibility | None:
     """The voltage limit the case cannot meet (None when the relaxed band needs no violation, i.e. the
-    case is feasible as far as the voltages go, or the relaxed problem does not solve either)."""
-    model = build_model(feeder)
+    case is feasible as far as the voltages go, or the relaxed problem does not solve either).
+    ``w_offset``: the model's AC offset correction (``build_model``), as the period's OPF has it."""
+    model = build_model(feeder, w_offset=w_offset)
     qp = opf_qp(model, limits)
     own = np.array([model.w_index(n) for n in model.objective_nodes], dtype=int)
     found = _elastic_slacks(qp, own)

@@ -27,7 +27,7 @@ from extods.feeder.model import Feeder
 from extods.model.lindist import Node
 from extods.operation.area_data import PeriodDataBuilder
 from extods.operation.config import OperationSection
-from extods.operation.day_model import DayModel, LinearState
+from extods.operation.day_model import CentralResult, DayModel, LinearState
 from extods.operation.profiles import PeriodInputs, ProfileSource, apply_inputs
 from extods.protocol.coordinator import CoordinatorMachine
 from extods.protocol.operation import PeriodOutcome, PeriodSession
@@ -187,6 +187,9 @@ class OperationDay:
         self.rows: list[PeriodRow] = []
         self.corrections: list[float] = []  # max |w_offset| per period (AC correction)
         self.measured_areas = 0  # areas whose measurements the current period used
+        self.central: CentralResult | None = None  # the current period's centralized OPF (solved in prepare)
+        self.infeasible: str | None = None  # why the current period has no feasible point (None: it has one)
+        self.infeasible_periods: list[dict[str, Any]] = []  # {period, message} of every such period
         self.bad_measurements = 0  # measurements that did not decode, over the day
 
     def new_session(self) -> PeriodSession:
@@ -217,7 +220,23 @@ class OperationDay:
         self.recompute.set_period(data)
         self._set_limits(feeder_p)
         self.inputs, self.feeder_p, self.data = inputs, feeder_p, data
+        self._check_feasible(period, feeder_p)
         return {a: encode_period(d) for a, d in data.items()}
+
+    def _check_feasible(self, period: int, feeder_p: Feeder) -> None:
+        """Before the period's DOPF: its centralized OPF (the benchmark finish reports, solved here once)
+        says whether the period has a feasible point; if not, ``infeasible`` names the limit
+        (``model.feasibility``) and the period is ended at once with the fallback (``PeriodSession``)."""
+        from extods.model.feasibility import INFEASIBLE_STATUSES, diagnose
+
+        self.central = self.day.centralized()
+        self.infeasible = None
+        if self.central.status not in INFEASIBLE_STATUSES:
+            return
+        found = diagnose(feeder_p, self.case.limits, w_offset=self.w_offset)
+        self.infeasible = (f"period {period}: " + (found.message if found is not None else
+                           f"the centralized OPF has no feasible point (solver status {self.central.status})"))
+        self.infeasible_periods.append({"period": period, "message": self.infeasible})
 
     def _set_limits(self, feeder_p: Feeder) -> None:
         pv_by_name = {pv.name: pv for pv in feeder_p.pvs}
@@ -253,7 +272,7 @@ class OperationDay:
         pv_output = {(pv, ph): (p, q) for pv, _bus, ph, p, q in rows}
         linear: LinearState | None = None if volt_var else self.day.powerflow(pv_output)
         applied, ac = self._strategy(None if volt_var else rows, "volt-var" if volt_var else "setpoints")
-        central = self.day.centralized() if self.settings.reference else None
+        central = self.central if self.settings.reference else None
         strategies: dict[str, StrategyResult] = {}
         if self.settings.baselines:
             strategies["no-control"] = self._strategy(None, "no-control")[0]
@@ -305,6 +324,7 @@ def operation_summary(day: OperationDay, machine: CoordinatorMachine, *, mode: s
     }
     out = day_summary(day.rows, settings=settings, cold_iterations=cold_iterations, corrections=day.corrections)
     out["wall_time_s"] = wall_time_s
+    out["infeasible_periods"] = list(day.infeasible_periods)
     out["coordinator_counters"] = {k: int(v) for k, v in sorted(machine.counters.items())}
     out.update(extra or {})
     return out

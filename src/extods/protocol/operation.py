@@ -41,7 +41,7 @@ from extods.protocol.coordinator import CoordinatorMachine, CoordinatorSession, 
 from extods.protocol.events import Action, MeasurementsDone, PeriodEnded, Send
 from extods.protocol.period_transfer import MeasurementRequests, PeriodTransfer
 from extods.protocol.phases import Phase
-from extods.protocol.recorder import RunOutcome
+from extods.protocol.recorder import INFEASIBLE, RunOutcome
 from extods.wire.messages import ClockProbe, Measurement, Message, PeriodAck
 
 FALLBACKS = ("hold", "volt-var")
@@ -52,7 +52,7 @@ class PeriodOutcome:
     """How one period ended, for the driver (one row of periods.csv, with what the driver adds)."""
 
     period: int
-    status: str  # converged | deadline | max_iter | inconsistent | implausible | policy_error
+    status: str  # converged | deadline | max_iter | inconsistent | implausible | policy_error | infeasible
     converged: bool
     iterations: int  # ADMM iterations of this period
     k_first: int  # its first iteration number (-1: none ran)
@@ -105,8 +105,11 @@ class PeriodSession(CoordinatorSession):
         return self.machine.phase == Phase.BETWEEN
 
     def begin_period(self, now: float, period: int, payloads: Mapping[int, bytes], *, deadline_s: float,
-                     warm: bool = True) -> list[Action]:
-        """Start period ``period``: its data (a PeriodData payload per area), its deadline, warm or cold."""
+                     warm: bool = True, infeasible: str | None = None) -> list[Action]:
+        """Start period ``period``: its data (a PeriodData payload per area), its deadline, warm or cold.
+
+        ``infeasible``: the driver found that the period has no feasible point (this says why): the data
+        still goes out, but the period ends at once with status ``infeasible`` and the fallback, no solve."""
         m = self.machine
         if m.phase != Phase.BETWEEN:
             raise RuntimeError(f"begin_period in phase {m.phase.value!r}")
@@ -125,7 +128,11 @@ class PeriodSession(CoordinatorSession):
         self._k_first = -1
         self._missing = ()
         m.enter(Phase.PERIOD_DATA)
-        return self.periods.begin(now, period, payloads) + self._maybe_iterate(now)
+        out = self.periods.begin(now, period, payloads)
+        if infeasible is not None:
+            m.counters["period_infeasible"] += 1
+            return out + m.finish(now, INFEASIBLE, infeasible)
+        return out + self._maybe_iterate(now)
 
     def request_measurements(self, now: float, period: int, t_start: float, period_s: float, *,
                              timeout_s: float) -> list[Action]:

@@ -51,8 +51,9 @@ class DayDriver(Protocol):
         """Wait for the period's start slot (real time only); False if the session ended meanwhile."""
 
     async def run_period(self, period: int, payloads: Mapping[int, bytes], *, deadline_s: float,
-                         warm: bool) -> PeriodEnded | None:
-        """Begin the period on the machine and wait for its end; None if it never ended (stalled, stopped)."""
+                         warm: bool, infeasible: str | None = None) -> PeriodEnded | None:
+        """Begin the period on the machine and wait for its end; None if it never ended (stalled, stopped).
+        ``infeasible``: the period has no feasible point (why): it ends at once with the fallback."""
 
 
 async def run_periods(driver: DayDriver, day: OperationDay, *, periods: int | None, on_row: RowFn,
@@ -81,7 +82,8 @@ async def run_periods(driver: DayDriver, day: OperationDay, *, periods: int | No
             if not await driver.until_slot(p):
                 return True
             before = driver.total_time_s
-            ended = await driver.run_period(p, payloads, deadline_s=settings.deadline_s, warm=settings.warm_start)
+            ended = await driver.run_period(p, payloads, deadline_s=settings.deadline_s, warm=settings.warm_start,
+                                            infeasible=day.infeasible)
             if ended is None:
                 return driver.ended
             on_row(day.finish(ended.outcome, total_time_s=driver.total_time_s - before))

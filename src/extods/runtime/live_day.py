@@ -85,10 +85,11 @@ class LiveDayDriver:
         return not self.node.done
 
     async def run_period(self, period: int, payloads: Mapping[int, bytes], *, deadline_s: float,
-                         warm: bool) -> PeriodEnded | None:
+                         warm: bool, infeasible: str | None = None) -> PeriodEnded | None:
         # the period's end (day.finish) runs on the loop's own thread: OpenDSS (the AC check) is used only from the
         # thread that made its engine (in a worker thread a full test run crashed it); the agents are idle meanwhile
-        self.node.act(self.session.begin_period(self._now(), period, payloads, deadline_s=deadline_s, warm=warm))
+        self.node.act(self.session.begin_period(self._now(), period, payloads, deadline_s=deadline_s, warm=warm,
+                                                  infeasible=infeasible))
         return await self.node.next_event(PeriodEnded)
 
 

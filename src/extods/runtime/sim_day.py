@@ -72,9 +72,9 @@ class SimDayDriver:
         return True  # virtual time: the next period begins at once
 
     async def run_period(self, period: int, payloads: Mapping[int, bytes], *, deadline_s: float,
-                         warm: bool) -> PeriodEnded | None:
+                         warm: bool, infeasible: str | None = None) -> PeriodEnded | None:
         self.sim.act(COORDINATOR, self.session.begin_period(self.sim.now, period, payloads, deadline_s=deadline_s,
-                                                            warm=warm))
+                                                            warm=warm, infeasible=infeasible))
         return self._until(PeriodEnded)
 
 
