@@ -112,3 +112,40 @@ def test_a_live_run_of_an_infeasible_case_ends_before_any_agent_starts(tmp_path,
     assert "rg60" in summary["message"]
     assert not (out / "logs").exists()  # no agent process was started
     assert "extods run: infeasible: ieee13: regulator bus rg60" in capsys.readouterr().err
+
+
+def test_live_an_agent_process_with_an_infeasible_area_problem_ends_the_run_infeasible(tmp_path):
+    """The same as in the simulator, over UDP on loopback with real agent processes: the coordinator ends
+    with status infeasible naming area 2 (long before its registration timeout), and area 2's agent is told
+    to leave (an agent that had not registered yet by then keeps calling a coordinator that is gone)."""
+    import asyncio
+
+    from extods.net.keys import key_path, write_area_keys
+    from extods.net.launch import agent_command, spawn
+    from extods.runtime.live_run import run_coordinator
+
+    cfg = load_config(_ieee13_config(tmp_path, 1.06, '[network]\nregister_timeout_s = 600.0\n'))
+    case = prepare_case(cfg)
+    case.payloads[2] = build_payload(case.feeder, case.specs[2], rho=cfg.admm.paper_rho,
+                                     limits=VoltageLimits(1.0, 1.02), pv_phases=case.pv_phases[2])
+    keys = write_area_keys(tmp_path / "keys", sorted(case.payloads))
+    children = []
+
+    def start_agents(node) -> None:
+        host, port = node.address
+        for a in sorted(case.payloads):
+            cmd = agent_command(a, f"{host}:{port}", key_path(tmp_path / "keys", a), hello_interval_s=0.3)
+            children.append(spawn(cmd, name=f"agent-{a}", log_path=tmp_path / f"agent-{a}.log"))
+
+    try:
+        summary = asyncio.run(run_coordinator(case, make_policy("wait-all"), keys, out_dir=tmp_path / "out",
+                                              on_listening=start_agents, max_wall_s=300.0))
+        assert summary["status"] == "infeasible" and summary["iterations"] == 0
+        assert summary["message"].startswith("area 2: the area problem has no feasible point")
+        agent2 = children[1]
+        assert agent2.wait(60.0) == 0, agent2.log_text()
+        text = agent2.log_text()
+        assert "no feasible point" in text and "shutdown: infeasible" in text
+    finally:
+        for child in children:
+            child.stop(grace_s=2.0)
