@@ -149,3 +149,20 @@ def test_live_an_agent_process_with_an_infeasible_area_problem_ends_the_run_infe
     finally:
         for child in children:
             child.stop(grace_s=2.0)
+
+
+def test_the_coordinator_ends_only_on_an_agents_infeasible_shutdown_while_registering(tmp_path):
+    from extods.case.builder import build_coordinator, sim_preset
+    from extods.protocol.phases import Phase
+    from extods.wire.messages import Shutdown
+
+    case = prepare_case(load_config(_ieee13_config(tmp_path, 1.06)))
+    machine = build_coordinator(case, make_policy("wait-all"), sim_preset(None))
+    machine.start(0.0)
+    assert machine.on_message(0.1, 1, Shutdown(reason="leaving")) == []  # counted, ignored
+    assert machine.counters["agent_shutdown"] == 1 and machine.phase == Phase.REGISTERING
+    actions = machine.on_message(0.2, 3, Shutdown(reason="infeasible: its band cannot be met"))
+    assert machine.phase == Phase.DONE
+    assert machine.outcome is not None and machine.outcome.status == "infeasible"
+    assert machine.outcome.message == "area 3: its band cannot be met"
+    assert any(isinstance(getattr(a, "message", None), Shutdown) for a in actions)  # every agent told
