@@ -100,6 +100,19 @@ def _failure(out: Path, exc: Exception) -> str:
     return f"{type(exc).__name__}: {exc}".splitlines()[0]
 
 
+def _open_day_writers(out: Path) -> tuple[TraceWriter, PeriodsWriter]:
+    """The day's TraceWriter and PeriodsWriter; LiveRunError (one line) when the folder cannot take them, with
+    no header-only file left behind."""
+    traces = None
+    try:
+        traces = TraceWriter(out)
+        return traces, PeriodsWriter(out / "periods.csv")
+    except OSError as exc:
+        if traces is not None:
+            traces.close()
+        raise LiveRunError(f"cannot write the result files in {out}: {os_reason(exc)}") from None
+
+
 async def operate_coordinator(case: Any, policy: Any, day: OperationDay, keys: Mapping[int, bytes], *,
                               host: str = "127.0.0.1", port: int = 0, impairment: Any = None, seed: int | None = None,
                               out_dir: str | Path, periods: int | None = None, realtime: bool = False,
@@ -110,11 +123,7 @@ async def operate_coordinator(case: Any, policy: Any, day: OperationDay, keys: M
     wall_start = time.perf_counter()
     out = Path(out_dir)
     machine = build_coordinator(case, policy, live_preset(case), session=day.new_session(), verifier=day.verifier)
-    try:
-        traces = TraceWriter(out)
-        rows = PeriodsWriter(out / "periods.csv")
-    except OSError as exc:
-        raise LiveRunError(f"cannot write the result files in {out}: {os_reason(exc)}") from None
+    traces, rows = _open_day_writers(out)
     sink = RecordSink(machine.recorder, writer=traces)
     node = LiveCoordinator(machine, keys, impairment=impairment, seed=seed, records=sink)
     if on_node is not None:
@@ -148,6 +157,7 @@ async def operate_coordinator(case: Any, policy: Any, day: OperationDay, keys: M
         pool.shutdown(wait=False, cancel_futures=True)
         with contextlib.suppress(OSError):
             traces.close()
+        with contextlib.suppress(OSError):
             rows.close()
     return _live_day_summary(day, node, seed=seed, realtime=realtime, wall_s=time.perf_counter() - wall_start,
                              out=out, plots=plots)
