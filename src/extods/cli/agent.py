@@ -22,6 +22,9 @@ import signal
 import sys
 from collections.abc import Sequence
 
+from extods.cli.observe_flags import add_observe_args, observing, wanted
+from extods.observe.agent import AgentObserver
+
 PROG = "extods-agent"
 
 
@@ -74,6 +77,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="exit when process PID (the launcher that started this agent) ends, even by SIGKILL")
     p.add_argument("--quiet", action="store_true", help="only errors, the registration line and 'no answer' lines")
     p.add_argument("--verbose", action="store_true", help="debug logging (with tracebacks of internal errors)")
+    add_observe_args(p)  # --metrics, --status, --status-token (one agent: --area)
     return p
 
 
@@ -153,8 +157,10 @@ async def _watch_parent(agent, parent_pid: int) -> None:  # agent: LiveAgent
     agent.stop("launcher gone")
 
 
-async def _serve(agent, parent_pid: int | None) -> str:  # agent: LiveAgent
+async def _serve(agent, parent_pid: int | None, observer=None) -> str:  # agent: LiveAgent
     loop = asyncio.get_running_loop()
+    if observer is not None:  # --metrics / --status
+        observer.attach(agent)
     from extods.cli.signals import HANDLED, signal_name
 
     for sig in HANDLED:  # SIGINT, SIGTERM, SIGHUP, whatever the process inherited (SIG_IGN too)
@@ -180,6 +186,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"{PROG}: error: the launcher (pid {args.exit_with_parent}) is gone", file=sys.stderr)
             return 1
 
+    if args.areas is not None and wanted(args):
+        print(f"{PROG}: error: --metrics/--status watch one agent: give --area N (one process per area)",
+              file=sys.stderr)
+        return 2
     if args.areas is not None:  # several agents in one process (extods.cli.multi_agent)
         from extods.cli.multi_agent import main_multi
 
@@ -191,8 +201,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         # hand the GIL to the event loop quickly while the solver thread runs, so receive stamps stay exact
         sys.setswitchinterval(0.0005)
-        _say(f"area {args.area}: contacting the coordinator at {args.coordinator}")
-        reason = run(_serve(agent, args.exit_with_parent))
+        with observing(args, PROG, lambda metrics: AgentObserver(args.area, metrics=metrics),
+                       error=AgentUsageError) as observer:
+            _say(f"area {args.area}: contacting the coordinator at {args.coordinator}")
+            reason = run(_serve(agent, args.exit_with_parent, observer))
     except AgentUsageError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2

@@ -30,6 +30,7 @@ from extods.cli.common import (
     usage_error,
 )
 from extods.cli.model_cmds import case_config, prepared_case
+from extods.cli.observe_flags import add_observe_args, coordinator_observing
 from extods.cli.sim_cmds import add_case_args, print_summary
 
 PROG = "extods-coordinator"
@@ -58,6 +59,7 @@ def add_live_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-time", type=float, metavar="S",
                    help="end the run after S seconds of wall time whatever its state (reported as aborted)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
+    add_observe_args(p)  # --metrics, --status, --status-token
 
 
 def prepare_live(args: argparse.Namespace) -> LiveSetup:
@@ -82,7 +84,8 @@ def prepare_live(args: argparse.Namespace) -> LiveSetup:
 
 
 def run_live(setup: LiveSetup, keys: dict[int, bytes], *, host: str, port: int, out: Path, quiet: bool,
-             on_listening: Callable[[Any], None] | None = None, label: str = "live") -> dict[str, Any]:
+             on_listening: Callable[[Any], None] | None = None, label: str = "live",
+             observer: Any = None) -> dict[str, Any]:
     """Run the coordinator to the end on the best event loop; returns the summary (files are in ``out``).
 
     SIGINT, SIGTERM and SIGHUP (once ``signals.install`` ran) end the run in order: the agents are told,
@@ -99,6 +102,8 @@ def run_live(setup: LiveSetup, keys: dict[int, bytes], *, host: str, port: int, 
         with contextlib.ExitStack() as stack:
             def on_node(node: Any) -> None:
                 stack.enter_context(signals.forward_to(loop, node.interrupt))
+                if observer is not None:  # --metrics / --status
+                    observer.attach(node)
 
             return await run_coordinator(setup.case, setup.policy, keys, host=host, port=port,
                                          impairment=setup.impairment, seed=setup.seed, out_dir=out,
@@ -136,7 +141,7 @@ def default_out(cfg: CaseConfig) -> Path:
 
 
 def serve(setup: LiveSetup, args: argparse.Namespace, keys: dict[int, bytes], *, host: str, port: int, out: Path,
-          on_listening: Callable[[Any], None]) -> int:
+          on_listening: Callable[[Any], None], observer: Any = None) -> int:
     """``--serve``: continuous operation with these (externally started) agents, one DOPF per period, until
     ``--periods`` are done or a signal; every finished period is in out/periods.csv (docs/operation.md)."""
     from extods.cli import signals
@@ -160,6 +165,8 @@ def serve(setup: LiveSetup, args: argparse.Namespace, keys: dict[int, bytes], *,
         with contextlib.ExitStack() as stack:
             def on_node(node: Any) -> None:
                 stack.enter_context(signals.forward_to(loop, node.interrupt))
+                if observer is not None:  # --metrics / --status
+                    observer.attach(node, day)
 
             return await operate_coordinator(setup.case, setup.policy, day, keys, host=host, port=port,
                                              impairment=setup.impairment, seed=setup.seed, out_dir=out,
@@ -205,10 +212,12 @@ def cmd_coordinator(args: argparse.Namespace) -> int:
             print(f"{PROG}: impairment schedules count from wall time {node.schedule_origin_wall_s:.6f}; "
                   f"start agents with --impairment-origin {node.schedule_origin_wall_s:.6f}", flush=True)
 
-    if args.serve:
-        return serve(setup, args, keys, host=host, port=port, out=out, on_listening=on_listening)
-    summary = run_live(setup, keys, host=host, port=port, out=result_dir(out), quiet=args.quiet,
-                       on_listening=on_listening)
+    with coordinator_observing(args, PROG, out, label=cfg.name) as observer:
+        if args.serve:
+            return serve(setup, args, keys, host=host, port=port, out=out, on_listening=on_listening,
+                         observer=observer)
+        summary = run_live(setup, keys, host=host, port=port, out=result_dir(out), quiet=args.quiet,
+                           on_listening=on_listening, observer=observer)
     return report(summary, out, PROG)
 
 

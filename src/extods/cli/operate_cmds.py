@@ -26,6 +26,7 @@ from extods.cli.common import (
     usage_error,
 )
 from extods.cli.model_cmds import case_config, prepared_case
+from extods.cli.observe_flags import add_observe_args, coordinator_observing
 
 
 def _start(text: str) -> datetime:
@@ -145,6 +146,8 @@ def check_operate_flags(args: argparse.Namespace) -> None:
                     if given]
         if sim_only:
             raise usage_error(f"{', '.join(sim_only)}: --mode sim only (a live day runs once, on real time)")
+    if args.mode == "sim" and (args.metrics or args.status):
+        raise usage_error("--metrics/--status: --mode live only (a simulated day has no wall clock to watch)")
     if args.compare_cold and args.cold:
         raise usage_error("--compare-cold with --cold: the day is already started cold; give one of them")
 
@@ -158,9 +161,11 @@ def _cmd_operate(args: argparse.Namespace) -> int:
     day_settings(cfg, args)  # the flags' and [operation]'s own checks, before anything is written
     out = result_dir(args.out)
     if args.mode == "live":
-        summary = operate_local(case, policy, day_settings(cfg, args), out=out, impairment_path=args.impairment,
-                                seed=args.seed if args.seed is not None else cfg.seed,
-                                on_period=None if args.quiet else print_row, plots=not args.no_plots)
+        with coordinator_observing(args, "extods operate", out, label=cfg.name) as observer:
+            summary = operate_local(case, policy, day_settings(cfg, args), out=out, impairment_path=args.impairment,
+                                    seed=args.seed if args.seed is not None else cfg.seed,
+                                    on_period=None if args.quiet else print_row, plots=not args.no_plots,
+                                    observer=observer)
     else:
         summary = _operate_sim(case, cfg, policy, impairment, args, out)
     return end_of_day(summary, out, "extods operate")
@@ -188,7 +193,7 @@ def _operate_sim(case: Any, cfg: Any, policy: Any, impairment: Any, args: argpar
 
 def operate_local(case: Any, policy: Any, settings: Any, *, out: Path, impairment_path: str | None = None,
                   seed: int = 0, on_period: Callable[[Any], None] | None = None, plots: bool = True,
-                  quiet: bool = True) -> dict[str, Any]:
+                  quiet: bool = True, observer: Any = None) -> dict[str, Any]:
     """``extods operate --mode live``: keys in out/keys, the coordinator here on 127.0.0.1, one ``extods-agent``
     process per area (as ``extods run``); every agent started is stopped before this returns."""
     import asyncio
@@ -232,6 +237,8 @@ def operate_local(case: Any, policy: Any, settings: Any, *, out: Path, impairmen
         with contextlib.ExitStack() as stack:
             def on_node(node: Any) -> None:
                 stack.enter_context(signals.forward_to(loop, node.interrupt))
+                if observer is not None:  # --metrics / --status
+                    observer.attach(node, day)
 
             return await operate_coordinator(case, policy, day, keys, impairment=impairment, seed=seed, out_dir=out,
                                              periods=settings.periods, realtime=case.config.operation.realtime,
@@ -282,6 +289,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="result folder")
     p.add_argument("--quiet", action="store_true", help="no line per period")
     p.add_argument("--no-plots", action="store_true", help="skip report.md and the figures")
+    add_observe_args(p)  # --mode live: --metrics, --status, --status-token
     p.set_defaults(func=cmd_operate)
 
 

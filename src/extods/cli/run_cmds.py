@@ -22,6 +22,7 @@ from extods.cli import signals
 from extods.cli.common import positive_int, result_dir, usage_error
 from extods.cli.coordinator import LiveSetup, add_live_args, prepare_live, report, run_live
 from extods.cli.model_cmds import case_config, case_feeder
+from extods.cli.observe_flags import coordinator_observing
 from extods.cli.signals import signal_name
 from extods.net.loop import os_reason
 
@@ -103,7 +104,7 @@ class LocalRun:
 
 
 def run_local(setup: LiveSetup, out: Path, *, quiet: bool = True, label: str = "run",
-              parent_pid: int | None = None) -> LocalRun:
+              parent_pid: int | None = None, observer: Any = None) -> LocalRun:
     """Keys in out/keys, the coordinator in this process on 127.0.0.1, one agent process per area.
 
     Every agent started is stopped before this returns, however the run ends: a signal (once
@@ -157,7 +158,7 @@ def run_local(setup: LiveSetup, out: Path, *, quiet: bool = True, label: str = "
         except OSError as exc:
             raise usage_error(f"--out {out}: cannot write keys: {os_reason(exc)}") from None
         summary = run_live(setup, keys, host="127.0.0.1", port=0, out=out, quiet=quiet, on_listening=on_listening,
-                           label=label)
+                           label=label, observer=observer)
         if signals.received() is None:
             agents.wait_all(AGENT_EXIT_GRACE_S)  # they leave after the coordinator's Shutdown
             _add_resources(out, summary, agents)
@@ -181,7 +182,8 @@ def cmd_run(args: argparse.Namespace) -> int:
             raise usage_error(f"--exit-with-parent {args.exit_with_parent}: that process is gone")
     setup = prepare_live(args)
     out = result_dir(args.out)
-    result = run_local(setup, out, quiet=args.quiet, parent_pid=args.exit_with_parent)
+    with coordinator_observing(args, "extods run", out, label=setup.cfg.name) as observer:
+        result = run_local(setup, out, quiet=args.quiet, parent_pid=args.exit_with_parent, observer=observer)
     code = report(result.summary, out, "extods run")
     if not args.no_plots and not signals.received():
         _plot(out)

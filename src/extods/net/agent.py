@@ -222,6 +222,7 @@ class LiveAgent:
         self.registrations = 0
         self.runs_finished = 0
         self.exit_reason = ""
+        self.on_solve: Callable[[str, float], None] | None = None  # (solver status, Tlo s) after each solve (observe/)
         self._addr: Address | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._pool: concurrent.futures.ThreadPoolExecutor | None = None
@@ -531,6 +532,8 @@ class LiveAgent:
             gamma, objective, status, t_lo, pv = np.array(action.tau), math.nan, "Error", 0.0, None
         if not np.all(np.isfinite(gamma)):
             gamma = np.array(action.tau)  # what a failed solve reports; the status says it failed
+        if self.on_solve is not None:
+            self.on_solve(str(status), t_lo)
         self._call(lambda m, now: m.solve_finished(now, gamma=gamma, objective=objective, status=status,
                                                   t_lo_s=t_lo, pv=pv))
 

@@ -34,6 +34,8 @@ class RecordSink:
         self.t_cc_s: list[float] = []  # Tcc of every iteration, in order
         self.total_time_s = 0.0  # the sum of T(k)
         self.write_failed = False
+        # called with every drained batch (e.g. extods.observe's metrics and status page), before the trace files
+        self.listeners: list[Callable[[list[IterationRecord], list[AreaIterationRecord]], None]] = []
 
     def drain(self) -> None:
         """Take what the recorder holds since the last drain."""
@@ -47,6 +49,8 @@ class RecordSink:
             self.total_time_s += r.t_k_s
             if self.progress is not None:
                 self.progress(r, self.recorder.on_time_counts())
+        for listener in self.listeners:
+            listener(its, ars)
         if self.writer is None or self.write_failed:
             return
         try:
