@@ -218,7 +218,7 @@ def cmd_coordinator(args: argparse.Namespace) -> int:
                          observer=observer)
         summary = run_live(setup, keys, host=host, port=port, out=result_dir(out), quiet=args.quiet,
                            on_listening=on_listening, observer=observer)
-    return report(summary, out, PROG)
+        return report(summary, out, PROG)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import math
 import os
+import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -26,6 +28,8 @@ def add_observe_args(p: argparse.ArgumentParser) -> None:
                    help="serve the live status page on http://HOST:PORT/ (and /status.json); off loopback: a token")
     g.add_argument("--status-token", metavar="TOKEN",
                    help="the status page's access token (default: $EXTODS_STATUS_TOKEN); needed off loopback")
+    g.add_argument("--status-linger", type=float, default=0.0, metavar="S",
+                   help="keep serving the status page S seconds after the run, with its figures (a signal ends it)")
 
 
 def wanted(args: argparse.Namespace) -> bool:
@@ -46,7 +50,10 @@ def observing(args: argparse.Namespace, prog: str, make: Callable[[bool], Any], 
         yield None
         return
     endpoints: list[Any] = []
+    linger_s = getattr(args, "status_linger", 0.0) or 0.0
     try:
+        if not (math.isfinite(linger_s) and linger_s >= 0):
+            raise EndpointError(f"--status-linger {linger_s}: must be a number of seconds >= 0")
         metrics_at = parse_endpoint("--metrics", args.metrics) if args.metrics else None
         status_at = parse_endpoint("--status", args.status) if args.status else None
         observer = make(metrics_at is not None)
@@ -64,11 +71,22 @@ def observing(args: argparse.Namespace, prog: str, make: Callable[[bool], Any], 
         raise error(str(exc)) from None
     try:
         yield observer
+        if linger_s > 0 and status_at is not None:
+            linger(observer, prog, linger_s)
     finally:
         with contextlib.suppress(Exception):  # the run's result stands whatever a last snapshot does
             observer.finish()
         for e in endpoints:
             e.close()
+
+
+def linger(observer: Any, prog: str, seconds: float) -> None:
+    """``--status-linger``: the finished run's page (figures included) stays up ``seconds``; a signal ends it."""
+    with contextlib.suppress(Exception):
+        observer.finish()
+    print(f"{prog}: the status page stays up {seconds:g} s (a signal ends it)", flush=True)
+    with contextlib.suppress(KeyboardInterrupt):
+        time.sleep(seconds)
 
 
 def coordinator_observing(args: argparse.Namespace, prog: str, out: Path | None, label: str = "") -> Any:

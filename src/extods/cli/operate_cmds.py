@@ -160,14 +160,14 @@ def _cmd_operate(args: argparse.Namespace) -> int:
     case = prepared_case(cfg, args.areas)
     day_settings(cfg, args)  # the flags' and [operation]'s own checks, before anything is written
     out = result_dir(args.out)
-    if args.mode == "live":
+    if args.mode == "live":  # --status-linger: the page stays up after the day's report
         with coordinator_observing(args, "extods operate", out, label=cfg.name) as observer:
             summary = operate_local(case, policy, day_settings(cfg, args), out=out, impairment_path=args.impairment,
                                     seed=args.seed if args.seed is not None else cfg.seed,
                                     on_period=None if args.quiet else print_row, plots=not args.no_plots,
                                     observer=observer)
-    else:
-        summary = _operate_sim(case, cfg, policy, impairment, args, out)
+            return end_of_day(summary, out, "extods operate")
+    summary = _operate_sim(case, cfg, policy, impairment, args, out)
     return end_of_day(summary, out, "extods operate")
 
 

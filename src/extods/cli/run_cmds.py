@@ -184,9 +184,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     out = result_dir(args.out)
     with coordinator_observing(args, "extods run", out, label=setup.cfg.name) as observer:
         result = run_local(setup, out, quiet=args.quiet, parent_pid=args.exit_with_parent, observer=observer)
-    code = report(result.summary, out, "extods run")
-    if not args.no_plots and not signals.received():
-        _plot(out)
+        code = report(result.summary, out, "extods run")
+        if not args.no_plots and not signals.received():
+            _plot(out)  # before the status page's last snapshot (--status-linger shows the figures)
     return code
 
 
