@@ -192,3 +192,16 @@ def test_an_agent_without_prometheus_client_says_that_metrics_needs_it(tmp_path,
                  "--metrics", "127.0.0.1:0"])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and "--metrics needs the prometheus-client package" in err[0]
+
+
+def test_the_docs_name_every_metric_and_the_dashboard_and_alert_use_only_documented_ones():
+    doc = (ROOT / "docs" / "monitoring.md").read_text()
+    documented = {re.sub(r"_total$", "", n) for n in re.findall(r"`(extods_[a-z_]+)`", doc)}
+    for name in {*COORDINATOR_FAMILIES, *AGENT_FAMILIES}:
+        assert name in documented, name
+    dashboard = json.loads((ROOT / "docs" / "grafana-extods.json").read_text())
+    exprs = " ".join(t["expr"] for p in dashboard["panels"] for t in p["targets"])
+    alerts = (ROOT / "docs" / "prometheus-alerts.yml").read_text()
+    used = {re.sub(r"_(total|bucket|sum|count)$", "", n) for n in re.findall(r"extods_[a-z_]+", exprs + alerts)}
+    assert used and used <= documented, used - documented
+    assert "extods_area_missing_periods >= 2" in alerts
