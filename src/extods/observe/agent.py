@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import logging
 import math
 import time
 from collections.abc import Iterator, Mapping
@@ -17,6 +18,7 @@ from typing import Any
 
 from extods.observe import metrics as m
 
+log = logging.getLogger("extods.observe")
 REFRESH_S = 0.5
 SOLVE_BUCKETS_S = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0)
 
@@ -68,8 +70,14 @@ class AgentObserver:
             self.refresh()
 
     async def _refresh_loop(self) -> None:
+        failed = False
         while True:
-            self.refresh()
+            try:
+                self.refresh()
+            except Exception as exc:  # a bug: logged once, the last snapshot stands, the agent goes on
+                if not failed:
+                    failed = True
+                    log.warning("status/metrics snapshot failed: %s: %s", type(exc).__name__, exc)
             await asyncio.sleep(REFRESH_S)
 
     def refresh(self) -> None:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import logging
 import math
 import time
 from collections.abc import Iterator, Mapping
@@ -21,6 +22,7 @@ from extods.observe import metrics as m
 from extods.protocol.events import AreaIterationRecord, IterationRecord, UpdateOutcome
 from extods.wire.codec import DROP_REASONS
 
+log = logging.getLogger("extods.observe")
 REFRESH_S = 0.5  # how often the snapshot is rebuilt
 ROUNDS_KEPT = 60  # the status page's table of the latest rounds
 FIGURE_SUFFIXES = (".png", ".svg")
@@ -57,6 +59,7 @@ class CoordinatorObserver:
         self._on_time_at_period: dict[int, int] = {}
         self._periods_seen = 0
         self._task: asyncio.Task[None] | None = None
+        self._refresh_failed = False
         self._snapshot: dict[str, Any] = {"kind": "coordinator", "label": label, "phase": "starting", "areas": [],
                                           "rounds": [], "periods": [], "figures": [], "updated_wall_s": time.time()}
         self._histograms: dict[str, Any] = {}
@@ -94,9 +97,18 @@ class CoordinatorObserver:
 
     async def _refresh_loop(self) -> None:
         while not self.node.done:
-            self.refresh()
+            self._safe_refresh()
             await asyncio.sleep(REFRESH_S)
-        self.refresh()
+        self._safe_refresh()
+
+    def _safe_refresh(self) -> None:
+        """A failing snapshot (a bug) is logged once and leaves the last one standing: the run goes on."""
+        try:
+            self.refresh()
+        except Exception as exc:
+            if not self._refresh_failed:
+                self._refresh_failed = True
+                log.warning("status/metrics snapshot failed: %s: %s", type(exc).__name__, exc)
 
     def finish(self) -> None:
         """After the run (its loop has ended): a last snapshot, with the figures written meanwhile."""
