@@ -78,7 +78,15 @@ class CoordinatorObserver:
         self._task = asyncio.get_running_loop().create_task(self._refresh_loop())
 
     def take(self, its: list[IterationRecord], ars: list[AreaIterationRecord]) -> None:
-        """The records the node's sink drained (its listener, on the loop's thread)."""
+        """The records the node's sink drained (its listener, on the loop's thread); never raises into the run."""
+        try:
+            self._take(its, ars)
+        except Exception as exc:  # a bug here must not cost the run its trace files
+            if not self._refresh_failed:
+                self._refresh_failed = True
+                log.warning("status/metrics records failed: %s: %s", type(exc).__name__, exc)
+
+    def _take(self, its: list[IterationRecord], ars: list[AreaIterationRecord]) -> None:
         for r in its:
             self.rounds_total += 1
             self.last_round = r
