@@ -205,6 +205,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                        error=AgentUsageError) as observer:
             _say(f"area {args.area}: contacting the coordinator at {args.coordinator}")
             reason = run(_serve(agent, args.exit_with_parent, observer))
+            if observer is not None and reason in SIGNAL_EXIT:
+                observer.stopped_by_signal = True
     except AgentUsageError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2

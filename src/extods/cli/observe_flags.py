@@ -17,6 +17,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
+from extods.cli import signals
 from extods.cli.common import usage_error
 
 
@@ -71,7 +72,8 @@ def observing(args: argparse.Namespace, prog: str, make: Callable[[bool], Any], 
         raise error(str(exc)) from None
     try:
         yield observer
-        if linger_s > 0 and status_at is not None:
+        signalled = signals.received() is not None or getattr(observer, "stopped_by_signal", False)
+        if linger_s > 0 and status_at is not None and not signalled:  # a signal means: leave now
             linger(observer, prog, linger_s)
     finally:
         with contextlib.suppress(Exception):  # the run's result stands whatever a last snapshot does

@@ -34,6 +34,7 @@ class AgentObserver:
         self.last_solve_s: float | None = None
         self.kpis: dict[str, float] = {}
         self._histogram: Any = None
+        self.stopped_by_signal = False  # set by the command: then --status-linger does not hold the exit up
         self._snapshot: dict[str, Any] = {"kind": "agent", "area": area, "state": "starting", "solves": 0,
                                           "registrations": 0, "drops": {}, "kpis": {}, "last_solve_s": None,
                                           "updated_wall_s": time.time()}
