@@ -137,7 +137,7 @@ def test_a_served_day_is_scraped_and_its_status_page_renders_and_updates_in_chro
         assert all(v >= 2 for v in lu.values()), lu
         agent = _scrape(agent_urls["metrics"])
         for name, labels in AGENT_FAMILIES.items():
-            assert name in agent, name
+            assert name in agent and agent[name].samples, name
             for s in agent[name].samples:
                 assert set(s.labels) - {"le"} == labels, (name, s.labels)
         assert _value(agent, "extods_agent_solves") >= 2

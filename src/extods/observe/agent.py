@@ -17,6 +17,7 @@ from collections.abc import Iterator, Mapping
 from typing import Any
 
 from extods.observe import metrics as m
+from extods.wire.codec import DROP_REASONS
 
 log = logging.getLogger("extods.observe")
 REFRESH_S = 0.5
@@ -89,7 +90,7 @@ class AgentObserver:
             "state": str(machine.state) if machine is not None else "unregistered",
             "registrations": agent.registrations, "solves": sum(self.solves.values()),
             "solves_by_status": dict(self.solves), "last_solve_s": self.last_solve_s,
-            "drops": {k: int(v) for k, v in agent.codec.drops.items() if v},
+            "drops": {r: 0 for r in DROP_REASONS} | {k: int(v) for k, v in agent.codec.drops.items() if v},
             "counters": {k: int(v) for k, v in agent.counters.items() if v},
             "kpis": dict(self.kpis),
         }
