@@ -205,3 +205,23 @@ def test_the_docs_name_every_metric_and_the_dashboard_and_alert_use_only_documen
     used = {re.sub(r"_(total|bucket|sum|count)$", "", n) for n in re.findall(r"extods_[a-z_]+", exprs + alerts)}
     assert used and used <= documented, used - documented
     assert "extods_area_missing_periods >= 2" in alerts
+
+
+def test_the_status_page_serves_the_figures_its_snapshot_lists_and_nothing_else(tmp_path):
+    from extods.observe.http import status_endpoint
+
+    (tmp_path / "figures").mkdir()
+    png = b"\x89PNG\r\n\x1a\n" + bytes(range(64))
+    (tmp_path / "figures" / "run_lu.png").write_bytes(png)
+    (tmp_path / "secret.txt").write_text("not for the page")
+    snapshot = {"kind": "coordinator", "areas": [], "figures": ["figures/run_lu.png"]}
+    endpoint = status_endpoint("127.0.0.1", 0, lambda: snapshot, token=None, files=tmp_path)
+    try:
+        with urllib.request.urlopen(endpoint.url("/figures/figures/run_lu.png"), timeout=10) as r:
+            assert r.read() == png and r.headers["Content-Type"] == "image/png"
+        for path in ("/figures/secret.txt", "/figures/../secret.txt", "/figures/figures%2F..%2Fsecret.txt"):
+            with pytest.raises(urllib.error.HTTPError) as err:
+                _get(endpoint.url(path))
+            assert err.value.code == 404, path
+    finally:
+        endpoint.close()
