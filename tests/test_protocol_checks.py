@@ -20,6 +20,8 @@ from extods.protocol.verify import (
     Verifier,
     VerifySettings,
     check_update,
+    gamma_tolerance,
+    own_setpoints,
 )
 from extods.wire.messages import Broadcast, FinalSetpoints, LocalUpdate
 from test_protocol import INDEX, TAU0, Driver, sends
@@ -147,7 +149,8 @@ class _Audit:
         m = self.machine
         audit = {a: AreaAudit(self.own_gamma.get(a, m.consensus.gammas[a]), self.own_objective.get(a, 0.1),
                               self.own_pv.get(a, np.asarray(setpoints[a])), "Solved") for a in m.area_ids}
-        return Recomputation({1: 0.06, 2: 0.05}, np.array([1.0, 0.5]), 0.97, 1.02, audit)
+        return Recomputation({1: 0.06, 2: 0.05}, np.array([1.0, 0.5]), 0.97, 1.02, audit,
+                             own_setpoints(setpoints, audit))
 
 
 def _converge(d: Driver):
@@ -167,6 +170,10 @@ def test_final_audit_agreeing_gives_converged_and_the_recomputed_objective():
     assert m.outcome.status == "converged" and all(f.message.converged for f in sends(acts, FinalSetpoints))
     (setpoints, inputs), = audit.calls
     np.testing.assert_array_equal(setpoints[1], [1.0, 2.0])
+    # what is sent and written is the coordinator's own solve (p = 1.1 kW), not the agent's report (1.0)
+    final = next(f.message for f in sends(acts, FinalSetpoints) if f.to == 1)
+    assert final.setpoints == (("pv1", "a", 1.1, 2.0),) == m.setpoints_of(1)
+    assert m.statistics().area(1).setpoints == (("pv1", "a", 1.1, 2.0),)
     assert inputs[1] is b1  # the broadcast the used update answered
     r = m.final_report
     assert r.agrees and r.objective == pytest.approx(0.11) and (r.v_min_pu, r.v_max_pu) == (0.97, 1.02)
@@ -450,7 +457,11 @@ def test_the_final_audit_costs_little_and_needs_no_iteration(case):
                              {a: Broadcast(iteration=0, tau=case.tau0[i], lam=np.zeros(len(i)), t1=0.0)
                               for a, i in case.index.items()})
     assert set(r.audit) == set(case.index) and all(x.status == "Solved" for x in r.audit.values())
-    assert r.v_min_pu < 0.95  # PV at zero: the base case's dip below the band
+    # the power flow is at the coordinator's own solves' setpoints, not at the (zero) setpoints it was given
+    assert all(np.array_equal(r.setpoints[a], r.audit[a].pv) for a in case.index)
+    assert any(np.any(r.audit[a].pv != 0) for a in case.index)
+    zero = FinalRecompute(case)({a: np.zeros(2 * len(p)) for a, p in case.pv_phases.items()}, {})
+    assert zero.v_min_pu < 0.95 < r.v_min_pu  # PV at zero: the base case's dip below the band; own PV lifts it
     assert sum(r.objective_by_area.values()) > 0
 
 
@@ -610,3 +621,65 @@ def test_measurement_answers_keep_only_the_latest_period():
         m.on_measurement(1, Measurement(p, b"x"))
         m.end()
     assert m.answers == {49: {1: b"x"}}
+
+
+def test_the_audits_gamma_tolerance_follows_from_the_solvers_gap_and_rho():
+    """2 sqrt(2 g max(1, |f|) / rho) per entry: at Clarabel's 1e-8 and rho 50, 4e-5 (the sub-tolerance lie of
+    9e-5 is outside it, the 1e-5 another Clarabel setting gives is inside); looser when "AlmostSolved" or at a
+    smaller rho, and the [verify] value replaces it."""
+    s = VerifySettings()
+    tol = gamma_tolerance(s, "Solved", 0.1, np.array([50.0, 5.0]))
+    assert tol[0] == pytest.approx(4e-5) and tol[1] == pytest.approx(4e-5 * np.sqrt(10))
+    assert 1e-5 < tol[0] < 9e-5
+    assert gamma_tolerance(s, "AlmostSolved", 0.1, np.array([50.0]))[0] > 1e-3
+    assert gamma_tolerance(s, "Solved", 10.0, np.array([50.0]))[0] == pytest.approx(4e-5 * np.sqrt(10))
+    fixed = VerifySettings(audit_gamma_tol=3e-4)
+    assert list(gamma_tolerance(fixed, "Solved", 0.1, np.array([50.0, 5.0]))) == [3e-4, 3e-4]
+
+
+def test_an_update_claiming_an_iteration_not_yet_broadcast_ends_the_wait_for_its_area_at_once():
+    """An insider's header names iteration k + 1000: counted, the area's (area, k) is implausible and the
+    wait-all window closes as soon as the other area answered (no wait for the 30 s ceiling); its last used
+    update stands in. Five in a row end the run as implausible updates do."""
+    d = start(make_policy("wait-all"))
+    m = d.machine
+    for n in range(1, 5):
+        k = m.k
+        t0 = d.now
+        assert update(d, 1, at=t0 + 0.01, iteration=k + 1000) == []
+        assert m.counters["wrong_iteration"] == n and m.k == k  # still waiting for area 2
+        acts = update(d, 2, at=t0 + 0.02)
+        assert m.k == k + 1 and sends(acts, Broadcast)  # the window closed at once: the next broadcast
+    _, rows = m.drain_records()
+    assert [(r.k, r.outcome) for r in rows if r.area == 1] == [(k, "implausible") for k in range(4)]
+    assert m.statistics().area(1).implausible == 4 and m.window.areas[1].used_input is None
+    acts = update(d, 1, at=d.now + 0.01, iteration=m.k + 1)
+    assert m.outcome.status == "implausible" and "not yet broadcast" in m.outcome.message
+    assert sends(acts, FinalSetpoints)
+
+
+def test_a_setpoints_ack_with_the_wrong_count_is_not_taken_as_the_ack():
+    """SetpointsAck ``count`` must be the number of rows sent (area 1: one PV phase, area 2: none): a wrong
+    one is counted and the setpoints keep being resent; the right one ends the run."""
+    from extods.protocol.events import Stop
+    from extods.wire.messages import SetpointsAck, Shutdown
+
+    d = start(make_policy("static", threshold_s=0.2), settings=CoordinatorSettings(epsilon=1.0, max_iter=5))
+    m = d.machine
+    _converge(d)
+    assert m.phase == "finishing"
+    assert m.on_message(d.now, 1, SetpointsAck(count=7)) == []
+    assert m.on_message(d.now, 2, SetpointsAck(count=0)) == []  # area 1 has not acked: no shutdown yet
+    assert m.counters["bad_setpoints_ack"] == 1
+    resent = m.on_timer(d.now + m.settings.final_retransmit_s)
+    assert [s.to for s in sends(resent, FinalSetpoints)] == [1]
+    acts = m.on_message(d.now, 1, SetpointsAck(count=1))
+    assert sends(acts, Shutdown) and any(isinstance(a, Stop) for a in acts)
+
+
+def test_an_agents_claimed_drop_counts_are_clamped_and_flagged():
+    from extods.protocol.verify import MAX_CLAIMED_DROPS, claimed_drops
+
+    assert claimed_drops((("bad_tag", 3), ("duplicate", 1))) == ({"bad_tag": 3, "duplicate": 1}, False)
+    assert claimed_drops((("bad_tag", 4_000_000_000), ("stale", -5))) == (
+        {"bad_tag": MAX_CLAIMED_DROPS, "stale": 0}, True)

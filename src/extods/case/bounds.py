@@ -36,7 +36,15 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from extods.protocol.verify import AreaAudit, AreaLimits, Recomputation, Verifier, VerifySettings
+from extods.protocol.area_config import decode_payload
+from extods.protocol.verify import (
+    AreaAudit,
+    AreaLimits,
+    Recomputation,
+    Verifier,
+    VerifySettings,
+    own_setpoints,
+)
 from extods.wire.messages import Broadcast
 
 if TYPE_CHECKING:
@@ -95,6 +103,7 @@ def area_limits(case: PreparedCase, section: VerifySection) -> dict[int, AreaLim
             pv_s_max_kva=np.asarray(s_max, dtype=float),
             pv_tol_kw=section.pv_tol_kw,
             pv_tol_rel=section.pv_tol_rel,
+            rho=decode_payload(case.payloads[a]).rho,
         )
     return out
 
@@ -136,14 +145,6 @@ class FinalRecompute:
         from extods.model.lindist import powerflow_state
 
         case = self.case
-        model, x = powerflow_state(case.feeder, pv_output_of(case, setpoints))
-        w = x[: model.n_nodes]
-        area_of = case.partition.bus_area
-        objective = {a: 0.0 for a in case.index}
-        for i, (bus, _phase) in enumerate(model.nodes):
-            objective[area_of[bus]] += float((w[i] - 1.0) ** 2)
-        shared = x[[model.quantity_index(k.quantity, k.branch, k.bus, k.phase) for k in case.keys]]
-        v = np.sqrt(np.maximum(w, 0.0))
         audit: dict[int, AreaAudit] = {}
         for a, broadcast in inputs.items():
             worker = AreaWorker()
@@ -152,7 +153,17 @@ class FinalRecompute:
                 audit[a] = AreaAudit(np.zeros(0), float("nan"), np.zeros(0), f"BuildFailed: {error}")
                 continue
             audit[a] = audit_area(worker, broadcast)
-        return Recomputation(objective, shared, float(v.min()), float(v.max()), audit)
+        setpoints = own_setpoints(setpoints, audit)  # the power flow at what the coordinator sends
+        model, x = powerflow_state(case.feeder, pv_output_of(case, setpoints))
+        w = x[: model.n_nodes]
+        area_of = case.partition.bus_area
+        objective = {a: 0.0 for a in case.index}
+        for i, (bus, _phase) in enumerate(model.nodes):
+            objective[area_of[bus]] += float((w[i] - 1.0) ** 2)
+        shared = x[[model.quantity_index(k.quantity, k.branch, k.bus, k.phase) for k in case.keys]]
+        v = np.sqrt(np.maximum(w, 0.0))
+        return Recomputation(objective, shared, float(v.min()), float(v.max()), audit, setpoints)
+        audit: dict[int, AreaAudit] = {}
 
 
 def build_verifier(case: PreparedCase) -> Verifier:

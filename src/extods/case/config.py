@@ -138,7 +138,9 @@ class VerifySection(_Section):
     pv_tol_kw: float = Field(1e-3, ge=0, description="PV capability slack for solver tolerance, kW ...")
     pv_tol_rel: float = Field(0.05, ge=0, description="... plus this fraction of the phase's rating")
     implausible_limit: int = Field(5, ge=1, description="implausible updates in a row that end the run")
-    audit_gamma_tol: float = Field(1e-4, gt=0, description="final audit: reported gamma vs the coordinator's solve")
+    audit_gamma_tol: float | None = Field(
+        None, gt=0, description="final audit: reported gamma vs the coordinator's solve (absent: from the solver's "
+        "accuracy, 2 sqrt(2 x 1e-8 max(1, |objective|) / rho) per entry)")
     audit_objective_tol: float = Field(1e-5, gt=0, description="... objective, relative to 1 + |objective|")
     audit_pv_tol_kw: float = Field(1e-2, gt=0, description="... PV setpoints, kW and kvar ...")
     audit_pv_tol_rel: float = Field(0.02, ge=0, description="... plus this fraction of the phase's rating")

@@ -38,6 +38,7 @@ from extods.net.timer import DeadlineTimer
 from extods.policy.base import ThresholdPolicy
 from extods.protocol.coordinator import CoordinatorMachine, CoordinatorSettings
 from extods.protocol.events import Action, OpenSession, Reply, Send, Stop
+from extods.protocol.verify import claimed_drops
 from extods.results.outputs import (
     SizeRange,
     area_sizes,
@@ -130,6 +131,7 @@ class LiveCoordinator:
         self.interrupted_by: str | None = None  # the signal that ended the run ("SIGINT", ...)
         self.signalled = asyncio.Event()  # a signal came (also after the run had ended)
         self.agent_drops: dict[int, dict[str, int]] = {}  # each agent's own drop counters (its SetpointsAck)
+        self.agent_drops_clamped: set[int] = set()  # areas whose claimed counts were above MAX_CLAIMED_DROPS
         self.stop_reason: str | None = None
         self.address: tuple[str, int] | None = None
         self.started_loop_s = 0.0
@@ -230,7 +232,10 @@ class LiveCoordinator:
                 return
             self._move(link, addr)  # a datagram of the area's current session (the codec checked)
             if isinstance(got.message, SetpointsAck) and got.message.drops:
-                self.agent_drops[got.sender_id] = dict(got.message.drops)
+                drops, clamped = claimed_drops(got.message.drops)  # the agent's claim, bounded
+                self.agent_drops[got.sender_id] = drops
+                if clamped:
+                    self.agent_drops_clamped.add(got.sender_id)
             self._execute(self.machine.on_message(now, got.sender_id, got.message))
         except Exception as exc:  # a bug must not kill the receive path
             note_receive_error(self.counters, log, addr, exc)
@@ -481,6 +486,7 @@ def live_summary(case: PreparedCase, node: LiveCoordinator, *, total_time_s: flo
         "datagrams_lost_in_network": node.shim_stats().get("lost", 0),
         "drops": counter_dict(node.codec.drops),
         "agent_drops": {str(a): counter_dict(d) for a, d in sorted(node.agent_drops.items())},
+        "agent_drops_clamped": sorted(node.agent_drops_clamped),
         "packet_bytes": node.packet_bytes(),
         "packet_bytes_by_area": node.packet_bytes_by_area(),
         "shim": node.shim_stats(),

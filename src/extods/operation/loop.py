@@ -31,7 +31,7 @@ from extods.operation.day_model import DayModel, LinearState
 from extods.operation.profiles import PeriodInputs, ProfileSource, apply_inputs
 from extods.protocol.operation import OperationCoordinator, PeriodOutcome
 from extods.protocol.period_data import PeriodData, encode_period
-from extods.protocol.verify import AreaAudit, Recomputation, Verifier
+from extods.protocol.verify import Recomputation, Verifier, own_setpoints
 from extods.wire.messages import Broadcast
 
 NAN = float("nan")
@@ -94,6 +94,8 @@ class PeriodRecompute:
 
     def __call__(self, setpoints: Mapping[int, np.ndarray], inputs: Mapping[int, Broadcast]) -> Recomputation:
         case = self.case
+        audit = {a: audit_area(self.workers[a], broadcast) for a, broadcast in inputs.items()}
+        setpoints = own_setpoints(setpoints, audit)  # the power flow at what the coordinator sends
         state = self.day.powerflow(pv_output_of(case, setpoints))
         model = self.day.model
         area_of = case.partition.bus_area
@@ -101,10 +103,7 @@ class PeriodRecompute:
         for (bus, _phase), w in state.w.items():
             objective[area_of[bus]] += (w - 1.0) ** 2
         shared = state.x[[model.quantity_index(k.quantity, k.branch, k.bus, k.phase) for k in case.keys]]
-        audit: dict[int, AreaAudit] = {}
-        for a, broadcast in inputs.items():
-            audit[a] = audit_area(self.workers[a], broadcast)
-        return Recomputation(objective, shared, state.v_min_pu, state.v_max_pu, audit)
+        return Recomputation(objective, shared, state.v_min_pu, state.v_max_pu, audit, setpoints)
 
 
 @dataclass

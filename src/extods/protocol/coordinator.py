@@ -153,7 +153,7 @@ class CoordinatorMachine:
         areas = tuple(
             self.recorder.area_statistics(
                 a, clock_offset_s=self.clock.offset(a).offset_s, objective=win.areas[a].objective,
-                pv_count=len(win.areas[a].pv_phases), setpoints=win.areas[a].setpoints())
+                pv_count=len(win.areas[a].pv_phases), setpoints=self.setpoints_of(a))
             for a in self.area_ids
         )
         return RunStatistics(
@@ -243,7 +243,11 @@ class CoordinatorMachine:
 
     # -- the end -------------------------------------------------------------------------------
     def setpoints_of(self, area: int) -> tuple[tuple[str, str, float, float], ...]:
-        return self.window.areas[area].setpoints()
+        """The area's final setpoints: the coordinator's own solve of its problem (the final check's), or
+        the agent's last used update where there is no own solve (no recompute, or it failed)."""
+        report = self.final_report
+        own = report.setpoints.get(area) if report is not None else None
+        return self.window.areas[area].setpoints(own)
 
     def _solve_ended(self, now: float, reason: str, message: str) -> list[Action]:
         """The iteration window's solve ended (converged, max_iter, implausible, policy_error): finish the run.
@@ -290,6 +294,15 @@ class CoordinatorMachine:
             if self.config.configured(a) and a not in self._final_acked
         ]
 
+    def setpoints_ack_ok(self, area: int, msg: SetpointsAck) -> bool:
+        """Whether a SetpointsAck acknowledges what was sent: its ``count`` must be the number of setpoint
+        rows of the area's FinalSetpoints; another count is counted (``bad_setpoints_ack``) and not taken
+        as the ack (the setpoints are resent until the final timeout)."""
+        if msg.count == len(self.setpoints_of(area)):
+            return True
+        self.counters["bad_setpoints_ack"] += 1
+        return False
+
     def _shutdown(self, reason: str) -> list[Action]:
         self.window.flush_lost()
         self.phase = "done"
@@ -312,7 +325,7 @@ class CoordinatorMachine:
         if isinstance(message, LocalUpdate):
             return self.window.on_update(now, sender, message)
         if isinstance(message, SetpointsAck):
-            if self.phase == "finishing":
+            if self.phase == "finishing" and self.setpoints_ack_ok(sender, message):
                 self._final_acked.add(sender)
                 if all(a in self._final_acked or not self.config.configured(a) for a in self.area_ids):
                     return self._shutdown(self.outcome.status if self.outcome else "done")

@@ -60,12 +60,14 @@ class AreaWindow:
         self.t1, self.answered, self.newest_answered = {}, set(), k0 - 1
         self.lost_iterations, self.rebroadcast_iterations = set(), set()
 
-    def setpoints(self) -> tuple[tuple[str, str, float, float], ...]:
-        """(pv, phase, p_kw, q_kvar) of the last used update; () before one."""
+    def setpoints(self, pv: np.ndarray | None = None) -> tuple[tuple[str, str, float, float], ...]:
+        """(pv, phase, p_kw, q_kvar) of ``pv`` (p's then q's; default: the last used update's); () before one."""
+        values = self.pv if pv is None else pv
         n = len(self.pv_phases)
-        if len(self.pv) != 2 * n:
+        if len(values) != 2 * n:
             return ()
-        return tuple((pv, ph, float(self.pv[i]), float(self.pv[n + i])) for i, (pv, ph) in enumerate(self.pv_phases))
+        return tuple((name, ph, float(values[i]), float(values[n + i]))
+                     for i, (name, ph) in enumerate(self.pv_phases))
 
 
 class IterationWindow:
@@ -213,7 +215,9 @@ class IterationWindow:
         w = self.areas[area]
         rec = self.recorder
         j = msg.iteration
-        if j > self.k or j not in w.t1:
+        if j > self.k:
+            return self._wrong_iteration(now, w, j)
+        if j not in w.t1:
             self.counters["unknown_iteration"] += 1
             return []
         if j in w.answered:
@@ -295,6 +299,29 @@ class IterationWindow:
         if not self._waiting:
             return self._close_iteration(now)
         return []
+
+    def _wrong_iteration(self, now: float, w: AreaWindow, j: int) -> list[Action]:
+        """An update whose header names an iteration never broadcast (after the open one): no honest agent
+        sends one. Counted, and while the area is waited for it answers the open iteration as an implausible
+        update would: the wait for the area ends at once and its last used update stands in (a wait-all
+        window would otherwise stall until its ceiling, every round)."""
+        self.counters["wrong_iteration"] += 1
+        k = self.k
+        if not (self.open and w.area in self._waiting and k not in w.answered):
+            return []
+        w.answered.add(k)
+        self._mark_lost_before(w, k)
+        w.newest_answered = max(w.newest_answered, k)
+        self.recorder.area_record(AreaIterationRecord(k, w.area, NAN, NAN, NAN, NAN, NAN, "implausible",
+                                                      retransmitted=k in w.rebroadcast_iterations))
+        self.recorder.count(w.area, "implausible")
+        self.counters["implausible_update"] += 1
+        w.implausible_run += 1
+        if w.implausible_run >= self.verifier.settings.implausible_limit:
+            return self._end(now, "implausible", f"area {w.area} sent {w.implausible_run} implausible updates in "
+                             f"a row (iteration {k}: the header claims iteration {j}, not yet broadcast)")
+        self._waiting.discard(w.area)
+        return self._close_iteration(now) if not self._waiting else []
 
     def _mark_lost_before(self, w: AreaWindow, j: int) -> None:
         for i in range(w.newest_answered + 1, j):

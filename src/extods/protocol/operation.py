@@ -267,6 +267,8 @@ class OperationCoordinator(CoordinatorMachine):
             self.counters["update_without_period_data"] += 1  # solved with another period's data
             return []
         if isinstance(message, SetpointsAck) and self.phase == "finishing" and not self._closing:
+            if not self.setpoints_ack_ok(sender, message):
+                return []
             self._final_acked.add(sender)
             if all(a in self._final_acked or not self.config.configured(a) for a in self.area_ids):
                 return self._end_period(now)

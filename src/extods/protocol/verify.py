@@ -36,7 +36,9 @@ class VerifySettings:
     # the final audit against the coordinator's own solve; the slack covers another solver or other solver
     # settings (measured, Clarabel with presolve and refinement against ours: gamma 2.3e-6, objective 2.5e-7,
     # setpoints 0.21 kW = 0.4 % of a rating: the split between PV units is weakly determined)
-    audit_gamma_tol: float = 1e-4  # max |reported gamma - own|
+    audit_gamma_tol: float | None = None  # max |reported gamma - own|; None: from the solver's accuracy
+    solver_gap_tol: float = 1e-8  # the solver's duality-gap tolerance (Clarabel's tol_gap_abs and tol_gap_rel)
+    solver_gap_tol_reduced: float = 5e-5  # ... when it stops "AlmostSolved" (Clarabel's reduced_tol_gap_*)
     audit_objective_tol: float = 1e-5  # |reported objective - own| <= this x (1 + |own|)
     audit_pv_tol_kw: float = 1e-2  # |reported setpoint - own| <= this + audit_pv_tol_rel x the phase's rating
     audit_pv_tol_rel: float = 0.02
@@ -59,6 +61,7 @@ class AreaLimits:
     pv_tol_kw: float = 1e-3
     pv_tol_rel: float = 0.05  # of the phase's rating: the solver's error grows with the data (diverging runs)
     objective_tol: float = 1e-6
+    rho: float = 0.0  # the payload's rho (the broadcast's per-entry rho overrides it); 0: not known
 
 
 @dataclass(frozen=True)
@@ -85,6 +88,38 @@ class Recomputation:
     v_min_pu: float
     v_max_pu: float
     audit: Mapping[int, AreaAudit] = field(default_factory=dict)
+    setpoints: Mapping[int, np.ndarray] = field(default_factory=dict)  # what the power flow was computed at
+
+
+SOLVED = ("Solved", "AlmostSolved")  # exact, case-sensitive (docs/protocol.md)
+
+
+def own_setpoints(reported: Mapping[int, np.ndarray], audit: Mapping[int, AreaAudit]) -> dict[int, np.ndarray]:
+    """The setpoints of the coordinator's own solve of every area whose solve succeeded (with the reported
+    setpoints' length), else the reported ones: what the final power flow is computed at and what is sent."""
+    out: dict[int, np.ndarray] = {}
+    for a, values in reported.items():
+        own = audit.get(a)
+        ok = own is not None and own.status in SOLVED and np.shape(own.pv) == np.shape(values)
+        out[a] = np.asarray(own.pv if ok else values, dtype=float)  # type: ignore[union-attr]
+    return out
+
+
+def gamma_tolerance(settings: VerifySettings, status: str, objective: float, rho: np.ndarray) -> np.ndarray:
+    """How far an honest solve's shared values may be from the coordinator's, per entry.
+
+    The area's QP is strongly convex in every shared entry i with modulus at least rho_i (the ADMM
+    term rho/2 (x - tau)^2), so a solve whose objective is within the solver's gap ``g`` of the optimum
+    has |x_i - x*_i| <= sqrt(2 g / rho_i); two such solves differ by at most twice that. ``g`` is the
+    gap tolerance times max(1, |objective|) (the reduced tolerance when the coordinator's own solve
+    stopped "AlmostSolved"). ``audit_gamma_tol`` set in ``[verify]`` replaces this.
+    """
+    if settings.audit_gamma_tol is not None:
+        return np.full(len(rho), settings.audit_gamma_tol)
+    gap = (settings.solver_gap_tol if status == "Solved" else settings.solver_gap_tol_reduced) \
+        * max(1.0, abs(objective) if math.isfinite(objective) else 1.0)
+    with np.errstate(divide="ignore"):
+        return 2.0 * np.sqrt(2.0 * gap / np.asarray(rho, dtype=float))
 
 
 #: (final setpoints per area: p_kw of every PV phase, then q_kvar, pinned order;
@@ -166,6 +201,8 @@ class FinalReport:
     flow_shared_diff: float  # max |gamma - the power flow's shared values| (the same)
     disagreeing: tuple[int, ...]
     message: str = ""
+    #: per area the setpoints the power flow was computed at: the coordinator's own solve's (what is sent)
+    setpoints: Mapping[int, np.ndarray] = field(default_factory=dict)
 
     def as_dict(self) -> dict[str, object]:
         return {
@@ -188,6 +225,45 @@ def _max_abs(x: np.ndarray, y: np.ndarray) -> float:
     return float(np.max(np.abs(x - y))) if x.size else 0.0
 
 
+FALLBACK_GAMMA_TOL = 1e-4  # the audit's gamma tolerance where an area's rho is not known
+
+
+def _area_rho(broadcast: Broadcast | None, limits: AreaLimits | None, n: int) -> np.ndarray:
+    """Per shared entry the rho of the broadcast the update answered (its per-entry rho, or the payload's)."""
+    if broadcast is not None and len(broadcast.rho) == n:
+        return np.asarray(broadcast.rho, dtype=float)
+    return np.full(n, limits.rho if limits is not None else 0.0)
+
+
+def _audit_area(own: AreaAudit, reported_gamma: np.ndarray, reported_objective: float,
+                reported_pv: np.ndarray, broadcast: Broadcast | None, settings: VerifySettings,
+                limits: AreaLimits | None) -> tuple[dict[str, float], list[str]]:
+    """The differences of one area's report from the coordinator's own solve, and why they are too large."""
+    gamma = np.asarray(reported_gamma, dtype=float)
+    d = {"gamma": _max_abs(gamma, own.gamma), "objective": float(reported_objective - own.objective),
+         "pv": _max_abs(reported_pv, own.pv)}
+    rho = _area_rho(broadcast, limits, len(own.gamma))
+    gamma_tol = np.where(rho > 0, gamma_tolerance(settings, own.status, own.objective, np.maximum(rho, 1e-300)),
+                         FALLBACK_GAMMA_TOL if settings.audit_gamma_tol is None else settings.audit_gamma_tol)
+    d["gamma_tol"] = float(np.min(gamma_tol)) if len(gamma_tol) else 0.0
+    rating = limits.pv_s_max_kva if limits is not None else np.zeros(0)
+    pv_tol = settings.audit_pv_tol_kw + settings.audit_pv_tol_rel * (np.concatenate([rating, rating])
+                                                                     if len(rating) else 0.0)
+    pv_off = np.abs(np.asarray(reported_pv, dtype=float) - np.asarray(own.pv, dtype=float)) \
+        if np.shape(reported_pv) == np.shape(own.pv) else np.array([np.inf])
+    why = []
+    gamma_off = np.abs(gamma - own.gamma) if gamma.shape == own.gamma.shape else np.array([np.inf])
+    if not np.all(gamma_off <= gamma_tol):
+        i = int(np.argmax(gamma_off - gamma_tol)) if gamma_off.shape == gamma_tol.shape else 0
+        tol = gamma_tol[i] if len(gamma_tol) else 0.0
+        why.append(f"gamma off by {_fmt(d['gamma'])} (entry {i}: tolerance {_fmt(tol)})")
+    if not abs(d["objective"]) <= settings.audit_objective_tol * (1.0 + abs(own.objective)):
+        why.append(f"objective {_fmt(reported_objective)}, own solve {_fmt(own.objective)}")
+    if not np.all(pv_off <= pv_tol):
+        why.append(f"PV setpoints off by up to {_fmt(d['pv'])} kW")
+    return d, why
+
+
 def final_check(
     recompute: Recompute,
     setpoints: Mapping[int, np.ndarray],
@@ -200,7 +276,9 @@ def final_check(
 ) -> FinalReport:
     """Recompute at the end and compare with every area's last used update (objective, gamma, setpoints).
 
-    ``gammas``, ``reported_objective`` and ``setpoints``: what each area's last used update reported.
+    ``gammas``, ``reported_objective`` and ``setpoints``: what each area's last used update reported. The
+    power flow is computed at the coordinator's own setpoints (``own_setpoints``), which the report
+    carries: those are the ones sent and written, never the agents' own.
     """
     r = recompute(setpoints, inputs)
     total = float(sum(r.objective_by_area.values()))
@@ -209,25 +287,12 @@ def final_check(
     parts: list[str] = []
     for a in sorted(index):
         own = r.audit.get(a)
-        if own is None or own.status not in ("Solved", "AlmostSolved"):
+        if own is None or own.status not in SOLVED:
             bad.append(a)
             parts.append(f"area {a}: the coordinator's own solve gave {own.status if own else 'nothing'}")
             continue
-        d = {"gamma": _max_abs(gammas[a], own.gamma), "objective": float(reported_objective[a] - own.objective),
-             "pv": _max_abs(setpoints[a], own.pv)}
-        diffs[a] = d
-        rating = limits[a].pv_s_max_kva if limits is not None and a in limits else np.zeros(0)
-        pv_tol = settings.audit_pv_tol_kw + settings.audit_pv_tol_rel * (np.concatenate([rating, rating])
-                                                                         if len(rating) else 0.0)
-        pv_off = np.abs(np.asarray(setpoints[a], dtype=float) - np.asarray(own.pv, dtype=float)) \
-            if np.shape(setpoints[a]) == np.shape(own.pv) else np.array([np.inf])
-        why = []
-        if not d["gamma"] <= settings.audit_gamma_tol:
-            why.append(f"gamma off by {_fmt(d['gamma'])} (tolerance {_fmt(settings.audit_gamma_tol)})")
-        if not abs(d["objective"]) <= settings.audit_objective_tol * (1.0 + abs(own.objective)):
-            why.append(f"objective {_fmt(reported_objective[a])}, own solve {_fmt(own.objective)}")
-        if not np.all(pv_off <= pv_tol):
-            why.append(f"PV setpoints off by up to {_fmt(d['pv'])} kW")
+        diffs[a], why = _audit_area(own, gammas[a], reported_objective[a], setpoints[a], inputs.get(a),
+                                    settings, limits.get(a) if limits is not None else None)
         if why:
             bad.append(a)
             parts.append(f"area {a}: " + ", ".join(why))
@@ -238,4 +303,19 @@ def final_check(
     flow_obj = float(sum(reported_objective[a] for a in index)) - total
     flow_shared = max((_max_abs(gammas[a], r.shared[idx]) for a, idx in index.items() if len(idx)), default=0.0)
     return FinalReport(not bad, total, r.v_min_pu, r.v_max_pu, dict(r.objective_by_area), diffs, flow_obj,
-                       flow_shared, tuple(bad), message)
+                       flow_shared, tuple(bad), message, setpoints=dict(r.setpoints))
+
+
+MAX_CLAIMED_DROPS = 10**9  # a SetpointsAck's drop count above this is reported as this (and flagged)
+
+
+def claimed_drops(drops: tuple[tuple[str, int], ...]) -> tuple[dict[str, int], bool]:
+    """An agent's own drop counters from its SetpointsAck, as a claim: each count clamped to
+    0..``MAX_CLAIMED_DROPS`` (the wire already bounds the reasons); and whether any was clamped."""
+    out: dict[str, int] = {}
+    clamped = False
+    for reason, n in drops:
+        value = min(max(int(n), 0), MAX_CLAIMED_DROPS)
+        clamped = clamped or value != n
+        out[str(reason)] = value
+    return out, clamped
