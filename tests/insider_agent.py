@@ -6,20 +6,26 @@ reports after each solve), then runs the real agent CLI with the rest of its arg
 
     python tests/insider_agent.py LIE[:K1-K2] <extods-agent arguments>
 
-LIE is ``bias`` (gamma + 0.01), ``objective`` (objective + 1), ``setpoints`` (every PV setpoint 1e9 kW)
-or ``huge`` (gamma 1e300); with ``:K1-K2`` it lies only in iterations K1..K2 and is honest otherwise.
+LIE is ``bias`` (gamma + 0.01), ``objective`` (objective + 1), ``setpoints`` (every PV setpoint 1e9 kW),
+``huge`` (gamma 1e300), ``subtol`` (gamma + 9e-5 on every shared entry and every PV p and q 1.9 % of its
+phase's rating off: under the audit's old fixed tolerances) or ``iteration`` (the update's header claims
+iteration k + 1000); with ``:K1-K2`` it lies only in iterations K1..K2 and is honest otherwise.
 """
 
 from __future__ import annotations
 
 import sys
+from dataclasses import replace
 
 import numpy as np
 
+from extods.area.worker import AreaWorker
 from extods.cli import agent as agent_cli
 from extods.protocol.agent import AgentMachine
+from extods.protocol.events import Send
+from extods.wire.messages import LocalUpdate
 
-LIES = ("bias", "objective", "setpoints", "huge")
+LIES = ("bias", "objective", "setpoints", "huge", "subtol", "iteration")
 
 
 def install(spec: str) -> None:
@@ -40,9 +46,26 @@ def install(spec: str) -> None:
                 pv = np.full(len(pv), 1e9)
             elif lie == "huge":
                 gamma = np.full(len(gamma), 1e300)
-        return honest(self, now, gamma=gamma, objective=objective, status=status, t_lo_s=t_lo_s, pv=pv)
+        out = honest(self, now, gamma=gamma, objective=objective, status=status, t_lo_s=t_lo_s, pv=pv)
+        if lie == "iteration" and first <= k <= last:
+            out = [replace(a, iteration=a.iteration + 1000, message=replace(a.message, iteration=a.iteration + 1000))
+                   if isinstance(a, Send) and isinstance(a.message, LocalUpdate) else a for a in out]
+        return out
 
     AgentMachine.solve_finished = solve_finished  # type: ignore[method-assign]
+    if lie == "subtol":  # in the worker, which knows the ratings (the soc cones' s); every iteration
+        honest_solve = AreaWorker.solve
+
+        def solve(self, tau, lam, rho=None):
+            out = honest_solve(self, tau, lam, rho)
+            if not out.solution.ok or self.config is None:
+                return out
+            qp = self.config.qp
+            rating = np.asarray(qp.soc_s, dtype=float) * qp.s_base_kw
+            pv = out.pv + 0.019 * np.concatenate([rating, rating]) if len(out.pv) else out.pv
+            return replace(out, solution=replace(out.solution, gamma=np.asarray(out.solution.gamma) + 9e-5), pv=pv)
+
+        AreaWorker.solve = solve  # type: ignore[method-assign]
     print(f"insider_agent (TEST-ONLY): lying '{lie}' in iterations {first}..{last}", flush=True)
 
 

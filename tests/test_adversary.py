@@ -450,10 +450,11 @@ def start_insider(live: Live, port: int, lie: str) -> ChildProcess:
     return child
 
 
-def run_with_insider(tmp_path: Path, live: Live, lie: str, config: Path) -> tuple[int | None, dict[str, Any], Path]:
+def run_with_insider(tmp_path: Path, live: Live, lie: str, config: Path, *coordinator_args: str
+                     ) -> tuple[int | None, dict[str, Any], Path]:
     live.make_keys(config)
     out = tmp_path / "out"
-    coordinator, port = live.coordinator(config, out)
+    coordinator, port = live.coordinator(config, out, *coordinator_args)
     for a in range(1, AREAS + 1):
         if a == INSIDER_AREA:
             start_insider(live, port, lie)
@@ -522,4 +523,40 @@ def test_a_rejected_lie_costs_nothing_once_the_insider_recovers(tmp_path: Path, 
     assert [int(r["k"]) for r in rows if r["outcome"] == "implausible"] == [3, 4, 5, 6]
     clean = sim_reference(config)
     assert clean["converged"]
+    assert math.isclose(summary["objective"], clean["objective"], rel_tol=1e-6)
+
+
+def test_a_sub_tolerance_insider_ends_inconsistent_and_its_pv_report_is_never_applied(
+        tmp_path: Path, live: Live) -> None:
+    """Gamma + 9e-5 on every shared entry and every PV p and q 1.9 % of its rating off (inside the audit's old
+    fixed tolerances of 1e-4 and 0.01 kW + 2 %, which called this "converged" 0.23 % above the honest objective):
+    the gamma tolerance from the solver's accuracy (4e-5 at rho 50) names the area, and the setpoints written and
+    sent are the coordinator's own solve's, not the agent's report."""
+    config = insider_case(tmp_path)
+    rc, summary, out = run_with_insider(tmp_path, live, "subtol", config)
+    assert rc == 1 and summary["status"] == "inconsistent", summary["message"]
+    check = summary["final_check"]
+    assert check["disagreeing_areas"] == [INSIDER_AREA]
+    audit = check["audit"][str(INSIDER_AREA)]
+    assert math.isclose(audit["gamma"], 9e-5, rel_tol=1e-6) and audit["gamma"] > audit["gamma_tol"]
+    assert audit["pv"] > 0.5  # the report was off by 1.9 % of a rating (kW) ...
+    clean = sim_reference(config)
+    # ... and none of that reached the result: the power flow at the written setpoints is the honest one's
+    # up to the small shift the biased gamma gave the consensus (measured 6.5e-5 relative; the agent's own PV
+    # gave 5.8e-3)
+    assert math.isclose(summary["objective"], clean["objective"], rel_tol=5e-4)
+    assert read_rows(out / "setpoints.csv")
+
+
+def test_wrong_iteration_headers_cost_no_stall(tmp_path: Path, live: Live) -> None:
+    """The insider's updates of iterations 3..6 claim iteration k + 1000 in their header: each is counted and
+    ends the wait for the area at once (its last used update stands in), so the run converges as before. The
+    wait-all ceiling is an hour here: a window that waited for it would not end within the test's bound."""
+    config = insider_case(tmp_path, epsilon=1e-6)
+    rc, summary, out = run_with_insider(tmp_path, live, "iteration:3-6", config, "--policy", "wait-all:ceiling_s=3600")
+    assert rc == 0 and summary["converged"] and summary["final_check"]["agrees"], summary["message"]
+    assert summary["coordinator_counters"]["wrong_iteration"] == 4
+    rows = [r for r in read_rows(out / "area_iterations.csv") if r["area"] == str(INSIDER_AREA)]
+    assert [int(r["k"]) for r in rows if r["outcome"] == "implausible"] == [3, 4, 5, 6]
+    clean = sim_reference(config)
     assert math.isclose(summary["objective"], clean["objective"], rel_tol=1e-6)

@@ -561,16 +561,19 @@ def test_a_measurement_with_the_wrong_number_of_legs_is_dropped_and_counted_not_
     config = cfg.model_copy(update={"operation": cfg.operation.model_copy(update={"profiles": agent_first})})
     case = dataclasses.replace(smartds_case, config=config)
     load = case.feeder.loads[0]
+    owner = case.partition.bus_area[load.bus]
     legs = len(load.kw)
     plain = _day(case, periods=1).prepare(0)
-    for bad in (encode_measurement(load_kw={load.name: [1.0] * (legs + 1)}),
-                encode_measurement(load_kw={load.name: [1.0] * legs}, load_kvar={load.name: [0.5] * (legs + 1)})):
-        day = _day(case, periods=1)
-        assert day.prepare(0, measured={1: bad}) == plain
-        assert day.bad_measurements == 1 and day.measured_areas == 0
+    day = _day(case, periods=1)
+    assert day.prepare(0, measured={owner: encode_measurement(load_kw={load.name: [1.0] * (legs + 1)})}) == plain
+    assert day.bad_measurements[owner] == 1 == day.period_bad_measurements and day.measured_areas == 0
+    day = _day(case, periods=1)  # right kW legs, wrong kvar legs: the kW is used, the kvar dropped and counted
+    kvar_bad = encode_measurement(load_kw={load.name: [1.0] * legs}, load_kvar={load.name: [0.5] * (legs + 1)})
+    assert day.prepare(0, measured={owner: kvar_bad}) != plain
+    assert day.bad_measurements[owner] == 1 and day.measured_areas == 1
     day = _day(case, periods=1)  # the same load with the right legs is used
-    assert day.prepare(0, measured={1: encode_measurement(load_kw={load.name: [2.0] * legs})}) != plain
-    assert day.bad_measurements == 0 and day.measured_areas == 1
+    assert day.prepare(0, measured={owner: encode_measurement(load_kw={load.name: [2.0] * legs})}) != plain
+    assert sum(day.bad_measurements.values()) == 0 and day.measured_areas == 1
 
 
 @pytest.mark.parametrize("field,value", [("t_start", "soon"), ("t_start", True), ("period_s", b"900"),
@@ -632,3 +635,101 @@ def test_agent_machine_answers_empty_when_the_measurement_hook_returns_no_bytes(
     agent.on_message(1.0, MeasureRequest(period=0, t_start=1.7e9, period_s=900.0))
     acts = agent.measured(1.1, 0, result)
     assert [a.message for a in acts] == [Measurement(0, b"")] and agent.counters["measure_bad_result"] == 1
+
+
+def _agent_first(case):
+    cfg = case.config
+    profiles = cfg.operation.profiles
+    agent_first = profiles.model_copy(update={"precedence": ["agent", *[s for s in profiles.precedence
+                                                                        if s != "agent"]]})
+    config = cfg.model_copy(update={"operation": cfg.operation.model_copy(update={"profiles": agent_first})})
+    return dataclasses.replace(case, config=config)
+
+
+def test_a_measurement_naming_other_areas_loads_or_absurd_values_changes_nothing_but_bad_measurements(smartds_case):
+    """Area 4 holds area 4's key only: other areas' loads x1.5, its own load at 1e300 kW or -1000 kW, a PV unit
+    above its rating, an unknown name: all dropped and counted for area 4; the period's data is the profile's."""
+    from extods.operation.measure import encode_measurement
+
+    case = _agent_first(smartds_case)
+    area_of = case.partition.bus_area
+    theirs = [ld for ld in case.feeder.loads if area_of[ld.bus] != 4]
+    own = next(ld for ld in case.feeder.loads if area_of[ld.bus] == 4)
+    pv = case.feeder.pvs[0]
+    plain = _day(case, periods=1).prepare(0)
+    lies = [
+        encode_measurement(load_kw={ld.name: [1.5 * x for x in ld.kw] for ld in theirs}),
+        encode_measurement(load_kw={own.name: [1e300] * len(own.kw)}),
+        encode_measurement(load_kw={own.name: [-1000.0] * len(own.kw)}),
+        encode_measurement(load_kw={own.name: list(own.kw)}, load_kvar={own.name: [1e6] * len(own.kw)}),
+        encode_measurement(pv_kw_available={pv.name: 2.0 * pv.kva_rating}),
+        encode_measurement(load_kw={"no-such-load": [1.0]}),
+        b"\x93junk",
+    ]
+    expected = [len(theirs), 1, 1, 1, 1, 1, 1]
+    for lie, n in zip(lies, expected, strict=True):
+        day = _day(case, periods=1)
+        got = day.prepare(0, measured={4: lie})
+        assert day.bad_measurements[4] == n == day.period_bad_measurements
+        assert all(v == 0 for a, v in day.bad_measurements.items() if a != 4)
+        if lie is not lies[3]:  # (that one's kW is area 4's own and in bounds: used, only its kvar dropped)
+            assert got == plain and day.measured_areas == 0
+    day = _day(case, periods=1)  # area 4's own load, in bounds, is used
+    assert day.prepare(0, measured={4: encode_measurement(load_kw={own.name: [2 * x for x in own.kw]})}) != plain
+    assert day.bad_measurements[4] == 0 and day.measured_areas == 1
+
+
+def test_a_lying_area_leaves_the_day_as_it_was_and_the_day_goes_on(smartds_case, tmp_path, monkeypatch):
+    """Every simulated agent measures with its local file; area 4's hook adds the other areas' loads x1.5 and
+    its own at 1e300 kW (the day used to abort at period 0 with a traceback). The day runs, every period as
+    the honest day's, and bad_measurements is written to periods.csv and operation_summary.json."""
+    import msgpack
+
+    from extods.operation import measure
+    from extods.operation.loop import run_sim_day
+    from extods.policy import make_policy
+    from extods.results.operation import read_periods_csv
+
+    case = _agent_first(smartds_case)
+    (tmp_path / "meters.csv").write_text("period,loads,pvs\n0,0.5,0.25\n1,0.6,0.5\n", encoding="utf-8")
+    area_of = case.partition.bus_area
+    theirs = {ld.name: [1.5 * x for x in ld.kw] for ld in case.feeder.loads if area_of[ld.bus] != 4}
+    honest_hook = measure.CsvMeasurement
+    assert theirs
+
+    class Area4(honest_hook):
+        """Area 4's meter of its first load is broken (no value: the profile stands); ``lie``: it says 1e300
+        kW for it instead, and reports the other areas' loads x1.5."""
+
+        lie = False
+
+        def __call__(self, feeder, period, t_start_unix, period_s):
+            data = super().__call__(feeder, period, t_start_unix, period_s)
+            if not feeder.loads or any(area_of.get(ld.bus) != 4 for ld in feeder.loads):
+                return data
+            body = msgpack.unpackb(data)
+            kw = body["load_kw"]
+            first = next(iter(kw))
+            if self.lie:
+                kw[first] = [1e300] * len(kw[first])
+                kw.update(theirs)
+            else:
+                del kw[first]
+            return msgpack.packb(body, use_bin_type=True)
+
+    class Lying(Area4):
+        lie = True
+
+    runs = {}
+    for name, hook in (("honest", Area4), ("lying", Lying)):
+        monkeypatch.setattr(measure, "CsvMeasurement", hook)
+        day = _day(case, periods=2, agent_profile=tmp_path / "meters.csv", measure=True)
+        summary = run_sim_day(case, make_policy("wait-all"), day, out_dir=tmp_path / name, plots=False)
+        runs[name] = (summary, read_periods_csv(tmp_path / name / "periods.csv"))
+    (honest, honest_rows), (lying, lying_rows) = runs["honest"], runs["lying"]
+    assert honest["converged_periods"] == lying["converged_periods"] == 2
+    assert honest["bad_measurements"] == {"1": 0, "2": 0, "3": 0, "4": 0}
+    assert lying["bad_measurements"] == {"1": 0, "2": 0, "3": 0, "4": 2 * (len(theirs) + 1)}
+    assert [r["bad_measurements"] for r in lying_rows] == [str(len(theirs) + 1)] * 2
+    for h, w in zip(honest_rows, lying_rows, strict=True):
+        assert h["iterations"] == w["iterations"] and h["objective"] == w["objective"]

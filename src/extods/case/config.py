@@ -144,6 +144,8 @@ class VerifySection(_Section):
     audit_objective_tol: float = Field(1e-5, gt=0, description="... objective, relative to 1 + |objective|")
     audit_pv_tol_kw: float = Field(1e-2, gt=0, description="... PV setpoints, kW and kvar ...")
     audit_pv_tol_rel: float = Field(0.02, ge=0, description="... plus this fraction of the phase's rating")
+    measured_load_max_ratio: float = Field(
+        3.0, gt=0, description="an agent's measured load, per leg, within this x the load's nominal |S|")
 
 
 class CaseConfig(_Section):

@@ -28,6 +28,7 @@ from extods.model.lindist import Node
 from extods.operation.area_data import PeriodDataBuilder
 from extods.operation.config import OperationSection
 from extods.operation.day_model import DayModel, LinearState
+from extods.operation.measure_check import MeasurementBounds, check_measurements
 from extods.operation.profiles import PeriodInputs, ProfileSource, apply_inputs
 from extods.protocol.operation import OperationCoordinator, PeriodOutcome
 from extods.protocol.period_data import PeriodData, encode_period
@@ -145,6 +146,7 @@ class PeriodRow:
     linear_v_max_pu: float = NAN
     data_changes: int = 0
     measured_areas: int = 0
+    bad_measurements: int = 0  # measurement entries dropped this period (operation/measure_check.py)
     strategies: dict[str, StrategyResult] = field(default_factory=dict)  # baselines: no-control, volt-var
 
 
@@ -185,7 +187,11 @@ class OperationDay:
         self.rows: list[PeriodRow] = []
         self.corrections: list[float] = []  # max |w_offset| per period (AC correction)
         self.measured_areas = 0  # areas whose measurements the current period used
-        self.bad_measurements = 0  # measurements that did not decode, over the day
+        # measurement entries dropped (not the sender's element, out of bounds, undecodable), per area over the day
+        self.bad_measurements: dict[int, int] = {a: 0 for a in case.specs}
+        self.period_bad_measurements = 0  # ... in the current period
+        self.measurement_bounds = MeasurementBounds.of_feeder(case.feeder, case.partition.bus_area,
+                                                              cfg.verify.measured_load_max_ratio)
 
     def period_start(self, period: int) -> tuple[float, float]:
         """(Unix start, length) of ``period`` (what a MeasureRequest carries)."""
@@ -195,15 +201,16 @@ class OperationDay:
         """The period's inputs (with the agents' measurements, ``measured``: each area's encoded answer), feeder
         and every area's PeriodData payload; the verifier's and audit's period."""
         inputs = self.source.inputs(period)
-        self.measured_areas = 0
+        self.measured_areas = self.period_bad_measurements = 0
         if measured:
-            from extods.operation.measure import merged_measurements
             from extods.operation.profiles import merge_agent_values
 
-            values, bad = merged_measurements(measured, legs={n: len(v) for n, v in inputs.load_kw.items()})
-            self.bad_measurements += len(bad)
-            self.measured_areas = sum(1 for a, d in measured.items() if d and a not in bad)
-            inputs = merge_agent_values(inputs, self.case.config.operation.profiles, **values)
+            checked = check_measurements(measured, self.measurement_bounds)  # owners only, within bounds
+            for a, n in checked.bad.items():
+                self.bad_measurements[a] = self.bad_measurements.get(a, 0) + n
+            self.period_bad_measurements = checked.bad_total
+            self.measured_areas = len(checked.used_areas)
+            inputs = merge_agent_values(inputs, self.case.config.operation.profiles, **checked.values)
         feeder_p = apply_inputs(self.case.feeder, inputs)
         t0 = unix_s(inputs.t_start)
         data = self.builder.period_data(period, t0, inputs.period_s, feeder_p, w_offset=self.w_offset)
@@ -273,6 +280,7 @@ class OperationDay:
             linear_v_min_pu=NAN if linear is None else linear.v_min_pu,
             linear_v_max_pu=NAN if linear is None else linear.v_max_pu,
             data_changes=sum(d.changes for d in self.data.values()), measured_areas=self.measured_areas,
+            bad_measurements=self.period_bad_measurements,
             strategies=strategies,
         )
         self.rows.append(row)
@@ -389,6 +397,7 @@ def operation_summary(day: OperationDay, machine: OperationCoordinator, *, mode:
     out = day_summary(day.rows, settings=settings, cold_iterations=cold_iterations, corrections=day.corrections)
     out["wall_time_s"] = wall_time_s
     out["coordinator_counters"] = {k: int(v) for k, v in sorted(machine.counters.items())}
+    out["bad_measurements"] = {str(a): int(n) for a, n in sorted(day.bad_measurements.items())}
     out.update(extra or {})
     return out
 

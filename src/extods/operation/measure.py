@@ -95,24 +95,3 @@ class CsvMeasurement:
             load_kvar={n: v for n, v in inputs.load_kvar.items() if n in mine},
             pv_kw_available={n: v for n, v in inputs.pv_kw_available.items() if n in mine},
         )
-
-
-def merged_measurements(answers: Mapping[int, bytes], legs: Mapping[str, int] | None = None
-                        ) -> tuple[dict[str, Any], list[int]]:
-    """Every area's answer in one ``merge_agent_values`` keyword set; and the areas whose answer was unusable:
-    not decodable, or (``legs``: legs per known load) a known load with another number of legs than the feeder's."""
-    merged: dict[str, dict[str, Any]] = {"load_kw": {}, "load_kvar": {}, "pv_kw_available": {}}
-    bad: list[int] = []
-    for area, data in sorted(answers.items()):
-        try:
-            values = decode_measurement(data)
-        except ValueError:
-            bad.append(area)
-            continue
-        if legs is not None and any(name in legs and len(v) != legs[name]
-                                    for key in ("load_kw", "load_kvar") for name, v in values[key].items()):
-            bad.append(area)  # would break the period's feeder (and the day with it): the profile stands
-            continue
-        for key in merged:
-            merged[key].update(values[key])
-    return merged, bad

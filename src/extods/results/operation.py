@@ -22,7 +22,8 @@ PERIOD_COLUMNS = ("period", "t_start", "converged", "iterations", "total_time_s"
 EXTRA_COLUMNS = ("status", "k_first", "ready_s", "missing_areas", "ac_objective", "reactive_kvarh",
                  "linear_v_min_pu", "linear_v_max_pu", "data_changes", "measured_areas",
                  "nocontrol_v_min_pu", "nocontrol_v_max_pu", "nocontrol_nodes_outside", "nocontrol_objective",
-                 "voltvar_v_min_pu", "voltvar_v_max_pu", "voltvar_nodes_outside", "voltvar_objective")
+                 "voltvar_v_min_pu", "voltvar_v_max_pu", "voltvar_nodes_outside", "voltvar_objective",
+                 "bad_measurements")
 STRATEGIES = ("no-control", "volt-var", "dopf")
 
 
@@ -40,6 +41,7 @@ def row_values(row: Any) -> list[str]:
     for name in ("no-control", "volt-var"):
         s = row.strategies.get(name)
         values += [math.nan] * 4 if s is None or not s.ok else [s.v_min_pu, s.v_max_pu, s.nodes_outside, s.objective]
+    values.append(getattr(row, "bad_measurements", 0))
     return [_fmt(v) for v in values]
 
 
