@@ -16,8 +16,20 @@
    iteration on (datagrams shaped as area 1's Hello, so each costs an HMAC), ``--reps`` of each,
    interleaved; the ratio of the medians is the slowdown.
 
+5. Insiders (``--part insider``; an agent holding one area's key, ``--insider-area``, default 4, run as
+   tests/insider_agent.py: the real agent with its output patched). Solve lies on the default case,
+   wait-all, one run each: clean, ``subtol`` (gamma + 9e-5 on every shared entry, every PV p and q 1.9 %
+   of its rating off), ``iteration:3-6`` (the headers of its updates of iterations 3..6, and of their
+   repeats, claim iteration k + 1000): status, objective against the clean run's, iterations,
+   convergence wall time. Measurement lies on the IEEE 123 day in ``extods-coordinator --serve --replay
+   --periods 3`` with ``"agent"`` first in the precedence, every agent reading a local profile and the
+   insider adding the other areas' loads at x1.5, x10, -1000 kW or 1e300 kW per leg: the coordinator's
+   exit status, converged periods, the day's mean objective against the clean day's, ``bad_measurements``,
+   and whether its log holds a traceback.
+
 The script imports nothing from extods (``--src`` puts another checkout's code first on the path of
-every process it starts), so the same measurement runs against any version. Writes ``adversary.json``.
+every process it starts), so the same measurement runs against any version (the insider agent is this
+checkout's tests/insider_agent.py, which patches the other version's agent). Writes ``adversary.json``.
 """
 
 from __future__ import annotations
@@ -176,6 +188,104 @@ def one_run(procs: Procs, config: Path, keys: Path, out: Path, areas: int, rate:
             "flood_sent": sent[0] if sent else 0, "drops": summary.get("drops", {})}
 
 
+INSIDER = REPO / "tests" / "insider_agent.py"
+MEASUREMENT_LIES = ("x1.5", "x10", "-1000", "1e300")
+
+
+def insider(procs: Procs, area: int, port: int, keys: Path, name: str, lie: str, *extra: str) -> subprocess.Popen[str]:
+    return procs.start(name, str(INSIDER), lie, "--area", str(area), "--coordinator", f"127.0.0.1:{port}",
+                       "--key-file", str(keys / f"area-{area}.key"), "--hello-interval", "0.3", *extra)
+
+
+def solve_lie_run(procs: Procs, config: Path, keys: Path, out: Path, areas: int, area: int, lie: str) -> dict[str, Any]:
+    coord, port = coordinator(procs, config, keys, out, f"{out.name}-coordinator")
+    for a in range(1, areas + 1):
+        if a == area and lie != "clean":
+            insider(procs, a, port, keys, f"{out.name}-insider-{a}", lie)
+        else:
+            agent(procs, a, port, keys, f"{out.name}-agent-{a}")
+    rc = coord.wait(900)
+    summary = json.loads((out / "summary.json").read_text())
+    check = summary.get("final_check") or {}
+    return {"exit": rc, "status": summary["status"], "converged": summary["converged"],
+            "iterations": summary["iterations"], "objective": summary["objective"],
+            "iterating_wall_s": summary.get("iterating_wall_s"),
+            "disagreeing_areas": check.get("disagreeing_areas"),
+            "wrong_iteration": summary.get("coordinator_counters", {}).get("wrong_iteration", 0),
+            "message": summary.get("message", "")[:200]}
+
+
+def day_config(out: Path, day: Path) -> tuple[Path, Path]:
+    """The IEEE 123 day with "agent" first in the precedence, and the agents' local profile (loads x0.9)."""
+    text = day.read_text()
+    text = re.sub(r'^feeder = "([^"]+)"', lambda m: f'feeder = "{(day.parent / m.group(1)).resolve()}"', text,
+                  flags=re.MULTILINE)
+    text = re.sub(r'^csv = "([^"]+)"', lambda m: f'csv = "{(day.parent / m.group(1)).resolve()}"', text,
+                  flags=re.MULTILINE)
+    text = re.sub(r"^precedence = \[", 'precedence = ["agent", ', text, flags=re.MULTILINE)
+    path = out / "day-agent-first.toml"
+    path.write_text(text)
+    meters = out / "meters.csv"
+    meters.write_text("period,loads\n0,0.9\n1,0.9\n2,0.9\n")
+    return path, meters
+
+
+def other_loads(procs: Procs, config: Path, area: int, out: Path) -> Path:
+    """A JSON map of the other areas' loads (name -> nominal kW per leg), from the public feeder file."""
+    path = out / f"loads-not-of-area-{area}.json"
+    code = ("import json, sys; from extods.case.config import load_config; from extods.case.prepared import "
+            "prepare_case; c = prepare_case(load_config(sys.argv[1])); a = int(sys.argv[2]); "
+            "json.dump({ld.name: list(ld.kw) for ld in c.feeder.loads if c.partition.bus_area[ld.bus] != a}, "
+            "open(sys.argv[3], 'w'))")
+    subprocess.run([sys.executable, "-c", code, str(config), str(area), str(path)], env=procs.env, check=True)
+    return path
+
+
+def measurement_lie_run(procs: Procs, config: Path, meters: Path, others: Path, keys: Path, out: Path, areas: int,
+                        area: int, lie: str) -> dict[str, Any]:
+    name = out.name
+    log = procs.out / f"{name}-coordinator.log"
+    coord = procs.start(f"{name}-coordinator", "-m", "extods.cli.coordinator", "--config", str(config), "--serve",
+                        "--replay", "--periods", "3", "--key-dir", str(keys), "--out", str(out), "--port", "0",
+                        "--policy", "wait-all")
+    port = port_of(log)
+    for a in range(1, areas + 1):
+        extra = ("--profile", str(meters))
+        if a == area and lie != "clean":
+            insider(procs, a, port, keys, f"{name}-insider-{a}", f"measure:{lie}:{others}", *extra)
+        else:
+            agent(procs, a, port, keys, f"{name}-agent-{a}", *extra)
+    rc = coord.wait(900)
+    rows = (out / "periods.csv").read_text().splitlines() if (out / "periods.csv").exists() else []
+    header = rows[0].split(",") if rows else []
+    cells = [dict(zip(header, r.split(","), strict=False)) for r in rows[1:]]
+    objectives = [float(c["objective"]) for c in cells if c.get("objective")]
+    summary_path = out / "operation_summary.json"
+    summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
+    return {"exit": rc, "periods_run": len(cells), "converged_periods": sum(c.get("converged") == "1" for c in cells),
+            "objective_mean": statistics.mean(objectives) if objectives else None,
+            "bad_measurements": summary.get("bad_measurements"), "status": summary.get("status"),
+            "traceback": "Traceback" in log.read_text()}
+
+
+def insider_part(procs: Procs, args: argparse.Namespace, out: Path, keys: Path, config: Path) -> dict[str, Any]:
+    area = args.insider_area
+    solve = {lie: solve_lie_run(procs, config, keys, out / f"solve-{lie.replace(':', '_')}", args.areas, area, lie)
+             for lie in ("clean", "subtol", "iteration:3-6")}
+    clean = solve["clean"]["objective"]
+    for r in solve.values():
+        r["objective_rel_to_clean"] = (r["objective"] - clean) / clean if r["objective"] and clean else None
+    day, meters = day_config(out, Path(args.day_config))
+    others = other_loads(procs, day, area, out)
+    measured = {lie: measurement_lie_run(procs, day, meters, others, keys, out / f"measure-{lie}", args.areas, area,
+                                         lie) for lie in ("clean", *MEASUREMENT_LIES)}
+    base = measured["clean"]["objective_mean"]
+    for r in measured.values():
+        r["objective_rel_to_clean"] = (r["objective_mean"] - base) / base \
+            if r["objective_mean"] is not None and base else None
+    return {"area": area, "solve_lies": solve, "measurement_lies": measured}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--config", default=str(REPO / "configs" / "ieee123_5area.toml"))
@@ -183,6 +293,10 @@ def main() -> None:
     ap.add_argument("--src", help="run this checkout's src/ instead of the installed extods")
     ap.add_argument("--reps", type=int, default=3, help="flood: runs of each kind (default 3)")
     ap.add_argument("--flood-rate", type=float, default=20_000.0)
+    ap.add_argument("--part", choices=("all", "wire", "insider"), default="all",
+                    help="wire: parts 1-4 (replay, flood); insider: part 5; all: both")
+    ap.add_argument("--insider-area", type=int, default=4)
+    ap.add_argument("--day-config", default=str(REPO / "configs" / "ieee123_5area_day.toml"))
     ap.add_argument("--out", required=True)
     args = ap.parse_args()
     out = Path(args.out)
@@ -200,6 +314,10 @@ def main() -> None:
             subprocess.run([sys.executable, "-c", "import sys; from extods.cli.main import main; sys.exit(main())",
                             "keys", "--config", str(config), "--out", str(keys)], env=env, check=True)
 
+        if args.part in ("all", "insider"):
+            result["insider"] = insider_part(procs, args, out, keys, config)
+        if args.part == "insider":
+            raise _Done
         # 1. the recording
         coord, port = coordinator(procs, config, keys, out / "recorded", "recorded-coordinator")
         relay = Relay(port)
@@ -268,16 +386,35 @@ def main() -> None:
         result["flood"] = {"rate_per_s": args.flood_rate, "reps": args.reps, "runs": runs,
                            "median_iterating_wall_s": med, "slowdown_ratio": med["flood"] / med["clean"],
                            "all_converged": all(r["converged"] for v in runs.values() for r in v)}
+    except _Done:
+        pass
     finally:
         procs.close()
     (out / "adversary.json").write_text(json.dumps(result, indent=2))
-    short_view = {k: v for k, v in result.items() if k != "flood"}
+    short_view = {k: v for k, v in result.items() if k not in ("flood", "insider")}
     print(json.dumps(short_view, indent=2))
     if "flood" in result:
         f = result["flood"]
         print(f"flood {f['rate_per_s']:g}/s: median iterating wall {f['median_iterating_wall_s']}, "
               f"slowdown x{f['slowdown_ratio']:.2f}, all converged: {f['all_converged']}, "
               f"sent {[r['flood_sent'] for r in f['runs']['flood']]}")
+
+
+    if "insider" in result:
+        ins = result["insider"]
+        print(f"insider area {ins['area']}:")
+        for lie, r in ins["solve_lies"].items():
+            print(f"  {lie:14s} {r['status']:13s} iterations {r['iterations']:4d}  "
+                  f"objective {r['objective_rel_to_clean']}  iterating {r['iterating_wall_s']} s  "
+                  f"wrong_iteration {r['wrong_iteration']}")
+        for lie, r in ins["measurement_lies"].items():
+            print(f"  measure {lie:7s} exit {r['exit']} converged {r['converged_periods']}/{r['periods_run']}  "
+                  f"objective {r['objective_rel_to_clean']}  bad_measurements {r['bad_measurements']}  "
+                  f"traceback {r['traceback']}")
+
+
+class _Done(Exception):
+    """The parts asked for are done."""
 
 
 if __name__ == "__main__":

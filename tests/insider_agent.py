@@ -10,6 +10,10 @@ LIE is ``bias`` (gamma + 0.01), ``objective`` (objective + 1), ``setpoints`` (ev
 ``huge`` (gamma 1e300), ``subtol`` (gamma + 9e-5 on every shared entry and every PV p and q 1.9 % of its
 phase's rating off: under the audit's old fixed tolerances) or ``iteration`` (the update's header claims
 iteration k + 1000); with ``:K1-K2`` it lies only in iterations K1..K2 and is honest otherwise.
+
+``measure:HOW:FILE`` lies in its Measurements instead (continuous operation, with ``--profile``): it adds
+the loads of FILE (a JSON map of load name -> nominal kW per leg: the other areas' loads, which the feeder
+file tells anyone) at ``x1.5``/``x10`` their nominal kW, or ``-1000``/``1e300`` kW per leg (HOW).
 """
 
 from __future__ import annotations
@@ -28,7 +32,38 @@ from extods.wire.messages import LocalUpdate
 LIES = ("bias", "objective", "setpoints", "huge", "subtol", "iteration")
 
 
+def install_measurement_lie(how: str, names_file: str) -> None:
+    """Every Measurement also names the loads of ``names_file`` with a false value (module docstring)."""
+    import json
+
+    import msgpack
+
+    from extods.operation import measure
+
+    with open(names_file, encoding="utf-8") as f:
+        others = json.load(f)
+    honest = measure.CsvMeasurement.__call__
+
+    def lying(self, feeder, period, t_start_unix, period_s):
+        data = honest(self, feeder, period, t_start_unix, period_s)
+        body = msgpack.unpackb(data) if data else {}
+        kw = body.setdefault("load_kw", {})
+        for name, legs in others.items():
+            if how.startswith("x"):
+                kw[name] = [float(how[1:]) * x for x in legs]
+            else:
+                kw[name] = [float(how)] * len(legs)
+        return msgpack.packb(body, use_bin_type=True)
+
+    measure.CsvMeasurement.__call__ = lying  # type: ignore[method-assign]
+    print(f"insider_agent (TEST-ONLY): measurements lie: {len(others)} other loads at {how}", flush=True)
+
+
 def install(spec: str) -> None:
+    if spec.startswith("measure:"):
+        _, how, names_file = spec.split(":", 2)
+        install_measurement_lie(how, names_file)
+        return
     lie, _, window = spec.partition(":")
     if lie not in LIES:
         raise SystemExit(f"insider_agent: unknown lie {lie!r}; one of {', '.join(LIES)}")
@@ -47,10 +82,21 @@ def install(spec: str) -> None:
             elif lie == "huge":
                 gamma = np.full(len(gamma), 1e300)
         out = honest(self, now, gamma=gamma, objective=objective, status=status, t_lo_s=t_lo_s, pv=pv)
-        if lie == "iteration" and first <= k <= last:
-            out = [replace(a, iteration=a.iteration + 1000, message=replace(a.message, iteration=a.iteration + 1000))
-                   if isinstance(a, Send) and isinstance(a.message, LocalUpdate) else a for a in out]
-        return out
+        return wrong_header(out) if lie == "iteration" else out
+
+    def wrong_header(actions):
+        """Every LocalUpdate of the lying window sent with iteration + 1000 in its header."""
+        return [replace(a, iteration=a.iteration + 1000, message=replace(a.message, iteration=a.iteration + 1000))
+                if isinstance(a, Send) and isinstance(a.message, LocalUpdate) and first <= a.iteration <= last
+                else a for a in actions]
+
+    if lie == "iteration":  # the answers to a repeated broadcast lie the same way
+        honest_broadcast = AgentMachine._on_broadcast
+
+        def on_broadcast(self, now, msg):
+            return wrong_header(honest_broadcast(self, now, msg))
+
+        AgentMachine._on_broadcast = on_broadcast  # type: ignore[method-assign]
 
     AgentMachine.solve_finished = solve_finished  # type: ignore[method-assign]
     if lie == "subtol":  # in the worker, which knows the ratings (the soc cones' s); every iteration

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import signal
 from pathlib import Path
 
@@ -733,3 +734,51 @@ def test_a_lying_area_leaves_the_day_as_it_was_and_the_day_goes_on(smartds_case,
     assert [r["bad_measurements"] for r in lying_rows] == [str(len(theirs) + 1)] * 2
     for h, w in zip(honest_rows, lying_rows, strict=True):
         assert h["iterations"] == w["iterations"] and h["objective"] == w["objective"]
+
+
+def test_an_agent_killed_mid_period_is_named_in_missing_areas(smartds_case):
+    """Area 3's agent applied the period's data and then goes silent mid-iteration (killed): the period falls
+    back at its deadline and ``missing`` names it (it used to be empty: the area had been ready)."""
+    from extods.sim.runner import COORDINATOR
+
+    day = _day(smartds_case, ready_timeout_s=0.5)
+    sim, machine = _sim_with(smartds_case, day)
+    assert _period(sim, machine, day, 0, deadline_s=60.0).missing == ()
+    sim.act(COORDINATOR, machine.begin_period(sim.now, 1, day.prepare(1), deadline_s=5.0, warm=True))
+    assert sim.run_until(lambda: machine.phase == "iterating" and machine.window.iterations >= 3)
+    sim.endpoints[3].stopped = True
+    assert sim.run_until(lambda: machine.waiting_for_period)
+    killed = machine.outcomes[-1]
+    assert killed.status == "deadline" and killed.ready_at is not None and killed.missing == (3,)
+
+
+def test_period_rows_are_packed_and_read_back_unchanged():
+    """PeriodRows keeps a --serve day's rows in about 0.4 KiB each (a PeriodRow object is about 1.6 KiB) and
+    gives them back field for field, NaNs, odd start times and missing strategies included."""
+    import tracemalloc
+
+    from extods.operation.loop import PeriodRow, StrategyResult
+    from extods.operation.period_rows import PeriodRows
+
+    def row(i: int) -> PeriodRow:
+        return PeriodRow(period=i, t_start="2024-06-21T00:15:00" if i % 3 else f"2024-06-21T00:00:0{i % 10}.25",
+                         converged=bool(i % 2), iterations=40 + i, total_time_s=0.5 * i, objective=math.nan,
+                         centralized_objective=0.1 * i, ac_v_min_pu=0.95, ac_v_max_pu=1.05, ac_nodes_outside=i % 4,
+                         curtailed_kwh=1.5, fallback_used="hold" if i % 2 else "", status="deadline",
+                         k_first=40 * i, missing_areas="2 3" if i % 5 == 0 else "", bad_measurements=i % 7,
+                         strategies={n: StrategyResult(0.9, 1.1, i % 3, 0.2, math.nan, 3.0, bool(i % 2))
+                                     for n in ("no-control", "volt-var", "dopf")[: i % 4]})
+
+    rows = PeriodRows(PeriodRow, StrategyResult)
+    for i in range(50):
+        rows.append(row(i))
+    assert len(rows) == 50 and [r.period for r in rows[-3:]] == [47, 48, 49] and rows[-1].period == 49
+    for i, got in enumerate(rows):
+        assert repr(dataclasses.asdict(got)) == repr(dataclasses.asdict(row(i)))
+    tracemalloc.start()
+    before = tracemalloc.get_traced_memory()[0]
+    for i in range(1000):
+        rows.append(row(i))
+    per_row = (tracemalloc.get_traced_memory()[0] - before) / 1000
+    tracemalloc.stop()
+    assert per_row < 512

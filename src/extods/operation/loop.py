@@ -29,6 +29,7 @@ from extods.operation.area_data import PeriodDataBuilder
 from extods.operation.config import OperationSection
 from extods.operation.day_model import DayModel, LinearState
 from extods.operation.measure_check import MeasurementBounds, check_measurements
+from extods.operation.period_rows import PeriodRows
 from extods.operation.profiles import PeriodInputs, ProfileSource, apply_inputs
 from extods.protocol.operation import OperationCoordinator, PeriodOutcome
 from extods.protocol.period_data import PeriodData, encode_period
@@ -184,7 +185,7 @@ class OperationDay:
         self.inputs: PeriodInputs | None = None
         self.feeder_p: Feeder | None = None
         self.data: dict[int, PeriodData] = {}
-        self.rows: list[PeriodRow] = []
+        self.rows = PeriodRows(PeriodRow, StrategyResult)  # packed: a --serve day runs for months
         self.corrections: list[float] = []  # max |w_offset| per period (AC correction)
         self.measured_areas = 0  # areas whose measurements the current period used
         # measurement entries dropped (not the sender's element, out of bounds, undecodable), per area over the day

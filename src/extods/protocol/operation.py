@@ -30,6 +30,7 @@ then sent the current period's data: it rejoins within the period, or at the nex
 
 from __future__ import annotations
 
+import collections
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
@@ -53,6 +54,7 @@ from extods.wire.messages import (
 )
 
 FALLBACKS = ("hold", "volt-var")
+OUTCOMES_KEPT = 16  # PeriodOutcomes the machine keeps (about 4 KiB each with 20 PV phases)
 
 
 @dataclass(frozen=True)
@@ -68,7 +70,8 @@ class PeriodOutcome:
     ready_at: float | None  # when its iterations began (every area ready, or the ready timeout)
     ended_at: float  # when its setpoints were acknowledged (or the final timeout passed)
     fallback_used: str  # "" (the DOPF's setpoints applied), "hold" or "volt-var"
-    missing: tuple[int, ...]  # areas that did not apply the period's data before its iterations began
+    missing: tuple[int, ...]  # areas that did not apply the period's data before its iterations began, or
+    #                           did not acknowledge its setpoints (an agent killed mid-period)
     setpoints: Mapping[int, tuple[tuple[str, str, float, float], ...]]  # what each area was told to apply
     message: str = ""
 
@@ -90,7 +93,8 @@ class OperationCoordinator(CoordinatorMachine):
         self.measuring = MeasurementRequests(self.settings, counters=self.counters, configured=self.config.configured,
                                              areas=self.area_ids)
         self.period = -1
-        self.outcomes: list[PeriodOutcome] = []
+        # the latest periods' outcomes only (a --serve session runs for months; drivers read outcomes[-1])
+        self.outcomes: collections.deque[PeriodOutcome] = collections.deque(maxlen=OUTCOMES_KEPT)
         self.held: dict[int, tuple[tuple[str, str, float, float], ...]] = {}  # last converged, per area
         self._period_started = 0.0
         self._period_deadline = np.inf
@@ -209,6 +213,10 @@ class OperationCoordinator(CoordinatorMachine):
         converged = outcome.status == "converged"
         fallback = "" if converged else (self.fallback if self.fallback == "volt-var" or self.held else "volt-var")
         ran = self._ready_at is not None
+        # missing: not ready when the iterations began, or gone before acknowledging the period's setpoints
+        # (an agent killed mid-period)
+        gone = {a for a in self.area_ids if a not in self._final_acked} if self.phase == "finishing" else set()
+        self._missing = tuple(sorted(set(self._missing) | gone))
         self.outcomes.append(PeriodOutcome(
             period=self.period, status=outcome.status, converged=converged,
             iterations=self.window.iterations if ran else 0, k_first=self._k_first if ran else -1,

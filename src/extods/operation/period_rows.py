@@ -1,0 +1,134 @@
+"""Every period's row of a day in constant memory per row: ``--serve`` runs for months.
+
+A ``PeriodRow`` as a dataclass with its strategies is about 1.6 KiB in Python objects; a day's summary
+needs every row (medians, sums), so ``PeriodRows`` keeps them packed: the numbers in one ``array('d')``
+(8 bytes each, about 40 per row), the few distinct strings (status, fallback, missing areas) interned,
+the start time as Unix seconds when it converts back exactly. Reading a row builds the ``PeriodRow`` again.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from array import array
+from collections.abc import Iterator, Sequence
+from datetime import UTC, datetime
+from typing import Any, overload
+
+STRATEGY_NAMES = ("no-control", "volt-var", "dopf")
+_TEXT = ("t_start", "fallback_used", "status", "missing_areas")
+
+
+@dataclasses.dataclass(frozen=True)
+class _Layout:
+    """Where each field of a ``PeriodRow`` sits in a packed row (built once, from the dataclasses)."""
+
+    row_cls: Any
+    strategy_cls: Any
+    numbers: tuple[str, ...]
+    ints: frozenset[str]
+    strategy_fields: tuple[str, ...]
+
+    @property
+    def stride(self) -> int:
+        return len(self.numbers) + len(_TEXT) + len(STRATEGY_NAMES) * (1 + len(self.strategy_fields))
+
+
+    @classmethod
+    def of(cls, row_cls: Any, strategy_cls: Any) -> _Layout:
+        fields = dataclasses.fields(row_cls)
+        numbers = tuple(f.name for f in fields if f.name not in (*_TEXT, "strategies"))
+        ints = frozenset(f.name for f in fields if f.type in ("int", int))
+        return cls(row_cls, strategy_cls, numbers, ints, tuple(f.name for f in dataclasses.fields(strategy_cls)))
+
+
+def _unix(text: str) -> float | None:
+    """Unix seconds of an ISO start time if they give the same text back, else None."""
+    try:
+        t = datetime.fromisoformat(text)
+    except ValueError:
+        return None
+    x = (t if t.tzinfo is not None else t.replace(tzinfo=UTC)).timestamp()
+    back = datetime.fromtimestamp(x, UTC)
+    return x if (back if t.tzinfo is not None else back.replace(tzinfo=None)).isoformat() == text else None
+
+
+class PeriodRows(Sequence[Any]):
+    """An append-only sequence of ``PeriodRow`` stored packed (module docstring)."""
+
+    def __init__(self, row_cls: Any, strategy_cls: Any) -> None:
+        """``row_cls``, ``strategy_cls``: ``PeriodRow`` and ``StrategyResult`` (``extods.operation.loop``)."""
+        self._layout = _Layout.of(row_cls, strategy_cls)
+        self._stride = self._layout.stride
+        self._values = array("d")
+        self._texts: list[str] = []
+        self._text_id: dict[str, int] = {}
+        self._odd_starts: dict[int, str] = {}  # row -> a start time that does not round-trip as Unix seconds
+
+    def _intern(self, text: str) -> float:
+        i = self._text_id.get(text)
+        if i is None:
+            i = self._text_id[text] = len(self._texts)
+            self._texts.append(text)
+        return float(i)
+
+    def append(self, row: Any) -> None:
+        """Add a ``PeriodRow`` (``extods.operation.loop``)."""
+        lay = self._layout
+        n = len(self)
+        values = [float(getattr(row, name)) for name in lay.numbers]
+        unix = _unix(row.t_start)
+        if unix is None:
+            self._odd_starts[n] = row.t_start
+        values.append(math.nan if unix is None else unix)
+        values += [self._intern(getattr(row, name)) for name in _TEXT[1:]]
+        for name in STRATEGY_NAMES:
+            s = row.strategies.get(name)
+            values.append(0.0 if s is None else 1.0)
+            values += [math.nan] * len(lay.strategy_fields) if s is None else \
+                [float(getattr(s, f)) for f in lay.strategy_fields]
+        self._values.extend(values)
+
+    def __len__(self) -> int:
+        return len(self._values) // self._stride
+
+    def _row(self, i: int) -> Any:
+        lay = self._layout
+        v = self._values[i * self._stride:(i + 1) * self._stride]
+        kw: dict[str, Any] = {}
+        for j, name in enumerate(lay.numbers):
+            kw[name] = bool(v[j]) if name == "converged" else int(v[j]) if name in lay.ints else v[j]
+        j = len(lay.numbers)
+        start = self._odd_starts.get(i)
+        kw["t_start"] = start if start is not None else \
+            datetime.fromtimestamp(v[j], UTC).replace(tzinfo=None).isoformat()
+        for k, name in enumerate(_TEXT[1:], start=1):
+            kw[name] = self._texts[int(v[j + k])]
+        j += len(_TEXT)
+        strategies = {}
+        width = len(lay.strategy_fields)
+        for name in STRATEGY_NAMES:
+            present, fields = v[j], v[j + 1:j + 1 + width]
+            j += 1 + width
+            if present:
+                s = dict(zip(lay.strategy_fields, fields, strict=True))
+                s["nodes_outside"], s["ok"] = int(s["nodes_outside"]), bool(s["ok"])
+                strategies[name] = lay.strategy_cls(**s)
+        return lay.row_cls(**kw, strategies=strategies)
+
+    @overload
+    def __getitem__(self, i: int) -> Any: ...
+
+    @overload
+    def __getitem__(self, i: slice) -> list[Any]: ...
+
+    def __getitem__(self, i: int | slice) -> Any:
+        if isinstance(i, slice):
+            return [self._row(j) for j in range(*i.indices(len(self)))]
+        n = len(self)
+        if not -n <= i < n:
+            raise IndexError(i)
+        return self._row(i % n)
+
+    def __iter__(self) -> Iterator[Any]:
+        return (self._row(i) for i in range(len(self)))
