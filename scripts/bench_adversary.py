@@ -22,10 +22,10 @@
    of its rating off), ``iteration:3-6`` (the headers of its updates of iterations 3..6, and of their
    repeats, claim iteration k + 1000): status, objective against the clean run's, iterations,
    convergence wall time. Measurement lies on the IEEE 123 day in ``extods-coordinator --serve --replay
-   --periods 3`` with ``"agent"`` first in the precedence, every agent reading a local profile and the
-   insider adding the other areas' loads at x1.5, x10, -1000 kW or 1e300 kW per leg: the coordinator's
-   exit status, converged periods, the day's mean objective against the clean day's, ``bad_measurements``,
-   and whether its log holds a traceback.
+   --periods 3`` with ``"agent"`` first in the precedence (and a 30 s period deadline), every agent reading a
+   local profile and the insider adding the other areas' loads at x1.5, x10, -1000 kW or 1e300 kW per
+   leg: the coordinator's exit status, converged periods, the day's mean objective against the clean
+   day's, ``bad_measurements``, and whether its log holds a traceback.
 
 The script imports nothing from extods (``--src`` puts another checkout's code first on the path of
 every process it starts), so the same measurement runs against any version (the insider agent is this
@@ -216,13 +216,15 @@ def solve_lie_run(procs: Procs, config: Path, keys: Path, out: Path, areas: int,
 
 
 def day_config(out: Path, day: Path) -> tuple[Path, Path]:
-    """The IEEE 123 day with "agent" first in the precedence, and the agents' local profile (loads x0.9)."""
+    """The IEEE 123 day with "agent" first in the precedence and a 30 s period deadline (a period that does not
+    converge costs that, not 0.8 x 15 min), and the agents' local profile (loads x0.9)."""
     text = day.read_text()
     text = re.sub(r'^feeder = "([^"]+)"', lambda m: f'feeder = "{(day.parent / m.group(1)).resolve()}"', text,
                   flags=re.MULTILINE)
     text = re.sub(r'^csv = "([^"]+)"', lambda m: f'csv = "{(day.parent / m.group(1)).resolve()}"', text,
                   flags=re.MULTILINE)
     text = re.sub(r"^precedence = \[", 'precedence = ["agent", ', text, flags=re.MULTILINE)
+    text = re.sub(r"^\[operation\]$", "[operation]\ndeadline_s = 30.0", text, count=1, flags=re.MULTILINE)
     path = out / "day-agent-first.toml"
     path.write_text(text)
     meters = out / "meters.csv"
