@@ -16,16 +16,17 @@
    iteration on (datagrams shaped as area 1's Hello, so each costs an HMAC), ``--reps`` of each,
    interleaved; the ratio of the medians is the slowdown.
 
-5. Insiders (``--part insider``; an agent holding one area's key, ``--insider-area``, default 4, run as
-   tests/insider_agent.py: the real agent with its output patched). Solve lies on the default case,
+5. Insiders (``--part insider``; an agent holding one area's key, run as tests/insider_agent.py: the real
+   agent with its output patched). Solve lies (``--solve-insider-area``, default 5) on the default case,
    wait-all, one run each: clean, ``subtol`` (gamma + 9e-5 on every shared entry, every PV p and q 1.9 %
    of its rating off), ``iteration:3-6`` (the headers of its updates of iterations 3..6, and of their
    repeats, claim iteration k + 1000): status, objective against the clean run's, iterations,
-   convergence wall time. Measurement lies on the IEEE 123 day in ``extods-coordinator --serve --replay
-   --periods 3`` with ``"agent"`` first in the precedence (and a 30 s period deadline), every agent reading a
-   local profile and the insider adding the other areas' loads at x1.5, x10, -1000 kW or 1e300 kW per
-   leg: the coordinator's exit status, converged periods, the day's mean objective against the clean
-   day's, ``bad_measurements``, and whether its log holds a traceback.
+   convergence wall time. Measurement lies (``--insider-area``, default 4) on the IEEE 123 day in
+   ``extods-coordinator --serve --replay --periods 3`` with ``"agent"`` first in the precedence (and a
+   30 s period deadline), every agent reading a local profile and the insider adding the other areas'
+   loads at x1.5, x10, -1000 kW or 1e300 kW per leg: the coordinator's exit status, converged periods,
+   the day's mean objective against the clean day's, ``bad_measurements``, and whether its log holds a
+   traceback (``--insider-parts solve,measure``).
 
 The script imports nothing from extods (``--src`` puts another checkout's code first on the path of
 every process it starts), so the same measurement runs against any version (the insider agent is this
@@ -271,12 +272,22 @@ def measurement_lie_run(procs: Procs, config: Path, meters: Path, others: Path, 
 
 
 def insider_part(procs: Procs, args: argparse.Namespace, out: Path, keys: Path, config: Path) -> dict[str, Any]:
+    result: dict[str, Any] = {"area": args.insider_area, "solve_area": args.solve_insider_area}
+    if "solve" in args.insider_parts:
+        area = args.solve_insider_area
+        solve = {lie: solve_lie_run(procs, config, keys, out / f"solve-{lie.replace(':', '_')}", args.areas, area,
+                                    lie) for lie in ("clean", "subtol", "iteration:3-6")}
+        clean = solve["clean"]["objective"]
+        for r in solve.values():
+            r["objective_rel_to_clean"] = (r["objective"] - clean) / clean if r["objective"] and clean else None
+        result["solve_lies"] = solve
+    if "measure" in args.insider_parts:
+        result["measurement_lies"] = measurement_lies(procs, args, out, keys)
+    return result
+
+
+def measurement_lies(procs: Procs, args: argparse.Namespace, out: Path, keys: Path) -> dict[str, Any]:
     area = args.insider_area
-    solve = {lie: solve_lie_run(procs, config, keys, out / f"solve-{lie.replace(':', '_')}", args.areas, area, lie)
-             for lie in ("clean", "subtol", "iteration:3-6")}
-    clean = solve["clean"]["objective"]
-    for r in solve.values():
-        r["objective_rel_to_clean"] = (r["objective"] - clean) / clean if r["objective"] and clean else None
     day, meters = day_config(out, Path(args.day_config))
     others = other_loads(procs, day, area, out)
     measured = {lie: measurement_lie_run(procs, day, meters, others, keys, out / f"measure-{lie}", args.areas, area,
@@ -285,7 +296,7 @@ def insider_part(procs: Procs, args: argparse.Namespace, out: Path, keys: Path, 
     for r in measured.values():
         r["objective_rel_to_clean"] = (r["objective_mean"] - base) / base \
             if r["objective_mean"] is not None and base else None
-    return {"area": area, "solve_lies": solve, "measurement_lies": measured}
+    return measured
 
 
 def main() -> None:
@@ -297,7 +308,10 @@ def main() -> None:
     ap.add_argument("--flood-rate", type=float, default=20_000.0)
     ap.add_argument("--part", choices=("all", "wire", "insider"), default="all",
                     help="wire: parts 1-4 (replay, flood); insider: part 5; all: both")
-    ap.add_argument("--insider-area", type=int, default=4)
+    ap.add_argument("--insider-area", type=int, default=4, help="the area whose measurements lie")
+    ap.add_argument("--solve-insider-area", type=int, default=5,
+                    help="the area whose solves lie (default 5: 10 PV units in the default case; area 4 has none)")
+    ap.add_argument("--insider-parts", default="solve,measure", help="solve, measure or both (comma separated)")
     ap.add_argument("--day-config", default=str(REPO / "configs" / "ieee123_5area_day.toml"))
     ap.add_argument("--out", required=True)
     args = ap.parse_args()
@@ -404,12 +418,12 @@ def main() -> None:
 
     if "insider" in result:
         ins = result["insider"]
-        print(f"insider area {ins['area']}:")
-        for lie, r in ins["solve_lies"].items():
+        print(f"insider: solve lies by area {ins['solve_area']}, measurement lies by area {ins['area']}")
+        for lie, r in ins.get("solve_lies", {}).items():
             print(f"  {lie:14s} {r['status']:13s} iterations {r['iterations']:4d}  "
                   f"objective {r['objective_rel_to_clean']}  iterating {r['iterating_wall_s']} s  "
                   f"wrong_iteration {r['wrong_iteration']}")
-        for lie, r in ins["measurement_lies"].items():
+        for lie, r in ins.get("measurement_lies", {}).items():
             print(f"  measure {lie:7s} exit {r['exit']} converged {r['converged_periods']}/{r['periods_run']}  "
                   f"objective {r['objective_rel_to_clean']}  bad_measurements {r['bad_measurements']}  "
                   f"traceback {r['traceback']}")

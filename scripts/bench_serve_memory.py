@@ -98,9 +98,13 @@ def run_serve(args: argparse.Namespace) -> dict[str, Any]:
     areas = sorted(int(m.group(1)) for k in keys.glob("area-*.key") if (m := re.match(r"area-(\d+)\.key", k.name)))
     day = out / "serve"
     log = open(out / "coordinator.log", "w")  # noqa: SIM115  (closed below)
-    coord = subprocess.Popen([sys.executable, "-m", "extods.cli.coordinator", "--config", args.config, "--serve",
-                              "--replay", "--periods", str(args.periods), "--key-dir", str(keys), "--out", str(day),
-                              "--port", "0", "--policy", args.policy], stdout=log, stderr=subprocess.STDOUT,
+    argv = ["--config", args.config, "--serve", "--replay", "--periods", str(args.periods), "--key-dir", str(keys),
+            "--out", str(day), "--port", "0", "--policy", args.policy]
+    launcher = ["-m", "extods.cli.coordinator"]
+    if args.trace:  # tracemalloc in the coordinator: its biggest growths between period --skip and the last
+        launcher = ["-c", TRACED_COORDINATOR, str(day / "periods.csv"), str(args.skip), str(args.periods),
+                    str(out / "coordinator_growth.json"), str(args.frames)]
+    coord = subprocess.Popen([sys.executable, *launcher, *argv], stdout=log, stderr=subprocess.STDOUT,
                              env=env, start_new_session=True)
     agents: list[subprocess.Popen[bytes]] = []
     samples: list[tuple[int, float]] = []
@@ -135,7 +139,39 @@ def run_serve(args: argparse.Namespace) -> dict[str, Any]:
             except subprocess.TimeoutExpired:
                 os.killpg(proc.pid, signal.SIGKILL)
         log.close()
-    return {"samples": samples}
+    growth = out / "coordinator_growth.json"
+    return {"samples": samples, **({"top_growth": json.loads(growth.read_text())} if growth.exists() else {})}
+
+
+# ``--trace``: the coordinator under tracemalloc; a thread snapshots it after period SKIP and after the last one
+TRACED_COORDINATOR = """
+import json, sys, threading, time, tracemalloc
+csv, skip, last, dump, frames = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), sys.argv[4], int(sys.argv[5])
+tracemalloc.start(frames)
+
+def rows():
+    try:
+        with open(csv) as f:
+            return sum(1 for _ in f) - 1
+    except OSError:
+        return 0
+
+def watch():
+    while rows() < skip + 1:
+        time.sleep(0.05)
+    first = tracemalloc.take_snapshot()
+    while rows() < last - 5:  # before the coordinator exits
+        time.sleep(0.05)
+    stats = tracemalloc.take_snapshot().compare_to(first, "traceback")[:15]
+    with open(dump, "w") as f:
+        json.dump([{"size_diff_bytes": s.size_diff, "count_diff": s.count_diff,
+                    "where": [f"{x.filename.split('/src/')[-1]}:{x.lineno}" for x in s.traceback]} for s in stats], f)
+
+threading.Thread(target=watch, daemon=True).start()
+sys.argv = ["extods-coordinator", *sys.argv[6:]]
+from extods.cli.coordinator import main
+sys.exit(main(sys.argv[1:]))
+"""
 
 
 def periods_done(path: Path) -> int:
@@ -152,7 +188,9 @@ def main() -> None:
     ap.add_argument("--periods", type=int, default=300)
     ap.add_argument("--skip", type=int, default=20, help="the slope counts the periods from this one on")
     ap.add_argument("--policy", default="wait-all")
-    ap.add_argument("--frames", type=int, default=4, help="sim: traceback frames tracemalloc keeps")
+    ap.add_argument("--frames", type=int, default=4, help="traceback frames tracemalloc keeps")
+    ap.add_argument("--trace", action="store_true",
+                    help="serve: run the coordinator under tracemalloc and report its biggest growths")
     ap.add_argument("--out", required=True)
     args = ap.parse_args()
     if args.periods <= args.skip + 1:

@@ -31,7 +31,7 @@ from extods.protocol.clock_probes import ClockProbes
 from extods.protocol.events import Action, AreaIterationRecord, IterationRecord, Send
 from extods.protocol.recorder import RunRecorder
 from extods.protocol.settings import CoordinatorSettings
-from extods.protocol.verify import Verifier, check_update, timing_ok
+from extods.protocol.verify import SOLVED, Verifier, check_update, timing_ok
 from extods.wire.messages import Broadcast, LocalUpdate
 
 NAN = float("nan")
@@ -227,7 +227,7 @@ class IterationWindow:
         if j in w.lost_iterations:  # overtaken by a newer update and recorded lost: one outcome per (area, k)
             self.counters["arrived_after_lost"] += 1
             return []
-        solved = msg.status in ("Solved", "AlmostSolved")
+        solved = msg.status in SOLVED  # exact and case-sensitive
         n_shared = len(self.consensus.index[area])
         problem = check_update(msg, n_shared=n_shared, n_pv=len(w.pv_phases),
                                limits=self.verifier.limits.get(area)) if solved else None

@@ -7,6 +7,7 @@ the rows to the trace files.
 
 from __future__ import annotations
 
+from array import array
 from collections.abc import Callable, Mapping
 
 from extods.protocol.events import AreaIterationRecord, IterationRecord
@@ -31,7 +32,7 @@ class RecordSink:
         self.writer = writer
         self.progress = progress
         self.on_write_error = on_write_error
-        self.t_cc_s: list[float] = []  # Tcc of every iteration, in order
+        self.t_cc_s = array("d")  # Tcc of every iteration, in order (8 bytes each: a --serve session runs for months)
         self.total_time_s = 0.0  # the sum of T(k)
         self.write_failed = False
 
