@@ -110,7 +110,7 @@ def run_serve(args: argparse.Namespace) -> dict[str, Any]:
     samples: list[tuple[int, float]] = []
     try:
         port = None
-        deadline = time.monotonic() + 120
+        deadline = time.monotonic() + 900  # under --trace the start takes minutes
         while port is None and time.monotonic() < deadline:
             m = re.search(r"(?:listening on|coordinator on) udp [^\s;]+:(\d+)", (out / "coordinator.log").read_text())
             port = int(m.group(1)) if m else None
