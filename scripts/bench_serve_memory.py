@@ -50,8 +50,9 @@ def slope_per_period(samples: list[tuple[int, float]], skip: int) -> float:
 def run_sim(args: argparse.Namespace) -> dict[str, Any]:
     from extods.case.config import load_config
     from extods.case.prepared import prepare_case
-    from extods.operation.loop import DaySettings, OperationDay, run_sim_day
+    from extods.operation.loop import DaySettings, OperationDay
     from extods.policy import policy_from_spec
+    from extods.runtime.sim_day import run_sim_day
 
     cfg = load_config(args.config)
     case = prepare_case(cfg)

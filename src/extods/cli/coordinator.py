@@ -21,7 +21,14 @@ from pathlib import Path
 from typing import Any
 
 from extods.case.config import CaseConfig
-from extods.cli.common import Progress, add_policy_args, load_impairment_arg, policy_from_args, usage_error
+from extods.cli.common import (
+    Progress,
+    add_policy_args,
+    load_impairment_arg,
+    policy_from_args,
+    result_dir,
+    usage_error,
+)
 from extods.cli.model_cmds import case_config, prepared_case
 from extods.cli.sim_cmds import add_case_args, print_summary
 
@@ -82,8 +89,8 @@ def run_live(setup: LiveSetup, keys: dict[int, bytes], *, host: str, port: int, 
     summary.json says "interrupted". An OSError names what failed (one-line UsageError).
     """
     from extods.cli import signals
-    from extods.net.coordinator import LiveRunError, run_coordinator
     from extods.net.loop import run
+    from extods.runtime.live_run import LiveRunError, run_coordinator
 
     progress = Progress(label, quiet=quiet)
 
@@ -133,18 +140,19 @@ def serve(setup: LiveSetup, args: argparse.Namespace, keys: dict[int, bytes], *,
     """``--serve``: continuous operation with these (externally started) agents, one DOPF per period, until
     ``--periods`` are done or a signal; every finished period is in out/periods.csv (docs/operation.md)."""
     from extods.cli import signals
-    from extods.cli.operate_cmds import day_settings, print_day, print_row
-    from extods.net.coordinator import LiveRunError
+    from extods.cli.operate_cmds import day_settings, end_of_day, print_row
     from extods.net.loop import run
-    from extods.operation.live import operate_coordinator
     from extods.operation.loop import OperationDay
     from extods.operation.profiles import ProfileError
+    from extods.runtime.live_day import operate_coordinator
+    from extods.runtime.live_run import LiveRunError
 
     settings = day_settings(setup.cfg, args)
     try:
         day = OperationDay(setup.case, settings)
     except ProfileError as exc:
         raise usage_error(str(exc)) from None
+    result_dir(out)
     realtime = not args.replay
 
     async def coordinate() -> dict[str, Any]:
@@ -162,15 +170,18 @@ def serve(setup: LiveSetup, args: argparse.Namespace, keys: dict[int, bytes], *,
         summary = run(coordinate())
     except LiveRunError as exc:
         raise usage_error(str(exc)) from None
-    print_day(summary, out)
-    return 0 if summary["status"] in ("done", "interrupted") else 1
+    return end_of_day(summary, out, PROG)
 
 
 def cmd_coordinator(args: argparse.Namespace) -> int:
+    from extods.cli.operate_cmds import check_serve_only, day_settings
     from extods.net.keys import load_area_keys
     from extods.wire.keys import KeyFileError
 
+    check_serve_only(args)
     setup = prepare_live(args)
+    if args.serve:
+        day_settings(setup.cfg, args)  # the day's flags are checked before keys, sockets or files
     cfg = setup.cfg
     areas = sorted(setup.case.payloads)
     key_dir = args.key_dir or (str(cfg.resolve(cfg.network.key_dir)) if cfg.network.key_dir else None)
@@ -196,7 +207,8 @@ def cmd_coordinator(args: argparse.Namespace) -> int:
 
     if args.serve:
         return serve(setup, args, keys, host=host, port=port, out=out, on_listening=on_listening)
-    summary = run_live(setup, keys, host=host, port=port, out=out, quiet=args.quiet, on_listening=on_listening)
+    summary = run_live(setup, keys, host=host, port=port, out=result_dir(out), quiet=args.quiet,
+                       on_listening=on_listening)
     return report(summary, out, PROG)
 
 

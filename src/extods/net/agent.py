@@ -50,6 +50,7 @@ from extods.protocol.events import (
     StartSolve,
     Stop,
     UpdateArea,
+    outgoing,
 )
 from extods.wire.body import MAX_DROP_REASONS
 from extods.wire.codec import Codec
@@ -83,7 +84,8 @@ class CsvSetpointHook:
 
     def __call__(self, area: int, action: ApplySetpoints) -> None:
         state = "converged" if action.converged else "NOT converged"
-        self.log(f"area {area}: final setpoints ({state}), {len(action.setpoints)} PV phases")
+        of = "" if action.period is None else f" of period {action.period}"
+        self.log(f"area {area}: final setpoints{of} ({state}), {len(action.setpoints)} PV phases")
         for pv, phase, p_kw, q_kvar in action.setpoints:
             self.log(f"  {pv}.{phase}: p = {p_kw:.3f} kW, q = {q_kvar:.3f} kvar")
         if self.path is not None:
@@ -319,6 +321,8 @@ class LiveAgent:
         if self._done.is_set():
             return
         try:
+            assert self._loop is not None
+            received = self._loop.time()  # the receipt (t2 of a broadcast), before the tag check
             got = self.codec.decode(data)
             if got is None:
                 if self.codec.drops["old_version"] == 1 and not self.counters["old_version_logged"]:
@@ -329,19 +333,19 @@ class LiveAgent:
                 return
             self._unanswered_since = None  # an authenticated answer: key and address are right
             self._no_answer_logged_at = None
-            self._call(lambda m, now: m.on_message(now, got.message))
+            self._call(lambda m, now: m.on_message(now, got.message), now=received)
         except Exception as exc:  # a bug must not kill the receive path
             note_receive_error(self.counters, log, addr, exc)
 
     def _on_timer(self, now: float) -> None:
         self._call(lambda m, _now: m.on_timer(now))
 
-    def _call(self, fn: Callable[[AgentMachine, float], list[Action]]) -> None:
-        """Call into the machine, run its actions, follow its session, re-arm its timer."""
+    def _call(self, fn: Callable[[AgentMachine, float], list[Action]], now: float | None = None) -> None:
+        """Call into the machine (at ``now``, default the loop's time), run its actions, re-arm its timer."""
         machine = self.machine
         assert machine is not None and self._loop is not None
         try:
-            actions = fn(machine, self._loop.time())
+            actions = fn(machine, self._loop.time() if now is None else now)
             self._execute(machine, actions)
         except Exception as exc:  # never a traceback out of a callback: count, log once, carry on
             self.counters["internal_error"] += 1
@@ -378,7 +382,8 @@ class LiveAgent:
         return tuple(sorted(counts[:MAX_DROP_REASONS]))
 
     def _send(self, send: Send) -> None:
-        message = send.message
+        assert self._sender is not None and self._addr is not None and self._loop is not None
+        message = outgoing(send, self._loop.time())  # a stamped message (t3) takes its stamp now, right before the send
         if isinstance(message, SetpointsAck):  # the coordinator reports the agents' drops in summary.json
             message = replace(message, drops=self.drop_counts())
         try:
@@ -387,7 +392,6 @@ class LiveAgent:
             self.counters["encode_error"] += 1
             log.warning("cannot encode %s", type(send.message).__name__, exc_info=log.isEnabledFor(logging.DEBUG))
             return
-        assert self._sender is not None and self._addr is not None and self._loop is not None
         self._sender.send(data, self._addr, self.uplink)
         if isinstance(message, Hello):
             self._note_hello(self._loop.time())
@@ -532,9 +536,10 @@ class LiveAgent:
 
     # -- the end of a run ------------------------------------------------------------------------
     def _apply(self, action: ApplySetpoints) -> None:
-        """Hand the setpoints to the hook in the worker thread (writing to inverters may take a while)."""
+        """Hand the setpoints to the hook in the worker thread (writing to inverters may take a while): once per
+        run, and in operation once per period (``action.period``), whether or not they changed."""
         key = (self.codec.session_id(), action)
-        if self._applied == key:  # the coordinator resends until it has our ack
+        if self._applied == key:  # the coordinator resends until it has our ack (the machine drops those too)
             return
         self._applied = key
         assert self._loop is not None and self._pool is not None

@@ -3,13 +3,22 @@
 No kernel network emulator is needed: every datagram an endpoint sends goes through the
 ``LinkModel`` of its link (coordinator: the downlink of the destination area; agent: its uplink),
 which answers with the delays of the copies that arrive (``[]`` lost, two delays duplicated, a held
-back copy reordered). Each copy is handed to the socket after its delay with ``loop.call_later``;
-zero delay sends at once. ``now_s`` for schedules is seconds since this sender started.
+back copy reordered). Each copy is handed to the socket after its delay; zero delay sends at once.
+``now_s`` for schedules is seconds since this sender started.
+
+The event loop's timers wake in whole milliseconds (epoll's timeout is rounded up), so a copy handed
+over by ``loop.call_later(delay)`` would leave about 0.5 ms late on average, and every emulated round
+trip would come out about 1 ms longer than its two delays. The sender therefore wakes up to one
+timer grain (``TIMER_GRAIN_S``) early and waits the rest of the delay out on the CPU (under 1 ms; a
+sleep would need a second wake-up): a copy leaves at its delay, never before it, late only by the
+host's wake-up latency. Due times are kept on ``time.monotonic()``, not on the loop's clock, which
+under uvloop counts whole milliseconds.
 """
 
 from __future__ import annotations
 
 import asyncio
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -17,6 +26,7 @@ import numpy as np
 from extods.impairment import LinkModel
 
 Address = tuple  # (host, port) or (host, port, flowinfo, scope_id)
+TIMER_GRAIN_S = 0.001  # how late the event loop's timers may wake (epoll waits in whole milliseconds)
 
 
 @dataclass
@@ -28,10 +38,15 @@ class SendStats:
     copies: int = 0
     delayed: int = 0
     send_errors: int = 0
+    late_total_s: float = 0.0  # how much later than their delays the delayed copies left, summed
+    late_max_s: float = 0.0
 
-    def as_dict(self) -> dict[str, int]:
+    def as_dict(self) -> dict[str, float]:
+        """The counts, and the delayed copies' lateness (mean and largest, s: what the host added to the delays)."""
         return {"offered": self.offered, "lost": self.lost, "copies": self.copies, "delayed": self.delayed,
-                "send_errors": self.send_errors}
+                "send_errors": self.send_errors,
+                "late_mean_s": self.late_total_s / self.delayed if self.delayed else 0.0,
+                "late_max_s": self.late_max_s}
 
 
 class ImpairedSender:
@@ -64,17 +79,26 @@ class ImpairedSender:
         if not delays:
             self.stats.lost += 1
             return
+        loop_now, now = self._loop.time(), time.monotonic()  # the loop's clock may be coarser (uvloop: 1 ms)
         for d in delays:
             if d <= 0.0:
                 self._sendto(data, addr)
             else:
                 self.stats.delayed += 1
                 self._next_id += 1
-                self._pending[self._next_id] = self._loop.call_later(d, self._send_later, self._next_id, data, addr)
+                due = now + d  # time.monotonic(): the copy leaves then; the loop's timer wakes a grain before
+                self._pending[self._next_id] = self._loop.call_at(loop_now + d - TIMER_GRAIN_S, self._send_later,
+                                                                  self._next_id, due, data, addr)
 
-    def _send_later(self, ident: int, data: bytes, addr: Address) -> None:
+    def _send_later(self, ident: int, due: float, data: bytes, addr: Address) -> None:
         self._pending.pop(ident, None)
+        stop_at = min(due, time.monotonic() + 2 * TIMER_GRAIN_S)  # (a coarse loop clock: up to 2 grains early)
+        while time.monotonic() < stop_at:  # the timer woke a little before the copy is due: wait it out
+            pass  # on the CPU: a sleep would need a second wake-up, which a loaded host makes late
         self._sendto(data, addr)
+        late_s = max(0.0, time.monotonic() - due)
+        self.stats.late_total_s += late_s
+        self.stats.late_max_s = max(self.stats.late_max_s, late_s)
 
     def _sendto(self, data: bytes, addr: Address) -> None:
         transport = self._transport

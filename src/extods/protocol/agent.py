@@ -17,13 +17,17 @@ restarted agent rejoins at the next broadcast. If the coordinator falls silent f
 agent says Hello again (same nonce): the coordinator of the open session ignores it, a restarted
 coordinator answers with a Challenge, and the agent then joins the new session.
 
-Stamps t2/t3 are the agent's wall clock, taken as ``now + wall_minus_mono_s``.
+Stamps t2/t3 are the agent's wall clock, taken as ``now + wall_minus_mono_s``: t2 when the broadcast (or probe)
+is handed in, t3 when the driver sends the reply (``Send.stamp``: the driver's clock right before the send).
 """
 
 from __future__ import annotations
 
 import collections
+import dataclasses
+import functools
 from dataclasses import dataclass
+from enum import StrEnum
 
 import numpy as np
 
@@ -62,6 +66,19 @@ from extods.wire.messages import (
 COORDINATOR = 0
 
 
+class AgentState(StrEnum):
+    """Where the agent machine is (``AgentMachine.state``; the strings are the ones logs and tests see)."""
+
+    UNREGISTERED = "unregistered"  # saying Hello, waiting for a Challenge
+    JOINING = "joining"  # Hello2 sent, waiting for the session's first datagram
+    CONFIGURING = "configuring"  # collecting the configuration chunks
+    BUILDING = "building"  # the driver builds the area problem (BuildArea)
+    READY = "ready"  # waiting for a broadcast
+    BUSY = "busy"  # the driver runs a solve (StartSolve)
+    UPDATING = "updating"  # the driver applies a period's data (UpdateArea)
+    DONE = "done"  # Shutdown received
+
+
 @dataclass
 class _Pending:
     iteration: int
@@ -97,7 +114,7 @@ class AgentMachine:
         self.wall_minus_mono_s = wall_minus_mono_s
         self.hello_interval_s = hello_interval_s
         self.silence_s = silence_s
-        self.state = "unregistered"
+        self.state: AgentState = AgentState.UNREGISTERED
         self.sessions = 0  # sessions opened (Challenges accepted)
         self.counters: collections.Counter[str] = collections.Counter()
         self._assembler: ChunkAssembler | None = None
@@ -109,6 +126,8 @@ class AgentMachine:
         self._newest_seen = -1  # newest broadcast iteration received
         self._last_update: LocalUpdate | None = None  # kept to answer a repeated broadcast
         self.last_setpoints: ApplySetpoints | None = None
+        self._final_round: tuple[int | None, int] | None = None  # (heard period, newest iteration) of last_setpoints
+        self._heard_period: int | None = None  # the newest operating period this session has named to us
         self._period_assembler: ChunkAssembler | None = None
         self._period_waiting: bytes | None = None  # a complete period's data, waiting for the running solve
         self.period: int | None = None  # the operating period whose data is applied
@@ -134,9 +153,9 @@ class AgentMachine:
 
     def next_deadline(self) -> float | None:
         """When the driver must call ``on_timer``."""
-        if self.state == "done":
+        if self.state == AgentState.DONE:
             return None
-        if self.state in ("unregistered", "joining", "configuring"):
+        if self.state in (AgentState.UNREGISTERED, AgentState.JOINING, AgentState.CONFIGURING):
             return self._next_hello
         if self._last_heard is not None:
             return max(self._last_heard + self.silence_s, self._next_hello or 0.0)
@@ -147,16 +166,16 @@ class AgentMachine:
         return self._hello(now)
 
     def on_timer(self, now: float) -> list[Action]:
-        if self.state == "done":
+        if self.state == AgentState.DONE:
             return []
-        if self.state in ("unregistered", "joining", "configuring"):
+        if self.state in (AgentState.UNREGISTERED, AgentState.JOINING, AgentState.CONFIGURING):
             if self._next_hello is None or now < self._next_hello:
                 return []
-            if self.state == "unregistered":
+            if self.state == AgentState.UNREGISTERED:
                 return self._hello(now)
-            if self.state == "joining" and self._hello2_sent >= self.hello2_tries:
+            if self.state == AgentState.JOINING and self._hello2_sent >= self.hello2_tries:
                 self.counters["join_timeout"] += 1  # the coordinator may have restarted: start over
-                self.state = "unregistered"
+                self.state = AgentState.UNREGISTERED
                 return self._hello(now)
             return self._hello2(now)  # joining, or configuring: the coordinator resends what is missing
         silent = self._last_heard is not None and now >= self._last_heard + self.silence_s
@@ -168,30 +187,32 @@ class AgentMachine:
     def on_message(self, now: float, message: Message) -> list[Action]:
         """A decoded, authenticated datagram from the coordinator: a Challenge (link key) or a datagram
         of the open session (the codec drops every other session's)."""
-        if self.state == "done":
+        if self.state == AgentState.DONE:
             return []
         if isinstance(message, Challenge):
             return self._on_challenge(now, message)
         self._last_heard = now
         self._awaiting_challenge = False
-        if self.state == "joining":
-            self.state = "configuring"  # the coordinator took our Hello2: the session stands
+        if self.state == AgentState.JOINING:
+            self.state = AgentState.CONFIGURING  # the coordinator took our Hello2: the session stands
         if isinstance(message, ConfigChunk):
             return self._on_chunk(now, message)
         if isinstance(message, PeriodChunk):
+            self._hear_period(message.period)
             return self._on_period_chunk(now, message)
         if isinstance(message, MeasureRequest):
+            self._hear_period(message.period)
             return self._on_measure_request(message)
         if isinstance(message, ClockProbe):
-            t = self._wall(now)
-            return [Send(COORDINATOR, ClockReply(t1=message.t1, t2=t, t3=t))]
+            t2 = self._wall(now)
+            reply = ClockReply(t1=message.t1, t2=t2, t3=t2)
+            return [Send(COORDINATOR, reply, stamp=lambda at: dataclasses.replace(reply, t3=self._wall(at)))]
         if isinstance(message, Broadcast):
             return self._on_broadcast(now, message)
         if isinstance(message, FinalSetpoints):
-            self.last_setpoints = ApplySetpoints(message.converged, message.setpoints)
-            return [self.last_setpoints, Send(COORDINATOR, SetpointsAck(count=len(message.setpoints)))]
+            return self._on_final(message)
         if isinstance(message, Shutdown):
-            self.state = "done"
+            self.state = AgentState.DONE
             return [Stop(message.reason)]
         self.counters["unexpected"] += 1
         return []
@@ -209,7 +230,7 @@ class AgentMachine:
         self._challenge = challenge
         self._hello2_sent = 0
         self.sessions += 1
-        self.state = "joining"  # a new session: whatever the old one configured is gone
+        self.state = AgentState.JOINING  # a new session: whatever the old one configured is gone
         self._config_id = None
         self._assembler = None
         self._solving = self._pending = self._last_update = None
@@ -219,7 +240,7 @@ class AgentMachine:
 
     def _ack(self, config_id: int) -> Send:
         assert self._assembler is not None
-        ready = self.state in ("ready", "busy")
+        ready = self.state in (AgentState.READY, AgentState.BUSY)
         return Send(COORDINATOR, ConfigAck(config_id, self._assembler.received(), ready=ready))
 
     def _on_chunk(self, now: float, chunk: ConfigChunk) -> list[Action]:
@@ -227,7 +248,7 @@ class AgentMachine:
             # a new configuration of this session: start over with it
             self._config_id = chunk.config_id
             self._assembler = ChunkAssembler(chunk.config_id)
-            self.state = "configuring"
+            self.state = AgentState.CONFIGURING
             self._solving = self._pending = self._last_update = None
             self._newest_seen = -1
             self._reset_period()
@@ -238,22 +259,22 @@ class AgentMachine:
             self.counters["bad_chunk"] += 1
             return []
         actions: list[Action] = [self._ack(chunk.config_id)]
-        if payload is not None and self.state == "configuring":
-            self.state = "building"
+        if payload is not None and self.state == AgentState.CONFIGURING:
+            self.state = AgentState.BUILDING
             actions.append(BuildArea(payload))
         return actions
 
     def area_built(self, now: float, *, ok: bool, error: str = "") -> list[Action]:
         """The driver built (or failed to build) the problem of the configuration it was handed, and
         solved it once: only now does the agent report ready (a ConfigAck with ``ready``)."""
-        if self.state != "building":
+        if self.state != AgentState.BUILDING:
             return []
         if not ok:
             self.counters["build_failed"] += 1
-            self.state = "unregistered"
+            self.state = AgentState.UNREGISTERED
             self._config_id = None
             return self._hello(now)
-        self.state = "ready"
+        self.state = AgentState.READY
         self._last_heard = now
         actions: list[Action] = []
         if self._config_id is not None:
@@ -262,6 +283,26 @@ class AgentMachine:
             actions += self._start(self._take_pending())
         return actions
 
+    def _on_final(self, message: FinalSetpoints) -> list[Action]:
+        """The run's or the period's setpoints: handed on once per round (a period, or a run), acknowledged every
+        time. A copy the coordinator resends until it has our ack comes before anything of the next round (no
+        new period named, no new iteration), so it is only acknowledged; a new period always hands them on,
+        also when they repeat the previous period's."""
+        ack = Send(COORDINATOR, SetpointsAck(count=len(message.setpoints)))
+        round_ = (self._heard_period, self._newest_seen)
+        last = self.last_setpoints
+        if (last is not None and self._final_round == round_ and last.converged == message.converged
+                and last.setpoints == message.setpoints):
+            self.counters["repeated_final"] += 1
+            return [ack]
+        self._final_round = round_
+        self.last_setpoints = ApplySetpoints(message.converged, message.setpoints, period=self._heard_period)
+        return [self.last_setpoints, ack]
+
+    def _hear_period(self, period: int) -> None:
+        if self._heard_period is None or period > self._heard_period:
+            self._heard_period = period
+
     # -- operating periods -------------------------------------------------------------------------
     def _reset_period(self) -> None:
         """A new session or configuration: the old one's period data and measurements are gone (a restarted
@@ -269,17 +310,19 @@ class AgentMachine:
         self._period_assembler = None
         self._period_waiting = None
         self.period = None
+        self._heard_period = None
+        self._final_round = None
         self._measuring = None
         self._measurement = None
 
     def _period_ack(self) -> Send:
         assert self._period_assembler is not None
         period = int(self._period_assembler.config_id or 0)
-        ready = self.period == period and self.state in ("ready", "busy")
+        ready = self.period == period and self.state in (AgentState.READY, AgentState.BUSY)
         return Send(COORDINATOR, PeriodAck(period, self._period_assembler.received(), ready=ready))
 
     def _on_period_chunk(self, now: float, chunk: PeriodChunk) -> list[Action]:
-        if self.state not in ("ready", "busy", "updating"):
+        if self.state not in (AgentState.READY, AgentState.BUSY, AgentState.UPDATING):
             self.counters["period_before_ready"] += 1  # the coordinator sends it again once we are ready
             return []
         current = self._period_assembler
@@ -297,7 +340,7 @@ class AgentMachine:
             return []
         actions: list[Action] = [self._period_ack()]
         if payload is not None:
-            if self.state == "ready":
+            if self.state == AgentState.READY:
                 actions += self._update(payload)
             else:  # a solve (of the previous period) is still running: apply once it is done
                 self._period_waiting = payload
@@ -305,12 +348,12 @@ class AgentMachine:
 
     def _update(self, payload: bytes) -> list[Action]:
         assert self._period_assembler is not None
-        self.state = "updating"
+        self.state = AgentState.UPDATING
         self._pending = None  # broadcasts of the previous period are not worth solving now
         return [UpdateArea(int(self._period_assembler.config_id or 0), payload)]
 
     def _on_measure_request(self, msg: MeasureRequest) -> list[Action]:
-        if self.state not in ("ready", "busy", "updating"):
+        if self.state not in (AgentState.READY, AgentState.BUSY, AgentState.UPDATING):
             self.counters["measure_before_ready"] += 1
             return []
         if self._measurement is not None and self._measurement.period == msg.period:
@@ -322,7 +365,7 @@ class AgentMachine:
 
     def measured(self, now: float, period: int, data: bytes) -> list[Action]:
         """The measurement hook's answer for ``period`` (encoded; empty: nothing measured)."""
-        if self._measuring != period or self.state == "done":
+        if self._measuring != period or self.state == AgentState.DONE:
             return []
         self._measuring = None
         if not isinstance(data, bytes | bytearray | memoryview):  # a hook that broke its contract: nothing measured
@@ -333,9 +376,9 @@ class AgentMachine:
 
     def area_updated(self, now: float, period: int, *, ok: bool, error: str = "") -> list[Action]:
         """The driver applied (or failed to apply) the data of ``period``; ready again."""
-        if self.state != "updating":
+        if self.state != AgentState.UPDATING:
             return []
-        self.state = "ready"
+        self.state = AgentState.READY
         if not ok:
             self.counters["period_failed"] += 1
             self.last_period_error = error
@@ -364,7 +407,7 @@ class AgentMachine:
         self._newest_seen = msg.iteration
         rho = np.array(msg.rho) if len(msg.rho) else None
         pending = _Pending(msg.iteration, np.array(msg.tau), np.array(msg.lam), self._wall(now), rho)
-        if self.state != "ready":  # busy or still building: keep only the newest
+        if self.state != AgentState.READY:  # busy or still building: keep only the newest
             if self._pending is not None:
                 self.counters["overtaken"] += 1
             self._pending = pending
@@ -377,9 +420,16 @@ class AgentMachine:
         return pending
 
     def _start(self, job: _Pending) -> list[Action]:
-        self.state = "busy"
+        self.state = AgentState.BUSY
         self._solving = job
         return [StartSolve(job.iteration, job.tau, job.lam, job.rho)]
+
+    def _stamp_update(self, update: LocalUpdate, now: float) -> LocalUpdate:
+        """The driver sends ``update`` at ``now``: that is its t3. A repeated broadcast gets this copy again."""
+        stamped = dataclasses.replace(update, t3=self._wall(now))
+        if self._last_update is update:
+            self._last_update = stamped
+        return stamped
 
     def solve_finished(
         self,
@@ -392,10 +442,10 @@ class AgentMachine:
         pv: np.ndarray | None = None,
     ) -> list[Action]:
         """The solve started by the last ``StartSolve`` is done; reply, then start the newest pending one."""
-        if self.state != "busy" or self._solving is None:
+        if self.state != AgentState.BUSY or self._solving is None:
             return []
         job, self._solving = self._solving, None
-        self.state = "ready"
+        self.state = AgentState.READY
         update = LocalUpdate(
             iteration=job.iteration,
             gamma=gamma,
@@ -407,7 +457,8 @@ class AgentMachine:
             pv=np.zeros(0) if pv is None else pv,
         )
         self._last_update = update
-        actions: list[Action] = [Send(COORDINATOR, update, iteration=job.iteration)]
+        stamp = functools.partial(self._stamp_update, update)
+        actions: list[Action] = [Send(COORDINATOR, update, iteration=job.iteration, stamp=stamp)]
         if self._period_waiting is not None:
             payload, self._period_waiting = self._period_waiting, None
             return actions + self._update(payload)
