@@ -30,6 +30,7 @@ from extods.net.shim import Address, ImpairedSender
 from extods.net.timer import DeadlineTimer
 from extods.protocol.coordinator import CoordinatorMachine
 from extods.protocol.events import Action, DriverEvent, OpenSession, Reply, Send, Stop, outgoing
+from extods.protocol.verify import claimed_drops
 from extods.results.outputs import SizeRange, merged_range
 from extods.results.records import RecordSink
 from extods.wire.body import HANDSHAKE
@@ -87,6 +88,7 @@ class LiveCoordinator:
         self.interrupted_by: str | None = None  # the signal that ended the run ("SIGINT", ...)
         self.signalled = asyncio.Event()  # a signal came (also after the run had ended)
         self.agent_drops: dict[int, dict[str, int]] = {}  # each agent's own drop counters (its SetpointsAck)
+        self.agent_drops_clamped: set[int] = set()  # areas whose claimed counts were above MAX_CLAIMED_DROPS
         self.stop_reason: str | None = None
         self.address: tuple[str, int] | None = None
         self.started_loop_s = 0.0
@@ -215,7 +217,10 @@ class LiveCoordinator:
                 return
             self._move(link, addr)  # a datagram of the area's current session (the codec checked)
             if isinstance(got.message, SetpointsAck) and got.message.drops:
-                self.agent_drops[got.sender_id] = dict(got.message.drops)
+                drops, clamped = claimed_drops(got.message.drops)  # the agent's claim, bounded
+                self.agent_drops[got.sender_id] = drops
+                if clamped:
+                    self.agent_drops_clamped.add(got.sender_id)
             self._execute(self.machine.on_message(now, got.sender_id, got.message))
         except Exception as exc:  # a bug must not kill the receive path
             note_receive_error(self.counters, log, addr, exc)

@@ -127,7 +127,7 @@ class CoordinatorSession:
         """A solve ended with ``outcome`` (checked by the final audit); its setpoints go out next."""
 
     def setpoints_of(self, area: int) -> Setpoints:
-        """The setpoints ``area`` is told to apply: the solve's (its last used update's)."""
+        """The setpoints ``area`` is told to apply: the solve's (the coordinator's own solve of the area)."""
         return self.machine.solved_setpoints(area)
 
     def setpoints_delivered(self, now: float) -> list[Action]:
@@ -276,7 +276,7 @@ class CoordinatorMachine:
         areas = tuple(
             self.recorder.area_statistics(
                 a, clock_offset_s=self.clock.offset(a).offset_s, objective=win.areas[a].objective,
-                pv_count=len(win.areas[a].pv_phases), setpoints=win.areas[a].setpoints(),
+                pv_count=len(win.areas[a].pv_phases), setpoints=self.solved_setpoints(a),
                 clock_offset_bound_s=self.clock.offset_bound_s(a))
             for a in self.area_ids
         )
@@ -385,8 +385,12 @@ class CoordinatorMachine:
         self._final_acked = set()
 
     def solved_setpoints(self, area: int) -> Setpoints:
-        """(pv, phase, p_kw, q_kvar) of ``area``'s last used update (whatever the solve's outcome)."""
-        return self.window.areas[area].setpoints()
+        """(pv, phase, p_kw, q_kvar) of ``area`` from the solve (whatever its outcome): the coordinator's own
+        solve of the area's problem at the broadcast its last used update answered (the final check's), or
+        that update's own setpoints where there is no own solve (no recompute, or it failed)."""
+        report = self.final_report
+        own = report.setpoints.get(area) if report is not None else None
+        return self.window.areas[area].setpoints(own)
 
     def setpoints_of(self, area: int) -> Setpoints:
         """What ``area`` is (or was) told to apply: the session's choice."""
@@ -436,6 +440,19 @@ class CoordinatorMachine:
             if self.config.configured(a) and a not in self._final_acked
         ]
 
+    def unacknowledged(self) -> tuple[int, ...]:
+        """The areas that have not acknowledged the solve's setpoints (yet)."""
+        return tuple(a for a in self.area_ids if a not in self._final_acked)
+
+    def setpoints_ack_ok(self, area: int, msg: SetpointsAck) -> bool:
+        """Whether a SetpointsAck acknowledges what was sent: its ``count`` must be the number of setpoint
+        rows of the area's FinalSetpoints; another count is counted (``bad_setpoints_ack``) and not taken
+        as the ack (the setpoints are resent until the final timeout)."""
+        if msg.count == len(self.setpoints_of(area)):
+            return True
+        self.counters["bad_setpoints_ack"] += 1
+        return False
+
     # -- the end -------------------------------------------------------------------------------
     def shutdown(self, reason: str) -> list[Action]:
         """End the session: every iteration gets its outcome, Shutdown to every agent, ``Stop``."""
@@ -469,7 +486,7 @@ class CoordinatorMachine:
                 return []
             return self.window.on_update(now, sender, message)
         if isinstance(message, SetpointsAck):
-            if self.phase == Phase.FINISHING:
+            if self.phase == Phase.FINISHING and self.setpoints_ack_ok(sender, message):
                 self._final_acked.add(sender)
                 if all(a in self._final_acked or not self.config.configured(a) for a in self.area_ids):
                     return self.session.setpoints_delivered(now)
