@@ -37,9 +37,23 @@
    from then on: its time from process start to registered (its log line), and the periods after the
    restart that fell back or did not converge.
 
-``--scenarios`` picks some (comma-separated; default all). The script imports nothing from extods (``--src``
-puts another checkout's code first on the path of every process it starts; the transfer runs in such a
-process), so the same measurement runs against any version. Writes ``adversary.json``.
+10. Insiders (``insider``; ``--part insider`` runs only this, ``--part wire`` everything else; an agent holding
+   one area's key, run as tests/insider_agent.py: the real agent with its output patched). Solve lies
+   (``--solve-insider-area``, default 5) on the default case, wait-all, one run each: clean, ``subtol``
+   (gamma + 9e-5 on every shared entry, every PV p and q 1.9 % of its rating off), ``iteration:3-6`` (the
+   headers of its updates of iterations 3..6, and of their repeats, claim iteration k + 1000): status,
+   objective against the clean run's, iterations, convergence wall time. Measurement lies
+   (``--insider-area``, default 4) on the IEEE 123 day in ``extods-coordinator --serve --replay --periods 3``
+   with ``"agent"`` first in the precedence (and a 30 s period deadline), every agent reading a local
+   profile and the insider adding the other areas' loads at x1.5, x10, -1000 kW or 1e300 kW per leg: the
+   coordinator's exit status, converged periods, the day's mean objective against the clean day's,
+   ``bad_measurements``, and whether its log holds a traceback (``--insider-parts solve,measure``). The
+   insider agent is this checkout's tests/insider_agent.py, which patches the other version's agent.
+
+``--scenarios`` picks some (comma-separated; default all, or what ``--part`` says). The script imports
+nothing from extods (``--src`` puts another checkout's code first on the path of every process it starts;
+the transfer runs in such a process), so the same measurement runs against any version. Writes
+``adversary.json``.
 """
 
 from __future__ import annotations
@@ -371,7 +385,120 @@ print(json.dumps({"chunks": chunks, "config_bytes": len(payload), "acks": acks, 
 """
 
 
-SCENARIOS = ("replay", "flood", "registration", "session-flood", "big-acks", "transfer", "serve-rejoin")
+INSIDER = REPO / "tests" / "insider_agent.py"
+MEASUREMENT_LIES = ("x1.5", "x10", "-1000", "1e300")
+
+
+def insider(procs: Procs, area: int, port: int, keys: Path, name: str, lie: str, *extra: str) -> subprocess.Popen[str]:
+    return procs.start(name, str(INSIDER), lie, "--area", str(area), "--coordinator", f"127.0.0.1:{port}",
+                       "--key-file", str(keys / f"area-{area}.key"), "--hello-interval", "0.3", *extra)
+
+
+def solve_lie_run(procs: Procs, config: Path, keys: Path, out: Path, areas: int, area: int, lie: str) -> dict[str, Any]:
+    coord, port = coordinator(procs, config, keys, out, f"{out.name}-coordinator")
+    for a in range(1, areas + 1):
+        if a == area and lie != "clean":
+            insider(procs, a, port, keys, f"{out.name}-insider-{a}", lie)
+        else:
+            agent(procs, a, port, keys, f"{out.name}-agent-{a}")
+    rc = coord.wait(900)
+    summary = json.loads((out / "summary.json").read_text())
+    check = summary.get("final_check") or {}
+    return {"exit": rc, "status": summary["status"], "converged": summary["converged"],
+            "iterations": summary["iterations"], "objective": summary["objective"],
+            "iterating_wall_s": summary.get("iterating_wall_s"),
+            "disagreeing_areas": check.get("disagreeing_areas"),
+            "wrong_iteration": summary.get("coordinator_counters", {}).get("wrong_iteration", 0),
+            "message": summary.get("message", "")[:200]}
+
+
+def day_config(out: Path, day: Path) -> tuple[Path, Path]:
+    """The IEEE 123 day with "agent" first in the precedence and a 30 s period deadline (a period that does not
+    converge costs that, not 0.8 x 15 min), and the agents' local profile (loads x0.9)."""
+    text = day.read_text()
+    text = re.sub(r'^feeder = "([^"]+)"', lambda m: f'feeder = "{(day.parent / m.group(1)).resolve()}"', text,
+                  flags=re.MULTILINE)
+    text = re.sub(r'^csv = "([^"]+)"', lambda m: f'csv = "{(day.parent / m.group(1)).resolve()}"', text,
+                  flags=re.MULTILINE)
+    text = re.sub(r"^precedence = \[", 'precedence = ["agent", ', text, flags=re.MULTILINE)
+    text = re.sub(r"^\[operation\]$", "[operation]\ndeadline_s = 30.0", text, count=1, flags=re.MULTILINE)
+    path = out / "day-agent-first.toml"
+    path.write_text(text)
+    meters = out / "meters.csv"
+    meters.write_text("period,loads\n0,0.9\n1,0.9\n2,0.9\n")
+    return path, meters
+
+
+def other_loads(procs: Procs, config: Path, area: int, out: Path) -> Path:
+    """A JSON map of the other areas' loads (name -> nominal kW per leg), from the public feeder file."""
+    path = out / f"loads-not-of-area-{area}.json"
+    code = ("import json, sys; from extods.case.config import load_config; from extods.case.prepared import "
+            "prepare_case; c = prepare_case(load_config(sys.argv[1])); a = int(sys.argv[2]); "
+            "json.dump({ld.name: list(ld.kw) for ld in c.feeder.loads if c.partition.bus_area[ld.bus] != a}, "
+            "open(sys.argv[3], 'w'))")
+    subprocess.run([sys.executable, "-c", code, str(config), str(area), str(path)], env=procs.env, check=True)
+    return path
+
+
+def measurement_lie_run(procs: Procs, config: Path, meters: Path, others: Path, keys: Path, out: Path, areas: int,
+                        area: int, lie: str) -> dict[str, Any]:
+    name = out.name
+    log = procs.out / f"{name}-coordinator.log"
+    coord = procs.start(f"{name}-coordinator", "-m", "extods.cli.coordinator", "--config", str(config), "--serve",
+                        "--replay", "--periods", "3", "--key-dir", str(keys), "--out", str(out), "--port", "0",
+                        "--policy", "wait-all")
+    port = port_of(log)
+    for a in range(1, areas + 1):
+        extra = ("--profile", str(meters))
+        if a == area and lie != "clean":
+            insider(procs, a, port, keys, f"{name}-insider-{a}", f"measure:{lie}:{others}", *extra)
+        else:
+            agent(procs, a, port, keys, f"{name}-agent-{a}", *extra)
+    rc = coord.wait(900)
+    rows = (out / "periods.csv").read_text().splitlines() if (out / "periods.csv").exists() else []
+    header = rows[0].split(",") if rows else []
+    cells = [dict(zip(header, r.split(","), strict=False)) for r in rows[1:]]
+    objectives = [float(c["objective"]) for c in cells if c.get("objective")]
+    summary_path = out / "operation_summary.json"
+    summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
+    return {"exit": rc, "periods_run": len(cells), "converged_periods": sum(c.get("converged") == "1" for c in cells),
+            "objective_mean": statistics.mean(objectives) if objectives else None,
+            "bad_measurements": summary.get("bad_measurements"), "status": summary.get("status"),
+            "traceback": "Traceback" in log.read_text()}
+
+
+def insider_part(procs: Procs, args: argparse.Namespace, out: Path, keys: Path, config: Path) -> dict[str, Any]:
+    result: dict[str, Any] = {"area": args.insider_area, "solve_area": args.solve_insider_area}
+    if "solve" in args.insider_parts:
+        area = args.solve_insider_area
+        solve = {lie: solve_lie_run(procs, config, keys, out / f"solve-{lie.replace(':', '_')}", args.areas, area,
+                                    lie) for lie in ("clean", "subtol", "iteration:3-6")}
+        clean = solve["clean"]["objective"]
+        for r in solve.values():
+            r["objective_rel_to_clean"] = (r["objective"] - clean) / clean if r["objective"] and clean else None
+        result["solve_lies"] = solve
+    if "measure" in args.insider_parts:
+        result["measurement_lies"] = measurement_lies(procs, args, out, keys)
+    return result
+
+
+def measurement_lies(procs: Procs, args: argparse.Namespace, out: Path, keys: Path) -> dict[str, Any]:
+    area = args.insider_area
+    day, meters = day_config(out, Path(args.day_config))
+    others = other_loads(procs, day, area, out)
+    measured = {lie: measurement_lie_run(procs, day, meters, others, keys, out / f"measure-{lie}", args.areas, area,
+                                         lie) for lie in ("clean", *MEASUREMENT_LIES)}
+    base = measured["clean"]["objective_mean"]
+    for r in measured.values():
+        r["objective_rel_to_clean"] = (r["objective_mean"] - base) / base \
+            if r["objective_mean"] is not None and base else None
+    return measured
+
+
+
+
+SCENARIOS = ("replay", "flood", "registration", "session-flood", "big-acks", "transfer", "serve-rejoin", "insider")
+WIRE_SCENARIOS = SCENARIOS[:-1]
 
 
 def replay_scenarios(procs: Procs, config: Path, short: Path, keys: Path, out: Path, areas: int) -> dict[str, Any]:
@@ -438,7 +565,8 @@ def summarize(runs: dict[str, list[dict[str, Any]]], key: str, base: str = "clea
             "all_converged": all(r["converged"] for v in runs.values() for r in v)}
 
 
-def main() -> None:
+def parse_args() -> tuple[argparse.Namespace, list[str]]:
+    """The command line, and the scenarios it chose."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--config", default=str(REPO / "configs" / "ieee123_5area.toml"))
     ap.add_argument("--areas", type=int, default=5)
@@ -449,12 +577,25 @@ def main() -> None:
     ap.add_argument("--keyless-rate", type=float, default=1000.0, help="keyless Hellos per area and second")
     ap.add_argument("--big-ack-rate", type=float, default=150.0, help="65 kB ConfigAcks per second")
     ap.add_argument("--transfer-chunks", type=int, default=3800)
-    ap.add_argument("--scenarios", default=",".join(SCENARIOS), help=f"comma-separated: {', '.join(SCENARIOS)}")
+    ap.add_argument("--scenarios", help=f"comma-separated: {', '.join(SCENARIOS)} (default: what --part says)")
+    ap.add_argument("--part", choices=("all", "wire", "insider"), default="all",
+                    help="wire: every scenario but insider; insider: only it; all: both")
+    ap.add_argument("--insider-area", type=int, default=4, help="the area whose measurements lie")
+    ap.add_argument("--solve-insider-area", type=int, default=5,
+                    help="the area whose solves lie (default 5: 10 PV units in the default case; area 4 has none)")
+    ap.add_argument("--insider-parts", default="solve,measure", help="solve, measure or both (comma separated)")
+    ap.add_argument("--day-config", default=str(REPO / "configs" / "ieee123_5area_day.toml"))
     ap.add_argument("--out", required=True)
     args = ap.parse_args()
-    chosen = [x.strip() for x in args.scenarios.split(",") if x.strip()]
+    by_part = {"all": SCENARIOS, "wire": WIRE_SCENARIOS, "insider": ("insider",)}[args.part]
+    chosen = [x.strip() for x in args.scenarios.split(",") if x.strip()] if args.scenarios else list(by_part)
     if bad := [x for x in chosen if x not in SCENARIOS]:
         ap.error(f"--scenarios: unknown {', '.join(bad)} (known: {', '.join(SCENARIOS)})")
+    return args, chosen
+
+
+def main() -> None:
+    args, chosen = parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     env = dict(os.environ)
@@ -469,6 +610,8 @@ def main() -> None:
         if not keys.exists():
             subprocess.run([sys.executable, "-c", "import sys; from extods.cli.main import main; sys.exit(main())",
                             "keys", "--config", str(config), "--out", str(keys)], env=env, check=True)
+        if "insider" in chosen:
+            result["insider"] = insider_part(procs, args, out, keys, config)
         if "replay" in chosen:
             result |= replay_scenarios(procs, config, short, keys, out, args.areas)
         hellos = (capture_hellos(procs, keys, args.areas) if {"flood", "registration", "serve-rejoin"} & set(chosen)
