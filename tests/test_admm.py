@@ -316,7 +316,7 @@ def test_area_rho_change_is_a_data_update_equal_to_a_rebuilt_problem():
     tau = case.tau0[case.index[1]]
     lam = np.linspace(-0.01, 0.01, len(tau))
     rho = np.where(np.arange(len(tau)) % 2 == 0, 5.0, 80.0)
-    assert problem.solve(tau, lam, np.full(len(tau), cfg.rho)).ok and problem.rho_updates == 0
+    assert problem.solve(tau, lam, np.full(len(tau), cfg.payload.rho)).ok and problem.rho_updates == 0
     updated = problem.solve(tau, lam, rho)
     assert updated.ok and problem.rho_updates == 1
     # the reference: the same QP (now with this rho) handed to a new Clarabel solver, factorised from scratch

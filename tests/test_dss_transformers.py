@@ -351,7 +351,7 @@ def test_agent_payload_carries_the_whole_feeders_phasors(imported: dict[str, tup
         keys = tuple((q, b.name, b.to_bus, ph) for b in mine for q in ("w", "P", "Q") for ph in b.phases)
         spec = AreaSpec(area=i + 1, buses=tuple(buses), ghost_ties=ghost, root_tie=root, shared_keys=keys)
         config = parse_payload(build_payload(feeder, spec, rho=1.0, limits=VoltageLimits()))
-        assert config.nominal is not None
+        assert config.payload.nominal is not None
         model = build_problem(config).model
         xa = np.zeros(model.n_vars)
         for node, j in model.node_index.items():

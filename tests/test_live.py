@@ -318,7 +318,7 @@ args = build_parser().parse_args(["--area", "1", "--coordinator", "127.0.0.1:9",
 agent = _agent_from_args(args)
 worker = AreaWorker()
 assert worker.build(open(sys.argv[2], "rb").read()) is None
-n = len(worker.config.shared_keys)
+n = len(worker.config.payload.shared_keys)
 out = worker.solve(np.ones(n), np.zeros(n))
 assert out.solution.ok, out.solution.status
 heavy = sorted(m for m in ("opendssdirect", "sklearn", "matplotlib", "cvxpy", "networkx") if m in sys.modules)

@@ -255,10 +255,11 @@ def test_area_payload_carries_the_whole_feeders_loss_terms():
     assert max(abs(v[0]) for v in terms.values()) > 0  # the case has losses to carry
     for a, spec in case.specs.items():
         config = parse_payload(case.payloads[a])
-        assert config.losses and all(config.losses[k] == pytest.approx(terms[k]) for k in config.losses)
+        losses = config.payload.losses
+        assert losses and all(losses[k] == pytest.approx(terms[k]) for k in losses)
         remote = build_problem(config)
         local = AreaProblem(case.feeder, buses=spec.buses, ghost_ties=spec.ghost_ties, root_tie=spec.root_tie,
-                            shared_keys=spec.shared_keys, rho=config.rho, limits=config.limits)
+                            shared_keys=spec.shared_keys, rho=config.payload.rho, limits=config.limits)
         assert sorted(remote.model.flows) == sorted(local.model.flows)
         tau, lam = case.tau0[case.index[a]], np.zeros(len(spec.shared_keys))
         got, want = remote.solve(tau, lam), local.solve(tau, lam)

@@ -53,7 +53,7 @@ def test_period_data_updates_the_same_solver_and_equals_a_fresh_build(smartds_ca
         assert worker.update(encode_period(data[a])) is None  # through the wire form
         assert worker.problem._solver is solver and worker.problem.data_updates == 1 and worker.period == 3
         fresh = AreaWorker()
-        payload = build_payload(period_feeder, spec, rho=case.config.admm.paper_rho, limits=case.limits,
+        payload = build_payload(period_feeder, spec, rho=case.config.admm.payload_rho, limits=case.limits,
                                 pv_phases=case.pv_phases[a])
         assert fresh.build(payload) is None
         tau = case.tau0[case.index[a]]
@@ -71,12 +71,12 @@ def test_bad_period_data_is_refused_and_the_problem_keeps_its_data(smartds_case)
     case = smartds_case
     worker = AreaWorker()
     assert worker.build(case.payloads[1]) is None
-    m = len(worker.config.qp.b_eq)
+    m = len(worker.config.payload.qp.b_eq)
     bad = PeriodData(1, 0.0, 900.0, [m], [1.0], [], [], [], [])
     assert "outside" in worker.update(encode_period(bad))
     assert worker.update(b"\x91\x01").startswith("ValueError")
-    n = worker.config.qp.n
-    inf_to_finite = int(np.flatnonzero(~np.isfinite(worker.config.qp.ub))[0])
+    n = worker.config.payload.qp.n
+    inf_to_finite = int(np.flatnonzero(~np.isfinite(worker.config.payload.qp.ub))[0])
     assert "finite" in worker.update(encode_period(PeriodData(1, 0.0, 900.0, [], [], [inf_to_finite], [2.0], [], [])))
     assert worker.problem.data_updates == 0 and worker.period is None and n > 0
 

@@ -540,14 +540,15 @@ def test_qp_in_the_payload_matches_the_agent_model_and_a_different_one_is_refuse
     payload = case.payloads[2]
     config = parse_payload(payload)
     problem = build_problem(config)
-    assert config.qp.n == problem.model.n_vars and np.array_equal(config.qp.shared, problem.shared_index)
-    assert [p[0] for p in config.qp.pv_phases] == [pv for pv, _ in case.pv_phases[2]]
+    qp = config.payload.qp
+    assert qp.n == problem.model.n_vars and np.array_equal(qp.shared, problem.shared_index)
+    assert [p[0] for p in qp.pv_phases] == [pv for pv, _ in case.pv_phases[2]]
     import dataclasses
 
     import msgpack
 
     body = msgpack.unpackb(payload, raw=False)
-    bad_qp = dataclasses.replace(config.qp, q0=config.qp.q0 + 1e-3)
+    bad_qp = dataclasses.replace(config.payload.qp, q0=config.payload.qp.q0 + 1e-3)
     body["qp"] = qp_section(bad_qp)
     with pytest.raises(QPMismatch, match="field q0"):
         build_problem(parse_payload(msgpack.packb(body, use_bin_type=True)))

@@ -360,7 +360,7 @@ def test_pv_order_is_pinned_in_the_payload_and_checked_by_name(case):
 
     area = max(case.pv_phases, key=lambda a: len(case.pv_phases[a]))
     config = parse_payload(case.payloads[area])
-    assert config.pv_phases == case.pv_phases[area] and len(config.pv_phases) > 1
+    assert config.payload.pv_phases == case.pv_phases[area] and len(config.payload.pv_phases) > 1
     worker = AreaWorker()
     assert worker.build(case.payloads[area]) is None
     assert [(ph.pv, ph.phase) for ph in worker.problem.model.pv_phases] == list(case.pv_phases[area])

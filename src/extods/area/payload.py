@@ -20,12 +20,13 @@ from extods.model.lindist import build_model
 from extods.model.qp import VoltageLimits, opf_qp
 from extods.protocol.area_config import (
     PAYLOAD_VERSION,
+    AreaPayload,
     AreaSpec,
     decode_payload,
     losses_and_nominal,
     payload_error,
 )
-from extods.protocol.area_qp import StandardQP, compare_qp, qp_section, standard_qp
+from extods.protocol.area_qp import compare_qp, qp_section, standard_qp
 
 T = TypeVar("T", Load, PVUnit)
 #: left out of the payload's feeder: the version-3 fields (never set in an area's part) and format_version
@@ -120,21 +121,14 @@ def build_payload(feeder: Feeder, spec: AreaSpec, *, rho: float, limits: Voltage
 
 @dataclass(frozen=True)
 class AreaConfig:
-    """The agent-side view of a received configuration."""
+    """The agent-side view of a received configuration: the decoded wire payload and its validated feeder."""
 
-    area: int
+    payload: AreaPayload
     feeder: Feeder
-    buses: tuple[str, ...]
-    ghost_ties: tuple[str, ...]
-    root_tie: str | None
-    shared_keys: tuple[tuple[str, str, str, str], ...]
-    rho: float
-    limits: VoltageLimits
-    qp: StandardQP
-    losses: dict[tuple[str, str], tuple[complex, float]] | None = None
-    #: the whole feeder's nominal phasors of the area's nodes and the neutral shifts of its floating branches
-    nominal: tuple[dict[tuple[str, str], complex], dict[str, complex]] | None = None
-    pv_phases: tuple[tuple[str, str], ...] = ()
+
+    @property
+    def limits(self) -> VoltageLimits:
+        return VoltageLimits(self.payload.v_min_pu, self.payload.v_max_pu)
 
 
 def parse_payload(payload: bytes) -> AreaConfig:
@@ -142,14 +136,9 @@ def parse_payload(payload: bytes) -> AreaConfig:
     raw = decode_payload(payload)
     try:
         feeder = Feeder.model_validate(raw.feeder)
-        limits = VoltageLimits(raw.v_min_pu, raw.v_max_pu)
     except (KeyError, TypeError, ValueError) as exc:
         raise payload_error(exc) from None
-    return AreaConfig(
-        area=raw.area, feeder=feeder, buses=raw.buses, ghost_ties=raw.ghost_ties, root_tie=raw.root_tie,
-        shared_keys=raw.shared_keys, rho=raw.rho, limits=limits, qp=raw.qp, losses=raw.losses,
-        nominal=raw.nominal, pv_phases=raw.pv_phases,
-    )
+    return AreaConfig(payload=raw, feeder=feeder)
 
 
 class QPMismatch(ValueError):
@@ -160,20 +149,21 @@ def build_problem(config: AreaConfig):  # -> AreaProblem (imported lazily: clara
     """The prepared local QP of a received configuration; QPMismatch if it is not the payload's QP."""
     from extods.model.area import AreaProblem
 
+    raw = config.payload
     problem = AreaProblem(
         config.feeder,
-        buses=config.buses,
-        ghost_ties=config.ghost_ties,
-        root_tie=config.root_tie,
-        shared_keys=config.shared_keys,
-        rho=config.rho,
+        buses=raw.buses,
+        ghost_ties=raw.ghost_ties,
+        root_tie=raw.root_tie,
+        shared_keys=raw.shared_keys,
+        rho=raw.rho,
         limits=config.limits,
-        losses=config.losses,
-        nominal=config.nominal,
-        pv_order=config.pv_phases,
+        losses=raw.losses,
+        nominal=raw.nominal,
+        pv_order=raw.pv_phases,
     )
-    field = compare_qp(standard_qp(problem.model, problem.base_qp, problem.shared_index), config.qp)
+    field = compare_qp(standard_qp(problem.model, problem.base_qp, problem.shared_index), raw.qp)
     if field is not None:
-        raise QPMismatch(f"area {config.area}: the QP in the configuration differs from this agent's own model "
+        raise QPMismatch(f"area {raw.area}: the QP in the configuration differs from this agent's own model "
                          f"(field {field}); refusing it (do the coordinator and agent versions differ?)")
     return problem

@@ -56,7 +56,7 @@ class AreaWorker:
         """Apply decoded period data (ValueError if it does not fit the configuration)."""
         if self.problem is None or self.config is None:
             raise ValueError("no area configuration to apply period data to")
-        b_eq, lb, ub = data.apply(self.config.qp)
+        b_eq, lb, ub = data.apply(self.config.payload.qp)
         self.problem.update_data(b_eq=b_eq, lb=lb, ub=ub)
         self.period = data.period
 

@@ -73,7 +73,7 @@ def area_limits(case: PreparedCase, section: VerifySection) -> dict[int, AreaLim
         lo = np.full(len(idx), -section.free_limit)
         hi = np.full(len(idx), section.free_limit)
         for i, j in enumerate(idx):
-            key = case.keys[j]
+            key = case.shared_keys[j]
             if key.bus not in owned:
                 continue  # a ghost copy: free in this area's QP
             if key.quantity == "w":
@@ -142,7 +142,7 @@ class FinalRecompute:
         objective = {a: 0.0 for a in case.index}
         for i, (bus, _phase) in enumerate(model.nodes):
             objective[area_of[bus]] += float((w[i] - 1.0) ** 2)
-        shared = x[[model.quantity_index(k.quantity, k.branch, k.bus, k.phase) for k in case.keys]]
+        shared = x[[model.quantity_index(k.quantity, k.branch, k.bus, k.phase) for k in case.shared_keys]]
         v = np.sqrt(np.maximum(w, 0.0))
         audit: dict[int, AreaAudit] = {}
         for a, broadcast in inputs.items():

@@ -95,8 +95,9 @@ class ADMMSection(_Section):
     max_iter: int = Field(1000, ge=1)
 
     @property
-    def paper_rho(self) -> float:
-        """The scalar rho of the configuration payload (the agent's QP until a broadcast sets rho)."""
+    def payload_rho(self) -> float:
+        """The scalar rho every configuration payload carries: the agents' QPs start with it and keep it until a
+        broadcast carries per-entry rho (the configured ``rho``, else ``rho_w``)."""
         return self.rho if self.rho is not None else self.rho_w
 
 

@@ -41,7 +41,7 @@ class PreparedCase:
     index: dict[int, np.ndarray]
     pv_phases: dict[int, tuple[tuple[str, str], ...]]
     tau0: np.ndarray
-    keys: tuple[SharedKey, ...] = ()  # the global consensus entries: what each position of tau0 is
+    shared_keys: tuple[SharedKey, ...] = ()  # the global consensus entries: what each position of tau0 is
 
     @property
     def limits(self) -> VoltageLimits:
@@ -50,14 +50,14 @@ class PreparedCase:
     @property
     def quantities(self) -> Quantities:
         """Which consensus entry is w, P or Q, and the power base: what the coordinator's ADMM needs."""
-        return Quantities.from_names([k.quantity for k in self.keys], self.feeder.s_base_mva * 1000.0)
+        return Quantities.from_names([k.quantity for k in self.shared_keys], self.feeder.s_base_mva * 1000.0)
 
     def admm_method(self) -> ADMMMethod:
         return admm_method(self.config.admm, self.quantities)
 
     def start_consensus(self) -> ConsensusState:
         """The coordinator's ADMM state at the start, with the case's method."""
-        return ConsensusState.start(self.index, self.config.admm.paper_rho, self.tau0, self.admm_method())
+        return ConsensusState.start(self.index, self.config.admm.payload_rho, self.tau0, self.admm_method())
 
     @cached_property
     def centralized(self):  # -> CentralizedResult; imported lazily (cvxpy is slow to import)
@@ -92,7 +92,7 @@ def prepare_case(cfg: CaseConfig, *, areas: int | None = None) -> PreparedCase:
         )
         specs[a] = spec
         pv_phases[a] = feeder.pv_phase_order(area.buses)  # pinned in the payload; the agent's model must match
-        payloads[a] = build_payload(feeder, spec, rho=cfg.admm.paper_rho, limits=limits, pv_phases=pv_phases[a])
+        payloads[a] = build_payload(feeder, spec, rho=cfg.admm.payload_rho, limits=limits, pv_phases=pv_phases[a])
         index[a] = np.asarray(area_shared_index(partition, a), dtype=int)
     model, x = powerflow_state(feeder, use_pv=False)
     tau0 = x[[model.quantity_index(k.quantity, k.branch, k.bus, k.phase) for k in keys]]

@@ -453,8 +453,8 @@ class LiveAgent:
         config = self.worker.config
         age = process_age_s()
         age_txt = f", {age:.3f} s after process start" if age is not None else ""
-        buses = len(config.buses) if config is not None else 0
-        shared = len(config.shared_keys) if config is not None else 0
+        buses = len(config.payload.buses) if config is not None else 0
+        shared = len(config.payload.shared_keys) if config is not None else 0
         host, port = self.coordinator
         self.log(f"area {self.area}: registered with {host}:{port} (session {self.codec.session_id():016x}); "
                  f"area problem: {buses} buses, {shared} shared values, built in {build_ms:.1f} ms{age_txt}")

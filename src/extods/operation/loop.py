@@ -100,7 +100,7 @@ class PeriodRecompute:
         objective = {a: 0.0 for a in case.index}
         for (bus, _phase), w in state.w.items():
             objective[area_of[bus]] += (w - 1.0) ** 2
-        shared = state.x[[model.quantity_index(k.quantity, k.branch, k.bus, k.phase) for k in case.keys]]
+        shared = state.x[[model.quantity_index(k.quantity, k.branch, k.bus, k.phase) for k in case.shared_keys]]
         audit: dict[int, AreaAudit] = {}
         for a, broadcast in inputs.items():
             audit[a] = audit_area(self.workers[a], broadcast)
