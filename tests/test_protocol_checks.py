@@ -544,6 +544,20 @@ def test_the_rebroadcast_setting_comes_from_the_config_for_sim_and_live(tmp_path
     assert len(str(err.value).splitlines()) == 1 and str(config) in str(err.value)
 
 
+def test_a_policy_that_waits_for_every_area_gets_rebroadcasts_whatever_its_name(case):
+    """``[protocol] rebroadcast = "wait-all"`` asks the policy (``waits_for_all``), not its name."""
+    from extods.net.coordinator import make_machine
+
+    class Patient(StaticThreshold):
+        name = "patient"
+        waits_for_all = True
+
+    assert case.config.protocol.rebroadcast == "wait-all"
+    assert make_machine(case, Patient(threshold_s=5.0)).rebroadcasting
+    assert make_machine(case, make_policy("wait-all")).rebroadcasting
+    assert not make_machine(case, make_policy("static", threshold_s=5.0)).rebroadcasting
+
+
 def test_verify_settings_come_from_the_config(case):
     from extods.case.bounds import build_verifier
 

@@ -69,6 +69,9 @@ class ThresholdPolicy(abc.ABC):
     """
 
     name: ClassVar[str]
+    #: the policy waits for every area's update (its window is only a deadlock guard): under
+    #: ``[protocol] rebroadcast = "wait-all"`` the coordinator then re-sends an overdue area's broadcast
+    waits_for_all: ClassVar[bool] = False
 
     @abc.abstractmethod
     def threshold_s(self, k: int) -> float:

@@ -40,6 +40,7 @@ class WaitAll(ThresholdPolicy):
     """Wait for every area ("No Thr"); ``ceiling_s`` only keeps a lost packet from deadlocking the run."""
 
     name = "wait-all"
+    waits_for_all = True
 
     def __init__(self, ceiling_s: float = 30.0) -> None:
         self.ceiling_s: float = _positive(self.name, "ceiling_s", ceiling_s)

@@ -97,7 +97,7 @@ class CoordinatorMachine:
         mode = self.settings.rebroadcast
         if mode not in ("wait-all", "always", "never"):
             raise ValueError(f"rebroadcast {mode!r}: expected wait-all, always or never")
-        self.rebroadcasting = mode == "always" or (mode == "wait-all" and getattr(policy, "name", "") == "wait-all")
+        self.rebroadcasting = mode == "always" or (mode == "wait-all" and getattr(policy, "waits_for_all", False))
         self.wall_minus_mono_s = wall_minus_mono_s
         self.area_ids: tuple[int, ...] = tuple(payloads)
         self.counters: collections.Counter[str] = collections.Counter()
