@@ -15,6 +15,7 @@ from typing import Any, TypeVar
 
 import msgpack
 
+from extods.errors import ExtodsError
 from extods.feeder.model import Feeder, Load, PVUnit, Source
 from extods.model.lindist import build_model
 from extods.model.qp import VoltageLimits, opf_qp
@@ -141,7 +142,7 @@ def parse_payload(payload: bytes) -> AreaConfig:
     return AreaConfig(payload=raw, feeder=feeder)
 
 
-class QPMismatch(ValueError):
+class QPMismatch(ExtodsError, ValueError):
     """The configuration's standard-form QP is not the one this agent's model builds from its data."""
 
 

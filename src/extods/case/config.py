@@ -11,12 +11,13 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from extods.errors import ExtodsError, InputError
 from extods.errors.validation import load_toml_model
 from extods.feeder.model import Feeder, FeederFormatError, Phase, PVUnit, load_feeder
 from extods.operation.config import OperationSection
 
 
-class ConfigError(ValueError):
+class ConfigError(ExtodsError, ValueError):
     """A configuration that cannot be used; the message is one line."""
 
 
@@ -227,7 +228,7 @@ def with_admm_method(cfg: CaseConfig, method: str) -> CaseConfig:
     elif method in ADMM_METHODS:
         update = {"method": method}
     else:
-        raise ValueError(f"--admm {method!r}: must be one of {', '.join((*ADMM_METHODS, 'paper'))}")
+        raise InputError(f"--admm {method!r}: must be one of {', '.join((*ADMM_METHODS, 'paper'))}")
     cfg = cfg.model_copy()
     cfg.admm = cfg.admm.model_copy(update=update)
     return cfg

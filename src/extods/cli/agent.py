@@ -22,26 +22,28 @@ import signal
 import sys
 from collections.abc import Sequence
 
+from extods.errors import ExtodsError, InputError
+
 PROG = "extods-agent"
 
 
-class AgentUsageError(Exception):
+class AgentUsageError(ExtodsError):
     """A bad command line, key or impairment file: one line, exit status 2."""
 
 
 def parse_address(text: str) -> tuple[str, int]:
-    """``HOST:PORT`` or ``[IPv6]:PORT`` -> (host, port); ValueError with one line otherwise."""
+    """``HOST:PORT`` or ``[IPv6]:PORT`` -> (host, port); InputError with one line otherwise."""
     host, sep, port_txt = text.rpartition(":")
     if not sep or not host:
-        raise ValueError(f"--coordinator {text!r}: expected HOST:PORT")
+        raise InputError(f"--coordinator {text!r}: expected HOST:PORT")
     if host.startswith("[") and host.endswith("]"):
         host = host[1:-1]
     try:
         port = int(port_txt)
     except ValueError:
-        raise ValueError(f"--coordinator {text!r}: port {port_txt!r} is not a number") from None
+        raise InputError(f"--coordinator {text!r}: port {port_txt!r} is not a number") from None
     if not 1 <= port <= 65535:
-        raise ValueError(f"--coordinator {text!r}: port {port} is outside 1..65535")
+        raise InputError(f"--coordinator {text!r}: port {port} is outside 1..65535")
     return host, port
 
 
@@ -102,7 +104,7 @@ def _agent_from_args(args: argparse.Namespace):  # -> LiveAgent
         raise AgentUsageError(f"--impairment-origin {origin}: must be a finite wall time in seconds >= 0")
     try:
         coordinator = parse_address(args.coordinator)
-    except ValueError as exc:
+    except ExtodsError as exc:
         raise AgentUsageError(str(exc)) from None
     try:
         key = load_key(args.key_file)
@@ -115,7 +117,7 @@ def _agent_from_args(args: argparse.Namespace):  # -> LiveAgent
         try:
             impairment = load_impairment(args.impairment)
             impairment.settings(args.area)
-        except ValueError as exc:
+        except ExtodsError as exc:
             raise AgentUsageError(str(exc).splitlines()[0]) from None
     log_fn = (lambda line: None) if args.quiet else _say
 

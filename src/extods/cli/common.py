@@ -8,6 +8,7 @@ from collections.abc import Mapping
 from typing import Any
 
 from extods.case.config import CaseConfig
+from extods.errors import ExtodsError, InputError
 
 
 def usage_error(message: str) -> Exception:
@@ -74,12 +75,12 @@ def policy_from_args(cfg: CaseConfig, args: argparse.Namespace):  # -> Threshold
             name, params = cfg.policy.name, cfg.policy.params()
         if args.threshold is not None:
             if name != "static":
-                raise ValueError(f"--threshold goes with the static policy, not {name!r}")
+                raise InputError(f"--threshold goes with the static policy, not {name!r}")
             params["threshold_s"] = args.threshold
         if params.get("fit_file"):
             params["fit_file"] = str(cfg.resolve(str(params["fit_file"])))
         return make_policy(name, **params)
-    except (ValueError, TypeError) as exc:
+    except (ExtodsError, TypeError) as exc:  # TypeError: a parameter value of the wrong type
         where = "--policy" if args.policy else "--threshold" if args.threshold is not None else \
             f"{cfg.source_path or 'config'}: [policy]"
         raise usage_error(f"{where}: {exc}") from None
@@ -93,7 +94,7 @@ def load_impairment_arg(path: str | None, cfg: CaseConfig | None = None):  # -> 
         return Impairment.none()
     try:
         return load_impairment(chosen)
-    except (OSError, ValueError) as exc:
+    except ExtodsError as exc:
         raise usage_error(str(exc).splitlines()[0]) from None
 
 

@@ -24,6 +24,7 @@ from extods.case.config import CaseConfig
 from extods.cli.common import Progress, add_policy_args, load_impairment_arg, policy_from_args, usage_error
 from extods.cli.model_cmds import case_config, prepared_case
 from extods.cli.sim_cmds import add_case_args, print_summary
+from extods.errors import ExtodsError
 
 PROG = "extods-coordinator"
 
@@ -65,7 +66,7 @@ def prepare_live(args: argparse.Namespace) -> LiveSetup:
         try:
             for a in case.payloads:
                 impairment.settings(a)
-        except ValueError as exc:
+        except ExtodsError as exc:
             raise usage_error(f"{args.impairment}: {exc}") from None
     path = Path(args.impairment).resolve() if args.impairment else None
     max_wall_s = getattr(args, "max_time", None)

@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from extods.cli.common import positive_int, require_server, usage_error
+from extods.errors import ExtodsError
 
 PAPER_THRESHOLDS = "0.10,0.15,0.20,0.25,0.30,0.35,0.40,0.50"
 
@@ -42,7 +43,7 @@ def _impairment_path(args: argparse.Namespace, cfg: Any) -> Path | None:
         return None
     try:
         load_impairment(path)
-    except (OSError, ValueError) as exc:
+    except ExtodsError as exc:
         raise usage_error(str(exc).splitlines()[0]) from None
     return path
 

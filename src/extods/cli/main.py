@@ -12,6 +12,7 @@ import sys
 from collections.abc import Callable, Sequence
 
 from extods import __version__
+from extods.errors import ExtodsError
 
 # Modules that contribute subcommands, in the order they appear in --help.
 COMMAND_MODULES = (
@@ -25,7 +26,7 @@ COMMAND_MODULES = (
 )
 
 
-class UsageError(Exception):
+class UsageError(ExtodsError):
     """A bad command line or configuration: printed as one line, exit status 2."""
 
 

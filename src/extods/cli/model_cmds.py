@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING, Any
 
 from extods.case.config import CaseConfig, ConfigError, default_config_for_feeder, load_config
 from extods.cli.common import positive_int, usage_error
+from extods.errors import ExtodsError
 from extods.feeder.model import Feeder, FeederFormatError, load_feeder
 from extods.results.writer import write_json, write_setpoints_csv, write_voltages_csv
 
@@ -31,7 +32,7 @@ def case_config(args: argparse.Namespace) -> CaseConfig:
             from extods.case.config import with_admm_method
 
             cfg = with_admm_method(cfg, args.admm)
-    except (ConfigError, ValueError) as exc:
+    except ExtodsError as exc:  # ConfigError, or --admm's InputError
         raise usage_error(str(exc)) from None
     return cfg
 
@@ -119,7 +120,7 @@ def cmd_partition(args: argparse.Namespace) -> int:
     try:
         part = partition_feeder(feeder, n, seed=cfg.partition.seed, assignment=cfg.partition.assignment,
                                      embedding=cfg.partition.embedding, balance=balance)
-    except ValueError as exc:
+    except ExtodsError as exc:
         raise usage_error(f"{cfg.source_path or cfg.name}: partition: {exc}") from None
     if args.json:
         print(json.dumps(part.to_json(), indent=2))
@@ -147,7 +148,7 @@ def cmd_validate(args: argparse.Namespace) -> int:
     feeder = case_feeder(cfg)
     try:
         setpoints = read_setpoints_csv(args.setpoints)
-    except (OSError, ValueError) as exc:
+    except ExtodsError as exc:
         raise usage_error(str(exc)) from None
     known = {(pv.name, ph) for pv in feeder.pvs for ph in pv.phases}
     unknown = sorted(set(setpoints) - known)

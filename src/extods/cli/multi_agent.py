@@ -14,6 +14,7 @@ import sys
 from typing import TYPE_CHECKING
 
 from extods.cli.agent import PROG, AgentUsageError, _agent_from_args, _say
+from extods.errors import ExtodsError
 
 if TYPE_CHECKING:
     from extods.net.agent import LiveAgent
@@ -25,7 +26,7 @@ def agents_from_args(args: argparse.Namespace) -> list[LiveAgent]:
 
     try:
         areas = parse_area_list(args.areas)
-    except ValueError as exc:
+    except ExtodsError as exc:
         raise AgentUsageError(str(exc)) from None
     if args.key_file is not None and len(areas) > 1:
         raise AgentUsageError(f"--key-file holds one area's key; for --areas {args.areas} give --key-dir DIR "

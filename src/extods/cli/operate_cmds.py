@@ -18,6 +18,7 @@ from typing import Any
 
 from extods.cli.common import add_policy_args, load_impairment_arg, policy_from_args, positive_int, usage_error
 from extods.cli.model_cmds import case_config, prepared_case
+from extods.errors import ExtodsError
 
 
 def _start(text: str) -> datetime:
@@ -32,7 +33,7 @@ def _period(text: str) -> float:
 
     try:
         return parse_period_s(text)
-    except ValueError as exc:
+    except ExtodsError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 

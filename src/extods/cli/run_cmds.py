@@ -23,6 +23,7 @@ from extods.cli.common import positive_int, usage_error
 from extods.cli.coordinator import LiveSetup, add_live_args, prepare_live, report, run_live
 from extods.cli.model_cmds import case_config, case_feeder
 from extods.cli.signals import signal_name
+from extods.errors import ExtodsError
 from extods.net.loop import os_reason
 
 AGENT_EXIT_GRACE_S = 5.0
@@ -208,7 +209,7 @@ def cmd_keys(args: argparse.Namespace) -> int:
         write_area_keys(args.out, range(1, n + 1), overwrite=args.force)
     except FileExistsError as exc:
         raise usage_error(f"{exc}; give --force to replace them") from None
-    except (OSError, ValueError) as exc:
+    except (OSError, ExtodsError) as exc:
         raise usage_error(f"--out {args.out}: {exc}") from None
     print(f"{n} key files area-1.key .. area-{n}.key -> {args.out} (copy area-N.key to the agent of area N only)")
     return 0

@@ -29,6 +29,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TextIO
 
+from extods.errors import ExtodsError
+
 if TYPE_CHECKING:
     from extods.experiments.executor import ExecutorSpec
 
@@ -49,7 +51,7 @@ SUMMARY_KEYS = ("status", "converged", "iterations", "total_time_s", "areas")
 TASK_FILE = "task.json"
 
 
-class ExperimentError(ValueError):
+class ExperimentError(ExtodsError, ValueError):
     """An experiment that cannot run as asked; the message is one line (the CLI prints it, exit 2)."""
 
 

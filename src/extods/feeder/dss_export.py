@@ -16,6 +16,7 @@ import re
 from collections.abc import Mapping
 from pathlib import Path
 
+from extods.errors import ExtodsError
 from extods.feeder.model import PHASE_INDEX, SHAPE_KEYS, Branch, Feeder, Load, LoadShape, PVUnit, TransformerUnit
 from extods.feeder.phasing import is_floating, leg_voltage_pu, nominal_angles
 
@@ -32,7 +33,7 @@ Setpoints = dict[tuple[str, str], tuple[float, float]]
 _NAME_OK = re.compile(r"^[A-Za-z0-9_\-+#@$%:()]+$")
 
 
-class DssExportError(ValueError):
+class DssExportError(ExtodsError, ValueError):
     """A feeder or setpoint that cannot be written as OpenDSS; the message is one line."""
 
 

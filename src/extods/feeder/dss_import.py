@@ -28,6 +28,7 @@ import networkx as nx
 import numpy as np
 from pydantic import ValidationError
 
+from extods.errors import ExtodsError
 from extods.feeder.dss_script import run_snapshot
 from extods.feeder.dss_solve import MAX_CONTROL_ITER, dss_call, dss_engine
 from extods.feeder.dss_transformers import (
@@ -69,7 +70,7 @@ _LOAD_MODELS = {1: "constant_power", 2: "constant_impedance", 5: "constant_curre
 _LOAD_EXPONENT = {"constant_power": 0, "constant_current": 1, "constant_impedance": 2}
 
 
-class DssImportError(ValueError):
+class DssImportError(ExtodsError, ValueError):
     """An OpenDSS model that cannot be imported; the message is one line naming the file and element."""
 
 

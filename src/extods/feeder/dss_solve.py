@@ -17,6 +17,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeVar
 
+from extods.errors import ExtodsError
 from extods.feeder.model import PHASES
 
 if TYPE_CHECKING:
@@ -32,7 +33,7 @@ _engine: Any = None
 T = TypeVar("T")
 
 
-class DssSolveError(RuntimeError):
+class DssSolveError(ExtodsError, RuntimeError):
     """OpenDSS could not compile or solve a model; the message is one line naming the file."""
 
 

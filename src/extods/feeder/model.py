@@ -24,6 +24,7 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from extods.errors import ExtodsError
 from extods.errors.validation import describe_validation_error
 
 Phase = Literal["a", "b", "c"]
@@ -36,7 +37,7 @@ FORMAT_VERSIONS = (1, 2, 3)
 Matrix3 = Annotated[list[Annotated[list[float], Field(min_length=3, max_length=3)]], Field(min_length=3, max_length=3)]
 
 
-class FeederFormatError(ValueError):
+class FeederFormatError(ExtodsError, ValueError):
     """A feeder file that cannot be loaded; the message is one line naming file, field and value."""
 
 

@@ -26,7 +26,7 @@ def _check_scale(name: str, value: float) -> float:
     except (TypeError, ValueError):
         ok = False
     if not ok:
-        raise ValueError(f"{name} must be a finite number > 0 (value {value!r})")
+        raise ImpairmentError(f"{name} must be a finite number > 0 (value {value!r})")
     return float(value)
 
 
@@ -126,7 +126,10 @@ class Impairment:
         area = _check_area(area)
         found = self._settings.get(area)
         if found is None:
-            found = replace(self.defaults, **self.overrides.get(area, {}))
+            try:
+                found = replace(self.defaults, **self.overrides.get(area, {}))
+            except ValueError as exc:  # an override the defaults' checks refuse
+                raise ImpairmentError(f"area {area}: {exc}") from None
             self._settings[area] = found
         return found
 
@@ -134,7 +137,7 @@ class Impairment:
         """The (kept) link model of one direction of area ``area``."""
         area = _check_area(area)
         if direction not in DIRECTIONS:
-            raise ValueError(f"direction must be 'downlink' or 'uplink' (value {direction!r})")
+            raise ImpairmentError(f"direction must be 'downlink' or 'uplink' (value {direction!r})")
         key = (area, direction)
         link = self._links.get(key)
         if link is None:
@@ -192,9 +195,9 @@ def _check_area(area: int) -> int:
     try:
         value = operator.index(area)
     except TypeError:
-        raise ValueError(f"area must be an integer >= 1 (value {area!r})") from None
+        raise ImpairmentError(f"area must be an integer >= 1 (value {area!r})") from None
     if value < 1:
-        raise ValueError(f"area must be an integer >= 1 (value {area!r}; endpoint 0 is the coordinator)")
+        raise ImpairmentError(f"area must be an integer >= 1 (value {area!r}; endpoint 0 is the coordinator)")
     return value
 
 

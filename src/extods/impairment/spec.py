@@ -14,13 +14,14 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator, model_validator
 
+from extods.errors import ExtodsError
 from extods.impairment.distributions import Constant, Distribution, Empirical, LogNormal, Normal, Uniform
 from extods.impairment.links import AreaSettings, BurstyLoss, LossModel, NoLoss, RandomLoss, Schedule
 
 __all__ = ["ImpairmentError", "ImpairmentFile", "build_parts", "describe_validation_error"]
 
 
-class ImpairmentError(ValueError):
+class ImpairmentError(ExtodsError, ValueError):
     """An impairment description that cannot be used; the message is one line naming file, field and value."""
 
 

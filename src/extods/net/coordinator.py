@@ -31,6 +31,7 @@ import numpy as np
 from extods.case.builder import build_coordinator
 from extods.case.builder import coordinator_settings as machine_settings
 from extods.case.prepared import PreparedCase
+from extods.errors import ExtodsError
 from extods.impairment import Impairment, LinkModel
 from extods.net.loop import loop_name, note_receive_error, os_reason
 from extods.net.shim import Address, ImpairedSender
@@ -61,7 +62,7 @@ HANDSHAKE_RATE_PER_S = 50.0  # Hello/Hello2 tag checks per area and second (an a
 INTERRUPT_FLUSH_S = 0.2  # an interrupted run gives its last Shutdowns this long to leave
 
 
-class LiveRunError(Exception):
+class LiveRunError(ExtodsError):
     """An operating-system error that ends a live run, with what failed (binding, writing a result file)."""
 
 

@@ -16,6 +16,7 @@ import contextlib
 import signal
 from collections.abc import Callable, Sequence
 
+from extods.errors import InputError
 from extods.net.agent import LiveAgent
 
 __all__ = ["parse_area_list", "serve_agents"]
@@ -26,20 +27,20 @@ def parse_area_list(text: str, *, option: str = "--areas") -> list[int]:
     out: list[int] = []
     for piece in (p.strip() for p in text.split(",")):
         if not piece:
-            raise ValueError(f"{option} {text!r}: empty entry")
+            raise InputError(f"{option} {text!r}: empty entry")
         lo_txt, sep, hi_txt = piece.partition("-")
         try:
             lo = int(lo_txt)
             hi = int(hi_txt) if sep else lo
         except ValueError:
-            raise ValueError(f"{option} {text!r}: {piece!r} is not an area number or a range A-B") from None
+            raise InputError(f"{option} {text!r}: {piece!r} is not an area number or a range A-B") from None
         if not (1 <= lo < 65536 and 1 <= hi < 65536):
-            raise ValueError(f"{option} {text!r}: {piece!r}: area numbers are 1..65535")
+            raise InputError(f"{option} {text!r}: {piece!r}: area numbers are 1..65535")
         if hi < lo:
-            raise ValueError(f"{option} {text!r}: range {piece!r} runs downwards")
+            raise InputError(f"{option} {text!r}: range {piece!r} runs downwards")
         for a in range(lo, hi + 1):
             if a in out:
-                raise ValueError(f"{option} {text!r}: area {a} is listed twice")
+                raise InputError(f"{option} {text!r}: area {a} is listed twice")
             out.append(a)
     return sorted(out)
 

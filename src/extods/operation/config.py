@@ -10,6 +10,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from extods.errors import InputError
 from extods.operation.profiles import ProfileConfig
 
 _UNITS_S = {"s": 1.0, "sec": 1.0, "min": 60.0, "m": 60.0, "h": 3600.0}
@@ -19,16 +20,16 @@ _DURATION = re.compile(r"^\s*([0-9]*\.?[0-9]+)\s*([a-z]*)\s*$")
 def parse_period_s(value: object) -> float:
     """Seconds of a period given as a number of seconds or a string ``15min``, ``900s``, ``1h``; ValueError else."""
     if isinstance(value, bool):
-        raise ValueError(f"period {value!r}: expected seconds or a duration such as 15min")
+        raise InputError(f"period {value!r}: expected seconds or a duration such as 15min")
     if isinstance(value, int | float):
         seconds = float(value)
     else:
         m = _DURATION.match(str(value).lower())
         if m is None or m.group(2) not in ("", *_UNITS_S):
-            raise ValueError(f"period {value!r}: expected seconds or a duration such as 15min, 900s, 1h")
+            raise InputError(f"period {value!r}: expected seconds or a duration such as 15min, 900s, 1h")
         seconds = float(m.group(1)) * _UNITS_S.get(m.group(2) or "s", 1.0)
     if not (seconds > 0 and math.isfinite(seconds)):
-        raise ValueError(f"period {value!r}: must be positive and finite")
+        raise InputError(f"period {value!r}: must be positive and finite")
     return seconds
 
 

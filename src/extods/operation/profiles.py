@@ -22,12 +22,13 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from extods.errors import ExtodsError
 from extods.feeder.model import Feeder, LoadShape
 
 SourceName = Literal["agent", "csv", "loadshapes"]
 
 
-class ProfileError(ValueError):
+class ProfileError(ExtodsError, ValueError):
     """A profile that cannot be used; the message is one line naming file, row/column and value."""
 
 

@@ -16,13 +16,14 @@ from extods.partition.areas import (
     area_shared_keys,
     shared_keys,
 )
-from extods.partition.graph import FeederTree
+from extods.partition.graph import FeederTree, PartitionError
 from extods.partition.spectral import partition_feeder
 
 __all__ = [
     "Area",
     "FeederTree",
     "Partition",
+    "PartitionError",
     "SharedKey",
     "Tie",
     "area_shared_index",

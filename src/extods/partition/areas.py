@@ -25,7 +25,7 @@ from typing import Any, Literal
 import numpy as np
 
 from extods.feeder.model import Feeder
-from extods.partition.graph import FeederTree
+from extods.partition.graph import FeederTree, PartitionError
 
 Quantity = Literal["w", "P", "Q"]
 QUANTITIES: tuple[Quantity, Quantity, Quantity] = ("w", "P", "Q")
@@ -105,7 +105,7 @@ class Partition:
         """The area with this number (1-based); ValueError for an unknown number."""
         ok = isinstance(number, int | np.integer) and not isinstance(number, bool)
         if not (ok and 1 <= number <= len(self.areas)):
-            raise ValueError(f"no area {number!r}: this partition has areas 1..{len(self.areas)}")
+            raise PartitionError(f"no area {number!r}: this partition has areas 1..{len(self.areas)}")
         return self.areas[int(number) - 1]
 
     def sizes(self) -> tuple[int, ...]:
@@ -172,30 +172,31 @@ def check_assignment(tree: FeederTree, assignment: Mapping[str, int], n_areas: i
     known = set(tree.buses)
     for bus in assignment:
         if bus not in known:
-            raise ValueError(f"assignment: unknown bus {bus!r}")
+            raise PartitionError(f"assignment: unknown bus {bus!r}")
     for bus in tree.buses:
         if bus not in assignment:
-            raise ValueError(f"assignment: bus {bus!r} has no area")
+            raise PartitionError(f"assignment: bus {bus!r} has no area")
     for bus in tree.buses:
         value = assignment[bus]
         if isinstance(value, bool) or not isinstance(value, int | np.integer):
-            raise ValueError(f"assignment: bus {bus!r}: area must be an integer (value {value!r})")
+            raise PartitionError(f"assignment: bus {bus!r}: area must be an integer (value {value!r})")
     result = {bus: int(assignment[bus]) for bus in tree.buses}
     used = sorted(set(result.values()))
     if used != list(range(1, n_areas + 1)):
         wrong = [a for a in used if not 1 <= a <= n_areas]
         missing = [a for a in range(1, n_areas + 1) if a not in used]
         detail = f"area {wrong[0]} is outside 1..{n_areas}" if wrong else f"area {missing[0]} has no buses"
-        raise ValueError(f"assignment: area numbers must be exactly 1..{n_areas}: {detail}")
+        raise PartitionError(f"assignment: area numbers must be exactly 1..{n_areas}: {detail}")
     if result[tree.source] != 1:
-        raise ValueError(f"assignment: the source bus {tree.source!r} must be in area 1 (value {result[tree.source]})")
+        raise PartitionError(
+            f"assignment: the source bus {tree.source!r} must be in area 1 (value {result[tree.source]})")
     for number in range(1, n_areas + 1):
         members = [b for b in tree.order if result[b] == number]
         roots = tree.component_roots(members)
         top = roots[members[0]]
         stray = next((b for b in members if roots[b] != top), None)
         if stray is not None:
-            raise ValueError(
+            raise PartitionError(
                 f"assignment: area {number} is not connected: bus {stray!r} is cut off from its root {top!r}"
             )
     return result

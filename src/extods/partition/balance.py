@@ -30,7 +30,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from dataclasses import dataclass
 
-from extods.partition.graph import FeederTree
+from extods.partition.graph import FeederTree, PartitionError
 
 
 @dataclass(frozen=True)
@@ -150,7 +150,7 @@ def balance_areas(
 ) -> BalanceResult:
     """Even out area sizes by the rule in the module docstring; ``factor`` >= 1 is the max/min target."""
     if not factor >= 1.0:
-        raise ValueError(f"balance must be a max/min size ratio >= 1 (value {factor!r})")
+        raise PartitionError(f"balance must be a max/min size ratio >= 1 (value {factor!r})")
     state = _State(tree, bus_area)
     areas = sorted(state.members)
     limit = max_moves if max_moves is not None else 100 * len(areas)

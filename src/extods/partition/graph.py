@@ -11,7 +11,12 @@ from collections import deque
 from collections.abc import Iterable
 from dataclasses import dataclass
 
+from extods.errors import InputError
 from extods.feeder.model import Feeder
+
+
+class PartitionError(InputError):
+    """A feeder, an area count or an assignment the partition cannot use; the message is one line."""
 
 
 @dataclass(frozen=True)
@@ -42,7 +47,7 @@ class FeederTree:
             if not br.closed:
                 continue
             if br.from_bus == br.to_bus:
-                raise ValueError(f"feeder {feeder.name}: branch {br.name!r} connects bus {br.from_bus!r} to itself")
+                raise PartitionError(f"feeder {feeder.name}: branch {br.name!r} connects bus {br.from_bus!r} to itself")
             adj[br.from_bus].append((br.to_bus, br.name))
             adj[br.to_bus].append((br.from_bus, br.name))
             phases[br.name] = tuple(br.phases)
@@ -58,7 +63,7 @@ class FeederTree:
                 if name == parent_branch.get(bus):
                     continue
                 if nb in rank:
-                    raise ValueError(
+                    raise PartitionError(
                         f"feeder {feeder.name}: not radial: closed branch {name!r} ({bus}-{nb}) closes a loop"
                     )
                 rank[nb] = len(order)
@@ -69,7 +74,7 @@ class FeederTree:
         if len(order) != len(buses):
             cut = [b for b in buses if b not in rank]
             shown = ", ".join(repr(b) for b in cut[:5]) + (" ..." if len(cut) > 5 else "")
-            raise ValueError(
+            raise PartitionError(
                 f"feeder {feeder.name}: {len(cut)} bus(es) not connected to source {source!r} "
                 f"by closed branches: {shown}"
             )

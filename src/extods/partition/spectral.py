@@ -49,7 +49,7 @@ from sklearn.cluster import KMeans, SpectralClustering
 from extods.feeder.model import Feeder
 from extods.partition.areas import Partition, build_partition, check_assignment
 from extods.partition.balance import balance_areas
-from extods.partition.graph import FeederTree
+from extods.partition.graph import FeederTree, PartitionError
 
 AFFINITY_WEIGHT = 100.0
 DENSE_EIGEN_LIMIT = 2000  # above this many buses use a sparse eigensolver
@@ -83,7 +83,7 @@ def _smallest_eigenvectors(lap: sp.csr_matrix, g: int, seed: int) -> np.ndarray:
 def spectral_labels(tree: FeederTree, n_areas: int, *, seed: int = 0, embedding: Embedding = "njw") -> np.ndarray:
     """k-means cluster label (0..n_areas-1) of every bus in ``tree.buses`` order, before any repair."""
     if embedding not in ("njw", "sklearn"):
-        raise ValueError(f"embedding must be 'njw' or 'sklearn' (value {embedding!r})")
+        raise PartitionError(f"embedding must be 'njw' or 'sklearn' (value {embedding!r})")
     if n_areas >= len(tree.buses):  # one bus per area: the only answer (and ARPACK needs k < n)
         return np.arange(len(tree.buses))
     from threadpoolctl import threadpool_limits
@@ -188,11 +188,11 @@ def partition_feeder(
     tree = FeederTree.from_feeder(feeder)
     n_bus = len(tree.buses)
     if isinstance(n_areas, bool) or not isinstance(n_areas, int | np.integer) or not 1 <= n_areas <= n_bus:
-        raise ValueError(f"n_areas must be an integer from 1 to {n_bus} (the feeder's bus count), got {n_areas!r}")
+        raise PartitionError(f"n_areas must be an integer from 1 to {n_bus} (the feeder's bus count), got {n_areas!r}")
     n_areas = int(n_areas)
     if assignment is not None:
         if balance is not None:
-            raise ValueError("balance applies to the spectral partition; an explicit assignment is used as given")
+            raise PartitionError("balance applies to the spectral partition; an explicit assignment is used as given")
         bus_area = check_assignment(tree, assignment, n_areas)
         return build_partition(feeder, tree, bus_area, method="explicit")
     if n_areas == 1:

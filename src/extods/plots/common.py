@@ -23,8 +23,10 @@ from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 from matplotlib.patches import Patch
 
+from extods.errors import ExtodsError
 
-class PlotError(ValueError):
+
+class PlotError(ExtodsError, ValueError):
     """Nothing plottable, or an input file that cannot be read: one line naming the file."""
 
 

@@ -38,6 +38,7 @@ parameters (type hints convert spec values; defaults are listed in error message
 
 from extods.policy.base import (
     DelaySample,
+    PolicyError,
     ThresholdPolicy,
     available_policies,
     get_policy_class,
@@ -54,6 +55,7 @@ __all__ = [
     "DelaySample",
     "DynamicThreshold",
     "GuardedDynamicThreshold",
+    "PolicyError",
     "StaticThreshold",
     "ThresholdPolicy",
     "WaitAll",

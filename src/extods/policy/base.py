@@ -16,6 +16,8 @@ import typing
 from dataclasses import dataclass
 from typing import Any, ClassVar, TypeVar
 
+from extods.errors import InputError
+
 __all__ = [
     "DelaySample",
     "ThresholdPolicy",
@@ -55,7 +57,11 @@ class DelaySample:
             except TypeError:
                 finite = False
             if not finite:
-                raise ValueError(f"DelaySample area {self.area} iteration {self.iteration}: {field}={value!r}")
+                raise PolicyError(f"DelaySample area {self.area} iteration {self.iteration}: {field}={value!r}")
+
+
+class PolicyError(InputError):
+    """A policy name, spec or parameter that cannot be used, or a window a policy returned; one line."""
 
 
 class ThresholdPolicy(abc.ABC):
@@ -108,7 +114,7 @@ def check_threshold(policy: ThresholdPolicy, k: int, value: object) -> float:
     out = float(value) if number else math.nan  # type: ignore[arg-type]
     if not (math.isfinite(out) and out > 0.0):
         name = getattr(policy, "name", type(policy).__name__)
-        raise ValueError(f"policy {name!r} returned threshold {value!r} s for iteration {k}: "
+        raise PolicyError(f"policy {name!r} returned threshold {value!r} s for iteration {k}: "
                          "a threshold must be a finite number of seconds > 0")
     return out
 
@@ -120,14 +126,14 @@ P = TypeVar("P", bound=type[ThresholdPolicy])
 def register_policy(cls: P) -> P:
     """Class decorator: make ``cls`` available by ``cls.name`` to :func:`make_policy` and spec strings."""
     if not (isinstance(cls, type) and issubclass(cls, ThresholdPolicy)):
-        raise ValueError(f"policy class {cls!r} is not a ThresholdPolicy")
+        raise PolicyError(f"policy class {cls!r} is not a ThresholdPolicy")
     name = getattr(cls, "name", None)
     if not isinstance(name, str) or not name or any(c in name for c in ":,= ") or name != name.lower():
-        raise ValueError(f"policy class {cls.__qualname__}: name must be lower case without ':,= ', got {name!r}")
+        raise PolicyError(f"policy class {cls.__qualname__}: name must be lower case without ':,= ', got {name!r}")
     known = _REGISTRY.get(name)
     # the same class registered again (its module re-imported) replaces itself; another class may not
     if known is not None and (known.__module__, known.__qualname__) != (cls.__module__, cls.__qualname__):
-        raise ValueError(f"policy name {name!r} is already registered by {known.__module__}.{known.__qualname__}")
+        raise PolicyError(f"policy name {name!r} is already registered by {known.__module__}.{known.__qualname__}")
     _REGISTRY[name] = cls
     return cls
 
@@ -142,7 +148,7 @@ def get_policy_class(name: str) -> type[ThresholdPolicy]:
     try:
         return _REGISTRY[name]
     except KeyError:
-        raise ValueError(f"unknown threshold policy {name!r}; available: {', '.join(available_policies())}") from None
+        raise PolicyError(f"unknown threshold policy {name!r}; available: {', '.join(available_policies())}") from None
 
 
 @dataclass(frozen=True, slots=True)
@@ -201,7 +207,7 @@ def _convert(policy: str, param: _Param, text: str, params: list[_Param]) -> Any
                 return True
             if low in ("false", "no", "0", "off"):
                 return False
-            raise ValueError
+            raise PolicyError
         if kind is int:
             return int(text)
         if kind is float:
@@ -216,7 +222,7 @@ def _convert(policy: str, param: _Param, text: str, params: list[_Param]) -> Any
         return text
     except ValueError:
         expected = {bool: "true/false", int: "an integer", float: "a number"}.get(kind, "a value")
-        raise ValueError(
+        raise PolicyError(
             f"policy {policy!r}: {param.name}={text!r} is not {expected}; {_accepted(policy, params)}"
         ) from None
 
@@ -231,7 +237,7 @@ def parse_policy_spec(spec: str) -> tuple[str, dict[str, Any]]:
     Raises ValueError (one line, listing what is accepted) on an unknown name, key or bad value.
     """
     if not isinstance(spec, str) or not spec.strip():
-        raise ValueError(f"empty threshold policy spec; available: {', '.join(available_policies())}")
+        raise PolicyError(f"empty threshold policy spec; available: {', '.join(available_policies())}")
     name, sep, rest = spec.strip().partition(":")
     name = name.strip()
     cls = get_policy_class(name)
@@ -239,21 +245,21 @@ def parse_policy_spec(spec: str) -> tuple[str, dict[str, Any]]:
     by_name = {p.name: p for p in params}
     out: dict[str, Any] = {}
     if sep and not rest.strip():
-        raise ValueError(f"policy spec {spec!r} has nothing after ':'; {_accepted(name, params)}")
+        raise PolicyError(f"policy spec {spec!r} has nothing after ':'; {_accepted(name, params)}")
     items = [item.strip() for item in rest.split(",")] if sep else []
     for i, item in enumerate(items):
         key_text, eq, value = item.partition("=")
         if not eq:
             if i != 0 or not params:
-                raise ValueError(f"policy spec {spec!r}: {item!r} needs KEY=VALUE; {_accepted(name, params)}")
+                raise PolicyError(f"policy spec {spec!r}: {item!r} needs KEY=VALUE; {_accepted(name, params)}")
             key: str | None = params[0].name
             value = item
         else:
             key = _resolve_key(key_text.strip(), by_name)
             if key is None:
-                raise ValueError(f"policy {name!r}: unknown parameter {key_text.strip()!r}; {_accepted(name, params)}")
+                raise PolicyError(f"policy {name!r}: unknown parameter {key_text.strip()!r}; {_accepted(name, params)}")
         if key in out:
-            raise ValueError(f"policy spec {spec!r} sets {key} twice; {_accepted(name, params)}")
+            raise PolicyError(f"policy spec {spec!r} sets {key} twice; {_accepted(name, params)}")
         out[key] = _convert(name, by_name[key], value.strip(), params)
     return name, out
 
@@ -273,16 +279,16 @@ def make_policy(name: str, **params: Any) -> ThresholdPolicy:
         resolved = _resolve_key(key, by_name)
         if resolved is None:
             if not takes_extra:
-                raise ValueError(f"policy {name!r}: unknown parameter {key!r}; {_accepted(name, declared)}")
+                raise PolicyError(f"policy {name!r}: unknown parameter {key!r}; {_accepted(name, declared)}")
             resolved = key
         if resolved in kwargs:
-            raise ValueError(f"policy {name!r}: {resolved} given twice; {_accepted(name, declared)}")
+            raise PolicyError(f"policy {name!r}: {resolved} given twice; {_accepted(name, declared)}")
         if isinstance(value, str) and resolved in by_name:
             value = _convert(name, by_name[resolved], value, declared)
         kwargs[resolved] = value
     missing = [p.name for p in declared if p.default is inspect.Parameter.empty and p.name not in kwargs]
     if missing:
-        raise ValueError(f"policy {name!r} needs {', '.join(missing)}; {_accepted(name, declared)}")
+        raise PolicyError(f"policy {name!r} needs {', '.join(missing)}; {_accepted(name, declared)}")
     return cls(**kwargs)
 
 

@@ -10,28 +10,28 @@ from typing import Annotated, Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from extods.policy.base import DelaySample, ThresholdPolicy, register_policy
+from extods.policy.base import DelaySample, PolicyError, ThresholdPolicy, register_policy
 
 __all__ = ["BatchUpdate", "DynamicThreshold", "StaticThreshold", "WaitAll", "load_fit_file"]
 
 
-def _number(policy: str, field: str, value: Any) -> float:
+def finite_param(policy: str, field: str, value: Any) -> float:
     """``value`` as a finite float, or a one-line ValueError naming the policy and parameter."""
     try:
         if isinstance(value, bool):
             raise TypeError
         out = float(value)
     except (TypeError, ValueError):
-        raise ValueError(f"policy {policy!r}: {field} must be a number, got {value!r}") from None
+        raise PolicyError(f"policy {policy!r}: {field} must be a number, got {value!r}") from None
     if not math.isfinite(out):
-        raise ValueError(f"policy {policy!r}: {field} must be finite, got {value!r}")
+        raise PolicyError(f"policy {policy!r}: {field} must be finite, got {value!r}")
     return out
 
 
 def _positive(policy: str, field: str, value: Any) -> float:
-    out = _number(policy, field, value)
+    out = finite_param(policy, field, value)
     if out <= 0.0:
-        raise ValueError(f"policy {policy!r}: {field} must be > 0, got {value!r}")
+        raise PolicyError(f"policy {policy!r}: {field} must be > 0, got {value!r}")
     return out
 
 
@@ -82,18 +82,18 @@ def load_fit_file(path: str | Path) -> tuple[float, float]:
         text = Path(path).read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
         reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
-        raise ValueError(f"fit file {path}: cannot read: {reason}") from None
+        raise PolicyError(f"fit file {path}: cannot read: {reason}") from None
     try:
         fit = _FitFile.model_validate_json(text)
     except ValidationError as exc:
         err = exc.errors()[0]
         if err["type"] == "json_invalid":
-            raise ValueError(f"fit file {path}: not valid JSON ({err.get('ctx', {}).get('error', '')})") from None
+            raise PolicyError(f"fit file {path}: not valid JSON ({err.get('ctx', {}).get('error', '')})") from None
         key = ".".join(str(part) for part in err["loc"])
         if not key:
-            raise ValueError(f"fit file {path}: must be a JSON object with keys alpha and beta") from None
+            raise PolicyError(f"fit file {path}: must be a JSON object with keys alpha and beta") from None
         got = "" if err["type"] == "missing" else f", got {err['input']!r}"
-        raise ValueError(f"fit file {path}: key {key!r}: {err['msg'].lower()}{got}") from None
+        raise PolicyError(f"fit file {path}: key {key!r}: {err['msg'].lower()}{got}") from None
     return fit.alpha, fit.beta
 
 
@@ -155,25 +155,25 @@ class DynamicThreshold(ThresholdPolicy):
     ) -> None:
         n = self.name
         if isinstance(batch, bool) or not isinstance(batch, int | float) or batch != int(batch) or batch < 1:
-            raise ValueError(f"policy {n!r}: batch must be an integer >= 1, got {batch!r}")
+            raise PolicyError(f"policy {n!r}: batch must be an integer >= 1, got {batch!r}")
         self.batch: int = int(batch)
-        self.percentile: float = _number(n, "percentile", percentile)
+        self.percentile: float = finite_param(n, "percentile", percentile)
         if not 0.0 <= self.percentile <= 100.0:
-            raise ValueError(f"policy {n!r}: percentile must be in [0, 100], got {percentile!r}")
-        self.min_s: float = _number(n, "min_s", min_s)
+            raise PolicyError(f"policy {n!r}: percentile must be in [0, 100], got {percentile!r}")
+        self.min_s: float = finite_param(n, "min_s", min_s)
         self.max_s: float = _positive(n, "max_s", max_s)
         if self.min_s < 0.0 or self.min_s > self.max_s:
-            raise ValueError(f"policy {n!r}: need 0 <= min_s <= max_s, got min_s={min_s!r}, max_s={max_s!r}")
+            raise PolicyError(f"policy {n!r}: need 0 <= min_s <= max_s, got min_s={min_s!r}, max_s={max_s!r}")
         self.thr0_s: float = _positive(n, "thr0_s", thr0_s)
         if not self.min_s <= self.thr0_s <= self.max_s:
-            raise ValueError(
+            raise PolicyError(
                 f"policy {n!r}: thr0_s={thr0_s!r} is outside [min_s, max_s] = [{self.min_s}, {self.max_s}]"
             )
         self.fit_file: str | None = None if fit_file is None else str(fit_file)
         if self.fit_file is not None:
             alpha, beta = load_fit_file(self.fit_file)
-        self.alpha: float = _number(n, "alpha", alpha)
-        self.beta: float = _number(n, "beta", beta)
+        self.alpha: float = finite_param(n, "alpha", alpha)
+        self.beta: float = finite_param(n, "beta", beta)
 
         self.history: list[tuple[int, float]] = []
         self.updates: list[BatchUpdate] = []

@@ -21,8 +21,8 @@ from typing import Any
 
 import numpy as np
 
-from extods.policy.base import DelaySample, register_policy
-from extods.policy.builtin import DynamicThreshold, _number
+from extods.policy.base import DelaySample, PolicyError, register_policy
+from extods.policy.builtin import DynamicThreshold, finite_param
 
 
 @register_policy
@@ -49,12 +49,12 @@ class GuardedDynamicThreshold(DynamicThreshold):
         super().__init__(thr0_s=thr0_s, batch=batch, percentile=percentile, alpha=alpha, beta=beta,
                          min_s=min_s, max_s=max_s, fit_file=fit_file)
         n = self.name
-        self.margin = _number(n, "margin", margin)
-        self.margin_s = _number(n, "margin_s", margin_s)
-        self.lu_min = _number(n, "lu_min", lu_min)
-        self.backoff = _number(n, "backoff", backoff)
+        self.margin = finite_param(n, "margin", margin)
+        self.margin_s = finite_param(n, "margin_s", margin_s)
+        self.lu_min = finite_param(n, "lu_min", lu_min)
+        self.backoff = finite_param(n, "backoff", backoff)
         if self.margin < 0 or self.margin_s < 0 or not 0 <= self.lu_min <= 1 or self.backoff < 1:
-            raise ValueError(f"policy {n!r}: need margin >= 0, margin_s >= 0, 0 <= lu_min <= 1, backoff >= 1")
+            raise PolicyError(f"policy {n!r}: need margin >= 0, margin_s >= 0, 0 <= lu_min <= 1, backoff >= 1")
         self.guard_events: list[tuple[int, str, int, float]] = []  # (batch, floor | recovery, area, threshold_s)
         self._lost: dict[int, dict[int, int]] = {}  # batch -> area -> lost updates
         self._areas: set[int] = set()

@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from extods.errors import ExtodsError
 from extods.wire.messages import (
     Broadcast,
     Challenge,
@@ -250,7 +251,7 @@ def encode_body(msg: Message) -> list[Any]:
 # ---------------------------------------------------------------- decoding (untrusted input, strict)
 
 
-class MalformedBody(ValueError):
+class MalformedBody(ExtodsError, ValueError):
     """The body does not match its message type's schema."""
 
 

@@ -14,6 +14,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
+from extods.errors import ExtodsError
 from extods.wire.body import U32, U64
 from extods.wire.messages import ConfigChunk
 
@@ -24,7 +25,7 @@ NDARRAY_EXT = 1  # msgpack extension type code of a numpy array in a config payl
 _ARRAY_KINDS = frozenset("biufc")  # bool, signed, unsigned, float, complex
 
 
-class PayloadError(ValueError):
+class PayloadError(ExtodsError, ValueError):
     """A config payload that cannot be packed or unpacked; the message says which part and why."""
 
 

@@ -6,11 +6,13 @@ import os
 import secrets
 from pathlib import Path
 
+from extods.errors import ExtodsError
+
 KEY_BYTES = 32
 MIN_KEY_BYTES = 16
 
 
-class KeyFileError(ValueError):
+class KeyFileError(ExtodsError, ValueError):
     """A key file that cannot be read or does not hold a key; the message is one line naming the file."""
 
 
