@@ -345,16 +345,3 @@ def weighted_global_update(
         missing = np.flatnonzero(weight == 0)[:5].tolist()
         raise ValueError(f"global entries {missing} are held by no area")
     return total / weight
-
-
-def stop_reason(res: Residuals, iteration: int, epsilon: float, max_iter: int, *, fresh: bool = True) -> str | None:
-    """``"converged"`` or ``"max_iter"`` when the run must stop after ``iteration`` (1-based count).
-
-    ``fresh`` says whether every area contributed a new gamma in this iteration. Convergence is only
-    declared then: with stale gammas the residuals can vanish while an area is stuck on old values.
-    """
-    if fresh and res.converged(epsilon):
-        return "converged"
-    if iteration >= max_iter:
-        return "max_iter"
-    return None

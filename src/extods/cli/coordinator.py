@@ -25,6 +25,7 @@ from extods.cli.common import Progress, add_policy_args, load_impairment_arg, po
 from extods.cli.model_cmds import case_config, prepared_case
 from extods.cli.sim_cmds import add_case_args, print_summary
 from extods.errors import ExtodsError
+from extods.protocol.status import RunStatus
 
 PROG = "extods-coordinator"
 
@@ -111,7 +112,8 @@ def run_live(setup: LiveSetup, keys: dict[int, bytes], *, host: str, port: int, 
 def report(summary: dict[str, Any], out: Path, prog: str) -> int:
     """Print the run's result; the exit status (0 converged, 1 otherwise)."""
     status = summary["status"]
-    if status in ("registration_timeout", "aborted", "interrupted") or summary["iterations"] == 0:
+    ended_early = status in (RunStatus.REGISTRATION_TIMEOUT, RunStatus.ABORTED, RunStatus.INTERRUPTED)
+    if ended_early or summary["iterations"] == 0:
         print(f"{prog}: {status}: {summary.get('message') or 'no iteration ran'} -> {out}", file=sys.stderr)
         return 1
     if summary.get("centralized_objective") is not None:
@@ -164,7 +166,7 @@ def serve(setup: LiveSetup, args: argparse.Namespace, keys: dict[int, bytes], *,
     except LiveRunError as exc:
         raise usage_error(str(exc)) from None
     print_day(summary, out)
-    return 0 if summary["status"] in ("done", "interrupted") else 1
+    return 0 if summary["status"] in (RunStatus.DONE, RunStatus.INTERRUPTED) else 1
 
 
 def cmd_coordinator(args: argparse.Namespace) -> int:

@@ -19,6 +19,7 @@ from typing import Any
 from extods.cli.common import add_policy_args, load_impairment_arg, policy_from_args, positive_int, usage_error
 from extods.cli.model_cmds import case_config, prepared_case
 from extods.errors import ExtodsError
+from extods.protocol.status import RunStatus
 
 
 def _start(text: str) -> datetime:
@@ -116,7 +117,7 @@ def _cmd_operate(args: argparse.Namespace) -> int:
     else:
         summary = _operate_sim(case, cfg, policy, impairment, args, out)
     print_day(summary, out)
-    return 0 if summary["status"] == "done" else 1
+    return 0 if summary["status"] == RunStatus.DONE else 1
 
 
 def _operate_sim(case: Any, cfg: Any, policy: Any, impairment: Any, args: argparse.Namespace, out: Path) -> dict:

@@ -29,10 +29,10 @@ import scipy.sparse as sp
 from extods.feeder.model import Feeder
 from extods.model.lindist import LinDistModel, LossTerms, Node, build_model
 from extods.model.qp import QPData, VoltageLimits, opf_qp, setpoints_of
+from extods.solver import SOLVED_STATUSES
 
 SharedKeyTuple = tuple[str, str, str, str]  # (quantity "w" | "P" | "Q", branch, bus, phase)
 
-_OK_STATUSES = ("Solved", "AlmostSolved")
 #: a "solved" point whose PV phases leave their capability by more than this fraction of the rating is not
 #: trusted: far above Clarabel's own error on a sound problem (about 1e-8), reached when a diverging run's
 #: tau and lambda grow huge (measured: 6 % over the rating at lambda ~1e3 on IEEE 123's locked-out area)
@@ -50,7 +50,7 @@ class LocalSolution:
 
     @property
     def ok(self) -> bool:
-        return self.status in _OK_STATUSES
+        return self.status in SOLVED_STATUSES
 
 
 def as_key_tuple(key: object) -> SharedKeyTuple:
@@ -254,7 +254,7 @@ class AreaProblem:
             self._solver.update(q=q)
             sol = self._solver.solve()
             status = self._trusted_status(sol)
-            if status not in _OK_STATUSES:  # try once more, with iterative refinement
+            if status not in SOLVED_STATUSES:  # try once more, with iterative refinement
                 self.fallbacks += 1
                 if self._careful is None:
                     p_mat, a_mat, b_vec, cones = self._data
@@ -270,7 +270,7 @@ class AreaProblem:
                 np.full(self.n_shared, np.nan), float("nan"), f"SolverError: {exc}", time.perf_counter() - start
             )
         elapsed = time.perf_counter() - start
-        if status not in _OK_STATUSES:
+        if status not in SOLVED_STATUSES:
             return LocalSolution(np.full(self.n_shared, np.nan), float("nan"), status, elapsed)
         self.last_x = x
         return LocalSolution(x[self.shared_index].copy(), self.base_qp.objective(x), status, elapsed)
@@ -278,7 +278,7 @@ class AreaProblem:
     def _trusted_status(self, sol: object) -> str:
         """The solver's status, or "Inaccurate" for a point it calls solved that leaves the PV capability."""
         status = str(sol.status)  # type: ignore[attr-defined]
-        if status in _OK_STATUSES and self.capability_excess(np.asarray(sol.x)) > CAPABILITY_SLACK_REL:  # type: ignore[attr-defined]
+        if status in SOLVED_STATUSES and self.capability_excess(np.asarray(sol.x)) > CAPABILITY_SLACK_REL:  # type: ignore[attr-defined]
             return "Inaccurate"  # not sent as solved
         return status
 

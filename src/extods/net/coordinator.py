@@ -39,6 +39,7 @@ from extods.net.timer import DeadlineTimer
 from extods.policy.base import ThresholdPolicy
 from extods.protocol.coordinator import CoordinatorMachine, CoordinatorSettings
 from extods.protocol.events import Action, OpenSession, Reply, Send, Stop
+from extods.protocol.status import RunStatus
 from extods.results.outputs import (
     SizeRange,
     area_sizes,
@@ -418,7 +419,7 @@ def interrupted_summary(case: PreparedCase, policy: ThresholdPolicy, signame: st
                         ) -> dict[str, Any]:
     """The summary.json of a run interrupted before its coordinator existed (nothing ran yet)."""
     return {"mode": "live", "case": case.config.name, "seed": seed, "policy": policy.describe(),
-            "status": "interrupted", "message": f"interrupted by {signame} during start-up", "converged": False,
+            "status": RunStatus.INTERRUPTED, "message": f"interrupted by {signame} during start-up", "converged": False,
             "iterations": 0}
 
 
@@ -502,10 +503,10 @@ def live_summary(case: PreparedCase, node: LiveCoordinator, *, total_time_s: flo
     )
     if node.interrupted_by is not None and stats.outcome is None:
         done = len(t_cc_s)  # iterations completed (the one in progress is not counted)
-        summary["status"] = "interrupted"
+        summary["status"] = RunStatus.INTERRUPTED
         summary["message"] = f"interrupted by {node.interrupted_by} after {done} iteration(s)"
         summary["iterations"] = done
     elif node.abort_reason is not None and stats.outcome is None:
-        summary["status"] = "aborted"
+        summary["status"] = RunStatus.ABORTED
         summary["message"] = node.abort_reason
     return summary

@@ -30,6 +30,7 @@ from extods.operation.loop import (
     operation_summary,
     write_operation_files,
 )
+from extods.protocol.status import RunStatus
 
 POLL_S = 0.002
 
@@ -68,7 +69,7 @@ async def operate_coordinator(case: Any, policy: Any, day: OperationDay, keys: M
         on_node(node)
     loop = asyncio.get_running_loop()
     pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="extods-operate")
-    status = "done"
+    status = RunStatus.DONE
     try:
         try:
             await node.start(host, port)
@@ -125,11 +126,11 @@ async def operate_coordinator(case: Any, policy: Any, day: OperationDay, keys: M
             traces.close()
             rows.close()
     if node.interrupted_by is not None:
-        status = "interrupted"
+        status = RunStatus.INTERRUPTED
     elif node.abort_reason is not None:
-        status = "aborted"
-    elif machine.outcome is not None and machine.outcome.status == "registration_timeout":
-        status = "registration_timeout"
+        status = RunStatus.ABORTED
+    elif machine.outcome is not None and machine.outcome.status == RunStatus.REGISTRATION_TIMEOUT:
+        status = RunStatus.REGISTRATION_TIMEOUT
     extra: dict[str, Any] = {
         "seed": seed,
         "listen": None if node.address is None else f"{node.address[0]}:{node.address[1]}",

@@ -31,6 +31,7 @@ from extods.operation.day_model import DayModel, LinearState
 from extods.operation.profiles import PeriodInputs, ProfileSource, apply_inputs
 from extods.protocol.operation import OperationCoordinator, PeriodOutcome
 from extods.protocol.period_data import PeriodData, encode_period
+from extods.protocol.status import RunStatus
 from extods.protocol.verify import AreaAudit, Recomputation, Verifier
 from extods.wire.messages import Broadcast
 
@@ -321,11 +322,11 @@ def run_sim_day(case: PreparedCase, policy: Any, day: OperationDay, *, impairmen
     traces = TraceWriter(out_dir) if out_dir is not None else None
     periods = PeriodsWriter(Path(out_dir) / "periods.csv") if out_dir is not None else None
     sink = RecordSink(machine.recorder, writer=traces)
-    status = "done"
+    status = RunStatus.DONE
     try:
         sim.start_machines()
         if not sim.run_until(lambda: machine.waiting_for_period or machine.done, sink) or machine.done:
-            status = machine.outcome.status if machine.outcome else "registration_failed"
+            status = machine.outcome.status if machine.outcome else RunStatus.REGISTRATION_FAILED
         else:
             for p in range(day.settings.periods):
                 measured = None
@@ -340,7 +341,7 @@ def run_sim_day(case: PreparedCase, policy: Any, day: OperationDay, *, impairmen
                 sim.act(COORDINATOR, machine.begin_period(sim.now, p, payloads, deadline_s=day.settings.deadline_s,
                                                           warm=day.settings.warm_start))
                 if not sim.run_until(lambda: machine.waiting_for_period, sink):
-                    status = "stalled"
+                    status = RunStatus.STALLED
                     break
                 row = day.finish(machine.outcomes[-1], total_time_s=sink.total_time_s - before)
                 if periods is not None:
@@ -352,7 +353,7 @@ def run_sim_day(case: PreparedCase, policy: Any, day: OperationDay, *, impairmen
         sink.drain()
     except KeyboardInterrupt as exc:  # SIGINT/SIGTERM/SIGHUP (cli.signals.Interrupted): the summary of the periods done
         interrupted: KeyboardInterrupt | None = exc
-        status = "interrupted"
+        status = RunStatus.INTERRUPTED
     else:
         interrupted = None
     finally:

@@ -39,6 +39,7 @@ from extods.plots.common import (
     shade_windows,
     styled,
 )
+from extods.protocol.status import RunStatus
 
 FIGURES_DIR = "figures"
 # a threshold this far above every measured D(k) is a safety ceiling (wait-all), not a real threshold
@@ -84,7 +85,7 @@ class RunData:
         if self.summary is None:
             return f"{name}, incomplete (no summary.json): {self.n} iterations read"
         status = s.get("status", "?")
-        if status == "converged":
+        if status == RunStatus.CONVERGED:
             return f"{name}, converged in {its} iterations"
         return f"{name}, not converged ({status}) after {its} iterations"
 

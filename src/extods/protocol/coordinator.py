@@ -57,6 +57,7 @@ from extods.protocol.handshake import CoordinatorHandshake
 from extods.protocol.iteration_window import IterationWindow
 from extods.protocol.recorder import RunOutcome, RunRecorder, RunStatistics
 from extods.protocol.settings import CoordinatorSettings
+from extods.protocol.status import RunStatus
 from extods.protocol.verify import FinalReport, Verifier, final_check
 from extods.wire.messages import (
     ClockReply,
@@ -245,7 +246,7 @@ class CoordinatorMachine:
     def setpoints_of(self, area: int) -> tuple[tuple[str, str, float, float], ...]:
         return self.window.areas[area].setpoints()
 
-    def _solve_ended(self, now: float, reason: str, message: str) -> list[Action]:
+    def _solve_ended(self, now: float, reason: RunStatus, message: str) -> list[Action]:
         """The iteration window's solve ended (converged, max_iter, implausible, policy_error): finish the run.
 
         The one place that decides what follows a solve (a session running one solve per period would
@@ -253,13 +254,14 @@ class CoordinatorMachine:
         """
         return self._finish(now, reason, message)
 
-    def _finish(self, now: float, reason: str, message: str = "") -> list[Action]:
+    def _finish(self, now: float, reason: RunStatus, message: str = "") -> list[Action]:
         self.final_report = self._final_check()
-        if reason == "converged" and self.verifier.recompute is not None:
+        if reason == RunStatus.CONVERGED and self.verifier.recompute is not None:
             if self.final_report is None:
-                reason, message = "inconsistent", "the power flow at the final setpoints could not be recomputed"
+                reason = RunStatus.INCONSISTENT
+                message = "the power flow at the final setpoints could not be recomputed"
             elif not self.final_report.agrees:
-                reason, message = "inconsistent", self.final_report.message
+                reason, message = RunStatus.INCONSISTENT, self.final_report.message
         self.outcome = RunOutcome(reason, self.window.iterations, message)
         self.phase = "finishing"
         self._final_deadline = now + self.settings.final_timeout_s
@@ -283,7 +285,7 @@ class CoordinatorMachine:
 
     def _send_finals(self, now: float) -> list[Action]:
         self._final_next = now + self.settings.final_retransmit_s
-        converged = self.outcome is not None and self.outcome.status == "converged"
+        converged = self.outcome is not None and self.outcome.status == RunStatus.CONVERGED
         return [
             Send(a, FinalSetpoints(converged=converged, setpoints=self.setpoints_of(a)))
             for a in self.area_ids
@@ -325,8 +327,8 @@ class CoordinatorMachine:
             if now >= self._register_deadline:
                 missing = self.missing_areas()
                 areas = ", ".join(map(str, missing))
-                self.outcome = RunOutcome("registration_timeout", 0, f"no ready agent for area(s) {areas}")
-                return self._shutdown("registration_timeout")
+                self.outcome = RunOutcome(RunStatus.REGISTRATION_TIMEOUT, 0, f"no ready agent for area(s) {areas}")
+                return self._shutdown(RunStatus.REGISTRATION_TIMEOUT)
             out = self.config.resend_due(now)
             out += self.clock.probe(now)
             if self.clock.all_sent():

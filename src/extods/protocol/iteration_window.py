@@ -24,19 +24,21 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from extods.admm.consensus import ConsensusState, Residuals, stop_reason
+from extods.admm.consensus import ConsensusState, Residuals
 from extods.clock.offset import rtt_s
 from extods.policy.base import DelaySample, ThresholdPolicy, check_threshold
 from extods.protocol.clock_probes import ClockProbes
 from extods.protocol.events import Action, AreaIterationRecord, IterationRecord, Send
 from extods.protocol.recorder import RunRecorder
 from extods.protocol.settings import CoordinatorSettings
+from extods.protocol.status import RunStatus
 from extods.protocol.verify import Verifier, check_update, timing_ok
+from extods.solver import SOLVED_STATUSES
 from extods.wire.messages import Broadcast, LocalUpdate
 
 NAN = float("nan")
 
-EndFn = Callable[[float, str, str], list[Action]]
+EndFn = Callable[[float, RunStatus, str], list[Action]]
 
 
 @dataclass
@@ -153,7 +155,7 @@ class IterationWindow:
             return self._close_iteration(now)
         return self._rebroadcast(now)
 
-    def _end(self, now: float, reason: str, message: str = "") -> list[Action]:
+    def _end(self, now: float, reason: RunStatus, message: str = "") -> list[Action]:
         self.open = False
         return self._on_end(now, reason, message)
 
@@ -164,7 +166,7 @@ class IterationWindow:
             self._threshold = check_threshold(self.policy, k, self.policy.threshold_s(k))
         except ValueError as exc:
             self.k -= 1  # iteration k never started
-            return self._end(now, "policy_error", str(exc))
+            return self._end(now, RunStatus.POLICY_ERROR, str(exc))
         self._window_start = now
         self._deadline = now + self._threshold
         self._waiting = set(self.areas)
@@ -223,7 +225,7 @@ class IterationWindow:
         if j in w.lost_iterations:  # overtaken by a newer update and recorded lost: one outcome per (area, k)
             self.counters["arrived_after_lost"] += 1
             return []
-        solved = msg.status in ("Solved", "AlmostSolved")
+        solved = msg.status in SOLVED_STATUSES
         n_shared = len(self.consensus.index[area])
         problem = check_update(msg, n_shared=n_shared, n_pv=len(w.pv_phases),
                                limits=self.verifier.limits.get(area)) if solved else None
@@ -266,7 +268,7 @@ class IterationWindow:
             self.counters["implausible_update"] += 1
             limit = self.verifier.settings.implausible_limit
             if w.implausible_run >= limit and self.open:
-                return self._end(now, "implausible",
+                return self._end(now, RunStatus.IMPLAUSIBLE,
                                  f"area {area} sent {w.implausible_run} implausible updates in a row "
                                  f"(iteration {j}: {problem})")
         elif solved:
@@ -328,7 +330,7 @@ class IterationWindow:
             IterationRecord(k, self._threshold, d_k, t_cc, d_k + t_cc, res.primal, res.dual, objective)
         )
         self.policy.iteration_ended(k)
-        reason = stop_reason(res, self.iterations, self.settings.epsilon, self.settings.max_iter, fresh=fresh)
+        reason = stop_status(res, self.iterations, self.settings.epsilon, self.settings.max_iter, fresh=fresh)
         if reason is None:
             return self._begin_iteration(now)
         return self._end(now, reason)
@@ -337,3 +339,17 @@ class IterationWindow:
     def objective(self) -> float:
         """The sum of the areas' last used objectives."""
         return float(sum(w.objective for w in self.areas.values()))
+
+
+def stop_status(res: Residuals, iteration: int, epsilon: float, max_iter: int, *, fresh: bool = True
+                ) -> RunStatus | None:
+    """``CONVERGED`` or ``MAX_ITER`` when the run must stop after ``iteration`` (1-based count), else None.
+
+    ``fresh`` says whether every area contributed a new gamma in this iteration. Convergence is only
+    declared then: with stale gammas the residuals can vanish while an area is stuck on old values.
+    """
+    if fresh and res.converged(epsilon):
+        return RunStatus.CONVERGED
+    if iteration >= max_iter:
+        return RunStatus.MAX_ITER
+    return None

@@ -40,6 +40,7 @@ from extods.protocol.coordinator import CoordinatorMachine
 from extods.protocol.events import Action, OpenSession, Send
 from extods.protocol.period_transfer import MeasurementRequests, PeriodTransfer
 from extods.protocol.recorder import RunOutcome
+from extods.protocol.status import RunStatus
 from extods.wire.messages import (
     ClockProbe,
     ConfigAck,
@@ -60,7 +61,7 @@ class PeriodOutcome:
     """How one period ended, for the driver (one row of periods.csv, with what the driver adds)."""
 
     period: int
-    status: str  # converged | deadline | max_iter | inconsistent | implausible | policy_error
+    status: RunStatus  # converged | deadline | max_iter | inconsistent | implausible | policy_error
     converged: bool
     iterations: int  # ADMM iterations of this period
     k_first: int  # its first iteration number (-1: none ran)
@@ -178,10 +179,10 @@ class OperationCoordinator(CoordinatorMachine):
         self.phase = "iterating"
         return self.window.start(now, k0=self._k_first)
 
-    def _solve_ended(self, now: float, reason: str, message: str) -> list[Action]:
+    def _solve_ended(self, now: float, reason: RunStatus, message: str) -> list[Action]:
         """The period's solve ended: its setpoints (or the fallback) to the agents, then ``between``."""
         out = self._finish(now, reason, message)
-        if self.outcome is not None and self.outcome.status == "converged":
+        if self.outcome is not None and self.outcome.status == RunStatus.CONVERGED:
             for a in self.area_ids:
                 self.held[a] = super().setpoints_of(a)
         return out
@@ -193,11 +194,11 @@ class OperationCoordinator(CoordinatorMachine):
             self._missing = self.periods.missing()
         self.window.open = False  # the open iteration's late answers are measured, never used
         span = self._period_deadline - self._period_started
-        return self._finish(now, "deadline", f"not converged {span:g} s after the period began")
+        return self._finish(now, RunStatus.DEADLINE, f"not converged {span:g} s after the period began")
 
     def setpoints_of(self, area: int) -> tuple[tuple[str, str, float, float], ...]:
         """The period's setpoints of ``area``: the DOPF's if it converged, else the fallback's."""
-        if self.outcome is not None and self.outcome.status == "converged":
+        if self.outcome is not None and self.outcome.status == RunStatus.CONVERGED:
             return super().setpoints_of(area)
         if self.fallback == "hold":
             return self.held.get(area, ())
@@ -205,8 +206,8 @@ class OperationCoordinator(CoordinatorMachine):
 
     def _end_period(self, now: float) -> list[Action]:
         self.window.flush_lost()  # every (area, k) of the period gets its one outcome now
-        outcome = self.outcome or RunOutcome("deadline", 0)
-        converged = outcome.status == "converged"
+        outcome = self.outcome or RunOutcome(RunStatus.DEADLINE, 0)
+        converged = outcome.status == RunStatus.CONVERGED
         fallback = "" if converged else (self.fallback if self.fallback == "volt-var" or self.held else "volt-var")
         ran = self._ready_at is not None
         self.outcomes.append(PeriodOutcome(

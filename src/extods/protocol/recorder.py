@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from extods.protocol.events import AreaIterationRecord, IterationRecord
+from extods.protocol.status import RunStatus
 from extods.protocol.verify import FinalReport
 
 NAN = float("nan")
@@ -27,7 +28,7 @@ NAN = float("nan")
 
 @dataclass(frozen=True)
 class RunOutcome:
-    status: str  # converged | max_iter | registration_timeout | implausible | inconsistent | policy_error
+    status: RunStatus  # converged, max_iter, registration_timeout, implausible, inconsistent, policy_error, deadline
     iterations: int
     message: str = ""
 

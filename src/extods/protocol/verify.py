@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from extods.solver import SOLVED_STATUSES
 from extods.wire.messages import Broadcast, LocalUpdate
 
 
@@ -209,7 +210,7 @@ def final_check(
     parts: list[str] = []
     for a in sorted(index):
         own = r.audit.get(a)
-        if own is None or own.status not in ("Solved", "AlmostSolved"):
+        if own is None or own.status not in SOLVED_STATUSES:
             bad.append(a)
             parts.append(f"area {a}: the coordinator's own solve gave {own.status if own else 'nothing'}")
             continue

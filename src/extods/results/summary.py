@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 
 from extods.protocol.recorder import RunStatistics, mean_finite
+from extods.protocol.status import RunStatus
 
 
 def build_summary(
@@ -63,9 +64,9 @@ def build_summary(
     summary: dict[str, Any] = {
         "mode": mode,
         "policy": dict(stats.policy),
-        "status": outcome.status if outcome else "incomplete",
+        "status": outcome.status if outcome else RunStatus.INCOMPLETE,
         "message": outcome.message if outcome else "",
-        "converged": bool(outcome and outcome.status == "converged"),
+        "converged": bool(outcome and outcome.status == RunStatus.CONVERGED),
         "iterations": iterations,
         "total_time_s": total_time_s,
         "objective": objective,
