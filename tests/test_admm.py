@@ -444,3 +444,23 @@ def test_consensus_step_work_per_area_is_a_few_lines():
     small, large = _lines_per_step(5), _lines_per_step(50)
     per_area = (large - small) / 45
     assert per_area <= 6, (small, large, per_area)
+
+
+@pytest.mark.parametrize("method", ["plain", "adaptive", "accelerated", "adaptive-accelerated"])
+def test_an_admm_preset_is_its_two_settings(method):
+    """``[admm] method`` names a preset of balancing and acceleration; setting the two on their own builds the
+    same coordinator method, named by the preset in effect; ``--admm`` puts a preset back in charge."""
+    from extods.admm.stopping import Quantities
+    from extods.case.config import ADMM_PRESETS, ADMMSection, CaseConfig, with_admm_method
+    from extods.case.prepared import admm_method
+
+    q = Quantities.from_names(["w", "P", "Q"], 10_000.0)
+    balancing, accelerated = ADMM_PRESETS[method]
+    by_preset = admm_method(ADMMSection(method=method), q)
+    by_settings = admm_method(ADMMSection(method="plain", balancing=balancing, accelerated=accelerated), q)
+    assert (by_preset.balancing is not None, by_preset.anderson is not None) == (balancing, accelerated)
+    assert by_settings.name == by_preset.name == method
+    assert (by_settings.balancing, by_settings.anderson, by_settings.nesterov) == (
+        by_preset.balancing, by_preset.anderson, by_preset.nesterov)
+    cfg = CaseConfig(name="x", feeder="x.json", admm=ADMMSection(method="plain", balancing=not balancing))
+    assert with_admm_method(cfg, method).admm.method_name == method

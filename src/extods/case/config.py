@@ -61,7 +61,15 @@ class PartitionSection(_Section):
     )
 
 
-ADMM_METHODS = ("plain", "adaptive", "accelerated", "adaptive-accelerated")
+#: the ADMM presets: method name -> (residual balancing, acceleration); ``[admm] balancing`` and ``accelerated``
+#: set either setting on its own
+ADMM_PRESETS: dict[str, tuple[bool, bool]] = {
+    "plain": (False, False),
+    "adaptive": (True, False),
+    "accelerated": (False, True),
+    "adaptive-accelerated": (True, True),
+}
+ADMM_METHODS = tuple(ADMM_PRESETS)
 
 
 class ADMMSection(_Section):
@@ -93,7 +101,26 @@ class ADMMSection(_Section):
     rho_range: float = Field(30.0, ge=1, description="adaptive: rho stays within [1/range, range] x its start")
     rho_scope: Literal["quantity", "area"] = Field(
         "quantity", description="adaptive: one rho per quantity (w, P, Q), or one per area and quantity")
+    balancing: bool | None = Field(None, description="residual balancing of rho on or off (absent: the method's)")
+    accelerated: bool | None = Field(
+        None, description="acceleration (``acceleration``: Anderson or Nesterov) on or off (absent: the method's)")
     max_iter: int = Field(1000, ge=1)
+
+    @property
+    def uses_balancing(self) -> bool:
+        """Residual balancing: ``balancing`` if given, else the method preset's."""
+        return ADMM_PRESETS[self.method][0] if self.balancing is None else self.balancing
+
+    @property
+    def uses_acceleration(self) -> bool:
+        """Anderson or Nesterov acceleration: ``accelerated`` if given, else the method preset's."""
+        return ADMM_PRESETS[self.method][1] if self.accelerated is None else self.accelerated
+
+    @property
+    def method_name(self) -> str:
+        """The preset that names the two settings in effect (summary.json's ``admm.method``)."""
+        chosen = (self.uses_balancing, self.uses_acceleration)
+        return next(name for name, settings in ADMM_PRESETS.items() if settings == chosen)
 
     @property
     def payload_rho(self) -> float:
@@ -223,10 +250,11 @@ class CaseConfig(_Section):
 def with_admm_method(cfg: CaseConfig, method: str) -> CaseConfig:
     """The config with ``[admm] method`` replaced (``--admm``); ``paper`` is plain ADMM with the paper's
     stopping rule and one rho (the config's, or 50)."""
+    presets_only = {"balancing": None, "accelerated": None}  # the preset decides both settings
     if method == "paper":
-        update = {"method": "plain", "stopping": "paper", "rho": cfg.admm.rho or 50.0}
+        update = {"method": "plain", **presets_only, "stopping": "paper", "rho": cfg.admm.rho or 50.0}
     elif method in ADMM_METHODS:
-        update = {"method": method}
+        update = {"method": method, **presets_only}
     else:
         raise InputError(f"--admm {method!r}: must be one of {', '.join((*ADMM_METHODS, 'paper'))}")
     cfg = cfg.model_copy()

@@ -102,8 +102,7 @@ def prepare_case(cfg: CaseConfig, *, areas: int | None = None) -> PreparedCase:
 def admm_method(admm: ADMMSection, quantities: Quantities) -> ADMMMethod:
     """The coordinator's ADMM method from the config's [admm] section (docs/admm.md)."""
     rho = None if admm.rho is not None else entry_rho(quantities, rho_w=admm.rho_w, rho_pq_mw=admm.rho_pq_mw)
-    adaptive = admm.method in ("adaptive", "adaptive-accelerated")
-    accelerated = admm.method in ("accelerated", "adaptive-accelerated")
+    adaptive, accelerated = admm.uses_balancing, admm.uses_acceleration
     return ADMMMethod(
         stopping=admm.stopping,
         tolerances=Tolerances(admm.eps_abs_w, admm.eps_abs_kw, admm.eps_rel),
@@ -116,5 +115,5 @@ def admm_method(admm: ADMMSection, quantities: Quantities) -> ADMMMethod:
         anderson=(AndersonSettings(memory=admm.anderson_memory, stale=admm.anderson_stale)
                   if accelerated and admm.acceleration == "anderson" and admm.anderson_memory > 0 else None),
         nesterov=NesterovSettings() if accelerated and admm.acceleration == "nesterov" else None,
-        name=admm.method,
+        name=admm.method_name,
     )
