@@ -226,7 +226,7 @@ def test_committed_ieee123_day_profile_and_case(tmp_path: Path) -> None:
 @pytest.mark.parametrize("value", [float("inf"), float("nan"), 0, -900, "0min"])
 def test_period_must_be_positive_and_finite(value: object) -> None:
     """An infinite period passed the check and then overflowed the period's start time (a traceback)."""
-    from extods.operation.config import OperationSection, parse_period_s
+    from extods.case.operation import OperationSection, parse_period_s
 
     with pytest.raises(ValueError, match="must be positive"):
         parse_period_s(value)

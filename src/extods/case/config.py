@@ -11,10 +11,10 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from extods.case.operation import OperationSection
 from extods.errors import ExtodsError, InputError
 from extods.errors.validation import load_toml_model
 from extods.feeder.model import Feeder, FeederFormatError, Phase, PVUnit, load_feeder
-from extods.operation.config import OperationSection
 
 
 class ConfigError(ExtodsError, ValueError):

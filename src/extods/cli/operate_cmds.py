@@ -30,7 +30,7 @@ def _start(text: str) -> datetime:
 
 
 def _period(text: str) -> float:
-    from extods.operation.config import parse_period_s
+    from extods.case.operation import parse_period_s
 
     try:
         return parse_period_s(text)

@@ -22,11 +22,11 @@ import numpy as np
 
 from extods.area.worker import AreaWorker
 from extods.case.bounds import audit_area, build_verifier, pv_output_of
+from extods.case.operation import OperationSection
 from extods.case.prepared import PreparedCase
 from extods.feeder.model import Feeder
 from extods.model.lindist import Node
 from extods.operation.area_data import PeriodDataBuilder
-from extods.operation.config import OperationSection
 from extods.operation.day_model import DayModel, LinearState
 from extods.operation.profiles import PeriodInputs, ProfileSource, apply_inputs
 from extods.protocol.operation import OperationCoordinator, PeriodOutcome

@@ -20,39 +20,13 @@ from datetime import UTC, datetime, time, timedelta
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
-
+from extods.case.operation import ProfileConfig
 from extods.errors import ExtodsError
 from extods.feeder.model import Feeder, LoadShape
-
-SourceName = Literal["agent", "csv", "loadshapes"]
 
 
 class ProfileError(ExtodsError, ValueError):
     """A profile that cannot be used; the message is one line naming file, row/column and value."""
-
-
-class ProfileConfig(BaseModel):
-    """The ``[operation.profiles]`` table of a case config (docs/config.md)."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    precedence: list[SourceName] = Field(
-        default_factory=lambda: ["loadshapes", "csv"],
-        description="sources tried per load / PV unit, first first; the feeder's own value when none has one",
-    )
-    csv: Path | None = Field(None, description="CSV profile file, relative to the config file")
-    loadshape_mode: Literal["yearly", "daily", "duty"] = Field(
-        "yearly",
-        description="which of a load's shapes apply: yearly (else daily, as OpenDSS), daily, or duty (else daily)",
-    )
-
-    @field_validator("precedence")
-    @classmethod
-    def _no_repeats(cls, value: list[str]) -> list[str]:
-        if len(set(value)) != len(value):
-            raise ValueError(f"names a source twice: {value}")
-        return value
 
 
 @dataclass(frozen=True)

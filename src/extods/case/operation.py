@@ -1,4 +1,5 @@
-"""The ``[operation]`` table of a case config: how ``extods operate`` runs a day (docs/config.md)."""
+"""The ``[operation]`` table of a case config: how ``extods operate`` runs a day, and where its profiles come from
+(``[operation.profiles]``; docs/config.md)."""
 
 from __future__ import annotations
 
@@ -11,8 +12,8 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from extods.errors import InputError
-from extods.operation.profiles import ProfileConfig
 
+SourceName = Literal["agent", "csv", "loadshapes"]
 _UNITS_S = {"s": 1.0, "sec": 1.0, "min": 60.0, "m": 60.0, "h": 3600.0}
 _DURATION = re.compile(r"^\s*([0-9]*\.?[0-9]+)\s*([a-z]*)\s*$")
 
@@ -31,6 +32,29 @@ def parse_period_s(value: object) -> float:
     if not (seconds > 0 and math.isfinite(seconds)):
         raise InputError(f"period {value!r}: must be positive and finite")
     return seconds
+
+
+class ProfileConfig(BaseModel):
+    """The ``[operation.profiles]`` table of a case config (docs/config.md)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    precedence: list[SourceName] = Field(
+        default_factory=lambda: ["loadshapes", "csv"],
+        description="sources tried per load / PV unit, first first; the feeder's own value when none has one",
+    )
+    csv: Path | None = Field(None, description="CSV profile file, relative to the config file")
+    loadshape_mode: Literal["yearly", "daily", "duty"] = Field(
+        "yearly",
+        description="which of a load's shapes apply: yearly (else daily, as OpenDSS), daily, or duty (else daily)",
+    )
+
+    @field_validator("precedence")
+    @classmethod
+    def _no_repeats(cls, value: list[str]) -> list[str]:
+        if len(set(value)) != len(value):
+            raise ValueError(f"names a source twice: {value}")
+        return value
 
 
 class OperationSection(BaseModel):
