@@ -26,7 +26,7 @@ TARGET_S = 180.0
 
 
 def bench(out: Path, jobs: int, reps: int) -> int:
-    from extods.experiments.runs import execute_tasks
+    from extods.experiments.executor import execute_tasks
     from extods.experiments.sweep import SweepSpec, aggregate_sweep, plan_sweep, write_sweep
 
     spec = SweepSpec(CONFIG, THRESHOLDS, reps=reps, impairment_path=IMPAIRMENT, baseline=True)

@@ -310,12 +310,12 @@ LIGHT_CHECK = r"""
 import sys
 import numpy as np
 import extods.cli.agent
-from extods.cli.agent import build_parser, _agent_from_args
+from extods.cli.agent import agent_from_args, build_parser
 from extods.net.loop import run
 from extods.area.worker import AreaWorker
 args = build_parser().parse_args(["--area", "1", "--coordinator", "127.0.0.1:9", "--key-file", sys.argv[1],
                                   "--impairment", sys.argv[3]])
-agent = _agent_from_args(args)
+agent = agent_from_args(args)
 worker = AreaWorker()
 assert worker.build(open(sys.argv[2], "rb").read()) is None
 n = len(worker.config.payload.shared_keys)

@@ -22,13 +22,9 @@ import signal
 import sys
 from collections.abc import Sequence
 
+from extods.cli.agent_base import PROG, AgentUsageError, say
+from extods.cli.multi_agent import main_multi
 from extods.errors import ExtodsError, InputError
-
-PROG = "extods-agent"
-
-
-class AgentUsageError(ExtodsError):
-    """A bad command line, key or impairment file: one line, exit status 2."""
 
 
 def parse_address(text: str) -> tuple[str, int]:
@@ -79,11 +75,7 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _say(line: str) -> None:
-    print(f"{PROG}: {line}", flush=True)
-
-
-def _agent_from_args(args: argparse.Namespace):  # -> LiveAgent
+def agent_from_args(args: argparse.Namespace):  # -> LiveAgent
     from extods.net.agent import CsvSetpointHook, LiveAgent
     from extods.wire.keys import KeyFileError, load_key
 
@@ -119,11 +111,11 @@ def _agent_from_args(args: argparse.Namespace):  # -> LiveAgent
             impairment.settings(args.area)
         except ExtodsError as exc:
             raise AgentUsageError(str(exc).splitlines()[0]) from None
-    log_fn = (lambda line: None) if args.quiet else _say
+    log_fn = (lambda line: None) if args.quiet else say
 
     def registered_or_log(line: str) -> None:
         if args.quiet and (": registered with " in line or ": no answer from " in line):
-            _say(line)
+            say(line)
         else:
             log_fn(line)
 
@@ -183,17 +175,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 1
 
     if args.areas is not None:  # several agents in one process (extods.cli.multi_agent)
-        from extods.cli.multi_agent import main_multi
-
-        return main_multi(args)
+        return main_multi(args, agent_from_args)
     try:
-        agent = _agent_from_args(args)
+        agent = agent_from_args(args)
         from extods.net.agent import peak_rss_kib
         from extods.net.loop import run
 
         # hand the GIL to the event loop quickly while the solver thread runs, so receive stamps stay exact
         sys.setswitchinterval(0.0005)
-        _say(f"area {args.area}: contacting the coordinator at {args.coordinator}")
+        say(f"area {args.area}: contacting the coordinator at {args.coordinator}")
         reason = run(_serve(agent, args.exit_with_parent))
     except AgentUsageError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
@@ -216,7 +206,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     rss = peak_rss_kib()
     rss_txt = f", peak RSS {rss / 1024:.1f} MiB" if rss else ""
     drops = ", ".join(f"{k} {v}" for k, v in sorted(agent.codec.drops.items()) if v) or "none"
-    _say(f"area {args.area}: exiting ({reason}); {agent.registrations} registration(s), dropped datagrams: "
+    say(f"area {args.area}: exiting ({reason}); {agent.registrations} registration(s), dropped datagrams: "
          f"{drops}{rss_txt}")
     return 1 if reason == "launcher gone" else SIGNAL_EXIT.get(reason, 0)
 

@@ -11,9 +11,11 @@ from extods.case.config import CaseConfig
 from extods.errors import ExtodsError, InputError
 
 
-def usage_error(message: str) -> Exception:
-    from extods.cli.main import UsageError
+class UsageError(ExtodsError):
+    """A bad command line or configuration: printed as one line, exit status 2."""
 
+
+def usage_error(message: str) -> Exception:
     return UsageError(message)
 
 

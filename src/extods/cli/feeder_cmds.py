@@ -8,7 +8,7 @@ import warnings
 from pathlib import Path
 from typing import Any
 
-from extods.cli.main import UsageError
+from extods.cli.common import UsageError
 from extods.feeder.model import Feeder, FeederFormatError, load_feeder, save_feeder
 
 # the OpenDSS modules are imported where they are used: they need the server side (extods[server])

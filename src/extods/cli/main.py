@@ -12,7 +12,7 @@ import sys
 from collections.abc import Callable, Sequence
 
 from extods import __version__
-from extods.errors import ExtodsError
+from extods.cli.common import UsageError, server_module_missing
 
 # Modules that contribute subcommands, in the order they appear in --help.
 COMMAND_MODULES = (
@@ -24,10 +24,6 @@ COMMAND_MODULES = (
     "extods.cli.experiment_cmds",
     "extods.cli.plot_cmds",
 )
-
-
-class UsageError(ExtodsError):
-    """A bad command line or configuration: printed as one line, exit status 2."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -50,7 +46,6 @@ def run_guarded(prog: str, body: Callable[[], int | None]) -> int:
     one line naming ``extods[server]`` (exit status 2), SIGINT/SIGTERM/SIGHUP exit status 128 + n (130, 143,
     129) with one line and no traceback."""
     from extods.cli import signals
-    from extods.cli.common import server_module_missing
 
     try:
         code = int(body() or 0)

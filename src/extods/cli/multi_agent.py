@@ -1,7 +1,7 @@
 """``extods-agent --areas 1-20``: several areas' agents in one process (one event loop, one socket,
 codec and solver thread per area), for a lab with a few boards or one laptop.
 
-Each area's agent is built exactly as ``extods-agent --area N`` builds it (``_agent_from_args`` on a
+Each area's agent is built exactly as ``extods-agent --area N`` builds it (``agent_from_args`` on a
 copy of the arguments), with its key from ``--key-dir DIR/area-N.key``; ``--setpoints-out`` must
 then contain ``{area}``; ``--seed S`` gives area N the seed ``S * 1000 + N`` (what ``extods run``
 gives its agents).
@@ -11,16 +11,22 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Callable
 from typing import TYPE_CHECKING
 
-from extods.cli.agent import PROG, AgentUsageError, _agent_from_args, _say
+from extods.cli.agent_base import PROG, AgentUsageError, say
 from extods.errors import ExtodsError
 
 if TYPE_CHECKING:
     from extods.net.agent import LiveAgent
 
 
-def agents_from_args(args: argparse.Namespace) -> list[LiveAgent]:
+#: builds one area's agent from its copy of the arguments (``extods.cli.agent.agent_from_args``, passed in: this
+#: module is imported by that one)
+AgentBuilder = Callable[[argparse.Namespace], "LiveAgent"]
+
+
+def agents_from_args(args: argparse.Namespace, build_agent: AgentBuilder) -> list[LiveAgent]:
     from extods.net.keys import key_path
     from extods.net.multi_agent import parse_area_list
 
@@ -44,14 +50,14 @@ def agents_from_args(args: argparse.Namespace) -> list[LiveAgent]:
         if args.setpoints_out:
             one.setpoints_out = args.setpoints_out.replace("{area}", str(area))
         one.seed = None if args.seed is None else args.seed * 1000 + area
-        agents.append(_agent_from_args(one))
+        agents.append(build_agent(one))
     return agents
 
 
-def main_multi(args: argparse.Namespace) -> int:
+def main_multi(args: argparse.Namespace, build_agent: AgentBuilder) -> int:
     """What ``extods-agent`` does for ``--areas``: exit 0 when every agent ended, 2 on bad input."""
     try:
-        agents = agents_from_args(args)
+        agents = agents_from_args(args, build_agent)
         from extods.net.agent import peak_rss_kib
         from extods.net.loop import run
         from extods.net.multi_agent import serve_agents
@@ -60,7 +66,7 @@ def main_multi(args: argparse.Namespace) -> int:
         areas_txt = ",".join(str(a.area) for a in agents)
 
         def started() -> None:
-            _say(f"areas {areas_txt} ({len(agents)} agents in one process): contacting the coordinator at "
+            say(f"areas {areas_txt} ({len(agents)} agents in one process): contacting the coordinator at "
                  f"{args.coordinator}")
 
         reasons = run(serve_agents(agents, on_started=started))
@@ -75,9 +81,9 @@ def main_multi(args: argparse.Namespace) -> int:
         return 130
     for agent in agents:
         drops = ", ".join(f"{k} {v}" for k, v in sorted(agent.codec.drops.items()) if v) or "none"
-        _say(f"area {agent.area}: exiting ({reasons[agent.area]}); {agent.registrations} registration(s), "
+        say(f"area {agent.area}: exiting ({reasons[agent.area]}); {agent.registrations} registration(s), "
              f"dropped datagrams: {drops}")
     rss = peak_rss_kib()
     if rss:
-        _say(f"areas {areas_txt}: peak RSS {rss / 1024:.1f} MiB (the whole process)")
+        say(f"areas {areas_txt}: peak RSS {rss / 1024:.1f} MiB (the whole process)")
     return 0

@@ -22,17 +22,15 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from extods.experiments.common import write_csv
+from extods.experiments.executor import ExecutorSpec, execute_tasks
 from extods.experiments.report import figures_section, fmt, md_table, write_text
-from extods.experiments.runs import ExperimentError, RunResult, RunTask, execute_tasks
+from extods.experiments.runs import ExperimentError, RunResult, RunTask
 from extods.experiments.sweep import SweepSpec, aggregate_sweep, parse_thresholds, plan_sweep, write_sweep
-
-if TYPE_CHECKING:
-    from extods.experiments.executor import ExecutorSpec
 
 __all__ = ["CAMPAIGN_COLUMNS", "CampaignGrid", "expected_d_max_s", "load_grid", "run_campaign", "sweep_folder"]
 

@@ -16,15 +16,13 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from extods.experiments.common import areas_of, base_seed, group_stats, run_columns, run_row, write_csv
+from extods.experiments.executor import ExecutorSpec, execute_tasks
 from extods.experiments.report import figures_section, fmt, md_table, pm, write_text
-from extods.experiments.runs import ExperimentError, PolicyChoice, RunResult, RunTask, execute_tasks, file_digest
+from extods.experiments.runs import ExperimentError, PolicyChoice, RunResult, RunTask, file_digest
 from extods.experiments.stats import reduction_percent
-
-if TYPE_CHECKING:
-    from extods.experiments.executor import ExecutorSpec
 
 __all__ = ["CompareSpec", "aggregate_compare", "plan_compare", "run_compare"]
 

@@ -1,6 +1,7 @@
-"""Where the runs of a sweep, campaign or comparison execute: the local pool or a Dask cluster.
+"""Where the runs of a sweep, campaign or comparison execute: the local pool or a Dask cluster (``execute_tasks``).
 
-``--executor local`` (the default) is the process pool of ``extods.experiments.runs``.
+``--executor local`` (the default) runs them in this process or a process pool of workers that each keep
+the prepared cases of ``extods.experiments.runs``.
 ``--executor dask://HOST:PORT`` sends every run that is not finished yet to the Dask scheduler at
 HOST:PORT (package ``distributed``, the ``extods[cluster]`` extra). Planning, resuming (finished
 folders are re-read on the client, never sent), aggregation and the summary files stay on the
@@ -23,19 +24,29 @@ processes (``dask worker --nworkers N --nthreads 1``).
 
 from __future__ import annotations
 
+import concurrent.futures as cf
+import multiprocessing
 import shutil
 import tempfile
 import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, TextIO
 from urllib.parse import parse_qs, urlsplit
 
 from extods.experiments import runs
-from extods.experiments.runs import ExperimentError, RunResult, RunTask
+from extods.experiments.runs import (
+    ExperimentError,
+    RunProgress,
+    RunResult,
+    RunTask,
+    check_existing,
+    run_task,
+    worker_init,
+)
 
-__all__ = ["CLUSTER_EXTRA_HINT", "ExecutorSpec", "parse_executor", "run_on_dask"]
+__all__ = ["CLUSTER_EXTRA_HINT", "ExecutorSpec", "execute_tasks", "parse_executor", "run_on_dask"]
 
 CLUSTER_EXTRA_HINT = "pip install 'extods[cluster]'"
 SUMMARY = "summary.json"
@@ -105,7 +116,7 @@ def dask_run(task: RunTask, return_files: bool) -> tuple[RunResult, dict[str, by
     global _INITIALISED
     with _RUN_LOCK:
         if not _INITIALISED:
-            runs._worker_init()
+            runs.worker_init()
             _INITIALISED = True
         if not return_files:
             return runs.run_task(task), None
@@ -172,3 +183,65 @@ def run_on_dask(spec: ExecutorSpec, pending: Sequence[tuple[int, RunTask]],
         raise
     finally:
         client.close()
+
+
+def execute_tasks(tasks: Sequence[RunTask], *, root: Path, jobs: int = 1, label: str = "runs",
+                  quiet: bool = False, stream: TextIO | None = None,
+                  on_result: Callable[[RunResult], None] | None = None,
+                  executor: ExecutorSpec | None = None) -> list[RunResult]:
+    """Run every task not finished yet; the results in the order of ``tasks``.
+
+    ``jobs`` > 1 runs sim tasks in that many worker processes (spawned: nothing of this process's
+    state is inherited) and live tasks in that many threads (each waits on its own ``extods run``).
+    ``executor`` (an ``ExecutorSpec``, None = local) can send the runs
+    to a Dask cluster instead; ``jobs`` then does not apply (the cluster's workers decide).
+    """
+    if jobs < 1:
+        raise ExperimentError(f"--jobs must be >= 1, got {jobs}")
+    labels = [t.label for t in tasks]
+    if len(set(labels)) != len(labels):
+        raise ExperimentError("two runs of the experiment share a folder")
+    results: dict[int, RunResult] = {}
+    pending: list[int] = []
+    for i, task in enumerate(tasks):
+        summary = check_existing(task, root)
+        if summary is not None:
+            results[i] = RunResult(task, summary, reused=True)
+        else:
+            pending.append(i)
+    progress = RunProgress(label, len(tasks), len(tasks) - len(pending), stream=stream, quiet=quiet)
+    progress.show(force=True)
+
+    def finish(i: int, result: RunResult) -> None:
+        results[i] = result
+        progress.advance(result.error is None)
+        if on_result is not None:
+            on_result(result)
+
+    try:
+        if executor is not None and executor.kind == "dask":
+            run_on_dask(executor, [(i, tasks[i]) for i in pending], finish)
+        elif jobs == 1 or len(pending) <= 1:
+            for i in pending:
+                finish(i, run_task(tasks[i]))
+        else:
+            live = all(tasks[i].mode == "live" for i in pending)
+            pool: cf.Executor
+            if live:
+                pool = cf.ThreadPoolExecutor(max_workers=jobs)
+            else:
+                pool = cf.ProcessPoolExecutor(max_workers=min(jobs, len(pending)),
+                                              mp_context=multiprocessing.get_context("spawn"),
+                                              initializer=worker_init)
+            with pool:
+                futures = {pool.submit(run_task, tasks[i]): i for i in pending}
+                try:
+                    for fut in cf.as_completed(futures):
+                        finish(futures[fut], fut.result())
+                except BaseException:
+                    for fut in futures:
+                        fut.cancel()
+                    raise
+    finally:
+        progress.done()
+    return [results[i] for i in range(len(tasks)) if i in results]

@@ -1,7 +1,7 @@
 """Many runs, each in its own folder: planning, resuming, running them in worker processes, progress.
 
 A :class:`RunTask` says everything one run needs (case config, policy, impairment and its scales,
-seed, folder). :func:`execute_tasks` skips every task whose folder already holds a complete
+seed, folder). :func:`extods.experiments.executor.execute_tasks` skips every task whose folder already holds a complete
 ``summary.json`` (re-reading it), clears and redoes half-written folders, and runs the rest: in this
 process for ``jobs=1``, otherwise in a ``ProcessPoolExecutor`` whose workers each prepare a case once
 and keep it for all their runs (preparing is the expensive part of a short run). Live runs start
@@ -13,26 +13,21 @@ Every run folder also holds ``task.json``, the task that made it: resuming with 
 
 from __future__ import annotations
 
-import concurrent.futures as cf
 import contextlib
 import hashlib
 import json
 import math
-import multiprocessing
 import os
 import shutil
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, TextIO
+from typing import Any, TextIO
 
 from extods.errors import ExtodsError
-
-if TYPE_CHECKING:
-    from extods.experiments.executor import ExecutorSpec
 
 __all__ = [
     "SUMMARY_KEYS",
@@ -41,7 +36,6 @@ __all__ = [
     "RunProgress",
     "RunResult",
     "RunTask",
-    "execute_tasks",
     "file_digest",
     "parse_policies",
     "read_complete_summary",
@@ -348,7 +342,7 @@ def run_task(task: RunTask) -> RunResult:
         return RunResult(task, None, error=msg, wall_s=time.perf_counter() - start)
 
 
-def _worker_init() -> None:
+def worker_init() -> None:
     """Each worker process: one BLAS thread (the machine's cores are the pool's), quiet solvers."""
     try:
         from threadpoolctl import threadpool_limits
@@ -431,67 +425,3 @@ class RunProgress:
 
 
 # -- many tasks -----------------------------------------------------------------------------------
-
-
-def execute_tasks(tasks: Sequence[RunTask], *, root: Path, jobs: int = 1, label: str = "runs",
-                  quiet: bool = False, stream: TextIO | None = None,
-                  on_result: Callable[[RunResult], None] | None = None,
-                  executor: ExecutorSpec | None = None) -> list[RunResult]:
-    """Run every task not finished yet; the results in the order of ``tasks``.
-
-    ``jobs`` > 1 runs sim tasks in that many worker processes (spawned: nothing of this process's
-    state is inherited) and live tasks in that many threads (each waits on its own ``extods run``).
-    ``executor`` (an ``extods.experiments.executor.ExecutorSpec``, None = local) can send the runs
-    to a Dask cluster instead; ``jobs`` then does not apply (the cluster's workers decide).
-    """
-    if jobs < 1:
-        raise ExperimentError(f"--jobs must be >= 1, got {jobs}")
-    labels = [t.label for t in tasks]
-    if len(set(labels)) != len(labels):
-        raise ExperimentError("two runs of the experiment share a folder")
-    results: dict[int, RunResult] = {}
-    pending: list[int] = []
-    for i, task in enumerate(tasks):
-        summary = check_existing(task, root)
-        if summary is not None:
-            results[i] = RunResult(task, summary, reused=True)
-        else:
-            pending.append(i)
-    progress = RunProgress(label, len(tasks), len(tasks) - len(pending), stream=stream, quiet=quiet)
-    progress.show(force=True)
-
-    def finish(i: int, result: RunResult) -> None:
-        results[i] = result
-        progress.advance(result.error is None)
-        if on_result is not None:
-            on_result(result)
-
-    try:
-        if executor is not None and executor.kind == "dask":
-            from extods.experiments.executor import run_on_dask
-
-            run_on_dask(executor, [(i, tasks[i]) for i in pending], finish)
-        elif jobs == 1 or len(pending) <= 1:
-            for i in pending:
-                finish(i, run_task(tasks[i]))
-        else:
-            live = all(tasks[i].mode == "live" for i in pending)
-            pool: cf.Executor
-            if live:
-                pool = cf.ThreadPoolExecutor(max_workers=jobs)
-            else:
-                pool = cf.ProcessPoolExecutor(max_workers=min(jobs, len(pending)),
-                                              mp_context=multiprocessing.get_context("spawn"),
-                                              initializer=_worker_init)
-            with pool:
-                futures = {pool.submit(run_task, tasks[i]): i for i in pending}
-                try:
-                    for fut in cf.as_completed(futures):
-                        finish(futures[fut], fut.result())
-                except BaseException:
-                    for fut in futures:
-                        fut.cancel()
-                    raise
-    finally:
-        progress.done()
-    return [results[i] for i in range(len(tasks)) if i in results]

@@ -18,22 +18,19 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from extods.experiments.common import areas_of, base_seed, group_stats, num, run_columns, run_row, write_csv
+from extods.experiments.executor import ExecutorSpec, execute_tasks
 from extods.experiments.report import figures_section, fmt, md_table, pm, write_text
 from extods.experiments.runs import (
     ExperimentError,
     PolicyChoice,
     RunResult,
     RunTask,
-    execute_tasks,
     file_digest,
 )
 from extods.experiments.stats import ThresholdOutcome, mean_std, reduction_percent, select_thr_star
-
-if TYPE_CHECKING:
-    from extods.experiments.executor import ExecutorSpec
 
 __all__ = ["SWEEP_COLUMNS_FIRST", "SweepSpec", "aggregate_sweep", "parse_thresholds", "plan_sweep",
            "run_sweep", "threshold_folder", "write_sweep"]
