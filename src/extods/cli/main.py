@@ -12,7 +12,8 @@ import sys
 from collections.abc import Callable, Sequence
 
 from extods import __version__
-from extods.cli.common import UsageError, server_module_missing
+from extods.cli.common import server_module_missing
+from extods.errors import ExtodsError
 
 # Modules that contribute subcommands, in the order they appear in --help.
 COMMAND_MODULES = (
@@ -42,7 +43,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def run_guarded(prog: str, body: Callable[[], int | None]) -> int:
-    """Run a command's body: a UsageError becomes one line and exit status 2, a missing server-side library
+    """Run a command's body: an ExtodsError (a UsageError, a bad file, a live run's OS error) becomes one line and
+    exit status 2, a missing server-side library
     one line naming ``extods[server]`` (exit status 2), SIGINT/SIGTERM/SIGHUP exit status 128 + n (130, 143,
     129) with one line and no traceback."""
     from extods.cli import signals
@@ -50,7 +52,7 @@ def run_guarded(prog: str, body: Callable[[], int | None]) -> int:
     try:
         code = int(body() or 0)
         return signals.exit_code() or code  # a signal the run handled in order (summary.json "interrupted")
-    except UsageError as exc:
+    except ExtodsError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
     except ModuleNotFoundError as exc:

@@ -109,11 +109,13 @@ def _cmd_operate(args: argparse.Namespace) -> int:
     case = prepared_case(cfg, args.areas)
     out = Path(args.out)
     if args.mode == "live":
+        from extods.cli import signals
         from extods.operation.live import operate_local
 
         summary = operate_local(case, policy, day_settings(cfg, args), out=out, impairment_path=args.impairment,
                                 seed=args.seed if args.seed is not None else cfg.seed,
-                                on_period=None if args.quiet else print_row, plots=not args.no_plots)
+                                on_period=None if args.quiet else print_row, plots=not args.no_plots,
+                                signals=signals)
     else:
         summary = _operate_sim(case, cfg, policy, impairment, args, out)
     print_day(summary, out)

@@ -156,11 +156,11 @@ async def operate_coordinator(case: Any, policy: Any, day: OperationDay, keys: M
 
 def operate_local(case: Any, policy: Any, settings: Any, *, out: Path, impairment_path: str | None = None,
                   seed: int = 0, on_period: PeriodFn | None = None, plots: bool = True,
-                  quiet: bool = True) -> dict[str, Any]:
+                  quiet: bool = True, signals: Any) -> dict[str, Any]:
     """``extods operate --mode live``: keys in out/keys, the coordinator here on 127.0.0.1, one ``extods-agent``
-    process per area (as ``extods run``); every agent started is stopped before this returns."""
-    from extods.cli import signals
-    from extods.cli.common import usage_error
+    process per area (as ``extods run``); every agent started is stopped before this returns. ``signals`` is
+    the command's signal relay (``extods.cli.signals``: passed in, the CLI sits above this package); a
+    problem the user can fix raises LiveRunError (one line)."""
     from extods.impairment import load_impairment
     from extods.net.coordinator import LiveRunError
     from extods.net.keys import key_path, write_area_keys
@@ -206,11 +206,8 @@ def operate_local(case: Any, policy: Any, settings: Any, *, out: Path, impairmen
         try:
             keys = write_area_keys(key_dir, areas, overwrite=True)
         except OSError as exc:
-            raise usage_error(f"--out {out}: cannot write keys: {os_reason(exc)}") from None
-        try:
-            summary = run(coordinate())
-        except LiveRunError as exc:
-            raise usage_error(str(exc)) from None
+            raise LiveRunError(f"--out {out}: cannot write keys: {os_reason(exc)}") from None
+        summary = run(coordinate())
         if signals.received() is None:
             agents.wait_all(5.0)
     finally:

@@ -377,7 +377,7 @@ def operation_summary(day: OperationDay, machine: OperationCoordinator, *, mode:
                       wall_time_s: float, extra: Mapping[str, Any] | None = None,
                       cold_iterations: list[int] | None = None) -> dict[str, Any]:
     """operation_summary.json: the day's settings, per-strategy metrics, warm-start statistics, the run."""
-    from extods.results.operation import day_summary
+    from extods.operation.metrics import day_summary
 
     case, st = day.case, day.settings
     settings = {
