@@ -1,9 +1,12 @@
 """The package layering the code relies on: the protocol core needs no power-system code."""
 
+import ast
+import graphlib
 import json
 import pkgutil
 import subprocess
 import sys
+from pathlib import Path
 
 import extods.protocol
 
@@ -36,3 +39,132 @@ def test_protocol_modules_read_no_clock_of_their_own():
         module = importlib.import_module(info.name)
         held = [k for k, v in vars(module).items() if v is time or getattr(v, "__module__", None) == "time"]
         assert held == [], f"{info.name} holds {held}"
+
+
+# -- the whole package's import graph ----------------------------------------------------------------
+# Layers from the bottom: a module imports its own package or a package of a lower layer, never one of
+# its own layer or above (docs: README "Layout"). ``extods`` itself (``__version__``) is the bottom.
+LAYERS: tuple[tuple[str, ...], ...] = (
+    ("errors", "solver"),
+    ("feeder", "wire", "policy", "clock", "impairment", "admm"),
+    ("model", "partition"),
+    ("protocol",),
+    ("area",),
+    ("case",),
+    ("results", "plots"),
+    ("sim", "net"),
+    ("operation",),
+    ("experiments",),
+    ("cli",),
+)
+#: feeder-dss's ``feeder/dss/`` package (issue 16 item 5) replaces these two modules and their circle
+KNOWN_FEEDER_CIRCLE = frozenset({"extods.feeder.dss_import", "extods.feeder.dss_transformers"})
+SRC = Path(extods.__file__).parent
+
+
+def _module_name(path: Path) -> str:
+    parts = path.relative_to(SRC.parent).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _own_imports() -> dict[str, list[tuple[str, tuple[str, ...]]]]:
+    """Per module of extods: (imported extods module, names taken from it) of every import statement, at module
+    level or in a function, ``if TYPE_CHECKING:`` blocks left out (they do not run)."""
+    modules = {_module_name(p): p for p in SRC.rglob("*.py")}
+    out: dict[str, list[tuple[str, tuple[str, ...]]]] = {}
+    for name, path in modules.items():
+        tree = ast.parse(path.read_text(encoding="utf-8"))
+        skip = {id(n) for node in ast.walk(tree) if isinstance(node, ast.If)
+                and "TYPE_CHECKING" in ast.unparse(node.test) for n in ast.walk(node)}
+        found: list[tuple[str, tuple[str, ...]]] = []
+        for node in ast.walk(tree):
+            if id(node) in skip:
+                continue
+            if isinstance(node, ast.Import):
+                found += [(a.name, ()) for a in node.names if a.name.split(".")[0] == "extods"]
+            elif isinstance(node, ast.ImportFrom) and node.module and node.module.split(".")[0] == "extods":
+                for a in node.names:  # ``from extods.cli import signals`` imports the module extods.cli.signals
+                    sub = f"{node.module}.{a.name}"
+                    found.append((sub, ()) if sub in modules else (node.module, (a.name,)))
+        out[name] = [(m, names) for m, names in found if m != name]
+    return out
+
+
+def _package(module: str) -> str:
+    parts = module.split(".")
+    return parts[1] if len(parts) > 1 else ""
+
+
+def test_the_import_graph_has_no_circles():
+    graph = {m: {t for t, _ in imports} - {m} for m, imports in _own_imports().items()}
+    for m in KNOWN_FEEDER_CIRCLE & set(graph):
+        graph[m] -= KNOWN_FEEDER_CIRCLE
+    try:
+        tuple(graphlib.TopologicalSorter(graph).static_order())
+    except graphlib.CycleError as exc:
+        raise AssertionError(f"import circle: {' -> '.join(exc.args[1])}") from None
+
+
+def test_no_module_imports_a_package_of_its_own_layer_or_above():
+    layer = {pkg: i for i, pkgs in enumerate(LAYERS) for pkg in pkgs}
+    packages = {p.name for p in SRC.iterdir() if (p / "__init__.py").is_file()}
+    assert packages == set(layer), f"LAYERS lists {sorted(set(layer) ^ packages)} wrongly"
+    upward = []
+    for module, imports in _own_imports().items():
+        here = _package(module)
+        for target, _ in imports:
+            there = _package(target)
+            if here and there and there != here and layer[there] >= layer[here]:
+                upward.append(f"{module} -> {target}")
+    assert upward == []
+
+
+def test_the_package_root_holds_packages_only():
+    loose = sorted(p.name for p in SRC.glob("*.py") if p.name not in ("__init__.py", "__main__.py"))
+    assert loose == []
+
+
+def test_no_module_imports_another_modules_underscore_names():
+    bad = []
+    for module, imports in _own_imports().items():
+        for target, names in imports:
+            bad += [f"{module}: {target}.{n}" for n in names if n.startswith("_") and not n.startswith("__")
+                    and not {module, target} <= KNOWN_FEEDER_CIRCLE]
+    assert bad == []
+
+
+def test_every_error_class_derives_from_extods_error():
+    """(Warnings aside: they are not errors.)"""
+    from extods.errors import ExtodsError
+
+    names = sorted(_module_name(p) for p in SRC.rglob("*.py") if "class " in p.read_text(encoding="utf-8"))
+    code = (
+        "import importlib, inspect, json\n"
+        "from extods.errors import ExtodsError\n"
+        f"bad = []\nfor name in {names!r}:\n"
+        "    module = importlib.import_module(name)\n"
+        "    bad += [f'{name}.{n}' for n, c in vars(module).items() if inspect.isclass(c) and c.__module__ == name\n"
+        "            and issubclass(c, Exception) and not issubclass(c, (ExtodsError, Warning))]\n"
+        "print(json.dumps(bad))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert json.loads(out.stdout.strip().splitlines()[-1]) == []
+    assert issubclass(ExtodsError, Exception)
+
+
+def test_the_agent_compute_side_imports_no_server_library():
+    """``extods.area`` (payload and worker) runs on the agent: no cvxpy, scikit-learn, networkx, OpenDSS or
+    matplotlib is loaded by importing it (in a fresh interpreter)."""
+    import extods.area
+
+    names = sorted(m.name for m in pkgutil.iter_modules(extods.area.__path__, "extods.area."))
+    assert "extods.area.payload" in names and "extods.area.worker" in names
+    code = (
+        "import importlib, json, sys\n"
+        f"for name in {names!r}:\n"
+        "    importlib.import_module(name)\n"
+        "print(json.dumps(sorted(sys.modules)))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    loaded = {m.split(".")[0] for m in json.loads(out.stdout.strip().splitlines()[-1])}
+    assert loaded & {"cvxpy", "sklearn", "networkx", "opendssdirect", "matplotlib"} == set()

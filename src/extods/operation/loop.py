@@ -306,11 +306,11 @@ def run_sim_day(case: PreparedCase, policy: Any, day: OperationDay, *, impairmen
     from extods.results.operation import PeriodsWriter
     from extods.results.records import RecordSink
     from extods.results.writer import TraceWriter
-    from extods.sim.runner import COORDINATOR, Simulation, _fixed_step_clock
+    from extods.sim.runner import COORDINATOR, Simulation, fixed_step_clock
 
     wall_start = time.perf_counter()
     sim = Simulation(case, policy, impairment, seed=seed, tcc_s=tcc_s)
-    clock = time.perf_counter if tcc_s is None else _fixed_step_clock(tcc_s)
+    clock = time.perf_counter if tcc_s is None else fixed_step_clock(tcc_s)
     machine = make_operation_machine(case, policy, day, perf_counter=clock)
     sim.coordinator = machine
     if day.settings.agent_profile is not None:

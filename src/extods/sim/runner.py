@@ -88,7 +88,7 @@ class Simulation:
         # configuration ids from 1 (one coordinator per simulated run), the machine's registration timeout
         self.coordinator = build_coordinator(
             case, policy, settings=settings, config_id_base=1, register_timeout_s=None,
-            perf_counter=time.perf_counter if tcc_s is None else _fixed_step_clock(tcc_s),
+            perf_counter=time.perf_counter if tcc_s is None else fixed_step_clock(tcc_s),
         )
         self.endpoints: dict[int, _Endpoint] = {
             COORDINATOR: _Endpoint(COORDINATOR, Codec(sender_id=0, keys=keys))
@@ -292,7 +292,7 @@ class Simulation:
         )
 
 
-def _fixed_step_clock(step_s: float) -> Callable[[], float]:
+def fixed_step_clock(step_s: float) -> Callable[[], float]:
     """Readings 0, step, 0, step, ...: the coordinator times each consensus as exactly ``step_s``."""
     ticks = itertools.count()
     return lambda: step_s * (next(ticks) % 2)
