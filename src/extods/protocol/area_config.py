@@ -15,7 +15,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from extods.protocol.area_qp import StandardQP, read_qp_section, unpack_versioned_map
+from extods.protocol.area_qp import StandardQP, read_qp_section
+from extods.protocol.packing import unpack_versioned_map
 
 PAYLOAD_VERSION = 2
 

@@ -6,8 +6,7 @@
 plus the positions of the shared (consensus) entries in x and of every PV phase's p and q. With it,
 an agent in any language needs a QP solver and nothing of the power-system model; the project's own
 agent rebuilds the QP from the feeder data in the payload and refuses a configuration whose QP
-differs from its own (``compare_qp``). Arrays travel as msgpack bin of little-endian float64
-(``<f8``) or uint32 (``<u4``) values, so that no msgpack extension type is needed.
+differs from its own (``compare_qp``). Arrays travel packed as ``extods.protocol.packing`` packs them.
 """
 
 from __future__ import annotations
@@ -15,27 +14,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-import msgpack
 import numpy as np
 import scipy.sparse as sp
 
+from extods.protocol.packing import F8, U4, pack_f8, pack_u4, unpack_array
+
 QP_FORMAT = 1
-F8 = np.dtype("<f8")
-U4 = np.dtype("<u4")
-
-
-def unpack_versioned_map(payload: bytes, what: str, version_key: str, version: int) -> dict[Any, Any]:
-    """The msgpack map of a payload whose ``version_key`` is ``version``; ValueError (one line naming ``what``)
-    if it is not msgpack, not a map, or of another version."""
-    try:
-        body = msgpack.unpackb(payload, raw=False)
-    except Exception as exc:
-        raise ValueError(f"{what} is not msgpack: {exc}") from None
-    if not isinstance(body, dict):
-        raise ValueError(f"{what} is not a map")
-    if body.get(version_key) != version:
-        raise ValueError(f"{what} {version_key} {body.get(version_key)!r} is not {version}")
-    return body
 
 
 @dataclass(frozen=True)
@@ -92,14 +76,6 @@ def standard_qp(model: Any, qp: Any, shared_index: np.ndarray) -> StandardQP:
     )
 
 
-def _f8(a: np.ndarray) -> bytes:
-    return np.ascontiguousarray(a, dtype=F8).tobytes()
-
-
-def _u4(a: np.ndarray) -> bytes:
-    return np.ascontiguousarray(a, dtype=U4).tobytes()
-
-
 def qp_section(qp: StandardQP) -> dict[str, Any]:
     """The payload's ``qp`` map."""
     coo = qp.a_eq.tocoo()
@@ -108,28 +84,23 @@ def qp_section(qp: StandardQP) -> dict[str, Any]:
         "format": QP_FORMAT,
         "n": qp.n,
         "variables": list(qp.variables),
-        "p_diag": _f8(qp.p_diag),
-        "q0": _f8(qp.q0),
+        "p_diag": pack_f8(qp.p_diag),
+        "q0": pack_f8(qp.q0),
         "const": qp.const,
-        "a_eq": {"m": int(qp.a_eq.shape[0]), "row": _u4(coo.row[order]), "col": _u4(coo.col[order]),
-                 "val": _f8(coo.data[order])},
-        "b_eq": _f8(qp.b_eq),
-        "lb": _f8(qp.lb),
-        "ub": _f8(qp.ub),
-        "soc": {"s": _f8(qp.soc_s), "p": _u4(qp.soc_p), "q": _u4(qp.soc_q)},
-        "shared": _u4(qp.shared),
+        "a_eq": {"m": int(qp.a_eq.shape[0]), "row": pack_u4(coo.row[order]), "col": pack_u4(coo.col[order]),
+                 "val": pack_f8(coo.data[order])},
+        "b_eq": pack_f8(qp.b_eq),
+        "lb": pack_f8(qp.lb),
+        "ub": pack_f8(qp.ub),
+        "soc": {"s": pack_f8(qp.soc_s), "p": pack_u4(qp.soc_p), "q": pack_u4(qp.soc_q)},
+        "shared": pack_u4(qp.shared),
         "pv_phases": [list(p) for p in qp.pv_phases],
         "s_base_kw": qp.s_base_kw,
     }
 
 
 def _arr(value: Any, dtype: np.dtype, length: int | None, name: str) -> np.ndarray:
-    if type(value) is not bytes or len(value) % dtype.itemsize:
-        raise ValueError(f"qp.{name} must be bin of {dtype.str} values")
-    out = np.frombuffer(value, dtype=dtype).astype(np.float64 if dtype.kind == "f" else np.int64)
-    if length is not None and len(out) != length:
-        raise ValueError(f"qp.{name} has {len(out)} values, expected {length}")
-    return out
+    return unpack_array(value, dtype, f"qp.{name}", length)
 
 
 def read_qp_section(section: Any) -> StandardQP:

@@ -18,7 +18,8 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from extods.protocol.area_qp import F8, U4, StandardQP, unpack_versioned_map
+from extods.protocol.area_qp import StandardQP
+from extods.protocol.packing import F8, U4, pack_f8, pack_u4, unpack_array, unpack_versioned_map
 
 PERIOD_VERSION = 1
 
@@ -104,14 +105,6 @@ def diff_period(period: int, t_start_unix: float, period_s: float, base: Standar
                       iu, np.asarray(ub, float)[iu], il, np.asarray(lb, float)[il])
 
 
-def _u4(a: np.ndarray) -> bytes:
-    return np.ascontiguousarray(a, dtype=U4).tobytes()
-
-
-def _f8(a: np.ndarray) -> bytes:
-    return np.ascontiguousarray(a, dtype=F8).tobytes()
-
-
 def encode_period(data: PeriodData) -> bytes:
     """The msgpack payload of a PeriodData (docs/protocol.md section 9.4)."""
     return msgpack.packb({
@@ -119,16 +112,14 @@ def encode_period(data: PeriodData) -> bytes:
         "period": int(data.period),
         "t_start": float(data.t_start_unix),
         "period_s": float(data.period_s),
-        "b_eq": {"index": _u4(data.b_index), "value": _f8(data.b_value)},
-        "ub": {"index": _u4(data.ub_index), "value": _f8(data.ub_value)},
-        "lb": {"index": _u4(data.lb_index), "value": _f8(data.lb_value)},
+        "b_eq": {"index": pack_u4(data.b_index), "value": pack_f8(data.b_value)},
+        "ub": {"index": pack_u4(data.ub_index), "value": pack_f8(data.ub_value)},
+        "lb": {"index": pack_u4(data.lb_index), "value": pack_f8(data.lb_value)},
     }, use_bin_type=True)
 
 
 def _arr(value: Any, dtype: np.dtype, name: str) -> np.ndarray:
-    if type(value) is not bytes or len(value) % dtype.itemsize:
-        raise ValueError(f"period data {name} must be bin of {dtype.str} values")
-    return np.frombuffer(value, dtype=dtype).astype(np.float64 if dtype.kind == "f" else np.int64)
+    return unpack_array(value, dtype, f"period data {name}")
 
 
 def decode_period(payload: bytes) -> PeriodData:
