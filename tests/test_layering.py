@@ -11,11 +11,8 @@ from pathlib import Path
 import extods.protocol
 
 
-def test_protocol_modules_import_nothing_of_model_or_feeder():
-    """Importing every ``extods.protocol.*`` module in a fresh interpreter loads no ``extods.model`` or
-    ``extods.feeder`` module (an agent in another language reads the payload with the QP section alone)."""
-    names = sorted(m.name for m in pkgutil.iter_modules(extods.protocol.__path__, "extods.protocol."))
-    assert "extods.protocol.area_config" in names and "extods.protocol.coordinator" in names
+def modules_loaded_by(names: list[str]) -> list[str]:
+    """Every module in ``sys.modules`` after importing ``names`` in a fresh interpreter."""
     code = (
         "import importlib, json, sys\n"
         f"for name in {names!r}:\n"
@@ -23,7 +20,15 @@ def test_protocol_modules_import_nothing_of_model_or_feeder():
         "print(json.dumps(sorted(sys.modules)))\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    loaded = json.loads(out.stdout.strip().splitlines()[-1])
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def test_protocol_modules_import_nothing_of_model_or_feeder():
+    """Importing every ``extods.protocol.*`` module in a fresh interpreter loads no ``extods.model`` or
+    ``extods.feeder`` module (an agent in another language reads the payload with the QP section alone)."""
+    names = sorted(m.name for m in pkgutil.iter_modules(extods.protocol.__path__, "extods.protocol."))
+    assert "extods.protocol.area_config" in names and "extods.protocol.coordinator" in names
+    loaded = modules_loaded_by(names)
     assert set(names) <= set(loaded)
     bad = [m for m in loaded if m.split(".")[:2] in (["extods", "model"], ["extods", "feeder"])]
     assert bad == []
@@ -159,12 +164,7 @@ def test_the_agent_compute_side_imports_no_server_library():
 
     names = sorted(m.name for m in pkgutil.iter_modules(extods.area.__path__, "extods.area."))
     assert "extods.area.payload" in names and "extods.area.worker" in names
-    code = (
-        "import importlib, json, sys\n"
-        f"for name in {names!r}:\n"
-        "    importlib.import_module(name)\n"
-        "print(json.dumps(sorted(sys.modules)))\n"
-    )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    loaded = {m.split(".")[0] for m in json.loads(out.stdout.strip().splitlines()[-1])}
-    assert loaded & {"cvxpy", "sklearn", "networkx", "opendssdirect", "matplotlib"} == set()
+    loaded = modules_loaded_by(names)
+    assert set(names) <= set(loaded)
+    heavy = {m.split(".")[0] for m in loaded} & {"cvxpy", "sklearn", "networkx", "opendssdirect", "matplotlib"}
+    assert heavy == set()
