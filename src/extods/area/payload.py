@@ -17,7 +17,7 @@ import msgpack
 
 from extods.errors import ExtodsError
 from extods.feeder.model import Feeder, Load, PVUnit, Source
-from extods.model.lindist import build_model
+from extods.model.lindist import build_model, loss_terms, nominal_phasors
 from extods.model.qp import VoltageLimits, opf_qp
 from extods.protocol.area_config import (
     PAYLOAD_VERSION,
@@ -84,7 +84,6 @@ def build_payload(feeder: Feeder, spec: AreaSpec, *, rho: float, limits: Voltage
     ``pv_phase_order`` of the area's buses); the agent refuses a configuration its model disagrees with.
     """
     from extods.model.area import shared_local_index  # imports clarabel: only when a payload is built
-    from extods.model.lindist import loss_terms, nominal_phasors
 
     pinned = feeder.pv_phase_order(spec.buses) if pv_phases is None else tuple(pv_phases)
     sub = subfeeder(feeder, spec)

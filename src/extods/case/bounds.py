@@ -36,11 +36,12 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from extods.area.worker import AreaWorker
+from extods.model.lindist import powerflow_state
 from extods.protocol.verify import AreaAudit, AreaLimits, Recomputation, Verifier, VerifySettings
 from extods.wire.messages import Broadcast
 
 if TYPE_CHECKING:
-    from extods.area.worker import AreaWorker
     from extods.case.config import VerifySection
     from extods.case.prepared import PreparedCase
 
@@ -133,7 +134,6 @@ class FinalRecompute:
 
     def __call__(self, setpoints: Mapping[int, np.ndarray], inputs: Mapping[int, Broadcast]) -> Recomputation:
         from extods.area.worker import AreaWorker
-        from extods.model.lindist import powerflow_state
 
         case = self.case
         model, x = powerflow_state(case.feeder, pv_output_of(case, setpoints))

@@ -26,11 +26,15 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from extods.case.config import ConfigError, load_config
+from extods.errors.validation import load_toml_model
 from extods.experiments.common import write_csv
 from extods.experiments.executor import ExecutorSpec, execute_tasks
 from extods.experiments.report import figures_section, fmt, md_table, write_text
 from extods.experiments.runs import ExperimentError, RunResult, RunTask
 from extods.experiments.sweep import SweepSpec, aggregate_sweep, parse_thresholds, plan_sweep, write_sweep
+from extods.impairment import load_impairment
+from extods.results.writer import write_json
 
 __all__ = ["CAMPAIGN_COLUMNS", "CampaignGrid", "expected_d_max_s", "load_grid", "run_campaign", "sweep_folder"]
 
@@ -91,7 +95,6 @@ class CampaignGrid(BaseModel):
 
 def load_grid(path: str | Path) -> CampaignGrid:
     """Read and check a grid file; ExperimentError with one line naming the file and field otherwise."""
-    from extods.errors.validation import load_toml_model
 
     path = Path(path)
     grid = load_toml_model(path, CampaignGrid, ExperimentError)
@@ -119,8 +122,6 @@ def expected_d_max_s(impairment: Any, areas: Sequence[int]) -> float:
 
 
 def _areas(config_path: Path) -> list[int]:
-    from extods.case.config import ConfigError, load_config
-
     try:
         cfg = load_config(config_path)
     except ConfigError as exc:
@@ -141,7 +142,6 @@ class _Sweep:
 
 def plan_campaign(config_path: Path, grid: CampaignGrid) -> list[_Sweep]:
     """One sweep spec per (rtt_scale, tlo_scale), with its thresholds."""
-    from extods.impairment import load_impairment
 
     imp_path = grid.impairment_path()
     try:
@@ -231,7 +231,6 @@ def _report(out_dir: Path, grid: CampaignGrid, config_path: Path, rows: list[dic
 def run_campaign(config_path: str | Path, grid: CampaignGrid, out_dir: str | Path, *, jobs: int = 1,
                  quiet: bool = False, executor: ExecutorSpec | None = None) -> list[dict[str, Any]]:
     """Run (resuming) every sweep of the grid; write each sweep's files and the campaign's; the rows."""
-    from extods.results.writer import write_json
 
     out = Path(out_dir)
     config = Path(config_path).resolve()
@@ -269,8 +268,6 @@ def _relabel(result: RunResult, task: RunTask) -> RunResult:
 
 
 def _config_seed(config: Path) -> int:
-    from extods.case.config import ConfigError, load_config
-
     try:
         return load_config(config).seed
     except ConfigError as exc:

@@ -9,6 +9,7 @@ from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
+from extods.case.config import ConfigError, load_config
 from extods.experiments.runs import ExperimentError, RunResult
 from extods.experiments.stats import mean_std
 
@@ -19,7 +20,6 @@ def base_seed(config_path: str | Path, given: int | None) -> int:
     """The seed of repetition 1: ``given``, or the case config's ``seed``."""
     if given is not None:
         return given
-    from extods.case.config import ConfigError, load_config
 
     try:
         return load_config(config_path).seed

@@ -23,6 +23,7 @@ from extods.experiments.executor import ExecutorSpec, execute_tasks
 from extods.experiments.report import figures_section, fmt, md_table, pm, write_text
 from extods.experiments.runs import ExperimentError, PolicyChoice, RunResult, RunTask, file_digest
 from extods.experiments.stats import reduction_percent
+from extods.results.writer import write_json
 
 __all__ = ["CompareSpec", "aggregate_compare", "plan_compare", "run_compare"]
 
@@ -122,7 +123,6 @@ def _report(out_dir: Path, s: dict[str, Any]) -> str:
 def run_compare(spec: CompareSpec, out_dir: str | Path, *, jobs: int = 1, quiet: bool = False,
                 executor: ExecutorSpec | None = None) -> dict[str, Any]:
     """Plan, run (resuming), aggregate and write a comparison; returns compare_summary.json's content."""
-    from extods.results.writer import write_json
 
     out = Path(out_dir)
     seed0 = base_seed(spec.config_path, spec.base_seed)

@@ -24,6 +24,7 @@ from extods.experiments.common import num
 from extods.experiments.report import fmt, md_table, replace_block, write_text
 from extods.experiments.runs import ExperimentError
 from extods.experiments.stats import fit_through_origin, r2_score, rmse, split_indices
+from extods.results.writer import write_json
 
 __all__ = ["FitPoint", "fit_points", "load_points", "run_fit"]
 
@@ -189,7 +190,6 @@ def report_block(result: dict[str, Any], skipped: int) -> str:
 def run_fit(paths: Sequence[str | Path], *, train: float = 0.75, seed: int = 0,
             out: str | Path | None = None) -> tuple[dict[str, Any], Path, int]:
     """Load, fit, write fit.json (default: first folder/fit.json) and the report block; returns all three."""
-    from extods.results.writer import write_json
 
     if not paths:
         raise ExperimentError("give at least one campaign or sweep folder")

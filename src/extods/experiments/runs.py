@@ -27,7 +27,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
+from extods.case.config import load_config, with_admm_method
+from extods.case.prepared import prepare_case
 from extods.errors import ExtodsError
+from extods.impairment import load_impairment
+from extods.policy import make_policy, parse_policy_spec
+from extods.results.writer import write_json
+from extods.sim.runner import Simulation
 
 __all__ = [
     "SUMMARY_KEYS",
@@ -61,8 +67,6 @@ class PolicyChoice:
     params: tuple[tuple[str, Any], ...] = ()
 
     def make(self):  # -> ThresholdPolicy (a fresh one per run: policies keep state)
-        from extods.policy import make_policy
-
         return make_policy(self.name, **dict(self.params))
 
     def cli_spec(self) -> str:
@@ -86,7 +90,6 @@ class PolicyChoice:
         A relative ``fit_file`` is looked up in the working folder, then in each of ``base_dirs``
         (the case config's folder), and stored as an absolute path.
         """
-        from extods.policy import make_policy, parse_policy_spec
 
         try:
             name, params = parse_policy_spec(spec)
@@ -257,9 +260,6 @@ def _case_for(task: RunTask):  # -> PreparedCase
     key = (task.config_path, task.max_iter, task.admm)
     case = _CASES.get(key)
     if case is None:
-        from extods.case.config import load_config, with_admm_method
-        from extods.case.prepared import prepare_case
-
         cfg = load_config(task.config_path)
         if task.admm is not None:
             cfg = with_admm_method(cfg, task.admm)
@@ -276,8 +276,6 @@ def _impairment_for(task: RunTask):  # -> Impairment | None
     key = (task.impairment_path, task.rtt_scale, task.tlo_scale)
     imp = _IMPAIRMENTS.get(key)
     if imp is None:
-        from extods.impairment import load_impairment
-
         imp = load_impairment(task.impairment_path)
         if task.rtt_scale != 1.0 or task.tlo_scale != 1.0:
             imp = imp.scaled(task.rtt_scale, task.tlo_scale)
@@ -291,7 +289,6 @@ def _prepare_folder(task: RunTask) -> Path:
     if run_dir.exists():
         shutil.rmtree(run_dir)  # a half-written run: start it again from nothing
     run_dir.mkdir(parents=True)
-    from extods.results.writer import write_json
 
     write_json(run_dir / TASK_FILE, {"label": task.label, "rep": task.rep, "threshold_s": task.threshold_s,
                                      "policy_spec": task.policy.spec, "identity": task.identity()})
@@ -299,8 +296,6 @@ def _prepare_folder(task: RunTask) -> Path:
 
 
 def _run_sim(task: RunTask, run_dir: Path) -> None:
-    from extods.sim.runner import Simulation
-
     case = _case_for(task)
     Simulation(case, task.policy.make(), _impairment_for(task), seed=task.seed, compute=task.compute,
                tcc_s=task.tcc_s).run(run_dir)

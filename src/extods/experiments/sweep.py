@@ -31,6 +31,7 @@ from extods.experiments.runs import (
     file_digest,
 )
 from extods.experiments.stats import ThresholdOutcome, mean_std, reduction_percent, select_thr_star
+from extods.results.writer import write_json
 
 __all__ = ["SWEEP_COLUMNS_FIRST", "SweepSpec", "aggregate_sweep", "parse_thresholds", "plan_sweep",
            "run_sweep", "threshold_folder", "write_sweep"]
@@ -204,7 +205,6 @@ def _report(out_dir: Path, summary: dict[str, Any]) -> str:
 
 def write_sweep(out_dir: Path, results: Sequence[RunResult], summary: dict[str, Any]) -> None:
     """sweep.csv, sweep_summary.json and report.md."""
-    from extods.results.writer import write_json
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -21,6 +21,7 @@ from typing import Any
 import msgpack
 
 from extods.feeder.model import Feeder
+from extods.operation.profiles import ProfileConfig, ProfileSource
 
 #: (the area's part of the feeder, period, its start in Unix seconds, its length) -> encoded measurement
 MeasureHook = Callable[[Feeder, int, float, float], bytes]
@@ -80,8 +81,6 @@ class CsvMeasurement:
         self._key: tuple[str, float, datetime] | None = None
 
     def __call__(self, feeder: Feeder, period: int, t_start_unix: float, period_s: float) -> bytes:
-        from extods.operation.profiles import ProfileConfig, ProfileSource
-
         start = datetime.fromtimestamp(t_start_unix - period * period_s, UTC).replace(tzinfo=None)
         key = (feeder.name, float(period_s), start)  # another day (a restarted coordinator's --start): rebuild
         if self._source is None or self._key != key:

@@ -4,8 +4,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from extods.plots.campaign import campaign_tables, draw_campaign, load_campaign
 from extods.plots.common import PlotError, Written
+from extods.plots.comparison import comparison_tables, draw_comparison, load_comparison
+from extods.plots.operation import plot_operation as draw_operation
 from extods.plots.report import write_report
+from extods.plots.run import draw_run, load_run, run_tables
+from extods.plots.sweep import draw_sweep, load_sweep, sweep_tables
 
 # kind -> the files that identify it (any one of the alternatives; checked in this order)
 FOLDER_KINDS: dict[str, tuple[str, ...]] = {
@@ -50,8 +55,6 @@ def plot_run(run_dir: str | Path, *, pdf: bool = False, out_dir: str | Path | No
     Draws what is readable even from a crashed run (no summary.json, a CSV cut mid-row); PlotError
     when nothing is. With ``report``, writes or updates ``run_dir/report.md``.
     """
-    from extods.plots.run import draw_run, load_run, run_tables
-
     folder = Path(run_dir)
     run = load_run(folder)
     written = draw_run(run, _out(folder, out_dir), pdf=pdf)
@@ -63,8 +66,6 @@ def plot_run(run_dir: str | Path, *, pdf: bool = False, out_dir: str | Path | No
 def plot_sweep(sweep_dir: str | Path, *, pdf: bool = False, out_dir: str | Path | None = None,
                report: bool = True) -> list[Path]:
     """Figures of a threshold sweep (sweep.csv, sweep_summary.json, runs/)."""
-    from extods.plots.sweep import draw_sweep, load_sweep, sweep_tables
-
     folder = Path(sweep_dir)
     sweep = load_sweep(folder)
     written = draw_sweep(sweep, _out(folder, out_dir), pdf=pdf)
@@ -76,8 +77,6 @@ def plot_sweep(sweep_dir: str | Path, *, pdf: bool = False, out_dir: str | Path 
 def plot_comparison(compare_dir: str | Path, *, pdf: bool = False, out_dir: str | Path | None = None,
                     report: bool = True) -> list[Path]:
     """Figures of a policy comparison (compare_summary.json, runs/<policy>/rep-N/)."""
-    from extods.plots.comparison import comparison_tables, draw_comparison, load_comparison
-
     folder = Path(compare_dir)
     comp = load_comparison(folder)
     written = draw_comparison(comp, _out(folder, out_dir), pdf=pdf)
@@ -89,8 +88,6 @@ def plot_comparison(compare_dir: str | Path, *, pdf: bool = False, out_dir: str 
 def plot_campaign(campaign_dir: str | Path, *, pdf: bool = False, out_dir: str | Path | None = None,
                   report: bool = True) -> list[Path]:
     """Figures of an RTT/Tlo campaign (campaign.csv, fit.json)."""
-    from extods.plots.campaign import campaign_tables, draw_campaign, load_campaign
-
     folder = Path(campaign_dir)
     camp = load_campaign(folder)
     written = draw_campaign(camp, _out(folder, out_dir), pdf=pdf)
@@ -102,9 +99,7 @@ def plot_campaign(campaign_dir: str | Path, *, pdf: bool = False, out_dir: str |
 def plot_operation(folder: str | Path, *, pdf: bool = False, out_dir: str | Path | None = None,
                    report: bool = True) -> list[Path]:
     """Figures and report.md of a day of continuous operation (periods.csv, operation_summary.json)."""
-    from extods.plots.operation import plot_operation as draw
-
-    return draw(folder, pdf=pdf, out_dir=out_dir, report=report)
+    return draw_operation(folder, pdf=pdf, out_dir=out_dir, report=report)
 
 
 PLOTTERS = {"operation": plot_operation, "run": plot_run, "sweep": plot_sweep, "comparison": plot_comparison,
