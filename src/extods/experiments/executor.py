@@ -42,7 +42,6 @@ from extods.experiments.runs import (
     RunResult,
     RunTask,
     check_existing,
-    run_task,
     worker_init,
 )
 
@@ -223,7 +222,7 @@ def execute_tasks(tasks: Sequence[RunTask], *, root: Path, jobs: int = 1, label:
             run_on_dask(executor, [(i, tasks[i]) for i in pending], finish)
         elif jobs == 1 or len(pending) <= 1:
             for i in pending:
-                finish(i, run_task(tasks[i]))
+                finish(i, runs.run_task(tasks[i]))
         else:
             live = all(tasks[i].mode == "live" for i in pending)
             pool: cf.Executor
@@ -234,7 +233,7 @@ def execute_tasks(tasks: Sequence[RunTask], *, root: Path, jobs: int = 1, label:
                                               mp_context=multiprocessing.get_context("spawn"),
                                               initializer=worker_init)
             with pool:
-                futures = {pool.submit(run_task, tasks[i]): i for i in pending}
+                futures = {pool.submit(runs.run_task, tasks[i]): i for i in pending}
                 try:
                     for fut in cf.as_completed(futures):
                         finish(futures[fut], fut.result())
