@@ -90,7 +90,7 @@ def test_weighted_global_update_with_per_entry_rho():
     q = Quantities.from_names(["w"], 1000.0)
     state = ConsensusState.start({1: np.array([0]), 2: np.array([0])}, 1.0, np.array([0.0]),
                                  ADMMMethod(quantities=q, rho=np.array([4.0])))
-    state.rho_entry = np.array([4.0])
+    assert state.rho_entry.tolist() == [4.0] and not state.fixed_rho
     state.accept(1, np.array([1.0]))
     state.accept(2, np.array([2.0]))
     state.step()
@@ -360,9 +360,9 @@ def _reference_step(state: ConsensusState) -> tuple[np.ndarray, dict[int, np.nda
     rhos = {a: state.area_rho(a) for a in idx}
     hats = {a: m.alpha * state.gammas[a] + (1.0 - m.alpha) * prev[i] for a, i in idx.items()} \
         if m.alpha != 1.0 else state.gammas
-    if state.rho_entry is None:
-        tau = global_update(hats, state.lams, idx, len(prev), state.rho)
-        lams = {a: dual_update(state.lams[a], hats[a], tau[i], state.rho) for a, i in idx.items()}
+    if state.fixed_rho:
+        tau = global_update(hats, state.lams, idx, len(prev), state.rho0)
+        lams = {a: dual_update(state.lams[a], hats[a], tau[i], state.rho0) for a, i in idx.items()}
     else:
         tau = weighted_global_update(hats, state.lams, idx, len(prev), rhos)
         lams = {a: dual_update(state.lams[a], hats[a], tau[i], rhos[a]) for a, i in idx.items()}
@@ -383,8 +383,9 @@ def test_stacked_consensus_step_equals_the_per_area_arithmetic(method_kw):
     if "rho" in kw:
         kw["rho"] = None
     state = _random_consensus(40, kw)
-    if method_kw.get("rho", 0) is None:
+    if method_kw.get("rho", 0) is None:  # a per-entry rho, as the method would set it
         state.rho_entry = 20.0 + 60.0 * np.random.default_rng(1).random(len(state.tau))
+        state.fixed_rho = False
     rng = np.random.default_rng(2)
     for _ in range(6):
         for a, i in state.index.items():

@@ -111,15 +111,22 @@ class ADMMMethod:
 
 @dataclass
 class ConsensusState:
-    """The coordinator's ADMM memory: tau, every area's dual, newest gamma and penalty (per entry)."""
+    """The coordinator's ADMM memory: tau, every area's dual, newest gamma and penalty (per entry).
+
+    The penalty is always per entry (``rho_entry``; per area and entry in ``rho_by_area`` under residual
+    balancing per area). ``fixed_rho``: every entry has the configured scalar ``rho0`` for the whole run (the
+    paper's setting): the step then does the paper's arithmetic, and the broadcasts carry no rho (the agents
+    keep their configuration's).
+    """
 
     index: dict[int, np.ndarray]
-    rho: float
+    rho0: float  # the configured scalar rho (summary.json's admm.rho under a fixed rho)
     tau: np.ndarray
     lams: dict[int, np.ndarray]
     gammas: dict[int, np.ndarray]
+    rho_entry: np.ndarray  # per global entry, pu
+    fixed_rho: bool = True
     method: ADMMMethod = field(default_factory=ADMMMethod)
-    rho_entry: np.ndarray | None = None  # per global entry (None: the scalar ``rho`` everywhere)
     rho_by_area: dict[int, np.ndarray] | None = None  # per area and entry (residual balancing per area)
     by_quantity: dict[str, QuantityResidual] = field(default_factory=dict)
     rho_changes: int = 0
@@ -136,22 +143,22 @@ class ConsensusState:
         index = {a: np.asarray(i, dtype=int) for a, i in index.items()}
         tau0 = np.asarray(tau0, dtype=float).copy()
         method = method or ADMMMethod()
-        rho_entry = None if method.rho is None else np.asarray(method.rho, dtype=float).copy()
-        if rho_entry is not None and (rho_entry.shape != tau0.shape or not np.all(rho_entry > 0)):
+        given = method.rho is not None
+        rho_entry = np.asarray(method.rho, dtype=float).copy() if given else np.full(len(tau0), float(rho))
+        if given and (rho_entry.shape != tau0.shape or not np.all(rho_entry > 0)):
             raise ValueError(f"per-entry rho must be {len(tau0)} positive numbers")
-        if method.balancing is not None and rho_entry is None:
-            rho_entry = np.full(len(tau0), float(rho))
         state = cls(
             index=dict(index),
-            rho=float(rho),
+            rho0=float(rho),
             tau=tau0,
             lams={a: np.zeros(len(i)) for a, i in index.items()},
             gammas={a: tau0[i].copy() for a, i in index.items()},
-            method=method,
             rho_entry=rho_entry,
+            fixed_rho=not given and method.balancing is None,
+            method=method,
         )
         if method.balancing is not None:
-            assert method.quantities is not None and rho_entry is not None
+            assert method.quantities is not None
             if method.balancing.scope == "area":
                 q = method.quantities
                 state.rho_by_area = {a: rho_entry[i].copy() for a, i in index.items()}
@@ -170,8 +177,6 @@ class ConsensusState:
         """The penalty of each of the area's entries (pu)."""
         if self.rho_by_area is not None:
             return self.rho_by_area[area].copy()
-        if self.rho_entry is None:
-            return np.full(len(self.index[area]), self.rho)
         return self.rho_entry[self.index[area]].copy()
 
     def local_view(self, area: int) -> tuple[np.ndarray, np.ndarray]:
@@ -180,7 +185,7 @@ class ConsensusState:
 
     def broadcast_rho(self, area: int) -> np.ndarray | None:
         """The per-entry rho the area's broadcast must carry, or None when the configured scalar applies."""
-        return None if self.rho_entry is None else self.area_rho(area)
+        return None if self.fixed_rho else self.area_rho(area)
 
     def accept(self, area: int, gamma: np.ndarray) -> None:
         """Keep an area's newest gamma (a late area keeps its previous one)."""
@@ -208,8 +213,6 @@ class ConsensusState:
         """The penalty of every stacked entry (pu), as ``area_rho`` gives it per area."""
         if self.rho_by_area is not None:
             return np.concatenate([self.rho_by_area[a] for a in areas]) if areas else np.zeros(0)
-        if self.rho_entry is None:
-            return np.full(len(cat), self.rho)
         return self.rho_entry[cat]
 
     def _pack(self, tau: np.ndarray, lam: np.ndarray, rho_s: np.ndarray) -> np.ndarray:
@@ -239,8 +242,8 @@ class ConsensusState:
         lam = np.concatenate([self.lams[a] for a in areas]) if areas else np.zeros(0)
         rho_s = self._stacked_rho(areas, cat)
         hat = gam if m.alpha == 1.0 else m.alpha * gam + (1.0 - m.alpha) * tau_prev[cat]
-        if self.rho_entry is None:  # one rho: the paper's arithmetic, bit for bit (global_update)
-            total = np.bincount(cat, weights=hat + lam / self.rho, minlength=n)
+        if self.fixed_rho:  # one rho: the paper's arithmetic, bit for bit (global_update)
+            total = np.bincount(cat, weights=hat + lam / rho_s, minlength=n)
             weight = np.bincount(cat, minlength=n).astype(float)
         else:  # weighted_global_update
             total = np.bincount(cat, weights=rho_s * hat + lam, minlength=n)
@@ -249,7 +252,7 @@ class ConsensusState:
             missing = np.flatnonzero(weight == 0)[:5].tolist()
             raise ValueError(f"global entries {missing} are held by no area")
         tau_new = total / weight
-        lam_new = lam + (self.rho if self.rho_entry is None else rho_s) * (hat - tau_new[cat])
+        lam_new = lam + rho_s * (hat - tau_new[cat])
         primal = float(np.max(np.abs(gam - tau_new[cat]))) if len(cat) else 0.0
         dual = float(np.max(np.abs(tau_new - tau_prev))) if n else 0.0
         ok = None
@@ -272,7 +275,7 @@ class ConsensusState:
             tau_new, lam_new = self._unpack(y, rho_s)
         self.tau = tau_new
         self.lams = dict(zip(areas, (x.copy() for x in np.split(lam_new, splits)), strict=True)) if areas else {}
-        if self._balancer is not None and self.rho_entry is not None:
+        if self._balancer is not None:
             mult = self._balancer.factors(self.k, self.by_quantity, self.rho_entry, fresh=fresh)
             if mult is not None:
                 # the dual lambda is unscaled: it stays; only the penalty of the next local solves changes
@@ -297,8 +300,8 @@ class ConsensusState:
         """The method and what it did, for summary.json's ``admm``."""
         m = self.method
         out: dict[str, object] = {"method": m.name, "stopping": m.stopping, "alpha": m.alpha}
-        if self.rho_entry is None:
-            out["rho"] = self.rho
+        if self.fixed_rho:
+            out["rho"] = self.rho0
         else:
             out["rho_changes"] = self.rho_changes
             if m.quantities is not None:
