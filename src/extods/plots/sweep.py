@@ -308,8 +308,8 @@ def fig_convergence(sweep: SweepData, out_dir: Path, *, pdf: bool) -> Written | 
             every = ((i * step) // len(choices), step)  # staggered so overlapping curves keep their markers
             res = run.max_residual()
             res = np.where(res > 0, res, np.nan)
-            status = "converged" if (run.summary or {}).get("converged") else "stopped"
-            ax_r.semilogy(run.k, res, label=f"{label}: {status} at k = {run.n}", markevery=every, **st)
+            caption = "converged" if (run.summary or {}).get("converged") else "stopped"  # a legend's words
+            ax_r.semilogy(run.k, res, label=f"{label}: {caption} at k = {run.n}", markevery=every, **st)
             ax_o.plot(run.k, run.objective, label=label, markevery=every, **st)
             c = (run.summary or {}).get("centralized_objective")
             central = c if finite(c) else central
