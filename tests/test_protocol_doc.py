@@ -188,3 +188,19 @@ def test_payload_tables_list_exactly_the_keys_of_a_real_payload() -> None:
     assert set(a) == {"m", "row", "col", "val"} and set(body["qp"]["soc"]) == {"s", "p", "q"}
     n = body["qp"]["n"]
     assert len(body["qp"]["p_diag"]) == 8 * n and len(a["row"]) == len(a["col"]) == len(a["val"]) // 2
+
+
+def test_every_run_status_is_documented_and_written_as_its_string(tmp_path: Path) -> None:
+    """RunStatus members are the contract strings of docs/results.md, in JSON and CSV alike."""
+    import csv
+
+    from extods.protocol.status import RunStatus
+
+    results = (DOC.parent / "results.md").read_text(encoding="utf-8")
+    missing = [s.value for s in RunStatus if f"`{s.value}`" not in results]
+    assert missing == []
+    assert json.dumps({"status": RunStatus.MAX_ITER}) == '{"status": "max_iter"}'
+    with open(tmp_path / "x.csv", "w", newline="", encoding="utf-8") as fh:
+        csv.writer(fh).writerow([RunStatus.CONVERGED, f"{RunStatus.DEADLINE}"])
+    assert (tmp_path / "x.csv").read_text(encoding="utf-8").strip() == "converged,deadline"
+    assert RunStatus("registration_timeout") == "registration_timeout"
