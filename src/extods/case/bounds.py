@@ -133,8 +133,6 @@ class FinalRecompute:
         self.case = case
 
     def __call__(self, setpoints: Mapping[int, np.ndarray], inputs: Mapping[int, Broadcast]) -> Recomputation:
-        from extods.area.worker import AreaWorker
-
         case = self.case
         model, x = powerflow_state(case.feeder, pv_output_of(case, setpoints))
         w = x[: model.n_nodes]

@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from extods.case.config import CaseConfig, ConfigError, default_config_for_feeder, load_config
+from extods.case.config import CaseConfig, ConfigError, default_config_for_feeder, load_config, with_admm_method
 from extods.cli.common import positive_int, usage_error
 from extods.errors import ExtodsError
 from extods.feeder.model import Feeder, FeederFormatError, load_feeder
@@ -29,8 +29,6 @@ def case_config(args: argparse.Namespace) -> CaseConfig:
         else:
             raise usage_error("give --config FILE (or --feeder FILE)")
         if getattr(args, "admm", None):
-            from extods.case.config import with_admm_method
-
             cfg = with_admm_method(cfg, args.admm)
     except ExtodsError as exc:  # ConfigError, or --admm's InputError
         raise usage_error(str(exc)) from None

@@ -112,7 +112,6 @@ def run_local(setup: LiveSetup, out: Path, *, quiet: bool = True, label: str = "
     then stopped at once (SIGTERM, SIGKILL after ``INTERRUPT_GRACE_S``). Each agent also exits by itself
     if this process dies (``--exit-with-parent``).
     """
-    from extods.cli import signals
     from extods.net.coordinator import interrupted_summary
     from extods.net.keys import key_path, write_area_keys
     from extods.net.launch import LocalAgents, agent_command
