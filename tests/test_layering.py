@@ -59,6 +59,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("results", "plots"),
     ("sim", "net"),
     ("operation",),
+    ("runtime",),
     ("experiments",),
     ("cli",),
 )
@@ -139,7 +140,8 @@ def test_no_module_imports_another_modules_underscore_names():
 
 
 def test_every_error_class_derives_from_extods_error():
-    """(Warnings aside: they are not errors.)"""
+    """Every error a person can fix; warnings aside, and a RuntimeError (a bug, e.g. PhaseError: it keeps its
+    traceback instead of the CLI's one line)."""
     from extods.errors import ExtodsError
 
     names = sorted(_module_name(p) for p in SRC.rglob("*.py") if "class " in p.read_text(encoding="utf-8"))
@@ -149,7 +151,7 @@ def test_every_error_class_derives_from_extods_error():
         f"bad = []\nfor name in {names!r}:\n"
         "    module = importlib.import_module(name)\n"
         "    bad += [f'{name}.{n}' for n, c in vars(module).items() if inspect.isclass(c) and c.__module__ == name\n"
-        "            and issubclass(c, Exception) and not issubclass(c, (ExtodsError, Warning))]\n"
+        "            and issubclass(c, Exception) and not issubclass(c, (ExtodsError, Warning, RuntimeError))]\n"
         "print(json.dumps(bad))\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
