@@ -48,19 +48,17 @@ def test_protocol_modules_read_no_clock_of_their_own():
 
 # -- the whole package's import graph ----------------------------------------------------------------
 # Layers from the bottom: a module imports its own package or a package of a lower layer, never one of
-# its own layer or above (docs: README "Layout"). ``extods`` itself (``__version__``) is the bottom.
-LAYERS: tuple[tuple[str, ...], ...] = (
+# its own layer or above. ``extods`` itself (``__version__``) is the bottom.
+LAYERS: tuple[tuple[str, ...], ...] = (  # docs/architecture.md "The layers" states the same table
     ("errors", "solver"),
-    ("feeder", "wire", "policy", "clock", "impairment", "admm"),
+    ("feeder", "wire", "clock", "admm", "policy", "impairment"),
     ("model", "partition"),
     ("protocol",),
     ("area",),
     ("case",),
     ("results", "plots"),
-    ("sim", "net"),
-    ("operation",),
-    ("runtime",),
-    ("experiments",),
+    ("sim", "net", "operation"),
+    ("runtime", "experiments"),
     ("cli",),
 )
 #: feeder-dss's ``feeder/dss/`` package (issue 16 item 5) replaces these two modules and their circle
