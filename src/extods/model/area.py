@@ -141,7 +141,6 @@ class AreaProblem:
         nominal: tuple[Mapping[Node, complex], Mapping[str, complex]] | None = None,
         pv_order: Sequence[tuple[str, str]] | None = None,
     ) -> None:
-        self.rho = float(rho)
         self.model = build_model(
             feeder, buses=buses, ghost_ties=ghost_ties, root_tie=root_tie, losses=losses, nominal=nominal
         )
@@ -152,7 +151,9 @@ class AreaProblem:
         self.base_qp = opf_qp(self.model, limits or VoltageLimits())
         self.shared_index = shared_local_index(self.model, shared_keys)
         self.n_shared = len(self.shared_index)
-        self.rho_entry = np.full(self.n_shared, self.rho)  # the penalty of each shared entry now
+        # the penalty of each shared entry: the configuration's (its scalar on every entry), and the one now
+        self.rho_config = np.full(self.n_shared, float(rho))
+        self.rho_entry = self.rho_config.copy()
         self._q0 = self.base_qp.q.copy()
         qp = self.admm_qp(np.zeros(self.n_shared), np.zeros(self.n_shared))
         self._data = clarabel_data(qp)
@@ -247,7 +248,7 @@ class AreaProblem:
             return LocalSolution(np.full(self.n_shared, np.nan), float("nan"), "BadInput", 0.0)
         start = time.perf_counter()
         try:
-            target = np.full(self.n_shared, self.rho) if rho is None else np.asarray(rho, dtype=float)
+            target = self.rho_config if rho is None else np.asarray(rho, dtype=float)
             if not np.array_equal(target, self.rho_entry):  # no rho given: the configuration's
                 self._set_rho(target)
             q = self._linear_term(tau, lam)
