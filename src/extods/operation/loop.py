@@ -28,11 +28,13 @@ from extods.feeder.model import Feeder
 from extods.model.lindist import Node
 from extods.operation.area_data import PeriodDataBuilder
 from extods.operation.day_model import DayModel, LinearState
-from extods.operation.profiles import PeriodInputs, ProfileSource, apply_inputs
+from extods.operation.measure import merged_measurements
+from extods.operation.profiles import PeriodInputs, ProfileSource, apply_inputs, merge_agent_values
 from extods.protocol.coordinator import CoordinatorMachine
 from extods.protocol.operation import PeriodOutcome, PeriodSession
 from extods.protocol.period_data import PeriodData, encode_period
 from extods.protocol.verify import AreaAudit, Recomputation, Verifier
+from extods.results.writer import write_json
 from extods.wire.messages import Broadcast
 
 NAN = float("nan")
@@ -203,9 +205,6 @@ class OperationDay:
         inputs = self.source.inputs(period)
         self.measured_areas = 0
         if measured:
-            from extods.operation.measure import merged_measurements
-            from extods.operation.profiles import merge_agent_values
-
             values, bad = merged_measurements(measured, legs={n: len(v) for n, v in inputs.load_kw.items()})
             self.bad_measurements += len(bad)
             self.measured_areas = sum(1 for a, d in measured.items() if d and a not in bad)
@@ -235,7 +234,7 @@ class OperationDay:
         (``extods.operation.metrics.period_metrics``: the same definitions for the DOPF and the baselines)."""
         if self.checker is None or self.inputs is None:
             return StrategyResult(), None
-        from extods.operation.metrics import period_metrics
+        from extods.operation.metrics import period_metrics  # reads ac_check: OpenDSS, optional (_ac_module)
 
         try:
             ac = self.checker.solve(self.inputs, setpoints=rows, strategy=strategy)
@@ -292,7 +291,7 @@ def operation_summary(day: OperationDay, machine: CoordinatorMachine, *, mode: s
                       wall_time_s: float, extra: Mapping[str, Any] | None = None,
                       cold_iterations: list[int] | None = None) -> dict[str, Any]:
     """operation_summary.json: the day's settings, per-strategy metrics, warm-start statistics, the run."""
-    from extods.operation.metrics import day_summary
+    from extods.operation.metrics import day_summary  # reads ac_check: OpenDSS, optional (_ac_module)
 
     case, st = day.case, day.settings
     settings = {
@@ -312,8 +311,6 @@ def operation_summary(day: OperationDay, machine: CoordinatorMachine, *, mode: s
 
 def write_operation_files(out_dir: Path, summary: Mapping[str, Any], *, plots: bool = True) -> list[Path]:
     """operation_summary.json (atomically), report.md and the figures of a day's folder."""
-    from extods.results.writer import write_json
-
     write_json(out_dir / "operation_summary.json", dict(summary))
     if not plots:
         return []
