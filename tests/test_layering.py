@@ -56,13 +56,11 @@ LAYERS: tuple[tuple[str, ...], ...] = (  # docs/architecture.md "The layers" sta
     ("protocol",),
     ("area",),
     ("case",),
-    ("results", "plots"),
+    ("results", "plots", "observe"),
     ("sim", "net", "operation"),
     ("runtime", "experiments"),
     ("cli",),
 )
-#: feeder-dss's ``feeder/dss/`` package (issue 16 item 5) replaces these two modules and their circle
-KNOWN_FEEDER_CIRCLE = frozenset({"extods.feeder.dss_import", "extods.feeder.dss_transformers"})
 SRC = Path(extods.__file__).parent
 
 
@@ -101,8 +99,6 @@ def _package(module: str) -> str:
 
 def test_the_import_graph_has_no_circles():
     graph = {m: {t for t, _ in imports} - {m} for m, imports in _own_imports().items()}
-    for m in KNOWN_FEEDER_CIRCLE & set(graph):
-        graph[m] -= KNOWN_FEEDER_CIRCLE
     try:
         tuple(graphlib.TopologicalSorter(graph).static_order())
     except graphlib.CycleError as exc:
@@ -132,8 +128,7 @@ def test_no_module_imports_another_modules_underscore_names():
     bad = []
     for module, imports in _own_imports().items():
         for target, names in imports:
-            bad += [f"{module}: {target}.{n}" for n in names if n.startswith("_") and not n.startswith("__")
-                    and not {module, target} <= KNOWN_FEEDER_CIRCLE]
+            bad += [f"{module}: {target}.{n}" for n in names if n.startswith("_") and not n.startswith("__")]
     assert bad == []
 
 

@@ -26,9 +26,13 @@ from extods.protocol.verify import FinalReport
 NAN = float("nan")
 
 
+INFEASIBLE = RunStatus.INFEASIBLE  # the case (or an area's problem) has no feasible point; ended before iterating
+
+
 @dataclass(frozen=True)
 class RunOutcome:
-    status: RunStatus  # converged, max_iter, registration_timeout, implausible, inconsistent, policy_error, deadline
+    status: RunStatus  # converged, max_iter, registration_timeout, implausible, inconsistent, policy_error, deadline,
+    # infeasible
     iterations: int
     message: str = ""
 

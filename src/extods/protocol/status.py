@@ -19,6 +19,7 @@ class RunStatus(StrEnum):
     INCONSISTENT = "inconsistent"  # the final audit disagreed with the agents' reports
     POLICY_ERROR = "policy_error"  # the threshold policy raised or returned a bad window
     DEADLINE = "deadline"  # an operating period's solve ran out of its time
+    INFEASIBLE = "infeasible"  # the case (or an area's problem) has no feasible point: ended before iterating
     # how a whole run or day ended (summary.json / operation_summary.json "status")
     DONE = "done"  # every period ran
     STALLED = "stalled"  # the simulated day made no progress
