@@ -28,12 +28,13 @@ from extods.feeder.model import Feeder
 from extods.model.lindist import Node
 from extods.operation.area_data import PeriodDataBuilder
 from extods.operation.day_model import CentralResult, DayModel, LinearState
-from extods.operation.measure import merged_measurements
+from extods.operation.measure_check import MeasurementBounds, check_measurements
+from extods.operation.period_rows import PeriodRows
 from extods.operation.profiles import PeriodInputs, ProfileSource, apply_inputs, merge_agent_values
 from extods.protocol.coordinator import CoordinatorMachine
 from extods.protocol.operation import PeriodOutcome, PeriodSession
 from extods.protocol.period_data import PeriodData, encode_period
-from extods.protocol.verify import AreaAudit, Recomputation, Verifier
+from extods.protocol.verify import Recomputation, Verifier, own_setpoints
 from extods.results.writer import write_json
 from extods.wire.messages import Broadcast
 
@@ -97,6 +98,8 @@ class PeriodRecompute:
 
     def __call__(self, setpoints: Mapping[int, np.ndarray], inputs: Mapping[int, Broadcast]) -> Recomputation:
         case = self.case
+        audit = {a: audit_area(self.workers[a], broadcast) for a, broadcast in inputs.items()}
+        setpoints = own_setpoints(setpoints, audit)  # the power flow at what the coordinator sends
         state = self.day.powerflow(pv_output_of(case, setpoints))
         model = self.day.model
         area_of = case.partition.bus_area
@@ -104,10 +107,7 @@ class PeriodRecompute:
         for (bus, _phase), w in state.w.items():
             objective[area_of[bus]] += (w - 1.0) ** 2
         shared = state.x[[model.quantity_index(k.quantity, k.branch, k.bus, k.phase) for k in case.shared_keys]]
-        audit: dict[int, AreaAudit] = {}
-        for a, broadcast in inputs.items():
-            audit[a] = audit_area(self.workers[a], broadcast)
-        return Recomputation(objective, shared, state.v_min_pu, state.v_max_pu, audit)
+        return Recomputation(objective, shared, state.v_min_pu, state.v_max_pu, audit, setpoints)
 
 
 @dataclass
@@ -149,6 +149,7 @@ class PeriodRow:
     linear_v_max_pu: float = NAN
     data_changes: int = 0
     measured_areas: int = 0
+    bad_measurements: int = 0  # measurement entries dropped this period (operation/measure_check.py)
     strategies: dict[str, StrategyResult] = field(default_factory=dict)  # baselines: no-control, volt-var
 
 
@@ -187,13 +188,17 @@ class OperationDay:
         self.inputs: PeriodInputs | None = None
         self.feeder_p: Feeder | None = None
         self.data: dict[int, PeriodData] = {}
-        self.rows: list[PeriodRow] = []
+        self.rows = PeriodRows(PeriodRow, StrategyResult)  # packed: a --serve day runs for months
         self.corrections: list[float] = []  # max |w_offset| per period (AC correction)
         self.measured_areas = 0  # areas whose measurements the current period used
         self.central: CentralResult | None = None  # the current period's centralized OPF (solved in prepare)
         self.infeasible: str | None = None  # why the current period has no feasible point (None: it has one)
         self.infeasible_periods: list[dict[str, Any]] = []  # {period, message} of every such period
-        self.bad_measurements = 0  # measurements that did not decode, over the day
+        # measurement entries dropped (not the sender's element, out of bounds, undecodable), per area over the day
+        self.bad_measurements: dict[int, int] = {a: 0 for a in case.specs}
+        self.period_bad_measurements = 0  # ... in the current period
+        self.measurement_bounds = MeasurementBounds.of_feeder(case.feeder, case.partition.bus_area,
+                                                              cfg.verify.measured_load_max_ratio)
 
     def new_session(self) -> PeriodSession:
         """The coordinator machine's session for this day (``build_coordinator(..., session=...)``)."""
@@ -207,12 +212,14 @@ class OperationDay:
         """The period's inputs (with the agents' measurements, ``measured``: each area's encoded answer), feeder
         and every area's PeriodData payload; the verifier's and audit's period."""
         inputs = self.source.inputs(period)
-        self.measured_areas = 0
+        self.measured_areas = self.period_bad_measurements = 0
         if measured:
-            values, bad = merged_measurements(measured, legs={n: len(v) for n, v in inputs.load_kw.items()})
-            self.bad_measurements += len(bad)
-            self.measured_areas = sum(1 for a, d in measured.items() if d and a not in bad)
-            inputs = merge_agent_values(inputs, self.case.config.operation.profiles, **values)
+            checked = check_measurements(measured, self.measurement_bounds)  # owners only, within bounds
+            for a, n in checked.bad.items():
+                self.bad_measurements[a] = self.bad_measurements.get(a, 0) + n
+            self.period_bad_measurements = checked.bad_total
+            self.measured_areas = len(checked.used_areas)
+            inputs = merge_agent_values(inputs, self.case.config.operation.profiles, **checked.values)
         feeder_p = apply_inputs(self.case.feeder, inputs)
         t0 = unix_s(inputs.t_start)
         data = self.builder.period_data(period, t0, inputs.period_s, feeder_p, w_offset=self.w_offset)
@@ -298,6 +305,7 @@ class OperationDay:
             linear_v_min_pu=NAN if linear is None else linear.v_min_pu,
             linear_v_max_pu=NAN if linear is None else linear.v_max_pu,
             data_changes=sum(d.changes for d in self.data.values()), measured_areas=self.measured_areas,
+            bad_measurements=self.period_bad_measurements,
             strategies=strategies,
         )
         self.rows.append(row)
@@ -326,6 +334,7 @@ def operation_summary(day: OperationDay, machine: CoordinatorMachine, *, mode: s
     out["wall_time_s"] = wall_time_s
     out["infeasible_periods"] = list(day.infeasible_periods)
     out["coordinator_counters"] = {k: int(v) for k, v in sorted(machine.counters.items())}
+    out["bad_measurements"] = {str(a): int(n) for a, n in sorted(day.bad_measurements.items())}
     out.update(extra or {})
     return out
 
