@@ -36,6 +36,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from extods.area.worker import AreaWorker
+from extods.model.lindist import powerflow_state
 from extods.protocol.area_config import decode_payload
 from extods.protocol.verify import (
     AreaAudit,
@@ -48,7 +50,6 @@ from extods.protocol.verify import (
 from extods.wire.messages import Broadcast
 
 if TYPE_CHECKING:
-    from extods.area.worker import AreaWorker
     from extods.case.config import VerifySection
     from extods.case.prepared import PreparedCase
 
@@ -81,7 +82,7 @@ def area_limits(case: PreparedCase, section: VerifySection) -> dict[int, AreaLim
         lo = np.full(len(idx), -section.free_limit)
         hi = np.full(len(idx), section.free_limit)
         for i, j in enumerate(idx):
-            key = case.keys[j]
+            key = case.shared_keys[j]
             if key.bus not in owned:
                 continue  # a ghost copy: free in this area's QP
             if key.quantity == "w":
@@ -141,9 +142,6 @@ class FinalRecompute:
         self.case = case
 
     def __call__(self, setpoints: Mapping[int, np.ndarray], inputs: Mapping[int, Broadcast]) -> Recomputation:
-        from extods.area.worker import AreaWorker
-        from extods.model.lindist import powerflow_state
-
         case = self.case
         audit: dict[int, AreaAudit] = {}
         for a, broadcast in inputs.items():
@@ -160,7 +158,7 @@ class FinalRecompute:
         objective = {a: 0.0 for a in case.index}
         for i, (bus, _phase) in enumerate(model.nodes):
             objective[area_of[bus]] += float((w[i] - 1.0) ** 2)
-        shared = x[[model.quantity_index(k.quantity, k.branch, k.bus, k.phase) for k in case.keys]]
+        shared = x[[model.quantity_index(k.quantity, k.branch, k.bus, k.phase) for k in case.shared_keys]]
         v = np.sqrt(np.maximum(w, 0.0))
         return Recomputation(objective, shared, float(v.min()), float(v.max()), audit, setpoints)
         audit: dict[int, AreaAudit] = {}

@@ -32,6 +32,8 @@ from extods.cli.common import (
 from extods.cli.model_cmds import case_config, prepared_case
 from extods.cli.observe_flags import add_observe_args, coordinator_observing
 from extods.cli.sim_cmds import add_case_args, print_summary
+from extods.errors import ExtodsError
+from extods.protocol.status import RunStatus
 
 PROG = "extods-coordinator"
 
@@ -74,7 +76,7 @@ def prepare_live(args: argparse.Namespace) -> LiveSetup:
         try:
             for a in case.payloads:
                 impairment.settings(a)
-        except ValueError as exc:
+        except ExtodsError as exc:
             raise usage_error(f"{args.impairment}: {exc}") from None
     path = Path(args.impairment).resolve() if args.impairment else None
     max_wall_s = getattr(args, "max_time", None)
@@ -142,7 +144,9 @@ def infeasible_before_binding(setup: LiveSetup, out: Path) -> dict[str, Any] | N
 def report(summary: dict[str, Any], out: Path, prog: str) -> int:
     """Print the run's result; the exit status (0 converged, 1 otherwise)."""
     status = summary["status"]
-    if status in ("registration_timeout", "aborted", "interrupted", "infeasible") or summary["iterations"] == 0:
+    ended_early = status in (RunStatus.REGISTRATION_TIMEOUT, RunStatus.ABORTED, RunStatus.INTERRUPTED,
+                             RunStatus.INFEASIBLE)
+    if ended_early or summary["iterations"] == 0:
         print(f"{prog}: {status}: {summary.get('message') or 'no iteration ran'} -> {out}", file=sys.stderr)
         return 1
     if summary.get("centralized_objective") is not None:

@@ -12,6 +12,8 @@ import sys
 from collections.abc import Callable, Sequence
 
 from extods import __version__
+from extods.cli.common import server_module_missing
+from extods.errors import ExtodsError
 
 # Modules that contribute subcommands, in the order they appear in --help.
 COMMAND_MODULES = (
@@ -23,10 +25,6 @@ COMMAND_MODULES = (
     "extods.cli.experiment_cmds",
     "extods.cli.plot_cmds",
 )
-
-
-class UsageError(Exception):
-    """A bad command line or configuration: printed as one line, exit status 2."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -45,16 +43,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def run_guarded(prog: str, body: Callable[[], int | None]) -> int:
-    """Run a command's body: a UsageError or an OSError becomes one line and exit status 2, a missing server-side
-    library one line naming ``extods[server]`` (exit status 2), SIGINT/SIGTERM/SIGHUP exit status 128 + n (130, 143,
+    """Run a command's body: an ExtodsError (a UsageError, a bad file or value, a live run's OS error) or an
+    OSError becomes one line and exit status 2, a missing server-side library one line naming ``extods[server]``
+    (exit status 2), SIGINT/SIGTERM/SIGHUP exit status 128 + n (130, 143,
     129) with one line and no traceback."""
     from extods.cli import signals
-    from extods.cli.common import server_module_missing
 
     try:
         code = int(body() or 0)
         return signals.exit_code() or code  # a signal the run handled in order (summary.json "interrupted")
-    except UsageError as exc:
+    except ExtodsError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
     except ModuleNotFoundError as exc:

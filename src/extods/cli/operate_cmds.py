@@ -27,6 +27,8 @@ from extods.cli.common import (
 )
 from extods.cli.model_cmds import case_config, prepared_case
 from extods.cli.observe_flags import add_observe_args, coordinator_observing
+from extods.errors import ExtodsError
+from extods.protocol.status import RunStatus
 
 
 def _start(text: str) -> datetime:
@@ -37,11 +39,11 @@ def _start(text: str) -> datetime:
 
 
 def _period(text: str) -> float:
-    from extods.operation.config import parse_period_s
+    from extods.case.operation import parse_period_s
 
     try:
         return parse_period_s(text)
-    except ValueError as exc:
+    except ExtodsError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
@@ -108,13 +110,13 @@ def end_of_day(summary: dict[str, Any], out: Path, prog: str) -> int:
     """The day's closing lines and exit status: 0 done (or interrupted: the signal's status comes on top), 1
     otherwise; a day that ended before its first period finished says why in one line on stderr."""
     status = summary["status"]
-    if not summary.get("periods_run") and status not in ("done", "interrupted"):
+    if not summary.get("periods_run") and status not in (RunStatus.DONE, RunStatus.INTERRUPTED):
         why = str(summary.get("message") or "").splitlines()[0:1]
         print(f"{prog}: error: the day ended before its first period finished ({status}"
               f"{': ' + why[0] if why else ''}); {out / 'operation_summary.json'} says so", file=sys.stderr)
         return 1
     print_day(summary, out)
-    return 0 if status in ("done", "interrupted") else 1
+    return 0 if status in (RunStatus.DONE, RunStatus.INTERRUPTED) else 1
 
 
 def print_day(summary: dict[str, Any], out: Path) -> None:

@@ -1,7 +1,7 @@
 """Many runs, each in its own folder: planning, resuming, running them in worker processes, progress.
 
 A :class:`RunTask` says everything one run needs (case config, policy, impairment and its scales,
-seed, folder). :func:`execute_tasks` skips every task whose folder already holds a complete
+seed, folder). :func:`extods.experiments.executor.execute_tasks` skips every task whose folder already holds a complete
 ``summary.json`` (re-reading it), clears and redoes half-written folders, and runs the rest: in this
 process for ``jobs=1``, otherwise in a ``ProcessPoolExecutor`` whose workers each prepare a case once
 and keep it for all their runs (preparing is the expensive part of a short run). Live runs start
@@ -13,24 +13,27 @@ Every run folder also holds ``task.json``, the task that made it: resuming with 
 
 from __future__ import annotations
 
-import concurrent.futures as cf
 import contextlib
 import hashlib
 import json
 import math
-import multiprocessing
 import os
 import shutil
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, TextIO
+from typing import Any, TextIO
 
-if TYPE_CHECKING:
-    from extods.experiments.executor import ExecutorSpec
+from extods.case.config import load_config, with_admm_method
+from extods.case.prepared import prepare_case
+from extods.errors import ExtodsError
+from extods.impairment import load_impairment
+from extods.policy import make_policy, parse_policy_spec
+from extods.results.writer import write_json
+from extods.sim.runner import Simulation
 
 __all__ = [
     "SUMMARY_KEYS",
@@ -39,7 +42,6 @@ __all__ = [
     "RunProgress",
     "RunResult",
     "RunTask",
-    "execute_tasks",
     "file_digest",
     "parse_policies",
     "read_complete_summary",
@@ -49,7 +51,7 @@ SUMMARY_KEYS = ("status", "converged", "iterations", "total_time_s", "areas")
 TASK_FILE = "task.json"
 
 
-class ExperimentError(ValueError):
+class ExperimentError(ExtodsError, ValueError):
     """An experiment that cannot run as asked; the message is one line (the CLI prints it, exit 2)."""
 
 
@@ -65,8 +67,6 @@ class PolicyChoice:
     params: tuple[tuple[str, Any], ...] = ()
 
     def make(self):  # -> ThresholdPolicy (a fresh one per run: policies keep state)
-        from extods.policy import make_policy
-
         return make_policy(self.name, **dict(self.params))
 
     def cli_spec(self) -> str:
@@ -90,7 +90,6 @@ class PolicyChoice:
         A relative ``fit_file`` is looked up in the working folder, then in each of ``base_dirs``
         (the case config's folder), and stored as an absolute path.
         """
-        from extods.policy import make_policy, parse_policy_spec
 
         try:
             name, params = parse_policy_spec(spec)
@@ -261,9 +260,6 @@ def _case_for(task: RunTask):  # -> PreparedCase
     key = (task.config_path, task.max_iter, task.admm)
     case = _CASES.get(key)
     if case is None:
-        from extods.case.config import load_config, with_admm_method
-        from extods.case.prepared import prepare_case
-
         cfg = load_config(task.config_path)
         if task.admm is not None:
             cfg = with_admm_method(cfg, task.admm)
@@ -280,8 +276,6 @@ def _impairment_for(task: RunTask):  # -> Impairment | None
     key = (task.impairment_path, task.rtt_scale, task.tlo_scale)
     imp = _IMPAIRMENTS.get(key)
     if imp is None:
-        from extods.impairment import load_impairment
-
         imp = load_impairment(task.impairment_path)
         if task.rtt_scale != 1.0 or task.tlo_scale != 1.0:
             imp = imp.scaled(task.rtt_scale, task.tlo_scale)
@@ -295,7 +289,6 @@ def _prepare_folder(task: RunTask) -> Path:
     if run_dir.exists():
         shutil.rmtree(run_dir)  # a half-written run: start it again from nothing
     run_dir.mkdir(parents=True)
-    from extods.results.writer import write_json
 
     write_json(run_dir / TASK_FILE, {"label": task.label, "rep": task.rep, "threshold_s": task.threshold_s,
                                      "policy_spec": task.policy.spec, "identity": task.identity()})
@@ -303,8 +296,6 @@ def _prepare_folder(task: RunTask) -> Path:
 
 
 def _run_sim(task: RunTask, run_dir: Path) -> None:
-    from extods.sim.runner import Simulation
-
     case = _case_for(task)
     Simulation(case, task.policy.make(), _impairment_for(task), seed=task.seed, compute=task.compute,
                tcc_s=task.tcc_s).run(run_dir)
@@ -346,7 +337,7 @@ def run_task(task: RunTask) -> RunResult:
         return RunResult(task, None, error=msg, wall_s=time.perf_counter() - start)
 
 
-def _worker_init() -> None:
+def worker_init() -> None:
     """Each worker process: one BLAS thread (the machine's cores are the pool's), quiet solvers."""
     try:
         from threadpoolctl import threadpool_limits
@@ -429,67 +420,3 @@ class RunProgress:
 
 
 # -- many tasks -----------------------------------------------------------------------------------
-
-
-def execute_tasks(tasks: Sequence[RunTask], *, root: Path, jobs: int = 1, label: str = "runs",
-                  quiet: bool = False, stream: TextIO | None = None,
-                  on_result: Callable[[RunResult], None] | None = None,
-                  executor: ExecutorSpec | None = None) -> list[RunResult]:
-    """Run every task not finished yet; the results in the order of ``tasks``.
-
-    ``jobs`` > 1 runs sim tasks in that many worker processes (spawned: nothing of this process's
-    state is inherited) and live tasks in that many threads (each waits on its own ``extods run``).
-    ``executor`` (an ``extods.experiments.executor.ExecutorSpec``, None = local) can send the runs
-    to a Dask cluster instead; ``jobs`` then does not apply (the cluster's workers decide).
-    """
-    if jobs < 1:
-        raise ExperimentError(f"--jobs must be >= 1, got {jobs}")
-    labels = [t.label for t in tasks]
-    if len(set(labels)) != len(labels):
-        raise ExperimentError("two runs of the experiment share a folder")
-    results: dict[int, RunResult] = {}
-    pending: list[int] = []
-    for i, task in enumerate(tasks):
-        summary = check_existing(task, root)
-        if summary is not None:
-            results[i] = RunResult(task, summary, reused=True)
-        else:
-            pending.append(i)
-    progress = RunProgress(label, len(tasks), len(tasks) - len(pending), stream=stream, quiet=quiet)
-    progress.show(force=True)
-
-    def finish(i: int, result: RunResult) -> None:
-        results[i] = result
-        progress.advance(result.error is None)
-        if on_result is not None:
-            on_result(result)
-
-    try:
-        if executor is not None and executor.kind == "dask":
-            from extods.experiments.executor import run_on_dask
-
-            run_on_dask(executor, [(i, tasks[i]) for i in pending], finish)
-        elif jobs == 1 or len(pending) <= 1:
-            for i in pending:
-                finish(i, run_task(tasks[i]))
-        else:
-            live = all(tasks[i].mode == "live" for i in pending)
-            pool: cf.Executor
-            if live:
-                pool = cf.ThreadPoolExecutor(max_workers=jobs)
-            else:
-                pool = cf.ProcessPoolExecutor(max_workers=min(jobs, len(pending)),
-                                              mp_context=multiprocessing.get_context("spawn"),
-                                              initializer=_worker_init)
-            with pool:
-                futures = {pool.submit(run_task, tasks[i]): i for i in pending}
-                try:
-                    for fut in cf.as_completed(futures):
-                        finish(futures[fut], fut.result())
-                except BaseException:
-                    for fut in futures:
-                        fut.cancel()
-                    raise
-    finally:
-        progress.done()
-    return [results[i] for i in range(len(tasks)) if i in results]

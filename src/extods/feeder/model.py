@@ -26,6 +26,7 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from extods.errors import ExtodsError
 from extods.errors.validation import describe_validation_error
 
 Phase = Literal["a", "b", "c"]
@@ -40,7 +41,7 @@ SOURCE_V_PU_RANGE = (0.5, 1.5)
 Matrix3 = Annotated[list[Annotated[list[float], Field(min_length=3, max_length=3)]], Field(min_length=3, max_length=3)]
 
 
-class FeederFormatError(ValueError):
+class FeederFormatError(ExtodsError, ValueError):
     """A feeder file that cannot be loaded; the message is one line naming file, field and value."""
 
 

@@ -19,11 +19,13 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from extods.errors import ExtodsError
+
 TOKEN_ENV = "EXTODS_STATUS_TOKEN"
 FIGURE_TYPES = {".png": "image/png", ".svg": "image/svg+xml"}
 
 
-class EndpointError(Exception):
+class EndpointError(ExtodsError):
     """A bad --metrics / --status address or a refused bind (one line)."""
 
 

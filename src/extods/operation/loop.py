@@ -22,19 +22,20 @@ import numpy as np
 
 from extods.area.worker import AreaWorker
 from extods.case.bounds import audit_area, build_verifier, pv_output_of
+from extods.case.operation import OperationSection
 from extods.case.prepared import PreparedCase
 from extods.feeder.model import Feeder
 from extods.model.lindist import Node
 from extods.operation.area_data import PeriodDataBuilder
-from extods.operation.config import OperationSection
 from extods.operation.day_model import CentralResult, DayModel, LinearState
 from extods.operation.measure_check import MeasurementBounds, check_measurements
 from extods.operation.period_rows import PeriodRows
-from extods.operation.profiles import PeriodInputs, ProfileSource, apply_inputs
+from extods.operation.profiles import PeriodInputs, ProfileSource, apply_inputs, merge_agent_values
 from extods.protocol.coordinator import CoordinatorMachine
 from extods.protocol.operation import PeriodOutcome, PeriodSession
 from extods.protocol.period_data import PeriodData, encode_period
 from extods.protocol.verify import Recomputation, Verifier, own_setpoints
+from extods.results.writer import write_json
 from extods.wire.messages import Broadcast
 
 NAN = float("nan")
@@ -105,7 +106,7 @@ class PeriodRecompute:
         objective = {a: 0.0 for a in case.index}
         for (bus, _phase), w in state.w.items():
             objective[area_of[bus]] += (w - 1.0) ** 2
-        shared = state.x[[model.quantity_index(k.quantity, k.branch, k.bus, k.phase) for k in case.keys]]
+        shared = state.x[[model.quantity_index(k.quantity, k.branch, k.bus, k.phase) for k in case.shared_keys]]
         return Recomputation(objective, shared, state.v_min_pu, state.v_max_pu, audit, setpoints)
 
 
@@ -213,8 +214,6 @@ class OperationDay:
         inputs = self.source.inputs(period)
         self.measured_areas = self.period_bad_measurements = 0
         if measured:
-            from extods.operation.profiles import merge_agent_values
-
             checked = check_measurements(measured, self.measurement_bounds)  # owners only, within bounds
             for a, n in checked.bad.items():
                 self.bad_measurements[a] = self.bad_measurements.get(a, 0) + n
@@ -262,7 +261,7 @@ class OperationDay:
         (``extods.operation.metrics.period_metrics``: the same definitions for the DOPF and the baselines)."""
         if self.checker is None or self.inputs is None:
             return StrategyResult(), None
-        from extods.operation.metrics import period_metrics
+        from extods.operation.metrics import period_metrics  # reads ac_check: OpenDSS, optional (_ac_module)
 
         try:
             ac = self.checker.solve(self.inputs, setpoints=rows, strategy=strategy)
@@ -320,7 +319,7 @@ def operation_summary(day: OperationDay, machine: CoordinatorMachine, *, mode: s
                       wall_time_s: float, extra: Mapping[str, Any] | None = None,
                       cold_iterations: list[int] | None = None) -> dict[str, Any]:
     """operation_summary.json: the day's settings, per-strategy metrics, warm-start statistics, the run."""
-    from extods.results.operation import day_summary
+    from extods.operation.metrics import day_summary  # reads ac_check: OpenDSS, optional (_ac_module)
 
     case, st = day.case, day.settings
     settings = {
@@ -343,8 +342,6 @@ def operation_summary(day: OperationDay, machine: CoordinatorMachine, *, mode: s
 def write_operation_files(out_dir: Path, summary: Mapping[str, Any], *, plots: bool = True) -> list[Path]:
     """operation_summary.json (atomically), report.md and the figures of a day's folder (none for a day that
     ended before its first period finished: there is nothing to draw)."""
-    from extods.results.writer import write_json
-
     write_json(out_dir / "operation_summary.json", dict(summary))
     if not plots or not summary.get("periods_run"):
         return []

@@ -14,6 +14,7 @@ from extods.operation.loop import OperationDay, PeriodFn, operation_summary, wri
 from extods.protocol.coordinator import CoordinatorMachine
 from extods.protocol.events import MeasurementsDone, PeriodEnded, Registered
 from extods.protocol.operation import PeriodSession
+from extods.protocol.status import RunStatus
 from extods.results.operation import PeriodsWriter
 from extods.results.records import RecordSink
 from extods.results.writer import TraceWriter
@@ -103,21 +104,21 @@ def run_sim_day(case: PreparedCase, policy: Any, day: OperationDay, *, impairmen
         if on_period is not None:
             on_period(row)
 
-    status = "done"
+    status = RunStatus.DONE
     try:
         sim.start_machines()
         finished = run_sync(run_periods(driver, day, periods=day.settings.periods, on_row=on_row))
         if not driver.was_registered:
-            status = machine.outcome.status if machine.outcome else "registration_failed"
+            status = machine.outcome.status if machine.outcome else RunStatus.REGISTRATION_FAILED
         else:
             if not finished:
-                status = "stalled"
+                status = RunStatus.STALLED
             sim.act(COORDINATOR, machine.close(sim.now, "done"))
             sim.run_until(lambda: False, sink)
         sink.drain()
     except KeyboardInterrupt as exc:  # SIGINT/SIGTERM/SIGHUP (cli.signals.Interrupted): the summary of the periods done
         interrupted: KeyboardInterrupt | None = exc
-        status = "interrupted"
+        status = RunStatus.INTERRUPTED
     else:
         interrupted = None
     finally:

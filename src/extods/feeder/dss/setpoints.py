@@ -8,6 +8,7 @@ import math
 from collections.abc import Mapping
 from pathlib import Path
 
+from extods.errors import ExtodsError
 from extods.feeder.model import PHASE_INDEX, Feeder
 
 SETPOINT_COLUMNS = ("pv", "bus", "phase", "p_kw", "q_kvar")
@@ -15,7 +16,7 @@ SETPOINT_COLUMNS = ("pv", "bus", "phase", "p_kw", "q_kvar")
 Setpoints = dict[tuple[str, str], tuple[float, float]]
 
 
-class DssExportError(ValueError):
+class DssExportError(ExtodsError, ValueError):
     """A feeder or setpoint that cannot be written as OpenDSS; the message is one line."""
 
 

@@ -13,6 +13,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from extods.errors import ExtodsError
 from extods.feeder.dss.engine import MAX_CONTROL_ITER, NodeVoltages, dss_call, dss_engine, node_voltages_pu
 from extods.feeder.dss.export import export_dss
 from extods.feeder.dss.script import run_snapshot
@@ -23,7 +24,7 @@ if TYPE_CHECKING:
 __all__ = ["DssSolveError", "NodeVoltages", "dss_solution_of", "solve_dss"]
 
 
-class DssSolveError(RuntimeError):
+class DssSolveError(ExtodsError, RuntimeError):
     """OpenDSS could not compile or solve a model; the message is one line naming the file."""
 
 
