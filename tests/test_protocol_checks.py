@@ -367,7 +367,7 @@ def test_pv_order_is_pinned_in_the_payload_and_checked_by_name(case):
 
     area = max(case.pv_phases, key=lambda a: len(case.pv_phases[a]))
     config = parse_payload(case.payloads[area])
-    assert config.pv_phases == case.pv_phases[area] and len(config.pv_phases) > 1
+    assert config.payload.pv_phases == case.pv_phases[area] and len(config.payload.pv_phases) > 1
     worker = AreaWorker()
     assert worker.build(case.payloads[area]) is None
     assert [(ph.pv, ph.phase) for ph in worker.problem.model.pv_phases] == list(case.pv_phases[area])
@@ -553,6 +553,20 @@ def test_the_rebroadcast_setting_comes_from_the_config_for_sim_and_live(tmp_path
     with pytest.raises(ConfigError, match=r"protocol\.rebroadcast") as err:
         load_config(config)
     assert len(str(err.value).splitlines()) == 1 and str(config) in str(err.value)
+
+
+def test_a_policy_that_waits_for_every_area_gets_rebroadcasts_whatever_its_name(case):
+    """``[protocol] rebroadcast = "wait-all"`` asks the policy (``waits_for_all``), not its name."""
+    from extods.case.builder import build_coordinator, live_preset
+
+    class Patient(StaticThreshold):
+        name = "patient"
+        waits_for_all = True
+
+    assert case.config.protocol.rebroadcast == "wait-all"
+    for policy, expected in ((Patient(threshold_s=5.0), True), (make_policy("wait-all"), True),
+                             (make_policy("static", threshold_s=5.0), False)):
+        assert build_coordinator(case, policy, live_preset(case)).rebroadcasting is expected
 
 
 def test_verify_settings_come_from_the_config(case):

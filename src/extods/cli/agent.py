@@ -22,29 +22,26 @@ import signal
 import sys
 from collections.abc import Sequence
 
+from extods.cli.agent_base import PROG, AgentUsageError, say
+from extods.cli.multi_agent import main_multi
 from extods.cli.observe_flags import add_observe_args, observing, wanted
+from extods.errors import ExtodsError, InputError
 from extods.observe.agent import AgentObserver
-
-PROG = "extods-agent"
-
-
-class AgentUsageError(Exception):
-    """A bad command line, key or impairment file: one line, exit status 2."""
 
 
 def parse_address(text: str) -> tuple[str, int]:
-    """``HOST:PORT`` or ``[IPv6]:PORT`` -> (host, port); ValueError with one line otherwise."""
+    """``HOST:PORT`` or ``[IPv6]:PORT`` -> (host, port); InputError with one line otherwise."""
     host, sep, port_txt = text.rpartition(":")
     if not sep or not host:
-        raise ValueError(f"--coordinator {text!r}: expected HOST:PORT")
+        raise InputError(f"--coordinator {text!r}: expected HOST:PORT")
     if host.startswith("[") and host.endswith("]"):
         host = host[1:-1]
     try:
         port = int(port_txt)
     except ValueError:
-        raise ValueError(f"--coordinator {text!r}: port {port_txt!r} is not a number") from None
+        raise InputError(f"--coordinator {text!r}: port {port_txt!r} is not a number") from None
     if not 1 <= port <= 65535:
-        raise ValueError(f"--coordinator {text!r}: port {port} is outside 1..65535")
+        raise InputError(f"--coordinator {text!r}: port {port} is outside 1..65535")
     return host, port
 
 
@@ -81,11 +78,7 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _say(line: str) -> None:
-    print(f"{PROG}: {line}", flush=True)
-
-
-def _agent_from_args(args: argparse.Namespace):  # -> LiveAgent
+def agent_from_args(args: argparse.Namespace):  # -> LiveAgent
     from extods.net.agent import CsvSetpointHook, LiveAgent
     from extods.wire.keys import KeyFileError, load_key
 
@@ -106,7 +99,7 @@ def _agent_from_args(args: argparse.Namespace):  # -> LiveAgent
         raise AgentUsageError(f"--impairment-origin {origin}: must be a finite wall time in seconds >= 0")
     try:
         coordinator = parse_address(args.coordinator)
-    except ValueError as exc:
+    except ExtodsError as exc:
         raise AgentUsageError(str(exc)) from None
     try:
         key = load_key(args.key_file)
@@ -119,13 +112,13 @@ def _agent_from_args(args: argparse.Namespace):  # -> LiveAgent
         try:
             impairment = load_impairment(args.impairment)
             impairment.settings(args.area)
-        except ValueError as exc:
+        except ExtodsError as exc:
             raise AgentUsageError(str(exc).splitlines()[0]) from None
-    log_fn = (lambda line: None) if args.quiet else _say
+    log_fn = (lambda line: None) if args.quiet else say
 
     def registered_or_log(line: str) -> None:
         if args.quiet and (": registered with " in line or ": no answer from " in line):
-            _say(line)
+            say(line)
         else:
             log_fn(line)
 
@@ -191,11 +184,9 @@ def main(argv: Sequence[str] | None = None) -> int:
               file=sys.stderr)
         return 2
     if args.areas is not None:  # several agents in one process (extods.cli.multi_agent)
-        from extods.cli.multi_agent import main_multi
-
-        return main_multi(args)
+        return main_multi(args, agent_from_args)
     try:
-        agent = _agent_from_args(args)
+        agent = agent_from_args(args)
         from extods.net.agent import peak_rss_kib
         from extods.net.loop import run
 
@@ -203,7 +194,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         sys.setswitchinterval(0.0005)
         with observing(args, PROG, lambda metrics: AgentObserver(args.area, metrics=metrics),
                        error=AgentUsageError) as observer:
-            _say(f"area {args.area}: contacting the coordinator at {args.coordinator}")
+            say(f"area {args.area}: contacting the coordinator at {args.coordinator}")
             reason = run(_serve(agent, args.exit_with_parent, observer))
             if observer is not None and reason in SIGNAL_EXIT:
                 observer.stopped_by_signal = True
@@ -228,7 +219,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     rss = peak_rss_kib()
     rss_txt = f", peak RSS {rss / 1024:.1f} MiB" if rss else ""
     drops = ", ".join(f"{k} {v}" for k, v in sorted(agent.codec.drops.items()) if v) or "none"
-    _say(f"area {args.area}: exiting ({reason}); {agent.registrations} registration(s), dropped datagrams: "
+    say(f"area {args.area}: exiting ({reason}); {agent.registrations} registration(s), dropped datagrams: "
          f"{drops}{rss_txt}")
     return 1 if reason == "launcher gone" else SIGNAL_EXIT.get(reason, 0)
 

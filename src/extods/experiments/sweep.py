@@ -18,22 +18,20 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from extods.experiments.common import areas_of, base_seed, group_stats, num, run_columns, run_row, write_csv
+from extods.experiments.executor import ExecutorSpec, execute_tasks
 from extods.experiments.report import figures_section, fmt, md_table, pm, write_text
 from extods.experiments.runs import (
     ExperimentError,
     PolicyChoice,
     RunResult,
     RunTask,
-    execute_tasks,
     file_digest,
 )
 from extods.experiments.stats import ThresholdOutcome, mean_std, reduction_percent, select_thr_star
-
-if TYPE_CHECKING:
-    from extods.experiments.executor import ExecutorSpec
+from extods.results.writer import write_json
 
 __all__ = ["SWEEP_COLUMNS_FIRST", "SweepSpec", "aggregate_sweep", "parse_thresholds", "plan_sweep",
            "run_sweep", "threshold_folder", "write_sweep"]
@@ -207,7 +205,6 @@ def _report(out_dir: Path, summary: dict[str, Any]) -> str:
 
 def write_sweep(out_dir: Path, results: Sequence[RunResult], summary: dict[str, Any]) -> None:
     """sweep.csv, sweep_summary.json and report.md."""
-    from extods.results.writer import write_json
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -29,10 +29,10 @@ import scipy.sparse as sp
 from extods.feeder.model import Feeder
 from extods.model.lindist import LinDistModel, LossTerms, Node, build_model
 from extods.model.qp import QPData, VoltageLimits, opf_qp, setpoints_of
+from extods.solver import SOLVED_STATUSES
 
 SharedKeyTuple = tuple[str, str, str, str]  # (quantity "w" | "P" | "Q", branch, bus, phase)
 
-_OK_STATUSES = ("Solved", "AlmostSolved")
 #: a "solved" point whose PV phases leave their capability by more than this fraction of the rating is not
 #: trusted: far above Clarabel's own error on a sound problem (about 1e-8), reached when a diverging run's
 #: tau and lambda grow huge (measured: 6 % over the rating at lambda ~1e3 on IEEE 123's locked-out area)
@@ -50,7 +50,7 @@ class LocalSolution:
 
     @property
     def ok(self) -> bool:
-        return self.status in _OK_STATUSES
+        return self.status in SOLVED_STATUSES
 
 
 def as_key_tuple(key: object) -> SharedKeyTuple:
@@ -141,7 +141,6 @@ class AreaProblem:
         nominal: tuple[Mapping[Node, complex], Mapping[str, complex]] | None = None,
         pv_order: Sequence[tuple[str, str]] | None = None,
     ) -> None:
-        self.rho = float(rho)
         self.model = build_model(
             feeder, buses=buses, ghost_ties=ghost_ties, root_tie=root_tie, losses=losses, nominal=nominal
         )
@@ -152,7 +151,9 @@ class AreaProblem:
         self.base_qp = opf_qp(self.model, limits or VoltageLimits())
         self.shared_index = shared_local_index(self.model, shared_keys)
         self.n_shared = len(self.shared_index)
-        self.rho_entry = np.full(self.n_shared, self.rho)  # the penalty of each shared entry now
+        # the penalty of each shared entry: the configuration's (its scalar on every entry), and the one now
+        self.rho_config = np.full(self.n_shared, float(rho))
+        self.rho_entry = self.rho_config.copy()
         self._q0 = self.base_qp.q.copy()
         qp = self.admm_qp(np.zeros(self.n_shared), np.zeros(self.n_shared))
         self._data = clarabel_data(qp)
@@ -247,14 +248,14 @@ class AreaProblem:
             return LocalSolution(np.full(self.n_shared, np.nan), float("nan"), "BadInput", 0.0)
         start = time.perf_counter()
         try:
-            target = np.full(self.n_shared, self.rho) if rho is None else np.asarray(rho, dtype=float)
+            target = self.rho_config if rho is None else np.asarray(rho, dtype=float)
             if not np.array_equal(target, self.rho_entry):  # no rho given: the configuration's
                 self._set_rho(target)
             q = self._linear_term(tau, lam)
             self._solver.update(q=q)
             sol = self._solver.solve()
             status = self._trusted_status(sol)
-            if status not in _OK_STATUSES:  # try once more, with iterative refinement
+            if status not in SOLVED_STATUSES:  # try once more, with iterative refinement
                 self.fallbacks += 1
                 if self._careful is None:
                     p_mat, a_mat, b_vec, cones = self._data
@@ -270,7 +271,7 @@ class AreaProblem:
                 np.full(self.n_shared, np.nan), float("nan"), f"SolverError: {exc}", time.perf_counter() - start
             )
         elapsed = time.perf_counter() - start
-        if status not in _OK_STATUSES:
+        if status not in SOLVED_STATUSES:
             return LocalSolution(np.full(self.n_shared, np.nan), float("nan"), status, elapsed)
         self.last_x = x
         return LocalSolution(x[self.shared_index].copy(), self.base_qp.objective(x), status, elapsed)
@@ -278,7 +279,7 @@ class AreaProblem:
     def _trusted_status(self, sol: object) -> str:
         """The solver's status, or "Inaccurate" for a point it calls solved that leaves the PV capability."""
         status = str(sol.status)  # type: ignore[attr-defined]
-        if status in _OK_STATUSES and self.capability_excess(np.asarray(sol.x)) > CAPABILITY_SLACK_REL:  # type: ignore[attr-defined]
+        if status in SOLVED_STATUSES and self.capability_excess(np.asarray(sol.x)) > CAPABILITY_SLACK_REL:  # type: ignore[attr-defined]
             return "Inaccurate"  # not sent as solved
         return status
 

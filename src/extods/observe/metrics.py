@@ -12,13 +12,15 @@ import math
 from collections.abc import Callable, Iterator, Mapping
 from typing import Any
 
+from extods.errors import ExtodsError
+
 METRICS_NEEDS = "--metrics needs the prometheus-client package (pip install 'extods[server]' or prometheus-client)"
 
 # delays on a LAN are milliseconds, on a cellular link tens to hundreds: buckets from 1 ms to 10 s
 DELAY_BUCKETS_S = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0)
 
 
-class MetricsUnavailable(Exception):
+class MetricsUnavailable(ExtodsError):
     """prometheus-client is not installed (the message says so in one line)."""
 
 

@@ -79,6 +79,7 @@ from extods.protocol.iteration_window import IterationWindow
 from extods.protocol.phases import Phase, check_transition
 from extods.protocol.recorder import INFEASIBLE, RunOutcome, RunRecorder, RunStatistics
 from extods.protocol.settings import CoordinatorSettings
+from extods.protocol.status import RunStatus
 from extods.protocol.verify import FinalReport, Verifier, final_check
 from extods.wire.messages import (
     SHUTDOWN_INFEASIBLE,
@@ -204,7 +205,7 @@ class CoordinatorMachine:
         mode = self.settings.rebroadcast
         if mode not in ("wait-all", "always", "never"):
             raise ValueError(f"rebroadcast {mode!r}: expected wait-all, always or never")
-        self.rebroadcasting = mode == "always" or (mode == "wait-all" and getattr(policy, "name", "") == "wait-all")
+        self.rebroadcasting = mode == "always" or (mode == "wait-all" and getattr(policy, "waits_for_all", False))
         self.wall_minus_mono_s = wall_minus_mono_s
         self.area_ids: tuple[int, ...] = tuple(payloads)
         self.counters: collections.Counter[str] = collections.Counter()
@@ -400,18 +401,19 @@ class CoordinatorMachine:
         """What ``area`` is (or was) told to apply: the session's choice."""
         return self.session.setpoints_of(area)
 
-    def _solve_ended(self, now: float, reason: str, message: str) -> list[Action]:
+    def _solve_ended(self, now: float, reason: RunStatus, message: str) -> list[Action]:
         """The iteration window's solve ended (converged, max_iter, implausible, policy_error)."""
         return self.finish(now, reason, message)
 
-    def finish(self, now: float, reason: str, message: str = "") -> list[Action]:
+    def finish(self, now: float, reason: RunStatus, message: str = "") -> list[Action]:
         """End the solve with ``reason`` (after the final audit), tell the session, send the setpoints."""
         self.final_report = self._final_check()
-        if reason == "converged" and self.verifier.recompute is not None:
+        if reason == RunStatus.CONVERGED and self.verifier.recompute is not None:
             if self.final_report is None:
-                reason, message = "inconsistent", "the power flow at the final setpoints could not be recomputed"
+                reason = RunStatus.INCONSISTENT
+                message = "the power flow at the final setpoints could not be recomputed"
             elif not self.final_report.agrees:
-                reason, message = "inconsistent", self.final_report.message
+                reason, message = RunStatus.INCONSISTENT, self.final_report.message
         self.outcome = RunOutcome(reason, self.window.iterations, message)
         self.enter(Phase.FINISHING)
         self._final_deadline = now + self.settings.final_timeout_s
@@ -437,7 +439,7 @@ class CoordinatorMachine:
 
     def _send_finals(self, now: float) -> list[Action]:
         self._final_next = now + self.settings.final_retransmit_s
-        converged = self.outcome is not None and self.outcome.status == "converged"
+        converged = self.outcome is not None and self.outcome.status == RunStatus.CONVERGED
         period = self.session.result_period()
         last_k = max(self.window.k, 0)  # the header's iteration: the solve's last iteration
         return [
@@ -539,8 +541,8 @@ class CoordinatorMachine:
         if now >= self._register_deadline:
             missing = self.missing_areas()
             areas = ", ".join(map(str, missing))
-            self.outcome = RunOutcome("registration_timeout", 0, f"no ready agent for area(s) {areas}")
-            return self.shutdown("registration_timeout")
+            self.outcome = RunOutcome(RunStatus.REGISTRATION_TIMEOUT, 0, f"no ready agent for area(s) {areas}")
+            return self.shutdown(RunStatus.REGISTRATION_TIMEOUT)
         out = self.config.resend_due(now)
         out += self.clock.probe(now)
         if self.clock.all_sent():

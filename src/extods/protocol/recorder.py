@@ -20,17 +20,19 @@ from typing import Any
 import numpy as np
 
 from extods.protocol.events import AreaIterationRecord, IterationRecord
+from extods.protocol.status import RunStatus
 from extods.protocol.verify import FinalReport
 
 NAN = float("nan")
 
 
-INFEASIBLE = "infeasible"  # run status: the case (or an area's problem) has no feasible point; ended before iterating
+INFEASIBLE = RunStatus.INFEASIBLE  # the case (or an area's problem) has no feasible point; ended before iterating
 
 
 @dataclass(frozen=True)
 class RunOutcome:
-    status: str  # converged | max_iter | registration_timeout | implausible | inconsistent | policy_error | infeasible
+    status: RunStatus  # converged, max_iter, registration_timeout, implausible, inconsistent, policy_error, deadline,
+    # infeasible
     iterations: int
     message: str = ""
 

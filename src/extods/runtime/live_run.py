@@ -15,11 +15,13 @@ from typing import Any
 
 from extods.case.builder import build_coordinator, live_preset
 from extods.case.prepared import PreparedCase
+from extods.errors import ExtodsError
 from extods.impairment import Impairment
 from extods.net.coordinator import LiveCoordinator
 from extods.net.loop import loop_name, os_reason
 from extods.policy.base import ThresholdPolicy
 from extods.protocol.coordinator import CoordinatorSettings
+from extods.protocol.status import RunStatus
 from extods.results.outputs import area_sizes, centralized_objective, counter_dict, setpoint_gaps, setpoint_rows
 from extods.results.records import ProgressFn, RecordSink
 from extods.results.summary import build_summary
@@ -28,7 +30,7 @@ from extods.results.writer import TraceWriter, write_json, write_setpoints_csv
 INTERRUPT_FLUSH_S = 0.2  # an interrupted run gives its last Shutdowns this long to leave
 
 
-class LiveRunError(Exception):
+class LiveRunError(ExtodsError):
     """An operating-system error that ends a live run, with what failed (binding, writing a result file)."""
 
 
@@ -111,7 +113,7 @@ def interrupted_summary(case: PreparedCase, policy: ThresholdPolicy, signame: st
                         ) -> dict[str, Any]:
     """The summary.json of a run interrupted before its coordinator existed (nothing ran yet)."""
     return {"mode": "live", "case": case.config.name, "seed": seed, "policy": policy.describe(),
-            "status": "interrupted", "message": f"interrupted by {signame} during start-up", "converged": False,
+            "status": RunStatus.INTERRUPTED, "message": f"interrupted by {signame} during start-up", "converged": False,
             "iterations": 0}
 
 
@@ -196,10 +198,10 @@ def live_summary(case: PreparedCase, node: LiveCoordinator, *, total_time_s: flo
     )
     if node.interrupted_by is not None and stats.outcome is None:
         done = len(t_cc_s)  # iterations completed (the one in progress is not counted)
-        summary["status"] = "interrupted"
+        summary["status"] = RunStatus.INTERRUPTED
         summary["message"] = f"interrupted by {node.interrupted_by} after {done} iteration(s)"
         summary["iterations"] = done
     elif node.abort_reason is not None and stats.outcome is None:
-        summary["status"] = "aborted"
+        summary["status"] = RunStatus.ABORTED
         summary["message"] = node.abort_reason
     return summary

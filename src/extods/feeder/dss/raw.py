@@ -15,11 +15,12 @@ from typing import Any
 
 import numpy as np
 
+from extods.errors import ExtodsError
 from extods.feeder.dss.coupled import CoupledBank
 from extods.feeder.model import PHASES, Capacitor, Load, LoadShape, PVUnit, Reactor
 
 
-class DssImportError(ValueError):
+class DssImportError(ExtodsError, ValueError):
     """An OpenDSS model that cannot be imported; the message is one line naming the file and element."""
 
 
