@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import csv
-import io
 import json
 import math
 from pathlib import Path
@@ -14,7 +13,7 @@ import pytest
 from extods.cli.main import main
 from extods.experiments import runs as runs_mod
 from extods.experiments.campaign import load_grid
-from extods.experiments.runs import ExperimentError, RunProgress, parse_policies
+from extods.experiments.runs import ExperimentError, parse_policies
 from extods.experiments.stats import (
     ThresholdOutcome,
     fit_through_origin,
@@ -153,19 +152,6 @@ def test_policies_list_keeps_parameters_with_their_policy():
         parse_policies("wait-all,nope")
     with pytest.raises(ExperimentError, match="listed twice"):
         parse_policies("static:0.2,static:0.2")
-
-
-def test_progress_line_counts_reused_runs_and_failures():
-    stream = io.StringIO()
-    p = RunProgress("sweep", total=4, reused=1, stream=stream, every_s=0.0)
-    p.show(force=True)
-    p.advance(True)
-    p.advance(False)
-    p.advance(True)
-    lines = stream.getvalue().splitlines()
-    assert lines[0].startswith("sweep [") and "1/4 runs, 1 reused" in lines[0] and "ETA ?" in lines[0]
-    assert "3/4 runs, 1 reused, 1 failed" in lines[-2] and "ETA" in lines[-2]
-    assert "4/4 runs" in lines[-1] and "done in" in lines[-1]
 
 
 # -- a real sweep ----------------------------------------------------------------------------------

@@ -1,14 +1,11 @@
-"""Pieces several commands share: policy selection, impairment loading, the progress line."""
+"""Pieces several commands share: policy selection, impairment loading."""
 
 from __future__ import annotations
 
 import argparse
 import os
-import sys
 import tempfile
-from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
 
 from extods.case.config import CaseConfig
 
@@ -125,32 +122,3 @@ def load_impairment_arg(path: str | None, cfg: CaseConfig | None = None):  # -> 
         return load_impairment(chosen)
     except (OSError, ValueError) as exc:
         raise usage_error(str(exc).splitlines()[0]) from None
-
-
-class Progress:
-    """One status line per iteration on a terminal, every 25 iterations otherwise."""
-
-    def __init__(self, label: str, *, quiet: bool = False, stream: Any = None) -> None:
-        self.label = label
-        self.quiet = quiet
-        self.stream = stream or sys.stderr
-        self.tty = hasattr(self.stream, "isatty") and self.stream.isatty()
-
-    def __call__(self, record: Any, on_time: Mapping[int, int]) -> None:
-        if self.quiet:
-            return
-        k = record.k
-        if not self.tty and k % 25:
-            return
-        lu = " ".join(f"{a}:{n}" for a, n in sorted(on_time.items()))
-        line = (f"{self.label} k={k:4d} thr={record.threshold_s:.3f}s primal={record.primal_residual:.2e} "
-                f"dual={record.dual_residual:.2e} LU[{lu}]")
-        if self.tty:
-            self.stream.write("\r" + line[:150].ljust(150))
-        else:
-            self.stream.write(line + "\n")
-        self.stream.flush()
-
-    def done(self) -> None:
-        if self.tty and not self.quiet:
-            self.stream.write("\n")

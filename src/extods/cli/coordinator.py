@@ -22,7 +22,6 @@ from typing import Any
 
 from extods.case.config import CaseConfig
 from extods.cli.common import (
-    Progress,
     add_policy_args,
     load_impairment_arg,
     policy_from_args,
@@ -31,6 +30,7 @@ from extods.cli.common import (
 )
 from extods.cli.model_cmds import case_config, prepared_case
 from extods.cli.sim_cmds import add_case_args, print_summary
+from extods.experiments.progress import RunLine
 
 PROG = "extods-coordinator"
 
@@ -92,7 +92,7 @@ def run_live(setup: LiveSetup, keys: dict[int, bytes], *, host: str, port: int, 
     from extods.net.loop import run
     from extods.runtime.live_run import LiveRunError, run_coordinator
 
-    progress = Progress(label, quiet=quiet)
+    progress = RunLine(label, quiet=quiet)
 
     async def coordinate() -> dict[str, Any]:
         loop = asyncio.get_running_loop()
@@ -110,7 +110,7 @@ def run_live(setup: LiveSetup, keys: dict[int, bytes], *, host: str, port: int, 
     except LiveRunError as exc:
         raise usage_error(str(exc)) from None
     finally:
-        progress.done()
+        progress.close()
     return summary
 
 
@@ -140,7 +140,7 @@ def serve(setup: LiveSetup, args: argparse.Namespace, keys: dict[int, bytes], *,
     """``--serve``: continuous operation with these (externally started) agents, one DOPF per period, until
     ``--periods`` are done or a signal; every finished period is in out/periods.csv (docs/operation.md)."""
     from extods.cli import signals
-    from extods.cli.operate_cmds import day_settings, end_of_day, print_row
+    from extods.cli.operate_cmds import day_progress, day_settings, end_of_day
     from extods.net.loop import run
     from extods.operation.loop import OperationDay
     from extods.operation.profiles import ProfileError
@@ -155,7 +155,7 @@ def serve(setup: LiveSetup, args: argparse.Namespace, keys: dict[int, bytes], *,
     result_dir(out)
     realtime = not args.replay
 
-    async def coordinate() -> dict[str, Any]:
+    async def coordinate(on_row: Callable[[Any], None] | None) -> dict[str, Any]:
         loop = asyncio.get_running_loop()
         with contextlib.ExitStack() as stack:
             def on_node(node: Any) -> None:
@@ -164,10 +164,11 @@ def serve(setup: LiveSetup, args: argparse.Namespace, keys: dict[int, bytes], *,
             return await operate_coordinator(setup.case, setup.policy, day, keys, host=host, port=port,
                                              impairment=setup.impairment, seed=setup.seed, out_dir=out,
                                              periods=args.periods, realtime=realtime, on_listening=on_listening,
-                                             on_node=on_node, on_period=None if args.quiet else print_row)
+                                             on_node=on_node, on_period=on_row)
 
     try:
-        summary = run(coordinate())
+        with day_progress("serve", args.periods, args.quiet) as on_row:
+            summary = run(coordinate(on_row))
     except LiveRunError as exc:
         raise usage_error(str(exc)) from None
     return end_of_day(summary, out, PROG)

@@ -9,10 +9,11 @@ periods.csv, operation_summary.json, iterations.csv, area_iterations.csv, report
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import math
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from datetime import datetime
 from pathlib import Path
 from typing import Any
@@ -26,6 +27,7 @@ from extods.cli.common import (
     usage_error,
 )
 from extods.cli.model_cmds import case_config, prepared_case
+from extods.experiments.progress import RunsBar
 
 
 def _start(text: str) -> datetime:
@@ -90,6 +92,25 @@ def check_serve_only(args: argparse.Namespace) -> None:
     given = [flag for dest, flag, default in SERVE_ONLY if getattr(args, dest, default) != default]
     if given and not getattr(args, "serve", False):
         raise usage_error(f"{', '.join(given)}: continuous operation only (add --serve), a single run has no periods")
+
+
+@contextlib.contextmanager
+def day_progress(label: str, periods: int | None, quiet: bool) -> Iterator[Callable[[Any], None] | None]:
+    """The day's row printer (one line per period on stdout) with a bar of the periods done and the ETA on a
+    terminal (``periods`` None: a count, ``--serve`` until a signal); None with ``--quiet``."""
+    if quiet:
+        yield None
+        return
+    bar = RunsBar(label, periods, unit="periods", plain=False)
+
+    def on_row(row: Any) -> None:
+        print_row(row)
+        bar.advance()
+
+    try:
+        yield on_row
+    finally:
+        bar.close()
 
 
 def print_row(row: Any) -> None:
@@ -158,9 +179,11 @@ def _cmd_operate(args: argparse.Namespace) -> int:
     day_settings(cfg, args)  # the flags' and [operation]'s own checks, before anything is written
     out = result_dir(args.out)
     if args.mode == "live":
-        summary = operate_local(case, policy, day_settings(cfg, args), out=out, impairment_path=args.impairment,
-                                seed=args.seed if args.seed is not None else cfg.seed,
-                                on_period=None if args.quiet else print_row, plots=not args.no_plots)
+        settings = day_settings(cfg, args)
+        with day_progress("operate", settings.periods, args.quiet) as on_row:
+            summary = operate_local(case, policy, settings, out=out, impairment_path=args.impairment,
+                                    seed=args.seed if args.seed is not None else cfg.seed,
+                                    on_period=on_row, plots=not args.no_plots)
     else:
         summary = _operate_sim(case, cfg, policy, impairment, args, out)
     return end_of_day(summary, out, "extods operate")
@@ -181,9 +204,10 @@ def _operate_sim(case: Any, cfg: Any, policy: Any, impairment: Any, args: argpar
             print(f"cold start: median iterations {cold['warm_start']['iterations_median']} after the first "
                   f"-> {out / 'cold'}", flush=True)
     day = OperationDay(case, day_settings(cfg, args))
-    return run_sim_day(case, policy, day, impairment=impairment, seed=seed, out_dir=out,
-                       on_period=None if args.quiet else print_row, tcc_s=args.tcc_s, plots=not args.no_plots,
-                       cold_iterations=cold_iterations)
+    with day_progress("operate", day.settings.periods, args.quiet) as on_row:
+        return run_sim_day(case, policy, day, impairment=impairment, seed=seed, out_dir=out,
+                           on_period=on_row, tcc_s=args.tcc_s, plots=not args.no_plots,
+                           cold_iterations=cold_iterations)
 
 
 def operate_local(case: Any, policy: Any, settings: Any, *, out: Path, impairment_path: str | None = None,

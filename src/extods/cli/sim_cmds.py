@@ -6,7 +6,6 @@ import argparse
 from pathlib import Path
 
 from extods.cli.common import (
-    Progress,
     add_policy_args,
     load_impairment_arg,
     policy_from_args,
@@ -14,6 +13,7 @@ from extods.cli.common import (
     result_dir,
 )
 from extods.cli.model_cmds import case_config, prepared_case
+from extods.experiments.progress import RunLine
 
 
 def print_summary(summary: dict, out: Path) -> None:
@@ -44,11 +44,13 @@ def cmd_sim(args: argparse.Namespace) -> int:
     impairment = load_impairment_arg(args.impairment, cfg)
     case = prepared_case(cfg, args.areas)
     out = result_dir(args.out)
-    progress = Progress("sim", quiet=args.quiet)
+    progress = RunLine("sim", quiet=args.quiet)
     sim = Simulation(case, policy, impairment, seed=args.seed if args.seed is not None else cfg.seed,
                      compute=args.compute, tcc_s=args.tcc_s)
-    summary = sim.run(out, progress=progress)
-    progress.done()
+    try:
+        summary = sim.run(out, progress=progress)
+    finally:
+        progress.close()
     print_summary(summary, out)
     return 0 if summary["converged"] else 1
 

@@ -29,6 +29,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TextIO
 
+from extods.experiments.progress import RunsBar
+
 if TYPE_CHECKING:
     from extods.experiments.executor import ExecutorSpec
 
@@ -36,7 +38,6 @@ __all__ = [
     "SUMMARY_KEYS",
     "ExperimentError",
     "PolicyChoice",
-    "RunProgress",
     "RunResult",
     "RunTask",
     "execute_tasks",
@@ -356,78 +357,6 @@ def _worker_init() -> None:
         pass
 
 
-# -- progress -------------------------------------------------------------------------------------
-
-
-def _fmt_duration(seconds: float) -> str:
-    seconds = max(0, round(seconds))
-    if seconds >= 3600:
-        return f"{seconds // 3600}h{(seconds % 3600) // 60:02d}m"
-    if seconds >= 60:
-        return f"{seconds // 60}m{seconds % 60:02d}s"
-    return f"{seconds}s"
-
-
-class RunProgress:
-    """One status line on stderr: runs done of total, how many were reused, failures, ETA.
-
-    On a terminal the line is rewritten in place; otherwise a line is printed at most every
-    ``every_s`` seconds and at the end.
-    """
-
-    def __init__(self, label: str, total: int, reused: int, *, stream: TextIO | None = None,
-                 quiet: bool = False, every_s: float = 10.0) -> None:
-        self.label, self.total, self.reused = label, total, reused
-        self.stream = stream or sys.stderr
-        self.quiet = quiet
-        self.tty = hasattr(self.stream, "isatty") and self.stream.isatty()
-        self.every_s = every_s
-        self.executed = 0
-        self.failed = 0
-        self.start = time.perf_counter()
-        self._last = -math.inf
-
-    def line(self) -> str:
-        done = self.reused + self.executed
-        elapsed = time.perf_counter() - self.start
-        todo = self.total - done
-        if self.executed and todo:
-            eta = f"ETA {_fmt_duration(elapsed / self.executed * todo)}"
-        elif todo:
-            eta = "ETA ?"
-        else:
-            eta = f"done in {_fmt_duration(elapsed)}"
-        width = 24
-        filled = int(width * done / self.total) if self.total else width
-        bar = "#" * filled + "." * (width - filled)
-        extra = f", {self.reused} reused" if self.reused else ""
-        extra += f", {self.failed} failed" if self.failed else ""
-        return f"{self.label} [{bar}] {done}/{self.total} runs{extra}  {eta}"
-
-    def show(self, force: bool = False) -> None:
-        if self.quiet:
-            return
-        now = time.perf_counter()
-        if self.tty:
-            self.stream.write("\r" + self.line().ljust(100))
-        elif force or now - self._last >= self.every_s:
-            self.stream.write(self.line() + "\n")
-        else:
-            return
-        self._last = now
-        self.stream.flush()
-
-    def advance(self, ok: bool) -> None:
-        self.executed += 1
-        self.failed += 0 if ok else 1
-        self.show(force=self.reused + self.executed == self.total)
-
-    def done(self) -> None:
-        if self.tty and not self.quiet:
-            self.stream.write("\n")
-            self.stream.flush()
-
-
 # -- many tasks -----------------------------------------------------------------------------------
 
 
@@ -455,8 +384,7 @@ def execute_tasks(tasks: Sequence[RunTask], *, root: Path, jobs: int = 1, label:
             results[i] = RunResult(task, summary, reused=True)
         else:
             pending.append(i)
-    progress = RunProgress(label, len(tasks), len(tasks) - len(pending), stream=stream, quiet=quiet)
-    progress.show(force=True)
+    progress = RunsBar(label, len(tasks), done=len(tasks) - len(pending), stream=stream, quiet=quiet)
 
     def finish(i: int, result: RunResult) -> None:
         results[i] = result
@@ -491,5 +419,5 @@ def execute_tasks(tasks: Sequence[RunTask], *, root: Path, jobs: int = 1, label:
                         fut.cancel()
                     raise
     finally:
-        progress.done()
+        progress.close()
     return [results[i] for i in range(len(tasks)) if i in results]
