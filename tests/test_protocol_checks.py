@@ -341,7 +341,7 @@ def test_rows_of_retransmitted_iterations_are_flagged(tmp_path):
         w.write(its, ars)
     rows = read_csv(tmp_path / "area_iterations.csv")
     assert [(r["area"], r["retransmitted"]) for r in rows] == [("1", "0"), ("2", "1")]
-    assert list(rows[0])[-2:] == ["outcome", "retransmitted"]
+    assert list(rows[0])[8:10] == ["outcome", "retransmitted"]  # then the columns added later
 
 
 # -- the PV order, pinned in the configuration ---------------------------------------------------

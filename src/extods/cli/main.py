@@ -22,6 +22,7 @@ COMMAND_MODULES = (
     "extods.cli.operate_cmds",
     "extods.cli.experiment_cmds",
     "extods.cli.plot_cmds",
+    "extods.cli.trace_cmds",
 )
 
 

@@ -13,11 +13,14 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from extods.impairment.distributions import Distribution
+import numpy as np
+
+from extods.impairment.distributions import Distribution, Empirical
 from extods.impairment.links import DIRECTIONS, AreaSettings, Direction, LinkModel, Schedule
 from extods.impairment.spec import ImpairmentError, build_parts
+from extods.impairment.trace import AreaTrace, TraceError, TraceLink, parse_trace
 
-__all__ = ["Impairment", "load_impairment"]
+__all__ = ["Impairment", "TraceImpairment", "load_impairment"]
 
 
 def _check_scale(name: str, value: float) -> float:
@@ -105,6 +108,8 @@ class Impairment:
         name = source or "impairment"
         if not isinstance(d, dict):
             raise ImpairmentError(f"{name}: <root>: expected a table of keys (value {type(d).__name__})")
+        if d.get("kind") == "trace":
+            return TraceImpairment.from_trace_dict(d, source=name)
         defaults, overrides, schedules, description = build_parts(d, name, base)
         return cls(defaults, overrides, schedules, source=source, description=description)
 
@@ -150,6 +155,12 @@ class Impairment:
         """The modelled local solve time Tlo of area ``area``, or None to use the measured one."""
         return self.settings(area).compute
 
+    def compute_sample_s(self, area: int, iteration: int, rng: np.random.Generator) -> float | None:
+        """Iteration ``iteration``'s modelled Tlo of area ``area`` (a draw of its compute model), or None to
+        use the measured one."""
+        model = self.compute_model(area)
+        return None if model is None else float(model.sample(rng))
+
     def clock_offset_s(self, area: int) -> float:
         """Agent ``area``'s clock minus the coordinator's clock, seconds."""
         return self.settings(area).clock_offset_s
@@ -186,6 +197,64 @@ class Impairment:
 
     def __repr__(self) -> str:
         return f"Impairment(source={self.source!r}, areas={sorted(self.overrides)}, schedules={len(self.schedules)})"
+
+
+class TraceImpairment(Impairment):
+    """A recorded network (``kind = "trace"``, ``impairment/trace.py``): iteration k's broadcast, update and
+    solve on area A replay sample k of A's trace. Other datagrams, and a link asked without an iteration,
+    draw from the area's recorded delays (its settings are empirical laws of them, without loss); an area
+    the trace does not have is ideal."""
+
+    def __init__(self, traces: dict[int, AreaTrace], *, source: str | None = None, description: str | None = None,
+                 clock_source: str | None = None, rtt_scale: float = 1.0, tlo_scale: float = 1.0) -> None:
+        origin = f"trace {source}" if source else "trace"
+        overrides = {a: {"downlink": Empirical(t.delivered(t.dd_s), origin),
+                         "uplink": Empirical(t.delivered(t.du_s), origin),
+                         "compute": Empirical(t.delivered(t.t_lo_s), origin)} for a, t in traces.items()}
+        super().__init__(AreaSettings(), overrides, source=source, description=description, rtt_scale=rtt_scale,
+                         tlo_scale=tlo_scale)
+        self.traces = dict(traces)
+        self.clock_source = clock_source
+
+    @classmethod
+    def from_trace_dict(cls, d: dict[str, Any], *, source: str) -> TraceImpairment:
+        try:
+            spec, traces = parse_trace(d, source)
+        except TraceError as exc:
+            raise ImpairmentError(str(exc)) from None
+        return cls(traces, source=source, description=spec.description, clock_source=spec.clock_source)
+
+    def link(self, area: int, direction: Direction) -> LinkModel:
+        area = _check_area(area)
+        trace = self.traces.get(area)
+        if trace is None or direction not in DIRECTIONS:
+            return super().link(area, direction)
+        key = (area, direction)
+        link = self._links.get(key)
+        if link is None:
+            link = TraceLink(area, direction, self.settings(area), trace)
+            self._links[key] = link
+        return link
+
+    def compute_sample_s(self, area: int, iteration: int, rng: np.random.Generator) -> float | None:
+        """Iteration ``iteration``'s recorded Tlo; a lost sample's (never solved live) a draw of the recorded ones."""
+        trace = self.traces.get(_check_area(area))
+        if trace is not None:
+            i = trace.index(iteration)
+            if i is not None and not trace.lost[i]:
+                return float(trace.t_lo_s[i])
+        return super().compute_sample_s(area, iteration, rng)
+
+    def scaled(self, rtt_scale: float, tlo_scale: float) -> TraceImpairment:
+        rtt = _check_scale("rtt_scale", rtt_scale)
+        tlo = _check_scale("tlo_scale", tlo_scale)
+        return TraceImpairment({a: t.scaled(rtt, tlo) for a, t in self.traces.items()}, source=self.source,
+                               description=self.description, clock_source=self.clock_source,
+                               rtt_scale=self.rtt_scale * rtt, tlo_scale=self.tlo_scale * tlo)
+
+    def describe(self) -> dict[str, Any]:
+        return {**super().describe(), "kind": "trace", "clock_source": self.clock_source,
+                "traces": {str(a): t.describe() for a, t in sorted(self.traces.items())}}
 
 
 def _check_area(area: int) -> int:

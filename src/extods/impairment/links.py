@@ -265,8 +265,11 @@ class LinkModel:
         self._bad = False
         self.stats = LinkStats()
 
-    def transmit(self, now_s: float, rng: np.random.Generator) -> list[float]:
+    def transmit(self, now_s: float, rng: np.random.Generator, iteration: int | None = None) -> list[float]:
         """Delays (seconds after ``now_s``) of the copies of a datagram sent at ``now_s`` that arrive.
+
+        ``iteration``: the iteration a broadcast or update belongs to (None for any other datagram); a
+        modelled link does not use it, a recorded one (``impairment/trace.py`` ``TraceLink``) replays it.
 
         Order of events: the loss chain steps, the datagram is lost by the link's loss model or by an
         active schedule's ``loss_p``; a survivor is duplicated with ``duplicate_p``; every delivered copy

@@ -7,6 +7,7 @@ next wants ``on_timer(now)``. Records are appended as the run goes, for the resu
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from enum import StrEnum
@@ -201,7 +202,9 @@ class AreaIterationRecord:
     arrived, or overtaken by a newer update); exactly one record per (area, k). The delays are NaN for
     a lost update (and for an implausible one whose stamps are not finite), dd/du NaN without an offset
     estimate. ``retransmitted``: the broadcast of ``k`` was sent to the area more than once, so the
-    delays of this row include the wait before the re-broadcast.
+    delays of this row include the wait before the re-broadcast. ``send_lag_s``: from the iteration's start to
+    this area's broadcast being stamped for its send (the broadcasts leave one after another; 0 in virtual
+    time; NaN if never stamped): with D it says when the update reached the window.
     """
 
     k: int
@@ -213,6 +216,7 @@ class AreaIterationRecord:
     d_s: float
     outcome: UpdateOutcome
     retransmitted: bool = False
+    send_lag_s: float = math.nan
 
     @property
     def on_time(self) -> bool:

@@ -52,6 +52,7 @@ class AreaWindow:
     newest_answered: int = -1
     lost_iterations: set[int] = field(default_factory=set)  # recorded lost: a straggler gets no second row
     rebroadcast_iterations: set[int] = field(default_factory=set)
+    send_lag_s: dict[int, float] = field(default_factory=dict)  # iteration -> its broadcast's send after the open
     implausible_run: int = 0  # implausible updates in a row (a plausible update resets it)
     objective: float = NAN  # of the last used update
     pv: np.ndarray = field(default_factory=lambda: np.zeros(0))
@@ -60,6 +61,7 @@ class AreaWindow:
 
     def new_solve(self, k0: int) -> None:
         self.t1, self.answered, self.newest_answered = {}, set(), k0 - 1
+        self.send_lag_s = {}
         self.lost_iterations, self.rebroadcast_iterations = set(), set()
 
     def setpoints(self) -> tuple[tuple[str, str, float, float], ...]:
@@ -206,6 +208,7 @@ class IterationWindow:
         stamped = dataclasses.replace(bc, t1=self._wall(now))
         self._broadcasts[area] = stamped
         self.areas[area].t1[k] = stamped.t1
+        self.areas[area].send_lag_s[k] = now - self._window_start
         return stamped
 
     def _rebroadcast_timeout(self, area: int) -> float:
@@ -276,7 +279,7 @@ class IterationWindow:
             AreaIterationRecord(
                 k=j, area=area, dd_s=NAN if dd is None else dd, du_s=NAN if du is None else du,
                 rtt_s=rtt if timed else NAN, t_lo_s=msg.t_lo_s if timed else NAN, d_s=d, outcome=outcome,
-                retransmitted=retransmitted,
+                retransmitted=retransmitted, send_lag_s=w.send_lag_s.pop(j, NAN),
             )
         )
         try:
@@ -329,7 +332,8 @@ class IterationWindow:
         self.recorder.count(w.area, "lost")
         w.lost_iterations.add(i)
         self.recorder.area_record(AreaIterationRecord(i, w.area, NAN, NAN, NAN, NAN, NAN, UpdateOutcome.LOST,
-                                                      retransmitted=i in w.rebroadcast_iterations))
+                                                      retransmitted=i in w.rebroadcast_iterations,
+                                                      send_lag_s=w.send_lag_s.pop(i, NAN)))
         self.policy.observe_lost(w.area, i)
 
     def flush_lost(self) -> None:

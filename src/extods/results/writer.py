@@ -19,7 +19,8 @@ from typing import Any
 from extods.protocol.events import AreaIterationRecord, IterationRecord
 
 ITERATION_COLUMNS = ("k", "threshold_s", "d_k_s", "t_cc_s", "t_k_s", "primal_residual", "dual_residual", "objective")
-AREA_COLUMNS = ("k", "area", "dd_s", "du_s", "rtt_s", "t_lo_s", "d_s", "on_time", "outcome", "retransmitted")
+AREA_COLUMNS = ("k", "area", "dd_s", "du_s", "rtt_s", "t_lo_s", "d_s", "on_time", "outcome", "retransmitted",
+                "send_lag_s")
 SETPOINT_COLUMNS = ("pv", "bus", "phase", "p_kw", "q_kvar")
 VOLTAGE_COLUMNS = ("bus", "phase", "v_pu")
 
@@ -58,7 +59,7 @@ class TraceWriter:
             wrote = True
         for a in areas:
             self._ar.writerow([a.k, a.area, _fmt(a.dd_s), _fmt(a.du_s), _fmt(a.rtt_s), _fmt(a.t_lo_s), _fmt(a.d_s),
-                               int(a.on_time), a.outcome, int(a.retransmitted)])
+                               int(a.on_time), a.outcome, int(a.retransmitted), _fmt(a.send_lag_s)])
             wrote = True
         if wrote:
             self.wrote = True

@@ -48,7 +48,7 @@ from extods.results.writer import TraceWriter, write_json, write_setpoints_csv
 from extods.wire.body import HANDSHAKE
 from extods.wire.codec import Codec, Received
 from extods.wire.keys import make_key
-from extods.wire.messages import Hello, Hello2
+from extods.wire.messages import Broadcast, Hello, Hello2, LocalUpdate
 
 COORDINATOR = 0
 
@@ -142,7 +142,7 @@ class Simulation:
                 # (rho only when the broadcast set one: a solve hook written for (tau, lam) keeps working)
                 out = (worker.solve(action.tau, action.lam) if action.rho is None
                        else worker.solve(action.tau, action.lam, action.rho))
-                t_lo = self._t_lo(ident, out.solution.solve_time_s)
+                t_lo = self._t_lo(ident, out.solution.solve_time_s, action.iteration)
                 self._push(self.now + t_lo, "solved", (ident, out, t_lo))
             elif isinstance(action, BuildArea):
                 error = self.workers[ident].build(action.payload)
@@ -161,11 +161,10 @@ class Simulation:
                 self.endpoints[ident].stopped = True
         self._arm(ident)
 
-    def _t_lo(self, area: int, measured_s: float) -> float:
-        model = self.impairment.compute_model(area) if self.compute in ("auto", "modelled") else None
-        if model is None:
-            return measured_s
-        return float(model.sample(self.rng))
+    def _t_lo(self, area: int, measured_s: float, iteration: int) -> float:
+        modelled = (self.impairment.compute_sample_s(area, iteration, self.rng)
+                    if self.compute in ("auto", "modelled") else None)
+        return measured_s if modelled is None else modelled
 
     def _transmit(self, src: int, send: Send) -> None:
         ep = self.endpoints[src]
@@ -175,7 +174,8 @@ class Simulation:
         ep.sizes.add(len(data))
         area = send.to if src == COORDINATOR else src
         direction = "downlink" if src == COORDINATOR else "uplink"
-        delays = self.links[(area, direction)].transmit(self.now, self.rng)
+        iteration = send.iteration if isinstance(send.message, Broadcast | LocalUpdate) else None
+        delays = self.links[(area, direction)].transmit(self.now, self.rng, iteration)
         if not delays:
             self.dropped_by_network += 1
         for d in delays:
