@@ -21,6 +21,7 @@ import os
 import signal
 import sys
 from collections.abc import Sequence
+from typing import Any
 
 PROG = "extods-agent"
 
@@ -72,6 +73,12 @@ def build_parser() -> argparse.ArgumentParser:
                         "S seconds (default 60)")
     p.add_argument("--exit-with-parent", type=int, metavar="PID",
                    help="exit when process PID (the launcher that started this agent) ends, even by SIGKILL")
+    p.add_argument("--kpi-cmd", metavar="CMD",
+                   help="a command that prints the modem's radio KPIs as JSON (e.g. \"mmcli -m 0 --signal-get "
+                        "--output-json\"), run every --kpi-interval s in a thread; the latest values go with "
+                        "every update (docs/deploy.md, Radio KPIs)")
+    p.add_argument("--kpi-interval", type=float, default=5.0, metavar="S",
+                   help="seconds between two runs of --kpi-cmd (also its timeout; default 5)")
     p.add_argument("--quiet", action="store_true", help="only errors, the registration line and 'no answer' lines")
     p.add_argument("--verbose", action="store_true", help="debug logging (with tracebacks of internal errors)")
     return p
@@ -136,7 +143,27 @@ def _agent_from_args(args: argparse.Namespace):  # -> LiveAgent
     return LiveAgent(args.area, key, coordinator, impairment=impairment, seed=args.seed, hook=hook, stay=args.stay,
                      hello_interval_s=args.hello_interval, silence_s=args.silence,
                      no_answer_log_s=args.no_answer_log, log_fn=registered_or_log, schedule_origin_wall_s=origin,
-                     measure=measure)
+                     measure=measure, kpi=kpi_source(args))
+
+
+def kpi_source(args: argparse.Namespace):  # -> Callable[[], tuple] | None
+    """The latest radio KPIs of ``--kpi-cmd`` (a started KpiPoller's ``latest``), or None without it. The
+    agents of one process (``--areas``) share one modem, so they share one poller."""
+    if not getattr(args, "kpi_cmd", None):
+        return None
+    from extods.area.kpi import KpiPoller
+
+    key = (args.kpi_cmd, args.kpi_interval)
+    if key not in _KPI_POLLERS:
+        try:
+            poller = KpiPoller(args.kpi_cmd, interval_s=args.kpi_interval, warn=lambda line: _say(f"warning: {line}"))
+        except ValueError as exc:
+            raise AgentUsageError(str(exc)) from None
+        _KPI_POLLERS[key] = poller.start()
+    return _KPI_POLLERS[key].latest
+
+
+_KPI_POLLERS: dict[tuple[str, float], Any] = {}
 
 
 # exit status after a signal: SIGTERM is the service manager's normal stop (0); Ctrl-C and SIGHUP as a shell's

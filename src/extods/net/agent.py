@@ -54,7 +54,7 @@ from extods.protocol.events import (
 )
 from extods.wire.body import MAX_DROP_REASONS
 from extods.wire.codec import Codec
-from extods.wire.messages import Hello, SetpointsAck
+from extods.wire.messages import Hello, LocalUpdate, SetpointsAck
 from extods.wire.session import make_nonce
 
 log = logging.getLogger("extods.net.agent")
@@ -197,8 +197,10 @@ class LiveAgent:
         log_fn: LogFn = _print,
         schedule_origin_wall_s: float | None = None,
         measure: Callable[[Any, int, float, float], bytes] | None = None,
+        kpi: Callable[[], tuple[tuple[str, float | str], ...]] | None = None,
     ) -> None:
         self.area = area
+        self.kpi = kpi  # the latest radio KPIs (extods.area.kpi.KpiPoller.latest): sent with every update
         self.measure = measure  # the measurement hook of continuous operation (None: nothing measured)
         # the wall time (this host's real clock) the impairment schedules count from: the coordinator's
         # start, so that uplink and downlink schedules share one origin (None: this agent's own start)
@@ -386,6 +388,8 @@ class LiveAgent:
         message = outgoing(send, self._loop.time())  # a stamped message (t3) takes its stamp now, right before the send
         if isinstance(message, SetpointsAck):  # the coordinator reports the agents' drops in summary.json
             message = replace(message, drops=self.drop_counts())
+        elif isinstance(message, LocalUpdate) and self.kpi is not None:  # a copy under a lock: never waits
+            message = replace(message, kpi=self.kpi())
         try:
             data = self.codec.encode(message, to=COORDINATOR, iteration=send.iteration)
         except ValueError:

@@ -267,6 +267,11 @@ class CoordinatorMachine:
         """Hand the records appended since the last call to the results writer."""
         return self.recorder.drain()
 
+    def radio_kpis(self) -> dict[int, dict[str, float | str]]:
+        """Per area, the latest radio KPIs its agent sent (``extods-agent --kpi-cmd``; names as area_iterations.csv's
+        columns: rsrp_dbm, rsrq_db, sinr_db, rssi_dbm, rat, cell_id); an area without any is absent."""
+        return self.recorder.radio_kpis()
+
     def statistics(self) -> RunStatistics:
         """A frozen snapshot of the run for ``results/`` (summary.json, setpoints)."""
         outcome = self.outcome

@@ -217,6 +217,7 @@ class AreaIterationRecord:
     outcome: UpdateOutcome
     retransmitted: bool = False
     send_lag_s: float = math.nan
+    kpi: tuple[tuple[str, float | str], ...] = ()  # the radio KPIs the update carried (LocalUpdate.kpi)
 
     @property
     def on_time(self) -> bool:

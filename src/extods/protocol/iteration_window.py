@@ -279,7 +279,7 @@ class IterationWindow:
             AreaIterationRecord(
                 k=j, area=area, dd_s=NAN if dd is None else dd, du_s=NAN if du is None else du,
                 rtt_s=rtt if timed else NAN, t_lo_s=msg.t_lo_s if timed else NAN, d_s=d, outcome=outcome,
-                retransmitted=retransmitted, send_lag_s=w.send_lag_s.pop(j, NAN),
+                retransmitted=retransmitted, send_lag_s=w.send_lag_s.pop(j, NAN), kpi=msg.kpi,
             )
         )
         try:

@@ -137,6 +137,7 @@ class RunRecorder:
         self.tallies: dict[int, AreaTally] = {a: AreaTally() for a in areas}
         self._iterations: list[IterationRecord] = []
         self._areas: list[AreaIterationRecord] = []
+        self._radio_kpis: dict[int, dict[str, float | str]] = {}  # area -> its newest KPIs (bounded: one per area)
 
     # -- what the window emits -------------------------------------------------------------------
     def iteration(self, record: IterationRecord) -> None:
@@ -144,6 +145,13 @@ class RunRecorder:
 
     def area_record(self, record: AreaIterationRecord) -> None:
         self._areas.append(record)
+        if record.kpi:
+            self._radio_kpis[record.area] = dict(record.kpi)
+
+    def radio_kpis(self) -> dict[int, dict[str, float | str]]:
+        """Per area, the radio KPIs of its newest update that carried any (``extods-agent --kpi-cmd``): the
+        accessor for metrics and the status page (``CoordinatorMachine.radio_kpis``)."""
+        return {a: dict(v) for a, v in self._radio_kpis.items()}
 
     def delay_sample(self, area: int, *, rtt_s: float, t_lo_s: float, d_s: float, hold_s: float,
                      dd_s: float | None = None, du_s: float | None = None) -> None:

@@ -17,16 +17,25 @@ from pathlib import Path
 from typing import Any
 
 from extods.protocol.events import AreaIterationRecord, IterationRecord
+from extods.wire.messages import RADIO_KPI_FIELDS
 
 ITERATION_COLUMNS = ("k", "threshold_s", "d_k_s", "t_cc_s", "t_k_s", "primal_residual", "dual_residual", "objective")
+KPI_COLUMNS = tuple(RADIO_KPI_FIELDS)  # rsrp_dbm, rsrq_db, sinr_db, rssi_dbm, rat, cell_id
 AREA_COLUMNS = ("k", "area", "dd_s", "du_s", "rtt_s", "t_lo_s", "d_s", "on_time", "outcome", "retransmitted",
-                "send_lag_s")
+                "send_lag_s", *KPI_COLUMNS)
 SETPOINT_COLUMNS = ("pv", "bus", "phase", "p_kw", "q_kvar")
 VOLTAGE_COLUMNS = ("bus", "phase", "v_pu")
 
 
 def _fmt(value: float) -> str:
     return "" if isinstance(value, float) and math.isnan(value) else f"{value:.9g}"
+
+
+def _kpi_cells(kpi: tuple[tuple[str, float | str], ...]) -> list[str]:
+    """The KPI columns of one row: empty where the update carried none (not measured)."""
+    values = dict(kpi)
+    return [("" if name not in values else _fmt(values[name]) if isinstance(values[name], float) else
+             str(values[name])) for name in KPI_COLUMNS]
 
 
 class TraceWriter:
@@ -59,7 +68,8 @@ class TraceWriter:
             wrote = True
         for a in areas:
             self._ar.writerow([a.k, a.area, _fmt(a.dd_s), _fmt(a.du_s), _fmt(a.rtt_s), _fmt(a.t_lo_s), _fmt(a.d_s),
-                               int(a.on_time), a.outcome, int(a.retransmitted), _fmt(a.send_lag_s)])
+                               int(a.on_time), a.outcome, int(a.retransmitted), _fmt(a.send_lag_s),
+                               *_kpi_cells(a.kpi)])
             wrote = True
         if wrote:
             self.wrote = True

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from extods.wire.messages import (
+    RADIO_KPI_FIELDS,
     Broadcast,
     Challenge,
     ClockProbe,
@@ -213,6 +214,7 @@ def encode_body(msg: Message) -> list[Any]:
                 _enc_str(msg.status, "LocalUpdate.status"),
                 _enc_float(msg.objective, "LocalUpdate.objective"),
                 _enc_array(msg.pv),
+                *([_enc_kpi(msg.kpi)] if msg.kpi else []),  # optional 8th element: the radio KPIs
             ]
         case FinalSetpoints():
             if not isinstance(msg.converged, bool | np.bool_):
@@ -258,6 +260,43 @@ def _fields(obj: Any, n: int) -> list[Any]:
     if type(obj) is not list or len(obj) != n:
         raise MalformedBody(f"body must be an array of {n} elements")
     return obj
+
+
+MAX_KPI_KEYS = 16
+MAX_KPI_TEXT = 32
+
+
+def _enc_kpi(kpi: tuple[tuple[str, float | str], ...]) -> dict[str, float | str]:
+    out: dict[str, float | str] = {}
+    for name, value in kpi:
+        kind = RADIO_KPI_FIELDS.get(name)
+        if kind is None:
+            raise ValueError(f"LocalUpdate.kpi: unknown KPI {name!r}")
+        out[name] = _enc_float(value, f"LocalUpdate.kpi.{name}") if kind is float else \
+            _enc_str(str(value)[:MAX_KPI_TEXT], f"LocalUpdate.kpi.{name}")
+    return out
+
+
+def _kpi(value: Any) -> tuple[tuple[str, float | str], ...]:
+    """LocalUpdate's optional KPI map: known names of the right kind kept in RADIO_KPI_FIELDS order, other
+    names ignored (a newer agent may send more), a known name of the wrong kind malformed."""
+    if type(value) is not dict or len(value) > MAX_KPI_KEYS or not all(type(k) is str for k in value):
+        raise MalformedBody(f"LocalUpdate kpi must be a map of at most {MAX_KPI_KEYS} string keys")
+    out: list[tuple[str, float | str]] = []
+    for name, kind in RADIO_KPI_FIELDS.items():
+        if name not in value:
+            continue
+        if kind is float:
+            x = _float(value[name])
+            if x != x or x in (float("inf"), float("-inf")):
+                raise MalformedBody(f"LocalUpdate kpi {name} must be finite")
+            out.append((name, x))
+        else:
+            text = _str(value[name])
+            if len(text) > MAX_KPI_TEXT:
+                raise MalformedBody(f"LocalUpdate kpi {name} longer than {MAX_KPI_TEXT} characters")
+            out.append((name, text))
+    return tuple(out)
 
 
 def _uint(value: Any, limit: int) -> int:
@@ -360,8 +399,13 @@ def decode_body(msg_type: MsgType, obj: Any, *, iteration: int) -> Message:
                 raise MalformedBody("Broadcast rho and tau differ in length")
             return Broadcast(iteration=iteration, tau=tau_arr, lam=lam_arr, t1=_float(t1), rho=rho_arr)
         case MsgType.LOCAL_UPDATE:
+            kpi: tuple[tuple[str, float | str], ...] = ()
+            if type(obj) is list and len(obj) == 8:
+                kpi = _kpi(obj[7])
+                obj = obj[:7]
             gamma, t2, t3, t_lo_s, status, objective, pv = _fields(obj, 7)
             return LocalUpdate(
+                kpi=kpi,
                 iteration=iteration,
                 gamma=_array(gamma),
                 t2=_float(t2),

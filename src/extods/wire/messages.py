@@ -184,6 +184,11 @@ class Broadcast(_ArrayMessage):
             raise ValueError(f"Broadcast.rho has {len(self.rho)} entries, tau {len(self.tau)}")
 
 
+#: the radio KPIs a LocalUpdate may carry (``kpi``), in the order of area_iterations.csv's columns: name -> kind
+RADIO_KPI_FIELDS: dict[str, type] = {"rsrp_dbm": float, "rsrq_db": float, "sinr_db": float, "rssi_dbm": float,
+                                     "rat": str, "cell_id": str}
+
+
 @dataclass(frozen=True, eq=False)
 class LocalUpdate(_ArrayMessage):
     """Agent -> coordinator: the area's local copies ``gamma`` after its solve for ``iteration``.
@@ -191,7 +196,8 @@ class LocalUpdate(_ArrayMessage):
     ``t2``/``t3`` are agent clock stamps at receipt of the broadcast and at this reply, ``t_lo_s``
     the local optimisation time the agent measured, ``status`` the solver status, ``objective`` the
     area's local objective value, ``pv`` the area's PV setpoints of this solve: p_kw of every PV
-    phase, then q_kvar, in the PV-phase order of the area configuration (empty if it has none).
+    phase, then q_kvar, in the PV-phase order of the area configuration (empty if it has none). ``kpi``: the
+    radio KPIs of the agent's modem it last read (``extods-agent --kpi-cmd``), (name, value) pairs.
     """
 
     iteration: int
@@ -202,6 +208,7 @@ class LocalUpdate(_ArrayMessage):
     status: str
     objective: float
     pv: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    kpi: tuple[tuple[str, float | str], ...] = ()  # the agent's latest radio KPIs (RADIO_KPI_FIELDS), optional
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "gamma", _frozen_array(self.gamma, "gamma"))
