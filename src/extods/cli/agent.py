@@ -79,6 +79,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "every update (docs/deploy.md, Radio KPIs)")
     p.add_argument("--kpi-interval", type=float, default=5.0, metavar="S",
                    help="seconds between two runs of --kpi-cmd (also its timeout; default 5)")
+    p.add_argument("--log-format", choices=("text", "json"), default="text",
+                   help="text (default: human-readable lines) or json (one object per line: time, level, area, "
+                        "event; for journald and log shippers)")
     p.add_argument("--quiet", action="store_true", help="only errors, the registration line and 'no answer' lines")
     p.add_argument("--verbose", action="store_true", help="debug logging (with tracebacks of internal errors)")
     return p
@@ -197,8 +200,16 @@ async def _serve(agent, parent_pid: int | None) -> str:  # agent: LiveAgent
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
-                        format=f"{PROG}: %(levelname)s: %(message)s")
+    from extods.cli.logs import install, restore
+
+    streams = install(args.log_format, PROG, level=logging.DEBUG if args.verbose else logging.WARNING)
+    try:
+        return _run_agent(args)
+    finally:
+        restore(streams)
+
+
+def _run_agent(args: argparse.Namespace) -> int:
     if args.exit_with_parent is not None:
         from extods.net.launch import parent_alive, set_parent_death_signal
 

@@ -220,6 +220,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--host", help="address to listen on (default: the config's [network] host)")
     p.add_argument("--port", type=int, help="UDP port (default: the config's [network] port; 0: any free port)")
     p.add_argument("--key-dir", help="folder of area-N.key files (default: the config's [network] key_dir)")
+    p.add_argument("--log-format", choices=("text", "json"), default="text",
+                   help="text (default: human-readable lines) or json (one object per line: time, level, area, "
+                        "event; for journald and log shippers)")
     from extods.cli.operate_cmds import add_operate_args
 
     g = p.add_argument_group("continuous operation (--serve, docs/operation.md)")
@@ -242,7 +245,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         except signals.Interrupted as exc:
             print(f"{PROG}: interrupted ({exc})", file=sys.stderr)
             return exc.exit_code
-        return run_guarded(PROG, lambda: cmd_coordinator(args))
+        from extods.cli.logs import install, restore
+
+        streams = install(args.log_format, PROG)
+        try:
+            return run_guarded(PROG, lambda: cmd_coordinator(args))
+        finally:
+            restore(streams)
     finally:
         if argv is not None:
             signals.restore(previous)
