@@ -2,7 +2,7 @@
 
 ``pip install extods`` (no extra) must give a working ``extods-agent``: its real base dependencies
 (numpy, scipy, clarabel, msgpack, pydantic) and nothing of ``extods[server]`` (cvxpy, scikit-learn,
-networkx, OpenDSSDirect.py, matplotlib). The environment has no access to the packages of this one
+networkx, OpenDSSDirect.py, matplotlib, rich). The environment has no access to the packages of this one
 (no --system-site-packages), so an agent that imported any server library would fail here. The
 agent from that environment then takes part in a real run with a coordinator from this one.
 """
@@ -22,7 +22,7 @@ from test_live import AREAS, REPO, RUN_TIMEOUT_S, Live, live, summary_of, write_
 pytestmark = pytest.mark.slow
 __all__ = ["live"]  # the fixture, shared with test_live.py
 
-SERVER_MODULES = ("cvxpy", "sklearn", "networkx", "opendssdirect", "matplotlib")
+SERVER_MODULES = ("cvxpy", "sklearn", "networkx", "opendssdirect", "matplotlib", "rich")
 BASE_MODULES = ("numpy", "scipy", "clarabel", "msgpack", "pydantic")
 
 
