@@ -112,6 +112,9 @@ def assert_valid(got: Received) -> None:
             assert all(type(i) is int and 0 <= i < 2**32 for i in value)
         elif name == "drops":
             assert all(type(r) is str and type(n) is int and 0 <= n < 2**32 for r, n in value)
+        elif name == "kpi":  # LocalUpdate's radio KPIs: known names, floats finite, texts short
+            assert all(type(k) is str and ((type(v) is float and math.isfinite(v)) or (type(v) is str and len(v) <= 32))
+                       for k, v in value)
         elif name == "setpoints":
             for pv, phase, p_kw, q_kvar in value:
                 assert (type(pv), type(phase), type(p_kw), type(q_kvar)) == (str, str, float, float)
