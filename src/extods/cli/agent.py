@@ -23,6 +23,9 @@ import sys
 from collections.abc import Sequence
 from typing import Any
 
+from extods.cli.observe_flags import add_observe_args, observing, wanted
+from extods.observe.agent import AgentObserver
+
 PROG = "extods-agent"
 
 
@@ -84,6 +87,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "event; for journald and log shippers)")
     p.add_argument("--quiet", action="store_true", help="only errors, the registration line and 'no answer' lines")
     p.add_argument("--verbose", action="store_true", help="debug logging (with tracebacks of internal errors)")
+    add_observe_args(p)  # --metrics, --status, --status-token (one agent: --area)
     return p
 
 
@@ -183,19 +187,33 @@ async def _watch_parent(agent, parent_pid: int) -> None:  # agent: LiveAgent
     agent.stop("launcher gone")
 
 
-async def _serve(agent, parent_pid: int | None) -> str:  # agent: LiveAgent
+async def _serve(agent, parent_pid: int | None, observer=None) -> str:  # agent: LiveAgent
     loop = asyncio.get_running_loop()
+    if observer is not None:  # --metrics / --status
+        observer.attach(agent)
     from extods.cli.signals import HANDLED, signal_name
 
     for sig in HANDLED:  # SIGINT, SIGTERM, SIGHUP, whatever the process inherited (SIG_IGN too)
         with contextlib.suppress(NotImplementedError, RuntimeError):  # not on this platform / not the main thread
             loop.add_signal_handler(sig, agent.stop, signal_name(sig))
     watcher = loop.create_task(_watch_parent(agent, parent_pid)) if parent_pid is not None else None
+    feeder = loop.create_task(_feed_kpis(agent, observer)) if observer is not None and agent.kpi else None
     try:
         return await agent.run()
     finally:
-        if watcher is not None:
-            watcher.cancel()
+        for task in (watcher, feeder):
+            if task is not None:
+                task.cancel()
+
+
+KPI_FEED_S = 1.0
+
+
+async def _feed_kpis(agent, observer) -> None:  # agent: LiveAgent, observer: AgentObserver
+    """--kpi-cmd with --metrics/--status: the poller's latest numeric KPIs to the observer once a second."""
+    while True:
+        observer.set_kpis({name: value for name, value in agent.kpi() if isinstance(value, float)})
+        await asyncio.sleep(KPI_FEED_S)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -218,6 +236,10 @@ def _run_agent(args: argparse.Namespace) -> int:
             print(f"{PROG}: error: the launcher (pid {args.exit_with_parent}) is gone", file=sys.stderr)
             return 1
 
+    if args.areas is not None and wanted(args):
+        print(f"{PROG}: error: --metrics/--status watch one agent: give --area N (one process per area)",
+              file=sys.stderr)
+        return 2
     if args.areas is not None:  # several agents in one process (extods.cli.multi_agent)
         from extods.cli.multi_agent import main_multi
 
@@ -229,8 +251,12 @@ def _run_agent(args: argparse.Namespace) -> int:
 
         # hand the GIL to the event loop quickly while the solver thread runs, so receive stamps stay exact
         sys.setswitchinterval(0.0005)
-        _say(f"area {args.area}: contacting the coordinator at {args.coordinator}")
-        reason = run(_serve(agent, args.exit_with_parent))
+        with observing(args, PROG, lambda metrics: AgentObserver(args.area, metrics=metrics),
+                       error=AgentUsageError) as observer:
+            _say(f"area {args.area}: contacting the coordinator at {args.coordinator}")
+            reason = run(_serve(agent, args.exit_with_parent, observer))
+            if observer is not None and reason in SIGNAL_EXIT:
+                observer.stopped_by_signal = True
     except AgentUsageError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2

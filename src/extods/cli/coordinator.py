@@ -29,6 +29,7 @@ from extods.cli.common import (
     usage_error,
 )
 from extods.cli.model_cmds import case_config, prepared_case
+from extods.cli.observe_flags import add_observe_args, coordinator_observing
 from extods.cli.sim_cmds import add_case_args, print_summary
 from extods.experiments.progress import RunLine
 
@@ -58,6 +59,7 @@ def add_live_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-time", type=float, metavar="S",
                    help="end the run after S seconds of wall time whatever its state (reported as aborted)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
+    add_observe_args(p)  # --metrics, --status, --status-token
 
 
 def prepare_live(args: argparse.Namespace) -> LiveSetup:
@@ -82,7 +84,8 @@ def prepare_live(args: argparse.Namespace) -> LiveSetup:
 
 
 def run_live(setup: LiveSetup, keys: dict[int, bytes], *, host: str, port: int, out: Path, quiet: bool,
-             on_listening: Callable[[Any], None] | None = None, label: str = "live") -> dict[str, Any]:
+             on_listening: Callable[[Any], None] | None = None, label: str = "live",
+             observer: Any = None) -> dict[str, Any]:
     """Run the coordinator to the end on the best event loop; returns the summary (files are in ``out``).
 
     SIGINT, SIGTERM and SIGHUP (once ``signals.install`` ran) end the run in order: the agents are told,
@@ -92,6 +95,9 @@ def run_live(setup: LiveSetup, keys: dict[int, bytes], *, host: str, port: int, 
     from extods.net.loop import run
     from extods.runtime.live_run import LiveRunError, run_coordinator
 
+    infeasible = infeasible_before_binding(setup, out)
+    if infeasible is not None:
+        return infeasible
     progress = RunLine(label, quiet=quiet)
 
     async def coordinate() -> dict[str, Any]:
@@ -99,6 +105,8 @@ def run_live(setup: LiveSetup, keys: dict[int, bytes], *, host: str, port: int, 
         with contextlib.ExitStack() as stack:
             def on_node(node: Any) -> None:
                 stack.enter_context(signals.forward_to(loop, node.interrupt))
+                if observer is not None:  # --metrics / --status
+                    observer.attach(node)
 
             return await run_coordinator(setup.case, setup.policy, keys, host=host, port=port,
                                          impairment=setup.impairment, seed=setup.seed, out_dir=out,
@@ -114,10 +122,27 @@ def run_live(setup: LiveSetup, keys: dict[int, bytes], *, host: str, port: int, 
     return summary
 
 
+def infeasible_before_binding(setup: LiveSetup, out: Path) -> dict[str, Any] | None:
+    """The summary of a case without a feasible point (written to out/summary.json), or None: checked
+    before the coordinator binds, so no agent is started or waited for (``case_infeasibility``)."""
+    from extods.case.feasibility import case_infeasibility, infeasible_summary
+    from extods.results.writer import write_json
+
+    why = case_infeasibility(setup.case)
+    if why is None:
+        return None
+    summary = infeasible_summary("live", setup.case, setup.policy.describe(), why, seed=setup.seed)
+    try:
+        write_json(out / "summary.json", summary)
+    except OSError as exc:
+        raise usage_error(f"cannot write {out / 'summary.json'}: {exc.strerror or exc}") from None
+    return summary
+
+
 def report(summary: dict[str, Any], out: Path, prog: str) -> int:
     """Print the run's result; the exit status (0 converged, 1 otherwise)."""
     status = summary["status"]
-    if status in ("registration_timeout", "aborted", "interrupted") or summary["iterations"] == 0:
+    if status in ("registration_timeout", "aborted", "interrupted", "infeasible") or summary["iterations"] == 0:
         print(f"{prog}: {status}: {summary.get('message') or 'no iteration ran'} -> {out}", file=sys.stderr)
         return 1
     if summary.get("centralized_objective") is not None:
@@ -136,7 +161,7 @@ def default_out(cfg: CaseConfig) -> Path:
 
 
 def serve(setup: LiveSetup, args: argparse.Namespace, keys: dict[int, bytes], *, host: str, port: int, out: Path,
-          on_listening: Callable[[Any], None]) -> int:
+          on_listening: Callable[[Any], None], observer: Any = None) -> int:
     """``--serve``: continuous operation with these (externally started) agents, one DOPF per period, until
     ``--periods`` are done or a signal; every finished period is in out/periods.csv (docs/operation.md)."""
     from extods.cli import signals
@@ -160,6 +185,8 @@ def serve(setup: LiveSetup, args: argparse.Namespace, keys: dict[int, bytes], *,
         with contextlib.ExitStack() as stack:
             def on_node(node: Any) -> None:
                 stack.enter_context(signals.forward_to(loop, node.interrupt))
+                if observer is not None:  # --metrics / --status
+                    observer.attach(node, day)
 
             return await operate_coordinator(setup.case, setup.policy, day, keys, host=host, port=port,
                                              impairment=setup.impairment, seed=setup.seed, out_dir=out,
@@ -206,11 +233,13 @@ def cmd_coordinator(args: argparse.Namespace) -> int:
             print(f"{PROG}: impairment schedules count from wall time {node.schedule_origin_wall_s:.6f}; "
                   f"start agents with --impairment-origin {node.schedule_origin_wall_s:.6f}", flush=True)
 
-    if args.serve:
-        return serve(setup, args, keys, host=host, port=port, out=out, on_listening=on_listening)
-    summary = run_live(setup, keys, host=host, port=port, out=result_dir(out), quiet=args.quiet,
-                       on_listening=on_listening)
-    return report(summary, out, PROG)
+    with coordinator_observing(args, PROG, out, label=cfg.name) as observer:
+        if args.serve:
+            return serve(setup, args, keys, host=host, port=port, out=out, on_listening=on_listening,
+                         observer=observer)
+        summary = run_live(setup, keys, host=host, port=port, out=result_dir(out), quiet=args.quiet,
+                           on_listening=on_listening, observer=observer)
+        return report(summary, out, PROG)
 
 
 def build_parser() -> argparse.ArgumentParser:
