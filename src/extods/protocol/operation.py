@@ -32,6 +32,7 @@ then sent the current period's data: it rejoins within the period, or at the nex
 
 from __future__ import annotations
 
+import collections
 from collections.abc import Mapping
 from dataclasses import dataclass
 
@@ -45,6 +46,7 @@ from extods.protocol.recorder import INFEASIBLE, RunOutcome
 from extods.wire.messages import ClockProbe, Measurement, Message, PeriodAck
 
 FALLBACKS = ("hold", "volt-var")
+OUTCOMES_KEPT = 16  # PeriodOutcomes the session keeps (about 4 KiB each with 20 PV phases)
 
 
 @dataclass(frozen=True)
@@ -60,7 +62,8 @@ class PeriodOutcome:
     ready_at: float | None  # when its iterations began (every area ready, or the ready timeout)
     ended_at: float  # when its setpoints were acknowledged (or the final timeout passed)
     fallback_used: str  # "" (the DOPF's setpoints applied), "hold" or "volt-var"
-    missing: tuple[int, ...]  # areas that did not apply the period's data before its iterations began
+    missing: tuple[int, ...]  # areas that did not apply the period's data before its iterations began, or
+    #                           did not acknowledge its setpoints (an agent killed mid-period)
     setpoints: Mapping[int, tuple[tuple[str, str, float, float], ...]]  # what each area was told to apply
     message: str = ""
 
@@ -75,7 +78,8 @@ class PeriodSession(CoordinatorSession):
         self.ready_timeout_s = float(ready_timeout_s)
         self.keepalive_s = float(keepalive_s)
         self.period = -1
-        self.outcomes: list[PeriodOutcome] = []
+        # the latest periods' outcomes only (a --serve session runs for months; drivers read outcomes[-1])
+        self.outcomes: collections.deque[PeriodOutcome] = collections.deque(maxlen=OUTCOMES_KEPT)
         self.held: dict[int, Setpoints] = {}  # last converged, per area
         self.deadline = np.inf  # the running period's
         self._period_started = 0.0
@@ -177,6 +181,9 @@ class PeriodSession(CoordinatorSession):
         converged = outcome.status == "converged"
         fallback = "" if converged else (self.fallback if self.fallback == "volt-var" or self.held else "volt-var")
         ran = self._ready_at is not None
+        # missing: not ready when the iterations began, or gone before acknowledging the period's setpoints
+        # (an agent killed mid-period)
+        self._missing = tuple(sorted(set(self._missing) | set(m.unacknowledged())))
         period_outcome = PeriodOutcome(
             period=self.period, status=outcome.status, converged=converged,
             iterations=m.window.iterations if ran else 0, k_first=self._k_first if ran else -1,
