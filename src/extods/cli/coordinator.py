@@ -22,7 +22,6 @@ from typing import Any
 
 from extods.case.config import CaseConfig
 from extods.cli.common import (
-    Progress,
     add_policy_args,
     load_impairment_arg,
     policy_from_args,
@@ -33,6 +32,7 @@ from extods.cli.model_cmds import case_config, prepared_case
 from extods.cli.observe_flags import add_observe_args, coordinator_observing
 from extods.cli.sim_cmds import add_case_args, print_summary
 from extods.errors import ExtodsError
+from extods.experiments.progress import RunLine
 from extods.protocol.status import RunStatus
 
 PROG = "extods-coordinator"
@@ -100,7 +100,7 @@ def run_live(setup: LiveSetup, keys: dict[int, bytes], *, host: str, port: int, 
     infeasible = infeasible_before_binding(setup, out)
     if infeasible is not None:
         return infeasible
-    progress = Progress(label, quiet=quiet)
+    progress = RunLine(label, quiet=quiet)
 
     async def coordinate() -> dict[str, Any]:
         loop = asyncio.get_running_loop()
@@ -120,7 +120,7 @@ def run_live(setup: LiveSetup, keys: dict[int, bytes], *, host: str, port: int, 
     except LiveRunError as exc:
         raise usage_error(str(exc)) from None
     finally:
-        progress.done()
+        progress.close()
     return summary
 
 
@@ -169,7 +169,7 @@ def serve(setup: LiveSetup, args: argparse.Namespace, keys: dict[int, bytes], *,
     """``--serve``: continuous operation with these (externally started) agents, one DOPF per period, until
     ``--periods`` are done or a signal; every finished period is in out/periods.csv (docs/operation.md)."""
     from extods.cli import signals
-    from extods.cli.operate_cmds import day_settings, end_of_day, print_row
+    from extods.cli.operate_cmds import day_progress, day_settings, end_of_day
     from extods.net.loop import run
     from extods.operation.loop import OperationDay
     from extods.operation.profiles import ProfileError
@@ -184,7 +184,7 @@ def serve(setup: LiveSetup, args: argparse.Namespace, keys: dict[int, bytes], *,
     result_dir(out)
     realtime = not args.replay
 
-    async def coordinate() -> dict[str, Any]:
+    async def coordinate(on_row: Callable[[Any], None] | None) -> dict[str, Any]:
         loop = asyncio.get_running_loop()
         with contextlib.ExitStack() as stack:
             def on_node(node: Any) -> None:
@@ -195,10 +195,11 @@ def serve(setup: LiveSetup, args: argparse.Namespace, keys: dict[int, bytes], *,
             return await operate_coordinator(setup.case, setup.policy, day, keys, host=host, port=port,
                                              impairment=setup.impairment, seed=setup.seed, out_dir=out,
                                              periods=args.periods, realtime=realtime, on_listening=on_listening,
-                                             on_node=on_node, on_period=None if args.quiet else print_row)
+                                             on_node=on_node, on_period=on_row)
 
     try:
-        summary = run(coordinate())
+        with day_progress("serve", args.periods, args.quiet) as on_row:
+            summary = run(coordinate(on_row))
     except LiveRunError as exc:
         raise usage_error(str(exc)) from None
     return end_of_day(summary, out, PROG)
@@ -252,6 +253,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--host", help="address to listen on (default: the config's [network] host)")
     p.add_argument("--port", type=int, help="UDP port (default: the config's [network] port; 0: any free port)")
     p.add_argument("--key-dir", help="folder of area-N.key files (default: the config's [network] key_dir)")
+    p.add_argument("--log-format", choices=("text", "json"), default="text",
+                   help="text (default: human-readable lines) or json (one object per line: time, level, area, "
+                        "event; for journald and log shippers)")
     from extods.cli.operate_cmds import add_operate_args
 
     g = p.add_argument_group("continuous operation (--serve, docs/operation.md)")
@@ -274,7 +278,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         except signals.Interrupted as exc:
             print(f"{PROG}: interrupted ({exc})", file=sys.stderr)
             return exc.exit_code
-        return run_guarded(PROG, lambda: cmd_coordinator(args))
+        from extods.cli.logs import install, restore
+
+        streams = install(args.log_format, PROG)
+        try:
+            return run_guarded(PROG, lambda: cmd_coordinator(args))
+        finally:
+            restore(streams)
     finally:
         if argv is not None:
             signals.restore(previous)
