@@ -71,7 +71,7 @@ def test_an_agent_whose_area_problem_has_no_feasible_point_ends_the_run_infeasib
     again for ever, and the coordinator ends the run (no registration_timeout, no iteration)."""
     cfg = load_config(_ieee13_config(tmp_path, 1.06))
     case = prepare_case(cfg)
-    case.payloads[2] = build_payload(case.feeder, case.specs[2], rho=cfg.admm.paper_rho,
+    case.payloads[2] = build_payload(case.feeder, case.specs[2], rho=cfg.admm.payload_rho,
                                      limits=VoltageLimits(1.0, 1.02), pv_phases=case.pv_phases[2])
     sim = Simulation(case, make_policy("wait-all"))
     summary = sim.run()
@@ -126,7 +126,7 @@ def test_live_an_agent_process_with_an_infeasible_area_problem_ends_the_run_infe
 
     cfg = load_config(_ieee13_config(tmp_path, 1.06, '[network]\nregister_timeout_s = 600.0\n'))
     case = prepare_case(cfg)
-    case.payloads[2] = build_payload(case.feeder, case.specs[2], rho=cfg.admm.paper_rho,
+    case.payloads[2] = build_payload(case.feeder, case.specs[2], rho=cfg.admm.payload_rho,
                                      limits=VoltageLimits(1.0, 1.02), pv_phases=case.pv_phases[2])
     keys = write_area_keys(tmp_path / "keys", sorted(case.payloads))
     children = []

@@ -36,9 +36,9 @@ from typing import Any, Literal, TextIO
 from urllib.parse import parse_qs, urlsplit
 
 from extods.experiments import runs
+from extods.experiments.progress import RunsBar
 from extods.experiments.runs import (
     ExperimentError,
-    RunProgress,
     RunResult,
     RunTask,
     check_existing,
@@ -208,8 +208,7 @@ def execute_tasks(tasks: Sequence[RunTask], *, root: Path, jobs: int = 1, label:
             results[i] = RunResult(task, summary, reused=True)
         else:
             pending.append(i)
-    progress = RunProgress(label, len(tasks), len(tasks) - len(pending), stream=stream, quiet=quiet)
-    progress.show(force=True)
+    progress = RunsBar(label, len(tasks), done=len(tasks) - len(pending), stream=stream, quiet=quiet)
 
     def finish(i: int, result: RunResult) -> None:
         results[i] = result
@@ -242,5 +241,5 @@ def execute_tasks(tasks: Sequence[RunTask], *, root: Path, jobs: int = 1, label:
                         fut.cancel()
                     raise
     finally:
-        progress.done()
+        progress.close()
     return [results[i] for i in range(len(tasks)) if i in results]
