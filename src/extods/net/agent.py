@@ -36,7 +36,7 @@ import numpy as np
 from extods import __version__
 from extods.area.worker import AreaWorker, SolveOutput
 from extods.impairment import Distribution, Impairment, LinkModel
-from extods.net.loop import note_receive_error
+from extods.net.loop import enlarge_receive_buffer, note_receive_error
 from extods.net.shim import Address, ImpairedSender
 from extods.net.timer import DeadlineTimer
 from extods.protocol.agent import COORDINATOR, AgentMachine
@@ -44,6 +44,7 @@ from extods.protocol.events import (
     Action,
     ApplySetpoints,
     BuildArea,
+    CancelPending,
     Measure,
     OpenSession,
     Send,
@@ -53,7 +54,7 @@ from extods.protocol.events import (
     outgoing,
 )
 from extods.wire.body import MAX_DROP_REASONS
-from extods.wire.codec import Codec
+from extods.wire.codec import VERSION, Codec
 from extods.wire.messages import Hello, LocalUpdate, SetpointsAck
 from extods.wire.session import make_nonce
 
@@ -62,6 +63,7 @@ log = logging.getLogger("extods.net.agent")
 HOOK_TIMEOUT_S = 60.0  # how long an exiting agent waits for the setpoint hook to finish
 NO_ANSWER_LOG_S = 60.0  # an agent that hears nothing says so after this long, then as often again
 RESOLVE_EVERY_S = 30.0  # while saying Hello, look the coordinator's name up again at most this often
+FOREIGN_RATE_PER_S = 20.0  # tag checks per second and source host other than the coordinator's address
 
 SetpointHook = Callable[[int, ApplySetpoints], None]
 LogFn = Callable[[str], None]
@@ -214,7 +216,8 @@ class LiveAgent:
         self.silence_s = silence_s
         self.no_answer_log_s = no_answer_log_s
         self.log = log_fn
-        self.codec = Codec(sender_id=area, keys={area: key})
+        # datagrams from any other address than the coordinator's get their tag computed at a bounded rate
+        self.codec = Codec(sender_id=area, keys={area: key}, handshake_rate_per_s=FOREIGN_RATE_PER_S)
         self.uplink: LinkModel | None = impairment.link(area, "uplink") if impairment else None
         self.compute: Distribution | None = impairment.compute_model(area) if impairment else None
         self.clock_offset_s = impairment.clock_offset_s(area) if impairment else 0.0
@@ -256,6 +259,7 @@ class LiveAgent:
             raise OSError(exc.errno, f"cannot resolve the coordinator's address {host}:{port}: "
                                      f"{exc.strerror or exc}") from None
         self._resolved_at = loop.time()
+        self.codec.set_peer_address(COORDINATOR, self._addr)
         family = socket.AF_INET6 if len(self._addr) == 4 else socket.AF_INET
         start_s = loop.time()
         if self.schedule_origin_wall_s is not None:
@@ -273,6 +277,7 @@ class LiveAgent:
             except OSError as exc:
                 raise OSError(exc.errno, f"cannot open a UDP socket: {exc.strerror or exc}") from None
             self._transport = transport
+            enlarge_receive_buffer(transport)
             self._sender.attach(transport)
             self._timer = DeadlineTimer(loop, self._on_timer)
             self._wall_minus_mono_s = time.time() - loop.time() + self.clock_offset_s
@@ -326,17 +331,17 @@ class LiveAgent:
         try:
             assert self._loop is not None
             received = self._loop.time()  # the receipt (t2 of a broadcast), before the tag check
-            got = self.codec.decode(data)
+            got = self.codec.decode(data, now=received, addr=addr)
             if got is None:
                 if self.codec.drops["old_version"] == 1 and not self.counters["old_version_logged"]:
                     self.counters["old_version_logged"] = 1
-                    log.warning("area %d: dropped a protocol version 1 datagram from %s:%s: this agent speaks "
-                                "version 2 (update the coordinator); further ones are only counted", self.area,
-                                *addr[:2])
+                    log.warning("area %d: dropped a datagram of an older protocol version (%d) from %s:%s: this "
+                                "agent speaks version %d: upgrade the coordinator; further ones are only counted",
+                                self.area, data[2], *addr[:2], VERSION)
                 return
             self._unanswered_since = None  # an authenticated answer: key and address are right
             self._no_answer_logged_at = None
-            self._call(lambda m, now: m.on_message(now, got.message), now=received)
+            self._call(lambda m, now: m.on_message(now, got.message, new_session=got.new_session), now=received)
         except Exception as exc:  # a bug must not kill the receive path
             note_receive_error(self.counters, log, addr, exc)
 
@@ -363,8 +368,10 @@ class LiveAgent:
             if isinstance(action, Send):
                 self._send(action)
             elif isinstance(action, OpenSession):
-                self.codec.open_session(COORDINATOR, action.nonce_a, action.nonce_c)
+                self.codec.open_session(COORDINATOR, action.nonce_a, action.nonce_c, pending=action.pending)
                 self.counters["sessions"] += 1
+            elif isinstance(action, CancelPending):
+                self.codec.cancel_pending(COORDINATOR)
             elif isinstance(action, StartSolve):
                 self._start_solve(action)
             elif isinstance(action, BuildArea):
@@ -431,6 +438,7 @@ class LiveAgent:
                 if addr != self._addr:
                     self.counters["coordinator_moved"] += 1
                 self._addr = addr
+                self.codec.set_peer_address(COORDINATOR, addr)
         except OSError:
             self.counters["resolve_error"] += 1
         finally:

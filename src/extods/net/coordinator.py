@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from extods.impairment import Impairment, LinkModel
-from extods.net.loop import note_receive_error
+from extods.net.loop import enlarge_receive_buffer, note_receive_error
 from extods.net.shim import Address, ImpairedSender
 from extods.net.timer import DeadlineTimer
 from extods.protocol.coordinator import CoordinatorMachine
@@ -34,13 +34,13 @@ from extods.protocol.verify import claimed_drops
 from extods.results.outputs import SizeRange, merged_range
 from extods.results.records import RecordSink
 from extods.wire.body import HANDSHAKE
-from extods.wire.codec import Codec
+from extods.wire.codec import VERSION, Codec
 from extods.wire.messages import Hello, Hello2, SetpointsAck, Shutdown
 
 log = logging.getLogger("extods.net.coordinator")
 
 HEARTBEAT_S = 1.0
-HANDSHAKE_RATE_PER_S = 50.0  # Hello/Hello2 tag checks per area and second (an agent sends about 1-3)
+HANDSHAKE_RATE_PER_S = 50.0  # tag checks per source host, area and second of datagrams not from their session's address
 
 
 @dataclass
@@ -110,6 +110,7 @@ class LiveCoordinator:
         self._sender = ImpairedSender(loop, start_s=self.started_loop_s, rng=self.rng)
         transport, _ = await loop.create_datagram_endpoint(lambda: _Endpoint(self), local_addr=(host, port))
         self._transport = transport
+        enlarge_receive_buffer(transport)
         self._sender.attach(transport)
         self._timer = DeadlineTimer(loop, self._on_timer)
         sock = transport.get_extra_info("sockname")
@@ -200,12 +201,13 @@ class LiveCoordinator:
         try:
             assert self._loop is not None
             now = self._loop.time()  # the receipt (t4), before the tag check
-            got = self.codec.decode(data, now=now)
+            got = self.codec.decode(data, now=now, addr=addr)
             if got is None:
                 if self.codec.drops["old_version"] == 1 and not self.counters["old_version_logged"]:
                     self.counters["old_version_logged"] = 1
-                    log.warning("dropped a protocol version 1 datagram from %s:%s: this coordinator speaks version 2 "
-                                "(update the agent); further ones are only counted (drops.old_version)", *addr[:2])
+                    log.warning("dropped a datagram of an older protocol version (%d) from %s:%s: this coordinator "
+                                "speaks version %d: upgrade the agent; further ones are only counted "
+                                "(drops.old_version)", data[2], *addr[:2], VERSION)
                 return
             link = self.links.get(got.sender_id)
             if link is None:  # the codec holds keys of our areas only, so this cannot happen
@@ -253,7 +255,7 @@ class LiveCoordinator:
             elif isinstance(action, Reply):
                 self._send(Send(action.to, action.message), addr=action.addr)  # type: ignore[arg-type]
             elif isinstance(action, OpenSession):
-                self.codec.open_session(action.peer, action.nonce_a, action.nonce_c)
+                self.codec.open_session(action.peer, action.nonce_a, action.nonce_c, addr=action.addr)
                 self._move(self.links[action.peer], action.addr)  # type: ignore[arg-type]
             elif isinstance(action, Stop):
                 self.stop_reason = action.reason

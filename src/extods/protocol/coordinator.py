@@ -1,7 +1,7 @@
 """The coordinator as a sans-IO state machine: registration, configuration, clock probes, ADMM.
 
 Phases (``extods.protocol.phases``: the ``Phase`` enum, who enters each, the checked transitions):
-``registering`` (a version 2 handshake per area, Hello -> Challenge -> Hello2, see
+``registering`` (a version 3 handshake per area, Hello -> Challenge -> Hello2, see
 ``extods.protocol.handshake``; then each area's configuration in acked, retransmitted chunks; an area
 is ready once its agent reports its problem built and solved once; then a few clock probes) -> what
 the *session* says (``SnapshotSession``: iteration 0 at once; ``PeriodSession``, continuous operation
@@ -130,6 +130,10 @@ class CoordinatorSession:
     def setpoints_of(self, area: int) -> Setpoints:
         """The setpoints ``area`` is told to apply: the solve's (the coordinator's own solve of the area)."""
         return self.machine.solved_setpoints(area)
+
+    def result_period(self) -> int:
+        """The period the FinalSetpoints name (an agent tells a resend from the next result): 0 for a single run."""
+        return 0
 
     def setpoints_delivered(self, now: float) -> list[Action]:
         """Every configured area acknowledged its setpoints (or the final timeout passed): what now."""
@@ -441,8 +445,11 @@ class CoordinatorMachine:
     def _send_finals(self, now: float) -> list[Action]:
         self._final_next = now + self.settings.final_retransmit_s
         converged = self.outcome is not None and self.outcome.status == RunStatus.CONVERGED
+        period = self.session.result_period()
+        last_k = max(self.window.k, 0)  # the header's iteration: the solve's last iteration
         return [
-            Send(a, FinalSetpoints(converged=converged, setpoints=self.setpoints_of(a)))
+            Send(a, FinalSetpoints(converged=converged, setpoints=self.setpoints_of(a), period=period),
+                 iteration=last_k)
             for a in self.area_ids
             if self.config.configured(a) and a not in self._final_acked
         ]

@@ -65,6 +65,14 @@ class OpenSession:
     nonce_a: bytes
     nonce_c: bytes
     addr: object = None
+    pending: bool = False  # an agent's new session: it replaces the open one with its first datagram
+
+
+@dataclass(frozen=True)
+class CancelPending:
+    """Agent: forget the session being proven (its Hello2 went unanswered); the open session stays."""
+
+    peer: int
 
 
 @dataclass(frozen=True, eq=False)

@@ -241,6 +241,10 @@ class PeriodSession(CoordinatorSession):
         self._k_first = m.k + 1
         return m.begin_solve(now, k0=self._k_first)
 
+    def result_period(self) -> int:
+        """The FinalSetpoints name the operating period (an agent tells a resend from the next period's)."""
+        return max(self.period, 0)
+
     def deadline_passed(self, now: float) -> list[Action]:
         """The period's deadline passed before it converged: stop it; the fallback goes out."""
         m = self.machine
