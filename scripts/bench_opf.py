@@ -1,7 +1,7 @@
 """Median times of the model pipeline at two scales: IEEE 123 (the default case) and IEEE 9500, in one run.
 
 For each feeder: import from OpenDSS (``import_dss``), build the LinDist3Flow model (loss terms included,
-their cache cleared before every build), the power flow (``solve_powerflow`` in-process, and the whole
+computed at every build: nothing is cached), the power flow (``solve_powerflow`` in-process, and the whole
 ``extods powerflow`` command as a subprocess: start-up, reading the feeder file, writing the CSV), and the
 centralized OPF (build + cvxpy + Clarabel; Clarabel's own solve time separately) on the case's PV units.
 Wall-clock medians are printed with the process CPU time beside them (the machine may be shared).
@@ -70,14 +70,11 @@ def bench(config: Path, src: Path, runs: int) -> None:
     else:
         print(f"  (import skipped: no {src / SOURCES.get(key, ('?',))[0]})")
 
-    def build() -> object:
-        lindist._LOSS_CACHE.clear()
-        return lindist.build_model(feeder)
-
-    wall, cpu, _ = timed(build, runs)
+    wall, cpu, _ = timed(lambda: lindist.build_model(feeder), runs)
     rows.append(("LinDist3Flow model build (with loss terms)", wall, cpu))
-    wall, cpu, _ = timed(lambda: lindist.solve_powerflow(feeder), runs)
-    rows.append(("power flow in-process (build, cached losses, solve)", wall, cpu))
+    losses = lindist.loss_terms(feeder)
+    wall, cpu, _ = timed(lambda: lindist.solve_powerflow(feeder, losses=losses), runs)
+    rows.append(("power flow in-process (build with given losses, solve)", wall, cpu))
     with tempfile.TemporaryDirectory() as tmp:
         cmd = [sys.executable, "-m", "extods.cli.main", "powerflow", "--config", str(config),
                "--out", str(Path(tmp) / "v.csv")]

@@ -16,7 +16,7 @@ from typing import Any, TypeVar
 import msgpack
 
 from extods.feeder.model import Feeder, Load, PVUnit, Source
-from extods.model.lindist import build_model
+from extods.model.lindist import LossTerms, build_model
 from extods.model.qp import VoltageLimits, opf_qp
 from extods.protocol.area_config import (
     PAYLOAD_VERSION,
@@ -73,11 +73,12 @@ def _unshaped(el: T) -> T:
 
 
 def build_payload(feeder: Feeder, spec: AreaSpec, *, rho: float, limits: VoltageLimits,
-                  pv_phases: Sequence[tuple[str, str]] | None = None) -> bytes:
+                  pv_phases: Sequence[tuple[str, str]] | None = None, losses: LossTerms | None = None) -> bytes:
     """The msgpack payload of area ``spec.area``'s configuration message.
 
     ``losses`` carries the whole feeder's base-case loss terms of the area's branches (the agent holds
-    only its part of the feeder and could not compute them): ``[branch, phase, p, q, dv2]`` rows in pu.
+    only its part of the feeder and could not compute them): ``[branch, phase, p, q, dv2]`` rows in pu;
+    The ``losses`` argument gives the terms as the caller computed them once (default: ``loss_terms(feeder)``).
     ``pv_phases`` pins the PV-phase order of LocalUpdate.pv and FinalSetpoints (default: the feeder's
     ``pv_phase_order`` of the area's buses); the agent refuses a configuration its model disagrees with.
     """
@@ -87,7 +88,8 @@ def build_payload(feeder: Feeder, spec: AreaSpec, *, rho: float, limits: Voltage
     pinned = feeder.pv_phase_order(spec.buses) if pv_phases is None else tuple(pv_phases)
     sub = subfeeder(feeder, spec)
     names = {b.name for b in sub.branches}
-    losses = [[br, ph, v[0].real, v[0].imag, v[1]] for (br, ph), v in loss_terms(feeder).items() if br in names]
+    terms = loss_terms(feeder) if losses is None else losses
+    loss_rows = [[br, ph, v[0].real, v[0].imag, v[1]] for (br, ph), v in terms.items() if br in names]
     phasors, shifts = nominal_phasors(feeder)
     sub_nodes = {(b.name, p) for b in sub.buses for p in b.phases}
     extra: dict[str, Any] = {}
@@ -99,7 +101,7 @@ def build_payload(feeder: Feeder, spec: AreaSpec, *, rho: float, limits: Voltage
         "payload_version": PAYLOAD_VERSION,
         "area": spec.area,
         "feeder": sub.model_dump(mode="json", exclude=_V3_FIELDS),
-        "losses": losses,
+        "losses": loss_rows,
         "buses": list(spec.buses),
         "ghost_ties": list(spec.ghost_ties),
         "root_tie": spec.root_tie,

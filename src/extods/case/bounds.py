@@ -136,7 +136,7 @@ class FinalRecompute:
         from extods.model.lindist import powerflow_state
 
         case = self.case
-        model, x = powerflow_state(case.feeder, pv_output_of(case, setpoints))
+        model, x = powerflow_state(case.feeder, pv_output_of(case, setpoints), losses=case.losses)
         w = x[: model.n_nodes]
         area_of = case.partition.bus_area
         objective = {a: 0.0 for a in case.index}

@@ -2,12 +2,14 @@
 
 config -> feeder with the case's PV units -> partition -> per area: the spec, the configuration
 payload, its positions in the global consensus vector and its PV phases -> the starting tau (the
-LinDist3Flow power flow with PV off, so the first local solves start near a physical point).
+LinDist3Flow power flow with PV off, so the first local solves start near a physical point). The base
+case's loss terms are computed once here and passed to every model built from the case; where that power
+flow or the loss terms leave the linear model's range, ``model_warnings`` says so (one line each).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cached_property
 
 import numpy as np
@@ -19,7 +21,7 @@ from extods.admm.stopping import Quantities, Tolerances
 from extods.area.payload import AreaSpec, build_payload
 from extods.case.config import ADMMSection, CaseConfig, ConfigError
 from extods.feeder.model import Feeder
-from extods.model.lindist import powerflow_state
+from extods.model.lindist import LossTerms, ModelRangeError, feeder_losses, powerflow_state, validity_warnings
 from extods.model.qp import VoltageLimits
 from extods.partition import (
     Partition,
@@ -42,6 +44,8 @@ class PreparedCase:
     pv_phases: dict[int, tuple[tuple[str, str], ...]]
     tau0: np.ndarray
     keys: tuple[SharedKey, ...] = ()  # the global consensus entries: what each position of tau0 is
+    losses: LossTerms = field(default_factory=dict)  # the base case's loss terms, computed once (feeder_losses)
+    model_warnings: tuple[str, ...] = ()  # where the linear model leaves its range (docs/model.md, "Validity")
 
     @property
     def limits(self) -> VoltageLimits:
@@ -63,7 +67,7 @@ class PreparedCase:
     def centralized(self):  # -> CentralizedResult; imported lazily (cvxpy is slow to import)
         from extods.model.centralized import solve_centralized
 
-        return solve_centralized(self.feeder, self.limits)
+        return solve_centralized(self.feeder, self.limits, losses=self.losses)
 
 
 def prepare_case(cfg: CaseConfig, *, areas: int | None = None) -> PreparedCase:
@@ -80,6 +84,7 @@ def prepare_case(cfg: CaseConfig, *, areas: int | None = None) -> PreparedCase:
         raise ConfigError(f"{where}: partition: {exc}") from None
     keys = shared_keys(partition)
     limits = cfg.opf.limits
+    losses = feeder_losses(feeder)
     specs, payloads, index, pv_phases = {}, {}, {}, {}
     for area in partition.areas:
         a = area.area
@@ -92,11 +97,16 @@ def prepare_case(cfg: CaseConfig, *, areas: int | None = None) -> PreparedCase:
         )
         specs[a] = spec
         pv_phases[a] = feeder.pv_phase_order(area.buses)  # pinned in the payload; the agent's model must match
-        payloads[a] = build_payload(feeder, spec, rho=cfg.admm.paper_rho, limits=limits, pv_phases=pv_phases[a])
+        payloads[a] = build_payload(feeder, spec, rho=cfg.admm.paper_rho, limits=limits, pv_phases=pv_phases[a],
+                                    losses=losses.terms)
         index[a] = np.asarray(area_shared_index(partition, a), dtype=int)
-    model, x = powerflow_state(feeder, use_pv=False)
+    try:
+        model, x = powerflow_state(feeder, use_pv=False, losses=losses.terms)
+    except ModelRangeError as exc:  # w < 0 with PV off
+        raise ConfigError(f"{where}: {exc}") from None
     tau0 = x[[model.quantity_index(k.quantity, k.branch, k.bus, k.phase) for k in keys]]
-    return PreparedCase(cfg, feeder, partition, specs, payloads, index, pv_phases, tau0, keys)
+    warnings = tuple(validity_warnings(model, x, losses.status))
+    return PreparedCase(cfg, feeder, partition, specs, payloads, index, pv_phases, tau0, keys, losses.terms, warnings)
 
 
 def admm_method(admm: ADMMSection, quantities: Quantities) -> ADMMMethod:

@@ -10,7 +10,7 @@ import cvxpy as cp
 import numpy as np
 
 from extods.feeder.model import Feeder
-from extods.model.lindist import LinDistModel, Node, build_model
+from extods.model.lindist import LinDistModel, LossTerms, Node, build_model
 from extods.model.qp import QPData, VoltageLimits, opf_qp, setpoints_of
 
 
@@ -61,11 +61,12 @@ class CentralizedResult:
 
 
 def solve_centralized(feeder: Feeder, limits: VoltageLimits | None = None, *,
-                      w_offset: Mapping[Node, float] | None = None) -> CentralizedResult:
+                      w_offset: Mapping[Node, float] | None = None,
+                      losses: LossTerms | str | None = "auto") -> CentralizedResult:
     """The centralized OPF over the whole feeder: the accuracy benchmark of the distributed one.
 
-    ``w_offset``: the AC offset correction of the model (build_model)."""
-    model = build_model(feeder, w_offset=w_offset)
+    ``w_offset``: the AC offset correction of the model; ``losses``: its loss terms (build_model)."""
+    model = build_model(feeder, w_offset=w_offset, losses=losses)
     qp = opf_qp(model, limits or VoltageLimits())
     problem, x = cvxpy_problem(qp)
     status, xv, elapsed = solve_clarabel(problem, x)
