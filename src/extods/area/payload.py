@@ -28,13 +28,14 @@ from extods.protocol.area_config import (
 from extods.protocol.area_qp import StandardQP, compare_qp, qp_section, standard_qp
 
 T = TypeVar("T", Load, PVUnit)
-#: left out of the payload's feeder: the version-3 fields (never set in an area's part) and format_version
+#: left out of the payload's feeder: the version-3 fields (never set in an area's part), a PV unit's pf (only the
+#: power flow's ``--pv model`` reads it) and format_version
 #: (the reader's default holds every other field), so an agent that predates load shapes reads it too
 _V3_FIELDS: Any = {
     "format_version": True,
     "loadshapes": True,
     "loads": {"__all__": {"daily", "yearly", "duty"}},
-    "pvs": {"__all__": {"daily", "yearly", "duty"}},
+    "pvs": {"__all__": {"daily", "yearly", "duty", "pf"}},
 }
 
 

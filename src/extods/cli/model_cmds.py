@@ -15,6 +15,7 @@ from extods.results.writer import write_json, write_setpoints_csv, write_voltage
 
 if TYPE_CHECKING:
     from extods.case.prepared import PreparedCase
+    from extods.model.lindist import LossTerms
 
 
 def case_config(args: argparse.Namespace) -> CaseConfig:
@@ -39,11 +40,14 @@ def case_config(args: argparse.Namespace) -> CaseConfig:
 def prepared_case(cfg: CaseConfig, areas: int | None) -> PreparedCase:
     """``prepare_case`` with a bad config as a one-line usage error."""
     from extods.case.prepared import prepare_case
+    from extods.model.lindist import print_warnings
 
     try:
-        return prepare_case(cfg, areas=areas)
+        case = prepare_case(cfg, areas=areas)
     except ConfigError as exc:
         raise usage_error(str(exc)) from None
+    print_warnings(case.model_warnings)
+    return case
 
 
 def case_feeder(cfg: CaseConfig) -> Feeder:
@@ -55,7 +59,14 @@ def case_feeder(cfg: CaseConfig) -> Feeder:
 
 # -- powerflow ------------------------------------------------------------------------------------
 def cmd_powerflow(args: argparse.Namespace) -> int:
-    from extods.model.lindist import solve_powerflow
+    from extods.model.lindist import (
+        ModelRangeError,
+        drop_warnings,
+        feeder_losses,
+        loss_warnings,
+        print_warnings,
+    )
+    from extods.model.lindist.pv import mode_powerflow
 
     if args.config:
         feeder = case_feeder(case_config(args))
@@ -64,12 +75,44 @@ def cmd_powerflow(args: argparse.Namespace) -> int:
             feeder = load_feeder(args.feeder)
         except FeederFormatError as exc:
             raise usage_error(str(exc)) from None
-    voltages = solve_powerflow(feeder, use_pv=not args.no_pv)
+    mode = "off" if args.no_pv else args.pv
+    try:
+        if args.iterate:
+            model, x, _ = mode_powerflow(feeder, mode, iterate=True)  # refused unless its loss terms settle
+        else:
+            base = feeder_losses(feeder)
+            print_warnings(loss_warnings(feeder.name, base.status))
+            model, x, _ = mode_powerflow(feeder, mode, losses=base.terms)
+    except ModelRangeError as exc:
+        raise usage_error(str(exc)) from None
+    voltages = model.voltages_pu(x)
+    print_warnings(drop_warnings(feeder.name, feeder.source.v_pu, voltages))
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     write_voltages_csv(args.out, voltages)
     v = list(voltages.values())
-    print(f"{feeder.name}: {len(v)} nodes, |V| {min(v):.4f} .. {max(v):.4f} pu -> {args.out}")
+    how = f"PV {mode}" + (", loss terms iterated" if args.iterate else "")
+    print(f"{feeder.name}: {len(v)} nodes, |V| {min(v):.4f} .. {max(v):.4f} pu ({how}) -> {args.out}")
     return 0
+
+
+def base_case_checked(feeder: Feeder) -> LossTerms:
+    """The base case's loss terms, after printing where the PV-off power flow leaves the model's range (the
+    check ``prepare_case`` makes for sim and run); a solution with w < 0 is a usage error."""
+    from extods.model.lindist import (
+        ModelRangeError,
+        feeder_losses,
+        powerflow_state,
+        print_warnings,
+        validity_warnings,
+    )
+
+    base = feeder_losses(feeder)
+    try:
+        model, x = powerflow_state(feeder, use_pv=False, losses=base.terms)
+    except ModelRangeError as exc:
+        raise usage_error(str(exc)) from None
+    print_warnings(validity_warnings(model, x, base.status))
+    return base.terms
 
 
 # -- centralized ----------------------------------------------------------------------------------
@@ -78,7 +121,8 @@ def cmd_centralized(args: argparse.Namespace) -> int:
 
     cfg = case_config(args)
     feeder = case_feeder(cfg)
-    result = solve_centralized(feeder, cfg.opf.limits)
+    losses = base_case_checked(feeder)
+    result = solve_centralized(feeder, cfg.opf.limits, losses=losses)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     volts = list(result.voltages_pu.values())
@@ -195,11 +239,16 @@ def cmd_validate(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("powerflow", help="LinDist3Flow power flow of a feeder (PVs at available output, pf 1)")
+    p = sub.add_parser("powerflow", help="LinDist3Flow power flow of a feeder (PV units as OpenDSS runs them)")
     p.add_argument("--feeder", help="feeder JSON file")
     p.add_argument("--config", help="case config (its PV units) instead of --feeder")
     p.add_argument("--out", required=True, help="CSV to write: bus,phase,v_pu")
-    p.add_argument("--no-pv", action="store_true", help="all PV units off")
+    p.add_argument("--pv", choices=("model", "unity", "off"), default="model",
+                   help="PV outputs: model (each unit's pf and kVA cap, as OpenDSS has them; default), unity "
+                        "(available power at unity pf, uncapped), off")
+    p.add_argument("--no-pv", action="store_true", help="all PV units off (the same as --pv off)")
+    p.add_argument("--iterate", action="store_true",
+                   help="re-linearise the loss terms at this operating point until they settle")
     p.set_defaults(func=cmd_powerflow)
 
     p = sub.add_parser("centralized", help="centralized OPF of a case (the accuracy benchmark)")

@@ -775,11 +775,13 @@ class _Reader:
             dss.PVsystems.Name(elem)
             kva = float(dss.PVsystems.kVARated())
             kw_avail = float(dss.PVsystems.Pmpp()) * float(dss.PVsystems.Irradiance())
+            pf = float(dss.PVsystems.pf())
             shapes = self.shapes(element, dss.PVsystems.daily(), dss.PVsystems.yearly(), dss.PVsystems.duty())
         else:
             dss.Generators.Name(elem)
             kva = float(dss.Generators.kVARated())
             kw_avail = float(dss.Generators.kW()) * float(dss.Solution.GenMult())
+            pf = 1.0
             shapes = self.shapes(element, dss.Generators.daily(), dss.Generators.Yearly(), dss.Generators.duty())
         nph = dss.CktElement.NumPhases()
         nodes = _terminals(dss)[0]
@@ -800,6 +802,7 @@ class _Reader:
                 phases=phases,
                 kva_rating=_sig(kva),
                 kw_available=_sig(max(kw_avail, 0.0)),
+                pf=None if pf == 1.0 else _sig(pf),
                 **shapes,
             )
         )

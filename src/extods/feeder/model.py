@@ -276,11 +276,20 @@ class PVUnit(_Strict):
     phases: list[Phase]
     kva_rating: float = Field(gt=0)
     kw_available: float = Field(ge=0)
+    pf: float | None = Field(None, ge=-1.0, le=1.0, description="the power factor OpenDSS runs the unit at "
+                             "(negative: it absorbs reactive power; None: 1); `extods powerflow --pv model` uses it")
     daily: str | None = Field(None, description="load shape multiplying kw_available, daily studies (version 3)")
     yearly: str | None = Field(None, description="load shape multiplying kw_available, yearly studies (version 3)")
     duty: str | None = Field(None, description="load shape multiplying kw_available, duty studies (version 3)")
 
     _phases = field_validator("phases")(_check_phases)
+
+    @field_validator("pf")
+    @classmethod
+    def _pf_nonzero(cls, value: float | None) -> float | None:
+        if value is not None and abs(value) < 1e-6:
+            raise ValueError("a power factor must not be 0")
+        return value
 
 
 class Reactor(_Strict):
@@ -519,7 +528,7 @@ def save_feeder(feeder: Feeder, path: str | Path) -> None:
 
 #: optional fields of loads and the reactor list, added after version 1 and read by version 1 too: left out
 #: of a file while unset, so the files of feeders without them stay as they were
-_OPTIONAL_FIELDS = {"vmin_pu", "vmax_pu", "vlow_pu", "daily", "yearly", "duty", "interval_s", "hour", "qmult"}
+_OPTIONAL_FIELDS = {"vmin_pu", "vmax_pu", "vlow_pu", "daily", "yearly", "duty", "interval_s", "hour", "qmult", "pf"}
 _OPTIONAL_LISTS = {"reactors", "loadshapes"}
 
 

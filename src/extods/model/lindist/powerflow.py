@@ -79,11 +79,11 @@ def iterated_powerflow(
     solution = solve_losses(model, iterations=iterations, tol=tol, nominal=nominal, x_pv=x, fall_back=False)
     if not solution.status.converged:
         st = solution.status
-        where = f" (largest loss at branch {st.worst_flow[0]} phase {st.worst_flow[1]})" if st.worst_flow else ""
+        where = f"; largest loss at branch {st.worst_flow[0]} phase {st.worst_flow[1]}" if st.worst_flow else ""
         how = (f"still moving by {st.last_change_pu:.3g} pu" if np.isfinite(st.last_change_pu) else "diverged")
         raise ModelRangeError(
             f"feeder {feeder.name!r}: the loss terms do not settle at this operating point ({how} after "
-            f"{st.iterations} iterations){where}: LinDist3Flow has no fixed point here (docs/model.md, "
+            f"{st.iterations} iterations{where}): LinDist3Flow has no fixed point here (docs/model.md, "
             "\"Validity\"); refused"
         )
     apply_losses(model, solution.terms)

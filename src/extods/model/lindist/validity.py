@@ -3,11 +3,14 @@
 The model is linear around the nominal voltage, with the series losses of one operating point added as
 constants (docs/model.md, "Validity"). Two things take it out of its range:
 
-- a **voltage drop**: a node more than ``MAX_DROP_FRACTION`` (10 %) of its source's voltage below it. The
-  drop is linear in the flows while the real one grows as the voltage falls (the current of a constant
-  power load rises as 1/V), so the error grows quickly beyond it;
+- a **voltage drop**: a node more than ``MAX_DROP_FRACTION`` (10 %) below nominal, i.e. below 0.90 pu (with
+  the source at 1.0 pu: 10 % below its source). The model is linearised at w = 1 (constant-current loads,
+  the nominal angles of the currents behind the loss terms), and the current of a constant-power load
+  grows as 1/V, so its error grows quickly beyond that. Nominal, not the source, is the reference: a
+  regulated feeder's source sits above 1.0 pu (IEEE 34: 1.05 pu, 0.93 pu behind its 4.16 kV
+  transformer, where the model is within 0.004 pu of OpenDSS);
 - **loss terms that do not settle**: the fixed point that finds them diverged (first-order terms are then
-  kept) or was still moving when its iterations ran out.
+  kept) or was still moving by ``LOSS_SETTLED_PU`` (1e-6 pu) or more when its iterations ran out.
 
 Beyond both, a negative ``w = |V|^2`` has no voltage at all: it is refused (``ModelRangeError``), never
 clipped to zero.
@@ -25,8 +28,10 @@ import numpy as np
 if TYPE_CHECKING:
     from extods.model.lindist.layout import LinDistModel
 
-#: a node more than this fraction of its source's voltage below it is outside the model's range
+#: a node more than this fraction below nominal is outside the model's range
 MAX_DROP_FRACTION = 0.10
+#: loss terms still contracting when the fixed point stops, by less than this (pu), have settled for any use
+LOSS_SETTLED_PU = 1e-6
 
 
 class ModelRangeError(ValueError):
@@ -62,23 +67,24 @@ class LossStatus:
 
 
 def drop_warnings(feeder_name: str, source_v_pu: float, voltages: Mapping[tuple[str, str], float]) -> list[str]:
-    """One line if any node is more than ``MAX_DROP_FRACTION`` below the source, naming the worst one."""
-    limit = (1.0 - MAX_DROP_FRACTION) * source_v_pu
+    """One line if any node is more than ``MAX_DROP_FRACTION`` below nominal, naming the lowest one and its
+    drop from the source."""
+    limit = 1.0 - MAX_DROP_FRACTION
     low = [(v, node) for node, v in voltages.items() if v < limit]
     if not low:
         return []
     v, node = min(low)
     others = f" (and {len(low) - 1} other nodes)" if len(low) > 1 else ""
     return [
-        f"warning: feeder {feeder_name!r}: node {node_name(node)} is {source_v_pu - v:.3f} pu below its source "
-        f"({v:.3f} of {source_v_pu:.3f} pu, more than {MAX_DROP_FRACTION:.0%}){others}: beyond LinDist3Flow's "
-        "range, its voltages there may be off by several percent (docs/model.md, \"Validity\")"
+        f"warning: feeder {feeder_name!r}: node {node_name(node)} is at {v:.3f} pu, {source_v_pu - v:.3f} pu below "
+        f"its source ({source_v_pu:.3f} pu) and more than {MAX_DROP_FRACTION:.0%} below nominal{others}: beyond "
+        "LinDist3Flow's range, its voltages there may be off by several percent (docs/model.md, \"Validity\")"
     ]
 
 
 def loss_warnings(feeder_name: str, status: LossStatus | None, *, what: str = "base-case") -> list[str]:
     """One line if the loss terms' fixed point did not settle, naming the branch phase of the largest loss."""
-    if status is None or status.converged:
+    if status is None or status.converged or (not status.fell_back and status.last_change_pu < LOSS_SETTLED_PU):
         return []
     where = f" (largest at branch {status.worst_flow[0]} phase {status.worst_flow[1]})" if status.worst_flow else ""
     how = ("diverged, first-order terms kept" if status.fell_back
