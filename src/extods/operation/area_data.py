@@ -22,7 +22,7 @@ import scipy.sparse as sp
 from extods.area.payload import subfeeder
 from extods.feeder.model import Feeder
 from extods.model.area import shared_local_index
-from extods.model.lindist import LinDistModel, Node, build_model, loss_terms, nominal_phasors
+from extods.model.lindist import LinDistModel, LossTerms, Node, build_model, loss_terms, nominal_phasors
 from extods.model.qp import VoltageLimits, opf_qp
 from extods.protocol.area_config import AreaSpec, decode_payload
 from extods.protocol.area_qp import StandardQP, standard_qp
@@ -99,9 +99,11 @@ class PeriodDataBuilder:
         return standard_qp(model, opf_qp(model, self.limits), shared_local_index(model, spec.shared_keys))
 
     def period_data(self, period: int, t_start_unix: float, period_s: float, feeder: Feeder, *,
-                    w_offset: Mapping[Node, float] | None = None) -> dict[int, PeriodData]:
-        """Every area's PeriodData for the period whose feeder (loads, PV availability) is ``feeder``."""
-        terms = loss_terms(feeder)
+                    w_offset: Mapping[Node, float] | None = None, losses: LossTerms | None = None
+                    ) -> dict[int, PeriodData]:
+        """Every area's PeriodData for the period whose feeder (loads, PV availability) is ``feeder``
+        (``losses``: its base-case loss terms when the caller has them, else computed here)."""
+        terms = loss_terms(feeder) if losses is None else losses
         out: dict[int, PeriodData] = {}
         for a, base in self.areas.items():
             qp = self.area_qp(feeder, a, losses=terms, w_offset=w_offset)

@@ -16,7 +16,7 @@ import numpy as np
 import scipy.sparse.linalg as spla
 
 from extods.feeder.model import Feeder
-from extods.model.lindist import LinDistModel, Node, build_model
+from extods.model.lindist import LinDistModel, LossTerms, Node, build_model
 from extods.model.qp import VoltageLimits, opf_qp
 from extods.operation.area_data import fold_into_b
 
@@ -45,10 +45,10 @@ class CentralResult:
 class DayModel:
     """The whole-feeder model of the base case, re-anchored per period (``set_period``)."""
 
-    def __init__(self, feeder: Feeder, limits: VoltageLimits) -> None:
+    def __init__(self, feeder: Feeder, limits: VoltageLimits, *, losses: LossTerms | str = "auto") -> None:
         self.feeder = feeder
         self.limits = limits
-        self.model: LinDistModel = build_model(feeder)
+        self.model: LinDistModel = build_model(feeder, losses=losses)  # the base case's terms (PreparedCase.losses)
         self.base_qp = opf_qp(self.model, limits)
         self.w_columns = np.arange(self.model.n_nodes)
         self.b = self.model.b_eq.copy()
@@ -56,9 +56,11 @@ class DayModel:
         self._a_state = None
         self._central = None
 
-    def set_period(self, feeder: Feeder, *, w_offset: Mapping[Node, float] | None = None) -> None:
-        """This period's b and PV availability, from its feeder (the model's matrix stays the base case's)."""
-        model = build_model(feeder, w_offset=w_offset) if w_offset else build_model(feeder)  # type: ignore[call-arg]
+    def set_period(self, feeder: Feeder, *, w_offset: Mapping[Node, float] | None = None,
+                   losses: LossTerms | str = "auto") -> None:
+        """This period's b and PV availability, from its feeder (the model's matrix stays the base case's);
+        ``losses``: the period's loss terms when the caller has them."""
+        model = build_model(feeder, w_offset=w_offset, losses=losses)
         if model.nodes != self.model.nodes or model.flows != self.model.flows:
             raise ValueError("the period's feeder has another structure than the base case's")
         self.b = fold_into_b(model.a_eq, model.b_eq, self.model.a_eq, self.w_columns, "whole feeder")

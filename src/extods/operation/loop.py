@@ -24,7 +24,7 @@ from extods.area.worker import AreaWorker
 from extods.case.bounds import audit_area, build_verifier, pv_output_of
 from extods.case.prepared import PreparedCase
 from extods.feeder.model import Feeder
-from extods.model.lindist import Node
+from extods.model.lindist import Node, loss_terms
 from extods.operation.area_data import PeriodDataBuilder
 from extods.operation.config import OperationSection
 from extods.operation.day_model import DayModel, LinearState
@@ -169,7 +169,7 @@ class OperationDay:
         self.source = profiles or ProfileSource(case.feeder, cfg.operation.profiles, base_dir=cfg.base_dir,
                                                 start=settings.start, period_s=settings.period_s)
         self.builder = PeriodDataBuilder(case.feeder, case.specs, case.payloads, case.limits)
-        self.day = DayModel(case.feeder, case.limits)
+        self.day = DayModel(case.feeder, case.limits, losses=case.losses or "auto")
         self.recompute = PeriodRecompute(case, self.day)
         base = build_verifier(case)
         self.base_limits = dict(base.limits)
@@ -207,8 +207,9 @@ class OperationDay:
             inputs = merge_agent_values(inputs, self.case.config.operation.profiles, **values)
         feeder_p = apply_inputs(self.case.feeder, inputs)
         t0 = unix_s(inputs.t_start)
-        data = self.builder.period_data(period, t0, inputs.period_s, feeder_p, w_offset=self.w_offset)
-        self.day.set_period(feeder_p, w_offset=self.w_offset)
+        losses = loss_terms(feeder_p)  # the period's base-case loss terms, once for the areas and the whole feeder
+        data = self.builder.period_data(period, t0, inputs.period_s, feeder_p, w_offset=self.w_offset, losses=losses)
+        self.day.set_period(feeder_p, w_offset=self.w_offset, losses=losses)
         self.recompute.set_period(data)
         self._set_limits(feeder_p)
         self.inputs, self.feeder_p, self.data = inputs, feeder_p, data
