@@ -299,8 +299,11 @@ def test_ac_correction_in_the_loop_pulls_the_dispatch_back_into_the_band_on_ieee
     assert gap(corrected[2]) < 0.2 * gap(corrected[0])
     assert float(corrected[2]["ac_v_min_pu"]) > float(plain[2]["ac_v_min_pu"]) + 0.01
     assert int(corrected[2]["ac_nodes_outside"]) < int(plain[2]["ac_nodes_outside"])
+    assert float(corrected[1]["ac_v_min_pu"]) > float(plain[1]["ac_v_min_pu"]) + 0.01  # from the first correction
     summary = json.loads((tmp_path / "--ac-correction" / "operation_summary.json").read_text())
-    assert summary["ac_correction"] is True and summary["ac_correction_max_offset"]["first"] > 0.01
+    # the offset starts from the model's own fixed point at the applied setpoints (ac_check.iterated_start, as
+    # `extods powerflow --iterate`), which takes up most of the linear error: the offset left is smaller
+    assert summary["ac_correction"] is True and summary["ac_correction_max_offset"]["first"] > 1e-3
 
 
 def test_serve_runs_periods_with_external_agents_until_sigterm(tmp_path):

@@ -465,3 +465,17 @@ def ac_correction(
         for node, w in model_w.items()
         if node in ac.v_pu
     }
+
+
+def iterated_start(feeder: Feeder, setpoints: Mapping[tuple[str, str], tuple[float, float]]
+                   ) -> tuple[dict[Node, float], dict[tuple[str, str], tuple[complex, float]]] | None:
+    """Where the AC correction starts: the linear model's own fixed point at the applied setpoints
+    (``extods powerflow --iterate``: loss terms re-linearised there, no OpenDSS), as (w per node, its loss
+    terms); None where the model has none (its loss terms do not settle). docs/operation.md, "AC correction"."""
+    from extods.model.lindist import ModelRangeError, iterated_powerflow
+
+    try:
+        model, x, solution = iterated_powerflow(feeder, setpoints)
+    except ModelRangeError:
+        return None
+    return {node: float(x[i]) for i, node in enumerate(model.nodes)}, solution.terms

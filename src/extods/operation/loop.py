@@ -180,6 +180,7 @@ class OperationDay:
         band = (case.limits.v_min_pu, case.limits.v_max_pu)
         self.checker = module.ACChecker(case.feeder, v_band_pu=band) if module is not None else None
         self.w_offset: dict[Node, float] | None = None
+        self.applied: dict[tuple[str, str], tuple[float, float]] | None = None  # the AC correction's setpoints
         self.inputs: PeriodInputs | None = None
         self.feeder_p: Feeder | None = None
         self.data: dict[int, PeriodData] = {}
@@ -207,7 +208,11 @@ class OperationDay:
             inputs = merge_agent_values(inputs, self.case.config.operation.profiles, **values)
         feeder_p = apply_inputs(self.case.feeder, inputs)
         t0 = unix_s(inputs.t_start)
-        losses = loss_terms(feeder_p)  # the period's base-case loss terms, once for the areas and the whole feeder
+        # the period's loss terms, once for the areas and the whole feeder: the base case's, or with the AC
+        # correction those of the last applied setpoints (where its offset starts from: ac_check.iterated_start)
+        start = (self.ac_module.iterated_start(feeder_p, self.applied) if self.applied is not None
+                 and self.ac_module is not None else None)
+        losses = loss_terms(feeder_p) if start is None else start[1]
         data = self.builder.period_data(period, t0, inputs.period_s, feeder_p, w_offset=self.w_offset, losses=losses)
         self.day.set_period(feeder_p, w_offset=self.w_offset, losses=losses)
         self.recompute.set_period(data)
@@ -256,8 +261,13 @@ class OperationDay:
             strategies["volt-var"] = applied if volt_var else self._strategy(None, "volt-var")[0]
         strategies["dopf"] = applied
         if self.settings.ac_correction and ac is not None and self.ac_module is not None:
-            base = linear if linear is not None else self.day.powerflow(None)
-            self.w_offset = dict(self.ac_module.ac_correction(base.w, ac, previous=self.w_offset))
+            start = None if volt_var else self.ac_module.iterated_start(self.feeder_p, pv_output)
+            if start is not None:  # the offset of the model's own fixed point at these setpoints
+                self.w_offset = dict(self.ac_module.ac_correction(start[0], ac))
+            else:
+                base = linear if linear is not None else self.day.powerflow(None)
+                self.w_offset = dict(self.ac_module.ac_correction(base.w, ac, previous=self.w_offset))
+            self.applied = None if start is None else pv_output
             self.corrections.append(max((abs(v) for v in self.w_offset.values()), default=0.0))
         objective = NAN
         if outcome.converged and linear is not None:
