@@ -122,10 +122,12 @@ def test_heavy_line_with_the_loads_opendss_runs_is_close_and_warned_about(heavy,
     assert main(["powerflow", "--feeder", str(path), "--out", str(tmp_path / "pf.csv")]) == 0
     warned = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("warning:")]
     assert len(warned) == 1 and "node n3.a is at 0.7" in warned[0] and "below its source (1.000 pu)" in warned[0]
-    # the same line where sim, run and operate prepare their case
+    # the same line where sim, run and operate prepare their case, and from the centralized OPF
     case = prepared_case(default_config_for_feeder(path, areas=1), 1)
     assert any("node n3.a" in w for w in case.model_warnings)
     assert "node n3.a" in capsys.readouterr().err
+    main(["centralized", "--feeder", str(path), "--out", str(tmp_path / "central")])  # infeasible at 0.95 pu
+    assert [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("warning:")] == warned
 
 
 def test_a_load_the_line_cannot_carry_is_refused_never_clipped(heavy) -> None:
