@@ -12,11 +12,19 @@ import argparse
 import dataclasses
 import math
 import sys
+from collections.abc import Callable
 from datetime import datetime
 from pathlib import Path
 from typing import Any
 
-from extods.cli.common import add_policy_args, load_impairment_arg, policy_from_args, positive_int, usage_error
+from extods.cli.common import (
+    add_policy_args,
+    load_impairment_arg,
+    policy_from_args,
+    positive_int,
+    result_dir,
+    usage_error,
+)
 from extods.cli.model_cmds import case_config, prepared_case
 
 
@@ -64,7 +72,24 @@ def day_settings(cfg: Any, args: argparse.Namespace, *, cold: bool | None = None
     settings = DaySettings.from_section(section, periods=getattr(args, "periods", None),
                                         period_s=getattr(args, "period", None), start=getattr(args, "start", None),
                                         cold=bool(getattr(args, "cold", False) if cold is None else cold))
+    if settings.deadline_s > settings.period_s:  # the next period would begin before this one may end
+        given = "--deadline-s" if getattr(args, "deadline_s", None) is not None else "[operation] deadline_s"
+        raise usage_error(f"{given} {settings.deadline_s:g}: above the period ({settings.period_s:g} s); a period "
+                          "must be over before the next one starts")
     return dataclasses.replace(settings, reference=reference, baselines=reference)
+
+
+#: the continuous-operation flags of extods-coordinator, which only --serve uses (dest, flag, default)
+SERVE_ONLY = (("periods", "--periods", None), ("period", "--period", None), ("start", "--start", None),
+              ("fallback", "--fallback", None), ("deadline_s", "--deadline-s", None),
+              ("ac_correction", "--ac-correction", None), ("cold", "--cold", False), ("replay", "--replay", False))
+
+
+def check_serve_only(args: argparse.Namespace) -> None:
+    """extods-coordinator without --serve runs one DOPF: a flag of continuous operation cannot apply (one line)."""
+    given = [flag for dest, flag, default in SERVE_ONLY if getattr(args, dest, default) != default]
+    if given and not getattr(args, "serve", False):
+        raise usage_error(f"{', '.join(given)}: continuous operation only (add --serve), a single run has no periods")
 
 
 def print_row(row: Any) -> None:
@@ -76,6 +101,19 @@ def print_row(row: Any) -> None:
           f"{row.iterations} iterations, objective {num(row.objective)} (centralized "
           f"{num(row.centralized_objective)}), AC {num(row.ac_v_min_pu)}..{num(row.ac_v_max_pu)} pu, "
           f"{row.ac_nodes_outside} nodes outside{fb}", flush=True)
+
+
+def end_of_day(summary: dict[str, Any], out: Path, prog: str) -> int:
+    """The day's closing lines and exit status: 0 done (or interrupted: the signal's status comes on top), 1
+    otherwise; a day that ended before its first period finished says why in one line on stderr."""
+    status = summary["status"]
+    if not summary.get("periods_run") and status not in ("done", "interrupted"):
+        why = str(summary.get("message") or "").splitlines()[0:1]
+        print(f"{prog}: error: the day ended before its first period finished ({status}"
+              f"{': ' + why[0] if why else ''}); {out / 'operation_summary.json'} says so", file=sys.stderr)
+        return 1
+    print_day(summary, out)
+    return 0 if status in ("done", "interrupted") else 1
 
 
 def print_day(summary: dict[str, Any], out: Path) -> None:
@@ -100,26 +138,37 @@ def cmd_operate(args: argparse.Namespace) -> int:
         raise usage_error(str(exc)) from None
 
 
+def check_operate_flags(args: argparse.Namespace) -> None:
+    """Flags of ``extods operate`` that cannot apply together are refused in one line, not silently ignored."""
+    if args.mode == "live":
+        sim_only = [flag for flag, given in (("--compare-cold", args.compare_cold), ("--tcc-s", args.tcc_s is not None))
+                    if given]
+        if sim_only:
+            raise usage_error(f"{', '.join(sim_only)}: --mode sim only (a live day runs once, on real time)")
+    if args.compare_cold and args.cold:
+        raise usage_error("--compare-cold with --cold: the day is already started cold; give one of them")
+
+
 def _cmd_operate(args: argparse.Namespace) -> int:
+    check_operate_flags(args)
     cfg = case_config(args)
     policy = policy_from_args(cfg, args)
     impairment = load_impairment_arg(args.impairment, cfg)
     case = prepared_case(cfg, args.areas)
-    out = Path(args.out)
+    day_settings(cfg, args)  # the flags' and [operation]'s own checks, before anything is written
+    out = result_dir(args.out)
     if args.mode == "live":
-        from extods.operation.live import operate_local
-
         summary = operate_local(case, policy, day_settings(cfg, args), out=out, impairment_path=args.impairment,
                                 seed=args.seed if args.seed is not None else cfg.seed,
                                 on_period=None if args.quiet else print_row, plots=not args.no_plots)
     else:
         summary = _operate_sim(case, cfg, policy, impairment, args, out)
-    print_day(summary, out)
-    return 0 if summary["status"] == "done" else 1
+    return end_of_day(summary, out, "extods operate")
 
 
 def _operate_sim(case: Any, cfg: Any, policy: Any, impairment: Any, args: argparse.Namespace, out: Path) -> dict:
-    from extods.operation.loop import OperationDay, run_sim_day
+    from extods.operation.loop import OperationDay
+    from extods.runtime.sim_day import run_sim_day
 
     seed = args.seed if args.seed is not None else cfg.seed
     cold_iterations = None
@@ -135,6 +184,74 @@ def _operate_sim(case: Any, cfg: Any, policy: Any, impairment: Any, args: argpar
     return run_sim_day(case, policy, day, impairment=impairment, seed=seed, out_dir=out,
                        on_period=None if args.quiet else print_row, tcc_s=args.tcc_s, plots=not args.no_plots,
                        cold_iterations=cold_iterations)
+
+
+def operate_local(case: Any, policy: Any, settings: Any, *, out: Path, impairment_path: str | None = None,
+                  seed: int = 0, on_period: Callable[[Any], None] | None = None, plots: bool = True,
+                  quiet: bool = True) -> dict[str, Any]:
+    """``extods operate --mode live``: keys in out/keys, the coordinator here on 127.0.0.1, one ``extods-agent``
+    process per area (as ``extods run``); every agent started is stopped before this returns."""
+    import asyncio
+    import contextlib
+
+    from extods.cli import signals
+    from extods.impairment import load_impairment
+    from extods.net.keys import key_path, write_area_keys
+    from extods.net.launch import LocalAgents, agent_command
+    from extods.net.loop import os_reason, run
+    from extods.operation.loop import OperationDay
+    from extods.runtime.live_day import operate_coordinator
+    from extods.runtime.live_run import LiveRunError
+
+    areas = sorted(case.payloads)
+    key_dir, logs = out / "keys", out / "logs"
+    agents = LocalAgents()
+    impairment = load_impairment(impairment_path) if impairment_path else None
+    day = OperationDay(case, settings)
+
+    def on_listening(node: Any) -> None:
+        host, port = node.address
+        for a in areas:
+            profile = settings.agent_profile
+            if profile is not None and not profile.is_absolute():
+                profile = case.config.base_dir / profile
+            cmd = agent_command(a, f"{host}:{port}", key_path(key_dir, a), impairment=impairment_path, profile=profile,
+                                setpoints_out=out / "agents" / f"area-{a}-setpoints.csv", seed=seed * 1000 + a,
+                                impairment_origin_wall_s=node.schedule_origin_wall_s if impairment_path else None)
+            try:
+                agents.start(a, cmd, log_path=logs / f"agent-{a}.log")
+            except OSError as exc:
+                node.abort(f"cannot start the agent of area {a}: {os_reason(exc)}")
+                return
+        if not quiet:
+            print(f"extods operate: coordinator on udp {host}:{port}; {len(areas)} agents (logs in {logs})",
+                  flush=True)
+
+    async def coordinate() -> dict[str, Any]:
+        loop = asyncio.get_running_loop()
+        with contextlib.ExitStack() as stack:
+            def on_node(node: Any) -> None:
+                stack.enter_context(signals.forward_to(loop, node.interrupt))
+
+            return await operate_coordinator(case, policy, day, keys, impairment=impairment, seed=seed, out_dir=out,
+                                             periods=settings.periods, realtime=case.config.operation.realtime,
+                                             on_listening=on_listening, on_node=on_node, on_period=on_period,
+                                             plots=plots)
+
+    try:
+        try:
+            keys = write_area_keys(key_dir, areas, overwrite=True)
+        except OSError as exc:
+            raise usage_error(f"--out {out}: cannot write keys: {os_reason(exc)}") from None
+        try:
+            summary = run(coordinate())
+        except LiveRunError as exc:
+            raise usage_error(str(exc)) from None
+        if signals.received() is None:
+            agents.wait_all(5.0)
+    finally:
+        agents.stop_all(grace_s=1.0 if signals.received() is not None else 3.0)
+    return summary
 
 
 def add_operate_args(p: argparse.ArgumentParser) -> None:
