@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import signal
 from pathlib import Path
 
@@ -566,16 +567,19 @@ def test_a_measurement_with_the_wrong_number_of_legs_is_dropped_and_counted_not_
     config = cfg.model_copy(update={"operation": cfg.operation.model_copy(update={"profiles": agent_first})})
     case = dataclasses.replace(smartds_case, config=config)
     load = case.feeder.loads[0]
+    owner = case.partition.bus_area[load.bus]
     legs = len(load.kw)
     plain = _day(case, periods=1).prepare(0)
-    for bad in (encode_measurement(load_kw={load.name: [1.0] * (legs + 1)}),
-                encode_measurement(load_kw={load.name: [1.0] * legs}, load_kvar={load.name: [0.5] * (legs + 1)})):
-        day = _day(case, periods=1)
-        assert day.prepare(0, measured={1: bad}) == plain
-        assert day.bad_measurements == 1 and day.measured_areas == 0
+    day = _day(case, periods=1)
+    assert day.prepare(0, measured={owner: encode_measurement(load_kw={load.name: [1.0] * (legs + 1)})}) == plain
+    assert day.bad_measurements[owner] == 1 == day.period_bad_measurements and day.measured_areas == 0
+    day = _day(case, periods=1)  # right kW legs, wrong kvar legs: the kW is used, the kvar dropped and counted
+    kvar_bad = encode_measurement(load_kw={load.name: [1.0] * legs}, load_kvar={load.name: [0.5] * (legs + 1)})
+    assert day.prepare(0, measured={owner: kvar_bad}) != plain
+    assert day.bad_measurements[owner] == 1 and day.measured_areas == 1
     day = _day(case, periods=1)  # the same load with the right legs is used
-    assert day.prepare(0, measured={1: encode_measurement(load_kw={load.name: [2.0] * legs})}) != plain
-    assert day.bad_measurements == 0 and day.measured_areas == 1
+    assert day.prepare(0, measured={owner: encode_measurement(load_kw={load.name: [2.0] * legs})}) != plain
+    assert sum(day.bad_measurements.values()) == 0 and day.measured_areas == 1
 
 
 @pytest.mark.parametrize("field,value", [("t_start", "soon"), ("t_start", True), ("period_s", b"900"),
@@ -665,3 +669,151 @@ def test_agent_machine_hands_on_every_periods_setpoints_even_when_they_repeat():
     agent.on_message(5.0, PeriodChunk(period=3, index=0, count=1, data=b"d"))
     acts = agent.on_message(5.1, FinalSetpoints(converged=False, setpoints=()))
     assert [a for a in acts if isinstance(a, ApplySetpoints)] == [ApplySetpoints(False, (), period=3)]
+
+
+def _agent_first(case):
+    cfg = case.config
+    profiles = cfg.operation.profiles
+    agent_first = profiles.model_copy(update={"precedence": ["agent", *[s for s in profiles.precedence
+                                                                        if s != "agent"]]})
+    config = cfg.model_copy(update={"operation": cfg.operation.model_copy(update={"profiles": agent_first})})
+    return dataclasses.replace(case, config=config)
+
+
+def test_a_measurement_naming_other_areas_loads_or_absurd_values_changes_nothing_but_bad_measurements(smartds_case):
+    """Area 4 holds area 4's key only: other areas' loads x1.5, its own load at 1e300 kW or -1000 kW, a PV unit
+    above its rating, an unknown name: all dropped and counted for area 4; the period's data is the profile's."""
+    from extods.operation.measure import encode_measurement
+
+    case = _agent_first(smartds_case)
+    area_of = case.partition.bus_area
+    theirs = [ld for ld in case.feeder.loads if area_of[ld.bus] != 4]
+    own = next(ld for ld in case.feeder.loads if area_of[ld.bus] == 4)
+    pv = case.feeder.pvs[0]
+    plain = _day(case, periods=1).prepare(0)
+    lies = [
+        encode_measurement(load_kw={ld.name: [1.5 * x for x in ld.kw] for ld in theirs}),
+        encode_measurement(load_kw={own.name: [1e300] * len(own.kw)}),
+        encode_measurement(load_kw={own.name: [-1000.0] * len(own.kw)}),
+        encode_measurement(load_kw={own.name: list(own.kw)}, load_kvar={own.name: [1e6] * len(own.kw)}),
+        encode_measurement(pv_kw_available={pv.name: 2.0 * pv.kva_rating}),
+        encode_measurement(load_kw={"no-such-load": [1.0]}),
+        b"\x93junk",
+    ]
+    expected = [len(theirs), 1, 1, 1, 1, 1, 1]
+    for lie, n in zip(lies, expected, strict=True):
+        day = _day(case, periods=1)
+        got = day.prepare(0, measured={4: lie})
+        assert day.bad_measurements[4] == n == day.period_bad_measurements
+        assert all(v == 0 for a, v in day.bad_measurements.items() if a != 4)
+        if lie is not lies[3]:  # (that one's kW is area 4's own and in bounds: used, only its kvar dropped)
+            assert got == plain and day.measured_areas == 0
+    day = _day(case, periods=1)  # area 4's own load, in bounds, is used
+    assert day.prepare(0, measured={4: encode_measurement(load_kw={own.name: [2 * x for x in own.kw]})}) != plain
+    assert day.bad_measurements[4] == 0 and day.measured_areas == 1
+
+
+def test_a_lying_area_leaves_the_day_as_it_was_and_the_day_goes_on(smartds_case, tmp_path, monkeypatch):
+    """Every simulated agent measures with its local file; area 4's hook adds the other areas' loads x1.5 and
+    its own at 1e300 kW (the day used to abort at period 0 with a traceback). The day runs, every period as
+    the honest day's, and bad_measurements is written to periods.csv and operation_summary.json."""
+    import msgpack
+
+    from extods.operation import measure
+    from extods.policy import make_policy
+    from extods.results.operation import read_periods_csv
+    from extods.runtime.sim_day import run_sim_day
+
+    case = _agent_first(smartds_case)
+    (tmp_path / "meters.csv").write_text("period,loads,pvs\n0,0.5,0.25\n1,0.6,0.5\n", encoding="utf-8")
+    area_of = case.partition.bus_area
+    theirs = {ld.name: [1.5 * x for x in ld.kw] for ld in case.feeder.loads if area_of[ld.bus] != 4}
+    honest_hook = measure.CsvMeasurement
+    assert theirs
+
+    class Area4(honest_hook):
+        """Area 4's meter of its first load is broken (no value: the profile stands); ``lie``: it says 1e300
+        kW for it instead, and reports the other areas' loads x1.5."""
+
+        lie = False
+
+        def __call__(self, feeder, period, t_start_unix, period_s):
+            data = super().__call__(feeder, period, t_start_unix, period_s)
+            if not feeder.loads or any(area_of.get(ld.bus) != 4 for ld in feeder.loads):
+                return data
+            body = msgpack.unpackb(data)
+            kw = body["load_kw"]
+            first = next(iter(kw))
+            if self.lie:
+                kw[first] = [1e300] * len(kw[first])
+                kw.update(theirs)
+            else:
+                del kw[first]
+            return msgpack.packb(body, use_bin_type=True)
+
+    class Lying(Area4):
+        lie = True
+
+    runs = {}
+    for name, hook in (("honest", Area4), ("lying", Lying)):
+        monkeypatch.setattr(measure, "CsvMeasurement", hook)
+        day = _day(case, periods=2, agent_profile=tmp_path / "meters.csv", measure=True)
+        summary = run_sim_day(case, make_policy("wait-all"), day, out_dir=tmp_path / name, plots=False)
+        runs[name] = (summary, read_periods_csv(tmp_path / name / "periods.csv"))
+    (honest, honest_rows), (lying, lying_rows) = runs["honest"], runs["lying"]
+    assert honest["converged_periods"] == lying["converged_periods"] == 2
+    assert honest["bad_measurements"] == {"1": 0, "2": 0, "3": 0, "4": 0}
+    assert lying["bad_measurements"] == {"1": 0, "2": 0, "3": 0, "4": 2 * (len(theirs) + 1)}
+    assert [r["bad_measurements"] for r in lying_rows] == [str(len(theirs) + 1)] * 2
+    for h, w in zip(honest_rows, lying_rows, strict=True):
+        assert h["iterations"] == w["iterations"] and h["objective"] == w["objective"]
+
+
+def test_an_agent_killed_mid_period_is_named_in_missing_areas(smartds_case):
+    """Area 3's agent applied the period's data and then goes silent mid-iteration (killed): the period falls
+    back at its deadline and ``missing`` names it (it used to be empty: the area had been ready)."""
+    from extods.protocol.phases import Phase
+    from extods.sim.runner import COORDINATOR
+
+    day = _day(smartds_case, ready_timeout_s=0.5)
+    sim, machine = _sim_with(smartds_case, day)
+    assert _period(sim, machine, day, 0, deadline_s=60.0).missing == ()
+    session = machine.session
+    sim.act(COORDINATOR, session.begin_period(sim.now, 1, day.prepare(1), deadline_s=5.0, warm=True))
+    assert sim.run_until(lambda: machine.phase == Phase.ITERATING and machine.window.iterations >= 3)
+    sim.endpoints[3].stopped = True
+    assert sim.run_until(lambda: session.waiting_for_period)
+    killed = session.outcomes[-1]
+    assert killed.status == "deadline" and killed.ready_at is not None and killed.missing == (3,)
+
+
+def test_period_rows_are_packed_and_read_back_unchanged():
+    """PeriodRows keeps a --serve day's rows in about 0.4 KiB each (a PeriodRow object is about 1.6 KiB) and
+    gives them back field for field, NaNs, odd start times and missing strategies included."""
+    import tracemalloc
+
+    from extods.operation.loop import PeriodRow, StrategyResult
+    from extods.operation.period_rows import PeriodRows
+
+    def row(i: int) -> PeriodRow:
+        return PeriodRow(period=i, t_start="2024-06-21T00:15:00" if i % 3 else f"2024-06-21T00:00:0{i % 10}.25",
+                         converged=bool(i % 2), iterations=40 + i, total_time_s=0.5 * i, objective=math.nan,
+                         centralized_objective=0.1 * i, ac_v_min_pu=0.95, ac_v_max_pu=1.05, ac_nodes_outside=i % 4,
+                         curtailed_kwh=1.5, fallback_used="hold" if i % 2 else "", status="deadline",
+                         k_first=40 * i, missing_areas="2 3" if i % 5 == 0 else "", bad_measurements=i % 7,
+                         strategies={n: StrategyResult(0.9, 1.1, i % 3, 0.2, math.nan, 3.0, bool(i % 2))
+                                     for n in ("no-control", "volt-var", "dopf")[: i % 4]})
+
+    rows = PeriodRows(PeriodRow, StrategyResult)
+    for i in range(50):
+        rows.append(row(i))
+    assert len(rows) == 50 and [r.period for r in rows[-3:]] == [47, 48, 49] and rows[-1].period == 49
+    for i, got in enumerate(rows):
+        assert repr(dataclasses.asdict(got)) == repr(dataclasses.asdict(row(i)))
+    tracemalloc.start()
+    before = tracemalloc.get_traced_memory()[0]
+    for i in range(1000):
+        rows.append(row(i))
+    per_row = (tracemalloc.get_traced_memory()[0] - before) / 1000
+    tracemalloc.stop()
+    assert per_row < 512

@@ -222,6 +222,7 @@ class LiveAgent:
         self.registrations = 0
         self.runs_finished = 0
         self.exit_reason = ""
+        self.on_solve: Callable[[str, float], None] | None = None  # (solver status, Tlo s) after each solve (observe/)
         self._addr: Address | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._pool: concurrent.futures.ThreadPoolExecutor | None = None
@@ -449,7 +450,8 @@ class LiveAgent:
         except Exception as exc:  # AreaWorker.build catches everything, but be sure
             error = f"{type(exc).__name__}: {exc}"
         build_ms = 1000 * (time.perf_counter() - self._build_started)
-        self._call(lambda m, now: m.area_built(now, ok=error is None, error=error or ""))
+        infeasible = self.worker.build_infeasible
+        self._call(lambda m, now: m.area_built(now, ok=error is None, error=error or "", infeasible=infeasible))
         if error is not None:
             self.log(f"area {self.area}: cannot build the area problem: {error}")
             return
@@ -531,6 +533,8 @@ class LiveAgent:
             gamma, objective, status, t_lo, pv = np.array(action.tau), math.nan, "Error", 0.0, None
         if not np.all(np.isfinite(gamma)):
             gamma = np.array(action.tau)  # what a failed solve reports; the status says it failed
+        if self.on_solve is not None:
+            self.on_solve(str(status), t_lo)
         self._call(lambda m, now: m.solve_finished(now, gamma=gamma, objective=objective, status=status,
                                                   t_lo_s=t_lo, pv=pv))
 

@@ -32,6 +32,7 @@ then sent the current period's data: it rejoins within the period, or at the nex
 
 from __future__ import annotations
 
+import collections
 from collections.abc import Mapping
 from dataclasses import dataclass
 
@@ -41,10 +42,11 @@ from extods.protocol.coordinator import CoordinatorMachine, CoordinatorSession, 
 from extods.protocol.events import Action, MeasurementsDone, PeriodEnded, Send
 from extods.protocol.period_transfer import MeasurementRequests, PeriodTransfer
 from extods.protocol.phases import Phase
-from extods.protocol.recorder import RunOutcome
+from extods.protocol.recorder import INFEASIBLE, RunOutcome
 from extods.wire.messages import ClockProbe, Measurement, Message, PeriodAck
 
 FALLBACKS = ("hold", "volt-var")
+OUTCOMES_KEPT = 16  # PeriodOutcomes the session keeps (about 4 KiB each with 20 PV phases)
 
 
 @dataclass(frozen=True)
@@ -52,7 +54,7 @@ class PeriodOutcome:
     """How one period ended, for the driver (one row of periods.csv, with what the driver adds)."""
 
     period: int
-    status: str  # converged | deadline | max_iter | inconsistent | implausible | policy_error
+    status: str  # converged | deadline | max_iter | inconsistent | implausible | policy_error | infeasible
     converged: bool
     iterations: int  # ADMM iterations of this period
     k_first: int  # its first iteration number (-1: none ran)
@@ -60,7 +62,8 @@ class PeriodOutcome:
     ready_at: float | None  # when its iterations began (every area ready, or the ready timeout)
     ended_at: float  # when its setpoints were acknowledged (or the final timeout passed)
     fallback_used: str  # "" (the DOPF's setpoints applied), "hold" or "volt-var"
-    missing: tuple[int, ...]  # areas that did not apply the period's data before its iterations began
+    missing: tuple[int, ...]  # areas that did not apply the period's data before its iterations began, or
+    #                           did not acknowledge its setpoints (an agent killed mid-period)
     setpoints: Mapping[int, tuple[tuple[str, str, float, float], ...]]  # what each area was told to apply
     message: str = ""
 
@@ -75,7 +78,8 @@ class PeriodSession(CoordinatorSession):
         self.ready_timeout_s = float(ready_timeout_s)
         self.keepalive_s = float(keepalive_s)
         self.period = -1
-        self.outcomes: list[PeriodOutcome] = []
+        # the latest periods' outcomes only (a --serve session runs for months; drivers read outcomes[-1])
+        self.outcomes: collections.deque[PeriodOutcome] = collections.deque(maxlen=OUTCOMES_KEPT)
         self.held: dict[int, Setpoints] = {}  # last converged, per area
         self.deadline = np.inf  # the running period's
         self._period_started = 0.0
@@ -105,8 +109,11 @@ class PeriodSession(CoordinatorSession):
         return self.machine.phase == Phase.BETWEEN
 
     def begin_period(self, now: float, period: int, payloads: Mapping[int, bytes], *, deadline_s: float,
-                     warm: bool = True) -> list[Action]:
-        """Start period ``period``: its data (a PeriodData payload per area), its deadline, warm or cold."""
+                     warm: bool = True, infeasible: str | None = None) -> list[Action]:
+        """Start period ``period``: its data (a PeriodData payload per area), its deadline, warm or cold.
+
+        ``infeasible``: the driver found that the period has no feasible point (this says why): the data
+        still goes out, but the period ends at once with status ``infeasible`` and the fallback, no solve."""
         m = self.machine
         if m.phase != Phase.BETWEEN:
             raise RuntimeError(f"begin_period in phase {m.phase.value!r}")
@@ -125,7 +132,11 @@ class PeriodSession(CoordinatorSession):
         self._k_first = -1
         self._missing = ()
         m.enter(Phase.PERIOD_DATA)
-        return self.periods.begin(now, period, payloads) + self._maybe_iterate(now)
+        out = self.periods.begin(now, period, payloads)
+        if infeasible is not None:
+            m.counters["period_infeasible"] += 1
+            return out + m.finish(now, INFEASIBLE, infeasible)
+        return out + self._maybe_iterate(now)
 
     def request_measurements(self, now: float, period: int, t_start: float, period_s: float, *,
                              timeout_s: float) -> list[Action]:
@@ -170,6 +181,9 @@ class PeriodSession(CoordinatorSession):
         converged = outcome.status == "converged"
         fallback = "" if converged else (self.fallback if self.fallback == "volt-var" or self.held else "volt-var")
         ran = self._ready_at is not None
+        # missing: not ready when the iterations began, or gone before acknowledging the period's setpoints
+        # (an agent killed mid-period)
+        self._missing = tuple(sorted(set(self._missing) | set(m.unacknowledged())))
         period_outcome = PeriodOutcome(
             period=self.period, status=outcome.status, converged=converged,
             iterations=m.window.iterations if ran else 0, k_first=self._k_first if ran else -1,

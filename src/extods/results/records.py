@@ -7,6 +7,7 @@ the rows to the trace files.
 
 from __future__ import annotations
 
+from array import array
 from collections.abc import Callable, Mapping
 
 from extods.protocol.events import AreaIterationRecord, IterationRecord
@@ -31,9 +32,11 @@ class RecordSink:
         self.writer = writer
         self.progress = progress
         self.on_write_error = on_write_error
-        self.t_cc_s: list[float] = []  # Tcc of every iteration, in order
+        self.t_cc_s = array("d")  # Tcc of every iteration, in order (8 bytes each: a --serve session runs for months)
         self.total_time_s = 0.0  # the sum of T(k)
         self.write_failed = False
+        # called with every drained batch (e.g. extods.observe's metrics and status page), before the trace files
+        self.listeners: list[Callable[[list[IterationRecord], list[AreaIterationRecord]], None]] = []
 
     def drain(self) -> None:
         """Take what the recorder holds since the last drain."""
@@ -47,6 +50,8 @@ class RecordSink:
             self.total_time_s += r.t_k_s
             if self.progress is not None:
                 self.progress(r, self.recorder.on_time_counts())
+        for listener in self.listeners:
+            listener(its, ars)
         if self.writer is None or self.write_failed:
             return
         try:

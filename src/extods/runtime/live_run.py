@@ -175,6 +175,7 @@ def live_summary(case: PreparedCase, node: LiveCoordinator, *, total_time_s: flo
         "datagrams_lost_in_network": node.shim_stats().get("lost", 0),
         "drops": counter_dict(node.codec.drops),
         "agent_drops": {str(a): counter_dict(d) for a, d in sorted(node.agent_drops.items())},
+        "agent_drops_clamped": sorted(node.agent_drops_clamped),
         "packet_bytes": node.packet_bytes(),
         "packet_bytes_by_area": node.packet_bytes_by_area(),
         "shim": node.shim_stats(),
