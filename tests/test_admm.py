@@ -90,7 +90,7 @@ def test_weighted_global_update_with_per_entry_rho():
     q = Quantities.from_names(["w"], 1000.0)
     state = ConsensusState.start({1: np.array([0]), 2: np.array([0])}, 1.0, np.array([0.0]),
                                  ADMMMethod(quantities=q, rho=np.array([4.0])))
-    state.rho_entry = np.array([4.0])
+    assert state.rho_entry.tolist() == [4.0] and not state.fixed_rho
     state.accept(1, np.array([1.0]))
     state.accept(2, np.array([2.0]))
     state.step()
@@ -316,7 +316,7 @@ def test_area_rho_change_is_a_data_update_equal_to_a_rebuilt_problem():
     tau = case.tau0[case.index[1]]
     lam = np.linspace(-0.01, 0.01, len(tau))
     rho = np.where(np.arange(len(tau)) % 2 == 0, 5.0, 80.0)
-    assert problem.solve(tau, lam, np.full(len(tau), cfg.rho)).ok and problem.rho_updates == 0
+    assert problem.solve(tau, lam, np.full(len(tau), cfg.payload.rho)).ok and problem.rho_updates == 0
     updated = problem.solve(tau, lam, rho)
     assert updated.ok and problem.rho_updates == 1
     # the reference: the same QP (now with this rho) handed to a new Clarabel solver, factorised from scratch
@@ -360,9 +360,9 @@ def _reference_step(state: ConsensusState) -> tuple[np.ndarray, dict[int, np.nda
     rhos = {a: state.area_rho(a) for a in idx}
     hats = {a: m.alpha * state.gammas[a] + (1.0 - m.alpha) * prev[i] for a, i in idx.items()} \
         if m.alpha != 1.0 else state.gammas
-    if state.rho_entry is None:
-        tau = global_update(hats, state.lams, idx, len(prev), state.rho)
-        lams = {a: dual_update(state.lams[a], hats[a], tau[i], state.rho) for a, i in idx.items()}
+    if state.fixed_rho:
+        tau = global_update(hats, state.lams, idx, len(prev), state.rho0)
+        lams = {a: dual_update(state.lams[a], hats[a], tau[i], state.rho0) for a, i in idx.items()}
     else:
         tau = weighted_global_update(hats, state.lams, idx, len(prev), rhos)
         lams = {a: dual_update(state.lams[a], hats[a], tau[i], rhos[a]) for a, i in idx.items()}
@@ -383,8 +383,9 @@ def test_stacked_consensus_step_equals_the_per_area_arithmetic(method_kw):
     if "rho" in kw:
         kw["rho"] = None
     state = _random_consensus(40, kw)
-    if method_kw.get("rho", 0) is None:
+    if method_kw.get("rho", 0) is None:  # a per-entry rho, as the method would set it
         state.rho_entry = 20.0 + 60.0 * np.random.default_rng(1).random(len(state.tau))
+        state.fixed_rho = False
     rng = np.random.default_rng(2)
     for _ in range(6):
         for a, i in state.index.items():
@@ -444,3 +445,23 @@ def test_consensus_step_work_per_area_is_a_few_lines():
     small, large = _lines_per_step(5), _lines_per_step(50)
     per_area = (large - small) / 45
     assert per_area <= 6, (small, large, per_area)
+
+
+@pytest.mark.parametrize("method", ["plain", "adaptive", "accelerated", "adaptive-accelerated"])
+def test_an_admm_preset_is_its_two_settings(method):
+    """``[admm] method`` names a preset of balancing and acceleration; setting the two on their own builds the
+    same coordinator method, named by the preset in effect; ``--admm`` puts a preset back in charge."""
+    from extods.admm.stopping import Quantities
+    from extods.case.config import ADMM_PRESETS, ADMMSection, CaseConfig, with_admm_method
+    from extods.case.prepared import admm_method
+
+    q = Quantities.from_names(["w", "P", "Q"], 10_000.0)
+    balancing, accelerated = ADMM_PRESETS[method]
+    by_preset = admm_method(ADMMSection(method=method), q)
+    by_settings = admm_method(ADMMSection(method="plain", balancing=balancing, accelerated=accelerated), q)
+    assert (by_preset.balancing is not None, by_preset.anderson is not None) == (balancing, accelerated)
+    assert by_settings.name == by_preset.name == method
+    assert (by_settings.balancing, by_settings.anderson, by_settings.nesterov) == (
+        by_preset.balancing, by_preset.anderson, by_preset.nesterov)
+    cfg = CaseConfig(name="x", feeder="x.json", admm=ADMMSection(method="plain", balancing=not balancing))
+    assert with_admm_method(cfg, method).admm.method_name == method

@@ -11,12 +11,13 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from extods.case.operation import OperationSection
+from extods.errors import ExtodsError, InputError
 from extods.errors.validation import load_toml_model
 from extods.feeder.model import Feeder, FeederFormatError, Phase, PVUnit, load_feeder
-from extods.operation.config import OperationSection
 
 
-class ConfigError(ValueError):
+class ConfigError(ExtodsError, ValueError):
     """A configuration that cannot be used; the message is one line."""
 
 
@@ -60,7 +61,15 @@ class PartitionSection(_Section):
     )
 
 
-ADMM_METHODS = ("plain", "adaptive", "accelerated", "adaptive-accelerated")
+#: the ADMM presets: method name -> (residual balancing, acceleration); ``[admm] balancing`` and ``accelerated``
+#: set either setting on its own
+ADMM_PRESETS: dict[str, tuple[bool, bool]] = {
+    "plain": (False, False),
+    "adaptive": (True, False),
+    "accelerated": (False, True),
+    "adaptive-accelerated": (True, True),
+}
+ADMM_METHODS = tuple(ADMM_PRESETS)
 
 
 class ADMMSection(_Section):
@@ -92,11 +101,31 @@ class ADMMSection(_Section):
     rho_range: float = Field(30.0, ge=1, description="adaptive: rho stays within [1/range, range] x its start")
     rho_scope: Literal["quantity", "area"] = Field(
         "quantity", description="adaptive: one rho per quantity (w, P, Q), or one per area and quantity")
+    balancing: bool | None = Field(None, description="residual balancing of rho on or off (absent: the method's)")
+    accelerated: bool | None = Field(
+        None, description="acceleration (``acceleration``: Anderson or Nesterov) on or off (absent: the method's)")
     max_iter: int = Field(1000, ge=1)
 
     @property
-    def paper_rho(self) -> float:
-        """The scalar rho of the configuration payload (the agent's QP until a broadcast sets rho)."""
+    def uses_balancing(self) -> bool:
+        """Residual balancing: ``balancing`` if given, else the method preset's."""
+        return ADMM_PRESETS[self.method][0] if self.balancing is None else self.balancing
+
+    @property
+    def uses_acceleration(self) -> bool:
+        """Anderson or Nesterov acceleration: ``accelerated`` if given, else the method preset's."""
+        return ADMM_PRESETS[self.method][1] if self.accelerated is None else self.accelerated
+
+    @property
+    def method_name(self) -> str:
+        """The preset that names the two settings in effect (summary.json's ``admm.method``)."""
+        chosen = (self.uses_balancing, self.uses_acceleration)
+        return next(name for name, settings in ADMM_PRESETS.items() if settings == chosen)
+
+    @property
+    def payload_rho(self) -> float:
+        """The scalar rho every configuration payload carries: the agents' QPs start with it and keep it until a
+        broadcast carries per-entry rho (the configured ``rho``, else ``rho_w``)."""
         return self.rho if self.rho is not None else self.rho_w
 
 
@@ -234,12 +263,13 @@ class CaseConfig(_Section):
 def with_admm_method(cfg: CaseConfig, method: str) -> CaseConfig:
     """The config with ``[admm] method`` replaced (``--admm``); ``paper`` is plain ADMM with the paper's
     stopping rule and one rho (the config's, or 50)."""
+    presets_only = {"balancing": None, "accelerated": None}  # the preset decides both settings
     if method == "paper":
-        update = {"method": "plain", "stopping": "paper", "rho": cfg.admm.rho or 50.0}
+        update = {"method": "plain", **presets_only, "stopping": "paper", "rho": cfg.admm.rho or 50.0}
     elif method in ADMM_METHODS:
-        update = {"method": method}
+        update = {"method": method, **presets_only}
     else:
-        raise ValueError(f"--admm {method!r}: must be one of {', '.join((*ADMM_METHODS, 'paper'))}")
+        raise InputError(f"--admm {method!r}: must be one of {', '.join((*ADMM_METHODS, 'paper'))}")
     cfg = cfg.model_copy()
     cfg.admm = cfg.admm.model_copy(update=update)
     return cfg

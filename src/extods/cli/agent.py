@@ -21,30 +21,28 @@ import os
 import signal
 import sys
 from collections.abc import Sequence
+from typing import Any
 
+from extods.cli.agent_base import PROG, AgentUsageError, say
+from extods.cli.multi_agent import main_multi
 from extods.cli.observe_flags import add_observe_args, observing, wanted
+from extods.errors import ExtodsError, InputError
 from extods.observe.agent import AgentObserver
-
-PROG = "extods-agent"
-
-
-class AgentUsageError(Exception):
-    """A bad command line, key or impairment file: one line, exit status 2."""
 
 
 def parse_address(text: str) -> tuple[str, int]:
-    """``HOST:PORT`` or ``[IPv6]:PORT`` -> (host, port); ValueError with one line otherwise."""
+    """``HOST:PORT`` or ``[IPv6]:PORT`` -> (host, port); InputError with one line otherwise."""
     host, sep, port_txt = text.rpartition(":")
     if not sep or not host:
-        raise ValueError(f"--coordinator {text!r}: expected HOST:PORT")
+        raise InputError(f"--coordinator {text!r}: expected HOST:PORT")
     if host.startswith("[") and host.endswith("]"):
         host = host[1:-1]
     try:
         port = int(port_txt)
     except ValueError:
-        raise ValueError(f"--coordinator {text!r}: port {port_txt!r} is not a number") from None
+        raise InputError(f"--coordinator {text!r}: port {port_txt!r} is not a number") from None
     if not 1 <= port <= 65535:
-        raise ValueError(f"--coordinator {text!r}: port {port} is outside 1..65535")
+        raise InputError(f"--coordinator {text!r}: port {port} is outside 1..65535")
     return host, port
 
 
@@ -75,17 +73,22 @@ def build_parser() -> argparse.ArgumentParser:
                         "S seconds (default 60)")
     p.add_argument("--exit-with-parent", type=int, metavar="PID",
                    help="exit when process PID (the launcher that started this agent) ends, even by SIGKILL")
+    p.add_argument("--kpi-cmd", metavar="CMD",
+                   help="a command that prints the modem's radio KPIs as JSON (e.g. \"mmcli -m 0 --signal-get "
+                        "--output-json\"), run every --kpi-interval s in a thread; the latest values go with "
+                        "every update (docs/deploy.md, Radio KPIs)")
+    p.add_argument("--kpi-interval", type=float, default=5.0, metavar="S",
+                   help="seconds between two runs of --kpi-cmd (also its timeout; default 5)")
+    p.add_argument("--log-format", choices=("text", "json"), default="text",
+                   help="text (default: human-readable lines) or json (one object per line: time, level, area, "
+                        "event; for journald and log shippers)")
     p.add_argument("--quiet", action="store_true", help="only errors, the registration line and 'no answer' lines")
     p.add_argument("--verbose", action="store_true", help="debug logging (with tracebacks of internal errors)")
     add_observe_args(p)  # --metrics, --status, --status-token (one agent: --area)
     return p
 
 
-def _say(line: str) -> None:
-    print(f"{PROG}: {line}", flush=True)
-
-
-def _agent_from_args(args: argparse.Namespace):  # -> LiveAgent
+def agent_from_args(args: argparse.Namespace):  # -> LiveAgent
     from extods.net.agent import CsvSetpointHook, LiveAgent
     from extods.wire.keys import KeyFileError, load_key
 
@@ -106,7 +109,7 @@ def _agent_from_args(args: argparse.Namespace):  # -> LiveAgent
         raise AgentUsageError(f"--impairment-origin {origin}: must be a finite wall time in seconds >= 0")
     try:
         coordinator = parse_address(args.coordinator)
-    except ValueError as exc:
+    except ExtodsError as exc:
         raise AgentUsageError(str(exc)) from None
     try:
         key = load_key(args.key_file)
@@ -119,13 +122,13 @@ def _agent_from_args(args: argparse.Namespace):  # -> LiveAgent
         try:
             impairment = load_impairment(args.impairment)
             impairment.settings(args.area)
-        except ValueError as exc:
+        except ExtodsError as exc:
             raise AgentUsageError(str(exc).splitlines()[0]) from None
-    log_fn = (lambda line: None) if args.quiet else _say
+    log_fn = (lambda line: None) if args.quiet else say
 
     def registered_or_log(line: str) -> None:
         if args.quiet and (": registered with " in line or ": no answer from " in line):
-            _say(line)
+            say(line)
         else:
             log_fn(line)
 
@@ -140,7 +143,27 @@ def _agent_from_args(args: argparse.Namespace):  # -> LiveAgent
     return LiveAgent(args.area, key, coordinator, impairment=impairment, seed=args.seed, hook=hook, stay=args.stay,
                      hello_interval_s=args.hello_interval, silence_s=args.silence,
                      no_answer_log_s=args.no_answer_log, log_fn=registered_or_log, schedule_origin_wall_s=origin,
-                     measure=measure)
+                     measure=measure, kpi=kpi_source(args))
+
+
+def kpi_source(args: argparse.Namespace):  # -> Callable[[], tuple] | None
+    """The latest radio KPIs of ``--kpi-cmd`` (a started KpiPoller's ``latest``), or None without it. The
+    agents of one process (``--areas``) share one modem, so they share one poller."""
+    if not getattr(args, "kpi_cmd", None):
+        return None
+    from extods.area.kpi import KpiPoller
+
+    key = (args.kpi_cmd, args.kpi_interval)
+    if key not in _KPI_POLLERS:
+        try:
+            poller = KpiPoller(args.kpi_cmd, interval_s=args.kpi_interval, warn=lambda line: say(f"warning: {line}"))
+        except ValueError as exc:
+            raise AgentUsageError(str(exc)) from None
+        _KPI_POLLERS[key] = poller.start()
+    return _KPI_POLLERS[key].latest
+
+
+_KPI_POLLERS: dict[tuple[str, float], Any] = {}
 
 
 # exit status after a signal: SIGTERM is the service manager's normal stop (0); Ctrl-C and SIGHUP as a shell's
@@ -167,17 +190,37 @@ async def _serve(agent, parent_pid: int | None, observer=None) -> str:  # agent:
         with contextlib.suppress(NotImplementedError, RuntimeError):  # not on this platform / not the main thread
             loop.add_signal_handler(sig, agent.stop, signal_name(sig))
     watcher = loop.create_task(_watch_parent(agent, parent_pid)) if parent_pid is not None else None
+    feeder = loop.create_task(_feed_kpis(agent, observer)) if observer is not None and agent.kpi else None
     try:
         return await agent.run()
     finally:
-        if watcher is not None:
-            watcher.cancel()
+        for task in (watcher, feeder):
+            if task is not None:
+                task.cancel()
+
+
+KPI_FEED_S = 1.0
+
+
+async def _feed_kpis(agent, observer) -> None:  # agent: LiveAgent, observer: AgentObserver
+    """--kpi-cmd with --metrics/--status: the poller's latest numeric KPIs to the observer once a second."""
+    while True:
+        observer.set_kpis({name: value for name, value in agent.kpi() if isinstance(value, float)})
+        await asyncio.sleep(KPI_FEED_S)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
-                        format=f"{PROG}: %(levelname)s: %(message)s")
+    from extods.cli.logs import install, restore
+
+    streams = install(args.log_format, PROG, level=logging.DEBUG if args.verbose else logging.WARNING)
+    try:
+        return _run_agent(args)
+    finally:
+        restore(streams)
+
+
+def _run_agent(args: argparse.Namespace) -> int:
     if args.exit_with_parent is not None:
         from extods.net.launch import parent_alive, set_parent_death_signal
 
@@ -191,11 +234,9 @@ def main(argv: Sequence[str] | None = None) -> int:
               file=sys.stderr)
         return 2
     if args.areas is not None:  # several agents in one process (extods.cli.multi_agent)
-        from extods.cli.multi_agent import main_multi
-
-        return main_multi(args)
+        return main_multi(args, agent_from_args)
     try:
-        agent = _agent_from_args(args)
+        agent = agent_from_args(args)
         from extods.net.agent import peak_rss_kib
         from extods.net.loop import run
 
@@ -203,7 +244,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         sys.setswitchinterval(0.0005)
         with observing(args, PROG, lambda metrics: AgentObserver(args.area, metrics=metrics),
                        error=AgentUsageError) as observer:
-            _say(f"area {args.area}: contacting the coordinator at {args.coordinator}")
+            say(f"area {args.area}: contacting the coordinator at {args.coordinator}")
             reason = run(_serve(agent, args.exit_with_parent, observer))
             if observer is not None and reason in SIGNAL_EXIT:
                 observer.stopped_by_signal = True
@@ -228,7 +269,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     rss = peak_rss_kib()
     rss_txt = f", peak RSS {rss / 1024:.1f} MiB" if rss else ""
     drops = ", ".join(f"{k} {v}" for k, v in sorted(agent.codec.drops.items()) if v) or "none"
-    _say(f"area {args.area}: exiting ({reason}); {agent.registrations} registration(s), dropped datagrams: "
+    say(f"area {args.area}: exiting ({reason}); {agent.registrations} registration(s), dropped datagrams: "
          f"{drops}{rss_txt}")
     return 1 if reason == "launcher gone" else SIGNAL_EXIT.get(reason, 0)
 

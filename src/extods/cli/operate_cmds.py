@@ -9,10 +9,11 @@ periods.csv, operation_summary.json, iterations.csv, area_iterations.csv, report
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import math
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from datetime import datetime
 from pathlib import Path
 from typing import Any
@@ -27,6 +28,9 @@ from extods.cli.common import (
 )
 from extods.cli.model_cmds import case_config, prepared_case
 from extods.cli.observe_flags import add_observe_args, coordinator_observing
+from extods.errors import ExtodsError
+from extods.experiments.progress import RunsBar
+from extods.protocol.status import RunStatus
 
 
 def _start(text: str) -> datetime:
@@ -37,11 +41,11 @@ def _start(text: str) -> datetime:
 
 
 def _period(text: str) -> float:
-    from extods.operation.config import parse_period_s
+    from extods.case.operation import parse_period_s
 
     try:
         return parse_period_s(text)
-    except ValueError as exc:
+    except ExtodsError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
@@ -93,6 +97,25 @@ def check_serve_only(args: argparse.Namespace) -> None:
         raise usage_error(f"{', '.join(given)}: continuous operation only (add --serve), a single run has no periods")
 
 
+@contextlib.contextmanager
+def day_progress(label: str, periods: int | None, quiet: bool) -> Iterator[Callable[[Any], None] | None]:
+    """The day's row printer (one line per period on stdout) with a bar of the periods done and the ETA on a
+    terminal (``periods`` None: a count, ``--serve`` until a signal); None with ``--quiet``."""
+    if quiet:
+        yield None
+        return
+    bar = RunsBar(label, periods, unit="periods", plain=False)
+
+    def on_row(row: Any) -> None:
+        print_row(row)
+        bar.advance()
+
+    try:
+        yield on_row
+    finally:
+        bar.close()
+
+
 def print_row(row: Any) -> None:
     def num(x: float) -> str:
         return "n/a" if x != x else f"{x:.6g}"
@@ -108,13 +131,13 @@ def end_of_day(summary: dict[str, Any], out: Path, prog: str) -> int:
     """The day's closing lines and exit status: 0 done (or interrupted: the signal's status comes on top), 1
     otherwise; a day that ended before its first period finished says why in one line on stderr."""
     status = summary["status"]
-    if not summary.get("periods_run") and status not in ("done", "interrupted"):
+    if not summary.get("periods_run") and status not in (RunStatus.DONE, RunStatus.INTERRUPTED):
         why = str(summary.get("message") or "").splitlines()[0:1]
         print(f"{prog}: error: the day ended before its first period finished ({status}"
               f"{': ' + why[0] if why else ''}); {out / 'operation_summary.json'} says so", file=sys.stderr)
         return 1
     print_day(summary, out)
-    return 0 if status in ("done", "interrupted") else 1
+    return 0 if status in (RunStatus.DONE, RunStatus.INTERRUPTED) else 1
 
 
 def print_day(summary: dict[str, Any], out: Path) -> None:
@@ -164,11 +187,12 @@ def _cmd_operate(args: argparse.Namespace) -> int:
     day_settings(cfg, args)  # the flags' and [operation]'s own checks, before anything is written
     out = result_dir(args.out)
     if args.mode == "live":  # --status-linger: the page stays up after the day's report
+        settings = day_settings(cfg, args)
         with coordinator_observing(args, "extods operate", out, label=cfg.name) as observer:
-            summary = operate_local(case, policy, day_settings(cfg, args), out=out, impairment_path=args.impairment,
-                                    seed=args.seed if args.seed is not None else cfg.seed,
-                                    on_period=None if args.quiet else print_row, plots=not args.no_plots,
-                                    observer=observer)
+            with day_progress("operate", settings.periods, args.quiet) as on_row:
+                summary = operate_local(case, policy, settings, out=out, impairment_path=args.impairment,
+                                        seed=args.seed if args.seed is not None else cfg.seed,
+                                        on_period=on_row, plots=not args.no_plots, observer=observer)
             return end_of_day(summary, out, "extods operate")
     summary = _operate_sim(case, cfg, policy, impairment, args, out)
     return end_of_day(summary, out, "extods operate")
@@ -189,9 +213,10 @@ def _operate_sim(case: Any, cfg: Any, policy: Any, impairment: Any, args: argpar
             print(f"cold start: median iterations {cold['warm_start']['iterations_median']} after the first "
                   f"-> {out / 'cold'}", flush=True)
     day = OperationDay(case, day_settings(cfg, args))
-    return run_sim_day(case, policy, day, impairment=impairment, seed=seed, out_dir=out,
-                       on_period=None if args.quiet else print_row, tcc_s=args.tcc_s, plots=not args.no_plots,
-                       cold_iterations=cold_iterations)
+    with day_progress("operate", day.settings.periods, args.quiet) as on_row:
+        return run_sim_day(case, policy, day, impairment=impairment, seed=seed, out_dir=out,
+                           on_period=on_row, tcc_s=args.tcc_s, plots=not args.no_plots,
+                           cold_iterations=cold_iterations)
 
 
 def operate_local(case: Any, policy: Any, settings: Any, *, out: Path, impairment_path: str | None = None,

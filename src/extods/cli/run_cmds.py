@@ -24,6 +24,7 @@ from extods.cli.coordinator import LiveSetup, add_live_args, prepare_live, repor
 from extods.cli.model_cmds import case_config, case_feeder
 from extods.cli.observe_flags import coordinator_observing
 from extods.cli.signals import signal_name
+from extods.errors import ExtodsError
 from extods.net.loop import os_reason
 
 AGENT_EXIT_GRACE_S = 5.0
@@ -112,7 +113,6 @@ def run_local(setup: LiveSetup, out: Path, *, quiet: bool = True, label: str = "
     then stopped at once (SIGTERM, SIGKILL after ``INTERRUPT_GRACE_S``). Each agent also exits by itself
     if this process dies (``--exit-with-parent``).
     """
-    from extods.cli import signals
     from extods.net.keys import key_path, write_area_keys
     from extods.net.launch import LocalAgents, agent_command
     from extods.results.writer import write_json
@@ -210,7 +210,7 @@ def cmd_keys(args: argparse.Namespace) -> int:
         write_area_keys(args.out, range(1, n + 1), overwrite=args.force)
     except FileExistsError as exc:
         raise usage_error(f"{exc}; give --force to replace them") from None
-    except (OSError, ValueError) as exc:
+    except (OSError, ExtodsError) as exc:
         raise usage_error(f"--out {args.out}: {exc}") from None
     print(f"{n} key files area-1.key .. area-{n}.key -> {args.out} (copy area-N.key to the agent of area N only)")
     return 0

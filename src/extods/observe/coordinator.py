@@ -56,7 +56,7 @@ class CoordinatorObserver:
         self.updates: collections.Counter[tuple[int, str]] = collections.Counter()  # (area, outcome) -> count
         self.last_answer: dict[int, tuple[int, str, float, float]] = {}  # area -> (k, outcome, wall, rtt)
         self.missing_periods: dict[int, int] = {}  # area -> consecutive periods without an on-time update
-        self._on_time_at_period: dict[int, int] = {}
+        self._on_time_ks: dict[int, list[int]] = collections.defaultdict(list)  # area -> on-time k not yet judged
         self._periods_seen = 0
         self._task: asyncio.Task[None] | None = None
         self._refresh_failed = False
@@ -96,6 +96,8 @@ class CoordinatorObserver:
         now = time.time()
         for a in ars:
             self.updates[(a.area, str(a.outcome))] += 1
+            if a.outcome == UpdateOutcome.ON_TIME and self.day is not None:
+                self._on_time_ks[a.area].append(a.k)
             if a.outcome != UpdateOutcome.LOST:
                 self.last_answer[a.area] = (a.k, str(a.outcome), now, a.rtt_s)
             for field, hist in self._histograms.items():
@@ -129,13 +131,21 @@ class CoordinatorObserver:
 
     # -- the snapshot ---------------------------------------------------------------------------
     def _count_missing(self, rows: list[Any]) -> None:
-        for _ in rows[self._periods_seen:]:
-            for a in self.missing_periods:
-                on_time = self.updates[(a, UpdateOutcome.ON_TIME.value)]
-                got = on_time > self._on_time_at_period.get(a, 0)
-                self.missing_periods[a] = 0 if got else self.missing_periods[a] + 1
-                self._on_time_at_period[a] = on_time
-        self._periods_seen = len(rows)
+        """Judge each finished period once its rounds' records are in (a period row can be written before the
+        sink drains its last round): an area is missing in it when none of its updates in the period's
+        iterations ``k_first .. k_first + iterations - 1`` was on time. A period with no iteration changes no
+        count."""
+        for row in rows[self._periods_seen:]:
+            k_end = row.k_first + row.iterations  # one past the period's last iteration
+            if row.iterations > 0 and row.k_first >= 0:
+                if self.last_round is None or self.last_round.k < k_end - 1:
+                    return  # its last rounds are not drained yet: judge it at the next refresh
+                for a in self.missing_periods:
+                    ks = self._on_time_ks[a]
+                    got = any(row.k_first <= k < k_end for k in ks)
+                    self.missing_periods[a] = 0 if got else self.missing_periods[a] + 1
+                    self._on_time_ks[a] = [k for k in ks if k >= k_end]
+            self._periods_seen += 1
 
     def refresh(self) -> None:
         """Build a new snapshot (on the loop's thread: the machine is read only here)."""

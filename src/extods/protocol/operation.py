@@ -43,6 +43,7 @@ from extods.protocol.events import Action, MeasurementsDone, PeriodEnded, Send
 from extods.protocol.period_transfer import MeasurementRequests, PeriodTransfer
 from extods.protocol.phases import Phase
 from extods.protocol.recorder import INFEASIBLE, RunOutcome
+from extods.protocol.status import RunStatus
 from extods.wire.messages import ClockProbe, Measurement, Message, PeriodAck
 
 FALLBACKS = ("hold", "volt-var")
@@ -54,7 +55,7 @@ class PeriodOutcome:
     """How one period ended, for the driver (one row of periods.csv, with what the driver adds)."""
 
     period: int
-    status: str  # converged | deadline | max_iter | inconsistent | implausible | policy_error | infeasible
+    status: RunStatus  # converged | deadline | max_iter | inconsistent | implausible | policy_error | infeasible
     converged: bool
     iterations: int  # ADMM iterations of this period
     k_first: int  # its first iteration number (-1: none ran)
@@ -160,14 +161,14 @@ class PeriodSession(CoordinatorSession):
         return []
 
     def solve_ended(self, now: float, outcome: RunOutcome) -> None:
-        if outcome.status == "converged":
+        if outcome.status == RunStatus.CONVERGED:
             for a in self.machine.area_ids:
                 self.held[a] = self.machine.solved_setpoints(a)
 
     def setpoints_of(self, area: int) -> Setpoints:
         """The period's setpoints of ``area``: the DOPF's if it converged, else the fallback's."""
         outcome = self.machine.outcome
-        if outcome is not None and outcome.status == "converged":
+        if outcome is not None and outcome.status == RunStatus.CONVERGED:
             return self.machine.solved_setpoints(area)
         if self.fallback == "hold":
             return self.held.get(area, ())
@@ -177,8 +178,8 @@ class PeriodSession(CoordinatorSession):
         """The period's setpoints are acknowledged (or the final timeout passed): the day goes on."""
         m = self.machine
         m.window.flush_lost()  # every (area, k) of the period gets its one outcome now
-        outcome = m.outcome or RunOutcome("deadline", 0)
-        converged = outcome.status == "converged"
+        outcome = m.outcome or RunOutcome(RunStatus.DEADLINE, 0)
+        converged = outcome.status == RunStatus.CONVERGED
         fallback = "" if converged else (self.fallback if self.fallback == "volt-var" or self.held else "volt-var")
         ran = self._ready_at is not None
         # missing: not ready when the iterations began, or gone before acknowledging the period's setpoints
@@ -248,7 +249,7 @@ class PeriodSession(CoordinatorSession):
             self._missing = self.periods.missing()
         m.window.stop()  # the open iteration's late answers are measured, never used
         span = self.deadline - self._period_started
-        return m.finish(now, "deadline", f"not converged {span:g} s after the period began")
+        return m.finish(now, RunStatus.DEADLINE, f"not converged {span:g} s after the period began")
 
     def _end_measuring(self, now: float) -> None:
         period = self.measuring.request.period if self.measuring.request is not None else self.period

@@ -20,17 +20,19 @@ from typing import Any
 import numpy as np
 
 from extods.protocol.events import AreaIterationRecord, IterationRecord
+from extods.protocol.status import RunStatus
 from extods.protocol.verify import FinalReport
 
 NAN = float("nan")
 
 
-INFEASIBLE = "infeasible"  # run status: the case (or an area's problem) has no feasible point; ended before iterating
+INFEASIBLE = RunStatus.INFEASIBLE  # the case (or an area's problem) has no feasible point; ended before iterating
 
 
 @dataclass(frozen=True)
 class RunOutcome:
-    status: str  # converged | max_iter | registration_timeout | implausible | inconsistent | policy_error | infeasible
+    status: RunStatus  # converged, max_iter, registration_timeout, implausible, inconsistent, policy_error, deadline,
+    # infeasible
     iterations: int
     message: str = ""
 
@@ -140,6 +142,7 @@ class RunRecorder:
         self.tallies: dict[int, AreaTally] = {a: AreaTally() for a in areas}
         self._iterations: list[IterationRecord] = []
         self._areas: list[AreaIterationRecord] = []
+        self._radio_kpis: dict[int, dict[str, float | str]] = {}  # area -> its newest KPIs (bounded: one per area)
 
     # -- what the window emits -------------------------------------------------------------------
     def iteration(self, record: IterationRecord) -> None:
@@ -147,6 +150,13 @@ class RunRecorder:
 
     def area_record(self, record: AreaIterationRecord) -> None:
         self._areas.append(record)
+        if record.kpi:
+            self._radio_kpis[record.area] = dict(record.kpi)
+
+    def radio_kpis(self) -> dict[int, dict[str, float | str]]:
+        """Per area, the radio KPIs of its newest update that carried any (``extods-agent --kpi-cmd``): the
+        accessor for metrics and the status page (``CoordinatorMachine.radio_kpis``)."""
+        return {a: dict(v) for a, v in self._radio_kpis.items()}
 
     def delay_sample(self, area: int, *, rtt_s: float, t_lo_s: float, d_s: float, hold_s: float,
                      dd_s: float | None = None, du_s: float | None = None) -> None:

@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from extods.solver import SOLVED_STATUSES
 from extods.wire.messages import Broadcast, LocalUpdate
 
 
@@ -91,7 +92,7 @@ class Recomputation:
     setpoints: Mapping[int, np.ndarray] = field(default_factory=dict)  # what the power flow was computed at
 
 
-SOLVED = ("Solved", "AlmostSolved")  # exact, case-sensitive (docs/protocol.md)
+SOLVED = SOLVED_STATUSES  # exact, case-sensitive (docs/protocol.md); the model side owns the set
 
 
 def own_setpoints(reported: Mapping[int, np.ndarray], audit: Mapping[int, AreaAudit]) -> dict[int, np.ndarray]:
@@ -287,7 +288,7 @@ def final_check(
     parts: list[str] = []
     for a in sorted(index):
         own = r.audit.get(a)
-        if own is None or own.status not in SOLVED:
+        if own is None or own.status not in SOLVED_STATUSES:
             bad.append(a)
             parts.append(f"area {a}: the coordinator's own solve gave {own.status if own else 'nothing'}")
             continue

@@ -29,6 +29,7 @@ from extods.net.loop import os_reason
 from extods.operation.loop import OperationDay, PeriodFn, operation_summary, write_operation_files
 from extods.protocol.events import MeasurementsDone, PeriodEnded, Registered
 from extods.protocol.operation import PeriodSession
+from extods.protocol.status import RunStatus
 from extods.results.operation import PeriodsWriter
 from extods.results.records import RecordSink
 from extods.results.writer import TraceWriter
@@ -167,13 +168,13 @@ def _live_day_summary(day: OperationDay, node: LiveCoordinator, *, seed: int | N
                       out: Path, plots: bool) -> dict[str, Any]:
     """operation_summary.json of a live day (written, with report.md and the figures) and returned."""
     machine = node.machine
-    status = "done"
+    status = RunStatus.DONE
     if node.interrupted_by is not None:
-        status = "interrupted"
+        status = RunStatus.INTERRUPTED
     elif node.abort_reason is not None:
-        status = "aborted"
-    elif machine.outcome is not None and machine.outcome.status == "registration_timeout":
-        status = "registration_timeout"
+        status = RunStatus.ABORTED
+    elif machine.outcome is not None and machine.outcome.status == RunStatus.REGISTRATION_TIMEOUT:
+        status = RunStatus.REGISTRATION_TIMEOUT
     extra: dict[str, Any] = {
         "seed": seed,
         "listen": None if node.address is None else f"{node.address[0]}:{node.address[1]}",

@@ -25,6 +25,8 @@ from typing import TYPE_CHECKING, TextIO
 
 import numpy as np
 
+from extods.errors import ExtodsError
+
 if TYPE_CHECKING:
     from extods.model.lindist.layout import LinDistModel
 
@@ -34,8 +36,9 @@ MAX_DROP_FRACTION = 0.10
 LOSS_SETTLED_PU = 1e-6
 
 
-class ModelRangeError(ValueError):
-    """The linear model has no valid solution here (w < 0, or loss terms that never settle)."""
+class ModelRangeError(ExtodsError, ValueError):
+    """The linear model has no valid solution here (w < 0, or loss terms that never settle): the case is
+    beyond what it can represent (one line; the commands exit 2)."""
 
 
 def node_name(node: tuple[str, str]) -> str:
