@@ -152,7 +152,7 @@ class FinalRecompute:
                 continue
             audit[a] = audit_area(worker, broadcast)
         setpoints = own_setpoints(setpoints, audit)  # the power flow at what the coordinator sends
-        model, x = powerflow_state(case.feeder, pv_output_of(case, setpoints))
+        model, x = powerflow_state(case.feeder, pv_output_of(case, setpoints), losses=case.losses)
         w = x[: model.n_nodes]
         area_of = case.partition.bus_area
         objective = {a: 0.0 for a in case.index}

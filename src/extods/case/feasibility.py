@@ -33,7 +33,7 @@ def case_infeasibility(case: PreparedCase) -> CaseInfeasible | None:
     central = case.centralized
     if central.status not in INFEASIBLE_STATUSES:
         return None
-    found = diagnose(case.feeder, case.limits)
+    found = diagnose(case.feeder, case.limits, losses=case.losses or "auto")
     name = case.config.name
     if found is None:
         return CaseInfeasible(f"{name}: the centralized OPF has no feasible point (solver status {central.status})",

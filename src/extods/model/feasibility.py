@@ -20,7 +20,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from extods.feeder.model import Feeder
-from extods.model.lindist import LinDistModel, Node, build_model
+from extods.model.lindist import LinDistModel, LossTerms, Node, build_model
 from extods.model.qp import QPData, VoltageLimits, opf_qp
 
 # solver statuses that say "no feasible point" (cvxpy's names for the centralized OPF)
@@ -109,12 +109,13 @@ def bus_kind(feeder: Feeder, bus: str) -> str:
     return "regulator bus" if "regulator" in kinds else "transformer bus" if "transformer" in kinds else "bus"
 
 
-def diagnose(feeder: Feeder, limits: VoltageLimits, *,
-             w_offset: Mapping[Node, float] | None = None) -> Infeasibility | None:
+def diagnose(feeder: Feeder, limits: VoltageLimits, *, w_offset: Mapping[Node, float] | None = None,
+             losses: LossTerms | str | None = "auto") -> Infeasibility | None:
     """The voltage limit the case cannot meet (None when the relaxed band needs no violation, i.e. the
     case is feasible as far as the voltages go, or the relaxed problem does not solve either).
-    ``w_offset``: the model's AC offset correction (``build_model``), as the period's OPF has it."""
-    model = build_model(feeder, w_offset=w_offset)
+    ``w_offset``, ``losses``: the model's AC offset correction and loss terms (``build_model``), as the
+    period's OPF has them."""
+    model = build_model(feeder, w_offset=w_offset, losses=losses)
     qp = opf_qp(model, limits)
     own = np.array([model.w_index(n) for n in model.objective_nodes], dtype=int)
     found = _elastic_slacks(qp, own)

@@ -25,7 +25,7 @@ from extods.case.bounds import audit_area, build_verifier, pv_output_of
 from extods.case.operation import OperationSection
 from extods.case.prepared import PreparedCase
 from extods.feeder.model import Feeder
-from extods.model.lindist import Node
+from extods.model.lindist import Node, loss_terms
 from extods.operation.area_data import PeriodDataBuilder
 from extods.operation.day_model import CentralResult, DayModel, LinearState
 from extods.operation.measure_check import MeasurementBounds, check_measurements
@@ -174,7 +174,7 @@ class OperationDay:
                                                 start=settings.start, period_s=settings.period_s)
         self.source.check(settings.periods)  # bad profile rows are refused now, not at their period
         self.builder = PeriodDataBuilder(case.feeder, case.specs, case.payloads, case.limits)
-        self.day = DayModel(case.feeder, case.limits)
+        self.day = DayModel(case.feeder, case.limits, losses=case.losses or "auto")
         self.recompute = PeriodRecompute(case, self.day)
         base = build_verifier(case)
         self.base_limits = dict(base.limits)
@@ -185,6 +185,8 @@ class OperationDay:
         band = (case.limits.v_min_pu, case.limits.v_max_pu)
         self.checker = module.ACChecker(case.feeder, v_band_pu=band) if module is not None else None
         self.w_offset: dict[Node, float] | None = None
+        self.applied: dict[tuple[str, str], tuple[float, float]] | None = None  # the AC correction's setpoints
+        self.period_losses: dict | str = "auto"  # the loss terms of the current period's models
         self.inputs: PeriodInputs | None = None
         self.feeder_p: Feeder | None = None
         self.data: dict[int, PeriodData] = {}
@@ -222,8 +224,14 @@ class OperationDay:
             inputs = merge_agent_values(inputs, self.case.config.operation.profiles, **checked.values)
         feeder_p = apply_inputs(self.case.feeder, inputs)
         t0 = unix_s(inputs.t_start)
-        data = self.builder.period_data(period, t0, inputs.period_s, feeder_p, w_offset=self.w_offset)
-        self.day.set_period(feeder_p, w_offset=self.w_offset)
+        # the period's loss terms, once for the areas and the whole feeder: the base case's, or with the AC
+        # correction those of the last applied setpoints (where its offset starts from: ac_check.iterated_start)
+        start = (self.ac_module.iterated_start(feeder_p, self.applied) if self.applied is not None
+                 and self.ac_module is not None else None)
+        losses = loss_terms(feeder_p) if start is None else start[1]
+        self.period_losses = losses
+        data = self.builder.period_data(period, t0, inputs.period_s, feeder_p, w_offset=self.w_offset, losses=losses)
+        self.day.set_period(feeder_p, w_offset=self.w_offset, losses=losses)
         self.recompute.set_period(data)
         self._set_limits(feeder_p)
         self.inputs, self.feeder_p, self.data = inputs, feeder_p, data
@@ -240,7 +248,7 @@ class OperationDay:
         self.infeasible = None
         if self.central.status not in INFEASIBLE_STATUSES:
             return
-        found = diagnose(feeder_p, self.case.limits, w_offset=self.w_offset)
+        found = diagnose(feeder_p, self.case.limits, w_offset=self.w_offset, losses=self.period_losses)
         self.infeasible = (f"period {period}: " + (found.message if found is not None else
                            f"the centralized OPF has no feasible point (solver status {self.central.status})"))
         self.infeasible_periods.append({"period": period, "message": self.infeasible})
@@ -286,8 +294,13 @@ class OperationDay:
             strategies["volt-var"] = applied if volt_var else self._strategy(None, "volt-var")[0]
         strategies["dopf"] = applied
         if self.settings.ac_correction and ac is not None and self.ac_module is not None:
-            base = linear if linear is not None else self.day.powerflow(None)
-            self.w_offset = dict(self.ac_module.ac_correction(base.w, ac, previous=self.w_offset))
+            start = None if volt_var else self.ac_module.iterated_start(self.feeder_p, pv_output)
+            if start is not None:  # the offset of the model's own fixed point at these setpoints
+                self.w_offset = dict(self.ac_module.ac_correction(start[0], ac))
+            else:
+                base = linear if linear is not None else self.day.powerflow(None)
+                self.w_offset = dict(self.ac_module.ac_correction(base.w, ac, previous=self.w_offset))
+            self.applied = None if start is None else pv_output
             self.corrections.append(max((abs(v) for v in self.w_offset.values()), default=0.0))
         objective = NAN
         if outcome.converged and linear is not None:

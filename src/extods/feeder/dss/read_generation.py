@@ -24,8 +24,9 @@ def read_pvsystem(ctx: ReadContext, elem: str) -> None:
     dss.PVsystems.Name(elem)
     kva = float(dss.PVsystems.kVARated())
     kw_avail = float(dss.PVsystems.Pmpp()) * float(dss.PVsystems.Irradiance())
+    pf = float(dss.PVsystems.pf())  # what `extods powerflow --pv model` runs it at
     shapes = read_shapes(ctx, f"pvsystem.{elem}", dss.PVsystems.daily(), dss.PVsystems.yearly(), dss.PVsystems.duty())
-    _add_pv_unit(ctx, f"pvsystem.{elem}", elem, kva, kw_avail, shapes)
+    _add_pv_unit(ctx, f"pvsystem.{elem}", elem, kva, kw_avail, shapes, pf=pf)
 
 
 def read_generator(ctx: ReadContext, elem: str) -> None:
@@ -59,7 +60,7 @@ def read_storage(ctx: ReadContext, elem: str) -> None:
 
 
 def _add_pv_unit(ctx: ReadContext, element: str, elem: str, kva: float, kw_avail: float,
-                 shapes: dict[str, str | None]) -> None:
+                 shapes: dict[str, str | None], *, pf: float = 1.0) -> None:
     """The active PV-like element as a PVUnit (phase to phase: split equally over both phases)."""
     dss = ctx.dss
     nph = dss.CktElement.NumPhases()
@@ -81,6 +82,7 @@ def _add_pv_unit(ctx: ReadContext, element: str, elem: str, kva: float, kw_avail
             phases=phases,
             kva_rating=sig(kva),
             kw_available=sig(max(kw_avail, 0.0)),
+            pf=None if pf == 1.0 else sig(pf),
             **shapes,
         )
     )
