@@ -106,7 +106,7 @@ def install(spec: str) -> None:
             out = honest_solve(self, tau, lam, rho)
             if not out.solution.ok or self.config is None:
                 return out
-            qp = self.config.qp
+            qp = self.config.payload.qp
             rating = np.asarray(qp.soc_s, dtype=float) * qp.s_base_kw
             pv = out.pv + 0.019 * np.concatenate([rating, rating]) if len(out.pv) else out.pv
             return replace(out, solution=replace(out.solution, gamma=np.asarray(out.solution.gamma) + 9e-5), pv=pv)
