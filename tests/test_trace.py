@@ -21,7 +21,12 @@ from extods.impairment.trace import trace_from_run, write_trace_toml
 from test_live import extods, read_csv, run_cmd, summary_of, write_case, write_impairment
 
 AREAS = 5
-# a few ms each way; area 1 solves for 20..60 ms, so a 45 ms threshold leaves some of its updates late
+# a few ms each way; area 1's uplink takes either 4 or 300 ms, so a 150 ms threshold leaves about half of its
+# updates late, each more than 100 ms clear of the threshold (D about 16..22 ms or 312..318 ms), and the agent is
+# never still busy when the next broadcast comes (a late update is late on the wire, not in the solver). The trace
+# does not record how long an agent waited for the CPU around its solve (hold), so only margins that host noise
+# cannot cross make the replay decide every update as the live run did: with a 45 ms threshold and a 20..60 ms
+# solve, an update near the threshold flipped now and then, and under load a hold of a few ms did too.
 NETWORK = """
 [defaults]
 downlink = { dist = "uniform", low_s = 0.002, high_s = 0.008 }
@@ -29,7 +34,7 @@ uplink = { dist = "uniform", low_s = 0.002, high_s = 0.008 }
 compute = { dist = "constant", value_s = 0.010 }
 
 [areas.1]
-compute = { dist = "uniform", low_s = 0.020, high_s = 0.060 }
+uplink = { dist = "empirical", samples_s = [0.004, 0.300] }
 """
 
 
@@ -57,7 +62,7 @@ def live_then_replay(tmp_path: Path, *policy: str) -> tuple[Path, Path]:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("policy", [("--policy", "wait-all"), ("--threshold", "0.045")], ids=["wait-all", "static"])
+@pytest.mark.parametrize("policy", [("--policy", "wait-all"), ("--threshold", "0.15")], ids=["wait-all", "static"])
 def test_a_live_run_replayed_from_its_own_trace_gives_the_same_run(tmp_path: Path, policy: tuple[str, ...]) -> None:
     live_out, sim_out = live_then_replay(tmp_path, *policy)
     live, sim = summary_of(live_out), summary_of(sim_out)
