@@ -49,18 +49,21 @@ def _run(tmp_path: Path, config: Path, impairment: Path, *policy: str, name: str
 def test_static_threshold_below_the_slowest_area_does_not_converge(tmp_path: Path) -> None:
     max_iter = 15
     config = write_case(tmp_path, max_iter=max_iter)
-    imp = write_impairment(tmp_path, SLOW_AREA_1)
-    code, out = _run(tmp_path, config, imp, "--threshold", "0.04")
+    # Area 1's solve is stretched to 400 ms; the others' (10 ms modelled, a real Clarabel solve) stay far below the
+    # 150 ms window even when a loaded host makes a real solve take tens of ms (a 40 ms window against a 10 ms
+    # solve failed in CI: on a loaded host area 2's real solves exceeded it in 12 of 15 rounds).
+    imp = write_impairment(tmp_path, SLOW_AREA_1.replace("value_s = 0.080", "value_s = 0.400"))
+    code, out = _run(tmp_path, config, imp, "--threshold", "0.15")
     assert code == 1
     summary = summary_of(out)
     assert summary["status"] == "max_iter" and summary["iterations"] == max_iter and not summary["converged"]
     areas = {a["area"]: a for a in summary["areas"]}
-    assert areas[1]["lu_percent"] == 0.0  # its D (> 80 ms) is always above the 40 ms window
+    assert areas[1]["lu_percent"] == 0.0  # its D (> 400 ms) is always above the 150 ms window
     assert areas[1]["late"] + areas[1]["lost"] == max_iter
     assert areas[2]["lu_percent"] > 50 and areas[3]["lu_percent"] > 50
     rows = read_csv(out / "area_iterations.csv")
     assert {r["outcome"] for r in rows if r["area"] == "1"} <= {"late", "lost"}
-    assert all(float(r["t_lo_s"]) >= 0.080 for r in rows if r["area"] == "1" and r["outcome"] == "late")
+    assert all(float(r["t_lo_s"]) >= 0.400 for r in rows if r["area"] == "1" and r["outcome"] == "late")
 
 
 def test_static_threshold_comfortably_above_the_slowest_area_converges(tmp_path: Path) -> None:
