@@ -52,7 +52,7 @@ def test_protocol_modules_read_no_clock_of_their_own():
 LAYERS: tuple[tuple[str, ...], ...] = (  # docs/architecture.md "The layers" states the same table
     ("errors", "solver"),
     ("feeder", "wire", "clock", "admm", "policy", "impairment"),
-    ("model", "partition"),
+    ("model", "partition", "aladin"),
     ("protocol",),
     ("area",),
     ("case",),

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
+from typing import ClassVar
 
 import numpy as np
 
@@ -136,6 +137,8 @@ class ConsensusState:
     _anderson: Anderson | Nesterov | None = None
     _stack: tuple[list[int], np.ndarray, list[int]] | None = field(default=None, repr=False)
     _start: tuple[dict[int, np.ndarray], float, np.ndarray, ADMMMethod] | None = field(default=None, repr=False)
+    #: the broadcasts ask for no curvature (ALADIN's state, extods.aladin.coupled, says True)
+    wants_curvature: ClassVar[bool] = False
 
     @classmethod
     def start(cls, index: Mapping[int, np.ndarray], rho: float, tau0: np.ndarray,
@@ -209,6 +212,14 @@ class ConsensusState:
             n = len(self.index[area])
             raise ValueError(f"area {area}: gamma of shape {gamma.shape} is not {n} finite entries")
         self.gammas[area] = gamma.copy()
+
+    def check_answer(self, area: int, msg: object, tau: np.ndarray, lam: np.ndarray) -> str | None:
+        """What is wrong with an update beyond ``extods.protocol.verify.check_update`` (ADMM: nothing)."""
+        return None
+
+    def accept_update(self, area: int, msg: object) -> None:
+        """Keep an on-time update's gamma (``accept``)."""
+        self.accept(area, msg.gamma)
 
     # -- one step ----------------------------------------------------------------------------------
     # The step works on every area's entries stacked into one vector (areas in ascending order), so that

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from extods.area.curvature import condensed_answer
 from extods.area.payload import AreaConfig, build_problem, parse_payload
 from extods.model.area import AreaProblem, LocalSolution
 from extods.protocol.period_data import PeriodData, decode_period
@@ -22,6 +23,9 @@ INFEASIBLE_STATUSES = frozenset({"PrimalInfeasible", "AlmostPrimalInfeasible"})
 class SolveOutput:
     solution: LocalSolution
     pv: np.ndarray  # p_kw of every PV phase, then q_kvar, in the area's PV-phase order
+    gradient: np.ndarray | None = None  # ALADIN's answer (``solve(..., curvature=True)``), else None
+    curvature: np.ndarray | None = None
+    active_set: int = 0
 
 
 class AreaWorker:
@@ -69,11 +73,16 @@ class AreaWorker:
         self.problem.update_data(b_eq=b_eq, lb=lb, ub=ub)
         self.period = data.period
 
-    def solve(self, tau: np.ndarray, lam: np.ndarray, rho: np.ndarray | None = None) -> SolveOutput:
+    def solve(self, tau: np.ndarray, lam: np.ndarray, rho: np.ndarray | None = None, *,
+              curvature: bool = False) -> SolveOutput:
+        """One local solve; with ``curvature`` also ALADIN's answer (gradient, packed W, active-set digest)."""
         if self.problem is None:
             nan = LocalSolution(np.full(len(tau), np.nan), float("nan"), "NotConfigured", 0.0)
             return SolveOutput(nan, np.zeros(0))
         sol = self.problem.solve(tau, lam, rho)
         rows = self.problem.setpoints() if sol.ok else []
         pv = np.array([r[3] for r in rows] + [r[4] for r in rows], dtype=float)
+        if curvature and sol.ok:
+            gradient, packed, digest = condensed_answer(self.problem, tau, lam)
+            return SolveOutput(sol, pv, gradient, packed, digest)
         return SolveOutput(sol, pv)

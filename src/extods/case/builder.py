@@ -62,7 +62,8 @@ def coordinator_settings(case: PreparedCase, *, register_timeout_s: float | None
     """
     cfg = case.config
     extra = {} if register_timeout_s is None else {"register_timeout_s": register_timeout_s}
-    return CoordinatorSettings(epsilon=cfg.admm.epsilon, max_iter=cfg.admm.max_iter,
+    max_iter = cfg.aladin.max_iter if cfg.dopf.algorithm == "aladin" else cfg.admm.max_iter
+    return CoordinatorSettings(epsilon=cfg.admm.epsilon, max_iter=max_iter,
                                rebroadcast=cfg.protocol.rebroadcast, clock_source=cfg.clock.source, **extra)
 
 

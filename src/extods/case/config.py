@@ -129,6 +129,31 @@ class ADMMSection(_Section):
         return self.rho if self.rho is not None else self.rho_w
 
 
+ALGORITHMS = ("admm", "aladin")
+
+
+class DOPFSection(_Section):
+    """The coordination scheme (docs/coordination.md)."""
+
+    algorithm: Literal["admm", "aladin"] = Field(
+        "admm", description="consensus ADMM ([admm]) or ALADIN, the second-order method ([aladin])")
+
+
+class AladinSection(_Section):
+    """ALADIN settings (docs/coordination.md). Its proximal penalty is the configuration payload's rho
+    (``[admm] rho``, else ``rho_w``)."""
+
+    damping: float = Field(0.5, gt=0, le=1, description="step factor while any area's active set changes "
+                                                          "(1: full steps always)")
+    fallback: Literal["admm", "none"] = Field(
+        "admm", description="a coupled QP the areas' models cannot meet: one ADMM round instead, or the QP anyway")
+    slack_tol_pu: float = Field(1e-5, gt=0, description="largest coupling slack (pu) a coupled QP may need")
+    delta: float = Field(1e-9, gt=0, description="coupling slack regularisation, times 1 / rho")
+    eps_abs_w: float = Field(1e-6, gt=0, description="stop: every |gamma - tau| and tau change of w within (pu^2)")
+    eps_abs_kw: float = Field(0.01, gt=0, description="stop: ... of P and Q within (kW, kvar)")
+    max_iter: int = Field(300, ge=1)
+
+
 class PolicySection(BaseModel):
     """``name`` picks a registered threshold policy; every other key is one of its parameters."""
 
@@ -198,6 +223,8 @@ class CaseConfig(_Section):
     pv: list[PVSection] | None = Field(None, description="PV units of the case; absent: the feeder file's own")
     partition: PartitionSection = PartitionSection()
     admm: ADMMSection = ADMMSection()
+    dopf: DOPFSection = DOPFSection()
+    aladin: AladinSection = AladinSection()
     policy: PolicySection = PolicySection()
     network: NetworkSection = NetworkSection()
     sim: SimSection = SimSection()
@@ -272,6 +299,15 @@ def with_admm_method(cfg: CaseConfig, method: str) -> CaseConfig:
         raise InputError(f"--admm {method!r}: must be one of {', '.join((*ADMM_METHODS, 'paper'))}")
     cfg = cfg.model_copy()
     cfg.admm = cfg.admm.model_copy(update=update)
+    return cfg
+
+
+def with_algorithm(cfg: CaseConfig, algorithm: str) -> CaseConfig:
+    """The config with ``[dopf] algorithm`` replaced (``--algorithm``)."""
+    if algorithm not in ALGORITHMS:
+        raise InputError(f"--algorithm {algorithm!r}: must be one of {', '.join(ALGORITHMS)}")
+    cfg = cfg.model_copy()
+    cfg.dopf = cfg.dopf.model_copy(update={"algorithm": algorithm})
     return cfg
 
 

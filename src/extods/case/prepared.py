@@ -18,6 +18,7 @@ from extods.admm.acceleration import AndersonSettings, NesterovSettings
 from extods.admm.consensus import ADMMMethod, ConsensusState
 from extods.admm.penalty import BalancingSettings, entry_rho
 from extods.admm.stopping import Quantities, Tolerances
+from extods.aladin.coupled import AladinMethod, AladinState
 from extods.area.payload import AreaSpec, build_payload
 from extods.case.config import ADMMSection, CaseConfig, ConfigError
 from extods.feeder.model import Feeder
@@ -59,9 +60,17 @@ class PreparedCase:
     def admm_method(self) -> ADMMMethod:
         return admm_method(self.config.admm, self.quantities)
 
-    def start_consensus(self) -> ConsensusState:
-        """The coordinator's ADMM state at the start, with the case's method."""
+    def start_consensus(self) -> ConsensusState | AladinState:
+        """The coordinator's state at the start: ADMM with the case's method, or ALADIN (``[dopf] algorithm``)."""
+        if self.config.dopf.algorithm == "aladin":
+            return AladinState.start(self.index, self.config.admm.payload_rho, self.tau0, self.aladin_method())
         return ConsensusState.start(self.index, self.config.admm.payload_rho, self.tau0, self.admm_method())
+
+    def aladin_method(self) -> AladinMethod:
+        a = self.config.aladin
+        return AladinMethod(tolerances=Tolerances(eps_abs_w=a.eps_abs_w, eps_abs_kw=a.eps_abs_kw),
+                            quantities=self.quantities, damping=a.damping, delta=a.delta,
+                            slack_tol_pu=a.slack_tol_pu, fallback=a.fallback)
 
     @cached_property
     def centralized(self):  # -> CentralizedResult; imported lazily (cvxpy is slow to import)

@@ -7,7 +7,14 @@ import json
 import sys
 from typing import TYPE_CHECKING, Any
 
-from extods.case.config import CaseConfig, ConfigError, default_config_for_feeder, load_config, with_admm_method
+from extods.case.config import (
+    CaseConfig,
+    ConfigError,
+    default_config_for_feeder,
+    load_config,
+    with_admm_method,
+    with_algorithm,
+)
 from extods.cli.common import positive_int, result_dir, result_file, usage_error
 from extods.errors import ExtodsError
 from extods.feeder.model import Feeder, FeederFormatError, load_feeder
@@ -30,6 +37,8 @@ def case_config(args: argparse.Namespace) -> CaseConfig:
             raise usage_error("give --config FILE (or --feeder FILE)")
         if getattr(args, "admm", None):
             cfg = with_admm_method(cfg, args.admm)
+        if getattr(args, "algorithm", None):
+            cfg = with_algorithm(cfg, args.algorithm)
     except ExtodsError as exc:  # ConfigError, or --admm's InputError
         raise usage_error(str(exc)) from None
     return cfg

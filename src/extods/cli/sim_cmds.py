@@ -66,6 +66,12 @@ def add_case_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--admm", metavar="METHOD",
                    help="ADMM method over the config's [admm] method: plain, adaptive, accelerated, "
                         "adaptive-accelerated, or paper (plain with the paper's stopping rule and one rho)")
+    add_algorithm_arg(p)
+
+
+def add_algorithm_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--algorithm", metavar="NAME", choices=("admm", "aladin"),
+                   help="coordination scheme over the config's [dopf] algorithm: admm or aladin (docs/coordination.md)")
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -166,6 +166,18 @@ class AreaProblem:
         self._has_lb = np.flatnonzero(np.isfinite(self.base_qp.lb))
         self._has_ub = np.flatnonzero(np.isfinite(self.base_qp.ub))
         self.last_x: np.ndarray | None = None
+        self.last_s: np.ndarray | None = None  # Clarabel's slacks and duals of the last solve (ALADIN's active set)
+        self.last_z: np.ndarray | None = None
+
+    @property
+    def lower_bounded(self) -> np.ndarray:
+        """Positions of the variables with a finite lower bound (the order of their rows in Clarabel's A)."""
+        return self._has_lb.copy()
+
+    @property
+    def upper_bounded(self) -> np.ndarray:
+        """Positions of the variables with a finite upper bound (rows after the lower bounds')."""
+        return self._has_ub.copy()
 
     def admm_qp(self, tau: np.ndarray, lam: np.ndarray) -> QPData:
         """The full local QP for given tau and lambda (constant lambda @ tau dropped)."""
@@ -274,6 +286,7 @@ class AreaProblem:
         if status not in SOLVED_STATUSES:
             return LocalSolution(np.full(self.n_shared, np.nan), float("nan"), status, elapsed)
         self.last_x = x
+        self.last_s, self.last_z = np.asarray(sol.s), np.asarray(sol.z)
         return LocalSolution(x[self.shared_index].copy(), self.base_qp.objective(x), status, elapsed)
 
     def _trusted_status(self, sol: object) -> str:

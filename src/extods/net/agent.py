@@ -116,10 +116,14 @@ class SolveResult:
 
 
 def timed_solve(worker: AreaWorker, tau: np.ndarray, lam: np.ndarray, target_s: float | None,
-                rho: np.ndarray | None = None) -> SolveResult:
-    """Solve (in the worker thread); with a modelled ``target_s``, sleep the rest of it."""
+                rho: np.ndarray | None = None, curvature: bool = False) -> SolveResult:
+    """Solve (in the worker thread); with a modelled ``target_s``, sleep the rest of it. ``curvature``: with
+    ALADIN's answer."""
     t0 = time.perf_counter()
-    out = worker.solve(tau, lam) if rho is None else worker.solve(tau, lam, rho)
+    if curvature:
+        out = worker.solve(tau, lam, rho, curvature=True)
+    else:
+        out = worker.solve(tau, lam) if rho is None else worker.solve(tau, lam, rho)
     measured = time.perf_counter() - t0
     if target_s is not None and target_s > measured:
         time.sleep(target_s - measured)
@@ -529,7 +533,7 @@ class LiveAgent:
         token = self._solve_token
         target = float(self.compute.sample(self.rng)) if self.compute is not None else None
         fut = self._loop.run_in_executor(self._pool, timed_solve, self.worker, action.tau, action.lam, target,
-                                         action.rho)
+                                         action.rho, action.curvature)
         fut.add_done_callback(lambda f: self._solved(token, action, f))
 
     def _solved(self, token: int, action: StartSolve, fut: asyncio.Future[SolveResult]) -> None:
@@ -539,16 +543,19 @@ class LiveAgent:
             res = fut.result()
             sol = res.output.solution
             gamma, objective, status, t_lo, pv = sol.gamma, sol.objective, sol.status, res.t_lo_s, res.output.pv
+            answer = {"gradient": res.output.gradient, "curvature": res.output.curvature,
+                      "active_set": res.output.active_set}
         except Exception as exc:  # report a failed solve; the coordinator keeps the area's previous gamma
             self.counters["solve_error"] += 1
             log.warning("area %d: solve for iteration %d failed: %s", self.area, action.iteration, exc)
             gamma, objective, status, t_lo, pv = np.array(action.tau), math.nan, "Error", 0.0, None
+            answer = {}
         if not np.all(np.isfinite(gamma)):
             gamma = np.array(action.tau)  # what a failed solve reports; the status says it failed
         if self.on_solve is not None:
             self.on_solve(str(status), t_lo)
         self._call(lambda m, now: m.solve_finished(now, gamma=gamma, objective=objective, status=status,
-                                                  t_lo_s=t_lo, pv=pv))
+                                                  t_lo_s=t_lo, pv=pv, **answer))
 
     # -- the end of a run ------------------------------------------------------------------------
     def _apply(self, action: ApplySetpoints) -> None:

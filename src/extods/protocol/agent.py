@@ -93,6 +93,7 @@ class _Pending:
     lam: np.ndarray
     t2: float
     rho: np.ndarray | None = None
+    curvature: bool = False
 
 
 class AgentMachine:
@@ -460,7 +461,7 @@ class AgentMachine:
             return []
         self._newest_seen = msg.iteration
         rho = np.array(msg.rho) if len(msg.rho) else None
-        pending = _Pending(msg.iteration, np.array(msg.tau), np.array(msg.lam), self._wall(now), rho)
+        pending = _Pending(msg.iteration, np.array(msg.tau), np.array(msg.lam), self._wall(now), rho, msg.curvature)
         if self.state != AgentState.READY:  # busy or still building: keep only the newest
             if self._pending is not None:
                 self.counters["overtaken"] += 1
@@ -476,7 +477,7 @@ class AgentMachine:
     def _start(self, job: _Pending) -> list[Action]:
         self.state = AgentState.BUSY
         self._solving = job
-        return [StartSolve(job.iteration, job.tau, job.lam, job.rho)]
+        return [StartSolve(job.iteration, job.tau, job.lam, job.rho, job.curvature)]
 
     def _stamp_update(self, update: LocalUpdate, now: float) -> LocalUpdate:
         """The driver sends ``update`` at ``now``: that is its t3. A repeated broadcast gets this copy again."""
@@ -494,8 +495,12 @@ class AgentMachine:
         status: str,
         t_lo_s: float,
         pv: np.ndarray | None = None,
+        gradient: np.ndarray | None = None,
+        curvature: np.ndarray | None = None,
+        active_set: int = 0,
     ) -> list[Action]:
-        """The solve started by the last ``StartSolve`` is done; reply, then start the newest pending one."""
+        """The solve started by the last ``StartSolve`` is done; reply, then start the newest pending one.
+        ``gradient``, ``curvature``, ``active_set``: ALADIN's answer, when the broadcast asked for it."""
         if self.state != AgentState.BUSY or self._solving is None:
             return []
         job, self._solving = self._solving, None
@@ -509,6 +514,9 @@ class AgentMachine:
             status=status,
             objective=float(objective),
             pv=np.zeros(0) if pv is None else pv,
+            gradient=np.zeros(0) if gradient is None else gradient,
+            curvature=np.zeros(0) if curvature is None else curvature,
+            active_set=int(active_set),
         )
         self._last_update = update
         stamp = functools.partial(self._stamp_update, update)

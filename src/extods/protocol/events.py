@@ -83,6 +83,7 @@ class StartSolve:
     tau: np.ndarray
     lam: np.ndarray
     rho: np.ndarray | None = None  # per-entry penalty of the broadcast; None: the configured rho
+    curvature: bool = False  # the broadcast asks for ALADIN's answer (gradient, curvature, active-set digest)
 
 
 @dataclass(frozen=True)

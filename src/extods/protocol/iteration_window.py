@@ -190,7 +190,8 @@ class IterationWindow:
             rho = self.consensus.broadcast_rho(a)  # per-entry rho when the method sets it, else not sent
             w.t1[k] = t1
             self._broadcasts[a] = Broadcast(iteration=k, tau=tau, lam=lam, t1=t1,
-                                            rho=np.zeros(0) if rho is None else rho)
+                                            rho=np.zeros(0) if rho is None else rho,
+                                            curvature=self.consensus.wants_curvature)
             out.append(Send(a, self._broadcasts[a], iteration=k, stamp=functools.partial(self._stamp_broadcast, a, k)))
             timeout = self._rebroadcast_timeout(a)
             if self.rebroadcasting and timeout < self._threshold:
@@ -258,6 +259,9 @@ class IterationWindow:
         n_shared = len(self.consensus.index[area])
         problem = check_update(msg, n_shared=n_shared, n_pv=len(w.pv_phases),
                                limits=self.verifier.limits.get(area)) if solved else None
+        if problem is None and solved and j == self.k and area in self._broadcasts:  # the method's own fields
+            bc = self._broadcasts[area]
+            problem = self.consensus.check_answer(area, msg, bc.tau, bc.lam)
         t4 = self._wall(now)
         t1 = w.t1[j]
         timed = timing_ok(msg)  # an implausible update's stamps may be garbage too
@@ -312,7 +316,7 @@ class IterationWindow:
         ok = solved and problem is None
         if ok:
             try:
-                self.consensus.accept(area, msg.gamma)
+                self.consensus.accept_update(area, msg)
             except ValueError:
                 ok = False
         if ok:

@@ -106,6 +106,7 @@ def build_summary(
         "centralized_objective": centralized_objective,
         "objective_gap_rel": gap,
         **dict(setpoint_gaps or {"setpoint_gap_kw": None}),
+        "algorithm": "aladin" if stats.admm.get("method") == "aladin" else "admm",
         "admm": dict(stats.admm),
         "max_primal_residual": stats.max_primal_residual,
         "max_dual_residual": stats.max_dual_residual,

@@ -145,8 +145,11 @@ class Simulation:
             elif isinstance(action, StartSolve):
                 worker = self.workers[ident]
                 # (rho only when the broadcast set one: a solve hook written for (tau, lam) keeps working)
-                out = (worker.solve(action.tau, action.lam) if action.rho is None
-                       else worker.solve(action.tau, action.lam, action.rho))
+                if action.curvature:  # ALADIN's answer
+                    out = worker.solve(action.tau, action.lam, action.rho, curvature=True)
+                else:
+                    out = (worker.solve(action.tau, action.lam) if action.rho is None
+                           else worker.solve(action.tau, action.lam, action.rho))
                 t_lo = self._t_lo(ident, out.solution.solve_time_s, action.iteration)
                 self._push(self.now + t_lo, "solved", (ident, out, t_lo))
             elif isinstance(action, BuildArea):
@@ -263,7 +266,8 @@ class Simulation:
                 ident, out, t_lo = data
                 sol = out.solution
                 self._run_actions(ident, self.agents[ident].solve_finished(
-                    self.now, gamma=sol.gamma, objective=sol.objective, status=sol.status, t_lo_s=t_lo, pv=out.pv))
+                    self.now, gamma=sol.gamma, objective=sol.objective, status=sol.status, t_lo_s=t_lo, pv=out.pv,
+                    gradient=out.gradient, curvature=out.curvature, active_set=out.active_set))
             if sink is not None:
                 sink.drain()
             if done():

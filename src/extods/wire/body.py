@@ -45,6 +45,7 @@ MAX_DROP_REASONS = 32  # drop counters an agent may report in its SetpointsAck
 MAX_DROP_REASON_CHARS = 32  # and the length of each reason's name
 MAX_SELECTIVE_ACKS = 64  # indices above the cumulative point a ConfigAck / PeriodAck may list
 FRESH_BYTES = 16  # the coordinator's freshness token (Challenge; echoed in Hello)
+BROADCAST_CURVATURE = 1  # Broadcast flags bit 0: answer with ALADIN's gradient, curvature and active-set digest
 
 
 class MsgType(IntEnum):
@@ -216,8 +217,10 @@ def encode_body(msg: Message) -> list[Any]:
             ]
         case Broadcast():
             body = [_enc_array(msg.tau), _enc_array(msg.lam), _enc_float(msg.t1, "Broadcast.t1")]
-            if len(msg.rho):  # optional 4th element: per-entry rho set by the coordinator
+            if len(msg.rho) or msg.curvature:  # optional 4th element: per-entry rho set by the coordinator
                 body.append(_enc_array(msg.rho))
+            if msg.curvature:  # optional 5th element: flags (bit 0: answer with ALADIN's curvature)
+                body.append(BROADCAST_CURVATURE)
             return body
         case LocalUpdate():
             return [
@@ -228,7 +231,10 @@ def encode_body(msg: Message) -> list[Any]:
                 _enc_str(msg.status, "LocalUpdate.status"),
                 _enc_float(msg.objective, "LocalUpdate.objective"),
                 _enc_array(msg.pv),
-                *([_enc_kpi(msg.kpi)] if msg.kpi else []),  # optional 8th element: the radio KPIs
+                # optional 8th element: the radio KPIs; 9th: ALADIN's answer (the KPIs then an empty map at least)
+                *([_enc_kpi(msg.kpi)] if msg.kpi or msg.has_curvature else []),
+                *([[_enc_array(msg.gradient), _enc_array(msg.curvature),
+                    _enc_uint(msg.active_set, U64, "LocalUpdate.active_set")]] if msg.has_curvature else []),
             ]
         case FinalSetpoints():
             if not isinstance(msg.converged, bool | np.bool_):
@@ -311,6 +317,17 @@ def _kpi(value: Any) -> tuple[tuple[str, float | str], ...]:
                 raise MalformedBody(f"LocalUpdate kpi {name} longer than {MAX_KPI_TEXT} characters")
             out.append((name, text))
     return tuple(out)
+
+
+def _aladin_answer(value: Any) -> dict[str, Any]:
+    """LocalUpdate's optional 9th element [gradient, curvature, active_set]: shapes are the coordinator's to
+    check (it knows the area's shared entries); here only the types and that the curvature is a triangle."""
+    gradient, curvature, digest = _fields(value, 3)
+    g, w = _array(gradient), _array(curvature)
+    n = len(g)
+    if not n or len(w) != n * (n + 1) // 2:
+        raise MalformedBody("LocalUpdate ALADIN answer: curvature must hold n (n + 1) / 2 values for n gradients")
+    return {"gradient": g, "curvature": w, "active_set": _uint(digest, U64)}
 
 
 def _uint(value: Any, limit: int) -> int:
@@ -412,6 +429,14 @@ def decode_body(msg_type: MsgType, obj: Any, *, iteration: int) -> Message:
             t1, t2, t3 = _fields(obj, 3)
             return ClockReply(t1=_float(t1), t2=_float(t2), t3=_float(t3))
         case MsgType.BROADCAST:
+            curvature = False
+            if type(obj) is list and len(obj) == 5:
+                if _uint(obj[4], U32) != BROADCAST_CURVATURE:
+                    raise MalformedBody(f"Broadcast flags must be {BROADCAST_CURVATURE}")
+                curvature = True
+                obj = obj[:4]
+                if obj[3] == b"":  # no rho, but flags
+                    obj = obj[:3]
             if type(obj) is list and len(obj) == 4:
                 tau, lam, t1, rho = obj
                 rho_arr = _array(rho)
@@ -423,9 +448,14 @@ def decode_body(msg_type: MsgType, obj: Any, *, iteration: int) -> Message:
             tau_arr, lam_arr = _array(tau), _array(lam)
             if len(rho_arr) and len(rho_arr) != len(tau_arr):
                 raise MalformedBody("Broadcast rho and tau differ in length")
-            return Broadcast(iteration=iteration, tau=tau_arr, lam=lam_arr, t1=_float(t1), rho=rho_arr)
+            return Broadcast(iteration=iteration, tau=tau_arr, lam=lam_arr, t1=_float(t1), rho=rho_arr,
+                             curvature=curvature)
         case MsgType.LOCAL_UPDATE:
             kpi: tuple[tuple[str, float | str], ...] = ()
+            answer: dict[str, Any] = {}
+            if type(obj) is list and len(obj) == 9:
+                answer = _aladin_answer(obj[8])
+                obj = obj[:8]
             if type(obj) is list and len(obj) == 8:
                 kpi = _kpi(obj[7])
                 obj = obj[:7]
@@ -440,6 +470,7 @@ def decode_body(msg_type: MsgType, obj: Any, *, iteration: int) -> Message:
                 status=_str(status),
                 objective=_float(objective),
                 pv=_array(pv),
+                **answer,
             )
         case MsgType.FINAL_SETPOINTS:
             converged, rows, period = _fields(obj, 3)

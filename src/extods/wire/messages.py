@@ -175,7 +175,8 @@ class Broadcast(_ArrayMessage):
 
     ``t1`` is the coordinator's wall clock when it sent the broadcast of ``iteration``. ``rho`` is the
     penalty of each entry for this solve when the coordinator sets it (adaptive or per-quantity rho);
-    empty: the configuration's rho applies (and the field is not sent).
+    empty: the configuration's rho applies (and the field is not sent). ``curvature``: the coordinator runs
+    ALADIN and asks for the answer's gradient, curvature and active-set digest (docs/protocol.md).
     """
 
     iteration: int
@@ -183,6 +184,7 @@ class Broadcast(_ArrayMessage):
     lam: np.ndarray
     t1: float
     rho: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    curvature: bool = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "tau", _frozen_array(self.tau, "tau"))
@@ -206,6 +208,11 @@ class LocalUpdate(_ArrayMessage):
     area's local objective value, ``pv`` the area's PV setpoints of this solve: p_kw of every PV
     phase, then q_kvar, in the PV-phase order of the area configuration (empty if it has none). ``kpi``: the
     radio KPIs of the agent's modem it last read (``extods-agent --kpi-cmd``), (name, value) pairs.
+
+    ALADIN's answer (only when the broadcast asked for ``curvature``): ``gradient`` of the area's condensed
+    objective at gamma (one value per shared entry), ``curvature`` the sensitivity d gamma / d(rho tau - lambda)
+    as its packed upper triangle (n (n + 1) / 2 values), ``active_set`` a 64-bit digest of the solve's active
+    set (equal digests: the same active set). Empty arrays and 0 otherwise.
     """
 
     iteration: int
@@ -217,10 +224,20 @@ class LocalUpdate(_ArrayMessage):
     objective: float
     pv: np.ndarray = field(default_factory=lambda: np.zeros(0))
     kpi: tuple[tuple[str, float | str], ...] = ()  # the agent's latest radio KPIs (RADIO_KPI_FIELDS), optional
+    gradient: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    curvature: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    active_set: int = 0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "gamma", _frozen_array(self.gamma, "gamma"))
         object.__setattr__(self, "pv", _frozen_array(self.pv, "pv"))
+        object.__setattr__(self, "gradient", _frozen_array(self.gradient, "gradient"))
+        object.__setattr__(self, "curvature", _frozen_array(self.curvature, "curvature"))
+
+    @property
+    def has_curvature(self) -> bool:
+        """The update carries ALADIN's answer (a gradient)."""
+        return bool(len(self.gradient))
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,115 @@
+"""The agent's ALADIN answer: the gradient and condensed curvature of its last proximal solve.
+
+Reads the prepared problem's last solution (x, Clarabel's slacks s and duals z, in the row order of
+``extods.model.area.clarabel_data``: equalities, lower bounds, upper bounds, one 3-row cone per PV phase),
+decides the active set and hands it to ``extods.aladin.sensitivity``. Only the condensed form leaves the
+agent: W (packed upper triangle) and the gradient of the area's condensed objective at its shared values.
+"""
+
+from __future__ import annotations
+
+import hashlib
+
+import numpy as np
+
+from extods.aladin.sensitivity import ActiveCone, pack_symmetric, proximal_sensitivity
+from extods.model.area import AreaProblem
+
+#: a bound or cone counts as active only when its slack is this small (relative to the bound): a point a few
+#: 1e-6 inside a bound with a small multiplier is the interior point's answer on a degenerate bound, which
+#: does not pin the solution (measured on IEEE 34's regulator nodes: counting it active made W 14 % wrong)
+ACTIVE_SLACK = 1e-7
+
+
+def _active(slack: np.ndarray, mult: np.ndarray) -> np.ndarray:
+    return (mult > slack) & (slack <= ACTIVE_SLACK)
+
+
+def active_set(problem: AreaProblem) -> tuple[np.ndarray, list[ActiveCone]]:
+    """(variables held at a bound, PV cones on their boundary) of the last solve: a bound row or cone is
+    active when its multiplier exceeds its slack and the slack is at most ``ACTIVE_SLACK``."""
+    s, z = problem.last_s, problem.last_z
+    assert s is not None and z is not None
+    qp = problem.base_qp
+    o = qp.a_eq.shape[0]
+    lower, upper = problem.lower_bounded, problem.upper_bounded
+    nl, nu = len(lower), len(upper)
+    act_l = lower[_active(s[o:o + nl], z[o:o + nl])]
+    act_u = upper[_active(s[o + nl:o + nl + nu], z[o + nl:o + nl + nu])]
+    o2 = o + nl + nu
+    cones = []
+    for j in range(len(qp.soc_s)):
+        s0, s1, s2 = s[o2 + 3 * j:o2 + 3 * j + 3]
+        z0 = z[o2 + 3 * j]
+        r = float(np.hypot(s1, s2))
+        if z0 > s0 - r and s0 - r <= ACTIVE_SLACK * max(1.0, s0) and r > 1e-12:
+            cones.append(ActiveCone(int(qp.soc_p[j]), int(qp.soc_q[j]), float(s1), float(s2), float(z0)))
+    return np.union1d(act_l, act_u).astype(int), cones
+
+
+def active_set_digest(bounds: np.ndarray, cones: list[ActiveCone]) -> int:
+    """A 64-bit digest of the active set (the bound positions and cone positions): equal digests of two
+    answers mean the same active set, so the coordinator can tell a settled area without seeing its internals."""
+    h = hashlib.blake2b(digest_size=8)
+    h.update(np.asarray(bounds, dtype="<i8").tobytes())
+    h.update(b"|")
+    h.update(np.asarray([c.ip for c in cones], dtype="<i8").tobytes())
+    return int.from_bytes(h.digest(), "little")
+
+
+def barrier_terms(problem: AreaProblem) -> tuple[np.ndarray, list[ActiveCone]]:
+    """The interior point's own view of the inequalities at its last iterate: per variable the barrier
+    stiffness sum of z / s of its bound rows, and every PV cone with its multiplier and slack.
+
+    Clarabel stops with complementarity s z of about 1e-7 (a bound held with s = 5e-7, z = 0.04; a degenerate
+    one at s = 5e-6 with a small z): a yes/no active set read off such a point is wrong either way on some
+    rows (measured on IEEE 34: 14 % and 60 % errors in W against finite differences), while z / s weighs
+    each row as the interior point's Newton step does."""
+    s, z = problem.last_s, problem.last_z
+    assert s is not None and z is not None
+    qp = problem.base_qp
+    o = qp.a_eq.shape[0]
+    lower, upper = problem.lower_bounded, problem.upper_bounded
+    nl, nu = len(lower), len(upper)
+    stiff = np.zeros(qp.n)
+    np.add.at(stiff, lower, _ratio(z[o:o + nl], s[o:o + nl]))
+    np.add.at(stiff, upper, _ratio(z[o + nl:o + nl + nu], s[o + nl:o + nl + nu]))
+    o2 = o + nl + nu
+    cones = []
+    for j in range(len(qp.soc_s)):
+        s0, s1, s2 = s[o2 + 3 * j:o2 + 3 * j + 3]
+        z0 = float(z[o2 + 3 * j])
+        r = float(np.hypot(s1, s2))
+        if r > 1e-12 and z0 > 0:
+            cones.append(ActiveCone(int(qp.soc_p[j]), int(qp.soc_q[j]), float(s1), float(s2), z0,
+                                    stiffness=float(_ratio(np.array([z0]), np.array([max(s0 - r, 0.0)]))[0])))
+    return stiff, cones
+
+
+#: the largest barrier stiffness z / s (a bound with s = 0: pinned, within round-off)
+MAX_STIFFNESS = 1e10
+
+
+def _ratio(z: np.ndarray, s: np.ndarray) -> np.ndarray:
+    return np.minimum(np.maximum(z, 0.0) / np.maximum(s, z / MAX_STIFFNESS + 1e-300), MAX_STIFFNESS)
+
+
+def condensed_answer(problem: AreaProblem, tau: np.ndarray, lam: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """(gradient, packed curvature, active-set digest) of the last solve, which answered ``tau`` and ``lam``.
+
+    gradient: of the area's condensed objective F(s) = min {f(x) : x[S] = s, x feasible} at s = gamma, which
+    the proximal step's optimality gives as rho (tau - gamma) - lambda. curvature: W = d gamma / d(rho tau -
+    lambda), packed (``extods.aladin.sensitivity.pack_symmetric``).
+    """
+    assert problem.last_x is not None
+    shared = problem.shared_index
+    gamma = problem.last_x[shared]
+    rho = problem.rho_entry
+    gradient = rho * (np.asarray(tau, dtype=float) - gamma) - np.asarray(lam, dtype=float)
+    hess = problem.base_qp.p_diag.copy()
+    np.add.at(hess, shared, rho)
+    stiff, barrier_cones = barrier_terms(problem)
+    w = proximal_sensitivity(hessian_diag=hess + stiff, a_eq=problem.base_qp.a_eq, shared=shared,
+                             active_bounds=np.zeros(0, dtype=int), cones=barrier_cones, cone_rows=False)
+    bounds, cones = active_set(problem)
+    return gradient, pack_symmetric(w), active_set_digest(bounds, cones)
