@@ -55,6 +55,7 @@ class AladinMethod:
     fallback: str = "admm"  # admm | none
     adaptive: bool = False  # residual-driven step: halve while the primal residual does not fall, regrow after
     min_step: float = 0.05
+    safeguard: bool = False  # an ALADIN step after which the primal residual did not fall: an ADMM round next
     trust_pu: float = 0.0  # > 0: trust region on the step, |dtau| <= R and |dlambda| <= rho R, R from this
 
     def __post_init__(self) -> None:
@@ -116,6 +117,8 @@ class AladinState:
     max_slack_pu: float = 0.0
     step_size: float = 1.0
     radius: float = 0.0
+    merit_prev: float = float("inf")
+    last_kind: str = ""
     prev_primal: float = float("inf")
     wants_curvature: bool = True  # the broadcasts ask for the ALADIN answer
     fixed_rho: bool = True
@@ -235,9 +238,14 @@ class AladinState:
         self.k += 1
         m = self.method
         tau_prev = self.tau
+        merit = self._merit()
+        bad_step = m.safeguard and self.last_kind == "aladin" and merit > self.merit_prev
+        self.merit_prev = merit
         tau_qp, lam_qp, slack = self.coupled_qp()
         self.max_slack_pu = max(self.max_slack_pu, slack)
-        if slack > m.slack_tol_pu and m.fallback == "admm":
+        self.last_kind = "aladin"
+        if bad_step or (slack > m.slack_tol_pu and m.fallback == "admm"):
+            self.last_kind = "admm"
             tau_qp, lam_qp = self._admm_round()
             alpha = 1.0
             self.admm_steps += 1
@@ -281,6 +289,17 @@ class AladinState:
         if m.quantities is not None:
             ok = self._within_tolerances(np.asarray(primal_v), cat, dual_v) and alpha == 1.0
         return Residuals(primal, dual, ok)
+
+    def _merit(self) -> float:
+        """The largest |gamma - tau| against the tau the areas answered, in physical units (pu^2, kW):
+        zero exactly at the optimum, since every QP and ADMM step leaves the duals balanced."""
+        q = self.method.quantities
+        out = 0.0
+        for a, idx in self.index.items():
+            if len(idx):
+                scale = q.to_physical[idx] if q is not None else 1.0
+                out = max(out, float(np.max(np.abs(self.gammas[a] - self.tau[idx]) * scale)))
+        return out
 
     def _within_tolerances(self, primal_v: np.ndarray, cat: np.ndarray, dual_v: np.ndarray) -> bool:
         """Every entry's primal and dual change within its quantity's absolute tolerance (pu^2 for w, kW/kvar)."""
