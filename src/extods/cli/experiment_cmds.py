@@ -129,6 +129,17 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 # -- compare ----------------------------------------------------------------------------------------
 
 
+def _algorithms(value: str | None) -> tuple[str, ...]:
+    """--algorithm admm,aladin as a tuple; a name that is no algorithm is a usage error."""
+    from extods.case.config import ALGORITHMS
+
+    names = tuple(m.strip() for m in (value or "").split(",") if m.strip())
+    bad = [n for n in names if n not in ALGORITHMS]
+    if bad:
+        raise usage_error(f"--algorithm {bad[0]!r}: must be one of {', '.join(ALGORITHMS)}")
+    return names
+
+
 def cmd_compare(args: argparse.Namespace) -> int:
     from extods.experiments.compare import CompareSpec, run_compare
     from extods.experiments.runs import ExperimentError, parse_policies
@@ -140,6 +151,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
             reps=args.reps, impairment_path=_impairment_path(args, cfg), base_seed=args.seed, mode=args.mode,
             max_iter=args.max_iter, tcc_s=args.tcc_s, compute=args.compute,
             admm=tuple(m.strip() for m in args.admm.split(",") if m.strip()) if args.admm else (),
+            algorithms=_algorithms(args.algorithm),
         )
         result_dir(args.out)
         s = run_compare(spec, args.out, jobs=args.jobs, quiet=args.quiet, executor=_executor(args))
@@ -148,7 +160,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
     out = Path(args.out)
     areas = s["areas"]
     def label(p: dict) -> str:
-        return p["policy"] if p.get("admm") is None else f"{p['policy']} [{p['admm']}]"
+        tags = "".join(f" [{p[k]}]" for k in ("admm", "algorithm") if p.get(k) is not None)
+        return p["policy"] + tags
 
     width = max(8, *(len(label(p)) for p in s["policies"]))
     print(f"{'policy':<{width}s} {'conv':>5s} {'iterations':>14s} {'T s':>16s} "
@@ -301,4 +314,6 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="comma separated policy specs, e.g. wait-all,static:0.20,dynamic:thr0=0.2,batch=5")
     p.add_argument("--admm", help="comma separated ADMM methods to run every policy with, e.g. "
                                   "plain,adaptive,accelerated (entries of compare_summary.json gain admm)")
+    p.add_argument("--algorithm", help="comma separated coordination schemes to run every policy with: admm,aladin "
+                                       "(crossed with --admm and the policies; docs/coordination.md)")
     p.set_defaults(func=cmd_compare)

@@ -40,6 +40,7 @@ class CompareSpec:
     tcc_s: float | None = None
     compute: str = "auto"
     admm: tuple[str, ...] = ()  # ADMM methods to cross with the policies (empty: the config's)
+    algorithms: tuple[str, ...] = ()  # coordination schemes to cross with them (empty: the config's)
 
 
 def plan_compare(spec: CompareSpec, out_dir: Path, *, base_seed: int) -> list[RunTask]:
@@ -57,15 +58,17 @@ def plan_compare(spec: CompareSpec, out_dir: Path, *, base_seed: int) -> list[Ru
     imp = Path(spec.impairment_path).resolve() if spec.impairment_path is not None else None
     digests = (file_digest(config), file_digest(imp))
     tasks = []
-    for admm, policy in [(m, p) for m in (spec.admm or (None,)) for p in spec.policies]:
+    for alg, admm, policy in [(g, m, p) for g in (spec.algorithms or (None,)) for m in (spec.admm or (None,))
+                              for p in spec.policies]:
         for r in range(spec.reps):
-            label = f"runs/{policy.slug}/rep-{r + 1}" if admm is None else f"runs/{policy.slug}/{admm}/rep-{r + 1}"
+            parts = [policy.slug, *(x for x in (alg, admm) if x is not None), f"rep-{r + 1}"]
+            label = "runs/" + "/".join(parts)
             thr = dict(policy.params).get("threshold_s") if policy.name == "static" else None
             tasks.append(RunTask(
                 run_dir=str(out_dir / label), label=label, policy=policy, seed=base_seed + r, rep=r + 1,
                 config_path=str(config), impairment_path=None if imp is None else str(imp),
                 max_iter=spec.max_iter, tcc_s=spec.tcc_s, compute=spec.compute, mode=spec.mode,
-                threshold_s=None if thr is None else float(thr), digests=digests, admm=admm,
+                threshold_s=None if thr is None else float(thr), digests=digests, admm=admm, algorithm=alg,
             ))
     return tasks
 
@@ -74,11 +77,14 @@ def aggregate_compare(spec: CompareSpec, results: Sequence[RunResult], *, base_s
     """compare_summary.json from the runs' results."""
     areas = areas_of(results)
     policies = []
-    for admm in spec.admm or (None,):
-        for p in spec.policies:
-            group = [r for r in results if r.task.policy.slug == p.slug and r.task.admm == admm]
-            policies.append({"policy": p.spec, "slug": p.slug, "name": p.name, "admm": admm,
-                             "params": {k: v for k, v in p.params}, **group_stats(group, spec.reps, areas)})
+    for alg, admm, p in [(g, m, p) for g in (spec.algorithms or (None,)) for m in (spec.admm or (None,))
+                         for p in spec.policies]:
+        group = [r for r in results if r.task.policy.slug == p.slug and r.task.admm == admm
+                 and r.task.algorithm == alg]
+        done = [r.summary.get("algorithm") for r in group if r.summary is not None]
+        policies.append({"policy": p.spec, "slug": p.slug, "name": p.name, "admm": admm,
+                         "algorithm": alg if alg is not None else (done[0] if done else None),
+                         "params": {k: v for k, v in p.params}, **group_stats(group, spec.reps, areas)})
     first, last = policies[0], policies[-1]
     return {
         "kind": "comparison",
@@ -111,7 +117,8 @@ def _report(out_dir: Path, s: dict[str, Any]) -> str:
     lines += ["", "## Per policy (mean ± sample std over repetitions)", ""]
     headers = ["policy", "converged", "iterations", "T (s)", "mean T(k) (s)",
                *[f"LU{a} (%)" for a in s["areas"]], "max residual"]
-    rows = [[f"`{p['policy']}`" + (f" [{p['admm']}]" if p.get("admm") else ""), f"{p['converged_reps']}/{s['reps']}",
+    rows = [[f"`{p['policy']}`" + (f" [{p['admm']}]" if p.get("admm") else "")
+             + (f" [{p['algorithm']}]" if p.get("algorithm") else ""), f"{p['converged_reps']}/{s['reps']}",
              pm(p["iterations_mean"], p["iterations_std"], 1),
              pm(p["total_time_s_mean"], p["total_time_s_std"], 2), fmt(p["mean_t_k_s_mean"], 3),
              *[fmt(v, 1) for v in p["lu_percent_mean"]], fmt(p["max_residual_mean"], 6)] for p in s["policies"]]

@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from extods.case.config import load_config, with_admm_method
+from extods.case.config import load_config, with_admm_method, with_algorithm
 from extods.case.prepared import prepare_case
 from extods.errors import ExtodsError
 from extods.impairment import load_impairment
@@ -165,6 +165,7 @@ class RunTask:
     mode: str = "sim"
     threshold_s: float | None = None  # for a static threshold of a sweep
     admm: str | None = None  # --admm METHOD over the config's [admm] method (None: the config's)
+    algorithm: str | None = None  # --algorithm NAME over the config's [dopf] algorithm (None: the config's)
     digests: tuple[str | None, str | None] = field(default=(None, None), compare=False)
 
     def identity(self) -> dict[str, Any]:
@@ -183,6 +184,7 @@ class RunTask:
             "tcc_s": self.tcc_s,
             "compute": self.compute,
             **({"admm": self.admm} if self.admm is not None else {}),
+            **({"algorithm": self.algorithm} if self.algorithm is not None else {}),
         }
 
 
@@ -256,14 +258,17 @@ _IMPAIRMENTS: dict[tuple[str, float, float], Any] = {}
 
 
 def _case_for(task: RunTask):  # -> PreparedCase
-    key = (task.config_path, task.max_iter, task.admm)
+    key = (task.config_path, task.max_iter, task.admm, task.algorithm)
     case = _CASES.get(key)
     if case is None:
         cfg = load_config(task.config_path)
         if task.admm is not None:
             cfg = with_admm_method(cfg, task.admm)
+        if task.algorithm is not None:
+            cfg = with_algorithm(cfg, task.algorithm)
         if task.max_iter is not None:
             cfg.admm.max_iter = task.max_iter
+            cfg.aladin.max_iter = task.max_iter
         case = prepare_case(cfg)
         _CASES[key] = case
     return case
@@ -306,6 +311,8 @@ def _run_live(task: RunTask, run_dir: Path) -> None:
            "--exit-with-parent", str(os.getpid())]  # a killed experiment leaves no run (and no agent) behind
     if task.admm is not None:
         cmd += ["--admm", task.admm]
+    if task.algorithm is not None:
+        cmd += ["--algorithm", task.algorithm]
     if task.impairment_path is not None:
         cmd += ["--impairment", task.impairment_path]
     with open(run_dir / "extods-run.log", "w", encoding="utf-8") as log:
