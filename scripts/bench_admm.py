@@ -17,6 +17,14 @@ Scenarios: wait-all; paper-lte.toml at static --thr (Thr*); the largest area lat
 at 1, 5, 10 and 20 MVA under wait-all. Simulated (virtual time, modelled compute, Tcc fixed at 1 ms).
 
     python scripts/bench_admm.py [--jobs 2] [--out out/bench_admm] [--quick]
+
+With ``--algorithm admm,aladin`` it measures the coordination schemes instead (docs/coordination.md): the
+robust ADMM default against ALADIN on IEEE 123 (configs/ieee123_5area_robust.toml) in 5, 10 and 20 areas,
+SMART-DS in 4 and 8, IEEE 34 in 3 and 5 (``--with-9500``: IEEE 9500 in 20 and 50 too), wait-all and with
+the largest area late 30 % of the time: rounds, objective gap, setpoint gap, and the largest update and
+broadcast datagram in bytes (summary.json's packet_bytes). ``--cases`` then takes ids such as ieee123-10.
+
+    python scripts/bench_admm.py --algorithm admm,aladin [--jobs 2] [--with-9500]
 """
 
 from __future__ import annotations
@@ -162,6 +170,61 @@ def run_one(task: dict[str, Any]) -> dict[str, Any]:
     }
 
 
+ALGORITHM_CASES = (("ieee123", "ieee123_5area_robust.toml", (5, 10, 20)), ("smartds", "smartds_4area.toml", (4, 8)),
+                   ("ieee34", "ieee34_3area.toml", (3, 5)))
+CASES_9500 = (("ieee9500", "ieee9500_20area.toml", (20, 50)),)
+
+
+def run_algorithm(task: dict[str, Any]) -> dict[str, Any]:
+    """One simulated run of an algorithm table row."""
+    from extods.case.config import load_config, with_algorithm
+    from extods.case.prepared import prepare_case
+    from extods.policy import make_policy
+    from extods.sim.runner import Simulation
+
+    cfg = with_algorithm(load_config(task["config"]), task["algorithm"])
+    cfg.admm.max_iter = cfg.aladin.max_iter = task["max_iter"]
+    case = prepare_case(cfg, areas=task["areas"])
+    impairment, pol = _scenario_impairment(task["scenario"], case, Path(task["tmp"]))
+    if pol is None:
+        pol = ("static", {"threshold_s": task["thr"]})
+    start = time.perf_counter()
+    s = Simulation(case, make_policy(pol[0], **pol[1]), impairment, seed=task["seed"], tcc_s=0.001).run(None)
+    sizes = s.get("packet_bytes") or {}
+    up = max((v["max_bytes"] for k, v in sizes.items() if k != "0"), default=None)
+    return {**{k: task[k] for k in ("case", "areas", "algorithm", "scenario")}, "iterations": s["iterations"],
+            "converged": s["converged"], "objective_gap_rel": s["objective_gap_rel"],
+            "setpoint_gap_kw": s["setpoint_gap_kw"], "max_update_bytes": up,
+            "max_broadcast_bytes": sizes.get("0", {}).get("max_bytes"), "wall_s": time.perf_counter() - start}
+
+
+def algorithm_table(args: argparse.Namespace, out: Path, tmp: Path) -> int:
+    algorithms = [a.strip() for a in args.algorithm.split(",") if a.strip()]
+    cases = ALGORITHM_CASES + (CASES_9500 if args.with_9500 else ())
+    keep = set(args.cases.split(",")) if args.cases else None
+    scenarios = ("wait-all",) if args.quick else ("wait-all", "late30")
+    tasks = [{"case": f"{name}-{n}", "config": str(ROOT / "configs" / cfg), "areas": n, "algorithm": alg,
+              "scenario": sc, "thr": args.thr, "seed": args.seed, "max_iter": args.max_iter, "tmp": str(tmp)}
+             for name, cfg, ns in cases for n in ns for sc in scenarios for alg in algorithms
+             if keep is None or f"{name}-{n}" in keep]
+    start = time.perf_counter()
+    with ProcessPoolExecutor(max_workers=args.jobs) as pool:
+        rows = list(pool.map(run_algorithm, tasks))
+    wall = time.perf_counter() - start
+    (out / "bench_algorithms.json").write_text(json.dumps({"rows": rows, "wall_s": wall}, indent=1, default=str))
+    print("| case | areas | scenario | algorithm | rounds | objective gap | setpoint gap | update / broadcast bytes |")
+    print("|---|---:|---|---|---:|---:|---:|---:|")
+    for r in rows:
+        conv = "" if r["converged"] else " (not converged)"
+        gap = r["objective_gap_rel"] if r["objective_gap_rel"] is not None else float("nan")
+        sp = r["setpoint_gap_kw"] if r["setpoint_gap_kw"] is not None else float("nan")
+        print(f"| {r['case'].rsplit('-', 1)[0]} | {r['areas']} | {r['scenario']} | {r['algorithm']} | "
+              f"{r['iterations']}{conv} | {gap:.1e} | {sp:.2f} kW | {r['max_update_bytes']} / "
+              f"{r['max_broadcast_bytes']} |")
+    print(f"\n{len(rows)} runs in {wall:.0f} s with --jobs {args.jobs}; rows in {out / 'bench_algorithms.json'}")
+    return 0
+
+
 def _task(case_id, spec, method, admm, scenario, args, tmp, s_base=None, rho_pu=None) -> dict[str, Any]:
     return {"case": case_id, "spec": spec, "method": method, "admm": admm, "scenario": scenario, "s_base": s_base,
             "rho_pu": rho_pu, "thr": args.thr, "seed": args.seed, "max_iter": args.max_iter, "tmp": str(tmp)}
@@ -194,10 +257,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--cases", help="comma-separated case ids (default: all)")
     p.add_argument("--quick", action="store_true", help="wait-all only, no tuning grid, no base sweep")
     p.add_argument("--ieee34-dss", default=str(IEEE34_DSS))
+    p.add_argument("--algorithm", help="comma separated schemes (admm,aladin): the algorithm table instead")
+    p.add_argument("--with-9500", action="store_true", help="algorithm table: IEEE 9500 in 20 and 50 areas too")
     args = p.parse_args(argv)
     out = Path(args.out)
     tmp = out / "impairments"
     tmp.mkdir(parents=True, exist_ok=True)
+    if args.algorithm:
+        return algorithm_table(args, out, tmp)
     specs = case_specs(out, Path(args.ieee34_dss))
     if args.cases:
         keep = set(args.cases.split(","))

@@ -53,10 +53,6 @@ class AladinMethod:
     delta: float = 1e-9  # coupling slack regularisation, times 1 / rho
     slack_tol_pu: float = 1e-5  # largest coupling slack (pu) before the round falls back to ADMM
     fallback: str = "admm"  # admm | none
-    adaptive: bool = False  # residual-driven step: halve while the primal residual does not fall, regrow after
-    min_step: float = 0.05
-    safeguard: bool = False  # an ALADIN step after which the primal residual did not fall: an ADMM round next
-    trust_pu: float = 0.0  # > 0: trust region on the step, |dtau| <= R and |dlambda| <= rho R, R from this
 
     def __post_init__(self) -> None:
         if not 0.0 < self.damping <= 1.0:
@@ -115,11 +111,6 @@ class AladinState:
     damped_steps: int = 0
     admm_steps: int = 0
     max_slack_pu: float = 0.0
-    step_size: float = 1.0
-    radius: float = 0.0
-    merit_prev: float = float("inf")
-    last_kind: str = ""
-    prev_primal: float = float("inf")
     wants_curvature: bool = True  # the broadcasts ask for the ALADIN answer
     fixed_rho: bool = True
     _changed: set[int] = field(default_factory=set)
@@ -238,23 +229,12 @@ class AladinState:
         self.k += 1
         m = self.method
         tau_prev = self.tau
-        merit = self._merit()
-        bad_step = m.safeguard and self.last_kind == "aladin" and merit > self.merit_prev
-        self.merit_prev = merit
         tau_qp, lam_qp, slack = self.coupled_qp()
         self.max_slack_pu = max(self.max_slack_pu, slack)
-        self.last_kind = "aladin"
-        if bad_step or (slack > m.slack_tol_pu and m.fallback == "admm"):
-            self.last_kind = "admm"
+        if slack > m.slack_tol_pu and m.fallback == "admm":
             tau_qp, lam_qp = self._admm_round()
             alpha = 1.0
             self.admm_steps += 1
-        elif m.adaptive:
-            alpha = self.step_size
-            if alpha < 1.0:
-                self.damped_steps += 1
-            else:
-                self.full_steps += 1
         elif self._changed and m.damping < 1.0:
             alpha = m.damping
             self.damped_steps += 1
@@ -262,13 +242,6 @@ class AladinState:
             alpha = 1.0
             self.full_steps += 1
         self._changed = set()
-        if m.trust_pu > 0:
-            if self.radius == 0.0:
-                self.radius = m.trust_pu
-            big_tau = float(np.max(np.abs(tau_qp - tau_prev))) if len(tau_prev) else 0.0
-            big_lam = max((float(np.max(np.abs(lam_qp[a] - self.lams[a]))) for a in self.index if len(self.index[a])),
-                          default=0.0)
-            alpha = min(alpha, self.radius / max(big_tau, 1e-300), self.rho0 * self.radius / max(big_lam, 1e-300))
         primal_v = np.concatenate([self.gammas[a] - tau_qp[i] for a, i in self.index.items()]) if self.index else []
         cat = np.concatenate(list(self.index.values())) if self.index else np.zeros(0, dtype=int)
         dual_v = tau_qp - tau_prev
@@ -276,30 +249,10 @@ class AladinState:
         self.lams = {a: self.lams[a] + alpha * (lam_qp[a] - self.lams[a]) for a in self.index}
         primal = float(np.max(np.abs(primal_v))) if len(cat) else 0.0
         dual = float(np.max(np.abs(dual_v))) if len(dual_v) else 0.0
-        if m.trust_pu > 0:
-            self.radius = self.radius * 2.0 if primal < 0.8 * self.prev_primal else max(self.radius / 2.0, 1e-6)
-            self.prev_primal = primal
-        if m.adaptive:
-            if primal > 0.8 * self.prev_primal:
-                self.step_size = max(self.step_size * m.damping, m.min_step)
-            else:
-                self.step_size = min(1.0, self.step_size * 1.5)
-            self.prev_primal = primal
         ok = None
         if m.quantities is not None:
             ok = self._within_tolerances(np.asarray(primal_v), cat, dual_v) and alpha == 1.0
         return Residuals(primal, dual, ok)
-
-    def _merit(self) -> float:
-        """The largest |gamma - tau| against the tau the areas answered, in physical units (pu^2, kW):
-        zero exactly at the optimum, since every QP and ADMM step leaves the duals balanced."""
-        q = self.method.quantities
-        out = 0.0
-        for a, idx in self.index.items():
-            if len(idx):
-                scale = q.to_physical[idx] if q is not None else 1.0
-                out = max(out, float(np.max(np.abs(self.gammas[a] - self.tau[idx]) * scale)))
-        return out
 
     def _within_tolerances(self, primal_v: np.ndarray, cat: np.ndarray, dual_v: np.ndarray) -> bool:
         """Every entry's primal and dual change within its quantity's absolute tolerance (pu^2 for w, kW/kvar)."""
