@@ -32,6 +32,13 @@ def case():
     return prepare_case(with_algorithm(load_config(IEEE34), "aladin"))
 
 
+@pytest.fixture(scope="module")
+def wait_all(case, tmp_path_factory):
+    """(summary, result folder) of the wait-all simulation of IEEE 34 in 3 areas with ALADIN."""
+    out = tmp_path_factory.mktemp("aladin-wait-all")
+    return Simulation(case, make_policy("wait-all"), tcc_s=0.001).run(out), out
+
+
 def test_curvature_is_the_jacobian_of_the_proximal_solution(case):
     """W = d gamma / d(rho tau - lambda), checked against finite differences of real Clarabel solves, on the
     area with PV units (active cones and bounds); PSD and at most 1/rho."""
@@ -101,10 +108,10 @@ def test_config_names_the_algorithm(tmp_path):
     assert load_config(IEEE34).dopf.algorithm == "admm"  # the default stays ADMM
 
 
-def test_coupled_qp_reaches_the_centralized_optimum(case, tmp_path):
+def test_coupled_qp_reaches_the_centralized_optimum(wait_all):
     """Wait-all on IEEE 34 in 3 areas: ALADIN stops at the centralized optimum in at most 20 rounds, the final
     audit (every area re-solved from its payload) agrees, and summary.json names the algorithm."""
-    summary = Simulation(case, make_policy("wait-all"), tcc_s=0.001).run(tmp_path)
+    summary, _ = wait_all
     assert summary["status"] == "converged" and summary["algorithm"] == "aladin"
     assert summary["iterations"] <= 20
     assert abs(summary["objective_gap_rel"]) <= 1e-4
@@ -132,3 +139,26 @@ def test_a_stale_area_is_reused_and_convergence_waits_for_a_fresh_round(case, tm
     assert any(r["outcome"] == "late" for r in mine)
     last = max(int(r["k"]) for r in rows)
     assert {r["outcome"] for r in rows if int(r["k"]) == last} == {"on_time"}
+
+
+@pytest.mark.slow
+def test_live_run_matches_the_simulator(wait_all, tmp_path):
+    """``extods run --algorithm aladin``: real agent processes over UDP on loopback answer with the curvature and
+    the run takes the simulator's rounds to the same objective (wait-all)."""
+    import json
+    import subprocess
+    import sys
+
+    text = IEEE34.read_text(encoding="utf-8").replace('feeder = "../feeders/', f'feeder = "{ROOT.as_posix()}/feeders/')
+    config = tmp_path / "ieee34.toml"
+    config.write_text(text.replace("port = 47800", "port = 0"), encoding="utf-8")
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "extods.cli.main", "run", "--config", str(config), "--algorithm", "aladin",
+           "--policy", "wait-all", "--out", str(out), "--quiet", "--no-plots"]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stdout + res.stderr
+    live = json.loads((out / "summary.json").read_text(encoding="utf-8"))
+    sim, _ = wait_all  # the same case (only the port differs)
+    assert live["algorithm"] == sim["algorithm"] == "aladin" and live["converged"] and sim["converged"]
+    assert live["iterations"] == sim["iterations"]
+    assert live["objective"] == pytest.approx(sim["objective"], rel=1e-6)
