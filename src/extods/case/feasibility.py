@@ -45,7 +45,7 @@ def infeasible_summary(mode: str, case: PreparedCase, policy: dict[str, Any], wh
                        seed: int | None = None, extra: dict[str, Any] | None = None) -> dict[str, Any]:
     """summary.json of a run that ended before iterating because the case has no feasible point."""
     summary: dict[str, Any] = {
-        "mode": mode, "case": case.config.name, "seed": seed, "policy": policy,
+        "mode": mode, "case": case.config.name, "seed": seed, "policy": policy, "algorithm": case.config.dopf.algorithm,
         "status": INFEASIBLE, "message": why.message, "converged": False, "iterations": 0,
         "total_time_s": 0.0, "objective": None, "centralized_objective": None,
         "infeasibility": why.detail,
