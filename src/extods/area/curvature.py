@@ -89,8 +89,9 @@ def barrier_terms(problem: AreaProblem) -> tuple[np.ndarray, list[ActiveCone]]:
 #: the largest barrier stiffness z / s, pu (a bound with s = 0 would pin its variable): a bound that pins a
 #: shared entry on the linearisation is in truth one-sided, and two areas pinning the same entry at different
 #: values make the coupled QP inconsistent (IEEE 34 in 3 areas: slack 1e-2 pu, duals 1e8, no convergence
-#: with a cap of 1e10; 15 rounds with 1e4; IEEE 34 in 5 areas: 42 rounds with 1e3, none in 80 with 1e4)
-MAX_STIFFNESS = 1e4
+#: with a cap of 1e10; 15 rounds with 1e4, 18 with 1e3; IEEE 34 in 5 areas: none in 80 with 1e4 or 1e5, 42
+#: with 1e3; IEEE 123 in 20 areas 21 with 1e4, 25 with 1e3): the smaller cap converges on every case measured
+MAX_STIFFNESS = 1e3
 
 
 def _ratio(z: np.ndarray, s: np.ndarray) -> np.ndarray:
