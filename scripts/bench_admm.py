@@ -21,8 +21,9 @@ at 1, 5, 10 and 20 MVA under wait-all. Simulated (virtual time, modelled compute
 With ``--algorithm admm,aladin`` it measures the coordination schemes instead (docs/coordination.md): the
 robust ADMM default against ALADIN on IEEE 123 (configs/ieee123_5area_robust.toml) in 5, 10 and 20 areas,
 SMART-DS in 4 and 8, IEEE 34 in 3 and 5 (``--with-9500``: IEEE 9500 in 20 and 50 too), wait-all and with
-the largest area late 30 % of the time: rounds, objective gap, setpoint gap, and the largest update and
-broadcast datagram in bytes (summary.json's packet_bytes). ``--cases`` then takes ids such as ieee123-10.
+the largest area late 30 % of the time: rounds, objective gap, setpoint gap, and the largest datagram an
+agent sent (its LocalUpdate) and the coordinator sent (a configuration chunk: broadcasts are smaller), in
+bytes (summary.json's packet_bytes). ``--cases`` then takes ids such as ieee123-10.
 
     python scripts/bench_admm.py --algorithm admm,aladin [--jobs 2] [--with-9500]
 """
@@ -195,7 +196,7 @@ def run_algorithm(task: dict[str, Any]) -> dict[str, Any]:
     return {**{k: task[k] for k in ("case", "areas", "algorithm", "scenario")}, "iterations": s["iterations"],
             "converged": s["converged"], "objective_gap_rel": s["objective_gap_rel"],
             "setpoint_gap_kw": s["setpoint_gap_kw"], "max_update_bytes": up,
-            "max_broadcast_bytes": sizes.get("0", {}).get("max_bytes"), "wall_s": time.perf_counter() - start}
+            "max_downlink_bytes": sizes.get("0", {}).get("max_bytes"), "wall_s": time.perf_counter() - start}
 
 
 def algorithm_table(args: argparse.Namespace, out: Path, tmp: Path) -> int:
@@ -212,7 +213,7 @@ def algorithm_table(args: argparse.Namespace, out: Path, tmp: Path) -> int:
         rows = list(pool.map(run_algorithm, tasks))
     wall = time.perf_counter() - start
     (out / "bench_algorithms.json").write_text(json.dumps({"rows": rows, "wall_s": wall}, indent=1, default=str))
-    print("| case | areas | scenario | algorithm | rounds | objective gap | setpoint gap | update / broadcast bytes |")
+    print("| case | areas | scenario | algorithm | rounds | objective gap | setpoint gap | largest up / down (B) |")
     print("|---|---:|---|---|---:|---:|---:|---:|")
     for r in rows:
         conv = "" if r["converged"] else " (not converged)"
@@ -220,7 +221,7 @@ def algorithm_table(args: argparse.Namespace, out: Path, tmp: Path) -> int:
         sp = r["setpoint_gap_kw"] if r["setpoint_gap_kw"] is not None else float("nan")
         print(f"| {r['case'].rsplit('-', 1)[0]} | {r['areas']} | {r['scenario']} | {r['algorithm']} | "
               f"{r['iterations']}{conv} | {gap:.1e} | {sp:.2f} kW | {r['max_update_bytes']} / "
-              f"{r['max_broadcast_bytes']} |")
+              f"{r['max_downlink_bytes']} |")
     print(f"\n{len(rows)} runs in {wall:.0f} s with --jobs {args.jobs}; rows in {out / 'bench_algorithms.json'}")
     return 0
 
