@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 from typing import Any
 
+import msgpack
 import numpy as np
 
 from extods.operation.measure import encode_measurement
@@ -34,7 +35,8 @@ from extods.wire import (
     Shutdown,
     padded_hello,
 )
-from extods.wire.body import HANDSHAKE, MSG_TYPE_OF
+from extods.wire.body import HANDSHAKE, MSG_TYPE_OF, MsgType, encode_body
+from extods.wire.fragments import split_body
 
 KEY = bytes(range(32))
 AGENT = 2
@@ -42,6 +44,11 @@ NONCE_A = bytes(range(0xA0, 0xB0))
 NONCE_C = bytes(range(0xC0, 0xD0))
 COOKIE = bytes(range(0x10, 0x20))
 FRESH = bytes(range(0xF0, 0x100))
+
+BROADCAST = Broadcast(iteration=7, tau=np.array([1.0, 0.25, -0.125]), lam=np.array([0.5, 0.0, -2.0]), t1=1765650001.25)
+# the same Broadcast in two fragments of 32 bytes of body each (section 18): seq 40 and 41, iteration 7 in both headers
+FRAGMENTS = split_body(int(MsgType.BROADCAST), msgpack.packb(encode_body(BROADCAST), use_bin_type=True), 32)
+ITERATION = {"final-setpoints": 171, "fragment-0": 7, "fragment-1": 7}  # header iterations besides the messages'
 
 EXAMPLES: list[tuple[str, int, Any, int]] = [  # name, sender, message, seq (session messages)
     ("hello", AGENT, padded_hello(AGENT, NONCE_A, "extods 0.1.0"), 0),
@@ -53,8 +60,7 @@ EXAMPLES: list[tuple[str, int, Any, int]] = [  # name, sender, message, seq (ses
     ("config-ack-selective", AGENT, ConfigAck(config_id=1, below=3, selective=(5, 6, 9)), 2),
     ("clock-probe", 0, ClockProbe(t1=1765650000.5), 3),
     ("clock-reply", AGENT, ClockReply(t1=1765650000.5, t2=1765650000.53125, t3=1765650000.5322266), 2),
-    ("broadcast", 0, Broadcast(iteration=7, tau=np.array([1.0, 0.25, -0.125]), lam=np.array([0.5, 0.0, -2.0]),
-                               t1=1765650001.25), 10),
+    ("broadcast", 0, BROADCAST, 10),
     ("local-update", AGENT, LocalUpdate(iteration=7, gamma=np.array([0.998046875, 0.25, -0.0625]),
                                         t2=1765650001.28125, t3=1765650001.40625, t_lo_s=0.125, status="Solved",
                                         objective=0.015625, pv=np.array([25.5, 25.5, -4.25, 0.0])), 10),
@@ -69,6 +75,8 @@ EXAMPLES: list[tuple[str, int, Any, int]] = [  # name, sender, message, seq (ses
     ("measure-request", 0, MeasureRequest(period=6, t_start=1765650900.0, period_s=900.0), 31),
     ("measurement", AGENT, Measurement(period=6, data=encode_measurement(load_kw={"l7": [12.5, 12.5]},
                                                                          pv_kw_available={"pv3": 40.25})), 31),
+    ("fragment-0", 0, FRAGMENTS[0], 40),
+    ("fragment-1", 0, FRAGMENTS[1], 41),
 ]
 
 
@@ -88,7 +96,7 @@ def block(name: str, sender: int, msg: Any, seq: int) -> str:
     handshake = type(msg) in HANDSHAKE
     if not handshake:
         codec.open_session(peer, NONCE_A, NONCE_C, initial_seq=seq)
-    iteration = 171 if name == "final-setpoints" else 0
+    iteration = ITERATION.get(name, 0)
     data = codec.encode(msg, to=peer, iteration=iteration)
     spec: dict[str, Any] = {"key": KEY.hex(), "agent": AGENT}
     if not handshake:
@@ -100,7 +108,9 @@ def block(name: str, sender: int, msg: Any, seq: int) -> str:
         "iteration": int.from_bytes(data[22:26], "big"),
         "msg_type": int(MSG_TYPE_OF[type(msg)]),
     }
-    fields = {"type": type(msg).__name__} | {k: _json_value(v) for k, v in vars(msg).items()}
+    # an optional field left empty is not on the wire (LocalUpdate's kpi): not in the example either
+    fields = {"type": type(msg).__name__} | {k: _json_value(v) for k, v in vars(msg).items()
+                                             if not (k == "kpi" and not v)}
     lines = [f"#### `{name}` ({len(data)} bytes)", "", "```json wire-example", "{"]
     items = [*spec.items(), ("message", fields)]
     for i, (k, v) in enumerate(items):

@@ -8,12 +8,13 @@ import re
 from pathlib import Path
 from typing import Any
 
+import msgpack
 import numpy as np
 import pytest
 
 import extods.wire as wire
 from extods.wire import DROP_REASONS, Broadcast, Codec, LocalUpdate, MsgType
-from extods.wire.body import MESSAGE_CLASSES
+from extods.wire.body import MESSAGE_CLASSES, decode_body
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "protocol.md"
 EXAMPLE = re.compile(
@@ -85,6 +86,12 @@ def test_example_decodes_to_the_documented_fields(ex: dict[str, Any]) -> None:
     session = _int(ex["session_id"])
     receiver = _codec(ex, agent if sender == 0 else 0)
     assert len(ex["datagram"]) == ex["size"]
+    if ex["msg_type"] == MsgType.FRAGMENT:  # one piece alone: held, nothing dropped, and its body as documented
+        assert receiver.decode(ex["datagram"]) is None and not receiver.drops
+        assert receiver.pending_messages(sender) == 1
+        body = msgpack.unpackb(ex["datagram"][26:-16])
+        assert decode_body(MsgType.FRAGMENT, body, iteration=ex["iteration"]) == _message(ex["message"])
+        return
     got = receiver.decode(ex["datagram"])
     assert got is not None, receiver.drops
     assert got.session_id == session
@@ -103,6 +110,20 @@ def test_encoding_the_documented_message_gives_the_documented_bytes(ex: dict[str
     msg = _message(ex["message"])
     data = codec.encode(msg, to=agent if sender == 0 else 0, iteration=ex["iteration"])
     assert data.hex() == ex["datagram"].hex()
+
+
+def test_fragment_examples_reassemble_to_the_broadcast_example() -> None:
+    """Section 18: the two fragment examples, in either order, are the `broadcast` example's message."""
+    pieces = [e for e in EXAMPLES if e["name"].startswith("fragment-")]
+    broadcast = next(e for e in EXAMPLES if e["name"] == "broadcast")
+    assert len(pieces) == 2
+    for order in (pieces, pieces[::-1]):
+        receiver = _codec(order[0], order[0]["agent"])
+        got = [receiver.decode(e["datagram"]) for e in order]
+        assert got[0] is None and got[1] is not None and not receiver.drops
+        assert got[1].msg_type == MsgType.BROADCAST and got[1].seq == pieces[0]["seq"]
+        assert got[1].iteration == broadcast["iteration"] and got[1].message == _message(broadcast["message"])
+        assert receiver.pending_messages(0) == 0
 
 
 def test_example_with_a_wrong_key_fails() -> None:

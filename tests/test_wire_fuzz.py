@@ -40,7 +40,7 @@ from extods.wire import (
     unpack_payload,
 )
 from extods.wire.body import DOWNLINK, HANDSHAKE, MESSAGE_CLASSES, UPLINK, MsgType
-from extods.wire.codec import HEADER, MAGIC, VERSION, compute_tag
+from extods.wire.codec import HEADER, MAGIC, OLD_VERSIONS, VERSION, compute_tag
 from extods.wire.session import derive_session
 
 K1 = bytes(range(32))
@@ -238,6 +238,8 @@ FIELDS = {
     MsgType.PERIOD_ACK: [u32, st.lists(st.integers(0, 2**32), max_size=5), st.booleans()],
     MsgType.MEASURE_REQUEST: [u32, finite_or_not, finite_or_not],
     MsgType.MEASUREMENT: [u32, st.binary(max_size=12)],
+    # a Fragment: any message type, index and count around the edges (count 1 completes at once), a piece
+    MsgType.FRAGMENT: [st.integers(0, 20), st.integers(0, 3), st.integers(0, 3), st.binary(max_size=12)],
 }
 field_values = st.one_of(
     any_int, finite_or_not, st.booleans(), text, f8_bin, st.binary(max_size=12), setpoint_rows, objects
@@ -258,7 +260,11 @@ def _check_decoded(
     codec: Codec, got: Received | None, allowed: set[str], seq: int, iteration: int, sender: int = 0
 ) -> None:
     if got is None:
-        event(assert_one_drop(codec, allowed))
+        if not codec.drops:  # a valid fragment of a message that is not complete yet: held, nothing dropped
+            assert codec.pending_messages(sender) == 1
+            event("fragment held")
+            return
+        event(assert_one_drop(codec, allowed | {"bad_fragment"} if allowed == {"malformed"} else allowed))
         return
     assert not codec.drops
     event(f"valid {got.msg_type.name}")
@@ -298,7 +304,7 @@ def test_valid_tag_over_garbage_header(
     got = codec.decode(signed + compute_tag(key_for(msg_type, 0), signed))
     allowed = {"malformed"}
     if (magic, version) != (MAGIC, VERSION):
-        allowed = {"old_version" if magic == MAGIC and version == 1 else "bad_version"}
+        allowed = {"old_version" if magic == MAGIC and version in OLD_VERSIONS else "bad_version"}
     elif msg_type not in DOWN_TYPES:
         allowed = {"bad_type"}
     elif session != session_for(msg_type):

@@ -15,6 +15,7 @@ from extods.case.operation import OperationSection
 from extods.errors import ExtodsError, InputError
 from extods.errors.validation import load_toml_model
 from extods.feeder.model import Feeder, FeederFormatError, Phase, PVUnit, load_feeder
+from extods.wire.fragments import DEFAULT_MAX_DATAGRAM_BYTES, MIN_MAX_DATAGRAM_BYTES
 
 
 class ConfigError(ExtodsError, ValueError):
@@ -143,6 +144,10 @@ class NetworkSection(_Section):
     host: str = "127.0.0.1"
     port: int = Field(47800, ge=0, le=65535)
     register_timeout_s: float = Field(30.0, gt=0)
+    max_datagram_bytes: int = Field(
+        DEFAULT_MAX_DATAGRAM_BYTES, ge=MIN_MAX_DATAGRAM_BYTES, le=65507,
+        description="the largest datagram the coordinator sends; a larger message travels in fragments "
+                    "(docs/protocol.md section 18)")
     key_dir: str | None = Field(None, description="folder of area-N.key files (extods keys writes them)")
 
 

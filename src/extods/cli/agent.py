@@ -71,6 +71,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-answer-log", type=float, default=60.0, metavar="S",
                    help="after S seconds of Hellos without an answer log 'no answer from HOST:PORT', then every "
                         "S seconds (default 60)")
+    p.add_argument("--max-datagram-bytes", type=int, default=1200, metavar="BYTES",
+                   help="the largest datagram this agent sends; a larger message goes in fragments (default 1200; "
+                        "docs/protocol.md section 18)")
     p.add_argument("--exit-with-parent", type=int, metavar="PID",
                    help="exit when process PID (the launcher that started this agent) ends, even by SIGKILL")
     p.add_argument("--kpi-cmd", metavar="CMD",
@@ -104,6 +107,11 @@ def agent_from_args(args: argparse.Namespace):  # -> LiveAgent
         value = getattr(args, name)
         if not value > 0:
             raise AgentUsageError(f"--{name.replace('_', '-')} {value}: must be > 0")
+    from extods.wire.fragments import MIN_MAX_DATAGRAM_BYTES
+
+    if not MIN_MAX_DATAGRAM_BYTES <= args.max_datagram_bytes <= 65507:
+        raise AgentUsageError(f"--max-datagram-bytes {args.max_datagram_bytes}: must be "
+                              f"{MIN_MAX_DATAGRAM_BYTES}..65507")
     origin = args.impairment_origin
     if origin is not None and not (math.isfinite(origin) and origin >= 0):
         raise AgentUsageError(f"--impairment-origin {origin}: must be a finite wall time in seconds >= 0")
@@ -143,7 +151,7 @@ def agent_from_args(args: argparse.Namespace):  # -> LiveAgent
     return LiveAgent(args.area, key, coordinator, impairment=impairment, seed=args.seed, hook=hook, stay=args.stay,
                      hello_interval_s=args.hello_interval, silence_s=args.silence,
                      no_answer_log_s=args.no_answer_log, log_fn=registered_or_log, schedule_origin_wall_s=origin,
-                     measure=measure, kpi=kpi_source(args))
+                     measure=measure, kpi=kpi_source(args), max_send_bytes=args.max_datagram_bytes)
 
 
 def kpi_source(args: argparse.Namespace):  # -> Callable[[], tuple] | None

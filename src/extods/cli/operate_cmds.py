@@ -250,6 +250,7 @@ def operate_local(case: Any, policy: Any, settings: Any, *, out: Path, impairmen
                 profile = case.config.base_dir / profile
             cmd = agent_command(a, f"{host}:{port}", key_path(key_dir, a), impairment=impairment_path, profile=profile,
                                 setpoints_out=out / "agents" / f"area-{a}-setpoints.csv", seed=seed * 1000 + a,
+                                max_datagram_bytes=node.codec.max_send_bytes,
                                 impairment_origin_wall_s=node.schedule_origin_wall_s if impairment_path else None)
             try:
                 agents.start(a, cmd, log_path=logs / f"agent-{a}.log")

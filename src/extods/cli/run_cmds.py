@@ -132,7 +132,7 @@ def run_local(setup: LiveSetup, out: Path, *, quiet: bool = True, label: str = "
             for a in areas:
                 cmd = agent_command(a, f"{host}:{port}", key_path(key_dir, a), impairment=setup.impairment_path,
                                     setpoints_out=out / "agents" / f"area-{a}-setpoints.csv",
-                                    seed=setup.seed * 1000 + a,
+                                    seed=setup.seed * 1000 + a, max_datagram_bytes=node.codec.max_send_bytes,
                                     impairment_origin_wall_s=node.schedule_origin_wall_s if setup.impairment_path
                                     else None)
                 try:

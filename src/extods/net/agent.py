@@ -200,6 +200,7 @@ class LiveAgent:
         schedule_origin_wall_s: float | None = None,
         measure: Callable[[Any, int, float, float], bytes] | None = None,
         kpi: Callable[[], tuple[tuple[str, float | str], ...]] | None = None,
+        max_send_bytes: int | None = None,
     ) -> None:
         self.area = area
         self.kpi = kpi  # the latest radio KPIs (extods.area.kpi.KpiPoller.latest): sent with every update
@@ -217,7 +218,9 @@ class LiveAgent:
         self.no_answer_log_s = no_answer_log_s
         self.log = log_fn
         # datagrams from any other address than the coordinator's get their tag computed at a bounded rate
-        self.codec = Codec(sender_id=area, keys={area: key}, handshake_rate_per_s=FOREIGN_RATE_PER_S)
+        # max_send_bytes: a larger message goes out in fragments (docs/protocol.md section 18; None: 1200 B)
+        self.codec = Codec(sender_id=area, keys={area: key}, handshake_rate_per_s=FOREIGN_RATE_PER_S,
+                           max_send_bytes=max_send_bytes)
         self.uplink: LinkModel | None = impairment.link(area, "uplink") if impairment else None
         self.compute: Distribution | None = impairment.compute_model(area) if impairment else None
         self.clock_offset_s = impairment.clock_offset_s(area) if impairment else 0.0
@@ -399,12 +402,13 @@ class LiveAgent:
         elif isinstance(message, LocalUpdate) and self.kpi is not None:  # a copy under a lock: never waits
             message = replace(message, kpi=self.kpi())
         try:
-            data = self.codec.encode(message, to=COORDINATOR, iteration=send.iteration)
+            datagrams = self.codec.encode_datagrams(message, to=COORDINATOR, iteration=send.iteration)
         except ValueError:
             self.counters["encode_error"] += 1
             log.warning("cannot encode %s", type(send.message).__name__, exc_info=log.isEnabledFor(logging.DEBUG))
             return
-        self._sender.send(data, self._addr, self.uplink)
+        for data in datagrams:  # one, or the fragments of a message over the datagram limit
+            self._sender.send(data, self._addr, self.uplink)
         if isinstance(message, Hello):
             self._note_hello(self._loop.time())
         if isinstance(send.message, Hello) and self._resolving is None and (

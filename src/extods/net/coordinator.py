@@ -76,9 +76,12 @@ class LiveCoordinator:
         impairment: Impairment | None = None,
         seed: int | None = None,
         records: RecordSink | None = None,
+        max_send_bytes: int | None = None,
     ) -> None:
         self.machine = machine
-        self.codec = Codec(sender_id=0, keys=dict(keys), handshake_rate_per_s=HANDSHAKE_RATE_PER_S)
+        # max_send_bytes: a larger message goes out in fragments (docs/protocol.md section 18; None: 1200 B)
+        self.codec = Codec(sender_id=0, keys=dict(keys), handshake_rate_per_s=HANDSHAKE_RATE_PER_S,
+                           max_send_bytes=max_send_bytes)
         self.impairment = impairment
         self.rng = np.random.default_rng(seed)
         self.links = {a: AreaLink(a, impairment.link(a, "downlink") if impairment else None) for a in machine.area_ids}
@@ -278,14 +281,16 @@ class LiveCoordinator:
             return
         assert self._sender is not None and self._loop is not None
         try:  # a stamped message (t1) takes its stamp now, right before it is encoded and sent
-            data = self.codec.encode(outgoing(send, self._loop.time()), to=send.to, iteration=send.iteration)
+            datagrams = self.codec.encode_datagrams(outgoing(send, self._loop.time()), to=send.to,
+                                                    iteration=send.iteration)
         except ValueError:
             self.counters["encode_error"] += 1
             log.warning("cannot encode %s for area %s", type(send.message).__name__, send.to,
                         exc_info=log.isEnabledFor(logging.DEBUG))
             return
-        link.downlink.add(len(data))
-        self._sender.send(data, target, link.model)
+        for data in datagrams:  # one, or the fragments of a message over the datagram limit
+            link.downlink.add(len(data))
+            self._sender.send(data, target, link.model)
 
     def _send_shutdown_to_all(self, reason: str) -> None:
         for a in sorted(self.links):

@@ -36,6 +36,7 @@ def agent_command(
     impairment_origin_wall_s: float | None = None,
     exit_with_parent: bool = True,
     profile: str | os.PathLike[str] | None = None,
+    max_datagram_bytes: int | None = None,
     python: str = sys.executable,
 ) -> list[str]:
     """The command line of one local ``extods-agent`` (``coordinator`` is ``HOST:PORT``).
@@ -63,6 +64,8 @@ def agent_command(
         cmd += ["--no-answer-log", f"{no_answer_log_s:g}"]
     if impairment_origin_wall_s is not None:
         cmd += ["--impairment-origin", f"{impairment_origin_wall_s:.6f}"]
+    if max_datagram_bytes is not None:
+        cmd += ["--max-datagram-bytes", str(max_datagram_bytes)]
     if exit_with_parent:
         cmd += ["--exit-with-parent", str(os.getpid())]
     return cmd

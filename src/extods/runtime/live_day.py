@@ -126,7 +126,8 @@ async def operate_coordinator(case: Any, policy: Any, day: OperationDay, keys: M
     machine = build_coordinator(case, policy, live_preset(case), session=day.new_session(), verifier=day.verifier)
     traces, rows = _open_day_writers(out)
     sink = RecordSink(machine.recorder, writer=traces)
-    node = LiveCoordinator(machine, keys, impairment=impairment, seed=seed, records=sink)
+    node = LiveCoordinator(machine, keys, impairment=impairment, seed=seed, records=sink,
+                           max_send_bytes=case.config.network.max_datagram_bytes)
     if on_node is not None:
         on_node(node)
     loop = asyncio.get_running_loop()

@@ -74,7 +74,8 @@ async def run_coordinator(
         asyncio.get_running_loop().call_soon(node.abort, reason)
 
     sink = RecordSink(machine.recorder, writer=writer, progress=progress, on_write_error=write_error)
-    node = LiveCoordinator(machine, keys, impairment=impairment, seed=seed, records=sink)
+    node = LiveCoordinator(machine, keys, impairment=impairment, seed=seed, records=sink,
+                           max_send_bytes=case.config.network.max_datagram_bytes)
     if on_node is not None:
         on_node(node)
     try:

@@ -97,13 +97,14 @@ class Simulation:
         areas = sorted(case.payloads)
         keys = {a: make_key() for a in areas}
         self.coordinator = machine
+        send_limit = case.config.network.max_datagram_bytes  # larger messages travel in fragments, both ways
         self.endpoints: dict[int, _Endpoint] = {
-            COORDINATOR: _Endpoint(COORDINATOR, Codec(sender_id=0, keys=keys))
+            COORDINATOR: _Endpoint(COORDINATOR, Codec(sender_id=0, keys=keys, max_send_bytes=send_limit))
         }
         self.agents: dict[int, AgentMachine] = {}
         self.workers: dict[int, AreaWorker] = {}
         for a in areas:
-            self.endpoints[a] = _Endpoint(a, Codec(sender_id=a, keys={a: keys[a]}))
+            self.endpoints[a] = _Endpoint(a, Codec(sender_id=a, keys={a: keys[a]}, max_send_bytes=send_limit))
             self.agents[a] = AgentMachine(a, nonce=self.rng.bytes(16), nonce_fn=lambda: self.rng.bytes(16),
                                           wall_minus_mono_s=self.impairment.clock_offset_s(a))
             self.workers[a] = AreaWorker()
@@ -176,22 +177,24 @@ class Simulation:
         ep = self.endpoints[src]
         if type(send.message) not in HANDSHAKE and not ep.codec.session_id(send.to):
             return  # no session with that endpoint (an area that never registered): nothing to send in
-        data = ep.codec.encode(outgoing(send, self.now), to=send.to, iteration=send.iteration)  # stamped at its send
-        ep.sizes.add(len(data))
+        # stamped at its send; a message over the datagram limit is several fragments, each its own fate on the link
+        datagrams = ep.codec.encode_datagrams(outgoing(send, self.now), to=send.to, iteration=send.iteration)
         area = send.to if src == COORDINATOR else src
         direction = "downlink" if src == COORDINATOR else "uplink"
         iteration = send.iteration if isinstance(send.message, Broadcast | LocalUpdate) else None
-        delays = self.links[(area, direction)].transmit(self.now, self.rng, iteration)
-        if not delays:
-            self.dropped_by_network += 1
-        for d in delays:
-            self._push(self.now + max(0.0, d), "deliver", (send.to, src, data))
+        for data in datagrams:
+            ep.sizes.add(len(data))
+            delays = self.links[(area, direction)].transmit(self.now, self.rng, iteration)
+            if not delays:
+                self.dropped_by_network += 1
+            for d in delays:
+                self._push(self.now + max(0.0, d), "deliver", (send.to, src, data))
 
     def _deliver(self, dst: int, data: bytes) -> None:
         ep = self.endpoints[dst]
         if ep.stopped:
             return
-        got: Received | None = ep.codec.decode(data)
+        got: Received | None = ep.codec.decode(data, now=self.now)  # now: incomplete fragmented messages expire
         if got is None:
             return
         if dst == COORDINATOR:

@@ -1,5 +1,6 @@
 """The wire format: message types, datagram codec (header, msgpack body, HMAC tag, replay window),
-session handshake keys, config chunking and link keys. The format itself is specified in docs/protocol.md."""
+session handshake keys, config chunking, fragments of large messages and link keys. The format itself
+is specified in docs/protocol.md."""
 
 from extods.wire.body import MsgType
 from extods.wire.chunks import (
@@ -19,6 +20,7 @@ from extods.wire.messages import (
     ConfigAck,
     ConfigChunk,
     FinalSetpoints,
+    Fragment,
     Hello,
     Hello2,
     LocalUpdate,
@@ -46,6 +48,7 @@ __all__ = [
     "ConfigChunk",
     "CookieJar",
     "FinalSetpoints",
+    "Fragment",
     "Hello",
     "Hello2",
     "KeyFileError",

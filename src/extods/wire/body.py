@@ -26,6 +26,7 @@ from extods.wire.messages import (
     ConfigAck,
     ConfigChunk,
     FinalSetpoints,
+    Fragment,
     Hello,
     Hello2,
     LocalUpdate,
@@ -66,6 +67,7 @@ class MsgType(IntEnum):
     PERIOD_ACK = 14
     MEASURE_REQUEST = 15
     MEASUREMENT = 16
+    FRAGMENT = 17
 
 
 MESSAGE_CLASSES: dict[MsgType, type] = {
@@ -85,14 +87,15 @@ MESSAGE_CLASSES: dict[MsgType, type] = {
     MsgType.PERIOD_ACK: PeriodAck,
     MsgType.MEASURE_REQUEST: MeasureRequest,
     MsgType.MEASUREMENT: Measurement,
+    MsgType.FRAGMENT: Fragment,
 }
 MSG_TYPE_OF: dict[type, MsgType] = {cls: t for t, cls in MESSAGE_CLASSES.items()}
 
 # Who may send what: coordinator -> agent, agent -> coordinator (Shutdown goes both ways).
 DOWNLINK: frozenset[type] = frozenset({Challenge, ConfigChunk, ClockProbe, Broadcast, FinalSetpoints, Shutdown,
-                                      PeriodChunk, MeasureRequest})
+                                      PeriodChunk, MeasureRequest, Fragment})
 UPLINK: frozenset[type] = frozenset({Hello, Hello2, ConfigAck, ClockReply, LocalUpdate, SetpointsAck, Shutdown,
-                                    PeriodAck, Measurement})
+                                    PeriodAck, Measurement, Fragment})
 
 # The handshake: session_id 0, tagged with the link key, no replay window (docs/protocol.md section 7).
 HANDSHAKE: frozenset[type] = frozenset({Hello, Challenge, Hello2})
@@ -260,6 +263,13 @@ def encode_body(msg: Message) -> list[Any]:
                             for r, n in msg.drops]]
         case Shutdown():
             return [_enc_str(msg.reason, "Shutdown.reason")]
+        case Fragment():
+            count = _enc_uint(msg.count, U16, "Fragment.count")
+            index = _enc_uint(msg.index, U16, "Fragment.index")
+            if not index < count:
+                raise ValueError(f"Fragment.index = {index} is not below count = {count}")
+            return [_enc_uint(msg.msg_type, 256, "Fragment.msg_type"), index, count,
+                    _enc_bytes(msg.data, "Fragment.data")]
     raise TypeError(f"not a wire message: {type(msg).__name__}")
 
 
@@ -466,4 +476,8 @@ def decode_body(msg_type: MsgType, obj: Any, *, iteration: int) -> Message:
         case MsgType.SHUTDOWN:
             (reason,) = _fields(obj, 1)
             return Shutdown(reason=_str(reason))
+        case MsgType.FRAGMENT:
+            inner, index, count, data = _fields(obj, 4)
+            return Fragment(msg_type=_uint(inner, 256), index=_uint(index, U16), count=_uint(count, U16),
+                            data=_bin(data))
     raise MalformedBody(f"no schema for message type {msg_type!r}")

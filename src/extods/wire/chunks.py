@@ -138,6 +138,11 @@ class ChunkAssembler:
         """Whether every chunk has arrived."""
         return self.payload is not None
 
+    @property
+    def held_bytes(self) -> int:
+        """Bytes of chunk data held so far."""
+        return self._bytes
+
     def received(self) -> tuple[int, ...]:
         """The indices held so far, ascending."""
         return tuple(sorted(self._chunks))

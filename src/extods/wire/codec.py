@@ -1,4 +1,4 @@
-"""Datagram codec, protocol version 3: fixed header + msgpack body + truncated HMAC-SHA256 tag.
+"""Datagram codec, protocol version 4: fixed header + msgpack body + truncated HMAC-SHA256 tag.
 
 One ``Codec`` per endpoint. Handshake datagrams (Hello, Challenge, Hello2) travel in session 0,
 tagged with the link key, and have no replay window: the protocol handles them statelessly and
@@ -8,6 +8,11 @@ session's key of its direction and passes that session's replay window; sequence
 in every session. ``decode`` checks cheapest-first (size, version, type, sender, session, source
 address, tag, replay window, body) and returns ``None`` for anything it drops, counting the reason in
 ``drops``. A dropped datagram changes nothing else. The layout is specified in docs/protocol.md.
+
+Large messages: ``encode_datagrams`` sends a session message whose datagram would exceed ``max_send_bytes``
+as Fragments (``extods.wire.fragments``), each an ordinary session datagram; ``decode`` returns None for a
+fragment that leaves its message incomplete and the whole message on its last fragment (per session
+reassembly, bounded in count, bytes and time: ``now`` drives the expiry).
 
 Source addresses (when the driver passes them): a session datagram from its session's address, or a
 handshake datagram from the address of the sender's session (or, at an agent, from the coordinator's
@@ -42,13 +47,24 @@ from extods.wire.body import (
     decode_body,
     encode_body,
 )
+from extods.wire.fragments import (
+    DEFAULT_MAX_DATAGRAM_BYTES,
+    DEFAULT_MAX_MESSAGE_BYTES,
+    DEFAULT_MAX_PENDING,
+    DEFAULT_REASSEMBLY_TIMEOUT_S,
+    MAX_FRAGMENTS,
+    MIN_MAX_DATAGRAM_BYTES,
+    Reassembly,
+    piece_bytes,
+    split_body,
+)
 from extods.wire.keys import MIN_KEY_BYTES
-from extods.wire.messages import ConfigAck, Hello, Message, PeriodAck
+from extods.wire.messages import ConfigAck, Fragment, Hello, Message, PeriodAck
 from extods.wire.session import SessionKeys, derive_session
 
 MAGIC = b"XD"
-VERSION = 3
-OLD_VERSIONS = frozenset({1, 2})  # versions this codec recognises, drops and reports (one log line)
+VERSION = 4
+OLD_VERSIONS = frozenset({1, 2, 3})  # versions this codec recognises, drops and reports (one log line)
 HEADER = struct.Struct("!2sBBQHQI")  # magic, version, msg_type, session_id, sender_id, seq, iteration
 HEADER_SIZE = HEADER.size  # 26
 SENDER_OFFSET = 12  # magic(2) + version(1) + msg_type(1) + session_id(8)
@@ -61,6 +77,8 @@ DEFAULT_REPLAY_WINDOW = 1024
 MAX_ACK_DATAGRAM = 512  # a version 3 ConfigAck / PeriodAck is at most 381 bytes; a larger one is not read
 MAX_DATAGRAM_OF: dict[type, int] = {ConfigAck: MAX_ACK_DATAGRAM, PeriodAck: MAX_ACK_DATAGRAM}
 _MSG_TYPES: dict[int, MsgType] = {int(t): t for t in MsgType}
+# never travel in fragments: the handshake (session 0), the acks (a size limit of their own), a Fragment itself
+UNFRAGMENTED: frozenset[type] = HANDSHAKE | frozenset(MAX_DATAGRAM_OF) | {Fragment}
 MAX_TRACKED_SOURCES = 4096  # source hosts whose budget is remembered (the least recently seen are forgotten)
 
 DROP_REASONS: tuple[str, ...] = (
@@ -78,6 +96,10 @@ DROP_REASONS: tuple[str, ...] = (
     "duplicate",
     "stale",
     "malformed",
+    "bad_fragment",
+    "oversize_message",
+    "incomplete_message",
+    "late_fragment",
 )
 
 
@@ -182,8 +204,10 @@ class _Session:
     """One open session with one peer: its keys, the next sequence number, its replay window."""
 
     def __init__(self, keys: SessionKeys, *, send_key: bytes, recv_key: bytes, initial_seq: int, window: int,
-                 addr: object = None) -> None:
+                 reassembly: Reassembly, addr: object = None) -> None:
         self.keys = keys
+        self.reassembly = reassembly  # the peer's messages in fragments, not yet complete
+        self.unreported_new = False  # became the open session on a fragment: the next Received says new_session
         self.send_key = send_key
         self.recv_key = recv_key
         self.next_seq = initial_seq
@@ -207,6 +231,10 @@ class Codec:
         max_datagram: int = DEFAULT_MAX_DATAGRAM,
         replay_window: int = DEFAULT_REPLAY_WINDOW,
         handshake_rate_per_s: float | None = None,
+        max_send_bytes: int | None = None,
+        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+        max_pending_messages: int = DEFAULT_MAX_PENDING,
+        reassembly_timeout_s: float = DEFAULT_REASSEMBLY_TIMEOUT_S,
     ) -> None:
         if not 0 <= sender_id < U16:
             raise ValueError(f"sender_id = {sender_id} is outside 0..{U16 - 1}")
@@ -219,7 +247,17 @@ class Codec:
             raise ValueError(f"agent {sender_id} must hold exactly its own key, got keys for {sorted(keys)}")
         if not MIN_DATAGRAM <= max_datagram <= DEFAULT_MAX_DATAGRAM:
             raise ValueError(f"max_datagram = {max_datagram} is outside {MIN_DATAGRAM}..{DEFAULT_MAX_DATAGRAM}")
+        if max_send_bytes is None:  # the default, or the receive limit when that is lower
+            max_send_bytes = min(DEFAULT_MAX_DATAGRAM_BYTES, max_datagram)
+        if not MIN_MAX_DATAGRAM_BYTES <= max_send_bytes <= max_datagram:
+            raise ValueError(f"max_send_bytes = {max_send_bytes} is outside {MIN_MAX_DATAGRAM_BYTES}..{max_datagram}")
         ReplayWindow(replay_window)  # validate the size now rather than at the first session
+        if replay_window <= MAX_FRAGMENTS:
+            raise ValueError(f"replay window {replay_window} must exceed the {MAX_FRAGMENTS} fragments of a message")
+        self.max_send_bytes = max_send_bytes
+        self._reassembly_bounds = {"max_message_bytes": max_message_bytes, "max_pending": max_pending_messages,
+                                   "timeout_s": reassembly_timeout_s}
+        Reassembly(Counter(), **self._reassembly_bounds)  # validate the bounds now
         self.sender_id = sender_id
         self._keys = dict(keys)
         self.max_datagram = max_datagram
@@ -276,27 +314,41 @@ class Codec:
         if not self.is_coordinator:
             send, recv = recv, send
         session = _Session(keys, send_key=send, recv_key=recv, initial_seq=initial_seq, window=self._replay_size,
+                           reassembly=Reassembly(self.drops, **self._reassembly_bounds),
                            addr=addr if addr is not None else self._peer_addr.get(peer))
         if pending:
+            self._end(self._pending.pop(peer, None))
             self._pending[peer] = session
         else:
-            self._pending.pop(peer, None)
+            self._end(self._pending.pop(peer, None))
+            self._end(self._sessions.get(peer))
             self._sessions[peer] = session
         return keys.session_id
 
+    @staticmethod
+    def _end(session: _Session | None) -> None:
+        """A session is forgotten: the messages it still had in reassembly are lost (counted)."""
+        if session is not None:
+            session.reassembly.close()
+
     def cancel_pending(self, peer: int = COORDINATOR_ID) -> None:
         """Forget the session being proven with ``peer`` (its Hello2 went unanswered); the open one stays."""
-        self._pending.pop(peer, None)
+        self._end(self._pending.pop(peer, None))
 
     def close_session(self, peer: int) -> None:
         """Forget the session with ``peer`` (its datagrams are dropped from now on), and any pending one."""
-        self._sessions.pop(peer, None)
-        self._pending.pop(peer, None)
+        self._end(self._sessions.pop(peer, None))
+        self._end(self._pending.pop(peer, None))
 
     def session_id(self, peer: int = COORDINATOR_ID) -> int:
         """The id of the open session with ``peer``, 0 if none (an agent's peer is the coordinator, 0)."""
         session = self._sessions.get(peer)
         return 0 if session is None else session.keys.session_id
+
+    def pending_messages(self, peer: int = COORDINATOR_ID) -> int:
+        """Messages of ``peer``'s open session in reassembly now (some of their fragments have arrived)."""
+        session = self._sessions.get(peer)
+        return 0 if session is None else session.reassembly.pending
 
     def next_seq(self, peer: int = COORDINATOR_ID) -> int:
         """The sequence number the next session datagram to ``peer`` will carry (0 without a session)."""
@@ -313,6 +365,39 @@ class Codec:
         ``msg.iteration`` for Broadcast/LocalUpdate, else ``iteration``. Raises ValueError for a
         message out of range, no link or no session to ``to``, or a datagram over the limit.
         """
+        msg_type, key, session, iteration, body = self._prepare(msg, to, iteration)
+        return self._whole(type(msg).__name__, msg_type, key, session, iteration, body)
+
+    def _whole(self, name: str, msg_type: MsgType, key: bytes, session: _Session | None, iteration: int,
+               body: bytes) -> bytes:
+        """One datagram of the whole message, within ``max_datagram``; takes the session's next seq."""
+        datagram = self._seal(msg_type, key, session, iteration, body)
+        if len(datagram) > self.max_datagram:
+            raise ValueError(f"{name} needs {len(datagram)} bytes, over the {self.max_datagram}-byte limit")
+        if session is not None:
+            session.next_seq += 1
+        return datagram
+
+    def encode_datagrams(self, msg: Message, *, to: int, iteration: int = 0) -> list[bytes]:
+        """The datagrams carrying ``msg`` to ``to``: one when it fits ``max_send_bytes`` (or cannot be
+        fragmented: the handshake and the acks, which are small by the protocol), else its Fragments, which take
+        consecutive sequence numbers. Raises ValueError as ``encode`` does, or for a message over
+        ``MAX_FRAGMENTS`` fragments; nothing is sent (no sequence number used) then."""
+        msg_type, key, session, iteration, body = self._prepare(msg, to, iteration)
+        if session is None or type(msg) in UNFRAGMENTED or HEADER_SIZE + len(body) + TAG_SIZE <= self.max_send_bytes:
+            return [self._whole(type(msg).__name__, msg_type, key, session, iteration, body)]
+        pieces = split_body(msg_type, body, piece_bytes(self.max_send_bytes, HEADER_SIZE + TAG_SIZE))
+        if session.next_seq + len(pieces) > U64:
+            raise ValueError("sequence numbers exhausted")
+        out = []
+        for fragment in pieces:
+            out.append(self._seal(MsgType.FRAGMENT, key, session, iteration,
+                                  msgpack.packb(encode_body(fragment), use_bin_type=True)))
+            session.next_seq += 1
+        return out
+
+    def _prepare(self, msg: Message, to: int, iteration: int) -> tuple[MsgType, bytes, _Session | None, int, bytes]:
+        """Checks ``msg`` for ``to``: its type, the key, the session (None: handshake), header iteration and body."""
         msg_type = MSG_TYPE_OF.get(type(msg))
         if msg_type is None:
             raise TypeError(f"not a wire message: {type(msg).__name__}")
@@ -330,27 +415,22 @@ class Codec:
             raise ValueError(f"iteration = {iteration} is outside 0..{U32 - 1}")
         if getattr(msg, "area", self.sender_id) != self.sender_id:
             raise ValueError(f"Hello.area = {msg.area} differs from sender_id = {self.sender_id}")  # type: ignore[union-attr]
-        session: _Session | None = None
         if type(msg) in HANDSHAKE:
-            key, session_id, seq = link_key, 0, 0
+            key, session = link_key, None
         else:
             session = self._sessions.get(to)
             if session is None:
                 raise ValueError(f"no session with endpoint {to} for {type(msg).__name__}")
             if session.next_seq >= U64:
                 raise ValueError("sequence numbers exhausted")
-            key, session_id, seq = session.send_key, session.keys.session_id, session.next_seq
-        body = msgpack.packb(encode_body(msg), use_bin_type=True)
-        header = HEADER.pack(MAGIC, VERSION, msg_type, session_id, self.sender_id, seq, iteration)
-        signed = header + body
-        datagram = signed + compute_tag(key, signed)
-        if len(datagram) > self.max_datagram:
-            raise ValueError(
-                f"{type(msg).__name__} needs {len(datagram)} bytes, over the {self.max_datagram}-byte limit"
-            )
-        if session is not None:
-            session.next_seq += 1
-        return datagram
+            key = session.send_key
+        return msg_type, key, session, iteration, msgpack.packb(encode_body(msg), use_bin_type=True)
+
+    def _seal(self, msg_type: MsgType, key: bytes, session: _Session | None, iteration: int, body: bytes) -> bytes:
+        """Header + body + tag, at the session's next sequence number (which the caller then advances)."""
+        session_id, seq = (0, 0) if session is None else (session.keys.session_id, session.next_seq)
+        signed = HEADER.pack(MAGIC, VERSION, msg_type, session_id, self.sender_id, seq, iteration) + body
+        return signed + compute_tag(key, signed)
 
     # -------------------------------------------------------------------------------- decode
 
@@ -432,16 +512,50 @@ class Codec:
         message = self._decode_body(msg_type, signed[HEADER_SIZE:], iteration, sender)
         if message is None:
             return self._drop("malformed")
+        if isinstance(message, Fragment) and not self._fragment_fits(message, sender, seq):
+            return self._drop("bad_fragment")
         if session is not None:
             session.window.accept(seq)
             if addr is not None and session.addr is not None and addr != session.addr:
                 session.addr = addr  # a valid datagram of the session: its peer moved
             if pending:  # the first datagram of the session being proven: it replaces the open one
+                self._end(self._sessions.get(sender))
                 self._sessions[sender] = self._pending.pop(sender)
+            if isinstance(message, Fragment):
+                return self._reassemble(session, now, session_id, sender, seq, iteration, message, pending)
+            pending, session.unreported_new = pending or session.unreported_new, False
         return Received(
             session_id=session_id, sender_id=sender, seq=seq, iteration=iteration, msg_type=msg_type, message=message,
             new_session=pending,
         )
+
+    def _fragment_fits(self, fragment: Fragment, sender: int, seq: int) -> bool:
+        """A fragment that can be a piece of a message ``sender`` may send: a session message type of its
+        direction that travels in fragments, 1 <= count <= MAX_FRAGMENTS, index below count, some data, and a
+        message id (``seq - index``) that is a sequence number."""
+        inner = _MSG_TYPES.get(fragment.msg_type)
+        if inner is None:
+            return False
+        cls = MESSAGE_CLASSES[inner]
+        return (cls in (DOWNLINK if sender == COORDINATOR_ID else UPLINK) and cls not in UNFRAGMENTED
+                and 1 <= fragment.count <= MAX_FRAGMENTS and fragment.index < fragment.count
+                and len(fragment.data) > 0 and seq - fragment.index >= 1)
+
+    def _reassemble(self, session: _Session, now: float | None, session_id: int, sender: int, seq: int,
+                    iteration: int, fragment: Fragment, new_session: bool) -> Received | None:
+        """A checked fragment into its session's reassembly: the whole message on its last piece, else None."""
+        assembled = session.reassembly.add(now, seq, iteration, fragment)
+        if assembled is None:
+            session.unreported_new = session.unreported_new or new_session
+            return None
+        msg_type = _MSG_TYPES[assembled.msg_type]
+        message = self._decode_body(msg_type, assembled.body, iteration, sender)
+        if message is None:
+            session.unreported_new = session.unreported_new or new_session
+            return self._drop("malformed")
+        new_session, session.unreported_new = new_session or session.unreported_new, False
+        return Received(session_id=session_id, sender_id=sender, seq=assembled.message_id, iteration=iteration,
+                        msg_type=msg_type, message=message, new_session=new_session)
 
     @staticmethod
     def _decode_body(msg_type: MsgType, body: bytes, iteration: int, sender: int) -> Message | None:

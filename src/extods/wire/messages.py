@@ -257,6 +257,19 @@ class Shutdown:
     reason: str
 
 
+@dataclass(frozen=True)
+class Fragment:
+    """Either direction: piece ``index`` of ``count`` of one session message too large for one datagram
+    (docs/protocol.md section 18). ``msg_type`` is the whole message's type; the pieces, in index order,
+    are its msgpack body. A message's fragments take consecutive sequence numbers from index 0 on, so
+    ``seq - index`` names the message; the header's iteration is the whole message's."""
+
+    msg_type: int
+    index: int
+    count: int
+    data: bytes
+
+
 # the start of an agent's Shutdown reason when its area problem has no feasible point (the rest: why)
 SHUTDOWN_INFEASIBLE = "infeasible:"
 
@@ -278,5 +291,6 @@ Message = (
     | PeriodAck
     | MeasureRequest
     | Measurement
+    | Fragment
 )
 """Any message of the protocol."""
