@@ -193,7 +193,7 @@ def test_a_keyless_flood_slows_a_run_but_it_converges_to_the_same_result(tmp_pat
 # library; no extods import (it checks that before it exits). It solves the QP of the payload's qp map.
 MINIMAL_AGENT = r'''"""A minimal extods agent written from docs/protocol.md alone: msgpack, numpy, clarabel
 (with the scipy sparse matrices its Python API takes), hashlib/hmac and the standard library.
-Usage: AREA KEYFILE HOST:PORT"""
+Usage: AREA KEYFILE HOST:PORT [MAX_DATAGRAM_BYTES]"""
 
 import hashlib
 import hmac
@@ -211,8 +211,11 @@ import numpy as np
 import scipy.sparse as sp
 
 HEADER = struct.Struct("!2sBBQHQI")
+VERSION = 4
 HELLO, CHUNK, ACK, PROBE, REPLY, BCAST, UPDATE, FINAL, FACK, SHUTDOWN, CHALLENGE, HELLO2 = (
     1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12)
+FRAGMENT, MAX_PIECES, MAX_PENDING, REASSEMBLY_S = 17, 512, 4, 3.0
+DOWNLINK_SESSION_TYPES = {CHUNK, PROBE, BCAST, FINAL, SHUTDOWN, 13, 15}  # section 3: what the coordinator sends
 
 
 def mac(key, data):
@@ -282,8 +285,11 @@ class QP:
 
 
 class Agent:
-    def __init__(self, area, key, coordinator):
+    def __init__(self, area, key, coordinator, max_datagram=1200):
         self.area, self.key, self.coordinator = area, key, coordinator
+        self.max_datagram = max_datagram  # section 18: a larger message goes in fragments
+        self.partial, self.finished = {}, []  # messages in reassembly by id = seq - index; ids done with
+        self.reassembled = self.fragmented = 0
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.nonce_a = secrets.token_bytes(16)
         self.challenge = None
@@ -297,7 +303,7 @@ class Agent:
         self.newest, self.last_update, self.applied = -1, None, None
 
     def handshake(self, msg_type, body):
-        data = HEADER.pack(b"XD", 3, msg_type, 0, self.area, 0, 0) + msgpack.packb(body, use_bin_type=True)
+        data = HEADER.pack(b"XD", VERSION, msg_type, 0, self.area, 0, 0) + msgpack.packb(body, use_bin_type=True)
         self.sock.sendto(data + mac(self.key, data), self.coordinator)
 
     def hello(self):
@@ -307,17 +313,59 @@ class Agent:
         self.handshake(HELLO, body)
 
     def send(self, msg_type, body, iteration=0):
+        packed = msgpack.packb(body, use_bin_type=True)
+        if 26 + len(packed) + 16 <= self.max_datagram or msg_type == ACK:  # acks are never fragmented
+            self.send_datagram(msg_type, packed, iteration)
+            return
+        piece = self.max_datagram - 54  # header 26, tag 16, at most 12 of the Fragment's own msgpack
+        count = -(-len(packed) // piece)
+        for i in range(count):  # consecutive sequence numbers, piece 0 first
+            self.send_datagram(FRAGMENT, msgpack.packb([msg_type, i, count, packed[i * piece:(i + 1) * piece]],
+                                                       use_bin_type=True), iteration)
+        self.fragmented += 1
+
+    def send_datagram(self, msg_type, packed, iteration):
         self.seq += 1
         sid, up, _ = self.session
-        data = HEADER.pack(b"XD", 3, msg_type, sid, self.area, self.seq, iteration)
-        data += msgpack.packb(body, use_bin_type=True)
+        data = HEADER.pack(b"XD", VERSION, msg_type, sid, self.area, self.seq, iteration) + packed
         self.sock.sendto(data + mac(up, data), self.coordinator)
+
+    def reassemble(self, seq, iteration, body):
+        """A Fragment's body: (msg_type, whole body) once its message is complete, else None (section 18)."""
+        inner, index, count, data = body
+        if (inner not in DOWNLINK_SESSION_TYPES or not 1 <= count <= MAX_PIECES or not 0 <= index < count
+                or not data or seq - index < 1):
+            return None
+        now, message_id = time.monotonic(), seq - index
+        for old in [m for m, p in self.partial.items() if now - p["t"] > REASSEMBLY_S]:
+            del self.partial[old]
+            self.finished.append(old)
+        if message_id in self.finished:
+            return None
+        entry = self.partial.get(message_id)
+        if entry is None:
+            if len(self.partial) >= MAX_PENDING:
+                oldest = min(self.partial, key=lambda m: self.partial[m]["t"])
+                del self.partial[oldest]
+                self.finished.append(oldest)
+            entry = self.partial[message_id] = {"t": now, "key": (inner, count, iteration), "pieces": {}}
+        elif entry["key"] != (inner, count, iteration):
+            del self.partial[message_id]
+            self.finished.append(message_id)
+            return None
+        entry["pieces"][index] = data
+        if len(entry["pieces"]) < count:
+            return None
+        del self.partial[message_id]
+        self.finished = self.finished[-63:] + [message_id]
+        self.reassembled += 1
+        return inner, msgpack.unpackb(b"".join(entry["pieces"][i] for i in range(count)), raw=False)
 
     def on_datagram(self, data):
         if len(data) < 43:
             return
         magic, version, msg_type, sid, sender, seq, iteration = HEADER.unpack_from(data)
-        if magic != b"XD" or version != 3 or sender != 0:
+        if magic != b"XD" or version != VERSION or sender != 0:
             return
         signed, tag = data[:-16], data[-16:]
         if msg_type == CHALLENGE:
@@ -342,6 +390,11 @@ class Agent:
         self.top = max(self.top, seq)
         self.heard = True
         body = msgpack.unpackb(signed[26:], raw=False)
+        if msg_type == FRAGMENT:
+            whole = self.reassemble(seq, iteration, body)
+            if whole is None:
+                return
+            msg_type, body = whole
         if msg_type == CHUNK:
             config_id, index, count, chunk = body
             if config_id != self.config_id:
@@ -377,7 +430,8 @@ class Agent:
             self.send(FACK, [len(rows)])
         elif msg_type == SHUTDOWN:
             assert not [m for m in sys.modules if m.split(".")[0] == "extods"], "no extods import"
-            print(f"minimal agent {self.area}: shutdown ({body[0]}), last iteration {self.newest}", flush=True)
+            print(f"minimal agent {self.area}: shutdown ({body[0]}), last iteration {self.newest}, "
+                  f"reassembled {self.reassembled}, fragmented {self.fragmented}", flush=True)
             sys.exit(0)
 
     def run(self):
@@ -396,13 +450,21 @@ if __name__ == "__main__":
     area, key_file, where = int(sys.argv[1]), sys.argv[2], sys.argv[3]
     host, port = where.rsplit(":", 1)
     key = bytes.fromhex(open(key_file).read().strip())
-    Agent(area, key, (host, int(port))).run()
+    Agent(area, key, (host, int(port)), *[int(a) for a in sys.argv[4:5]]).run()
 '''
+
+
+SMALL_DATAGRAM_BYTES = 200  # every configuration chunk, broadcast and update goes in fragments (section 18)
 
 
 def test_an_agent_written_from_the_protocol_doc_converges_with_the_project_agents(
         tmp_path: Path, live: Live) -> None:
+    """The minimal agent beside two project agents, with a 200-byte datagram limit on the coordinator and on
+    the minimal agent: configuration chunks, broadcasts and its updates all travel in fragments, both ways."""
     config = write_case(tmp_path)
+    data = tomllib.loads(config.read_text(encoding="utf-8"))
+    data["network"]["max_datagram_bytes"] = SMALL_DATAGRAM_BYTES
+    config.write_text(dump_toml(data), encoding="utf-8")
     live.make_keys(config)
     script = tmp_path / "minimal_agent.py"
     script.write_text(MINIMAL_AGENT, encoding="utf-8")
@@ -411,13 +473,16 @@ def test_an_agent_written_from_the_protocol_doc_converges_with_the_project_agent
     coordinator, port = live.coordinator(config, out, "--policy", "wait-all")
     live.agent(1, port)
     live.agent(2, port)
-    minimal = spawn([sys.executable, str(script), "3", str(live.keys / "area-3.key"), f"127.0.0.1:{port}"],
-                    name="minimal-agent-3", log_path=tmp_path / "minimal-agent-3.log")
+    minimal = spawn([sys.executable, str(script), "3", str(live.keys / "area-3.key"), f"127.0.0.1:{port}",
+                     str(SMALL_DATAGRAM_BYTES)], name="minimal-agent-3", log_path=tmp_path / "minimal-agent-3.log")
     live.children.append(minimal)
     assert coordinator.wait(RUN_TIMEOUT_S) == 0, coordinator.log_text() + minimal.log_text()
     assert minimal.wait(30.0) == 0, minimal.log_text()
     assert "minimal agent 3: shutdown (converged)" in minimal.log_text()
+    pieces = re.search(r"reassembled (\d+), fragmented (\d+)", minimal.log_text())
+    assert pieces and int(pieces[1]) > 0 and int(pieces[2]) > 0, minimal.log_text()  # both ways
     summary = summary_of(out)
+    assert not {"bad_fragment", "incomplete_message", "malformed"} & set(summary["drops"]), summary["drops"]
     reference = sim_reference(config)  # every area a project agent, wait-all
     assert summary["converged"] and reference["converged"]
     # the same QP solved by another code path (a new Clarabel solver per iteration, default settings):
