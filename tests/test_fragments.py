@@ -93,6 +93,7 @@ def test_reordered_pieces_reassemble_in_both_directions(direction: str) -> None:
         rng.shuffle(sent)
         (got,) = deliver(receiver, sent)
         assert got.message == msg and got.iteration == iteration
+        assert sorted(got.datagram_sizes) == sorted(map(len, sent))  # what the drivers count as bytes in
     assert not receiver.drops and receiver.pending_messages(1 if direction == "up" else 0) == 0
 
 

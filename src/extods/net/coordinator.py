@@ -216,7 +216,8 @@ class LiveCoordinator:
             if link is None:  # the codec holds keys of our areas only, so this cannot happen
                 self.counters["unknown_area"] += 1
                 return
-            link.uplink.add(len(data))
+            for size in got.datagram_sizes or (len(data),):  # every piece of a message that came in fragments
+                link.uplink.add(size)
             if isinstance(got.message, Hello | Hello2):  # link-key tagged: proves nothing about the address
                 self._execute(self.machine.on_handshake(now, got.sender_id, got.message, addr=addr, size=len(data)))
                 return

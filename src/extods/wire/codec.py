@@ -160,6 +160,7 @@ class Received:
     msg_type: MsgType
     message: Message
     new_session: bool = False  # the first datagram of a pending session, which now replaced the open one
+    datagram_sizes: tuple[int, ...] = ()  # a message that came in fragments: each piece's datagram size
 
 
 class ReplayWindow:
@@ -522,7 +523,7 @@ class Codec:
                 self._end(self._sessions.get(sender))
                 self._sessions[sender] = self._pending.pop(sender)
             if isinstance(message, Fragment):
-                return self._reassemble(session, now, session_id, sender, seq, iteration, message, pending)
+                return self._reassemble(session, now, (session_id, sender, seq, iteration, size), message, pending)
             pending, session.unreported_new = pending or session.unreported_new, False
         return Received(
             session_id=session_id, sender_id=sender, seq=seq, iteration=iteration, msg_type=msg_type, message=message,
@@ -541,10 +542,12 @@ class Codec:
                 and 1 <= fragment.count <= MAX_FRAGMENTS and fragment.index < fragment.count
                 and len(fragment.data) > 0 and seq - fragment.index >= 1)
 
-    def _reassemble(self, session: _Session, now: float | None, session_id: int, sender: int, seq: int,
-                    iteration: int, fragment: Fragment, new_session: bool) -> Received | None:
-        """A checked fragment into its session's reassembly: the whole message on its last piece, else None."""
-        assembled = session.reassembly.add(now, seq, iteration, fragment)
+    def _reassemble(self, session: _Session, now: float | None, header: tuple[int, int, int, int, int],
+                    fragment: Fragment, new_session: bool) -> Received | None:
+        """A checked fragment (``header``: session id, sender, seq, iteration, datagram size) into its session's
+        reassembly: the whole message on its last piece, else None."""
+        session_id, sender, seq, iteration, size = header
+        assembled = session.reassembly.add(now, seq, iteration, fragment, size)
         if assembled is None:
             session.unreported_new = session.unreported_new or new_session
             return None
@@ -555,7 +558,8 @@ class Codec:
             return self._drop("malformed")
         new_session, session.unreported_new = new_session or session.unreported_new, False
         return Received(session_id=session_id, sender_id=sender, seq=assembled.message_id, iteration=iteration,
-                        msg_type=msg_type, message=message, new_session=new_session)
+                        msg_type=msg_type, message=message, new_session=new_session,
+                        datagram_sizes=assembled.datagram_sizes)
 
     @staticmethod
     def _decode_body(msg_type: MsgType, body: bytes, iteration: int, sender: int) -> Message | None:

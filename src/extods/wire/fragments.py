@@ -61,16 +61,19 @@ class _Partial:
     msg_type: int
     iteration: int
     pieces: ChunkAssembler
+    datagram_sizes: list[int]
 
 
 @dataclass(frozen=True)
 class Assembled:
-    """A message whose last fragment just arrived: its type, header iteration, id and whole body."""
+    """A message whose last fragment just arrived: its type, header iteration, id, whole body, and the sizes of
+    the datagrams it came in (arrival order)."""
 
     msg_type: int
     iteration: int
     message_id: int
     body: bytes
+    datagram_sizes: tuple[int, ...] = ()
 
 
 class Reassembly:
@@ -125,8 +128,9 @@ class Reassembly:
         for message_id in list(self._partial):
             self._lose(message_id)
 
-    def add(self, now: float | None, seq: int, iteration: int, fragment: Fragment) -> Assembled | None:
-        """Store ``fragment`` (its datagram's ``seq`` and header ``iteration``); the message on its last piece."""
+    def add(self, now: float | None, seq: int, iteration: int, fragment: Fragment,
+            datagram_bytes: int = 0) -> Assembled | None:
+        """Store ``fragment`` (its datagram's ``seq``, header ``iteration`` and size); the message on its last piece."""
         self.expire(now)
         message_id = seq - fragment.index
         if message_id in self._finished:
@@ -138,7 +142,8 @@ class Reassembly:
                 self._lose(next(iter(self._partial)))
             partial = _Partial(first_s=now if now is not None else 0.0, msg_type=fragment.msg_type,
                                iteration=iteration, pieces=ChunkAssembler(
-                                   message_id, max_chunks=MAX_FRAGMENTS, max_bytes=self.max_message_bytes))
+                                   message_id, max_chunks=MAX_FRAGMENTS, max_bytes=self.max_message_bytes),
+                               datagram_sizes=[])
             self._partial[message_id] = partial
         elif (partial.msg_type, partial.iteration, partial.pieces.count) != (
                 fragment.msg_type, iteration, fragment.count):
@@ -155,7 +160,9 @@ class Reassembly:
             self.drops["bad_fragment"] += 1
             self._finish(message_id)
             return None
+        partial.datagram_sizes.append(datagram_bytes)
         if body is None:
             return None
         self._finish(message_id)
-        return Assembled(msg_type=partial.msg_type, iteration=iteration, message_id=message_id, body=body)
+        return Assembled(msg_type=partial.msg_type, iteration=iteration, message_id=message_id, body=body,
+                         datagram_sizes=tuple(partial.datagram_sizes))
