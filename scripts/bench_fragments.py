@@ -6,8 +6,9 @@ limit ``--limit`` (default 1200):
 
 - fragments per message, bytes on the wire and the overhead against the same message in one datagram (what
   the format adds: 42 bytes of header and tag per extra datagram plus the Fragment's own few bytes);
-- CPU per message, encode at the sender plus decode (and reassembly) at the receiver, median of ``--reps``
-  repetitions, against the same message in one datagram (the baseline, measured in the same run) where one
+- CPU per message, encode at the sender plus decode (and reassembly) at the receiver: this thread's CPU time
+  (``time.thread_time``, so that time the process waits for a core on a loaded host is not counted), median of
+  ``--reps`` repetitions, against the same message in one datagram (the baseline, measured in the same run) where one
   datagram can carry it (at most 65 507 bytes);
 - the share of messages delivered when each datagram is lost independently with probability ``--loss``
   (``--trials`` messages; a lost fragment loses its message, so this is about (1 - loss) ** fragments).
@@ -44,14 +45,14 @@ def pair(limit: int) -> tuple[Codec, Codec]:
 
 
 def cpu_per_message_s(limit: int, msg: Broadcast, reps: int) -> float:
-    """Median seconds to encode ``msg`` and decode every datagram of it, at datagram limit ``limit``."""
+    """Median CPU seconds to encode ``msg`` and decode every datagram of it, at datagram limit ``limit``."""
     coord, agent = pair(limit)
     times = []
     for k in range(reps):
-        start = time.perf_counter()
+        start = time.thread_time()
         datagrams = coord.encode_datagrams(msg, to=1)
         got = [g for d in datagrams if (g := agent.decode(d, now=float(k))) is not None]
-        times.append(time.perf_counter() - start)
+        times.append(time.thread_time() - start)
         assert len(got) == 1 and got[0].message.iteration == msg.iteration
     return statistics.median(times)
 
@@ -92,8 +93,8 @@ def row(n: int, args: argparse.Namespace, losses: list[float]) -> dict[str, obje
 
 
 def fmt(value: object, spec: str = ".1f") -> str:
-    if value is None:
-        return "n/a (over one datagram)"
+    if value is None:  # one datagram carries it (no extra fragment), or none can (no baseline)
+        return "-"
     return format(value, spec) if isinstance(value, float) else str(value)
 
 
@@ -108,7 +109,7 @@ def main() -> int:
     losses = [float(x) for x in args.loss.split(",") if x]
     rows = [row(n, args, losses) for n in SIZES]
     print(f"datagram limit {args.limit} B; load average {os.getloadavg()[0]:.1f} "
-          "(the CPU numbers mean more on an idle host)")
+          "(CPU: this thread's CPU time, not wall time)")
     head = ["entries", "fragments", "wire B", "whole B", "B/extra fragment", "overhead %", "CPU us", "whole us",
             "ratio", *[f"delivered @ {x:g}" for x in losses]]
     print("| " + " | ".join(head) + " |")
