@@ -270,3 +270,27 @@ def test_a_simulated_run_with_every_large_message_in_pieces_equals_the_unfragmen
         r["count"] for r in whole["packet_bytes"].values())
     assert all(ep.codec.pending_messages(peer) == 0 for ident, ep in sim.endpoints.items()
                for peer in ([1, 2, 3, 4, 5] if ident == 0 else [0]))
+
+
+def test_a_datagram_limit_out_of_range_is_refused_in_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]
+                                                               ) -> None:
+    from extods.case.config import ConfigError
+    from extods.cli.agent import main as agent_main
+
+    key = tmp_path / "area-1.key"
+    key.write_text(K1.hex() + "\n", encoding="utf-8")
+    key.chmod(0o600)
+    rc = agent_main(["--area", "1", "--coordinator", "127.0.0.1:1", "--key-file", str(key),
+                     "--max-datagram-bytes", "100"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "--max-datagram-bytes 100: must be 128..65507" in err[0]
+    config = tmp_path / "case.toml"
+    base = (ROOT / "configs" / "ieee123_5area.toml").read_text(encoding="utf-8")
+    config.write_text(base.replace('feeder = "', f'feeder = "{ROOT / "configs"}/') + "\n", encoding="utf-8")
+    data = config.read_text(encoding="utf-8")
+    config.write_text(data.replace("[network]", "[network]\nmax_datagram_bytes = 70000", 1), encoding="utf-8")
+    with pytest.raises(ConfigError, match="max_datagram_bytes") as info:
+        load_config(config)
+    assert "\n" not in str(info.value) and str(config) in str(info.value)
+    with pytest.raises(ValueError, match="max_send_bytes"):
+        Codec(sender_id=0, keys={1: K1}, max_send_bytes=64)
