@@ -330,12 +330,16 @@ class Agent:
         data = HEADER.pack(b"XD", VERSION, msg_type, sid, self.area, self.seq, iteration) + packed
         self.sock.sendto(data + mac(up, data), self.coordinator)
 
+    @staticmethod
+    def fragment_fits(seq, body):
+        """Section 18, step 1 (before the replay window takes the seq)."""
+        inner, index, count, data = body
+        return (inner in DOWNLINK_SESSION_TYPES and 1 <= count <= MAX_PIECES and 0 <= index < count and data
+                and seq - index >= 1)
+
     def reassemble(self, seq, iteration, body):
         """A Fragment's body: (msg_type, whole body) once its message is complete, else None (section 18)."""
         inner, index, count, data = body
-        if (inner not in DOWNLINK_SESSION_TYPES or not 1 <= count <= MAX_PIECES or not 0 <= index < count
-                or not data or seq - index < 1):
-            return None
         now, message_id = time.monotonic(), seq - index
         for old in [m for m, p in self.partial.items() if now - p["t"] > REASSEMBLY_S]:
             del self.partial[old]
@@ -386,10 +390,12 @@ class Agent:
             return
         if seq in self.seen or (self.top - seq) >= 1024:
             return
+        body = msgpack.unpackb(signed[26:], raw=False)
+        if msg_type == FRAGMENT and not self.fragment_fits(seq, body):
+            return
         self.seen.add(seq)
         self.top = max(self.top, seq)
         self.heard = True
-        body = msgpack.unpackb(signed[26:], raw=False)
         if msg_type == FRAGMENT:
             whole = self.reassemble(seq, iteration, body)
             if whole is None:
