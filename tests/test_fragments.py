@@ -14,6 +14,7 @@ import pytest
 
 from extods.case.config import load_config
 from extods.case.prepared import prepare_case
+from extods.impairment import Impairment
 from extods.policy import make_policy
 from extods.sim.runner import Simulation
 from extods.wire import Broadcast, Codec, ConfigAck, FinalSetpoints, LocalUpdate, MsgType, Shutdown
@@ -253,7 +254,9 @@ def test_a_session_replaced_mid_message_counts_it_lost() -> None:
 
 def test_a_simulated_run_with_every_large_message_in_pieces_equals_the_unfragmented_run() -> None:
     """The default case's configuration chunks, broadcasts and updates all in 128-byte pieces (both ways), the
-    real machines and solves: the same iterations, objective and setpoints as at the 1200-byte default."""
+    real machines and solves: the same iterations, objective and setpoints as at the 1200-byte default. Then
+    300-byte pieces over a path losing 3 % of the datagrams, each piece on its own: messages are lost whole
+    (counted), the protocol's resends repair them, and wait-all ends where the clean run ends."""
     results = []
     for limit in (1200, 128):
         cfg = load_config(ROOT / "configs" / "ieee123_5area.toml")
@@ -270,6 +273,15 @@ def test_a_simulated_run_with_every_large_message_in_pieces_equals_the_unfragmen
         r["count"] for r in whole["packet_bytes"].values())
     assert all(ep.codec.pending_messages(peer) == 0 for ident, ep in sim.endpoints.items()
                for peer in ([1, 2, 3, 4, 5] if ident == 0 else [0]))
+    lossy = Impairment.from_dict({"defaults": {"downlink": {"dist": "constant", "value_s": 0.01},
+                                               "uplink": {"dist": "constant", "value_s": 0.01},
+                                               "loss": {"kind": "random", "p": 0.03}}})
+    cfg = load_config(ROOT / "configs" / "ieee123_5area.toml")
+    cfg.network.max_datagram_bytes = 300
+    lost = Simulation(prepare_case(cfg), make_policy("wait-all"), lossy, seed=3).run()
+    assert lost["converged"] and lost["datagrams_lost_in_network"] > 0
+    assert lost["drops"].get("incomplete_message", 0) > 0 and set(lost["drops"]) == {"incomplete_message"}
+    assert lost["iterations"] == whole["iterations"] and lost["objective"] == whole["objective"]
 
 
 def test_a_datagram_limit_out_of_range_is_refused_in_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]
