@@ -13,8 +13,12 @@ limit ``--limit`` (default 1200):
 - the share of messages delivered when each datagram is lost independently with probability ``--loss``
   (``--trials`` messages; a lost fragment loses its message, so this is about (1 - loss) ** fragments).
 
+With ``--sim``, also a whole run in the simulator (the default case, wait-all, 10 ms each way, random loss
+``--sim-loss``) at the 1200-byte limit and at ``--sim-limit``: iterations, objective, datagrams sent, messages
+lost incomplete and the run's virtual time.
+
     PYTHONPATH=src python scripts/bench_fragments.py [--limit 1200] [--reps 200] [--loss 0.01,0.05]
-        [--trials 2000] [--json FILE]
+        [--trials 2000] [--sim] [--sim-limit 300] [--sim-loss 0.03] [--json FILE]
 """
 
 from __future__ import annotations
@@ -92,6 +96,32 @@ def row(n: int, args: argparse.Namespace, losses: list[float]) -> dict[str, obje
     return out
 
 
+def sim_rows(limits: list[int], loss: float) -> list[dict[str, object]]:
+    """One simulated wait-all run of the default case per datagram limit, over a path losing ``loss``."""
+    from pathlib import Path
+
+    from extods.case.config import load_config
+    from extods.case.prepared import prepare_case
+    from extods.impairment import Impairment
+    from extods.policy import make_policy
+    from extods.sim.runner import Simulation
+
+    link = {"dist": "constant", "value_s": 0.01}
+    impairment = Impairment.from_dict({"defaults": {"downlink": link, "uplink": link,
+                                                    "loss": {"kind": "random", "p": loss}}})
+    rows = []
+    for limit in limits:
+        cfg = load_config(Path(__file__).resolve().parents[1] / "configs" / "ieee123_5area.toml")
+        cfg.network.max_datagram_bytes = limit
+        s = Simulation(prepare_case(cfg), make_policy("wait-all"), impairment, seed=3).run()
+        rows.append({"limit": limit, "loss": loss, "converged": s["converged"], "iterations": s["iterations"],
+                     "objective": s["objective"], "virtual_time_s": s["virtual_time_s"],
+                     "datagrams": sum(r["count"] for r in s["packet_bytes"].values()),
+                     "lost_in_network": s["datagrams_lost_in_network"],
+                     "incomplete_message": s["drops"].get("incomplete_message", 0)})
+    return rows
+
+
 def fmt(value: object, spec: str = ".1f") -> str:
     if value is None:  # one datagram carries it (no extra fragment), or none can (no baseline)
         return "-"
@@ -104,6 +134,9 @@ def main() -> int:
     p.add_argument("--reps", type=int, default=200, help="repetitions per size for the CPU medians (default 200)")
     p.add_argument("--loss", default="0.01,0.05", help="per-datagram loss probabilities (default 0.01,0.05)")
     p.add_argument("--trials", type=int, default=2000, help="messages per loss probability (default 2000)")
+    p.add_argument("--sim", action="store_true", help="also simulate a lossy run at 1200 B and at --sim-limit")
+    p.add_argument("--sim-limit", type=int, default=300, help="the small datagram limit of --sim (default 300)")
+    p.add_argument("--sim-loss", type=float, default=0.03, help="per-datagram loss of --sim (default 0.03)")
     p.add_argument("--json", help="also write the rows to this JSON file")
     args = p.parse_args()
     losses = [float(x) for x in args.loss.split(",") if x]
@@ -120,9 +153,18 @@ def main() -> int:
                  fmt(r["cpu_us_per_message"]), fmt(r["cpu_us_whole"]), fmt(r["cpu_ratio"], ".2f"),
                  *[fmt(r[f"delivered_at_loss_{x:g}"], ".3f") for x in losses]]
         print("| " + " | ".join(str(c) for c in cells) + " |")
+    sims = sim_rows([1200, args.sim_limit], args.sim_loss) if args.sim else []
+    if sims:
+        print(f"\nsimulated: default case, wait-all, 10 ms each way, {args.sim_loss:g} random loss per datagram")
+        print("| limit B | converged | iterations | objective | datagrams | lost in network | messages lost "
+              "incomplete | virtual time s |")
+        print("|---|---|---|---|---|---|---|---|")
+        for r in sims:
+            print(f"| {r['limit']} | {r['converged']} | {r['iterations']} | {r['objective']:.10g} | {r['datagrams']} "
+                  f"| {r['lost_in_network']} | {r['incomplete_message']} | {r['virtual_time_s']:.2f} |")
     if args.json:
         with open(args.json, "w", encoding="utf-8") as f:
-            json.dump({"limit": args.limit, "rows": rows}, f, indent=2)
+            json.dump({"limit": args.limit, "rows": rows, "sim": sims}, f, indent=2)
     return 0
 
 
