@@ -94,7 +94,8 @@ class Reassembly:
         self.max_message_bytes = max_message_bytes
         self.timeout_s = timeout_s
         self._partial: collections.OrderedDict[int, _Partial] = collections.OrderedDict()  # oldest first
-        self._finished: collections.deque[int] = collections.deque(maxlen=RECENT_IDS)
+        self._finished: collections.deque[int] = collections.deque()  # the last RECENT_IDS finished ids, oldest first
+        self._finished_set: set[int] = set()
 
     @property
     def pending(self) -> int:
@@ -107,7 +108,11 @@ class Reassembly:
 
     def _finish(self, message_id: int) -> None:
         self._partial.pop(message_id, None)
-        self._finished.append(message_id)
+        if message_id not in self._finished_set:
+            self._finished.append(message_id)
+            self._finished_set.add(message_id)
+            if len(self._finished) > RECENT_IDS:
+                self._finished_set.discard(self._finished.popleft())
 
     def _lose(self, message_id: int) -> None:
         self.drops["incomplete_message"] += 1
@@ -133,7 +138,7 @@ class Reassembly:
         """Store ``fragment`` (its datagram's ``seq``, header ``iteration`` and size); the message on its last piece."""
         self.expire(now)
         message_id = seq - fragment.index
-        if message_id in self._finished:
+        if message_id in self._finished_set:
             self.drops["late_fragment"] += 1
             return None
         partial = self._partial.get(message_id)
