@@ -219,26 +219,9 @@ def encode_body(msg: Message) -> list[Any]:
                 _enc_float(msg.t3, "ClockReply.t3"),
             ]
         case Broadcast():
-            body = [_enc_array(msg.tau), _enc_array(msg.lam), _enc_float(msg.t1, "Broadcast.t1")]
-            if len(msg.rho) or msg.curvature:  # optional 4th element: per-entry rho set by the coordinator
-                body.append(_enc_array(msg.rho))
-            if msg.curvature:  # optional 5th element: flags (bit 0: answer with ALADIN's curvature)
-                body.append(BROADCAST_CURVATURE)
-            return body
+            return _enc_broadcast(msg)
         case LocalUpdate():
-            return [
-                _enc_array(msg.gamma),
-                _enc_float(msg.t2, "LocalUpdate.t2"),
-                _enc_float(msg.t3, "LocalUpdate.t3"),
-                _enc_float(msg.t_lo_s, "LocalUpdate.t_lo_s"),
-                _enc_str(msg.status, "LocalUpdate.status"),
-                _enc_float(msg.objective, "LocalUpdate.objective"),
-                _enc_array(msg.pv),
-                # optional 8th element: the radio KPIs; 9th: ALADIN's answer (the KPIs then an empty map at least)
-                *([_enc_kpi(msg.kpi)] if msg.kpi or msg.has_curvature else []),
-                *([[_enc_array(msg.gradient), _enc_array(msg.curvature),
-                    _enc_uint(msg.active_set, U64, "LocalUpdate.active_set")]] if msg.has_curvature else []),
-            ]
+            return _enc_local_update(msg)
         case FinalSetpoints():
             if not isinstance(msg.converged, bool | np.bool_):
                 raise ValueError(f"FinalSetpoints.converged must be a bool, got {msg.converged!r}")
@@ -327,6 +310,83 @@ def _kpi(value: Any) -> tuple[tuple[str, float | str], ...]:
                 raise MalformedBody(f"LocalUpdate kpi {name} longer than {MAX_KPI_TEXT} characters")
             out.append((name, text))
     return tuple(out)
+
+
+def _enc_broadcast(msg: Broadcast) -> list[Any]:
+    """Broadcast's body: rho and flags only when set."""
+    body = [_enc_array(msg.tau), _enc_array(msg.lam), _enc_float(msg.t1, "Broadcast.t1")]
+    if len(msg.rho) or msg.curvature:  # optional 4th element: per-entry rho set by the coordinator
+        body.append(_enc_array(msg.rho))
+    if msg.curvature:  # optional 5th element: flags (bit 0: answer with ALADIN's curvature)
+        body.append(BROADCAST_CURVATURE)
+    return body
+
+
+def _enc_local_update(msg: LocalUpdate) -> list[Any]:
+    """LocalUpdate's body: kpi and ALADIN's answer only when set."""
+    return [
+        _enc_array(msg.gamma),
+        _enc_float(msg.t2, "LocalUpdate.t2"),
+        _enc_float(msg.t3, "LocalUpdate.t3"),
+        _enc_float(msg.t_lo_s, "LocalUpdate.t_lo_s"),
+        _enc_str(msg.status, "LocalUpdate.status"),
+        _enc_float(msg.objective, "LocalUpdate.objective"),
+        _enc_array(msg.pv),
+        # optional 8th element: the radio KPIs; 9th: ALADIN's answer (the KPIs then an empty map at least)
+        *([_enc_kpi(msg.kpi)] if msg.kpi or msg.has_curvature else []),
+        *([[_enc_array(msg.gradient), _enc_array(msg.curvature),
+            _enc_uint(msg.active_set, U64, "LocalUpdate.active_set")]] if msg.has_curvature else []),
+    ]
+
+
+def _dec_broadcast(obj: Any, iteration: int) -> Broadcast:
+    """Broadcast from its body (3, 4 or 5 elements)."""
+    curvature = False
+    if type(obj) is list and len(obj) == 5:
+        if _uint(obj[4], U32) != BROADCAST_CURVATURE:
+            raise MalformedBody(f"Broadcast flags must be {BROADCAST_CURVATURE}")
+        curvature = True
+        obj = obj[:4]
+        if obj[3] == b"":  # no rho, but flags
+            obj = obj[:3]
+    if type(obj) is list and len(obj) == 4:
+        tau, lam, t1, rho = obj
+        rho_arr = _array(rho)
+        if not len(rho_arr) or not np.all(np.isfinite(rho_arr) & (rho_arr > 0)):
+            raise MalformedBody("Broadcast rho must be positive finite values")
+    else:
+        tau, lam, t1 = _fields(obj, 3)
+        rho_arr = np.zeros(0)
+    tau_arr, lam_arr = _array(tau), _array(lam)
+    if len(rho_arr) and len(rho_arr) != len(tau_arr):
+        raise MalformedBody("Broadcast rho and tau differ in length")
+    return Broadcast(iteration=iteration, tau=tau_arr, lam=lam_arr, t1=_float(t1), rho=rho_arr,
+                     curvature=curvature)
+
+
+def _dec_local_update(obj: Any, iteration: int) -> LocalUpdate:
+    """LocalUpdate from its body (7, 8 or 9 elements)."""
+    kpi: tuple[tuple[str, float | str], ...] = ()
+    answer: dict[str, Any] = {}
+    if type(obj) is list and len(obj) == 9:
+        answer = _aladin_answer(obj[8])
+        obj = obj[:8]
+    if type(obj) is list and len(obj) == 8:
+        kpi = _kpi(obj[7])
+        obj = obj[:7]
+    gamma, t2, t3, t_lo_s, status, objective, pv = _fields(obj, 7)
+    return LocalUpdate(
+        kpi=kpi,
+        iteration=iteration,
+        gamma=_array(gamma),
+        t2=_float(t2),
+        t3=_float(t3),
+        t_lo_s=_float(t_lo_s),
+        status=_str(status),
+        objective=_float(objective),
+        pv=_array(pv),
+        **answer,
+    )
 
 
 def _aladin_answer(value: Any) -> dict[str, Any]:
@@ -439,49 +499,9 @@ def decode_body(msg_type: MsgType, obj: Any, *, iteration: int) -> Message:
             t1, t2, t3 = _fields(obj, 3)
             return ClockReply(t1=_float(t1), t2=_float(t2), t3=_float(t3))
         case MsgType.BROADCAST:
-            curvature = False
-            if type(obj) is list and len(obj) == 5:
-                if _uint(obj[4], U32) != BROADCAST_CURVATURE:
-                    raise MalformedBody(f"Broadcast flags must be {BROADCAST_CURVATURE}")
-                curvature = True
-                obj = obj[:4]
-                if obj[3] == b"":  # no rho, but flags
-                    obj = obj[:3]
-            if type(obj) is list and len(obj) == 4:
-                tau, lam, t1, rho = obj
-                rho_arr = _array(rho)
-                if not len(rho_arr) or not np.all(np.isfinite(rho_arr) & (rho_arr > 0)):
-                    raise MalformedBody("Broadcast rho must be positive finite values")
-            else:
-                tau, lam, t1 = _fields(obj, 3)
-                rho_arr = np.zeros(0)
-            tau_arr, lam_arr = _array(tau), _array(lam)
-            if len(rho_arr) and len(rho_arr) != len(tau_arr):
-                raise MalformedBody("Broadcast rho and tau differ in length")
-            return Broadcast(iteration=iteration, tau=tau_arr, lam=lam_arr, t1=_float(t1), rho=rho_arr,
-                             curvature=curvature)
+            return _dec_broadcast(obj, iteration)
         case MsgType.LOCAL_UPDATE:
-            kpi: tuple[tuple[str, float | str], ...] = ()
-            answer: dict[str, Any] = {}
-            if type(obj) is list and len(obj) == 9:
-                answer = _aladin_answer(obj[8])
-                obj = obj[:8]
-            if type(obj) is list and len(obj) == 8:
-                kpi = _kpi(obj[7])
-                obj = obj[:7]
-            gamma, t2, t3, t_lo_s, status, objective, pv = _fields(obj, 7)
-            return LocalUpdate(
-                kpi=kpi,
-                iteration=iteration,
-                gamma=_array(gamma),
-                t2=_float(t2),
-                t3=_float(t3),
-                t_lo_s=_float(t_lo_s),
-                status=_str(status),
-                objective=_float(objective),
-                pv=_array(pv),
-                **answer,
-            )
+            return _dec_local_update(obj, iteration)
         case MsgType.FINAL_SETPOINTS:
             converged, rows, period = _fields(obj, 3)
             if type(converged) is not bool or type(rows) is not list:
