@@ -19,7 +19,8 @@ can slow the method, never move its result (and the final audit re-solves every 
 
 Globalisation (docs/coordination.md says what was measured): the step to the QP's solution is damped by
 ``damping`` while any area's active set (the digest its answer carries) changed since its previous answer,
-full once none did; a QP whose slack exceeds ``slack_tol`` (the areas' linear models cannot meet: stale active sets)
+or after a full step that did not lower the primal residual by 10 % (a cycle), full otherwise;
+a QP whose slack exceeds ``slack_tol`` (the areas' linear models cannot meet: stale active sets)
 is replaced by one consensus ADMM round on the same answers.
 """
 
@@ -53,6 +54,7 @@ class AladinMethod:
     delta: float = 1e-9  # coupling slack regularisation, times 1 / rho
     slack_tol_pu: float = 1e-5  # largest coupling slack (pu) before the round falls back to ADMM
     fallback: str = "admm"  # admm | none
+    damp_on_stall: bool = True  # damp too after a full step that did not lower the primal residual by 10 %
 
     def __post_init__(self) -> None:
         if not 0.0 < self.damping <= 1.0:
@@ -111,6 +113,8 @@ class AladinState:
     damped_steps: int = 0
     admm_steps: int = 0
     max_slack_pu: float = 0.0
+    _stalled: bool = False
+    _last_primal: float = float("inf")
     wants_curvature: bool = True  # the broadcasts ask for the ALADIN answer
     fixed_rho: bool = True
     _changed: set[int] = field(default_factory=set)
@@ -235,7 +239,7 @@ class AladinState:
             tau_qp, lam_qp = self._admm_round()
             alpha = 1.0
             self.admm_steps += 1
-        elif self._changed and m.damping < 1.0:
+        elif (self._changed or self._stalled) and m.damping < 1.0:
             alpha = m.damping
             self.damped_steps += 1
         else:
@@ -249,6 +253,8 @@ class AladinState:
         self.lams = {a: self.lams[a] + alpha * (lam_qp[a] - self.lams[a]) for a in self.index}
         primal = float(np.max(np.abs(primal_v))) if len(cat) else 0.0
         dual = float(np.max(np.abs(dual_v))) if len(dual_v) else 0.0
+        self._stalled = m.damp_on_stall and alpha == 1.0 and primal > 0.9 * self._last_primal
+        self._last_primal = primal
         ok = None
         if m.quantities is not None:
             ok = self._within_tolerances(np.asarray(primal_v), cat, dual_v) and alpha == 1.0

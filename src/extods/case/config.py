@@ -146,6 +146,8 @@ class AladinSection(_Section):
 
     damping: float = Field(0.5, gt=0, le=1, description="step factor while any area's active set changes "
                                                           "(1: full steps always)")
+    damp_on_stall: bool = Field(True, description="damp also after a full step that did not lower the primal "
+                                                  "residual by 10 % (full steps cycling)")
     fallback: Literal["admm", "none"] = Field(
         "admm", description="a coupled QP the areas' models cannot meet: one ADMM round instead, or the QP anyway")
     slack_tol_pu: float = Field(1e-5, gt=0, description="largest coupling slack (pu) a coupled QP may need")

@@ -69,7 +69,7 @@ class PreparedCase:
     def aladin_method(self) -> AladinMethod:
         a = self.config.aladin
         return AladinMethod(tolerances=Tolerances(eps_abs_w=a.eps_abs_w, eps_abs_kw=a.eps_abs_kw),
-                            quantities=self.quantities, damping=a.damping, delta=a.delta,
+                            quantities=self.quantities, damping=a.damping, damp_on_stall=a.damp_on_stall, delta=a.delta,
                             slack_tol_pu=a.slack_tol_pu, fallback=a.fallback)
 
     @cached_property
