@@ -18,6 +18,7 @@ import msgpack
 from extods.errors import ExtodsError
 from extods.feeder.model import Feeder, Load, PVUnit, Source
 from extods.model.lindist import LossTerms, build_model, loss_terms, nominal_phasors
+from extods.model.objective import Objective
 from extods.model.qp import VoltageLimits, opf_qp
 from extods.protocol.area_config import (
     PAYLOAD_VERSION,
@@ -76,7 +77,8 @@ def _unshaped(el: T) -> T:
 
 
 def build_payload(feeder: Feeder, spec: AreaSpec, *, rho: float, limits: VoltageLimits,
-                  pv_phases: Sequence[tuple[str, str]] | None = None, losses: LossTerms | None = None) -> bytes:
+                  pv_phases: Sequence[tuple[str, str]] | None = None, losses: LossTerms | None = None,
+                  objective: Objective | None = None) -> bytes:
     """The msgpack payload of area ``spec.area``'s configuration message.
 
     ``losses`` carries the whole feeder's base-case loss terms of the area's branches (the agent holds
@@ -114,11 +116,14 @@ def build_payload(feeder: Feeder, spec: AreaSpec, *, rho: float, limits: Voltage
         "pv_phases": [[pv, ph] for pv, ph in pinned],
         **extra,
     }
+    if objective is not None and not objective.is_paper:
+        body["objective"] = objective.as_wire()
     # the QP exactly as the agent will build it: from the same fields, read back the way it reads them
     losses_in, nominal_in = losses_and_nominal(body)
     model = build_model(sub, buses=spec.buses, ghost_ties=spec.ghost_ties, root_tie=spec.root_tie,
                         losses=losses_in, nominal=nominal_in)
-    body["qp"] = qp_section(standard_qp(model, opf_qp(model, limits), shared_local_index(model, spec.shared_keys)))
+    qp = opf_qp(model, limits, objective)
+    body["qp"] = qp_section(standard_qp(model, qp, shared_local_index(model, spec.shared_keys)))
     return msgpack.packb(body, use_bin_type=True)
 
 
@@ -133,15 +138,22 @@ class AreaConfig:
     def limits(self) -> VoltageLimits:
         return VoltageLimits(self.payload.v_min_pu, self.payload.v_max_pu)
 
+    @property
+    def objective(self) -> Objective:
+        """What the area's QP minimises (the payload's ``objective``; absent: the paper's)."""
+        return Objective.from_wire(self.payload.objective)
+
 
 def parse_payload(payload: bytes) -> AreaConfig:
     """Decode a configuration payload and validate its feeder; ValueError with one line on anything unexpected."""
     raw = decode_payload(payload)
     try:
         feeder = Feeder.model_validate(raw.feeder)
+        config = AreaConfig(payload=raw, feeder=feeder)
+        config.objective  # noqa: B018 (a malformed objective map is refused here, in one line)
     except (KeyError, TypeError, ValueError) as exc:
         raise payload_error(exc) from None
-    return AreaConfig(payload=raw, feeder=feeder)
+    return config
 
 
 class QPMismatch(ExtodsError, ValueError):
@@ -164,6 +176,7 @@ def build_problem(config: AreaConfig):  # -> AreaProblem (imported lazily: clara
         losses=raw.losses,
         nominal=raw.nominal,
         pv_order=raw.pv_phases,
+        objective=config.objective,
     )
     field = compare_qp(standard_qp(problem.model, problem.base_qp, problem.shared_index), raw.qp)
     if field is not None:

@@ -20,7 +20,10 @@ e.g. a static threshold below the slowest area's delay, keeps its iterates as be
   physical bound there would drop honest updates; a plausible lie in them that still reaches
   consensus is caught by the final audit;
 - objective: 0 .. (the area's own nodes) x max((v_min^2 - 1)^2, (v_max^2 - 1)^2), the most the QP
-  can reach inside the band;
+  can reach inside the band (the paper's objective; every other objective is bounded below by 0 only:
+  its losses grow with free tie flows and a soft band's penalty with the violation);
+- with ``[opf] band = "soft"`` an area's own shared voltages get the overflow guard only (the band is
+  a penalty, not a bound);
 - PV setpoints: 0 <= p <= p_avail and p^2 + q^2 <= s^2 per PV phase, up to ``pv_tol_kw`` plus
   ``pv_tol_rel`` of the phase's rating (the solver's error grows with the size of the data: 0.56 % of
   a rating measured in a diverging run).
@@ -31,6 +34,7 @@ solved again by the coordinator (the audit that decides "converged").
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from typing import TYPE_CHECKING
 
@@ -38,6 +42,7 @@ import numpy as np
 
 from extods.area.worker import AreaWorker
 from extods.model.lindist import powerflow_state
+from extods.model.objective import objective_by_area
 from extods.protocol.area_config import decode_payload
 from extods.protocol.verify import (
     AreaAudit,
@@ -72,6 +77,8 @@ def area_limits(case: PreparedCase, section: VerifySection) -> dict[int, AreaLim
     w_lo = max(0.0, lim.v_min_pu - section.v_margin_pu) ** 2
     w_hi = (lim.v_max_pu + section.v_margin_pu) ** 2
     per_node = max((lim.v_min_pu**2 - 1.0) ** 2, (lim.v_max_pu**2 - 1.0) ** 2)
+    paper = case.objective.is_paper  # other objectives: no finite bound an honest QP keeps (costs, slacks)
+    soft = case.objective.soft  # a soft band lets an honest area's own voltages leave the band
     pv_by_name = {pv.name: pv for pv in feeder.pvs}
     out: dict[int, AreaLimits] = {}
     for a, idx in case.index.items():
@@ -86,7 +93,8 @@ def area_limits(case: PreparedCase, section: VerifySection) -> dict[int, AreaLim
             if key.bus not in owned:
                 continue  # a ghost copy: free in this area's QP
             if key.quantity == "w":
-                lo[i], hi[i] = w_lo, w_hi
+                if not soft:
+                    lo[i], hi[i] = w_lo, w_hi
             elif leaf:  # the root tie's flow is the leaf area's own balance
                 lo[i], hi[i] = -flow_bound, flow_bound
         nodes = sum(len(feeder.bus(b).phases) for b in case.specs[a].buses)
@@ -99,7 +107,7 @@ def area_limits(case: PreparedCase, section: VerifySection) -> dict[int, AreaLim
         out[a] = AreaLimits(
             shared_lo=lo,
             shared_hi=hi,
-            objective_max=nodes * per_node,
+            objective_max=nodes * per_node if paper else math.inf,
             pv_p_max_kw=np.asarray(p_max, dtype=float),
             pv_s_max_kva=np.asarray(s_max, dtype=float),
             pv_tol_kw=section.pv_tol_kw,
@@ -154,10 +162,9 @@ class FinalRecompute:
         setpoints = own_setpoints(setpoints, audit)  # the power flow at what the coordinator sends
         model, x = powerflow_state(case.feeder, pv_output_of(case, setpoints), losses=case.losses)
         w = x[: model.n_nodes]
-        area_of = case.partition.bus_area
-        objective = {a: 0.0 for a in case.index}
-        for i, (bus, _phase) in enumerate(model.nodes):
-            objective[area_of[bus]] += float((w[i] - 1.0) ** 2)
+        lim = case.limits
+        objective = objective_by_area(model, x, case.partition.bus_area, case.index, case.objective, lim.v_min_pu,
+                                      lim.v_max_pu)
         shared = x[[model.quantity_index(k.quantity, k.branch, k.bus, k.phase) for k in case.shared_keys]]
         v = np.sqrt(np.maximum(w, 0.0))
         return Recomputation(objective, shared, float(v.min()), float(v.max()), audit, setpoints)

@@ -25,7 +25,24 @@ class _Section(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
 
+class WeightsSection(_Section):
+    """``[opf.weights]``: the weights of the ``band`` and ``weighted`` objectives (docs/model.md, "Objectives")."""
+
+    voltage: float = Field(1.0, ge=0, description="per pu^2 of (w - 1)^2 per node (objective weighted only)")
+    curtailment: float = Field(1.0, ge=0, description="per kWh of available PV energy not produced")
+    reactive: float = Field(0.01, ge=0, description="per kvarh of reactive energy, produced or absorbed")
+    losses: float = Field(0.1, ge=0, description="per kWh of series losses (the linear model's flows)")
+    band_violation: float = Field(1000.0, ge=0, description="soft band: per pu^2 of w outside the band per node")
+
+
 class OPFSection(_Section):
+    objective: Literal["voltage", "band", "weighted"] = Field(
+        "voltage", description="voltage: sum (w - 1)^2 (the paper's); band: curtailment, reactive power and "
+                               "losses inside the band; weighted: weights.voltage x the voltage term + those costs")
+    band: Literal["hard", "soft"] = Field(
+        "hard", description="hard: the band is a constraint (a case without a feasible point is infeasible); "
+                            "soft: an exact penalty per node (weights.band_violation)")
+    weights: WeightsSection = Field(default_factory=WeightsSection)
     v_min_pu: float = Field(0.95, gt=0.5, lt=1.5)
     v_max_pu: float = Field(1.05, gt=0.5, lt=1.5)
     s_base_mva: float | None = Field(
@@ -37,6 +54,12 @@ class OPFSection(_Section):
         from extods.model.qp import VoltageLimits
 
         return VoltageLimits(self.v_min_pu, self.v_max_pu)
+
+    @property
+    def opf_objective(self):  # -> Objective (the model package need not load with the config)
+        from extods.model.objective import Objective, ObjectiveWeights
+
+        return Objective(self.objective, self.band, ObjectiveWeights(**self.weights.model_dump()))
 
 
 class PVSection(_Section):
@@ -272,6 +295,24 @@ def with_admm_method(cfg: CaseConfig, method: str) -> CaseConfig:
         raise InputError(f"--admm {method!r}: must be one of {', '.join((*ADMM_METHODS, 'paper'))}")
     cfg = cfg.model_copy()
     cfg.admm = cfg.admm.model_copy(update=update)
+    return cfg
+
+
+def with_objective(cfg: CaseConfig, objective: str | None = None, band: str | None = None) -> CaseConfig:
+    """The config with ``[opf] objective`` and/or ``band`` replaced (``--objective``, ``--band``)."""
+    from extods.model.objective import BANDS, OBJECTIVES
+
+    update: dict[str, str] = {}
+    if objective is not None:
+        if objective not in OBJECTIVES:
+            raise InputError(f"--objective {objective!r}: must be one of {', '.join(OBJECTIVES)}")
+        update["objective"] = objective
+    if band is not None:
+        if band not in BANDS:
+            raise InputError(f"--band {band!r}: must be one of {', '.join(BANDS)}")
+        update["band"] = band
+    cfg = cfg.model_copy()
+    cfg.opf = cfg.opf.model_copy(update=update)
     return cfg
 
 

@@ -52,6 +52,11 @@ class PreparedCase:
         return self.config.opf.limits
 
     @property
+    def objective(self):  # -> Objective
+        """What every QP of the case minimises (``[opf] objective``, ``band``, ``[opf.weights]``)."""
+        return self.config.opf.opf_objective
+
+    @property
     def quantities(self) -> Quantities:
         """Which consensus entry is w, P or Q, and the power base: what the coordinator's ADMM needs."""
         return Quantities.from_names([k.quantity for k in self.shared_keys], self.feeder.s_base_mva * 1000.0)
@@ -67,7 +72,7 @@ class PreparedCase:
     def centralized(self):  # -> CentralizedResult; imported lazily (cvxpy is slow to import)
         from extods.model.centralized import solve_centralized
 
-        return solve_centralized(self.feeder, self.limits, losses=self.losses)
+        return solve_centralized(self.feeder, self.limits, losses=self.losses, objective=self.objective)
 
 
 def prepare_case(cfg: CaseConfig, *, areas: int | None = None) -> PreparedCase:
@@ -98,7 +103,7 @@ def prepare_case(cfg: CaseConfig, *, areas: int | None = None) -> PreparedCase:
         specs[a] = spec
         pv_phases[a] = feeder.pv_phase_order(area.buses)  # pinned in the payload; the agent's model must match
         payloads[a] = build_payload(feeder, spec, rho=cfg.admm.payload_rho, limits=limits, pv_phases=pv_phases[a],
-                                    losses=losses.terms)
+                                    losses=losses.terms, objective=cfg.opf.opf_objective)
         index[a] = np.asarray(area_shared_index(partition, a), dtype=int)
     try:
         model, x = powerflow_state(feeder, use_pv=False, losses=losses.terms)

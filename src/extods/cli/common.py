@@ -125,3 +125,12 @@ def load_impairment_arg(path: str | None, cfg: CaseConfig | None = None):  # -> 
         return load_impairment(chosen)
     except ExtodsError as exc:
         raise usage_error(str(exc).splitlines()[0]) from None
+
+
+def add_objective_args(p: argparse.ArgumentParser) -> None:
+    """``--objective`` and ``--band`` over the config's ``[opf]`` (docs/model.md, "Objectives")."""
+    p.add_argument("--objective", choices=("voltage", "band", "weighted"),
+                   help="what the OPF minimises, over the config's [opf] objective")
+    p.add_argument("--band", choices=("hard", "soft"), help="the voltage band as a constraint or an exact "
+                                                            "penalty, over the config's [opf] band")
+

@@ -7,8 +7,15 @@ import json
 import sys
 from typing import TYPE_CHECKING, Any
 
-from extods.case.config import CaseConfig, ConfigError, default_config_for_feeder, load_config, with_admm_method
-from extods.cli.common import positive_int, result_dir, result_file, usage_error
+from extods.case.config import (
+    CaseConfig,
+    ConfigError,
+    default_config_for_feeder,
+    load_config,
+    with_admm_method,
+    with_objective,
+)
+from extods.cli.common import add_objective_args, positive_int, result_dir, result_file, usage_error
 from extods.errors import ExtodsError
 from extods.feeder.model import Feeder, FeederFormatError, load_feeder
 from extods.results.writer import write_json, write_setpoints_csv, write_voltages_csv
@@ -30,6 +37,8 @@ def case_config(args: argparse.Namespace) -> CaseConfig:
             raise usage_error("give --config FILE (or --feeder FILE)")
         if getattr(args, "admm", None):
             cfg = with_admm_method(cfg, args.admm)
+        if getattr(args, "objective", None) or getattr(args, "band", None):
+            cfg = with_objective(cfg, getattr(args, "objective", None), getattr(args, "band", None))
     except ExtodsError as exc:  # ConfigError, or --admm's InputError
         raise usage_error(str(exc)) from None
     return cfg
@@ -121,7 +130,7 @@ def cmd_centralized(args: argparse.Namespace) -> int:
     feeder = case_feeder(cfg)
     out = result_dir(args.out)
     losses = base_case_checked(feeder)
-    result = solve_centralized(feeder, cfg.opf.limits, losses=losses)
+    result = solve_centralized(feeder, cfg.opf.limits, losses=losses, objective=cfg.opf.opf_objective)
     volts = list(result.voltages_pu.values())
     summary: dict[str, Any] = {
         "case": cfg.name,
@@ -251,6 +260,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--config", help="case config (TOML)")
     p.add_argument("--feeder", help="a feeder file with the paper's settings, instead of --config")
     p.add_argument("--out", required=True, help="folder for summary.json, setpoints.csv, voltages.csv")
+    add_objective_args(p)
     p.set_defaults(func=cmd_centralized)
 
     p = sub.add_parser("partition", help="split the case's feeder into areas")

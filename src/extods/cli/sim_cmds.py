@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from extods.cli.common import (
+    add_objective_args,
     add_policy_args,
     load_impairment_arg,
     policy_from_args,
@@ -66,6 +67,7 @@ def add_case_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--admm", metavar="METHOD",
                    help="ADMM method over the config's [admm] method: plain, adaptive, accelerated, "
                         "adaptive-accelerated, or paper (plain with the paper's stopping rule and one rho)")
+    add_objective_args(p)
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import clarabel
 import numpy as np
@@ -28,6 +28,7 @@ import scipy.sparse as sp
 
 from extods.feeder.model import Feeder
 from extods.model.lindist import LinDistModel, LossTerms, Node, build_model
+from extods.model.objective import Objective
 from extods.model.qp import QPData, VoltageLimits, opf_qp, setpoints_of
 from extods.solver import SOLVED_STATUSES
 
@@ -140,6 +141,7 @@ class AreaProblem:
         losses: LossTerms | str | None = "auto",
         nominal: tuple[Mapping[Node, complex], Mapping[str, complex]] | None = None,
         pv_order: Sequence[tuple[str, str]] | None = None,
+        objective: Objective | None = None,
     ) -> None:
         self.model = build_model(
             feeder, buses=buses, ghost_ties=ghost_ties, root_tie=root_tie, losses=losses, nominal=nominal
@@ -148,7 +150,7 @@ class AreaProblem:
         if pv_order is not None and own != [tuple(x) for x in pv_order]:  # by name, not by count
             raise ValueError(f"the configuration pins the PV phases {list(map(list, pv_order))} but the area model "
                              f"has {list(map(list, own))}")
-        self.base_qp = opf_qp(self.model, limits or VoltageLimits())
+        self.base_qp = opf_qp(self.model, limits or VoltageLimits(), objective)
         self.shared_index = shared_local_index(self.model, shared_keys)
         self.n_shared = len(self.shared_index)
         # the penalty of each shared entry: the configuration's (its scalar on every entry), and the one now
@@ -172,18 +174,8 @@ class AreaProblem:
         qp = self.base_qp
         p_diag = qp.p_diag.copy()
         np.add.at(p_diag, self.shared_index, self.rho_entry)
-        return QPData(
-            p_diag=p_diag,
-            q=self._linear_term(tau, lam),
-            const=qp.const + 0.5 * float(self.rho_entry @ (tau * tau)),
-            a_eq=qp.a_eq,
-            b_eq=qp.b_eq,
-            lb=qp.lb,
-            ub=qp.ub,
-            soc_s=qp.soc_s,
-            soc_p=qp.soc_p,
-            soc_q=qp.soc_q,
-        )
+        return replace(qp, p_diag=p_diag, q=self._linear_term(tau, lam),
+                       const=qp.const + 0.5 * float(self.rho_entry @ (tau * tau)))
 
     def _linear_term(self, tau: np.ndarray, lam: np.ndarray) -> np.ndarray:
         q = self._q0.copy()
@@ -227,8 +219,7 @@ class AreaProblem:
         if np.any(new_lb > new_ub):
             first = int(np.flatnonzero(new_lb > new_ub)[0])
             raise ValueError(f"data update: lb > ub at variable {first}")
-        self.base_qp = QPData(p_diag=qp.p_diag, q=qp.q, const=qp.const, a_eq=qp.a_eq, b_eq=new_b, lb=new_lb,
-                              ub=new_ub, soc_s=qp.soc_s, soc_p=qp.soc_p, soc_q=qp.soc_q)
+        self.base_qp = replace(qp, b_eq=new_b, lb=new_lb, ub=new_ub)
         b_vec = clarabel_rhs(self.base_qp, self._has_lb, self._has_ub)
         p_mat, a_mat, _old, cones = self._data
         self._data = (p_mat, a_mat, b_vec, cones)

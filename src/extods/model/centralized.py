@@ -11,6 +11,7 @@ import numpy as np
 
 from extods.feeder.model import Feeder
 from extods.model.lindist import LinDistModel, LossTerms, Node, build_model
+from extods.model.objective import Objective
 from extods.model.qp import QPData, VoltageLimits, opf_qp, setpoints_of
 
 
@@ -62,12 +63,14 @@ class CentralizedResult:
 
 def solve_centralized(feeder: Feeder, limits: VoltageLimits | None = None, *,
                       w_offset: Mapping[Node, float] | None = None,
-                      losses: LossTerms | str | None = "auto") -> CentralizedResult:
+                      losses: LossTerms | str | None = "auto",
+                      objective: Objective | None = None) -> CentralizedResult:
     """The centralized OPF over the whole feeder: the accuracy benchmark of the distributed one.
 
-    ``w_offset``: the AC offset correction of the model; ``losses``: its loss terms (build_model)."""
+    ``w_offset``: the AC offset correction of the model; ``losses``: its loss terms (build_model);
+    ``objective``: what it minimises (default: the paper's, docs/model.md "Objectives")."""
     model = build_model(feeder, w_offset=w_offset, losses=losses)
-    qp = opf_qp(model, limits or VoltageLimits())
+    qp = opf_qp(model, limits or VoltageLimits(), objective)
     problem, x = cvxpy_problem(qp)
     status, xv, elapsed = solve_clarabel(problem, x)
     if xv is None:

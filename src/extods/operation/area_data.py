@@ -23,6 +23,7 @@ from extods.area.payload import subfeeder
 from extods.feeder.model import Feeder
 from extods.model.area import shared_local_index
 from extods.model.lindist import LinDistModel, LossTerms, Node, build_model, loss_terms, nominal_phasors
+from extods.model.objective import Objective
 from extods.model.qp import VoltageLimits, opf_qp
 from extods.protocol.area_config import AreaSpec, decode_payload
 from extods.protocol.area_qp import StandardQP, standard_qp
@@ -69,9 +70,10 @@ class PeriodDataBuilder:
     """The per-period data of every area of a prepared case (the coordinator's side of ``PeriodData``)."""
 
     def __init__(self, feeder: Feeder, specs: Mapping[int, AreaSpec], payloads: Mapping[int, bytes],
-                 limits: VoltageLimits) -> None:
+                 limits: VoltageLimits, objective: Objective | None = None) -> None:
         self.feeder = feeder
         self.limits = limits
+        self.objective = objective  # the configuration's (a period's curtailment rows carry its availability)
         self.coupled = any(b.coupling is not None for b in feeder.branches)
         self.nominal = nominal_phasors(feeder) if self.coupled else None
         self.areas: dict[int, _AreaBase] = {}
@@ -96,7 +98,8 @@ class PeriodDataBuilder:
         model = _build(sub, buses=spec.buses, ghost_ties=spec.ghost_ties, root_tie=spec.root_tie,
                        losses={k: v for k, v in terms.items() if k[0] in names}, nominal=nominal,
                        w_offset=_sub_w_offset(w_offset, nodes))
-        return standard_qp(model, opf_qp(model, self.limits), shared_local_index(model, spec.shared_keys))
+        qp = opf_qp(model, self.limits, self.objective)
+        return standard_qp(model, qp, shared_local_index(model, spec.shared_keys))
 
     def period_data(self, period: int, t_start_unix: float, period_s: float, feeder: Feeder, *,
                     w_offset: Mapping[Node, float] | None = None, losses: LossTerms | None = None

@@ -17,6 +17,7 @@ import scipy.sparse.linalg as spla
 
 from extods.feeder.model import Feeder
 from extods.model.lindist import LinDistModel, LossTerms, Node, build_model
+from extods.model.objective import PAPER, Objective, term_values
 from extods.model.qp import VoltageLimits, opf_qp
 from extods.operation.area_data import fold_into_b
 
@@ -28,10 +29,11 @@ class LinearState:
     """The whole feeder's LinDist3Flow state at fixed PV outputs in one period."""
 
     w: dict[Node, float]  # |V|^2 per node
-    objective: float  # sum over every node of (w - 1)^2, as the OPF's objective
+    objective: float  # the OPF's objective at this state (the paper's: sum over every node of (w - 1)^2)
     v_min_pu: float
     v_max_pu: float
     x: np.ndarray
+    band_violation_pu: float = 0.0  # the largest distance of a node's |V| from [v_min, v_max] (0: inside)
 
 
 @dataclass(frozen=True)
@@ -45,13 +47,15 @@ class CentralResult:
 class DayModel:
     """The whole-feeder model of the base case, re-anchored per period (``set_period``)."""
 
-    def __init__(self, feeder: Feeder, limits: VoltageLimits, *, losses: LossTerms | str = "auto") -> None:
+    def __init__(self, feeder: Feeder, limits: VoltageLimits, *, losses: LossTerms | str = "auto",
+                 objective: Objective | None = None) -> None:
         self.feeder = feeder
         self.limits = limits
+        self.objective = objective or PAPER
         self.model: LinDistModel = build_model(feeder, losses=losses)  # the base case's terms (PreparedCase.losses)
-        self.base_qp = opf_qp(self.model, limits)
+        self.base_qp = opf_qp(self.model, limits, self.objective)
         self.w_columns = np.arange(self.model.n_nodes)
-        self.b = self.model.b_eq.copy()
+        self.b = self.base_qp.b_eq.copy()
         self.pv_avail_pu = np.array([ph.p_avail_pu for ph in self.model.pv_phases], dtype=float)
         self._a_state = None
         self._central = None
@@ -63,7 +67,8 @@ class DayModel:
         model = build_model(feeder, w_offset=w_offset, losses=losses)
         if model.nodes != self.model.nodes or model.flows != self.model.flows:
             raise ValueError("the period's feeder has another structure than the base case's")
-        self.b = fold_into_b(model.a_eq, model.b_eq, self.model.a_eq, self.w_columns, "whole feeder")
+        qp = opf_qp(model, self.limits, self.objective)  # the objective's rows: the period's PV availability
+        self.b = fold_into_b(qp.a_eq, qp.b_eq, self.base_qp.a_eq, self.w_columns, "whole feeder")
         self.pv_avail_pu = np.array([ph.p_avail_pu for ph in model.pv_phases], dtype=float)
 
     # -- power flow at fixed PV outputs ----------------------------------------------------------
@@ -87,8 +92,11 @@ class DayModel:
         x[:n_state] = self._a_state.solve(self.b[: m.n_flow_rows] - a[:, n_state:] @ x[n_state:])
         w = x[: m.n_nodes]
         v = np.sqrt(np.maximum(w, 0.0))
-        return LinearState({n: float(w[i]) for i, n in enumerate(m.nodes)}, float(np.sum((w - 1.0) ** 2)),
-                           float(v.min()), float(v.max()), x)
+        lim = self.limits
+        terms = term_values(m, x, self.objective, lim.v_min_pu, lim.v_max_pu, self.pv_avail_pu)
+        objective = float(np.sum((w - 1.0) ** 2)) if self.objective.is_paper else terms.total
+        return LinearState({n: float(w[i]) for i, n in enumerate(m.nodes)}, objective,
+                           float(v.min()), float(v.max()), x, float(terms.band_excess_pu.max(initial=0.0)))
 
     # -- the centralized OPF -----------------------------------------------------------------------
     def _build_central(self):  # cvxpy is imported here: only the coordinator side needs it

@@ -26,6 +26,7 @@ from extods.case.operation import OperationSection
 from extods.case.prepared import PreparedCase
 from extods.feeder.model import Feeder
 from extods.model.lindist import Node, loss_terms
+from extods.model.objective import objective_by_area
 from extods.operation.area_data import PeriodDataBuilder
 from extods.operation.day_model import CentralResult, DayModel, LinearState
 from extods.operation.measure_check import MeasurementBounds, check_measurements
@@ -102,10 +103,9 @@ class PeriodRecompute:
         setpoints = own_setpoints(setpoints, audit)  # the power flow at what the coordinator sends
         state = self.day.powerflow(pv_output_of(case, setpoints))
         model = self.day.model
-        area_of = case.partition.bus_area
-        objective = {a: 0.0 for a in case.index}
-        for (bus, _phase), w in state.w.items():
-            objective[area_of[bus]] += (w - 1.0) ** 2
+        lim = case.limits
+        objective = objective_by_area(model, state.x, case.partition.bus_area, case.index, case.objective,
+                                      lim.v_min_pu, lim.v_max_pu, self.day.pv_avail_pu)
         shared = state.x[[model.quantity_index(k.quantity, k.branch, k.bus, k.phase) for k in case.shared_keys]]
         return Recomputation(objective, shared, state.v_min_pu, state.v_max_pu, audit, setpoints)
 
@@ -150,6 +150,9 @@ class PeriodRow:
     data_changes: int = 0
     measured_areas: int = 0
     bad_measurements: int = 0  # measurement entries dropped this period (operation/measure_check.py)
+    #: the band violation the DOPF could not remove: the largest distance of a node's |V| from [v_min, v_max]
+    #: in the linear power flow at its setpoints (pu; 0 inside; NaN without a DOPF solution)
+    band_violation_pu: float = NAN
     strategies: dict[str, StrategyResult] = field(default_factory=dict)  # baselines: no-control, volt-var
 
 
@@ -173,8 +176,8 @@ class OperationDay:
         self.source = profiles or ProfileSource(case.feeder, cfg.operation.profiles, base_dir=cfg.base_dir,
                                                 start=settings.start, period_s=settings.period_s)
         self.source.check(settings.periods)  # bad profile rows are refused now, not at their period
-        self.builder = PeriodDataBuilder(case.feeder, case.specs, case.payloads, case.limits)
-        self.day = DayModel(case.feeder, case.limits, losses=case.losses or "auto")
+        self.builder = PeriodDataBuilder(case.feeder, case.specs, case.payloads, case.limits, case.objective)
+        self.day = DayModel(case.feeder, case.limits, losses=case.losses or "auto", objective=case.objective)
         self.recompute = PeriodRecompute(case, self.day)
         base = build_verifier(case)
         self.base_limits = dict(base.limits)
@@ -319,6 +322,7 @@ class OperationDay:
             linear_v_max_pu=NAN if linear is None else linear.v_max_pu,
             data_changes=sum(d.changes for d in self.data.values()), measured_areas=self.measured_areas,
             bad_measurements=self.period_bad_measurements,
+            band_violation_pu=NAN if linear is None else linear.band_violation_pu,
             strategies=strategies,
         )
         self.rows.append(row)

@@ -62,11 +62,21 @@ class AreaPayload:
     #: the whole feeder's nominal phasors of the area's nodes and the neutral shifts of its floating branches
     nominal: tuple[dict[tuple[str, str], complex], dict[str, complex]] | None = None
     pv_phases: tuple[tuple[str, str], ...] = ()
+    #: what the QP minimises (``name``, ``band``, ``weights``; docs/protocol.md); None: the paper's sum (w - 1)^2
+    objective: dict[str, Any] | None = None
 
 
 def payload_error(exc: BaseException) -> ValueError:
     """The one-line error of a missing or malformed payload field."""
     return ValueError(f"area configuration field {exc} is missing or malformed")
+
+
+def _objective_map(value: Any) -> dict[str, Any] | None:
+    if value is None:
+        return None
+    if not isinstance(value, dict):
+        raise ValueError("objective must be a map")
+    return dict(value)
 
 
 def decode_payload(payload: bytes) -> AreaPayload:
@@ -89,6 +99,7 @@ def decode_payload(payload: bytes) -> AreaPayload:
             losses=losses,
             nominal=nominal,
             pv_phases=tuple((str(pv), str(ph)) for pv, ph in body["pv_phases"]),
+            objective=_objective_map(body.get("objective")),
         )
     except (KeyError, TypeError, ValueError) as exc:
         raise payload_error(exc) from None

@@ -47,7 +47,8 @@ class StandardQP:
 
 
 def variable_names(model: Any) -> tuple[str, ...]:
-    """``w/bus.phase``, ``P/branch.phase``, ``Q/branch.phase``, ``p_pv/pv.phase``, ``q_pv/pv.phase`` in x order."""
+    """``w/bus.phase``, ``P/branch.phase``, ``Q/branch.phase``, ``p_pv/pv.phase``, ``q_pv/pv.phase`` in x order
+    (an objective's own variables follow: ``standard_qp`` appends the QP's ``extra_variables``)."""
     names = [f"w/{bus}.{ph}" for bus, ph in model.nodes]
     names += [f"P/{br}.{ph}" for br, ph in model.flows]
     names += [f"Q/{br}.{ph}" for br, ph in model.flows]
@@ -59,7 +60,7 @@ def variable_names(model: Any) -> tuple[str, ...]:
 def standard_qp(model: Any, qp: Any, shared_index: np.ndarray) -> StandardQP:
     """The standard form of a LinDist3Flow area model, its OPF QP and its shared-entry positions."""
     return StandardQP(
-        variables=variable_names(model),
+        variables=variable_names(model) + tuple(getattr(qp, "extra_variables", ())),
         p_diag=np.asarray(qp.p_diag, dtype=float),
         q0=np.asarray(qp.q, dtype=float),
         const=float(qp.const),
