@@ -181,7 +181,8 @@ def test_payload_tables_list_exactly_the_keys_of_a_real_payload() -> None:
     case = prepare_case(load_config(Path(__file__).resolve().parents[1] / "configs" / "ieee123_5area.toml"))
     body = msgpack.unpackb(case.payloads[2], raw=False)
     documented = keys(top.split("### 9.2")[0])
-    assert set(body) <= documented and documented - set(body) <= {"phasors", "neutral_shifts"}  # feeder-dependent
+    # feeder-dependent; "objective" only for an objective other than the paper's
+    assert set(body) <= documented and documented - set(body) <= {"phasors", "neutral_shifts", "objective"}
     assert keys(qp_part.split("### 9.3")[0]) == set(body["qp"])
     assert body["payload_version"] == 2 and body["qp"]["format"] == 1
     a = body["qp"]["a_eq"]
