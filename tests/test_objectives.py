@@ -132,6 +132,17 @@ def test_a_soft_band_keeps_a_feasible_band_exactly(tmp_path):
     assert np.max(np.abs(p_hard - p_soft)) < 0.5  # kW
 
 
+def test_a_band_margin_keeps_the_qps_voltages_inside_the_band_by_it(tmp_path):
+    cfg = load_config(_config(tmp_path))
+    cfg.opf = cfg.opf.model_copy(update={"objective": "band", "band_margin_pu": 0.002})
+    case = prepare_case(cfg)
+    assert case.objective.margin_pu == 0.002 and parse_payload(case.payloads[1]).objective == case.objective
+    central = case.centralized
+    assert central.ok and max(central.voltages_pu.values()) <= 1.058 + 1e-6
+    plain = prepare_case(with_objective(load_config(_config(tmp_path)), "band")).centralized
+    assert max(plain.voltages_pu.values()) > 1.059  # without it the band's edge is where curtailment stops
+
+
 def test_objective_flags_and_keys_are_checked(tmp_path):
     from extods.cli.main import main
 

@@ -43,6 +43,9 @@ class OPFSection(_Section):
         "hard", description="hard: the band is a constraint (a case without a feasible point is infeasible); "
                             "soft: an exact penalty per node (weights.band_violation)")
     weights: WeightsSection = Field(default_factory=WeightsSection)
+    band_margin_pu: float = Field(
+        0.0, ge=0, lt=0.1, description="the OPF keeps |V| this far inside [v_min, v_max] (room for the linear "
+                                       "model's error against AC); results still count the band itself")
     v_min_pu: float = Field(0.95, gt=0.5, lt=1.5)
     v_max_pu: float = Field(1.05, gt=0.5, lt=1.5)
     s_base_mva: float | None = Field(
@@ -59,7 +62,8 @@ class OPFSection(_Section):
     def opf_objective(self):  # -> Objective (the model package need not load with the config)
         from extods.model.objective import Objective, ObjectiveWeights
 
-        return Objective(self.objective, self.band, ObjectiveWeights(**self.weights.model_dump()))
+        return Objective(self.objective, self.band, ObjectiveWeights(**self.weights.model_dump()),
+                         self.band_margin_pu)
 
 
 class PVSection(_Section):

@@ -51,6 +51,9 @@ class Objective:
     name: str = "voltage"
     band: str = "hard"
     weights: ObjectiveWeights = field(default_factory=ObjectiveWeights)
+    #: the QP keeps |V| this far inside [v_min, v_max] (pu; room for the linear model's error against AC); the
+    #: band the results count (AC check, ``band_violation_pu``) stays [v_min, v_max]
+    margin_pu: float = 0.0
 
     def __post_init__(self) -> None:
         if self.name not in OBJECTIVES:
@@ -60,11 +63,13 @@ class Objective:
         for key, value in asdict(self.weights).items():
             if not (np.isfinite(value) and value >= 0):
                 raise ValueError(f"weights.{key} {value!r}: must be finite and >= 0")
+        if not (np.isfinite(self.margin_pu) and 0.0 <= self.margin_pu < 0.1):
+            raise ValueError(f"band_margin_pu {self.margin_pu!r}: must be in [0, 0.1)")
 
     @property
     def is_paper(self) -> bool:
         """The paper's problem exactly: sum (w - 1)^2 inside a hard band (today's QP, no extra variables)."""
-        return self.name == "voltage" and self.band == "hard"
+        return self.name == "voltage" and self.band == "hard" and self.margin_pu == 0.0
 
     @property
     def soft(self) -> bool:
@@ -81,7 +86,7 @@ class Objective:
 
     def as_wire(self) -> dict[str, Any]:
         """The payload's ``objective`` map (docs/protocol.md)."""
-        return {"name": self.name, "band": self.band, "weights": asdict(self.weights)}
+        return {"name": self.name, "band": self.band, "weights": asdict(self.weights), "margin_pu": self.margin_pu}
 
     @classmethod
     def from_wire(cls, body: Mapping[str, Any] | None) -> Objective:
@@ -90,7 +95,7 @@ class Objective:
             return cls()
         try:
             weights = ObjectiveWeights(**{str(k): float(v) for k, v in dict(body.get("weights", {})).items()})
-            return cls(str(body["name"]), str(body.get("band", "hard")), weights)
+            return cls(str(body["name"]), str(body.get("band", "hard")), weights, float(body.get("margin_pu", 0.0)))
         except (KeyError, TypeError, AttributeError) as exc:
             raise ValueError(f"objective field {exc} is missing or malformed") from None
 
@@ -142,7 +147,8 @@ def term_values(model: Any, x: np.ndarray, objective: Objective, v_min_pu: float
     own = np.array([model.w_index(n) for n in model.objective_nodes], dtype=int)
     w = x[own]
     voltage = objective.voltage_weight * (w - 1.0) ** 2
-    excess_w = np.maximum(w - v_max_pu**2, 0.0) + np.maximum(v_min_pu**2 - w, 0.0)
+    lo, hi = v_min_pu + objective.margin_pu, v_max_pu - objective.margin_pu  # the band the QP keeps
+    excess_w = np.maximum(w - hi**2, 0.0) + np.maximum(lo**2 - w, 0.0)
     band = objective.weights.band_violation * excess_w if objective.soft else np.zeros(len(own))
     v = np.sqrt(np.maximum(w, 0.0))
     band_excess = np.maximum(v - v_max_pu, 0.0) + np.maximum(v_min_pu - v, 0.0)

@@ -110,7 +110,9 @@ def objective_qp(model: LinDistModel, limits: VoltageLimits, objective: Objectiv
     """The QP of ``objective``: the voltage term's weight on (w - 1)^2; with costs, per PV phase its
     curtailment ``c = p_avail - p`` (a row whose right-hand side is the period's availability) and
     ``q = q_pos - q_neg``, the losses ``r (P^2 + Q^2)`` of the owned flows on P's diagonal; soft band: per own
-    node ``w = u + s_up - s_dn`` with u in the band. Costs in thousands per hour (model/objective.py)."""
+    node ``w = u + s_up - s_dn`` with u in the band; the band narrowed by ``objective.margin_pu`` on each side.
+    Costs in thousands per hour (model/objective.py)."""
+    limits = VoltageLimits(limits.v_min_pu + objective.margin_pu, limits.v_max_pu - objective.margin_pu)
     base = opf_qp(model, limits)
     n = model.n_vars
     wv = objective.voltage_weight
