@@ -136,6 +136,7 @@ def cmd_centralized(args: argparse.Namespace) -> int:
         "case": cfg.name,
         "status": result.status,
         "objective": result.objective,
+        "opf_objective": cfg.opf.opf_objective.as_wire(),
         "solve_time_s": result.solve_time_s,
         "v_min_pu": min(volts) if volts else None,
         "v_max_pu": max(volts) if volts else None,

@@ -346,6 +346,7 @@ def operation_summary(day: OperationDay, machine: CoordinatorMachine, *, mode: s
         "admm": machine.consensus.describe(), "areas": len(case.specs),
         "ac_check": day.checker is not None,
         "v_band_pu": [case.limits.v_min_pu, case.limits.v_max_pu],  # the band the AC check counts nodes outside
+        "opf_objective": case.objective.as_wire(),  # what every period's OPF minimised (docs/model.md)
     }
     out = day_summary(day.rows, settings=settings, cold_iterations=cold_iterations, corrections=day.corrections)
     out["wall_time_s"] = wall_time_s

@@ -166,6 +166,7 @@ def live_summary(case: PreparedCase, node: LiveCoordinator, *, total_time_s: flo
         run_s = node.stopped_at - stats.started_iterating_at
     extra: dict[str, Any] = {
         "case": case.config.name,
+        "opf_objective": case.objective.as_wire(),
         "seed": seed,
         "impairment": node.impairment.describe() if node.impairment is not None else None,
         "event_loop": loop_name(),

@@ -300,6 +300,7 @@ class Simulation:
             iterations_start_s=stats.started_iterating_at,  # virtual time starts at 0
             extra={
                 "case": case.config.name,
+                "opf_objective": case.objective.as_wire(),
                 "seed": self.seed,
                 "compute": self.compute,
                 "impairment": self.impairment.describe(),
