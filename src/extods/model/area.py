@@ -10,7 +10,8 @@ coordinator sends a per-entry rho that differs from the current one, the diagona
 point iteration anyway, so this costs no extra factorisation and keeps the symbolic one).
 
 A new operating period (``extods operate``) changes only the data of the constraints: the loads (and
-the loss and AC-correction constants) in b_eq, the PV availability in the upper bounds of p. That is
+the loss and AC-correction constants) in b_eq, the PV availability in the upper bounds of p (and, with
+an objective that prices curtailment, in the b_eq rows ``p + curtail = p_avail``, extods.model.qp). That is
 ``update_data``: the same solver object gets the new right-hand side (``solver.update(b=...)``).
 
 This module is on the agent's import path: numpy, scipy, clarabel and pydantic only (no cvxpy).
