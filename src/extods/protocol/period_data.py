@@ -4,8 +4,9 @@ A new period changes only the right-hand sides of an area's QP (docs/protocol.md
 loads, the base-case loss constants and the AC correction live in ``b_eq``, the PV availability in
 the upper bounds of the PV active powers (and in an objective's curtailment rows of ``b_eq``).
 ``PeriodData`` lists the entries that differ from the area's configuration (sparse: index and value);
-an agent applies them to the configuration's own arrays, not to the previous period's, so a lost or repeated period changes nothing and a re-registered
-agent needs only the current period. The payload is a msgpack map that travels in PeriodChunks
+an agent applies them to the configuration's own arrays, not to the previous period's, so a lost or
+repeated period changes nothing and a re-registered agent needs only the current period. The payload
+is a msgpack map that travels in PeriodChunks
 (split like the configuration) and is acknowledged with PeriodAck.
 """
 
