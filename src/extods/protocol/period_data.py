@@ -6,8 +6,8 @@ the upper bounds of the PV active powers (and in an objective's curtailment rows
 ``PeriodData`` lists the entries that differ from the area's configuration (sparse: index and value);
 an agent applies them to the configuration's own arrays, not to the previous period's, so a lost or
 repeated period changes nothing and a re-registered agent needs only the current period. The payload
-is a msgpack map that travels in PeriodChunks
-(split like the configuration) and is acknowledged with PeriodAck.
+is a msgpack map that travels in PeriodChunks (split like the configuration) and is acknowledged with
+PeriodAck.
 """
 
 from __future__ import annotations
