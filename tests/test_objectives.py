@@ -85,16 +85,21 @@ def test_the_soft_band_dispatches_where_the_hard_band_is_infeasible_and_reports_
     """IEEE 13 at v_max 1.05: its regulator bus rg60 sits at 1.056 pu out of every unit's reach. Hard: no
     feasible point; soft: the period converges to the centralized OPF and periods.csv's band_violation_pu is
     rg60's 0.0062 pu over the band."""
-    from extods.cli.main import main
+    from dataclasses import replace
+
+    from extods.operation.loop import DaySettings, OperationDay
     from extods.results.operation import read_periods_csv
+    from extods.runtime.sim_day import run_sim_day
 
     (tmp_path / "day.csv").write_text("time,loads,pvs\n2024-06-21T12:00:00,1.0,1.0\n", encoding="utf-8")
     extra = ('[operation]\nperiod = "15min"\nstart = 2024-06-21T12:00:00\nperiods = 1\n'
              '[operation.profiles]\nprecedence = ["csv"]\ncsv = "day.csv"\n')
     config = _config(tmp_path, v_max=1.05, pv=False, extra=extra)
     assert prepare_case(load_config(config)).centralized.status == "infeasible"
+    case = prepare_case(with_objective(load_config(config), band="soft"))  # what --band soft does
+    settings = replace(DaySettings.from_section(case.config.operation), baselines=False)
     out = tmp_path / "soft"
-    assert main(["operate", "--config", str(config), "--band", "soft", "--quiet", "--no-plots", "--out", str(out)]) == 0
+    run_sim_day(case, make_policy("wait-all"), OperationDay(case, settings, ac=False), out_dir=out, plots=False)
     [row] = read_periods_csv(out / "periods.csv")
     assert row["status"] == "converged"
     assert float(row["objective"]) == pytest.approx(float(row["centralized_objective"]), rel=1e-4)
