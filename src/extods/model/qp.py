@@ -140,18 +140,16 @@ def objective_qp(model: LinDistModel, limits: VoltageLimits, objective: Objectiv
             ext.row([(k, 1.0), (u, -1.0), (up, -1.0), (dn, 1.0)], 0.0)
             lb[k], ub[k] = -np.inf, np.inf
     m0, n_all = model.a_eq.shape[0], n + len(ext.names)
-    rows = [m0 + r for r, entries in enumerate(ext.rows) for _ in entries]
+    rows = [r for r, entries in enumerate(ext.rows) for _ in entries]
     cols = [c for entries in ext.rows for c, _ in entries]
     vals = [v for entries in ext.rows for _, v in entries]
-    a_ext = sp.csr_matrix((vals, (rows, cols)), shape=(m0 + len(ext.rows), n_all))
-    a_model = sp.csr_matrix(model.a_eq)
-    a_eq = sp.csr_matrix(sp.vstack([sp.hstack([a_model, sp.csr_matrix((m0, n_all - n))]),
-                                    sp.csr_matrix((len(ext.rows), n_all))])) + a_ext
+    a_rows = sp.csr_matrix((vals, (rows, cols)), shape=(len(ext.rows), n_all))
+    a_eq = sp.vstack([sp.hstack([sp.csr_matrix(model.a_eq), sp.csr_matrix((m0, n_all - n))]), a_rows], format="csr")
     return QPData(
         p_diag=np.concatenate([p_diag, np.zeros(len(ext.names))]),
         q=np.concatenate([q, ext.cost]),
         const=const,
-        a_eq=sp.csr_matrix(a_eq),
+        a_eq=a_eq,
         b_eq=np.concatenate([model.b_eq, ext.rhs]),
         lb=np.concatenate([lb, ext.lb]),
         ub=np.concatenate([ub, ext.ub]),
