@@ -164,3 +164,9 @@ def test_objective_flags_and_keys_are_checked(tmp_path):
     assert exc.value.code == 2
     with pytest.raises(ValueError, match="objective field"):
         Objective.from_wire({"band": "soft"})
+    out = tmp_path / "soft"  # IEEE 13 at the default v_max 1.05: infeasible hard, dispatched soft
+    assert main(["centralized", "--feeder", str(IEEE13), "--band", "soft", "--objective", "band",
+                 "--out", str(out)]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "optimal" and summary["v_max_pu"] > 1.055
+    assert summary["opf_objective"]["name"] == "band" and summary["opf_objective"]["band"] == "soft"
