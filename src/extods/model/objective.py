@@ -15,8 +15,9 @@ unit or the to-bus of its branch, so the areas' objectives add up to the whole f
 
 ``band = "soft"`` turns the band into an exact penalty: per own node a variable ``u`` inside
 [v_min^2, v_max^2] and ``w = u + s_up - s_dn`` (s >= 0) at ``weights.band_violation`` per pu^2 of w,
-so the OPF stays feasible when the hard band is not and keeps the band whenever it can (the penalty
-exceeds every multiplier of the band constraint at the default weights on the feeders measured).
+so the OPF stays feasible when the hard band is not and keeps the band whenever it can: the penalty
+exceeds the hard band's multipliers (at most 5.1 per pu^2 on the IEEE 123 day's noon and evening peak
+under ``band``), which is what makes the L1 penalty exact.
 
 This module is on the agent's import path: numpy only.
 """
