@@ -33,7 +33,7 @@ class WeightsSection(_Section):
     curtailment: float = Field(1.0, ge=0, description="per kWh of available PV energy not produced")
     reactive: float = Field(0.01, ge=0, description="per kvarh of reactive energy, produced or absorbed")
     losses: float = Field(0.1, ge=0, description="per kWh of series losses (the linear model's flows)")
-    band_violation: float = Field(1000.0, ge=0, description="soft band: per pu^2 of w outside the band per node")
+    band_violation: float = Field(100.0, ge=0, description="soft band: per pu^2 of w outside the band per node")
 
 
 class OPFSection(_Section):

@@ -42,7 +42,7 @@ class ObjectiveWeights:
     curtailment: float = 1.0  # per kWh of PV energy available and not produced
     reactive: float = 0.01  # per kvarh of |q| produced or absorbed (inverter duty)
     losses: float = 0.1  # per kWh of series losses (r_pp (P^2 + Q^2))
-    band_violation: float = 1000.0  # per pu^2 of w outside [v_min^2, v_max^2] per node ("soft" band)
+    band_violation: float = 100.0  # per pu^2 of w outside [v_min^2, v_max^2] per node ("soft" band)
 
 
 @dataclass(frozen=True)
