@@ -14,8 +14,9 @@ from extods.case.config import (
     load_config,
     with_admm_method,
     with_algorithm,
+    with_objective,
 )
-from extods.cli.common import positive_int, result_dir, result_file, usage_error
+from extods.cli.common import add_objective_args, positive_int, result_dir, result_file, usage_error
 from extods.errors import ExtodsError
 from extods.feeder.model import Feeder, FeederFormatError, load_feeder
 from extods.results.writer import write_json, write_setpoints_csv, write_voltages_csv
@@ -39,6 +40,8 @@ def case_config(args: argparse.Namespace) -> CaseConfig:
             cfg = with_admm_method(cfg, args.admm)
         if getattr(args, "algorithm", None):
             cfg = with_algorithm(cfg, args.algorithm)
+        if getattr(args, "objective", None) or getattr(args, "band", None):
+            cfg = with_objective(cfg, getattr(args, "objective", None), getattr(args, "band", None))
     except ExtodsError as exc:  # ConfigError, or --admm's InputError
         raise usage_error(str(exc)) from None
     return cfg
@@ -130,12 +133,13 @@ def cmd_centralized(args: argparse.Namespace) -> int:
     feeder = case_feeder(cfg)
     out = result_dir(args.out)
     losses = base_case_checked(feeder)
-    result = solve_centralized(feeder, cfg.opf.limits, losses=losses)
+    result = solve_centralized(feeder, cfg.opf.limits, losses=losses, objective=cfg.opf.opf_objective)
     volts = list(result.voltages_pu.values())
     summary: dict[str, Any] = {
         "case": cfg.name,
         "status": result.status,
         "objective": result.objective,
+        "opf_objective": cfg.opf.opf_objective.as_wire(),
         "solve_time_s": result.solve_time_s,
         "v_min_pu": min(volts) if volts else None,
         "v_max_pu": max(volts) if volts else None,
@@ -260,6 +264,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--config", help="case config (TOML)")
     p.add_argument("--feeder", help="a feeder file with the paper's settings, instead of --config")
     p.add_argument("--out", required=True, help="folder for summary.json, setpoints.csv, voltages.csv")
+    add_objective_args(p)
     p.set_defaults(func=cmd_centralized)
 
     p = sub.add_parser("partition", help="split the case's feeder into areas")
