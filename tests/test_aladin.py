@@ -162,3 +162,27 @@ def test_live_run_matches_the_simulator(wait_all, tmp_path):
     assert live["algorithm"] == sim["algorithm"] == "aladin" and live["converged"] and sim["converged"]
     assert live["iterations"] == sim["iterations"]
     assert live["objective"] == pytest.approx(sim["objective"], rel=1e-6)
+
+
+@pytest.mark.parametrize("stall_rule", [True, False])
+def test_a_full_step_that_does_not_lower_the_residual_damps_the_next(stall_rule):
+    """Two areas answering the same every round (a cycle seen from the coordinator): after the first full step
+    whose primal residual did not fall by 10 %, the next step is damped, with ``damp_on_stall`` only."""
+    from extods.aladin.coupled import AladinMethod
+
+    state = AladinState.start({1: np.array([0]), 2: np.array([0])}, 50.0, np.ones(1),
+                              AladinMethod(damp_on_stall=stall_rule))
+    answers = {1: SimpleNamespace(gamma=np.array([1.0]), gradient=np.array([0.5]), curvature=np.array([0.01]),
+                                  active_set=7),
+               2: SimpleNamespace(gamma=np.array([1.2]), gradient=np.array([-0.5]), curvature=np.array([0.01]),
+                                  active_set=9)}
+    kinds = []
+    for _ in range(4):
+        for area, msg in answers.items():
+            state.accept_update(area, msg)
+        before = state.damped_steps
+        state.step(fresh=True)
+        kinds.append("damped" if state.damped_steps > before else "full")
+    # round 1: new active sets (damped); round 2 full, its residual equal to round 1's: round 3 damped under the
+    # rule (a damped step never counts as a stall: round 4 full again)
+    assert kinds == (["damped", "full", "damped", "full"] if stall_rule else ["damped", "full", "full", "full"])
