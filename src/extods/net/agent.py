@@ -1,6 +1,7 @@
 """The agent machine on a real UDP socket, with its solves in a worker thread.
 
-Datagrams and timer expiries go to ``AgentMachine`` with ``now = loop.time()``; wall stamps are
+Datagrams go to ``AgentMachine`` with ``now`` their receipt stamp (the kernel's where available,
+``extods.net.datagram``, on the loop's clock), timer expiries with ``now = loop.time()``; wall stamps are
 ``now + wall_minus_mono_s`` where ``wall_minus_mono_s = time.time() - loop.time()`` at start (plus the
 impairment's clock offset of this area, to emulate a clock that is off). ``BuildArea`` and
 ``StartSolve`` run in one worker thread (``loop.run_in_executor``), so datagrams keep flowing while the
@@ -36,6 +37,7 @@ import numpy as np
 from extods import __version__
 from extods.area.worker import AreaWorker, SolveOutput
 from extods.impairment import Distribution, Impairment, LinkModel
+from extods.net.datagram import DatagramSocket, udp_socket
 from extods.net.loop import enlarge_receive_buffer, note_receive_error
 from extods.net.shim import Address, ImpairedSender
 from extods.net.timer import DeadlineTimer
@@ -156,17 +158,6 @@ def peak_rss_kib() -> int | None:
         return None
 
 
-class _Endpoint(asyncio.DatagramProtocol):
-    def __init__(self, node: LiveAgent) -> None:
-        self._node = node
-
-    def datagram_received(self, data: bytes, addr: Address) -> None:
-        self._node.datagram_received(data, addr)
-
-    def error_received(self, exc: Exception) -> None:  # e.g. "connection refused": no coordinator yet
-        self._node.counters["socket_error"] += 1
-
-
 async def resolve_udp(host: str, port: int) -> Address:
     """The first UDP address of ``host:port`` (IPv4 or IPv6); OSError if it does not resolve."""
     loop = asyncio.get_running_loop()
@@ -231,7 +222,7 @@ class LiveAgent:
         self._addr: Address | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._pool: concurrent.futures.ThreadPoolExecutor | None = None
-        self._transport: asyncio.DatagramTransport | None = None
+        self._transport: DatagramSocket | None = None
         self._sender: ImpairedSender | None = None
         self._timer: DeadlineTimer | None = None
         self._done = asyncio.Event()
@@ -271,11 +262,15 @@ class LiveAgent:
         self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"extods-area{self.area}")
         try:
             try:
-                transport, _ = await loop.create_datagram_endpoint(lambda: _Endpoint(self), family=family,
-                                                                   local_addr=("::" if family == socket.AF_INET6
-                                                                               else "0.0.0.0", 0))
+                sock = udp_socket(family)
+                try:
+                    sock.bind(("::" if family == socket.AF_INET6 else "0.0.0.0", 0))
+                except OSError:
+                    sock.close()
+                    raise
             except OSError as exc:
                 raise OSError(exc.errno, f"cannot open a UDP socket: {exc.strerror or exc}") from None
+            transport = DatagramSocket(loop, sock, self.datagram_received, self._socket_error)
             self._transport = transport
             enlarge_receive_buffer(transport)
             self._sender.attach(transport)
@@ -324,13 +319,22 @@ class LiveAgent:
         self._call(lambda m, now: m.start(now))
 
     # -- inputs ----------------------------------------------------------------------------------
-    def datagram_received(self, data: bytes, addr: Address) -> None:
-        """One datagram from the socket. Nothing raised here ever leaves (counted instead)."""
+    @property
+    def receive_stamps(self) -> str:
+        """"kernel" (SO_TIMESTAMPNS) or "read": how this agent stamps receipts (t2), once its socket is open."""
+        return self._transport.stamping if self._transport is not None else "read"
+
+    def _socket_error(self, exc: OSError) -> None:  # e.g. "connection refused": no coordinator yet
+        self.counters["socket_error"] += 1
+
+    def datagram_received(self, data: bytes, addr: Address, received: float | None = None) -> None:
+        """One datagram, received at ``received`` (loop clock; None: now). Nothing raised here ever leaves."""
         if self._done.is_set():
             return
         try:
             assert self._loop is not None
-            received = self._loop.time()  # the receipt (t2 of a broadcast), before the tag check
+            if received is None:
+                received = self._loop.time()  # the receipt (t2 of a broadcast), before the tag check
             got = self.codec.decode(data, now=received, addr=addr)
             if got is None:
                 if self.codec.drops["old_version"] == 1 and not self.counters["old_version_logged"]:
@@ -475,7 +479,8 @@ class LiveAgent:
         shared = len(config.payload.shared_keys) if config is not None else 0
         host, port = self.coordinator
         self.log(f"area {self.area}: registered with {host}:{port} (session {self.codec.session_id():016x}); "
-                 f"area problem: {buses} buses, {shared} shared values, built in {build_ms:.1f} ms{age_txt}")
+                 f"area problem: {buses} buses, {shared} shared values, built in {build_ms:.1f} ms{age_txt}; "
+                 f"receipts stamped at the {'kernel' if self.receive_stamps == 'kernel' else 'read'}")
 
     def _start_update(self, action: UpdateArea) -> None:
         """A period's data, applied in the worker thread (after any solve queued there: one thread)."""

@@ -1,15 +1,19 @@
 """The coordinator machine on a real UDP socket: the live twin of the simulator's coordinator endpoint.
 
 Every datagram goes through ``Codec.decode`` (a ``None`` is dropped; the codec counts why) and then to
-``CoordinatorMachine.on_message`` with ``now = loop.time()``; the actions it returns are executed at
-once (``Send``: encode, then the area's downlink model in the shim; ``Stop``: the run is over) and the
-one timer is re-armed from ``next_deadline()``. Wall stamps are ``now + wall_minus_mono_s`` with
-``wall_minus_mono_s = time.time() - loop.time()`` taken when the socket is bound. The loop never
-blocks: consensus is the only computation and it takes well under a millisecond. Hello and Hello2 go
-to ``CoordinatorMachine.on_handshake`` with their source address; a Challenge (``Reply``) goes back to
-that address and nowhere else. The address of an area is set when a Hello2 opens its session
-(``OpenSession``, the address proven by the cookie) and moves only with a datagram of that session,
-so a restarted agent on a new port is found again, and junk or replays from anywhere change nothing.
+``CoordinatorMachine.on_message`` with ``now`` its receipt stamp (the kernel's, ``extods.net.datagram``,
+on the loop's clock; the datagrams of one wake-up are handled in the order of their stamps); the
+actions it returns are executed at once (``Send``: encode, then the area's downlink model in the shim;
+``Stop``: the run is over) and the one timer is re-armed from ``next_deadline()``. Wall stamps are
+``now + wall_minus_mono_s`` with ``wall_minus_mono_s = time.time() - loop.time()`` taken when the
+socket is bound. The loop never blocks: consensus is the only computation and it takes well under a
+millisecond. Hello and Hello2 go to ``CoordinatorMachine.on_handshake`` with their source address; a
+Challenge (``Reply``) goes back to that address and nowhere else. The address of an area is set when a
+Hello2 opens its session (``OpenSession``, the address proven by the cookie) and moves only with a
+datagram of that session, so a restarted agent on a new port is found again, and junk or replays from
+anywhere change nothing. Each proven address gets a socket of its own, connected to it, and the
+listener is read at a bounded rate (``extods.net.peer_sockets``), so that a flood from elsewhere does
+not queue before the agents.
 """
 
 from __future__ import annotations
@@ -25,7 +29,8 @@ from typing import Any
 import numpy as np
 
 from extods.impairment import Impairment, LinkModel
-from extods.net.loop import enlarge_receive_buffer, note_receive_error
+from extods.net.loop import note_receive_error
+from extods.net.peer_sockets import PeerSockets
 from extods.net.shim import Address, ImpairedSender
 from extods.net.timer import DeadlineTimer
 from extods.protocol.coordinator import CoordinatorMachine
@@ -52,17 +57,6 @@ class AreaLink:
     addr: Address | None = None
     downlink: SizeRange = field(default_factory=SizeRange)
     uplink: SizeRange = field(default_factory=SizeRange)
-
-
-class _Endpoint(asyncio.DatagramProtocol):
-    def __init__(self, node: LiveCoordinator) -> None:
-        self._node = node
-
-    def datagram_received(self, data: bytes, addr: Address) -> None:
-        self._node.datagram_received(data, addr)
-
-    def error_received(self, exc: Exception) -> None:  # ICMP errors of earlier sends: the datagram is lost
-        self._node.counters["socket_error"] += 1
 
 
 class LiveCoordinator:
@@ -94,7 +88,11 @@ class LiveCoordinator:
         self.started_loop_s = 0.0
         self.stopped_at: float | None = None  # loop time of the end of the run
         self._loop: asyncio.AbstractEventLoop | None = None
-        self._transport: asyncio.DatagramTransport | None = None
+        self._sockets: PeerSockets | None = None
+        self._inbox: list[tuple[float, int, bytes, Address]] = []  # read, not yet handled (in receipt order)
+        self._inbox_seq = 0
+        self._stamping = "read"
+        self._socket_stats: dict[str, int | str] = {}
         self._timer: DeadlineTimer | None = None
         self._sender: ImpairedSender | None = None
         self._done = asyncio.Event()
@@ -108,13 +106,11 @@ class LiveCoordinator:
         self._loop = loop
         self.started_loop_s = loop.time()  # zero of the impairment schedules' clock
         self._sender = ImpairedSender(loop, start_s=self.started_loop_s, rng=self.rng)
-        transport, _ = await loop.create_datagram_endpoint(lambda: _Endpoint(self), local_addr=(host, port))
-        self._transport = transport
-        enlarge_receive_buffer(transport)
-        self._sender.attach(transport)
+        self._sockets = PeerSockets(loop, self._received, self._socket_error)
+        self.address = await self._sockets.open(host, port)
+        self._stamping = self._sockets.stamping
+        self._sender.attach(self._sockets)  # type: ignore[arg-type]  (sendto and is_closing, as a transport)
         self._timer = DeadlineTimer(loop, self._on_timer)
-        sock = transport.get_extra_info("sockname")
-        self.address = (str(sock[0]), int(sock[1]))
         now = loop.time()
         self.machine.wall_minus_mono_s = time.time() - now
         self._execute(self.machine.start(now))
@@ -162,9 +158,10 @@ class LiveCoordinator:
         if self._sender is not None:
             await self._sender.flush(flush_s)
             self._sender.cancel_pending()
-        if self._transport is not None:
-            self._transport.close()
-            self._transport = None
+        if self._sockets is not None:
+            self._socket_stats = self._sockets.stats()
+            self._sockets.close()
+            self._sockets = None
 
     async def next_event(self, *kinds: type) -> DriverEvent | None:
         """The machine's next driver event of one of ``kinds`` (``extods.protocol.events``; events of other kinds
@@ -193,14 +190,32 @@ class LiveCoordinator:
             waiter.set_result(None)
 
     # -- inputs ----------------------------------------------------------------------------------
-    def datagram_received(self, data: bytes, addr: Address) -> None:
-        """One datagram from the socket. Nothing raised here ever leaves (counted instead)."""
+    def _received(self, data: bytes, addr: Address, received: float) -> None:
+        """A datagram read from one of the sockets: handled once this wake-up's reads are done, in the order
+        of their receipt stamps (the sockets are read one after another, the machine's clock moves forward)."""
+        if not self._inbox:
+            assert self._loop is not None
+            self._loop.call_soon(self._handle_inbox)
+        self._inbox_seq += 1
+        self._inbox.append((received, self._inbox_seq, data, addr))
+
+    def _handle_inbox(self) -> None:
+        inbox, self._inbox = self._inbox, []
+        inbox.sort()
+        for received, _, data, addr in inbox:
+            self.datagram_received(data, addr, received)
+
+    def _socket_error(self, exc: OSError) -> None:  # ICMP errors of earlier sends: that datagram is lost
+        self.counters["socket_error"] += 1
+
+    def datagram_received(self, data: bytes, addr: Address, received: float | None = None) -> None:
+        """One datagram, received at ``received`` (loop clock; None: now). Nothing raised here ever leaves."""
         if self._done.is_set():
             return
         self.counters["datagrams"] += 1
         try:
             assert self._loop is not None
-            now = self._loop.time()  # the receipt (t4), before the tag check
+            now = self._loop.time() if received is None else received  # the receipt (t4), before the tag check
             got = self.codec.decode(data, now=now, addr=addr)
             if got is None:
                 if self.codec.drops["old_version"] == 1 and not self.counters["old_version_logged"]:
@@ -247,6 +262,8 @@ class LiveCoordinator:
             if link.addr is not None:
                 self.counters["agent_moved"] += 1
             link.addr = addr
+            if self._sockets is not None:  # a proven address: its datagrams get a socket of their own
+                self._sockets.connect(link.area, addr)
 
     def _execute(self, actions: list[Action]) -> None:
         for action in actions:
@@ -328,5 +345,17 @@ class LiveCoordinator:
     def timer_spins(self) -> int:
         return self._timer.spins if self._timer is not None else 0
 
-    def shim_stats(self) -> dict[str, float]:
-        return self._sender.stats.as_dict() if self._sender is not None else {}
+    @property
+    def receive_stamps(self) -> str:
+        """How receipts are stamped: "kernel" (SO_TIMESTAMPNS) or "read" (when the loop reads the datagram)."""
+        return self._stamping
+
+    def socket_stats(self) -> dict[str, int | str]:
+        """The listener's and the agents' own sockets' counts (``extods.net.peer_sockets``)."""
+        return self._socket_stats if self._sockets is None else self._sockets.stats()
+
+    def shim_stats(self) -> dict[str, float | str]:
+        """What the downlink delay line did (``SendStats``) and its release timer ("timerfd" or "loop")."""
+        if self._sender is None:
+            return {}
+        return {**self._sender.stats.as_dict(), "release_timer": self._sender.release_timer}

@@ -8,25 +8,32 @@ back copy reordered). Each copy is handed to the socket after its delay; zero de
 
 The event loop's timers wake in whole milliseconds (epoll's timeout is rounded up), so a copy handed
 over by ``loop.call_later(delay)`` would leave about 0.5 ms late on average, and every emulated round
-trip would come out about 1 ms longer than its two delays. The sender therefore wakes up to one
-timer grain (``TIMER_GRAIN_S``) early and waits the rest of the delay out on the CPU (under 1 ms; a
-sleep would need a second wake-up): a copy leaves at its delay, never before it, late only by the
-host's wake-up latency. Due times are kept on ``time.monotonic()``, not on the loop's clock, which
-under uvloop counts whole milliseconds.
+trip would come out about 1 ms longer than its two delays. The delayed copies therefore wait in a heap
+on ``time.monotonic()`` and are released by a precise timer (``extods.net.timerfd``: a timerfd the loop
+watches, armed to the nanosecond for the earliest copy): the sender sleeps until a copy is due and
+wakes then, as a task that slept (on a loaded host the scheduler lets such a task run before one that
+computes; a sender that spun on the CPU to wait the rest out lost its core to the processes it woke).
+A copy leaves at its delay, never before it, late only by the host's wake-up latency (``late_mean_s``,
+``late_max_s``). Where there is no timerfd the loop's timer wakes up to one grain (``TIMER_GRAIN_S``)
+early and the rest is waited out on the CPU (under 1 ms), as before; ``release_timer`` says which
+("timerfd" or "loop").
 """
 
 from __future__ import annotations
 
 import asyncio
+import heapq
 import time
 from dataclasses import dataclass
 
 import numpy as np
 
 from extods.impairment import LinkModel
+from extods.net.timerfd import PreciseTimer
 
 Address = tuple  # (host, port) or (host, port, flowinfo, scope_id)
 TIMER_GRAIN_S = 0.001  # how late the event loop's timers may wake (epoll waits in whole milliseconds)
+SPIN_S = 20e-6  # a copy due this soon after the one just sent leaves in the same wake-up (waited out on the CPU)
 
 
 @dataclass
@@ -57,17 +64,26 @@ class ImpairedSender:
         self._start_s = start_s
         self._rng = rng
         self._transport: asyncio.DatagramTransport | None = None
-        self._pending: dict[int, asyncio.TimerHandle] = {}
+        self._heap: list[tuple[float, int, bytes, Address]] = []  # (due on time.monotonic(), id, data, addr)
         self._next_id = 0
+        self._precise = PreciseTimer.create(loop, self._release)
+        self._timer_kind = "timerfd" if self._precise is not None else "loop"
+        self._fallback: asyncio.TimerHandle | None = None
+        self._armed_for: float | None = None
         self.stats = SendStats()
 
     def attach(self, transport: asyncio.DatagramTransport) -> None:
         self._transport = transport
 
     @property
+    def release_timer(self) -> str:
+        """"timerfd" (precise) or "loop" (the loop's timer a grain early, the rest on the CPU)."""
+        return self._timer_kind
+
+    @property
     def pending(self) -> int:
         """Delayed copies not yet handed to the socket."""
-        return len(self._pending)
+        return len(self._heap)
 
     def send(self, data: bytes, addr: Address, link: LinkModel | None) -> None:
         """Send ``data`` to ``addr`` as the link model says (``None``: ideal, at once)."""
@@ -79,26 +95,53 @@ class ImpairedSender:
         if not delays:
             self.stats.lost += 1
             return
-        loop_now, now = self._loop.time(), time.monotonic()  # the loop's clock may be coarser (uvloop: 1 ms)
+        now = time.monotonic()  # the loop's clock may be coarser (uvloop: 1 ms)
         for d in delays:
             if d <= 0.0:
                 self._sendto(data, addr)
             else:
                 self.stats.delayed += 1
                 self._next_id += 1
-                due = now + d  # time.monotonic(): the copy leaves then; the loop's timer wakes a grain before
-                self._pending[self._next_id] = self._loop.call_at(loop_now + d - TIMER_GRAIN_S, self._send_later,
-                                                                  self._next_id, due, data, addr)
+                heapq.heappush(self._heap, (now + d, self._next_id, data, addr))
+        self._arm()
 
-    def _send_later(self, ident: int, due: float, data: bytes, addr: Address) -> None:
-        self._pending.pop(ident, None)
-        stop_at = min(due, time.monotonic() + 2 * TIMER_GRAIN_S)  # (a coarse loop clock: up to 2 grains early)
-        while time.monotonic() < stop_at:  # the timer woke a little before the copy is due: wait it out
-            pass  # on the CPU: a sleep would need a second wake-up, which a loaded host makes late
-        self._sendto(data, addr)
-        late_s = max(0.0, time.monotonic() - due)
-        self.stats.late_total_s += late_s
-        self.stats.late_max_s = max(self.stats.late_max_s, late_s)
+    def _arm(self) -> None:
+        """Arm the release timer for the earliest copy (a no-op when it is armed for it already)."""
+        if not self._heap:
+            return
+        due = self._heap[0][0]
+        if self._armed_for == due:
+            return
+        self._armed_for = due
+        if self._precise is not None:
+            self._precise.arm(due)
+            return
+        if self._fallback is not None:
+            self._fallback.cancel()
+        wait_s = due - time.monotonic() - TIMER_GRAIN_S
+        self._fallback = self._loop.call_at(self._loop.time() + max(0.0, wait_s), self._release)
+
+    def _release(self) -> None:
+        """Hand every copy that is due to the socket (the next one too, if it is due within a few us)."""
+        self._armed_for = None
+        self._fallback = None
+        if self._precise is None and self._heap:  # the loop's timer woke early: wait the rest out on the CPU
+            stop_at = min(self._heap[0][0], time.monotonic() + 2 * TIMER_GRAIN_S)
+            while time.monotonic() < stop_at:
+                pass
+        while self._heap:
+            now = time.monotonic()
+            due = self._heap[0][0]
+            if due > now + SPIN_S:
+                break
+            while time.monotonic() < due:  # never early (at most SPIN_S on the CPU)
+                pass
+            _, _, data, addr = heapq.heappop(self._heap)
+            self._sendto(data, addr)
+            late_s = max(0.0, time.monotonic() - due)
+            self.stats.late_total_s += late_s
+            self.stats.late_max_s = max(self.stats.late_max_s, late_s)
+        self._arm()
 
     def _sendto(self, data: bytes, addr: Address) -> None:
         transport = self._transport
@@ -114,10 +157,16 @@ class ImpairedSender:
     async def flush(self, timeout_s: float) -> None:
         """Wait (at most ``timeout_s``) until every delayed copy has been handed to the socket."""
         deadline = self._loop.time() + timeout_s
-        while self._pending and self._loop.time() < deadline:
+        while self._heap and self._loop.time() < deadline:
             await asyncio.sleep(0.01)
 
     def cancel_pending(self) -> None:
-        for handle in self._pending.values():
-            handle.cancel()
-        self._pending.clear()
+        """Forget the delayed copies not yet sent, and release the timer."""
+        self._heap.clear()
+        self._armed_for = None
+        if self._fallback is not None:
+            self._fallback.cancel()
+            self._fallback = None
+        if self._precise is not None:
+            self._precise.close()
+            self._precise = None

@@ -181,6 +181,8 @@ def live_summary(case: PreparedCase, node: LiveCoordinator, *, total_time_s: flo
         "packet_bytes": node.packet_bytes(),
         "packet_bytes_by_area": node.packet_bytes_by_area(),
         "shim": node.shim_stats(),
+        "receive_stamps": node.receive_stamps,
+        "sockets": node.socket_stats(),
         "runtime_counters": counter_dict(node.counters) | ({"timer_spins": node.timer_spins()}
                                                            if node.timer_spins() else {}),
     }
