@@ -12,8 +12,7 @@ is in force ("kernel" or "read"), summary.json reports it as ``receive_stamps``.
 ``DatagramSocket`` also offers the part of asyncio's ``DatagramTransport`` the senders use (``sendto``,
 ``is_closing``, ``get_extra_info``, ``close``; a send the kernel cannot take at once waits in a queue as
 asyncio's would). ``rate_per_s`` bounds how many datagrams a second it reads: the rest stays in the
-socket's buffer, and once that is full the kernel drops what comes, counted (``SO_RXQ_OVFL``) in
-``kernel_drops``.
+socket's buffer, and once that is full the kernel drops what comes, counted in ``kernel_drops``.
 """
 
 from __future__ import annotations
@@ -40,6 +39,8 @@ RESUME_MIN_S = 0.002  # a rate-bounded socket whose budget is spent is looked at
 _LINUX_GENERIC = sys.platform.startswith("linux")
 SO_TIMESTAMPNS = 35  # SO_TIMESTAMPNS_OLD: struct timespec of native longs in SCM_TIMESTAMPNS
 SO_RXQ_OVFL = 40  # a uint32 in every datagram's ancillary data: datagrams the socket dropped so far
+SO_MEMINFO = 55  # getsockopt: the socket's memory counters, SK_MEMINFO_DROPS (index 8) its drops
+_MEMINFO = struct.Struct("@9I")
 _TIMESPEC = struct.Struct("@ll")
 _OVFL = struct.Struct("@I")
 _ANCILLARY_BYTES = socket.CMSG_SPACE(_TIMESPEC.size) + socket.CMSG_SPACE(_OVFL.size)
@@ -90,10 +91,21 @@ class DatagramSocket:
         self._out: collections.deque[tuple[bytes, Address]] = collections.deque()
         self._closing = False
         self.datagrams = 0  # read from this socket
-        self.kernel_drops = 0  # the kernel's count of datagrams dropped on a full buffer (SO_RXQ_OVFL)
+        self._drops_seen = 0  # the kernel's count in the last datagram's ancillary data (SO_RXQ_OVFL)
         self.truncated = 0
         self.read_pauses = 0  # times the read budget was spent and reading paused
         loop.add_reader(sock.fileno(), self._readable)
+
+    @property
+    def kernel_drops(self) -> int:
+        """Datagrams the kernel dropped on this socket (a full buffer): its own count where it gives it
+        (SO_MEMINFO), else the count the last datagram read carried (SO_RXQ_OVFL; 0 where neither)."""
+        if _LINUX_GENERIC and not self._closing:
+            try:
+                return int(_MEMINFO.unpack(self.sock.getsockopt(socket.SOL_SOCKET, SO_MEMINFO, _MEMINFO.size))[8])
+            except (OSError, struct.error):
+                pass
+        return self._drops_seen
 
     @property
     def stamping(self) -> str:
@@ -217,7 +229,7 @@ class DatagramSocket:
                 age_s = wall_now - (sec + 1e-9 * nsec)
                 stamp = loop_now - age_s if age_s > 0.0 else loop_now
             elif kind == SO_RXQ_OVFL and len(payload) >= _OVFL.size:
-                self.kernel_drops = _OVFL.unpack_from(payload)[0]
+                self._drops_seen = _OVFL.unpack_from(payload)[0]
         return stamp
 
     def _pause(self) -> None:
