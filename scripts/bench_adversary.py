@@ -50,6 +50,11 @@
    ``bad_measurements``, and whether its log holds a traceback (``--insider-parts solve,measure``). The
    insider agent is this checkout's tests/insider_agent.py, which patches the other version's agent.
 
+Every flood is sent by a process of its own (``Flooder``: this script run as ``--flood-child``), a batch of up
+to 64 datagrams per sendmmsg(2) call every millisecond, so it shares no interpreter lock with the relay of
+area 1 and costs the 2-core host as little as a flood of that rate can (about 12 % of a core at 20 000/s of
+150-byte datagrams on loopback, most of it the kernel's delivery).
+
 ``--scenarios`` picks some (comma-separated; default all, or what ``--part`` says). The script imports
 nothing from extods (``--src`` puts another checkout's code first on the path of every process it starts;
 the transfer runs in such a process), so the same measurement runs against any version. Writes
@@ -60,6 +65,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import ctypes
 import json
 import os
 import re
@@ -67,6 +73,7 @@ import select
 import signal
 import socket
 import statistics
+import struct
 import subprocess
 import sys
 import threading
@@ -175,40 +182,117 @@ def iterations_done(out: Path) -> int:
         return 0
 
 
-def flood(port: int, stop: threading.Event, rate: float, header: bytes, sent: list[int]) -> None:
-    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    junk = [header + os.urandom(102) for _ in range(256)]
-    start, n = time.monotonic(), 0
-    while not stop.is_set():
-        due = int((time.monotonic() - start) * rate)
-        while n < due:
-            with contextlib.suppress(OSError):
-                sock.sendto(junk[n % 256], ("127.0.0.1", port))
-            n += 1
-        time.sleep(0.0005)
-    sent.append(n)
-    sock.close()
+FLOOD_BATCH = 64  # datagrams per sendmmsg call at most
 
 
-def multi_flood(port: int, stop: threading.Event, rate: float, datagrams: list[bytes], hosts: list[str],
-                sent: list[int]) -> None:
-    """``datagrams`` round robin at ``rate`` per second in all, each from the next of ``hosts`` (loopback)."""
+class _Iovec(ctypes.Structure):
+    _fields_ = [("iov_base", ctypes.c_void_p), ("iov_len", ctypes.c_size_t)]
+
+
+class _Msghdr(ctypes.Structure):
+    _fields_ = [("msg_name", ctypes.c_void_p), ("msg_namelen", ctypes.c_uint32), ("msg_iov", ctypes.POINTER(_Iovec)),
+                ("msg_iovlen", ctypes.c_size_t), ("msg_control", ctypes.c_void_p), ("msg_controllen", ctypes.c_size_t),
+                ("msg_flags", ctypes.c_int)]
+
+
+class _Mmsghdr(ctypes.Structure):
+    _fields_ = [("msg_hdr", _Msghdr), ("msg_len", ctypes.c_uint)]
+
+
+def mmsg_sender(socks: list[socket.socket], datagrams: list[bytes], port: int) -> Any:
+    """A function (socket index, first datagram, count) -> sent, one sendmmsg(2) call for the whole batch
+    (Linux, through ctypes); None where there is no sendmmsg (then one sendto per datagram)."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        sendmmsg = libc.sendmmsg
+    except (OSError, AttributeError):
+        return None
+    sendmmsg.argtypes = [ctypes.c_int, ctypes.c_void_p, ctypes.c_uint, ctypes.c_int]
+    dest = ctypes.create_string_buffer(struct.pack("=H", socket.AF_INET) + struct.pack("!H", port)
+                                       + socket.inet_aton("127.0.0.1") + bytes(8), 16)
+    buffers = [ctypes.create_string_buffer(d, len(d)) for d in datagrams]
+    count = len(datagrams) + FLOOD_BATCH  # entry i holds datagram i % len: any batch is one contiguous run
+    iovs = (_Iovec * count)()
+    msgs = (_Mmsghdr * count)()
+    for k in range(count):
+        buf = buffers[k % len(buffers)]
+        iovs[k].iov_base, iovs[k].iov_len = ctypes.addressof(buf), len(datagrams[k % len(datagrams)])
+        hdr = msgs[k].msg_hdr
+        hdr.msg_name, hdr.msg_namelen = ctypes.addressof(dest), 16
+        hdr.msg_iov, hdr.msg_iovlen = ctypes.pointer(iovs[k]), 1
+    size = ctypes.sizeof(_Mmsghdr)
+    keep = (buffers, iovs, msgs, dest)
+
+    def send(sock_index: int, first: int, n: int) -> int:
+        assert keep
+        return max(0, sendmmsg(socks[sock_index].fileno(), ctypes.addressof(msgs) + (first % len(datagrams)) * size,
+                               n, 0))
+
+    return send
+
+
+def flood_child(argv: list[str]) -> None:
+    """The flooder's own process: ``PORT RATE HOSTS``; reads the datagrams (each 4-byte length first, then a
+    zero length) from stdin, floods until SIGTERM, then prints how many it offered."""
+    port, rate, hosts = int(argv[0]), float(argv[1]), argv[2].split(",")
+    stopped = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stopped.set())
     socks = []
     for host in hosts:
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         sock.bind((host, 0))
         socks.append(sock)
-    start, n = time.monotonic(), 0
-    while not stop.is_set():
+    datagrams = []
+    while size := int.from_bytes(sys.stdin.buffer.read(4) or bytes(4), "big"):
+        datagrams.append(sys.stdin.buffer.read(size))
+    if not datagrams:
+        print(0, flush=True)
+        return
+    batch = mmsg_sender(socks, datagrams, port)
+    start, n, batches = time.monotonic(), 0, 0
+    while not stopped.is_set():
         due = int((time.monotonic() - start) * rate)
         while n < due:
-            with contextlib.suppress(OSError):
-                socks[n % len(socks)].sendto(datagrams[n % len(datagrams)], ("127.0.0.1", port))
-            n += 1
-        time.sleep(0.0005)
-    sent.append(n)
-    for sock in socks:
-        sock.close()
+            count = min(due - n, FLOOD_BATCH)
+            if batch is not None:
+                batch(batches % len(socks), n, count)
+            else:
+                for k in range(n, n + count):
+                    with contextlib.suppress(OSError):
+                        socks[batches % len(socks)].sendto(datagrams[k % len(datagrams)], ("127.0.0.1", port))
+            n += count
+            batches += 1
+        time.sleep(0.001)
+    print(n, flush=True)
+
+
+class Flooder:
+    """A flood at ``rate``/s into 127.0.0.1:``port``, a batch at a time from the next of ``hosts`` (loopback), sent
+    by a process of its own (``flood_child``: no interpreter lock shared with this script's relay, one sendmmsg
+    call per batch, so the flood costs the host as little CPU as it can). The process is started at once and
+    floods from ``go(datagrams)`` on (round robin), so its start-up is not charged to the run it floods."""
+
+    def __init__(self, port: int, rate: float, hosts: list[str]) -> None:
+        self.proc = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), "--flood-child", str(port),
+                                      repr(rate), ",".join(hosts)], stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+
+    def go(self, datagrams: list[bytes]) -> Flooder:
+        assert self.proc.stdin is not None
+        self.proc.stdin.write(b"".join(len(d).to_bytes(4, "big") + d for d in datagrams) + bytes(4))
+        self.proc.stdin.flush()
+        return self
+
+    def stop(self) -> int:
+        """Stop it; the number of datagrams it offered."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+        try:
+            out, _ = self.proc.communicate(timeout=10)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            out, _ = self.proc.communicate()
+        lines = (out or b"").split()
+        return int(lines[-1]) if lines else 0
 
 
 def one_run(procs: Procs, config: Path, keys: Path, out: Path, areas: int, rate: float, header: bytes,
@@ -221,27 +305,25 @@ def one_run(procs: Procs, config: Path, keys: Path, out: Path, areas: int, rate:
     """
     coord, port = coordinator(procs, config, keys, out, f"{name}-coordinator")
     rel = Relay(port) if relay else None
-    stop, sent = threading.Event(), []
+    sent = []
+    flooder = Flooder(port, rate, hosts or ["127.0.0.1"]) if rate > 0 else None
 
-    def flood_now() -> threading.Thread:
+    def flood_now() -> None:
         head = header(rel) if callable(header) else header
-        data = datagrams or [head + os.urandom(junk_bytes) for _ in range(256)]
-        thread = threading.Thread(target=multi_flood, args=(port, stop, rate, data, hosts or ["127.0.0.1"], sent),
-                                  daemon=True)
-        thread.start()
-        return thread
+        assert flooder is not None
+        flooder.go(datagrams or [head + os.urandom(junk_bytes) for _ in range(256)])
 
-    thread = flood_now() if rate > 0 and from_start else None
+    if flooder is not None and from_start:
+        flood_now()
     agents = [agent(procs, a, rel.port if (rel and a == 1) else port, keys, f"{name}-agent-{a}")
               for a in range(1, areas + 1)]
-    if rate > 0 and thread is None:
+    if flooder is not None and not from_start:
         while iterations_done(out) < 1 and coord.poll() is None:
             time.sleep(0.01)
-        thread = flood_now()
+        flood_now()
     coord.wait(600)
-    stop.set()
-    if thread is not None:
-        thread.join(5)
+    if flooder is not None:
+        sent.append(flooder.stop())
     for proc in agents:
         proc.wait(30)
     if rel is not None:
@@ -322,18 +404,13 @@ def serve_rejoin(procs: Procs, keys: Path, out: Path, name: str, flood: tuple[fl
         time.sleep(0.1)
     agents[3].terminate()
     agents[3].wait(10)
-    stop, sent = threading.Event(), []
-    thread = None
-    if flood is not None:
-        thread = threading.Thread(target=multi_flood, args=(port, stop, flood[0], flood[1], flood[2], sent),
-                                  daemon=True)
-        thread.start()
+    sent = []
+    thread = Flooder(port, flood[0], flood[2]).go(flood[1]) if flood is not None else None
     restarted_after = len(rows())
     agent(procs, 3, port, keys, f"{name}-agent-3-again")
     proc.wait(600)
-    stop.set()
     if thread is not None:
-        thread.join(5)
+        sent.append(thread.stop())
     log = (procs.out / f"{name}-agent-3-again.log").read_text()
     m = re.search(r"registered with .*?, ([0-9.]+) s after process start", log)
     header = rows_file.read_text().splitlines()[0].split(",")
@@ -595,6 +672,9 @@ def parse_args() -> tuple[argparse.Namespace, list[str]]:
 
 
 def main() -> None:
+    if sys.argv[1:2] == ["--flood-child"]:
+        flood_child(sys.argv[2:])
+        return
     args, chosen = parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
