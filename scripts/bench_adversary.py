@@ -50,10 +50,11 @@
    ``bad_measurements``, and whether its log holds a traceback (``--insider-parts solve,measure``). The
    insider agent is this checkout's tests/insider_agent.py, which patches the other version's agent.
 
-Every flood is sent by a process of its own (``Flooder``: this script run as ``--flood-child``), a batch of up
-to 64 datagrams per sendmmsg(2) call every millisecond, so it shares no interpreter lock with the relay of
-area 1 and costs the 2-core host as little as a flood of that rate can (about 12 % of a core at 20 000/s of
-150-byte datagrams on loopback, most of it the kernel's delivery).
+Every flood is sent by a process of its own (``Flooder``: this script run as ``--flood-child``, started before
+the run it floods), a batch of up to 64 datagrams per sendmmsg(2) call, waking only when the next batch is due
+(every 3.2 ms at 20 000/s, at each datagram at 150/s), so it shares no interpreter lock with the relay of area 1
+and costs the 2-core host as little as a flood of that rate can (about 12 % of a core at 20 000/s of 150-byte
+datagrams on loopback, most of it the kernel's delivery).
 
 ``--scenarios`` picks some (comma-separated; default all, or what ``--part`` says). The script imports
 nothing from extods (``--src`` puts another checkout's code first on the path of every process it starts;
@@ -183,6 +184,7 @@ def iterations_done(out: Path) -> int:
 
 
 FLOOD_BATCH = 64  # datagrams per sendmmsg call at most
+FLOOD_MAX_SLEEP_S = 0.005  # the flooder sleeps at most this long between batches (fewer: a smaller batch)
 
 
 class _Iovec(ctypes.Structure):
@@ -262,7 +264,10 @@ def flood_child(argv: list[str]) -> None:
                         socks[batches % len(socks)].sendto(datagrams[k % len(datagrams)], ("127.0.0.1", port))
             n += count
             batches += 1
-        time.sleep(0.001)
+        # wake when the next batch is due (a full one, or one datagram at a low rate), not every millisecond:
+        # each wake-up of the flooder is a context switch the agents and the coordinator pay for
+        per_wake = max(1, min(FLOOD_BATCH, int(rate * FLOOD_MAX_SLEEP_S)))
+        time.sleep(max(0.0005, start + (n + per_wake) / rate - time.monotonic()))
     print(n, flush=True)
 
 

@@ -41,6 +41,7 @@ from extods.net.datagram import DatagramSocket, udp_socket
 from extods.net.loop import enlarge_receive_buffer, note_receive_error
 from extods.net.shim import Address, ImpairedSender
 from extods.net.timer import DeadlineTimer
+from extods.net.timerfd import default_slice, request_short_slice
 from extods.protocol.agent import COORDINATOR, AgentMachine
 from extods.protocol.events import (
     Action,
@@ -259,7 +260,9 @@ class LiveAgent:
             self.log(f"area {self.area}: impairment schedules count from wall time {self.schedule_origin_wall_s:.6f} "
                      f"({ago_s:.3f} s ago)")
         self._sender = ImpairedSender(loop, start_s=start_s, rng=self.rng)
-        self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"extods-area{self.area}")
+        request_short_slice()  # this thread answers datagrams and releases the delay line; the solver's does not
+        self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"extods-area{self.area}",
+                                                           initializer=default_slice)
         try:
             try:
                 sock = udp_socket(family)

@@ -33,6 +33,7 @@ from extods.net.loop import note_receive_error
 from extods.net.peer_sockets import PeerSockets
 from extods.net.shim import Address, ImpairedSender
 from extods.net.timer import DeadlineTimer
+from extods.net.timerfd import request_short_slice
 from extods.protocol.coordinator import CoordinatorMachine
 from extods.protocol.events import Action, DriverEvent, OpenSession, Reply, Send, Stop, outgoing
 from extods.protocol.verify import claimed_drops
@@ -86,6 +87,7 @@ class LiveCoordinator:
         self.stop_reason: str | None = None
         self.address: tuple[str, int] | None = None
         self.started_loop_s = 0.0
+        self.short_slice = False  # the event loop's thread runs with a short scheduler slice (extods.net.timerfd)
         self.stopped_at: float | None = None  # loop time of the end of the run
         self._loop: asyncio.AbstractEventLoop | None = None
         self._sockets: PeerSockets | None = None
@@ -104,6 +106,7 @@ class LiveCoordinator:
         """Bind ``host:port`` (0: any free port), start the machine; returns the bound address."""
         loop = asyncio.get_running_loop()
         self._loop = loop
+        self.short_slice = request_short_slice()  # this thread answers datagrams and releases the delay line
         self.started_loop_s = loop.time()  # zero of the impairment schedules' clock
         self._sender = ImpairedSender(loop, start_s=self.started_loop_s, rng=self.rng)
         self._sockets = PeerSockets(loop, self._received, self._socket_error)
@@ -354,8 +357,10 @@ class LiveCoordinator:
         """The listener's and the agents' own sockets' counts (``extods.net.peer_sockets``)."""
         return self._socket_stats if self._sockets is None else self._sockets.stats()
 
-    def shim_stats(self) -> dict[str, float | str]:
-        """What the downlink delay line did (``SendStats``) and its release timer ("timerfd" or "loop")."""
+    def shim_stats(self) -> dict[str, float | str | bool]:
+        """What the downlink delay line did (``SendStats``), its release timer ("timerfd" or "loop") and whether
+        the loop's thread runs with a short scheduler slice."""
         if self._sender is None:
             return {}
-        return {**self._sender.stats.as_dict(), "release_timer": self._sender.release_timer}
+        return {**self._sender.stats.as_dict(), "release_timer": self._sender.release_timer,
+                "short_slice": self.short_slice}

@@ -1,11 +1,20 @@
 """A precise one-shot timer on the event loop: Linux's ``timerfd`` (through ctypes; ``os.timerfd_create``
-is Python 3.13's), which the loop watches like a socket.
+is Python 3.13's), which the loop watches like a socket; and a short scheduler slice for the loop's thread.
 
 asyncio wakes its timers from ``epoll_wait``, whose timeout counts whole milliseconds (rounded up), so a
 ``loop.call_at`` callback runs up to a millisecond after its time. A timerfd is armed to the nanosecond
 on CLOCK_MONOTONIC (``time.monotonic()``'s clock) and becomes readable when it expires: the loop wakes
 then, within the kernel's timer slack (50 us by default). ``PreciseTimer.create`` returns None where
 there is no timerfd (not Linux, no libc), and the caller falls back to the loop's timers.
+
+A timer that fires on time is of little use if the thread it wakes waits for a CPU: on a host with more
+runnable processes than cores, the agent a released datagram wakes runs first and the sender waits up to
+a scheduler slice (about 3 ms) before it releases the next. ``request_short_slice`` asks Linux's EEVDF
+scheduler (6.6 and later) for a short slice for the calling thread (``sched_setattr`` with
+``sched_runtime``, SCHED_OTHER, its nice value unchanged: no privilege, no larger share of the CPU): a thread
+with a short slice runs soon after it wakes and gives the CPU back as soon. The adapters ask for it for
+their event loop's thread only (never the solver's), since that thread sleeps most of the time and must
+answer at once when it wakes. Elsewhere it is a no-op.
 """
 
 from __future__ import annotations
@@ -15,6 +24,8 @@ import ctypes
 import ctypes.util
 import math
 import os
+import platform
+import struct
 import sys
 from collections.abc import Callable
 
@@ -98,3 +109,33 @@ class PreciseTimer:
             self._loop.remove_reader(self._fd)
             os.close(self._fd)
             self._fd = -1
+
+
+_SCHED_SETATTR = {"x86_64": 314, "aarch64": 274, "arm64": 274, "riscv64": 274, "armv7l": 380, "armv6l": 380}
+_SCHED_ATTR = struct.Struct("=IIQiIQQQII")  # size, policy, flags, nice, priority, runtime, deadline, period, util
+SHORT_SLICE_S = 0.0001  # the shortest slice EEVDF accepts (0.1 ms)
+
+
+def default_slice() -> None:
+    """The kernel's default slice for the calling thread (a worker thread started from a loop thread that
+    asked for a short one: a solver has no use for it)."""
+    request_short_slice(0.0)
+
+
+def request_short_slice(slice_s: float = SHORT_SLICE_S) -> bool:
+    """Ask for a ``slice_s`` scheduler slice for the calling thread (Linux EEVDF; threads it starts later
+    inherit it); 0: the kernel's default slice again. False where not granted. ``EXTODS_SHORT_SLICE=0``
+    turns the request off (to measure without it)."""
+    number = _SCHED_SETATTR.get(platform.machine())
+    if (slice_s and os.environ.get("EXTODS_SHORT_SLICE", "1") == "0") or number is None:
+        return False
+    libc = _libc()
+    if libc is None:
+        return False
+    try:
+        nice = os.getpriority(os.PRIO_PROCESS, 0)
+        attr = ctypes.create_string_buffer(
+            _SCHED_ATTR.pack(_SCHED_ATTR.size, 0, 0, nice, 0, int(slice_s * 1e9), 0, 0, 0, 0), _SCHED_ATTR.size)
+        return int(libc.syscall(number, 0, attr, 0)) == 0
+    except (OSError, AttributeError, struct.error):
+        return False
