@@ -122,3 +122,21 @@ def test_the_listener_is_read_at_a_bounded_rate_and_what_it_drops_is_counted() -
     assert stats["listener_read_pauses"] >= 1  # more than a burst's worth came at once: reading paused
     assert stats["handled"] == stats["listener_datagrams"] > LISTENER_BURST
     assert stats["listener_datagrams"] + stats["listener_kernel_drops"] == sent  # every one read or counted
+
+
+def test_a_second_coordinator_on_a_held_port_is_refused_despite_so_reuseport() -> None:
+    async def main() -> str:
+        loop = asyncio.get_running_loop()
+        first = PeerSockets(loop, lambda data, addr, at: None, lambda exc: None)
+        _, port = await first.open("127.0.0.1", 0)
+        second = PeerSockets(loop, lambda data, addr, at: None, lambda exc: None)
+        try:
+            await second.open("127.0.0.1", port)
+        except OSError as exc:
+            return exc.strerror or str(exc)
+        finally:
+            first.close()
+            second.close()
+        return "bound"
+
+    assert asyncio.run(main()) != "bound"  # as a plain socket would be: EADDRINUSE, not a shared port

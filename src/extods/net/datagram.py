@@ -266,7 +266,24 @@ async def bind_udp(host: str, port: int, *, reuse_port: bool = False) -> socket.
     infos = await loop.getaddrinfo(host, port, type=socket.SOCK_DGRAM, flags=socket.AI_PASSIVE)
     if not infos:
         raise OSError(f"cannot resolve {host!r}")
-    family, _, _, _, addr = infos[0]
+    error: OSError | None = None
+    for family, _, _, _, addr in infos:  # as asyncio does: the first address that binds
+        try:
+            return bind_address(family, addr, reuse_port=reuse_port)
+        except OSError as exc:
+            error = error or exc
+    assert error is not None
+    raise error
+
+
+def bind_address(family: int, addr: Address, *, reuse_port: bool = False) -> socket.socket:
+    """A UDP socket of ``family`` bound to ``addr``; with ``reuse_port`` only if no socket holds that port yet
+    (a plain bind first: a second coordinator started on the same port by mistake fails, as without
+    SO_REUSEPORT, instead of sharing the first one's datagrams)."""
+    if reuse_port:
+        probe = bind_address(family, addr)
+        addr = probe.getsockname()  # the port the kernel chose for port 0
+        probe.close()
     sock = udp_socket(family, reuse_port=reuse_port)
     try:
         sock.bind(addr)

@@ -62,7 +62,7 @@ class PeerSockets:
         try:
             sock = await bind_udp(host, port, reuse_port=True)
             self.sorting = SORTING_CONNECTED
-        except OSError:  # no SO_REUSEPORT here (or the port is held without it): one socket for everything
+        except OSError:  # no SO_REUSEPORT here, or the port is held: one socket (whose bind says why it fails)
             sock = await bind_udp(host, port)
         if self.sorting == SORTING_CONNECTED:
             _set_receive_buffer(sock, LISTENER_BUFFER_BYTES)
