@@ -4,7 +4,9 @@ Runs ``extods run`` (real agent processes, UDP on 127.0.0.1) on the default case
 with no delay (the host's own floor: its wake-ups and the encoding of each datagram) and then with ``--down``
 and ``--up`` seconds of user-space delay per direction, under ``[clock] source = "system"`` (one host, one
 clock: the one-way delays are exact). Prints per area the median and the minimum of RTT, dD and dU minus the
-applied delays, in ms, and the load average before and after (the numbers mean something on an idle host).
+applied delays, in ms, how receipts were stamped and how late the coordinator's delay line released its copies
+(summary.json ``receive_stamps``, ``shim``), and the load average before and after (the numbers mean something
+on an idle host).
 
     PYTHONPATH=src python scripts/bench_stamps.py [--areas 5] [--down 0.02] [--up 0.02] [--iterations 60]
         [--out out/bench_stamps]
@@ -14,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import os
 import statistics
 import subprocess
@@ -74,6 +77,12 @@ def run(out: Path, config: Path, down_s: float, up_s: float) -> dict[int, dict[s
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=600, check=False)
     if res.returncode not in (0, 1):
         raise SystemExit(f"bench_stamps: extods run failed ({res.returncode}): {res.stderr.strip()[-500:]}")
+    summary = json.loads((run_dir / "summary.json").read_text(encoding="utf-8"))
+    shim = summary.get("shim", {})
+    stamps = summary.get("receive_stamps", "read (older)")
+    print(f"  ({down_s * 1000:g}/{up_s * 1000:g} ms) receipts stamped: {stamps}; "
+          f"delay line: {shim.get('release_timer', 'loop')}, short slice {shim.get('short_slice', False)}, "
+          f"late {1000 * shim.get('late_mean_s', 0.0):.2f} ms on average")
     applied = {"rtt_s": down_s + up_s, "dd_s": down_s, "du_s": up_s}
     samples: dict[int, dict[str, list[float]]] = {}
     with open(run_dir / "area_iterations.csv", newline="", encoding="utf-8") as f:
