@@ -74,7 +74,8 @@ async def run_coordinator(
         asyncio.get_running_loop().call_soon(node.abort, reason)
 
     sink = RecordSink(machine.recorder, writer=writer, progress=progress, on_write_error=write_error)
-    node = LiveCoordinator(machine, keys, impairment=impairment, seed=seed, records=sink)
+    node = LiveCoordinator(machine, keys, impairment=impairment, seed=seed, records=sink,
+                           max_send_bytes=case.config.network.max_datagram_bytes)
     if on_node is not None:
         on_node(node)
     try:
@@ -166,6 +167,7 @@ def live_summary(case: PreparedCase, node: LiveCoordinator, *, total_time_s: flo
         run_s = node.stopped_at - stats.started_iterating_at
     extra: dict[str, Any] = {
         "case": case.config.name,
+        "opf_objective": case.objective.as_wire(),
         "seed": seed,
         "impairment": node.impairment.describe() if node.impairment is not None else None,
         "event_loop": loop_name(),
