@@ -31,25 +31,35 @@ async def _until(check: Callable[[], bool], timeout_s: float = 20.0) -> None:
 
 
 def test_a_datagram_read_late_carries_the_kernel_s_stamp_of_its_arrival() -> None:
-    async def main() -> tuple[str, float, float, float]:
+    """Linux turns its receive stamping on for the whole host a moment after the first socket asks (a deferred
+    work item): until then a datagram is stamped when read. So a few tries, each read 50 ms after its send."""
+
+    async def main() -> tuple[str, list[tuple[float, float, float]]]:
         loop = asyncio.get_running_loop()
         got: list[float] = []
         rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         rx.bind(("127.0.0.1", 0))
         reader = DatagramSocket(loop, rx, lambda data, addr, at: got.append(at), lambda exc: None)
+        tries: list[tuple[float, float, float]] = []
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
-            before = loop.time()
-            tx.sendto(b"x", rx.getsockname())
-            after = loop.time()
-            time.sleep(0.05)  # the loop is busy: the datagram waits in the kernel
-            await _until(lambda: bool(got))
+            for _ in range(5):
+                got.clear()
+                before = loop.time()
+                tx.sendto(b"x", rx.getsockname())
+                after = loop.time()
+                time.sleep(0.05)  # the loop is busy: the datagram waits in the kernel
+                await _until(lambda: bool(got))
+                tries.append((before, got[0], after))
+                if before - 1e-3 <= got[0] <= after + 1e-3:
+                    break
         reader.close()
-        return reader.stamping, before, got[0], after
+        return reader.stamping, tries
 
-    stamping, before, stamp, after = asyncio.run(main())
+    stamping, tries = asyncio.run(main())
     if stamping != STAMPING_KERNEL:
         pytest.skip("no SO_TIMESTAMPNS here: receipts are stamped when read")
-    assert before - 1e-3 <= stamp <= after + 1e-3  # the arrival, not the read 50 ms later
+    before, stamp, after = tries[-1]
+    assert before - 1e-3 <= stamp <= after + 1e-3, tries  # the arrival, not the read 50 ms later
 
 
 def _flood_sorting(host: str, flood_host: str, family: int) -> tuple[dict, list, tuple, int]:

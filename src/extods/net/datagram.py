@@ -7,7 +7,9 @@ as it is queued on the socket (``SO_TIMESTAMPNS``, CLOCK_REALTIME in the ancilla
 moved onto the loop's clock by the datagram's age at the read (``loop.time() - (time.time() - stamp)``), so
 a clock step between the two readings cannot move it by more than the step. Where the option is not
 available (not Linux, or the kernel refuses it), the stamp is the time of the read: ``stamping`` says which
-is in force ("kernel" or "read"), summary.json reports it as ``receive_stamps``.
+is in force ("kernel" or "read"), summary.json reports it as ``receive_stamps``. (Linux turns its receive
+stamping on for the host a moment after the first socket asks, from a deferred work item: a datagram that
+arrives before that is stamped when read, as without the option.)
 
 ``DatagramSocket`` also offers the part of asyncio's ``DatagramTransport`` the senders use (``sendto``,
 ``is_closing``, ``get_extra_info``, ``close``; a send the kernel cannot take at once waits in a queue as
