@@ -555,8 +555,9 @@ class LiveAgent:
             res = fut.result()
             sol = res.output.solution
             gamma, objective, status, t_lo, pv = sol.gamma, sol.objective, sol.status, res.t_lo_s, res.output.pv
-            answer = {"gradient": res.output.gradient, "curvature": res.output.curvature,
-                      "active_set": res.output.active_set}
+            # ALADIN's answer only when there is one: a solve hook for (gamma, ...) alone keeps working
+            answer = {} if res.output.gradient is None else {
+                "gradient": res.output.gradient, "curvature": res.output.curvature, "active_set": res.output.active_set}
         except Exception as exc:  # report a failed solve; the coordinator keeps the area's previous gamma
             self.counters["solve_error"] += 1
             log.warning("area %d: solve for iteration %d failed: %s", self.area, action.iteration, exc)

@@ -270,7 +270,8 @@ class Simulation:
                 sol = out.solution
                 self._run_actions(ident, self.agents[ident].solve_finished(
                     self.now, gamma=sol.gamma, objective=sol.objective, status=sol.status, t_lo_s=t_lo, pv=out.pv,
-                    gradient=out.gradient, curvature=out.curvature, active_set=out.active_set))
+                    **({} if out.gradient is None else {"gradient": out.gradient, "curvature": out.curvature,
+                                                        "active_set": out.active_set})))
             if sink is not None:
                 sink.drain()
             if done():
