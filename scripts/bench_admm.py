@@ -94,8 +94,10 @@ def case_specs(out: Path, ieee34_dss: Path) -> list[dict[str, Any]]:
         for n in (3, 5):
             specs.append({"id": f"ieee34mod2-{n}", "feeder": str(feeder34), "areas": n, "pvs": 6})
     for path in sorted((ROOT / "configs").glob("*.toml")):
-        if path.name in ("ieee123_5area.toml", "campaign-grid.toml", "ieee123_5area_robust.toml"):
-            continue  # the default case (the robust config is the same case: the methods set its [admm])
+        if path.name in ("ieee123_5area.toml", "campaign-grid.toml", "ieee123_5area_robust.toml",
+                         "ieee13_3area.toml"):
+            continue  # the default case (the robust config is the same case: the methods set its [admm]); IEEE
+            # 13 is case ieee13-3 above (with PV units)
         specs.append({"id": path.stem, "config": str(path)})
     return specs
 

@@ -45,9 +45,11 @@ def test_ieee13_at_v_max_1_05_ends_infeasible_before_iterating_naming_the_regula
     assert "infeasible: ieee13: regulator bus rg60" in capsys.readouterr().out
 
 
-def test_ieee13_at_the_v_max_its_docs_give_converges(tmp_path):
-    case = prepare_case(load_config(_ieee13_config(tmp_path, 1.06)))
-    summary = Simulation(case, make_policy("wait-all")).run()
+def test_ieee13_at_the_v_max_its_docs_give_converges():
+    """configs/ieee13_3area.toml is the feeder of the infeasible case above at the v_max its docs give."""
+    cfg = load_config(ROOT / "configs" / "ieee13_3area.toml")
+    assert cfg.feeder_path.resolve() == IEEE13 and cfg.partition.areas == 3 and cfg.opf.v_max_pu == 1.06
+    summary = Simulation(prepare_case(cfg), make_policy("wait-all")).run()
     assert summary["status"] == "converged"
     assert summary["objective_gap_rel"] == pytest.approx(0.0, abs=1e-4)
 

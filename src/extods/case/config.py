@@ -9,9 +9,10 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, field_validator, model_validator
 
 from extods.case.operation import OperationSection
+from extods.case.stopping_rule import METHOD_STOPPING, StoppingRule, resolve_stopping_rule
 from extods.errors import ExtodsError, InputError
 from extods.errors.validation import load_toml_model
 from extods.feeder.model import Feeder, FeederFormatError, Phase, PVUnit, load_feeder
@@ -62,25 +63,35 @@ class PartitionSection(_Section):
 
 
 #: the ADMM presets: method name -> (residual balancing, acceleration); ``[admm] balancing`` and ``accelerated``
-#: set either setting on its own
+#: set either setting on its own; ``paper`` is plain ADMM with the paper's stopping rule and one rho
 ADMM_PRESETS: dict[str, tuple[bool, bool]] = {
     "plain": (False, False),
     "adaptive": (True, False),
     "accelerated": (False, True),
     "adaptive-accelerated": (True, True),
+    "paper": (False, False),
 }
 ADMM_METHODS = tuple(ADMM_PRESETS)
+PAPER_RHO = 50.0  # the paper's one penalty, in pu, when a config with method "paper" names none
+
+
+def method_implies(method: str) -> dict[str, Any]:
+    """The settings a method brings that the config may leave out: its own stopping rule, and ``paper``'s
+    one rho (the others' absent rho means per-quantity ``rho_w`` and ``rho_pq_mw``)."""
+    return {"stopping": METHOD_STOPPING[method], "rho": PAPER_RHO if method == "paper" else None}
 
 
 class ADMMSection(_Section):
     """ADMM settings (docs/admm.md). The defaults are the robust ones; the paper's are ``method = "plain"``,
     ``stopping = "paper"``, ``rho = 50``, ``epsilon = 1e-4`` (configs/ieee123_5area.toml states them)."""
 
-    method: Literal["plain", "adaptive", "accelerated", "adaptive-accelerated"] = Field(
+    method: Literal["plain", "adaptive", "accelerated", "adaptive-accelerated", "paper"] = Field(
         "adaptive-accelerated",
-        description="plain consensus ADMM, residual balancing, over-relaxation + Anderson, or both")
+        description="plain consensus ADMM, residual balancing, over-relaxation + Anderson, or both; paper: plain "
+                    "with the paper's stopping rule and one rho")
     stopping: Literal["paper", "physical"] = Field(
-        "physical", description="paper: max residual < epsilon (pu); physical: per quantity, Boyd s. 3.3.1")
+        "physical", description="paper: max residual < epsilon (pu); physical: per quantity, Boyd s. 3.3.1 "
+                                "(absent: the method's own, docs/config.md)")
     rho: float | None = Field(None, gt=0, description="one penalty for every entry, in pu (the paper's); "
                                                       "absent: rho_w and rho_pq_mw")
     rho_w: float = Field(50.0, gt=0, description="penalty of the voltage entries w (per pu^2)")
@@ -105,6 +116,26 @@ class ADMMSection(_Section):
     accelerated: bool | None = Field(
         None, description="acceleration (``acceleration``: Anderson or Nesterov) on or off (absent: the method's)")
     max_iter: int = Field(1000, ge=1)
+    # the settings the config left out and the method filled in (``method_implies``): ``--admm`` replaces them;
+    # None until validated (pydantic runs this validator again when the section is put into a CaseConfig)
+    _implied: frozenset[str] | None = PrivateAttr(None)
+
+    @model_validator(mode="after")
+    def _fill_from_method(self) -> ADMMSection:
+        if self._implied is not None:
+            return self
+        implied = frozenset(name for name in ("stopping", "rho") if name not in self.model_fields_set)
+        for name, value in method_implies(self.method).items():
+            if name in implied:
+                setattr(self, name, value)
+        self._implied = implied
+        return self
+
+    @property
+    def stopping_rule(self) -> StoppingRule:
+        """The stopping rule in force (``stopping``) and whether the config named it or the method brought it."""
+        explicit = "stopping" not in (self._implied or ()) or self.stopping != METHOD_STOPPING[self.method]
+        return resolve_stopping_rule(self.method, explicit=self.stopping if explicit else None)
 
     @property
     def uses_balancing(self) -> bool:
@@ -261,18 +292,23 @@ class CaseConfig(_Section):
 
 
 def with_admm_method(cfg: CaseConfig, method: str) -> CaseConfig:
-    """The config with ``[admm] method`` replaced (``--admm``); ``paper`` is plain ADMM with the paper's
-    stopping rule and one rho (the config's, or 50)."""
+    """The config with ``[admm] method`` replaced (``--admm``). The method brings its own stopping rule (and
+    ``paper`` its one rho, 50) unless the config names one explicitly: the settings the config left out follow
+    the new method (``method_implies``), those it states stay."""
+    if method not in ADMM_METHODS:
+        raise InputError(f"--admm {method!r}: must be one of {', '.join(ADMM_METHODS)}")
     presets_only = {"balancing": None, "accelerated": None}  # the preset decides both settings
-    if method == "paper":
-        update = {"method": "plain", **presets_only, "stopping": "paper", "rho": cfg.admm.rho or 50.0}
-    elif method in ADMM_METHODS:
-        update = {"method": method, **presets_only}
-    else:
-        raise InputError(f"--admm {method!r}: must be one of {', '.join((*ADMM_METHODS, 'paper'))}")
+    implied = {name: value for name, value in method_implies(method).items() if name in (cfg.admm._implied or ())}
     cfg = cfg.model_copy()
-    cfg.admm = cfg.admm.model_copy(update=update)
+    cfg.admm = cfg.admm.model_copy(update={"method": method, **presets_only, **implied})
     return cfg
+
+
+def stopping_rule_of(cfg: CaseConfig) -> StoppingRule:
+    """The stopping rule a run of ``cfg`` uses, and who chose it: what every run prints at its start and writes
+    into its summary (``StoppingRule.summary_keys``). Another algorithm resolves its own here
+    (``resolve_stopping_rule`` with its method and rule)."""
+    return cfg.admm.stopping_rule
 
 
 def load_config(path: str | Path) -> CaseConfig:

@@ -14,6 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
+from extods.case.config import stopping_rule_of
 from extods.case.prepared import PreparedCase
 from extods.protocol.recorder import INFEASIBLE
 
@@ -45,7 +46,8 @@ def infeasible_summary(mode: str, case: PreparedCase, policy: dict[str, Any], wh
                        seed: int | None = None, extra: dict[str, Any] | None = None) -> dict[str, Any]:
     """summary.json of a run that ended before iterating because the case has no feasible point."""
     summary: dict[str, Any] = {
-        "mode": mode, "case": case.config.name, "seed": seed, "policy": policy,
+        "mode": mode, "case": case.config.name, **stopping_rule_of(case.config).summary_keys(),
+        "seed": seed, "policy": policy,
         "status": INFEASIBLE, "message": why.message, "converged": False, "iterations": 0,
         "total_time_s": 0.0, "objective": None, "centralized_objective": None,
         "infeasibility": why.detail,

@@ -28,7 +28,7 @@ from extods.cli.common import (
     result_dir,
     usage_error,
 )
-from extods.cli.model_cmds import case_config, prepared_case
+from extods.cli.model_cmds import case_config, prepared_case, print_stopping_rule
 from extods.cli.observe_flags import add_observe_args, coordinator_observing
 from extods.cli.sim_cmds import add_case_args, print_summary
 from extods.errors import ExtodsError
@@ -82,6 +82,7 @@ def prepare_live(args: argparse.Namespace) -> LiveSetup:
     max_wall_s = getattr(args, "max_time", None)
     if max_wall_s is not None and not max_wall_s > 0:
         raise usage_error(f"--max-time {max_wall_s}: must be > 0")
+    print_stopping_rule(cfg)
     return LiveSetup(cfg, case, policy, impairment, path, args.seed if args.seed is not None else cfg.seed, max_wall_s)
 
 

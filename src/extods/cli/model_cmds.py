@@ -7,7 +7,14 @@ import json
 import sys
 from typing import TYPE_CHECKING, Any
 
-from extods.case.config import CaseConfig, ConfigError, default_config_for_feeder, load_config, with_admm_method
+from extods.case.config import (
+    CaseConfig,
+    ConfigError,
+    default_config_for_feeder,
+    load_config,
+    stopping_rule_of,
+    with_admm_method,
+)
 from extods.cli.common import positive_int, result_dir, result_file, usage_error
 from extods.errors import ExtodsError
 from extods.feeder.model import Feeder, FeederFormatError, load_feeder
@@ -33,6 +40,13 @@ def case_config(args: argparse.Namespace) -> CaseConfig:
     except ExtodsError as exc:  # ConfigError, or --admm's InputError
         raise usage_error(str(exc)) from None
     return cfg
+
+
+def print_stopping_rule(cfg: CaseConfig) -> None:
+    """The line every run prints before it starts: the stopping rule in force and who chose it (the method,
+    or the config's explicit setting), e.g. ``stopping rule: physical (...), the adaptive-accelerated
+    method's own``."""
+    print(stopping_rule_of(cfg).line(), flush=True)
 
 
 def prepared_case(cfg: CaseConfig, areas: int | None) -> PreparedCase:

@@ -26,7 +26,7 @@ from extods.cli.common import (
     result_dir,
     usage_error,
 )
-from extods.cli.model_cmds import case_config, prepared_case
+from extods.cli.model_cmds import case_config, prepared_case, print_stopping_rule
 from extods.cli.observe_flags import add_observe_args, coordinator_observing
 from extods.errors import ExtodsError
 from extods.experiments.progress import RunsBar
@@ -186,6 +186,7 @@ def _cmd_operate(args: argparse.Namespace) -> int:
     case = prepared_case(cfg, args.areas)
     day_settings(cfg, args)  # the flags' and [operation]'s own checks, before anything is written
     out = result_dir(args.out)
+    print_stopping_rule(cfg)
     if args.mode == "live":  # --status-linger: the page stays up after the day's report
         settings = day_settings(cfg, args)
         with coordinator_observing(args, "extods operate", out, label=cfg.name) as observer:

@@ -12,7 +12,7 @@ from extods.cli.common import (
     positive_int,
     result_dir,
 )
-from extods.cli.model_cmds import case_config, prepared_case
+from extods.cli.model_cmds import case_config, prepared_case, print_stopping_rule
 from extods.experiments.progress import RunLine
 from extods.protocol.recorder import INFEASIBLE
 
@@ -48,6 +48,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     impairment = load_impairment_arg(args.impairment, cfg)
     case = prepared_case(cfg, args.areas)
     out = result_dir(args.out)
+    print_stopping_rule(cfg)
     progress = RunLine("sim", quiet=args.quiet)
     sim = Simulation(case, policy, impairment, seed=args.seed if args.seed is not None else cfg.seed,
                      compute=args.compute, tcc_s=args.tcc_s)

@@ -22,6 +22,7 @@ import numpy as np
 
 from extods.area.worker import AreaWorker
 from extods.case.bounds import audit_area, build_verifier, pv_output_of
+from extods.case.config import stopping_rule_of
 from extods.case.operation import OperationSection
 from extods.case.prepared import PreparedCase
 from extods.feeder.model import Feeder
@@ -339,7 +340,8 @@ def operation_summary(day: OperationDay, machine: CoordinatorMachine, *, mode: s
         "mode": mode, "case": case.config.name, "status": status, "periods": st.periods, "period_s": st.period_s,
         "start": st.start.isoformat(), "deadline_s": st.deadline_s, "fallback": st.fallback,
         "warm_start": st.warm_start, "ac_correction": st.ac_correction, "policy": machine.policy.describe(),
-        "admm": machine.consensus.describe(), "areas": len(case.specs),
+        "admm": machine.consensus.describe(), **stopping_rule_of(case.config).summary_keys(),
+        "areas": len(case.specs),
         "ac_check": day.checker is not None,
         "v_band_pu": [case.limits.v_min_pu, case.limits.v_max_pu],  # the band the AC check counts nodes outside
     }

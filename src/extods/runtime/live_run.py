@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from extods.case.builder import build_coordinator, live_preset
+from extods.case.config import stopping_rule_of
 from extods.case.prepared import PreparedCase
 from extods.errors import ExtodsError
 from extods.impairment import Impairment
@@ -112,7 +113,8 @@ async def run_coordinator(
 def interrupted_summary(case: PreparedCase, policy: ThresholdPolicy, signame: str, *, seed: int | None = None
                         ) -> dict[str, Any]:
     """The summary.json of a run interrupted before its coordinator existed (nothing ran yet)."""
-    return {"mode": "live", "case": case.config.name, "seed": seed, "policy": policy.describe(),
+    return {"mode": "live", "case": case.config.name, **stopping_rule_of(case.config).summary_keys(),
+            "seed": seed, "policy": policy.describe(),
             "status": RunStatus.INTERRUPTED, "message": f"interrupted by {signame} during start-up", "converged": False,
             "iterations": 0}
 
@@ -166,6 +168,7 @@ def live_summary(case: PreparedCase, node: LiveCoordinator, *, total_time_s: flo
         run_s = node.stopped_at - stats.started_iterating_at
     extra: dict[str, Any] = {
         "case": case.config.name,
+        **stopping_rule_of(case.config).summary_keys(),
         "seed": seed,
         "impairment": node.impairment.describe() if node.impairment is not None else None,
         "event_loop": loop_name(),

@@ -23,6 +23,7 @@ import numpy as np
 
 from extods.area.worker import AreaWorker
 from extods.case.builder import build_coordinator, sim_preset
+from extods.case.config import stopping_rule_of
 from extods.case.feasibility import case_infeasibility, infeasible_summary
 from extods.case.prepared import PreparedCase
 from extods.impairment import Impairment
@@ -300,6 +301,7 @@ class Simulation:
             iterations_start_s=stats.started_iterating_at,  # virtual time starts at 0
             extra={
                 "case": case.config.name,
+                **stopping_rule_of(case.config).summary_keys(),
                 "seed": self.seed,
                 "compute": self.compute,
                 "impairment": self.impairment.describe(),
