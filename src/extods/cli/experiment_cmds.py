@@ -31,6 +31,20 @@ def _config(args: argparse.Namespace):  # -> CaseConfig
         raise usage_error(str(exc)) from None
 
 
+def _print_stopping_rules(cfg: Any, methods: tuple[str, ...] = ()) -> None:
+    """The stopping rule its runs will use, before any starts: the config's, or one per ``--admm`` method."""
+    from extods.case.config import stopping_rule_of, with_admm_method
+
+    if not methods:
+        print(stopping_rule_of(cfg).line(), flush=True)
+    for method in methods:
+        try:
+            line = stopping_rule_of(with_admm_method(cfg, method)).line()
+        except ExtodsError as exc:  # an unknown --admm method
+            raise usage_error(str(exc)) from None
+        print(f"[{method}] {line}", flush=True)
+
+
 def _impairment_path(args: argparse.Namespace, cfg: Any) -> Path | None:
     """--impairment, else the config's [sim] impairment (as ``extods sim``), checked by loading it once."""
     from extods.impairment import load_impairment
@@ -117,6 +131,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             baseline_policy=PolicyChoice.parse(args.baseline_policy, base_dirs=[cfg.base_dir]),
         )
         result_dir(args.out)
+        _print_stopping_rules(cfg)
         summary = run_sweep(spec, args.out, jobs=args.jobs, quiet=args.quiet, executor=_executor(args))
     except ExperimentError as exc:
         raise _fail(exc) from None
@@ -142,6 +157,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
             admm=tuple(m.strip() for m in args.admm.split(",") if m.strip()) if args.admm else (),
         )
         result_dir(args.out)
+        _print_stopping_rules(cfg, spec.admm)
         s = run_compare(spec, args.out, jobs=args.jobs, quiet=args.quiet, executor=_executor(args))
     except ExperimentError as exc:
         raise _fail(exc) from None
