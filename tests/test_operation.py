@@ -804,16 +804,23 @@ def test_period_rows_are_packed_and_read_back_unchanged():
                          strategies={n: StrategyResult(0.9, 1.1, i % 3, 0.2, math.nan, 3.0, bool(i % 2))
                                      for n in ("no-control", "volt-var", "dopf")[: i % 4]})
 
-    rows = PeriodRows(PeriodRow, StrategyResult)
-    for i in range(50):
-        rows.append(row(i))
-    assert len(rows) == 50 and [r.period for r in rows[-3:]] == [47, 48, 49] and rows[-1].period == 49
-    for i, got in enumerate(rows):
-        assert repr(dataclasses.asdict(got)) == repr(dataclasses.asdict(row(i)))
+    for memory_rows in (0, 7):  # all in memory; the newest fewer than 7 in memory, the rest in the spill file
+        rows = PeriodRows(PeriodRow, StrategyResult, memory_rows=memory_rows)
+        for i in range(50):
+            rows.append(row(i))
+        assert len(rows) == 50 and [r.period for r in rows[-3:]] == [47, 48, 49] and rows[-1].period == 49
+        assert rows[3].period == 3 and [r.period for r in rows[40:43]] == [40, 41, 42]
+        for i, got in enumerate(rows):
+            assert repr(dataclasses.asdict(got)) == repr(dataclasses.asdict(row(i)))
+    packed, spilled = PeriodRows(PeriodRow, StrategyResult, memory_rows=0), PeriodRows(PeriodRow, StrategyResult)
+    traced = {}
     tracemalloc.start()
-    before = tracemalloc.get_traced_memory()[0]
-    for i in range(1000):
-        rows.append(row(i))
-    per_row = (tracemalloc.get_traced_memory()[0] - before) / 1000
+    for rows in (packed, spilled):
+        before = tracemalloc.get_traced_memory()[0]
+        for i in range(1000):  # start times that round-trip as Unix seconds (an odd one is kept as text)
+            rows.append(dataclasses.replace(row(i), t_start="2024-06-21T00:15:00"))
+        traced[rows] = tracemalloc.get_traced_memory()[0] - before
     tracemalloc.stop()
-    assert per_row < 512
+    assert traced[packed] / 1000 < 512  # in memory: about 0.4 KiB a row
+    assert traced[spilled] < 64 * 512  # spilled: at most the newest 64 rows are held, whatever the day's length
+    assert [r.period for r in spilled][995:] == [995, 996, 997, 998, 999]

@@ -1,21 +1,28 @@
-"""Every period's row of a day in constant memory per row: ``--serve`` runs for months.
+"""Every period's row of a day in bounded memory: ``--serve`` runs for months.
 
 A ``PeriodRow`` as a dataclass with its strategies is about 1.6 KiB in Python objects; a day's summary
 needs every row (medians, sums), so ``PeriodRows`` keeps them packed: the numbers in one ``array('d')``
 (8 bytes each, about 40 per row), the few distinct strings (status, fallback, missing areas) interned,
-the start time as Unix seconds when it converts back exactly. Reading a row builds the ``PeriodRow`` again.
+the start time as Unix seconds when it converts back exactly. Only the newest rows (fewer than
+``MEMORY_ROWS``) stay in memory; older ones move, packed the same way, to an anonymous temporary file
+(``tempfile.TemporaryFile``: gone when the process ends), so memory does not grow with the day and no row
+is lost (a spill that fails keeps the rows in memory). Reading a row builds the ``PeriodRow`` again.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import os
+import tempfile
+import threading
 from array import array
 from collections.abc import Iterator, Sequence
 from datetime import UTC, datetime
 from typing import Any, overload
 
 STRATEGY_NAMES = ("no-control", "volt-var", "dopf")
+MEMORY_ROWS = 64  # rows kept in memory before they move to the spill file (0.4 KiB each)
 _TEXT = ("t_start", "fallback_used", "status", "missing_areas")
 
 
@@ -56,11 +63,17 @@ def _unix(text: str) -> float | None:
 class PeriodRows(Sequence[Any]):
     """An append-only sequence of ``PeriodRow`` stored packed (module docstring)."""
 
-    def __init__(self, row_cls: Any, strategy_cls: Any) -> None:
-        """``row_cls``, ``strategy_cls``: ``PeriodRow`` and ``StrategyResult`` (``extods.operation.loop``)."""
+    def __init__(self, row_cls: Any, strategy_cls: Any, *, memory_rows: int = MEMORY_ROWS) -> None:
+        """``row_cls``, ``strategy_cls``: ``PeriodRow`` and ``StrategyResult`` (``extods.operation.loop``);
+        ``memory_rows``: how many of the newest rows stay in memory (0: none is spilled)."""
         self._layout = _Layout.of(row_cls, strategy_cls)
         self._stride = self._layout.stride
-        self._values = array("d")
+        self._memory_rows = memory_rows
+        self._values = array("d")  # the rows from ``_spilled`` on (the newest), packed
+        self._spilled = 0  # rows in the spill file (the oldest), at ``_stride`` doubles each
+        self._spill_fd: int | None = None
+        self._spill_file: Any = None  # the TemporaryFile that owns _spill_fd (closed when collected)
+        self._lock = threading.Lock()  # a status page may read rows on another thread while one is added
         self._texts: list[str] = []
         self._text_id: dict[str, int] = {}
         self._odd_starts: dict[int, str] = {}  # row -> a start time that does not round-trip as Unix seconds
@@ -87,14 +100,48 @@ class PeriodRows(Sequence[Any]):
             values.append(0.0 if s is None else 1.0)
             values += [math.nan] * len(lay.strategy_fields) if s is None else \
                 [float(getattr(s, f)) for f in lay.strategy_fields]
-        self._values.extend(values)
+        with self._lock:
+            self._values.extend(values)
+            if self._memory_rows and len(self._values) >= self._memory_rows * self._stride:
+                self._spill()
+
+    def _spill(self) -> None:
+        """Move the rows held in memory to the end of the spill file (kept in memory if that fails)."""
+        data = self._values.tobytes()
+        offset = self._spilled * self._stride * self._values.itemsize
+        try:
+            if self._spill_fd is None:
+                self._spill_file = tempfile.TemporaryFile(prefix="extods-periods-")  # noqa: SIM115
+                self._spill_fd = self._spill_file.fileno()
+            written = os.pwrite(self._spill_fd, data, offset)
+        except OSError:
+            return  # a full or unwritable temporary folder: the rows stay in memory, the next spill tries again
+        if written != len(data):
+            return  # a short write: the same (the next spill writes from the same offset)
+        self._spilled += len(self._values) // self._stride
+        self._values = array("d")
 
     def __len__(self) -> int:
-        return len(self._values) // self._stride
+        return self._spilled + len(self._values) // self._stride
+
+    def _packed(self, i: int) -> array:
+        """Row ``i``'s packed numbers, from memory or from the spill file."""
+        size = self._stride * self._values.itemsize
+        with self._lock:
+            if i >= self._spilled:
+                j = i - self._spilled
+                return self._values[j * self._stride:(j + 1) * self._stride]
+            assert self._spill_fd is not None
+            data = os.pread(self._spill_fd, size, i * size)
+        if len(data) != size:
+            raise OSError(f"period rows: the spill file gave {len(data)} of {size} bytes of row {i}")
+        v = array("d")
+        v.frombytes(data)
+        return v
 
     def _row(self, i: int) -> Any:
         lay = self._layout
-        v = self._values[i * self._stride:(i + 1) * self._stride]
+        v = self._packed(i)
         kw: dict[str, Any] = {}
         for j, name in enumerate(lay.numbers):
             kw[name] = bool(v[j]) if name == "converged" else int(v[j]) if name in lay.ints else v[j]

@@ -22,17 +22,20 @@ class RecordSink:
     totals, trace files).
 
     A trace write that fails with OSError is re-raised, unless ``on_write_error`` takes it (then the
-    sink stops writing and keeps counting).
+    sink stops writing and keeps counting). ``keep_t_cc``: keep every iteration's Tcc in ``t_cc_s`` (a single
+    run's summary takes their mean); a day does not (its files have them, iterations.csv), so that a
+    ``--serve`` session that runs for months holds nothing per iteration.
     """
 
     def __init__(self, recorder: RunRecorder, *, writer: TraceWriter | None = None,
                  progress: ProgressFn | None = None,
-                 on_write_error: Callable[[OSError], None] | None = None) -> None:
+                 on_write_error: Callable[[OSError], None] | None = None, keep_t_cc: bool = True) -> None:
         self.recorder = recorder
         self.writer = writer
         self.progress = progress
         self.on_write_error = on_write_error
-        self.t_cc_s = array("d")  # Tcc of every iteration, in order (8 bytes each: a --serve session runs for months)
+        self.keep_t_cc = keep_t_cc
+        self.t_cc_s = array("d")  # Tcc of every iteration, in order (8 bytes each), if keep_t_cc
         self.total_time_s = 0.0  # the sum of T(k)
         self.write_failed = False
         # called with every drained batch (e.g. extods.observe's metrics and status page), before the trace files
@@ -46,7 +49,8 @@ class RecordSink:
 
     def take(self, its: list[IterationRecord], ars: list[AreaIterationRecord]) -> None:
         for r in its:
-            self.t_cc_s.append(r.t_cc_s)
+            if self.keep_t_cc:
+                self.t_cc_s.append(r.t_cc_s)
             self.total_time_s += r.t_k_s
             if self.progress is not None:
                 self.progress(r, self.recorder.on_time_counts())

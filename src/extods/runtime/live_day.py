@@ -125,7 +125,7 @@ async def operate_coordinator(case: Any, policy: Any, day: OperationDay, keys: M
     out = Path(out_dir)
     machine = build_coordinator(case, policy, live_preset(case), session=day.new_session(), verifier=day.verifier)
     traces, rows = _open_day_writers(out)
-    sink = RecordSink(machine.recorder, writer=traces)
+    sink = RecordSink(machine.recorder, writer=traces, keep_t_cc=False)  # a --serve day runs for months
     node = LiveCoordinator(machine, keys, impairment=impairment, seed=seed, records=sink)
     if on_node is not None:
         on_node(node)

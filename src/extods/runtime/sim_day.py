@@ -95,7 +95,7 @@ def run_sim_day(case: PreparedCase, policy: Any, day: OperationDay, *, impairmen
         sim.measure_hooks = {a: CsvMeasurement(path) for a in case.payloads}
     traces = TraceWriter(out_dir) if out_dir is not None else None
     periods = PeriodsWriter(Path(out_dir) / "periods.csv") if out_dir is not None else None
-    sink = RecordSink(machine.recorder, writer=traces)
+    sink = RecordSink(machine.recorder, writer=traces, keep_t_cc=False)
     driver = SimDayDriver(sim, day, sink)
 
     def on_row(row: Any) -> None:
