@@ -72,6 +72,9 @@ class OperationSection(BaseModel):
     warm_start: bool = Field(True, description="start each period's ADMM at the previous period's tau and lambda")
     ac_correction: bool = Field(
         False, description="re-anchor the next period's linear model at the OpenDSS voltages of this one")
+    devices: Literal["fixed", "own-controls"] = Field(
+        "fixed", description="regulators and capacitors: held as the feeder file states them, or left to their own "
+        "controls in the AC check (taps move between periods; the next period's model is built at the new taps)")
     ready_timeout_s: float = Field(10.0, gt=0, description="how long a period waits for areas to apply its data")
     realtime: bool = Field(
         False, description="live: start each period at its wall-clock slot (default: back to back, a replay)")

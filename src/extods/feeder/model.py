@@ -144,6 +144,34 @@ class MutualImpedance(_Strict):
     x_ohm: Matrix3
 
 
+class RegulatorControl(_Strict):
+    """A regulator's own control (OpenDSS RegControl) over one tap changer: the phases it moves together.
+
+    Volts are on the PT's secondary (``vreg_v`` 120: 1.0 pu at a 120 V PT base); the tap is the regulator's
+    winding-2 tap in pu, moving in ``tap_steps`` steps between ``tap_min_pu`` and ``tap_max_pu``. Held in the
+    feeder file so that ``[operation] devices = "own-controls"`` can let OpenDSS move the taps.
+    """
+
+    phases: list[Phase] = Field(min_length=1, description="the phases whose tap this control moves (ganged)")
+    vreg_v: float = Field(gt=0, description="voltage setting, V on the PT secondary")
+    band_v: float = Field(gt=0, description="bandwidth, V on the PT secondary")
+    pt_ratio: float = Field(gt=0)
+    ct_primary_a: float = Field(gt=0, description="CT primary rating, A (the line-drop compensator's base)")
+    r_v: float = Field(0.0, description="line-drop compensator R setting, V")
+    x_v: float = Field(0.0, description="line-drop compensator X setting, V")
+    delay_s: float = Field(15.0, ge=0, description="time delay before the first tap change, s")
+    pt_phase: int = Field(1, ge=1, le=3, description="the unit's phase conductor the PT reads (1 = its first)")
+    tap_min_pu: float = Field(0.9, gt=0)
+    tap_max_pu: float = Field(1.1, gt=0)
+    tap_steps: int = Field(32, ge=1, description="tap positions between tap_min_pu and tap_max_pu")
+
+    _phases = field_validator("phases")(_check_phases)
+
+    @property
+    def tap_step_pu(self) -> float:
+        return (self.tap_max_pu - self.tap_min_pu) / self.tap_steps
+
+
 BranchKind = Literal["line", "switch", "regulator", "transformer", "reactor"]
 
 
@@ -171,6 +199,9 @@ class Branch(_Strict):
 
     mutual: MutualImpedance | None = Field(
         None, description="three-winding transformers with windings on three buses: the shared impedance; v2"
+    )
+    controls: list[RegulatorControl] | None = Field(
+        None, description="a regulator's own tap controls (one per tap changer), as the imported model set them"
     )
 
     _phases = field_validator("phases")(_check_phases)
@@ -207,6 +238,12 @@ class Branch(_Strict):
             for p, t in self.taps.items():
                 if not 0.5 < t < 1.5:
                     raise ValueError(f"tap {p}={t} is outside (0.5, 1.5)")
+        if self.controls:
+            if self.kind != "regulator":
+                raise ValueError("only a regulator has tap controls")
+            moved = [p for c in self.controls for p in c.phases]
+            if len(set(moved)) != len(moved) or not set(moved) <= set(self.phases):
+                raise ValueError(f"controls move phases {moved}: each of the regulator's phases at most once")
         if self.kind == "line" and not self.closed:
             raise ValueError("only a switch can be open (kind='switch')")
         return self
@@ -541,7 +578,7 @@ def save_feeder(feeder: Feeder, path: str | Path) -> None:
     data = feeder.model_dump(mode="json")
     data["format_version"] = required_version(feeder)
     for br in data["branches"]:
-        for key in ("from_phases", "coupling", "mutual"):
+        for key in ("from_phases", "coupling", "mutual", "controls"):
             if br.get(key) is None:
                 br.pop(key, None)
         if br.get("transformer") and br["transformer"].get("units") is None:

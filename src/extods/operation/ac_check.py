@@ -17,9 +17,12 @@ ways to run the PV units:
   The control settles in OpenDSS's static control loop (snapshot): the steady state of the curve, not its
   5 s open-loop response.
 
-Regulators and capacitors are held per period as the feeder file states them: the export writes regulators
-at their fixed taps (their RegControls disabled) and capacitors without CapControl, which is what the
-LinDist3Flow model assumes. docs/operation.md ("AC check") documents all of it.
+Regulators and capacitors are held per period as the feeder file states them (``devices="fixed"``, the
+default): the export writes regulators at their fixed taps (their RegControls disabled) and capacitors
+without CapControl, which is what the LinDist3Flow model assumes. With ``devices="own-controls"`` the
+regulators that hold their controls in the feeder file move their taps in OpenDSS's control loop, each
+strategy from its own previous state (``extods.operation.devices``). docs/operation.md ("AC check")
+documents all of it.
 """
 
 from __future__ import annotations
@@ -39,6 +42,7 @@ from extods.feeder.dss_export import export_dss
 from extods.feeder.dss_script import run_snapshot
 from extods.feeder.dss_solve import DssSolveError, dss_call
 from extods.feeder.model import PHASES, Feeder
+from extods.operation.devices import DEVICE_MODES, DeviceMode, DeviceTracker
 from extods.operation.profiles import PeriodInputs
 
 Node = tuple[str, str]
@@ -83,6 +87,12 @@ class ACResult:
     control_iterations: int = 0
     pv_v_pu: dict[str, float] | None = None  # volt-var: the voltage each unit's control saw (its own base)
     tolerance_pu: float = 1e-8  # the OpenDSS tolerance it was solved to
+    # devices="own-controls": the regulators after the solve (branch -> phase -> ratio), each capacitor's share
+    # of steps in service, and the tap steps / capacitor steps moved since this strategy's previous solve
+    taps: dict[str, dict[str, float]] = field(default_factory=dict)
+    capacitors_on: dict[str, float] = field(default_factory=dict)
+    tap_operations: int = 0
+    capacitor_operations: int = 0
 
 
 @dataclass
@@ -149,17 +159,22 @@ class ACChecker:
     garbage-collected (never disposed), and the next checker clears and reuses it.
     """
 
-    def __init__(self, feeder: Feeder, *, v_band_pu: tuple[float, float] = (0.95, 1.05)) -> None:
-        _on_dss_thread(self._init, feeder, v_band_pu)
+    def __init__(self, feeder: Feeder, *, v_band_pu: tuple[float, float] = (0.95, 1.05),
+                 devices: DeviceMode = "fixed") -> None:
+        if devices not in DEVICE_MODES:
+            raise ValueError(f"devices must be one of {', '.join(DEVICE_MODES)} (value {devices!r})")
+        _on_dss_thread(self._init, feeder, v_band_pu, devices)
 
-    def _init(self, feeder: Feeder, v_band_pu: tuple[float, float]) -> None:
+    def _init(self, feeder: Feeder, v_band_pu: tuple[float, float], devices: DeviceMode = "fixed") -> None:
         self.feeder = feeder
+        self.devices = devices
         self.v_band_pu = (float(v_band_pu[0]), float(v_band_pu[1]))
         self._vv: Any = None  # the Volt-VAR engine, compiled at the first volt-var solve
         self._vv_loads: dict[str, list[tuple[str, str, int]]] = {}
         # tight enough that the constant-PQ generators give their setpoints to 1e-6 of their size
         self.tolerance_pu = TOLERANCES_PU[0]
         self._dss: Any = self._compile(feeder)
+        self._tracker = DeviceTracker.of(feeder, self._dss) if devices == "own-controls" else None
         self._load_elems = self._map_loads()
         self._pvs = self._map_pvs()
         self.nodes: list[Node] = [(b.name, p) for b in feeder.buses for p in b.phases]
@@ -180,7 +195,8 @@ class ACChecker:
         dss = _take_engine()
         try:
             with tempfile.TemporaryDirectory(prefix="extods-ac-") as tmp:
-                master = export_dss(feeder, Path(tmp), split_loads=True)
+                master = export_dss(feeder, Path(tmp), split_loads=True,
+                                    controls=self.__dict__.get("devices") == "own-controls")
                 run_snapshot(dss, master, lambda cmd: dss_call(self._fail, lambda: dss.Text.Command(cmd)))
             for cmd in (f"Set MaxControlIter={MAX_CONTROL_ITER}", f"Set Tolerance={self.tolerance_pu:g}"):
                 dss_call(self._fail, lambda cmd=cmd: dss.Text.Command(cmd))
@@ -322,14 +338,17 @@ class ACChecker:
         *,
         setpoints: Setpoints | None = None,
         strategy: Strategy = "setpoints",
+        track: str | None = None,
     ) -> ACResult:
         """Solve the period in OpenDSS with the PV units run by ``strategy`` (module docstring).
 
         ``setpoints`` (strategy ``"setpoints"``): ``(pv, bus, phase, p_kw, q_kvar)`` rows as the OPF gives them
         (or a ``{(pv, phase): (p_kw, q_kvar)}`` map); a PV phase without one runs at its share of the
         available power at unity power factor. Raises DssSolveError (one line) if OpenDSS does not converge.
+        ``track`` (devices="own-controls"): whose regulators and capacitors the solve starts from and moves
+        (default: the strategy's own; the day's applied setpoints and its Volt-VAR fallback share "dopf").
         """
-        return _on_dss_thread(self._solve, inputs, setpoints=setpoints, strategy=strategy)
+        return _on_dss_thread(self._solve, inputs, setpoints=setpoints, strategy=strategy, track=track)
 
     def _solve(
         self,
@@ -337,6 +356,7 @@ class ACChecker:
         *,
         setpoints: Setpoints | None = None,
         strategy: Strategy = "setpoints",
+        track: str | None = None,
     ) -> ACResult:
         """``solve``, on the thread that owns the OpenDSS engines."""
         if strategy not in STRATEGIES:
@@ -372,6 +392,8 @@ class ACChecker:
                 dss.Generators.Name(gen)
                 dss.Generators.kW(float(p_kw))
                 dss.Generators.kvar(float(q_kvar))
+        if self._tracker is not None:
+            self._tracker.restore(dss, track or strategy)
         dss_call(self._fail, dss.Solution.Solve)
         converged = bool(dss.Solution.Converged())
         while not converged and self.tolerance_pu < TOLERANCES_PU[-1]:
@@ -387,6 +409,10 @@ class ACChecker:
                 f"({dss.Solution.Iterations()} iterations, {dss.Solution.ControlIterations()} control iterations)"
             )
         result = self._read(dss, strategy, avail)
+        if self._tracker is not None:
+            moved = self._tracker.record(dss, track or strategy)
+            result.update(taps=moved.taps, capacitors_on=moved.capacitors_on, tap_operations=moved.tap_operations,
+                          capacitor_operations=moved.capacitor_operations)
         elapsed = _time.perf_counter() - start
         return ACResult(**{**result, "solve_time_s": elapsed, "control_iterations":
                            int(dss.Solution.ControlIterations()), "tolerance_pu": self.tolerance_pu})

@@ -28,6 +28,7 @@ from extods.feeder.model import Feeder
 from extods.model.lindist import Node, loss_terms
 from extods.operation.area_data import PeriodDataBuilder
 from extods.operation.day_model import CentralResult, DayModel, LinearState
+from extods.operation.devices import apply_devices
 from extods.operation.measure_check import MeasurementBounds, check_measurements
 from extods.operation.period_rows import PeriodRows
 from extods.operation.profiles import PeriodInputs, ProfileSource, apply_inputs, merge_agent_values
@@ -58,6 +59,7 @@ class DaySettings:
     measure: bool = False  # ask the agents' measurement hooks every period ("agent" in the precedence)
     measure_timeout_s: float = 2.0
     agent_profile: Path | None = None  # sim: the file every simulated agent's default hook reads
+    devices: str = "fixed"  # regulators and capacitors: "fixed" or "own-controls" (operation/devices.py)
 
     @classmethod
     def from_section(cls, section: OperationSection, *, periods: int | None = None, period_s: float | None = None,
@@ -68,7 +70,7 @@ class DaySettings:
                    fallback=section.fallback, warm_start=section.warm_start and not cold,
                    ac_correction=section.ac_correction, ready_timeout_s=section.ready_timeout_s, baselines=baselines,
                    measure="agent" in section.profiles.precedence, measure_timeout_s=section.measure_timeout_s,
-                   agent_profile=section.agent_profile)
+                   agent_profile=section.agent_profile, devices=section.devices)
 
 
 def unix_s(t: datetime) -> float:
@@ -150,6 +152,8 @@ class PeriodRow:
     data_changes: int = 0
     measured_areas: int = 0
     bad_measurements: int = 0  # measurement entries dropped this period (operation/measure_check.py)
+    tap_operations: int = 0  # devices="own-controls": tap steps the applied setpoints' regulators moved
+    capacitor_operations: int = 0  # ... and capacitor steps switched (operation/devices.py)
     strategies: dict[str, StrategyResult] = field(default_factory=dict)  # baselines: no-control, volt-var
 
 
@@ -183,7 +187,13 @@ class OperationDay:
         module = _ac_module() if ac else None
         self.ac_module = module
         band = (case.limits.v_min_pu, case.limits.v_max_pu)
-        self.checker = module.ACChecker(case.feeder, v_band_pu=band) if module is not None else None
+        self.checker = (module.ACChecker(case.feeder, v_band_pu=band, devices=settings.devices)  # type: ignore[arg-type]
+                        if module is not None else None)
+        # devices="own-controls": the applied setpoints' regulators and capacitors after the last period (the next
+        # period's model is built there), and the day's operations per strategy
+        self.device_taps: dict[str, dict[str, float]] = {}
+        self.device_capacitors: dict[str, float] = {}
+        self.device_operations: dict[str, dict[str, int]] = {}
         self.w_offset: dict[Node, float] | None = None
         self.applied: dict[tuple[str, str], tuple[float, float]] | None = None  # the AC correction's setpoints
         self.period_losses: dict | str = "auto"  # the loss terms of the current period's models
@@ -222,7 +232,7 @@ class OperationDay:
             self.period_bad_measurements = checked.bad_total
             self.measured_areas = len(checked.used_areas)
             inputs = merge_agent_values(inputs, self.case.config.operation.profiles, **checked.values)
-        feeder_p = apply_inputs(self.case.feeder, inputs)
+        feeder_p = apply_devices(apply_inputs(self.case.feeder, inputs), self.device_taps, self.device_capacitors)
         t0 = unix_s(inputs.t_start)
         # the period's loss terms, once for the areas and the whole feeder: the base case's, or with the AC
         # correction those of the last applied setpoints (where its offset starts from: ac_check.iterated_start)
@@ -264,17 +274,22 @@ class OperationDay:
         return [(pv, self.bus_of.get(pv, ""), ph, p, q) for a in sorted(outcome.setpoints)
                 for pv, ph, p, q in outcome.setpoints[a]]
 
-    def _strategy(self, rows, strategy: str) -> tuple[StrategyResult, Any]:
+    def _strategy(self, rows, strategy: str, track: str | None = None) -> tuple[StrategyResult, Any]:
         """One OpenDSS solve of the period with the PV units run by ``strategy``, and its metrics
-        (``extods.operation.metrics.period_metrics``: the same definitions for the DOPF and the baselines)."""
+        (``extods.operation.metrics.period_metrics``: the same definitions for the DOPF and the baselines);
+        ``track``: whose regulators and capacitors it moves (the DOPF's: "dopf"; default the strategy's)."""
         if self.checker is None or self.inputs is None:
             return StrategyResult(), None
         from extods.operation.metrics import period_metrics  # reads ac_check: OpenDSS, optional (_ac_module)
 
         try:
-            ac = self.checker.solve(self.inputs, setpoints=rows, strategy=strategy)
+            ac = self.checker.solve(self.inputs, setpoints=rows, strategy=strategy, track=track)
         except Exception:  # an AC solve that fails is reported as such, the day goes on
             return StrategyResult(), None
+        if self.settings.devices == "own-controls":
+            ops = self.device_operations.setdefault(track or strategy, {"tap_operations": 0, "capacitor_operations": 0})
+            ops["tap_operations"] += ac.tap_operations
+            ops["capacitor_operations"] += ac.capacitor_operations
         m = period_metrics(ac, period=self.inputs.period, period_s=self.settings.period_s)
         return StrategyResult(m.v_min_pu, m.v_max_pu, m.nodes_outside, m.objective, m.curtailed_kwh,
                               m.reactive_kvarh, True), ac
@@ -286,12 +301,16 @@ class OperationDay:
         volt_var = outcome.fallback_used == "volt-var"
         pv_output = {(pv, ph): (p, q) for pv, _bus, ph, p, q in rows}
         linear: LinearState | None = None if volt_var else self.day.powerflow(pv_output)
-        applied, ac = self._strategy(None if volt_var else rows, "volt-var" if volt_var else "setpoints")
+        applied, ac = self._strategy(None if volt_var else rows, "volt-var" if volt_var else "setpoints", "dopf")
+        if ac is not None and self.settings.devices == "own-controls":  # the next period's model at these taps
+            self.device_taps, self.device_capacitors = dict(ac.taps), dict(ac.capacitors_on)
         central = self.central if self.settings.reference else None
         strategies: dict[str, StrategyResult] = {}
         if self.settings.baselines:
             strategies["no-control"] = self._strategy(None, "no-control")[0]
-            strategies["volt-var"] = applied if volt_var else self._strategy(None, "volt-var")[0]
+            own_devices = self.settings.devices == "own-controls"  # then the baseline has its own regulators
+            strategies["volt-var"] = (applied if volt_var and not own_devices
+                                      else self._strategy(None, "volt-var")[0])
         strategies["dopf"] = applied
         if self.settings.ac_correction and ac is not None and self.ac_module is not None:
             start = None if volt_var else self.ac_module.iterated_start(self.feeder_p, pv_output)
@@ -319,6 +338,8 @@ class OperationDay:
             linear_v_max_pu=NAN if linear is None else linear.v_max_pu,
             data_changes=sum(d.changes for d in self.data.values()), measured_areas=self.measured_areas,
             bad_measurements=self.period_bad_measurements,
+            tap_operations=0 if ac is None else ac.tap_operations,
+            capacitor_operations=0 if ac is None else ac.capacitor_operations,
             strategies=strategies,
         )
         self.rows.append(row)
@@ -340,7 +361,7 @@ def operation_summary(day: OperationDay, machine: CoordinatorMachine, *, mode: s
         "start": st.start.isoformat(), "deadline_s": st.deadline_s, "fallback": st.fallback,
         "warm_start": st.warm_start, "ac_correction": st.ac_correction, "policy": machine.policy.describe(),
         "admm": machine.consensus.describe(), "areas": len(case.specs),
-        "ac_check": day.checker is not None,
+        "ac_check": day.checker is not None, "devices": st.devices,
         "v_band_pu": [case.limits.v_min_pu, case.limits.v_max_pu],  # the band the AC check counts nodes outside
     }
     out = day_summary(day.rows, settings=settings, cold_iterations=cold_iterations, corrections=day.corrections)
@@ -348,8 +369,18 @@ def operation_summary(day: OperationDay, machine: CoordinatorMachine, *, mode: s
     out["infeasible_periods"] = list(day.infeasible_periods)
     out["coordinator_counters"] = {k: int(v) for k, v in sorted(machine.counters.items())}
     out["bad_measurements"] = {str(a): int(n) for a, n in sorted(day.bad_measurements.items())}
+    out["device_operations"] = device_operations(day)
     out.update(extra or {})
     return out
+
+
+def device_operations(day: OperationDay) -> dict[str, Any]:
+    """operation_summary.json ``device_operations``: the day's tap and capacitor operations, the applied
+    setpoints' (``dopf``) and each baseline's, each on its own regulators (zero with devices = "fixed")."""
+    strategies = {name: dict(ops) for name, ops in sorted(day.device_operations.items())}
+    dopf = strategies.get("dopf", {"tap_operations": 0, "capacitor_operations": 0})
+    return {"devices": day.settings.devices, "tap_operations": dopf["tap_operations"],
+            "capacitor_operations": dopf["capacitor_operations"], "strategies": strategies}
 
 
 def write_operation_files(out_dir: Path, summary: Mapping[str, Any], *, plots: bool = True) -> list[Path]:

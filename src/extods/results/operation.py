@@ -22,7 +22,7 @@ EXTRA_COLUMNS = ("status", "k_first", "ready_s", "missing_areas", "ac_objective"
                  "linear_v_min_pu", "linear_v_max_pu", "data_changes", "measured_areas",
                  "nocontrol_v_min_pu", "nocontrol_v_max_pu", "nocontrol_nodes_outside", "nocontrol_objective",
                  "voltvar_v_min_pu", "voltvar_v_max_pu", "voltvar_nodes_outside", "voltvar_objective",
-                 "bad_measurements")
+                 "bad_measurements", "tap_operations", "capacitor_operations")
 
 
 def _fmt(value: Any) -> str:
@@ -40,6 +40,7 @@ def row_values(row: Any) -> list[str]:
         s = row.strategies.get(name)
         values += [math.nan] * 4 if s is None or not s.ok else [s.v_min_pu, s.v_max_pu, s.nodes_outside, s.objective]
     values.append(getattr(row, "bad_measurements", 0))
+    values += [getattr(row, "tap_operations", 0), getattr(row, "capacitor_operations", 0)]  # operation/devices.py
     return [_fmt(v) for v in values]
 
 

@@ -21,7 +21,17 @@ from pydantic import ValidationError
 from extods.feeder.dss.coupled import bank_name, coupled_branch, merge_banks, tertiary_name
 from extods.feeder.dss.engine import rounded_matrix, sig
 from extods.feeder.dss.raw import DssImportError, DssImportWarning, RawBranch, RawModel
-from extods.feeder.model import PHASE_INDEX, SHAPE_KEYS, Branch, Bus, Feeder, Source, TransformerData, required_version
+from extods.feeder.model import (
+    PHASE_INDEX,
+    SHAPE_KEYS,
+    Branch,
+    Bus,
+    Feeder,
+    RegulatorControl,
+    Source,
+    TransformerData,
+    required_version,
+)
 
 SQRT3 = math.sqrt(3.0)
 
@@ -147,6 +157,7 @@ def _merge_banks(raw: RawModel) -> list[RawBranch]:
                 unit_phases=1,
                 taps=taps,
                 members=names,
+                controls=[c for u in units for c in u.controls],
             )
         )
     return out
@@ -353,4 +364,5 @@ def _transformer_branch(raw: RawModel, br: RawBranch, from_bus: str, to_bus: str
         x_ohm=rounded_matrix(zm.imag),
         taps=taps or None,  # type: ignore[arg-type]
         transformer=xf,
+        controls=[RegulatorControl.model_validate(c) for c in br.controls] if br.controls and forward else None,
     )

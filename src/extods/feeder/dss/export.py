@@ -80,6 +80,7 @@ class ExportContext:
     base_kv: dict[str, float]
     angles: dict[tuple[str, str], float]  # nominal phase angles (split-phase secondaries: 180 degrees apart)
     delta_buses: set[str]  # buses of ungrounded delta systems
+    controls: bool = False  # regulators with controls: their RegControls enabled (``export_dss(controls=)``)
 
 
 Writer = Callable[[ExportContext], list[str]]
@@ -92,6 +93,7 @@ def export_dss(
     setpoints: Mapping[tuple[str, str], tuple[float, float]] | None = None,
     pv_unity: bool = True,
     split_loads: bool = False,
+    controls: bool = False,
 ) -> Path:
     """Write ``feeder`` as ``out_dir/master.dss`` and return that path.
 
@@ -99,7 +101,10 @@ def export_dss(
     setpoint runs at its share of ``kw_available`` (split evenly over the unit's phases) at unity power
     factor if ``pv_unity``, and is left out (zero output) otherwise. ``split_loads`` writes every load as one
     single-phase element per phase or leg (``NAME_a``, ``NAME_ab``, ...), also where all are equal, so each
-    can be set on its own later (the AC checker's per-period loads).
+    can be set on its own later (the AC checker's per-period loads). ``controls``: a regulator that holds
+    its own controls (``Branch.controls``) is written as one transformer unit per control with that
+    control's tap range, under an enabled RegControl with its settings, so OpenDSS moves its taps; without
+    it (the default) every regulator stays at its fixed taps.
     """
     _check_names(feeder)
     setpoints = dict(setpoints or {})
@@ -112,6 +117,7 @@ def export_dss(
         base_kv={b.name: b.base_kv for b in feeder.buses},
         angles=nominal_angles(feeder),
         delta_buses=ungrounded_delta_buses(feeder),
+        controls=controls,
     )
     out: list[str] = []
     for writer in WRITERS:
@@ -165,7 +171,52 @@ def _transformer_units(ctx: ExportContext) -> list[tuple[Branch, str, str]]:
             if br.mutual is not None and br.transformer is None:
                 continue  # the tertiary's branch: its units are written with their twin
             tertiary = to_bus_of[br.mutual.branch] if br.mutual is not None else None
-            out += [(br, unit, line) for unit, line in _transformer(br, ctx.base_kv, tertiary)]
+            if ctx.controls and br.controls:
+                out += [(br, unit, line) for unit, line in _controlled_regulator(br, ctx.base_kv)]
+            else:
+                out += [(br, unit, line) for unit, line in _transformer(br, ctx.base_kv, tertiary)]
+    return out
+
+
+def regulator_units(br: Branch) -> list[tuple[str, list[str]]]:
+    """(unit name, phases) of each transformer unit a controlled regulator is written as: one per control,
+    ``NAME`` for a control of all its phases, else ``NAME_<phases>`` (``NAME_a`` for one phase)."""
+    controls = br.controls or []
+    if len(controls) == 1 and sorted(controls[0].phases) == sorted(br.phases):
+        return [(br.name, list(br.phases))]
+    return [(f"{br.name}_{''.join(c.phases)}", list(c.phases)) for c in controls]
+
+
+def _controlled_regulator(br: Branch, base_kv: Mapping[str, float]) -> list[tuple[str, str]]:
+    """(unit name, DSS line) of a regulator with controls: one wye-wye unit per control, its tap range."""
+    xf = br.transformer
+    if xf is not None and (xf.conn_from, xf.conn_to) != ("wye", "wye"):
+        raise DssExportError(f"branch {br.name!r}: only a wye-wye regulator can be written with its controls")
+    n = len(br.phases)
+    kv_from_ll, kv_to_ll = ((xf.kv_from, xf.kv_to) if xf is not None
+                            else (base_kv[br.from_bus], base_kv[br.to_bus]))
+    kva = xf.kva if xf is not None else 1000.0 * n
+    nominal = kv_to_ll / kv_from_ll
+    base_ratio = base_kv[br.to_bus] / base_kv[br.from_bus]
+    out = []
+    for (name, phases), ctl in zip(regulator_units(br), br.controls or [], strict=True):
+        taps = {(br.taps or {}).get(p, 1.0) * base_ratio / nominal for p in phases}
+        if len(taps) != 1:
+            raise DssExportError(f"branch {br.name!r}: a control moves phases {phases} whose taps differ")
+        scale = SQRT3 if (len(phases) == 1 and n >= 2) or (xf is None and len(phases) == 1) else 1.0
+        z_base = (kv_to_ll / SQRT3) ** 2 * 1e3 / (kva / n)  # per phase, wye
+        i = PHASE_INDEX[phases[0]]
+        r_pct = xf.r_percent if xf is not None else max(br.r_ohm[i][i], 0.0) / z_base * 100
+        x_pct = xf.x_percent if xf is not None else max(br.x_ohm[i][i], 1e-9) / z_base * 100
+        nodes = _nodes(phases)
+        out.append((name, (
+            f"New Transformer.{name} phases={len(phases)} windings=2 "
+            f"buses=[{br.from_bus}.{nodes} {br.to_bus}.{nodes}] conns=[wye wye] "
+            f"kvs=[{_num(kv_from_ll / scale)} {_num(kv_to_ll / scale)}] "
+            f"kvas=[{_num(kva * len(phases) / n)} {_num(kva * len(phases) / n)}] taps=[1 {_num(taps.pop())}] "
+            f"%rs=[{_num(r_pct / 2)} {_num(r_pct / 2)}] xhl={_num(x_pct)} maxtap={_num(ctl.tap_max_pu)} "
+            f"mintap={_num(ctl.tap_min_pu)} numtaps={ctl.tap_steps} %noloadloss=0 %imag=0"
+        )))
     return out
 
 
@@ -241,15 +292,27 @@ def write_pv_units(ctx: ExportContext) -> list[str]:
 
 
 def write_regulator_controls(ctx: ExportContext) -> list[str]:
-    """Disabled RegControls: they mark the regulators (read_transformer), whose taps stay fixed."""
-    controls = [
-        f"New RegControl.{unit} transformer={unit} winding=2 enabled=no"
-        for br, unit, _ in _transformer_units(ctx)
-        if br.kind == "regulator"
-    ]
+    """Disabled RegControls: they mark the regulators (read_transformer), whose taps stay fixed; with
+    ``controls``, a regulator's own controls enabled with their settings (read_reg_control)."""
+    controls = []
+    for br, unit, _ in _transformer_units(ctx):
+        if br.kind != "regulator":
+            continue
+        if ctx.controls and br.controls:
+            ctl = br.controls[[name for name, _ in regulator_units(br)].index(unit)]
+            controls.append(
+                f"New RegControl.{unit} transformer={unit} winding=2 vreg={_num(ctl.vreg_v)} band={_num(ctl.band_v)} "
+                f"ptratio={_num(ctl.pt_ratio)} ctprim={_num(ctl.ct_primary_a)} R={_num(ctl.r_v)} X={_num(ctl.x_v)} "
+                f"delay={_num(ctl.delay_s)} ptphase={ctl.pt_phase}"
+            )
+        else:
+            controls.append(f"New RegControl.{unit} transformer={unit} winding=2 enabled=no")
     if not controls:
         return []
-    return ["", "! disabled controls: they mark those transformers as regulators; the taps stay fixed", *controls]
+    head = "! disabled controls: they mark those transformers as regulators; the taps stay fixed"
+    if any("enabled=no" not in line for line in controls):
+        head = "! regulator controls: enabled ones move their taps; disabled ones only mark a regulator at fixed taps"
+    return ["", head, *controls]
 
 
 def write_open_switches(ctx: ExportContext) -> list[str]:

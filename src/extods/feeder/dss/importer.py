@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import warnings
 from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from pathlib import Path
 from typing import Any
 
@@ -25,7 +25,7 @@ import numpy as np
 from pydantic import ValidationError
 
 from extods.feeder.dss.assemble import assemble_feeder
-from extods.feeder.dss.engine import MAX_CONTROL_ITER, dss_call, dss_engine, is_engine_error, one_line
+from extods.feeder.dss.engine import MAX_CONTROL_ITER, dss_call, dss_engine, is_engine_error, one_line, query
 from extods.feeder.dss.raw import DssImportError, DssImportWarning, RawModel, ReadContext
 from extods.feeder.dss.read_branches import reread_open_lines
 from extods.feeder.dss.readers import READERS
@@ -116,6 +116,32 @@ def solve_master(dss: Any, master: Path, open_switches: Sequence[str], bus_coord
         raise DssImportError(f"{master}: OpenDSS power flow of the base case did not converge")
 
 
+def read_reg_control(ctx: ReadContext, ctl: str, transformer: str) -> dict[str, Any] | None:
+    """The settings of the active RegControl (``RegulatorControl``'s fields, its phases set by the
+    transformer's reader), or None for a disabled one (the export's marks) or one the format cannot hold
+    (a remote monitored bus, a tap on winding 1: a one-line warning, the regulator stays at its tap)."""
+    dss = ctx.dss
+    element = f"regcontrol.{ctl}"
+    dss.Circuit.SetActiveElement(element)
+    if not dss.CktElement.Enabled():
+        return None
+    if dss.RegControls.MonitoredBus() or dss.RegControls.TapWinding() != 2 or dss.RegControls.Winding() != 2:
+        ctx.warn(element, "a control of a remote bus or of winding 1 is not held: the regulator keeps its tap")
+        return None
+    rc = dss.RegControls
+    settings: dict[str, Any] = {"vreg_v": float(rc.ForwardVreg()), "band_v": float(rc.ForwardBand()),
+                                "pt_ratio": float(rc.PTRatio()), "ct_primary_a": float(rc.CTPrimary()),
+                                "r_v": float(rc.ForwardR()), "x_v": float(rc.ForwardX()),
+                                "delay_s": float(rc.Delay())}
+    with suppress(ValueError):
+        settings["pt_phase"] = max(1, min(3, int(float(query(dss, f"{element}.ptphase")))))
+    dss.Transformers.Name(transformer)
+    dss.Transformers.Wdg(2)
+    settings.update(tap_min_pu=float(dss.Transformers.MinTap()), tap_max_pu=float(dss.Transformers.MaxTap()),
+                    tap_steps=int(dss.Transformers.NumTaps()))
+    return settings
+
+
 def read_buses(dss: Any, raw: RawModel) -> None:
     """Every bus's line-to-neutral base voltage (kV), phase nodes and coordinates, into ``raw``."""
     for bus in dss.Circuit.AllBusNames():
@@ -137,7 +163,11 @@ def read_elements(dss: Any, raw: RawModel) -> None:
     # a transformer with a RegControl is a regulator, even if the control is disabled (as in our exports)
     for ctl in by_class.pop("regcontrol", []):
         dss.RegControls.Name(ctl)
-        ctx.regulated.add(dss.RegControls.Transformer().lower())
+        transformer = dss.RegControls.Transformer().lower()
+        ctx.regulated.add(transformer)
+        settings = read_reg_control(ctx, ctl, transformer)
+        if settings is not None:
+            ctx.reg_controls[transformer] = settings
     # the source first: a source whose base is off rebases its zone before loads are read at their buses
     for cls in sorted(by_class, key=lambda c: c != "vsource"):
         reader = READERS.get(cls)

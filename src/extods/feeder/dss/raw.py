@@ -57,6 +57,7 @@ class RawBranch:
     unit_phases: int = 0  # phases of the OpenDSS transformer object(s)
     taps: dict[str, float] = field(default_factory=dict)  # per phase: winding-2 tap / winding-1 tap
     members: list[str] = field(default_factory=list)
+    controls: list[dict[str, Any]] = field(default_factory=list)  # regulators: RegulatorControl fields per unit
     coupled: CoupledBank | None = None  # a transformer held as an admittance (coupled.py)
 
 
@@ -88,6 +89,7 @@ class ReadContext:
     dss: Any
     raw: RawModel
     regulated: set[str] = field(default_factory=set)  # transformers a RegControl names
+    reg_controls: dict[str, dict[str, Any]] = field(default_factory=dict)  # transformer -> its enabled control
     open_lines: list[RawBranch] = field(default_factory=list)  # re-read closed once all elements are in
 
     def error(self, element: str, msg: str) -> DssImportError:

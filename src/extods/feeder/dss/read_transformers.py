@@ -86,6 +86,8 @@ def _read_plain(ctx: ReadContext, elem: str, regulated: bool) -> None:
             unit_phases=nph,
             taps={p: ratio for p in conductors},
             members=[elem],
+            controls=[{**control, "phases": sorted(conductors, key=PHASE_INDEX.__getitem__)}]
+            if (control := ctx.reg_controls.get(elem)) is not None and regulated else [],
         )
     )
 
