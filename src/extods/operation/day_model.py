@@ -16,7 +16,7 @@ import numpy as np
 import scipy.sparse.linalg as spla
 
 from extods.feeder.model import Feeder
-from extods.model.lindist import LinDistModel, LossTerms, Node, build_model
+from extods.model.lindist import LinDistModel, LossTerms, Node, build_model, nominal_phasors
 from extods.model.qp import VoltageLimits, opf_qp
 from extods.operation.area_data import fold_into_b
 
@@ -48,7 +48,12 @@ class DayModel:
     def __init__(self, feeder: Feeder, limits: VoltageLimits, *, losses: LossTerms | str = "auto") -> None:
         self.feeder = feeder
         self.limits = limits
-        self.model: LinDistModel = build_model(feeder, losses=losses)  # the base case's terms (PreparedCase.losses)
+        # a coupled transformer's rows take the nominal phasors, which depend on the loads (their shunt part):
+        # the base case's for every period, as the areas' models take them (PeriodDataBuilder), so that a
+        # period changes A_eq in voltage columns only
+        coupled = any(b.coupling is not None for b in feeder.branches)
+        self.nominal = nominal_phasors(feeder) if coupled else None
+        self.model: LinDistModel = build_model(feeder, losses=losses, nominal=self.nominal)  # base case's terms
         self.base_qp = opf_qp(self.model, limits)
         self.w_columns = np.arange(self.model.n_nodes)
         self.b = self.model.b_eq.copy()
@@ -60,7 +65,7 @@ class DayModel:
                    losses: LossTerms | str = "auto") -> None:
         """This period's b and PV availability, from its feeder (the model's matrix stays the base case's);
         ``losses``: the period's loss terms when the caller has them."""
-        model = build_model(feeder, w_offset=w_offset, losses=losses)
+        model = build_model(feeder, w_offset=w_offset, losses=losses, nominal=self.nominal)
         if model.nodes != self.model.nodes or model.flows != self.model.flows:
             raise ValueError("the period's feeder has another structure than the base case's")
         self.b = fold_into_b(model.a_eq, model.b_eq, self.model.a_eq, self.w_columns, "whole feeder")
