@@ -94,3 +94,30 @@ def test_a_day_with_free_regulators_builds_the_next_periods_model_at_the_taps_op
     assert ops["strategies"]["dopf"]["tap_operations"] == ops["tap_operations"]
     assert ops["strategies"]["no-control"]["tap_operations"] > 0
     assert summary["device_operations"] == ops
+
+
+def test_a_capacitor_under_its_own_voltage_control_switches_and_the_next_model_sees_it(tmp_path):
+    """IEEE 13's cap1 (675) given a voltage CapControl on line 692675 (on below 118 V, off above 124 V on a
+    120 V PT): light load switches it off, the heavy evening on again; the export carries the control and the
+    import reads it back."""
+    from extods.feeder.model import CapacitorControl
+    from extods.operation.devices import apply_devices
+
+    feeder = load_feeder(ROOT / "feeders" / "ieee13.json")
+    control = CapacitorControl(mode="voltage", element="692675", terminal=2, on_setting=118.0, off_setting=124.0,
+                               pt_ratio=20.0, kvar_rated=[200.0] * 3)
+    feeder = feeder.model_copy(update={"capacitors": [
+        c.model_copy(update={"control": control}) if c.name == "cap1" else c for c in feeder.capacitors]})
+    master = export_dss(feeder, tmp_path / "own", controls=True)
+    back = {c.name: c for c in import_dss(master, name="ieee13").capacitors}
+    assert back["cap1"].control == control and back["cap2"].control is None
+    checker = ACChecker(feeder, devices="own-controls")
+    light = checker.solve(_loads(feeder, 0.3, 0), strategy="no-control")
+    assert light.capacitor_operations == 1 and light.capacitors_on == {"cap1": 0.0, "cap2": 1.0}
+    assert {c.name: c.kvar for c in apply_devices(feeder, light.taps, light.capacitors_on).capacitors}["cap1"] == [
+        0.0, 0.0, 0.0]  # the next period's model without it
+    assert checker.solve(_loads(feeder, 0.3, 1), strategy="no-control").capacitor_operations == 0
+    heavy = checker.solve(_loads(feeder, 1.4, 2), strategy="no-control")
+    assert heavy.capacitor_operations == 1 and heavy.capacitors_on["cap1"] == 1.0
+    assert {c.name: c.kvar for c in apply_devices(feeder, heavy.taps, heavy.capacitors_on).capacitors}["cap1"] == [
+        200.0] * 3

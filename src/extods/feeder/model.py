@@ -299,11 +299,39 @@ class Load(_Strict):
         return [("a", "b"), ("b", "c"), ("c", "a")]
 
 
+class CapacitorControl(_Strict):
+    """A capacitor's own switching control (OpenDSS CapControl), as the imported model set it.
+
+    ``element``/``terminal``: the feeder branch it monitors and which end (1: its from bus, 2: its to bus);
+    settings in OpenDSS's units for ``mode``: V on the PT secondary (voltage), kvar of the monitored terminal,
+    summed over its phases (kvar), A on the CT secondary (current). ``kvar_rated`` is the bank's kvar per phase
+    at 1.0 pu of the bus base with every step in service (``Capacitor.kvar`` is the solved base case's, 0 for
+    a bank that was switched off). Used only with ``[operation] devices = "own-controls"``.
+    """
+
+    mode: Literal["voltage", "kvar", "current"]
+    element: str = Field(description="the branch whose terminal the control measures")
+    terminal: int = Field(1, ge=1, le=2)
+    on_setting: float
+    off_setting: float
+    pt_ratio: float = Field(60.0, gt=0)
+    ct_ratio: float = Field(60.0, gt=0)
+    delay_s: float = Field(15.0, ge=0)
+    delay_off_s: float = Field(15.0, ge=0)
+    voltage_override: bool = False
+    v_min_v: float = Field(115.0, ge=0)
+    v_max_v: float = Field(126.0, ge=0)
+    pt_phase: int = Field(1, ge=1, le=3)
+    ct_phase: int = Field(1, ge=1, le=3)
+    kvar_rated: list[float] = Field(description="per phase, at 1.0 pu of the bus base, every step in service")
+
+
 class Capacitor(_Strict):
     name: str
     bus: str
     phases: list[Phase]
     kvar: list[float] = Field(description="per phase, at 1.0 pu of the bus base voltage")
+    control: CapacitorControl | None = Field(None, description="its own switching control (optional)")
 
     _phases = field_validator("phases")(_check_phases)
 
@@ -311,6 +339,8 @@ class Capacitor(_Strict):
     def _sizes(self) -> Capacitor:
         if len(self.kvar) != len(self.phases):
             raise ValueError(f"kvar has {len(self.kvar)} values for phases {self.phases}")
+        if self.control is not None and len(self.control.kvar_rated) != len(self.phases):
+            raise ValueError(f"control.kvar_rated has {len(self.control.kvar_rated)} values for phases {self.phases}")
         return self
 
 
@@ -588,6 +618,9 @@ def save_feeder(feeder: Feeder, path: str | Path) -> None:
                 for key in ("rneut_ohm", "xneut_ohm"):
                     if w.get(key) is None:
                         w.pop(key, None)
+    for cap in data.get("capacitors", []):
+        if cap.get("control") is None:
+            cap.pop("control", None)
     data = _prune(data)
     text = json.dumps(data, indent=1) + "\n"
     if is_gzip_path(path):

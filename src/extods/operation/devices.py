@@ -84,9 +84,10 @@ class DeviceTracker:
             names = [cap.name.lower()] if cap.name.lower() in engine_caps else [
                 f"{cap.name}_{p}".lower() for p in cap.phases if f"{cap.name}_{p}".lower() in engine_caps]
             capacitors[cap.name] = names
+            on = 1 if cap.control is None or any(abs(q) > 1e-9 for q in cap.kvar) else 0  # as the base case
             for name in names:
                 dss.Capacitors.Name(name)
-                states[name] = tuple(1 for _ in dss.Capacitors.States())
+                states[name] = tuple(on for _ in dss.Capacitors.States())
         return cls(units, capacitors, _State(taps, states))
 
     def restore(self, dss: Any, strategy: str) -> None:
@@ -131,10 +132,16 @@ def apply_devices(feeder: Feeder, taps: Mapping[str, Mapping[str, float]],
     """A copy of ``feeder`` with its regulators at ``taps`` (branch -> phase -> ratio) and each capacitor's
     kvar scaled by its share of steps in service (``capacitors_on``); the rest is shared, not copied."""
     on = capacitors_on or {}
-    if not taps and all(v == 1.0 for v in on.values()):
+    if not taps and not on:
         return feeder
     branches = [br.model_copy(update={"taps": {**(br.taps or {}), **taps[br.name]}}) if br.name in taps else br
                 for br in feeder.branches]
-    caps = [c.model_copy(update={"kvar": [k * on[c.name] for k in c.kvar]}) if on.get(c.name, 1.0) != 1.0 else c
-            for c in feeder.capacitors]
+    caps = []
+    for c in feeder.capacitors:
+        if c.control is not None and c.name in on:  # a switched bank: its rating times the share in service
+            caps.append(c.model_copy(update={"kvar": [k * on[c.name] for k in c.control.kvar_rated]}))
+        elif on.get(c.name, 1.0) != 1.0:
+            caps.append(c.model_copy(update={"kvar": [k * on[c.name] for k in c.kvar]}))
+        else:
+            caps.append(c)
     return feeder.model_copy(update={"branches": branches, "capacitors": caps})

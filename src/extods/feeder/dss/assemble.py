@@ -26,6 +26,8 @@ from extods.feeder.model import (
     SHAPE_KEYS,
     Branch,
     Bus,
+    Capacitor,
+    CapacitorControl,
     Feeder,
     RegulatorControl,
     Source,
@@ -34,6 +36,34 @@ from extods.feeder.model import (
 )
 
 SQRT3 = math.sqrt(3.0)
+
+
+def _capacitors_with_controls(raw: RawModel, capacitors: list[Capacitor], kept: list[Branch],
+                              branches: list[RawBranch]) -> list[Capacitor]:
+    """Each capacitor with its CapControl (``raw.cap_controls``), the monitored line named as the feeder's
+    branch that holds it (merged lines: the branch of its members; terminal 1 = the branch's from bus). A kvar
+    control of a single-phase line merged into a multi-phase branch measures all the branch's phases, so its
+    settings are scaled by the phase count (exact for balanced flows; warned)."""
+    by_name = {b.name: b for b in kept}
+    member_of = {m.lower(): rb.name for rb in branches for m in (*rb.members, rb.name)}
+    out = []
+    for cap in capacitors:
+        settings = raw.cap_controls.get(cap.name)
+        branch = by_name.get(member_of.get(settings["element_raw"], "")) if settings else None
+        if settings is None or branch is None or "kvar_rated" not in settings:
+            out.append(cap)
+            continue
+        scale = len(branch.phases) / settings["element_phases"]
+        if settings["mode"] == "kvar" and scale != 1.0:
+            warnings.warn(f"{raw.master}: capcontrol of {cap.name}: line {settings['element_raw']} is part of branch "
+                          f"{branch.name}: its kvar settings are scaled by {scale:g}", DssImportWarning, stacklevel=4)
+        fields = {k: v for k, v in settings.items() if k not in ("element_raw", "terminal_bus", "element_phases")}
+        if settings["mode"] == "kvar":
+            fields["on_setting"] *= scale
+            fields["off_setting"] *= scale
+        fields.update(element=branch.name, terminal=1 if settings["terminal_bus"] == branch.from_bus else 2)
+        out.append(cap.model_copy(update={"control": CapacitorControl.model_validate(fields)}))
+    return out
 
 
 def assemble_feeder(raw: RawModel, name: str) -> Feeder:
@@ -61,7 +91,8 @@ def assemble_feeder(raw: RawModel, name: str) -> Feeder:
         "buses": _buses(raw, energized, order),
         "branches": [b for _, b in kept],
         "loads": [el for el in raw.loads if el.bus in energized],
-        "capacitors": [el for el in raw.capacitors if el.bus in energized],
+        "capacitors": _capacitors_with_controls(raw, [el for el in raw.capacitors if el.bus in energized],
+                                                [b for _, b in kept], branches),
         "pvs": [el for el in raw.pvs if el.bus in energized],
         "reactors": [el for el in raw.reactors if el.bus in energized],
     }

@@ -250,6 +250,14 @@ def write_capacitors(ctx: ExportContext) -> list[str]:
     out = ["", "! capacitors"]
     for cap in ctx.feeder.capacitors:
         kv_ll = ctx.base_kv[cap.bus]
+        if ctx.controls and cap.control is not None:  # at its rating, switched as in the base case
+            kv = kv_ll if len(cap.phases) > 1 else kv_ll / SQRT3
+            state = 1 if any(abs(q) > 1e-9 for q in cap.kvar) else 0
+            out.append(
+                f"New Capacitor.{cap.name} bus1={cap.bus}.{_nodes(cap.phases)} phases={len(cap.phases)} "
+                f"kvar={_num(sum(cap.control.kvar_rated))} kV={_num(kv)} states=[{state}]"
+            )
+            continue
         if len(set(cap.kvar)) == 1:
             kv = kv_ll if len(cap.phases) > 1 else kv_ll / SQRT3
             out.append(
@@ -315,6 +323,25 @@ def write_regulator_controls(ctx: ExportContext) -> list[str]:
     return ["", head, *controls]
 
 
+def write_capacitor_controls(ctx: ExportContext) -> list[str]:
+    """With ``controls``: each capacitor's own CapControl (read_cap_control); none otherwise."""
+    if not ctx.controls:
+        return []
+    out = []
+    for cap in ctx.feeder.capacitors:
+        c = cap.control
+        if c is None:
+            continue
+        out.append(
+            f"New CapControl.{cap.name}_ctrl capacitor={cap.name} element=line.{c.element} terminal={c.terminal} "
+            f"type={c.mode} ONsetting={_num(c.on_setting)} OFFsetting={_num(c.off_setting)} "
+            f"PTratio={_num(c.pt_ratio)} CTratio={_num(c.ct_ratio)} Delay={_num(c.delay_s)} "
+            f"DelayOFF={_num(c.delay_off_s)} VoltOverride={'yes' if c.voltage_override else 'no'} "
+            f"Vmin={_num(c.v_min_v)} Vmax={_num(c.v_max_v)} PTPhase={c.pt_phase} CTPhase={c.ct_phase}"
+        )
+    return ["", "! capacitor controls", *out] if out else []
+
+
 def write_open_switches(ctx: ExportContext) -> list[str]:
     """Open the switches that are open (read_line: an open terminal)."""
     opened = [br.name for br in ctx.feeder.branches if br.kind in ("line", "switch") and not br.closed]
@@ -346,6 +373,7 @@ WRITERS: tuple[Writer, ...] = (
     write_shunt_reactors,
     write_pv_units,
     write_regulator_controls,
+    write_capacitor_controls,
     write_open_switches,
     write_bases_and_solve,
 )

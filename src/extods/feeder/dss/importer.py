@@ -142,6 +142,40 @@ def read_reg_control(ctx: ReadContext, ctl: str, transformer: str) -> dict[str, 
     return settings
 
 
+#: CapControl types the format holds (OpenDSS's type -> CapacitorControl.mode)
+CAP_CONTROL_MODES = {"voltage": "voltage", "kvar": "kvar", "current": "current"}
+
+
+def read_cap_control(ctx: ReadContext, ctl: str) -> None:
+    """The settings of an enabled CapControl into ``raw.cap_controls`` (assemble maps its monitored element to
+    the feeder's branch); a type the format does not hold (time, pf) is warned and the bank keeps its state."""
+    dss = ctx.dss
+    element = f"capcontrol.{ctl}"
+    dss.Circuit.SetActiveElement(element)
+    if not dss.CktElement.Enabled():
+        return
+    cc = dss.CapControls
+    cc.Name(ctl)
+    mode = CAP_CONTROL_MODES.get(query(dss, f"{element}.type").strip().lower())
+    monitored = cc.MonitoredObj().lower()
+    if mode is None or not monitored.startswith("line."):
+        ctx.warn(element, "only voltage, kvar and current controls on a line are held: the bank keeps its state")
+        return
+    terminal = int(cc.MonitoredTerm())
+    dss.Circuit.SetActiveElement(monitored)
+    bus = dss.CktElement.BusNames()[terminal - 1].split(".")[0].lower()
+    settings: dict[str, Any] = {
+        "mode": mode, "element_raw": monitored.partition(".")[2], "terminal_bus": bus,
+        "element_phases": int(dss.CktElement.NumPhases()), "on_setting": float(cc.ONSetting()),
+        "off_setting": float(cc.OFFSetting()), "pt_ratio": float(cc.PTRatio()), "ct_ratio": float(cc.CTRatio()),
+        "delay_s": float(cc.Delay()), "delay_off_s": float(cc.DelayOff()),
+        "voltage_override": bool(cc.UseVoltOverride()), "v_min_v": float(cc.Vmin()), "v_max_v": float(cc.Vmax())}
+    for key, prop in (("pt_phase", "ptphase"), ("ct_phase", "ctphase")):
+        with suppress(ValueError):
+            settings[key] = max(1, min(3, int(float(query(dss, f"{element}.{prop}")))))
+    ctx.raw.cap_controls[cc.Capacitor().lower()] = settings
+
+
 def read_buses(dss: Any, raw: RawModel) -> None:
     """Every bus's line-to-neutral base voltage (kV), phase nodes and coordinates, into ``raw``."""
     for bus in dss.Circuit.AllBusNames():
@@ -168,6 +202,8 @@ def read_elements(dss: Any, raw: RawModel) -> None:
         settings = read_reg_control(ctx, ctl, transformer)
         if settings is not None:
             ctx.reg_controls[transformer] = settings
+    for ctl in by_class.get("capcontrol", []):
+        read_cap_control(ctx, ctl)
     # the source first: a source whose base is off rebases its zone before loads are read at their buses
     for cls in sorted(by_class, key=lambda c: c != "vsource"):
         reader = READERS.get(cls)

@@ -79,6 +79,9 @@ class RawModel:
     reactors: list[Reactor] = field(default_factory=list)
     coupled: list[CoupledBank] = field(default_factory=list)
     loadshapes: dict[str, LoadShape] = field(default_factory=dict)  # the ones loads and PV units reference
+    # capacitor -> its enabled CapControl: CapacitorControl's fields, with the monitored OpenDSS element
+    # ("element_raw"), the bus of its monitored terminal ("terminal_bus") and its phases ("element_phases")
+    cap_controls: dict[str, dict[str, Any]] = field(default_factory=dict)
 
 
 @dataclass

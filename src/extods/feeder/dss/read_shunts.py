@@ -46,6 +46,11 @@ def read_capacitor(ctx: ReadContext, elem: str) -> None:
     s = _balanced_power_va(ctx, v_ln, conductors, nph)
     kvar_by_phase = {p: sig(-float(s[i].imag) / 1e3) for i, p in enumerate(conductors)}
     phases = sorted(conductors, key=PHASE_INDEX.__getitem__)
+    control = ctx.raw.cap_controls.get(elem)
+    if control is not None:  # the bank's rating with every step in service, per phase at the bus base
+        kv_ln = float(dss.Capacitors.kV()) / (math.sqrt(3.0) if nph > 1 and not delta else 1.0)
+        per_phase = float(dss.Capacitors.kvar()) / nph * (v_ln / 1e3 / kv_ln) ** 2 if kv_ln > 0 else 0.0
+        control["kvar_rated"] = [sig(per_phase)] * len(phases)
     ctx.raw.capacitors.append(Capacitor(name=elem, bus=bus, phases=phases, kvar=[kvar_by_phase[p] for p in phases]))
 
 
