@@ -59,7 +59,9 @@ def test_opendss_moves_the_taps_keeps_them_per_strategy_and_counts_the_steps():
 def test_a_day_with_free_regulators_builds_the_next_periods_model_at_the_taps_opendss_moved(tmp_path):
     """IEEE 34 at 40 % load: the base case's taps (set for full load) put regulator bus 852r at 1.155 pu in the
     linear model, so period 0 has no feasible point; OpenDSS's controls then tap down, and period 1's model,
-    built at those taps, converges with every node inside the band in OpenDSS."""
+    built at those taps, converges with every node inside the band in OpenDSS. With the AC correction on, its
+    offset is taken at the new taps: counted twice (the taps in the model and the tap change in the offset),
+    period 1 had no feasible point either."""
     from extods.case.config import load_config
     from extods.case.prepared import prepare_case
     from extods.operation.loop import DaySettings, OperationDay
@@ -69,7 +71,7 @@ def test_a_day_with_free_regulators_builds_the_next_periods_model_at_the_taps_op
 
     text = (ROOT / "configs" / "ieee34_3area.toml").read_text(encoding="utf-8").replace(
         'feeder = "../feeders/ieee34.json"', f'feeder = "{ROOT / "feeders" / "ieee34.json"}"')
-    text += ('\n[operation]\ndevices = "own-controls"\nperiods = 2\n'
+    text += ('\n[operation]\ndevices = "own-controls"\nac_correction = true\nperiods = 2\n'
              '[operation.profiles]\nprecedence = ["csv"]\ncsv = "day.csv"\n')
     (tmp_path / "case.toml").write_text(text, encoding="utf-8")
     (tmp_path / "day.csv").write_text("period,loads,pvs\n0,0.4,0\n1,0.4,0\n", encoding="utf-8")

@@ -313,9 +313,19 @@ class OperationDay:
                                       else self._strategy(None, "volt-var")[0])
         strategies["dopf"] = applied
         if self.settings.ac_correction and ac is not None and self.ac_module is not None:
-            start = None if volt_var else self.ac_module.iterated_start(self.feeder_p, pv_output)
+            # at the devices the AC solve ended with (own controls: the taps the next period's model takes),
+            # so that the offset holds the model's error, not the tap change the next model already has
+            moved = apply_devices(self.feeder_p, self.device_taps, self.device_capacitors)
+            start = None if volt_var else self.ac_module.iterated_start(moved, pv_output)
             if start is not None:  # the offset of the model's own fixed point at these setpoints
                 self.w_offset = dict(self.ac_module.ac_correction(start[0], ac))
+            elif moved is not self.feeder_p:  # own controls: the period's model at the taps the solve ended with
+                from extods.model.lindist import powerflow_state
+
+                model, x = powerflow_state(moved, None if volt_var else pv_output, losses=self.period_losses,
+                                           w_offset=self.w_offset)
+                model_w = {node: float(x[i]) for i, node in enumerate(model.nodes)}
+                self.w_offset = dict(self.ac_module.ac_correction(model_w, ac, previous=self.w_offset))
             else:
                 base = linear if linear is not None else self.day.powerflow(None)
                 self.w_offset = dict(self.ac_module.ac_correction(base.w, ac, previous=self.w_offset))
