@@ -16,7 +16,7 @@ import numpy as np
 import scipy.sparse.linalg as spla
 
 from extods.feeder.model import Feeder
-from extods.model.lindist import LinDistModel, LossTerms, Node, build_model
+from extods.model.lindist import LinDistModel, LossTerms, Node, build_model, nominal_phasors
 from extods.model.objective import PAPER, Objective, term_values
 from extods.model.qp import VoltageLimits, opf_qp
 from extods.operation.area_data import fold_into_b
@@ -52,7 +52,12 @@ class DayModel:
         self.feeder = feeder
         self.limits = limits
         self.objective = objective or PAPER
-        self.model: LinDistModel = build_model(feeder, losses=losses)  # the base case's terms (PreparedCase.losses)
+        # a coupled transformer's rows take the nominal phasors, which depend on the loads (their shunt part):
+        # the base case's for every period, as the areas' models take them (PeriodDataBuilder), so that a
+        # period changes A_eq in voltage columns only
+        coupled = any(b.coupling is not None for b in feeder.branches)
+        self.nominal = nominal_phasors(feeder) if coupled else None
+        self.model: LinDistModel = build_model(feeder, losses=losses, nominal=self.nominal)  # base case's terms
         self.base_qp = opf_qp(self.model, limits, self.objective)
         self.w_columns = np.arange(self.model.n_nodes)
         self.b = self.base_qp.b_eq.copy()
@@ -64,7 +69,7 @@ class DayModel:
                    losses: LossTerms | str = "auto") -> None:
         """This period's b and PV availability, from its feeder (the model's matrix stays the base case's);
         ``losses``: the period's loss terms when the caller has them."""
-        model = build_model(feeder, w_offset=w_offset, losses=losses)
+        model = build_model(feeder, w_offset=w_offset, losses=losses, nominal=self.nominal)
         if model.nodes != self.model.nodes or model.flows != self.model.flows:
             raise ValueError("the period's feeder has another structure than the base case's")
         qp = opf_qp(model, self.limits, self.objective)  # the objective's rows: the period's PV availability
