@@ -45,7 +45,9 @@ def case():
 
 
 def simulate(case, policy: str, out: Path, *, impairment=None, seed: int = 1, **params: Any) -> dict[str, Any]:
-    return Simulation(case, make_policy(policy, **params), impairment or load_impairment(LTE), seed=seed).run(out)
+    # Tcc fixed: a measured one carries the host's load into T_k (0.105 s against a 0.1 s window once)
+    return Simulation(case, make_policy(policy, **params), impairment or load_impairment(LTE), seed=seed,
+                      tcc_s=0.001).run(out)
 
 
 def _mean_t_k(run_dir: Path) -> float:
