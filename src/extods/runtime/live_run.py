@@ -75,7 +75,8 @@ async def run_coordinator(
         asyncio.get_running_loop().call_soon(node.abort, reason)
 
     sink = RecordSink(machine.recorder, writer=writer, progress=progress, on_write_error=write_error)
-    node = LiveCoordinator(machine, keys, impairment=impairment, seed=seed, records=sink)
+    node = LiveCoordinator(machine, keys, impairment=impairment, seed=seed, records=sink,
+                           max_send_bytes=case.config.network.max_datagram_bytes)
     if on_node is not None:
         on_node(node)
     try:
@@ -169,6 +170,7 @@ def live_summary(case: PreparedCase, node: LiveCoordinator, *, total_time_s: flo
     extra: dict[str, Any] = {
         "case": case.config.name,
         **stopping_rule_of(case.config).summary_keys(),
+        "opf_objective": case.objective.as_wire(),
         "seed": seed,
         "impairment": node.impairment.describe() if node.impairment is not None else None,
         "event_loop": loop_name(),
@@ -184,6 +186,8 @@ def live_summary(case: PreparedCase, node: LiveCoordinator, *, total_time_s: flo
         "packet_bytes": node.packet_bytes(),
         "packet_bytes_by_area": node.packet_bytes_by_area(),
         "shim": node.shim_stats(),
+        "receive_stamps": node.receive_stamps,
+        "sockets": node.socket_stats(),
         "runtime_counters": counter_dict(node.counters) | ({"timer_spins": node.timer_spins()}
                                                            if node.timer_spins() else {}),
     }
