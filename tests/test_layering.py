@@ -1,6 +1,7 @@
 """The package layering the code relies on: the protocol core needs no power-system code."""
 
 import ast
+import functools
 import graphlib
 import json
 import pkgutil
@@ -69,6 +70,7 @@ def _module_name(path: Path) -> str:
     return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
 
 
+@functools.cache
 def _own_imports() -> dict[str, list[tuple[str, tuple[str, ...]]]]:
     """Per module of extods: (imported extods module, names taken from it) of every import statement, at module
     level or in a function, ``if TYPE_CHECKING:`` blocks left out (they do not run)."""
