@@ -27,7 +27,8 @@ from test_live import AREAS, count_rows, wait_for, write_case, write_impairment
 pytestmark = pytest.mark.slow
 
 SEED = 20261215
-TRIALS = 20  # SIGINT / SIGTERM alternately, every other pair with SIGINT inherited as ignored (+ one SIGHUP)
+TRIALS = 16  # SIGINT / SIGTERM alternately, every other pair with SIGINT inherited as ignored (+ one SIGHUP):
+# 16 = 4 (signal, SIGINT ignored) combinations x 4 phases, each pair exactly once (see the spec formula below)
 EXIT_BOUND_S = 10.0  # the target is 2 s; the assertion leaves room for a loaded machine
 # every solve takes 25 ms, so the iterations take a noticeable share of a run
 COMPUTE = '[defaults]\ncompute = { dist = "constant", value_s = 0.025 }\n'
@@ -198,7 +199,7 @@ def test_signals_at_random_moments_end_the_run_in_order(tmp_path: Path) -> None:
     imp = write_impairment(tmp_path, COMPUTE)
     rng = random.Random(SEED)
     # (signal, SIGINT ignored) cycles through its four combinations and the phase shifts by one every four trials,
-    # so that each combination meets each phase; one SIGHUP trial on top
+    # so that each combination meets each phase exactly once in TRIALS = 16; one SIGHUP trial on top
     specs = [((signal.SIGINT, signal.SIGTERM)[i % 2], (i // 2) % 2 == 1, PHASES[(i + i // 4) % 4])
              for i in range(TRIALS)]
     specs.append((signal.SIGHUP, True, PHASES[rng.randrange(4)]))
