@@ -6,9 +6,12 @@ import argparse
 import os
 import tempfile
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from extods.case.config import CaseConfig
 from extods.errors import ExtodsError, InputError
+
+if TYPE_CHECKING:  # annotations only: the agent's start-up does not load the case's pydantic models
+    from extods.case.config import CaseConfig
 
 
 class UsageError(ExtodsError):
