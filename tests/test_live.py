@@ -164,8 +164,11 @@ class Live:
         self.keys = tmp_path / "keys"
 
     def make_keys(self, config: Path) -> None:
-        res = run_cmd(extods("keys", "--config", str(config), "--out", str(self.keys)), 60)
-        assert res.returncode == 0, res.stderr
+        """``extods keys`` run in this process (the command's own tests start it as a process): a live run's
+        keys, without one more interpreter start-up per test."""
+        from extods.cli.main import main
+
+        assert main(["keys", "--config", str(config), "--out", str(self.keys)]) == 0
 
     def coordinator(self, config: Path, out: Path, *args: str, port: int = 0, name: str = "coordinator"
                     ) -> tuple[ChildProcess, int]:
