@@ -49,7 +49,8 @@ def light_venv(tmp_path_factory: pytest.TempPathFactory) -> Path:
     venv = root / "venv"
     res = _run([sys.executable, "-m", "venv", str(venv)], 120)
     assert res.returncode == 0, res.stderr
-    res = _run([str(venv / "bin" / "python"), "-m", "pip", "install", "-q", str(project)], 600)
+    res = _run([str(venv / "bin" / "python"), "-m", "pip", "install", "-q", "--no-compile",
+                "--disable-pip-version-check", str(project)], 600)
     assert res.returncode == 0, f"pip install of the base package failed:\n{res.stdout}\n{res.stderr}"
     return venv
 
