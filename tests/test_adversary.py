@@ -670,7 +670,9 @@ def test_a_relay_injecting_a_held_challenge_cannot_cut_an_area_off_in_serve(tmp_
                           "keys", "--config", str(SMARTDS), "--out", str(keys)], capture_output=True, text=True,
                          timeout=120, check=False)
     assert res.returncode == 0, res.stderr
-    periods = 5
+    # period 1 holds the Challenge; the relay is armed once it is written, so the gaps 1-2 and 2-3 see injections and
+    # period 3 shows the area was not cut off
+    periods = 3
     coord = spawn([sys.executable, "-m", "extods.cli.coordinator", "--config", str(SMARTDS), "--serve",
                    "--periods", str(periods), "--period", "12s", "--key-dir", str(keys), "--out", str(out),
                    "--port", "0", "--host", "127.0.0.1", "--quiet"],
