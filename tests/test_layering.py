@@ -3,6 +3,8 @@
 import ast
 import functools
 import graphlib
+import importlib
+import inspect
 import json
 import pkgutil
 import subprocess
@@ -140,17 +142,12 @@ def test_every_error_class_derives_from_extods_error():
     from extods.errors import ExtodsError
 
     names = sorted(_module_name(p) for p in SRC.rglob("*.py") if "class " in p.read_text(encoding="utf-8"))
-    code = (
-        "import importlib, inspect, json\n"
-        "from extods.errors import ExtodsError\n"
-        f"bad = []\nfor name in {names!r}:\n"
-        "    module = importlib.import_module(name)\n"
-        "    bad += [f'{name}.{n}' for n, c in vars(module).items() if inspect.isclass(c) and c.__module__ == name\n"
-        "            and issubclass(c, Exception) and not issubclass(c, (ExtodsError, Warning, RuntimeError))]\n"
-        "print(json.dumps(bad))\n"
-    )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert json.loads(out.stdout.strip().splitlines()[-1]) == []
+    bad = []
+    for name in names:  # in this process: the suite has imported most of them already (a fresh one took 4-12 s)
+        module = importlib.import_module(name)
+        bad += [f"{name}.{n}" for n, c in vars(module).items() if inspect.isclass(c) and c.__module__ == name
+                and issubclass(c, Exception) and not issubclass(c, (ExtodsError, Warning, RuntimeError))]
+    assert bad == []
     assert issubclass(ExtodsError, Exception)
 
 
