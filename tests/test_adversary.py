@@ -14,7 +14,6 @@ import math
 import re
 import select
 import socket
-import subprocess
 import sys
 import threading
 import time
@@ -663,13 +662,11 @@ class HoldAndInjectRelay:
 
 
 def test_a_relay_injecting_a_held_challenge_cannot_cut_an_area_off_in_serve(tmp_path: Path) -> None:
+    from extods.cli.main import main
     from extods.results.operation import read_periods_csv
 
     keys, out = tmp_path / "keys", tmp_path / "out"
-    res = subprocess.run([sys.executable, "-c", "import sys; from extods.cli.main import main; sys.exit(main())",
-                          "keys", "--config", str(SMARTDS), "--out", str(keys)], capture_output=True, text=True,
-                         timeout=120, check=False)
-    assert res.returncode == 0, res.stderr
+    assert main(["keys", "--config", str(SMARTDS), "--out", str(keys)]) == 0  # in this process: no start-up
     # period 1 holds the Challenge; the relay is armed once it is written, so the gaps 1-2 and 2-3 see injections and
     # period 3 shows the area was not cut off
     periods = 3
