@@ -788,8 +788,9 @@ def test_an_agent_killed_mid_period_is_named_in_missing_areas(smartds_case):
 
 
 def test_period_rows_are_packed_and_read_back_unchanged():
-    """PeriodRows keeps a --serve day's rows in about 0.4 KiB each (a PeriodRow object is about 1.6 KiB) and
-    gives them back field for field, NaNs, odd start times and missing strategies included."""
+    """PeriodRows keeps a --serve day's rows in about 0.2 KiB each (a PeriodRow object is about 1.6 KiB) and
+    gives them back field for field, NaNs and odd start times included, without their strategies (the day adds
+    those up as it goes: metrics.DayTotals)."""
     import tracemalloc
 
     from extods.operation.loop import PeriodRow, StrategyResult
@@ -809,7 +810,7 @@ def test_period_rows_are_packed_and_read_back_unchanged():
         rows.append(row(i))
     assert len(rows) == 50 and [r.period for r in rows[-3:]] == [47, 48, 49] and rows[-1].period == 49
     for i, got in enumerate(rows):
-        assert repr(dataclasses.asdict(got)) == repr(dataclasses.asdict(row(i)))
+        assert repr(dataclasses.asdict(got)) == repr(dataclasses.asdict(dataclasses.replace(row(i), strategies={})))
     tracemalloc.start()
     before = tracemalloc.get_traced_memory()[0]
     for i in range(1000):

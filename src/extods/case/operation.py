@@ -14,6 +14,9 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 from extods.errors import InputError
 
 SourceName = Literal["agent", "csv", "loadshapes"]
+#: the baselines a day can compare with (the inverters' own behaviour, solved in OpenDSS: docs/operation.md)
+BaselineName = Literal["no-control", "volt-var", "volt-watt", "pf-0.95-absorbing"]
+BASELINE_NAMES: tuple[str, ...] = ("no-control", "volt-var", "volt-watt", "pf-0.95-absorbing")
 _UNITS_S = {"s": 1.0, "sec": 1.0, "min": 60.0, "m": 60.0, "h": 3600.0}
 _DURATION = re.compile(r"^\s*([0-9]*\.?[0-9]+)\s*([a-z]*)\s*$")
 
@@ -79,7 +82,18 @@ class OperationSection(BaseModel):
         2.0, gt=0, description="how long a period waits for the agents' measurements ('agent' in precedence)")
     agent_profile: Path | None = Field(
         None, description="sim: the local profile file every simulated agent's measurement hook reads")
+    baselines: list[BaselineName] = Field(
+        default_factory=lambda: list(BASELINE_NAMES),
+        description="the baselines solved in OpenDSS every period beside the DOPF: no-control, volt-var (IEEE 1547 "
+                    "Volt-VAR), volt-watt (Volt-VAR with Volt-Watt), pf-0.95-absorbing; [] for none")
     profiles: ProfileConfig = Field(default_factory=ProfileConfig)
+
+    @field_validator("baselines")
+    @classmethod
+    def _baselines_once(cls, value: list[str]) -> list[str]:
+        if len(set(value)) != len(value):
+            raise ValueError(f"names a baseline twice: {value}")
+        return value
 
     @field_validator("period")
     @classmethod

@@ -49,6 +49,18 @@ def _period(text: str) -> float:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
+def _baselines(text: str) -> list[str]:
+    """``--baselines``: a comma-separated list of baseline names, or ``none``."""
+    from extods.case.operation import BASELINE_NAMES
+
+    names = [] if text.strip().lower() == "none" else [n.strip() for n in text.split(",") if n.strip()]
+    unknown = [n for n in names if n not in BASELINE_NAMES]
+    if unknown or len(set(names)) != len(names):
+        what = f"unknown baseline {unknown[0]!r}" if unknown else "a baseline named twice"
+        raise argparse.ArgumentTypeError(f"{text!r}: {what} (choose from {', '.join(BASELINE_NAMES)}, or none)")
+    return names
+
+
 def _positive_s(text: str) -> float:
     """Seconds > 0 (``--deadline-s``: the config's ``deadline_s`` check, which a model_copy override skips)."""
     try:
@@ -72,6 +84,8 @@ def day_settings(cfg: Any, args: argparse.Namespace, *, cold: bool | None = None
         updates["deadline_s"] = args.deadline_s
     if getattr(args, "ac_correction", None) is not None:
         updates["ac_correction"] = args.ac_correction
+    if getattr(args, "baselines", None) is not None:
+        updates["baselines"] = args.baselines
     if updates:
         section = section.model_copy(update=updates)
     settings = DaySettings.from_section(section, periods=getattr(args, "periods", None),
@@ -87,7 +101,8 @@ def day_settings(cfg: Any, args: argparse.Namespace, *, cold: bool | None = None
 #: the continuous-operation flags of extods-coordinator, which only --serve uses (dest, flag, default)
 SERVE_ONLY = (("periods", "--periods", None), ("period", "--period", None), ("start", "--start", None),
               ("fallback", "--fallback", None), ("deadline_s", "--deadline-s", None),
-              ("ac_correction", "--ac-correction", None), ("cold", "--cold", False), ("replay", "--replay", False))
+              ("ac_correction", "--ac-correction", None), ("cold", "--cold", False), ("replay", "--replay", False),
+              ("baselines", "--baselines", None))
 
 
 def check_serve_only(args: argparse.Namespace) -> None:
@@ -152,8 +167,10 @@ def print_day(summary: dict[str, Any], out: Path) -> None:
         print(f"  {len(infeasible)} period(s) infeasible (fallback applied), the first: {infeasible[0]['message']}")
     for name, m in summary.get("strategies", {}).items():
         if m.get("objective") is not None:
-            print(f"  {name:10s} node-periods outside {m['node_periods_outside']:5d}  objective {m['objective']:.6g}  "
-                  f"curtailed {m['curtailed_kwh']:.1f} kWh  reactive {m['reactive_kvarh']:.1f} kvarh")
+            pct = m.get("curtailed_percent")
+            print(f"  {name:17s} node-periods outside {m['node_periods_outside']:5d}  objective {m['objective']:.6g}  "
+                  f"curtailed {m['curtailed_kwh']:.1f} kWh ({'n/a' if pct is None else f'{pct:.2f} %'})  "
+                  f"reactive {m['reactive_kvarh']:.1f} kvarh")
 
 
 def cmd_operate(args: argparse.Namespace) -> int:
@@ -299,6 +316,9 @@ def add_operate_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ac-correction", action=argparse.BooleanOptionalAction, default=None,
                    help="re-anchor each period's linear model at the last AC solve (default: config)")
     p.add_argument("--cold", action="store_true", help="start every period's ADMM from scratch (no warm start)")
+    p.add_argument("--baselines", type=_baselines, metavar="LIST",
+                   help="baselines solved in OpenDSS every period, comma-separated: no-control, volt-var, volt-watt, "
+                        "pf-0.95-absorbing, or none (default: [operation] baselines, all four)")
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -16,6 +16,14 @@ ways to run the PV units:
   (``WattPriority=no``: where P and Q together exceed the rating, P is curtailed; 1547 allows either).
   The control settles in OpenDSS's static control loop (snapshot): the steady state of the curve, not its
   5 s open-loop response.
+- ``"volt-watt"``: the same twins under IEEE 1547-2018 Volt-VAR and Volt-Watt together (category B default
+  curves, ``CombiMode=VV_VW``), in a third engine;
+- ``"pf-0.95-absorbing"``: the same twins at a fixed power factor of 0.95, absorbing, without an InvControl
+  (power-factor priority), in a fourth.
+
+The curves and the controls are in ``extods.operation.inverter_controls``. Every solve also reports the
+network's losses (OpenDSS's circuit losses) and the tap of every regulator (the ratio of the winding its
+RegControl controls, and the control's tap step, whether that control is enabled or not).
 
 Regulators and capacitors are held per period as the feeder file states them: the export writes regulators
 at their fixed taps (their RegControls disabled) and capacitors without CapControl, which is what the
@@ -25,7 +33,6 @@ LinDist3Flow model assumes. docs/operation.md ("AC check") documents all of it.
 from __future__ import annotations
 
 import concurrent.futures
-import itertools
 import math
 import tempfile
 import threading
@@ -39,31 +46,22 @@ from extods.feeder.dss_export import export_dss
 from extods.feeder.dss_script import run_snapshot
 from extods.feeder.dss_solve import DssSolveError, dss_call
 from extods.feeder.model import PHASES, Feeder
+from extods.operation.inverter_controls import LOCAL_CONTROLS, VOLT_VAR_B, volt_var_q_pu
 from extods.operation.profiles import PeriodInputs
+
+__all__ = ["STRATEGIES", "VOLT_VAR_B", "ACChecker", "ACResult", "ac_correction", "iterated_start", "volt_var_q_pu"]
 
 Node = tuple[str, str]
 Setpoint = tuple[str, str, str, float, float]  # pv, bus, phase, p_kw, q_kvar
 Setpoints = Sequence[Setpoint] | Mapping[tuple[str, str], tuple[float, float]]  # rows, or {(pv, phase): (p, q)}
-Strategy = Literal["setpoints", "no-control", "volt-var"]
-STRATEGIES: tuple[str, ...] = ("setpoints", "no-control", "volt-var")
-
-#: IEEE 1547-2018 Volt-VAR, category B default: (V pu, Q in pu of rated kVA; + injects)
-VOLT_VAR_B: tuple[tuple[float, float], ...] = ((0.92, 0.44), (0.98, 0.0), (1.02, 0.0), (1.08, -0.44))
+Strategy = Literal["setpoints", "no-control", "volt-var", "volt-watt", "pf-0.95-absorbing"]
+#: how ACChecker.solve can run the PV units: given setpoints, no control, or one of the local controls
+STRATEGIES: tuple[str, ...] = ("setpoints", "no-control", *LOCAL_CONTROLS)
 #: control iterations OpenDSS may take for the Volt-VAR loop to settle
 MAX_CONTROL_ITER = 500
 #: OpenDSS's power flow tolerance (pu voltage change between iterations; its default is 1e-4), tightest first:
 #: a feeder that does not converge at one (IEEE 9500 stalls below 1e-5) is solved at the next from then on
 TOLERANCES_PU = (1e-8, 1e-6, 1e-5, 1e-4)
-
-
-def volt_var_q_pu(v_pu: float, curve: Sequence[tuple[float, float]] = VOLT_VAR_B) -> float:
-    """Q in pu of rated kVA the curve asks at ``v_pu`` (linear between the points, flat outside)."""
-    if v_pu <= curve[0][0]:
-        return curve[0][1]
-    for (v0, q0), (v1, q1) in itertools.pairwise(curve):
-        if v_pu <= v1:
-            return q0 + (v_pu - v0) / (v1 - v0) * (q1 - q0)
-    return curve[-1][1]
 
 
 @dataclass(frozen=True)
@@ -81,8 +79,15 @@ class ACResult:
     converged: bool = True
     solve_time_s: float = 0.0
     control_iterations: int = 0
-    pv_v_pu: dict[str, float] | None = None  # volt-var: the voltage each unit's control saw (its own base)
+    pv_v_pu: dict[str, float] | None = None  # local controls: the voltage each unit's control saw (its own base)
     tolerance_pu: float = 1e-8  # the OpenDSS tolerance it was solved to
+    available_kw: float = 0.0  # the units' available power, each capped at its kVA rating, summed
+    losses_kw: float = math.nan  # the network's losses, OpenDSS's Circuit.Losses (every line, transformer, ...)
+    source_kw: float = math.nan  # active power the source (substation) feeds in, OpenDSS's Circuit.TotalPower
+    tap_ratios_pu: dict[str, float] = field(default_factory=dict)  # regulator (RegControl) -> its winding's tap
+    tap_steps_pu: dict[str, float] = field(default_factory=dict)  # regulator -> one tap step, (max - min) / taps
+    taps_controlled: bool = False  # some RegControl is enabled (else the taps stay where the feeder file put them)
+    worst_violation_pu: float = 0.0  # the largest distance of a node's |V| outside the band (0: none outside)
 
 
 @dataclass
@@ -93,8 +98,10 @@ class _PVElements:
     phases: list[str]
     kva: float
     generators: list[tuple[str, list[str]]]  # (generator name, the unit's phases it carries)
-    pvsystems: list[str]  # volt-var twins, in the order of the generators (two for a split-phase one)
+    pvsystems: list[str]  # local-control twins, in the order of the generators (two for a split-phase one)
     twin_base: list[tuple[float, float]] = field(default_factory=list)  # per twin: its kV, share of the unit
+    twins: list[tuple[str, str, int, str, float, float]] = field(default_factory=list)  # name, bus, phases, conn,
+    # kV, kVA of each twin
 
 
 #: OpenDSS engines of checkers that are gone, for the next checker. An engine is never disposed: the garbage
@@ -155,8 +162,8 @@ class ACChecker:
     def _init(self, feeder: Feeder, v_band_pu: tuple[float, float]) -> None:
         self.feeder = feeder
         self.v_band_pu = (float(v_band_pu[0]), float(v_band_pu[1]))
-        self._vv: Any = None  # the Volt-VAR engine, compiled at the first volt-var solve
-        self._vv_loads: dict[str, list[tuple[str, str, int]]] = {}
+        self._local: dict[str, Any] = {}  # a local control's engine, compiled at its first solve
+        self._local_loads: dict[str, dict[str, list[tuple[str, str, int]]]] = {}
         # tight enough that the constant-PQ generators give their setpoints to 1e-6 of their size
         self.tolerance_pu = TOLERANCES_PU[0]
         self._dss: Any = self._compile(feeder)
@@ -164,12 +171,13 @@ class ACChecker:
         self._pvs = self._map_pvs()
         self.nodes: list[Node] = [(b.name, p) for b in feeder.buses for p in b.phases]
         self._node_set = set(self.nodes)
+        ratios, steps, _ = self._taps(self._dss)
+        self.initial_tap_ratios_pu: dict[str, float] = ratios  # the feeder file's taps
+        self.tap_steps_pu: dict[str, float] = steps
 
     def __del__(self) -> None:
-        for key in ("_dss", "_vv"):
-            engine = self.__dict__.get(key)
-            if engine is not None:
-                _IDLE_ENGINES.append(engine)
+        engines = [self.__dict__.get("_dss"), *self.__dict__.get("_local", {}).values()]
+        _IDLE_ENGINES.extend(engine for engine in engines if engine is not None)
 
     # -- set up ------------------------------------------------------------------------------------------
     def _fail(self, msg: str) -> DssSolveError:
@@ -238,59 +246,63 @@ class ACChecker:
             out[pv.name] = _PVElements(pv.name, list(pv.phases), pv.kva_rating, elems, [])
         return out
 
-    def _setup_volt_var(self) -> None:
-        """The Volt-VAR engine: the feeder without its PV generators, and a PVSystem twin of every PV
-        generator of the main engine (same terminals, kV, kVA) under one InvControl.
-
-        A separate engine, so that nothing is ever disabled or enabled (OpenDSS 0.9.4 crashes on an
-        InvControl whose DERList names a disabled PVSystem)."""
+    def _twin_specs(self) -> None:
+        """The PVSystem twin(s) of every PV generator of the main engine (same terminals, kV, kVA), once."""
         main = self._dss
-        vv = self._compile(self.feeder.with_pvs([]))
+        for unit in self._pvs.values():
+            if unit.twins:
+                continue
+            for gen, unit_phases in unit.generators:
+                main.Generators.Name(gen)
+                bus = main.CktElement.BusNames()[0]
+                conn = "delta" if main.Generators.IsDelta() else "wye"
+                kva = float(main.Generators.kva())
+                kv = float(main.Generators.kV())
+                nph = int(main.Generators.Phases())
+                bus_name, *node_text = bus.split(".")
+                nodes = [int(n) for n in node_text]
+                if nph == 1 and len(nodes) == 2 and all(1 <= n <= 3 for n in nodes):
+                    # one inverter across two phases (a 240 V split-phase unit): OpenDSS's InvControl reads a
+                    # single-phase unit's first conductor to ground against its kV, so the twin is one unit per
+                    # leg, leg to ground, each with half the rating
+                    kv_leg = self.feeder.bus(bus_name).base_kv / math.sqrt(3.0)
+                    twins = [(f"vv_{gen}_{k}", f"{bus_name}.{n}", 1, conn, kv_leg, kva / 2)
+                             for k, n in enumerate(nodes)]
+                else:
+                    twins = [(f"vv_{gen}", bus, nph, conn, kv, kva)]
+                for twin in twins:
+                    unit.twins.append(twin)
+                    unit.pvsystems.append(twin[0])
+                    unit.twin_base.append((twin[4], len(unit_phases) / len(unit.phases) / len(twins)))
+
+    def _setup_local(self, strategy: str) -> Any:
+        """The engine of a local inverter control (``inverter_controls.LOCAL_CONTROLS``): the feeder without its
+        PV generators, a PVSystem twin of every PV generator of the main engine and the control over them.
+
+        One engine per control, so that nothing is ever disabled or enabled (OpenDSS 0.9.4 crashes on an
+        InvControl whose DERList names a disabled PVSystem)."""
+        control = LOCAL_CONTROLS[strategy]
+        self._twin_specs()
+        engine = self._compile(self.feeder.with_pvs([]))
         try:
-            pts = [(0.5, VOLT_VAR_B[0][1]), *VOLT_VAR_B, (1.5, VOLT_VAR_B[-1][1])]
-            self._cmd(f"New XYcurve.vv1547b npts={len(pts)} xarray=[{' '.join(f'{v:g}' for v, _ in pts)}] "
-                      f"yarray=[{' '.join(f'{q:g}' for _, q in pts)}]", vv)
             names = []
             for unit in self._pvs.values():
-                for gen, unit_phases in unit.generators:
-                    main.Generators.Name(gen)
-                    bus = main.CktElement.BusNames()[0]
-                    conn = "delta" if main.Generators.IsDelta() else "wye"
-                    kva = float(main.Generators.kva())
-                    kv = float(main.Generators.kV())
-                    nph = int(main.Generators.Phases())
-                    bus_name, *node_text = bus.split(".")
-                    nodes = [int(n) for n in node_text]
-                    twins: list[tuple[str, str, int, float, float]] = []  # name, bus spec, phases, kV, kVA
-                    if nph == 1 and len(nodes) == 2 and all(1 <= n <= 3 for n in nodes):
-                        # one inverter across two phases (a 240 V split-phase unit): OpenDSS's InvControl reads a
-                        # single-phase unit's first conductor to ground against its kV, so the volt-var twin is
-                        # one unit per leg, leg to ground, each with half the rating
-                        kv_leg = self.feeder.bus(bus_name).base_kv / math.sqrt(3.0)
-                        twins = [(f"vv_{gen}_{k}", f"{bus_name}.{n}", 1, kv_leg, kva / 2)
-                                 for k, n in enumerate(nodes)]
-                    else:
-                        twins = [(f"vv_{gen}", bus, nph, kv, kva)]
-                    for twin, spec, phases, kv_t, kva_t in twins:
-                        self._cmd(
-                            f"New PVSystem.{twin} bus1={spec} phases={phases} conn={conn} kV={kv_t:.10g} "
-                            f"kVA={kva_t:.10g} kvarMax={kva_t:.10g} kvarMaxAbs={kva_t:.10g} Pmpp={kva_t:.10g} "
-                            "irradiance=1 pf=1 %cutin=0 %cutout=0 vminpu=0.5 vmaxpu=1.5 WattPriority=no", vv)
-                        unit.pvsystems.append(twin)
-                        unit.twin_base.append((kv_t, len(unit_phases) / len(unit.phases) / len(twins)))
-                        names.append(f"PVSystem.{twin}")
-            if names:
-                self._cmd(
-                    f"New InvControl.vv1547 DERList=[{' '.join(names)}] mode=VOLTVAR vvc_curve1=vv1547b "
-                    "voltage_curvex_ref=rated RefReactivePower=VARMAX", vv)
-            self._vv_loads = self._map_loads(vv)
+                for twin, spec, phases, conn, kv_t, kva_t in unit.twins:
+                    self._cmd(
+                        f"New PVSystem.{twin} bus1={spec} phases={phases} conn={conn} kV={kv_t:.10g} "
+                        f"kVA={kva_t:.10g} kvarMax={kva_t:.10g} kvarMaxAbs={kva_t:.10g} Pmpp={kva_t:.10g} "
+                        "irradiance=1 pf=1 %cutin=0 %cutout=0 vminpu=0.5 vmaxpu=1.5 WattPriority=no "
+                        f"{control.twin_properties}", engine)
+                    names.append(f"PVSystem.{twin}")
+            for cmd in control.commands(names):
+                self._cmd(cmd, engine)
+            loads = self._map_loads(engine)
         except BaseException:
-            for unit in self._pvs.values():
-                unit.pvsystems.clear()
-                unit.twin_base.clear()
-            _IDLE_ENGINES.append(vv)
+            _IDLE_ENGINES.append(engine)
             raise
-        self._vv = vv
+        self._local[strategy] = engine
+        self._local_loads[strategy] = loads
+        return engine
 
     # -- per period --------------------------------------------------------------------------------------
     def _set_loads(self, dss: Any, elems: Mapping[str, list[tuple[str, str, int]]], inputs: PeriodInputs) -> None:
@@ -344,10 +356,9 @@ class ACChecker:
         if strategy == "setpoints" and setpoints is None:
             raise ValueError("strategy 'setpoints' needs setpoints")
         start = _time.perf_counter()
-        if strategy == "volt-var" and self._vv is None:
-            self._setup_volt_var()
-        dss = self._vv if strategy == "volt-var" else self._dss
-        self._set_loads(dss, self._vv_loads if strategy == "volt-var" else self._load_elems, inputs)
+        local = strategy in LOCAL_CONTROLS
+        dss = (self._local.get(strategy) or self._setup_local(strategy)) if local else self._dss
+        self._set_loads(dss, self._local_loads[strategy] if local else self._load_elems, inputs)
         avail = self.available_kw(inputs)
         if strategy == "setpoints":
             assert setpoints is not None
@@ -357,7 +368,7 @@ class ACChecker:
         for pv in self.feeder.pvs:
             unit = self._pvs[pv.name]
             n = len(pv.phases)
-            if strategy == "volt-var":
+            if local:
                 for twin, (_, share) in zip(unit.pvsystems, unit.twin_base, strict=True):
                     dss.PVsystems.Name(twin)
                     dss.PVsystems.Pmpp(max(avail[pv.name] * share, 0.0))
@@ -376,9 +387,8 @@ class ACChecker:
         converged = bool(dss.Solution.Converged())
         while not converged and self.tolerance_pu < TOLERANCES_PU[-1]:
             self.tolerance_pu = next(t for t in TOLERANCES_PU if t > self.tolerance_pu)
-            for engine in (self._dss, self._vv):
-                if engine is not None:
-                    self._cmd(f"Set Tolerance={self.tolerance_pu:g}", engine)
+            for engine in (self._dss, *self._local.values()):
+                self._cmd(f"Set Tolerance={self.tolerance_pu:g}", engine)
             dss_call(self._fail, dss.Solution.Solve)
             converged = bool(dss.Solution.Converged())
         if not converged:
@@ -410,7 +420,7 @@ class ACChecker:
         pv_kvar: dict[str, float] = {}
         pv_v: dict[str, float] = {}
         for name, unit in self._pvs.items():
-            cls, elems = (("pvsystem", unit.pvsystems) if strategy == "volt-var"
+            cls, elems = (("pvsystem", unit.pvsystems) if strategy in LOCAL_CONTROLS
                           else ("generator", [g for g, _ in unit.generators]))
             p = q = 0.0
             vs = []
@@ -420,24 +430,53 @@ class ACChecker:
                 nc = dss.CktElement.NumConductors()
                 p -= sum(pw[0: 2 * nc: 2])
                 q -= sum(pw[1: 2 * nc: 2])
-                if strategy == "volt-var":
+                if strategy in LOCAL_CONTROLS:
                     vs.append(self._pv_voltage_pu(dss, unit.twin_base[len(vs)][0]))
             pv_kw[name], pv_kvar[name] = p, q
             if vs:
                 pv_v[name] = sum(vs) / len(vs)
         curtailed = sum(max(avail[n] - pv_kw[n], 0.0) for n in pv_kw)
+        ratios, steps, controlled = self._taps(dss)
         return {
             "v_pu": v_pu,
             "v_min_pu": min(values) if values else math.nan,
             "v_max_pu": max(values) if values else math.nan,
             "nodes_outside": sum(1 for v in values if v < lo - 1e-9 or v > hi + 1e-9),
+            "worst_violation_pu": max((max(lo - v, v - hi, 0.0) for v in values), default=0.0),
             "pv_kw": pv_kw,
             "pv_kvar": pv_kvar,
             "curtailed_kw": curtailed,
             "strategy": strategy,
             "converged": True,
             "pv_v_pu": pv_v or None,
+            "available_kw": float(sum(avail.values())),
+            "losses_kw": float(dss.Circuit.Losses()[0]) / 1000.0,
+            "source_kw": -float(dss.Circuit.TotalPower()[0]),
+            "tap_ratios_pu": ratios,
+            "tap_steps_pu": steps,
+            "taps_controlled": controlled,
         }
+
+    @staticmethod
+    def _taps(dss: Any) -> tuple[dict[str, float], dict[str, float], bool]:
+        """Every regulator's tap (the ratio of the winding its RegControl names), the size of one tap step of
+        that winding, and whether any of the controls is enabled."""
+        ratios: dict[str, float] = {}
+        steps: dict[str, float] = {}
+        controlled = False
+        for name in dss.RegControls.AllNames():
+            if name.lower() == "none":
+                continue
+            dss.RegControls.Name(name)
+            winding = int(dss.RegControls.Winding())
+            dss.Transformers.Name(dss.RegControls.Transformer())
+            dss.Transformers.Wdg(winding)
+            ratios[name] = float(dss.Transformers.Tap())
+            steps[name] = (float(dss.Transformers.MaxTap()) - float(dss.Transformers.MinTap())) / max(
+                int(dss.Transformers.NumTaps()), 1)
+            dss.Circuit.SetActiveElement(f"RegControl.{name}")
+            controlled = controlled or bool(dss.CktElement.Enabled())
+        return ratios, steps, controlled
 
     @staticmethod
     def _pv_voltage_pu(dss: Any, kv: float) -> float:

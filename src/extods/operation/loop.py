@@ -5,7 +5,9 @@ period it turns the profile's inputs into the period's feeder (``apply_inputs``)
 ``PeriodData`` (``PeriodDataBuilder``, plus the AC correction when it is on), the verifier's new PV
 bounds and the audit's period; after the period it checks the applied setpoints in OpenDSS (the
 fallback's too: "volt-var" is the inverters' own curve, solved by OpenDSS's InvControl), solves the
-centralized OPF of the period, the two baselines (no control, Volt-VAR) and writes one periods.csv row.
+centralized OPF of the period, the baselines (``DaySettings.baseline_strategies``: no control, Volt-VAR,
+Volt-VAR with Volt-Watt, PF 0.95 absorbing) and writes one periods.csv row; the strategies' day is added up
+as it goes (``extods.operation.metrics.DayTotals``).
 The period loop itself is ``extods.runtime.day.run_periods``, over a simulated and a live driver
 (``extods.runtime.sim_day``, ``extods.runtime.live_day``).
 """
@@ -53,7 +55,8 @@ class DaySettings:
     warm_start: bool = True
     ac_correction: bool = False
     ready_timeout_s: float = 10.0
-    baselines: bool = True  # also solve no control and Volt-VAR in OpenDSS for every period
+    baselines: bool = True  # also solve the baselines in OpenDSS for every period
+    baseline_strategies: tuple[str, ...] = ("no-control", "volt-var", "volt-watt", "pf-0.95-absorbing")
     reference: bool = True  # solve each period's centralized OPF (the benchmark of periods.csv)
     measure: bool = False  # ask the agents' measurement hooks every period ("agent" in the precedence)
     measure_timeout_s: float = 2.0
@@ -68,7 +71,7 @@ class DaySettings:
                    fallback=section.fallback, warm_start=section.warm_start and not cold,
                    ac_correction=section.ac_correction, ready_timeout_s=section.ready_timeout_s, baselines=baselines,
                    measure="agent" in section.profiles.precedence, measure_timeout_s=section.measure_timeout_s,
-                   agent_profile=section.agent_profile)
+                   agent_profile=section.agent_profile, baseline_strategies=tuple(section.baselines))
 
 
 def unix_s(t: datetime) -> float:
@@ -121,6 +124,28 @@ class StrategyResult:
     curtailed_kwh: float = NAN
     reactive_kvarh: float = NAN
     ok: bool = False
+    worst_violation_pu: float = NAN
+    available_kwh: float = NAN
+    losses_kwh: float = NAN
+    tap_operations: int = 0
+    regulators: int = 0
+    taps_controlled: bool = False
+
+    @classmethod
+    def of(cls, m: Any) -> StrategyResult:
+        """From a period's ``PeriodMetrics`` (``extods.operation.metrics``)."""
+        return cls(m.v_min_pu, m.v_max_pu, m.nodes_outside, m.objective, m.curtailed_kwh, m.reactive_kvarh, True,
+                   m.worst_violation_pu, m.available_kwh, m.losses_kwh, m.tap_operations, m.regulators,
+                   m.taps_controlled)
+
+    def metrics(self, period: int) -> Any:
+        """Back to a ``PeriodMetrics`` of ``period``."""
+        from extods.operation.metrics import PeriodMetrics
+
+        return PeriodMetrics(period, self.v_min_pu, self.v_max_pu, self.nodes_outside, self.objective,
+                             self.curtailed_kwh, self.reactive_kvarh, self.worst_violation_pu, self.available_kwh,
+                             self.losses_kwh, int(self.tap_operations), int(self.regulators),
+                             bool(self.taps_controlled))
 
 
 @dataclass
@@ -150,7 +175,7 @@ class PeriodRow:
     data_changes: int = 0
     measured_areas: int = 0
     bad_measurements: int = 0  # measurement entries dropped this period (operation/measure_check.py)
-    strategies: dict[str, StrategyResult] = field(default_factory=dict)  # baselines: no-control, volt-var
+    strategies: dict[str, StrategyResult] = field(default_factory=dict)  # the baselines' and "dopf"
 
 
 def _ac_module():
@@ -184,6 +209,10 @@ class OperationDay:
         self.ac_module = module
         band = (case.limits.v_min_pu, case.limits.v_max_pu)
         self.checker = module.ACChecker(case.feeder, v_band_pu=band) if module is not None else None
+        from extods.operation.metrics import DayTotals, TapCounter
+
+        self.totals: Any = DayTotals()  # the strategies' day so far
+        self.taps: Any = TapCounter(self.checker.initial_tap_ratios_pu if self.checker is not None else None)
         self.w_offset: dict[Node, float] | None = None
         self.applied: dict[tuple[str, str], tuple[float, float]] | None = None  # the AC correction's setpoints
         self.period_losses: dict | str = "auto"  # the loss terms of the current period's models
@@ -264,20 +293,24 @@ class OperationDay:
         return [(pv, self.bus_of.get(pv, ""), ph, p, q) for a in sorted(outcome.setpoints)
                 for pv, ph, p, q in outcome.setpoints[a]]
 
-    def _strategy(self, rows, strategy: str) -> tuple[StrategyResult, Any]:
+    def _strategy(self, rows, strategy: str, name: str) -> tuple[StrategyResult, Any]:
         """One OpenDSS solve of the period with the PV units run by ``strategy``, and its metrics
-        (``extods.operation.metrics.period_metrics``: the same definitions for the DOPF and the baselines)."""
+        (``extods.operation.metrics.period_metrics``: the same definitions for the DOPF and the baselines),
+        added to the day's totals under ``name`` (``dopf`` for the applied setpoints)."""
         if self.checker is None or self.inputs is None:
+            self.totals.add(name, None)
             return StrategyResult(), None
         from extods.operation.metrics import period_metrics  # reads ac_check: OpenDSS, optional (_ac_module)
 
         try:
             ac = self.checker.solve(self.inputs, setpoints=rows, strategy=strategy)
         except Exception:  # an AC solve that fails is reported as such, the day goes on
+            self.totals.add(name, None)
             return StrategyResult(), None
-        m = period_metrics(ac, period=self.inputs.period, period_s=self.settings.period_s)
-        return StrategyResult(m.v_min_pu, m.v_max_pu, m.nodes_outside, m.objective, m.curtailed_kwh,
-                              m.reactive_kvarh, True), ac
+        m = period_metrics(ac, period=self.inputs.period, period_s=self.settings.period_s,
+                           tap_operations=self.taps.operations(name, ac.tap_ratios_pu, ac.tap_steps_pu))
+        self.totals.add(name, m)
+        return StrategyResult.of(m), ac
 
     def finish(self, outcome: PeriodOutcome, *, total_time_s: float) -> PeriodRow:
         """Check the applied setpoints in OpenDSS, solve the period's centralized OPF and baselines; one row."""
@@ -286,12 +319,11 @@ class OperationDay:
         volt_var = outcome.fallback_used == "volt-var"
         pv_output = {(pv, ph): (p, q) for pv, _bus, ph, p, q in rows}
         linear: LinearState | None = None if volt_var else self.day.powerflow(pv_output)
-        applied, ac = self._strategy(None if volt_var else rows, "volt-var" if volt_var else "setpoints")
+        applied, ac = self._strategy(None if volt_var else rows, "volt-var" if volt_var else "setpoints", "dopf")
         central = self.central if self.settings.reference else None
         strategies: dict[str, StrategyResult] = {}
-        if self.settings.baselines:
-            strategies["no-control"] = self._strategy(None, "no-control")[0]
-            strategies["volt-var"] = applied if volt_var else self._strategy(None, "volt-var")[0]
+        for name in self.settings.baseline_strategies if self.settings.baselines else ():
+            strategies[name] = self._strategy(None, name, name)[0]
         strategies["dopf"] = applied
         if self.settings.ac_correction and ac is not None and self.ac_module is not None:
             start = None if volt_var else self.ac_module.iterated_start(self.feeder_p, pv_output)
@@ -343,7 +375,8 @@ def operation_summary(day: OperationDay, machine: CoordinatorMachine, *, mode: s
         "ac_check": day.checker is not None,
         "v_band_pu": [case.limits.v_min_pu, case.limits.v_max_pu],  # the band the AC check counts nodes outside
     }
-    out = day_summary(day.rows, settings=settings, cold_iterations=cold_iterations, corrections=day.corrections)
+    out = day_summary(day.rows, settings=settings, cold_iterations=cold_iterations, corrections=day.corrections,
+                      totals=day.totals)
     out["wall_time_s"] = wall_time_s
     out["infeasible_periods"] = list(day.infeasible_periods)
     out["coordinator_counters"] = {k: int(v) for k, v in sorted(machine.counters.items())}

@@ -3,7 +3,9 @@
 A ``PeriodRow`` as a dataclass with its strategies is about 1.6 KiB in Python objects; a day's summary
 needs every row (medians, sums), so ``PeriodRows`` keeps them packed: the numbers in one ``array('d')``
 (8 bytes each, about 40 per row), the few distinct strings (status, fallback, missing areas) interned,
-the start time as Unix seconds when it converts back exactly. Reading a row builds the ``PeriodRow`` again.
+the start time as Unix seconds when it converts back exactly. Reading a row builds the ``PeriodRow`` again,
+without its ``strategies``: the strategies' day is added up as it goes (``extods.operation.metrics.DayTotals``)
+and their per-period values are in periods.csv and strategies.csv, so a row keeps none of them.
 """
 
 from __future__ import annotations
@@ -15,7 +17,6 @@ from collections.abc import Iterator, Sequence
 from datetime import UTC, datetime
 from typing import Any, overload
 
-STRATEGY_NAMES = ("no-control", "volt-var", "dopf")
 _TEXT = ("t_start", "fallback_used", "status", "missing_areas")
 
 
@@ -27,19 +28,17 @@ class _Layout:
     strategy_cls: Any
     numbers: tuple[str, ...]
     ints: frozenset[str]
-    strategy_fields: tuple[str, ...]
 
     @property
     def stride(self) -> int:
-        return len(self.numbers) + len(_TEXT) + len(STRATEGY_NAMES) * (1 + len(self.strategy_fields))
-
+        return len(self.numbers) + len(_TEXT)
 
     @classmethod
     def of(cls, row_cls: Any, strategy_cls: Any) -> _Layout:
         fields = dataclasses.fields(row_cls)
         numbers = tuple(f.name for f in fields if f.name not in (*_TEXT, "strategies"))
         ints = frozenset(f.name for f in fields if f.type in ("int", int))
-        return cls(row_cls, strategy_cls, numbers, ints, tuple(f.name for f in dataclasses.fields(strategy_cls)))
+        return cls(row_cls, strategy_cls, numbers, ints)
 
 
 def _unix(text: str) -> float | None:
@@ -82,11 +81,6 @@ class PeriodRows(Sequence[Any]):
             self._odd_starts[n] = row.t_start
         values.append(math.nan if unix is None else unix)
         values += [self._intern(getattr(row, name)) for name in _TEXT[1:]]
-        for name in STRATEGY_NAMES:
-            s = row.strategies.get(name)
-            values.append(0.0 if s is None else 1.0)
-            values += [math.nan] * len(lay.strategy_fields) if s is None else \
-                [float(getattr(s, f)) for f in lay.strategy_fields]
         self._values.extend(values)
 
     def __len__(self) -> int:
@@ -104,17 +98,7 @@ class PeriodRows(Sequence[Any]):
             datetime.fromtimestamp(v[j], UTC).replace(tzinfo=None).isoformat()
         for k, name in enumerate(_TEXT[1:], start=1):
             kw[name] = self._texts[int(v[j + k])]
-        j += len(_TEXT)
-        strategies = {}
-        width = len(lay.strategy_fields)
-        for name in STRATEGY_NAMES:
-            present, fields = v[j], v[j + 1:j + 1 + width]
-            j += 1 + width
-            if present:
-                s = dict(zip(lay.strategy_fields, fields, strict=True))
-                s["nodes_outside"], s["ok"] = int(s["nodes_outside"]), bool(s["ok"])
-                strategies[name] = lay.strategy_cls(**s)
-        return lay.row_cls(**kw, strategies=strategies)
+        return lay.row_cls(**kw, strategies={})
 
     @overload
     def __getitem__(self, i: int) -> Any: ...

@@ -7,7 +7,10 @@ area_iterations.csv, and cold/periods.csv when ``--compare-cold`` wrote it:
   no control, Volt-VAR and the DOPF, with the band;
 - ``operation_iterations``: ADMM iterations per period, warm-started against cold;
 - ``operation_delays``: the threshold and every area's D(A,k) over the day (each period's iterations
-  spread over its slot).
+  spread over its slot): per area hollow markers of its own shape and the period's median as a line of its
+  own style, so the areas read apart in greyscale;
+- ``operation_strategies`` (``extods.plots.strategies``): every strategy's voltage envelope, curtailment and
+  losses over the day.
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ from extods.plots.common import (
     styled,
 )
 from extods.plots.report import write_report
+from extods.plots.strategies import draw_strategies, strategies_table
 
 CEILING_FACTOR = 5.0  # a threshold this far above every D is wait-all's safety ceiling, not drawn
 
@@ -136,9 +140,16 @@ def draw_delays(folder: Path, rows: list[dict[str, str]], out: Path, *, pdf: boo
             ys.append(d)
             d_all.append(d)
     for i, (area, (xs, ys)) in enumerate(sorted(by_area.items(), key=lambda kv: num(kv[0]))):
-        st = series(i + 1)  # a marker per area as well as a colour: readable in greyscale
-        ax.scatter(xs, ys, s=9, label=f"D(A,k), area {area}", color=st["color"], marker=st["marker"], alpha=0.7,
-                   linewidths=0.6)
+        # greyscale: a hollow marker of its own shape per area, and the period's median in its own line style
+        st = series(i + 1)
+        ax.scatter(xs, ys, s=16, label=f"D(A,k), area {area}", facecolors="none", edgecolors=st["color"],
+                   marker=st["marker"], alpha=0.75, linewidths=0.8)
+        periods = np.floor(np.asarray(xs))
+        centres = sorted(set(periods.tolist()))
+        medians = [float(np.median(np.asarray(ys)[periods == p])) for p in centres]
+        ax.plot([p + 0.5 for p in centres], medians, color=st["color"], linestyle=st["linestyle"], linewidth=1.3,
+                marker=st["marker"], markevery=max(1, len(centres) // 12), markersize=5,
+                label=f"median per period, area {area}")
     thr_x, thr_y = [], []
     for r in its:
         k, thr = num(r.get("k")), num(r.get("threshold_s"))
@@ -173,16 +184,7 @@ def operation_tables(summary: dict[str, Any], rows: list[dict[str, str]]) -> str
                   f"`{summary.get('fallback')}` used {summary.get('fallback_periods')}, warm start "
                   f"{summary.get('warm_start', {}).get('enabled')}, AC correction {summary.get('ac_correction')}.",
                   ""]
-        strategies = summary.get("strategies") or {}
-        if strategies:
-            lo, hi = _band(summary)
-            lines += [f"| strategy | node-periods outside [{lo:g}, {hi:g}] | objective sum (V-1)^2 | curtailed kWh | "
-                      "reactive kvarh | V min | V max |", "| --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
-            for name, m in strategies.items():
-                lines.append(f"| {name} | {m.get('node_periods_outside')} | {_fmt(m.get('objective'), 6)} | "
-                             f"{_fmt(m.get('curtailed_kwh'))} | {_fmt(m.get('reactive_kvarh'))} | "
-                             f"{_fmt(m.get('v_min_pu'))} | {_fmt(m.get('v_max_pu'))} |")
-            lines.append("")
+        lines += strategies_table(summary, _band(summary))
         ws = summary.get("warm_start") or {}
         lines += ["| warm start | value |", "| --- | ---: |"]
         for key in ("iterations_first", "iterations_median", "iterations_mean", "cold_iterations_median",
@@ -212,8 +214,8 @@ def plot_operation(folder: str | Path, *, pdf: bool = False, out_dir: str | Path
     out = Path(out_dir) if out_dir is not None else folder / "figures"
     written: list[Written] = []
     with styled():
-        for w in (draw_voltages(rows, summary, out, pdf=pdf), draw_iterations(rows, cold, out, pdf=pdf),
-                  draw_delays(folder, rows, out, pdf=pdf)):
+        for w in (draw_voltages(rows, summary, out, pdf=pdf), draw_strategies(folder, _band(summary), out, pdf=pdf),
+                  draw_iterations(rows, cold, out, pdf=pdf), draw_delays(folder, rows, out, pdf=pdf)):
             if w is not None:
                 written.append(w)
     if report:
