@@ -1,6 +1,8 @@
-"""One day of the baselines in OpenDSS (no control, IEEE 1547 Volt-VAR) for a case, and the AC check's speed.
+"""One day of the baselines in OpenDSS (no control, IEEE 1547 Volt-VAR, Volt-VAR + Volt-Watt, PF 0.95
+absorbing) for a case, and the AC check's speed.
 
-    python scripts/run_baselines.py --config configs/ieee123_5area_day.toml [--periods 96] [--out FILE.json]
+    python scripts/run_baselines.py --config configs/ieee123_5area_day.toml [--periods 96]
+        [--strategies no-control,volt-var,volt-watt,pf-0.95-absorbing] [--out FILE.json]
 
 Loads and PV availability per period come from the case's ``[operation]`` table (its profiles, start and
 period; defaults when the case has none: the feeder's own load shapes). Prints the day's metrics per
@@ -19,7 +21,8 @@ from pathlib import Path
 
 from extods.case.config import load_config
 from extods.operation.ac_check import ACChecker
-from extods.operation.metrics import day_metrics, period_metrics
+from extods.operation.baselines import BASELINES
+from extods.operation.metrics import TapCounter, day_metrics, period_metrics
 from extods.operation.profiles import ProfileSource
 
 
@@ -27,6 +30,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--config", required=True, type=Path, help="case config (TOML)")
     parser.add_argument("--periods", type=int, default=None, help="periods to run (default: [operation] periods)")
+    parser.add_argument("--strategies", default=",".join(BASELINES), help="comma-separated baselines to run")
     parser.add_argument("--out", type=Path, default=None, help="write the metrics as JSON here")
     args = parser.parse_args(argv)
 
@@ -43,7 +47,8 @@ def main(argv: list[str] | None = None) -> int:
           f"{op.period_s:g} s from {op.start.isoformat()}; sources {sorted(set(inputs[0].sources.values()))}")
     print(f"  ACChecker compile (export + OpenDSS)  {compile_s:.3f} s   cpu {compile_cpu_s:.3f} s")
     results = {}
-    for strategy in ("no-control", "volt-var"):
+    taps = TapCounter(checker.initial_tap_ratios_pu)
+    for strategy in [s.strip() for s in args.strategies.split(",") if s.strip()]:
         rows, wall, cpu, iters = [], [], [], []
         for inp in inputs:
             t, c = time.perf_counter(), time.process_time()
@@ -51,16 +56,20 @@ def main(argv: list[str] | None = None) -> int:
             wall.append(time.perf_counter() - t)
             cpu.append(time.process_time() - c)
             iters.append(ac.control_iterations)
-            rows.append(period_metrics(ac, period=inp.period, period_s=inp.period_s))
+            rows.append(period_metrics(ac, period=inp.period, period_s=inp.period_s,
+                                       tap_operations=taps.operations(strategy, ac.tap_ratios_pu, ac.tap_steps_pu)))
         results[strategy] = day_metrics(strategy, rows)
-        print(f"  ACChecker.solve {strategy:<10} median {statistics.median(wall) * 1e3:7.2f} ms   cpu "
+        print(f"  ACChecker.solve {strategy:<17} median {statistics.median(wall) * 1e3:7.2f} ms   cpu "
               f"{statistics.median(cpu) * 1e3:7.2f} ms   max {max(wall) * 1e3:7.2f} ms   "
               f"control iterations median {statistics.median(iters):g}")
-    print(f"  {'strategy':<11} {'node-periods out':>16} {'objective':>10} {'curtailed kWh':>14} "
-          f"{'reactive kvarh':>15} {'v_min':>7} {'v_max':>7}")
+    print(f"  {'strategy':<18} {'node-periods out':>16} {'worst pu':>8} {'objective':>10} {'curtailed kWh':>14} "
+          f"{'%':>6} {'reactive kvarh':>15} {'losses kWh':>11} {'taps':>5} {'v_min':>7} {'v_max':>7}")
     for name, m in results.items():
-        print(f"  {name:<11} {m.node_periods_outside:>16d} {m.objective:>10.4f} {m.curtailed_kwh:>14.1f} "
-              f"{m.reactive_kvarh:>15.1f} {m.v_min_pu:>7.4f} {m.v_max_pu:>7.4f}")
+        pct = m.curtailed_percent
+        print(f"  {name:<18} {m.node_periods_outside:>16d} {m.worst_violation_pu:>8.4f} {m.objective:>10.4f} "
+              f"{m.curtailed_kwh:>14.1f} {'n/a' if pct is None else f'{pct:.2f}':>6} {m.reactive_kvarh:>15.1f} "
+              f"{m.losses_kwh:>11.1f} {m.tap_operations if m.regulators else 'n/a':>5} {m.v_min_pu:>7.4f} "
+              f"{m.v_max_pu:>7.4f}")
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps({k: m.as_dict(per_period=True) for k, m in results.items()}, indent=1) + "\n")

@@ -166,6 +166,28 @@ def test_the_strategies_figure_tells_strategies_apart_by_line_style(tmp_path: Pa
     assert len(set(markers.values())) == len(names)
 
 
+def test_the_delay_figure_draws_each_areas_median_in_its_own_line_style(tmp_path: Path, monkeypatch: Any):
+    """operation_delays in greyscale: besides its marker shape, every area's median is a line of its own dashes."""
+    import io
+    import re
+
+    import extods.plots.operation as op
+
+    (tmp_path / "iterations.csv").write_text("k,threshold_s\n" + "".join(f"{k},0.2\n" for k in range(8)))
+    (tmp_path / "area_iterations.csv").write_text(
+        "k,area,d_s\n" + "".join(f"{k},{a},{0.01 * a + 0.001 * k}\n" for k in range(8) for a in (1, 2, 3, 4)))
+    rows = [{"period": str(p), "k_first": str(2 * p), "iterations": "2"} for p in range(4)]
+    drawn: list[Any] = []
+    monkeypatch.setattr(op, "save", lambda fig, *args, **kwargs: drawn.append(fig))
+    op.draw_delays(tmp_path, rows, tmp_path, pdf=False)
+    svg = io.StringIO()
+    drawn[0].savefig(svg, format="svg")
+    styles = dict(re.findall(r'<g id="delay-median:(\d+)">\s*<path [^>]*style="([^"]*)"', svg.getvalue()))
+    assert sorted(styles) == ["1", "2", "3", "4"]
+    dashes = {a: (re.search(r"stroke-dasharray: ([^;]+)", st) or [None, "solid"])[1] for a, st in styles.items()}
+    assert len(set(dashes.values())) == 4, f"two areas share a line style: {dashes}"
+
+
 def test_the_day_table_has_every_metric():
     from extods.plots.strategies import strategies_table
 

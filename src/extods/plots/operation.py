@@ -139,17 +139,22 @@ def draw_delays(folder: Path, rows: list[dict[str, str]], out: Path, *, pdf: boo
             xs.append(where[int(k)])
             ys.append(d)
             d_all.append(d)
+    n_periods = len({int(x) for xs, _ in by_area.values() for x in xs})
+    block = max(1, n_periods // 24)  # the median line over blocks of periods: about 24 points over the day
+    handles: list[Any] = []
     for i, (area, (xs, ys)) in enumerate(sorted(by_area.items(), key=lambda kv: num(kv[0]))):
-        # greyscale: a hollow marker of its own shape per area, and the period's median in its own line style
+        # greyscale: a hollow marker of its own shape per area, and the median in its own line style
         st = series(i + 1)
-        ax.scatter(xs, ys, s=16, label=f"D(A,k), area {area}", facecolors="none", edgecolors=st["color"],
-                   marker=st["marker"], alpha=0.75, linewidths=0.8)
-        periods = np.floor(np.asarray(xs))
-        centres = sorted(set(periods.tolist()))
-        medians = [float(np.median(np.asarray(ys)[periods == p])) for p in centres]
-        ax.plot([p + 0.5 for p in centres], medians, color=st["color"], linestyle=st["linestyle"], linewidth=1.3,
-                marker=st["marker"], markevery=max(1, len(centres) // 12), markersize=5,
-                label=f"median per period, area {area}")
+        ax.scatter(xs, ys, s=14, facecolors="none", edgecolors=st["color"], marker=st["marker"], alpha=0.6,
+                   linewidths=0.7, label=f"D(A,k), area {area}")
+        blocks = np.floor(np.asarray(xs) / block)
+        keys = sorted(set(blocks.tolist()))
+        medians = [float(np.median(np.asarray(ys)[blocks == b])) for b in keys]
+        (line,) = ax.plot([(b + 0.5) * block for b in keys], medians, color=st["color"], linestyle=st["linestyle"],
+                          linewidth=1.4, marker=st["marker"], markevery=max(1, len(keys) // 8), markersize=5,
+                          markerfacecolor="none", label=f"area {area}: D(A,k) and its median",
+                          gid=f"delay-median:{area}")
+        handles.append(line)
     thr_x, thr_y = [], []
     for r in its:
         k, thr = num(r.get("k")), num(r.get("threshold_s"))
@@ -158,15 +163,17 @@ def draw_delays(folder: Path, rows: list[dict[str, str]], out: Path, *, pdf: boo
             thr_y.append(thr)
     ceiling = d_all and thr_y and min(thr_y) > CEILING_FACTOR * max(d_all)
     if thr_y and not ceiling:
-        ax.plot(thr_x, thr_y, color="k", linewidth=1.0, label="threshold")
+        (thr_line,) = ax.plot(thr_x, thr_y, color="k", linewidth=1.0, label="threshold")
+        handles.append(thr_line)
     elif ceiling:
         note(ax, "threshold: wait-all's safety ceiling (not drawn)", loc="upper left")  # the legend is upper right
     if not d_all and not thr_y:
         return None
     ax.set_xlabel("period")
     ax.set_ylabel("seconds")
-    ax.set_title("Threshold and D(A,k) over the day")
-    ax.legend(fontsize=7, markerscale=2, ncol=2, loc="upper right")
+    ax.set_title("Threshold and D(A,k) over the day" + (f" (medians over {block} periods)" if block > 1 else
+                                                         " (medians per period)"))
+    ax.legend(handles=handles, fontsize=7, ncol=2, loc="upper right")
     return save(fig, out, "operation_delays", "The threshold and each area's D(A,k) over the day", pdf=pdf)
 
 
