@@ -96,6 +96,8 @@ def _energy(x: Any) -> str:
 
 
 def _taps(m: dict[str, Any]) -> str:
+    if "regulators" not in m:  # a summary written before the key existed
+        return "-"
     if not m.get("regulators"):
         return "n/a (no regulator)"
     ops = m.get("tap_operations")
