@@ -3,6 +3,7 @@ metrics every strategy gets (curtailment as a share of the available PV energy, 
 
 from __future__ import annotations
 
+import json
 import math
 import warnings
 from datetime import datetime
@@ -200,3 +201,43 @@ def test_the_day_table_has_every_metric():
     assert [c.strip() for c in row.strip("|").split("|")][1:] == [
         "7", "0.0123", "50.0", "2.50", "300.0", "40.0", "0 (taps fixed)", "1.5", "0.9700", "1.0600"]
     assert "available PV energy 2,000.0 kWh" in text
+
+
+SMARTDS = Path(__file__).resolve().parents[1] / "configs" / "smartds_4area.toml"
+
+
+def test_a_day_reports_the_chosen_baselines_with_the_same_numbers_in_every_file(tmp_path: Path):
+    """``--baselines`` picks the strategies; operation_summary.json adds up strategies.csv, and report.md shows it."""
+    from extods.cli.main import main
+    from extods.plots.operation import operation_tables
+    from extods.results.operation import read_periods_csv
+
+    out = tmp_path / "day"
+    assert main(["operate", "--config", str(SMARTDS), "--periods", "2", "--start", "2024-06-21T12:00",
+                 "--baselines", "volt-watt,pf-0.95-absorbing", "--out", str(out), "--quiet", "--no-plots"]) == 0
+    summary = json.loads((out / "operation_summary.json").read_text())
+    assert list(summary["strategies"]) == ["volt-watt", "pf-0.95-absorbing", "dopf"]
+    rows = read_periods_csv(out / "strategies.csv")
+    assert [(r["period"], r["strategy"]) for r in rows] == [
+        (p, s) for p in ("0", "1") for s in ("volt-watt", "pf-0.95-absorbing", "dopf")]
+    report = operation_tables(summary, [])  # report.md's text (extods plot writes it)
+    for name, m in summary["strategies"].items():
+        mine = [r for r in rows if r["strategy"] == name]
+        for key in ("curtailed_kwh", "reactive_kvarh", "losses_kwh"):
+            assert m[key] == pytest.approx(sum(float(r[key]) for r in mine), rel=1e-8), (name, key)
+        available = sum(float(r["available_pv_kwh"]) for r in mine)
+        assert available > 0 and m["available_pv_kwh"] == pytest.approx(available, rel=1e-8)
+        assert m["curtailed_percent"] == pytest.approx(100 * m["curtailed_kwh"] / available, rel=1e-8)
+        assert m["node_periods_outside"] == sum(int(r["nodes_outside"]) for r in mine)
+        assert m["tap_operations"] is None and m["regulators"] == 0  # SMART-DS has no regulator
+        assert f"(`{name}`) | {m['node_periods_outside']} |" in report
+
+
+def test_an_unknown_baseline_is_refused_in_one_line(tmp_path: Path, capsys: Any):
+    from extods.cli.main import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["operate", "--config", str(SMARTDS), "--baselines", "volt-var,volt-wat", "--out", str(tmp_path / "d")])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "--baselines" in err and "'volt-wat'" in err and not (tmp_path / "d").exists()
