@@ -293,10 +293,11 @@ class OperationDay:
         return [(pv, self.bus_of.get(pv, ""), ph, p, q) for a in sorted(outcome.setpoints)
                 for pv, ph, p, q in outcome.setpoints[a]]
 
-    def _strategy(self, rows, strategy: str, name: str) -> tuple[StrategyResult, Any]:
+    def _strategy(self, rows, strategy: str, track: str | None = None) -> tuple[StrategyResult, Any]:
         """One OpenDSS solve of the period with the PV units run by ``strategy``, and its metrics
         (``extods.operation.metrics.period_metrics``: the same definitions for the DOPF and the baselines),
-        added to the day's totals under ``name`` (``dopf`` for the applied setpoints)."""
+        added to the day's totals under ``track`` (the applied setpoints': ``dopf``; default the strategy)."""
+        name = track or strategy
         if self.checker is None or self.inputs is None:
             self.totals.add(name, None)
             return StrategyResult(), None
@@ -323,7 +324,7 @@ class OperationDay:
         central = self.central if self.settings.reference else None
         strategies: dict[str, StrategyResult] = {}
         for name in self.settings.baseline_strategies if self.settings.baselines else ():
-            strategies[name] = self._strategy(None, name, name)[0]
+            strategies[name] = self._strategy(None, name)[0]
         strategies["dopf"] = applied
         if self.settings.ac_correction and ac is not None and self.ac_module is not None:
             start = None if volt_var else self.ac_module.iterated_start(self.feeder_p, pv_output)
