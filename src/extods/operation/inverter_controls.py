@@ -9,7 +9,10 @@ Each is a :class:`LocalControl`: what the PVSystem twins of the PV units carry a
   up to V1 = 1.06 pu, falling linearly to P2 = 0.2 pu at V2 = 1.10 pu (P2 for a unit that cannot absorb
   active power: the lesser of 0.2 Prated and Pmin), flat above. The rated power is the unit's kVA
   rating (its output at unity power factor); 1547 lets Volt-Watt run together with Volt-VAR, which is how
-  the ``volt-watt`` strategy runs it (OpenDSS ``CombiMode=VV_VW``);
+  the ``volt-watt`` strategy runs it (OpenDSS ``CombiMode=VV_VW``), with the control's active-power tolerance
+  at 1e-4 pu of the rating (OpenDSS's default, 1e-2, leaves a unit whose solve starts from the previous
+  period's state up to 1 % of its rating below its available power with no voltage above 1.06 pu: 28 kW
+  curtailed over the IEEE 123 morning; at 1e-4 at most 0.3 kW);
 - constant power factor 0.95 absorbing (1547's constant power factor mode; the setting SMART-DS's own
   PVSystems carry, ``pf=-0.95``), with power-factor priority: where P and the factor's Q together exceed the
   rating, both are scaled down so the factor holds.
@@ -86,6 +89,6 @@ LOCAL_CONTROLS: dict[str, LocalControl] = {
     "volt-watt": LocalControl(
         "vvvw1547", "", (("vv1547b", VOLT_VAR_B), ("vw1547b", VOLT_WATT_B)),
         "CombiMode=VV_VW vvc_curve1=vv1547b voltwatt_curve=vw1547b VoltwattYAxis=KVARATINGPU "
-        "voltage_curvex_ref=rated RefReactivePower=VARMAX"),
+        "ActivePChangeTolerance=0.0001 voltage_curvex_ref=rated RefReactivePower=VARMAX"),
     "pf-0.95-absorbing": LocalControl("pf095", f"pf={-FIXED_PF:g} PFPriority=yes"),
 }

@@ -73,7 +73,12 @@ def draw_strategies(folder: Path, band: tuple[float, float], out: Path, *, pdf: 
     ax_v.set_ylabel("AC voltage, pu\n(max and min over nodes)")
     ax_v.set_title("Strategies over the day (OpenDSS): voltage envelope, curtailment, losses")
     ax_v.legend(fontsize=7.5, ncol=2, loc="best")
-    ax_c.set_ylabel("curtailed PV energy\nper period, kWh")
+    peaks = sorted(float(np.nanmax(c["curtailed_kwh"])) for c in data.values()
+                   if np.any(np.isfinite(c["curtailed_kwh"])) and np.nanmax(c["curtailed_kwh"]) > 0.01)
+    wide = len(peaks) > 1 and peaks[-1] > 10 * peaks[0]  # one strategy curtails far more: show the others too
+    if wide:
+        ax_c.set_yscale("symlog", linthresh=1.0)
+    ax_c.set_ylabel("curtailed PV energy\nper period, kWh" + ("\n(log above 1 kWh)" if wide else ""))
     ax_l.set_ylabel("network losses\nper period, kWh")
     ax_l.set_xlabel("hour of the day (period start)")
     return save(fig, out, "operation_strategies", "Every strategy over the day in OpenDSS: the voltage envelope "
