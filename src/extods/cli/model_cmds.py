@@ -12,6 +12,7 @@ from extods.case.config import (
     ConfigError,
     default_config_for_feeder,
     load_config,
+    stopping_rule_of,
     with_admm_method,
     with_objective,
 )
@@ -42,6 +43,13 @@ def case_config(args: argparse.Namespace) -> CaseConfig:
     except ExtodsError as exc:  # ConfigError, or --admm's InputError
         raise usage_error(str(exc)) from None
     return cfg
+
+
+def print_stopping_rule(cfg: CaseConfig) -> None:
+    """The line every run prints before it starts: the stopping rule in force and who chose it (the method,
+    or the config's explicit setting), e.g. ``stopping rule: physical (...), the adaptive-accelerated
+    method's own``."""
+    print(stopping_rule_of(cfg).line(), flush=True)
 
 
 def prepared_case(cfg: CaseConfig, areas: int | None) -> PreparedCase:

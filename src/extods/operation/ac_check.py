@@ -25,9 +25,12 @@ The curves and the controls are in ``extods.operation.inverter_controls``. Every
 network's losses (OpenDSS's circuit losses) and the tap of every regulator (the ratio of the winding its
 RegControl controls, and the control's tap step, whether that control is enabled or not).
 
-Regulators and capacitors are held per period as the feeder file states them: the export writes regulators
-at their fixed taps (their RegControls disabled) and capacitors without CapControl, which is what the
-LinDist3Flow model assumes. docs/operation.md ("AC check") documents all of it.
+Regulators and capacitors are held per period as the feeder file states them (``devices="fixed"``, the
+default): the export writes regulators at their fixed taps (their RegControls disabled) and capacitors
+without CapControl, which is what the LinDist3Flow model assumes. With ``devices="own-controls"`` the
+regulators that hold their controls in the feeder file move their taps in OpenDSS's control loop, each
+strategy from its own previous state (``extods.operation.devices``). docs/operation.md ("AC check")
+documents all of it.
 """
 
 from __future__ import annotations
@@ -46,6 +49,7 @@ from extods.feeder.dss_export import export_dss
 from extods.feeder.dss_script import run_snapshot
 from extods.feeder.dss_solve import DssSolveError, dss_call
 from extods.feeder.model import PHASES, Feeder
+from extods.operation.devices import DEVICE_MODES, DeviceMode, DeviceTracker
 from extods.operation.inverter_controls import LOCAL_CONTROLS, VOLT_VAR_B, volt_var_q_pu
 from extods.operation.profiles import PeriodInputs
 
@@ -88,6 +92,12 @@ class ACResult:
     tap_steps_pu: dict[str, float] = field(default_factory=dict)  # regulator -> one tap step, (max - min) / taps
     taps_controlled: bool = False  # some RegControl is enabled (else the taps stay where the feeder file put them)
     worst_violation_pu: float = 0.0  # the largest distance of a node's |V| outside the band (0: none outside)
+    # devices="own-controls": the regulators after the solve (branch -> phase -> ratio), each capacitor's share
+    # of steps in service, and the tap steps / capacitor steps moved since this strategy's previous solve
+    taps: dict[str, dict[str, float]] = field(default_factory=dict)
+    capacitors_on: dict[str, float] = field(default_factory=dict)
+    tap_operations: int = 0
+    capacitor_operations: int = 0
 
 
 @dataclass
@@ -156,17 +166,22 @@ class ACChecker:
     garbage-collected (never disposed), and the next checker clears and reuses it.
     """
 
-    def __init__(self, feeder: Feeder, *, v_band_pu: tuple[float, float] = (0.95, 1.05)) -> None:
-        _on_dss_thread(self._init, feeder, v_band_pu)
+    def __init__(self, feeder: Feeder, *, v_band_pu: tuple[float, float] = (0.95, 1.05),
+                 devices: DeviceMode = "fixed") -> None:
+        if devices not in DEVICE_MODES:
+            raise ValueError(f"devices must be one of {', '.join(DEVICE_MODES)} (value {devices!r})")
+        _on_dss_thread(self._init, feeder, v_band_pu, devices)
 
-    def _init(self, feeder: Feeder, v_band_pu: tuple[float, float]) -> None:
+    def _init(self, feeder: Feeder, v_band_pu: tuple[float, float], devices: DeviceMode = "fixed") -> None:
         self.feeder = feeder
+        self.devices = devices
         self.v_band_pu = (float(v_band_pu[0]), float(v_band_pu[1]))
         self._local: dict[str, Any] = {}  # a local control's engine, compiled at its first solve
         self._local_loads: dict[str, dict[str, list[tuple[str, str, int]]]] = {}
         # tight enough that the constant-PQ generators give their setpoints to 1e-6 of their size
         self.tolerance_pu = TOLERANCES_PU[0]
         self._dss: Any = self._compile(feeder)
+        self._tracker = DeviceTracker.of(feeder, self._dss) if devices == "own-controls" else None
         self._load_elems = self._map_loads()
         self._pvs = self._map_pvs()
         self.nodes: list[Node] = [(b.name, p) for b in feeder.buses for p in b.phases]
@@ -188,7 +203,8 @@ class ACChecker:
         dss = _take_engine()
         try:
             with tempfile.TemporaryDirectory(prefix="extods-ac-") as tmp:
-                master = export_dss(feeder, Path(tmp), split_loads=True)
+                master = export_dss(feeder, Path(tmp), split_loads=True,
+                                    controls=self.__dict__.get("devices") == "own-controls")
                 run_snapshot(dss, master, lambda cmd: dss_call(self._fail, lambda: dss.Text.Command(cmd)))
             for cmd in (f"Set MaxControlIter={MAX_CONTROL_ITER}", f"Set Tolerance={self.tolerance_pu:g}"):
                 dss_call(self._fail, lambda cmd=cmd: dss.Text.Command(cmd))
@@ -334,14 +350,17 @@ class ACChecker:
         *,
         setpoints: Setpoints | None = None,
         strategy: Strategy = "setpoints",
+        track: str | None = None,
     ) -> ACResult:
         """Solve the period in OpenDSS with the PV units run by ``strategy`` (module docstring).
 
         ``setpoints`` (strategy ``"setpoints"``): ``(pv, bus, phase, p_kw, q_kvar)`` rows as the OPF gives them
         (or a ``{(pv, phase): (p_kw, q_kvar)}`` map); a PV phase without one runs at its share of the
         available power at unity power factor. Raises DssSolveError (one line) if OpenDSS does not converge.
+        ``track`` (devices="own-controls"): whose regulators and capacitors the solve starts from and moves
+        (default: the strategy's own; the day's applied setpoints and its Volt-VAR fallback share "dopf").
         """
-        return _on_dss_thread(self._solve, inputs, setpoints=setpoints, strategy=strategy)
+        return _on_dss_thread(self._solve, inputs, setpoints=setpoints, strategy=strategy, track=track)
 
     def _solve(
         self,
@@ -349,6 +368,7 @@ class ACChecker:
         *,
         setpoints: Setpoints | None = None,
         strategy: Strategy = "setpoints",
+        track: str | None = None,
     ) -> ACResult:
         """``solve``, on the thread that owns the OpenDSS engines."""
         if strategy not in STRATEGIES:
@@ -383,6 +403,8 @@ class ACChecker:
                 dss.Generators.Name(gen)
                 dss.Generators.kW(float(p_kw))
                 dss.Generators.kvar(float(q_kvar))
+        if self._tracker is not None:
+            self._tracker.restore(dss, track or strategy)
         dss_call(self._fail, dss.Solution.Solve)
         converged = bool(dss.Solution.Converged())
         while not converged and self.tolerance_pu < TOLERANCES_PU[-1]:
@@ -397,6 +419,10 @@ class ACChecker:
                 f"({dss.Solution.Iterations()} iterations, {dss.Solution.ControlIterations()} control iterations)"
             )
         result = self._read(dss, strategy, avail)
+        if self._tracker is not None:
+            moved = self._tracker.record(dss, track or strategy)
+            result.update(taps=moved.taps, capacitors_on=moved.capacitors_on, tap_operations=moved.tap_operations,
+                          capacitor_operations=moved.capacitor_operations)
         elapsed = _time.perf_counter() - start
         return ACResult(**{**result, "solve_time_s": elapsed, "control_iterations":
                            int(dss.Solution.ControlIterations()), "tolerance_pu": self.tolerance_pu})
