@@ -5,7 +5,9 @@ period it turns the profile's inputs into the period's feeder (``apply_inputs``)
 ``PeriodData`` (``PeriodDataBuilder``, plus the AC correction when it is on), the verifier's new PV
 bounds and the audit's period; after the period it checks the applied setpoints in OpenDSS (the
 fallback's too: "volt-var" is the inverters' own curve, solved by OpenDSS's InvControl), solves the
-centralized OPF of the period, the two baselines (no control, Volt-VAR) and writes one periods.csv row.
+centralized OPF of the period, the baselines (``DaySettings.baseline_strategies``: no control, Volt-VAR,
+Volt-VAR with Volt-Watt, PF 0.95 absorbing) and writes one periods.csv row; the strategies' day is added up
+as it goes (``extods.operation.metrics.DayTotals``).
 The period loop itself is ``extods.runtime.day.run_periods``, over a simulated and a live driver
 (``extods.runtime.sim_day``, ``extods.runtime.live_day``).
 """
@@ -56,7 +58,8 @@ class DaySettings:
     warm_start: bool = True
     ac_correction: bool = False
     ready_timeout_s: float = 10.0
-    baselines: bool = True  # also solve no control and Volt-VAR in OpenDSS for every period
+    baselines: bool = True  # also solve the baselines in OpenDSS for every period
+    baseline_strategies: tuple[str, ...] = ("no-control", "volt-var", "volt-watt", "pf-0.95-absorbing")
     reference: bool = True  # solve each period's centralized OPF (the benchmark of periods.csv)
     measure: bool = False  # ask the agents' measurement hooks every period ("agent" in the precedence)
     measure_timeout_s: float = 2.0
@@ -72,7 +75,8 @@ class DaySettings:
                    fallback=section.fallback, warm_start=section.warm_start and not cold,
                    ac_correction=section.ac_correction, ready_timeout_s=section.ready_timeout_s, baselines=baselines,
                    measure="agent" in section.profiles.precedence, measure_timeout_s=section.measure_timeout_s,
-                   agent_profile=section.agent_profile, devices=section.devices)
+                   agent_profile=section.agent_profile, baseline_strategies=tuple(section.baselines),
+                   devices=section.devices)
 
 
 def unix_s(t: datetime) -> float:
@@ -124,6 +128,28 @@ class StrategyResult:
     curtailed_kwh: float = NAN
     reactive_kvarh: float = NAN
     ok: bool = False
+    worst_violation_pu: float = NAN
+    available_kwh: float = NAN
+    losses_kwh: float = NAN
+    tap_operations: int = 0
+    regulators: int = 0
+    taps_controlled: bool = False
+
+    @classmethod
+    def of(cls, m: Any) -> StrategyResult:
+        """From a period's ``PeriodMetrics`` (``extods.operation.metrics``)."""
+        return cls(m.v_min_pu, m.v_max_pu, m.nodes_outside, m.objective, m.curtailed_kwh, m.reactive_kvarh, True,
+                   m.worst_violation_pu, m.available_kwh, m.losses_kwh, m.tap_operations, m.regulators,
+                   m.taps_controlled)
+
+    def metrics(self, period: int) -> Any:
+        """Back to a ``PeriodMetrics`` of ``period``."""
+        from extods.operation.metrics import PeriodMetrics
+
+        return PeriodMetrics(period, self.v_min_pu, self.v_max_pu, self.nodes_outside, self.objective,
+                             self.curtailed_kwh, self.reactive_kvarh, self.worst_violation_pu, self.available_kwh,
+                             self.losses_kwh, int(self.tap_operations), int(self.regulators),
+                             bool(self.taps_controlled))
 
 
 @dataclass
@@ -158,7 +184,7 @@ class PeriodRow:
     #: the band violation the DOPF could not remove: the largest distance of a node's |V| from [v_min, v_max]
     #: in the linear power flow at its setpoints (pu; 0 inside; NaN without a DOPF solution)
     band_violation_pu: float = NAN
-    strategies: dict[str, StrategyResult] = field(default_factory=dict)  # baselines: no-control, volt-var
+    strategies: dict[str, StrategyResult] = field(default_factory=dict)  # the baselines' and "dopf"
 
 
 def _ac_module():
@@ -198,6 +224,10 @@ class OperationDay:
         self.device_taps: dict[str, dict[str, float]] = {}
         self.device_capacitors: dict[str, float] = {}
         self.device_operations: dict[str, dict[str, int]] = {}
+        from extods.operation.metrics import DayTotals, TapCounter
+
+        self.totals: Any = DayTotals()  # the strategies' day so far
+        self.taps: Any = TapCounter(self.checker.initial_tap_ratios_pu if self.checker is not None else None)
         self.w_offset: dict[Node, float] | None = None
         self.applied: dict[tuple[str, str], tuple[float, float]] | None = None  # the AC correction's setpoints
         self.period_losses: dict | str = "auto"  # the loss terms of the current period's models
@@ -280,23 +310,29 @@ class OperationDay:
 
     def _strategy(self, rows, strategy: str, track: str | None = None) -> tuple[StrategyResult, Any]:
         """One OpenDSS solve of the period with the PV units run by ``strategy``, and its metrics
-        (``extods.operation.metrics.period_metrics``: the same definitions for the DOPF and the baselines);
-        ``track``: whose regulators and capacitors it moves (the DOPF's: "dopf"; default the strategy's)."""
+        (``extods.operation.metrics.period_metrics``: the same definitions for the DOPF and the baselines),
+        added to the day's totals under ``track`` (the applied setpoints': ``dopf``; default the strategy);
+        ``track`` is also whose regulators and capacitors it moves."""
+        name = track or strategy
         if self.checker is None or self.inputs is None:
+            self.totals.add(name, None)
             return StrategyResult(), None
         from extods.operation.metrics import period_metrics  # reads ac_check: OpenDSS, optional (_ac_module)
 
         try:
             ac = self.checker.solve(self.inputs, setpoints=rows, strategy=strategy, track=track)
         except Exception:  # an AC solve that fails is reported as such, the day goes on
+            self.totals.add(name, None)
             return StrategyResult(), None
         if self.settings.devices == "own-controls":
             ops = self.device_operations.setdefault(track or strategy, {"tap_operations": 0, "capacitor_operations": 0})
             ops["tap_operations"] += ac.tap_operations
             ops["capacitor_operations"] += ac.capacitor_operations
-        m = period_metrics(ac, period=self.inputs.period, period_s=self.settings.period_s)
-        return StrategyResult(m.v_min_pu, m.v_max_pu, m.nodes_outside, m.objective, m.curtailed_kwh,
-                              m.reactive_kvarh, True), ac
+        counted = self.taps.operations(name, ac.tap_ratios_pu, ac.tap_steps_pu)  # from the taps the solve reports
+        m = period_metrics(ac, period=self.inputs.period, period_s=self.settings.period_s,
+                           tap_operations=ac.tap_operations if self.settings.devices == "own-controls" else counted)
+        self.totals.add(name, m)
+        return StrategyResult.of(m), ac
 
     def finish(self, outcome: PeriodOutcome, *, total_time_s: float) -> PeriodRow:
         """Check the applied setpoints in OpenDSS, solve the period's centralized OPF and baselines; one row."""
@@ -310,11 +346,8 @@ class OperationDay:
             self.device_taps, self.device_capacitors = dict(ac.taps), dict(ac.capacitors_on)
         central = self.central if self.settings.reference else None
         strategies: dict[str, StrategyResult] = {}
-        if self.settings.baselines:
-            strategies["no-control"] = self._strategy(None, "no-control")[0]
-            own_devices = self.settings.devices == "own-controls"  # then the baseline has its own regulators
-            strategies["volt-var"] = (applied if volt_var and not own_devices
-                                      else self._strategy(None, "volt-var")[0])
+        for name in self.settings.baseline_strategies if self.settings.baselines else ():
+            strategies[name] = self._strategy(None, name)[0]
         strategies["dopf"] = applied
         if self.settings.ac_correction and ac is not None and self.ac_module is not None:
             # at the devices the AC solve ended with (own controls: the taps the next period's model takes),
@@ -381,7 +414,8 @@ def operation_summary(day: OperationDay, machine: CoordinatorMachine, *, mode: s
         "v_band_pu": [case.limits.v_min_pu, case.limits.v_max_pu],  # the band the AC check counts nodes outside
         "opf_objective": case.objective.as_wire(),  # what every period's OPF minimised (docs/model.md)
     }
-    out = day_summary(day.rows, settings=settings, cold_iterations=cold_iterations, corrections=day.corrections)
+    out = day_summary(day.rows, settings=settings, cold_iterations=cold_iterations, corrections=day.corrections,
+                      totals=day.totals)
     out["wall_time_s"] = wall_time_s
     out["infeasible_periods"] = list(day.infeasible_periods)
     out["coordinator_counters"] = {k: int(v) for k, v in sorted(machine.counters.items())}

@@ -6,7 +6,9 @@ needs every row (medians, sums), so ``PeriodRows`` keeps them packed: the number
 the start time as Unix seconds when it converts back exactly. Only the newest rows (fewer than
 ``MEMORY_ROWS``) stay in memory; older ones move, packed the same way, to an anonymous temporary file
 (``tempfile.TemporaryFile``: gone when the process ends), so memory does not grow with the day and no row
-is lost (a spill that fails keeps the rows in memory). Reading a row builds the ``PeriodRow`` again.
+is lost (a spill that fails keeps the rows in memory). Reading a row builds the ``PeriodRow`` again,
+without its ``strategies``: the strategies' day is added up as it goes (``extods.operation.metrics.DayTotals``)
+and their per-period values are in periods.csv and strategies.csv, so a row keeps none of them.
 """
 
 from __future__ import annotations
@@ -21,8 +23,7 @@ from collections.abc import Iterator, Sequence
 from datetime import UTC, datetime
 from typing import Any, overload
 
-STRATEGY_NAMES = ("no-control", "volt-var", "dopf")
-MEMORY_ROWS = 64  # rows kept in memory before they move to the spill file (0.4 KiB each)
+MEMORY_ROWS = 64  # rows kept in memory before they move to the spill file (0.2 KiB each)
 _TEXT = ("t_start", "fallback_used", "status", "missing_areas")
 
 
@@ -34,19 +35,17 @@ class _Layout:
     strategy_cls: Any
     numbers: tuple[str, ...]
     ints: frozenset[str]
-    strategy_fields: tuple[str, ...]
 
     @property
     def stride(self) -> int:
-        return len(self.numbers) + len(_TEXT) + len(STRATEGY_NAMES) * (1 + len(self.strategy_fields))
-
+        return len(self.numbers) + len(_TEXT)
 
     @classmethod
     def of(cls, row_cls: Any, strategy_cls: Any) -> _Layout:
         fields = dataclasses.fields(row_cls)
         numbers = tuple(f.name for f in fields if f.name not in (*_TEXT, "strategies"))
         ints = frozenset(f.name for f in fields if f.type in ("int", int))
-        return cls(row_cls, strategy_cls, numbers, ints, tuple(f.name for f in dataclasses.fields(strategy_cls)))
+        return cls(row_cls, strategy_cls, numbers, ints)
 
 
 def _unix(text: str) -> float | None:
@@ -95,11 +94,6 @@ class PeriodRows(Sequence[Any]):
             self._odd_starts[n] = row.t_start
         values.append(math.nan if unix is None else unix)
         values += [self._intern(getattr(row, name)) for name in _TEXT[1:]]
-        for name in STRATEGY_NAMES:
-            s = row.strategies.get(name)
-            values.append(0.0 if s is None else 1.0)
-            values += [math.nan] * len(lay.strategy_fields) if s is None else \
-                [float(getattr(s, f)) for f in lay.strategy_fields]
         with self._lock:
             self._values.extend(values)
             if self._memory_rows and len(self._values) >= self._memory_rows * self._stride:
@@ -151,17 +145,7 @@ class PeriodRows(Sequence[Any]):
             datetime.fromtimestamp(v[j], UTC).replace(tzinfo=None).isoformat()
         for k, name in enumerate(_TEXT[1:], start=1):
             kw[name] = self._texts[int(v[j + k])]
-        j += len(_TEXT)
-        strategies = {}
-        width = len(lay.strategy_fields)
-        for name in STRATEGY_NAMES:
-            present, fields = v[j], v[j + 1:j + 1 + width]
-            j += 1 + width
-            if present:
-                s = dict(zip(lay.strategy_fields, fields, strict=True))
-                s["nodes_outside"], s["ok"] = int(s["nodes_outside"]), bool(s["ok"])
-                strategies[name] = lay.strategy_cls(**s)
-        return lay.row_cls(**kw, strategies=strategies)
+        return lay.row_cls(**kw, strategies={})
 
     @overload
     def __getitem__(self, i: int) -> Any: ...

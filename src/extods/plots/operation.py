@@ -7,7 +7,10 @@ area_iterations.csv, and cold/periods.csv when ``--compare-cold`` wrote it:
   no control, Volt-VAR and the DOPF, with the band;
 - ``operation_iterations``: ADMM iterations per period, warm-started against cold;
 - ``operation_delays``: the threshold and every area's D(A,k) over the day (each period's iterations
-  spread over its slot).
+  spread over its slot): per area hollow markers of its own shape and the period's median as a line of its
+  own style, so the areas read apart in greyscale;
+- ``operation_strategies`` (``extods.plots.strategies``): every strategy's voltage envelope, curtailment and
+  losses over the day.
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ from extods.plots.common import (
     styled,
 )
 from extods.plots.report import write_report
+from extods.plots.strategies import draw_strategies, strategies_table
 
 CEILING_FACTOR = 5.0  # a threshold this far above every D is wait-all's safety ceiling, not drawn
 
@@ -135,10 +139,22 @@ def draw_delays(folder: Path, rows: list[dict[str, str]], out: Path, *, pdf: boo
             xs.append(where[int(k)])
             ys.append(d)
             d_all.append(d)
+    n_periods = len({int(x) for xs, _ in by_area.values() for x in xs})
+    block = max(1, n_periods // 24)  # the median line over blocks of periods: about 24 points over the day
+    handles: list[Any] = []
     for i, (area, (xs, ys)) in enumerate(sorted(by_area.items(), key=lambda kv: num(kv[0]))):
-        st = series(i + 1)  # a marker per area as well as a colour: readable in greyscale
-        ax.scatter(xs, ys, s=9, label=f"D(A,k), area {area}", color=st["color"], marker=st["marker"], alpha=0.7,
-                   linewidths=0.6)
+        # greyscale: a hollow marker of its own shape per area, and the median in its own line style
+        st = series(i + 1)
+        ax.scatter(xs, ys, s=14, facecolors="none", edgecolors=st["color"], marker=st["marker"], alpha=0.6,
+                   linewidths=0.7, label=f"D(A,k), area {area}")
+        blocks = np.floor(np.asarray(xs) / block)
+        keys = sorted(set(blocks.tolist()))
+        medians = [float(np.median(np.asarray(ys)[blocks == b])) for b in keys]
+        (line,) = ax.plot([(b + 0.5) * block for b in keys], medians, color=st["color"], linestyle=st["linestyle"],
+                          linewidth=1.4, marker=st["marker"], markevery=max(1, len(keys) // 8), markersize=5,
+                          markerfacecolor="none", label=f"area {area}: D(A,k) and its median",
+                          gid=f"delay-median:{area}")
+        handles.append(line)
     thr_x, thr_y = [], []
     for r in its:
         k, thr = num(r.get("k")), num(r.get("threshold_s"))
@@ -147,15 +163,17 @@ def draw_delays(folder: Path, rows: list[dict[str, str]], out: Path, *, pdf: boo
             thr_y.append(thr)
     ceiling = d_all and thr_y and min(thr_y) > CEILING_FACTOR * max(d_all)
     if thr_y and not ceiling:
-        ax.plot(thr_x, thr_y, color="k", linewidth=1.0, label="threshold")
+        (thr_line,) = ax.plot(thr_x, thr_y, color="k", linewidth=1.0, label="threshold")
+        handles.append(thr_line)
     elif ceiling:
         note(ax, "threshold: wait-all's safety ceiling (not drawn)", loc="upper left")  # the legend is upper right
     if not d_all and not thr_y:
         return None
     ax.set_xlabel("period")
     ax.set_ylabel("seconds")
-    ax.set_title("Threshold and D(A,k) over the day")
-    ax.legend(fontsize=7, markerscale=2, ncol=2, loc="upper right")
+    ax.set_title("Threshold and D(A,k) over the day" + (f" (medians over {block} periods)" if block > 1 else
+                                                         " (medians per period)"))
+    ax.legend(handles=handles, fontsize=7, ncol=2, loc="upper right")
     return save(fig, out, "operation_delays", "The threshold and each area's D(A,k) over the day", pdf=pdf)
 
 
@@ -173,16 +191,7 @@ def operation_tables(summary: dict[str, Any], rows: list[dict[str, str]]) -> str
                   f"`{summary.get('fallback')}` used {summary.get('fallback_periods')}, warm start "
                   f"{summary.get('warm_start', {}).get('enabled')}, AC correction {summary.get('ac_correction')}.",
                   ""]
-        strategies = summary.get("strategies") or {}
-        if strategies:
-            lo, hi = _band(summary)
-            lines += [f"| strategy | node-periods outside [{lo:g}, {hi:g}] | objective sum (V-1)^2 | curtailed kWh | "
-                      "reactive kvarh | V min | V max |", "| --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
-            for name, m in strategies.items():
-                lines.append(f"| {name} | {m.get('node_periods_outside')} | {_fmt(m.get('objective'), 6)} | "
-                             f"{_fmt(m.get('curtailed_kwh'))} | {_fmt(m.get('reactive_kvarh'))} | "
-                             f"{_fmt(m.get('v_min_pu'))} | {_fmt(m.get('v_max_pu'))} |")
-            lines.append("")
+        lines += strategies_table(summary, _band(summary))
         ws = summary.get("warm_start") or {}
         lines += ["| warm start | value |", "| --- | ---: |"]
         for key in ("iterations_first", "iterations_median", "iterations_mean", "cold_iterations_median",
@@ -212,8 +221,8 @@ def plot_operation(folder: str | Path, *, pdf: bool = False, out_dir: str | Path
     out = Path(out_dir) if out_dir is not None else folder / "figures"
     written: list[Written] = []
     with styled():
-        for w in (draw_voltages(rows, summary, out, pdf=pdf), draw_iterations(rows, cold, out, pdf=pdf),
-                  draw_delays(folder, rows, out, pdf=pdf)):
+        for w in (draw_voltages(rows, summary, out, pdf=pdf), draw_strategies(folder, _band(summary), out, pdf=pdf),
+                  draw_iterations(rows, cold, out, pdf=pdf), draw_delays(folder, rows, out, pdf=pdf)):
             if w is not None:
                 written.append(w)
     if report:
