@@ -788,8 +788,9 @@ def test_an_agent_killed_mid_period_is_named_in_missing_areas(smartds_case):
 
 
 def test_period_rows_are_packed_and_read_back_unchanged():
-    """PeriodRows keeps a --serve day's rows in about 0.4 KiB each (a PeriodRow object is about 1.6 KiB) and
-    gives them back field for field, NaNs, odd start times and missing strategies included."""
+    """PeriodRows keeps a --serve day's rows in about 0.2 KiB each (a PeriodRow object is about 1.6 KiB) and
+    gives them back field for field, NaNs and odd start times included, without their strategies (the day adds
+    those up as it goes: metrics.DayTotals)."""
     import tracemalloc
 
     from extods.operation.loop import PeriodRow, StrategyResult
@@ -811,7 +812,7 @@ def test_period_rows_are_packed_and_read_back_unchanged():
         assert len(rows) == 50 and [r.period for r in rows[-3:]] == [47, 48, 49] and rows[-1].period == 49
         assert rows[3].period == 3 and [r.period for r in rows[40:43]] == [40, 41, 42]
         for i, got in enumerate(rows):
-            assert repr(dataclasses.asdict(got)) == repr(dataclasses.asdict(row(i)))
+            assert repr(dataclasses.asdict(got)) == repr(dataclasses.asdict(dataclasses.replace(row(i), strategies={})))
     packed, spilled = PeriodRows(PeriodRow, StrategyResult, memory_rows=0), PeriodRows(PeriodRow, StrategyResult)
     traced = {}
     tracemalloc.start()
@@ -821,6 +822,6 @@ def test_period_rows_are_packed_and_read_back_unchanged():
             rows.append(dataclasses.replace(row(i), t_start="2024-06-21T00:15:00"))
         traced[rows] = tracemalloc.get_traced_memory()[0] - before
     tracemalloc.stop()
-    assert traced[packed] / 1000 < 512  # in memory: about 0.4 KiB a row
+    assert traced[packed] / 1000 < 512  # in memory: about 0.2 KiB a row
     assert traced[spilled] < 64 * 512  # spilled: at most the newest 64 rows are held, whatever the day's length
     assert [r.period for r in spilled][995:] == [995, 996, 997, 998, 999]
