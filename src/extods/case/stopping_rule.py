@@ -29,6 +29,7 @@ METHOD_STOPPING: dict[str, StoppingName] = {
 RULE_MEANING: dict[str, str] = {
     "paper": "max-norm residuals below epsilon, in pu",
     "physical": "per quantity: w in pu^2, P in kW, Q in kvar",
+    "aladin": "every entry's |gamma - tau| and change of tau within [aladin] eps_abs_w (pu^2) and eps_abs_kw (kW)",
 }
 
 

@@ -14,6 +14,7 @@ from extods.case.config import (
     load_config,
     stopping_rule_of,
     with_admm_method,
+    with_algorithm,
     with_objective,
 )
 from extods.cli.common import add_objective_args, positive_int, result_dir, result_file, usage_error
@@ -38,6 +39,8 @@ def case_config(args: argparse.Namespace) -> CaseConfig:
             raise usage_error("give --config FILE (or --feeder FILE)")
         if getattr(args, "admm", None):
             cfg = with_admm_method(cfg, args.admm)
+        if getattr(args, "algorithm", None):
+            cfg = with_algorithm(cfg, args.algorithm)
         if getattr(args, "objective", None) or getattr(args, "band", None):
             cfg = with_objective(cfg, getattr(args, "objective", None), getattr(args, "band", None))
     except ExtodsError as exc:  # ConfigError, or --admm's InputError
