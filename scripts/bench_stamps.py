@@ -83,6 +83,11 @@ def run(out: Path, config: Path, down_s: float, up_s: float) -> dict[int, dict[s
     print(f"  ({down_s * 1000:g}/{up_s * 1000:g} ms) receipts stamped: {stamps}; "
           f"delay line: {shim.get('release_timer', 'loop')}, short slice {shim.get('short_slice', False)}, "
           f"late {1000 * shim.get('late_mean_s', 0.0):.2f} ms on average")
+    return samples_of(run_dir, down_s, up_s)
+
+
+def samples_of(run_dir: Path, down_s: float, up_s: float) -> dict[int, dict[str, list[float]]]:
+    """Per area the RTT, dD and dU samples (ms) of a run minus the applied delays."""
     applied = {"rtt_s": down_s + up_s, "dd_s": down_s, "du_s": up_s}
     samples: dict[int, dict[str, list[float]]] = {}
     with open(run_dir / "area_iterations.csv", newline="", encoding="utf-8") as f:
