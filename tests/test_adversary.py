@@ -189,7 +189,8 @@ def test_a_keyless_flood_slows_a_run_but_it_converges_to_the_same_result(tmp_pat
 
 # -- an agent written from docs/protocol.md alone ------------------------------------------------
 # msgpack, numpy, clarabel (whose Python API takes scipy sparse matrices), hashlib/hmac and the standard
-# library; no extods import (it checks that before it exits). It solves the QP of the payload's qp map.
+# library; no extods import (it checks that before it exits). It solves the QP of the payload's qp map and,
+# to an ALADIN Broadcast (flags = 1), answers with the gradient and curvature section 9.5 defines.
 MINIMAL_AGENT = r'''"""A minimal extods agent written from docs/protocol.md alone: msgpack, numpy, clarabel
 (with the scipy sparse matrices its Python API takes), hashlib/hmac and the standard library.
 Usage: AREA KEYFILE HOST:PORT [MAX_DATAGRAM_BYTES]"""
@@ -198,7 +199,6 @@ import hashlib
 import hmac
 import secrets
 import select
-import subprocess
 import socket
 import struct
 import sys
@@ -214,6 +214,7 @@ VERSION = 4
 HELLO, CHUNK, ACK, PROBE, REPLY, BCAST, UPDATE, FINAL, FACK, SHUTDOWN, CHALLENGE, HELLO2 = (
     1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12)
 FRAGMENT, MAX_PIECES, MAX_PENDING, REASSEMBLY_S = 17, 512, 4, 3.0
+STIFFNESS_CAP, HESSIAN_REG, CONSTRAINT_REG, ACTIVE_SLACK = 1e3, 1e-9, 1e-10, 1e-7  # section 9.5
 DOWNLINK_SESSION_TYPES = {CHUNK, PROBE, BCAST, FINAL, SHUTDOWN, 13, 15}  # section 3: what the coordinator sends
 
 
@@ -235,12 +236,17 @@ def f8(values):
     return np.asarray(values, dtype="<f8").tobytes()
 
 
+def stiffness(z, s):
+    """Section 9.5: an inequality row's z / s, capped (0 for z <= 0, the cap where s = 0)."""
+    return np.minimum(np.maximum(z, 0.0) / np.maximum(s, 1e-300), STIFFNESS_CAP)
+
+
 def arr(data, dtype):
     return np.frombuffer(data, dtype=dtype).astype(np.float64 if dtype == "<f8" else np.int64)
 
 
 class QP:
-    """The payload's qp map with the ADMM terms of docs/protocol.md section 9.3."""
+    """The payload's qp map with the ADMM terms of docs/protocol.md section 9.3 (and ALADIN's answer, 9.5)."""
 
     def __init__(self, qp, rho):
         n = qp["n"]
@@ -252,6 +258,7 @@ class QP:
         s, cp, cq = arr(qp["soc"]["s"], "<f8"), arr(qp["soc"]["p"], "<u4"), arr(qp["soc"]["q"], "<u4")
         self.shared = arr(qp["shared"], "<u4")
         self.cp, self.cq, self.s_base_kw = cp, cq, qp["s_base_kw"]
+        self.a_eq, self.soc_s = a_eq, s
         eye = sp.identity(n, format="csr")
         fl, fu = np.flatnonzero(np.isfinite(lb)), np.flatnonzero(np.isfinite(ub))
         rows = [a_eq, -eye[fl], eye[fu]]
@@ -262,25 +269,58 @@ class QP:
             b.append(np.array([s[j], 0.0, 0.0]))
             cones.append(clarabel.SecondOrderConeT(3))
         self.a, self.b, self.cones = sp.vstack(rows, format="csc"), np.concatenate(b), cones
+        self.fl, self.fu = fl, fu  # the variables of the lower- and upper-bound rows, in row order
+        self.last = None  # (x, s, z, P's diagonal) of the last solve: for ALADIN's answer
+
+    def solve(self, tau, lam, rho):
         p = self.p_diag.copy()
         p[self.shared] += rho
-        self.p = sp.diags(p, format="csc")
-
-    def solve(self, tau, lam):
         q = self.q0.copy()
-        q[self.shared] += lam - self.rho * tau
+        q[self.shared] += lam - rho * tau
         settings = clarabel.DefaultSettings()
         settings.verbose = False
         start = time.perf_counter()
-        sol = clarabel.DefaultSolver(self.p, q, self.a, self.b, self.cones, settings).solve()
+        sol = clarabel.DefaultSolver(sp.diags(p, format="csc"), q, self.a, self.b, self.cones, settings).solve()
         t_lo = time.perf_counter() - start
         status = str(sol.status)
         x = np.asarray(sol.x)
         if status not in ("Solved", "AlmostSolved"):
             return tau, float("nan"), status, t_lo, np.zeros(0)
+        self.last = (x, np.asarray(sol.s), np.asarray(sol.z), p)
         objective = float(0.5 * np.sum(self.p_diag * x * x) + self.q0 @ x + self.const)
         pv = np.concatenate([x[self.cp], x[self.cq]]) * self.s_base_kw
         return x[self.shared], objective, status, t_lo, pv
+
+    def answer(self, tau, lam, rho):
+        """Section 9.5 for the last solve: [gradient, packed curvature W, active-set digest]."""
+        x, s, z, p = self.last
+        n, k, o, nl, nu = len(x), len(self.shared), self.a_eq.shape[0], len(self.fl), len(self.fu)
+        gradient = rho * (tau - x[self.shared]) - lam
+        h = np.diag(p + HESSIAN_REG)  # P of the local problem (rho on the shared entries) plus B
+        h[self.fl, self.fl] += stiffness(z[o:o + nl], s[o:o + nl])  # fl, fu: no repeats, so += is exact
+        h[self.fu, self.fu] += stiffness(z[o + nl:o + nl + nu], s[o + nl:o + nl + nu])
+        rows = np.concatenate([s[o:o + nl + nu], z[o:o + nl + nu]]).reshape(2, -1)
+        held = np.unique(np.concatenate([self.fl, self.fu])[(rows[1] > rows[0]) & (rows[0] <= ACTIVE_SLACK)])
+        cones_held = []
+        for j in range(len(self.soc_s)):
+            s0, xp, xq = s[o + nl + nu + 3 * j:o + nl + nu + 3 * j + 3]
+            z0, r = z[o + nl + nu + 3 * j], float(np.hypot(xp, xq))
+            if z0 > 0 and r > 1e-12:
+                u = np.array([xp, xq]) / r
+                block = z0 / r * (np.eye(2) - np.outer(u, u))
+                block += min(z0 / max(s0 - r, 1e-300), STIFFNESS_CAP) * np.outer(u, u)
+                ij = [self.cp[j], self.cq[j]]
+                h[np.ix_(ij, ij)] += block
+            if z0 > s0 - r and s0 - r <= ACTIVE_SLACK:
+                cones_held.append(j)
+        a = self.a_eq.toarray()
+        kkt = np.block([[h, a.T], [a, -CONSTRAINT_REG * np.eye(o)]])
+        rhs = np.zeros((n + o, k))
+        rhs[self.shared, np.arange(k)] = 1.0
+        w = np.linalg.solve(kkt, rhs)[self.shared]
+        w = 0.5 * (w + w.T)
+        digest = hashlib.sha256(repr((held.tolist(), cones_held)).encode()).digest()
+        return [f8(gradient), f8(w[np.triu_indices(k)]), int.from_bytes(digest[:8], "big")]
 
 
 class Agent:
@@ -288,7 +328,7 @@ class Agent:
         self.area, self.key, self.coordinator = area, key, coordinator
         self.max_datagram = max_datagram  # section 18: a larger message goes in fragments
         self.partial, self.finished = {}, []  # messages in reassembly by id = seq - index; ids done with
-        self.reassembled = self.fragmented = 0
+        self.reassembled = self.fragmented = self.answers = 0
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.nonce_a = secrets.token_bytes(16)
         self.challenge = None
@@ -411,7 +451,7 @@ class Agent:
                 payload = msgpack.unpackb(b"".join(self.chunks[i] for i in range(self.count)), raw=False)
                 self.qp = QP(payload["qp"], payload["rho"])
                 k = len(self.qp.shared)
-                assert self.qp.solve(np.zeros(k), np.zeros(k))[2] == "Solved"
+                assert self.qp.solve(np.zeros(k), np.zeros(k), np.full(k, self.qp.rho))[2] == "Solved"
             above = sorted(i for i in self.chunks if i > self.below)[:64]
             self.send(ACK, [config_id, self.below, above, self.qp is not None])
         elif msg_type == PROBE:
@@ -424,10 +464,17 @@ class Agent:
                 return
             if iteration <= self.newest:
                 return
+            if len(body) > 4 and body[4] != 1:
+                return  # section 4: any other flags value is malformed
             self.newest = iteration
             tau, lam = arr(body[0], "<f8"), arr(body[1], "<f8")
-            gamma, objective, status, t_lo, pv = self.qp.solve(tau, lam)
+            rho = arr(body[3], "<f8") if len(body) > 3 and body[3] else np.full(len(tau), self.qp.rho)
+            gamma, objective, status, t_lo, pv = self.qp.solve(tau, lam, rho)
             self.last_update = [f8(gamma), t2, time.time(), t_lo, status, objective, f8(pv)]
+            if len(body) > 4 and status in ("Solved", "AlmostSolved"):  # ALADIN: section 9.5
+                self.last_update += [{}, self.qp.answer(tau, lam, rho)]
+                self.answers += 1
+            self.last_update[2] = time.time()  # t3: just before sending
             self.send(UPDATE, self.last_update, iteration)
         elif msg_type == FINAL:
             converged, rows, period = body
@@ -436,7 +483,8 @@ class Agent:
         elif msg_type == SHUTDOWN:
             assert not [m for m in sys.modules if m.split(".")[0] == "extods"], "no extods import"
             print(f"minimal agent {self.area}: shutdown ({body[0]}), last iteration {self.newest}, "
-                  f"reassembled {self.reassembled}, fragmented {self.fragmented}", flush=True)
+                  f"reassembled {self.reassembled}, fragmented {self.fragmented}, aladin answers {self.answers}",
+                  flush=True)
             sys.exit(0)
 
     def run(self):
@@ -462,13 +510,16 @@ if __name__ == "__main__":
 SMALL_DATAGRAM_BYTES = 200  # every configuration chunk, broadcast and update goes in fragments (section 18)
 
 
+@pytest.mark.parametrize("algorithm", ["admm", "aladin"])
 def test_an_agent_written_from_the_protocol_doc_converges_with_the_project_agents(
-        tmp_path: Path, live: Live) -> None:
+        tmp_path: Path, live: Live, algorithm: str) -> None:
     """The minimal agent beside two project agents, with a 200-byte datagram limit on the coordinator and on
-    the minimal agent: configuration chunks, broadcasts and its updates all travel in fragments, both ways."""
+    the minimal agent: configuration chunks, broadcasts and its updates all travel in fragments, both ways.
+    Under ALADIN its updates carry the gradient and curvature it computes from docs/protocol.md section 9.5."""
     config = write_case(tmp_path)
     data = tomllib.loads(config.read_text(encoding="utf-8"))
     data["network"]["max_datagram_bytes"] = SMALL_DATAGRAM_BYTES
+    data.setdefault("dopf", {})["algorithm"] = algorithm  # the coordinator and the reference both read it
     config.write_text(dump_toml(data), encoding="utf-8")
     live.make_keys(config)
     script = tmp_path / "minimal_agent.py"
@@ -484,19 +535,25 @@ def test_an_agent_written_from_the_protocol_doc_converges_with_the_project_agent
     assert coordinator.wait(RUN_TIMEOUT_S) == 0, coordinator.log_text() + minimal.log_text()
     assert minimal.wait(30.0) == 0, minimal.log_text()
     assert "minimal agent 3: shutdown (converged)" in minimal.log_text()
-    pieces = re.search(r"reassembled (\d+), fragmented (\d+)", minimal.log_text())
+    pieces = re.search(r"reassembled (\d+), fragmented (\d+), aladin answers (\d+)", minimal.log_text())
     assert pieces and int(pieces[1]) > 0 and int(pieces[2]) > 0, minimal.log_text()  # both ways
     summary = summary_of(out)
+    assert summary["algorithm"] == algorithm
     assert not {"bad_fragment", "incomplete_message", "malformed"} & set(summary["drops"]), summary["drops"]
     reference = sim_reference(config)  # every area a project agent, wait-all
-    assert summary["converged"] and reference["converged"]
+    assert summary["converged"] and reference["converged"] and reference["algorithm"] == algorithm
+    area3 = next(a for a in summary["areas"] if a["area"] == 3)
+    assert area3["pvs"] > 0 and area3["lu_percent"] == 100.0 and area3["implausible"] == 0
+    if algorithm == "aladin":  # every round the minimal agent answered carried a curvature the coordinator took
+        assert int(pieces[3]) >= summary["iterations"], minimal.log_text()
+    else:
+        assert int(pieces[3]) == 0
     # the same QP solved by another code path (a new Clarabel solver per iteration, default settings):
     # single solves agree to about 1e-5 in the weakly determined tie flows, so the objectives agree to
-    # ADMM's tolerance, not to the last digit (measured: 1.1e-6 relative, the same iteration count)
+    # the method's tolerance, not to the last digit (measured, ADMM: 1.1e-6 relative, the same iteration
+    # count)
     assert abs(summary["iterations"] - reference["iterations"]) <= 2
     assert math.isclose(summary["objective"], reference["objective"], rel_tol=1e-5)
-    area3 = next(a for a in summary["areas"] if a["area"] == 3)
-    assert area3["pvs"] > 0 and area3["lu_percent"] == 100.0
 
 
 # ==================================================================================================
