@@ -311,7 +311,7 @@ class QP:
                 block += min(z0 / max(s0 - r, 1e-300), STIFFNESS_CAP) * np.outer(u, u)
                 ij = [self.cp[j], self.cq[j]]
                 h[np.ix_(ij, ij)] += block
-            if z0 > s0 - r and s0 - r <= ACTIVE_SLACK:
+            if z0 > s0 - r and s0 - r <= ACTIVE_SLACK * max(1.0, s0):
                 cones_held.append(j)
         a = self.a_eq.toarray()
         kkt = np.block([[h, a.T], [a, -CONSTRAINT_REG * np.eye(o)]])
