@@ -106,7 +106,7 @@ def assert_valid(got: Received) -> None:
             assert type(value) is str, name
         elif name in ("data", "nonce", "padding", "nonce_a", "nonce_c", "cookie", "fresh"):
             assert type(value) is bytes
-        elif name in ("converged", "ready"):
+        elif name in ("converged", "ready", "curvature"):  # (LocalUpdate's curvature is an array: above)
             assert type(value) is bool
         elif name == "selective":
             assert all(type(i) is int and 0 <= i < 2**32 for i in value)
