@@ -114,3 +114,30 @@ def test_a_damaged_or_plain_gzip_feeder_file_is_one_line(tmp_path):
     cut.write_bytes(gzip.compress(b'{"name": "x"}' * 100)[:40])
     with pytest.raises(FeederFormatError, match=r"cut\.json\.gz: damaged gzip data"):
         load_feeder(cut)
+
+
+
+#: configs/*_day_band.toml: its day, the ``[opf]`` keys it adds, and its own ``[admm]`` (None: the day's)
+BAND_DAYS = {
+    "ieee123_5area_day_band.toml": ("ieee123_5area_day.toml", {"objective": "band", "band_margin_pu": 0.002},
+                                    {"max_iter": 1000}),
+    "smartds_4area_day_band.toml": ("smartds_4area_day.toml", {"objective": "band", "band_margin_pu": 0.001}, None),
+}
+
+
+@pytest.mark.parametrize("band_name", sorted(BAND_DAYS), ids=lambda n: n.removesuffix(".toml"))
+def test_a_band_day_is_its_day_with_only_the_operator_settings_changed(band_name: str):
+    """configs/*_day_band.toml (docs/operation.md, "Objectives over the day") keep their day's feeder, PV
+    units and profiles: only the name, the objective, the margin and (IEEE 123) the ADMM differ."""
+    day_name, opf_added, admm = BAND_DAYS[band_name]
+    band = tomllib.loads((CONFIGS / band_name).read_text(encoding="utf-8"))
+    day = tomllib.loads((CONFIGS / day_name).read_text(encoding="utf-8"))
+    assert band.pop("name") == day.pop("name") + "_band"
+    opf = band.pop("opf")
+    assert {key: opf.pop(key) for key in opf_added} == opf_added
+    assert opf == day.pop("opf")
+    assert band.pop("admm") == (admm if admm is not None else day["admm"])
+    day.pop("admm")
+    assert band == day
+    cfg = load_config(CONFIGS / band_name)
+    assert (cfg.opf.objective, cfg.opf.band, cfg.opf.band_margin_pu) == ("band", "hard", opf_added["band_margin_pu"])
