@@ -120,7 +120,7 @@ def test_a_damaged_or_plain_gzip_feeder_file_is_one_line(tmp_path):
 #: configs/*_day_band.toml: its day, the ``[opf]`` keys it adds, and its own ``[admm]`` (None: the day's)
 BAND_DAYS = {
     "ieee123_5area_day_band.toml": ("ieee123_5area_day.toml", {"objective": "band", "band_margin_pu": 0.002},
-                                    {"max_iter": 1000}),
+                                    {"max_iter": 3000}),
     "smartds_4area_day_band.toml": ("smartds_4area_day.toml", {"objective": "band", "band_margin_pu": 0.001}, None),
 }
 
