@@ -12,7 +12,6 @@ whatever happens. Needs root (``ip netns``); it touches no address outside the n
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import subprocess
@@ -20,19 +19,21 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_stamps import ROOT, report, samples_of, write_case
+from bench_stamps import measure, parse_args, samples_of, write_case
 
 PREFIX = "extods-b"
 PORT = 47_000
 
 
 def ip(*args: str) -> None:
-    subprocess.run(["ip", *args], check=True, capture_output=True, text=True)
+    res = subprocess.run(["ip", *args], check=False, capture_output=True, text=True)
+    if res.returncode != 0:
+        raise SystemExit(f"bench_netns: ip {' '.join(args)}: {res.stderr.strip() or f'exit {res.returncode}'}")
 
 
-def make_namespaces(areas: int) -> list[str]:
-    """The coordinator's namespace and one per agent, each agent joined to the coordinator by its own veth pair."""
-    made = []
+def make_namespaces(areas: int, made: list[str]) -> None:
+    """The coordinator's namespace and one per agent, each agent joined to the coordinator by its own veth pair;
+    each is appended to ``made`` as soon as it exists, so that a failure half-way leaves nothing behind."""
     coord = f"{PREFIX}c"
     ip("netns", "add", coord)
     made.append(coord)
@@ -47,7 +48,6 @@ def make_namespaces(areas: int) -> list[str]:
         ip("-n", ns, "addr", "add", f"10.231.{area}.2/30", "dev", f"xba{area}")
         ip("-n", coord, "link", "set", f"xbc{area}", "up")
         ip("-n", ns, "link", "set", f"xba{area}", "up")
-    return made
 
 
 def run(out: Path, config: Path, areas: int, down_s: float, up_s: float) -> dict[int, dict[str, list[float]]]:
@@ -83,16 +83,9 @@ def run(out: Path, config: Path, areas: int, down_s: float, up_s: float) -> dict
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--areas", type=int, default=5)
-    parser.add_argument("--down", type=float, default=0.020, help="downlink delay, s")
-    parser.add_argument("--up", type=float, default=0.020, help="uplink delay, s")
-    parser.add_argument("--iterations", type=int, default=60)
-    parser.add_argument("--out", type=Path, default=ROOT / "out" / "bench_netns")
-    args = parser.parse_args(argv)
+    args = parse_args(argv, __doc__.splitlines()[0], "bench_netns")
     if os.geteuid() != 0:
         raise SystemExit("bench_netns: needs root for ip netns (run it with sudo)")
-    args.out.mkdir(parents=True, exist_ok=True)
     config = write_case(args.out, args.areas, args.iterations)
     if not (args.out / "keys").is_dir():
         subprocess.run([sys.executable, "-c", "import sys; from extods.cli.main import main; sys.exit(main())",
@@ -100,17 +93,11 @@ def main(argv: list[str] | None = None) -> int:
                        capture_output=True)
     made: list[str] = []
     try:
-        made = make_namespaces(args.areas)
-        load_before = os.getloadavg()
-        floor = run(args.out, config, args.areas, 0.0, 0.0)
-        delayed = run(args.out, config, args.areas, args.down, args.up)
-        load_after = os.getloadavg()
+        make_namespaces(args.areas, made)
+        measure(args, lambda down_s, up_s: run(args.out, config, args.areas, down_s, up_s))
     finally:
         for ns in made:
             subprocess.run(["ip", "netns", "del", ns], check=False, capture_output=True)
-    report("no delay (the host's floor):", floor)
-    report(f"{1000 * args.down:g} ms down, {1000 * args.up:g} ms up:", delayed)
-    print(f"load average (1 min) {load_before[0]:.2f} before, {load_after[0]:.2f} after, on {os.cpu_count()} CPUs")
     return 0
 
 

@@ -22,6 +22,7 @@ import statistics
 import subprocess
 import sys
 import tomllib
+from collections.abc import Callable
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -110,23 +111,34 @@ def report(title: str, samples: dict[int, dict[str, list[float]]]) -> None:
     print(f"  all areas: RTT excess median {statistics.median(pooled):.2f} ms, min {min(pooled):.2f} ms")
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def parse_args(argv: list[str] | None, description: str, out_name: str) -> argparse.Namespace:
+    """The benchmark's flags (shared with ``bench_netns.py``); makes the output folder."""
+    parser = argparse.ArgumentParser(description=description)
     parser.add_argument("--areas", type=int, default=5)
     parser.add_argument("--down", type=float, default=0.020, help="downlink delay, s")
     parser.add_argument("--up", type=float, default=0.020, help="uplink delay, s")
     parser.add_argument("--iterations", type=int, default=60)
-    parser.add_argument("--out", type=Path, default=ROOT / "out" / "bench_stamps")
+    parser.add_argument("--out", type=Path, default=ROOT / "out" / out_name)
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
-    config = write_case(args.out, args.areas, args.iterations)
+    return args
+
+
+def measure(args: argparse.Namespace, run_one: Callable[[float, float], dict[int, dict[str, list[float]]]]) -> None:
+    """A run without delay (the floor), then one at ``--down``/``--up``; prints both tables and the load."""
     load_before = os.getloadavg()
-    floor = run(args.out, config, 0.0, 0.0)
-    delayed = run(args.out, config, args.down, args.up)
+    floor = run_one(0.0, 0.0)
+    delayed = run_one(args.down, args.up)
     load_after = os.getloadavg()
     report("no delay (the host's floor):", floor)
     report(f"{1000 * args.down:g} ms down, {1000 * args.up:g} ms up:", delayed)
     print(f"load average (1 min) {load_before[0]:.2f} before, {load_after[0]:.2f} after, on {os.cpu_count()} CPUs")
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv, __doc__.splitlines()[0], "bench_stamps")
+    config = write_case(args.out, args.areas, args.iterations)
+    measure(args, lambda down_s, up_s: run(args.out, config, down_s, up_s))
     return 0
 
 
