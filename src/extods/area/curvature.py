@@ -9,6 +9,7 @@ agent: W (packed upper triangle) and the gradient of the area's condensed object
 from __future__ import annotations
 
 import hashlib
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -25,22 +26,43 @@ def _active(slack: np.ndarray, mult: np.ndarray) -> np.ndarray:
     return (mult > slack) & (slack <= ACTIVE_SLACK)
 
 
+@dataclass(frozen=True)
+class _ConicRows:
+    """The last solve's slacks s and duals z cut into the row blocks of ``clarabel_data``: the lower and the
+    upper bound rows (with the variables they bound) and one 3-row block per PV cone."""
+
+    lower: np.ndarray
+    s_lower: np.ndarray
+    z_lower: np.ndarray
+    upper: np.ndarray
+    s_upper: np.ndarray
+    z_upper: np.ndarray
+    s_cone: np.ndarray  # (cones, 3)
+    z_cone0: np.ndarray  # (cones,): each cone's first dual entry
+
+
+def _conic_rows(problem: AreaProblem) -> _ConicRows:
+    s, z = problem.last_s, problem.last_z
+    assert s is not None and z is not None
+    o = problem.base_qp.a_eq.shape[0]
+    lower, upper = problem.lower_bounded, problem.upper_bounded
+    nl, nu = len(lower), len(upper)
+    o2 = o + nl + nu
+    n_cones = len(problem.base_qp.soc_s)
+    return _ConicRows(lower=lower, s_lower=s[o:o + nl], z_lower=z[o:o + nl],
+                      upper=upper, s_upper=s[o + nl:o2], z_upper=z[o + nl:o2],
+                      s_cone=np.reshape(s[o2:o2 + 3 * n_cones], (n_cones, 3)),
+                      z_cone0=z[o2:o2 + 3 * n_cones:3])
+
+
 def active_set(problem: AreaProblem) -> tuple[np.ndarray, list[ActiveCone]]:
     """(variables held at a bound, PV cones on their boundary) of the last solve: a bound row or cone is
     active when its multiplier exceeds its slack and the slack is at most ``ACTIVE_SLACK``."""
-    s, z = problem.last_s, problem.last_z
-    assert s is not None and z is not None
-    qp = problem.base_qp
-    o = qp.a_eq.shape[0]
-    lower, upper = problem.lower_bounded, problem.upper_bounded
-    nl, nu = len(lower), len(upper)
-    act_l = lower[_active(s[o:o + nl], z[o:o + nl])]
-    act_u = upper[_active(s[o + nl:o + nl + nu], z[o + nl:o + nl + nu])]
-    o2 = o + nl + nu
+    rows, qp = _conic_rows(problem), problem.base_qp
+    act_l = rows.lower[_active(rows.s_lower, rows.z_lower)]
+    act_u = rows.upper[_active(rows.s_upper, rows.z_upper)]
     cones = []
-    for j in range(len(qp.soc_s)):
-        s0, s1, s2 = s[o2 + 3 * j:o2 + 3 * j + 3]
-        z0 = z[o2 + 3 * j]
+    for j, ((s0, s1, s2), z0) in enumerate(zip(rows.s_cone, rows.z_cone0, strict=True)):
         r = float(np.hypot(s1, s2))
         if z0 > s0 - r and s0 - r <= ACTIVE_SLACK * max(1.0, s0) and r > 1e-12:
             cones.append(ActiveCone(int(qp.soc_p[j]), int(qp.soc_q[j]), float(s1), float(s2), float(z0)))
@@ -65,20 +87,13 @@ def barrier_terms(problem: AreaProblem) -> tuple[np.ndarray, list[ActiveCone]]:
     one at s = 5e-6 with a small z): a yes/no active set read off such a point is wrong either way on some
     rows (measured on IEEE 34: 14 % and 60 % errors in W against finite differences), while z / s weighs
     each row as the interior point's Newton step does."""
-    s, z = problem.last_s, problem.last_z
-    assert s is not None and z is not None
-    qp = problem.base_qp
-    o = qp.a_eq.shape[0]
-    lower, upper = problem.lower_bounded, problem.upper_bounded
-    nl, nu = len(lower), len(upper)
+    rows, qp = _conic_rows(problem), problem.base_qp
     stiff = np.zeros(qp.n)
-    np.add.at(stiff, lower, _ratio(z[o:o + nl], s[o:o + nl]))
-    np.add.at(stiff, upper, _ratio(z[o + nl:o + nl + nu], s[o + nl:o + nl + nu]))
-    o2 = o + nl + nu
+    np.add.at(stiff, rows.lower, _ratio(rows.z_lower, rows.s_lower))
+    np.add.at(stiff, rows.upper, _ratio(rows.z_upper, rows.s_upper))
     cones = []
-    for j in range(len(qp.soc_s)):
-        s0, s1, s2 = s[o2 + 3 * j:o2 + 3 * j + 3]
-        z0 = float(z[o2 + 3 * j])
+    for j, ((s0, s1, s2), z0) in enumerate(zip(rows.s_cone, rows.z_cone0, strict=True)):
+        z0 = float(z0)
         r = float(np.hypot(s1, s2))
         if r > 1e-12 and z0 > 0:
             cones.append(ActiveCone(int(qp.soc_p[j]), int(qp.soc_q[j]), float(s1), float(s2), z0,
